@@ -1,0 +1,136 @@
+//! Backend selection (flex CPU by default, optional GPU), thread pool control and host<->tensor helpers.
+
+pub use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
+
+use crate::{CoreError, Result};
+
+/// Which burn backend executes tensors.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum BackendKind {
+    /// Pure-Rust CPU backend (always available).
+    Flex,
+    /// burn's wgpu backend (cargo feature `wgpu`).
+    Wgpu,
+    /// burn's CUDA backend (cargo feature `cuda`).
+    Cuda,
+}
+
+impl std::str::FromStr for BackendKind {
+    type Err = CoreError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "flex" | "cpu" => Ok(Self::Flex),
+            "wgpu" => Ok(Self::Wgpu),
+            "cuda" => Ok(Self::Cuda),
+            other => Err(CoreError::Backend(format!(
+                "--backend: unknown backend '{other}', expected one of: flex, wgpu, cuda"
+            ))),
+        }
+    }
+}
+
+impl BackendKind {
+    /// Backends compiled into this binary.
+    pub fn available() -> Vec<BackendKind> {
+        #[allow(unused_mut)]
+        let mut v = vec![BackendKind::Flex];
+        #[cfg(feature = "wgpu")]
+        v.push(BackendKind::Wgpu);
+        #[cfg(feature = "cuda")]
+        v.push(BackendKind::Cuda);
+        v
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Flex => "flex (pure-Rust CPU, rayon + SIMD)",
+            Self::Wgpu => "wgpu (GPU)",
+            Self::Cuda => "cuda (GPU)",
+        }
+    }
+}
+
+/// A device of the given backend (without autodiff; call `.autodiff()` for training).
+pub fn device(kind: BackendKind) -> Result<Device> {
+    match kind {
+        BackendKind::Flex => Ok(Device::flex()),
+        #[cfg(feature = "wgpu")]
+        BackendKind::Wgpu => Ok(Device::wgpu(Default::default())),
+        #[cfg(feature = "cuda")]
+        BackendKind::Cuda => Ok(Device::cuda(0)),
+        #[allow(unreachable_patterns)]
+        other => Err(CoreError::Backend(format!(
+            "--backend: backend '{}' is not compiled into this binary; rebuild with `--features {}`",
+            other.name(),
+            match other {
+                BackendKind::Wgpu => "wgpu",
+                BackendKind::Cuda => "cuda",
+                BackendKind::Flex => "",
+            }
+        ))),
+    }
+}
+
+/// Default CPU device.
+pub fn cpu() -> Device {
+    Device::flex()
+}
+
+/// Configure the global rayon pool used by the CPU backend. `0` means one thread per core.
+/// Must be called before any tensor work; a second call with a different count is an error.
+pub fn set_threads(n: usize) -> Result<()> {
+    let mut b = rayon::ThreadPoolBuilder::new();
+    if n > 0 {
+        b = b.num_threads(n);
+    }
+    match b.build_global() {
+        Ok(()) => Ok(()),
+        Err(_) if n == 0 || rayon::current_num_threads() == n => Ok(()),
+        Err(e) => Err(CoreError::Backend(format!(
+            "--threads: the thread pool was already started with {} threads: {e}",
+            rayon::current_num_threads()
+        ))),
+    }
+}
+
+/// Threads the CPU backend runs on.
+pub fn threads() -> usize {
+    rayon::current_num_threads()
+}
+
+/// Build a float tensor from host `f32` values (converted to the device's float dtype).
+pub fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    debug_assert_eq!(values.len(), shape.iter().product::<usize>(), "tensor(): shape/value count mismatch");
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Build a float tensor from host `f64` values (converted to the device's float dtype).
+pub fn tensor_f64<const D: usize>(values: Vec<f64>, shape: [usize; D], device: &Device) -> Tensor<D> {
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Build an int tensor from host values.
+pub fn int_tensor<const D: usize>(values: Vec<i64>, shape: [usize; D], device: &Device) -> Tensor<D, Int> {
+    Tensor::from_data(TensorData::new(values, shape), device)
+}
+
+/// Read a float tensor back as `f32`.
+pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
+    t.into_data()
+        .convert::<f32>()
+        .try_into_vec::<f32>()
+        .expect("float tensor readback")
+}
+
+/// Read a float tensor back as `f64`.
+pub fn to_vec_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
+    t.into_data()
+        .convert::<f64>()
+        .try_into_vec::<f64>()
+        .expect("float tensor readback")
+}
+
+/// Read a one-element tensor as `f64`.
+pub fn scalar<const D: usize>(t: Tensor<D>) -> f64 {
+    to_vec_f64(t.reshape([1]))[0]
+}

@@ -1,0 +1,107 @@
+//! Small 2D CNN map encoder producing a feature grid, and a differentiable bilinear query of a grid at continuous positions.
+
+use burn::module::Module;
+use burn::nn::conv::{Conv2d, Conv2dConfig};
+use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
+use burn::tensor::activation::relu;
+use serde::{Deserialize, Serialize};
+
+use crate::backend::{Device, Int, Tensor};
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct MapEncoderConfig {
+    /// Raster layers in.
+    pub in_channels: usize,
+    /// Channels of each 3x3 stride-2 convolution (each halves the resolution).
+    pub channels: Vec<usize>,
+    /// Channels of the output feature grid (1x1 convolution).
+    pub out_channels: usize,
+    #[serde(default = "default_groups")]
+    pub groups: usize,
+}
+fn default_groups() -> usize {
+    8
+}
+
+impl MapEncoderConfig {
+    pub fn init(&self, device: &Device) -> MapEncoder {
+        let mut convs = Vec::new();
+        let mut norms = Vec::new();
+        let mut cin = self.in_channels;
+        for &c in &self.channels {
+            convs.push(
+                Conv2dConfig::new([cin, c], [3, 3])
+                    .with_stride([2, 2])
+                    .with_padding(PaddingConfig2d::Explicit(1, 1, 1, 1))
+                    .init(device),
+            );
+            let g = if c % self.groups == 0 { self.groups } else { 1 };
+            norms.push(GroupNormConfig::new(g, c).init(device));
+            cin = c;
+        }
+        let head = Conv2dConfig::new([cin, self.out_channels], [1, 1]).init(device);
+        MapEncoder { convs, norms, head }
+    }
+    /// Downsampling factor from raster to feature grid.
+    pub fn stride(&self) -> usize {
+        1 << self.channels.len()
+    }
+}
+
+/// `[batch, in, H, W]` raster -> `[batch, out, H/2^n, W/2^n]` feature grid.
+#[derive(Module, Debug)]
+pub struct MapEncoder {
+    pub convs: Vec<Conv2d>,
+    pub norms: Vec<GroupNorm>,
+    pub head: Conv2d,
+}
+
+impl MapEncoder {
+    pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut h = x;
+        for (c, n) in self.convs.iter().zip(&self.norms) {
+            h = relu(n.forward(c.forward(h)));
+        }
+        self.head.forward(h)
+    }
+}
+
+/// Bilinear query of `grid` (`[batch, C, H, W]`) at `pos` (`[batch, N, 2]`, normalized (x, y) in
+/// [-1, 1], (-1, -1) the top-left corner of the raster and (1, 1) its bottom-right corner; pixel
+/// centres at `(2j + 1)/W - 1`). Positions outside are clamped to the border. Returns `[batch, N, C]`.
+/// Differentiable with respect to both the grid values and the positions.
+pub fn bilinear_query(grid: Tensor<4>, pos: Tensor<3>) -> Tensor<3> {
+    let [b, c, h, w] = grid.dims();
+    let n = pos.dims()[1];
+    // continuous pixel coordinates, clamped to the centres of border pixels
+    let u = ((pos.clone().narrow(2, 0, 1) + 1.0) * (w as f64) - 1.0) * 0.5; // [b, n, 1]
+    let v = ((pos.narrow(2, 1, 1) + 1.0) * (h as f64) - 1.0) * 0.5;
+    let u = u.clamp(0.0, (w - 1) as f64);
+    let v = v.clamp(0.0, (h - 1) as f64);
+    let u0 = u.clone().detach().floor().clamp(0.0, (w.max(2) - 2) as f64);
+    let v0 = v.clone().detach().floor().clamp(0.0, (h.max(2) - 2) as f64);
+    let fu = u - u0.clone(); // in [0, 1]
+    let fv = v - v0.clone();
+    let u0i: Tensor<3, Int> = u0.int();
+    let v0i: Tensor<3, Int> = v0.int();
+    let flat = grid.reshape([b, c, h * w]);
+    let (du, dv) = (if w > 1 { 1 } else { 0 }, if h > 1 { w as i64 } else { 0 });
+    let base = v0i * (w as i64) + u0i; // [b, n, 1]
+    let gather = |off: i64| -> Tensor<3> {
+        let idx = (base.clone() + off).reshape([b, 1, n]).expand([b, c, n]);
+        flat.clone().gather(2, idx) // [b, c, n]
+    };
+    let g00 = gather(0);
+    let g01 = gather(du);
+    let g10 = gather(dv);
+    let g11 = gather(dv + du);
+    let fu = fu.reshape([b, 1, n]);
+    let fv = fv.reshape([b, 1, n]);
+    let one_u = fu.clone().neg() + 1.0;
+    let one_v = fv.clone().neg() + 1.0;
+    let out = g00 * one_u.clone() * one_v.clone()
+        + g01 * fu.clone() * one_v
+        + g10 * one_u * fv.clone()
+        + g11 * fu * fv;
+    out.swap_dims(1, 2)
+}
