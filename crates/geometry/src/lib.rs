@@ -1,1 +1,19 @@
-//! x
+//! motionkit-geometry: planar geometry shared by every method.
+//!
+//! Owns: SE(2) poses and heading-aligned local frames ([`se2`]), polygons (area, point-in-polygon,
+//! convex clipping), oriented boxes (corners, overlap area, IoU, disk approximations) ([`shapes`]),
+//! and occupancy rasters with a world<->pixel transform ([`raster`]).
+//!
+//! May depend on: serde only. Pure `f64` host code, no tensors: the method crates turn these
+//! into tensors where they need gradients.
+
+pub mod raster;
+pub mod se2;
+pub mod shapes;
+
+pub use raster::{Grid, Raster};
+pub use se2::{Se2, wrap_angle};
+pub use shapes::{OrientedBox, Polygon};
+
+/// A 2D point or vector.
+pub type P2 = [f64; 2];

@@ -1,1 +1,13 @@
-//! x
+//! motionkit-viz: pictures of 2D scenes.
+//!
+//! Owns: an RGBA [`Canvas`] with a world->image view (map rasters, polygons, trajectories with
+//! alpha, circles, oriented boxes, 8x8 bitmap text), PNG output, animated GIF output of a series
+//! of canvases ([`save_gif`]) and small HTML report helpers ([`html`]).
+//!
+//! May depend on: motionkit-geometry (shapes, rasters), motionkit-core (atomic file writes
+//! only), image (PNG), gif, font8x8. Never on a method crate: methods call viz, not the reverse.
+
+pub mod canvas;
+pub mod html;
+
+pub use canvas::{Canvas, Rgb, View, palette, save_gif};
