@@ -1,1 +1,63 @@
-fn main(){}
+//! motionkit-cli: the `motionkit` binary. Thin: parses arguments, sets up threads/logging/progress, and calls the library crates; it holds no model logic.
+
+mod doctor;
+mod ui;
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+/// Learned motion models for perceiving and generating the motion of people, objects and traffic.
+///
+/// Every command is deterministic for a given --seed on a given machine. Outputs are written
+/// atomically (temporary file, then rename) and never replace a file you did not ask to replace.
+#[derive(Parser, Debug)]
+#[command(name = "motionkit", version, about, long_about = None, propagate_version = true)]
+pub struct Cli {
+    /// Seed of every random process (data generation, initialization, sampling).
+    #[arg(long, global = true, default_value_t = 0)]
+    pub seed: u64,
+    /// CPU threads for tensor work (0 = one per core).
+    #[arg(long, global = true, default_value_t = 0)]
+    pub threads: usize,
+    /// Tensor backend: flex (pure-Rust CPU, always built), wgpu or cuda (when compiled in).
+    #[arg(long, global = true, default_value = "flex")]
+    pub backend: String,
+    /// More log output (-v info, -vv debug, -vvv trace).
+    #[arg(short, long, global = true, action = clap::ArgAction::Count)]
+    pub verbose: u8,
+    /// No progress bars.
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Check the installation: versions, backend, threads, and a tiny training step end to end.
+    Doctor,
+}
+
+fn main() -> ExitCode {
+    ui::install_panic_hook();
+    let cli = Cli::parse();
+    ui::init_logging(cli.verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", ui::one_line(&e));
+            ExitCode::from(1)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    motionkit_core::backend::set_threads(cli.threads)?;
+    let kind: motionkit_core::backend::BackendKind = cli.backend.parse()?;
+    let device = motionkit_core::backend::device(kind)?;
+    let ctx = ui::Ctx { seed: cli.seed, quiet: cli.quiet, kind, device };
+    match cli.command {
+        Command::Doctor => doctor::run(&ctx),
+    }
+}

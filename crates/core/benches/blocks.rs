@@ -1,1 +1,102 @@
-fn main(){}
+//! Benchmarks of the shared blocks (hand-rolled harness: warm-up, repetitions, median/min/max).
+//! Same workloads as bench/pytorch/blocks.py; bench/compare.sh prints the ratios.
+//!
+//! cargo bench -p motionkit-core [-- FILTER]
+
+use std::time::Instant;
+
+use motionkit_core::backend::{Device, Tensor, cpu, scalar};
+use motionkit_core::nn::{Activation, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig};
+use motionkit_core::rng::Rng;
+use motionkit_core::train::{AdamConfig, GradientsParams, ModuleOptimizer};
+
+fn bench(name: &str, warmup: usize, reps: usize, mut f: impl FnMut()) {
+    let filter = std::env::args().skip(1).find(|a| !a.starts_with('-'));
+    if let Some(fl) = filter {
+        if !name.contains(&fl) {
+            return;
+        }
+    }
+    for _ in 0..warmup {
+        f();
+    }
+    let mut t: Vec<f64> = (0..reps)
+        .map(|_| {
+            let s = Instant::now();
+            f();
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    t.sort_by(|a, b| a.total_cmp(b));
+    println!(
+        "bench {name:<32} median_ms={:>9.3} min_ms={:>9.3} max_ms={:>9.3} reps={reps}",
+        t[t.len() / 2],
+        t[0],
+        t[t.len() - 1]
+    );
+}
+
+fn mlp_step(dev: &Device) -> impl FnMut() {
+    let mut model: Option<Mlp> = Some(MlpConfig::new(vec![512; 5]).with_activation(Activation::Relu).init(dev));
+    let mut opt: ModuleOptimizer = AdamConfig::new().init();
+    let mut rng = Rng::new(1);
+    let x = rng.normal_tensor([256, 512], dev);
+    let y = rng.normal_tensor([256, 512], dev);
+    move || {
+        let m = model.take().unwrap();
+        let loss = (m.forward(x.clone()) - y.clone()).powi_scalar(2).mean();
+        let g = GradientsParams::from_grads(loss.backward(), &m);
+        model = Some(opt.step(1e-3, m, g));
+        let _ = scalar(loss_probe(&model));
+    }
+}
+
+fn loss_probe(m: &Option<Mlp>) -> Tensor<1> {
+    // force execution of the update (reading one parameter) so that timings include it
+    m.as_ref().unwrap().layers[0].weight.val().slice([0..1, 0..1]).reshape([1])
+}
+
+fn temporal_step(dev: &Device) -> impl FnMut() {
+    let block: TemporalResBlock = TemporalResBlockConfig::new(64, 128, 128).init(dev);
+    let down = Downsample1d::new(128, dev);
+    let mut rng = Rng::new(2);
+    let x = rng.normal_tensor([64, 64, 50], dev);
+    let c = rng.normal_tensor([64, 128], dev);
+    move || {
+        let h = down.forward(block.forward(x.clone(), c.clone()));
+        let loss = h.powi_scalar(2).mean();
+        let g = loss.backward();
+        let _ = scalar(block.conv1.weight.val().grad(&g).unwrap().slice([0..1, 0..1, 0..1]).reshape([1]));
+    }
+}
+
+fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
+    let mlp = MlpConfig::new(vec![387, 1024, 1024, 512, 339])
+        .with_norm(NormKind::Group { groups: 16 })
+        .with_skip(48)
+        .init(dev);
+    let mut rng = Rng::new(3);
+    let x0 = rng.normal_tensor([batch, 339], dev);
+    let zs: Vec<Tensor<2>> = (0..90).map(|_| rng.normal_tensor([batch, 48], dev)).collect();
+    move || {
+        let mut x = x0.clone();
+        for z in &zs {
+            let inp = Tensor::cat(vec![x.clone(), z.clone()], 1);
+            x = x + mlp.forward_skip(inp, Some(z.clone())) * 0.01;
+        }
+        let loss = x.powi_scalar(2).mean();
+        let g = loss.backward();
+        let _ = scalar(mlp.layers[0].weight.val().grad(&g).unwrap().slice([0..1, 0..1]).reshape([1]));
+    }
+}
+
+fn main() {
+    // `cargo bench` passes --bench; ignore flags.
+    let dev = cpu().autodiff();
+    dev.seed(0);
+    println!("# motionkit-core benchmarks: burn flex backend, {} threads", motionkit_core::backend::threads());
+    bench("mlp4x512_b256_fwd_bwd_adam", 5, 30, mlp_step(&dev));
+    bench("temporal_block_b64_64to128_L50", 3, 20, temporal_step(&dev));
+    bench("rollout90_b1_fwd_bwd", 1, 5, rollout(&dev, 1));
+    bench("rollout90_b16_fwd_bwd", 1, 5, rollout(&dev, 16));
+}

@@ -20,6 +20,7 @@ pub mod diffusion;
 pub mod gradcheck;
 pub mod dist;
 pub mod nn;
+pub mod progress;
 pub mod rng;
 pub mod train;
 
