@@ -66,7 +66,7 @@ fn temporal_step(dev: &Device) -> impl FnMut() {
         let h = down.forward(block.forward(x.clone(), c.clone()));
         let loss = h.powi_scalar(2).mean();
         let g = loss.backward();
-        let _ = scalar(block.conv1.weight.val().grad(&g).unwrap().slice([0..1, 0..1, 0..1]).reshape([1]));
+        let _ = scalar(block.conv1.weight.val().grad(&g).unwrap().slice([0..1, 0..1]).reshape([1]));
     }
 }
 

@@ -130,3 +130,32 @@ fn gaussian_log_prob_kl_and_rsample() {
     let e = check_input(&d, randn(12, 54), [2, 6], f, H, 12);
     assert!(e < TOL, "gaussian grad rel err {e}");
 }
+
+#[test]
+fn im2col_conv_matches_direct_convolution() {
+    use burn::tensor::ops::ConvOptions;
+    let d = dev();
+    for (k, s, cin, cout, l) in [(5usize, 1usize, 3usize, 4usize, 11usize), (3, 2, 4, 4, 12), (3, 2, 2, 3, 13), (1, 1, 3, 5, 7)] {
+        let conv = Conv1d::new(cin, cout, k, s, &d);
+        let x = tensor_f64(randn(2 * cin * l, 61), [2, cin, l], &d);
+        // burn's direct conv wants [out, in, k]; ours is [k*in, out] with row k*in + c
+        let w = conv.weight.val().reshape([k, cin, cout]).permute([2, 1, 0]);
+        let want = burn::tensor::module::conv1d(x.clone(), w, Some(conv.bias.val()), ConvOptions::new([s], [k / 2], [1], 1));
+        let got = conv.forward(x);
+        assert_eq!(got.dims(), want.dims(), "k{k} s{s}");
+        let diff = motionkit_core::backend::scalar((got - want).abs().max().reshape([1]));
+        assert!(diff < 1e-12, "k{k} s{s}: max diff {diff}");
+    }
+    // upsampling interleaves the two output phases: output 2m+r comes from phase r at step m
+    let up = Upsample1d::new(2, &d);
+    let x = tensor_f64(randn(2 * 5, 62), [1, 2, 5], &d);
+    let y = motionkit_core::backend::to_vec_f64(up.forward(x.clone()));
+    let phases = motionkit_core::backend::to_vec_f64(up.conv.forward(x)); // [1, 4, 5]
+    for m in 0..5 {
+        for r in 0..2 {
+            for c in 0..2 {
+                assert!((y[c * 10 + 2 * m + r] - phases[(r * 2 + c) * 5 + m]).abs() < 1e-12);
+            }
+        }
+    }
+}

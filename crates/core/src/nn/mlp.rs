@@ -23,7 +23,7 @@ impl Activation {
     pub fn apply<const D: usize>(self, x: Tensor<D>) -> Tensor<D> {
         match self {
             Self::Relu => activation::relu(x),
-            Self::Mish => activation::mish(x),
+            Self::Mish => crate::nn::temporal::mish(x),
             Self::Silu => activation::silu(x),
             Self::Tanh => activation::tanh(x),
             Self::Softplus => activation::softplus(x, 1.0),

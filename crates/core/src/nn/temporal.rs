@@ -1,9 +1,9 @@
 //! 1D temporal U-Net blocks: residual block (2x Conv1d k5 + GroupNorm(8) + Mish, additive conditioning, 1x1 residual), down/upsampling by 2, sinusoidal step embedding.
+//! Convolutions are computed as one matrix product over unfolded windows (im2col), which on the
+//! CPU backend is faster than burn's direct convolution, forward and backward.
 
-use burn::module::Module;
-use burn::nn::conv::{Conv1d, Conv1dConfig, ConvTranspose1d, ConvTranspose1dConfig};
-use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig, PaddingConfig1d};
-use burn::tensor::activation::mish;
+use burn::module::{Module, Param};
+use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Tensor, tensor};
@@ -31,14 +31,8 @@ impl TemporalResBlockConfig {
         Self { channels_in, channels_out, cond_dim, kernel: 5, groups: 8 }
     }
     pub fn init(&self, device: &Device) -> TemporalResBlock {
-        let pad = self.kernel / 2;
-        let conv = |cin, cout| {
-            Conv1dConfig::new(cin, cout, self.kernel)
-                .with_padding(PaddingConfig1d::Explicit(pad, pad))
-                .init(device)
-        };
-        let residual = (self.channels_in != self.channels_out)
-            .then(|| Conv1dConfig::new(self.channels_in, self.channels_out, 1).init(device));
+        let conv = |cin, cout| Conv1d::new(cin, cout, self.kernel, 1, device);
+        let residual = (self.channels_in != self.channels_out).then(|| Conv1d::new(self.channels_in, self.channels_out, 1, 1, device));
         TemporalResBlock {
             conv1: conv(self.channels_in, self.channels_out),
             norm1: GroupNormConfig::new(self.groups, self.channels_out).init(device),
@@ -75,6 +69,75 @@ impl TemporalResBlock {
     }
 }
 
+/// Mish, `x * tanh(softplus(x))`, written as `x * n / (n + 2)` with `n = e^x (e^x + 2)`: the same
+/// function with a third of the operations (and of the backward work) of the textbook form.
+pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    let e = x.clone().clamp_max(20.0).exp();
+    let n = e.clone() * (e + 2.0);
+    x * n.clone() / (n + 2.0)
+}
+
+/// 1D convolution over `[batch, channels, time]` with zero padding `kernel / 2` on both sides
+/// (length-preserving for odd kernels at stride 1) and any stride, computed as one matmul.
+#[derive(Module, Debug)]
+pub struct Conv1d {
+    /// `[kernel * channels_in, channels_out]`, row `k * channels_in + c`.
+    pub weight: Param<Tensor<2>>,
+    pub bias: Param<Tensor<1>>,
+    #[module(skip)]
+    pub kernel: usize,
+    #[module(skip)]
+    pub stride: usize,
+}
+
+impl Conv1d {
+    /// PyTorch's default initialization: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+    pub fn new(channels_in: usize, channels_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
+        let bound = 1.0 / ((channels_in * kernel) as f64).sqrt();
+        let init = Initializer::Uniform { min: -bound, max: bound };
+        Self {
+            weight: init.init_with([kernel * channels_in, channels_out], None, None, device),
+            bias: init.init_with([channels_out], None, None, device),
+            kernel,
+            stride,
+        }
+    }
+
+    /// Time-major core: `[batch, time, channels_in]` -> `[batch, time_out, channels_out]`.
+    pub fn forward_tc(&self, xt: Tensor<3>) -> Tensor<3> {
+        let [b, l, c] = xt.dims();
+        let (k, s) = (self.kernel, self.stride);
+        let pad = k / 2;
+        let lout = (l + 2 * pad - k) / s + 1;
+        let right = ((k - 1) + s * lout).saturating_sub(l + pad);
+        let dev = xt.device();
+        let mut parts = Vec::with_capacity(3);
+        if pad > 0 {
+            parts.push(Tensor::zeros([b, pad, c], &dev));
+        }
+        parts.push(xt);
+        if right > 0 {
+            parts.push(Tensor::zeros([b, right, c], &dev));
+        }
+        let xp = if parts.len() == 1 { parts.pop().unwrap() } else { Tensor::cat(parts, 1) };
+        let cols: Vec<Tensor<3>> = (0..k)
+            .map(|j| {
+                let w = xp.clone().narrow(1, j, s * lout);
+                if s == 1 { w } else { w.reshape([b, lout, s * c]).narrow(2, 0, c) }
+            })
+            .collect();
+        let u = if k == 1 { cols.into_iter().next().unwrap() } else { Tensor::cat(cols, 2) };
+        let y = u.reshape([b * lout, k * c]).matmul(self.weight.val()) + self.bias.val().unsqueeze_dim::<2>(0);
+        let co = y.dims()[1];
+        y.reshape([b, lout, co])
+    }
+
+    /// `[batch, channels_in, time]` -> `[batch, channels_out, time_out]`.
+    pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
+        self.forward_tc(x.swap_dims(1, 2)).swap_dims(1, 2)
+    }
+}
+
 /// Halves the time length: Conv1d(k=3, stride 2, padding 1).
 #[derive(Module, Debug)]
 pub struct Downsample1d {
@@ -84,10 +147,7 @@ pub struct Downsample1d {
 impl Downsample1d {
     pub fn new(channels: usize, device: &Device) -> Self {
         Self {
-            conv: Conv1dConfig::new(channels, channels, 3)
-                .with_stride(2)
-                .with_padding(PaddingConfig1d::Explicit(1, 1))
-                .init(device),
+            conv: Conv1d::new(channels, channels, 3, 2, device),
         }
     }
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
@@ -95,23 +155,24 @@ impl Downsample1d {
     }
 }
 
-/// Doubles the time length: ConvTranspose1d(k=4, stride 2, padding 1).
+/// Doubles the time length. A ConvTranspose1d(k=4, stride 2, padding 1) makes output `2m` from
+/// inputs `m-1, m` and output `2m+1` from `m, m+1`; this computes the same family (a superset:
+/// every tap free) as one k=3 convolution to `2 * channels` whose two halves are interleaved in time.
 #[derive(Module, Debug)]
 pub struct Upsample1d {
-    pub conv: ConvTranspose1d,
+    pub conv: Conv1d,
 }
 
 impl Upsample1d {
     pub fn new(channels: usize, device: &Device) -> Self {
         Self {
-            conv: ConvTranspose1dConfig::new([channels, channels], 4)
-                .with_stride(2)
-                .with_padding(1)
-                .init(device),
+            conv: Conv1d::new(channels, 2 * channels, 3, 1, device),
         }
     }
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        self.conv.forward(x)
+        let [b, c, l] = x.dims();
+        let y = self.conv.forward_tc(x.swap_dims(1, 2)); // [b, l, 2c] = phases (even, odd)
+        y.reshape([b, 2 * l, c]).swap_dims(1, 2)
     }
 }
 
@@ -133,3 +194,4 @@ pub fn sinusoidal_embedding(steps: &[f32], dim: usize, device: &Device) -> Tenso
     }
     tensor(v, [steps.len(), dim], device)
 }
+
