@@ -1,6 +1,7 @@
 //! motionkit-cli: the `motionkit` binary. Thin: parses arguments, sets up threads/logging/progress, and calls the library crates; it holds no model logic.
 
 mod doctor;
+mod trace;
 mod ui;
 
 use std::process::ExitCode;
@@ -37,6 +38,9 @@ pub struct Cli {
 pub enum Command {
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
+    /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
+    #[command(subcommand)]
+    Trace(trace::TraceCmd),
 }
 
 fn main() -> ExitCode {
@@ -59,5 +63,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let ctx = ui::Ctx { seed: cli.seed, quiet: cli.quiet, kind, device };
     match cli.command {
         Command::Doctor => doctor::run(&ctx),
+        Command::Trace(c) => trace::run(c, &ctx),
     }
 }

@@ -163,3 +163,110 @@ mod tests {
         assert_eq!(r.at([50.0, 0.0], 9), 9);
     }
 }
+
+/// Exact 1D squared Euclidean distance transform (Felzenszwalb & Huttenlocher) of `f` in place.
+fn edt_1d(f: &mut [f64], v: &mut [usize], z: &mut [f64], d: &mut [f64]) {
+    let n = f.len();
+    if n == 0 {
+        return;
+    }
+    let mut k = 0usize;
+    v[0] = 0;
+    z[0] = f64::NEG_INFINITY;
+    z[1] = f64::INFINITY;
+    let s_of = |f: &[f64], q: usize, p: usize| ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64);
+    for q in 1..n {
+        let mut s = s_of(f, q, v[k]);
+        // z[0] = -inf, so this stops at k = 0 at the latest
+        while s <= z[k] {
+            k -= 1;
+            s = s_of(f, q, v[k]);
+        }
+        k += 1;
+        v[k] = q;
+        z[k] = s;
+        z[k + 1] = f64::INFINITY;
+    }
+    k = 0;
+    for q in 0..n {
+        while z[k + 1] < q as f64 {
+            k += 1;
+        }
+        let p = v[k];
+        d[q] = (q as f64 - p as f64).powi(2) + f[p];
+    }
+    f.copy_from_slice(&d[..n]);
+}
+
+/// Euclidean distance (in metres) from every pixel centre to the nearest pixel with `target`
+/// set; `f64::INFINITY`-free: pixels far from any target get the image diagonal.
+pub fn distance_to(mask: &[bool], width: usize, height: usize, res: f64) -> Vec<f64> {
+    let inf = ((width * width + height * height) as f64) * 4.0 + 1.0;
+    let mut g: Vec<f64> = mask.iter().map(|&m| if m { 0.0 } else { inf }).collect();
+    let n = width.max(height);
+    let (mut v, mut z, mut d, mut f) = (vec![0usize; n], vec![0f64; n + 1], vec![0f64; n], vec![0f64; n]);
+    for c in 0..width {
+        for r in 0..height {
+            f[r] = g[r * width + c];
+        }
+        edt_1d(&mut f[..height], &mut v, &mut z, &mut d);
+        for r in 0..height {
+            g[r * width + c] = f[r];
+        }
+    }
+    for r in 0..height {
+        edt_1d(&mut g[r * width..(r + 1) * width], &mut v, &mut z, &mut d);
+    }
+    g.into_iter().map(|x| x.min(inf).sqrt() * res).collect()
+}
+
+impl Raster {
+    /// Signed distance (metres) to the boundary between `value` pixels and the rest: positive
+    /// outside `value` regions, negative inside (pixel-centre approximation, +-res/2).
+    pub fn signed_distance(&self, value: u8) -> Vec<f64> {
+        let (w, h, res) = (self.grid.width, self.grid.height, self.grid.res);
+        let inside: Vec<bool> = self.data.iter().map(|&v| v == value).collect();
+        let outside: Vec<bool> = inside.iter().map(|&b| !b).collect();
+        let d_out = distance_to(&inside, w, h, res);
+        let d_in = distance_to(&outside, w, h, res);
+        d_out.iter().zip(&d_in).zip(&inside).map(|((&o, &i), &is_in)| if is_in { -i + res / 2.0 } else { o - res / 2.0 }).collect()
+    }
+}
+
+#[cfg(test)]
+mod sdf_tests {
+    use super::*;
+    use crate::shapes::Polygon;
+
+    #[test]
+    fn distance_transform_is_exact_and_signed() {
+        // brute force comparison on a random-ish mask
+        let (w, h) = (23usize, 17usize);
+        let mask: Vec<bool> = (0..w * h).map(|i| (i * 7919 + 13) % 37 == 0).collect();
+        let d = distance_to(&mask, w, h, 0.5);
+        for r in 0..h {
+            for c in 0..w {
+                let mut best = f64::INFINITY;
+                for r2 in 0..h {
+                    for c2 in 0..w {
+                        if mask[r2 * w + c2] {
+                            best = best.min((((r as f64 - r2 as f64).powi(2) + (c as f64 - c2 as f64).powi(2)).sqrt()) * 0.5);
+                        }
+                    }
+                }
+                assert!((d[r * w + c] - best).abs() < 1e-9, "({r},{c}): {} vs {best}", d[r * w + c]);
+            }
+        }
+        // a square obstacle: signed distance about the distance to its edge
+        let g = Grid::covering([-5.0, -5.0], [5.0, 5.0], 10.0);
+        let mut ras = Raster::new(g, 0);
+        ras.fill_polygon(&Polygon::new(vec![[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]), 1);
+        let sdf = ras.signed_distance(1);
+        let at = |p: [f64; 2]| {
+            let (r, c) = g.cell(p).unwrap();
+            sdf[r * g.width + c]
+        };
+        assert!((at([3.05, 0.05]) - 2.0).abs() < 0.11, "{}", at([3.05, 0.05]));
+        assert!((at([0.05, 0.05]) + 0.95).abs() < 0.11, "{}", at([0.05, 0.05]));
+    }
+}

@@ -1,0 +1,38 @@
+//! motionkit-trace: TRACE, a guided diffusion model of pedestrian trajectories (thesis chapter 5).
+//!
+//! Owns: the TRACE config ([`config`]), agent-centric features ([`features`]), unicycle
+//! dynamics ([`dynamics`]), the denoiser ([`model`]), training ([`train`]), sampling with
+//! classifier-free weighting, clean/noisy guidance and filtering ([`sample`]), guidance losses
+//! ([`guidance`]), the VAE baseline ([`vae`]), Table 5.1 evaluation ([`eval`]) and scene
+//! pictures ([`render`]).
+//!
+//! May depend on: motionkit-core, -geometry, -data, -eval, -viz. Never on another method crate.
+
+pub mod config;
+pub mod dynamics;
+pub mod features;
+pub mod model;
+pub mod train;
+
+pub use config::TraceConfig;
+
+/// Errors of the trace crate: one line each, naming the file or option involved.
+#[derive(Debug, thiserror::Error)]
+pub enum TraceError {
+    #[error("{0}")]
+    Usage(String),
+    #[error("{path}: {source}")]
+    Io { path: String, source: std::io::Error },
+    #[error(transparent)]
+    Core(#[from] motionkit_core::CoreError),
+    #[error(transparent)]
+    Data(#[from] motionkit_data::DataError),
+}
+
+impl TraceError {
+    pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
+        Self::Io { path: path.as_ref().display().to_string(), source }
+    }
+}
+
+pub type Result<T, E = TraceError> = std::result::Result<T, E>;

@@ -1,0 +1,166 @@
+//! The TRACE denoiser: history encoders, map feature grid queried along the noisy trajectory, and a conditioned 1D temporal U-Net predicting clean actions.
+
+use burn::module::Module;
+use burn::nn::{GroupNorm, GroupNormConfig};
+use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_core::nn::{Activation, Conv1d, Downsample1d, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig, Upsample1d, bilinear_query, mish, sinusoidal_embedding};
+
+use crate::config::TraceConfig;
+use crate::dynamics::rollout;
+use crate::features::Cond;
+
+#[derive(Module, Debug)]
+pub struct DownLevel {
+    pub res1: TemporalResBlock,
+    pub res2: TemporalResBlock,
+    pub down: Option<Downsample1d>,
+}
+
+#[derive(Module, Debug)]
+pub struct UpLevel {
+    pub res1: TemporalResBlock,
+    pub res2: TemporalResBlock,
+    pub up: Option<Upsample1d>,
+}
+
+/// TRACE network. `forward` maps normalized noisy actions to normalized clean actions.
+#[derive(Module, Debug)]
+pub struct TraceModel {
+    pub ego_enc: Mlp,
+    pub neigh_enc: Mlp,
+    pub map_enc: MapEncoder,
+    pub time_mlp: Mlp,
+    pub downs: Vec<DownLevel>,
+    pub mid1: TemporalResBlock,
+    pub mid2: TemporalResBlock,
+    pub ups: Vec<UpLevel>,
+    pub final_conv: Conv1d,
+    pub final_norm: GroupNorm,
+    pub out: Conv1d,
+}
+
+/// Per-batch conditioning computed once and reused at every denoising step.
+#[derive(Clone, Debug)]
+pub struct Context {
+    /// `[B, map_feat, g, g]`
+    pub grid: Tensor<4>,
+    /// `[B, 2 * hist]`
+    pub feat: Tensor<2>,
+    /// `[B, 4]`
+    pub cur: Tensor<2>,
+}
+
+impl Context {
+    pub fn detach(self) -> Context {
+        Context { grid: self.grid.detach(), feat: self.feat.detach(), cur: self.cur.detach() }
+    }
+}
+
+fn hist_mlp(cfg: &TraceConfig, device: &Device) -> Mlp {
+    let mut w = vec![cfg.history * TraceConfig::HIST_FEATS];
+    w.extend_from_slice(&cfg.hist_widths);
+    MlpConfig::new(w).with_norm(NormKind::Layer).with_activation(Activation::Relu).init(device)
+}
+
+impl TraceModel {
+    pub fn new(cfg: &TraceConfig, device: &Device) -> Self {
+        assert!(cfg.horizon % (1 << (cfg.unet_dims.len() - 1)) == 0, "horizon must be divisible by 2^(levels-1)");
+        let hist = *cfg.hist_widths.last().expect("hist_widths");
+        let cond_dim = cfg.time_dim + 2 * hist;
+        let rb = |a: usize, b: usize| TemporalResBlockConfig::new(a, b, cond_dim).init(device);
+        let mut dims = vec![cfg.unet_in()];
+        dims.extend_from_slice(&cfg.unet_dims);
+        let pairs: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
+        let n = pairs.len();
+        let downs = pairs
+            .iter()
+            .enumerate()
+            .map(|(i, &(a, b))| DownLevel { res1: rb(a, b), res2: rb(b, b), down: (i + 1 < n).then(|| Downsample1d::new(b, device)) })
+            .collect();
+        let mid = *dims.last().unwrap();
+        let ups = pairs[1..]
+            .iter()
+            .rev()
+            .enumerate()
+            .map(|(i, &(a, b))| UpLevel { res1: rb(2 * b, a), res2: rb(a, a), up: (i + 1 < n).then(|| Upsample1d::new(a, device)) })
+            .collect();
+        let base = dims[1];
+        Self {
+            ego_enc: hist_mlp(cfg, device),
+            neigh_enc: hist_mlp(cfg, device),
+            map_enc: MapEncoderConfig { in_channels: 1, channels: cfg.map_channels.clone(), out_channels: cfg.map_feat, groups: 8 }.init(device),
+            time_mlp: MlpConfig::new(vec![cfg.time_dim, 4 * cfg.time_dim, cfg.time_dim]).with_activation(Activation::Mish).init(device),
+            downs,
+            mid1: rb(mid, mid),
+            mid2: rb(mid, mid),
+            ups,
+            final_conv: Conv1d::new(base, base, 5, 1, device),
+            final_norm: GroupNormConfig::new(8, base).init(device),
+            out: Conv1d::new(base, 2, 1, 1, device),
+        }
+    }
+
+    /// Encode histories and the map once per batch.
+    pub fn context(&self, c: &Cond) -> Context {
+        let ego = self.ego_enc.forward(c.ego_hist.clone());
+        let [b, k] = c.neigh_mask.dims();
+        let nf = self.neigh_enc.forward(c.neigh_hist.clone());
+        let d = nf.dims()[1];
+        let nf = nf.reshape([b, k, d]);
+        let m = c.neigh_mask.clone().reshape([b, k, 1]);
+        let pooled = (nf * m.clone() + (m.clone() - 1.0) * 1e4).max_dim(1).reshape([b, d]);
+        let any = m.max_dim(1).reshape([b, 1]);
+        let feat = Tensor::cat(vec![ego, pooled * any], 1);
+        Context { grid: self.map_enc.forward(c.map.clone()), feat, cur: c.cur.clone() }
+    }
+
+    /// Predict normalized clean actions `[B, T, 2]` from normalized noisy actions at diffusion step `k`.
+    pub fn forward(&self, x_k: Tensor<3>, ks: &[usize], ctx: &Context, cfg: &TraceConfig) -> Tensor<3> {
+        let dev = x_k.device();
+        let states = rollout(ctx.cur.clone(), unnorm_actions(x_k.clone(), cfg), cfg);
+        let half = cfg.crop_half();
+        let pos = states.clone().narrow(2, 0, 2) * tensor(vec![(1.0 / half) as f32, (-1.0 / half) as f32], [1, 1, 2], &dev);
+        let feats = bilinear_query(ctx.grid.clone(), pos);
+        let inp = Tensor::cat(vec![norm_states(states, cfg), x_k, feats], 2).swap_dims(1, 2);
+        let steps: Vec<f32> = ks.iter().map(|&k| k as f32).collect();
+        let temb = self.time_mlp.forward(sinusoidal_embedding(&steps, cfg.time_dim, &dev));
+        let cond = Tensor::cat(vec![temb, ctx.feat.clone()], 1);
+        let mut x = inp;
+        let mut skips = Vec::new();
+        for l in &self.downs {
+            x = l.res2.forward(l.res1.forward(x, cond.clone()), cond.clone());
+            skips.push(x.clone());
+            if let Some(d) = &l.down {
+                x = d.forward(x);
+            }
+        }
+        x = self.mid2.forward(self.mid1.forward(x, cond.clone()), cond.clone());
+        for l in &self.ups {
+            let s = skips.pop().expect("skip per level");
+            x = l.res2.forward(l.res1.forward(Tensor::cat(vec![x, s], 1), cond.clone()), cond.clone());
+            if let Some(u) = &l.up {
+                x = u.forward(x);
+            }
+        }
+        let x = mish(self.final_norm.forward(self.final_conv.forward(x)));
+        self.out.forward(x).swap_dims(1, 2)
+    }
+}
+
+fn affine(x: Tensor<3>, mean: &[f64], std: &[f64], inverse: bool) -> Tensor<3> {
+    let dev = x.device();
+    let c = mean.len();
+    let m = tensor(mean.iter().map(|&v| v as f32).collect(), [1, 1, c], &dev);
+    let s = tensor(std.iter().map(|&v| v as f32).collect(), [1, 1, c], &dev);
+    if inverse { x * s + m } else { (x - m) / s }
+}
+
+pub fn norm_states(x: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
+    affine(x, &cfg.norm.state_mean, &cfg.norm.state_std, false)
+}
+pub fn norm_actions(x: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
+    affine(x, &cfg.norm.action_mean, &cfg.norm.action_std, false)
+}
+pub fn unnorm_actions(x: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
+    affine(x, &cfg.norm.action_mean, &cfg.norm.action_std, true)
+}
