@@ -5,6 +5,7 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand};
 use motionkit_data::orca::{self, OrcaConfig};
 use motionkit_trace::TraceConfig;
+use motionkit_trace::sample::{GuideMode, SampleOpts, closed_loop, plannable, sample_scene};
 use motionkit_trace::train::{self, TrainOpts};
 
 use crate::ui::Ctx;
@@ -16,7 +17,47 @@ pub enum TraceCmd {
     Data(DataCmd),
     /// Train a TRACE model (or continue one with --resume).
     Train(TrainArgs),
+    /// Sample guided futures for every pedestrian of a scene; writes plans.json and scene.png
+    /// (and rollout.gif with --gif).
+    Sample(SampleArgs),
+    /// Reproduce Table 5.1 on held-out ORCA-Maps scenes: writes table51.md, table51.json and
+    /// index.html (table plus example scenes per guidance mode) into --out.
+    Eval(EvalArgs),
 }
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// TRACE checkpoint directory.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// VAE baseline checkpoint directory ("none" to skip the VAE rows).
+    #[arg(long, default_value = DEFAULT_VAE)]
+    vae: PathBuf,
+    /// ORCA-Maps dataset directory (its test split is used).
+    #[arg(long)]
+    data: PathBuf,
+    /// Number of test scenes.
+    #[arg(long, default_value_t = 100)]
+    scenes: usize,
+    /// Samples per pedestrian.
+    #[arg(long, default_value_t = 20)]
+    samples: usize,
+    /// Denoising steps (default: the model's 100).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Guidance weights for waypoint,obstacle,agent.
+    #[arg(long, value_delimiter = ',', default_values_t = [0.02, 20.0, 20.0])]
+    weights: Vec<f64>,
+    /// Adam iterations of the VAE latent optimization.
+    #[arg(long, default_value_t = 50)]
+    vae_iters: usize,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// The VAE baseline checkpoint shipped in the repository.
+pub const DEFAULT_VAE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/trace-vae-small");
 
 #[derive(Subcommand, Debug)]
 pub enum DataCmd {
@@ -61,6 +102,9 @@ pub struct TrainArgs {
     /// Model size: small (CPU, minutes) or paper (reference sizes).
     #[arg(long, default_value = "small")]
     config: String,
+    /// What to train: trace (the diffusion model) or vae (the CVAE baseline of Table 5.1).
+    #[arg(long, default_value = "trace")]
+    model: String,
     /// Checkpoint directory.
     #[arg(long)]
     out: PathBuf,
@@ -79,6 +123,69 @@ pub struct TrainArgs {
     /// Load at most this many scenes per dataset split.
     #[arg(long)]
     limit_scenes: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct SampleArgs {
+    /// TRACE checkpoint directory.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// Scene JSON file (from `trace data`).
+    #[arg(long)]
+    scene: PathBuf,
+    /// Current frame (default: the first with a full 3 s history).
+    #[arg(long)]
+    t: Option<usize>,
+    /// Samples per pedestrian.
+    #[arg(long, default_value_t = 20)]
+    samples: usize,
+    /// Classifier-free weight w (0 = conditional, -1 = unconditional, >0 = stronger conditioning).
+    #[arg(long, default_value_t = 0.0)]
+    w: f64,
+    /// Guidance terms: comma list of name[:weight] from waypoint, obstacle, agent, social,
+    /// speed=TARGET (m/s), or none. Waypoint goals are the recorded positions 4 s ahead.
+    #[arg(long, default_value = "none")]
+    guide: String,
+    /// Guidance terms from a TOML file ([[guide]] name = "..." weight = ...), instead of --guide.
+    #[arg(long)]
+    guide_file: Option<PathBuf>,
+    /// clean (TRACE, Eq. 5.8), noisy (Eq. 5.7) or filter (no guidance while denoising).
+    #[arg(long, default_value = "clean")]
+    mode: String,
+    /// Denoising steps (default: the model's 100; fewer = strided sampling).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Also run a closed-loop rollout and write it as rollout.gif.
+    #[arg(long)]
+    gif: bool,
+    /// Closed loop: re-plan every N steps (0.1 s each).
+    #[arg(long, default_value_t = 10)]
+    replan: usize,
+    /// Closed loop: steps to simulate.
+    #[arg(long, default_value_t = 50)]
+    duration: usize,
+}
+
+/// The TRACE checkpoint shipped in the repository.
+pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/trace-small");
+
+pub fn parse_guide(spec: &str, file: Option<&PathBuf>) -> anyhow::Result<Vec<motionkit_trace::guidance::GuideTerm>> {
+    match file {
+        Some(f) => motionkit_trace::guidance::load_spec_file(f).map_err(anyhow::Error::msg),
+        None => motionkit_trace::guidance::parse_spec(spec).map_err(anyhow::Error::msg),
+    }
+}
+
+pub fn parse_mode(m: &str) -> anyhow::Result<GuideMode> {
+    Ok(match m {
+        "clean" => GuideMode::Clean,
+        "noisy" => GuideMode::Noisy,
+        "filter" | "off" => GuideMode::Off,
+        o => anyhow::bail!("--mode: unknown mode '{o}', expected clean, noisy or filter"),
+    })
 }
 
 pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
@@ -118,7 +225,14 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
             }
             opts.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
             opts.limit_scenes = a.limit_scenes;
-            let r = train::train(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?;
+            let r = match a.model.as_str() {
+                "trace" => train::train::<motionkit_trace::model::TraceModel>(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?,
+                "vae" => {
+                    let v = motionkit_trace::vae::VaeConfig::from_trace(cfg);
+                    train::train::<motionkit_trace::vae::VaeModel>(&a.data, v, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?
+                }
+                o => anyhow::bail!("--model: unknown model '{o}', expected trace or vae"),
+            };
             let last = r.state.history.last();
             println!(
                 "trained to step {} in {:.1} min ({:.0} samples/s this run, {} non-finite batches skipped); last train loss {}, val loss {}; checkpoint in {}",
@@ -132,5 +246,110 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
             );
             Ok(())
         }
+        TraceCmd::Sample(a) => sample(a, ctx),
+        TraceCmd::Eval(a) => eval(a, ctx),
     }
+}
+
+fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let scene = motionkit_data::Scene::load(&a.scene)?;
+    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
+    let t = a.t.unwrap_or(cfg.history - 1);
+    if t >= scene.frames {
+        anyhow::bail!("--t: frame {t} is past the end of {} ({} frames)", a.scene.display(), scene.frames);
+    }
+    let agents = plannable(&scene, t);
+    if agents.is_empty() {
+        anyhow::bail!("{}: no pedestrian is present at frame {t} with a past to condition on", a.scene.display());
+    }
+    let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
+    let mode = parse_mode(&a.mode)?;
+    let goals = goals_ahead(&scene, &agents, t, 40);
+    if guide.iter().any(|g| g.kind.name() == "waypoint") && goals.is_none() {
+        anyhow::bail!("--guide waypoint: {} has no recorded position 4 s after frame {t} for every agent to use as goal", a.scene.display());
+    }
+    if guide.iter().any(|g| g.kind.name() == "obstacle") && scene.map.is_none() {
+        anyhow::bail!("--guide obstacle: {} has no map", a.scene.display());
+    }
+    let mut opts = SampleOpts::new(a.samples.max(1), a.steps.unwrap_or(cfg.steps).clamp(1, cfg.steps), guide, ctx.seed);
+    opts.w = a.w;
+    opts.mode = mode;
+    let t0 = std::time::Instant::now();
+    let plans = sample_scene(&model, &cfg, &scene, t, &agents, goals.clone(), &opts, &ctx.device);
+    let secs = t0.elapsed().as_secs_f64();
+    std::fs::create_dir_all(&a.out)?;
+    let json = serde_json::json!({
+        "scene": a.scene.display().to_string(), "t": t, "agents": plans.agents, "chosen": plans.chosen,
+        "loss": plans.loss, "world": plans.world, "speed": plans.speed, "seconds": secs,
+        "samples": opts.samples, "steps": opts.steps, "w": opts.w, "mode": a.mode,
+        "guide": opts.guide, "goals": goals,
+    });
+    motionkit_core::checkpoint::write_atomic(&a.out.join("plans.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
+    let title = format!("{} t={:.1}s guide={} mode={}", scene.name, t as f64 * scene.dt, a.guide, a.mode);
+    motionkit_trace::render::render_plans(&scene, t, &plans, goals.as_deref(), &title, 640).save_png(&a.out.join("scene.png"))?;
+    println!("planned {} pedestrians x {} samples in {secs:.2} s; wrote {}/plans.json and scene.png", agents.len(), opts.samples, a.out.display());
+    if a.gif {
+        let (sc, hist) = closed_loop(&model, &cfg, &scene, t, a.duration, a.replan.max(1), goals, &opts, &ctx.device);
+        let frames = motionkit_trace::render::rollout_frames(&sc, &agents, t, t + a.duration.min(sc.frames - 1 - t), 480);
+        motionkit_viz::save_gif(&a.out.join("rollout.gif"), &frames, 10)?;
+        println!("closed loop: {} re-plans over {:.1} s; wrote {}/rollout.gif", hist.len(), a.duration as f64 * scene.dt, a.out.display());
+    }
+    Ok(())
+}
+
+/// Recorded positions `ahead` steps after `t` for each agent, if all have them.
+pub fn goals_ahead(scene: &motionkit_data::Scene, agents: &[usize], t: usize, ahead: usize) -> Option<Vec<motionkit_geometry::P2>> {
+    agents.iter().map(|&i| scene.agents[i].at(t + ahead)).collect()
+}
+
+fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_trace::eval::{EvalOpts, markdown, table51};
+    if a.weights.len() != 3 {
+        anyhow::bail!("--weights: expected three numbers waypoint,obstacle,agent, found {}", a.weights.len());
+    }
+    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
+    let vae = if a.vae.as_os_str() == "none" { None } else { Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?) };
+    let scenes = motionkit_data::Dataset::load_split(&a.data, "test", Some(a.scenes))?;
+    if scenes.iter().all(|s| s.map.is_none()) {
+        anyhow::bail!("{}: the test scenes have no maps; Table 5.1 is evaluated on ORCA-Maps", a.data.display());
+    }
+    let o = EvalOpts {
+        scenes: a.scenes,
+        samples: a.samples,
+        steps: a.steps.unwrap_or(cfg.steps).clamp(1, cfg.steps),
+        weights: [a.weights[0], a.weights[1], a.weights[2]],
+        vae_iters: a.vae_iters,
+        seed: ctx.seed,
+        goal_step: 40,
+    };
+    let t0 = std::time::Instant::now();
+    let (rows, examples) = table51(&model, &cfg, vae.as_ref().map(|(m, c)| (m, c)), &scenes, &o, 3, &ctx.device, &mut ctx.progress());
+    let secs = t0.elapsed().as_secs_f64();
+    std::fs::create_dir_all(a.out.join("img"))?;
+    let header = format!(
+        "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps), {} samples, weights waypoint/obstacle/agent {:?}, {:.0} s",
+        scenes.len().min(a.scenes), a.data.display(), cfg.preset, o.steps, o.samples, o.weights, secs
+    );
+    let md = markdown(&rows, &header);
+    motionkit_core::checkpoint::write_atomic(&a.out.join("table51.md"), md.as_bytes())?;
+    motionkit_core::checkpoint::write_atomic(&a.out.join("table51.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
+    let mut page = motionkit_viz::html::Page::new("motionkit TRACE: Table 5.1");
+    page.heading(1, "TRACE guidance evaluation (Table 5.1)").paragraph(&header);
+    let head: Vec<String> = ["guide", "method", "guidance error", "obstacle coll.", "agent coll.", "EMD vel", "EMD lon acc", "EMD lat acc"].iter().map(|s| s.to_string()).collect();
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
+    let body: Vec<Vec<String>> = rows.iter().map(|r| vec![r.guide.clone(), r.method.clone(), f(r.guidance_error), f(r.obstacle_collision), f(r.agent_collision), f(r.emd_vel), f(r.emd_lon_acc), f(r.emd_lat_acc)]).collect();
+    page.table(&head, &body);
+    let mut imgs = Vec::new();
+    for (si, g, m, p) in &examples {
+        let scene = &scenes[*si];
+        let goals: Vec<_> = p.agents.iter().map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0])).collect();
+        let name = format!("img/scene{si}_{g}_{m}.png");
+        motionkit_trace::render::render_plans(scene, p.t, p, Some(&goals), &format!("{} guide={g}", scene.name), 360).save_png(&a.out.join(&name))?;
+        imgs.push((name, format!("scene {si}, guide {g}")));
+    }
+    page.heading(2, "Example scenes (TRACE, 20 samples faint, chosen bold, goals as crosses)").image_grid(&imgs, 360);
+    motionkit_core::checkpoint::write_atomic(&a.out.join("index.html"), page.render().as_bytes())?;
+    println!("{md}");
+    println!("wrote {}/table51.md, table51.json and index.html in {secs:.0} s", a.out.display());
+    Ok(())
 }

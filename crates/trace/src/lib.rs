@@ -10,11 +10,26 @@
 
 pub mod config;
 pub mod dynamics;
+pub mod eval;
 pub mod features;
+pub mod guidance;
 pub mod model;
+pub mod render;
+pub mod sample;
 pub mod train;
+pub mod vae;
 
 pub use config::TraceConfig;
+
+/// Load a TRACE checkpoint for sampling (on the autodiff device, parameters frozen).
+pub fn load_model(dir: &std::path::Path, device: &motionkit_core::Device) -> Result<(model::TraceModel, TraceConfig)> {
+    use burn::module::Module;
+    let cfg: TraceConfig = motionkit_core::checkpoint::load_config(dir)?;
+    let dev = device.clone().autodiff();
+    let m = model::TraceModel::new(&cfg, &dev);
+    let m = motionkit_core::checkpoint::load_weights(dir, m)?.no_grad();
+    Ok((m, cfg))
+}
 
 /// Errors of the trace crate: one line each, naming the file or option involved.
 #[derive(Debug, thiserror::Error)]

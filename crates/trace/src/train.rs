@@ -39,6 +39,32 @@ pub fn loss(model: &TraceModel, cond: &Cond, target: &Target, cfg: &TraceConfig,
     (ds.powi_scalar(2).sum() + da.powi_scalar(2).sum()) / (b * cfg.horizon * 6) as f64
 }
 
+/// A model trainable by [`train`]: TRACE itself and the VAE baseline.
+pub trait TrainModel: burn::module::Module + Sized {
+    type Config: Clone + Serialize + serde::de::DeserializeOwned;
+    fn features(cfg: &Self::Config) -> &TraceConfig;
+    fn features_mut(cfg: &mut Self::Config) -> &mut TraceConfig;
+    fn init(cfg: &Self::Config, device: &Device) -> Self;
+    /// Training loss of a batch at optimizer step `step`.
+    fn batch_loss(&self, cond: &Cond, target: &Target, cfg: &Self::Config, rng: &mut Rng, step: usize) -> Tensor<1>;
+}
+
+impl TrainModel for TraceModel {
+    type Config = TraceConfig;
+    fn features(cfg: &TraceConfig) -> &TraceConfig {
+        cfg
+    }
+    fn features_mut(cfg: &mut TraceConfig) -> &mut TraceConfig {
+        cfg
+    }
+    fn init(cfg: &TraceConfig, device: &Device) -> Self {
+        TraceModel::new(cfg, device)
+    }
+    fn batch_loss(&self, cond: &Cond, target: &Target, cfg: &TraceConfig, rng: &mut Rng, _step: usize) -> Tensor<1> {
+        loss(self, cond, target, cfg, &Schedule::cosine_default(cfg.steps), rng)
+    }
+}
+
 /// Training options (not part of the model config).
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct TrainOpts {
@@ -113,10 +139,10 @@ fn state_path(out: &Path) -> PathBuf {
     out.join("train").join("state.json")
 }
 
-/// Train (or, with `resume`, continue) a TRACE model into checkpoint directory `out`.
-pub fn train(
+/// Train (or, with `resume`, continue) a model into checkpoint directory `out`.
+pub fn train<M: TrainModel>(
     data: &[PathBuf],
-    preset: TraceConfig,
+    preset: M::Config,
     mut opts: TrainOpts,
     out: &Path,
     resume: bool,
@@ -137,7 +163,7 @@ pub fn train(
     let (mut state, cfg) = if resume {
         let st: TrainState = serde_json::from_str(&std::fs::read_to_string(state_path(out)).map_err(|e| crate::TraceError::io(state_path(out), e))?)
             .map_err(|e| crate::TraceError::Usage(format!("{}: corrupt training state: {e}", state_path(out).display())))?;
-        let cfg: TraceConfig = checkpoint::load_config(out)?;
+        let cfg: M::Config = checkpoint::load_config(out)?;
         if let Some(o) = &st.opts {
             let steps = opts.steps;
             let max_seconds = opts.max_seconds;
@@ -150,25 +176,26 @@ pub fn train(
         (TrainState::default(), preset)
     };
     let (train_scenes, val_scenes) = load_data(data, opts.limit_scenes)?;
-    let refs = training_refs(&train_scenes, &cfg, 1);
-    let val_refs: Vec<SampleRef> = training_refs(&val_scenes, &cfg, 7).into_iter().take(256).collect();
+    let fcfg = M::features(&cfg).clone();
+    let refs = training_refs(&train_scenes, &fcfg, 1);
+    let val_refs: Vec<SampleRef> = training_refs(&val_scenes, &fcfg, 7).into_iter().take(256).collect();
     if refs.is_empty() {
         return Err(crate::TraceError::Usage(format!(
             "no training samples in {:?}: scenes need tracks of at least {} frames",
             data,
-            cfg.history + cfg.horizon
+            fcfg.history + fcfg.horizon
         )));
     }
     let mut cfg = cfg;
     if !resume {
         let mut r = Rng::derive(opts.seed, 77);
         let probe: Vec<SampleRef> = (0..4096.min(refs.len())).map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize]).collect();
-        cfg.norm = compute_norm(&batch_samples(&train_scenes, &probe, &cfg));
+        M::features_mut(&mut cfg).norm = compute_norm(&batch_samples(&train_scenes, &probe, &fcfg));
         state.data = data.iter().map(|p| p.display().to_string()).collect();
     }
-    let sched = Schedule::cosine_default(cfg.steps);
+    let fcfg = M::features(&cfg).clone();
     dev.seed(opts.seed);
-    let mut model = TraceModel::new(&cfg, &dev);
+    let mut model = M::init(&cfg, &dev);
     // the average copies the weights until `ema_start` steps, then decays
     let mut ema = Ema::new(&model, opts.ema_decay, opts.ema_start / opts.ema_every.max(1));
     let mut stepper;
@@ -187,8 +214,8 @@ pub fn train(
     opts.steps = opts.steps.max(state.step);
     state.opts = Some(opts.clone());
     let (val_cond, val_target) = {
-        let s = batch_samples(&val_scenes, &val_refs, &cfg);
-        let (c, t) = collate(&s, &cfg, device, None);
+        let s = batch_samples(&val_scenes, &val_refs, &fcfg);
+        let (c, t) = collate(&s, &fcfg, device, None);
         (c, t)
     };
     let t0 = Instant::now();
@@ -197,7 +224,7 @@ pub fn train(
     let mut acc = (0.0, 0usize);
     progress.start("train", opts.steps as u64);
     progress.inc(state.step as u64);
-    let save = |state: &mut TrainState, stepper: &Stepper<TraceModel>, ema: &Ema<TraceModel>, secs: f64| -> crate::Result<()> {
+    let save = |state: &mut TrainState, stepper: &Stepper<M>, ema: &Ema<M>, secs: f64| -> crate::Result<()> {
         state.step = stepper.steps;
         state.skipped = stepper.skipped;
         state.seconds = secs;
@@ -216,9 +243,9 @@ pub fn train(
         let step = stepper.steps;
         let mut rng = Rng::derive(opts.seed, 1_000_003 + step as u64);
         let idx: Vec<SampleRef> = (0..opts.batch).map(|_| refs[rng.int(0, refs.len() as i64 - 1) as usize]).collect();
-        let samples = batch_samples(&train_scenes, &idx, &cfg);
-        let (cond, target) = collate(&samples, &cfg, &dev, Some(&mut rng));
-        let l = loss(stepper.model(), &cond, &target.expect("training samples have futures"), &cfg, &sched, &mut rng);
+        let samples = batch_samples(&train_scenes, &idx, &fcfg);
+        let (cond, target) = collate(&samples, &fcfg, &dev, Some(&mut rng));
+        let l = stepper.model().batch_loss(&cond, &target.expect("training samples have futures"), &cfg, &mut rng, step);
         if let StepOutcome::Stepped { loss, .. } = stepper.step(l) {
             acc.0 += loss;
             acc.1 += 1;
@@ -233,15 +260,15 @@ pub fn train(
         if done % 10 == 0 {
             progress.message(&format!("loss {:.4}  {:.0} samples/s", acc.0 / acc.1.max(1) as f64, rate));
         }
-        let val_due = done % opts.val_every.max(1) == 0 || done == opts.steps;
+        let out_of_time = opts.max_seconds > 0.0 && elapsed > opts.max_seconds;
+        let val_due = done % opts.val_every.max(1) == 0 || done == opts.steps || out_of_time;
         if val_due {
             let vt = val_target.as_ref().expect("val samples have futures");
             let mut vr = Rng::derive(opts.seed, 999);
-            let v = scalar(loss(&ema.model, &val_cond, vt, &cfg, &sched, &mut vr));
+            let v = scalar(ema.model.batch_loss(&val_cond, vt, &cfg, &mut vr, done));
             state.history.push((done, acc.0 / acc.1.max(1) as f64, Some(v)));
             acc = (0.0, 0);
         }
-        let out_of_time = opts.max_seconds > 0.0 && elapsed > opts.max_seconds;
         if done % opts.ckpt_every.max(1) == 0 || done == opts.steps || out_of_time {
             save(&mut state, &stepper, &ema, seconds_before + elapsed)?;
         }

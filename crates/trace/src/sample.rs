@@ -1,0 +1,306 @@
+//! Sampling: DDPM (full or strided) with classifier-free weighting, clean guidance (Eq. 5.8), noisy guidance (Eq. 5.7), filtering, and closed-loop re-planning.
+
+use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
+use motionkit_core::diffusion::Schedule;
+use motionkit_core::rng::Rng;
+use motionkit_data::{MapLayer, Scene};
+use motionkit_geometry::P2;
+
+use crate::config::TraceConfig;
+use crate::dynamics::rollout;
+use crate::features::{SampleRef, collate, extract};
+use crate::guidance::{GuideTerm, SceneGuide, social_groups};
+use crate::model::{Context, TraceModel, unnorm_actions};
+
+/// How guidance enters denoising.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum GuideMode {
+    /// Perturb the predicted clean trajectory with the gradient taken through the network (TRACE).
+    Clean,
+    /// Perturb the noisy posterior mean, scaled by the posterior variance (prior work; TRACE-Noisy).
+    Noisy,
+    /// No guidance during denoising (filtering only; TRACE-Filter).
+    Off,
+}
+
+#[derive(Clone, Debug)]
+pub struct SampleOpts {
+    /// Samples per agent.
+    pub samples: usize,
+    /// Classifier-free weight: eps = (1 + w) eps_cond - w eps_uncond.
+    pub w: f64,
+    /// Denoising steps (the model's K for full DDPM; fewer = strided).
+    pub steps: usize,
+    pub guide: Vec<GuideTerm>,
+    pub mode: GuideMode,
+    /// Scale of noisy guidance: mean -= alpha * Sigma_k * grad. The default makes the summed
+    /// step sizes over the schedule equal those of clean guidance (alpha = K / sum_k Sigma_k).
+    pub noisy_alpha: Option<f64>,
+    pub seed: u64,
+}
+
+impl SampleOpts {
+    pub fn new(samples: usize, steps: usize, guide: Vec<GuideTerm>, seed: u64) -> Self {
+        Self { samples, w: 0.0, steps, guide, mode: GuideMode::Clean, noisy_alpha: None, seed }
+    }
+}
+
+/// Plans for the agents of one scene.
+#[derive(Clone, Debug)]
+pub struct Plans {
+    /// Planning frame (the current frame of every agent).
+    pub t: usize,
+    pub agents: Vec<usize>,
+    pub samples: usize,
+    pub horizon: usize,
+    /// World positions `[agent][sample][step]`.
+    pub world: Vec<Vec<Vec<P2>>>,
+    /// Speeds `[agent][sample][step]`.
+    pub speed: Vec<Vec<Vec<f64>>>,
+    /// Weighted guidance loss per agent and sample.
+    pub loss: Vec<Vec<f64>>,
+    /// Chosen sample per agent (filtering).
+    pub chosen: Vec<usize>,
+}
+
+/// Signed distance field of a scene map, as a `[1, 1, H, W]` tensor.
+pub fn sdf_tensor(map: &MapLayer, device: &Device) -> Tensor<4> {
+    let g = map.occupancy.grid;
+    let sdf: Vec<f32> = map.occupancy.signed_distance(1).into_iter().map(|v| v as f32).collect();
+    tensor(sdf, [1, 1, g.height, g.width], device)
+}
+
+/// Agents of `scene` that can be planned at frame `t` (present with their current state).
+pub fn plannable(scene: &Scene, t: usize) -> Vec<usize> {
+    (0..scene.agents.len()).filter(|&a| scene.agents[a].at(t).is_some() && t > scene.agents[a].first_frame).collect()
+}
+
+/// World-frame positions `[A, S, T, 2]` and speeds `[A, S, T]` of local states `[B, T, 4]`.
+fn to_world(states: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>, origin: &Tensor<3>, a: usize, s: usize) -> (Tensor<4>, Tensor<3>) {
+    let t = states.dims()[1];
+    let x = states.clone().narrow(2, 0, 1);
+    let y = states.clone().narrow(2, 1, 1);
+    let wx = x.clone() * cos.clone() - y.clone() * sin.clone();
+    let wy = x * sin.clone() + y * cos.clone();
+    let pos = Tensor::cat(vec![wx, wy], 2) + origin.clone();
+    (pos.reshape([a, s, t, 2]), states.narrow(2, 2, 1).reshape([a, s, t]))
+}
+
+/// Sample `opts.samples` futures for each agent in `agents` at frame `t` of `scene`, all agents
+/// denoised jointly in one batch. `goals` (per agent in `agents`) are used by waypoint guidance.
+pub fn sample_scene(
+    model: &TraceModel,
+    cfg: &TraceConfig,
+    scene: &Scene,
+    t: usize,
+    agents: &[usize],
+    goals: Option<Vec<P2>>,
+    opts: &SampleOpts,
+    device: &Device,
+) -> Plans {
+    let dev = device.clone().autodiff();
+    let (a, s, h) = (agents.len(), opts.samples, cfg.horizon);
+    let b = a * s;
+    let scenes = std::slice::from_ref(scene);
+    let samples: Vec<_> = agents.iter().map(|&ag| extract(scenes, SampleRef { scene: 0, agent: ag, t }, cfg)).collect();
+    let (cond, _) = collate(&samples, cfg, &dev, None);
+    let cond = cond.repeat_each(s);
+    let ctx_c: Context = model.context(&cond).detach();
+    let ctx_u = (opts.w != 0.0).then(|| model.context(&cond.unconditional()).detach());
+    // world transform per row
+    let rep = |f: &dyn Fn(&crate::features::Sample) -> f32| -> Vec<f32> { samples.iter().flat_map(|x| std::iter::repeat_n(f(x), s)).collect() };
+    let cos = tensor(rep(&|x| x.pose.theta.cos() as f32), [b, 1, 1], &dev);
+    let sin = tensor(rep(&|x| x.pose.theta.sin() as f32), [b, 1, 1], &dev);
+    let origin = tensor(samples.iter().flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s)).flatten().collect(), [b, 1, 2], &dev);
+    let needs_map = opts.guide.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Obstacle));
+    let social = opts.guide.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Social)).then(|| {
+        let pos: Vec<P2> = samples.iter().map(|x| [x.pose.x, x.pose.y]).collect();
+        let hd: Vec<f64> = samples.iter().map(|x| x.pose.theta).collect();
+        social_groups(&pos, &hd, 3.0)
+    });
+    let guide = SceneGuide {
+        agents: a,
+        samples: s,
+        radius: samples.iter().map(|x| x.radius).collect(),
+        goals,
+        sdf: if needs_map { scene.map.as_ref().map(|m| (sdf_tensor(m, &dev), m.occupancy.grid)) } else { None },
+        social,
+        device: dev.clone(),
+    };
+    let terms: Vec<GuideTerm> = opts
+        .guide
+        .iter()
+        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Obstacle) || guide.sdf.is_some())
+        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Waypoint) || guide.goals.is_some())
+        .cloned()
+        .collect();
+    let objective = |x0n: Tensor<3>| -> (Tensor<2>, Tensor<1>) {
+        let st = rollout(ctx_c.cur.clone(), unnorm_actions(x0n, cfg), cfg);
+        let (pos, sp) = to_world(st, &cos, &sin, &origin, a, s);
+        guide.total(&terms, &pos, &sp)
+    };
+    let full = Schedule::cosine_default(cfg.steps);
+    let keep = full.even_steps(opts.steps);
+    let sched = full.respaced(&keep);
+    let mut rng = Rng::new(opts.seed);
+    let mut x = rng.normal_tensor([b, h, 2], &dev);
+    let guided = !terms.is_empty() && opts.mode != GuideMode::Off;
+    let alpha_noisy = opts.noisy_alpha.unwrap_or_else(|| sched.steps() as f64 / sched.posterior_variance.iter().sum::<f64>().max(1e-12));
+    let denoise = |xk: Tensor<3>, k: usize, i: usize| -> Tensor<3> {
+        let ks = vec![k; b];
+        let x0c = model.forward(xk.clone(), &ks, &ctx_c, cfg);
+        match &ctx_u {
+            None => x0c,
+            Some(cu) => {
+                let x0u = model.forward(xk.clone(), &ks, cu, cfg);
+                let is = vec![i; b];
+                let ec = sched.eps_from_x0(xk.clone(), &is, x0c);
+                let eu = sched.eps_from_x0(xk.clone(), &is, x0u);
+                let e = ec * (1.0 + opts.w) - eu * opts.w;
+                sched.x0_from_eps(xk, &is, e)
+            }
+        }
+    };
+    for i in (0..keep.len()).rev() {
+        let k = keep[i];
+        let is = vec![i; b];
+        let mean = if guided && opts.mode == GuideMode::Clean {
+            let xin = x.clone().detach().require_grad();
+            let x0 = denoise(xin.clone(), k, i);
+            let (_, obj) = objective(x0.clone());
+            let g = xin.grad(&obj.backward()).expect("guidance gradient");
+            let x0g = x0.detach() - g;
+            sched.posterior_mean(x0g, x.clone().detach(), &is)
+        } else {
+            let x0 = denoise(x.clone().detach(), k, i).detach();
+            let mean = sched.posterior_mean(x0, x.clone().detach(), &is);
+            if guided {
+                let m = mean.clone().require_grad();
+                let (_, obj) = objective(m.clone());
+                let g = m.grad(&obj.backward()).expect("guidance gradient");
+                mean - g * (alpha_noisy * sched.posterior_variance[i])
+            } else {
+                mean
+            }
+        };
+        x = if i > 0 {
+            let z = rng.normal_tensor([b, h, 2], &dev);
+            mean + z * (0.5 * sched.posterior_log_variance_clipped[i]).exp()
+        } else {
+            mean
+        }
+        .detach();
+    }
+    // final trajectories and per-sample losses (all requested terms, for filtering)
+    let st = rollout(ctx_c.cur.clone(), unnorm_actions(x.clone(), cfg), cfg);
+    let (pos, sp) = to_world(st, &cos, &sin, &origin, a, s);
+    let (per, _) = guide.total(&terms, &pos, &sp);
+    let posv = to_vec(pos);
+    let spv = to_vec(sp);
+    let perv = to_vec(per);
+    let world: Vec<Vec<Vec<P2>>> = (0..a)
+        .map(|ai| (0..s).map(|si| (0..h).map(|ti| { let o = ((ai * s + si) * h + ti) * 2; [posv[o] as f64, posv[o + 1] as f64] }).collect()).collect())
+        .collect();
+    let speed = (0..a).map(|ai| (0..s).map(|si| (0..h).map(|ti| spv[(ai * s + si) * h + ti] as f64).collect()).collect()).collect();
+    let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| perv[ai * s + si] as f64).collect()).collect();
+    let scene_level = terms.iter().any(|g| g.kind.scene_level());
+    let chosen = choose(&loss, scene_level);
+    Plans { t, agents: agents.to_vec(), samples: s, horizon: h, world, speed, loss, chosen }
+}
+
+/// Filtering: the lowest-loss sample per agent, or one sample index for the whole scene when
+/// a term couples agents (its loss summed over agents). Ties keep the first sample.
+pub fn choose(loss: &[Vec<f64>], scene_level: bool) -> Vec<usize> {
+    let argmin = |v: &[f64]| v.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1)).map(|x| x.0).unwrap_or(0);
+    if scene_level {
+        let s = loss.first().map(|v| v.len()).unwrap_or(0);
+        let tot: Vec<f64> = (0..s).map(|j| loss.iter().map(|v| v[j]).sum()).collect();
+        vec![argmin(&tot); loss.len()]
+    } else {
+        loss.iter().map(|v| argmin(v)).collect()
+    }
+}
+
+/// Closed-loop rollout: starting at frame `t0`, plan every `replan` steps for `duration` steps,
+/// executing the chosen plan and feeding it back as history. Returns the scene with the
+/// executed motion (frames after `t0` replaced) and the plans made.
+pub fn closed_loop(
+    model: &TraceModel,
+    cfg: &TraceConfig,
+    scene: &Scene,
+    t0: usize,
+    duration: usize,
+    replan: usize,
+    goals: Option<Vec<P2>>,
+    opts: &SampleOpts,
+    device: &Device,
+) -> (Scene, Vec<(usize, Plans)>) {
+    let agents = plannable(scene, t0);
+    let mut sc = scene.clone();
+    for tr in &mut sc.agents {
+        let keep = (t0 + 1).saturating_sub(tr.first_frame).min(tr.xy.len());
+        tr.xy.truncate(keep);
+    }
+    sc.frames = t0 + 1 + duration;
+    let mut history = Vec::new();
+    let mut t = t0;
+    let mut round = 0u64;
+    while t < t0 + duration {
+        let live: Vec<usize> = agents.iter().copied().filter(|&ag| sc.agents[ag].at(t).is_some()).collect();
+        if live.is_empty() {
+            break;
+        }
+        let g = goals.as_ref().map(|g| live.iter().map(|&ag| g[agents.iter().position(|&x| x == ag).unwrap()]).collect());
+        let o = SampleOpts { seed: opts.seed.wrapping_add(round), ..opts.clone() };
+        let plans = sample_scene(model, cfg, &sc, t, &live, g, &o, device);
+        let n = replan.min(t0 + duration - t);
+        for (i, &ag) in live.iter().enumerate() {
+            let c = plans.chosen[i];
+            for k in 0..n {
+                sc.agents[ag].xy.push(plans.world[i][c][k]);
+            }
+        }
+        history.push((t, plans));
+        t += n;
+        round += 1;
+    }
+    (sc, history)
+}
+
+/// Guidance losses of finished plans under other terms (filtering unguided samples by any
+/// objective without sampling again). Returns per-agent-sample losses and the filtered choice.
+pub fn rescore(plans: &Plans, scene: &Scene, terms: &[GuideTerm], goals: Option<Vec<P2>>, sdf: Option<&Tensor<4>>, device: &Device) -> (Vec<Vec<f64>>, Vec<usize>) {
+    let (a, s, h) = (plans.agents.len(), plans.samples, plans.horizon);
+    let pos = tensor(plans.world.iter().flatten().flatten().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(), [a, s, h, 2], device);
+    let sp = tensor(plans.speed.iter().flatten().flatten().map(|&v| v as f32).collect(), [a, s, h], device);
+    let social = terms.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Social)).then(|| {
+        let t = plans.t;
+        let p: Vec<P2> = plans.agents.iter().map(|&ag| scene.agents[ag].at(t).unwrap_or([0.0, 0.0])).collect();
+        let hd: Vec<f64> = plans.agents.iter().map(|&ag| { let tr = &scene.agents[ag]; tr.states(scene.dt)[t - tr.first_frame][2] }).collect();
+        social_groups(&p, &hd, 3.0)
+    });
+    let guide = SceneGuide {
+        agents: a,
+        samples: s,
+        radius: plans.agents.iter().map(|&ag| scene.agents[ag].radius).collect(),
+        goals,
+        sdf: match (sdf, &scene.map) {
+            (Some(t), Some(m)) => Some((t.clone(), m.occupancy.grid)),
+            _ => None,
+        },
+        social,
+        device: device.clone(),
+    };
+    let terms: Vec<GuideTerm> = terms
+        .iter()
+        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Obstacle) || guide.sdf.is_some())
+        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Waypoint) || guide.goals.is_some())
+        .cloned()
+        .collect();
+    let (per, _) = guide.total(&terms, &pos, &sp);
+    let v = to_vec(per);
+    let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| v[ai * s + si] as f64).collect()).collect();
+    let chosen = choose(&loss, terms.iter().any(|g| g.kind.scene_level()));
+    (loss, chosen)
+}
+
