@@ -15,7 +15,7 @@ pub struct GuideTerm {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase", tag = "name")]
 pub enum GuideKind {
-    /// Pass through the agent's goal at any time (soft minimum over time of the squared distance).
+    /// Pass through the agent's goal at any time: `sum_t softmin_t(d / 0.25 m) d_t^2`.
     Waypoint,
     /// Keep the agent's disk out of map obstacles (signed-distance penetration).
     Obstacle,
@@ -111,6 +111,8 @@ pub struct SceneGuide {
 pub const OBSTACLE_MARGIN: f64 = 0.1;
 pub const AGENT_BUFFER: f64 = 0.2;
 pub const SOCIAL_DIST: f64 = 1.5;
+/// Temperature (m) of the soft minimum over time in the waypoint loss.
+pub const WAYPOINT_TEMPERATURE: f64 = 0.25;
 
 impl SceneGuide {
     /// Loss of one term per (agent, sample): `[A, S]`. `pos` is `[A, S, T, 2]` (world), `speed` `[A, S, T]`.
@@ -124,7 +126,7 @@ impl SceneGuide {
                 let g = tensor(goals.iter().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(), [a, 1, 1, 2], dev);
                 let d2 = (pos.clone() - g).powi_scalar(2).sum_dim(3).reshape([a, s, t]);
                 let d = (d2.clone() + 1e-6).sqrt();
-                let w = burn::tensor::activation::softmin(d, 2);
+                let w = burn::tensor::activation::softmin(d / WAYPOINT_TEMPERATURE, 2);
                 (w * d2).sum_dim(2).reshape([a, s])
             }
             GuideKind::Obstacle => {

@@ -1,0 +1,241 @@
+//! End-to-end tests of TRACE on a tiny config: features, guidance losses, filtering, sampling determinism, guidance effect, training resume and error paths.
+
+use std::path::PathBuf;
+
+use motionkit_core::backend::{cpu, tensor, to_vec};
+use motionkit_core::progress::Silent;
+use motionkit_data::orca::{OrcaConfig, generate, generate_scene};
+use motionkit_data::{MapLayer, Scene, Track};
+use motionkit_geometry::{Grid, Polygon};
+use motionkit_trace::TraceConfig;
+use motionkit_trace::features::{SampleRef, extract, training_refs};
+use motionkit_trace::guidance::{GuideKind, GuideTerm, SceneGuide, parse_spec};
+use motionkit_trace::model::TraceModel;
+use motionkit_trace::sample::{GuideMode, SampleOpts, choose, sample_scene, sdf_tensor};
+use motionkit_trace::train::{TrainOpts, train};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mk-trace-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn walker(id: u32, y: f64, vx: f64, frames: usize) -> Track {
+    Track { id, radius: 0.4, first_frame: 0, xy: (0..frames).map(|i| [-5.0 + vx * 0.1 * i as f64, y]).collect() }
+}
+
+#[test]
+fn features_are_in_the_ego_frame_with_oriented_map_crop() {
+    let cfg = TraceConfig::tiny();
+    // ego walks +x along y = 0; an obstacle lies to its left (+y), a neighbour behind it
+    let obst = vec![Polygon::new(vec![[-10.0, 2.0], [10.0, 2.0], [10.0, 6.0], [-10.0, 6.0]])];
+    let grid = Grid::covering([-20.0, -20.0], [20.0, 20.0], 4.0);
+    let scene = Scene {
+        name: "s".into(),
+        dt: 0.1,
+        frames: 90,
+        agents: vec![walker(0, 0.0, 1.0, 90), walker(1, -1.0, 1.0, 90)],
+        map: Some(MapLayer::from_obstacles(grid, &obst)),
+        obstacles: obst,
+    };
+    let s = extract(std::slice::from_ref(&scene), SampleRef { scene: 0, agent: 0, t: 30 }, &cfg);
+    assert!((s.speed - 1.0).abs() < 1e-9 && s.pose.theta.abs() < 1e-9);
+    // last history row is the ego at the origin heading +x
+    let h = &s.ego_hist[(cfg.history - 1) * 8..cfg.history * 8];
+    assert!(h[0].abs() < 1e-6 && h[1].abs() < 1e-6 && (h[2] - 1.0).abs() < 1e-6 && h[7] == 1.0);
+    // the neighbour is at local y = -1 (to the right), present
+    assert_eq!(s.neigh_mask[0], 1.0);
+    let nh = &s.neigh_hist[(cfg.history - 1) * 8..cfg.history * 8];
+    assert!((nh[1] + 1.0).abs() < 1e-6, "neighbour local y {}", nh[1]);
+    // map: obstacle occupies local y in [2, 6]: rows near the top of the crop (row 0 = +y)
+    let p = cfg.crop_px;
+    let map = s.map.as_ref().unwrap();
+    let row_of = |y: f64| ((p as f64 / 2.0) - y / cfg.crop_res - 0.5).round() as usize;
+    assert_eq!(map[row_of(4.0) * p + p / 2], 1.0);
+    assert_eq!(map[row_of(-4.0) * p + p / 2], 0.0);
+    assert_eq!(map[row_of(0.0) * p + p / 2], 0.0);
+    // future: moves +x 0.1 m per step
+    let fs = s.fut_states.as_ref().unwrap();
+    assert!((fs[0] - 0.1).abs() < 1e-5 && (fs[4 * 9] - 1.0).abs() < 1e-5);
+    assert_eq!(training_refs(std::slice::from_ref(&scene), &cfg, 1).len(), 2 * (90 - 31 - 52 + 1));
+}
+
+fn guide_for(a: usize, s: usize) -> SceneGuide {
+    SceneGuide { agents: a, samples: s, radius: vec![0.4; a], goals: None, sdf: None, social: None, device: cpu() }
+}
+
+#[test]
+fn guidance_losses_respond_to_what_they_measure() {
+    let dev = cpu();
+    let t = 5;
+    // two agents, one sample each, along y = 0 and y = d
+    let traj = |d: f32| {
+        let mut v = Vec::new();
+        for a in 0..2 {
+            for k in 0..t {
+                v.extend_from_slice(&[k as f32, if a == 1 { d } else { 0.0 }]);
+            }
+        }
+        tensor(v, [2, 1, t, 2], &dev)
+    };
+    let speed = tensor(vec![1.0; 2 * t], [2, 1, t], &dev);
+    let g = guide_for(2, 1);
+    let close = to_vec(g.term(&GuideKind::Agent, &traj(0.3), &speed));
+    let far = to_vec(g.term(&GuideKind::Agent, &traj(3.0), &speed));
+    assert!(close[0] > 1.0 && close[1] > 1.0, "overlapping agents are penalized: {close:?}");
+    assert_eq!(far, vec![0.0, 0.0]);
+    // waypoint: the goal on the path costs ~0, a goal 2 m off costs ~4
+    let mut gw = guide_for(2, 1);
+    gw.goals = Some(vec![[2.0, 0.0], [2.0, 5.0]]);
+    let w = to_vec(gw.term(&GuideKind::Waypoint, &traj(3.0), &speed));
+    let d: Vec<f64> = (0..t).map(|k| ((k as f64 - 2.0).powi(2) + 4.0).sqrt()).collect();
+    let e: Vec<f64> = d.iter().map(|x| (-x / motionkit_trace::guidance::WAYPOINT_TEMPERATURE).exp()).collect();
+    let want = d.iter().zip(&e).map(|(x, w)| w * x * x).sum::<f64>() / e.iter().sum::<f64>();
+    assert!(w[0] < 0.05 && (w[1] as f64 - want).abs() < 1e-3, "{w:?} vs {want}");
+    // obstacle: a wall at y >= 2.5 hits the second agent (y = 3) only
+    let grid = Grid::covering([-10.0, -10.0], [10.0, 10.0], 5.0);
+    let map = MapLayer::from_obstacles(grid, &[Polygon::new(vec![[-10.0, 2.5], [10.0, 2.5], [10.0, 10.0], [-10.0, 10.0]])]);
+    let mut go = guide_for(2, 1);
+    go.sdf = Some((sdf_tensor(&map, &dev), grid));
+    let o = to_vec(go.term(&GuideKind::Obstacle, &traj(3.0), &speed));
+    assert!(o[0] == 0.0 && o[1] > 0.5 * t as f32, "{o:?}");
+    // speed
+    let s = to_vec(g.term(&GuideKind::Speed { target: 1.5 }, &traj(3.0), &speed));
+    assert!((s[0] - 0.25).abs() < 1e-6);
+    // social: agent 1 follows agent 0 at 1.5 m
+    let mut gs = guide_for(2, 1);
+    gs.social = Some(vec![Some((1, true)), Some((0, false))]);
+    let soc = to_vec(gs.term(&GuideKind::Social, &traj(1.5), &speed));
+    assert!(soc[0] == 0.0 && soc[1] < 1e-4, "{soc:?}");
+    let soc = to_vec(gs.term(&GuideKind::Social, &traj(3.5), &speed));
+    assert!((soc[1] - 4.0).abs() < 1e-3, "{soc:?}");
+}
+
+#[test]
+fn guidance_gradients_point_downhill() {
+    // one gradient step on positions lowers each loss
+    let dev = cpu().autodiff();
+    let t = 4;
+    let mut gw = SceneGuide { agents: 2, samples: 1, radius: vec![0.4; 2], goals: Some(vec![[1.0, 1.0], [0.0, -2.0]]), sdf: None, social: None, device: dev.clone() };
+    let grid = Grid::covering([-10.0, -10.0], [10.0, 10.0], 5.0);
+    let map = MapLayer::from_obstacles(grid, &[Polygon::new(vec![[-10.0, 0.3], [10.0, 0.3], [10.0, 10.0], [-10.0, 10.0]])]);
+    gw.sdf = Some((sdf_tensor(&map, &dev), grid));
+    let pos0: Vec<f32> = (0..2 * t).flat_map(|i| [0.1 * i as f32, 0.05 * (i % t) as f32]).collect();
+    let speed = tensor(vec![1.0; 2 * t], [2, 1, t], &dev);
+    for kind in [GuideKind::Waypoint, GuideKind::Agent, GuideKind::Obstacle] {
+        let terms = [GuideTerm { kind: kind.clone(), weight: 1.0 }];
+        let p = tensor(pos0.clone(), [2, 1, t, 2], &dev).require_grad();
+        let (_, obj) = gw.total(&terms, &p, &speed);
+        let before = motionkit_core::backend::scalar(obj.clone());
+        let g = p.grad(&obj.backward()).unwrap();
+        let p2 = tensor(pos0.clone(), [2, 1, t, 2], &dev) - g * 0.01;
+        let after = motionkit_core::backend::scalar(gw.total(&terms, &p2, &speed).1);
+        assert!(before > 0.0 && after < before, "{kind:?}: {before} -> {after}");
+    }
+}
+
+#[test]
+fn spec_parsing_and_filtering() {
+    let v = parse_spec("waypoint:0.5, agent,speed=1.2:3").unwrap();
+    assert_eq!(v.len(), 3);
+    assert_eq!(v[0], GuideTerm { kind: GuideKind::Waypoint, weight: 0.5 });
+    assert_eq!(v[2], GuideTerm { kind: GuideKind::Speed { target: 1.2 }, weight: 3.0 });
+    assert!(parse_spec("none").unwrap().is_empty());
+    let e = parse_spec("wayp").unwrap_err();
+    assert!(e.contains("unknown guidance 'wayp'"), "{e}");
+    assert!(parse_spec("agent:x").unwrap_err().contains("not a number"));
+    let loss = vec![vec![3.0, 1.0, 2.0], vec![0.0, 5.0, 0.5]];
+    assert_eq!(choose(&loss, false), vec![1, 0]);
+    // scene level: sums per sample index [3, 6, 2.5]
+    assert_eq!(choose(&loss, true), vec![2, 2]);
+}
+
+fn tiny_data(n: usize) -> PathBuf {
+    let d = tmp(&format!("data{n}"));
+    generate(&OrcaConfig::maps(), n, 5, &d, &mut Silent).unwrap();
+    d
+}
+
+#[test]
+fn training_resumes_exactly_and_refuses_to_overwrite() {
+    let data = tiny_data(10);
+    let mut opts = TrainOpts::for_preset("tiny");
+    opts.batch = 8;
+    opts.ckpt_every = 3;
+    opts.val_every = 3;
+    opts.ema_start = 2;
+    opts.ema_every = 1;
+    opts.steps = 6;
+    let dev = cpu();
+    let a = tmp("run-a");
+    let ra = train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), opts.clone(), &a, false, &dev, &mut Silent).unwrap();
+    assert_eq!(ra.state.step, 6);
+    let b = tmp("run-b");
+    let mut o3 = opts.clone();
+    o3.steps = 3;
+    train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), o3, &b, false, &dev, &mut Silent).unwrap();
+    let e = train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), opts.clone(), &b, false, &dev, &mut Silent).err().unwrap().to_string();
+    assert!(e.contains("already holds a training checkpoint"), "{e}");
+    let rb = train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), opts.clone(), &b, true, &dev, &mut Silent).unwrap();
+    assert_eq!(rb.state.step, 6);
+    let wa = motionkit_core::checkpoint::read_weights(&a.join("model.safetensors")).unwrap();
+    let wb = motionkit_core::checkpoint::read_weights(&b.join("model.safetensors")).unwrap();
+    for (k, (_, va)) in &wa.tensors {
+        let vb = &wb.tensors[k].1;
+        let d = va.iter().zip(vb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(d < 1e-5, "{k}: resumed run differs by {d}");
+    }
+    // the loss curve continues: same history as the uninterrupted run
+    assert_eq!(ra.state.history.len(), rb.state.history.len());
+    for (x, y) in ra.state.history.iter().zip(&rb.state.history) {
+        assert_eq!(x.0, y.0);
+        assert!((x.1 - y.1).abs() < 1e-4, "{x:?} vs {y:?}");
+    }
+    let e = train::<TraceModel>(&[data], TraceConfig::tiny(), opts, &tmp("nothing"), true, &dev, &mut Silent).err().unwrap().to_string();
+    assert!(e.contains("no checkpoint to resume"), "{e}");
+}
+
+#[test]
+fn sampling_is_seeded_and_guidance_reaches_goals() {
+    // a briefly trained tiny model: guidance acts through the network, so it needs one that
+    // maps noisy inputs to plausible walking
+    let data = tiny_data(12);
+    let mut topts = TrainOpts::for_preset("tiny");
+    topts.batch = 32;
+    topts.steps = 150;
+    topts.lr = 2e-3;
+    topts.ema_start = 10_000;
+    topts.val_every = 150;
+    topts.ckpt_every = 150;
+    let dev = cpu();
+    let ck = tmp("sampling-model");
+    train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, false, &dev, &mut Silent).unwrap();
+    let (model, cfg) = motionkit_trace::load_model(&ck, &dev).unwrap();
+    let scene = generate_scene(&OrcaConfig::maps(), 9, 0);
+    let agents: Vec<usize> = (0..scene.agents.len().min(3)).collect();
+    let t = cfg.history - 1;
+    let goals: Vec<_> = agents.iter().map(|&a| { let p = scene.agents[a].at(t).unwrap(); [p[0] + 3.0, p[1] + 3.0] }).collect();
+    let mut o = SampleOpts::new(4, 8, vec![], 3);
+    o.mode = GuideMode::Off;
+    let p1 = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &o, &dev);
+    let p2 = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &o, &dev);
+    assert_eq!(p1.world, p2.world, "same seed, same samples");
+    let p3 = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &SampleOpts { seed: 4, ..o.clone() }, &dev);
+    assert_ne!(p1.world, p3.world);
+    assert_eq!((p1.world.len(), p1.world[0].len(), p1.world[0][0].len()), (agents.len(), 4, cfg.horizon));
+    // waypoint guidance (both formulations) brings samples closer to the goals than unguided sampling
+    let err = |p: &motionkit_trace::sample::Plans| -> f64 {
+        let mut s = 0.0;
+        for (a, g) in goals.iter().enumerate() {
+            for smp in &p.world[a] {
+                s += motionkit_eval::waypoint_error(smp, *g);
+            }
+        }
+        s / (goals.len() * 4) as f64
+    };
+    let guided_terms = vec![GuideTerm { kind: GuideKind::Waypoint, weight: 0.05 }];
+    let noisy = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &SampleOpts { guide: guided_terms.clone(), mode: GuideMode::Noisy, ..o.clone() }, &dev);
+    let clean = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &SampleOpts { guide: guided_terms, mode: GuideMode::Clean, ..o.clone() }, &dev);
+    let (e0, en, ec) = (err(&p1), err(&noisy), err(&clean));
+    assert!(en < e0 && ec < e0, "waypoint error unguided {e0:.3}, noisy {en:.3}, clean {ec:.3}");
+}
