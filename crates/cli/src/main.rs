@@ -1,5 +1,6 @@
 //! motionkit-cli: the `motionkit` binary. Thin: parses arguments, sets up threads/logging/progress, and calls the library crates; it holds no model logic.
 
+mod demo;
 mod doctor;
 mod trace;
 mod ui;
@@ -36,6 +37,9 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
+    /// Sample guided pedestrian crowds on a fresh ORCA scene with the shipped TRACE model and
+    /// write the pictures (unguided.png, guided.png, rollout.gif) to out/demo.
+    Demo(demo::DemoArgs),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
@@ -62,6 +66,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let device = motionkit_core::backend::device(kind)?;
     let ctx = ui::Ctx { seed: cli.seed, quiet: cli.quiet, kind, device };
     match cli.command {
+        Command::Demo(a) => demo::run(a, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Trace(c) => trace::run(c, &ctx),
     }

@@ -6,7 +6,7 @@
 //! centre +-45 deg, preferred heading changed by N(0, 10 deg) every U(2, 4) s; obstacles are
 //! ellipses, boxes and triangles scaled U(3, 10) m per axis with a random rotation. Simulated
 //! at 60 Hz, stored at 10 Hz, 10 s per scene (101 frames); maps rasterized over 90 x 90 m.
-//! Choices not fixed by the reference (written down here): agent count U{2..max_agents},
+//! Choices not fixed by the reference (written down here): agent count U{min_agents..max_agents} (2..),
 //! obstacle count U{max_obstacles/2..max_obstacles}, obstacle centres U([-20, 20]^2) and kept
 //! clear of the world origin by 2 m, ellipses as 16-gons, obstacle time horizon U(2, 5) s.
 
@@ -26,6 +26,7 @@ use crate::scene::{Dataset, MapLayer, Scene, Track};
 pub struct OrcaConfig {
     /// "maps" (ORCA-Maps) or "interact" (ORCA-Interact).
     pub kind: String,
+    pub min_agents: usize,
     pub max_agents: usize,
     pub max_obstacles: usize,
     pub spawn_half: f64,
@@ -51,6 +52,7 @@ impl OrcaConfig {
     pub fn maps() -> Self {
         Self {
             kind: "maps".into(),
+            min_agents: 2,
             max_agents: 10,
             max_obstacles: 20,
             spawn_half: 15.0,
@@ -123,7 +125,7 @@ pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
             (c, ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2)).sqrt() / 2.0)
         })
         .collect();
-    let n_agents = rng.int(2, cfg.max_agents as i64) as usize;
+    let n_agents = rng.int(cfg.min_agents.min(cfg.max_agents) as i64, cfg.max_agents as i64) as usize;
     let r = cfg.radius;
     let mut sims: Vec<Sim> = Vec::new();
     let mut tries = 0;

@@ -1,0 +1,63 @@
+//! `motionkit demo`: guided crowds on a freshly generated ORCA-Maps scene with the shipped TRACE model; writes pictures and a closed-loop GIF.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use clap::Args;
+use motionkit_data::orca::{OrcaConfig, generate_scene};
+use motionkit_trace::guidance::parse_spec;
+use motionkit_trace::render::{render_plans, rollout_frames};
+use motionkit_trace::sample::{SampleOpts, closed_loop, plannable, sample_scene};
+
+use crate::trace::{DEFAULT_CKPT, goals_ahead};
+use crate::ui::Ctx;
+
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Output directory.
+    #[arg(long, default_value = "out/demo")]
+    out: PathBuf,
+    /// TRACE checkpoint.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// Denoising steps (strided sampling keeps the demo under a minute on a laptop CPU).
+    #[arg(long, default_value_t = 20)]
+    steps: usize,
+}
+
+pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)
+        .map_err(|e| anyhow::anyhow!("{e} (the shipped model lives in models/trace-small; pass --ckpt to use another)"))?;
+    let mut oc = OrcaConfig::maps();
+    oc.min_agents = 6;
+    oc.max_agents = 8;
+    let scene = generate_scene(&oc, ctx.seed, 0);
+    std::fs::create_dir_all(&a.out)?;
+    scene.save(&a.out)?;
+    let t = cfg.history - 1;
+    let agents = plannable(&scene, t);
+    let goals = goals_ahead(&scene, &agents, t, 40);
+    let steps = a.steps.clamp(1, cfg.steps);
+    println!("scene {}: {} pedestrians, {} obstacles (saved as {}/{}.json)", scene.name, agents.len(), scene.obstacles.len(), a.out.display(), scene.name);
+    let runs = [("unguided", "none"), ("guided", "waypoint,obstacle,agent")];
+    for (name, spec) in runs {
+        let s = Instant::now();
+        let opts = SampleOpts::new(20, steps, parse_spec(spec).map_err(anyhow::Error::msg)?, ctx.seed);
+        let plans = sample_scene(&model, &cfg, &scene, t, &agents, goals.clone(), &opts, &ctx.device);
+        let title = format!("TRACE {name}: {spec} ({} steps)", steps);
+        let p = a.out.join(format!("{name}.png"));
+        render_plans(&scene, t, &plans, goals.as_deref(), &title, 640).save_png(&p)?;
+        println!("{name:>9}: 20 samples per pedestrian in {:.1} s -> {}", s.elapsed().as_secs_f64(), p.display());
+    }
+    let s = Instant::now();
+    let opts = SampleOpts::new(8, steps.min(10), parse_spec("waypoint,obstacle,agent").map_err(anyhow::Error::msg)?, ctx.seed);
+    let duration = 50;
+    let (sc, hist) = closed_loop(&model, &cfg, &scene, t, duration, 10, goals, &opts, &ctx.device);
+    let frames = rollout_frames(&sc, &agents, t, t + duration, 480);
+    let p = a.out.join("rollout.gif");
+    motionkit_viz::save_gif(&p, &frames, 10)?;
+    println!("closed loop: {} re-plans over {:.0} s in {:.1} s -> {}", hist.len(), duration as f64 * sc.dt, s.elapsed().as_secs_f64(), p.display());
+    println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
+    Ok(())
+}
