@@ -23,6 +23,22 @@ pub enum TraceCmd {
     /// Reproduce Table 5.1 on held-out ORCA-Maps scenes: writes table51.md, table51.json and
     /// index.html (table plus example scenes per guidance mode) into --out.
     Eval(EvalArgs),
+    /// Measure the latency of a guided plan for a 20-agent scene (100 steps and strided), one
+    /// guided denoising step at batch 400, and training throughput.
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// TRACE checkpoint.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// Steps of the strided setting.
+    #[arg(long, default_value_t = 10)]
+    few: usize,
+    /// Repetitions (median reported).
+    #[arg(long, default_value_t = 1)]
+    reps: usize,
 }
 
 #[derive(Args, Debug)]
@@ -248,6 +264,12 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
         }
         TraceCmd::Sample(a) => sample(a, ctx),
         TraceCmd::Eval(a) => eval(a, ctx),
+        TraceCmd::Bench(a) => {
+            let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
+            println!("# TRACE benchmarks: {} model, backend {}, {} threads", cfg.preset, ctx.kind.name(), motionkit_core::backend::threads());
+            motionkit_trace::bench::run(&model, &cfg, cfg.steps, a.few, a.reps, &ctx.device, |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit));
+            Ok(())
+        }
     }
 }
 

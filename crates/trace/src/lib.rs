@@ -4,10 +4,11 @@
 //! dynamics ([`dynamics`]), the denoiser ([`model`]), training ([`train`]), sampling with
 //! classifier-free weighting, clean/noisy guidance and filtering ([`sample`]), guidance losses
 //! ([`guidance`]), the VAE baseline ([`vae`]), Table 5.1 evaluation ([`eval`]) and scene
-//! pictures ([`render`]).
+//! pictures ([`render`]) and benchmarks ([`bench`]).
 //!
 //! May depend on: motionkit-core, -geometry, -data, -eval, -viz. Never on another method crate.
 
+pub mod bench;
 pub mod config;
 pub mod dynamics;
 pub mod eval;

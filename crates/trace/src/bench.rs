@@ -1,0 +1,101 @@
+//! Benchmarks of TRACE: latency of one guided plan for a 20-agent scene (full and strided), one guided denoising step, and training throughput.
+
+use std::time::Instant;
+
+use motionkit_core::backend::{Device, scalar};
+use motionkit_core::diffusion::Schedule;
+use motionkit_core::rng::Rng;
+use motionkit_core::train::{AdamConfig, Stepper};
+use motionkit_data::orca::{OrcaConfig, generate_scene};
+
+use crate::config::TraceConfig;
+use crate::features::{collate, extract, training_refs};
+use crate::guidance::parse_spec;
+use crate::model::TraceModel;
+use crate::sample::{SampleOpts, plannable, sample_scene};
+use crate::train::loss;
+
+/// One measured quantity.
+#[derive(Clone, Debug, serde::Serialize)]
+pub struct Measure {
+    pub name: String,
+    pub value: f64,
+    pub unit: String,
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Run the benchmarks with `model` (a trained one gives realistic guidance work).
+pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: usize, reps: usize, device: &Device, mut log: impl FnMut(&Measure)) -> Vec<Measure> {
+    let mut out = Vec::new();
+    let mut push = |m: Measure| {
+        log(&m);
+        out.push(m);
+    };
+    let mut oc = OrcaConfig::maps();
+    oc.min_agents = 20;
+    oc.max_agents = 20;
+    let scene = generate_scene(&oc, 7, 0);
+    let t = cfg.history - 1;
+    let agents = plannable(&scene, t);
+    let goals: Vec<_> = agents.iter().map(|&a| scene.agents[a].at(t + 40).unwrap()).collect();
+    let guide = parse_spec("waypoint,obstacle,agent").expect("static spec");
+    for (label, steps) in [("full", steps_full), ("strided", steps_few)] {
+        let times: Vec<f64> = (0..reps.max(1))
+            .map(|r| {
+                let o = SampleOpts::new(20, steps, guide.clone(), r as u64);
+                let s = Instant::now();
+                let _ = sample_scene(model, cfg, &scene, t, &agents, Some(goals.clone()), &o, device);
+                s.elapsed().as_secs_f64()
+            })
+            .collect();
+        push(Measure { name: format!("guided plan, {} agents x 20 samples, {steps} steps ({label})", agents.len()), value: median(times), unit: "s".into() });
+    }
+    // one guided denoising step at batch 400 (forward + backward to the input)
+    let dev = device.clone().autodiff();
+    let samples: Vec<_> = agents.iter().map(|&a| extract(std::slice::from_ref(&scene), crate::features::SampleRef { scene: 0, agent: a, t }, cfg)).collect();
+    let (cond, _) = collate(&samples, cfg, &dev, None);
+    let cond = cond.repeat_each(20);
+    let ctx = model.context(&cond).detach();
+    let b = cond.cur.dims()[0];
+    let mut rng = Rng::new(1);
+    let times: Vec<f64> = (0..(reps * 3).max(3))
+        .map(|_| {
+            let x = rng.normal_tensor([b, cfg.horizon, 2], &dev).require_grad();
+            let s = Instant::now();
+            let y = model.forward(x.clone(), &vec![50; b], &ctx, cfg);
+            let g = x.grad(&y.powi_scalar(2).sum().backward()).unwrap();
+            let _ = scalar(g.slice([0..1, 0..1, 0..1]).reshape([1]));
+            s.elapsed().as_secs_f64() * 1e3
+        })
+        .collect();
+    push(Measure { name: format!("denoiser forward+backward to input, batch {b}"), value: median(times), unit: "ms".into() });
+    // training throughput on a few generated scenes
+    let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
+    let refs = training_refs(&scenes, cfg, 1);
+    let sched = Schedule::cosine_default(cfg.steps);
+    dev.seed(0);
+    let mut st = Stepper::new(TraceModel::new(cfg, &dev), AdamConfig::new().init(), 2e-4, Some(10.0));
+    let batch = 64;
+    let n = (reps * 5).max(5);
+    let (mut tt, mut tm) = (Vec::new(), Vec::new());
+    for k in 0..n + 2 {
+        let mut r = Rng::derive(0, k as u64);
+        let s0 = Instant::now();
+        let smp: Vec<_> = (0..batch).map(|_| extract(&scenes, refs[r.int(0, refs.len() as i64 - 1) as usize], cfg)).collect();
+        let (c, tg) = collate(&smp, cfg, &dev, Some(&mut r));
+        let s1 = Instant::now();
+        let l = loss(st.model(), &c, &tg.unwrap(), cfg, &sched, &mut r);
+        st.step(l);
+        if k >= 2 {
+            tt.push(s0.elapsed().as_secs_f64());
+            tm.push(s1.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    push(Measure { name: format!("training step fwd+bwd+Adam, batch {batch} (model only)"), value: median(tm), unit: "ms".into() });
+    push(Measure { name: format!("training throughput incl. features, batch {batch} ({} preset)", cfg.preset), value: batch as f64 / median(tt), unit: "samples/s".into() });
+    out
+}
