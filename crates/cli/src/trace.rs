@@ -230,7 +230,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
         }
         TraceCmd::Train(a) => {
             let cfg = TraceConfig::preset(&a.config)
-                .ok_or_else(|| anyhow::anyhow!("--config: unknown preset '{}', expected small or paper", a.config))?;
+                .ok_or_else(|| anyhow::anyhow!("--config: unknown preset '{}', expected small or paper (or tiny, for tests)", a.config))?;
             let mut opts = TrainOpts::for_preset(&a.config);
             opts.seed = ctx.seed;
             if let Some(s) = a.steps {

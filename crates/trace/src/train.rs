@@ -86,6 +86,9 @@ pub struct TrainOpts {
 impl TrainOpts {
     pub fn for_preset(preset: &str) -> Self {
         let paper = preset == "paper";
+        if preset == "tiny" {
+            return Self { steps: 50, batch: 16, lr: 1e-3, ema_decay: 0.9, ema_start: 10, ema_every: 1, val_every: 25, ckpt_every: 25, seed: 0, max_seconds: 0.0, limit_scenes: None };
+        }
         Self {
             steps: if paper { 100_000 } else { 20_000 },
             batch: if paper { 400 } else { 64 },
