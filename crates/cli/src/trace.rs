@@ -64,6 +64,9 @@ pub struct EvalArgs {
     /// Guidance weights for waypoint,obstacle,agent.
     #[arg(long, value_delimiter = ',', default_values_t = [0.02, 20.0, 20.0])]
     weights: Vec<f64>,
+    /// Row groups to evaluate: none, obstacle, agent, waypoint, all.
+    #[arg(long, value_delimiter = ',', default_value = "none,obstacle,agent,waypoint,all")]
+    guides: Vec<String>,
     /// Adam iterations of the VAE latent optimization.
     #[arg(long, default_value_t = 50)]
     vae_iters: usize,
@@ -293,6 +296,9 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if guide.iter().any(|g| g.kind.name() == "obstacle") && scene.map.is_none() {
         anyhow::bail!("--guide obstacle: {} has no map", a.scene.display());
     }
+    if !a.w.is_finite() {
+        anyhow::bail!("--w: expected a finite classifier-free weight, found {}", a.w);
+    }
     let mut opts = SampleOpts::new(a.samples.max(1), a.steps.unwrap_or(cfg.steps).clamp(1, cfg.steps), guide, ctx.seed);
     opts.w = a.w;
     opts.mode = mode;
@@ -343,7 +349,11 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         vae_iters: a.vae_iters,
         seed: ctx.seed,
         goal_step: 40,
+        guides: a.guides.clone(),
     };
+    if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str())) {
+        anyhow::bail!("--guides: unknown row group '{g}', expected none, obstacle, agent, waypoint or all");
+    }
     let t0 = std::time::Instant::now();
     let (rows, examples) = table51(&model, &cfg, vae.as_ref().map(|(m, c)| (m, c)), &scenes, &o, 3, &ctx.device, &mut ctx.progress());
     let secs = t0.elapsed().as_secs_f64();

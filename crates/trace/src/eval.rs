@@ -53,6 +53,8 @@ pub struct EvalOpts {
     pub seed: u64,
     /// Goal = ground-truth position this many steps ahead (40 = 4 s).
     pub goal_step: usize,
+    /// Row groups to evaluate (a subset of [`GUIDES`]).
+    pub guides: Vec<String>,
 }
 
 /// Collected chosen futures and collision flags of one method in one guidance setting.
@@ -170,7 +172,7 @@ pub fn table51(
         if si < n_examples {
             examples.push((si, "none".to_string(), "trace".to_string(), free.clone()));
         }
-        for g in &GUIDES[1..] {
+        for g in GUIDES[1..].iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
             let terms = guide_terms(g, o.weights);
             let (_, chosen) = rescore(&free, scene, &terms, Some(goals.clone()), sdf_t.as_ref(), &dev);
             accumulate(accs.entry(key(g, "trace_filter")).or_default(), scene, &free, &chosen, &goals, sdf_host.as_deref());
@@ -184,11 +186,11 @@ pub fn table51(
             }
         }
         if let Some((vm, vc)) = vae {
-            for g in GUIDES {
+            for g in GUIDES.iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
                 let terms = guide_terms(g, o.weights);
                 let lo = LatentOpts { samples: o.samples, iters: o.vae_iters, lr: 0.05, prior_weight: 0.01, guide: terms, seed };
                 let p = plan_scene(vm, vc, scene, t, &agents, Some(goals.clone()), &lo, device);
-                let chosen = if g == "none" { first.clone() } else { p.chosen.clone() };
+                let chosen = if *g == "none" { first.clone() } else { p.chosen.clone() };
                 accumulate(accs.entry(key(g, "vae")).or_default(), scene, &p, &chosen, &goals, sdf_host.as_deref());
             }
         }

@@ -9,7 +9,7 @@ use motionkit_geometry::P2;
 use crate::config::TraceConfig;
 use crate::dynamics::rollout;
 use crate::features::{SampleRef, collate, extract};
-use crate::guidance::{GuideTerm, SceneGuide, social_groups};
+use crate::guidance::{GuideKind, GuideTerm, SceneGuide, social_groups};
 use crate::model::{Context, TraceModel, unnorm_actions};
 
 /// How guidance enters denoising.
@@ -86,6 +86,85 @@ fn to_world(states: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>, origin: &Tensor
     (pos.reshape([a, s, t, 2]), states.narrow(2, 2, 1).reshape([a, s, t]))
 }
 
+/// What sampling any model for the agents of one scene needs: features (rows repeated per
+/// sample, agent-major), the local->world transform per row, and the guidance losses.
+pub struct SceneBatch {
+    pub samples: Vec<crate::features::Sample>,
+    pub cond: crate::features::Cond,
+    pub guide: SceneGuide,
+    /// The requested terms that apply (obstacle needs a map, waypoint needs goals).
+    pub terms: Vec<GuideTerm>,
+    cos: Tensor<3>,
+    sin: Tensor<3>,
+    origin: Tensor<3>,
+}
+
+impl SceneBatch {
+    pub fn new(scene: &Scene, t: usize, agents: &[usize], per_agent: usize, goals: Option<Vec<P2>>, terms: &[GuideTerm], cfg: &TraceConfig, dev: &Device) -> Self {
+        let (a, s) = (agents.len(), per_agent);
+        let b = a * s;
+        let scenes = std::slice::from_ref(scene);
+        let samples: Vec<_> = agents.iter().map(|&ag| extract(scenes, SampleRef { scene: 0, agent: ag, t }, cfg)).collect();
+        let (cond, _) = collate(&samples, cfg, dev, None);
+        let cond = cond.repeat_each(s);
+        let rep = |f: &dyn Fn(&crate::features::Sample) -> f32| -> Vec<f32> { samples.iter().flat_map(|x| std::iter::repeat_n(f(x), s)).collect() };
+        let cos = tensor(rep(&|x| x.pose.theta.cos() as f32), [b, 1, 1], dev);
+        let sin = tensor(rep(&|x| x.pose.theta.sin() as f32), [b, 1, 1], dev);
+        let origin = tensor(samples.iter().flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s)).flatten().collect(), [b, 1, 2], dev);
+        let pos: Vec<P2> = samples.iter().map(|x| [x.pose.x, x.pose.y]).collect();
+        let hd: Vec<f64> = samples.iter().map(|x| x.pose.theta).collect();
+        let guide = scene_guide(scene, a, s, samples.iter().map(|x| x.radius).collect(), goals, terms, &pos, &hd, dev);
+        let terms = applicable(terms, &guide);
+        Self { samples, cond, guide, terms, cos, sin, origin }
+    }
+
+    /// World positions `[A, S, T, 2]` and speeds `[A, S, T]` of local states `[B, T, 4]`.
+    pub fn world(&self, states: Tensor<3>) -> (Tensor<4>, Tensor<3>) {
+        to_world(states, &self.cos, &self.sin, &self.origin, self.guide.agents, self.guide.samples)
+    }
+
+    /// Plans (host arrays, filtered choice) from final local states.
+    pub fn plans(&self, t: usize, agents: &[usize], states: Tensor<3>) -> Plans {
+        let (a, s) = (self.guide.agents, self.guide.samples);
+        let h = states.dims()[1];
+        let (pos, sp) = self.world(states);
+        let (per, _) = self.guide.total(&self.terms, &pos, &sp);
+        let (pv, sv, lv) = (to_vec(pos), to_vec(sp), to_vec(per));
+        let world = (0..a)
+            .map(|ai| (0..s).map(|si| (0..h).map(|ti| { let k = ((ai * s + si) * h + ti) * 2; [pv[k] as f64, pv[k + 1] as f64] }).collect()).collect())
+            .collect();
+        let speed = (0..a).map(|ai| (0..s).map(|si| (0..h).map(|ti| sv[(ai * s + si) * h + ti] as f64).collect()).collect()).collect();
+        let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| lv[ai * s + si] as f64).collect()).collect();
+        let chosen = choose(&loss, self.terms.iter().any(|g| g.kind.scene_level()));
+        Plans { t, agents: agents.to_vec(), samples: s, horizon: h, world, speed, loss, chosen }
+    }
+}
+
+/// Guidance context for `a` agents x `s` samples at positions `pos` with headings `heading`.
+#[allow(clippy::too_many_arguments)]
+fn scene_guide(scene: &Scene, a: usize, s: usize, radius: Vec<f64>, goals: Option<Vec<P2>>, terms: &[GuideTerm], pos: &[P2], heading: &[f64], dev: &Device) -> SceneGuide {
+    let has = |f: fn(&GuideKind) -> bool| terms.iter().any(|g| f(&g.kind));
+    SceneGuide {
+        agents: a,
+        samples: s,
+        radius,
+        goals,
+        sdf: if has(|k| matches!(k, GuideKind::Obstacle)) { scene.map.as_ref().map(|m| (sdf_tensor(m, dev), m.occupancy.grid)) } else { None },
+        social: has(|k| matches!(k, GuideKind::Social)).then(|| social_groups(pos, heading, 3.0)),
+        device: dev.clone(),
+    }
+}
+
+/// The terms that can be evaluated: obstacle guidance needs a map, waypoint guidance goals.
+fn applicable(terms: &[GuideTerm], guide: &SceneGuide) -> Vec<GuideTerm> {
+    terms
+        .iter()
+        .filter(|g| !matches!(g.kind, GuideKind::Obstacle) || guide.sdf.is_some())
+        .filter(|g| !matches!(g.kind, GuideKind::Waypoint) || guide.goals.is_some())
+        .cloned()
+        .collect()
+}
+
 /// Sample `opts.samples` futures for each agent in `agents` at frame `t` of `scene`, all agents
 /// denoised jointly in one batch. `goals` (per agent in `agents`) are used by waypoint guidance.
 pub fn sample_scene(
@@ -101,43 +180,14 @@ pub fn sample_scene(
     let dev = device.clone().autodiff();
     let (a, s, h) = (agents.len(), opts.samples, cfg.horizon);
     let b = a * s;
-    let scenes = std::slice::from_ref(scene);
-    let samples: Vec<_> = agents.iter().map(|&ag| extract(scenes, SampleRef { scene: 0, agent: ag, t }, cfg)).collect();
-    let (cond, _) = collate(&samples, cfg, &dev, None);
-    let cond = cond.repeat_each(s);
-    let ctx_c: Context = model.context(&cond).detach();
+    let batch = SceneBatch::new(scene, t, agents, s, goals, &opts.guide, cfg, &dev);
+    let cond = &batch.cond;
+    let ctx_c: Context = model.context(cond).detach();
     let ctx_u = (opts.w != 0.0).then(|| model.context(&cond.unconditional()).detach());
-    // world transform per row
-    let rep = |f: &dyn Fn(&crate::features::Sample) -> f32| -> Vec<f32> { samples.iter().flat_map(|x| std::iter::repeat_n(f(x), s)).collect() };
-    let cos = tensor(rep(&|x| x.pose.theta.cos() as f32), [b, 1, 1], &dev);
-    let sin = tensor(rep(&|x| x.pose.theta.sin() as f32), [b, 1, 1], &dev);
-    let origin = tensor(samples.iter().flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s)).flatten().collect(), [b, 1, 2], &dev);
-    let needs_map = opts.guide.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Obstacle));
-    let social = opts.guide.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Social)).then(|| {
-        let pos: Vec<P2> = samples.iter().map(|x| [x.pose.x, x.pose.y]).collect();
-        let hd: Vec<f64> = samples.iter().map(|x| x.pose.theta).collect();
-        social_groups(&pos, &hd, 3.0)
-    });
-    let guide = SceneGuide {
-        agents: a,
-        samples: s,
-        radius: samples.iter().map(|x| x.radius).collect(),
-        goals,
-        sdf: if needs_map { scene.map.as_ref().map(|m| (sdf_tensor(m, &dev), m.occupancy.grid)) } else { None },
-        social,
-        device: dev.clone(),
-    };
-    let terms: Vec<GuideTerm> = opts
-        .guide
-        .iter()
-        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Obstacle) || guide.sdf.is_some())
-        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Waypoint) || guide.goals.is_some())
-        .cloned()
-        .collect();
+    let terms = &batch.terms;
     let objective = |x0n: Tensor<3>| -> (Tensor<2>, Tensor<1>) {
-        let st = rollout(ctx_c.cur.clone(), unnorm_actions(x0n, cfg), cfg);
-        let (pos, sp) = to_world(st, &cos, &sin, &origin, a, s);
-        guide.total(&terms, &pos, &sp)
+        let (pos, sp) = batch.world(rollout(ctx_c.cur.clone(), unnorm_actions(x0n, cfg), cfg));
+        batch.guide.total(terms, &pos, &sp)
     };
     let full = Schedule::cosine_default(cfg.steps);
     let keep = full.even_steps(opts.steps);
@@ -192,20 +242,7 @@ pub fn sample_scene(
         .detach();
     }
     // final trajectories and per-sample losses (all requested terms, for filtering)
-    let st = rollout(ctx_c.cur.clone(), unnorm_actions(x.clone(), cfg), cfg);
-    let (pos, sp) = to_world(st, &cos, &sin, &origin, a, s);
-    let (per, _) = guide.total(&terms, &pos, &sp);
-    let posv = to_vec(pos);
-    let spv = to_vec(sp);
-    let perv = to_vec(per);
-    let world: Vec<Vec<Vec<P2>>> = (0..a)
-        .map(|ai| (0..s).map(|si| (0..h).map(|ti| { let o = ((ai * s + si) * h + ti) * 2; [posv[o] as f64, posv[o + 1] as f64] }).collect()).collect())
-        .collect();
-    let speed = (0..a).map(|ai| (0..s).map(|si| (0..h).map(|ti| spv[(ai * s + si) * h + ti] as f64).collect()).collect()).collect();
-    let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| perv[ai * s + si] as f64).collect()).collect();
-    let scene_level = terms.iter().any(|g| g.kind.scene_level());
-    let chosen = choose(&loss, scene_level);
-    Plans { t, agents: agents.to_vec(), samples: s, horizon: h, world, speed, loss, chosen }
+    batch.plans(t, agents, rollout(ctx_c.cur.clone(), unnorm_actions(x, cfg), cfg))
 }
 
 /// Filtering: the lowest-loss sample per agent, or one sample index for the whole scene when
@@ -273,30 +310,19 @@ pub fn rescore(plans: &Plans, scene: &Scene, terms: &[GuideTerm], goals: Option<
     let (a, s, h) = (plans.agents.len(), plans.samples, plans.horizon);
     let pos = tensor(plans.world.iter().flatten().flatten().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(), [a, s, h, 2], device);
     let sp = tensor(plans.speed.iter().flatten().flatten().map(|&v| v as f32).collect(), [a, s, h], device);
-    let social = terms.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Social)).then(|| {
-        let t = plans.t;
-        let p: Vec<P2> = plans.agents.iter().map(|&ag| scene.agents[ag].at(t).unwrap_or([0.0, 0.0])).collect();
-        let hd: Vec<f64> = plans.agents.iter().map(|&ag| { let tr = &scene.agents[ag]; tr.states(scene.dt)[t - tr.first_frame][2] }).collect();
-        social_groups(&p, &hd, 3.0)
-    });
-    let guide = SceneGuide {
-        agents: a,
-        samples: s,
-        radius: plans.agents.iter().map(|&ag| scene.agents[ag].radius).collect(),
-        goals,
-        sdf: match (sdf, &scene.map) {
-            (Some(t), Some(m)) => Some((t.clone(), m.occupancy.grid)),
-            _ => None,
-        },
-        social,
-        device: device.clone(),
+    let t = plans.t;
+    let p: Vec<P2> = plans.agents.iter().map(|&ag| scene.agents[ag].at(t).unwrap_or([0.0, 0.0])).collect();
+    let hd: Vec<f64> = plans.agents.iter().map(|&ag| { let tr = &scene.agents[ag]; tr.states(scene.dt)[t - tr.first_frame][2] }).collect();
+    let radius = plans.agents.iter().map(|&ag| scene.agents[ag].radius).collect();
+    let mut guide = scene_guide(scene, a, s, radius, goals, &[], &p, &hd, device);
+    if terms.iter().any(|g| matches!(g.kind, GuideKind::Social)) {
+        guide.social = Some(social_groups(&p, &hd, 3.0));
+    }
+    guide.sdf = match (sdf, &scene.map) {
+        (Some(t), Some(m)) => Some((t.clone(), m.occupancy.grid)),
+        _ => None,
     };
-    let terms: Vec<GuideTerm> = terms
-        .iter()
-        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Obstacle) || guide.sdf.is_some())
-        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Waypoint) || guide.goals.is_some())
-        .cloned()
-        .collect();
+    let terms = applicable(terms, &guide);
     let (per, _) = guide.total(&terms, &pos, &sp);
     let v = to_vec(per);
     let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| v[ai * s + si] as f64).collect()).collect();

@@ -1,7 +1,7 @@
 //! The VAE baseline of Table 5.1: an agent-centric trajectory CVAE with TRACE's conditioning (histories and map), controlled by test-time latent optimization (Adam on z under the learned prior).
 
 use burn::module::Module;
-use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
+use motionkit_core::backend::{Device, Tensor};
 use motionkit_core::dist::DiagGaussian;
 use motionkit_core::nn::{Activation, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind};
 use motionkit_core::rng::Rng;
@@ -11,10 +11,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::TraceConfig;
 use crate::dynamics::rollout;
-use crate::features::{Cond, SampleRef, Target, collate, extract};
-use crate::guidance::{GuideTerm, SceneGuide, social_groups};
+use crate::features::{Cond, Target};
+use crate::guidance::GuideTerm;
 use crate::model::{norm_actions, norm_states, unnorm_actions};
-use crate::sample::{Plans, choose, sdf_tensor};
+use crate::sample::{Plans, SceneBatch};
 use crate::train::TrainModel;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -156,50 +156,16 @@ pub struct LatentOpts {
 pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, scene: &Scene, t: usize, agents: &[usize], goals: Option<Vec<P2>>, o: &LatentOpts, device: &Device) -> Plans {
     let dev = device.clone().autodiff();
     let tc = &cfg.trace;
-    let (a, s, h) = (agents.len(), o.samples, tc.horizon);
-    let b = a * s;
-    let scenes = std::slice::from_ref(scene);
-    let samples: Vec<_> = agents.iter().map(|&ag| extract(scenes, SampleRef { scene: 0, agent: ag, t }, tc)).collect();
-    let (cond, _) = collate(&samples, tc, &dev, None);
-    let cond = cond.repeat_each(s);
-    let ctx = model.context(&cond).detach();
+    let b = agents.len() * o.samples;
+    let batch = SceneBatch::new(scene, t, agents, o.samples, goals, &o.guide, tc, &dev);
+    let cond = &batch.cond;
+    let ctx = model.context(cond).detach();
     let prior = model.prior_dist(&ctx);
     let prior = DiagGaussian::new(prior.mean.detach(), prior.logvar.detach());
     let mut rng = Rng::new(o.seed);
     let mut z = prior.rsample(rng.normal_tensor([b, cfg.latent], &dev)).detach();
-    let rep = |f: &dyn Fn(&crate::features::Sample) -> f32| -> Vec<f32> { samples.iter().flat_map(|x| std::iter::repeat_n(f(x), s)).collect() };
-    let cos = tensor(rep(&|x| x.pose.theta.cos() as f32), [b, 1, 1], &dev);
-    let sin = tensor(rep(&|x| x.pose.theta.sin() as f32), [b, 1, 1], &dev);
-    let origin = tensor(samples.iter().flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s)).flatten().collect(), [b, 1, 2], &dev);
-    let needs_map = o.guide.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Obstacle));
-    let social = o.guide.iter().any(|g| matches!(g.kind, crate::guidance::GuideKind::Social)).then(|| {
-        let pos: Vec<P2> = samples.iter().map(|x| [x.pose.x, x.pose.y]).collect();
-        let hd: Vec<f64> = samples.iter().map(|x| x.pose.theta).collect();
-        social_groups(&pos, &hd, 3.0)
-    });
-    let guide = SceneGuide {
-        agents: a,
-        samples: s,
-        radius: samples.iter().map(|x| x.radius).collect(),
-        goals,
-        sdf: if needs_map { scene.map.as_ref().map(|m| (sdf_tensor(m, &dev), m.occupancy.grid)) } else { None },
-        social,
-        device: dev.clone(),
-    };
-    let terms: Vec<GuideTerm> = o
-        .guide
-        .iter()
-        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Obstacle) || guide.sdf.is_some())
-        .filter(|g| !matches!(g.kind, crate::guidance::GuideKind::Waypoint) || guide.goals.is_some())
-        .cloned()
-        .collect();
-    let world = |z: Tensor<2>| {
-        let st = rollout(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc);
-        let x = st.clone().narrow(2, 0, 1);
-        let y = st.clone().narrow(2, 1, 1);
-        let pos = Tensor::cat(vec![x.clone() * cos.clone() - y.clone() * sin.clone(), x * sin.clone() + y * cos.clone()], 2) + origin.clone();
-        (pos.reshape([a, s, h, 2]), st.narrow(2, 2, 1).reshape([a, s, h]))
-    };
+    let terms = &batch.terms;
+    let local = |z: Tensor<2>| rollout(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc);
     if !terms.is_empty() && o.iters > 0 {
         // Adam on z
         let (b1, b2, eps): (f64, f64, f64) = (0.9, 0.999, 1e-8);
@@ -207,8 +173,8 @@ pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, scene: &Scene, t: usize, ag
         let mut v = z.zeros_like();
         for it in 1..=o.iters {
             let zr = z.clone().require_grad();
-            let (pos, sp) = world(zr.clone());
-            let (_, obj) = guide.total(&terms, &pos, &sp);
+            let (pos, sp) = batch.world(local(zr.clone()));
+            let (_, obj) = batch.guide.total(terms, &pos, &sp);
             let nll = prior.log_prob(zr.clone()).neg().sum() * o.prior_weight;
             let g = zr.grad(&(obj + nll).backward()).expect("latent gradient");
             m = m * b1 + g.clone() * (1.0 - b1);
@@ -218,14 +184,5 @@ pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, scene: &Scene, t: usize, ag
             z = (z - mh / (vh.sqrt() + eps) * o.lr).detach();
         }
     }
-    let (pos, sp) = world(z);
-    let (per, _) = guide.total(&terms, &pos, &sp);
-    let (pv, sv, lv) = (to_vec(pos), to_vec(sp), to_vec(per));
-    let world: Vec<Vec<Vec<P2>>> = (0..a)
-        .map(|ai| (0..s).map(|si| (0..h).map(|ti| { let k = ((ai * s + si) * h + ti) * 2; [pv[k] as f64, pv[k + 1] as f64] }).collect()).collect())
-        .collect();
-    let speed = (0..a).map(|ai| (0..s).map(|si| (0..h).map(|ti| sv[(ai * s + si) * h + ti] as f64).collect()).collect()).collect();
-    let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| lv[ai * s + si] as f64).collect()).collect();
-    let chosen = choose(&loss, terms.iter().any(|g| g.kind.scene_level()));
-    Plans { t, agents: agents.to_vec(), samples: s, horizon: h, world, speed, loss, chosen }
+    batch.plans(t, agents, local(z))
 }
