@@ -12,11 +12,10 @@ use motionkit_core::train::{AdamConfig, GradientsParams, ModuleOptimizer};
 
 fn bench(name: &str, warmup: usize, reps: usize, mut f: impl FnMut()) {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with('-'));
-    if let Some(fl) = filter {
-        if !name.contains(&fl) {
+    if let Some(fl) = filter
+        && !name.contains(&fl) {
             return;
         }
-    }
     for _ in 0..warmup {
         f();
     }

@@ -46,11 +46,10 @@ pub fn read(path: &Path, fps: f64, out_hz: f64, radius: f64, max_gap_s: f64) -> 
         // split at long gaps
         let mut pieces: Vec<Vec<(f64, [f64; 2])>> = vec![vec![]];
         for r in rows {
-            if let Some(&(tp, _)) = pieces.last().unwrap().last() {
-                if r.0 - tp > max_gap_s {
+            if let Some(&(tp, _)) = pieces.last().unwrap().last()
+                && r.0 - tp > max_gap_s {
                     pieces.push(vec![]);
                 }
-            }
             pieces.last_mut().unwrap().push(r);
         }
         for piece in pieces.into_iter().filter(|p| p.len() >= 2) {

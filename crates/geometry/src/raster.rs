@@ -49,7 +49,7 @@ impl Grid {
     /// The `(row, col)` containing a world point, if inside.
     pub fn cell(&self, p: P2) -> Option<(usize, usize)> {
         let [c, r] = self.world_to_pixel(p);
-        (c >= 0.0 && r >= 0.0 && (c as usize) < self.width && (r as usize) < self.height).then(|| (r as usize, c as usize))
+        (c >= 0.0 && r >= 0.0 && (c as usize) < self.width && (r as usize) < self.height).then_some((r as usize, c as usize))
     }
 
     /// World coordinates normalized to [-1, 1] over the raster extent (x right, y down as rows),

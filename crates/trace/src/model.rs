@@ -64,7 +64,7 @@ fn hist_mlp(cfg: &TraceConfig, device: &Device) -> Mlp {
 
 impl TraceModel {
     pub fn new(cfg: &TraceConfig, device: &Device) -> Self {
-        assert!(cfg.horizon % (1 << (cfg.unet_dims.len() - 1)) == 0, "horizon must be divisible by 2^(levels-1)");
+        assert!(cfg.horizon.is_multiple_of(1 << (cfg.unet_dims.len() - 1)), "horizon must be divisible by 2^(levels-1)");
         let hist = *cfg.hist_widths.last().expect("hist_widths");
         let cond_dim = cfg.time_dim + 2 * hist;
         let rb = |a: usize, b: usize| TemporalResBlockConfig::new(a, b, cond_dim).init(device);

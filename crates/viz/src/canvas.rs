@@ -110,11 +110,10 @@ impl Canvas {
         for y in 0..self.view.height {
             for x in 0..self.view.width {
                 let w = self.view.world([x as f64 + 0.5, y as f64 + 0.5]);
-                if let Some((row, col)) = r.grid.cell(w) {
-                    if let Some((c, a)) = color(r.get(row, col)) {
+                if let Some((row, col)) = r.grid.cell(w)
+                    && let Some((c, a)) = color(r.get(row, col)) {
                         self.blend(x as i64, y as i64, c, a);
                     }
-                }
             }
         }
     }

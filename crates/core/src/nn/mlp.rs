@@ -86,7 +86,7 @@ impl MlpConfig {
                 match self.norm {
                     NormKind::None => {}
                     NormKind::Group { groups } => {
-                        assert!(w % groups == 0, "MLP GroupNorm: {groups} groups do not divide width {w}");
+                        assert!(w.is_multiple_of(groups), "MLP GroupNorm: {groups} groups do not divide width {w}");
                         norms.push(Norm::Group(GroupNormConfig::new(groups, w).init(device)));
                     }
                     NormKind::Layer => norms.push(Norm::Layer(LayerNormConfig::new(w).init(device))),
