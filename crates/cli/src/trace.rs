@@ -62,7 +62,7 @@ pub struct EvalArgs {
     #[arg(long)]
     steps: Option<usize>,
     /// Guidance weights for waypoint,obstacle,agent.
-    #[arg(long, value_delimiter = ',', default_values_t = [0.02, 20.0, 20.0])]
+    #[arg(long, value_delimiter = ',', default_values_t = [1.0, 1.0, 1.0])]
     weights: Vec<f64>,
     /// Row groups to evaluate: none, obstacle, agent, waypoint, all.
     #[arg(long, value_delimiter = ',', default_value = "none,obstacle,agent,waypoint,all")]
