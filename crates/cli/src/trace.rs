@@ -165,6 +165,10 @@ pub struct SampleArgs {
     /// speed=TARGET (m/s), or none. Waypoint goals are the recorded positions 4 s ahead.
     #[arg(long, default_value = "none")]
     guide: String,
+    /// Goal of one pedestrian for waypoint guidance, as ID=X,Y (metres, world frame; repeatable).
+    /// Pedestrians without one use their recorded position 4 s ahead.
+    #[arg(long = "goal", value_name = "ID=X,Y")]
+    goals: Vec<String>,
     /// Guidance terms from a TOML file ([[guide]] name = "..." weight = ...), instead of --guide.
     #[arg(long)]
     guide_file: Option<PathBuf>,
@@ -289,9 +293,28 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
     let mode = parse_mode(&a.mode)?;
-    let goals = goals_ahead(&scene, &agents, t, 40);
+    let mut given = std::collections::HashMap::new();
+    for g in &a.goals {
+        let parsed = g.split_once('=').and_then(|(id, xy)| {
+            let (x, y) = xy.split_once(',')?;
+            Some((id.trim().parse::<u32>().ok()?, [x.trim().parse::<f64>().ok()?, y.trim().parse::<f64>().ok()?]))
+        });
+        match parsed {
+            Some((id, p)) if p[0].is_finite() && p[1].is_finite() => {
+                if !agents.iter().any(|&i| scene.agents[i].id == id) {
+                    anyhow::bail!("--goal {g}: no pedestrian with id {id} is present at frame {t} of {}", a.scene.display());
+                }
+                given.insert(id, p);
+            }
+            _ => anyhow::bail!("--goal: expected ID=X,Y (for example 3=1.5,-2), found '{g}'"),
+        }
+    }
+    let goals: Option<Vec<motionkit_geometry::P2>> = agents
+        .iter()
+        .map(|&i| given.get(&scene.agents[i].id).copied().or_else(|| scene.agents[i].at(t + 40)))
+        .collect();
     if guide.iter().any(|g| g.kind.name() == "waypoint") && goals.is_none() {
-        anyhow::bail!("--guide waypoint: {} has no recorded position 4 s after frame {t} for every agent to use as goal", a.scene.display());
+        anyhow::bail!("--guide waypoint: some pedestrian of {} has neither a --goal nor a recorded position 4 s after frame {t}", a.scene.display());
     }
     if guide.iter().any(|g| g.kind.name() == "obstacle") && scene.map.is_none() {
         anyhow::bail!("--guide obstacle: {} has no map", a.scene.display());

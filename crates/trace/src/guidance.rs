@@ -77,7 +77,7 @@ pub fn parse_spec(spec: &str) -> Result<Vec<GuideTerm>, String> {
     Ok(v)
 }
 
-/// Read guidance terms from a TOML file: `[[guide]] name = "waypoint" weight = 0.02`.
+/// Read guidance terms from a TOML file: `[[guide]] name = "waypoint" weight = 1.0`.
 pub fn load_spec_file(path: &std::path::Path) -> Result<Vec<GuideTerm>, String> {
     #[derive(Deserialize)]
     struct F {
