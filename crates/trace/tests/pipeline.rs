@@ -120,16 +120,21 @@ fn guidance_gradients_point_downhill() {
     let grid = Grid::covering([-10.0, -10.0], [10.0, 10.0], 5.0);
     let map = MapLayer::from_obstacles(grid, &[Polygon::new(vec![[-10.0, 0.3], [10.0, 0.3], [10.0, 10.0], [-10.0, 10.0]])]);
     gw.sdf = Some((sdf_tensor(&map, &dev), grid));
+    gw.social = Some(vec![Some((1, false)), Some((0, true))]);
     let pos0: Vec<f32> = (0..2 * t).flat_map(|i| [0.1 * i as f32, 0.05 * (i % t) as f32]).collect();
-    let speed = tensor(vec![1.0; 2 * t], [2, 1, t], &dev);
-    for kind in [GuideKind::Waypoint, GuideKind::Agent, GuideKind::Obstacle] {
+    let speed0 = vec![1.0f32; 2 * t];
+    for kind in [GuideKind::Waypoint, GuideKind::Agent, GuideKind::Obstacle, GuideKind::Social, GuideKind::Speed { target: 1.4 }] {
         let terms = [GuideTerm { kind: kind.clone(), weight: 1.0 }];
         let p = tensor(pos0.clone(), [2, 1, t, 2], &dev).require_grad();
-        let (_, obj) = gw.total(&terms, &p, &speed);
+        let v = tensor(speed0.clone(), [2, 1, t], &dev).require_grad();
+        let (_, obj) = gw.total(&terms, &p, &v);
         let before = motionkit_core::backend::scalar(obj.clone());
-        let g = p.grad(&obj.backward()).unwrap();
-        let p2 = tensor(pos0.clone(), [2, 1, t, 2], &dev) - g * 0.01;
-        let after = motionkit_core::backend::scalar(gw.total(&terms, &p2, &speed).1);
+        let grads = obj.backward();
+        let gp = p.grad(&grads).unwrap_or_else(|| p.zeros_like());
+        let gv = v.grad(&grads).unwrap_or_else(|| v.zeros_like());
+        let p2 = tensor(pos0.clone(), [2, 1, t, 2], &dev) - gp * 0.01;
+        let v2 = tensor(speed0.clone(), [2, 1, t], &dev) - gv * 0.01;
+        let after = motionkit_core::backend::scalar(gw.total(&terms, &p2, &v2).1);
         assert!(before > 0.0 && after < before, "{kind:?}: {before} -> {after}");
     }
 }
