@@ -19,17 +19,16 @@ pub fn run(ctx: &Ctx) -> anyhow::Result<()> {
     println!("float dtype: {:?}", ctx.device.settings().float_dtype);
 
     let dev = ctx.device.clone().autodiff();
-    dev.seed(ctx.seed);
     let mut rng = Rng::new(ctx.seed);
     #[derive(burn::module::Module, Debug)]
     struct Tiny {
         block: motionkit_core::nn::TemporalResBlock,
         head: motionkit_core::nn::Mlp,
     }
-    let model = Tiny {
+    let model = backend::with_seed(&dev, ctx.seed, || Tiny {
         block: TemporalResBlockConfig::new(4, 16, 8).init(&dev),
         head: MlpConfig::new(vec![16 * 12, 32, 1]).with_norm(NormKind::Layer).init(&dev),
-    };
+    });
     let x = rng.normal_tensor([8, 4, 12], &dev);
     let c = rng.normal_tensor([8, 8], &dev);
     let y = rng.normal_tensor([8, 1], &dev);

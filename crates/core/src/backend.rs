@@ -134,3 +134,13 @@ pub fn to_vec_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
 pub fn scalar<const D: usize>(t: Tensor<D>) -> f64 {
     to_vec_f64(t.reshape([1]))[0]
 }
+
+/// Run `init` (module construction) with the device's random generator seeded by `seed`,
+/// holding a process-wide lock, so that concurrent initializations in other threads cannot
+/// interleave their draws: the same seed always gives the same parameters.
+pub fn with_seed<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    let _guard = LOCK.lock().unwrap_or_else(|p| p.into_inner());
+    device.seed(seed);
+    init()
+}

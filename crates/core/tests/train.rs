@@ -7,9 +7,8 @@ use motionkit_core::train::{AdamConfig, Ema, StepOutcome, Stepper};
 
 fn setup() -> (MlpConfig, Mlp) {
     let d = cpu().autodiff();
-    d.seed(5);
     let cfg = MlpConfig::new(vec![2, 16, 1]);
-    let m = cfg.init(&d);
+    let m = motionkit_core::backend::with_seed(&d, 5, || cfg.init(&d));
     (cfg, m)
 }
 

@@ -77,8 +77,8 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
     let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
     let refs = training_refs(&scenes, cfg, 1);
     let sched = Schedule::cosine_default(cfg.steps);
-    dev.seed(0);
-    let mut st = Stepper::new(TraceModel::new(cfg, &dev), AdamConfig::new().init(), 2e-4, Some(10.0));
+    let init = motionkit_core::backend::with_seed(&dev, 0, || TraceModel::new(cfg, &dev));
+    let mut st = Stepper::new(init, AdamConfig::new().init(), 2e-4, Some(10.0));
     let batch = 64;
     let n = (reps * 5).max(5);
     let (mut tt, mut tm) = (Vec::new(), Vec::new());

@@ -197,8 +197,7 @@ pub fn train<M: TrainModel>(
         state.data = data.iter().map(|p| p.display().to_string()).collect();
     }
     let fcfg = M::features(&cfg).clone();
-    dev.seed(opts.seed);
-    let mut model = M::init(&cfg, &dev);
+    let mut model = motionkit_core::backend::with_seed(&dev, opts.seed, || M::init(&cfg, &dev));
     // the average copies the weights until `ema_start` steps, then decays
     let mut ema = Ema::new(&model, opts.ema_decay, opts.ema_start / opts.ema_every.max(1));
     let mut stepper;
