@@ -135,12 +135,21 @@ pub fn scalar<const D: usize>(t: Tensor<D>) -> f64 {
     to_vec_f64(t.reshape([1]))[0]
 }
 
-/// Run `init` (module construction) with the device's random generator seeded by `seed`,
-/// holding a process-wide lock, so that concurrent initializations in other threads cannot
-/// interleave their draws: the same seed always gives the same parameters.
-pub fn with_seed<T>(device: &Device, seed: u64, init: impl FnOnce() -> T) -> T {
+/// Build a module with the device's random generator seeded by `seed`, holding a process-wide
+/// lock, and materialize every (lazily initialized) parameter before releasing it, so that
+/// concurrent initializations in other threads cannot interleave their draws: the same seed
+/// always gives the same parameters.
+pub fn with_seed<M: burn::module::Module>(device: &Device, seed: u64, init: impl FnOnce() -> M) -> M {
+    struct Touch;
+    impl burn::module::ModuleVisitor for Touch {
+        fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {
+            let _ = p.val();
+        }
+    }
     static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
     let _guard = LOCK.lock().unwrap_or_else(|p| p.into_inner());
     device.seed(seed);
-    init()
+    let m = init();
+    m.visit(&mut Touch);
+    m
 }
