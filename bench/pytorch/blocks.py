@@ -6,7 +6,9 @@ format of the Rust harness so that bench/compare.sh can join them.
 """
 import os
 import sys
-import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import bench  # noqa: E402
 
 import torch
 import torch.nn as nn
@@ -14,21 +16,6 @@ import torch.nn.functional as F
 
 torch.set_num_threads(int(os.environ.get("MOTIONKIT_THREADS", os.cpu_count())))
 torch.manual_seed(0)
-
-
-def bench(name, warmup, reps, f):
-    flt = sys.argv[1] if len(sys.argv) > 1 else None
-    if flt and flt not in name:
-        return
-    for _ in range(warmup):
-        f()
-    ts = []
-    for _ in range(reps):
-        s = time.perf_counter()
-        f()
-        ts.append((time.perf_counter() - s) * 1e3)
-    ts.sort()
-    print(f"bench {name:<32} median_ms={ts[len(ts)//2]:>9.3f} min_ms={ts[0]:>9.3f} max_ms={ts[-1]:>9.3f} reps={reps}")
 
 
 def mlp_step():

@@ -11,7 +11,9 @@ cumulative sums. Measures (1) a guided denoising step: forward + backward to the
 """
 import os
 import sys
-import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+from harness import bench  # noqa: E402
 
 import torch
 import torch.nn as nn
@@ -94,18 +96,6 @@ class Trace(nn.Module):
         return self.out(F.mish(self.fn(self.fc(h)))).transpose(1, 2)
 
 
-def bench(name, reps, f):
-    for _ in range(2):
-        f()
-    ts = []
-    for _ in range(reps):
-        s = time.perf_counter()
-        f()
-        ts.append((time.perf_counter() - s) * 1e3)
-    ts.sort()
-    print(f"bench {name:<44} median_ms={ts[len(ts)//2]:>9.3f} min_ms={ts[0]:>9.3f} max_ms={ts[-1]:>9.3f} reps={reps}")
-
-
 def inputs(b):
     return (torch.randn(b, H * 8), torch.randn(b * K, H * 8), torch.ones(b, K), torch.rand(b, 1, CROP, CROP),
             torch.cat([torch.zeros(b, 2), torch.rand(b, 1) + 0.5, torch.zeros(b, 1)], 1))
@@ -123,7 +113,7 @@ if __name__ == "__main__":
         x = torch.randn(400, T, 2, requires_grad=True)
         y = m(x, torch.full((400,), 50.0), feat, grid, cur)
         (y ** 2).sum().backward()
-    bench("denoiser fwd+bwd to input, batch 400", 5, guided)
+    bench("denoiser fwd+bwd to input, batch 400", 2, 5, guided, width=44)
 
     opt = torch.optim.Adam(m.parameters(), lr=2e-4)
     ego, nb, mask, mp, cur = inputs(64)
@@ -135,4 +125,4 @@ if __name__ == "__main__":
         y = m(x0 + torch.randn_like(x0), torch.randint(0, 100, (64,)).float(), f, g, cur)
         ((y - x0) ** 2).mean().backward()
         opt.step()
-    bench("training step fwd+bwd+Adam, batch 64", 10, train)
+    bench("training step fwd+bwd+Adam, batch 64", 2, 10, train, width=44)

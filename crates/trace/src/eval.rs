@@ -10,7 +10,7 @@ use serde::Serialize;
 use crate::config::TraceConfig;
 use crate::guidance::{GuideKind, GuideTerm};
 use crate::model::TraceModel;
-use crate::sample::{GuideMode, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_tensor};
+use crate::sample::{GuideMode, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_values_tensor};
 use crate::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
 /// Guidance settings of the table's row groups.
@@ -150,7 +150,7 @@ pub fn table51(
         }
         let goals: Vec<P2> = agents.iter().map(|&a| scene.agents[a].at(t + o.goal_step).unwrap()).collect();
         let sdf_host = scene.map.as_ref().map(|m| m.occupancy.signed_distance(1));
-        let sdf_t = scene.map.as_ref().map(|m| sdf_tensor(m, &dev));
+        let sdf_t = scene.map.as_ref().zip(sdf_host.as_ref()).map(|(m, v)| sdf_values_tensor(v, m, &dev));
         // ground truth futures as a reference row and for the realism histograms
         let gt_plans = Plans {
             t,

@@ -65,9 +65,13 @@ pub struct Plans {
 
 /// Signed distance field of a scene map, as a `[1, 1, H, W]` tensor.
 pub fn sdf_tensor(map: &MapLayer, device: &Device) -> Tensor<4> {
+    sdf_values_tensor(&map.occupancy.signed_distance(1), map, device)
+}
+
+/// The same from signed distances already computed for `map` (row-major, metres).
+pub fn sdf_values_tensor(sdf: &[f64], map: &MapLayer, device: &Device) -> Tensor<4> {
     let g = map.occupancy.grid;
-    let sdf: Vec<f32> = map.occupancy.signed_distance(1).into_iter().map(|v| v as f32).collect();
-    tensor(sdf, [1, 1, g.height, g.width], device)
+    tensor(sdf.iter().map(|&v| v as f32).collect(), [1, 1, g.height, g.width], device)
 }
 
 /// Agents of `scene` that can be planned at frame `t` (present with their current state).
