@@ -2,6 +2,7 @@
 
 mod demo;
 mod doctor;
+mod strive;
 mod trace;
 mod ui;
 
@@ -45,6 +46,10 @@ pub enum Command {
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
     #[command(subcommand)]
     Trace(trace::TraceCmd),
+    /// STRIVE: adversarial traffic scenarios against a black-box planner (data, train,
+    /// eval-model, attack, report, tune, bench).
+    #[command(subcommand)]
+    Strive(strive::StriveCmd),
 }
 
 fn main() -> ExitCode {
@@ -69,5 +74,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(a) => demo::run(a, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Trace(c) => trace::run(c, &ctx),
+        Command::Strive(c) => strive::run(c, &ctx),
     }
 }

@@ -3,14 +3,18 @@
 //! Owns: the 2D multi-agent [`scene::Scene`] (tracks at a fixed rate, obstacle polygons, an
 //! optional occupancy map) and its on-disk format ([`scene`]), the ORCA crowd generator used
 //! for ORCA-Maps / ORCA-Interact ([`orca`]), and a reader for the ETH/UCY text format
-//! ([`ethucy`]).
+//! ([`ethucy`]); for vehicles, road networks with their lane graph and map rasters ([`roadnet`]),
+//! traffic scenes ([`traffic`]) and the SUMO pipeline that makes them ([`sumo`]).
 //!
 //! May depend on: motionkit-core (seeded rng, atomic writes), motionkit-geometry, serde,
-//! image (map PNGs), rayon, dodgy_2d (ORCA). Never on a method crate.
+//! image (map PNGs), rayon, dodgy_2d (ORCA), roxmltree (SUMO XML). Never on a method crate.
 
 pub mod ethucy;
 pub mod orca;
+pub mod roadnet;
 pub mod scene;
+pub mod sumo;
+pub mod traffic;
 
 pub use scene::{Dataset, MapLayer, Scene, Track};
 

@@ -1,0 +1,387 @@
+//! Traffic data from SUMO: run the simulator on a road network with random car and truck
+//! trips, read its floating-car-data (FCD) output and cut 8 s scenes at 2 Hz.
+//!
+//! Tool chain (SUMO 1.15 from Debian `sumo` + `sumo-tools`, or PyPI `eclipse-sumo`):
+//! `randomTrips.py` (trips with a car/truck type distribution) -> `sumo --fcd-output`
+//! (routes the trips on insertion, writes every vehicle's front-bumper position, angle and
+//! speed every `dt`). `netgenerate` makes synthetic grid, spider and random networks.
+//!
+//! Scene cutting (documented choices): a window of `past + future` frames starts every
+//! `stride` frames after a warm-up; vehicles present in all its frames are kept; egos are
+//! vehicles that move (max speed > 2 m/s), picked in a seeded random order at least
+//! `ego_spacing` metres apart at the last past frame; a scene holds the ego and its
+//! `max_agents - 1` nearest vehicles within `radius` metres. Splits are contiguous blocks of
+//! simulated time (first 70% train, next 15% val, last 15% test) so no scene straddles two.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use motionkit_core::rng::Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::roadnet::RoadNet;
+use crate::traffic::{TrafficScene, Vehicle, VehicleClass};
+use crate::{DataError, Result, invalid};
+
+/// How to simulate and cut.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SumoConfig {
+    /// Simulated seconds (after warm-up).
+    pub duration: f64,
+    pub warmup: f64,
+    /// Seconds between scene frames (thesis: 0.5).
+    pub dt: f64,
+    /// Simulator step (s); must divide `dt`.
+    pub sim_step: f64,
+    /// Mean seconds between trip departures (randomTrips `-p`).
+    pub trip_period: f64,
+    pub truck_share: f64,
+    pub past: usize,
+    pub future: usize,
+    /// Frames between window starts.
+    pub stride: usize,
+    pub radius: f64,
+    pub max_agents: usize,
+    pub min_agents: usize,
+    pub ego_spacing: f64,
+}
+
+impl Default for SumoConfig {
+    fn default() -> Self {
+        SumoConfig {
+            duration: 600.0,
+            warmup: 60.0,
+            dt: 0.5,
+            sim_step: 0.25,
+            trip_period: 1.0,
+            truck_share: 0.15,
+            past: 4,
+            future: 12,
+            stride: 8,
+            radius: 40.0,
+            max_agents: 12,
+            min_agents: 3,
+            ego_spacing: 60.0,
+        }
+    }
+}
+
+/// Box sizes of the two vehicle types written into the SUMO type file.
+pub const CAR_LW: (f64, f64) = (4.5, 1.8);
+pub const TRUCK_LW: (f64, f64) = (8.5, 2.5);
+
+fn sumo_home() -> PathBuf {
+    std::env::var_os("SUMO_HOME").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/usr/share/sumo"))
+}
+
+const INSTALL: &str = "install it with `sudo apt-get install sumo sumo-tools` (Debian/Ubuntu) or `pip install eclipse-sumo`";
+
+/// Fail clearly when a SUMO tool is missing.
+pub fn check_tool(name: &str) -> Result<()> {
+    match Command::new(name).arg("--version").output() {
+        Ok(o) if o.status.success() => Ok(()),
+        _ => Err(DataError::Invalid { path: name.into(), msg: format!("SUMO tool `{name}` was not found on PATH; {INSTALL}") }),
+    }
+}
+
+/// Networks bundled with SUMO, by short name.
+pub fn bundled_nets() -> Vec<(&'static str, PathBuf)> {
+    let h = sumo_home();
+    let sc = h.join("tools/sumolib/scenario/scenarios");
+    vec![
+        ("acosta", sc.join("RealWorld/acosta/acosta_buslanes.net.xml")),
+        ("pasubio", sc.join("RealWorld/pasubio/pasubio_buslanes.net.xml")),
+        ("bologna-joined", sc.join("RealWorld/joined/joined_buslanes.net.xml")),
+        ("rilsa", sc.join("RiLSA1/rilsa1.net.xml")),
+        ("a10kw", h.join("tools/game/A10KW/osm.net.xml")),
+        ("cross", h.join("tools/game/cross/cross.net.xml")),
+        ("highway", h.join("tools/game/highway/highway.net.xml")),
+        ("square", h.join("tools/game/square/square.net.xml")),
+        ("grid6", h.join("tools/game/grid6/grid6.net.xml")),
+    ]
+}
+
+/// Resolve a `--net` argument: a path, a bundled name (see [`bundled_nets`]) or
+/// `netgenerate:grid|spider|rand` (generated into `work` with `seed`).
+pub fn resolve_net(spec: &str, work: &Path, seed: u64) -> Result<PathBuf> {
+    if let Some(kind) = spec.strip_prefix("netgenerate:") {
+        check_tool("netgenerate")?;
+        let out = work.join(format!("netgen_{kind}.net.xml"));
+        let mut cmd = Command::new("netgenerate");
+        match kind {
+            "grid" => cmd.args(["--grid", "--grid.number", "4", "--grid.length", "150", "--default.lanenumber", "2"]),
+            "spider" => cmd.args(["--spider", "--spider.arm-number", "6", "--spider.circle-number", "3", "--spider.space-radius", "80"]),
+            "rand" => cmd.args(["--rand", "--rand.iterations", "60", "--rand.min-distance", "80", "--default.lanenumber", "2"]),
+            _ => return Err(invalid(spec, "unknown generated network; expected netgenerate:grid, netgenerate:spider or netgenerate:rand")),
+        };
+        cmd.args(["--no-turnarounds", "true", "--default-junction-type", "traffic_light", "--seed", &seed.to_string(), "-o"]).arg(&out);
+        run(cmd, "netgenerate")?;
+        return Ok(out);
+    }
+    let p = PathBuf::from(spec);
+    if p.exists() {
+        return Ok(p);
+    }
+    if let Some((_, p)) = bundled_nets().into_iter().find(|(n, _)| *n == spec) {
+        if p.exists() {
+            return Ok(p);
+        }
+        return Err(invalid(&p, format!("bundled network `{spec}` is missing; {INSTALL}")));
+    }
+    let names: Vec<&str> = bundled_nets().iter().map(|(n, _)| *n).collect();
+    Err(invalid(spec, format!("no such network file, and not a bundled name ({}) or netgenerate:grid|spider|rand", names.join(", "))))
+}
+
+fn run(mut cmd: Command, what: &str) -> Result<()> {
+    let o = cmd.output().map_err(|e| DataError::Invalid { path: what.into(), msg: format!("cannot run: {e}; {INSTALL}") })?;
+    if !o.status.success() {
+        let err = String::from_utf8_lossy(&o.stderr);
+        let last = err.lines().filter(|l| !l.trim().is_empty() && !l.contains("SUMO_HOME")).take(3).collect::<Vec<_>>().join(" | ");
+        return Err(DataError::Invalid { path: what.into(), msg: format!("failed ({}): {last}", o.status) });
+    }
+    Ok(())
+}
+
+/// One vehicle's FCD samples: frame index and `[x, y, heading, speed]` of the box centre.
+#[derive(Clone, Debug)]
+pub struct FcdTrack {
+    pub class: VehicleClass,
+    pub length: f64,
+    pub width: f64,
+    pub frames: Vec<(usize, [f64; 4])>,
+}
+
+/// Run SUMO on `net` (random trips unless `routes` is given) and return the FCD tracks,
+/// frames counted from the end of warm-up.
+pub fn simulate(net: &Path, routes: Option<&Path>, work: &Path, cfg: &SumoConfig, seed: u64) -> Result<HashMap<String, FcdTrack>> {
+    check_tool("sumo")?;
+    std::fs::create_dir_all(work).map_err(|e| invalid(work, format!("cannot create: {e}")))?;
+    let types = work.join("types.add.xml");
+    let p_truck = cfg.truck_share.clamp(0.0, 1.0);
+    let types_xml = format!(
+        "<additional>\n  <vTypeDistribution id=\"mix\">\n    <vType id=\"car\" vClass=\"passenger\" length=\"{}\" width=\"{}\" probability=\"{}\"/>\n    <vType id=\"truck\" vClass=\"truck\" length=\"{}\" width=\"{}\" probability=\"{}\"/>\n  </vTypeDistribution>\n</additional>\n",
+        CAR_LW.0, CAR_LW.1, 1.0 - p_truck, TRUCK_LW.0, TRUCK_LW.1, p_truck
+    );
+    std::fs::write(&types, types_xml).map_err(|e| invalid(&types, e.to_string()))?;
+    let end = cfg.warmup + cfg.duration;
+    let routes = match routes {
+        Some(r) => r.to_path_buf(),
+        None => {
+            let trips = work.join("trips.xml");
+            let script = sumo_home().join("tools/randomTrips.py");
+            if !script.exists() {
+                return Err(invalid(&script, format!("randomTrips.py not found; {INSTALL}")));
+            }
+            let mut cmd = Command::new("python3");
+            cmd.arg(&script).arg("-n").arg(net).arg("-o").arg(&trips);
+            cmd.args(["-e", &format!("{end}"), "-p", &format!("{}", cfg.trip_period), "--seed", &seed.to_string()]);
+            cmd.args(["--fringe-factor", "5", "--min-distance", "100", "--trip-attributes", "type=\"mix\""]);
+            cmd.env("SUMO_HOME", sumo_home());
+            run(cmd, "randomTrips.py")?;
+            trips
+        }
+    };
+    let fcd = work.join("fcd.xml");
+    let mut cmd = Command::new("sumo");
+    cmd.arg("-n").arg(net).arg("-r").arg(&routes).arg("-a").arg(&types).arg("--fcd-output").arg(&fcd);
+    cmd.args(["--step-length", &format!("{}", cfg.sim_step), "--device.fcd.period", &format!("{}", cfg.dt)]);
+    cmd.args(["--end", &format!("{end}"), "--seed", &seed.to_string(), "--no-step-log", "--no-warnings"]);
+    cmd.args(["--ignore-route-errors", "--xml-validation", "never", "--time-to-teleport", "120"]);
+    cmd.env("SUMO_HOME", sumo_home());
+    run(cmd, "sumo")?;
+    parse_fcd(&fcd, cfg.dt, cfg.warmup)
+}
+
+/// Read a SUMO FCD file. Vehicle types `car*`/`truck*` map to the classes (anything else is
+/// a car); the box centre is the front bumper moved back by half the length.
+pub fn parse_fcd(path: &Path, dt: f64, warmup: f64) -> Result<HashMap<String, FcdTrack>> {
+    let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read FCD output: {e}")))?;
+    let doc = roxmltree::Document::parse(&text).map_err(|e| invalid(path, format!("not valid FCD XML: {e}")))?;
+    let mut tracks: HashMap<String, FcdTrack> = HashMap::new();
+    for ts in doc.root_element().children().filter(|n| n.has_tag_name("timestep")) {
+        let time: f64 = ts
+            .attribute("time")
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| invalid(path, "a <timestep> has no numeric `time`"))?;
+        if time < warmup - 1e-6 {
+            continue;
+        }
+        let frame = ((time - warmup) / dt).round() as usize;
+        for v in ts.children().filter(|n| n.has_tag_name("vehicle")) {
+            let id = v.attribute("id").unwrap_or("").to_string();
+            let num = |k: &str| -> Result<f64> {
+                v.attribute(k)
+                    .and_then(|s| s.parse::<f64>().ok())
+                    .filter(|x| x.is_finite())
+                    .ok_or_else(|| invalid(path, format!("vehicle `{id}` at t={time}: attribute `{k}` missing or not a number")))
+            };
+            let (x, y, angle, speed) = (num("x")?, num("y")?, num("angle")?, num("speed")?);
+            let ty = v.attribute("type").unwrap_or("car");
+            let (class, (l, w)) = if ty.starts_with("truck") { (VehicleClass::Truck, TRUCK_LW) } else { (VehicleClass::Car, CAR_LW) };
+            let h = motionkit_geometry::wrap_angle((90.0 - angle).to_radians());
+            let c = [x - 0.5 * l * h.cos(), y - 0.5 * l * h.sin()];
+            tracks
+                .entry(id)
+                .or_insert_with(|| FcdTrack { class, length: l, width: w, frames: vec![] })
+                .frames
+                .push((frame, [c[0], c[1], h, speed]));
+        }
+    }
+    Ok(tracks)
+}
+
+/// Which split a window starting at `start` (frames) of `total` belongs to, if wholly inside one.
+fn split_of(start: usize, len: usize, total: usize) -> Option<&'static str> {
+    let b1 = (total as f64 * 0.70) as usize;
+    let b2 = (total as f64 * 0.85) as usize;
+    let end = start + len;
+    if end <= b1 {
+        Some("train")
+    } else if start >= b1 && end <= b2 {
+        Some("val")
+    } else if start >= b2 && end <= total {
+        Some("test")
+    } else {
+        None
+    }
+}
+
+/// Cut scenes from FCD tracks of one network. Returns (split, scene) pairs.
+pub fn cut_scenes(tracks: &HashMap<String, FcdTrack>, map: &str, cfg: &SumoConfig, seed: u64) -> Vec<(&'static str, TrafficScene)> {
+    let len = cfg.past + cfg.future;
+    let total = tracks.values().flat_map(|t| t.frames.last().map(|f| f.0 + 1)).max().unwrap_or(0);
+    let mut ids: Vec<&String> = tracks.keys().collect();
+    ids.sort();
+    // dense per-frame lookup
+    let dense: Vec<(&String, &FcdTrack, usize, Vec<[f64; 4]>)> = ids
+        .iter()
+        .filter_map(|id| {
+            let t = &tracks[*id];
+            let first = t.frames.first()?.0;
+            // keep the contiguous run from the first frame
+            let mut states = vec![];
+            for (k, (f, s)) in t.frames.iter().enumerate() {
+                if *f != first + k {
+                    break;
+                }
+                states.push(*s);
+            }
+            Some((*id, t, first, states))
+        })
+        .collect();
+    let mut rng = Rng::new(seed);
+    let mut out = vec![];
+    let mut start = 0;
+    while start + len <= total {
+        let Some(split) = split_of(start, len, total) else {
+            start += cfg.stride;
+            continue;
+        };
+        let present: Vec<usize> = (0..dense.len())
+            .filter(|&i| dense[i].2 <= start && dense[i].2 + dense[i].3.len() >= start + len)
+            .collect();
+        let window = |i: usize| &dense[i].3[start - dense[i].2..start - dense[i].2 + len];
+        let mut egos: Vec<usize> =
+            present.iter().copied().filter(|&i| window(i).iter().any(|s| s[3] > 2.0)).collect();
+        rng.shuffle(&mut egos);
+        let mut chosen: Vec<[f64; 2]> = vec![];
+        for &e in &egos {
+            let pe = window(e)[cfg.past - 1];
+            if chosen.iter().any(|c| (c[0] - pe[0]).hypot(c[1] - pe[1]) < cfg.ego_spacing) {
+                continue;
+            }
+            let mut near: Vec<(f64, usize)> = present
+                .iter()
+                .filter(|&&j| j != e)
+                .map(|&j| {
+                    let p = window(j)[cfg.past - 1];
+                    ((p[0] - pe[0]).hypot(p[1] - pe[1]), j)
+                })
+                .filter(|(d, _)| *d <= cfg.radius)
+                .collect();
+            near.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+            near.truncate(cfg.max_agents.saturating_sub(1));
+            if near.len() + 1 < cfg.min_agents {
+                continue;
+            }
+            chosen.push([pe[0], pe[1]]);
+            let mk = |i: usize| {
+                let (id, t, _, _) = &dense[i];
+                Vehicle {
+                    id: (*id).clone(),
+                    class: t.class,
+                    length: t.length,
+                    width: t.width,
+                    states: window(i).iter().map(|s| s.map(|v| (v * 1000.0).round() / 1000.0)).collect(),
+                }
+            };
+            let mut vehicles = vec![mk(e)];
+            vehicles.extend(near.iter().map(|&(_, j)| mk(j)));
+            out.push((
+                split,
+                TrafficScene {
+                    id: format!("{map}_{start:05}_{}", dense[e].0),
+                    map: map.to_string(),
+                    dt: cfg.dt,
+                    past: cfg.past,
+                    future: cfg.future,
+                    ego: 0,
+                    vehicles,
+                },
+            ));
+        }
+        start += cfg.stride;
+    }
+    out
+}
+
+/// Summary of a generated dataset, written as `dataset.toml`.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SumoDatasetInfo {
+    pub generator: String,
+    pub seed: u64,
+    pub nets: Vec<String>,
+    pub config: SumoConfig,
+    pub scenes: HashMap<String, usize>,
+}
+
+/// Make a whole dataset in `out`: for each network, simulate, cut and write. Refuses to
+/// overwrite an existing dataset.
+pub fn generate(nets: &[String], routes: Option<&Path>, out: &Path, cfg: &SumoConfig, seed: u64, mut log: impl FnMut(&str)) -> Result<SumoDatasetInfo> {
+    if out.join("train.jsonl").exists() || out.join("dataset.toml").exists() {
+        return Err(invalid(out, "already holds a dataset; choose another --out or remove it first (nothing was overwritten)"));
+    }
+    let work = out.join(".sumo_work");
+    let mut by_split: HashMap<&str, Vec<TrafficScene>> = HashMap::new();
+    let mut names = vec![];
+    for (k, spec) in nets.iter().enumerate() {
+        let s = seed.wrapping_add(k as u64 * 1000);
+        let path = resolve_net(spec, &work, s)?;
+        let mut net = RoadNet::from_sumo_net(&path)?;
+        let mut name: String = spec.rsplit('/').next().unwrap_or(spec).replace(".net.xml", "").replace([':', '.'], "_");
+        while names.contains(&name) {
+            name.push('_');
+        }
+        net.name = name.clone();
+        let tracks = simulate(&path, routes, &work.join(&name), cfg, s)?;
+        let scenes = cut_scenes(&tracks, &name, cfg, s);
+        log(&format!("{name}: {} vehicles simulated, {} scenes", tracks.len(), scenes.len()));
+        net.save(&out.join("maps").join(format!("{name}.json")))?;
+        for (split, sc) in scenes {
+            by_split.entry(split).or_default().push(sc);
+        }
+        names.push(name);
+    }
+    let mut counts = HashMap::new();
+    for split in ["train", "val", "test"] {
+        let v = by_split.remove(split).unwrap_or_default();
+        counts.insert(split.to_string(), v.len());
+        crate::traffic::write_scenes(&out.join(format!("{split}.jsonl")), &v)?;
+    }
+    let info = SumoDatasetInfo { generator: "motionkit strive data sumo (SUMO 1.15)".into(), seed, nets: nets.to_vec(), config: cfg.clone(), scenes: counts };
+    let toml = toml::to_string(&info).map_err(|e| invalid(out, e.to_string()))?;
+    motionkit_core::checkpoint::write_atomic(&out.join("dataset.toml"), toml.as_bytes())?;
+    std::fs::remove_dir_all(&work).ok();
+    Ok(info)
+}
