@@ -12,6 +12,9 @@ pub enum StriveCmd {
     /// Make traffic data.
     #[command(subcommand)]
     Data(DataCmd),
+    /// Train the graph CVAE traffic model (resumable; checkpoints and validation every
+    /// --val-every steps). Ablations of Table 4.5 via --no-bicycle, --no-autoregress, --no-env-loss.
+    Train(TrainArgs),
     /// Draw scenes of a dataset (map layers, past in grey, recorded future) as PNGs.
     Show(ShowArgs),
 }
@@ -31,6 +34,49 @@ pub struct ShowArgs {
     #[arg(long)]
     out: PathBuf,
 }
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Traffic dataset directory (train and val splits).
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Model size: small (CPU) or paper (reference sizes); tiny is for tests.
+    #[arg(long, default_value = "small")]
+    config: String,
+    /// Checkpoint directory to create (or continue with --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out exactly where it stopped.
+    #[arg(long)]
+    resume: bool,
+    /// Optimizer steps in total.
+    #[arg(long, default_value_t = 20000)]
+    steps: usize,
+    /// Stop (and checkpoint) after this many minutes of this invocation.
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Scenes per batch.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 5e-4)]
+    lr: f64,
+    /// Validate and checkpoint every this many steps.
+    #[arg(long, default_value_t = 200)]
+    val_every: usize,
+    /// Ablation: the decoder predicts positions and headings directly, without the bicycle model.
+    #[arg(long)]
+    no_bicycle: bool,
+    /// Ablation: the decoder predicts the whole future in one shot.
+    #[arg(long)]
+    no_autoregress: bool,
+    /// Ablation: no environment collision penalty in training.
+    #[arg(long)]
+    no_env_loss: bool,
+}
+
+/// The shipped traffic model (see models/README.md).
+pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/strive-small");
 
 /// The committed sample dataset (made by `motionkit strive data sumo`, see data/README.md).
 pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/strive-sample");
@@ -83,6 +129,31 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
                 info.scenes["val"],
                 info.scenes["test"],
                 t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        StriveCmd::Train(a) => {
+            let mut cfg = motionkit_strive::StriveConfig::preset(&a.config)
+                .ok_or_else(|| anyhow::anyhow!("--config: unknown preset '{}', expected small or paper (or tiny, for tests)", a.config))?;
+            cfg.bicycle = !a.no_bicycle;
+            cfg.autoregress = !a.no_autoregress;
+            cfg.env_loss = !a.no_env_loss;
+            let opts = motionkit_strive::train::TrainOpts {
+                steps: a.steps,
+                batch: a.batch,
+                lr: a.lr,
+                seed: ctx.seed,
+                val_every: a.val_every,
+                max_seconds: a.minutes.map(|m| m * 60.0).unwrap_or(0.0),
+            };
+            let r = motionkit_strive::train::train(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?;
+            let last = r.state.history.last().copied();
+            println!(
+                "trained {} steps ({:.1} scenes/s) into {}{}",
+                r.state.step,
+                r.scenes_per_s,
+                a.out.display(),
+                last.map(|h| format!("; val loss {:.4} (recon {:.4}, kl {:.3}, vehicle {:.4}, env {:.4})", h.2, h.3, h.4, h.5, h.6)).unwrap_or_default()
             );
             Ok(())
         }

@@ -1,0 +1,167 @@
+//! Turning traffic scenes into padded scene batches for the traffic model.
+//!
+//! Each scene is expressed in its own frame: origin at the ego's box centre at the last past
+//! frame, +x along the ego's heading (`frames[b]` maps it back to the map). Vehicles beyond
+//! `max_agents` (farthest from the ego) are dropped; shorter scenes are padded and masked.
+
+use std::sync::Arc;
+
+use motionkit_data::traffic::{TrafficDataset, TrafficMap, TrafficScene};
+use motionkit_geometry::{Se2, wrap_angle};
+
+use crate::bicycle::BikeState;
+use crate::model::StriveConfig;
+
+/// A batch of scenes on the host.
+#[derive(Clone)]
+pub struct Batch {
+    pub b: usize,
+    pub n: usize,
+    pub past: usize,
+    pub future: usize,
+    pub dt: f64,
+    /// Scene frame -> map frame, per scene.
+    pub frames: Vec<Se2>,
+    pub maps: Vec<Arc<TrafficMap>>,
+    /// Index into the original scene's `vehicles` per slot (`usize::MAX` for padding).
+    pub slots: Vec<Vec<usize>>,
+    /// `[B, N]` 1 for a real vehicle.
+    pub valid: Vec<f32>,
+    /// Slot of the ego in each scene (always 0).
+    pub ego: usize,
+    /// `[B, N, 2]` length, width (m).
+    pub lw: Vec<f32>,
+    /// `[B, N, 2]` class one-hot.
+    pub class: Vec<f32>,
+    /// `[B][N][past]` states `(x, y, h, s)` in the scene frame.
+    pub past_states: Vec<Vec<Vec<[f64; 4]>>>,
+    /// `[B][N][future]` recorded future states in the scene frame.
+    pub future_states: Vec<Vec<Vec<[f64; 4]>>>,
+    /// `[B * N, 3, S, S]` map crops around each vehicle at the last past frame.
+    pub crops: Vec<f32>,
+    pub ids: Vec<String>,
+}
+
+impl Batch {
+    /// Build from scenes; `ds` provides the maps.
+    pub fn new(scenes: &[&TrafficScene], ds: &TrafficDataset, cfg: &StriveConfig) -> motionkit_data::Result<Batch> {
+        let maps = scenes.iter().map(|s| ds.map(&s.map)).collect::<motionkit_data::Result<Vec<_>>>()?;
+        Ok(Self::with_maps(scenes, maps, cfg))
+    }
+
+    pub fn with_maps(scenes: &[&TrafficScene], maps: Vec<Arc<TrafficMap>>, cfg: &StriveConfig) -> Batch {
+        let b = scenes.len();
+        let past = scenes[0].past;
+        let future = scenes[0].future;
+        let mut slots = vec![];
+        for s in scenes {
+            let e = s.vehicles[s.ego].states[s.past - 1];
+            let mut order: Vec<usize> = (0..s.vehicles.len()).filter(|&i| i != s.ego).collect();
+            order.sort_by(|&a, &c| {
+                let d = |i: usize| {
+                    let p = s.vehicles[i].states[s.past - 1];
+                    (p[0] - e[0]).hypot(p[1] - e[1])
+                };
+                d(a).total_cmp(&d(c)).then(a.cmp(&c))
+            });
+            let mut sl = vec![s.ego];
+            sl.extend(order);
+            sl.truncate(cfg.max_agents);
+            slots.push(sl);
+        }
+        let n = slots.iter().map(|s| s.len()).max().unwrap_or(1);
+        let crop = cfg.crop_px;
+        let plane = 3 * crop * crop;
+        let mut batch = Batch {
+            b,
+            n,
+            past,
+            future,
+            dt: scenes[0].dt,
+            frames: vec![],
+            maps: maps.clone(),
+            slots: vec![],
+            valid: vec![0.0; b * n],
+            ego: 0,
+            lw: vec![0.0; b * n * 2],
+            class: vec![0.0; b * n * 2],
+            past_states: vec![],
+            future_states: vec![],
+            crops: vec![0.0; b * n * plane],
+            ids: scenes.iter().map(|s| s.id.clone()).collect(),
+        };
+        for (bi, s) in scenes.iter().enumerate() {
+            let e = s.vehicles[s.ego].states[s.past - 1];
+            let frame = Se2::new(e[0], e[1], e[2]);
+            let to_local = |st: &[f64; 4]| {
+                let p = frame.apply_inv([st[0], st[1]]);
+                [p[0], p[1], wrap_angle(st[2] - frame.theta), st[3]]
+            };
+            let mut ps = vec![vec![[0.0; 4]; past]; n];
+            let mut fs = vec![vec![[0.0; 4]; future]; n];
+            let mut sl = slots[bi].clone();
+            for (k, &vi) in slots[bi].iter().enumerate() {
+                let v = &s.vehicles[vi];
+                let idx = bi * n + k;
+                batch.valid[idx] = 1.0;
+                batch.lw[idx * 2] = v.length as f32;
+                batch.lw[idx * 2 + 1] = v.width as f32;
+                let oh = v.class.one_hot();
+                batch.class[idx * 2] = oh[0];
+                batch.class[idx * 2 + 1] = oh[1];
+                ps[k] = v.states[..past].iter().map(to_local).collect();
+                fs[k] = v.states[past..].iter().map(to_local).collect();
+                let last = v.states[past - 1];
+                maps[bi].raster.crop(Se2::new(last[0], last[1], last[2]), cfg.crop_extent, crop, &mut batch.crops[idx * plane..(idx + 1) * plane]);
+            }
+            sl.resize(n, usize::MAX);
+            batch.slots.push(sl);
+            batch.frames.push(frame);
+            batch.past_states.push(ps);
+            batch.future_states.push(fs);
+        }
+        batch
+    }
+
+    pub fn is_valid(&self, b: usize, i: usize) -> bool {
+        self.valid[b * self.n + i] > 0.0
+    }
+
+    pub fn length(&self, b: usize, i: usize) -> f64 {
+        self.lw[(b * self.n + i) * 2] as f64
+    }
+
+    pub fn width(&self, b: usize, i: usize) -> f64 {
+        self.lw[(b * self.n + i) * 2 + 1] as f64
+    }
+
+    /// Bicycle state at the last past frame (steering from the last heading change).
+    pub fn init_state(&self, b: usize, i: usize) -> BikeState {
+        let p = &self.past_states[b][i];
+        let (a, c) = (p[self.past - 2], p[self.past - 1]);
+        let k = if self.is_valid(b, i) { BikeState::k_from_yaw(wrap_angle(c[2] - a[2]), c[3], self.length(b, i).max(1.0), self.dt) } else { 0.0 };
+        BikeState { x: c[0], y: c[1], h: c[2], s: c[3].max(0.0), k }
+    }
+
+    /// Scene-frame states -> map-frame states.
+    pub fn to_world(&self, b: usize, traj: &[[f64; 4]]) -> Vec<[f64; 4]> {
+        let f = self.frames[b];
+        traj.iter()
+            .map(|s| {
+                let p = f.apply([s[0], s[1]]);
+                [p[0], p[1], wrap_angle(s[2] + f.theta), s[3]]
+            })
+            .collect()
+    }
+
+    /// Map-frame states -> scene-frame states.
+    pub fn to_scene(&self, b: usize, traj: &[[f64; 4]]) -> Vec<[f64; 4]> {
+        let f = self.frames[b];
+        traj.iter()
+            .map(|s| {
+                let p = f.apply_inv([s[0], s[1]]);
+                [p[0], p[1], wrap_angle(s[2] - f.theta), s[3]]
+            })
+            .collect()
+    }
+}

@@ -1,0 +1,421 @@
+//! The scene-level graph CVAE traffic model (Sec. 4.3.1, Fig. 4.2).
+//!
+//! * Context per vehicle `h = [p, m, s]`: past encoder (MLP over the past in the vehicle's own
+//!   frame, class one-hot and box size), local map CNN over a heading-aligned crop at the last
+//!   past frame, and the class one-hot.
+//! * Prior `p(z | X, M)` and posterior `q(z | Y, X, M)`: interaction networks, one round of
+//!   max-aggregated message passing on the fully connected scene graph; the edge network sees
+//!   `(h_i, h_j, T_ij)`, `T_ij` being vehicle j's position, heading and speed in i's frame.
+//!   The posterior adds an encoding of the recorded future. One Gaussian latent per vehicle.
+//! * Decoder: autoregressive; at each step an interaction network over the current states,
+//!   the context, `z` and a GRU memory predicts acceleration and steering rate, which pass
+//!   through the kinematic bicycle model ([`crate::bicycle`]). Ablations: `bicycle = false`
+//!   predicts displacement and heading change directly; `autoregress = false` predicts all
+//!   controls in one shot from the initial graph.
+//!
+//! Positions are normalized by 15 m and speeds by 10 m/s inside the network.
+
+use burn::module::Module;
+use burn::nn::{Linear, LinearConfig};
+use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_core::dist::DiagGaussian;
+use motionkit_core::nn::{Activation, GruCell, GruCellConfig, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind};
+use serde::{Deserialize, Serialize};
+
+use crate::batch::Batch;
+use crate::bicycle::BikeTensor;
+
+/// Model, data and loss settings (saved as the checkpoint's `config.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StriveConfig {
+    pub preset: String,
+    pub max_agents: usize,
+    /// Map crop: pixels per side and extent `[x0, x1, y0, y1]` in the vehicle frame (m).
+    pub crop_px: usize,
+    pub crop_extent: [f64; 4],
+    pub map_channels: Vec<usize>,
+    pub feat: usize,
+    pub hidden: usize,
+    pub mlp_layers: usize,
+    pub latent: usize,
+    pub gru: usize,
+    pub pos_scale: f64,
+    pub speed_scale: f64,
+    pub accel_scale: f64,
+    pub steer_scale: f64,
+    /// Ablations (Table 4.5).
+    pub bicycle: bool,
+    pub autoregress: bool,
+    pub env_loss: bool,
+    /// Loss weights: KL (annealed linearly over `kl_anneal` steps), vehicle and environment
+    /// collision penalties on a prior sample.
+    pub kl_weight: f64,
+    pub kl_anneal: usize,
+    pub w_vehicle: f64,
+    pub w_env: f64,
+    pub input_noise: f64,
+}
+
+impl StriveConfig {
+    /// `small`: CPU-sized (64 px crops at 1.2 m/px, 4 convolutions, 128-wide MLPs);
+    /// `paper`: the reference sizes (256 px crops, 6 convolutions); `tiny`: tests.
+    pub fn preset(name: &str) -> Option<StriveConfig> {
+        let small = StriveConfig {
+            preset: "small".into(),
+            max_agents: 12,
+            crop_px: 64,
+            crop_extent: [-17.0, 60.0, -38.5, 38.5],
+            map_channels: vec![16, 32, 64, 64],
+            feat: 64,
+            hidden: 128,
+            mlp_layers: 3,
+            latent: 32,
+            gru: 64,
+            pos_scale: 15.0,
+            speed_scale: 10.0,
+            accel_scale: 4.0,
+            steer_scale: 2.0,
+            bicycle: true,
+            autoregress: true,
+            env_loss: true,
+            kl_weight: 0.004,
+            kl_anneal: 2000,
+            w_vehicle: 0.05,
+            w_env: 0.1,
+            input_noise: 0.01,
+        };
+        match name {
+            "small" => Some(small),
+            "paper" => Some(StriveConfig {
+                preset: "paper".into(),
+                crop_px: 256,
+                map_channels: vec![16, 32, 64, 64, 128, 128],
+                ..small
+            }),
+            "tiny" => Some(StriveConfig {
+                preset: "tiny".into(),
+                max_agents: 6,
+                crop_px: 16,
+                map_channels: vec![8, 8],
+                feat: 16,
+                hidden: 32,
+                mlp_layers: 2,
+                latent: 8,
+                gru: 16,
+                kl_anneal: 10,
+                ..small
+            }),
+            _ => None,
+        }
+    }
+
+    pub fn init(&self, device: &Device) -> TrafficModel {
+        let mlp = |i: usize, o: usize| {
+            let mut w = vec![i];
+            w.extend(std::iter::repeat_n(self.hidden, self.mlp_layers - 1));
+            w.push(o);
+            MlpConfig::new(w).with_activation(Activation::Relu).with_norm(NormKind::Layer).init(device)
+        };
+        let inet = |node: usize, out: usize| InteractionNet { edge: mlp(2 * node + REL, self.hidden), update: mlp(node + self.hidden, out) };
+        let ctx = 2 * self.feat + 2;
+        let t = FUTURE_STEPS;
+        let dec_node = if self.autoregress { ctx + self.latent + 2 + self.gru } else { ctx + self.latent };
+        let head = match (self.autoregress, self.bicycle) {
+            (true, true) => 2,
+            (true, false) => 3,
+            (false, true) => 2 * t,
+            (false, false) => 3 * t,
+        };
+        let cells = self.crop_px >> self.map_channels.len();
+        TrafficModel {
+            past_enc: mlp(PAST_FEAT, self.feat),
+            fut_enc: mlp(FUT_FEAT, self.feat),
+            map_enc: MapEncoderConfig { in_channels: 3, channels: self.map_channels.clone(), out_channels: 16, groups: 1 }.init(device),
+            map_head: LinearConfig::new(16 * cells * cells, self.feat).init(device),
+            prior: inet(ctx, 2 * self.latent),
+            post: inet(ctx + self.feat, 2 * self.latent),
+            dec: inet(dec_node, self.hidden),
+            dec_head: LinearConfig::new(self.hidden, head).init(device),
+            gru: GruCellConfig::new(4, self.gru).init(device),
+        }
+    }
+}
+
+/// Past frames and future steps of the thesis setting.
+pub const PAST_STEPS: usize = 4;
+pub const FUTURE_STEPS: usize = 12;
+const PAST_FEAT: usize = PAST_STEPS * 5 + 1 + 4;
+const FUT_FEAT: usize = FUTURE_STEPS * 5;
+const REL: usize = 6;
+
+/// One round of max-aggregated message passing on the fully connected scene graph.
+#[derive(Module, Debug)]
+pub struct InteractionNet {
+    pub edge: Mlp,
+    pub update: Mlp,
+}
+
+impl InteractionNet {
+    /// `h` `[B, N, H]`, `rel` `[B, N, N, REL]` (j in i's frame), `adj` `[B, N, N]` (1 where
+    /// j sends to i) -> `[B, N, O]`.
+    pub fn forward(&self, h: Tensor<3>, rel: Tensor<4>, adj: &Tensor<3>) -> Tensor<3> {
+        let [b, n, d] = h.dims();
+        let hi = h.clone().unsqueeze_dim::<4>(2).repeat_dim(2, n);
+        let hj = h.clone().unsqueeze_dim::<4>(1).repeat_dim(1, n);
+        let x = Tensor::cat(vec![hi, hj, rel], 3).reshape([b * n * n, 2 * d + REL]);
+        let e = self.edge.forward(x);
+        let eh = e.dims()[1];
+        let e = e.reshape([b, n, n, eh]);
+        let bias = (adj.clone() - 1.0).unsqueeze_dim::<4>(3) * 1e4;
+        let agg = (e + bias).max_dim(2).reshape([b, n, eh]);
+        let has = adj.clone().sum_dim(2).clamp_max(1.0); // [B, N, 1]
+        let agg = agg * has;
+        let out = self.update.forward(Tensor::cat(vec![h, agg], 2).reshape([b * n, d + eh]));
+        let o = out.dims()[1];
+        out.reshape([b, n, o])
+    }
+}
+
+#[derive(Module, Debug)]
+pub struct TrafficModel {
+    pub past_enc: Mlp,
+    pub fut_enc: Mlp,
+    pub map_enc: MapEncoder,
+    pub map_head: Linear,
+    pub prior: InteractionNet,
+    pub post: InteractionNet,
+    pub dec: InteractionNet,
+    pub dec_head: Linear,
+    pub gru: GruCell,
+}
+
+/// Device tensors of a [`Batch`].
+#[derive(Clone)]
+pub struct Inputs {
+    pub b: usize,
+    pub n: usize,
+    pub past_feat: Tensor<3>,
+    pub fut_feat: Tensor<3>,
+    pub crops: Tensor<4>,
+    pub class: Tensor<3>,
+    pub lw: Tensor<3>,
+    pub valid: Tensor<2>,
+    pub adj: Tensor<3>,
+    pub init: BikeTensor,
+    /// `[B * N]` lengths used by the bicycle model (>= 1 m, padding included).
+    pub length: Tensor<1>,
+    /// `[B, N, T, 4]` recorded future `(x, y, cos h, sin h)` in the scene frame (m).
+    pub future: Tensor<4>,
+    pub dt: f64,
+}
+
+fn local_feats(states: &[[f64; 4]], origin: [f64; 4], cfg: &StriveConfig, out: &mut Vec<f32>) {
+    let (c, s) = (origin[2].cos(), origin[2].sin());
+    for st in states {
+        let (dx, dy) = (st[0] - origin[0], st[1] - origin[1]);
+        let dh = st[2] - origin[2];
+        out.extend_from_slice(&[
+            ((c * dx + s * dy) / cfg.pos_scale) as f32,
+            ((-s * dx + c * dy) / cfg.pos_scale) as f32,
+            dh.cos() as f32,
+            dh.sin() as f32,
+            (st[3] / cfg.speed_scale) as f32,
+        ]);
+    }
+}
+
+impl Inputs {
+    /// Move a batch to the device; `noise` adds N(0, std) to the normalized past features.
+    pub fn new(batch: &Batch, cfg: &StriveConfig, device: &Device, noise: Option<(&mut motionkit_core::rng::Rng, f64)>) -> Inputs {
+        let (b, n) = (batch.b, batch.n);
+        let (mut pf, mut ff) = (vec![], vec![]);
+        let mut init = [vec![], vec![], vec![], vec![], vec![]];
+        let mut fut = vec![];
+        let mut length = vec![];
+        for bi in 0..b {
+            for i in 0..n {
+                let p = &batch.past_states[bi][i];
+                let o = p[batch.past - 1];
+                let st = batch.init_state(bi, i);
+                local_feats(p, o, cfg, &mut pf);
+                pf.push((st.k / crate::bicycle::K_MAX) as f32);
+                pf.extend_from_slice(&batch.class[(bi * n + i) * 2..(bi * n + i) * 2 + 2]);
+                pf.push(batch.lw[(bi * n + i) * 2] / 5.0);
+                pf.push(batch.lw[(bi * n + i) * 2 + 1] / 5.0);
+                local_feats(&batch.future_states[bi][i], o, cfg, &mut ff);
+                for (k, v) in [st.x, st.y, st.h, st.s, st.k].into_iter().enumerate() {
+                    init[k].push(v as f32);
+                }
+                length.push(batch.length(bi, i).max(1.0) as f32);
+                for s in &batch.future_states[bi][i] {
+                    fut.extend_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
+                }
+            }
+        }
+        if let Some((rng, std)) = noise {
+            for v in pf.iter_mut() {
+                *v += (rng.normal() * std) as f32;
+            }
+        }
+        let mut adj = vec![0.0; b * n * n];
+        for bi in 0..b {
+            for i in 0..n {
+                for j in 0..n {
+                    if i != j && batch.is_valid(bi, i) && batch.is_valid(bi, j) {
+                        adj[(bi * n + i) * n + j] = 1.0;
+                    }
+                }
+            }
+        }
+        let t1 = |v: Vec<f32>| tensor(v, [b * n], device);
+        let [x, y, h, s, k] = init;
+        Inputs {
+            b,
+            n,
+            past_feat: tensor(pf, [b, n, PAST_FEAT], device),
+            fut_feat: tensor(ff, [b, n, FUT_FEAT], device),
+            crops: tensor(batch.crops.clone(), [b * n, 3, cfg.crop_px, cfg.crop_px], device),
+            class: tensor(batch.class.clone(), [b, n, 2], device),
+            lw: tensor(batch.lw.clone(), [b, n, 2], device),
+            valid: tensor(batch.valid.clone(), [b, n], device),
+            adj: tensor(adj, [b, n, n], device),
+            init: BikeTensor { x: t1(x), y: t1(y), h: t1(h), s: t1(s), k: t1(k) },
+            length: t1(length),
+            future: tensor(fut, [b, n, batch.future, 4], device),
+            dt: batch.dt,
+        }
+    }
+}
+
+/// Relative features `[B, N, N, REL]`: j's position (scaled), heading (cos, sin) and both
+/// speeds in i's frame. Inputs `[B, N]`.
+fn relative(x: &Tensor<2>, y: &Tensor<2>, h: &Tensor<2>, s: &Tensor<2>, cfg: &StriveConfig) -> Tensor<4> {
+    let [b, n] = x.dims();
+    let col = |t: &Tensor<2>| t.clone().reshape([b, n, 1]);
+    let row = |t: &Tensor<2>| t.clone().reshape([b, 1, n]);
+    let dx = row(x) - col(x);
+    let dy = row(y) - col(y);
+    let (c, sn) = (col(h).cos(), col(h).sin());
+    let lx = (c.clone() * dx.clone() + sn.clone() * dy.clone()) / cfg.pos_scale;
+    let ly = (c * dy - sn * dx) / cfg.pos_scale;
+    let dh = row(h) - col(h);
+    let sj = row(s).repeat_dim(1, n) / cfg.speed_scale;
+    let si = col(s).repeat_dim(2, n) / cfg.speed_scale;
+    Tensor::stack(vec![lx, ly, dh.clone().cos(), dh.sin(), sj, si], 3)
+}
+
+/// Decoded trajectories.
+pub struct Decoded {
+    /// `[B, N, T, 4]` `(x, y, h, s)` in the scene frame.
+    pub states: Tensor<4>,
+}
+
+impl Decoded {
+    /// `(x, y, cos h, sin h)` `[B, N, T, 4]`.
+    pub fn xycs(&self) -> Tensor<4> {
+        let [b, n, t, _] = self.states.dims();
+        let p = self.states.clone().narrow(3, 0, 2);
+        let h = self.states.clone().narrow(3, 2, 1);
+        let _ = (b, n, t);
+        Tensor::cat(vec![p, h.clone().cos(), h.sin()], 3)
+    }
+}
+
+impl TrafficModel {
+    /// Context features `[B, N, 2 feat + 2]`.
+    pub fn context(&self, inp: &Inputs) -> Tensor<3> {
+        let (b, n) = (inp.b, inp.n);
+        let p = self.past_enc.forward(inp.past_feat.clone().reshape([b * n, PAST_FEAT]));
+        let m = self.map_enc.forward(inp.crops.clone());
+        let [r, c, hh, ww] = m.dims();
+        let m = self.map_head.forward(m.reshape([r, c * hh * ww]));
+        let f = p.dims()[1];
+        Tensor::cat(vec![p.reshape([b, n, f]), m.reshape([b, n, f]), inp.class.clone()], 2)
+    }
+
+    fn init_rel(&self, inp: &Inputs, cfg: &StriveConfig) -> Tensor<4> {
+        let sh = |t: &Tensor<1>| t.clone().reshape([inp.b, inp.n]);
+        relative(&sh(&inp.init.x), &sh(&inp.init.y), &sh(&inp.init.h), &sh(&inp.init.s), cfg)
+    }
+
+    /// Conditional prior, one Gaussian per vehicle (`[B * N, latent]` mean and log-variance).
+    pub fn prior(&self, ctx: &Tensor<3>, inp: &Inputs, cfg: &StriveConfig) -> DiagGaussian {
+        let o = self.prior.forward(ctx.clone(), self.init_rel(inp, cfg), &inp.adj);
+        DiagGaussian::from_params(o.reshape([inp.b * inp.n, 2 * cfg.latent]))
+    }
+
+    /// Posterior given the recorded future in `inp.fut_feat`.
+    pub fn posterior(&self, ctx: &Tensor<3>, inp: &Inputs, cfg: &StriveConfig) -> DiagGaussian {
+        let (b, n) = (inp.b, inp.n);
+        let f = self.fut_enc.forward(inp.fut_feat.clone().reshape([b * n, FUT_FEAT])).reshape([b, n, cfg.feat]);
+        let o = self.post.forward(Tensor::cat(vec![ctx.clone(), f], 2), self.init_rel(inp, cfg), &inp.adj);
+        DiagGaussian::from_params(o.reshape([b * n, 2 * cfg.latent]))
+    }
+
+    /// Decode latents `z` `[B * N, latent]` into future trajectories.
+    pub fn decode(&self, ctx: &Tensor<3>, z: Tensor<2>, inp: &Inputs, cfg: &StriveConfig, steps: usize) -> Decoded {
+        let (b, n) = (inp.b, inp.n);
+        let r = b * n;
+        let z = z.reshape([b, n, cfg.latent]);
+        let dt = inp.dt;
+        if !cfg.autoregress {
+            let node = Tensor::cat(vec![ctx.clone(), z], 2);
+            let o = self.dec.forward(node, self.init_rel(inp, cfg), &inp.adj).reshape([r, cfg.hidden]);
+            let per = if cfg.bicycle { 2 } else { 3 };
+            let out = self.dec_head.forward(o).reshape([r, FUTURE_STEPS, per]).narrow(1, 0, steps);
+            let states = if cfg.bicycle {
+                let scale = tensor(vec![cfg.accel_scale as f32, cfg.steer_scale as f32], [1, 1, 2], &out.device());
+                crate::bicycle::rollout(&inp.init, out * scale, &inp.length, dt)
+            } else {
+                let mut st = inp.init.clone();
+                let mut v = vec![];
+                for t in 0..steps {
+                    let c = out.clone().narrow(1, t, 1).reshape([r, 3]);
+                    st = direct_step(&st, c, cfg, dt);
+                    v.push(Tensor::stack::<2>(vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()], 1));
+                }
+                Tensor::stack(v, 1)
+            };
+            return Decoded { states: states.reshape([b, n, steps, 4]) };
+        }
+        let dev = z.device();
+        let mut st = inp.init.clone();
+        let mut g = Tensor::<2>::zeros([r, cfg.gru], &dev);
+        let mut out = Vec::with_capacity(steps);
+        for _ in 0..steps {
+            let sh = |t: &Tensor<1>| t.clone().reshape([b, n]);
+            let rel = relative(&sh(&st.x), &sh(&st.y), &sh(&st.h), &sh(&st.s), cfg);
+            let dyn_feat = Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone() / crate::bicycle::K_MAX], 1);
+            let node = Tensor::cat(vec![ctx.clone(), z.clone(), dyn_feat.reshape([b, n, 2]), g.clone().reshape([b, n, cfg.gru])], 2);
+            let o = self.dec.forward(node, rel, &inp.adj).reshape([r, cfg.hidden]);
+            let c = self.dec_head.forward(o);
+            let gin;
+            if cfg.bicycle {
+                let a = c.clone().narrow(1, 0, 1).reshape([r]) * cfg.accel_scale;
+                let u = c.clone().narrow(1, 1, 1).reshape([r]) * cfg.steer_scale;
+                st = st.step(a, u, &inp.length, dt);
+                gin = Tensor::cat(vec![c, Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone() / crate::bicycle::K_MAX], 1)], 1);
+            } else {
+                st = direct_step(&st, c.clone(), cfg, dt);
+                gin = Tensor::cat(vec![c.narrow(1, 0, 2), Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone()], 1)], 1);
+            }
+            g = self.gru.forward(gin, g);
+            out.push(Tensor::stack::<2>(vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()], 1));
+        }
+        Decoded { states: Tensor::stack::<3>(out, 1).reshape([b, n, steps, 4]) }
+    }
+}
+
+/// No-Bicycle ablation step: `c = (forward, lateral, dh)` normalized displacement in the
+/// current frame; speed follows from the displacement and `k` holds the heading change.
+fn direct_step(st: &BikeTensor, c: Tensor<2>, cfg: &StriveConfig, dt: f64) -> BikeTensor {
+    let r = c.dims()[0];
+    let fwd = c.clone().narrow(1, 0, 1).reshape([r]) * (cfg.speed_scale * dt);
+    let lat = c.clone().narrow(1, 1, 1).reshape([r]) * (0.2 * cfg.speed_scale * dt);
+    let dh = c.narrow(1, 2, 1).reshape([r]) * 0.5;
+    let (co, si) = (st.h.clone().cos(), st.h.clone().sin());
+    let x = st.x.clone() + co.clone() * fwd.clone() - si.clone() * lat.clone();
+    let y = st.y.clone() + si * fwd.clone() + co * lat.clone();
+    let s = ((fwd.powi_scalar(2) + lat.powi_scalar(2)) + 1e-6).sqrt() / dt;
+    BikeTensor { x, y, h: st.h.clone() + dh.clone(), s, k: dh }
+}

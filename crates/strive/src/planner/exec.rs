@@ -1,0 +1,213 @@
+//! External planners: any executable speaking newline-delimited JSON on stdin/stdout.
+//!
+//! # Protocol (version 1)
+//! motionkit starts the command once (`sh -c CMD`) and keeps it for many episodes. Every
+//! message is one JSON object on one line. Coordinates are the map's (m, +y up); a state is
+//! `[x, y, heading, speed]` (box centre, radians counter-clockwise from +x, m/s).
+//!
+//! 1. Episode start, motionkit -> planner:
+//!    `{"type": "reset", "version": 1, "map": "/abs/path/maps/NAME.json", "map_name": "NAME",
+//!      "dt": 0.2, "steps": 30, "ego": {"id": str, "length": m, "width": m,
+//!      "past": [state, ...]}}` (`past` at 2 Hz, oldest first, the last one is now; the map
+//!    file is the road network JSON documented in `motionkit_data::roadnet`).
+//!    Planner -> motionkit: `{"type": "ready"}`.
+//! 2. `steps` times, motionkit -> planner:
+//!    `{"type": "step", "step": k, "time": s, "ego": state, "agents": [{"id": str,
+//!      "length": m, "width": m, "history": [state, ...]}]}` (`history` every `dt` over the
+//!    last 2 s, oldest first, the last one is now; only the past, never the future).
+//!    Planner -> motionkit: `{"state": state}`, the ego's state `dt` later.
+//! 3. Episode end, motionkit -> planner: `{"type": "end"}` (no answer).
+//!
+//! Lines the planner writes to stderr are kept and shown if it fails. A planner that exits,
+//! answers something else, or takes longer than the timeout (default 10 s per message) fails
+//! the episode with [`PlannerError`]; motionkit restarts it for the next episode. A complete
+//! example in Python is `examples/planners/cautious.py`.
+
+use std::io::{BufRead, BufReader, Write};
+use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use serde_json::{Value, json};
+
+use super::{EpisodeStart, Observation, Planner, PlannerError, State};
+
+struct Proc {
+    child: Child,
+    stdin: ChildStdin,
+    lines: Receiver<Option<String>>,
+    stderr: Arc<Mutex<Vec<String>>>,
+}
+
+pub struct ExecPlanner {
+    cmd: String,
+    timeout: Duration,
+    proc: Option<Proc>,
+}
+
+impl ExecPlanner {
+    pub fn new(cmd: &str, timeout_s: f64) -> ExecPlanner {
+        ExecPlanner { cmd: cmd.to_string(), timeout: Duration::from_secs_f64(timeout_s), proc: None }
+    }
+
+    fn spawn(&mut self) -> Result<(), PlannerError> {
+        let mut child = Command::new("sh")
+            .arg("-c")
+            .arg(&self.cmd)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .map_err(|e| PlannerError::Spawn(self.cmd.clone(), e.to_string()))?;
+        let stdin = child.stdin.take().expect("piped stdin");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let stderr = child.stderr.take().expect("piped stderr");
+        let (tx, rx) = channel();
+        std::thread::spawn(move || {
+            let r = BufReader::new(stdout);
+            for line in r.lines() {
+                match line {
+                    Ok(l) => {
+                        if tx.send(Some(l)).is_err() {
+                            return;
+                        }
+                    }
+                    Err(_) => break,
+                }
+            }
+            let _ = tx.send(None);
+        });
+        let log = Arc::new(Mutex::new(Vec::new()));
+        let log2 = log.clone();
+        std::thread::spawn(move || {
+            for l in BufReader::new(stderr).lines().map_while(Result::ok) {
+                let mut g = log2.lock().unwrap();
+                g.push(l);
+                if g.len() > 20 {
+                    g.remove(0);
+                }
+            }
+        });
+        self.proc = Some(Proc { child, stdin, lines: rx, stderr: log });
+        Ok(())
+    }
+
+    fn kill(&mut self) {
+        if let Some(mut p) = self.proc.take() {
+            let _ = p.child.kill();
+            let _ = p.child.wait();
+        }
+    }
+
+    fn stderr_tail(&self) -> String {
+        self.proc
+            .as_ref()
+            .map(|p| {
+                let g = p.stderr.lock().unwrap();
+                g.iter().rev().take(3).rev().cloned().collect::<Vec<_>>().join(" | ")
+            })
+            .filter(|s| !s.is_empty())
+            .map(|s| format!("; its stderr: {s}"))
+            .unwrap_or_default()
+    }
+
+    fn fail(&mut self, e: PlannerError) -> PlannerError {
+        self.kill();
+        e
+    }
+
+    fn send(&mut self, msg: &Value) -> Result<(), PlannerError> {
+        let p = self.proc.as_mut().expect("spawned");
+        let mut line = msg.to_string();
+        line.push('\n');
+        if p.stdin.write_all(line.as_bytes()).and_then(|_| p.stdin.flush()).is_err() {
+            std::thread::sleep(Duration::from_millis(50));
+            let tail = self.stderr_tail();
+            return Err(self.fail(PlannerError::Crashed(self.cmd.clone(), tail)));
+        }
+        Ok(())
+    }
+
+    fn recv(&mut self) -> Result<Value, PlannerError> {
+        let p = self.proc.as_mut().expect("spawned");
+        match p.lines.recv_timeout(self.timeout) {
+            Ok(Some(l)) => serde_json::from_str(&l).map_err(|_| {
+                let shown: String = l.chars().take(120).collect();
+                self.fail(PlannerError::Protocol(self.cmd.clone(), format!("not JSON: `{shown}`")))
+            }),
+            Ok(None) | Err(RecvTimeoutError::Disconnected) => {
+                std::thread::sleep(Duration::from_millis(50));
+                let tail = self.stderr_tail();
+                Err(self.fail(PlannerError::Crashed(self.cmd.clone(), tail)))
+            }
+            Err(RecvTimeoutError::Timeout) => Err(self.fail(PlannerError::Timeout(self.cmd.clone(), self.timeout.as_secs_f64()))),
+        }
+    }
+}
+
+impl Drop for ExecPlanner {
+    fn drop(&mut self) {
+        if let Some(p) = self.proc.as_mut() {
+            let _ = p.stdin.write_all(b"{\"type\": \"end\"}\n");
+        }
+        self.kill();
+    }
+}
+
+fn state_json(s: &State) -> Value {
+    json!([s[0], s[1], s[2], s[3]])
+}
+
+impl Planner for ExecPlanner {
+    fn name(&self) -> String {
+        format!("exec:{}", self.cmd)
+    }
+
+    fn reset(&mut self, start: &EpisodeStart) -> Result<(), PlannerError> {
+        if self.proc.is_some() {
+            let _ = self.send(&json!({"type": "end"}));
+        }
+        if self.proc.as_mut().is_none_or(|p| p.child.try_wait().ok().flatten().is_some()) {
+            self.kill();
+            self.spawn()?;
+        }
+        let map = std::fs::canonicalize(&start.map_file).unwrap_or(start.map_file.clone());
+        let msg = json!({
+            "type": "reset", "version": 1, "map": map.display().to_string(), "map_name": start.map_name,
+            "dt": super::PLAN_DT, "steps": (start.steps as f64 * start.dt / super::PLAN_DT).round() as usize,
+            "ego": {"id": start.ego_id, "length": start.ego_lw.0, "width": start.ego_lw.1,
+                    "past": start.ego_past.iter().map(state_json).collect::<Vec<_>>()},
+        });
+        self.send(&msg)?;
+        let v = self.recv()?;
+        if v.get("type").and_then(Value::as_str) != Some("ready") {
+            return Err(self.fail(PlannerError::Protocol(self.cmd.clone(), format!("expected {{\"type\": \"ready\"}} after reset, got {v}"))));
+        }
+        Ok(())
+    }
+
+    fn step(&mut self, obs: &Observation) -> Result<State, PlannerError> {
+        let agents: Vec<Value> = obs
+            .agents
+            .iter()
+            .map(|a| json!({"id": a.id, "length": a.length, "width": a.width, "history": a.history.iter().map(state_json).collect::<Vec<_>>()}))
+            .collect();
+        self.send(&json!({"type": "step", "step": obs.step, "time": obs.time, "ego": state_json(&obs.ego), "agents": agents}))?;
+        let v = self.recv()?;
+        let st = v.get("state").and_then(Value::as_array).and_then(|a| {
+            if a.len() != 4 {
+                return None;
+            }
+            let s: Vec<f64> = a.iter().filter_map(Value::as_f64).collect();
+            (s.len() == 4 && s.iter().all(|x| x.is_finite())).then(|| [s[0], s[1], s[2], s[3]])
+        });
+        match st {
+            Some(s) => Ok(s),
+            None => {
+                let shown: String = v.to_string().chars().take(120).collect();
+                Err(self.fail(PlannerError::Protocol(self.cmd.clone(), format!("expected {{\"state\": [x, y, heading, speed]}} with finite numbers, got `{shown}`"))))
+            }
+        }
+    }
+}

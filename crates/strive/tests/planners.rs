@@ -1,0 +1,152 @@
+//! Planners on hand-made scenes and the external planner protocol, including its failures.
+
+use std::sync::Arc;
+
+use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
+use motionkit_data::traffic::TrafficMap;
+use motionkit_strive::collision::first_collision;
+use motionkit_strive::planner::{Episode, EpisodeStart, PlannerError, PlannerSpec, Track, run};
+
+/// A straight 400 m road with two eastbound lanes (y = -1.6 and y = 1.6).
+fn road() -> (Arc<TrafficMap>, std::path::PathBuf) {
+    let lane = |i: usize, y: f64| Lane {
+        id: format!("e_{i}"),
+        edge: "e".into(),
+        index: i,
+        internal: false,
+        width: 3.2,
+        speed: 13.9,
+        cars: true,
+        shape: vec![[-50.0, y], [350.0, y]],
+        succ: vec![],
+    };
+    let net = RoadNet {
+        name: "straight".into(),
+        lanes: vec![lane(0, -1.6), lane(1, 1.6)],
+        edges: vec![Edge { id: "e".into(), from: "a".into(), to: "b".into(), internal: false, lanes: vec![0, 1] }],
+        junctions: vec![],
+    };
+    let dir = std::env::temp_dir().join(format!("mk_planner_{}", std::process::id()));
+    let file = dir.join("straight.json");
+    net.save(&file).unwrap();
+    let raster = MapRaster::from_net(&net, 4.0, 5.0);
+    (Arc::new(TrafficMap { net, raster }), file)
+}
+
+fn straight(x0: f64, y: f64, v: f64, frames: usize) -> Vec<[f64; 4]> {
+    (0..frames).map(|f| [x0 + v * 0.5 * (f as f64 - 3.0), y, 0.0, v]).collect()
+}
+
+fn episode(others: Vec<Track>, ego_v: f64) -> Episode {
+    let (map, file) = road();
+    let ego = straight(0.0, -1.6, ego_v, 16);
+    Episode {
+        start: EpisodeStart {
+            map,
+            map_file: file,
+            map_name: "straight".into(),
+            ego_id: "ego".into(),
+            ego_lw: (4.5, 1.8),
+            ego_past: ego[..4].to_vec(),
+            dt: 0.5,
+            steps: 12,
+            recorded_future: Some(ego[4..].to_vec()),
+        },
+        past: 4,
+        others,
+    }
+}
+
+#[test]
+fn rule_planner_stops_behind_a_stopped_car_without_changing_lanes() {
+    let stopped = Track { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
+    let ep = episode(vec![stopped.clone()], 10.0);
+    let mut p = PlannerSpec::parse("rule").unwrap().build();
+    let fut = run(p.as_mut(), &ep).unwrap();
+    assert_eq!(fut.len(), 12);
+    // no collision, comes to a stop behind it, stays in its lane the whole time
+    assert_eq!(first_collision(&fut, (4.5, 1.8), &stopped.states[4..], (4.5, 1.8)), None);
+    let last = fut.last().unwrap();
+    assert!(last[3] < 0.5, "stopped at the end: {last:?}");
+    assert!(last[0] < 40.0 - 4.5 && last[0] > 15.0, "stops behind, not far back: {last:?}");
+    for s in &fut {
+        assert!((s[1] + 1.6).abs() < 1e-6, "never leaves its lane centre: {s:?}");
+    }
+    // without the obstacle it keeps driving (and accelerates towards smax = 15)
+    let ep2 = episode(vec![], 10.0);
+    let free = run(p.as_mut(), &ep2).unwrap();
+    assert!(free.last().unwrap()[0] > 60.0 && free.last().unwrap()[3] > 12.0, "{:?}", free.last());
+}
+
+#[test]
+fn rule_planner_follows_a_slow_leader() {
+    let mut p = PlannerSpec::parse("rule").unwrap().build();
+    let leader = Track { id: "lead".into(), lw: (4.5, 1.8), states: straight(25.0, -1.6, 5.0, 16) };
+    let ep = episode(vec![leader.clone()], 10.0);
+    let fut = run(p.as_mut(), &ep).unwrap();
+    assert_eq!(first_collision(&fut, (4.5, 1.8), &leader.states[4..], (4.5, 1.8)), None);
+    assert!(fut.last().unwrap()[3] < 8.0, "slows down behind a 5 m/s leader: {:?}", fut.last());
+    // a leader pulling away fast does not slow it down
+    let fast = Track { id: "fast".into(), lw: (4.5, 1.8), states: straight(30.0, -1.6, 20.0, 16) };
+    let fut = run(p.as_mut(), &episode(vec![fast], 10.0)).unwrap();
+    assert!(fut.last().unwrap()[3] > 12.0, "{:?}", fut.last());
+}
+
+#[test]
+fn replay_planner_plays_back_the_recording() {
+    let ep = episode(vec![], 7.0);
+    let mut p = PlannerSpec::parse("replay").unwrap().build();
+    let fut = run(p.as_mut(), &ep).unwrap();
+    let rec = ep.start.recorded_future.as_ref().unwrap();
+    for (a, b) in fut.iter().zip(rec) {
+        assert!((a[0] - b[0]).abs() < 1e-9 && (a[1] - b[1]).abs() < 1e-9);
+    }
+}
+
+fn python() -> Option<&'static str> {
+    std::process::Command::new("python3").arg("--version").output().ok().filter(|o| o.status.success()).map(|_| "python3")
+}
+
+#[test]
+fn external_python_planner_speaks_the_protocol() {
+    let Some(py) = python() else {
+        eprintln!("python3 not found; skipping the Python example planner");
+        return;
+    };
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/planners/cautious.py");
+    let stopped = Track { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
+    let ep = episode(vec![stopped.clone()], 10.0);
+    let mut p = PlannerSpec::parse(&format!("exec:{py} {script}")).unwrap().build();
+    let fut = run(p.as_mut(), &ep).unwrap();
+    assert_eq!(first_collision(&fut, (4.5, 1.8), &stopped.states[4..], (4.5, 1.8)), None);
+    assert!(fut.last().unwrap()[3] < 1.0, "the example brakes for the stopped car: {:?}", fut.last());
+    // the same process serves a second episode
+    let fut2 = run(p.as_mut(), &episode(vec![], 10.0)).unwrap();
+    assert!(fut2.last().unwrap()[0] > 50.0);
+}
+
+#[test]
+fn failing_external_planners_give_clear_errors() {
+    let ep = episode(vec![], 10.0);
+    let spec = |cmd: &str, timeout_s: f64| PlannerSpec::Exec { cmd: cmd.into(), timeout_s };
+    // exits at once
+    let e = run(spec("exit 3", 5.0).build().as_mut(), &ep).unwrap_err();
+    assert!(matches!(e, PlannerError::Crashed(..)), "{e}");
+    // crashes mid-episode, with a message on stderr
+    let crash = "read l; echo '{\"type\":\"ready\"}'; read l; echo 'boom: planner bug' >&2; exit 1";
+    let e = run(spec(crash, 5.0).build().as_mut(), &ep).unwrap_err();
+    assert!(matches!(e, PlannerError::Crashed(..)) && e.to_string().contains("boom"), "{e}");
+    // hangs
+    let e = run(spec("sleep 30", 0.5).build().as_mut(), &ep).unwrap_err();
+    assert!(matches!(e, PlannerError::Timeout(..)) && e.to_string().contains("0.5"), "{e}");
+    // garbage
+    let e = run(spec("while read l; do echo 'hello there'; done", 5.0).build().as_mut(), &ep).unwrap_err();
+    assert!(matches!(e, PlannerError::Protocol(..)) && e.to_string().contains("not JSON"), "{e}");
+    // valid JSON, wrong content
+    let wrong = "read l; echo '{\"type\":\"ready\"}'; while read l; do echo '{\"state\": [1, 2]}'; done";
+    let e = run(spec(wrong, 5.0).build().as_mut(), &ep).unwrap_err();
+    assert!(e.to_string().contains("[x, y, heading, speed]"), "{e}");
+    // bad specs
+    assert!(PlannerSpec::parse("magic").unwrap_err().contains("unknown planner"));
+    assert!(PlannerSpec::parse("rule:/nonexistent.toml").unwrap_err().contains("/nonexistent.toml"));
+}
