@@ -9,7 +9,8 @@
 //! Scene cutting (documented choices): a window of `past + future` frames starts every
 //! `stride` frames after a warm-up; vehicles present in all its frames are kept; egos are
 //! vehicles that move (max speed > 2 m/s), picked in a seeded random order at least
-//! `ego_spacing` metres apart at the last past frame; a scene holds the ego and its
+//! `ego_spacing` metres apart (vehicles that jump, as SUMO's teleports do, are left out of
+//! the window) at the last past frame; a scene holds the ego and its
 //! `max_agents - 1` nearest vehicles within `radius` metres. Splits are contiguous blocks of
 //! simulated time (first 70% train, next 15% val, last 15% test) so no scene straddles two.
 
@@ -278,10 +279,17 @@ pub fn cut_scenes(tracks: &HashMap<String, FcdTrack>, map: &str, cfg: &SumoConfi
             start += cfg.stride;
             continue;
         };
+        let window = |i: usize| &dense[i].3[start - dense[i].2..start - dense[i].2 + len];
+        // present over the whole window, and no teleport (SUMO moves stuck vehicles) or jump
         let present: Vec<usize> = (0..dense.len())
             .filter(|&i| dense[i].2 <= start && dense[i].2 + dense[i].3.len() >= start + len)
+            .filter(|&i| {
+                window(i).windows(2).all(|w| {
+                    let d = (w[1][0] - w[0][0]).hypot(w[1][1] - w[0][1]);
+                    d <= w[0][3].max(w[1][3]) * cfg.dt * 1.5 + 1.0
+                })
+            })
             .collect();
-        let window = |i: usize| &dense[i].3[start - dense[i].2..start - dense[i].2 + len];
         let mut egos: Vec<usize> =
             present.iter().copied().filter(|&i| window(i).iter().any(|s| s[3] > 2.0)).collect();
         rng.shuffle(&mut egos);

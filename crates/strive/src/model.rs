@@ -135,7 +135,8 @@ impl StriveConfig {
             prior: inet(ctx, 2 * self.latent),
             post: inet(ctx + self.feat, 2 * self.latent),
             dec: inet(dec_node, self.hidden),
-            dec_head: LinearConfig::new(self.hidden, head).init(device),
+            // zero-initialized controls: an untrained decoder keeps speed and steering
+            dec_head: LinearConfig::new(self.hidden, head).with_initializer(burn::nn::Initializer::Zeros).init(device),
             gru: GruCellConfig::new(4, self.gru).init(device),
         }
     }
