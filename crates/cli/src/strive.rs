@@ -15,6 +15,10 @@ pub enum StriveCmd {
     /// Train the graph CVAE traffic model (resumable; checkpoints and validation every
     /// --val-every steps). Ablations of Table 4.5 via --no-bicycle, --no-autoregress, --no-env-loss.
     Train(TrainArgs),
+    /// Generate challenging scenarios against a planner: latent initialization, adversarial
+    /// optimization (re-rolling the real planner each iteration), solution optimization, collision
+    /// clustering. Writes scenarios/*.json, img/*.png, summary.json and index.html to --out.
+    Attack(AttackArgs),
     /// Draw scenes of a dataset (map layers, past in grey, recorded future) as PNGs.
     Show(ShowArgs),
 }
@@ -59,7 +63,7 @@ pub struct TrainArgs {
     #[arg(long, default_value_t = 8)]
     batch: usize,
     /// Adam learning rate.
-    #[arg(long, default_value_t = 5e-4)]
+    #[arg(long, default_value_t = 3e-4)]
     lr: f64,
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 200)]
@@ -73,6 +77,41 @@ pub struct TrainArgs {
     /// Ablation: no environment collision penalty in training.
     #[arg(long)]
     no_env_loss: bool,
+}
+
+#[derive(Args, Debug)]
+pub struct AttackArgs {
+    /// Traffic model checkpoint directory.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// Traffic dataset directory.
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Split the scenes come from.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Planner under attack: replay, rule, rule:CONFIG.toml or exec:COMMAND (an executable
+    /// speaking the JSON-lines planner protocol, see examples/planners/).
+    #[arg(long, default_value = "rule")]
+    planner: String,
+    /// Seconds an external planner may take to answer one message.
+    #[arg(long, default_value_t = 10.0)]
+    planner_timeout: f64,
+    /// Number of scenes (a seeded shuffle of the split).
+    #[arg(long, default_value_t = 8)]
+    scenes: usize,
+    /// Scenes optimized together in one batch.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// strive (learned traffic model) or bicycle (the baseline of Table 4.2).
+    #[arg(long, default_value = "strive")]
+    method: String,
+    /// Scale every iteration count (1 = the reference's; smaller for quick looks).
+    #[arg(long, default_value_t = 1.0)]
+    iters: f64,
+    /// Output directory (must not already hold scenarios).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 /// The shipped traffic model (see models/README.md).
@@ -155,6 +194,41 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
                 a.out.display(),
                 last.map(|h| format!("; val loss {:.4} (recon {:.4}, kl {:.3}, vehicle {:.4}, env {:.4})", h.2, h.3, h.4, h.5, h.6)).unwrap_or_default()
             );
+            Ok(())
+        }
+        StriveCmd::Attack(a) => {
+            let mut spec = motionkit_strive::planner::PlannerSpec::parse(&a.planner).map_err(|e| anyhow::anyhow!(e))?;
+            if let motionkit_strive::planner::PlannerSpec::Exec { timeout_s, .. } = &mut spec {
+                *timeout_s = a.planner_timeout;
+            }
+            let method = match a.method.as_str() {
+                "strive" => motionkit_strive::generate::Method::Strive,
+                "bicycle" => motionkit_strive::generate::Method::Bicycle,
+                m => anyhow::bail!("--method: unknown method '{m}', expected strive or bicycle"),
+            };
+            let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
+            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
+            let acfg = if (a.iters - 1.0).abs() < 1e-9 { motionkit_strive::attack::AttackConfig::default() } else { motionkit_strive::attack::AttackConfig::scaled(a.iters) };
+            let t = std::time::Instant::now();
+            let s = motionkit_strive::generate::generate(&model, &cfg, &acfg, &ds, &a.split, &spec, method, a.scenes, a.batch, ctx.seed, &a.out, &ctx.device, &mut ctx.progress())?;
+            let count = |st: &str| s.rows.iter().filter(|r| r.status == st).count();
+            let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
+            println!(
+                "{} scenes against {}: {} collisions ({} with a solution), {} without, {} filtered, {} failed; {:.1} s ({:.1} s per scene); see {}",
+                s.rows.len(),
+                s.planner,
+                count("collision"),
+                sol,
+                count("no_collision"),
+                count("filtered"),
+                count("failed"),
+                t.elapsed().as_secs_f64(),
+                t.elapsed().as_secs_f64() / s.rows.len().max(1) as f64,
+                a.out.join("index.html").display()
+            );
+            for r in s.rows.iter().filter(|r| r.status == "failed") {
+                println!("  {} failed: {}", r.id, r.reason.as_deref().unwrap_or("?"));
+            }
             Ok(())
         }
         StriveCmd::Show(a) => {

@@ -50,3 +50,8 @@ pub fn load_model(dir: &std::path::Path, device: &motionkit_core::backend::Devic
 }
 pub mod planner;
 pub mod tune;
+pub mod attack;
+pub mod cluster;
+pub mod metrics;
+pub mod baseline;
+pub mod generate;

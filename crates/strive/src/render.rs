@@ -78,3 +78,69 @@ pub fn scenario(map: &MapRaster, scene: &TrafficScene, sets: &[FutureSet], attac
     }
     c
 }
+
+/// One panel: the map, every vehicle's past (grey) and `future` (ego red, attacker orange,
+/// others blue), boxes at the last past frame and, if given, at future frame `box_at`.
+#[allow(clippy::too_many_arguments)]
+pub fn panel(map: &MapRaster, past: &[Vec<[f64; 4]>], lw: &[[f64; 2]], future: &[Vec<[f64; 4]>], attacker: Option<usize>, box_at: Option<usize>, title: &str, view: View) -> Canvas {
+    let mut c = Canvas::new(view, Rgb(70, 95, 70));
+    paint_map(&mut c, map);
+    let bx = |s: &[f64; 4], i: usize| OrientedBox::new([s[0], s[1]], s[2], lw[i][0], lw[i][1]);
+    for (i, p) in past.iter().enumerate() {
+        let col = if i == 0 { EGO } else if Some(i) == attacker { ATTACKER } else { Rgb(60, 110, 220) };
+        let pts: Vec<P2> = p.iter().map(|s| [s[0], s[1]]).collect();
+        c.polyline(&pts, Rgb(40, 40, 40), 2.0, 0.8);
+        if let Some(f) = future.get(i) {
+            let mut pts: Vec<P2> = vec![[p[p.len() - 1][0], p[p.len() - 1][1]]];
+            pts.extend(f.iter().map(|s| [s[0], s[1]]));
+            c.polyline(&pts, col, if i == 0 || Some(i) == attacker { 3.0 } else { 2.0 }, 0.9);
+            if let Some(t) = box_at
+                && let Some(s) = f.get(t)
+            {
+                c.oriented_box(&bx(s, i), col, 0.8, Rgb(255, 255, 255));
+            }
+        }
+        c.oriented_box(&bx(&p[p.len() - 1], i), col, 0.5, Rgb(20, 20, 20));
+    }
+    c.text(6, 6, title, Rgb(255, 255, 255), 2);
+    c
+}
+
+/// Place canvases side by side (same height).
+pub fn hstack(panels: &[Canvas]) -> Canvas {
+    let h = panels.iter().map(|p| p.height()).max().unwrap_or(1);
+    let w: usize = panels.iter().map(|p| p.width()).sum();
+    let mut out = Canvas::new(View::new([0.0, 0.0], [w as f64, h as f64], w, h), Rgb(0, 0, 0));
+    let mut x0 = 0;
+    for p in panels {
+        for y in 0..p.height() {
+            for x in 0..p.width() {
+                let s = (y * p.width() + x) * 4;
+                let d = (y * w + x0 + x) * 4;
+                out.rgba[d..d + 4].copy_from_slice(&p.rgba[s..s + 4]);
+            }
+        }
+        x0 += p.width();
+    }
+    out
+}
+
+/// The picture of a generated scenario: initial | adversarial | solution.
+pub fn scenario_picture(map: &MapRaster, s: &crate::attack::Scenario) -> Canvas {
+    let e = s.past[0][s.past[0].len() - 1];
+    let half = 40.0;
+    let view = View::new([e[0] - half, e[1] - half], [e[0] + half, e[1] + half], 420, 420);
+    let mut panels = vec![panel(map, &s.past, &s.lw, &s.fut_init, None, None, "initial", view)];
+    if let Some(adv) = &s.fut_adv {
+        let title = match s.attack_t {
+            Some(t) => format!("adversarial: hit at {:.1}s", (t + 1) as f64 * s.dt),
+            None => "adversarial: no collision".to_string(),
+        };
+        panels.push(panel(map, &s.past, &s.lw, adv, s.attack_agt, s.attack_t, &title, view));
+    }
+    if let Some(sol) = &s.fut_sol {
+        let title = if s.solution_found == Some(true) { "solution" } else { "solution: none found" };
+        panels.push(panel(map, &s.past, &s.lw, sol, s.attack_agt, s.attack_t, title, view));
+    }
+    hstack(&panels)
+}

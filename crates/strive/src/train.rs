@@ -34,7 +34,7 @@ pub struct TrainOpts {
 
 impl Default for TrainOpts {
     fn default() -> Self {
-        TrainOpts { steps: 20_000, batch: 8, lr: 5e-4, seed: 0, val_every: 200, max_seconds: 0.0 }
+        TrainOpts { steps: 20_000, batch: 8, lr: 3e-4, seed: 0, val_every: 200, max_seconds: 0.0 }
     }
 }
 

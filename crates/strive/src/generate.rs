@@ -1,0 +1,193 @@
+//! `motionkit strive attack`: pick scenes, optimize them in batches, write one JSON and one
+//! PNG per scenario, cluster the collisions and write an HTML page over all of them.
+//!
+//! Output directory:
+//! ```text
+//! OUT/scenarios/ID.json   one Scenario (fields documented on crate::attack::Scenario)
+//! OUT/img/ID.png          initial | adversarial | solution
+//! OUT/summary.json        per scenario: status, attacker, collision time, solution, cluster, label
+//! OUT/index.html          cluster histogram and all pictures
+//! ```
+
+use std::path::Path;
+
+use motionkit_core::backend::Device;
+use motionkit_core::checkpoint::write_atomic;
+use motionkit_core::progress::Progress;
+use motionkit_core::rng::Rng;
+use motionkit_data::traffic::{TrafficDataset, TrafficScene};
+use serde::{Deserialize, Serialize};
+
+use crate::attack::{AttackConfig, Scenario, attack_batch, scenario_path};
+use crate::cluster::{collision_feature, kmeans, label};
+use crate::model::{StriveConfig, TrafficModel};
+use crate::planner::PlannerSpec;
+use crate::{Result, StriveError};
+
+/// Which scenario generator.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Method {
+    Strive,
+    Bicycle,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct SummaryRow {
+    pub id: String,
+    pub status: String,
+    pub reason: Option<String>,
+    pub attack_agt: Option<usize>,
+    pub attack_t: Option<usize>,
+    pub solution_found: Option<bool>,
+    pub cluster: Option<usize>,
+    pub label: Option<String>,
+    pub seconds: f64,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Summary {
+    pub planner: String,
+    pub method: Method,
+    pub data: String,
+    pub split: String,
+    pub seed: u64,
+    pub batch: usize,
+    pub seconds_total: f64,
+    pub rows: Vec<SummaryRow>,
+}
+
+/// The scenes an attack run uses: a seeded shuffle of the split's scenes with at least two
+/// vehicles, the first `n`.
+pub fn pick_scenes(scenes: &[TrafficScene], n: usize, seed: u64) -> Vec<&TrafficScene> {
+    let mut v: Vec<&TrafficScene> = scenes.iter().filter(|s| s.vehicles.len() >= 2).collect();
+    let mut rng = Rng::derive(seed, 77);
+    rng.shuffle(&mut v);
+    v.truncate(n);
+    v
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn generate(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    acfg: &AttackConfig,
+    ds: &TrafficDataset,
+    split: &str,
+    spec: &PlannerSpec,
+    method: Method,
+    n: usize,
+    batch: usize,
+    seed: u64,
+    out: &Path,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<Summary> {
+    if out.join("summary.json").exists() {
+        return Err(StriveError::Usage(format!("{}: already holds generated scenarios (summary.json); choose another --out", out.display())));
+    }
+    let all = ds.load_split(split)?;
+    let scenes = pick_scenes(&all, n, seed);
+    if scenes.is_empty() {
+        return Err(StriveError::Usage(format!("{}: no scene with at least two vehicles", ds.split_path(split).display())));
+    }
+    let t0 = std::time::Instant::now();
+    let mut done: Vec<Scenario> = vec![];
+    for (k, chunk) in scenes.chunks(batch.max(1)).enumerate() {
+        let res = match method {
+            Method::Strive => attack_batch(model, cfg, acfg, chunk, ds, spec, seed.wrapping_add(k as u64), device, progress)?.scenarios,
+            Method::Bicycle => crate::baseline::bicycle_batch(model, cfg, acfg, chunk, ds, spec, seed.wrapping_add(k as u64), device, progress)?,
+        };
+        for s in res {
+            let bytes = serde_json::to_vec_pretty(&s).expect("scenario serializes");
+            write_atomic(&scenario_path(out, &s.id), &bytes)?;
+            let map = ds.map(&s.map)?;
+            crate::render::scenario_picture(&map.raster, &s).save_png(&out.join("img").join(format!("{}.png", s.id)))?;
+            done.push(s);
+        }
+        progress.message(&format!("{} / {} scenarios", done.len(), scenes.len()));
+    }
+    // cluster the collisions
+    let coll: Vec<usize> = (0..done.len()).filter(|&i| done[i].attack_t.is_some()).collect();
+    let feats: Vec<[f64; 4]> = coll
+        .iter()
+        .map(|&i| {
+            let s = &done[i];
+            let (a, t) = (s.attack_agt.unwrap(), s.attack_t.unwrap());
+            let adv = s.fut_adv.as_ref().expect("colliding scenarios have adversarial futures");
+            collision_feature(adv[0][t], adv[a][t])
+        })
+        .collect();
+    let (centres, assign) = kmeans(&feats, 10, seed);
+    let mut rows: Vec<SummaryRow> = done
+        .iter()
+        .map(|s| SummaryRow {
+            id: s.id.clone(),
+            status: s.status.clone(),
+            reason: s.reason.clone(),
+            attack_agt: s.attack_agt,
+            attack_t: s.attack_t,
+            solution_found: s.solution_found,
+            cluster: None,
+            label: None,
+            seconds: s.seconds,
+        })
+        .collect();
+    for (k, &i) in coll.iter().enumerate() {
+        rows[i].cluster = Some(assign[k]);
+        rows[i].label = Some(label(&centres[assign[k]]).to_string());
+    }
+    let summary = Summary {
+        planner: spec.name(),
+        method,
+        data: ds.dir.display().to_string(),
+        split: split.into(),
+        seed,
+        batch,
+        seconds_total: t0.elapsed().as_secs_f64(),
+        rows,
+    };
+    write_atomic(&out.join("summary.json"), &serde_json::to_vec_pretty(&summary).expect("summary serializes"))?;
+    write_atomic(&out.join("index.html"), html(&summary, &centres).as_bytes())?;
+    Ok(summary)
+}
+
+fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
+    let mut page = motionkit_viz::html::Page::new(&format!("STRIVE scenarios against the {} planner", s.planner));
+    let n = s.rows.len();
+    let coll = s.rows.iter().filter(|r| r.status == "collision").count();
+    let filt = s.rows.iter().filter(|r| r.status == "filtered").count();
+    let failed = s.rows.iter().filter(|r| r.status == "failed").count();
+    let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
+    page.paragraph(&format!(
+        "{n} scenes ({:?} method, seed {}): {filt} filtered out, {failed} failed, {coll} of {} optimized scenes made the planner collide, {sol} of those with a solution. {:.0} s in all.",
+        s.method,
+        s.seed,
+        n - filt - failed,
+        s.seconds_total
+    ));
+    page.heading(2, "Collision clusters (k-means, k = 10, labelled by geometry)");
+    let mut rows = vec![];
+    for (c, centre) in centres.iter().enumerate() {
+        let members: Vec<&SummaryRow> = s.rows.iter().filter(|r| r.cluster == Some(c)).collect();
+        let solved = members.iter().filter(|r| r.solution_found == Some(true)).count();
+        let bar = "#".repeat(members.len());
+        rows.push(vec![c.to_string(), label(centre).to_string(), members.len().to_string(), solved.to_string(), bar]);
+    }
+    page.table(&["cluster".into(), "label".into(), "scenarios".into(), "solvable".into(), "histogram".into()], &rows);
+    page.heading(2, "Scenarios");
+    let imgs: Vec<(String, String)> = s
+        .rows
+        .iter()
+        .filter(|r| r.status != "filtered")
+        .map(|r| {
+            let cap = match (&r.label, r.solution_found) {
+                (Some(l), Some(f)) => format!("{}: {l}, solution {}", r.id, if f { "found" } else { "not found" }),
+                _ => format!("{}: {}{}", r.id, r.status, r.reason.as_ref().map(|x| format!(" ({x})")).unwrap_or_default()),
+            };
+            (format!("img/{}.png", r.id), cap)
+        })
+        .collect();
+    page.image_grid(&imgs, 900);
+    page.render()
+}
