@@ -19,6 +19,16 @@ pub enum StriveCmd {
     /// optimization (re-rolling the real planner each iteration), solution optimization, collision
     /// clustering. Writes scenarios/*.json, img/*.png, summary.json and index.html to --out.
     Attack(AttackArgs),
+    /// Prediction accuracy and realism of traffic models (Table 4.5): minADE/minFDE over K
+    /// samples, environment and vehicle collision rates. Writes table45.json/.md to --out.
+    EvalModel(EvalModelArgs),
+    /// Thesis Tables 4.1 and 4.2 from attack runs (markdown and JSON, thesis numbers beside
+    /// ours); Table 4.2 needs a --method bicycle run and a STRIVE run against the replay planner.
+    Report(ReportArgs),
+    /// Table 4.3: tune the rule-based planner by grid search on regular scenes and on the
+    /// collision scenarios of a `strive attack --planner rule` run, and add the learned and the
+    /// oracle accident-mode switch. Writes table43.{md,json} and the tuned planner configs.
+    Tune(TuneArgs),
     /// Draw scenes of a dataset (map layers, past in grey, recorded future) as PNGs.
     Show(ShowArgs),
 }
@@ -114,6 +124,56 @@ pub struct AttackArgs {
     out: PathBuf,
 }
 
+#[derive(Args, Debug)]
+pub struct EvalModelArgs {
+    /// Checkpoints to evaluate, as NAME=DIR (or DIR, named after it). Repeat for several.
+    #[arg(long, required = true)]
+    ckpt: Vec<String>,
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Scenes to evaluate (seeded shuffle of the split).
+    #[arg(long, default_value_t = 200)]
+    scenes: usize,
+    /// Samples per scene (K of minADE/minFDE).
+    #[arg(long, default_value_t = 10)]
+    samples: usize,
+    /// Output directory for table45.json and table45.md.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct ReportArgs {
+    /// Output directories of `strive attack` runs. Repeat for several.
+    #[arg(long, required = true)]
+    run: Vec<PathBuf>,
+    /// Dataset whose train split is the nearest-neighbour bank (default: the runs' own).
+    #[arg(long)]
+    bank: Option<PathBuf>,
+    /// Where to write table41.{md,json} and table42.{md,json}.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct TuneArgs {
+    /// Attack run(s) against the rule planner whose collision scenarios are the challenging set.
+    #[arg(long, required = true)]
+    run: Vec<PathBuf>,
+    /// Dataset of the regular scenes.
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Number of regular scenes.
+    #[arg(long, default_value_t = 120)]
+    regular: usize,
+    #[arg(long)]
+    out: PathBuf,
+}
+
 /// The shipped traffic model (see models/README.md).
 pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/strive-small");
 
@@ -144,7 +204,7 @@ pub struct SumoArgs {
     #[arg(long, default_value_t = 600.0)]
     duration: f64,
     /// Mean seconds between random trip departures (smaller = denser traffic).
-    #[arg(long, default_value_t = 1.0)]
+    #[arg(long, default_value_t = 2.0)]
     trip_period: f64,
     /// Frames between scene window starts (2 Hz frames).
     #[arg(long, default_value_t = 8)]
@@ -229,6 +289,90 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
             for r in s.rows.iter().filter(|r| r.status == "failed") {
                 println!("  {} failed: {}", r.id, r.reason.as_deref().unwrap_or("?"));
             }
+            Ok(())
+        }
+        StriveCmd::EvalModel(a) => {
+            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
+            let mut rows = vec![];
+            for spec in &a.ckpt {
+                let (name, dir) = match spec.split_once('=') {
+                    Some((n, d)) => (n.to_string(), PathBuf::from(d)),
+                    None => (PathBuf::from(spec).file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or(spec.clone()), PathBuf::from(spec)),
+                };
+                let (model, cfg) = motionkit_strive::load_model(&dir, &ctx.device)?;
+                let r = motionkit_strive::evaluate::eval_model(&model, &cfg, &name, &ds, &a.split, a.scenes, a.samples, ctx.seed, &ctx.device, &mut ctx.progress())?;
+                println!("{name}: minADE {:.2} m  minFDE {:.2} m  env coll {:.1}%  veh coll {:.1}%  ({} agents, {:.0} s)", r.ade, r.fde, 100.0 * r.env_coll, 100.0 * r.veh_coll, r.agents, r.seconds);
+                rows.push(r);
+            }
+            std::fs::create_dir_all(&a.out)?;
+            motionkit_core::checkpoint::write_atomic(&a.out.join("table45.json"), &serde_json::to_vec_pretty(&rows)?)?;
+            motionkit_core::checkpoint::write_atomic(&a.out.join("table45.md"), motionkit_strive::report::table45_md(&rows).as_bytes())?;
+            println!("wrote {}", a.out.join("table45.md").display());
+            Ok(())
+        }
+        StriveCmd::Report(a) => {
+            use motionkit_strive::report::*;
+            let runs: Vec<Run> = a.run.iter().map(|d| Run::load(d)).collect::<Result<_, _>>()?;
+            let mut rows41 = vec![];
+            for r in runs.iter().filter(|r| !is_bicycle(r)) {
+                rows41.extend(table41(r));
+            }
+            std::fs::create_dir_all(&a.out)?;
+            let w = |name: &str, bytes: Vec<u8>| motionkit_core::checkpoint::write_atomic(&a.out.join(name), &bytes);
+            w("table41.json", serde_json::to_vec_pretty(&rows41)?)?;
+            w("table41.md", table41_md(&rows41).into_bytes())?;
+            println!("{}", table41_md(&rows41));
+            let bike = runs.iter().find(|r| is_bicycle(r));
+            let strive_replay = runs.iter().find(|r| !is_bicycle(r) && r.summary.planner == "replay");
+            if let (Some(b), Some(s)) = (bike, strive_replay) {
+                let ds = motionkit_data::traffic::TrafficDataset::open(&PathBuf::from(&s.summary.data))?;
+                let bank_ds = match &a.bank {
+                    Some(p) => motionkit_data::traffic::TrafficDataset::open(p)?,
+                    None => motionkit_data::traffic::TrafficDataset::open(&PathBuf::from(&s.summary.data))?,
+                };
+                let bank = trajectory_bank(&bank_ds, 20000)?;
+                let rows42 = table42(b, s, &ds, &bank)?;
+                w("table42.json", serde_json::to_vec_pretty(&rows42)?)?;
+                w("table42.md", table42_md(&rows42).into_bytes())?;
+                println!("{}", table42_md(&rows42));
+            } else {
+                println!("(no Table 4.2: it needs a --method bicycle run and a STRIVE run, both against --planner replay)");
+            }
+            println!("wrote {}", a.out.display());
+            Ok(())
+        }
+        StriveCmd::Tune(a) => {
+            use motionkit_strive::tune::*;
+            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
+            let scenes = ds.load_split(&a.split)?;
+            let regular: Vec<TuneCase> = motionkit_strive::generate::pick_scenes(&scenes, a.regular, ctx.seed ^ 0x5eed)
+                .into_iter()
+                .map(|s| TuneCase::from_scene(s, &ds))
+                .collect::<Result<_, _>>()?;
+            let mut challenging = vec![];
+            for d in &a.run {
+                let run = motionkit_strive::report::Run::load(d)?;
+                let rds = motionkit_data::traffic::TrafficDataset::open(&PathBuf::from(&run.summary.data))?;
+                for s in &run.scenarios {
+                    if let Some(c) = TuneCase::from_scenario(s, &rds)? {
+                        challenging.push(c);
+                    }
+                }
+            }
+            if challenging.len() < 2 {
+                anyhow::bail!("--run: need at least two collision scenarios, found {}", challenging.len());
+            }
+            let t = std::time::Instant::now();
+            let rows = table43(&regular, &challenging, &mut ctx.progress());
+            std::fs::create_dir_all(&a.out)?;
+            motionkit_core::checkpoint::write_atomic(&a.out.join("table43.json"), &serde_json::to_vec_pretty(&rows)?)?;
+            motionkit_core::checkpoint::write_atomic(&a.out.join("table43.md"), table43_md(&rows).as_bytes())?;
+            for (k, r) in rows.iter().enumerate() {
+                let cfg = toml::to_string(&r.config)?;
+                motionkit_core::checkpoint::write_atomic(&a.out.join(format!("rule-tuned-{k}.toml")), cfg.as_bytes())?;
+            }
+            println!("{}", table43_md(&rows));
+            println!("tuned on {} regular and {} challenging scenarios in {:.0} s; wrote {}", regular.len(), challenging.len(), t.elapsed().as_secs_f64(), a.out.display());
             Ok(())
         }
         StriveCmd::Show(a) => {

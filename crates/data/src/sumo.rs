@@ -55,7 +55,7 @@ impl Default for SumoConfig {
             warmup: 60.0,
             dt: 0.5,
             sim_step: 0.25,
-            trip_period: 1.0,
+            trip_period: 2.0,
             truck_share: 0.15,
             past: 4,
             future: 12,

@@ -1,8 +1,9 @@
 //! Adversarial scenario generation (Sec. 4.3.2) and solution optimization (Sec. 4.4.1).
 //!
 //! For a batch of scenes optimized together:
-//! 1. Feasibility: 20 prior samples; a scene is kept if some moving non-ego vehicle that starts
-//!    in front of the ego comes within 10 m of it in the future with drivable ground between.
+//! 1. Feasibility: 20 prior samples; a scene is kept if some non-ego vehicle that starts in
+//!    front of the ego and moves (faster than 1 m/s at some future step of the sample) comes
+//!    within 10 m of it in the future with drivable ground between.
 //! 2. Initialization: posterior latents, refined by fitting the recorded futures (75 Adam
 //!    iterations, lr 0.1, match weight 10) and, for a closed-loop planner, the ego's latent to
 //!    the planner's rollout in the unmodified scene (100 more, lr 0.05).
@@ -361,7 +362,8 @@ pub(crate) fn feasible(setup: &Setup, rng: &mut Rng, samples: usize, radius: f64
                 continue;
             }
             for i in 1..n {
-                if amask[bi * n + i] == 0.0 || bt.past_states[bi][i][bt.past - 1][3] < 1.0 {
+                // in front of the ego and moving at some point (not parked)
+                if amask[bi * n + i] == 0.0 || st[bi][i].iter().all(|s| s[3] < 1.0) {
                     continue;
                 }
                 for t in 0..bt.future {

@@ -10,6 +10,7 @@
 //! (x', y') = (x, y) + dt s' (cos h', sin h')
 //! ```
 //! with `L` the vehicle length. A stopped vehicle cannot turn, and speed never goes negative.
+//! The tensor version passes gradients straight through the speed clamp.
 
 use motionkit_core::backend::Tensor;
 
@@ -59,7 +60,10 @@ impl BikeTensor {
     pub fn step(&self, a: Tensor<1>, u: Tensor<1>, length: &Tensor<1>, dt: f64) -> BikeTensor {
         let k = (self.k.clone() + u * dt).clamp(-K_MAX, K_MAX);
         let h = self.h.clone() + self.s.clone() * k.clone() / length.clone() * dt;
-        let s = (self.s.clone() + a * dt).clamp(0.0, S_MAX);
+        // clamp in the forward pass, identity gradient (straight-through): a vehicle braking
+        // to a stop still gets a learning signal for when it starts again
+        let raw = self.s.clone() + a * dt;
+        let s = raw.clone() + (raw.clone().clamp(0.0, S_MAX) - raw).detach();
         let x = self.x.clone() + s.clone() * h.clone().cos() * dt;
         let y = self.y.clone() + s.clone() * h.clone().sin() * dt;
         BikeTensor { x, y, h, s, k }

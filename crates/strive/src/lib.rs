@@ -55,3 +55,5 @@ pub mod cluster;
 pub mod metrics;
 pub mod baseline;
 pub mod generate;
+pub mod evaluate;
+pub mod report;

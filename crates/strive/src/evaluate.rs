@@ -1,0 +1,94 @@
+//! Traffic model prediction metrics (Tables 4.4/4.5): minADE/minFDE over K prior samples,
+//! environment collision rate (a predicted trajectory whose box is ever more than 5% off the
+//! drivable area) and vehicle collision rate (an agent whose box ever overlaps another's with
+//! IoU > 0.02), both over every agent of every scene and all K samples.
+
+use motionkit_core::backend::{Device, tensor};
+use motionkit_core::progress::Progress;
+use motionkit_core::rng::Rng;
+use motionkit_data::traffic::TrafficDataset;
+use serde::{Deserialize, Serialize};
+
+use crate::attack::Setup;
+use crate::batch::Batch;
+use crate::collision::{env_collision, first_collision};
+use crate::model::{StriveConfig, TrafficModel};
+
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct ModelEval {
+    pub model: String,
+    pub ade: f64,
+    pub fde: f64,
+    pub env_coll: f64,
+    pub veh_coll: f64,
+    pub scenes: usize,
+    pub agents: usize,
+    pub samples: usize,
+    pub seconds: f64,
+}
+
+#[allow(clippy::too_many_arguments)]
+pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &TrafficDataset, split: &str, n: usize, k: usize, seed: u64, device: &Device, progress: &mut dyn Progress) -> crate::Result<ModelEval> {
+    let t0 = std::time::Instant::now();
+    let scenes = ds.load_split(split)?;
+    let picked = crate::generate::pick_scenes(&scenes, n, seed);
+    let mut rng = Rng::derive(seed, 5150);
+    let (mut ade, mut fde, mut agents) = (0.0, 0.0, 0usize);
+    let (mut env, mut veh, mut trajs) = (0usize, 0usize, 0usize);
+    progress.start("eval-model", picked.len() as u64);
+    for chunk in picked.chunks(8) {
+        let batch = Batch::new(chunk, ds, cfg)?;
+        let setup = Setup::new(model, cfg, batch, device);
+        let bt = &setup.batch;
+        let (b, nn, l) = (bt.b, bt.n, cfg.latent);
+        let std: Vec<f32> = motionkit_core::backend::to_vec((setup.prior_logvar.clone() * 0.5).exp());
+        let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
+        for _ in 0..k {
+            let z: Vec<f32> = setup.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect();
+            let d = model.decode(&setup.ctx, tensor(z, [b * nn, l], device), &setup.inp, cfg, bt.future);
+            let st = setup.host_states(&d);
+            for bi in 0..b {
+                for i in 0..nn {
+                    if !bt.is_valid(bi, i) {
+                        continue;
+                    }
+                    let gt = &bt.future_states[bi][i];
+                    let errs: Vec<f64> = st[bi][i].iter().zip(gt).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).collect();
+                    let a = errs.iter().sum::<f64>() / errs.len() as f64;
+                    let f = *errs.last().unwrap();
+                    let e = &mut best[bi * nn + i];
+                    e.0 = e.0.min(a);
+                    e.1 = e.1.min(f);
+                    trajs += 1;
+                    let lw = (bt.length(bi, i), bt.width(bi, i));
+                    if env_collision(&bt.to_world(bi, &st[bi][i]), lw, &bt.maps[bi].raster) {
+                        env += 1;
+                    }
+                    let hit = (0..nn).any(|j| j != i && bt.is_valid(bi, j) && first_collision(&st[bi][i], lw, &st[bi][j], (bt.length(bi, j), bt.width(bi, j))).is_some());
+                    veh += hit as usize;
+                }
+            }
+        }
+        for (r, e) in best.iter().enumerate() {
+            if bt.valid[r] > 0.0 {
+                ade += e.0;
+                fde += e.1;
+                agents += 1;
+            }
+        }
+        progress.inc(chunk.len() as u64);
+    }
+    progress.finish();
+    let a = agents.max(1) as f64;
+    Ok(ModelEval {
+        model: name.to_string(),
+        ade: ade / a,
+        fde: fde / a,
+        env_coll: env as f64 / trajs.max(1) as f64,
+        veh_coll: veh as f64 / trajs.max(1) as f64,
+        scenes: picked.len(),
+        agents,
+        samples: k,
+        seconds: t0.elapsed().as_secs_f64(),
+    })
+}
