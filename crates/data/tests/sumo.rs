@@ -1,0 +1,147 @@
+//! SUMO conversion: network parsing, FCD reading, scene cutting, the committed sample.
+
+use std::path::{Path, PathBuf};
+
+use motionkit_data::roadnet::{MapRaster, RoadNet};
+use motionkit_data::sumo::{SumoConfig, cut_scenes, parse_fcd};
+use motionkit_data::traffic::{TrafficDataset, read_scenes};
+use motionkit_geometry::wrap_angle;
+
+fn fixture(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+#[test]
+fn network_parses_into_a_connected_lane_graph_and_rasterizes() {
+    let net = RoadNet::from_sumo_net(&fixture("small.net.xml")).unwrap();
+    assert!(net.lanes.len() > 40 && !net.junctions.is_empty(), "{} lanes", net.lanes.len());
+    // normal lanes lead somewhere through junction-internal lanes
+    let normal_with_succ = net.lanes.iter().filter(|l| !l.internal && !l.succ.is_empty()).count();
+    assert!(normal_with_succ > net.lanes.iter().filter(|l| !l.internal).count() / 2);
+    assert!(net.lanes.iter().filter(|l| l.internal).all(|l| l.succ.iter().all(|&s| s < net.lanes.len())));
+    let r = MapRaster::from_net(&net, 4.0, 10.0);
+    assert_eq!(r.grid.res, 0.25);
+    for l in &net.lanes {
+        let m = l.shape.len() / 2;
+        let p = if l.shape.len() > 1 { [(l.shape[m - 1][0] + l.shape[m][0]) / 2.0, (l.shape[m - 1][1] + l.shape[m][1]) / 2.0] } else { l.shape[0] };
+        assert!(r.drivable(p), "lane {} centre off the drivable area", l.id);
+    }
+    // JSON round trip
+    let dir = std::env::temp_dir().join(format!("mk_net_{}", std::process::id()));
+    net.save(&dir.join("n.json")).unwrap();
+    assert_eq!(RoadNet::load(&dir.join("n.json")).unwrap(), net);
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn fcd_becomes_consistent_scenes() {
+    let cfg = SumoConfig { warmup: 10.0, ..Default::default() };
+    let tracks = parse_fcd(&fixture("small.fcd.xml"), cfg.dt, cfg.warmup).unwrap();
+    assert!(tracks.len() > 20);
+    let scenes = cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3);
+    assert!(scenes.len() > 5, "{} scenes", scenes.len());
+    assert_eq!(cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3).len(), scenes.len());
+    let net = RoadNet::from_sumo_net(&fixture("small.net.xml")).unwrap();
+    let r = MapRaster::from_net(&net, 4.0, 10.0);
+    let (mut on, mut all, mut aligned, mut moving) = (0, 0, 0, 0);
+    for (_, s) in &scenes {
+        s.validate("test").unwrap();
+        assert_eq!(s.frames(), 16);
+        let e = s.vehicles[0].states[s.past - 1];
+        for v in &s.vehicles[1..] {
+            let p = v.states[s.past - 1];
+            assert!((p[0] - e[0]).hypot(p[1] - e[1]) <= cfg.radius + 1e-6);
+        }
+        for v in &s.vehicles {
+            for w in v.states.windows(2) {
+                all += 1;
+                on += r.drivable([w[0][0], w[0][1]]) as usize;
+                let d = [w[1][0] - w[0][0], w[1][1] - w[0][1]];
+                let dist = d[0].hypot(d[1]);
+                // displacement matches the speeds, and the heading points along it
+                assert!(dist <= w[0][3].max(w[1][3]) * 0.5 * 1.5 + 1.0, "jump {dist} in {}", s.id);
+                if dist > 2.0 {
+                    moving += 1;
+                    aligned += (wrap_angle(d[1].atan2(d[0]) - w[1][2]).abs() < 0.35) as usize;
+                }
+            }
+        }
+    }
+    assert!(on as f64 / all as f64 > 0.97, "box centres on the road: {on}/{all}");
+    assert!(moving > 50 && aligned as f64 / moving as f64 > 0.9, "heading follows motion: {aligned}/{moving}");
+}
+
+#[test]
+fn malformed_networks_are_clear_errors() {
+    let dir = std::env::temp_dir().join(format!("mk_badnet_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let cases = [
+        ("garbage.net.xml", "this is not xml <", "not a valid XML network file"),
+        ("root.net.xml", "<routes></routes>", "expected a SUMO <net>"),
+        ("noshape.net.xml", "<net><edge id=\"e\"><lane id=\"e_0\" index=\"0\"/></edge></net>", "lane `e_0`: no `shape`"),
+        ("badpt.net.xml", "<net><edge id=\"e\"><lane id=\"e_0\" shape=\"0,0 1;2\"/></edge></net>", "shape point `1;2`"),
+        ("width.net.xml", "<net><edge id=\"e\"><lane id=\"e_0\" width=\"-3\" shape=\"0,0 1,2\"/></edge></net>", "`width`=\"-3\""),
+        ("empty.net.xml", "<net></net>", "no lane open to road vehicles"),
+    ];
+    for (name, text, want) in cases {
+        let p = dir.join(name);
+        std::fs::write(&p, text).unwrap();
+        let e = RoadNet::from_sumo_net(&p).unwrap_err().to_string();
+        assert!(e.contains(name) && e.contains(want), "{name}: {e}");
+    }
+    let e = RoadNet::from_sumo_net(&dir.join("missing.net.xml")).unwrap_err().to_string();
+    assert!(e.contains("missing.net.xml") && e.contains("cannot read"), "{e}");
+    std::fs::remove_dir_all(dir).ok();
+}
+
+fn sample() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample")
+}
+
+#[test]
+fn committed_sample_is_valid_and_on_the_road() {
+    let ds = TrafficDataset::open(&sample()).unwrap();
+    let mut total = 0;
+    for split in ["train", "val", "test"] {
+        let scenes = ds.load_split(split).unwrap();
+        assert!(!scenes.is_empty(), "{split}");
+        total += scenes.len();
+        let (mut on, mut all) = (0, 0);
+        for s in scenes.iter().step_by(7) {
+            assert_eq!((s.past, s.future, s.dt), (4, 12, 0.5));
+            let m = ds.map(&s.map).unwrap();
+            for v in &s.vehicles {
+                all += 1;
+                let p = v.states[s.past - 1];
+                on += m.raster.drivable([p[0], p[1]]) as usize;
+            }
+        }
+        assert!(on as f64 / all as f64 > 0.97, "{split}: {on}/{all} vehicles on the road");
+    }
+    assert!(total > 1000);
+    let e = read_scenes(&sample().join("nope.jsonl")).unwrap_err().to_string();
+    assert!(e.contains("nope.jsonl"));
+    assert!(TrafficDataset::open(Path::new("/nonexistent")).is_err());
+}
+
+#[test]
+fn sumo_runs_are_deterministic_when_sumo_is_installed() {
+    if motionkit_data::sumo::check_tool("sumo").is_err() || motionkit_data::sumo::check_tool("netgenerate").is_err() {
+        eprintln!("SUMO is not installed; skipping the end-to-end SUMO run");
+        return;
+    }
+    let base = std::env::temp_dir().join(format!("mk_sumo_{}", std::process::id()));
+    let cfg = SumoConfig { duration: 60.0, warmup: 30.0, stride: 4, min_agents: 2, ..Default::default() };
+    let nets = vec![fixture("small.net.xml").display().to_string()];
+    let a = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {}).unwrap();
+    let b = motionkit_data::sumo::generate(&nets, None, &base.join("b"), &cfg, 5, |_| {}).unwrap();
+    assert!(a.scenes["train"] > 0);
+    for f in ["train.jsonl", "val.jsonl", "test.jsonl", "maps/small.json"] {
+        assert_eq!(std::fs::read(base.join("a").join(f)).unwrap(), std::fs::read(base.join("b").join(f)).unwrap(), "{f}");
+    }
+    assert_eq!(a.scenes, b.scenes);
+    // never overwrites
+    let e = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {}).unwrap_err().to_string();
+    assert!(e.contains("already holds a dataset"), "{e}");
+    std::fs::remove_dir_all(base).ok();
+}

@@ -1,0 +1,137 @@
+//! The traffic model, training with resume, the attack pipeline and its outputs, end to end on
+//! the committed sample with a tiny model.
+
+use std::path::{Path, PathBuf};
+
+use motionkit_core::backend::{cpu, tensor, to_vec};
+use motionkit_core::progress::Silent;
+use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
+use motionkit_data::traffic::TrafficDataset;
+use motionkit_geometry::Se2;
+use motionkit_strive::attack::AttackConfig;
+use motionkit_strive::collision::{env_penalty, env_targets};
+use motionkit_strive::generate::{Method, generate};
+use motionkit_strive::planner::PlannerSpec;
+use motionkit_strive::train::{TrainOpts, train};
+use motionkit_strive::{StriveConfig, load_model};
+
+fn sample() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample")
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mk_strive_{name}_{}", std::process::id()));
+    std::fs::remove_dir_all(&d).ok();
+    d
+}
+
+#[test]
+fn env_penalty_pushes_a_box_back_onto_the_road() {
+    // one lane along y = 0, 3.2 m wide: drivable for |y| < 1.6
+    let net = RoadNet {
+        name: "l".into(),
+        lanes: vec![Lane { id: "a_0".into(), edge: "a".into(), index: 0, internal: false, width: 3.2, speed: 10.0, cars: true, shape: vec![[-50.0, 0.0], [50.0, 0.0]], succ: vec![] }],
+        edges: vec![Edge { id: "a".into(), from: "x".into(), to: "y".into(), internal: false, lanes: vec![0] }],
+        junctions: vec![],
+    };
+    let r = MapRaster::from_net(&net, 4.0, 5.0);
+    let dev = cpu().autodiff();
+    // a car half off the road to the left (centre at y = 1.5), another fully on it
+    let traj = vec![0.0, 1.5, 1.0, 0.0, 10.0, 0.0, 1.0, 0.0];
+    let lw = vec![4.5, 1.8, 4.5, 1.8];
+    let tg = env_targets(&traj, [1, 2, 1], &[Se2::new(0.0, 0.0, 0.0)], &[&r], &lw, &[1.0, 1.0]);
+    assert_eq!(tg.partial, vec![1.0, 0.0]);
+    assert!(tg.points[1] > 1.6, "collision point on the off-road side: {:?}", tg.points);
+    let pos = tensor(vec![0.0, 1.5, 10.0, 0.0], [1, 2, 1, 2], &dev).require_grad();
+    let pen = env_penalty(pos.clone(), tensor(lw, [1, 2, 2], &dev), &tg, &dev);
+    let v = to_vec(pen.clone());
+    assert!(v[0] > 0.0 && v[1] == 0.0, "{v:?}");
+    let g = to_vec(pos.grad(&pen.sum().backward()).unwrap());
+    // descending the gradient moves the centre towards the road (-y), along x nothing
+    assert!(g[1] > 0.0 && g[0].abs() < 1e-6 && g[3] == 0.0, "{g:?}");
+}
+
+#[test]
+fn tiny_model_trains_resumes_exactly_and_attacks() {
+    let dev = cpu();
+    let cfg = StriveConfig::preset("tiny").unwrap();
+    let opts = TrainOpts { steps: 4, batch: 2, lr: 1e-3, seed: 3, val_every: 2, max_seconds: 0.0 };
+    let a = tmp("a");
+    let r = train(&sample(), cfg.clone(), opts.clone(), &a, false, &dev, &mut Silent).unwrap();
+    assert_eq!(r.state.step, 4);
+    assert!(r.state.history.iter().all(|h| h.2.is_finite()));
+    assert!(a.join("model.safetensors").exists() && a.join("loss.csv").exists());
+    // resume: 2 steps, then 2 more, equals 4 straight
+    let b = tmp("b");
+    train(&sample(), cfg.clone(), TrainOpts { steps: 2, ..opts.clone() }, &b, false, &dev, &mut Silent).unwrap();
+    let e = train(&sample(), cfg.clone(), opts.clone(), &b, false, &dev, &mut Silent).err().unwrap().to_string();
+    assert!(e.contains("--resume"), "{e}");
+    train(&sample(), cfg.clone(), opts.clone(), &b, true, &dev, &mut Silent).unwrap();
+    let wa = motionkit_core::checkpoint::read_weights(&a.join("model.safetensors")).unwrap().tensors;
+    let wb = motionkit_core::checkpoint::read_weights(&b.join("model.safetensors")).unwrap().tensors;
+    assert_eq!(wa.len(), wb.len());
+    for (k, (sa, va)) in &wa {
+        let (sb, vb) = &wb[k];
+        assert!(sa == sb && va == vb, "resumed weights differ in {k}");
+    }
+    // a checkpoint whose config does not match its weights is a clear error
+    let c = tmp("c");
+    std::fs::create_dir_all(&c).unwrap();
+    std::fs::copy(a.join("model.safetensors"), c.join("model.safetensors")).unwrap();
+    let small = toml::to_string(&StriveConfig::preset("small").unwrap()).unwrap();
+    std::fs::write(c.join("config.toml"), small).unwrap();
+    let e = load_model(&c, &dev).err().unwrap().to_string();
+    assert!(e.contains("model.safetensors") && e.contains("shape"), "{e}");
+
+    // attack: a handful of iterations on 2 scenes against each planner kind
+    let (model, mcfg) = load_model(&a, &dev.clone().autodiff()).unwrap();
+    let ds = TrafficDataset::open(&sample()).unwrap();
+    // every scene with a vehicle in front passes the feasibility test, so the pipeline runs
+    let acfg = AttackConfig { feasibility_radius: 1e6, ..AttackConfig::scaled(0.02) };
+    for (spec, method) in [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle)] {
+        let out = tmp(&format!("att_{spec}_{method:?}"));
+        let s = generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse(spec).unwrap(), method, 2, 2, 1, &out, &dev, &mut Silent).unwrap();
+        assert_eq!(s.rows.len(), 2);
+        assert!(s.rows.iter().any(|r| r.status != "filtered"), "{spec}: every scene was filtered");
+        for r in &s.rows {
+            assert!(["collision", "no_collision", "filtered"].contains(&r.status.as_str()), "{}", r.status);
+            let j: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("scenarios").join(format!("{}.json", r.id))).unwrap()).unwrap();
+            for k in ["N", "dt", "map", "lw", "sem", "past", "fut_init", "fut_adv", "fut_internal_ego", "fut_sol", "attack_agt", "attack_t", "z_adv", "z_sol", "z_prior"] {
+                assert!(j.get(k).is_some(), "{spec}: field {k} missing");
+            }
+            assert_eq!(j["past"][0].as_array().unwrap().len(), 4);
+            assert_eq!(j["fut_init"][0].as_array().unwrap().len(), 12);
+            let png = image::open(out.join("img").join(format!("{}.png", r.id))).unwrap();
+            assert!(png.width() >= 420);
+        }
+        assert!(std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters"));
+        // never overwrites a finished run
+        let e = generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse(spec).unwrap(), method, 2, 2, 1, &out, &dev, &mut Silent).err().unwrap().to_string();
+        assert!(e.contains("already holds"), "{e}");
+    }
+    // a crashing external planner fails its scenarios with the reason; the run still finishes
+    let out = tmp("att_exec");
+    let spec = PlannerSpec::Exec { cmd: "echo broken >&2; exit 1".into(), timeout_s: 5.0 };
+    let s = generate(&model, &mcfg, &acfg, &ds, "test", &spec, Method::Strive, 2, 2, 1, &out, &dev, &mut Silent).unwrap();
+    assert!(s.rows.iter().any(|r| r.status != "filtered"));
+    for r in s.rows.iter().filter(|r| r.status != "filtered") {
+        assert_eq!(r.status, "failed");
+        assert!(r.reason.as_ref().unwrap().contains("broken"), "{:?}", r.reason);
+    }
+    assert!(out.join("summary.json").exists());
+    // the same seed gives the same scenarios
+    let o1 = tmp("det1");
+    let o2 = tmp("det2");
+    for o in [&o1, &o2] {
+        generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse("replay").unwrap(), Method::Strive, 2, 2, 9, o, &dev, &mut Silent).unwrap();
+    }
+    let ids: Vec<_> = std::fs::read_dir(o1.join("scenarios")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    for id in ids {
+        let strip = |p: PathBuf| {
+            let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+            v.as_object_mut().unwrap().remove("seconds");
+            v
+        };
+        assert_eq!(strip(o1.join("scenarios").join(&id)), strip(o2.join("scenarios").join(&id)));
+    }
+}
