@@ -29,6 +29,9 @@ pub enum StriveCmd {
     /// collision scenarios of a `strive attack --planner rule` run, and add the learned and the
     /// oracle accident-mode switch. Writes table43.{md,json} and the tuned planner configs.
     Tune(TuneArgs),
+    /// Speed: the traffic model's training step (compare with bench/pytorch/strive_model.py)
+    /// and seconds per generated scenario, one per batch against --batch together.
+    Bench(BenchArgs),
     /// Draw scenes of a dataset (map layers, past in grey, recorded future) as PNGs.
     Show(ShowArgs),
 }
@@ -172,6 +175,26 @@ pub struct TuneArgs {
     regular: usize,
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Scenes per throughput measurement.
+    #[arg(long, default_value_t = 8)]
+    scenes: usize,
+    /// Scenes optimized together in the batched measurement.
+    #[arg(long, default_value_t = 8)]
+    batch: usize,
+    /// Fraction of the reference iteration counts used in the throughput runs.
+    #[arg(long, default_value_t = 0.25)]
+    iters: f64,
+    /// Planners to measure against.
+    #[arg(long, default_value = "replay,rule")]
+    planners: String,
 }
 
 /// The shipped traffic model (see models/README.md).
@@ -373,6 +396,28 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
             }
             println!("{}", table43_md(&rows));
             println!("tuned on {} regular and {} challenging scenarios in {:.0} s; wrote {}", regular.len(), challenging.len(), t.elapsed().as_secs_f64(), a.out.display());
+            Ok(())
+        }
+        StriveCmd::Bench(a) => {
+            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
+            let adev = ctx.device.clone().autodiff();
+            let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &adev)?;
+            let ms = motionkit_strive::bench::model_step_ms(&model, &cfg, &ds, &ctx.device, 10)?;
+            println!("bench strive_model_b8_fwd_bwd          median_ms={ms:>9.3}  ({} threads)", motionkit_core::backend::threads());
+            let acfg = motionkit_strive::attack::AttackConfig::scaled(a.iters);
+            for p in a.planners.split(',') {
+                let spec = motionkit_strive::planner::PlannerSpec::parse(p).map_err(|e| anyhow::anyhow!(e))?;
+                let (one, n1) = motionkit_strive::bench::attack_seconds(&model, &cfg, &acfg, &ds, &spec, a.scenes, 1, &ctx.device)?;
+                let (many, n2) = motionkit_strive::bench::attack_seconds(&model, &cfg, &acfg, &ds, &spec, a.scenes, a.batch, &ctx.device)?;
+                println!(
+                    "attack vs {p:<7} (iterations x{:.2}): batch 1: {one:.2} s/scenario ({:.1}/min, {n1} optimized); batch {}: {many:.2} s/scenario ({:.1}/min, {n2} optimized); speed-up {:.2}x",
+                    a.iters,
+                    60.0 / one,
+                    a.batch,
+                    60.0 / many,
+                    one / many
+                );
+            }
             Ok(())
         }
         StriveCmd::Show(a) => {

@@ -57,3 +57,4 @@ pub mod baseline;
 pub mod generate;
 pub mod evaluate;
 pub mod report;
+pub mod bench;
