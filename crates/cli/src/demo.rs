@@ -23,10 +23,65 @@ pub struct DemoArgs {
     /// Denoising steps (strided sampling keeps the demo under a minute on a laptop CPU).
     #[arg(long, default_value_t = 20)]
     steps: usize,
+    /// STRIVE traffic model checkpoint (for the attack part of the demo).
+    #[arg(long, default_value = crate::strive::DEFAULT_CKPT)]
+    strive_ckpt: PathBuf,
+    /// Skip the TRACE part.
+    #[arg(long)]
+    no_trace: bool,
+    /// Skip the STRIVE part.
+    #[arg(long)]
+    no_strive: bool,
 }
 
 pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    if !a.no_trace {
+        trace_demo(&a, ctx)?;
+    }
+    if !a.no_strive {
+        strive_demo(&a, ctx)?;
+    }
+    println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// One STRIVE attack on a sample scene against the rule-based planner.
+fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let s = Instant::now();
+    let adev = ctx.device.clone().autodiff();
+    let (model, cfg) = motionkit_strive::load_model(&a.strive_ckpt, &adev)
+        .map_err(|e| anyhow::anyhow!("{e} (the shipped traffic model lives in models/strive-small; pass --strive-ckpt to use another)"))?;
+    let ds = motionkit_data::traffic::TrafficDataset::open(std::path::Path::new(crate::strive::DEFAULT_DATA))?;
+    let scenes = ds.load_split("test")?;
+    let spec = motionkit_strive::planner::PlannerSpec::parse("rule").map_err(anyhow::Error::msg)?;
+    let acfg = motionkit_strive::attack::AttackConfig::default();
+    // the first scenes of the seeded order that pass the feasibility test, one batch
+    let picked = motionkit_strive::generate::pick_scenes(&scenes, 4, ctx.seed);
+    let out = motionkit_strive::attack::attack_batch(&model, &cfg, &acfg, &picked, &ds, &spec, ctx.seed, &ctx.device, &mut ctx.progress())?;
+    let dir = a.out.join("strive");
+    std::fs::create_dir_all(&dir)?;
+    let mut shown = 0;
+    for sc in out.scenarios.iter().filter(|s| s.status != "filtered") {
+        let map = ds.map(&sc.map)?;
+        let p = dir.join(format!("{}.png", sc.id));
+        motionkit_strive::render::scenario_picture(&map.raster, sc).save_png(&p)?;
+        motionkit_core::checkpoint::write_atomic(&dir.join(format!("{}.json", sc.id)), &serde_json::to_vec_pretty(sc)?)?;
+        let what = match (sc.attack_t, sc.solution_found) {
+            (Some(t), Some(f)) => format!("the planner collides at {:.1} s; solution {}", (t + 1) as f64 * sc.dt, if f { "found" } else { "not found" }),
+            _ => format!("{}", sc.status),
+        };
+        println!("strive: scene {} ({} vehicles) vs rule planner: {what} -> {}", sc.id, sc.n, p.display());
+        shown += 1;
+    }
+    if shown == 0 {
+        println!("strive: none of the {} demo scenes passed the feasibility test (try another --seed)", picked.len());
+    }
+    println!("strive: {} scenes optimized together in {:.1} s", picked.len(), s.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)
         .map_err(|e| anyhow::anyhow!("{e} (the shipped model lives in models/trace-small; pass --ckpt to use another)"))?;
     let mut oc = OrcaConfig::maps();
@@ -58,6 +113,5 @@ pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let p = a.out.join("rollout.gif");
     motionkit_viz::save_gif(&p, &frames, 10)?;
     println!("closed loop: {} re-plans over {:.0} s in {:.1} s -> {}", hist.len(), duration as f64 * sc.dt, s.elapsed().as_secs_f64(), p.display());
-    println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
     Ok(())
 }

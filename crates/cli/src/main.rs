@@ -38,8 +38,9 @@ pub struct Cli {
 
 #[derive(Subcommand, Debug)]
 pub enum Command {
-    /// Sample guided pedestrian crowds on a fresh ORCA scene with the shipped TRACE model and
-    /// write the pictures (unguided.png, guided.png, rollout.gif) to out/demo.
+    /// Sample guided pedestrian crowds on a fresh ORCA scene with the shipped TRACE model
+    /// (unguided.png, guided.png, rollout.gif), then attack the rule-based planner on sample
+    /// traffic scenes with the shipped STRIVE model (strive/*.png, *.json); all in out/demo.
     Demo(demo::DemoArgs),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,

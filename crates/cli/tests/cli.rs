@@ -115,3 +115,43 @@ fn end_to_end_and_bad_input() {
     one_line_error(&err);
     assert!(err.contains("eth.txt") && err.contains("line 2"), "{err}");
 }
+
+#[test]
+fn strive_commands_explain_themselves_and_fail_clearly() {
+    let (c, out, _) = run(&["strive", "--help"]);
+    assert_eq!(c, 0);
+    for w in ["data", "train", "eval-model", "attack", "report", "tune", "bench", "show"] {
+        assert!(out.contains(w), "strive --help mentions {w}");
+    }
+    let (c, out, _) = run(&["strive", "attack", "--help"]);
+    assert_eq!(c, 0);
+    assert!(out.contains("exec:COMMAND") && out.contains("--scenes"));
+    // bad planner spec, missing network, missing checkpoint, a file that is not a traffic dataset
+    let out_dir = tmp("strive-bad");
+    let o = out_dir.display().to_string();
+    let (c, _, err) = run(&["strive", "attack", "--planner", "magic", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("unknown planner `magic`"), "{err}");
+    let (c, _, err) = run(&["strive", "data", "sumo", "--net", "/nonexistent/x.net.xml", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("/nonexistent/x.net.xml"), "{err}");
+    let (c, _, err) = run(&["strive", "attack", "--ckpt", "/nonexistent/ckpt", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("/nonexistent/ckpt"), "{err}");
+    let (c, _, err) = run(&["strive", "train", "--data", "/tmp", "--config", "tiny", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("maps/"), "{err}");
+    let (c, _, err) = run(&["strive", "train", "--config", "huge", "--out", &o]);
+    assert_eq!(c, 1);
+    assert!(err.contains("--config"), "{err}");
+    // show draws sample scenes
+    let (c, out, err) = run(&["strive", "show", "--scenes", "1", "--out", &o]);
+    assert_eq!(c, 0, "{err}");
+    let png = out.lines().next().unwrap().trim().to_string();
+    assert!(image::open(&png).unwrap().width() == 512);
+    let _ = std::fs::remove_dir_all(out_dir);
+}

@@ -83,8 +83,9 @@ pub fn generate(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<Summary> {
-    if out.join("summary.json").exists() {
-        return Err(StriveError::Usage(format!("{}: already holds generated scenarios (summary.json); choose another --out", out.display())));
+    let has_scenarios = std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
+    if out.join("summary.json").exists() || has_scenarios {
+        return Err(StriveError::Usage(format!("{}: already holds generated scenarios; choose another --out (nothing was overwritten)", out.display())));
     }
     let all = ds.load_split(split)?;
     let scenes = pick_scenes(&all, n, seed);
