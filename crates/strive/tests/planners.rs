@@ -150,3 +150,19 @@ fn failing_external_planners_give_clear_errors() {
     assert!(PlannerSpec::parse("magic").unwrap_err().contains("unknown planner"));
     assert!(PlannerSpec::parse("rule:/nonexistent.toml").unwrap_err().contains("/nonexistent.toml"));
 }
+
+#[test]
+fn the_example_rule_config_is_the_default_and_bad_configs_are_named() {
+    let p = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/planners/rule.toml"));
+    let c = motionkit_strive::planner::rule::RuleConfig::load(p).unwrap();
+    assert_eq!(c, motionkit_strive::planner::rule::RuleConfig::default());
+    let dir = std::env::temp_dir().join(format!("mk_rulecfg_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "[regular]\nsmax = -1.0\naccmax = 3.0\nwmin = 0.7\nwfac = 0.05\npmax = 0.1\n").unwrap();
+    let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err();
+    assert!(e.contains("bad.toml") && e.contains("smax"), "{e}");
+    std::fs::write(&bad, "horizn = 3\n").unwrap();
+    let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err();
+    assert!(e.contains("bad.toml") && e.contains("horizn"), "{e}");
+}
