@@ -524,31 +524,13 @@ impl MapRaster {
     }
 
     fn fill(&mut self, poly: &Polygon, bit: u8) {
-        let (lo, hi) = poly.bounds();
-        let g = self.grid;
-        let r1 = g.world_to_pixel(lo)[1];
-        let r0 = g.world_to_pixel(hi)[1];
-        let clampr = |v: f64| (v.floor().max(0.0) as usize).min(g.height);
-        let n = poly.points.len();
-        let mut xs: Vec<f64> = Vec::new();
-        for row in clampr(r0)..(clampr(r1) + 1).min(g.height) {
-            let y = g.center(row, 0)[1];
-            xs.clear();
-            for i in 0..n {
-                let (a, b) = (poly.points[i], poly.points[(i + 1) % n]);
-                if (a[1] > y) != (b[1] > y) {
-                    xs.push(a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1]));
-                }
+        let w = self.grid.width;
+        let data = &mut self.data;
+        motionkit_geometry::raster::polygon_spans(&self.grid, poly, |row, c0, c1| {
+            for v in &mut data[row * w + c0..row * w + c1] {
+                *v |= bit;
             }
-            xs.sort_by(|a, b| a.total_cmp(b));
-            for pair in xs.chunks_exact(2) {
-                let start = ((pair[0] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize;
-                let end = ((pair[1] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize;
-                for col in start..end.min(g.width) {
-                    self.data[row * g.width + col] |= bit;
-                }
-            }
-        }
+        });
     }
 
     /// Layer bits at a world point (0 outside the raster).

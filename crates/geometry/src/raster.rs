@@ -60,6 +60,36 @@ impl Grid {
     }
 }
 
+/// Visit the pixels of `grid` whose centres lie inside `poly` as row spans `f(row, col0, col1)`
+/// (columns `col0..col1`), by scanline crossings at pixel-centre heights.
+pub fn polygon_spans(g: &Grid, poly: &Polygon, mut f: impl FnMut(usize, usize, usize)) {
+    let (lo, hi) = poly.bounds();
+    let r1 = g.world_to_pixel(lo)[1];
+    let r0 = g.world_to_pixel(hi)[1];
+    let clampr = |v: f64| (v.floor().max(0.0) as usize).min(g.height);
+    let n = poly.points.len();
+    let mut xs: Vec<f64> = Vec::new();
+    for row in clampr(r0)..(clampr(r1) + 1).min(g.height) {
+        let y = g.center(row, 0)[1];
+        xs.clear();
+        for i in 0..n {
+            let (a, b) = (poly.points[i], poly.points[(i + 1) % n]);
+            if (a[1] > y) != (b[1] > y) {
+                xs.push(a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1]));
+            }
+        }
+        xs.sort_by(|a, b| a.total_cmp(b));
+        for pair in xs.chunks_exact(2) {
+            // pixel centres x_c = x0 + (col + .5) res within [pair0, pair1)
+            let start = ((pair[0] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize;
+            let end = (((pair[1] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize).min(g.width);
+            if start < end {
+                f(row, start, end);
+            }
+        }
+    }
+}
+
 /// A single-layer raster of `u8` values (row-major).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Raster {
@@ -83,32 +113,9 @@ impl Raster {
 
     /// Set every pixel whose centre lies inside `poly` to `value`.
     pub fn fill_polygon(&mut self, poly: &Polygon, value: u8) {
-        let (lo, hi) = poly.bounds();
-        let g = self.grid;
-        let r1 = g.world_to_pixel(lo)[1];
-        let r0 = g.world_to_pixel(hi)[1];
-        let clampr = |v: f64| (v.floor().max(0.0) as usize).min(g.height);
-        let n = poly.points.len();
-        for row in clampr(r0)..(clampr(r1) + 1).min(g.height) {
-            // scanline at the pixel-centre height: crossings of polygon edges
-            let y = g.center(row, 0)[1];
-            let mut xs: Vec<f64> = Vec::new();
-            for i in 0..n {
-                let (a, b) = (poly.points[i], poly.points[(i + 1) % n]);
-                if (a[1] > y) != (b[1] > y) {
-                    xs.push(a[0] + (y - a[1]) * (b[0] - a[0]) / (b[1] - a[1]));
-                }
-            }
-            xs.sort_by(|a, b| a.total_cmp(b));
-            for pair in xs.chunks_exact(2) {
-                // pixel centres x_c = x0 + (col + .5) res within [pair0, pair1)
-                let start = ((pair[0] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize;
-                let end = ((pair[1] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize;
-                for col in start..end.min(g.width) {
-                    self.data[row * g.width + col] = value;
-                }
-            }
-        }
+        let w = self.grid.width;
+        let data = &mut self.data;
+        polygon_spans(&self.grid, poly, |row, c0, c1| data[row * w + c0..row * w + c1].fill(value));
     }
 
     /// Fraction of pixels equal to `value`.

@@ -160,6 +160,39 @@ pub struct Scenario {
     pub seconds: f64,
 }
 
+impl Scenario {
+    /// The vehicle metadata and past of scene slot `b` of a batch; optimization results unset.
+    pub fn skeleton(sc: &TrafficScene, bt: &Batch, b: usize, planner: String, status: (String, Option<String>), fut_init: Vec<Vec<State>>, z_prior: Vec<Vec<f32>>) -> Scenario {
+        let slots: Vec<usize> = bt.slots[b].iter().copied().filter(|&s| s != usize::MAX).collect();
+        Scenario {
+            id: sc.id.clone(),
+            map: sc.map.clone(),
+            planner,
+            status: status.0,
+            reason: status.1,
+            dt: sc.dt,
+            n: slots.len(),
+            vehicle_ids: slots.iter().map(|&s| sc.vehicles[s].id.clone()).collect(),
+            lw: slots.iter().map(|&s| [sc.vehicles[s].length, sc.vehicles[s].width]).collect(),
+            sem: slots.iter().map(|&s| format!("{:?}", sc.vehicles[s].class).to_lowercase()).collect(),
+            past: slots.iter().map(|&s| sc.vehicles[s].states[..sc.past].to_vec()).collect(),
+            fut_init,
+            fut_adv: None,
+            fut_internal_ego: None,
+            fut_sol: None,
+            attack_agt: None,
+            attack_t: None,
+            solution_found: None,
+            z_adv: None,
+            z_sol: None,
+            z_prior,
+            nll_attacker: None,
+            adv_iters: 0,
+            seconds: 0.0,
+        }
+    }
+}
+
 /// Adam on host vectors (the latents are small).
 pub(crate) struct Adam {
     m: Vec<f32>,
@@ -659,33 +692,19 @@ pub fn attack_batch(
             }
             f
         });
-        let solution = done[bi].map(|_| solution_ok(bt, bi, &sol_states[bi]));
-        out.push(Scenario {
-            id: sc.id.clone(),
-            map: sc.map.clone(),
-            planner: spec.name(),
-            status: st,
-            reason,
-            dt: sc.dt,
-            n: nv_b,
-            vehicle_ids: slots.iter().map(|&s| sc.vehicles[s].id.clone()).collect(),
-            lw: slots.iter().map(|&s| [sc.vehicles[s].length, sc.vehicles[s].width]).collect(),
-            sem: slots.iter().map(|&s| format!("{:?}", sc.vehicles[s].class).to_lowercase()).collect(),
-            past: slots.iter().map(|&s| sc.vehicles[s].states[..sc.past].to_vec()).collect(),
-            fut_init,
-            fut_adv,
-            fut_internal_ego: optimized.then(|| bt.to_world(bi, &adv_states[bi][0])),
-            fut_sol: done[bi].map(|_| world(&sol_states[bi])),
-            attack_agt: done[bi].map(|c| c.0),
-            attack_t: done[bi].map(|c| c.1),
-            solution_found: solution,
-            z_adv: optimized.then(|| zrows(&z_adv)),
-            z_sol: done[bi].map(|_| zrows(&z_sol)),
-            z_prior: zrows(&setup.prior_mean_host),
-            nll_attacker: done[bi].map(|c| nll_adv[bi * n + c.0] as f64),
-            adv_iters: iters_used[bi],
-            seconds: secs,
-        });
+        let mut s = Scenario::skeleton(sc, bt, bi, spec.name(), (st, reason), fut_init, zrows(&setup.prior_mean_host));
+        s.fut_adv = fut_adv;
+        s.fut_internal_ego = optimized.then(|| bt.to_world(bi, &adv_states[bi][0]));
+        s.fut_sol = done[bi].map(|_| world(&sol_states[bi]));
+        s.attack_agt = done[bi].map(|c| c.0);
+        s.attack_t = done[bi].map(|c| c.1);
+        s.solution_found = done[bi].map(|_| solution_ok(bt, bi, &sol_states[bi]));
+        s.z_adv = optimized.then(|| zrows(&z_adv));
+        s.z_sol = done[bi].map(|_| zrows(&z_sol));
+        s.nll_attacker = done[bi].map(|c| nll_adv[bi * n + c.0] as f64);
+        s.adv_iters = iters_used[bi];
+        s.seconds = secs;
+        out.push(s);
     }
     Ok(AttackOutcome { scenarios: out })
 }

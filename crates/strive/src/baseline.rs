@@ -292,32 +292,18 @@ pub fn bicycle_batch(
         if let Some(Ok(p)) = &plan0[bi] {
             fut_init[0] = bt.to_world(bi, p);
         }
-        out.push(Scenario {
-            id: sc.id.clone(),
-            map: sc.map.clone(),
-            planner: spec.name(),
-            status: st,
-            reason,
-            dt: sc.dt,
-            n: nv,
-            vehicle_ids: slots.iter().map(|&s| sc.vehicles[s].id.clone()).collect(),
-            lw: slots.iter().map(|&s| [sc.vehicles[s].length, sc.vehicles[s].width]).collect(),
-            sem: slots.iter().map(|&s| format!("{:?}", sc.vehicles[s].class).to_lowercase()).collect(),
-            past: slots.iter().map(|&s| sc.vehicles[s].states[..sc.past].to_vec()).collect(),
-            fut_init,
-            fut_adv: optimized.then(|| world(&states[bi])),
-            fut_internal_ego: None,
-            fut_sol: done[bi].map(|_| world(&sol_states[bi])),
-            attack_agt: done[bi].map(|c| c.0),
-            attack_t: done[bi].map(|c| c.1),
-            solution_found: done[bi].map(|_| solution_ok(bt, bi, &sol_states[bi])),
-            z_adv: done[bi].map(|_| zrows(&z)),
-            z_sol: done[bi].map(|_| zrows(&z_sol)),
-            z_prior: zrows(&setup.prior_mean_host),
-            nll_attacker: done[bi].map(|c| nll[bi * n + c.0] as f64),
-            adv_iters: used[bi],
-            seconds: secs,
-        });
+        let mut sc_out = Scenario::skeleton(sc, bt, bi, spec.name(), (st, reason), fut_init, zrows(&setup.prior_mean_host));
+        sc_out.fut_adv = optimized.then(|| world(&states[bi]));
+        sc_out.fut_sol = done[bi].map(|_| world(&sol_states[bi]));
+        sc_out.attack_agt = done[bi].map(|c| c.0);
+        sc_out.attack_t = done[bi].map(|c| c.1);
+        sc_out.solution_found = done[bi].map(|_| solution_ok(bt, bi, &sol_states[bi]));
+        sc_out.z_adv = done[bi].map(|_| zrows(&z));
+        sc_out.z_sol = done[bi].map(|_| zrows(&z_sol));
+        sc_out.nll_attacker = done[bi].map(|c| nll[bi * n + c.0] as f64);
+        sc_out.adv_iters = used[bi];
+        sc_out.seconds = secs;
+        out.push(sc_out);
     }
     Ok(out)
 }
