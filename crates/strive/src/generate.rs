@@ -149,8 +149,44 @@ pub fn generate(
         rows,
     };
     write_atomic(&out.join("summary.json"), &serde_json::to_vec_pretty(&summary).expect("summary serializes"))?;
+    histogram(&summary, &centres).save_png(&out.join("clusters.png"))?;
     write_atomic(&out.join("index.html"), html(&summary, &centres).as_bytes())?;
     Ok(summary)
+}
+
+/// Bar chart of scenarios per cluster: solvable (green) and unsolvable (red), as Fig. 4.6.
+pub fn histogram(s: &Summary, centres: &[[f64; 4]]) -> motionkit_viz::Canvas {
+    use motionkit_geometry::Polygon;
+    use motionkit_viz::{Canvas, Rgb, View};
+    let (w, h) = (640usize, 300usize);
+    let mut c = Canvas::new(View::new([0.0, 0.0], [w as f64, h as f64], w, h), Rgb(255, 255, 255));
+    let counts: Vec<(usize, usize)> = (0..centres.len())
+        .map(|k| {
+            let m: Vec<&SummaryRow> = s.rows.iter().filter(|r| r.cluster == Some(k)).collect();
+            (m.iter().filter(|r| r.solution_found == Some(true)).count(), m.len())
+        })
+        .collect();
+    let max = counts.iter().map(|c| c.1).max().unwrap_or(1).max(1) as f64;
+    let bw = (w as f64 - 40.0) / centres.len().max(1) as f64;
+    let rect = |x0: f64, y0: f64, x1: f64, y1: f64| Polygon::new(vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]]);
+    for (k, (solved, total)) in counts.iter().enumerate() {
+        let x0 = 20.0 + k as f64 * bw + 4.0;
+        let x1 = x0 + bw - 8.0;
+        let base = 70.0;
+        let hs = (h as f64 - 100.0) * *solved as f64 / max;
+        let ht = (h as f64 - 100.0) * *total as f64 / max;
+        c.fill_polygon(&rect(x0, base, x1, base + hs), Rgb(60, 170, 80), 1.0);
+        c.fill_polygon(&rect(x0, base + hs, x1, base + ht), Rgb(210, 60, 60), 1.0);
+        let px = c.view.px([x0, base]);
+        let lab = label(&centres[k]);
+        for (li, part) in lab.split([' ', ',']).filter(|p| !p.is_empty()).enumerate() {
+            c.text(px[0] as i64, px[1] as i64 + 4 + 10 * li as i64, part, Rgb(0, 0, 0), 1);
+        }
+        let top = c.view.px([x0, base + ht]);
+        c.text(top[0] as i64, top[1] as i64 - 10, &format!("{total}"), Rgb(0, 0, 0), 1);
+    }
+    c.text(8, 6, &format!("collision clusters vs {} (green: solvable, red: not)", s.planner), Rgb(0, 0, 0), 1);
+    c
 }
 
 fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
@@ -176,6 +212,7 @@ fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
         rows.push(vec![c.to_string(), label(centre).to_string(), members.len().to_string(), solved.to_string(), bar]);
     }
     page.table(&["cluster".into(), "label".into(), "scenarios".into(), "solvable".into(), "histogram".into()], &rows);
+    page.image_grid(&[("clusters.png".to_string(), "scenarios per cluster".to_string())], 640);
     page.heading(2, "Scenarios");
     let imgs: Vec<(String, String)> = s
         .rows

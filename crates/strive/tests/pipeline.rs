@@ -105,6 +105,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
             assert!(png.width() >= 420);
         }
         assert!(std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters"));
+        assert!(image::open(out.join("clusters.png")).is_ok());
         // never overwrites a finished run
         let e = generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse(spec).unwrap(), method, 2, 2, 1, &out, &dev, &mut Silent).err().unwrap().to_string();
         assert!(e.contains("already holds"), "{e}");
