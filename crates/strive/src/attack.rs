@@ -476,23 +476,57 @@ pub fn attack_batch(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<AttackOutcome> {
+    // 1. feasibility on the whole batch; only the scenes that pass are optimized (together)
+    let t0 = Instant::now();
+    let dev = device.clone().autodiff();
+    let setup = Setup::new(model, cfg, Batch::new(scenes, ds, cfg)?, &dev);
+    let mut rng = Rng::derive(seed, 4242);
+    let feas = feasible(&setup, &mut rng, acfg.feasibility_samples, acfg.feasibility_radius);
+    let kept: Vec<&TrafficScene> = scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
+    let mut inner = if kept.is_empty() { vec![] } else { attack_feasible(model, cfg, acfg, &kept, ds, spec, device, progress)?.scenarios }.into_iter();
+    let feas_secs = t0.elapsed().as_secs_f64() / scenes.len() as f64;
+    let mut out = vec![];
+    for (bi, f) in feas.iter().enumerate() {
+        if *f {
+            let mut s = inner.next().expect("one result per kept scene");
+            s.seconds += feas_secs;
+            out.push(s);
+        } else {
+            let sc = scenes[bi];
+            let bt = &setup.batch;
+            let fut_init = (0..bt.slots[bi].iter().filter(|&&s| s != usize::MAX).count()).map(|i| bt.to_world(bi, &bt.future_states[bi][i])).collect();
+            let l = cfg.latent;
+            let zp = (0..bt.n).filter(|&i| bt.is_valid(bi, i)).map(|i| setup.prior_mean_host[(bi * bt.n + i) * l..(bi * bt.n + i + 1) * l].to_vec()).collect();
+            let reason = "no vehicle that starts in front of the ego and moves comes within 10 m of it in the prior samples".to_string();
+            let mut s = Scenario::skeleton(sc, bt, bi, spec.name(), ("filtered".into(), Some(reason)), fut_init, zp);
+            s.seconds = feas_secs;
+            out.push(s);
+        }
+    }
+    Ok(AttackOutcome { scenarios: out })
+}
+
+/// Steps 2-4 on scenes that passed the feasibility test, optimized together.
+#[allow(clippy::too_many_arguments)]
+fn attack_feasible(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    acfg: &AttackConfig,
+    scenes: &[&TrafficScene],
+    ds: &TrafficDataset,
+    spec: &PlannerSpec,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> crate::Result<AttackOutcome> {
     let t0 = Instant::now();
     let dev = device.clone().autodiff();
     let batch = Batch::new(scenes, ds, cfg)?;
     let setup = Setup::new(model, cfg, batch, &dev);
     let bt = &setup.batch;
     let (b, n, l) = (bt.b, bt.n, cfg.latent);
-    let mut rng = Rng::derive(seed, 4242);
     let mut planners: Vec<Box<dyn Planner>> = (0..b).map(|_| spec.build()).collect();
     let closed = planners[0].closed_loop();
     let mut status: Vec<Option<(String, Option<String>)>> = vec![None; b];
-    // 1. feasibility
-    let feas = feasible(&setup, &mut rng, acfg.feasibility_samples, acfg.feasibility_radius);
-    for (bi, f) in feas.iter().enumerate() {
-        if !f {
-            status[bi] = Some(("filtered".into(), Some("no moving vehicle in front comes within 10 m of the ego in 20 prior samples".into())));
-        }
-    }
     let recorded: Vec<Vec<Vec<State>>> = bt.future_states.clone();
     // initial planner rollout in the unmodified scene
     let eps: Vec<Option<Episode>> = (0..b).map(|bi| status[bi].is_none().then(|| episode(&setup, scenes, ds, bi, &recorded[bi]))).collect();
