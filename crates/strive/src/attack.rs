@@ -53,6 +53,8 @@ pub struct AttackConfig {
     pub adv_lr: f64,
     pub sol_iters: usize,
     pub sol_lr: f64,
+    /// Bicycle baseline against a closed-loop planner: finite-difference iterations.
+    pub fd_iters: usize,
     pub w_match: f64,
     pub w_match_prior: f64,
     pub w_adv: f64,
@@ -79,6 +81,7 @@ impl Default for AttackConfig {
             adv_lr: 0.05,
             sol_iters: 200,
             sol_lr: 0.05,
+            fd_iters: 20,
             w_match: 10.0,
             w_match_prior: 0.1,
             w_adv: 2.0,
@@ -104,6 +107,7 @@ impl AttackConfig {
             adv_iters_open: s(d.adv_iters_open),
             adv_iters_closed: s(d.adv_iters_closed),
             sol_iters: s(d.sol_iters),
+            fd_iters: s(d.fd_iters),
             feasibility_samples: s(d.feasibility_samples),
             ..d
         }

@@ -25,8 +25,6 @@ use crate::planner::{Planner, PlannerSpec, State};
 pub const W_ACCEL: f64 = 0.1;
 /// Finite-difference step for closed-loop planners.
 pub const FD_STEP: f64 = 0.05;
-/// Iterations with finite differences (closed loop): each costs `4 T` planner rollouts.
-pub const FD_ITERS: usize = 20;
 
 struct Problem {
     b: usize,
@@ -186,7 +184,7 @@ pub fn bicycle_batch(
     let mut u = vec![0.0f32; b * t * 2];
     let mut done: Vec<Option<(usize, usize)>> = vec![None; b];
     let mut adam = Adam::new(u.len(), acfg.adv_lr);
-    let iters = if closed { FD_ITERS } else { acfg.adv_iters_open };
+    let iters = if closed { acfg.fd_iters } else { acfg.adv_iters_open };
     let mut used = vec![0; b];
     progress.start("bicycle", iters as u64);
     for it in 0..=iters {

@@ -88,7 +88,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let ds = TrafficDataset::open(&sample()).unwrap();
     // every scene with a vehicle in front passes the feasibility test, so the pipeline runs
     let acfg = AttackConfig { feasibility_radius: 1e6, ..AttackConfig::scaled(0.02) };
-    for (spec, method) in [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle)] {
+    for (spec, method) in [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle), ("rule", Method::Bicycle)] {
         let out = tmp(&format!("att_{spec}_{method:?}"));
         let s = generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse(spec).unwrap(), method, 2, 2, 1, &out, &dev, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
