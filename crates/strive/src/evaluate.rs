@@ -21,6 +21,8 @@ pub struct ModelEval {
     pub fde: f64,
     pub env_coll: f64,
     pub veh_coll: f64,
+    /// ADE of the decoded posterior mean (the decoder's reconstruction, independent of the prior).
+    pub post_ade: f64,
     pub scenes: usize,
     pub agents: usize,
     pub samples: usize,
@@ -35,6 +37,7 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
     let mut rng = Rng::derive(seed, 5150);
     let (mut ade, mut fde, mut agents) = (0.0, 0.0, 0usize);
     let (mut env, mut veh, mut trajs) = (0usize, 0usize, 0usize);
+    let mut post = 0.0;
     progress.start("eval-model", picked.len() as u64);
     for chunk in picked.chunks(8) {
         let batch = Batch::new(chunk, ds, cfg)?;
@@ -43,6 +46,15 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
         let (b, nn, l) = (bt.b, bt.n, cfg.latent);
         let std: Vec<f32> = motionkit_core::backend::to_vec((setup.prior_logvar.clone() * 0.5).exp());
         let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
+        let dq = model.decode(&setup.ctx, tensor(setup.post_mean_host.clone(), [b * nn, l], device), &setup.inp, cfg, bt.future);
+        let sq = setup.host_states(&dq);
+        for bi in 0..b {
+            for i in 0..nn {
+                if bt.is_valid(bi, i) {
+                    post += sq[bi][i].iter().zip(&bt.future_states[bi][i]).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).sum::<f64>() / bt.future as f64;
+                }
+            }
+        }
         for _ in 0..k {
             let z: Vec<f32> = setup.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect();
             let d = model.decode(&setup.ctx, tensor(z, [b * nn, l], device), &setup.inp, cfg, bt.future);
@@ -86,6 +98,7 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
         fde: fde / a,
         env_coll: env as f64 / trajs.max(1) as f64,
         veh_coll: veh as f64 / trajs.max(1) as f64,
+        post_ade: post / a,
         scenes: picked.len(),
         agents,
         samples: k,

@@ -13,7 +13,7 @@ fn thesis_45_for(name: &str) -> Option<(f64, f64, f64, f64)> {
 }
 
 pub fn table45_md(rows: &[ModelEval]) -> String {
-    let mut s = String::from("| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | agents |\n|---|---|---|---|---|---|\n");
+    let mut s = String::from("| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | posterior ADE (m) | agents |\n|---|---|---|---|---|---|---|\n");
     for r in rows {
         let t = thesis_45_for(&r.model);
         let f = |v: f64, tv: Option<f64>| match tv {
@@ -21,16 +21,17 @@ pub fn table45_md(rows: &[ModelEval]) -> String {
             None => format!("{v:.2}"),
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {:.2} | {} |\n",
             r.model,
             f(r.ade, t.map(|t| t.0)),
             f(r.fde, t.map(|t| t.1)),
             f(100.0 * r.env_coll, t.map(|t| t.2)),
             f(100.0 * r.veh_coll, t.map(|t| t.3)),
+            r.post_ade,
             r.agents
         ));
     }
-    s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} samples.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
+    s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
     s
 }
 
