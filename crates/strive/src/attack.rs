@@ -97,7 +97,8 @@ impl Default for AttackConfig {
 }
 
 impl AttackConfig {
-    /// Fewer iterations everywhere (tests, the demo): `frac` of each count, at least 2.
+    /// Fewer optimization iterations (tests, quick looks): `frac` of each count, at least 2.
+    /// The feasibility test keeps its 20 samples.
     pub fn scaled(frac: f64) -> AttackConfig {
         let d = AttackConfig::default();
         let s = |n: usize| ((n as f64 * frac).round() as usize).max(2);
@@ -108,7 +109,6 @@ impl AttackConfig {
             adv_iters_closed: s(d.adv_iters_closed),
             sol_iters: s(d.sol_iters),
             fd_iters: s(d.fd_iters),
-            feasibility_samples: s(d.feasibility_samples),
             ..d
         }
     }
