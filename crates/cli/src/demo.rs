@@ -58,7 +58,7 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let acfg = motionkit_strive::attack::AttackConfig::default();
     // the first scenes of the seeded order that pass the feasibility test, one batch
     let picked = motionkit_strive::generate::pick_scenes(&scenes, 4, ctx.seed);
-    let out = motionkit_strive::attack::attack_batch(&model, &cfg, &acfg, &picked, &ds, &spec, ctx.seed, &ctx.device, &mut ctx.progress())?;
+    let out = motionkit_strive::attack::attack_batch(motionkit_strive::attack::Job { model: &model, cfg: &cfg, acfg: &acfg, ds: &ds, spec: &spec, device: &ctx.device }, &picked, ctx.seed, &mut ctx.progress())?;
     let dir = a.out.join("strive");
     std::fs::create_dir_all(&dir)?;
     let mut shown = 0;

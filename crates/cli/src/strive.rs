@@ -293,7 +293,7 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
             let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
             let acfg = if (a.iters - 1.0).abs() < 1e-9 { motionkit_strive::attack::AttackConfig::default() } else { motionkit_strive::attack::AttackConfig::scaled(a.iters) };
             let t = std::time::Instant::now();
-            let s = motionkit_strive::generate::generate(&model, &cfg, &acfg, &ds, &a.split, &spec, method, a.scenes, a.batch, ctx.seed, &a.out, &ctx.device, &mut ctx.progress())?;
+            let s = motionkit_strive::generate::generate(motionkit_strive::attack::Job { model: &model, cfg: &cfg, acfg: &acfg, ds: &ds, spec: &spec, device: &ctx.device }, &a.split, method, a.scenes, a.batch, ctx.seed, &a.out, &mut ctx.progress())?;
             let count = |st: &str| s.rows.iter().filter(|r| r.status == st).count();
             let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
             println!(

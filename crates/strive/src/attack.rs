@@ -467,19 +467,20 @@ pub struct AttackOutcome {
     pub scenarios: Vec<Scenario>,
 }
 
+/// What an attack run works with: the traffic model, the settings, the data and the planner.
+#[derive(Clone, Copy)]
+pub struct Job<'a> {
+    pub model: &'a TrafficModel,
+    pub cfg: &'a StriveConfig,
+    pub acfg: &'a AttackConfig,
+    pub ds: &'a TrafficDataset,
+    pub spec: &'a PlannerSpec,
+    pub device: &'a Device,
+}
+
 /// Run the whole pipeline on `scenes` (one optimization batch).
-#[allow(clippy::too_many_arguments)]
-pub fn attack_batch(
-    model: &TrafficModel,
-    cfg: &StriveConfig,
-    acfg: &AttackConfig,
-    scenes: &[&TrafficScene],
-    ds: &TrafficDataset,
-    spec: &PlannerSpec,
-    seed: u64,
-    device: &Device,
-    progress: &mut dyn Progress,
-) -> crate::Result<AttackOutcome> {
+pub fn attack_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mut dyn Progress) -> crate::Result<AttackOutcome> {
+    let Job { model, cfg, acfg, ds, spec, device } = job;
     // 1. feasibility on the whole batch; only the scenes that pass are optimized (together)
     let t0 = Instant::now();
     let dev = device.clone().autodiff();
@@ -487,7 +488,7 @@ pub fn attack_batch(
     let mut rng = Rng::derive(seed, 4242);
     let feas = feasible(&setup, &mut rng, acfg.feasibility_samples, acfg.feasibility_radius);
     let kept: Vec<&TrafficScene> = scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
-    let mut inner = if kept.is_empty() { vec![] } else { attack_feasible(model, cfg, acfg, &kept, ds, spec, device, progress)?.scenarios }.into_iter();
+    let mut inner = if kept.is_empty() { vec![] } else { attack_feasible(job, &kept, progress)?.scenarios }.into_iter();
     let feas_secs = t0.elapsed().as_secs_f64() / scenes.len() as f64;
     let mut out = vec![];
     for (bi, f) in feas.iter().enumerate() {
@@ -511,17 +512,8 @@ pub fn attack_batch(
 }
 
 /// Steps 2-4 on scenes that passed the feasibility test, optimized together.
-#[allow(clippy::too_many_arguments)]
-fn attack_feasible(
-    model: &TrafficModel,
-    cfg: &StriveConfig,
-    acfg: &AttackConfig,
-    scenes: &[&TrafficScene],
-    ds: &TrafficDataset,
-    spec: &PlannerSpec,
-    device: &Device,
-    progress: &mut dyn Progress,
-) -> crate::Result<AttackOutcome> {
+fn attack_feasible(job: Job, scenes: &[&TrafficScene], progress: &mut dyn Progress) -> crate::Result<AttackOutcome> {
+    let Job { model, cfg, acfg, ds, spec, device } = job;
     let t0 = Instant::now();
     let dev = device.clone().autodiff();
     let batch = Batch::new(scenes, ds, cfg)?;

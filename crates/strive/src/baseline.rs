@@ -12,14 +12,13 @@
 use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::Rng;
-use motionkit_data::traffic::{TrafficDataset, TrafficScene};
+use motionkit_data::traffic::TrafficScene;
 
-use crate::attack::{Adam, AttackConfig, Scenario, Setup, attack_mask, collision_of, episode, feasible, fit, roll_planners, solution_ok, solve};
+use crate::attack::{Adam, AttackConfig, Job, Scenario, Setup, attack_mask, collision_of, episode, feasible, fit, roll_planners, solution_ok, solve};
 use crate::batch::Batch;
 use crate::bicycle::{BikeTensor, rollout};
 use crate::collision::{upsample, vehicle_penalty};
-use crate::model::{StriveConfig, TrafficModel};
-use crate::planner::{Planner, PlannerSpec, State};
+use crate::planner::{Planner, State};
 
 /// Weight of the acceleration regularizer (mean squared control).
 pub const W_ACCEL: f64 = 0.1;
@@ -110,18 +109,8 @@ impl Problem {
 }
 
 /// Run the Bicycle baseline on one batch of scenes.
-#[allow(clippy::too_many_arguments)]
-pub fn bicycle_batch(
-    model: &TrafficModel,
-    cfg: &StriveConfig,
-    acfg: &AttackConfig,
-    scenes: &[&TrafficScene],
-    ds: &TrafficDataset,
-    spec: &PlannerSpec,
-    seed: u64,
-    device: &Device,
-    progress: &mut dyn Progress,
-) -> crate::Result<Vec<Scenario>> {
+pub fn bicycle_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mut dyn Progress) -> crate::Result<Vec<Scenario>> {
+    let Job { model, cfg, acfg, ds, spec, device } = job;
     let t0 = std::time::Instant::now();
     let dev = device.clone().autodiff();
     let batch = Batch::new(scenes, ds, cfg)?;

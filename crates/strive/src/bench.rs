@@ -9,7 +9,7 @@ use motionkit_core::progress::Silent;
 use motionkit_core::rng::Rng;
 use motionkit_data::traffic::TrafficDataset;
 
-use crate::attack::{AttackConfig, attack_batch};
+use crate::attack::{AttackConfig, Job, attack_batch};
 use crate::batch::Batch;
 use crate::model::{Inputs, StriveConfig, TrafficModel};
 use crate::planner::PlannerSpec;
@@ -57,7 +57,7 @@ pub fn attack_seconds(model: &TrafficModel, cfg: &StriveConfig, acfg: &AttackCon
     let t = Instant::now();
     let mut optimized = 0;
     for chunk in picked.chunks(batch) {
-        let out = attack_batch(model, cfg, &acfg, chunk, ds, spec, 0, device, &mut Silent)?;
+        let out = attack_batch(Job { model, cfg, acfg: &acfg, ds, spec, device }, chunk, 0, &mut Silent)?;
         optimized += out.scenarios.iter().filter(|s| s.status == "collision" || s.status == "no_collision").count();
     }
     Ok((t.elapsed().as_secs_f64() / picked.len() as f64, optimized))

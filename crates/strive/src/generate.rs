@@ -11,17 +11,14 @@
 
 use std::path::Path;
 
-use motionkit_core::backend::Device;
 use motionkit_core::checkpoint::write_atomic;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::Rng;
-use motionkit_data::traffic::{TrafficDataset, TrafficScene};
+use motionkit_data::traffic::TrafficScene;
 use serde::{Deserialize, Serialize};
 
-use crate::attack::{AttackConfig, Scenario, attack_batch, scenario_path};
+use crate::attack::{Job, Scenario, attack_batch, scenario_path};
 use crate::cluster::{collision_feature, kmeans, label};
-use crate::model::{StriveConfig, TrafficModel};
-use crate::planner::PlannerSpec;
 use crate::{Result, StriveError};
 
 /// Which scenario generator.
@@ -68,21 +65,8 @@ pub fn pick_scenes(scenes: &[TrafficScene], n: usize, seed: u64) -> Vec<&Traffic
 }
 
 #[allow(clippy::too_many_arguments)]
-pub fn generate(
-    model: &TrafficModel,
-    cfg: &StriveConfig,
-    acfg: &AttackConfig,
-    ds: &TrafficDataset,
-    split: &str,
-    spec: &PlannerSpec,
-    method: Method,
-    n: usize,
-    batch: usize,
-    seed: u64,
-    out: &Path,
-    device: &Device,
-    progress: &mut dyn Progress,
-) -> Result<Summary> {
+pub fn generate(job: Job, split: &str, method: Method, n: usize, batch: usize, seed: u64, out: &Path, progress: &mut dyn Progress) -> Result<Summary> {
+    let Job { ds, spec, .. } = job;
     let has_scenarios = std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
     if out.join("summary.json").exists() || has_scenarios {
         return Err(StriveError::Usage(format!("{}: already holds generated scenarios; choose another --out (nothing was overwritten)", out.display())));
@@ -96,8 +80,8 @@ pub fn generate(
     let mut done: Vec<Scenario> = vec![];
     for (k, chunk) in scenes.chunks(batch.max(1)).enumerate() {
         let res = match method {
-            Method::Strive => attack_batch(model, cfg, acfg, chunk, ds, spec, seed.wrapping_add(k as u64), device, progress)?.scenarios,
-            Method::Bicycle => crate::baseline::bicycle_batch(model, cfg, acfg, chunk, ds, spec, seed.wrapping_add(k as u64), device, progress)?,
+            Method::Strive => attack_batch(job, chunk, seed.wrapping_add(k as u64), progress)?.scenarios,
+            Method::Bicycle => crate::baseline::bicycle_batch(job, chunk, seed.wrapping_add(k as u64), progress)?,
         };
         for s in res {
             let bytes = serde_json::to_vec_pretty(&s).expect("scenario serializes");

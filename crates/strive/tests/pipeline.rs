@@ -88,9 +88,17 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let ds = TrafficDataset::open(&sample()).unwrap();
     // every scene with a vehicle in front passes the feasibility test, so the pipeline runs
     let acfg = AttackConfig { feasibility_radius: 1e6, ..AttackConfig::scaled(0.02) };
-    for (spec, method) in [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle), ("rule", Method::Bicycle)] {
+    let runs: Vec<(&str, Method, PlannerSpec)> = [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle), ("rule", Method::Bicycle)]
+        .into_iter()
+        .map(|(s, m)| (s, m, PlannerSpec::parse(s).unwrap()))
+        .collect();
+    let crashing = PlannerSpec::Exec { cmd: "echo broken >&2; exit 1".into(), timeout_s: 5.0 };
+    let replay = PlannerSpec::parse("replay").unwrap();
+    let job = |spec| motionkit_strive::attack::Job { model: &model, cfg: &mcfg, acfg: &acfg, ds: &ds, spec, device: &dev };
+    for (spec, method, planner) in &runs {
+        let (spec, method) = (*spec, *method);
         let out = tmp(&format!("att_{spec}_{method:?}"));
-        let s = generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse(spec).unwrap(), method, 2, 2, 1, &out, &dev, &mut Silent).unwrap();
+        let s = generate(job(planner), "test", method, 2, 2, 1, &out, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
         assert!(s.rows.iter().any(|r| r.status != "filtered"), "{spec}: every scene was filtered");
         for r in &s.rows {
@@ -107,13 +115,12 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         assert!(std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters"));
         assert!(image::open(out.join("clusters.png")).is_ok());
         // never overwrites a finished run
-        let e = generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse(spec).unwrap(), method, 2, 2, 1, &out, &dev, &mut Silent).err().unwrap().to_string();
+        let e = generate(job(planner), "test", method, 2, 2, 1, &out, &mut Silent).err().unwrap().to_string();
         assert!(e.contains("already holds"), "{e}");
     }
     // a crashing external planner fails its scenarios with the reason; the run still finishes
     let out = tmp("att_exec");
-    let spec = PlannerSpec::Exec { cmd: "echo broken >&2; exit 1".into(), timeout_s: 5.0 };
-    let s = generate(&model, &mcfg, &acfg, &ds, "test", &spec, Method::Strive, 2, 2, 1, &out, &dev, &mut Silent).unwrap();
+    let s = generate(job(&crashing), "test", Method::Strive, 2, 2, 1, &out, &mut Silent).unwrap();
     assert!(s.rows.iter().any(|r| r.status != "filtered"));
     for r in s.rows.iter().filter(|r| r.status != "filtered") {
         assert_eq!(r.status, "failed");
@@ -124,7 +131,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let o1 = tmp("det1");
     let o2 = tmp("det2");
     for o in [&o1, &o2] {
-        generate(&model, &mcfg, &acfg, &ds, "test", &PlannerSpec::parse("replay").unwrap(), Method::Strive, 2, 2, 9, o, &dev, &mut Silent).unwrap();
+        generate(job(&replay), "test", Method::Strive, 2, 2, 9, o, &mut Silent).unwrap();
     }
     let ids: Vec<_> = std::fs::read_dir(o1.join("scenarios")).unwrap().map(|e| e.unwrap().file_name()).collect();
     for id in ids {
