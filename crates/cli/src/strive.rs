@@ -90,6 +90,9 @@ pub struct TrainArgs {
     /// Ablation: no environment collision penalty in training.
     #[arg(long)]
     no_env_loss: bool,
+    /// KL weight (after annealing); the preset's (the reference's 0.004) if not given.
+    #[arg(long)]
+    kl_weight: Option<f64>,
 }
 
 #[derive(Args, Debug)]
@@ -260,6 +263,10 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
             cfg.bicycle = !a.no_bicycle;
             cfg.autoregress = !a.no_autoregress;
             cfg.env_loss = !a.no_env_loss;
+            if let Some(w) = a.kl_weight {
+                anyhow::ensure!(w.is_finite() && w >= 0.0, "--kl-weight: expected a non-negative number, got {w}");
+                cfg.kl_weight = w;
+            }
             let opts = motionkit_strive::train::TrainOpts {
                 steps: a.steps,
                 batch: a.batch,
