@@ -330,8 +330,6 @@ pub(crate) fn mask_tensor(v: Vec<f32>, b: usize, n: usize, dev: &Device) -> Tens
 pub(crate) fn episode(setup: &Setup, scenes: &[&TrafficScene], ds: &TrafficDataset, b: usize, others_future: &[Vec<State>]) -> Episode {
     let bt = &setup.batch;
     let sc = scenes[b];
-    let ego_v = &sc.vehicles[sc.ego];
-    let ego_past = ego_v.states[..sc.past].to_vec();
     let mut others = vec![];
     for i in 1..bt.n {
         if !bt.is_valid(b, i) {
@@ -342,21 +340,7 @@ pub(crate) fn episode(setup: &Setup, scenes: &[&TrafficScene], ds: &TrafficDatas
         states.extend(bt.to_world(b, &others_future[i]));
         others.push(Track { id: v.id.clone(), lw: (v.length, v.width), states });
     }
-    Episode {
-        start: EpisodeStart {
-            map: bt.maps[b].clone(),
-            map_file: ds.dir.join("maps").join(format!("{}.json", sc.map)),
-            map_name: sc.map.clone(),
-            ego_id: ego_v.id.clone(),
-            ego_lw: (ego_v.length, ego_v.width),
-            ego_past,
-            dt: sc.dt,
-            steps: sc.future,
-            recorded_future: Some(ego_v.states[sc.past..].to_vec()),
-        },
-        past: sc.past,
-        others,
-    }
+    Episode { start: EpisodeStart::for_scene(sc, bt.maps[b].clone(), &ds.dir.join("maps")), past: sc.past, others }
 }
 
 /// Roll every scene's planner (in parallel); results in the scene frame.
@@ -488,8 +472,14 @@ pub fn attack_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mu
     let mut rng = Rng::derive(seed, 4242);
     let feas = feasible(&setup, &mut rng, acfg.feasibility_samples, acfg.feasibility_radius);
     let kept: Vec<&TrafficScene> = scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
-    let mut inner = if kept.is_empty() { vec![] } else { attack_feasible(job, &kept, progress)?.scenarios }.into_iter();
     let feas_secs = t0.elapsed().as_secs_f64() / scenes.len() as f64;
+    if kept.len() == scenes.len() {
+        // every scene goes on: optimize with the setup (map encodings, prior) already built
+        let mut out = attack_feasible(job, scenes, setup, progress)?;
+        out.scenarios.iter_mut().for_each(|s| s.seconds += feas_secs);
+        return Ok(out);
+    }
+    let mut inner = if kept.is_empty() { vec![] } else { attack_feasible(job, &kept, Setup::new(model, cfg, Batch::new(&kept, ds, cfg)?, &dev), progress)?.scenarios }.into_iter();
     let mut out = vec![];
     for (bi, f) in feas.iter().enumerate() {
         if *f {
@@ -511,13 +501,12 @@ pub fn attack_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mu
     Ok(AttackOutcome { scenarios: out })
 }
 
-/// Steps 2-4 on scenes that passed the feasibility test, optimized together.
-fn attack_feasible(job: Job, scenes: &[&TrafficScene], progress: &mut dyn Progress) -> crate::Result<AttackOutcome> {
-    let Job { model, cfg, acfg, ds, spec, device } = job;
+/// Steps 2-4 on scenes that passed the feasibility test, optimized together; `setup` is
+/// built on exactly these scenes.
+fn attack_feasible(job: Job, scenes: &[&TrafficScene], setup: Setup, progress: &mut dyn Progress) -> crate::Result<AttackOutcome> {
+    let Job { cfg, acfg, ds, spec, .. } = job;
     let t0 = Instant::now();
-    let dev = device.clone().autodiff();
-    let batch = Batch::new(scenes, ds, cfg)?;
-    let setup = Setup::new(model, cfg, batch, &dev);
+    let dev = setup.dev.clone();
     let bt = &setup.batch;
     let (b, n, l) = (bt.b, bt.n, cfg.latent);
     let mut planners: Vec<Box<dyn Planner>> = (0..b).map(|_| spec.build()).collect();

@@ -54,39 +54,17 @@ use crate::planner::{Episode, EpisodeStart, Planner, PlannerError, State, Track}
 #[derive(Clone)]
 pub struct TuneCase {
     pub id: String,
-    pub episode: Arc<EpisodeData>,
+    pub episode: Arc<Episode>,
     /// Seconds after the end of the past at which the generated collision happened.
     pub collision_time: Option<f64>,
 }
 
-pub struct EpisodeData {
-    pub start: EpisodeStart,
-    pub others: Vec<Track>,
-    pub past: usize,
-}
-
 impl TuneCase {
     pub fn from_scene(s: &TrafficScene, ds: &TrafficDataset) -> crate::Result<TuneCase> {
-        let map = ds.map(&s.map)?;
-        let e = &s.vehicles[s.ego];
         let others = s.vehicles.iter().enumerate().filter(|(i, _)| *i != s.ego).map(|(_, v)| Track { id: v.id.clone(), lw: (v.length, v.width), states: v.states.clone() }).collect();
         Ok(TuneCase {
             id: s.id.clone(),
-            episode: Arc::new(EpisodeData {
-                start: EpisodeStart {
-                    map,
-                    map_file: ds.dir.join("maps").join(format!("{}.json", s.map)),
-                    map_name: s.map.clone(),
-                    ego_id: e.id.clone(),
-                    ego_lw: (e.length, e.width),
-                    ego_past: e.states[..s.past].to_vec(),
-                    dt: s.dt,
-                    steps: s.future,
-                    recorded_future: Some(e.states[s.past..].to_vec()),
-                },
-                others,
-                past: s.past,
-            }),
+            episode: Arc::new(Episode { start: EpisodeStart::for_scene(s, ds.map(&s.map)?, &ds.dir.join("maps")), others, past: s.past }),
             collision_time: None,
         })
     }
@@ -98,7 +76,7 @@ impl TuneCase {
         let others = (1..s.n).map(|i| Track { id: s.vehicle_ids[i].clone(), lw: (s.lw[i][0], s.lw[i][1]), states: s.past[i].iter().chain(&adv[i]).copied().collect() }).collect();
         Ok(Some(TuneCase {
             id: s.id.clone(),
-            episode: Arc::new(EpisodeData {
+            episode: Arc::new(Episode {
                 start: EpisodeStart {
                     map,
                     map_file: ds.dir.join("maps").join(format!("{}.json", s.map)),
@@ -116,10 +94,6 @@ impl TuneCase {
             collision_time: Some((t + 1) as f64 * s.dt),
         }))
     }
-
-    fn episode(&self) -> Episode {
-        Episode { start: self.episode.start.clone(), past: self.episode.past, others: self.episode.others.clone() }
-    }
 }
 
 /// Outcome of one rollout.
@@ -133,8 +107,8 @@ pub struct Outcome {
 /// Roll the rule planner with `cfg` in a case.
 pub fn rollout(cfg: &RuleConfig, case: &TuneCase) -> Result<Outcome, PlannerError> {
     let mut p = RulePlanner::new(cfg.clone());
-    let ep = case.episode();
-    let traj = crate::planner::run(&mut p, &ep)?;
+    let ep = &*case.episode;
+    let traj = crate::planner::run(&mut p, ep)?;
     let lw = ep.start.ego_lw;
     let hit = ep
         .others
@@ -246,7 +220,7 @@ pub fn train_switch(cfg: &RuleConfig, cases: &[TuneCase]) -> ModeSwitch {
         .par_iter()
         .flat_map_iter(|c| {
             let mut r = Recorder { inner: RulePlanner::new(cfg.clone()), lw: (4.5, 1.8), feats: vec![] };
-            let _ = crate::planner::run(&mut r, &c.episode());
+            let _ = crate::planner::run(&mut r, &c.episode);
             r.feats
                 .into_iter()
                 .map(|(t, f)| {

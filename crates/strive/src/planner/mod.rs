@@ -82,6 +82,25 @@ pub struct EpisodeStart {
     pub recorded_future: Option<Vec<State>>,
 }
 
+impl EpisodeStart {
+    /// The start of an episode for the ego of a dataset scene on its (loaded) map, with the
+    /// recorded future for the replay planner; `maps_dir` is the dataset's `maps/`.
+    pub fn for_scene(sc: &motionkit_data::traffic::TrafficScene, map: Arc<TrafficMap>, maps_dir: &std::path::Path) -> EpisodeStart {
+        let e = &sc.vehicles[sc.ego];
+        EpisodeStart {
+            map,
+            map_file: maps_dir.join(format!("{}.json", sc.map)),
+            map_name: sc.map.clone(),
+            ego_id: e.id.clone(),
+            ego_lw: (e.length, e.width),
+            ego_past: e.states[..sc.past].to_vec(),
+            dt: sc.dt,
+            steps: sc.future,
+            recorded_future: Some(e.states[sc.past..].to_vec()),
+        }
+    }
+}
+
 pub trait Planner: Send {
     fn name(&self) -> String;
     fn reset(&mut self, start: &EpisodeStart) -> Result<(), PlannerError>;
