@@ -7,7 +7,7 @@ use clap::Args;
 use motionkit_data::orca::{OrcaConfig, generate_scene};
 use motionkit_trace::guidance::parse_spec;
 use motionkit_trace::render::{render_plans, rollout_frames};
-use motionkit_trace::sample::{SampleOpts, closed_loop, plannable, sample_scene};
+use motionkit_trace::sample::{ClosedLoop, PlanRequest, SampleOpts, closed_loop, plannable, sample_scene};
 
 use crate::trace::{DEFAULT_CKPT, goals_ahead};
 use crate::ui::Ctx;
@@ -54,15 +54,15 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         .map_err(|e| anyhow::anyhow!("{e} (the shipped traffic model lives in models/strive-small; pass --strive-ckpt to use another)"))?;
     let ds = motionkit_data::traffic::TrafficDataset::open(std::path::Path::new(crate::strive::DEFAULT_DATA))?;
     let scenes = ds.load_split("test")?;
-    let spec = motionkit_strive::planner::PlannerSpec::parse("rule").map_err(anyhow::Error::msg)?;
-    let acfg = motionkit_strive::attack::AttackConfig::default();
+    let spec = motionkit_strive::planner::PlannerSpec::parse("rule")?;
+    let attack_cfg = motionkit_strive::attack::AttackConfig::default();
     // the first scenes of the seeded order that pass the feasibility test, one batch
     let picked = motionkit_strive::generate::pick_scenes(&scenes, 4, ctx.seed);
-    let out = motionkit_strive::attack::attack_batch(motionkit_strive::attack::Job { model: &model, cfg: &cfg, acfg: &acfg, ds: &ds, spec: &spec, device: &ctx.device }, &picked, ctx.seed, &mut ctx.progress())?;
+    let out = motionkit_strive::attack::attack_batch(motionkit_strive::attack::Job { model: &model, cfg: &cfg, attack_cfg: &attack_cfg, ds: &ds, spec: &spec, device: &ctx.device }, &picked, ctx.seed, &mut ctx.progress())?;
     let dir = a.out.join("strive");
     std::fs::create_dir_all(&dir)?;
     let mut shown = 0;
-    for sc in out.scenarios.iter().filter(|s| s.status != "filtered") {
+    for sc in out.scenarios.iter().filter(|s| s.status != motionkit_strive::scenario::Status::Filtered) {
         let map = ds.map(&sc.map)?;
         let p = dir.join(format!("{}.png", sc.id));
         motionkit_strive::render::scenario_picture(&map.raster, sc).save_png(&p)?;
@@ -90,25 +90,26 @@ fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let scene = generate_scene(&oc, ctx.seed, 0);
     std::fs::create_dir_all(&a.out)?;
     scene.save(&a.out)?;
-    let t = cfg.history - 1;
+    let t = cfg.features.history - 1;
     let agents = plannable(&scene, t);
     let goals = goals_ahead(&scene, &agents, t, 40);
-    let steps = a.steps.clamp(1, cfg.steps);
+    let steps = a.steps.clamp(1, cfg.diffusion.steps);
+    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: goals.clone() };
     println!("scene {}: {} pedestrians, {} obstacles (saved as {}/{}.json)", scene.name, agents.len(), scene.obstacles.len(), a.out.display(), scene.name);
     let runs = [("unguided", "none"), ("guided", "waypoint,obstacle,agent")];
     for (name, spec) in runs {
         let s = Instant::now();
-        let opts = SampleOpts::new(20, steps, parse_spec(spec).map_err(anyhow::Error::msg)?, ctx.seed);
-        let plans = sample_scene(&model, &cfg, &scene, t, &agents, goals.clone(), &opts, &ctx.device);
+        let opts = SampleOpts::new(20, steps, parse_spec(spec)?, ctx.seed);
+        let plans = sample_scene(&model, &cfg, &request, &opts, &ctx.device);
         let title = format!("TRACE {name}: {spec} ({} steps)", steps);
         let p = a.out.join(format!("{name}.png"));
         render_plans(&scene, t, &plans, goals.as_deref(), &title, 640).save_png(&p)?;
         println!("{name:>9}: 20 samples per pedestrian in {:.1} s -> {}", s.elapsed().as_secs_f64(), p.display());
     }
     let s = Instant::now();
-    let opts = SampleOpts::new(8, steps.min(10), parse_spec("waypoint,obstacle,agent").map_err(anyhow::Error::msg)?, ctx.seed);
+    let opts = SampleOpts::new(8, steps.min(10), parse_spec("waypoint,obstacle,agent")?, ctx.seed);
     let duration = 50;
-    let (sc, hist) = closed_loop(&model, &cfg, &scene, t, duration, 10, goals, &opts, &ctx.device);
+    let (sc, hist) = closed_loop(&model, &cfg, &request, ClosedLoop { duration, replan: 10 }, &opts, &ctx.device);
     let frames = rollout_frames(&sc, &agents, t, t + duration, 480);
     let p = a.out.join("rollout.gif");
     motionkit_viz::save_gif(&p, &frames, 10)?;

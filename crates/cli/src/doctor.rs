@@ -4,7 +4,7 @@ use std::time::Instant;
 
 use motionkit_core::backend::{self, scalar, threads};
 use motionkit_core::nn::{MlpConfig, NormKind, TemporalResBlockConfig};
-use motionkit_core::rng::Rng;
+use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::{AdamConfig, StepOutcome, Stepper};
 
 use crate::ui::Ctx;

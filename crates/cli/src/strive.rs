@@ -2,7 +2,14 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
+use motionkit_core::checkpoint::write_atomic;
+use motionkit_core::preset::Preset;
+use motionkit_data::traffic::TrafficDataset;
+use motionkit_strive::attack::{AttackConfig, Job};
+use motionkit_strive::generate::{Method, Selection};
+use motionkit_strive::planner::PlannerSpec;
+use motionkit_strive::scenario::Status;
 use motionkit_data::sumo::{self, SumoConfig};
 
 use crate::ui::Ctx;
@@ -59,7 +66,7 @@ pub struct TrainArgs {
     data: PathBuf,
     /// Model size: small (CPU) or paper (reference sizes); tiny is for tests.
     #[arg(long, default_value = "small")]
-    config: String,
+    config: Preset,
     /// Checkpoint directory to create (or continue with --resume).
     #[arg(long)]
     out: PathBuf,
@@ -120,8 +127,8 @@ pub struct AttackArgs {
     #[arg(long, default_value_t = 8)]
     batch: usize,
     /// strive (learned traffic model) or bicycle (the baseline of Table 4.2).
-    #[arg(long, default_value = "strive")]
-    method: String,
+    #[arg(long, value_enum, default_value_t = MethodArg::Strive)]
+    method: MethodArg,
     /// Scale every iteration count (1 = the reference's; smaller for quick looks).
     #[arg(long, default_value_t = 1.0)]
     iters: f64,
@@ -200,6 +207,24 @@ pub struct BenchArgs {
     planners: String,
 }
 
+/// Which scenario generator `strive attack` runs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum MethodArg {
+    /// The learned traffic model (STRIVE).
+    Strive,
+    /// The Bicycle baseline of Table 4.2.
+    Bicycle,
+}
+
+impl MethodArg {
+    fn method(self) -> Method {
+        match self {
+            MethodArg::Strive => Method::Strive,
+            MethodArg::Bicycle => Method::Bicycle,
+        }
+    }
+}
+
 /// The shipped traffic model (see models/README.md).
 pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/strive-small");
 
@@ -239,209 +264,226 @@ pub struct SumoArgs {
 
 pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
     match cmd {
-        StriveCmd::Data(DataCmd::Sumo(a)) => {
-            let cfg = SumoConfig { duration: a.duration, trip_period: a.trip_period, stride: a.stride, ..Default::default() };
-            let t = std::time::Instant::now();
-            let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, |m| {
-                if !ctx.quiet {
-                    eprintln!("{m}")
-                }
-            })?;
-            println!(
-                "wrote {} (train {}, val {}, test {} scenes) in {:.1} s",
-                a.out.display(),
-                info.scenes["train"],
-                info.scenes["val"],
-                info.scenes["test"],
-                t.elapsed().as_secs_f64()
-            );
-            Ok(())
+        StriveCmd::Data(DataCmd::Sumo(a)) => data_sumo(a, ctx),
+        StriveCmd::Train(a) => train(a, ctx),
+        StriveCmd::Attack(a) => attack(a, ctx),
+        StriveCmd::EvalModel(a) => eval_model(a, ctx),
+        StriveCmd::Report(a) => report(a),
+        StriveCmd::Tune(a) => tune(a, ctx),
+        StriveCmd::Bench(a) => bench(a, ctx),
+        StriveCmd::Show(a) => show(a),
+    }
+}
+
+fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let cfg = SumoConfig { duration: a.duration, trip_period: a.trip_period, stride: a.stride, ..Default::default() };
+    let t = std::time::Instant::now();
+    let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, |m| {
+        if !ctx.quiet {
+            eprintln!("{m}")
         }
-        StriveCmd::Train(a) => {
-            let mut cfg = motionkit_strive::StriveConfig::preset(&a.config)
-                .ok_or_else(|| anyhow::anyhow!("--config: unknown preset '{}', expected small or paper (or tiny, for tests)", a.config))?;
-            cfg.bicycle = !a.no_bicycle;
-            cfg.autoregress = !a.no_autoregress;
-            cfg.env_loss = !a.no_env_loss;
-            if let Some(w) = a.kl_weight {
-                anyhow::ensure!(w.is_finite() && w >= 0.0, "--kl-weight: expected a non-negative number, got {w}");
-                cfg.kl_weight = w;
+    })?;
+    let [train, val, test] = ["train", "val", "test"].map(|k| info.scenes[k]);
+    println!("wrote {} (train {train}, val {val}, test {test} scenes) in {:.1} s", a.out.display(), t.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let mut cfg = motionkit_strive::StriveConfig::preset(a.config);
+    cfg.bicycle = !a.no_bicycle;
+    cfg.autoregress = !a.no_autoregress;
+    cfg.env_loss = !a.no_env_loss;
+    if let Some(w) = a.kl_weight {
+        anyhow::ensure!(w.is_finite() && w >= 0.0, "--kl-weight: expected a non-negative number, got {w}");
+        cfg.kl_weight = w;
+    }
+    let mut opts = motionkit_strive::train::default_options();
+    opts.steps = a.steps;
+    opts.batch = a.batch;
+    opts.lr = a.lr;
+    opts.seed = ctx.seed;
+    opts.val_every = a.val_every;
+    opts.ckpt_every = a.val_every;
+    opts.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
+    let r = motionkit_strive::train::train(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?;
+    let last = r.state.history.last().map(|h| {
+        let v = |name: &str| h.get(name).unwrap_or(f64::NAN);
+        format!(
+            "; val loss {:.4} (recon {:.4}, kl {:.3}, vehicle {:.4}, env {:.4})",
+            v("val_loss"),
+            v("val_recon"),
+            v("val_kl"),
+            v("val_vehicle"),
+            v("val_env")
+        )
+    });
+    println!("trained {} steps ({:.1} scenes/s) into {}{}", r.state.step, r.items_per_second, a.out.display(), last.unwrap_or_default());
+    Ok(())
+}
+
+fn planner_spec(planner: &str, timeout: f64) -> anyhow::Result<PlannerSpec> {
+    let mut spec = PlannerSpec::parse(planner)?;
+    if let PlannerSpec::Exec { timeout_s, .. } = &mut spec {
+        *timeout_s = timeout;
+    }
+    Ok(spec)
+}
+
+fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let spec = planner_spec(&a.planner, a.planner_timeout)?;
+    let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
+    let ds = TrafficDataset::open(&a.data)?;
+    let attack_cfg = if (a.iters - 1.0).abs() < 1e-9 { AttackConfig::default() } else { AttackConfig::scaled(a.iters) };
+    let t = std::time::Instant::now();
+    let job = Job { model: &model, cfg: &cfg, attack_cfg: &attack_cfg, ds: &ds, spec: &spec, device: &ctx.device };
+    let selection = Selection { split: a.split.clone(), method: a.method.method(), scenes: a.scenes, batch: a.batch, seed: ctx.seed };
+    let s = motionkit_strive::generate::generate(job, &selection, &a.out, &mut ctx.progress())?;
+    let count = |st: Status| s.rows.iter().filter(|r| r.status == st).count();
+    let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
+    let secs = t.elapsed().as_secs_f64();
+    println!(
+        "{} scenes against {}: {} collisions ({sol} with a solution), {} without, {} filtered, {} failed; {secs:.1} s ({:.1} s per scene); see {}",
+        s.rows.len(),
+        s.planner,
+        count(Status::Collision),
+        count(Status::NoCollision),
+        count(Status::Filtered),
+        count(Status::Failed),
+        secs / s.rows.len().max(1) as f64,
+        a.out.join("index.html").display()
+    );
+    for r in s.rows.iter().filter(|r| r.status == Status::Failed) {
+        println!("  {} failed: {}", r.id, r.reason.as_deref().unwrap_or("?"));
+    }
+    Ok(())
+}
+
+fn eval_model(a: EvalModelArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let ds = TrafficDataset::open(&a.data)?;
+    let mut rows = vec![];
+    for spec in &a.ckpt {
+        let (name, dir) = match spec.split_once('=') {
+            Some((n, d)) => (n.to_string(), PathBuf::from(d)),
+            None => (PathBuf::from(spec).file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or(spec.clone()), PathBuf::from(spec)),
+        };
+        let (model, cfg) = motionkit_strive::load_model(&dir, &ctx.device)?;
+        let protocol = motionkit_strive::evaluate::Protocol { split: a.split.clone(), scenes: a.scenes, samples: a.samples, seed: ctx.seed };
+        let r = motionkit_strive::evaluate::eval_model(&model, &cfg, &name, &ds, &protocol, &ctx.device, &mut ctx.progress())?;
+        println!(
+            "{name}: minADE {:.2} m  minFDE {:.2} m  env coll {:.1}%  veh coll {:.1}%  ({} agents, {:.0} s)",
+            r.ade,
+            r.fde,
+            100.0 * r.env_coll,
+            100.0 * r.veh_coll,
+            r.agents,
+            r.seconds
+        );
+        rows.push(r);
+    }
+    std::fs::create_dir_all(&a.out)?;
+    write_atomic(&a.out.join("table45.json"), &serde_json::to_vec_pretty(&rows)?)?;
+    write_atomic(&a.out.join("table45.md"), motionkit_strive::report::table45_md(&rows).as_bytes())?;
+    println!("wrote {}", a.out.join("table45.md").display());
+    Ok(())
+}
+
+fn report(a: ReportArgs) -> anyhow::Result<()> {
+    use motionkit_strive::report::*;
+    let runs: Vec<Run> = a.run.iter().map(|d| Run::load(d)).collect::<Result<_, _>>()?;
+    let rows41: Vec<Row41> = runs.iter().filter(|r| !is_bicycle(r)).flat_map(table41).collect();
+    std::fs::create_dir_all(&a.out)?;
+    let w = |name: &str, bytes: Vec<u8>| write_atomic(&a.out.join(name), &bytes);
+    w("table41.json", serde_json::to_vec_pretty(&rows41)?)?;
+    w("table41.md", table41_md(&rows41).into_bytes())?;
+    println!("{}", table41_md(&rows41));
+    let bike = runs.iter().find(|r| is_bicycle(r));
+    let strive_replay = runs.iter().find(|r| !is_bicycle(r) && r.summary.planner == "replay");
+    if let (Some(b), Some(s)) = (bike, strive_replay) {
+        let ds = TrafficDataset::open(&PathBuf::from(&s.summary.data))?;
+        let bank_ds = match &a.bank {
+            Some(p) => TrafficDataset::open(p)?,
+            None => TrafficDataset::open(&PathBuf::from(&s.summary.data))?,
+        };
+        let bank = trajectory_bank(&bank_ds, 20000)?;
+        let rows42 = table42(b, s, &ds, &bank)?;
+        w("table42.json", serde_json::to_vec_pretty(&rows42)?)?;
+        w("table42.md", table42_md(&rows42).into_bytes())?;
+        println!("{}", table42_md(&rows42));
+    } else {
+        println!("(no Table 4.2: it needs a --method bicycle run and a STRIVE run, both against --planner replay)");
+    }
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+fn tune(a: TuneArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_strive::tune::*;
+    let ds = TrafficDataset::open(&a.data)?;
+    let scenes = ds.load_split(&a.split)?;
+    let regular: Vec<TuneCase> =
+        motionkit_strive::generate::pick_scenes(&scenes, a.regular, ctx.seed ^ 0x5eed).into_iter().map(|s| TuneCase::from_scene(s, &ds)).collect::<Result<_, _>>()?;
+    let mut challenging = vec![];
+    for d in &a.run {
+        let run = motionkit_strive::report::Run::load(d)?;
+        let rds = TrafficDataset::open(&PathBuf::from(&run.summary.data))?;
+        for s in &run.scenarios {
+            if let Some(c) = TuneCase::from_scenario(s, &rds)? {
+                challenging.push(c);
             }
-            let opts = motionkit_strive::train::TrainOpts {
-                steps: a.steps,
-                batch: a.batch,
-                lr: a.lr,
-                seed: ctx.seed,
-                val_every: a.val_every,
-                max_seconds: a.minutes.map(|m| m * 60.0).unwrap_or(0.0),
-            };
-            let r = motionkit_strive::train::train(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?;
-            let last = r.state.history.last().copied();
-            println!(
-                "trained {} steps ({:.1} scenes/s) into {}{}",
-                r.state.step,
-                r.scenes_per_s,
-                a.out.display(),
-                last.map(|h| format!("; val loss {:.4} (recon {:.4}, kl {:.3}, vehicle {:.4}, env {:.4})", h.2, h.3, h.4, h.5, h.6)).unwrap_or_default()
-            );
-            Ok(())
-        }
-        StriveCmd::Attack(a) => {
-            let mut spec = motionkit_strive::planner::PlannerSpec::parse(&a.planner).map_err(|e| anyhow::anyhow!(e))?;
-            if let motionkit_strive::planner::PlannerSpec::Exec { timeout_s, .. } = &mut spec {
-                *timeout_s = a.planner_timeout;
-            }
-            let method = match a.method.as_str() {
-                "strive" => motionkit_strive::generate::Method::Strive,
-                "bicycle" => motionkit_strive::generate::Method::Bicycle,
-                m => anyhow::bail!("--method: unknown method '{m}', expected strive or bicycle"),
-            };
-            let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
-            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
-            let acfg = if (a.iters - 1.0).abs() < 1e-9 { motionkit_strive::attack::AttackConfig::default() } else { motionkit_strive::attack::AttackConfig::scaled(a.iters) };
-            let t = std::time::Instant::now();
-            let s = motionkit_strive::generate::generate(motionkit_strive::attack::Job { model: &model, cfg: &cfg, acfg: &acfg, ds: &ds, spec: &spec, device: &ctx.device }, &a.split, method, a.scenes, a.batch, ctx.seed, &a.out, &mut ctx.progress())?;
-            let count = |st: &str| s.rows.iter().filter(|r| r.status == st).count();
-            let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
-            println!(
-                "{} scenes against {}: {} collisions ({} with a solution), {} without, {} filtered, {} failed; {:.1} s ({:.1} s per scene); see {}",
-                s.rows.len(),
-                s.planner,
-                count("collision"),
-                sol,
-                count("no_collision"),
-                count("filtered"),
-                count("failed"),
-                t.elapsed().as_secs_f64(),
-                t.elapsed().as_secs_f64() / s.rows.len().max(1) as f64,
-                a.out.join("index.html").display()
-            );
-            for r in s.rows.iter().filter(|r| r.status == "failed") {
-                println!("  {} failed: {}", r.id, r.reason.as_deref().unwrap_or("?"));
-            }
-            Ok(())
-        }
-        StriveCmd::EvalModel(a) => {
-            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
-            let mut rows = vec![];
-            for spec in &a.ckpt {
-                let (name, dir) = match spec.split_once('=') {
-                    Some((n, d)) => (n.to_string(), PathBuf::from(d)),
-                    None => (PathBuf::from(spec).file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or(spec.clone()), PathBuf::from(spec)),
-                };
-                let (model, cfg) = motionkit_strive::load_model(&dir, &ctx.device)?;
-                let r = motionkit_strive::evaluate::eval_model(&model, &cfg, &name, &ds, &a.split, a.scenes, a.samples, ctx.seed, &ctx.device, &mut ctx.progress())?;
-                println!("{name}: minADE {:.2} m  minFDE {:.2} m  env coll {:.1}%  veh coll {:.1}%  ({} agents, {:.0} s)", r.ade, r.fde, 100.0 * r.env_coll, 100.0 * r.veh_coll, r.agents, r.seconds);
-                rows.push(r);
-            }
-            std::fs::create_dir_all(&a.out)?;
-            motionkit_core::checkpoint::write_atomic(&a.out.join("table45.json"), &serde_json::to_vec_pretty(&rows)?)?;
-            motionkit_core::checkpoint::write_atomic(&a.out.join("table45.md"), motionkit_strive::report::table45_md(&rows).as_bytes())?;
-            println!("wrote {}", a.out.join("table45.md").display());
-            Ok(())
-        }
-        StriveCmd::Report(a) => {
-            use motionkit_strive::report::*;
-            let runs: Vec<Run> = a.run.iter().map(|d| Run::load(d)).collect::<Result<_, _>>()?;
-            let mut rows41 = vec![];
-            for r in runs.iter().filter(|r| !is_bicycle(r)) {
-                rows41.extend(table41(r));
-            }
-            std::fs::create_dir_all(&a.out)?;
-            let w = |name: &str, bytes: Vec<u8>| motionkit_core::checkpoint::write_atomic(&a.out.join(name), &bytes);
-            w("table41.json", serde_json::to_vec_pretty(&rows41)?)?;
-            w("table41.md", table41_md(&rows41).into_bytes())?;
-            println!("{}", table41_md(&rows41));
-            let bike = runs.iter().find(|r| is_bicycle(r));
-            let strive_replay = runs.iter().find(|r| !is_bicycle(r) && r.summary.planner == "replay");
-            if let (Some(b), Some(s)) = (bike, strive_replay) {
-                let ds = motionkit_data::traffic::TrafficDataset::open(&PathBuf::from(&s.summary.data))?;
-                let bank_ds = match &a.bank {
-                    Some(p) => motionkit_data::traffic::TrafficDataset::open(p)?,
-                    None => motionkit_data::traffic::TrafficDataset::open(&PathBuf::from(&s.summary.data))?,
-                };
-                let bank = trajectory_bank(&bank_ds, 20000)?;
-                let rows42 = table42(b, s, &ds, &bank)?;
-                w("table42.json", serde_json::to_vec_pretty(&rows42)?)?;
-                w("table42.md", table42_md(&rows42).into_bytes())?;
-                println!("{}", table42_md(&rows42));
-            } else {
-                println!("(no Table 4.2: it needs a --method bicycle run and a STRIVE run, both against --planner replay)");
-            }
-            println!("wrote {}", a.out.display());
-            Ok(())
-        }
-        StriveCmd::Tune(a) => {
-            use motionkit_strive::tune::*;
-            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
-            let scenes = ds.load_split(&a.split)?;
-            let regular: Vec<TuneCase> = motionkit_strive::generate::pick_scenes(&scenes, a.regular, ctx.seed ^ 0x5eed)
-                .into_iter()
-                .map(|s| TuneCase::from_scene(s, &ds))
-                .collect::<Result<_, _>>()?;
-            let mut challenging = vec![];
-            for d in &a.run {
-                let run = motionkit_strive::report::Run::load(d)?;
-                let rds = motionkit_data::traffic::TrafficDataset::open(&PathBuf::from(&run.summary.data))?;
-                for s in &run.scenarios {
-                    if let Some(c) = TuneCase::from_scenario(s, &rds)? {
-                        challenging.push(c);
-                    }
-                }
-            }
-            if challenging.len() < 2 {
-                anyhow::bail!("--run: need at least two collision scenarios, found {}", challenging.len());
-            }
-            let t = std::time::Instant::now();
-            let rows = table43(&regular, &challenging, &mut ctx.progress());
-            std::fs::create_dir_all(&a.out)?;
-            motionkit_core::checkpoint::write_atomic(&a.out.join("table43.json"), &serde_json::to_vec_pretty(&rows)?)?;
-            motionkit_core::checkpoint::write_atomic(&a.out.join("table43.md"), table43_md(&rows).as_bytes())?;
-            for (k, r) in rows.iter().enumerate() {
-                let cfg = toml::to_string(&r.config)?;
-                motionkit_core::checkpoint::write_atomic(&a.out.join(format!("rule-tuned-{k}.toml")), cfg.as_bytes())?;
-            }
-            println!("{}", table43_md(&rows));
-            println!("tuned on {} regular and {} challenging scenarios in {:.0} s; wrote {}", regular.len(), challenging.len(), t.elapsed().as_secs_f64(), a.out.display());
-            Ok(())
-        }
-        StriveCmd::Bench(a) => {
-            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
-            let adev = ctx.device.clone().autodiff();
-            let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &adev)?;
-            let ms = motionkit_strive::bench::model_step_ms(&model, &cfg, &ds, &ctx.device, 10)?;
-            println!("bench strive_model_b8_fwd_bwd          median_ms={ms:>9.3}  ({} threads)", motionkit_core::backend::threads());
-            let acfg = motionkit_strive::attack::AttackConfig::scaled(a.iters);
-            for p in a.planners.split(',') {
-                let spec = motionkit_strive::planner::PlannerSpec::parse(p).map_err(|e| anyhow::anyhow!(e))?;
-                let (one, n1) = motionkit_strive::bench::attack_seconds(&model, &cfg, &acfg, &ds, &spec, a.scenes, 1, &ctx.device)?;
-                let (many, n2) = motionkit_strive::bench::attack_seconds(&model, &cfg, &acfg, &ds, &spec, a.scenes, a.batch, &ctx.device)?;
-                println!(
-                    "attack vs {p:<7} (iterations x{:.2}): batch 1: {one:.2} s/scenario ({:.1}/min, {n1} optimized); batch {}: {many:.2} s/scenario ({:.1}/min, {n2} optimized); speed-up {:.2}x",
-                    a.iters,
-                    60.0 / one,
-                    a.batch,
-                    60.0 / many,
-                    one / many
-                );
-            }
-            Ok(())
-        }
-        StriveCmd::Show(a) => {
-            let ds = motionkit_data::traffic::TrafficDataset::open(&a.data)?;
-            let scenes = ds.load_split(&a.split)?;
-            std::fs::create_dir_all(&a.out)?;
-            for s in scenes.iter().take(a.scenes) {
-                let map = ds.map(&s.map)?;
-                let fut: Vec<Vec<[f64; 4]>> = s.vehicles.iter().map(|v| v.states[s.past..].to_vec()).collect();
-                let sets = [motionkit_strive::render::FutureSet { label: "recorded future", color: motionkit_viz::Rgb(60, 110, 220), futures: &fut, box_at: None }];
-                let view = motionkit_strive::render::view_around(s, 45.0, 512);
-                let c = motionkit_strive::render::scenario(&map.raster, s, &sets, None, &s.id, view);
-                let p = a.out.join(format!("{}.png", s.id));
-                c.save_png(&p)?;
-                println!("{}", p.display());
-            }
-            Ok(())
         }
     }
+    if challenging.len() < 2 {
+        anyhow::bail!("--run: need at least two collision scenarios, found {}", challenging.len());
+    }
+    let t = std::time::Instant::now();
+    let rows = table43(&regular, &challenging, &mut ctx.progress());
+    std::fs::create_dir_all(&a.out)?;
+    write_atomic(&a.out.join("table43.json"), &serde_json::to_vec_pretty(&rows)?)?;
+    write_atomic(&a.out.join("table43.md"), table43_md(&rows).as_bytes())?;
+    for (k, r) in rows.iter().enumerate() {
+        write_atomic(&a.out.join(format!("rule-tuned-{k}.toml")), toml::to_string(&r.config)?.as_bytes())?;
+    }
+    println!("{}", table43_md(&rows));
+    println!("tuned on {} regular and {} challenging scenarios in {:.0} s; wrote {}", regular.len(), challenging.len(), t.elapsed().as_secs_f64(), a.out.display());
+    Ok(())
+}
+
+fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let ds = TrafficDataset::open(&a.data)?;
+    let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
+    let ms = motionkit_strive::bench::model_step_ms(&model, &cfg, &ds, &ctx.device, 10)?;
+    println!("bench strive_model_b8_fwd_bwd          median_ms={ms:>9.3}  ({} threads)", motionkit_core::backend::threads());
+    let attack_cfg = AttackConfig::scaled(a.iters);
+    for p in a.planners.split(',') {
+        let spec = PlannerSpec::parse(p)?;
+        let job = Job { model: &model, cfg: &cfg, attack_cfg: &attack_cfg, ds: &ds, spec: &spec, device: &ctx.device };
+        let (one, n1) = motionkit_strive::bench::attack_seconds(job, a.scenes, 1)?;
+        let (many, n2) = motionkit_strive::bench::attack_seconds(job, a.scenes, a.batch)?;
+        println!(
+            "attack vs {p:<7} (iterations x{:.2}): batch 1: {one:.2} s/scenario ({:.1}/min, {n1} optimized); batch {}: {many:.2} s/scenario ({:.1}/min, {n2} optimized); speed-up {:.2}x",
+            a.iters,
+            60.0 / one,
+            a.batch,
+            60.0 / many,
+            one / many
+        );
+    }
+    Ok(())
+}
+
+fn show(a: ShowArgs) -> anyhow::Result<()> {
+    let ds = TrafficDataset::open(&a.data)?;
+    let scenes = ds.load_split(&a.split)?;
+    std::fs::create_dir_all(&a.out)?;
+    for s in scenes.iter().take(a.scenes) {
+        let map = ds.map(&s.map)?;
+        let fut: Vec<Vec<[f64; 4]>> = s.vehicles.iter().map(|v| v.states[s.past..].to_vec()).collect();
+        let sets = [motionkit_strive::render::FutureSet { label: "recorded future", color: motionkit_viz::Rgb(60, 110, 220), futures: &fut, box_at: None }];
+        let view = motionkit_strive::render::view_around(s, 45.0, 512);
+        let c = motionkit_strive::render::scenario(&map.raster, s, &sets, None, &s.id, view);
+        let p = a.out.join(format!("{}.png", s.id));
+        c.save_png(&p)?;
+        println!("{}", p.display());
+    }
+    Ok(())
 }

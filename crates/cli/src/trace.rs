@@ -2,11 +2,12 @@
 
 use std::path::PathBuf;
 
-use clap::{Args, Subcommand};
+use clap::{Args, Subcommand, ValueEnum};
 use motionkit_data::orca::{self, OrcaConfig};
 use motionkit_trace::TraceConfig;
-use motionkit_trace::sample::{GuideMode, SampleOpts, closed_loop, plannable, sample_scene};
-use motionkit_trace::train::{self, TrainOpts};
+use motionkit_trace::config::Preset;
+use motionkit_trace::sample::{ClosedLoop, GuideMode, PlanRequest, SampleOpts, closed_loop, plannable, sample_scene};
+use motionkit_trace::train::{self, TraceTrainOptions};
 
 use crate::ui::Ctx;
 
@@ -118,12 +119,12 @@ pub struct TrainArgs {
     /// Dataset directories (repeat or comma-separate to mix, e.g. ORCA-Maps and ORCA-Interact).
     #[arg(long, required = true, value_delimiter = ',')]
     data: Vec<PathBuf>,
-    /// Model size: small (CPU, minutes) or paper (reference sizes).
+    /// Model size: small (CPU, minutes) or paper (reference sizes); tiny is for tests.
     #[arg(long, default_value = "small")]
-    config: String,
+    config: Preset,
     /// What to train: trace (the diffusion model) or vae (the CVAE baseline of Table 5.1).
-    #[arg(long, default_value = "trace")]
-    model: String,
+    #[arg(long, value_enum, default_value_t = ModelKind::Trace)]
+    model: ModelKind,
     /// Checkpoint directory.
     #[arg(long)]
     out: PathBuf,
@@ -173,8 +174,8 @@ pub struct SampleArgs {
     #[arg(long)]
     guide_file: Option<PathBuf>,
     /// clean (TRACE, Eq. 5.8), noisy (Eq. 5.7) or filter (no guidance while denoising).
-    #[arg(long, default_value = "clean")]
-    mode: String,
+    #[arg(long, value_enum, default_value_t = ModeArg::Clean)]
+    mode: ModeArg,
     /// Denoising steps (default: the model's 100; fewer = strided sampling).
     #[arg(long)]
     steps: Option<usize>,
@@ -197,93 +198,124 @@ pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../model
 
 pub fn parse_guide(spec: &str, file: Option<&PathBuf>) -> anyhow::Result<Vec<motionkit_trace::guidance::GuideTerm>> {
     match file {
-        Some(f) => motionkit_trace::guidance::load_spec_file(f).map_err(anyhow::Error::msg),
-        None => motionkit_trace::guidance::parse_spec(spec).map_err(anyhow::Error::msg),
+        Some(f) => Ok(motionkit_trace::guidance::load_spec_file(f)?),
+        None => Ok(motionkit_trace::guidance::parse_spec(spec)?),
     }
 }
 
-pub fn parse_mode(m: &str) -> anyhow::Result<GuideMode> {
-    Ok(match m {
-        "clean" => GuideMode::Clean,
-        "noisy" => GuideMode::Noisy,
-        "filter" | "off" => GuideMode::Off,
-        o => anyhow::bail!("--mode: unknown mode '{o}', expected clean, noisy or filter"),
-    })
+/// What `trace train` trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ModelKind {
+    /// The TRACE diffusion model.
+    Trace,
+    /// The CVAE baseline of Table 5.1.
+    Vae,
+}
+
+/// How guidance enters sampling.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    /// On the clean prediction (TRACE, Eq. 5.8).
+    Clean,
+    /// On the noisy mean (Eq. 5.7).
+    Noisy,
+    /// No guidance while denoising; only the filtering of samples.
+    #[value(alias = "off")]
+    Filter,
+}
+
+impl ModeArg {
+    pub fn mode(self) -> GuideMode {
+        match self {
+            ModeArg::Clean => GuideMode::Clean,
+            ModeArg::Noisy => GuideMode::Noisy,
+            ModeArg::Filter => GuideMode::Off,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            ModeArg::Clean => "clean",
+            ModeArg::Noisy => "noisy",
+            ModeArg::Filter => "filter",
+        }
+    }
 }
 
 pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
     match cmd {
-        TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact }) => {
-            if out.join("dataset.toml").exists() {
-                anyhow::bail!("{}: already holds a dataset (dataset.toml); choose another --out", out.display());
-            }
-            let cfg = if interact { OrcaConfig::interact() } else { OrcaConfig::maps() };
-            let t = std::time::Instant::now();
-            let [a, b, c] = orca::generate(&cfg, scenes, ctx.seed, &out, &mut ctx.progress())?;
-            println!(
-                "wrote {scenes} ORCA-{} scenes to {} (train {a}, val {b}, test {c}) in {:.1} s",
-                if interact { "Interact" } else { "Maps" },
-                out.display(),
-                t.elapsed().as_secs_f64()
-            );
-            Ok(())
-        }
-        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius }) => {
-            let s = motionkit_data::ethucy::read(&file, fps, 10.0, radius, 2.0)?;
-            std::fs::create_dir_all(&out)?;
-            let p = s.save(&out)?;
-            println!("wrote {} ({} tracks, {} frames at 10 Hz)", p.display(), s.agents.len(), s.frames);
-            Ok(())
-        }
-        TraceCmd::Train(a) => {
-            let cfg = TraceConfig::preset(&a.config)
-                .ok_or_else(|| anyhow::anyhow!("--config: unknown preset '{}', expected small or paper (or tiny, for tests)", a.config))?;
-            let mut opts = TrainOpts::for_preset(&a.config);
-            opts.seed = ctx.seed;
-            if let Some(s) = a.steps {
-                opts.steps = s;
-            }
-            if let Some(b) = a.batch {
-                opts.batch = b;
-            }
-            opts.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
-            opts.limit_scenes = a.limit_scenes;
-            let r = match a.model.as_str() {
-                "trace" => train::train::<motionkit_trace::model::TraceModel>(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?,
-                "vae" => {
-                    let v = motionkit_trace::vae::VaeConfig::from_trace(cfg);
-                    train::train::<motionkit_trace::vae::VaeModel>(&a.data, v, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?
-                }
-                o => anyhow::bail!("--model: unknown model '{o}', expected trace or vae"),
-            };
-            let last = r.state.history.last();
-            println!(
-                "trained to step {} in {:.1} min ({:.0} samples/s this run, {} non-finite batches skipped); last train loss {}, val loss {}; checkpoint in {}",
-                r.state.step,
-                r.state.seconds / 60.0,
-                r.samples_per_s,
-                r.state.skipped,
-                last.map(|l| format!("{:.4}", l.1)).unwrap_or_else(|| "-".into()),
-                last.and_then(|l| l.2).map(|v| format!("{v:.4}")).unwrap_or_else(|| "-".into()),
-                r.out.display()
-            );
-            Ok(())
-        }
+        TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact }) => data_orca(&out, scenes, interact, ctx),
+        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius }) => data_ethucy(&file, fps, &out, radius),
+        TraceCmd::Train(a) => train_cmd(a, ctx),
         TraceCmd::Sample(a) => sample(a, ctx),
         TraceCmd::Eval(a) => eval(a, ctx),
-        TraceCmd::Bench(a) => {
-            let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
-            println!("# TRACE benchmarks: {} model, backend {}, {} threads", cfg.preset, ctx.kind.name(), motionkit_core::backend::threads());
-            motionkit_trace::bench::run(&model, &cfg, cfg.steps, a.few, a.reps, &ctx.device, |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit));
-            Ok(())
-        }
+        TraceCmd::Bench(a) => bench(a, ctx),
     }
+}
+
+fn data_orca(out: &std::path::Path, scenes: usize, interact: bool, ctx: &Ctx) -> anyhow::Result<()> {
+    if out.join("dataset.toml").exists() {
+        anyhow::bail!("{}: already holds a dataset (dataset.toml); choose another --out", out.display());
+    }
+    let cfg = if interact { OrcaConfig::interact() } else { OrcaConfig::maps() };
+    let t = std::time::Instant::now();
+    let [a, b, c] = orca::generate(&cfg, scenes, ctx.seed, out, &mut ctx.progress())?;
+    let kind = if interact { "Interact" } else { "Maps" };
+    println!("wrote {scenes} ORCA-{kind} scenes to {} (train {a}, val {b}, test {c}) in {:.1} s", out.display(), t.elapsed().as_secs_f64());
+    Ok(())
+}
+
+fn data_ethucy(file: &std::path::Path, fps: f64, out: &std::path::Path, radius: f64) -> anyhow::Result<()> {
+    let s = motionkit_data::ethucy::read(file, fps, 10.0, radius, 2.0)?;
+    std::fs::create_dir_all(out)?;
+    let p = s.save(out)?;
+    println!("wrote {} ({} tracks, {} frames at 10 Hz)", p.display(), s.agents.len(), s.frames);
+    Ok(())
+}
+
+fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let cfg = TraceConfig::preset(a.config);
+    let mut opts = TraceTrainOptions::for_preset(a.config);
+    opts.run.seed = ctx.seed;
+    if let Some(s) = a.steps {
+        opts.run.steps = s;
+    }
+    if let Some(b) = a.batch {
+        opts.run.batch = b;
+    }
+    opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
+    opts.limit_scenes = a.limit_scenes;
+    let r = match a.model {
+        ModelKind::Trace => train::train::<motionkit_trace::model::TraceModel>(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?,
+        ModelKind::Vae => {
+            let v = motionkit_trace::vae::VaeConfig::from_trace(&cfg);
+            train::train::<motionkit_trace::vae::VaeModel>(&a.data, v, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?
+        }
+    };
+    let last = r.state.history.last();
+    println!(
+        "trained to step {} in {:.1} min ({:.0} samples/s this run, {} non-finite batches skipped); last train loss {}, val loss {}; checkpoint in {}",
+        r.state.step,
+        r.state.seconds / 60.0,
+        r.items_per_second,
+        r.state.skipped,
+        last.map(|l| format!("{:.4}", l.train_loss)).unwrap_or_else(|| "-".into()),
+        last.and_then(|l| l.get("val_loss")).map(|v| format!("{v:.4}")).unwrap_or_else(|| "-".into()),
+        r.out.display()
+    );
+    Ok(())
+}
+
+fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
+    println!("# TRACE benchmarks: {} model, backend {}, {} threads", cfg.preset, ctx.kind.name(), motionkit_core::backend::threads());
+    motionkit_trace::bench::run(&model, &cfg, cfg.diffusion.steps, a.few, a.reps, &ctx.device, |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit));
+    Ok(())
 }
 
 fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let scene = motionkit_data::Scene::load(&a.scene)?;
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
-    let t = a.t.unwrap_or(cfg.history - 1);
+    let t = a.t.unwrap_or(cfg.features.history - 1);
     if t >= scene.frames {
         anyhow::bail!("--t: frame {t} is past the end of {} ({} frames)", a.scene.display(), scene.frames);
     }
@@ -292,7 +324,6 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         anyhow::bail!("{}: no pedestrian is present at frame {t} with a past to condition on", a.scene.display());
     }
     let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
-    let mode = parse_mode(&a.mode)?;
     let mut given = std::collections::HashMap::new();
     for g in &a.goals {
         let parsed = g.split_once('=').and_then(|(id, xy)| {
@@ -322,25 +353,26 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if !a.w.is_finite() {
         anyhow::bail!("--w: expected a finite classifier-free weight, found {}", a.w);
     }
-    let mut opts = SampleOpts::new(a.samples.max(1), a.steps.unwrap_or(cfg.steps).clamp(1, cfg.steps), guide, ctx.seed);
+    let mut opts = SampleOpts::new(a.samples.max(1), a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps), guide, ctx.seed);
     opts.w = a.w;
-    opts.mode = mode;
+    opts.mode = a.mode.mode();
     let t0 = std::time::Instant::now();
-    let plans = sample_scene(&model, &cfg, &scene, t, &agents, goals.clone(), &opts, &ctx.device);
+    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: goals.clone() };
+    let plans = sample_scene(&model, &cfg, &request, &opts, &ctx.device);
     let secs = t0.elapsed().as_secs_f64();
     std::fs::create_dir_all(&a.out)?;
     let json = serde_json::json!({
         "scene": a.scene.display().to_string(), "t": t, "agents": plans.agents, "chosen": plans.chosen,
         "loss": plans.loss, "world": plans.world, "speed": plans.speed, "seconds": secs,
-        "samples": opts.samples, "steps": opts.steps, "w": opts.w, "mode": a.mode,
+        "samples": opts.samples, "steps": opts.steps, "w": opts.w, "mode": a.mode.name(),
         "guide": opts.guide, "goals": goals,
     });
     motionkit_core::checkpoint::write_atomic(&a.out.join("plans.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let title = format!("{} t={:.1}s guide={} mode={}", scene.name, t as f64 * scene.dt, a.guide, a.mode);
+    let title = format!("{} t={:.1}s guide={} mode={}", scene.name, t as f64 * scene.dt, a.guide, a.mode.name());
     motionkit_trace::render::render_plans(&scene, t, &plans, goals.as_deref(), &title, 640).save_png(&a.out.join("scene.png"))?;
     println!("planned {} pedestrians x {} samples in {secs:.2} s; wrote {}/plans.json and scene.png", agents.len(), opts.samples, a.out.display());
     if a.gif {
-        let (sc, hist) = closed_loop(&model, &cfg, &scene, t, a.duration, a.replan.max(1), goals, &opts, &ctx.device);
+        let (sc, hist) = closed_loop(&model, &cfg, &request, ClosedLoop { duration: a.duration, replan: a.replan.max(1) }, &opts, &ctx.device);
         let frames = motionkit_trace::render::rollout_frames(&sc, &agents, t, t + a.duration.min(sc.frames - 1 - t), 480);
         motionkit_viz::save_gif(&a.out.join("rollout.gif"), &frames, 10)?;
         println!("closed loop: {} re-plans over {:.1} s; wrote {}/rollout.gif", hist.len(), a.duration as f64 * scene.dt, a.out.display());
@@ -354,7 +386,7 @@ pub fn goals_ahead(scene: &motionkit_data::Scene, agents: &[usize], t: usize, ah
 }
 
 fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    use motionkit_trace::eval::{EvalOpts, markdown, table51};
+    use motionkit_trace::eval::{EvalOpts, Models, markdown, table51};
     if a.weights.len() != 3 {
         anyhow::bail!("--weights: expected three numbers waypoint,obstacle,agent, found {}", a.weights.len());
     }
@@ -367,18 +399,20 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let o = EvalOpts {
         scenes: a.scenes,
         samples: a.samples,
-        steps: a.steps.unwrap_or(cfg.steps).clamp(1, cfg.steps),
+        steps: a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps),
         weights: [a.weights[0], a.weights[1], a.weights[2]],
         vae_iters: a.vae_iters,
         seed: ctx.seed,
         goal_step: 40,
         guides: a.guides.clone(),
+        examples: 3,
     };
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str())) {
         anyhow::bail!("--guides: unknown row group '{g}', expected none, obstacle, agent, waypoint or all");
     }
     let t0 = std::time::Instant::now();
-    let (rows, examples) = table51(&model, &cfg, vae.as_ref().map(|(m, c)| (m, c)), &scenes, &o, 3, &ctx.device, &mut ctx.progress());
+    let models = Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
+    let (rows, examples) = table51(&models, &scenes, &o, &ctx.device, &mut ctx.progress());
     let secs = t0.elapsed().as_secs_f64();
     std::fs::create_dir_all(a.out.join("img"))?;
     let header = format!(

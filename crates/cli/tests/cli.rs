@@ -90,7 +90,7 @@ fn end_to_end_and_bad_input() {
     let other = root.join("other");
     std::fs::create_dir_all(&other).unwrap();
     std::fs::copy(ck.join("model.safetensors"), other.join("model.safetensors")).unwrap();
-    let cfg = std::fs::read_to_string(ck.join("config.toml")).unwrap().replace("unet_dims = [\n    16,\n    16,\n]", "unet_dims = [\n    16,\n    32,\n]");
+    let cfg = std::fs::read_to_string(ck.join("config.toml")).unwrap().replace("unet_widths = [\n    16,\n    16,\n]", "unet_widths = [\n    16,\n    32,\n]");
     std::fs::write(other.join("config.toml"), cfg).unwrap();
     let (c, _, err) = run(&["trace", "sample", "--ckpt", other.to_str().unwrap(), "--scene", scene.to_str().unwrap(), "--out", out.to_str().unwrap()]);
     assert_eq!(c, 1);
@@ -145,8 +145,9 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("maps/"), "{err}");
+    // an unknown preset is a command-line mistake (exit 2, as the README says)
     let (c, _, err) = run(&["strive", "train", "--config", "huge", "--out", &o]);
-    assert_eq!(c, 1);
+    assert_eq!(c, 2);
     assert!(err.contains("--config"), "{err}");
     // show draws sample scenes
     let (c, out, err) = run(&["strive", "show", "--scenes", "1", "--out", &o]);

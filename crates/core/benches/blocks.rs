@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use motionkit_core::backend::{Device, Tensor, cpu, scalar};
 use motionkit_core::nn::{Activation, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig};
-use motionkit_core::rng::Rng;
+use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::{AdamConfig, GradientsParams, ModuleOptimizer};
 
 fn bench(name: &str, warmup: usize, reps: usize, mut f: impl FnMut()) {

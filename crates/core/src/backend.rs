@@ -2,7 +2,7 @@
 
 pub use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
-use crate::{CoreError, Result};
+use crate::{Error, Result};
 
 /// Which burn backend executes tensors.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -16,15 +16,13 @@ pub enum BackendKind {
 }
 
 impl std::str::FromStr for BackendKind {
-    type Err = CoreError;
+    type Err = Error;
     fn from_str(s: &str) -> Result<Self> {
         match s {
             "flex" | "cpu" => Ok(Self::Flex),
             "wgpu" => Ok(Self::Wgpu),
             "cuda" => Ok(Self::Cuda),
-            other => Err(CoreError::Backend(format!(
-                "--backend: unknown backend '{other}', expected one of: flex, wgpu, cuda"
-            ))),
+            other => Err(Error::invalid("--backend", format!("unknown backend '{other}', expected one of: flex, wgpu, cuda"))),
         }
     }
 }
@@ -59,7 +57,7 @@ pub fn device(kind: BackendKind) -> Result<Device> {
         #[cfg(feature = "cuda")]
         BackendKind::Cuda => Ok(Device::cuda(0)),
         #[allow(unreachable_patterns)]
-        other => Err(CoreError::Backend(format!(
+        other => Err(Error::Backend(format!(
             "--backend: backend '{}' is not compiled into this binary; rebuild with `--features {}`",
             other.name(),
             match other {
@@ -86,7 +84,7 @@ pub fn set_threads(n: usize) -> Result<()> {
     match b.build_global() {
         Ok(()) => Ok(()),
         Err(_) if n == 0 || rayon::current_num_threads() == n => Ok(()),
-        Err(e) => Err(CoreError::Backend(format!(
+        Err(e) => Err(Error::Backend(format!(
             "--threads: the thread pool was already started with {} threads: {e}",
             rayon::current_num_threads()
         ))),

@@ -8,33 +8,21 @@ use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 use serde::{Serialize, de::DeserializeOwned};
 
 use crate::backend::{Tensor, TensorData, to_vec};
-use crate::{CoreError, Result};
+use crate::{Error, Result};
 
 pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const CONFIG_FILE: &str = "config.toml";
 const FORMAT: &str = "motionkit-checkpoint-v1";
 
-fn ckpt_err(path: &Path, msg: impl Into<String>) -> CoreError {
-    CoreError::Checkpoint { path: path.display().to_string(), msg: msg.into() }
+fn ckpt_err(path: &Path, msg: impl Into<String>) -> Error {
+    Error::invalid(path.display(), msg.into())
 }
 
-fn io_err(path: &Path, what: &'static str, source: std::io::Error) -> CoreError {
-    CoreError::Io { path: path.display().to_string(), what, source }
+fn io_err(path: &Path, what: &'static str, source: std::io::Error) -> Error {
+    Error::io(path, what, source)
 }
 
-/// Write `bytes` to `path` atomically: a temp file in the same directory, fsync, then rename.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| io_err(dir, "create directory", e))?;
-    let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
-    let mut f = std::fs::File::create(&tmp).map_err(|e| io_err(&tmp, "create", e))?;
-    f.write_all(bytes).map_err(|e| io_err(&tmp, "write", e))?;
-    f.sync_all().map_err(|e| io_err(&tmp, "sync", e))?;
-    drop(f);
-    std::fs::rename(&tmp, path).map_err(|e| io_err(path, "rename into place", e))
-}
+pub use motionkit_base::fs::write_atomic;
 
 /// FNV-1a 64-bit hash, used as a checksum over all tensor bytes.
 fn fnv1a(h: &mut u64, bytes: &[u8]) {
@@ -77,7 +65,7 @@ pub fn weights_to_bytes<M: Module>(module: &M) -> Result<Vec<u8>> {
     for (name, shape, vals, id) in params {
         ids.push_str(&format!("{name}={id};"));
         if !seen.insert(name.clone()) {
-            return Err(CoreError::Backend(format!("checkpoint: two parameters share the name '{name}'")));
+            return Err(Error::Backend(format!("checkpoint: two parameters share the name '{name}'")));
         }
         let bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
         bufs.push((name, shape, bytes));
@@ -96,7 +84,7 @@ pub fn weights_to_bytes<M: Module>(module: &M) -> Result<Vec<u8>> {
     meta.insert("checksum".to_string(), format!("{h:016x}"));
     // parameter ids, so that a resumed optimizer state finds its parameters again
     meta.insert("param_ids".to_string(), ids);
-    safetensors::serialize(views, Some(meta)).map_err(|e| CoreError::Backend(format!("checkpoint: serialize: {e}")))
+    safetensors::serialize(views, Some(meta)).map_err(|e| Error::Encode(format!("checkpoint: serialize: {e}")))
 }
 
 /// Save `module` and the `config` that built it into directory `dir` (created if needed).
@@ -107,14 +95,23 @@ pub fn save<M: Module, C: Serialize>(dir: &Path, module: &M, config: &C) -> Resu
     write_atomic(&dir.join(CONFIG_FILE), cfg.as_bytes())
 }
 
-/// Read the config of the checkpoint in `dir`.
-pub fn load_config<C: DeserializeOwned>(dir: &Path) -> Result<C> {
+/// A config that builds a model. Loading a checkpoint calls [`ModelConfig::validate`], so a
+/// `config.toml` with an impossible combination is a one-line error, never a panic later.
+pub trait ModelConfig: Serialize + DeserializeOwned {
+    /// Check the combination of values; the error names the field and what was expected.
+    fn validate(&self) -> std::result::Result<(), String>;
+}
+
+/// Read and validate the config of the checkpoint in `dir`.
+pub fn load_config<C: ModelConfig>(dir: &Path) -> Result<C> {
     let path = dir.join(CONFIG_FILE);
     if !dir.is_dir() {
         return Err(ckpt_err(dir, "checkpoint directory not found (expected a directory with config.toml and model.safetensors)"));
     }
     let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, "read checkpoint config", e))?;
-    toml::from_str(&text).map_err(|e| ckpt_err(&path, format!("invalid config: {}", e.message())))
+    let config: C = toml::from_str(&text).map_err(|e| ckpt_err(&path, format!("invalid config: {}", e.message())))?;
+    config.validate().map_err(|msg| ckpt_err(&path, msg))?;
+    Ok(config)
 }
 
 /// Parsed weights file: name -> (shape, values).

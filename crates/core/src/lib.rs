@@ -1,14 +1,16 @@
 //! motionkit-core: the tensor backend and the shared learning blocks of motionkit.
 //!
 //! Owns: backend/device selection and thread control ([`backend`]), host<->tensor helpers,
-//! seeded host randomness ([`rng`]), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map
-//! encoder and bilinear feature queries, GRU cell), distributions ([`dist`]), diffusion
-//! schedules ([`diffusion`]), training utilities ([`train`]: EMA, global-norm gradient
-//! clipping, non-finite batch skipping, Adam/AdamW re-exports) and checkpoints
-//! ([`checkpoint`]: safetensors weights plus the TOML config that built them).
+//! the tensor draw of the seeded host randomness ([`rng`], the generator itself is
+//! motionkit-base's), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map encoder and
+//! bilinear feature queries, GRU cell), distributions ([`dist`]), diffusion schedules
+//! ([`diffusion`]), training ([`train`]: EMA, global-norm gradient clipping, non-finite batch
+//! skipping, Adam re-exports, and the shared [`train::runner`] every method trains with), model
+//! size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
+//! validated TOML config that built them).
 //!
-//! May depend on: burn (pinned), safetensors, serde/toml, rand, rayon. Never on another
-//! motionkit crate: every other crate depends on this one.
+//! May depend on: motionkit-base, burn (pinned), safetensors, serde/toml/serde_json, rayon.
+//! Never on another motionkit crate.
 //!
 //! All model code is written against `burn::tensor::Tensor` and a runtime [`Device`], so the
 //! same code runs on the pure-Rust `flex` CPU backend (default) and on burn's GPU backends
@@ -17,9 +19,11 @@
 pub mod backend;
 pub mod checkpoint;
 pub mod diffusion;
-pub mod gradcheck;
 pub mod dist;
+pub mod gradcheck;
 pub mod nn;
+pub mod optim;
+pub mod preset;
 pub mod progress;
 pub mod rng;
 pub mod train;
@@ -27,20 +31,4 @@ pub mod train;
 pub use backend::{Device, Tensor};
 pub use burn;
 
-/// Errors of the core crate. Every message names the file or field involved.
-#[derive(Debug, thiserror::Error)]
-pub enum CoreError {
-    #[error("{0}")]
-    Backend(String),
-    #[error("{path}: {msg}")]
-    Checkpoint { path: String, msg: String },
-    #[error("{path}: cannot {what}: {source}")]
-    Io {
-        path: String,
-        what: &'static str,
-        #[source]
-        source: std::io::Error,
-    },
-}
-
-pub type Result<T, E = CoreError> = std::result::Result<T, E>;
+pub use motionkit_base::{Error, Result};

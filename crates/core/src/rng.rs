@@ -1,78 +1,19 @@
-//! Seeded host-side randomness: every random process in motionkit draws from an explicit seed.
+//! Seeded host-side randomness (defined in motionkit-base) and its one tensor-producing draw.
 
-use rand::{Rng as _, SeedableRng, rngs::StdRng};
+pub use motionkit_base::rng::Rng;
 
 use crate::backend::{Device, Tensor, tensor};
 
-/// A seeded generator with the few distributions motionkit needs.
-pub struct Rng(StdRng);
-
-impl Rng {
-    pub fn new(seed: u64) -> Self {
-        Self(StdRng::seed_from_u64(seed))
-    }
-    /// Derive an independent stream (for example, one per scene) from this seed and a key.
-    pub fn derive(seed: u64, key: u64) -> Self {
-        // splitmix64 mixing of (seed, key)
-        let mut z = seed ^ key.wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        Self::new(z ^ (z >> 31))
-    }
-    /// Uniform in [lo, hi).
-    pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
-        lo + (hi - lo) * self.0.random::<f64>()
-    }
-    /// Uniform integer in [lo, hi] inclusive.
-    pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
-        self.0.random_range(lo..=hi)
-    }
-    /// Bernoulli(p).
-    pub fn bernoulli(&mut self, p: f64) -> bool {
-        self.0.random::<f64>() < p
-    }
-    /// Standard normal (Box-Muller).
-    pub fn normal(&mut self) -> f64 {
-        let u1 = self.0.random::<f64>().max(1e-300);
-        let u2 = self.0.random::<f64>();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
-    /// A fresh u64 (for seeding sub-processes).
-    pub fn next_u64(&mut self) -> u64 {
-        self.0.random()
-    }
-    /// Fisher-Yates shuffle.
-    pub fn shuffle<T>(&mut self, v: &mut [T]) {
-        for i in (1..v.len()).rev() {
-            let j = self.0.random_range(0..=i);
-            v.swap(i, j);
-        }
-    }
-    /// A tensor of i.i.d. standard normals.
-    pub fn normal_tensor<const D: usize>(&mut self, shape: [usize; D], device: &Device) -> Tensor<D> {
-        let n = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| self.normal() as f32).collect();
-        tensor(v, shape, device)
-    }
+/// Tensors of i.i.d. standard normals drawn from a host [`Rng`] stream (so noise depends on the
+/// seed and the stream's key, never on the device generator).
+pub trait NormalTensor {
+    fn normal_tensor<const D: usize>(&mut self, shape: [usize; D], device: &Device) -> Tensor<D>;
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-    #[test]
-    fn same_seed_same_stream_and_normal_moments() {
-        let mut a = Rng::new(7);
-        let mut b = Rng::new(7);
-        let va: Vec<f64> = (0..1000).map(|_| a.normal()).collect();
-        let vb: Vec<f64> = (0..1000).map(|_| b.normal()).collect();
-        assert_eq!(va, vb);
-        let mut c = Rng::new(8);
-        assert_ne!(va[0], c.normal());
-        let mut r = Rng::new(1);
-        let xs: Vec<f64> = (0..20000).map(|_| r.normal()).collect();
-        let m = xs.iter().sum::<f64>() / xs.len() as f64;
-        let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / xs.len() as f64;
-        assert!(m.abs() < 0.03 && (v - 1.0).abs() < 0.05, "mean {m} var {v}");
-        assert_ne!(Rng::derive(1, 2).next_u64(), Rng::derive(1, 3).next_u64());
+impl NormalTensor for Rng {
+    fn normal_tensor<const D: usize>(&mut self, shape: [usize; D], device: &Device) -> Tensor<D> {
+        let count = shape.iter().product();
+        let values: Vec<f32> = (0..count).map(|_| self.normal() as f32).collect();
+        tensor(values, shape, device)
     }
 }

@@ -6,7 +6,7 @@
 //! ([`ethucy`]); for vehicles, road networks with their lane graph and map rasters ([`roadnet`]),
 //! traffic scenes ([`traffic`]) and the SUMO pipeline that makes them ([`sumo`]).
 //!
-//! May depend on: motionkit-core (seeded rng, atomic writes), motionkit-geometry, serde,
+//! May depend on: motionkit-base (error, seeded rng, atomic writes, progress), motionkit-geometry, serde,
 //! image (map PNGs), rayon, dodgy_2d (ORCA), roxmltree (SUMO XML). Never on a method crate.
 
 pub mod ethucy;
@@ -18,17 +18,9 @@ pub mod traffic;
 
 pub use scene::{Dataset, MapLayer, Scene, Track};
 
-/// Errors of the data crate; each names the file and field involved.
-#[derive(Debug, thiserror::Error)]
-pub enum DataError {
-    #[error("{path}: {msg}")]
-    Invalid { path: String, msg: String },
-    #[error(transparent)]
-    Core(#[from] motionkit_core::CoreError),
-}
+pub use motionkit_base::{Error, Result};
 
-pub type Result<T, E = DataError> = std::result::Result<T, E>;
-
-pub(crate) fn invalid(path: impl AsRef<std::path::Path>, msg: impl Into<String>) -> DataError {
-    DataError::Invalid { path: path.as_ref().display().to_string(), msg: msg.into() }
+/// Bad input in the file (or field, or option) `path`.
+pub(crate) fn invalid(path: impl AsRef<std::path::Path>, msg: impl std::fmt::Display) -> Error {
+    Error::invalid(path.as_ref().display(), msg)
 }

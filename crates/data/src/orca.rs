@@ -1,6 +1,6 @@
 //! ORCA crowd generator (dodgy_2d) for ORCA-Maps (agents among static obstacles) and ORCA-Interact (more agents, no obstacles).
 //!
-//! Parameters follow the reference generator of TRACE (reference-implementations.md section 4):
+//! Parameters follow the data generator of the public TRACE reference code:
 //! spawn in `[-15, 15]^2` without overlaps, radius 0.4 m, max speed 2 m/s, neighbour distance
 //! U(10, 20) m (10 nearest), time horizons U(2, 5) s, preferred speed U(1, 2) m/s aimed at the
 //! centre +-45 deg, preferred heading changed by N(0, 10 deg) every U(2, 4) s; obstacles are
@@ -14,8 +14,8 @@ use std::borrow::Cow;
 use std::path::Path;
 
 use dodgy_2d::{Agent, AvoidanceOptions, Obstacle, Vec2};
-use motionkit_core::progress::Progress;
-use motionkit_core::rng::Rng;
+use motionkit_base::progress::Progress;
+use motionkit_base::Rng;
 use motionkit_geometry::{Grid, Polygon, Se2};
 use serde::{Deserialize, Serialize};
 
@@ -262,7 +262,7 @@ pub fn generate(cfg: &OrcaConfig, n: usize, seed: u64, out: &Path, progress: &mu
     }
     let meta = Meta { generator: "orca (dodgy_2d 0.5.5)", seed, scenes: n, train: splits[0].len(), val: splits[1].len(), test: splits[2].len(), config: cfg };
     let text = toml::to_string_pretty(&meta).expect("meta serializes");
-    motionkit_core::checkpoint::write_atomic(&out.join("dataset.toml"), text.as_bytes())?;
+    motionkit_base::fs::write_atomic(&out.join("dataset.toml"), text.as_bytes())?;
     Ok([splits[0].len(), splits[1].len(), splits[2].len()])
 }
 

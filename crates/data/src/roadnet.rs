@@ -420,7 +420,7 @@ impl RoadNet {
 
     pub fn save(&self, path: &Path) -> Result<()> {
         let bytes = serde_json::to_vec(self).map_err(|e| invalid(path, e.to_string()))?;
-        motionkit_core::checkpoint::write_atomic(path, &bytes)?;
+        motionkit_base::fs::write_atomic(path, &bytes)?;
         Ok(())
     }
 

@@ -176,7 +176,7 @@ impl Scene {
                     image::ExtendedColorType::L8,
                 )
                 .map_err(|e| invalid(dir.join(&file), format!("cannot encode map PNG: {e}")))?;
-                motionkit_core::checkpoint::write_atomic(&dir.join(&file), &png)?;
+                motionkit_base::fs::write_atomic(&dir.join(&file), &png)?;
                 Some(MapFile { origin: g.origin, res: g.res, width: g.width, height: g.height, file })
             }
             None => None,
@@ -194,7 +194,7 @@ impl Scene {
             map,
         };
         let text = serde_json::to_string(&f).expect("scene serializes");
-        motionkit_core::checkpoint::write_atomic(&json_path, text.as_bytes())?;
+        motionkit_base::fs::write_atomic(&json_path, text.as_bytes())?;
         Ok(json_path)
     }
 
@@ -267,7 +267,7 @@ impl Dataset {
     /// 80/10/10 split of `n` scene indices, shuffled by `seed`.
     pub fn split_indices(n: usize, seed: u64) -> [Vec<usize>; 3] {
         let mut idx: Vec<usize> = (0..n).collect();
-        motionkit_core::rng::Rng::derive(seed, 0x5911).shuffle(&mut idx);
+        motionkit_base::Rng::derive(seed, 0x5911).shuffle(&mut idx);
         let n_train = (n * 8).div_ceil(10);
         let n_val = (n - n_train) / 2;
         let (a, rest) = idx.split_at(n_train);

@@ -18,12 +18,12 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use motionkit_core::rng::Rng;
+use motionkit_base::Rng;
 use serde::{Deserialize, Serialize};
 
 use crate::roadnet::RoadNet;
 use crate::traffic::{TrafficScene, Vehicle, VehicleClass};
-use crate::{DataError, Result, invalid};
+use crate::{Error, Result, invalid};
 
 /// How to simulate and cut.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -82,7 +82,7 @@ const INSTALL: &str = "install it with `sudo apt-get install sumo sumo-tools` (D
 pub fn check_tool(name: &str) -> Result<()> {
     match Command::new(name).arg("--version").output() {
         Ok(o) if o.status.success() => Ok(()),
-        _ => Err(DataError::Invalid { path: name.into(), msg: format!("SUMO tool `{name}` was not found on PATH; {INSTALL}") }),
+        _ => Err(Error::External(format!("{name}: SUMO tool not found on PATH; {INSTALL}"))),
     }
 }
 
@@ -135,11 +135,11 @@ pub fn resolve_net(spec: &str, work: &Path, seed: u64) -> Result<PathBuf> {
 }
 
 fn run(mut cmd: Command, what: &str) -> Result<()> {
-    let o = cmd.output().map_err(|e| DataError::Invalid { path: what.into(), msg: format!("cannot run: {e}; {INSTALL}") })?;
+    let o = cmd.output().map_err(|e| Error::External(format!("{what}: cannot run: {e}; {INSTALL}")))?;
     if !o.status.success() {
         let err = String::from_utf8_lossy(&o.stderr);
         let last = err.lines().filter(|l| !l.trim().is_empty() && !l.contains("SUMO_HOME")).take(3).collect::<Vec<_>>().join(" | ");
-        return Err(DataError::Invalid { path: what.into(), msg: format!("failed ({}): {last}", o.status) });
+        return Err(Error::External(format!("{what}: failed ({}): {last}", o.status)));
     }
     Ok(())
 }
@@ -157,14 +157,14 @@ pub struct FcdTrack {
 /// frames counted from the end of warm-up.
 pub fn simulate(net: &Path, routes: Option<&Path>, work: &Path, cfg: &SumoConfig, seed: u64) -> Result<HashMap<String, FcdTrack>> {
     check_tool("sumo")?;
-    std::fs::create_dir_all(work).map_err(|e| invalid(work, format!("cannot create: {e}")))?;
+    std::fs::create_dir_all(work).map_err(|e| Error::io(work, "create directory", e))?;
     let types = work.join("types.add.xml");
     let p_truck = cfg.truck_share.clamp(0.0, 1.0);
     let types_xml = format!(
         "<additional>\n  <vTypeDistribution id=\"mix\">\n    <vType id=\"car\" vClass=\"passenger\" length=\"{}\" width=\"{}\" probability=\"{}\"/>\n    <vType id=\"truck\" vClass=\"truck\" length=\"{}\" width=\"{}\" probability=\"{}\"/>\n  </vTypeDistribution>\n</additional>\n",
         CAR_LW.0, CAR_LW.1, 1.0 - p_truck, TRUCK_LW.0, TRUCK_LW.1, p_truck
     );
-    std::fs::write(&types, types_xml).map_err(|e| invalid(&types, e.to_string()))?;
+    std::fs::write(&types, types_xml).map_err(|e| Error::io(&types, "write", e))?;
     let end = cfg.warmup + cfg.duration;
     let routes = match routes {
         Some(r) => r.to_path_buf(),
@@ -389,7 +389,7 @@ pub fn generate(nets: &[String], routes: Option<&Path>, out: &Path, cfg: &SumoCo
     }
     let info = SumoDatasetInfo { generator: "motionkit strive data sumo (SUMO 1.15)".into(), seed, nets: nets.to_vec(), config: cfg.clone(), scenes: counts };
     let toml = toml::to_string(&info).map_err(|e| invalid(out, e.to_string()))?;
-    motionkit_core::checkpoint::write_atomic(&out.join("dataset.toml"), toml.as_bytes())?;
+    motionkit_base::fs::write_atomic(&out.join("dataset.toml"), toml.as_bytes())?;
     std::fs::remove_dir_all(&work).ok();
     Ok(info)
 }

@@ -161,8 +161,8 @@ pub fn read_scenes(path: &Path) -> Result<Vec<TrafficScene>> {
         }
         let at = format!("{}:{}", path.display(), i + 1);
         let s: TrafficScene =
-            serde_json::from_str(line).map_err(|e| crate::DataError::Invalid { path: at.clone(), msg: format!("not a traffic scene: {e}") })?;
-        s.validate(&at).map_err(|m| crate::DataError::Invalid { path: at.clone(), msg: m.split_once(": ").map(|x| x.1.to_string()).unwrap_or(m) })?;
+            serde_json::from_str(line).map_err(|e| crate::Error::invalid(&at, format!("not a traffic scene: {e}")))?;
+        s.validate(&at).map_err(|m| crate::Error::invalid(&at, m.split_once(": ").map(|x| x.1.to_string()).unwrap_or(m)))?;
         out.push(s);
     }
     Ok(out)
@@ -175,7 +175,7 @@ pub fn write_scenes(path: &Path, scenes: &[TrafficScene]) -> Result<()> {
         serde_json::to_writer(&mut buf, s).map_err(|e| invalid(path, e.to_string()))?;
         buf.push(b'\n');
     }
-    motionkit_core::checkpoint::write_atomic(path, &buf)?;
+    motionkit_base::fs::write_atomic(path, &buf)?;
     Ok(())
 }
 

@@ -1,4 +1,5 @@
-//! Turning traffic scenes into padded scene batches for the traffic model.
+//! Turning traffic scenes into padded scene batches for the traffic model ([`Batch`], on the
+//! host) and those into device tensors ([`Inputs`]).
 //!
 //! Each scene is expressed in its own frame: origin at the ego's box centre at the last past
 //! frame, +x along the ego's heading (`frames[b]` maps it back to the map). Vehicles beyond
@@ -9,8 +10,11 @@ use std::sync::Arc;
 use motionkit_data::traffic::{TrafficDataset, TrafficMap, TrafficScene};
 use motionkit_geometry::{Se2, wrap_angle};
 
-use crate::bicycle::BikeState;
-use crate::model::StriveConfig;
+use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_core::rng::Rng;
+
+use crate::bicycle::{BikeState, BikeTensor, K_MAX};
+use crate::config::{FUT_FEAT, PAST_FEAT, StriveConfig};
 
 /// A batch of scenes on the host.
 #[derive(Clone)]
@@ -163,5 +167,103 @@ impl Batch {
                 [p[0], p[1], wrap_angle(s[2] - f.theta), s[3]]
             })
             .collect()
+    }
+}
+
+/// Device tensors of a [`Batch`].
+#[derive(Clone)]
+pub struct Inputs {
+    pub b: usize,
+    pub n: usize,
+    pub past_feat: Tensor<3>,
+    pub fut_feat: Tensor<3>,
+    pub crops: Tensor<4>,
+    pub class: Tensor<3>,
+    pub lw: Tensor<3>,
+    pub valid: Tensor<2>,
+    pub adj: Tensor<3>,
+    pub init: BikeTensor,
+    /// `[B * N]` lengths used by the bicycle model (>= 1 m, padding included).
+    pub length: Tensor<1>,
+    /// `[B, N, T, 4]` recorded future `(x, y, cos h, sin h)` in the scene frame (m).
+    pub future: Tensor<4>,
+    pub dt: f64,
+}
+
+fn local_feats(states: &[[f64; 4]], origin: [f64; 4], cfg: &StriveConfig, out: &mut Vec<f32>) {
+    let (c, s) = (origin[2].cos(), origin[2].sin());
+    for st in states {
+        let (dx, dy) = (st[0] - origin[0], st[1] - origin[1]);
+        let dh = st[2] - origin[2];
+        out.extend_from_slice(&[
+            ((c * dx + s * dy) / cfg.pos_scale) as f32,
+            ((-s * dx + c * dy) / cfg.pos_scale) as f32,
+            dh.cos() as f32,
+            dh.sin() as f32,
+            (st[3] / cfg.speed_scale) as f32,
+        ]);
+    }
+}
+
+impl Inputs {
+    /// Move a batch to the device; `noise` adds N(0, std) to the normalized past features.
+    pub fn new(batch: &Batch, cfg: &StriveConfig, device: &Device, noise: Option<(&mut Rng, f64)>) -> Inputs {
+        let (b, n) = (batch.b, batch.n);
+        let (mut pf, mut ff) = (vec![], vec![]);
+        let mut init = [vec![], vec![], vec![], vec![], vec![]];
+        let mut fut = vec![];
+        let mut length = vec![];
+        for bi in 0..b {
+            for i in 0..n {
+                let p = &batch.past_states[bi][i];
+                let o = p[batch.past - 1];
+                let st = batch.init_state(bi, i);
+                local_feats(p, o, cfg, &mut pf);
+                pf.push((st.k / K_MAX) as f32);
+                pf.extend_from_slice(&batch.class[(bi * n + i) * 2..(bi * n + i) * 2 + 2]);
+                pf.push(batch.lw[(bi * n + i) * 2] / 5.0);
+                pf.push(batch.lw[(bi * n + i) * 2 + 1] / 5.0);
+                local_feats(&batch.future_states[bi][i], o, cfg, &mut ff);
+                for (k, v) in [st.x, st.y, st.h, st.s, st.k].into_iter().enumerate() {
+                    init[k].push(v as f32);
+                }
+                length.push(batch.length(bi, i).max(1.0) as f32);
+                for s in &batch.future_states[bi][i] {
+                    fut.extend_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
+                }
+            }
+        }
+        if let Some((rng, std)) = noise {
+            for v in pf.iter_mut() {
+                *v += (rng.normal() * std) as f32;
+            }
+        }
+        let mut adj = vec![0.0; b * n * n];
+        for bi in 0..b {
+            for i in 0..n {
+                for j in 0..n {
+                    if i != j && batch.is_valid(bi, i) && batch.is_valid(bi, j) {
+                        adj[(bi * n + i) * n + j] = 1.0;
+                    }
+                }
+            }
+        }
+        let t1 = |v: Vec<f32>| tensor(v, [b * n], device);
+        let [x, y, h, s, k] = init;
+        Inputs {
+            b,
+            n,
+            past_feat: tensor(pf, [b, n, PAST_FEAT], device),
+            fut_feat: tensor(ff, [b, n, FUT_FEAT], device),
+            crops: tensor(batch.crops.clone(), [b * n, 3, cfg.crop_px, cfg.crop_px], device),
+            class: tensor(batch.class.clone(), [b, n, 2], device),
+            lw: tensor(batch.lw.clone(), [b, n, 2], device),
+            valid: tensor(batch.valid.clone(), [b, n], device),
+            adj: tensor(adj, [b, n, n], device),
+            init: BikeTensor { x: t1(x), y: t1(y), h: t1(h), s: t1(s), k: t1(k) },
+            length: t1(length),
+            future: tensor(fut, [b, n, batch.future, 4], device),
+            dt: batch.dt,
+        }
     }
 }

@@ -6,13 +6,14 @@ use std::time::Instant;
 
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Silent;
-use motionkit_core::rng::Rng;
+use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_data::traffic::TrafficDataset;
 
 use crate::attack::{AttackConfig, Job, attack_batch};
 use crate::batch::Batch;
-use crate::model::{Inputs, StriveConfig, TrafficModel};
-use crate::planner::PlannerSpec;
+use crate::batch::Inputs;
+use crate::config::StriveConfig;
+use crate::model::TrafficModel;
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
@@ -39,7 +40,7 @@ pub fn model_step_ms(model: &TrafficModel, cfg: &StriveConfig, ds: &TrafficDatas
         let p = model.prior(&ctx, &inp, cfg);
         let z = q.rsample(rng.normal_tensor([batch.b * batch.n, cfg.latent], &dev));
         let d = model.decode(&ctx, z, &inp, cfg, batch.future);
-        let loss = crate::train::recon_loss(&d, &inp, cfg) + crate::train::masked_mean(q.kl(&p).reshape([batch.b, batch.n]), &inp.valid) * 0.004;
+        let loss = crate::train::recon_loss(&d, &inp, cfg) + crate::losses::masked_mean(q.kl(&p).reshape([batch.b, batch.n]), &inp.valid) * 0.004;
         let _ = loss.backward();
         if r >= 2 {
             times.push(t.elapsed().as_secs_f64() * 1e3);
@@ -49,16 +50,17 @@ pub fn model_step_ms(model: &TrafficModel, cfg: &StriveConfig, ds: &TrafficDatas
 }
 
 /// Seconds per scenario when `scenes` scenes are optimized `batch` at a time.
-pub fn attack_seconds(model: &TrafficModel, cfg: &StriveConfig, acfg: &AttackConfig, ds: &TrafficDataset, spec: &PlannerSpec, scenes: usize, batch: usize, device: &Device) -> crate::Result<(f64, usize)> {
+pub fn attack_seconds(job: Job, scenes: usize, batch: usize) -> crate::Result<(f64, usize)> {
+    let Job { attack_cfg, ds, .. } = job;
     let all = ds.load_split("test")?;
     // scenes that pass the feasibility test (so each does the full optimization)
     let picked = crate::generate::pick_scenes(&all, scenes, 1);
-    let acfg = AttackConfig { feasibility_radius: 1e6, ..acfg.clone() };
+    let attack_cfg = AttackConfig { feasibility_radius: 1e6, ..attack_cfg.clone() };
     let t = Instant::now();
     let mut optimized = 0;
     for chunk in picked.chunks(batch) {
-        let out = attack_batch(Job { model, cfg, acfg: &acfg, ds, spec, device }, chunk, 0, &mut Silent)?;
-        optimized += out.scenarios.iter().filter(|s| s.status == "collision" || s.status == "no_collision").count();
+        let out = attack_batch(Job { attack_cfg: &attack_cfg, ..job }, chunk, 0, &mut Silent)?;
+        optimized += out.scenarios.iter().filter(|s| s.status.optimized()).count();
     }
     Ok((t.elapsed().as_secs_f64() / picked.len() as f64, optimized))
 }

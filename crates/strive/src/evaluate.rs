@@ -9,10 +9,11 @@ use motionkit_core::rng::Rng;
 use motionkit_data::traffic::TrafficDataset;
 use serde::{Deserialize, Serialize};
 
-use crate::attack::Setup;
+use crate::attack::setup::Setup;
 use crate::batch::Batch;
 use crate::collision::{env_collision, first_collision};
-use crate::model::{StriveConfig, TrafficModel};
+use crate::config::StriveConfig;
+use crate::model::TrafficModel;
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ModelEval {
@@ -29,10 +30,22 @@ pub struct ModelEval {
     pub seconds: f64,
 }
 
-#[allow(clippy::too_many_arguments)]
-pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &TrafficDataset, split: &str, n: usize, k: usize, seed: u64, device: &Device, progress: &mut dyn Progress) -> crate::Result<ModelEval> {
+/// Which scenes Table 4.5 is measured on and how.
+#[derive(Clone, Debug)]
+pub struct Protocol {
+    pub split: String,
+    /// Scenes (a seeded shuffle of the split).
+    pub scenes: usize,
+    /// Prior samples per scene (K of minADE/minFDE).
+    pub samples: usize,
+    pub seed: u64,
+}
+
+/// Table 4.5 metrics of one traffic model.
+pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &TrafficDataset, protocol: &Protocol, device: &Device, progress: &mut dyn Progress) -> crate::Result<ModelEval> {
+    let Protocol { split, scenes: n, samples: k, seed } = protocol.clone();
     let t0 = std::time::Instant::now();
-    let scenes = ds.load_split(split)?;
+    let scenes = ds.load_split(&split)?;
     let picked = crate::generate::pick_scenes(&scenes, n, seed);
     let mut rng = Rng::derive(seed, 5150);
     let (mut ade, mut fde, mut agents) = (0.0, 0.0, 0usize);
@@ -42,29 +55,29 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
     for chunk in picked.chunks(8) {
         let batch = Batch::new(chunk, ds, cfg)?;
         let setup = Setup::new(model, cfg, batch, device);
-        let bt = &setup.batch;
-        let (b, nn, l) = (bt.b, bt.n, cfg.latent);
+        let batch = &setup.batch;
+        let (b, nn, l) = (batch.b, batch.n, cfg.latent);
         let std: Vec<f32> = motionkit_core::backend::to_vec((setup.prior_logvar.clone() * 0.5).exp());
         let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
-        let dq = model.decode(&setup.ctx, tensor(setup.post_mean_host.clone(), [b * nn, l], device), &setup.inp, cfg, bt.future);
+        let dq = model.decode(&setup.ctx, tensor(setup.post_mean_host.clone(), [b * nn, l], device), &setup.inp, cfg, batch.future);
         let sq = setup.host_states(&dq);
         for bi in 0..b {
             for i in 0..nn {
-                if bt.is_valid(bi, i) {
-                    post += sq[bi][i].iter().zip(&bt.future_states[bi][i]).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).sum::<f64>() / bt.future as f64;
+                if batch.is_valid(bi, i) {
+                    post += sq[bi][i].iter().zip(&batch.future_states[bi][i]).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).sum::<f64>() / batch.future as f64;
                 }
             }
         }
         for _ in 0..k {
             let z: Vec<f32> = setup.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect();
-            let d = model.decode(&setup.ctx, tensor(z, [b * nn, l], device), &setup.inp, cfg, bt.future);
+            let d = model.decode(&setup.ctx, tensor(z, [b * nn, l], device), &setup.inp, cfg, batch.future);
             let st = setup.host_states(&d);
             for bi in 0..b {
                 for i in 0..nn {
-                    if !bt.is_valid(bi, i) {
+                    if !batch.is_valid(bi, i) {
                         continue;
                     }
-                    let gt = &bt.future_states[bi][i];
+                    let gt = &batch.future_states[bi][i];
                     let errs: Vec<f64> = st[bi][i].iter().zip(gt).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).collect();
                     let a = errs.iter().sum::<f64>() / errs.len() as f64;
                     let f = *errs.last().unwrap();
@@ -72,17 +85,17 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
                     e.0 = e.0.min(a);
                     e.1 = e.1.min(f);
                     trajs += 1;
-                    let lw = (bt.length(bi, i), bt.width(bi, i));
-                    if env_collision(&bt.to_world(bi, &st[bi][i]), lw, &bt.maps[bi].raster) {
+                    let lw = (batch.length(bi, i), batch.width(bi, i));
+                    if env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster) {
                         env += 1;
                     }
-                    let hit = (0..nn).any(|j| j != i && bt.is_valid(bi, j) && first_collision(&st[bi][i], lw, &st[bi][j], (bt.length(bi, j), bt.width(bi, j))).is_some());
+                    let hit = (0..nn).any(|j| j != i && batch.is_valid(bi, j) && first_collision(&st[bi][i], lw, &st[bi][j], (batch.length(bi, j), batch.width(bi, j))).is_some());
                     veh += hit as usize;
                 }
             }
         }
         for (r, e) in best.iter().enumerate() {
-            if bt.valid[r] > 0.0 {
+            if batch.valid[r] > 0.0 {
                 ade += e.0;
                 fde += e.1;
                 agents += 1;

@@ -3,7 +3,7 @@
 //!
 //! Output directory:
 //! ```text
-//! OUT/scenarios/ID.json   one Scenario (fields documented on crate::attack::Scenario)
+//! OUT/scenarios/ID.json   one Scenario (fields documented on crate::scenario::Scenario)
 //! OUT/img/ID.png          initial | adversarial | solution
 //! OUT/summary.json        per scenario: status, attacker, collision time, solution, cluster, label
 //! OUT/index.html          cluster histogram and all pictures
@@ -17,9 +17,10 @@ use motionkit_core::rng::Rng;
 use motionkit_data::traffic::TrafficScene;
 use serde::{Deserialize, Serialize};
 
-use crate::attack::{Job, Scenario, attack_batch, scenario_path};
+use crate::Result;
+use crate::attack::{Job, attack_batch};
+use crate::scenario::{Scenario, Status, scenario_path};
 use crate::cluster::{collision_feature, kmeans, label};
-use crate::{Result, StriveError};
 
 /// Which scenario generator.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -32,7 +33,7 @@ pub enum Method {
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct SummaryRow {
     pub id: String,
-    pub status: String,
+    pub status: Status,
     pub reason: Option<String>,
     pub attack_agt: Option<usize>,
     pub attack_t: Option<usize>,
@@ -64,17 +65,32 @@ pub fn pick_scenes(scenes: &[TrafficScene], n: usize, seed: u64) -> Vec<&Traffic
     v
 }
 
-#[allow(clippy::too_many_arguments)]
-pub fn generate(job: Job, split: &str, method: Method, n: usize, batch: usize, seed: u64, out: &Path, progress: &mut dyn Progress) -> Result<Summary> {
+/// Which scenes an attack run takes and how it optimizes them.
+#[derive(Clone, Debug)]
+pub struct Selection {
+    /// Split the scenes come from.
+    pub split: String,
+    pub method: Method,
+    /// Number of scenes (a seeded shuffle of the split).
+    pub scenes: usize,
+    /// Scenes optimized together.
+    pub batch: usize,
+    pub seed: u64,
+}
+
+/// Generate scenarios for the selected scenes into `out` (which must not hold any).
+pub fn generate(job: Job, selection: &Selection, out: &Path, progress: &mut dyn Progress) -> Result<Summary> {
     let Job { ds, spec, .. } = job;
+    let Selection { split, method, scenes: n, batch, seed } = selection.clone();
+    let split = split.as_str();
     let has_scenarios = std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
     if out.join("summary.json").exists() || has_scenarios {
-        return Err(StriveError::Usage(format!("{}: already holds generated scenarios; choose another --out (nothing was overwritten)", out.display())));
+        return Err(crate::Error::Invalid(format!("{}: already holds generated scenarios; choose another --out (nothing was overwritten)", out.display())));
     }
     let all = ds.load_split(split)?;
     let scenes = pick_scenes(&all, n, seed);
     if scenes.is_empty() {
-        return Err(StriveError::Usage(format!("{}: no scene with at least two vehicles", ds.split_path(split).display())));
+        return Err(crate::Error::Invalid(format!("{}: no scene with at least two vehicles", ds.split_path(split).display())));
     }
     let t0 = std::time::Instant::now();
     let mut done: Vec<Scenario> = vec![];
@@ -108,7 +124,7 @@ pub fn generate(job: Job, split: &str, method: Method, n: usize, batch: usize, s
         .iter()
         .map(|s| SummaryRow {
             id: s.id.clone(),
-            status: s.status.clone(),
+            status: s.status,
             reason: s.reason.clone(),
             attack_agt: s.attack_agt,
             attack_t: s.attack_t,
@@ -176,9 +192,9 @@ pub fn histogram(s: &Summary, centres: &[[f64; 4]]) -> motionkit_viz::Canvas {
 fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
     let mut page = motionkit_viz::html::Page::new(&format!("STRIVE scenarios against the {} planner", s.planner));
     let n = s.rows.len();
-    let coll = s.rows.iter().filter(|r| r.status == "collision").count();
-    let filt = s.rows.iter().filter(|r| r.status == "filtered").count();
-    let failed = s.rows.iter().filter(|r| r.status == "failed").count();
+    let coll = s.rows.iter().filter(|r| r.status == Status::Collision).count();
+    let filt = s.rows.iter().filter(|r| r.status == Status::Filtered).count();
+    let failed = s.rows.iter().filter(|r| r.status == Status::Failed).count();
     let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
     page.paragraph(&format!(
         "{n} scenes ({:?} method, seed {}): {filt} filtered out, {failed} failed, {coll} of {} optimized scenes made the planner collide, {sol} of those with a solution. {:.0} s in all.",
@@ -201,7 +217,7 @@ fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
     let imgs: Vec<(String, String)> = s
         .rows
         .iter()
-        .filter(|r| r.status != "filtered")
+        .filter(|r| r.status != Status::Filtered)
         .map(|r| {
             let cap = match (&r.label, r.solution_found) {
                 (Some(l), Some(f)) => format!("{}: {l}, solution {}", r.id, if f { "found" } else { "not found" }),

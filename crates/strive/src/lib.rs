@@ -10,35 +10,30 @@
 //!
 //! May depend on: motionkit-core (tensors, blocks, optimizers, checkpoints), -geometry, -data
 //! (traffic scenes, road networks, SUMO), -eval, -viz. Never on another method crate.
-pub mod render;
-pub mod bicycle;
-pub mod collision;
+pub mod attack;
+pub mod baseline;
 pub mod batch;
+pub mod bench;
+pub mod bicycle;
+pub mod cluster;
+pub mod collision;
+pub mod config;
+pub mod evaluate;
+pub mod generate;
+pub mod losses;
+pub mod metrics;
 pub mod model;
+pub mod planner;
+pub mod render;
+pub mod report;
+pub mod scenario;
 pub mod train;
+pub mod tune;
 
-pub use model::{StriveConfig, TrafficModel};
+pub use config::StriveConfig;
+pub use model::TrafficModel;
 
-/// Errors of the strive crate: each names the file, field or flag involved.
-#[derive(Debug, thiserror::Error)]
-pub enum StriveError {
-    #[error("{0}")]
-    Usage(String),
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
-    #[error(transparent)]
-    Core(#[from] motionkit_core::CoreError),
-    #[error(transparent)]
-    Data(#[from] motionkit_data::DataError),
-}
-
-impl StriveError {
-    pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
-        Self::Io { path: path.as_ref().display().to_string(), source }
-    }
-}
-
-pub type Result<T, E = StriveError> = std::result::Result<T, E>;
+pub use motionkit_base::{Error, Result};
 
 /// Load a trained traffic model and its config from a checkpoint directory. A checkpoint of
 /// another config (shapes that do not match) is a clear error naming the tensor.
@@ -48,13 +43,3 @@ pub fn load_model(dir: &std::path::Path, device: &motionkit_core::backend::Devic
     let model = motionkit_core::checkpoint::load_weights(dir, model)?;
     Ok((model, cfg))
 }
-pub mod planner;
-pub mod tune;
-pub mod attack;
-pub mod cluster;
-pub mod metrics;
-pub mod baseline;
-pub mod generate;
-pub mod evaluate;
-pub mod report;
-pub mod bench;

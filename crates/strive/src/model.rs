@@ -20,95 +20,13 @@ use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::dist::DiagGaussian;
 use motionkit_core::nn::{Activation, GruCell, GruCellConfig, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind};
-use serde::{Deserialize, Serialize};
 
-use crate::batch::Batch;
+use crate::batch::Inputs;
 use crate::bicycle::BikeTensor;
-
-/// Model, data and loss settings (saved as the checkpoint's `config.toml`).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct StriveConfig {
-    pub preset: String,
-    pub max_agents: usize,
-    /// Map crop: pixels per side and extent `[x0, x1, y0, y1]` in the vehicle frame (m).
-    pub crop_px: usize,
-    pub crop_extent: [f64; 4],
-    pub map_channels: Vec<usize>,
-    pub feat: usize,
-    pub hidden: usize,
-    pub mlp_layers: usize,
-    pub latent: usize,
-    pub gru: usize,
-    pub pos_scale: f64,
-    pub speed_scale: f64,
-    pub accel_scale: f64,
-    pub steer_scale: f64,
-    /// Ablations (Table 4.5).
-    pub bicycle: bool,
-    pub autoregress: bool,
-    pub env_loss: bool,
-    /// Loss weights: KL (annealed linearly over `kl_anneal` steps), vehicle and environment
-    /// collision penalties on a prior sample.
-    pub kl_weight: f64,
-    pub kl_anneal: usize,
-    pub w_vehicle: f64,
-    pub w_env: f64,
-    pub input_noise: f64,
-}
+use crate::config::{FUT_FEAT, FUTURE_STEPS, PAST_FEAT, REL, StriveConfig};
 
 impl StriveConfig {
-    /// `small`: CPU-sized (64 px crops at 1.2 m/px, 4 convolutions, 128-wide MLPs);
-    /// `paper`: the reference sizes (256 px crops, 6 convolutions); `tiny`: tests.
-    pub fn preset(name: &str) -> Option<StriveConfig> {
-        let small = StriveConfig {
-            preset: "small".into(),
-            max_agents: 12,
-            crop_px: 64,
-            crop_extent: [-17.0, 60.0, -38.5, 38.5],
-            map_channels: vec![16, 32, 64, 64],
-            feat: 64,
-            hidden: 128,
-            mlp_layers: 3,
-            latent: 32,
-            gru: 64,
-            pos_scale: 15.0,
-            speed_scale: 10.0,
-            accel_scale: 4.0,
-            steer_scale: 2.0,
-            bicycle: true,
-            autoregress: true,
-            env_loss: true,
-            kl_weight: 0.004,
-            kl_anneal: 2000,
-            w_vehicle: 0.05,
-            w_env: 0.1,
-            input_noise: 0.01,
-        };
-        match name {
-            "small" => Some(small),
-            "paper" => Some(StriveConfig {
-                preset: "paper".into(),
-                crop_px: 256,
-                map_channels: vec![16, 32, 64, 64, 128, 128],
-                ..small
-            }),
-            "tiny" => Some(StriveConfig {
-                preset: "tiny".into(),
-                max_agents: 6,
-                crop_px: 16,
-                map_channels: vec![8, 8],
-                feat: 16,
-                hidden: 32,
-                mlp_layers: 2,
-                latent: 8,
-                gru: 16,
-                kl_anneal: 10,
-                ..small
-            }),
-            _ => None,
-        }
-    }
-
+    /// Build the traffic model this config describes.
     pub fn init(&self, device: &Device) -> TrafficModel {
         let mlp = |i: usize, o: usize| {
             let mut w = vec![i];
@@ -141,13 +59,6 @@ impl StriveConfig {
         }
     }
 }
-
-/// Past frames and future steps of the thesis setting.
-pub const PAST_STEPS: usize = 4;
-pub const FUTURE_STEPS: usize = 12;
-const PAST_FEAT: usize = PAST_STEPS * 5 + 1 + 4;
-const FUT_FEAT: usize = FUTURE_STEPS * 5;
-const REL: usize = 6;
 
 /// One round of max-aggregated message passing on the fully connected scene graph.
 #[derive(Module, Debug)]
@@ -188,104 +99,6 @@ pub struct TrafficModel {
     pub dec: InteractionNet,
     pub dec_head: Linear,
     pub gru: GruCell,
-}
-
-/// Device tensors of a [`Batch`].
-#[derive(Clone)]
-pub struct Inputs {
-    pub b: usize,
-    pub n: usize,
-    pub past_feat: Tensor<3>,
-    pub fut_feat: Tensor<3>,
-    pub crops: Tensor<4>,
-    pub class: Tensor<3>,
-    pub lw: Tensor<3>,
-    pub valid: Tensor<2>,
-    pub adj: Tensor<3>,
-    pub init: BikeTensor,
-    /// `[B * N]` lengths used by the bicycle model (>= 1 m, padding included).
-    pub length: Tensor<1>,
-    /// `[B, N, T, 4]` recorded future `(x, y, cos h, sin h)` in the scene frame (m).
-    pub future: Tensor<4>,
-    pub dt: f64,
-}
-
-fn local_feats(states: &[[f64; 4]], origin: [f64; 4], cfg: &StriveConfig, out: &mut Vec<f32>) {
-    let (c, s) = (origin[2].cos(), origin[2].sin());
-    for st in states {
-        let (dx, dy) = (st[0] - origin[0], st[1] - origin[1]);
-        let dh = st[2] - origin[2];
-        out.extend_from_slice(&[
-            ((c * dx + s * dy) / cfg.pos_scale) as f32,
-            ((-s * dx + c * dy) / cfg.pos_scale) as f32,
-            dh.cos() as f32,
-            dh.sin() as f32,
-            (st[3] / cfg.speed_scale) as f32,
-        ]);
-    }
-}
-
-impl Inputs {
-    /// Move a batch to the device; `noise` adds N(0, std) to the normalized past features.
-    pub fn new(batch: &Batch, cfg: &StriveConfig, device: &Device, noise: Option<(&mut motionkit_core::rng::Rng, f64)>) -> Inputs {
-        let (b, n) = (batch.b, batch.n);
-        let (mut pf, mut ff) = (vec![], vec![]);
-        let mut init = [vec![], vec![], vec![], vec![], vec![]];
-        let mut fut = vec![];
-        let mut length = vec![];
-        for bi in 0..b {
-            for i in 0..n {
-                let p = &batch.past_states[bi][i];
-                let o = p[batch.past - 1];
-                let st = batch.init_state(bi, i);
-                local_feats(p, o, cfg, &mut pf);
-                pf.push((st.k / crate::bicycle::K_MAX) as f32);
-                pf.extend_from_slice(&batch.class[(bi * n + i) * 2..(bi * n + i) * 2 + 2]);
-                pf.push(batch.lw[(bi * n + i) * 2] / 5.0);
-                pf.push(batch.lw[(bi * n + i) * 2 + 1] / 5.0);
-                local_feats(&batch.future_states[bi][i], o, cfg, &mut ff);
-                for (k, v) in [st.x, st.y, st.h, st.s, st.k].into_iter().enumerate() {
-                    init[k].push(v as f32);
-                }
-                length.push(batch.length(bi, i).max(1.0) as f32);
-                for s in &batch.future_states[bi][i] {
-                    fut.extend_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
-                }
-            }
-        }
-        if let Some((rng, std)) = noise {
-            for v in pf.iter_mut() {
-                *v += (rng.normal() * std) as f32;
-            }
-        }
-        let mut adj = vec![0.0; b * n * n];
-        for bi in 0..b {
-            for i in 0..n {
-                for j in 0..n {
-                    if i != j && batch.is_valid(bi, i) && batch.is_valid(bi, j) {
-                        adj[(bi * n + i) * n + j] = 1.0;
-                    }
-                }
-            }
-        }
-        let t1 = |v: Vec<f32>| tensor(v, [b * n], device);
-        let [x, y, h, s, k] = init;
-        Inputs {
-            b,
-            n,
-            past_feat: tensor(pf, [b, n, PAST_FEAT], device),
-            fut_feat: tensor(ff, [b, n, FUT_FEAT], device),
-            crops: tensor(batch.crops.clone(), [b * n, 3, cfg.crop_px, cfg.crop_px], device),
-            class: tensor(batch.class.clone(), [b, n, 2], device),
-            lw: tensor(batch.lw.clone(), [b, n, 2], device),
-            valid: tensor(batch.valid.clone(), [b, n], device),
-            adj: tensor(adj, [b, n, n], device),
-            init: BikeTensor { x: t1(x), y: t1(y), h: t1(h), s: t1(s), k: t1(k) },
-            length: t1(length),
-            future: tensor(fut, [b, n, batch.future, 4], device),
-            dt: batch.dt,
-        }
-    }
 }
 
 /// Relative features `[B, N, N, REL]`: j's position (scaled), heading (cos, sin) and both

@@ -126,7 +126,7 @@ pub fn hstack(panels: &[Canvas]) -> Canvas {
 }
 
 /// The picture of a generated scenario: initial | adversarial | solution.
-pub fn scenario_picture(map: &MapRaster, s: &crate::attack::Scenario) -> Canvas {
+pub fn scenario_picture(map: &MapRaster, s: &crate::scenario::Scenario) -> Canvas {
     let e = s.past[0][s.past[0].len() - 1];
     let half = 40.0;
     let view = View::new([e[0] - half, e[1] - half], [e[0] + half, e[1] + half], 420, 420);

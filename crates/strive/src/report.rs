@@ -40,7 +40,7 @@ use std::path::Path;
 use motionkit_data::traffic::TrafficDataset;
 use serde::{Deserialize, Serialize};
 
-use crate::attack::Scenario;
+use crate::scenario::{Scenario, Status};
 use crate::collision::{env_collision, first_collision};
 use crate::generate::{Method, Summary};
 use crate::metrics::{forward_accel, local_positions, match_errors, nearest_neighbour, relative_speed, total_accel};
@@ -55,13 +55,13 @@ pub struct Run {
 impl Run {
     pub fn load(dir: &Path) -> crate::Result<Run> {
         let sp = dir.join("summary.json");
-        let text = std::fs::read_to_string(&sp).map_err(|e| crate::StriveError::io(&sp, e))?;
-        let summary: Summary = serde_json::from_str(&text).map_err(|e| crate::StriveError::Usage(format!("{}: not an attack summary: {e}", sp.display())))?;
+        let text = std::fs::read_to_string(&sp).map_err(|e| crate::Error::io(&sp, "read", e))?;
+        let summary: Summary = serde_json::from_str(&text).map_err(|e| crate::Error::Invalid(format!("{}: not an attack summary: {e}", sp.display())))?;
         let mut scenarios = vec![];
         for r in &summary.rows {
-            let p = crate::attack::scenario_path(dir, &r.id);
-            let t = std::fs::read_to_string(&p).map_err(|e| crate::StriveError::io(&p, e))?;
-            scenarios.push(serde_json::from_str(&t).map_err(|e| crate::StriveError::Usage(format!("{}: not a scenario: {e}", p.display())))?);
+            let p = crate::scenario::scenario_path(dir, &r.id);
+            let t = std::fs::read_to_string(&p).map_err(|e| crate::Error::io(&p, "read", e))?;
+            scenarios.push(serde_json::from_str(&t).map_err(|e| crate::Error::Invalid(format!("{}: not a scenario: {e}", p.display())))?);
         }
         Ok(Run { dir: dir.to_path_buf(), summary, scenarios })
     }
@@ -91,8 +91,8 @@ fn last(v: &[[f64; 4]]) -> [f64; 4] {
 /// Table 4.1 rows of one STRIVE run (challenging, plus regular for closed-loop planners).
 pub fn table41(run: &Run) -> Vec<Row41> {
     let planner = if run.summary.planner.starts_with("exec:") { run.summary.planner.clone() } else { run.summary.planner.clone() };
-    let opt: Vec<&Scenario> = run.scenarios.iter().filter(|s| s.status == "collision" || s.status == "no_collision").collect();
-    let coll: Vec<&&Scenario> = opt.iter().filter(|s| s.status == "collision").collect();
+    let opt: Vec<&Scenario> = run.scenarios.iter().filter(|s| s.status.optimized()).collect();
+    let coll: Vec<&&Scenario> = opt.iter().filter(|s| s.status == Status::Collision).collect();
     let mut accel = vec![];
     let mut cv = vec![];
     let (mut pe, mut ae) = (vec![], vec![]);
@@ -179,9 +179,9 @@ pub fn table42(bicycle: &Run, strive: &Run, ds: &TrafficDataset, bank: &[Vec<[f6
     let both: Vec<&String> = bicycle
         .scenarios
         .iter()
-        .filter(|s| s.status == "collision")
+        .filter(|s| s.status == Status::Collision)
         .map(|s| &s.id)
-        .filter(|id| strive.scenarios.iter().any(|t| &t.id == *id && t.status == "collision"))
+        .filter(|id| strive.scenarios.iter().any(|t| &t.id == *id && t.status == Status::Collision))
         .collect();
     let mut rows = vec![];
     for (name, run) in [("bicycle", bicycle), ("strive", strive)] {

@@ -1,53 +1,18 @@
 //! Tuning the rule-based planner (Table 4.3): grid search over its hyperparameters on regular
 //! and challenging scenarios, and the learned accident-mode switch.
 
-use crate::planner::Observation;
-
-/// Features of the last 2 s of traffic seen by the ego, for the accident-mode classifier:
-/// inverse distance to the nearest vehicle, its closing speed, the largest closing speed of a
-/// vehicle within 20 m, the ego speed, the nearest vehicle's acceleration and yaw change, and
-/// the time-to-collision proxy `d / closing speed` (inverted, clamped).
-pub fn mode_features(obs: &Observation, ego_lw: (f64, f64)) -> Vec<f64> {
-    let e = obs.ego;
-    let mut nearest = (f64::INFINITY, 0.0, 0.0, 0.0);
-    let mut max_close: f64 = 0.0;
-    for a in &obs.agents {
-        let cur = *a.history.last().expect("history");
-        let d = ((cur[0] - e[0]).hypot(cur[1] - e[1]) - 0.5 * (ego_lw.0 + a.length)).max(0.0);
-        let close = if a.history.len() >= 2 {
-            let prev = a.history[a.history.len() - 2];
-            let dp = ((prev[0] - e[0]).hypot(prev[1] - e[1]) - 0.5 * (ego_lw.0 + a.length)).max(0.0);
-            (dp - d) / crate::planner::PLAN_DT
-        } else {
-            0.0
-        };
-        let first = a.history[0];
-        let span = (a.history.len().max(2) - 1) as f64 * crate::planner::PLAN_DT;
-        let acc = (cur[3] - first[3]) / span;
-        let yaw = motionkit_geometry::wrap_angle(cur[2] - first[2]).abs() / span;
-        if d < 20.0 {
-            max_close = max_close.max(close);
-        }
-        if d < nearest.0 {
-            nearest = (d, close, acc, yaw);
-        }
-    }
-    let inv_d = if nearest.0.is_finite() { 1.0 / (1.0 + nearest.0) } else { 0.0 };
-    let ttc_inv = if nearest.0.is_finite() && nearest.1 > 0.0 { (nearest.1 / (nearest.0 + 0.5)).min(5.0) } else { 0.0 };
-    vec![inv_d, nearest.1 / 10.0, max_close / 10.0, e[3] / 10.0, nearest.2 / 3.0, nearest.3, ttc_inv]
-}
-
 use std::sync::Arc;
 
 use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::attack::Scenario;
+use crate::scenario::Scenario;
 use crate::collision::first_collision;
 use crate::metrics::{forward_accel, relative_speed};
-use crate::planner::rule::{ModeSwitch, RuleConfig, RuleParams, RulePlanner};
-use crate::planner::{Episode, EpisodeStart, Planner, PlannerError, State, Track};
+use crate::planner::mode::{ModeSwitch, mode_features};
+use crate::planner::rule::{RuleConfig, RuleParams, RulePlanner};
+use crate::planner::{Episode, EpisodeStart, Observation, Planner, PlannerError, State, Track};
 
 /// A scenario the planner is rolled out in: the other vehicles' futures are fixed (recorded
 /// for regular scenes, adversarial for generated ones).

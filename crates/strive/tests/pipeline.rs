@@ -10,9 +10,11 @@ use motionkit_data::traffic::TrafficDataset;
 use motionkit_geometry::Se2;
 use motionkit_strive::attack::AttackConfig;
 use motionkit_strive::collision::{env_penalty, env_targets};
-use motionkit_strive::generate::{Method, generate};
+use motionkit_strive::config::Preset;
+use motionkit_strive::generate::{Method, Selection, generate};
 use motionkit_strive::planner::PlannerSpec;
-use motionkit_strive::train::{TrainOpts, train};
+use motionkit_strive::scenario::Status;
+use motionkit_strive::train::{default_options, train};
 use motionkit_strive::{StriveConfig, load_model};
 
 fn sample() -> PathBuf {
@@ -54,16 +56,16 @@ fn env_penalty_pushes_a_box_back_onto_the_road() {
 #[test]
 fn tiny_model_trains_resumes_exactly_and_attacks() {
     let dev = cpu();
-    let cfg = StriveConfig::preset("tiny").unwrap();
-    let opts = TrainOpts { steps: 4, batch: 2, lr: 1e-3, seed: 3, val_every: 2, max_seconds: 0.0 };
+    let cfg = StriveConfig::preset(Preset::Tiny);
+    let opts = motionkit_core::train::runner::RunOptions { steps: 4, batch: 2, lr: 1e-3, seed: 3, val_every: 2, ckpt_every: 2, ..default_options() };
     let a = tmp("a");
     let r = train(&sample(), cfg.clone(), opts.clone(), &a, false, &dev, &mut Silent).unwrap();
     assert_eq!(r.state.step, 4);
-    assert!(r.state.history.iter().all(|h| h.2.is_finite()));
+    assert!(r.state.history.iter().all(|h| h.get("val_loss").is_some_and(f64::is_finite)));
     assert!(a.join("model.safetensors").exists() && a.join("loss.csv").exists());
     // resume: 2 steps, then 2 more, equals 4 straight
     let b = tmp("b");
-    train(&sample(), cfg.clone(), TrainOpts { steps: 2, ..opts.clone() }, &b, false, &dev, &mut Silent).unwrap();
+    train(&sample(), cfg.clone(), motionkit_core::train::runner::RunOptions { steps: 2, ..opts.clone() }, &b, false, &dev, &mut Silent).unwrap();
     let e = train(&sample(), cfg.clone(), opts.clone(), &b, false, &dev, &mut Silent).err().unwrap().to_string();
     assert!(e.contains("--resume"), "{e}");
     train(&sample(), cfg.clone(), opts.clone(), &b, true, &dev, &mut Silent).unwrap();
@@ -78,7 +80,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let c = tmp("c");
     std::fs::create_dir_all(&c).unwrap();
     std::fs::copy(a.join("model.safetensors"), c.join("model.safetensors")).unwrap();
-    let small = toml::to_string(&StriveConfig::preset("small").unwrap()).unwrap();
+    let small = toml::to_string(&StriveConfig::preset(Preset::Small)).unwrap();
     std::fs::write(c.join("config.toml"), small).unwrap();
     let e = load_model(&c, &dev).err().unwrap().to_string();
     assert!(e.contains("model.safetensors") && e.contains("shape"), "{e}");
@@ -87,22 +89,23 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let (model, mcfg) = load_model(&a, &dev.clone().autodiff()).unwrap();
     let ds = TrafficDataset::open(&sample()).unwrap();
     // every scene with a vehicle in front passes the feasibility test, so the pipeline runs
-    let acfg = AttackConfig { feasibility_radius: 1e6, ..AttackConfig::scaled(0.02) };
+    let attack_cfg = AttackConfig { feasibility_radius: 1e6, ..AttackConfig::scaled(0.02) };
     let runs: Vec<(&str, Method, PlannerSpec)> = [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle), ("rule", Method::Bicycle)]
         .into_iter()
         .map(|(s, m)| (s, m, PlannerSpec::parse(s).unwrap()))
         .collect();
     let crashing = PlannerSpec::Exec { cmd: "echo broken >&2; exit 1".into(), timeout_s: 5.0 };
     let replay = PlannerSpec::parse("replay").unwrap();
-    let job = |spec| motionkit_strive::attack::Job { model: &model, cfg: &mcfg, acfg: &acfg, ds: &ds, spec, device: &dev };
+    let job = |spec| motionkit_strive::attack::Job { model: &model, cfg: &mcfg, attack_cfg: &attack_cfg, ds: &ds, spec, device: &dev };
     for (spec, method, planner) in &runs {
         let (spec, method) = (*spec, *method);
         let out = tmp(&format!("att_{spec}_{method:?}"));
-        let s = generate(job(planner), "test", method, 2, 2, 1, &out, &mut Silent).unwrap();
+        let selection = |seed| Selection { split: "test".into(), method, scenes: 2, batch: 2, seed };
+        let s = generate(job(planner), &selection(1), &out, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
-        assert!(s.rows.iter().any(|r| r.status != "filtered"), "{spec}: every scene was filtered");
+        assert!(s.rows.iter().any(|r| r.status != Status::Filtered), "{spec}: every scene was filtered");
         for r in &s.rows {
-            assert!(["collision", "no_collision", "filtered"].contains(&r.status.as_str()), "{}", r.status);
+            assert!([Status::Collision, Status::NoCollision, Status::Filtered].contains(&r.status), "{}", r.status);
             let j: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("scenarios").join(format!("{}.json", r.id))).unwrap()).unwrap();
             for k in ["N", "dt", "map", "lw", "sem", "past", "fut_init", "fut_adv", "fut_internal_ego", "fut_sol", "attack_agt", "attack_t", "z_adv", "z_sol", "z_prior"] {
                 assert!(j.get(k).is_some(), "{spec}: field {k} missing");
@@ -115,15 +118,16 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         assert!(std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters"));
         assert!(image::open(out.join("clusters.png")).is_ok());
         // never overwrites a finished run
-        let e = generate(job(planner), "test", method, 2, 2, 1, &out, &mut Silent).err().unwrap().to_string();
+        let e = generate(job(planner), &selection(1), &out, &mut Silent).err().unwrap().to_string();
         assert!(e.contains("already holds"), "{e}");
     }
     // a crashing external planner fails its scenarios with the reason; the run still finishes
     let out = tmp("att_exec");
-    let s = generate(job(&crashing), "test", Method::Strive, 2, 2, 1, &out, &mut Silent).unwrap();
-    assert!(s.rows.iter().any(|r| r.status != "filtered"));
-    for r in s.rows.iter().filter(|r| r.status != "filtered") {
-        assert_eq!(r.status, "failed");
+    let strive_selection = |seed| Selection { split: "test".into(), method: Method::Strive, scenes: 2, batch: 2, seed };
+    let s = generate(job(&crashing), &strive_selection(1), &out, &mut Silent).unwrap();
+    assert!(s.rows.iter().any(|r| r.status != Status::Filtered));
+    for r in s.rows.iter().filter(|r| r.status != Status::Filtered) {
+        assert_eq!(r.status, Status::Failed);
         assert!(r.reason.as_ref().unwrap().contains("broken"), "{:?}", r.reason);
     }
     assert!(out.join("summary.json").exists());
@@ -131,7 +135,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let o1 = tmp("det1");
     let o2 = tmp("det2");
     for o in [&o1, &o2] {
-        generate(job(&replay), "test", Method::Strive, 2, 2, 9, o, &mut Silent).unwrap();
+        generate(job(&replay), &strive_selection(9), o, &mut Silent).unwrap();
     }
     let ids: Vec<_> = std::fs::read_dir(o1.join("scenarios")).unwrap().map(|e| e.unwrap().file_name()).collect();
     for id in ids {

@@ -147,8 +147,8 @@ fn failing_external_planners_give_clear_errors() {
     let e = run(spec(wrong, 5.0).build().as_mut(), &ep).unwrap_err();
     assert!(e.to_string().contains("[x, y, heading, speed]"), "{e}");
     // bad specs
-    assert!(PlannerSpec::parse("magic").unwrap_err().contains("unknown planner"));
-    assert!(PlannerSpec::parse("rule:/nonexistent.toml").unwrap_err().contains("/nonexistent.toml"));
+    assert!(PlannerSpec::parse("magic").unwrap_err().to_string().contains("unknown planner"));
+    assert!(PlannerSpec::parse("rule:/nonexistent.toml").unwrap_err().to_string().contains("/nonexistent.toml"));
 }
 
 #[test]
@@ -160,9 +160,9 @@ fn the_example_rule_config_is_the_default_and_bad_configs_are_named() {
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("bad.toml");
     std::fs::write(&bad, "[regular]\nsmax = -1.0\naccmax = 3.0\nwmin = 0.7\nwfac = 0.05\npmax = 0.1\n").unwrap();
-    let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err();
+    let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err().to_string();
     assert!(e.contains("bad.toml") && e.contains("smax"), "{e}");
     std::fs::write(&bad, "horizn = 3\n").unwrap();
-    let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err();
+    let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err().to_string();
     assert!(e.contains("bad.toml") && e.contains("horizn"), "{e}");
 }

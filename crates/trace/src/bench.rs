@@ -4,7 +4,7 @@ use std::time::Instant;
 
 use motionkit_core::backend::{Device, scalar};
 use motionkit_core::diffusion::Schedule;
-use motionkit_core::rng::Rng;
+use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::{AdamConfig, Stepper};
 use motionkit_data::orca::{OrcaConfig, generate_scene};
 
@@ -12,7 +12,7 @@ use crate::config::TraceConfig;
 use crate::features::{collate, extract, training_refs};
 use crate::guidance::parse_spec;
 use crate::model::TraceModel;
-use crate::sample::{SampleOpts, plannable, sample_scene};
+use crate::sample::{PlanRequest, SampleOpts, plannable, sample_scene};
 use crate::train::loss;
 
 /// One measured quantity.
@@ -39,7 +39,7 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
     oc.min_agents = 20;
     oc.max_agents = 20;
     let scene = generate_scene(&oc, 7, 0);
-    let t = cfg.history - 1;
+    let t = cfg.features.history - 1;
     let agents = plannable(&scene, t);
     let goals: Vec<_> = agents.iter().map(|&a| scene.agents[a].at(t + 40).unwrap()).collect();
     let guide = parse_spec("waypoint,obstacle,agent").expect("static spec");
@@ -48,7 +48,7 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
             .map(|r| {
                 let o = SampleOpts::new(20, steps, guide.clone(), r as u64);
                 let s = Instant::now();
-                let _ = sample_scene(model, cfg, &scene, t, &agents, Some(goals.clone()), &o, device);
+                let _ = sample_scene(model, cfg, &PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) }, &o, device);
                 s.elapsed().as_secs_f64()
             })
             .collect();
@@ -56,15 +56,15 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
     }
     // one guided denoising step at batch 400 (forward + backward to the input)
     let dev = device.clone().autodiff();
-    let samples: Vec<_> = agents.iter().map(|&a| extract(std::slice::from_ref(&scene), crate::features::SampleRef { scene: 0, agent: a, t }, cfg)).collect();
-    let (cond, _) = collate(&samples, cfg, &dev, None);
+    let samples: Vec<_> = agents.iter().map(|&a| extract(std::slice::from_ref(&scene), crate::features::SampleRef { scene: 0, agent: a, t }, &cfg.features)).collect();
+    let (cond, _) = collate(&samples, &cfg.features, &dev, None);
     let cond = cond.repeat_each(20);
     let ctx = model.context(&cond).detach();
     let b = cond.cur.dims()[0];
     let mut rng = Rng::new(1);
     let times: Vec<f64> = (0..(reps * 3).max(3))
         .map(|_| {
-            let x = rng.normal_tensor([b, cfg.horizon, 2], &dev).require_grad();
+            let x = rng.normal_tensor([b, cfg.features.horizon, 2], &dev).require_grad();
             let s = Instant::now();
             let y = model.forward(x.clone(), &vec![50; b], &ctx, cfg);
             let g = x.grad(&y.powi_scalar(2).sum().backward()).unwrap();
@@ -75,8 +75,8 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
     push(Measure { name: format!("denoiser forward+backward to input, batch {b}"), value: median(times), unit: "ms".into() });
     // training throughput on a few generated scenes
     let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
-    let refs = training_refs(&scenes, cfg, 1);
-    let sched = Schedule::cosine_default(cfg.steps);
+    let refs = training_refs(&scenes, &cfg.features, 1);
+    let sched = Schedule::cosine_default(cfg.diffusion.steps);
     let init = motionkit_core::backend::with_seed(&dev, 0, || TraceModel::new(cfg, &dev));
     let mut st = Stepper::new(init, AdamConfig::new().init(), 2e-4, Some(10.0));
     let batch = 64;
@@ -85,8 +85,8 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
     for k in 0..n + 2 {
         let mut r = Rng::derive(0, k as u64);
         let s0 = Instant::now();
-        let smp: Vec<_> = (0..batch).map(|_| extract(&scenes, refs[r.int(0, refs.len() as i64 - 1) as usize], cfg)).collect();
-        let (c, tg) = collate(&smp, cfg, &dev, Some(&mut r));
+        let smp: Vec<_> = (0..batch).map(|_| extract(&scenes, refs[r.int(0, refs.len() as i64 - 1) as usize], &cfg.features)).collect();
+        let (c, tg) = collate(&smp, &cfg.features, &dev, Some((&mut r, &cfg.dropout)));
         let s1 = Instant::now();
         let l = loss(st.model(), &c, &tg.unwrap(), cfg, &sched, &mut r);
         st.step(l);

@@ -2,20 +2,20 @@
 
 use motionkit_core::backend::Tensor;
 
-use crate::config::TraceConfig;
+use crate::config::FeatureConfig;
 
 /// Roll out `actions` (`[B, T, 2]`) from `cur` (`[B, 4]` = x, y, speed, yaw) with
 /// `v_{i+1} = v_i + a_i dt`, `yaw_{i+1} = yaw_i + w_i dt`, `p_{i+1} = p_i + v_{i+1} (cos, sin)(yaw_{i+1}) dt`.
 /// Accelerations and yaw rates are clamped to the configured limits and speeds to `[0, v_max]`
 /// (after summation, so the rollout stays a fixed number of tensor ops). Returns `[B, T, 4]`.
-pub fn rollout(cur: Tensor<2>, actions: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
+pub fn rollout(cur: Tensor<2>, actions: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
     let b = actions.dims()[0];
     let dt = cfg.dt;
-    let acc = actions.clone().narrow(2, 0, 1).clamp(cfg.acc_range.0, cfg.acc_range.1);
-    let yr = actions.narrow(2, 1, 1).clamp(-cfg.yaw_rate_max, cfg.yaw_rate_max);
+    let acc = actions.clone().narrow(2, 0, 1).clamp(cfg.limits.acc_min, cfg.limits.acc_max);
+    let yr = actions.narrow(2, 1, 1).clamp(-cfg.limits.yaw_rate_max, cfg.limits.yaw_rate_max);
     let v0 = cur.clone().narrow(1, 2, 1).reshape([b, 1, 1]);
     let yaw0 = cur.clone().narrow(1, 3, 1).reshape([b, 1, 1]);
-    let v = (v0 + (acc * dt).cumsum(1)).clamp(0.0, cfg.v_max);
+    let v = (v0 + (acc * dt).cumsum(1)).clamp(0.0, cfg.limits.speed_max);
     let yaw = yaw0 + (yr * dt).cumsum(1);
     let dx = (v.clone() * yaw.clone().cos() * dt).cumsum(1);
     let dy = (v.clone() * yaw.clone().sin() * dt).cumsum(1);
@@ -31,7 +31,7 @@ mod tests {
 
     #[test]
     fn straight_and_turning_motion() {
-        let cfg = TraceConfig::tiny();
+        let cfg = crate::config::TraceConfig::tiny().features;
         let dev = cpu();
         // constant speed 1 m/s along +x: no actions
         let s = to_vec(rollout(tensor(vec![0.0, 0.0, 1.0, 0.0], [1, 4], &dev), tensor(vec![0.0; 20], [1, 10, 2], &dev), &cfg));
@@ -64,7 +64,7 @@ mod tests {
     #[test]
     fn reproduces_ground_truth_futures_from_extracted_actions() {
         use crate::features::{extract, training_refs};
-        let cfg = TraceConfig::tiny();
+        let cfg = crate::config::TraceConfig::tiny().features;
         let scenes = vec![motionkit_data::orca::generate_scene(&motionkit_data::orca::OrcaConfig::interact(), 3, 0)];
         let refs = training_refs(&scenes, &cfg, 7);
         assert!(!refs.is_empty());

@@ -10,7 +10,7 @@ use serde::Serialize;
 use crate::config::TraceConfig;
 use crate::guidance::{GuideKind, GuideTerm};
 use crate::model::TraceModel;
-use crate::sample::{GuideMode, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_values_tensor};
+use crate::sample::{GuideMode, PlanRequest, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_values_tensor};
 use crate::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
 /// Guidance settings of the table's row groups.
@@ -55,6 +55,15 @@ pub struct EvalOpts {
     pub goal_step: usize,
     /// Row groups to evaluate (a subset of [`GUIDES`]).
     pub guides: Vec<String>,
+    /// Scenes whose plans are kept as examples for pictures.
+    pub examples: usize,
+}
+
+/// The models a Table 5.1 run compares: TRACE, and the VAE baseline when given.
+pub struct Models<'a> {
+    pub trace: &'a TraceModel,
+    pub trace_config: &'a TraceConfig,
+    pub vae: Option<(&'a VaeModel, &'a VaeConfig)>,
 }
 
 /// Collected chosen futures and collision flags of one method in one guidance setting.
@@ -119,16 +128,9 @@ fn row(guide: &str, method: &str, a: &Acc, gt: &Acc) -> Row {
 pub type Example = (usize, String, String, Plans);
 
 /// Evaluate on `scenes` (ORCA-Maps test split). Returns the rows (ground truth first) and examples of the first `n_examples` scenes.
-pub fn table51(
-    model: &TraceModel,
-    cfg: &TraceConfig,
-    vae: Option<(&VaeModel, &VaeConfig)>,
-    scenes: &[Scene],
-    o: &EvalOpts,
-    n_examples: usize,
-    device: &Device,
-    progress: &mut dyn Progress,
-) -> (Vec<Row>, Vec<Example>) {
+pub fn table51(models: &Models, scenes: &[Scene], o: &EvalOpts, device: &Device, progress: &mut dyn Progress) -> (Vec<Row>, Vec<Example>) {
+    let Models { trace: model, trace_config: cfg, vae } = *models;
+    let n_examples = o.examples;
     let mut methods: Vec<&str> = Vec::new();
     if vae.is_some() {
         methods.push("vae");
@@ -142,8 +144,8 @@ pub fn table51(
     progress.start("eval", n as u64);
     let dev = device.clone().autodiff();
     for (si, scene) in scenes[..n].iter().enumerate() {
-        let t = cfg.history - 1;
-        let agents: Vec<usize> = plannable(scene, t).into_iter().filter(|&a| scene.agents[a].end_frame() > t + cfg.horizon).collect();
+        let t = cfg.features.history - 1;
+        let agents: Vec<usize> = plannable(scene, t).into_iter().filter(|&a| scene.agents[a].end_frame() > t + cfg.features.horizon).collect();
         if agents.is_empty() {
             progress.inc(1);
             continue;
@@ -156,9 +158,9 @@ pub fn table51(
             t,
             agents: agents.clone(),
             samples: 1,
-            horizon: cfg.horizon,
-            world: agents.iter().map(|&a| vec![(1..=cfg.horizon).map(|k| scene.agents[a].at(t + k).unwrap()).collect()]).collect(),
-            speed: vec![vec![vec![0.0; cfg.horizon]]; agents.len()],
+            horizon: cfg.features.horizon,
+            world: agents.iter().map(|&a| vec![(1..=cfg.features.horizon).map(|k| scene.agents[a].at(t + k).unwrap()).collect()]).collect(),
+            speed: vec![vec![vec![0.0; cfg.features.horizon]]; agents.len()],
             loss: vec![vec![0.0]; agents.len()],
             chosen: vec![0; agents.len()],
         };
@@ -166,7 +168,8 @@ pub fn table51(
         let seed = o.seed.wrapping_add(si as u64 * 7919);
         // unguided samples: the None rows, and TRACE-Filter by rescoring them
         let base = SampleOpts { samples: o.samples, w: 0.0, steps: o.steps, guide: vec![], mode: GuideMode::Off, noisy_alpha: None, seed };
-        let free = sample_scene(model, cfg, scene, t, &agents, Some(goals.clone()), &base, device);
+        let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
+        let free = sample_scene(model, cfg, &request, &base, device);
         let first = vec![0; agents.len()];
         accumulate(accs.entry(key("none", "trace")).or_default(), scene, &free, &first, &goals, sdf_host.as_deref());
         if si < n_examples {
@@ -178,7 +181,7 @@ pub fn table51(
             accumulate(accs.entry(key(g, "trace_filter")).or_default(), scene, &free, &chosen, &goals, sdf_host.as_deref());
             for (mode, name) in [(GuideMode::Noisy, "trace_noisy"), (GuideMode::Clean, "trace")] {
                 let so = SampleOpts { guide: terms.clone(), mode, ..base.clone() };
-                let p = sample_scene(model, cfg, scene, t, &agents, Some(goals.clone()), &so, device);
+                let p = sample_scene(model, cfg, &request, &so, device);
                 accumulate(accs.entry(key(g, name)).or_default(), scene, &p, &p.chosen.clone(), &goals, sdf_host.as_deref());
                 if si < n_examples && name == "trace" {
                     examples.push((si, g.to_string(), name.to_string(), p));
@@ -189,7 +192,7 @@ pub fn table51(
             for g in GUIDES.iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
                 let terms = guide_terms(g, o.weights);
                 let lo = LatentOpts { samples: o.samples, iters: o.vae_iters, lr: 0.05, prior_weight: 0.01, guide: terms, seed };
-                let p = plan_scene(vm, vc, scene, t, &agents, Some(goals.clone()), &lo, device);
+                let p = plan_scene(vm, vc, &request, &lo, device);
                 let chosen = if *g == "none" { first.clone() } else { p.chosen.clone() };
                 accumulate(accs.entry(key(g, "vae")).or_default(), scene, &p, &chosen, &goals, sdf_host.as_deref());
             }

@@ -5,7 +5,7 @@ use motionkit_core::rng::Rng;
 use motionkit_data::Scene;
 use motionkit_geometry::{Se2, wrap_angle};
 
-use crate::config::{Norm, TraceConfig};
+use crate::config::{ContextDropout, FeatureConfig, Normalization};
 
 /// Where a sample comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -37,7 +37,7 @@ pub struct Sample {
 
 /// All `(scene, agent, t)` with a full history window start, a present current frame and a full
 /// future (for training), every `stride` frames.
-pub fn training_refs(scenes: &[Scene], cfg: &TraceConfig, stride: usize) -> Vec<SampleRef> {
+pub fn training_refs(scenes: &[Scene], cfg: &FeatureConfig, stride: usize) -> Vec<SampleRef> {
     let mut v = Vec::new();
     for (si, s) in scenes.iter().enumerate() {
         for (ai, a) in s.agents.iter().enumerate() {
@@ -55,7 +55,7 @@ pub fn training_refs(scenes: &[Scene], cfg: &TraceConfig, stride: usize) -> Vec<
 
 fn hist_feats(out: &mut [f32], states: &[[f64; 4]], first: usize, frames: std::ops::Range<usize>, pose: &Se2, size: f64) {
     for (k, f) in frames.enumerate() {
-        let o = &mut out[k * TraceConfig::HIST_FEATS..(k + 1) * TraceConfig::HIST_FEATS];
+        let o = &mut out[k * FeatureConfig::HIST_FEATS..(k + 1) * FeatureConfig::HIST_FEATS];
         if f < first || f - first >= states.len() {
             o.fill(0.0);
             continue;
@@ -68,13 +68,13 @@ fn hist_feats(out: &mut [f32], states: &[[f64; 4]], first: usize, frames: std::o
 }
 
 /// Extract the sample of `r` (future included when the track covers it).
-pub fn extract(scenes: &[Scene], r: SampleRef, cfg: &TraceConfig) -> Sample {
+pub fn extract(scenes: &[Scene], r: SampleRef, cfg: &FeatureConfig) -> Sample {
     let s = &scenes[r.scene];
     let a = &s.agents[r.agent];
     let states = a.states(s.dt);
     let cur = states[r.t - a.first_frame];
     let pose = Se2::new(cur[0], cur[1], cur[2]);
-    let hf = TraceConfig::HIST_FEATS;
+    let hf = FeatureConfig::HIST_FEATS;
     let h = cfg.history;
     let frames = (r.t + 1).saturating_sub(h)..r.t + 1;
     let pad = h - frames.len();
@@ -134,8 +134,8 @@ pub fn extract(scenes: &[Scene], r: SampleRef, cfg: &TraceConfig) -> Sample {
 }
 
 /// Mean and standard deviation of future states and actions over samples.
-pub fn compute_norm(samples: &[Sample]) -> Norm {
-    let mut n = Norm::default();
+pub fn compute_normalization(samples: &[Sample]) -> Normalization {
+    let mut n = Normalization::default();
     let mut count = 0.0;
     let (mut s1, mut s2) = ([0.0; 6], [0.0; 6]);
     for s in samples {
@@ -229,11 +229,11 @@ pub struct Target {
     pub actions: Tensor<3>,
 }
 
-/// Stack samples into tensors; with `rng`, drop map and neighbours per sample with the
-/// configured probabilities (classifier-free training).
-pub fn collate(samples: &[Sample], cfg: &TraceConfig, device: &Device, mut rng: Option<&mut Rng>) -> (Cond, Option<Target>) {
+/// Stack samples into tensors; with `dropout`, drop map and neighbours per sample with its
+/// probabilities, drawing from its stream (classifier-free training).
+pub fn collate(samples: &[Sample], cfg: &FeatureConfig, device: &Device, mut dropout: Option<(&mut Rng, &ContextDropout)>) -> (Cond, Option<Target>) {
     let b = samples.len();
-    let (h, hf, k, p, t) = (cfg.history, TraceConfig::HIST_FEATS, cfg.max_neighbors, cfg.crop_px, cfg.horizon);
+    let (h, hf, k, p, t) = (cfg.history, FeatureConfig::HIST_FEATS, cfg.max_neighbors, cfg.crop_px, cfg.horizon);
     let mut ego = Vec::with_capacity(b * h * hf);
     let mut neigh = Vec::with_capacity(b * k * h * hf);
     let mut mask = Vec::with_capacity(b * k);
@@ -243,8 +243,8 @@ pub fn collate(samples: &[Sample], cfg: &TraceConfig, device: &Device, mut rng: 
     let mut fa = Vec::with_capacity(b * t * 2);
     let mut have_future = true;
     for s in samples {
-        let (drop_map, drop_neigh) = match rng.as_deref_mut() {
-            Some(r) => (r.bernoulli(cfg.drop_map), r.bernoulli(cfg.drop_neighbors)),
+        let (drop_map, drop_neigh) = match dropout.as_mut() {
+            Some((rng, p)) => (rng.bernoulli(p.map), rng.bernoulli(p.neighbors)),
             None => (false, false),
         };
         ego.extend_from_slice(&s.ego_hist);

@@ -50,27 +50,27 @@ impl GuideKind {
 }
 
 /// Parse `name[:weight][,name[:weight]...]` (speed takes `speed=TARGET[:weight]`), or `none`.
-pub fn parse_spec(spec: &str) -> Result<Vec<GuideTerm>, String> {
+pub fn parse_spec(spec: &str) -> crate::Result<Vec<GuideTerm>> {
     let mut v = Vec::new();
     for part in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         if part == "none" {
             continue;
         }
         let (head, weight) = match part.split_once(':') {
-            Some((h, w)) => (h, Some(w.parse::<f64>().map_err(|_| format!("--guide: weight '{w}' of '{h}' is not a number"))?)),
+            Some((h, w)) => (h, Some(w.parse::<f64>().map_err(|_| crate::Error::invalid("--guide", format!("weight '{w}' of '{h}' is not a number")))?)),
             None => (part, None),
         };
         let kind = match head.split_once('=') {
-            Some(("speed", t)) => GuideKind::Speed { target: t.parse().map_err(|_| format!("--guide: speed target '{t}' is not a number"))? },
+            Some(("speed", t)) => GuideKind::Speed { target: t.parse().map_err(|_| crate::Error::invalid("--guide", format!("speed target '{t}' is not a number")))? },
             None if head == "waypoint" => GuideKind::Waypoint,
             None if head == "obstacle" => GuideKind::Obstacle,
             None if head == "agent" => GuideKind::Agent,
             None if head == "social" => GuideKind::Social,
-            _ => return Err(format!("--guide: unknown guidance '{head}', expected waypoint, obstacle, agent, social or speed=TARGET")),
+            _ => return Err(crate::Error::invalid("--guide", format!("unknown guidance '{head}', expected waypoint, obstacle, agent, social or speed=TARGET"))),
         };
         let weight = weight.unwrap_or_else(|| kind.default_weight());
         if !weight.is_finite() || weight < 0.0 {
-            return Err(format!("--guide: weight of '{head}' must be a non-negative number"));
+            return Err(crate::Error::invalid("--guide", format!("weight of '{head}' must be a non-negative number")));
         }
         v.push(GuideTerm { kind, weight });
     }
@@ -78,13 +78,13 @@ pub fn parse_spec(spec: &str) -> Result<Vec<GuideTerm>, String> {
 }
 
 /// Read guidance terms from a TOML file: `[[guide]] name = "waypoint" weight = 1.0`.
-pub fn load_spec_file(path: &std::path::Path) -> Result<Vec<GuideTerm>, String> {
+pub fn load_spec_file(path: &std::path::Path) -> crate::Result<Vec<GuideTerm>> {
     #[derive(Deserialize)]
     struct F {
         guide: Vec<GuideTerm>,
     }
-    let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read guidance file: {e}", path.display()))?;
-    let f: F = toml::from_str(&text).map_err(|e| format!("{}: invalid guidance file: {}", path.display(), e.message()))?;
+    let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, "read guidance file", e))?;
+    let f: F = toml::from_str(&text).map_err(|e| crate::Error::invalid(path.display(), format!("invalid guidance file: {}", e.message())))?;
     Ok(f.guide)
 }
 

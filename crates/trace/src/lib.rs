@@ -27,28 +27,9 @@ pub fn load_model(dir: &std::path::Path, device: &motionkit_core::Device) -> Res
     use burn::module::Module;
     let cfg: TraceConfig = motionkit_core::checkpoint::load_config(dir)?;
     let dev = device.clone().autodiff();
-    let m = model::TraceModel::new(&cfg, &dev);
+    let m = motionkit_core::backend::with_seed(&dev, 0, || model::TraceModel::new(&cfg, &dev));
     let m = motionkit_core::checkpoint::load_weights(dir, m)?.no_grad();
     Ok((m, cfg))
 }
 
-/// Errors of the trace crate: one line each, naming the file or option involved.
-#[derive(Debug, thiserror::Error)]
-pub enum TraceError {
-    #[error("{0}")]
-    Usage(String),
-    #[error("{path}: {source}")]
-    Io { path: String, source: std::io::Error },
-    #[error(transparent)]
-    Core(#[from] motionkit_core::CoreError),
-    #[error(transparent)]
-    Data(#[from] motionkit_data::DataError),
-}
-
-impl TraceError {
-    pub fn io(path: impl AsRef<std::path::Path>, source: std::io::Error) -> Self {
-        Self::Io { path: path.as_ref().display().to_string(), source }
-    }
-}
-
-pub type Result<T, E = TraceError> = std::result::Result<T, E>;
+pub use motionkit_base::{Error, Result};

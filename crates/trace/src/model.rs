@@ -5,7 +5,7 @@ use burn::nn::{GroupNorm, GroupNormConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::nn::{Activation, Conv1d, Downsample1d, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig, Upsample1d, bilinear_query, mish, sinusoidal_embedding};
 
-use crate::config::TraceConfig;
+use crate::config::{ContextEncoderConfig, FeatureConfig, TraceConfig};
 use crate::dynamics::rollout;
 use crate::features::Cond;
 
@@ -56,20 +56,21 @@ impl Context {
     }
 }
 
-fn hist_mlp(cfg: &TraceConfig, device: &Device) -> Mlp {
-    let mut w = vec![cfg.history * TraceConfig::HIST_FEATS];
-    w.extend_from_slice(&cfg.hist_widths);
+/// History encoder: LayerNorm MLP over a flattened history window.
+pub fn hist_mlp(history: usize, enc: &ContextEncoderConfig, device: &Device) -> Mlp {
+    let mut w = vec![history * FeatureConfig::HIST_FEATS];
+    w.extend_from_slice(&enc.hist_widths);
     MlpConfig::new(w).with_norm(NormKind::Layer).with_activation(Activation::Relu).init(device)
 }
 
 impl TraceModel {
     pub fn new(cfg: &TraceConfig, device: &Device) -> Self {
-        assert!(cfg.horizon.is_multiple_of(1 << (cfg.unet_dims.len() - 1)), "horizon must be divisible by 2^(levels-1)");
-        let hist = *cfg.hist_widths.last().expect("hist_widths");
-        let cond_dim = cfg.time_dim + 2 * hist;
+        let net = &cfg.denoiser;
+        let enc = &net.context;
+        let cond_dim = net.time_dim + 2 * enc.hist_dim();
         let rb = |a: usize, b: usize| TemporalResBlockConfig::new(a, b, cond_dim).init(device);
         let mut dims = vec![cfg.unet_in()];
-        dims.extend_from_slice(&cfg.unet_dims);
+        dims.extend_from_slice(&net.unet_widths);
         let pairs: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
         let n = pairs.len();
         let downs = pairs
@@ -86,10 +87,10 @@ impl TraceModel {
             .collect();
         let base = dims[1];
         Self {
-            ego_enc: hist_mlp(cfg, device),
-            neigh_enc: hist_mlp(cfg, device),
-            map_enc: MapEncoderConfig { in_channels: 1, channels: cfg.map_channels.clone(), out_channels: cfg.map_feat, groups: 8 }.init(device),
-            time_mlp: MlpConfig::new(vec![cfg.time_dim, 4 * cfg.time_dim, cfg.time_dim]).with_activation(Activation::Mish).init(device),
+            ego_enc: hist_mlp(cfg.features.history, enc, device),
+            neigh_enc: hist_mlp(cfg.features.history, enc, device),
+            map_enc: map_encoder(enc, device),
+            time_mlp: MlpConfig::new(vec![net.time_dim, 4 * net.time_dim, net.time_dim]).with_activation(Activation::Mish).init(device),
             downs,
             mid1: rb(mid, mid),
             mid2: rb(mid, mid),
@@ -117,13 +118,14 @@ impl TraceModel {
     /// Predict normalized clean actions `[B, T, 2]` from normalized noisy actions at diffusion step `k`.
     pub fn forward(&self, x_k: Tensor<3>, ks: &[usize], ctx: &Context, cfg: &TraceConfig) -> Tensor<3> {
         let dev = x_k.device();
-        let states = rollout(ctx.cur.clone(), unnorm_actions(x_k.clone(), cfg), cfg);
-        let half = cfg.crop_half();
+        let features = &cfg.features;
+        let states = rollout(ctx.cur.clone(), unnorm_actions(x_k.clone(), features), features);
+        let half = features.crop_half();
         let pos = states.clone().narrow(2, 0, 2) * tensor(vec![(1.0 / half) as f32, (-1.0 / half) as f32], [1, 1, 2], &dev);
         let feats = bilinear_query(ctx.grid.clone(), pos);
-        let inp = Tensor::cat(vec![norm_states(states, cfg), x_k, feats], 2).swap_dims(1, 2);
+        let inp = Tensor::cat(vec![norm_states(states, features), x_k, feats], 2).swap_dims(1, 2);
         let steps: Vec<f32> = ks.iter().map(|&k| k as f32).collect();
-        let temb = self.time_mlp.forward(sinusoidal_embedding(&steps, cfg.time_dim, &dev));
+        let temb = self.time_mlp.forward(sinusoidal_embedding(&steps, cfg.denoiser.time_dim, &dev));
         let cond = Tensor::cat(vec![temb, ctx.feat.clone()], 1);
         let mut x = inp;
         let mut skips = Vec::new();
@@ -155,12 +157,20 @@ fn affine(x: Tensor<3>, mean: &[f64], std: &[f64], inverse: bool) -> Tensor<3> {
     if inverse { x * s + m } else { (x - m) / s }
 }
 
-pub fn norm_states(x: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
-    affine(x, &cfg.norm.state_mean, &cfg.norm.state_std, false)
+/// Map encoder: stride-2 CNN over the one-channel occupancy crop.
+pub fn map_encoder(enc: &ContextEncoderConfig, device: &Device) -> MapEncoder {
+    MapEncoderConfig { in_channels: 1, channels: enc.map_channels.clone(), out_channels: enc.map_feat, groups: 8 }.init(device)
 }
-pub fn norm_actions(x: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
-    affine(x, &cfg.norm.action_mean, &cfg.norm.action_std, false)
+
+pub fn norm_states(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
+    let n = &cfg.normalization;
+    affine(x, &n.state_mean, &n.state_std, false)
 }
-pub fn unnorm_actions(x: Tensor<3>, cfg: &TraceConfig) -> Tensor<3> {
-    affine(x, &cfg.norm.action_mean, &cfg.norm.action_std, true)
+pub fn norm_actions(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
+    let n = &cfg.normalization;
+    affine(x, &n.action_mean, &n.action_std, false)
+}
+pub fn unnorm_actions(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
+    let n = &cfg.normalization;
+    affine(x, &n.action_mean, &n.action_std, true)
 }

@@ -2,15 +2,36 @@
 
 use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
 use motionkit_core::diffusion::Schedule;
-use motionkit_core::rng::Rng;
+use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_data::{MapLayer, Scene};
 use motionkit_geometry::P2;
 
-use crate::config::TraceConfig;
+use crate::config::{FeatureConfig, TraceConfig};
 use crate::dynamics::rollout;
 use crate::features::{SampleRef, collate, extract};
 use crate::guidance::{GuideKind, GuideTerm, SceneGuide, social_groups};
 use crate::model::{Context, TraceModel, unnorm_actions};
+
+/// Who to plan for: the agents of a scene at a frame, with their goals (one per agent, for
+/// waypoint guidance) when known.
+#[derive(Clone, Debug)]
+pub struct PlanRequest<'a> {
+    pub scene: &'a Scene,
+    /// The current frame.
+    pub frame: usize,
+    /// Indices into `scene.agents`.
+    pub agents: &'a [usize],
+    pub goals: Option<Vec<P2>>,
+}
+
+/// How a closed-loop rollout re-plans.
+#[derive(Clone, Copy, Debug)]
+pub struct ClosedLoop {
+    /// Steps to simulate.
+    pub duration: usize,
+    /// Re-plan every this many steps.
+    pub replan: usize,
+}
 
 /// How guidance enters denoising.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -104,7 +125,9 @@ pub struct SceneBatch {
 }
 
 impl SceneBatch {
-    pub fn new(scene: &Scene, t: usize, agents: &[usize], per_agent: usize, goals: Option<Vec<P2>>, terms: &[GuideTerm], cfg: &TraceConfig, dev: &Device) -> Self {
+    pub fn new(request: &PlanRequest, per_agent: usize, terms: &[GuideTerm], cfg: &FeatureConfig, dev: &Device) -> Self {
+        let PlanRequest { scene, frame: t, agents, .. } = *request;
+        let goals = request.goals.clone();
         let (a, s) = (agents.len(), per_agent);
         let b = a * s;
         let scenes = std::slice::from_ref(scene);
@@ -171,29 +194,20 @@ fn applicable(terms: &[GuideTerm], guide: &SceneGuide) -> Vec<GuideTerm> {
 
 /// Sample `opts.samples` futures for each agent in `agents` at frame `t` of `scene`, all agents
 /// denoised jointly in one batch. `goals` (per agent in `agents`) are used by waypoint guidance.
-pub fn sample_scene(
-    model: &TraceModel,
-    cfg: &TraceConfig,
-    scene: &Scene,
-    t: usize,
-    agents: &[usize],
-    goals: Option<Vec<P2>>,
-    opts: &SampleOpts,
-    device: &Device,
-) -> Plans {
+pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest, opts: &SampleOpts, device: &Device) -> Plans {
     let dev = device.clone().autodiff();
-    let (a, s, h) = (agents.len(), opts.samples, cfg.horizon);
+    let (a, s, h) = (request.agents.len(), opts.samples, cfg.features.horizon);
     let b = a * s;
-    let batch = SceneBatch::new(scene, t, agents, s, goals, &opts.guide, cfg, &dev);
+    let batch = SceneBatch::new(request, s, &opts.guide, &cfg.features, &dev);
     let cond = &batch.cond;
     let ctx_c: Context = model.context(cond).detach();
     let ctx_u = (opts.w != 0.0).then(|| model.context(&cond.unconditional()).detach());
     let terms = &batch.terms;
     let objective = |x0n: Tensor<3>| -> (Tensor<2>, Tensor<1>) {
-        let (pos, sp) = batch.world(rollout(ctx_c.cur.clone(), unnorm_actions(x0n, cfg), cfg));
+        let (pos, sp) = batch.world(rollout(ctx_c.cur.clone(), unnorm_actions(x0n, &cfg.features), &cfg.features));
         batch.guide.total(terms, &pos, &sp)
     };
-    let full = Schedule::cosine_default(cfg.steps);
+    let full = Schedule::cosine_default(cfg.diffusion.steps);
     let keep = full.even_steps(opts.steps);
     let sched = full.respaced(&keep);
     let mut rng = Rng::new(opts.seed);
@@ -246,7 +260,7 @@ pub fn sample_scene(
         .detach();
     }
     // final trajectories and per-sample losses (all requested terms, for filtering)
-    batch.plans(t, agents, rollout(ctx_c.cur.clone(), unnorm_actions(x, cfg), cfg))
+    batch.plans(request.frame, request.agents, rollout(ctx_c.cur.clone(), unnorm_actions(x, &cfg.features), &cfg.features))
 }
 
 /// Filtering: the lowest-loss sample per agent, or one sample index for the whole scene when
@@ -262,21 +276,13 @@ pub fn choose(loss: &[Vec<f64>], scene_level: bool) -> Vec<usize> {
     }
 }
 
-/// Closed-loop rollout: starting at frame `t0`, plan every `replan` steps for `duration` steps,
-/// executing the chosen plan and feeding it back as history. Returns the scene with the
-/// executed motion (frames after `t0` replaced) and the plans made.
-pub fn closed_loop(
-    model: &TraceModel,
-    cfg: &TraceConfig,
-    scene: &Scene,
-    t0: usize,
-    duration: usize,
-    replan: usize,
-    goals: Option<Vec<P2>>,
-    opts: &SampleOpts,
-    device: &Device,
-) -> (Scene, Vec<(usize, Plans)>) {
-    let agents = plannable(scene, t0);
+/// Closed-loop rollout of the request's agents: starting at its frame `t0`, plan every `replan`
+/// steps for `duration` steps, executing the chosen plan and feeding it back as history. Returns
+/// the scene with the executed motion (frames after `t0` replaced) and the plans made.
+pub fn closed_loop(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest, rollout_cfg: ClosedLoop, opts: &SampleOpts, device: &Device) -> (Scene, Vec<(usize, Plans)>) {
+    let PlanRequest { scene, frame: t0, agents, .. } = *request;
+    let ClosedLoop { duration, replan } = rollout_cfg;
+    let goals = &request.goals;
     let mut sc = scene.clone();
     for tr in &mut sc.agents {
         let keep = (t0 + 1).saturating_sub(tr.first_frame).min(tr.xy.len());
@@ -293,7 +299,7 @@ pub fn closed_loop(
         }
         let g = goals.as_ref().map(|g| live.iter().map(|&ag| g[agents.iter().position(|&x| x == ag).unwrap()]).collect());
         let o = SampleOpts { seed: opts.seed.wrapping_add(round), ..opts.clone() };
-        let plans = sample_scene(model, cfg, &sc, t, &live, g, &o, device);
+        let plans = sample_scene(model, cfg, &PlanRequest { scene: &sc, frame: t, agents: &live, goals: g }, &o, device);
         let n = replan.min(t0 + duration - t);
         for (i, &ag) in live.iter().enumerate() {
             let c = plans.chosen[i];

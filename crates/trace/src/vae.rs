@@ -1,27 +1,33 @@
 //! The VAE baseline of Table 5.1: an agent-centric trajectory CVAE with TRACE's conditioning (histories and map), controlled by test-time latent optimization (Adam on z under the learned prior).
 
 use burn::module::Module;
-use motionkit_core::backend::{Device, Tensor};
+use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
+use motionkit_core::optim::HostAdam;
 use motionkit_core::dist::DiagGaussian;
-use motionkit_core::nn::{Activation, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind};
-use motionkit_core::rng::Rng;
-use motionkit_data::Scene;
-use motionkit_geometry::P2;
+use motionkit_core::checkpoint::ModelConfig;
+use motionkit_core::nn::{Activation, MapEncoder, Mlp, MlpConfig, NormKind};
+use motionkit_core::rng::{NormalTensor, Rng};
 use serde::{Deserialize, Serialize};
 
-use crate::config::TraceConfig;
+use crate::config::{ContextDropout, ContextEncoderConfig, FeatureConfig, Normalization, Preset, TraceConfig};
 use crate::dynamics::rollout;
 use crate::features::{Cond, Target};
 use crate::guidance::GuideTerm;
-use crate::model::{norm_actions, norm_states, unnorm_actions};
-use crate::sample::{Plans, SceneBatch};
-use crate::train::TrainModel;
+use crate::model::{hist_mlp, map_encoder, norm_actions, norm_states, unnorm_actions};
+use crate::sample::{PlanRequest, Plans, SceneBatch};
+use crate::train::SampleModel;
 
+/// The VAE baseline: TRACE's features and context encoders, and its own latent, MLP widths and
+/// KL schedule. Saved as the checkpoint's `config.toml`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct VaeConfig {
-    /// Data windows, history encoder and map encoder sizes, normalization (shared with TRACE).
-    pub trace: TraceConfig,
+    pub preset: Preset,
+    pub features: FeatureConfig,
+    pub context: ContextEncoderConfig,
+    /// Context dropout during training (as TRACE's).
+    pub dropout: ContextDropout,
     pub latent: usize,
+    /// Hidden widths of the prior, posterior and decoder MLPs.
     pub hidden: Vec<usize>,
     /// KL weight, annealed linearly from 0 over `kl_anneal` steps.
     pub kl_weight: f64,
@@ -29,9 +35,34 @@ pub struct VaeConfig {
 }
 
 impl VaeConfig {
-    pub fn from_trace(trace: TraceConfig) -> Self {
-        let big = trace.preset == "paper";
-        Self { trace, latent: 16, hidden: if big { vec![512, 512, 512] } else { vec![256, 256] }, kl_weight: 0.01, kl_anneal: 2000 }
+    /// The VAE that matches a TRACE preset (same data windows and encoders).
+    pub fn from_trace(trace: &TraceConfig) -> Self {
+        let big = trace.preset == Preset::Paper;
+        Self {
+            preset: trace.preset,
+            features: trace.features.clone(),
+            context: trace.denoiser.context.clone(),
+            dropout: trace.dropout.clone(),
+            latent: 16,
+            hidden: if big { vec![512, 512, 512] } else { vec![256, 256] },
+            kl_weight: 0.01,
+            kl_anneal: 2000,
+        }
+    }
+}
+
+impl ModelConfig for VaeConfig {
+    fn validate(&self) -> Result<(), String> {
+        self.features.validate()?;
+        self.context.validate("context", self.features.crop_px)?;
+        self.dropout.validate("dropout")?;
+        if self.latent == 0 || self.hidden.contains(&0) {
+            return Err(format!("latent and hidden: expected positive widths, found {} and {:?}", self.latent, self.hidden));
+        }
+        if !(self.kl_weight.is_finite() && self.kl_weight >= 0.0) {
+            return Err(format!("kl_weight: expected a non-negative number, found {}", self.kl_weight));
+        }
+        Ok(())
     }
 }
 
@@ -47,12 +78,7 @@ pub struct VaeModel {
 
 impl VaeModel {
     pub fn new(cfg: &VaeConfig, device: &Device) -> Self {
-        let t = &cfg.trace;
-        let hist = |d: &Device| {
-            let mut w = vec![t.history * TraceConfig::HIST_FEATS];
-            w.extend_from_slice(&t.hist_widths);
-            MlpConfig::new(w).with_norm(NormKind::Layer).init(d)
-        };
+        let history = cfg.features.history;
         let ctx = Self::ctx_dim(cfg);
         let mlp = |i: usize, o: usize| {
             let mut w = vec![i];
@@ -61,17 +87,17 @@ impl VaeModel {
             MlpConfig::new(w).with_norm(NormKind::Layer).with_activation(Activation::Relu).init(device)
         };
         Self {
-            ego_enc: hist(device),
-            neigh_enc: hist(device),
-            map_enc: MapEncoderConfig { in_channels: 1, channels: t.map_channels.clone(), out_channels: t.map_feat, groups: 8 }.init(device),
+            ego_enc: hist_mlp(history, &cfg.context, device),
+            neigh_enc: hist_mlp(history, &cfg.context, device),
+            map_enc: map_encoder(&cfg.context, device),
             prior: mlp(ctx, 2 * cfg.latent),
-            posterior: mlp(ctx + 2 * t.horizon, 2 * cfg.latent),
-            decoder: mlp(ctx + cfg.latent, 2 * t.horizon),
+            posterior: mlp(ctx + 2 * cfg.features.horizon, 2 * cfg.latent),
+            decoder: mlp(ctx + cfg.latent, 2 * cfg.features.horizon),
         }
     }
 
     fn ctx_dim(cfg: &VaeConfig) -> usize {
-        2 * cfg.trace.hist_widths.last().copied().unwrap_or(0) + cfg.trace.map_feat
+        2 * cfg.context.hist_dim() + cfg.context.map_feat
     }
 
     /// Conditioning vector `[B, ctx]`.
@@ -97,23 +123,27 @@ impl VaeModel {
     /// Normalized actions `[B, T, 2]` from latents.
     pub fn decode(&self, z: Tensor<2>, ctx: &Tensor<2>, cfg: &VaeConfig) -> Tensor<3> {
         let b = z.dims()[0];
-        self.decoder.forward(Tensor::cat(vec![z, ctx.clone()], 1)).reshape([b, cfg.trace.horizon, 2])
+        self.decoder.forward(Tensor::cat(vec![z, ctx.clone()], 1)).reshape([b, cfg.features.horizon, 2])
     }
 }
 
-impl TrainModel for VaeModel {
+impl SampleModel for VaeModel {
     type Config = VaeConfig;
-    fn features(cfg: &VaeConfig) -> &TraceConfig {
-        &cfg.trace
+    fn features(cfg: &VaeConfig) -> &FeatureConfig {
+        &cfg.features
     }
-    fn features_mut(cfg: &mut VaeConfig) -> &mut TraceConfig {
-        &mut cfg.trace
+    fn dropout(cfg: &VaeConfig) -> &ContextDropout {
+        &cfg.dropout
+    }
+    fn with_normalization(mut cfg: VaeConfig, normalization: Normalization) -> VaeConfig {
+        cfg.features.normalization = normalization;
+        cfg
     }
     fn init(cfg: &VaeConfig, device: &Device) -> Self {
         VaeModel::new(cfg, device)
     }
     fn batch_loss(&self, cond: &Cond, target: &Target, cfg: &VaeConfig, rng: &mut Rng, step: usize) -> Tensor<1> {
-        let t = &cfg.trace;
+        let t = &cfg.features;
         let b = cond.cur.dims()[0];
         let dev = cond.cur.device();
         let ctx = self.context(cond);
@@ -135,7 +165,8 @@ impl TrainModel for VaeModel {
 pub fn load(dir: &std::path::Path, device: &Device) -> crate::Result<(VaeModel, VaeConfig)> {
     let cfg: VaeConfig = motionkit_core::checkpoint::load_config(dir)?;
     let dev = device.clone().autodiff();
-    let m = motionkit_core::checkpoint::load_weights(dir, VaeModel::new(&cfg, &dev))?.no_grad();
+    let m = motionkit_core::backend::with_seed(&dev, 0, || VaeModel::new(&cfg, &dev));
+    let m = motionkit_core::checkpoint::load_weights(dir, m)?.no_grad();
     Ok((m, cfg))
 }
 
@@ -153,11 +184,11 @@ pub struct LatentOpts {
 
 /// Sample `samples` latents per agent from the prior and, when guidance terms are given,
 /// optimize them with Adam on `guidance + prior_weight * (-log p(z | C))`; then filter.
-pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, scene: &Scene, t: usize, agents: &[usize], goals: Option<Vec<P2>>, o: &LatentOpts, device: &Device) -> Plans {
+pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, request: &PlanRequest, o: &LatentOpts, device: &Device) -> Plans {
     let dev = device.clone().autodiff();
-    let tc = &cfg.trace;
-    let b = agents.len() * o.samples;
-    let batch = SceneBatch::new(scene, t, agents, o.samples, goals, &o.guide, tc, &dev);
+    let tc = &cfg.features;
+    let b = request.agents.len() * o.samples;
+    let batch = SceneBatch::new(request, o.samples, &o.guide, tc, &dev);
     let cond = &batch.cond;
     let ctx = model.context(cond).detach();
     let prior = model.prior_dist(&ctx);
@@ -167,22 +198,18 @@ pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, scene: &Scene, t: usize, ag
     let terms = &batch.terms;
     let local = |z: Tensor<2>| rollout(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc);
     if !terms.is_empty() && o.iters > 0 {
-        // Adam on z
-        let (b1, b2, eps): (f64, f64, f64) = (0.9, 0.999, 1e-8);
-        let mut m = z.zeros_like();
-        let mut v = z.zeros_like();
-        for it in 1..=o.iters {
-            let zr = z.clone().require_grad();
+        let mut host = to_vec(z);
+        let mut adam = HostAdam::new(host.len(), o.lr);
+        let every = vec![1.0; host.len()];
+        for _ in 0..o.iters {
+            let zr = tensor(host.clone(), [b, cfg.latent], &dev).require_grad();
             let (pos, sp) = batch.world(local(zr.clone()));
             let (_, obj) = batch.guide.total(terms, &pos, &sp);
             let nll = prior.log_prob(zr.clone()).neg().sum() * o.prior_weight;
-            let g = zr.grad(&(obj + nll).backward()).expect("latent gradient");
-            m = m * b1 + g.clone() * (1.0 - b1);
-            v = v * b2 + g.powi_scalar(2) * (1.0 - b2);
-            let mh = m.clone() / (1.0 - b1.powi(it as i32));
-            let vh = v.clone() / (1.0 - b2.powi(it as i32));
-            z = (z - mh / (vh.sqrt() + eps) * o.lr).detach();
+            let g = to_vec(zr.grad(&(obj + nll).backward()).expect("latent gradient"));
+            adam.step(&mut host, &g, &every);
         }
+        z = tensor(host, [b, cfg.latent], &dev);
     }
-    batch.plans(t, agents, local(z))
+    batch.plans(request.frame, request.agents, local(z))
 }

@@ -11,8 +11,9 @@ use motionkit_trace::TraceConfig;
 use motionkit_trace::features::{SampleRef, extract, training_refs};
 use motionkit_trace::guidance::{GuideKind, GuideTerm, SceneGuide, parse_spec};
 use motionkit_trace::model::TraceModel;
-use motionkit_trace::sample::{GuideMode, SampleOpts, choose, sample_scene, sdf_tensor};
-use motionkit_trace::train::{TrainOpts, train};
+use motionkit_trace::config::Preset;
+use motionkit_trace::sample::{GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor};
+use motionkit_trace::train::{TraceTrainOptions, train};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("mk-trace-{name}-{}", std::process::id()));
@@ -26,7 +27,7 @@ fn walker(id: u32, y: f64, vx: f64, frames: usize) -> Track {
 
 #[test]
 fn features_are_in_the_ego_frame_with_oriented_map_crop() {
-    let cfg = TraceConfig::tiny();
+    let cfg = TraceConfig::tiny().features;
     // ego walks +x along y = 0; an obstacle lies to its left (+y), a neighbour behind it
     let obst = vec![Polygon::new(vec![[-10.0, 2.0], [10.0, 2.0], [10.0, 6.0], [-10.0, 6.0]])];
     let grid = Grid::covering([-20.0, -20.0], [20.0, 20.0], 4.0);
@@ -146,9 +147,9 @@ fn spec_parsing_and_filtering() {
     assert_eq!(v[0], GuideTerm { kind: GuideKind::Waypoint, weight: 0.5 });
     assert_eq!(v[2], GuideTerm { kind: GuideKind::Speed { target: 1.2 }, weight: 3.0 });
     assert!(parse_spec("none").unwrap().is_empty());
-    let e = parse_spec("wayp").unwrap_err();
+    let e = parse_spec("wayp").unwrap_err().to_string();
     assert!(e.contains("unknown guidance 'wayp'"), "{e}");
-    assert!(parse_spec("agent:x").unwrap_err().contains("not a number"));
+    assert!(parse_spec("agent:x").unwrap_err().to_string().contains("not a number"));
     let loss = vec![vec![3.0, 1.0, 2.0], vec![0.0, 5.0, 0.5]];
     assert_eq!(choose(&loss, false), vec![1, 0]);
     // scene level: sums per sample index [3, 6, 2.5]
@@ -164,20 +165,21 @@ fn tiny_data(n: usize) -> PathBuf {
 #[test]
 fn training_resumes_exactly_and_refuses_to_overwrite() {
     let data = tiny_data(10);
-    let mut opts = TrainOpts::for_preset("tiny");
-    opts.batch = 8;
-    opts.ckpt_every = 3;
-    opts.val_every = 3;
-    opts.ema_start = 2;
-    opts.ema_every = 1;
-    opts.steps = 6;
+    let mut opts = TraceTrainOptions::for_preset(Preset::Tiny);
+    opts.run.batch = 8;
+    opts.run.ckpt_every = 3;
+    opts.run.val_every = 3;
+    let ema = opts.run.ema.as_mut().unwrap();
+    ema.start = 2;
+    ema.every = 1;
+    opts.run.steps = 6;
     let dev = cpu();
     let a = tmp("run-a");
     let ra = train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), opts.clone(), &a, false, &dev, &mut Silent).unwrap();
     assert_eq!(ra.state.step, 6);
     let b = tmp("run-b");
     let mut o3 = opts.clone();
-    o3.steps = 3;
+    o3.run.steps = 3;
     train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), o3, &b, false, &dev, &mut Silent).unwrap();
     let e = train::<TraceModel>(&[data.clone()], TraceConfig::tiny(), opts.clone(), &b, false, &dev, &mut Silent).err().unwrap().to_string();
     assert!(e.contains("already holds a training checkpoint"), "{e}");
@@ -193,8 +195,8 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     // the loss curve continues: same history as the uninterrupted run
     assert_eq!(ra.state.history.len(), rb.state.history.len());
     for (x, y) in ra.state.history.iter().zip(&rb.state.history) {
-        assert_eq!(x.0, y.0);
-        assert!((x.1 - y.1).abs() < 1e-4, "{x:?} vs {y:?}");
+        assert_eq!(x.step, y.step);
+        assert!((x.train_loss - y.train_loss).abs() < 1e-4, "{x:?} vs {y:?}");
     }
     let e = train::<TraceModel>(&[data], TraceConfig::tiny(), opts, &tmp("nothing"), true, &dev, &mut Silent).err().unwrap().to_string();
     assert!(e.contains("no checkpoint to resume"), "{e}");
@@ -205,29 +207,30 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
     // a briefly trained tiny model: guidance acts through the network, so it needs one that
     // maps noisy inputs to plausible walking
     let data = tiny_data(12);
-    let mut topts = TrainOpts::for_preset("tiny");
-    topts.batch = 32;
-    topts.steps = 150;
-    topts.lr = 2e-3;
-    topts.ema_start = 10_000;
-    topts.val_every = 150;
-    topts.ckpt_every = 150;
+    let mut topts = TraceTrainOptions::for_preset(Preset::Tiny);
+    topts.run.batch = 32;
+    topts.run.steps = 150;
+    topts.run.lr = 2e-3;
+    topts.run.ema.as_mut().unwrap().start = 10_000;
+    topts.run.val_every = 150;
+    topts.run.ckpt_every = 150;
     let dev = cpu();
     let ck = tmp("sampling-model");
     train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, false, &dev, &mut Silent).unwrap();
     let (model, cfg) = motionkit_trace::load_model(&ck, &dev).unwrap();
     let scene = generate_scene(&OrcaConfig::maps(), 9, 0);
     let agents: Vec<usize> = (0..scene.agents.len().min(3)).collect();
-    let t = cfg.history - 1;
+    let t = cfg.features.history - 1;
     let goals: Vec<_> = agents.iter().map(|&a| { let p = scene.agents[a].at(t).unwrap(); [p[0] + 3.0, p[1] + 3.0] }).collect();
     let mut o = SampleOpts::new(4, 8, vec![], 3);
     o.mode = GuideMode::Off;
-    let p1 = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &o, &dev);
-    let p2 = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &o, &dev);
+    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
+    let p1 = sample_scene(&model, &cfg, &request, &o, &dev);
+    let p2 = sample_scene(&model, &cfg, &request, &o, &dev);
     assert_eq!(p1.world, p2.world, "same seed, same samples");
-    let p3 = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &SampleOpts { seed: 4, ..o.clone() }, &dev);
+    let p3 = sample_scene(&model, &cfg, &request, &SampleOpts { seed: 4, ..o.clone() }, &dev);
     assert_ne!(p1.world, p3.world);
-    assert_eq!((p1.world.len(), p1.world[0].len(), p1.world[0][0].len()), (agents.len(), 4, cfg.horizon));
+    assert_eq!((p1.world.len(), p1.world[0].len(), p1.world[0][0].len()), (agents.len(), 4, cfg.features.horizon));
     // waypoint guidance (both formulations) brings samples closer to the goals than unguided sampling
     let err = |p: &motionkit_trace::sample::Plans| -> f64 {
         let mut s = 0.0;
@@ -239,8 +242,8 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
         s / (goals.len() * 4) as f64
     };
     let guided_terms = vec![GuideTerm { kind: GuideKind::Waypoint, weight: 0.05 }];
-    let noisy = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &SampleOpts { guide: guided_terms.clone(), mode: GuideMode::Noisy, ..o.clone() }, &dev);
-    let clean = sample_scene(&model, &cfg, &scene, t, &agents, Some(goals.clone()), &SampleOpts { guide: guided_terms, mode: GuideMode::Clean, ..o.clone() }, &dev);
+    let noisy = sample_scene(&model, &cfg, &request, &SampleOpts { guide: guided_terms.clone(), mode: GuideMode::Noisy, ..o.clone() }, &dev);
+    let clean = sample_scene(&model, &cfg, &request, &SampleOpts { guide: guided_terms, mode: GuideMode::Clean, ..o.clone() }, &dev);
     let (e0, en, ec) = (err(&p1), err(&noisy), err(&clean));
     assert!(en < e0 && ec < e0, "waypoint error unguided {e0:.3}, noisy {en:.3}, clean {ec:.3}");
 }

@@ -260,13 +260,13 @@ impl Canvas {
     }
 
     /// Write a PNG atomically.
-    pub fn save_png(&self, path: &Path) -> motionkit_core::Result<()> {
-        motionkit_core::checkpoint::write_atomic(path, &self.png_bytes())
+    pub fn save_png(&self, path: &Path) -> motionkit_base::Result<()> {
+        motionkit_base::fs::write_atomic(path, &self.png_bytes())
     }
 }
 
 /// Write an animated GIF of `frames` (all of one size), `delay_cs` hundredths of a second each, looping.
-pub fn save_gif(path: &Path, frames: &[Canvas], delay_cs: u16) -> motionkit_core::Result<()> {
+pub fn save_gif(path: &Path, frames: &[Canvas], delay_cs: u16) -> motionkit_base::Result<()> {
     let (w, h) = frames.first().map(|f| (f.view.width as u16, f.view.height as u16)).unwrap_or((1, 1));
     let mut out = Vec::new();
     {
@@ -279,9 +279,9 @@ pub fn save_gif(path: &Path, frames: &[Canvas], delay_cs: u16) -> motionkit_core
             enc.write_frame(&frame).map_err(gif_err)?;
         }
     }
-    motionkit_core::checkpoint::write_atomic(path, &out)
+    motionkit_base::fs::write_atomic(path, &out)
 }
 
-fn gif_err(e: gif::EncodingError) -> motionkit_core::CoreError {
-    motionkit_core::CoreError::Backend(format!("GIF encoding: {e}"))
+fn gif_err(e: gif::EncodingError) -> motionkit_base::Error {
+    motionkit_base::Error::Encode(format!("GIF encoding: {e}"))
 }

@@ -4,7 +4,7 @@
 //! alpha, circles, oriented boxes, 8x8 bitmap text), PNG output, animated GIF output of a series
 //! of canvases ([`save_gif`]) and small HTML report helpers ([`html`]).
 //!
-//! May depend on: motionkit-geometry (shapes, rasters), motionkit-core (atomic file writes
+//! May depend on: motionkit-geometry (shapes, rasters), motionkit-base (error, atomic file writes
 //! only), image (PNG), gif, font8x8. Never on a method crate: methods call viz, not the reverse.
 
 pub mod canvas;

@@ -56,6 +56,15 @@ pub struct MlpConfig {
     pub skip_dim: usize,
 }
 
+impl crate::checkpoint::ModelConfig for MlpConfig {
+    fn validate(&self) -> std::result::Result<(), String> {
+        if self.widths.len() < 2 || self.widths.contains(&0) {
+            return Err(format!("widths: expected at least an input and an output width, all positive, found {:?}", self.widths));
+        }
+        Ok(())
+    }
+}
+
 impl MlpConfig {
     pub fn new(widths: Vec<usize>) -> Self {
         Self { widths, activation: Activation::Relu, norm: NormKind::None, skip_dim: 0 }

@@ -12,6 +12,7 @@
 //! (any executable speaking the JSON-lines protocol documented in [`exec`]).
 
 pub mod exec;
+pub mod mode;
 pub mod replay;
 pub mod rule;
 
@@ -198,7 +199,8 @@ pub enum PlannerSpec {
 }
 
 impl PlannerSpec {
-    pub fn parse(s: &str) -> Result<PlannerSpec, String> {
+    /// Parse a `--planner` value.
+    pub fn parse(s: &str) -> crate::Result<PlannerSpec> {
         if s == "replay" {
             return Ok(PlannerSpec::Replay);
         }
@@ -210,11 +212,11 @@ impl PlannerSpec {
         }
         if let Some(cmd) = s.strip_prefix("exec:") {
             if cmd.trim().is_empty() {
-                return Err("--planner exec: needs a command, for example exec:'python3 examples/planners/cautious.py'".into());
+                return Err(crate::Error::invalid("--planner exec", "needs a command, for example exec:'python3 examples/planners/cautious.py'"));
             }
             return Ok(PlannerSpec::Exec { cmd: cmd.to_string(), timeout_s: 10.0 });
         }
-        Err(format!("--planner: unknown planner `{s}`; expected replay, rule, rule:CONFIG.toml or exec:COMMAND"))
+        Err(crate::Error::invalid("--planner", format!("unknown planner `{s}`; expected replay, rule, rule:CONFIG.toml or exec:COMMAND")))
     }
 
     pub fn name(&self) -> String {

@@ -30,6 +30,7 @@ use motionkit_data::traffic::TrafficMap;
 use motionkit_geometry::{P2, Se2};
 use serde::{Deserialize, Serialize};
 
+use super::mode::{ModeSwitch, logistic, mode_features};
 use super::{EpisodeStart, Observation, PLAN_DT, Planner, PlannerError, State};
 
 /// The tunable parameters of one driving mode.
@@ -52,19 +53,6 @@ impl Default for RuleParams {
     }
 }
 
-/// How the planner picks between its regular and accident parameter sets.
-#[derive(Clone, Debug, PartialEq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase", tag = "kind")]
-pub enum ModeSwitch {
-    /// Always regular.
-    #[default]
-    Off,
-    /// Accident mode from `from_time` seconds on (the oracle of Table 4.3, told the
-    /// collision time of a generated scenario minus 2 s).
-    Oracle { from_time: f64 },
-    /// A logistic classifier over features of the last 2 s of traffic (see [`crate::tune`]).
-    Learned { weights: Vec<f64>, bias: f64, threshold: f64 },
-}
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -104,10 +92,11 @@ impl Default for RuleConfig {
 }
 
 impl RuleConfig {
-    pub fn load(path: &Path) -> Result<RuleConfig, String> {
-        let text = std::fs::read_to_string(path).map_err(|e| format!("{}: cannot read planner config: {e}", path.display()))?;
-        let c: RuleConfig = toml::from_str(&text).map_err(|e| format!("{}: not a rule planner config: {}", path.display(), e.to_string().replace('\n', " ")))?;
-        c.validate().map_err(|m| format!("{}: {m}", path.display()))?;
+    /// Read and validate a planner config file.
+    pub fn load(path: &Path) -> crate::Result<RuleConfig> {
+        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, "read planner config", e))?;
+        let c: RuleConfig = toml::from_str(&text).map_err(|e| crate::Error::invalid(path.display(), format!("not a rule planner config: {}", e.to_string().replace('\n', " "))))?;
+        c.validate().map_err(|m| crate::Error::invalid(path.display(), m))?;
         Ok(c)
     }
     pub fn validate(&self) -> Result<(), String> {
@@ -242,11 +231,7 @@ impl RulePlanner {
         match &self.cfg.switch {
             ModeSwitch::Off => false,
             ModeSwitch::Oracle { from_time } => obs.time + 1e-9 >= *from_time,
-            ModeSwitch::Learned { weights, bias, threshold } => {
-                let f = crate::tune::mode_features(obs, self.lw);
-                let z: f64 = bias + weights.iter().zip(&f).map(|(w, x)| w * x).sum::<f64>();
-                1.0 / (1.0 + (-z).exp()) > *threshold
-            }
+            ModeSwitch::Learned { weights, bias, threshold } => logistic(weights, *bias, &mode_features(obs, self.lw)) > *threshold,
         }
     }
 }
@@ -284,7 +269,7 @@ impl Planner for RulePlanner {
     fn step(&mut self, obs: &Observation) -> Result<State, PlannerError> {
         let accident = self.accident_mode(obs);
         self.modes.push(accident);
-        let prm = if accident { self.cfg.accident.clone().unwrap_or(self.cfg.regular.clone()) } else { self.cfg.regular.clone() };
+        let params = if accident { self.cfg.accident.clone().unwrap_or(self.cfg.regular.clone()) } else { self.cfg.regular.clone() };
         let h = self.cfg.horizon;
         let e = obs.ego;
         // predictions of every nearby vehicle (current state = last of its history)
@@ -294,7 +279,7 @@ impl Planner for RulePlanner {
             if (cur[0] - e[0]).hypot(cur[1] - e[1]) > self.cfg.interaction_dist {
                 continue;
             }
-            for p in self.predict(&cur, prm.accmax) {
+            for p in self.predict(&cur, params.accmax) {
                 preds.push((p, a.length, a.width));
             }
         }
@@ -302,16 +287,16 @@ impl Planner for RulePlanner {
         let v0 = e[3].max(0.0);
         let n = self.cfg.n_speeds;
         let (n1, n2) = (h / 2, h - h / 2);
-        let acc = prm.accmax;
+        let acc = params.accmax;
         let lin = |lo: f64, hi: f64, k: usize| if n == 1 { hi } else { lo + (hi - lo) * k as f64 / (n - 1) as f64 };
         // (p_col, distance, first speed)
         let mut cands: Vec<(f64, f64, f64)> = vec![];
         for i in 0..n {
-            let s1 = lin((v0 - n1 as f64 * PLAN_DT * acc).max(0.0), prm.smax.min(v0 + n1 as f64 * PLAN_DT * acc), i);
+            let s1 = lin((v0 - n1 as f64 * PLAN_DT * acc).max(0.0), params.smax.min(v0 + n1 as f64 * PLAN_DT * acc), i);
             let p1 = speed_profile(v0, s1, acc, n1);
             let mid = *p1.last().unwrap();
             for j in 0..n {
-                let s2 = lin((mid - n2 as f64 * PLAN_DT * acc).max(0.0), prm.smax.min(mid + n2 as f64 * PLAN_DT * acc), j);
+                let s2 = lin((mid - n2 as f64 * PLAN_DT * acc).max(0.0), params.smax.min(mid + n2 as f64 * PLAN_DT * acc), j);
                 let p2 = speed_profile(mid, s2, acc, n2);
                 let prof: Vec<f64> = p1.iter().chain(&p2[1..]).copied().collect();
                 let mut dist = 0.0;
@@ -323,22 +308,22 @@ impl Planner for RulePlanner {
                     if preds.is_empty() {
                         continue;
                     }
-                    let (pe, he) = path.pose(self.s + dist);
+                    let (ego_pos, ego_heading) = path.pose(self.s + dist);
                     let mut d = f64::INFINITY;
                     for (pr, l, w) in &preds {
                         let (po, ho) = pr[t];
-                        if (po[0] - pe[0]).hypot(po[1] - pe[1]) - 0.5 * (l.max(*w) + self.lw.0) > d.min(30.0) {
+                        if (po[0] - ego_pos[0]).hypot(po[1] - ego_pos[1]) - 0.5 * (l.max(*w) + self.lw.0) > d.min(30.0) {
                             continue;
                         }
-                        d = d.min(disk_clearance((pe, he, self.lw.0, self.lw.1), (po, ho, *l, *w)));
+                        d = d.min(disk_clearance((ego_pos, ego_heading, self.lw.0, self.lw.1), (po, ho, *l, *w)));
                     }
-                    let p = if d < 0.0 { 1.0 } else { 1.0 + (-d * (prm.wmin + t as f64 * prm.wfac)).tanh() };
+                    let p = if d < 0.0 { 1.0 } else { 1.0 + (-d * (params.wmin + t as f64 * params.wfac)).tanh() };
                     logsafe += (1.0 - p).max(1e-300).ln();
                 }
                 cands.push((1.0 - logsafe.exp(), dist, prof[1]));
             }
         }
-        let safe: Vec<(f64, f64, f64)> = cands.iter().copied().filter(|c| c.0 < prm.pmax).collect();
+        let safe: Vec<(f64, f64, f64)> = cands.iter().copied().filter(|c| c.0 < params.pmax).collect();
         // ties keep the first candidate (deterministic)
         let pick = |v: &[(f64, f64, f64)], key: &dyn Fn(&(f64, f64, f64)) -> f64| {
             let mut best = v[0];

@@ -1,5 +1,7 @@
 //! Training utilities: Adam/AdamW (burn), global-norm gradient clipping, EMA of parameters, and a step helper that skips non-finite batches.
 
+pub mod runner;
+
 use std::collections::HashMap;
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param, ParamId};
@@ -141,14 +143,14 @@ impl<M: Module> Stepper<M> {
         self.optim
             .into_bytes()
             .map(|b| b.to_vec())
-            .map_err(|e| crate::CoreError::Backend(format!("optimizer state: {e}")))
+            .map_err(|e| crate::Error::Encode(format!("optimizer state: {e}")))
     }
     /// Restore optimizer state written by [`Self::optim_bytes`].
     pub fn load_optim_bytes(&mut self, bytes: Vec<u8>, what: &str) -> crate::Result<()> {
         let o = std::mem::replace(&mut self.optim, AdamConfig::new().init());
         self.optim = o
             .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
-            .map_err(|e| crate::CoreError::Checkpoint { path: what.to_string(), msg: format!("corrupt optimizer state: {e}") })?;
+            .map_err(|e| crate::Error::invalid(what, format!("corrupt optimizer state: {e}")))?;
         Ok(())
     }
     pub fn into_model(self) -> M {

@@ -1,0 +1,109 @@
+//! The model-side state of a batch under optimization: inputs, context and prior encoded once,
+//! decoding of host latents, and the per-vehicle quantities every loss is built from.
+
+use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
+use motionkit_core::dist::DiagGaussian;
+
+use crate::batch::{Batch, Inputs};
+use crate::config::StriveConfig;
+use crate::model::{Decoded, TrafficModel};
+use crate::planner::State;
+
+/// A batch of scenes with its encodings (map context, prior and posterior), built once.
+pub struct Setup<'a> {
+    pub model: &'a TrafficModel,
+    pub cfg: &'a StriveConfig,
+    pub batch: Batch,
+    pub inp: Inputs,
+    pub ctx: Tensor<3>,
+    pub prior_mean: Tensor<2>,
+    pub prior_logvar: Tensor<2>,
+    pub prior_mean_host: Vec<f32>,
+    pub post_mean_host: Vec<f32>,
+    pub dev: Device,
+}
+
+impl<'a> Setup<'a> {
+    pub fn new(model: &'a TrafficModel, cfg: &'a StriveConfig, batch: Batch, dev: &Device) -> Setup<'a> {
+        let inp = Inputs::new(&batch, cfg, dev, None);
+        let ctx = model.context(&inp).detach();
+        let prior = model.prior(&ctx, &inp, cfg);
+        let posterior = model.posterior(&ctx, &inp, cfg);
+        let prior_mean = prior.mean.detach();
+        let prior_logvar = prior.logvar.detach();
+        Setup {
+            prior_mean_host: to_vec(prior_mean.clone()),
+            post_mean_host: to_vec(posterior.mean.detach()),
+            model,
+            cfg,
+            batch,
+            inp,
+            ctx,
+            prior_mean,
+            prior_logvar,
+            dev: dev.clone(),
+        }
+    }
+
+    /// Latent rows: `B * N`.
+    pub fn rows(&self) -> usize {
+        self.batch.b * self.batch.n
+    }
+
+    /// Decode host latents into a differentiable z and trajectories.
+    pub fn decode(&self, z: &[f32]) -> (Tensor<2>, Decoded) {
+        let zt = tensor(z.to_vec(), [self.rows(), self.cfg.latent], &self.dev).require_grad();
+        let decoded = self.model.decode(&self.ctx, zt.clone(), &self.inp, self.cfg, self.batch.future);
+        (zt, decoded)
+    }
+
+    /// `-log p(z_i)` per vehicle, `[B, N]`.
+    pub fn prior_nll(&self, z: &Tensor<2>) -> Tensor<2> {
+        let prior = DiagGaussian::new(self.prior_mean.clone(), self.prior_logvar.clone());
+        (-prior.log_prob(z.clone())).reshape([self.batch.b, self.batch.n])
+    }
+
+    /// `-log p(z_i)` per vehicle of host latents, `[B * N]`.
+    pub fn prior_nll_host(&self, z: &[f32]) -> Vec<f32> {
+        to_vec(self.prior_nll(&tensor(z.to_vec(), [self.rows(), self.cfg.latent], &self.dev)))
+    }
+
+    /// Host trajectories `[b][i][t]` of decoded states (scene frame).
+    pub fn host_states(&self, d: &Decoded) -> Vec<Vec<Vec<State>>> {
+        let v = to_vec(d.states.clone());
+        let (b, n, t) = (self.batch.b, self.batch.n, self.batch.future);
+        let state = |o: usize| [v[o] as f64, v[o + 1] as f64, v[o + 2] as f64, v[o + 3] as f64];
+        (0..b).map(|bi| (0..n).map(|i| (0..t).map(|k| state(((bi * n + i) * t + k) * 4)).collect()).collect()).collect()
+    }
+
+    /// `[B, N, T, 4]` tensor of host scene-frame targets `(x, y, cos h, sin h)`.
+    pub fn target_tensor(&self, traj: &[Vec<Vec<State>>]) -> Tensor<4> {
+        let (b, n, t) = (self.batch.b, self.batch.n, self.batch.future);
+        let mut v = Vec::with_capacity(b * n * t * 4);
+        for scene in &traj[..b] {
+            for vehicle in &scene[..n] {
+                for s in &vehicle[..t] {
+                    v.extend_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
+                }
+            }
+        }
+        tensor(v, [b, n, t, 4], &self.dev)
+    }
+
+    /// Per-vehicle squared error `[B, N]` of decoded trajectories to targets (positions in m,
+    /// heading vectors), mean over time.
+    pub fn match_err(&self, d: &Decoded, target: &Tensor<4>) -> Tensor<2> {
+        let (b, n) = (self.batch.b, self.batch.n);
+        (d.xycs() - target.clone()).powi_scalar(2).sum_dim(3).mean_dim(2).reshape([b, n])
+    }
+
+    /// A `[B, N]` mask tensor from per-row values.
+    pub fn row_tensor(&self, values: Vec<f32>) -> Tensor<2> {
+        tensor(values, [self.batch.b, self.batch.n], &self.dev)
+    }
+
+    /// Per-row values (length `B * N`) repeated for every latent dimension.
+    pub fn per_latent(&self, rows: &[f32]) -> Vec<f32> {
+        rows.iter().flat_map(|&m| std::iter::repeat_n(m, self.cfg.latent)).collect()
+    }
+}

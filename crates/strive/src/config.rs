@@ -1,0 +1,147 @@
+//! The traffic model's config (saved as the checkpoint's `config.toml`) and the shapes of the
+//! thesis setting.
+
+use motionkit_core::checkpoint::ModelConfig;
+pub use motionkit_core::preset::Preset;
+use serde::{Deserialize, Serialize};
+
+/// Past frames and future steps of the thesis setting.
+pub const PAST_STEPS: usize = 4;
+pub const FUTURE_STEPS: usize = 12;
+pub const PAST_FEAT: usize = PAST_STEPS * 5 + 1 + 4;
+pub const FUT_FEAT: usize = FUTURE_STEPS * 5;
+pub const REL: usize = 6;
+
+/// Model, data and loss settings (saved as the checkpoint's `config.toml`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StriveConfig {
+    pub preset: Preset,
+    pub max_agents: usize,
+    /// Map crop: pixels per side and extent `[x0, x1, y0, y1]` in the vehicle frame (m).
+    pub crop_px: usize,
+    pub crop_extent: [f64; 4],
+    pub map_channels: Vec<usize>,
+    pub feat: usize,
+    pub hidden: usize,
+    pub mlp_layers: usize,
+    pub latent: usize,
+    pub gru: usize,
+    pub pos_scale: f64,
+    pub speed_scale: f64,
+    pub accel_scale: f64,
+    pub steer_scale: f64,
+    /// Ablations (Table 4.5).
+    pub bicycle: bool,
+    pub autoregress: bool,
+    pub env_loss: bool,
+    /// Loss weights: KL (annealed linearly over `kl_anneal` steps), vehicle and environment
+    /// collision penalties on a prior sample.
+    pub kl_weight: f64,
+    pub kl_anneal: usize,
+    pub w_vehicle: f64,
+    pub w_env: f64,
+    pub input_noise: f64,
+}
+
+impl StriveConfig {
+    /// `small`: CPU-sized (64 px crops at 1.2 m/px, 4 convolutions, 128-wide MLPs);
+    /// `paper`: the reference sizes (256 px crops, 6 convolutions); `tiny`: tests.
+    pub fn preset(preset: Preset) -> StriveConfig {
+        let small = StriveConfig {
+            preset: Preset::Small,
+            max_agents: 12,
+            crop_px: 64,
+            crop_extent: [-17.0, 60.0, -38.5, 38.5],
+            map_channels: vec![16, 32, 64, 64],
+            feat: 64,
+            hidden: 128,
+            mlp_layers: 3,
+            latent: 32,
+            gru: 64,
+            pos_scale: 15.0,
+            speed_scale: 10.0,
+            accel_scale: 4.0,
+            steer_scale: 2.0,
+            bicycle: true,
+            autoregress: true,
+            env_loss: true,
+            kl_weight: 0.004,
+            kl_anneal: 2000,
+            w_vehicle: 0.05,
+            w_env: 0.1,
+            input_noise: 0.01,
+        };
+        match preset {
+            Preset::Small => small,
+            Preset::Paper => StriveConfig {
+                preset: Preset::Paper,
+                crop_px: 256,
+                map_channels: vec![16, 32, 64, 64, 128, 128],
+                ..small
+            },
+            Preset::Tiny => StriveConfig {
+                preset: Preset::Tiny,
+                max_agents: 6,
+                crop_px: 16,
+                map_channels: vec![8, 8],
+                feat: 16,
+                hidden: 32,
+                mlp_layers: 2,
+                latent: 8,
+                gru: 16,
+                kl_anneal: 10,
+                ..small
+            },
+        }
+    }
+}
+
+
+impl ModelConfig for StriveConfig {
+    fn validate(&self) -> Result<(), String> {
+        let widths = [("max_agents", self.max_agents), ("crop_px", self.crop_px), ("feat", self.feat), ("hidden", self.hidden), ("latent", self.latent), ("gru", self.gru)];
+        if let Some((name, _)) = widths.iter().find(|(_, v)| *v == 0) {
+            return Err(format!("{name}: expected a positive number, found 0"));
+        }
+        if self.mlp_layers == 0 {
+            return Err("mlp_layers: expected at least 1 layer, found 0".into());
+        }
+        if self.map_channels.is_empty() || self.map_channels.contains(&0) {
+            return Err(format!("map_channels: expected at least one positive channel count, found {:?}", self.map_channels));
+        }
+        if self.crop_px >> self.map_channels.len() == 0 {
+            return Err(format!("map_channels: {} stride-2 convolutions leave nothing of a {} px crop", self.map_channels.len(), self.crop_px));
+        }
+        let [x0, x1, y0, y1] = self.crop_extent;
+        if !(x0 < x1 && y0 < y1) {
+            return Err(format!("crop_extent: expected [x0, x1, y0, y1] with x0 < x1 and y0 < y1, found {:?}", self.crop_extent));
+        }
+        let scales = [("pos_scale", self.pos_scale), ("speed_scale", self.speed_scale), ("accel_scale", self.accel_scale), ("steer_scale", self.steer_scale)];
+        if let Some((name, v)) = scales.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
+            return Err(format!("{name}: expected a positive number, found {v}"));
+        }
+        let weights = [("kl_weight", self.kl_weight), ("w_vehicle", self.w_vehicle), ("w_env", self.w_env), ("input_noise", self.input_noise)];
+        if let Some((name, v)) = weights.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
+            return Err(format!("{name}: expected a non-negative number, found {v}"));
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_bad_values_are_named() {
+        for p in [Preset::Small, Preset::Paper, Preset::Tiny] {
+            StriveConfig::preset(p).validate().unwrap();
+        }
+        let mut c = StriveConfig::preset(Preset::Small);
+        c.mlp_layers = 0;
+        assert!(c.validate().unwrap_err().starts_with("mlp_layers"));
+        let mut c = StriveConfig::preset(Preset::Small);
+        c.map_channels = vec![8; 7];
+        assert!(c.validate().unwrap_err().starts_with("map_channels"));
+    }
+}
