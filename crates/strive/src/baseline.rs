@@ -23,7 +23,7 @@ use crate::attack::planning::{Rollout, collision_of};
 use crate::attack::setup::Setup;
 use crate::attack::{AttackConfig, Job};
 use crate::batch::Batch;
-use crate::bicycle::{BikeTensor, rollout};
+use crate::bicycle::{BikeTensor, bicycle_states};
 use crate::collision::{env_penalty, env_targets, vehicle_penalty};
 use crate::losses::{softmin_weights, upsample_poses};
 use crate::planner::State;
@@ -78,7 +78,7 @@ impl Problem {
     fn roll(&self, controls: Tensor<3>, dt: f64, dev: &Device) -> Tensor<3> {
         let t1 = |v: &Vec<f32>| tensor(v.clone(), [self.b], dev);
         let init = BikeTensor { x: t1(&self.init[0]), y: t1(&self.init[1]), h: t1(&self.init[2]), s: t1(&self.init[3]), k: t1(&self.init[4]) };
-        rollout(&init, controls, &t1(&self.length), dt)
+        bicycle_states(&init, controls, &t1(&self.length), dt)
     }
 
     fn loss(&self, controls: Tensor<3>, plan: &[Vec<State>], batch: &Batch, attack_cfg: &AttackConfig, dev: &Device) -> Tensor<1> {

@@ -72,7 +72,7 @@ impl BikeTensor {
 
 /// Roll controls `[R, T, 2]` (acceleration, steering rate) out from `init`; returns states
 /// `[R, T, 4]` = `(x, y, h, s)` after each step.
-pub fn rollout(init: &BikeTensor, controls: Tensor<3>, length: &Tensor<1>, dt: f64) -> Tensor<3> {
+pub fn bicycle_states(init: &BikeTensor, controls: Tensor<3>, length: &Tensor<1>, dt: f64) -> Tensor<3> {
     let [r, t, _] = controls.dims();
     let mut st = init.clone();
     let mut out = Vec::with_capacity(t);
@@ -132,7 +132,7 @@ mod tests {
             s: t1(init_h.iter().map(|s| s.s).collect()),
             k: t1(init_h.iter().map(|s| s.k).collect()),
         };
-        let out = to_vec(rollout(&init, tensor(ctrl.iter().map(|&x| x as f32).collect(), [2, 6, 2], &dev), &t1(lens.to_vec()), 0.5));
+        let out = to_vec(bicycle_states(&init, tensor(ctrl.iter().map(|&x| x as f32).collect(), [2, 6, 2], &dev), &t1(lens.to_vec()), 0.5));
         for r in 0..2 {
             let mut s = init_h[r];
             for t in 0..6 {

@@ -179,7 +179,7 @@ impl TrafficModel {
             let out = self.dec_head.forward(o).reshape([r, FUTURE_STEPS, per]).narrow(1, 0, steps);
             let states = if cfg.bicycle {
                 let scale = tensor(vec![cfg.accel_scale as f32, cfg.steer_scale as f32], [1, 1, 2], &out.device());
-                crate::bicycle::rollout(&inp.init, out * scale, &inp.length, dt)
+                crate::bicycle::bicycle_states(&inp.init, out * scale, &inp.length, dt)
             } else {
                 let mut st = inp.init.clone();
                 let mut v = vec![];

@@ -12,7 +12,7 @@ use crate::collision::first_collision;
 use crate::metrics::{forward_accel, relative_speed};
 use crate::planner::mode::{ModeSwitch, mode_features};
 use crate::planner::rule::{RuleConfig, RuleParams, RulePlanner};
-use crate::planner::{Episode, EpisodeStart, Observation, Planner, PlannerError, State, Track};
+use crate::planner::{Episode, EpisodeStart, Observation, Planner, PlannerError, State, VehicleTrack};
 
 /// A scenario the planner is rolled out in: the other vehicles' futures are fixed (recorded
 /// for regular scenes, adversarial for generated ones).
@@ -26,7 +26,7 @@ pub struct TuneCase {
 
 impl TuneCase {
     pub fn from_scene(s: &TrafficScene, ds: &TrafficDataset) -> crate::Result<TuneCase> {
-        let others = s.vehicles.iter().enumerate().filter(|(i, _)| *i != s.ego).map(|(_, v)| Track { id: v.id.clone(), lw: (v.length, v.width), states: v.states.clone() }).collect();
+        let others = s.vehicles.iter().enumerate().filter(|(i, _)| *i != s.ego).map(|(_, v)| VehicleTrack { id: v.id.clone(), lw: (v.length, v.width), states: v.states.clone() }).collect();
         Ok(TuneCase {
             id: s.id.clone(),
             episode: Arc::new(Episode { start: EpisodeStart::for_scene(s, ds.map(&s.map)?, &ds.dir.join("maps")), others, past: s.past }),
@@ -38,7 +38,7 @@ impl TuneCase {
     pub fn from_scenario(s: &Scenario, ds: &TrafficDataset) -> crate::Result<Option<TuneCase>> {
         let (Some(adv), Some(t)) = (&s.fut_adv, s.attack_t) else { return Ok(None) };
         let map = ds.map(&s.map)?;
-        let others = (1..s.n).map(|i| Track { id: s.vehicle_ids[i].clone(), lw: (s.lw[i][0], s.lw[i][1]), states: s.past[i].iter().chain(&adv[i]).copied().collect() }).collect();
+        let others = (1..s.n).map(|i| VehicleTrack { id: s.vehicle_ids[i].clone(), lw: (s.lw[i][0], s.lw[i][1]), states: s.past[i].iter().chain(&adv[i]).copied().collect() }).collect();
         Ok(Some(TuneCase {
             id: s.id.clone(),
             episode: Arc::new(Episode {
@@ -61,7 +61,7 @@ impl TuneCase {
     }
 }
 
-/// Outcome of one rollout.
+/// Outcome of driving one tuning case.
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Outcome {
     pub collided: bool,
@@ -70,7 +70,7 @@ pub struct Outcome {
 }
 
 /// Roll the rule planner with `cfg` in a case.
-pub fn rollout(cfg: &RuleConfig, case: &TuneCase) -> Result<Outcome, PlannerError> {
+pub fn drive_case(cfg: &RuleConfig, case: &TuneCase) -> Result<Outcome, PlannerError> {
     let mut p = RulePlanner::new(cfg.clone());
     let ep = &*case.episode;
     let traj = crate::planner::run(&mut p, ep)?;
@@ -117,7 +117,7 @@ pub fn evaluate(cfg: &RuleConfig, cases: &[TuneCase]) -> Vec<Outcome> {
             if let ModeSwitch::Oracle { .. } = cc.switch {
                 cc.switch = ModeSwitch::Oracle { from_time: c.collision_time.map(|t| t - 2.0).unwrap_or(f64::INFINITY) };
             }
-            rollout(&cc, c).unwrap_or(Outcome { collided: true, coll_vel: 0.0, accel: 0.0 })
+            drive_case(&cc, c).unwrap_or(Outcome { collided: true, coll_vel: 0.0, accel: 0.0 })
         })
         .collect()
 }

@@ -5,7 +5,7 @@ use std::sync::Arc;
 use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
 use motionkit_data::traffic::TrafficMap;
 use motionkit_strive::collision::first_collision;
-use motionkit_strive::planner::{Episode, EpisodeStart, PlannerError, PlannerSpec, Track, run};
+use motionkit_strive::planner::{Episode, EpisodeStart, PlannerError, PlannerSpec, VehicleTrack, run};
 
 /// A straight 400 m road with two eastbound lanes (y = -1.6 and y = 1.6).
 fn road() -> (Arc<TrafficMap>, std::path::PathBuf) {
@@ -37,7 +37,7 @@ fn straight(x0: f64, y: f64, v: f64, frames: usize) -> Vec<[f64; 4]> {
     (0..frames).map(|f| [x0 + v * 0.5 * (f as f64 - 3.0), y, 0.0, v]).collect()
 }
 
-fn episode(others: Vec<Track>, ego_v: f64) -> Episode {
+fn episode(others: Vec<VehicleTrack>, ego_v: f64) -> Episode {
     let (map, file) = road();
     let ego = straight(0.0, -1.6, ego_v, 16);
     Episode {
@@ -59,7 +59,7 @@ fn episode(others: Vec<Track>, ego_v: f64) -> Episode {
 
 #[test]
 fn rule_planner_stops_behind_a_stopped_car_without_changing_lanes() {
-    let stopped = Track { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
+    let stopped = VehicleTrack { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
     let ep = episode(vec![stopped.clone()], 10.0);
     let mut p = PlannerSpec::parse("rule").unwrap().build();
     let fut = run(p.as_mut(), &ep).unwrap();
@@ -81,13 +81,13 @@ fn rule_planner_stops_behind_a_stopped_car_without_changing_lanes() {
 #[test]
 fn rule_planner_follows_a_slow_leader() {
     let mut p = PlannerSpec::parse("rule").unwrap().build();
-    let leader = Track { id: "lead".into(), lw: (4.5, 1.8), states: straight(25.0, -1.6, 5.0, 16) };
+    let leader = VehicleTrack { id: "lead".into(), lw: (4.5, 1.8), states: straight(25.0, -1.6, 5.0, 16) };
     let ep = episode(vec![leader.clone()], 10.0);
     let fut = run(p.as_mut(), &ep).unwrap();
     assert_eq!(first_collision(&fut, (4.5, 1.8), &leader.states[4..], (4.5, 1.8)), None);
     assert!(fut.last().unwrap()[3] < 8.0, "slows down behind a 5 m/s leader: {:?}", fut.last());
     // a leader pulling away fast does not slow it down
-    let fast = Track { id: "fast".into(), lw: (4.5, 1.8), states: straight(30.0, -1.6, 20.0, 16) };
+    let fast = VehicleTrack { id: "fast".into(), lw: (4.5, 1.8), states: straight(30.0, -1.6, 20.0, 16) };
     let fut = run(p.as_mut(), &episode(vec![fast], 10.0)).unwrap();
     assert!(fut.last().unwrap()[3] > 12.0, "{:?}", fut.last());
 }
@@ -114,7 +114,7 @@ fn external_python_planner_speaks_the_protocol() {
         return;
     };
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/planners/cautious.py");
-    let stopped = Track { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
+    let stopped = VehicleTrack { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
     let ep = episode(vec![stopped.clone()], 10.0);
     let mut p = PlannerSpec::parse(&format!("exec:{py} {script}")).unwrap().build();
     let fut = run(p.as_mut(), &ep).unwrap();

@@ -6,7 +6,7 @@ use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::nn::{Activation, Conv1d, Downsample1d, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig, Upsample1d, bilinear_query, mish, sinusoidal_embedding};
 
 use crate::config::{ContextEncoderConfig, FeatureConfig, TraceConfig};
-use crate::dynamics::rollout;
+use crate::dynamics::unicycle_states;
 use crate::features::Cond;
 
 #[derive(Module, Debug)]
@@ -119,7 +119,7 @@ impl TraceModel {
     pub fn forward(&self, x_k: Tensor<3>, ks: &[usize], ctx: &Context, cfg: &TraceConfig) -> Tensor<3> {
         let dev = x_k.device();
         let features = &cfg.features;
-        let states = rollout(ctx.cur.clone(), unnorm_actions(x_k.clone(), features), features);
+        let states = unicycle_states(ctx.cur.clone(), unnorm_actions(x_k.clone(), features), features);
         let half = features.crop_half();
         let pos = states.clone().narrow(2, 0, 2) * tensor(vec![(1.0 / half) as f32, (-1.0 / half) as f32], [1, 1, 2], &dev);
         let feats = bilinear_query(ctx.grid.clone(), pos);

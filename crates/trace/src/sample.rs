@@ -7,7 +7,7 @@ use motionkit_data::{MapLayer, Scene};
 use motionkit_geometry::P2;
 
 use crate::config::{FeatureConfig, TraceConfig};
-use crate::dynamics::rollout;
+use crate::dynamics::unicycle_states;
 use crate::features::{SampleRef, collate, extract};
 use crate::guidance::{GuideKind, GuideTerm, SceneGuide, social_groups};
 use crate::model::{Context, TraceModel, unnorm_actions};
@@ -204,7 +204,7 @@ pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest
     let ctx_u = (opts.w != 0.0).then(|| model.context(&cond.unconditional()).detach());
     let terms = &batch.terms;
     let objective = |x0n: Tensor<3>| -> (Tensor<2>, Tensor<1>) {
-        let (pos, sp) = batch.world(rollout(ctx_c.cur.clone(), unnorm_actions(x0n, &cfg.features), &cfg.features));
+        let (pos, sp) = batch.world(unicycle_states(ctx_c.cur.clone(), unnorm_actions(x0n, &cfg.features), &cfg.features));
         batch.guide.total(terms, &pos, &sp)
     };
     let full = Schedule::cosine_default(cfg.diffusion.steps);
@@ -260,7 +260,7 @@ pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest
         .detach();
     }
     // final trajectories and per-sample losses (all requested terms, for filtering)
-    batch.plans(request.frame, request.agents, rollout(ctx_c.cur.clone(), unnorm_actions(x, &cfg.features), &cfg.features))
+    batch.plans(request.frame, request.agents, unicycle_states(ctx_c.cur.clone(), unnorm_actions(x, &cfg.features), &cfg.features))
 }
 
 /// Filtering: the lowest-loss sample per agent, or one sample index for the whole scene when

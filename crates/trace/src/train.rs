@@ -18,7 +18,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ContextDropout, FeatureConfig, Normalization, Preset, TraceConfig};
-use crate::dynamics::rollout;
+use crate::dynamics::unicycle_states;
 use crate::features::{Cond, Sample, SampleRef, Target, collate, compute_normalization, extract, training_refs};
 use crate::model::{TraceModel, norm_actions, norm_states, unnorm_actions};
 
@@ -34,7 +34,7 @@ pub fn loss(model: &TraceModel, cond: &Cond, target: &Target, cfg: &TraceConfig,
     let xk = sched.q_sample(x0.clone(), &ks, noise);
     let ctx = model.context(cond);
     let x0_hat = model.forward(xk, &ks, &ctx, cfg);
-    let states = rollout(cond.cur.clone(), unnorm_actions(x0_hat.clone(), features), features);
+    let states = unicycle_states(cond.cur.clone(), unnorm_actions(x0_hat.clone(), features), features);
     let ds = norm_states(states, features) - norm_states(target.states.clone(), features);
     let da = x0_hat - x0;
     (ds.powi_scalar(2).sum() + da.powi_scalar(2).sum()) / (b * features.horizon * 6) as f64

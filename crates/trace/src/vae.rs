@@ -10,7 +10,7 @@ use motionkit_core::rng::{NormalTensor, Rng};
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ContextDropout, ContextEncoderConfig, FeatureConfig, Normalization, Preset, TraceConfig};
-use crate::dynamics::rollout;
+use crate::dynamics::unicycle_states;
 use crate::features::{Cond, Target};
 use crate::guidance::GuideTerm;
 use crate::model::{hist_mlp, map_encoder, norm_actions, norm_states, unnorm_actions};
@@ -153,7 +153,7 @@ impl SampleModel for VaeModel {
         let p = self.prior_dist(&ctx);
         let z = q.rsample(rng.normal_tensor([b, cfg.latent], &dev));
         let xh = self.decode(z, &ctx, cfg);
-        let states = rollout(cond.cur.clone(), unnorm_actions(xh.clone(), t), t);
+        let states = unicycle_states(cond.cur.clone(), unnorm_actions(xh.clone(), t), t);
         let ds = norm_states(states, t) - norm_states(target.states.clone(), t);
         let recon = (ds.powi_scalar(2).sum() + (xh - x0).powi_scalar(2).sum()) / (b * t.horizon * 6) as f64;
         let beta = cfg.kl_weight * (step as f64 / cfg.kl_anneal.max(1) as f64).min(1.0);
@@ -196,7 +196,7 @@ pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, request: &PlanRequest, o: &
     let mut rng = Rng::new(o.seed);
     let mut z = prior.rsample(rng.normal_tensor([b, cfg.latent], &dev)).detach();
     let terms = &batch.terms;
-    let local = |z: Tensor<2>| rollout(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc);
+    let local = |z: Tensor<2>| unicycle_states(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc);
     if !terms.is_empty() && o.iters > 0 {
         let mut host = to_vec(z);
         let mut adam = HostAdam::new(host.len(), o.lr);

@@ -6,7 +6,7 @@ use rayon::prelude::*;
 
 use super::setup::Setup;
 use crate::collision::first_collision;
-use crate::planner::{Episode, EpisodeStart, Planner, State, Track};
+use crate::planner::{Episode, EpisodeStart, Planner, State, VehicleTrack};
 use crate::scenario::Collision;
 
 /// The planner episode of scene `b` with the others' futures `others_future` (scene frame, per slot).
@@ -21,7 +21,7 @@ pub fn episode(setup: &Setup, scenes: &[&TrafficScene], ds: &TrafficDataset, b: 
         let v = &sc.vehicles[batch.slots[b][i]];
         let mut states = v.states[..sc.past].to_vec();
         states.extend(batch.to_world(b, &others_future[i]));
-        others.push(Track { id: v.id.clone(), lw: (v.length, v.width), states });
+        others.push(VehicleTrack { id: v.id.clone(), lw: (v.length, v.width), states });
     }
     Episode { start: EpisodeStart::for_scene(sc, batch.maps[b].clone(), &ds.dir.join("maps")), past: sc.past, others }
 }

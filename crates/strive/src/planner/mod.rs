@@ -116,7 +116,7 @@ pub trait Planner: Send {
 
 /// A vehicle's trajectory sampled at the scene rate.
 #[derive(Clone, Debug)]
-pub struct Track {
+pub struct VehicleTrack {
     pub id: String,
     pub lw: (f64, f64),
     /// `past + future` states, frame `past - 1` at time 0.
@@ -141,7 +141,7 @@ pub fn state_at(states: &[State], past: usize, dt: f64, time: f64) -> State {
 pub struct Episode {
     pub start: EpisodeStart,
     pub past: usize,
-    pub others: Vec<Track>,
+    pub others: Vec<VehicleTrack>,
 }
 
 /// Run a planner through an episode: `start.steps` future frames at the scene rate, re-planning
