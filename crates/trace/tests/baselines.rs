@@ -1,0 +1,148 @@
+//! What users rely on beyond sampling: Table 5.1 evaluation, the VAE baseline (training through
+//! the shared runner, loading, latent optimization) and the closed-loop rollout.
+
+use std::path::{Path, PathBuf};
+
+use motionkit_core::backend::{cpu, with_seed};
+use motionkit_core::progress::Silent;
+use motionkit_data::orca::{OrcaConfig, generate, generate_scene};
+use motionkit_trace::TraceConfig;
+use motionkit_trace::config::Preset;
+use motionkit_trace::eval::{EvalOpts, GUIDES, Models, table51};
+use motionkit_trace::guidance::{GuideKind, GuideTerm};
+use motionkit_trace::model::TraceModel;
+use motionkit_trace::sample::{ClosedLoop, PlanRequest, SampleOpts, closed_loop, plannable};
+use motionkit_trace::train::{TraceTrainOptions, train};
+use motionkit_trace::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mk-trace-base-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+/// A tiny TRACE model, untrained: the pipelines run the same whatever the weights.
+fn tiny_trace() -> (TraceModel, TraceConfig) {
+    let cfg = TraceConfig::tiny();
+    let dev = cpu().autodiff();
+    (with_seed(&dev, 3, || TraceModel::new(&cfg, &dev)), cfg)
+}
+
+#[test]
+fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
+    let data = tmp("vae-data");
+    generate(&OrcaConfig::maps(), 10, 5, &data, &mut Silent).unwrap();
+    let mut opts = TraceTrainOptions::for_preset(Preset::Tiny);
+    opts.run.steps = 30;
+    opts.run.batch = 16;
+    opts.run.val_every = 15;
+    opts.run.ckpt_every = 15;
+    let out = tmp("vae");
+    let dev = cpu();
+    let vae_cfg = VaeConfig::from_trace(&TraceConfig::tiny());
+    let report = train::<VaeModel>(&[data], vae_cfg, opts, &out, false, &dev, &mut Silent).unwrap();
+    assert_eq!(report.state.step, 30);
+    assert!(report.state.history.iter().all(|r| r.get("val_loss").is_some_and(f64::is_finite)));
+    let (_, trained) = motionkit_trace::vae::load(&out, &dev).unwrap();
+    assert_ne!(trained.features.normalization, Default::default(), "the normalization is measured on the data");
+    // a few steps leave the latent unused: latent optimization is checked on the shipped model.
+    // Waypoint goals 3.6 m from each agent: optimizing the latents under the guide brings the
+    // samples closer than the prior samples.
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/trace-vae-small");
+    let (model, cfg) = motionkit_trace::vae::load(&shipped, &dev).unwrap();
+    let scene = generate_scene(&OrcaConfig::maps(), 4, 0);
+    let t = cfg.features.history - 1;
+    let agents: Vec<usize> = plannable(&scene, t).into_iter().take(3).collect();
+    let goals: Vec<_> = agents.iter().map(|&a| scene.agents[a].at(t).map(|p| [p[0] + 3.0, p[1] - 2.0]).unwrap()).collect();
+    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
+    let guide = vec![GuideTerm { kind: GuideKind::Waypoint, weight: 1.0 }];
+    let opts = |iters| LatentOpts { samples: 4, iters, lr: 0.05, prior_weight: 0.01, guide: guide.clone(), seed: 2 };
+    let mean_loss = |p: &motionkit_trace::sample::Plans| p.loss.iter().flatten().sum::<f64>() / (p.agents.len() * p.samples) as f64;
+    let prior = plan_scene(&model, &cfg, &request, &opts(0), &dev);
+    let optimized = plan_scene(&model, &cfg, &request, &opts(40), &dev);
+    assert_eq!(prior.world.len(), agents.len());
+    assert!(mean_loss(&optimized) < 0.9 * mean_loss(&prior), "waypoint loss {} -> {}", mean_loss(&prior), mean_loss(&optimized));
+    // the same seed gives the same plans
+    assert_eq!(plan_scene(&model, &cfg, &request, &opts(5), &dev).world, plan_scene(&model, &cfg, &request, &opts(5), &dev).world);
+}
+
+#[test]
+fn closed_loop_executes_the_chosen_plans_from_where_each_agent_is() {
+    let (model, cfg) = tiny_trace();
+    let dev = cpu();
+    let scene = generate_scene(&OrcaConfig::maps(), 11, 0);
+    let t0 = cfg.features.history - 1;
+    let agents = plannable(&scene, t0);
+    assert!(!agents.is_empty());
+    let request = PlanRequest { scene: &scene, frame: t0, agents: &agents, goals: None };
+    let opts = SampleOpts::new(3, 4, vec![], 1);
+    let (executed, history) = closed_loop(&model, &cfg, &request, ClosedLoop { duration: 12, replan: 5 }, &opts, &dev);
+    // re-planned at t0, t0 + 5 and t0 + 10 (the last plan runs 2 steps)
+    assert_eq!(history.iter().map(|h| h.0).collect::<Vec<_>>(), vec![t0, t0 + 5, t0 + 10]);
+    assert_eq!(executed.frames, t0 + 1 + 12);
+    for (i, &ag) in agents.iter().enumerate() {
+        let track = &executed.agents[ag];
+        // the past is kept up to t0, then 12 executed steps
+        assert_eq!(track.end_frame(), t0 + 13);
+        assert_eq!(track.at(t0), scene.agents[ag].at(t0));
+        let plans = &history[0].1;
+        let chosen = plans.chosen[i];
+        for k in 0..5 {
+            assert_eq!(track.at(t0 + 1 + k), Some(plans.world[i][chosen][k]), "agent {ag} step {k}");
+        }
+        // the second plan starts where the first left the agent, at its speed: its first step is
+        // no longer than the last executed one plus what the acceleration limit allows
+        let second = &history[1].1;
+        let j = second.agents.iter().position(|&a| a == ag).unwrap();
+        let first_new = second.world[j][second.chosen[j]][0];
+        let (before, from) = (track.at(t0 + 4).unwrap(), track.at(t0 + 5).unwrap());
+        let dt = cfg.features.dt;
+        let last_step = (from[0] - before[0]).hypot(from[1] - before[1]);
+        let step = (first_new[0] - from[0]).hypot(first_new[1] - from[1]);
+        assert!(step <= last_step + cfg.features.limits.acc_max * dt * dt + 0.05, "agent {ag}: step {step} m after {last_step} m");
+    }
+}
+
+#[test]
+fn table51_has_every_row_and_the_ground_truth_matches_itself() {
+    let (model, cfg) = tiny_trace();
+    let dev = cpu().autodiff();
+    let vae_cfg = VaeConfig::from_trace(&cfg);
+    let vae = with_seed(&dev, 4, || VaeModel::new(&vae_cfg, &dev));
+    let data = tmp("t51-data");
+    generate(&OrcaConfig::maps(), 20, 8, &data, &mut Silent).unwrap();
+    let scenes = motionkit_data::Dataset::load_split(&data, "test", Some(2)).unwrap();
+    let opts = EvalOpts {
+        scenes: 2,
+        samples: 3,
+        steps: 3,
+        weights: [1.0, 1.0, 1.0],
+        vae_iters: 2,
+        seed: 0,
+        goal_step: 40,
+        guides: GUIDES.iter().map(|g| g.to_string()).collect(),
+        examples: 1,
+    };
+    let models = Models { trace: &model, trace_config: &cfg, vae: Some((&vae, &vae_cfg)) };
+    let (rows, examples) = table51(&models, &scenes, &opts, &cpu(), &mut Silent);
+    let has = |g: &str, m: &str| rows.iter().any(|r| r.guide == g && r.method == m);
+    assert!(has("none", "ground_truth") && has("none", "trace") && has("none", "vae"));
+    for g in &GUIDES[1..] {
+        for m in ["vae", "trace_filter", "trace_noisy", "trace"] {
+            assert!(has(g, m), "row {g}/{m} missing");
+        }
+    }
+    assert_eq!(rows.len(), 3 + 4 * 4);
+    let gt = &rows[0];
+    assert_eq!((gt.guide.as_str(), gt.method.as_str()), ("none", "ground_truth"));
+    assert_eq!((gt.emd_vel, gt.emd_lon_acc, gt.emd_lat_acc), (Some(0.0), Some(0.0), Some(0.0)));
+    for r in &rows {
+        for v in [r.obstacle_collision, r.agent_collision].into_iter().flatten() {
+            assert!((0.0..=1.0).contains(&v), "{r:?}");
+        }
+        assert_eq!(r.guidance_error.is_some(), r.guide != "none", "{r:?}");
+        assert!(r.emd_vel.is_some_and(|v| v >= 0.0 && v.is_finite()), "{r:?}");
+    }
+    // examples of the first scene: unguided plus one per guided setting
+    assert_eq!(examples.len(), 1 + 4);
+}
