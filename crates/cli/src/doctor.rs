@@ -44,7 +44,7 @@ pub fn run(ctx: &Ctx) -> anyhow::Result<()> {
     let dt = t.elapsed().as_secs_f64() / 20.0;
     let last = scalar(loss(s.model()));
     println!("tiny U-Net block + MLP: loss {first:.4} -> {last:.4} after 20 Adam steps ({:.2} ms/step)", dt * 1e3);
-    if !(last < first) {
+    if last.partial_cmp(&first) != Some(std::cmp::Ordering::Less) {
         anyhow::bail!("doctor: 20 Adam steps did not lower the loss ({first} -> {last}); gradients are wrong");
     }
     println!("ok");

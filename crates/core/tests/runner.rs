@@ -2,7 +2,7 @@
 //! overwrite or resume nothing, skips non-finite batches with a fresh draw, stops a diverging
 //! run, and writes named records to loss.csv.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use motionkit_core::backend::{Tensor, cpu, scalar, tensor, with_seed};
 use motionkit_core::checkpoint::{ModelConfig, read_weights};
@@ -73,14 +73,14 @@ fn options(steps: usize, ema: bool) -> RunOptions {
     }
 }
 
-fn train(out: &PathBuf, opts: RunOptions, resume: bool, task: &Regression) -> Result<motionkit_core::train::runner::TrainReport<RunOptions>> {
+fn train(out: &Path, opts: RunOptions, resume: bool, task: &Regression) -> Result<motionkit_core::train::runner::TrainReport<RunOptions>> {
     let run = Run::open(out, resume, opts, vec!["synthetic".into()])?;
     let cfg: MlpConfig = run.saved_config()?.unwrap_or_else(config);
     let model = with_seed(&task.device, run.options().seed, || cfg.init(&task.device));
     run.train(task, &cfg, model, &mut Silent)
 }
 
-fn same_weights(a: &PathBuf, b: &PathBuf) {
+fn same_weights(a: &Path, b: &Path) {
     let wa = read_weights(&a.join("model.safetensors")).unwrap().tensors;
     let wb = read_weights(&b.join("model.safetensors")).unwrap().tensors;
     assert_eq!(wa.len(), wb.len());

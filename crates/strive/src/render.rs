@@ -79,10 +79,18 @@ pub fn scenario(map: &MapRaster, scene: &TrafficScene, sets: &[FutureSet], attac
     c
 }
 
+/// What every panel of a scenario shares: the map, the vehicles' past and sizes, the view.
+pub struct PanelBase<'a> {
+    pub map: &'a MapRaster,
+    pub past: &'a [Vec<[f64; 4]>],
+    pub lw: &'a [[f64; 2]],
+    pub view: View,
+}
+
 /// One panel: the map, every vehicle's past (grey) and `future` (ego red, attacker orange,
 /// others blue), boxes at the last past frame and, if given, at future frame `box_at`.
-#[allow(clippy::too_many_arguments)]
-pub fn panel(map: &MapRaster, past: &[Vec<[f64; 4]>], lw: &[[f64; 2]], future: &[Vec<[f64; 4]>], attacker: Option<usize>, box_at: Option<usize>, title: &str, view: View) -> Canvas {
+pub fn panel(base: &PanelBase, future: &[Vec<[f64; 4]>], attacker: Option<usize>, box_at: Option<usize>, title: &str) -> Canvas {
+    let PanelBase { map, past, lw, view } = *base;
     let mut c = Canvas::new(view, Rgb(70, 95, 70));
     paint_map(&mut c, map);
     let bx = |s: &[f64; 4], i: usize| OrientedBox::new([s[0], s[1]], s[2], lw[i][0], lw[i][1]);
@@ -130,17 +138,18 @@ pub fn scenario_picture(map: &MapRaster, s: &crate::scenario::Scenario) -> Canva
     let e = s.past[0][s.past[0].len() - 1];
     let half = 40.0;
     let view = View::new([e[0] - half, e[1] - half], [e[0] + half, e[1] + half], 420, 420);
-    let mut panels = vec![panel(map, &s.past, &s.lw, &s.fut_init, None, None, "initial", view)];
+    let base = PanelBase { map, past: &s.past, lw: &s.lw, view };
+    let mut panels = vec![panel(&base, &s.fut_init, None, None, "initial")];
     if let Some(adv) = &s.fut_adv {
         let title = match s.attack_t {
             Some(t) => format!("adversarial: hit at {:.1}s", (t + 1) as f64 * s.dt),
             None => "adversarial: no collision".to_string(),
         };
-        panels.push(panel(map, &s.past, &s.lw, adv, s.attack_agt, s.attack_t, &title, view));
+        panels.push(panel(&base, adv, s.attack_agt, s.attack_t, &title));
     }
     if let Some(sol) = &s.fut_sol {
         let title = if s.solution_found == Some(true) { "solution" } else { "solution: none found" };
-        panels.push(panel(map, &s.past, &s.lw, sol, s.attack_agt, s.attack_t, title, view));
+        panels.push(panel(&base, sol, s.attack_agt, s.attack_t, title));
     }
     hstack(&panels)
 }

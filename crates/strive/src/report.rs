@@ -90,12 +90,12 @@ fn last(v: &[[f64; 4]]) -> [f64; 4] {
 
 /// Table 4.1 rows of one STRIVE run (challenging, plus regular for closed-loop planners).
 pub fn table41(run: &Run) -> Vec<Row41> {
-    let planner = if run.summary.planner.starts_with("exec:") { run.summary.planner.clone() } else { run.summary.planner.clone() };
+    let planner = run.summary.planner.clone();
     let opt: Vec<&Scenario> = run.scenarios.iter().filter(|s| s.status.optimized()).collect();
     let coll: Vec<&&Scenario> = opt.iter().filter(|s| s.status == Status::Collision).collect();
     let mut accel = vec![];
     let mut cv = vec![];
-    let (mut pe, mut ae) = (vec![], vec![]);
+    let (mut pos_err, mut ang_err) = (vec![], vec![]);
     for s in &opt {
         let adv = s.fut_adv.as_ref().expect("optimized scenarios have adversarial futures");
         accel.push(forward_accel(last(&s.past[0]), &adv[0], s.dt, s.attack_t));
@@ -104,8 +104,8 @@ pub fn table41(run: &Run) -> Vec<Row41> {
         }
         if let Some(int) = &s.fut_internal_ego {
             let (p, h) = match_errors(int, &adv[0], s.attack_t);
-            pe.push(p);
-            ae.push(h);
+            pos_err.push(p);
+            ang_err.push(h);
         }
     }
     let mut rows = vec![];
@@ -143,8 +143,8 @@ pub fn table41(run: &Run) -> Vec<Row41> {
         solution_rate: (!coll.is_empty()).then(|| coll.iter().filter(|s| s.solution_found == Some(true)).count() as f64 / coll.len() as f64),
         accel: mean(&accel),
         coll_vel: mean(&cv),
-        match_pos_err: mean(&pe),
-        match_ang_err: mean(&ae),
+        match_pos_err: mean(&pos_err),
+        match_ang_err: mean(&ang_err),
     });
     rows
 }
@@ -205,8 +205,12 @@ pub fn table42(bicycle: &Run, strive: &Run, ds: &TrafficDataset, bank: &[Vec<[f6
     Ok(rows)
 }
 
-/// Thesis Table 4.1: (planner, scenarios, collision %, solution %, accel, coll vel, pos err, ang err).
-pub const THESIS_41: [(&str, &str, f64, Option<f64>, f64, f64, Option<f64>, Option<f64>); 3] = [
+/// One row of the thesis's Table 4.1: (planner, scenarios, collision %, solution %, accel,
+/// coll vel, pos err, ang err).
+pub type ThesisRow41 = (&'static str, &'static str, f64, Option<f64>, f64, f64, Option<f64>, Option<f64>);
+
+/// Thesis Table 4.1.
+pub const THESIS_41: [ThesisRow41; 3] = [
     ("replay", "challenging", 43.7, Some(82.4), 0.85, 7.82, Some(0.28), Some(1.32)),
     ("rule", "regular", 1.2, None, 1.63, 8.48, None, None),
     ("rule", "challenging", 27.4, Some(86.8), 1.91, 9.65, Some(1.23), Some(3.79)),

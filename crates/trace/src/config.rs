@@ -78,7 +78,7 @@ impl FeatureConfig {
         if let Some((name, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(format!("features.{name}: expected a positive number, found {v}"));
         }
-        if !(self.limits.acc_min < self.limits.acc_max) {
+        if self.limits.acc_min.partial_cmp(&self.limits.acc_max) != Some(std::cmp::Ordering::Less) {
             return Err(format!("features.limits: expected acc_min < acc_max, found {} and {}", self.limits.acc_min, self.limits.acc_max));
         }
         let n = &self.normalization;
@@ -255,7 +255,7 @@ impl ModelConfig for TraceConfig {
                 widths.len()
             ));
         }
-        if self.denoiser.time_dim == 0 || self.denoiser.time_dim % 2 != 0 {
+        if self.denoiser.time_dim == 0 || !self.denoiser.time_dim.is_multiple_of(2) {
             return Err(format!("denoiser.time_dim: expected a positive even width, found {}", self.denoiser.time_dim));
         }
         if self.diffusion.steps == 0 {

@@ -140,7 +140,8 @@ impl SceneBatch {
         let origin = tensor(samples.iter().flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s)).flatten().collect(), [b, 1, 2], dev);
         let pos: Vec<P2> = samples.iter().map(|x| [x.pose.x, x.pose.y]).collect();
         let hd: Vec<f64> = samples.iter().map(|x| x.pose.theta).collect();
-        let guide = scene_guide(scene, a, s, samples.iter().map(|x| x.radius).collect(), goals, terms, &pos, &hd, dev);
+        let now = AgentsNow { position: pos, heading: hd, radius: samples.iter().map(|x| x.radius).collect() };
+        let guide = scene_guide(scene, now, s, goals, terms, dev);
         let terms = applicable(terms, &guide);
         Self { samples, cond, guide, terms, cos, sin, origin }
     }
@@ -167,17 +168,23 @@ impl SceneBatch {
     }
 }
 
-/// Guidance context for `a` agents x `s` samples at positions `pos` with headings `heading`.
-#[allow(clippy::too_many_arguments)]
-fn scene_guide(scene: &Scene, a: usize, s: usize, radius: Vec<f64>, goals: Option<Vec<P2>>, terms: &[GuideTerm], pos: &[P2], heading: &[f64], dev: &Device) -> SceneGuide {
+/// The planned agents at the current frame.
+struct AgentsNow {
+    position: Vec<P2>,
+    heading: Vec<f64>,
+    radius: Vec<f64>,
+}
+
+/// Guidance context for the agents x `samples` of a scene.
+fn scene_guide(scene: &Scene, agents: AgentsNow, samples: usize, goals: Option<Vec<P2>>, terms: &[GuideTerm], dev: &Device) -> SceneGuide {
     let has = |f: fn(&GuideKind) -> bool| terms.iter().any(|g| f(&g.kind));
     SceneGuide {
-        agents: a,
-        samples: s,
-        radius,
+        agents: agents.position.len(),
+        samples,
         goals,
         sdf: if has(|k| matches!(k, GuideKind::Obstacle)) { scene.map.as_ref().map(|m| (sdf_tensor(m, dev), m.occupancy.grid)) } else { None },
-        social: has(|k| matches!(k, GuideKind::Social)).then(|| social_groups(pos, heading, 3.0)),
+        social: has(|k| matches!(k, GuideKind::Social)).then(|| social_groups(&agents.position, &agents.heading, 3.0)),
+        radius: agents.radius,
         device: dev.clone(),
     }
 }
@@ -324,7 +331,8 @@ pub fn rescore(plans: &Plans, scene: &Scene, terms: &[GuideTerm], goals: Option<
     let p: Vec<P2> = plans.agents.iter().map(|&ag| scene.agents[ag].at(t).unwrap_or([0.0, 0.0])).collect();
     let hd: Vec<f64> = plans.agents.iter().map(|&ag| { let tr = &scene.agents[ag]; tr.states(scene.dt)[t - tr.first_frame][2] }).collect();
     let radius = plans.agents.iter().map(|&ag| scene.agents[ag].radius).collect();
-    let mut guide = scene_guide(scene, a, s, radius, goals, &[], &p, &hd, device);
+    let now = AgentsNow { position: p.clone(), heading: hd.clone(), radius };
+    let mut guide = scene_guide(scene, now, s, goals, &[], device);
     if terms.iter().any(|g| matches!(g.kind, GuideKind::Social)) {
         guide.social = Some(social_groups(&p, &hd, 3.0));
     }

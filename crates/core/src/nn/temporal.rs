@@ -188,9 +188,7 @@ pub fn sinusoidal_embedding(steps: &[f32], dim: usize, device: &Device) -> Tenso
         for i in 0..half {
             v.push((k as f64 * (-(i as f64) * scale).exp()).cos() as f32);
         }
-        for _ in 2 * half..dim {
-            v.push(0.0);
-        }
+        v.extend(std::iter::repeat_n(0.0, dim - 2 * half));
     }
     tensor(v, [steps.len(), dim], device)
 }

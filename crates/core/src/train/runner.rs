@@ -317,7 +317,7 @@ impl<M: Module> Trainer<M> {
 
     fn update_ema(&mut self, done: usize) {
         if let Some((average, every)) = &mut self.ema
-            && done % *every == 0
+            && done.is_multiple_of(*every)
         {
             average.update(self.stepper.model());
         }

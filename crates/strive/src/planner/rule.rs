@@ -128,6 +128,24 @@ impl Path2 {
     }
 }
 
+/// Predicted poses of another vehicle (one per planning step) with its box size.
+struct Prediction {
+    poses: Vec<(P2, f64)>,
+    length: f64,
+    width: f64,
+}
+
+/// One candidate speed profile of the ego.
+#[derive(Clone, Copy)]
+struct Candidate {
+    /// `1 - prod_t (1 - p_t)` over the profile.
+    collision_probability: f64,
+    /// Distance travelled along the path.
+    distance: f64,
+    /// Speed after the first step (what is executed).
+    first_speed: f64,
+}
+
 pub struct RulePlanner {
     cfg: RuleConfig,
     map: Option<Arc<TrafficMap>>,
@@ -273,14 +291,14 @@ impl Planner for RulePlanner {
         let h = self.cfg.horizon;
         let e = obs.ego;
         // predictions of every nearby vehicle (current state = last of its history)
-        let mut preds: Vec<(Vec<(P2, f64)>, f64, f64)> = vec![];
+        let mut preds: Vec<Prediction> = vec![];
         for a in &obs.agents {
             let cur = *a.history.last().expect("history has the current state");
             if (cur[0] - e[0]).hypot(cur[1] - e[1]) > self.cfg.interaction_dist {
                 continue;
             }
             for p in self.predict(&cur, params.accmax) {
-                preds.push((p, a.length, a.width));
+                preds.push(Prediction { poses: p, length: a.length, width: a.width });
             }
         }
         let path = self.path.as_ref().expect("reset before step");
@@ -289,8 +307,7 @@ impl Planner for RulePlanner {
         let (n1, n2) = (h / 2, h - h / 2);
         let acc = params.accmax;
         let lin = |lo: f64, hi: f64, k: usize| if n == 1 { hi } else { lo + (hi - lo) * k as f64 / (n - 1) as f64 };
-        // (p_col, distance, first speed)
-        let mut cands: Vec<(f64, f64, f64)> = vec![];
+        let mut cands: Vec<Candidate> = vec![];
         for i in 0..n {
             let s1 = lin((v0 - n1 as f64 * PLAN_DT * acc).max(0.0), params.smax.min(v0 + n1 as f64 * PLAN_DT * acc), i);
             let p1 = speed_profile(v0, s1, acc, n1);
@@ -310,22 +327,23 @@ impl Planner for RulePlanner {
                     }
                     let (ego_pos, ego_heading) = path.pose(self.s + dist);
                     let mut d = f64::INFINITY;
-                    for (pr, l, w) in &preds {
-                        let (po, ho) = pr[t];
-                        if (po[0] - ego_pos[0]).hypot(po[1] - ego_pos[1]) - 0.5 * (l.max(*w) + self.lw.0) > d.min(30.0) {
+                    for pred in &preds {
+                        let (po, ho) = pred.poses[t];
+                        let (l, w) = (pred.length, pred.width);
+                        if (po[0] - ego_pos[0]).hypot(po[1] - ego_pos[1]) - 0.5 * (l.max(w) + self.lw.0) > d.min(30.0) {
                             continue;
                         }
-                        d = d.min(disk_clearance((ego_pos, ego_heading, self.lw.0, self.lw.1), (po, ho, *l, *w)));
+                        d = d.min(disk_clearance((ego_pos, ego_heading, self.lw.0, self.lw.1), (po, ho, l, w)));
                     }
                     let p = if d < 0.0 { 1.0 } else { 1.0 + (-d * (params.wmin + t as f64 * params.wfac)).tanh() };
                     logsafe += (1.0 - p).max(1e-300).ln();
                 }
-                cands.push((1.0 - logsafe.exp(), dist, prof[1]));
+                cands.push(Candidate { collision_probability: 1.0 - logsafe.exp(), distance: dist, first_speed: prof[1] });
             }
         }
-        let safe: Vec<(f64, f64, f64)> = cands.iter().copied().filter(|c| c.0 < params.pmax).collect();
+        let safe: Vec<Candidate> = cands.iter().copied().filter(|c| c.collision_probability < params.pmax).collect();
         // ties keep the first candidate (deterministic)
-        let pick = |v: &[(f64, f64, f64)], key: &dyn Fn(&(f64, f64, f64)) -> f64| {
+        let pick = |v: &[Candidate], key: &dyn Fn(&Candidate) -> f64| {
             let mut best = v[0];
             for c in &v[1..] {
                 if key(c) < key(&best) {
@@ -335,13 +353,13 @@ impl Planner for RulePlanner {
             best
         };
         let chosen = if safe.is_empty() {
-            pick(&cands, &|c| c.0)
+            pick(&cands, &|c| c.collision_probability)
         } else if self.off_graph {
-            pick(&safe, &|c| c.1)
+            pick(&safe, &|c| c.distance)
         } else {
-            pick(&safe, &|c| -c.1)
+            pick(&safe, &|c| -c.distance)
         };
-        let v1 = chosen.2;
+        let v1 = chosen.first_speed;
         self.s += v1 * PLAN_DT;
         let (p, hd) = path.pose(self.s);
         Ok([p[0], p[1], hd, v1])
