@@ -36,7 +36,8 @@ mod tests {
         write_atomic(&path, b"first").unwrap();
         write_atomic(&path, b"second").unwrap();
         assert_eq!(read_text(&path).unwrap(), "second");
-        let names: Vec<_> = std::fs::read_dir(dir.join("sub")).unwrap().map(|e| e.unwrap().file_name()).collect();
+        let names: Vec<_> =
+            std::fs::read_dir(dir.join("sub")).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 1, "{names:?}");
         let err = read_text(&dir.join("missing.txt")).unwrap_err().to_string();
         assert!(err.contains("missing.txt") && err.contains("cannot read"), "{err}");

@@ -49,7 +49,11 @@ impl Error {
     }
 
     /// An I/O failure on `path` while trying to `action` it.
-    pub fn io(path: impl AsRef<std::path::Path>, action: &'static str, source: std::io::Error) -> Error {
+    pub fn io(
+        path: impl AsRef<std::path::Path>,
+        action: &'static str,
+        source: std::io::Error,
+    ) -> Error {
         Error::Io { path: path.as_ref().display().to_string(), action, source }
     }
 }

@@ -1,4 +1,5 @@
-//! Progress reporting interface: long-running library work reports through it; the CLI draws it as a progress bar.
+//! Progress reporting interface: long-running library work reports through it; the CLI draws it as
+//! a progress bar.
 
 /// Receives progress of long work (training, generation, evaluation).
 pub trait Progress {

@@ -5,7 +5,6 @@
 
 use rand::{Rng as _, SeedableRng, rngs::StdRng};
 
-
 /// A seeded generator with the few distributions motionkit needs.
 pub struct Rng(StdRng);
 

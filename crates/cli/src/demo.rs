@@ -1,4 +1,5 @@
-//! `motionkit demo`: guided crowds on a freshly generated ORCA-Maps scene with the shipped TRACE model; writes pictures and a closed-loop GIF.
+//! `motionkit demo`: guided crowds on a freshly generated ORCA-Maps scene with the shipped TRACE
+//! model; writes pictures and a closed-loop GIF.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -7,7 +8,9 @@ use clap::Args;
 use motionkit_data::orca::{OrcaConfig, generate_scene};
 use motionkit_trace::guidance::parse_spec;
 use motionkit_trace::render::{render_plans, rollout_frames};
-use motionkit_trace::sample::{ClosedLoop, PlanRequest, SampleOpts, closed_loop, plannable, sample_scene};
+use motionkit_trace::sample::{
+    ClosedLoop, PlanRequest, SampleOpts, closed_loop, plannable, sample_scene,
+};
 
 use crate::trace::{DEFAULT_CKPT, goals_ahead};
 use crate::ui::Ctx;
@@ -52,38 +55,76 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let adev = ctx.device.clone().autodiff();
     let (model, cfg) = motionkit_strive::load_model(&a.strive_ckpt, &adev)
         .map_err(|e| anyhow::anyhow!("{e} (the shipped traffic model lives in models/strive-small; pass --strive-ckpt to use another)"))?;
-    let ds = motionkit_data::traffic::TrafficDataset::open(std::path::Path::new(crate::strive::DEFAULT_DATA))?;
+    let ds = motionkit_data::traffic::TrafficDataset::open(std::path::Path::new(
+        crate::strive::DEFAULT_DATA,
+    ))?;
     let scenes = ds.load_split("test")?;
     let spec = motionkit_strive::planner::PlannerSpec::parse("rule")?;
     let attack_cfg = motionkit_strive::attack::AttackConfig::default();
     // the first scenes of the seeded order that pass the feasibility test, one batch
     let picked = motionkit_strive::generate::pick_scenes(&scenes, 4, ctx.seed);
-    let out = motionkit_strive::attack::attack_batch(motionkit_strive::attack::Job { model: &model, cfg: &cfg, attack_cfg: &attack_cfg, ds: &ds, spec: &spec, device: &ctx.device }, &picked, ctx.seed, &mut ctx.progress())?;
+    let out = motionkit_strive::attack::attack_batch(
+        motionkit_strive::attack::Job {
+            model: &model,
+            cfg: &cfg,
+            attack_cfg: &attack_cfg,
+            ds: &ds,
+            spec: &spec,
+            device: &ctx.device,
+        },
+        &picked,
+        ctx.seed,
+        &mut ctx.progress(),
+    )?;
     let dir = a.out.join("strive");
     std::fs::create_dir_all(&dir)?;
     let mut shown = 0;
-    for sc in out.scenarios.iter().filter(|s| s.status != motionkit_strive::scenario::Status::Filtered) {
+    for sc in
+        out.scenarios.iter().filter(|s| s.status != motionkit_strive::scenario::Status::Filtered)
+    {
         let map = ds.map(&sc.map)?;
         let p = dir.join(format!("{}.png", sc.id));
         motionkit_strive::render::scenario_picture(&map.raster, sc).save_png(&p)?;
-        motionkit_core::checkpoint::write_atomic(&dir.join(format!("{}.json", sc.id)), &serde_json::to_vec_pretty(sc)?)?;
+        motionkit_core::checkpoint::write_atomic(
+            &dir.join(format!("{}.json", sc.id)),
+            &serde_json::to_vec_pretty(sc)?,
+        )?;
         let what = match (sc.attack_t, sc.solution_found) {
-            (Some(t), Some(f)) => format!("the planner collides at {:.1} s; solution {}", (t + 1) as f64 * sc.dt, if f { "found" } else { "not found" }),
+            (Some(t), Some(f)) => format!(
+                "the planner collides at {:.1} s; solution {}",
+                (t + 1) as f64 * sc.dt,
+                if f { "found" } else { "not found" }
+            ),
             _ => format!("{}", sc.status),
         };
-        println!("strive: scene {} ({} vehicles) vs rule planner: {what} -> {}", sc.id, sc.n, p.display());
+        println!(
+            "strive: scene {} ({} vehicles) vs rule planner: {what} -> {}",
+            sc.id,
+            sc.n,
+            p.display()
+        );
         shown += 1;
     }
     if shown == 0 {
-        println!("strive: none of the {} demo scenes passed the feasibility test (try another --seed)", picked.len());
+        println!(
+            "strive: none of the {} demo scenes passed the feasibility test (try another --seed)",
+            picked.len()
+        );
     }
-    println!("strive: {} scenes optimized together in {:.1} s", picked.len(), s.elapsed().as_secs_f64());
+    println!(
+        "strive: {} scenes optimized together in {:.1} s",
+        picked.len(),
+        s.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
 fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)
-        .map_err(|e| anyhow::anyhow!("{e} (the shipped model lives in models/trace-small; pass --ckpt to use another)"))?;
+    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device).map_err(|e| {
+        anyhow::anyhow!(
+            "{e} (the shipped model lives in models/trace-small; pass --ckpt to use another)"
+        )
+    })?;
     let mut oc = OrcaConfig::maps();
     oc.min_agents = 6;
     oc.max_agents = 8;
@@ -95,7 +136,14 @@ fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let goals = goals_ahead(&scene, &agents, t, 40);
     let steps = a.steps.clamp(1, cfg.diffusion.steps);
     let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: goals.clone() };
-    println!("scene {}: {} pedestrians, {} obstacles (saved as {}/{}.json)", scene.name, agents.len(), scene.obstacles.len(), a.out.display(), scene.name);
+    println!(
+        "scene {}: {} pedestrians, {} obstacles (saved as {}/{}.json)",
+        scene.name,
+        agents.len(),
+        scene.obstacles.len(),
+        a.out.display(),
+        scene.name
+    );
     let runs = [("unguided", "none"), ("guided", "waypoint,obstacle,agent")];
     for (name, spec) in runs {
         let s = Instant::now();
@@ -104,15 +152,32 @@ fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         let title = format!("TRACE {name}: {spec} ({} steps)", steps);
         let p = a.out.join(format!("{name}.png"));
         render_plans(&scene, t, &plans, goals.as_deref(), &title, 640).save_png(&p)?;
-        println!("{name:>9}: 20 samples per pedestrian in {:.1} s -> {}", s.elapsed().as_secs_f64(), p.display());
+        println!(
+            "{name:>9}: 20 samples per pedestrian in {:.1} s -> {}",
+            s.elapsed().as_secs_f64(),
+            p.display()
+        );
     }
     let s = Instant::now();
     let opts = SampleOpts::new(8, steps.min(10), parse_spec("waypoint,obstacle,agent")?, ctx.seed);
     let duration = 50;
-    let (sc, hist) = closed_loop(&model, &cfg, &request, ClosedLoop { duration, replan: 10 }, &opts, &ctx.device);
+    let (sc, hist) = closed_loop(
+        &model,
+        &cfg,
+        &request,
+        ClosedLoop { duration, replan: 10 },
+        &opts,
+        &ctx.device,
+    );
     let frames = rollout_frames(&sc, &agents, t, t + duration, 480);
     let p = a.out.join("rollout.gif");
     motionkit_viz::save_gif(&p, &frames, 10)?;
-    println!("closed loop: {} re-plans over {:.0} s in {:.1} s -> {}", hist.len(), duration as f64 * sc.dt, s.elapsed().as_secs_f64(), p.display());
+    println!(
+        "closed loop: {} re-plans over {:.0} s in {:.1} s -> {}",
+        hist.len(),
+        duration as f64 * sc.dt,
+        s.elapsed().as_secs_f64(),
+        p.display()
+    );
     Ok(())
 }

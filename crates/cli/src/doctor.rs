@@ -1,4 +1,5 @@
-//! `motionkit doctor`: versions, backend, threads, and a tiny forward+backward+Adam step proving the stack.
+//! `motionkit doctor`: versions, backend, threads, and a tiny forward+backward+Adam step proving
+//! the stack.
 
 use std::time::Instant;
 
@@ -32,20 +33,31 @@ pub fn run(ctx: &Ctx) -> anyhow::Result<()> {
     let x = rng.normal_tensor([8, 4, 12], &dev);
     let c = rng.normal_tensor([8, 8], &dev);
     let y = rng.normal_tensor([8, 1], &dev);
-    let loss = |m: &Tiny| (m.head.forward(m.block.forward(x.clone(), c.clone()).reshape([8, 16 * 12])) - y.clone()).powi_scalar(2).mean();
+    let loss = |m: &Tiny| {
+        (m.head.forward(m.block.forward(x.clone(), c.clone()).reshape([8, 16 * 12])) - y.clone())
+            .powi_scalar(2)
+            .mean()
+    };
     let mut s = Stepper::new(model, AdamConfig::new().init(), 1e-2, Some(1.0));
     let first = scalar(loss(s.model()));
     let t = Instant::now();
     for _ in 0..20 {
         if s.step(loss(s.model())) == StepOutcome::Skipped {
-            anyhow::bail!("doctor: a training step produced a non-finite loss; the tensor backend is broken");
+            anyhow::bail!(
+                "doctor: a training step produced a non-finite loss; the tensor backend is broken"
+            );
         }
     }
     let dt = t.elapsed().as_secs_f64() / 20.0;
     let last = scalar(loss(s.model()));
-    println!("tiny U-Net block + MLP: loss {first:.4} -> {last:.4} after 20 Adam steps ({:.2} ms/step)", dt * 1e3);
+    println!(
+        "tiny U-Net block + MLP: loss {first:.4} -> {last:.4} after 20 Adam steps ({:.2} ms/step)",
+        dt * 1e3
+    );
     if last.partial_cmp(&first) != Some(std::cmp::Ordering::Less) {
-        anyhow::bail!("doctor: 20 Adam steps did not lower the loss ({first} -> {last}); gradients are wrong");
+        anyhow::bail!(
+            "doctor: 20 Adam steps did not lower the loss ({first} -> {last}); gradients are wrong"
+        );
     }
     println!("ok");
     Ok(())

@@ -1,4 +1,5 @@
-//! motionkit-cli: the `motionkit` binary. Thin: parses arguments, sets up threads/logging/progress, and calls the library crates; it holds no model logic.
+//! motionkit-cli: the `motionkit` binary. Thin: parses arguments, sets up threads/logging/progress,
+//! and calls the library crates; it holds no model logic.
 
 mod demo;
 mod doctor;

@@ -5,12 +5,12 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand, ValueEnum};
 use motionkit_core::checkpoint::write_atomic;
 use motionkit_core::preset::Preset;
+use motionkit_data::sumo::{self, SumoConfig};
 use motionkit_data::traffic::TrafficDataset;
 use motionkit_strive::attack::{AttackConfig, Job};
 use motionkit_strive::generate::{Method, Selection};
 use motionkit_strive::planner::PlannerSpec;
 use motionkit_strive::scenario::Status;
-use motionkit_data::sumo::{self, SumoConfig};
 
 use crate::ui::Ctx;
 
@@ -20,7 +20,8 @@ pub enum StriveCmd {
     #[command(subcommand)]
     Data(DataCmd),
     /// Train the graph CVAE traffic model (resumable; checkpoints and validation every
-    /// --val-every steps). Ablations of Table 4.5 via --no-bicycle, --no-autoregress, --no-env-loss.
+    /// --val-every steps). Ablations of Table 4.5 via --no-bicycle, --no-autoregress,
+    /// --no-env-loss.
     Train(TrainArgs),
     /// Generate challenging scenarios against a planner: latent initialization, adversarial
     /// optimization (re-rolling the real planner each iteration), solution optimization, collision
@@ -241,7 +242,8 @@ pub enum DataCmd {
 #[derive(Args, Debug)]
 pub struct SumoArgs {
     /// Road network: a .net.xml path, a network bundled with SUMO (acosta, pasubio,
-    /// bologna-joined, rilsa, a10kw, cross, highway, square, grid6) or netgenerate:grid|spider|rand.
+    /// bologna-joined, rilsa, a10kw, cross, highway, square, grid6) or
+    /// netgenerate:grid|spider|rand.
     /// Repeat for several.
     #[arg(long, required = true)]
     net: Vec<String>,
@@ -276,7 +278,12 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let cfg = SumoConfig { duration: a.duration, trip_period: a.trip_period, stride: a.stride, ..Default::default() };
+    let cfg = SumoConfig {
+        duration: a.duration,
+        trip_period: a.trip_period,
+        stride: a.stride,
+        ..Default::default()
+    };
     let t = std::time::Instant::now();
     let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, |m| {
         if !ctx.quiet {
@@ -284,7 +291,11 @@ fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         }
     })?;
     let [train, val, test] = ["train", "val", "test"].map(|k| info.scenes[k]);
-    println!("wrote {} (train {train}, val {val}, test {test} scenes) in {:.1} s", a.out.display(), t.elapsed().as_secs_f64());
+    println!(
+        "wrote {} (train {train}, val {val}, test {test} scenes) in {:.1} s",
+        a.out.display(),
+        t.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
@@ -294,7 +305,10 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     cfg.autoregress = !a.no_autoregress;
     cfg.env_loss = !a.no_env_loss;
     if let Some(w) = a.kl_weight {
-        anyhow::ensure!(w.is_finite() && w >= 0.0, "--kl-weight: expected a non-negative number, got {w}");
+        anyhow::ensure!(
+            w.is_finite() && w >= 0.0,
+            "--kl-weight: expected a non-negative number, got {w}"
+        );
         cfg.kl_weight = w;
     }
     let mut opts = motionkit_strive::train::default_options();
@@ -305,7 +319,15 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     opts.val_every = a.val_every;
     opts.ckpt_every = a.val_every;
     opts.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
-    let r = motionkit_strive::train::train(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?;
+    let r = motionkit_strive::train::train(
+        &a.data,
+        cfg,
+        opts,
+        &a.out,
+        a.resume,
+        &ctx.device,
+        &mut ctx.progress(),
+    )?;
     let last = r.state.history.last().map(|h| {
         let v = |name: &str| h.get(name).unwrap_or(f64::NAN);
         format!(
@@ -317,7 +339,13 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
             v("val_env")
         )
     });
-    println!("trained {} steps ({:.1} scenes/s) into {}{}", r.state.step, r.items_per_second, a.out.display(), last.unwrap_or_default());
+    println!(
+        "trained {} steps ({:.1} scenes/s) into {}{}",
+        r.state.step,
+        r.items_per_second,
+        a.out.display(),
+        last.unwrap_or_default()
+    );
     Ok(())
 }
 
@@ -333,10 +361,27 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let spec = planner_spec(&a.planner, a.planner_timeout)?;
     let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
     let ds = TrafficDataset::open(&a.data)?;
-    let attack_cfg = if (a.iters - 1.0).abs() < 1e-9 { AttackConfig::default() } else { AttackConfig::scaled(a.iters) };
+    let attack_cfg = if (a.iters - 1.0).abs() < 1e-9 {
+        AttackConfig::default()
+    } else {
+        AttackConfig::scaled(a.iters)
+    };
     let t = std::time::Instant::now();
-    let job = Job { model: &model, cfg: &cfg, attack_cfg: &attack_cfg, ds: &ds, spec: &spec, device: &ctx.device };
-    let selection = Selection { split: a.split.clone(), method: a.method.method(), scenes: a.scenes, batch: a.batch, seed: ctx.seed };
+    let job = Job {
+        model: &model,
+        cfg: &cfg,
+        attack_cfg: &attack_cfg,
+        ds: &ds,
+        spec: &spec,
+        device: &ctx.device,
+    };
+    let selection = Selection {
+        split: a.split.clone(),
+        method: a.method.method(),
+        scenes: a.scenes,
+        batch: a.batch,
+        seed: ctx.seed,
+    };
     let s = motionkit_strive::generate::generate(job, &selection, &a.out, &mut ctx.progress())?;
     let count = |st: Status| s.rows.iter().filter(|r| r.status == st).count();
     let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
@@ -364,11 +409,30 @@ fn eval_model(a: EvalModelArgs, ctx: &Ctx) -> anyhow::Result<()> {
     for spec in &a.ckpt {
         let (name, dir) = match spec.split_once('=') {
             Some((n, d)) => (n.to_string(), PathBuf::from(d)),
-            None => (PathBuf::from(spec).file_name().map(|f| f.to_string_lossy().to_string()).unwrap_or(spec.clone()), PathBuf::from(spec)),
+            None => (
+                PathBuf::from(spec)
+                    .file_name()
+                    .map(|f| f.to_string_lossy().to_string())
+                    .unwrap_or(spec.clone()),
+                PathBuf::from(spec),
+            ),
         };
         let (model, cfg) = motionkit_strive::load_model(&dir, &ctx.device)?;
-        let protocol = motionkit_strive::evaluate::Protocol { split: a.split.clone(), scenes: a.scenes, samples: a.samples, seed: ctx.seed };
-        let r = motionkit_strive::evaluate::eval_model(&model, &cfg, &name, &ds, &protocol, &ctx.device, &mut ctx.progress())?;
+        let protocol = motionkit_strive::evaluate::Protocol {
+            split: a.split.clone(),
+            scenes: a.scenes,
+            samples: a.samples,
+            seed: ctx.seed,
+        };
+        let r = motionkit_strive::evaluate::eval_model(
+            &model,
+            &cfg,
+            &name,
+            &ds,
+            &protocol,
+            &ctx.device,
+            &mut ctx.progress(),
+        )?;
         println!(
             "{name}: minADE {:.2} m  minFDE {:.2} m  env coll {:.1}%  veh coll {:.1}%  ({} agents, {:.0} s)",
             r.ade,
@@ -382,7 +446,10 @@ fn eval_model(a: EvalModelArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     std::fs::create_dir_all(&a.out)?;
     write_atomic(&a.out.join("table45.json"), &serde_json::to_vec_pretty(&rows)?)?;
-    write_atomic(&a.out.join("table45.md"), motionkit_strive::report::table45_md(&rows).as_bytes())?;
+    write_atomic(
+        &a.out.join("table45.md"),
+        motionkit_strive::report::table45_md(&rows).as_bytes(),
+    )?;
     println!("wrote {}", a.out.join("table45.md").display());
     Ok(())
 }
@@ -410,7 +477,9 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
         w("table42.md", table42_md(&rows42).into_bytes())?;
         println!("{}", table42_md(&rows42));
     } else {
-        println!("(no Table 4.2: it needs a --method bicycle run and a STRIVE run, both against --planner replay)");
+        println!(
+            "(no Table 4.2: it needs a --method bicycle run and a STRIVE run, both against --planner replay)"
+        );
     }
     println!("wrote {}", a.out.display());
     Ok(())
@@ -421,7 +490,10 @@ fn tune(a: TuneArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let ds = TrafficDataset::open(&a.data)?;
     let scenes = ds.load_split(&a.split)?;
     let regular: Vec<TuneCase> =
-        motionkit_strive::generate::pick_scenes(&scenes, a.regular, ctx.seed ^ 0x5eed).into_iter().map(|s| TuneCase::from_scene(s, &ds)).collect::<Result<_, _>>()?;
+        motionkit_strive::generate::pick_scenes(&scenes, a.regular, ctx.seed ^ 0x5eed)
+            .into_iter()
+            .map(|s| TuneCase::from_scene(s, &ds))
+            .collect::<Result<_, _>>()?;
     let mut challenging = vec![];
     for d in &a.run {
         let run = motionkit_strive::report::Run::load(d)?;
@@ -441,10 +513,19 @@ fn tune(a: TuneArgs, ctx: &Ctx) -> anyhow::Result<()> {
     write_atomic(&a.out.join("table43.json"), &serde_json::to_vec_pretty(&rows)?)?;
     write_atomic(&a.out.join("table43.md"), table43_md(&rows).as_bytes())?;
     for (k, r) in rows.iter().enumerate() {
-        write_atomic(&a.out.join(format!("rule-tuned-{k}.toml")), toml::to_string(&r.config)?.as_bytes())?;
+        write_atomic(
+            &a.out.join(format!("rule-tuned-{k}.toml")),
+            toml::to_string(&r.config)?.as_bytes(),
+        )?;
     }
     println!("{}", table43_md(&rows));
-    println!("tuned on {} regular and {} challenging scenarios in {:.0} s; wrote {}", regular.len(), challenging.len(), t.elapsed().as_secs_f64(), a.out.display());
+    println!(
+        "tuned on {} regular and {} challenging scenarios in {:.0} s; wrote {}",
+        regular.len(),
+        challenging.len(),
+        t.elapsed().as_secs_f64(),
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -452,11 +533,21 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let ds = TrafficDataset::open(&a.data)?;
     let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
     let ms = motionkit_strive::bench::model_step_ms(&model, &cfg, &ds, &ctx.device, 10)?;
-    println!("bench strive_model_b8_fwd_bwd          median_ms={ms:>9.3}  ({} threads)", motionkit_core::backend::threads());
+    println!(
+        "bench strive_model_b8_fwd_bwd          median_ms={ms:>9.3}  ({} threads)",
+        motionkit_core::backend::threads()
+    );
     let attack_cfg = AttackConfig::scaled(a.iters);
     for p in a.planners.split(',') {
         let spec = PlannerSpec::parse(p)?;
-        let job = Job { model: &model, cfg: &cfg, attack_cfg: &attack_cfg, ds: &ds, spec: &spec, device: &ctx.device };
+        let job = Job {
+            model: &model,
+            cfg: &cfg,
+            attack_cfg: &attack_cfg,
+            ds: &ds,
+            spec: &spec,
+            device: &ctx.device,
+        };
         let (one, n1) = motionkit_strive::bench::attack_seconds(job, a.scenes, 1)?;
         let (many, n2) = motionkit_strive::bench::attack_seconds(job, a.scenes, a.batch)?;
         println!(
@@ -477,8 +568,14 @@ fn show(a: ShowArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out)?;
     for s in scenes.iter().take(a.scenes) {
         let map = ds.map(&s.map)?;
-        let fut: Vec<Vec<[f64; 4]>> = s.vehicles.iter().map(|v| v.states[s.past..].to_vec()).collect();
-        let sets = [motionkit_strive::render::FutureSet { label: "recorded future", color: motionkit_viz::Rgb(60, 110, 220), futures: &fut, box_at: None }];
+        let fut: Vec<Vec<[f64; 4]>> =
+            s.vehicles.iter().map(|v| v.states[s.past..].to_vec()).collect();
+        let sets = [motionkit_strive::render::FutureSet {
+            label: "recorded future",
+            color: motionkit_viz::Rgb(60, 110, 220),
+            futures: &fut,
+            box_at: None,
+        }];
         let view = motionkit_strive::render::view_around(s, 45.0, 512);
         let c = motionkit_strive::render::scenario(&map.raster, s, &sets, None, &s.id, view);
         let p = a.out.join(format!("{}.png", s.id));

@@ -6,7 +6,9 @@ use clap::{Args, Subcommand, ValueEnum};
 use motionkit_data::orca::{self, OrcaConfig};
 use motionkit_trace::TraceConfig;
 use motionkit_trace::config::Preset;
-use motionkit_trace::sample::{ClosedLoop, GuideMode, PlanRequest, SampleOpts, closed_loop, plannable, sample_scene};
+use motionkit_trace::sample::{
+    ClosedLoop, GuideMode, PlanRequest, SampleOpts, closed_loop, plannable, sample_scene,
+};
 use motionkit_trace::train::{self, TraceTrainOptions};
 
 use crate::ui::Ctx;
@@ -196,7 +198,10 @@ pub struct SampleArgs {
 /// The TRACE checkpoint shipped in the repository.
 pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/trace-small");
 
-pub fn parse_guide(spec: &str, file: Option<&PathBuf>) -> anyhow::Result<Vec<motionkit_trace::guidance::GuideTerm>> {
+pub fn parse_guide(
+    spec: &str,
+    file: Option<&PathBuf>,
+) -> anyhow::Result<Vec<motionkit_trace::guidance::GuideTerm>> {
     match file {
         Some(f) => Ok(motionkit_trace::guidance::load_spec_file(f)?),
         None => Ok(motionkit_trace::guidance::parse_spec(spec)?),
@@ -243,8 +248,12 @@ impl ModeArg {
 
 pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
     match cmd {
-        TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact }) => data_orca(&out, scenes, interact, ctx),
-        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius }) => data_ethucy(&file, fps, &out, radius),
+        TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact }) => {
+            data_orca(&out, scenes, interact, ctx)
+        }
+        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius }) => {
+            data_ethucy(&file, fps, &out, radius)
+        }
         TraceCmd::Train(a) => train_cmd(a, ctx),
         TraceCmd::Sample(a) => sample(a, ctx),
         TraceCmd::Eval(a) => eval(a, ctx),
@@ -252,19 +261,36 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
     }
 }
 
-fn data_orca(out: &std::path::Path, scenes: usize, interact: bool, ctx: &Ctx) -> anyhow::Result<()> {
+fn data_orca(
+    out: &std::path::Path,
+    scenes: usize,
+    interact: bool,
+    ctx: &Ctx,
+) -> anyhow::Result<()> {
     if out.join("dataset.toml").exists() {
-        anyhow::bail!("{}: already holds a dataset (dataset.toml); choose another --out", out.display());
+        anyhow::bail!(
+            "{}: already holds a dataset (dataset.toml); choose another --out",
+            out.display()
+        );
     }
     let cfg = if interact { OrcaConfig::interact() } else { OrcaConfig::maps() };
     let t = std::time::Instant::now();
     let [a, b, c] = orca::generate(&cfg, scenes, ctx.seed, out, &mut ctx.progress())?;
     let kind = if interact { "Interact" } else { "Maps" };
-    println!("wrote {scenes} ORCA-{kind} scenes to {} (train {a}, val {b}, test {c}) in {:.1} s", out.display(), t.elapsed().as_secs_f64());
+    println!(
+        "wrote {scenes} ORCA-{kind} scenes to {} (train {a}, val {b}, test {c}) in {:.1} s",
+        out.display(),
+        t.elapsed().as_secs_f64()
+    );
     Ok(())
 }
 
-fn data_ethucy(file: &std::path::Path, fps: f64, out: &std::path::Path, radius: f64) -> anyhow::Result<()> {
+fn data_ethucy(
+    file: &std::path::Path,
+    fps: f64,
+    out: &std::path::Path,
+    radius: f64,
+) -> anyhow::Result<()> {
     let s = motionkit_data::ethucy::read(file, fps, 10.0, radius, 2.0)?;
     std::fs::create_dir_all(out)?;
     let p = s.save(out)?;
@@ -285,10 +311,26 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
     opts.limit_scenes = a.limit_scenes;
     let r = match a.model {
-        ModelKind::Trace => train::train::<motionkit_trace::model::TraceModel>(&a.data, cfg, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?,
+        ModelKind::Trace => train::train::<motionkit_trace::model::TraceModel>(
+            &a.data,
+            cfg,
+            opts,
+            &a.out,
+            a.resume,
+            &ctx.device,
+            &mut ctx.progress(),
+        )?,
         ModelKind::Vae => {
             let v = motionkit_trace::vae::VaeConfig::from_trace(&cfg);
-            train::train::<motionkit_trace::vae::VaeModel>(&a.data, v, opts, &a.out, a.resume, &ctx.device, &mut ctx.progress())?
+            train::train::<motionkit_trace::vae::VaeModel>(
+                &a.data,
+                v,
+                opts,
+                &a.out,
+                a.resume,
+                &ctx.device,
+                &mut ctx.progress(),
+            )?
         }
     };
     let last = r.state.history.last();
@@ -299,7 +341,9 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         r.items_per_second,
         r.state.skipped,
         last.map(|l| format!("{:.4}", l.train_loss)).unwrap_or_else(|| "-".into()),
-        last.and_then(|l| l.get("val_loss")).map(|v| format!("{v:.4}")).unwrap_or_else(|| "-".into()),
+        last.and_then(|l| l.get("val_loss"))
+            .map(|v| format!("{v:.4}"))
+            .unwrap_or_else(|| "-".into()),
         r.out.display()
     );
     Ok(())
@@ -307,8 +351,21 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
 
 fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
-    println!("# TRACE benchmarks: {} model, backend {}, {} threads", cfg.preset, ctx.kind.name(), motionkit_core::backend::threads());
-    motionkit_trace::bench::run(&model, &cfg, cfg.diffusion.steps, a.few, a.reps, &ctx.device, |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit));
+    println!(
+        "# TRACE benchmarks: {} model, backend {}, {} threads",
+        cfg.preset,
+        ctx.kind.name(),
+        motionkit_core::backend::threads()
+    );
+    motionkit_trace::bench::run(
+        &model,
+        &cfg,
+        cfg.diffusion.steps,
+        a.few,
+        a.reps,
+        &ctx.device,
+        |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit),
+    );
     Ok(())
 }
 
@@ -317,23 +374,36 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
     let t = a.t.unwrap_or(cfg.features.history - 1);
     if t >= scene.frames {
-        anyhow::bail!("--t: frame {t} is past the end of {} ({} frames)", a.scene.display(), scene.frames);
+        anyhow::bail!(
+            "--t: frame {t} is past the end of {} ({} frames)",
+            a.scene.display(),
+            scene.frames
+        );
     }
     let agents = plannable(&scene, t);
     if agents.is_empty() {
-        anyhow::bail!("{}: no pedestrian is present at frame {t} with a past to condition on", a.scene.display());
+        anyhow::bail!(
+            "{}: no pedestrian is present at frame {t} with a past to condition on",
+            a.scene.display()
+        );
     }
     let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
     let mut given = std::collections::HashMap::new();
     for g in &a.goals {
         let parsed = g.split_once('=').and_then(|(id, xy)| {
             let (x, y) = xy.split_once(',')?;
-            Some((id.trim().parse::<u32>().ok()?, [x.trim().parse::<f64>().ok()?, y.trim().parse::<f64>().ok()?]))
+            Some((
+                id.trim().parse::<u32>().ok()?,
+                [x.trim().parse::<f64>().ok()?, y.trim().parse::<f64>().ok()?],
+            ))
         });
         match parsed {
             Some((id, p)) if p[0].is_finite() && p[1].is_finite() => {
                 if !agents.iter().any(|&i| scene.agents[i].id == id) {
-                    anyhow::bail!("--goal {g}: no pedestrian with id {id} is present at frame {t} of {}", a.scene.display());
+                    anyhow::bail!(
+                        "--goal {g}: no pedestrian with id {id} is present at frame {t} of {}",
+                        a.scene.display()
+                    );
                 }
                 given.insert(id, p);
             }
@@ -345,7 +415,10 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         .map(|&i| given.get(&scene.agents[i].id).copied().or_else(|| scene.agents[i].at(t + 40)))
         .collect();
     if guide.iter().any(|g| g.kind.name() == "waypoint") && goals.is_none() {
-        anyhow::bail!("--guide waypoint: some pedestrian of {} has neither a --goal nor a recorded position 4 s after frame {t}", a.scene.display());
+        anyhow::bail!(
+            "--guide waypoint: some pedestrian of {} has neither a --goal nor a recorded position 4 s after frame {t}",
+            a.scene.display()
+        );
     }
     if guide.iter().any(|g| g.kind.name() == "obstacle") && scene.map.is_none() {
         anyhow::bail!("--guide obstacle: {} has no map", a.scene.display());
@@ -353,7 +426,12 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if !a.w.is_finite() {
         anyhow::bail!("--w: expected a finite classifier-free weight, found {}", a.w);
     }
-    let mut opts = SampleOpts::new(a.samples.max(1), a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps), guide, ctx.seed);
+    let mut opts = SampleOpts::new(
+        a.samples.max(1),
+        a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps),
+        guide,
+        ctx.seed,
+    );
     opts.w = a.w;
     opts.mode = a.mode.mode();
     let t0 = std::time::Instant::now();
@@ -367,34 +445,82 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         "samples": opts.samples, "steps": opts.steps, "w": opts.w, "mode": a.mode.name(),
         "guide": opts.guide, "goals": goals,
     });
-    motionkit_core::checkpoint::write_atomic(&a.out.join("plans.json"), serde_json::to_string_pretty(&json)?.as_bytes())?;
-    let title = format!("{} t={:.1}s guide={} mode={}", scene.name, t as f64 * scene.dt, a.guide, a.mode.name());
-    motionkit_trace::render::render_plans(&scene, t, &plans, goals.as_deref(), &title, 640).save_png(&a.out.join("scene.png"))?;
-    println!("planned {} pedestrians x {} samples in {secs:.2} s; wrote {}/plans.json and scene.png", agents.len(), opts.samples, a.out.display());
+    motionkit_core::checkpoint::write_atomic(
+        &a.out.join("plans.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    let title = format!(
+        "{} t={:.1}s guide={} mode={}",
+        scene.name,
+        t as f64 * scene.dt,
+        a.guide,
+        a.mode.name()
+    );
+    motionkit_trace::render::render_plans(&scene, t, &plans, goals.as_deref(), &title, 640)
+        .save_png(&a.out.join("scene.png"))?;
+    println!(
+        "planned {} pedestrians x {} samples in {secs:.2} s; wrote {}/plans.json and scene.png",
+        agents.len(),
+        opts.samples,
+        a.out.display()
+    );
     if a.gif {
-        let (sc, hist) = closed_loop(&model, &cfg, &request, ClosedLoop { duration: a.duration, replan: a.replan.max(1) }, &opts, &ctx.device);
-        let frames = motionkit_trace::render::rollout_frames(&sc, &agents, t, t + a.duration.min(sc.frames - 1 - t), 480);
+        let (sc, hist) = closed_loop(
+            &model,
+            &cfg,
+            &request,
+            ClosedLoop { duration: a.duration, replan: a.replan.max(1) },
+            &opts,
+            &ctx.device,
+        );
+        let frames = motionkit_trace::render::rollout_frames(
+            &sc,
+            &agents,
+            t,
+            t + a.duration.min(sc.frames - 1 - t),
+            480,
+        );
         motionkit_viz::save_gif(&a.out.join("rollout.gif"), &frames, 10)?;
-        println!("closed loop: {} re-plans over {:.1} s; wrote {}/rollout.gif", hist.len(), a.duration as f64 * scene.dt, a.out.display());
+        println!(
+            "closed loop: {} re-plans over {:.1} s; wrote {}/rollout.gif",
+            hist.len(),
+            a.duration as f64 * scene.dt,
+            a.out.display()
+        );
     }
     Ok(())
 }
 
 /// Recorded positions `ahead` steps after `t` for each agent, if all have them.
-pub fn goals_ahead(scene: &motionkit_data::Scene, agents: &[usize], t: usize, ahead: usize) -> Option<Vec<motionkit_geometry::P2>> {
+pub fn goals_ahead(
+    scene: &motionkit_data::Scene,
+    agents: &[usize],
+    t: usize,
+    ahead: usize,
+) -> Option<Vec<motionkit_geometry::P2>> {
     agents.iter().map(|&i| scene.agents[i].at(t + ahead)).collect()
 }
 
 fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_trace::eval::{EvalOpts, Models, markdown, table51};
     if a.weights.len() != 3 {
-        anyhow::bail!("--weights: expected three numbers waypoint,obstacle,agent, found {}", a.weights.len());
+        anyhow::bail!(
+            "--weights: expected three numbers waypoint,obstacle,agent, found {}",
+            a.weights.len()
+        );
     }
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
-    let vae = if a.vae.as_os_str() == "none" { None } else { Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?) };
+    let vae = if a.vae.as_os_str() == "none" {
+        None
+    } else {
+        Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?)
+    };
     let scenes = motionkit_data::Dataset::load_split(&a.data, "test", Some(a.scenes))?;
     if scenes.iter().all(|s| s.map.is_none()) {
-        anyhow::bail!("{}: the test scenes have no maps; Table 5.1 is evaluated on ORCA-Maps", a.data.display());
+        anyhow::bail!(
+            "{}: the test scenes have no maps; Table 5.1 is evaluated on ORCA-Maps",
+            a.data.display()
+        );
     }
     let o = EvalOpts {
         scenes: a.scenes,
@@ -407,36 +533,88 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         guides: a.guides.clone(),
         examples: 3,
     };
-    if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str())) {
-        anyhow::bail!("--guides: unknown row group '{g}', expected none, obstacle, agent, waypoint or all");
+    if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))
+    {
+        anyhow::bail!(
+            "--guides: unknown row group '{g}', expected none, obstacle, agent, waypoint or all"
+        );
     }
     let t0 = std::time::Instant::now();
-    let models = Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
+    let models =
+        Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
     let (rows, examples) = table51(&models, &scenes, &o, &ctx.device, &mut ctx.progress());
     let secs = t0.elapsed().as_secs_f64();
     std::fs::create_dir_all(a.out.join("img"))?;
     let header = format!(
         "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps), {} samples, weights waypoint/obstacle/agent {:?}, {:.0} s",
-        scenes.len().min(a.scenes), a.data.display(), cfg.preset, o.steps, o.samples, o.weights, secs
+        scenes.len().min(a.scenes),
+        a.data.display(),
+        cfg.preset,
+        o.steps,
+        o.samples,
+        o.weights,
+        secs
     );
     let md = markdown(&rows, &header);
     motionkit_core::checkpoint::write_atomic(&a.out.join("table51.md"), md.as_bytes())?;
-    motionkit_core::checkpoint::write_atomic(&a.out.join("table51.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
+    motionkit_core::checkpoint::write_atomic(
+        &a.out.join("table51.json"),
+        serde_json::to_string_pretty(&rows)?.as_bytes(),
+    )?;
     let mut page = motionkit_viz::html::Page::new("motionkit TRACE: Table 5.1");
     page.heading(1, "TRACE guidance evaluation (Table 5.1)").paragraph(&header);
-    let head: Vec<String> = ["guide", "method", "guidance error", "obstacle coll.", "agent coll.", "EMD vel", "EMD lon acc", "EMD lat acc"].iter().map(|s| s.to_string()).collect();
+    let head: Vec<String> = [
+        "guide",
+        "method",
+        "guidance error",
+        "obstacle coll.",
+        "agent coll.",
+        "EMD vel",
+        "EMD lon acc",
+        "EMD lat acc",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
-    let body: Vec<Vec<String>> = rows.iter().map(|r| vec![r.guide.clone(), r.method.clone(), f(r.guidance_error), f(r.obstacle_collision), f(r.agent_collision), f(r.emd_vel), f(r.emd_lon_acc), f(r.emd_lat_acc)]).collect();
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            vec![
+                r.guide.clone(),
+                r.method.clone(),
+                f(r.guidance_error),
+                f(r.obstacle_collision),
+                f(r.agent_collision),
+                f(r.emd_vel),
+                f(r.emd_lon_acc),
+                f(r.emd_lat_acc),
+            ]
+        })
+        .collect();
     page.table(&head, &body);
     let mut imgs = Vec::new();
     for (si, g, m, p) in &examples {
         let scene = &scenes[*si];
-        let goals: Vec<_> = p.agents.iter().map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0])).collect();
+        let goals: Vec<_> = p
+            .agents
+            .iter()
+            .map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0]))
+            .collect();
         let name = format!("img/scene{si}_{g}_{m}.png");
-        motionkit_trace::render::render_plans(scene, p.t, p, Some(&goals), &format!("{} guide={g}", scene.name), 360).save_png(&a.out.join(&name))?;
+        motionkit_trace::render::render_plans(
+            scene,
+            p.t,
+            p,
+            Some(&goals),
+            &format!("{} guide={g}", scene.name),
+            360,
+        )
+        .save_png(&a.out.join(&name))?;
         imgs.push((name, format!("scene {si}, guide {g}")));
     }
-    page.heading(2, "Example scenes (TRACE, 20 samples faint, chosen bold, goals as crosses)").image_grid(&imgs, 360);
+    page.heading(2, "Example scenes (TRACE, 20 samples faint, chosen bold, goals as crosses)")
+        .image_grid(&imgs, 360);
     motionkit_core::checkpoint::write_atomic(&a.out.join("index.html"), page.render().as_bytes())?;
     println!("{md}");
     println!("wrote {}/table51.md, table51.json and index.html in {secs:.0} s", a.out.display());

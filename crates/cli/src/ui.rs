@@ -1,4 +1,5 @@
-//! CLI plumbing: logging, one-line errors, panic hook, indicatif progress bars behind the core Progress trait.
+//! CLI plumbing: logging, one-line errors, panic hook, indicatif progress bars behind the core
+//! Progress trait.
 
 use indicatif::{ProgressBar, ProgressStyle};
 use motionkit_core::backend::{BackendKind, Device};
@@ -25,7 +26,11 @@ pub fn init_logging(verbose: u8) {
         2 => tracing::Level::DEBUG,
         _ => tracing::Level::TRACE,
     };
-    let _ = tracing_subscriber::fmt().with_max_level(level).with_target(false).with_writer(std::io::stderr).try_init();
+    let _ = tracing_subscriber::fmt()
+        .with_max_level(level)
+        .with_target(false)
+        .with_writer(std::io::stderr)
+        .try_init();
 }
 
 /// The error and its causes on one line.
@@ -53,8 +58,12 @@ pub fn install_panic_hook() {
             .map(|s| s.to_string())
             .or_else(|| info.payload().downcast_ref::<String>().cloned())
             .unwrap_or_else(|| "unknown panic".into());
-        let loc = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
-        eprintln!("internal error (a bug in motionkit, please report it): {}{loc}", msg.replace('\n', " "));
+        let loc =
+            info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        eprintln!(
+            "internal error (a bug in motionkit, please report it): {}{loc}",
+            msg.replace('\n', " ")
+        );
     }));
 }
 
@@ -74,9 +83,11 @@ impl Progress for Bar {
         }
         let b = ProgressBar::new(len);
         b.set_style(
-            ProgressStyle::with_template("{prefix:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}")
-                .expect("static template")
-                .progress_chars("=> "),
+            ProgressStyle::with_template(
+                "{prefix:>12} [{bar:30}] {pos}/{len} {elapsed_precise} eta {eta} {msg}",
+            )
+            .expect("static template")
+            .progress_chars("=> "),
         );
         b.set_prefix(what.to_string());
         self.bar = Some(b);

@@ -1,4 +1,5 @@
-//! The binary as a user runs it: exit codes, one-line errors naming the file/field/option, and a tiny end-to-end data -> train -> sample run.
+//! The binary as a user runs it: exit codes, one-line errors naming the file/field/option, and a
+//! tiny end-to-end data -> train -> sample run.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -9,7 +10,11 @@ fn mk() -> Command {
 
 fn run(args: &[&str]) -> (i32, String, String) {
     let o = mk().args(args).arg("-q").output().expect("run motionkit");
-    (o.status.code().unwrap_or(-1), String::from_utf8_lossy(&o.stdout).into(), String::from_utf8_lossy(&o.stderr).into())
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
 }
 
 fn tmp(name: &str) -> PathBuf {
@@ -48,15 +53,39 @@ fn help_doctor_and_usage_errors() {
 
 fn tiny_checkpoint(root: &Path) -> PathBuf {
     let data = root.join("data");
-    let (c, _, err) = run(&["--seed", "3", "trace", "data", "orca", "--out", data.to_str().unwrap(), "--scenes", "10"]);
+    let (c, _, err) = run(&[
+        "--seed",
+        "3",
+        "trace",
+        "data",
+        "orca",
+        "--out",
+        data.to_str().unwrap(),
+        "--scenes",
+        "10",
+    ]);
     assert_eq!(c, 0, "{err}");
     // a second generation into the same directory is refused
-    let (c, _, err) = run(&["trace", "data", "orca", "--out", data.to_str().unwrap(), "--scenes", "10"]);
+    let (c, _, err) =
+        run(&["trace", "data", "orca", "--out", data.to_str().unwrap(), "--scenes", "10"]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("already holds a dataset"), "{err}");
     let ck = root.join("ck");
-    let (c, out, err) = run(&["trace", "train", "--data", data.to_str().unwrap(), "--config", "tiny", "--steps", "2", "--batch", "4", "--out", ck.to_str().unwrap()]);
+    let (c, out, err) = run(&[
+        "trace",
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--batch",
+        "4",
+        "--out",
+        ck.to_str().unwrap(),
+    ]);
     assert_eq!(c, 0, "{out}{err}");
     assert!(ck.join("model.safetensors").is_file() && ck.join("loss.csv").is_file());
     ck
@@ -66,23 +95,63 @@ fn tiny_checkpoint(root: &Path) -> PathBuf {
 fn end_to_end_and_bad_input() {
     let root = tmp("e2e");
     let ck = tiny_checkpoint(&root);
-    let scene = std::fs::read_dir(root.join("data/test")).unwrap().map(|e| e.unwrap().path()).find(|p| p.extension().is_some_and(|x| x == "json")).unwrap();
+    let scene = std::fs::read_dir(root.join("data/test"))
+        .unwrap()
+        .map(|e| e.unwrap().path())
+        .find(|p| p.extension().is_some_and(|x| x == "json"))
+        .unwrap();
     let out = root.join("s");
-    let (c, so, err) = run(&["trace", "sample", "--ckpt", ck.to_str().unwrap(), "--scene", scene.to_str().unwrap(), "--samples", "3", "--steps", "3", "--guide", "waypoint,agent,obstacle", "--out", out.to_str().unwrap()]);
+    let (c, so, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        ck.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--samples",
+        "3",
+        "--steps",
+        "3",
+        "--guide",
+        "waypoint,agent,obstacle",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 0, "{so}{err}");
     let png = image::open(out.join("scene.png")).unwrap();
     assert_eq!((png.width(), png.height()), (640, 640));
-    let plans: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("plans.json")).unwrap()).unwrap();
+    let plans: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("plans.json")).unwrap()).unwrap();
     assert_eq!(plans["world"][0].as_array().unwrap().len(), 3);
     // unknown guidance name
-    let (c, _, err) = run(&["trace", "sample", "--ckpt", ck.to_str().unwrap(), "--scene", scene.to_str().unwrap(), "--guide", "waypiont", "--out", out.to_str().unwrap()]);
+    let (c, _, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        ck.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--guide",
+        "waypiont",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("--guide") && err.contains("waypiont"), "{err}");
     // malformed scene file
     let bad = root.join("bad.json");
     std::fs::write(&bad, "{\"name\": \"x\", \"dt\": 0.1, \"frames\": 3, \"agents\": [{\"id\": 0, \"radius\": 0.4, \"first_frame\": 0, \"xy\": [[0, 1], [\"nan\", 2]]}]}").unwrap();
-    let (c, _, err) = run(&["trace", "sample", "--ckpt", ck.to_str().unwrap(), "--scene", bad.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (c, _, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        ck.to_str().unwrap(),
+        "--scene",
+        bad.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("bad.json"), "{err}");
@@ -90,27 +159,67 @@ fn end_to_end_and_bad_input() {
     let other = root.join("other");
     std::fs::create_dir_all(&other).unwrap();
     std::fs::copy(ck.join("model.safetensors"), other.join("model.safetensors")).unwrap();
-    let cfg = std::fs::read_to_string(ck.join("config.toml")).unwrap().replace("unet_widths = [\n    16,\n    16,\n]", "unet_widths = [\n    16,\n    32,\n]");
+    let cfg = std::fs::read_to_string(ck.join("config.toml"))
+        .unwrap()
+        .replace("unet_widths = [\n    16,\n    16,\n]", "unet_widths = [\n    16,\n    32,\n]");
     std::fs::write(other.join("config.toml"), cfg).unwrap();
-    let (c, _, err) = run(&["trace", "sample", "--ckpt", other.to_str().unwrap(), "--scene", scene.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (c, _, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        other.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("model.safetensors") && err.contains("shape"), "{err}");
     // missing checkpoint directory
-    let (c, _, err) = run(&["trace", "sample", "--ckpt", "/nonexistent/ck", "--scene", scene.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+    let (c, _, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        "/nonexistent/ck",
+        "--scene",
+        scene.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("/nonexistent/ck"), "{err}");
     // training into an existing run without --resume
     let data = root.join("data");
-    let (c, _, err) = run(&["trace", "train", "--data", data.to_str().unwrap(), "--config", "tiny", "--steps", "2", "--out", ck.to_str().unwrap()]);
+    let (c, _, err) = run(&[
+        "trace",
+        "train",
+        "--data",
+        data.to_str().unwrap(),
+        "--config",
+        "tiny",
+        "--steps",
+        "2",
+        "--out",
+        ck.to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("--resume"), "{err}");
     // ETH/UCY import error names the line
     let eth = root.join("eth.txt");
     std::fs::write(&eth, "0 1 1.0 2.0\n10 1 1.5\n").unwrap();
-    let (c, _, err) = run(&["trace", "data", "ethucy", eth.to_str().unwrap(), "--fps", "25", "--out", root.join("eth").to_str().unwrap()]);
+    let (c, _, err) = run(&[
+        "trace",
+        "data",
+        "ethucy",
+        eth.to_str().unwrap(),
+        "--fps",
+        "25",
+        "--out",
+        root.join("eth").to_str().unwrap(),
+    ]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("eth.txt") && err.contains("line 2"), "{err}");
@@ -133,7 +242,8 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("unknown planner `magic`"), "{err}");
-    let (c, _, err) = run(&["strive", "data", "sumo", "--net", "/nonexistent/x.net.xml", "--out", &o]);
+    let (c, _, err) =
+        run(&["strive", "data", "sumo", "--net", "/nonexistent/x.net.xml", "--out", &o]);
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("/nonexistent/x.net.xml"), "{err}");

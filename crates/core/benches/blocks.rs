@@ -6,16 +6,19 @@
 use std::time::Instant;
 
 use motionkit_core::backend::{Device, Tensor, cpu, scalar};
-use motionkit_core::nn::{Activation, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig};
+use motionkit_core::nn::{
+    Activation, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig,
+};
 use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::{AdamConfig, GradientsParams, ModuleOptimizer};
 
 fn bench(name: &str, warmup: usize, reps: usize, mut f: impl FnMut()) {
     let filter = std::env::args().skip(1).find(|a| !a.starts_with('-'));
     if let Some(fl) = filter
-        && !name.contains(&fl) {
-            return;
-        }
+        && !name.contains(&fl)
+    {
+        return;
+    }
     for _ in 0..warmup {
         f();
     }
@@ -36,7 +39,8 @@ fn bench(name: &str, warmup: usize, reps: usize, mut f: impl FnMut()) {
 }
 
 fn mlp_step(dev: &Device) -> impl FnMut() {
-    let mut model: Option<Mlp> = Some(MlpConfig::new(vec![512; 5]).with_activation(Activation::Relu).init(dev));
+    let mut model: Option<Mlp> =
+        Some(MlpConfig::new(vec![512; 5]).with_activation(Activation::Relu).init(dev));
     let mut opt: ModuleOptimizer = AdamConfig::new().init();
     let mut rng = Rng::new(1);
     let x = rng.normal_tensor([256, 512], dev);
@@ -85,7 +89,8 @@ fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
         }
         let loss = x.powi_scalar(2).mean();
         let g = loss.backward();
-        let _ = scalar(mlp.layers[0].weight.val().grad(&g).unwrap().slice([0..1, 0..1]).reshape([1]));
+        let _ =
+            scalar(mlp.layers[0].weight.val().grad(&g).unwrap().slice([0..1, 0..1]).reshape([1]));
     }
 }
 
@@ -93,7 +98,10 @@ fn main() {
     // `cargo bench` passes --bench; ignore flags.
     let dev = cpu().autodiff();
     dev.seed(0);
-    println!("# motionkit-core benchmarks: burn flex backend, {} threads", motionkit_core::backend::threads());
+    println!(
+        "# motionkit-core benchmarks: burn flex backend, {} threads",
+        motionkit_core::backend::threads()
+    );
     bench("mlp4x512_b256_fwd_bwd_adam", 5, 30, mlp_step(&dev));
     bench("temporal_block_b64_64to128_L50", 3, 20, temporal_step(&dev));
     bench("rollout90_b1_fwd_bwd", 1, 5, rollout(&dev, 1));

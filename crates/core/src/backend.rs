@@ -1,4 +1,5 @@
-//! Backend selection (flex CPU by default, optional GPU), thread pool control and host<->tensor helpers.
+//! Backend selection (flex CPU by default, optional GPU), thread pool control and host<->tensor
+//! helpers.
 
 pub use burn::tensor::{Bool, Device, Int, Tensor, TensorData};
 
@@ -22,7 +23,10 @@ impl std::str::FromStr for BackendKind {
             "flex" | "cpu" => Ok(Self::Flex),
             "wgpu" => Ok(Self::Wgpu),
             "cuda" => Ok(Self::Cuda),
-            other => Err(Error::invalid("--backend", format!("unknown backend '{other}', expected one of: flex, wgpu, cuda"))),
+            other => Err(Error::invalid(
+                "--backend",
+                format!("unknown backend '{other}', expected one of: flex, wgpu, cuda"),
+            )),
         }
     }
 }
@@ -98,34 +102,40 @@ pub fn threads() -> usize {
 
 /// Build a float tensor from host `f32` values (converted to the device's float dtype).
 pub fn tensor<const D: usize>(values: Vec<f32>, shape: [usize; D], device: &Device) -> Tensor<D> {
-    debug_assert_eq!(values.len(), shape.iter().product::<usize>(), "tensor(): shape/value count mismatch");
+    debug_assert_eq!(
+        values.len(),
+        shape.iter().product::<usize>(),
+        "tensor(): shape/value count mismatch"
+    );
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
 /// Build a float tensor from host `f64` values (converted to the device's float dtype).
-pub fn tensor_f64<const D: usize>(values: Vec<f64>, shape: [usize; D], device: &Device) -> Tensor<D> {
+pub fn tensor_f64<const D: usize>(
+    values: Vec<f64>,
+    shape: [usize; D],
+    device: &Device,
+) -> Tensor<D> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
 /// Build an int tensor from host values.
-pub fn int_tensor<const D: usize>(values: Vec<i64>, shape: [usize; D], device: &Device) -> Tensor<D, Int> {
+pub fn int_tensor<const D: usize>(
+    values: Vec<i64>,
+    shape: [usize; D],
+    device: &Device,
+) -> Tensor<D, Int> {
     Tensor::from_data(TensorData::new(values, shape), device)
 }
 
 /// Read a float tensor back as `f32`.
 pub fn to_vec<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data()
-        .convert::<f32>()
-        .try_into_vec::<f32>()
-        .expect("float tensor readback")
+    t.into_data().convert::<f32>().try_into_vec::<f32>().expect("float tensor readback")
 }
 
 /// Read a float tensor back as `f64`.
 pub fn to_vec_f64<const D: usize>(t: Tensor<D>) -> Vec<f64> {
-    t.into_data()
-        .convert::<f64>()
-        .try_into_vec::<f64>()
-        .expect("float tensor readback")
+    t.into_data().convert::<f64>().try_into_vec::<f64>().expect("float tensor readback")
 }
 
 /// Read a one-element tensor as `f64`.
@@ -137,7 +147,11 @@ pub fn scalar<const D: usize>(t: Tensor<D>) -> f64 {
 /// lock, and materialize every (lazily initialized) parameter before releasing it, so that
 /// concurrent initializations in other threads cannot interleave their draws: the same seed
 /// always gives the same parameters.
-pub fn with_seed<M: burn::module::Module>(device: &Device, seed: u64, init: impl FnOnce() -> M) -> M {
+pub fn with_seed<M: burn::module::Module>(
+    device: &Device,
+    seed: u64,
+    init: impl FnOnce() -> M,
+) -> M {
     struct Touch;
     impl burn::module::ModuleVisitor for Touch {
         fn visit_float<const D: usize>(&mut self, p: &burn::module::Param<Tensor<D>>) {

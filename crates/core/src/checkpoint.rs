@@ -1,4 +1,5 @@
-//! Checkpoints: a directory holding `model.safetensors` (named f32 tensors + checksum) and `config.toml` (the config that built the model); atomic writes, precise load errors.
+//! Checkpoints: a directory holding `model.safetensors` (named f32 tensors + checksum) and
+//! `config.toml` (the config that built the model); atomic writes, precise load errors.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -65,7 +66,9 @@ pub fn weights_to_bytes<M: Module>(module: &M) -> Result<Vec<u8>> {
     for (name, shape, vals, id) in params {
         ids.push_str(&format!("{name}={id};"));
         if !seen.insert(name.clone()) {
-            return Err(Error::Backend(format!("checkpoint: two parameters share the name '{name}'")));
+            return Err(Error::Backend(format!(
+                "checkpoint: two parameters share the name '{name}'"
+            )));
         }
         let bytes: Vec<u8> = vals.iter().flat_map(|v| v.to_le_bytes()).collect();
         bufs.push((name, shape, bytes));
@@ -77,19 +80,23 @@ pub fn weights_to_bytes<M: Module>(module: &M) -> Result<Vec<u8>> {
     }
     let views: Vec<(String, TensorView<'_>)> = bufs
         .iter()
-        .map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("valid tensor view")))
+        .map(|(n, s, b)| {
+            (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("valid tensor view"))
+        })
         .collect();
     let mut meta = HashMap::new();
     meta.insert("format".to_string(), FORMAT.to_string());
     meta.insert("checksum".to_string(), format!("{h:016x}"));
     // parameter ids, so that a resumed optimizer state finds its parameters again
     meta.insert("param_ids".to_string(), ids);
-    safetensors::serialize(views, Some(meta)).map_err(|e| Error::Encode(format!("checkpoint: serialize: {e}")))
+    safetensors::serialize(views, Some(meta))
+        .map_err(|e| Error::Encode(format!("checkpoint: serialize: {e}")))
 }
 
 /// Save `module` and the `config` that built it into directory `dir` (created if needed).
 pub fn save<M: Module, C: Serialize>(dir: &Path, module: &M, config: &C) -> Result<()> {
-    let cfg = toml::to_string_pretty(config).map_err(|e| ckpt_err(&dir.join(CONFIG_FILE), format!("cannot serialize config: {e}")))?;
+    let cfg = toml::to_string_pretty(config)
+        .map_err(|e| ckpt_err(&dir.join(CONFIG_FILE), format!("cannot serialize config: {e}")))?;
     let bytes = weights_to_bytes(module)?;
     write_atomic(&dir.join(WEIGHTS_FILE), &bytes)?;
     write_atomic(&dir.join(CONFIG_FILE), cfg.as_bytes())
@@ -106,10 +113,15 @@ pub trait ModelConfig: Serialize + DeserializeOwned {
 pub fn load_config<C: ModelConfig>(dir: &Path) -> Result<C> {
     let path = dir.join(CONFIG_FILE);
     if !dir.is_dir() {
-        return Err(ckpt_err(dir, "checkpoint directory not found (expected a directory with config.toml and model.safetensors)"));
+        return Err(ckpt_err(
+            dir,
+            "checkpoint directory not found (expected a directory with config.toml and model.safetensors)",
+        ));
     }
-    let text = std::fs::read_to_string(&path).map_err(|e| io_err(&path, "read checkpoint config", e))?;
-    let config: C = toml::from_str(&text).map_err(|e| ckpt_err(&path, format!("invalid config: {}", e.message())))?;
+    let text =
+        std::fs::read_to_string(&path).map_err(|e| io_err(&path, "read checkpoint config", e))?;
+    let config: C = toml::from_str(&text)
+        .map_err(|e| ckpt_err(&path, format!("invalid config: {}", e.message())))?;
     config.validate().map_err(|msg| ckpt_err(&path, msg))?;
     Ok(config)
 }
@@ -125,11 +137,16 @@ pub struct Weights {
 /// Read and verify a safetensors weights file written by [`save`].
 pub fn read_weights(path: &Path) -> Result<Weights> {
     let bytes = std::fs::read(path).map_err(|e| io_err(path, "read checkpoint weights", e))?;
-    let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| ckpt_err(path, format!("corrupt safetensors file: {e}")))?;
-    let st = SafeTensors::deserialize(&bytes).map_err(|e| ckpt_err(path, format!("corrupt safetensors file: {e}")))?;
+    let (_, meta) = SafeTensors::read_metadata(&bytes)
+        .map_err(|e| ckpt_err(path, format!("corrupt safetensors file: {e}")))?;
+    let st = SafeTensors::deserialize(&bytes)
+        .map_err(|e| ckpt_err(path, format!("corrupt safetensors file: {e}")))?;
     let meta = meta.metadata().clone().unwrap_or_default();
     if meta.get("format").map(String::as_str) != Some(FORMAT) {
-        return Err(ckpt_err(path, format!("not a motionkit checkpoint (metadata 'format' is not '{FORMAT}')")));
+        return Err(ckpt_err(
+            path,
+            format!("not a motionkit checkpoint (metadata 'format' is not '{FORMAT}')"),
+        ));
     }
     let mut tensors = BTreeMap::new();
     let mut h = 0xcbf2_9ce4_8422_2325u64;
@@ -138,11 +155,18 @@ pub fn read_weights(path: &Path) -> Result<Weights> {
     for name in names {
         let view = st.tensor(&name).map_err(|e| ckpt_err(path, format!("tensor '{name}': {e}")))?;
         if view.dtype() != Dtype::F32 {
-            return Err(ckpt_err(path, format!("tensor '{name}': dtype {:?}, expected F32", view.dtype())));
+            return Err(ckpt_err(
+                path,
+                format!("tensor '{name}': dtype {:?}, expected F32", view.dtype()),
+            ));
         }
         fnv1a(&mut h, name.as_bytes());
         fnv1a(&mut h, view.data());
-        let vals: Vec<f32> = view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let vals: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         tensors.insert(name, (view.shape().to_vec(), vals));
     }
     if meta.get("checksum") != Some(&format!("{h:016x}")) {
@@ -188,7 +212,9 @@ pub fn apply_weights<M: Module>(w: &Weights, module: M) -> Result<M> {
             }
             let name = self.path.join(".");
             let Some((shape, vals)) = self.w.tensors.get(&name) else {
-                self.err = Some(format!("tensor '{name}' is missing from the file (the config expects it)"));
+                self.err = Some(format!(
+                    "tensor '{name}' is missing from the file (the config expects it)"
+                ));
                 return p;
             };
             let want = p.val().dims().to_vec();
@@ -202,7 +228,8 @@ pub fn apply_weights<M: Module>(w: &Weights, module: M) -> Result<M> {
             let (id, old, mapper) = p.consume();
             let id = self.w.ids.get(&name).map(|&v| ParamId::from(v)).unwrap_or(id);
             let grad = old.is_require_grad();
-            let t: Tensor<D> = Tensor::from_data(TensorData::new(vals.clone(), shape.clone()), &old.device());
+            let t: Tensor<D> =
+                Tensor::from_data(TensorData::new(vals.clone(), shape.clone()), &old.device());
             Param::from_mapped_value(id, if grad { t.require_grad() } else { t }, mapper)
         }
     }
@@ -212,9 +239,13 @@ pub fn apply_weights<M: Module>(w: &Weights, module: M) -> Result<M> {
         return Err(ckpt_err(&w.path, e));
     }
     if l.used != w.tensors.len() {
-        let expected: std::collections::HashSet<String> = named_params(&m).into_iter().map(|p| p.0).collect();
+        let expected: std::collections::HashSet<String> =
+            named_params(&m).into_iter().map(|p| p.0).collect();
         let extra = w.tensors.keys().find(|k| !expected.contains(*k)).cloned().unwrap_or_default();
-        return Err(ckpt_err(&w.path, format!("tensor '{extra}' in the file is not part of the model built by the config")));
+        return Err(ckpt_err(
+            &w.path,
+            format!("tensor '{extra}' in the file is not part of the model built by the config"),
+        ));
     }
     Ok(m)
 }

@@ -1,4 +1,5 @@
-//! Diffusion schedules (cosine betas) and the closed-form quantities of DDPM: q_sample, posterior mean/variance, eps <-> x0.
+//! Diffusion schedules (cosine betas) and the closed-form quantities of DDPM: q_sample, posterior
+//! mean/variance, eps <-> x0.
 
 use crate::backend::{Device, Tensor, tensor_f64};
 
@@ -15,9 +16,11 @@ pub struct Schedule {
 }
 
 impl Schedule {
-    /// Cosine schedule of Nichol & Dhariwal: `abar(t) = cos^2(((t/K)+s)/(1+s) * pi/2)`, betas clipped at `max_beta`.
+    /// Cosine schedule of Nichol & Dhariwal: `abar(t) = cos^2(((t/K)+s)/(1+s) * pi/2)`, betas
+    /// clipped at `max_beta`.
     pub fn cosine(k: usize, s: f64, max_beta: f64) -> Self {
-        let f = |t: f64| (((t / k as f64) + s) / (1.0 + s) * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let f =
+            |t: f64| (((t / k as f64) + s) / (1.0 + s) * std::f64::consts::FRAC_PI_2).cos().powi(2);
         let betas = (0..k).map(|i| (1.0 - f(i as f64 + 1.0) / f(i as f64)).min(max_beta)).collect();
         Self::from_betas(betas)
     }
@@ -38,7 +41,11 @@ impl Schedule {
         let mut acp = vec![1.0];
         acp.extend_from_slice(&ac[..k - 1]);
         let pv: Vec<f64> = (0..k).map(|i| betas[i] * (1.0 - acp[i]) / (1.0 - ac[i])).collect();
-        let plv = (0..k).map(|i| if i == 0 { pv.get(1).copied().unwrap_or(pv[0]) } else { pv[i] }.max(1e-20).ln()).collect();
+        let plv = (0..k)
+            .map(|i| {
+                if i == 0 { pv.get(1).copied().unwrap_or(pv[0]) } else { pv[i] }.max(1e-20).ln()
+            })
+            .collect();
         let c1 = (0..k).map(|i| betas[i] * acp[i].sqrt() / (1.0 - ac[i])).collect();
         let c2 = (0..k).map(|i| (1.0 - acp[i]) * (1.0 - betas[i]).sqrt() / (1.0 - ac[i])).collect();
         Self {
@@ -78,12 +85,15 @@ impl Schedule {
         if n == 1 {
             return vec![k - 1];
         }
-        let mut v: Vec<usize> = (0..n).map(|i| ((i as f64) * (k - 1) as f64 / (n - 1) as f64).round() as usize).collect();
+        let mut v: Vec<usize> = (0..n)
+            .map(|i| ((i as f64) * (k - 1) as f64 / (n - 1) as f64).round() as usize)
+            .collect();
         v.dedup();
         v
     }
 
-    /// Per-batch coefficient `table[k_b]` shaped `[B, 1, ..., 1]` to broadcast against a rank-D tensor.
+    /// Per-batch coefficient `table[k_b]` shaped `[B, 1, ..., 1]` to broadcast against a rank-D
+    /// tensor.
     pub fn coef<const D: usize>(table: &[f64], ks: &[usize], device: &Device) -> Tensor<D> {
         let mut shape = [1usize; D];
         shape[0] = ks.len();
@@ -91,7 +101,12 @@ impl Schedule {
     }
 
     /// `x_k = sqrt(abar_k) x0 + sqrt(1 - abar_k) eps`.
-    pub fn q_sample<const D: usize>(&self, x0: Tensor<D>, ks: &[usize], noise: Tensor<D>) -> Tensor<D> {
+    pub fn q_sample<const D: usize>(
+        &self,
+        x0: Tensor<D>,
+        ks: &[usize],
+        noise: Tensor<D>,
+    ) -> Tensor<D> {
         let dev = x0.device();
         let a: Vec<f64> = self.alphas_cumprod.iter().map(|a| a.sqrt()).collect();
         let b: Vec<f64> = self.alphas_cumprod.iter().map(|a| (1.0 - a).sqrt()).collect();
@@ -99,13 +114,24 @@ impl Schedule {
     }
 
     /// Mean of `q(x_{k-1} | x_k, x0)`.
-    pub fn posterior_mean<const D: usize>(&self, x0: Tensor<D>, xk: Tensor<D>, ks: &[usize]) -> Tensor<D> {
+    pub fn posterior_mean<const D: usize>(
+        &self,
+        x0: Tensor<D>,
+        xk: Tensor<D>,
+        ks: &[usize],
+    ) -> Tensor<D> {
         let dev = x0.device();
-        x0 * Self::coef::<D>(&self.posterior_mean_coef1, ks, &dev) + xk * Self::coef::<D>(&self.posterior_mean_coef2, ks, &dev)
+        x0 * Self::coef::<D>(&self.posterior_mean_coef1, ks, &dev)
+            + xk * Self::coef::<D>(&self.posterior_mean_coef2, ks, &dev)
     }
 
     /// `eps = (x_k - sqrt(abar) x0) / sqrt(1 - abar)`.
-    pub fn eps_from_x0<const D: usize>(&self, xk: Tensor<D>, ks: &[usize], x0: Tensor<D>) -> Tensor<D> {
+    pub fn eps_from_x0<const D: usize>(
+        &self,
+        xk: Tensor<D>,
+        ks: &[usize],
+        x0: Tensor<D>,
+    ) -> Tensor<D> {
         let dev = xk.device();
         let a: Vec<f64> = self.alphas_cumprod.iter().map(|a| (1.0 / a).sqrt()).collect();
         let b: Vec<f64> = self.alphas_cumprod.iter().map(|a| (1.0 / a - 1.0).sqrt()).collect();
@@ -113,7 +139,12 @@ impl Schedule {
     }
 
     /// `x0 = (x_k - sqrt(1 - abar) eps) / sqrt(abar)`.
-    pub fn x0_from_eps<const D: usize>(&self, xk: Tensor<D>, ks: &[usize], eps: Tensor<D>) -> Tensor<D> {
+    pub fn x0_from_eps<const D: usize>(
+        &self,
+        xk: Tensor<D>,
+        ks: &[usize],
+        eps: Tensor<D>,
+    ) -> Tensor<D> {
         let dev = xk.device();
         let a: Vec<f64> = self.alphas_cumprod.iter().map(|a| (1.0 / a).sqrt()).collect();
         let b: Vec<f64> = self.alphas_cumprod.iter().map(|a| (1.0 / a - 1.0).sqrt()).collect();
@@ -131,10 +162,15 @@ mod tests {
         let s = Schedule::cosine_default(100);
         assert_eq!(s.steps(), 100);
         // abar_k = f(k+1)/f(0) for the unclipped part
-        let f = |t: f64| (((t / 100.0) + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
+        let f =
+            |t: f64| (((t / 100.0) + 0.008) / 1.008 * std::f64::consts::FRAC_PI_2).cos().powi(2);
         for k in [0usize, 10, 50, 98] {
             let want = f(k as f64 + 1.0) / f(0.0);
-            assert!((s.alphas_cumprod[k] - want).abs() < 1e-9, "k={k}: {} vs {want}", s.alphas_cumprod[k]);
+            assert!(
+                (s.alphas_cumprod[k] - want).abs() < 1e-9,
+                "k={k}: {} vs {want}",
+                s.alphas_cumprod[k]
+            );
         }
         assert!((s.betas[99] - 0.999).abs() < 1e-12, "last beta is clipped");
         assert!(s.betas.windows(2).all(|w| w[1] >= w[0]), "betas increase");
@@ -172,7 +208,8 @@ mod tests {
         let pm = to_vec(s.posterior_mean(x0, xk, &ks));
         for i in 0..4 {
             let k = ks[i / 2];
-            let want = s.posterior_mean_coef1[k] * x0v[i] + s.posterior_mean_coef2[k] * got[i] as f64;
+            let want =
+                s.posterior_mean_coef1[k] * x0v[i] + s.posterior_mean_coef2[k] * got[i] as f64;
             assert!((pm[i] as f64 - want).abs() < 1e-5);
         }
     }

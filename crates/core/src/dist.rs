@@ -1,4 +1,5 @@
-//! Diagonal Gaussian distribution: reparameterized sampling, log-density and KL between two diagonals.
+//! Diagonal Gaussian distribution: reparameterized sampling, log-density and KL between two
+//! diagonals.
 
 use crate::backend::Tensor;
 
@@ -41,7 +42,8 @@ impl DiagGaussian {
     /// `KL(self || other)` summed over the last dimension, `[batch]`.
     pub fn kl(&self, other: &DiagGaussian) -> Tensor<1> {
         let var_ratio = (self.logvar.clone() - other.logvar.clone()).exp();
-        let diff = (self.mean.clone() - other.mean.clone()).powi_scalar(2) * (other.logvar.clone().neg()).exp();
+        let diff = (self.mean.clone() - other.mean.clone()).powi_scalar(2)
+            * (other.logvar.clone().neg()).exp();
         let t = var_ratio + diff - 1.0 - (self.logvar.clone() - other.logvar.clone());
         (t.sum_dim(1) * 0.5).squeeze_dim::<1>(1)
     }

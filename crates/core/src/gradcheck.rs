@@ -1,17 +1,23 @@
-//! Finite-difference gradient checks (central differences) for inputs and module parameters; used by tests across crates.
+//! Finite-difference gradient checks (central differences) for inputs and module parameters; used
+//! by tests across crates.
 
 use burn::module::{Module, ModuleMapper, ModuleVisitor, Param};
 
 use crate::backend::{Device, Tensor, scalar, tensor_f64, to_vec_f64};
 
-/// Relative error `|a - n| / max(|a|, |n|, floor)`; the floor keeps round-off on near-zero gradients from counting.
+/// Relative error `|a - n| / max(|a|, |n|, floor)`; the floor keeps round-off on near-zero
+/// gradients from counting.
 pub fn rel_err(a: f64, n: f64, floor: f64) -> f64 {
     (a - n).abs() / a.abs().max(n.abs()).max(floor)
 }
 
 /// Indices to probe: all when `n >= len`, otherwise `n` evenly spread ones.
 fn probe(len: usize, n: usize) -> Vec<usize> {
-    if n >= len { (0..len).collect() } else { (0..n).map(|i| i * len / n + (i * 7919) % (len / n).max(1)).collect() }
+    if n >= len {
+        (0..len).collect()
+    } else {
+        (0..n).map(|i| i * len / n + (i * 7919) % (len / n).max(1)).collect()
+    }
 }
 
 /// Worst relative error between the autodiff gradient of `f` at `x` and central differences,
@@ -44,7 +50,12 @@ pub fn check_input<const D: usize>(
 
 /// Worst relative error of the parameter gradients of `module` under loss `f`, probing up to
 /// `n_probe` entries of every parameter tensor. Returns (worst error, its parameter path).
-pub fn check_params<M: Module>(module: &M, f: impl Fn(&M) -> Tensor<1>, h: f64, n_probe: usize) -> (f64, String) {
+pub fn check_params<M: Module>(
+    module: &M,
+    f: impl Fn(&M) -> Tensor<1>,
+    h: f64,
+    n_probe: usize,
+) -> (f64, String) {
     struct Grads<'a> {
         grads: &'a burn::tensor::Gradients,
         path: Vec<String>,

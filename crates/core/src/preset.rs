@@ -42,6 +42,8 @@ impl std::fmt::Display for Preset {
 impl std::str::FromStr for Preset {
     type Err = String;
     fn from_str(s: &str) -> Result<Preset, String> {
-        Preset::parse(s).ok_or_else(|| format!("unknown preset '{s}', expected small or paper (or tiny, for tests)"))
+        Preset::parse(s).ok_or_else(|| {
+            format!("unknown preset '{s}', expected small or paper (or tiny, for tests)")
+        })
     }
 }

@@ -22,13 +22,19 @@ fn round_trip_restores_outputs_and_config() {
     let (cfg, m) = model(vec![3, 8, 2]);
     checkpoint::save(&dir, &m, &cfg).unwrap();
     assert!(dir.join(WEIGHTS_FILE).is_file() && dir.join(CONFIG_FILE).is_file());
-    let no_tmp = std::fs::read_dir(&dir).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".tmp"));
+    let no_tmp = std::fs::read_dir(&dir)
+        .unwrap()
+        .all(|e| !e.unwrap().file_name().to_string_lossy().ends_with(".tmp"));
     assert!(no_tmp, "no temp files left behind");
     let cfg2: MlpConfig = checkpoint::load_config(&dir).unwrap();
     assert_eq!(cfg2, cfg);
     let fresh = cfg2.init(&cpu());
     let x = tensor(vec![0.1, -0.4, 2.0, 1.0, 0.0, -1.0], [2, 3], &cpu());
-    assert_ne!(to_vec(fresh.forward(x.clone())), to_vec(m.forward(x.clone())), "fresh init differs");
+    assert_ne!(
+        to_vec(fresh.forward(x.clone())),
+        to_vec(m.forward(x.clone())),
+        "fresh init differs"
+    );
     let loaded = checkpoint::load_weights(&dir, fresh).unwrap();
     assert_eq!(to_vec(loaded.forward(x.clone())), to_vec(m.forward(x)));
     // parameter ids survive (needed to resume optimizer state)
@@ -44,7 +50,10 @@ fn shape_mismatch_names_the_first_tensor() {
     let (_, other) = model(vec![3, 16, 2]);
     let err = checkpoint::load_weights(&dir, other).unwrap_err().to_string();
     assert!(err.contains(WEIGHTS_FILE), "{err}");
-    assert!(err.contains("layers.0.weight") && err.contains("[3, 8]") && err.contains("[3, 16]"), "{err}");
+    assert!(
+        err.contains("layers.0.weight") && err.contains("[3, 8]") && err.contains("[3, 16]"),
+        "{err}"
+    );
 }
 
 #[test]

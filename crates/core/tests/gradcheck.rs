@@ -40,8 +40,19 @@ fn mlp_groupnorm_and_layernorm_with_skip() {
     let d = dev();
     for norm in [NormKind::Group { groups: 4 }, NormKind::Layer, NormKind::None] {
         for act in [Activation::Mish, Activation::Tanh, Activation::Relu] {
-            let mlp = MlpConfig::new(vec![6, 8, 8, 3]).with_norm(norm).with_activation(act).with_skip(6).init(&d);
-            let e = check_input(&d, randn(5 * 6, 1), [5, 6], |x| weighted_sum(mlp.forward(x), 2), H, 30);
+            let mlp = MlpConfig::new(vec![6, 8, 8, 3])
+                .with_norm(norm)
+                .with_activation(act)
+                .with_skip(6)
+                .init(&d);
+            let e = check_input(
+                &d,
+                randn(5 * 6, 1),
+                [5, 6],
+                |x| weighted_sum(mlp.forward(x), 2),
+                H,
+                30,
+            );
             assert!(e < TOL, "{norm:?} {act:?}: input grad rel err {e}");
             let x = tensor_f64(randn(5 * 6, 3), [5, 6], &d);
             let (e, at) = check_params(&mlp, |m| weighted_sum(m.forward(x.clone()), 4), H, 6);
@@ -66,10 +77,18 @@ fn temporal_res_block_and_resampling() {
     let e = check_input(&d, randn(2 * 4 * 12, 6), [2, 4, 12], f, H, 40);
     assert!(e < TOL, "temporal block input grad rel err {e}");
     let x = tensor_f64(randn(2 * 4 * 12, 7), [2, 4, 12], &d);
-    let (e, at) = check_params(&block, |b| weighted_sum(b.forward(x.clone(), cond.clone()), 8), H, 4);
+    let (e, at) =
+        check_params(&block, |b| weighted_sum(b.forward(x.clone(), cond.clone()), 8), H, 4);
     assert!(e < TOL, "temporal block param grad rel err {e} at {at}");
     // conditioning gradient
-    let e = check_input(&d, randn(10, 11), [2, 5], |c| weighted_sum(block.forward(x.clone(), c), 12), H, 10);
+    let e = check_input(
+        &d,
+        randn(10, 11),
+        [2, 5],
+        |c| weighted_sum(block.forward(x.clone(), c), 12),
+        H,
+        10,
+    );
     assert!(e < TOL, "temporal block cond grad rel err {e}");
     // 52 -> 26 -> 13 -> 26 -> 52 as in TRACE
     let x = tensor_f64(randn(8 * 52, 1), [1, 8, 52], &d);
@@ -83,21 +102,49 @@ fn temporal_res_block_and_resampling() {
 #[test]
 fn map_encoder_and_bilinear_query() {
     let d = dev();
-    let enc = MapEncoderConfig { in_channels: 2, channels: vec![8, 8], out_channels: 4, groups: 4 }.init(&d);
-    let pos = tensor_f64(randn(2 * 3 * 2, 21).into_iter().map(|v| 0.6 * v.tanh()).collect(), [2, 3, 2], &d);
+    let enc = MapEncoderConfig { in_channels: 2, channels: vec![8, 8], out_channels: 4, groups: 4 }
+        .init(&d);
+    let pos = tensor_f64(
+        randn(2 * 3 * 2, 21).into_iter().map(|v| 0.6 * v.tanh()).collect(),
+        [2, 3, 2],
+        &d,
+    );
     let f = |img: Tensor<4>| weighted_sum(bilinear_query(enc.forward(img), pos.clone()), 22);
     let e = check_input(&d, randn(2 * 2 * 16 * 16, 23), [2, 2, 16, 16], f, H, 40);
     assert!(e < TOL, "map encoder image grad rel err {e}");
     let img = tensor_f64(randn(2 * 2 * 16 * 16, 24), [2, 2, 16, 16], &d);
-    let (e, at) = check_params(&enc, |m| weighted_sum(bilinear_query(m.forward(img.clone()), pos.clone()), 25), H, 3);
+    let (e, at) = check_params(
+        &enc,
+        |m| weighted_sum(bilinear_query(m.forward(img.clone()), pos.clone()), 25),
+        H,
+        3,
+    );
     assert!(e < TOL, "map encoder param grad rel err {e} at {at}");
     // gradient with respect to the query positions
     let grid = tensor_f64(randn(2 * 4 * 5 * 7, 26), [2, 4, 5, 7], &d);
     let p0: Vec<f64> = randn(2 * 6 * 2, 27).into_iter().map(|v| 0.8 * v.tanh()).collect();
-    let e = check_input(&d, p0, [2, 6, 2], |p| weighted_sum(bilinear_query(grid.clone(), p), 28), H, 24);
+    let e = check_input(
+        &d,
+        p0,
+        [2, 6, 2],
+        |p| weighted_sum(bilinear_query(grid.clone(), p), 28),
+        H,
+        24,
+    );
     assert!(e < TOL, "bilinear query position grad rel err {e}");
-    let p = tensor_f64(randn(2 * 6 * 2, 29).into_iter().map(|v| 0.8 * v.tanh()).collect(), [2, 6, 2], &d);
-    let e = check_input(&d, randn(2 * 4 * 5 * 7, 30), [2, 4, 5, 7], |g| weighted_sum(bilinear_query(g, p.clone()), 31), H, 30);
+    let p = tensor_f64(
+        randn(2 * 6 * 2, 29).into_iter().map(|v| 0.8 * v.tanh()).collect(),
+        [2, 6, 2],
+        &d,
+    );
+    let e = check_input(
+        &d,
+        randn(2 * 4 * 5 * 7, 30),
+        [2, 4, 5, 7],
+        |g| weighted_sum(bilinear_query(g, p.clone()), 31),
+        H,
+        30,
+    );
     assert!(e < TOL, "bilinear query grid grad rel err {e}");
 }
 
@@ -120,7 +167,10 @@ fn gru_cell() {
 #[test]
 fn gaussian_log_prob_kl_and_rsample() {
     let d = dev();
-    let other = DiagGaussian::new(tensor_f64(randn(6, 51), [2, 3], &d), tensor_f64(randn(6, 52), [2, 3], &d) * 0.3);
+    let other = DiagGaussian::new(
+        tensor_f64(randn(6, 51), [2, 3], &d),
+        tensor_f64(randn(6, 52), [2, 3], &d) * 0.3,
+    );
     let eps = tensor_f64(randn(6, 53), [2, 3], &d);
     let f = |p: Tensor<2>| {
         let g = DiagGaussian::from_params(p);
@@ -135,12 +185,22 @@ fn gaussian_log_prob_kl_and_rsample() {
 fn im2col_conv_matches_direct_convolution() {
     use burn::tensor::ops::ConvOptions;
     let d = dev();
-    for (k, s, cin, cout, l) in [(5usize, 1usize, 3usize, 4usize, 11usize), (3, 2, 4, 4, 12), (3, 2, 2, 3, 13), (1, 1, 3, 5, 7)] {
+    for (k, s, cin, cout, l) in [
+        (5usize, 1usize, 3usize, 4usize, 11usize),
+        (3, 2, 4, 4, 12),
+        (3, 2, 2, 3, 13),
+        (1, 1, 3, 5, 7),
+    ] {
         let conv = Conv1d::new(cin, cout, k, s, &d);
         let x = tensor_f64(randn(2 * cin * l, 61), [2, cin, l], &d);
         // burn's direct conv wants [out, in, k]; ours is [k*in, out] with row k*in + c
         let w = conv.weight.val().reshape([k, cin, cout]).permute([2, 1, 0]);
-        let want = burn::tensor::module::conv1d(x.clone(), w, Some(conv.bias.val()), ConvOptions::new([s], [k / 2], [1], 1));
+        let want = burn::tensor::module::conv1d(
+            x.clone(),
+            w,
+            Some(conv.bias.val()),
+            ConvOptions::new([s], [k / 2], [1], 1),
+        );
         let got = conv.forward(x);
         assert_eq!(got.dims(), want.dims(), "k{k} s{s}");
         let diff = motionkit_core::backend::scalar((got - want).abs().max().reshape([1]));

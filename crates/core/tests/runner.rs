@@ -73,7 +73,12 @@ fn options(steps: usize, ema: bool) -> RunOptions {
     }
 }
 
-fn train(out: &Path, opts: RunOptions, resume: bool, task: &Regression) -> Result<motionkit_core::train::runner::TrainReport<RunOptions>> {
+fn train(
+    out: &Path,
+    opts: RunOptions,
+    resume: bool,
+    task: &Regression,
+) -> Result<motionkit_core::train::runner::TrainReport<RunOptions>> {
     let run = Run::open(out, resume, opts, vec!["synthetic".into()])?;
     let cfg: MlpConfig = run.saved_config()?.unwrap_or_else(config);
     let model = with_seed(&task.device, run.options().seed, || cfg.init(&task.device));
@@ -100,7 +105,10 @@ fn learns_and_writes_named_records() {
     let csv = std::fs::read_to_string(out.join("loss.csv")).unwrap();
     assert!(csv.starts_with("step,train_loss,val_loss,val_rmse\n"), "{csv}");
     assert_eq!(csv.lines().count(), 1 + 15);
-    assert!(out.join("train").join("optim.bin").is_file() && !out.join("train").join("model.safetensors").exists());
+    assert!(
+        out.join("train").join("optim.bin").is_file()
+            && !out.join("train").join("model.safetensors").exists()
+    );
     config().validate().unwrap();
 }
 
@@ -111,7 +119,10 @@ fn resumes_exactly_with_and_without_ema() {
         let full = train(&straight, options(12, ema), false, &Regression::new(None)).unwrap();
         let resumed = tmp(&format!("resumed-{ema}"));
         train(&resumed, options(8, ema), false, &Regression::new(None)).unwrap();
-        let e = train(&resumed, options(12, ema), false, &Regression::new(None)).err().unwrap().to_string();
+        let e = train(&resumed, options(12, ema), false, &Regression::new(None))
+            .err()
+            .unwrap()
+            .to_string();
         assert!(e.contains("already holds a training checkpoint") && e.contains("--resume"), "{e}");
         let rest = train(&resumed, options(12, ema), true, &Regression::new(None)).unwrap();
         assert_eq!(rest.state.step, 12);
@@ -119,7 +130,10 @@ fn resumes_exactly_with_and_without_ema() {
         assert_eq!(full.state.history, rest.state.history);
         assert_eq!(ema, resumed.join("train").join("model.safetensors").is_file());
     }
-    let e = train(&tmp("nothing"), options(4, false), true, &Regression::new(None)).err().unwrap().to_string();
+    let e = train(&tmp("nothing"), options(4, false), true, &Regression::new(None))
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("no checkpoint to resume"), "{e}");
 }
 
@@ -142,7 +156,8 @@ fn skipped_batches_draw_afresh_and_resume_exactly() {
 
 #[test]
 fn a_run_of_non_finite_batches_is_reported_as_divergence() {
-    let e = train(&tmp("diverge"), options(10, false), false, &Regression::new(Some(1))).err().unwrap();
+    let e =
+        train(&tmp("diverge"), options(10, false), false, &Regression::new(Some(1))).err().unwrap();
     assert!(matches!(e, Error::Diverged(_)), "{e}");
     assert!(e.to_string().contains("101 batches had non-finite losses"), "{e}");
 }

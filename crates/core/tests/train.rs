@@ -1,4 +1,5 @@
-//! Training utilities: the stepper skips non-finite batches without touching the model, clipping bounds the update, EMA averages, optimizer state resumes.
+//! Training utilities: the stepper skips non-finite batches without touching the model, clipping
+//! bounds the update, EMA averages, optimizer state resumes.
 
 use motionkit_core::backend::{cpu, scalar, tensor, to_vec};
 use motionkit_core::checkpoint;
@@ -29,7 +30,10 @@ fn stepper_learns_and_skips_non_finite_batches() {
     assert_eq!(s.skipped, 1);
     assert_eq!(s.steps, 0);
     let after = checkpoint::named_params(s.model());
-    assert!(before.iter().zip(&after).all(|(a, b)| a.2 == b.2), "a skipped batch must not change the model");
+    assert!(
+        before.iter().zip(&after).all(|(a, b)| a.2 == b.2),
+        "a skipped batch must not change the model"
+    );
     for _ in 0..300 {
         let l = loss(s.model(), 1.0);
         assert!(matches!(s.step(l), StepOutcome::Stepped { .. }));
@@ -48,7 +52,8 @@ fn clipping_reports_norm_before_clipping() {
     }
     // after clipping, the norm of the gradient actually applied is at most the bound
     let model = s.model().clone();
-    let mut grads = motionkit_core::train::GradientsParams::from_grads(loss(&model, 1000.0).backward(), &model);
+    let mut grads =
+        motionkit_core::train::GradientsParams::from_grads(loss(&model, 1000.0).backward(), &model);
     let n = motionkit_core::train::clip_grad_norm(&model, &mut grads, 1e-3);
     assert!(n > 1e-3);
     let clipped = motionkit_core::train::grad_norm(&model, &grads);

@@ -1,4 +1,5 @@
-//! Reader for the ETH/UCY pedestrian text format (`frame id x y` per line) into a [`Scene`], resampled to a target rate.
+//! Reader for the ETH/UCY pedestrian text format (`frame id x y` per line) into a [`Scene`],
+//! resampled to a target rate.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -14,21 +15,30 @@ pub fn read(path: &Path, fps: f64, out_hz: f64, radius: f64, max_gap_s: f64) -> 
     if !(fps.is_finite() && fps > 0.0) {
         return Err(invalid(path, format!("--fps: expected a positive frame rate, found {fps}")));
     }
-    let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read: {e}")))?;
+    let text =
+        std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read: {e}")))?;
     let mut by_id: BTreeMap<i64, Vec<(f64, [f64; 2])>> = BTreeMap::new();
     for (ln, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let cols: Vec<&str> = line.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()).collect();
-        let nums: Option<Vec<f64>> = cols.iter().take(4).map(|c| c.parse::<f64>().ok().filter(|v| v.is_finite())).collect();
+        let cols: Vec<&str> =
+            line.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()).collect();
+        let nums: Option<Vec<f64>> =
+            cols.iter().take(4).map(|c| c.parse::<f64>().ok().filter(|v| v.is_finite())).collect();
         match nums {
-            Some(v) if v.len() == 4 => by_id.entry(v[1] as i64).or_default().push((v[0] / fps, [v[2], v[3]])),
+            Some(v) if v.len() == 4 => {
+                by_id.entry(v[1] as i64).or_default().push((v[0] / fps, [v[2], v[3]]))
+            }
             _ => {
                 return Err(invalid(
                     path,
-                    format!("line {}: expected 4 numeric columns 'frame id x y', found '{}'", ln + 1, line.chars().take(60).collect::<String>()),
+                    format!(
+                        "line {}: expected 4 numeric columns 'frame id x y', found '{}'",
+                        ln + 1,
+                        line.chars().take(60).collect::<String>()
+                    ),
                 ));
             }
         }
@@ -47,9 +57,10 @@ pub fn read(path: &Path, fps: f64, out_hz: f64, radius: f64, max_gap_s: f64) -> 
         let mut pieces: Vec<Vec<(f64, [f64; 2])>> = vec![vec![]];
         for r in rows {
             if let Some(&(tp, _)) = pieces.last().unwrap().last()
-                && r.0 - tp > max_gap_s {
-                    pieces.push(vec![]);
-                }
+                && r.0 - tp > max_gap_s
+            {
+                pieces.push(vec![]);
+            }
             pieces.last_mut().unwrap().push(r);
         }
         for piece in pieces.into_iter().filter(|p| p.len() >= 2) {
@@ -74,7 +85,10 @@ pub fn read(path: &Path, fps: f64, out_hz: f64, radius: f64, max_gap_s: f64) -> 
             agents.push(Track { id: id as u32, radius, first_frame: first, xy });
         }
     }
-    let name = path.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "ethucy".into());
+    let name = path
+        .file_stem()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "ethucy".into());
     let s = Scene { name, dt, frames, agents, obstacles: vec![], map: None };
     s.validate(path)?;
     Ok(s)

@@ -6,7 +6,8 @@
 //! ([`ethucy`]); for vehicles, road networks with their lane graph and map rasters ([`roadnet`]),
 //! traffic scenes ([`traffic`]) and the SUMO pipeline that makes them ([`sumo`]).
 //!
-//! May depend on: motionkit-base (error, seeded rng, atomic writes, progress), motionkit-geometry, serde,
+//! May depend on: motionkit-base (error, seeded rng, atomic writes, progress), motionkit-geometry,
+//! serde,
 //! image (map PNGs), rayon, dodgy_2d (ORCA), roxmltree (SUMO XML). Never on a method crate.
 
 pub mod ethucy;

@@ -1,4 +1,5 @@
-//! ORCA crowd generator (dodgy_2d) for ORCA-Maps (agents among static obstacles) and ORCA-Interact (more agents, no obstacles).
+//! ORCA crowd generator (dodgy_2d) for ORCA-Maps (agents among static obstacles) and ORCA-Interact
+//! (more agents, no obstacles).
 //!
 //! Parameters follow the data generator of the public TRACE reference code:
 //! spawn in `[-15, 15]^2` without overlaps, radius 0.4 m, max speed 2 m/s, neighbour distance
@@ -6,7 +7,8 @@
 //! centre +-45 deg, preferred heading changed by N(0, 10 deg) every U(2, 4) s; obstacles are
 //! ellipses, boxes and triangles scaled U(3, 10) m per axis with a random rotation. Simulated
 //! at 60 Hz, stored at 10 Hz, 10 s per scene (101 frames); maps rasterized over 90 x 90 m.
-//! Choices not fixed by the reference (written down here): agent count U{min_agents..max_agents} (2..),
+//! Choices not fixed by the reference (written down here): agent count U{min_agents..max_agents}
+//! (2..),
 //! obstacle count U{max_obstacles/2..max_obstacles}, obstacle centres U([-20, 20]^2) and kept
 //! clear of the world origin by 2 m, ellipses as 16-gons, obstacle time horizon U(2, 5) s.
 
@@ -14,8 +16,8 @@ use std::borrow::Cow;
 use std::path::Path;
 
 use dodgy_2d::{Agent, AvoidanceOptions, Obstacle, Vec2};
-use motionkit_base::progress::Progress;
 use motionkit_base::Rng;
+use motionkit_base::progress::Progress;
 use motionkit_geometry::{Grid, Polygon, Se2};
 use serde::{Deserialize, Serialize};
 
@@ -92,8 +94,18 @@ fn random_obstacle(rng: &mut Rng, cfg: &OrcaConfig) -> Polygon {
     let pose = Se2::new(c[0], c[1], theta);
     let poly = match rng.int(0, 2) {
         0 => Polygon::ellipse(c, sx / 2.0, sy / 2.0, theta, 16),
-        1 => Polygon::new([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]].iter().map(|p| pose.apply([p[0] * sx, p[1] * sy])).collect()),
-        _ => Polygon::new([[-0.5, -0.5], [0.5, -0.5], [0.0, 0.5]].iter().map(|p| pose.apply([p[0] * sx, p[1] * sy])).collect()),
+        1 => Polygon::new(
+            [[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]]
+                .iter()
+                .map(|p| pose.apply([p[0] * sx, p[1] * sy]))
+                .collect(),
+        ),
+        _ => Polygon::new(
+            [[-0.5, -0.5], [0.5, -0.5], [0.0, 0.5]]
+                .iter()
+                .map(|p| pose.apply([p[0] * sx, p[1] * sy]))
+                .collect(),
+        ),
     };
     poly.ccw()
 }
@@ -111,11 +123,17 @@ struct Sim {
 /// Generate scene `index` of a dataset with seed `seed` (independent of every other index).
 pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
     let mut rng = Rng::derive(seed, index as u64 + 1);
-    let n_obst = if cfg.max_obstacles > 0 { rng.int((cfg.max_obstacles / 2).max(1) as i64, cfg.max_obstacles as i64) as usize } else { 0 };
+    let n_obst = if cfg.max_obstacles > 0 {
+        rng.int((cfg.max_obstacles / 2).max(1) as i64, cfg.max_obstacles as i64) as usize
+    } else {
+        0
+    };
     let obstacles: Vec<Polygon> = (0..n_obst).map(|_| random_obstacle(&mut rng, cfg)).collect();
     let dodgy_obst: Vec<Obstacle> = obstacles
         .iter()
-        .map(|p| Obstacle::Closed { vertices: p.points.iter().map(|q| Vec2::new(q[0] as f32, q[1] as f32)).collect() })
+        .map(|p| Obstacle::Closed {
+            vertices: p.points.iter().map(|q| Vec2::new(q[0] as f32, q[1] as f32)).collect(),
+        })
         .collect();
     let obst_bounds: Vec<([f64; 2], f64)> = obstacles
         .iter()
@@ -125,18 +143,23 @@ pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
             (c, ((hi[0] - lo[0]).powi(2) + (hi[1] - lo[1]).powi(2)).sqrt() / 2.0)
         })
         .collect();
-    let n_agents = rng.int(cfg.min_agents.min(cfg.max_agents) as i64, cfg.max_agents as i64) as usize;
+    let n_agents =
+        rng.int(cfg.min_agents.min(cfg.max_agents) as i64, cfg.max_agents as i64) as usize;
     let r = cfg.radius;
     let mut sims: Vec<Sim> = Vec::new();
     let mut tries = 0;
     while sims.len() < n_agents && tries < 10_000 {
         tries += 1;
-        let p = [rng.uniform(-cfg.spawn_half, cfg.spawn_half), rng.uniform(-cfg.spawn_half, cfg.spawn_half)];
+        let p = [
+            rng.uniform(-cfg.spawn_half, cfg.spawn_half),
+            rng.uniform(-cfg.spawn_half, cfg.spawn_half),
+        ];
         let clear_agents = sims.iter().all(|s| {
             let q = s.agent.position;
             ((q.x as f64 - p[0]).powi(2) + (q.y as f64 - p[1]).powi(2)).sqrt() > 2.0 * r + 0.2
         });
-        let clear_obst = obstacles.iter().all(|o| !o.contains(p) && o.boundary_distance(p) > r + 0.1);
+        let clear_obst =
+            obstacles.iter().all(|o| !o.contains(p) && o.boundary_distance(p) > r + 0.1);
         if !(clear_agents && clear_obst) {
             continue;
         }
@@ -161,7 +184,8 @@ pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
     let every = cfg.sim_hz / cfg.store_hz;
     let dt = 1.0 / cfg.sim_hz as f64;
     let frames = steps / every + 1;
-    let mut tracks: Vec<Vec<[f64; 2]>> = sims.iter().map(|s| vec![[s.agent.position.x as f64, s.agent.position.y as f64]]).collect();
+    let mut tracks: Vec<Vec<[f64; 2]>> =
+        sims.iter().map(|s| vec![[s.agent.position.x as f64, s.agent.position.y as f64]]).collect();
     let noise = cfg.heading_noise_deg.to_radians();
     for step in 1..=steps {
         let t = step as f64 * dt;
@@ -178,22 +202,30 @@ pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
                 .collect();
             near.sort_by(|a, b| a.0.total_cmp(&b.0));
             near.truncate(cfg.max_neighbors);
-            let neighbours: Vec<Cow<'_, Agent>> = near.iter().map(|&(_, j)| Cow::Borrowed(&snapshot[j])).collect();
+            let neighbours: Vec<Cow<'_, Agent>> =
+                near.iter().map(|&(_, j)| Cow::Borrowed(&snapshot[j])).collect();
             let reach = cfg.max_speed * s.horizon_obst + r;
             let obst: Vec<Cow<'_, Obstacle>> = dodgy_obst
                 .iter()
                 .zip(&obst_bounds)
-                .filter(|(_, (c, rad))| ((c[0] - p.x as f64).powi(2) + (c[1] - p.y as f64).powi(2)).sqrt() < reach + rad)
+                .filter(|(_, (c, rad))| {
+                    ((c[0] - p.x as f64).powi(2) + (c[1] - p.y as f64).powi(2)).sqrt() < reach + rad
+                })
                 .map(|(o, _)| Cow::Borrowed(o))
                 .collect();
-            let pref = Vec2::new((s.speed * s.heading.cos()) as f32, (s.speed * s.heading.sin()) as f32);
+            let pref =
+                Vec2::new((s.speed * s.heading.cos()) as f32, (s.speed * s.heading.sin()) as f32);
             let v = snapshot[i].compute_avoiding_velocity(
                 &neighbours,
                 &obst,
                 pref,
                 cfg.max_speed as f32,
                 dt as f32,
-                &AvoidanceOptions { obstacle_margin: r as f32, time_horizon: s.horizon as f32, obstacle_time_horizon: s.horizon_obst as f32 },
+                &AvoidanceOptions {
+                    obstacle_margin: r as f32,
+                    time_horizon: s.horizon as f32,
+                    obstacle_time_horizon: s.horizon_obst as f32,
+                },
             );
             new_v.push(v);
         }
@@ -219,14 +251,24 @@ pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
         name: format!("orca_{}_{index:05}", cfg.kind),
         dt: 1.0 / cfg.store_hz as f64,
         frames,
-        agents: tracks.into_iter().enumerate().map(|(i, xy)| Track { id: i as u32, radius: r, first_frame: 0, xy }).collect(),
+        agents: tracks
+            .into_iter()
+            .enumerate()
+            .map(|(i, xy)| Track { id: i as u32, radius: r, first_frame: 0, xy })
+            .collect(),
         obstacles,
         map,
     }
 }
 
 /// Generate `n` scenes into `out/{train,val,test}` (80/10/10 by `seed`) and `out/dataset.toml`.
-pub fn generate(cfg: &OrcaConfig, n: usize, seed: u64, out: &Path, progress: &mut dyn Progress) -> crate::Result<[usize; 3]> {
+pub fn generate(
+    cfg: &OrcaConfig,
+    n: usize,
+    seed: u64,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> crate::Result<[usize; 3]> {
     use rayon::prelude::*;
     let splits = Dataset::split_indices(n, seed);
     let mut split_of = vec![0usize; n];
@@ -236,7 +278,8 @@ pub fn generate(cfg: &OrcaConfig, n: usize, seed: u64, out: &Path, progress: &mu
         }
     }
     for s in Dataset::SPLITS {
-        std::fs::create_dir_all(out.join(s)).map_err(|e| crate::invalid(out.join(s), format!("cannot create directory: {e}")))?;
+        std::fs::create_dir_all(out.join(s))
+            .map_err(|e| crate::invalid(out.join(s), format!("cannot create directory: {e}")))?;
     }
     progress.start("generate", n as u64);
     let chunk = 32;
@@ -260,7 +303,15 @@ pub fn generate(cfg: &OrcaConfig, n: usize, seed: u64, out: &Path, progress: &mu
         test: usize,
         config: &'a OrcaConfig,
     }
-    let meta = Meta { generator: "orca (dodgy_2d 0.5.5)", seed, scenes: n, train: splits[0].len(), val: splits[1].len(), test: splits[2].len(), config: cfg };
+    let meta = Meta {
+        generator: "orca (dodgy_2d 0.5.5)",
+        seed,
+        scenes: n,
+        train: splits[0].len(),
+        val: splits[1].len(),
+        test: splits[2].len(),
+        config: cfg,
+    };
     let text = toml::to_string_pretty(&meta).expect("meta serializes");
     motionkit_base::fs::write_atomic(&out.join("dataset.toml"), text.as_bytes())?;
     Ok([splits[0].len(), splits[1].len(), splits[2].len()])
@@ -292,7 +343,9 @@ mod tests {
                         overlaps += 1;
                     }
                 }
-                if map.blocked(pi) || a.obstacles.iter().any(|o| o.boundary_distance(pi) < cfg.radius - 0.05) {
+                if map.blocked(pi)
+                    || a.obstacles.iter().any(|o| o.boundary_distance(pi) < cfg.radius - 0.05)
+                {
                     overlaps += 1;
                 }
             }

@@ -172,8 +172,18 @@ fn parse_shape(s: &str, path: &Path, what: &str) -> Result<Vec<P2>> {
 
 /// Vehicle classes that make a lane drivable surface.
 const ROAD_CLASSES: [&str; 12] = [
-    "passenger", "private", "taxi", "bus", "coach", "delivery", "truck", "trailer", "emergency",
-    "authority", "evehicle", "custom1",
+    "passenger",
+    "private",
+    "taxi",
+    "bus",
+    "coach",
+    "delivery",
+    "truck",
+    "trailer",
+    "emergency",
+    "authority",
+    "evehicle",
+    "custom1",
 ];
 
 fn allows(allow: Option<&str>, disallow: Option<&str>, class: &str) -> bool {
@@ -205,7 +215,9 @@ impl RoadNet {
         }
         let name = path
             .file_name()
-            .map(|n| n.to_string_lossy().trim_end_matches(".xml").trim_end_matches(".net").to_string())
+            .map(|n| {
+                n.to_string_lossy().trim_end_matches(".xml").trim_end_matches(".net").to_string()
+            })
             .unwrap_or_else(|| "net".into());
         let mut net = RoadNet { name, lanes: vec![], edges: vec![], junctions: vec![] };
         let mut lane_ix: HashMap<String, usize> = HashMap::new();
@@ -230,35 +242,51 @@ impl RoadNet {
                         lanes: vec![],
                     };
                     for ln in node.children().filter(|n| n.has_tag_name("lane")) {
-                        let lid = ln
-                            .attribute("id")
-                            .ok_or_else(|| invalid(path, format!("edge `{id}`: a <lane> has no `id`")))?;
+                        let lid = ln.attribute("id").ok_or_else(|| {
+                            invalid(path, format!("edge `{id}`: a <lane> has no `id`"))
+                        })?;
                         let what = format!("lane `{lid}`");
                         let (allow, disallow) = (ln.attribute("allow"), ln.attribute("disallow"));
                         if !ROAD_CLASSES.iter().any(|c| allows(allow, disallow, c)) {
                             continue;
                         }
                         let shape = parse_shape(
-                            ln.attribute("shape")
-                                .ok_or_else(|| invalid(path, format!("{what}: no `shape` attribute")))?,
+                            ln.attribute("shape").ok_or_else(|| {
+                                invalid(path, format!("{what}: no `shape` attribute"))
+                            })?,
                             path,
                             &what,
                         )?;
                         if shape.len() < 2 {
-                            return Err(invalid(path, format!("{what}: `shape` needs at least two points")));
+                            return Err(invalid(
+                                path,
+                                format!("{what}: `shape` needs at least two points"),
+                            ));
                         }
                         let num = |k: &str, default: f64| -> Result<f64> {
                             match ln.attribute(k) {
                                 None => Ok(default),
-                                Some(v) => v.parse::<f64>().ok().filter(|v| v.is_finite() && *v > 0.0).ok_or_else(
-                                    || invalid(path, format!("{what}: `{k}`=\"{v}\" is not a positive number")),
-                                ),
+                                Some(v) => v
+                                    .parse::<f64>()
+                                    .ok()
+                                    .filter(|v| v.is_finite() && *v > 0.0)
+                                    .ok_or_else(|| {
+                                        invalid(
+                                            path,
+                                            format!(
+                                                "{what}: `{k}`=\"{v}\" is not a positive number"
+                                            ),
+                                        )
+                                    }),
                             }
                         };
                         let lane = Lane {
                             id: lid.to_string(),
                             edge: id.clone(),
-                            index: ln.attribute("index").and_then(|v| v.parse().ok()).unwrap_or(edge.lanes.len()),
+                            index: ln
+                                .attribute("index")
+                                .and_then(|v| v.parse().ok())
+                                .unwrap_or(edge.lanes.len()),
                             internal,
                             width: num("width", 3.2)?,
                             speed: num("speed", 13.89)?,
@@ -328,7 +356,8 @@ impl RoadNet {
     pub fn bounds(&self) -> (P2, P2) {
         let mut lo = [f64::INFINITY; 2];
         let mut hi = [f64::NEG_INFINITY; 2];
-        let pts = self.lanes.iter().flat_map(|l| l.shape.iter()).chain(self.junctions.iter().flatten());
+        let pts =
+            self.lanes.iter().flat_map(|l| l.shape.iter()).chain(self.junctions.iter().flatten());
         for p in pts {
             for k in 0..2 {
                 lo[k] = lo[k].min(p[k]);
@@ -340,7 +369,12 @@ impl RoadNet {
 
     /// Lanes a vehicle at `pose` may be driving on: centreline within `max_dist` metres and
     /// tangent heading within `max_angle` radians, sorted by distance. Car lanes only.
-    pub fn match_lanes(&self, pose: Se2, max_dist: f64, max_angle: f64) -> Vec<(usize, Projection)> {
+    pub fn match_lanes(
+        &self,
+        pose: Se2,
+        max_dist: f64,
+        max_angle: f64,
+    ) -> Vec<(usize, Projection)> {
         let mut out: Vec<(usize, Projection)> = self
             .lanes
             .iter()
@@ -364,16 +398,15 @@ impl RoadNet {
         while total < length && path.len() < 64 {
             let cur = &self.lanes[*path.last().unwrap()];
             let end_h = end_heading(&cur.shape);
-            let next = cur
-                .succ
-                .iter()
-                .copied()
-                .filter(|&s| self.lanes[s].cars)
-                .min_by(|&a, &b| {
-                    let da = motionkit_geometry::wrap_angle(start_heading(&self.lanes[a].shape) - end_h).abs();
-                    let db = motionkit_geometry::wrap_angle(start_heading(&self.lanes[b].shape) - end_h).abs();
-                    da.total_cmp(&db).then(a.cmp(&b))
-                });
+            let next = cur.succ.iter().copied().filter(|&s| self.lanes[s].cars).min_by(|&a, &b| {
+                let da =
+                    motionkit_geometry::wrap_angle(start_heading(&self.lanes[a].shape) - end_h)
+                        .abs();
+                let db =
+                    motionkit_geometry::wrap_angle(start_heading(&self.lanes[b].shape) - end_h)
+                        .abs();
+                da.total_cmp(&db).then(a.cmp(&b))
+            });
             let Some(n) = next else { break };
             total += arc_lengths(&self.lanes[n].shape).last().copied().unwrap_or(0.0);
             path.push(n);
@@ -398,21 +431,42 @@ impl RoadNet {
     pub fn validate(&self, path: &Path) -> Result<()> {
         for (i, l) in self.lanes.iter().enumerate() {
             if l.shape.len() < 2 {
-                return Err(invalid(path, format!("lanes[{i}] (`{}`): `shape` needs at least two points", l.id)));
+                return Err(invalid(
+                    path,
+                    format!("lanes[{i}] (`{}`): `shape` needs at least two points", l.id),
+                ));
             }
             if !(l.width.is_finite() && l.width > 0.0) {
-                return Err(invalid(path, format!("lanes[{i}] (`{}`): `width` must be positive", l.id)));
+                return Err(invalid(
+                    path,
+                    format!("lanes[{i}] (`{}`): `width` must be positive", l.id),
+                ));
             }
             if let Some(&s) = l.succ.iter().find(|&&s| s >= self.lanes.len()) {
-                return Err(invalid(path, format!("lanes[{i}]: `succ` refers to lane {s}, but there are {}", self.lanes.len())));
+                return Err(invalid(
+                    path,
+                    format!(
+                        "lanes[{i}]: `succ` refers to lane {s}, but there are {}",
+                        self.lanes.len()
+                    ),
+                ));
             }
             if l.shape.iter().flatten().any(|v| !v.is_finite()) {
-                return Err(invalid(path, format!("lanes[{i}]: `shape` has a non-finite coordinate")));
+                return Err(invalid(
+                    path,
+                    format!("lanes[{i}]: `shape` has a non-finite coordinate"),
+                ));
             }
         }
         for (i, e) in self.edges.iter().enumerate() {
             if let Some(&l) = e.lanes.iter().find(|&&l| l >= self.lanes.len()) {
-                return Err(invalid(path, format!("edges[{i}]: `lanes` refers to lane {l}, but there are {}", self.lanes.len())));
+                return Err(invalid(
+                    path,
+                    format!(
+                        "edges[{i}]: `lanes` refers to lane {l}, but there are {}",
+                        self.lanes.len()
+                    ),
+                ));
             }
         }
         Ok(())
@@ -425,7 +479,8 @@ impl RoadNet {
     }
 
     pub fn load(path: &Path) -> Result<RoadNet> {
-        let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read map: {e}")))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| invalid(path, format!("cannot read map: {e}")))?;
         let net: RoadNet = serde_json::from_str(&text)
             .map_err(|e| invalid(path, format!("not a motionkit road network JSON: {e}")))?;
         net.validate(path)?;
@@ -493,7 +548,11 @@ impl MapRaster {
     /// Rasterize `net` at `px_per_m` pixels per metre with a margin of `margin` metres.
     pub fn from_net(net: &RoadNet, px_per_m: f64, margin: f64) -> MapRaster {
         let (lo, hi) = net.bounds();
-        let grid = Grid::covering([lo[0] - margin, lo[1] - margin], [hi[0] + margin, hi[1] + margin], px_per_m);
+        let grid = Grid::covering(
+            [lo[0] - margin, lo[1] - margin],
+            [hi[0] + margin, hi[1] + margin],
+            px_per_m,
+        );
         let mut r = MapRaster { grid, data: vec![0; grid.width * grid.height] };
         for j in &net.junctions {
             r.fill(&Polygon::new(j.clone()), DRIVABLE);
@@ -596,10 +655,26 @@ mod tests {
         };
         RoadNet {
             name: "t".into(),
-            lanes: vec![lane("e_0", "e", 0, -4.8, false), lane("e_1", "e", 1, -1.6, false), lane("w_0", "w", 0, 1.6, true)],
+            lanes: vec![
+                lane("e_0", "e", 0, -4.8, false),
+                lane("e_1", "e", 1, -1.6, false),
+                lane("w_0", "w", 0, 1.6, true),
+            ],
             edges: vec![
-                Edge { id: "e".into(), from: "a".into(), to: "b".into(), internal: false, lanes: vec![0, 1] },
-                Edge { id: "w".into(), from: "b".into(), to: "a".into(), internal: false, lanes: vec![2] },
+                Edge {
+                    id: "e".into(),
+                    from: "a".into(),
+                    to: "b".into(),
+                    internal: false,
+                    lanes: vec![0, 1],
+                },
+                Edge {
+                    id: "w".into(),
+                    from: "b".into(),
+                    to: "a".into(),
+                    internal: false,
+                    lanes: vec![2],
+                },
             ],
             junctions: vec![],
         }

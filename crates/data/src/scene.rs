@@ -61,7 +61,11 @@ impl Track {
             out[i] = [self.xy[i][0], self.xy[i][1], heading.unwrap_or(0.0), s];
         }
         if n > 0 {
-            out[0] = if n > 1 { [self.xy[0][0], self.xy[0][1], out[1][2], out[1][3]] } else { [self.xy[0][0], self.xy[0][1], 0.0, 0.0] };
+            out[0] = if n > 1 {
+                [self.xy[0][0], self.xy[0][1], out[1][2], out[1][3]]
+            } else {
+                [self.xy[0][0], self.xy[0][1], 0.0, 0.0]
+            };
         }
         // unwrap headings so that differences are yaw rates
         for i in 1..n {
@@ -135,25 +139,47 @@ impl Scene {
     /// Check invariants; `path` names the file in errors.
     pub fn validate(&self, path: &Path) -> Result<()> {
         if !(self.dt.is_finite() && self.dt > 0.0) {
-            return Err(invalid(path, format!("field 'dt': expected a positive number of seconds, found {}", self.dt)));
+            return Err(invalid(
+                path,
+                format!("field 'dt': expected a positive number of seconds, found {}", self.dt),
+            ));
         }
         for (i, a) in self.agents.iter().enumerate() {
             if !(a.radius.is_finite() && a.radius > 0.0) {
-                return Err(invalid(path, format!("agents[{i}].radius: expected a positive number, found {}", a.radius)));
+                return Err(invalid(
+                    path,
+                    format!("agents[{i}].radius: expected a positive number, found {}", a.radius),
+                ));
             }
             if a.end_frame() > self.frames {
                 return Err(invalid(
                     path,
-                    format!("agents[{i}]: first_frame {} + {} positions exceeds 'frames' = {}", a.first_frame, a.xy.len(), self.frames),
+                    format!(
+                        "agents[{i}]: first_frame {} + {} positions exceeds 'frames' = {}",
+                        a.first_frame,
+                        a.xy.len(),
+                        self.frames
+                    ),
                 ));
             }
             if let Some(k) = a.xy.iter().position(|p| !(p[0].is_finite() && p[1].is_finite())) {
-                return Err(invalid(path, format!("agents[{i}].xy[{k}]: expected finite coordinates, found {:?}", a.xy[k])));
+                return Err(invalid(
+                    path,
+                    format!(
+                        "agents[{i}].xy[{k}]: expected finite coordinates, found {:?}",
+                        a.xy[k]
+                    ),
+                ));
             }
         }
         for (i, o) in self.obstacles.iter().enumerate() {
-            if o.points.len() < 3 || o.points.iter().any(|p| !(p[0].is_finite() && p[1].is_finite())) {
-                return Err(invalid(path, format!("obstacles[{i}]: expected a polygon of at least 3 finite points")));
+            if o.points.len() < 3
+                || o.points.iter().any(|p| !(p[0].is_finite() && p[1].is_finite()))
+            {
+                return Err(invalid(
+                    path,
+                    format!("obstacles[{i}]: expected a polygon of at least 3 finite points"),
+                ));
             }
         }
         Ok(())
@@ -166,7 +192,8 @@ impl Scene {
             Some(m) => {
                 let file = format!("{}.map.png", self.name);
                 let g = m.occupancy.grid;
-                let px: Vec<u8> = m.occupancy.data.iter().map(|&v| if v == 1 { 0 } else { 255 }).collect();
+                let px: Vec<u8> =
+                    m.occupancy.data.iter().map(|&v| if v == 1 { 0 } else { 255 }).collect();
                 let mut png = Vec::new();
                 image::ImageEncoder::write_image(
                     image::codecs::png::PngEncoder::new(&mut png),
@@ -177,7 +204,13 @@ impl Scene {
                 )
                 .map_err(|e| invalid(dir.join(&file), format!("cannot encode map PNG: {e}")))?;
                 motionkit_base::fs::write_atomic(&dir.join(&file), &png)?;
-                Some(MapFile { origin: g.origin, res: g.res, width: g.width, height: g.height, file })
+                Some(MapFile {
+                    origin: g.origin,
+                    res: g.res,
+                    width: g.width,
+                    height: g.height,
+                    file,
+                })
             }
             None => None,
         };
@@ -190,7 +223,11 @@ impl Scene {
                 .iter()
                 .map(|a| Track { xy: a.xy.iter().map(|&p| round_mm(p)).collect(), ..a.clone() })
                 .collect(),
-            obstacles: self.obstacles.iter().map(|p| p.points.iter().map(|&q| round_mm(q)).collect()).collect(),
+            obstacles: self
+                .obstacles
+                .iter()
+                .map(|p| p.points.iter().map(|&q| round_mm(q)).collect())
+                .collect(),
             map,
         };
         let text = serde_json::to_string(&f).expect("scene serializes");
@@ -200,23 +237,43 @@ impl Scene {
 
     /// Read a scene JSON (and its map PNG) with errors naming the file and field.
     pub fn load(path: &Path) -> Result<Scene> {
-        let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read scene: {e}")))?;
-        let f: SceneFile = serde_json::from_str(&text).map_err(|e| invalid(path, format!("not a valid scene file: {e}")))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| invalid(path, format!("cannot read scene: {e}")))?;
+        let f: SceneFile = serde_json::from_str(&text)
+            .map_err(|e| invalid(path, format!("not a valid scene file: {e}")))?;
         let map = match f.map {
             None => None,
             Some(m) => {
                 let png = path.parent().unwrap_or(Path::new(".")).join(&m.file);
                 let img = image::open(&png)
-                    .map_err(|e| invalid(&png, format!("cannot read the map image named by field 'map.file': {e}")))?
+                    .map_err(|e| {
+                        invalid(
+                            &png,
+                            format!("cannot read the map image named by field 'map.file': {e}"),
+                        )
+                    })?
                     .to_luma8();
                 if img.width() as usize != m.width || img.height() as usize != m.height {
                     return Err(invalid(
                         path,
-                        format!("field 'map': width x height {}x{} but {} is {}x{}", m.width, m.height, m.file, img.width(), img.height()),
+                        format!(
+                            "field 'map': width x height {}x{} but {} is {}x{}",
+                            m.width,
+                            m.height,
+                            m.file,
+                            img.width(),
+                            img.height()
+                        ),
                     ));
                 }
                 if !(m.res.is_finite() && m.res > 0.0) {
-                    return Err(invalid(path, format!("field 'map.res': expected positive metres per pixel, found {}", m.res)));
+                    return Err(invalid(
+                        path,
+                        format!(
+                            "field 'map.res': expected positive metres per pixel, found {}",
+                            m.res
+                        ),
+                    ));
                 }
                 let grid = Grid { origin: m.origin, res: m.res, width: m.width, height: m.height };
                 let data = img.into_raw().into_iter().map(|v| if v == 0 { 1 } else { 0 }).collect();
@@ -291,7 +348,12 @@ mod tests {
             name: "s0".into(),
             dt: 0.1,
             frames: 5,
-            agents: vec![Track { id: 3, radius: 0.4, first_frame: 1, xy: vec![[0.0, 0.0], [0.1, 0.0], [0.2, 0.1], [0.3, 0.2]] }],
+            agents: vec![Track {
+                id: 3,
+                radius: 0.4,
+                first_frame: 1,
+                xy: vec![[0.0, 0.0], [0.1, 0.0], [0.2, 0.1], [0.3, 0.2]],
+            }],
             map: Some(MapLayer::from_obstacles(grid, &obstacles)),
             obstacles,
         }
@@ -329,7 +391,17 @@ mod tests {
 
     #[test]
     fn states_reproduce_positions_under_unicycle_steps() {
-        let t = Track { id: 0, radius: 0.4, first_frame: 0, xy: (0..20).map(|i| { let a = i as f64 * 0.2; [3.0 * a.cos(), 3.0 * a.sin()] }).collect() };
+        let t = Track {
+            id: 0,
+            radius: 0.4,
+            first_frame: 0,
+            xy: (0..20)
+                .map(|i| {
+                    let a = i as f64 * 0.2;
+                    [3.0 * a.cos(), 3.0 * a.sin()]
+                })
+                .collect(),
+        };
         let s = t.states(0.1);
         for i in 1..19 {
             let (a, w) = ((s[i + 1][3] - s[i][3]) / 0.1, (s[i + 1][2] - s[i][2]) / 0.1);

@@ -73,7 +73,9 @@ pub const CAR_LW: (f64, f64) = (4.5, 1.8);
 pub const TRUCK_LW: (f64, f64) = (8.5, 2.5);
 
 fn sumo_home() -> PathBuf {
-    std::env::var_os("SUMO_HOME").map(PathBuf::from).unwrap_or_else(|| PathBuf::from("/usr/share/sumo"))
+    std::env::var_os("SUMO_HOME")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from("/usr/share/sumo"))
 }
 
 const INSTALL: &str = "install it with `sudo apt-get install sumo sumo-tools` (Debian/Ubuntu) or `pip install eclipse-sumo`";
@@ -111,12 +113,50 @@ pub fn resolve_net(spec: &str, work: &Path, seed: u64) -> Result<PathBuf> {
         let out = work.join(format!("netgen_{kind}.net.xml"));
         let mut cmd = Command::new("netgenerate");
         match kind {
-            "grid" => cmd.args(["--grid", "--grid.number", "4", "--grid.length", "150", "--default.lanenumber", "2"]),
-            "spider" => cmd.args(["--spider", "--spider.arm-number", "6", "--spider.circle-number", "3", "--spider.space-radius", "80"]),
-            "rand" => cmd.args(["--rand", "--rand.iterations", "60", "--rand.min-distance", "80", "--default.lanenumber", "2"]),
-            _ => return Err(invalid(spec, "unknown generated network; expected netgenerate:grid, netgenerate:spider or netgenerate:rand")),
+            "grid" => cmd.args([
+                "--grid",
+                "--grid.number",
+                "4",
+                "--grid.length",
+                "150",
+                "--default.lanenumber",
+                "2",
+            ]),
+            "spider" => cmd.args([
+                "--spider",
+                "--spider.arm-number",
+                "6",
+                "--spider.circle-number",
+                "3",
+                "--spider.space-radius",
+                "80",
+            ]),
+            "rand" => cmd.args([
+                "--rand",
+                "--rand.iterations",
+                "60",
+                "--rand.min-distance",
+                "80",
+                "--default.lanenumber",
+                "2",
+            ]),
+            _ => {
+                return Err(invalid(
+                    spec,
+                    "unknown generated network; expected netgenerate:grid, netgenerate:spider or netgenerate:rand",
+                ));
+            }
         };
-        cmd.args(["--no-turnarounds", "true", "--default-junction-type", "traffic_light", "--seed", &seed.to_string(), "-o"]).arg(&out);
+        cmd.args([
+            "--no-turnarounds",
+            "true",
+            "--default-junction-type",
+            "traffic_light",
+            "--seed",
+            &seed.to_string(),
+            "-o",
+        ])
+        .arg(&out);
         run(cmd, "netgenerate")?;
         return Ok(out);
     }
@@ -131,14 +171,26 @@ pub fn resolve_net(spec: &str, work: &Path, seed: u64) -> Result<PathBuf> {
         return Err(invalid(&p, format!("bundled network `{spec}` is missing; {INSTALL}")));
     }
     let names: Vec<&str> = bundled_nets().iter().map(|(n, _)| *n).collect();
-    Err(invalid(spec, format!("no such network file, and not a bundled name ({}) or netgenerate:grid|spider|rand", names.join(", "))))
+    Err(invalid(
+        spec,
+        format!(
+            "no such network file, and not a bundled name ({}) or netgenerate:grid|spider|rand",
+            names.join(", ")
+        ),
+    ))
 }
 
 fn run(mut cmd: Command, what: &str) -> Result<()> {
-    let o = cmd.output().map_err(|e| Error::External(format!("{what}: cannot run: {e}; {INSTALL}")))?;
+    let o =
+        cmd.output().map_err(|e| Error::External(format!("{what}: cannot run: {e}; {INSTALL}")))?;
     if !o.status.success() {
         let err = String::from_utf8_lossy(&o.stderr);
-        let last = err.lines().filter(|l| !l.trim().is_empty() && !l.contains("SUMO_HOME")).take(3).collect::<Vec<_>>().join(" | ");
+        let last = err
+            .lines()
+            .filter(|l| !l.trim().is_empty() && !l.contains("SUMO_HOME"))
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" | ");
         return Err(Error::External(format!("{what}: failed ({}): {last}", o.status)));
     }
     Ok(())
@@ -155,14 +207,25 @@ pub struct FcdTrack {
 
 /// Run SUMO on `net` (random trips unless `routes` is given) and return the FCD tracks,
 /// frames counted from the end of warm-up.
-pub fn simulate(net: &Path, routes: Option<&Path>, work: &Path, cfg: &SumoConfig, seed: u64) -> Result<HashMap<String, FcdTrack>> {
+pub fn simulate(
+    net: &Path,
+    routes: Option<&Path>,
+    work: &Path,
+    cfg: &SumoConfig,
+    seed: u64,
+) -> Result<HashMap<String, FcdTrack>> {
     check_tool("sumo")?;
     std::fs::create_dir_all(work).map_err(|e| Error::io(work, "create directory", e))?;
     let types = work.join("types.add.xml");
     let p_truck = cfg.truck_share.clamp(0.0, 1.0);
     let types_xml = format!(
         "<additional>\n  <vTypeDistribution id=\"mix\">\n    <vType id=\"car\" vClass=\"passenger\" length=\"{}\" width=\"{}\" probability=\"{}\"/>\n    <vType id=\"truck\" vClass=\"truck\" length=\"{}\" width=\"{}\" probability=\"{}\"/>\n  </vTypeDistribution>\n</additional>\n",
-        CAR_LW.0, CAR_LW.1, 1.0 - p_truck, TRUCK_LW.0, TRUCK_LW.1, p_truck
+        CAR_LW.0,
+        CAR_LW.1,
+        1.0 - p_truck,
+        TRUCK_LW.0,
+        TRUCK_LW.1,
+        p_truck
     );
     std::fs::write(&types, types_xml).map_err(|e| Error::io(&types, "write", e))?;
     let end = cfg.warmup + cfg.duration;
@@ -176,8 +239,22 @@ pub fn simulate(net: &Path, routes: Option<&Path>, work: &Path, cfg: &SumoConfig
             }
             let mut cmd = Command::new("python3");
             cmd.arg(&script).arg("-n").arg(net).arg("-o").arg(&trips);
-            cmd.args(["-e", &format!("{end}"), "-p", &format!("{}", cfg.trip_period), "--seed", &seed.to_string()]);
-            cmd.args(["--fringe-factor", "5", "--min-distance", "100", "--trip-attributes", "type=\"mix\""]);
+            cmd.args([
+                "-e",
+                &format!("{end}"),
+                "-p",
+                &format!("{}", cfg.trip_period),
+                "--seed",
+                &seed.to_string(),
+            ]);
+            cmd.args([
+                "--fringe-factor",
+                "5",
+                "--min-distance",
+                "100",
+                "--trip-attributes",
+                "type=\"mix\"",
+            ]);
             cmd.env("SUMO_HOME", sumo_home());
             run(cmd, "randomTrips.py")?;
             trips
@@ -185,9 +262,28 @@ pub fn simulate(net: &Path, routes: Option<&Path>, work: &Path, cfg: &SumoConfig
     };
     let fcd = work.join("fcd.xml");
     let mut cmd = Command::new("sumo");
-    cmd.arg("-n").arg(net).arg("-r").arg(&routes).arg("-a").arg(&types).arg("--fcd-output").arg(&fcd);
-    cmd.args(["--step-length", &format!("{}", cfg.sim_step), "--device.fcd.period", &format!("{}", cfg.dt)]);
-    cmd.args(["--end", &format!("{end}"), "--seed", &seed.to_string(), "--no-step-log", "--no-warnings"]);
+    cmd.arg("-n")
+        .arg(net)
+        .arg("-r")
+        .arg(&routes)
+        .arg("-a")
+        .arg(&types)
+        .arg("--fcd-output")
+        .arg(&fcd);
+    cmd.args([
+        "--step-length",
+        &format!("{}", cfg.sim_step),
+        "--device.fcd.period",
+        &format!("{}", cfg.dt),
+    ]);
+    cmd.args([
+        "--end",
+        &format!("{end}"),
+        "--seed",
+        &seed.to_string(),
+        "--no-step-log",
+        "--no-warnings",
+    ]);
     cmd.args(["--ignore-route-errors", "--xml-validation", "never", "--time-to-teleport", "120"]);
     cmd.env("SUMO_HOME", sumo_home());
     run(cmd, "sumo")?;
@@ -197,8 +293,10 @@ pub fn simulate(net: &Path, routes: Option<&Path>, work: &Path, cfg: &SumoConfig
 /// Read a SUMO FCD file. Vehicle types `car*`/`truck*` map to the classes (anything else is
 /// a car); the box centre is the front bumper moved back by half the length.
 pub fn parse_fcd(path: &Path, dt: f64, warmup: f64) -> Result<HashMap<String, FcdTrack>> {
-    let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read FCD output: {e}")))?;
-    let doc = roxmltree::Document::parse(&text).map_err(|e| invalid(path, format!("not valid FCD XML: {e}")))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| invalid(path, format!("cannot read FCD output: {e}")))?;
+    let doc = roxmltree::Document::parse(&text)
+        .map_err(|e| invalid(path, format!("not valid FCD XML: {e}")))?;
     let mut tracks: HashMap<String, FcdTrack> = HashMap::new();
     for ts in doc.root_element().children().filter(|n| n.has_tag_name("timestep")) {
         let time: f64 = ts
@@ -219,7 +317,11 @@ pub fn parse_fcd(path: &Path, dt: f64, warmup: f64) -> Result<HashMap<String, Fc
             };
             let (x, y, angle, speed) = (num("x")?, num("y")?, num("angle")?, num("speed")?);
             let ty = v.attribute("type").unwrap_or("car");
-            let (class, (l, w)) = if ty.starts_with("truck") { (VehicleClass::Truck, TRUCK_LW) } else { (VehicleClass::Car, CAR_LW) };
+            let (class, (l, w)) = if ty.starts_with("truck") {
+                (VehicleClass::Truck, TRUCK_LW)
+            } else {
+                (VehicleClass::Car, CAR_LW)
+            };
             let h = motionkit_geometry::wrap_angle((90.0 - angle).to_radians());
             let c = [x - 0.5 * l * h.cos(), y - 0.5 * l * h.sin()];
             tracks
@@ -249,7 +351,12 @@ fn split_of(start: usize, len: usize, total: usize) -> Option<&'static str> {
 }
 
 /// Cut scenes from FCD tracks of one network. Returns (split, scene) pairs.
-pub fn cut_scenes(tracks: &HashMap<String, FcdTrack>, map: &str, cfg: &SumoConfig, seed: u64) -> Vec<(&'static str, TrafficScene)> {
+pub fn cut_scenes(
+    tracks: &HashMap<String, FcdTrack>,
+    map: &str,
+    cfg: &SumoConfig,
+    seed: u64,
+) -> Vec<(&'static str, TrafficScene)> {
     let len = cfg.past + cfg.future;
     let total = tracks.values().flat_map(|t| t.frames.last().map(|f| f.0 + 1)).max().unwrap_or(0);
     let mut ids: Vec<&String> = tracks.keys().collect();
@@ -321,7 +428,10 @@ pub fn cut_scenes(tracks: &HashMap<String, FcdTrack>, map: &str, cfg: &SumoConfi
                     class: t.class,
                     length: t.length,
                     width: t.width,
-                    states: window(i).iter().map(|s| s.map(|v| (v * 1000.0).round() / 1000.0)).collect(),
+                    states: window(i)
+                        .iter()
+                        .map(|s| s.map(|v| (v * 1000.0).round() / 1000.0))
+                        .collect(),
                 }
             };
             let mut vehicles = vec![mk(e)];
@@ -356,9 +466,19 @@ pub struct SumoDatasetInfo {
 
 /// Make a whole dataset in `out`: for each network, simulate, cut and write. Refuses to
 /// overwrite an existing dataset.
-pub fn generate(nets: &[String], routes: Option<&Path>, out: &Path, cfg: &SumoConfig, seed: u64, mut log: impl FnMut(&str)) -> Result<SumoDatasetInfo> {
+pub fn generate(
+    nets: &[String],
+    routes: Option<&Path>,
+    out: &Path,
+    cfg: &SumoConfig,
+    seed: u64,
+    mut log: impl FnMut(&str),
+) -> Result<SumoDatasetInfo> {
     if out.join("train.jsonl").exists() || out.join("dataset.toml").exists() {
-        return Err(invalid(out, "already holds a dataset; choose another --out or remove it first (nothing was overwritten)"));
+        return Err(invalid(
+            out,
+            "already holds a dataset; choose another --out or remove it first (nothing was overwritten)",
+        ));
     }
     let work = out.join(".sumo_work");
     let mut by_split: HashMap<&str, Vec<TrafficScene>> = HashMap::new();
@@ -367,7 +487,12 @@ pub fn generate(nets: &[String], routes: Option<&Path>, out: &Path, cfg: &SumoCo
         let s = seed.wrapping_add(k as u64 * 1000);
         let path = resolve_net(spec, &work, s)?;
         let mut net = RoadNet::from_sumo_net(&path)?;
-        let mut name: String = spec.rsplit('/').next().unwrap_or(spec).replace(".net.xml", "").replace([':', '.'], "_");
+        let mut name: String = spec
+            .rsplit('/')
+            .next()
+            .unwrap_or(spec)
+            .replace(".net.xml", "")
+            .replace([':', '.'], "_");
         while names.contains(&name) {
             name.push('_');
         }
@@ -387,7 +512,13 @@ pub fn generate(nets: &[String], routes: Option<&Path>, out: &Path, cfg: &SumoCo
         counts.insert(split.to_string(), v.len());
         crate::traffic::write_scenes(&out.join(format!("{split}.jsonl")), &v)?;
     }
-    let info = SumoDatasetInfo { generator: "motionkit strive data sumo (SUMO 1.15)".into(), seed, nets: nets.to_vec(), config: cfg.clone(), scenes: counts };
+    let info = SumoDatasetInfo {
+        generator: "motionkit strive data sumo (SUMO 1.15)".into(),
+        seed,
+        nets: nets.to_vec(),
+        config: cfg.clone(),
+        scenes: counts,
+    };
     let toml = toml::to_string(&info).map_err(|e| invalid(out, e.to_string()))?;
     motionkit_base::fs::write_atomic(&out.join("dataset.toml"), toml.as_bytes())?;
     std::fs::remove_dir_all(&work).ok();

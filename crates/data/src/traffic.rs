@@ -69,16 +69,26 @@ impl TrafficScene {
     pub fn validate(&self, at: &str) -> std::result::Result<(), String> {
         let bad = |m: String| Err(format!("{at}: {m}"));
         if !(self.dt.is_finite() && self.dt > 0.0) {
-            return bad(format!("field `dt`: expected a positive number of seconds, got {}", self.dt));
+            return bad(format!(
+                "field `dt`: expected a positive number of seconds, got {}",
+                self.dt
+            ));
         }
         if self.past < 2 || self.future < 1 {
-            return bad(format!("fields `past`/`future`: expected past >= 2 and future >= 1, got {}/{}", self.past, self.future));
+            return bad(format!(
+                "fields `past`/`future`: expected past >= 2 and future >= 1, got {}/{}",
+                self.past, self.future
+            ));
         }
         if self.vehicles.is_empty() {
             return bad("field `vehicles`: expected at least one vehicle".into());
         }
         if self.ego >= self.vehicles.len() {
-            return bad(format!("field `ego`: {} is not a vehicle index (there are {})", self.ego, self.vehicles.len()));
+            return bad(format!(
+                "field `ego`: {} is not a vehicle index (there are {})",
+                self.ego,
+                self.vehicles.len()
+            ));
         }
         for (i, v) in self.vehicles.iter().enumerate() {
             if !(v.length.is_finite() && v.length > 0.0 && v.width.is_finite() && v.width > 0.0) {
@@ -117,10 +127,16 @@ pub struct TrafficDataset {
 impl TrafficDataset {
     pub fn open(dir: &Path) -> Result<TrafficDataset> {
         if !dir.is_dir() {
-            return Err(invalid(dir, "not a directory (expected a traffic dataset with maps/ and train.jsonl, ...)"));
+            return Err(invalid(
+                dir,
+                "not a directory (expected a traffic dataset with maps/ and train.jsonl, ...)",
+            ));
         }
         if !dir.join("maps").is_dir() {
-            return Err(invalid(dir, "no maps/ directory: not a traffic dataset (make one with `motionkit strive data sumo`)"));
+            return Err(invalid(
+                dir,
+                "no maps/ directory: not a traffic dataset (make one with `motionkit strive data sumo`)",
+            ));
         }
         Ok(TrafficDataset { dir: dir.to_path_buf(), maps: Default::default() })
     }
@@ -141,7 +157,10 @@ impl TrafficDataset {
         }
         let path = self.dir.join("maps").join(format!("{name}.json"));
         if !path.exists() {
-            return Err(invalid(&path, format!("map `{name}` is referenced by a scene but its file does not exist")));
+            return Err(invalid(
+                &path,
+                format!("map `{name}` is referenced by a scene but its file does not exist"),
+            ));
         }
         let net = RoadNet::load(&path)?;
         let raster = MapRaster::from_net(&net, PX_PER_M, 20.0);
@@ -153,16 +172,19 @@ impl TrafficDataset {
 
 /// Read a JSON-lines scene file, validating each line.
 pub fn read_scenes(path: &Path) -> Result<Vec<TrafficScene>> {
-    let text = std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read scene file: {e}")))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| invalid(path, format!("cannot read scene file: {e}")))?;
     let mut out = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
             continue;
         }
         let at = format!("{}:{}", path.display(), i + 1);
-        let s: TrafficScene =
-            serde_json::from_str(line).map_err(|e| crate::Error::invalid(&at, format!("not a traffic scene: {e}")))?;
-        s.validate(&at).map_err(|m| crate::Error::invalid(&at, m.split_once(": ").map(|x| x.1.to_string()).unwrap_or(m)))?;
+        let s: TrafficScene = serde_json::from_str(line)
+            .map_err(|e| crate::Error::invalid(&at, format!("not a traffic scene: {e}")))?;
+        s.validate(&at).map_err(|m| {
+            crate::Error::invalid(&at, m.split_once(": ").map(|x| x.1.to_string()).unwrap_or(m))
+        })?;
         out.push(s);
     }
     Ok(out)
@@ -215,7 +237,10 @@ mod tests {
         text.push_str(&serde_json::to_string(&s).unwrap());
         std::fs::write(&p, text).unwrap();
         let e = read_scenes(&p).unwrap_err().to_string();
-        assert!(e.contains("x.jsonl:2") && e.contains("vehicles[0].states") && e.contains("16"), "{e}");
+        assert!(
+            e.contains("x.jsonl:2") && e.contains("vehicles[0].states") && e.contains("16"),
+            "{e}"
+        );
         std::fs::write(&p, "{\"id\": 3}\n").unwrap();
         let e = read_scenes(&p).unwrap_err().to_string();
         assert!(e.contains("x.jsonl:1") && e.contains("not a traffic scene"), "{e}");

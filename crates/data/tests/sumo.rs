@@ -18,12 +18,21 @@ fn network_parses_into_a_connected_lane_graph_and_rasterizes() {
     // normal lanes lead somewhere through junction-internal lanes
     let normal_with_succ = net.lanes.iter().filter(|l| !l.internal && !l.succ.is_empty()).count();
     assert!(normal_with_succ > net.lanes.iter().filter(|l| !l.internal).count() / 2);
-    assert!(net.lanes.iter().filter(|l| l.internal).all(|l| l.succ.iter().all(|&s| s < net.lanes.len())));
+    assert!(
+        net.lanes
+            .iter()
+            .filter(|l| l.internal)
+            .all(|l| l.succ.iter().all(|&s| s < net.lanes.len()))
+    );
     let r = MapRaster::from_net(&net, 4.0, 10.0);
     assert_eq!(r.grid.res, 0.25);
     for l in &net.lanes {
         let m = l.shape.len() / 2;
-        let p = if l.shape.len() > 1 { [(l.shape[m - 1][0] + l.shape[m][0]) / 2.0, (l.shape[m - 1][1] + l.shape[m][1]) / 2.0] } else { l.shape[0] };
+        let p = if l.shape.len() > 1 {
+            [(l.shape[m - 1][0] + l.shape[m][0]) / 2.0, (l.shape[m - 1][1] + l.shape[m][1]) / 2.0]
+        } else {
+            l.shape[0]
+        };
         assert!(r.drivable(p), "lane {} centre off the drivable area", l.id);
     }
     // JSON round trip
@@ -38,9 +47,14 @@ fn fcd_becomes_consistent_scenes() {
     let cfg = SumoConfig { warmup: 10.0, ..Default::default() };
     let tracks = parse_fcd(&fixture("small.fcd.xml"), cfg.dt, cfg.warmup).unwrap();
     assert!(tracks.len() > 20);
-    let scenes = cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3);
+    let scenes =
+        cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3);
     assert!(scenes.len() > 5, "{} scenes", scenes.len());
-    assert_eq!(cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3).len(), scenes.len());
+    assert_eq!(
+        cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3)
+            .len(),
+        scenes.len()
+    );
     let net = RoadNet::from_sumo_net(&fixture("small.net.xml")).unwrap();
     let r = MapRaster::from_net(&net, 4.0, 10.0);
     let (mut on, mut all, mut aligned, mut moving) = (0, 0, 0, 0);
@@ -68,7 +82,10 @@ fn fcd_becomes_consistent_scenes() {
         }
     }
     assert!(on as f64 / all as f64 > 0.97, "box centres on the road: {on}/{all}");
-    assert!(moving > 50 && aligned as f64 / moving as f64 > 0.9, "heading follows motion: {aligned}/{moving}");
+    assert!(
+        moving > 50 && aligned as f64 / moving as f64 > 0.9,
+        "heading follows motion: {aligned}/{moving}"
+    );
 }
 
 #[test]
@@ -78,9 +95,21 @@ fn malformed_networks_are_clear_errors() {
     let cases = [
         ("garbage.net.xml", "this is not xml <", "not a valid XML network file"),
         ("root.net.xml", "<routes></routes>", "expected a SUMO <net>"),
-        ("noshape.net.xml", "<net><edge id=\"e\"><lane id=\"e_0\" index=\"0\"/></edge></net>", "lane `e_0`: no `shape`"),
-        ("badpt.net.xml", "<net><edge id=\"e\"><lane id=\"e_0\" shape=\"0,0 1;2\"/></edge></net>", "shape point `1;2`"),
-        ("width.net.xml", "<net><edge id=\"e\"><lane id=\"e_0\" width=\"-3\" shape=\"0,0 1,2\"/></edge></net>", "`width`=\"-3\""),
+        (
+            "noshape.net.xml",
+            "<net><edge id=\"e\"><lane id=\"e_0\" index=\"0\"/></edge></net>",
+            "lane `e_0`: no `shape`",
+        ),
+        (
+            "badpt.net.xml",
+            "<net><edge id=\"e\"><lane id=\"e_0\" shape=\"0,0 1;2\"/></edge></net>",
+            "shape point `1;2`",
+        ),
+        (
+            "width.net.xml",
+            "<net><edge id=\"e\"><lane id=\"e_0\" width=\"-3\" shape=\"0,0 1,2\"/></edge></net>",
+            "`width`=\"-3\"",
+        ),
         ("empty.net.xml", "<net></net>", "no lane open to road vehicles"),
     ];
     for (name, text, want) in cases {
@@ -126,22 +155,31 @@ fn committed_sample_is_valid_and_on_the_road() {
 
 #[test]
 fn sumo_runs_are_deterministic_when_sumo_is_installed() {
-    if motionkit_data::sumo::check_tool("sumo").is_err() || motionkit_data::sumo::check_tool("netgenerate").is_err() {
+    if motionkit_data::sumo::check_tool("sumo").is_err()
+        || motionkit_data::sumo::check_tool("netgenerate").is_err()
+    {
         eprintln!("SUMO is not installed; skipping the end-to-end SUMO run");
         return;
     }
     let base = std::env::temp_dir().join(format!("mk_sumo_{}", std::process::id()));
-    let cfg = SumoConfig { duration: 60.0, warmup: 30.0, stride: 4, min_agents: 2, ..Default::default() };
+    let cfg =
+        SumoConfig { duration: 60.0, warmup: 30.0, stride: 4, min_agents: 2, ..Default::default() };
     let nets = vec![fixture("small.net.xml").display().to_string()];
     let a = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {}).unwrap();
     let b = motionkit_data::sumo::generate(&nets, None, &base.join("b"), &cfg, 5, |_| {}).unwrap();
     assert!(a.scenes["train"] > 0);
     for f in ["train.jsonl", "val.jsonl", "test.jsonl", "maps/small.json"] {
-        assert_eq!(std::fs::read(base.join("a").join(f)).unwrap(), std::fs::read(base.join("b").join(f)).unwrap(), "{f}");
+        assert_eq!(
+            std::fs::read(base.join("a").join(f)).unwrap(),
+            std::fs::read(base.join("b").join(f)).unwrap(),
+            "{f}"
+        );
     }
     assert_eq!(a.scenes, b.scenes);
     // never overwrites
-    let e = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {}).unwrap_err().to_string();
+    let e = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {})
+        .unwrap_err()
+        .to_string();
     assert!(e.contains("already holds a dataset"), "{e}");
     std::fs::remove_dir_all(base).ok();
 }

@@ -24,7 +24,10 @@ pub fn ade_fde(pred: &[P2], gt: &[P2]) -> (f64, f64) {
 
 /// Minimum ADE and minimum FDE over samples (each minimized independently).
 pub fn min_ade_fde(samples: &[Vec<P2>], gt: &[P2]) -> (f64, f64) {
-    samples.iter().map(|s| ade_fde(s, gt)).fold((f64::INFINITY, f64::INFINITY), |acc, (a, f)| (acc.0.min(a), acc.1.min(f)))
+    samples
+        .iter()
+        .map(|s| ade_fde(s, gt))
+        .fold((f64::INFINITY, f64::INFINITY), |acc, (a, f)| (acc.0.min(a), acc.1.min(f)))
 }
 
 /// Closest approach to a goal over the trajectory.
@@ -44,8 +47,12 @@ pub struct Kinematics {
 pub fn kinematics(traj: &[P2], dt: f64, every: usize) -> Kinematics {
     let pts: Vec<P2> = traj.iter().step_by(every.max(1)).copied().collect();
     let h = dt * every.max(1) as f64;
-    let vel: Vec<P2> = pts.windows(2).map(|w| [(w[1][0] - w[0][0]) / h, (w[1][1] - w[0][1]) / h]).collect();
-    let mut k = Kinematics { speed: vel.iter().map(|v| (v[0] * v[0] + v[1] * v[1]).sqrt()).collect(), ..Default::default() };
+    let vel: Vec<P2> =
+        pts.windows(2).map(|w| [(w[1][0] - w[0][0]) / h, (w[1][1] - w[0][1]) / h]).collect();
+    let mut k = Kinematics {
+        speed: vel.iter().map(|v| (v[0] * v[0] + v[1] * v[1]).sqrt()).collect(),
+        ..Default::default()
+    };
     for w in vel.windows(2) {
         let a = [(w[1][0] - w[0][0]) / h, (w[1][1] - w[0][1]) / h];
         let m = [(w[0][0] + w[1][0]) / 2.0, (w[0][1] + w[1][1]) / 2.0];
@@ -62,7 +69,8 @@ pub fn kinematics(traj: &[P2], dt: f64, every: usize) -> Kinematics {
     k
 }
 
-/// Normalized histogram of `v` over `[lo, hi]` in `bins` bins (values outside are clipped into the end bins).
+/// Normalized histogram of `v` over `[lo, hi]` in `bins` bins (values outside are clipped into the
+/// end bins).
 pub fn histogram(v: &[f64], lo: f64, hi: f64, bins: usize) -> Vec<f64> {
     let mut h = vec![0.0; bins];
     for &x in v {
@@ -99,7 +107,8 @@ pub fn realism_emd(generated: &[f64], data: &[f64], lo: f64, hi: f64) -> f64 {
     emd_1d(&histogram(generated, lo, hi, 40), &histogram(data, lo, hi, 40))
 }
 
-/// Per agent: does its disk ever come closer than `r_i + r_j - tol` to another agent's at the same step?
+/// Per agent: does its disk ever come closer than `r_i + r_j - tol` to another agent's at the same
+/// step?
 pub fn agent_collisions(trajs: &[Vec<P2>], radius: &[f64], tol: f64) -> Vec<bool> {
     let n = trajs.len();
     let mut hit = vec![false; n];
@@ -117,7 +126,12 @@ pub fn agent_collisions(trajs: &[Vec<P2>], radius: &[f64], tol: f64) -> Vec<bool
 
 /// Per agent: does its disk ever penetrate an obstacle by more than `tol`? `sdf` is the signed
 /// distance to the nearest obstacle (negative inside).
-pub fn obstacle_collisions(trajs: &[Vec<P2>], radius: &[f64], tol: f64, sdf: impl Fn(P2) -> f64) -> Vec<bool> {
+pub fn obstacle_collisions(
+    trajs: &[Vec<P2>],
+    radius: &[f64],
+    tol: f64,
+    sdf: impl Fn(P2) -> f64,
+) -> Vec<bool> {
     trajs.iter().zip(radius).map(|(t, &r)| t.iter().any(|&p| sdf(p) < r - tol)).collect()
 }
 
@@ -154,14 +168,24 @@ mod tests {
         assert!(k.lon_acc.iter().chain(&k.lat_acc).all(|a| a.abs() < 1e-9));
         // uniform circle, speed v, radius R: lateral acceleration ~ v^2 / R, longitudinal ~ 0
         let (v, r) = (1.0, 4.0);
-        let circ: Vec<P2> = (0..200).map(|i| { let th = v * i as f64 * 0.1 / r; [r * th.sin(), r * (1.0 - th.cos())] }).collect();
+        let circ: Vec<P2> = (0..200)
+            .map(|i| {
+                let th = v * i as f64 * 0.1 / r;
+                [r * th.sin(), r * (1.0 - th.cos())]
+            })
+            .collect();
         let k = kinematics(&circ, 0.1, 5);
         for a in &k.lat_acc {
             assert!((a - v * v / r).abs() < 0.02, "lat {a}");
         }
         assert!(k.lon_acc.iter().all(|a| a.abs() < 1e-6));
         // constant acceleration along x: longitudinal = a
-        let acc: Vec<P2> = (0..51).map(|i| { let t = i as f64 * 0.1; [0.5 + t + 0.5 * 0.8 * t * t, 0.0] }).collect();
+        let acc: Vec<P2> = (0..51)
+            .map(|i| {
+                let t = i as f64 * 0.1;
+                [0.5 + t + 0.5 * 0.8 * t * t, 0.0]
+            })
+            .collect();
         let k = kinematics(&acc, 0.1, 5);
         assert!(k.lon_acc.iter().all(|a| (a - 0.8).abs() < 1e-9));
     }

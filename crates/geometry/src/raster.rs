@@ -1,4 +1,5 @@
-//! Occupancy rasters: a world<->pixel transform (row 0 at the top, +y up in the world) and polygon rasterization.
+//! Occupancy rasters: a world<->pixel transform (row 0 at the top, +y up in the world) and polygon
+//! rasterization.
 
 use serde::{Deserialize, Serialize};
 
@@ -49,7 +50,8 @@ impl Grid {
     /// The `(row, col)` containing a world point, if inside.
     pub fn cell(&self, p: P2) -> Option<(usize, usize)> {
         let [c, r] = self.world_to_pixel(p);
-        (c >= 0.0 && r >= 0.0 && (c as usize) < self.width && (r as usize) < self.height).then_some((r as usize, c as usize))
+        (c >= 0.0 && r >= 0.0 && (c as usize) < self.width && (r as usize) < self.height)
+            .then_some((r as usize, c as usize))
     }
 
     /// World coordinates normalized to [-1, 1] over the raster extent (x right, y down as rows),
@@ -82,7 +84,8 @@ pub fn polygon_spans(g: &Grid, poly: &Polygon, mut f: impl FnMut(usize, usize, u
         for pair in xs.chunks_exact(2) {
             // pixel centres x_c = x0 + (col + .5) res within [pair0, pair1)
             let start = ((pair[0] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize;
-            let end = (((pair[1] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize).min(g.width);
+            let end =
+                (((pair[1] - g.origin[0]) / g.res - 0.5).ceil().max(0.0) as usize).min(g.width);
             if start < end {
                 f(row, start, end);
             }
@@ -181,7 +184,9 @@ fn edt_1d(f: &mut [f64], v: &mut [usize], z: &mut [f64], d: &mut [f64]) {
     v[0] = 0;
     z[0] = f64::NEG_INFINITY;
     z[1] = f64::INFINITY;
-    let s_of = |f: &[f64], q: usize, p: usize| ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64);
+    let s_of = |f: &[f64], q: usize, p: usize| {
+        ((f[q] + (q * q) as f64) - (f[p] + (p * p) as f64)) / (2.0 * q as f64 - 2.0 * p as f64)
+    };
     for q in 1..n {
         let mut s = s_of(f, q, v[k]);
         // z[0] = -inf, so this stops at k = 0 at the latest
@@ -211,7 +216,8 @@ pub fn distance_to(mask: &[bool], width: usize, height: usize, res: f64) -> Vec<
     let inf = ((width * width + height * height) as f64) * 4.0 + 1.0;
     let mut g: Vec<f64> = mask.iter().map(|&m| if m { 0.0 } else { inf }).collect();
     let n = width.max(height);
-    let (mut v, mut z, mut d, mut f) = (vec![0usize; n], vec![0f64; n + 1], vec![0f64; n], vec![0f64; n]);
+    let (mut v, mut z, mut d, mut f) =
+        (vec![0usize; n], vec![0f64; n + 1], vec![0f64; n], vec![0f64; n]);
     for c in 0..width {
         for r in 0..height {
             f[r] = g[r * width + c];
@@ -236,7 +242,12 @@ impl Raster {
         let outside: Vec<bool> = inside.iter().map(|&b| !b).collect();
         let d_out = distance_to(&inside, w, h, res);
         let d_in = distance_to(&outside, w, h, res);
-        d_out.iter().zip(&d_in).zip(&inside).map(|((&o, &i), &is_in)| if is_in { -i + res / 2.0 } else { o - res / 2.0 }).collect()
+        d_out
+            .iter()
+            .zip(&d_in)
+            .zip(&inside)
+            .map(|((&o, &i), &is_in)| if is_in { -i + res / 2.0 } else { o - res / 2.0 })
+            .collect()
     }
 }
 
@@ -257,17 +268,28 @@ mod sdf_tests {
                 for r2 in 0..h {
                     for c2 in 0..w {
                         if mask[r2 * w + c2] {
-                            best = best.min((((r as f64 - r2 as f64).powi(2) + (c as f64 - c2 as f64).powi(2)).sqrt()) * 0.5);
+                            best = best.min(
+                                (((r as f64 - r2 as f64).powi(2) + (c as f64 - c2 as f64).powi(2))
+                                    .sqrt())
+                                    * 0.5,
+                            );
                         }
                     }
                 }
-                assert!((d[r * w + c] - best).abs() < 1e-9, "({r},{c}): {} vs {best}", d[r * w + c]);
+                assert!(
+                    (d[r * w + c] - best).abs() < 1e-9,
+                    "({r},{c}): {} vs {best}",
+                    d[r * w + c]
+                );
             }
         }
         // a square obstacle: signed distance about the distance to its edge
         let g = Grid::covering([-5.0, -5.0], [5.0, 5.0], 10.0);
         let mut ras = Raster::new(g, 0);
-        ras.fill_polygon(&Polygon::new(vec![[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]), 1);
+        ras.fill_polygon(
+            &Polygon::new(vec![[-1.0, -1.0], [1.0, -1.0], [1.0, 1.0], [-1.0, 1.0]]),
+            1,
+        );
         let sdf = ras.signed_distance(1);
         let at = |p: [f64; 2]| {
             let (r, c) = g.cell(p).unwrap();

@@ -40,7 +40,11 @@ impl Se2 {
 
     pub fn inverse(&self) -> Se2 {
         let (s, c) = self.theta.sin_cos();
-        Se2 { x: -(c * self.x + s * self.y), y: -(-s * self.x + c * self.y), theta: wrap_angle(-self.theta) }
+        Se2 {
+            x: -(c * self.x + s * self.y),
+            y: -(-s * self.x + c * self.y),
+            theta: wrap_angle(-self.theta),
+        }
     }
 
     /// Local -> world.
@@ -91,7 +95,10 @@ mod tests {
         assert!(id.x.abs() < 1e-12 && id.y.abs() < 1e-12 && id.theta.abs() < 1e-12);
         assert!(close(a.apply_inv(a.apply(p)), p));
         // a quarter turn maps +x to +y
-        assert!(close(Se2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2).apply([1.0, 0.0]), [0.0, 1.0]));
+        assert!(close(
+            Se2::new(0.0, 0.0, std::f64::consts::FRAC_PI_2).apply([1.0, 0.0]),
+            [0.0, 1.0]
+        ));
     }
 
     #[test]

@@ -1,4 +1,5 @@
-//! Polygons and oriented boxes: area, point-in-polygon, convex clipping, box overlap area and IoU, disk approximations.
+//! Polygons and oriented boxes: area, point-in-polygon, convex clipping, box overlap area and IoU,
+//! disk approximations.
 
 use serde::{Deserialize, Serialize};
 
@@ -52,7 +53,9 @@ impl Polygon {
         let mut j = n.wrapping_sub(1);
         for i in 0..n {
             let (a, b) = (self.points[i], self.points[j]);
-            if (a[1] > p[1]) != (b[1] > p[1]) && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0] {
+            if (a[1] > p[1]) != (b[1] > p[1])
+                && p[0] < (b[0] - a[0]) * (p[1] - a[1]) / (b[1] - a[1]) + a[0]
+            {
                 inside = !inside;
             }
             j = i;
@@ -76,7 +79,9 @@ impl Polygon {
     /// Distance from `p` to the polygon boundary.
     pub fn boundary_distance(&self, p: P2) -> f64 {
         let n = self.points.len();
-        (0..n).map(|i| seg_dist(p, self.points[i], self.points[(i + 1) % n])).fold(f64::INFINITY, f64::min)
+        (0..n)
+            .map(|i| seg_dist(p, self.points[i], self.points[(i + 1) % n]))
+            .fold(f64::INFINITY, f64::min)
     }
 
     /// Counter-clockwise copy.
@@ -137,7 +142,8 @@ fn line_intersect(p: P2, q: P2, a: P2, b: P2) -> P2 {
 pub fn seg_dist(p: P2, a: P2, b: P2) -> f64 {
     let ab = sub(b, a);
     let l2 = ab[0] * ab[0] + ab[1] * ab[1];
-    let t = if l2 > 0.0 { ((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / l2 } else { 0.0 }.clamp(0.0, 1.0);
+    let t = if l2 > 0.0 { ((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / l2 } else { 0.0 }
+        .clamp(0.0, 1.0);
     let c = [a[0] + t * ab[0], a[1] + t * ab[1]];
     ((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)).sqrt()
 }
@@ -221,7 +227,14 @@ mod tests {
         assert!((tri.area() - 6.0).abs() < 1e-12);
         assert!(tri.contains([1.0, 1.0]) && !tri.contains([3.0, 2.0]));
         // concave L-shape
-        let l = Polygon::new(vec![[0.0, 0.0], [2.0, 0.0], [2.0, 1.0], [1.0, 1.0], [1.0, 2.0], [0.0, 2.0]]);
+        let l = Polygon::new(vec![
+            [0.0, 0.0],
+            [2.0, 0.0],
+            [2.0, 1.0],
+            [1.0, 1.0],
+            [1.0, 2.0],
+            [0.0, 2.0],
+        ]);
         assert!((l.area() - 3.0).abs() < 1e-12);
         assert!(l.contains([0.5, 1.5]) && !l.contains([1.5, 1.5]));
         assert!((sq.boundary_distance([1.0, 0.5]) - 0.5).abs() < 1e-12);
@@ -261,7 +274,10 @@ mod tests {
         for k in 0..=20 {
             let t = -2.25 + 4.5 * k as f64 / 20.0;
             let p = b.pose().apply([t, 0.0]);
-            assert!(c.iter().any(|q| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() <= r + 1e-9));
+            assert!(
+                c.iter()
+                    .any(|q| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt() <= r + 1e-9)
+            );
         }
     }
 }

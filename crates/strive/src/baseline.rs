@@ -61,7 +61,12 @@ impl Problem {
                 for k in 0..t {
                     let s = recorded[bi][i][k];
                     let o = ((bi * n + i) * t + k) * 4;
-                    others[o..o + 4].copy_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
+                    others[o..o + 4].copy_from_slice(&[
+                        s[0] as f32,
+                        s[1] as f32,
+                        s[2].cos() as f32,
+                        s[2].sin() as f32,
+                    ]);
                 }
             }
             onehot[bi * n + adversary[bi]] = 1.0;
@@ -77,11 +82,24 @@ impl Problem {
     /// `[B, T, 4]` adversary states of `controls` `[B, T, 2]`.
     fn roll(&self, controls: Tensor<3>, dt: f64, dev: &Device) -> Tensor<3> {
         let t1 = |v: &Vec<f32>| tensor(v.clone(), [self.b], dev);
-        let init = BikeTensor { x: t1(&self.init[0]), y: t1(&self.init[1]), h: t1(&self.init[2]), s: t1(&self.init[3]), k: t1(&self.init[4]) };
+        let init = BikeTensor {
+            x: t1(&self.init[0]),
+            y: t1(&self.init[1]),
+            h: t1(&self.init[2]),
+            s: t1(&self.init[3]),
+            k: t1(&self.init[4]),
+        };
         bicycle_states(&init, controls, &t1(&self.length), dt)
     }
 
-    fn loss(&self, controls: Tensor<3>, plan: &[Vec<State>], batch: &Batch, attack_cfg: &AttackConfig, dev: &Device) -> Tensor<1> {
+    fn loss(
+        &self,
+        controls: Tensor<3>,
+        plan: &[Vec<State>],
+        batch: &Batch,
+        attack_cfg: &AttackConfig,
+        dev: &Device,
+    ) -> Tensor<1> {
         let (b, n, t) = (self.b, self.n, self.t);
         let st = self.roll(controls.clone(), batch.dt, dev);
         let pos = st.clone().narrow(2, 0, 2);
@@ -94,7 +112,14 @@ impl Problem {
         let l_coll = self.collision_term(&full, batch, attack_cfg, dev) * attack_cfg.w_coll;
         let lw = tensor(batch.lw.clone(), [b, n, 2], dev);
         let maps: Vec<&MapRaster> = batch.maps.iter().map(|m| &m.raster).collect();
-        let targets = env_targets(&to_vec(full.clone()), [b, n, t], &batch.frames, &maps, &batch.lw, &batch.valid);
+        let targets = env_targets(
+            &to_vec(full.clone()),
+            [b, n, t],
+            &batch.frames,
+            &maps,
+            &batch.lw,
+            &batch.valid,
+        );
         let env = env_penalty(full.narrow(3, 0, 2), lw, &targets, dev); // [B, N]
         let l_env = (env * oh.reshape([b, n])).sum_dim(1).reshape([b]) * attack_cfg.w_env;
         let l_acc = controls.powi_scalar(2).mean_dim(2).mean_dim(1).reshape([b]) * W_ACCEL;
@@ -104,19 +129,31 @@ impl Problem {
     /// `[B]` softmin-over-time squared distance of the adversary to the planner's rollout.
     fn adversarial_term(&self, pos: Tensor<3>, plan: &[Vec<State>], dev: &Device) -> Tensor<1> {
         let (b, t) = (self.b, self.t);
-        let plan_v: Vec<f32> = plan.iter().take(b).flat_map(|p| p.iter().flat_map(|s| [s[0] as f32, s[1] as f32])).collect();
+        let plan_v: Vec<f32> = plan
+            .iter()
+            .take(b)
+            .flat_map(|p| p.iter().flat_map(|s| [s[0] as f32, s[1] as f32]))
+            .collect();
         let d2 = (pos - tensor(plan_v, [b, t, 2], dev)).powi_scalar(2).sum_dim(2).reshape([b, t]);
         let host = to_vec(d2.clone());
         let weights: Vec<f32> = host
             .chunks(t)
-            .flat_map(|row| softmin_weights(&row.iter().map(|&x| (x as f64).sqrt()).collect::<Vec<_>>()))
+            .flat_map(|row| {
+                softmin_weights(&row.iter().map(|&x| (x as f64).sqrt()).collect::<Vec<_>>())
+            })
             .map(|w| w as f32)
             .collect();
         (d2 * tensor(weights, [b, t], dev)).sum_dim(1).reshape([b])
     }
 
     /// `[B]` collisions of the adversary with the other non-ego vehicles, on 3x upsampled futures.
-    fn collision_term(&self, full: &Tensor<4>, batch: &Batch, attack_cfg: &AttackConfig, dev: &Device) -> Tensor<1> {
+    fn collision_term(
+        &self,
+        full: &Tensor<4>,
+        batch: &Batch,
+        attack_cfg: &AttackConfig,
+        dev: &Device,
+    ) -> Tensor<1> {
         let (b, n) = (self.b, self.n);
         let mut pairs = vec![0.0f32; b * n * n];
         for bi in 0..b {
@@ -127,13 +164,27 @@ impl Problem {
             }
         }
         let up = upsample_poses(full.clone());
-        let vehicles = tensor(batch.valid.chunks(n).map(|c| c.iter().sum::<f32>()).collect(), [b], dev);
+        let vehicles =
+            tensor(batch.valid.chunks(n).map(|c| c.iter().sum::<f32>()).collect(), [b], dev);
         let lw = tensor(batch.lw.clone(), [b, n, 2], dev);
-        vehicle_penalty(up.clone().narrow(3, 0, 2), up.narrow(3, 2, 2), lw, tensor(pairs, [b, n, n], dev), vehicles, attack_cfg.coll_buffer)
+        vehicle_penalty(
+            up.clone().narrow(3, 0, 2),
+            up.narrow(3, 2, 2),
+            lw,
+            tensor(pairs, [b, n, n], dev),
+            vehicles,
+            attack_cfg.coll_buffer,
+        )
     }
 
     /// The recorded futures with each scene's adversary replaced by the rollout of `controls`.
-    fn scene_states(&self, controls: &[f32], recorded: &[Vec<Vec<State>>], dt: f64, dev: &Device) -> Vec<Vec<Vec<State>>> {
+    fn scene_states(
+        &self,
+        controls: &[f32],
+        recorded: &[Vec<Vec<State>>],
+        dt: f64,
+        dev: &Device,
+    ) -> Vec<Vec<Vec<State>>> {
         let (b, t) = (self.b, self.t);
         let st = to_vec(self.roll(tensor(controls.to_vec(), [b, t, 2], dev), dt, dev));
         let mut states = recorded.to_vec();
@@ -151,13 +202,27 @@ impl Problem {
 
 /// The adversary of each scene: the attacker slot whose recorded future comes closest to the
 /// planner's initial rollout.
-fn choose_adversaries(batch: &Batch, recorded: &[Vec<Vec<State>>], plan: &[Vec<State>]) -> Vec<usize> {
+fn choose_adversaries(
+    batch: &Batch,
+    recorded: &[Vec<Vec<State>>],
+    plan: &[Vec<State>],
+) -> Vec<usize> {
     let (n, t) = (batch.n, batch.future);
     let mask = attack_mask(batch);
     (0..batch.b)
         .map(|bi| {
-            let closest = |a: usize| (0..t).map(|k| (recorded[bi][a][k][0] - plan[bi][k][0]).hypot(recorded[bi][a][k][1] - plan[bi][k][1])).fold(f64::INFINITY, f64::min);
-            (1..n).filter(|&i| mask[bi * n + i] > 0.0).min_by(|&i, &j| closest(i).total_cmp(&closest(j))).unwrap_or(1.min(n - 1))
+            let closest = |a: usize| {
+                (0..t)
+                    .map(|k| {
+                        (recorded[bi][a][k][0] - plan[bi][k][0])
+                            .hypot(recorded[bi][a][k][1] - plan[bi][k][1])
+                    })
+                    .fold(f64::INFINITY, f64::min)
+            };
+            (1..n)
+                .filter(|&i| mask[bi * n + i] > 0.0)
+                .min_by(|&i, &j| closest(i).total_cmp(&closest(j)))
+                .unwrap_or(1.min(n - 1))
         })
         .collect()
 }
@@ -179,21 +244,30 @@ struct Search<'a> {
 
 impl Search<'_> {
     fn running(&self) -> Vec<bool> {
-        (0..self.problem.b).map(|bi| self.halted[bi].is_none() && self.collision[bi].is_none()).collect()
+        (0..self.problem.b)
+            .map(|bi| self.halted[bi].is_none() && self.collision[bi].is_none())
+            .collect()
     }
 
     /// Exact gradient of the loss through the bicycle model (open-loop planners).
     fn gradient(&self, u: &[f32], dev: &Device) -> Vec<f32> {
         let (b, t) = (self.problem.b, self.problem.t);
         let ut = tensor(u.to_vec(), [b, t, 2], dev).require_grad();
-        let loss = self.problem.loss(ut.clone(), &self.plan, &self.setup.batch, self.attack_cfg, dev);
+        let loss =
+            self.problem.loss(ut.clone(), &self.plan, &self.setup.batch, self.attack_cfg, dev);
         to_vec(ut.grad(&loss.backward()).expect("controls have a gradient"))
     }
 
     /// Central differences through the closed-loop planner, re-rolled for every perturbed
     /// control. The loss is a sum over scenes and control `k` moves every scene's: each
     /// scene's own term dominates its derivative, which is what the batch shares.
-    fn fd_gradient(&self, u: &[f32], planners: &mut PlannerSet, running: &[bool], device: &Device) -> Vec<f32> {
+    fn fd_gradient(
+        &self,
+        u: &[f32],
+        planners: &mut PlannerSet,
+        running: &[bool],
+        device: &Device,
+    ) -> Vec<f32> {
         let (b, t) = (self.problem.b, self.problem.t);
         let batch = &self.setup.batch;
         let mut g = vec![0.0f32; u.len()];
@@ -212,7 +286,13 @@ impl Search<'_> {
                         plan[bi] = p;
                     }
                 }
-                values[si] = scalar(self.problem.loss(tensor(up, [b, t, 2], device), &plan, batch, self.attack_cfg, device));
+                values[si] = scalar(self.problem.loss(
+                    tensor(up, [b, t, 2], device),
+                    &plan,
+                    batch,
+                    self.attack_cfg,
+                    device,
+                ));
             }
             let d = ((values[0] - values[1]) / (2.0 * FD_STEP)) as f32;
             for bi in 0..b {
@@ -227,7 +307,12 @@ impl Search<'_> {
         let b = self.problem.b;
         let states = self.problem.scene_states(u, &self.recorded, self.setup.batch.dt, dev);
         if planners.closed_loop && iteration > 0 {
-            let futures = self.running().into_iter().enumerate().map(|(bi, r)| r.then_some(&states[bi])).collect();
+            let futures = self
+                .running()
+                .into_iter()
+                .enumerate()
+                .map(|(bi, r)| r.then_some(&states[bi]))
+                .collect();
             for (bi, r) in planners.roll(self.setup, futures).into_iter().enumerate() {
                 match r {
                     Some(Ok(p)) => self.plan[bi] = p,
@@ -247,7 +332,12 @@ impl Search<'_> {
 }
 
 /// Run the Bicycle baseline on one batch of scenes.
-pub fn bicycle_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mut dyn Progress) -> crate::Result<Vec<Scenario>> {
+pub fn bicycle_batch(
+    job: Job,
+    scenes: &[&TrafficScene],
+    seed: u64,
+    progress: &mut dyn Progress,
+) -> crate::Result<Vec<Scenario>> {
     let Job { model, cfg, attack_cfg, ds, device, .. } = job;
     let started = std::time::Instant::now();
     let dev = device.clone().autodiff();
@@ -255,17 +345,29 @@ pub fn bicycle_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &m
     let batch = &setup.batch;
     let (b, n, t) = (batch.b, batch.n, batch.future);
     let mut planners = job.planners(scenes);
-    let feas = feasible(&setup, &mut Rng::derive(seed, FEASIBILITY_KEY), attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
+    let feas = feasible(
+        &setup,
+        &mut Rng::derive(seed, FEASIBILITY_KEY),
+        attack_cfg.feasibility_samples,
+        attack_cfg.feasibility_radius,
+    );
     let recorded = batch.future_states.clone();
     let plan0 = planners.roll(&setup, (0..b).map(|bi| feas[bi].then_some(&recorded[bi])).collect());
     let mut halted: Vec<Option<Halted>> = (0..b)
         .map(|bi| match (&plan0[bi], feas[bi]) {
-            (_, false) => Some(Halted::filtered("no moving vehicle in front comes within 10 m of the ego in 20 prior samples")),
+            (_, false) => Some(Halted::filtered(
+                "no moving vehicle in front comes within 10 m of the ego in 20 prior samples",
+            )),
             (Some(Err(e)), _) => Some(Halted::failed(e.clone())),
             _ => None,
         })
         .collect();
-    let plan: Vec<Vec<State>> = (0..b).map(|bi| match &plan0[bi] { Some(Ok(p)) => p.clone(), _ => recorded[bi][0].clone() }).collect();
+    let plan: Vec<Vec<State>> = (0..b)
+        .map(|bi| match &plan0[bi] {
+            Some(Ok(p)) => p.clone(),
+            _ => recorded[bi][0].clone(),
+        })
+        .collect();
     let adversary = choose_adversaries(batch, &recorded, &plan);
     let attackers = attack_mask(batch);
     for (bi, h) in halted.iter_mut().enumerate() {
@@ -274,7 +376,18 @@ pub fn bicycle_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &m
         }
     }
     let problem = Problem::new(batch, &recorded, adversary);
-    let mut search = Search { problem, setup: &setup, attack_cfg, recorded, initial_plan: plan0, started, halted, plan, collision: vec![None; b], iters_used: vec![0; b] };
+    let mut search = Search {
+        problem,
+        setup: &setup,
+        attack_cfg,
+        recorded,
+        initial_plan: plan0,
+        started,
+        halted,
+        plan,
+        collision: vec![None; b],
+        iters_used: vec![0; b],
+    };
     let mut u = vec![0.0f32; b * t * 2];
     let mut adam = HostAdam::new(u.len(), attack_cfg.adv_lr);
     let iters = if planners.closed_loop { attack_cfg.fd_iters } else { attack_cfg.adv_iters_open };
@@ -285,8 +398,13 @@ pub fn bicycle_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &m
         if it == iters || !running.iter().any(|&a| a) {
             break;
         }
-        let mask: Vec<f32> = (0..b * t * 2).map(|k| if running[k / (t * 2)] { 1.0 } else { 0.0 }).collect();
-        let g = if planners.closed_loop { search.fd_gradient(&u, &mut planners, &running, device) } else { search.gradient(&u, &dev) };
+        let mask: Vec<f32> =
+            (0..b * t * 2).map(|k| if running[k / (t * 2)] { 1.0 } else { 0.0 }).collect();
+        let g = if planners.closed_loop {
+            search.fd_gradient(&u, &mut planners, &running, device)
+        } else {
+            search.gradient(&u, &dev)
+        };
         adam.step(&mut u, &g, &mask);
         progress.inc(1);
     }
@@ -300,12 +418,20 @@ pub fn bicycle_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &m
 
 /// Fit the traffic model to the generated scenarios (their NLL, and the solution's starting
 /// point), optimize solutions, and assemble the scenarios.
-fn finish(job: Job, scenes: &[&TrafficScene], search: &Search, states: &[Vec<Vec<State>>], progress: &mut dyn Progress) -> Vec<Scenario> {
+fn finish(
+    job: Job,
+    scenes: &[&TrafficScene],
+    search: &Search,
+    states: &[Vec<Vec<State>>],
+    progress: &mut dyn Progress,
+) -> Vec<Scenario> {
     let setup = search.setup;
     let batch = &setup.batch;
     let (b, n) = (batch.b, batch.n);
     let mut z = setup.post_mean_host.clone();
-    let rows: Vec<f32> = (0..b * n).map(|r| if search.collision[r / n].is_some() { batch.valid[r] } else { 0.0 }).collect();
+    let rows: Vec<f32> = (0..b * n)
+        .map(|r| if search.collision[r / n].is_some() { batch.valid[r] } else { 0.0 })
+        .collect();
     fit(setup, &mut z, states, &rows, &job.attack_cfg.init_fit());
     let nll = setup.prior_nll_host(&z);
     let colliding: Vec<bool> = search.collision.iter().map(|c| c.is_some()).collect();
@@ -324,7 +450,11 @@ fn finish(job: Job, scenes: &[&TrafficScene], search: &Search, states: &[Vec<Vec
                 fut_init,
                 fut_adv: search.halted[bi].is_none().then(|| states[bi].clone()),
                 fut_internal_ego: None,
-                solution: collision.map(|_| Solution { futures: &solved.states[bi], latents: &solved.z, found: solution_ok(batch, bi, &solved.states[bi]) }),
+                solution: collision.map(|_| Solution {
+                    futures: &solved.states[bi],
+                    latents: &solved.z,
+                    found: solution_ok(batch, bi, &solved.states[bi]),
+                }),
                 z_adv: collision.map(|_| z.as_slice()),
                 z_prior: &setup.prior_mean_host,
                 latent: setup.cfg.latent,

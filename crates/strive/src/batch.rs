@@ -48,12 +48,21 @@ pub struct Batch {
 
 impl Batch {
     /// Build from scenes; `ds` provides the maps.
-    pub fn new(scenes: &[&TrafficScene], ds: &TrafficDataset, cfg: &StriveConfig) -> motionkit_data::Result<Batch> {
-        let maps = scenes.iter().map(|s| ds.map(&s.map)).collect::<motionkit_data::Result<Vec<_>>>()?;
+    pub fn new(
+        scenes: &[&TrafficScene],
+        ds: &TrafficDataset,
+        cfg: &StriveConfig,
+    ) -> motionkit_data::Result<Batch> {
+        let maps =
+            scenes.iter().map(|s| ds.map(&s.map)).collect::<motionkit_data::Result<Vec<_>>>()?;
         Ok(Self::with_maps(scenes, maps, cfg))
     }
 
-    pub fn with_maps(scenes: &[&TrafficScene], maps: Vec<Arc<TrafficMap>>, cfg: &StriveConfig) -> Batch {
+    pub fn with_maps(
+        scenes: &[&TrafficScene],
+        maps: Vec<Arc<TrafficMap>>,
+        cfg: &StriveConfig,
+    ) -> Batch {
         let b = scenes.len();
         let past = scenes[0].past;
         let future = scenes[0].future;
@@ -116,7 +125,12 @@ impl Batch {
                 ps[k] = v.states[..past].iter().map(to_local).collect();
                 fs[k] = v.states[past..].iter().map(to_local).collect();
                 let last = v.states[past - 1];
-                maps[bi].raster.crop(Se2::new(last[0], last[1], last[2]), cfg.crop_extent, crop, &mut batch.crops[idx * plane..(idx + 1) * plane]);
+                maps[bi].raster.crop(
+                    Se2::new(last[0], last[1], last[2]),
+                    cfg.crop_extent,
+                    crop,
+                    &mut batch.crops[idx * plane..(idx + 1) * plane],
+                );
             }
             sl.resize(n, usize::MAX);
             batch.slots.push(sl);
@@ -143,7 +157,16 @@ impl Batch {
     pub fn init_state(&self, b: usize, i: usize) -> BikeState {
         let p = &self.past_states[b][i];
         let (a, c) = (p[self.past - 2], p[self.past - 1]);
-        let k = if self.is_valid(b, i) { BikeState::k_from_yaw(wrap_angle(c[2] - a[2]), c[3], self.length(b, i).max(1.0), self.dt) } else { 0.0 };
+        let k = if self.is_valid(b, i) {
+            BikeState::k_from_yaw(
+                wrap_angle(c[2] - a[2]),
+                c[3],
+                self.length(b, i).max(1.0),
+                self.dt,
+            )
+        } else {
+            0.0
+        };
         BikeState { x: c[0], y: c[1], h: c[2], s: c[3].max(0.0), k }
     }
 
@@ -207,7 +230,12 @@ fn local_feats(states: &[[f64; 4]], origin: [f64; 4], cfg: &StriveConfig, out: &
 
 impl Inputs {
     /// Move a batch to the device; `noise` adds N(0, std) to the normalized past features.
-    pub fn new(batch: &Batch, cfg: &StriveConfig, device: &Device, noise: Option<(&mut Rng, f64)>) -> Inputs {
+    pub fn new(
+        batch: &Batch,
+        cfg: &StriveConfig,
+        device: &Device,
+        noise: Option<(&mut Rng, f64)>,
+    ) -> Inputs {
         let (b, n) = (batch.b, batch.n);
         let (mut pf, mut ff) = (vec![], vec![]);
         let mut init = [vec![], vec![], vec![], vec![], vec![]];
@@ -229,7 +257,12 @@ impl Inputs {
                 }
                 length.push(batch.length(bi, i).max(1.0) as f32);
                 for s in &batch.future_states[bi][i] {
-                    fut.extend_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
+                    fut.extend_from_slice(&[
+                        s[0] as f32,
+                        s[1] as f32,
+                        s[2].cos() as f32,
+                        s[2].sin() as f32,
+                    ]);
                 }
             }
         }

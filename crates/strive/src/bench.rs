@@ -22,10 +22,17 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 /// Median milliseconds of one forward+backward pass (context, posterior, 12-step decoder,
 /// reconstruction and KL) on 8 scenes padded to 12 vehicles, as in the PyTorch twin.
-pub fn model_step_ms(model: &TrafficModel, cfg: &StriveConfig, ds: &TrafficDataset, device: &Device, reps: usize) -> crate::Result<f64> {
+pub fn model_step_ms(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    ds: &TrafficDataset,
+    device: &Device,
+    reps: usize,
+) -> crate::Result<f64> {
     let dev = device.clone().autodiff();
     let scenes = ds.load_split("test")?;
-    let mut picked: Vec<_> = scenes.iter().filter(|s| s.vehicles.len() >= cfg.max_agents).take(8).collect();
+    let mut picked: Vec<_> =
+        scenes.iter().filter(|s| s.vehicles.len() >= cfg.max_agents).take(8).collect();
     if picked.len() < 8 {
         picked = scenes.iter().take(8).collect();
     }
@@ -40,7 +47,8 @@ pub fn model_step_ms(model: &TrafficModel, cfg: &StriveConfig, ds: &TrafficDatas
         let p = model.prior(&ctx, &inp, cfg);
         let z = q.rsample(rng.normal_tensor([batch.b * batch.n, cfg.latent], &dev));
         let d = model.decode(&ctx, z, &inp, cfg, batch.future);
-        let loss = crate::train::recon_loss(&d, &inp, cfg) + crate::losses::masked_mean(q.kl(&p).reshape([batch.b, batch.n]), &inp.valid) * 0.004;
+        let loss = crate::train::recon_loss(&d, &inp, cfg)
+            + crate::losses::masked_mean(q.kl(&p).reshape([batch.b, batch.n]), &inp.valid) * 0.004;
         let _ = loss.backward();
         if r >= 2 {
             times.push(t.elapsed().as_secs_f64() * 1e3);

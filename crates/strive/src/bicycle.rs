@@ -72,14 +72,27 @@ impl BikeTensor {
 
 /// Roll controls `[R, T, 2]` (acceleration, steering rate) out from `init`; returns states
 /// `[R, T, 4]` = `(x, y, h, s)` after each step.
-pub fn bicycle_states(init: &BikeTensor, controls: Tensor<3>, length: &Tensor<1>, dt: f64) -> Tensor<3> {
+pub fn bicycle_states(
+    init: &BikeTensor,
+    controls: Tensor<3>,
+    length: &Tensor<1>,
+    dt: f64,
+) -> Tensor<3> {
     let [r, t, _] = controls.dims();
     let mut st = init.clone();
     let mut out = Vec::with_capacity(t);
     for i in 0..t {
         let c = controls.clone().narrow(1, i, 1).reshape([r, 2]);
-        st = st.step(c.clone().narrow(1, 0, 1).reshape([r]), c.narrow(1, 1, 1).reshape([r]), length, dt);
-        out.push(Tensor::stack::<2>(vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()], 1));
+        st = st.step(
+            c.clone().narrow(1, 0, 1).reshape([r]),
+            c.narrow(1, 1, 1).reshape([r]),
+            length,
+            dt,
+        );
+        out.push(Tensor::stack::<2>(
+            vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()],
+            1,
+        ));
     }
     Tensor::stack(out, 1)
 }
@@ -121,7 +134,10 @@ mod tests {
     #[test]
     fn tensor_rollout_matches_host() {
         let dev = cpu();
-        let init_h = [BikeState { x: 1.0, y: -2.0, h: 0.3, s: 7.0, k: 0.1 }, BikeState { x: 0.0, y: 0.0, h: -1.0, s: 0.5, k: 0.0 }];
+        let init_h = [
+            BikeState { x: 1.0, y: -2.0, h: 0.3, s: 7.0, k: 0.1 },
+            BikeState { x: 0.0, y: 0.0, h: -1.0, s: 0.5, k: 0.0 },
+        ];
         let lens = [4.5, 8.5];
         let ctrl: Vec<f64> = (0..2 * 6 * 2).map(|i| ((i * 37 % 11) as f64 - 5.0) * 0.3).collect();
         let t1 = |v: Vec<f64>| tensor(v.iter().map(|&x| x as f32).collect(), [2], &dev);
@@ -132,7 +148,12 @@ mod tests {
             s: t1(init_h.iter().map(|s| s.s).collect()),
             k: t1(init_h.iter().map(|s| s.k).collect()),
         };
-        let out = to_vec(bicycle_states(&init, tensor(ctrl.iter().map(|&x| x as f32).collect(), [2, 6, 2], &dev), &t1(lens.to_vec()), 0.5));
+        let out = to_vec(bicycle_states(
+            &init,
+            tensor(ctrl.iter().map(|&x| x as f32).collect(), [2, 6, 2], &dev),
+            &t1(lens.to_vec()),
+            0.5,
+        ));
         for r in 0..2 {
             let mut s = init_h[r];
             for t in 0..6 {

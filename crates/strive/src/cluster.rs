@@ -47,12 +47,16 @@ pub fn kmeans(points: &[[f64; 4]], k: usize, seed: u64) -> (Vec<[f64; 4]>, Vec<u
     if points.is_empty() {
         return (vec![], vec![]);
     }
-    let d2 = |a: &[f64; 4], b: &[f64; 4]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>();
+    let d2 =
+        |a: &[f64; 4], b: &[f64; 4]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>();
     let k = k.min(points.len());
     let mut rng = Rng::derive(seed, 10);
     let mut centres = vec![points[rng.int(0, points.len() as i64 - 1) as usize]];
     while centres.len() < k {
-        let w: Vec<f64> = points.iter().map(|p| centres.iter().map(|c| d2(p, c)).fold(f64::INFINITY, f64::min)).collect();
+        let w: Vec<f64> = points
+            .iter()
+            .map(|p| centres.iter().map(|c| d2(p, c)).fold(f64::INFINITY, f64::min))
+            .collect();
         let tot: f64 = w.iter().sum();
         if tot <= 0.0 {
             break;
@@ -72,14 +76,17 @@ pub fn kmeans(points: &[[f64; 4]], k: usize, seed: u64) -> (Vec<[f64; 4]>, Vec<u
     for _ in 0..100 {
         let mut changed = false;
         for (i, p) in points.iter().enumerate() {
-            let a = (0..centres.len()).min_by(|&x, &y| d2(p, &centres[x]).total_cmp(&d2(p, &centres[y]))).unwrap();
+            let a = (0..centres.len())
+                .min_by(|&x, &y| d2(p, &centres[x]).total_cmp(&d2(p, &centres[y])))
+                .unwrap();
             if a != assign[i] {
                 assign[i] = a;
                 changed = true;
             }
         }
         for (c, centre) in centres.iter_mut().enumerate() {
-            let mem: Vec<&[f64; 4]> = points.iter().zip(&assign).filter(|(_, a)| **a == c).map(|(p, _)| p).collect();
+            let mem: Vec<&[f64; 4]> =
+                points.iter().zip(&assign).filter(|(_, a)| **a == c).map(|(p, _)| p).collect();
             if !mem.is_empty() {
                 for d in 0..4 {
                     centre[d] = mem.iter().map(|p| p[d]).sum::<f64>() / mem.len() as f64;
@@ -101,7 +108,10 @@ mod tests {
     fn labels_follow_the_geometry() {
         let ego = [0.0, 0.0, 0.0, 10.0];
         // oncoming car straight ahead
-        assert_eq!(label(&collision_feature(ego, [5.0, 0.0, std::f64::consts::PI, 10.0])), "head on");
+        assert_eq!(
+            label(&collision_feature(ego, [5.0, 0.0, std::f64::consts::PI, 10.0])),
+            "head on"
+        );
         // car behind, same direction
         assert_eq!(label(&collision_feature(ego, [-5.0, 0.0, 0.0, 10.0])), "behind");
         // car ahead moving left (heading +90 deg): came from the right
@@ -113,7 +123,10 @@ mod tests {
             let (c, si) = (1f64.cos(), 1f64.sin());
             [c * s[0] - si * s[1], si * s[0] + c * s[1], s[2] + 1.0, s[3]]
         };
-        assert_eq!(label(&collision_feature(r(ego), r([5.0, 0.0, std::f64::consts::PI, 10.0]))), "head on");
+        assert_eq!(
+            label(&collision_feature(r(ego), r([5.0, 0.0, std::f64::consts::PI, 10.0]))),
+            "head on"
+        );
     }
 
     #[test]

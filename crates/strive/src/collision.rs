@@ -29,7 +29,8 @@ pub fn upsample(x: Tensor<4>, f: usize) -> Tensor<4> {
     }
     let a = x.clone().narrow(2, 0, t - 1);
     let d = x.clone().narrow(2, 1, t - 1) - a.clone();
-    let parts: Vec<Tensor<4>> = (0..f).map(|k| a.clone() + d.clone() * (k as f64 / f as f64)).collect();
+    let parts: Vec<Tensor<4>> =
+        (0..f).map(|k| a.clone() + d.clone() * (k as f64 / f as f64)).collect();
     let inter = Tensor::stack::<5>(parts, 3).reshape([b, n, (t - 1) * f, c]);
     Tensor::cat(vec![inter, x.narrow(2, t - 1, 1)], 2)
 }
@@ -49,7 +50,14 @@ fn disks(pos: Tensor<4>, dir: Tensor<4>, lw: Tensor<3>) -> Tensor<5> {
 
 /// Vehicle-vehicle penalty per scene, `[B]`. `pairs` `[B, N, N]` weights each ordered pair
 /// (0 on the diagonal and for padding); the sum is divided by `n_valid^2` per scene.
-pub fn vehicle_penalty(pos: Tensor<4>, dir: Tensor<4>, lw: Tensor<3>, pairs: Tensor<3>, n_valid: Tensor<1>, buffer: f64) -> Tensor<1> {
+pub fn vehicle_penalty(
+    pos: Tensor<4>,
+    dir: Tensor<4>,
+    lw: Tensor<3>,
+    pairs: Tensor<3>,
+    n_valid: Tensor<1>,
+    buffer: f64,
+) -> Tensor<1> {
     let [b, n, t, _] = pos.dims();
     let c = disks(pos, dir, lw.clone()); // [B, N, T, 5, 2]
     let c = c.swap_dims(1, 2).reshape([b, t, n * DISKS, 2]);
@@ -79,7 +87,14 @@ const ENV_GRID: (usize, usize) = (8, 4);
 /// Find partial environment collisions. `traj` is `[B, N, T, 4]` `(x, y, cos h, sin h)` in
 /// each scene's frame, `frames[b]` maps scene `b`'s frame to the world, `lw` `[B, N, 2]`,
 /// `valid` `[B, N]`.
-pub fn env_targets(traj: &[f32], dims: [usize; 3], frames: &[Se2], maps: &[&MapRaster], lw: &[f32], valid: &[f32]) -> EnvTargets {
+pub fn env_targets(
+    traj: &[f32],
+    dims: [usize; 3],
+    frames: &[Se2],
+    maps: &[&MapRaster],
+    lw: &[f32],
+    valid: &[f32],
+) -> EnvTargets {
     let [b, n, t] = dims;
     let mut points = vec![0.0; b * n * t * 2];
     let mut partial = vec![0.0; b * n * t];
@@ -121,7 +136,12 @@ pub fn env_targets(traj: &[f32], dims: [usize; 3], frames: &[Se2], maps: &[&MapR
 }
 
 /// Environment penalty `[B, N]` (mean over time) given host targets.
-pub fn env_penalty(pos: Tensor<4>, lw: Tensor<3>, targets: &EnvTargets, device: &Device) -> Tensor<2> {
+pub fn env_penalty(
+    pos: Tensor<4>,
+    lw: Tensor<3>,
+    targets: &EnvTargets,
+    device: &Device,
+) -> Tensor<2> {
     let [b, n, t, _] = pos.dims();
     let c = tensor(targets.points.clone(), [b, n, t, 2], device);
     let m = tensor(targets.partial.clone(), [b, n, t], device);
@@ -136,7 +156,12 @@ pub fn state_box(s: &[f64; 4], length: f64, width: f64) -> OrientedBox {
 }
 
 /// First step at which two trajectories' boxes overlap with IoU > 0.02.
-pub fn first_collision(a: &[[f64; 4]], alw: (f64, f64), b: &[[f64; 4]], blw: (f64, f64)) -> Option<usize> {
+pub fn first_collision(
+    a: &[[f64; 4]],
+    alw: (f64, f64),
+    b: &[[f64; 4]],
+    blw: (f64, f64),
+) -> Option<usize> {
     a.iter().zip(b).position(|(sa, sb)| {
         let (pa, pb) = ([sa[0], sa[1]], [sb[0], sb[1]]);
         // cheap reject: farther apart than both half-diagonals
@@ -148,7 +173,8 @@ pub fn first_collision(a: &[[f64; 4]], alw: (f64, f64), b: &[[f64; 4]], blw: (f6
     })
 }
 
-/// Whether a trajectory ever leaves the road (drivable fraction < 0.95 at some step), in world coordinates.
+/// Whether a trajectory ever leaves the road (drivable fraction < 0.95 at some step), in world
+/// coordinates.
 pub fn env_collision(traj: &[[f64; 4]], lw: (f64, f64), map: &MapRaster) -> bool {
     traj.iter().any(|s| map.drivable_fraction(&state_box(s, lw.0, lw.1), 6) < ENV_DRIVABLE)
 }
@@ -187,7 +213,8 @@ mod tests {
         let dev = cpu().autodiff();
         let (pos, dir, lw, pairs, n) = two_cars(3.0, &dev);
         let pos = pos.require_grad();
-        let loss = vehicle_penalty(pos.clone(), dir.clone(), lw.clone(), pairs.clone(), n.clone(), 0.0);
+        let loss =
+            vehicle_penalty(pos.clone(), dir.clone(), lw.clone(), pairs.clone(), n.clone(), 0.0);
         let g = to_vec(pos.grad(&loss.sum().backward()).unwrap());
         // car 0 pushed back (-x), car 1 forward (+x); no lateral component
         assert!(g[0] > 0.0 && g[4] < 0.0, "{g:?}");

@@ -96,10 +96,16 @@ impl StriveConfig {
     }
 }
 
-
 impl ModelConfig for StriveConfig {
     fn validate(&self) -> Result<(), String> {
-        let widths = [("max_agents", self.max_agents), ("crop_px", self.crop_px), ("feat", self.feat), ("hidden", self.hidden), ("latent", self.latent), ("gru", self.gru)];
+        let widths = [
+            ("max_agents", self.max_agents),
+            ("crop_px", self.crop_px),
+            ("feat", self.feat),
+            ("hidden", self.hidden),
+            ("latent", self.latent),
+            ("gru", self.gru),
+        ];
         if let Some((name, _)) = widths.iter().find(|(_, v)| *v == 0) {
             return Err(format!("{name}: expected a positive number, found 0"));
         }
@@ -107,20 +113,40 @@ impl ModelConfig for StriveConfig {
             return Err("mlp_layers: expected at least 1 layer, found 0".into());
         }
         if self.map_channels.is_empty() || self.map_channels.contains(&0) {
-            return Err(format!("map_channels: expected at least one positive channel count, found {:?}", self.map_channels));
+            return Err(format!(
+                "map_channels: expected at least one positive channel count, found {:?}",
+                self.map_channels
+            ));
         }
         if self.crop_px >> self.map_channels.len() == 0 {
-            return Err(format!("map_channels: {} stride-2 convolutions leave nothing of a {} px crop", self.map_channels.len(), self.crop_px));
+            return Err(format!(
+                "map_channels: {} stride-2 convolutions leave nothing of a {} px crop",
+                self.map_channels.len(),
+                self.crop_px
+            ));
         }
         let [x0, x1, y0, y1] = self.crop_extent;
         if !(x0 < x1 && y0 < y1) {
-            return Err(format!("crop_extent: expected [x0, x1, y0, y1] with x0 < x1 and y0 < y1, found {:?}", self.crop_extent));
+            return Err(format!(
+                "crop_extent: expected [x0, x1, y0, y1] with x0 < x1 and y0 < y1, found {:?}",
+                self.crop_extent
+            ));
         }
-        let scales = [("pos_scale", self.pos_scale), ("speed_scale", self.speed_scale), ("accel_scale", self.accel_scale), ("steer_scale", self.steer_scale)];
+        let scales = [
+            ("pos_scale", self.pos_scale),
+            ("speed_scale", self.speed_scale),
+            ("accel_scale", self.accel_scale),
+            ("steer_scale", self.steer_scale),
+        ];
         if let Some((name, v)) = scales.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(format!("{name}: expected a positive number, found {v}"));
         }
-        let weights = [("kl_weight", self.kl_weight), ("w_vehicle", self.w_vehicle), ("w_env", self.w_env), ("input_noise", self.input_noise)];
+        let weights = [
+            ("kl_weight", self.kl_weight),
+            ("w_vehicle", self.w_vehicle),
+            ("w_env", self.w_env),
+            ("input_noise", self.input_noise),
+        ];
         if let Some((name, v)) = weights.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
             return Err(format!("{name}: expected a non-negative number, found {v}"));
         }

@@ -42,7 +42,15 @@ pub struct Protocol {
 }
 
 /// Table 4.5 metrics of one traffic model.
-pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &TrafficDataset, protocol: &Protocol, device: &Device, progress: &mut dyn Progress) -> crate::Result<ModelEval> {
+pub fn eval_model(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    name: &str,
+    ds: &TrafficDataset,
+    protocol: &Protocol,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> crate::Result<ModelEval> {
     let Protocol { split, scenes: n, samples: k, seed } = protocol.clone();
     let t0 = std::time::Instant::now();
     let scenes = ds.load_split(&split)?;
@@ -57,20 +65,43 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
         let setup = Setup::new(model, cfg, batch, device);
         let batch = &setup.batch;
         let (b, nn, l) = (batch.b, batch.n, cfg.latent);
-        let std: Vec<f32> = motionkit_core::backend::to_vec((setup.prior_logvar.clone() * 0.5).exp());
+        let std: Vec<f32> =
+            motionkit_core::backend::to_vec((setup.prior_logvar.clone() * 0.5).exp());
         let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
-        let dq = model.decode(&setup.ctx, tensor(setup.post_mean_host.clone(), [b * nn, l], device), &setup.inp, cfg, batch.future);
+        let dq = model.decode(
+            &setup.ctx,
+            tensor(setup.post_mean_host.clone(), [b * nn, l], device),
+            &setup.inp,
+            cfg,
+            batch.future,
+        );
         let sq = setup.host_states(&dq);
         for bi in 0..b {
             for i in 0..nn {
                 if batch.is_valid(bi, i) {
-                    post += sq[bi][i].iter().zip(&batch.future_states[bi][i]).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).sum::<f64>() / batch.future as f64;
+                    post += sq[bi][i]
+                        .iter()
+                        .zip(&batch.future_states[bi][i])
+                        .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
+                        .sum::<f64>()
+                        / batch.future as f64;
                 }
             }
         }
         for _ in 0..k {
-            let z: Vec<f32> = setup.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect();
-            let d = model.decode(&setup.ctx, tensor(z, [b * nn, l], device), &setup.inp, cfg, batch.future);
+            let z: Vec<f32> = setup
+                .prior_mean_host
+                .iter()
+                .zip(&std)
+                .map(|(m, s)| m + s * rng.normal() as f32)
+                .collect();
+            let d = model.decode(
+                &setup.ctx,
+                tensor(z, [b * nn, l], device),
+                &setup.inp,
+                cfg,
+                batch.future,
+            );
             let st = setup.host_states(&d);
             for bi in 0..b {
                 for i in 0..nn {
@@ -78,7 +109,11 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
                         continue;
                     }
                     let gt = &batch.future_states[bi][i];
-                    let errs: Vec<f64> = st[bi][i].iter().zip(gt).map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1])).collect();
+                    let errs: Vec<f64> = st[bi][i]
+                        .iter()
+                        .zip(gt)
+                        .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
+                        .collect();
                     let a = errs.iter().sum::<f64>() / errs.len() as f64;
                     let f = *errs.last().unwrap();
                     let e = &mut best[bi * nn + i];
@@ -89,7 +124,17 @@ pub fn eval_model(model: &TrafficModel, cfg: &StriveConfig, name: &str, ds: &Tra
                     if env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster) {
                         env += 1;
                     }
-                    let hit = (0..nn).any(|j| j != i && batch.is_valid(bi, j) && first_collision(&st[bi][i], lw, &st[bi][j], (batch.length(bi, j), batch.width(bi, j))).is_some());
+                    let hit = (0..nn).any(|j| {
+                        j != i
+                            && batch.is_valid(bi, j)
+                            && first_collision(
+                                &st[bi][i],
+                                lw,
+                                &st[bi][j],
+                                (batch.length(bi, j), batch.width(bi, j)),
+                            )
+                            .is_some()
+                    });
                     veh += hit as usize;
                 }
             }

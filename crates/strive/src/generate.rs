@@ -19,8 +19,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::Result;
 use crate::attack::{Job, attack_batch};
-use crate::scenario::{Scenario, Status, scenario_path};
 use crate::cluster::{collision_feature, kmeans, label};
+use crate::scenario::{Scenario, Status, scenario_path};
 
 /// Which scenario generator.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -79,31 +79,48 @@ pub struct Selection {
 }
 
 /// Generate scenarios for the selected scenes into `out` (which must not hold any).
-pub fn generate(job: Job, selection: &Selection, out: &Path, progress: &mut dyn Progress) -> Result<Summary> {
+pub fn generate(
+    job: Job,
+    selection: &Selection,
+    out: &Path,
+    progress: &mut dyn Progress,
+) -> Result<Summary> {
     let Job { ds, spec, .. } = job;
     let Selection { split, method, scenes: n, batch, seed } = selection.clone();
     let split = split.as_str();
-    let has_scenarios = std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
+    let has_scenarios =
+        std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
     if out.join("summary.json").exists() || has_scenarios {
-        return Err(crate::Error::Invalid(format!("{}: already holds generated scenarios; choose another --out (nothing was overwritten)", out.display())));
+        return Err(crate::Error::Invalid(format!(
+            "{}: already holds generated scenarios; choose another --out (nothing was overwritten)",
+            out.display()
+        )));
     }
     let all = ds.load_split(split)?;
     let scenes = pick_scenes(&all, n, seed);
     if scenes.is_empty() {
-        return Err(crate::Error::Invalid(format!("{}: no scene with at least two vehicles", ds.split_path(split).display())));
+        return Err(crate::Error::Invalid(format!(
+            "{}: no scene with at least two vehicles",
+            ds.split_path(split).display()
+        )));
     }
     let t0 = std::time::Instant::now();
     let mut done: Vec<Scenario> = vec![];
     for (k, chunk) in scenes.chunks(batch.max(1)).enumerate() {
         let res = match method {
-            Method::Strive => attack_batch(job, chunk, seed.wrapping_add(k as u64), progress)?.scenarios,
-            Method::Bicycle => crate::baseline::bicycle_batch(job, chunk, seed.wrapping_add(k as u64), progress)?,
+            Method::Strive => {
+                attack_batch(job, chunk, seed.wrapping_add(k as u64), progress)?.scenarios
+            }
+            Method::Bicycle => {
+                crate::baseline::bicycle_batch(job, chunk, seed.wrapping_add(k as u64), progress)?
+            }
         };
         for s in res {
             let bytes = serde_json::to_vec_pretty(&s).expect("scenario serializes");
             write_atomic(&scenario_path(out, &s.id), &bytes)?;
             let map = ds.map(&s.map)?;
-            crate::render::scenario_picture(&map.raster, &s).save_png(&out.join("img").join(format!("{}.png", s.id)))?;
+            crate::render::scenario_picture(&map.raster, &s)
+                .save_png(&out.join("img").join(format!("{}.png", s.id)))?;
             done.push(s);
         }
         progress.message(&format!("{} / {} scenarios", done.len(), scenes.len()));
@@ -148,7 +165,10 @@ pub fn generate(job: Job, selection: &Selection, out: &Path, progress: &mut dyn 
         seconds_total: t0.elapsed().as_secs_f64(),
         rows,
     };
-    write_atomic(&out.join("summary.json"), &serde_json::to_vec_pretty(&summary).expect("summary serializes"))?;
+    write_atomic(
+        &out.join("summary.json"),
+        &serde_json::to_vec_pretty(&summary).expect("summary serializes"),
+    )?;
     histogram(&summary, &centres).save_png(&out.join("clusters.png"))?;
     write_atomic(&out.join("index.html"), html(&summary, &centres).as_bytes())?;
     Ok(summary)
@@ -168,7 +188,9 @@ pub fn histogram(s: &Summary, centres: &[[f64; 4]]) -> motionkit_viz::Canvas {
         .collect();
     let max = counts.iter().map(|c| c.1).max().unwrap_or(1).max(1) as f64;
     let bw = (w as f64 - 40.0) / centres.len().max(1) as f64;
-    let rect = |x0: f64, y0: f64, x1: f64, y1: f64| Polygon::new(vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]]);
+    let rect = |x0: f64, y0: f64, x1: f64, y1: f64| {
+        Polygon::new(vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    };
     for (k, (solved, total)) in counts.iter().enumerate() {
         let x0 = 20.0 + k as f64 * bw + 4.0;
         let x1 = x0 + bw - 8.0;
@@ -185,12 +207,21 @@ pub fn histogram(s: &Summary, centres: &[[f64; 4]]) -> motionkit_viz::Canvas {
         let top = c.view.px([x0, base + ht]);
         c.text(top[0] as i64, top[1] as i64 - 10, &format!("{total}"), Rgb(0, 0, 0), 1);
     }
-    c.text(8, 6, &format!("collision clusters vs {} (green: solvable, red: not)", s.planner), Rgb(0, 0, 0), 1);
+    c.text(
+        8,
+        6,
+        &format!("collision clusters vs {} (green: solvable, red: not)", s.planner),
+        Rgb(0, 0, 0),
+        1,
+    );
     c
 }
 
 fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
-    let mut page = motionkit_viz::html::Page::new(&format!("STRIVE scenarios against the {} planner", s.planner));
+    let mut page = motionkit_viz::html::Page::new(&format!(
+        "STRIVE scenarios against the {} planner",
+        s.planner
+    ));
     let n = s.rows.len();
     let coll = s.rows.iter().filter(|r| r.status == Status::Collision).count();
     let filt = s.rows.iter().filter(|r| r.status == Status::Filtered).count();
@@ -209,9 +240,24 @@ fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
         let members: Vec<&SummaryRow> = s.rows.iter().filter(|r| r.cluster == Some(c)).collect();
         let solved = members.iter().filter(|r| r.solution_found == Some(true)).count();
         let bar = "#".repeat(members.len());
-        rows.push(vec![c.to_string(), label(centre).to_string(), members.len().to_string(), solved.to_string(), bar]);
+        rows.push(vec![
+            c.to_string(),
+            label(centre).to_string(),
+            members.len().to_string(),
+            solved.to_string(),
+            bar,
+        ]);
     }
-    page.table(&["cluster".into(), "label".into(), "scenarios".into(), "solvable".into(), "histogram".into()], &rows);
+    page.table(
+        &[
+            "cluster".into(),
+            "label".into(),
+            "scenarios".into(),
+            "solvable".into(),
+            "histogram".into(),
+        ],
+        &rows,
+    );
     page.image_grid(&[("clusters.png".to_string(), "scenarios per cluster".to_string())], 640);
     page.heading(2, "Scenarios");
     let imgs: Vec<(String, String)> = s
@@ -220,8 +266,15 @@ fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
         .filter(|r| r.status != Status::Filtered)
         .map(|r| {
             let cap = match (&r.label, r.solution_found) {
-                (Some(l), Some(f)) => format!("{}: {l}, solution {}", r.id, if f { "found" } else { "not found" }),
-                _ => format!("{}: {}{}", r.id, r.status, r.reason.as_ref().map(|x| format!(" ({x})")).unwrap_or_default()),
+                (Some(l), Some(f)) => {
+                    format!("{}: {l}, solution {}", r.id, if f { "found" } else { "not found" })
+                }
+                _ => format!(
+                    "{}: {}{}",
+                    r.id,
+                    r.status,
+                    r.reason.as_ref().map(|x| format!(" ({x})")).unwrap_or_default()
+                ),
             };
             (format!("img/{}.png", r.id), cap)
         })

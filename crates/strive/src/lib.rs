@@ -37,7 +37,10 @@ pub use motionkit_base::{Error, Result};
 
 /// Load a trained traffic model and its config from a checkpoint directory. A checkpoint of
 /// another config (shapes that do not match) is a clear error naming the tensor.
-pub fn load_model(dir: &std::path::Path, device: &motionkit_core::backend::Device) -> Result<(TrafficModel, StriveConfig)> {
+pub fn load_model(
+    dir: &std::path::Path,
+    device: &motionkit_core::backend::Device,
+) -> Result<(TrafficModel, StriveConfig)> {
     let cfg: StriveConfig = motionkit_core::checkpoint::load_config(dir)?;
     let model = motionkit_core::backend::with_seed(device, 0, || cfg.init(device));
     let model = motionkit_core::checkpoint::load_weights(dir, model)?;

@@ -14,7 +14,9 @@ use crate::model::Decoded;
 pub fn collision_traj(dec: &Decoded, inp: &Inputs) -> Tensor<4> {
     let (b, n) = (inp.b, inp.n);
     let i = &inp.init;
-    let init = Tensor::stack::<2>(vec![i.x.clone(), i.y.clone(), i.h.clone().cos(), i.h.clone().sin()], 1).reshape([b, n, 1, 4]);
+    let init =
+        Tensor::stack::<2>(vec![i.x.clone(), i.y.clone(), i.h.clone().cos(), i.h.clone().sin()], 1)
+            .reshape([b, n, 1, 4]);
     let full = Tensor::cat(vec![init, dec.xycs()], 2);
     upsample_poses(full)
 }

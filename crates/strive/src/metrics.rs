@@ -71,7 +71,10 @@ pub fn local_positions(start: State, traj: &[State]) -> Vec<[f64; 2]> {
 /// Smallest mean distance (m) from `q` to any of `bank` (all in local frames, same length).
 pub fn nearest_neighbour(q: &[[f64; 2]], bank: &[Vec<[f64; 2]>]) -> f64 {
     bank.iter()
-        .map(|b| q.iter().zip(b).map(|(x, y)| (x[0] - y[0]).hypot(x[1] - y[1])).sum::<f64>() / q.len().max(1) as f64)
+        .map(|b| {
+            q.iter().zip(b).map(|(x, y)| (x[0] - y[0]).hypot(x[1] - y[1])).sum::<f64>()
+                / q.len().max(1) as f64
+        })
         .fold(f64::INFINITY, f64::min)
 }
 
@@ -83,17 +86,28 @@ mod tests {
     fn metrics_on_hand_made_trajectories() {
         let start = [0.0, 0.0, 0.0, 10.0];
         // braking 2 m/s^2 at dt 0.5: speed drops 1 m/s per frame
-        let traj: Vec<State> = (1..=4).map(|k| [k as f64 * 5.0, 0.0, 0.0, 10.0 - k as f64]).collect();
+        let traj: Vec<State> =
+            (1..=4).map(|k| [k as f64 * 5.0, 0.0, 0.0, 10.0 - k as f64]).collect();
         assert!((forward_accel(start, &traj, 0.5, None) - 2.0).abs() < 1e-12);
         assert!((forward_accel(start, &traj, 0.5, Some(1)) - 2.0).abs() < 1e-12);
         // turning at constant speed: lateral acceleration s * omega
         let turn: Vec<State> = (1..=4).map(|k| [0.0, 0.0, 0.1 * k as f64, 10.0]).collect();
         assert!((total_accel(start, &turn, 0.5, None) - 2.0).abs() < 1e-9);
-        assert!((relative_speed([0.0, 0.0, 0.0, 10.0], [0.0, 0.0, std::f64::consts::PI, 5.0]) - 15.0).abs() < 1e-9);
+        assert!(
+            (relative_speed([0.0, 0.0, 0.0, 10.0], [0.0, 0.0, std::f64::consts::PI, 5.0]) - 15.0)
+                .abs()
+                < 1e-9
+        );
         let (p, h) = match_errors(&traj, &turn, Some(0));
         assert!((p - 5.0).abs() < 1e-12 && (h - 0.1f64.to_degrees()).abs() < 1e-9);
-        let loc = local_positions([10.0, 0.0, std::f64::consts::FRAC_PI_2, 1.0], &[[10.0, 3.0, 0.0, 0.0]]);
+        let loc = local_positions(
+            [10.0, 0.0, std::f64::consts::FRAC_PI_2, 1.0],
+            &[[10.0, 3.0, 0.0, 0.0]],
+        );
         assert!((loc[0][0] - 3.0).abs() < 1e-12 && loc[0][1].abs() < 1e-12);
-        assert!((nearest_neighbour(&[[0.0, 0.0]], &[vec![[3.0, 4.0]], vec![[1.0, 0.0]]]) - 1.0).abs() < 1e-12);
+        assert!(
+            (nearest_neighbour(&[[0.0, 0.0]], &[vec![[3.0, 4.0]], vec![[1.0, 0.0]]]) - 1.0).abs()
+                < 1e-12
+        );
     }
 }

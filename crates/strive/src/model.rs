@@ -19,7 +19,9 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::dist::DiagGaussian;
-use motionkit_core::nn::{Activation, GruCell, GruCellConfig, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind};
+use motionkit_core::nn::{
+    Activation, GruCell, GruCellConfig, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind,
+};
 
 use crate::batch::Inputs;
 use crate::bicycle::BikeTensor;
@@ -32,12 +34,19 @@ impl StriveConfig {
             let mut w = vec![i];
             w.extend(std::iter::repeat_n(self.hidden, self.mlp_layers - 1));
             w.push(o);
-            MlpConfig::new(w).with_activation(Activation::Relu).with_norm(NormKind::Layer).init(device)
+            MlpConfig::new(w)
+                .with_activation(Activation::Relu)
+                .with_norm(NormKind::Layer)
+                .init(device)
         };
-        let inet = |node: usize, out: usize| InteractionNet { edge: mlp(2 * node + REL, self.hidden), update: mlp(node + self.hidden, out) };
+        let inet = |node: usize, out: usize| InteractionNet {
+            edge: mlp(2 * node + REL, self.hidden),
+            update: mlp(node + self.hidden, out),
+        };
         let ctx = 2 * self.feat + 2;
         let t = FUTURE_STEPS;
-        let dec_node = if self.autoregress { ctx + self.latent + 2 + self.gru } else { ctx + self.latent };
+        let dec_node =
+            if self.autoregress { ctx + self.latent + 2 + self.gru } else { ctx + self.latent };
         let head = match (self.autoregress, self.bicycle) {
             (true, true) => 2,
             (true, false) => 3,
@@ -48,13 +57,21 @@ impl StriveConfig {
         TrafficModel {
             past_enc: mlp(PAST_FEAT, self.feat),
             fut_enc: mlp(FUT_FEAT, self.feat),
-            map_enc: MapEncoderConfig { in_channels: 3, channels: self.map_channels.clone(), out_channels: 16, groups: 1 }.init(device),
+            map_enc: MapEncoderConfig {
+                in_channels: 3,
+                channels: self.map_channels.clone(),
+                out_channels: 16,
+                groups: 1,
+            }
+            .init(device),
             map_head: LinearConfig::new(16 * cells * cells, self.feat).init(device),
             prior: inet(ctx, 2 * self.latent),
             post: inet(ctx + self.feat, 2 * self.latent),
             dec: inet(dec_node, self.hidden),
             // zero-initialized controls: an untrained decoder keeps speed and steering
-            dec_head: LinearConfig::new(self.hidden, head).with_initializer(burn::nn::Initializer::Zeros).init(device),
+            dec_head: LinearConfig::new(self.hidden, head)
+                .with_initializer(burn::nn::Initializer::Zeros)
+                .init(device),
             gru: GruCellConfig::new(4, self.gru).init(device),
         }
     }
@@ -103,7 +120,13 @@ pub struct TrafficModel {
 
 /// Relative features `[B, N, N, REL]`: j's position (scaled), heading (cos, sin) and both
 /// speeds in i's frame. Inputs `[B, N]`.
-fn relative(x: &Tensor<2>, y: &Tensor<2>, h: &Tensor<2>, s: &Tensor<2>, cfg: &StriveConfig) -> Tensor<4> {
+fn relative(
+    x: &Tensor<2>,
+    y: &Tensor<2>,
+    h: &Tensor<2>,
+    s: &Tensor<2>,
+    cfg: &StriveConfig,
+) -> Tensor<4> {
     let [b, n] = x.dims();
     let col = |t: &Tensor<2>| t.clone().reshape([b, n, 1]);
     let row = |t: &Tensor<2>| t.clone().reshape([b, 1, n]);
@@ -161,24 +184,43 @@ impl TrafficModel {
     /// Posterior given the recorded future in `inp.fut_feat`.
     pub fn posterior(&self, ctx: &Tensor<3>, inp: &Inputs, cfg: &StriveConfig) -> DiagGaussian {
         let (b, n) = (inp.b, inp.n);
-        let f = self.fut_enc.forward(inp.fut_feat.clone().reshape([b * n, FUT_FEAT])).reshape([b, n, cfg.feat]);
-        let o = self.post.forward(Tensor::cat(vec![ctx.clone(), f], 2), self.init_rel(inp, cfg), &inp.adj);
+        let f = self
+            .fut_enc
+            .forward(inp.fut_feat.clone().reshape([b * n, FUT_FEAT]))
+            .reshape([b, n, cfg.feat]);
+        let o = self.post.forward(
+            Tensor::cat(vec![ctx.clone(), f], 2),
+            self.init_rel(inp, cfg),
+            &inp.adj,
+        );
         DiagGaussian::from_params(o.reshape([b * n, 2 * cfg.latent]))
     }
 
     /// Decode latents `z` `[B * N, latent]` into future trajectories.
-    pub fn decode(&self, ctx: &Tensor<3>, z: Tensor<2>, inp: &Inputs, cfg: &StriveConfig, steps: usize) -> Decoded {
+    pub fn decode(
+        &self,
+        ctx: &Tensor<3>,
+        z: Tensor<2>,
+        inp: &Inputs,
+        cfg: &StriveConfig,
+        steps: usize,
+    ) -> Decoded {
         let (b, n) = (inp.b, inp.n);
         let r = b * n;
         let z = z.reshape([b, n, cfg.latent]);
         let dt = inp.dt;
         if !cfg.autoregress {
             let node = Tensor::cat(vec![ctx.clone(), z], 2);
-            let o = self.dec.forward(node, self.init_rel(inp, cfg), &inp.adj).reshape([r, cfg.hidden]);
+            let o =
+                self.dec.forward(node, self.init_rel(inp, cfg), &inp.adj).reshape([r, cfg.hidden]);
             let per = if cfg.bicycle { 2 } else { 3 };
             let out = self.dec_head.forward(o).reshape([r, FUTURE_STEPS, per]).narrow(1, 0, steps);
             let states = if cfg.bicycle {
-                let scale = tensor(vec![cfg.accel_scale as f32, cfg.steer_scale as f32], [1, 1, 2], &out.device());
+                let scale = tensor(
+                    vec![cfg.accel_scale as f32, cfg.steer_scale as f32],
+                    [1, 1, 2],
+                    &out.device(),
+                );
                 crate::bicycle::bicycle_states(&inp.init, out * scale, &inp.length, dt)
             } else {
                 let mut st = inp.init.clone();
@@ -186,7 +228,10 @@ impl TrafficModel {
                 for t in 0..steps {
                     let c = out.clone().narrow(1, t, 1).reshape([r, 3]);
                     st = direct_step(&st, c, cfg, dt);
-                    v.push(Tensor::stack::<2>(vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()], 1));
+                    v.push(Tensor::stack::<2>(
+                        vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()],
+                        1,
+                    ));
                 }
                 Tensor::stack(v, 1)
             };
@@ -199,8 +244,19 @@ impl TrafficModel {
         for _ in 0..steps {
             let sh = |t: &Tensor<1>| t.clone().reshape([b, n]);
             let rel = relative(&sh(&st.x), &sh(&st.y), &sh(&st.h), &sh(&st.s), cfg);
-            let dyn_feat = Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone() / crate::bicycle::K_MAX], 1);
-            let node = Tensor::cat(vec![ctx.clone(), z.clone(), dyn_feat.reshape([b, n, 2]), g.clone().reshape([b, n, cfg.gru])], 2);
+            let dyn_feat = Tensor::stack::<2>(
+                vec![st.s.clone() / cfg.speed_scale, st.k.clone() / crate::bicycle::K_MAX],
+                1,
+            );
+            let node = Tensor::cat(
+                vec![
+                    ctx.clone(),
+                    z.clone(),
+                    dyn_feat.reshape([b, n, 2]),
+                    g.clone().reshape([b, n, cfg.gru]),
+                ],
+                2,
+            );
             let o = self.dec.forward(node, rel, &inp.adj).reshape([r, cfg.hidden]);
             let c = self.dec_head.forward(o);
             let gin;
@@ -208,13 +264,34 @@ impl TrafficModel {
                 let a = c.clone().narrow(1, 0, 1).reshape([r]) * cfg.accel_scale;
                 let u = c.clone().narrow(1, 1, 1).reshape([r]) * cfg.steer_scale;
                 st = st.step(a, u, &inp.length, dt);
-                gin = Tensor::cat(vec![c, Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone() / crate::bicycle::K_MAX], 1)], 1);
+                gin = Tensor::cat(
+                    vec![
+                        c,
+                        Tensor::stack::<2>(
+                            vec![
+                                st.s.clone() / cfg.speed_scale,
+                                st.k.clone() / crate::bicycle::K_MAX,
+                            ],
+                            1,
+                        ),
+                    ],
+                    1,
+                );
             } else {
                 st = direct_step(&st, c.clone(), cfg, dt);
-                gin = Tensor::cat(vec![c.narrow(1, 0, 2), Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone()], 1)], 1);
+                gin = Tensor::cat(
+                    vec![
+                        c.narrow(1, 0, 2),
+                        Tensor::stack::<2>(vec![st.s.clone() / cfg.speed_scale, st.k.clone()], 1),
+                    ],
+                    1,
+                );
             }
             g = self.gru.forward(gin, g);
-            out.push(Tensor::stack::<2>(vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()], 1));
+            out.push(Tensor::stack::<2>(
+                vec![st.x.clone(), st.y.clone(), st.h.clone(), st.s.clone()],
+                1,
+            ));
         }
         Decoded { states: Tensor::stack::<3>(out, 1).reshape([b, n, steps, 4]) }
     }

@@ -47,21 +47,45 @@ pub fn view_around(scene: &TrafficScene, half: f64, px: usize) -> View {
 
 /// Draw the map, every vehicle's past (grey) and boxes at the last past frame, then each
 /// future set. `attacker` is highlighted in every set.
-pub fn scenario(map: &MapRaster, scene: &TrafficScene, sets: &[FutureSet], attacker: Option<usize>, title: &str, view: View) -> Canvas {
+pub fn scenario(
+    map: &MapRaster,
+    scene: &TrafficScene,
+    sets: &[FutureSet],
+    attacker: Option<usize>,
+    title: &str,
+    view: View,
+) -> Canvas {
     let mut c = Canvas::new(view, Rgb(70, 95, 70));
     paint_map(&mut c, map);
-    let bx = |s: &[f64; 4], i: usize| OrientedBox::new([s[0], s[1]], s[2], scene.vehicles[i].length, scene.vehicles[i].width);
+    let bx = |s: &[f64; 4], i: usize| {
+        OrientedBox::new([s[0], s[1]], s[2], scene.vehicles[i].length, scene.vehicles[i].width)
+    };
     for (i, v) in scene.vehicles.iter().enumerate() {
         let past: Vec<P2> = v.states[..scene.past].iter().map(|s| [s[0], s[1]]).collect();
         c.polyline(&past, Rgb(40, 40, 40), 2.0, 0.8);
-        let fill = if i == scene.ego { EGO } else if Some(i) == attacker { ATTACKER } else { Rgb(60, 110, 220) };
+        let fill = if i == scene.ego {
+            EGO
+        } else if Some(i) == attacker {
+            ATTACKER
+        } else {
+            Rgb(60, 110, 220)
+        };
         c.oriented_box(&bx(&v.states[scene.past - 1], i), fill, 0.6, Rgb(20, 20, 20));
     }
     for set in sets {
         for (i, f) in set.futures.iter().enumerate() {
-            let mut pts: Vec<P2> = vec![[scene.vehicles[i].states[scene.past - 1][0], scene.vehicles[i].states[scene.past - 1][1]]];
+            let mut pts: Vec<P2> = vec![[
+                scene.vehicles[i].states[scene.past - 1][0],
+                scene.vehicles[i].states[scene.past - 1][1],
+            ]];
             pts.extend(f.iter().map(|s| [s[0], s[1]]));
-            let (col, w) = if i == scene.ego { (EGO, 3.0) } else if Some(i) == attacker { (ATTACKER, 3.0) } else { (set.color, 2.0) };
+            let (col, w) = if i == scene.ego {
+                (EGO, 3.0)
+            } else if Some(i) == attacker {
+                (ATTACKER, 3.0)
+            } else {
+                (set.color, 2.0)
+            };
             c.polyline(&pts, col, w, 0.9);
             if let Some(t) = set.box_at
                 && let Some(s) = f.get(t)
@@ -89,13 +113,25 @@ pub struct PanelBase<'a> {
 
 /// One panel: the map, every vehicle's past (grey) and `future` (ego red, attacker orange,
 /// others blue), boxes at the last past frame and, if given, at future frame `box_at`.
-pub fn panel(base: &PanelBase, future: &[Vec<[f64; 4]>], attacker: Option<usize>, box_at: Option<usize>, title: &str) -> Canvas {
+pub fn panel(
+    base: &PanelBase,
+    future: &[Vec<[f64; 4]>],
+    attacker: Option<usize>,
+    box_at: Option<usize>,
+    title: &str,
+) -> Canvas {
     let PanelBase { map, past, lw, view } = *base;
     let mut c = Canvas::new(view, Rgb(70, 95, 70));
     paint_map(&mut c, map);
     let bx = |s: &[f64; 4], i: usize| OrientedBox::new([s[0], s[1]], s[2], lw[i][0], lw[i][1]);
     for (i, p) in past.iter().enumerate() {
-        let col = if i == 0 { EGO } else if Some(i) == attacker { ATTACKER } else { Rgb(60, 110, 220) };
+        let col = if i == 0 {
+            EGO
+        } else if Some(i) == attacker {
+            ATTACKER
+        } else {
+            Rgb(60, 110, 220)
+        };
         let pts: Vec<P2> = p.iter().map(|s| [s[0], s[1]]).collect();
         c.polyline(&pts, Rgb(40, 40, 40), 2.0, 0.8);
         if let Some(f) = future.get(i) {
@@ -148,7 +184,8 @@ pub fn scenario_picture(map: &MapRaster, s: &crate::scenario::Scenario) -> Canva
         panels.push(panel(&base, adv, s.attack_agt, s.attack_t, &title));
     }
     if let Some(sol) = &s.fut_sol {
-        let title = if s.solution_found == Some(true) { "solution" } else { "solution: none found" };
+        let title =
+            if s.solution_found == Some(true) { "solution" } else { "solution: none found" };
         panels.push(panel(&base, sol, s.attack_agt, s.attack_t, title));
     }
     hstack(&panels)

@@ -4,16 +4,25 @@
 use crate::evaluate::ModelEval;
 
 /// Thesis Table 4.5 (nuScenes cars and trucks): ADE, FDE, env coll %, veh coll %.
-pub const THESIS_45: [(&str, f64, f64, f64, f64); 4] =
-    [("Full", 1.74, 3.54, 10.6, 5.6), ("No Bicycle", 1.72, 3.45, 7.2, 3.7), ("No L_env", 1.91, 3.92, 13.2, 5.0), ("No Autoregress", 3.68, 8.00, 16.2, 5.4)];
+pub const THESIS_45: [(&str, f64, f64, f64, f64); 4] = [
+    ("Full", 1.74, 3.54, 10.6, 5.6),
+    ("No Bicycle", 1.72, 3.45, 7.2, 3.7),
+    ("No L_env", 1.91, 3.92, 13.2, 5.0),
+    ("No Autoregress", 3.68, 8.00, 16.2, 5.4),
+];
 
 fn thesis_45_for(name: &str) -> Option<(f64, f64, f64, f64)> {
     let key = name.to_lowercase().replace(['-', '_', ' '], "");
-    THESIS_45.iter().find(|r| r.0.to_lowercase().replace(['-', '_', ' '], "") == key).map(|r| (r.1, r.2, r.3, r.4))
+    THESIS_45
+        .iter()
+        .find(|r| r.0.to_lowercase().replace(['-', '_', ' '], "") == key)
+        .map(|r| (r.1, r.2, r.3, r.4))
 }
 
 pub fn table45_md(rows: &[ModelEval]) -> String {
-    let mut s = String::from("| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | posterior ADE (m) | agents |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from(
+        "| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | posterior ADE (m) | agents |\n|---|---|---|---|---|---|---|\n",
+    );
     for r in rows {
         let t = thesis_45_for(&r.model);
         let f = |v: f64, tv: Option<f64>| match tv {
@@ -40,10 +49,12 @@ use std::path::Path;
 use motionkit_data::traffic::TrafficDataset;
 use serde::{Deserialize, Serialize};
 
-use crate::scenario::{Scenario, Status};
 use crate::collision::{env_collision, first_collision};
 use crate::generate::{Method, Summary};
-use crate::metrics::{forward_accel, local_positions, match_errors, nearest_neighbour, relative_speed, total_accel};
+use crate::metrics::{
+    forward_accel, local_positions, match_errors, nearest_neighbour, relative_speed, total_accel,
+};
+use crate::scenario::{Scenario, Status};
 
 /// A generated run: its summary and scenarios.
 pub struct Run {
@@ -56,12 +67,16 @@ impl Run {
     pub fn load(dir: &Path) -> crate::Result<Run> {
         let sp = dir.join("summary.json");
         let text = std::fs::read_to_string(&sp).map_err(|e| crate::Error::io(&sp, "read", e))?;
-        let summary: Summary = serde_json::from_str(&text).map_err(|e| crate::Error::Invalid(format!("{}: not an attack summary: {e}", sp.display())))?;
+        let summary: Summary = serde_json::from_str(&text).map_err(|e| {
+            crate::Error::Invalid(format!("{}: not an attack summary: {e}", sp.display()))
+        })?;
         let mut scenarios = vec![];
         for r in &summary.rows {
             let p = crate::scenario::scenario_path(dir, &r.id);
             let t = std::fs::read_to_string(&p).map_err(|e| crate::Error::io(&p, "read", e))?;
-            scenarios.push(serde_json::from_str(&t).map_err(|e| crate::Error::Invalid(format!("{}: not a scenario: {e}", p.display())))?);
+            scenarios.push(serde_json::from_str(&t).map_err(|e| {
+                crate::Error::Invalid(format!("{}: not a scenario: {e}", p.display()))
+            })?);
         }
         Ok(Run { dir: dir.to_path_buf(), summary, scenarios })
     }
@@ -116,7 +131,12 @@ pub fn table41(run: &Run) -> Vec<Row41> {
         for s in &opt {
             let ego = &s.fut_init[0];
             let elw = (s.lw[0][0], s.lw[0][1]);
-            let hit = (1..s.n).filter_map(|i| first_collision(ego, elw, &s.fut_init[i], (s.lw[i][0], s.lw[i][1])).map(|t| (i, t))).min_by_key(|x| x.1);
+            let hit = (1..s.n)
+                .filter_map(|i| {
+                    first_collision(ego, elw, &s.fut_init[i], (s.lw[i][0], s.lw[i][1]))
+                        .map(|t| (i, t))
+                })
+                .min_by_key(|x| x.1);
             acc.push(forward_accel(last(&s.past[0]), ego, s.dt, hit.map(|h| h.1)));
             if let Some((i, t)) = hit {
                 c += 1;
@@ -140,7 +160,10 @@ pub fn table41(run: &Run) -> Vec<Row41> {
         scenarios: "challenging".into(),
         n: opt.len(),
         collision_rate: (!opt.is_empty()).then(|| coll.len() as f64 / opt.len() as f64),
-        solution_rate: (!coll.is_empty()).then(|| coll.iter().filter(|s| s.solution_found == Some(true)).count() as f64 / coll.len() as f64),
+        solution_rate: (!coll.is_empty()).then(|| {
+            coll.iter().filter(|s| s.solution_found == Some(true)).count() as f64
+                / coll.len() as f64
+        }),
         accel: mean(&accel),
         coll_vel: mean(&cv),
         match_pos_err: mean(&pos_err),
@@ -175,7 +198,12 @@ pub fn trajectory_bank(ds: &TrafficDataset, limit: usize) -> crate::Result<Vec<V
 }
 
 /// Table 4.2: adversary plausibility for Bicycle and STRIVE on the scenes where both collided.
-pub fn table42(bicycle: &Run, strive: &Run, ds: &TrafficDataset, bank: &[Vec<[f64; 2]>]) -> crate::Result<Vec<Row42>> {
+pub fn table42(
+    bicycle: &Run,
+    strive: &Run,
+    ds: &TrafficDataset,
+    bank: &[Vec<[f64; 2]>],
+) -> crate::Result<Vec<Row42>> {
     let both: Vec<&String> = bicycle
         .scenarios
         .iter()
@@ -193,21 +221,37 @@ pub fn table42(bicycle: &Run, strive: &Run, ds: &TrafficDataset, bank: &[Vec<[f6
             let start = last(&s.past[a]);
             acc.push(total_accel(start, adv, s.dt, Some(t)));
             let map = ds.map(&s.map)?;
-            env.push(if env_collision(&adv[..t.saturating_sub(0)], (s.lw[a][0], s.lw[a][1]), &map.raster) { 1.0 } else { 0.0 });
+            env.push(
+                if env_collision(&adv[..t.saturating_sub(0)], (s.lw[a][0], s.lw[a][1]), &map.raster)
+                {
+                    1.0
+                } else {
+                    0.0
+                },
+            );
             nn.push(nearest_neighbour(&local_positions(start, adv), bank));
             if let Some(x) = s.nll_attacker {
                 nll.push(x);
             }
             sol.push(if s.solution_found == Some(true) { 1.0 } else { 0.0 });
         }
-        rows.push(Row42 { method: name.into(), n: both.len(), accel: mean(&acc), env_coll: mean(&env), nn_dist: mean(&nn), nll: mean(&nll), solution_rate: mean(&sol) });
+        rows.push(Row42 {
+            method: name.into(),
+            n: both.len(),
+            accel: mean(&acc),
+            env_coll: mean(&env),
+            nn_dist: mean(&nn),
+            nll: mean(&nll),
+            solution_rate: mean(&sol),
+        });
     }
     Ok(rows)
 }
 
 /// One row of the thesis's Table 4.1: (planner, scenarios, collision %, solution %, accel,
 /// coll vel, pos err, ang err).
-pub type ThesisRow41 = (&'static str, &'static str, f64, Option<f64>, f64, f64, Option<f64>, Option<f64>);
+pub type ThesisRow41 =
+    (&'static str, &'static str, f64, Option<f64>, f64, f64, Option<f64>, Option<f64>);
 
 /// Thesis Table 4.1.
 pub const THESIS_41: [ThesisRow41; 3] = [
@@ -216,7 +260,8 @@ pub const THESIS_41: [ThesisRow41; 3] = [
     ("rule", "challenging", 27.4, Some(86.8), 1.91, 9.65, Some(1.23), Some(3.79)),
 ];
 /// Thesis Table 4.2: (method, accel, env coll %, nn dist, nll, solution %).
-pub const THESIS_42: [(&str, f64, f64, f64, f64, f64); 2] = [("bicycle", 2.00, 16.5, 0.97, 962.9, 73.4), ("strive", 0.98, 10.8, 0.72, 323.4, 83.5)];
+pub const THESIS_42: [(&str, f64, f64, f64, f64, f64); 2] =
+    [("bicycle", 2.00, 16.5, 0.97, 962.9, 73.4), ("strive", 0.98, 10.8, 0.72, 323.4, 83.5)];
 
 fn cell(v: Option<f64>, scale: f64, digits: usize, thesis: Option<f64>) -> String {
     let ours = v.map(|x| format!("{:.*}", digits, x * scale)).unwrap_or_else(|| "-".into());
@@ -227,7 +272,9 @@ fn cell(v: Option<f64>, scale: f64, digits: usize, thesis: Option<f64>) -> Strin
 }
 
 pub fn table41_md(rows: &[Row41]) -> String {
-    let mut s = String::from("| Planner | Scenarios | n | Collision (%) | Solution (%) | Accel (m/s^2) | Coll Vel (m/s) | Match Pos (m) | Match Ang (deg) |\n|---|---|---|---|---|---|---|---|---|\n");
+    let mut s = String::from(
+        "| Planner | Scenarios | n | Collision (%) | Solution (%) | Accel (m/s^2) | Coll Vel (m/s) | Match Pos (m) | Match Ang (deg) |\n|---|---|---|---|---|---|---|---|---|\n",
+    );
     for r in rows {
         let t = THESIS_41.iter().find(|t| t.0 == r.planner && t.1 == r.scenarios);
         s.push_str(&format!(
@@ -248,7 +295,9 @@ pub fn table41_md(rows: &[Row41]) -> String {
 }
 
 pub fn table42_md(rows: &[Row42]) -> String {
-    let mut s = String::from("| Method | n | Accel (m/s^2) | Env Coll (%) | NN Dist (m) | NLL | Solution (%) |\n|---|---|---|---|---|---|---|\n");
+    let mut s = String::from(
+        "| Method | n | Accel (m/s^2) | Env Coll (%) | NN Dist (m) | NLL | Solution (%) |\n|---|---|---|---|---|---|---|\n",
+    );
     for r in rows {
         let t = THESIS_42.iter().find(|t| t.0 == r.method);
         s.push_str(&format!(

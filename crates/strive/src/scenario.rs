@@ -146,12 +146,23 @@ pub struct SceneResult<'a> {
 
 impl Scenario {
     /// Assemble the scenario of slot `b` of an optimization batch of `scene`s.
-    pub fn assemble(scene: &TrafficScene, batch: &Batch, b: usize, planner: String, result: SceneResult) -> Scenario {
-        let slots: Vec<usize> = batch.slots[b].iter().copied().filter(|&s| s != usize::MAX).collect();
+    pub fn assemble(
+        scene: &TrafficScene,
+        batch: &Batch,
+        b: usize,
+        planner: String,
+        result: SceneResult,
+    ) -> Scenario {
+        let slots: Vec<usize> =
+            batch.slots[b].iter().copied().filter(|&s| s != usize::MAX).collect();
         let count = slots.len();
-        let world = |futures: &[Vec<State>]| -> Vec<Vec<State>> { (0..count).map(|i| batch.to_world(b, &futures[i])).collect() };
+        let world = |futures: &[Vec<State>]| -> Vec<Vec<State>> {
+            (0..count).map(|i| batch.to_world(b, &futures[i])).collect()
+        };
         let (n, l) = (batch.n, result.latent);
-        let rows = |z: &[f32]| -> Vec<Vec<f32>> { (0..count).map(|i| z[(b * n + i) * l..(b * n + i + 1) * l].to_vec()).collect() };
+        let rows = |z: &[f32]| -> Vec<Vec<f32>> {
+            (0..count).map(|i| z[(b * n + i) * l..(b * n + i + 1) * l].to_vec()).collect()
+        };
         let (status, reason) = match (result.halted, result.collision) {
             (Some(h), _) => (h.status, Some(h.reason.clone())),
             (None, Some(_)) => (Status::Collision, None),

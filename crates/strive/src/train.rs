@@ -22,7 +22,17 @@ use crate::model::{Decoded, TrafficModel};
 
 /// The runner's options with the traffic model's defaults.
 pub fn default_options() -> RunOptions {
-    RunOptions { steps: 20_000, batch: 8, lr: 3e-4, clip_norm: Some(5.0), seed: 0, val_every: 200, ckpt_every: 200, ema: None, max_seconds: 0.0 }
+    RunOptions {
+        steps: 20_000,
+        batch: 8,
+        lr: 3e-4,
+        clip_norm: Some(5.0),
+        seed: 0,
+        val_every: 200,
+        ckpt_every: 200,
+        ema: None,
+        max_seconds: 0.0,
+    }
 }
 
 /// Loss parts of one batch.
@@ -41,14 +51,25 @@ pub fn recon_loss(dec: &Decoded, inp: &Inputs, cfg: &StriveConfig) -> Tensor<1> 
     let pred = dec.xycs();
     let t = pred.dims()[2];
     let dev = pred.device();
-    let scale = tensor(vec![(1.0 / cfg.pos_scale) as f32, (1.0 / cfg.pos_scale) as f32, 1.0, 1.0], [1, 1, 1, 4], &dev);
+    let scale = tensor(
+        vec![(1.0 / cfg.pos_scale) as f32, (1.0 / cfg.pos_scale) as f32, 1.0, 1.0],
+        [1, 1, 1, 4],
+        &dev,
+    );
     let d = (pred - inp.future.clone().narrow(2, 0, t)) * scale;
     let per = d.powi_scalar(2).sum_dim(3).sum_dim(2).reshape([b, n]) * 0.5;
     masked_mean(per, &inp.valid)
 }
 
 /// The full training loss of a batch at `step`.
-pub fn batch_loss(model: &TrafficModel, cfg: &StriveConfig, batch: &Batch, inp: &Inputs, rng: &mut Rng, step: usize) -> (Tensor<1>, LossParts) {
+pub fn batch_loss(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    batch: &Batch,
+    inp: &Inputs,
+    rng: &mut Rng,
+    step: usize,
+) -> (Tensor<1>, LossParts) {
     let dev = inp.valid.device();
     let r = inp.b * inp.n;
     let ctx = model.context(inp);
@@ -62,10 +83,19 @@ pub fn batch_loss(model: &TrafficModel, cfg: &StriveConfig, batch: &Batch, inp: 
     let dp = model.decode(&ctx, zp, inp, cfg, batch.future);
     let traj = collision_traj(&dp, inp);
     let veh = vehicle_loss(&traj, inp, 0.0);
-    let env = if cfg.env_loss { masked_mean(env_loss(&traj, inp, batch), &inp.valid) } else { veh.zeros_like() };
-    let anneal = if cfg.kl_anneal == 0 { 1.0 } else { (step as f64 / cfg.kl_anneal as f64).min(1.0) };
-    let total = recon.clone() + kl.clone() * (cfg.kl_weight * anneal) + veh.clone() * cfg.w_vehicle + env.clone() * cfg.w_env;
-    let parts = LossParts { recon: scalar(recon), kl: scalar(kl), vehicle: scalar(veh), env: scalar(env) };
+    let env = if cfg.env_loss {
+        masked_mean(env_loss(&traj, inp, batch), &inp.valid)
+    } else {
+        veh.zeros_like()
+    };
+    let anneal =
+        if cfg.kl_anneal == 0 { 1.0 } else { (step as f64 / cfg.kl_anneal as f64).min(1.0) };
+    let total = recon.clone()
+        + kl.clone() * (cfg.kl_weight * anneal)
+        + veh.clone() * cfg.w_vehicle
+        + env.clone() * cfg.w_env;
+    let parts =
+        LossParts { recon: scalar(recon), kl: scalar(kl), vehicle: scalar(veh), env: scalar(env) };
     (total, parts)
 }
 
@@ -89,7 +119,9 @@ impl TrainTask for TrafficTask<'_> {
     }
     fn batch_loss(&self, model: &TrafficModel, step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
         let cfg = self.config;
-        let picks: Vec<&TrafficScene> = (0..self.batch).map(|_| &self.scenes[rng.int(0, self.scenes.len() as i64 - 1) as usize]).collect();
+        let picks: Vec<&TrafficScene> = (0..self.batch)
+            .map(|_| &self.scenes[rng.int(0, self.scenes.len() as i64 - 1) as usize])
+            .collect();
         let batch = Batch::new(&picks, self.dataset, cfg)?;
         let inp = Inputs::new(&batch, cfg, &self.autodiff, Some((&mut *rng, cfg.input_noise)));
         Ok(batch_loss(model, cfg, &batch, &inp, rng, step).0)
@@ -124,13 +156,24 @@ fn check_windows(data: &Path, scenes: &[TrafficScene]) -> Result<()> {
         None => Ok(()),
         Some(s) => Err(crate::Error::invalid(
             data.display(),
-            format!("scene `{}` has past/future {}/{}, the traffic model needs {PAST_STEPS}/{FUTURE_STEPS} (2 s past, 6 s future at 2 Hz)", s.id, s.past, s.future),
+            format!(
+                "scene `{}` has past/future {}/{}, the traffic model needs {PAST_STEPS}/{FUTURE_STEPS} (2 s past, 6 s future at 2 Hz)",
+                s.id, s.past, s.future
+            ),
         )),
     }
 }
 
 /// Train (or with `resume` continue) the traffic model on `data` into `out`.
-pub fn train(data: &Path, cfg: StriveConfig, options: RunOptions, out: &Path, resume: bool, device: &Device, progress: &mut dyn Progress) -> Result<TrainReport<RunOptions>> {
+pub fn train(
+    data: &Path,
+    cfg: StriveConfig,
+    options: RunOptions,
+    out: &Path,
+    resume: bool,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<TrainReport<RunOptions>> {
     let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
     let cfg = run.saved_config()?.unwrap_or(cfg);
     let opts = run.options().clone();
@@ -138,14 +181,26 @@ pub fn train(data: &Path, cfg: StriveConfig, options: RunOptions, out: &Path, re
     let train_scenes = ds.load_split("train")?;
     let val_scenes = ds.load_split("val")?;
     if train_scenes.is_empty() {
-        return Err(crate::Error::invalid(ds.split_path("train").display(), "the train split has no scenes"));
+        return Err(crate::Error::invalid(
+            ds.split_path("train").display(),
+            "the train split has no scenes",
+        ));
     }
     check_windows(data, &train_scenes)?;
     check_windows(data, &val_scenes)?;
     let val: Vec<&TrafficScene> = val_scenes.iter().take(VALIDATION_SCENES).collect();
-    let validation = val.chunks(opts.batch.max(1)).map(|c| Batch::new(c, &ds, &cfg)).collect::<Result<_>>()?;
+    let validation =
+        val.chunks(opts.batch.max(1)).map(|c| Batch::new(c, &ds, &cfg)).collect::<Result<_>>()?;
     let autodiff = device.clone().autodiff();
-    let task = TrafficTask { config: &cfg, dataset: &ds, scenes: &train_scenes, batch: opts.batch, autodiff: autodiff.clone(), device: device.clone(), validation };
+    let task = TrafficTask {
+        config: &cfg,
+        dataset: &ds,
+        scenes: &train_scenes,
+        batch: opts.batch,
+        autodiff: autodiff.clone(),
+        device: device.clone(),
+        validation,
+    };
     let model = with_seed(&autodiff, opts.seed, || cfg.init(&autodiff));
     run.train(&task, &cfg, model, progress)
 }

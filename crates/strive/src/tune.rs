@@ -7,12 +7,14 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use crate::scenario::Scenario;
 use crate::collision::first_collision;
 use crate::metrics::{forward_accel, relative_speed};
 use crate::planner::mode::{ModeSwitch, mode_features};
 use crate::planner::rule::{RuleConfig, RuleParams, RulePlanner};
-use crate::planner::{Episode, EpisodeStart, Observation, Planner, PlannerError, State, VehicleTrack};
+use crate::planner::{
+    Episode, EpisodeStart, Observation, Planner, PlannerError, State, VehicleTrack,
+};
+use crate::scenario::Scenario;
 
 /// A scenario the planner is rolled out in: the other vehicles' futures are fixed (recorded
 /// for regular scenes, adversarial for generated ones).
@@ -26,10 +28,24 @@ pub struct TuneCase {
 
 impl TuneCase {
     pub fn from_scene(s: &TrafficScene, ds: &TrafficDataset) -> crate::Result<TuneCase> {
-        let others = s.vehicles.iter().enumerate().filter(|(i, _)| *i != s.ego).map(|(_, v)| VehicleTrack { id: v.id.clone(), lw: (v.length, v.width), states: v.states.clone() }).collect();
+        let others = s
+            .vehicles
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| *i != s.ego)
+            .map(|(_, v)| VehicleTrack {
+                id: v.id.clone(),
+                lw: (v.length, v.width),
+                states: v.states.clone(),
+            })
+            .collect();
         Ok(TuneCase {
             id: s.id.clone(),
-            episode: Arc::new(Episode { start: EpisodeStart::for_scene(s, ds.map(&s.map)?, &ds.dir.join("maps")), others, past: s.past }),
+            episode: Arc::new(Episode {
+                start: EpisodeStart::for_scene(s, ds.map(&s.map)?, &ds.dir.join("maps")),
+                others,
+                past: s.past,
+            }),
             collision_time: None,
         })
     }
@@ -38,7 +54,13 @@ impl TuneCase {
     pub fn from_scenario(s: &Scenario, ds: &TrafficDataset) -> crate::Result<Option<TuneCase>> {
         let (Some(adv), Some(t)) = (&s.fut_adv, s.attack_t) else { return Ok(None) };
         let map = ds.map(&s.map)?;
-        let others = (1..s.n).map(|i| VehicleTrack { id: s.vehicle_ids[i].clone(), lw: (s.lw[i][0], s.lw[i][1]), states: s.past[i].iter().chain(&adv[i]).copied().collect() }).collect();
+        let others = (1..s.n)
+            .map(|i| VehicleTrack {
+                id: s.vehicle_ids[i].clone(),
+                lw: (s.lw[i][0], s.lw[i][1]),
+                states: s.past[i].iter().chain(&adv[i]).copied().collect(),
+            })
+            .collect();
         Ok(Some(TuneCase {
             id: s.id.clone(),
             episode: Arc::new(Episode {
@@ -82,8 +104,16 @@ pub fn drive_case(cfg: &RuleConfig, case: &TuneCase) -> Result<Outcome, PlannerE
         .min_by_key(|x| x.0);
     let start = *ep.start.ego_past.last().unwrap();
     Ok(match hit {
-        Some((t, o)) => Outcome { collided: true, coll_vel: relative_speed(traj[t], o.states[ep.past + t]), accel: forward_accel(start, &traj, ep.start.dt, Some(t)) },
-        None => Outcome { collided: false, coll_vel: 0.0, accel: forward_accel(start, &traj, ep.start.dt, None) },
+        Some((t, o)) => Outcome {
+            collided: true,
+            coll_vel: relative_speed(traj[t], o.states[ep.past + t]),
+            accel: forward_accel(start, &traj, ep.start.dt, Some(t)),
+        },
+        None => Outcome {
+            collided: false,
+            coll_vel: 0.0,
+            accel: forward_accel(start, &traj, ep.start.dt, None),
+        },
     })
 }
 
@@ -102,7 +132,11 @@ pub fn stats(outs: &[Outcome]) -> Stats {
     Stats {
         n: outs.len(),
         collision: c.len() as f64 / n,
-        coll_vel: if c.is_empty() { 0.0 } else { c.iter().map(|o| o.coll_vel).sum::<f64>() / c.len() as f64 },
+        coll_vel: if c.is_empty() {
+            0.0
+        } else {
+            c.iter().map(|o| o.coll_vel).sum::<f64>() / c.len() as f64
+        },
         accel: outs.iter().map(|o| o.accel).sum::<f64>() / n,
     }
 }
@@ -115,7 +149,9 @@ pub fn evaluate(cfg: &RuleConfig, cases: &[TuneCase]) -> Vec<Outcome> {
         .map(|c| {
             let mut cc = cfg.clone();
             if let ModeSwitch::Oracle { .. } = cc.switch {
-                cc.switch = ModeSwitch::Oracle { from_time: c.collision_time.map(|t| t - 2.0).unwrap_or(f64::INFINITY) };
+                cc.switch = ModeSwitch::Oracle {
+                    from_time: c.collision_time.map(|t| t - 2.0).unwrap_or(f64::INFINITY),
+                };
             }
             drive_case(&cc, c).unwrap_or(Outcome { collided: true, coll_vel: 0.0, accel: 0.0 })
         })
@@ -140,12 +176,21 @@ pub fn grid() -> Vec<RuleParams> {
 }
 
 /// Grid search: the setting with the lowest collision rate over `cases` (ties: the first).
-pub fn search(base: &RuleConfig, cases: &[TuneCase], progress: &mut dyn motionkit_core::progress::Progress) -> (RuleParams, f64) {
+pub fn search(
+    base: &RuleConfig,
+    cases: &[TuneCase],
+    progress: &mut dyn motionkit_core::progress::Progress,
+) -> (RuleParams, f64) {
     let g = grid();
     progress.start("grid search", g.len() as u64);
     let mut best = (g[0].clone(), f64::INFINITY);
     for p in g {
-        let cfg = RuleConfig { regular: p.clone(), accident: None, switch: ModeSwitch::Off, ..base.clone() };
+        let cfg = RuleConfig {
+            regular: p.clone(),
+            accident: None,
+            switch: ModeSwitch::Off,
+            ..base.clone()
+        };
         let s = stats(&evaluate(&cfg, cases));
         if s.collision < best.1 - 1e-12 {
             best = (p, s.collision);
@@ -184,7 +229,8 @@ pub fn train_switch(cfg: &RuleConfig, cases: &[TuneCase]) -> ModeSwitch {
     let data: Vec<(Vec<f64>, f64)> = cases
         .par_iter()
         .flat_map_iter(|c| {
-            let mut r = Recorder { inner: RulePlanner::new(cfg.clone()), lw: (4.5, 1.8), feats: vec![] };
+            let mut r =
+                Recorder { inner: RulePlanner::new(cfg.clone()), lw: (4.5, 1.8), feats: vec![] };
             let _ = crate::planner::run(&mut r, &c.episode);
             r.feats
                 .into_iter()
@@ -233,12 +279,23 @@ pub struct Row43 {
 
 /// Table 4.3: tune on the first half of the regular and challenging cases, report on the
 /// second half.
-pub fn table43(regular: &[TuneCase], challenging: &[TuneCase], progress: &mut dyn motionkit_core::progress::Progress) -> Vec<Row43> {
-    let half = |v: &[TuneCase], k: usize| -> Vec<TuneCase> { v.iter().enumerate().filter(|(i, _)| i % 2 == k).map(|(_, c)| c.clone()).collect() };
+pub fn table43(
+    regular: &[TuneCase],
+    challenging: &[TuneCase],
+    progress: &mut dyn motionkit_core::progress::Progress,
+) -> Vec<Row43> {
+    let half = |v: &[TuneCase], k: usize| -> Vec<TuneCase> {
+        v.iter().enumerate().filter(|(i, _)| i % 2 == k).map(|(_, c)| c.clone()).collect()
+    };
     let (reg_t, reg_h) = (half(regular, 0), half(regular, 1));
     let (col_t, col_h) = (half(challenging, 0), half(challenging, 1));
     let base = RuleConfig::default();
-    let eval_row = |name: &str, cfg: RuleConfig| Row43 { improvement: name.into(), reg: stats(&evaluate(&cfg, &reg_h)), coll: stats(&evaluate(&cfg, &col_h)), config: cfg };
+    let eval_row = |name: &str, cfg: RuleConfig| Row43 {
+        improvement: name.into(),
+        reg: stats(&evaluate(&cfg, &reg_h)),
+        coll: stats(&evaluate(&cfg, &col_h)),
+        config: cfg,
+    };
     let (p_reg, _) = search(&base, &reg_t, progress);
     let regular_cfg = RuleConfig { regular: p_reg.clone(), ..base.clone() };
     let both: Vec<TuneCase> = reg_t.iter().chain(&col_t).cloned().collect();
@@ -248,8 +305,18 @@ pub fn table43(regular: &[TuneCase], challenging: &[TuneCase], progress: &mut dy
     vec![
         eval_row("None (regular-tuned)", regular_cfg.clone()),
         eval_row("+ Challenging data", RuleConfig { regular: p_both, ..base.clone() }),
-        eval_row("+ Extra learned mode", RuleConfig { accident: Some(p_acc.clone()), switch, ..regular_cfg.clone() }),
-        eval_row("+ Extra oracle mode", RuleConfig { accident: Some(p_acc), switch: ModeSwitch::Oracle { from_time: f64::INFINITY }, ..regular_cfg }),
+        eval_row(
+            "+ Extra learned mode",
+            RuleConfig { accident: Some(p_acc.clone()), switch, ..regular_cfg.clone() },
+        ),
+        eval_row(
+            "+ Extra oracle mode",
+            RuleConfig {
+                accident: Some(p_acc),
+                switch: ModeSwitch::Oracle { from_time: f64::INFINITY },
+                ..regular_cfg
+            },
+        ),
     ]
 }
 
@@ -262,7 +329,9 @@ pub const THESIS_43: [(&str, [f64; 6]); 4] = [
 ];
 
 pub fn table43_md(rows: &[Row43]) -> String {
-    let mut s = String::from("| Improvement | Collision (%) Reg / Coll | Coll Vel (m/s) Reg / Coll | Accel (m/s^2) Reg / Coll |\n|---|---|---|---|\n");
+    let mut s = String::from(
+        "| Improvement | Collision (%) Reg / Coll | Coll Vel (m/s) Reg / Coll | Accel (m/s^2) Reg / Coll |\n|---|---|---|---|\n",
+    );
     for r in rows {
         let t = THESIS_43.iter().find(|t| t.0 == r.improvement).map(|t| t.1);
         let pair = |a: f64, b: f64, ta: Option<f64>, tb: Option<f64>, sc: f64| match (ta, tb) {

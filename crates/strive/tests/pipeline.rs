@@ -32,8 +32,24 @@ fn env_penalty_pushes_a_box_back_onto_the_road() {
     // one lane along y = 0, 3.2 m wide: drivable for |y| < 1.6
     let net = RoadNet {
         name: "l".into(),
-        lanes: vec![Lane { id: "a_0".into(), edge: "a".into(), index: 0, internal: false, width: 3.2, speed: 10.0, cars: true, shape: vec![[-50.0, 0.0], [50.0, 0.0]], succ: vec![] }],
-        edges: vec![Edge { id: "a".into(), from: "x".into(), to: "y".into(), internal: false, lanes: vec![0] }],
+        lanes: vec![Lane {
+            id: "a_0".into(),
+            edge: "a".into(),
+            index: 0,
+            internal: false,
+            width: 3.2,
+            speed: 10.0,
+            cars: true,
+            shape: vec![[-50.0, 0.0], [50.0, 0.0]],
+            succ: vec![],
+        }],
+        edges: vec![Edge {
+            id: "a".into(),
+            from: "x".into(),
+            to: "y".into(),
+            internal: false,
+            lanes: vec![0],
+        }],
         junctions: vec![],
     };
     let r = MapRaster::from_net(&net, 4.0, 5.0);
@@ -57,7 +73,15 @@ fn env_penalty_pushes_a_box_back_onto_the_road() {
 fn tiny_model_trains_resumes_exactly_and_attacks() {
     let dev = cpu();
     let cfg = StriveConfig::preset(Preset::Tiny);
-    let opts = motionkit_core::train::runner::RunOptions { steps: 4, batch: 2, lr: 1e-3, seed: 3, val_every: 2, ckpt_every: 2, ..default_options() };
+    let opts = motionkit_core::train::runner::RunOptions {
+        steps: 4,
+        batch: 2,
+        lr: 1e-3,
+        seed: 3,
+        val_every: 2,
+        ckpt_every: 2,
+        ..default_options()
+    };
     let a = tmp("a");
     let r = train(&sample(), cfg.clone(), opts.clone(), &a, false, &dev, &mut Silent).unwrap();
     assert_eq!(r.state.step, 4);
@@ -65,12 +89,26 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     assert!(a.join("model.safetensors").exists() && a.join("loss.csv").exists());
     // resume: 2 steps, then 2 more, equals 4 straight
     let b = tmp("b");
-    train(&sample(), cfg.clone(), motionkit_core::train::runner::RunOptions { steps: 2, ..opts.clone() }, &b, false, &dev, &mut Silent).unwrap();
-    let e = train(&sample(), cfg.clone(), opts.clone(), &b, false, &dev, &mut Silent).err().unwrap().to_string();
+    train(
+        &sample(),
+        cfg.clone(),
+        motionkit_core::train::runner::RunOptions { steps: 2, ..opts.clone() },
+        &b,
+        false,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
+    let e = train(&sample(), cfg.clone(), opts.clone(), &b, false, &dev, &mut Silent)
+        .err()
+        .unwrap()
+        .to_string();
     assert!(e.contains("--resume"), "{e}");
     train(&sample(), cfg.clone(), opts.clone(), &b, true, &dev, &mut Silent).unwrap();
-    let wa = motionkit_core::checkpoint::read_weights(&a.join("model.safetensors")).unwrap().tensors;
-    let wb = motionkit_core::checkpoint::read_weights(&b.join("model.safetensors")).unwrap().tensors;
+    let wa =
+        motionkit_core::checkpoint::read_weights(&a.join("model.safetensors")).unwrap().tensors;
+    let wb =
+        motionkit_core::checkpoint::read_weights(&b.join("model.safetensors")).unwrap().tensors;
     assert_eq!(wa.len(), wb.len());
     for (k, (sa, va)) in &wa {
         let (sb, vb) = &wb[k];
@@ -90,24 +128,63 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     let ds = TrafficDataset::open(&sample()).unwrap();
     // every scene with a vehicle in front passes the feasibility test, so the pipeline runs
     let attack_cfg = AttackConfig { feasibility_radius: 1e6, ..AttackConfig::scaled(0.02) };
-    let runs: Vec<(&str, Method, PlannerSpec)> = [("rule", Method::Strive), ("replay", Method::Strive), ("replay", Method::Bicycle), ("rule", Method::Bicycle)]
-        .into_iter()
-        .map(|(s, m)| (s, m, PlannerSpec::parse(s).unwrap()))
-        .collect();
+    let runs: Vec<(&str, Method, PlannerSpec)> = [
+        ("rule", Method::Strive),
+        ("replay", Method::Strive),
+        ("replay", Method::Bicycle),
+        ("rule", Method::Bicycle),
+    ]
+    .into_iter()
+    .map(|(s, m)| (s, m, PlannerSpec::parse(s).unwrap()))
+    .collect();
     let crashing = PlannerSpec::Exec { cmd: "echo broken >&2; exit 1".into(), timeout_s: 5.0 };
     let replay = PlannerSpec::parse("replay").unwrap();
-    let job = |spec| motionkit_strive::attack::Job { model: &model, cfg: &mcfg, attack_cfg: &attack_cfg, ds: &ds, spec, device: &dev };
+    let job = |spec| motionkit_strive::attack::Job {
+        model: &model,
+        cfg: &mcfg,
+        attack_cfg: &attack_cfg,
+        ds: &ds,
+        spec,
+        device: &dev,
+    };
     for (spec, method, planner) in &runs {
         let (spec, method) = (*spec, *method);
         let out = tmp(&format!("att_{spec}_{method:?}"));
-        let selection = |seed| Selection { split: "test".into(), method, scenes: 2, batch: 2, seed };
+        let selection =
+            |seed| Selection { split: "test".into(), method, scenes: 2, batch: 2, seed };
         let s = generate(job(planner), &selection(1), &out, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
-        assert!(s.rows.iter().any(|r| r.status != Status::Filtered), "{spec}: every scene was filtered");
+        assert!(
+            s.rows.iter().any(|r| r.status != Status::Filtered),
+            "{spec}: every scene was filtered"
+        );
         for r in &s.rows {
-            assert!([Status::Collision, Status::NoCollision, Status::Filtered].contains(&r.status), "{}", r.status);
-            let j: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("scenarios").join(format!("{}.json", r.id))).unwrap()).unwrap();
-            for k in ["N", "dt", "map", "lw", "sem", "past", "fut_init", "fut_adv", "fut_internal_ego", "fut_sol", "attack_agt", "attack_t", "z_adv", "z_sol", "z_prior"] {
+            assert!(
+                [Status::Collision, Status::NoCollision, Status::Filtered].contains(&r.status),
+                "{}",
+                r.status
+            );
+            let j: serde_json::Value = serde_json::from_slice(
+                &std::fs::read(out.join("scenarios").join(format!("{}.json", r.id))).unwrap(),
+            )
+            .unwrap();
+            for k in [
+                "N",
+                "dt",
+                "map",
+                "lw",
+                "sem",
+                "past",
+                "fut_init",
+                "fut_adv",
+                "fut_internal_ego",
+                "fut_sol",
+                "attack_agt",
+                "attack_t",
+                "z_adv",
+                "z_sol",
+                "z_prior",
+            ] {
                 assert!(j.get(k).is_some(), "{spec}: field {k} missing");
             }
             assert_eq!(j["past"][0].as_array().unwrap().len(), 4);
@@ -115,7 +192,9 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
             let png = image::open(out.join("img").join(format!("{}.png", r.id))).unwrap();
             assert!(png.width() >= 420);
         }
-        assert!(std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters"));
+        assert!(
+            std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters")
+        );
         assert!(image::open(out.join("clusters.png")).is_ok());
         // never overwrites a finished run
         let e = generate(job(planner), &selection(1), &out, &mut Silent).err().unwrap().to_string();
@@ -123,7 +202,13 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     }
     // a crashing external planner fails its scenarios with the reason; the run still finishes
     let out = tmp("att_exec");
-    let strive_selection = |seed| Selection { split: "test".into(), method: Method::Strive, scenes: 2, batch: 2, seed };
+    let strive_selection = |seed| Selection {
+        split: "test".into(),
+        method: Method::Strive,
+        scenes: 2,
+        batch: 2,
+        seed,
+    };
     let s = generate(job(&crashing), &strive_selection(1), &out, &mut Silent).unwrap();
     assert!(s.rows.iter().any(|r| r.status != Status::Filtered));
     for r in s.rows.iter().filter(|r| r.status != Status::Filtered) {
@@ -137,10 +222,12 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     for o in [&o1, &o2] {
         generate(job(&replay), &strive_selection(9), o, &mut Silent).unwrap();
     }
-    let ids: Vec<_> = std::fs::read_dir(o1.join("scenarios")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    let ids: Vec<_> =
+        std::fs::read_dir(o1.join("scenarios")).unwrap().map(|e| e.unwrap().file_name()).collect();
     for id in ids {
         let strip = |p: PathBuf| {
-            let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+            let mut v: serde_json::Value =
+                serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
             v.as_object_mut().unwrap().remove("seconds");
             v
         };

@@ -5,7 +5,9 @@ use std::sync::Arc;
 use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
 use motionkit_data::traffic::TrafficMap;
 use motionkit_strive::collision::first_collision;
-use motionkit_strive::planner::{Episode, EpisodeStart, PlannerError, PlannerSpec, VehicleTrack, run};
+use motionkit_strive::planner::{
+    Episode, EpisodeStart, PlannerError, PlannerSpec, VehicleTrack, run,
+};
 
 /// A straight 400 m road with two eastbound lanes (y = -1.6 and y = 1.6).
 fn road() -> (Arc<TrafficMap>, std::path::PathBuf) {
@@ -23,7 +25,13 @@ fn road() -> (Arc<TrafficMap>, std::path::PathBuf) {
     let net = RoadNet {
         name: "straight".into(),
         lanes: vec![lane(0, -1.6), lane(1, 1.6)],
-        edges: vec![Edge { id: "e".into(), from: "a".into(), to: "b".into(), internal: false, lanes: vec![0, 1] }],
+        edges: vec![Edge {
+            id: "e".into(),
+            from: "a".into(),
+            to: "b".into(),
+            internal: false,
+            lanes: vec![0, 1],
+        }],
         junctions: vec![],
     };
     let dir = std::env::temp_dir().join(format!("mk_planner_{}", std::process::id()));
@@ -59,7 +67,11 @@ fn episode(others: Vec<VehicleTrack>, ego_v: f64) -> Episode {
 
 #[test]
 fn rule_planner_stops_behind_a_stopped_car_without_changing_lanes() {
-    let stopped = VehicleTrack { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
+    let stopped = VehicleTrack {
+        id: "stopped".into(),
+        lw: (4.5, 1.8),
+        states: straight(40.0, -1.6, 0.0, 16),
+    };
     let ep = episode(vec![stopped.clone()], 10.0);
     let mut p = PlannerSpec::parse("rule").unwrap().build();
     let fut = run(p.as_mut(), &ep).unwrap();
@@ -81,13 +93,15 @@ fn rule_planner_stops_behind_a_stopped_car_without_changing_lanes() {
 #[test]
 fn rule_planner_follows_a_slow_leader() {
     let mut p = PlannerSpec::parse("rule").unwrap().build();
-    let leader = VehicleTrack { id: "lead".into(), lw: (4.5, 1.8), states: straight(25.0, -1.6, 5.0, 16) };
+    let leader =
+        VehicleTrack { id: "lead".into(), lw: (4.5, 1.8), states: straight(25.0, -1.6, 5.0, 16) };
     let ep = episode(vec![leader.clone()], 10.0);
     let fut = run(p.as_mut(), &ep).unwrap();
     assert_eq!(first_collision(&fut, (4.5, 1.8), &leader.states[4..], (4.5, 1.8)), None);
     assert!(fut.last().unwrap()[3] < 8.0, "slows down behind a 5 m/s leader: {:?}", fut.last());
     // a leader pulling away fast does not slow it down
-    let fast = VehicleTrack { id: "fast".into(), lw: (4.5, 1.8), states: straight(30.0, -1.6, 20.0, 16) };
+    let fast =
+        VehicleTrack { id: "fast".into(), lw: (4.5, 1.8), states: straight(30.0, -1.6, 20.0, 16) };
     let fut = run(p.as_mut(), &episode(vec![fast], 10.0)).unwrap();
     assert!(fut.last().unwrap()[3] > 12.0, "{:?}", fut.last());
 }
@@ -104,7 +118,12 @@ fn replay_planner_plays_back_the_recording() {
 }
 
 fn python() -> Option<&'static str> {
-    std::process::Command::new("python3").arg("--version").output().ok().filter(|o| o.status.success()).map(|_| "python3")
+    std::process::Command::new("python3")
+        .arg("--version")
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|_| "python3")
 }
 
 #[test]
@@ -114,12 +133,20 @@ fn external_python_planner_speaks_the_protocol() {
         return;
     };
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/planners/cautious.py");
-    let stopped = VehicleTrack { id: "stopped".into(), lw: (4.5, 1.8), states: straight(40.0, -1.6, 0.0, 16) };
+    let stopped = VehicleTrack {
+        id: "stopped".into(),
+        lw: (4.5, 1.8),
+        states: straight(40.0, -1.6, 0.0, 16),
+    };
     let ep = episode(vec![stopped.clone()], 10.0);
     let mut p = PlannerSpec::parse(&format!("exec:{py} {script}")).unwrap().build();
     let fut = run(p.as_mut(), &ep).unwrap();
     assert_eq!(first_collision(&fut, (4.5, 1.8), &stopped.states[4..], (4.5, 1.8)), None);
-    assert!(fut.last().unwrap()[3] < 1.0, "the example brakes for the stopped car: {:?}", fut.last());
+    assert!(
+        fut.last().unwrap()[3] < 1.0,
+        "the example brakes for the stopped car: {:?}",
+        fut.last()
+    );
     // the same process serves a second episode
     let fut2 = run(p.as_mut(), &episode(vec![], 10.0)).unwrap();
     assert!(fut2.last().unwrap()[0] > 50.0);
@@ -140,26 +167,40 @@ fn failing_external_planners_give_clear_errors() {
     let e = run(spec("sleep 30", 0.5).build().as_mut(), &ep).unwrap_err();
     assert!(matches!(e, PlannerError::Timeout(..)) && e.to_string().contains("0.5"), "{e}");
     // garbage
-    let e = run(spec("while read l; do echo 'hello there'; done", 5.0).build().as_mut(), &ep).unwrap_err();
+    let e = run(spec("while read l; do echo 'hello there'; done", 5.0).build().as_mut(), &ep)
+        .unwrap_err();
     assert!(matches!(e, PlannerError::Protocol(..)) && e.to_string().contains("not JSON"), "{e}");
     // valid JSON, wrong content
-    let wrong = "read l; echo '{\"type\":\"ready\"}'; while read l; do echo '{\"state\": [1, 2]}'; done";
+    let wrong =
+        "read l; echo '{\"type\":\"ready\"}'; while read l; do echo '{\"state\": [1, 2]}'; done";
     let e = run(spec(wrong, 5.0).build().as_mut(), &ep).unwrap_err();
     assert!(e.to_string().contains("[x, y, heading, speed]"), "{e}");
     // bad specs
     assert!(PlannerSpec::parse("magic").unwrap_err().to_string().contains("unknown planner"));
-    assert!(PlannerSpec::parse("rule:/nonexistent.toml").unwrap_err().to_string().contains("/nonexistent.toml"));
+    assert!(
+        PlannerSpec::parse("rule:/nonexistent.toml")
+            .unwrap_err()
+            .to_string()
+            .contains("/nonexistent.toml")
+    );
 }
 
 #[test]
 fn the_example_rule_config_is_the_default_and_bad_configs_are_named() {
-    let p = std::path::Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/planners/rule.toml"));
+    let p = std::path::Path::new(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../../examples/planners/rule.toml"
+    ));
     let c = motionkit_strive::planner::rule::RuleConfig::load(p).unwrap();
     assert_eq!(c, motionkit_strive::planner::rule::RuleConfig::default());
     let dir = std::env::temp_dir().join(format!("mk_rulecfg_{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("bad.toml");
-    std::fs::write(&bad, "[regular]\nsmax = -1.0\naccmax = 3.0\nwmin = 0.7\nwfac = 0.05\npmax = 0.1\n").unwrap();
+    std::fs::write(
+        &bad,
+        "[regular]\nsmax = -1.0\naccmax = 3.0\nwmin = 0.7\nwfac = 0.05\npmax = 0.1\n",
+    )
+    .unwrap();
     let e = motionkit_strive::planner::rule::RuleConfig::load(&bad).unwrap_err().to_string();
     assert!(e.contains("bad.toml") && e.contains("smax"), "{e}");
     std::fs::write(&bad, "horizn = 3\n").unwrap();

@@ -29,7 +29,12 @@ fn straight(x0: f64, y: f64, v: &[f64]) -> Vec<State> {
 }
 
 /// A two-vehicle scenario with the given futures; optimization fields left for the caller.
-fn scenario(id: &str, status: Status, fut_init: Vec<Vec<State>>, fut_adv: Option<Vec<Vec<State>>>) -> Scenario {
+fn scenario(
+    id: &str,
+    status: Status,
+    fut_init: Vec<Vec<State>>,
+    fut_adv: Option<Vec<Vec<State>>>,
+) -> Scenario {
     Scenario {
         id: id.into(),
         map: "none".into(),
@@ -61,9 +66,28 @@ fn scenario(id: &str, status: Status, fut_init: Vec<Vec<State>>, fut_adv: Option
 fn run_of(planner: &str, method: Method, scenarios: Vec<Scenario>) -> Run {
     let rows = scenarios
         .iter()
-        .map(|s| SummaryRow { id: s.id.clone(), status: s.status, reason: None, attack_agt: s.attack_agt, attack_t: s.attack_t, solution_found: s.solution_found, cluster: None, label: None, seconds: 0.0 })
+        .map(|s| SummaryRow {
+            id: s.id.clone(),
+            status: s.status,
+            reason: None,
+            attack_agt: s.attack_agt,
+            attack_t: s.attack_t,
+            solution_found: s.solution_found,
+            cluster: None,
+            label: None,
+            seconds: 0.0,
+        })
         .collect();
-    let summary = Summary { planner: planner.into(), method, data: sample().display().to_string(), split: "test".into(), seed: 0, batch: 1, seconds_total: 0.0, rows };
+    let summary = Summary {
+        planner: planner.into(),
+        method,
+        data: sample().display().to_string(),
+        split: "test".into(),
+        seed: 0,
+        batch: 1,
+        seconds_total: 0.0,
+        rows,
+    };
     Run { dir: PathBuf::new(), summary, scenarios }
 }
 
@@ -74,24 +98,43 @@ fn table41_counts_collisions_solutions_and_errors_of_optimized_scenes() {
     // C: filtered. The unmodified scenes hold no collision (the other car is 20 m aside).
     let aside = straight(10.0, 20.0, &[0.0; 12]);
     let ego = straight(0.0, 0.0, &[10.0; 12]);
-    let mut a = scenario("a", Status::Collision, vec![ego.clone(), aside.clone()], Some(vec![ego.clone(), straight(30.0, 0.0, &[0.0; 12])]));
+    let mut a = scenario(
+        "a",
+        Status::Collision,
+        vec![ego.clone(), aside.clone()],
+        Some(vec![ego.clone(), straight(30.0, 0.0, &[0.0; 12])]),
+    );
     a.attack_agt = Some(1);
     a.attack_t = Some(5);
     a.solution_found = Some(true);
     a.fut_internal_ego = Some(ego.iter().map(|s| [s[0], s[1] + 1.0, s[2], s[3]]).collect());
     let braking: Vec<f64> = (0..12).map(|k| if k < 6 { 9.0 - k as f64 } else { 4.0 }).collect();
-    let b = scenario("b", Status::NoCollision, vec![ego.clone(), aside.clone()], Some(vec![straight(0.0, 0.0, &braking), aside.clone()]));
+    let b = scenario(
+        "b",
+        Status::NoCollision,
+        vec![ego.clone(), aside.clone()],
+        Some(vec![straight(0.0, 0.0, &braking), aside.clone()]),
+    );
     let c = scenario("c", Status::Filtered, vec![ego, aside], None);
     let rows = table41(&run_of("rule", Method::Strive, vec![a, b, c]));
     assert_eq!(rows.len(), 2, "a closed-loop planner gets a regular and a challenging row");
     let (regular, challenging) = (&rows[0], &rows[1]);
-    assert_eq!((regular.scenarios.as_str(), regular.n, regular.collision_rate), ("regular", 2, Some(0.0)));
+    assert_eq!(
+        (regular.scenarios.as_str(), regular.n, regular.collision_rate),
+        ("regular", 2, Some(0.0))
+    );
     assert_eq!((regular.accel, regular.coll_vel), (Some(0.0), None));
-    assert_eq!((challenging.n, challenging.collision_rate, challenging.solution_rate), (2, Some(0.5), Some(1.0)));
+    assert_eq!(
+        (challenging.n, challenging.collision_rate, challenging.solution_rate),
+        (2, Some(0.5), Some(1.0))
+    );
     // accel: 0 for A, (6 changes of 1 m/s over 0.5 s) / 12 steps = 1 for B
     assert!((challenging.accel.unwrap() - 0.5).abs() < 1e-12, "{challenging:?}");
     assert!((challenging.coll_vel.unwrap() - 10.0).abs() < 1e-12);
-    assert!((challenging.match_pos_err.unwrap() - 1.0).abs() < 1e-12 && challenging.match_ang_err == Some(0.0));
+    assert!(
+        (challenging.match_pos_err.unwrap() - 1.0).abs() < 1e-12
+            && challenging.match_ang_err == Some(0.0)
+    );
     // an open-loop planner has only the challenging row
     assert_eq!(table41(&run_of("replay", Method::Strive, vec![])).len(), 1);
 }
@@ -101,8 +144,16 @@ fn table41_counts_collisions_solutions_and_errors_of_optimized_scenes() {
 fn recorded_scenario(scene: &TrafficScene, other: usize, shift: f64, nll: f64) -> Scenario {
     let fut = |i: usize| scene.vehicles[i].states[scene.past..].to_vec();
     let past = |i: usize| scene.vehicles[i].states[..scene.past].to_vec();
-    let attacker: Vec<State> = fut(other).iter().map(|s| [s[0] - shift * s[2].sin(), s[1] + shift * s[2].cos(), s[2], s[3]]).collect();
-    let mut s = scenario(&scene.id, Status::Collision, vec![fut(scene.ego), fut(other)], Some(vec![fut(scene.ego), attacker]));
+    let attacker: Vec<State> = fut(other)
+        .iter()
+        .map(|s| [s[0] - shift * s[2].sin(), s[1] + shift * s[2].cos(), s[2], s[3]])
+        .collect();
+    let mut s = scenario(
+        &scene.id,
+        Status::Collision,
+        vec![fut(scene.ego), fut(other)],
+        Some(vec![fut(scene.ego), attacker]),
+    );
     s.map = scene.map.clone();
     s.past = vec![past(scene.ego), past(other)];
     s.attack_agt = Some(1);
@@ -126,7 +177,13 @@ fn table42_compares_adversaries_on_the_scenes_both_methods_made_collide() {
     // a scene only one method made collide is not compared
     let mut lone = strive.clone();
     lone.id = "only-strive".into();
-    let rows = table42(&run_of("replay", Method::Bicycle, vec![bicycle]), &run_of("replay", Method::Strive, vec![strive, lone]), &ds, &bank).unwrap();
+    let rows = table42(
+        &run_of("replay", Method::Bicycle, vec![bicycle]),
+        &run_of("replay", Method::Strive, vec![strive, lone]),
+        &ds,
+        &bank,
+    )
+    .unwrap();
     let (b, s) = (&rows[0], &rows[1]);
     assert_eq!((b.method.as_str(), s.method.as_str(), b.n, s.n), ("bicycle", "strive", 1, 1));
     assert_eq!(s.nn_dist, Some(0.0), "the strive adversary is in the bank");
@@ -141,8 +198,10 @@ fn table42_compares_adversaries_on_the_scenes_both_methods_made_collide() {
 fn table43_tunes_on_one_half_and_reports_on_the_other() {
     let ds = TrafficDataset::open(&sample()).unwrap();
     let scenes = ds.load_split("test").unwrap();
-    let picked: Vec<&TrafficScene> = scenes.iter().filter(|s| s.vehicles.len() >= 2).take(6).collect();
-    let regular: Vec<TuneCase> = picked[..4].iter().map(|s| TuneCase::from_scene(s, &ds).unwrap()).collect();
+    let picked: Vec<&TrafficScene> =
+        scenes.iter().filter(|s| s.vehicles.len() >= 2).take(6).collect();
+    let regular: Vec<TuneCase> =
+        picked[..4].iter().map(|s| TuneCase::from_scene(s, &ds).unwrap()).collect();
     // challenging: a car stopped in the ego's path, where the ego is recorded 3 s into the future
     let challenging: Vec<TuneCase> = picked[4..]
         .iter()
@@ -150,12 +209,22 @@ fn table43_tunes_on_one_half_and_reports_on_the_other() {
             let fut = |i: usize| sc.vehicles[i].states[sc.past..].to_vec();
             let other = (0..sc.vehicles.len()).find(|&i| i != sc.ego).unwrap();
             let block = fut(sc.ego)[5];
-            let mut s = scenario(&sc.id, Status::Collision, vec![fut(sc.ego), fut(other)], Some(vec![fut(sc.ego), vec![[block[0], block[1], block[2], 0.0]; 12]]));
+            let mut s = scenario(
+                &sc.id,
+                Status::Collision,
+                vec![fut(sc.ego), fut(other)],
+                Some(vec![fut(sc.ego), vec![[block[0], block[1], block[2], 0.0]; 12]]),
+            );
             s.map = sc.map.clone();
-            s.past = vec![sc.vehicles[sc.ego].states[..sc.past].to_vec(), vec![[block[0], block[1], block[2], 0.0]; sc.past]];
+            s.past = vec![
+                sc.vehicles[sc.ego].states[..sc.past].to_vec(),
+                vec![[block[0], block[1], block[2], 0.0]; sc.past],
+            ];
             s.attack_agt = Some(1);
             s.attack_t = Some(5);
-            TuneCase::from_scenario(&s, &ds).unwrap().expect("a collision scenario is a tuning case")
+            TuneCase::from_scenario(&s, &ds)
+                .unwrap()
+                .expect("a collision scenario is a tuning case")
         })
         .collect();
     assert_eq!(challenging[0].collision_time, Some(3.0));
@@ -179,7 +248,10 @@ fn table43_tunes_on_one_half_and_reports_on_the_other() {
         }
         other => panic!("the learned-mode row has switch {other:?}"),
     }
-    assert!(matches!(rows[3].config.switch, ModeSwitch::Oracle { .. }) && rows[3].config.accident.is_some());
+    assert!(
+        matches!(rows[3].config.switch, ModeSwitch::Oracle { .. })
+            && rows[3].config.accident.is_some()
+    );
     // the accident parameters of both mode rows are the same grid search's
     assert_eq!(rows[2].config.accident, rows[3].config.accident);
 }

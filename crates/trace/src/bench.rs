@@ -1,4 +1,5 @@
-//! Benchmarks of TRACE: latency of one guided plan for a 20-agent scene (full and strided), one guided denoising step, and training throughput.
+//! Benchmarks of TRACE: latency of one guided plan for a 20-agent scene (full and strided), one
+//! guided denoising step, and training throughput.
 
 use std::time::Instant;
 
@@ -29,7 +30,15 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Run the benchmarks with `model` (a trained one gives realistic guidance work).
-pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: usize, reps: usize, device: &Device, mut log: impl FnMut(&Measure)) -> Vec<Measure> {
+pub fn run(
+    model: &TraceModel,
+    cfg: &TraceConfig,
+    steps_full: usize,
+    steps_few: usize,
+    reps: usize,
+    device: &Device,
+    mut log: impl FnMut(&Measure),
+) -> Vec<Measure> {
     let mut out = Vec::new();
     let mut push = |m: Measure| {
         log(&m);
@@ -48,15 +57,42 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
             .map(|r| {
                 let o = SampleOpts::new(20, steps, guide.clone(), r as u64);
                 let s = Instant::now();
-                let _ = sample_scene(model, cfg, &PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) }, &o, device);
+                let _ = sample_scene(
+                    model,
+                    cfg,
+                    &PlanRequest {
+                        scene: &scene,
+                        frame: t,
+                        agents: &agents,
+                        goals: Some(goals.clone()),
+                    },
+                    &o,
+                    device,
+                );
                 s.elapsed().as_secs_f64()
             })
             .collect();
-        push(Measure { name: format!("guided plan, {} agents x 20 samples, {steps} steps ({label})", agents.len()), value: median(times), unit: "s".into() });
+        push(Measure {
+            name: format!(
+                "guided plan, {} agents x 20 samples, {steps} steps ({label})",
+                agents.len()
+            ),
+            value: median(times),
+            unit: "s".into(),
+        });
     }
     // one guided denoising step at batch 400 (forward + backward to the input)
     let dev = device.clone().autodiff();
-    let samples: Vec<_> = agents.iter().map(|&a| extract(std::slice::from_ref(&scene), crate::features::SampleRef { scene: 0, agent: a, t }, &cfg.features)).collect();
+    let samples: Vec<_> = agents
+        .iter()
+        .map(|&a| {
+            extract(
+                std::slice::from_ref(&scene),
+                crate::features::SampleRef { scene: 0, agent: a, t },
+                &cfg.features,
+            )
+        })
+        .collect();
     let (cond, _) = collate(&samples, &cfg.features, &dev, None);
     let cond = cond.repeat_each(20);
     let ctx = model.context(&cond).detach();
@@ -72,7 +108,11 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
             s.elapsed().as_secs_f64() * 1e3
         })
         .collect();
-    push(Measure { name: format!("denoiser forward+backward to input, batch {b}"), value: median(times), unit: "ms".into() });
+    push(Measure {
+        name: format!("denoiser forward+backward to input, batch {b}"),
+        value: median(times),
+        unit: "ms".into(),
+    });
     // training throughput on a few generated scenes
     let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
     let refs = training_refs(&scenes, &cfg.features, 1);
@@ -85,7 +125,11 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
     for k in 0..n + 2 {
         let mut r = Rng::derive(0, k as u64);
         let s0 = Instant::now();
-        let smp: Vec<_> = (0..batch).map(|_| extract(&scenes, refs[r.int(0, refs.len() as i64 - 1) as usize], &cfg.features)).collect();
+        let smp: Vec<_> = (0..batch)
+            .map(|_| {
+                extract(&scenes, refs[r.int(0, refs.len() as i64 - 1) as usize], &cfg.features)
+            })
+            .collect();
         let (c, tg) = collate(&smp, &cfg.features, &dev, Some((&mut r, &cfg.dropout)));
         let s1 = Instant::now();
         let l = loss(st.model(), &c, &tg.unwrap(), cfg, &sched, &mut r);
@@ -95,7 +139,15 @@ pub fn run(model: &TraceModel, cfg: &TraceConfig, steps_full: usize, steps_few: 
             tm.push(s1.elapsed().as_secs_f64() * 1e3);
         }
     }
-    push(Measure { name: format!("training step fwd+bwd+Adam, batch {batch} (model only)"), value: median(tm), unit: "ms".into() });
-    push(Measure { name: format!("training throughput incl. features, batch {batch} ({} preset)", cfg.preset), value: batch as f64 / median(tt), unit: "samples/s".into() });
+    push(Measure {
+        name: format!("training step fwd+bwd+Adam, batch {batch} (model only)"),
+        value: median(tm),
+        unit: "ms".into(),
+    });
+    push(Measure {
+        name: format!("training throughput incl. features, batch {batch} ({} preset)", cfg.preset),
+        value: batch as f64 / median(tt),
+        unit: "samples/s".into(),
+    });
     out
 }

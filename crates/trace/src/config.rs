@@ -23,7 +23,12 @@ pub struct Normalization {
 
 impl Default for Normalization {
     fn default() -> Self {
-        Self { state_mean: [0.0; 4], state_std: [1.0; 4], action_mean: [0.0; 2], action_std: [1.0; 2] }
+        Self {
+            state_mean: [0.0; 4],
+            state_std: [1.0; 4],
+            action_mean: [0.0; 2],
+            action_std: [1.0; 2],
+        }
     }
 }
 
@@ -69,17 +74,27 @@ impl FeatureConfig {
 
     pub(crate) fn validate(&self) -> Result<(), String> {
         if self.history < 2 {
-            return Err(format!("features.history: expected at least 2 frames, found {}", self.history));
+            return Err(format!(
+                "features.history: expected at least 2 frames, found {}",
+                self.history
+            ));
         }
         if self.horizon == 0 || self.max_neighbors == 0 || self.crop_px == 0 {
             return Err("features: horizon, max_neighbors and crop_px must be positive".into());
         }
-        let positive = [("dt", self.dt), ("crop_res", self.crop_res), ("limits.speed_max", self.limits.speed_max)];
+        let positive = [
+            ("dt", self.dt),
+            ("crop_res", self.crop_res),
+            ("limits.speed_max", self.limits.speed_max),
+        ];
         if let Some((name, v)) = positive.iter().find(|(_, v)| !(v.is_finite() && *v > 0.0)) {
             return Err(format!("features.{name}: expected a positive number, found {v}"));
         }
         if self.limits.acc_min.partial_cmp(&self.limits.acc_max) != Some(std::cmp::Ordering::Less) {
-            return Err(format!("features.limits: expected acc_min < acc_max, found {} and {}", self.limits.acc_min, self.limits.acc_max));
+            return Err(format!(
+                "features.limits: expected acc_min < acc_max, found {} and {}",
+                self.limits.acc_min, self.limits.acc_max
+            ));
         }
         let n = &self.normalization;
         if n.state_std.iter().chain(&n.action_std).any(|s| !(s.is_finite() && *s > 0.0)) {
@@ -109,18 +124,28 @@ impl ContextEncoderConfig {
 
     pub(crate) fn validate(&self, section: &str, crop_px: usize) -> Result<(), String> {
         if self.hist_widths.is_empty() || self.hist_widths.contains(&0) {
-            return Err(format!("{section}.hist_widths: expected at least one positive width, found {:?}", self.hist_widths));
+            return Err(format!(
+                "{section}.hist_widths: expected at least one positive width, found {:?}",
+                self.hist_widths
+            ));
         }
         if self.map_channels.is_empty() || self.map_channels.contains(&0) || self.map_feat == 0 {
-            return Err(format!("{section}.map_channels and map_feat: expected positive channel counts, found {:?} and {}", self.map_channels, self.map_feat));
+            return Err(format!(
+                "{section}.map_channels and map_feat: expected positive channel counts, found {:?} and {}",
+                self.map_channels, self.map_feat
+            ));
         }
         // GroupNorm with 8 groups over the map channels
         if let Some(c) = self.map_channels.iter().chain([&self.map_feat]).find(|c| *c % 8 != 0) {
-            return Err(format!("{section}.map_channels: every channel count must be a multiple of 8 (group norm), found {c}"));
+            return Err(format!(
+                "{section}.map_channels: every channel count must be a multiple of 8 (group norm), found {c}"
+            ));
         }
         let halvings = self.map_channels.len();
         if crop_px >> halvings == 0 {
-            return Err(format!("{section}.map_channels: {halvings} stride-2 convolutions leave nothing of a {crop_px} px crop"));
+            return Err(format!(
+                "{section}.map_channels: {halvings} stride-2 convolutions leave nothing of a {crop_px} px crop"
+            ));
         }
         Ok(())
     }
@@ -152,7 +177,10 @@ pub struct ContextDropout {
 impl ContextDropout {
     pub(crate) fn validate(&self, section: &str) -> Result<(), String> {
         if !(0.0..=1.0).contains(&self.map) || !(0.0..=1.0).contains(&self.neighbors) {
-            return Err(format!("{section}: expected probabilities in [0, 1], found {} and {}", self.map, self.neighbors));
+            return Err(format!(
+                "{section}: expected probabilities in [0, 1], found {} and {}",
+                self.map, self.neighbors
+            ));
         }
         Ok(())
     }
@@ -181,11 +209,20 @@ impl TraceConfig {
                 max_neighbors: 16,
                 crop_px: 224,
                 crop_res: 1.0 / 12.0,
-                limits: UnicycleLimits { acc_min: -10.0, acc_max: 8.0, yaw_rate_max: std::f64::consts::TAU, speed_max: 40.0 },
+                limits: UnicycleLimits {
+                    acc_min: -10.0,
+                    acc_max: 8.0,
+                    yaw_rate_max: std::f64::consts::TAU,
+                    speed_max: 40.0,
+                },
                 normalization: Normalization::default(),
             },
             denoiser: DenoiserConfig {
-                context: ContextEncoderConfig { hist_widths: vec![248, 128, 128], map_channels: vec![32, 64, 64, 64], map_feat: 32 },
+                context: ContextEncoderConfig {
+                    hist_widths: vec![248, 128, 128],
+                    map_channels: vec![32, 64, 64, 64],
+                    map_feat: 32,
+                },
                 unet_widths: vec![64, 128, 256],
                 time_dim: 32,
             },
@@ -199,9 +236,18 @@ impl TraceConfig {
         let paper = Self::paper();
         Self {
             preset: Preset::Small,
-            features: FeatureConfig { max_neighbors: 12, crop_px: 64, crop_res: 0.3, ..paper.features },
+            features: FeatureConfig {
+                max_neighbors: 12,
+                crop_px: 64,
+                crop_res: 0.3,
+                ..paper.features
+            },
             denoiser: DenoiserConfig {
-                context: ContextEncoderConfig { hist_widths: vec![128, 64, 64], map_channels: vec![16, 32], map_feat: 32 },
+                context: ContextEncoderConfig {
+                    hist_widths: vec![128, 64, 64],
+                    map_channels: vec![16, 32],
+                    map_feat: 32,
+                },
                 unet_widths: vec![32, 64, 128],
                 time_dim: 32,
             },
@@ -214,9 +260,18 @@ impl TraceConfig {
         let paper = Self::paper();
         Self {
             preset: Preset::Tiny,
-            features: FeatureConfig { max_neighbors: 4, crop_px: 16, crop_res: 1.0, ..paper.features },
+            features: FeatureConfig {
+                max_neighbors: 4,
+                crop_px: 16,
+                crop_res: 1.0,
+                ..paper.features
+            },
             denoiser: DenoiserConfig {
-                context: ContextEncoderConfig { hist_widths: vec![32, 16], map_channels: vec![8], map_feat: 8 },
+                context: ContextEncoderConfig {
+                    hist_widths: vec![32, 16],
+                    map_channels: vec![8],
+                    map_feat: 8,
+                },
                 unet_widths: vec![16, 16],
                 time_dim: 16,
             },
@@ -233,7 +288,8 @@ impl TraceConfig {
         }
     }
 
-    /// Channels per future step fed to the U-Net: normalized states (4) + actions (2) + map features.
+    /// Channels per future step fed to the U-Net: normalized states (4) + actions (2) + map
+    /// features.
     pub fn unet_in(&self) -> usize {
         6 + self.denoiser.context.map_feat
     }
@@ -245,7 +301,9 @@ impl ModelConfig for TraceConfig {
         self.denoiser.context.validate("denoiser.context", self.features.crop_px)?;
         let widths = &self.denoiser.unet_widths;
         if widths.is_empty() || widths.iter().any(|w| *w == 0 || w % 8 != 0) {
-            return Err(format!("denoiser.unet_widths: expected at least one level, each a positive multiple of 8 (group norm), found {widths:?}"));
+            return Err(format!(
+                "denoiser.unet_widths: expected at least one level, each a positive multiple of 8 (group norm), found {widths:?}"
+            ));
         }
         let factor = 1usize << (widths.len() - 1);
         if !self.features.horizon.is_multiple_of(factor) {
@@ -256,7 +314,10 @@ impl ModelConfig for TraceConfig {
             ));
         }
         if self.denoiser.time_dim == 0 || !self.denoiser.time_dim.is_multiple_of(2) {
-            return Err(format!("denoiser.time_dim: expected a positive even width, found {}", self.denoiser.time_dim));
+            return Err(format!(
+                "denoiser.time_dim: expected a positive even width, found {}",
+                self.denoiser.time_dim
+            ));
         }
         if self.diffusion.steps == 0 {
             return Err("diffusion.steps: expected at least 1".into());

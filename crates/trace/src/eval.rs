@@ -1,4 +1,5 @@
-//! Table 5.1 on held-out ORCA-Maps scenes: guidance error, obstacle and agent collision rates and realism EMDs, for VAE, TRACE-Filter, TRACE-Noisy and TRACE under each guidance setting.
+//! Table 5.1 on held-out ORCA-Maps scenes: guidance error, obstacle and agent collision rates and
+//! realism EMDs, for VAE, TRACE-Filter, TRACE-Noisy and TRACE under each guidance setting.
 
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
@@ -10,7 +11,9 @@ use serde::Serialize;
 use crate::config::TraceConfig;
 use crate::guidance::{GuideKind, GuideTerm};
 use crate::model::TraceModel;
-use crate::sample::{GuideMode, PlanRequest, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_values_tensor};
+use crate::sample::{
+    GuideMode, PlanRequest, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_values_tensor,
+};
 use crate::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
 /// Guidance settings of the table's row groups.
@@ -79,7 +82,14 @@ struct Acc {
 
 const TOL: f64 = 0.1;
 
-fn accumulate(acc: &mut Acc, scene: &Scene, plans: &Plans, chosen: &[usize], goals: &[P2], sdf: Option<&[f64]>) {
+fn accumulate(
+    acc: &mut Acc,
+    scene: &Scene,
+    plans: &Plans,
+    chosen: &[usize],
+    goals: &[P2],
+    sdf: Option<&[f64]>,
+) {
     let trajs: Vec<Vec<P2>> = plans.world.iter().zip(chosen).map(|(s, &c)| s[c].clone()).collect();
     let radius: Vec<f64> = plans.agents.iter().map(|&a| scene.agents[a].radius).collect();
     acc.agent.push(ev::rate(&ev::agent_collisions(&trajs, &radius, TOL)));
@@ -127,8 +137,15 @@ fn row(guide: &str, method: &str, a: &Acc, gt: &Acc) -> Row {
 /// Example plans kept for pictures: (scene index, guide, method, plans).
 pub type Example = (usize, String, String, Plans);
 
-/// Evaluate on `scenes` (ORCA-Maps test split). Returns the rows (ground truth first) and examples of the first `n_examples` scenes.
-pub fn table51(models: &Models, scenes: &[Scene], o: &EvalOpts, device: &Device, progress: &mut dyn Progress) -> (Vec<Row>, Vec<Example>) {
+/// Evaluate on `scenes` (ORCA-Maps test split). Returns the rows (ground truth first) and examples
+/// of the first `n_examples` scenes.
+pub fn table51(
+    models: &Models,
+    scenes: &[Scene],
+    o: &EvalOpts,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> (Vec<Row>, Vec<Example>) {
     let Models { trace: model, trace_config: cfg, vae } = *models;
     let n_examples = o.examples;
     let mut methods: Vec<&str> = Vec::new();
@@ -145,21 +162,35 @@ pub fn table51(models: &Models, scenes: &[Scene], o: &EvalOpts, device: &Device,
     let dev = device.clone().autodiff();
     for (si, scene) in scenes[..n].iter().enumerate() {
         let t = cfg.features.history - 1;
-        let agents: Vec<usize> = plannable(scene, t).into_iter().filter(|&a| scene.agents[a].end_frame() > t + cfg.features.horizon).collect();
+        let agents: Vec<usize> = plannable(scene, t)
+            .into_iter()
+            .filter(|&a| scene.agents[a].end_frame() > t + cfg.features.horizon)
+            .collect();
         if agents.is_empty() {
             progress.inc(1);
             continue;
         }
-        let goals: Vec<P2> = agents.iter().map(|&a| scene.agents[a].at(t + o.goal_step).unwrap()).collect();
+        let goals: Vec<P2> =
+            agents.iter().map(|&a| scene.agents[a].at(t + o.goal_step).unwrap()).collect();
         let sdf_host = scene.map.as_ref().map(|m| m.occupancy.signed_distance(1));
-        let sdf_t = scene.map.as_ref().zip(sdf_host.as_ref()).map(|(m, v)| sdf_values_tensor(v, m, &dev));
+        let sdf_t =
+            scene.map.as_ref().zip(sdf_host.as_ref()).map(|(m, v)| sdf_values_tensor(v, m, &dev));
         // ground truth futures as a reference row and for the realism histograms
         let gt_plans = Plans {
             t,
             agents: agents.clone(),
             samples: 1,
             horizon: cfg.features.horizon,
-            world: agents.iter().map(|&a| vec![(1..=cfg.features.horizon).map(|k| scene.agents[a].at(t + k).unwrap()).collect()]).collect(),
+            world: agents
+                .iter()
+                .map(|&a| {
+                    vec![
+                        (1..=cfg.features.horizon)
+                            .map(|k| scene.agents[a].at(t + k).unwrap())
+                            .collect(),
+                    ]
+                })
+                .collect(),
             speed: vec![vec![vec![0.0; cfg.features.horizon]]; agents.len()],
             loss: vec![vec![0.0]; agents.len()],
             chosen: vec![0; agents.len()],
@@ -167,22 +198,52 @@ pub fn table51(models: &Models, scenes: &[Scene], o: &EvalOpts, device: &Device,
         accumulate(&mut gt, scene, &gt_plans, &gt_plans.chosen, &goals, sdf_host.as_deref());
         let seed = o.seed.wrapping_add(si as u64 * 7919);
         // unguided samples: the None rows, and TRACE-Filter by rescoring them
-        let base = SampleOpts { samples: o.samples, w: 0.0, steps: o.steps, guide: vec![], mode: GuideMode::Off, noisy_alpha: None, seed };
+        let base = SampleOpts {
+            samples: o.samples,
+            w: 0.0,
+            steps: o.steps,
+            guide: vec![],
+            mode: GuideMode::Off,
+            noisy_alpha: None,
+            seed,
+        };
         let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
         let free = sample_scene(model, cfg, &request, &base, device);
         let first = vec![0; agents.len()];
-        accumulate(accs.entry(key("none", "trace")).or_default(), scene, &free, &first, &goals, sdf_host.as_deref());
+        accumulate(
+            accs.entry(key("none", "trace")).or_default(),
+            scene,
+            &free,
+            &first,
+            &goals,
+            sdf_host.as_deref(),
+        );
         if si < n_examples {
             examples.push((si, "none".to_string(), "trace".to_string(), free.clone()));
         }
         for g in GUIDES[1..].iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
             let terms = guide_terms(g, o.weights);
-            let (_, chosen) = rescore(&free, scene, &terms, Some(goals.clone()), sdf_t.as_ref(), &dev);
-            accumulate(accs.entry(key(g, "trace_filter")).or_default(), scene, &free, &chosen, &goals, sdf_host.as_deref());
+            let (_, chosen) =
+                rescore(&free, scene, &terms, Some(goals.clone()), sdf_t.as_ref(), &dev);
+            accumulate(
+                accs.entry(key(g, "trace_filter")).or_default(),
+                scene,
+                &free,
+                &chosen,
+                &goals,
+                sdf_host.as_deref(),
+            );
             for (mode, name) in [(GuideMode::Noisy, "trace_noisy"), (GuideMode::Clean, "trace")] {
                 let so = SampleOpts { guide: terms.clone(), mode, ..base.clone() };
                 let p = sample_scene(model, cfg, &request, &so, device);
-                accumulate(accs.entry(key(g, name)).or_default(), scene, &p, &p.chosen.clone(), &goals, sdf_host.as_deref());
+                accumulate(
+                    accs.entry(key(g, name)).or_default(),
+                    scene,
+                    &p,
+                    &p.chosen.clone(),
+                    &goals,
+                    sdf_host.as_deref(),
+                );
                 if si < n_examples && name == "trace" {
                     examples.push((si, g.to_string(), name.to_string(), p));
                 }
@@ -191,10 +252,24 @@ pub fn table51(models: &Models, scenes: &[Scene], o: &EvalOpts, device: &Device,
         if let Some((vm, vc)) = vae {
             for g in GUIDES.iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
                 let terms = guide_terms(g, o.weights);
-                let lo = LatentOpts { samples: o.samples, iters: o.vae_iters, lr: 0.05, prior_weight: 0.01, guide: terms, seed };
+                let lo = LatentOpts {
+                    samples: o.samples,
+                    iters: o.vae_iters,
+                    lr: 0.05,
+                    prior_weight: 0.01,
+                    guide: terms,
+                    seed,
+                };
                 let p = plan_scene(vm, vc, &request, &lo, device);
                 let chosen = if *g == "none" { first.clone() } else { p.chosen.clone() };
-                accumulate(accs.entry(key(g, "vae")).or_default(), scene, &p, &chosen, &goals, sdf_host.as_deref());
+                accumulate(
+                    accs.entry(key(g, "vae")).or_default(),
+                    scene,
+                    &p,
+                    &chosen,
+                    &goals,
+                    sdf_host.as_deref(),
+                );
             }
         }
         progress.inc(1);
@@ -214,7 +289,8 @@ pub fn table51(models: &Models, scenes: &[Scene], o: &EvalOpts, device: &Device,
     (rows, examples)
 }
 
-/// The thesis's Table 5.1 (ORCA-Maps), for side-by-side reporting: (guide, method, [err, obs, agt, vel, lon, lat]).
+/// The thesis's Table 5.1 (ORCA-Maps), for side-by-side reporting: (guide, method, [err, obs, agt,
+/// vel, lon, lat]).
 pub const THESIS: [(&str, &str, [f64; 6]); 18] = [
     ("none", "vae", [f64::NAN, 0.076, 0.118, 0.038, 0.039, 0.040]),
     ("none", "trace", [f64::NAN, 0.050, 0.132, 0.029, 0.008, 0.009]),
@@ -240,12 +316,31 @@ pub const THESIS: [(&str, &str, [f64; 6]); 18] = [
 pub fn markdown(rows: &[Row], header: &str) -> String {
     let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
     let th = |g: &str, m: &str, i: usize| {
-        THESIS.iter().find(|r| r.0 == g && r.1 == m).map(|r| r.2[i]).filter(|v| v.is_finite()).map(|v| format!("{v:.3}")).unwrap_or_else(|| "-".into())
+        THESIS
+            .iter()
+            .find(|r| r.0 == g && r.1 == m)
+            .map(|r| r.2[i])
+            .filter(|v| v.is_finite())
+            .map(|v| format!("{v:.3}"))
+            .unwrap_or_else(|| "-".into())
     };
-    let mut s = format!("{header}\n\n| Guide | Method | Guidance error | Obstacle coll. | Agent coll. | EMD vel | EMD lon acc | EMD lat acc |\n|---|---|---|---|---|---|---|---|\n");
+    let mut s = format!(
+        "{header}\n\n| Guide | Method | Guidance error | Obstacle coll. | Agent coll. | EMD vel | EMD lon acc | EMD lat acc |\n|---|---|---|---|---|---|---|---|\n"
+    );
     for r in rows {
-        let vals = [r.guidance_error, r.obstacle_collision, r.agent_collision, r.emd_vel, r.emd_lon_acc, r.emd_lat_acc];
-        let cells: Vec<String> = vals.iter().enumerate().map(|(i, v)| format!("{} ({})", f(*v), th(&r.guide, &r.method, i))).collect();
+        let vals = [
+            r.guidance_error,
+            r.obstacle_collision,
+            r.agent_collision,
+            r.emd_vel,
+            r.emd_lon_acc,
+            r.emd_lat_acc,
+        ];
+        let cells: Vec<String> = vals
+            .iter()
+            .enumerate()
+            .map(|(i, v)| format!("{} ({})", f(*v), th(&r.guide, &r.method, i)))
+            .collect();
         s.push_str(&format!("| {} | {} | {} |\n", r.guide, r.method, cells.join(" | ")));
     }
     s.push_str("\nEach cell: ours (thesis). Thesis values from Table 5.1 of the thesis.\n");

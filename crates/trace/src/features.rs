@@ -1,4 +1,5 @@
-//! Agent-centric samples: ego and neighbour histories, local map crop and future states/actions, all in the ego frame at the current time; batching into tensors.
+//! Agent-centric samples: ego and neighbour histories, local map crop and future states/actions,
+//! all in the ego frame at the current time; batching into tensors.
 
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::rng::Rng;
@@ -16,7 +17,8 @@ pub struct SampleRef {
     pub t: usize,
 }
 
-/// Features of one agent at one time, in its local frame (origin at its position, +x along its heading).
+/// Features of one agent at one time, in its local frame (origin at its position, +x along its
+/// heading).
 #[derive(Clone, Debug)]
 pub struct Sample {
     pub at: SampleRef,
@@ -53,7 +55,14 @@ pub fn training_refs(scenes: &[Scene], cfg: &FeatureConfig, stride: usize) -> Ve
     v
 }
 
-fn hist_feats(out: &mut [f32], states: &[[f64; 4]], first: usize, frames: std::ops::Range<usize>, pose: &Se2, size: f64) {
+fn hist_feats(
+    out: &mut [f32],
+    states: &[[f64; 4]],
+    first: usize,
+    frames: std::ops::Range<usize>,
+    pose: &Se2,
+    size: f64,
+) {
     for (k, f) in frames.enumerate() {
         let o = &mut out[k * FeatureConfig::HIST_FEATS..(k + 1) * FeatureConfig::HIST_FEATS];
         if f < first || f - first >= states.len() {
@@ -63,7 +72,16 @@ fn hist_feats(out: &mut [f32], states: &[[f64; 4]], first: usize, frames: std::o
         let s = states[f - first];
         let p = pose.apply_inv([s[0], s[1]]);
         let h = wrap_angle(s[2] - pose.theta);
-        o.copy_from_slice(&[p[0] as f32, p[1] as f32, h.cos() as f32, h.sin() as f32, s[3] as f32, size as f32, size as f32, 1.0]);
+        o.copy_from_slice(&[
+            p[0] as f32,
+            p[1] as f32,
+            h.cos() as f32,
+            h.sin() as f32,
+            s[3] as f32,
+            size as f32,
+            size as f32,
+            1.0,
+        ]);
     }
 }
 
@@ -79,7 +97,14 @@ pub fn extract(scenes: &[Scene], r: SampleRef, cfg: &FeatureConfig) -> Sample {
     let frames = (r.t + 1).saturating_sub(h)..r.t + 1;
     let pad = h - frames.len();
     let mut ego_hist = vec![0f32; h * hf];
-    hist_feats(&mut ego_hist[pad * hf..], &states, a.first_frame, frames.clone(), &pose, 2.0 * a.radius);
+    hist_feats(
+        &mut ego_hist[pad * hf..],
+        &states,
+        a.first_frame,
+        frames.clone(),
+        &pose,
+        2.0 * a.radius,
+    );
     // neighbours present at t, nearest first
     let mut near: Vec<(f64, usize)> = s
         .agents
@@ -108,7 +133,10 @@ pub fn extract(scenes: &[Scene], r: SampleRef, cfg: &FeatureConfig) -> Sample {
         let mut v = vec![0f32; p * p];
         for row in 0..p {
             for col in 0..p {
-                let local = [(col as f64 + 0.5 - half) * cfg.crop_res, (half - row as f64 - 0.5) * cfg.crop_res];
+                let local = [
+                    (col as f64 + 0.5 - half) * cfg.crop_res,
+                    (half - row as f64 - 0.5) * cfg.crop_res,
+                ];
                 if m.blocked(pose.apply(local)) {
                     v[row * p + col] = 1.0;
                 }
@@ -123,14 +151,33 @@ pub fn extract(scenes: &[Scene], r: SampleRef, cfg: &FeatureConfig) -> Sample {
             let st = states[r.t + i - a.first_frame];
             let pr = states[r.t + i - 1 - a.first_frame];
             let p = pose.apply_inv([st[0], st[1]]);
-            fs.extend_from_slice(&[p[0] as f32, p[1] as f32, st[3] as f32, (st[2] - pose.theta) as f32]);
-            fa.extend_from_slice(&[((st[3] - pr[3]) / s.dt) as f32, ((st[2] - pr[2]) / s.dt) as f32]);
+            fs.extend_from_slice(&[
+                p[0] as f32,
+                p[1] as f32,
+                st[3] as f32,
+                (st[2] - pose.theta) as f32,
+            ]);
+            fa.extend_from_slice(&[
+                ((st[3] - pr[3]) / s.dt) as f32,
+                ((st[2] - pr[2]) / s.dt) as f32,
+            ]);
         }
         (Some(fs), Some(fa))
     } else {
         (None, None)
     };
-    Sample { at: r, pose, speed: cur[3], radius: a.radius, ego_hist, neigh_hist, neigh_mask, map, fut_states, fut_actions }
+    Sample {
+        at: r,
+        pose,
+        speed: cur[3],
+        radius: a.radius,
+        ego_hist,
+        neigh_hist,
+        neigh_mask,
+        map,
+        fut_states,
+        fut_actions,
+    }
 }
 
 /// Mean and standard deviation of future states and actions over samples.
@@ -186,7 +233,8 @@ pub struct Cond {
 }
 
 impl Cond {
-    /// The same batch with map and neighbours removed (the unconditional branch of classifier-free sampling).
+    /// The same batch with map and neighbours removed (the unconditional branch of classifier-free
+    /// sampling).
     pub fn unconditional(&self) -> Cond {
         Cond {
             ego_hist: self.ego_hist.clone(),
@@ -197,7 +245,8 @@ impl Cond {
         }
     }
 
-    /// Repeat every row `n` times (`[a, a, ..., b, b, ...]`), for drawing several samples per agent.
+    /// Repeat every row `n` times (`[a, a, ..., b, b, ...]`), for drawing several samples per
+    /// agent.
     pub fn repeat_each(&self, n: usize) -> Cond {
         fn rep<const D: usize>(t: &Tensor<D>, n: usize, group: usize) -> Tensor<D> {
             // rows come in groups of `group` per item: [B*group, ...] -> [B*n*group, ...]
@@ -231,9 +280,15 @@ pub struct Target {
 
 /// Stack samples into tensors; with `dropout`, drop map and neighbours per sample with its
 /// probabilities, drawing from its stream (classifier-free training).
-pub fn collate(samples: &[Sample], cfg: &FeatureConfig, device: &Device, mut dropout: Option<(&mut Rng, &ContextDropout)>) -> (Cond, Option<Target>) {
+pub fn collate(
+    samples: &[Sample],
+    cfg: &FeatureConfig,
+    device: &Device,
+    mut dropout: Option<(&mut Rng, &ContextDropout)>,
+) -> (Cond, Option<Target>) {
     let b = samples.len();
-    let (h, hf, k, p, t) = (cfg.history, FeatureConfig::HIST_FEATS, cfg.max_neighbors, cfg.crop_px, cfg.horizon);
+    let (h, hf, k, p, t) =
+        (cfg.history, FeatureConfig::HIST_FEATS, cfg.max_neighbors, cfg.crop_px, cfg.horizon);
     let mut ego = Vec::with_capacity(b * h * hf);
     let mut neigh = Vec::with_capacity(b * k * h * hf);
     let mut mask = Vec::with_capacity(b * k);
@@ -274,6 +329,9 @@ pub fn collate(samples: &[Sample], cfg: &FeatureConfig, device: &Device, mut dro
         map: tensor(map, [b, 1, p, p], device),
         cur: tensor(cur, [b, 4], device),
     };
-    let target = have_future.then(|| Target { states: tensor(fs, [b, t, 4], device), actions: tensor(fa, [b, t, 2], device) });
+    let target = have_future.then(|| Target {
+        states: tensor(fs, [b, t, 4], device),
+        actions: tensor(fa, [b, t, 2], device),
+    });
     (cond, target)
 }

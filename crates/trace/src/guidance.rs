@@ -1,4 +1,5 @@
-//! Guidance losses on world-frame trajectories of a whole scene (waypoint, obstacle, agent collision, social group, target speed) and their parsing from CLI/TOML specs.
+//! Guidance losses on world-frame trajectories of a whole scene (waypoint, obstacle, agent
+//! collision, social group, target speed) and their parsing from CLI/TOML specs.
 
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::nn::bilinear_query;
@@ -57,20 +58,42 @@ pub fn parse_spec(spec: &str) -> crate::Result<Vec<GuideTerm>> {
             continue;
         }
         let (head, weight) = match part.split_once(':') {
-            Some((h, w)) => (h, Some(w.parse::<f64>().map_err(|_| crate::Error::invalid("--guide", format!("weight '{w}' of '{h}' is not a number")))?)),
+            Some((h, w)) => (
+                h,
+                Some(w.parse::<f64>().map_err(|_| {
+                    crate::Error::invalid(
+                        "--guide",
+                        format!("weight '{w}' of '{h}' is not a number"),
+                    )
+                })?),
+            ),
             None => (part, None),
         };
         let kind = match head.split_once('=') {
-            Some(("speed", t)) => GuideKind::Speed { target: t.parse().map_err(|_| crate::Error::invalid("--guide", format!("speed target '{t}' is not a number")))? },
+            Some(("speed", t)) => GuideKind::Speed {
+                target: t.parse().map_err(|_| {
+                    crate::Error::invalid("--guide", format!("speed target '{t}' is not a number"))
+                })?,
+            },
             None if head == "waypoint" => GuideKind::Waypoint,
             None if head == "obstacle" => GuideKind::Obstacle,
             None if head == "agent" => GuideKind::Agent,
             None if head == "social" => GuideKind::Social,
-            _ => return Err(crate::Error::invalid("--guide", format!("unknown guidance '{head}', expected waypoint, obstacle, agent, social or speed=TARGET"))),
+            _ => {
+                return Err(crate::Error::invalid(
+                    "--guide",
+                    format!(
+                        "unknown guidance '{head}', expected waypoint, obstacle, agent, social or speed=TARGET"
+                    ),
+                ));
+            }
         };
         let weight = weight.unwrap_or_else(|| kind.default_weight());
         if !weight.is_finite() || weight < 0.0 {
-            return Err(crate::Error::invalid("--guide", format!("weight of '{head}' must be a non-negative number")));
+            return Err(crate::Error::invalid(
+                "--guide",
+                format!("weight of '{head}' must be a non-negative number"),
+            ));
         }
         v.push(GuideTerm { kind, weight });
     }
@@ -83,8 +106,11 @@ pub fn load_spec_file(path: &std::path::Path) -> crate::Result<Vec<GuideTerm>> {
     struct F {
         guide: Vec<GuideTerm>,
     }
-    let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, "read guidance file", e))?;
-    let f: F = toml::from_str(&text).map_err(|e| crate::Error::invalid(path.display(), format!("invalid guidance file: {}", e.message())))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| crate::Error::io(path, "read guidance file", e))?;
+    let f: F = toml::from_str(&text).map_err(|e| {
+        crate::Error::invalid(path.display(), format!("invalid guidance file: {}", e.message()))
+    })?;
     Ok(f.guide)
 }
 
@@ -111,7 +137,8 @@ pub const SOCIAL_DIST: f64 = 1.5;
 pub const WAYPOINT_TEMPERATURE: f64 = 0.25;
 
 impl SceneGuide {
-    /// Loss of one term per (agent, sample): `[A, S]`. `pos` is `[A, S, T, 2]` (world), `speed` `[A, S, T]`.
+    /// Loss of one term per (agent, sample): `[A, S]`. `pos` is `[A, S, T, 2]` (world), `speed`
+    /// `[A, S, T]`.
     pub fn term(&self, kind: &GuideKind, pos: &Tensor<4>, speed: &Tensor<3>) -> Tensor<2> {
         let (a, s) = (self.agents, self.samples);
         let t = pos.dims()[2];
@@ -119,7 +146,11 @@ impl SceneGuide {
         match kind {
             GuideKind::Waypoint => {
                 let goals = self.goals.as_ref().expect("waypoint guidance needs goals");
-                let g = tensor(goals.iter().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(), [a, 1, 1, 2], dev);
+                let g = tensor(
+                    goals.iter().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(),
+                    [a, 1, 1, 2],
+                    dev,
+                );
                 let d2 = (pos.clone() - g).powi_scalar(2).sum_dim(3).reshape([a, s, t]);
                 let d = (d2.clone() + 1e-6).sqrt();
                 let w = burn::tensor::activation::softmin(d / WAYPOINT_TEMPERATURE, 2);
@@ -134,7 +165,11 @@ impl SceneGuide {
                 let u = (flat.clone().narrow(2, 0, 1) - grid.origin[0]) * sx - 1.0;
                 let v = (flat.narrow(2, 1, 1).neg() + top) * sy - 1.0;
                 let q = bilinear_query(sdf.clone(), Tensor::cat(vec![u, v], 2)).reshape([a, s, t]);
-                let r = tensor(self.radius.iter().map(|&r| (r + OBSTACLE_MARGIN) as f32).collect(), [a, 1, 1], dev);
+                let r = tensor(
+                    self.radius.iter().map(|&r| (r + OBSTACLE_MARGIN) as f32).collect(),
+                    [a, 1, 1],
+                    dev,
+                );
                 (r - q).clamp_min(0.0).sum_dim(2).reshape([a, s])
             }
             GuideKind::Agent => {
@@ -147,11 +182,19 @@ impl SceneGuide {
                 let mut rr = vec![0f32; a * a];
                 for i in 0..a {
                     for j in 0..a {
-                        rr[i * a + j] = if i == j { 0.0 } else { (self.radius[i] + self.radius[j] + AGENT_BUFFER) as f32 };
+                        rr[i * a + j] = if i == j {
+                            0.0
+                        } else {
+                            (self.radius[i] + self.radius[j] + AGENT_BUFFER) as f32
+                        };
                     }
                 }
                 let rsum = tensor(rr.clone(), [a, a, 1, 1], dev);
-                let mask = tensor(rr.iter().map(|&v| if v > 0.0 { 1.0 } else { 0.0 }).collect(), [a, a, 1, 1], dev);
+                let mask = tensor(
+                    rr.iter().map(|&v| if v > 0.0 { 1.0 } else { 0.0 }).collect(),
+                    [a, a, 1, 1],
+                    dev,
+                );
                 let pen = ((d / (rsum + 1e-6)).neg() + 1.0).clamp_min(0.0) * mask;
                 pen.sum_dim(3).sum_dim(1).reshape([a, s])
             }
@@ -171,14 +214,21 @@ impl SceneGuide {
                 }
                 Tensor::cat(rows, 0)
             }
-            GuideKind::Speed { target } => (speed.clone() - *target).powi_scalar(2).mean_dim(2).reshape([a, s]),
+            GuideKind::Speed { target } => {
+                (speed.clone() - *target).powi_scalar(2).mean_dim(2).reshape([a, s])
+            }
         }
     }
 
     /// Weighted sum of terms per (agent, sample) `[A, S]`, and the scalar guidance objective:
     /// its sum over rows, so that the gradient each trajectory receives does not depend on how
     /// many agents and samples share the batch (the reference averages, which does).
-    pub fn total(&self, terms: &[GuideTerm], pos: &Tensor<4>, speed: &Tensor<3>) -> (Tensor<2>, Tensor<1>) {
+    pub fn total(
+        &self,
+        terms: &[GuideTerm],
+        pos: &Tensor<4>,
+        speed: &Tensor<3>,
+    ) -> (Tensor<2>, Tensor<1>) {
         let mut per = Tensor::zeros([self.agents, self.samples], &self.device);
         for t in terms {
             per = per + self.term(&t.kind, pos, speed) * t.weight;
@@ -195,7 +245,9 @@ pub fn social_groups(pos: &[P2], heading: &[f64], dist: f64) -> Vec<Option<(usiz
     let n = pos.len();
     let close = |i: usize, j: usize| {
         let d = ((pos[i][0] - pos[j][0]).powi(2) + (pos[i][1] - pos[j][1]).powi(2)).sqrt();
-        d < dist && motionkit_geometry::wrap_angle(heading[i] - heading[j]).abs() < std::f64::consts::FRAC_PI_4
+        d < dist
+            && motionkit_geometry::wrap_angle(heading[i] - heading[j]).abs()
+                < std::f64::consts::FRAC_PI_4
     };
     let mut comp = vec![usize::MAX; n];
     for s in 0..n {

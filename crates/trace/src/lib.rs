@@ -23,7 +23,10 @@ pub mod vae;
 pub use config::TraceConfig;
 
 /// Load a TRACE checkpoint for sampling (on the autodiff device, parameters frozen).
-pub fn load_model(dir: &std::path::Path, device: &motionkit_core::Device) -> Result<(model::TraceModel, TraceConfig)> {
+pub fn load_model(
+    dir: &std::path::Path,
+    device: &motionkit_core::Device,
+) -> Result<(model::TraceModel, TraceConfig)> {
     use burn::module::Module;
     let cfg: TraceConfig = motionkit_core::checkpoint::load_config(dir)?;
     let dev = device.clone().autodiff();

@@ -1,9 +1,14 @@
-//! The TRACE denoiser: history encoders, map feature grid queried along the noisy trajectory, and a conditioned 1D temporal U-Net predicting clean actions.
+//! The TRACE denoiser: history encoders, map feature grid queried along the noisy trajectory, and a
+//! conditioned 1D temporal U-Net predicting clean actions.
 
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
-use motionkit_core::nn::{Activation, Conv1d, Downsample1d, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig, Upsample1d, bilinear_query, mish, sinusoidal_embedding};
+use motionkit_core::nn::{
+    Activation, Conv1d, Downsample1d, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind,
+    TemporalResBlock, TemporalResBlockConfig, Upsample1d, bilinear_query, mish,
+    sinusoidal_embedding,
+};
 
 use crate::config::{ContextEncoderConfig, FeatureConfig, TraceConfig};
 use crate::dynamics::unicycle_states;
@@ -76,21 +81,31 @@ impl TraceModel {
         let downs = pairs
             .iter()
             .enumerate()
-            .map(|(i, &(a, b))| DownLevel { res1: rb(a, b), res2: rb(b, b), down: (i + 1 < n).then(|| Downsample1d::new(b, device)) })
+            .map(|(i, &(a, b))| DownLevel {
+                res1: rb(a, b),
+                res2: rb(b, b),
+                down: (i + 1 < n).then(|| Downsample1d::new(b, device)),
+            })
             .collect();
         let mid = *dims.last().unwrap();
         let ups = pairs[1..]
             .iter()
             .rev()
             .enumerate()
-            .map(|(i, &(a, b))| UpLevel { res1: rb(2 * b, a), res2: rb(a, a), up: (i + 1 < n).then(|| Upsample1d::new(a, device)) })
+            .map(|(i, &(a, b))| UpLevel {
+                res1: rb(2 * b, a),
+                res2: rb(a, a),
+                up: (i + 1 < n).then(|| Upsample1d::new(a, device)),
+            })
             .collect();
         let base = dims[1];
         Self {
             ego_enc: hist_mlp(cfg.features.history, enc, device),
             neigh_enc: hist_mlp(cfg.features.history, enc, device),
             map_enc: map_encoder(enc, device),
-            time_mlp: MlpConfig::new(vec![net.time_dim, 4 * net.time_dim, net.time_dim]).with_activation(Activation::Mish).init(device),
+            time_mlp: MlpConfig::new(vec![net.time_dim, 4 * net.time_dim, net.time_dim])
+                .with_activation(Activation::Mish)
+                .init(device),
             downs,
             mid1: rb(mid, mid),
             mid2: rb(mid, mid),
@@ -115,13 +130,22 @@ impl TraceModel {
         Context { grid: self.map_enc.forward(c.map.clone()), feat, cur: c.cur.clone() }
     }
 
-    /// Predict normalized clean actions `[B, T, 2]` from normalized noisy actions at diffusion step `k`.
-    pub fn forward(&self, x_k: Tensor<3>, ks: &[usize], ctx: &Context, cfg: &TraceConfig) -> Tensor<3> {
+    /// Predict normalized clean actions `[B, T, 2]` from normalized noisy actions at diffusion step
+    /// `k`.
+    pub fn forward(
+        &self,
+        x_k: Tensor<3>,
+        ks: &[usize],
+        ctx: &Context,
+        cfg: &TraceConfig,
+    ) -> Tensor<3> {
         let dev = x_k.device();
         let features = &cfg.features;
-        let states = unicycle_states(ctx.cur.clone(), unnorm_actions(x_k.clone(), features), features);
+        let states =
+            unicycle_states(ctx.cur.clone(), unnorm_actions(x_k.clone(), features), features);
         let half = features.crop_half();
-        let pos = states.clone().narrow(2, 0, 2) * tensor(vec![(1.0 / half) as f32, (-1.0 / half) as f32], [1, 1, 2], &dev);
+        let pos = states.clone().narrow(2, 0, 2)
+            * tensor(vec![(1.0 / half) as f32, (-1.0 / half) as f32], [1, 1, 2], &dev);
         let feats = bilinear_query(ctx.grid.clone(), pos);
         let inp = Tensor::cat(vec![norm_states(states, features), x_k, feats], 2).swap_dims(1, 2);
         let steps: Vec<f32> = ks.iter().map(|&k| k as f32).collect();
@@ -139,7 +163,9 @@ impl TraceModel {
         x = self.mid2.forward(self.mid1.forward(x, cond.clone()), cond.clone());
         for l in &self.ups {
             let s = skips.pop().expect("skip per level");
-            x = l.res2.forward(l.res1.forward(Tensor::cat(vec![x, s], 1), cond.clone()), cond.clone());
+            x = l
+                .res2
+                .forward(l.res1.forward(Tensor::cat(vec![x, s], 1), cond.clone()), cond.clone());
             if let Some(u) = &l.up {
                 x = u.forward(x);
             }
@@ -159,7 +185,13 @@ fn affine(x: Tensor<3>, mean: &[f64], std: &[f64], inverse: bool) -> Tensor<3> {
 
 /// Map encoder: stride-2 CNN over the one-channel occupancy crop.
 pub fn map_encoder(enc: &ContextEncoderConfig, device: &Device) -> MapEncoder {
-    MapEncoderConfig { in_channels: 1, channels: enc.map_channels.clone(), out_channels: enc.map_feat, groups: 8 }.init(device)
+    MapEncoderConfig {
+        in_channels: 1,
+        channels: enc.map_channels.clone(),
+        out_channels: enc.map_feat,
+        groups: 8,
+    }
+    .init(device)
 }
 
 pub fn norm_states(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {

@@ -1,4 +1,5 @@
-//! Pictures of TRACE scenes: map, obstacles, pasts, sampled futures (faint), chosen futures (bold), goals; and GIF frames of closed-loop rollouts.
+//! Pictures of TRACE scenes: map, obstacles, pasts, sampled futures (faint), chosen futures (bold),
+//! goals; and GIF frames of closed-loop rollouts.
 
 use motionkit_data::Scene;
 use motionkit_geometry::P2;
@@ -52,7 +53,14 @@ pub fn draw_map(c: &mut Canvas, scene: &Scene) {
 }
 
 /// Render a scene at frame `t` with plans (faint samples, bold chosen) and optional goals.
-pub fn render_plans(scene: &Scene, t: usize, plans: &Plans, goals: Option<&[P2]>, title: &str, px: usize) -> Canvas {
+pub fn render_plans(
+    scene: &Scene,
+    t: usize,
+    plans: &Plans,
+    goals: Option<&[P2]>,
+    title: &str,
+    px: usize,
+) -> Canvas {
     let view = scene_view(scene, Some(plans), t, px);
     let mut c = Canvas::new(view, Rgb(250, 250, 248));
     draw_map(&mut c, scene);
@@ -82,13 +90,24 @@ pub fn render_plans(scene: &Scene, t: usize, plans: &Plans, goals: Option<&[P2]>
     let m = view.scale();
     let bar = 5.0 * m;
     let y = px as i64 - 12;
-    c.polyline(&[view.world([8.0, y as f64]), view.world([8.0 + bar, y as f64])], Rgb(0, 0, 0), 2.0, 1.0);
+    c.polyline(
+        &[view.world([8.0, y as f64]), view.world([8.0 + bar, y as f64])],
+        Rgb(0, 0, 0),
+        2.0,
+        1.0,
+    );
     c.text(12 + bar as i64, y - 4, "5 m", Rgb(0, 0, 0), 1);
     c
 }
 
 /// Frames of an executed rollout (every frame from `t0`), agents as discs with trails.
-pub fn rollout_frames(scene: &Scene, agents: &[usize], t0: usize, t1: usize, px: usize) -> Vec<Canvas> {
+pub fn rollout_frames(
+    scene: &Scene,
+    agents: &[usize],
+    t0: usize,
+    t1: usize,
+    px: usize,
+) -> Vec<Canvas> {
     let view = scene_view(scene, None, t1, px);
     let mut base = Canvas::new(view, Rgb(250, 250, 248));
     draw_map(&mut base, scene);

@@ -1,4 +1,5 @@
-//! Sampling: DDPM (full or strided) with classifier-free weighting, clean guidance (Eq. 5.8), noisy guidance (Eq. 5.7), filtering, and closed-loop re-planning.
+//! Sampling: DDPM (full or strided) with classifier-free weighting, clean guidance (Eq. 5.8), noisy
+//! guidance (Eq. 5.7), filtering, and closed-loop re-planning.
 
 use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
 use motionkit_core::diffusion::Schedule;
@@ -38,7 +39,8 @@ pub struct ClosedLoop {
 pub enum GuideMode {
     /// Perturb the predicted clean trajectory with the gradient taken through the network (TRACE).
     Clean,
-    /// Perturb the noisy posterior mean, scaled by the posterior variance (prior work; TRACE-Noisy).
+    /// Perturb the noisy posterior mean, scaled by the posterior variance (prior work;
+    /// TRACE-Noisy).
     Noisy,
     /// No guidance during denoising (filtering only; TRACE-Filter).
     Off,
@@ -97,11 +99,20 @@ pub fn sdf_values_tensor(sdf: &[f64], map: &MapLayer, device: &Device) -> Tensor
 
 /// Agents of `scene` that can be planned at frame `t` (present with their current state).
 pub fn plannable(scene: &Scene, t: usize) -> Vec<usize> {
-    (0..scene.agents.len()).filter(|&a| scene.agents[a].at(t).is_some() && t > scene.agents[a].first_frame).collect()
+    (0..scene.agents.len())
+        .filter(|&a| scene.agents[a].at(t).is_some() && t > scene.agents[a].first_frame)
+        .collect()
 }
 
 /// World-frame positions `[A, S, T, 2]` and speeds `[A, S, T]` of local states `[B, T, 4]`.
-fn to_world(states: Tensor<3>, cos: &Tensor<3>, sin: &Tensor<3>, origin: &Tensor<3>, a: usize, s: usize) -> (Tensor<4>, Tensor<3>) {
+fn to_world(
+    states: Tensor<3>,
+    cos: &Tensor<3>,
+    sin: &Tensor<3>,
+    origin: &Tensor<3>,
+    a: usize,
+    s: usize,
+) -> (Tensor<4>, Tensor<3>) {
     let t = states.dims()[1];
     let x = states.clone().narrow(2, 0, 1);
     let y = states.clone().narrow(2, 1, 1);
@@ -125,22 +136,45 @@ pub struct SceneBatch {
 }
 
 impl SceneBatch {
-    pub fn new(request: &PlanRequest, per_agent: usize, terms: &[GuideTerm], cfg: &FeatureConfig, dev: &Device) -> Self {
+    pub fn new(
+        request: &PlanRequest,
+        per_agent: usize,
+        terms: &[GuideTerm],
+        cfg: &FeatureConfig,
+        dev: &Device,
+    ) -> Self {
         let PlanRequest { scene, frame: t, agents, .. } = *request;
         let goals = request.goals.clone();
         let (a, s) = (agents.len(), per_agent);
         let b = a * s;
         let scenes = std::slice::from_ref(scene);
-        let samples: Vec<_> = agents.iter().map(|&ag| extract(scenes, SampleRef { scene: 0, agent: ag, t }, cfg)).collect();
+        let samples: Vec<_> = agents
+            .iter()
+            .map(|&ag| extract(scenes, SampleRef { scene: 0, agent: ag, t }, cfg))
+            .collect();
         let (cond, _) = collate(&samples, cfg, dev, None);
         let cond = cond.repeat_each(s);
-        let rep = |f: &dyn Fn(&crate::features::Sample) -> f32| -> Vec<f32> { samples.iter().flat_map(|x| std::iter::repeat_n(f(x), s)).collect() };
+        let rep = |f: &dyn Fn(&crate::features::Sample) -> f32| -> Vec<f32> {
+            samples.iter().flat_map(|x| std::iter::repeat_n(f(x), s)).collect()
+        };
         let cos = tensor(rep(&|x| x.pose.theta.cos() as f32), [b, 1, 1], dev);
         let sin = tensor(rep(&|x| x.pose.theta.sin() as f32), [b, 1, 1], dev);
-        let origin = tensor(samples.iter().flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s)).flatten().collect(), [b, 1, 2], dev);
+        let origin = tensor(
+            samples
+                .iter()
+                .flat_map(|x| std::iter::repeat_n([x.pose.x as f32, x.pose.y as f32], s))
+                .flatten()
+                .collect(),
+            [b, 1, 2],
+            dev,
+        );
         let pos: Vec<P2> = samples.iter().map(|x| [x.pose.x, x.pose.y]).collect();
         let hd: Vec<f64> = samples.iter().map(|x| x.pose.theta).collect();
-        let now = AgentsNow { position: pos, heading: hd, radius: samples.iter().map(|x| x.radius).collect() };
+        let now = AgentsNow {
+            position: pos,
+            heading: hd,
+            radius: samples.iter().map(|x| x.radius).collect(),
+        };
         let guide = scene_guide(scene, now, s, goals, terms, dev);
         let terms = applicable(terms, &guide);
         Self { samples, cond, guide, terms, cos, sin, origin }
@@ -159,10 +193,28 @@ impl SceneBatch {
         let (per, _) = self.guide.total(&self.terms, &pos, &sp);
         let (pv, sv, lv) = (to_vec(pos), to_vec(sp), to_vec(per));
         let world = (0..a)
-            .map(|ai| (0..s).map(|si| (0..h).map(|ti| { let k = ((ai * s + si) * h + ti) * 2; [pv[k] as f64, pv[k + 1] as f64] }).collect()).collect())
+            .map(|ai| {
+                (0..s)
+                    .map(|si| {
+                        (0..h)
+                            .map(|ti| {
+                                let k = ((ai * s + si) * h + ti) * 2;
+                                [pv[k] as f64, pv[k + 1] as f64]
+                            })
+                            .collect()
+                    })
+                    .collect()
+            })
             .collect();
-        let speed = (0..a).map(|ai| (0..s).map(|si| (0..h).map(|ti| sv[(ai * s + si) * h + ti] as f64).collect()).collect()).collect();
-        let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| lv[ai * s + si] as f64).collect()).collect();
+        let speed = (0..a)
+            .map(|ai| {
+                (0..s)
+                    .map(|si| (0..h).map(|ti| sv[(ai * s + si) * h + ti] as f64).collect())
+                    .collect()
+            })
+            .collect();
+        let loss: Vec<Vec<f64>> =
+            (0..a).map(|ai| (0..s).map(|si| lv[ai * s + si] as f64).collect()).collect();
         let chosen = choose(&loss, self.terms.iter().any(|g| g.kind.scene_level()));
         Plans { t, agents: agents.to_vec(), samples: s, horizon: h, world, speed, loss, chosen }
     }
@@ -176,14 +228,26 @@ struct AgentsNow {
 }
 
 /// Guidance context for the agents x `samples` of a scene.
-fn scene_guide(scene: &Scene, agents: AgentsNow, samples: usize, goals: Option<Vec<P2>>, terms: &[GuideTerm], dev: &Device) -> SceneGuide {
+fn scene_guide(
+    scene: &Scene,
+    agents: AgentsNow,
+    samples: usize,
+    goals: Option<Vec<P2>>,
+    terms: &[GuideTerm],
+    dev: &Device,
+) -> SceneGuide {
     let has = |f: fn(&GuideKind) -> bool| terms.iter().any(|g| f(&g.kind));
     SceneGuide {
         agents: agents.position.len(),
         samples,
         goals,
-        sdf: if has(|k| matches!(k, GuideKind::Obstacle)) { scene.map.as_ref().map(|m| (sdf_tensor(m, dev), m.occupancy.grid)) } else { None },
-        social: has(|k| matches!(k, GuideKind::Social)).then(|| social_groups(&agents.position, &agents.heading, 3.0)),
+        sdf: if has(|k| matches!(k, GuideKind::Obstacle)) {
+            scene.map.as_ref().map(|m| (sdf_tensor(m, dev), m.occupancy.grid))
+        } else {
+            None
+        },
+        social: has(|k| matches!(k, GuideKind::Social))
+            .then(|| social_groups(&agents.position, &agents.heading, 3.0)),
         radius: agents.radius,
         device: dev.clone(),
     }
@@ -201,7 +265,13 @@ fn applicable(terms: &[GuideTerm], guide: &SceneGuide) -> Vec<GuideTerm> {
 
 /// Sample `opts.samples` futures for each agent in `agents` at frame `t` of `scene`, all agents
 /// denoised jointly in one batch. `goals` (per agent in `agents`) are used by waypoint guidance.
-pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest, opts: &SampleOpts, device: &Device) -> Plans {
+pub fn sample_scene(
+    model: &TraceModel,
+    cfg: &TraceConfig,
+    request: &PlanRequest,
+    opts: &SampleOpts,
+    device: &Device,
+) -> Plans {
     let dev = device.clone().autodiff();
     let (a, s, h) = (request.agents.len(), opts.samples, cfg.features.horizon);
     let b = a * s;
@@ -211,7 +281,11 @@ pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest
     let ctx_u = (opts.w != 0.0).then(|| model.context(&cond.unconditional()).detach());
     let terms = &batch.terms;
     let objective = |x0n: Tensor<3>| -> (Tensor<2>, Tensor<1>) {
-        let (pos, sp) = batch.world(unicycle_states(ctx_c.cur.clone(), unnorm_actions(x0n, &cfg.features), &cfg.features));
+        let (pos, sp) = batch.world(unicycle_states(
+            ctx_c.cur.clone(),
+            unnorm_actions(x0n, &cfg.features),
+            &cfg.features,
+        ));
         batch.guide.total(terms, &pos, &sp)
     };
     let full = Schedule::cosine_default(cfg.diffusion.steps);
@@ -220,7 +294,9 @@ pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest
     let mut rng = Rng::new(opts.seed);
     let mut x = rng.normal_tensor([b, h, 2], &dev);
     let guided = !terms.is_empty() && opts.mode != GuideMode::Off;
-    let alpha_noisy = opts.noisy_alpha.unwrap_or_else(|| sched.steps() as f64 / sched.posterior_variance.iter().sum::<f64>().max(1e-12));
+    let alpha_noisy = opts.noisy_alpha.unwrap_or_else(|| {
+        sched.steps() as f64 / sched.posterior_variance.iter().sum::<f64>().max(1e-12)
+    });
     let denoise = |xk: Tensor<3>, k: usize, i: usize| -> Tensor<3> {
         let ks = vec![k; b];
         let x0c = model.forward(xk.clone(), &ks, &ctx_c, cfg);
@@ -267,13 +343,19 @@ pub fn sample_scene(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest
         .detach();
     }
     // final trajectories and per-sample losses (all requested terms, for filtering)
-    batch.plans(request.frame, request.agents, unicycle_states(ctx_c.cur.clone(), unnorm_actions(x, &cfg.features), &cfg.features))
+    batch.plans(
+        request.frame,
+        request.agents,
+        unicycle_states(ctx_c.cur.clone(), unnorm_actions(x, &cfg.features), &cfg.features),
+    )
 }
 
 /// Filtering: the lowest-loss sample per agent, or one sample index for the whole scene when
 /// a term couples agents (its loss summed over agents). Ties keep the first sample.
 pub fn choose(loss: &[Vec<f64>], scene_level: bool) -> Vec<usize> {
-    let argmin = |v: &[f64]| v.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1)).map(|x| x.0).unwrap_or(0);
+    let argmin = |v: &[f64]| {
+        v.iter().enumerate().min_by(|x, y| x.1.total_cmp(y.1)).map(|x| x.0).unwrap_or(0)
+    };
     if scene_level {
         let s = loss.first().map(|v| v.len()).unwrap_or(0);
         let tot: Vec<f64> = (0..s).map(|j| loss.iter().map(|v| v[j]).sum()).collect();
@@ -286,7 +368,14 @@ pub fn choose(loss: &[Vec<f64>], scene_level: bool) -> Vec<usize> {
 /// Closed-loop rollout of the request's agents: starting at its frame `t0`, plan every `replan`
 /// steps for `duration` steps, executing the chosen plan and feeding it back as history. Returns
 /// the scene with the executed motion (frames after `t0` replaced) and the plans made.
-pub fn closed_loop(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest, rollout_cfg: ClosedLoop, opts: &SampleOpts, device: &Device) -> (Scene, Vec<(usize, Plans)>) {
+pub fn closed_loop(
+    model: &TraceModel,
+    cfg: &TraceConfig,
+    request: &PlanRequest,
+    rollout_cfg: ClosedLoop,
+    opts: &SampleOpts,
+    device: &Device,
+) -> (Scene, Vec<(usize, Plans)>) {
     let PlanRequest { scene, frame: t0, agents, .. } = *request;
     let ClosedLoop { duration, replan } = rollout_cfg;
     let goals = &request.goals;
@@ -300,13 +389,22 @@ pub fn closed_loop(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest,
     let mut t = t0;
     let mut round = 0u64;
     while t < t0 + duration {
-        let live: Vec<usize> = agents.iter().copied().filter(|&ag| sc.agents[ag].at(t).is_some()).collect();
+        let live: Vec<usize> =
+            agents.iter().copied().filter(|&ag| sc.agents[ag].at(t).is_some()).collect();
         if live.is_empty() {
             break;
         }
-        let g = goals.as_ref().map(|g| live.iter().map(|&ag| g[agents.iter().position(|&x| x == ag).unwrap()]).collect());
+        let g = goals.as_ref().map(|g| {
+            live.iter().map(|&ag| g[agents.iter().position(|&x| x == ag).unwrap()]).collect()
+        });
         let o = SampleOpts { seed: opts.seed.wrapping_add(round), ..opts.clone() };
-        let plans = sample_scene(model, cfg, &PlanRequest { scene: &sc, frame: t, agents: &live, goals: g }, &o, device);
+        let plans = sample_scene(
+            model,
+            cfg,
+            &PlanRequest { scene: &sc, frame: t, agents: &live, goals: g },
+            &o,
+            device,
+        );
         let n = replan.min(t0 + duration - t);
         for (i, &ag) in live.iter().enumerate() {
             let c = plans.chosen[i];
@@ -323,13 +421,36 @@ pub fn closed_loop(model: &TraceModel, cfg: &TraceConfig, request: &PlanRequest,
 
 /// Guidance losses of finished plans under other terms (filtering unguided samples by any
 /// objective without sampling again). Returns per-agent-sample losses and the filtered choice.
-pub fn rescore(plans: &Plans, scene: &Scene, terms: &[GuideTerm], goals: Option<Vec<P2>>, sdf: Option<&Tensor<4>>, device: &Device) -> (Vec<Vec<f64>>, Vec<usize>) {
+pub fn rescore(
+    plans: &Plans,
+    scene: &Scene,
+    terms: &[GuideTerm],
+    goals: Option<Vec<P2>>,
+    sdf: Option<&Tensor<4>>,
+    device: &Device,
+) -> (Vec<Vec<f64>>, Vec<usize>) {
     let (a, s, h) = (plans.agents.len(), plans.samples, plans.horizon);
-    let pos = tensor(plans.world.iter().flatten().flatten().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(), [a, s, h, 2], device);
-    let sp = tensor(plans.speed.iter().flatten().flatten().map(|&v| v as f32).collect(), [a, s, h], device);
+    let pos = tensor(
+        plans.world.iter().flatten().flatten().flat_map(|p| [p[0] as f32, p[1] as f32]).collect(),
+        [a, s, h, 2],
+        device,
+    );
+    let sp = tensor(
+        plans.speed.iter().flatten().flatten().map(|&v| v as f32).collect(),
+        [a, s, h],
+        device,
+    );
     let t = plans.t;
-    let p: Vec<P2> = plans.agents.iter().map(|&ag| scene.agents[ag].at(t).unwrap_or([0.0, 0.0])).collect();
-    let hd: Vec<f64> = plans.agents.iter().map(|&ag| { let tr = &scene.agents[ag]; tr.states(scene.dt)[t - tr.first_frame][2] }).collect();
+    let p: Vec<P2> =
+        plans.agents.iter().map(|&ag| scene.agents[ag].at(t).unwrap_or([0.0, 0.0])).collect();
+    let hd: Vec<f64> = plans
+        .agents
+        .iter()
+        .map(|&ag| {
+            let tr = &scene.agents[ag];
+            tr.states(scene.dt)[t - tr.first_frame][2]
+        })
+        .collect();
     let radius = plans.agents.iter().map(|&ag| scene.agents[ag].radius).collect();
     let now = AgentsNow { position: p.clone(), heading: hd.clone(), radius };
     let mut guide = scene_guide(scene, now, s, goals, &[], device);
@@ -343,8 +464,8 @@ pub fn rescore(plans: &Plans, scene: &Scene, terms: &[GuideTerm], goals: Option<
     let terms = applicable(terms, &guide);
     let (per, _) = guide.total(&terms, &pos, &sp);
     let v = to_vec(per);
-    let loss: Vec<Vec<f64>> = (0..a).map(|ai| (0..s).map(|si| v[ai * s + si] as f64).collect()).collect();
+    let loss: Vec<Vec<f64>> =
+        (0..a).map(|ai| (0..s).map(|si| v[ai * s + si] as f64).collect()).collect();
     let chosen = choose(&loss, terms.iter().any(|g| g.kind.scene_level()));
     (loss, chosen)
 }
-

@@ -12,19 +12,30 @@ use motionkit_core::checkpoint::ModelConfig;
 use motionkit_core::diffusion::Schedule;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::{NormalTensor, Rng};
-use motionkit_core::train::runner::{self, EmaOptions, Metric, Run, RunOptions, TrainReport, TrainTask};
+use motionkit_core::train::runner::{
+    self, EmaOptions, Metric, Run, RunOptions, TrainReport, TrainTask,
+};
 use motionkit_data::{Dataset, Scene};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{ContextDropout, FeatureConfig, Normalization, Preset, TraceConfig};
 use crate::dynamics::unicycle_states;
-use crate::features::{Cond, Sample, SampleRef, Target, collate, compute_normalization, extract, training_refs};
+use crate::features::{
+    Cond, Sample, SampleRef, Target, collate, compute_normalization, extract, training_refs,
+};
 use crate::model::{TraceModel, norm_actions, norm_states, unnorm_actions};
 
 /// Denoising loss: squared error of the dynamics-rolled (normalized) states and of the
 /// normalized actions predicted from `x_k`, against ground truth.
-pub fn loss(model: &TraceModel, cond: &Cond, target: &Target, cfg: &TraceConfig, sched: &Schedule, rng: &mut Rng) -> Tensor<1> {
+pub fn loss(
+    model: &TraceModel,
+    cond: &Cond,
+    target: &Target,
+    cfg: &TraceConfig,
+    sched: &Schedule,
+    rng: &mut Rng,
+) -> Tensor<1> {
     let features = &cfg.features;
     let dev = cond.cur.device();
     let b = cond.cur.dims()[0];
@@ -34,7 +45,8 @@ pub fn loss(model: &TraceModel, cond: &Cond, target: &Target, cfg: &TraceConfig,
     let xk = sched.q_sample(x0.clone(), &ks, noise);
     let ctx = model.context(cond);
     let x0_hat = model.forward(xk, &ks, &ctx, cfg);
-    let states = unicycle_states(cond.cur.clone(), unnorm_actions(x0_hat.clone(), features), features);
+    let states =
+        unicycle_states(cond.cur.clone(), unnorm_actions(x0_hat.clone(), features), features);
     let ds = norm_states(states, features) - norm_states(target.states.clone(), features);
     let da = x0_hat - x0;
     (ds.powi_scalar(2).sum() + da.powi_scalar(2).sum()) / (b * features.horizon * 6) as f64
@@ -49,7 +61,14 @@ pub trait SampleModel: burn::module::Module + Sized {
     fn with_normalization(cfg: Self::Config, normalization: Normalization) -> Self::Config;
     fn init(cfg: &Self::Config, device: &Device) -> Self;
     /// Training loss of a batch at optimizer step `step`.
-    fn batch_loss(&self, cond: &Cond, target: &Target, cfg: &Self::Config, rng: &mut Rng, step: usize) -> Tensor<1>;
+    fn batch_loss(
+        &self,
+        cond: &Cond,
+        target: &Target,
+        cfg: &Self::Config,
+        rng: &mut Rng,
+        step: usize,
+    ) -> Tensor<1>;
 }
 
 impl SampleModel for TraceModel {
@@ -67,7 +86,14 @@ impl SampleModel for TraceModel {
     fn init(cfg: &TraceConfig, device: &Device) -> Self {
         TraceModel::new(cfg, device)
     }
-    fn batch_loss(&self, cond: &Cond, target: &Target, cfg: &TraceConfig, rng: &mut Rng, _step: usize) -> Tensor<1> {
+    fn batch_loss(
+        &self,
+        cond: &Cond,
+        target: &Target,
+        cfg: &TraceConfig,
+        rng: &mut Rng,
+        _step: usize,
+    ) -> Tensor<1> {
         loss(self, cond, target, cfg, &Schedule::cosine_default(cfg.diffusion.steps), rng)
     }
 }
@@ -113,7 +139,11 @@ impl TraceTrainOptions {
                     seed: 0,
                     val_every: 250,
                     ckpt_every: 500,
-                    ema: Some(EmaOptions { decay: 0.995, start: if paper { 2000 } else { 500 }, every: 10 }),
+                    ema: Some(EmaOptions {
+                        decay: 0.995,
+                        start: if paper { 2000 } else { 500 },
+                        every: 10,
+                    }),
                     max_seconds: 0.0,
                 }
             }
@@ -161,15 +191,21 @@ impl<M: SampleModel> TrainTask for SampleTask<'_, M> {
     type Model = M;
     fn batch_loss(&self, model: &M, step: usize, rng: &mut Rng) -> crate::Result<Tensor<1>> {
         let features = M::features(self.config);
-        let picks: Vec<SampleRef> = (0..self.batch).map(|_| self.refs[rng.int(0, self.refs.len() as i64 - 1) as usize]).collect();
+        let picks: Vec<SampleRef> = (0..self.batch)
+            .map(|_| self.refs[rng.int(0, self.refs.len() as i64 - 1) as usize])
+            .collect();
         let samples = batch_samples(self.scenes, &picks, features);
-        let (cond, target) = collate(&samples, features, &self.device, Some((&mut *rng, M::dropout(self.config))));
+        let (cond, target) =
+            collate(&samples, features, &self.device, Some((&mut *rng, M::dropout(self.config))));
         let target = target.expect("training samples have futures");
         Ok(model.batch_loss(&cond, &target, self.config, rng, step))
     }
     fn validate(&self, model: &M, step: usize, rng: &mut Rng) -> crate::Result<Vec<Metric>> {
         let (cond, target) = &self.validation;
-        Ok(vec![Metric::new("val_loss", scalar(model.batch_loss(cond, target, self.config, rng, step)))])
+        Ok(vec![Metric::new(
+            "val_loss",
+            scalar(model.batch_loss(cond, target, self.config, rng, step)),
+        )])
     }
 }
 
@@ -194,20 +230,30 @@ pub fn train<M: SampleModel>(
     if refs.is_empty() {
         return Err(crate::Error::invalid(
             format!("{data:?}"),
-            format!("no training samples: scenes need tracks of at least {} frames", features.history + features.horizon),
+            format!(
+                "no training samples: scenes need tracks of at least {} frames",
+                features.history + features.horizon
+            ),
         ));
     }
     let config = match saved {
         Some(c) => c,
         None => {
             let mut r = Rng::derive(opts.run.seed, 77);
-            let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len())).map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize]).collect();
-            M::with_normalization(preset, compute_normalization(&batch_samples(&scenes.train, &probe, &features)))
+            let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
+                .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
+                .collect();
+            M::with_normalization(
+                preset,
+                compute_normalization(&batch_samples(&scenes.train, &probe, &features)),
+            )
         }
     };
     let features = M::features(&config);
-    let val_refs: Vec<SampleRef> = training_refs(&scenes.val, features, 7).into_iter().take(VALIDATION_SAMPLES).collect();
-    let (val_cond, val_target) = collate(&batch_samples(&scenes.val, &val_refs, features), features, device, None);
+    let val_refs: Vec<SampleRef> =
+        training_refs(&scenes.val, features, 7).into_iter().take(VALIDATION_SAMPLES).collect();
+    let (val_cond, val_target) =
+        collate(&batch_samples(&scenes.val, &val_refs, features), features, device, None);
     let autodiff = device.clone().autodiff();
     let task = SampleTask::<M> {
         config: &config,

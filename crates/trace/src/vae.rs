@@ -1,15 +1,19 @@
-//! The VAE baseline of Table 5.1: an agent-centric trajectory CVAE with TRACE's conditioning (histories and map), controlled by test-time latent optimization (Adam on z under the learned prior).
+//! The VAE baseline of Table 5.1: an agent-centric trajectory CVAE with TRACE's conditioning
+//! (histories and map), controlled by test-time latent optimization (Adam on z under the learned
+//! prior).
 
 use burn::module::Module;
 use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
-use motionkit_core::optim::HostAdam;
-use motionkit_core::dist::DiagGaussian;
 use motionkit_core::checkpoint::ModelConfig;
+use motionkit_core::dist::DiagGaussian;
 use motionkit_core::nn::{Activation, MapEncoder, Mlp, MlpConfig, NormKind};
+use motionkit_core::optim::HostAdam;
 use motionkit_core::rng::{NormalTensor, Rng};
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ContextDropout, ContextEncoderConfig, FeatureConfig, Normalization, Preset, TraceConfig};
+use crate::config::{
+    ContextDropout, ContextEncoderConfig, FeatureConfig, Normalization, Preset, TraceConfig,
+};
 use crate::dynamics::unicycle_states;
 use crate::features::{Cond, Target};
 use crate::guidance::GuideTerm;
@@ -57,10 +61,16 @@ impl ModelConfig for VaeConfig {
         self.context.validate("context", self.features.crop_px)?;
         self.dropout.validate("dropout")?;
         if self.latent == 0 || self.hidden.contains(&0) {
-            return Err(format!("latent and hidden: expected positive widths, found {} and {:?}", self.latent, self.hidden));
+            return Err(format!(
+                "latent and hidden: expected positive widths, found {} and {:?}",
+                self.latent, self.hidden
+            ));
         }
         if !(self.kl_weight.is_finite() && self.kl_weight >= 0.0) {
-            return Err(format!("kl_weight: expected a non-negative number, found {}", self.kl_weight));
+            return Err(format!(
+                "kl_weight: expected a non-negative number, found {}",
+                self.kl_weight
+            ));
         }
         Ok(())
     }
@@ -84,7 +94,10 @@ impl VaeModel {
             let mut w = vec![i];
             w.extend_from_slice(&cfg.hidden);
             w.push(o);
-            MlpConfig::new(w).with_norm(NormKind::Layer).with_activation(Activation::Relu).init(device)
+            MlpConfig::new(w)
+                .with_norm(NormKind::Layer)
+                .with_activation(Activation::Relu)
+                .init(device)
         };
         Self {
             ego_enc: hist_mlp(history, &cfg.context, device),
@@ -107,7 +120,9 @@ impl VaeModel {
         let nf = self.neigh_enc.forward(c.neigh_hist.clone());
         let d = nf.dims()[1];
         let m = c.neigh_mask.clone().reshape([b, k, 1]);
-        let pooled = (nf.reshape([b, k, d]) * m.clone() + (m.clone() - 1.0) * 1e4).max_dim(1).reshape([b, d]);
+        let pooled = (nf.reshape([b, k, d]) * m.clone() + (m.clone() - 1.0) * 1e4)
+            .max_dim(1)
+            .reshape([b, d]);
         let any = m.max_dim(1).reshape([b, 1]);
         let g = self.map_enc.forward(c.map.clone());
         let [_, f, h, w] = g.dims();
@@ -123,7 +138,11 @@ impl VaeModel {
     /// Normalized actions `[B, T, 2]` from latents.
     pub fn decode(&self, z: Tensor<2>, ctx: &Tensor<2>, cfg: &VaeConfig) -> Tensor<3> {
         let b = z.dims()[0];
-        self.decoder.forward(Tensor::cat(vec![z, ctx.clone()], 1)).reshape([b, cfg.features.horizon, 2])
+        self.decoder.forward(Tensor::cat(vec![z, ctx.clone()], 1)).reshape([
+            b,
+            cfg.features.horizon,
+            2,
+        ])
     }
 }
 
@@ -142,20 +161,31 @@ impl SampleModel for VaeModel {
     fn init(cfg: &VaeConfig, device: &Device) -> Self {
         VaeModel::new(cfg, device)
     }
-    fn batch_loss(&self, cond: &Cond, target: &Target, cfg: &VaeConfig, rng: &mut Rng, step: usize) -> Tensor<1> {
+    fn batch_loss(
+        &self,
+        cond: &Cond,
+        target: &Target,
+        cfg: &VaeConfig,
+        rng: &mut Rng,
+        step: usize,
+    ) -> Tensor<1> {
         let t = &cfg.features;
         let b = cond.cur.dims()[0];
         let dev = cond.cur.device();
         let ctx = self.context(cond);
         let x0 = norm_actions(target.actions.clone(), t);
-        let q = DiagGaussian::from_params(self.posterior.forward(Tensor::cat(vec![ctx.clone(), x0.clone().reshape([b, 2 * t.horizon])], 1)));
+        let q = DiagGaussian::from_params(
+            self.posterior
+                .forward(Tensor::cat(vec![ctx.clone(), x0.clone().reshape([b, 2 * t.horizon])], 1)),
+        );
         let q = DiagGaussian::new(q.mean, q.logvar.clamp(-8.0, 4.0));
         let p = self.prior_dist(&ctx);
         let z = q.rsample(rng.normal_tensor([b, cfg.latent], &dev));
         let xh = self.decode(z, &ctx, cfg);
         let states = unicycle_states(cond.cur.clone(), unnorm_actions(xh.clone(), t), t);
         let ds = norm_states(states, t) - norm_states(target.states.clone(), t);
-        let recon = (ds.powi_scalar(2).sum() + (xh - x0).powi_scalar(2).sum()) / (b * t.horizon * 6) as f64;
+        let recon =
+            (ds.powi_scalar(2).sum() + (xh - x0).powi_scalar(2).sum()) / (b * t.horizon * 6) as f64;
         let beta = cfg.kl_weight * (step as f64 / cfg.kl_anneal.max(1) as f64).min(1.0);
         recon + q.kl(&p).mean() * beta
     }
@@ -184,7 +214,13 @@ pub struct LatentOpts {
 
 /// Sample `samples` latents per agent from the prior and, when guidance terms are given,
 /// optimize them with Adam on `guidance + prior_weight * (-log p(z | C))`; then filter.
-pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, request: &PlanRequest, o: &LatentOpts, device: &Device) -> Plans {
+pub fn plan_scene(
+    model: &VaeModel,
+    cfg: &VaeConfig,
+    request: &PlanRequest,
+    o: &LatentOpts,
+    device: &Device,
+) -> Plans {
     let dev = device.clone().autodiff();
     let tc = &cfg.features;
     let b = request.agents.len() * o.samples;
@@ -196,7 +232,9 @@ pub fn plan_scene(model: &VaeModel, cfg: &VaeConfig, request: &PlanRequest, o: &
     let mut rng = Rng::new(o.seed);
     let mut z = prior.rsample(rng.normal_tensor([b, cfg.latent], &dev)).detach();
     let terms = &batch.terms;
-    let local = |z: Tensor<2>| unicycle_states(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc);
+    let local = |z: Tensor<2>| {
+        unicycle_states(cond.cur.clone(), unnorm_actions(model.decode(z, &ctx, cfg), tc), tc)
+    };
     if !terms.is_empty() && o.iters > 0 {
         let mut host = to_vec(z);
         let mut adam = HostAdam::new(host.len(), o.lr);

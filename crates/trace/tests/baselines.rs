@@ -44,7 +44,11 @@ fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
     assert_eq!(report.state.step, 30);
     assert!(report.state.history.iter().all(|r| r.get("val_loss").is_some_and(f64::is_finite)));
     let (_, trained) = motionkit_trace::vae::load(&out, &dev).unwrap();
-    assert_ne!(trained.features.normalization, Default::default(), "the normalization is measured on the data");
+    assert_ne!(
+        trained.features.normalization,
+        Default::default(),
+        "the normalization is measured on the data"
+    );
     // a few steps leave the latent unused: latent optimization is checked on the shipped model.
     // Waypoint goals 3.6 m from each agent: optimizing the latents under the guide brings the
     // samples closer than the prior samples.
@@ -53,17 +57,38 @@ fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
     let scene = generate_scene(&OrcaConfig::maps(), 4, 0);
     let t = cfg.features.history - 1;
     let agents: Vec<usize> = plannable(&scene, t).into_iter().take(3).collect();
-    let goals: Vec<_> = agents.iter().map(|&a| scene.agents[a].at(t).map(|p| [p[0] + 3.0, p[1] - 2.0]).unwrap()).collect();
-    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
+    let goals: Vec<_> = agents
+        .iter()
+        .map(|&a| scene.agents[a].at(t).map(|p| [p[0] + 3.0, p[1] - 2.0]).unwrap())
+        .collect();
+    let request =
+        PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
     let guide = vec![GuideTerm { kind: GuideKind::Waypoint, weight: 1.0 }];
-    let opts = |iters| LatentOpts { samples: 4, iters, lr: 0.05, prior_weight: 0.01, guide: guide.clone(), seed: 2 };
-    let mean_loss = |p: &motionkit_trace::sample::Plans| p.loss.iter().flatten().sum::<f64>() / (p.agents.len() * p.samples) as f64;
+    let opts = |iters| LatentOpts {
+        samples: 4,
+        iters,
+        lr: 0.05,
+        prior_weight: 0.01,
+        guide: guide.clone(),
+        seed: 2,
+    };
+    let mean_loss = |p: &motionkit_trace::sample::Plans| {
+        p.loss.iter().flatten().sum::<f64>() / (p.agents.len() * p.samples) as f64
+    };
     let prior = plan_scene(&model, &cfg, &request, &opts(0), &dev);
     let optimized = plan_scene(&model, &cfg, &request, &opts(40), &dev);
     assert_eq!(prior.world.len(), agents.len());
-    assert!(mean_loss(&optimized) < 0.9 * mean_loss(&prior), "waypoint loss {} -> {}", mean_loss(&prior), mean_loss(&optimized));
+    assert!(
+        mean_loss(&optimized) < 0.9 * mean_loss(&prior),
+        "waypoint loss {} -> {}",
+        mean_loss(&prior),
+        mean_loss(&optimized)
+    );
     // the same seed gives the same plans
-    assert_eq!(plan_scene(&model, &cfg, &request, &opts(5), &dev).world, plan_scene(&model, &cfg, &request, &opts(5), &dev).world);
+    assert_eq!(
+        plan_scene(&model, &cfg, &request, &opts(5), &dev).world,
+        plan_scene(&model, &cfg, &request, &opts(5), &dev).world
+    );
 }
 
 #[test]
@@ -76,7 +101,8 @@ fn closed_loop_executes_the_chosen_plans_from_where_each_agent_is() {
     assert!(!agents.is_empty());
     let request = PlanRequest { scene: &scene, frame: t0, agents: &agents, goals: None };
     let opts = SampleOpts::new(3, 4, vec![], 1);
-    let (executed, history) = closed_loop(&model, &cfg, &request, ClosedLoop { duration: 12, replan: 5 }, &opts, &dev);
+    let (executed, history) =
+        closed_loop(&model, &cfg, &request, ClosedLoop { duration: 12, replan: 5 }, &opts, &dev);
     // re-planned at t0, t0 + 5 and t0 + 10 (the last plan runs 2 steps)
     assert_eq!(history.iter().map(|h| h.0).collect::<Vec<_>>(), vec![t0, t0 + 5, t0 + 10]);
     assert_eq!(executed.frames, t0 + 1 + 12);
@@ -88,7 +114,11 @@ fn closed_loop_executes_the_chosen_plans_from_where_each_agent_is() {
         let plans = &history[0].1;
         let chosen = plans.chosen[i];
         for k in 0..5 {
-            assert_eq!(track.at(t0 + 1 + k), Some(plans.world[i][chosen][k]), "agent {ag} step {k}");
+            assert_eq!(
+                track.at(t0 + 1 + k),
+                Some(plans.world[i][chosen][k]),
+                "agent {ag} step {k}"
+            );
         }
         // the second plan starts where the first left the agent, at its speed: its first step is
         // no longer than the last executed one plus what the acceleration limit allows
@@ -99,7 +129,10 @@ fn closed_loop_executes_the_chosen_plans_from_where_each_agent_is() {
         let dt = cfg.features.dt;
         let last_step = (from[0] - before[0]).hypot(from[1] - before[1]);
         let step = (first_new[0] - from[0]).hypot(first_new[1] - from[1]);
-        assert!(step <= last_step + cfg.features.limits.acc_max * dt * dt + 0.05, "agent {ag}: step {step} m after {last_step} m");
+        assert!(
+            step <= last_step + cfg.features.limits.acc_max * dt * dt + 0.05,
+            "agent {ag}: step {step} m after {last_step} m"
+        );
     }
 }
 

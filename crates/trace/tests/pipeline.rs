@@ -1,4 +1,5 @@
-//! End-to-end tests of TRACE on a tiny config: features, guidance losses, filtering, sampling determinism, guidance effect, training resume and error paths.
+//! End-to-end tests of TRACE on a tiny config: features, guidance losses, filtering, sampling
+//! determinism, guidance effect, training resume and error paths.
 
 use std::path::PathBuf;
 
@@ -8,11 +9,13 @@ use motionkit_data::orca::{OrcaConfig, generate, generate_scene};
 use motionkit_data::{MapLayer, Scene, Track};
 use motionkit_geometry::{Grid, Polygon};
 use motionkit_trace::TraceConfig;
+use motionkit_trace::config::Preset;
 use motionkit_trace::features::{SampleRef, extract, training_refs};
 use motionkit_trace::guidance::{GuideKind, GuideTerm, SceneGuide, parse_spec};
 use motionkit_trace::model::TraceModel;
-use motionkit_trace::config::Preset;
-use motionkit_trace::sample::{GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor};
+use motionkit_trace::sample::{
+    GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor,
+};
 use motionkit_trace::train::{TraceTrainOptions, train};
 
 fn tmp(name: &str) -> PathBuf {
@@ -22,7 +25,12 @@ fn tmp(name: &str) -> PathBuf {
 }
 
 fn walker(id: u32, y: f64, vx: f64, frames: usize) -> Track {
-    Track { id, radius: 0.4, first_frame: 0, xy: (0..frames).map(|i| [-5.0 + vx * 0.1 * i as f64, y]).collect() }
+    Track {
+        id,
+        radius: 0.4,
+        first_frame: 0,
+        xy: (0..frames).map(|i| [-5.0 + vx * 0.1 * i as f64, y]).collect(),
+    }
 }
 
 #[test]
@@ -62,7 +70,15 @@ fn features_are_in_the_ego_frame_with_oriented_map_crop() {
 }
 
 fn guide_for(a: usize, s: usize) -> SceneGuide {
-    SceneGuide { agents: a, samples: s, radius: vec![0.4; a], goals: None, sdf: None, social: None, device: cpu() }
+    SceneGuide {
+        agents: a,
+        samples: s,
+        radius: vec![0.4; a],
+        goals: None,
+        sdf: None,
+        social: None,
+        device: cpu(),
+    }
 }
 
 #[test]
@@ -90,12 +106,16 @@ fn guidance_losses_respond_to_what_they_measure() {
     gw.goals = Some(vec![[2.0, 0.0], [2.0, 5.0]]);
     let w = to_vec(gw.term(&GuideKind::Waypoint, &traj(3.0), &speed));
     let d: Vec<f64> = (0..t).map(|k| ((k as f64 - 2.0).powi(2) + 4.0).sqrt()).collect();
-    let e: Vec<f64> = d.iter().map(|x| (-x / motionkit_trace::guidance::WAYPOINT_TEMPERATURE).exp()).collect();
+    let e: Vec<f64> =
+        d.iter().map(|x| (-x / motionkit_trace::guidance::WAYPOINT_TEMPERATURE).exp()).collect();
     let want = d.iter().zip(&e).map(|(x, w)| w * x * x).sum::<f64>() / e.iter().sum::<f64>();
     assert!(w[0] < 0.05 && (w[1] as f64 - want).abs() < 1e-3, "{w:?} vs {want}");
     // obstacle: a wall at y >= 2.5 hits the second agent (y = 3) only
     let grid = Grid::covering([-10.0, -10.0], [10.0, 10.0], 5.0);
-    let map = MapLayer::from_obstacles(grid, &[Polygon::new(vec![[-10.0, 2.5], [10.0, 2.5], [10.0, 10.0], [-10.0, 10.0]])]);
+    let map = MapLayer::from_obstacles(
+        grid,
+        &[Polygon::new(vec![[-10.0, 2.5], [10.0, 2.5], [10.0, 10.0], [-10.0, 10.0]])],
+    );
     let mut go = guide_for(2, 1);
     go.sdf = Some((sdf_tensor(&map, &dev), grid));
     let o = to_vec(go.term(&GuideKind::Obstacle, &traj(3.0), &speed));
@@ -117,14 +137,31 @@ fn guidance_gradients_point_downhill() {
     // one gradient step on positions lowers each loss
     let dev = cpu().autodiff();
     let t = 4;
-    let mut gw = SceneGuide { agents: 2, samples: 1, radius: vec![0.4; 2], goals: Some(vec![[1.0, 1.0], [0.0, -2.0]]), sdf: None, social: None, device: dev.clone() };
+    let mut gw = SceneGuide {
+        agents: 2,
+        samples: 1,
+        radius: vec![0.4; 2],
+        goals: Some(vec![[1.0, 1.0], [0.0, -2.0]]),
+        sdf: None,
+        social: None,
+        device: dev.clone(),
+    };
     let grid = Grid::covering([-10.0, -10.0], [10.0, 10.0], 5.0);
-    let map = MapLayer::from_obstacles(grid, &[Polygon::new(vec![[-10.0, 0.3], [10.0, 0.3], [10.0, 10.0], [-10.0, 10.0]])]);
+    let map = MapLayer::from_obstacles(
+        grid,
+        &[Polygon::new(vec![[-10.0, 0.3], [10.0, 0.3], [10.0, 10.0], [-10.0, 10.0]])],
+    );
     gw.sdf = Some((sdf_tensor(&map, &dev), grid));
     gw.social = Some(vec![Some((1, false)), Some((0, true))]);
     let pos0: Vec<f32> = (0..2 * t).flat_map(|i| [0.1 * i as f32, 0.05 * (i % t) as f32]).collect();
     let speed0 = vec![1.0f32; 2 * t];
-    for kind in [GuideKind::Waypoint, GuideKind::Agent, GuideKind::Obstacle, GuideKind::Social, GuideKind::Speed { target: 1.4 }] {
+    for kind in [
+        GuideKind::Waypoint,
+        GuideKind::Agent,
+        GuideKind::Obstacle,
+        GuideKind::Social,
+        GuideKind::Speed { target: 1.4 },
+    ] {
         let terms = [GuideTerm { kind: kind.clone(), weight: 1.0 }];
         let p = tensor(pos0.clone(), [2, 1, t, 2], &dev).require_grad();
         let v = tensor(speed0.clone(), [2, 1, t], &dev).require_grad();
@@ -175,15 +212,53 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     opts.run.steps = 6;
     let dev = cpu();
     let a = tmp("run-a");
-    let ra = train::<TraceModel>(std::slice::from_ref(&data), TraceConfig::tiny(), opts.clone(), &a, false, &dev, &mut Silent).unwrap();
+    let ra = train::<TraceModel>(
+        std::slice::from_ref(&data),
+        TraceConfig::tiny(),
+        opts.clone(),
+        &a,
+        false,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
     assert_eq!(ra.state.step, 6);
     let b = tmp("run-b");
     let mut o3 = opts.clone();
     o3.run.steps = 3;
-    train::<TraceModel>(std::slice::from_ref(&data), TraceConfig::tiny(), o3, &b, false, &dev, &mut Silent).unwrap();
-    let e = train::<TraceModel>(std::slice::from_ref(&data), TraceConfig::tiny(), opts.clone(), &b, false, &dev, &mut Silent).err().unwrap().to_string();
+    train::<TraceModel>(
+        std::slice::from_ref(&data),
+        TraceConfig::tiny(),
+        o3,
+        &b,
+        false,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
+    let e = train::<TraceModel>(
+        std::slice::from_ref(&data),
+        TraceConfig::tiny(),
+        opts.clone(),
+        &b,
+        false,
+        &dev,
+        &mut Silent,
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("already holds a training checkpoint"), "{e}");
-    let rb = train::<TraceModel>(std::slice::from_ref(&data), TraceConfig::tiny(), opts.clone(), &b, true, &dev, &mut Silent).unwrap();
+    let rb = train::<TraceModel>(
+        std::slice::from_ref(&data),
+        TraceConfig::tiny(),
+        opts.clone(),
+        &b,
+        true,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
     assert_eq!(rb.state.step, 6);
     let wa = motionkit_core::checkpoint::read_weights(&a.join("model.safetensors")).unwrap();
     let wb = motionkit_core::checkpoint::read_weights(&b.join("model.safetensors")).unwrap();
@@ -198,7 +273,18 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         assert_eq!(x.step, y.step);
         assert!((x.train_loss - y.train_loss).abs() < 1e-4, "{x:?} vs {y:?}");
     }
-    let e = train::<TraceModel>(&[data], TraceConfig::tiny(), opts, &tmp("nothing"), true, &dev, &mut Silent).err().unwrap().to_string();
+    let e = train::<TraceModel>(
+        &[data],
+        TraceConfig::tiny(),
+        opts,
+        &tmp("nothing"),
+        true,
+        &dev,
+        &mut Silent,
+    )
+    .err()
+    .unwrap()
+    .to_string();
     assert!(e.contains("no checkpoint to resume"), "{e}");
 }
 
@@ -216,22 +302,34 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
     topts.run.ckpt_every = 150;
     let dev = cpu();
     let ck = tmp("sampling-model");
-    train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, false, &dev, &mut Silent).unwrap();
+    train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, false, &dev, &mut Silent)
+        .unwrap();
     let (model, cfg) = motionkit_trace::load_model(&ck, &dev).unwrap();
     let scene = generate_scene(&OrcaConfig::maps(), 9, 0);
     let agents: Vec<usize> = (0..scene.agents.len().min(3)).collect();
     let t = cfg.features.history - 1;
-    let goals: Vec<_> = agents.iter().map(|&a| { let p = scene.agents[a].at(t).unwrap(); [p[0] + 3.0, p[1] + 3.0] }).collect();
+    let goals: Vec<_> = agents
+        .iter()
+        .map(|&a| {
+            let p = scene.agents[a].at(t).unwrap();
+            [p[0] + 3.0, p[1] + 3.0]
+        })
+        .collect();
     let mut o = SampleOpts::new(4, 8, vec![], 3);
     o.mode = GuideMode::Off;
-    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
+    let request =
+        PlanRequest { scene: &scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
     let p1 = sample_scene(&model, &cfg, &request, &o, &dev);
     let p2 = sample_scene(&model, &cfg, &request, &o, &dev);
     assert_eq!(p1.world, p2.world, "same seed, same samples");
     let p3 = sample_scene(&model, &cfg, &request, &SampleOpts { seed: 4, ..o.clone() }, &dev);
     assert_ne!(p1.world, p3.world);
-    assert_eq!((p1.world.len(), p1.world[0].len(), p1.world[0][0].len()), (agents.len(), 4, cfg.features.horizon));
-    // waypoint guidance (both formulations) brings samples closer to the goals than unguided sampling
+    assert_eq!(
+        (p1.world.len(), p1.world[0].len(), p1.world[0][0].len()),
+        (agents.len(), 4, cfg.features.horizon)
+    );
+    // waypoint guidance (both formulations) brings samples closer to the goals than unguided
+    // sampling
     let err = |p: &motionkit_trace::sample::Plans| -> f64 {
         let mut s = 0.0;
         for (a, g) in goals.iter().enumerate() {
@@ -242,8 +340,20 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
         s / (goals.len() * 4) as f64
     };
     let guided_terms = vec![GuideTerm { kind: GuideKind::Waypoint, weight: 0.05 }];
-    let noisy = sample_scene(&model, &cfg, &request, &SampleOpts { guide: guided_terms.clone(), mode: GuideMode::Noisy, ..o.clone() }, &dev);
-    let clean = sample_scene(&model, &cfg, &request, &SampleOpts { guide: guided_terms, mode: GuideMode::Clean, ..o.clone() }, &dev);
+    let noisy = sample_scene(
+        &model,
+        &cfg,
+        &request,
+        &SampleOpts { guide: guided_terms.clone(), mode: GuideMode::Noisy, ..o.clone() },
+        &dev,
+    );
+    let clean = sample_scene(
+        &model,
+        &cfg,
+        &request,
+        &SampleOpts { guide: guided_terms, mode: GuideMode::Clean, ..o.clone() },
+        &dev,
+    );
     let (e0, en, ec) = (err(&p1), err(&noisy), err(&clean));
     assert!(en < e0 && ec < e0, "waypoint error unguided {e0:.3}, noisy {en:.3}, clean {ec:.3}");
 }

@@ -1,4 +1,5 @@
-//! RGBA canvas with a world->pixel view: rasters, polygons, anti-aliased polylines with alpha, circles, boxes, text; PNG and GIF output.
+//! RGBA canvas with a world->pixel view: rasters, polygons, anti-aliased polylines with alpha,
+//! circles, boxes, text; PNG and GIF output.
 
 use std::path::Path;
 
@@ -54,11 +55,17 @@ impl View {
     }
     /// World -> continuous image coordinates (x right, y down).
     pub fn px(&self, p: P2) -> P2 {
-        [self.off[0] + (p[0] - self.lo[0]) * self.scale, self.off[1] + (self.hi[1] - p[1]) * self.scale]
+        [
+            self.off[0] + (p[0] - self.lo[0]) * self.scale,
+            self.off[1] + (self.hi[1] - p[1]) * self.scale,
+        ]
     }
     /// Image coordinates -> world.
     pub fn world(&self, q: P2) -> P2 {
-        [self.lo[0] + (q[0] - self.off[0]) / self.scale, self.hi[1] - (q[1] - self.off[1]) / self.scale]
+        [
+            self.lo[0] + (q[0] - self.off[0]) / self.scale,
+            self.hi[1] - (q[1] - self.off[1]) / self.scale,
+        ]
     }
 }
 
@@ -93,7 +100,12 @@ impl Canvas {
 
     /// Alpha-blend `c` into pixel `(x, y)` with opacity `a` in [0, 1].
     pub fn blend(&mut self, x: i64, y: i64, c: Rgb, a: f64) {
-        if x < 0 || y < 0 || x as usize >= self.view.width || y as usize >= self.view.height || a <= 0.0 {
+        if x < 0
+            || y < 0
+            || x as usize >= self.view.width
+            || y as usize >= self.view.height
+            || a <= 0.0
+        {
             return;
         }
         let a = a.min(1.0);
@@ -111,9 +123,10 @@ impl Canvas {
             for x in 0..self.view.width {
                 let w = self.view.world([x as f64 + 0.5, y as f64 + 0.5]);
                 if let Some((row, col)) = r.grid.cell(w)
-                    && let Some((c, a)) = color(r.get(row, col)) {
-                        self.blend(x as i64, y as i64, c, a);
-                    }
+                    && let Some((c, a)) = color(r.get(row, col))
+                {
+                    self.blend(x as i64, y as i64, c, a);
+                }
             }
         }
     }
@@ -168,7 +181,11 @@ impl Canvas {
         }
         let bw = (x1 - x0 + 1) as usize;
         let mut cov = vec![0f32; bw * (y1 - y0 + 1) as usize];
-        let segs: Vec<(P2, P2)> = if q.len() == 1 { vec![(q[0], q[0])] } else { q.windows(2).map(|w| (w[0], w[1])).collect() };
+        let segs: Vec<(P2, P2)> = if q.len() == 1 {
+            vec![(q[0], q[0])]
+        } else {
+            q.windows(2).map(|w| (w[0], w[1])).collect()
+        };
         for (a, b) in segs {
             let sx0 = ((a[0].min(b[0]) - pad).floor() as i64).max(x0);
             let sx1 = ((a[0].max(b[0]) + pad).ceil() as i64).min(x1);
@@ -176,7 +193,11 @@ impl Canvas {
             let sy1 = ((a[1].max(b[1]) + pad).ceil() as i64).min(y1);
             for y in sy0..=sy1 {
                 for x in sx0..=sx1 {
-                    let d = motionkit_geometry::shapes::seg_dist([x as f64 + 0.5, y as f64 + 0.5], a, b);
+                    let d = motionkit_geometry::shapes::seg_dist(
+                        [x as f64 + 0.5, y as f64 + 0.5],
+                        a,
+                        b,
+                    );
                     let v = (width_px / 2.0 + 0.5 - d).clamp(0.0, 1.0) as f32;
                     let k = (y - y0) as usize * bw + (x - x0) as usize;
                     cov[k] = cov[k].max(v);
@@ -227,7 +248,10 @@ impl Canvas {
         use font8x8::UnicodeFonts;
         let scale = scale.max(1) as i64;
         for (i, ch) in s.chars().enumerate() {
-            let glyph = font8x8::BASIC_FONTS.get(ch).or_else(|| font8x8::BASIC_FONTS.get('?')).unwrap_or([0; 8]);
+            let glyph = font8x8::BASIC_FONTS
+                .get(ch)
+                .or_else(|| font8x8::BASIC_FONTS.get('?'))
+                .unwrap_or([0; 8]);
             for (row, bits) in glyph.iter().enumerate() {
                 for col in 0..8 {
                     if bits >> col & 1 == 1 {
@@ -265,9 +289,11 @@ impl Canvas {
     }
 }
 
-/// Write an animated GIF of `frames` (all of one size), `delay_cs` hundredths of a second each, looping.
+/// Write an animated GIF of `frames` (all of one size), `delay_cs` hundredths of a second each,
+/// looping.
 pub fn save_gif(path: &Path, frames: &[Canvas], delay_cs: u16) -> motionkit_base::Result<()> {
-    let (w, h) = frames.first().map(|f| (f.view.width as u16, f.view.height as u16)).unwrap_or((1, 1));
+    let (w, h) =
+        frames.first().map(|f| (f.view.width as u16, f.view.height as u16)).unwrap_or((1, 1));
     let mut out = Vec::new();
     {
         let mut enc = gif::Encoder::new(&mut out, w, h, &[]).map_err(gif_err)?;

@@ -1,4 +1,5 @@
-//! Minimal self-contained HTML report pages: headings, markdown-like tables and embedded images (relative links).
+//! Minimal self-contained HTML report pages: headings, markdown-like tables and embedded images
+//! (relative links).
 
 use std::fmt::Write as _;
 

@@ -1,4 +1,5 @@
-//! Rendering tests: decode the written PNG/GIF and check size and that drawn pixels are where they should be.
+//! Rendering tests: decode the written PNG/GIF and check size and that drawn pixels are where they
+//! should be.
 
 use motionkit_geometry::{Grid, OrientedBox, Polygon, Raster};
 use motionkit_viz::{Canvas, Rgb, View, html::Page, save_gif};
@@ -12,12 +13,20 @@ fn scene() -> Canvas {
     let mut c = Canvas::new(View::new([-10.0, -10.0], [10.0, 10.0], 200, 200), BG);
     let g = Grid::covering([-10.0, -10.0], [10.0, 10.0], 1.0);
     let mut r = Raster::new(g, 0);
-    r.fill_polygon(&Polygon::new(vec![[-10.0, -10.0], [-5.0, -10.0], [-5.0, -5.0], [-10.0, -5.0]]), 1);
+    r.fill_polygon(
+        &Polygon::new(vec![[-10.0, -10.0], [-5.0, -10.0], [-5.0, -5.0], [-10.0, -5.0]]),
+        1,
+    );
     c.draw_raster(&r, |v| (v == 1).then_some((Rgb(0, 0, 0), 1.0)));
     c.fill_polygon(&Polygon::new(vec![[2.0, 2.0], [6.0, 2.0], [6.0, 6.0], [2.0, 6.0]]), RED, 1.0);
     c.polyline(&[[-8.0, 0.0], [8.0, 0.0]], BLUE, 3.0, 1.0);
     c.polyline(&[[-8.0, -2.0], [8.0, -2.0]], BLUE, 3.0, 0.3);
-    c.oriented_box(&OrientedBox::new([-5.0, 5.0], 0.0, 4.0, 2.0), Rgb(0, 160, 0), 1.0, Rgb(0, 80, 0));
+    c.oriented_box(
+        &OrientedBox::new([-5.0, 5.0], 0.0, 4.0, 2.0),
+        Rgb(0, 160, 0),
+        1.0,
+        Rgb(0, 80, 0),
+    );
     c.text(2, 2, "TRACE", RED, 2);
     c
 }
@@ -44,7 +53,10 @@ fn png_pixels_land_where_drawn() {
     // empty space stays background
     assert_eq!(at(150, 170), [255, 255, 255]);
     // text drew something red in the top-left corner
-    let red_text = (2..80).flat_map(|x| (2..18).map(move |y| (x, y))).filter(|&(x, y)| at(x, y) == [220, 0, 0]).count();
+    let red_text = (2..80)
+        .flat_map(|x| (2..18).map(move |y| (x, y)))
+        .filter(|&(x, y)| at(x, y) == [220, 0, 0])
+        .count();
     assert!(red_text > 30, "text pixels {red_text}");
 }
 
@@ -66,7 +78,8 @@ fn gif_has_every_frame_at_size() {
     assert_eq!((dec.width(), dec.height()), (80, 60));
     let mut n = 0;
     while let Some(f) = dec.read_next_frame().unwrap() {
-        // the disc centre of frame i: world x = -6 + 4i -> pixel x = 40 + 3*(-6+4i) (3 px/m), y = 30
+        // the disc centre of frame i: world x = -6 + 4i -> pixel x = 40 + 3*(-6+4i) (3 px/m), y =
+        // 30
         let cx = (40.0 + 3.0 * (-6.0 + 4.0 * n as f64)) as usize;
         let fw = f.width as usize;
         let (ox, oy) = (f.left as usize, f.top as usize);
@@ -88,5 +101,7 @@ fn html_page_escapes_and_links() {
     p.table(&["a".into(), "b".into()], &[vec!["1".into(), "x<y".into()]]);
     p.image_grid(&[("img/s0.png".into(), "scene 0".into())], 200);
     let s = p.render();
-    assert!(s.contains("Table &lt;5.1&gt;") && s.contains("x&lt;y") && s.contains("src=\"img/s0.png\""));
+    assert!(
+        s.contains("Table &lt;5.1&gt;") && s.contains("x&lt;y") && s.contains("src=\"img/s0.png\"")
+    );
 }

@@ -26,7 +26,8 @@ impl GruCellConfig {
     }
 }
 
-/// `r = s(W_ir x + W_hr h)`, `z = s(W_iz x + W_hz h)`, `n = tanh(W_in x + r*(W_hn h))`, `h' = (1-z) n + z h`.
+/// `r = s(W_ir x + W_hr h)`, `z = s(W_iz x + W_hz h)`, `n = tanh(W_in x + r*(W_hn h))`, `h' = (1-z)
+/// n + z h`.
 #[derive(Module, Debug)]
 pub struct GruCell {
     pub input: Linear,

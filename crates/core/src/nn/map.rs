@@ -1,4 +1,5 @@
-//! Small 2D CNN map encoder producing a feature grid, and a differentiable bilinear query of a grid at continuous positions.
+//! Small 2D CNN map encoder producing a feature grid, and a differentiable bilinear query of a grid
+//! at continuous positions.
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
@@ -68,7 +69,8 @@ impl MapEncoder {
 
 /// Bilinear query of `grid` (`[batch, C, H, W]`) at `pos` (`[batch, N, 2]`, normalized (x, y) in
 /// [-1, 1], (-1, -1) the top-left corner of the raster and (1, 1) its bottom-right corner; pixel
-/// centres at `(2j + 1)/W - 1`). Positions outside are clamped to the border. Returns `[batch, N, C]`.
+/// centres at `(2j + 1)/W - 1`). Positions outside are clamped to the border. Returns `[batch, N,
+/// C]`.
 /// Differentiable with respect to both the grid values and the positions.
 pub fn bilinear_query(grid: Tensor<4>, pos: Tensor<3>) -> Tensor<3> {
     let [b, c, h, w] = grid.dims();

@@ -1,4 +1,5 @@
-//! MLP builder: Linear -> [norm -> activation -> Linear]*, with optional skip input concatenated into every layer.
+//! MLP builder: Linear -> [norm -> activation -> Linear]*, with optional skip input concatenated
+//! into every layer.
 
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
@@ -38,7 +39,9 @@ pub enum NormKind {
     #[default]
     None,
     /// GroupNorm with this many groups (must divide every hidden width).
-    Group { groups: usize },
+    Group {
+        groups: usize,
+    },
     Layer,
 }
 
@@ -59,7 +62,10 @@ pub struct MlpConfig {
 impl crate::checkpoint::ModelConfig for MlpConfig {
     fn validate(&self) -> std::result::Result<(), String> {
         if self.widths.len() < 2 || self.widths.contains(&0) {
-            return Err(format!("widths: expected at least an input and an output width, all positive, found {:?}", self.widths));
+            return Err(format!(
+                "widths: expected at least an input and an output width, all positive, found {:?}",
+                self.widths
+            ));
         }
         Ok(())
     }
@@ -95,10 +101,15 @@ impl MlpConfig {
                 match self.norm {
                     NormKind::None => {}
                     NormKind::Group { groups } => {
-                        assert!(w.is_multiple_of(groups), "MLP GroupNorm: {groups} groups do not divide width {w}");
+                        assert!(
+                            w.is_multiple_of(groups),
+                            "MLP GroupNorm: {groups} groups do not divide width {w}"
+                        );
                         norms.push(Norm::Group(GroupNormConfig::new(groups, w).init(device)));
                     }
-                    NormKind::Layer => norms.push(Norm::Layer(LayerNormConfig::new(w).init(device))),
+                    NormKind::Layer => {
+                        norms.push(Norm::Layer(LayerNormConfig::new(w).init(device)))
+                    }
                 }
             }
         }
@@ -139,7 +150,8 @@ impl Mlp {
         self.forward_skip(x, s)
     }
 
-    /// Forward pass with an explicit skip tensor (for example a latent `z`) fed to every later layer.
+    /// Forward pass with an explicit skip tensor (for example a latent `z`) fed to every later
+    /// layer.
     pub fn forward_skip(&self, x: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
         let n = self.layers.len();
         let mut h = self.layers[0].forward(x);

@@ -8,4 +8,7 @@ pub mod temporal;
 pub use gru::{GruCell, GruCellConfig};
 pub use map::{MapEncoder, MapEncoderConfig, bilinear_query};
 pub use mlp::{Activation, Mlp, MlpConfig, NormKind};
-pub use temporal::{Conv1d, Downsample1d, TemporalResBlock, TemporalResBlockConfig, Upsample1d, mish, sinusoidal_embedding};
+pub use temporal::{
+    Conv1d, Downsample1d, TemporalResBlock, TemporalResBlockConfig, Upsample1d, mish,
+    sinusoidal_embedding,
+};

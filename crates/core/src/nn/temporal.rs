@@ -1,4 +1,5 @@
-//! 1D temporal U-Net blocks: residual block (2x Conv1d k5 + GroupNorm(8) + Mish, additive conditioning, 1x1 residual), down/upsampling by 2, sinusoidal step embedding.
+//! 1D temporal U-Net blocks: residual block (2x Conv1d k5 + GroupNorm(8) + Mish, additive
+//! conditioning, 1x1 residual), down/upsampling by 2, sinusoidal step embedding.
 //! Convolutions are computed as one matrix product over unfolded windows (im2col), which on the
 //! CPU backend is faster than burn's direct convolution, forward and backward.
 
@@ -32,7 +33,8 @@ impl TemporalResBlockConfig {
     }
     pub fn init(&self, device: &Device) -> TemporalResBlock {
         let conv = |cin, cout| Conv1d::new(cin, cout, self.kernel, 1, device);
-        let residual = (self.channels_in != self.channels_out).then(|| Conv1d::new(self.channels_in, self.channels_out, 1, 1, device));
+        let residual = (self.channels_in != self.channels_out)
+            .then(|| Conv1d::new(self.channels_in, self.channels_out, 1, 1, device));
         TemporalResBlock {
             conv1: conv(self.channels_in, self.channels_out),
             norm1: GroupNormConfig::new(self.groups, self.channels_out).init(device),
@@ -44,7 +46,8 @@ impl TemporalResBlockConfig {
     }
 }
 
-/// Residual temporal block over `[batch, channels, time]` with a `[batch, cond_dim]` conditioning vector.
+/// Residual temporal block over `[batch, channels, time]` with a `[batch, cond_dim]` conditioning
+/// vector.
 #[derive(Module, Debug)]
 pub struct TemporalResBlock {
     pub conv1: Conv1d,
@@ -92,7 +95,13 @@ pub struct Conv1d {
 
 impl Conv1d {
     /// PyTorch's default initialization: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
-    pub fn new(channels_in: usize, channels_out: usize, kernel: usize, stride: usize, device: &Device) -> Self {
+    pub fn new(
+        channels_in: usize,
+        channels_out: usize,
+        kernel: usize,
+        stride: usize,
+        device: &Device,
+    ) -> Self {
         let bound = 1.0 / ((channels_in * kernel) as f64).sqrt();
         let init = Initializer::Uniform { min: -bound, max: bound };
         Self {
@@ -127,7 +136,8 @@ impl Conv1d {
             })
             .collect();
         let u = if k == 1 { cols.into_iter().next().unwrap() } else { Tensor::cat(cols, 2) };
-        let y = u.reshape([b * lout, k * c]).matmul(self.weight.val()) + self.bias.val().unsqueeze_dim::<2>(0);
+        let y = u.reshape([b * lout, k * c]).matmul(self.weight.val())
+            + self.bias.val().unsqueeze_dim::<2>(0);
         let co = y.dims()[1];
         y.reshape([b, lout, co])
     }
@@ -146,9 +156,7 @@ pub struct Downsample1d {
 
 impl Downsample1d {
     pub fn new(channels: usize, device: &Device) -> Self {
-        Self {
-            conv: Conv1d::new(channels, channels, 3, 2, device),
-        }
+        Self { conv: Conv1d::new(channels, channels, 3, 2, device) }
     }
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.conv.forward(x)
@@ -157,7 +165,8 @@ impl Downsample1d {
 
 /// Doubles the time length. A ConvTranspose1d(k=4, stride 2, padding 1) makes output `2m` from
 /// inputs `m-1, m` and output `2m+1` from `m, m+1`; this computes the same family (a superset:
-/// every tap free) as one k=3 convolution to `2 * channels` whose two halves are interleaved in time.
+/// every tap free) as one k=3 convolution to `2 * channels` whose two halves are interleaved in
+/// time.
 #[derive(Module, Debug)]
 pub struct Upsample1d {
     pub conv: Conv1d,
@@ -165,9 +174,7 @@ pub struct Upsample1d {
 
 impl Upsample1d {
     pub fn new(channels: usize, device: &Device) -> Self {
-        Self {
-            conv: Conv1d::new(channels, 2 * channels, 3, 1, device),
-        }
+        Self { conv: Conv1d::new(channels, 2 * channels, 3, 1, device) }
     }
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let [b, c, l] = x.dims();
@@ -192,4 +199,3 @@ pub fn sinusoidal_embedding(steps: &[f32], dim: usize, device: &Device) -> Tenso
     }
     tensor(v, [steps.len(), dim], device)
 }
-

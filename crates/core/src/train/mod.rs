@@ -1,4 +1,5 @@
-//! Training utilities: Adam/AdamW (burn), global-norm gradient clipping, EMA of parameters, and a step helper that skips non-finite batches.
+//! Training utilities: Adam/AdamW (burn), global-norm gradient clipping, EMA of parameters, and a
+//! step helper that skips non-finite batches.
 
 pub mod runner;
 

@@ -66,7 +66,8 @@ pub struct RunOptions {
     /// Write a checkpoint every this many steps.
     pub ckpt_every: usize,
     pub ema: Option<EmaOptions>,
-    /// Stop after this many seconds of this invocation (a checkpoint is written first); 0 = no limit.
+    /// Stop after this many seconds of this invocation (a checkpoint is written first); 0 = no
+    /// limit.
     pub max_seconds: f64,
 }
 
@@ -162,7 +163,8 @@ fn state_path(out: &Path) -> PathBuf {
 }
 
 impl<O: TrainOptions> Run<O> {
-    /// Start a run in `out`, or with `resume` continue the one there. `data` names what it trains on.
+    /// Start a run in `out`, or with `resume` continue the one there. `data` names what it trains
+    /// on.
     pub fn open(out: &Path, resume: bool, options: O, data: Vec<String>) -> Result<Run<O>> {
         let path = state_path(out);
         let exists = path.is_file();
@@ -175,11 +177,15 @@ impl<O: TrainOptions> Run<O> {
         if resume && !exists {
             return Err(Error::invalid(
                 out.display(),
-                format!("--resume given but there is no checkpoint to resume ({} is missing)", path.display()),
+                format!(
+                    "--resume given but there is no checkpoint to resume ({} is missing)",
+                    path.display()
+                ),
             ));
         }
         if !resume {
-            let state = RunState { step: 0, skipped: 0, seconds: 0.0, history: vec![], options, data };
+            let state =
+                RunState { step: 0, skipped: 0, seconds: 0.0, history: vec![], options, data };
             return Ok(Run { out: out.to_path_buf(), state, resumed: false });
         }
         let text = motionkit_base::fs::read_text(&path)?;
@@ -293,8 +299,17 @@ struct Trainer<M: Module> {
 }
 
 impl<M: Module> Trainer<M> {
-    fn new<O>(out: &Path, opts: &RunOptions, model: M, resumed: bool, state: &RunState<O>) -> Result<Trainer<M>> {
-        let mut ema = opts.ema.as_ref().map(|e| (Ema::new(&model, e.decay, e.start / e.every.max(1)), e.every.max(1)));
+    fn new<O>(
+        out: &Path,
+        opts: &RunOptions,
+        model: M,
+        resumed: bool,
+        state: &RunState<O>,
+    ) -> Result<Trainer<M>> {
+        let mut ema = opts
+            .ema
+            .as_ref()
+            .map(|e| (Ema::new(&model, e.decay, e.start / e.every.max(1)), e.every.max(1)));
         let model = if !resumed {
             model
         } else if let Some((average, every)) = &mut ema {
@@ -331,7 +346,12 @@ impl<M: Module> Trainer<M> {
         }
     }
 
-    fn save<O: Serialize, C: Serialize>(&self, out: &Path, config: &C, state: &RunState<O>) -> Result<()> {
+    fn save<O: Serialize, C: Serialize>(
+        &self,
+        out: &Path,
+        config: &C,
+        state: &RunState<O>,
+    ) -> Result<()> {
         let train_dir = out.join("train");
         if self.ema.is_some() {
             checkpoint::save(&train_dir, self.stepper.model(), config)?;
@@ -339,14 +359,18 @@ impl<M: Module> Trainer<M> {
         checkpoint::save(out, self.published(), config)?;
         checkpoint::write_atomic(&train_dir.join("optim.bin"), &self.stepper.optim_bytes()?)?;
         checkpoint::write_atomic(&out.join("loss.csv"), loss_csv(&state.history).as_bytes())?;
-        let json = serde_json::to_string_pretty(state).map_err(|e| Error::Encode(format!("training state: {e}")))?;
+        let json = serde_json::to_string_pretty(state)
+            .map_err(|e| Error::Encode(format!("training state: {e}")))?;
         checkpoint::write_atomic(&state_path(out), json.as_bytes())
     }
 }
 
 /// `loss.csv`: `step,train_loss` and one column per validation metric (named by the first record).
 pub fn loss_csv(history: &[Record]) -> String {
-    let names: Vec<&str> = history.first().map(|r| r.validation.iter().map(|m| m.name.as_str()).collect()).unwrap_or_default();
+    let names: Vec<&str> = history
+        .first()
+        .map(|r| r.validation.iter().map(|m| m.name.as_str()).collect())
+        .unwrap_or_default();
     let mut csv = String::from("step,train_loss");
     for name in &names {
         csv.push(',');
@@ -356,7 +380,9 @@ pub fn loss_csv(history: &[Record]) -> String {
     for record in history {
         csv.push_str(&format!("{},{:.6}", record.step, record.train_loss));
         for name in &names {
-            csv.push_str(&record.get(name).map(|v| format!(",{v:.6}")).unwrap_or_else(|| ",".into()));
+            csv.push_str(
+                &record.get(name).map(|v| format!(",{v:.6}")).unwrap_or_else(|| ",".into()),
+            );
         }
         csv.push('\n');
     }

@@ -34,8 +34,16 @@ pub struct PlannerSet<'a> {
 
 impl PlannerSet<'_> {
     /// Roll the planner of every scene where `futures` is given (the others' decoded futures).
-    pub fn roll(&mut self, setup: &Setup, futures: Vec<Option<&Vec<Vec<State>>>>) -> Vec<Option<Rollout>> {
-        let episodes: Vec<Option<Episode>> = futures.into_iter().enumerate().map(|(b, f)| f.map(|f| episode(setup, self.scenes, self.dataset, b, f))).collect();
+    pub fn roll(
+        &mut self,
+        setup: &Setup,
+        futures: Vec<Option<&Vec<Vec<State>>>>,
+    ) -> Vec<Option<Rollout>> {
+        let episodes: Vec<Option<Episode>> = futures
+            .into_iter()
+            .enumerate()
+            .map(|(b, f)| f.map(|f| episode(setup, self.scenes, self.dataset, b, f)))
+            .collect();
         roll_planners(&mut self.planners, episodes, setup)
     }
 }
@@ -70,11 +78,14 @@ impl Masks {
         let batch = &setup.batch;
         let (b, n) = (batch.b, batch.n);
         let attack = attack_mask(batch);
-        let nonego: Vec<f32> = (0..b * n).map(|r| if r % n != 0 { batch.valid[r] } else { 0.0 }).collect();
+        let nonego: Vec<f32> =
+            (0..b * n).map(|r| if r % n != 0 { batch.valid[r] } else { 0.0 }).collect();
         let mut pairs = vec![0.0; b * n * n];
         for bi in 0..b {
             for i in 1..n {
-                for j in (1..n).filter(|&j| j != i && batch.is_valid(bi, i) && batch.is_valid(bi, j)) {
+                for j in
+                    (1..n).filter(|&j| j != i && batch.is_valid(bi, i) && batch.is_valid(bi, j))
+                {
                     pairs[(bi * n + i) * n + j] = 1.0;
                 }
             }
@@ -91,14 +102,24 @@ impl Masks {
 
 /// Softmin weights `delta` `[B, N, T]` over attackers and time of the distance to the planner
 /// approximation (decoded ego), and `gamma_i = 1 - sum_t delta_it` `[B * N]`.
-fn attack_weights(setup: &Setup, attack: &[f32], states: &[Vec<Vec<State>>]) -> (Vec<f32>, Vec<f32>) {
+fn attack_weights(
+    setup: &Setup,
+    attack: &[f32],
+    states: &[Vec<Vec<State>>],
+) -> (Vec<f32>, Vec<f32>) {
     let batch = &setup.batch;
     let (b, n, t_len) = (batch.b, batch.n, batch.future);
     let mut delta = vec![0.0f32; b * n * t_len];
     let mut gamma = vec![1.0f32; b * n];
     for (bi, scene) in states.iter().enumerate().take(b) {
-        let pairs: Vec<(usize, usize)> = (1..n).filter(|&i| attack[bi * n + i] != 0.0).flat_map(|i| (0..t_len).map(move |t| (i, t))).collect();
-        let distances: Vec<f64> = pairs.iter().map(|&(i, t)| (scene[0][t][0] - scene[i][t][0]).hypot(scene[0][t][1] - scene[i][t][1])).collect();
+        let pairs: Vec<(usize, usize)> = (1..n)
+            .filter(|&i| attack[bi * n + i] != 0.0)
+            .flat_map(|i| (0..t_len).map(move |t| (i, t)))
+            .collect();
+        let distances: Vec<f64> = pairs
+            .iter()
+            .map(|&(i, t)| (scene[0][t][0] - scene[i][t][0]).hypot(scene[0][t][1] - scene[i][t][1]))
+            .collect();
         for (&(i, t), w) in pairs.iter().zip(softmin_weights(&distances)) {
             delta[(bi * n + i) * t_len + t] = w as f32;
             gamma[bi * n + i] -= w as f32;
@@ -117,7 +138,14 @@ struct Objective<'a> {
 
 impl Objective<'_> {
     /// The loss summed over the scenes where `running` holds.
-    fn loss(&self, zt: &Tensor<2>, d: &Decoded, states: &[Vec<Vec<State>>], plan: &[Option<Vec<State>>], running: &[bool]) -> Tensor<1> {
+    fn loss(
+        &self,
+        zt: &Tensor<2>,
+        d: &Decoded,
+        states: &[Vec<Vec<State>>],
+        plan: &[Option<Vec<State>>],
+        running: &[bool],
+    ) -> Tensor<1> {
         let (setup, attack_cfg, masks) = (self.setup, self.attack_cfg, &self.masks);
         let batch = &setup.batch;
         let (b, n, t_len) = (batch.b, batch.n, batch.future);
@@ -128,14 +156,20 @@ impl Objective<'_> {
             }
         }
         let plan_t = setup.target_tensor(&plan_host);
-        let ego_t = setup.row_tensor((0..b * n).map(|r| if r % n == 0 && running[r / n] { 1.0 } else { 0.0 }).collect());
+        let ego_t = setup.row_tensor(
+            (0..b * n).map(|r| if r % n == 0 && running[r / n] { 1.0 } else { 0.0 }).collect(),
+        );
         let nll = setup.prior_nll(zt);
-        let l_match = (setup.match_err(d, &plan_t) * attack_cfg.w_match + nll.clone() * attack_cfg.w_match_prior) * ego_t;
+        let l_match = (setup.match_err(d, &plan_t) * attack_cfg.w_match
+            + nll.clone() * attack_cfg.w_match_prior)
+            * ego_t;
         let (delta, gamma) = attack_weights(setup, &masks.attack, states);
         let pos = d.states.clone().narrow(3, 0, 2);
         let ego_pos = pos.clone().narrow(1, 0, 1);
         let d2 = (pos - ego_pos).powi_scalar(2).sum_dim(3).reshape([b, n, t_len]);
-        let l_adv = (d2 * tensor(delta, [b, n, t_len], &setup.dev)).sum_dim(2).reshape([b, n]) * masks.attack_t.clone() * attack_cfg.w_adv;
+        let l_adv = (d2 * tensor(delta, [b, n, t_len], &setup.dev)).sum_dim(2).reshape([b, n])
+            * masks.attack_t.clone()
+            * attack_cfg.w_adv;
         let gamma_t = setup.row_tensor(gamma.clone()).clamp(0.0, 1.0);
         let w_prior = gamma_t.clone() + (-gamma_t.clone() + 1.0) * 0.005;
         let w_init = gamma_t.clone() * 0.5 + (-gamma_t + 1.0) * 0.05;
@@ -145,7 +179,14 @@ impl Objective<'_> {
         let traj = collision_traj(d, &setup.inp);
         let (tpos, tdir) = (traj.clone().narrow(3, 0, 2), traj.clone().narrow(3, 2, 2));
         let lw = setup.inp.lw.clone();
-        let l_coll = vehicle_penalty(tpos.clone(), tdir.clone(), lw.clone(), masks.pair_nonego_t.clone(), masks.vehicles.clone(), attack_cfg.coll_buffer) * attack_cfg.w_coll;
+        let l_coll = vehicle_penalty(
+            tpos.clone(),
+            tdir.clone(),
+            lw.clone(),
+            masks.pair_nonego_t.clone(),
+            masks.vehicles.clone(),
+            attack_cfg.coll_buffer,
+        ) * attack_cfg.w_coll;
         // non-adversaries (gamma near 1) should not hit the planner approximation
         let mut ego_pairs = vec![0.0f32; b * n * n];
         for bi in 0..b {
@@ -155,29 +196,61 @@ impl Objective<'_> {
                 ego_pairs[(bi * n + i) * n] = g;
             }
         }
-        let l_ego = vehicle_penalty(tpos, tdir, lw, tensor(ego_pairs, [b, n, n], &setup.dev), masks.vehicles.clone(), attack_cfg.coll_buffer) * attack_cfg.w_coll;
-        let l_env = env_loss(&traj, &setup.inp, batch) * masks.nonego_t.clone() / nonego_count * attack_cfg.w_env;
-        let per_scene = (l_match + l_adv + l_prior + l_env).sum_dim(1).reshape([b]) + l_coll + l_ego;
-        let running_t = tensor(running.iter().map(|&r| if r { 1.0 } else { 0.0 }).collect(), [b], &setup.dev);
+        let l_ego = vehicle_penalty(
+            tpos,
+            tdir,
+            lw,
+            tensor(ego_pairs, [b, n, n], &setup.dev),
+            masks.vehicles.clone(),
+            attack_cfg.coll_buffer,
+        ) * attack_cfg.w_coll;
+        let l_env = env_loss(&traj, &setup.inp, batch) * masks.nonego_t.clone() / nonego_count
+            * attack_cfg.w_env;
+        let per_scene =
+            (l_match + l_adv + l_prior + l_env).sum_dim(1).reshape([b]) + l_coll + l_ego;
+        let running_t =
+            tensor(running.iter().map(|&r| if r { 1.0 } else { 0.0 }).collect(), [b], &setup.dev);
         (per_scene * running_t).sum()
     }
 }
 
 /// Run step 3 from latents `z_init`, the planner's first rollouts `plan0` and the scenes already
 /// halted (their planner failed).
-pub fn optimize(setup: &Setup, attack_cfg: &AttackConfig, planners: &mut PlannerSet, z_init: &[f32], plan0: Vec<Option<Vec<State>>>, halted: Vec<Option<Halted>>, progress: &mut dyn Progress) -> Adversarial {
+pub fn optimize(
+    setup: &Setup,
+    attack_cfg: &AttackConfig,
+    planners: &mut PlannerSet,
+    z_init: &[f32],
+    plan0: Vec<Option<Vec<State>>>,
+    halted: Vec<Option<Halted>>,
+    progress: &mut dyn Progress,
+) -> Adversarial {
     let batch = &setup.batch;
     let (b, n, l) = (batch.b, batch.n, setup.cfg.latent);
-    let iters = if planners.closed_loop { attack_cfg.adv_iters_closed } else { attack_cfg.adv_iters_open };
-    let objective = Objective { setup, attack_cfg, masks: Masks::new(setup), z_init: tensor(z_init.to_vec(), [b * n, l], &setup.dev) };
+    let iters =
+        if planners.closed_loop { attack_cfg.adv_iters_closed } else { attack_cfg.adv_iters_open };
+    let objective = Objective {
+        setup,
+        attack_cfg,
+        masks: Masks::new(setup),
+        z_init: tensor(z_init.to_vec(), [b * n, l], &setup.dev),
+    };
     let mut z = z_init.to_vec();
-    let mut run = Adversarial { halted, plan: plan0, collision: vec![None; b], iters_used: vec![0; b], last_states: batch.future_states.clone(), z: z.clone() };
+    let mut run = Adversarial {
+        halted,
+        plan: plan0,
+        collision: vec![None; b],
+        iters_used: vec![0; b],
+        last_states: batch.future_states.clone(),
+        z: z.clone(),
+    };
     let mut adam = HostAdam::new(z.len(), attack_cfg.adv_lr);
     progress.start("adversarial", iters as u64);
     for it in 0..=iters {
         let (zt, d) = setup.decode(&z);
         let states = setup.host_states(&d);
-        let need: Vec<bool> = (0..b).map(|bi| run.halted[bi].is_none() && run.collision[bi].is_none()).collect();
+        let need: Vec<bool> =
+            (0..b).map(|bi| run.halted[bi].is_none() && run.collision[bi].is_none()).collect();
         if planners.closed_loop && it > 0 {
             let futures = (0..b).map(|bi| need[bi].then_some(&states[bi])).collect();
             for (bi, result) in planners.roll(setup, futures).into_iter().enumerate() {
@@ -191,18 +264,24 @@ pub fn optimize(setup: &Setup, attack_cfg: &AttackConfig, planners: &mut Planner
         for bi in (0..b).filter(|&bi| need[bi] && run.halted[bi].is_none()) {
             run.last_states[bi] = states[bi].clone();
             run.iters_used[bi] = it;
-            if let Some(c) = run.plan[bi].as_ref().and_then(|p| collision_of(setup, bi, p, &states[bi])) {
+            if let Some(c) =
+                run.plan[bi].as_ref().and_then(|p| collision_of(setup, bi, p, &states[bi]))
+            {
                 run.collision[bi] = Some(c);
-                run.z[bi * n * l..(bi + 1) * n * l].copy_from_slice(&z[bi * n * l..(bi + 1) * n * l]);
+                run.z[bi * n * l..(bi + 1) * n * l]
+                    .copy_from_slice(&z[bi * n * l..(bi + 1) * n * l]);
             }
         }
-        let running: Vec<bool> = (0..b).map(|bi| run.halted[bi].is_none() && run.collision[bi].is_none()).collect();
+        let running: Vec<bool> =
+            (0..b).map(|bi| run.halted[bi].is_none() && run.collision[bi].is_none()).collect();
         if it == iters || !running.iter().any(|&r| r) {
             break;
         }
         let loss = objective.loss(&zt, &d, &states, &run.plan, &running);
         let g = to_vec(zt.grad(&loss.backward()).expect("z has a gradient"));
-        let mask: Vec<f32> = (0..b * n * l).map(|k| if running[k / (n * l)] { batch.valid[k / l] } else { 0.0 }).collect();
+        let mask: Vec<f32> = (0..b * n * l)
+            .map(|k| if running[k / (n * l)] { batch.valid[k / l] } else { 0.0 })
+            .collect();
         adam.step(&mut z, &g, &mask);
         progress.inc(1);
     }

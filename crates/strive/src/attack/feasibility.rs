@@ -35,7 +35,12 @@ pub fn feasible(setup: &Setup, rng: &mut Rng, samples: usize, radius: f64) -> Ve
     let mut ok = vec![false; batch.b];
     let std: Vec<f32> = to_vec((setup.prior_logvar.clone() * 0.5).exp());
     for _ in 0..samples {
-        let z: Vec<f32> = setup.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect();
+        let z: Vec<f32> = setup
+            .prior_mean_host
+            .iter()
+            .zip(&std)
+            .map(|(m, s)| m + s * rng.normal() as f32)
+            .collect();
         let zt = tensor(z, [setup.rows(), setup.cfg.latent], &setup.dev);
         let decoded = setup.model.decode(&setup.ctx, zt, &setup.inp, setup.cfg, batch.future);
         let states = setup.host_states(&decoded);

@@ -123,7 +123,12 @@ impl AttackConfig {
 
     /// Fitting the ego's latent to the planner's rollout (step 2, closed-loop planners).
     pub fn init_planner_fit(&self) -> FitConfig {
-        FitConfig { iters: self.init_planner_iters, lr: self.init_planner_lr, w_match: self.w_match, w_prior: 0.0 }
+        FitConfig {
+            iters: self.init_planner_iters,
+            lr: self.init_planner_lr,
+            w_match: self.w_match,
+            w_prior: 0.0,
+        }
     }
 }
 
@@ -153,14 +158,21 @@ pub struct AttackOutcome {
 
 /// Run the whole pipeline on `scenes` (one optimization batch): feasibility on the whole batch,
 /// then steps 2-4 on the scenes that pass, optimized together.
-pub fn attack_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mut dyn Progress) -> crate::Result<AttackOutcome> {
+pub fn attack_batch(
+    job: Job,
+    scenes: &[&TrafficScene],
+    seed: u64,
+    progress: &mut dyn Progress,
+) -> crate::Result<AttackOutcome> {
     let Job { model, cfg, attack_cfg, ds, device, .. } = job;
     let started = Instant::now();
     let dev = device.clone().autodiff();
     let setup = Setup::new(model, cfg, Batch::new(scenes, ds, cfg)?, &dev);
     let mut rng = Rng::derive(seed, FEASIBILITY_KEY);
-    let feas = feasible(&setup, &mut rng, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
-    let kept: Vec<&TrafficScene> = scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
+    let feas =
+        feasible(&setup, &mut rng, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
+    let kept: Vec<&TrafficScene> =
+        scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
     let feas_secs = started.elapsed().as_secs_f64() / scenes.len() as f64;
     let mut optimized = if kept.len() == scenes.len() {
         // every scene goes on: optimize with the setup (map encodings, prior) already built
@@ -168,7 +180,12 @@ pub fn attack_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mu
     } else if kept.is_empty() {
         vec![]
     } else {
-        optimize_feasible(job, &kept, &Setup::new(model, cfg, Batch::new(&kept, ds, cfg)?, &dev), progress)?
+        optimize_feasible(
+            job,
+            &kept,
+            &Setup::new(model, cfg, Batch::new(&kept, ds, cfg)?, &dev),
+            progress,
+        )?
     }
     .into_iter();
     let batch = &setup.batch;
@@ -201,7 +218,12 @@ pub fn attack_batch(job: Job, scenes: &[&TrafficScene], seed: u64, progress: &mu
 }
 
 /// Steps 2-4 on scenes that passed the feasibility test; `setup` is built on exactly these scenes.
-fn optimize_feasible(job: Job, scenes: &[&TrafficScene], setup: &Setup, progress: &mut dyn Progress) -> crate::Result<Vec<Scenario>> {
+fn optimize_feasible(
+    job: Job,
+    scenes: &[&TrafficScene],
+    setup: &Setup,
+    progress: &mut dyn Progress,
+) -> crate::Result<Vec<Scenario>> {
     let attack_cfg = job.attack_cfg;
     let started = Instant::now();
     let batch = &setup.batch;
@@ -224,14 +246,20 @@ fn optimize_feasible(job: Job, scenes: &[&TrafficScene], setup: &Setup, progress
         }
     }
     // 2. initialization
-    let rows: Vec<f32> = (0..b * n).map(|r| if halted[r / n].is_none() && batch.valid[r] > 0.0 { 1.0 } else { 0.0 }).collect();
+    let rows: Vec<f32> = (0..b * n)
+        .map(|r| if halted[r / n].is_none() && batch.valid[r] > 0.0 { 1.0 } else { 0.0 })
+        .collect();
     let mut z = setup.post_mean_host.clone();
     let closed = planners.closed_loop;
-    progress.start("init", (attack_cfg.init_iters + if closed { attack_cfg.init_planner_iters } else { 0 }) as u64);
+    progress.start(
+        "init",
+        (attack_cfg.init_iters + if closed { attack_cfg.init_planner_iters } else { 0 }) as u64,
+    );
     fit(setup, &mut z, &recorded, &rows, &attack_cfg.init_fit());
     progress.inc(attack_cfg.init_iters as u64);
     if closed {
-        let ego_rows: Vec<f32> = (0..b * n).map(|r| if r % n == 0 { rows[r] } else { 0.0 }).collect();
+        let ego_rows: Vec<f32> =
+            (0..b * n).map(|r| if r % n == 0 { rows[r] } else { 0.0 }).collect();
         fit(setup, &mut z, &init_targets, &ego_rows, &attack_cfg.init_planner_fit());
         progress.inc(attack_cfg.init_planner_iters as u64);
     }
@@ -263,7 +291,11 @@ fn optimize_feasible(job: Job, scenes: &[&TrafficScene], setup: &Setup, progress
                 fut_init: init_targets[bi].clone(),
                 fut_adv,
                 fut_internal_ego: optimized.then(|| adv_states[bi][0].clone()),
-                solution: collision.map(|_| Solution { futures: &solved.states[bi], latents: &solved.z, found: solution_ok(batch, bi, &solved.states[bi]) }),
+                solution: collision.map(|_| Solution {
+                    futures: &solved.states[bi],
+                    latents: &solved.z,
+                    found: solution_ok(batch, bi, &solved.states[bi]),
+                }),
                 z_adv: optimized.then_some(adv.z.as_slice()),
                 z_prior: &setup.prior_mean_host,
                 latent: l,

@@ -9,8 +9,15 @@ use crate::collision::first_collision;
 use crate::planner::{Episode, EpisodeStart, Planner, State, VehicleTrack};
 use crate::scenario::Collision;
 
-/// The planner episode of scene `b` with the others' futures `others_future` (scene frame, per slot).
-pub fn episode(setup: &Setup, scenes: &[&TrafficScene], ds: &TrafficDataset, b: usize, others_future: &[Vec<State>]) -> Episode {
+/// The planner episode of scene `b` with the others' futures `others_future` (scene frame, per
+/// slot).
+pub fn episode(
+    setup: &Setup,
+    scenes: &[&TrafficScene],
+    ds: &TrafficDataset,
+    b: usize,
+    others_future: &[Vec<State>],
+) -> Episode {
     let batch = &setup.batch;
     let sc = scenes[b];
     let mut others = vec![];
@@ -23,24 +30,41 @@ pub fn episode(setup: &Setup, scenes: &[&TrafficScene], ds: &TrafficDataset, b: 
         states.extend(batch.to_world(b, &others_future[i]));
         others.push(VehicleTrack { id: v.id.clone(), lw: (v.length, v.width), states });
     }
-    Episode { start: EpisodeStart::for_scene(sc, batch.maps[b].clone(), &ds.dir.join("maps")), past: sc.past, others }
+    Episode {
+        start: EpisodeStart::for_scene(sc, batch.maps[b].clone(), &ds.dir.join("maps")),
+        past: sc.past,
+        others,
+    }
 }
 
 /// A planner rollout in the scene frame, or why the planner failed.
 pub type Rollout = Result<Vec<State>, String>;
 
 /// Roll every scene's planner that has an episode (in parallel); results in the scene frame.
-pub fn roll_planners(planners: &mut [Box<dyn Planner>], episodes: Vec<Option<Episode>>, setup: &Setup) -> Vec<Option<Rollout>> {
+pub fn roll_planners(
+    planners: &mut [Box<dyn Planner>],
+    episodes: Vec<Option<Episode>>,
+    setup: &Setup,
+) -> Vec<Option<Rollout>> {
     let results: Vec<Option<Rollout>> = planners
         .par_iter_mut()
         .zip(episodes.into_par_iter())
         .map(|(p, e)| e.map(|e| crate::planner::run(p.as_mut(), &e).map_err(|x| x.to_string())))
         .collect();
-    results.into_iter().enumerate().map(|(b, r)| r.map(|r| r.map(|t| setup.batch.to_scene(b, &t)))).collect()
+    results
+        .into_iter()
+        .enumerate()
+        .map(|(b, r)| r.map(|r| r.map(|t| setup.batch.to_scene(b, &t))))
+        .collect()
 }
 
 /// The earliest collision of the planner's rollout `plan` with the other vehicles of scene `b`.
-pub fn collision_of(setup: &Setup, b: usize, plan: &[State], others: &[Vec<State>]) -> Option<Collision> {
+pub fn collision_of(
+    setup: &Setup,
+    b: usize,
+    plan: &[State],
+    others: &[Vec<State>],
+) -> Option<Collision> {
     let batch = &setup.batch;
     let ego_size = (batch.length(b, 0), batch.width(b, 0));
     let mut best: Option<Collision> = None;
@@ -48,7 +72,8 @@ pub fn collision_of(setup: &Setup, b: usize, plan: &[State], others: &[Vec<State
         if !batch.is_valid(b, i) {
             continue;
         }
-        if let Some(step) = first_collision(plan, ego_size, other, (batch.length(b, i), batch.width(b, i)))
+        if let Some(step) =
+            first_collision(plan, ego_size, other, (batch.length(b, i), batch.width(b, i)))
             && best.is_none_or(|c| step < c.step)
         {
             best = Some(Collision { agent: i, step });

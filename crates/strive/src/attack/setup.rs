@@ -24,7 +24,12 @@ pub struct Setup<'a> {
 }
 
 impl<'a> Setup<'a> {
-    pub fn new(model: &'a TrafficModel, cfg: &'a StriveConfig, batch: Batch, dev: &Device) -> Setup<'a> {
+    pub fn new(
+        model: &'a TrafficModel,
+        cfg: &'a StriveConfig,
+        batch: Batch,
+        dev: &Device,
+    ) -> Setup<'a> {
         let inp = Inputs::new(&batch, cfg, dev, None);
         let ctx = model.context(&inp).detach();
         let prior = model.prior(&ctx, &inp, cfg);
@@ -53,7 +58,8 @@ impl<'a> Setup<'a> {
     /// Decode host latents into a differentiable z and trajectories.
     pub fn decode(&self, z: &[f32]) -> (Tensor<2>, Decoded) {
         let zt = tensor(z.to_vec(), [self.rows(), self.cfg.latent], &self.dev).require_grad();
-        let decoded = self.model.decode(&self.ctx, zt.clone(), &self.inp, self.cfg, self.batch.future);
+        let decoded =
+            self.model.decode(&self.ctx, zt.clone(), &self.inp, self.cfg, self.batch.future);
         (zt, decoded)
     }
 
@@ -73,7 +79,13 @@ impl<'a> Setup<'a> {
         let v = to_vec(d.states.clone());
         let (b, n, t) = (self.batch.b, self.batch.n, self.batch.future);
         let state = |o: usize| [v[o] as f64, v[o + 1] as f64, v[o + 2] as f64, v[o + 3] as f64];
-        (0..b).map(|bi| (0..n).map(|i| (0..t).map(|k| state(((bi * n + i) * t + k) * 4)).collect()).collect()).collect()
+        (0..b)
+            .map(|bi| {
+                (0..n)
+                    .map(|i| (0..t).map(|k| state(((bi * n + i) * t + k) * 4)).collect())
+                    .collect()
+            })
+            .collect()
     }
 
     /// `[B, N, T, 4]` tensor of host scene-frame targets `(x, y, cos h, sin h)`.
@@ -83,7 +95,12 @@ impl<'a> Setup<'a> {
         for scene in &traj[..b] {
             for vehicle in &scene[..n] {
                 for s in &vehicle[..t] {
-                    v.extend_from_slice(&[s[0] as f32, s[1] as f32, s[2].cos() as f32, s[2].sin() as f32]);
+                    v.extend_from_slice(&[
+                        s[0] as f32,
+                        s[1] as f32,
+                        s[2].cos() as f32,
+                        s[2].sin() as f32,
+                    ]);
                 }
             }
         }

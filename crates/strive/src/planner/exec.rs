@@ -48,7 +48,11 @@ pub struct ExecPlanner {
 
 impl ExecPlanner {
     pub fn new(cmd: &str, timeout_s: f64) -> ExecPlanner {
-        ExecPlanner { cmd: cmd.to_string(), timeout: Duration::from_secs_f64(timeout_s), proc: None }
+        ExecPlanner {
+            cmd: cmd.to_string(),
+            timeout: Duration::from_secs_f64(timeout_s),
+            proc: None,
+        }
     }
 
     fn spawn(&mut self) -> Result<(), PlannerError> {
@@ -141,7 +145,9 @@ impl ExecPlanner {
                 let tail = self.stderr_tail();
                 Err(self.fail(PlannerError::Crashed(self.cmd.clone(), tail)))
             }
-            Err(RecvTimeoutError::Timeout) => Err(self.fail(PlannerError::Timeout(self.cmd.clone(), self.timeout.as_secs_f64()))),
+            Err(RecvTimeoutError::Timeout) => {
+                Err(self.fail(PlannerError::Timeout(self.cmd.clone(), self.timeout.as_secs_f64())))
+            }
         }
     }
 }
@@ -182,7 +188,10 @@ impl Planner for ExecPlanner {
         self.send(&msg)?;
         let v = self.recv()?;
         if v.get("type").and_then(Value::as_str) != Some("ready") {
-            return Err(self.fail(PlannerError::Protocol(self.cmd.clone(), format!("expected {{\"type\": \"ready\"}} after reset, got {v}"))));
+            return Err(self.fail(PlannerError::Protocol(
+                self.cmd.clone(),
+                format!("expected {{\"type\": \"ready\"}} after reset, got {v}"),
+            )));
         }
         Ok(())
     }

@@ -86,7 +86,11 @@ pub struct EpisodeStart {
 impl EpisodeStart {
     /// The start of an episode for the ego of a dataset scene on its (loaded) map, with the
     /// recorded future for the replay planner; `maps_dir` is the dataset's `maps/`.
-    pub fn for_scene(sc: &motionkit_data::traffic::TrafficScene, map: Arc<TrafficMap>, maps_dir: &std::path::Path) -> EpisodeStart {
+    pub fn for_scene(
+        sc: &motionkit_data::traffic::TrafficScene,
+        map: Arc<TrafficMap>,
+        maps_dir: &std::path::Path,
+    ) -> EpisodeStart {
         let e = &sc.vehicles[sc.ego];
         EpisodeStart {
             map,
@@ -173,7 +177,10 @@ pub fn run(planner: &mut dyn Planner, ep: &Episode) -> Result<Vec<State>, Planne
         let obs = Observation { step: k, time, ego, agents };
         let next = planner.step(&obs)?;
         if next.iter().any(|v| !v.is_finite()) {
-            return Err(PlannerError::Protocol(planner.name(), format!("non-finite ego state {next:?} at step {k}")));
+            return Err(PlannerError::Protocol(
+                planner.name(),
+                format!("non-finite ego state {next:?} at step {k}"),
+            ));
         }
         ego = next;
         traj.push(ego);
@@ -185,7 +192,12 @@ pub fn run(planner: &mut dyn Planner, ep: &Episode) -> Result<Vec<State>, Planne
             let i = (t.floor() as usize).min(n - 1);
             let u = t - i as f64;
             let (a, b) = (traj[i], traj[i + 1]);
-            [a[0] + u * (b[0] - a[0]), a[1] + u * (b[1] - a[1]), wrap_angle(a[2] + u * wrap_angle(b[2] - a[2])), a[3] + u * (b[3] - a[3])]
+            [
+                a[0] + u * (b[0] - a[0]),
+                a[1] + u * (b[1] - a[1]),
+                wrap_angle(a[2] + u * wrap_angle(b[2] - a[2])),
+                a[3] + u * (b[3] - a[3]),
+            ]
         })
         .collect())
 }
@@ -212,11 +224,19 @@ impl PlannerSpec {
         }
         if let Some(cmd) = s.strip_prefix("exec:") {
             if cmd.trim().is_empty() {
-                return Err(crate::Error::invalid("--planner exec", "needs a command, for example exec:'python3 examples/planners/cautious.py'"));
+                return Err(crate::Error::invalid(
+                    "--planner exec",
+                    "needs a command, for example exec:'python3 examples/planners/cautious.py'",
+                ));
             }
             return Ok(PlannerSpec::Exec { cmd: cmd.to_string(), timeout_s: 10.0 });
         }
-        Err(crate::Error::invalid("--planner", format!("unknown planner `{s}`; expected replay, rule, rule:CONFIG.toml or exec:COMMAND")))
+        Err(crate::Error::invalid(
+            "--planner",
+            format!(
+                "unknown planner `{s}`; expected replay, rule, rule:CONFIG.toml or exec:COMMAND"
+            ),
+        ))
     }
 
     pub fn name(&self) -> String {
@@ -231,7 +251,9 @@ impl PlannerSpec {
         match self {
             PlannerSpec::Replay => Box::new(replay::ReplayPlanner::default()),
             PlannerSpec::Rule(c) => Box::new(rule::RulePlanner::new(c.clone())),
-            PlannerSpec::Exec { cmd, timeout_s } => Box::new(exec::ExecPlanner::new(cmd, *timeout_s)),
+            PlannerSpec::Exec { cmd, timeout_s } => {
+                Box::new(exec::ExecPlanner::new(cmd, *timeout_s))
+            }
         }
     }
 }

@@ -39,7 +39,8 @@ pub fn mode_features(obs: &Observation, ego_lw: (f64, f64)) -> Vec<f64> {
         let d = ((cur[0] - e[0]).hypot(cur[1] - e[1]) - 0.5 * (ego_lw.0 + a.length)).max(0.0);
         let close = if a.history.len() >= 2 {
             let prev = a.history[a.history.len() - 2];
-            let dp = ((prev[0] - e[0]).hypot(prev[1] - e[1]) - 0.5 * (ego_lw.0 + a.length)).max(0.0);
+            let dp =
+                ((prev[0] - e[0]).hypot(prev[1] - e[1]) - 0.5 * (ego_lw.0 + a.length)).max(0.0);
             (dp - d) / PLAN_DT
         } else {
             0.0
@@ -56,6 +57,18 @@ pub fn mode_features(obs: &Observation, ego_lw: (f64, f64)) -> Vec<f64> {
         }
     }
     let inv_d = if nearest.0.is_finite() { 1.0 / (1.0 + nearest.0) } else { 0.0 };
-    let ttc_inv = if nearest.0.is_finite() && nearest.1 > 0.0 { (nearest.1 / (nearest.0 + 0.5)).min(5.0) } else { 0.0 };
-    vec![inv_d, nearest.1 / 10.0, max_close / 10.0, e[3] / 10.0, nearest.2 / 3.0, nearest.3, ttc_inv]
+    let ttc_inv = if nearest.0.is_finite() && nearest.1 > 0.0 {
+        (nearest.1 / (nearest.0 + 0.5)).min(5.0)
+    } else {
+        0.0
+    };
+    vec![
+        inv_d,
+        nearest.1 / 10.0,
+        max_close / 10.0,
+        e[3] / 10.0,
+        nearest.2 / 3.0,
+        nearest.3,
+        ttc_inv,
+    ]
 }

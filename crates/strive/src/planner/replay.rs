@@ -14,10 +14,12 @@ impl Planner for ReplayPlanner {
         "replay".into()
     }
     fn reset(&mut self, start: &EpisodeStart) -> Result<(), PlannerError> {
-        let fut = start
-            .recorded_future
-            .as_ref()
-            .ok_or_else(|| PlannerError::Protocol("replay".into(), "the scene has no recorded ego future to replay".into()))?;
+        let fut = start.recorded_future.as_ref().ok_or_else(|| {
+            PlannerError::Protocol(
+                "replay".into(),
+                "the scene has no recorded ego future to replay".into(),
+            )
+        })?;
         self.track = start.ego_past.iter().chain(fut).copied().collect();
         self.past = start.ego_past.len();
         self.dt = start.dt;

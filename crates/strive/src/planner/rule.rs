@@ -13,7 +13,8 @@
 //! 4. Collision probability of a candidate: at each look-ahead step `t = 0..horizon`, `d_t` is
 //!    the smallest clearance between the ego's circle cover and any prediction's (5 circles: one
 //!    of radius `w/2` at the centre and four of radius `w/4` towards the corners);
-//!    `p_t = 1 + tanh(-d_t (wmin + t wfac))` (`1` if they overlap) and `p_col = 1 - prod_t (1 - p_t)`.
+//!    `p_t = 1 + tanh(-d_t (wmin + t wfac))` (`1` if they overlap) and `p_col = 1 - prod_t (1 -
+//! p_t)`.
 //! 5. Among candidates with `p_col < pmax` drive the one covering most distance (the least, if
 //!    the ego is off the lane graph), else the least likely to collide; re-plan every `dt` (5 Hz).
 //!
@@ -52,7 +53,6 @@ impl Default for RuleParams {
         RuleParams { smax: 15.0, accmax: 3.0, wmin: 0.7, wfac: 0.05, pmax: 0.1 }
     }
 }
-
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -94,19 +94,37 @@ impl Default for RuleConfig {
 impl RuleConfig {
     /// Read and validate a planner config file.
     pub fn load(path: &Path) -> crate::Result<RuleConfig> {
-        let text = std::fs::read_to_string(path).map_err(|e| crate::Error::io(path, "read planner config", e))?;
-        let c: RuleConfig = toml::from_str(&text).map_err(|e| crate::Error::invalid(path.display(), format!("not a rule planner config: {}", e.to_string().replace('\n', " "))))?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| crate::Error::io(path, "read planner config", e))?;
+        let c: RuleConfig = toml::from_str(&text).map_err(|e| {
+            crate::Error::invalid(
+                path.display(),
+                format!("not a rule planner config: {}", e.to_string().replace('\n', " ")),
+            )
+        })?;
         c.validate().map_err(|m| crate::Error::invalid(path.display(), m))?;
         Ok(c)
     }
     pub fn validate(&self) -> Result<(), String> {
         let ps = std::iter::once(&self.regular).chain(self.accident.as_ref());
         for p in ps {
-            if !(p.smax > 0.0 && p.accmax > 0.0 && p.pmax > 0.0 && p.pmax < 1.0 && p.wmin > 0.0 && p.wfac >= 0.0) {
-                return Err(format!("field `regular`/`accident`: expected positive smax, accmax, wmin, wfac >= 0 and 0 < pmax < 1, got {p:?}"));
+            if !(p.smax > 0.0
+                && p.accmax > 0.0
+                && p.pmax > 0.0
+                && p.pmax < 1.0
+                && p.wmin > 0.0
+                && p.wfac >= 0.0)
+            {
+                return Err(format!(
+                    "field `regular`/`accident`: expected positive smax, accmax, wmin, wfac >= 0 and 0 < pmax < 1, got {p:?}"
+                ));
             }
         }
-        if self.horizon == 0 || self.n_speeds < 2 || self.spline_step <= 0.0 || self.pred_speed_factors.is_empty() {
+        if self.horizon == 0
+            || self.n_speeds < 2
+            || self.spline_step <= 0.0
+            || self.pred_speed_factors.is_empty()
+        {
             return Err("fields `horizon`, `n_speeds` (>= 2), `spline_step` and `pred_speed_factors` must be positive/non-empty".into());
         }
         Ok(())
@@ -194,7 +212,16 @@ fn speed_profile(s0: f64, target: f64, acc: f64, n: usize) -> Vec<f64> {
 
 impl RulePlanner {
     pub fn new(cfg: RuleConfig) -> RulePlanner {
-        RulePlanner { cfg, map: None, path: None, s: 0.0, lw: (4.5, 1.8), lane_paths: HashMap::new(), off_graph: false, modes: vec![] }
+        RulePlanner {
+            cfg,
+            map: None,
+            path: None,
+            s: 0.0,
+            lw: (4.5, 1.8),
+            lane_paths: HashMap::new(),
+            off_graph: false,
+            modes: vec![],
+        }
     }
 
     fn lane_path(&mut self, lane: usize) -> Arc<Path2> {
@@ -219,12 +246,24 @@ impl RulePlanner {
             .map(|f| {
                 let sp = speed_profile(st[3].max(0.0), st[3].max(0.0) * f, 0.5 * accmax, h);
                 let mut acc = 0.0;
-                sp.iter().enumerate().map(|(k, v)| { if k > 0 { acc += v * PLAN_DT; } acc }).collect()
+                sp.iter()
+                    .enumerate()
+                    .map(|(k, v)| {
+                        if k > 0 {
+                            acc += v * PLAN_DT;
+                        }
+                        acc
+                    })
+                    .collect()
             })
             .collect();
         let net = &self.map.as_ref().expect("reset").net;
         let matched: Vec<(usize, f64)> = net
-            .match_lanes(Se2::new(st[0], st[1], st[2]), self.cfg.match_dist, self.cfg.match_angle_deg.to_radians())
+            .match_lanes(
+                Se2::new(st[0], st[1], st[2]),
+                self.cfg.match_dist,
+                self.cfg.match_angle_deg.to_radians(),
+            )
             .into_iter()
             .take(self.cfg.max_pred_lanes)
             .map(|(l, pr)| (l, pr.s))
@@ -232,7 +271,11 @@ impl RulePlanner {
         let mut out = vec![];
         if matched.is_empty() {
             for d in &dists {
-                out.push(d.iter().map(|&d| ([st[0] + d * st[2].cos(), st[1] + d * st[2].sin()], st[2])).collect());
+                out.push(
+                    d.iter()
+                        .map(|&d| ([st[0] + d * st[2].cos(), st[1] + d * st[2].sin()], st[2]))
+                        .collect(),
+                );
             }
             return out;
         }
@@ -249,7 +292,9 @@ impl RulePlanner {
         match &self.cfg.switch {
             ModeSwitch::Off => false,
             ModeSwitch::Oracle { from_time } => obs.time + 1e-9 >= *from_time,
-            ModeSwitch::Learned { weights, bias, threshold } => logistic(weights, *bias, &mode_features(obs, self.lw)) > *threshold,
+            ModeSwitch::Learned { weights, bias, threshold } => {
+                logistic(weights, *bias, &mode_features(obs, self.lw)) > *threshold
+            }
         }
     }
 }
@@ -268,7 +313,11 @@ impl Planner for RulePlanner {
         self.modes.clear();
         let e = *start.ego_past.last().expect("ego past");
         let net = &start.map.net;
-        let m = net.match_lanes(Se2::new(e[0], e[1], e[2]), self.cfg.match_dist, self.cfg.match_angle_deg.to_radians());
+        let m = net.match_lanes(
+            Se2::new(e[0], e[1], e[2]),
+            self.cfg.match_dist,
+            self.cfg.match_angle_deg.to_radians(),
+        );
         self.off_graph = m.is_empty();
         let pts = match m.first() {
             Some(&(lane, _)) => {
@@ -287,7 +336,11 @@ impl Planner for RulePlanner {
     fn step(&mut self, obs: &Observation) -> Result<State, PlannerError> {
         let accident = self.accident_mode(obs);
         self.modes.push(accident);
-        let params = if accident { self.cfg.accident.clone().unwrap_or(self.cfg.regular.clone()) } else { self.cfg.regular.clone() };
+        let params = if accident {
+            self.cfg.accident.clone().unwrap_or(self.cfg.regular.clone())
+        } else {
+            self.cfg.regular.clone()
+        };
         let h = self.cfg.horizon;
         let e = obs.ego;
         // predictions of every nearby vehicle (current state = last of its history)
@@ -306,14 +359,24 @@ impl Planner for RulePlanner {
         let n = self.cfg.n_speeds;
         let (n1, n2) = (h / 2, h - h / 2);
         let acc = params.accmax;
-        let lin = |lo: f64, hi: f64, k: usize| if n == 1 { hi } else { lo + (hi - lo) * k as f64 / (n - 1) as f64 };
+        let lin = |lo: f64, hi: f64, k: usize| {
+            if n == 1 { hi } else { lo + (hi - lo) * k as f64 / (n - 1) as f64 }
+        };
         let mut cands: Vec<Candidate> = vec![];
         for i in 0..n {
-            let s1 = lin((v0 - n1 as f64 * PLAN_DT * acc).max(0.0), params.smax.min(v0 + n1 as f64 * PLAN_DT * acc), i);
+            let s1 = lin(
+                (v0 - n1 as f64 * PLAN_DT * acc).max(0.0),
+                params.smax.min(v0 + n1 as f64 * PLAN_DT * acc),
+                i,
+            );
             let p1 = speed_profile(v0, s1, acc, n1);
             let mid = *p1.last().unwrap();
             for j in 0..n {
-                let s2 = lin((mid - n2 as f64 * PLAN_DT * acc).max(0.0), params.smax.min(mid + n2 as f64 * PLAN_DT * acc), j);
+                let s2 = lin(
+                    (mid - n2 as f64 * PLAN_DT * acc).max(0.0),
+                    params.smax.min(mid + n2 as f64 * PLAN_DT * acc),
+                    j,
+                );
                 let p2 = speed_profile(mid, s2, acc, n2);
                 let prof: Vec<f64> = p1.iter().chain(&p2[1..]).copied().collect();
                 let mut dist = 0.0;
@@ -330,18 +393,33 @@ impl Planner for RulePlanner {
                     for pred in &preds {
                         let (po, ho) = pred.poses[t];
                         let (l, w) = (pred.length, pred.width);
-                        if (po[0] - ego_pos[0]).hypot(po[1] - ego_pos[1]) - 0.5 * (l.max(w) + self.lw.0) > d.min(30.0) {
+                        if (po[0] - ego_pos[0]).hypot(po[1] - ego_pos[1])
+                            - 0.5 * (l.max(w) + self.lw.0)
+                            > d.min(30.0)
+                        {
                             continue;
                         }
-                        d = d.min(disk_clearance((ego_pos, ego_heading, self.lw.0, self.lw.1), (po, ho, l, w)));
+                        d = d.min(disk_clearance(
+                            (ego_pos, ego_heading, self.lw.0, self.lw.1),
+                            (po, ho, l, w),
+                        ));
                     }
-                    let p = if d < 0.0 { 1.0 } else { 1.0 + (-d * (params.wmin + t as f64 * params.wfac)).tanh() };
+                    let p = if d < 0.0 {
+                        1.0
+                    } else {
+                        1.0 + (-d * (params.wmin + t as f64 * params.wfac)).tanh()
+                    };
                     logsafe += (1.0 - p).max(1e-300).ln();
                 }
-                cands.push(Candidate { collision_probability: 1.0 - logsafe.exp(), distance: dist, first_speed: prof[1] });
+                cands.push(Candidate {
+                    collision_probability: 1.0 - logsafe.exp(),
+                    distance: dist,
+                    first_speed: prof[1],
+                });
             }
         }
-        let safe: Vec<Candidate> = cands.iter().copied().filter(|c| c.collision_probability < params.pmax).collect();
+        let safe: Vec<Candidate> =
+            cands.iter().copied().filter(|c| c.collision_probability < params.pmax).collect();
         // ties keep the first candidate (deterministic)
         let pick = |v: &[Candidate], key: &dyn Fn(&Candidate) -> f64| {
             let mut best = v[0];
