@@ -3,7 +3,7 @@
 //! drivable area) and vehicle collision rate (an agent whose box ever overlaps another's with
 //! IoU > 0.02), both over every agent of every scene and all K samples.
 
-use motionkit_core::backend::{Device, tensor};
+use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::Rng;
 use motionkit_data::traffic::TrafficDataset;
@@ -64,18 +64,9 @@ pub fn eval_model(
         let batch = Batch::new(chunk, ds, cfg)?;
         let setup = Setup::new(model, cfg, batch, device);
         let batch = &setup.batch;
-        let (b, nn, l) = (batch.b, batch.n, cfg.latent);
-        let std: Vec<f32> =
-            motionkit_core::backend::to_vec((setup.prior_logvar.clone() * 0.5).exp());
+        let (b, nn) = (batch.b, batch.n);
         let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
-        let dq = model.decode(
-            &setup.ctx,
-            tensor(setup.post_mean_host.clone(), [b * nn, l], device),
-            &setup.inp,
-            cfg,
-            batch.future,
-        );
-        let sq = setup.host_states(&dq);
+        let sq = setup.decode_states(setup.post_mean_host.clone());
         for bi in 0..b {
             for i in 0..nn {
                 if batch.is_valid(bi, i) {
@@ -89,20 +80,7 @@ pub fn eval_model(
             }
         }
         for _ in 0..k {
-            let z: Vec<f32> = setup
-                .prior_mean_host
-                .iter()
-                .zip(&std)
-                .map(|(m, s)| m + s * rng.normal() as f32)
-                .collect();
-            let d = model.decode(
-                &setup.ctx,
-                tensor(z, [b * nn, l], device),
-                &setup.inp,
-                cfg,
-                batch.future,
-            );
-            let st = setup.host_states(&d);
+            let st = setup.decode_states(setup.sample_prior(&mut rng));
             for bi in 0..b {
                 for i in 0..nn {
                     if !batch.is_valid(bi, i) {

@@ -2,7 +2,6 @@
 //! front of the ego and moves (faster than 1 m/s at some future step of the sample) comes within
 //! 10 m of it in the future with drivable ground between.
 
-use motionkit_core::backend::{tensor, to_vec};
 use motionkit_core::rng::Rng;
 
 use super::setup::Setup;
@@ -33,17 +32,8 @@ pub fn feasible(setup: &Setup, rng: &mut Rng, samples: usize, radius: f64) -> Ve
     let batch = &setup.batch;
     let amask = attack_mask(batch);
     let mut ok = vec![false; batch.b];
-    let std: Vec<f32> = to_vec((setup.prior_logvar.clone() * 0.5).exp());
     for _ in 0..samples {
-        let z: Vec<f32> = setup
-            .prior_mean_host
-            .iter()
-            .zip(&std)
-            .map(|(m, s)| m + s * rng.normal() as f32)
-            .collect();
-        let zt = tensor(z, [setup.rows(), setup.cfg.latent], &setup.dev);
-        let decoded = setup.model.decode(&setup.ctx, zt, &setup.inp, setup.cfg, batch.future);
-        let states = setup.host_states(&decoded);
+        let states = setup.decode_states(setup.sample_prior(rng));
         for (b, pass) in ok.iter_mut().enumerate() {
             *pass = *pass || comes_close(batch, b, &amask, &states[b], radius);
         }

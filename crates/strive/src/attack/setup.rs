@@ -3,6 +3,7 @@
 
 use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
 use motionkit_core::dist::DiagGaussian;
+use motionkit_core::rng::Rng;
 
 use crate::batch::{Batch, Inputs};
 use crate::config::StriveConfig;
@@ -61,6 +62,18 @@ impl<'a> Setup<'a> {
         let decoded =
             self.model.decode(&self.ctx, zt.clone(), &self.inp, self.cfg, self.batch.future);
         (zt, decoded)
+    }
+
+    /// One draw of every vehicle's latent from the prior (host rows).
+    pub fn sample_prior(&self, rng: &mut Rng) -> Vec<f32> {
+        let std = to_vec((self.prior_logvar.clone() * 0.5).exp());
+        self.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect()
+    }
+
+    /// Host scene-frame states `[b][slot][t]` decoded from host latents, without gradients.
+    pub fn decode_states(&self, z: Vec<f32>) -> Vec<Vec<Vec<State>>> {
+        let zt = tensor(z, [self.rows(), self.cfg.latent], &self.dev);
+        self.host_states(&self.model.decode(&self.ctx, zt, &self.inp, self.cfg, self.batch.future))
     }
 
     /// `-log p(z_i)` per vehicle, `[B, N]`.
