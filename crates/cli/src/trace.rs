@@ -388,6 +388,45 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         );
     }
     let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
+    let goals = sample_goals(&a, &scene, &agents, t)?;
+    check_guides(&a, &scene, &guide, goals.is_some(), t)?;
+    let mut opts = SampleOpts::new(
+        a.samples.max(1),
+        a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps),
+        guide,
+        ctx.seed,
+    );
+    opts.w = a.w;
+    opts.mode = a.mode.mode();
+    let t0 = std::time::Instant::now();
+    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals };
+    let plans = sample_scene(&model, &cfg, &request, &opts, &ctx.device);
+    let secs = t0.elapsed().as_secs_f64();
+    write_plans(&a, &request, &plans, &opts, secs)?;
+    if a.gif {
+        let rollout = ClosedLoop { duration: a.duration, replan: a.replan.max(1) };
+        let (sc, hist) = closed_loop(&model, &cfg, &request, rollout, &opts, &ctx.device);
+        let end = t + a.duration.min(sc.frames - 1 - t);
+        let frames = motionkit_trace::render::rollout_frames(&sc, &agents, t, end, 480);
+        motionkit_viz::save_gif(&a.out.join("rollout.gif"), &frames, 10)?;
+        println!(
+            "closed loop: {} re-plans over {:.1} s; wrote {}/rollout.gif",
+            hist.len(),
+            a.duration as f64 * scene.dt,
+            a.out.display()
+        );
+    }
+    Ok(())
+}
+
+/// Waypoint goals of `agents`: `--goal ID=X,Y` where given, else the recorded position 4 s
+/// ahead; `None` if some agent has neither.
+fn sample_goals(
+    a: &SampleArgs,
+    scene: &motionkit_data::Scene,
+    agents: &[usize],
+    t: usize,
+) -> anyhow::Result<Option<Vec<motionkit_geometry::P2>>> {
     let mut given = std::collections::HashMap::new();
     for g in &a.goals {
         let parsed = g.split_once('=').and_then(|(id, xy)| {
@@ -410,11 +449,21 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
             _ => anyhow::bail!("--goal: expected ID=X,Y (for example 3=1.5,-2), found '{g}'"),
         }
     }
-    let goals: Option<Vec<motionkit_geometry::P2>> = agents
+    Ok(agents
         .iter()
         .map(|&i| given.get(&scene.agents[i].id).copied().or_else(|| scene.agents[i].at(t + 40)))
-        .collect();
-    if guide.iter().any(|g| g.kind.name() == "waypoint") && goals.is_none() {
+        .collect())
+}
+
+/// Refuse guidance the scene cannot serve, and a non-finite classifier-free weight.
+fn check_guides(
+    a: &SampleArgs,
+    scene: &motionkit_data::Scene,
+    guide: &[motionkit_trace::guidance::GuideTerm],
+    have_goals: bool,
+    t: usize,
+) -> anyhow::Result<()> {
+    if guide.iter().any(|g| g.kind.name() == "waypoint") && !have_goals {
         anyhow::bail!(
             "--guide waypoint: some pedestrian of {} has neither a --goal nor a recorded position 4 s after frame {t}",
             a.scene.display()
@@ -426,24 +475,24 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if !a.w.is_finite() {
         anyhow::bail!("--w: expected a finite classifier-free weight, found {}", a.w);
     }
-    let mut opts = SampleOpts::new(
-        a.samples.max(1),
-        a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps),
-        guide,
-        ctx.seed,
-    );
-    opts.w = a.w;
-    opts.mode = a.mode.mode();
-    let t0 = std::time::Instant::now();
-    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: goals.clone() };
-    let plans = sample_scene(&model, &cfg, &request, &opts, &ctx.device);
-    let secs = t0.elapsed().as_secs_f64();
+    Ok(())
+}
+
+/// `plans.json` and `scene.png` of a sampling run.
+fn write_plans(
+    a: &SampleArgs,
+    request: &PlanRequest,
+    plans: &motionkit_trace::sample::Plans,
+    opts: &SampleOpts,
+    secs: f64,
+) -> anyhow::Result<()> {
+    let (scene, t) = (request.scene, request.frame);
     std::fs::create_dir_all(&a.out)?;
     let json = serde_json::json!({
         "scene": a.scene.display().to_string(), "t": t, "agents": plans.agents, "chosen": plans.chosen,
         "loss": plans.loss, "world": plans.world, "speed": plans.speed, "seconds": secs,
         "samples": opts.samples, "steps": opts.steps, "w": opts.w, "mode": a.mode.name(),
-        "guide": opts.guide, "goals": goals,
+        "guide": opts.guide, "goals": request.goals,
     });
     motionkit_core::checkpoint::write_atomic(
         &a.out.join("plans.json"),
@@ -456,38 +505,14 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         a.guide,
         a.mode.name()
     );
-    motionkit_trace::render::render_plans(&scene, t, &plans, goals.as_deref(), &title, 640)
+    motionkit_trace::render::render_plans(scene, t, plans, request.goals.as_deref(), &title, 640)
         .save_png(&a.out.join("scene.png"))?;
     println!(
         "planned {} pedestrians x {} samples in {secs:.2} s; wrote {}/plans.json and scene.png",
-        agents.len(),
+        request.agents.len(),
         opts.samples,
         a.out.display()
     );
-    if a.gif {
-        let (sc, hist) = closed_loop(
-            &model,
-            &cfg,
-            &request,
-            ClosedLoop { duration: a.duration, replan: a.replan.max(1) },
-            &opts,
-            &ctx.device,
-        );
-        let frames = motionkit_trace::render::rollout_frames(
-            &sc,
-            &agents,
-            t,
-            t + a.duration.min(sc.frames - 1 - t),
-            480,
-        );
-        motionkit_viz::save_gif(&a.out.join("rollout.gif"), &frames, 10)?;
-        println!(
-            "closed loop: {} re-plans over {:.1} s; wrote {}/rollout.gif",
-            hist.len(),
-            a.duration as f64 * scene.dt,
-            a.out.display()
-        );
-    }
     Ok(())
 }
 
@@ -502,7 +527,7 @@ pub fn goals_ahead(
 }
 
 fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    use motionkit_trace::eval::{EvalOpts, Models, markdown, table51};
+    use motionkit_trace::eval::{EvalOpts, Models, table51, write_outputs};
     if a.weights.len() != 3 {
         anyhow::bail!(
             "--weights: expected three numbers waypoint,obstacle,agent, found {}",
@@ -544,7 +569,6 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
     let (rows, examples) = table51(&models, &scenes, &o, &ctx.device, &mut ctx.progress());
     let secs = t0.elapsed().as_secs_f64();
-    std::fs::create_dir_all(a.out.join("img"))?;
     let header = format!(
         "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps), {} samples, weights waypoint/obstacle/agent {:?}, {:.0} s",
         scenes.len().min(a.scenes),
@@ -555,67 +579,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         o.weights,
         secs
     );
-    let md = markdown(&rows, &header);
-    motionkit_core::checkpoint::write_atomic(&a.out.join("table51.md"), md.as_bytes())?;
-    motionkit_core::checkpoint::write_atomic(
-        &a.out.join("table51.json"),
-        serde_json::to_string_pretty(&rows)?.as_bytes(),
-    )?;
-    let mut page = motionkit_viz::html::Page::new("motionkit TRACE: Table 5.1");
-    page.heading(1, "TRACE guidance evaluation (Table 5.1)").paragraph(&header);
-    let head: Vec<String> = [
-        "guide",
-        "method",
-        "guidance error",
-        "obstacle coll.",
-        "agent coll.",
-        "EMD vel",
-        "EMD lon acc",
-        "EMD lat acc",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
-    let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
-    let body: Vec<Vec<String>> = rows
-        .iter()
-        .map(|r| {
-            vec![
-                r.guide.clone(),
-                r.method.clone(),
-                f(r.guidance_error),
-                f(r.obstacle_collision),
-                f(r.agent_collision),
-                f(r.emd_vel),
-                f(r.emd_lon_acc),
-                f(r.emd_lat_acc),
-            ]
-        })
-        .collect();
-    page.table(&head, &body);
-    let mut imgs = Vec::new();
-    for (si, g, m, p) in &examples {
-        let scene = &scenes[*si];
-        let goals: Vec<_> = p
-            .agents
-            .iter()
-            .map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0]))
-            .collect();
-        let name = format!("img/scene{si}_{g}_{m}.png");
-        motionkit_trace::render::render_plans(
-            scene,
-            p.t,
-            p,
-            Some(&goals),
-            &format!("{} guide={g}", scene.name),
-            360,
-        )
-        .save_png(&a.out.join(&name))?;
-        imgs.push((name, format!("scene {si}, guide {g}")));
-    }
-    page.heading(2, "Example scenes (TRACE, 20 samples faint, chosen bold, goals as crosses)")
-        .image_grid(&imgs, 360);
-    motionkit_core::checkpoint::write_atomic(&a.out.join("index.html"), page.render().as_bytes())?;
+    let md = write_outputs(&a.out, &header, &rows, &examples, &scenes)?;
     println!("{md}");
     println!("wrote {}/table51.md, table51.json and index.html in {secs:.0} s", a.out.display());
     Ok(())

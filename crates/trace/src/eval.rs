@@ -1,6 +1,9 @@
 //! Table 5.1 on held-out ORCA-Maps scenes: guidance error, obstacle and agent collision rates and
 //! realism EMDs, for VAE, TRACE-Filter, TRACE-Noisy and TRACE under each guidance setting.
 
+use std::path::Path;
+
+use motionkit_base::fs::write_atomic;
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
 use motionkit_data::Scene;
@@ -146,58 +149,93 @@ pub fn table51(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> (Vec<Row>, Vec<Example>) {
-    let Models { trace: model, trace_config: cfg, vae } = *models;
-    let n_examples = o.examples;
     let mut methods: Vec<&str> = Vec::new();
-    if vae.is_some() {
+    if models.vae.is_some() {
         methods.push("vae");
     }
     methods.extend(["trace_filter", "trace_noisy", "trace"]);
-    let key = |g: &str, m: &str| format!("{g}/{m}");
-    let mut accs: std::collections::BTreeMap<String, Acc> = Default::default();
-    let mut gt = Acc::default();
-    let mut examples = Vec::new();
     let n = o.scenes.min(scenes.len());
+    let mut table = Table51 {
+        models,
+        opts: o,
+        device,
+        accs: Default::default(),
+        gt: Acc::default(),
+        examples: Vec::new(),
+    };
     progress.start("eval", n as u64);
-    let dev = device.clone().autodiff();
     for (si, scene) in scenes[..n].iter().enumerate() {
+        table.scene(si, scene);
+        progress.inc(1);
+    }
+    progress.finish();
+    let Table51 { accs, gt, examples, .. } = table;
+    let mut rows = vec![row("none", "ground_truth", &gt, &gt)];
+    for g in GUIDES {
+        for m in &methods {
+            if g == "none" && (*m == "trace_filter" || *m == "trace_noisy") {
+                continue;
+            }
+            if let Some(a) = accs.get(&row_key(g, m)) {
+                rows.push(row(g, m, a, &gt));
+            }
+        }
+    }
+    (rows, examples)
+}
+
+fn row_key(guide: &str, method: &str) -> String {
+    format!("{guide}/{method}")
+}
+
+/// Table 5.1 while it is being filled, scene by scene.
+struct Table51<'a> {
+    models: &'a Models<'a>,
+    opts: &'a EvalOpts,
+    device: &'a Device,
+    /// Per `guide/method`.
+    accs: std::collections::BTreeMap<String, Acc>,
+    gt: Acc,
+    examples: Vec<Example>,
+}
+
+/// What one evaluated scene's rows are measured against.
+struct SceneTruth<'a> {
+    scene: &'a Scene,
+    goals: Vec<P2>,
+    sdf: Option<Vec<f64>>,
+}
+
+impl SceneTruth<'_> {
+    fn add(&self, acc: &mut Acc, plans: &Plans, chosen: &[usize]) {
+        accumulate(acc, self.scene, plans, chosen, &self.goals, self.sdf.as_deref());
+    }
+}
+
+impl Table51<'_> {
+    /// Evaluate every row group on scene `si` (skipped when no agent has a full future).
+    fn scene(&mut self, si: usize, scene: &Scene) {
+        let Models { trace: model, trace_config: cfg, vae } = *self.models;
+        let o = self.opts;
         let t = cfg.features.history - 1;
         let agents: Vec<usize> = plannable(scene, t)
             .into_iter()
             .filter(|&a| scene.agents[a].end_frame() > t + cfg.features.horizon)
             .collect();
         if agents.is_empty() {
-            progress.inc(1);
-            continue;
+            return;
         }
         let goals: Vec<P2> =
             agents.iter().map(|&a| scene.agents[a].at(t + o.goal_step).unwrap()).collect();
-        let sdf_host = scene.map.as_ref().map(|m| m.occupancy.signed_distance(1));
-        let sdf_t =
-            scene.map.as_ref().zip(sdf_host.as_ref()).map(|(m, v)| sdf_values_tensor(v, m, &dev));
-        // ground truth futures as a reference row and for the realism histograms
-        let gt_plans = Plans {
-            t,
-            agents: agents.clone(),
-            samples: 1,
-            horizon: cfg.features.horizon,
-            world: agents
-                .iter()
-                .map(|&a| {
-                    vec![
-                        (1..=cfg.features.horizon)
-                            .map(|k| scene.agents[a].at(t + k).unwrap())
-                            .collect(),
-                    ]
-                })
-                .collect(),
-            speed: vec![vec![vec![0.0; cfg.features.horizon]]; agents.len()],
-            loss: vec![vec![0.0]; agents.len()],
-            chosen: vec![0; agents.len()],
+        let truth = SceneTruth {
+            scene,
+            goals: goals.clone(),
+            sdf: scene.map.as_ref().map(|m| m.occupancy.signed_distance(1)),
         };
-        accumulate(&mut gt, scene, &gt_plans, &gt_plans.chosen, &goals, sdf_host.as_deref());
+        // ground truth futures as a reference row and for the realism histograms
+        let gt_plans = ground_truth_plans(scene, t, &agents, cfg.features.horizon);
+        truth.add(&mut self.gt, &gt_plans, &gt_plans.chosen);
         let seed = o.seed.wrapping_add(si as u64 * 7919);
-        // unguided samples: the None rows, and TRACE-Filter by rescoring them
         let base = SampleOpts {
             samples: o.samples,
             w: 0.0,
@@ -207,86 +245,66 @@ pub fn table51(
             noisy_alpha: None,
             seed,
         };
-        let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals.clone()) };
-        let free = sample_scene(model, cfg, &request, &base, device);
+        let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals) };
+        // unguided samples: the None rows, and TRACE-Filter by rescoring them
+        let free = sample_scene(model, cfg, &request, &base, self.device);
         let first = vec![0; agents.len()];
-        accumulate(
-            accs.entry(key("none", "trace")).or_default(),
-            scene,
-            &free,
-            &first,
-            &goals,
-            sdf_host.as_deref(),
-        );
-        if si < n_examples {
-            examples.push((si, "none".to_string(), "trace".to_string(), free.clone()));
+        truth.add(self.accs.entry(row_key("none", "trace")).or_default(), &free, &first);
+        let example = si < o.examples;
+        if example {
+            self.examples.push((si, "none".to_string(), "trace".to_string(), free.clone()));
         }
+        let dev = self.device.clone().autodiff();
+        let sdf_t =
+            scene.map.as_ref().zip(truth.sdf.as_ref()).map(|(m, v)| sdf_values_tensor(v, m, &dev));
         for g in GUIDES[1..].iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
             let terms = guide_terms(g, o.weights);
             let (_, chosen) =
-                rescore(&free, scene, &terms, Some(goals.clone()), sdf_t.as_ref(), &dev);
-            accumulate(
-                accs.entry(key(g, "trace_filter")).or_default(),
-                scene,
-                &free,
-                &chosen,
-                &goals,
-                sdf_host.as_deref(),
-            );
+                rescore(&free, scene, &terms, request.goals.clone(), sdf_t.as_ref(), &dev);
+            truth.add(self.accs.entry(row_key(g, "trace_filter")).or_default(), &free, &chosen);
             for (mode, name) in [(GuideMode::Noisy, "trace_noisy"), (GuideMode::Clean, "trace")] {
                 let so = SampleOpts { guide: terms.clone(), mode, ..base.clone() };
-                let p = sample_scene(model, cfg, &request, &so, device);
-                accumulate(
-                    accs.entry(key(g, name)).or_default(),
-                    scene,
-                    &p,
-                    &p.chosen.clone(),
-                    &goals,
-                    sdf_host.as_deref(),
-                );
-                if si < n_examples && name == "trace" {
-                    examples.push((si, g.to_string(), name.to_string(), p));
+                let p = sample_scene(model, cfg, &request, &so, self.device);
+                truth.add(self.accs.entry(row_key(g, name)).or_default(), &p, &p.chosen);
+                if example && name == "trace" {
+                    self.examples.push((si, g.to_string(), name.to_string(), p));
                 }
             }
         }
         if let Some((vm, vc)) = vae {
             for g in GUIDES.iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
-                let terms = guide_terms(g, o.weights);
+                let guide = guide_terms(g, o.weights);
                 let lo = LatentOpts {
                     samples: o.samples,
                     iters: o.vae_iters,
                     lr: 0.05,
                     prior_weight: 0.01,
-                    guide: terms,
+                    guide,
                     seed,
                 };
-                let p = plan_scene(vm, vc, &request, &lo, device);
+                let p = plan_scene(vm, vc, &request, &lo, self.device);
                 let chosen = if *g == "none" { first.clone() } else { p.chosen.clone() };
-                accumulate(
-                    accs.entry(key(g, "vae")).or_default(),
-                    scene,
-                    &p,
-                    &chosen,
-                    &goals,
-                    sdf_host.as_deref(),
-                );
-            }
-        }
-        progress.inc(1);
-    }
-    progress.finish();
-    let mut rows = vec![row("none", "ground_truth", &gt, &gt)];
-    for g in GUIDES {
-        for m in &methods {
-            if g == "none" && (*m == "trace_filter" || *m == "trace_noisy") {
-                continue;
-            }
-            if let Some(a) = accs.get(&key(g, m)) {
-                rows.push(row(g, m, a, &gt));
+                truth.add(self.accs.entry(row_key(g, "vae")).or_default(), &p, &chosen);
             }
         }
     }
-    (rows, examples)
+}
+
+/// The recorded futures of `agents` after frame `t` as one-sample plans.
+fn ground_truth_plans(scene: &Scene, t: usize, agents: &[usize], horizon: usize) -> Plans {
+    Plans {
+        t,
+        agents: agents.to_vec(),
+        samples: 1,
+        horizon,
+        world: agents
+            .iter()
+            .map(|&a| vec![(1..=horizon).map(|k| scene.agents[a].at(t + k).unwrap()).collect()])
+            .collect(),
+        speed: vec![vec![vec![0.0; horizon]]; agents.len()],
+        loss: vec![vec![0.0]; agents.len()],
+        chosen: vec![0; agents.len()],
+    }
 }
 
 /// The thesis's Table 5.1 (ORCA-Maps), for side-by-side reporting: (guide, method, [err, obs, agt,
@@ -345,4 +363,69 @@ pub fn markdown(rows: &[Row], header: &str) -> String {
     }
     s.push_str("\nEach cell: ours (thesis). Thesis values from Table 5.1 of the thesis.\n");
     s
+}
+
+/// Write `table51.md`, `table51.json`, `index.html` and the example pictures (`img/`) into
+/// `out`; returns the markdown.
+pub fn write_outputs(
+    out: &Path,
+    header: &str,
+    rows: &[Row],
+    examples: &[Example],
+    scenes: &[Scene],
+) -> crate::Result<String> {
+    let md = markdown(rows, header);
+    write_atomic(&out.join("table51.md"), md.as_bytes())?;
+    let json = serde_json::to_string_pretty(rows)
+        .map_err(|e| crate::Error::Encode(format!("table51.json: {e}")))?;
+    write_atomic(&out.join("table51.json"), json.as_bytes())?;
+    let mut page = motionkit_viz::html::Page::new("motionkit TRACE: Table 5.1");
+    page.heading(1, "TRACE guidance evaluation (Table 5.1)").paragraph(header);
+    let head: Vec<String> = [
+        "guide",
+        "method",
+        "guidance error",
+        "obstacle coll.",
+        "agent coll.",
+        "EMD vel",
+        "EMD lon acc",
+        "EMD lat acc",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
+    let body: Vec<Vec<String>> = rows
+        .iter()
+        .map(|r| {
+            let values = [
+                r.guidance_error,
+                r.obstacle_collision,
+                r.agent_collision,
+                r.emd_vel,
+                r.emd_lon_acc,
+                r.emd_lat_acc,
+            ];
+            [r.guide.clone(), r.method.clone()].into_iter().chain(values.map(f)).collect()
+        })
+        .collect();
+    page.table(&head, &body);
+    let mut imgs = Vec::new();
+    for (si, g, m, p) in examples {
+        let scene = &scenes[*si];
+        let goals: Vec<_> = p
+            .agents
+            .iter()
+            .map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0]))
+            .collect();
+        let name = format!("img/scene{si}_{g}_{m}.png");
+        let title = format!("{} guide={g}", scene.name);
+        crate::render::render_plans(scene, p.t, p, Some(&goals), &title, 360)
+            .save_png(&out.join(&name))?;
+        imgs.push((name, format!("scene {si}, guide {g}")));
+    }
+    page.heading(2, "Example scenes (TRACE, 20 samples faint, chosen bold, goals as crosses)")
+        .image_grid(&imgs, 360);
+    write_atomic(&out.join("index.html"), page.render().as_bytes())?;
+    Ok(md)
 }

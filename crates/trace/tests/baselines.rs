@@ -178,4 +178,17 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
     }
     // examples of the first scene: unguided plus one per guided setting
     assert_eq!(examples.len(), 1 + 4);
+    let out = tmp("t51-out");
+    let md =
+        motionkit_trace::eval::write_outputs(&out, "# test", &rows, &examples, &scenes).unwrap();
+    assert_eq!(md.lines().filter(|l| l.starts_with("| ")).count(), 1 + rows.len());
+    let json: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("table51.json")).unwrap()).unwrap();
+    assert_eq!(json.as_array().unwrap().len(), rows.len());
+    assert!(
+        std::fs::read_to_string(out.join("index.html"))
+            .unwrap()
+            .contains("img/scene0_none_trace.png")
+    );
+    assert!(out.join("img").join("scene0_none_trace.png").is_file());
 }
