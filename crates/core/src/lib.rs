@@ -3,8 +3,9 @@
 //! Owns: backend/device selection and thread control ([`backend`]), host<->tensor helpers,
 //! the tensor draw of the seeded host randomness ([`rng`], the generator itself is
 //! motionkit-base's), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map encoder and
-//! bilinear feature queries, GRU cell), distributions ([`dist`]), diffusion schedules
-//! ([`diffusion`]), training ([`train`]: EMA, global-norm gradient clipping, non-finite batch
+//! bilinear feature queries, GRU cell), distributions ([`dist`], and full-covariance Gaussian
+//! mixtures fitted by EM in [`gmm`]), diffusion schedules ([`diffusion`]), ODE solvers
+//! ([`ode`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training ([`train`]: EMA, global-norm gradient clipping, non-finite batch
 //! skipping, Adam re-exports, and the shared [`train::runner`] every method trains with), model
 //! size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
 //! validated TOML config that built them).
@@ -20,8 +21,10 @@ pub mod backend;
 pub mod checkpoint;
 pub mod diffusion;
 pub mod dist;
+pub mod gmm;
 pub mod gradcheck;
 pub mod nn;
+pub mod ode;
 pub mod optim;
 pub mod preset;
 pub mod progress;
