@@ -5,9 +5,9 @@
 //! motionkit-base's), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map encoder and
 //! bilinear feature queries, GRU cell), distributions ([`dist`], and full-covariance Gaussian
 //! mixtures fitted by EM in [`gmm`]), diffusion schedules ([`diffusion`]), ODE solvers
-//! ([`ode`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training ([`train`]: EMA, global-norm gradient clipping, non-finite batch
-//! skipping, Adam re-exports, and the shared [`train::runner`] every method trains with), model
-//! size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
+//! ([`ode`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
+//! ([`train`]: EMA, global-norm gradient clipping, non-finite batch skipping, Adam re-exports,
+//! and the shared [`train::runner`] every method trains with), model size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
 //! validated TOML config that built them).
 //!
 //! May depend on: motionkit-base, burn (pinned), safetensors, serde/toml/serde_json, rayon.
