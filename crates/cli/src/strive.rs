@@ -116,8 +116,11 @@ pub struct AttackArgs {
     split: String,
     /// Planner under attack: replay, rule, rule:CONFIG.toml or exec:COMMAND (an executable
     /// speaking the JSON-lines planner protocol, see examples/planners/).
-    #[arg(long, default_value = "rule")]
+    #[arg(long, default_value = "rule", value_parser = planner_syntax)]
     planner: String,
+    /// Stop with an error at the first scene whose planner fails (crash, timeout, garbage).
+    #[arg(long)]
+    fail_fast: bool,
     /// Seconds an external planner may take to answer one message.
     #[arg(long, default_value_t = 10.0)]
     planner_timeout: f64,
@@ -357,8 +360,22 @@ fn planner_spec(planner: &str, timeout: f64) -> anyhow::Result<PlannerSpec> {
     Ok(spec)
 }
 
+/// `exec:` without a command is a command-line mistake (exit code 2); what a `--planner` value
+/// names (a config file, a program) is checked when it is used.
+fn planner_syntax(s: &str) -> Result<String, String> {
+    match s.strip_prefix("exec:") {
+        Some(cmd) if cmd.trim().is_empty() => {
+            Err("exec: needs a command, for example exec:'python3 examples/planners/cautious.py'"
+                .into())
+        }
+        _ => Ok(s.to_string()),
+    }
+}
+
 fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let spec = planner_spec(&a.planner, a.planner_timeout)?;
+    // a planner that cannot be started is found before any model work
+    spec.check()?;
     let (model, cfg) = motionkit_strive::load_model(&a.ckpt, &ctx.device.clone().autodiff())?;
     let ds = TrafficDataset::open(&a.data)?;
     let attack_cfg = if (a.iters - 1.0).abs() < 1e-9 {
@@ -381,6 +398,7 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
         scenes: a.scenes,
         batch: a.batch,
         seed: ctx.seed,
+        fail_fast: a.fail_fast,
     };
     let s = motionkit_strive::generate::generate(job, &selection, &a.out, &mut ctx.progress())?;
     let count = |st: Status| s.rows.iter().filter(|r| r.status == st).count();
@@ -399,6 +417,16 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
     );
     for r in s.rows.iter().filter(|r| r.status == Status::Failed) {
         println!("  {} failed: {}", r.id, r.reason.as_deref().unwrap_or("?"));
+    }
+    let causes = s.failure_causes();
+    let failed = count(Status::Failed);
+    if failed > 0 && failed == s.attempted() {
+        let grouped: Vec<String> = causes.iter().map(|(c, n)| format!("{n}: {c}")).collect();
+        anyhow::bail!(
+            "no scene could be run against {}: all {failed} feasible scenes failed ({})",
+            s.planner,
+            grouped.join(", ")
+        );
     }
     Ok(())
 }

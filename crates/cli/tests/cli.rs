@@ -242,6 +242,36 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("unknown planner `magic`"), "{err}");
+    // exec: without a command is a command-line mistake; a missing program is found at once
+    let (c, _, err) = run(&["strive", "attack", "--planner", "exec:", "--out", &o]);
+    assert_eq!(c, 2, "{err}");
+    assert!(err.contains("exec: needs a command"), "{err}");
+    let (c, _, err) =
+        run(&["strive", "attack", "--planner", "exec:no_such_planner_xyz", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("`no_such_planner_xyz` is not a command"), "{err}");
+    // a run in which every feasible scene's planner crashes exits non-zero, saying why
+    let crash_out = out_dir.join("crash").display().to_string();
+    let (c, out, err) = run(&[
+        "strive",
+        "attack",
+        "--planner",
+        "exec:exit 3",
+        "--scenes",
+        "3",
+        "--iters",
+        "0.02",
+        "--out",
+        &crash_out,
+    ]);
+    assert_eq!(c, 1, "{out}{err}");
+    one_line_error(&err);
+    assert!(err.contains("no scene could be run") && err.contains("the planner crashed"), "{err}");
+    assert!(
+        out.contains("failed: planner `exit 3` exited or closed its output with exit status 3"),
+        "{out}"
+    );
     let (c, _, err) =
         run(&["strive", "data", "sumo", "--net", "/nonexistent/x.net.xml", "--out", &o]);
     assert_eq!(c, 1);

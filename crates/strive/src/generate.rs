@@ -65,6 +65,37 @@ pub fn pick_scenes(scenes: &[TrafficScene], n: usize, seed: u64) -> Vec<&Traffic
     v
 }
 
+impl Summary {
+    /// The failed scenes grouped by cause (planner crashed, timed out, answered garbage, could
+    /// not start), most frequent first.
+    pub fn failure_causes(&self) -> Vec<(&'static str, usize)> {
+        let mut counts: std::collections::BTreeMap<&'static str, usize> = Default::default();
+        for r in self.rows.iter().filter(|r| r.status == Status::Failed) {
+            let reason = r.reason.as_deref().unwrap_or("");
+            let cause = if reason.contains("exited or closed its output") {
+                "the planner crashed"
+            } else if reason.contains("did not answer within") {
+                "the planner timed out"
+            } else if reason.contains("not a valid message") {
+                "the planner answered something that is not a valid message"
+            } else if reason.contains("could not be started") {
+                "the planner could not be started"
+            } else {
+                "other"
+            };
+            *counts.entry(cause).or_default() += 1;
+        }
+        let mut v: Vec<_> = counts.into_iter().collect();
+        v.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(b.0)));
+        v
+    }
+
+    /// Scenes that passed the feasibility test (optimized or failed).
+    pub fn attempted(&self) -> usize {
+        self.rows.iter().filter(|r| r.status != Status::Filtered).count()
+    }
+}
+
 /// Which scenes an attack run takes and how it optimizes them.
 #[derive(Clone, Debug)]
 pub struct Selection {
@@ -76,6 +107,8 @@ pub struct Selection {
     /// Scenes optimized together.
     pub batch: usize,
     pub seed: u64,
+    /// Stop with an error at the first scene whose planner failed.
+    pub fail_fast: bool,
 }
 
 /// Generate scenarios for the selected scenes into `out` (which must not hold any).
@@ -86,8 +119,9 @@ pub fn generate(
     progress: &mut dyn Progress,
 ) -> Result<Summary> {
     let Job { ds, spec, .. } = job;
-    let Selection { split, method, scenes: n, batch, seed } = selection.clone();
+    let Selection { split, method, scenes: n, batch, seed, fail_fast } = selection.clone();
     let split = split.as_str();
+    spec.check()?;
     let has_scenarios =
         std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
     if out.join("summary.json").exists() || has_scenarios {
@@ -122,6 +156,15 @@ pub fn generate(
             crate::render::scenario_picture(&map.raster, &s)
                 .save_png(&out.join("img").join(format!("{}.png", s.id)))?;
             done.push(s);
+        }
+        if let Some(s) = done.iter().find(|s| fail_fast && s.status == Status::Failed) {
+            return Err(crate::Error::External(format!(
+                "--fail-fast: scene {} failed: {} ({} scenarios written to {})",
+                s.id,
+                s.reason.as_deref().unwrap_or("no reason given"),
+                done.len(),
+                out.display()
+            )));
         }
         progress.message(&format!("{} / {} scenarios", done.len(), scenes.len()));
     }

@@ -150,8 +150,14 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     for (spec, method, planner) in &runs {
         let (spec, method) = (*spec, *method);
         let out = tmp(&format!("att_{spec}_{method:?}"));
-        let selection =
-            |seed| Selection { split: "test".into(), method, scenes: 2, batch: 2, seed };
+        let selection = |seed| Selection {
+            split: "test".into(),
+            method,
+            scenes: 2,
+            batch: 2,
+            seed,
+            fail_fast: false,
+        };
         let s = generate(job(planner), &selection(1), &out, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
         assert!(
@@ -208,6 +214,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         scenes: 2,
         batch: 2,
         seed,
+        fail_fast: false,
     };
     let s = generate(job(&crashing), &strive_selection(1), &out, &mut Silent).unwrap();
     assert!(s.rows.iter().any(|r| r.status != Status::Filtered));
@@ -216,6 +223,28 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         assert!(r.reason.as_ref().unwrap().contains("broken"), "{:?}", r.reason);
     }
     assert!(out.join("summary.json").exists());
+    assert_eq!(s.failure_causes(), vec![("the planner crashed", s.attempted())]);
+    // with --fail-fast the run stops with the first failure, naming it
+    let e = generate(
+        job(&crashing),
+        &Selection { fail_fast: true, ..strive_selection(1) },
+        &tmp("att_fail_fast"),
+        &mut Silent,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("--fail-fast") && e.contains("broken") && e.contains("exit status 1"),
+        "{e}"
+    );
+    // a planner program that does not exist is found before any optimization
+    let missing = PlannerSpec::Exec { cmd: "no_such_planner_xyz --fast".into(), timeout_s: 5.0 };
+    let e = generate(job(&missing), &strive_selection(1), &tmp("att_missing"), &mut Silent)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("`no_such_planner_xyz` is not a command"), "{e}");
     // the same seed gives the same scenarios
     let o1 = tmp("det1");
     let o2 = tmp("det2");

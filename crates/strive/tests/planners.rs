@@ -163,6 +163,7 @@ fn failing_external_planners_give_clear_errors() {
     let crash = "read l; echo '{\"type\":\"ready\"}'; read l; echo 'boom: planner bug' >&2; exit 1";
     let e = run(spec(crash, 5.0).build().as_mut(), &ep).unwrap_err();
     assert!(matches!(e, PlannerError::Crashed(..)) && e.to_string().contains("boom"), "{e}");
+    assert!(e.to_string().contains("with exit status 1"), "the crash names the exit status: {e}");
     // hangs
     let e = run(spec("sleep 30", 0.5).build().as_mut(), &ep).unwrap_err();
     assert!(matches!(e, PlannerError::Timeout(..)) && e.to_string().contains("0.5"), "{e}");

@@ -20,7 +20,8 @@
 //!
 //! Lines the planner writes to stderr are kept and shown if it fails. A planner that exits,
 //! answers something else, or takes longer than the timeout (default 10 s per message) fails
-//! the episode with [`PlannerError`]; motionkit restarts it for the next episode. A complete
+//! the episode with [`PlannerError`] (a crash names the exit status); motionkit restarts it for
+//! the next episode. A complete
 //! example in Python is `examples/planners/cautious.py`.
 
 use std::io::{BufRead, BufReader, Write};
@@ -104,16 +105,29 @@ impl ExecPlanner {
         }
     }
 
-    fn stderr_tail(&self) -> String {
-        self.proc
-            .as_ref()
-            .map(|p| {
-                let g = p.stderr.lock().unwrap();
-                g.iter().rev().take(3).rev().cloned().collect::<Vec<_>>().join(" | ")
-            })
-            .filter(|s| !s.is_empty())
-            .map(|s| format!("; its stderr: {s}"))
-            .unwrap_or_default()
+    /// How the process ended (waiting up to half a second for it) and the end of its stderr.
+    fn crash_detail(&mut self) -> String {
+        let Some(p) = self.proc.as_mut() else { return String::new() };
+        let mut status = None;
+        for _ in 0..50 {
+            if let Ok(Some(s)) = p.child.try_wait() {
+                status = Some(s);
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        let status = match status {
+            Some(s) => match s.code() {
+                Some(code) => format!(" with exit status {code}"),
+                None => format!(" ({s})"),
+            },
+            None => " (still running; it closed its output)".into(),
+        };
+        let tail = {
+            let g = p.stderr.lock().unwrap();
+            g.iter().rev().take(3).rev().cloned().collect::<Vec<_>>().join(" | ")
+        };
+        if tail.is_empty() { status } else { format!("{status}; its stderr: {tail}") }
     }
 
     fn fail(&mut self, e: PlannerError) -> PlannerError {
@@ -126,9 +140,8 @@ impl ExecPlanner {
         let mut line = msg.to_string();
         line.push('\n');
         if p.stdin.write_all(line.as_bytes()).and_then(|_| p.stdin.flush()).is_err() {
-            std::thread::sleep(Duration::from_millis(50));
-            let tail = self.stderr_tail();
-            return Err(self.fail(PlannerError::Crashed(self.cmd.clone(), tail)));
+            let detail = self.crash_detail();
+            return Err(self.fail(PlannerError::Crashed(self.cmd.clone(), detail)));
         }
         Ok(())
     }
@@ -141,9 +154,10 @@ impl ExecPlanner {
                 self.fail(PlannerError::Protocol(self.cmd.clone(), format!("not JSON: `{shown}`")))
             }),
             Ok(None) | Err(RecvTimeoutError::Disconnected) => {
+                // let the stderr reader catch up with what the process wrote before it ended
                 std::thread::sleep(Duration::from_millis(50));
-                let tail = self.stderr_tail();
-                Err(self.fail(PlannerError::Crashed(self.cmd.clone(), tail)))
+                let detail = self.crash_detail();
+                Err(self.fail(PlannerError::Crashed(self.cmd.clone(), detail)))
             }
             Err(RecvTimeoutError::Timeout) => {
                 Err(self.fail(PlannerError::Timeout(self.cmd.clone(), self.timeout.as_secs_f64())))

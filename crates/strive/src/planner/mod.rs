@@ -239,6 +239,31 @@ impl PlannerSpec {
         ))
     }
 
+    /// Check, before any model work, that an external planner's program can be started: the
+    /// first word of its command (after `VAR=value` assignments) must be a shell builtin, a
+    /// command on PATH or an executable file.
+    pub fn check(&self) -> crate::Result<()> {
+        let PlannerSpec::Exec { cmd, .. } = self else { return Ok(()) };
+        let Some(program) = cmd.split_whitespace().find(|w| !w.contains('=') || w.starts_with('='))
+        else {
+            return Err(crate::Error::invalid("--planner exec", "needs a command"));
+        };
+        let found = std::process::Command::new("sh")
+            .args(["-c", "command -v \"$1\" >/dev/null", "sh", program])
+            .status()
+            .map_err(|e| {
+                crate::Error::External(format!(
+                    "--planner exec:{cmd}: cannot run sh to look up `{program}`: {e}"
+                ))
+            })?;
+        if !found.success() {
+            return Err(crate::Error::External(format!(
+                "--planner exec:{cmd}: `{program}` is not a command on PATH nor an executable file"
+            )));
+        }
+        Ok(())
+    }
+
     pub fn name(&self) -> String {
         match self {
             PlannerSpec::Replay => "replay".into(),
