@@ -56,6 +56,7 @@ pub enum Command {
 
 fn main() -> ExitCode {
     ui::install_panic_hook();
+    ui::end_children_on_signals();
     let cli = Cli::parse();
     ui::init_logging(cli.verbose);
     match run(cli) {

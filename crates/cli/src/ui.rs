@@ -45,6 +45,22 @@ pub fn one_line(e: &anyhow::Error) -> String {
     parts.join(": ")
 }
 
+/// On SIGINT or SIGTERM, end every external planner (with its children) before exiting with
+/// `128 + signal`, as a shell reports a killed command.
+pub fn end_children_on_signals() {
+    extern "C" fn on_signal(signal: libc::c_int) {
+        motionkit_strive::planner::exec::kill_all_planners();
+        // SAFETY: _exit is async-signal-safe; nothing else runs after the planners are gone.
+        unsafe { libc::_exit(128 + signal) }
+    }
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: installs a handler that only calls async-signal-safe functions.
+        unsafe {
+            libc::signal(signal, on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t);
+        }
+    }
+}
+
 /// A panic is a bug in motionkit, not a user error: say so on one line, without a backtrace
 /// unless RUST_BACKTRACE asks for one.
 pub fn install_panic_hook() {

@@ -296,3 +296,59 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert!(image::open(&png).unwrap().width() == 512);
     let _ = std::fs::remove_dir_all(out_dir);
 }
+
+/// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.
+fn ended(pid: u32) -> bool {
+    (0..200).any(|_| {
+        let gone = match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+            Err(_) => true,
+            Ok(stat) => {
+                stat.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z'))
+            }
+        };
+        if !gone {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        gone
+    })
+}
+
+#[test]
+fn sigterm_ends_the_run_and_every_planner_process() {
+    let dir = tmp("sigterm");
+    std::fs::create_dir_all(&dir).unwrap();
+    let pid_file = dir.join("planner.pid");
+    // a planner that starts a process of its own and never answers
+    let planner = format!("exec:sleep 300 & echo $! > {}; sleep 300", pid_file.display());
+    let out = dir.join("att").display().to_string();
+    let mut run = mk()
+        .args([
+            "-q",
+            "strive",
+            "attack",
+            "--planner",
+            &planner,
+            "--planner-timeout",
+            "120",
+            "--scenes",
+            "3",
+        ])
+        .args(["--iters", "0.02", "--out", &out])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    while !pid_file.exists() || std::fs::read_to_string(&pid_file).unwrap().trim().is_empty() {
+        assert!(started.elapsed().as_secs() < 120, "the planner never started");
+        assert!(run.try_wait().unwrap().is_none(), "motionkit ended before its planner started");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let grandchild: u32 = std::fs::read_to_string(&pid_file).unwrap().trim().parse().unwrap();
+    let kill =
+        std::process::Command::new("kill").args(["-TERM", &run.id().to_string()]).status().unwrap();
+    assert!(kill.success());
+    let status = run.wait().unwrap();
+    assert_eq!(status.code(), Some(128 + 15), "{status}");
+    assert!(ended(grandchild), "planner process {grandchild} survived motionkit");
+}

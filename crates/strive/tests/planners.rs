@@ -152,6 +152,22 @@ fn external_python_planner_speaks_the_protocol() {
     assert!(fut2.last().unwrap()[0] > 50.0);
 }
 
+/// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.
+fn ended(pid: u32) -> bool {
+    (0..200).any(|_| {
+        let gone = match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+            Err(_) => true,
+            Ok(stat) => {
+                stat.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z'))
+            }
+        };
+        if !gone {
+            std::thread::sleep(std::time::Duration::from_millis(10));
+        }
+        gone
+    })
+}
+
 #[test]
 fn failing_external_planners_give_clear_errors() {
     let ep = episode(vec![], 10.0);
@@ -167,6 +183,13 @@ fn failing_external_planners_give_clear_errors() {
     // hangs
     let e = run(spec("sleep 30", 0.5).build().as_mut(), &ep).unwrap_err();
     assert!(matches!(e, PlannerError::Timeout(..)) && e.to_string().contains("0.5"), "{e}");
+    // hangs after starting a process of its own: ending the planner ends that one too
+    let pid_file = std::env::temp_dir().join(format!("mk_planner_child_{}", std::process::id()));
+    let forks = format!("sleep 300 & echo $! > {}; sleep 300", pid_file.display());
+    let e = run(spec(&forks, 0.5).build().as_mut(), &ep).unwrap_err();
+    assert!(matches!(e, PlannerError::Timeout(..)), "{e}");
+    let child: u32 = std::fs::read_to_string(&pid_file).unwrap().trim().parse().unwrap();
+    assert!(ended(child), "the planner's own child {child} survived it");
     // garbage
     let e = run(spec("while read l; do echo 'hello there'; done", 5.0).build().as_mut(), &ep)
         .unwrap_err();

@@ -21,11 +21,14 @@
 //! Lines the planner writes to stderr are kept and shown if it fails. A planner that exits,
 //! answers something else, or takes longer than the timeout (default 10 s per message) fails
 //! the episode with [`PlannerError`] (a crash names the exit status); motionkit restarts it for
-//! the next episode. A complete
+//! the next episode. The planner runs in its own process group: whatever it starts is ended with
+//! it, and when motionkit is interrupted (SIGINT, SIGTERM) it ends every planner first. A complete
 //! example in Python is `examples/planners/cautious.py`.
 
 use std::io::{BufRead, BufReader, Write};
+use std::os::unix::process::CommandExt;
 use std::process::{Child, ChildStdin, Command, Stdio};
+use std::sync::atomic::{AtomicI32, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError, channel};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -33,6 +36,41 @@ use std::time::Duration;
 use serde_json::{Value, json};
 
 use super::{EpisodeStart, Observation, Planner, PlannerError, State};
+
+/// Process groups of the planners alive now (0 = free slot). Lock-free, so that a signal
+/// handler can read it.
+static LIVE_GROUPS: [AtomicI32; 256] = [const { AtomicI32::new(0) }; 256];
+
+fn register_group(pgid: i32) {
+    // more than 256 planners at once go unregistered: they are still ended with their episode
+    let _ = LIVE_GROUPS
+        .iter()
+        .find(|slot| slot.compare_exchange(0, pgid, Ordering::SeqCst, Ordering::SeqCst).is_ok());
+}
+
+fn kill_group(pgid: i32) {
+    // SAFETY: kill(2) with a negative pid signals that process group; no memory is touched.
+    unsafe {
+        libc::kill(-pgid, libc::SIGKILL);
+    }
+    if let Some(slot) = LIVE_GROUPS.iter().find(|slot| slot.load(Ordering::SeqCst) == pgid) {
+        slot.store(0, Ordering::SeqCst);
+    }
+}
+
+/// Kill every external planner still running, with all its children. Async-signal-safe: the
+/// CLI calls it from its SIGINT/SIGTERM handler.
+pub fn kill_all_planners() {
+    for slot in &LIVE_GROUPS {
+        let pgid = slot.swap(0, Ordering::SeqCst);
+        if pgid > 0 {
+            // SAFETY: as in `kill_group`.
+            unsafe {
+                libc::kill(-pgid, libc::SIGKILL);
+            }
+        }
+    }
+}
 
 struct Proc {
     child: Child,
@@ -57,14 +95,17 @@ impl ExecPlanner {
     }
 
     fn spawn(&mut self) -> Result<(), PlannerError> {
+        // its own process group, so that ending it ends whatever it started
         let mut child = Command::new("sh")
             .arg("-c")
             .arg(&self.cmd)
+            .process_group(0)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
             .spawn()
             .map_err(|e| PlannerError::Spawn(self.cmd.clone(), e.to_string()))?;
+        register_group(child.id() as i32);
         let stdin = child.stdin.take().expect("piped stdin");
         let stdout = child.stdout.take().expect("piped stdout");
         let stderr = child.stderr.take().expect("piped stderr");
@@ -98,9 +139,10 @@ impl ExecPlanner {
         Ok(())
     }
 
+    /// End the planner's whole process group and reap it.
     fn kill(&mut self) {
         if let Some(mut p) = self.proc.take() {
-            let _ = p.child.kill();
+            kill_group(p.child.id() as i32);
             let _ = p.child.wait();
         }
     }
