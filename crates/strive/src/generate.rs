@@ -41,6 +41,9 @@ pub struct SummaryRow {
     pub cluster: Option<usize>,
     pub label: Option<String>,
     pub seconds: f64,
+    /// The planner left the road in the adversarial scenario.
+    #[serde(default)]
+    pub planner_offroad: Option<bool>,
 }
 
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -192,6 +195,7 @@ pub fn generate(
             cluster: None,
             label: None,
             seconds: s.seconds,
+            planner_offroad: s.planner_offroad,
         })
         .collect();
     for (k, &i) in coll.iter().enumerate() {

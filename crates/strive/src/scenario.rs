@@ -7,6 +7,7 @@ use motionkit_data::traffic::TrafficScene;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::Batch;
+use crate::collision::env_collision;
 use crate::planner::State;
 
 /// How a scenario's optimization ended.
@@ -86,6 +87,8 @@ pub struct Collision {
 ///   the first collision;
 /// * `z_adv`, `z_sol`, `z_prior`: latents (`[vehicle][latent]`) after adversarial and solution
 ///   optimization and the prior means;
+/// * `planner_offroad`: whether the planner's rollout in the adversarial scenario leaves the
+///   drivable area (more than 5% of its box off the road at some frame); null if not optimized;
 /// * `lw`, `sem` (`"car"`/`"truck"`), `vehicle_ids`; `seconds`: optimization time of its batch
 ///   divided by the batch size.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -117,6 +120,8 @@ pub struct Scenario {
     pub nll_attacker: Option<f64>,
     pub adv_iters: usize,
     pub seconds: f64,
+    #[serde(default)]
+    pub planner_offroad: Option<bool>,
 }
 
 /// A solution of a colliding scene: the decoded futures (scene frame, per slot), its latents
@@ -169,6 +174,10 @@ impl Scenario {
             (None, None) => (Status::NoCollision, None),
         };
         let vehicle = |s: usize| &scene.vehicles[s];
+        let fut_adv = result.fut_adv.as_deref().map(world);
+        let ego_size = (batch.length(b, 0), batch.width(b, 0));
+        let planner_offroad =
+            fut_adv.as_ref().map(|f| env_collision(&f[0], ego_size, &batch.maps[b].raster));
         Scenario {
             id: scene.id.clone(),
             map: scene.map.clone(),
@@ -182,7 +191,7 @@ impl Scenario {
             sem: slots.iter().map(|&s| format!("{:?}", vehicle(s).class).to_lowercase()).collect(),
             past: slots.iter().map(|&s| vehicle(s).states[..scene.past].to_vec()).collect(),
             fut_init: world(&result.fut_init),
-            fut_adv: result.fut_adv.as_deref().map(world),
+            fut_adv,
             fut_internal_ego: result.fut_internal_ego.as_deref().map(|f| batch.to_world(b, f)),
             fut_sol: result.solution.as_ref().map(|s| world(s.futures)),
             attack_agt: result.collision.map(|c| c.agent),
@@ -194,6 +203,7 @@ impl Scenario {
             nll_attacker: result.nll_attacker,
             adv_iters: result.adv_iters,
             seconds: result.seconds,
+            planner_offroad,
         }
     }
 }

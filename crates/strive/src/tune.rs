@@ -12,7 +12,7 @@ use crate::metrics::{forward_accel, relative_speed};
 use crate::planner::mode::{ModeSwitch, mode_features};
 use crate::planner::rule::{RuleConfig, RuleParams, RulePlanner};
 use crate::planner::{
-    Episode, EpisodeStart, Observation, Planner, PlannerError, State, VehicleTrack,
+    EgoLimits, Episode, EpisodeStart, Observation, Planner, PlannerError, State, VehicleTrack,
 };
 use crate::scenario::Scenario;
 
@@ -74,6 +74,7 @@ impl TuneCase {
                     dt: s.dt,
                     steps: adv[0].len(),
                     recorded_future: Some(s.fut_init[0].clone()),
+                    limits: EgoLimits::default(),
                 },
                 others,
                 past: s.past[0].len(),

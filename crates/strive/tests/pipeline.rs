@@ -190,6 +190,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
                 "z_adv",
                 "z_sol",
                 "z_prior",
+                "planner_offroad",
             ] {
                 assert!(j.get(k).is_some(), "{spec}: field {k} missing");
             }

@@ -6,7 +6,7 @@ use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
 use motionkit_data::traffic::TrafficMap;
 use motionkit_strive::collision::first_collision;
 use motionkit_strive::planner::{
-    Episode, EpisodeStart, PlannerError, PlannerSpec, VehicleTrack, run,
+    EgoLimits, Episode, EpisodeStart, PlannerError, PlannerSpec, VehicleTrack, run,
 };
 
 /// A straight 400 m road with two eastbound lanes (y = -1.6 and y = 1.6).
@@ -59,6 +59,7 @@ fn episode(others: Vec<VehicleTrack>, ego_v: f64) -> Episode {
             dt: 0.5,
             steps: 12,
             recorded_future: Some(ego[4..].to_vec()),
+            limits: EgoLimits::default(),
         },
         past: 4,
         others,
@@ -194,6 +195,25 @@ fn failing_external_planners_give_clear_errors() {
     let e = run(spec("while read l; do echo 'hello there'; done", 5.0).build().as_mut(), &ep)
         .unwrap_err();
     assert!(matches!(e, PlannerError::Protocol(..)) && e.to_string().contains("not JSON"), "{e}");
+    // an answer no vehicle can reach fails the episode, naming the step
+    let far = "read l; echo '{\"type\":\"ready\"}'; while read l; do echo '{\"state\": [1e300, 0, 0, 10]}'; done";
+    let e = run(spec(far, 5.0).build().as_mut(), &ep).unwrap_err();
+    assert!(matches!(e, PlannerError::Impossible(..)) && e.to_string().contains("step 0"), "{e}");
+    let ego = *ep.start.ego_past.last().unwrap();
+    let limits = EgoLimits::default();
+    assert!(limits.violation(ego, [ego[0] + 2.0, ego[1], ego[2], ego[3]], 0.2).is_none());
+    assert!(
+        limits
+            .violation(ego, [ego[0] + 2.0, ego[1], ego[2] + 1.0, ego[3]], 0.2)
+            .unwrap()
+            .contains("heading")
+    );
+    assert!(
+        limits
+            .violation(ego, [ego[0] + 2.0, ego[1], ego[2], ego[3] + 5.0], 0.2)
+            .unwrap()
+            .contains("speed changed")
+    );
     // valid JSON, wrong content
     let wrong =
         "read l; echo '{\"type\":\"ready\"}'; while read l; do echo '{\"state\": [1, 2]}'; done";

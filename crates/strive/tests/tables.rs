@@ -60,6 +60,7 @@ fn scenario(
         nll_attacker: None,
         adv_iters: 0,
         seconds: 0.0,
+        planner_offroad: None,
     }
 }
 
@@ -76,6 +77,7 @@ fn run_of(planner: &str, method: Method, scenarios: Vec<Scenario>) -> Run {
             cluster: None,
             label: None,
             seconds: 0.0,
+            planner_offroad: None,
         })
         .collect();
     let summary = Summary {

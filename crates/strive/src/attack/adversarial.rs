@@ -21,7 +21,7 @@ use super::setup::Setup;
 use crate::collision::vehicle_penalty;
 use crate::losses::{collision_traj, env_loss, softmin_weights};
 use crate::model::Decoded;
-use crate::planner::{Episode, Planner, State};
+use crate::planner::{EgoLimits, Episode, Planner, State};
 use crate::scenario::{Collision, Halted};
 
 /// The planners of a batch (one per scene) and the data their episodes come from.
@@ -30,6 +30,7 @@ pub struct PlannerSet<'a> {
     pub closed_loop: bool,
     pub scenes: &'a [&'a TrafficScene],
     pub dataset: &'a TrafficDataset,
+    pub limits: EgoLimits,
 }
 
 impl PlannerSet<'_> {
@@ -42,7 +43,13 @@ impl PlannerSet<'_> {
         let episodes: Vec<Option<Episode>> = futures
             .into_iter()
             .enumerate()
-            .map(|(b, f)| f.map(|f| episode(setup, self.scenes, self.dataset, b, f)))
+            .map(|(b, f)| {
+                f.map(|f| {
+                    let mut ep = episode(setup, self.scenes, self.dataset, b, f);
+                    ep.start.limits = self.limits;
+                    ep
+                })
+            })
             .collect();
         roll_planners(&mut self.planners, episodes, setup)
     }

@@ -36,7 +36,7 @@ use self::setup::Setup;
 use crate::batch::Batch;
 use crate::config::StriveConfig;
 use crate::model::TrafficModel;
-use crate::planner::{PlannerSpec, State};
+use crate::planner::{EgoLimits, PlannerSpec, State};
 use crate::scenario::{Halted, Scenario, SceneResult, Solution};
 
 /// Iterations, learning rates and loss weights (defaults: the reference implementation's).
@@ -66,6 +66,9 @@ pub struct AttackConfig {
     pub sol_w_env: f64,
     pub sol_w_prior: f64,
     pub sol_buffer: f64,
+    /// A planner's answers beyond these fail its scene.
+    #[serde(default)]
+    pub ego_limits: EgoLimits,
 }
 
 impl Default for AttackConfig {
@@ -93,6 +96,7 @@ impl Default for AttackConfig {
             sol_w_env: 10.0,
             sol_w_prior: 0.005,
             sol_buffer: 0.5,
+            ego_limits: EgoLimits::default(),
         }
     }
 }
@@ -148,7 +152,13 @@ impl Job<'_> {
     pub fn planners<'s>(&'s self, scenes: &'s [&'s TrafficScene]) -> PlannerSet<'s> {
         let planners: Vec<_> = scenes.iter().map(|_| self.spec.build()).collect();
         let closed_loop = planners.first().is_some_and(|p| p.closed_loop());
-        PlannerSet { planners, closed_loop, scenes, dataset: self.ds }
+        PlannerSet {
+            planners,
+            closed_loop,
+            scenes,
+            dataset: self.ds,
+            limits: self.attack_cfg.ego_limits,
+        }
     }
 }
 

@@ -42,6 +42,8 @@ pub enum PlannerError {
     Timeout(String, f64),
     #[error("planner `{0}` answered something that is not a valid message: {1}")]
     Protocol(String, String),
+    #[error("planner `{0}` answered an ego state no vehicle can reach: {1}")]
+    Impossible(String, String),
 }
 
 /// Another vehicle as the planner sees it.
@@ -81,6 +83,60 @@ pub struct EpisodeStart {
     /// The recorded ego future at the scene rate. Only the replay planner uses it; it is
     /// never sent to external planners.
     pub recorded_future: Option<Vec<State>>,
+    /// What a planner's answers must respect.
+    pub limits: EgoLimits,
+}
+
+/// The physical limits of the ego: a planner's answer that breaks one (a jump no vehicle can
+/// make in one re-planning step) fails its episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EgoLimits {
+    /// m/s.
+    pub speed_max: f64,
+    /// Change of speed, m/s^2.
+    pub accel_max: f64,
+    /// Change of heading, rad/s.
+    pub yaw_rate_max: f64,
+}
+
+impl Default for EgoLimits {
+    fn default() -> Self {
+        // well beyond any car (80 m/s, 15 m/s^2, a full turn in 2 s), so that only answers
+        // that cannot happen are refused
+        EgoLimits { speed_max: 80.0, accel_max: 15.0, yaw_rate_max: std::f64::consts::PI }
+    }
+}
+
+impl EgoLimits {
+    /// Why going from `from` to `to` in `dt` is impossible, if it is.
+    pub fn violation(&self, from: State, to: State, dt: f64) -> Option<String> {
+        let moved = (to[0] - from[0]).hypot(to[1] - from[1]);
+        let reach = self.speed_max * dt;
+        if moved > reach {
+            return Some(format!(
+                "the ego moved {moved:.3e} m in {dt} s (at most {reach} m at {} m/s)",
+                self.speed_max
+            ));
+        }
+        if to[3].abs() > self.speed_max {
+            return Some(format!("speed {} m/s (at most {} m/s)", to[3], self.speed_max));
+        }
+        let dv = (to[3] - from[3]).abs();
+        if dv > self.accel_max * dt + 1e-9 {
+            return Some(format!(
+                "speed changed by {dv:.3} m/s in {dt} s (at most {} m/s^2)",
+                self.accel_max
+            ));
+        }
+        let dh = wrap_angle(to[2] - from[2]).abs();
+        if dh > self.yaw_rate_max * dt + 1e-9 {
+            return Some(format!(
+                "heading changed by {dh:.3} rad in {dt} s (at most {} rad/s)",
+                self.yaw_rate_max
+            ));
+        }
+        None
+    }
 }
 
 impl EpisodeStart {
@@ -102,6 +158,7 @@ impl EpisodeStart {
             dt: sc.dt,
             steps: sc.future,
             recorded_future: Some(e.states[sc.past..].to_vec()),
+            limits: EgoLimits::default(),
         }
     }
 }
@@ -180,6 +237,12 @@ pub fn run(planner: &mut dyn Planner, ep: &Episode) -> Result<Vec<State>, Planne
             return Err(PlannerError::Protocol(
                 planner.name(),
                 format!("non-finite ego state {next:?} at step {k}"),
+            ));
+        }
+        if let Some(why) = st.limits.violation(ego, next, PLAN_DT) {
+            return Err(PlannerError::Impossible(
+                planner.name(),
+                format!("step {k}: answered {next:?}: {why}"),
             ));
         }
         ego = next;
