@@ -20,6 +20,17 @@ impl Rng {
         z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
         Self::new(z ^ (z >> 31))
     }
+    /// The stream of the item named `name` (a scene or clip id): a stable 64-bit FNV-1a hash of
+    /// the name as the key, so what an item draws depends on the seed and its id alone.
+    pub fn for_item(seed: u64, name: &str) -> Self {
+        let mut key = 0xcbf2_9ce4_8422_2325u64;
+        for b in name.bytes() {
+            key ^= b as u64;
+            key = key.wrapping_mul(0x100_0000_01b3);
+        }
+        Self::derive(seed, key)
+    }
+
     /// Uniform in [lo, hi).
     pub fn uniform(&mut self, lo: f64, hi: f64) -> f64 {
         lo + (hi - lo) * self.0.random::<f64>()

@@ -12,12 +12,11 @@
 use motionkit_core::backend::{Device, Tensor, scalar, tensor, to_vec};
 use motionkit_core::optim::HostAdam;
 use motionkit_core::progress::Progress;
-use motionkit_core::rng::Rng;
 use motionkit_data::roadnet::MapRaster;
 use motionkit_data::traffic::TrafficScene;
 
 use crate::attack::adversarial::PlannerSet;
-use crate::attack::feasibility::{FEASIBILITY_KEY, attack_mask, feasible};
+use crate::attack::feasibility::{attack_mask, feasible};
 use crate::attack::fit::{fit, solution_ok, solve};
 use crate::attack::planning::{Rollout, collision_of};
 use crate::attack::setup::Setup;
@@ -345,12 +344,8 @@ pub fn bicycle_batch(
     let batch = &setup.batch;
     let (b, n, t) = (batch.b, batch.n, batch.future);
     let mut planners = job.planners(scenes);
-    let feas = feasible(
-        &setup,
-        &mut Rng::derive(seed, FEASIBILITY_KEY),
-        attack_cfg.feasibility_samples,
-        attack_cfg.feasibility_radius,
-    );
+    let feas =
+        feasible(&setup, seed, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
     let recorded = batch.future_states.clone();
     let plan0 = planners.roll(&setup, (0..b).map(|bi| feas[bi].then_some(&recorded[bi])).collect());
     let mut halted: Vec<Option<Halted>> = (0..b)

@@ -55,7 +55,6 @@ pub fn eval_model(
     let t0 = std::time::Instant::now();
     let scenes = ds.load_split(&split)?;
     let picked = crate::generate::pick_scenes(&scenes, n, seed);
-    let mut rng = Rng::derive(seed, 5150);
     let (mut ade, mut fde, mut agents) = (0.0, 0.0, 0usize);
     let (mut env, mut veh, mut trajs) = (0usize, 0usize, 0usize);
     let mut post = 0.0;
@@ -63,6 +62,8 @@ pub fn eval_model(
     for chunk in picked.chunks(8) {
         let batch = Batch::new(chunk, ds, cfg)?;
         let setup = Setup::new(model, cfg, batch, device);
+        // each scene's samples from its own stream: results do not depend on the chunking
+        let mut streams = setup.scene_streams(Rng::derive(seed, 5150).next_u64());
         let batch = &setup.batch;
         let (b, nn) = (batch.b, batch.n);
         let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
@@ -80,7 +81,7 @@ pub fn eval_model(
             }
         }
         for _ in 0..k {
-            let st = setup.decode_states(setup.sample_prior(&mut rng));
+            let st = setup.decode_states(setup.sample_prior(&mut streams));
             for bi in 0..b {
                 for i in 0..nn {
                     if !batch.is_valid(bi, i) {

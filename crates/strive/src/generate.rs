@@ -143,14 +143,11 @@ pub fn generate(
     }
     let t0 = std::time::Instant::now();
     let mut done: Vec<Scenario> = vec![];
-    for (k, chunk) in scenes.chunks(batch.max(1)).enumerate() {
+    // every per-scene draw comes from (seed, scene id), so batching changes no outcome
+    for chunk in scenes.chunks(batch.max(1)) {
         let res = match method {
-            Method::Strive => {
-                attack_batch(job, chunk, seed.wrapping_add(k as u64), progress)?.scenarios
-            }
-            Method::Bicycle => {
-                crate::baseline::bicycle_batch(job, chunk, seed.wrapping_add(k as u64), progress)?
-            }
+            Method::Strive => attack_batch(job, chunk, seed, progress)?.scenarios,
+            Method::Bicycle => crate::baseline::bicycle_batch(job, chunk, seed, progress)?,
         };
         for s in res {
             let bytes = serde_json::to_vec_pretty(&s).expect("scenario serializes");

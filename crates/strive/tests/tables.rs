@@ -257,3 +257,31 @@ fn table43_tunes_on_one_half_and_reports_on_the_other() {
     // the accident parameters of both mode rows are the same grid search's
     assert_eq!(rows[2].config.accident, rows[3].config.accident);
 }
+
+#[test]
+fn feasibility_depends_on_the_scene_and_the_seed_not_on_its_batch() {
+    use motionkit_strive::attack::feasibility::feasible;
+    use motionkit_strive::attack::setup::Setup;
+    use motionkit_strive::batch::Batch;
+    let dev = motionkit_core::backend::cpu();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/strive-small");
+    let (model, cfg) = motionkit_strive::load_model(&shipped, &dev).unwrap();
+    let ds = TrafficDataset::open(&sample()).unwrap();
+    let scenes = ds.load_split("test").unwrap();
+    let picked = motionkit_strive::generate::pick_scenes(&scenes, 6, 3);
+    let run = |scenes: &[&TrafficScene]| {
+        feasible(
+            &Setup::new(&model, &cfg, Batch::new(scenes, &ds, &cfg).unwrap(), &dev),
+            11,
+            20,
+            10.0,
+        )
+    };
+    let together = run(&picked);
+    let alone: Vec<bool> = picked.iter().map(|s| run(std::slice::from_ref(s))[0]).collect();
+    let reversed: Vec<bool> =
+        run(&picked.iter().rev().copied().collect::<Vec<_>>()).into_iter().rev().collect();
+    assert!(together.contains(&true) && together.contains(&false), "a mix of outcomes: {together:?}");
+    assert_eq!(together, alone);
+    assert_eq!(together, reversed);
+}

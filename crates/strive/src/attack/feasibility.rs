@@ -27,13 +27,15 @@ pub fn attack_mask(batch: &Batch) -> Vec<f32> {
     m
 }
 
-/// The feasibility test for every scene of the batch.
-pub fn feasible(setup: &Setup, rng: &mut Rng, samples: usize, radius: f64) -> Vec<bool> {
+/// The feasibility test for every scene of the batch; each scene's prior samples come from the
+/// stream of (`seed`, its id), so the outcome does not depend on the batch.
+pub fn feasible(setup: &Setup, seed: u64, samples: usize, radius: f64) -> Vec<bool> {
     let batch = &setup.batch;
     let amask = attack_mask(batch);
     let mut ok = vec![false; batch.b];
+    let mut streams = setup.scene_streams(Rng::derive(seed, FEASIBILITY_KEY).next_u64());
     for _ in 0..samples {
-        let states = setup.decode_states(setup.sample_prior(rng));
+        let states = setup.decode_states(setup.sample_prior(&mut streams));
         for (b, pass) in ok.iter_mut().enumerate() {
             *pass = *pass || comes_close(batch, b, &amask, &states[b], radius);
         }

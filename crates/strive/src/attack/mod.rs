@@ -25,12 +25,11 @@ use std::time::Instant;
 
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
-use motionkit_core::rng::Rng;
 use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 use serde::{Deserialize, Serialize};
 
 use self::adversarial::PlannerSet;
-use self::feasibility::{FEASIBILITY_KEY, FILTERED_REASON, feasible};
+use self::feasibility::{FILTERED_REASON, feasible};
 use self::fit::{FitConfig, fit, solution_ok, solve};
 use self::setup::Setup;
 use crate::batch::Batch;
@@ -178,9 +177,8 @@ pub fn attack_batch(
     let started = Instant::now();
     let dev = device.clone().autodiff();
     let setup = Setup::new(model, cfg, Batch::new(scenes, ds, cfg)?, &dev);
-    let mut rng = Rng::derive(seed, FEASIBILITY_KEY);
     let feas =
-        feasible(&setup, &mut rng, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
+        feasible(&setup, seed, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
     let kept: Vec<&TrafficScene> =
         scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
     let feas_secs = started.elapsed().as_secs_f64() / scenes.len() as f64;

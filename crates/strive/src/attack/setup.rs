@@ -64,10 +64,26 @@ impl<'a> Setup<'a> {
         (zt, decoded)
     }
 
-    /// One draw of every vehicle's latent from the prior (host rows).
-    pub fn sample_prior(&self, rng: &mut Rng) -> Vec<f32> {
+    /// One stream per scene of the batch, from the seed and the scene's id: what a scene draws
+    /// does not depend on the other scenes of its batch.
+    pub fn scene_streams(&self, seed: u64) -> Vec<Rng> {
+        self.batch.ids.iter().map(|id| Rng::for_item(seed, id)).collect()
+    }
+
+    /// One draw of every vehicle's latent from the prior (host rows), each scene's from its own
+    /// stream; padding rows (which depend on the batch) take the mean and draw nothing.
+    pub fn sample_prior(&self, streams: &mut [Rng]) -> Vec<f32> {
         let std = to_vec((self.prior_logvar.clone() * 0.5).exp());
-        self.prior_mean_host.iter().zip(&std).map(|(m, s)| m + s * rng.normal() as f32).collect()
+        let (n, l) = (self.batch.n, self.cfg.latent);
+        let mut z = self.prior_mean_host.clone();
+        for (b, rng) in streams.iter_mut().enumerate() {
+            for i in (0..n).filter(|&i| self.batch.is_valid(b, i)) {
+                for k in (b * n + i) * l..(b * n + i + 1) * l {
+                    z[k] += std[k] * rng.normal() as f32;
+                }
+            }
+        }
+        z
     }
 
     /// Host scene-frame states `[b][slot][t]` decoded from host latents, without gradients.
