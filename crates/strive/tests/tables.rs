@@ -281,7 +281,10 @@ fn feasibility_depends_on_the_scene_and_the_seed_not_on_its_batch() {
     let alone: Vec<bool> = picked.iter().map(|s| run(std::slice::from_ref(s))[0]).collect();
     let reversed: Vec<bool> =
         run(&picked.iter().rev().copied().collect::<Vec<_>>()).into_iter().rev().collect();
-    assert!(together.contains(&true) && together.contains(&false), "a mix of outcomes: {together:?}");
+    assert!(
+        together.contains(&true) && together.contains(&false),
+        "a mix of outcomes: {together:?}"
+    );
     assert_eq!(together, alone);
     assert_eq!(together, reversed);
 }
