@@ -6,6 +6,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Tensor, tensor_f64};
+use crate::kmeans::kmeans;
 use crate::rng::Rng;
 use crate::{Error, Result};
 
@@ -128,55 +129,6 @@ impl Component {
     }
 }
 
-/// Squared distance.
-fn dist2(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum()
-}
-
-/// k-means++ seeding and Lloyd iterations; returns the centres.
-fn kmeans(points: &[Vec<f64>], k: usize, iters: usize, rng: &mut Rng) -> Vec<Vec<f64>> {
-    let n = points.len();
-    let mut centres = vec![points[rng.int(0, n as i64 - 1) as usize].clone()];
-    while centres.len() < k {
-        let d: Vec<f64> = points
-            .iter()
-            .map(|p| centres.iter().map(|c| dist2(p, c)).fold(f64::INFINITY, f64::min))
-            .collect();
-        let total: f64 = d.iter().sum();
-        let pick = if total > 0.0 {
-            let mut u = rng.uniform(0.0, total);
-            d.iter()
-                .position(|&w| {
-                    u -= w;
-                    u <= 0.0
-                })
-                .unwrap_or(n - 1)
-        } else {
-            rng.int(0, n as i64 - 1) as usize
-        };
-        centres.push(points[pick].clone());
-    }
-    for _ in 0..iters {
-        let mut sums = vec![vec![0.0; points[0].len()]; k];
-        let mut counts = vec![0usize; k];
-        for p in points {
-            let c = (0..k)
-                .min_by(|&a, &b| dist2(p, &centres[a]).total_cmp(&dist2(p, &centres[b])))
-                .unwrap_or(0);
-            counts[c] += 1;
-            for (s, v) in sums[c].iter_mut().zip(p) {
-                *s += v;
-            }
-        }
-        for c in 0..k {
-            if counts[c] > 0 {
-                centres[c] = sums[c].iter().map(|s| s / counts[c] as f64).collect();
-            }
-        }
-    }
-    centres
-}
-
 impl Gmm {
     /// Fit `cfg.components` components to `points` (each of the same dimension, finite).
     pub fn fit(points: &[Vec<f64>], cfg: &GmmConfig) -> Result<Gmm> {
@@ -196,17 +148,18 @@ impl Gmm {
         {
             return Err(Error::Invalid(format!("GMM: point {i} is not {dim} finite numbers")));
         }
-        let mut rng = Rng::derive(cfg.seed, 0x6a3d);
-        let centres = kmeans(points, k, cfg.kmeans_iters, &mut rng);
+        let start = kmeans(points, k, cfg.kmeans_iters, &mut Rng::derive(cfg.seed, 0x6a3d));
+        if start.centres.len() < k {
+            return Err(Error::Invalid(format!(
+                "GMM: the points have {} distinct values, fewer than {k} components",
+                start.centres.len()
+            )));
+        }
         // responsibilities from the hard k-means assignment
-        let mut resp: Vec<Vec<f64>> = points
+        let mut resp: Vec<Vec<f64>> = start
+            .assignment
             .iter()
-            .map(|p| {
-                let c = (0..k)
-                    .min_by(|&a, &b| dist2(p, &centres[a]).total_cmp(&dist2(p, &centres[b])))
-                    .unwrap_or(0);
-                (0..k).map(|j| if j == c { 1.0 } else { 0.0 }).collect()
-            })
+            .map(|&c| (0..k).map(|j| if j == c { 1.0 } else { 0.0 }).collect())
             .collect();
         let mut gmm = Gmm { dim, components: Vec::with_capacity(k), history: Vec::new() };
         for _ in 0..cfg.max_iters.max(1) {

@@ -23,6 +23,7 @@ pub mod diffusion;
 pub mod dist;
 pub mod gmm;
 pub mod gradcheck;
+pub mod kmeans;
 pub mod nn;
 pub mod ode;
 pub mod optim;

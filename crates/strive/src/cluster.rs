@@ -41,63 +41,13 @@ pub fn label(f: &[f64; 4]) -> &'static str {
     }
 }
 
-/// k-means (k-means++ seeding, Lloyd iterations). Returns centres and assignments; with fewer
-/// points than `k`, every point is its own cluster.
+/// k-means (k-means++ seeding, Lloyd iterations; `core::kmeans`). Returns centres and
+/// assignments; with fewer points than `k`, every point is its own cluster.
 pub fn kmeans(points: &[[f64; 4]], k: usize, seed: u64) -> (Vec<[f64; 4]>, Vec<usize>) {
-    if points.is_empty() {
-        return (vec![], vec![]);
-    }
-    let d2 =
-        |a: &[f64; 4], b: &[f64; 4]| a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>();
-    let k = k.min(points.len());
-    let mut rng = Rng::derive(seed, 10);
-    let mut centres = vec![points[rng.int(0, points.len() as i64 - 1) as usize]];
-    while centres.len() < k {
-        let w: Vec<f64> = points
-            .iter()
-            .map(|p| centres.iter().map(|c| d2(p, c)).fold(f64::INFINITY, f64::min))
-            .collect();
-        let tot: f64 = w.iter().sum();
-        if tot <= 0.0 {
-            break;
-        }
-        let mut u = rng.uniform(0.0, tot);
-        let mut pick = points.len() - 1;
-        for (i, wi) in w.iter().enumerate() {
-            if u < *wi {
-                pick = i;
-                break;
-            }
-            u -= wi;
-        }
-        centres.push(points[pick]);
-    }
-    let mut assign = vec![0; points.len()];
-    for _ in 0..100 {
-        let mut changed = false;
-        for (i, p) in points.iter().enumerate() {
-            let a = (0..centres.len())
-                .min_by(|&x, &y| d2(p, &centres[x]).total_cmp(&d2(p, &centres[y])))
-                .unwrap();
-            if a != assign[i] {
-                assign[i] = a;
-                changed = true;
-            }
-        }
-        for (c, centre) in centres.iter_mut().enumerate() {
-            let mem: Vec<&[f64; 4]> =
-                points.iter().zip(&assign).filter(|(_, a)| **a == c).map(|(p, _)| p).collect();
-            if !mem.is_empty() {
-                for d in 0..4 {
-                    centre[d] = mem.iter().map(|p| p[d]).sum::<f64>() / mem.len() as f64;
-                }
-            }
-        }
-        if !changed {
-            break;
-        }
-    }
-    (centres, assign)
+    let rows: Vec<Vec<f64>> = points.iter().map(|p| p.to_vec()).collect();
+    let km = motionkit_core::kmeans::kmeans(&rows, k, 100, &mut Rng::derive(seed, 10));
+    let centres = km.centres.iter().map(|c| [c[0], c[1], c[2], c[3]]).collect();
+    (centres, km.assignment)
 }
 
 #[cfg(test)]
