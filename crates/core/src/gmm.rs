@@ -48,6 +48,8 @@ pub struct Component {
     pub covariance: Vec<f64>,
     /// Row-major lower-triangular `d x d`.
     pub cholesky: Vec<f64>,
+    /// `L^{-1}` (row-major lower-triangular): the Mahalanobis term is `|L^{-1} (x - mean)|^2`.
+    pub whitening: Vec<f64>,
     pub log_det: f64,
 }
 
@@ -115,7 +117,8 @@ impl Component {
         let d = mean.len();
         let cholesky = cholesky(&covariance, d)?;
         let log_det = 2.0 * (0..d).map(|i| cholesky[i * d + i].ln()).sum::<f64>();
-        Some(Component { weight, mean, covariance, cholesky, log_det })
+        let whitening = lower_inverse(&cholesky, d);
+        Some(Component { weight, mean, covariance, cholesky, whitening, log_det })
     }
 
     /// `log w + log N(x | mean, covariance)`.
@@ -228,7 +231,7 @@ impl Gmm {
         );
         // whitening W_k = L_k^{-1}: the Mahalanobis term is |W_k (x - mu_k)|^2
         let whiten: Vec<f64> =
-            self.components.iter().flat_map(|c| lower_inverse(&c.cholesky, d)).collect();
+            self.components.iter().flat_map(|c| c.whitening.iter().copied()).collect();
         let whiten = tensor_f64(whiten, [k, d, d], &dev);
         let diff = x.reshape([n, 1, d]) - means; // [N, K, d]
         let y = diff.swap_dims(0, 1).matmul(whiten.swap_dims(1, 2)); // [K, N, d]

@@ -330,6 +330,18 @@ pub const THESIS: [(&str, &str, [f64; 6]); 18] = [
     ("all", "trace", [0.211, 0.021, 0.009, 0.036, 0.007, 0.009]),
 ];
 
+/// The table's columns, in order (markdown and HTML).
+const COLUMNS: [&str; 8] = [
+    "Guide",
+    "Method",
+    "Guidance error",
+    "Obstacle coll.",
+    "Agent coll.",
+    "EMD vel",
+    "EMD lon acc",
+    "EMD lat acc",
+];
+
 /// Markdown of the rows with the thesis values beside ours.
 pub fn markdown(rows: &[Row], header: &str) -> String {
     let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
@@ -342,9 +354,8 @@ pub fn markdown(rows: &[Row], header: &str) -> String {
             .map(|v| format!("{v:.3}"))
             .unwrap_or_else(|| "-".into())
     };
-    let mut s = format!(
-        "{header}\n\n| Guide | Method | Guidance error | Obstacle coll. | Agent coll. | EMD vel | EMD lon acc | EMD lat acc |\n|---|---|---|---|---|---|---|---|\n"
-    );
+    let mut s =
+        format!("{header}\n\n| {} |\n|{}\n", COLUMNS.join(" | "), "---|".repeat(COLUMNS.len()));
     for r in rows {
         let vals = [
             r.guidance_error,
@@ -381,19 +392,7 @@ pub fn write_outputs(
     write_atomic(&out.join("table51.json"), json.as_bytes())?;
     let mut page = motionkit_viz::html::Page::new("motionkit TRACE: Table 5.1");
     page.heading(1, "TRACE guidance evaluation (Table 5.1)").paragraph(header);
-    let head: Vec<String> = [
-        "guide",
-        "method",
-        "guidance error",
-        "obstacle coll.",
-        "agent coll.",
-        "EMD vel",
-        "EMD lon acc",
-        "EMD lat acc",
-    ]
-    .iter()
-    .map(|s| s.to_string())
-    .collect();
+    let head: Vec<String> = COLUMNS.iter().map(|s| s.to_string()).collect();
     let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
     let body: Vec<Vec<String>> = rows
         .iter()

@@ -199,17 +199,9 @@ impl<O: TrainOptions> Run<O> {
         Ok(Run { out: out.to_path_buf(), state, resumed: true })
     }
 
-    pub fn resumed(&self) -> bool {
-        self.resumed
-    }
-
     /// The options in force (a resumed run's own).
     pub fn options(&self) -> &O {
         &self.state.options
-    }
-
-    pub fn state(&self) -> &RunState<O> {
-        &self.state
     }
 
     /// The model config a resumed run was started with (None for a new run).

@@ -20,6 +20,8 @@ pub struct Setup<'a> {
     pub prior_mean: Tensor<2>,
     pub prior_logvar: Tensor<2>,
     pub prior_mean_host: Vec<f32>,
+    /// Prior standard deviations, host rows (read once: prior sampling runs many times).
+    pub prior_std_host: Vec<f32>,
     pub post_mean_host: Vec<f32>,
     pub dev: Device,
 }
@@ -39,6 +41,7 @@ impl<'a> Setup<'a> {
         let prior_logvar = prior.logvar.detach();
         Setup {
             prior_mean_host: to_vec(prior_mean.clone()),
+            prior_std_host: to_vec((prior_logvar.clone() * 0.5).exp()),
             post_mean_host: to_vec(posterior.mean.detach()),
             model,
             cfg,
@@ -73,7 +76,7 @@ impl<'a> Setup<'a> {
     /// One draw of every vehicle's latent from the prior (host rows), each scene's from its own
     /// stream; padding rows (which depend on the batch) take the mean and draw nothing.
     pub fn sample_prior(&self, streams: &mut [Rng]) -> Vec<f32> {
-        let std = to_vec((self.prior_logvar.clone() * 0.5).exp());
+        let std = &self.prior_std_host;
         let (n, l) = (self.batch.n, self.cfg.latent);
         let mut z = self.prior_mean_host.clone();
         for (b, rng) in streams.iter_mut().enumerate() {
