@@ -1,6 +1,7 @@
 //! motionkit-cli: the `motionkit` binary. Thin: parses arguments, sets up threads/logging/progress,
 //! and calls the library crates; it holds no model logic.
 
+mod body;
 mod demo;
 mod doctor;
 mod strive;
@@ -43,6 +44,9 @@ pub enum Command {
     /// (unguided.png, guided.png, rollout.gif), then attack the rule-based planner on sample
     /// traffic scenes with the shipped STRIVE model (strive/*.png, *.json); all in out/demo.
     Demo(demo::DemoArgs),
+    /// The open body model (anny cmu_mb): export it from anny, inspect it, write meshes.
+    #[command(subcommand)]
+    Body(body::BodyCmd),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
@@ -75,6 +79,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let ctx = ui::Ctx { seed: cli.seed, quiet: cli.quiet, kind, device };
     match cli.command {
         Command::Demo(a) => demo::run(a, &ctx),
+        Command::Body(c) => body::run(c, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Trace(c) => trace::run(c, &ctx),
         Command::Strive(c) => strive::run(c, &ctx),

@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Tensor, tensor_f64};
 use crate::kmeans::kmeans;
+use crate::linalg::{cholesky, forward_solve, lower_inverse};
 use crate::rng::Rng;
 use crate::{Error, Result};
 
@@ -59,49 +60,6 @@ pub struct Gmm {
     pub dim: usize,
     pub components: Vec<Component>,
     pub history: Vec<f64>,
-}
-
-/// Lower Cholesky factor of a symmetric positive-definite row-major `d x d` matrix.
-pub fn cholesky(a: &[f64], d: usize) -> Option<Vec<f64>> {
-    let mut l = vec![0.0; d * d];
-    for i in 0..d {
-        for j in 0..=i {
-            let s: f64 = (0..j).map(|k| l[i * d + k] * l[j * d + k]).sum();
-            if i == j {
-                let v = a[i * d + i] - s;
-                if !(v > 0.0 && v.is_finite()) {
-                    return None;
-                }
-                l[i * d + i] = v.sqrt();
-            } else {
-                l[i * d + j] = (a[i * d + j] - s) / l[j * d + j];
-            }
-        }
-    }
-    Some(l)
-}
-
-/// Solve `L y = b` for lower-triangular `L`.
-fn forward_solve(l: &[f64], b: &[f64], d: usize) -> Vec<f64> {
-    let mut y = vec![0.0; d];
-    for i in 0..d {
-        let s: f64 = (0..i).map(|k| l[i * d + k] * y[k]).sum();
-        y[i] = (b[i] - s) / l[i * d + i];
-    }
-    y
-}
-
-/// The inverse of a lower-triangular matrix (lower-triangular).
-fn lower_inverse(l: &[f64], d: usize) -> Vec<f64> {
-    let mut inv = vec![0.0; d * d];
-    for c in 0..d {
-        let e: Vec<f64> = (0..d).map(|i| if i == c { 1.0 } else { 0.0 }).collect();
-        let col = forward_solve(l, &e, d);
-        for r in 0..d {
-            inv[r * d + c] = col[r];
-        }
-    }
-    inv
 }
 
 fn log_sum_exp(v: &[f64]) -> f64 {
@@ -295,23 +253,4 @@ fn m_step(points: &[Vec<f64>], resp: &[Vec<f64>], reg: f64) -> Result<Vec<Compon
 mod tests {
     use super::*;
 
-    #[test]
-    fn cholesky_reconstructs_and_refuses_indefinite_matrices() {
-        let a = vec![4.0, 2.0, 0.6, 2.0, 5.0, 1.0, 0.6, 1.0, 3.0];
-        let l = cholesky(&a, 3).unwrap();
-        for i in 0..3 {
-            for j in 0..3 {
-                let v: f64 = (0..3).map(|k| l[i * 3 + k] * l[j * 3 + k]).sum();
-                assert!((v - a[i * 3 + j]).abs() < 1e-12);
-            }
-        }
-        let inv = lower_inverse(&l, 3);
-        for i in 0..3 {
-            for j in 0..3 {
-                let v: f64 = (0..3).map(|k| inv[i * 3 + k] * l[k * 3 + j]).sum();
-                assert!((v - if i == j { 1.0 } else { 0.0 }).abs() < 1e-12);
-            }
-        }
-        assert!(cholesky(&[1.0, 2.0, 2.0, 1.0], 2).is_none());
-    }
 }

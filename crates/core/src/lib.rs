@@ -17,6 +17,7 @@
 //! same code runs on the pure-Rust `flex` CPU backend (default) and on burn's GPU backends
 //! (cargo features `wgpu`, `cuda`; not built by CI).
 
+pub mod arrays;
 pub mod backend;
 pub mod checkpoint;
 pub mod diffusion;
@@ -24,11 +25,13 @@ pub mod dist;
 pub mod gmm;
 pub mod gradcheck;
 pub mod kmeans;
+pub mod linalg;
 pub mod nn;
 pub mod ode;
 pub mod optim;
 pub mod preset;
 pub mod progress;
+pub mod rotation;
 pub mod rng;
 pub mod train;
 

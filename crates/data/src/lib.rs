@@ -4,13 +4,18 @@
 //! optional occupancy map) and its on-disk format ([`scene`]), the ORCA crowd generator used
 //! for ORCA-Maps / ORCA-Interact ([`orca`]), and a reader for the ETH/UCY text format
 //! ([`ethucy`]); for vehicles, road networks with their lane graph and map rasters ([`roadnet`]),
-//! traffic scenes ([`traffic`]) and the SUMO pipeline that makes them ([`sumo`]).
+//! traffic scenes ([`traffic`]) and the SUMO pipeline that makes them ([`sumo`]); for bodies
+//! and objects, file formats users hold: BVH motion capture ([`bvh`]), NumPy archives
+//! ([`npz`]) and meshes/point clouds ([`mesh`]).
 //!
 //! May depend on: motionkit-base (error, seeded rng, atomic writes, progress), motionkit-geometry,
-//! serde,
-//! image (map PNGs), rayon, dodgy_2d (ORCA), roxmltree (SUMO XML). Never on a method crate.
+//! serde, image (map PNGs), rayon, dodgy_2d (ORCA), roxmltree (SUMO XML), miniz_oxide and
+//! crc32fast (NPZ). Never on a method crate.
 
+pub mod bvh;
 pub mod ethucy;
+pub mod mesh;
+pub mod npz;
 pub mod orca;
 pub mod roadnet;
 pub mod scene;

@@ -1,13 +1,15 @@
-//! motionkit-geometry: planar geometry shared by every method.
+//! motionkit-geometry: planar and 3D geometry shared by every method.
 //!
 //! Owns: SE(2) poses and heading-aligned local frames ([`se2`]), polygons (area, point-in-polygon,
 //! convex clipping), oriented boxes (corners, overlap area, IoU, disk approximations) ([`shapes`]),
-//! and occupancy rasters with a world<->pixel transform ([`raster`]).
+//! occupancy rasters with a world<->pixel transform ([`raster`]), and 3D rotations (matrices,
+//! axis-angle, quaternions, Euler angles) for the body models ([`rot3`]).
 //!
 //! May depend on: serde only. Pure `f64` host code, no tensors: the method crates turn these
 //! into tensors where they need gradients.
 
 pub mod raster;
+pub mod rot3;
 pub mod se2;
 pub mod shapes;
 

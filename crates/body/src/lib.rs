@@ -1,0 +1,23 @@
+//! motionkit-body: an open, differentiable human body model built from anny 0.6.2 (rig
+//! `cmu_mb`: 31 bones named like CMU mocap; MakeHuman mesh of 13718 vertices).
+//!
+//! Owns: the compact model files and their checked loading ([`model`]), anny's phenotype
+//! sliders ([`phenotype`]), the export from anny's full data ([`export`]), the batched tensor
+//! forward pass (shape, kinematics, skinning, SMPL-22 joints, 23 keypoints; [`forward`]) and
+//! the motion/mesh writers (BVH, OBJ, PLY, NPZ; [`io`]).
+//!
+//! May depend on: motionkit-base, -core (tensors, arrays), -geometry (host rotations),
+//! -data (NPZ, BVH). Used by humor (fitting, prior) and later by a physics character.
+//!
+//! Frame: metres, +Z up, the body faces -Y, its left is +X.
+
+pub mod export;
+pub mod forward;
+pub mod io;
+pub mod model;
+pub mod phenotype;
+
+pub use forward::{BodyTensors, Kinematics, Pose};
+pub use model::BodyModel;
+pub use motionkit_base::{Error, Result};
+pub use phenotype::Phenotype;
