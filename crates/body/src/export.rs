@@ -83,9 +83,14 @@ struct AnnyExport {
 fn read_anny(dir: &Path) -> Result<AnnyExport> {
     let meta_path = dir.join("anny_cmu_mb.json");
     let meta: AnnyMeta = serde_json::from_str(&motionkit_base::fs::read_text(&meta_path)?)
-        .map_err(|e| Error::invalid(meta_path.display(), format!("not anny's export description: {e}")))?;
+        .map_err(|e| {
+            Error::invalid(meta_path.display(), format!("not anny's export description: {e}"))
+        })?;
     if meta.rig != "cmu_mb" {
-        return Err(Error::invalid(format!("{}: field 'rig'", meta_path.display()), format!("'{}', expected 'cmu_mb'", meta.rig)));
+        return Err(Error::invalid(
+            format!("{}: field 'rig'", meta_path.display()),
+            format!("'{}', expected 'cmu_mb'", meta.rig),
+        ));
     }
     let labels: Vec<&str> = FAMILIES.iter().flat_map(|(_, l)| l.iter().copied()).collect();
     if meta.variation_labels != labels {
@@ -174,7 +179,8 @@ fn shape_pca(a: &AnnyExport, cfg: &ExportConfig) -> Result<Pca> {
         }
     }
     let mut rng = Rng::derive(cfg.seed, 0xb0d7);
-    let samples: Vec<Vec<f64>> = (0..cfg.samples).map(|_| coefficients(a, &draw_phenotype(&mut rng))).collect();
+    let samples: Vec<Vec<f64>> =
+        (0..cfg.samples).map(|_| coefficients(a, &draw_phenotype(&mut rng))).collect();
     let n = samples.len() as f64;
     let mean: Vec<f64> = (0..r).map(|i| samples.iter().map(|c| c[i]).sum::<f64>() / n).collect();
     let mut cov = vec![0.0; r * r];
@@ -187,7 +193,10 @@ fn shape_pca(a: &AnnyExport, cfg: &ExportConfig) -> Result<Pca> {
         }
     }
     let l = cholesky(&gram, r).ok_or_else(|| {
-        Error::invalid("anny export: blendshapes", "the shape basis is rank-deficient (Gram matrix not positive definite)")
+        Error::invalid(
+            "anny export: blendshapes",
+            "the shape basis is rank-deficient (Gram matrix not positive definite)",
+        )
     })?;
     // M = Lᵀ C L
     let mut cl = vec![0.0; r * r];
@@ -280,11 +289,17 @@ pub fn export(anny_dir: &Path, cfg: &ExportConfig) -> Result<BodyModel> {
         up: "+Z".to_string(),
         forward: "-Y".to_string(),
         left: "+X".to_string(),
-        source: format!("anny {} (rig cmu_mb, topology anny), exported by `motionkit body export`", a.meta.anny_version),
-        licence: "anny code Apache-2.0; MakeHuman assets (mesh, targets, rig, weights) CC0 1.0".to_string(),
+        source: format!(
+            "anny {} (rig cmu_mb, topology anny), exported by `motionkit body export`",
+            a.meta.anny_version
+        ),
+        licence: "anny code Apache-2.0; MakeHuman assets (mesh, targets, rig, weights) CC0 1.0"
+            .to_string(),
     };
     let f32s = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
-    let add = |base: &[f32], d: &[f64]| base.iter().zip(d).map(|(x, y)| (*x as f64 + y) as f32).collect::<Vec<f32>>();
+    let add = |base: &[f32], d: &[f64]| {
+        base.iter().zip(d).map(|(x, y)| (*x as f64 + y) as f32).collect::<Vec<f32>>()
+    };
     Ok(BodyModel {
         meta,
         vertices: add(&a.template, &mean_vertices),
@@ -307,7 +322,13 @@ pub fn export(anny_dir: &Path, cfg: &ExportConfig) -> Result<BodyModel> {
 }
 
 /// RMS and worst per-vertex error (m) of held-out phenotypes reconstructed from their betas.
-fn heldout_error(a: &AnnyExport, pca: &Pca, to_coeff: &[f64], to_betas: &[f64], cfg: &ExportConfig) -> (f64, f64) {
+fn heldout_error(
+    a: &AnnyExport,
+    pca: &Pca,
+    to_coeff: &[f64],
+    to_betas: &[f64],
+    cfg: &ExportConfig,
+) -> (f64, f64) {
     let (r, s) = (a.r, cfg.betas);
     let n3 = a.template.len();
     let mut rng = Rng::derive(cfg.seed, 0xb0d8);
@@ -315,9 +336,12 @@ fn heldout_error(a: &AnnyExport, pca: &Pca, to_coeff: &[f64], to_betas: &[f64], 
     for _ in 0..cfg.heldout {
         let c = coefficients(a, &draw_phenotype(&mut rng));
         let d: Vec<f64> = c.iter().zip(&pca.mean).map(|(x, m)| x - m).collect();
-        let beta: Vec<f64> = (0..s).map(|k| (0..r).map(|i| d[i] * to_betas[i * s + k]).sum()).collect();
+        let beta: Vec<f64> =
+            (0..s).map(|k| (0..r).map(|i| d[i] * to_betas[i * s + k]).sum()).collect();
         // residual coefficients q = d - Σ β_k n_k
-        let q: Vec<f64> = (0..r).map(|i| d[i] - (0..s).map(|k| beta[k] * to_coeff[k * r + i]).sum::<f64>()).collect();
+        let q: Vec<f64> = (0..r)
+            .map(|i| d[i] - (0..s).map(|k| beta[k] * to_coeff[k * r + i]).sum::<f64>())
+            .collect();
         let e = combine(&q, &a.blendshapes, n3);
         for v in e.chunks_exact(3) {
             let sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2];

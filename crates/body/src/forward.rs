@@ -109,7 +109,11 @@ impl BodyTensors {
             skin: tensor(skin, [v, b], device),
             levels: level_tensors,
             order_inverse: int_tensor(inverse, [b], device),
-            smpl22: int_tensor(model.meta.smpl22_bones.iter().map(|&i| i as i64).collect(), [22], device),
+            smpl22: int_tensor(
+                model.meta.smpl22_bones.iter().map(|&i| i as i64).collect(),
+                [22],
+                device,
+            ),
             smpl22_expand: int_tensor(expand, [b], device),
             keypoint_mass: tensor(mass, [nk, b], device),
             keypoint_points: tensor(points, [1, nk * b * 3], device),
@@ -130,13 +134,18 @@ impl BodyTensors {
     /// Rest bone heads `[N, B, 3]` of betas `[N, S]`.
     pub fn rest_heads(&self, betas: Tensor<2>) -> Tensor<3> {
         let n = betas.dims()[0];
-        (betas.matmul(self.head_basis.clone()) + self.mean_heads.clone()).reshape([n, self.bones, 3])
+        (betas.matmul(self.head_basis.clone()) + self.mean_heads.clone())
+            .reshape([n, self.bones, 3])
     }
 
     /// Rest vertices `[N, V, 3]` of betas `[N, S]`.
     pub fn rest_vertices(&self, betas: Tensor<2>) -> Tensor<3> {
         let n = betas.dims()[0];
-        (betas.matmul(self.vertex_basis.clone()) + self.mean_vertices.clone()).reshape([n, self.vertices, 3])
+        (betas.matmul(self.vertex_basis.clone()) + self.mean_vertices.clone()).reshape([
+            n,
+            self.vertices,
+            3,
+        ])
     }
 
     /// Full bone rotations `[N, B, 3, 3]` from SMPL-22 rotations `[N, 22, 3, 3]` (the other
@@ -164,7 +173,8 @@ impl BodyTensors {
             let gp = g.clone().select(1, level.parents_in_order.clone()); // [N, nl, 3, 3]
             let xp = x.clone().select(1, level.parents_in_order.clone());
             let d = pose.rotations.clone().select(1, level.bones.clone());
-            let offset = heads.clone().select(1, level.bones.clone()) - heads.clone().select(1, level.parents.clone());
+            let offset = heads.clone().select(1, level.bones.clone())
+                - heads.clone().select(1, level.parents.clone());
             let moved = gp.clone().matmul(offset.reshape([n, nl, 3, 1])).reshape([n, nl, 3]);
             g = Tensor::cat(vec![g, gp.matmul(d)], 1);
             x = Tensor::cat(vec![x, xp + moved], 1);
@@ -179,7 +189,11 @@ impl BodyTensors {
     /// Per-bone skinning translations `t_b = x_b - G_b h_b` `[N, B, 3]`.
     fn skin_translations(&self, k: &Kinematics) -> Tensor<3> {
         let [n, b, _] = k.joints.dims();
-        k.joints.clone() - k.rotations.clone().matmul(k.rest_heads.clone().reshape([n, b, 3, 1])).reshape([n, b, 3])
+        k.joints.clone()
+            - k.rotations
+                .clone()
+                .matmul(k.rest_heads.clone().reshape([n, b, 3, 1]))
+                .reshape([n, b, 3])
     }
 
     /// Posed vertices `[N, V, 3]` (linear blend skinning).
@@ -204,8 +218,9 @@ impl BodyTensors {
     pub fn keypoints(&self, betas: Tensor<2>, k: &Kinematics) -> Tensor<3> {
         let [n, b, _] = k.joints.dims();
         let nk = self.keypoints;
-        let points = (betas.matmul(self.keypoint_point_basis.clone()) + self.keypoint_points.clone())
-            .reshape([n, nk, b, 1, 3]);
+        let points = (betas.matmul(self.keypoint_point_basis.clone())
+            + self.keypoint_points.clone())
+        .reshape([n, nk, b, 1, 3]);
         let g = k.rotations.clone().reshape([n, 1, b, 3, 3]);
         let rotated = (g * points).sum_dim(4).reshape([n, nk, b, 3]).sum_dim(2).reshape([n, nk, 3]);
         let t = self.skin_translations(k).swap_dims(0, 1).reshape([b, n * 3]);
@@ -229,11 +244,14 @@ fn bone_levels(parents: &[i64]) -> (Vec<Vec<usize>>, Vec<usize>) {
 
 /// `m_kb`, `p_kb` at the mean shape, and `p_kb`'s shape basis (see the module docs).
 fn keypoint_bone_mix(model: &BodyModel, skin: &[f32]) -> (Vec<f32>, Vec<f32>, Vec<f32>) {
-    let (v, b, s, nk) = (model.vertex_count(), model.bone_count(), model.beta_count(), model.keypoint_count());
+    let (v, b, s, nk) =
+        (model.vertex_count(), model.bone_count(), model.beta_count(), model.keypoint_count());
     let mut mass = vec![0.0f64; nk * b];
     let mut points = vec![0.0f64; nk * b * 3];
     let mut basis = vec![0.0f64; s * nk * b * 3];
-    for ((&row, &vert), &w) in model.keypoint_rows.iter().zip(&model.keypoint_vertices).zip(&model.keypoint_weights) {
+    for ((&row, &vert), &w) in
+        model.keypoint_rows.iter().zip(&model.keypoint_vertices).zip(&model.keypoint_weights)
+    {
         let (k, vi) = (row as usize, vert as usize);
         for bone in 0..b {
             let wb = w as f64 * skin[vi * b + bone] as f64;
@@ -244,7 +262,8 @@ fn keypoint_bone_mix(model: &BodyModel, skin: &[f32]) -> (Vec<f32>, Vec<f32>, Ve
             for a in 0..3 {
                 points[(k * b + bone) * 3 + a] += wb * model.vertices[vi * 3 + a] as f64;
                 for j in 0..s {
-                    basis[((j * nk + k) * b + bone) * 3 + a] += wb * model.vertex_basis[(j * v + vi) * 3 + a] as f64;
+                    basis[((j * nk + k) * b + bone) * 3 + a] +=
+                        wb * model.vertex_basis[(j * v + vi) * 3 + a] as f64;
                 }
             }
         }

@@ -32,9 +32,16 @@ impl Motion {
     pub fn pose(&self, range: std::ops::Range<usize>, device: &Device) -> Pose {
         let n = range.len();
         let b = self.rotations[0].len();
-        let rot: Vec<f64> = self.rotations[range.clone()].iter().flatten().flat_map(|m| m.iter().flatten().copied()).collect();
+        let rot: Vec<f64> = self.rotations[range.clone()]
+            .iter()
+            .flatten()
+            .flat_map(|m| m.iter().flatten().copied())
+            .collect();
         let trans: Vec<f64> = self.translation[range].iter().flatten().copied().collect();
-        Pose { rotations: tensor_f64(rot, [n, b, 3, 3], device), translation: tensor_f64(trans, [n, 3], device) }
+        Pose {
+            rotations: tensor_f64(rot, [n, b, 3, 3], device),
+            translation: tensor_f64(trans, [n, 3], device),
+        }
     }
 
     pub fn betas_tensor(&self, n: usize, device: &Device) -> motionkit_core::Tensor<2> {
@@ -44,14 +51,26 @@ impl Motion {
 
     fn check(&self, model: &BodyModel) -> Result<()> {
         let b = model.bone_count();
-        if self.frames() == 0 || self.rotations.len() != self.frames() || self.rotations.iter().any(|r| r.len() != b) {
-            return Err(Error::invalid("motion", format!("expected at least one frame with {b} bone rotations each")));
+        if self.frames() == 0
+            || self.rotations.len() != self.frames()
+            || self.rotations.iter().any(|r| r.len() != b)
+        {
+            return Err(Error::invalid(
+                "motion",
+                format!("expected at least one frame with {b} bone rotations each"),
+            ));
         }
         if self.betas.len() != model.beta_count() {
-            return Err(Error::invalid("motion", format!("{} betas, the model has {}", self.betas.len(), model.beta_count())));
+            return Err(Error::invalid(
+                "motion",
+                format!("{} betas, the model has {}", self.betas.len(), model.beta_count()),
+            ));
         }
         if !(self.fps > 0.0 && self.fps.is_finite()) {
-            return Err(Error::invalid("motion", format!("frame rate {}, expected a positive number", self.fps)));
+            return Err(Error::invalid(
+                "motion",
+                format!("frame rate {}, expected a positive number", self.fps),
+            ));
         }
         Ok(())
     }
@@ -75,14 +94,28 @@ pub fn to_bvh(model: &BodyModel, motion: &Motion) -> Result<Bvh> {
         let parent = (parents[c] >= 0).then(|| parents[c] as usize);
         let offset = parent.map_or([0.0; 3], |p| conv(rot3::sub(heads[c], heads[p])));
         let channels = if parent.is_none() {
-            vec![Channel::Xposition, Channel::Yposition, Channel::Zposition, Channel::Zrotation, Channel::Xrotation, Channel::Yrotation]
+            vec![
+                Channel::Xposition,
+                Channel::Yposition,
+                Channel::Zposition,
+                Channel::Zrotation,
+                Channel::Xrotation,
+                Channel::Yrotation,
+            ]
         } else {
             vec![Channel::Zrotation, Channel::Xrotation, Channel::Yrotation]
         };
-        let leaf = !parents.iter().any(|&p| p == c as i64);
+        let leaf = !parents.contains(&(c as i64));
         // an end site continuing the bone by half its length (cosmetic: DCC tools draw it)
         let end_site = leaf.then(|| rot3::scale(offset, 0.5));
-        joints.push(BvhJoint { name: model.meta.bone_names[c].clone(), parent, offset, channels: channels.clone(), end_site, first_channel: first });
+        joints.push(BvhJoint {
+            name: model.meta.bone_names[c].clone(),
+            parent,
+            offset,
+            channels: channels.clone(),
+            end_site,
+            first_channel: first,
+        });
         first += channels.len();
     }
     let to_t = rot3::transpose(&TO_BVH);
@@ -104,26 +137,50 @@ pub fn to_bvh(model: &BodyModel, motion: &Motion) -> Result<Bvh> {
 /// [T, 3]` and `pose_body [T, 63]` (axis-angle of the SMPL-22 bones after the root, in SMPL
 /// order), `rotations [T, B, 3, 3]` (every bone), `mocap_framerate`, `bone_names`.
 pub fn write_params_npz(path: &Path, model: &BodyModel, motion: &Motion) -> Result<()> {
+    write_npz(path, &params_npz(model, motion)?)
+}
+
+/// The arrays [`write_params_npz`] writes (callers may add their own before writing).
+pub fn params_npz(model: &BodyModel, motion: &Motion) -> Result<Npz> {
     motion.check(model)?;
     let t = motion.frames();
     let b = model.bone_count();
     let mut npz = Npz::new();
     npz.insert("betas".into(), Npy::f64(vec![motion.betas.len()], motion.betas.clone()));
-    npz.insert("trans".into(), Npy::f64(vec![t, 3], motion.translation.iter().flatten().copied().collect()));
+    npz.insert(
+        "trans".into(),
+        Npy::f64(vec![t, 3], motion.translation.iter().flatten().copied().collect()),
+    );
     let aa = |m: &Mat3| rot3::matrix_to_axis_angle(m);
     let smpl = &model.meta.smpl22_bones;
-    npz.insert("root_orient".into(), Npy::f64(vec![t, 3], motion.rotations.iter().flat_map(|r| aa(&r[smpl[0]])).collect()));
+    npz.insert(
+        "root_orient".into(),
+        Npy::f64(vec![t, 3], motion.rotations.iter().flat_map(|r| aa(&r[smpl[0]])).collect()),
+    );
     npz.insert(
         "pose_body".into(),
-        Npy::f64(vec![t, 63], motion.rotations.iter().flat_map(|r| smpl[1..].iter().flat_map(|&i| aa(&r[i])).collect::<Vec<f64>>()).collect()),
+        Npy::f64(
+            vec![t, 63],
+            motion
+                .rotations
+                .iter()
+                .flat_map(|r| smpl[1..].iter().flat_map(|&i| aa(&r[i])).collect::<Vec<f64>>())
+                .collect(),
+        ),
     );
     npz.insert(
         "rotations".into(),
-        Npy::f64(vec![t, b, 3, 3], motion.rotations.iter().flatten().flat_map(|m| m.iter().flatten().copied()).collect()),
+        Npy::f64(
+            vec![t, b, 3, 3],
+            motion.rotations.iter().flatten().flat_map(|m| m.iter().flatten().copied()).collect(),
+        ),
     );
     npz.insert("mocap_framerate".into(), Npy::f64(vec![], vec![motion.fps]));
-    npz.insert("bone_names".into(), Npy { shape: vec![b], data: NpyData::Str(model.meta.bone_names.clone()) });
-    write_npz(path, &npz)
+    npz.insert(
+        "bone_names".into(),
+        Npy { shape: vec![b], data: NpyData::Str(model.meta.bone_names.clone()) },
+    );
+    Ok(npz)
 }
 
 /// Mesh file formats.
@@ -134,7 +191,12 @@ pub enum MeshFormat {
 }
 
 /// Posed vertices `[V * 3]` of every frame, computed in chunks of 64 frames.
-pub fn posed_vertices(model: &BodyModel, body: &BodyTensors, motion: &Motion, device: &Device) -> Result<Vec<Vec<f32>>> {
+pub fn posed_vertices(
+    model: &BodyModel,
+    body: &BodyTensors,
+    motion: &Motion,
+    device: &Device,
+) -> Result<Vec<Vec<f32>>> {
     motion.check(model)?;
     let mut out = Vec::with_capacity(motion.frames());
     let mut start = 0;
@@ -163,7 +225,10 @@ pub fn write_meshes(
     let frames = posed_vertices(model, body, motion, device)?;
     let mut paths = Vec::with_capacity(frames.len());
     for (t, v) in frames.iter().enumerate() {
-        let path = dir.join(format!("frame_{t:05}.{}", if format == MeshFormat::Obj { "obj" } else { "ply" }));
+        let path = dir.join(format!(
+            "frame_{t:05}.{}",
+            if format == MeshFormat::Obj { "obj" } else { "ply" }
+        ));
         match format {
             MeshFormat::Obj => motionkit_data::mesh::write_obj(&path, v, &model.faces)?,
             MeshFormat::Ply => motionkit_data::mesh::write_ply(&path, v, None, &model.faces)?,

@@ -131,7 +131,10 @@ impl BodyModel {
         (0..s)
             .map(|j| {
                 (0..r)
-                    .map(|i| (c[i] - self.coefficient_mean[i] as f64) * self.coefficients_to_betas[i * s + j] as f64)
+                    .map(|i| {
+                        (c[i] - self.coefficient_mean[i] as f64)
+                            * self.coefficients_to_betas[i * s + j] as f64
+                    })
                     .sum()
             })
             .collect()
@@ -145,7 +148,11 @@ impl BodyModel {
                 let mut h = [0.0; 3];
                 for a in 0..3 {
                     h[a] = self.heads[i * 3 + a] as f64
-                        + betas.iter().enumerate().map(|(k, bk)| bk * self.head_basis[(k * b + i) * 3 + a] as f64).sum::<f64>();
+                        + betas
+                            .iter()
+                            .enumerate()
+                            .map(|(k, bk)| bk * self.head_basis[(k * b + i) * 3 + a] as f64)
+                            .sum::<f64>();
                 }
                 h
             })
@@ -156,12 +163,16 @@ impl BodyModel {
     pub fn load(dir: &Path) -> Result<BodyModel> {
         let meta_path = dir.join(META_FILE);
         let text = motionkit_base::fs::read_text(&meta_path)?;
-        let meta: BodyMeta = serde_json::from_str(&text)
-            .map_err(|e| Error::invalid(meta_path.display(), format!("not a body description: {e}")))?;
+        let meta: BodyMeta = serde_json::from_str(&text).map_err(|e| {
+            Error::invalid(meta_path.display(), format!("not a body description: {e}"))
+        })?;
         check_meta(&meta, &meta_path)?;
         let f = ArrayFile::read(&dir.join(ARRAYS_FILE))?;
         if f.metadata("format") != Some(FORMAT) {
-            return Err(Error::invalid(f.path().display(), format!("metadata 'format' is not '{FORMAT}'")));
+            return Err(Error::invalid(
+                f.path().display(),
+                format!("metadata 'format' is not '{FORMAT}'"),
+            ));
         }
         let b = meta.bone_names.len();
         let s = meta.shape.betas;
@@ -190,7 +201,8 @@ impl BodyModel {
         let (_, keypoint_weights) = f.f32("keypoint_weights", &[Some(nnz)])?;
         let (mshape, phenotype_mask) = f.f32("phenotype_mask", &[None, Some(VARIATIONS)])?;
         let targets = mshape[0];
-        let (pshape, phenotype_projection) = f.f32("phenotype_projection", &[Some(targets), None])?;
+        let (pshape, phenotype_projection) =
+            f.f32("phenotype_projection", &[Some(targets), None])?;
         let r = pshape[1];
         let (_, coefficient_mean) = f.f32("coefficient_mean", &[Some(r)])?;
         let (_, coefficients_to_betas) = f.f32("coefficients_to_betas", &[Some(r), Some(s)])?;
@@ -232,10 +244,22 @@ impl BodyModel {
             .f32("vertex_basis", &[s, v, 3], &self.vertex_basis)
             .f32("head_basis", &[s, b, 3], &self.head_basis)
             .i32("keypoint_rows", &[self.keypoint_rows.len()], &i32s(&self.keypoint_rows))
-            .i32("keypoint_vertices", &[self.keypoint_vertices.len()], &i32s(&self.keypoint_vertices))
+            .i32(
+                "keypoint_vertices",
+                &[self.keypoint_vertices.len()],
+                &i32s(&self.keypoint_vertices),
+            )
             .f32("keypoint_weights", &[self.keypoint_weights.len()], &self.keypoint_weights)
-            .f32("phenotype_mask", &[self.phenotype_mask.len() / VARIATIONS, VARIATIONS], &self.phenotype_mask)
-            .f32("phenotype_projection", &[self.phenotype_projection.len() / r, r], &self.phenotype_projection)
+            .f32(
+                "phenotype_mask",
+                &[self.phenotype_mask.len() / VARIATIONS, VARIATIONS],
+                &self.phenotype_mask,
+            )
+            .f32(
+                "phenotype_projection",
+                &[self.phenotype_projection.len() / r, r],
+                &self.phenotype_projection,
+            )
             .f32("coefficient_mean", &[r], &self.coefficient_mean)
             .f32("coefficients_to_betas", &[r, s], &self.coefficients_to_betas)
             .f32("betas_to_coefficients", &[s, r], &self.betas_to_coefficients);
@@ -253,18 +277,26 @@ fn check_meta(m: &BodyMeta, path: &Path) -> Result<()> {
     }
     let b = m.bone_names.len();
     if b == 0 || m.bone_parents.len() != b {
-        return Err(Error::invalid(at("bone_parents"), format!("{} entries for {b} bones", m.bone_parents.len())));
+        return Err(Error::invalid(
+            at("bone_parents"),
+            format!("{} entries for {b} bones", m.bone_parents.len()),
+        ));
     }
     for (c, &p) in m.bone_parents.iter().enumerate() {
         let ok = if c == 0 { p == -1 } else { p >= 0 && (p as usize) < c };
         if !ok {
             return Err(Error::invalid(
                 at("bone_parents"),
-                format!("bone {c} has parent {p}; expected the root first (-1) and parents before children"),
+                format!(
+                    "bone {c} has parent {p}; expected the root first (-1) and parents before children"
+                ),
             ));
         }
     }
-    if m.smpl22_names.len() != 22 || m.smpl22_bones.len() != 22 || m.smpl22_bones.iter().any(|&i| i >= b) {
+    if m.smpl22_names.len() != 22
+        || m.smpl22_bones.len() != 22
+        || m.smpl22_bones.iter().any(|&i| i >= b)
+    {
         return Err(Error::invalid(at("smpl22_bones"), "expected 22 names and 22 bone indices"));
     }
     if m.shape.betas == 0 {

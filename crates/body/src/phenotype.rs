@@ -53,7 +53,14 @@ impl Phenotype {
     }
 
     pub fn from_values(v: [f64; 6]) -> Phenotype {
-        Phenotype { gender: v[0], age: v[1], muscle: v[2], weight: v[3], height: v[4], proportions: v[5] }
+        Phenotype {
+            gender: v[0],
+            age: v[1],
+            muscle: v[2],
+            weight: v[3],
+            height: v[4],
+            proportions: v[5],
+        }
     }
 
     /// Every slider must be finite and in `[0, 1]` (age may go down to -1/3, a newborn).
@@ -61,7 +68,10 @@ impl Phenotype {
         for (label, v) in Self::LABELS.iter().zip(self.values()) {
             let lo = if *label == "age" { -1.0 / 3.0 } else { 0.0 };
             if !(v.is_finite() && (lo..=1.0).contains(&v)) {
-                return Err(Error::invalid(at, format!("phenotype {label} = {v}, expected a value in [{lo:.3}, 1]")));
+                return Err(Error::invalid(
+                    at,
+                    format!("phenotype {label} = {v}, expected a value in [{lo:.3}, 1]"),
+                ));
             }
         }
         Ok(())
@@ -123,7 +133,8 @@ mod tests {
     #[test]
     fn hat_weights_interpolate_between_neighbouring_anchors() {
         let age = anchors("age", 5);
-        assert_eq!(hat_weights(0.5, &age), vec![0.0, 0.0, 0.5, 0.5, 0.0]);
+        let close = |a: Vec<f64>, b: [f64; 5]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert!(close(hat_weights(0.5, &age), [0.0, 0.0, 0.5, 0.5, 0.0]));
         assert_eq!(hat_weights(-1.0, &age), vec![1.0, 0.0, 0.0, 0.0, 0.0]);
         assert_eq!(hat_weights(1.0, &age), vec![0.0, 0.0, 0.0, 0.0, 1.0]);
         let w = hat_weights(0.25, &anchors("muscle", 3));

@@ -27,7 +27,11 @@ struct Fixtures {
 }
 
 fn fixtures() -> Fixtures {
-    let text = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/forward.json")).unwrap();
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/tests/fixtures/forward.json"
+    ))
+    .unwrap();
     serde_json::from_str(&text).unwrap()
 }
 
@@ -36,7 +40,10 @@ fn model() -> BodyModel {
 }
 
 fn max_err(got: &[f64], want: &[Vec<f64>]) -> f64 {
-    got.chunks_exact(3).zip(want).map(|(g, w)| (0..3).map(|a| (g[a] - w[a]).abs()).fold(0.0, f64::max)).fold(0.0, f64::max)
+    got.chunks_exact(3)
+        .zip(want)
+        .map(|(g, w)| (0..3).map(|a| (g[a] - w[a]).abs()).fold(0.0, f64::max))
+        .fold(0.0, f64::max)
 }
 
 fn pose_of(cases: &[&Case], device: &Device) -> (motionkit_core::Tensor<2>, Pose) {
@@ -44,8 +51,13 @@ fn pose_of(cases: &[&Case], device: &Device) -> (motionkit_core::Tensor<2>, Pose
     let s = cases[0].betas.len();
     let b = cases[0].rotations.len();
     let betas = tensor_f64(cases.iter().flat_map(|c| c.betas.clone()).collect(), [n, s], device);
-    let rot = tensor_f64(cases.iter().flat_map(|c| c.rotations.iter().flatten().copied()).collect(), [n, b, 3, 3], device);
-    let trans = tensor_f64(cases.iter().flat_map(|c| c.translation.clone()).collect(), [n, 3], device);
+    let rot = tensor_f64(
+        cases.iter().flat_map(|c| c.rotations.iter().flatten().copied()).collect(),
+        [n, b, 3, 3],
+        device,
+    );
+    let trans =
+        tensor_f64(cases.iter().flat_map(|c| c.translation.clone()).collect(), [n, 3], device);
     (betas, Pose { rotations: rot, translation: trans })
 }
 
@@ -66,11 +78,17 @@ fn forward_pass_matches_the_reference_on_joints_vertices_and_keypoints() {
     for (i, c) in fx.cases.iter().enumerate() {
         let ej = max_err(&joints[i * b * 3..(i + 1) * b * 3], &c.joints);
         let eh = max_err(&heads[i * b * 3..(i + 1) * b * 3], &c.rest_heads);
-        let sampled: Vec<f64> =
-            c.vertex_indices.iter().flat_map(|&vi| verts[(i * v + vi) * 3..(i * v + vi) * 3 + 3].to_vec()).collect();
+        let sampled: Vec<f64> = c
+            .vertex_indices
+            .iter()
+            .flat_map(|&vi| verts[(i * v + vi) * 3..(i * v + vi) * 3 + 3].to_vec())
+            .collect();
         let ev = max_err(&sampled, &c.vertices);
         let ek = max_err(&kps[i * nk * 3..(i + 1) * nk * 3], &c.keypoints);
-        assert!(ej <= 1e-5 && eh <= 1e-5 && ev <= 1e-5 && ek <= 1e-5, "case {i}: joints {ej:.2e} heads {eh:.2e} vertices {ev:.2e} keypoints {ek:.2e} m");
+        assert!(
+            ej <= 1e-5 && eh <= 1e-5 && ev <= 1e-5 && ek <= 1e-5,
+            "case {i}: joints {ej:.2e} heads {eh:.2e} vertices {ev:.2e} keypoints {ek:.2e} m"
+        );
     }
 }
 
@@ -82,12 +100,22 @@ fn smpl22_rotations_expand_onto_the_rig_with_the_other_bones_at_rest() {
     let fx = fixtures();
     let case = &fx.cases[1]; // only the SMPL-22 bones rotate in case 1
     let (betas, pose) = pose_of(&[case], &device);
-    let r22 = pose.rotations.clone().select(1, motionkit_core::backend::int_tensor(m.meta.smpl22_bones.iter().map(|&i| i as i64).collect(), [22], &device));
-    let expanded = Pose { rotations: body.expand_smpl22(r22), translation: pose.translation.clone() };
+    let r22 = pose.rotations.clone().select(
+        1,
+        motionkit_core::backend::int_tensor(
+            m.meta.smpl22_bones.iter().map(|&i| i as i64).collect(),
+            [22],
+            &device,
+        ),
+    );
+    let expanded =
+        Pose { rotations: body.expand_smpl22(r22), translation: pose.translation.clone() };
     let a = to_vec_f64(body.kinematics(betas.clone(), &pose).joints);
     let e = to_vec_f64(body.kinematics(betas, &expanded).joints);
     assert!(a.iter().zip(&e).all(|(x, y)| (x - y).abs() < 1e-9));
-    let j22 = to_vec_f64(body.smpl22_joints(body.kinematics(pose_of(&[case], &device).0, &expanded).joints));
+    let j22 = to_vec_f64(
+        body.smpl22_joints(body.kinematics(pose_of(&[case], &device).0, &expanded).joints),
+    );
     let pelvis = &case.joints[m.meta.smpl22_bones[0]];
     assert!((0..3).all(|k| (j22[k] - pelvis[k]).abs() < 1e-5));
 }
@@ -98,12 +126,24 @@ fn joint_gradients_reach_shape_and_pose() {
     let m = model();
     let body = BodyTensors::new(&m, &device);
     let n = 2;
-    let betas = tensor_f64(vec![0.3; n * m.beta_count()], [n, m.beta_count()], &device).require_grad();
-    let aa = tensor_f64((0..n * m.bone_count() * 3).map(|i| 0.1 * ((i % 7) as f64 - 3.0)).collect(), [n * m.bone_count(), 3], &device).require_grad();
-    let rot = motionkit_core::rotation::axis_angle_to_matrix(aa.clone()).reshape([n, m.bone_count(), 3, 3]);
+    let betas =
+        tensor_f64(vec![0.3; n * m.beta_count()], [n, m.beta_count()], &device).require_grad();
+    let aa = tensor_f64(
+        (0..n * m.bone_count() * 3).map(|i| 0.1 * ((i % 7) as f64 - 3.0)).collect(),
+        [n * m.bone_count(), 3],
+        &device,
+    )
+    .require_grad();
+    let rot = motionkit_core::rotation::axis_angle_to_matrix(aa.clone()).reshape([
+        n,
+        m.bone_count(),
+        3,
+        3,
+    ]);
     let pose = Pose { rotations: rot, translation: tensor_f64(vec![0.0; n * 3], [n, 3], &device) };
     let k = body.kinematics(betas.clone(), &pose);
-    let loss = body.keypoints(betas.clone(), &k).powi_scalar(2).sum() + k.joints.powi_scalar(2).sum();
+    let loss =
+        body.keypoints(betas.clone(), &k).powi_scalar(2).sum() + k.joints.powi_scalar(2).sum();
     let g = loss.backward();
     let gb = to_vec_f64(betas.grad(&g).unwrap());
     let ga = to_vec_f64(aa.grad(&g).unwrap());
@@ -112,11 +152,20 @@ fn joint_gradients_reach_shape_and_pose() {
 }
 
 fn motion_of(case: &Case, m: &BodyModel) -> Motion {
-    let rotations: Vec<Mat3> = case.rotations.iter().map(|r| [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]]).collect();
+    let rotations: Vec<Mat3> = case
+        .rotations
+        .iter()
+        .map(|r| [[r[0], r[1], r[2]], [r[3], r[4], r[5]], [r[6], r[7], r[8]]])
+        .collect();
     let t = [case.translation[0], case.translation[1], case.translation[2]];
     let second: Vec<Mat3> = rotations.iter().map(|r| rot3::mul(r, &rot3::rot_z(0.2))).collect();
     assert_eq!(rotations.len(), m.bone_count());
-    Motion { betas: case.betas.clone(), fps: 30.0, translation: vec![t, rot3::add(t, [0.1, 0.0, 0.0])], rotations: vec![rotations, second] }
+    Motion {
+        betas: case.betas.clone(),
+        fps: 30.0,
+        translation: vec![t, rot3::add(t, [0.1, 0.0, 0.0])],
+        rotations: vec![rotations, second],
+    }
 }
 
 #[test]
@@ -187,7 +236,12 @@ fn broken_model_directories_name_the_file_and_array() {
     let meta = serde_json::to_string(&wrong.meta).unwrap();
     std::fs::write(dir.join(model::META_FILE), meta).unwrap();
     let err = BodyModel::load(&dir).unwrap_err().to_string();
-    assert!(err.contains("body.safetensors") && err.contains("'vertex_basis'") && err.contains("expected [15"), "{err}");
+    assert!(
+        err.contains("body.safetensors")
+            && err.contains("'vertex_basis'")
+            && err.contains("expected [15"),
+        "{err}"
+    );
     let mut w = motionkit_core::arrays::ArrayWriter::new();
     w.metadata("format", model::FORMAT).f32("vertices", &[1, 3], &[0.0; 3]);
     w.write(&dir.join(model::ARRAYS_FILE)).unwrap();

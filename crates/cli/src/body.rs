@@ -71,9 +71,13 @@ pub fn run(cmd: BodyCmd, ctx: &Ctx) -> anyhow::Result<()> {
 
 fn run_export(a: ExportArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if a.out.join(model::META_FILE).exists() && !a.force {
-        anyhow::bail!("{}: a body model is already there (pass --force to replace it)", a.out.display());
+        anyhow::bail!(
+            "{}: a body model is already there (pass --force to replace it)",
+            a.out.display()
+        );
     }
-    let cfg = ExportConfig { betas: a.betas, samples: a.samples, seed: ctx.seed, ..Default::default() };
+    let cfg =
+        ExportConfig { betas: a.betas, samples: a.samples, seed: ctx.seed, ..Default::default() };
     let m = export(&a.anny, &cfg)?;
     m.save(&a.out)?;
     let s = &m.meta.shape;
@@ -101,7 +105,12 @@ fn run_info(a: InfoArgs) -> anyhow::Result<()> {
     let m = BodyModel::load(&a.model)?;
     println!("{} ({}), {}", a.model.display(), m.meta.rig, m.meta.source);
     println!("licence: {}", m.meta.licence);
-    println!("{} vertices, {} triangles, {} skinning influences per vertex", m.vertex_count(), m.faces.len() / 3, m.influences);
+    println!(
+        "{} vertices, {} triangles, {} skinning influences per vertex",
+        m.vertex_count(),
+        m.faces.len() / 3,
+        m.influences
+    );
     println!("bones (parent):");
     for (i, name) in m.meta.bone_names.iter().enumerate() {
         let p = m.meta.bone_parents[i];
@@ -116,7 +125,12 @@ fn run_info(a: InfoArgs) -> anyhow::Result<()> {
     let s = &m.meta.shape;
     println!(
         "shape: {} betas of anny's {} exact dimensions, explained variance {:.4}% (held-out RMS {:.2} mm, max {:.2} mm); sampled {}",
-        s.betas, s.exact_dims, 100.0 * s.explained_variance, s.heldout_rms_mm, s.heldout_max_mm, s.sampling
+        s.betas,
+        s.exact_dims,
+        100.0 * s.explained_variance,
+        s.heldout_rms_mm,
+        s.heldout_max_mm,
+        s.sampling
     );
     Ok(())
 }
@@ -124,11 +138,20 @@ fn run_info(a: InfoArgs) -> anyhow::Result<()> {
 fn parse_phenotype(text: &str) -> anyhow::Result<Phenotype> {
     let mut v = Phenotype::default().values();
     for part in text.split(',').filter(|p| !p.trim().is_empty()) {
-        let (k, val) = part.split_once('=').ok_or_else(|| anyhow::anyhow!("--phenotype: '{part}', expected name=value"))?;
+        let (k, val) = part
+            .split_once('=')
+            .ok_or_else(|| anyhow::anyhow!("--phenotype: '{part}', expected name=value"))?;
         let i = Phenotype::LABELS.iter().position(|l| *l == k.trim()).ok_or_else(|| {
-            anyhow::anyhow!("--phenotype: unknown slider '{}', expected one of {}", k.trim(), Phenotype::LABELS.join(", "))
+            anyhow::anyhow!(
+                "--phenotype: unknown slider '{}', expected one of {}",
+                k.trim(),
+                Phenotype::LABELS.join(", ")
+            )
         })?;
-        v[i] = val.trim().parse().map_err(|_| anyhow::anyhow!("--phenotype: {k} = '{val}' is not a number"))?;
+        v[i] = val
+            .trim()
+            .parse()
+            .map_err(|_| anyhow::anyhow!("--phenotype: {k} = '{val}' is not a number"))?;
     }
     let p = Phenotype::from_values(v);
     p.validate("--phenotype")?;
@@ -144,7 +167,10 @@ fn run_mesh(a: MeshArgs, ctx: &Ctx) -> anyhow::Result<()> {
                 if i >= b.len() {
                     anyhow::bail!("--betas: more than the model's {} betas", m.beta_count());
                 }
-                b[i] = part.trim().parse().map_err(|_| anyhow::anyhow!("--betas: '{part}' is not a number"))?;
+                b[i] = part
+                    .trim()
+                    .parse()
+                    .map_err(|_| anyhow::anyhow!("--betas: '{part}' is not a number"))?;
             }
             b
         }
@@ -161,7 +187,8 @@ fn run_mesh(a: MeshArgs, ctx: &Ctx) -> anyhow::Result<()> {
         _ => anyhow::bail!("--out {}: expected a .obj or .ply file", a.out.display()),
     }
     let zs: Vec<f32> = v.chunks_exact(3).map(|p| p[2]).collect();
-    let height = zs.iter().cloned().fold(f32::MIN, f32::max) - zs.iter().cloned().fold(f32::MAX, f32::min);
+    let height =
+        zs.iter().cloned().fold(f32::MIN, f32::max) - zs.iter().cloned().fold(f32::MAX, f32::min);
     let shown: Vec<String> = betas.iter().map(|b| format!("{b:.2}")).collect();
     println!("wrote {} (stature {:.3} m; betas {})", a.out.display(), height, shown.join(","));
     Ok(())

@@ -4,6 +4,7 @@
 mod body;
 mod demo;
 mod doctor;
+mod humor;
 mod strive;
 mod trace;
 mod ui;
@@ -47,6 +48,9 @@ pub enum Command {
     /// The open body model (anny cmu_mb): export it from anny, inspect it, write meshes.
     #[command(subcommand)]
     Body(body::BodyCmd),
+    /// HuMoR: a motion prior over 3D human pose transitions (data, ...).
+    #[command(subcommand)]
+    Humor(humor::HumorCmd),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
@@ -80,6 +84,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Demo(a) => demo::run(a, &ctx),
         Command::Body(c) => body::run(c, &ctx),
+        Command::Humor(c) => humor::run(c, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Trace(c) => trace::run(c, &ctx),
         Command::Strive(c) => strive::run(c, &ctx),

@@ -22,9 +22,8 @@ pub type Shape<'a> = &'a [Option<usize>];
 impl ArrayFile {
     pub fn read(path: &Path) -> Result<ArrayFile> {
         let bytes = std::fs::read(path).map_err(|e| Error::io(path, "read", e))?;
-        let (_, meta) = SafeTensors::read_metadata(&bytes).map_err(|e| {
-            Error::invalid(path.display(), format!("not a safetensors file ({e})"))
-        })?;
+        let (_, meta) = SafeTensors::read_metadata(&bytes)
+            .map_err(|e| Error::invalid(path.display(), format!("not a safetensors file ({e})")))?;
         let metadata = meta.metadata().clone().unwrap_or_default();
         SafeTensors::deserialize(&bytes).map_err(|e| {
             Error::invalid(path.display(), format!("corrupt safetensors file ({e})"))
@@ -59,7 +58,8 @@ impl ArrayFile {
             return Err(self.error(name, format!("dtype {:?}, expected {dtype:?}", view.dtype())));
         }
         let got = view.shape().to_vec();
-        let fits = got.len() == shape.len() && got.iter().zip(shape).all(|(g, s)| s.is_none_or(|s| s == *g));
+        let fits = got.len() == shape.len()
+            && got.iter().zip(shape).all(|(g, s)| s.is_none_or(|s| s == *g));
         if !fits {
             let want: Vec<String> =
                 shape.iter().map(|s| s.map_or("*".to_string(), |v| v.to_string())).collect();
@@ -85,11 +85,19 @@ impl ArrayFile {
     /// An int32 array (shape, values).
     pub fn i32(&self, name: &str, shape: Shape) -> Result<(Vec<usize>, Vec<i32>)> {
         let (shape, raw) = self.raw(name, Dtype::I32, shape)?;
-        Ok((shape, raw.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect()))
+        Ok((
+            shape,
+            raw.chunks_exact(4).map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+        ))
     }
 
     /// An int32 array whose values must all lie in `0..bound`.
-    pub fn indices(&self, name: &str, shape: Shape, bound: usize) -> Result<(Vec<usize>, Vec<usize>)> {
+    pub fn indices(
+        &self,
+        name: &str,
+        shape: Shape,
+        bound: usize,
+    ) -> Result<(Vec<usize>, Vec<usize>)> {
         let (shape, v) = self.i32(name, shape)?;
         if let Some(bad) = v.iter().find(|&&x| x < 0 || x as usize >= bound) {
             return Err(self.error(name, format!("index {bad} out of range 0..{bound}")));
@@ -116,14 +124,22 @@ impl ArrayWriter {
     }
 
     pub fn f32(&mut self, name: &str, shape: &[usize], values: &[f32]) -> &mut Self {
-        assert_eq!(shape.iter().product::<usize>(), values.len(), "array '{name}': shape/value count");
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            values.len(),
+            "array '{name}': shape/value count"
+        );
         let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.entries.push((name.to_string(), Dtype::F32, shape.to_vec(), bytes));
         self
     }
 
     pub fn i32(&mut self, name: &str, shape: &[usize], values: &[i32]) -> &mut Self {
-        assert_eq!(shape.iter().product::<usize>(), values.len(), "array '{name}': shape/value count");
+        assert_eq!(
+            shape.iter().product::<usize>(),
+            values.len(),
+            "array '{name}': shape/value count"
+        );
         let bytes = values.iter().flat_map(|v| v.to_le_bytes()).collect();
         self.entries.push((name.to_string(), Dtype::I32, shape.to_vec(), bytes));
         self

@@ -177,6 +177,23 @@ impl Gmm {
             .collect()
     }
 
+    /// A mixture from its weights, means and row-major covariances (factors recomputed);
+    /// `None` when a covariance is not positive definite.
+    pub fn from_parts(
+        weights: &[f64],
+        means: &[Vec<f64>],
+        covariances: &[Vec<f64>],
+    ) -> Option<Gmm> {
+        let dim = means.first()?.len();
+        let components = weights
+            .iter()
+            .zip(means)
+            .zip(covariances)
+            .map(|((w, m), c)| Component::new(*w, m.clone(), c.clone()))
+            .collect::<Option<Vec<_>>>()?;
+        Some(Gmm { dim, components, history: vec![] })
+    }
+
     /// `log p(x)` of the rows of `x` `[N, dim]` -> `[N]`, differentiable in `x`.
     pub fn log_prob_tensor(&self, x: Tensor<2>) -> Tensor<1> {
         let [n, d] = x.dims();
@@ -247,10 +264,4 @@ fn m_step(points: &[Vec<f64>], resp: &[Vec<f64>], reg: f64) -> Result<Vec<Compon
             })
         })
         .collect()
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
 }

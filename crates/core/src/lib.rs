@@ -31,8 +31,8 @@ pub mod ode;
 pub mod optim;
 pub mod preset;
 pub mod progress;
-pub mod rotation;
 pub mod rng;
+pub mod rotation;
 pub mod train;
 
 pub use backend::{Device, Tensor};

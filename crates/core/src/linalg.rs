@@ -69,8 +69,10 @@ pub fn symmetric_eigen(a: &[f64], d: usize) -> SymmetricEigen {
     let mut v: Vec<f64> = (0..d * d).map(|k| if k / d == k % d { 1.0 } else { 0.0 }).collect();
     let total: f64 = m.iter().map(|x| x * x).sum::<f64>().max(f64::MIN_POSITIVE);
     for _sweep in 0..100 {
-        let off: f64 =
-            (0..d).flat_map(|i| (0..d).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| m[i * d + j].powi(2)).sum();
+        let off: f64 = (0..d)
+            .flat_map(|i| (0..d).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| m[i * d + j].powi(2))
+            .sum();
         if off <= 1e-28 * total {
             break;
         }
@@ -106,7 +108,8 @@ pub fn symmetric_eigen(a: &[f64], d: usize) -> SymmetricEigen {
     let mut order: Vec<usize> = (0..d).collect();
     order.sort_by(|&i, &j| m[j * d + j].total_cmp(&m[i * d + i]));
     let values = order.iter().map(|&i| m[i * d + i]).collect();
-    let vectors = order.iter().flat_map(|&i| (0..d).map(|k| v[k * d + i]).collect::<Vec<_>>()).collect();
+    let vectors =
+        order.iter().flat_map(|&i| (0..d).map(|k| v[k * d + i]).collect::<Vec<_>>()).collect();
     SymmetricEigen { values, vectors }
 }
 
@@ -140,14 +143,16 @@ mod tests {
         let mut a = vec![0.0; d * d];
         for i in 0..d {
             for j in 0..d {
-                a[i * d + j] = 1.0 / (1.0 + i as f64 + j as f64) + if i == j { i as f64 } else { 0.0 };
+                a[i * d + j] =
+                    1.0 / (1.0 + i as f64 + j as f64) + if i == j { i as f64 } else { 0.0 };
             }
         }
         let e = symmetric_eigen(&a, d);
         assert!(e.values.windows(2).all(|w| w[0] >= w[1]));
         for i in 0..d {
             for j in 0..d {
-                let r: f64 = (0..d).map(|k| e.values[k] * e.vectors[k * d + i] * e.vectors[k * d + j]).sum();
+                let r: f64 =
+                    (0..d).map(|k| e.values[k] * e.vectors[k * d + i] * e.vectors[k * d + j]).sum();
                 assert!((r - a[i * d + j]).abs() < 1e-12, "({i},{j}) {r} vs {}", a[i * d + j]);
             }
         }

@@ -35,12 +35,23 @@ pub fn axis_angle_to_matrix(r: Tensor<2>) -> Tensor<3> {
     let small = t2.clone().lower_elem(1e-8);
     let t2_safe = t2.clone().mask_fill(small.clone(), 1.0);
     let t = t2_safe.clone().sqrt();
-    let a = (t.clone().sin() / t.clone()).mask_where(small.clone(), t2.clone() * (-1.0 / 6.0) + 1.0);
+    let a =
+        (t.clone().sin() / t.clone()).mask_where(small.clone(), t2.clone() * (-1.0 / 6.0) + 1.0);
     let b = ((t.cos().neg() + 1.0) / t2_safe).mask_where(small, t2.clone() * (-1.0 / 24.0) + 0.5);
     let [x, y, z] = xyz(r.clone());
     let zero = x.zeros_like();
     let k = Tensor::cat(
-        vec![zero.clone(), z.clone().neg(), y.clone(), z, zero.clone(), x.clone().neg(), y.neg(), x, zero],
+        vec![
+            zero.clone(),
+            z.clone().neg(),
+            y.clone(),
+            z,
+            zero.clone(),
+            x.clone().neg(),
+            y.neg(),
+            x,
+            zero,
+        ],
         1,
     )
     .reshape([n, 3, 3]);
@@ -65,7 +76,7 @@ pub fn matrix_to_quaternion(m: Tensor<3>) -> Tensor<2> {
         ],
         1,
     )
-    .clamp_min(0.0)
+    .clamp_min(1e-12) // no infinite sqrt gradient at 0
     .sqrt(); // [N, 4] = 2 |q_i|
     let q2 = |i: usize| q_abs.clone().narrow(1, i, 1).powi_scalar(2);
     let candidate = |row: Vec<Tensor<2>>, i: usize| {
@@ -73,15 +84,30 @@ pub fn matrix_to_quaternion(m: Tensor<3>) -> Tensor<2> {
         Tensor::cat(row, 1) / denom
     };
     let c0 = candidate(
-        vec![q2(0), m21.clone() - m12.clone(), m02.clone() - m20.clone(), m10.clone() - m01.clone()],
+        vec![
+            q2(0),
+            m21.clone() - m12.clone(),
+            m02.clone() - m20.clone(),
+            m10.clone() - m01.clone(),
+        ],
         0,
     );
     let c1 = candidate(
-        vec![m21.clone() - m12.clone(), q2(1), m10.clone() + m01.clone(), m02.clone() + m20.clone()],
+        vec![
+            m21.clone() - m12.clone(),
+            q2(1),
+            m10.clone() + m01.clone(),
+            m02.clone() + m20.clone(),
+        ],
         1,
     );
     let c2 = candidate(
-        vec![m02.clone() - m20.clone(), m10.clone() + m01.clone(), q2(2), m12.clone() + m21.clone()],
+        vec![
+            m02.clone() - m20.clone(),
+            m10.clone() + m01.clone(),
+            q2(2),
+            m12.clone() + m21.clone(),
+        ],
         2,
     );
     let c3 = candidate(vec![m10 - m01, m20 + m02, m21 + m12, q2(3)], 3);
@@ -105,7 +131,8 @@ pub fn matrix_to_axis_angle(m: Tensor<3>) -> Tensor<2> {
     let s = s2.mask_fill(small.clone(), 1.0).sqrt();
     let angle = s.clone().atan2(w.clone()) * 2.0;
     // angle / sin(angle / 2) -> 2 / w near the identity
-    let k = (angle / s).mask_where(small, w.recip() * 2.0);
+    // (w is near 1 where that branch is taken; clamped so the other branch's gradient is finite)
+    let k = (angle / s).mask_where(small, w.clamp_min(1e-6).recip() * 2.0);
     v * k
 }
 
@@ -157,7 +184,13 @@ mod tests {
 
     fn cases() -> Vec<[f64; 3]> {
         let pi = std::f64::consts::PI;
-        vec![[0.0; 3], [1e-6, 0.0, -2e-6], [0.4, -0.3, 1.1], [pi - 1e-4, 0.0, 0.0], [0.0, -2.0, 1.5]]
+        vec![
+            [0.0; 3],
+            [1e-6, 0.0, -2e-6],
+            [0.4, -0.3, 1.1],
+            [pi - 1e-4, 0.0, 0.0],
+            [0.0, -2.0, 1.5],
+        ]
     }
 
     #[test]

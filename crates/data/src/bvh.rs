@@ -74,11 +74,16 @@ struct Tokens<'a> {
 
 impl<'a> Tokens<'a> {
     fn err(&self, msg: impl std::fmt::Display) -> Error {
-        let line = self.items.get(self.at.min(self.items.len().saturating_sub(1))).map_or(0, |t| t.0);
+        let line =
+            self.items.get(self.at.min(self.items.len().saturating_sub(1))).map_or(0, |t| t.0);
         Error::invalid(format!("{}:{line}", self.path), msg)
     }
     fn next(&mut self, what: &str) -> Result<&'a str> {
-        let t = self.items.get(self.at).map(|t| t.1).ok_or_else(|| self.err(format!("file ends where {what} was expected")))?;
+        let t = self
+            .items
+            .get(self.at)
+            .map(|t| t.1)
+            .ok_or_else(|| self.err(format!("file ends where {what} was expected")))?;
         self.at += 1;
         Ok(t)
     }
@@ -113,8 +118,11 @@ impl Bvh {
 
     /// Parse BVH text; `path` names the source in errors.
     pub fn parse(text: &str, path: &str) -> Result<Bvh> {
-        let items =
-            text.lines().enumerate().flat_map(|(i, l)| l.split_whitespace().map(move |t| (i + 1, t))).collect();
+        let items = text
+            .lines()
+            .enumerate()
+            .flat_map(|(i, l)| l.split_whitespace().map(move |t| (i + 1, t)))
+            .collect();
         let mut t = Tokens { items, at: 0, path };
         t.expect("HIERARCHY")?;
         t.expect("ROOT")?;
@@ -135,11 +143,15 @@ impl Bvh {
         let width: usize = joints.iter().map(|j: &BvhJoint| j.channels.len()).sum();
         let mut frames = Vec::with_capacity(n as usize);
         for f in 0..n as usize {
-            let row = (0..width).map(|_| t.number(&format!("frame {f} channel value"))).collect::<Result<Vec<f64>>>()?;
+            let row = (0..width)
+                .map(|_| t.number(&format!("frame {f} channel value")))
+                .collect::<Result<Vec<f64>>>()?;
             frames.push(row);
         }
         if t.at < t.items.len() {
-            return Err(t.err(format!("{} values after the {n} declared frames", t.items.len() - t.at)));
+            return Err(
+                t.err(format!("{} values after the {n} declared frames", t.items.len() - t.at))
+            );
         }
         Ok(Bvh { joints, frame_time, frames })
     }
@@ -198,7 +210,11 @@ impl Bvh {
     pub fn to_text(&self) -> String {
         let mut s = String::from("HIERARCHY\n");
         write_joint(self, 0, 0, &mut s);
-        s.push_str(&format!("MOTION\nFrames: {}\nFrame Time: {:.8}\n", self.frames.len(), self.frame_time));
+        s.push_str(&format!(
+            "MOTION\nFrames: {}\nFrame Time: {:.8}\n",
+            self.frames.len(),
+            self.frame_time
+        ));
         for row in &self.frames {
             let vals: Vec<String> = row.iter().map(|v| format!("{v:.6}")).collect();
             s.push_str(&vals.join(" "));
@@ -270,7 +286,10 @@ fn write_joint(b: &Bvh, i: usize, depth: usize, s: &mut String) {
         }
     }
     if let Some(e) = j.end_site {
-        s.push_str(&format!("{pad}  End Site\n{pad}  {{\n{pad}    OFFSET {:.6} {:.6} {:.6}\n{pad}  }}\n", e[0], e[1], e[2]));
+        s.push_str(&format!(
+            "{pad}  End Site\n{pad}  {{\n{pad}    OFFSET {:.6} {:.6} {:.6}\n{pad}  }}\n",
+            e[0], e[1], e[2]
+        ));
     }
     s.push_str(&format!("{pad}}}\n"));
 }
@@ -317,9 +336,20 @@ Frame Time: 0.0333333
     #[test]
     fn malformed_files_name_the_line_and_problem() {
         let e = |text: &str| Bvh::parse(text, "x.bvh").unwrap_err().to_string();
-        assert!(e(&CLIP.replace("Zrotation Xrotation Yrotation\n    End", "Zrotation Xrotation Qrotation\n    End")).contains("x.bvh:9"));
-        assert!(e(&CLIP.replace("Frame Time: 0.0333333", "Frame Time: 0")).contains("frame rate of 0"));
+        assert!(
+            e(&CLIP.replace(
+                "Zrotation Xrotation Yrotation\n    End",
+                "Zrotation Xrotation Qrotation\n    End"
+            ))
+            .contains("x.bvh:9")
+        );
+        assert!(
+            e(&CLIP.replace("Frame Time: 0.0333333", "Frame Time: 0")).contains("frame rate of 0")
+        );
         assert!(e(&CLIP.replace("1 2 3 90 0 0 0 0 90", "1 2 3 90 0 0 0 0")).contains("file ends"));
-        assert!(e(&CLIP.replace("1 2 3 90 0 0 0 0 90", "1 2 3 90 0 0 0 0 nan")).contains("not a finite number"));
+        assert!(
+            e(&CLIP.replace("1 2 3 90 0 0 0 0 90", "1 2 3 90 0 0 0 0 nan"))
+                .contains("not a finite number")
+        );
     }
 }

@@ -20,14 +20,24 @@ pub fn write_obj(path: &Path, vertices: &[f32], faces: &[u32]) -> Result<()> {
 
 /// Write a binary PLY of `vertices` `[V, 3]`, optional per-vertex RGB colours and optional
 /// triangles (an empty `faces` writes a point cloud).
-pub fn write_ply(path: &Path, vertices: &[f32], colors: Option<&[u8]>, faces: &[u32]) -> Result<()> {
+pub fn write_ply(
+    path: &Path,
+    vertices: &[f32],
+    colors: Option<&[u8]>,
+    faces: &[u32],
+) -> Result<()> {
     let n = vertices.len() / 3;
-    let mut header = format!("ply\nformat binary_little_endian 1.0\ncomment written by motionkit\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n");
+    let mut header = format!(
+        "ply\nformat binary_little_endian 1.0\ncomment written by motionkit\nelement vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+    );
     if colors.is_some() {
         header.push_str("property uchar red\nproperty uchar green\nproperty uchar blue\n");
     }
     if !faces.is_empty() {
-        header.push_str(&format!("element face {}\nproperty list uchar int vertex_indices\n", faces.len() / 3));
+        header.push_str(&format!(
+            "element face {}\nproperty list uchar int vertex_indices\n",
+            faces.len() / 3
+        ));
     }
     header.push_str("end_header\n");
     let mut out = header.into_bytes();

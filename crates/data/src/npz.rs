@@ -12,6 +12,8 @@ use motionkit_base::{Error, Result};
 #[derive(Clone, Debug, PartialEq)]
 pub enum NpyData {
     F64(Vec<f64>),
+    /// Written as `<f4` (read back as `F64`).
+    F32(Vec<f32>),
     I64(Vec<i64>),
     Bool(Vec<bool>),
     Str(Vec<String>),
@@ -28,6 +30,11 @@ impl Npy {
         assert_eq!(shape.iter().product::<usize>(), values.len(), "npy: shape/value count");
         Npy { shape, data: NpyData::F64(values) }
     }
+    /// An array stored as float32 (half the size; about 7 significant digits).
+    pub fn f32(shape: Vec<usize>, values: &[f64]) -> Npy {
+        assert_eq!(shape.iter().product::<usize>(), values.len(), "npy: shape/value count");
+        Npy { shape, data: NpyData::F32(values.iter().map(|v| *v as f32).collect()) }
+    }
     pub fn i64(shape: Vec<usize>, values: Vec<i64>) -> Npy {
         assert_eq!(shape.iter().product::<usize>(), values.len(), "npy: shape/value count");
         Npy { shape, data: NpyData::I64(values) }
@@ -42,6 +49,7 @@ impl Npy {
     pub fn as_f64(&self) -> Option<Vec<f64>> {
         match &self.data {
             NpyData::F64(v) => Some(v.clone()),
+            NpyData::F32(v) => Some(v.iter().map(|x| *x as f64).collect()),
             NpyData::I64(v) => Some(v.iter().map(|x| *x as f64).collect()),
             NpyData::Bool(v) => Some(v.iter().map(|x| *x as u8 as f64).collect()),
             NpyData::Str(_) => None,
@@ -60,7 +68,9 @@ fn bad(path: &Path, what: impl std::fmt::Display) -> Error {
 pub fn read_npz(path: &Path) -> Result<Npz> {
     let bytes = std::fs::read(path).map_err(|e| Error::io(path, "read", e))?;
     let mut out = Npz::new();
-    for (name, data) in zip_members(&bytes).map_err(|m| bad(path, format!("not a readable npz archive: {m}")))? {
+    for (name, data) in
+        zip_members(&bytes).map_err(|m| bad(path, format!("not a readable npz archive: {m}")))?
+    {
         let key = name.strip_suffix(".npy").unwrap_or(&name).to_string();
         let arr = parse_npy(&data).map_err(|m| bad(path, format!("array '{key}': {m}")))?;
         out.insert(key, arr);
@@ -78,6 +88,7 @@ pub fn write_npz(path: &Path, arrays: &Npz) -> Result<()> {
 fn npy_bytes(a: &Npy) -> Vec<u8> {
     let (descr, body): (String, Vec<u8>) = match &a.data {
         NpyData::F64(v) => ("<f8".into(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+        NpyData::F32(v) => ("<f4".into(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
         NpyData::I64(v) => ("<i8".into(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
         NpyData::Bool(v) => ("|b1".into(), v.iter().map(|x| *x as u8).collect()),
         NpyData::Str(v) => {
@@ -110,7 +121,11 @@ fn npy_bytes(a: &Npy) -> Vec<u8> {
 /// Value of `'key': value` in a `.npy` header dict (up to the next top-level comma).
 fn header_field<'a>(header: &'a str, key: &str) -> std::result::Result<&'a str, String> {
     let at = header.find(&format!("'{key}'")).ok_or(format!("header lacks '{key}'"))?;
-    let rest = header[at + key.len() + 2..].trim_start().strip_prefix(':').ok_or("malformed header")?.trim_start();
+    let rest = header[at + key.len() + 2..]
+        .trim_start()
+        .strip_prefix(':')
+        .ok_or("malformed header")?
+        .trim_start();
     if rest.starts_with('(') {
         let end = rest.find(')').ok_or("malformed shape")?;
         return Ok(&rest[..=end]);
@@ -146,18 +161,35 @@ fn parse_npy(b: &[u8]) -> std::result::Result<Npy, String> {
         .map(|s| s.parse::<usize>().map_err(|_| format!("bad shape {shape_text}")))
         .collect::<std::result::Result<_, _>>()?;
     if fortran && shape.len() > 1 {
-        return Err("Fortran-ordered arrays are not supported (save with np.ascontiguousarray)".into());
+        return Err(
+            "Fortran-ordered arrays are not supported (save with np.ascontiguousarray)".into()
+        );
     }
     let n: usize = shape.iter().product();
     let body = &b[start + hlen..];
     let need = |size: usize| -> std::result::Result<&[u8], String> {
-        body.get(..n * size).ok_or(format!("data truncated: {} bytes for {n} values of {size} bytes", body.len()))
+        body.get(..n * size)
+            .ok_or(format!("data truncated: {} bytes for {n} values of {size} bytes", body.len()))
     };
     let data = match descr.as_str() {
-        "<f8" => NpyData::F64(need(8)?.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect()),
-        "<f4" => NpyData::F64(need(4)?.chunks_exact(4).map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64).collect()),
-        "<i8" => NpyData::I64(need(8)?.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect()),
-        "<i4" => NpyData::I64(need(4)?.chunks_exact(4).map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64).collect()),
+        "<f8" => NpyData::F64(
+            need(8)?.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().unwrap())).collect(),
+        ),
+        "<f4" => NpyData::F64(
+            need(4)?
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes(c.try_into().unwrap()) as f64)
+                .collect(),
+        ),
+        "<i8" => NpyData::I64(
+            need(8)?.chunks_exact(8).map(|c| i64::from_le_bytes(c.try_into().unwrap())).collect(),
+        ),
+        "<i4" => NpyData::I64(
+            need(4)?
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes(c.try_into().unwrap()) as i64)
+                .collect(),
+        ),
         "|u1" => NpyData::I64(need(1)?.iter().map(|x| *x as i64).collect()),
         "|b1" => NpyData::Bool(need(1)?.iter().map(|x| *x != 0).collect()),
         d if d.starts_with("<U") => {
@@ -180,25 +212,41 @@ fn parse_npy(b: &[u8]) -> std::result::Result<Npy, String> {
             let raw = need(w)?;
             NpyData::Str(
                 raw.chunks_exact(w.max(1))
-                    .map(|s| String::from_utf8_lossy(&s[..s.iter().position(|c| *c == 0).unwrap_or(s.len())]).into_owned())
+                    .map(|s| {
+                        String::from_utf8_lossy(
+                            &s[..s.iter().position(|c| *c == 0).unwrap_or(s.len())],
+                        )
+                        .into_owned()
+                    })
                     .collect(),
             )
         }
-        d => return Err(format!("unsupported dtype '{d}' (expected <f8, <f4, <i8, <i4, |u1, |b1, <U or |S)")),
+        d => {
+            return Err(format!(
+                "unsupported dtype '{d}' (expected <f8, <f4, <i8, <i4, |u1, |b1, <U or |S)"
+            ));
+        }
     };
     Ok(Npy { shape, data })
 }
 
 fn u16_at(b: &[u8], at: usize) -> std::result::Result<usize, String> {
-    b.get(at..at + 2).map(|s| u16::from_le_bytes([s[0], s[1]]) as usize).ok_or_else(|| "truncated".to_string())
+    b.get(at..at + 2)
+        .map(|s| u16::from_le_bytes([s[0], s[1]]) as usize)
+        .ok_or_else(|| "truncated".to_string())
 }
 fn u32_at(b: &[u8], at: usize) -> std::result::Result<usize, String> {
-    b.get(at..at + 4).map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize).ok_or_else(|| "truncated".to_string())
+    b.get(at..at + 4)
+        .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
+        .ok_or_else(|| "truncated".to_string())
 }
 
 /// The members of a zip archive (name, uncompressed bytes), CRC-checked.
 fn zip_members(b: &[u8]) -> std::result::Result<Vec<(String, Vec<u8>)>, String> {
-    let eocd = (0..b.len().saturating_sub(21)).rev().find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06]).ok_or("no end of central directory")?;
+    let eocd = (0..b.len().saturating_sub(21))
+        .rev()
+        .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])
+        .ok_or("no end of central directory")?;
     let entries = u16_at(b, eocd + 10)?;
     let mut at = u32_at(b, eocd + 16)?;
     if at == 0xffff_ffff {
@@ -214,7 +262,8 @@ fn zip_members(b: &[u8]) -> std::result::Result<Vec<(String, Vec<u8>)>, String> 
         let csize = u32_at(b, at + 20)?;
         let (nlen, xlen, clen) = (u16_at(b, at + 28)?, u16_at(b, at + 30)?, u16_at(b, at + 32)?);
         let local = u32_at(b, at + 42)?;
-        let name = String::from_utf8_lossy(b.get(at + 46..at + 46 + nlen).ok_or("truncated")?).into_owned();
+        let name = String::from_utf8_lossy(b.get(at + 46..at + 46 + nlen).ok_or("truncated")?)
+            .into_owned();
         at += 46 + nlen + xlen + clen;
         if b.get(local..local + 4) != Some(&[0x50, 0x4b, 0x03, 0x04]) {
             return Err(format!("member '{name}': bad local header"));
@@ -223,7 +272,8 @@ fn zip_members(b: &[u8]) -> std::result::Result<Vec<(String, Vec<u8>)>, String> 
         let raw = b.get(data_at..data_at + csize).ok_or(format!("member '{name}' truncated"))?;
         let data = match method {
             0 => raw.to_vec(),
-            8 => miniz_oxide::inflate::decompress_to_vec(raw).map_err(|e| format!("member '{name}': bad deflate data ({e:?})"))?,
+            8 => miniz_oxide::inflate::decompress_to_vec(raw)
+                .map_err(|e| format!("member '{name}': bad deflate data ({e:?})"))?,
             m => return Err(format!("member '{name}': compression method {m} is not supported")),
         };
         if crc32fast::hash(&data) != crc {
@@ -292,12 +342,17 @@ mod tests {
         let mut a = Npz::new();
         a.insert("poses".into(), Npy::f64(vec![2, 3], vec![0.5, -1.0, 2.0, 3.0, 4.0, 1e-300]));
         a.insert("n".into(), Npy::i64(vec![], vec![7]));
+        a.insert("half".into(), Npy::f32(vec![2], &[0.25, -3.5]));
         a.insert("gender".into(), Npy { shape: vec![], data: NpyData::Str(vec!["female".into()]) });
         write_npz(&path, &a).unwrap();
-        assert_eq!(read_npz(&path).unwrap(), a);
+        let back = read_npz(&path).unwrap();
+        assert_eq!(back["half"].as_f64().unwrap(), vec![0.25, -3.5]);
+        assert_eq!(back["poses"], a["poses"]);
+        assert_eq!(back["gender"], a["gender"]);
         let mut bytes = std::fs::read(&path).unwrap();
-        let at = bytes.windows(6).position(|w| w == b"NUMPY").unwrap() + 200;
-        bytes[at.min(bytes.len() - 30)] ^= 0xff;
+        let at = bytes.windows(5).position(|w| w == b"NUMPY").unwrap() + 200;
+        let last = bytes.len() - 30;
+        bytes[at.min(last)] ^= 0xff;
         std::fs::write(&path, &bytes).unwrap();
         let err = read_npz(&path).unwrap_err().to_string();
         assert!(err.contains("a.npz"), "{err}");

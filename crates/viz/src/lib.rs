@@ -1,13 +1,15 @@
-//! motionkit-viz: pictures of 2D scenes.
+//! motionkit-viz: pictures of 2D scenes and of 3D meshes.
 //!
 //! Owns: an RGBA [`Canvas`] with a world->image view (map rasters, polygons, trajectories with
 //! alpha, circles, oriented boxes, 8x8 bitmap text), PNG output, animated GIF output of a series
-//! of canvases ([`save_gif`]) and small HTML report helpers ([`html`]).
+//! of canvases ([`save_gif`]), small HTML report helpers ([`html`]) and a z-buffered software
+//! renderer of meshes on a checkered floor ([`mesh3d`]).
 //!
 //! May depend on: motionkit-geometry (shapes, rasters), motionkit-base (error, atomic file writes
 //! only), image (PNG), gif, font8x8. Never on a method crate: methods call viz, not the reverse.
 
 pub mod canvas;
 pub mod html;
+pub mod mesh3d;
 
 pub use canvas::{Canvas, Rgb, View, palette, save_gif};

@@ -1,0 +1,499 @@
+//! `motionkit humor ...`: HuMoR's data, training and sampling.
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+use motionkit_body::BodyModel;
+use motionkit_body::model;
+use motionkit_core::preset::Preset;
+use motionkit_core::train::runner::{EmaOptions, RunOptions};
+use motionkit_humor::data::{self, DeepMimicImport, Split};
+use motionkit_humor::model::{Ablations, HumorConfig};
+
+use crate::ui::Ctx;
+
+#[derive(Subcommand, Debug)]
+pub enum HumorCmd {
+    /// Build HuMoR's motion dataset (clips at 30 fps on the body model, floor, contacts,
+    /// split by clip).
+    #[command(subcommand)]
+    Data(DataCmd),
+    /// Train the CVAE prior (or continue one with --resume).
+    Train(TrainArgs),
+    /// Sample motion from the prior, starting at a frame of a clip: per sample an NPZ of
+    /// per-frame parameters (and contact probabilities), a BVH and an animated GIF of the body
+    /// on the floor with its contacts coloured.
+    Sample(SampleArgs),
+    /// Fit the initial-state GMM (12 components, full covariance, EM from k-means) on the
+    /// train clips into a checkpoint directory (`humor train` does it when it finishes).
+    FitGmm(FitGmmArgs),
+    /// Reproduce Table 2.1 on the test clips (future prediction: best of 50 samples over 2 s
+    /// windows; diversity: APD of 50 samples over 5 s) for MVAE, HuMoR and HuMoR (Qual);
+    /// writes table21.md and table21.json into --out.
+    EvalPrior(EvalPriorArgs),
+    /// Time a training step (10-step window, every loss, forward + backward, batch 32) and a
+    /// 90-step sampling rollout at batch 1 and 50 (compare with bench/compare_humor.sh).
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    /// HuMoR dataset directory (windows and start states).
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Model size.
+    #[arg(long, default_value = "small")]
+    config: Preset,
+    /// Repetitions (median reported).
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalPriorArgs {
+    /// HuMoR checkpoint (rows humor and humor_qual).
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// MVAE checkpoint (trained with --mvae); "none" skips the row.
+    #[arg(long, default_value = DEFAULT_MVAE)]
+    mvae: PathBuf,
+    /// HuMoR dataset directory (its test clips are used).
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Samples per start state.
+    #[arg(long, default_value_t = 50)]
+    samples: usize,
+    /// Frames between prediction windows.
+    #[arg(long, default_value_t = 30)]
+    stride: usize,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+}
+
+pub const DEFAULT_MVAE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/mvae-small");
+
+#[derive(Args, Debug)]
+pub struct FitGmmArgs {
+    /// HuMoR dataset directory.
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Checkpoint directory to write init_gmm.json into.
+    #[arg(long)]
+    ckpt: PathBuf,
+}
+
+pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/humor-small");
+pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/humor-deepmimic");
+
+#[derive(Args, Debug)]
+pub struct SampleArgs {
+    /// HuMoR checkpoint directory.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// HuMoR dataset directory the start state comes from.
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Clip of the start state (a name in the dataset's clips/).
+    #[arg(long, default_value = "walk")]
+    clip: String,
+    /// Start frame within the clip.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+    /// Seconds to generate.
+    #[arg(long, default_value_t = 3.0)]
+    seconds: f64,
+    /// Number of samples.
+    #[arg(long, default_value_t = 3)]
+    samples: usize,
+    /// HuMoR-Qual: feed the body model's joints back each step.
+    #[arg(long)]
+    qual: bool,
+    /// No GIFs (NPZ and BVH only).
+    #[arg(long)]
+    no_gif: bool,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// HuMoR dataset directory (train and val clips).
+    #[arg(long)]
+    data: PathBuf,
+    /// Model size: small (CPU) or paper (reference sizes); tiny is for tests.
+    #[arg(long, default_value = "small")]
+    config: Preset,
+    /// Checkpoint directory to create (or continue with --resume).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the run in --out exactly where it stopped.
+    #[arg(long)]
+    resume: bool,
+    /// Optimizer steps in total.
+    #[arg(long, default_value_t = 6000)]
+    steps: usize,
+    /// Stop (and checkpoint) after this many minutes of this invocation.
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Windows per batch.
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    /// Adam learning rate.
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Validate and checkpoint every this many steps.
+    #[arg(long, default_value_t = 250)]
+    val_every: usize,
+    /// Exponential moving average of the weights with this decay (off when not given).
+    #[arg(long)]
+    ema: Option<f64>,
+    /// Ablation: predict the next state, not its change.
+    #[arg(long)]
+    no_delta: bool,
+    /// Ablation: no contact outputs or losses.
+    #[arg(long)]
+    no_contacts: bool,
+    /// Ablation: no body-model joint and consistency losses.
+    #[arg(long)]
+    no_body_loss: bool,
+    /// Ablation: a standard normal prior instead of the learned conditional prior.
+    #[arg(long)]
+    standard_prior: bool,
+    /// MVAE: all four ablations together.
+    #[arg(long)]
+    mvae: bool,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum DataCmd {
+    /// Retarget the DeepMimic clips of the pybullet wheel (pybullet_data/data/motions, as
+    /// tools/bodydata/setup_bodydata.sh copies them to OUT/deepmimic) onto the body model.
+    Deepmimic(DeepMimicArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct DeepMimicArgs {
+    /// Directory of humanoid3d_*.txt (and walker/*.txt).
+    #[arg(long = "from")]
+    from: PathBuf,
+    /// Output dataset directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Repeat looping clips to at least this many seconds (0 = never).
+    #[arg(long, default_value_t = 4.0)]
+    loop_seconds: f64,
+    /// Do not add mirrored copies.
+    #[arg(long)]
+    no_mirror: bool,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+    /// Replace a dataset already in --out.
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn run(cmd: HumorCmd, ctx: &Ctx) -> anyhow::Result<()> {
+    match cmd {
+        HumorCmd::Data(DataCmd::Deepmimic(a)) => run_deepmimic(a, ctx),
+        HumorCmd::Train(a) => run_train(a, ctx),
+        HumorCmd::Sample(a) => run_sample(a, ctx),
+        HumorCmd::FitGmm(a) => fit_gmm(&a.data, &a.ckpt, ctx),
+        HumorCmd::EvalPrior(a) => eval_prior(a, ctx),
+        HumorCmd::Bench(a) => bench(a, ctx),
+    }
+}
+
+fn run_deepmimic(a: DeepMimicArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if a.out.join("dataset.json").exists() && !a.force {
+        anyhow::bail!(
+            "{}: a dataset is already there (pass --force to replace it)",
+            a.out.display()
+        );
+    }
+    let body = BodyModel::load(&a.body)?;
+    let opts = DeepMimicImport { loop_seconds: a.loop_seconds, mirror: !a.no_mirror };
+    let index = data::import_deepmimic(&a.from, &a.out, &opts, &body, &ctx.device)?;
+    for split in [Split::Train, Split::Val, Split::Test] {
+        let names: Vec<&str> = index
+            .clips
+            .iter()
+            .filter(|c| c.split == split && !c.mirrored)
+            .map(|c| c.name.as_str())
+            .collect();
+        println!(
+            "{split:?}: {:.1} s in {} clips ({})",
+            index.seconds(Some(split)),
+            index.clips.iter().filter(|c| c.split == split).count(),
+            names.join(", ")
+        );
+    }
+    println!(
+        "wrote {} ({:.1} s of motion at {} fps)",
+        a.out.display(),
+        index.seconds(None),
+        index.fps
+    );
+    Ok(())
+}
+
+fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let mut cfg = HumorConfig::preset(a.config);
+    cfg.ablations = if a.mvae {
+        Ablations::MVAE
+    } else {
+        Ablations {
+            no_delta: a.no_delta,
+            no_contacts: a.no_contacts,
+            no_body_loss: a.no_body_loss,
+            standard_prior: a.standard_prior,
+        }
+    };
+    if let Some(d) = a.ema {
+        anyhow::ensure!((0.0..1.0).contains(&d), "--ema: expected a decay in [0, 1), got {d}");
+    }
+    let opts = RunOptions {
+        steps: a.steps,
+        batch: a.batch,
+        lr: a.lr,
+        clip_norm: Some(5.0),
+        seed: ctx.seed,
+        val_every: a.val_every,
+        ckpt_every: a.val_every,
+        ema: a.ema.map(|decay| EmaOptions { decay, start: 500, every: 1 }),
+        max_seconds: a.minutes.map(|m| m * 60.0).unwrap_or(0.0),
+    };
+    let r = motionkit_humor::train::train(
+        &a.data,
+        &a.body,
+        cfg,
+        opts,
+        &a.out,
+        a.resume,
+        &ctx.device,
+        &mut ctx.progress(),
+    )?;
+    let last = r.state.history.last().map(|h| {
+        let v = |name: &str| h.get(name).unwrap_or(f64::NAN);
+        format!(
+            "; val loss {:.4} (recon {:.4}, kl {:.3}, body {:.4}, contact accuracy {:.3})",
+            v("val_loss"),
+            v("val_recon"),
+            v("val_kl"),
+            v("val_body"),
+            v("val_contact_acc")
+        )
+    });
+    println!(
+        "trained {} steps ({:.1} windows/s) into {}{}",
+        r.state.step,
+        r.items_per_second,
+        a.out.display(),
+        last.unwrap_or_default()
+    );
+    if r.state.step >= r.state.options.steps {
+        fit_gmm(&a.data, &a.out, ctx)?;
+    }
+    Ok(())
+}
+
+fn fit_gmm(data_dir: &std::path::Path, ckpt: &std::path::Path, ctx: &Ctx) -> anyhow::Result<()> {
+    let index = data::DatasetIndex::read(data_dir)?;
+    let clips = index.load(data_dir, Split::Train)?;
+    let gmm = motionkit_humor::init_gmm::fit(
+        &clips,
+        &motionkit_humor::init_gmm::reference_config(ctx.seed),
+        &ctx.device,
+    )?;
+    motionkit_humor::init_gmm::save(&gmm, ckpt)?;
+    println!(
+        "initial-state GMM: {} components over {} train frames, {} EM iterations, mean log-likelihood {:.2}; wrote {}",
+        gmm.components.len(),
+        clips.iter().map(|c| c.frames()).sum::<usize>(),
+        gmm.history.len(),
+        gmm.history.last().copied().unwrap_or(f64::NAN),
+        ckpt.join(motionkit_humor::init_gmm::FILE).display()
+    );
+    Ok(())
+}
+
+fn run_sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_core::backend::{tensor_f64, to_vec_f64};
+    use motionkit_humor::data::{Clip, clip_path};
+    use motionkit_humor::sample::{Feedback, rollout, to_motion};
+    anyhow::ensure!(a.samples > 0, "--samples: expected at least 1");
+    anyhow::ensure!(
+        a.seconds > 0.0 && a.seconds.is_finite(),
+        "--seconds: expected a positive number, got {}",
+        a.seconds
+    );
+    let (humor, _) = motionkit_humor::train::load_model(&a.ckpt, &ctx.device)?;
+    let body = BodyModel::load(&a.body)?;
+    let tensors = motionkit_body::BodyTensors::new(&body, &ctx.device);
+    let path = clip_path(&a.data, &a.clip);
+    if !path.exists() {
+        let names = data::DatasetIndex::read(&a.data)
+            .map(|i| i.clips.iter().map(|c| c.name.clone()).collect::<Vec<_>>().join(", "))
+            .unwrap_or_default();
+        anyhow::bail!("--clip {}: no such clip in {} (clips: {names})", a.clip, a.data.display());
+    }
+    let clip = Clip::read(&path)?;
+    anyhow::ensure!(
+        a.frame < clip.frames(),
+        "--frame {}: the clip has {} frames",
+        a.frame,
+        clip.frames()
+    );
+    let steps = (a.seconds * data::clip::FPS).round() as usize;
+    let n = a.samples;
+    let start =
+        motionkit_humor::state::clip_states(&clip, a.frame, 1, &ctx.device).repeat_dim(0, n);
+    let betas = tensor_f64(
+        clip.betas.iter().cycle().take(n * clip.betas.len()).copied().collect(),
+        [n, clip.betas.len()],
+        &ctx.device,
+    );
+    let feedback = if a.qual { Feedback::BodyModel } else { Feedback::Decoded };
+    let mut rng = motionkit_core::rng::Rng::for_item(ctx.seed, &format!("{}:{}", a.clip, a.frame));
+    let mut bar = ctx.progress();
+    use motionkit_core::progress::Progress;
+    bar.start("sample", n as u64);
+    let r = rollout(&humor, &tensors, start, betas, steps, feedback, &mut rng);
+    for i in 0..n {
+        let motion = to_motion(&r, i, &clip.betas, &body, data::clip::FPS);
+        let contacts: Vec<[f64; 9]> = r
+            .contacts
+            .iter()
+            .map(|c| {
+                let v = to_vec_f64(c.clone().narrow(0, i, 1));
+                std::array::from_fn(|k| v[k])
+            })
+            .collect();
+        let mut with_start = vec![[0.0; 9]];
+        with_start.extend(contacts.iter().copied());
+        let stem = a.out.join(format!("sample_{i:02}"));
+        let mut npz = motionkit_body::io::params_npz(&body, &motion)?;
+        if !contacts.is_empty() {
+            let flat: Vec<f64> = with_start.iter().flatten().copied().collect();
+            npz.insert(
+                "contact_probabilities".into(),
+                motionkit_data::npz::Npy::f64(vec![with_start.len(), 9], flat),
+            );
+        }
+        motionkit_data::npz::write_npz(&stem.with_extension("npz"), &npz)?;
+        motionkit_body::io::to_bvh(&body, &motion)?.write(&stem.with_extension("bvh"))?;
+        if !a.no_gif {
+            let c = (!contacts.is_empty()).then_some(with_start.as_slice());
+            motionkit_humor::render::write_gif(
+                &stem.with_extension("gif"),
+                &body,
+                &tensors,
+                &motion,
+                c,
+                &ctx.device,
+            )?;
+        }
+        bar.inc(1);
+    }
+    bar.finish();
+    println!(
+        "wrote {n} samples of {:.1} s from {} frame {} into {}",
+        a.seconds,
+        a.clip,
+        a.frame,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn eval_prior(a: EvalPriorArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::eval::{EvalConfig, Method, evaluate, markdown, write_table};
+    anyhow::ensure!(a.samples >= 2, "--samples: expected at least 2 (APD needs pairs)");
+    let index = data::DatasetIndex::read(&a.data)?;
+    let clips = index.load(&a.data, Split::Test)?;
+    anyhow::ensure!(!clips.is_empty(), "{}: the test split has no clips", a.data.display());
+    let body = BodyModel::load(&a.body)?;
+    let tensors = motionkit_body::BodyTensors::new(&body, &ctx.device);
+    let cfg = EvalConfig {
+        samples: a.samples,
+        stride: a.stride.max(1),
+        seed: ctx.seed,
+        ..Default::default()
+    };
+    let mut jobs: Vec<(Method, PathBuf)> = Vec::new();
+    if a.mvae.as_os_str() != "none" {
+        jobs.push((Method::Mvae, a.mvae.clone()));
+    }
+    jobs.push((Method::Humor, a.ckpt.clone()));
+    jobs.push((Method::HumorQual, a.ckpt.clone()));
+    let mut bar = ctx.progress();
+    use motionkit_core::progress::Progress;
+    bar.start("eval", jobs.len() as u64);
+    let mut rows = Vec::new();
+    let mut notes = Vec::new();
+    for (method, ckpt) in &jobs {
+        let (model, cfg_model) = motionkit_humor::train::load_model(ckpt, &ctx.device)?;
+        // the last training record names the step the checkpoint was written at
+        let steps = std::fs::read_to_string(ckpt.join("loss.csv")).ok().and_then(|t| {
+            t.lines().last().and_then(|l| l.split(',').next()).and_then(|s| s.parse::<u64>().ok())
+        });
+        notes.push(format!(
+            "{}: {} ({:?} preset, latent {}, {} steps)",
+            method.label(),
+            ckpt.file_name()
+                .map_or_else(|| ckpt.display().to_string(), |n| n.to_string_lossy().into_owned()),
+            cfg_model.preset,
+            cfg_model.latent,
+            steps.map_or("?".to_string(), |s| s.to_string())
+        ));
+        rows.push(evaluate(&model, *method, &tensors, &clips, &cfg, &ctx.device)?);
+        bar.inc(1);
+    }
+    bar.finish();
+    let note = format!(
+        "Data: the {} test clips of {} ({:.1} s at 30 fps: {}; DeepMimic motions retargeted onto the anny body, never seen in training). The thesis used 2 s windows of AMASS (about 40 h; its test sets Transitions and HumanEva) and SMPL; its numbers are beside ours, not comparable one to one. {} samples per start, prediction windows every {} frames, seed {}.\n\nModels: {}.",
+        clips.len(),
+        a.data
+            .file_name()
+            .map_or_else(|| a.data.display().to_string(), |n| n.to_string_lossy().into_owned()),
+        index.seconds(Some(Split::Test)),
+        clips.iter().map(|c| c.name.as_str()).collect::<Vec<_>>().join(", "),
+        cfg.samples,
+        cfg.stride,
+        cfg.seed,
+        notes.join("; ")
+    );
+    write_table(&a.out, &rows, &note)?;
+    print!("{}", markdown(&rows, &note));
+    Ok(())
+}
+
+fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::bench::{rollout_ms, train_step_ms};
+    let index = data::DatasetIndex::read(&a.data)?;
+    let clips = index.load(&a.data, Split::Train)?;
+    let body = BodyModel::load(&a.body)?;
+    let cfg = HumorConfig::preset(a.config);
+    let threads = motionkit_core::backend::threads();
+    let ms = train_step_ms(&cfg, &body, &clips, 32, a.reps, &ctx.device)?;
+    println!("bench humor_train_b32_w10_fwd_bwd      median_ms={ms:>9.3}  ({threads} threads)");
+    for batch in [1, 50] {
+        let ms = rollout_ms(&cfg, &body, &clips[0], batch, 90, a.reps, &ctx.device)?;
+        println!("bench humor_rollout_90_b{batch:<2}             median_ms={ms:>9.3}");
+    }
+    Ok(())
+}
