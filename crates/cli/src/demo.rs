@@ -35,6 +35,9 @@ pub struct DemoArgs {
     /// Skip the STRIVE part.
     #[arg(long)]
     no_strive: bool,
+    /// Skip the HuMoR part.
+    #[arg(long)]
+    no_humor: bool,
 }
 
 pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -44,6 +47,15 @@ pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     if !a.no_strive {
         strive_demo(&a, ctx)?;
+    }
+    if !a.no_humor {
+        let t = Instant::now();
+        crate::humor::demo(&a.out.join("humor"), ctx)?;
+        println!(
+            "humor: 3 s of motion sampled from the held-out clip dance_b in {:.1} s -> {}",
+            t.elapsed().as_secs_f64(),
+            a.out.join("humor/sample_00.gif").display()
+        );
     }
     println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
     Ok(())

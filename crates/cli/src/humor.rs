@@ -497,3 +497,21 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// The demo's part: one 3 s sample of the shipped prior from the first frame of a held-out clip.
+pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<()> {
+    let a = SampleArgs {
+        ckpt: PathBuf::from(DEFAULT_CKPT),
+        data: PathBuf::from(DEFAULT_DATA),
+        clip: "dance_b".to_string(),
+        frame: 0,
+        seconds: 3.0,
+        samples: 1,
+        qual: false,
+        no_gif: false,
+        out: out.to_path_buf(),
+        body: model::default_dir(),
+    };
+    run_sample(a, ctx)
+        .map_err(|e| anyhow::anyhow!("{e} (the shipped prior lives in models/humor-small)"))
+}

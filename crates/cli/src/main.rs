@@ -43,7 +43,9 @@ pub struct Cli {
 pub enum Command {
     /// Sample guided pedestrian crowds on a fresh ORCA scene with the shipped TRACE model
     /// (unguided.png, guided.png, rollout.gif), then attack the rule-based planner on sample
-    /// traffic scenes with the shipped STRIVE model (strive/*.png, *.json); all in out/demo.
+    /// traffic scenes with the shipped STRIVE model (strive/*.png, *.json), and samples 3 s of
+    /// human motion from a held-out start with the shipped HuMoR prior (humor/sample_00.gif,
+    /// .bvh, .npz); all in out/demo.
     Demo(demo::DemoArgs),
     /// The open body model (anny cmu_mb): export it from anny, inspect it, write meshes.
     #[command(subcommand)]
