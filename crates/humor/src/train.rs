@@ -57,28 +57,22 @@ impl Windows {
     fn batch(&self, picks: &[usize], device: &Device) -> WindowBatch {
         let n = picks.len();
         let s = self.betas[0].len();
-        let frame = |k: usize, f: &dyn Fn(usize, usize) -> Vec<f64>, width: usize| {
-            tensor_f64(
-                picks
-                    .iter()
-                    .flat_map(|&p| {
-                        let (c, st) = self.starts[p];
-                        f(c, st + k)
-                    })
-                    .collect(),
-                [n, width],
-                device,
-            )
-        };
+        let at = |k: usize| picks.iter().map(move |&p| (self.starts[p].0, self.starts[p].1 + k));
         WindowBatch {
             states: (0..self.len)
-                .map(|k| frame(k, &|c, f| self.states[c][f].clone(), STATE))
+                .map(|k| {
+                    let v = at(k).flat_map(|(c, f)| self.states[c][f].iter().copied()).collect();
+                    tensor_f64(v, [n, STATE], device)
+                })
                 .collect(),
             contacts: (0..self.len)
-                .map(|k| frame(k, &|c, f| self.contacts[c][f].to_vec(), 9))
+                .map(|k| {
+                    let v = at(k).flat_map(|(c, f)| self.contacts[c][f].iter().copied()).collect();
+                    tensor_f64(v, [n, 9], device)
+                })
                 .collect(),
             betas: tensor_f64(
-                picks.iter().flat_map(|&p| self.betas[self.starts[p].0].clone()).collect(),
+                picks.iter().flat_map(|&p| self.betas[self.starts[p].0].iter().copied()).collect(),
                 [n, s],
                 device,
             ),

@@ -263,27 +263,23 @@ fn tiny_prior_trains_and_samples_finite_motion() {
         diversity_seconds: 1.0,
         ..Default::default()
     };
-    let row = motionkit_humor::eval::evaluate(
-        &model,
-        motionkit_humor::eval::Method::Humor,
-        &bt,
-        std::slice::from_ref(&clip),
-        &cfg,
-        &device,
-    )
-    .unwrap();
+    let evaluate = || {
+        let clips = std::slice::from_ref(&clip);
+        motionkit_humor::eval::evaluate(
+            &model,
+            motionkit_humor::eval::Method::Humor,
+            &bt,
+            clips,
+            &cfg,
+            &device,
+        )
+        .unwrap()
+    };
+    let row = evaluate();
     assert!(
         row.ade_cm.is_finite() && row.fde_cm > 0.0 && row.apd_cm > 0.0 && row.contact.is_some()
     );
-    let again = motionkit_humor::eval::evaluate(
-        &model,
-        motionkit_humor::eval::Method::Humor,
-        &bt,
-        std::slice::from_ref(&clip),
-        &cfg,
-        &device,
-    )
-    .unwrap();
+    let again = evaluate();
     assert_eq!(row, again);
     std::fs::remove_dir_all(&out).unwrap();
 }
