@@ -7,6 +7,8 @@ use motionkit_body::BodyModel;
 use motionkit_body::model;
 use motionkit_core::preset::Preset;
 use motionkit_core::train::runner::{EmaOptions, RunOptions};
+use motionkit_humor::data::amass::AmassImport;
+use motionkit_humor::data::bvh::{BvhImport, UpAxis, read_joint_map};
 use motionkit_humor::data::{self, DeepMimicImport, Split};
 use motionkit_humor::model::{Ablations, HumorConfig};
 
@@ -183,6 +185,100 @@ pub enum DataCmd {
     /// Retarget the DeepMimic clips of the pybullet wheel (pybullet_data/data/motions, as
     /// tools/bodydata/setup_bodydata.sh copies them to OUT/deepmimic) onto the body model.
     Deepmimic(DeepMimicArgs),
+    /// Retarget BVH files (CMU as converted by cgspeed, Mixamo, most DCC exports) onto the
+    /// body model and add them to a dataset (created if absent).
+    Bvh(BvhArgs),
+    /// Retarget AMASS-style NPZ files (poses, trans, mocap_framerate; SMPL, SMPL-H or SMPL-X
+    /// layout, the first 22 joints read) onto the body model and add them to a dataset.
+    Amass(AmassArgs),
+}
+
+/// Options shared by the file importers.
+#[derive(Args, Debug)]
+pub struct ImportArgs {
+    /// Output dataset directory (an existing dataset there is added to).
+    #[arg(long)]
+    out: PathBuf,
+    /// Split of the imported clips: by a hash of the file name (10 % test, 10 % val), or all
+    /// into one.
+    #[arg(long, value_enum, default_value_t = SplitArg::ByName)]
+    split: SplitArg,
+    /// Do not add mirrored copies.
+    #[arg(long)]
+    no_mirror: bool,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SplitArg {
+    ByName,
+    Train,
+    Val,
+    Test,
+}
+
+impl SplitArg {
+    fn choice(self) -> data::SplitChoice {
+        match self {
+            SplitArg::ByName => data::SplitChoice::ByName,
+            SplitArg::Train => data::SplitChoice::Fixed(Split::Train),
+            SplitArg::Val => data::SplitChoice::Fixed(Split::Val),
+            SplitArg::Test => data::SplitChoice::Fixed(Split::Test),
+        }
+    }
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum UpArg {
+    Y,
+    Z,
+}
+
+impl UpArg {
+    fn axis(self) -> UpAxis {
+        match self {
+            UpArg::Y => UpAxis::Y,
+            UpArg::Z => UpAxis::Z,
+        }
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct BvhArgs {
+    /// BVH files (one clip each, named after the file).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    #[command(flatten)]
+    import: ImportArgs,
+    /// The files' up axis.
+    #[arg(long, value_enum, default_value_t = UpArg::Y)]
+    up: UpArg,
+    /// TOML joint map for names the matcher does not know: lines `LeftUpLeg = "l_thigh"`
+    /// (cmu_mb bone = BVH joint).
+    #[arg(long)]
+    joint_map: Option<PathBuf>,
+    /// Metres per BVH unit (e.g. 0.01 for centimetres). Given, the body's shape is fitted to
+    /// the file's limb lengths; otherwise the mean body is used and the root is scaled by the
+    /// ratio of leg lengths.
+    #[arg(long)]
+    metres_per_unit: Option<f64>,
+}
+
+#[derive(Args, Debug)]
+pub struct AmassArgs {
+    /// AMASS-style NPZ files (one clip each, named after the file).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    #[command(flatten)]
+    import: ImportArgs,
+    /// The world's up axis (AMASS: z).
+    #[arg(long, value_enum, default_value_t = UpArg::Z)]
+    up: UpArg,
+    /// Multiplies `trans` (1 keeps SMPL's metres).
+    #[arg(long, default_value_t = 1.0)]
+    root_scale: f64,
 }
 
 #[derive(Args, Debug)]
@@ -202,7 +298,8 @@ pub struct DeepMimicArgs {
     /// Body model directory.
     #[arg(long, default_value_os_t = model::default_dir())]
     body: PathBuf,
-    /// Replace a dataset already in --out.
+    /// Start a new dataset in --out, dropping the index already there (without it the clips
+    /// are added to an existing dataset).
     #[arg(long)]
     force: bool,
 }
@@ -210,6 +307,8 @@ pub struct DeepMimicArgs {
 pub fn run(cmd: HumorCmd, ctx: &Ctx) -> anyhow::Result<()> {
     match cmd {
         HumorCmd::Data(DataCmd::Deepmimic(a)) => run_deepmimic(a, ctx),
+        HumorCmd::Data(DataCmd::Bvh(a)) => run_bvh(a, ctx),
+        HumorCmd::Data(DataCmd::Amass(a)) => run_amass(a, ctx),
         HumorCmd::Train(a) => run_train(a, ctx),
         HumorCmd::Sample(a) => run_sample(a, ctx),
         HumorCmd::FitGmm(a) => fit_gmm(&a.data, &a.ckpt, ctx),
@@ -219,15 +318,58 @@ pub fn run(cmd: HumorCmd, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 fn run_deepmimic(a: DeepMimicArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    if a.out.join("dataset.json").exists() && !a.force {
-        anyhow::bail!(
-            "{}: a dataset is already there (pass --force to replace it)",
-            a.out.display()
-        );
+    let index_path = a.out.join("dataset.json");
+    if index_path.exists() && a.force {
+        std::fs::remove_file(&index_path)
+            .map_err(|e| anyhow::anyhow!("{}: could not remove: {e}", index_path.display()))?;
     }
     let body = BodyModel::load(&a.body)?;
     let opts = DeepMimicImport { loop_seconds: a.loop_seconds, mirror: !a.no_mirror };
     let index = data::import_deepmimic(&a.from, &a.out, &opts, &body, &ctx.device)?;
+    print_dataset(&a.out, &index);
+    Ok(())
+}
+
+fn run_bvh(a: BvhArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let body = BodyModel::load(&a.import.body)?;
+    let opts = BvhImport {
+        up: a.up.axis(),
+        joint_map: match &a.joint_map {
+            Some(p) => read_joint_map(p)?,
+            None => Default::default(),
+        },
+        metres_per_unit: a.metres_per_unit,
+    };
+    let index = data::import_bvh_files(
+        &a.files,
+        &a.import.out,
+        &opts,
+        a.import.split.choice(),
+        !a.import.no_mirror,
+        &body,
+        &ctx.device,
+    )?;
+    print_dataset(&a.import.out, &index);
+    Ok(())
+}
+
+fn run_amass(a: AmassArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let body = BodyModel::load(&a.import.body)?;
+    let opts = AmassImport { world_up: a.up.axis(), root_scale: a.root_scale };
+    let index = data::import_amass_files(
+        &a.files,
+        &a.import.out,
+        &opts,
+        a.import.split.choice(),
+        !a.import.no_mirror,
+        &body,
+        &ctx.device,
+    )?;
+    print_dataset(&a.import.out, &index);
+    Ok(())
+}
+
+fn print_dataset(out: &std::path::Path, index: &data::DatasetIndex) {
     for split in [Split::Train, Split::Val, Split::Test] {
         let names: Vec<&str> = index
             .clips
@@ -244,11 +386,10 @@ fn run_deepmimic(a: DeepMimicArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     println!(
         "wrote {} ({:.1} s of motion at {} fps)",
-        a.out.display(),
+        out.display(),
         index.seconds(None),
         index.fps
     );
-    Ok(())
 }
 
 fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {

@@ -297,6 +297,40 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     let _ = std::fs::remove_dir_all(out_dir);
 }
 
+#[test]
+fn humor_importers_fail_clearly_on_bad_files() {
+    let dir = tmp("humor-import");
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = dir.join("set").display().to_string();
+    // a BVH that is not one names the file and line
+    let bad = dir.join("bad.bvh");
+    std::fs::write(&bad, "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0\n").unwrap();
+    let (c, _, err) = run(&["humor", "data", "bvh", bad.to_str().unwrap(), "--out", &out]);
+    assert_eq!(c, 1, "{err}");
+    one_line_error(&err);
+    assert!(err.contains("bad.bvh"), "{err}");
+    // a skeleton without legs says which bones it lacks
+    let legless = dir.join("legless.bvh");
+    std::fs::write(
+        &legless,
+        "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n End Site\n {\n OFFSET 0 1 0\n }\n}\nMOTION\nFrames: 1\nFrame Time: 0.0333333\n0 0 0 0 0 0\n",
+    )
+    .unwrap();
+    let (c, _, err) = run(&["humor", "data", "bvh", legless.to_str().unwrap(), "--out", &out]);
+    assert_eq!(c, 1, "{err}");
+    one_line_error(&err);
+    assert!(err.contains("legless.bvh") && err.contains("LeftUpLeg"), "{err}");
+    // an NPZ that is not an archive
+    let npz = dir.join("walk.npz");
+    std::fs::write(&npz, "not a zip").unwrap();
+    let (c, _, err) = run(&["humor", "data", "amass", npz.to_str().unwrap(), "--out", &out]);
+    assert_eq!(c, 1, "{err}");
+    one_line_error(&err);
+    assert!(err.contains("walk.npz"), "{err}");
+    assert!(!dir.join("set").join("dataset.json").exists(), "nothing written");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.
 fn ended(pid: u32) -> bool {
     (0..200).any(|_| {

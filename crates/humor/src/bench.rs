@@ -32,7 +32,7 @@ pub fn train_step_ms(
     let ad = device.clone().autodiff();
     let model = with_seed(&ad, 0, || cfg.init(&ad));
     let tensors = BodyTensors::new(body, &ad);
-    let windows = Windows::new(clips, cfg.window + 1);
+    let windows = Windows::new(clips, cfg.window + 1)?;
     let picks: Vec<usize> = (0..batch).map(|i| i * windows.count() / batch).collect();
     let mut times = Vec::new();
     for r in 0..reps + 1 {

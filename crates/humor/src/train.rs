@@ -33,8 +33,17 @@ pub struct Windows {
 }
 
 impl Windows {
-    /// Windows of `len` frames of `clips` (clips shorter than `len` are skipped).
-    pub fn new(clips: &[Clip], len: usize) -> Windows {
+    /// Windows of `len` frames of `clips`; a clip shorter than `len` is an error naming it.
+    pub fn new(clips: &[Clip], len: usize) -> Result<Windows> {
+        if let Some(short) = clips.iter().find(|c| c.frames() < len) {
+            return Err(Error::invalid(
+                format!("clip '{}'", short.name),
+                format!(
+                    "{} frames, shorter than the {len} frames of a training window (remove it from dataset.json or train with a smaller window)",
+                    short.frames()
+                ),
+            ));
+        }
         let mut w =
             Windows { states: vec![], contacts: vec![], betas: vec![], starts: vec![], len };
         for (c, clip) in clips.iter().enumerate() {
@@ -45,7 +54,7 @@ impl Windows {
                 w.starts.push((c, s));
             }
         }
-        w
+        Ok(w)
     }
 
     pub fn count(&self) -> usize {
@@ -367,8 +376,9 @@ pub fn train(
     let opts = run.options().clone();
     let index = DatasetIndex::read(data)?;
     let window = cfg.window + 1;
-    let train = Windows::new(&index.load(data, Split::Train)?, window);
-    let validation = Windows::new(&index.load(data, Split::Val)?, window);
+    let in_dataset = |e: Error| Error::invalid(data.display(), e);
+    let train = Windows::new(&index.load(data, Split::Train)?, window).map_err(in_dataset)?;
+    let validation = Windows::new(&index.load(data, Split::Val)?, window).map_err(in_dataset)?;
     if train.count() == 0 {
         return Err(Error::invalid(
             data.display(),

@@ -115,6 +115,22 @@ impl Clip {
         Ok(clip)
     }
 
+    /// The clip turned by `angle` radians about the vertical through the world origin (the
+    /// rotation a heading augmentation would apply).
+    pub fn turned(&self, angle: f64) -> Clip {
+        let r = rot3::rot_z(angle);
+        Clip {
+            trans: self.trans.iter().map(|p| rot3::apply(&r, *p)).collect(),
+            root_orient: self.root_orient.iter().map(|m| rot3::mul(&r, m)).collect(),
+            joints: self
+                .joints
+                .iter()
+                .map(|f| f.iter().map(|p| rot3::apply(&r, *p)).collect())
+                .collect(),
+            ..self.clone()
+        }
+    }
+
     /// The clip as an NPZ archive (float32 arrays).
     pub fn to_npz(&self) -> Npz {
         let t = self.frames();

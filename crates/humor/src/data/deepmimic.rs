@@ -13,6 +13,7 @@ use motionkit_body::io::Motion;
 use motionkit_geometry::rot3::{self, Mat3, V3};
 use serde::Deserialize;
 
+use super::retarget::{Aim, BoneSource, LimbTargets, Retargeting, SourceFrame};
 use crate::{Error, Result};
 
 /// The humanoid's links: name, parent, offset from the parent (URDF origins x 0.25, metres),
@@ -222,29 +223,22 @@ impl DeepMimicClip {
 /// DeepMimic world (Y up, +X forward, +Z right) -> anny (Z up, -Y forward, +X left).
 pub const TO_ANNY: Mat3 = [[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]];
 
-/// How each cmu_mb bone gets its world rotation from the DeepMimic humanoid.
-enum Source {
-    /// The root.
-    Root,
-    /// A link's rotation, corrected so that the bone points at `child` like the link's segment.
-    Segment { link: usize, child: &'static str, direction: V3 },
-    /// The root times a fraction of the chest rotation (DeepMimic has one chest joint).
-    Spine(f64),
-    /// The parent's world rotation (bones DeepMimic lacks: hips joints, collars, toes, hands).
-    Parent,
-}
-
-fn source(bone: &str) -> Source {
-    let seg = |l: &str, child: &'static str, direction: V3| Source::Segment {
-        link: link(l),
-        child,
-        direction,
+/// How each cmu_mb bone gets its world rotation from the DeepMimic humanoid: a link, aimed
+/// at `child` along the link's segment; the chest spread over the spine; or the parent's.
+fn source(model: &BodyModel, bone: &str) -> BoneSource {
+    let seg = |l: &str, child: &str, direction: V3| BoneSource::Joint {
+        joint: link(l),
+        aim: Some(Aim {
+            anny_child: model.bone(child).expect("cmu_mb bone"),
+            source_direction: direction,
+        }),
     };
+    let spine = |fraction| BoneSource::Blend { from: link("root"), to: link("chest"), fraction };
     let down_leg = LINKS[link("left_knee")].2;
     let down_shin = LINKS[link("left_ankle")].2;
     let down_arm = LINKS[link("left_elbow")].2;
     match bone {
-        "Hips" => Source::Root,
+        "Hips" => BoneSource::Joint { joint: link("root"), aim: None },
         "LeftUpLeg" => seg("left_hip", "LeftLeg", down_leg),
         "LeftLeg" => seg("left_knee", "LeftFoot", down_shin),
         "LeftFoot" => seg("left_ankle", "LeftToeBase", TOE_TIP),
@@ -256,66 +250,32 @@ fn source(bone: &str) -> Source {
         "RightArm" => seg("right_shoulder", "RightForeArm", down_arm),
         "RightForeArm" => seg("right_elbow", "RightHand", WRIST),
         "Neck" => seg("neck", "Head", [0.0, 0.175, 0.0]),
-        "LowerBack" => Source::Spine(1.0 / 3.0),
-        "Spine" => Source::Spine(2.0 / 3.0),
-        "Spine1" => Source::Spine(1.0),
-        _ => Source::Parent,
+        "LowerBack" => spine(1.0 / 3.0),
+        "Spine" => spine(2.0 / 3.0),
+        "Spine1" => spine(1.0),
+        // hips joints, collars, toes, hands: DeepMimic lacks them
+        _ => BoneSource::Parent,
     }
 }
 
-/// Retarget a (resampled) clip onto the body model at shape `betas`: per bone the smallest
-/// rotation taking its rest direction onto the DeepMimic segment's, the root position scaled
-/// by the ratio of rest pelvis heights.
+/// Retarget a (resampled) clip onto the body model at shape `betas` (see [`retarget`]), the
+/// root position scaled by the ratio of rest pelvis heights.
+///
+/// [`retarget`]: super::retarget
 pub fn retarget(clip: &DeepMimicClip, model: &BodyModel, betas: &[f64], fps: f64) -> Motion {
     let heads = model.rest_heads(betas);
-    let parents = &model.meta.bone_parents;
     let sole = rest_sole_height(model, betas);
-    let scale = (heads[0][2] - sole) / REST_ROOT_HEIGHT;
-    let to_t = rot3::transpose(&TO_ANNY);
-    let sources: Vec<Source> = model.meta.bone_names.iter().map(|n| source(n)).collect();
-    let corrections: Vec<Mat3> = sources
-        .iter()
-        .enumerate()
-        .map(|(c, s)| match s {
-            Source::Segment { child, direction, .. } => {
-                let child = model.bone(child).expect("cmu_mb bone");
-                rot3::rotation_between(
-                    rot3::sub(heads[child], heads[c]),
-                    rot3::apply(&TO_ANNY, *direction),
-                )
-            }
-            _ => rot3::IDENTITY,
-        })
+    let mapping = Retargeting {
+        world_axes: TO_ANNY,
+        body_axes: TO_ANNY,
+        bones: model.meta.bone_names.iter().map(|n| source(model, n)).collect(),
+        root_scale: (heads[0][2] - sole) / REST_ROOT_HEIGHT,
+        root_offset: [0.0, 0.0, -sole],
+    };
+    let frames: Vec<SourceFrame> = (0..clip.times.len())
+        .map(|t| SourceFrame { root: clip.root[t], global: clip.global(t) })
         .collect();
-    let mut motion = Motion { betas: betas.to_vec(), fps, translation: vec![], rotations: vec![] };
-    for t in 0..clip.times.len() {
-        let g_dm = clip.global(t);
-        let world = |m: &Mat3| rot3::mul(&rot3::mul(&TO_ANNY, m), &to_t);
-        let mut g: Vec<Mat3> = Vec::with_capacity(parents.len());
-        for (c, s) in sources.iter().enumerate() {
-            g.push(match s {
-                Source::Root => world(&g_dm[0]),
-                Source::Segment { link, .. } => rot3::mul(&world(&g_dm[*link]), &corrections[c]),
-                Source::Spine(k) => {
-                    world(&rot3::mul(&g_dm[0], &rot3::power(&clip.local[t][1], *k)))
-                }
-                Source::Parent => g[parents[c] as usize],
-            });
-        }
-        let d: Vec<Mat3> = (0..g.len())
-            .map(|c| {
-                if c == 0 {
-                    g[0]
-                } else {
-                    rot3::mul(&rot3::transpose(&g[parents[c] as usize]), &g[c])
-                }
-            })
-            .collect();
-        let p = rot3::apply(&TO_ANNY, clip.root[t]);
-        motion.translation.push([scale * p[0], scale * p[1], scale * p[2] - sole]);
-        motion.rotations.push(d);
-    }
-    motion
+    mapping.apply(&frames, model, betas, fps)
 }
 
 /// Lowest rest vertex height at `betas` (the soles).
@@ -340,49 +300,13 @@ const LIMBS: [(&str, &str, f64); 4] = [
     ("LeftForeArm", "LeftHand", 0.258947),
 ];
 
-/// Betas whose limb lengths best match the DeepMimic humanoid (Gauss-Newton on the four limb
-/// lengths plus the hip-to-shoulder height, with a small ridge on the betas).
+/// Betas whose limb lengths best match the DeepMimic humanoid: the four limb lengths plus the
+/// hip-to-shoulder height.
 pub fn fit_betas(model: &BodyModel) -> Vec<f64> {
-    let s = model.beta_count();
-    let spine_dm = LINKS[1].2[1] + LINKS[6].2[1];
-    let residuals = |b: &[f64]| -> Vec<f64> {
-        let h = model.rest_heads(b);
-        let len = |a: &str, c: &str| {
-            rot3::norm(rot3::sub(h[model.bone(c).unwrap()], h[model.bone(a).unwrap()]))
-        };
-        let mut r: Vec<f64> = LIMBS.iter().map(|(a, c, l)| len(a, c) - l).collect();
-        r.push(h[model.bone("LeftArm").unwrap()][2] - h[0][2] - spine_dm);
-        r.extend(b.iter().map(|x| 0.01 * x));
-        r
+    let bone = |n: &str| model.bone(n).expect("cmu_mb bone");
+    let targets = LimbTargets {
+        limbs: LIMBS.iter().map(|&(a, c, l)| (bone(a), bone(c), l)).collect(),
+        shoulder_height: Some(LINKS[1].2[1] + LINKS[6].2[1]),
     };
-    let mut b = vec![0.0; s];
-    for _ in 0..20 {
-        let r0 = residuals(&b);
-        let jac: Vec<Vec<f64>> = (0..s)
-            .map(|k| {
-                let mut bk = b.clone();
-                bk[k] += 1e-4;
-                residuals(&bk).iter().zip(&r0).map(|(x, y)| (x - y) / 1e-4).collect()
-            })
-            .collect();
-        // normal equations (J^T J) d = -J^T r
-        let mut a = vec![0.0; s * s];
-        let mut g = vec![0.0; s];
-        for i in 0..s {
-            for j in 0..s {
-                a[i * s + j] = jac[i].iter().zip(&jac[j]).map(|(x, y)| x * y).sum();
-            }
-            g[i] = -jac[i].iter().zip(&r0).map(|(x, y)| x * y).sum::<f64>();
-        }
-        let Some(l) = motionkit_core::linalg::cholesky(&a, s) else { break };
-        let y = motionkit_core::linalg::forward_solve(&l, &g, s);
-        let d = motionkit_core::linalg::backward_solve_transposed(&l, &y, s);
-        for k in 0..s {
-            b[k] += d[k];
-        }
-        if d.iter().map(|x| x * x).sum::<f64>() < 1e-12 {
-            break;
-        }
-    }
-    b
+    super::retarget::fit_betas(model, &targets)
 }
