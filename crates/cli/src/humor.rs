@@ -36,6 +36,10 @@ pub enum HumorCmd {
     /// Time a training step (10-step window, every loss, forward + backward, batch 32) and a
     /// 90-step sampling rollout at batch 1 and 50 (compare with bench/compare_humor.sh).
     Bench(BenchArgs),
+    /// Fit motion, body shape and contacts to observed 3D joints or keypoints (NPZ, JSON or
+    /// CSV; metres, Z up, floor at z = 0, 30 fps) with HuMoR as the motion prior: the
+    /// reference's three stages with L-BFGS. Writes fit.npz, fit.bvh, fit.json, fit.gif.
+    Fit(FitArgs),
 }
 
 #[derive(Args, Debug)]
@@ -180,6 +184,59 @@ pub struct TrainArgs {
     body: PathBuf,
 }
 
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ObsKind {
+    /// The 22 SMPL-22 joints per frame.
+    Joints3d,
+    /// The body model's 23 keypoints (17 COCO + 6 foot) per frame.
+    Keypoints3d,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum MotionPriorArg {
+    Transitions,
+    Rollout,
+}
+
+#[derive(Args, Debug)]
+pub struct FitArgs {
+    /// Observation file (.npz with `points` [T, P, 3] and optional `confidence`/`visible`
+    /// [T, P]; .json {"points": [[[x, y, z] | null, ...], ...]}; .csv frame,point,x,y,z[,confidence]).
+    #[arg(long)]
+    obs: PathBuf,
+    /// What the observed points are.
+    #[arg(long, value_enum)]
+    kind: ObsKind,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Checkpoint of the prior (with init_gmm and pose_gmm).
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// Fit only the first N frames (0 = all).
+    #[arg(long, default_value_t = 0)]
+    frames: usize,
+    /// L-BFGS outer iterations of stages 1, 2, 3 (the reference: 30,80,70 for joints).
+    #[arg(long, default_value = "30,70,70")]
+    iterations: String,
+    /// Inner L-BFGS iterations per outer one (the reference: 20).
+    #[arg(long, default_value_t = 6)]
+    inner: usize,
+    /// Stop after stage 2 (the VPoser-t baseline: per-frame poses under the pose GMM).
+    #[arg(long)]
+    vposer_t: bool,
+    /// Stage 3: score every transition in one batch (fast), or roll the latents out step by
+    /// step as the reference does.
+    #[arg(long, value_enum, default_value_t = MotionPriorArg::Transitions)]
+    motion_prior: MotionPriorArg,
+    /// No GIF.
+    #[arg(long)]
+    no_gif: bool,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
+}
+
 #[derive(Subcommand, Debug)]
 pub enum DataCmd {
     /// Retarget the DeepMimic clips of the pybullet wheel (pybullet_data/data/motions, as
@@ -314,6 +371,7 @@ pub fn run(cmd: HumorCmd, ctx: &Ctx) -> anyhow::Result<()> {
         HumorCmd::FitGmm(a) => fit_gmm(&a.data, &a.ckpt, ctx),
         HumorCmd::EvalPrior(a) => eval_prior(a, ctx),
         HumorCmd::Bench(a) => bench(a, ctx),
+        HumorCmd::Fit(a) => run_fit(a, ctx),
     }
 }
 
@@ -469,6 +527,95 @@ fn fit_gmm(data_dir: &std::path::Path, ckpt: &std::path::Path, ctx: &Ctx) -> any
         gmm.history.last().copied().unwrap_or(f64::NAN),
         ckpt.join(motionkit_humor::init_gmm::FILE).display()
     );
+    let pose = motionkit_humor::fit::pose_prior::fit(&clips, ctx.seed)?;
+    motionkit_humor::fit::pose_prior::save(&pose, ckpt)?;
+    println!(
+        "pose GMM (stage 2 of fitting): {} components over the 63 body axis-angles, {} EM iterations; wrote {}",
+        pose.components.len(),
+        pose.history.len(),
+        ckpt.join(motionkit_humor::fit::pose_prior::FILE).display()
+    );
+    Ok(())
+}
+
+fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::fit::{self, FitConfig, FitSummary, Observations, PointLayout, Priors};
+    let iterations: Vec<usize> = a
+        .iterations
+        .split(',')
+        .map(|v| v.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|_| anyhow::anyhow!("--iterations: expected three whole numbers like 30,70,70"))?;
+    let [i1, i2, i3] = iterations[..] else {
+        anyhow::bail!("--iterations: expected three whole numbers like 30,70,70");
+    };
+    anyhow::ensure!(a.inner > 0, "--inner: expected at least 1");
+    let mut obs = Observations::read(&a.obs)?;
+    let want = match a.kind {
+        ObsKind::Joints3d => PointLayout::Joints22,
+        ObsKind::Keypoints3d => PointLayout::Keypoints23,
+    };
+    anyhow::ensure!(
+        obs.layout == want,
+        "{}: {} points per frame, but --kind {:?} expects {}",
+        a.obs.display(),
+        obs.layout.count(),
+        a.kind,
+        want.count()
+    );
+    if a.frames > 0 {
+        obs = obs.truncated(a.frames);
+    }
+    if obs.masked > 0 {
+        eprintln!(
+            "warning: {}: {} missing or NaN points are fitted with confidence 0",
+            a.obs.display(),
+            obs.masked
+        );
+    }
+    let body = BodyModel::load(&a.body)?;
+    let priors = Priors::load(&a.ckpt, &ctx.device.clone().autodiff())?;
+    let mut cfg = FitConfig::for_layout(obs.layout);
+    cfg.iterations = [i1, i2, i3];
+    cfg.lbfgs.max_iters = a.inner;
+    cfg.skip_motion_prior = a.vposer_t;
+    cfg.motion_prior = match a.motion_prior {
+        MotionPriorArg::Transitions => fit::MotionPriorMode::Transitions,
+        MotionPriorArg::Rollout => fit::MotionPriorMode::Rollout,
+    };
+    let started = std::time::Instant::now();
+    let mut bar = ctx.progress();
+    let result = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut bar)?;
+    let summary = FitSummary {
+        observations: a.obs.display().to_string(),
+        layout: obs.layout,
+        frames: obs.frames(),
+        masked_points: obs.masked,
+        config: cfg,
+        stages: result.stages.clone(),
+        seconds: started.elapsed().as_secs_f64(),
+        data_rms_m: result.data_rms,
+        diverged: result.diverged,
+    };
+    fit::write_fit(&a.out, &result, &summary, &obs, &body, !a.no_gif, &ctx.device)?;
+    for s in &summary.stages {
+        println!(
+            "{}: energy {:.4} after {} evaluations in {:.1} s ({})",
+            s.stage, s.energy, s.evaluations, s.seconds, s.termination
+        );
+    }
+    println!(
+        "fitted {} frames in {:.1} s: {:.1} mm RMS from the observed points; wrote {}",
+        summary.frames,
+        summary.seconds,
+        1000.0 * summary.data_rms_m,
+        a.out.display()
+    );
+    anyhow::ensure!(
+        !summary.diverged,
+        "the fit diverged (see {}/fit.json); the written motion is the last finite one",
+        a.out.display()
+    );
     Ok(())
 }
 
@@ -544,7 +691,7 @@ fn run_sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
                 &body,
                 &tensors,
                 &motion,
-                c,
+                motionkit_humor::render::Overlay { contacts: c, points: None },
                 &ctx.device,
             )?;
         }

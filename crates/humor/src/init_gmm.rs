@@ -18,7 +18,7 @@ pub const FILE: &str = "init_gmm.safetensors";
 /// Initial-state features `[N, 138]` of world states `[N, 339]` (each in its own canonical
 /// frame): joints, joint velocities, root velocity, root angular velocity.
 pub fn features(x: Tensor<2>) -> Tensor<2> {
-    let c = Frame::of(&x).to_canonical(x);
+    let c = Frame::tracked(&x).to_canonical(x);
     Tensor::cat(
         vec![
             c.clone().narrow(1, JOINTS, 66),
@@ -46,8 +46,18 @@ pub fn fit(clips: &[Clip], cfg: &GmmConfig, device: &Device) -> Result<Gmm> {
     Gmm::fit(&points, cfg)
 }
 
-/// Write weights, means and covariances (float32; the factors are recomputed at load).
+/// Write the initial-state GMM into a checkpoint directory.
 pub fn save(gmm: &Gmm, dir: &Path) -> Result<()> {
+    save_gmm(gmm, &dir.join(FILE))
+}
+
+/// Read the initial-state GMM of a checkpoint directory.
+pub fn load(dir: &Path) -> Result<Gmm> {
+    load_gmm(&dir.join(FILE), FEATURES)
+}
+
+/// Write weights, means and covariances (float32; the factors are recomputed at load).
+pub fn save_gmm(gmm: &Gmm, path: &Path) -> Result<()> {
     let (k, d) = (gmm.components.len(), gmm.dim);
     let f = |v: &mut dyn Iterator<Item = f64>| v.map(|x| x as f32).collect::<Vec<f32>>();
     let mut w = ArrayWriter::new();
@@ -64,17 +74,16 @@ pub fn save(gmm: &Gmm, dir: &Path) -> Result<()> {
             &[k, d, d],
             &f(&mut gmm.components.iter().flat_map(|c| c.covariance.clone())),
         );
-    w.write(&dir.join(FILE))
+    w.write(path)
 }
 
-pub fn load(dir: &Path) -> Result<Gmm> {
-    let path = dir.join(FILE);
-    let a = ArrayFile::read(&path)?;
+/// Read a GMM of dimension `d` written by [`save_gmm`].
+pub fn load_gmm(path: &Path, d: usize) -> Result<Gmm> {
+    let a = ArrayFile::read(path)?;
     let (ws, weights) = a.f32("weights", &[None])?;
     let k = ws[0];
-    let (_, means) = a.f32("means", &[Some(k), Some(FEATURES)])?;
-    let (_, cov) = a.f32("covariances", &[Some(k), Some(FEATURES), Some(FEATURES)])?;
-    let d = FEATURES;
+    let (_, means) = a.f32("means", &[Some(k), Some(d)])?;
+    let (_, cov) = a.f32("covariances", &[Some(k), Some(d), Some(d)])?;
     let to64 = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
     let means: Vec<Vec<f64>> = means.chunks_exact(d).map(to64).collect();
     let covs: Vec<Vec<f64>> = cov.chunks_exact(d * d).map(to64).collect();

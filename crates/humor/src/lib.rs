@@ -9,6 +9,7 @@
 pub mod bench;
 pub mod data;
 pub mod eval;
+pub mod fit;
 pub mod init_gmm;
 pub mod model;
 pub mod render;

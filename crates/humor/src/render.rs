@@ -5,6 +5,7 @@ use std::path::Path;
 use motionkit_body::io::{Motion, posed_vertices};
 use motionkit_body::{BodyModel, BodyTensors};
 use motionkit_core::backend::Device;
+use motionkit_geometry::rot3::V3;
 use motionkit_viz::mesh3d::{Camera, Scene3d};
 use motionkit_viz::{Canvas, Rgb, save_gif};
 
@@ -26,15 +27,25 @@ const CONTACT_BONES: [&[&str]; 9] = [
 const SKIN: Rgb = Rgb(120, 150, 205);
 const CONTACT: Rgb = Rgb(225, 70, 60);
 
-/// Render every frame of `motion` (contacts: per frame probabilities, drawn above 0.5).
+/// What to draw besides the body.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Overlay<'a> {
+    /// Per frame probabilities of the 9 contacts, drawn above 0.5.
+    pub contacts: Option<&'a [[f64; 9]]>,
+    /// Per frame observed points, drawn as dots over the body.
+    pub points: Option<&'a [Vec<V3>]>,
+}
+
+/// Render every frame of `motion`.
 pub fn render_frames(
     model: &BodyModel,
     body: &BodyTensors,
     motion: &Motion,
-    contacts: Option<&[[f64; 9]]>,
+    overlay: Overlay,
     size: usize,
     device: &Device,
 ) -> Result<Vec<Canvas>> {
+    let contacts = overlay.contacts;
     let frames = posed_vertices(model, body, motion, device)?;
     let dominant: Vec<usize> = (0..model.vertex_count())
         .map(|v| {
@@ -68,10 +79,29 @@ pub fn render_frames(
             .map(|&b| if contact_of_bone[b].is_some_and(|k| on[k]) { CONTACT } else { SKIN })
             .collect();
         scene.mesh(v, &model.faces, &colors);
+        for p in overlay.points.and_then(|p| p.get(t)).into_iter().flatten() {
+            if let Some([x, y, _]) = camera.project(*p) {
+                dot(&mut scene.canvas, x, y, OBSERVED);
+            }
+        }
         scene.canvas.text(6, 6, &format!("{:.2} s", t as f64 / motion.fps), Rgb(40, 40, 40), 1);
         out.push(scene.canvas);
     }
     Ok(out)
+}
+
+const OBSERVED: Rgb = Rgb(20, 150, 60);
+
+/// A filled dot of radius 3 px.
+fn dot(canvas: &mut Canvas, x: f64, y: f64, c: Rgb) {
+    let (cx, cy) = (x.round() as i64, y.round() as i64);
+    for dy in -3i64..=3 {
+        for dx in -3i64..=3 {
+            if dx * dx + dy * dy <= 9 {
+                canvas.blend(cx + dx, cy + dy, c, 0.9);
+            }
+        }
+    }
 }
 
 fn min_max(v: &[f64]) -> (f64, f64) {
@@ -87,9 +117,9 @@ pub fn write_gif(
     model: &BodyModel,
     body: &BodyTensors,
     motion: &Motion,
-    contacts: Option<&[[f64; 9]]>,
+    overlay: Overlay,
     device: &Device,
 ) -> Result<()> {
-    let frames = render_frames(model, body, motion, contacts, 320, device)?;
+    let frames = render_frames(model, body, motion, overlay, 320, device)?;
     save_gif(path, &frames, (100.0 / motion.fps).round() as u16)
 }

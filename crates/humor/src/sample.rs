@@ -31,7 +31,7 @@ pub struct Rollout {
 }
 
 /// Re-orthonormalize the rotation blocks of states `[N, 339]`.
-fn orthonormalize(x: Tensor<2>) -> Tensor<2> {
+pub fn orthonormalize(x: Tensor<2>) -> Tensor<2> {
     let n = x.dims()[0];
     let fix = |at: usize, count: usize| {
         let r = x.clone().narrow(1, at, count * 9).reshape([n * count, 3, 3]);

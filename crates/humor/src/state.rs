@@ -66,7 +66,13 @@ impl Frame {
     /// mixes the body's forward axis and the one implied by its right axis, so that it stays
     /// defined lying face down or on the side.
     pub fn of(x: &Tensor<2>) -> Frame {
-        let x = x.clone().detach();
+        Frame::tracked(&x.clone().detach())
+    }
+
+    /// The canonical frame of states `[N, 339]` with gradients flowing into it (test-time
+    /// optimization differentiates through the frame of each rolled-out state).
+    pub fn tracked(x: &Tensor<2>) -> Frame {
+        let x = x.clone();
         let n = x.dims()[0];
         let r = x.clone().narrow(1, ROOT, 9).reshape([n, 3, 3]);
         // forward = R (0, -1, 0) = -column 1; right = R (-1, 0, 0) = -column 0

@@ -120,7 +120,7 @@ fn mse(a: Tensor<2>, b: Tensor<2>) -> Tensor<1> {
 }
 
 /// Reconstruction: the mean squared error of each state component, summed over components.
-fn reconstruction(pred: &Tensor<2>, target: &Tensor<2>) -> Tensor<1> {
+pub(crate) fn reconstruction(pred: &Tensor<2>, target: &Tensor<2>) -> Tensor<1> {
     const PARTS: [(usize, usize); 7] =
         [(0, 3), (3, 3), (6, 9), (15, 3), (18, 189), (207, 66), (273, 66)];
     PARTS

@@ -1,0 +1,1027 @@
+//! Test-time fitting (thesis 2.4): recover the motion, body shape and contacts of a person
+//! from noisy, partial observations, with HuMoR as the motion prior.
+//!
+//! Three stages, as the reference runs them (L-BFGS with a strong-Wolfe line search):
+//! 1. root translation and orientation on the data term (with joint smoothing);
+//! 2. plus shape and per-frame body pose under the single-frame pose prior ([`pose_prior`])
+//!    and joint smoothing; stopping here is the "VPoser-t" baseline;
+//! 3. the latent motion: the initial state, one latent per transition and the shape,
+//!    decoded by rolling the CVAE out; energies: data, motion prior `-log p(z_t | x_{t-1})`,
+//!    initial-state GMM, joint consistency (body-model joints against the decoded joints),
+//!    bone-length constancy, contact velocity and contact height. Its schedule: the first
+//!    15 frames only; then the initial state frozen and the contact terms off; then all.
+//!
+//! The world is Z up with the floor at z = 0; observations are metres.
+
+pub mod observations;
+pub mod pose_prior;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::activation::{relu, sigmoid};
+use motionkit_base::progress::Progress;
+use motionkit_body::io::Motion;
+use motionkit_body::{BodyModel, BodyTensors, Pose};
+use motionkit_core::backend::{Device, Tensor, scalar, tensor_f64, to_vec_f64};
+use motionkit_core::gmm::Gmm;
+use motionkit_core::optim::{LbfgsConfig, Termination, lbfgs};
+use motionkit_core::rotation::axis_angle_to_matrix;
+use motionkit_geometry::rot3::{self, Mat3, V3};
+use serde::{Deserialize, Serialize};
+
+use crate::data::Clip;
+use crate::data::clip::CONTACT_JOINTS;
+use crate::model::{Humor, HumorConfig};
+use crate::sample::orthonormalize;
+use crate::state::{BODY_ROTATIONS, Frame, JOINT_COUNT, JOINTS, POSE, ROOT, STATE, TRANS};
+use crate::{Error, Result};
+pub use observations::{Observations, PointLayout};
+
+/// Parents of the SMPL-22 joints (for bone lengths).
+const SMPL22_PARENTS: [i64; 22] =
+    [-1, 0, 0, 0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 9, 9, 12, 13, 14, 16, 17, 18, 19];
+
+/// Energy weights (the reference's, per input type).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FitWeights {
+    pub data: f64,
+    /// Stage 2 pose prior (negative log GMM density per frame).
+    pub pose_prior: f64,
+    /// `|betas|^2 * T`.
+    pub shape_prior: f64,
+    /// Joint smoothing in stages 1 and 2.
+    pub smooth: f64,
+    pub motion_prior: f64,
+    pub init_prior: f64,
+    pub consistency: f64,
+    pub bone_length: f64,
+    pub contact_velocity: f64,
+    pub contact_height: f64,
+}
+
+/// Settings of a fit.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FitConfig {
+    /// L-BFGS outer iterations of stages 1, 2 and 3 (each runs `lbfgs.max_iters` inner ones).
+    pub iterations: [usize; 3],
+    pub lbfgs: LbfgsConfig,
+    pub weights: FitWeights,
+    /// Frames of the first phase of stage 3.
+    pub warmup_frames: usize,
+    /// Stop after stage 2 (the VPoser-t baseline).
+    pub skip_motion_prior: bool,
+    pub motion_prior: MotionPriorMode,
+}
+
+/// How stage 3 uses the motion prior.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum MotionPriorMode {
+    /// The reference: optimize the initial state and one latent per step, decoding by a
+    /// sequential rollout inside every energy evaluation.
+    Rollout,
+    /// Optimize the per-frame poses and score every transition of the sequence against the
+    /// CVAE in one batch: `KL(q(z | x_{t-1}, x_t) || p(z | x_{t-1}))` plus the decoder's
+    /// reconstruction of `x_t` from the posterior mean (scaled by the training KL weight),
+    /// the negative ELBO of each transition. Joints come from the body model, so joint
+    /// consistency and bone lengths hold by construction.
+    Transitions,
+}
+
+impl FitConfig {
+    /// The reference's settings for 3D joints (`amass_joints`) or partial keypoints
+    /// (`amass_keypts`), with the inner L-BFGS iterations cut from 20 to 6 (see bench).
+    pub fn for_layout(layout: PointLayout) -> FitConfig {
+        let joints = FitWeights {
+            data: 1.0,
+            pose_prior: 2e-4,
+            shape_prior: 1.67e-4,
+            smooth: 10.0,
+            motion_prior: 1e-3,
+            init_prior: 1e-3,
+            consistency: 1.0,
+            bone_length: 10.0,
+            contact_velocity: 1.0,
+            contact_height: 1.0,
+        };
+        let weights = match layout {
+            PointLayout::Joints22 => joints,
+            PointLayout::Keypoints23 => {
+                FitWeights { smooth: 0.1, motion_prior: 5e-4, init_prior: 5e-4, ..joints }
+            }
+        };
+        FitConfig {
+            iterations: [30, 70, 70],
+            lbfgs: LbfgsConfig { max_iters: 6, ..LbfgsConfig::default() },
+            weights,
+            warmup_frames: 15,
+            skip_motion_prior: false,
+            motion_prior: MotionPriorMode::Transitions,
+        }
+    }
+}
+
+/// The priors a fit needs: the CVAE, its initial-state GMM and the pose GMM.
+pub struct Priors {
+    pub model: Humor,
+    pub config: HumorConfig,
+    pub init: Gmm,
+    pub pose: Gmm,
+}
+
+impl Priors {
+    /// Load from a checkpoint directory (on an autodiff device).
+    pub fn load(dir: &Path, device: &Device) -> Result<Priors> {
+        let (model, config) = crate::train::load_model(dir, device)?;
+        let pose = pose_prior::load(dir).map_err(|e| {
+            Error::invalid(
+                dir.display(),
+                format!("{e} (fit it with `motionkit humor fit-gmm --ckpt DIR`)"),
+            )
+        })?;
+        Ok(Priors { model: model.no_grad(), config, init: crate::init_gmm::load(dir)?, pose })
+    }
+}
+
+/// What one stage did.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct StageReport {
+    pub stage: String,
+    pub seconds: f64,
+    pub evaluations: usize,
+    pub energy: f64,
+    /// Each weighted term at the end.
+    pub terms: BTreeMap<String, f64>,
+    pub termination: String,
+}
+
+/// The fitted motion.
+#[derive(Clone, Debug)]
+pub struct FitResult {
+    pub motion: Motion,
+    /// `[T][22]` body-model joints.
+    pub joints: Vec<Vec<V3>>,
+    /// `[T][9]` contact probabilities (stage 3; empty otherwise).
+    pub contacts: Vec<[f64; 9]>,
+    pub stages: Vec<StageReport>,
+    /// Root-mean-square distance of the fitted points to the observed ones (m).
+    pub data_rms: f64,
+    /// A stage ended on non-finite energy, or the fit ended farther from the data than it
+    /// started: the result is the last finite point and should not be trusted.
+    pub diverged: bool,
+}
+
+/// Observations and body on the autodiff device.
+struct Problem<'a> {
+    priors: &'a Priors,
+    body: BodyTensors,
+    device: Device,
+    layout: PointLayout,
+    frames: usize,
+    betas: usize,
+    obs: Tensor<3>,
+    conf: Tensor<3>,
+    weights: FitWeights,
+}
+
+/// Named weighted terms of an energy.
+type Terms = Vec<(&'static str, Tensor<1>)>;
+
+fn total(terms: &Terms) -> Tensor<1> {
+    terms.iter().map(|t| t.1.clone()).reduce(|a, b| a + b).expect("at least one term")
+}
+
+impl Problem<'_> {
+    fn points(&self, betas: Tensor<2>, pose: &Pose) -> (Tensor<3>, Tensor<3>) {
+        let k = self.body.kinematics(betas.clone(), pose);
+        let joints = self.body.smpl22_joints(k.joints.clone());
+        let points = match self.layout {
+            PointLayout::Joints22 => joints.clone(),
+            PointLayout::Keypoints23 => self.body.keypoints(betas, &k),
+        };
+        (points, joints)
+    }
+
+    fn data_term(&self, points: Tensor<3>, frames: usize) -> Tensor<1> {
+        let obs = self.obs.clone().narrow(0, 0, frames);
+        let conf = self.conf.clone().narrow(0, 0, frames);
+        ((points - obs).powi_scalar(2) * conf).sum() * 0.5
+    }
+
+    fn betas_rows(&self, betas: Tensor<1>, n: usize) -> Tensor<2> {
+        betas.reshape([1, self.betas]).repeat_dim(0, n)
+    }
+
+    /// Stages 1-2: `x` = translations `[T, 3]`, root axis-angles `[T, 3]`, body axis-angles
+    /// `[T, 63]`, betas `[S]`, flattened.
+    fn pose_terms(&self, x: Tensor<1>, stage: usize) -> Terms {
+        let (t, w) = (self.frames, &self.weights);
+        let trans = x.clone().narrow(0, 0, 3 * t).reshape([t, 3]);
+        let root = x.clone().narrow(0, 3 * t, 3 * t).reshape([t, 1, 3]);
+        let body = x.clone().narrow(0, 6 * t, 63 * t).reshape([t, 21, 3]);
+        let aa = Tensor::cat(vec![root, body], 1).reshape([t * 22, 3]);
+        let betas = x.clone().narrow(0, 69 * t, self.betas);
+        let rotations = axis_angle_to_matrix(aa).reshape([t, 22, 3, 3]);
+        let pose = Pose { rotations: self.body.expand_smpl22(rotations), translation: trans };
+        let (points, joints) = self.points(self.betas_rows(betas.clone(), t), &pose);
+        let mut terms = vec![("data", self.data_term(points, t) * w.data)];
+        if t > 1 {
+            let d = joints.clone().narrow(0, 1, t - 1) - joints.narrow(0, 0, t - 1);
+            terms.push(("smooth", d.powi_scalar(2).sum() * (0.5 * w.smooth)));
+        }
+        if stage >= 2 {
+            let body = x.narrow(0, 6 * t, 63 * t).reshape([t, 63]);
+            let nll = self.priors.pose.log_prob_tensor(body).sum().neg();
+            terms.push(("pose_prior", nll * w.pose_prior));
+            terms.push(("shape_prior", betas.powi_scalar(2).sum() * (w.shape_prior * t as f64)));
+        }
+        terms
+    }
+
+    /// World states `[T, 339]` and body joints of stage-2 parameters (velocities by central
+    /// differences, one-sided at the ends, as the training data's).
+    fn states_of_pose(&self, x: &Tensor<1>) -> (Tensor<2>, Tensor<3>, Tensor<2>) {
+        let t = self.frames;
+        let trans = x.clone().narrow(0, 0, 3 * t).reshape([t, 3]);
+        let root_aa = x.clone().narrow(0, 3 * t, 3 * t).reshape([t, 1, 3]);
+        let body_aa = x.clone().narrow(0, 6 * t, 63 * t).reshape([t, 21, 3]);
+        let betas = self.betas_rows(x.clone().narrow(0, 69 * t, self.betas), t);
+        let rotations =
+            axis_angle_to_matrix(Tensor::cat(vec![root_aa, body_aa], 1).reshape([t * 22, 3]))
+                .reshape([t, 22, 3, 3]);
+        let pose = Pose {
+            rotations: self.body.expand_smpl22(rotations.clone()),
+            translation: trans.clone(),
+        };
+        let (points, joints) = self.points(betas.clone(), &pose);
+        let a: Vec<i64> = (0..t).map(|f| f.saturating_sub(1) as i64).collect();
+        let b: Vec<i64> = (0..t).map(|f| (f + 1).min(t - 1) as i64).collect();
+        let inv_dt: Vec<f64> =
+            a.iter().zip(&b).map(|(a, b)| crate::data::clip::FPS / (b - a).max(1) as f64).collect();
+        let ia = motionkit_core::backend::int_tensor(a, [t], &self.device);
+        let ib = motionkit_core::backend::int_tensor(b, [t], &self.device);
+        let inv_dt = tensor_f64(inv_dt, [t, 1], &self.device);
+        let vel = |v: Tensor<2>| {
+            (v.clone().select(0, ib.clone()) - v.select(0, ia.clone())) * inv_dt.clone()
+        };
+        let root = rotations.clone().narrow(1, 0, 1).reshape([t, 3, 3]);
+        let turn = root
+            .clone()
+            .select(0, ib.clone())
+            .matmul(root.clone().select(0, ia.clone()).swap_dims(1, 2));
+        let root_vel = motionkit_core::rotation::matrix_to_axis_angle(turn) * inv_dt.clone();
+        let flat_joints = joints.clone().reshape([t, JOINT_COUNT * 3]);
+        let states = Tensor::cat(
+            vec![
+                trans.clone(),
+                vel(trans),
+                root.reshape([t, 9]),
+                root_vel,
+                rotations.narrow(1, 1, BODY_ROTATIONS).reshape([t, BODY_ROTATIONS * 9]),
+                flat_joints.clone(),
+                vel(flat_joints),
+            ],
+            1,
+        );
+        (states, joints, points.reshape([t, self.layout.count() * 3]))
+    }
+
+    /// Stage 3 in [`MotionPriorMode::Transitions`] on stage-2 parameters.
+    fn transition_terms(&self, x: Tensor<1>, contacts_on: bool) -> (Terms, Tensor<2>) {
+        let (t, w) = (self.frames, &self.weights);
+        let model = &self.priors.model;
+        let (states, joints, points) = self.states_of_pose(&x);
+        let points = points.reshape([t, self.layout.count(), 3]);
+        let prev = states.clone().narrow(0, 0, t - 1);
+        let next = states.clone().narrow(0, 1, t - 1);
+        let frame = Frame::tracked(&prev);
+        let (cp, cn) = (frame.to_canonical(prev), frame.to_canonical(next));
+        let q = model.posterior(cp.clone(), cn.clone());
+        let kl = q.kl(&model.prior(cp.clone())).sum();
+        let dec = model.decode(cp, q.mean.clone());
+        let rec = crate::train::reconstruction(&dec.state, &cn) * ((t - 1) as f64);
+        let beta = self.priors.config.losses.kl.max(1e-12);
+        let betas = x.narrow(0, 69 * t, self.betas);
+        let mut terms = vec![
+            ("data", self.data_term(points, t) * w.data),
+            ("motion_prior", (kl + rec / beta) * w.motion_prior),
+            (
+                "init_prior",
+                self.priors
+                    .init
+                    .log_prob_tensor(crate::init_gmm::features(states.narrow(0, 0, 1)))
+                    .sum()
+                    .neg()
+                    * (w.init_prior * t as f64 / 15.0),
+            ),
+            ("shape_prior", betas.powi_scalar(2).sum() * (w.shape_prior * t as f64)),
+        ];
+        let contacts = match dec.contacts {
+            Some(l) => sigmoid(l),
+            None => Tensor::zeros([t - 1, 9], &self.device),
+        };
+        if contacts_on {
+            terms.extend(self.contact_terms(joints, contacts.clone(), t));
+        }
+        (terms, contacts)
+    }
+
+    /// Contact velocity and height of body joints `[F, 22, 3]` with contact probabilities
+    /// `[F - 1, 9]` of frames `1..F`.
+    fn contact_terms(&self, joints: Tensor<3>, contacts: Tensor<2>, frames: usize) -> Terms {
+        let w = &self.weights;
+        let index = motionkit_core::backend::int_tensor(
+            CONTACT_JOINTS.iter().map(|&j| j as i64).collect(),
+            [9],
+            &self.device,
+        );
+        let cj = joints.select(1, index); // [frames, 9, 3]
+        let moved = (cj.clone().narrow(0, 1, frames - 1) - cj.clone().narrow(0, 0, frames - 1))
+            .powi_scalar(2)
+            .sum_dim(2)
+            .reshape([frames - 1, 9]);
+        let height = cj.narrow(0, 1, frames - 1).narrow(2, 2, 1).reshape([frames - 1, 9]).abs();
+        vec![
+            ("contact_velocity", (moved * contacts.clone()).sum() * (0.5 * w.contact_velocity)),
+            ("contact_height", (relu(height - 0.08) * contacts).sum() * w.contact_height),
+        ]
+    }
+
+    /// Stage 3: `x` = initial state `[339]`, latents `[T - 1, L]`, betas `[S]`; the first
+    /// `frames` frames are rolled out. Returns the terms, the states and the contact
+    /// probabilities.
+    fn motion_terms(
+        &self,
+        x: Tensor<1>,
+        frames: usize,
+        phase: Phase,
+    ) -> (Terms, Tensor<2>, Tensor<2>) {
+        let (t, w, latent) = (self.frames, &self.weights, self.priors.config.latent);
+        let model = &self.priors.model;
+        let x0 = orthonormalize(x.clone().narrow(0, 0, STATE).reshape([1, STATE]));
+        let z = x.clone().narrow(0, STATE, (t - 1) * latent).reshape([t - 1, latent]);
+        let betas = x.narrow(0, STATE + (t - 1) * latent, self.betas);
+        let mut states = vec![x0.clone()];
+        let mut contacts = Vec::new();
+        let mut motion_nll = Vec::new();
+        let mut prev = x0.clone();
+        for step in 1..frames {
+            let frame = Frame::tracked(&prev);
+            let c = frame.to_canonical(prev);
+            let zt = z.clone().narrow(0, step - 1, 1);
+            motion_nll.push(model.prior(c.clone()).log_prob(zt.clone()).neg());
+            let dec = model.decode(c, zt);
+            prev = frame.to_world(orthonormalize(dec.state));
+            if let Some(l) = dec.contacts {
+                contacts.push(sigmoid(l));
+            }
+            states.push(prev.clone());
+        }
+        let s = Tensor::cat(states, 0); // [frames, 339]
+        let rotations = Tensor::cat(
+            vec![
+                s.clone().narrow(1, ROOT, 9).reshape([frames, 1, 3, 3]),
+                s.clone().narrow(1, POSE, BODY_ROTATIONS * 9).reshape([
+                    frames,
+                    BODY_ROTATIONS,
+                    3,
+                    3,
+                ]),
+            ],
+            1,
+        );
+        let pose = Pose {
+            rotations: self.body.expand_smpl22(rotations),
+            translation: s.clone().narrow(1, TRANS, 3),
+        };
+        let (points, body_joints) = self.points(self.betas_rows(betas.clone(), frames), &pose);
+        let state_joints =
+            s.clone().narrow(1, JOINTS, JOINT_COUNT * 3).reshape([frames, JOINT_COUNT, 3]);
+        let mut terms = vec![("data", self.data_term(points, frames) * w.data)];
+        if frames > 1 {
+            terms.push(("motion_prior", Tensor::cat(motion_nll, 0).sum() * w.motion_prior));
+        }
+        let init_weight = w.init_prior * if phase == Phase::Warmup { 1.0 } else { t as f64 / 15.0 };
+        let init_nll = self.priors.init.log_prob_tensor(crate::init_gmm::features(x0)).sum().neg();
+        terms.push(("init_prior", init_nll * init_weight));
+        terms.push((
+            "consistency",
+            (body_joints.clone() - state_joints.clone()).powi_scalar(2).sum()
+                * (0.5 * w.consistency),
+        ));
+        if frames > 1 {
+            let lengths = bone_lengths(state_joints, &self.device);
+            let d = lengths.clone().narrow(0, 1, frames - 1) - lengths.narrow(0, 0, frames - 1);
+            terms.push(("bone_length", d.powi_scalar(2).sum() * (0.5 * w.bone_length)));
+        }
+        terms.push(("shape_prior", betas.powi_scalar(2).sum() * (w.shape_prior * t as f64)));
+        let contacts = if contacts.is_empty() {
+            Tensor::zeros([frames.saturating_sub(1), 9], &self.device)
+        } else {
+            Tensor::cat(contacts, 0)
+        };
+        if phase != Phase::NoContacts
+            && frames > 1
+            && self.priors.config.out_dim() > crate::model::DELTA
+        {
+            terms.extend(self.contact_terms(body_joints, contacts.clone(), frames));
+        }
+        (terms, s, contacts)
+    }
+}
+
+/// Lengths `[T, 21]` of the SMPL-22 bones of joints `[T, 22, 3]`.
+fn bone_lengths(joints: Tensor<3>, device: &Device) -> Tensor<2> {
+    let t = joints.dims()[0];
+    let child: Vec<i64> = (1..22).collect();
+    let parent: Vec<i64> = SMPL22_PARENTS[1..].to_vec();
+    let c = joints.clone().select(1, motionkit_core::backend::int_tensor(child, [21], device));
+    let p = joints.select(1, motionkit_core::backend::int_tensor(parent, [21], device));
+    ((c - p).powi_scalar(2).sum_dim(2) + 1e-12).sqrt().reshape([t, 21])
+}
+
+/// The phases of stage 3.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum Phase {
+    /// The first frames only, everything free.
+    Warmup,
+    /// All frames, the initial state frozen, no contact terms.
+    NoContacts,
+    /// All frames, everything.
+    Full,
+}
+
+/// Value and gradient of an energy of a host parameter vector; entries where `mask` is 0 get
+/// no gradient (they stay fixed).
+fn evaluate(
+    device: &Device,
+    x: &[f64],
+    mask: &[f64],
+    energy: impl Fn(Tensor<1>) -> Terms,
+) -> (f64, Vec<f64>) {
+    let p = tensor_f64(x.to_vec(), [x.len()], device).require_grad();
+    let e = total(&energy(p.clone()));
+    let value = scalar(e.clone());
+    let grads = e.backward();
+    let g = p.grad(&grads).map(to_vec_f64).unwrap_or_else(|| vec![0.0; x.len()]);
+    (value, g.iter().zip(mask).map(|(g, m)| g * m).collect())
+}
+
+fn term_values(terms: &Terms) -> BTreeMap<String, f64> {
+    terms.iter().map(|(n, v)| (n.to_string(), scalar(v.clone()))).collect()
+}
+
+fn termination_name(t: Termination) -> &'static str {
+    match t {
+        Termination::Gradient => "gradient",
+        Termination::Stalled => "stalled",
+        Termination::IterationLimit => "iteration_limit",
+        Termination::EvaluationLimit => "evaluation_limit",
+        Termination::NonFinite => "non_finite",
+    }
+}
+
+/// Minimize by one L-BFGS run of `iterations` x `cfg.max_iters` iterations (the history kept
+/// throughout, as PyTorch's optimizer keeps it across `step` calls); returns evaluations, the
+/// termination and whether a non-finite value was met.
+fn minimize(
+    x: &mut [f64],
+    iterations: usize,
+    cfg: &LbfgsConfig,
+    mut eval: impl FnMut(&[f64]) -> (f64, Vec<f64>),
+    progress: &mut dyn Progress,
+) -> (usize, Termination, bool) {
+    if iterations == 0 {
+        return (0, Termination::IterationLimit, false);
+    }
+    let max_iters = iterations * cfg.max_iters;
+    let cfg = LbfgsConfig { max_iters, max_evals: max_iters * 5 / 4, ..cfg.clone() };
+    let mut count = 0u64;
+    let report = lbfgs(
+        |v| {
+            let (f, g) = eval(v);
+            count += 1;
+            progress.inc(1);
+            if count.is_multiple_of(10) {
+                progress.message(&format!("energy {f:.5}"));
+            }
+            (f, g)
+        },
+        x,
+        &cfg,
+    );
+    (report.evaluations, report.termination, report.termination == Termination::NonFinite)
+}
+
+/// Initial translation and root orientation of each frame from the observed hips.
+fn initial_root(obs: &Observations) -> (Vec<V3>, Vec<V3>) {
+    // hips: SMPL-22 left/right hip 1/2; COCO keypoints left/right hip 11/12
+    let (pelvis, left, right): (Option<usize>, usize, usize) = match obs.layout {
+        PointLayout::Joints22 => (Some(0), 1, 2),
+        PointLayout::Keypoints23 => (None, 11, 12),
+    };
+    let mut trans = Vec::new();
+    let mut roots = Vec::new();
+    let mut last: (V3, V3) = ([0.0, 0.0, 0.9], [0.0; 3]);
+    for f in 0..obs.frames() {
+        let seen = |j: usize| obs.confidence[f][j] > 0.0;
+        let p = &obs.points[f];
+        if seen(left) && seen(right) {
+            let centre = match pelvis.filter(|&j| seen(j)) {
+                Some(j) => p[j],
+                None => rot3::scale(rot3::add(p[left], p[right]), 0.5),
+            };
+            let l = rot3::sub(p[left], p[right]);
+            let heading = l[1].atan2(l[0]); // anny's left is +X at identity
+            last = (centre, [0.0, 0.0, heading]);
+        }
+        trans.push(last.0);
+        roots.push(last.1);
+    }
+    (trans, roots)
+}
+
+/// Stage 1-2 parameters as a clip (joints through the body model, contacts unknown).
+fn pose_clip(x: &[f64], t: usize, s: usize, model: &BodyModel, device: &Device) -> Clip {
+    let mats: Vec<Mat3> = x[3 * t..69 * t]
+        .chunks_exact(3)
+        .map(|r| rot3::axis_angle_to_matrix([r[0], r[1], r[2]]))
+        .collect();
+    let betas = x[69 * t..69 * t + s].to_vec();
+    let body = BodyTensors::new(model, device);
+    let root: Vec<Mat3> = (0..t).map(|f| mats[f]).collect();
+    let pose_body: Vec<Vec<Mat3>> =
+        (0..t).map(|f| mats[t + 21 * f..t + 21 * (f + 1)].to_vec()).collect();
+    let trans: Vec<V3> = x[..3 * t].chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect();
+    let joints = body_joints_of(&body, &betas, &trans, &root, &pose_body, device);
+    Clip {
+        name: "fit".into(),
+        source: "fit".into(),
+        betas,
+        trans,
+        root_orient: root,
+        pose_body,
+        joints,
+        contacts: vec![[0.0; 9]; t],
+    }
+}
+
+/// Body-model SMPL-22 joints of per-frame parameters.
+fn body_joints_of(
+    body: &BodyTensors,
+    betas: &[f64],
+    trans: &[V3],
+    root: &[Mat3],
+    pose_body: &[Vec<Mat3>],
+    device: &Device,
+) -> Vec<Vec<V3>> {
+    let t = trans.len();
+    let rot: Vec<f64> = (0..t)
+        .flat_map(|f| {
+            std::iter::once(&root[f])
+                .chain(pose_body[f].iter())
+                .flat_map(|m| m.iter().flatten().copied())
+        })
+        .collect();
+    let rotations = body.expand_smpl22(tensor_f64(rot, [t, 22, 3, 3], device));
+    let pose = Pose {
+        rotations,
+        translation: tensor_f64(trans.iter().flatten().copied().collect(), [t, 3], device),
+    };
+    let s = betas.len();
+    let b = tensor_f64(betas.iter().copied().cycle().take(t * s).collect(), [t, s], device);
+    let j = to_vec_f64(body.smpl22_joints(body.kinematics(b, &pose).joints));
+    j.chunks_exact(66).map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()).collect()
+}
+
+fn motion_of_clip(clip: &Clip, model: &BodyModel) -> Motion {
+    let smpl = &model.meta.smpl22_bones;
+    Motion {
+        betas: clip.betas.clone(),
+        fps: crate::data::clip::FPS,
+        translation: clip.trans.clone(),
+        rotations: (0..clip.frames())
+            .map(|f| {
+                let mut r = vec![rot3::IDENTITY; model.bone_count()];
+                r[smpl[0]] = clip.root_orient[f];
+                for (k, &b) in smpl[1..].iter().enumerate() {
+                    r[b] = clip.pose_body[f][k];
+                }
+                r
+            })
+            .collect(),
+    }
+}
+
+/// RMS distance of `joints`-layout points to the observations (observed points only).
+fn data_rms(obs: &Observations, points: &[Vec<V3>]) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0.0f64);
+    for f in 0..obs.frames() {
+        for (j, c) in obs.confidence[f].iter().enumerate() {
+            if *c > 0.0 {
+                sum += rot3::dot(
+                    rot3::sub(points[f][j], obs.points[f][j]),
+                    rot3::sub(points[f][j], obs.points[f][j]),
+                );
+                n += 1.0;
+            }
+        }
+    }
+    (sum / n.max(1.0)).sqrt()
+}
+
+/// Fit motion, shape and contacts to `obs`. `device` is a plain device (its autodiff twin is
+/// used for the energies).
+pub fn fit(
+    obs: &Observations,
+    priors: &Priors,
+    model: &BodyModel,
+    cfg: &FitConfig,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<FitResult> {
+    let t = obs.frames();
+    if t < 2 {
+        return Err(Error::invalid("observations", format!("{t} frames, expected at least 2")));
+    }
+    let ad = device.clone().autodiff();
+    let (p, s) = (obs.layout.count(), model.beta_count());
+    let problem = Problem {
+        priors,
+        body: BodyTensors::new(model, &ad),
+        device: ad.clone(),
+        layout: obs.layout,
+        frames: t,
+        betas: s,
+        obs: tensor_f64(obs.points.iter().flatten().flatten().copied().collect(), [t, p, 3], &ad),
+        conf: tensor_f64(obs.confidence.iter().flatten().copied().collect(), [t, p, 1], &ad),
+        weights: cfg.weights.clone(),
+    };
+    let mut stages = Vec::new();
+    let mut diverged = false;
+
+    // stages 1 and 2 on per-frame parameters
+    let (trans, roots) = initial_root(obs);
+    let mut x: Vec<f64> = trans.iter().flatten().copied().collect();
+    x.extend(roots.iter().flatten());
+    x.extend(std::iter::repeat_n(0.0, 63 * t + s));
+    let start_rms = {
+        let c = pose_clip(&x, t, s, model, device);
+        rms_of(obs, &c, model, device)
+    };
+    for stage in [1usize, 2] {
+        let started = Instant::now();
+        let mask: Vec<f64> =
+            (0..x.len()).map(|i| if stage == 1 && i >= 6 * t { 0.0 } else { 1.0 }).collect();
+        let evals = (cfg.iterations[stage - 1] * cfg.lbfgs.max_iters * 5 / 4) as u64;
+        progress.start(&format!("fit stage {stage}"), evals);
+        let (evaluations, termination, bad) = minimize(
+            &mut x,
+            cfg.iterations[stage - 1],
+            &cfg.lbfgs,
+            |v| evaluate(&ad, v, &mask, |p| problem.pose_terms(p, stage)),
+            progress,
+        );
+        progress.finish();
+        diverged |= bad;
+        let terms = problem.pose_terms(tensor_f64(x.clone(), [x.len()], &ad), stage);
+        stages.push(StageReport {
+            stage: format!("stage{stage}"),
+            seconds: started.elapsed().as_secs_f64(),
+            evaluations,
+            energy: scalar(total(&terms)),
+            terms: term_values(&terms),
+            termination: termination_name(termination).into(),
+        });
+    }
+    let mut clip = pose_clip(&x, t, s, model, device);
+    let mut contacts = Vec::new();
+
+    if !cfg.skip_motion_prior && cfg.motion_prior == MotionPriorMode::Transitions {
+        let started = Instant::now();
+        let n3 = cfg.iterations[2];
+        progress.start(
+            "fit stage 3 (motion prior, transitions)",
+            (n3 * cfg.lbfgs.max_iters * 5 / 4) as u64,
+        );
+        let mask = vec![1.0; x.len()];
+        let (evaluations, termination, bad) = minimize(
+            &mut x,
+            n3,
+            &cfg.lbfgs,
+            |v| evaluate(&ad, v, &mask, |p| problem.transition_terms(p, true).0),
+            progress,
+        );
+        progress.finish();
+        diverged |= bad;
+        let (terms, probs) = problem.transition_terms(tensor_f64(x.clone(), [x.len()], &ad), true);
+        stages.push(StageReport {
+            stage: "stage3".into(),
+            seconds: started.elapsed().as_secs_f64(),
+            evaluations,
+            energy: scalar(total(&terms)),
+            terms: term_values(&terms),
+            termination: termination_name(termination).into(),
+        });
+        clip = pose_clip(&x, t, s, model, device);
+        contacts = with_first_frame(&to_vec_f64(probs));
+    }
+    if !cfg.skip_motion_prior && cfg.motion_prior == MotionPriorMode::Rollout {
+        let started = Instant::now();
+        let states = crate::state::clip_states(&clip, 0, t, &ad);
+        let z0 = {
+            let prev = states.clone().narrow(0, 0, t - 1);
+            let next = states.clone().narrow(0, 1, t - 1);
+            let frame = Frame::of(&prev);
+            priors.model.posterior(frame.to_canonical(prev), frame.to_canonical(next)).mean
+        };
+        let mut y = to_vec_f64(states.narrow(0, 0, 1));
+        y.extend(to_vec_f64(z0));
+        y.extend(&clip.betas);
+        let n3 = cfg.iterations[2];
+        let (warm_end, frozen_end) = ((n3 * 30).div_ceil(70), (n3 * 55).div_ceil(70));
+        let warm_frames = cfg.warmup_frames.clamp(2, t);
+        progress.start("fit stage 3 (motion prior)", (n3 * cfg.lbfgs.max_iters * 5 / 4) as u64);
+        let mut evaluations = 0;
+        let mut termination = Termination::IterationLimit;
+        for (phase, iters) in [
+            (Phase::Warmup, warm_end),
+            (Phase::NoContacts, frozen_end - warm_end),
+            (Phase::Full, n3 - frozen_end),
+        ] {
+            let frames = if phase == Phase::Warmup { warm_frames } else { t };
+            let mask: Vec<f64> = (0..y.len())
+                .map(|i| if phase == Phase::NoContacts && i < STATE { 0.0 } else { 1.0 })
+                .collect();
+            let (e, last, bad) = minimize(
+                &mut y,
+                iters,
+                &cfg.lbfgs,
+                |v| evaluate(&ad, v, &mask, |p| problem.motion_terms(p, frames, phase).0),
+                progress,
+            );
+            evaluations += e;
+            termination = last;
+            diverged |= bad;
+        }
+        progress.finish();
+        let (terms, states, probs) =
+            problem.motion_terms(tensor_f64(y.clone(), [y.len()], &ad), t, Phase::Full);
+        stages.push(StageReport {
+            stage: "stage3".into(),
+            seconds: started.elapsed().as_secs_f64(),
+            evaluations,
+            energy: scalar(total(&terms)),
+            terms: term_values(&terms),
+            termination: termination_name(termination).into(),
+        });
+        clip = clip_of_states(&to_vec_f64(states), t, &y[y.len() - s..], model, device);
+        contacts = with_first_frame(&to_vec_f64(probs));
+    }
+    let rms = rms_of(obs, &clip, model, device);
+    diverged |= !rms.is_finite() || rms > start_rms;
+    Ok(FitResult {
+        motion: motion_of_clip(&clip, model),
+        joints: clip.joints.clone(),
+        contacts,
+        stages,
+        data_rms: rms,
+        diverged,
+    })
+}
+
+/// Per-frame contact probabilities from those of frames `1..T` (frame 0 copies frame 1).
+fn with_first_frame(probs: &[f64]) -> Vec<[f64; 9]> {
+    let rows: Vec<[f64; 9]> = probs.chunks_exact(9).map(|c| c.try_into().unwrap()).collect();
+    rows.first().copied().into_iter().chain(rows).collect()
+}
+
+/// Observation-layout points of a clip's parameters, and their RMS distance to `obs`.
+fn rms_of(obs: &Observations, clip: &Clip, model: &BodyModel, device: &Device) -> f64 {
+    let points = match obs.layout {
+        PointLayout::Joints22 => clip.joints.clone(),
+        PointLayout::Keypoints23 => keypoints_of(clip, model, device),
+    };
+    data_rms(obs, &points)
+}
+
+/// The 23 keypoints of a clip's parameters.
+pub fn keypoints_of(clip: &Clip, model: &BodyModel, device: &Device) -> Vec<Vec<V3>> {
+    let body = BodyTensors::new(model, device);
+    let motion = motion_of_clip(clip, model);
+    let t = clip.frames();
+    let b = motion.betas_tensor(t, device);
+    let k = body.kinematics(b.clone(), &motion.pose(0..t, device));
+    let v = to_vec_f64(body.keypoints(b, &k));
+    v.chunks_exact(69).map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()).collect()
+}
+
+/// A clip of world states `[T * 339]` (joints recomputed through the body model).
+fn clip_of_states(s: &[f64], t: usize, betas: &[f64], model: &BodyModel, device: &Device) -> Clip {
+    let mat = |x: &[f64]| -> Mat3 { [[x[0], x[1], x[2]], [x[3], x[4], x[5]], [x[6], x[7], x[8]]] };
+    let rows: Vec<&[f64]> = s.chunks_exact(STATE).collect();
+    let trans: Vec<V3> = rows.iter().map(|r| [r[TRANS], r[TRANS + 1], r[TRANS + 2]]).collect();
+    let root: Vec<Mat3> = rows.iter().map(|r| mat(&r[ROOT..ROOT + 9])).collect();
+    let pose_body: Vec<Vec<Mat3>> = rows
+        .iter()
+        .map(|r| (0..BODY_ROTATIONS).map(|k| mat(&r[POSE + 9 * k..POSE + 9 * k + 9])).collect())
+        .collect();
+    let body = BodyTensors::new(model, device);
+    let joints = body_joints_of(&body, betas, &trans, &root, &pose_body, device);
+    Clip {
+        name: "fit".into(),
+        source: "fit".into(),
+        betas: betas.to_vec(),
+        trans,
+        root_orient: root,
+        pose_body,
+        joints,
+        contacts: vec![[0.0; 9]; t],
+    }
+}
+
+/// `fit.json`: what was fitted, how, and how it ended.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FitSummary {
+    pub observations: String,
+    pub layout: PointLayout,
+    pub frames: usize,
+    /// Points that were NaN or missing in the input (fitted with confidence 0).
+    pub masked_points: usize,
+    pub config: FitConfig,
+    pub stages: Vec<StageReport>,
+    pub seconds: f64,
+    /// RMS distance of the fitted points to the observed ones (m).
+    pub data_rms_m: f64,
+    pub diverged: bool,
+}
+
+/// Write a fit: `fit.npz` (per-frame parameters, joints, contact probabilities, the floor
+/// plane), `fit.bvh`, `fit.json` and, unless `gif` is false, `fit.gif` with the observations
+/// drawn over the body.
+pub fn write_fit(
+    dir: &Path,
+    result: &FitResult,
+    summary: &FitSummary,
+    obs: &Observations,
+    model: &BodyModel,
+    gif: bool,
+    device: &Device,
+) -> Result<()> {
+    use motionkit_data::npz::{Npy, write_npz};
+    std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, "create", e))?;
+    let t = result.motion.frames();
+    let mut npz = motionkit_body::io::params_npz(model, &result.motion)?;
+    npz.insert(
+        "joints".into(),
+        Npy::f64(vec![t, 22, 3], result.joints.iter().flatten().flatten().copied().collect()),
+    );
+    if !result.contacts.is_empty() {
+        npz.insert(
+            "contact_probabilities".into(),
+            Npy::f64(vec![t, 9], result.contacts.iter().flatten().copied().collect()),
+        );
+    }
+    // the floor plane n . x = d (the fit's world: z = 0)
+    npz.insert("floor".into(), Npy::f64(vec![4], vec![0.0, 0.0, 1.0, 0.0]));
+    write_npz(&dir.join("fit.npz"), &npz)?;
+    motionkit_body::io::to_bvh(model, &result.motion)?.write(&dir.join("fit.bvh"))?;
+    let json = serde_json::to_string_pretty(summary).expect("summary serializes");
+    motionkit_base::fs::write_atomic(&dir.join("fit.json"), json.as_bytes())?;
+    if gif {
+        let observed: Vec<Vec<V3>> = (0..t)
+            .map(|f| {
+                obs.points[f]
+                    .iter()
+                    .zip(&obs.confidence[f])
+                    .filter(|(_, c)| **c > 0.0)
+                    .map(|(p, _)| *p)
+                    .collect()
+            })
+            .collect();
+        let overlay = crate::render::Overlay {
+            contacts: (!result.contacts.is_empty()).then_some(result.contacts.as_slice()),
+            points: Some(&observed),
+        };
+        let body = BodyTensors::new(model, device);
+        crate::render::write_gif(
+            &dir.join("fit.gif"),
+            model,
+            &body,
+            &result.motion,
+            overlay,
+            device,
+        )?;
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::{DatasetIndex, Split};
+    use motionkit_core::preset::Preset;
+
+    fn setup() -> (BodyModel, Clip, Priors, Device) {
+        let model = BodyModel::load(&motionkit_body::model::default_dir()).unwrap();
+        let data = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/humor-deepmimic");
+        let clip = DatasetIndex::read(&data).unwrap().load(&data, Split::Val).unwrap().remove(0);
+        let device = Device::flex();
+        let ad = device.clone().autodiff();
+        let config = HumorConfig::preset(Preset::Tiny);
+        let net = motionkit_core::backend::with_seed(&ad, 1, || config.init(&ad)).no_grad();
+        let gmm_cfg = motionkit_core::gmm::GmmConfig {
+            components: 2,
+            max_iters: 20,
+            tol: 1e-4,
+            reg_covar: 1e-3,
+            kmeans_iters: 5,
+            seed: 0,
+        };
+        let init = crate::init_gmm::fit(std::slice::from_ref(&clip), &gmm_cfg, &device).unwrap();
+        let pose = Gmm::fit(&pose_prior::poses(std::slice::from_ref(&clip)), &gmm_cfg).unwrap();
+        (model, clip, Priors { model: net, config, init, pose }, device)
+    }
+
+    /// Every term of every stage decreases along its own negative gradient.
+    #[test]
+    fn each_energy_term_decreases_along_its_gradient() {
+        let (model, clip, priors, device) = setup();
+        let t = 8;
+        let obs = Observations {
+            layout: PointLayout::Joints22,
+            fps: 30.0,
+            points: clip.joints[..t].to_vec(),
+            confidence: vec![vec![1.0; 22]; t],
+            masked: 0,
+        };
+        let ad = device.clone().autodiff();
+        let problem = Problem {
+            priors: &priors,
+            body: BodyTensors::new(&model, &ad),
+            device: ad.clone(),
+            layout: obs.layout,
+            frames: t,
+            betas: model.beta_count(),
+            obs: tensor_f64(
+                obs.points.iter().flatten().flatten().copied().collect(),
+                [t, 22, 3],
+                &ad,
+            ),
+            conf: Tensor::ones([t, 22, 1], &ad),
+            weights: FitConfig::for_layout(obs.layout).weights,
+        };
+        // a perturbed pose: every term away from its minimum
+        let (trans, roots) = initial_root(&obs);
+        let mut x: Vec<f64> = trans.iter().flatten().copied().collect();
+        x.extend(roots.iter().flatten());
+        x.extend((0..63 * t + model.beta_count()).map(|i| 0.2 * ((i as f64) * 0.7).sin()));
+        let mask = vec![1.0; x.len()];
+        type Energy<'a> = Box<dyn Fn(Tensor<1>) -> Terms + 'a>;
+        let energies: Vec<(&str, Energy)> = vec![
+            ("stage 2", Box::new(|p| problem.pose_terms(p, 2))),
+            ("transitions", Box::new(|p| problem.transition_terms(p, true).0)),
+        ];
+        for (stage, energy) in &energies {
+            let names: Vec<&str> =
+                energy(tensor_f64(x.clone(), [x.len()], &ad)).iter().map(|t| t.0).collect();
+            for name in names {
+                let one = |p: Tensor<1>| -> Terms {
+                    energy(p).into_iter().filter(|(n, _)| *n == name).collect()
+                };
+                let (f0, g) = evaluate(&ad, &x, &mask, one);
+                let norm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+                assert!(norm > 0.0, "{stage}: '{name}' has no gradient");
+                let step = 1e-3 / norm.max(1.0);
+                let y: Vec<f64> = x.iter().zip(&g).map(|(x, g)| x - step * g).collect();
+                let (f1, _) = evaluate(&ad, &y, &mask, one);
+                assert!(f1 < f0, "{stage}: '{name}' did not decrease: {f0} -> {f1}");
+            }
+        }
+        // and the rollout energy of stage 3
+        let states = crate::state::clip_states(&clip, 0, t, &ad);
+        let mut y = to_vec_f64(states.narrow(0, 0, 1));
+        y.extend((0..(t - 1) * priors.config.latent).map(|i| 0.3 * (i as f64).cos()));
+        y.extend(vec![0.1; model.beta_count()]);
+        let mask = vec![1.0; y.len()];
+        for name in ["data", "motion_prior", "init_prior", "consistency", "bone_length"] {
+            let one = |p: Tensor<1>| -> Terms {
+                problem
+                    .motion_terms(p, t, Phase::Full)
+                    .0
+                    .into_iter()
+                    .filter(|(n, _)| *n == name)
+                    .collect()
+            };
+            let (f0, g) = evaluate(&ad, &y, &mask, one);
+            let norm = g.iter().map(|v| v * v).sum::<f64>().sqrt();
+            let step = 1e-3 / norm.max(1.0);
+            let z: Vec<f64> = y.iter().zip(&g).map(|(x, g)| x - step * g).collect();
+            let (f1, _) = evaluate(&ad, &z, &mask, one);
+            assert!(f1 < f0, "rollout: '{name}' did not decrease: {f0} -> {f1}");
+        }
+    }
+}

@@ -1,0 +1,163 @@
+//! Test-time fitting end to end with the shipped prior, and the observation parsers.
+
+use std::path::{Path, PathBuf};
+
+use motionkit_body::{BodyModel, model as body_model};
+use motionkit_core::backend::Device;
+use motionkit_core::rng::Rng;
+use motionkit_data::npz::{Npy, Npz, write_npz};
+use motionkit_geometry::rot3;
+use motionkit_humor::data::{DatasetIndex, Split};
+use motionkit_humor::fit::{self, FitConfig, MotionPriorMode, Observations, PointLayout, Priors};
+
+fn temp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("motionkit-fit-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn mean_error(a: &[Vec<[f64; 3]>], b: &[Vec<[f64; 3]>]) -> f64 {
+    let e: Vec<f64> = a
+        .iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(p, q)| rot3::norm(rot3::sub(*p, *q)))
+        .collect();
+    e.iter().sum::<f64>() / e.len() as f64
+}
+
+#[test]
+fn fitting_noisy_joints_recovers_the_motion() {
+    let data = root().join("data/humor-deepmimic");
+    let index = DatasetIndex::read(&data).unwrap();
+    let clip = index
+        .load(&data, Split::Test)
+        .unwrap()
+        .into_iter()
+        .find(|c| c.name == "turn_right1")
+        .unwrap();
+    let t = 20;
+    let truth: Vec<Vec<[f64; 3]>> = clip.joints[10..10 + t].to_vec();
+    let mut rng = Rng::for_item(7, "turn_right1");
+    let noisy: Vec<Vec<[f64; 3]>> = truth
+        .iter()
+        .map(|f| f.iter().map(|p| std::array::from_fn(|k| p[k] + 0.04 * rng.normal())).collect())
+        .collect();
+    let mut confidence = vec![vec![1.0; 22]; t];
+    confidence[5][7] = 0.0; // one unobserved ankle
+    let obs = Observations {
+        layout: PointLayout::Joints22,
+        fps: 30.0,
+        points: noisy.clone(),
+        confidence,
+        masked: 1,
+    };
+    let device = Device::flex();
+    let model = BodyModel::load(&body_model::default_dir()).unwrap();
+    let priors =
+        Priors::load(&root().join("models/humor-small"), &device.clone().autodiff()).unwrap();
+    let mut cfg = FitConfig::for_layout(PointLayout::Joints22);
+    cfg.iterations = [10, 30, 20];
+    cfg.lbfgs.max_iters = 5;
+    let observed = mean_error(&noisy, &truth);
+    let mut errors = Vec::new();
+    let vposer_t = {
+        let c = FitConfig { skip_motion_prior: true, ..cfg.clone() };
+        let r = fit::fit(&obs, &priors, &model, &c, &device, &mut motionkit_core::progress::Silent)
+            .unwrap();
+        assert_eq!(r.stages.len(), 2);
+        mean_error(&r.joints, &truth)
+    };
+    for mode in [MotionPriorMode::Transitions, MotionPriorMode::Rollout] {
+        cfg.motion_prior = mode;
+        let r =
+            fit::fit(&obs, &priors, &model, &cfg, &device, &mut motionkit_core::progress::Silent)
+                .unwrap();
+        assert!(!r.diverged, "{mode:?}");
+        assert_eq!(r.stages.len(), 3);
+        assert_eq!(r.contacts.len(), t);
+        assert_eq!(r.motion.frames(), t);
+        errors.push(mean_error(&r.joints, &truth));
+    }
+    // a walking turn under 4 cm noise (6 cm mean error): the motion prior halves the error
+    // and beats per-frame poses under the pose prior (VPoser-t)
+    for (e, mode) in errors.iter().zip(["transitions", "rollout"]) {
+        assert!(*e < 0.5 * observed, "{mode}: fit error {e} vs observations {observed}");
+        assert!(*e < vposer_t, "{mode}: fit error {e} vs VPoser-t {vposer_t}");
+    }
+}
+
+#[test]
+fn observation_files_parse_and_bad_ones_are_named() {
+    let dir = temp("parse");
+    let t = 3;
+    let points: Vec<f64> = (0..t * 22 * 3).map(|i| i as f64 * 0.01).collect();
+    let mut z = Npz::from([("points".to_string(), Npy::f64(vec![t, 22, 3], points.clone()))]);
+    z.insert(
+        "visible".into(),
+        Npy::f64(vec![t, 22], (0..t * 22).map(|i| (i != 5) as u8 as f64).collect()),
+    );
+    write_npz(&dir.join("ok.npz"), &z).unwrap();
+    let o = Observations::read(&dir.join("ok.npz")).unwrap();
+    assert_eq!((o.layout, o.frames()), (PointLayout::Joints22, 3));
+    assert_eq!(o.confidence[0][5], 0.0);
+    assert_eq!(o.points[1][2], [points[72], points[73], points[74]]);
+    // JSON with a missing point and NaN: both masked and counted
+    let mut frames = vec![vec![serde_json::json!([0.0, 0.0, 1.0]); 23]; 2];
+    frames[0][3] = serde_json::Value::Null;
+    std::fs::write(dir.join("k.json"), serde_json::json!({"points": frames}).to_string()).unwrap();
+    let o = Observations::read(&dir.join("k.json")).unwrap();
+    assert_eq!((o.layout, o.masked), (PointLayout::Keypoints23, 1));
+    // CSV: rows per observed point
+    let mut csv = String::from("frame,point,x,y,z,confidence\n");
+    for f in 0..2 {
+        for j in 0..22 {
+            if (f, j) != (1, 4) {
+                csv += &format!("{f},{j},0.1,0.2,0.3,0.9\n");
+            }
+        }
+    }
+    std::fs::write(dir.join("j.csv"), &csv).unwrap();
+    let o = Observations::read(&dir.join("j.csv")).unwrap();
+    assert_eq!((o.frames(), o.masked, o.confidence[0][0]), (2, 1, 0.9));
+    let bad: Vec<(&str, String, &str)> = vec![
+        (
+            "count.json",
+            serde_json::json!({"points": [vec![[0, 0, 0]; 5]]}).to_string(),
+            "match no known layout",
+        ),
+        (
+            "nan.json",
+            serde_json::json!({"points": [vec![serde_json::Value::Null; 22]]}).to_string(),
+            "no point is observed",
+        ),
+        (
+            "rate.json",
+            serde_json::json!({"fps": 0, "points": [vec![[0, 0, 0]; 22]]}).to_string(),
+            "fps 0",
+        ),
+        (
+            "short.json",
+            serde_json::json!({"points": [vec![[0, 0]; 22]]}).to_string(),
+            "'points'[0][0]: 2 numbers",
+        ),
+        ("head.csv", "f,p,x,y,z\n".to_string(), "header must be"),
+        ("cell.csv", "frame,point,x,y,z\n0,1,a,0,0\n".to_string(), ":2: 'a'"),
+        ("obs.txt", String::new(), "unknown observation format"),
+    ];
+    for (name, text, want) in bad {
+        std::fs::write(dir.join(name), text).unwrap();
+        let e = Observations::read(&dir.join(name)).unwrap_err().to_string();
+        assert!(e.contains(name) && e.contains(want), "{name}: {e}");
+    }
+    let z = Npz::from([("points".to_string(), Npy::f64(vec![2, 22], vec![0.0; 44]))]);
+    write_npz(&dir.join("flat.npz"), &z).unwrap();
+    let e = Observations::read(&dir.join("flat.npz")).unwrap_err().to_string();
+    assert!(e.contains("'points'") && e.contains("[T, P, 3]"), "{e}");
+    std::fs::remove_dir_all(&dir).unwrap();
+}
