@@ -8,7 +8,7 @@ PY=${PYTHON:-python3}
 threads=${THREADS:-$(nproc)}
 cargo build -q --release -p motionkit-cli
 out=$(mktemp -d)
-./target/release/motionkit --threads "$threads" -q humor bench | tee "$out/rust.txt"
+./target/release/motionkit --threads "$threads" -q humor bench --no-fit | tee "$out/rust.txt"
 if "$PY" -c "import torch" 2>/dev/null; then
   (cd bench/pytorch && THREADS=$threads "$PY" humor_cvae.py 2>/dev/null) | tee "$out/torch.txt"
   for name in humor_train_b32_w10_fwd_bwd humor_rollout_90_b1 humor_rollout_90_b50; do

@@ -37,6 +37,52 @@ struct Level {
     parents: Tensor<1, Int>,
 }
 
+/// A fixed set of mesh vertices (markers), skinned without the rest of the mesh.
+pub struct VertexSubset {
+    count: usize,
+    /// Skinning weights `[M, B]`.
+    skin: Tensor<2>,
+    mean: Tensor<2>,
+    basis: Tensor<2>,
+}
+
+impl VertexSubset {
+    /// The vertices `indices` of `model` on `device`.
+    pub fn new(model: &BodyModel, indices: &[usize], device: &Device) -> VertexSubset {
+        let (v, b, s, m) =
+            (model.vertex_count(), model.bone_count(), model.beta_count(), indices.len());
+        let mut skin = vec![0.0f32; m * b];
+        let mut mean = Vec::with_capacity(m * 3);
+        let mut basis = vec![0.0f32; s * m * 3];
+        for (r, &i) in indices.iter().enumerate() {
+            for k in 0..model.influences {
+                let j = i * model.influences + k;
+                skin[r * b + model.skin_bones[j] as usize] += model.skin_weights[j];
+            }
+            mean.extend_from_slice(&model.vertices[i * 3..i * 3 + 3]);
+            for k in 0..s {
+                for c in 0..3 {
+                    basis[k * m * 3 + r * 3 + c] = model.vertex_basis[(k * v + i) * 3 + c];
+                }
+            }
+        }
+        VertexSubset {
+            count: m,
+            skin: tensor(skin, [m, b], device),
+            mean: tensor(mean, [1, m * 3], device),
+            basis: tensor(basis, [s, m * 3], device),
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.count
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.count == 0
+    }
+}
+
 /// The body model's arrays on a device.
 pub struct BodyTensors {
     device: Device,
@@ -194,6 +240,29 @@ impl BodyTensors {
                 .clone()
                 .matmul(k.rest_heads.clone().reshape([n, b, 3, 1]))
                 .reshape([n, b, 3])
+    }
+
+    /// Posed vertices `[N, M, 3]` of a vertex subset (the same skinning as [`Self::vertices`]).
+    pub fn subset_vertices(
+        &self,
+        subset: &VertexSubset,
+        betas: Tensor<2>,
+        k: &Kinematics,
+    ) -> Tensor<3> {
+        let [n, b, _] = k.joints.dims();
+        let m = subset.count;
+        let t = self.skin_translations(k).reshape([n, b, 3, 1]);
+        let transforms = Tensor::cat(vec![k.rotations.clone(), t], 3).reshape([n, b, 12]);
+        let blended = subset
+            .skin
+            .clone()
+            .matmul(transforms.swap_dims(0, 1).reshape([b, n * 12]))
+            .reshape([m, n, 3, 4])
+            .swap_dims(0, 1);
+        let rest = (betas.matmul(subset.basis.clone()) + subset.mean.clone()).reshape([n, m, 3]);
+        let ones = Tensor::<3>::ones([n, m, 1], &self.device);
+        let homogeneous = Tensor::cat(vec![rest, ones], 2).reshape([n, m, 1, 4]);
+        (blended * homogeneous).sum_dim(3).reshape([n, m, 3])
     }
 
     /// Posed vertices `[N, V, 3]` (linear blend skinning).

@@ -17,7 +17,7 @@ pub mod io;
 pub mod model;
 pub mod phenotype;
 
-pub use forward::{BodyTensors, Kinematics, Pose};
+pub use forward::{BodyTensors, Kinematics, Pose, VertexSubset};
 pub use model::BodyModel;
 pub use motionkit_base::{Error, Result};
 pub use phenotype::Phenotype;

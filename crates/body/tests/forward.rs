@@ -73,7 +73,7 @@ fn forward_pass_matches_the_reference_on_joints_vertices_and_keypoints() {
     let joints = to_vec_f64(k.joints.clone());
     let heads = to_vec_f64(k.rest_heads.clone());
     let verts = to_vec_f64(body.vertices(betas.clone(), &k));
-    let kps = to_vec_f64(body.keypoints(betas, &k));
+    let kps = to_vec_f64(body.keypoints(betas.clone(), &k));
     let (b, v, nk) = (m.bone_count(), m.vertex_count(), m.keypoint_count());
     for (i, c) in fx.cases.iter().enumerate() {
         let ej = max_err(&joints[i * b * 3..(i + 1) * b * 3], &c.joints);
@@ -84,6 +84,19 @@ fn forward_pass_matches_the_reference_on_joints_vertices_and_keypoints() {
             .flat_map(|&vi| verts[(i * v + vi) * 3..(i * v + vi) * 3 + 3].to_vec())
             .collect();
         let ev = max_err(&sampled, &c.vertices);
+        // the same vertices skinned on their own (markers)
+        let subset = motionkit_body::VertexSubset::new(&m, &c.vertex_indices, &device);
+        let (bi, ki) = (
+            betas.clone().narrow(0, i, 1),
+            motionkit_body::Kinematics {
+                rotations: k.rotations.clone().narrow(0, i, 1),
+                joints: k.joints.clone().narrow(0, i, 1),
+                rest_heads: k.rest_heads.clone().narrow(0, i, 1),
+            },
+        );
+        let alone = to_vec_f64(body.subset_vertices(&subset, bi, &ki));
+        let es = max_err(&alone, &c.vertices);
+        assert!(es <= 1e-5, "case {i}: subset vertices {es:.2e} m");
         let ek = max_err(&kps[i * nk * 3..(i + 1) * nk * 3], &c.keypoints);
         assert!(
             ej <= 1e-5 && eh <= 1e-5 && ev <= 1e-5 && ek <= 1e-5,

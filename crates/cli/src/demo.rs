@@ -56,6 +56,13 @@ pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
             t.elapsed().as_secs_f64(),
             a.out.join("humor/sample_00.gif").display()
         );
+        let t = Instant::now();
+        let error = crate::humor::demo_fit(&a.out.join("humor/fit"), ctx)?;
+        println!(
+            "humor: 1 s of 4 cm noisy joints of the held-out clip turn_right1 fitted in {:.1} s, {error:.1} cm mean joint error (the noise: 6.4 cm) -> {}",
+            t.elapsed().as_secs_f64(),
+            a.out.join("humor/fit/fit.gif").display()
+        );
     }
     println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
     Ok(())

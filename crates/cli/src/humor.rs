@@ -40,6 +40,10 @@ pub enum HumorCmd {
     /// CSV; metres, Z up, floor at z = 0, 30 fps) with HuMoR as the motion prior: the
     /// reference's three stages with L-BFGS. Writes fit.npz, fit.bvh, fit.json, fit.gif.
     Fit(FitArgs),
+    /// Table 2.2 on held-out windows of the test clips: 43 markers occluded below 0.9 m, and
+    /// 4 cm noise on the joints (seeded per window), fitted with VPoser-t, MVAE as the prior
+    /// and HuMoR.
+    EvalFit(EvalFitArgs),
 }
 
 #[derive(Args, Debug)]
@@ -53,6 +57,10 @@ pub struct BenchArgs {
     /// Repetitions (median reported).
     #[arg(long, default_value_t = 5)]
     reps: usize,
+    /// Skip the fits (90 frames of noisy joints with the shipped prior, batched transitions
+    /// and the reference's rollout; the rollout takes minutes).
+    #[arg(long)]
+    no_fit: bool,
     /// Body model directory.
     #[arg(long, default_value_os_t = model::default_dir())]
     body: PathBuf,
@@ -190,6 +198,42 @@ pub enum ObsKind {
     Joints3d,
     /// The body model's 23 keypoints (17 COCO + 6 foot) per frame.
     Keypoints3d,
+    /// The 43 marker-like surface points of `motionkit_humor::fit::markers` per frame.
+    Markers3d,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalFitArgs {
+    /// Dataset directory (its test clips are used).
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Windows to fit at most.
+    #[arg(long, default_value_t = 8)]
+    clips: usize,
+    /// Frames per window (the reference's AMASS fits use 60).
+    #[arg(long, default_value_t = 60)]
+    window: usize,
+    /// Joint noise standard deviation (m).
+    #[arg(long, default_value_t = 0.04)]
+    noise: f64,
+    /// HuMoR checkpoint.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// MVAE checkpoint (with init_gmm and pose_gmm; `humor fit-gmm` adds them).
+    #[arg(long, default_value = DEFAULT_MVAE)]
+    mvae: PathBuf,
+    /// L-BFGS outer iterations of stages 1, 2, 3.
+    #[arg(long, default_value = "30,70,70")]
+    iterations: String,
+    /// Inner L-BFGS iterations per outer one.
+    #[arg(long, default_value_t = 4)]
+    inner: usize,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
@@ -220,7 +264,7 @@ pub struct FitArgs {
     #[arg(long, default_value = "30,70,70")]
     iterations: String,
     /// Inner L-BFGS iterations per outer one (the reference: 20).
-    #[arg(long, default_value_t = 6)]
+    #[arg(long, default_value_t = 4)]
     inner: usize,
     /// Stop after stage 2 (the VPoser-t baseline: per-frame poses under the pose GMM).
     #[arg(long)]
@@ -372,6 +416,7 @@ pub fn run(cmd: HumorCmd, ctx: &Ctx) -> anyhow::Result<()> {
         HumorCmd::EvalPrior(a) => eval_prior(a, ctx),
         HumorCmd::Bench(a) => bench(a, ctx),
         HumorCmd::Fit(a) => run_fit(a, ctx),
+        HumorCmd::EvalFit(a) => eval_fit(a, ctx),
     }
 }
 
@@ -538,22 +583,72 @@ fn fit_gmm(data_dir: &std::path::Path, ckpt: &std::path::Path, ctx: &Ctx) -> any
     Ok(())
 }
 
-fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    use motionkit_humor::fit::{self, FitConfig, FitSummary, Observations, PointLayout, Priors};
-    let iterations: Vec<usize> = a
-        .iterations
+/// `--iterations a,b,c`.
+fn stage_iterations(text: &str) -> anyhow::Result<[usize; 3]> {
+    let bad = || anyhow::anyhow!("--iterations: expected three whole numbers like 30,70,70");
+    let v: Vec<usize> = text
         .split(',')
         .map(|v| v.trim().parse::<usize>())
         .collect::<Result<_, _>>()
-        .map_err(|_| anyhow::anyhow!("--iterations: expected three whole numbers like 30,70,70"))?;
-    let [i1, i2, i3] = iterations[..] else {
-        anyhow::bail!("--iterations: expected three whole numbers like 30,70,70");
+        .map_err(|_| bad())?;
+    v.try_into().map_err(|_| bad())
+}
+
+fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::fit::eval::{
+        FitEvalConfig, FitMethod, evaluate, truth_accel, write_table,
     };
+    use motionkit_humor::fit::{FitConfig, PointLayout, Priors};
+    anyhow::ensure!(a.inner > 0, "--inner: expected at least 1");
+    anyhow::ensure!(a.window >= 2, "--window: expected at least 2 frames");
+    let index = data::DatasetIndex::read(&a.data)?;
+    let clips = index.load(&a.data, Split::Test)?;
+    let body = BodyModel::load(&a.body)?;
+    let ad = ctx.device.clone().autodiff();
+    let humor = Priors::load(&a.ckpt, &ad)?;
+    let mvae = Priors::load(&a.mvae, &ad)?;
+    let mut fit = FitConfig::for_layout(PointLayout::Joints22);
+    fit.iterations = stage_iterations(&a.iterations)?;
+    fit.lbfgs.max_iters = a.inner;
+    let cfg = FitEvalConfig {
+        noise: a.noise,
+        seed: ctx.seed,
+        ..FitEvalConfig::new(a.window, a.clips, fit)
+    };
+    let methods =
+        [(FitMethod::VposerT, &humor), (FitMethod::Mvae, &mvae), (FitMethod::Humor, &humor)];
+    let mut bar = ctx.progress();
+    let (rows, wins) = evaluate(&clips, &methods, &body, &cfg, &ctx.device, &mut bar)?;
+    anyhow::ensure!(!wins.is_empty(), "{}: no test clip has {} frames", a.data.display(), a.window);
+    let seconds: f64 = index.seconds(Some(Split::Test));
+    let notes = format!(
+        "Data: {} windows of {} frames ({:.1} s each) from the test clips of `{}` ({}; {:.1} s of test motion, DeepMimic clips retargeted onto the anny body, never seen in training), Occluded markers: the 43 markers of the true motion, those below 0.9 m unobserved (no noise). Noisy joints: Gaussian noise of {} cm on the 22 joints, seeded per window (seed {}). The thesis fitted 3 s windows of AMASS's test sets with SMPL; its numbers are beside ours, not comparable one to one. Ground-truth acceleration of these windows: {:.2} m/s^2.\n\nMethods: VPoser-t = stages 1-2 with motionkit's pose GMM (VPoser is not open); MVAE and HuMoR = stage 3 with models/mvae-small and models/humor-small (0.69M parameters, trained on 136 s; the thesis's HuMoR has about 9.7M, trained on about 40 h), scoring all transitions in one batch (`--motion-prior transitions`). L-BFGS iterations {:?} x {} inner (timings: `motionkit humor bench`).\n",
+        wins.len(),
+        a.window,
+        a.window as f64 / 30.0,
+        a.data.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        wins.iter().map(|w| format!("{}@{}", w.clip, w.start)).collect::<Vec<_>>().join(", "),
+        seconds,
+        100.0 * a.noise,
+        ctx.seed,
+        truth_accel(&clips, &wins, a.window),
+        cfg.fit.iterations,
+        cfg.fit.lbfgs.max_iters,
+    );
+    write_table(&a.out, &rows, &notes)?;
+    print!("{}", motionkit_humor::fit::eval::markdown(&rows, &notes));
+    Ok(())
+}
+
+fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::fit::{self, FitConfig, FitSummary, Observations, PointLayout, Priors};
+    let [i1, i2, i3] = stage_iterations(&a.iterations)?;
     anyhow::ensure!(a.inner > 0, "--inner: expected at least 1");
     let mut obs = Observations::read(&a.obs)?;
     let want = match a.kind {
         ObsKind::Joints3d => PointLayout::Joints22,
         ObsKind::Keypoints3d => PointLayout::Keypoints23,
+        ObsKind::Markers3d => PointLayout::Markers43,
     };
     anyhow::ensure!(
         obs.layout == want,
@@ -783,7 +878,68 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
         let ms = rollout_ms(&cfg, &body, &clips[0], batch, 90, a.reps, &ctx.device)?;
         println!("bench humor_rollout_90_b{batch:<2}             median_ms={ms:>9.3}");
     }
+    if a.no_fit {
+        return Ok(());
+    }
+    // fitting 90 frames of noisy joints of a held-out clip with the shipped prior
+    use motionkit_humor::fit::{FitConfig, MotionPriorMode, PointLayout, Priors};
+    let test = index.load(&a.data, Split::Test)?;
+    let clip = test.iter().find(|c| c.frames() >= 90).ok_or_else(|| {
+        anyhow::anyhow!("{}: no test clip has 90 frames to fit", a.data.display())
+    })?;
+    let priors = Priors::load(&PathBuf::from(DEFAULT_CKPT), &ctx.device.clone().autodiff())?;
+    for mode in [MotionPriorMode::Transitions, MotionPriorMode::Rollout] {
+        let mut fit = FitConfig::for_layout(PointLayout::Joints22);
+        fit.motion_prior = mode;
+        let t = motionkit_humor::bench::fit_timing(&priors, &body, clip, 90, &fit, &ctx.device)?;
+        let name = format!("humor_fit_joints3d_90_{mode:?}").to_lowercase();
+        println!(
+            "bench {name:<36} seconds={:>7.1}  stages={:?}  joint_error_cm={:.2} (observations {:.2}, clip {})",
+            t.seconds,
+            t.stage_seconds.iter().map(|s| (s * 10.0).round() / 10.0).collect::<Vec<_>>(),
+            t.error_cm,
+            t.observed_error_cm,
+            clip.name
+        );
+    }
     Ok(())
+}
+
+/// The demo's fit: 1 s of noisy joints of a held-out clip; returns the mean joint error (cm).
+pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
+    use motionkit_humor::fit::eval::{FitEvalConfig, Window, noisy_joints};
+    use motionkit_humor::fit::{self, FitConfig, FitSummary, PointLayout, Priors};
+    let data = PathBuf::from(DEFAULT_DATA);
+    let clip = data::Clip::read(&data::clip_path(&data, "turn_right1"))?;
+    let body = BodyModel::load(&model::default_dir())?;
+    let priors = Priors::load(&PathBuf::from(DEFAULT_CKPT), &ctx.device.clone().autodiff())
+        .map_err(|e| anyhow::anyhow!("{e} (the shipped prior lives in models/humor-small)"))?;
+    let mut cfg = FitConfig::for_layout(PointLayout::Joints22);
+    cfg.iterations = [10, 30, 20];
+    let eval = FitEvalConfig { seed: ctx.seed, ..FitEvalConfig::new(30, 1, cfg.clone()) };
+    let obs = noisy_joints(&clip, &Window { clip: clip.name.clone(), start: 0 }, &eval);
+    let started = std::time::Instant::now();
+    let r = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut ctx.progress())?;
+    let summary = FitSummary {
+        observations: "turn_right1 frames 0-29 with 4 cm noise".into(),
+        layout: obs.layout,
+        frames: obs.frames(),
+        masked_points: 0,
+        config: cfg,
+        stages: r.stages.clone(),
+        seconds: started.elapsed().as_secs_f64(),
+        data_rms_m: r.data_rms,
+        diverged: r.diverged,
+    };
+    fit::write_fit(out, &r, &summary, &obs, &body, true, &ctx.device)?;
+    let d: Vec<f64> = r
+        .joints
+        .iter()
+        .flatten()
+        .zip(clip.joints.iter().flatten())
+        .map(|(a, b)| motionkit_geometry::rot3::norm(motionkit_geometry::rot3::sub(*a, *b)))
+        .collect();
+    Ok(100.0 * d.iter().sum::<f64>() / d.len() as f64)
 }
 
 /// The demo's part: one 3 s sample of the shipped prior from the first frame of a held-out clip.

@@ -331,6 +331,66 @@ fn humor_importers_fail_clearly_on_bad_files() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
+#[test]
+fn humor_fit_writes_its_outputs_and_refuses_bad_input() {
+    let dir = tmp("humor-fit");
+    std::fs::create_dir_all(&dir).unwrap();
+    // 10 frames of a standing body's joints (a clip of the shipped dataset) as JSON
+    let clip = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../data/humor-deepmimic/clips/turn_right1.npz");
+    let joints = &motionkit_data::npz::read_npz(&clip).unwrap()["joints"];
+    let v = joints.as_f64().unwrap();
+    let frames: Vec<Vec<Vec<f64>>> = v
+        .chunks_exact(66)
+        .take(10)
+        .map(|f| f.chunks_exact(3).map(|p| p.to_vec()).collect())
+        .collect();
+    let obs = dir.join("obs.json");
+    std::fs::write(&obs, serde_json::json!({ "points": frames }).to_string()).unwrap();
+    let out = dir.join("fit");
+    let (c, stdout, err) = run(&[
+        "humor",
+        "fit",
+        "--obs",
+        obs.to_str().unwrap(),
+        "--kind",
+        "joints3d",
+        "--iterations",
+        "3,5,3",
+        "--no-gif",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{stdout}{err}");
+    for f in ["fit.npz", "fit.bvh", "fit.json"] {
+        assert!(out.join(f).exists(), "{f}");
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    assert_eq!(summary["frames"], 10);
+    assert_eq!(summary["stages"].as_array().unwrap().len(), 3);
+    // the wrong --kind for the file's points, a missing file
+    let (c, _, err) = run(&[
+        "humor",
+        "fit",
+        "--obs",
+        obs.to_str().unwrap(),
+        "--kind",
+        "keypoints3d",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("obs.json") && err.contains("expects 23"), "{err}");
+    let (c, _, err) =
+        run(&["humor", "fit", "--obs", "/nonexistent/o.npz", "--kind", "joints3d", "--out", "x"]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("/nonexistent/o.npz"), "{err}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.
 fn ended(pid: u32) -> bool {
     (0..200).any(|_| {

@@ -92,3 +92,45 @@ pub fn rollout_ms(
     }
     Ok(median(times))
 }
+
+/// One timed fit of a window of noisy joints (4 cm, seeded): seconds per stage, in all, and
+/// the mean joint error against the clip (cm).
+#[derive(Clone, Debug)]
+pub struct FitTiming {
+    pub stage_seconds: Vec<f64>,
+    pub seconds: f64,
+    pub error_cm: f64,
+    pub observed_error_cm: f64,
+}
+
+pub fn fit_timing(
+    priors: &crate::fit::Priors,
+    body: &BodyModel,
+    clip: &Clip,
+    frames: usize,
+    cfg: &crate::fit::FitConfig,
+    device: &Device,
+) -> Result<FitTiming> {
+    use crate::fit::eval::{FitEvalConfig, Window, noisy_joints};
+    let eval = FitEvalConfig::new(frames, 1, cfg.clone());
+    let obs = noisy_joints(clip, &Window { clip: clip.name.clone(), start: 0 }, &eval);
+    let started = Instant::now();
+    let r =
+        crate::fit::fit(&obs, priors, body, cfg, device, &mut motionkit_base::progress::Silent)?;
+    let seconds = started.elapsed().as_secs_f64();
+    let error = |joints: &[Vec<[f64; 3]>]| {
+        let d: Vec<f64> = joints
+            .iter()
+            .flatten()
+            .zip(clip.joints[..frames].iter().flatten())
+            .map(|(a, b)| motionkit_geometry::rot3::norm(motionkit_geometry::rot3::sub(*a, *b)))
+            .collect();
+        100.0 * d.iter().sum::<f64>() / d.len() as f64
+    };
+    Ok(FitTiming {
+        stage_seconds: r.stages.iter().map(|s| s.seconds).collect(),
+        seconds,
+        error_cm: error(&r.joints),
+        observed_error_cm: error(&obs.points),
+    })
+}

@@ -13,6 +13,8 @@
 //!
 //! The world is Z up with the floor at z = 0; observations are metres.
 
+pub mod eval;
+pub mod markers;
 pub mod observations;
 pub mod pose_prior;
 
@@ -93,7 +95,7 @@ pub enum MotionPriorMode {
 
 impl FitConfig {
     /// The reference's settings for 3D joints (`amass_joints`) or partial keypoints
-    /// (`amass_keypts`), with the inner L-BFGS iterations cut from 20 to 6 (see bench).
+    /// (`amass_keypts`), with the inner L-BFGS iterations cut from 20 to 4 (see bench).
     pub fn for_layout(layout: PointLayout) -> FitConfig {
         let joints = FitWeights {
             data: 1.0,
@@ -109,13 +111,13 @@ impl FitConfig {
         };
         let weights = match layout {
             PointLayout::Joints22 => joints,
-            PointLayout::Keypoints23 => {
+            PointLayout::Keypoints23 | PointLayout::Markers43 => {
                 FitWeights { smooth: 0.1, motion_prior: 5e-4, init_prior: 5e-4, ..joints }
             }
         };
         FitConfig {
             iterations: [30, 70, 70],
-            lbfgs: LbfgsConfig { max_iters: 6, ..LbfgsConfig::default() },
+            lbfgs: LbfgsConfig { max_iters: 4, ..LbfgsConfig::default() },
             weights,
             warmup_frames: 15,
             skip_motion_prior: false,
@@ -180,6 +182,8 @@ struct Problem<'a> {
     body: BodyTensors,
     device: Device,
     layout: PointLayout,
+    /// The marker vertices, for [`PointLayout::Markers43`].
+    markers: Option<motionkit_body::VertexSubset>,
     frames: usize,
     betas: usize,
     obs: Tensor<3>,
@@ -201,6 +205,10 @@ impl Problem<'_> {
         let points = match self.layout {
             PointLayout::Joints22 => joints.clone(),
             PointLayout::Keypoints23 => self.body.keypoints(betas, &k),
+            PointLayout::Markers43 => {
+                let m = self.markers.as_ref().expect("marker vertices of a marker fit");
+                self.body.subset_vertices(m, betas, &k)
+            }
         };
         (points, joints)
     }
@@ -516,30 +524,43 @@ fn minimize(
     (report.evaluations, report.termination, report.termination == Termination::NonFinite)
 }
 
-/// Initial translation and root orientation of each frame from the observed hips.
+/// Initial translation and root orientation of each frame: from the first left/right pair
+/// of points observed (hips, else shoulders, lowered to the pelvis), held where none is.
 fn initial_root(obs: &Observations) -> (Vec<V3>, Vec<V3>) {
-    // hips: SMPL-22 left/right hip 1/2; COCO keypoints left/right hip 11/12
-    let (pelvis, left, right): (Option<usize>, usize, usize) = match obs.layout {
-        PointLayout::Joints22 => (Some(0), 1, 2),
-        PointLayout::Keypoints23 => (None, 11, 12),
+    // (left, right, drop to the pelvis): SMPL-22 hips 1/2, shoulders 16/17; COCO hips 11/12,
+    // shoulders 5/6; markers LASI/RASI 25/26, LPSI/RPSI 27/28, LSHO/RSHO 11/12
+    let pairs: &[(usize, usize, f64)] = match obs.layout {
+        PointLayout::Joints22 => &[(1, 2, 0.0), (16, 17, 0.42)],
+        PointLayout::Keypoints23 => &[(11, 12, 0.0), (5, 6, 0.5)],
+        PointLayout::Markers43 => &[(25, 26, 0.0), (27, 28, 0.0), (11, 12, 0.5)],
     };
+    let pelvis = (obs.layout == PointLayout::Joints22).then_some(0);
     let mut trans = Vec::new();
     let mut roots = Vec::new();
-    let mut last: (V3, V3) = ([0.0, 0.0, 0.9], [0.0; 3]);
+    let mut last: Option<(V3, V3)> = None;
     for f in 0..obs.frames() {
         let seen = |j: usize| obs.confidence[f][j] > 0.0;
         let p = &obs.points[f];
-        if seen(left) && seen(right) {
+        if let Some(&(l, r, drop)) = pairs.iter().find(|(l, r, _)| seen(*l) && seen(*r)) {
+            let mid = rot3::scale(rot3::add(p[l], p[r]), 0.5);
             let centre = match pelvis.filter(|&j| seen(j)) {
                 Some(j) => p[j],
-                None => rot3::scale(rot3::add(p[left], p[right]), 0.5),
+                None => [mid[0], mid[1], mid[2] - drop],
             };
-            let l = rot3::sub(p[left], p[right]);
-            let heading = l[1].atan2(l[0]); // anny's left is +X at identity
-            last = (centre, [0.0, 0.0, heading]);
+            let left = rot3::sub(p[l], p[r]);
+            last = Some((centre, [0.0, 0.0, left[1].atan2(left[0])])); // anny's left is +X
         }
-        trans.push(last.0);
-        roots.push(last.1);
+        trans.push(last.map_or([0.0, 0.0, 0.9], |l| l.0));
+        roots.push(last.map_or([0.0; 3], |l| l.1));
+    }
+    // frames before the first sighting take the first one
+    if let Some(first) = (0..obs.frames()).find(|&f| {
+        pairs.iter().any(|(l, r, _)| obs.confidence[f][*l] > 0.0 && obs.confidence[f][*r] > 0.0)
+    }) {
+        for f in 0..first {
+            trans[f] = trans[first];
+            roots[f] = roots[first];
+        }
     }
     (trans, roots)
 }
@@ -654,6 +675,9 @@ pub fn fit(
         body: BodyTensors::new(model, &ad),
         device: ad.clone(),
         layout: obs.layout,
+        markers: (obs.layout == PointLayout::Markers43).then(|| {
+            motionkit_body::VertexSubset::new(model, &markers::marker_vertices(model), &ad)
+        }),
         frames: t,
         betas: s,
         obs: tensor_f64(obs.points.iter().flatten().flatten().copied().collect(), [t, p, 3], &ad),
@@ -727,7 +751,9 @@ pub fn fit(
             termination: termination_name(termination).into(),
         });
         clip = pose_clip(&x, t, s, model, device);
-        contacts = with_first_frame(&to_vec_f64(probs));
+        if priors.config.out_dim() > crate::model::DELTA {
+            contacts = with_first_frame(&to_vec_f64(probs));
+        }
     }
     if !cfg.skip_motion_prior && cfg.motion_prior == MotionPriorMode::Rollout {
         let started = Instant::now();
@@ -779,7 +805,9 @@ pub fn fit(
             termination: termination_name(termination).into(),
         });
         clip = clip_of_states(&to_vec_f64(states), t, &y[y.len() - s..], model, device);
-        contacts = with_first_frame(&to_vec_f64(probs));
+        if priors.config.out_dim() > crate::model::DELTA {
+            contacts = with_first_frame(&to_vec_f64(probs));
+        }
     }
     let rms = rms_of(obs, &clip, model, device);
     diverged |= !rms.is_finite() || rms > start_rms;
@@ -804,6 +832,7 @@ fn rms_of(obs: &Observations, clip: &Clip, model: &BodyModel, device: &Device) -
     let points = match obs.layout {
         PointLayout::Joints22 => clip.joints.clone(),
         PointLayout::Keypoints23 => keypoints_of(clip, model, device),
+        PointLayout::Markers43 => markers_of(&motion_of_clip(clip, model), model, device),
     };
     data_rms(obs, &points)
 }
@@ -817,6 +846,19 @@ pub fn keypoints_of(clip: &Clip, model: &BodyModel, device: &Device) -> Vec<Vec<
     let k = body.kinematics(b.clone(), &motion.pose(0..t, device));
     let v = to_vec_f64(body.keypoints(b, &k));
     v.chunks_exact(69).map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()).collect()
+}
+
+/// The 43 markers of a motion.
+pub fn markers_of(motion: &Motion, model: &BodyModel, device: &Device) -> Vec<Vec<V3>> {
+    let body = BodyTensors::new(model, device);
+    let subset = motionkit_body::VertexSubset::new(model, &markers::marker_vertices(model), device);
+    let t = motion.frames();
+    let b = motion.betas_tensor(t, device);
+    let k = body.kinematics(b.clone(), &motion.pose(0..t, device));
+    let v = to_vec_f64(body.subset_vertices(&subset, b, &k));
+    v.chunks_exact(43 * 3)
+        .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
+        .collect()
 }
 
 /// A clip of world states `[T * 339]` (joints recomputed through the body model).
@@ -860,8 +902,8 @@ pub struct FitSummary {
 }
 
 /// Write a fit: `fit.npz` (per-frame parameters, joints, contact probabilities, the floor
-/// plane), `fit.bvh`, `fit.json` and, unless `gif` is false, `fit.gif` with the observations
-/// drawn over the body.
+/// plane), `fit.bvh`, `fit.json`, `index.html` and, unless `gif` is false, `fit.gif` with the
+/// observations drawn over the body.
 pub fn write_fit(
     dir: &Path,
     result: &FitResult,
@@ -891,6 +933,45 @@ pub fn write_fit(
     motionkit_body::io::to_bvh(model, &result.motion)?.write(&dir.join("fit.bvh"))?;
     let json = serde_json::to_string_pretty(summary).expect("summary serializes");
     motionkit_base::fs::write_atomic(&dir.join("fit.json"), json.as_bytes())?;
+    let mut page = motionkit_viz::html::Page::new("motionkit humor fit");
+    page.heading(1, "HuMoR fit").paragraph(&format!(
+        "{}: {} frames of {:?}, {} points masked; {:.1} mm RMS from the observed points in {:.1} s{}.",
+        summary.observations,
+        summary.frames,
+        summary.layout,
+        summary.masked_points,
+        1000.0 * summary.data_rms_m,
+        summary.seconds,
+        if summary.diverged { " (DIVERGED: do not trust this motion)" } else { "" }
+    ));
+    let header: Vec<String> = ["stage", "seconds", "evaluations", "energy", "termination", "terms"]
+        .map(String::from)
+        .to_vec();
+    let rows: Vec<Vec<String>> = summary
+        .stages
+        .iter()
+        .map(|s| {
+            vec![
+                s.stage.clone(),
+                format!("{:.1}", s.seconds),
+                s.evaluations.to_string(),
+                format!("{:.4}", s.energy),
+                s.termination.clone(),
+                s.terms.iter().map(|(k, v)| format!("{k} {v:.4}")).collect::<Vec<_>>().join(", "),
+            ]
+        })
+        .collect();
+    page.table(&header, &rows);
+    if gif {
+        page.image_grid(
+            &[(
+                "fit.gif".to_string(),
+                "body (blue), contacts (red), observations (green)".to_string(),
+            )],
+            480,
+        );
+    }
+    motionkit_base::fs::write_atomic(&dir.join("index.html"), page.render().as_bytes())?;
     if gif {
         let observed: Vec<Vec<V3>> = (0..t)
             .map(|f| {
@@ -964,6 +1045,7 @@ mod tests {
             body: BodyTensors::new(&model, &ad),
             device: ad.clone(),
             layout: obs.layout,
+            markers: None,
             frames: t,
             betas: model.beta_count(),
             obs: tensor_f64(

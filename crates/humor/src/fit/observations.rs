@@ -1,5 +1,6 @@
-//! Observations to fit: per frame a set of 3D points (the 22 SMPL-22 joints or the body
-//! model's 23 keypoints) with a confidence each, read from NPZ, JSON or CSV.
+//! Observations to fit: per frame a set of 3D points (the 22 SMPL-22 joints, the body
+//! model's 23 keypoints or the 43 markers of [`super::markers`]) with a confidence each, read
+//! from NPZ, JSON or CSV.
 //!
 //! - NPZ: `points` (or `joints`, `keypoints`) `[T, P, 3]`; optional `confidence` `[T, P]`,
 //!   `visible` `[T, P]` (0/1 or bool) and `fps` (a scalar, 30 when absent).
@@ -26,6 +27,8 @@ pub enum PointLayout {
     Joints22,
     /// The body model's 23 keypoints (17 COCO + 6 foot).
     Keypoints23,
+    /// 43 marker-like surface points ([`super::markers::MARKERS`]).
+    Markers43,
 }
 
 impl PointLayout {
@@ -33,6 +36,7 @@ impl PointLayout {
         match self {
             PointLayout::Joints22 => 22,
             PointLayout::Keypoints23 => 23,
+            PointLayout::Markers43 => 43,
         }
     }
 
@@ -40,6 +44,7 @@ impl PointLayout {
         match n {
             22 => Some(PointLayout::Joints22),
             23 => Some(PointLayout::Keypoints23),
+            43 => Some(PointLayout::Markers43),
             _ => None,
         }
     }
@@ -118,7 +123,7 @@ impl RawPoints {
             Error::invalid(
                 at,
                 format!(
-                    "{p} points per frame match no known layout (22 SMPL-22 joints or 23 keypoints)"
+                    "{p} points per frame match no known layout (22 SMPL-22 joints, 23 keypoints or 43 markers)"
                 ),
             )
         })?;

@@ -25,9 +25,7 @@ pub fn poses(clips: &[Clip]) -> Vec<Vec<f64>> {
     clips
         .iter()
         .flat_map(|c| {
-            c.pose_body
-                .iter()
-                .map(|f| f.iter().flat_map(rot3::matrix_to_axis_angle).collect())
+            c.pose_body.iter().map(|f| f.iter().flat_map(rot3::matrix_to_axis_angle).collect())
         })
         .collect()
 }

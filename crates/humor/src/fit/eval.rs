@@ -1,0 +1,443 @@
+//! Table 2.2 on held-out motion: the observations are synthesized from the test clips (there
+//! is no AMASS here) and fitted with VPoser-t (stages 1-2), MVAE as the motion prior and
+//! HuMoR. Inputs: the 43 markers of [`super::markers`] with those below 0.9 m occluded, and
+//! the 22 joints with 4 cm Gaussian noise (seeded per window). Positional errors are w.r.t.
+//! the input: markers (visible, occluded, all) or joints.
+//!
+//! Metrics as the reference's `eval_utils`: global joint error (all joints; the legs are
+//! knees, ankles and toes), vertex error, contact accuracy, acceleration
+//! `|x_{t-1} - 2 x_t + x_{t+1}| * 30^2`, and ground penetration of the toe joints: the
+//! frequency of heights below `-tau` averaged over `tau` in 0, 3, ..., 15 cm, and the mean
+//! penetration depth (frames above the floor count 0).
+
+use std::path::Path;
+
+use motionkit_base::progress::Progress;
+use motionkit_body::io::Motion;
+use motionkit_body::{BodyModel, BodyTensors};
+use motionkit_core::backend::Device;
+use motionkit_core::rng::Rng;
+use motionkit_geometry::rot3::{self, V3};
+use serde::{Deserialize, Serialize};
+
+use super::{FitConfig, Observations, PointLayout, Priors, fit};
+use crate::Result;
+use crate::data::Clip;
+
+/// A method of Table 2.2.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitMethod {
+    VposerT,
+    Mvae,
+    Humor,
+}
+
+impl FitMethod {
+    pub fn label(self) -> &'static str {
+        match self {
+            FitMethod::VposerT => "VPoser-t",
+            FitMethod::Mvae => "MVAE",
+            FitMethod::Humor => "HuMoR",
+        }
+    }
+}
+
+/// The input of a row.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FitInput {
+    OccKeypoints,
+    NoisyJoints,
+}
+
+/// One row of `table22.json` (cm, m/s^2, fractions; null where not defined).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Table22Row {
+    pub method: FitMethod,
+    pub input: FitInput,
+    pub vis: Option<f64>,
+    pub occ: Option<f64>,
+    pub all: Option<f64>,
+    pub legs: Option<f64>,
+    pub vtx: Option<f64>,
+    pub contact: Option<f64>,
+    pub accel: Option<f64>,
+    pub freq: Option<f64>,
+    pub dist: Option<f64>,
+}
+
+/// The thesis's rows (Table 2.2).
+pub fn thesis_rows() -> Vec<Table22Row> {
+    let occ = |method, vis, occ, all, legs, vtx, contact, accel, freq, dist| Table22Row {
+        method,
+        input: FitInput::OccKeypoints,
+        vis: Some(vis),
+        occ: Some(occ),
+        all: Some(all),
+        legs: Some(legs),
+        vtx: Some(vtx),
+        contact,
+        accel: Some(accel),
+        freq: Some(freq),
+        dist: Some(dist),
+    };
+    let row = |method, all, legs, vtx, contact, accel, freq, dist| Table22Row {
+        method,
+        input: FitInput::NoisyJoints,
+        vis: None,
+        occ: None,
+        all: Some(all),
+        legs: Some(legs),
+        vtx: Some(vtx),
+        contact,
+        accel: Some(accel),
+        freq: Some(freq),
+        dist: Some(dist),
+    };
+    vec![
+        occ(FitMethod::VposerT, 0.67, 20.76, 9.22, 21.08, 7.95, None, 5.71, 0.1677, 2.28),
+        occ(FitMethod::Mvae, 2.39, 19.15, 9.52, 16.86, 8.90, None, 7.12, 0.0315, 0.30),
+        occ(FitMethod::Humor, 1.46, 17.40, 8.24, 15.42, 7.56, Some(0.89), 5.38, 0.0331, 0.26),
+        row(FitMethod::VposerT, 3.67, 4.47, 4.98, None, 4.61, 0.0135, 0.07),
+        row(FitMethod::Mvae, 2.68, 3.21, 4.42, None, 6.5, 0.0175, 0.11),
+        row(FitMethod::Humor, 2.27, 2.61, 3.55, Some(0.97), 5.23, 0.0118, 0.05),
+    ]
+}
+
+/// Settings of the evaluation.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct FitEvalConfig {
+    /// Frames per window (the reference's AMASS fits use 60).
+    pub window: usize,
+    /// Windows at most (taken in order from the test clips, not overlapping).
+    pub windows: usize,
+    /// Standard deviation of the joint noise (m).
+    pub noise: f64,
+    /// Markers below this height are occluded (m).
+    pub occlusion_height: f64,
+    pub inputs: Vec<FitInput>,
+    pub seed: u64,
+    pub fit: FitConfig,
+}
+
+impl FitEvalConfig {
+    /// The thesis's inputs: 4 cm joint noise, markers occluded below 0.9 m; seed 0.
+    pub fn new(window: usize, windows: usize, fit: FitConfig) -> FitEvalConfig {
+        FitEvalConfig {
+            window,
+            windows,
+            noise: 0.04,
+            occlusion_height: 0.9,
+            inputs: vec![FitInput::OccKeypoints, FitInput::NoisyJoints],
+            seed: 0,
+            fit,
+        }
+    }
+}
+
+/// A test window: the clip it comes from and its first frame.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Window {
+    pub clip: String,
+    pub start: usize,
+}
+
+/// The windows of `clips`, not overlapping, taken round-robin (the first window of every
+/// clip, then the second, ...) so that a few windows cover every clip.
+pub fn windows(clips: &[Clip], cfg: &FitEvalConfig) -> Vec<Window> {
+    let mut out = Vec::new();
+    let most = clips.iter().map(|c| c.frames() / cfg.window.max(1)).max().unwrap_or(0);
+    for k in 0..most {
+        for c in clips {
+            let start = k * cfg.window;
+            if start + cfg.window <= c.frames() && out.len() < cfg.windows {
+                out.push(Window { clip: c.name.clone(), start });
+            }
+        }
+    }
+    out
+}
+
+/// Noisy joint observations of a window (noise drawn from the seed and the window's id).
+pub fn noisy_joints(clip: &Clip, w: &Window, cfg: &FitEvalConfig) -> Observations {
+    let mut rng = Rng::for_item(cfg.seed, &format!("noisy_joints:{}:{}", w.clip, w.start));
+    let points = clip.joints[w.start..w.start + cfg.window]
+        .iter()
+        .map(|f| {
+            f.iter().map(|p| std::array::from_fn(|k| p[k] + cfg.noise * rng.normal())).collect()
+        })
+        .collect();
+    Observations {
+        layout: PointLayout::Joints22,
+        fps: crate::data::clip::FPS,
+        points,
+        confidence: vec![vec![1.0; 22]; cfg.window],
+        masked: 0,
+    }
+}
+
+/// Occluded markers of a window: the 43 markers of the true motion, those below
+/// `occlusion_height` unobserved (no noise, as the reference).
+pub fn occluded_markers(markers: &[Vec<V3>], cfg: &FitEvalConfig) -> Observations {
+    Observations {
+        layout: PointLayout::Markers43,
+        fps: crate::data::clip::FPS,
+        points: markers.to_vec(),
+        confidence: markers
+            .iter()
+            .map(|f| f.iter().map(|p| (p[2] >= cfg.occlusion_height) as u8 as f64).collect())
+            .collect(),
+        masked: 0,
+    }
+}
+
+/// Accumulated errors of one method.
+#[derive(Clone, Debug, Default)]
+struct Sums {
+    visible: (f64, f64),
+    occluded: (f64, f64),
+    points: (f64, f64),
+    joints: (f64, f64),
+    legs: (f64, f64),
+    vertices: (f64, f64),
+    contact: (f64, f64),
+    accel: (f64, f64),
+    below: Vec<(f64, f64)>,
+    depth: (f64, f64),
+}
+
+fn mean(p: (f64, f64)) -> Option<f64> {
+    (p.1 > 0.0).then(|| p.0 / p.1)
+}
+
+const LEGS: [usize; 6] = [4, 5, 7, 8, 10, 11];
+const TOES: [usize; 2] = [10, 11];
+
+fn add_window(
+    sums: &mut Sums,
+    joints: &[Vec<V3>],
+    truth: &[Vec<V3>],
+    vertices: (&[f32], &[f32]),
+    contacts: &[[f64; 9]],
+    true_contacts: &[[f64; 9]],
+) {
+    for (f, t) in joints.iter().zip(truth) {
+        for j in 0..22 {
+            let e = rot3::norm(rot3::sub(f[j], t[j]));
+            sums.joints.0 += e;
+            sums.joints.1 += 1.0;
+            if LEGS.contains(&j) {
+                sums.legs.0 += e;
+                sums.legs.1 += 1.0;
+            }
+        }
+    }
+    for (a, b) in vertices.0.chunks_exact(3).zip(vertices.1.chunks_exact(3)) {
+        let d: f64 = (0..3).map(|k| (a[k] as f64 - b[k] as f64).powi(2)).sum();
+        sums.vertices.0 += d.sqrt();
+        sums.vertices.1 += 1.0;
+    }
+    for (c, t) in contacts.iter().zip(true_contacts) {
+        for k in 0..9 {
+            sums.contact.0 += ((c[k] > 0.5) == (t[k] > 0.5)) as u8 as f64;
+            sums.contact.1 += 1.0;
+        }
+    }
+    for f in 1..joints.len().saturating_sub(1) {
+        for j in 0..22 {
+            let a = rot3::add(
+                rot3::sub(joints[f - 1][j], rot3::scale(joints[f][j], 2.0)),
+                joints[f + 1][j],
+            );
+            sums.accel.0 += rot3::norm(a) * 900.0;
+            sums.accel.1 += 1.0;
+        }
+    }
+    sums.below.resize(6, (0.0, 0.0));
+    for f in joints {
+        for &j in &TOES {
+            let z = f[j][2];
+            for (k, b) in sums.below.iter_mut().enumerate() {
+                b.0 += (z < -0.03 * k as f64) as u8 as f64;
+                b.1 += 1.0;
+            }
+            sums.depth.0 += (-z).max(0.0);
+            sums.depth.1 += 1.0;
+        }
+    }
+}
+
+/// Errors of the fitted points against the true ones, split by whether they were observed.
+fn add_points(sums: &mut Sums, fitted: &[Vec<V3>], truth: &[Vec<V3>], obs: &Observations) {
+    for f in 0..fitted.len() {
+        for j in 0..fitted[f].len() {
+            let e = rot3::norm(rot3::sub(fitted[f][j], truth[f][j]));
+            let part =
+                if obs.confidence[f][j] > 0.0 { &mut sums.visible } else { &mut sums.occluded };
+            part.0 += e;
+            part.1 += 1.0;
+            sums.points.0 += e;
+            sums.points.1 += 1.0;
+        }
+    }
+}
+
+fn row(method: FitMethod, input: FitInput, s: &Sums) -> Table22Row {
+    let cm = |p| mean(p).map(|v| 100.0 * v);
+    let freq =
+        s.below.iter().map(|b| mean(*b).unwrap_or(0.0)).sum::<f64>() / s.below.len().max(1) as f64;
+    let markers = input == FitInput::OccKeypoints;
+    Table22Row {
+        method,
+        input,
+        vis: if markers { cm(s.visible) } else { None },
+        occ: if markers { cm(s.occluded) } else { None },
+        all: if markers { cm(s.points) } else { cm(s.joints) },
+        legs: cm(s.legs),
+        vtx: cm(s.vertices),
+        contact: mean(s.contact),
+        accel: mean(s.accel),
+        freq: Some(freq),
+        dist: cm(s.depth),
+    }
+}
+
+fn vertices(model: &BodyModel, motion: &Motion, device: &Device) -> Result<Vec<f32>> {
+    let body = BodyTensors::new(model, device);
+    Ok(motionkit_body::io::posed_vertices(model, &body, motion, device)?.concat())
+}
+
+/// Ground truth of a window as a body motion.
+fn truth_motion(clip: &Clip, w: &Window, window: usize, model: &BodyModel) -> Motion {
+    let smpl = &model.meta.smpl22_bones;
+    Motion {
+        betas: clip.betas.clone(),
+        fps: crate::data::clip::FPS,
+        translation: clip.trans[w.start..w.start + window].to_vec(),
+        rotations: (w.start..w.start + window)
+            .map(|f| {
+                let mut r = vec![rot3::IDENTITY; model.bone_count()];
+                r[smpl[0]] = clip.root_orient[f];
+                for (k, &b) in smpl[1..].iter().enumerate() {
+                    r[b] = clip.pose_body[f][k];
+                }
+                r
+            })
+            .collect(),
+    }
+}
+
+/// Fit every window with every method for every input; rows by input, then method.
+pub fn evaluate(
+    clips: &[Clip],
+    methods: &[(FitMethod, &Priors)],
+    model: &BodyModel,
+    cfg: &FitEvalConfig,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<(Vec<Table22Row>, Vec<Window>)> {
+    let wins = windows(clips, cfg);
+    let cases: Vec<(FitInput, FitMethod, &Priors)> =
+        cfg.inputs.iter().flat_map(|i| methods.iter().map(move |(m, p)| (*i, *m, *p))).collect();
+    let mut sums = vec![Sums::default(); cases.len()];
+    progress.start("eval-fit", (wins.len() * cases.len()) as u64);
+    for w in &wins {
+        let clip = clips.iter().find(|c| c.name == w.clip).expect("window of a clip");
+        let truth = &clip.joints[w.start..w.start + cfg.window];
+        let truth_motion = truth_motion(clip, w, cfg.window, model);
+        let true_vertices = vertices(model, &truth_motion, device)?;
+        let true_markers = super::markers_of(&truth_motion, model, device);
+        let true_contacts = &clip.contacts[w.start..w.start + cfg.window];
+        for (k, (input, method, priors)) in cases.iter().enumerate() {
+            let obs = match input {
+                FitInput::NoisyJoints => noisy_joints(clip, w, cfg),
+                FitInput::OccKeypoints => occluded_markers(&true_markers, cfg),
+            };
+            let mut fit_cfg =
+                FitConfig { skip_motion_prior: *method == FitMethod::VposerT, ..cfg.fit.clone() };
+            fit_cfg.weights = FitConfig::for_layout(obs.layout).weights;
+            let r =
+                fit(&obs, priors, model, &fit_cfg, device, &mut motionkit_base::progress::Silent)?;
+            let v = vertices(model, &r.motion, device)?;
+            add_window(
+                &mut sums[k],
+                &r.joints,
+                truth,
+                (&v, &true_vertices),
+                &r.contacts,
+                true_contacts,
+            );
+            if *input == FitInput::OccKeypoints {
+                add_points(
+                    &mut sums[k],
+                    &super::markers_of(&r.motion, model, device),
+                    &true_markers,
+                    &obs,
+                );
+            }
+            progress.inc(1);
+        }
+    }
+    progress.finish();
+    let rows = cases.iter().zip(&sums).map(|((i, m, _), s)| row(*m, *i, s)).collect();
+    Ok((rows, wins))
+}
+
+/// Accel of the ground truth of the windows (the reference value for the Accel column).
+pub fn truth_accel(clips: &[Clip], wins: &[Window], window: usize) -> f64 {
+    let mut s = Sums::default();
+    for w in wins {
+        let clip = clips.iter().find(|c| c.name == w.clip).expect("window of a clip");
+        let j = &clip.joints[w.start..w.start + window];
+        add_window(&mut s, j, j, (&[], &[]), &[], &[]);
+    }
+    mean(s.accel).unwrap_or(f64::NAN)
+}
+
+fn cell(v: Option<f64>, digits: usize) -> String {
+    v.map_or("-".into(), |v| format!("{v:.digits$}"))
+}
+
+/// `table22.md`: ours beside the thesis.
+pub fn markdown(rows: &[Table22Row], notes: &str) -> String {
+    let mut s = String::from(
+        "| Method | Input | Vis (cm) | Occ (cm) | All (cm) | Legs (cm) | Vtx (cm) | Contact | Accel (m/s^2) | Pen. freq | Pen. dist (cm) |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+    );
+    let line = |r: &Table22Row, who: &str| {
+        format!(
+            "| {} ({who}) | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.method.label(),
+            match r.input {
+                FitInput::OccKeypoints => "occluded markers",
+                FitInput::NoisyJoints => "noisy joints",
+            },
+            cell(r.vis, 2),
+            cell(r.occ, 2),
+            cell(r.all, 2),
+            cell(r.legs, 2),
+            cell(r.vtx, 2),
+            cell(r.contact, 2),
+            cell(r.accel, 2),
+            r.freq.map_or("-".into(), |f| format!("{:.2}%", 100.0 * f)),
+            cell(r.dist, 2),
+        )
+    };
+    for r in rows {
+        s += &line(r, "ours");
+        if let Some(t) = thesis_rows().iter().find(|t| t.method == r.method && t.input == r.input) {
+            s += &line(t, "thesis");
+        }
+    }
+    s += "\n";
+    s += notes;
+    s
+}
+
+/// Write `table22.md` and `table22.json` into `dir`.
+pub fn write_table(dir: &Path, rows: &[Table22Row], notes: &str) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, "create", e))?;
+    motionkit_base::fs::write_atomic(&dir.join("table22.md"), markdown(rows, notes).as_bytes())?;
+    let json = serde_json::to_string_pretty(rows).expect("rows serialize");
+    motionkit_base::fs::write_atomic(&dir.join("table22.json"), json.as_bytes())
+}
