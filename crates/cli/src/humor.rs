@@ -200,6 +200,8 @@ pub enum ObsKind {
     Keypoints3d,
     /// The 43 marker-like surface points of `motionkit_humor::fit::markers` per frame.
     Markers3d,
+    /// 2D keypoints: an OpenPose JSON directory (BODY_25 or COCO-18), with --camera.
+    Joints2d,
 }
 
 #[derive(Args, Debug)]
@@ -254,6 +256,9 @@ pub struct FitArgs {
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
+    /// Camera TOML for --kind joints2d (intrinsics and one extrinsic or one per frame).
+    #[arg(long)]
+    camera: Option<PathBuf>,
     /// Checkpoint of the prior (with init_gmm and pose_gmm).
     #[arg(long, default_value = DEFAULT_CKPT)]
     ckpt: PathBuf,
@@ -644,12 +649,13 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_humor::fit::{self, FitConfig, FitSummary, Observations, PointLayout, Priors};
     let [i1, i2, i3] = stage_iterations(&a.iterations)?;
     anyhow::ensure!(a.inner > 0, "--inner: expected at least 1");
-    let mut obs = Observations::read(&a.obs)?;
     let want = match a.kind {
         ObsKind::Joints3d => PointLayout::Joints22,
         ObsKind::Keypoints3d => PointLayout::Keypoints23,
         ObsKind::Markers3d => PointLayout::Markers43,
+        ObsKind::Joints2d => return run_fit_2d(a, [i1, i2, i3], ctx),
     };
+    let mut obs = Observations::read(&a.obs)?;
     anyhow::ensure!(
         obs.layout == want,
         "{}: {} points per frame, but --kind {:?} expects {}",
@@ -689,10 +695,20 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         config: cfg,
         stages: result.stages.clone(),
         seconds: started.elapsed().as_secs_f64(),
-        data_rms_m: result.data_rms,
+        data_rms: result.data_rms,
+        data_rms_unit: "m".into(),
         diverged: result.diverged,
     };
-    fit::write_fit(&a.out, &result, &summary, &obs, &body, !a.no_gif, &ctx.device)?;
+    fit::write_fit(&a.out, &result, &summary, Some(&obs), &body, !a.no_gif, &ctx.device)?;
+    report_fit(&summary, "mm", 1000.0, &a.out)
+}
+
+fn report_fit(
+    summary: &motionkit_humor::fit::FitSummary,
+    unit: &str,
+    scale: f64,
+    out: &std::path::Path,
+) -> anyhow::Result<()> {
     for s in &summary.stages {
         println!(
             "{}: energy {:.4} after {} evaluations in {:.1} s ({})",
@@ -700,18 +716,67 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         );
     }
     println!(
-        "fitted {} frames in {:.1} s: {:.1} mm RMS from the observed points; wrote {}",
+        "fitted {} frames in {:.1} s: {:.1} {unit} RMS from the observed points; wrote {}",
         summary.frames,
         summary.seconds,
-        1000.0 * summary.data_rms_m,
-        a.out.display()
+        scale * summary.data_rms,
+        out.display()
     );
     anyhow::ensure!(
         !summary.diverged,
         "the fit diverged (see {}/fit.json); the written motion is the last finite one",
-        a.out.display()
+        out.display()
     );
     Ok(())
+}
+
+fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::fit::camera::{Camera, read_openpose};
+    use motionkit_humor::fit::{self, FitSummary, PointLayout, Priors};
+    let camera_path = a.camera.as_ref().ok_or_else(|| {
+        anyhow::anyhow!("--kind joints2d needs --camera FILE (intrinsics and extrinsics, TOML)")
+    })?;
+    let camera = Camera::read(camera_path)?;
+    let mut keypoints = read_openpose(&a.obs, data::clip::FPS)?;
+    if a.frames > 0 {
+        keypoints.points.truncate(a.frames);
+        keypoints.confidence.truncate(a.frames);
+    }
+    camera.check_frames(keypoints.frames(), &camera_path.display().to_string())?;
+    if keypoints.empty_frames > 0 {
+        eprintln!(
+            "warning: {}: {} frames without a detected person are fitted from the prior alone",
+            a.obs.display(),
+            keypoints.empty_frames
+        );
+    }
+    let body = BodyModel::load(&a.body)?;
+    let priors = Priors::load(&a.ckpt, &ctx.device.clone().autodiff())?;
+    let mut cfg = fit::config_2d();
+    cfg.iterations = iterations;
+    cfg.lbfgs.max_iters = a.inner;
+    cfg.skip_motion_prior = a.vposer_t;
+    cfg.motion_prior = match a.motion_prior {
+        MotionPriorArg::Transitions => fit::MotionPriorMode::Transitions,
+        MotionPriorArg::Rollout => fit::MotionPriorMode::Rollout,
+    };
+    let started = std::time::Instant::now();
+    let mut bar = ctx.progress();
+    let result = fit::fit_2d(&keypoints, &camera, &priors, &body, &cfg, &ctx.device, &mut bar)?;
+    let summary = FitSummary {
+        observations: a.obs.display().to_string(),
+        layout: PointLayout::Keypoints23,
+        frames: keypoints.frames(),
+        masked_points: keypoints.confidence.iter().flatten().filter(|c| **c == 0.0).count(),
+        config: cfg,
+        stages: result.stages.clone(),
+        seconds: started.elapsed().as_secs_f64(),
+        data_rms: result.data_rms,
+        data_rms_unit: "px".into(),
+        diverged: result.diverged,
+    };
+    fit::write_fit(&a.out, &result, &summary, None, &body, !a.no_gif, &ctx.device)?;
+    report_fit(&summary, "px", 1.0, &a.out)
 }
 
 fn run_sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -928,10 +993,11 @@ pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
         config: cfg,
         stages: r.stages.clone(),
         seconds: started.elapsed().as_secs_f64(),
-        data_rms_m: r.data_rms,
+        data_rms: r.data_rms,
+        data_rms_unit: "m".into(),
         diverged: r.diverged,
     };
-    fit::write_fit(out, &r, &summary, &obs, &body, true, &ctx.device)?;
+    fit::write_fit(out, &r, &summary, Some(&obs), &body, true, &ctx.device)?;
     let d: Vec<f64> = r
         .joints
         .iter()

@@ -383,6 +383,12 @@ fn humor_fit_writes_its_outputs_and_refuses_bad_input() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("obs.json") && err.contains("expects 23"), "{err}");
+    // 2D keypoints need a camera
+    let (c, _, err) =
+        run(&["humor", "fit", "--obs", dir.to_str().unwrap(), "--kind", "joints2d", "--out", "x"]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("--camera"), "{err}");
     let (c, _, err) =
         run(&["humor", "fit", "--obs", "/nonexistent/o.npz", "--kind", "joints3d", "--out", "x"]);
     assert_eq!(c, 1);

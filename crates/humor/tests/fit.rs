@@ -161,3 +161,136 @@ fn observation_files_parse_and_bad_ones_are_named() {
     assert!(e.contains("'points'") && e.contains("[T, P, 3]"), "{e}");
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn fitting_2d_keypoints_through_a_camera_recovers_the_motion() {
+    use motionkit_humor::fit::camera::{Camera, Extrinsic, Intrinsics, Keypoints2d};
+    let data = root().join("data/humor-deepmimic");
+    let index = DatasetIndex::read(&data).unwrap();
+    let clip = index
+        .load(&data, Split::Test)
+        .unwrap()
+        .into_iter()
+        .find(|c| c.name == "turn_right1")
+        .unwrap();
+    let t = 20;
+    let device = Device::flex();
+    let model = BodyModel::load(&body_model::default_dir()).unwrap();
+    let part = motionkit_humor::data::Clip {
+        trans: clip.trans[..t].to_vec(),
+        root_orient: clip.root_orient[..t].to_vec(),
+        pose_body: clip.pose_body[..t].to_vec(),
+        joints: clip.joints[..t].to_vec(),
+        contacts: clip.contacts[..t].to_vec(),
+        ..clip.clone()
+    };
+    let keypoints3d = fit::keypoints_of(&part, &model, &device);
+    // a camera 4 m in front of the walk's start, 1.2 m up, looking along +Y
+    let c = [part.trans[0][0], part.trans[0][1] - 4.0, 1.2];
+    let rotation = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]];
+    let translation = rot3::scale(rot3::apply(&rotation, c), -1.0);
+    let camera = Camera {
+        intrinsics: Intrinsics { fx: 1000.0, fy: 1000.0, cx: 640.0, cy: 360.0 },
+        extrinsics: vec![Extrinsic { rotation, translation }],
+        moving: false,
+    };
+    let mut rng = Rng::for_item(3, "2d");
+    let points: Vec<Vec<[f64; 2]>> = (0..t)
+        .map(|f| {
+            keypoints3d[f]
+                .iter()
+                .map(|p| {
+                    let uv = camera.project(f, *p).unwrap();
+                    [uv[0] + 2.0 * rng.normal(), uv[1] + 2.0 * rng.normal()]
+                })
+                .collect()
+        })
+        .collect();
+    let kp = Keypoints2d { fps: 30.0, points, confidence: vec![vec![0.9; 23]; t], empty_frames: 0 };
+    let priors =
+        Priors::load(&root().join("models/humor-small"), &device.clone().autodiff()).unwrap();
+    let mut cfg = fit::config_2d();
+    cfg.iterations = [10, 30, 20];
+    let r = fit::fit_2d(
+        &kp,
+        &camera,
+        &priors,
+        &model,
+        &cfg,
+        &device,
+        &mut motionkit_core::progress::Silent,
+    )
+    .unwrap();
+    let e = mean_error(&r.joints, &part.joints);
+    println!("2D fit: {:.1} px RMS, {:.1} cm 3D joint error", r.data_rms, 100.0 * e);
+    assert!(!r.diverged);
+    assert!(r.data_rms < 10.0, "{} px", r.data_rms);
+    // monocular: depth is the weak direction (the thesis's global error on i3DB is 28 cm)
+    assert!(e < 0.25, "3D joint error {e} m");
+}
+
+#[test]
+fn openpose_directories_and_cameras_parse_and_bad_ones_are_named() {
+    use motionkit_humor::fit::camera::{Camera, read_openpose};
+    let dir = temp("openpose");
+    let op = dir.join("op");
+    std::fs::create_dir_all(&op).unwrap();
+    // BODY_25: keypoint k at pixel (k, 100 + k), confidence 0.5; two people, the second weaker
+    let strong: Vec<f64> = (0..25).flat_map(|k| [k as f64, 100.0 + k as f64, 0.5]).collect();
+    let weak: Vec<f64> = (0..25).flat_map(|k| [0.0, 0.0, 0.1 + 0.0 * k as f64]).collect();
+    for f in 0..3 {
+        let people = if f == 1 {
+            serde_json::json!([])
+        } else {
+            serde_json::json!([{"pose_keypoints_2d": weak}, {"pose_keypoints_2d": strong}])
+        };
+        let frame = serde_json::json!({"version": 1.3, "people": people});
+        std::fs::write(op.join(format!("clip_{f:012}_keypoints.json")), frame.to_string()).unwrap();
+    }
+    let kp = read_openpose(&op, 30.0).unwrap();
+    assert_eq!((kp.frames(), kp.empty_frames), (3, 1));
+    // ours: 5 left shoulder = BODY_25 5, 11 left hip = 12, 21 left heel = 21, 22 right heel = 24
+    for (ours, theirs) in [(5, 5), (6, 2), (11, 12), (12, 9), (21, 21), (22, 24)] {
+        assert_eq!(kp.points[0][ours], [theirs as f64, 100.0 + theirs as f64]);
+    }
+    assert!(kp.confidence[1].iter().all(|c| *c == 0.0), "an empty frame is unobserved");
+    std::fs::write(
+        op.join("clip_000000000003_keypoints.json"),
+        r#"{"people": [{"pose_keypoints_2d": [1, 2]}]}"#,
+    )
+    .unwrap();
+    let e = read_openpose(&op, 30.0).unwrap_err().to_string();
+    assert!(e.contains("000003_keypoints.json") && e.contains("75 (BODY_25)"), "{e}");
+    // cameras
+    let cam = dir.join("cam.toml");
+    let good = "[intrinsics]\nfx = 1000.0\nfy = 1000.0\ncx = 640.0\ncy = 360.0\n";
+    std::fs::write(&cam, format!("{good}[extrinsics]\nrotation = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]\ntranslation = [0.0, 1.2, 4.0]\n")).unwrap();
+    let c = Camera::read(&cam).unwrap();
+    let uv = c.project(0, [0.0, 0.0, 1.2]).unwrap();
+    assert!((uv[0] - 640.0).abs() < 1e-9 && (uv[1] - 360.0).abs() < 1e-9, "{uv:?}");
+    let back = c.back_project(0, [700.0, 300.0], 4.0);
+    let again = c.project(0, back).unwrap();
+    assert!((again[0] - 700.0).abs() < 1e-9 && (again[1] - 300.0).abs() < 1e-9);
+    assert!(c.check_frames(10, "cam").is_ok());
+    let moving = format!(
+        "{good}[[frames]]\nrotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\ntranslation = [0.0, 0.0, 3.0]\n"
+    );
+    std::fs::write(&cam, moving).unwrap();
+    let e = Camera::read(&cam).unwrap().check_frames(10, "cam.toml").unwrap_err().to_string();
+    assert!(e.contains("1 per-frame extrinsics for 10 frames"), "{e}");
+    for (text, want) in [
+        (good.to_string(), "missing [extrinsics]"),
+        (
+            format!(
+                "{good}[extrinsics]\nrotation = [[2.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\ntranslation = [0.0, 0.0, 0.0]\n"
+            ),
+            "not a rotation",
+        ),
+        ("[intrinsics]\nfx = 1.0\n".to_string(), "not a camera file"),
+    ] {
+        std::fs::write(&cam, text).unwrap();
+        let e = Camera::read(&cam).unwrap_err().to_string();
+        assert!(e.contains("cam.toml") && e.contains(want), "{e}");
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

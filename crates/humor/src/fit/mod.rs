@@ -13,6 +13,7 @@
 //!
 //! The world is Z up with the floor at z = 0; observations are metres.
 
+pub mod camera;
 pub mod eval;
 pub mod markers;
 pub mod observations;
@@ -186,9 +187,25 @@ struct Problem<'a> {
     markers: Option<motionkit_body::VertexSubset>,
     frames: usize,
     betas: usize,
-    obs: Tensor<3>,
-    conf: Tensor<3>,
+    data: DataTerm,
     weights: FitWeights,
+}
+
+/// What the fitted points are compared with.
+#[allow(clippy::large_enum_variant)] // one per fit
+enum DataTerm {
+    /// 3D points `[T, P, 3]` with confidences `[T, P, 1]`: squared distances.
+    Points { obs: Tensor<3>, conf: Tensor<3> },
+    /// Pixels `[T, P, 2]` with confidences squared `[T, P, 1]`, seen by a camera (world ->
+    /// camera `R` `[T, 3, 3]`, `t` `[T, 1, 3]`): Geman-McClure on each pixel coordinate.
+    Pixels {
+        obs: Tensor<3>,
+        conf2: Tensor<3>,
+        rotation: Tensor<3>,
+        translation: Tensor<3>,
+        intrinsics: camera::Intrinsics,
+        sigma: f64,
+    },
 }
 
 /// Named weighted terms of an energy.
@@ -214,9 +231,24 @@ impl Problem<'_> {
     }
 
     fn data_term(&self, points: Tensor<3>, frames: usize) -> Tensor<1> {
-        let obs = self.obs.clone().narrow(0, 0, frames);
-        let conf = self.conf.clone().narrow(0, 0, frames);
-        ((points - obs).powi_scalar(2) * conf).sum() * 0.5
+        match &self.data {
+            DataTerm::Points { obs, conf } => {
+                let obs = obs.clone().narrow(0, 0, frames);
+                let conf = conf.clone().narrow(0, 0, frames);
+                ((points - obs).powi_scalar(2) * conf).sum() * 0.5
+            }
+            DataTerm::Pixels { obs, conf2, rotation, translation, intrinsics: i, sigma } => {
+                let r = rotation.clone().narrow(0, 0, frames);
+                let c = points.matmul(r.swap_dims(1, 2)) + translation.clone().narrow(0, 0, frames);
+                let z = c.clone().narrow(2, 2, 1).clamp_min(1e-3);
+                let u = c.clone().narrow(2, 0, 1) / z.clone() * i.fx + i.cx;
+                let v = c.narrow(2, 1, 1) / z * i.fy + i.cy;
+                let d = Tensor::cat(vec![u, v], 2) - obs.clone().narrow(0, 0, frames);
+                let d2 = d.powi_scalar(2);
+                let robust = d2.clone() * (sigma * sigma) / (d2 + sigma * sigma);
+                (robust * conf2.clone().narrow(0, 0, frames)).sum()
+            }
+        }
     }
 
     fn betas_rows(&self, betas: Tensor<1>, n: usize) -> Tensor<2> {
@@ -654,8 +686,8 @@ fn data_rms(obs: &Observations, points: &[Vec<V3>]) -> f64 {
     (sum / n.max(1.0)).sqrt()
 }
 
-/// Fit motion, shape and contacts to `obs`. `device` is a plain device (its autodiff twin is
-/// used for the energies).
+/// Fit motion, shape and contacts to 3D points `obs`. `device` is a plain device (its
+/// autodiff twin is used for the energies).
 pub fn fit(
     obs: &Observations,
     priors: &Priors,
@@ -669,33 +701,155 @@ pub fn fit(
         return Err(Error::invalid("observations", format!("{t} frames, expected at least 2")));
     }
     let ad = device.clone().autodiff();
-    let (p, s) = (obs.layout.count(), model.beta_count());
+    let p = obs.layout.count();
+    let data = DataTerm::Points {
+        obs: tensor_f64(obs.points.iter().flatten().flatten().copied().collect(), [t, p, 3], &ad),
+        conf: tensor_f64(obs.confidence.iter().flatten().copied().collect(), [t, p, 1], &ad),
+    };
+    let (trans, roots) = initial_root(obs);
+    let rms = |c: &Clip| rms_of(obs, c, model, device);
+    run(obs.layout, t, data, (trans, roots), &rms, priors, model, cfg, device, progress)
+}
+
+/// Fit to 2D keypoints seen by `camera`. `data_rms` of the result is in pixels.
+pub fn fit_2d(
+    keypoints: &camera::Keypoints2d,
+    camera: &camera::Camera,
+    priors: &Priors,
+    model: &BodyModel,
+    cfg: &FitConfig,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<FitResult> {
+    let t = keypoints.frames();
+    if t < 2 {
+        return Err(Error::invalid("keypoints", format!("{t} frames, expected at least 2")));
+    }
+    camera.check_frames(t, "camera")?;
+    let ad = device.clone().autodiff();
+    let rot: Vec<f64> = (0..t).flat_map(|f| camera.at(f).rotation.into_iter().flatten()).collect();
+    let tr: Vec<f64> = (0..t).flat_map(|f| camera.at(f).translation).collect();
+    let data = DataTerm::Pixels {
+        obs: tensor_f64(
+            keypoints.points.iter().flatten().flatten().copied().collect(),
+            [t, 23, 2],
+            &ad,
+        ),
+        conf2: tensor_f64(
+            keypoints.confidence.iter().flatten().map(|c| c * c).collect(),
+            [t, 23, 1],
+            &ad,
+        ),
+        rotation: tensor_f64(rot, [t, 3, 3], &ad),
+        translation: tensor_f64(tr, [t, 1, 3], &ad),
+        intrinsics: camera.intrinsics,
+        sigma: 100.0,
+    };
+    let start = initial_root_2d(keypoints, camera);
+    let rms = |c: &Clip| pixel_rms(keypoints, camera, &keypoints_of(c, model, device));
+    run(PointLayout::Keypoints23, t, data, start, &rms, priors, model, cfg, device, progress)
+}
+
+/// The reference's weights for 2D joints (`fit_rgb_demo`), with our inner iterations.
+pub fn config_2d() -> FitConfig {
+    FitConfig {
+        weights: FitWeights {
+            data: 1e-3,
+            pose_prior: 0.04,
+            shape_prior: 0.05,
+            smooth: 100.0,
+            motion_prior: 0.075,
+            init_prior: 0.075,
+            consistency: 100.0,
+            bone_length: 2000.0,
+            contact_velocity: 100.0,
+            contact_height: 10.0,
+        },
+        ..FitConfig::for_layout(PointLayout::Keypoints23)
+    }
+}
+
+/// Initial pelvis and heading from 2D hips: the depth that makes the hip-to-shoulder span
+/// 0.5 m, the body facing the camera (turned round when the left hip is on the image's
+/// left).
+fn initial_root_2d(kp: &camera::Keypoints2d, camera: &camera::Camera) -> (Vec<V3>, Vec<V3>) {
+    let mut trans = Vec::new();
+    let mut roots = Vec::new();
+    let mut last: Option<(V3, V3)> = None;
+    for f in 0..kp.frames() {
+        let seen = |j: usize| kp.confidence[f][j] > 0.0;
+        let p = &kp.points[f];
+        if [5, 6, 11, 12].iter().all(|&j| seen(j)) {
+            let mid = |a: usize, b: usize| [(p[a][0] + p[b][0]) / 2.0, (p[a][1] + p[b][1]) / 2.0];
+            let (hip, sho) = (mid(11, 12), mid(5, 6));
+            let span = ((hip[0] - sho[0]).powi(2) + (hip[1] - sho[1]).powi(2)).sqrt().max(1.0);
+            let depth = camera.intrinsics.fy * 0.5 / span;
+            let centre = camera.back_project(f, hip, depth);
+            // camera forward in the world, flattened: the body faces against it
+            let e = camera.at(f);
+            let fwd = rot3::apply(&rot3::transpose(&e.rotation), [0.0, 0.0, 1.0]);
+            let facing = (-fwd[0]).atan2(fwd[1]); // heading whose -Y points along -fwd
+            let turned = if p[11][0] < p[12][0] { std::f64::consts::PI } else { 0.0 };
+            last = Some((centre, [0.0, 0.0, facing + turned]));
+        }
+        trans.push(last.map_or([0.0, 0.0, 0.9], |l| l.0));
+        roots.push(last.map_or([0.0; 3], |l| l.1));
+    }
+    (trans, roots)
+}
+
+/// RMS pixel distance of projected keypoints to the detections (confidence > 0).
+fn pixel_rms(kp: &camera::Keypoints2d, camera: &camera::Camera, points: &[Vec<V3>]) -> f64 {
+    let (mut sum, mut n) = (0.0f64, 0.0f64);
+    for f in 0..kp.frames() {
+        for j in 0..23 {
+            if kp.confidence[f][j] > 0.0 {
+                let Some(uv) = camera.project(f, points[f][j]) else { return f64::INFINITY };
+                sum += (uv[0] - kp.points[f][j][0]).powi(2) + (uv[1] - kp.points[f][j][1]).powi(2);
+                n += 1.0;
+            }
+        }
+    }
+    (sum / n.max(1.0)).sqrt()
+}
+
+/// The three stages on a prepared data term.
+#[allow(clippy::too_many_arguments)]
+fn run(
+    layout: PointLayout,
+    t: usize,
+    data: DataTerm,
+    (trans, roots): (Vec<V3>, Vec<V3>),
+    rms: &dyn Fn(&Clip) -> f64,
+    priors: &Priors,
+    model: &BodyModel,
+    cfg: &FitConfig,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<FitResult> {
+    let ad = device.clone().autodiff();
+    let s = model.beta_count();
     let problem = Problem {
         priors,
         body: BodyTensors::new(model, &ad),
         device: ad.clone(),
-        layout: obs.layout,
-        markers: (obs.layout == PointLayout::Markers43).then(|| {
+        layout,
+        markers: (layout == PointLayout::Markers43).then(|| {
             motionkit_body::VertexSubset::new(model, &markers::marker_vertices(model), &ad)
         }),
         frames: t,
         betas: s,
-        obs: tensor_f64(obs.points.iter().flatten().flatten().copied().collect(), [t, p, 3], &ad),
-        conf: tensor_f64(obs.confidence.iter().flatten().copied().collect(), [t, p, 1], &ad),
+        data,
         weights: cfg.weights.clone(),
     };
     let mut stages = Vec::new();
     let mut diverged = false;
 
     // stages 1 and 2 on per-frame parameters
-    let (trans, roots) = initial_root(obs);
     let mut x: Vec<f64> = trans.iter().flatten().copied().collect();
     x.extend(roots.iter().flatten());
     x.extend(std::iter::repeat_n(0.0, 63 * t + s));
-    let start_rms = {
-        let c = pose_clip(&x, t, s, model, device);
-        rms_of(obs, &c, model, device)
-    };
+    let start_rms = rms(&pose_clip(&x, t, s, model, device));
     for stage in [1usize, 2] {
         let started = Instant::now();
         let mask: Vec<f64> =
@@ -809,7 +963,7 @@ pub fn fit(
             contacts = with_first_frame(&to_vec_f64(probs));
         }
     }
-    let rms = rms_of(obs, &clip, model, device);
+    let rms = rms(&clip);
     diverged |= !rms.is_finite() || rms > start_rms;
     Ok(FitResult {
         motion: motion_of_clip(&clip, model),
@@ -896,8 +1050,10 @@ pub struct FitSummary {
     pub config: FitConfig,
     pub stages: Vec<StageReport>,
     pub seconds: f64,
-    /// RMS distance of the fitted points to the observed ones (m).
-    pub data_rms_m: f64,
+    /// RMS distance of the fitted points to the observed ones, in `data_rms_unit`.
+    pub data_rms: f64,
+    /// "m" for 3D observations, "px" for 2D.
+    pub data_rms_unit: String,
     pub diverged: bool,
 }
 
@@ -908,7 +1064,7 @@ pub fn write_fit(
     dir: &Path,
     result: &FitResult,
     summary: &FitSummary,
-    obs: &Observations,
+    obs: Option<&Observations>,
     model: &BodyModel,
     gif: bool,
     device: &Device,
@@ -935,12 +1091,13 @@ pub fn write_fit(
     motionkit_base::fs::write_atomic(&dir.join("fit.json"), json.as_bytes())?;
     let mut page = motionkit_viz::html::Page::new("motionkit humor fit");
     page.heading(1, "HuMoR fit").paragraph(&format!(
-        "{}: {} frames of {:?}, {} points masked; {:.1} mm RMS from the observed points in {:.1} s{}.",
+        "{}: {} frames of {:?}, {} points masked; {:.1} {} RMS from the observed points in {:.1} s{}.",
         summary.observations,
         summary.frames,
         summary.layout,
         summary.masked_points,
-        1000.0 * summary.data_rms_m,
+        if summary.data_rms_unit == "m" { 1000.0 * summary.data_rms } else { summary.data_rms },
+        if summary.data_rms_unit == "m" { "mm" } else { "px" },
         summary.seconds,
         if summary.diverged { " (DIVERGED: do not trust this motion)" } else { "" }
     ));
@@ -973,19 +1130,21 @@ pub fn write_fit(
     }
     motionkit_base::fs::write_atomic(&dir.join("index.html"), page.render().as_bytes())?;
     if gif {
-        let observed: Vec<Vec<V3>> = (0..t)
-            .map(|f| {
-                obs.points[f]
-                    .iter()
-                    .zip(&obs.confidence[f])
-                    .filter(|(_, c)| **c > 0.0)
-                    .map(|(p, _)| *p)
-                    .collect()
-            })
-            .collect();
+        let observed: Option<Vec<Vec<V3>>> = obs.map(|obs| {
+            (0..t)
+                .map(|f| {
+                    obs.points[f]
+                        .iter()
+                        .zip(&obs.confidence[f])
+                        .filter(|(_, c)| **c > 0.0)
+                        .map(|(p, _)| *p)
+                        .collect()
+                })
+                .collect()
+        });
         let overlay = crate::render::Overlay {
             contacts: (!result.contacts.is_empty()).then_some(result.contacts.as_slice()),
-            points: Some(&observed),
+            points: observed.as_deref(),
         };
         let body = BodyTensors::new(model, device);
         crate::render::write_gif(
@@ -1048,12 +1207,14 @@ mod tests {
             markers: None,
             frames: t,
             betas: model.beta_count(),
-            obs: tensor_f64(
-                obs.points.iter().flatten().flatten().copied().collect(),
-                [t, 22, 3],
-                &ad,
-            ),
-            conf: Tensor::ones([t, 22, 1], &ad),
+            data: DataTerm::Points {
+                obs: tensor_f64(
+                    obs.points.iter().flatten().flatten().copied().collect(),
+                    [t, 22, 3],
+                    &ad,
+                ),
+                conf: Tensor::ones([t, 22, 1], &ad),
+            },
             weights: FitConfig::for_layout(obs.layout).weights,
         };
         // a perturbed pose: every term away from its minimum
