@@ -208,11 +208,15 @@ pub fn clip_name(path: &Path) -> String {
     path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default()
 }
 
-/// Import BVH files into the dataset in `out`.
-pub fn import_bvh_files(
+/// Import files into the dataset in `out`, each read into a motion by `read`; `kind` names
+/// the format in each clip's source.
+#[allow(clippy::too_many_arguments)]
+fn import_files(
     files: &[PathBuf],
     out: &Path,
-    opts: &bvh::BvhImport,
+    kind: &str,
+    description: &str,
+    read: impl Fn(&Path) -> Result<motionkit_body::io::Motion>,
     split: SplitChoice,
     mirror: bool,
     model: &BodyModel,
@@ -224,20 +228,28 @@ pub fn import_bvh_files(
             let name = clip_name(f);
             Ok(ImportedMotion {
                 split: split.of(&name),
-                source: format!("BVH {}", f.display()),
-                motion: bvh::import(f, model, opts)?,
+                source: format!("{kind} {}", f.display()),
+                motion: read(f)?,
                 name,
             })
         })
         .collect::<Result<Vec<_>>>()?;
-    add_to_dataset(
-        out,
-        &motions,
-        mirror,
-        "BVH files retargeted onto the anny cmu_mb body",
-        model,
-        device,
-    )
+    add_to_dataset(out, &motions, mirror, description, model, device)
+}
+
+/// Import BVH files into the dataset in `out`.
+pub fn import_bvh_files(
+    files: &[PathBuf],
+    out: &Path,
+    opts: &bvh::BvhImport,
+    split: SplitChoice,
+    mirror: bool,
+    model: &BodyModel,
+    device: &Device,
+) -> Result<DatasetIndex> {
+    let description = "BVH files retargeted onto the anny cmu_mb body";
+    let read = |f: &Path| bvh::import(f, model, opts);
+    import_files(files, out, "BVH", description, read, split, mirror, model, device)
 }
 
 /// Import AMASS-style NPZ files into the dataset in `out`.
@@ -250,26 +262,9 @@ pub fn import_amass_files(
     model: &BodyModel,
     device: &Device,
 ) -> Result<DatasetIndex> {
-    let motions = files
-        .iter()
-        .map(|f| {
-            let name = clip_name(f);
-            Ok(ImportedMotion {
-                split: split.of(&name),
-                source: format!("AMASS-style NPZ {}", f.display()),
-                motion: amass::import(f, model, opts)?,
-                name,
-            })
-        })
-        .collect::<Result<Vec<_>>>()?;
-    add_to_dataset(
-        out,
-        &motions,
-        mirror,
-        "AMASS-style SMPL-22 motion retargeted onto the anny cmu_mb body",
-        model,
-        device,
-    )
+    let description = "AMASS-style SMPL-22 motion retargeted onto the anny cmu_mb body";
+    let read = |f: &Path| amass::import(f, model, opts);
+    import_files(files, out, "AMASS-style NPZ", description, read, split, mirror, model, device)
 }
 
 /// Options of the DeepMimic import.

@@ -308,26 +308,6 @@ fn vertices(model: &BodyModel, motion: &Motion, device: &Device) -> Result<Vec<f
     Ok(motionkit_body::io::posed_vertices(model, &body, motion, device)?.concat())
 }
 
-/// Ground truth of a window as a body motion.
-fn truth_motion(clip: &Clip, w: &Window, window: usize, model: &BodyModel) -> Motion {
-    let smpl = &model.meta.smpl22_bones;
-    Motion {
-        betas: clip.betas.clone(),
-        fps: crate::data::clip::FPS,
-        translation: clip.trans[w.start..w.start + window].to_vec(),
-        rotations: (w.start..w.start + window)
-            .map(|f| {
-                let mut r = vec![rot3::IDENTITY; model.bone_count()];
-                r[smpl[0]] = clip.root_orient[f];
-                for (k, &b) in smpl[1..].iter().enumerate() {
-                    r[b] = clip.pose_body[f][k];
-                }
-                r
-            })
-            .collect(),
-    }
-}
-
 /// Fit every window with every method for every input; rows by input, then method.
 pub fn evaluate(
     clips: &[Clip],
@@ -345,7 +325,7 @@ pub fn evaluate(
     for w in &wins {
         let clip = clips.iter().find(|c| c.name == w.clip).expect("window of a clip");
         let truth = &clip.joints[w.start..w.start + cfg.window];
-        let truth_motion = truth_motion(clip, w, cfg.window, model);
+        let truth_motion = super::motion_of_frames(clip, w.start..w.start + cfg.window, model);
         let true_vertices = vertices(model, &truth_motion, device)?;
         let true_markers = super::markers_of(&truth_motion, model, device);
         let true_contacts = &clip.contacts[w.start..w.start + cfg.window];

@@ -161,6 +161,25 @@ pub struct StageReport {
     pub termination: String,
 }
 
+impl StageReport {
+    fn new(
+        stage: &str,
+        started: Instant,
+        evaluations: usize,
+        terms: &Terms,
+        end: Termination,
+    ) -> StageReport {
+        StageReport {
+            stage: stage.to_string(),
+            seconds: started.elapsed().as_secs_f64(),
+            evaluations,
+            energy: scalar(total(terms)),
+            terms: term_values(terms),
+            termination: termination_name(end).into(),
+        }
+    }
+}
+
 /// The fitted motion.
 #[derive(Clone, Debug)]
 pub struct FitResult {
@@ -651,12 +670,17 @@ fn body_joints_of(
 }
 
 fn motion_of_clip(clip: &Clip, model: &BodyModel) -> Motion {
+    motion_of_frames(clip, 0..clip.frames(), model)
+}
+
+/// Frames `range` of a clip as a body motion (the bones outside SMPL-22 at rest).
+pub fn motion_of_frames(clip: &Clip, range: std::ops::Range<usize>, model: &BodyModel) -> Motion {
     let smpl = &model.meta.smpl22_bones;
     Motion {
         betas: clip.betas.clone(),
         fps: crate::data::clip::FPS,
-        translation: clip.trans.clone(),
-        rotations: (0..clip.frames())
+        translation: clip.trans[range.clone()].to_vec(),
+        rotations: range
             .map(|f| {
                 let mut r = vec![rot3::IDENTITY; model.bone_count()];
                 r[smpl[0]] = clip.root_orient[f];
@@ -866,14 +890,13 @@ fn run(
         progress.finish();
         diverged |= bad;
         let terms = problem.pose_terms(tensor_f64(x.clone(), [x.len()], &ad), stage);
-        stages.push(StageReport {
-            stage: format!("stage{stage}"),
-            seconds: started.elapsed().as_secs_f64(),
+        stages.push(StageReport::new(
+            &format!("stage{stage}"),
+            started,
             evaluations,
-            energy: scalar(total(&terms)),
-            terms: term_values(&terms),
-            termination: termination_name(termination).into(),
-        });
+            &terms,
+            termination,
+        ));
     }
     let mut clip = pose_clip(&x, t, s, model, device);
     let mut contacts = Vec::new();
@@ -896,14 +919,7 @@ fn run(
         progress.finish();
         diverged |= bad;
         let (terms, probs) = problem.transition_terms(tensor_f64(x.clone(), [x.len()], &ad), true);
-        stages.push(StageReport {
-            stage: "stage3".into(),
-            seconds: started.elapsed().as_secs_f64(),
-            evaluations,
-            energy: scalar(total(&terms)),
-            terms: term_values(&terms),
-            termination: termination_name(termination).into(),
-        });
+        stages.push(StageReport::new("stage3", started, evaluations, &terms, termination));
         clip = pose_clip(&x, t, s, model, device);
         if priors.config.out_dim() > crate::model::DELTA {
             contacts = with_first_frame(&to_vec_f64(probs));
@@ -950,14 +966,7 @@ fn run(
         progress.finish();
         let (terms, states, probs) =
             problem.motion_terms(tensor_f64(y.clone(), [y.len()], &ad), t, Phase::Full);
-        stages.push(StageReport {
-            stage: "stage3".into(),
-            seconds: started.elapsed().as_secs_f64(),
-            evaluations,
-            energy: scalar(total(&terms)),
-            terms: term_values(&terms),
-            termination: termination_name(termination).into(),
-        });
+        stages.push(StageReport::new("stage3", started, evaluations, &terms, termination));
         clip = clip_of_states(&to_vec_f64(states), t, &y[y.len() - s..], model, device);
         if priors.config.out_dim() > crate::model::DELTA {
             contacts = with_first_frame(&to_vec_f64(probs));
