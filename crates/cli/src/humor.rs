@@ -44,6 +44,36 @@ pub enum HumorCmd {
     /// 4 cm noise on the joints (seeded per window), fitted with VPoser-t, MVAE as the prior
     /// and HuMoR.
     EvalFit(EvalFitArgs),
+    /// Synthesize observations to fit from a clip of a dataset (seeded): noisy 3D joints,
+    /// occluded markers, or 2D keypoints (an OpenPose directory and a camera TOML).
+    Synth(SynthArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct SynthArgs {
+    /// Dataset directory.
+    #[arg(long, default_value = DEFAULT_DATA)]
+    data: PathBuf,
+    /// Clip name (one of the dataset's clips/).
+    #[arg(long, default_value = "turn_right1")]
+    clip: String,
+    /// First frame and number of frames.
+    #[arg(long, default_value_t = 0)]
+    frame: usize,
+    #[arg(long, default_value_t = 90)]
+    frames: usize,
+    /// What to synthesize.
+    #[arg(long, value_enum)]
+    kind: ObsKind,
+    /// Noise: metres for 3D joints, pixels for 2D keypoints.
+    #[arg(long)]
+    noise: Option<f64>,
+    /// Output directory (obs.npz; or openpose/ and camera.toml).
+    #[arg(long)]
+    out: PathBuf,
+    /// Body model directory.
+    #[arg(long, default_value_os_t = model::default_dir())]
+    body: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -422,6 +452,7 @@ pub fn run(cmd: HumorCmd, ctx: &Ctx) -> anyhow::Result<()> {
         HumorCmd::Bench(a) => bench(a, ctx),
         HumorCmd::Fit(a) => run_fit(a, ctx),
         HumorCmd::EvalFit(a) => eval_fit(a, ctx),
+        HumorCmd::Synth(a) => synth(a, ctx),
     }
 }
 
@@ -597,6 +628,116 @@ fn stage_iterations(text: &str) -> anyhow::Result<[usize; 3]> {
         .collect::<Result<_, _>>()
         .map_err(|_| bad())?;
     v.try_into().map_err(|_| bad())
+}
+
+fn synth(a: SynthArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_data::npz::{Npy, write_npz};
+    use motionkit_humor::fit::camera::{Camera, Extrinsic, Intrinsics, camera_toml, to_body25};
+    use motionkit_humor::fit::{self, eval};
+    let clip = data::Clip::read(&data::clip_path(&a.data, &a.clip))?;
+    anyhow::ensure!(
+        a.frame + a.frames <= clip.frames() && a.frames >= 2,
+        "--frame {} --frames {}: clip {} has {} frames",
+        a.frame,
+        a.frames,
+        a.clip,
+        clip.frames()
+    );
+    let body = BodyModel::load(&a.body)?;
+    std::fs::create_dir_all(&a.out)
+        .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", a.out.display()))?;
+    let range = a.frame..a.frame + a.frames;
+    let motion = fit::motion_of_frames(&clip, range.clone(), &body);
+    let mut rng =
+        motionkit_core::rng::Rng::for_item(ctx.seed, &format!("synth:{}:{}", a.clip, a.frame));
+    let write_points = |points: &[Vec<[f64; 3]>], conf: &[Vec<f64>]| -> anyhow::Result<()> {
+        let (t, p) = (points.len(), points[0].len());
+        let z = motionkit_data::npz::Npz::from([
+            (
+                "points".to_string(),
+                Npy::f64(vec![t, p, 3], points.iter().flatten().flatten().copied().collect()),
+            ),
+            (
+                "confidence".to_string(),
+                Npy::f64(vec![t, p], conf.iter().flatten().copied().collect()),
+            ),
+        ]);
+        write_npz(&a.out.join("obs.npz"), &z)?;
+        Ok(())
+    };
+    match a.kind {
+        ObsKind::Joints3d | ObsKind::Keypoints3d => {
+            let truth = if a.kind == ObsKind::Joints3d {
+                clip.joints[range].to_vec()
+            } else {
+                fit::keypoints_of_motion(&motion, &body, &ctx.device)
+            };
+            let sigma = a.noise.unwrap_or(0.04);
+            let noisy: Vec<Vec<[f64; 3]>> = truth
+                .iter()
+                .map(|f| {
+                    f.iter().map(|p| std::array::from_fn(|k| p[k] + sigma * rng.normal())).collect()
+                })
+                .collect();
+            write_points(&noisy, &vec![vec![1.0; noisy[0].len()]; noisy.len()])?;
+        }
+        ObsKind::Markers3d => {
+            let cfg = eval::FitEvalConfig::new(
+                a.frames,
+                1,
+                fit::FitConfig::for_layout(fit::PointLayout::Markers43),
+            );
+            let obs = eval::occluded_markers(&fit::markers_of(&motion, &body, &ctx.device), &cfg);
+            write_points(&obs.points, &obs.confidence)?;
+        }
+        ObsKind::Joints2d => {
+            // a camera 4 m in front of the first frame's pelvis, 1.2 m up, looking at it
+            let p0 = motion.translation[0];
+            let eye = [p0[0], p0[1] - 4.0, 1.2];
+            let rotation = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]];
+            let translation = motionkit_geometry::rot3::scale(
+                motionkit_geometry::rot3::apply(&rotation, eye),
+                -1.0,
+            );
+            let camera = Camera {
+                intrinsics: Intrinsics { fx: 1000.0, fy: 1000.0, cx: 640.0, cy: 360.0 },
+                extrinsics: vec![Extrinsic { rotation, translation }],
+                moving: false,
+            };
+            std::fs::write(a.out.join("camera.toml"), camera_toml(&camera))
+                .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", a.out.display()))?;
+            let sigma = a.noise.unwrap_or(2.0);
+            let dir = a.out.join("openpose");
+            std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+            for (f, points) in
+                fit::keypoints_of_motion(&motion, &body, &ctx.device).iter().enumerate()
+            {
+                let uv: Vec<[f64; 2]> = points
+                    .iter()
+                    .map(|p| {
+                        let q = camera.project(0, *p).unwrap_or([f64::NAN; 2]);
+                        [q[0] + sigma * rng.normal(), q[1] + sigma * rng.normal()]
+                    })
+                    .collect();
+                let conf: Vec<f64> =
+                    uv.iter().map(|q| if q[0].is_finite() { 0.9 } else { 0.0 }).collect();
+                let json = serde_json::json!({"version": 1.3, "people": [{"pose_keypoints_2d": to_body25(&uv, &conf)}]});
+                std::fs::write(
+                    dir.join(format!("{}_{f:012}_keypoints.json", a.clip)),
+                    json.to_string(),
+                )
+                .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+            }
+        }
+    }
+    println!(
+        "wrote {} ({} frames of {} from frame {})",
+        a.out.display(),
+        a.frames,
+        a.clip,
+        a.frame
+    );
+    Ok(())
 }
 
 fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -776,6 +917,15 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
         diverged: result.diverged,
     };
     fit::write_fit(&a.out, &result, &summary, None, &body, !a.no_gif, &ctx.device)?;
+    if !a.no_gif {
+        let fitted = fit::keypoints_of_motion(&result.motion, &body, &ctx.device);
+        motionkit_humor::fit::camera::write_image_plane_gif(
+            &a.out.join("image_plane.gif"),
+            &keypoints,
+            &camera,
+            &fitted,
+        )?;
+    }
     report_fit(&summary, "px", 1.0, &a.out)
 }
 

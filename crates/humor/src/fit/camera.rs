@@ -286,3 +286,109 @@ pub fn read_openpose(dir: &Path, fps: f64) -> Result<Keypoints2d> {
     }
     Ok(out)
 }
+
+/// Bones of the 23 keypoints drawn in image-plane pictures (COCO's skeleton plus the feet).
+const SKELETON: [(usize, usize); 22] = [
+    (0, 1),
+    (0, 2),
+    (1, 3),
+    (2, 4),
+    (5, 6),
+    (5, 7),
+    (7, 9),
+    (6, 8),
+    (8, 10),
+    (5, 11),
+    (6, 12),
+    (11, 12),
+    (11, 13),
+    (13, 15),
+    (12, 14),
+    (14, 16),
+    (15, 17),
+    (15, 19),
+    (15, 21),
+    (16, 18),
+    (16, 20),
+    (16, 22),
+];
+
+/// An animated GIF over the image plane: the fitted keypoints projected through the camera
+/// (blue skeleton) and the detections (green, opacity by confidence), 480 px wide.
+pub fn write_image_plane_gif(
+    path: &Path,
+    detections: &Keypoints2d,
+    camera: &Camera,
+    fitted: &[Vec<V3>],
+) -> Result<()> {
+    use motionkit_viz::{Canvas, Rgb, View};
+    let (w, h) = (2.0 * camera.intrinsics.cx, 2.0 * camera.intrinsics.cy);
+    let width = 480usize;
+    let height = ((width as f64) * h / w.max(1.0)).round().max(1.0) as usize;
+    // image pixel (u, v) -> canvas world (u, h - v): the canvas's y points up
+    let at = |uv: [f64; 2]| [uv[0], h - uv[1]];
+    let frames: Vec<Canvas> = (0..detections.frames())
+        .map(|f| {
+            let mut c =
+                Canvas::new(View::new([0.0, 0.0], [w, h], width, height), Rgb(250, 250, 248));
+            let projected: Vec<Option<[f64; 2]>> =
+                fitted[f].iter().map(|p| camera.project(f, *p)).collect();
+            for &(a, b) in &SKELETON {
+                if let (Some(p), Some(q)) = (projected[a], projected[b]) {
+                    c.polyline(&[at(p), at(q)], Rgb(60, 90, 200), 2.0, 0.9);
+                }
+            }
+            for (p, conf) in detections.points[f].iter().zip(&detections.confidence[f]) {
+                if *conf > 0.0 {
+                    c.circle(at(*p), 0.0, 3.0, Rgb(20, 150, 60), conf.clamp(0.2, 1.0));
+                }
+            }
+            c.text(6, 6, &format!("frame {f}"), Rgb(40, 40, 40), 1);
+            c
+        })
+        .collect();
+    motionkit_viz::save_gif(path, &frames, (100.0 / detections.fps).round() as u16)
+}
+
+/// BODY_25 rows of OpenPose JSON for 23 keypoints (neck and mid-hip from the shoulders and
+/// hips; unobserved points written as 0, 0, 0 as OpenPose does).
+pub fn to_body25(points: &[[f64; 2]], confidence: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; 75];
+    for (ours, theirs) in FROM_BODY25.iter().enumerate() {
+        if let Some(k) = theirs
+            && confidence[ours] > 0.0
+        {
+            out[3 * k..3 * k + 3].copy_from_slice(&[
+                points[ours][0],
+                points[ours][1],
+                confidence[ours],
+            ]);
+        }
+    }
+    for (slot, (a, b)) in [(1usize, (5usize, 6usize)), (8, (11, 12))] {
+        if confidence[a] > 0.0 && confidence[b] > 0.0 {
+            out[3 * slot] = (points[a][0] + points[b][0]) / 2.0;
+            out[3 * slot + 1] = (points[a][1] + points[b][1]) / 2.0;
+            out[3 * slot + 2] = confidence[a].min(confidence[b]);
+        }
+    }
+    out
+}
+
+/// Camera TOML text of a static camera.
+pub fn camera_toml(camera: &Camera) -> String {
+    let i = &camera.intrinsics;
+    let e = camera.at(0);
+    let row = |r: &[f64; 3]| format!("[{}, {}, {}]", r[0], r[1], r[2]);
+    format!(
+        "[intrinsics]\nfx = {}\nfy = {}\ncx = {}\ncy = {}\n\n[extrinsics]\nrotation = [{}, {}, {}]\ntranslation = {}\n",
+        i.fx,
+        i.fy,
+        i.cx,
+        i.cy,
+        row(&e.rotation[0]),
+        row(&e.rotation[1]),
+        row(&e.rotation[2]),
+        row(&e.translation)
+    )
+}

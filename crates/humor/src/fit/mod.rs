@@ -1002,9 +1002,13 @@ fn rms_of(obs: &Observations, clip: &Clip, model: &BodyModel, device: &Device) -
 
 /// The 23 keypoints of a clip's parameters.
 pub fn keypoints_of(clip: &Clip, model: &BodyModel, device: &Device) -> Vec<Vec<V3>> {
+    keypoints_of_motion(&motion_of_clip(clip, model), model, device)
+}
+
+/// The 23 keypoints of a motion.
+pub fn keypoints_of_motion(motion: &Motion, model: &BodyModel, device: &Device) -> Vec<Vec<V3>> {
     let body = BodyTensors::new(model, device);
-    let motion = motion_of_clip(clip, model);
-    let t = clip.frames();
+    let t = motion.frames();
     let b = motion.betas_tensor(t, device);
     let k = body.kinematics(b.clone(), &motion.pose(0..t, device));
     let v = to_vec_f64(body.keypoints(b, &k));
