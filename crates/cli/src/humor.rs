@@ -304,6 +304,9 @@ pub struct FitArgs {
     /// Stop after stage 2 (the VPoser-t baseline: per-frame poses under the pose GMM).
     #[arg(long)]
     vposer_t: bool,
+    /// Use Adam with this learning rate instead of L-BFGS (one step per inner iteration).
+    #[arg(long)]
+    adam_lr: Option<f64>,
     /// Stage 3: score every transition in one batch (fast), or roll the latents out step by
     /// step as the reference does.
     #[arg(long, value_enum, default_value_t = MotionPriorArg::Transitions)]
@@ -821,6 +824,10 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     cfg.iterations = [i1, i2, i3];
     cfg.lbfgs.max_iters = a.inner;
     cfg.skip_motion_prior = a.vposer_t;
+    if let Some(lr) = a.adam_lr {
+        anyhow::ensure!(lr > 0.0 && lr.is_finite(), "--adam-lr: expected a positive number");
+        cfg.optimizer = fit::Optimizer::Adam { lr };
+    }
     cfg.motion_prior = match a.motion_prior {
         MotionPriorArg::Transitions => fit::MotionPriorMode::Transitions,
         MotionPriorArg::Rollout => fit::MotionPriorMode::Rollout,
@@ -897,6 +904,10 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
     cfg.iterations = iterations;
     cfg.lbfgs.max_iters = a.inner;
     cfg.skip_motion_prior = a.vposer_t;
+    if let Some(lr) = a.adam_lr {
+        anyhow::ensure!(lr > 0.0 && lr.is_finite(), "--adam-lr: expected a positive number");
+        cfg.optimizer = fit::Optimizer::Adam { lr };
+    }
     cfg.motion_prior = match a.motion_prior {
         MotionPriorArg::Transitions => fit::MotionPriorMode::Transitions,
         MotionPriorArg::Rollout => fit::MotionPriorMode::Rollout,

@@ -84,6 +84,15 @@ fn fitting_noisy_joints_recovers_the_motion() {
         assert_eq!(r.motion.frames(), t);
         errors.push(mean_error(&r.joints, &truth));
     }
+    // Adam instead of L-BFGS gets there too
+    let adam = FitConfig {
+        motion_prior: MotionPriorMode::Transitions,
+        optimizer: fit::Optimizer::Adam { lr: 0.01 },
+        ..cfg.clone()
+    };
+    let r = fit::fit(&obs, &priors, &model, &adam, &device, &mut motionkit_core::progress::Silent)
+        .unwrap();
+    assert!(mean_error(&r.joints, &truth) < 0.5 * observed, "adam");
     // a walking turn under 4 cm noise (6 cm mean error): the motion prior halves the error
     // and beats per-frame poses under the pose prior (VPoser-t)
     for (e, mode) in errors.iter().zip(["transitions", "rollout"]) {

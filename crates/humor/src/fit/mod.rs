@@ -77,6 +77,19 @@ pub struct FitConfig {
     /// Stop after stage 2 (the VPoser-t baseline).
     pub skip_motion_prior: bool,
     pub motion_prior: MotionPriorMode,
+    #[serde(default)]
+    pub optimizer: Optimizer,
+}
+
+/// The optimizer of every stage.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Optimizer {
+    /// L-BFGS with `FitConfig::lbfgs` (the reference's).
+    #[default]
+    Lbfgs,
+    /// Adam with this learning rate, one step per inner iteration.
+    Adam { lr: f64 },
 }
 
 /// How stage 3 uses the motion prior.
@@ -123,6 +136,7 @@ impl FitConfig {
             warmup_frames: 15,
             skip_motion_prior: false,
             motion_prior: MotionPriorMode::Transitions,
+            optimizer: Optimizer::Lbfgs,
         }
     }
 }
@@ -543,36 +557,55 @@ fn termination_name(t: Termination) -> &'static str {
     }
 }
 
-/// Minimize by one L-BFGS run of `iterations` x `cfg.max_iters` iterations (the history kept
-/// throughout, as PyTorch's optimizer keeps it across `step` calls); returns evaluations, the
-/// termination and whether a non-finite value was met.
+/// Minimize `iterations` x `lbfgs.max_iters` iterations: one L-BFGS run (the history kept
+/// throughout, as PyTorch's optimizer keeps it across `step` calls) or as many Adam steps;
+/// returns evaluations, the termination and whether a non-finite value was met (`x` then
+/// holds the last finite point).
 fn minimize(
     x: &mut [f64],
     iterations: usize,
-    cfg: &LbfgsConfig,
+    cfg: &FitConfig,
     mut eval: impl FnMut(&[f64]) -> (f64, Vec<f64>),
     progress: &mut dyn Progress,
 ) -> (usize, Termination, bool) {
     if iterations == 0 {
         return (0, Termination::IterationLimit, false);
     }
-    let max_iters = iterations * cfg.max_iters;
-    let cfg = LbfgsConfig { max_iters, max_evals: max_iters * 5 / 4, ..cfg.clone() };
+    let max_iters = iterations * cfg.lbfgs.max_iters;
     let mut count = 0u64;
-    let report = lbfgs(
-        |v| {
-            let (f, g) = eval(v);
-            count += 1;
-            progress.inc(1);
-            if count.is_multiple_of(10) {
-                progress.message(&format!("energy {f:.5}"));
+    let mut counted = |v: &[f64]| {
+        let (f, g) = eval(v);
+        count += 1;
+        progress.inc(1);
+        if count.is_multiple_of(10) {
+            progress.message(&format!("energy {f:.5}"));
+        }
+        (f, g)
+    };
+    match cfg.optimizer {
+        Optimizer::Lbfgs => {
+            let lbfgs_cfg =
+                LbfgsConfig { max_iters, max_evals: max_iters * 5 / 4, ..cfg.lbfgs.clone() };
+            let report = lbfgs(&mut counted, x, &lbfgs_cfg);
+            (report.evaluations, report.termination, report.termination == Termination::NonFinite)
+        }
+        Optimizer::Adam { lr } => {
+            let mut adam = motionkit_core::optim::HostAdam::new(x.len(), lr);
+            let mut v: Vec<f32> = x.iter().map(|a| *a as f32).collect();
+            let mask = vec![1.0f32; x.len()];
+            for step in 0..max_iters {
+                let here: Vec<f64> = v.iter().map(|a| *a as f64).collect();
+                let (f, g) = counted(&here);
+                if !f.is_finite() {
+                    return (step + 1, Termination::NonFinite, true);
+                }
+                x.copy_from_slice(&here);
+                let g: Vec<f32> = g.iter().map(|a| *a as f32).collect();
+                adam.step(&mut v, &g, &mask);
             }
-            (f, g)
-        },
-        x,
-        &cfg,
-    );
-    (report.evaluations, report.termination, report.termination == Termination::NonFinite)
+            (max_iters, Termination::IterationLimit, false)
+        }
+    }
 }
 
 /// Initial translation and root orientation of each frame: from the first left/right pair
@@ -883,7 +916,7 @@ fn run(
         let (evaluations, termination, bad) = minimize(
             &mut x,
             cfg.iterations[stage - 1],
-            &cfg.lbfgs,
+            cfg,
             |v| evaluate(&ad, v, &mask, |p| problem.pose_terms(p, stage)),
             progress,
         );
@@ -912,7 +945,7 @@ fn run(
         let (evaluations, termination, bad) = minimize(
             &mut x,
             n3,
-            &cfg.lbfgs,
+            cfg,
             |v| evaluate(&ad, v, &mask, |p| problem.transition_terms(p, true).0),
             progress,
         );
@@ -955,7 +988,7 @@ fn run(
             let (e, last, bad) = minimize(
                 &mut y,
                 iters,
-                &cfg.lbfgs,
+                cfg,
                 |v| evaluate(&ad, v, &mask, |p| problem.motion_terms(p, frames, phase).0),
                 progress,
             );
