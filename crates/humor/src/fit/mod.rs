@@ -203,7 +203,8 @@ pub struct FitResult {
     /// `[T][9]` contact probabilities (stage 3; empty otherwise).
     pub contacts: Vec<[f64; 9]>,
     pub stages: Vec<StageReport>,
-    /// Root-mean-square distance of the fitted points to the observed ones (m).
+    /// Root-mean-square distance of the fitted points to the observed ones: metres for 3D
+    /// observations, pixels for 2D.
     pub data_rms: f64,
     /// A stage ended on non-finite energy, or the fit ended farther from the data than it
     /// started: the result is the last finite point and should not be trusted.
