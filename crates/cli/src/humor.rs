@@ -36,9 +36,10 @@ pub enum HumorCmd {
     /// Time a training step (10-step window, every loss, forward + backward, batch 32) and a
     /// 90-step sampling rollout at batch 1 and 50 (compare with bench/compare_humor.sh).
     Bench(BenchArgs),
-    /// Fit motion, body shape and contacts to observed 3D joints or keypoints (NPZ, JSON or
-    /// CSV; metres, Z up, floor at z = 0, 30 fps) with HuMoR as the motion prior: the
-    /// reference's three stages with L-BFGS. Writes fit.npz, fit.bvh, fit.json, fit.gif.
+    /// Fit motion, body shape and contacts to observed 3D joints, keypoints or markers (NPZ,
+    /// JSON or CSV; metres, Z up, floor at z = 0; other rates resampled to 30 fps) or to
+    /// OpenPose 2D keypoints with a camera, with HuMoR as the motion prior: the reference's
+    /// three stages with L-BFGS. Writes fit.npz, fit.bvh, fit.json, fit.gif, index.html.
     Fit(FitArgs),
     /// Table 2.2 on held-out windows of the test clips: 43 markers occluded below 0.9 m, and
     /// 4 cm noise on the joints (seeded per window), fitted with VPoser-t, MVAE as the prior

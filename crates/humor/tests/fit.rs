@@ -122,6 +122,19 @@ fn observation_files_parse_and_bad_ones_are_named() {
     std::fs::write(dir.join("k.json"), serde_json::json!({"points": frames}).to_string()).unwrap();
     let o = Observations::read(&dir.join("k.json")).unwrap();
     assert_eq!((o.layout, o.masked), (PointLayout::Keypoints23, 1));
+    // at 60 fps: resampled to 30 (every other frame here), confidences kept
+    let frames60: Vec<Vec<[f64; 3]>> = (0..5).map(|f| vec![[f as f64, 0.0, 1.0]; 22]).collect();
+    std::fs::write(
+        dir.join("r60.json"),
+        serde_json::json!({"fps": 60, "points": frames60}).to_string(),
+    )
+    .unwrap();
+    let o = Observations::read(&dir.join("r60.json")).unwrap();
+    assert_eq!((o.frames(), o.fps), (3, 30.0));
+    assert_eq!(o.points[2][0], [4.0, 0.0, 1.0]);
+    let o = Observations { fps: 20.0, ..o }.resampled(30.0);
+    assert_eq!(o.frames(), 4, "3 frames at 20 fps span 0.1 s: 4 frames at 30 fps");
+    assert!((o.points[1][0][0] - 4.0 / 3.0).abs() < 1e-9, "{:?}", o.points[1][0]);
     // CSV: rows per observed point
     let mut csv = String::from("frame,point,x,y,z,confidence\n");
     for f in 0..2 {

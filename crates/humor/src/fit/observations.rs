@@ -8,8 +8,9 @@
 //! - CSV: a header `frame,point,x,y,z[,confidence]`, then one row per observed point; points
 //!   without a row are missing.
 //!
-//! Coordinates are metres in a Z-up world (the floor is fitted at z = 0 when `--floor` is
-//! left to the fit). Missing points and NaN are kept with confidence 0 and counted.
+//! Coordinates are metres in a Z-up world with the floor at z = 0. Missing points and NaN are
+//! kept with confidence 0 and counted. Observations at another frame rate are resampled to the
+//! prior's 30 fps.
 
 use std::path::Path;
 
@@ -112,12 +113,6 @@ impl RawPoints {
         if !(self.fps > 0.0 && self.fps.is_finite()) {
             return Err(Error::invalid(at, format!("fps {}, expected > 0", self.fps)));
         }
-        if (self.fps - crate::data::clip::FPS).abs() > 1e-6 {
-            return Err(Error::invalid(
-                at,
-                format!("observed at {} fps; the prior runs at 30 fps (resample first)", self.fps),
-            ));
-        }
         let p = self.points[0].len();
         let layout = PointLayout::of_count(p).ok_or_else(|| {
             Error::invalid(
@@ -171,7 +166,45 @@ impl RawPoints {
                 "no point is observed (all missing, NaN or confidence 0)",
             ));
         }
-        Ok(Observations { layout, fps: self.fps, points, confidence, masked })
+        let obs = Observations { layout, fps: self.fps, points, confidence, masked };
+        Ok(obs.resampled(crate::data::clip::FPS))
+    }
+}
+
+impl Observations {
+    /// The observations at `fps` (the prior's 30): points interpolated linearly between
+    /// neighbouring frames where both observe them (confidence the lower of the two), unobserved
+    /// otherwise.
+    pub fn resampled(&self, fps: f64) -> Observations {
+        let t = self.frames();
+        if (self.fps - fps).abs() < 1e-6 || t < 2 {
+            return Observations { fps, ..self.clone() };
+        }
+        let n = ((t - 1) as f64 / self.fps * fps + 1e-9).floor() as usize + 1;
+        let (mut points, mut confidence) = (Vec::with_capacity(n), Vec::with_capacity(n));
+        for k in 0..n {
+            let x = k as f64 / fps * self.fps;
+            let i = (x.floor() as usize).min(t - 2);
+            let a = (x - i as f64).clamp(0.0, 1.0);
+            let (pf, cf): (Vec<V3>, Vec<f64>) = (0..self.layout.count())
+                .map(|j| {
+                    let (c0, c1) = (self.confidence[i][j], self.confidence[i + 1][j]);
+                    let (p0, p1) = (self.points[i][j], self.points[i + 1][j]);
+                    if a < 1e-9 {
+                        (p0, c0)
+                    } else if a > 1.0 - 1e-9 {
+                        (p1, c1)
+                    } else if c0 > 0.0 && c1 > 0.0 {
+                        (std::array::from_fn(|d| p0[d] + a * (p1[d] - p0[d])), c0.min(c1))
+                    } else {
+                        ([0.0; 3], 0.0)
+                    }
+                })
+                .unzip();
+            points.push(pf);
+            confidence.push(cf);
+        }
+        Observations { fps, points, confidence, ..self.clone() }
     }
 }
 
