@@ -821,18 +821,7 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     let body = BodyModel::load(&a.body)?;
     let priors = Priors::load(&a.ckpt, &ctx.device.clone().autodiff())?;
-    let mut cfg = FitConfig::for_layout(obs.layout);
-    cfg.iterations = [i1, i2, i3];
-    cfg.lbfgs.max_iters = a.inner;
-    cfg.skip_motion_prior = a.vposer_t;
-    if let Some(lr) = a.adam_lr {
-        anyhow::ensure!(lr > 0.0 && lr.is_finite(), "--adam-lr: expected a positive number");
-        cfg.optimizer = fit::Optimizer::Adam { lr };
-    }
-    cfg.motion_prior = match a.motion_prior {
-        MotionPriorArg::Transitions => fit::MotionPriorMode::Transitions,
-        MotionPriorArg::Rollout => fit::MotionPriorMode::Rollout,
-    };
+    let cfg = fit_config(FitConfig::for_layout(obs.layout), &a, [i1, i2, i3])?;
     let started = std::time::Instant::now();
     let mut bar = ctx.progress();
     let result = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut bar)?;
@@ -879,6 +868,27 @@ fn report_fit(
     Ok(())
 }
 
+/// The fit settings `a` asks for, on top of the input type's defaults.
+fn fit_config(
+    mut cfg: motionkit_humor::fit::FitConfig,
+    a: &FitArgs,
+    iterations: [usize; 3],
+) -> anyhow::Result<motionkit_humor::fit::FitConfig> {
+    use motionkit_humor::fit::{MotionPriorMode, Optimizer};
+    cfg.iterations = iterations;
+    cfg.lbfgs.max_iters = a.inner;
+    cfg.skip_motion_prior = a.vposer_t;
+    if let Some(lr) = a.adam_lr {
+        anyhow::ensure!(lr > 0.0 && lr.is_finite(), "--adam-lr: expected a positive number");
+        cfg.optimizer = Optimizer::Adam { lr };
+    }
+    cfg.motion_prior = match a.motion_prior {
+        MotionPriorArg::Transitions => MotionPriorMode::Transitions,
+        MotionPriorArg::Rollout => MotionPriorMode::Rollout,
+    };
+    Ok(cfg)
+}
+
 fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_humor::fit::camera::{Camera, read_openpose};
     use motionkit_humor::fit::{self, FitSummary, PointLayout, Priors};
@@ -901,18 +911,7 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
     }
     let body = BodyModel::load(&a.body)?;
     let priors = Priors::load(&a.ckpt, &ctx.device.clone().autodiff())?;
-    let mut cfg = fit::config_2d();
-    cfg.iterations = iterations;
-    cfg.lbfgs.max_iters = a.inner;
-    cfg.skip_motion_prior = a.vposer_t;
-    if let Some(lr) = a.adam_lr {
-        anyhow::ensure!(lr > 0.0 && lr.is_finite(), "--adam-lr: expected a positive number");
-        cfg.optimizer = fit::Optimizer::Adam { lr };
-    }
-    cfg.motion_prior = match a.motion_prior {
-        MotionPriorArg::Transitions => fit::MotionPriorMode::Transitions,
-        MotionPriorArg::Rollout => fit::MotionPriorMode::Rollout,
-    };
+    let cfg = fit_config(fit::config_2d(), &a, iterations)?;
     let started = std::time::Instant::now();
     let mut bar = ctx.progress();
     let result = fit::fit_2d(&keypoints, &camera, &priors, &body, &cfg, &ctx.device, &mut bar)?;
