@@ -66,10 +66,14 @@ pub struct SynthArgs {
     /// What to synthesize.
     #[arg(long, value_enum)]
     kind: ObsKind,
-    /// Noise: metres for 3D joints, pixels for 2D keypoints.
+    /// Noise: metres for 3D joints, pixels for 2D keypoints (of confidence 1).
     #[arg(long)]
     noise: Option<f64>,
-    /// Output directory (obs.npz; or openpose/ and camera.toml).
+    /// 2D and RGB-D: a camera orbiting 30 degrees while tracking the person.
+    #[arg(long)]
+    moving: bool,
+    /// Output directory (obs.npz; or openpose/ and camera.toml; or clouds/, with openpose/
+    /// and camera.toml for points3d-joints2d).
     #[arg(long)]
     out: PathBuf,
     /// Body model directory.
@@ -123,6 +127,8 @@ pub struct EvalPriorArgs {
 }
 
 pub const DEFAULT_MVAE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/mvae-small");
+pub const DEFAULT_ABLATIONS: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/humor-ablations");
 
 #[derive(Args, Debug)]
 pub struct FitGmmArgs {
@@ -233,6 +239,11 @@ pub enum ObsKind {
     Markers3d,
     /// 2D keypoints: an OpenPose JSON directory (BODY_25 or COCO-18), with --camera.
     Joints2d,
+    /// Point clouds of the body: one PLY per frame (metres, a roughly Z-up world).
+    Points3d,
+    /// RGB-D: point clouds (--obs) and 2D keypoints (--keypoints) seen by --camera.
+    #[value(name = "points3d-joints2d", alias = "points3d+joints2d")]
+    Points3dJoints2d,
 }
 
 #[derive(Args, Debug)]
@@ -255,6 +266,19 @@ pub struct EvalFitArgs {
     /// MVAE checkpoint (with init_gmm and pose_gmm; `humor fit-gmm` adds them).
     #[arg(long, default_value = DEFAULT_MVAE)]
     mvae: PathBuf,
+    /// Directory of the HuMoR ablation checkpoints of Table 2.3 (no-delta, no-contacts,
+    /// no-body-loss, standard-prior; those missing are left out, with a note).
+    #[arg(long, default_value = DEFAULT_ABLATIONS)]
+    ablations: PathBuf,
+    /// Which tables: 2.2 (3D inputs), 2.3 and 2.4 (RGB and RGB-D), or all.
+    #[arg(long, value_enum, default_value_t = TablesArg::All)]
+    tables: TablesArg,
+    /// Windows of Tables 2.3 and 2.4 at most.
+    #[arg(long, default_value_t = 4)]
+    rgb_clips: usize,
+    /// Frames per window of Tables 2.3 and 2.4 (the thesis: 90).
+    #[arg(long, default_value_t = 90)]
+    rgb_window: usize,
     /// L-BFGS outer iterations of stages 1, 2, 3.
     #[arg(long, default_value = "30,70,70")]
     iterations: String,
@@ -270,6 +294,16 @@ pub struct EvalFitArgs {
 }
 
 #[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum TablesArg {
+    /// Table 2.2.
+    #[value(name = "3d")]
+    ThreeD,
+    /// Tables 2.3 and 2.4.
+    Rgb,
+    All,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
 pub enum MotionPriorArg {
     Transitions,
     Rollout,
@@ -277,17 +311,27 @@ pub enum MotionPriorArg {
 
 #[derive(Args, Debug)]
 pub struct FitArgs {
-    /// Observation file (.npz with `points` [T, P, 3] and optional `confidence`/`visible`
-    /// [T, P]; .json {"points": [[[x, y, z] | null, ...], ...]}; .csv frame,point,x,y,z[,confidence]).
+    /// Observations: a file of 3D points (.npz with `points` [T, P, 3] and optional
+    /// `confidence`/`visible` [T, P]; .json {"points": [[[x, y, z] | null, ...], ...]}; .csv
+    /// frame,point,x,y,z[,confidence]); an OpenPose JSON directory (joints2d); a directory of
+    /// one .ply point cloud per frame in name order (points3d, points3d-joints2d).
     #[arg(long)]
     obs: PathBuf,
+    /// OpenPose JSON directory of the 2D keypoints of --kind points3d-joints2d (RGB-D).
+    #[arg(long)]
+    keypoints: Option<PathBuf>,
+    /// Points kept per point-cloud frame (a seeded uniform subsample).
+    #[arg(long, default_value_t = 512)]
+    max_points: usize,
     /// What the observed points are.
     #[arg(long, value_enum)]
     kind: ObsKind,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
-    /// Camera TOML for --kind joints2d (intrinsics and one extrinsic or one per frame).
+    /// Camera TOML for 2D keypoints (intrinsics and one extrinsic or one per frame, mapping
+    /// a roughly Z-up world with its floor near z = 0 into the camera; the floor is then
+    /// estimated).
     #[arg(long)]
     camera: Option<PathBuf>,
     /// Checkpoint of the prior (with init_gmm and pose_gmm).
@@ -636,7 +680,6 @@ fn stage_iterations(text: &str) -> anyhow::Result<[usize; 3]> {
 
 fn synth(a: SynthArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_data::npz::{Npy, write_npz};
-    use motionkit_humor::fit::camera::{Camera, Extrinsic, Intrinsics, camera_toml, to_body25};
     use motionkit_humor::fit::{self, eval};
     let clip = data::Clip::read(&data::clip_path(&a.data, &a.clip))?;
     anyhow::ensure!(
@@ -694,44 +737,51 @@ fn synth(a: SynthArgs, ctx: &Ctx) -> anyhow::Result<()> {
             let obs = eval::occluded_markers(&fit::markers_of(&motion, &body, &ctx.device), &cfg);
             write_points(&obs.points, &obs.confidence)?;
         }
-        ObsKind::Joints2d => {
-            // a camera 4 m in front of the first frame's pelvis, 1.2 m up, looking at it
-            let p0 = motion.translation[0];
-            let eye = [p0[0], p0[1] - 4.0, 1.2];
-            let rotation = [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]];
-            let translation = motionkit_geometry::rot3::scale(
-                motionkit_geometry::rot3::apply(&rotation, eye),
-                -1.0,
-            );
-            let camera = Camera {
-                intrinsics: Intrinsics { fx: 1000.0, fy: 1000.0, cx: 640.0, cy: 360.0 },
-                extrinsics: vec![Extrinsic { rotation, translation }],
-                moving: false,
-            };
-            std::fs::write(a.out.join("camera.toml"), camera_toml(&camera))
-                .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", a.out.display()))?;
-            let sigma = a.noise.unwrap_or(2.0);
-            let dir = a.out.join("openpose");
-            std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
-            for (f, points) in
-                fit::keypoints_of_motion(&motion, &body, &ctx.device).iter().enumerate()
-            {
-                let uv: Vec<[f64; 2]> = points
-                    .iter()
-                    .map(|p| {
-                        let q = camera.project(0, *p).unwrap_or([f64::NAN; 2]);
-                        [q[0] + sigma * rng.normal(), q[1] + sigma * rng.normal()]
-                    })
-                    .collect();
-                let conf: Vec<f64> =
-                    uv.iter().map(|q| if q[0].is_finite() { 0.9 } else { 0.0 }).collect();
-                let json = serde_json::json!({"version": 1.3, "people": [{"pose_keypoints_2d": to_body25(&uv, &conf)}]});
-                std::fs::write(
-                    dir.join(format!("{}_{f:012}_keypoints.json", a.clip)),
-                    json.to_string(),
-                )
-                .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+        ObsKind::Joints2d | ObsKind::Points3d | ObsKind::Points3dJoints2d => {
+            use motionkit_humor::fit::{clouds, synth};
+            let mut cfg = synth::SynthConfig::default();
+            if let Some(sigma) = a.noise {
+                cfg.pixel_noise = sigma;
             }
+            let truth = &clip.joints[range];
+            let keypoints = fit::keypoints_of_motion(&motion, &body, &ctx.device);
+            let id = format!("{}:{}", a.clip, a.frame);
+            let syn =
+                synth::synthesize(&motion, &keypoints, truth, a.moving, &cfg, (ctx.seed, &id));
+            if a.kind != ObsKind::Points3d {
+                write_openpose(&a.out, &a.clip, &syn)?;
+            }
+            if a.kind != ObsKind::Joints2d {
+                let sensor = clouds::DepthSensor::KINECT_LIKE;
+                let c = synth::depth_clouds(
+                    &motion,
+                    &body,
+                    &syn,
+                    &sensor,
+                    &cfg,
+                    (ctx.seed, &id),
+                    &ctx.device,
+                )?;
+                let dir = a.out.join("clouds");
+                std::fs::create_dir_all(&dir)
+                    .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+                for (f, points) in c.frames.iter().enumerate() {
+                    let v: Vec<f32> = points.iter().flatten().map(|x| *x as f32).collect();
+                    motionkit_data::mesh::write_ply(
+                        &dir.join(format!("frame_{f:05}.ply")),
+                        &v,
+                        None,
+                        &[],
+                    )?;
+                }
+            }
+            let truth_floor = syn.rough_floor;
+            println!(
+                "the floor the camera's world is given is off by tilt ({:.2}, {:.2}) deg and {:.1} cm (the fit estimates it)",
+                truth_floor.tilt[0].to_degrees(),
+                truth_floor.tilt[1].to_degrees(),
+                100.0 * truth_floor.height
+            );
         }
     }
     println!(
@@ -744,7 +794,32 @@ fn synth(a: SynthArgs, ctx: &Ctx) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `openpose/` (BODY_25 JSON per frame) and `camera.toml` of synthetic 2D observations.
+fn write_openpose(
+    out: &std::path::Path,
+    clip: &str,
+    syn: &motionkit_humor::fit::synth::Synthetic,
+) -> anyhow::Result<()> {
+    use motionkit_humor::fit::camera::{camera_toml, to_body25};
+    std::fs::write(out.join("camera.toml"), camera_toml(&syn.camera))
+        .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", out.display()))?;
+    let dir = out.join("openpose");
+    std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    for (f, (uv, conf)) in syn.keypoints.points.iter().zip(&syn.keypoints.confidence).enumerate() {
+        let json = serde_json::json!({"version": 1.3, "people": [{"pose_keypoints_2d": to_body25(uv, conf)}]});
+        std::fs::write(dir.join(format!("{clip}_{f:012}_keypoints.json")), json.to_string())
+            .map_err(|e| anyhow::anyhow!("{}: {e}", dir.display()))?;
+    }
+    Ok(())
+}
+
 fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if a.tables != TablesArg::ThreeD {
+        eval_fit_rgb(&a, ctx)?;
+    }
+    if a.tables == TablesArg::Rgb {
+        return Ok(());
+    }
     use motionkit_humor::fit::eval::{
         FitEvalConfig, FitMethod, evaluate, truth_accel, write_table,
     };
@@ -790,6 +865,105 @@ fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Tables 2.3 and 2.4.
+fn eval_fit_rgb(a: &EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::fit::eval::FitMethod;
+    use motionkit_humor::fit::eval_rgb::{RgbEvalConfig, evaluate, write_tables};
+    use motionkit_humor::fit::{Priors, clouds::DepthSensor, config_2d, config_clouds, synth};
+    anyhow::ensure!(a.rgb_window >= 2, "--rgb-window: expected at least 2 frames");
+    let index = data::DatasetIndex::read(&a.data)?;
+    let clips = index.load(&a.data, Split::Test)?;
+    let body = BodyModel::load(&a.body)?;
+    let ad = ctx.device.clone().autodiff();
+    let humor = Priors::load(&a.ckpt, &ad)?;
+    let mvae = Priors::load(&a.mvae, &ad)?;
+    let mut ablations = Vec::new();
+    let mut missing = Vec::new();
+    for (method, name) in [
+        (FitMethod::NoDelta, "no-delta"),
+        (FitMethod::NoContacts, "no-contacts"),
+        (FitMethod::NoBodyLoss, "no-body-loss"),
+        (FitMethod::StandardPrior, "standard-prior"),
+    ] {
+        let dir = a.ablations.join(name);
+        if dir.join("model.safetensors").exists() {
+            ablations.push((method, Priors::load(&dir, &ad)?));
+        } else {
+            eprintln!("warning: {}: no checkpoint; its row is left out", dir.display());
+            missing.push(name);
+        }
+    }
+    let mut methods = vec![(FitMethod::VposerT, &humor), (FitMethod::Mvae, &mvae)];
+    methods.extend(ablations.iter().map(|(m, p)| (*m, p)));
+    methods.push((FitMethod::Humor, &humor));
+    let iterations = stage_iterations(&a.iterations)?;
+    let tune = |mut c: motionkit_humor::fit::FitConfig| {
+        c.iterations = iterations;
+        c.lbfgs.max_iters = a.inner;
+        c
+    };
+    let cfg = RgbEvalConfig {
+        window: a.rgb_window,
+        windows: a.rgb_clips,
+        seed: ctx.seed,
+        synth: synth::SynthConfig::default(),
+        sensor: DepthSensor::KINECT_LIKE,
+        fit_rgb: tune(config_2d()),
+        fit_rgbd: tune(config_clouds()),
+        rgbd: true,
+    };
+    let mut bar = ctx.progress();
+    let (t23, t24, wins) = evaluate(&clips, &methods, &body, &cfg, &ctx.device, &mut bar)?;
+    anyhow::ensure!(
+        !wins.is_empty(),
+        "{}: no test clip has {} frames",
+        a.data.display(),
+        a.rgb_window
+    );
+    let s = &cfg.synth;
+    let data = format!(
+        "Data: {} windows of {} frames ({:.1} s each) from the test clips of `{}` ({}), never seen in training; there is no i3DB or PROX here, so the observations are synthesized (seed {}): the body model's 23 keypoints projected through a 1280x720 camera (fx = fy = 1000) {:.1}-{:.1} m away and {:.1}-{:.1} m high, static in even windows and orbiting {} degrees while tracking the person in odd ones; confidences uniform in [{}, 1], pixel noise {} px / confidence, detections under {} dropped; an occluder hides everything below {} m for {:.0} % of each window's frames (one run: the Occ column is the SMPL-22 joints it hides); the camera's world is given with its floor off by N(0, {} deg) of tilt on each axis and N(0, {} cm) of height, and every fit with a motion prior estimates the floor (Floor columns: error of the estimate; VPoser-t keeps the given one). Penetration is measured against the true floor.",
+        wins.len(),
+        a.rgb_window,
+        a.rgb_window as f64 / 30.0,
+        a.data.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
+        wins.iter().map(|w| format!("{}@{}", w.clip, w.start)).collect::<Vec<_>>().join(", "),
+        ctx.seed,
+        s.distance[0],
+        s.distance[1],
+        s.camera_height[0],
+        s.camera_height[1],
+        s.orbit_deg,
+        s.min_confidence,
+        s.pixel_noise,
+        s.drop_below,
+        s.occluder_height,
+        100.0 * s.occluded_fraction,
+        s.floor_tilt_deg,
+        100.0 * s.floor_height,
+    );
+    let models = format!(
+        "Methods: VPoser-t = stages 1-2 with motionkit's pose GMM; MVAE, the ablations and HuMoR = stage 3 with models/mvae-small, models/humor-ablations/* and models/humor-small (0.69M parameters each, trained on 136 s of DeepMimic motion with the same recipe; the thesis's models have about 9.7M parameters trained on about 40 h of AMASS), scoring all transitions in one batch. Weights: the reference's `fit_rgb` (2D) and `fit_proxd` (RGB-D); L-BFGS iterations {:?} x {} inner.{}",
+        iterations,
+        a.inner,
+        if missing.is_empty() {
+            String::new()
+        } else {
+            format!(" Left out (no checkpoint): {}.", missing.join(", "))
+        }
+    );
+    let n23 = format!(
+        "{data}\n\n{models} The thesis fitted i3DB's real videos with OpenPose detections; its numbers are beside ours, not comparable one to one.\n"
+    );
+    let n24 = format!(
+        "{data} RGB-D adds the depth cloud of the skinned mesh rendered from the same camera by a software z-buffer at 320x180 (depth noise 4 mm at 1 m growing with depth squared, capped at 2 cm; 512 points per frame; the occluder hides the same points).\n\n{models} The thesis evaluated PROX's real RGB-D videos (no ground-truth motion; plausibility only); its numbers are beside ours.\n"
+    );
+    write_tables(&a.out, &t23, &t24, (&n23, &n24))?;
+    print!("{}", motionkit_humor::fit::eval_rgb::markdown23(&t23, &n23));
+    print!("{}", motionkit_humor::fit::eval_rgb::markdown24(&t24, &n24));
+    Ok(())
+}
+
 fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_humor::fit::{self, FitConfig, FitSummary, Observations, PointLayout, Priors};
     let [i1, i2, i3] = stage_iterations(&a.iterations)?;
@@ -799,6 +973,9 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         ObsKind::Keypoints3d => PointLayout::Keypoints23,
         ObsKind::Markers3d => PointLayout::Markers43,
         ObsKind::Joints2d => return run_fit_2d(a, [i1, i2, i3], ctx),
+        ObsKind::Points3d | ObsKind::Points3dJoints2d => {
+            return run_fit_clouds(a, [i1, i2, i3], ctx);
+        }
     };
     let mut obs = Observations::read(&a.obs)?;
     anyhow::ensure!(
@@ -827,7 +1004,7 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let result = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut bar)?;
     let summary = FitSummary {
         observations: a.obs.display().to_string(),
-        layout: obs.layout,
+        input: input_kind(a.kind),
         frames: obs.frames(),
         masked_points: obs.masked,
         config: cfg,
@@ -836,8 +1013,112 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         data_rms: result.data_rms,
         data_rms_unit: "m".into(),
         diverged: result.diverged,
+        floor: result.floor,
+        floor_plane: result.floor.plane(),
     };
-    fit::write_fit(&a.out, &result, &summary, Some(&obs), &body, !a.no_gif, &ctx.device)?;
+    let observed = obs.observed_points();
+    fit::write_fit(&a.out, &result, &summary, Some(&observed), &body, !a.no_gif, &ctx.device)?;
+    report_fit(&summary, "mm", 1000.0, &a.out)
+}
+
+fn input_kind(kind: ObsKind) -> motionkit_humor::fit::InputKind {
+    use motionkit_humor::fit::InputKind;
+    match kind {
+        ObsKind::Joints3d => InputKind::Joints3d,
+        ObsKind::Keypoints3d => InputKind::Keypoints3d,
+        ObsKind::Markers3d => InputKind::Markers3d,
+        ObsKind::Joints2d => InputKind::Joints2d,
+        ObsKind::Points3d => InputKind::Points3d,
+        ObsKind::Points3dJoints2d => InputKind::Points3dJoints2d,
+    }
+}
+
+/// 2D keypoints (OpenPose JSON) and their camera, checked against each other.
+fn read_keypoints_and_camera(
+    dir: &std::path::Path,
+    camera: Option<&PathBuf>,
+    frames: usize,
+    kind: ObsKind,
+) -> anyhow::Result<(motionkit_humor::fit::camera::Keypoints2d, motionkit_humor::fit::camera::Camera)>
+{
+    use motionkit_humor::fit::camera::{Camera, read_openpose};
+    let camera_path = camera.ok_or_else(|| {
+        anyhow::anyhow!("--kind {kind:?} needs --camera FILE (intrinsics and extrinsics, TOML)")
+    })?;
+    let camera = Camera::read(camera_path)?;
+    let mut keypoints = read_openpose(dir, data::clip::FPS)?;
+    if frames > 0 {
+        keypoints.points.truncate(frames);
+        keypoints.confidence.truncate(frames);
+    }
+    camera.check_frames(keypoints.frames(), &camera_path.display().to_string())?;
+    if keypoints.empty_frames > 0 {
+        eprintln!(
+            "warning: {}: {} frames without a detected person are fitted from the prior alone",
+            dir.display(),
+            keypoints.empty_frames
+        );
+    }
+    Ok((keypoints, camera))
+}
+
+fn run_fit_clouds(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_humor::fit::{self, FitSummary, Priors, clouds::PointClouds};
+    anyhow::ensure!(a.max_points > 0, "--max-points: expected at least 1");
+    let mut clouds = PointClouds::read_dir(&a.obs, data::clip::FPS, a.max_points, ctx.seed)?;
+    if a.frames > 0 {
+        clouds = clouds.truncated(a.frames);
+    }
+    let with_2d = match (a.kind, &a.keypoints) {
+        (ObsKind::Points3dJoints2d, Some(dir)) => {
+            Some(read_keypoints_and_camera(dir, a.camera.as_ref(), a.frames, a.kind)?)
+        }
+        (ObsKind::Points3dJoints2d, None) => {
+            anyhow::bail!("--kind points3d-joints2d needs --keypoints DIR (OpenPose JSON)")
+        }
+        _ => None,
+    };
+    if let Some((kp, _)) = &with_2d {
+        anyhow::ensure!(
+            kp.frames() == clouds.frames(),
+            "{}: {} frames of keypoints for {} point clouds in {}",
+            a.keypoints.as_ref().map(|p| p.display().to_string()).unwrap_or_default(),
+            kp.frames(),
+            clouds.frames(),
+            a.obs.display()
+        );
+    }
+    let body = BodyModel::load(&a.body)?;
+    let priors = Priors::load(&a.ckpt, &ctx.device.clone().autodiff())?;
+    let cfg = fit_config(fit::config_clouds(), &a, iterations)?;
+    let started = std::time::Instant::now();
+    let mut bar = ctx.progress();
+    let pair = with_2d.as_ref().map(|(k, c)| (k, c));
+    let result = fit::fit_clouds(&clouds, pair, &priors, &body, &cfg, &ctx.device, &mut bar)?;
+    let summary = FitSummary {
+        observations: a.obs.display().to_string(),
+        input: input_kind(a.kind),
+        frames: clouds.frames(),
+        masked_points: 0,
+        config: cfg,
+        stages: result.stages.clone(),
+        seconds: started.elapsed().as_secs_f64(),
+        data_rms: result.data_rms,
+        data_rms_unit: "m".into(),
+        diverged: result.diverged,
+        floor: result.floor,
+        floor_plane: result.floor.plane(),
+    };
+    fit::write_fit(&a.out, &result, &summary, Some(&clouds.frames), &body, !a.no_gif, &ctx.device)?;
+    if let (Some((keypoints, camera)), false) = (&with_2d, a.no_gif) {
+        let fitted = fit::world_keypoints(&result, &body, &ctx.device);
+        fit::camera::write_image_plane_gif(
+            &a.out.join("image_plane.gif"),
+            keypoints,
+            camera,
+            &fitted,
+        )?;
+    }
     report_fit(&summary, "mm", 1000.0, &a.out)
 }
 
@@ -890,25 +1171,9 @@ fn fit_config(
 }
 
 fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<()> {
-    use motionkit_humor::fit::camera::{Camera, read_openpose};
-    use motionkit_humor::fit::{self, FitSummary, PointLayout, Priors};
-    let camera_path = a.camera.as_ref().ok_or_else(|| {
-        anyhow::anyhow!("--kind joints2d needs --camera FILE (intrinsics and extrinsics, TOML)")
-    })?;
-    let camera = Camera::read(camera_path)?;
-    let mut keypoints = read_openpose(&a.obs, data::clip::FPS)?;
-    if a.frames > 0 {
-        keypoints.points.truncate(a.frames);
-        keypoints.confidence.truncate(a.frames);
-    }
-    camera.check_frames(keypoints.frames(), &camera_path.display().to_string())?;
-    if keypoints.empty_frames > 0 {
-        eprintln!(
-            "warning: {}: {} frames without a detected person are fitted from the prior alone",
-            a.obs.display(),
-            keypoints.empty_frames
-        );
-    }
+    use motionkit_humor::fit::{self, FitSummary, Priors};
+    let (keypoints, camera) =
+        read_keypoints_and_camera(&a.obs, a.camera.as_ref(), a.frames, a.kind)?;
     let body = BodyModel::load(&a.body)?;
     let priors = Priors::load(&a.ckpt, &ctx.device.clone().autodiff())?;
     let cfg = fit_config(fit::config_2d(), &a, iterations)?;
@@ -917,7 +1182,7 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
     let result = fit::fit_2d(&keypoints, &camera, &priors, &body, &cfg, &ctx.device, &mut bar)?;
     let summary = FitSummary {
         observations: a.obs.display().to_string(),
-        layout: PointLayout::Keypoints23,
+        input: input_kind(a.kind),
         frames: keypoints.frames(),
         masked_points: keypoints.confidence.iter().flatten().filter(|c| **c == 0.0).count(),
         config: cfg,
@@ -926,11 +1191,13 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
         data_rms: result.data_rms,
         data_rms_unit: "px".into(),
         diverged: result.diverged,
+        floor: result.floor,
+        floor_plane: result.floor.plane(),
     };
     fit::write_fit(&a.out, &result, &summary, None, &body, !a.no_gif, &ctx.device)?;
     if !a.no_gif {
-        let fitted = fit::keypoints_of_motion(&result.motion, &body, &ctx.device);
-        motionkit_humor::fit::camera::write_image_plane_gif(
+        let fitted = fit::world_keypoints(&result, &body, &ctx.device);
+        fit::camera::write_image_plane_gif(
             &a.out.join("image_plane.gif"),
             &keypoints,
             &camera,
@@ -1148,7 +1415,7 @@ pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
     let r = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut ctx.progress())?;
     let summary = FitSummary {
         observations: "turn_right1 frames 0-29 with 4 cm noise".into(),
-        layout: obs.layout,
+        input: motionkit_humor::fit::InputKind::Joints3d,
         frames: obs.frames(),
         masked_points: 0,
         config: cfg,
@@ -1157,8 +1424,10 @@ pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
         data_rms: r.data_rms,
         data_rms_unit: "m".into(),
         diverged: r.diverged,
+        floor: r.floor,
+        floor_plane: r.floor.plane(),
     };
-    fit::write_fit(out, &r, &summary, Some(&obs), &body, true, &ctx.device)?;
+    fit::write_fit(out, &r, &summary, Some(&obs.observed_points()), &body, true, &ctx.device)?;
     let d: Vec<f64> = r
         .joints
         .iter()

@@ -397,6 +397,93 @@ fn humor_fit_writes_its_outputs_and_refuses_bad_input() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
+#[test]
+fn humor_rgbd_synth_and_fit_run_and_bad_point_clouds_are_refused() {
+    let dir = tmp("humor-rgbd");
+    std::fs::create_dir_all(&dir).unwrap();
+    let syn = dir.join("syn");
+    let (c, stdout, err) = run(&[
+        "humor",
+        "synth",
+        "--kind",
+        "points3d-joints2d",
+        "--frames",
+        "6",
+        "--moving",
+        "--out",
+        syn.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{stdout}{err}");
+    assert_eq!(std::fs::read_dir(syn.join("clouds")).unwrap().count(), 6);
+    assert_eq!(std::fs::read_dir(syn.join("openpose")).unwrap().count(), 6);
+    let camera = std::fs::read_to_string(syn.join("camera.toml")).unwrap();
+    assert_eq!(camera.matches("[[frames]]").count(), 6, "a moving camera: one extrinsic per frame");
+    let s = |p: &std::path::Path| p.to_str().unwrap().to_string();
+    let fit = |out: &std::path::Path, clouds: &std::path::Path, extra: &[&str]| {
+        let mut args = vec![
+            "humor".to_string(),
+            "fit".into(),
+            "--obs".into(),
+            s(clouds),
+            "--kind".into(),
+            "points3d-joints2d".into(),
+            "--camera".into(),
+            s(&syn.join("camera.toml")),
+            "--iterations".into(),
+            "2,2,2".into(),
+            "--out".into(),
+            s(out),
+        ];
+        args.extend(extra.iter().map(|e| e.to_string()));
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        run(&refs)
+    };
+    let out = dir.join("fit");
+    let kp = s(&syn.join("openpose"));
+    let (c, stdout, err) = fit(&out, &syn.join("clouds"), &["--keypoints", &kp, "--no-gif"]);
+    assert_eq!(c, 0, "{stdout}{err}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    assert_eq!(summary["input"], "points3d_joints2d");
+    assert_eq!(summary["data_rms_unit"], "m");
+    assert!(summary["config"]["estimate_floor"].as_bool().unwrap());
+    assert_eq!(summary["floor_plane"].as_array().unwrap().len(), 4);
+    let npz = motionkit_data::npz::read_npz(&out.join("fit.npz")).unwrap();
+    assert_eq!(npz["floor_to_world"].shape, vec![4, 4]);
+    // without --keypoints; an empty directory; an empty PLY
+    let (c, _, err) = fit(&out, &syn.join("clouds"), &[]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("--keypoints"), "{err}");
+    let empty = dir.join("empty");
+    std::fs::create_dir_all(&empty).unwrap();
+    let (c, _, err) = fit(&out, &empty, &["--keypoints", &kp]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("no .ply files"), "{err}");
+    std::fs::write(
+        empty.join("frame_0.ply"),
+        "ply\nformat ascii 1.0\nelement vertex 0\nproperty float x\nproperty float y\nproperty float z\nend_header\n",
+    )
+    .unwrap();
+    let (c, _, err) = fit(&out, &empty, &["--keypoints", &kp]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("frame_0.ply") && err.contains("no points"), "{err}");
+    // fewer clouds than keypoint frames
+    let few = dir.join("few");
+    std::fs::create_dir_all(&few).unwrap();
+    for f in 0..3 {
+        let name = format!("frame_{f:05}.ply");
+        std::fs::copy(syn.join("clouds").join(&name), few.join(&name)).unwrap();
+    }
+    let (c, _, err) = fit(&out, &few, &["--keypoints", &kp]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("6 frames of keypoints for 3 point clouds"), "{err}");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.
 fn ended(pid: u32) -> bool {
     (0..200).any(|_| {

@@ -3,13 +3,18 @@
 //! Owns: SE(2) poses and heading-aligned local frames ([`se2`]), polygons (area, point-in-polygon,
 //! convex clipping), oriented boxes (corners, overlap area, IoU, disk approximations) ([`shapes`]),
 //! occupancy rasters with a world<->pixel transform ([`raster`]), and 3D rotations (matrices,
-//! axis-angle, quaternions, Euler angles) for the body models ([`rot3`]).
+//! axis-angle, quaternions, Euler angles) for the body models ([`rot3`]), depth images of
+//! triangle meshes by a software z-buffer ([`depth`]), farthest-point sampling
+//! ([`sampling`]) and nearest neighbours ([`kdtree`]).
 //!
 //! May depend on: serde only. Pure `f64` host code, no tensors: the method crates turn these
 //! into tensors where they need gradients.
 
+pub mod depth;
+pub mod kdtree;
 pub mod raster;
 pub mod rot3;
+pub mod sampling;
 pub mod se2;
 pub mod shapes;
 

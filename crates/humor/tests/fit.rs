@@ -243,12 +243,78 @@ fn fitting_2d_keypoints_through_a_camera_recovers_the_motion() {
         &mut motionkit_core::progress::Silent,
     )
     .unwrap();
-    let e = mean_error(&r.joints, &part.joints);
+    let e = mean_error(&r.world_joints(), &part.joints);
     println!("2D fit: {:.1} px RMS, {:.1} cm 3D joint error", r.data_rms, 100.0 * e);
     assert!(!r.diverged);
     assert!(r.data_rms < 10.0, "{} px", r.data_rms);
     // monocular: depth is the weak direction (the thesis's global error on i3DB is 28 cm)
     assert!(e < 0.25, "3D joint error {e} m");
+}
+
+#[test]
+fn fitting_rgbd_recovers_the_motion_and_moves_the_floor_toward_the_truth() {
+    use motionkit_humor::fit::{clouds, synth};
+    let data = root().join("data/humor-deepmimic");
+    let index = DatasetIndex::read(&data).unwrap();
+    let clip = index
+        .load(&data, Split::Test)
+        .unwrap()
+        .into_iter()
+        .find(|c| c.name == "turn_right1")
+        .unwrap();
+    let t = 20;
+    let device = Device::flex();
+    let model = BodyModel::load(&body_model::default_dir()).unwrap();
+    let motion = fit::motion_of_frames(&clip, 0..t, &model);
+    let keypoints = fit::keypoints_of_motion(&motion, &model, &device);
+    let truth = &clip.joints[..t];
+    // no occluder; the floor error is set below
+    let cfg = synth::SynthConfig {
+        occluded_fraction: 0.0,
+        floor_tilt_deg: 0.0,
+        floor_height: 0.0,
+        ..synth::SynthConfig::default()
+    };
+    let mut syn = synth::synthesize(&motion, &keypoints, truth, false, &cfg, (0, "rgbd-test"));
+    assert!(syn.occluded.iter().flatten().all(|o| !o));
+    let floor = fit::Floor { tilt: [0.05, 0.0], height: 0.04 };
+    // the camera given in a world whose floor is off by 3 degrees and 4 cm
+    syn.camera = synth::camera_in_rough_world(&syn.true_camera, &floor);
+    syn.rough_floor = floor;
+    let sensor = clouds::DepthSensor { max_points: 256, ..clouds::DepthSensor::KINECT_LIKE };
+    let c = synth::depth_clouds(&motion, &model, &syn, &sensor, &cfg, (0, "rgbd-test"), &device)
+        .unwrap();
+    assert_eq!(c.frames(), t);
+    assert!(c.frames.iter().all(|f| f.len() == 256), "every frame sees the body");
+    let priors =
+        Priors::load(&root().join("models/humor-small"), &device.clone().autodiff()).unwrap();
+    let mut fit_cfg = fit::config_clouds();
+    fit_cfg.iterations = [10, 30, 20];
+    let r = fit::fit_clouds(
+        &c,
+        Some((&syn.keypoints, &syn.camera)),
+        &priors,
+        &model,
+        &fit_cfg,
+        &device,
+        &mut motionkit_core::progress::Silent,
+    )
+    .unwrap();
+    let world: Vec<Vec<[f64; 3]>> =
+        r.world_joints().iter().map(|f| f.iter().map(|p| floor.to_floor(*p)).collect()).collect();
+    let e = mean_error(&world, truth);
+    println!(
+        "RGB-D fit: {:.1} mm to the cloud, {:.1} cm joint error, floor {:?}",
+        1000.0 * r.data_rms,
+        100.0 * e,
+        r.floor
+    );
+    assert!(!r.diverged);
+    assert!(r.data_rms < 0.04, "{} m from the cloud", r.data_rms);
+    // depth pins down what 2D alone cannot
+    assert!(e < 0.08, "3D joint error {e} m");
+    assert!((r.floor.height - floor.height).abs() < floor.height, "{:?}", r.floor);
+    assert!((r.floor.tilt[0] - floor.tilt[0]).abs() < floor.tilt[0], "{:?}", r.floor);
 }
 
 #[test]

@@ -375,20 +375,21 @@ pub fn to_body25(points: &[[f64; 2]], confidence: &[f64]) -> Vec<f64> {
     out
 }
 
-/// Camera TOML text of a static camera.
+/// Camera TOML text of a camera (`[extrinsics]`, or one `[[frames]]` table per frame when moving).
 pub fn camera_toml(camera: &Camera) -> String {
     let i = &camera.intrinsics;
-    let e = camera.at(0);
     let row = |r: &[f64; 3]| format!("[{}, {}, {}]", r[0], r[1], r[2]);
-    format!(
-        "[intrinsics]\nfx = {}\nfy = {}\ncx = {}\ncy = {}\n\n[extrinsics]\nrotation = [{}, {}, {}]\ntranslation = {}\n",
-        i.fx,
-        i.fy,
-        i.cx,
-        i.cy,
-        row(&e.rotation[0]),
-        row(&e.rotation[1]),
-        row(&e.rotation[2]),
-        row(&e.translation)
-    )
+    let mut out =
+        format!("[intrinsics]\nfx = {}\nfy = {}\ncx = {}\ncy = {}\n", i.fx, i.fy, i.cx, i.cy);
+    let header = if camera.moving { "[[frames]]" } else { "[extrinsics]" };
+    for e in &camera.extrinsics {
+        out += &format!(
+            "\n{header}\nrotation = [{}, {}, {}]\ntranslation = {}\n",
+            row(&e.rotation[0]),
+            row(&e.rotation[1]),
+            row(&e.rotation[2]),
+            row(&e.translation)
+        );
+    }
+    out
 }

@@ -30,6 +30,11 @@ use crate::data::Clip;
 pub enum FitMethod {
     VposerT,
     Mvae,
+    /// HuMoR ablations as the motion prior (Table 2.3).
+    NoDelta,
+    NoContacts,
+    NoBodyLoss,
+    StandardPrior,
     Humor,
 }
 
@@ -38,6 +43,10 @@ impl FitMethod {
         match self {
             FitMethod::VposerT => "VPoser-t",
             FitMethod::Mvae => "MVAE",
+            FitMethod::NoDelta => "No Delta",
+            FitMethod::NoContacts => "No Contacts",
+            FitMethod::NoBodyLoss => "No body loss",
+            FitMethod::StandardPrior => "Standard Prior",
             FitMethod::Humor => "HuMoR",
         }
     }
@@ -145,13 +154,13 @@ pub struct Window {
 
 /// The windows of `clips`, not overlapping, taken round-robin (the first window of every
 /// clip, then the second, ...) so that a few windows cover every clip.
-pub fn windows(clips: &[Clip], cfg: &FitEvalConfig) -> Vec<Window> {
+pub fn windows(clips: &[Clip], window: usize, count: usize) -> Vec<Window> {
     let mut out = Vec::new();
-    let most = clips.iter().map(|c| c.frames() / cfg.window.max(1)).max().unwrap_or(0);
+    let most = clips.iter().map(|c| c.frames() / window.max(1)).max().unwrap_or(0);
     for k in 0..most {
         for c in clips {
-            let start = k * cfg.window;
-            if start + cfg.window <= c.frames() && out.len() < cfg.windows {
+            let start = k * window;
+            if start + window <= c.frames() && out.len() < count {
                 out.push(Window { clip: c.name.clone(), start });
             }
         }
@@ -194,27 +203,35 @@ pub fn occluded_markers(markers: &[Vec<V3>], cfg: &FitEvalConfig) -> Observation
 
 /// Accumulated errors of one method.
 #[derive(Clone, Debug, Default)]
-struct Sums {
-    visible: (f64, f64),
-    occluded: (f64, f64),
-    points: (f64, f64),
-    joints: (f64, f64),
-    legs: (f64, f64),
-    vertices: (f64, f64),
-    contact: (f64, f64),
-    accel: (f64, f64),
-    below: Vec<(f64, f64)>,
-    depth: (f64, f64),
+pub(super) struct Sums {
+    pub(super) visible: (f64, f64),
+    pub(super) occluded: (f64, f64),
+    pub(super) points: (f64, f64),
+    pub(super) joints: (f64, f64),
+    pub(super) legs: (f64, f64),
+    pub(super) vertices: (f64, f64),
+    pub(super) contact: (f64, f64),
+    pub(super) accel: (f64, f64),
+    pub(super) below: Vec<(f64, f64)>,
+    pub(super) depth: (f64, f64),
 }
 
-fn mean(p: (f64, f64)) -> Option<f64> {
+impl Sums {
+    /// The frequency of toe heights below `-tau`, averaged over the thresholds.
+    pub(super) fn penetration_frequency(&self) -> f64 {
+        self.below.iter().map(|b| mean(*b).unwrap_or(0.0)).sum::<f64>()
+            / self.below.len().max(1) as f64
+    }
+}
+
+pub(super) fn mean(p: (f64, f64)) -> Option<f64> {
     (p.1 > 0.0).then(|| p.0 / p.1)
 }
 
 const LEGS: [usize; 6] = [4, 5, 7, 8, 10, 11];
 const TOES: [usize; 2] = [10, 11];
 
-fn add_window(
+pub(super) fn add_window(
     sums: &mut Sums,
     joints: &[Vec<V3>],
     truth: &[Vec<V3>],
@@ -285,8 +302,7 @@ fn add_points(sums: &mut Sums, fitted: &[Vec<V3>], truth: &[Vec<V3>], obs: &Obse
 
 fn row(method: FitMethod, input: FitInput, s: &Sums) -> Table22Row {
     let cm = |p| mean(p).map(|v| 100.0 * v);
-    let freq =
-        s.below.iter().map(|b| mean(*b).unwrap_or(0.0)).sum::<f64>() / s.below.len().max(1) as f64;
+    let freq = s.penetration_frequency();
     let markers = input == FitInput::OccKeypoints;
     Table22Row {
         method,
@@ -303,7 +319,7 @@ fn row(method: FitMethod, input: FitInput, s: &Sums) -> Table22Row {
     }
 }
 
-fn vertices(model: &BodyModel, motion: &Motion, device: &Device) -> Result<Vec<f32>> {
+pub(super) fn vertices(model: &BodyModel, motion: &Motion, device: &Device) -> Result<Vec<f32>> {
     let body = BodyTensors::new(model, device);
     Ok(motionkit_body::io::posed_vertices(model, &body, motion, device)?.concat())
 }
@@ -317,7 +333,7 @@ pub fn evaluate(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<(Vec<Table22Row>, Vec<Window>)> {
-    let wins = windows(clips, cfg);
+    let wins = windows(clips, cfg.window, cfg.windows);
     let cases: Vec<(FitInput, FitMethod, &Priors)> =
         cfg.inputs.iter().flat_map(|i| methods.iter().map(move |(m, p)| (*i, *m, *p))).collect();
     let mut sums = vec![Sums::default(); cases.len()];
@@ -375,7 +391,7 @@ pub fn truth_accel(clips: &[Clip], wins: &[Window], window: usize) -> f64 {
     mean(s.accel).unwrap_or(f64::NAN)
 }
 
-fn cell(v: Option<f64>, digits: usize) -> String {
+pub(super) fn cell(v: Option<f64>, digits: usize) -> String {
     v.map_or("-".into(), |v| format!("{v:.digits$}"))
 }
 

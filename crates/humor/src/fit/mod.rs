@@ -11,13 +11,21 @@
 //!    bone-length constancy, contact velocity and contact height. Its schedule: the first
 //!    15 frames only; then the initial state frozen and the contact terms off; then all.
 //!
-//! The world is Z up with the floor at z = 0; observations are metres.
+//! The fitted motion lives in its floor's frame: Z up, the floor at z = 0, metres. For 3D
+//! joints, keypoints and markers that frame is the observations' world. For 2D keypoints and
+//! point clouds (whose world is a camera's, with a floor known only roughly, as the
+//! reference's PlaneRCNN estimate) stage 3 also estimates the floor: a tilt and a height that
+//! map the floor's frame into the observations' world ([`Floor`]), held near the initial
+//! guess by the floor regularizer.
 
 pub mod camera;
+pub mod clouds;
 pub mod eval;
+pub mod eval_rgb;
 pub mod markers;
 pub mod observations;
 pub mod pose_prior;
+pub mod synth;
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -27,7 +35,7 @@ use burn::module::Module;
 use burn::tensor::activation::{relu, sigmoid};
 use motionkit_base::progress::Progress;
 use motionkit_body::io::Motion;
-use motionkit_body::{BodyModel, BodyTensors, Pose};
+use motionkit_body::{BodyModel, BodyTensors, Kinematics, Pose, VertexSubset};
 use motionkit_core::backend::{Device, Tensor, scalar, tensor_f64, to_vec_f64};
 use motionkit_core::gmm::Gmm;
 use motionkit_core::optim::{LbfgsConfig, Termination, lbfgs};
@@ -50,7 +58,12 @@ const SMPL22_PARENTS: [i64; 22] =
 /// Energy weights (the reference's, per input type).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct FitWeights {
+    /// 3D data: points (`0.5 * sum conf * d^2`) or point clouds (bisquare-weighted one-way
+    /// Chamfer `sum w * d^2`).
     pub data: f64,
+    /// 2D keypoints (Geman-McClure on the reprojection, confidence squared).
+    #[serde(default)]
+    pub data_2d: f64,
     /// Stage 2 pose prior (negative log GMM density per frame).
     pub pose_prior: f64,
     /// `|betas|^2 * T`.
@@ -63,6 +76,9 @@ pub struct FitWeights {
     pub bone_length: f64,
     pub contact_velocity: f64,
     pub contact_height: f64,
+    /// Floor regularizer `|floor - initial floor|^2 * T` (stage 3, when the floor is estimated).
+    #[serde(default)]
+    pub floor: f64,
 }
 
 /// Settings of a fit.
@@ -79,6 +95,53 @@ pub struct FitConfig {
     pub motion_prior: MotionPriorMode,
     #[serde(default)]
     pub optimizer: Optimizer,
+    /// Estimate the floor in stage 3 (2D and point-cloud inputs).
+    #[serde(default)]
+    pub estimate_floor: bool,
+}
+
+/// Where the floor is: the fit's frame (Z up, floor z = 0) maps into the observations' world
+/// by `p -> R p + (0, 0, height)`, `R` the rotation of axis-angle `(tilt[0], tilt[1], 0)`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Floor {
+    /// Radians about the world's x and y axes.
+    pub tilt: [f64; 2],
+    /// Metres along the world's z axis.
+    pub height: f64,
+}
+
+impl Floor {
+    pub fn rotation(&self) -> Mat3 {
+        rot3::axis_angle_to_matrix([self.tilt[0], self.tilt[1], 0.0])
+    }
+
+    /// A point of the fit's frame in the observations' world.
+    pub fn to_world(&self, p: V3) -> V3 {
+        rot3::add(rot3::apply(&self.rotation(), p), [0.0, 0.0, self.height])
+    }
+
+    /// A point of the observations' world in the fit's frame.
+    pub fn to_floor(&self, p: V3) -> V3 {
+        rot3::apply(&rot3::transpose(&self.rotation()), rot3::sub(p, [0.0, 0.0, self.height]))
+    }
+
+    /// The plane `n . x = d` in the observations' world, as `[n, d]`.
+    pub fn plane(&self) -> [f64; 4] {
+        let n = rot3::apply(&self.rotation(), [0.0, 0.0, 1.0]);
+        [n[0], n[1], n[2], n[2] * self.height]
+    }
+
+    /// The 4x4 matrix of `to_world`, row-major.
+    pub fn to_world_matrix(&self) -> [f64; 16] {
+        let r = self.rotation();
+        let mut m = [0.0; 16];
+        for i in 0..3 {
+            m[4 * i..4 * i + 3].copy_from_slice(&r[i]);
+        }
+        m[11] = self.height;
+        m[15] = 1.0;
+        m
+    }
 }
 
 /// The optimizer of every stage.
@@ -113,6 +176,7 @@ impl FitConfig {
     pub fn for_layout(layout: PointLayout) -> FitConfig {
         let joints = FitWeights {
             data: 1.0,
+            data_2d: 0.0,
             pose_prior: 2e-4,
             shape_prior: 1.67e-4,
             smooth: 10.0,
@@ -122,6 +186,7 @@ impl FitConfig {
             bone_length: 10.0,
             contact_velocity: 1.0,
             contact_height: 1.0,
+            floor: 0.0,
         };
         let weights = match layout {
             PointLayout::Joints22 => joints,
@@ -129,6 +194,7 @@ impl FitConfig {
                 FitWeights { smooth: 0.1, motion_prior: 5e-4, init_prior: 5e-4, ..joints }
             }
         };
+
         FitConfig {
             iterations: [30, 70, 70],
             lbfgs: LbfgsConfig { max_iters: 4, ..LbfgsConfig::default() },
@@ -137,6 +203,7 @@ impl FitConfig {
             skip_motion_prior: false,
             motion_prior: MotionPriorMode::Transitions,
             optimizer: Optimizer::Lbfgs,
+            estimate_floor: false,
         }
     }
 }
@@ -209,6 +276,15 @@ pub struct FitResult {
     /// A stage ended on non-finite energy, or the fit ended farther from the data than it
     /// started: the result is the last finite point and should not be trusted.
     pub diverged: bool,
+    /// The floor: `motion`, `joints` and `contacts` are in its frame.
+    pub floor: Floor,
+}
+
+impl FitResult {
+    /// The fitted joints in the observations' world.
+    pub fn world_joints(&self) -> Vec<Vec<V3>> {
+        self.joints.iter().map(|f| f.iter().map(|p| self.floor.to_world(*p)).collect()).collect()
+    }
 }
 
 /// Observations and body on the autodiff device.
@@ -216,20 +292,23 @@ struct Problem<'a> {
     priors: &'a Priors,
     body: BodyTensors,
     device: Device,
-    layout: PointLayout,
-    /// The marker vertices, for [`PointLayout::Markers43`].
-    markers: Option<motionkit_body::VertexSubset>,
     frames: usize,
     betas: usize,
-    data: DataTerm,
+    data: Vec<DataTerm>,
     weights: FitWeights,
+    /// Stage 3 has three more parameters, the floor's (tilt x, tilt y, height), last.
+    floor: bool,
 }
 
 /// What the fitted points are compared with.
 #[allow(clippy::large_enum_variant)] // one per fit
 enum DataTerm {
-    /// 3D points `[T, P, 3]` with confidences `[T, P, 1]`: squared distances.
-    Points { obs: Tensor<3>, conf: Tensor<3> },
+    /// 3D points `[T, P, 3]` of a layout with confidences `[T, P, 1]`: squared distances.
+    /// Markers need their vertices.
+    Points { layout: PointLayout, obs: Tensor<3>, conf: Tensor<3>, markers: Option<VertexSubset> },
+    /// Point clouds `[T, N, 3]` (padded; `valid` `[T, N, 1]` is 1 on real points): each point
+    /// to its nearest body vertex of `vertices`, squared, with bisquare weights.
+    Cloud { obs: Tensor<3>, valid: Vec<Vec<bool>>, vertices: VertexSubset },
     /// Pixels `[T, P, 2]` with confidences squared `[T, P, 1]`, seen by a camera (world ->
     /// camera `R` `[T, 3, 3]`, `t` `[T, 1, 3]`): Geman-McClure on each pixel coordinate.
     Pixels {
@@ -250,39 +329,79 @@ fn total(terms: &Terms) -> Tensor<1> {
 }
 
 impl Problem<'_> {
-    fn points(&self, betas: Tensor<2>, pose: &Pose) -> (Tensor<3>, Tensor<3>) {
-        let k = self.body.kinematics(betas.clone(), pose);
+    /// Forward kinematics and SMPL-22 joints `[F, 22, 3]` of `pose`.
+    fn kinematics(&self, betas: Tensor<2>, pose: &Pose) -> (Kinematics, Tensor<3>) {
+        let k = self.body.kinematics(betas, pose);
         let joints = self.body.smpl22_joints(k.joints.clone());
-        let points = match self.layout {
-            PointLayout::Joints22 => joints.clone(),
-            PointLayout::Keypoints23 => self.body.keypoints(betas, &k),
-            PointLayout::Markers43 => {
-                let m = self.markers.as_ref().expect("marker vertices of a marker fit");
-                self.body.subset_vertices(m, betas, &k)
-            }
-        };
-        (points, joints)
+        (k, joints)
     }
 
-    fn data_term(&self, points: Tensor<3>, frames: usize) -> Tensor<1> {
-        match &self.data {
-            DataTerm::Points { obs, conf } => {
-                let obs = obs.clone().narrow(0, 0, frames);
-                let conf = conf.clone().narrow(0, 0, frames);
-                ((points - obs).powi_scalar(2) * conf).sum() * 0.5
+    /// The floor's rotation `[3, 3]` and offset `[1, 3]` from its parameters `[3]`.
+    fn floor_transform(&self, f: Tensor<1>) -> (Tensor<2>, Tensor<2>) {
+        let zero = Tensor::zeros([1], &self.device);
+        let aa = Tensor::cat(vec![f.clone().narrow(0, 0, 2), zero.clone()], 0).reshape([1, 3]);
+        let r = axis_angle_to_matrix(aa).reshape([3, 3]);
+        let o = Tensor::cat(vec![zero.clone(), zero, f.narrow(0, 2, 1)], 0).reshape([1, 3]);
+        (r, o)
+    }
+
+    /// Every data term of the first `frames` frames, the body's points moved into the
+    /// observations' world by `floor` (rotation, offset) when it is estimated.
+    fn data_terms(
+        &self,
+        betas: Tensor<2>,
+        k: &Kinematics,
+        joints: &Tensor<3>,
+        frames: usize,
+        floor: Option<&(Tensor<2>, Tensor<2>)>,
+    ) -> Terms {
+        let world = |p: Tensor<3>| match floor {
+            None => p,
+            Some((r, o)) => {
+                let [f, n, _] = p.dims();
+                (p.reshape([f * n, 3]).matmul(r.clone().transpose()) + o.clone()).reshape([f, n, 3])
             }
-            DataTerm::Pixels { obs, conf2, rotation, translation, intrinsics: i, sigma } => {
-                let r = rotation.clone().narrow(0, 0, frames);
-                let c = points.matmul(r.swap_dims(1, 2)) + translation.clone().narrow(0, 0, frames);
-                let z = c.clone().narrow(2, 2, 1).clamp_min(1e-3);
-                let u = c.clone().narrow(2, 0, 1) / z.clone() * i.fx + i.cx;
-                let v = c.narrow(2, 1, 1) / z * i.fy + i.cy;
-                let d = Tensor::cat(vec![u, v], 2) - obs.clone().narrow(0, 0, frames);
-                let d2 = d.powi_scalar(2);
-                let robust = d2.clone() * (sigma * sigma) / (d2 + sigma * sigma);
-                (robust * conf2.clone().narrow(0, 0, frames)).sum()
+        };
+        let w = &self.weights;
+        let mut terms = Terms::new();
+        for term in &self.data {
+            match term {
+                DataTerm::Points { layout, obs, conf, markers } => {
+                    let points = match layout {
+                        PointLayout::Joints22 => joints.clone(),
+                        PointLayout::Keypoints23 => self.body.keypoints(betas.clone(), k),
+                        PointLayout::Markers43 => {
+                            let m = markers.as_ref().expect("marker vertices of a marker fit");
+                            self.body.subset_vertices(m, betas.clone(), k)
+                        }
+                    };
+                    let obs = obs.clone().narrow(0, 0, frames);
+                    let conf = conf.clone().narrow(0, 0, frames);
+                    let e = ((world(points) - obs).powi_scalar(2) * conf).sum() * 0.5;
+                    terms.push(("data", e * w.data));
+                }
+                DataTerm::Pixels { obs, conf2, rotation, translation, intrinsics: i, sigma } => {
+                    let points = world(self.body.keypoints(betas.clone(), k));
+                    let r = rotation.clone().narrow(0, 0, frames);
+                    let c =
+                        points.matmul(r.swap_dims(1, 2)) + translation.clone().narrow(0, 0, frames);
+                    let z = c.clone().narrow(2, 2, 1).clamp_min(1e-3);
+                    let u = c.clone().narrow(2, 0, 1) / z.clone() * i.fx + i.cx;
+                    let v = c.narrow(2, 1, 1) / z * i.fy + i.cy;
+                    let d = Tensor::cat(vec![u, v], 2) - obs.clone().narrow(0, 0, frames);
+                    let d2 = d.powi_scalar(2);
+                    let robust = d2.clone() * (sigma * sigma) / (d2 + sigma * sigma);
+                    let e = (robust * conf2.clone().narrow(0, 0, frames)).sum();
+                    terms.push(("data_2d", e * w.data_2d));
+                }
+                DataTerm::Cloud { obs, valid, vertices } => {
+                    let v = world(self.body.subset_vertices(vertices, betas.clone(), k));
+                    let e = chamfer_to_body(obs.clone().narrow(0, 0, frames), &valid[..frames], v);
+                    terms.push(("data_cloud", e * w.data));
+                }
             }
         }
+        terms
     }
 
     fn betas_rows(&self, betas: Tensor<1>, n: usize) -> Tensor<2> {
@@ -300,8 +419,9 @@ impl Problem<'_> {
         let betas = x.clone().narrow(0, 69 * t, self.betas);
         let rotations = axis_angle_to_matrix(aa).reshape([t, 22, 3, 3]);
         let pose = Pose { rotations: self.body.expand_smpl22(rotations), translation: trans };
-        let (points, joints) = self.points(self.betas_rows(betas.clone(), t), &pose);
-        let mut terms = vec![("data", self.data_term(points, t) * w.data)];
+        let rows = self.betas_rows(betas.clone(), t);
+        let (k, joints) = self.kinematics(rows.clone(), &pose);
+        let mut terms = self.data_terms(rows, &k, &joints, t, None);
         if t > 1 {
             let d = joints.clone().narrow(0, 1, t - 1) - joints.narrow(0, 0, t - 1);
             terms.push(("smooth", d.powi_scalar(2).sum() * (0.5 * w.smooth)));
@@ -315,9 +435,9 @@ impl Problem<'_> {
         terms
     }
 
-    /// World states `[T, 339]` and body joints of stage-2 parameters (velocities by central
-    /// differences, one-sided at the ends, as the training data's).
-    fn states_of_pose(&self, x: &Tensor<1>) -> (Tensor<2>, Tensor<3>, Tensor<2>) {
+    /// World states `[T, 339]`, body joints, kinematics and betas rows of stage-2 parameters
+    /// (velocities by central differences, one-sided at the ends, as the training data's).
+    fn states_of_pose(&self, x: &Tensor<1>) -> (Tensor<2>, Tensor<3>, Kinematics, Tensor<2>) {
         let t = self.frames;
         let trans = x.clone().narrow(0, 0, 3 * t).reshape([t, 3]);
         let root_aa = x.clone().narrow(0, 3 * t, 3 * t).reshape([t, 1, 3]);
@@ -330,7 +450,7 @@ impl Problem<'_> {
             rotations: self.body.expand_smpl22(rotations.clone()),
             translation: trans.clone(),
         };
-        let (points, joints) = self.points(betas.clone(), &pose);
+        let (k, joints) = self.kinematics(betas.clone(), &pose);
         let a: Vec<i64> = (0..t).map(|f| f.saturating_sub(1) as i64).collect();
         let b: Vec<i64> = (0..t).map(|f| (f + 1).min(t - 1) as i64).collect();
         let inv_dt: Vec<f64> =
@@ -360,15 +480,16 @@ impl Problem<'_> {
             ],
             1,
         );
-        (states, joints, points.reshape([t, self.layout.count() * 3]))
+        (states, joints, k, betas)
     }
 
     /// Stage 3 in [`MotionPriorMode::Transitions`] on stage-2 parameters.
     fn transition_terms(&self, x: Tensor<1>, contacts_on: bool) -> (Terms, Tensor<2>) {
         let (t, w) = (self.frames, &self.weights);
         let model = &self.priors.model;
-        let (states, joints, points) = self.states_of_pose(&x);
-        let points = points.reshape([t, self.layout.count(), 3]);
+        let (states, joints, k, rows) = self.states_of_pose(&x);
+        let floor =
+            self.floor.then(|| self.floor_transform(x.clone().narrow(0, 69 * t + self.betas, 3)));
         let prev = states.clone().narrow(0, 0, t - 1);
         let next = states.clone().narrow(0, 1, t - 1);
         let frame = Frame::tracked(&prev);
@@ -378,9 +499,9 @@ impl Problem<'_> {
         let dec = model.decode(cp, q.mean.clone());
         let rec = crate::train::reconstruction(&dec.state, &cn) * ((t - 1) as f64);
         let beta = self.priors.config.losses.kl.max(1e-12);
-        let betas = x.narrow(0, 69 * t, self.betas);
-        let mut terms = vec![
-            ("data", self.data_term(points, t) * w.data),
+        let betas = x.clone().narrow(0, 69 * t, self.betas);
+        let mut terms = self.data_terms(rows, &k, &joints, t, floor.as_ref());
+        terms.extend([
             ("motion_prior", (kl + rec / beta) * w.motion_prior),
             (
                 "init_prior",
@@ -392,7 +513,10 @@ impl Problem<'_> {
                     * (w.init_prior * t as f64 / 15.0),
             ),
             ("shape_prior", betas.powi_scalar(2).sum() * (w.shape_prior * t as f64)),
-        ];
+        ]);
+        if self.floor {
+            terms.push(self.floor_term(x.narrow(0, 69 * t + self.betas, 3)));
+        }
         let contacts = match dec.contacts {
             Some(l) => sigmoid(l),
             None => Tensor::zeros([t - 1, 9], &self.device),
@@ -401,6 +525,11 @@ impl Problem<'_> {
             terms.extend(self.contact_terms(joints, contacts.clone(), t));
         }
         (terms, contacts)
+    }
+
+    /// The floor regularizer on the floor's parameters `[3]` (their initial value is 0).
+    fn floor_term(&self, f: Tensor<1>) -> (&'static str, Tensor<1>) {
+        ("floor", f.powi_scalar(2).sum() * (self.weights.floor * self.frames as f64))
     }
 
     /// Contact velocity and height of body joints `[F, 22, 3]` with contact probabilities
@@ -437,7 +566,10 @@ impl Problem<'_> {
         let model = &self.priors.model;
         let x0 = orthonormalize(x.clone().narrow(0, 0, STATE).reshape([1, STATE]));
         let z = x.clone().narrow(0, STATE, (t - 1) * latent).reshape([t - 1, latent]);
-        let betas = x.narrow(0, STATE + (t - 1) * latent, self.betas);
+        let betas = x.clone().narrow(0, STATE + (t - 1) * latent, self.betas);
+        let floor_params =
+            self.floor.then(|| x.clone().narrow(0, STATE + (t - 1) * latent + self.betas, 3));
+        let floor = floor_params.clone().map(|f| self.floor_transform(f));
         let mut states = vec![x0.clone()];
         let mut contacts = Vec::new();
         let mut motion_nll = Vec::new();
@@ -471,10 +603,14 @@ impl Problem<'_> {
             rotations: self.body.expand_smpl22(rotations),
             translation: s.clone().narrow(1, TRANS, 3),
         };
-        let (points, body_joints) = self.points(self.betas_rows(betas.clone(), frames), &pose);
+        let rows = self.betas_rows(betas.clone(), frames);
+        let (k, body_joints) = self.kinematics(rows.clone(), &pose);
         let state_joints =
             s.clone().narrow(1, JOINTS, JOINT_COUNT * 3).reshape([frames, JOINT_COUNT, 3]);
-        let mut terms = vec![("data", self.data_term(points, frames) * w.data)];
+        let mut terms = self.data_terms(rows, &k, &body_joints, frames, floor.as_ref());
+        if let Some(f) = floor_params {
+            terms.push(self.floor_term(f));
+        }
         if frames > 1 {
             terms.push(("motion_prior", Tensor::cat(motion_nll, 0).sum() * w.motion_prior));
         }
@@ -761,12 +897,16 @@ pub fn fit(
     let ad = device.clone().autodiff();
     let p = obs.layout.count();
     let data = DataTerm::Points {
+        layout: obs.layout,
         obs: tensor_f64(obs.points.iter().flatten().flatten().copied().collect(), [t, p, 3], &ad),
         conf: tensor_f64(obs.confidence.iter().flatten().copied().collect(), [t, p, 1], &ad),
+        markers: (obs.layout == PointLayout::Markers43)
+            .then(|| VertexSubset::new(model, &markers::marker_vertices(model), &ad)),
     };
     let (trans, roots) = initial_root(obs);
-    let rms = |c: &Clip| rms_of(obs, c, model, device);
-    run(obs.layout, t, data, (trans, roots), &rms, priors, model, cfg, device, progress)
+    let rms = |c: &Clip, _: &Floor| rms_of(obs, c, model, device);
+    let cfg = FitConfig { estimate_floor: false, ..cfg.clone() };
+    run(t, vec![data], (trans, roots), &rms, priors, model, &cfg, device, progress)
 }
 
 /// Fit to 2D keypoints seen by `camera`. `data_rms` of the result is in pixels.
@@ -785,9 +925,20 @@ pub fn fit_2d(
     }
     camera.check_frames(t, "camera")?;
     let ad = device.clone().autodiff();
+    let data = pixel_term(keypoints, camera, &ad);
+    let start = initial_root_2d(keypoints, camera);
+    let rms = |c: &Clip, floor: &Floor| {
+        pixel_rms(keypoints, camera, &in_world(&keypoints_of(c, model, device), floor))
+    };
+    run(t, vec![data], start, &rms, priors, model, cfg, device, progress)
+}
+
+/// The 2D data term of keypoints seen by a camera.
+fn pixel_term(keypoints: &camera::Keypoints2d, camera: &camera::Camera, ad: &Device) -> DataTerm {
+    let t = keypoints.frames();
     let rot: Vec<f64> = (0..t).flat_map(|f| camera.at(f).rotation.into_iter().flatten()).collect();
     let tr: Vec<f64> = (0..t).flat_map(|f| camera.at(f).translation).collect();
-    let data = DataTerm::Pixels {
+    DataTerm::Pixels {
         obs: tensor_f64(
             keypoints.points.iter().flatten().flatten().copied().collect(),
             [t, 23, 2],
@@ -798,21 +949,125 @@ pub fn fit_2d(
             [t, 23, 1],
             &ad,
         ),
-        rotation: tensor_f64(rot, [t, 3, 3], &ad),
-        translation: tensor_f64(tr, [t, 1, 3], &ad),
+        rotation: tensor_f64(rot, [t, 3, 3], ad),
+        translation: tensor_f64(tr, [t, 1, 3], ad),
         intrinsics: camera.intrinsics,
         sigma: 100.0,
-    };
-    let start = initial_root_2d(keypoints, camera);
-    let rms = |c: &Clip| pixel_rms(keypoints, camera, &keypoints_of(c, model, device));
-    run(PointLayout::Keypoints23, t, data, start, &rms, priors, model, cfg, device, progress)
+    }
 }
 
-/// The reference's weights for 2D joints (`fit_rgb_demo`), with our inner iterations.
+/// Points of the fit's frame in the observations' world.
+fn in_world(points: &[Vec<V3>], floor: &Floor) -> Vec<Vec<V3>> {
+    points.iter().map(|f| f.iter().map(|p| floor.to_world(*p)).collect()).collect()
+}
+
+/// Body vertices the point-cloud term matches: farthest-point samples of the rest mesh.
+pub const CLOUD_VERTICES: usize = 1024;
+
+/// The vertices of [`CLOUD_VERTICES`] (deterministic).
+pub fn cloud_vertices(model: &BodyModel) -> Vec<usize> {
+    let rest: Vec<V3> =
+        model.vertices.chunks_exact(3).map(|v| [v[0] as f64, v[1] as f64, v[2] as f64]).collect();
+    motionkit_geometry::sampling::farthest_points(&rest, CLOUD_VERTICES, 0)
+}
+
+/// Fit to point clouds (metres, in the world of `keypoints`' camera when given), optionally
+/// with 2D keypoints of the same frames (RGB-D). `data_rms` is the mean distance of the
+/// observed points to the nearest of the body's [`CLOUD_VERTICES`] vertices (m).
+pub fn fit_clouds(
+    clouds: &clouds::PointClouds,
+    keypoints: Option<(&camera::Keypoints2d, &camera::Camera)>,
+    priors: &Priors,
+    model: &BodyModel,
+    cfg: &FitConfig,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<FitResult> {
+    let t = clouds.frames();
+    if t < 2 {
+        return Err(Error::invalid("point clouds", format!("{t} frames, expected at least 2")));
+    }
+    let ad = device.clone().autodiff();
+    let indices = cloud_vertices(model);
+    let (obs, valid) = clouds.padded();
+    let n = valid[0].len();
+    let mut data = vec![DataTerm::Cloud {
+        obs: tensor_f64(obs.iter().flatten().flatten().copied().collect(), [t, n, 3], &ad),
+        valid,
+        vertices: VertexSubset::new(model, &indices, &ad),
+    }];
+    let start = match keypoints {
+        Some((kp, camera)) => {
+            if kp.frames() != t {
+                return Err(Error::invalid(
+                    "keypoints",
+                    format!("{} frames of 2D keypoints for {t} point clouds", kp.frames()),
+                ));
+            }
+            camera.check_frames(t, "camera")?;
+            data.push(pixel_term(kp, camera, &ad));
+            initial_root_2d(kp, camera)
+        }
+        None => clouds.initial_root(),
+    };
+    let rms = |c: &Clip, floor: &Floor| {
+        let v = clouds::subset_vertices_of(&motion_of_clip(c, model), model, &indices, device);
+        clouds.mean_distance(&in_world(&v, floor))
+    };
+    run(t, data, start, &rms, priors, model, cfg, device, progress)
+}
+
+/// One-way Chamfer from observed points `[F, N, 3]` (real where `valid`) to body vertices
+/// `[F, M, 3]`: `sum w d^2` over each point and its nearest vertex, with Tukey's bisquare
+/// weights `w = (1 - (d / c)^2)^2` (0 beyond `c`), `c = 4.6851 s`, `s = 1.4826 * median(d)`
+/// per frame (the residuals' MAD), held fixed, as the reference's.
+fn chamfer_to_body(obs: Tensor<3>, valid: &[Vec<bool>], vertices: Tensor<3>) -> Tensor<1> {
+    use motionkit_geometry::kdtree::KdTree;
+    let [f, n, _] = obs.dims();
+    let m = vertices.dims()[1];
+    let device = obs.device();
+    // nearest vertices on the host (a k-d tree per frame), then the distances on the tape
+    let v = to_vec_f64(vertices.clone().detach());
+    let o = to_vec_f64(obs.clone());
+    let as_points =
+        |x: &[f64]| -> Vec<V3> { x.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect() };
+    let mut index = Vec::with_capacity(f * n * 3);
+    let mut w = vec![0.0; f * n];
+    for frame in 0..f {
+        let tree = KdTree::new(&as_points(&v[frame * m * 3..(frame + 1) * m * 3]));
+        let found: Vec<(usize, f64)> = as_points(&o[frame * n * 3..(frame + 1) * n * 3])
+            .iter()
+            .map(|q| tree.nearest(*q).expect("body vertices"))
+            .collect();
+        index.extend(found.iter().flat_map(|(i, _)| [*i as i64; 3]));
+        let ok = &valid[frame];
+        let mut seen: Vec<f64> =
+            found.iter().zip(ok).filter(|(_, v)| **v).map(|((_, d2), _)| d2.sqrt()).collect();
+        if seen.is_empty() {
+            continue;
+        }
+        let half = seen.len() / 2;
+        let median = *seen.select_nth_unstable_by(half, f64::total_cmp).1;
+        let c = 4.6851 * (1.4826 * median).max(1e-3);
+        for (k, ((_, d2), v)) in found.iter().zip(ok).enumerate() {
+            let d = d2.sqrt();
+            if *v && d < c {
+                w[frame * n + k] = (1.0 - (d / c).powi(2)).powi(2);
+            }
+        }
+    }
+    let index = motionkit_core::backend::int_tensor(index, [f, n, 3], &device);
+    let e2 = (vertices.gather(1, index) - obs).powi_scalar(2).sum_dim(2).reshape([f, n]);
+    (e2 * tensor_f64(w, [f, n], &device)).sum()
+}
+
+/// The reference's weights for 2D joints (`fit_rgb_demo`), with our inner iterations; the
+/// floor estimated.
 pub fn config_2d() -> FitConfig {
     FitConfig {
         weights: FitWeights {
-            data: 1e-3,
+            data: 0.0,
+            data_2d: 1e-3,
             pose_prior: 0.04,
             shape_prior: 0.05,
             smooth: 100.0,
@@ -822,8 +1077,25 @@ pub fn config_2d() -> FitConfig {
             bone_length: 2000.0,
             contact_velocity: 100.0,
             contact_height: 10.0,
+            floor: 0.167,
         },
+        estimate_floor: true,
         ..FitConfig::for_layout(PointLayout::Keypoints23)
+    }
+}
+
+/// The reference's weights for point clouds with 2D keypoints (`fit_proxd`: RGB-D), with our
+/// inner iterations; the floor estimated. Without keypoints `data_2d` has nothing to weigh.
+pub fn config_clouds() -> FitConfig {
+    FitConfig {
+        weights: FitWeights {
+            data: 1.0,
+            pose_prior: 0.1,
+            shape_prior: 0.034,
+            floor: 1.0,
+            ..config_2d().weights
+        },
+        ..config_2d()
     }
 }
 
@@ -874,11 +1146,10 @@ fn pixel_rms(kp: &camera::Keypoints2d, camera: &camera::Camera, points: &[Vec<V3
 /// The three stages on a prepared data term.
 #[allow(clippy::too_many_arguments)]
 fn run(
-    layout: PointLayout,
     t: usize,
-    data: DataTerm,
+    data: Vec<DataTerm>,
     (trans, roots): (Vec<V3>, Vec<V3>),
-    rms: &dyn Fn(&Clip) -> f64,
+    rms: &dyn Fn(&Clip, &Floor) -> f64,
     priors: &Priors,
     model: &BodyModel,
     cfg: &FitConfig,
@@ -891,14 +1162,11 @@ fn run(
         priors,
         body: BodyTensors::new(model, &ad),
         device: ad.clone(),
-        layout,
-        markers: (layout == PointLayout::Markers43).then(|| {
-            motionkit_body::VertexSubset::new(model, &markers::marker_vertices(model), &ad)
-        }),
         frames: t,
         betas: s,
         data,
         weights: cfg.weights.clone(),
+        floor: cfg.estimate_floor,
     };
     let mut stages = Vec::new();
     let mut diverged = false;
@@ -907,7 +1175,7 @@ fn run(
     let mut x: Vec<f64> = trans.iter().flatten().copied().collect();
     x.extend(roots.iter().flatten());
     x.extend(std::iter::repeat_n(0.0, 63 * t + s));
-    let start_rms = rms(&pose_clip(&x, t, s, model, device));
+    let start_rms = rms(&pose_clip(&x, t, s, model, device), &Floor::default());
     for stage in [1usize, 2] {
         let started = Instant::now();
         let mask: Vec<f64> =
@@ -934,6 +1202,8 @@ fn run(
     }
     let mut clip = pose_clip(&x, t, s, model, device);
     let mut contacts = Vec::new();
+    let mut floor = Floor::default();
+    let floor_of = |v: &[f64]| Floor { tilt: [v[0], v[1]], height: v[2] };
 
     if !cfg.skip_motion_prior && cfg.motion_prior == MotionPriorMode::Transitions {
         let started = Instant::now();
@@ -942,6 +1212,9 @@ fn run(
             "fit stage 3 (motion prior, transitions)",
             (n3 * cfg.lbfgs.max_iters * 5 / 4) as u64,
         );
+        if cfg.estimate_floor {
+            x.extend([0.0; 3]);
+        }
         let mask = vec![1.0; x.len()];
         let (evaluations, termination, bad) = minimize(
             &mut x,
@@ -955,6 +1228,9 @@ fn run(
         let (terms, probs) = problem.transition_terms(tensor_f64(x.clone(), [x.len()], &ad), true);
         stages.push(StageReport::new("stage3", started, evaluations, &terms, termination));
         clip = pose_clip(&x, t, s, model, device);
+        if cfg.estimate_floor {
+            floor = floor_of(&x[x.len() - 3..]);
+        }
         if priors.config.out_dim() > crate::model::DELTA {
             contacts = with_first_frame(&to_vec_f64(probs));
         }
@@ -971,6 +1247,10 @@ fn run(
         let mut y = to_vec_f64(states.narrow(0, 0, 1));
         y.extend(to_vec_f64(z0));
         y.extend(&clip.betas);
+        let betas_at = y.len() - s;
+        if cfg.estimate_floor {
+            y.extend([0.0; 3]);
+        }
         let n3 = cfg.iterations[2];
         let (warm_end, frozen_end) = ((n3 * 30).div_ceil(70), (n3 * 55).div_ceil(70));
         let warm_frames = cfg.warmup_frames.clamp(2, t);
@@ -1001,12 +1281,15 @@ fn run(
         let (terms, states, probs) =
             problem.motion_terms(tensor_f64(y.clone(), [y.len()], &ad), t, Phase::Full);
         stages.push(StageReport::new("stage3", started, evaluations, &terms, termination));
-        clip = clip_of_states(&to_vec_f64(states), t, &y[y.len() - s..], model, device);
+        clip = clip_of_states(&to_vec_f64(states), t, &y[betas_at..betas_at + s], model, device);
+        if cfg.estimate_floor {
+            floor = floor_of(&y[y.len() - 3..]);
+        }
         if priors.config.out_dim() > crate::model::DELTA {
             contacts = with_first_frame(&to_vec_f64(probs));
         }
     }
-    let rms = rms(&clip);
+    let rms = rms(&clip, &floor);
     diverged |= !rms.is_finite() || rms > start_rms;
     Ok(FitResult {
         motion: motion_of_clip(&clip, model),
@@ -1015,6 +1298,7 @@ fn run(
         stages,
         data_rms: rms,
         diverged,
+        floor,
     })
 }
 
@@ -1047,6 +1331,11 @@ pub fn keypoints_of_motion(motion: &Motion, model: &BodyModel, device: &Device) 
     let k = body.kinematics(b.clone(), &motion.pose(0..t, device));
     let v = to_vec_f64(body.keypoints(b, &k));
     v.chunks_exact(69).map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect()).collect()
+}
+
+/// The 23 keypoints of a fit in the observations' world.
+pub fn world_keypoints(result: &FitResult, model: &BodyModel, device: &Device) -> Vec<Vec<V3>> {
+    in_world(&keypoints_of_motion(&result.motion, model, device), &result.floor)
 }
 
 /// The 43 markers of a motion.
@@ -1086,11 +1375,23 @@ fn clip_of_states(s: &[f64], t: usize, betas: &[f64], model: &BodyModel, device:
     }
 }
 
+/// What a fit was given.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum InputKind {
+    Joints3d,
+    Keypoints3d,
+    Markers3d,
+    Joints2d,
+    Points3d,
+    Points3dJoints2d,
+}
+
 /// `fit.json`: what was fitted, how, and how it ended.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct FitSummary {
     pub observations: String,
-    pub layout: PointLayout,
+    pub input: InputKind,
     pub frames: usize,
     /// Points that were NaN or missing in the input (fitted with confidence 0).
     pub masked_points: usize,
@@ -1102,16 +1403,21 @@ pub struct FitSummary {
     /// "m" for 3D observations, "px" for 2D.
     pub data_rms_unit: String,
     pub diverged: bool,
+    /// The floor in the observations' world (the motion is in its frame).
+    pub floor: Floor,
+    /// The floor as the plane `n . x = d`: `[n, d]`.
+    pub floor_plane: [f64; 4],
 }
 
-/// Write a fit: `fit.npz` (per-frame parameters, joints, contact probabilities, the floor
-/// plane), `fit.bvh`, `fit.json`, `index.html` and, unless `gif` is false, `fit.gif` with the
-/// observations drawn over the body.
+/// Write a fit: `fit.npz` (per-frame parameters, joints and contact probabilities in the
+/// floor's frame; `floor` the plane `[n, d]` and `floor_to_world` the 4x4 map into the
+/// observations' world), `fit.bvh`, `fit.json`, `index.html` and, unless `gif` is false,
+/// `fit.gif` with the observed points (world, per frame) drawn over the body.
 pub fn write_fit(
     dir: &Path,
     result: &FitResult,
     summary: &FitSummary,
-    obs: Option<&Observations>,
+    observed: Option<&[Vec<V3>]>,
     model: &BodyModel,
     gif: bool,
     device: &Device,
@@ -1130,8 +1436,11 @@ pub fn write_fit(
             Npy::f64(vec![t, 9], result.contacts.iter().flatten().copied().collect()),
         );
     }
-    // the floor plane n . x = d (the fit's world: z = 0)
-    npz.insert("floor".into(), Npy::f64(vec![4], vec![0.0, 0.0, 1.0, 0.0]));
+    npz.insert("floor".into(), Npy::f64(vec![4], result.floor.plane().to_vec()));
+    npz.insert(
+        "floor_to_world".into(),
+        Npy::f64(vec![4, 4], result.floor.to_world_matrix().to_vec()),
+    );
     write_npz(&dir.join("fit.npz"), &npz)?;
     motionkit_body::io::to_bvh(model, &result.motion)?.write(&dir.join("fit.bvh"))?;
     let json = serde_json::to_string_pretty(summary).expect("summary serializes");
@@ -1141,7 +1450,7 @@ pub fn write_fit(
         "{}: {} frames of {:?}, {} points masked; {:.1} {} RMS from the observed points in {:.1} s{}.",
         summary.observations,
         summary.frames,
-        summary.layout,
+        summary.input,
         summary.masked_points,
         if summary.data_rms_unit == "m" { 1000.0 * summary.data_rms } else { summary.data_rms },
         if summary.data_rms_unit == "m" { "mm" } else { "px" },
@@ -1177,17 +1486,9 @@ pub fn write_fit(
     }
     motionkit_base::fs::write_atomic(&dir.join("index.html"), page.render().as_bytes())?;
     if gif {
-        let observed: Option<Vec<Vec<V3>>> = obs.map(|obs| {
-            (0..t)
-                .map(|f| {
-                    obs.points[f]
-                        .iter()
-                        .zip(&obs.confidence[f])
-                        .filter(|(_, c)| **c > 0.0)
-                        .map(|(p, _)| *p)
-                        .collect()
-                })
-                .collect()
+        // the observations into the floor's frame, where the body is drawn
+        let observed: Option<Vec<Vec<V3>>> = observed.map(|o| {
+            o.iter().map(|f| f.iter().map(|p| result.floor.to_floor(*p)).collect()).collect()
         });
         let overlay = crate::render::Overlay {
             contacts: (!result.contacts.is_empty()).then_some(result.contacts.as_slice()),
@@ -1246,29 +1547,83 @@ mod tests {
             masked: 0,
         };
         let ad = device.clone().autodiff();
-        let problem = Problem {
-            priors: &priors,
-            body: BodyTensors::new(&model, &ad),
-            device: ad.clone(),
-            layout: obs.layout,
-            markers: None,
-            frames: t,
-            betas: model.beta_count(),
-            data: DataTerm::Points {
+        // every kind of data term at once: joints, a point cloud (the true body's vertices,
+        // moved) and 2D keypoints (the true ones seen by a camera, moved)
+        let motion = motion_of_frames(&clip, 0..t, &model);
+        let indices = cloud_vertices(&model);
+        let cloud = clouds::PointClouds {
+            fps: 30.0,
+            frames: clouds::subset_vertices_of(&motion, &model, &indices[..200], &device)
+                .into_iter()
+                .map(|f| f.into_iter().map(|p| rot3::add(p, [0.02, -0.01, 0.03])).collect())
+                .collect(),
+        };
+        let (cloud_points, valid) = cloud.padded();
+        let camera = camera::Camera {
+            intrinsics: camera::Intrinsics { fx: 1000.0, fy: 1000.0, cx: 960.0, cy: 540.0 },
+            extrinsics: vec![camera::Extrinsic {
+                rotation: [[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],
+                translation: [0.0, 1.2, 4.0],
+            }],
+            moving: false,
+        };
+        let keypoints = camera::Keypoints2d {
+            fps: 30.0,
+            points: keypoints_of_motion(&motion, &model, &device)
+                .iter()
+                .enumerate()
+                .map(|(f, k)| {
+                    k.iter()
+                        .map(|p| camera.project(f, rot3::add(*p, [0.05, 0.0, 0.0])).unwrap())
+                        .collect()
+                })
+                .collect(),
+            confidence: vec![vec![0.8; 23]; t],
+            empty_frames: 0,
+        };
+        let n = valid[0].len();
+        let data = vec![
+            DataTerm::Points {
+                layout: PointLayout::Joints22,
                 obs: tensor_f64(
                     obs.points.iter().flatten().flatten().copied().collect(),
                     [t, 22, 3],
                     &ad,
                 ),
                 conf: Tensor::ones([t, 22, 1], &ad),
+                markers: None,
             },
-            weights: FitConfig::for_layout(obs.layout).weights,
+            DataTerm::Cloud {
+                obs: tensor_f64(
+                    cloud_points.iter().flatten().flatten().copied().collect(),
+                    [t, n, 3],
+                    &ad,
+                ),
+                valid,
+                vertices: VertexSubset::new(&model, &indices, &ad),
+            },
+            pixel_term(&keypoints, &camera, &ad),
+        ];
+        let problem = Problem {
+            priors: &priors,
+            body: BodyTensors::new(&model, &ad),
+            device: ad.clone(),
+            frames: t,
+            betas: model.beta_count(),
+            data,
+            weights: FitWeights {
+                data_2d: 1e-3,
+                floor: 0.5,
+                ..FitConfig::for_layout(obs.layout).weights
+            },
+            floor: true,
         };
         // a perturbed pose: every term away from its minimum
         let (trans, roots) = initial_root(&obs);
         let mut x: Vec<f64> = trans.iter().flatten().copied().collect();
         x.extend(roots.iter().flatten());
         x.extend((0..63 * t + model.beta_count()).map(|i| 0.2 * ((i as f64) * 0.7).sin()));
+        x.extend([0.05, -0.03, 0.1]); // the floor (stage 3)
         let mask = vec![1.0; x.len()];
         type Energy<'a> = Box<dyn Fn(Tensor<1>) -> Terms + 'a>;
         let energies: Vec<(&str, Energy)> = vec![
@@ -1296,8 +1651,18 @@ mod tests {
         let mut y = to_vec_f64(states.narrow(0, 0, 1));
         y.extend((0..(t - 1) * priors.config.latent).map(|i| 0.3 * (i as f64).cos()));
         y.extend(vec![0.1; model.beta_count()]);
+        y.extend([0.05, -0.03, 0.1]);
         let mask = vec![1.0; y.len()];
-        for name in ["data", "motion_prior", "init_prior", "consistency", "bone_length"] {
+        for name in [
+            "data",
+            "data_cloud",
+            "data_2d",
+            "floor",
+            "motion_prior",
+            "init_prior",
+            "consistency",
+            "bone_length",
+        ] {
             let one = |p: Tensor<1>| -> Terms {
                 problem
                     .motion_terms(p, t, Phase::Full)

@@ -65,6 +65,15 @@ pub struct Observations {
 }
 
 impl Observations {
+    /// The observed points (confidence > 0) of every frame.
+    pub fn observed_points(&self) -> Vec<Vec<V3>> {
+        self.points
+            .iter()
+            .zip(&self.confidence)
+            .map(|(p, c)| p.iter().zip(c).filter(|(_, c)| **c > 0.0).map(|(p, _)| *p).collect())
+            .collect()
+    }
+
     pub fn frames(&self) -> usize {
         self.points.len()
     }
