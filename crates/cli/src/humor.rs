@@ -1395,6 +1395,17 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
             clip.name
         );
     }
+    for (name, rgbd) in [("humor_fit_joints2d_90", false), ("humor_fit_rgbd_90", true)] {
+        let t =
+            motionkit_humor::bench::rgb_fit_timing(&priors, &body, clip, 90, rgbd, &ctx.device)?;
+        println!(
+            "bench {name:<36} seconds={:>7.1}  stages={:?}  joint_error_cm={:.2} (global, synthetic camera, clip {})",
+            t.seconds,
+            t.stage_seconds.iter().map(|s| (s * 10.0).round() / 10.0).collect::<Vec<_>>(),
+            t.error_cm,
+            clip.name
+        );
+    }
     Ok(())
 }
 

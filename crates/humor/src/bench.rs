@@ -100,6 +100,7 @@ pub struct FitTiming {
     pub stage_seconds: Vec<f64>,
     pub seconds: f64,
     pub error_cm: f64,
+    /// Mean error of the observations themselves (NaN where they are not 3D joints).
     pub observed_error_cm: f64,
 }
 
@@ -132,5 +133,61 @@ pub fn fit_timing(
         seconds,
         error_cm: error(&r.joints),
         observed_error_cm: error(&obs.points),
+    })
+}
+
+/// One timed fit of a synthetic RGB (2D keypoints) or RGB-D window of `clip` (static camera,
+/// occluder and rough floor as `humor eval-fit`'s, seed 0), with the reference's weights:
+/// seconds per stage, in all, and the mean global joint error in the true world (cm).
+pub fn rgb_fit_timing(
+    priors: &crate::fit::Priors,
+    body: &BodyModel,
+    clip: &Clip,
+    frames: usize,
+    rgbd: bool,
+    device: &Device,
+) -> Result<FitTiming> {
+    use crate::fit::{clouds, synth};
+    let motion = crate::fit::motion_of_frames(clip, 0..frames, body);
+    let keypoints = crate::fit::keypoints_of_motion(&motion, body, device);
+    let truth = &clip.joints[..frames];
+    let cfg = synth::SynthConfig::default();
+    let id = format!("bench:{}", clip.name);
+    let syn = synth::synthesize(&motion, &keypoints, truth, false, &cfg, (0, &id));
+    let silent = &mut motionkit_base::progress::Silent;
+    let started = Instant::now();
+    let r = if rgbd {
+        let sensor = clouds::DepthSensor::KINECT_LIKE;
+        let c = synth::depth_clouds(&motion, body, &syn, &sensor, &cfg, (0, &id), device)?;
+        let pair = Some((&syn.keypoints, &syn.camera));
+        crate::fit::fit_clouds(
+            &c,
+            pair,
+            priors,
+            body,
+            &crate::fit::config_clouds(),
+            device,
+            silent,
+        )?
+    } else {
+        let fit_cfg = crate::fit::config_2d();
+        crate::fit::fit_2d(&syn.keypoints, &syn.camera, priors, body, &fit_cfg, device, silent)?
+    };
+    let seconds = started.elapsed().as_secs_f64();
+    let d: Vec<f64> = r
+        .world_joints()
+        .iter()
+        .flatten()
+        .zip(truth.iter().flatten())
+        .map(|(a, b)| {
+            let a = syn.rough_floor.to_floor(*a);
+            motionkit_geometry::rot3::norm(motionkit_geometry::rot3::sub(a, *b))
+        })
+        .collect();
+    Ok(FitTiming {
+        stage_seconds: r.stages.iter().map(|s| s.seconds).collect(),
+        seconds,
+        error_cm: 100.0 * d.iter().sum::<f64>() / d.len() as f64,
+        observed_error_cm: f64::NAN,
     })
 }

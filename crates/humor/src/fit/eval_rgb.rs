@@ -59,6 +59,7 @@ pub struct RgbRow {
 }
 
 /// The thesis's rows: Table 2.3 (i3DB, RGB) and Table 2.4 (PROX, plausibility only).
+#[allow(clippy::approx_constant)] // 3.14 m/s^2 is a measured acceleration, not pi
 pub fn thesis_rows() -> (Vec<RgbRow>, Vec<RgbRow>) {
     let e = |v: [f64; 4]| JointErrors {
         vis: Some(v[0]),

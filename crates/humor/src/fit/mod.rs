@@ -942,12 +942,12 @@ fn pixel_term(keypoints: &camera::Keypoints2d, camera: &camera::Camera, ad: &Dev
         obs: tensor_f64(
             keypoints.points.iter().flatten().flatten().copied().collect(),
             [t, 23, 2],
-            &ad,
+            ad,
         ),
         conf2: tensor_f64(
             keypoints.confidence.iter().flatten().map(|c| c * c).collect(),
             [t, 23, 1],
-            &ad,
+            ad,
         ),
         rotation: tensor_f64(rot, [t, 3, 3], ad),
         translation: tensor_f64(tr, [t, 1, 3], ad),
