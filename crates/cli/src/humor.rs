@@ -1002,20 +1002,14 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let mut bar = ctx.progress();
     let result = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut bar)?;
-    let summary = FitSummary {
-        observations: a.obs.display().to_string(),
-        input: input_kind(a.kind),
-        frames: obs.frames(),
-        masked_points: obs.masked,
-        config: cfg,
-        stages: result.stages.clone(),
-        seconds: started.elapsed().as_secs_f64(),
-        data_rms: result.data_rms,
-        data_rms_unit: "m".into(),
-        diverged: result.diverged,
-        floor: result.floor,
-        floor_plane: result.floor.plane(),
-    };
+    let summary = FitSummary::new(
+        a.obs.display().to_string(),
+        input_kind(a.kind),
+        obs.masked,
+        cfg,
+        &result,
+        started.elapsed().as_secs_f64(),
+    );
     let observed = obs.observed_points();
     fit::write_fit(&a.out, &result, &summary, Some(&observed), &body, !a.no_gif, &ctx.device)?;
     report_fit(&summary, "mm", 1000.0, &a.out)
@@ -1095,20 +1089,14 @@ fn run_fit_clouds(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Resu
     let mut bar = ctx.progress();
     let pair = with_2d.as_ref().map(|(k, c)| (k, c));
     let result = fit::fit_clouds(&clouds, pair, &priors, &body, &cfg, &ctx.device, &mut bar)?;
-    let summary = FitSummary {
-        observations: a.obs.display().to_string(),
-        input: input_kind(a.kind),
-        frames: clouds.frames(),
-        masked_points: 0,
-        config: cfg,
-        stages: result.stages.clone(),
-        seconds: started.elapsed().as_secs_f64(),
-        data_rms: result.data_rms,
-        data_rms_unit: "m".into(),
-        diverged: result.diverged,
-        floor: result.floor,
-        floor_plane: result.floor.plane(),
-    };
+    let summary = FitSummary::new(
+        a.obs.display().to_string(),
+        input_kind(a.kind),
+        0,
+        cfg,
+        &result,
+        started.elapsed().as_secs_f64(),
+    );
     fit::write_fit(&a.out, &result, &summary, Some(&clouds.frames), &body, !a.no_gif, &ctx.device)?;
     if let (Some((keypoints, camera)), false) = (&with_2d, a.no_gif) {
         let fitted = fit::world_keypoints(&result, &body, &ctx.device);
@@ -1180,20 +1168,14 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
     let started = std::time::Instant::now();
     let mut bar = ctx.progress();
     let result = fit::fit_2d(&keypoints, &camera, &priors, &body, &cfg, &ctx.device, &mut bar)?;
-    let summary = FitSummary {
-        observations: a.obs.display().to_string(),
-        input: input_kind(a.kind),
-        frames: keypoints.frames(),
-        masked_points: keypoints.confidence.iter().flatten().filter(|c| **c == 0.0).count(),
-        config: cfg,
-        stages: result.stages.clone(),
-        seconds: started.elapsed().as_secs_f64(),
-        data_rms: result.data_rms,
-        data_rms_unit: "px".into(),
-        diverged: result.diverged,
-        floor: result.floor,
-        floor_plane: result.floor.plane(),
-    };
+    let summary = FitSummary::new(
+        a.obs.display().to_string(),
+        input_kind(a.kind),
+        keypoints.confidence.iter().flatten().filter(|c| **c == 0.0).count(),
+        cfg,
+        &result,
+        started.elapsed().as_secs_f64(),
+    );
     fit::write_fit(&a.out, &result, &summary, None, &body, !a.no_gif, &ctx.device)?;
     if !a.no_gif {
         let fitted = fit::world_keypoints(&result, &body, &ctx.device);
@@ -1424,20 +1406,14 @@ pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
     let obs = noisy_joints(&clip, &Window { clip: clip.name.clone(), start: 0 }, &eval);
     let started = std::time::Instant::now();
     let r = fit::fit(&obs, &priors, &body, &cfg, &ctx.device, &mut ctx.progress())?;
-    let summary = FitSummary {
-        observations: "turn_right1 frames 0-29 with 4 cm noise".into(),
-        input: motionkit_humor::fit::InputKind::Joints3d,
-        frames: obs.frames(),
-        masked_points: 0,
-        config: cfg,
-        stages: r.stages.clone(),
-        seconds: started.elapsed().as_secs_f64(),
-        data_rms: r.data_rms,
-        data_rms_unit: "m".into(),
-        diverged: r.diverged,
-        floor: r.floor,
-        floor_plane: r.floor.plane(),
-    };
+    let summary = FitSummary::new(
+        "turn_right1 frames 0-29 with 4 cm noise".into(),
+        motionkit_humor::fit::InputKind::Joints3d,
+        0,
+        cfg,
+        &r,
+        started.elapsed().as_secs_f64(),
+    );
     fit::write_fit(out, &r, &summary, Some(&obs.observed_points()), &body, true, &ctx.device)?;
     let d: Vec<f64> = r
         .joints

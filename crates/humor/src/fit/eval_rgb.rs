@@ -1,7 +1,7 @@
 //! Tables 2.3 and 2.4 on held-out motion: fitting to RGB (2D keypoints) and RGB-D (2D
 //! keypoints plus a depth cloud) observations synthesized by [`super::synth`] from the test
-//! clips (there is no i3DB or PROX here). Even windows have a static camera, odd ones a moving
-//! one; every window has the legs occluded for half its frames and a floor known only
+//! clips (there is no i3DB or PROX here), the original clips' windows before the mirrored
+//! copies'. Even windows have a static camera, odd ones a moving one; every window has the legs occluded for half its frames and a floor known only
 //! roughly, which stage 3 estimates.
 //!
 //! Table 2.3 (RGB): global and root-aligned joint errors (visible, occluded, all, legs) in the
@@ -266,7 +266,10 @@ pub fn evaluate(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<(Vec<RgbRow>, Vec<RgbRow>, Vec<Window>)> {
-    let wins = windows(clips, cfg.window, cfg.windows);
+    // the original clips before their mirrored copies: a few windows see different motions
+    let (mirrored, originals): (Vec<Clip>, Vec<Clip>) =
+        clips.iter().cloned().partition(|c| c.name.ends_with("_mirror"));
+    let wins = windows(&[originals, mirrored].concat(), cfg.window, cfg.windows);
     let mut cases: Vec<Case> =
         methods.iter().map(|(m, p)| Case { method: *m, input: RgbInput::Rgb, priors: p }).collect();
     if cfg.rgbd {

@@ -1409,6 +1409,34 @@ pub struct FitSummary {
     pub floor_plane: [f64; 4],
 }
 
+impl FitSummary {
+    /// The summary of `result`, fitted to `observations` (a name) of kind `input` in
+    /// `seconds`.
+    pub fn new(
+        observations: String,
+        input: InputKind,
+        masked_points: usize,
+        config: FitConfig,
+        result: &FitResult,
+        seconds: f64,
+    ) -> FitSummary {
+        FitSummary {
+            observations,
+            input,
+            frames: result.motion.frames(),
+            masked_points,
+            config,
+            stages: result.stages.clone(),
+            seconds,
+            data_rms: result.data_rms,
+            data_rms_unit: if input == InputKind::Joints2d { "px" } else { "m" }.into(),
+            diverged: result.diverged,
+            floor: result.floor,
+            floor_plane: result.floor.plane(),
+        }
+    }
+}
+
 /// Write a fit: `fit.npz` (per-frame parameters, joints and contact probabilities in the
 /// floor's frame; `floor` the plane `[n, d]` and `floor_to_world` the 4x4 map into the
 /// observations' world), `fit.bvh`, `fit.json`, `index.html` and, unless `gif` is false,
