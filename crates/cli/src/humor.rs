@@ -359,6 +359,9 @@ pub struct FitArgs {
     /// No GIF.
     #[arg(long)]
     no_gif: bool,
+    /// Also write the posed mesh vertices of every frame into fit.npz (`vertices`).
+    #[arg(long)]
+    vertices: bool,
     /// Body model directory.
     #[arg(long, default_value_os_t = model::default_dir())]
     body: PathBuf,
@@ -1011,8 +1014,20 @@ fn run_fit(a: FitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64(),
     );
     let observed = obs.observed_points();
-    fit::write_fit(&a.out, &result, &summary, Some(&observed), &body, !a.no_gif, &ctx.device)?;
+    fit::write_fit(
+        &a.out,
+        &result,
+        &summary,
+        Some(&observed),
+        &body,
+        fit_outputs(&a),
+        &ctx.device,
+    )?;
     report_fit(&summary, "mm", 1000.0, &a.out)
+}
+
+fn fit_outputs(a: &FitArgs) -> motionkit_humor::fit::FitOutputs {
+    motionkit_humor::fit::FitOutputs { gif: !a.no_gif, vertices: a.vertices }
 }
 
 fn input_kind(kind: ObsKind) -> motionkit_humor::fit::InputKind {
@@ -1097,7 +1112,15 @@ fn run_fit_clouds(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Resu
         &result,
         started.elapsed().as_secs_f64(),
     );
-    fit::write_fit(&a.out, &result, &summary, Some(&clouds.frames), &body, !a.no_gif, &ctx.device)?;
+    fit::write_fit(
+        &a.out,
+        &result,
+        &summary,
+        Some(&clouds.frames),
+        &body,
+        fit_outputs(&a),
+        &ctx.device,
+    )?;
     if let (Some((keypoints, camera)), false) = (&with_2d, a.no_gif) {
         let fitted = fit::world_keypoints(&result, &body, &ctx.device);
         fit::camera::write_image_plane_gif(
@@ -1176,7 +1199,7 @@ fn run_fit_2d(a: FitArgs, iterations: [usize; 3], ctx: &Ctx) -> anyhow::Result<(
         &result,
         started.elapsed().as_secs_f64(),
     );
-    fit::write_fit(&a.out, &result, &summary, None, &body, !a.no_gif, &ctx.device)?;
+    fit::write_fit(&a.out, &result, &summary, None, &body, fit_outputs(&a), &ctx.device)?;
     if !a.no_gif {
         let fitted = fit::world_keypoints(&result, &body, &ctx.device);
         fit::camera::write_image_plane_gif(
@@ -1414,7 +1437,8 @@ pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
         &r,
         started.elapsed().as_secs_f64(),
     );
-    fit::write_fit(out, &r, &summary, Some(&obs.observed_points()), &body, true, &ctx.device)?;
+    let outputs = fit::FitOutputs { gif: true, vertices: false };
+    fit::write_fit(out, &r, &summary, Some(&obs.observed_points()), &body, outputs, &ctx.device)?;
     let d: Vec<f64> = r
         .joints
         .iter()

@@ -440,7 +440,8 @@ fn humor_rgbd_synth_and_fit_run_and_bad_point_clouds_are_refused() {
     };
     let out = dir.join("fit");
     let kp = s(&syn.join("openpose"));
-    let (c, stdout, err) = fit(&out, &syn.join("clouds"), &["--keypoints", &kp, "--no-gif"]);
+    let (c, stdout, err) =
+        fit(&out, &syn.join("clouds"), &["--keypoints", &kp, "--no-gif", "--vertices"]);
     assert_eq!(c, 0, "{stdout}{err}");
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
@@ -450,6 +451,8 @@ fn humor_rgbd_synth_and_fit_run_and_bad_point_clouds_are_refused() {
     assert_eq!(summary["floor_plane"].as_array().unwrap().len(), 4);
     let npz = motionkit_data::npz::read_npz(&out.join("fit.npz")).unwrap();
     assert_eq!(npz["floor_to_world"].shape, vec![4, 4]);
+    assert_eq!(npz["vertices"].shape[0], 6);
+    assert_eq!(npz["vertices"].shape[2], 3);
     // without --keypoints; an empty directory; an empty PLY
     let (c, _, err) = fit(&out, &syn.join("clouds"), &[]);
     assert_eq!(c, 1);

@@ -1409,6 +1409,15 @@ pub struct FitSummary {
     pub floor_plane: [f64; 4],
 }
 
+/// The optional outputs of [`write_fit`].
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct FitOutputs {
+    /// `fit.gif`.
+    pub gif: bool,
+    /// `vertices` `[T, V, 3]` (float32, the floor's frame) in `fit.npz`.
+    pub vertices: bool,
+}
+
 impl FitSummary {
     /// The summary of `result`, fitted to `observations` (a name) of kind `input` in
     /// `seconds`.
@@ -1439,7 +1448,7 @@ impl FitSummary {
 
 /// Write a fit: `fit.npz` (per-frame parameters, joints and contact probabilities in the
 /// floor's frame; `floor` the plane `[n, d]` and `floor_to_world` the 4x4 map into the
-/// observations' world), `fit.bvh`, `fit.json`, `index.html` and, unless `gif` is false,
+/// observations' world; `vertices` on request), `fit.bvh`, `fit.json`, `index.html` and, unless `gif` is false,
 /// `fit.gif` with the observed points (world, per frame) drawn over the body.
 pub fn write_fit(
     dir: &Path,
@@ -1447,9 +1456,10 @@ pub fn write_fit(
     summary: &FitSummary,
     observed: Option<&[Vec<V3>]>,
     model: &BodyModel,
-    gif: bool,
+    outputs: FitOutputs,
     device: &Device,
 ) -> Result<()> {
+    let gif = outputs.gif;
     use motionkit_data::npz::{Npy, write_npz};
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, "create", e))?;
     let t = result.motion.frames();
@@ -1462,6 +1472,15 @@ pub fn write_fit(
         npz.insert(
             "contact_probabilities".into(),
             Npy::f64(vec![t, 9], result.contacts.iter().flatten().copied().collect()),
+        );
+    }
+    if outputs.vertices {
+        let body = BodyTensors::new(model, device);
+        let v = motionkit_body::io::posed_vertices(model, &body, &result.motion, device)?;
+        let n = model.vertex_count();
+        npz.insert(
+            "vertices".into(),
+            Npy { shape: vec![t, n, 3], data: motionkit_data::npz::NpyData::F32(v.concat()) },
         );
     }
     npz.insert("floor".into(), Npy::f64(vec![4], result.floor.plane().to_vec()));
