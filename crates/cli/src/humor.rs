@@ -362,6 +362,11 @@ pub struct FitArgs {
     /// Also write the posed mesh vertices of every frame into fit.npz (`vertices`).
     #[arg(long)]
     vertices: bool,
+    /// 2D and point-cloud inputs: keep the floor of the camera's world (z = 0) instead of
+    /// estimating it in stage 3 (better when that floor is already accurate; see
+    /// reports/humor/README.md).
+    #[arg(long)]
+    keep_floor: bool,
     /// Body model directory.
     #[arg(long, default_value_os_t = model::default_dir())]
     body: PathBuf,
@@ -1170,6 +1175,9 @@ fn fit_config(
     cfg.iterations = iterations;
     cfg.lbfgs.max_iters = a.inner;
     cfg.skip_motion_prior = a.vposer_t;
+    if a.keep_floor {
+        cfg.estimate_floor = false;
+    }
     if let Some(lr) = a.adam_lr {
         anyhow::ensure!(lr > 0.0 && lr.is_finite(), "--adam-lr: expected a positive number");
         cfg.optimizer = Optimizer::Adam { lr };

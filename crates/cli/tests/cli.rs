@@ -453,6 +453,13 @@ fn humor_rgbd_synth_and_fit_run_and_bad_point_clouds_are_refused() {
     assert_eq!(npz["floor_to_world"].shape, vec![4, 4]);
     assert_eq!(npz["vertices"].shape[0], 6);
     assert_eq!(npz["vertices"].shape[2], 3);
+    let (c, stdout, err) =
+        fit(&out, &syn.join("clouds"), &["--keypoints", &kp, "--no-gif", "--keep-floor"]);
+    assert_eq!(c, 0, "{stdout}{err}");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("fit.json")).unwrap()).unwrap();
+    assert!(!summary["config"]["estimate_floor"].as_bool().unwrap());
+    assert_eq!(summary["floor"]["height"], 0.0);
     // without --keypoints; an empty directory; an empty PLY
     let (c, _, err) = fit(&out, &syn.join("clouds"), &[]);
     assert_eq!(c, 1);
