@@ -188,12 +188,10 @@ struct RgbSums {
 const LEGS: [usize; 6] = [4, 5, 7, 8, 10, 11];
 
 fn add(sums: &mut RgbSums, result: &FitResult, truth: &[Vec<V3>], s: &Synthetic) {
-    // fitted joints in the true world
-    let joints: Vec<Vec<V3>> = result
-        .world_joints()
-        .iter()
-        .map(|f| f.iter().map(|p| s.rough_floor.to_floor(*p)).collect())
-        .collect();
+    // fitted joints in the true world (and in the rough world the floor is measured in)
+    let rough = result.world_joints();
+    let joints: Vec<Vec<V3>> =
+        rough.iter().map(|f| f.iter().map(|p| s.rough_floor.to_floor(*p)).collect()).collect();
     add_window(&mut sums.base, &joints, truth, (&[], &[]), &[], &[]);
     for (f, (fit, t)) in joints.iter().zip(truth).enumerate() {
         for j in 0..22 {
@@ -216,7 +214,7 @@ fn add(sums: &mut RgbSums, result: &FitResult, truth: &[Vec<V3>], s: &Synthetic)
     sums.floor_deg.1 += 1.0;
     // heights of the two floors below the person's mean pelvis (rough world)
     let centre = rot3::scale(
-        result.world_joints().iter().fold([0.0; 3], |a, f| rot3::add(a, f[0])),
+        rough.iter().fold([0.0; 3], |a, f| rot3::add(a, f[0])),
         1.0 / joints.len() as f64,
     );
     let below = |p: [f64; 4]| (p[3] - p[0] * centre[0] - p[1] * centre[1]) / p[2];

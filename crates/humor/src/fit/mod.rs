@@ -1340,15 +1340,7 @@ pub fn world_keypoints(result: &FitResult, model: &BodyModel, device: &Device) -
 
 /// The 43 markers of a motion.
 pub fn markers_of(motion: &Motion, model: &BodyModel, device: &Device) -> Vec<Vec<V3>> {
-    let body = BodyTensors::new(model, device);
-    let subset = motionkit_body::VertexSubset::new(model, &markers::marker_vertices(model), device);
-    let t = motion.frames();
-    let b = motion.betas_tensor(t, device);
-    let k = body.kinematics(b.clone(), &motion.pose(0..t, device));
-    let v = to_vec_f64(body.subset_vertices(&subset, b, &k));
-    v.chunks_exact(43 * 3)
-        .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
-        .collect()
+    clouds::subset_vertices_of(motion, model, &markers::marker_vertices(model), device)
 }
 
 /// A clip of world states `[T * 339]` (joints recomputed through the body model).
