@@ -2,6 +2,7 @@
 //! and calls the library crates; it holds no model logic.
 
 mod body;
+mod caspr;
 mod demo;
 mod doctor;
 mod humor;
@@ -53,6 +54,9 @@ pub enum Command {
     /// HuMoR: a motion prior over 3D human pose transitions (data, ...).
     #[command(subcommand)]
     Humor(humor::HumorCmd),
+    /// CaSPR: canonical spatiotemporal point cloud representations of moving objects (data).
+    #[command(subcommand)]
+    Caspr(caspr::CasprCmd),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
@@ -87,6 +91,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Demo(a) => demo::run(a, &ctx),
         Command::Body(c) => body::run(c, &ctx),
         Command::Humor(c) => humor::run(c, &ctx),
+        Command::Caspr(c) => caspr::run(c, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Trace(c) => trace::run(c, &ctx),
         Command::Strive(c) => strive::run(c, &ctx),

@@ -16,11 +16,13 @@ pub mod bvh;
 pub mod ethucy;
 pub mod mesh;
 pub mod npz;
+pub mod objects;
 pub mod orca;
 pub mod roadnet;
 pub mod scene;
 pub mod sumo;
 pub mod traffic;
+pub mod zip;
 
 pub use scene::{Dataset, MapLayer, Scene, Track};
 

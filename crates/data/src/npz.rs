@@ -15,6 +15,8 @@ pub enum NpyData {
     /// Written as `<f4` (read back as `F64`).
     F32(Vec<f32>),
     I64(Vec<i64>),
+    /// Written as `|u1` (read back as `I64`).
+    U8(Vec<u8>),
     Bool(Vec<bool>),
     Str(Vec<String>),
 }
@@ -51,6 +53,7 @@ impl Npy {
             NpyData::F64(v) => Some(v.clone()),
             NpyData::F32(v) => Some(v.iter().map(|x| *x as f64).collect()),
             NpyData::I64(v) => Some(v.iter().map(|x| *x as f64).collect()),
+            NpyData::U8(v) => Some(v.iter().map(|x| *x as f64).collect()),
             NpyData::Bool(v) => Some(v.iter().map(|x| *x as u8 as f64).collect()),
             NpyData::Str(_) => None,
         }
@@ -66,11 +69,8 @@ fn bad(path: &Path, what: impl std::fmt::Display) -> Error {
 
 /// Read every array of an `.npz` file.
 pub fn read_npz(path: &Path) -> Result<Npz> {
-    let bytes = std::fs::read(path).map_err(|e| Error::io(path, "read", e))?;
     let mut out = Npz::new();
-    for (name, data) in
-        zip_members(&bytes).map_err(|m| bad(path, format!("not a readable npz archive: {m}")))?
-    {
+    for (name, data) in crate::zip::ZipArchive::open(path)?.read_all()? {
         let key = name.strip_suffix(".npy").unwrap_or(&name).to_string();
         let arr = parse_npy(&data).map_err(|m| bad(path, format!("array '{key}': {m}")))?;
         out.insert(key, arr);
@@ -90,6 +90,7 @@ fn npy_bytes(a: &Npy) -> Vec<u8> {
         NpyData::F64(v) => ("<f8".into(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
         NpyData::F32(v) => ("<f4".into(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
         NpyData::I64(v) => ("<i8".into(), v.iter().flat_map(|x| x.to_le_bytes()).collect()),
+        NpyData::U8(v) => ("|u1".into(), v.clone()),
         NpyData::Bool(v) => ("|b1".into(), v.iter().map(|x| *x as u8).collect()),
         NpyData::Str(v) => {
             let width = v.iter().map(|s| s.chars().count()).max().unwrap_or(1).max(1);
@@ -230,60 +231,6 @@ fn parse_npy(b: &[u8]) -> std::result::Result<Npy, String> {
     Ok(Npy { shape, data })
 }
 
-fn u16_at(b: &[u8], at: usize) -> std::result::Result<usize, String> {
-    b.get(at..at + 2)
-        .map(|s| u16::from_le_bytes([s[0], s[1]]) as usize)
-        .ok_or_else(|| "truncated".to_string())
-}
-fn u32_at(b: &[u8], at: usize) -> std::result::Result<usize, String> {
-    b.get(at..at + 4)
-        .map(|s| u32::from_le_bytes([s[0], s[1], s[2], s[3]]) as usize)
-        .ok_or_else(|| "truncated".to_string())
-}
-
-/// The members of a zip archive (name, uncompressed bytes), CRC-checked.
-fn zip_members(b: &[u8]) -> std::result::Result<Vec<(String, Vec<u8>)>, String> {
-    let eocd = (0..b.len().saturating_sub(21))
-        .rev()
-        .find(|&i| b[i..i + 4] == [0x50, 0x4b, 0x05, 0x06])
-        .ok_or("no end of central directory")?;
-    let entries = u16_at(b, eocd + 10)?;
-    let mut at = u32_at(b, eocd + 16)?;
-    if at == 0xffff_ffff {
-        return Err("zip64 archives (over 4 GB) are not supported".into());
-    }
-    let mut out = Vec::with_capacity(entries);
-    for _ in 0..entries {
-        if b.get(at..at + 4) != Some(&[0x50, 0x4b, 0x01, 0x02]) {
-            return Err("corrupt central directory".into());
-        }
-        let method = u16_at(b, at + 10)?;
-        let crc = u32_at(b, at + 16)? as u32;
-        let csize = u32_at(b, at + 20)?;
-        let (nlen, xlen, clen) = (u16_at(b, at + 28)?, u16_at(b, at + 30)?, u16_at(b, at + 32)?);
-        let local = u32_at(b, at + 42)?;
-        let name = String::from_utf8_lossy(b.get(at + 46..at + 46 + nlen).ok_or("truncated")?)
-            .into_owned();
-        at += 46 + nlen + xlen + clen;
-        if b.get(local..local + 4) != Some(&[0x50, 0x4b, 0x03, 0x04]) {
-            return Err(format!("member '{name}': bad local header"));
-        }
-        let data_at = local + 30 + u16_at(b, local + 26)? + u16_at(b, local + 28)?;
-        let raw = b.get(data_at..data_at + csize).ok_or(format!("member '{name}' truncated"))?;
-        let data = match method {
-            0 => raw.to_vec(),
-            8 => miniz_oxide::inflate::decompress_to_vec(raw)
-                .map_err(|e| format!("member '{name}': bad deflate data ({e:?})"))?,
-            m => return Err(format!("member '{name}': compression method {m} is not supported")),
-        };
-        if crc32fast::hash(&data) != crc {
-            return Err(format!("member '{name}': CRC mismatch (corrupt archive)"));
-        }
-        out.push((name, data));
-    }
-    Ok(out)
-}
-
 /// An uncompressed zip archive of `members`.
 fn zip_stored(members: &[(String, Vec<u8>)]) -> Vec<u8> {
     let mut out = Vec::new();
@@ -374,7 +321,7 @@ mod tests {
             z[crc_at..crc_at + 4].copy_from_slice(&crc);
             z[crc_at + 8..crc_at + 12].copy_from_slice(&(npy.len() as u32).to_le_bytes());
         }
-        let m = zip_members(&z).unwrap();
-        assert_eq!(parse_npy(&m[0].1).unwrap().as_f64().unwrap(), vec![1.0, 2.0, 3.0]);
+        let m = crate::zip::ZipArchive::from_bytes(z, "x.npz").unwrap().read("x.npy").unwrap();
+        assert_eq!(parse_npy(&m).unwrap().as_f64().unwrap(), vec![1.0, 2.0, 3.0]);
     }
 }

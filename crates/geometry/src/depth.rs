@@ -16,13 +16,18 @@ pub struct Pinhole {
     pub height: usize,
 }
 
-/// A depth image: `depth[row * width + col]`, `f64::INFINITY` where no surface is seen.
+/// A depth image: `depth[row * width + col]`, `f64::INFINITY` where no surface is seen, and
+/// the index of the triangle seen at each pixel ([`NO_TRIANGLE`] where none).
 #[derive(Clone, Debug, PartialEq)]
 pub struct DepthImage {
     pub width: usize,
     pub height: usize,
     pub depth: Vec<f64>,
+    pub triangle: Vec<u32>,
 }
+
+/// [`DepthImage::triangle`] of a pixel that sees no surface.
+pub const NO_TRIANGLE: u32 = u32::MAX;
 
 /// Surfaces nearer than this are clipped (m).
 const NEAR: f64 = 1e-3;
@@ -32,9 +37,10 @@ const NEAR: f64 = 1e-3;
 pub fn render_depth(vertices: &[V3], triangles: &[[u32; 3]], camera: &Pinhole) -> DepthImage {
     let (w, h) = (camera.width, camera.height);
     let mut depth = vec![f64::INFINITY; w * h];
+    let mut triangle = vec![NO_TRIANGLE; w * h];
     let project =
         |p: V3| [camera.fx * p[0] / p[2] + camera.cx, camera.fy * p[1] / p[2] + camera.cy];
-    for tri in triangles {
+    for (index, tri) in triangles.iter().enumerate() {
         let p = tri.map(|i| vertices[i as usize]);
         if p.iter().any(|q| q[2] <= NEAR) {
             continue;
@@ -70,11 +76,12 @@ pub fn render_depth(vertices: &[V3], triangles: &[[u32; 3]], camera: &Pinhole) -
                 let cell = &mut depth[row * w + col];
                 if z < *cell {
                     *cell = z;
+                    triangle[row * w + col] = index as u32;
                 }
             }
         }
     }
-    DepthImage { width: w, height: h, depth }
+    DepthImage { width: w, height: h, depth, triangle }
 }
 
 fn edge(a: [f64; 2], b: [f64; 2], c: [f64; 2]) -> f64 {
@@ -96,6 +103,19 @@ impl DepthImage {
             }
         }
         out
+    }
+
+    /// The pixel indices (`row * width + col`) that see a surface, in order.
+    pub fn covered_pixels(&self) -> Vec<usize> {
+        (0..self.depth.len()).filter(|&i| self.depth[i].is_finite()).collect()
+    }
+
+    /// The camera-frame point seen at pixel `index` (infinite where none is).
+    pub fn point_at(&self, index: usize, camera: &Pinhole) -> V3 {
+        let z = self.depth[index];
+        let u = (index % self.width) as f64 + 0.5;
+        let v = (index / self.width) as f64 + 0.5;
+        [(u - camera.cx) / camera.fx * z, (v - camera.cy) / camera.fy * z, z]
     }
 
     /// Pixels with a surface.
@@ -133,6 +153,9 @@ mod tests {
         let at = |u: usize, r: usize| img.depth[r * 64 + u];
         assert_eq!(at(32, 24), 2.0);
         assert_eq!(at(32 + 10, 24), 3.0); // 10 px right: outside the small square
+        assert!(img.triangle[24 * 64 + 32] >= 2, "the small square's triangle is seen");
+        assert!(img.triangle[24 * 64 + 42] < 2);
+        assert_eq!(img.triangle[0], NO_TRIANGLE);
         assert!(at(0, 0).is_infinite());
         // behind the camera: nothing
         let behind: Vec<V3> = v.iter().map(|p| [p[0], p[1], -p[2]]).collect();
