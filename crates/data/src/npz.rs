@@ -78,6 +78,12 @@ pub fn read_npz(path: &Path) -> Result<Npz> {
     Ok(out)
 }
 
+/// Read one `.npy` file.
+pub fn read_npy(path: &Path) -> Result<Npy> {
+    let bytes = std::fs::read(path).map_err(|e| Error::io(path, "read", e))?;
+    parse_npy(&bytes).map_err(|m| bad(path, m))
+}
+
 /// Write arrays as an uncompressed `.npz` (atomically; `f64` stored as `<f8`, `i64` as `<i8`).
 pub fn write_npz(path: &Path, arrays: &Npz) -> Result<()> {
     let members: Vec<(String, Vec<u8>)> =

@@ -175,4 +175,25 @@ impl Scene3d {
             self.triangle([a, b, c], Rgb(s(base.0), s(base.1), s(base.2)));
         }
     }
+
+    /// Draw points as z-buffered square splats of `radius_px` (0 = one pixel), one colour each.
+    pub fn points(&mut self, points: &[V3], colors: &[Rgb], radius_px: i64) {
+        let (w, h) = (self.camera.width as i64, self.camera.height as i64);
+        for (p, &c) in points.iter().zip(colors) {
+            let Some(q) = self.camera.project(*p) else { continue };
+            let (cx, cy) = (q[0].floor() as i64, q[1].floor() as i64);
+            for y in cy - radius_px..=cy + radius_px {
+                for x in cx - radius_px..=cx + radius_px {
+                    if x < 0 || y < 0 || x >= w || y >= h {
+                        continue;
+                    }
+                    let i = (y * w + x) as usize;
+                    if q[2] < self.depth[i] {
+                        self.depth[i] = q[2];
+                        self.canvas.blend(x, y, c, 1.0);
+                    }
+                }
+            }
+        }
+    }
 }

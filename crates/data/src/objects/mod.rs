@@ -7,11 +7,13 @@
 //! - [`render`]: random smooth camera trajectories, depth rendering and back-projection to
 //!   partial point clouds with per-point T-NOCS and part labels.
 //! - [`dataset`]: a whole dataset directory, split by object instance.
+//! - [`frames`]: a user's own sequence, one point cloud file per frame, with timestamps.
 //! - [`sequence`]: one rendered sequence as a record and an NPZ file, and the dataset
 //!   directory (`dataset.json` plus `train/`, `val/`, `test/`).
 
 pub mod catalog;
 pub mod dataset;
+pub mod frames;
 pub mod nocs;
 pub mod render;
 pub mod sequence;

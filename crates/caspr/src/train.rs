@@ -1,0 +1,163 @@
+//! Training TPointNet++ alone on T-NOCS regression (the reference's `--pretrain-tnocs`):
+//! `L_c` = mean over points of the L1 distance between predicted and true T-NOCS.
+
+use std::path::Path;
+
+use burn::module::Module;
+use motionkit_base::Rng;
+use motionkit_core::backend::{Device, Tensor, scalar, with_seed};
+use motionkit_core::progress::Progress;
+use motionkit_core::train::runner::{Metric, Run, RunOptions, TrainReport, TrainTask};
+use motionkit_data::objects::Split;
+use serde::{Deserialize, Serialize};
+
+use crate::batch::{LabelledBatch, Sampling, Sequences};
+use crate::tpointnet::{TPointNet, TPointNetConfig};
+use crate::{Error, Result};
+
+/// Training options: the runner's and the sampling of frames and points.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CanonTrainOptions {
+    pub run: RunOptions,
+    /// Frames per training sequence (the thesis: 5 of 10).
+    pub frames: usize,
+    /// Points per frame (the thesis: 1024).
+    pub points: usize,
+}
+
+impl motionkit_core::train::runner::TrainOptions for CanonTrainOptions {
+    fn run(&self) -> &RunOptions {
+        &self.run
+    }
+    fn run_mut(&mut self) -> &mut RunOptions {
+        &mut self.run
+    }
+}
+
+/// The L1 T-NOCS loss `[1]` and its spatial and time errors (host numbers).
+pub fn tnocs_loss(predicted: Tensor<3>, target: Tensor<3>) -> Tensor<1> {
+    let [b, p, _] = predicted.dims();
+    (predicted - target).abs().sum_dim(2).reshape([b * p]).mean()
+}
+
+/// Mean spatial (L2) and time (absolute) errors of a prediction, per the thesis.
+pub fn tnocs_errors(predicted: &[f32], target: &[f32], width: usize) -> (f64, Option<f64>) {
+    let points = target.len() / 4;
+    let (mut spatial, mut time) = (0.0, 0.0);
+    for i in 0..points {
+        let p = &predicted[i * width..i * width + width];
+        let t = &target[i * 4..i * 4 + 4];
+        spatial += ((0..3).map(|k| (p[k] - t[k]).powi(2)).sum::<f32>() as f64).sqrt();
+        if width == 4 {
+            time += (p[3] - t[3]).abs() as f64;
+        }
+    }
+    let n = points.max(1) as f64;
+    (spatial / n, (width == 4).then_some(time / n))
+}
+
+/// Validation sequences evaluated at each validation.
+const VALIDATION_ITEMS: usize = 16;
+
+pub struct CanonTask<'a> {
+    pub config: &'a TPointNetConfig,
+    pub train: Sequences,
+    pub validation: Sequences,
+    pub validation_picks: Vec<(usize, Vec<usize>)>,
+    pub batch: usize,
+    pub sampling: Sampling,
+    pub device: Device,
+    pub autodiff: Device,
+}
+
+impl CanonTask<'_> {
+    fn loss_of(
+        &self,
+        model: &TPointNet,
+        batch: &LabelledBatch,
+        device: &Device,
+    ) -> (Tensor<1>, Tensor<3>) {
+        let out = model.forward(&batch.input);
+        let target = batch.targets(self.config.tnocs_width(), device);
+        (tnocs_loss(out.tnocs.clone(), target), out.tnocs)
+    }
+}
+
+impl TrainTask for CanonTask<'_> {
+    type Model = TPointNet;
+
+    fn unit(&self) -> &'static str {
+        "sequences"
+    }
+
+    fn batch_loss(&self, model: &TPointNet, _step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
+        let batch = self.train.sample(self.batch, self.sampling, rng);
+        Ok(self.loss_of(model, &batch, &self.autodiff).0)
+    }
+
+    fn validate(&self, model: &TPointNet, _step: usize, rng: &mut Rng) -> Result<Vec<Metric>> {
+        let model = model.valid();
+        let (mut loss, mut spatial, mut time, mut chunks) = (0.0, 0.0, 0.0, 0);
+        for picks in self.validation_picks.chunks(self.batch.max(1)) {
+            let batch = self.validation.assemble(picks, self.sampling.points, rng);
+            let (l, predicted) = self.loss_of(&model, &batch, &self.device);
+            let predicted = motionkit_core::backend::to_vec(predicted);
+            let (s, t) = tnocs_errors(&predicted, &batch.tnocs, self.config.tnocs_width());
+            loss += scalar(l);
+            spatial += s;
+            time += t.unwrap_or(0.0);
+            chunks += 1;
+        }
+        let k = chunks.max(1) as f64;
+        Ok(vec![
+            Metric::new("val_loss", loss / k),
+            Metric::new("val_spatial_err", spatial / k),
+            Metric::new("val_time_err", time / k),
+        ])
+    }
+}
+
+/// Train (or with `resume` continue) TPointNet++ on the dataset `data` into `out`.
+pub fn train_canonicalizer(
+    data: &Path,
+    config: TPointNetConfig,
+    options: CanonTrainOptions,
+    out: &Path,
+    resume: bool,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<TrainReport<CanonTrainOptions>> {
+    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
+    let config: TPointNetConfig = run.saved_config()?.unwrap_or(config);
+    motionkit_core::checkpoint::ModelConfig::validate(&config)
+        .map_err(|m| Error::invalid("model config", m))?;
+    let opts = run.options().clone();
+    let sampling = Sampling { frames: opts.frames, points: opts.points };
+    let train = Sequences::load(data, Split::Train)?;
+    let validation = Sequences::load(data, Split::Val)?;
+    let at = data.display().to_string();
+    train.check(sampling, &at)?;
+    validation.check(sampling, &at)?;
+    // fixed validation items: evenly spread sequences, evenly spread frames
+    let count = validation.items.len().min(VALIDATION_ITEMS);
+    let validation_picks = (0..count)
+        .map(|i| {
+            let s = i * validation.items.len() / count;
+            let n = validation.items[s].frames;
+            (s, (0..sampling.frames).map(|k| k * (n - 1) / (sampling.frames - 1).max(1)).collect())
+        })
+        .collect();
+    let autodiff = device.clone().autodiff();
+    let task = CanonTask {
+        config: &config,
+        train,
+        validation,
+        validation_picks,
+        batch: opts.run.batch,
+        sampling,
+        device: device.clone(),
+        autodiff: autodiff.clone(),
+    };
+    let model = with_seed(&autodiff, opts.run.seed, || config.init(&autodiff));
+    run.train(&task, &config, model, progress)
+}
