@@ -20,14 +20,39 @@ use serde::{Deserialize, Serialize};
 
 use crate::{Error, Result};
 
-/// How the flow is integrated.
+/// How an ODE (the flow, the latent dynamics) is integrated.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "lowercase")]
-pub enum FlowSolver {
+pub enum Solver {
     /// Fixed-step RK4.
     Rk4 { steps: usize },
-    /// Adaptive Dormand-Prince 5(4) (the reference: atol = rtol = 1e-5).
+    /// Adaptive Dormand-Prince 5(4) (the reference: atol = rtol = 1e-5 for the flow, 1e-3 for
+    /// the latent dynamics).
     Dopri5 { rtol: f64, atol: f64 },
+}
+
+impl Solver {
+    /// Integrate `dy/dt = f(t, y)` from `t0` to `t1`; returns the state and the evaluations of
+    /// `f`. `what` names the ODE in errors.
+    pub fn solve<const D: usize>(
+        &self,
+        f: impl Fn(f64, Tensor<D>) -> Tensor<D>,
+        y0: Tensor<D>,
+        t0: f64,
+        t1: f64,
+        what: &str,
+    ) -> Result<(Tensor<D>, usize)> {
+        match self {
+            Solver::Rk4 { steps } => Ok((rk4(f, y0, t0, t1, *steps), 4 * steps)),
+            Solver::Dopri5 { rtol, atol } => {
+                let cfg =
+                    AdaptiveConfig { rtol: *rtol, atol: *atol, first_step: None, max_steps: 2000 };
+                let (y, stats) = dopri5(f, y0, t0, t1, &cfg)
+                    .map_err(|e| Error::Diverged(format!("{what}: {e}")))?;
+                Ok((y, stats.evaluations))
+            }
+        }
+    }
 }
 
 /// How the divergence is computed.
@@ -48,7 +73,7 @@ pub struct CnfConfig {
     pub hidden: Vec<usize>,
     /// Width of the conditioning code.
     pub context: usize,
-    pub solver: FlowSolver,
+    pub solver: Solver,
     pub trace: Trace,
     /// Initial end time of the flow (learned; the reference: 0.5).
     pub end_time: f64,
@@ -87,7 +112,7 @@ impl CnfConfig {
                 "cnf: hidden widths, a context width and a positive end time are needed".into()
             );
         }
-        if let FlowSolver::Rk4 { steps: 0 } = self.solver {
+        if let Solver::Rk4 { steps: 0 } = self.solver {
             return Err("cnf: rk4 needs at least one step".into());
         }
         Ok(())
@@ -207,8 +232,8 @@ impl Cnf {
         t1: f64,
     ) -> Result<(Tensor<D>, usize)> {
         match &self.config.solver {
-            FlowSolver::Rk4 { steps } => Ok((rk4(f, y0, t0, t1, *steps), 4 * steps)),
-            FlowSolver::Dopri5 { rtol, atol } => {
+            Solver::Rk4 { steps } => Ok((rk4(f, y0, t0, t1, *steps), 4 * steps)),
+            Solver::Dopri5 { rtol, atol } => {
                 let cfg =
                     AdaptiveConfig { rtol: *rtol, atol: *atol, first_step: None, max_steps: 2000 };
                 let (y, stats) = dopri5(f, y0, t0, t1, &cfg)

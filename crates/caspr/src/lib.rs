@@ -12,8 +12,10 @@
 pub mod batch;
 pub mod canonicalize;
 pub mod cnf;
+pub mod model;
 pub mod pointnet2;
 pub mod points;
+pub mod reconstruct;
 pub mod render;
 pub mod tpointnet;
 pub mod train;

@@ -1,5 +1,7 @@
-//! Training TPointNet++ alone on T-NOCS regression (the reference's `--pretrain-tnocs`):
-//! `L_c` = mean over points of the L1 distance between predicted and true T-NOCS.
+//! Training: TPointNet++ alone on T-NOCS regression (the reference's `--pretrain-tnocs`;
+//! `L_c` = mean over points of the L1 distance between predicted and true T-NOCS), and the
+//! full CaSPR model (`L_r + L_c`, [`caspr_loss`]). Both share the runner, the data and the
+//! sampling of frames and points.
 
 use std::path::Path;
 
@@ -12,12 +14,14 @@ use motionkit_data::objects::Split;
 use serde::{Deserialize, Serialize};
 
 use crate::batch::{LabelledBatch, Sampling, Sequences};
+use crate::cnf::Trace;
+use crate::model::{Caspr, CasprConfig, cnf_targets};
 use crate::tpointnet::{TPointNet, TPointNetConfig};
 use crate::{Error, Result};
 
 /// Training options: the runner's and the sampling of frames and points.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct CanonTrainOptions {
+pub struct CasprTrainOptions {
     pub run: RunOptions,
     /// Frames per training sequence (the thesis: 5 of 10).
     pub frames: usize,
@@ -25,7 +29,7 @@ pub struct CanonTrainOptions {
     pub points: usize,
 }
 
-impl motionkit_core::train::runner::TrainOptions for CanonTrainOptions {
+impl motionkit_core::train::runner::TrainOptions for CasprTrainOptions {
     fn run(&self) -> &RunOptions {
         &self.run
     }
@@ -117,38 +121,175 @@ impl TrainTask for CanonTask<'_> {
     }
 }
 
-/// Train (or with `resume` continue) TPointNet++ on the dataset `data` into `out`.
-pub fn train_canonicalizer(
+/// The train and val sequences of `data`, checked for `sampling`, and the fixed validation
+/// items (evenly spread sequences, evenly spread frames).
+fn prepare(
     data: &Path,
-    config: TPointNetConfig,
-    options: CanonTrainOptions,
-    out: &Path,
-    resume: bool,
-    device: &Device,
-    progress: &mut dyn Progress,
-) -> Result<TrainReport<CanonTrainOptions>> {
-    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
-    let config: TPointNetConfig = run.saved_config()?.unwrap_or(config);
-    motionkit_core::checkpoint::ModelConfig::validate(&config)
-        .map_err(|m| Error::invalid("model config", m))?;
-    let opts = run.options().clone();
-    let sampling = Sampling { frames: opts.frames, points: opts.points };
+    sampling: Sampling,
+) -> Result<(Sequences, Sequences, Vec<(usize, Vec<usize>)>)> {
     let train = Sequences::load(data, Split::Train)?;
     let validation = Sequences::load(data, Split::Val)?;
     let at = data.display().to_string();
     train.check(sampling, &at)?;
     validation.check(sampling, &at)?;
-    // fixed validation items: evenly spread sequences, evenly spread frames
     let count = validation.items.len().min(VALIDATION_ITEMS);
-    let validation_picks = (0..count)
+    let picks = (0..count)
         .map(|i| {
             let s = i * validation.items.len() / count;
             let n = validation.items[s].frames;
             (s, (0..sampling.frames).map(|k| k * (n - 1) / (sampling.frames - 1).max(1)).collect())
         })
         .collect();
+    Ok((train, validation, picks))
+}
+
+/// Train (or with `resume` continue) TPointNet++ on the dataset `data` into `out`.
+pub fn train_canonicalizer(
+    data: &Path,
+    config: TPointNetConfig,
+    options: CasprTrainOptions,
+    out: &Path,
+    resume: bool,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<TrainReport<CasprTrainOptions>> {
+    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
+    let config: TPointNetConfig = run.saved_config()?.unwrap_or(config);
+    motionkit_core::checkpoint::ModelConfig::validate(&config)
+        .map_err(|m| Error::invalid("model config", m))?;
+    let opts = run.options().clone();
+    let sampling = Sampling { frames: opts.frames, points: opts.points };
+    let (train, validation, validation_picks) = prepare(data, sampling)?;
     let autodiff = device.clone().autodiff();
     let task = CanonTask {
+        config: &config,
+        train,
+        validation,
+        validation_picks,
+        batch: opts.run.batch,
+        sampling,
+        device: device.clone(),
+        autodiff: autodiff.clone(),
+    };
+    let model = with_seed(&autodiff, opts.run.seed, || config.init(&autodiff));
+    run.train(&task, &config, model, progress)
+}
+
+/// The full model's loss parts of a batch.
+pub struct CasprLoss {
+    pub total: Tensor<1>,
+    pub nll_per_point: Tensor<1>,
+    pub canonical: Tensor<3>,
+}
+
+/// `L = w_r * 1024 * mean NLL + w_c * mean |T-NOCS error|` of a labelled batch.
+pub fn caspr_loss(
+    model: &Caspr,
+    sequences: &Sequences,
+    batch: &LabelledBatch,
+    rng: &mut Rng,
+    device: &Device,
+) -> Result<CasprLoss> {
+    let config = &model.config;
+    let encoded = model.encode(&batch.input);
+    let times: Vec<Vec<f64>> = batch
+        .picks
+        .iter()
+        .map(|(s, fs)| fs.iter().map(|&f| sequences.items[*s].canonical_time[f]).collect())
+        .collect();
+    let codes = model.codes(&encoded, &times)?;
+    let (b, t, n) = (batch.input.batch, batch.input.frames, batch.input.points);
+    let m = config.cnf_points.min(n);
+    let mut nocs = Vec::with_capacity(b * t * m * 3);
+    for frame in 0..b * t {
+        for i in 0..m {
+            let at = (frame * n + i) * 4;
+            nocs.extend_from_slice(&batch.tnocs[at..at + 3]);
+        }
+    }
+    let targets = cnf_targets(nocs, b * t, m, device);
+    let noise = (config.cnf.trace == Trace::Hutchinson).then(|| {
+        let e: Vec<f32> = (0..b * t * m * 3).map(|_| rng.normal() as f32).collect();
+        motionkit_core::backend::tensor(e, [b * t, m, 3], device)
+    });
+    let nll = -model.cnf.log_likelihood(targets, codes, noise)?.log_p.reshape([b * t * m]).mean();
+    let width = config.tpointnet.tnocs_width();
+    let canonical = encoded.canonical.tnocs;
+    let mut total = nll.clone() * (config.losses.reconstruction * 1024.0);
+    if config.regress_tnocs {
+        let l1 = tnocs_loss(canonical.clone(), batch.targets(width, device)) / width as f64;
+        total = total + l1 * config.losses.canonical;
+    }
+    Ok(CasprLoss { total, nll_per_point: nll, canonical })
+}
+
+pub struct CasprTask<'a> {
+    pub config: &'a CasprConfig,
+    pub train: Sequences,
+    pub validation: Sequences,
+    pub validation_picks: Vec<(usize, Vec<usize>)>,
+    pub batch: usize,
+    pub sampling: Sampling,
+    pub device: Device,
+    pub autodiff: Device,
+}
+
+impl TrainTask for CasprTask<'_> {
+    type Model = Caspr;
+
+    fn unit(&self) -> &'static str {
+        "sequences"
+    }
+
+    fn batch_loss(&self, model: &Caspr, _step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
+        let batch = self.train.sample(self.batch, self.sampling, rng);
+        Ok(caspr_loss(model, &self.train, &batch, rng, &self.autodiff)?.total)
+    }
+
+    fn validate(&self, model: &Caspr, _step: usize, rng: &mut Rng) -> Result<Vec<Metric>> {
+        let model = model.valid();
+        let (mut loss, mut nll, mut spatial, mut time, mut chunks) = (0.0, 0.0, 0.0, 0.0, 0);
+        for picks in self.validation_picks.chunks(self.batch.max(1)) {
+            let batch = self.validation.assemble(picks, self.sampling.points, rng);
+            let l = caspr_loss(&model, &self.validation, &batch, rng, &self.device)?;
+            let predicted = motionkit_core::backend::to_vec(l.canonical);
+            let (s, t) =
+                tnocs_errors(&predicted, &batch.tnocs, self.config.tpointnet.tnocs_width());
+            loss += scalar(l.total);
+            nll += scalar(l.nll_per_point);
+            spatial += s;
+            time += t.unwrap_or(0.0);
+            chunks += 1;
+        }
+        let k = chunks.max(1) as f64;
+        Ok(vec![
+            Metric::new("val_loss", loss / k),
+            Metric::new("val_nll", nll / k),
+            Metric::new("val_spatial_err", spatial / k),
+            Metric::new("val_time_err", time / k),
+        ])
+    }
+}
+
+/// Train (or with `resume` continue) the full CaSPR model on `data` into `out`.
+pub fn train_caspr(
+    data: &Path,
+    config: CasprConfig,
+    options: CasprTrainOptions,
+    out: &Path,
+    resume: bool,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<TrainReport<CasprTrainOptions>> {
+    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
+    let config: CasprConfig = run.saved_config()?.unwrap_or(config);
+    motionkit_core::checkpoint::ModelConfig::validate(&config)
+        .map_err(|m| Error::invalid("model config", m))?;
+    let opts = run.options().clone();
+    let sampling = Sampling { frames: opts.frames, points: opts.points };
+    let (train, validation, validation_picks) = prepare(data, sampling)?;
+    let autodiff = device.clone().autodiff();
+    let task = CasprTask {
         config: &config,
         train,
         validation,

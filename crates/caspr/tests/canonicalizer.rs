@@ -6,7 +6,7 @@ use burn::module::{Module, ModuleVisitor, Param};
 use motionkit_base::Rng;
 use motionkit_caspr::batch::{Sampling, Sequences};
 use motionkit_caspr::tpointnet::{TPointNetConfig, Variant};
-use motionkit_caspr::train::{CanonTrainOptions, tnocs_errors, tnocs_loss, train_canonicalizer};
+use motionkit_caspr::train::{CasprTrainOptions, tnocs_errors, tnocs_loss, train_canonicalizer};
 use motionkit_core::backend::{Tensor, cpu, scalar, to_vec, with_seed};
 use motionkit_core::checkpoint::read_weights;
 use motionkit_core::preset::Preset;
@@ -74,8 +74,8 @@ fn tnocs_errors_are_the_thesis_distances() {
     assert_eq!(tnocs_errors(&no_time, &target, 3).1, None);
 }
 
-fn options(steps: usize) -> CanonTrainOptions {
-    CanonTrainOptions {
+fn options(steps: usize) -> CasprTrainOptions {
+    CasprTrainOptions {
         run: RunOptions {
             steps,
             batch: 2,

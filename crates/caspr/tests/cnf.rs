@@ -2,10 +2,10 @@
 //! estimator against it, and the log-likelihood's change of variables against a numerical
 //! Jacobian determinant of the flow map.
 
-use motionkit_caspr::cnf::{CnfConfig, FlowSolver, Trace};
+use motionkit_caspr::cnf::{CnfConfig, Solver, Trace};
 use motionkit_core::backend::{cpu, tensor, to_vec, to_vec_f64, with_seed};
 
-fn config(solver: FlowSolver) -> CnfConfig {
+fn config(solver: Solver) -> CnfConfig {
     CnfConfig { hidden: vec![16, 16], context: 5, solver, trace: Trace::Exact, end_time: 0.5 }
 }
 
@@ -19,7 +19,7 @@ fn inputs(f: usize, n: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
 #[test]
 fn the_exact_divergence_matches_finite_differences() {
     let device = cpu();
-    let cnf = with_seed(&device, 2, || config(FlowSolver::Rk4 { steps: 2 }).init(&device));
+    let cnf = with_seed(&device, 2, || config(Solver::Rk4 { steps: 2 }).init(&device));
     let (f, n) = (2, 7);
     let (x, c) = inputs(f, n, 1);
     let code = tensor(c, [f, 5], &device);
@@ -53,7 +53,7 @@ fn the_exact_divergence_matches_finite_differences() {
 #[test]
 fn hutchinson_averages_to_the_exact_log_likelihood() {
     let device = cpu();
-    let cnf = with_seed(&device, 3, || config(FlowSolver::Rk4 { steps: 4 }).init(&device));
+    let cnf = with_seed(&device, 3, || config(Solver::Rk4 { steps: 4 }).init(&device));
     let (f, n) = (1, 5);
     let (x, c) = inputs(f, n, 2);
     let x = tensor(x, [f, n, 3], &device);
@@ -86,7 +86,7 @@ fn hutchinson_averages_to_the_exact_log_likelihood() {
 #[test]
 fn log_likelihood_is_the_change_of_variables_and_sampling_inverts_the_flow() {
     let device = cpu();
-    let solver = FlowSolver::Dopri5 { rtol: 1e-6, atol: 1e-6 };
+    let solver = Solver::Dopri5 { rtol: 1e-6, atol: 1e-6 };
     let cnf = with_seed(&device, 4, || config(solver).init(&device));
     let (f, n) = (1, 3);
     let (x, c) = inputs(f, n, 3);

@@ -8,8 +8,9 @@ use motionkit_core::progress::Progress;
 use motionkit_data::objects::render::PointFrame;
 use motionkit_data::objects::{AxisRule, DatasetConfig, MeshSource, SignedAxis, render_dataset};
 
+use motionkit_caspr::model::CasprConfig;
 use motionkit_caspr::tpointnet::{TPointNetConfig, Variant};
-use motionkit_caspr::train::{CanonTrainOptions, train_canonicalizer};
+use motionkit_caspr::train::{CasprTrainOptions, train_canonicalizer, train_caspr};
 use motionkit_core::train::runner::RunOptions;
 
 use crate::ui::Ctx;
@@ -19,9 +20,9 @@ pub enum CasprCmd {
     /// Build CaSPR datasets: render partial point cloud sequences of objects.
     #[command(subcommand)]
     Data(DataCmd),
-    /// Train a model on a rendered dataset (or continue one with --resume). `--model
-    /// tpointnet` trains TPointNet++ alone on T-NOCS regression (L1), as the reference's
-    /// --pretrain-tnocs and Table 3.1.
+    /// Train a model on a rendered dataset (or continue one with --resume): the full CaSPR
+    /// model (--model caspr), or TPointNet++ alone on T-NOCS regression (--model tpointnet,
+    /// the reference's --pretrain-tnocs, for Table 3.1).
     Train(TrainArgs),
     /// Map every point of a sequence to T-NOCS with a trained TPointNet++: a directory of one
     /// point cloud per frame (.ply, .xyz/.txt, .npy; timestamps from --timestamps or
@@ -29,7 +30,48 @@ pub enum CasprCmd {
     /// labels). Writes tnocs.npz, frames/*.ply and canonical/*.ply (coloured by canonical
     /// coordinate), canonicalize.png and canonicalize.json.
     Canonicalize(CanonicalizeArgs),
+    /// Reconstruct a sequence's canonical surface at any times and density with a trained
+    /// CaSPR model: the observed frames (default), --frames K evenly over 0..1 (interpolation),
+    /// or --times (past 1 extrapolates). A rendered --sequence can observe only some frames
+    /// (--observe 0,5,9) and is scored (Chamfer and EMD x 1000) at its frames. Writes
+    /// reconstruct/*.ply, reconstruct.png, reconstruct.gif and reconstruct.json.
+    Reconstruct(ReconstructArgs),
 }
+
+#[derive(Args, Debug)]
+pub struct ReconstructArgs {
+    /// Checkpoint directory (from `caspr train --model caspr`).
+    #[arg(long, default_value = DEFAULT_CASPR)]
+    model: PathBuf,
+    /// A directory of per-frame point clouds.
+    #[arg(long, conflicts_with = "sequence")]
+    input: Option<PathBuf>,
+    #[arg(long, requires = "input")]
+    timestamps: Option<PathBuf>,
+    /// A rendered sequence NPZ.
+    #[arg(long)]
+    sequence: Option<PathBuf>,
+    /// With --sequence: the frames the model observes (default all).
+    #[arg(long, value_delimiter = ',', requires = "sequence")]
+    observe: Vec<usize>,
+    /// Points fed per observed frame.
+    #[arg(long, default_value_t = 1024)]
+    input_points: usize,
+    /// Points sampled per reconstructed frame.
+    #[arg(long, default_value_t = 2048)]
+    points: usize,
+    /// Reconstruct K frames evenly over canonical time 0..1.
+    #[arg(long, conflicts_with = "times")]
+    frames: Option<usize>,
+    /// Canonical times to reconstruct (0..1 spans the sequence).
+    #[arg(long, value_delimiter = ',')]
+    times: Vec<f64>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// The shipped chairs CaSPR model.
+const DEFAULT_CASPR: &str = "models/caspr-chairs";
 
 #[derive(Args, Debug)]
 pub struct CanonicalizeArgs {
@@ -60,11 +102,13 @@ const DEFAULT_CANONICALIZER: &str = "models/caspr-tpointnet-chairs";
 pub enum ModelKind {
     /// TPointNet++ (or a Table 3.1 ablation with --variant) on T-NOCS regression alone.
     Tpointnet,
+    /// The full model: TPointNet++, the latent ODE and the reconstruction CNF (L_r + L_c).
+    Caspr,
 }
 
 #[derive(Args, Debug)]
 pub struct TrainArgs {
-    #[arg(long, value_enum, default_value = "tpointnet")]
+    #[arg(long, value_enum, default_value = "caspr")]
     model: ModelKind,
     /// The canonicalization network (Table 3.1's rows): tpointnet2, tpointnet2-no-time,
     /// pointnet2-no-time, pointnet2-time, pointnet.
@@ -152,6 +196,7 @@ pub fn run(cmd: CasprCmd, ctx: &Ctx) -> anyhow::Result<()> {
         CasprCmd::Data(DataCmd::Render(a)) => run_render(a, ctx),
         CasprCmd::Train(a) => run_train(a, ctx),
         CasprCmd::Canonicalize(a) => run_canonicalize(a, ctx),
+        CasprCmd::Reconstruct(a) => run_reconstruct(a, ctx),
     }
 }
 
@@ -204,9 +249,7 @@ fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         let names: Vec<&str> = Variant::ALL.iter().map(|v| v.name()).collect();
         anyhow::anyhow!("--variant: unknown '{}' (expected {})", a.variant, names.join(", "))
     })?;
-    let ModelKind::Tpointnet = a.model;
-    let config = TPointNetConfig::preset(a.preset, variant);
-    let options = CanonTrainOptions {
+    let options = CasprTrainOptions {
         run: RunOptions {
             steps: a.steps,
             batch: a.batch,
@@ -221,19 +264,44 @@ fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         frames: a.frames,
         points: a.points,
     };
-    let r = train_canonicalizer(
-        &a.data,
-        config,
-        options,
-        &a.out,
-        a.resume,
-        &ctx.device,
-        &mut ctx.progress(),
-    )?;
+    let r = match a.model {
+        ModelKind::Tpointnet => {
+            let config = TPointNetConfig::preset(a.preset, variant);
+            train_canonicalizer(
+                &a.data,
+                config,
+                options,
+                &a.out,
+                a.resume,
+                &ctx.device,
+                &mut ctx.progress(),
+            )?
+        }
+        ModelKind::Caspr => {
+            anyhow::ensure!(
+                variant == Variant::TPointNet2,
+                "--variant: the full model uses tpointnet2"
+            );
+            let config = CasprConfig::preset(a.preset);
+            train_caspr(
+                &a.data,
+                config,
+                options,
+                &a.out,
+                a.resume,
+                &ctx.device,
+                &mut ctx.progress(),
+            )?
+        }
+    };
     let last = r.state.history.last();
     let v = |name: &str| last.and_then(|h| h.get(name)).unwrap_or(f64::NAN);
+    let nll = last
+        .and_then(|h| h.get("val_nll"))
+        .map(|n| format!(", NLL per point {n:.3}"))
+        .unwrap_or_default();
     println!(
-        "{} steps ({:.1} sequences/s); val T-NOCS L1 {:.4}, spatial error {:.4}, time error {:.4}; checkpoint in {}",
+        "{} steps ({:.1} sequences/s); val loss {:.4}{nll}, spatial error {:.4}, time error {:.4}; checkpoint in {}",
         r.state.step,
         r.items_per_second,
         v("val_loss"),
@@ -296,6 +364,100 @@ fn run_canonicalize(a: CanonicalizeArgs, ctx: &Ctx) -> anyhow::Result<()> {
             summary.points_per_frame,
             a.out.display()
         ),
+    }
+    Ok(())
+}
+
+fn run_reconstruct(a: ReconstructArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_caspr::reconstruct;
+    let (model, _) = reconstruct::load(&a.model, &ctx.device)?;
+    // observed points [T][N], their model times (0..5) and canonical times, and the truth
+    let (observed, model_times, frame_times, truth) = match (&a.input, &a.sequence) {
+        (Some(dir), None) => {
+            let seq = motionkit_data::objects::frames::read_sequence(dir, a.timestamps.as_deref())?;
+            let c = motionkit_caspr::canonicalize::canonicalize(
+                &model.tpointnet,
+                &seq,
+                a.input_points,
+                ctx.seed,
+            )?;
+            let canonical: Vec<f64> = c.model_times.iter().map(|t| t / 5.0).collect();
+            (c.points, c.model_times, canonical, None)
+        }
+        (None, Some(path)) => {
+            let seq = motionkit_data::objects::ObjectSequence::read(path, 0)?;
+            let observe: Vec<usize> =
+                if a.observe.is_empty() { (0..seq.frames).collect() } else { a.observe.clone() };
+            if let Some(&f) = observe.iter().find(|&&f| f >= seq.frames) {
+                anyhow::bail!("--observe: frame {f} is past the sequence's {} frames", seq.frames);
+            }
+            let n = a.input_points.min(seq.points_per_frame);
+            let points =
+                observe.iter().map(|&f| (0..n).map(|i| seq.point(f, i)).collect()).collect();
+            let model_times = observe.iter().map(|&f| seq.world_time[f]).collect();
+            let m = a.points.min(seq.points_per_frame);
+            let truth: Vec<Vec<[f32; 3]>> =
+                (0..seq.frames).map(|f| (0..m).map(|i| seq.nocs_of(f, i)).collect()).collect();
+            (
+                points,
+                model_times,
+                seq.canonical_time.clone(),
+                Some((truth, seq.canonical_time.clone())),
+            )
+        }
+        _ => anyhow::bail!("give --input DIR (per-frame point clouds) or --sequence FILE.npz"),
+    };
+    let times: Vec<f64> = match (a.frames, a.times.is_empty()) {
+        (Some(k), _) => (0..k).map(|i| i as f64 / (k.max(2) - 1) as f64).collect(),
+        (None, false) => a.times.clone(),
+        (None, true) => frame_times,
+    };
+    let rec =
+        reconstruct::reconstruct(&model, &observed, &model_times, &times, a.points, ctx.seed)?;
+    // score at the sequence's frames when the asked times are frame times
+    let scored = truth.as_ref().map(|(truth, canonical)| {
+        let matched: Vec<Option<usize>> =
+            rec.times.iter().map(|t| canonical.iter().position(|c| (c - t).abs() < 1e-9)).collect();
+        (matched, truth)
+    });
+    let mut errors = Vec::new();
+    let mut truth_frames = Vec::new();
+    if let Some((matched, truth)) = &scored {
+        if matched.iter().all(Option::is_some) {
+            truth_frames = matched.iter().map(|m| truth[m.unwrap()].clone()).collect();
+            errors = reconstruct::score(&rec, &truth_frames);
+        }
+    }
+    reconstruct::write_outputs(
+        &a.out,
+        &rec,
+        (!truth_frames.is_empty()).then_some(&truth_frames[..]),
+    )?;
+    let json = serde_json::json!({ "times": rec.times, "points_per_frame": a.points, "observed_frames": observed.len(), "errors": errors });
+    motionkit_base::fs::write_atomic(
+        &a.out.join("reconstruct.json"),
+        serde_json::to_string_pretty(&json)?.as_bytes(),
+    )?;
+    if errors.is_empty() {
+        println!(
+            "{} frames x {} points reconstructed into {}",
+            rec.times.len(),
+            a.points,
+            a.out.display()
+        );
+    } else {
+        let median = |mut v: Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        println!(
+            "{} frames x {} points: median Chamfer x1000 {:.3}, EMD x1000 {:.3}; outputs in {}",
+            rec.times.len(),
+            a.points,
+            median(errors.iter().map(|e| e.chamfer_x1000).collect()),
+            median(errors.iter().map(|e| e.emd_x1000).collect()),
+            a.out.display()
+        );
     }
     Ok(())
 }

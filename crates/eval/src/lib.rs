@@ -2,9 +2,12 @@
 //!
 //! Owns: displacement errors (ADE/FDE and their minimum over samples), kinematic statistics
 //! (speed, longitudinal and lateral acceleration), 1D histogram earth mover's distance, collision
-//! rates (agent-agent disks, agent-map via a signed-distance lookup), waypoint errors.
+//! rates (agent-agent disks, agent-map via a signed-distance lookup), waypoint errors; and
+//! distances between 3D point sets ([`pointsets`]: Chamfer, exact and auction EMD).
 //!
 //! May depend on: nothing but std. Inputs are plain `[x, y]` arrays in metres.
+
+pub mod pointsets;
 
 pub type P2 = [f64; 2];
 
