@@ -18,8 +18,13 @@ use serde::Serialize;
 use crate::render::{Frame, centre_of, error_color, nocs_color, render_points, tile};
 use crate::tpointnet::{SequenceBatch, TPointNet, TPointNetConfig};
 
-/// Load a trained canonicalizer.
+/// Load a trained canonicalizer: a TPointNet++ checkpoint, or the TPointNet++ of a full CaSPR
+/// checkpoint.
 pub fn load(dir: &Path, device: &Device) -> Result<(TPointNet, TPointNetConfig)> {
+    if motionkit_core::checkpoint::load_config::<crate::model::CasprConfig>(dir).is_ok() {
+        let (model, config) = crate::reconstruct::load(dir, device)?;
+        return Ok((model.tpointnet, config.tpointnet));
+    }
     let config: TPointNetConfig = motionkit_core::checkpoint::load_config(dir)?;
     let model = with_seed(device, 0, || config.init(device));
     Ok((motionkit_core::checkpoint::load_weights(dir, model)?, config))

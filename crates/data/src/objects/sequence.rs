@@ -263,7 +263,8 @@ impl DatasetIndex {
 }
 
 /// Split `ids` by instance: seeded shuffle, then `test` and `val` counts of
-/// `round(fraction * n)` (at least one test object when there are two or more).
+/// `round(fraction * n)` (at least one test object when there are two or more, and one val
+/// object when there are three or more, so that training can validate).
 pub fn split_objects(
     ids: &[String],
     val_fraction: f64,
@@ -278,7 +279,11 @@ pub fn split_objects(
     if n >= 2 {
         test = test.max(1);
     }
-    let val = ((val_fraction * n as f64).round() as usize).min(n - test.min(n));
+    let mut val = (val_fraction * n as f64).round() as usize;
+    if n >= 3 && val_fraction > 0.0 {
+        val = val.max(1);
+    }
+    let val = val.min(n - test.min(n));
     let mut out = vec![Split::Train; n];
     for (rank, &i) in order.iter().enumerate() {
         out[i] = if rank < test {

@@ -1,0 +1,342 @@
+//! `motionkit caspr` as a user runs it: render a dataset from their own meshes, train tiny
+//! models, canonicalize and reconstruct their own point cloud files, and the errors bad input
+//! gets.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn run(args: &[&str]) -> (i32, String, String) {
+    let o = Command::new(env!("CARGO_BIN_EXE_motionkit"))
+        .args(args)
+        .arg("-q")
+        .output()
+        .expect("run motionkit");
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mk-caspr-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn ok(args: &[&str]) -> String {
+    let (c, out, err) = run(args);
+    assert_eq!(c, 0, "motionkit {args:?} failed: {err}");
+    out
+}
+
+fn fails(args: &[&str], expect: &[&str]) {
+    let (c, _, err) = run(args);
+    assert_eq!(c, 1, "motionkit {args:?} should fail: {err}");
+    let lines: Vec<&str> = err.lines().filter(|l| l.starts_with("error: ")).collect();
+    assert_eq!(lines.len(), 1, "{err}");
+    for e in expect {
+        assert!(err.contains(e), "{err} should mention {e}");
+    }
+}
+
+/// A box-and-legs "table" as OBJ, with two groups, in a mesh directory.
+fn write_meshes(dir: &Path) {
+    std::fs::create_dir_all(dir).unwrap();
+    for (name, height) in [("low", 0.4), ("mid", 0.7), ("tall", 1.0)] {
+        let mut obj = String::new();
+        let mut boxes = vec![(-0.5, 0.5, height - 0.1, height, -0.4, 0.4, "top")];
+        for (x, z) in [(-0.45, -0.35), (0.45, -0.35), (-0.45, 0.35), (0.45, 0.35)] {
+            boxes.push((x - 0.05, x + 0.05, 0.0, height - 0.1, z - 0.05, z + 0.05, "leg"));
+        }
+        for (k, (x0, x1, y0, y1, z0, z1, group)) in boxes.iter().enumerate() {
+            obj.push_str(&format!("g {group}\n"));
+            for i in 0..8 {
+                let x = if i & 1 == 0 { x0 } else { x1 };
+                let y = if i & 2 == 0 { y0 } else { y1 };
+                let z = if i & 4 == 0 { z0 } else { z1 };
+                obj.push_str(&format!("v {x} {y} {z}\n"));
+            }
+            let b = k * 8 + 1;
+            for q in
+                [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]]
+            {
+                obj.push_str(&format!("f {} {} {} {}\n", b + q[0], b + q[1], b + q[2], b + q[3]));
+            }
+        }
+        std::fs::write(dir.join(format!("{name}.obj")), obj).unwrap();
+    }
+}
+
+#[test]
+fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
+    let root = tmp("e2e");
+    let meshes = root.join("meshes");
+    write_meshes(&meshes);
+    let data = root.join("data");
+    let d = data.to_str().unwrap();
+    let out = ok(&[
+        "caspr",
+        "data",
+        "render",
+        "--meshes",
+        meshes.to_str().unwrap(),
+        "--out",
+        d,
+        "--sequences",
+        "2",
+        "--frames",
+        "4",
+        "--points",
+        "256",
+    ]);
+    assert!(out.contains("3 objects (1 train, 1 val, 1 test)"), "{out}");
+    let index = std::fs::read_to_string(data.join("dataset.json")).unwrap();
+    assert!(index.contains("\"top\"") && index.contains("\"leg\""), "part groups are recorded");
+    // rendering again into the same directory is refused
+    fails(
+        &["caspr", "data", "render", "--meshes", meshes.to_str().unwrap(), "--out", d],
+        &["already holds a dataset", "--overwrite"],
+    );
+
+    let model = root.join("caspr");
+    let m = model.to_str().unwrap();
+    let common = [
+        "--data",
+        d,
+        "--preset",
+        "tiny",
+        "--steps",
+        "4",
+        "--batch",
+        "2",
+        "--frames",
+        "3",
+        "--points",
+        "64",
+        "--val-every",
+        "2",
+    ];
+    let out = ok(&[&["caspr", "train", "--out", m][..], &common].concat());
+    assert!(out.contains("4 steps") && out.contains("NLL per point"), "{out}");
+    fails(&[&["caspr", "train", "--out", m][..], &common].concat(), &["--resume"]);
+    let tnocs = root.join("tpointnet");
+    ok(&[
+        &[
+            "caspr",
+            "train",
+            "--model",
+            "tpointnet",
+            "--variant",
+            "pointnet",
+            "--out",
+            tnocs.to_str().unwrap(),
+        ][..],
+        &common,
+    ]
+    .concat());
+    fails(
+        &[
+            &[
+                "caspr",
+                "train",
+                "--variant",
+                "meteornet",
+                "--out",
+                root.join("x").to_str().unwrap(),
+            ][..],
+            &common,
+        ]
+        .concat(),
+        &["--variant", "meteornet"],
+    );
+
+    // a user's own frames: xyz text and ply, one NaN point, with timestamps
+    let frames = root.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let seq = std::fs::read_dir(data.join("test"))
+        .unwrap()
+        .next()
+        .unwrap()
+        .unwrap()
+        .path()
+        .join("seq_000.npz");
+    let rendered = motionkit_data::objects::ObjectSequence::read(&seq, 0).unwrap();
+    for f in 0..3 {
+        let mut text = String::from("nan 0 0\n");
+        for i in 0..100 {
+            let p = rendered.point(f, i);
+            text.push_str(&format!("{} {} {}\n", p[0], p[1], p[2]));
+        }
+        std::fs::write(frames.join(format!("f{f}.xyz")), text).unwrap();
+    }
+    std::fs::write(frames.join("timestamps.txt"), "0.0\n0.5\n1.0\n").unwrap();
+    let canon = root.join("canon");
+    let (c, out, err) = run(&[
+        "caspr",
+        "canonicalize",
+        "--model",
+        m,
+        "--input",
+        frames.to_str().unwrap(),
+        "--points",
+        "128",
+        "--out",
+        canon.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{err}");
+    assert!(out.contains("3 frames x 128 points"), "{out}");
+    assert!(
+        err.contains("non-finite points dropped") && err.contains("drawn with replacement"),
+        "{err}"
+    );
+    for f in [
+        "tnocs.npz",
+        "canonicalize.png",
+        "canonicalize.json",
+        "frames/frame_002.ply",
+        "canonical/frame_000.ply",
+    ] {
+        assert!(canon.join(f).is_file(), "{f}");
+    }
+    // the rendered sequence is scored against its labels
+    let out = ok(&[
+        "caspr",
+        "canonicalize",
+        "--model",
+        tnocs.to_str().unwrap(),
+        "--sequence",
+        seq.to_str().unwrap(),
+        "--points",
+        "64",
+        "--out",
+        root.join("canon2").to_str().unwrap(),
+    ]);
+    assert!(out.contains("mean spatial error"), "{out}");
+    let rec = root.join("rec");
+    let out = ok(&[
+        "caspr",
+        "reconstruct",
+        "--model",
+        m,
+        "--sequence",
+        seq.to_str().unwrap(),
+        "--observe",
+        "0,3",
+        "--input-points",
+        "64",
+        "--points",
+        "50",
+        "--out",
+        rec.to_str().unwrap(),
+    ]);
+    assert!(out.contains("4 frames x 50 points") && out.contains("Chamfer"), "{out}");
+    for f in ["reconstruct.png", "reconstruct.gif", "reconstruct.json", "reconstruct/frame_003.ply"]
+    {
+        assert!(rec.join(f).is_file(), "{f}");
+    }
+    let out = ok(&[
+        "caspr",
+        "reconstruct",
+        "--model",
+        m,
+        "--input",
+        frames.to_str().unwrap(),
+        "--frames",
+        "7",
+        "--points",
+        "30",
+        "--out",
+        root.join("rec2").to_str().unwrap(),
+    ]);
+    assert!(out.contains("7 frames x 30 points"), "{out}");
+
+    // bad input
+    std::fs::write(frames.join("timestamps.txt"), "0.0\n1.0\n1.0\n").unwrap();
+    fails(
+        &[
+            "caspr",
+            "canonicalize",
+            "--model",
+            m,
+            "--input",
+            frames.to_str().unwrap(),
+            "--out",
+            root.join("bad").to_str().unwrap(),
+        ],
+        &["timestamps.txt", "increase strictly"],
+    );
+    std::fs::write(frames.join("f1.xyz"), "nan nan nan\n").unwrap();
+    fails(
+        &[
+            "caspr",
+            "canonicalize",
+            "--model",
+            m,
+            "--input",
+            frames.to_str().unwrap(),
+            "--out",
+            root.join("bad").to_str().unwrap(),
+        ],
+        &["f1.xyz", "NaN"],
+    );
+    let empty_meshes = root.join("no-meshes");
+    std::fs::create_dir_all(&empty_meshes).unwrap();
+    std::fs::write(empty_meshes.join("flat.off"), "OFF\n3 0 0\n0 0 0\n1 0 0\n0 1 0\n").unwrap();
+    fails(
+        &[
+            "caspr",
+            "data",
+            "render",
+            "--meshes",
+            empty_meshes.to_str().unwrap(),
+            "--out",
+            root.join("bad-data").to_str().unwrap(),
+        ],
+        &["flat.off", "no faces"],
+    );
+    fails(
+        &[
+            "caspr",
+            "data",
+            "render",
+            "--meshes",
+            "debian:boats",
+            "--out",
+            root.join("bad-data").to_str().unwrap(),
+        ],
+        &["boats"],
+    );
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+/// The Debian chairs end to end (the package is installed by CI; skipped where it is not).
+#[test]
+fn debian_chairs_render_from_the_sweet_home_3d_catalogs() {
+    if !Path::new("/usr/share/sweethome3d/furniture").is_dir() {
+        eprintln!("skipped: sweethome3d-furniture is not installed");
+        return;
+    }
+    let out_dir = tmp("debian");
+    let out = ok(&[
+        "caspr",
+        "data",
+        "render",
+        "--meshes",
+        "debian:chairs",
+        "--max-objects",
+        "3",
+        "--sequences",
+        "1",
+        "--frames",
+        "3",
+        "--points",
+        "200",
+        "--out",
+        out_dir.to_str().unwrap(),
+    ]);
+    assert!(out.contains("3 objects"), "{out}");
+    let index = std::fs::read_to_string(out_dir.join("dataset.json")).unwrap();
+    assert!(index.contains("Sweet Home 3D catalog") && index.contains("\"chairs\""), "{index}");
+    let _ = std::fs::remove_dir_all(&out_dir);
+}
