@@ -15,6 +15,8 @@ pub mod cnf;
 pub mod model;
 pub mod pointnet2;
 pub mod points;
+pub mod pose;
+pub mod propagate;
 pub mod reconstruct;
 pub mod render;
 pub mod tpointnet;

@@ -36,6 +36,28 @@ pub enum CasprCmd {
     /// (--observe 0,5,9) and is scored (Chamfer and EMD x 1000) at its frames. Writes
     /// reconstruct/*.ply, reconstruct.png, reconstruct.gif and reconstruct.json.
     Reconstruct(ReconstructArgs),
+    /// Object pose per frame of a rendered sequence from predicted T-NOCS correspondences
+    /// (RANSAC + Umeyama, threshold 0.015), scored against the true pose: pose.json.
+    Pose(RenderedArgs),
+    /// Propagate the part labels of a rendered sequence's first frame to its other frames
+    /// through canonical space (nearest labelled point within 0.05, else unknown), scored
+    /// against the true labels: propagate.json and propagate.png.
+    Propagate(RenderedArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct RenderedArgs {
+    /// Checkpoint directory (TPointNet++ or full CaSPR).
+    #[arg(long, default_value = DEFAULT_CANONICALIZER)]
+    model: PathBuf,
+    /// A rendered sequence NPZ (from `caspr data render`).
+    #[arg(long)]
+    sequence: PathBuf,
+    /// Points per frame.
+    #[arg(long, default_value_t = 2048)]
+    points: usize,
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -197,6 +219,8 @@ pub fn run(cmd: CasprCmd, ctx: &Ctx) -> anyhow::Result<()> {
         CasprCmd::Train(a) => run_train(a, ctx),
         CasprCmd::Canonicalize(a) => run_canonicalize(a, ctx),
         CasprCmd::Reconstruct(a) => run_reconstruct(a, ctx),
+        CasprCmd::Pose(a) => run_pose(a, ctx),
+        CasprCmd::Propagate(a) => run_propagate(a, ctx),
     }
 }
 
@@ -459,5 +483,105 @@ fn run_reconstruct(a: ReconstructArgs, ctx: &Ctx) -> anyhow::Result<()> {
             a.out.display()
         );
     }
+    Ok(())
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    if v.is_empty() { f64::NAN } else { v[v.len() / 2] }
+}
+
+fn write_json(path: &std::path::Path, value: &serde_json::Value) -> anyhow::Result<()> {
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir)?;
+    }
+    motionkit_base::fs::write_atomic(path, serde_json::to_string_pretty(value)?.as_bytes())?;
+    Ok(())
+}
+
+fn run_pose(a: RenderedArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_caspr::{canonicalize, pose};
+    let (model, _) = canonicalize::load(&a.model, &ctx.device)?;
+    let seq = motionkit_data::objects::ObjectSequence::read(&a.sequence, 0)?;
+    let (c, _, truth) = canonicalize::canonicalize_rendered(&model, &seq, a.points);
+    let estimates = pose::estimate_poses(&c, ctx.seed);
+    let mut errors = Vec::new();
+    for (f, e) in estimates.iter().enumerate() {
+        match e {
+            Some((s, inliers)) => {
+                errors.push(pose::pose_errors(f, s, *inliers, &seq.nocs_to_points[f], &truth[f]))
+            }
+            None => eprintln!("note: frame {f}: RANSAC found no pose"),
+        }
+    }
+    let summary = serde_json::json!({
+        "sequence": a.sequence.display().to_string(),
+        "frames": errors,
+        "median_translation": median(errors.iter().map(|e| e.translation).collect()),
+        "median_rotation_degrees": median(errors.iter().map(|e| e.rotation_degrees).collect()),
+        "median_point": median(errors.iter().map(|e| e.point).collect()),
+    });
+    write_json(&a.out.join("pose.json"), &summary)?;
+    println!(
+        "{} of {} frames posed: median translation error {:.4}, rotation {:.2} deg, point {:.4}; pose.json in {}",
+        errors.len(),
+        seq.frames,
+        summary["median_translation"].as_f64().unwrap_or(f64::NAN),
+        summary["median_rotation_degrees"].as_f64().unwrap_or(f64::NAN),
+        summary["median_point"].as_f64().unwrap_or(f64::NAN),
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn run_propagate(a: RenderedArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_caspr::propagate::{self, Label};
+    use motionkit_caspr::render::{Frame, centre_of, render_points, tile};
+    use motionkit_viz::canvas::{Rgb, palette};
+    let (model, _) = motionkit_caspr::canonicalize::load(&a.model, &ctx.device)?;
+    let seq = motionkit_data::objects::ObjectSequence::read(&a.sequence, 0)?;
+    let (c, _, _) = motionkit_caspr::canonicalize::canonicalize_rendered(&model, &seq, a.points);
+    let n = c.points[0].len();
+    let truth: Vec<Vec<u8>> = (0..seq.frames)
+        .map(|f| seq.parts[f * seq.points_per_frame..f * seq.points_per_frame + n].to_vec())
+        .collect();
+    let canonical: Vec<Vec<[f32; 3]>> =
+        c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect()).collect();
+    let labels = propagate::propagate(&canonical, &truth[0]);
+    let accuracy = propagate::accuracy(&labels, &truth);
+    let later = &accuracy[1..];
+    let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let summary = serde_json::json!({
+        "sequence": a.sequence.display().to_string(),
+        "parts": seq.part_names,
+        "frames": accuracy,
+        "mean_accuracy_after_first": mean(later.iter().map(|f| f.accuracy).collect()),
+        "mean_unknown_after_first": mean(later.iter().map(|f| f.unknown).collect()),
+    });
+    write_json(&a.out.join("propagate.json"), &summary)?;
+    let centre = centre_of(&c.points.iter().flatten().copied().collect::<Vec<_>>(), Frame::Sensor);
+    let color = |l: &Label| match l {
+        Label::Part(p) => palette(*p as usize),
+        Label::Unknown => Rgb(40, 40, 40),
+    };
+    let row = |lab: &dyn Fn(usize) -> Vec<Rgb>| {
+        (0..seq.frames)
+            .map(|f| render_points(&c.points[f], &lab(f), Frame::Sensor, 0.0, Some(centre), 150))
+            .collect::<Vec<_>>()
+    };
+    let propagated = row(&|f| labels[f].iter().map(color).collect());
+    let true_row = row(&|f| truth[f].iter().map(|&p| palette(p as usize)).collect());
+    tile(&[
+        ("labels propagated from the first frame (dark: unknown)".to_string(), propagated),
+        ("true part labels".to_string(), true_row),
+    ])
+    .save_png(&a.out.join("propagate.png"))?;
+    println!(
+        "labels of frame 0 carried to {} frames: accuracy {:.3}, unknown {:.3}; propagate.json and propagate.png in {}",
+        later.len(),
+        summary["mean_accuracy_after_first"].as_f64().unwrap_or(f64::NAN),
+        summary["mean_unknown_after_first"].as_f64().unwrap_or(f64::NAN),
+        a.out.display()
+    );
     Ok(())
 }

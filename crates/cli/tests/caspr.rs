@@ -213,6 +213,35 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         root.join("canon2").to_str().unwrap(),
     ]);
     assert!(out.contains("mean spatial error"), "{out}");
+    let out = ok(&[
+        "caspr",
+        "pose",
+        "--model",
+        m,
+        "--sequence",
+        seq.to_str().unwrap(),
+        "--points",
+        "64",
+        "--out",
+        root.join("pose").to_str().unwrap(),
+    ]);
+    assert!(out.contains("frames posed") && root.join("pose/pose.json").is_file(), "{out}");
+    let out = ok(&[
+        "caspr",
+        "propagate",
+        "--model",
+        m,
+        "--sequence",
+        seq.to_str().unwrap(),
+        "--points",
+        "64",
+        "--out",
+        root.join("prop").to_str().unwrap(),
+    ]);
+    assert!(
+        out.contains("carried to 3 frames") && root.join("prop/propagate.png").is_file(),
+        "{out}"
+    );
     let rec = root.join("rec");
     let out = ok(&[
         "caspr",

@@ -5,11 +5,13 @@
 //! occupancy rasters with a world<->pixel transform ([`raster`]), and 3D rotations (matrices,
 //! axis-angle, quaternions, Euler angles) for the body models ([`rot3`]), depth images of
 //! triangle meshes by a software z-buffer ([`depth`]), farthest-point sampling
-//! ([`sampling`]) and nearest neighbours ([`kdtree`]).
+//! ([`sampling`]), nearest neighbours ([`kdtree`]) and similarity alignment of
+//! corresponding point sets with RANSAC ([`align`]).
 //!
 //! May depend on: serde only. Pure `f64` host code, no tensors: the method crates turn these
 //! into tensors where they need gradients.
 
+pub mod align;
 pub mod depth;
 pub mod kdtree;
 pub mod raster;
