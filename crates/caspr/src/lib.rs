@@ -10,6 +10,7 @@
 //! motionkit-data (rendered object sequences), motionkit-viz (pictures). Never on another method crate.
 
 pub mod batch;
+pub mod bench;
 pub mod canonicalize;
 pub mod cnf;
 pub mod model;

@@ -43,6 +43,24 @@ pub enum CasprCmd {
     /// through canonical space (nearest labelled point within 0.05, else unknown), scored
     /// against the true labels: propagate.json and propagate.png.
     Propagate(RenderedArgs),
+    /// Time FPS + ball query on 4096 points, a TPointNet++ forward + backward, a CNF
+    /// log-likelihood step with the exact trace and sampling 2048 points (median of --reps).
+    Bench(BenchArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "small")]
+    preset: motionkit_core::preset::Preset,
+    #[arg(long, default_value_t = 5)]
+    frames: usize,
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
+    #[arg(long, default_value_t = 5)]
+    reps: usize,
+    /// Also write the rows as JSON here.
+    #[arg(long)]
+    json: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -221,6 +239,7 @@ pub fn run(cmd: CasprCmd, ctx: &Ctx) -> anyhow::Result<()> {
         CasprCmd::Reconstruct(a) => run_reconstruct(a, ctx),
         CasprCmd::Pose(a) => run_pose(a, ctx),
         CasprCmd::Propagate(a) => run_propagate(a, ctx),
+        CasprCmd::Bench(a) => run_bench(a, ctx),
     }
 }
 
@@ -585,3 +604,62 @@ fn run_propagate(a: RenderedArgs, ctx: &Ctx) -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+fn run_bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let rows =
+        motionkit_caspr::bench::run(a.preset, a.frames, a.points, a.reps.max(1), &ctx.device)?;
+    println!(
+        "caspr bench ({} threads, backend {})",
+        motionkit_core::backend::threads(),
+        ctx.kind.name()
+    );
+    for r in &rows {
+        println!("{:>10.1} ms  {}", r.median_ms, r.name);
+    }
+    if let Some(path) = &a.json {
+        write_json(path, &serde_json::to_value(&rows)?)?;
+    }
+    Ok(())
+}
+
+/// What the demo measured.
+pub struct DemoNumbers {
+    pub spatial_error: f64,
+    pub time_error: f64,
+    pub chamfer_x1000: f64,
+}
+
+/// The held-out chair of `data/caspr-chairs`, canonicalized with the shipped CaSPR model's
+/// TPointNet++ and reconstructed at its 10 frames (scored) and at 30 times in between.
+pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<DemoNumbers> {
+    use motionkit_caspr::{canonicalize, reconstruct};
+    let sequence = PathBuf::from(DEMO_SEQUENCE);
+    let (model, _) = reconstruct::load(std::path::Path::new(DEFAULT_CASPR), &ctx.device)?;
+    let seq = motionkit_data::objects::ObjectSequence::read(&sequence, 0)?;
+    let (c, errors, truth) = canonicalize::canonicalize_rendered(&model.tpointnet, &seq, 1024);
+    canonicalize::write_outputs(&out.join("canonicalize"), &c, Some((&errors, &truth)))?;
+    let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
+    let time: Vec<f64> = errors.time.iter().flatten().copied().collect();
+    let observed = reconstruct::reconstruct(
+        &model,
+        &c.points,
+        &c.model_times,
+        &seq.canonical_time,
+        1024,
+        ctx.seed,
+    )?;
+    let scores = reconstruct::score(&observed, &truth);
+    reconstruct::write_outputs(&out.join("observed"), &observed, Some(&truth))?;
+    let times: Vec<f64> = (0..30).map(|i| i as f64 / 29.0).collect();
+    let interpolated =
+        reconstruct::reconstruct(&model, &c.points, &c.model_times, &times, 512, ctx.seed)?;
+    reconstruct::write_outputs(&out.join("interpolated"), &interpolated, None)?;
+    Ok(DemoNumbers {
+        spatial_error: mean(&errors.spatial),
+        time_error: mean(&time),
+        chamfer_x1000: median(scores.iter().map(|s| s.chamfer_x1000).collect()),
+    })
+}
+
+/// The demo's held-out sequence.
+const DEMO_SEQUENCE: &str = "data/caspr-chairs/test/BlendSwap-CC-0-designChair/seq_000.npz";

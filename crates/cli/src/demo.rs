@@ -1,5 +1,6 @@
 //! `motionkit demo`: guided crowds on a freshly generated ORCA-Maps scene with the shipped TRACE
-//! model; writes pictures and a closed-loop GIF.
+//! model, a STRIVE attack, HuMoR sampling and fitting, and CaSPR canonicalization and
+//! reconstruction of a held-out chair; writes pictures and GIFs.
 
 use std::path::PathBuf;
 use std::time::Instant;
@@ -38,6 +39,9 @@ pub struct DemoArgs {
     /// Skip the HuMoR part.
     #[arg(long)]
     no_humor: bool,
+    /// Skip the CaSPR part.
+    #[arg(long)]
+    no_caspr: bool,
 }
 
 pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -62,6 +66,18 @@ pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
             "humor: 1 s of 4 cm noisy joints of the held-out clip turn_right1 fitted in {:.1} s, {error:.1} cm mean joint error (the noise: 6.4 cm) -> {}",
             t.elapsed().as_secs_f64(),
             a.out.join("humor/fit/fit.gif").display()
+        );
+    }
+    if !a.no_caspr {
+        let t = Instant::now();
+        let d = crate::caspr::demo(&a.out.join("caspr"), ctx)?;
+        println!(
+            "caspr: the held-out chair designChair canonicalized (spatial error {:.3}, time error {:.3}) and reconstructed at 10 observed and 30 interpolated times (median Chamfer x1000 {:.2}) in {:.1} s -> {}",
+            d.spatial_error,
+            d.time_error,
+            d.chamfer_x1000,
+            t.elapsed().as_secs_f64(),
+            a.out.join("caspr").display()
         );
     }
     println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
