@@ -23,13 +23,20 @@ pub struct Sampling {
     pub points: usize,
 }
 
+/// One batch item: a sequence (index into [`Sequences::items`]) and the frames it takes.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Pick {
+    pub sequence: usize,
+    pub frames: Vec<usize>,
+}
+
 /// A batch and its T-NOCS targets.
 pub struct LabelledBatch {
     pub input: SequenceBatch,
     /// `[B * T * N * 4]`: NOCS xyz and canonical time.
     pub tnocs: Vec<f32>,
     /// Which sequence and frames each item took.
-    pub picks: Vec<(usize, Vec<usize>)>,
+    pub picks: Vec<Pick>,
 }
 
 impl LabelledBatch {
@@ -72,33 +79,28 @@ impl Sequences {
 
     /// A training batch: `batch` sequences at random, each with random frames and points.
     pub fn sample(&self, batch: usize, sampling: Sampling, rng: &mut Rng) -> LabelledBatch {
-        let picks: Vec<(usize, Vec<usize>)> = (0..batch)
+        let picks: Vec<Pick> = (0..batch)
             .map(|_| {
                 let s = rng.int(0, self.items.len() as i64 - 1) as usize;
                 let mut frames: Vec<usize> = (0..self.items[s].frames).collect();
                 rng.shuffle(&mut frames);
                 frames.truncate(sampling.frames);
                 frames.sort_unstable();
-                (s, frames)
+                Pick { sequence: s, frames }
             })
             .collect();
         self.assemble(&picks, sampling.points, rng)
     }
 
-    /// Fixed items (`(sequence, frames)`), with points drawn from `rng`.
-    pub fn assemble(
-        &self,
-        picks: &[(usize, Vec<usize>)],
-        points: usize,
-        rng: &mut Rng,
-    ) -> LabelledBatch {
-        let frames = picks[0].1.len();
+    /// Fixed items, with points drawn from `rng`.
+    pub fn assemble(&self, picks: &[Pick], points: usize, rng: &mut Rng) -> LabelledBatch {
+        let frames = picks[0].frames.len();
         let mut xyz = Vec::with_capacity(picks.len() * frames * points * 3);
         let mut time = Vec::with_capacity(picks.len() * frames);
         let mut tnocs = Vec::with_capacity(picks.len() * frames * points * 4);
-        for (s, fs) in picks {
-            let seq = &self.items[*s];
-            for &f in fs {
+        for pick in picks {
+            let seq = &self.items[pick.sequence];
+            for &f in &pick.frames {
                 let stored = seq.points_per_frame;
                 let mut order: Vec<usize> = (0..stored).collect();
                 rng.shuffle(&mut order);

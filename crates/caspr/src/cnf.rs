@@ -106,7 +106,8 @@ impl CnfConfig {
         if self.hidden.is_empty()
             || self.hidden.contains(&0)
             || self.context == 0
-            || !(self.end_time > 0.0)
+            || self.end_time.is_nan()
+            || self.end_time <= 0.0
         {
             return Err(
                 "cnf: hidden widths, a context width and a positive end time are needed".into()

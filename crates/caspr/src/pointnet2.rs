@@ -150,9 +150,9 @@ impl PointNet2Config {
         for l in &self.levels {
             if l.points == 0
                 || l.scales.is_empty()
-                || l.scales
-                    .iter()
-                    .any(|s| s.widths.is_empty() || s.samples == 0 || !(s.radius > 0.0))
+                || l.scales.iter().any(|s| {
+                    s.widths.is_empty() || s.samples == 0 || s.radius.is_nan() || s.radius <= 0.0
+                })
             {
                 return Err("pointnet2: every level needs points and scales with widths, samples and a radius".into());
             }

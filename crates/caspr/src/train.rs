@@ -13,7 +13,7 @@ use motionkit_core::train::runner::{Metric, Run, RunOptions, TrainReport, TrainT
 use motionkit_data::objects::Split;
 use serde::{Deserialize, Serialize};
 
-use crate::batch::{LabelledBatch, Sampling, Sequences};
+use crate::batch::{LabelledBatch, Pick, Sampling, Sequences};
 use crate::cnf::Trace;
 use crate::model::{Caspr, CasprConfig, cnf_targets};
 use crate::tpointnet::{TPointNet, TPointNetConfig};
@@ -67,7 +67,7 @@ pub struct CanonTask<'a> {
     pub config: &'a TPointNetConfig,
     pub train: Sequences,
     pub validation: Sequences,
-    pub validation_picks: Vec<(usize, Vec<usize>)>,
+    pub validation_picks: Vec<Pick>,
     pub batch: usize,
     pub sampling: Sampling,
     pub device: Device,
@@ -121,12 +121,16 @@ impl TrainTask for CanonTask<'_> {
     }
 }
 
-/// The train and val sequences of `data`, checked for `sampling`, and the fixed validation
-/// items (evenly spread sequences, evenly spread frames).
-fn prepare(
-    data: &Path,
-    sampling: Sampling,
-) -> Result<(Sequences, Sequences, Vec<(usize, Vec<usize>)>)> {
+/// A dataset ready for training.
+struct Prepared {
+    train: Sequences,
+    validation: Sequences,
+    /// Fixed validation items: evenly spread sequences, evenly spread frames.
+    validation_picks: Vec<Pick>,
+}
+
+/// The train and val sequences of `data`, checked for `sampling`, and the validation items.
+fn prepare(data: &Path, sampling: Sampling) -> Result<Prepared> {
     let train = Sequences::load(data, Split::Train)?;
     let validation = Sequences::load(data, Split::Val)?;
     let at = data.display().to_string();
@@ -137,10 +141,12 @@ fn prepare(
         .map(|i| {
             let s = i * validation.items.len() / count;
             let n = validation.items[s].frames;
-            (s, (0..sampling.frames).map(|k| k * (n - 1) / (sampling.frames - 1).max(1)).collect())
+            let frames =
+                (0..sampling.frames).map(|k| k * (n - 1) / (sampling.frames - 1).max(1)).collect();
+            Pick { sequence: s, frames }
         })
         .collect();
-    Ok((train, validation, picks))
+    Ok(Prepared { train, validation, validation_picks: picks })
 }
 
 /// Train (or with `resume` continue) TPointNet++ on the dataset `data` into `out`.
@@ -159,7 +165,7 @@ pub fn train_canonicalizer(
         .map_err(|m| Error::invalid("model config", m))?;
     let opts = run.options().clone();
     let sampling = Sampling { frames: opts.frames, points: opts.points };
-    let (train, validation, validation_picks) = prepare(data, sampling)?;
+    let Prepared { train, validation, validation_picks } = prepare(data, sampling)?;
     let autodiff = device.clone().autodiff();
     let task = CanonTask {
         config: &config,
@@ -195,7 +201,7 @@ pub fn caspr_loss(
     let times: Vec<Vec<f64>> = batch
         .picks
         .iter()
-        .map(|(s, fs)| fs.iter().map(|&f| sequences.items[*s].canonical_time[f]).collect())
+        .map(|p| p.frames.iter().map(|&f| sequences.items[p.sequence].canonical_time[f]).collect())
         .collect();
     let codes = model.codes(&encoded, &times)?;
     let (b, t, n) = (batch.input.batch, batch.input.frames, batch.input.points);
@@ -227,7 +233,7 @@ pub struct CasprTask<'a> {
     pub config: &'a CasprConfig,
     pub train: Sequences,
     pub validation: Sequences,
-    pub validation_picks: Vec<(usize, Vec<usize>)>,
+    pub validation_picks: Vec<Pick>,
     pub batch: usize,
     pub sampling: Sampling,
     pub device: Device,
@@ -287,7 +293,7 @@ pub fn train_caspr(
         .map_err(|m| Error::invalid("model config", m))?;
     let opts = run.options().clone();
     let sampling = Sampling { frames: opts.frames, points: opts.points };
-    let (train, validation, validation_picks) = prepare(data, sampling)?;
+    let Prepared { train, validation, validation_picks } = prepare(data, sampling)?;
     let autodiff = device.clone().autodiff();
     let task = CasprTask {
         config: &config,

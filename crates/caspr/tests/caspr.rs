@@ -4,7 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use motionkit_base::Rng;
-use motionkit_caspr::batch::{Sampling, Sequences};
+use motionkit_caspr::batch::{Pick, Sampling, Sequences};
 use motionkit_caspr::model::CasprConfig;
 use motionkit_caspr::train::{CasprTrainOptions, caspr_loss, train_caspr};
 use motionkit_core::backend::{cpu, scalar, tensor, to_vec, with_seed};
@@ -72,7 +72,7 @@ fn training_the_full_model_lowers_both_losses() {
     };
     // the loss of an untrained model on the validation items, then after training
     let validation = Sequences::load(&data(), Split::Val).unwrap();
-    let picks = vec![(0usize, vec![0usize, 4, 9])];
+    let picks = vec![Pick { sequence: 0, frames: vec![0, 4, 9] }];
     let loss_of = |model: &motionkit_caspr::model::Caspr| {
         let batch = validation.assemble(&picks, 48, &mut Rng::new(7));
         let l = caspr_loss(model, &validation, &batch, &mut Rng::new(8), &device).unwrap();

@@ -465,11 +465,11 @@ fn run_reconstruct(a: ReconstructArgs, ctx: &Ctx) -> anyhow::Result<()> {
     });
     let mut errors = Vec::new();
     let mut truth_frames = Vec::new();
-    if let Some((matched, truth)) = &scored {
-        if matched.iter().all(Option::is_some) {
-            truth_frames = matched.iter().map(|m| truth[m.unwrap()].clone()).collect();
-            errors = reconstruct::score(&rec, &truth_frames);
-        }
+    if let Some((matched, truth)) = &scored
+        && matched.iter().all(Option::is_some)
+    {
+        truth_frames = matched.iter().map(|m| truth[m.unwrap()].clone()).collect();
+        errors = reconstruct::score(&rec, &truth_frames);
     }
     reconstruct::write_outputs(
         &a.out,

@@ -107,7 +107,7 @@ pub fn umeyama(a: &[V3], b: &[V3]) -> Option<Similarity> {
         .map(|(p, q)| rot3::dot(rot3::apply(&rotation, rot3::sub(*p, ca)), rot3::sub(*q, cb)))
         .sum();
     let scale = rotated / var_a;
-    if !(scale > 0.0) {
+    if scale.is_nan() || scale <= 0.0 {
         return None;
     }
     let translation = rot3::sub(cb, rot3::scale(rot3::apply(&rotation, ca), scale));

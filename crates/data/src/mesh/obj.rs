@@ -81,25 +81,24 @@ pub fn read_obj_text(text: &str, at: &str) -> Result<TriangleMesh> {
             _ => {}
         }
     }
-    let distinct = |pick: fn(&(usize, usize)) -> usize| {
-        let mut used: Vec<usize> = labels.iter().map(pick).collect();
+    // each triangle's label: its group, or its material when the file has one group only
+    let distinct = |labels: &[usize]| {
+        let mut used = labels.to_vec();
         used.sort_unstable();
         used.dedup();
         used
     };
-    let by_group = distinct(|l| l.0);
-    let by_material = distinct(|l| l.1);
-    let (names, used, pick): (&[String], Vec<usize>, fn(&(usize, usize)) -> usize) =
-        if by_group.len() >= 2 || by_material.len() < 2 {
-            (&group_names, by_group, |l| l.0)
-        } else {
-            (&material_names, by_material, |l| l.1)
-        };
+    let by_group: Vec<usize> = labels.iter().map(|l| l.0).collect();
+    let by_material: Vec<usize> = labels.iter().map(|l| l.1).collect();
+    let (groups, materials) = (distinct(&by_group), distinct(&by_material));
+    let (names, used, per_triangle) = if groups.len() >= 2 || materials.len() < 2 {
+        (&group_names, groups, by_group)
+    } else {
+        (&material_names, materials, by_material)
+    };
     mesh.groups = used.iter().map(|&i| names[i].clone()).collect();
-    mesh.triangle_groups = labels
-        .iter()
-        .map(|l| used.binary_search(&pick(l)).expect("label is used") as u32)
-        .collect();
+    mesh.triangle_groups =
+        per_triangle.iter().map(|l| used.binary_search(l).expect("label is used") as u32).collect();
     Ok(mesh)
 }
 

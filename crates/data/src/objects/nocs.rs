@@ -123,7 +123,7 @@ pub fn nocs_transform(mesh: &TriangleMesh, axes: AxisRule) -> Option<NocsTransfo
     let rotated = TriangleMesh { vertices: rotate(mesh, &unit), ..mesh.clone() };
     let (lo, hi) = rotated.bounds();
     let diagonal = (0..3).map(|k| (hi[k] - lo[k]).powi(2)).sum::<f64>().sqrt();
-    if !(diagonal > 1e-12) {
+    if diagonal.is_nan() || diagonal <= 1e-12 {
         return None;
     }
     let scale = 1.0 / diagonal;

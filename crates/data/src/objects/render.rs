@@ -89,7 +89,7 @@ impl RenderConfig {
         {
             return Err("elevation_degrees must be an ordered range inside (-89, 89)".into());
         }
-        if !ordered(self.sweep_degrees) || !(self.duration > 0.0) {
+        if !ordered(self.sweep_degrees) || self.duration.is_nan() || self.duration <= 0.0 {
             return Err("sweep_degrees must be ordered and duration positive".into());
         }
         Ok(())
