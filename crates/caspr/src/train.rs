@@ -63,15 +63,21 @@ pub fn tnocs_errors(predicted: &[f32], target: &[f32], width: usize) -> (f64, Op
 /// Validation sequences evaluated at each validation.
 const VALIDATION_ITEMS: usize = 16;
 
-pub struct CanonTask<'a> {
-    pub config: &'a TPointNetConfig,
+/// What both training tasks draw from: the data, the sampling and the devices.
+pub struct TaskData {
     pub train: Sequences,
     pub validation: Sequences,
+    /// Fixed validation items: evenly spread sequences, evenly spread frames.
     pub validation_picks: Vec<Pick>,
     pub batch: usize,
     pub sampling: Sampling,
     pub device: Device,
     pub autodiff: Device,
+}
+
+pub struct CanonTask<'a> {
+    pub config: &'a TPointNetConfig,
+    pub data: TaskData,
 }
 
 impl CanonTask<'_> {
@@ -95,16 +101,16 @@ impl TrainTask for CanonTask<'_> {
     }
 
     fn batch_loss(&self, model: &TPointNet, _step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
-        let batch = self.train.sample(self.batch, self.sampling, rng);
-        Ok(self.loss_of(model, &batch, &self.autodiff).0)
+        let batch = self.data.train.sample(self.data.batch, self.data.sampling, rng);
+        Ok(self.loss_of(model, &batch, &self.data.autodiff).0)
     }
 
     fn validate(&self, model: &TPointNet, _step: usize, rng: &mut Rng) -> Result<Vec<Metric>> {
         let model = model.valid();
         let (mut loss, mut spatial, mut time, mut chunks) = (0.0, 0.0, 0.0, 0);
-        for picks in self.validation_picks.chunks(self.batch.max(1)) {
-            let batch = self.validation.assemble(picks, self.sampling.points, rng);
-            let (l, predicted) = self.loss_of(&model, &batch, &self.device);
+        for picks in self.data.validation_picks.chunks(self.data.batch.max(1)) {
+            let batch = self.data.validation.assemble(picks, self.data.sampling.points, rng);
+            let (l, predicted) = self.loss_of(&model, &batch, &self.data.device);
             let predicted = motionkit_core::backend::to_vec(predicted);
             let (s, t) = tnocs_errors(&predicted, &batch.tnocs, self.config.tnocs_width());
             loss += scalar(l);
@@ -121,23 +127,28 @@ impl TrainTask for CanonTask<'_> {
     }
 }
 
-/// A dataset ready for training.
-struct Prepared {
-    train: Sequences,
-    validation: Sequences,
-    /// Fixed validation items: evenly spread sequences, evenly spread frames.
-    validation_picks: Vec<Pick>,
-}
-
-/// The train and val sequences of `data`, checked for `sampling`, and the validation items.
-fn prepare(data: &Path, sampling: Sampling) -> Result<Prepared> {
+/// Open the run in `out`, take its saved config (a resumed run's) or `config`, validate it, and
+/// load the train and val sequences of `data` for the run's sampling.
+fn open_run<C: motionkit_core::checkpoint::ModelConfig>(
+    data: &Path,
+    config: C,
+    options: CasprTrainOptions,
+    out: &Path,
+    resume: bool,
+    device: &Device,
+) -> Result<(Run<CasprTrainOptions>, C, TaskData)> {
+    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
+    let config: C = run.saved_config()?.unwrap_or(config);
+    config.validate().map_err(|m| Error::invalid("model config", m))?;
+    let opts = run.options().clone();
+    let sampling = Sampling { frames: opts.frames, points: opts.points };
     let train = Sequences::load(data, Split::Train)?;
     let validation = Sequences::load(data, Split::Val)?;
     let at = data.display().to_string();
     train.check(sampling, &at)?;
     validation.check(sampling, &at)?;
     let count = validation.items.len().min(VALIDATION_ITEMS);
-    let picks = (0..count)
+    let validation_picks = (0..count)
         .map(|i| {
             let s = i * validation.items.len() / count;
             let n = validation.items[s].frames;
@@ -146,7 +157,16 @@ fn prepare(data: &Path, sampling: Sampling) -> Result<Prepared> {
             Pick { sequence: s, frames }
         })
         .collect();
-    Ok(Prepared { train, validation, validation_picks: picks })
+    let task = TaskData {
+        train,
+        validation,
+        validation_picks,
+        batch: opts.run.batch,
+        sampling,
+        device: device.clone(),
+        autodiff: device.clone().autodiff(),
+    };
+    Ok((run, config, task))
 }
 
 /// Train (or with `resume` continue) TPointNet++ on the dataset `data` into `out`.
@@ -159,25 +179,11 @@ pub fn train_canonicalizer(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<TrainReport<CasprTrainOptions>> {
-    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
-    let config: TPointNetConfig = run.saved_config()?.unwrap_or(config);
-    motionkit_core::checkpoint::ModelConfig::validate(&config)
-        .map_err(|m| Error::invalid("model config", m))?;
-    let opts = run.options().clone();
-    let sampling = Sampling { frames: opts.frames, points: opts.points };
-    let Prepared { train, validation, validation_picks } = prepare(data, sampling)?;
-    let autodiff = device.clone().autodiff();
-    let task = CanonTask {
-        config: &config,
-        train,
-        validation,
-        validation_picks,
-        batch: opts.run.batch,
-        sampling,
-        device: device.clone(),
-        autodiff: autodiff.clone(),
-    };
-    let model = with_seed(&autodiff, opts.run.seed, || config.init(&autodiff));
+    let (run, config, data) =
+        open_run::<TPointNetConfig>(data, config, options, out, resume, device)?;
+    let seed = run.options().run.seed;
+    let model = with_seed(&data.autodiff, seed, || config.init(&data.autodiff));
+    let task = CanonTask { config: &config, data };
     run.train(&task, &config, model, progress)
 }
 
@@ -231,13 +237,7 @@ pub fn caspr_loss(
 
 pub struct CasprTask<'a> {
     pub config: &'a CasprConfig,
-    pub train: Sequences,
-    pub validation: Sequences,
-    pub validation_picks: Vec<Pick>,
-    pub batch: usize,
-    pub sampling: Sampling,
-    pub device: Device,
-    pub autodiff: Device,
+    pub data: TaskData,
 }
 
 impl TrainTask for CasprTask<'_> {
@@ -248,16 +248,16 @@ impl TrainTask for CasprTask<'_> {
     }
 
     fn batch_loss(&self, model: &Caspr, _step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
-        let batch = self.train.sample(self.batch, self.sampling, rng);
-        Ok(caspr_loss(model, &self.train, &batch, rng, &self.autodiff)?.total)
+        let batch = self.data.train.sample(self.data.batch, self.data.sampling, rng);
+        Ok(caspr_loss(model, &self.data.train, &batch, rng, &self.data.autodiff)?.total)
     }
 
     fn validate(&self, model: &Caspr, _step: usize, rng: &mut Rng) -> Result<Vec<Metric>> {
         let model = model.valid();
         let (mut loss, mut nll, mut spatial, mut time, mut chunks) = (0.0, 0.0, 0.0, 0.0, 0);
-        for picks in self.validation_picks.chunks(self.batch.max(1)) {
-            let batch = self.validation.assemble(picks, self.sampling.points, rng);
-            let l = caspr_loss(&model, &self.validation, &batch, rng, &self.device)?;
+        for picks in self.data.validation_picks.chunks(self.data.batch.max(1)) {
+            let batch = self.data.validation.assemble(picks, self.data.sampling.points, rng);
+            let l = caspr_loss(&model, &self.data.validation, &batch, rng, &self.data.device)?;
             let predicted = motionkit_core::backend::to_vec(l.canonical);
             let (s, t) =
                 tnocs_errors(&predicted, &batch.tnocs, self.config.tpointnet.tnocs_width());
@@ -287,24 +287,9 @@ pub fn train_caspr(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<TrainReport<CasprTrainOptions>> {
-    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
-    let config: CasprConfig = run.saved_config()?.unwrap_or(config);
-    motionkit_core::checkpoint::ModelConfig::validate(&config)
-        .map_err(|m| Error::invalid("model config", m))?;
-    let opts = run.options().clone();
-    let sampling = Sampling { frames: opts.frames, points: opts.points };
-    let Prepared { train, validation, validation_picks } = prepare(data, sampling)?;
-    let autodiff = device.clone().autodiff();
-    let task = CasprTask {
-        config: &config,
-        train,
-        validation,
-        validation_picks,
-        batch: opts.run.batch,
-        sampling,
-        device: device.clone(),
-        autodiff: autodiff.clone(),
-    };
-    let model = with_seed(&autodiff, opts.run.seed, || config.init(&autodiff));
+    let (run, config, data) = open_run::<CasprConfig>(data, config, options, out, resume, device)?;
+    let seed = run.options().run.seed;
+    let model = with_seed(&data.autodiff, seed, || config.init(&data.autodiff));
+    let task = CasprTask { config: &config, data };
     run.train(&task, &config, model, progress)
 }

@@ -78,19 +78,27 @@ pub struct RenderedArgs {
     out: PathBuf,
 }
 
+/// Where a sequence comes from: a user's frames or a rendered sequence.
+#[derive(Args, Debug)]
+pub struct SequenceSource {
+    /// A directory of per-frame point clouds.
+    #[arg(long, conflicts_with = "sequence")]
+    input: Option<PathBuf>,
+    /// Timestamps file (one per frame, seconds) for --input.
+    #[arg(long, requires = "input")]
+    timestamps: Option<PathBuf>,
+    /// A rendered sequence NPZ (from `caspr data render`), scored against its labels.
+    #[arg(long)]
+    sequence: Option<PathBuf>,
+}
+
 #[derive(Args, Debug)]
 pub struct ReconstructArgs {
     /// Checkpoint directory (from `caspr train --model caspr`).
     #[arg(long, default_value = DEFAULT_CASPR)]
     model: PathBuf,
-    /// A directory of per-frame point clouds.
-    #[arg(long, conflicts_with = "sequence")]
-    input: Option<PathBuf>,
-    #[arg(long, requires = "input")]
-    timestamps: Option<PathBuf>,
-    /// A rendered sequence NPZ.
-    #[arg(long)]
-    sequence: Option<PathBuf>,
+    #[command(flatten)]
+    source: SequenceSource,
     /// With --sequence: the frames the model observes (default all).
     #[arg(long, value_delimiter = ',', requires = "sequence")]
     observe: Vec<usize>,
@@ -118,15 +126,8 @@ pub struct CanonicalizeArgs {
     /// Checkpoint directory (from `caspr train --model tpointnet`).
     #[arg(long, default_value = DEFAULT_CANONICALIZER)]
     model: PathBuf,
-    /// A directory of per-frame point clouds.
-    #[arg(long, conflicts_with = "sequence")]
-    input: Option<PathBuf>,
-    /// Timestamps file (one per frame, seconds) for --input.
-    #[arg(long, requires = "input")]
-    timestamps: Option<PathBuf>,
-    /// A rendered sequence NPZ (from `caspr data render`), scored against its NOCS labels.
-    #[arg(long)]
-    sequence: Option<PathBuf>,
+    #[command(flatten)]
+    source: SequenceSource,
     /// Points per frame.
     #[arg(long, default_value_t = 2048)]
     points: usize,
@@ -358,9 +359,12 @@ fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
 fn run_canonicalize(a: CanonicalizeArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_caspr::canonicalize;
     let (model, _) = canonicalize::load(&a.model, &ctx.device)?;
-    let summary = match (&a.input, &a.sequence) {
+    let summary = match (&a.source.input, &a.source.sequence) {
         (Some(dir), None) => {
-            let seq = motionkit_data::objects::frames::read_sequence(dir, a.timestamps.as_deref())?;
+            let seq = motionkit_data::objects::frames::read_sequence(
+                dir,
+                a.source.timestamps.as_deref(),
+            )?;
             for (f, d) in seq.files.iter().zip(&seq.dropped).filter(|(_, d)| **d > 0) {
                 eprintln!("note: {}: {d} non-finite points dropped", f.display());
             }
@@ -415,9 +419,12 @@ fn run_reconstruct(a: ReconstructArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_caspr::reconstruct;
     let (model, _) = reconstruct::load(&a.model, &ctx.device)?;
     // observed points [T][N], their model times (0..5) and canonical times, and the truth
-    let (observed, model_times, frame_times, truth) = match (&a.input, &a.sequence) {
+    let (observed, model_times, frame_times, truth) = match (&a.source.input, &a.source.sequence) {
         (Some(dir), None) => {
-            let seq = motionkit_data::objects::frames::read_sequence(dir, a.timestamps.as_deref())?;
+            let seq = motionkit_data::objects::frames::read_sequence(
+                dir,
+                a.source.timestamps.as_deref(),
+            )?;
             let c = motionkit_caspr::canonicalize::canonicalize(
                 &model.tpointnet,
                 &seq,
