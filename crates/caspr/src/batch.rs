@@ -7,6 +7,7 @@ use std::path::Path;
 
 use motionkit_base::{Error, Result, Rng};
 use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_data::objects::render::draw_indices;
 use motionkit_data::objects::{DatasetIndex, ObjectSequence, Split};
 
 use crate::tpointnet::SequenceBatch;
@@ -101,13 +102,8 @@ impl Sequences {
         for pick in picks {
             let seq = &self.items[pick.sequence];
             for &f in &pick.frames {
-                let stored = seq.points_per_frame;
-                let mut order: Vec<usize> = (0..stored).collect();
-                rng.shuffle(&mut order);
-                while order.len() < points {
-                    order.push(rng.int(0, stored as i64 - 1) as usize);
-                }
-                for &i in &order[..points] {
+                let order = draw_indices(seq.points_per_frame, points, rng);
+                for &i in &order {
                     xyz.extend_from_slice(&seq.point(f, i));
                     tnocs.extend_from_slice(&seq.nocs_of(f, i));
                     tnocs.push(seq.canonical_time[f] as f32);

@@ -13,6 +13,7 @@ use motionkit_data::mesh::write_ply;
 use motionkit_data::npz::{Npy, NpyData, Npz, write_npz};
 use motionkit_data::objects::ObjectSequence;
 use motionkit_data::objects::frames::ObservedSequence;
+use motionkit_data::objects::render::draw_indices;
 use serde::Serialize;
 
 use crate::render::{Frame, centre_of, error_color, nocs_color, render_points, tile};
@@ -44,6 +45,37 @@ pub struct Canonicalized {
     pub resampled: Vec<usize>,
 }
 
+/// A user's sequence drawn down to the same number of points per frame.
+#[derive(Clone, Debug)]
+pub struct Subsampled {
+    /// `[T][N]` in the sensor frame.
+    pub points: Vec<Vec<[f32; 3]>>,
+    /// The timestamps the model sees (0..5).
+    pub model_times: Vec<f64>,
+    /// Frames that had fewer points than asked (drawn with replacement).
+    pub resampled: Vec<usize>,
+}
+
+/// Draw `n` points of each frame (from the seed and the frame number) and map the timestamps
+/// onto 0..5.
+pub fn subsample(seq: &ObservedSequence, n: usize, seed: u64) -> Result<Subsampled> {
+    if n == 0 {
+        return Err(Error::invalid("--points", "must be at least 1"));
+    }
+    let (first, last) = (seq.times[0], *seq.times.last().unwrap());
+    let model_times = seq.times.iter().map(|t| 5.0 * (t - first) / (last - first)).collect();
+    let mut points = Vec::with_capacity(seq.frames.len());
+    let mut resampled = Vec::new();
+    for (k, frame) in seq.frames.iter().enumerate() {
+        let mut rng = Rng::for_item(seed, &format!("frame{k}"));
+        if frame.len() < n {
+            resampled.push(k);
+        }
+        points.push(draw_indices(frame.len(), n, &mut rng).into_iter().map(|i| frame[i]).collect());
+    }
+    Ok(Subsampled { points, model_times, resampled })
+}
+
 /// Draw `n` points of each frame and canonicalize them.
 pub fn canonicalize(
     model: &TPointNet,
@@ -51,26 +83,7 @@ pub fn canonicalize(
     n: usize,
     seed: u64,
 ) -> Result<Canonicalized> {
-    if n == 0 {
-        return Err(Error::invalid("--points", "must be at least 1"));
-    }
-    let (first, last) = (seq.times[0], *seq.times.last().unwrap());
-    let model_times: Vec<f64> =
-        seq.times.iter().map(|t| 5.0 * (t - first) / (last - first)).collect();
-    let mut points = Vec::with_capacity(seq.frames.len());
-    let mut resampled = Vec::new();
-    for (k, frame) in seq.frames.iter().enumerate() {
-        let mut rng = Rng::for_item(seed, &format!("frame{k}"));
-        let mut order: Vec<usize> = (0..frame.len()).collect();
-        rng.shuffle(&mut order);
-        if frame.len() < n {
-            resampled.push(k);
-            while order.len() < n {
-                order.push(rng.int(0, frame.len() as i64 - 1) as usize);
-            }
-        }
-        points.push(order[..n].iter().map(|&i| frame[i]).collect::<Vec<_>>());
-    }
+    let Subsampled { points, model_times, resampled } = subsample(seq, n, seed)?;
     let tnocs = predict(model, &points, &model_times);
     Ok(Canonicalized { points, tnocs, times: seq.times.clone(), model_times, resampled })
 }

@@ -425,12 +425,7 @@ fn run_reconstruct(a: ReconstructArgs, ctx: &Ctx) -> anyhow::Result<()> {
                 dir,
                 a.source.timestamps.as_deref(),
             )?;
-            let c = motionkit_caspr::canonicalize::canonicalize(
-                &model.tpointnet,
-                &seq,
-                a.input_points,
-                ctx.seed,
-            )?;
+            let c = motionkit_caspr::canonicalize::subsample(&seq, a.input_points, ctx.seed)?;
             let canonical: Vec<f64> = c.model_times.iter().map(|t| t / 5.0).collect();
             (c.points, c.model_times, canonical, None)
         }

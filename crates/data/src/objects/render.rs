@@ -235,7 +235,7 @@ pub fn render_sequence(
                 "the camera sees nothing (is the mesh empty or degenerate?)",
             ));
         }
-        let picks = draw(covered.len(), n, rng);
+        let picks = draw_indices(covered.len(), n, rng);
         seq.unique_points[f] = picks.len().min(covered.len()).min(n);
         for (slot, &i) in picks.iter().enumerate() {
             let pixel = covered[i];
@@ -278,8 +278,8 @@ fn matmul4(a: &[[f64; 4]; 4], b: &[[f64; 4]; 4]) -> [[f64; 4]; 4] {
 }
 
 /// `n` indices into `0..available`: distinct when there are enough, else every index once and
-/// the rest drawn with replacement.
-fn draw(available: usize, n: usize, rng: &mut Rng) -> Vec<usize> {
+/// the rest drawn with replacement (shared by rendering, training batches and inference).
+pub fn draw_indices(available: usize, n: usize, rng: &mut Rng) -> Vec<usize> {
     let mut all: Vec<usize> = (0..available).collect();
     rng.shuffle(&mut all);
     if available >= n {
