@@ -50,6 +50,33 @@ impl LabelledBatch {
     }
 }
 
+impl LabelledBatch {
+    /// Each item's canonical frame times `[B][T]`.
+    pub fn canonical_times(&self, sequences: &Sequences) -> Vec<Vec<f64>> {
+        self.picks
+            .iter()
+            .map(|p| {
+                let seq = &sequences.items[p.sequence];
+                p.frames.iter().map(|&f| seq.canonical_time[f]).collect()
+            })
+            .collect()
+    }
+
+    /// The true NOCS xyz of the first `m` points of every frame: `[B * T * m * 3]`.
+    pub fn frame_nocs(&self, m: usize) -> Vec<f32> {
+        let (frames, n) = (self.input.batch * self.input.frames, self.input.points);
+        let m = m.min(n);
+        let mut nocs = Vec::with_capacity(frames * m * 3);
+        for frame in 0..frames {
+            for i in 0..m {
+                let at = (frame * n + i) * 4;
+                nocs.extend_from_slice(&self.tnocs[at..at + 3]);
+            }
+        }
+        nocs
+    }
+}
+
 impl Sequences {
     /// Read every sequence of `split` in the dataset directory `dir`.
     pub fn load(dir: &Path, split: Split) -> Result<Sequences> {

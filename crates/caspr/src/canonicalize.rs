@@ -95,13 +95,7 @@ pub fn predict(
     model_times: &[f64],
 ) -> Vec<Vec<[f32; 4]>> {
     let n = points[0].len();
-    let input = SequenceBatch {
-        batch: 1,
-        frames: points.len(),
-        points: n,
-        xyz: points.iter().flatten().flatten().copied().collect(),
-        time: model_times.iter().map(|&t| t as f32).collect(),
-    };
+    let input = SequenceBatch::single(points, model_times);
     let out = to_vec(model.forward(&input).tnocs);
     let w = model.config.tnocs_width();
     out.chunks_exact(n * w)

@@ -9,10 +9,12 @@
 //! May depend on: motionkit-base, motionkit-core (backend, training runner, checkpoints),
 //! motionkit-data (rendered object sequences), motionkit-viz (pictures). Never on another method crate.
 
+pub mod baselines;
 pub mod batch;
 pub mod bench;
 pub mod canonicalize;
 pub mod cnf;
+pub mod eval;
 pub mod model;
 pub mod pointnet2;
 pub mod points;
@@ -20,6 +22,7 @@ pub mod pose;
 pub mod propagate;
 pub mod reconstruct;
 pub mod render;
+pub mod report;
 pub mod tpointnet;
 pub mod train;
 

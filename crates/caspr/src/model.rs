@@ -92,23 +92,29 @@ impl CasprConfig {
     }
 
     pub fn init(&self, device: &Device) -> Caspr {
-        let mut dynamics = Vec::new();
-        let mut w = self.dynamic;
-        for &o in self.ode_hidden.iter().chain([&self.dynamic]) {
-            dynamics.push(
-                LinearConfig::new(w, o)
-                    .with_initializer(burn::nn::Initializer::Normal { mean: 0.0, std: 0.1 })
-                    .init(device),
-            );
-            w = o;
-        }
         Caspr {
             tpointnet: self.tpointnet.init(device),
-            dynamics,
+            dynamics: init_dynamics(self.dynamic, &self.ode_hidden, device),
             cnf: self.cnf.init(device),
             config: self.clone(),
         }
     }
+}
+
+/// The latent dynamics `f`: `dynamic -> hidden... -> dynamic` with tanh between, weights drawn
+/// from N(0, 0.1) (the reference's).
+pub fn init_dynamics(dynamic: usize, hidden: &[usize], device: &Device) -> Vec<Linear> {
+    let mut layers = Vec::new();
+    let mut w = dynamic;
+    for &o in hidden.iter().chain([&dynamic]) {
+        layers.push(
+            LinearConfig::new(w, o)
+                .with_initializer(burn::nn::Initializer::Normal { mean: 0.0, std: 0.1 })
+                .init(device),
+        );
+        w = o;
+    }
+    layers
 }
 
 impl ModelConfig for CasprConfig {
@@ -152,72 +158,77 @@ pub struct Encoded {
     pub z_dynamic: Tensor<2>,
 }
 
-impl Caspr {
-    fn dynamics_rhs(&self, z: Tensor<2>) -> Tensor<2> {
-        let last = self.dynamics.len() - 1;
-        let mut h = z;
-        for (k, l) in self.dynamics.iter().enumerate() {
-            h = l.forward(h);
-            if k < last {
-                h = tanh(h);
-            }
+fn dynamics_rhs(layers: &[Linear], z: Tensor<2>) -> Tensor<2> {
+    let last = layers.len() - 1;
+    let mut h = z;
+    for (k, l) in layers.iter().enumerate() {
+        h = l.forward(h);
+        if k < last {
+            h = tanh(h);
         }
-        h
     }
+    h
+}
 
-    pub fn encode(&self, input: &SequenceBatch) -> Encoded {
-        let canonical = self.tpointnet.forward(input);
-        let [b, latent] = canonical.z0.dims();
-        let d = self.config.dynamic;
-        Encoded {
-            z_dynamic: canonical.z0.clone().slice([0..b, 0..d]),
-            z_static: canonical.z0.clone().slice([0..b, d..latent]),
-            canonical,
+/// Split TPointNet++'s `z0` into its dynamic (leading `dynamic` dimensions) and static parts.
+pub fn split_latent(canonical: TPointNetOutput, dynamic: usize) -> Encoded {
+    let [b, latent] = canonical.z0.dims();
+    Encoded {
+        z_dynamic: canonical.z0.clone().slice([0..b, 0..dynamic]),
+        z_static: canonical.z0.clone().slice([0..b, dynamic..latent]),
+        canonical,
+    }
+}
+
+/// The codes `[B * K, latent]` = `[z_static, z_dynamic(t)]` of every item at each of its
+/// canonical `times` (`[B][K]`, any order, may exceed 1): the latent ODE with dynamics
+/// `layers` is integrated once from 0 through the sorted union of the times.
+pub fn latent_codes(
+    layers: &[Linear],
+    solver: &Solver,
+    encoded: &Encoded,
+    times: &[Vec<f64>],
+) -> Result<Tensor<2>> {
+    let [b, d] = encoded.z_dynamic.dims();
+    let device = encoded.z_dynamic.device();
+    let mut grid: Vec<f64> = times.iter().flatten().copied().chain([0.0]).collect();
+    if grid.iter().any(|t| !t.is_finite() || *t < 0.0) {
+        return Err(Error::invalid("canonical times", "must be finite and at least 0"));
+    }
+    grid.sort_by(f64::total_cmp);
+    grid.dedup();
+    let mut states = vec![encoded.z_dynamic.clone()];
+    for w in grid.windows(2) {
+        let z = states.last().unwrap().clone();
+        let next = solver.solve(|_, z| dynamics_rhs(layers, z), z, w[0], w[1], "latent ODE")?.0;
+        states.push(next);
+    }
+    // [G, B, d] -> pick (grid index, item) for each requested time
+    let k = times[0].len();
+    let stacked = Tensor::stack::<3>(states, 0).reshape([grid.len() * b, d]);
+    let mut index = Vec::with_capacity(b * k);
+    for (item, ts) in times.iter().enumerate() {
+        for t in ts {
+            let g = grid.binary_search_by(|x| x.total_cmp(t)).expect("time on the grid");
+            index.push((g * b + item) as i64);
         }
+    }
+    let z_t = stacked.select(0, int_tensor(index, [b * k], &device));
+    let s = encoded.z_static.dims()[1];
+    let z_static =
+        encoded.z_static.clone().reshape([b, 1, s]).expand([b, k, s]).reshape([b * k, s]);
+    Ok(Tensor::cat(vec![z_static, z_t], 1))
+}
+
+impl Caspr {
+    pub fn encode(&self, input: &SequenceBatch) -> Encoded {
+        split_latent(self.tpointnet.forward(input), self.config.dynamic)
     }
 
     /// The CNF codes `[B * K, latent]` of every item at each of its canonical `times`
-    /// (`[B][K]`, any order, may exceed 1): the latent ODE is integrated once from 0 through
-    /// the sorted union of the times.
+    /// ([`latent_codes`]).
     pub fn codes(&self, encoded: &Encoded, times: &[Vec<f64>]) -> Result<Tensor<2>> {
-        let [b, d] = encoded.z_dynamic.dims();
-        let device = encoded.z_dynamic.device();
-        let mut grid: Vec<f64> = times.iter().flatten().copied().chain([0.0]).collect();
-        if grid.iter().any(|t| !t.is_finite() || *t < 0.0) {
-            return Err(Error::invalid("canonical times", "must be finite and at least 0"));
-        }
-        grid.sort_by(f64::total_cmp);
-        grid.dedup();
-        let mut states = vec![encoded.z_dynamic.clone()];
-        for w in grid.windows(2) {
-            let next = self
-                .config
-                .ode_solver
-                .solve(
-                    |_, z| self.dynamics_rhs(z),
-                    states.last().unwrap().clone(),
-                    w[0],
-                    w[1],
-                    "latent ODE",
-                )?
-                .0;
-            states.push(next);
-        }
-        // [G, B, d] -> pick (grid index, item) for each requested time
-        let k = times[0].len();
-        let stacked = Tensor::stack::<3>(states, 0).reshape([grid.len() * b, d]);
-        let mut index = Vec::with_capacity(b * k);
-        for (item, ts) in times.iter().enumerate() {
-            for t in ts {
-                let g = grid.binary_search_by(|x| x.total_cmp(t)).expect("time on the grid");
-                index.push((g * b + item) as i64);
-            }
-        }
-        let z_t = stacked.select(0, int_tensor(index, [b * k], &device));
-        let s = encoded.z_static.dims()[1];
-        let z_static =
-            encoded.z_static.clone().reshape([b, 1, s]).expand([b, k, s]).reshape([b * k, s]);
-        Ok(Tensor::cat(vec![z_static, z_t], 1))
+        latent_codes(&self.dynamics, &self.config.ode_solver, encoded, times)
     }
 
     /// Sample `points` canonical points at each code from base samples `z` `[B*K, points, 3]`;

@@ -35,7 +35,8 @@ pub struct PoseErrors {
     /// Distance between the estimated and true positions of the NOCS centre.
     pub translation: f64,
     pub rotation_degrees: f64,
-    /// Mean distance between the true canonical points placed by each pose.
+    /// Median distance between the true canonical points placed by each pose (the thesis:
+    /// the median distance to the input points, which the true pose places exactly).
     pub point: f64,
     pub scale: f64,
     pub inliers: usize,
@@ -61,14 +62,15 @@ pub fn pose_errors(
         [truth[1][0], truth[1][1], truth[1][2]],
         [truth[2][0], truth[2][1], truth[2][2]],
     ];
-    let point = nocs
+    let mut distances: Vec<f64> = nocs
         .iter()
         .map(|p| {
             let p = p.map(f64::from);
             d(estimate.apply(p), apply4(truth, p))
         })
-        .sum::<f64>()
-        / nocs.len().max(1) as f64;
+        .collect();
+    distances.sort_by(f64::total_cmp);
+    let point = distances.get(distances.len() / 2).copied().unwrap_or(f64::NAN);
     PoseErrors {
         frame,
         translation: d(estimate.apply(centre), apply4(truth, centre)),
@@ -77,4 +79,53 @@ pub fn pose_errors(
         scale: estimate.scale,
         inliers,
     }
+}
+
+/// Pose every frame of a rendered sequence from T-NOCS predicted by `model` on its first
+/// `points` points, scored against the truth; frames RANSAC could not fit are counted.
+pub fn pose_rendered(
+    model: &crate::tpointnet::TPointNet,
+    seq: &motionkit_data::objects::ObjectSequence,
+    points: usize,
+    seed: u64,
+) -> (Vec<PoseErrors>, usize) {
+    let (c, _, truth) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    let mut errors = Vec::new();
+    let mut failed = 0;
+    for (f, e) in estimate_poses(&c, seed).iter().enumerate() {
+        match e {
+            Some((s, inliers)) => {
+                errors.push(pose_errors(f, s, *inliers, &seq.nocs_to_points[f], &truth[f]))
+            }
+            None => failed += 1,
+        }
+    }
+    (errors, failed)
+}
+
+/// The ICP baseline: each frame's true canonical points (one half of its points, without the
+/// correspondences) registered onto its observed points (the other half) by multi-start ICP
+/// with scale.
+pub fn icp_rendered(
+    seq: &motionkit_data::objects::ObjectSequence,
+    points: usize,
+) -> (Vec<PoseErrors>, usize) {
+    use motionkit_geometry::align::{IcpConfig, icp_multistart};
+    let n = points.min(seq.points_per_frame);
+    let config = IcpConfig { iterations: 50, tolerance: 1e-7 };
+    let mut errors = Vec::new();
+    let mut failed = 0;
+    for f in 0..seq.frames {
+        let nocs: Vec<[f32; 3]> = (0..n).map(|i| seq.nocs_of(f, i)).collect();
+        let source: Vec<[f64; 3]> = nocs.iter().step_by(2).map(|p| p.map(f64::from)).collect();
+        let target: Vec<[f64; 3]> =
+            (1..n).step_by(2).map(|i| seq.point(f, i).map(f64::from)).collect();
+        match icp_multistart(&source, &target, config) {
+            Some(fit) => {
+                errors.push(pose_errors(f, &fit.transform, 0, &seq.nocs_to_points[f], &nocs))
+            }
+            None => failed += 1,
+        }
+    }
+    (errors, failed)
 }

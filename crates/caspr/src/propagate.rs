@@ -56,6 +56,33 @@ pub fn accuracy(labels: &[Vec<Label>], truth: &[Vec<u8>]) -> Vec<FrameAccuracy> 
         .collect()
 }
 
+/// A rendered sequence's labels carried from its first frame through T-NOCS predicted by
+/// `model` on the first `points` points of each frame.
+pub struct Propagated {
+    pub canonicalized: crate::canonicalize::Canonicalized,
+    pub labels: Vec<Vec<Label>>,
+    /// The true part of every point `[T][N]`.
+    pub truth: Vec<Vec<u8>>,
+    pub accuracy: Vec<FrameAccuracy>,
+}
+
+pub fn propagate_rendered(
+    model: &crate::tpointnet::TPointNet,
+    seq: &motionkit_data::objects::ObjectSequence,
+    points: usize,
+) -> Propagated {
+    let (c, _, _) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    let n = c.points[0].len();
+    let per = seq.points_per_frame;
+    let truth: Vec<Vec<u8>> =
+        (0..seq.frames).map(|f| seq.parts[f * per..f * per + n].to_vec()).collect();
+    let canonical: Vec<Vec<[f32; 3]>> =
+        c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect()).collect();
+    let labels = propagate(&canonical, &truth[0]);
+    let accuracy = accuracy(&labels, &truth);
+    Propagated { canonicalized: c, labels, truth, accuracy }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

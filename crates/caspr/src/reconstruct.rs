@@ -43,28 +43,40 @@ pub fn reconstruct(
         return Err(Error::invalid("reconstruct", "ask for at least one time and one point"));
     }
     let device = model.tpointnet.head1.weight.device();
-    let n = observed[0].len();
-    let input = SequenceBatch {
-        batch: 1,
-        frames: observed.len(),
-        points: n,
-        xyz: observed.iter().flatten().flatten().copied().collect(),
-        time: model_times.iter().map(|&t| t as f32).collect(),
-    };
+    let input = SequenceBatch::single(observed, model_times);
     let encoded = model.encode(&input);
     let codes = model.codes(&encoded, &[times.to_vec()])?;
     let k = times.len();
-    let mut base = Vec::with_capacity(k * count * 3);
-    for i in 0..k {
-        let mut rng = Rng::for_item(seed, &format!("time{i}"));
-        base.extend((0..count * 3).map(|_| rng.normal() as f32));
-    }
+    let base = per_time_draws(seed, k, count * 3, Draw::Normal);
     let sampled = to_vec(model.reconstruct(codes, tensor(base, [k, count, 3], &device))?);
     let points = sampled
         .chunks_exact(count * 3)
         .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
         .collect();
     Ok(Reconstruction { times: times.to_vec(), points })
+}
+
+/// The distribution of [`per_time_draws`].
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Draw {
+    /// Uniform in 0..1.
+    Uniform,
+    /// Standard normal.
+    Normal,
+}
+
+/// Per requested time `k`, `count` draws from the seed and `k`: a frame gets the same base
+/// samples whichever other times are asked.
+pub fn per_time_draws(seed: u64, times: usize, count: usize, draw: Draw) -> Vec<f32> {
+    let mut out = Vec::with_capacity(times * count);
+    for k in 0..times {
+        let mut rng = Rng::for_item(seed, &format!("time{k}"));
+        out.extend((0..count).map(|_| match draw {
+            Draw::Uniform => rng.uniform(0.0, 1.0) as f32,
+            Draw::Normal => rng.normal() as f32,
+        }));
+    }
+    out
 }
 
 /// Reconstruction errors against true canonical points (x 1000, as the thesis reports them).

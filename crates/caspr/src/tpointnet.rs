@@ -202,6 +202,17 @@ pub struct SequenceBatch {
 }
 
 impl SequenceBatch {
+    /// One sequence of frames `[T][N]` (every frame the same size) at model times `[T]`.
+    pub fn single(frames: &[Vec<[f32; 3]>], times: &[f64]) -> SequenceBatch {
+        SequenceBatch {
+            batch: 1,
+            frames: frames.len(),
+            points: frames[0].len(),
+            xyz: frames.iter().flatten().flatten().copied().collect(),
+            time: times.iter().map(|&t| t as f32).collect(),
+        }
+    }
+
     fn frame_points(&self) -> Vec<Vec<[f32; 3]>> {
         self.xyz
             .chunks_exact(self.points * 3)

@@ -129,7 +129,7 @@ impl TrainTask for CanonTask<'_> {
 
 /// Open the run in `out`, take its saved config (a resumed run's) or `config`, validate it, and
 /// load the train and val sequences of `data` for the run's sampling.
-fn open_run<C: motionkit_core::checkpoint::ModelConfig>(
+pub(crate) fn open_run<C: motionkit_core::checkpoint::ModelConfig>(
     data: &Path,
     config: C,
     options: CasprTrainOptions,
@@ -204,21 +204,10 @@ pub fn caspr_loss(
 ) -> Result<CasprLoss> {
     let config = &model.config;
     let encoded = model.encode(&batch.input);
-    let times: Vec<Vec<f64>> = batch
-        .picks
-        .iter()
-        .map(|p| p.frames.iter().map(|&f| sequences.items[p.sequence].canonical_time[f]).collect())
-        .collect();
-    let codes = model.codes(&encoded, &times)?;
+    let codes = model.codes(&encoded, &batch.canonical_times(sequences))?;
     let (b, t, n) = (batch.input.batch, batch.input.frames, batch.input.points);
     let m = config.cnf_points.min(n);
-    let mut nocs = Vec::with_capacity(b * t * m * 3);
-    for frame in 0..b * t {
-        for i in 0..m {
-            let at = (frame * n + i) * 4;
-            nocs.extend_from_slice(&batch.tnocs[at..at + 3]);
-        }
-    }
+    let nocs = batch.frame_nocs(m);
     let targets = cnf_targets(nocs, b * t, m, device);
     let noise = (config.cnf.trace == Trace::Hutchinson).then(|| {
         let e: Vec<f32> = (0..b * t * m * 3).map(|_| rng.normal() as f32).collect();

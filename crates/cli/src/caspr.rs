@@ -8,6 +8,8 @@ use motionkit_core::progress::Progress;
 use motionkit_data::objects::render::PointFrame;
 use motionkit_data::objects::{AxisRule, DatasetConfig, MeshSource, SignedAxis, render_dataset};
 
+use motionkit_caspr::baselines::atlas::{AtlasConfig, train_atlas};
+use motionkit_caspr::baselines::pointflow::{PointFlowConfig, train_pointflow};
 use motionkit_caspr::model::CasprConfig;
 use motionkit_caspr::tpointnet::{TPointNetConfig, Variant};
 use motionkit_caspr::train::{CasprTrainOptions, train_canonicalizer, train_caspr};
@@ -36,6 +38,15 @@ pub enum CasprCmd {
     /// (--observe 0,5,9) and is scored (Chamfer and EMD x 1000) at its frames. Writes
     /// reconstruct/*.ply, reconstruct.png, reconstruct.gif and reconstruct.json.
     Reconstruct(ReconstructArgs),
+    /// Densify a sequence in time and space: reconstruct --frames K (default 30) evenly over
+    /// the observed span from any frames given (e.g. --observe 0,5,9 of a rendered sequence),
+    /// at --points per frame. The same outputs as reconstruct.
+    Interpolate(InterpolateArgs),
+    /// The thesis tables on a rendered dataset's test split: table31 (canonicalization, one
+    /// row per --canonicalizer), table32 (reconstruction, --caspr, --atlas, --pointflow),
+    /// table33 (pose, with an ICP baseline), table35 (label propagation) and arrow_of_time,
+    /// each as .md (thesis numbers beside ours) and .json.
+    Eval(EvalArgs),
     /// Object pose per frame of a rendered sequence from predicted T-NOCS correspondences
     /// (RANSAC + Umeyama, threshold 0.015), scored against the true pose: pose.json.
     Pose(RenderedArgs),
@@ -118,6 +129,60 @@ pub struct ReconstructArgs {
     out: PathBuf,
 }
 
+#[derive(Args, Debug)]
+pub struct InterpolateArgs {
+    /// Checkpoint directory (from `caspr train --model caspr`).
+    #[arg(long, default_value = DEFAULT_CASPR)]
+    model: PathBuf,
+    #[command(flatten)]
+    source: SequenceSource,
+    /// With --sequence: the frames the model observes (default all).
+    #[arg(long, value_delimiter = ',', requires = "sequence")]
+    observe: Vec<usize>,
+    /// Points fed per observed frame.
+    #[arg(long, default_value_t = 1024)]
+    input_points: usize,
+    /// Points sampled per interpolated frame.
+    #[arg(long, default_value_t = 2048)]
+    points: usize,
+    /// Frames, evenly over canonical time 0..1.
+    #[arg(long, default_value_t = 30)]
+    frames: usize,
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Rendered dataset (from `caspr data render`).
+    #[arg(long, default_value = "data/caspr-chairs")]
+    data: PathBuf,
+    /// Split to evaluate: test or val.
+    #[arg(long, default_value = "test")]
+    split: String,
+    /// Canonicalizers for Table 3.1 (TPointNet++ or ablation checkpoints, repeatable); the
+    /// first also gives Tables 3.3 and 3.5.
+    #[arg(long = "canonicalizer", default_value = DEFAULT_CANONICALIZER)]
+    canonicalizers: Vec<PathBuf>,
+    /// CaSPR checkpoint for Table 3.2 and the arrow of time ("none" to skip).
+    #[arg(long, default_value = DEFAULT_CASPR)]
+    caspr: PathBuf,
+    /// CaSPR-Atlas checkpoint (from `caspr train --model atlas`).
+    #[arg(long)]
+    atlas: Option<PathBuf>,
+    /// PointFlow-style checkpoint (from `caspr train --model pointflow`).
+    #[arg(long)]
+    pointflow: Option<PathBuf>,
+    /// Points per frame given and reconstructed.
+    #[arg(long, default_value_t = 1024)]
+    points: usize,
+    /// At most this many test sequences (evenly spread).
+    #[arg(long)]
+    sequences: Option<usize>,
+    #[arg(long)]
+    out: PathBuf,
+}
+
 /// The shipped chairs CaSPR model.
 const DEFAULT_CASPR: &str = "models/caspr-chairs";
 
@@ -145,6 +210,11 @@ pub enum ModelKind {
     Tpointnet,
     /// The full model: TPointNet++, the latent ODE and the reconstruction CNF (L_r + L_c).
     Caspr,
+    /// Table 3.2's CaSPR-Atlas: CaSPR with a 64-patch AtlasNet decoder, Chamfer + L_c.
+    Atlas,
+    /// Table 3.2's PointFlow-style baseline: a per-frame autoencoder of the true canonical
+    /// points with a CNF decoder (codes interpolated linearly in time).
+    Pointflow,
 }
 
 #[derive(Args, Debug)]
@@ -238,6 +308,20 @@ pub fn run(cmd: CasprCmd, ctx: &Ctx) -> anyhow::Result<()> {
         CasprCmd::Train(a) => run_train(a, ctx),
         CasprCmd::Canonicalize(a) => run_canonicalize(a, ctx),
         CasprCmd::Reconstruct(a) => run_reconstruct(a, ctx),
+        CasprCmd::Interpolate(a) => run_reconstruct(
+            ReconstructArgs {
+                model: a.model,
+                source: a.source,
+                observe: a.observe,
+                input_points: a.input_points,
+                points: a.points,
+                frames: Some(a.frames),
+                times: Vec::new(),
+                out: a.out,
+            },
+            ctx,
+        ),
+        CasprCmd::Eval(a) => run_eval(a, ctx),
         CasprCmd::Pose(a) => run_pose(a, ctx),
         CasprCmd::Propagate(a) => run_propagate(a, ctx),
         CasprCmd::Bench(a) => run_bench(a, ctx),
@@ -308,49 +392,43 @@ fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         frames: a.frames,
         points: a.points,
     };
+    anyhow::ensure!(
+        a.model == ModelKind::Tpointnet || variant == Variant::TPointNet2,
+        "--variant: only --model tpointnet trains the Table 3.1 ablations"
+    );
+    let progress = &mut ctx.progress();
     let r = match a.model {
         ModelKind::Tpointnet => {
             let config = TPointNetConfig::preset(a.preset, variant);
-            train_canonicalizer(
-                &a.data,
-                config,
-                options,
-                &a.out,
-                a.resume,
-                &ctx.device,
-                &mut ctx.progress(),
-            )?
+            train_canonicalizer(&a.data, config, options, &a.out, a.resume, &ctx.device, progress)?
         }
         ModelKind::Caspr => {
-            anyhow::ensure!(
-                variant == Variant::TPointNet2,
-                "--variant: the full model uses tpointnet2"
-            );
             let config = CasprConfig::preset(a.preset);
-            train_caspr(
-                &a.data,
-                config,
-                options,
-                &a.out,
-                a.resume,
-                &ctx.device,
-                &mut ctx.progress(),
-            )?
+            train_caspr(&a.data, config, options, &a.out, a.resume, &ctx.device, progress)?
+        }
+        ModelKind::Atlas => {
+            let config = AtlasConfig::preset(a.preset);
+            train_atlas(&a.data, config, options, &a.out, a.resume, &ctx.device, progress)?
+        }
+        ModelKind::Pointflow => {
+            let config = PointFlowConfig::preset(a.preset);
+            train_pointflow(&a.data, config, options, &a.out, a.resume, &ctx.device, progress)?
         }
     };
-    let last = r.state.history.last();
-    let v = |name: &str| last.and_then(|h| h.get(name)).unwrap_or(f64::NAN);
-    let nll = last
-        .and_then(|h| h.get("val_nll"))
-        .map(|n| format!(", NLL per point {n:.3}"))
+    let metrics = r
+        .state
+        .history
+        .last()
+        .map(|h| {
+            let parts: Vec<String> =
+                h.validation.iter().map(|m| format!("{} {:.4}", m.name, m.value)).collect();
+            format!("; {}", parts.join(", "))
+        })
         .unwrap_or_default();
     println!(
-        "{} steps ({:.1} sequences/s); val loss {:.4}{nll}, spatial error {:.4}, time error {:.4}; checkpoint in {}",
+        "{} steps ({:.1} sequences/s){metrics}; checkpoint in {}",
         r.state.step,
         r.items_per_second,
-        v("val_loss"),
-        v("val_spatial_err"),
-        v("val_time_err"),
         r.out.display()
     );
     Ok(())
@@ -520,20 +598,55 @@ fn write_json(path: &std::path::Path, value: &serde_json::Value) -> anyhow::Resu
     Ok(())
 }
 
+fn run_eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_caspr::report::{ReportPlan, write_report};
+    let split = match a.split.as_str() {
+        "test" => motionkit_data::objects::Split::Test,
+        "val" => motionkit_data::objects::Split::Val,
+        other => anyhow::bail!("--split: unknown '{other}' (expected test or val)"),
+    };
+    let mut reconstructors = Vec::new();
+    if a.caspr.as_os_str() != "none" {
+        reconstructors.push(("caspr".to_string(), a.caspr.clone()));
+    }
+    reconstructors.extend(a.atlas.iter().map(|d| ("atlas".to_string(), d.clone())));
+    reconstructors.extend(a.pointflow.iter().map(|d| ("pointflow".to_string(), d.clone())));
+    let plan = ReportPlan {
+        config: motionkit_caspr::eval::EvalConfig {
+            data: a.data.clone(),
+            split,
+            points: a.points,
+            max_sequences: a.sequences,
+            seed: ctx.seed,
+        },
+        out: a.out.clone(),
+        canonicalizers: a.canonicalizers.clone(),
+        reconstructors,
+    };
+    let quiet = ctx.quiet;
+    let summary = write_report(&plan, &ctx.device, &mut |m| {
+        if !quiet {
+            eprintln!("{m}");
+        }
+    })?;
+    println!(
+        "{} tables ({}) from {} sequences, {} frames, in {}",
+        summary.tables.len(),
+        summary.tables.join(", "),
+        summary.sequences,
+        summary.frames,
+        a.out.display()
+    );
+    Ok(())
+}
+
 fn run_pose(a: RenderedArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_caspr::{canonicalize, pose};
     let (model, _) = canonicalize::load(&a.model, &ctx.device)?;
     let seq = motionkit_data::objects::ObjectSequence::read(&a.sequence, 0)?;
-    let (c, _, truth) = canonicalize::canonicalize_rendered(&model, &seq, a.points);
-    let estimates = pose::estimate_poses(&c, ctx.seed);
-    let mut errors = Vec::new();
-    for (f, e) in estimates.iter().enumerate() {
-        match e {
-            Some((s, inliers)) => {
-                errors.push(pose::pose_errors(f, s, *inliers, &seq.nocs_to_points[f], &truth[f]))
-            }
-            None => eprintln!("note: frame {f}: RANSAC found no pose"),
-        }
+    let (errors, failed) = pose::pose_rendered(&model, &seq, a.points, ctx.seed);
+    if failed > 0 {
+        eprintln!("note: RANSAC found no pose in {failed} frames");
     }
     let summary = serde_json::json!({
         "sequence": a.sequence.display().to_string(),
@@ -561,15 +674,8 @@ fn run_propagate(a: RenderedArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_viz::canvas::{Rgb, palette};
     let (model, _) = motionkit_caspr::canonicalize::load(&a.model, &ctx.device)?;
     let seq = motionkit_data::objects::ObjectSequence::read(&a.sequence, 0)?;
-    let (c, _, _) = motionkit_caspr::canonicalize::canonicalize_rendered(&model, &seq, a.points);
-    let n = c.points[0].len();
-    let truth: Vec<Vec<u8>> = (0..seq.frames)
-        .map(|f| seq.parts[f * seq.points_per_frame..f * seq.points_per_frame + n].to_vec())
-        .collect();
-    let canonical: Vec<Vec<[f32; 3]>> =
-        c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect()).collect();
-    let labels = propagate::propagate(&canonical, &truth[0]);
-    let accuracy = propagate::accuracy(&labels, &truth);
+    let propagate::Propagated { canonicalized: c, labels, truth, accuracy } =
+        propagate::propagate_rendered(&model, &seq, a.points);
     let later = &accuracy[1..];
     let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let summary = serde_json::json!({

@@ -118,7 +118,7 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         "2",
     ];
     let out = ok(&[&["caspr", "train", "--out", m][..], &common].concat());
-    assert!(out.contains("4 steps") && out.contains("NLL per point"), "{out}");
+    assert!(out.contains("4 steps") && out.contains("val_nll"), "{out}");
     fails(&[&["caspr", "train", "--out", m][..], &common].concat(), &["--resume"]);
     let tnocs = root.join("tpointnet");
     ok(&[
@@ -279,6 +279,89 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         root.join("rec2").to_str().unwrap(),
     ]);
     assert!(out.contains("7 frames x 30 points"), "{out}");
+    let out = ok(&[
+        "caspr",
+        "interpolate",
+        "--model",
+        m,
+        "--sequence",
+        seq.to_str().unwrap(),
+        "--observe",
+        "0,3",
+        "--input-points",
+        "64",
+        "--points",
+        "20",
+        "--out",
+        root.join("interp").to_str().unwrap(),
+    ]);
+    assert!(out.contains("30 frames x 20 points"), "{out}");
+
+    // the baselines and the thesis tables
+    let atlas = root.join("atlas");
+    let pointflow = root.join("pointflow");
+    for (kind, dir) in [("atlas", &atlas), ("pointflow", &pointflow)] {
+        let out = ok(&[
+            &["caspr", "train", "--model", kind, "--out", dir.to_str().unwrap()][..],
+            &common,
+        ]
+        .concat());
+        assert!(out.contains("4 steps") && out.contains("val_loss"), "{out}");
+    }
+    fails(
+        &[
+            &["caspr", "train", "--model", "atlas", "--variant", "pointnet", "--out", "x"][..],
+            &common,
+        ]
+        .concat(),
+        &["--variant", "only --model tpointnet"],
+    );
+    let tables = root.join("tables");
+    let out = ok(&[
+        "caspr",
+        "eval",
+        "--data",
+        d,
+        "--canonicalizer",
+        tnocs.to_str().unwrap(),
+        "--canonicalizer",
+        m,
+        "--caspr",
+        m,
+        "--atlas",
+        atlas.to_str().unwrap(),
+        "--pointflow",
+        pointflow.to_str().unwrap(),
+        "--points",
+        "64",
+        "--out",
+        tables.to_str().unwrap(),
+    ]);
+    assert!(out.contains("5 tables") && out.contains("from 2 sequences, 8 frames"), "{out}");
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tables.join("table31.json")).unwrap())
+            .unwrap();
+    assert_eq!(rows[0]["method"], "PointNet");
+    assert_eq!(rows[1]["method"], "TPointNet++");
+    assert_eq!(rows[1]["steps"], 4);
+    assert!(rows[0]["spatial_err"].as_f64().unwrap() > 0.0);
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(tables.join("table32.json")).unwrap())
+            .unwrap();
+    let methods: Vec<&str> = (0..3).map(|k| rows[k]["method"].as_str().unwrap()).collect();
+    assert_eq!(methods, ["CaSPR", "CaSPR-Atlas", "PointFlow-style"]);
+    for key in ["cd_10obs", "emd_10obs", "cd_3obs", "emd_3obs", "cd_7unobs", "emd_7unobs"] {
+        assert!(rows[2][key].as_f64().unwrap() > 0.0, "{key}");
+    }
+    let md = std::fs::read_to_string(tables.join("table33.md")).unwrap();
+    assert!(md.contains("ICP on true canonical points") && md.contains("| custom |"), "{md}");
+    for f in ["table35.md", "table35.json", "arrow_of_time.md", "arrow_of_time.json"] {
+        assert!(tables.join(f).is_file(), "{f}");
+    }
+    fails(
+        &["caspr", "eval", "--data", d, "--points", "100000", "--out", tables.to_str().unwrap()],
+        &["--points 100000", "points per frame"],
+    );
 
     // bad input
     std::fs::write(frames.join("timestamps.txt"), "0.0\n1.0\n1.0\n").unwrap();

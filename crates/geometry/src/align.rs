@@ -1,6 +1,8 @@
 //! Aligning corresponding 3D point sets: the least-squares similarity (Umeyama; the rotation by
 //! Horn's quaternion method, the largest eigenvector of a symmetric 4x4 found by Jacobi
-//! rotations) and RANSAC over it, for object pose from predicted canonical correspondences.
+//! rotations) and RANSAC over it, for object pose from predicted canonical correspondences;
+//! and ICP (with scale, multi-start over the cube's rotations) where no correspondences are
+//! known.
 
 use crate::rot3::{self, Mat3, V3};
 
@@ -164,6 +166,102 @@ pub fn rotation_error_degrees(a: &Mat3, b: &Mat3) -> f64 {
     c.acos().to_degrees()
 }
 
+/// ICP settings.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct IcpConfig {
+    pub iterations: usize,
+    /// Stop when the RMS distance improves by less than this.
+    pub tolerance: f64,
+}
+
+/// An ICP fit: the similarity taking the source onto the target and its final RMS distance to
+/// the nearest target points.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct IcpFit {
+    pub transform: Similarity,
+    pub rms: f64,
+    pub iterations: usize,
+}
+
+/// Point-to-point ICP from `initial`: match each transformed source point to its nearest
+/// target point, refit the rotation and translation on the matches (the scale stays
+/// `initial`'s), repeat. No correspondences are given; the sets need not have the same size.
+pub fn icp(source: &[V3], target: &[V3], initial: Similarity, config: IcpConfig) -> Option<IcpFit> {
+    if source.len() < 3 || target.is_empty() {
+        return None;
+    }
+    let tree = crate::kdtree::KdTree::new(target);
+    let mut transform = initial;
+    let mut previous = f64::INFINITY;
+    let mut rms = f64::INFINITY;
+    let mut iterations = 0;
+    for _ in 0..config.iterations {
+        iterations += 1;
+        let mut matched = Vec::with_capacity(source.len());
+        let mut sum = 0.0;
+        for &p in source {
+            let (i, d2) = tree.nearest(transform.apply(p))?;
+            matched.push(target[i]);
+            sum += d2;
+        }
+        rms = (sum / source.len() as f64).sqrt();
+        if previous - rms < config.tolerance {
+            break;
+        }
+        previous = rms;
+        // rotation from the least-squares fit; the scale stays (re-estimating it lets ICP
+        // shrink the source onto a patch of the target)
+        let fit = umeyama(source, &matched)?;
+        let scale = transform.scale;
+        let (cs, cm) = (centroid(source), centroid(&matched));
+        let translation = rot3::sub(cm, rot3::scale(rot3::apply(&fit.rotation, cs), scale));
+        transform = Similarity { scale, rotation: fit.rotation, translation };
+    }
+    Some(IcpFit { transform, rms, iterations })
+}
+
+/// The 24 rotations of the cube (every axis-aligned orientation).
+pub fn cube_rotations() -> Vec<Mat3> {
+    let mut out = Vec::with_capacity(24);
+    let axes = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for a in 0..3 {
+        for b in 0..3 {
+            if a == b {
+                continue;
+            }
+            for sa in [1.0, -1.0] {
+                for sb in [1.0, -1.0] {
+                    let x = rot3::scale(axes[a], sa);
+                    let y = rot3::scale(axes[b], sb);
+                    let z = rot3::cross(x, y);
+                    out.push([[x[0], y[0], z[0]], [x[1], y[1], z[1]], [x[2], y[2], z[2]]]);
+                }
+            }
+        }
+    }
+    out
+}
+
+/// ICP from each of the 24 cube rotations about the centroids, at the scale of the two sets'
+/// RMS spreads (both samples of the same surface); the fit with the smallest RMS distance wins
+/// (a global search a single ICP lacks).
+pub fn icp_multistart(source: &[V3], target: &[V3], config: IcpConfig) -> Option<IcpFit> {
+    let (cs, ct) = (centroid(source), centroid(target));
+    let spread = |p: &[V3], c: V3| {
+        (p.iter().map(|&q| rot3::dot(rot3::sub(q, c), rot3::sub(q, c))).sum::<f64>()
+            / p.len().max(1) as f64)
+            .sqrt()
+    };
+    let scale = spread(target, ct) / spread(source, cs).max(1e-12);
+    cube_rotations()
+        .into_iter()
+        .filter_map(|rotation| {
+            let translation = rot3::sub(ct, rot3::scale(rot3::apply(&rotation, cs), scale));
+            icp(source, target, Similarity { scale, rotation, translation }, config)
+        })
+        .min_by(|a, b| a.rms.total_cmp(&b.rms))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -207,5 +305,66 @@ mod tests {
         assert_eq!(inliers.len(), 40);
         assert!(rotation_error_degrees(&robust.rotation, &truth.rotation) < 1e-6);
         assert!(umeyama(&a[..2], &b[..2]).is_none());
+    }
+
+    #[test]
+    fn cube_rotations_are_24_distinct_proper_rotations() {
+        let r = cube_rotations();
+        assert_eq!(r.len(), 24);
+        for (i, a) in r.iter().enumerate() {
+            let det = rot3::dot(
+                rot3::cross([a[0][0], a[1][0], a[2][0]], [a[0][1], a[1][1], a[2][1]]),
+                [a[0][2], a[1][2], a[2][2]],
+            );
+            assert!((det - 1.0).abs() < 1e-12);
+            assert!(r[..i].iter().all(|b| rot3::max_abs_diff(a, b) > 0.5));
+        }
+    }
+
+    #[test]
+    fn icp_aligns_without_correspondences_and_multistart_escapes_a_bad_start() {
+        let truth = Similarity {
+            scale: 0.8,
+            rotation: rot3::axis_angle_to_matrix([0.2, 2.6, -0.3]),
+            translation: [1.0, 0.5, -0.2],
+        };
+        // an asymmetric object: three boxes of different sizes, filled by a fixed LCG
+        let mut k = 7u64;
+        let mut u = || {
+            k = k.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (k >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let boxes = [
+            ([0.0, 0.0, 0.0], [1.0, 0.2, 0.6]),
+            ([0.0, 0.2, 0.0], [0.2, 0.9, 0.6]),
+            ([0.8, 0.2, 0.4], [1.0, 0.5, 0.6]),
+        ];
+        let full: Vec<V3> = (0..600)
+            .map(|i| {
+                let (lo, hi) = boxes[i % 3];
+                std::array::from_fn(|d| lo[d] + (hi[d] - lo[d]) * u())
+            })
+            .collect();
+        // the source is every other point, the target all of them, shuffled
+        let source: Vec<V3> = full.iter().step_by(2).copied().collect();
+        let mut target: Vec<V3> = full.iter().map(|&p| truth.apply(p)).collect();
+        target.reverse();
+        let config = IcpConfig { iterations: 100, tolerance: 1e-12 };
+        let identity = Similarity {
+            scale: 1.0,
+            rotation: rot3::axis_angle_to_matrix([0.0; 3]),
+            translation: [0.0; 3],
+        };
+        let single = icp(&source, &target, identity, config).unwrap();
+        assert!(rotation_error_degrees(&single.transform.rotation, &truth.rotation) > 10.0);
+        let fit = icp_multistart(&source, &target, config).unwrap();
+        assert!(fit.rms < 0.02, "rms {}", fit.rms);
+        assert!(rotation_error_degrees(&fit.transform.rotation, &truth.rotation) < 2.0);
+        assert!((fit.transform.scale - 0.8).abs() < 0.02, "scale {}", fit.transform.scale);
+        // from the truth, ICP stays there and keeps the scale
+        let near = icp(&source, &target, truth, config).unwrap();
+        assert!(rotation_error_degrees(&near.transform.rotation, &truth.rotation) < 0.5);
+        assert_eq!(near.transform.scale, 0.8);
+        assert!(icp(&source[..2], &target, identity, config).is_none());
     }
 }

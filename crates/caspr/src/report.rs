@@ -1,0 +1,291 @@
+//! `table31..35.md/json`: our CaSPR numbers with the thesis's beside them, and what data and
+//! model sizes gave ours.
+
+use std::path::Path;
+
+use motionkit_base::Result;
+use serde::Serialize;
+
+use crate::eval::{ArrowOfTime, CanonicalRow, PoseRow, PropagationRow, ReconstructionRow};
+
+/// Thesis Table 3.1: method, category, spatial error, time error.
+pub const THESIS_31: [(&str, &str, f64, Option<f64>); 8] = [
+    ("MeteorNet", "cars", 0.0633, Some(0.0001)),
+    ("PointNet++ No Time", "cars", 0.0530, None),
+    ("PointNet++ w/ Time", "cars", 0.0510, Some(0.0005)),
+    ("PointNet", "cars", 0.0250, Some(0.0012)),
+    ("TPointNet++ No Time", "cars", 0.0122, None),
+    ("TPointNet++", "cars", 0.0118, Some(0.0011)),
+    ("TPointNet++", "chairs", 0.0102, Some(0.0008)),
+    ("TPointNet++", "airplanes", 0.0064, Some(0.0009)),
+];
+
+/// Thesis Table 3.2 (x 1000): method, category, CD/EMD for 10 observed, 3 observed and 7
+/// unobserved frames. The thesis text lists the rows category by category, the methods in
+/// the order PointFlow, CaSPR-Atlas, CaSPR (the reading its discussion confirms: CaSPR's
+/// errors stay flat on unobserved frames, PointFlow's rise, Atlas's EMD is the highest).
+pub const THESIS_32: [(&str, &str, [f64; 6]); 9] = [
+    ("PointFlow-style", "cars", [0.454, 12.838, 0.455, 12.743, 0.525, 13.911]),
+    ("CaSPR-Atlas", "cars", [0.492, 19.528, 0.540, 22.099, 0.530, 19.635]),
+    ("CaSPR", "cars", [0.566, 10.103, 0.590, 11.464, 0.584, 11.259]),
+    ("PointFlow-style", "chairs", [0.799, 17.267, 0.796, 17.294, 0.950, 18.442]),
+    ("CaSPR-Atlas", "chairs", [0.706, 48.665, 0.723, 48.912, 0.749, 47.322]),
+    ("CaSPR", "chairs", [0.715, 13.009, 0.681, 13.310, 0.683, 13.564]),
+    ("PointFlow-style", "airplanes", [0.251, 9.500, 0.252, 9.534, 0.281, 9.814]),
+    ("CaSPR-Atlas", "airplanes", [0.237, 18.827, 0.255, 18.525, 0.269, 17.933]),
+    ("CaSPR", "airplanes", [0.231, 6.026, 0.215, 6.144, 0.216, 6.175]),
+];
+
+/// Thesis Table 3.3: method, category, translation, rotation (degrees), point errors.
+pub const THESIS_33: [(&str, &str, [f64; 3]); 6] = [
+    ("RPM-Net", "cars", [0.0049, 1.1135, 0.0066]),
+    ("CaSPR", "cars", [0.0077, 1.3639, 0.0096]),
+    ("RPM-Net", "chairs", [0.0026, 0.4601, 0.0036]),
+    ("CaSPR", "chairs", [0.0075, 1.5035, 0.0091]),
+    ("RPM-Net", "airplanes", [0.0040, 0.5931, 0.0048]),
+    ("CaSPR", "airplanes", [0.0051, 0.9456, 0.0057]),
+];
+
+/// Thesis Table 3.5: task, category, total and known accuracy.
+pub const THESIS_35: [(&str, &str, f64, f64); 4] = [
+    ("Temporal propagation", "chairs", 0.9419, 0.9804),
+    ("Temporal propagation", "airplanes", 0.9580, 0.9676),
+    ("Instance propagation", "chairs", 0.6553, 0.8425),
+    ("Instance propagation", "airplanes", 0.7744, 0.8006),
+];
+
+/// The thesis's arrow-of-time numbers (one car, camera always counter-clockwise): CD and EMD
+/// forward, then reversed.
+pub const THESIS_ARROW: [f64; 4] = [0.298, 7.114, 1.225, 88.938];
+
+fn same(a: &str, b: &str) -> bool {
+    a.eq_ignore_ascii_case(b)
+}
+
+fn num(v: f64, digits: usize) -> String {
+    if v.is_nan() { "-".to_string() } else { format!("{v:.digits$}") }
+}
+
+fn opt(v: Option<f64>, digits: usize) -> String {
+    v.map_or("—".to_string(), |x| num(x, digits))
+}
+
+fn steps(s: Option<usize>) -> String {
+    s.map_or("-".to_string(), |s| s.to_string())
+}
+
+pub fn table31_md(rows: &[CanonicalRow], note: &str) -> String {
+    let mut s = String::from("# Table 3.1: canonicalization\n\n");
+    s.push_str(&format!("{note}\n\nMedians over all test frames. Ours, then the thesis's (\"—\": not regressed; \"n/a\": not in the thesis).\n\n"));
+    s.push_str("| Method | Category | Spatial err | Time err | Thesis spatial | Thesis time | Steps | Frames |\n|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let t = THESIS_31.iter().find(|t| same(t.0, &r.method) && same(t.1, &r.category));
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            r.method,
+            r.category,
+            num(r.spatial_err, 4),
+            opt(r.time_err, 4),
+            t.map_or("n/a".to_string(), |t| num(t.2, 4)),
+            t.map_or("n/a".to_string(), |t| opt(t.3, 4)),
+            steps(r.steps),
+            r.frames
+        ));
+    }
+    s.push_str("\nThe thesis's ablations are on cars; its chairs row is TPointNet++ only. MeteorNet is not reimplemented.\n");
+    s
+}
+
+pub fn table32_md(rows: &[ReconstructionRow], note: &str) -> String {
+    let mut s = String::from("# Table 3.2: partial surface sequence reconstruction\n\n");
+    s.push_str(&format!("{note}\n\nChamfer (eq. 3.3) and EMD (auction, eq. 3.4) x 1000, medians over test frames. *10 obs*: all frames given and reconstructed; *3 obs* / *7 unobs*: frames 0, 5, 9 given, all 10 reconstructed. Thesis numbers in brackets.\n\n"));
+    s.push_str("| Method | Category | CD 10 obs | EMD 10 obs | CD 3 obs | EMD 3 obs | CD 7 unobs | EMD 7 unobs | Steps |\n|---|---|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let t = THESIS_32.iter().find(|t| same(t.0, &r.method) && same(t.1, &r.category));
+        let ours = [r.cd_10obs, r.emd_10obs, r.cd_3obs, r.emd_3obs, r.cd_7unobs, r.emd_7unobs];
+        let cells: Vec<String> = ours
+            .iter()
+            .enumerate()
+            .map(|(k, v)| match t {
+                Some(t) => format!("{} ({})", num(*v, 3), num(t.2[k], 3)),
+                None => num(*v, 3),
+            })
+            .collect();
+        s.push_str(&format!(
+            "| {} | {} | {} | {} |\n",
+            r.method,
+            r.category,
+            cells.join(" | "),
+            steps(r.steps)
+        ));
+    }
+    s.push_str("\nThe PointFlow-style baseline gets the *true canonical* points of the observed frames (an easier problem, as in the thesis); CaSPR and CaSPR-Atlas get the raw points in the sensor frame.\n");
+    s
+}
+
+pub fn table33_md(rows: &[PoseRow], note: &str) -> String {
+    let mut s = String::from("# Table 3.3: rigid pose from T-NOCS\n\n");
+    s.push_str(&format!("{note}\n\nMedians over test frames: translation (distance of the NOCS centre), rotation (degrees) and point error (per-frame median distance of the true canonical points placed by the estimated and the true pose). Thesis numbers in brackets; RPM-Net is not available, so our baseline is multi-start ICP with scale on the true canonical points (no correspondences).\n\n"));
+    s.push_str("| Method | Category | Trans err | Rot err (deg) | Point err | Frames | No fit |\n|---|---|---|---|---|---|---|\n");
+    for r in rows {
+        let key = if r.method.starts_with("CaSPR") { "CaSPR" } else { "RPM-Net" };
+        let t = THESIS_33.iter().find(|t| same(t.0, key) && same(t.1, &r.category));
+        let cell = |v: f64, k: usize, d: usize| match t {
+            Some(t) => format!(
+                "{} ({}{})",
+                num(v, d),
+                if key == "RPM-Net" { "RPM-Net " } else { "" },
+                num(t.2[k], d)
+            ),
+            None => num(v, d),
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} | {} |\n",
+            r.method,
+            r.category,
+            cell(r.trans_err, 0, 4),
+            cell(r.rot_err_degrees, 1, 2),
+            cell(r.point_err, 2, 4),
+            r.frames,
+            r.failed
+        ));
+    }
+    s
+}
+
+pub fn table35_md(rows: &[PropagationRow], note: &str) -> String {
+    let mut s = String::from("# Table 3.5: label propagation through canonicalization\n\n");
+    s.push_str(&format!("{note}\n\nThe true part labels of each sequence's first frame are carried to its later frames by the nearest first-frame point in predicted T-NOCS (unknown beyond 0.05). Medians over the later frames; thesis numbers in brackets.\n\n"));
+    s.push_str("| Task | Category | Total acc | Known acc | Frames |\n|---|---|---|---|---|\n");
+    for r in rows {
+        let t = THESIS_35.iter().find(|t| same(t.0, &r.task) && same(t.1, &r.category));
+        let cell = |v: f64, tv: Option<f64>| match tv {
+            Some(x) => format!("{} ({})", num(v, 4), num(x, 4)),
+            None => num(v, 4),
+        };
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} |\n",
+            r.task,
+            r.category,
+            cell(r.total_acc, t.map(|t| t.2)),
+            cell(r.known_acc, t.map(|t| t.3)),
+            r.frames
+        ));
+    }
+    s.push_str("\nInstance propagation needs part labels that mean the same across objects (ShapeNet's semantic parts). The open chairs carry their modellers' own groups (\"Zitting_Plane.082\", \"Legs_Cube\"), which name different things in every file, so that row is not measured.\n");
+    s
+}
+
+pub fn arrow_md(a: &ArrowOfTime, note: &str) -> String {
+    let t = THESIS_ARROW;
+    format!(
+        "# Arrow of time\n\n{note}\n\nCaSPR reconstructing the {} test sequences played forward and backward (frames in reverse order at the same timestamps), all frames observed; medians x 1000.\n\n| | CD | EMD | Thesis CD | Thesis EMD |\n|---|---|---|---|---|\n| Forward | {} | {} | {} | {} |\n| Reversed | {} | {} | {} | {} |\n\nThe thesis trained on one car with the camera always turning counter-clockwise, so a reversed sequence is a motion it never saw. Our renderer turns the camera either way at random, so reversed sequences are as likely as forward ones and a model trained on them should show no arrow of time; this row checks that the latent ODE does not depend on the order beyond what the data taught it.\n",
+        a.sequences,
+        num(a.cd_forward, 3),
+        num(a.emd_forward, 3),
+        t[0],
+        t[1],
+        num(a.cd_reversed, 3),
+        num(a.emd_reversed, 3),
+        t[2],
+        t[3]
+    )
+}
+
+/// Write `name.md` and `name.json` (the rows) into `out`, each atomically.
+pub fn write_table<T: Serialize + ?Sized>(
+    out: &Path,
+    name: &str,
+    markdown: &str,
+    rows: &T,
+) -> Result<()> {
+    motionkit_base::fs::write_atomic(&out.join(format!("{name}.md")), markdown.as_bytes())?;
+    let json = serde_json::to_string_pretty(rows).expect("rows serialize");
+    motionkit_base::fs::write_atomic(&out.join(format!("{name}.json")), json.as_bytes())
+}
+
+/// What `caspr eval` evaluates.
+#[derive(Clone, Debug)]
+pub struct ReportPlan {
+    pub config: crate::eval::EvalConfig,
+    pub out: std::path::PathBuf,
+    /// Canonicalizers for Table 3.1 (TPointNet++ and ablation checkpoints); the first also
+    /// gives Tables 3.3 and 3.5.
+    pub canonicalizers: Vec<std::path::PathBuf>,
+    /// Reconstruction models for Table 3.2: kind (`caspr`, `atlas`, `pointflow`) and
+    /// checkpoint; a `caspr` one also gives the arrow of time.
+    pub reconstructors: Vec<(String, std::path::PathBuf)>,
+}
+
+/// Which tables were written.
+#[derive(Clone, Debug, Serialize)]
+pub struct ReportSummary {
+    pub tables: Vec<String>,
+    pub sequences: usize,
+    pub frames: usize,
+}
+
+/// The data note every table carries.
+fn data_note(plan: &ReportPlan, test: &crate::eval::TestSet) -> String {
+    let objects: std::collections::BTreeSet<&str> =
+        test.sequences.iter().map(|s| s.object_id.as_str()).collect();
+    format!(
+        "Data: motionkit's rendered {} (`{}`, {} split: {} sequences of {} objects, {} frames, {} points per frame; depth renders of open meshes, not the thesis's ShapeNet). Models: the checkpoints named in each row's JSON, trained on CPU for the steps shown (the thesis: ~5 GPU-days at the paper size).",
+        test.category,
+        plan.config.data.display(),
+        plan.config.split.dir(),
+        test.sequences.len(),
+        objects.len(),
+        test.frames(),
+        plan.config.points,
+    )
+}
+
+/// Evaluate and write every table the plan has models for; `log` hears progress.
+pub fn write_report(
+    plan: &ReportPlan,
+    device: &motionkit_core::backend::Device,
+    log: &mut dyn FnMut(&str),
+) -> Result<ReportSummary> {
+    use crate::eval;
+    std::fs::create_dir_all(&plan.out)
+        .map_err(|e| motionkit_base::Error::io(&plan.out, "create", e))?;
+    let test = eval::TestSet::load(&plan.config)?;
+    let note = data_note(plan, &test);
+    let mut tables = Vec::new();
+    if !plan.canonicalizers.is_empty() {
+        let mut rows = Vec::new();
+        for dir in &plan.canonicalizers {
+            log(&format!("table 3.1: canonicalizing with {}", dir.display()));
+            rows.push(eval::canonicalization(dir, &test, &plan.config, device)?);
+        }
+        write_table(&plan.out, "table31", &table31_md(&rows, &note), &rows)?;
+        tables.push("table31".to_string());
+        let (model, _) = crate::canonicalize::load(&plan.canonicalizers[0], device)?;
+        log("table 3.3: pose from T-NOCS and ICP");
+        let rows = eval::pose(&model, &test, &plan.config);
+        write_table(&plan.out, "table33", &table33_md(&rows, &note), &rows)?;
+        log("table 3.5: label propagation");
+        let rows = vec![eval::temporal_propagation(&model, &test, &plan.config)];
+        write_table(&plan.out, "table35", &table35_md(&rows, &note), &rows)?;
+        tables.extend(["table33".to_string(), "table35".to_string()]);
+    }
+    if !plan.reconstructors.is_empty() {
+        let mut rows = Vec::new();
+        for (kind, dir) in &plan.reconstructors {
+            log(&format!("table 3.2: reconstructing with {kind} from {}", dir.display()));
+            let model = eval::load_reconstructor(kind, dir, device)?;
+            rows.push(eval::reconstruction(&model, dir, &test, &plan.config)?);
+            if let eval::Reconstructor::Caspr(m) = &model {
+                log("arrow of time");
+                let a = eval::arrow_of_time(m, &test, &plan.config)?;
+                write_table(&plan.out, "arrow_of_time", &arrow_md(&a, &note), &a)?;
+                tables.push("arrow_of_time".to_string());
+            }
+        }
+        write_table(&plan.out, "table32", &table32_md(&rows, &note), &rows)?;
+        tables.push("table32".to_string());
+    }
+    tables.sort();
+    Ok(ReportSummary { tables, sequences: test.sequences.len(), frames: test.frames() })
+}
