@@ -43,6 +43,8 @@ pub fn median(mut v: Vec<f64>) -> f64 {
 /// The evaluated sequences and the dataset's category.
 pub struct TestSet {
     pub category: String,
+    /// A deforming set (Table 3.4): full clouds, corresponding by index.
+    pub deforming: bool,
     pub sequences: Vec<ObjectSequence>,
 }
 
@@ -66,7 +68,11 @@ impl TestSet {
                 ),
             ));
         }
-        Ok(TestSet { category: index.category.name().to_string(), sequences })
+        Ok(TestSet {
+            category: index.category.name().to_string(),
+            deforming: index.deform.is_some(),
+            sequences,
+        })
     }
 
     pub fn frames(&self) -> usize {
@@ -387,5 +393,81 @@ pub fn arrow_of_time(
         cd_reversed: median(cdr),
         emd_reversed: median(emdr),
         sequences: test.sequences.len(),
+    })
+}
+
+/// Table 3.4 (deforming sequences): reconstruction of the observed frames and temporal
+/// correspondences. Correspondences, as the thesis: sample at the first frame's time, find
+/// each sample's closest true point, flow the *same* base samples to the last frame's time
+/// and measure the distance to those true points there; medians over sequences.
+#[derive(Clone, Debug, Serialize)]
+pub struct DeformRow {
+    pub method: String,
+    pub category: String,
+    pub cd: f64,
+    pub emd: f64,
+    pub dist_t1: f64,
+    pub dist_t10: f64,
+    pub sequences: usize,
+    pub checkpoint: String,
+    pub steps: Option<usize>,
+}
+
+pub fn deforming(
+    model: &crate::model::Caspr,
+    checkpoint: &Path,
+    test: &TestSet,
+    config: &EvalConfig,
+) -> Result<DeformRow> {
+    use motionkit_geometry::kdtree::KdTree;
+    let (mut cd, mut emd, mut d1, mut d10) = (vec![], vec![], vec![], vec![]);
+    let n = config.points;
+    for (k, seq) in test.sequences.iter().enumerate() {
+        let seed = config.seed.wrapping_add(k as u64);
+        let truth: Vec<Vec<[f32; 3]>> =
+            (0..seq.frames).map(|f| (0..n).map(|i| seq.nocs_of(f, i)).collect()).collect();
+        let raw: Vec<Vec<[f32; 3]>> =
+            (0..seq.frames).map(|f| (0..n).map(|i| seq.point(f, i)).collect()).collect();
+        let rec =
+            reconstruct::reconstruct(model, &raw, &seq.world_time, &seq.canonical_time, n, seed)?;
+        for e in reconstruct::score(&rec, &truth) {
+            cd.push(e.chamfer_x1000);
+            emd.push(e.emd_x1000);
+        }
+        let last = seq.frames - 1;
+        let ends = [seq.canonical_time[0], seq.canonical_time[last]];
+        let traced = reconstruct::reconstruct_with(
+            model,
+            &raw,
+            &seq.world_time,
+            &ends,
+            n,
+            seed,
+            reconstruct::Base::Shared,
+        )?;
+        let first: Vec<[f64; 3]> = truth[0].iter().map(|p| p.map(f64::from)).collect();
+        let tree = KdTree::new(&first);
+        let dist = |a: [f32; 3], b: [f32; 3]| {
+            ((0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f32>() as f64).sqrt()
+        };
+        let (mut s1, mut s10) = (0.0, 0.0);
+        for (p1, p10) in traced.points[0].iter().zip(&traced.points[1]) {
+            let (j, _) = tree.nearest(p1.map(f64::from)).expect("a non-empty frame");
+            s1 += dist(*p1, truth[0][j]);
+            s10 += dist(*p10, truth[last][j]);
+        }
+        d1.push(s1 / n as f64);
+        d10.push(s10 / n as f64);
+    }
+    Ok(DeformRow {
+        method: "CaSPR".to_string(),
+        category: test.category.clone(),
+        cd: median(cd),
+        emd: median(emd),
+        dist_t1: median(d1),
+        dist_t10: median(d10),
+        sequences: test.sequences.len(),
+        checkpoint: checkpoint.display().to_string(),
+        steps: trained_steps(checkpoint),
     })
 }

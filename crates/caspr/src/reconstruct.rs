@@ -29,8 +29,18 @@ pub struct Reconstruction {
     pub points: Vec<Vec<[f32; 3]>>,
 }
 
+/// Which base samples the CNF flows at each requested time.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Base {
+    /// Fresh samples per time index (from the seed and the index).
+    PerTime,
+    /// The same samples at every time: sample `i` of every frame is the same Gaussian point,
+    /// so it traces one surface point through time (correspondences, Table 3.4).
+    Shared,
+}
+
 /// Reconstruct `count` points at each canonical time from observed points `[T][N]` at model
-/// times `[T]` (world seconds mapped to 0..5).
+/// times `[T]` (world seconds mapped to 0..5), with fresh base samples per time.
 pub fn reconstruct(
     model: &Caspr,
     observed: &[Vec<[f32; 3]>],
@@ -38,6 +48,19 @@ pub fn reconstruct(
     times: &[f64],
     count: usize,
     seed: u64,
+) -> Result<Reconstruction> {
+    reconstruct_with(model, observed, model_times, times, count, seed, Base::PerTime)
+}
+
+/// [`reconstruct`] with the choice of base samples.
+pub fn reconstruct_with(
+    model: &Caspr,
+    observed: &[Vec<[f32; 3]>],
+    model_times: &[f64],
+    times: &[f64],
+    count: usize,
+    seed: u64,
+    base: Base,
 ) -> Result<Reconstruction> {
     if times.is_empty() || count == 0 {
         return Err(Error::invalid("reconstruct", "ask for at least one time and one point"));
@@ -47,8 +70,11 @@ pub fn reconstruct(
     let encoded = model.encode(&input);
     let codes = model.codes(&encoded, &[times.to_vec()])?;
     let k = times.len();
-    let base = per_time_draws(seed, k, count * 3, Draw::Normal);
-    let sampled = to_vec(model.reconstruct(codes, tensor(base, [k, count, 3], &device))?);
+    let z = match base {
+        Base::PerTime => per_time_draws(seed, k, count * 3, Draw::Normal),
+        Base::Shared => per_time_draws(seed, 1, count * 3, Draw::Normal).repeat(k),
+    };
+    let sampled = to_vec(model.reconstruct(codes, tensor(z, [k, count, 3], &device))?);
     let points = sampled
         .chunks_exact(count * 3)
         .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())

@@ -46,6 +46,11 @@ pub const THESIS_33: [(&str, &str, [f64; 3]); 6] = [
     ("CaSPR", "airplanes", [0.0051, 0.9456, 0.0057]),
 ];
 
+/// Thesis Table 3.4 (Warping Cars): method, CD, EMD (x 1000), correspondence distances at
+/// the first and last steps.
+pub const THESIS_34: [(&str, [f64; 4]); 2] =
+    [("OFlow", [1.512, 20.401, 0.011, 0.031]), ("CaSPR", [0.955, 11.530, 0.013, 0.035])];
+
 /// Thesis Table 3.5: task, category, total and known accuracy.
 pub const THESIS_35: [(&str, &str, f64, f64); 4] = [
     ("Temporal propagation", "chairs", 0.9419, 0.9804),
@@ -153,6 +158,31 @@ pub fn table33_md(rows: &[PoseRow], note: &str) -> String {
     s
 }
 
+pub fn table34_md(rows: &[crate::eval::DeformRow], note: &str) -> String {
+    let mut s = String::from("# Table 3.4: deforming sequences\n\n");
+    s.push_str(&format!("{note}\n\nReconstruction of all observed steps (Chamfer and EMD x 1000) and temporal correspondences (mean distance of samples flowed from the same base points to the true points they started on, at the first and last step), medians over sequences. Our deforming set bends each mesh with a smooth random field (Warping Cars style, `caspr data render --deform`), not ShapeNet cars. Thesis numbers in brackets; Occupancy Flow is not reimplemented (thesis: OFlow CD 1.512, EMD 20.401, 0.011, 0.031).\n\n"));
+    s.push_str("| Method | Category | CD | EMD | Dist t1 | Dist t10 | Sequences | Steps |\n|---|---|---|---|---|---|---|---|\n");
+    let t = THESIS_34[1].1;
+    for r in rows {
+        s.push_str(&format!(
+            "| {} | {} | {} ({}) | {} ({}) | {} ({}) | {} ({}) | {} | {} |\n",
+            r.method,
+            r.category,
+            num(r.cd, 3),
+            t[0],
+            num(r.emd, 3),
+            t[1],
+            num(r.dist_t1, 4),
+            t[2],
+            num(r.dist_t10, 4),
+            t[3],
+            r.sequences,
+            steps(r.steps)
+        ));
+    }
+    s
+}
+
 pub fn table35_md(rows: &[PropagationRow], note: &str) -> String {
     let mut s = String::from("# Table 3.5: label propagation through canonicalization\n\n");
     s.push_str(&format!("{note}\n\nThe true part labels of each sequence's first frame are carried to its later frames by the nearest first-frame point in predicted T-NOCS (unknown beyond 0.05). Medians over the later frames; thesis numbers in brackets.\n\n"));
@@ -230,7 +260,7 @@ fn data_note(plan: &ReportPlan, test: &crate::eval::TestSet) -> String {
     let objects: std::collections::BTreeSet<&str> =
         test.sequences.iter().map(|s| s.object_id.as_str()).collect();
     format!(
-        "Data: motionkit's rendered {} (`{}`, {} split: {} sequences of {} objects, {} frames, {} points per frame; depth renders of open meshes, not the thesis's ShapeNet). Models: the checkpoints named in each row's JSON, trained on CPU for the steps shown (the thesis: ~5 GPU-days at the paper size).",
+        "Data: motionkit's rendered {} (`{}`, {} split: {} sequences of {} objects, {} frames, {} points per frame; {}, not the thesis's ShapeNet). Models: the checkpoints named in each row's JSON, trained on CPU for the steps shown (the thesis: ~5 GPU-days at the paper size).",
         test.category,
         plan.config.data.display(),
         plan.config.split.dir(),
@@ -238,6 +268,11 @@ fn data_note(plan: &ReportPlan, test: &crate::eval::TestSet) -> String {
         objects.len(),
         test.frames(),
         plan.config.points,
+        if test.deforming {
+            "full point clouds of open meshes bent by smooth random fields"
+        } else {
+            "depth renders of open meshes"
+        },
     )
 }
 
@@ -253,6 +288,22 @@ pub fn write_report(
     let test = eval::TestSet::load(&plan.config)?;
     let note = data_note(plan, &test);
     let mut tables = Vec::new();
+    if test.deforming {
+        // full clouds without canonical labels: only Table 3.4 applies
+        let mut rows = Vec::new();
+        for (kind, dir) in plan.reconstructors.iter().filter(|(k, _)| k == "caspr") {
+            log(&format!("table 3.4: deforming sequences with {kind} from {}", dir.display()));
+            let (model, _) = crate::reconstruct::load(dir, device)?;
+            rows.push(eval::deforming(&model, dir, &test, &plan.config)?);
+        }
+        write_table(&plan.out, "table34", &table34_md(&rows, &note), &rows)?;
+        tables.push("table34".to_string());
+        return Ok(ReportSummary {
+            tables,
+            sequences: test.sequences.len(),
+            frames: test.frames(),
+        });
+    }
     if !plan.canonicalizers.is_empty() {
         let mut rows = Vec::new();
         for dir in &plan.canonicalizers {

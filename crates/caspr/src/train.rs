@@ -276,6 +276,11 @@ pub fn train_caspr(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<TrainReport<CasprTrainOptions>> {
+    let mut config = config;
+    if motionkit_data::objects::DatasetIndex::read(data)?.deform.is_some() {
+        // a deforming set has no canonical labels: the points are the shape (Table 3.4)
+        config.regress_tnocs = false;
+    }
     let (run, config, data) = open_run::<CasprConfig>(data, config, options, out, resume, device)?;
     let seed = run.options().run.seed;
     let model = with_seed(&data.autodiff, seed, || config.init(&data.autodiff));

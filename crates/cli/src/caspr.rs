@@ -300,6 +300,14 @@ pub struct RenderArgs {
     /// Replace a dataset already in --out.
     #[arg(long)]
     overwrite: bool,
+    /// A deforming set (Table 3.4, in the manner of Warping Cars) instead of depth renders:
+    /// full point clouds of each mesh bent over time by a smooth random field, point i of
+    /// every frame the same surface point.
+    #[arg(long, conflicts_with = "world_frame")]
+    deform: bool,
+    /// With --deform: the peak displacement of each of the field's bumps (NOCS units).
+    #[arg(long, default_value_t = 0.1, requires = "deform")]
+    deform_amplitude: f64,
 }
 
 pub fn run(cmd: CasprCmd, ctx: &Ctx) -> anyhow::Result<()> {
@@ -350,6 +358,12 @@ fn run_render(a: RenderArgs, ctx: &Ctx) -> anyhow::Result<()> {
     config.render.points_per_frame = a.points;
     if a.world_frame {
         config.render.frame = PointFrame::World;
+    }
+    if a.deform {
+        config.deform = Some(motionkit_data::objects::deform::DeformConfig {
+            amplitude: a.deform_amplitude,
+            ..Default::default()
+        });
     }
     let objects = source.list()?.len().min(a.max_objects.unwrap_or(usize::MAX));
     let bar = Mutex::new(ctx.progress());

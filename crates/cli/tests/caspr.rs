@@ -363,6 +363,51 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         &["--points 100000", "points per frame"],
     );
 
+    // a deforming set: render, train (no T-NOCS labels), Table 3.4
+    let deforming = root.join("deforming");
+    let dd = deforming.to_str().unwrap();
+    ok(&[
+        "caspr",
+        "data",
+        "render",
+        "--deform",
+        "--meshes",
+        meshes.to_str().unwrap(),
+        "--out",
+        dd,
+        "--sequences",
+        "2",
+        "--frames",
+        "4",
+        "--points",
+        "128",
+    ]);
+    let index = std::fs::read_to_string(deforming.join("dataset.json")).unwrap();
+    assert!(index.contains("\"deform\"") && index.contains("\"amplitude\""), "{index}");
+    let dm = root.join("caspr-deforming");
+    let mut args = vec!["caspr", "train", "--out", dm.to_str().unwrap()];
+    args.extend(common.iter().map(|a| if *a == d { dd } else { a }));
+    ok(&args);
+    let config = std::fs::read_to_string(dm.join("config.toml")).unwrap();
+    assert!(config.contains("regress_tnocs = false"), "{config}");
+    let t34 = root.join("tables34");
+    let out = ok(&[
+        "caspr",
+        "eval",
+        "--data",
+        dd,
+        "--caspr",
+        dm.to_str().unwrap(),
+        "--points",
+        "64",
+        "--out",
+        t34.to_str().unwrap(),
+    ]);
+    assert!(out.contains("1 tables (table34)"), "{out}");
+    let rows: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(t34.join("table34.json")).unwrap()).unwrap();
+    assert!(rows[0]["dist_t10"].as_f64().unwrap() > 0.0 && rows[0]["cd"].as_f64().unwrap() > 0.0);
+
     // bad input
     std::fs::write(frames.join("timestamps.txt"), "0.0\n1.0\n1.0\n").unwrap();
     fails(

@@ -7,6 +7,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::catalog::MeshSource;
+use super::deform::{DeformConfig, deform_sequence};
 use super::nocs::{nocs_transform, to_nocs};
 use super::render::{RenderConfig, render_sequence};
 use super::sequence::{
@@ -24,6 +25,9 @@ pub struct DatasetConfig {
     pub val_fraction: f64,
     pub test_fraction: f64,
     pub seed: u64,
+    /// Deforming full point clouds instead of rigid depth renders (the render config gives
+    /// frames, points and duration).
+    pub deform: Option<DeformConfig>,
 }
 
 impl Default for DatasetConfig {
@@ -35,6 +39,7 @@ impl Default for DatasetConfig {
             val_fraction: 0.1,
             test_fraction: 0.1,
             seed: 0,
+            deform: None,
         }
     }
 }
@@ -101,7 +106,10 @@ pub fn render_dataset(
             std::fs::create_dir_all(&dir).map_err(|e| Error::io(&dir, "create", e))?;
             for k in 0..config.sequences_per_object {
                 let mut rng = Rng::for_item(config.seed, &format!("{}/{k}", entry.id));
-                let seq = render_sequence(&mesh, &config.render, &entry.id, k, &mut rng)?;
+                let seq = match &config.deform {
+                    Some(d) => deform_sequence(&mesh, &config.render, d, &entry.id, k, &mut rng)?,
+                    None => render_sequence(&mesh, &config.render, &entry.id, k, &mut rng)?,
+                };
                 seq.write(&dir.join(ObjectSequence::file_name(k)))?;
             }
             on_object(&entry.id);
@@ -129,6 +137,7 @@ pub fn render_dataset(
         render: config.render.clone(),
         seed: config.seed,
         objects,
+        deform: config.deform.clone(),
     };
     index.write(out)?;
     Ok(index)

@@ -6,6 +6,8 @@
 //! - [`nocs`]: the rule that puts each mesh into NOCS (normalized object coordinate space).
 //! - [`render`]: random smooth camera trajectories, depth rendering and back-projection to
 //!   partial point clouds with per-point T-NOCS and part labels.
+//! - [`deform`]: deforming sequences (Warping Cars style): full point clouds of a mesh bent
+//!   over time by a smooth random field, corresponding by index.
 //! - [`dataset`]: a whole dataset directory, split by object instance.
 //! - [`frames`]: a user's own sequence, one point cloud file per frame, with timestamps.
 //! - [`sequence`]: one rendered sequence as a record and an NPZ file, and the dataset
@@ -13,6 +15,7 @@
 
 pub mod catalog;
 pub mod dataset;
+pub mod deform;
 pub mod frames;
 pub mod nocs;
 pub mod render;

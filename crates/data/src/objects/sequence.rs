@@ -219,6 +219,9 @@ pub struct DatasetIndex {
     pub render: RenderConfig,
     pub seed: u64,
     pub objects: Vec<DatasetObject>,
+    /// Set for deforming sets: full point clouds, corresponding by index, no sensor.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub deform: Option<super::deform::DeformConfig>,
 }
 
 /// The current `dataset.json` format tag.
