@@ -18,6 +18,8 @@ use crate::tpointnet::SequenceBatch;
 /// One timed row.
 #[derive(Clone, Debug, Serialize)]
 pub struct BenchRow {
+    /// Short name shared with the PyTorch twin (bench/pytorch/caspr_cnf.py).
+    pub key: &'static str,
     pub name: String,
     pub median_ms: f64,
 }
@@ -61,6 +63,7 @@ pub fn run(
     let mut rows = Vec::new();
     let big = cloud(4096, &mut rng);
     rows.push(BenchRow {
+        key: "caspr_fps_ball_query",
         name: "FPS 4096 -> 1024 + ball query (r 0.1, 32)".into(),
         median_ms: time(reps, || {
             let centres: Vec<[f32; 3]> =
@@ -81,6 +84,7 @@ pub fn run(
         time: (0..frames).map(|f| 5.0 * f as f32 / (frames - 1).max(1) as f32).collect(),
     };
     rows.push(BenchRow {
+        key: "caspr_tpointnet_fwd_bwd",
         name: format!("TPointNet++ ({preset}) forward + backward, {frames} x {points} points"),
         median_ms: time(reps, || {
             let out = model.tpointnet.forward(&input);
@@ -95,6 +99,7 @@ pub fn run(
     let targets: Vec<f32> =
         (0..frames * points * 3).map(|_| rng.uniform(-0.4, 0.4) as f32).collect();
     rows.push(BenchRow {
+        key: "caspr_cnf_ll_exact_fwd_bwd",
         name: format!("CNF ({preset}) log-likelihood, exact trace, forward + backward, {frames} x {points} points"),
         median_ms: time(reps, || {
             let ll = model.cnf.log_likelihood(tensor(targets.clone(), [frames, points, 3], &ad), tensor(codes.clone(), [frames, code_width], &ad), None)?;
@@ -108,6 +113,7 @@ pub fn run(
     let base: Vec<f32> = (0..2048 * 3).map(|_| rng.normal() as f32).collect();
     let code: Vec<f32> = codes[..code_width].to_vec();
     rows.push(BenchRow {
+        key: "caspr_cnf_sample_2048",
         name: format!("CNF ({preset}) sampling 2048 points"),
         median_ms: time(reps, || {
             let x = plain.reconstruct(

@@ -147,7 +147,7 @@ impl Reconstructor {
 
     /// Reconstruct the frames `observed` of `seq` (their first `points` points) at every
     /// frame's canonical time.
-    fn reconstruct(
+    pub fn reconstruct(
         &self,
         seq: &ObjectSequence,
         observed: &[usize],

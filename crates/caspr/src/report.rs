@@ -234,6 +234,19 @@ pub fn write_table<T: Serialize + ?Sized>(
     motionkit_base::fs::write_atomic(&out.join(format!("{name}.json")), json.as_bytes())
 }
 
+/// Rows of any table, written as JSON beside their markdown.
+mod erased {
+    pub trait Json {
+        fn write(&self, out: &std::path::Path, name: &str, md: &str) -> motionkit_base::Result<()>;
+    }
+
+    impl<T: serde::Serialize + ?Sized> Json for T {
+        fn write(&self, out: &std::path::Path, name: &str, md: &str) -> motionkit_base::Result<()> {
+            super::write_table(out, name, md, self)
+        }
+    }
+}
+
 /// What `caspr eval` evaluates.
 #[derive(Clone, Debug)]
 pub struct ReportPlan {
@@ -276,6 +289,89 @@ fn data_note(plan: &ReportPlan, test: &crate::eval::TestSet) -> String {
     )
 }
 
+/// A row of canonical-frame pictures of one sequence's frames.
+fn canonical_row(
+    title: String,
+    frames: &[Vec<[f32; 3]>],
+) -> (String, Vec<motionkit_viz::canvas::Canvas>) {
+    use crate::render::{Frame, nocs_color, render_points};
+    let cells = frames
+        .iter()
+        .map(|p| {
+            let colors: Vec<_> = p.iter().map(|&q| nocs_color(q)).collect();
+            render_points(p, &colors, Frame::Canonical, 35.0, Some([0.0; 3]), 120)
+        })
+        .collect();
+    (title, cells)
+}
+
+/// `canonical.png`: the first test sequence as the sensor saw it, its predicted and its true
+/// T-NOCS (colour = true canonical coordinate, so a right prediction keeps colours in place).
+fn canonical_picture(
+    model: &crate::tpointnet::TPointNet,
+    seq: &motionkit_data::objects::ObjectSequence,
+    points: usize,
+    out: &Path,
+) -> Result<()> {
+    use crate::render::{Frame, centre_of, nocs_color, render_points, tile};
+    let (c, _, truth) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    let centre = centre_of(&c.points.iter().flatten().copied().collect::<Vec<_>>(), Frame::Sensor);
+    let sensor = c
+        .points
+        .iter()
+        .zip(&truth)
+        .map(|(p, t)| {
+            let colors: Vec<_> = t.iter().map(|&q| nocs_color(q)).collect();
+            render_points(p, &colors, Frame::Sensor, 0.0, Some(centre), 120)
+        })
+        .collect();
+    let predicted: Vec<Vec<[f32; 3]>> =
+        c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect()).collect();
+    let mut rows = vec![("input frames (sensor), coloured by true NOCS".to_string(), sensor)];
+    let (_, mut pred_cells) = canonical_row(String::new(), &predicted);
+    // colour the predictions by the truth too
+    for (cell, (p, t)) in pred_cells.iter_mut().zip(predicted.iter().zip(&truth)) {
+        let colors: Vec<_> = t.iter().map(|&q| nocs_color(q)).collect();
+        *cell = render_points(p, &colors, Frame::Canonical, 35.0, Some([0.0; 3]), 120);
+    }
+    rows.push(("predicted T-NOCS".to_string(), pred_cells));
+    rows.push(canonical_row("true NOCS".to_string(), &truth));
+    tile(&rows).save_png(&out.join("canonical.png"))
+}
+
+/// `reconstruction.png`: the first test sequence's true canonical frames, then each model's
+/// reconstruction of all 10 frames from the sparse frames (0, 5, 9).
+fn reconstruction_picture(
+    models: &[crate::eval::Reconstructor],
+    seq: &motionkit_data::objects::ObjectSequence,
+    points: usize,
+    seed: u64,
+    out: &Path,
+) -> Result<()> {
+    let truth: Vec<Vec<[f32; 3]>> =
+        (0..seq.frames).map(|f| (0..points).map(|i| seq.nocs_of(f, i)).collect()).collect();
+    let mut rows = vec![canonical_row("true canonical frames".to_string(), &truth)];
+    let sparse = crate::eval::sparse_frames(seq.frames);
+    for m in models {
+        let rec = m.reconstruct(seq, &sparse, points, seed)?;
+        rows.push(canonical_row(format!("{} from frames {sparse:?}", m.label()), &rec.points));
+    }
+    crate::render::tile(&rows).save_png(&out.join("reconstruction.png"))
+}
+
+/// `index.html`: every table and picture on one page.
+fn write_index(out: &Path, pages: &[String], pictures: &[(String, String)]) -> Result<()> {
+    let mut page = motionkit_viz::html::Page::new("CaSPR evaluation");
+    for md in pages {
+        page.markdown(md);
+    }
+    if !pictures.is_empty() {
+        page.heading(1, "Pictures");
+        page.image_grid(pictures, 1200);
+    }
+    motionkit_base::fs::write_atomic(&out.join("index.html"), page.render().as_bytes())
+}
+
 /// Evaluate and write every table the plan has models for; `log` hears progress.
 pub fn write_report(
     plan: &ReportPlan,
@@ -288,6 +384,14 @@ pub fn write_report(
     let test = eval::TestSet::load(&plan.config)?;
     let note = data_note(plan, &test);
     let mut tables = Vec::new();
+    let mut pages = Vec::new();
+    let mut pictures = Vec::new();
+    let mut table = |name: &str, md: String, json: &dyn erased::Json| -> Result<()> {
+        json.write(&plan.out, name, &md)?;
+        pages.push(md);
+        tables.push(name.to_string());
+        Ok(())
+    };
     if test.deforming {
         // full clouds without canonical labels: only Table 3.4 applies
         let mut rows = Vec::new();
@@ -296,47 +400,51 @@ pub fn write_report(
             let (model, _) = crate::reconstruct::load(dir, device)?;
             rows.push(eval::deforming(&model, dir, &test, &plan.config)?);
         }
-        write_table(&plan.out, "table34", &table34_md(&rows, &note), &rows)?;
-        tables.push("table34".to_string());
-        return Ok(ReportSummary {
-            tables,
-            sequences: test.sequences.len(),
-            frames: test.frames(),
-        });
-    }
-    if !plan.canonicalizers.is_empty() {
-        let mut rows = Vec::new();
-        for dir in &plan.canonicalizers {
-            log(&format!("table 3.1: canonicalizing with {}", dir.display()));
-            rows.push(eval::canonicalization(dir, &test, &plan.config, device)?);
-        }
-        write_table(&plan.out, "table31", &table31_md(&rows, &note), &rows)?;
-        tables.push("table31".to_string());
-        let (model, _) = crate::canonicalize::load(&plan.canonicalizers[0], device)?;
-        log("table 3.3: pose from T-NOCS and ICP");
-        let rows = eval::pose(&model, &test, &plan.config);
-        write_table(&plan.out, "table33", &table33_md(&rows, &note), &rows)?;
-        log("table 3.5: label propagation");
-        let rows = vec![eval::temporal_propagation(&model, &test, &plan.config)];
-        write_table(&plan.out, "table35", &table35_md(&rows, &note), &rows)?;
-        tables.extend(["table33".to_string(), "table35".to_string()]);
-    }
-    if !plan.reconstructors.is_empty() {
-        let mut rows = Vec::new();
-        for (kind, dir) in &plan.reconstructors {
-            log(&format!("table 3.2: reconstructing with {kind} from {}", dir.display()));
-            let model = eval::load_reconstructor(kind, dir, device)?;
-            rows.push(eval::reconstruction(&model, dir, &test, &plan.config)?);
-            if let eval::Reconstructor::Caspr(m) = &model {
-                log("arrow of time");
-                let a = eval::arrow_of_time(m, &test, &plan.config)?;
-                write_table(&plan.out, "arrow_of_time", &arrow_md(&a, &note), &a)?;
-                tables.push("arrow_of_time".to_string());
+        table("table34", table34_md(&rows, &note), &rows)?;
+    } else {
+        if let Some(first) = plan.canonicalizers.first() {
+            let mut rows = Vec::new();
+            for dir in &plan.canonicalizers {
+                log(&format!("table 3.1: canonicalizing with {}", dir.display()));
+                rows.push(eval::canonicalization(dir, &test, &plan.config, device)?);
             }
+            table("table31", table31_md(&rows, &note), &rows)?;
+            let (model, _) = crate::canonicalize::load(first, device)?;
+            log("table 3.3: pose from T-NOCS and ICP");
+            let rows = eval::pose(&model, &test, &plan.config);
+            table("table33", table33_md(&rows, &note), &rows)?;
+            log("table 3.5: label propagation");
+            let rows = vec![eval::temporal_propagation(&model, &test, &plan.config)];
+            table("table35", table35_md(&rows, &note), &rows)?;
+            canonical_picture(&model, &test.sequences[0], plan.config.points, &plan.out)?;
+            pictures.push((
+                "canonical.png".to_string(),
+                format!("canonicalization by {}", first.display()),
+            ));
         }
-        write_table(&plan.out, "table32", &table32_md(&rows, &note), &rows)?;
-        tables.push("table32".to_string());
+        if !plan.reconstructors.is_empty() {
+            let (mut rows, mut models) = (Vec::new(), Vec::new());
+            for (kind, dir) in &plan.reconstructors {
+                log(&format!("table 3.2: reconstructing with {kind} from {}", dir.display()));
+                let model = eval::load_reconstructor(kind, dir, device)?;
+                rows.push(eval::reconstruction(&model, dir, &test, &plan.config)?);
+                if let eval::Reconstructor::Caspr(m) = &model {
+                    log("arrow of time");
+                    let a = eval::arrow_of_time(m, &test, &plan.config)?;
+                    table("arrow_of_time", arrow_md(&a, &note), &a)?;
+                }
+                models.push(model);
+            }
+            table("table32", table32_md(&rows, &note), &rows)?;
+            let seq = &test.sequences[0];
+            reconstruction_picture(&models, seq, plan.config.points, plan.config.seed, &plan.out)?;
+            pictures.push((
+                "reconstruction.png".to_string(),
+                "reconstruction from 3 frames".to_string(),
+            ));
+        }
     }
+    write_index(&plan.out, &pages, &pictures)?;
     tables.sort();
     Ok(ReportSummary { tables, sequences: test.sequences.len(), frames: test.frames() })
 }

@@ -59,6 +59,39 @@ impl Page {
         self.body.push_str("</div>\n");
         self
     }
+    /// The simple markdown the reports write: `#` headings, `|` tables (the second line the
+    /// separator), other lines as paragraphs; `**`, `*` and backticks are dropped.
+    pub fn markdown(&mut self, md: &str) -> &mut Self {
+        let plain = |s: &str| s.replace("**", "").replace(['*', '`'], "");
+        let cells = |line: &str| -> Vec<String> {
+            line.trim().trim_matches('|').split('|').map(|c| plain(c.trim())).collect()
+        };
+        let mut lines = md.lines().peekable();
+        while let Some(line) = lines.next() {
+            let t = line.trim();
+            if t.is_empty() {
+                continue;
+            }
+            if let Some(h) = t.strip_prefix('#') {
+                let level = 1 + h.chars().take_while(|&c| c == '#').count();
+                self.heading(level as u8, h.trim_start_matches('#').trim());
+            } else if t.starts_with('|') {
+                let header = cells(t);
+                let mut rows = Vec::new();
+                while let Some(next) = lines.peek().filter(|l| l.trim().starts_with('|')) {
+                    if !next.contains("---") {
+                        rows.push(cells(next));
+                    }
+                    lines.next();
+                }
+                self.table(&header, &rows);
+            } else {
+                self.paragraph(&plain(t));
+            }
+        }
+        self
+    }
+
     pub fn render(&self) -> String {
         format!(
             "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>{t}</title>\n<style>\
@@ -69,5 +102,22 @@ td,th{{border:1px solid #bbb;padding:4px 8px;text-align:right}}th{{background:#e
             t = escape(&self.title),
             b = self.body
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Page;
+
+    #[test]
+    fn markdown_tables_and_headings_become_html() {
+        let mut page = Page::new("t");
+        page.markdown("# Table 3.1: x\n\nSome *note* with `code`.\n\n| A | B |\n|---|---|\n| 1 | <2> |\n| 3 | 4 |\n");
+        let html = page.render();
+        assert!(html.contains("<h1>Table 3.1: x</h1>"), "{html}");
+        assert!(html.contains("<p>Some note with code.</p>"), "{html}");
+        assert!(html.contains("<th>A</th><th>B</th>"), "{html}");
+        assert!(html.contains("<td>1</td><td>&lt;2&gt;</td>"), "{html}");
+        assert_eq!(html.matches("<tr>").count(), 3);
     }
 }
