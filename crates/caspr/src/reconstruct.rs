@@ -82,6 +82,35 @@ pub fn reconstruct_with(
     Ok(Reconstruction { times: times.to_vec(), points })
 }
 
+/// Shape and motion transfer (thesis Fig. 3.11): the static code of the `shape` sequence with
+/// the dynamic code of the `motion` sequence (each observed points `[T][N]` at model times),
+/// sampled at canonical `times`.
+pub fn transfer(
+    model: &Caspr,
+    shape: (&[Vec<[f32; 3]>], &[f64]),
+    motion: (&[Vec<[f32; 3]>], &[f64]),
+    times: &[f64],
+    count: usize,
+    seed: u64,
+) -> Result<Reconstruction> {
+    if times.is_empty() || count == 0 {
+        return Err(Error::invalid("transfer", "ask for at least one time and one point"));
+    }
+    let device = model.tpointnet.head1.weight.device();
+    let a = model.encode(&SequenceBatch::single(shape.0, shape.1));
+    let b = model.encode(&SequenceBatch::single(motion.0, motion.1));
+    let mixed = crate::model::Encoded { z_dynamic: b.z_dynamic, ..a };
+    let codes = model.codes(&mixed, &[times.to_vec()])?;
+    let k = times.len();
+    let z = per_time_draws(seed, k, count * 3, Draw::Normal);
+    let sampled = to_vec(model.reconstruct(codes, tensor(z, [k, count, 3], &device))?);
+    let points = sampled
+        .chunks_exact(count * 3)
+        .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
+        .collect();
+    Ok(Reconstruction { times: times.to_vec(), points })
+}
+
 /// The distribution of [`per_time_draws`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Draw {

@@ -359,6 +359,54 @@ fn reconstruction_picture(
     crate::render::tile(&rows).save_png(&out.join("reconstruction.png"))
 }
 
+/// `transfer.png` (thesis Fig. 3.11): the first test sequence's shape with the motion of the
+/// first sequence of another object (or its own next sequence where there is one object).
+fn transfer_picture(
+    model: &crate::model::Caspr,
+    test: &crate::eval::TestSet,
+    points: usize,
+    seed: u64,
+    out: &Path,
+) -> Result<bool> {
+    let shape = &test.sequences[0];
+    let Some(motion) = test
+        .sequences
+        .iter()
+        .find(|s| s.object_id != shape.object_id)
+        .or_else(|| test.sequences.get(1))
+    else {
+        return Ok(false);
+    };
+    let raw = |s: &motionkit_data::objects::ObjectSequence| -> Vec<Vec<[f32; 3]>> {
+        (0..s.frames).map(|f| (0..points).map(|i| s.point(f, i)).collect()).collect()
+    };
+    let truth = |s: &motionkit_data::objects::ObjectSequence| -> Vec<Vec<[f32; 3]>> {
+        (0..s.frames).map(|f| (0..points).map(|i| s.nocs_of(f, i)).collect()).collect()
+    };
+    let (a, b) = (raw(shape), raw(motion));
+    let mixed = crate::reconstruct::transfer(
+        model,
+        (&a, &shape.world_time),
+        (&b, &motion.world_time),
+        &motion.canonical_time,
+        points,
+        seed,
+    )?;
+    let rows = vec![
+        canonical_row(format!("shape: {} (true canonical frames)", shape.object_id), &truth(shape)),
+        canonical_row(
+            format!("motion: {} (true canonical frames)", motion.object_id),
+            &truth(motion),
+        ),
+        canonical_row(
+            "CaSPR: the shape's static code with the motion's dynamic code".to_string(),
+            &mixed.points,
+        ),
+    ];
+    crate::render::tile(&rows).save_png(&out.join("transfer.png"))?;
+    Ok(true)
+}
+
 /// `index.html`: every table and picture on one page.
 fn write_index(out: &Path, pages: &[String], pictures: &[(String, String)]) -> Result<()> {
     let mut page = motionkit_viz::html::Page::new("CaSPR evaluation");
@@ -432,6 +480,13 @@ pub fn write_report(
                     log("arrow of time");
                     let a = eval::arrow_of_time(m, &test, &plan.config)?;
                     table("arrow_of_time", arrow_md(&a, &note), &a)?;
+                    let (points, seed) = (plan.config.points, plan.config.seed);
+                    if transfer_picture(m, &test, points, seed, &plan.out)? {
+                        pictures.push((
+                            "transfer.png".to_string(),
+                            "shape and motion transfer".to_string(),
+                        ));
+                    }
                 }
                 models.push(model);
             }

@@ -85,3 +85,26 @@ fn training_the_full_model_lowers_both_losses() {
     assert!(after.0 < before.0 && after.1 < before.1, "{before:?} -> {after:?}");
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn transfer_takes_the_shape_from_one_sequence_and_the_motion_from_the_other() {
+    use motionkit_caspr::reconstruct::{reconstruct, transfer};
+    let device = cpu();
+    let config = CasprConfig::preset(Preset::Tiny);
+    let model = with_seed(&device, 1, || config.init(&device));
+    let train = Sequences::load(&data(), Split::Train).unwrap();
+    let frames = |s: usize| -> Vec<Vec<[f32; 3]>> {
+        (0..3).map(|f| (0..32).map(|i| train.items[s].point(f * 4, i)).collect()).collect()
+    };
+    let (a, b) = (frames(0), frames(1));
+    let times = [0.0, 2.5, 5.0];
+    let at = [0.0, 0.5, 1.0];
+    // with itself as both, transfer is plain reconstruction
+    let own = transfer(&model, (&a, &times), (&a, &times), &at, 16, 4).unwrap();
+    assert_eq!(own.points, reconstruct(&model, &a, &times, &at, 16, 4).unwrap().points);
+    // mixing two sequences differs from either, and the order matters
+    let ab = transfer(&model, (&a, &times), (&b, &times), &at, 16, 4).unwrap();
+    let ba = transfer(&model, (&b, &times), (&a, &times), &at, 16, 4).unwrap();
+    assert_ne!(ab.points, own.points);
+    assert_ne!(ab.points, ba.points);
+}
