@@ -2,9 +2,12 @@
 //! representations of moving objects.
 //!
 //! Owns: the host point set operations of PointNet++ ([`points`]), the per-frame PointNet++
-//! ([`pointnet2`]), TPointNet++ and its Table 3.1 ablations ([`tpointnet`]), batches of
-//! rendered sequences ([`batch`]), canonicalization training ([`train`]), canonicalizing a
-//! sequence ([`canonicalize`]) and pictures of point clouds ([`render`]).
+//! ([`pointnet2`]), TPointNet++ and its Table 3.1 ablations ([`tpointnet`]), the reconstruction
+//! CNF ([`cnf`]), the full model with its latent ODE ([`model`]), batches of rendered sequences
+//! ([`batch`]), training ([`train`]), canonicalizing, reconstructing, posing and propagating
+//! labels on a sequence ([`canonicalize`], [`reconstruct`], [`pose`], [`propagate`]), Table 3.2's
+//! baselines ([`baselines`]), the thesis evaluations and their tables ([`eval`], [`report`]),
+//! pictures of point clouds ([`render`]) and the benchmarks ([`bench`]).
 //!
 //! May depend on: motionkit-base, motionkit-core (backend, training runner, checkpoints),
 //! motionkit-data (rendered object sequences), motionkit-viz (pictures). Never on another method crate.
