@@ -5,7 +5,7 @@ use std::sync::Mutex;
 
 use clap::{Args, Subcommand};
 use motionkit_core::progress::Progress;
-use motionkit_data::objects::render::PointFrame;
+use motionkit_data::objects::render::{Direction, PointFrame};
 use motionkit_data::objects::{AxisRule, DatasetConfig, MeshSource, SignedAxis, render_dataset};
 
 use motionkit_caspr::baselines::atlas::{AtlasConfig, train_atlas};
@@ -305,6 +305,10 @@ pub struct RenderArgs {
     /// every frame the same surface point.
     #[arg(long, conflicts_with = "world_frame")]
     deform: bool,
+    /// Which way the camera turns around each object: either (at random), ccw or cw (seen
+    /// from above; the thesis's arrow-of-time set turns counter-clockwise only).
+    #[arg(long, default_value = "either", value_parser = ["either", "ccw", "cw"])]
+    direction: String,
     /// With --deform: the peak displacement of each of the field's bumps (NOCS units).
     #[arg(long, default_value_t = 0.1, requires = "deform")]
     deform_amplitude: f64,
@@ -359,6 +363,11 @@ fn run_render(a: RenderArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if a.world_frame {
         config.render.frame = PointFrame::World;
     }
+    config.render.direction = match a.direction.as_str() {
+        "ccw" => Direction::Counterclockwise,
+        "cw" => Direction::Clockwise,
+        _ => Direction::Either,
+    };
     if a.deform {
         config.deform = Some(motionkit_data::objects::deform::DeformConfig {
             amplitude: a.deform_amplitude,

@@ -29,6 +29,18 @@ pub enum PointFrame {
     World,
 }
 
+/// Which way the camera turns around the object (seen from above, +Y up).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Direction {
+    /// Either way, at random per sequence (time-reversed sequences look like real ones).
+    #[default]
+    Either,
+    /// Always counter-clockwise (the thesis's arrow-of-time set).
+    Counterclockwise,
+    Clockwise,
+}
+
 /// How sequences are rendered.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default, deny_unknown_fields)]
@@ -45,8 +57,9 @@ pub struct RenderConfig {
     pub distance: [f64; 2],
     /// Camera elevation above the object's horizontal plane (degrees).
     pub elevation_degrees: [f64; 2],
-    /// Total azimuth swept over the sequence (degrees; direction random).
+    /// Total azimuth swept over the sequence (degrees).
     pub sweep_degrees: [f64; 2],
+    pub direction: Direction,
     /// World timestamps run from 0 to this (seconds; the thesis: 5).
     pub duration: f64,
     pub frame: PointFrame,
@@ -63,6 +76,7 @@ impl Default for RenderConfig {
             distance: [1.5, 2.5],
             elevation_degrees: [5.0, 50.0],
             sweep_degrees: [45.0, 135.0],
+            direction: Direction::Either,
             duration: 5.0,
             frame: PointFrame::Camera,
         }
@@ -125,7 +139,14 @@ impl CameraPath {
     pub fn random(config: &RenderConfig, rng: &mut Rng) -> CameraPath {
         let a0 = rng.uniform(0.0, std::f64::consts::TAU);
         let sweep = rng.uniform(config.sweep_degrees[0], config.sweep_degrees[1]).to_radians();
-        let sign = if rng.bernoulli(0.5) { 1.0 } else { -1.0 };
+        // the draw is made whatever the direction, so the rest of a path does not depend on it;
+        // increasing azimuth turns the eye from +Z towards +X: counter-clockwise from above
+        let either = if rng.bernoulli(0.5) { 1.0 } else { -1.0 };
+        let sign = match config.direction {
+            Direction::Either => either,
+            Direction::Counterclockwise => 1.0,
+            Direction::Clockwise => -1.0,
+        };
         let range = |r: [f64; 2], rng: &mut Rng| rng.uniform(r[0], r[1]);
         let e = config.elevation_degrees.map(f64::to_radians);
         let jitter = |rng: &mut Rng| [0; 3].map(|_| rng.uniform(-0.05, 0.05));
@@ -362,6 +383,27 @@ mod tests {
         assert_eq!(again.points, seq.points);
         let other = render_sequence(&mesh, &config, "cube", 0, &mut Rng::new(4)).unwrap();
         assert_ne!(other.points, seq.points);
+    }
+
+    #[test]
+    fn the_direction_fixes_which_way_the_camera_turns() {
+        // the eye's azimuth about +Y (from +Z towards +X) over the sequence
+        let turn = |direction: Direction, seed: u64| {
+            let config = RenderConfig { direction, ..Default::default() };
+            let path = CameraPath::random(&config, &mut Rng::new(seed));
+            let azimuth = |t: f64| {
+                let m = path.camera_to_world(t);
+                m[0][3].atan2(m[2][3])
+            };
+            let d = azimuth(0.6) - azimuth(0.4);
+            d.sin().signum() // wrap-safe sign of a small step
+        };
+        for seed in 0..8 {
+            assert_eq!(turn(Direction::Counterclockwise, seed), 1.0);
+            assert_eq!(turn(Direction::Clockwise, seed), -1.0);
+        }
+        let either: Vec<f64> = (0..8).map(|s| turn(Direction::Either, s)).collect();
+        assert!(either.contains(&1.0) && either.contains(&-1.0), "{either:?}");
     }
 
     #[test]
