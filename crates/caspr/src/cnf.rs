@@ -13,8 +13,9 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{sigmoid, softplus};
+use burn::tensor::activation::sigmoid;
 use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_core::nn::activation as fast;
 use motionkit_core::ode::{AdaptiveConfig, dopri5, rk4};
 use serde::{Deserialize, Serialize};
 
@@ -181,17 +182,26 @@ impl Field<'_> {
         for (k, (layer, (gate, bias))) in self.cnf.layers.iter().zip(hyper).enumerate() {
             let o = layer.linear.weight.dims()[1];
             let u = layer.linear.forward(h) * gate.clone() + bias;
+            // softplus between layers; its slope (the sigmoid) scales the tangents
+            let (value, slope) = match (k < last, v.is_some()) {
+                (false, _) => (u, None),
+                (true, false) => (fast::softplus(u), None),
+                (true, true) => {
+                    let (value, slope) = fast::softplus_sigmoid(u);
+                    (value, Some(slope))
+                }
+            };
             if let Some(t) = v.take() {
                 let i = t.dims()[3];
                 let w = layer.linear.weight.val();
                 let mut dt = t.reshape([f * n * dirs, i]).matmul(w).reshape([f, n, dirs, o])
                     * gate.reshape([f, 1, 1, o]);
-                if k < last {
-                    dt = dt * sigmoid(u.clone()).reshape([f, n, 1, o]);
+                if let Some(slope) = slope {
+                    dt = dt * slope.reshape([f, n, 1, o]);
                 }
                 v = Some(dt);
             }
-            h = if k < last { softplus(u, 1.0) } else { u };
+            h = value;
         }
         let trace = v.map(|jv| match &self.noise {
             // ε^T J ε

@@ -9,7 +9,6 @@
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::tanh;
 use motionkit_core::backend::{Device, Tensor, int_tensor, tensor};
 use motionkit_core::checkpoint::ModelConfig;
 use motionkit_core::preset::Preset;
@@ -164,7 +163,7 @@ fn dynamics_rhs(layers: &[Linear], z: Tensor<2>) -> Tensor<2> {
     for (k, l) in layers.iter().enumerate() {
         h = l.forward(h);
         if k < last {
-            h = tanh(h);
+            h = motionkit_core::nn::activation::tanh(h);
         }
     }
     h

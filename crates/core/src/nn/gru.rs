@@ -1,8 +1,8 @@
 //! GRU cell (PyTorch gate convention) for recurrent decoders.
 
+use crate::nn::activation::{sigmoid, tanh};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::{sigmoid, tanh};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Tensor};

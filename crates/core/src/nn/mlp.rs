@@ -26,8 +26,8 @@ impl Activation {
             Self::Relu => activation::relu(x),
             Self::Mish => crate::nn::temporal::mish(x),
             Self::Silu => activation::silu(x),
-            Self::Tanh => activation::tanh(x),
-            Self::Softplus => activation::softplus(x, 1.0),
+            Self::Tanh => crate::nn::activation::tanh(x),
+            Self::Softplus => crate::nn::activation::softplus(x),
         }
     }
 }

@@ -1,5 +1,6 @@
 //! Neural building blocks shared by the method crates.
 
+pub mod activation;
 pub mod gru;
 pub mod map;
 pub mod mlp;

@@ -72,9 +72,15 @@ impl TemporalResBlock {
     }
 }
 
-/// Mish, `x * tanh(softplus(x))`, written as `x * n / (n + 2)` with `n = e^x (e^x + 2)`: the same
-/// function with a third of the operations (and of the backward work) of the textbook form.
+/// Mish, `x * tanh(softplus(x))`: the fast CPU kernel on flex ([`crate::nn::activation`]),
+/// else [`mish_composite`].
 pub fn mish<const D: usize>(x: Tensor<D>) -> Tensor<D> {
+    crate::nn::activation::mish(x)
+}
+
+/// Mish written as `x * n / (n + 2)` with `n = e^x (e^x + 2)`: the same function with a third of
+/// the operations (and of the backward work) of the textbook form, in burn ops.
+pub fn mish_composite<const D: usize>(x: Tensor<D>) -> Tensor<D> {
     let e = x.clone().clamp_max(20.0).exp();
     let n = e.clone() * (e + 2.0);
     x * n.clone() / (n + 2.0)
