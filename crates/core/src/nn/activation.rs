@@ -84,10 +84,10 @@ fn mish_and_slope(x: f32) -> (f32, f32) {
 fn tanh_kernel(x: f32) -> f32 {
     let z = x * x;
     let mut p = -5.704_988_7e-3_f32;
-    p = p * z + 2.063_908_9e-2;
+    p = p * z + 2.063_909e-2;
     p = p * z - 5.373_971_6e-2;
     p = p * z + 0.133_314_42;
-    p = p * z - 0.333_332_82;
+    p = p * z - 0.333_332_8;
     let small = p * z * x + x;
     let e = exp_clamped(-2.0 * x.abs());
     let big = ((1.0 - e) / (1.0 + e)).copysign(x);
