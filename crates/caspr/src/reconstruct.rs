@@ -39,6 +39,23 @@ pub enum Base {
     Shared,
 }
 
+impl Reconstruction {
+    /// From flat points `[K * count * 3]` at `times` `[K]`, keeping the first `keep` of each
+    /// frame's `count`.
+    pub fn from_flat_keep(times: &[f64], flat: &[f32], count: usize, keep: usize) -> Self {
+        let points = flat
+            .chunks_exact(count * 3)
+            .map(|f| f.chunks_exact(3).take(keep).map(|p| [p[0], p[1], p[2]]).collect())
+            .collect();
+        Reconstruction { times: times.to_vec(), points }
+    }
+
+    /// From flat points `[K * count * 3]` at `times` `[K]`.
+    pub fn from_flat(times: &[f64], flat: &[f32], count: usize) -> Self {
+        Self::from_flat_keep(times, flat, count, count)
+    }
+}
+
 /// Reconstruct `count` points at each canonical time from observed points `[T][N]` at model
 /// times `[T]` (world seconds mapped to 0..5), with fresh base samples per time.
 pub fn reconstruct(
@@ -65,21 +82,28 @@ pub fn reconstruct_with(
     if times.is_empty() || count == 0 {
         return Err(Error::invalid("reconstruct", "ask for at least one time and one point"));
     }
+    let encoded = model.encode(&SequenceBatch::single(observed, model_times));
+    sample_at(model, &encoded, times, count, seed, base)
+}
+
+/// Flow base samples to `count` points at each of `times` under an encoded sequence's codes.
+fn sample_at(
+    model: &Caspr,
+    encoded: &crate::model::Encoded,
+    times: &[f64],
+    count: usize,
+    seed: u64,
+    base: Base,
+) -> Result<Reconstruction> {
     let device = model.tpointnet.head1.weight.device();
-    let input = SequenceBatch::single(observed, model_times);
-    let encoded = model.encode(&input);
-    let codes = model.codes(&encoded, &[times.to_vec()])?;
+    let codes = model.codes(encoded, &[times.to_vec()])?;
     let k = times.len();
     let z = match base {
         Base::PerTime => per_time_draws(seed, k, count * 3, Draw::Normal),
         Base::Shared => per_time_draws(seed, 1, count * 3, Draw::Normal).repeat(k),
     };
     let sampled = to_vec(model.reconstruct(codes, tensor(z, [k, count, 3], &device))?);
-    let points = sampled
-        .chunks_exact(count * 3)
-        .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
-        .collect();
-    Ok(Reconstruction { times: times.to_vec(), points })
+    Ok(Reconstruction::from_flat(times, &sampled, count))
 }
 
 /// Shape and motion transfer (thesis Fig. 3.11): the static code of the `shape` sequence with
@@ -96,19 +120,10 @@ pub fn transfer(
     if times.is_empty() || count == 0 {
         return Err(Error::invalid("transfer", "ask for at least one time and one point"));
     }
-    let device = model.tpointnet.head1.weight.device();
     let a = model.encode(&SequenceBatch::single(shape.0, shape.1));
     let b = model.encode(&SequenceBatch::single(motion.0, motion.1));
     let mixed = crate::model::Encoded { z_dynamic: b.z_dynamic, ..a };
-    let codes = model.codes(&mixed, &[times.to_vec()])?;
-    let k = times.len();
-    let z = per_time_draws(seed, k, count * 3, Draw::Normal);
-    let sampled = to_vec(model.reconstruct(codes, tensor(z, [k, count, 3], &device))?);
-    let points = sampled
-        .chunks_exact(count * 3)
-        .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
-        .collect();
-    Ok(Reconstruction { times: times.to_vec(), points })
+    sample_at(model, &mixed, times, count, seed, Base::PerTime)
 }
 
 /// The distribution of [`per_time_draws`].

@@ -344,9 +344,5 @@ pub fn reconstruct(
     let draws = per_time_draws(seed, times.len(), per_frame * 2, Draw::Uniform);
     let square = model.square(times.len(), per_patch, draws, &device);
     let decoded = to_vec(model.decode(codes, square));
-    let points = decoded
-        .chunks_exact(per_frame * 3)
-        .map(|f| f.chunks_exact(3).take(count).map(|p| [p[0], p[1], p[2]]).collect())
-        .collect();
-    Ok(Reconstruction { times: times.to_vec(), points })
+    Ok(Reconstruction::from_flat_keep(times, &decoded, per_frame, count))
 }

@@ -232,11 +232,7 @@ pub fn reconstruct(
     let sampled =
         model.cnf.sample(tensor(base, [k, count, 3], &device), tensor(codes, [k, w], &device))?
             + 0.5;
-    let points = to_vec(sampled)
-        .chunks_exact(count * 3)
-        .map(|f| f.chunks_exact(3).map(|p| [p[0], p[1], p[2]]).collect())
-        .collect();
-    Ok(Reconstruction { times: times.to_vec(), points })
+    Ok(Reconstruction::from_flat(times, &to_vec(sampled), count))
 }
 
 #[cfg(test)]
