@@ -345,6 +345,122 @@ pub fn temporal_propagation(
     }
 }
 
+/// Table 3.5, instance propagation (chairs only, where [`crate::parts`] gives parts that mean
+/// the same across objects): a seeded third of the test sequences are sources, whose first
+/// frame carries its true parts; each other sequence (a target) takes labels from the next
+/// source of a *different* object through predicted T-NOCS. Medians over all target frames.
+/// `None` for other categories or when the split holds fewer than two objects.
+pub fn instance_propagation(
+    model: &TPointNet,
+    test: &TestSet,
+    config: &EvalConfig,
+) -> Option<InstancePropagation> {
+    if !test.category.eq_ignore_ascii_case("chairs") || test.sequences.len() < 2 {
+        return None;
+    }
+    let canonical: Vec<Canonical> = test
+        .sequences
+        .iter()
+        .map(|seq| {
+            let (c, _, truth) =
+                crate::canonicalize::canonicalize_rendered(model, seq, config.points);
+            let xyz = c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect());
+            Canonical { predicted: xyz.collect(), truth }
+        })
+        .collect();
+    instance_propagation_of(test, &canonical, config.seed)
+}
+
+/// One sequence's canonical coordinates `[T][N]`: predicted and true.
+pub struct Canonical {
+    pub predicted: Vec<Vec<[f32; 3]>>,
+    pub truth: Vec<Vec<[f32; 3]>>,
+}
+
+/// Table 3.5's instance row and its first target, for a picture.
+pub struct InstancePropagation {
+    pub row: PropagationRow,
+    pub example: PropagationExample,
+}
+
+/// One source frame and one target sequence, in true NOCS, with their labels.
+pub struct PropagationExample {
+    pub source_object: String,
+    pub target_object: String,
+    pub source_points: Vec<[f32; 3]>,
+    pub source_labels: Vec<u8>,
+    pub target_points: Vec<Vec<[f32; 3]>>,
+    pub propagated: Vec<Vec<crate::propagate::Label>>,
+    pub target_truth: Vec<Vec<u8>>,
+}
+
+/// [`instance_propagation`] from given canonical coordinates, one per test sequence.
+pub fn instance_propagation_of(
+    test: &TestSet,
+    canonical: &[Canonical],
+    seed: u64,
+) -> Option<InstancePropagation> {
+    use crate::parts::ChairPartRule;
+    use crate::propagate::{accuracy, propagate_from};
+    let mut rules = std::collections::BTreeMap::new();
+    for seq in &test.sequences {
+        if rules.contains_key(&seq.object_id) {
+            continue;
+        }
+        let all: Vec<[f32; 3]> = test
+            .sequences
+            .iter()
+            .filter(|s| s.object_id == seq.object_id)
+            .flat_map(|s| s.nocs.chunks_exact(3).map(|p| [p[0], p[1], p[2]]))
+            .collect();
+        rules.insert(seq.object_id.clone(), ChairPartRule::fit(&all));
+    }
+    let mut order: Vec<usize> = (0..test.sequences.len()).collect();
+    motionkit_base::rng::Rng::new(seed ^ 0x35).shuffle(&mut order);
+    let (sources, targets) = order.split_at((order.len() / 3).max(1));
+    let (mut total, mut known, mut example) = (Vec::new(), Vec::new(), None);
+    for (k, &t) in targets.iter().enumerate() {
+        let target = &test.sequences[t];
+        let source = (0..sources.len())
+            .map(|j| sources[(k + j) % sources.len()])
+            .find(|&s| test.sequences[s].object_id != target.object_id);
+        let (Some(s), Some(Some(rule_t))) = (source, rules.get(&target.object_id)) else {
+            continue;
+        };
+        let Some(Some(rule_s)) = rules.get(&test.sequences[s].object_id) else { continue };
+        let source_labels: Vec<u8> =
+            canonical[s].truth[0].iter().map(|&p| rule_s.label(p) as u8).collect();
+        let labels =
+            propagate_from(&canonical[s].predicted[0], &source_labels, &canonical[t].predicted);
+        let truth: Vec<Vec<u8>> = canonical[t]
+            .truth
+            .iter()
+            .map(|f| f.iter().map(|&p| rule_t.label(p) as u8).collect())
+            .collect();
+        for a in accuracy(&labels, &truth) {
+            total.push(a.accuracy);
+            known.push(if a.unknown < 1.0 { a.accuracy / (1.0 - a.unknown) } else { f64::NAN });
+        }
+        example.get_or_insert_with(|| PropagationExample {
+            source_object: test.sequences[s].object_id.clone(),
+            target_object: target.object_id.clone(),
+            source_points: canonical[s].truth[0].clone(),
+            source_labels,
+            target_points: canonical[t].truth.clone(),
+            propagated: labels,
+            target_truth: truth,
+        });
+    }
+    let row = PropagationRow {
+        task: "Instance propagation".to_string(),
+        category: test.category.clone(),
+        frames: total.len(),
+        total_acc: median(total),
+        known_acc: median(known),
+    };
+    example.map(|example| InstancePropagation { row, example })
+}
+
 /// The arrow of time: CaSPR's reconstruction of the test sequences played forward and
 /// backward (frames in reverse order at the same timestamps), all frames observed.
 #[derive(Clone, Debug, Serialize)]

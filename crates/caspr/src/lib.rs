@@ -19,6 +19,7 @@ pub mod canonicalize;
 pub mod cnf;
 pub mod eval;
 pub mod model;
+pub mod parts;
 pub mod pointnet2;
 pub mod points;
 pub mod pose;

@@ -18,15 +18,25 @@ pub enum Label {
 /// Labels of every point of every frame from the labels of frame 0, through predicted canonical
 /// coordinates `[T][N]`.
 pub fn propagate(canonical: &[Vec<[f32; 3]>], first_labels: &[u8]) -> Vec<Vec<Label>> {
-    let first: Vec<[f64; 3]> = canonical[0].iter().map(|p| p.map(f64::from)).collect();
+    propagate_from(&canonical[0], first_labels, canonical)
+}
+
+/// Labels of every point of `target` `[T][N]` from labelled canonical points `source`: the
+/// nearest source point's label, or `Unknown` beyond [`MAX_DISTANCE`].
+pub fn propagate_from(
+    source: &[[f32; 3]],
+    source_labels: &[u8],
+    target: &[Vec<[f32; 3]>],
+) -> Vec<Vec<Label>> {
+    let first: Vec<[f64; 3]> = source.iter().map(|p| p.map(f64::from)).collect();
     let tree = KdTree::new(&first);
-    canonical
+    target
         .iter()
         .map(|frame| {
             frame
                 .iter()
                 .map(|p| match tree.nearest(p.map(f64::from)) {
-                    Some((i, d2)) if d2.sqrt() <= MAX_DISTANCE => Label::Part(first_labels[i]),
+                    Some((i, d2)) if d2.sqrt() <= MAX_DISTANCE => Label::Part(source_labels[i]),
                     _ => Label::Unknown,
                 })
                 .collect()

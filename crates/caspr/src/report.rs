@@ -185,7 +185,7 @@ pub fn table34_md(rows: &[crate::eval::DeformRow], note: &str) -> String {
 
 pub fn table35_md(rows: &[PropagationRow], note: &str) -> String {
     let mut s = String::from("# Table 3.5: label propagation through canonicalization\n\n");
-    s.push_str(&format!("{note}\n\nThe true part labels of each sequence's first frame are carried to its later frames by the nearest first-frame point in predicted T-NOCS (unknown beyond 0.05). Medians over the later frames; thesis numbers in brackets.\n\n"));
+    s.push_str(&format!("{note}\n\nLabels are carried by the nearest labelled point in predicted T-NOCS (unknown beyond 0.05). Medians over frames; thesis numbers in brackets.\n\n"));
     s.push_str("| Task | Category | Total acc | Known acc | Frames |\n|---|---|---|---|---|\n");
     for r in rows {
         let t = THESIS_35.iter().find(|t| same(t.0, &r.task) && same(t.1, &r.category));
@@ -202,7 +202,7 @@ pub fn table35_md(rows: &[PropagationRow], note: &str) -> String {
             r.frames
         ));
     }
-    s.push_str("\nInstance propagation needs part labels that mean the same across objects (ShapeNet's semantic parts). The open chairs carry their modellers' own groups (\"Zitting_Plane.082\", \"Legs_Cube\"), which name different things in every file, so that row is not measured.\n");
+    s.push_str("\n*Temporal*: the parts are the mesh's own groups, carried from each sequence's first frame to its later frames. *Instance*: the thesis's ShapeNet semantic parts are not in the open chairs (their modellers' groups, \"Zitting_Plane.082\", \"Legs_Cube\", name different things in every file), so each chair's legs, seat, back and arms are found by a written rule from its own seat height and depth (`caspr::parts`); a seeded third of the sequences are labelled sources, and every other sequence takes labels from the first frame of a source showing a different chair. Accuracy over all target frames. Only for chairs.\n");
     s
 }
 
@@ -339,6 +339,46 @@ fn canonical_picture(
     tile(&rows).save_png(&out.join("canonical.png"))
 }
 
+/// `parts.png` (Fig. 3.12): the labelled source frame, then the target chair's frames coloured
+/// by the labels carried to them and by their own true parts, all drawn at true NOCS.
+fn parts_picture(example: &crate::eval::PropagationExample, out: &Path) -> Result<()> {
+    use crate::propagate::Label;
+    use crate::render::{Frame, render_points, tile};
+    use motionkit_viz::canvas::Rgb;
+    const COLORS: [Rgb; 4] =
+        [Rgb(214, 39, 40), Rgb(31, 119, 180), Rgb(44, 160, 44), Rgb(255, 127, 14)];
+    let color = |l: u8| COLORS[(l as usize).min(3)];
+    let draw = |p: &[[f32; 3]], c: Vec<Rgb>| {
+        render_points(p, &c, Frame::Canonical, 35.0, Some([0.0; 3]), 120)
+    };
+    let source =
+        draw(&example.source_points, example.source_labels.iter().map(|&l| color(l)).collect());
+    let carried = example
+        .target_points
+        .iter()
+        .zip(&example.propagated)
+        .map(|(p, l)| {
+            let c = l.iter().map(|l| match l {
+                Label::Part(k) => color(*k),
+                Label::Unknown => Rgb(170, 170, 170),
+            });
+            draw(p, c.collect())
+        })
+        .collect();
+    let truth = example
+        .target_points
+        .iter()
+        .zip(&example.target_truth)
+        .map(|(p, l)| draw(p, l.iter().map(|&k| color(k)).collect()))
+        .collect();
+    let rows = [
+        (format!("labelled source: {}, first frame", example.source_object), vec![source]),
+        (format!("carried to {} through predicted T-NOCS", example.target_object), carried),
+        ("its own parts (the rule on its true NOCS)".to_string(), truth),
+    ];
+    tile(&rows).save_png(&out.join("parts.png"))
+}
+
 /// `reconstruction.png`: the first test sequence's true canonical frames, then each model's
 /// reconstruction of all 10 frames from the sparse frames (0, 5, 9).
 fn reconstruction_picture(
@@ -462,7 +502,19 @@ pub fn write_report(
             let rows = eval::pose(&model, &test, &plan.config);
             table("table33", table33_md(&rows, &note), &rows)?;
             log("table 3.5: label propagation");
-            let rows = vec![eval::temporal_propagation(&model, &test, &plan.config)];
+            let mut rows = vec![eval::temporal_propagation(&model, &test, &plan.config)];
+            let instance = eval::instance_propagation(&model, &test, &plan.config);
+            if let Some(i) = &instance {
+                rows.push(i.row.clone());
+                parts_picture(&i.example, &plan.out)?;
+                pictures.push((
+                    "parts.png".to_string(),
+                    format!(
+                        "chair parts carried from {} to {} through T-NOCS (legs red, seat blue, back green, arms orange; unknown grey)",
+                        i.example.source_object, i.example.target_object
+                    ),
+                ));
+            }
             table("table35", table35_md(&rows, &note), &rows)?;
             canonical_picture(&model, &test.sequences[0], plan.config.points, &plan.out)?;
             pictures.push((
