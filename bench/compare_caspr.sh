@@ -1,8 +1,8 @@
 #!/usr/bin/env bash
 # CaSPR speed side by side: `motionkit caspr bench` (FPS + ball query on 4096 points, a
 # TPointNet++ forward + backward, a CNF log-likelihood step with the exact trace, sampling
-# 2048 points) and the PyTorch twin bench/pytorch/caspr_cnf.py (every row but TPointNet++),
-# one after the other on the same threads.
+# 2048 points) and the PyTorch twins bench/pytorch/caspr_cnf.py and caspr_tpointnet.py, one
+# after the other on the same threads.
 #   bash bench/compare_caspr.sh            PYTHON=/path/to/python bash bench/compare_caspr.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -13,7 +13,8 @@ out=$(mktemp -d)
 trap 'rm -rf "$out"' EXIT
 ./target/release/motionkit --threads "$threads" -q caspr bench --json "$out/rust.json"
 if "$PY" -c "import torch" 2>/dev/null; then
-  (cd bench/pytorch && THREADS=$threads "$PY" caspr_cnf.py) | tee "$out/torch.txt"
+  (cd bench/pytorch && THREADS=$threads "$PY" caspr_cnf.py && THREADS=$threads "$PY" caspr_tpointnet.py) |
+    tee "$out/torch.txt"
   "$PY" - "$out/rust.json" "$out/torch.txt" <<'PY'
 import json, re, sys
 rust = {r["key"]: r for r in json.load(open(sys.argv[1]))}

@@ -263,4 +263,37 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         };
         assert_eq!(strip(o1.join("scenarios").join(&id)), strip(o2.join("scenarios").join(&id)));
     }
+    // a scene's attack does not depend on its batch: scenes leave the batch as they stop, and
+    // the rest go on in a batch built on exactly them
+    let (batched, single) = (tmp("det_batched"), tmp("det_single"));
+    for (o, batch) in [(&batched, 6), (&single, 1)] {
+        let selection = Selection { scenes: 6, batch, ..strive_selection(1) };
+        generate(job(&replay), &selection, o, &mut Silent).unwrap();
+    }
+    let read = |o: &PathBuf, id: &std::ffi::OsStr| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(o.join("scenarios").join(id)).unwrap()).unwrap()
+    };
+    let mut compared = 0;
+    for e in std::fs::read_dir(batched.join("scenarios")).unwrap() {
+        let id = e.unwrap().file_name();
+        let (a, b) = (read(&batched, &id), read(&single, &id));
+        for k in ["attack_agt", "attack_t", "status"] {
+            assert_eq!(a.get(k), b.get(k), "{id:?}: {k} differs between batch 2 and batch 1");
+        }
+        let flat = |v: &serde_json::Value| -> Vec<f64> {
+            serde_json::to_string(v)
+                .unwrap()
+                .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e'))
+                .filter_map(|t| t.parse().ok())
+                .collect()
+        };
+        for key in ["z_adv", "z_sol", "fut_sol"] {
+            let (za, zb) = (flat(&a[key]), flat(&b[key]));
+            assert_eq!(za.len(), zb.len(), "{id:?}: {key}");
+            compared += usize::from(!za.is_empty());
+            let worst = za.iter().zip(&zb).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+            assert!(worst < 1e-3, "{id:?}: {key} differs by {worst} between batch 6 and batch 1");
+        }
+    }
+    assert!(compared > 0, "no optimized scene to compare");
 }

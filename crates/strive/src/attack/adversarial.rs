@@ -17,7 +17,7 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 use super::AttackConfig;
 use super::feasibility::attack_mask;
 use super::planning::{Rollout, collision_of, episode, roll_planners};
-use super::setup::Setup;
+use super::setup::{SceneSubset, Setup};
 use crate::collision::vehicle_penalty;
 use crate::losses::{collision_traj, env_loss, softmin_weights};
 use crate::model::Decoded;
@@ -236,12 +236,6 @@ pub fn optimize(
     let (b, n, l) = (batch.b, batch.n, setup.cfg.latent);
     let iters =
         if planners.closed_loop { attack_cfg.adv_iters_closed } else { attack_cfg.adv_iters_open };
-    let objective = Objective {
-        setup,
-        attack_cfg,
-        masks: Masks::new(setup),
-        z_init: tensor(z_init.to_vec(), [b * n, l], &setup.dev),
-    };
     let mut z = z_init.to_vec();
     let mut run = Adversarial {
         halted,
@@ -252,14 +246,27 @@ pub fn optimize(
         z: z.clone(),
     };
     let mut adam = HostAdam::new(z.len(), attack_cfg.adv_lr);
+    // decoding and the loss run on the scenes still being optimized only: once a scene stops
+    // (collided or its planner failed) it leaves the batch (a setup built on the rest)
+    let mut active =
+        if run.halted.iter().all(Option::is_none) || run.halted.iter().all(Option::is_some) {
+            SceneSubset::full(setup)
+        } else {
+            SceneSubset::of(
+                setup,
+                planners.scenes,
+                (0..b).filter(|&bi| run.halted[bi].is_none()).collect(),
+            )
+        };
     progress.start("adversarial", iters as u64);
     for it in 0..=iters {
-        let (zt, d) = setup.decode(&z);
-        let states = setup.host_states(&d);
+        let cur = active.setup(setup);
+        let (zt, d) = cur.decode(&active.gather(&z, n, l));
+        let states = active.spread(cur.host_states(&d), b);
         let need: Vec<bool> =
             (0..b).map(|bi| run.halted[bi].is_none() && run.collision[bi].is_none()).collect();
         if planners.closed_loop && it > 0 {
-            let futures = (0..b).map(|bi| need[bi].then_some(&states[bi])).collect();
+            let futures = (0..b).map(|bi| states[bi].as_ref().filter(|_| need[bi])).collect();
             for (bi, result) in planners.roll(setup, futures).into_iter().enumerate() {
                 match result {
                     Some(Ok(p)) => run.plan[bi] = Some(p),
@@ -269,10 +276,12 @@ pub fn optimize(
             }
         }
         for bi in (0..b).filter(|&bi| need[bi] && run.halted[bi].is_none()) {
-            run.last_states[bi] = states[bi].clone();
+            let decoded = states[bi].as_ref().expect("a running scene is active");
+            for (slot, s) in decoded.iter().enumerate() {
+                run.last_states[bi][slot].clone_from(s);
+            }
             run.iters_used[bi] = it;
-            if let Some(c) =
-                run.plan[bi].as_ref().and_then(|p| collision_of(setup, bi, p, &states[bi]))
+            if let Some(c) = run.plan[bi].as_ref().and_then(|p| collision_of(setup, bi, p, decoded))
             {
                 run.collision[bi] = Some(c);
                 run.z[bi * n * l..(bi + 1) * n * l]
@@ -284,12 +293,28 @@ pub fn optimize(
         if it == iters || !running.iter().any(|&r| r) {
             break;
         }
-        let loss = objective.loss(&zt, &d, &states, &run.plan, &running);
-        let g = to_vec(zt.grad(&loss.backward()).expect("z has a gradient"));
+        let cur_states: Vec<Vec<Vec<State>>> =
+            active.scenes.iter().map(|&bi| states[bi].clone().expect("active")).collect();
+        let cur_plan: Vec<Option<Vec<State>>> =
+            active.scenes.iter().map(|&bi| run.plan[bi].clone()).collect();
+        let cur_running: Vec<bool> = active.scenes.iter().map(|&bi| running[bi]).collect();
+        let objective = Objective {
+            setup: cur,
+            attack_cfg,
+            masks: Masks::new(cur),
+            z_init: tensor(active.gather(z_init, n, l), [cur.rows(), l], &setup.dev),
+        };
+        let loss = objective.loss(&zt, &d, &cur_states, &cur_plan, &cur_running);
+        let g =
+            active.scatter(&to_vec(zt.grad(&loss.backward()).expect("z has a gradient")), b, n, l);
         let mask: Vec<f32> = (0..b * n * l)
             .map(|k| if running[k / (n * l)] { batch.valid[k / l] } else { 0.0 })
             .collect();
         adam.step(&mut z, &g, &mask);
+        if cur_running.iter().any(|r| !r) {
+            active =
+                SceneSubset::of(setup, planners.scenes, (0..b).filter(|&bi| running[bi]).collect());
+        }
         progress.inc(1);
     }
     progress.finish();

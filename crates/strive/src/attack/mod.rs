@@ -30,8 +30,8 @@ use serde::{Deserialize, Serialize};
 
 use self::adversarial::PlannerSet;
 use self::feasibility::{FILTERED_REASON, feasible};
-use self::fit::{FitConfig, fit, solution_ok, solve};
-use self::setup::Setup;
+use self::fit::{FitConfig, Solved, fit, solution_ok, solve};
+use self::setup::{SceneSubset, Setup};
 use crate::batch::Batch;
 use crate::config::StriveConfig;
 use crate::model::TrafficModel;
@@ -279,7 +279,8 @@ fn optimize_feasible(
     let adv_states = setup.host_states(&decoded);
     // 4. solution optimization on colliding scenes
     let colliding: Vec<bool> = adv.collision.iter().map(|c| c.is_some()).collect();
-    let solved = solve(setup, attack_cfg, &adv.z, &adv_states, &colliding, progress);
+    let solved =
+        solve_colliding(setup, scenes, attack_cfg, &adv.z, &adv_states, &colliding, progress);
     let nll = setup.prior_nll_host(&adv.z);
     let seconds = started.elapsed().as_secs_f64() / b as f64;
     let scenarios = (0..b)
@@ -315,4 +316,42 @@ fn optimize_feasible(
         })
         .collect();
     Ok(scenarios)
+}
+
+/// Step 4 on the colliding scenes only, in a setup built on exactly them when they are not the
+/// whole batch; latents and states of the other scenes stay as the adversarial step left them.
+fn solve_colliding(
+    setup: &Setup,
+    scenes: &[&TrafficScene],
+    attack_cfg: &AttackConfig,
+    z_adv: &[f32],
+    adv_states: &[Vec<Vec<State>>],
+    colliding: &[bool],
+    progress: &mut dyn Progress,
+) -> Solved {
+    let (b, n, l) = (setup.batch.b, setup.batch.n, setup.cfg.latent);
+    let picked: Vec<usize> = (0..b).filter(|&bi| colliding[bi]).collect();
+    if picked.is_empty() || picked.len() == b {
+        return solve(setup, attack_cfg, z_adv, adv_states, colliding, progress);
+    }
+    let subset = SceneSubset::of(setup, scenes, picked);
+    let sub = subset.setup(setup);
+    let sub_states: Vec<Vec<Vec<State>>> =
+        subset.scenes.iter().map(|&bi| adv_states[bi][..sub.batch.n].to_vec()).collect();
+    let sub_colliding = vec![true; subset.scenes.len()];
+    let solved =
+        solve(sub, attack_cfg, &subset.gather(z_adv, n, l), &sub_states, &sub_colliding, progress);
+    let mut z = z_adv.to_vec();
+    let placed = subset.scatter(&solved.z, b, n, l);
+    let mut states = adv_states.to_vec();
+    for (bi, s) in subset.spread(solved.states, b).into_iter().enumerate() {
+        if let Some(s) = s {
+            let rows = bi * n * l..(bi * n + s.len()) * l;
+            z[rows.clone()].copy_from_slice(&placed[rows]);
+            for (slot, v) in s.into_iter().enumerate() {
+                states[bi][slot] = v;
+            }
+        }
+    }
+    Solved { z, states }
 }

@@ -9,6 +9,7 @@ use crate::batch::{Batch, Inputs};
 use crate::config::StriveConfig;
 use crate::model::{Decoded, TrafficModel};
 use crate::planner::State;
+use motionkit_data::traffic::TrafficScene;
 
 /// A batch of scenes with its encodings (map context, prior and posterior), built once.
 pub struct Setup<'a> {
@@ -154,5 +155,62 @@ impl<'a> Setup<'a> {
     /// Per-row values (length `B * N`) repeated for every latent dimension.
     pub fn per_latent(&self, rows: &[f32]) -> Vec<f32> {
         rows.iter().flat_map(|&m| std::iter::repeat_n(m, self.cfg.latent)).collect()
+    }
+}
+
+/// Some scenes of a batch, and the setup built on exactly them (`None` while they are the
+/// whole batch): optimization loops decode only the scenes still being optimized. A scene's slots keep their order in both, so its latent
+/// rows move between the two layouts by copying.
+pub struct SceneSubset<'s> {
+    pub scenes: Vec<usize>,
+    own: Option<Setup<'s>>,
+    /// Slots per scene of the active setup.
+    n: usize,
+}
+
+impl<'s> SceneSubset<'s> {
+    pub fn full(setup: &Setup<'s>) -> SceneSubset<'s> {
+        SceneSubset { scenes: (0..setup.batch.b).collect(), own: None, n: setup.batch.n }
+    }
+
+    /// A setup built on the scenes `keep` of the full batch.
+    pub fn of(full: &Setup<'s>, scenes: &[&TrafficScene], keep: Vec<usize>) -> SceneSubset<'s> {
+        let picked: Vec<&TrafficScene> = keep.iter().map(|&bi| scenes[bi]).collect();
+        let maps = keep.iter().map(|&bi| full.batch.maps[bi].clone()).collect();
+        let batch = Batch::with_maps(&picked, maps, full.cfg);
+        let own = Setup::new(full.model, full.cfg, batch, &full.dev);
+        SceneSubset { n: own.batch.n, scenes: keep, own: Some(own) }
+    }
+
+    pub fn setup<'a>(&'a self, full: &'a Setup<'s>) -> &'a Setup<'s> {
+        self.own.as_ref().unwrap_or(full)
+    }
+
+    /// The active scenes' rows of full-batch latents `[B * n * l]`.
+    pub fn gather(&self, z: &[f32], n: usize, l: usize) -> Vec<f32> {
+        let mut out = Vec::with_capacity(self.scenes.len() * self.n * l);
+        for &bi in &self.scenes {
+            out.extend_from_slice(&z[bi * n * l..(bi * n + self.n) * l]);
+        }
+        out
+    }
+
+    /// Active-layout values back in the full layout, zero elsewhere.
+    pub fn scatter(&self, v: &[f32], b: usize, n: usize, l: usize) -> Vec<f32> {
+        let mut out = vec![0.0; b * n * l];
+        for (j, &bi) in self.scenes.iter().enumerate() {
+            out[bi * n * l..(bi * n + self.n) * l]
+                .copy_from_slice(&v[j * self.n * l..(j + 1) * self.n * l]);
+        }
+        out
+    }
+
+    /// Per-scene host states of the active setup, indexed by full-batch scene.
+    pub fn spread(&self, states: Vec<Vec<Vec<State>>>, b: usize) -> Vec<Option<Vec<Vec<State>>>> {
+        let mut out = vec![None; b];
+        for (&bi, s) in self.scenes.iter().zip(states) {
+            out[bi] = Some(s);
+        }
+        out
     }
 }
