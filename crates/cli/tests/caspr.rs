@@ -467,33 +467,55 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
     let _ = std::fs::remove_dir_all(&root);
 }
 
-/// The Debian chairs end to end (the package is installed by CI; skipped where it is not).
+/// The Debian categories end to end (CI installs the packages; a category whose package is
+/// missing is skipped). Chairs are CC0/CC-BY; airplanes and cars are GPL data, rendered here
+/// and never committed.
 #[test]
-fn debian_chairs_render_from_the_sweet_home_3d_catalogs() {
-    if !Path::new("/usr/share/sweethome3d/furniture").is_dir() {
-        eprintln!("skipped: sweethome3d-furniture is not installed");
-        return;
+fn debian_categories_render_from_their_packages() {
+    let categories = [
+        (
+            "chairs",
+            "/usr/share/sweethome3d/furniture",
+            "sweethome3d-furniture",
+            "Sweet Home 3D catalog",
+        ),
+        (
+            "airplanes",
+            "/usr/share/games/flightgear/AI/Aircraft",
+            "flightgear-data-ai",
+            "FlightGear",
+        ),
+        ("cars", "/usr/share/games/torcs/cars", "torcs-data", "TORCS"),
+    ];
+    for (category, dir, package, source) in categories {
+        if !Path::new(dir).is_dir() {
+            eprintln!("skipped debian:{category}: {package} is not installed");
+            continue;
+        }
+        let out_dir = tmp(&format!("debian-{category}"));
+        let out = ok(&[
+            "caspr",
+            "data",
+            "render",
+            "--meshes",
+            &format!("debian:{category}"),
+            "--max-objects",
+            "3",
+            "--sequences",
+            "1",
+            "--frames",
+            "3",
+            "--points",
+            "200",
+            "--out",
+            out_dir.to_str().unwrap(),
+        ]);
+        assert!(out.contains("3 objects"), "{category}: {out}");
+        let index = std::fs::read_to_string(out_dir.join("dataset.json")).unwrap();
+        assert!(
+            index.contains(source) && index.contains(&format!("\"{category}\"")),
+            "{category}: {index}"
+        );
+        let _ = std::fs::remove_dir_all(&out_dir);
     }
-    let out_dir = tmp("debian");
-    let out = ok(&[
-        "caspr",
-        "data",
-        "render",
-        "--meshes",
-        "debian:chairs",
-        "--max-objects",
-        "3",
-        "--sequences",
-        "1",
-        "--frames",
-        "3",
-        "--points",
-        "200",
-        "--out",
-        out_dir.to_str().unwrap(),
-    ]);
-    assert!(out.contains("3 objects"), "{out}");
-    let index = std::fs::read_to_string(out_dir.join("dataset.json")).unwrap();
-    assert!(index.contains("Sweet Home 3D catalog") && index.contains("\"chairs\""), "{index}");
-    let _ = std::fs::remove_dir_all(&out_dir);
 }
