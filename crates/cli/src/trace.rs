@@ -20,6 +20,9 @@ pub enum TraceCmd {
     Data(DataCmd),
     /// Train a TRACE model (or continue one with --resume).
     Train(TrainArgs),
+    /// Distil a TRACE checkpoint into a few-step DDIM student (progressive distillation: each
+    /// student step learns --teacher-steps / --steps of the teacher's; repeat to halve again).
+    Distill(DistillArgs),
     /// Sample guided futures for every pedestrian of a scene; writes plans.json and scene.png
     /// (and rollout.gif with --gif).
     Sample(SampleArgs),
@@ -42,6 +45,10 @@ pub struct BenchArgs {
     /// Repetitions (median reported).
     #[arg(long, default_value_t = 1)]
     reps: usize,
+    /// Distilled checkpoints (`trace distill`) whose plan latency to measure beside the
+    /// teacher's, each at its own steps with DDIM (repeatable).
+    #[arg(long)]
+    distilled: Vec<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -70,6 +77,9 @@ pub struct EvalArgs {
     /// Row groups to evaluate: none, obstacle, agent, waypoint, all.
     #[arg(long, value_delimiter = ',', default_value = "none,obstacle,agent,waypoint,all")]
     guides: Vec<String>,
+    /// Only TRACE's own rows (clean guidance), no TRACE-Filter or TRACE-Noisy rows.
+    #[arg(long)]
+    trace_only: bool,
     /// Adam iterations of the VAE latent optimization.
     #[arg(long, default_value_t = 50)]
     vae_iters: usize,
@@ -139,6 +149,41 @@ pub struct TrainArgs {
     /// Batch size (default: 64 small, 400 paper).
     #[arg(long)]
     batch: Option<usize>,
+    /// Stop (with a checkpoint) after this many minutes.
+    #[arg(long)]
+    minutes: Option<f64>,
+    /// Load at most this many scenes per dataset split.
+    #[arg(long)]
+    limit_scenes: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct DistillArgs {
+    /// The teacher checkpoint (a trained model or an earlier student).
+    #[arg(long = "from", default_value = DEFAULT_CKPT)]
+    teacher: PathBuf,
+    /// Denoising steps of the student.
+    #[arg(long)]
+    steps: usize,
+    /// The teacher's steps (default 2 * steps - 1; an earlier student's own count is used).
+    #[arg(long)]
+    teacher_steps: Option<usize>,
+    /// Dataset directories the teacher was trained on (their train and val splits).
+    #[arg(long, required = true, value_delimiter = ',')]
+    data: Vec<PathBuf>,
+    /// Student checkpoint directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the distillation in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Optimizer steps.
+    #[arg(long, default_value_t = 2000)]
+    train_steps: usize,
+    #[arg(long, default_value_t = 32)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-4)]
+    lr: f64,
     /// Stop (with a checkpoint) after this many minutes.
     #[arg(long)]
     minutes: Option<f64>,
@@ -255,6 +300,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
             data_ethucy(&file, fps, &out, radius)
         }
         TraceCmd::Train(a) => train_cmd(a, ctx),
+        TraceCmd::Distill(a) => distill_cmd(a, ctx),
         TraceCmd::Sample(a) => sample(a, ctx),
         TraceCmd::Eval(a) => eval(a, ctx),
         TraceCmd::Bench(a) => bench(a, ctx),
@@ -349,6 +395,47 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     Ok(())
 }
 
+fn distill_cmd(a: DistillArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let base = TraceTrainOptions::for_preset(motionkit_trace::config::Preset::Small).run;
+    let options = motionkit_trace::distill::DistillOptions {
+        run: motionkit_core::train::runner::RunOptions {
+            steps: a.train_steps,
+            batch: a.batch,
+            lr: a.lr,
+            seed: ctx.seed,
+            val_every: 100,
+            ckpt_every: 100,
+            max_seconds: a.minutes.map(|m| m * 60.0).unwrap_or(0.0),
+            ..base
+        },
+        teacher: a.teacher,
+        teacher_steps: a.teacher_steps.unwrap_or(2 * a.steps - 1),
+        student_steps: a.steps,
+        limit_scenes: a.limit_scenes,
+    };
+    let r = motionkit_trace::distill::distill(
+        &a.data,
+        options,
+        &a.out,
+        a.resume,
+        &ctx.device,
+        &mut ctx.progress(),
+    )?;
+    let last = r.state.history.last();
+    println!(
+        "distilled to step {} in {:.1} min; last train loss {}, val loss {}; {}-step DDIM student in {}",
+        r.state.step,
+        r.state.seconds / 60.0,
+        last.map(|l| format!("{:.4}", l.train_loss)).unwrap_or_else(|| "-".into()),
+        last.and_then(|l| l.get("val_loss"))
+            .map(|v| format!("{v:.4}"))
+            .unwrap_or_else(|| "-".into()),
+        r.state.options.student_steps,
+        r.out.display()
+    );
+    Ok(())
+}
+
 fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
     println!(
@@ -366,6 +453,17 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
         &ctx.device,
         |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit),
     );
+    for dir in &a.distilled {
+        let (student, scfg) = motionkit_trace::load_model(dir, &ctx.device)?;
+        let steps = scfg.default_sample_steps();
+        let seconds =
+            motionkit_trace::bench::plan_latency(&student, &scfg, steps, a.reps, &ctx.device);
+        let name = format!(
+            "guided plan, 20 x 20 samples, {steps} steps (distilled, {:?})",
+            scfg.diffusion.sampler
+        );
+        println!("{name:<64} {seconds:>10.3} s   {}", dir.display());
+    }
     Ok(())
 }
 
@@ -392,7 +490,7 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     check_guides(&a, &scene, &guide, goals.is_some(), t)?;
     let mut opts = SampleOpts::new(
         a.samples.max(1),
-        a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps),
+        a.steps.unwrap_or(cfg.default_sample_steps()).clamp(1, cfg.diffusion.steps),
         guide,
         ctx.seed,
     );
@@ -550,13 +648,14 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let o = EvalOpts {
         scenes: a.scenes,
         samples: a.samples,
-        steps: a.steps.unwrap_or(cfg.diffusion.steps).clamp(1, cfg.diffusion.steps),
+        steps: a.steps.unwrap_or(cfg.default_sample_steps()).clamp(1, cfg.diffusion.steps),
         weights: [a.weights[0], a.weights[1], a.weights[2]],
         vae_iters: a.vae_iters,
         seed: ctx.seed,
         goal_step: 40,
         guides: a.guides.clone(),
         examples: 3,
+        clean_only: a.trace_only,
     };
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))
     {

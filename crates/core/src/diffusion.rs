@@ -138,6 +138,45 @@ impl Schedule {
         (xk * Self::coef::<D>(&a, ks, &dev) - x0) / Self::coef::<D>(&b, ks, &dev)
     }
 
+    /// Coefficients of the deterministic DDIM step (eta = 0) at `k`:
+    /// `x_{k-1} = c_x0 x0 + c_xk x_k` with `c_xk = sqrt((1 - abar_{k-1}) / (1 - abar_k))` and
+    /// `c_x0 = sqrt(abar_{k-1}) - c_xk sqrt(abar_k)` (the noise direction of `x_k` is kept).
+    fn ddim_coefficients(&self) -> (Vec<f64>, Vec<f64>) {
+        let r: Vec<f64> = (0..self.steps())
+            .map(|i| ((1.0 - self.alphas_cumprod_prev[i]) / (1.0 - self.alphas_cumprod[i])).sqrt())
+            .collect();
+        let c0 = (0..self.steps())
+            .map(|i| self.alphas_cumprod_prev[i].sqrt() - r[i] * self.alphas_cumprod[i].sqrt())
+            .collect();
+        (c0, r)
+    }
+
+    /// One deterministic DDIM step from `x_k` to `x_{k-1}` given the predicted clean `x0`
+    /// (at `k = 0` it returns `x0`).
+    pub fn ddim_step<const D: usize>(
+        &self,
+        x0: Tensor<D>,
+        xk: Tensor<D>,
+        ks: &[usize],
+    ) -> Tensor<D> {
+        let dev = x0.device();
+        let (c0, r) = self.ddim_coefficients();
+        x0 * Self::coef::<D>(&c0, ks, &dev) + xk * Self::coef::<D>(&r, ks, &dev)
+    }
+
+    /// The `x0` whose DDIM step from `x_k` lands exactly on `x_prev`: the target a distilled
+    /// student learns from its teacher's several steps.
+    pub fn ddim_x0_target<const D: usize>(
+        &self,
+        xk: Tensor<D>,
+        x_prev: Tensor<D>,
+        ks: &[usize],
+    ) -> Tensor<D> {
+        let dev = xk.device();
+        let (c0, r) = self.ddim_coefficients();
+        (x_prev - xk * Self::coef::<D>(&r, ks, &dev)) / Self::coef::<D>(&c0, ks, &dev)
+    }
+
     /// `x0 = (x_k - sqrt(1 - abar) eps) / sqrt(abar)`.
     pub fn x0_from_eps<const D: usize>(
         &self,
@@ -223,6 +262,30 @@ mod tests {
         let r = s.respaced(&keep);
         for (i, &k) in keep.iter().enumerate() {
             assert!((r.alphas_cumprod[i] - s.alphas_cumprod[k]).abs() < 1e-12);
+        }
+    }
+
+    #[test]
+    fn ddim_keeps_the_noise_direction_and_its_target_inverts_it() {
+        let dev = cpu();
+        let full = Schedule::cosine_default(100);
+        let sched = full.respaced(&full.even_steps(8));
+        let x0 = tensor(vec![0.3f32, -1.2, 0.7, 2.0], [2, 2], &dev);
+        let eps = tensor(vec![-0.5f32, 0.9, 1.4, -0.2], [2, 2], &dev);
+        let ks = [5usize, 0];
+        let xk = sched.q_sample(x0.clone(), &ks, eps.clone());
+        let prev = sched.ddim_step(x0.clone(), xk.clone(), &ks);
+        // row 0 lands on q_sample at step 4 with the same noise; row 1 (k = 0) on x0 itself
+        let want4 = to_vec(sched.q_sample(x0.clone(), &[4, 4], eps.clone()));
+        let got = to_vec(prev.clone());
+        let x0v = to_vec(x0.clone());
+        for j in 0..2 {
+            assert!((got[j] - want4[j]).abs() < 1e-5, "{got:?} vs {want4:?}");
+            assert!((got[2 + j] - x0v[2 + j]).abs() < 1e-5, "{got:?}");
+        }
+        let back = to_vec(sched.ddim_x0_target(xk, prev, &ks));
+        for (a, b) in back.iter().zip(&x0v) {
+            assert!((a - b).abs() < 1e-4, "{back:?} vs {x0v:?}");
         }
     }
 }

@@ -29,6 +29,46 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// The bench's 20-pedestrian ORCA-Maps scene.
+fn planning_scene() -> motionkit_data::Scene {
+    let mut oc = OrcaConfig::maps();
+    oc.min_agents = 20;
+    oc.max_agents = 20;
+    generate_scene(&oc, 7, 0)
+}
+
+/// Median seconds of one guided plan (waypoint, obstacle and agent guidance; 20 samples for
+/// every pedestrian of the bench scene) at `steps` denoising steps, with the checkpoint's own
+/// sampler.
+pub fn plan_latency(
+    model: &TraceModel,
+    cfg: &TraceConfig,
+    steps: usize,
+    reps: usize,
+    device: &Device,
+) -> f64 {
+    let scene = planning_scene();
+    let t = cfg.features.history - 1;
+    let agents = plannable(&scene, t);
+    let goals: Vec<_> = agents.iter().map(|&a| scene.agents[a].at(t + 40).unwrap()).collect();
+    let guide = parse_spec("waypoint,obstacle,agent").expect("static spec");
+    let times: Vec<f64> = (0..reps.max(1))
+        .map(|r| {
+            let o = SampleOpts::new(20, steps, guide.clone(), r as u64);
+            let request = PlanRequest {
+                scene: &scene,
+                frame: t,
+                agents: &agents,
+                goals: Some(goals.clone()),
+            };
+            let s = Instant::now();
+            let _ = sample_scene(model, cfg, &request, &o, device);
+            s.elapsed().as_secs_f64()
+        })
+        .collect();
+    median(times)
+}
+
 /// Run the benchmarks with `model` (a trained one gives realistic guidance work).
 pub fn run(
     model: &TraceModel,
@@ -44,40 +84,16 @@ pub fn run(
         log(&m);
         out.push(m);
     };
-    let mut oc = OrcaConfig::maps();
-    oc.min_agents = 20;
-    oc.max_agents = 20;
-    let scene = generate_scene(&oc, 7, 0);
+    let scene = planning_scene();
     let t = cfg.features.history - 1;
     let agents = plannable(&scene, t);
-    let goals: Vec<_> = agents.iter().map(|&a| scene.agents[a].at(t + 40).unwrap()).collect();
-    let guide = parse_spec("waypoint,obstacle,agent").expect("static spec");
     for (label, steps) in [("full", steps_full), ("strided", steps_few)] {
-        let times: Vec<f64> = (0..reps.max(1))
-            .map(|r| {
-                let o = SampleOpts::new(20, steps, guide.clone(), r as u64);
-                let s = Instant::now();
-                let _ = sample_scene(
-                    model,
-                    cfg,
-                    &PlanRequest {
-                        scene: &scene,
-                        frame: t,
-                        agents: &agents,
-                        goals: Some(goals.clone()),
-                    },
-                    &o,
-                    device,
-                );
-                s.elapsed().as_secs_f64()
-            })
-            .collect();
         push(Measure {
             name: format!(
                 "guided plan, {} agents x 20 samples, {steps} steps ({label})",
                 agents.len()
             ),
-            value: median(times),
+            value: plan_latency(model, cfg, steps, reps, device),
             unit: "s".into(),
         });
     }

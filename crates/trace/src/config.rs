@@ -164,7 +164,26 @@ pub struct DenoiserConfig {
 /// The diffusion process (cosine schedule).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DiffusionConfig {
+    /// The schedule's K (cosine betas); noise levels of every sampler are taken from it.
     pub steps: usize,
+    /// The sampler this checkpoint is meant for: DDPM for trained models, DDIM for distilled
+    /// ones.
+    #[serde(default)]
+    pub sampler: Sampler,
+    /// Denoising steps of a distilled model (evenly spread over `0..K`); `None`: any.
+    #[serde(default)]
+    pub sample_steps: Option<usize>,
+}
+
+/// How each denoising step moves from `x_k` to `x_{k-1}` given the (guided) clean prediction.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sampler {
+    /// Ancestral DDPM: the posterior mean plus fresh noise (the thesis's sampler).
+    #[default]
+    Ddpm,
+    /// Deterministic DDIM (eta = 0): what distilled few-step models are trained for.
+    Ddim,
 }
 
 /// Classifier-free training: probabilities of dropping the map and the neighbours of a sample.
@@ -197,6 +216,11 @@ pub struct TraceConfig {
 }
 
 impl TraceConfig {
+    /// Denoising steps when a user names none: a distilled model's own count, else the full K.
+    pub fn default_sample_steps(&self) -> usize {
+        self.diffusion.sample_steps.unwrap_or(self.diffusion.steps)
+    }
+
     /// The sizes of the public TRACE reference code, except the map encoder: a
     /// 4-level CNN instead of ResNet-18 (the feature grid still has 32 channels).
     pub fn paper() -> Self {
@@ -226,7 +250,7 @@ impl TraceConfig {
                 unet_widths: vec![64, 128, 256],
                 time_dim: 32,
             },
-            diffusion: DiffusionConfig { steps: 100 },
+            diffusion: DiffusionConfig { steps: 100, sampler: Sampler::Ddpm, sample_steps: None },
             dropout: ContextDropout { map: 0.1, neighbors: 0.1 },
         }
     }
@@ -275,7 +299,7 @@ impl TraceConfig {
                 unet_widths: vec![16, 16],
                 time_dim: 16,
             },
-            diffusion: DiffusionConfig { steps: 20 },
+            diffusion: DiffusionConfig { steps: 20, sampler: Sampler::Ddpm, sample_steps: None },
             ..paper
         }
     }

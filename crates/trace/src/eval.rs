@@ -63,6 +63,8 @@ pub struct EvalOpts {
     pub guides: Vec<String>,
     /// Scenes whose plans are kept as examples for pictures.
     pub examples: usize,
+    /// Only TRACE's own rows (clean guidance): no TRACE-Filter or TRACE-Noisy rows.
+    pub clean_only: bool,
 }
 
 /// The models a Table 5.1 run compares: TRACE, and the VAE baseline when given.
@@ -243,6 +245,7 @@ impl Table51<'_> {
             guide: vec![],
             mode: GuideMode::Off,
             noisy_alpha: None,
+            sampler: None,
             seed,
         };
         let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals) };
@@ -259,10 +262,15 @@ impl Table51<'_> {
             scene.map.as_ref().zip(truth.sdf.as_ref()).map(|(m, v)| sdf_values_tensor(v, m, &dev));
         for g in GUIDES[1..].iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
             let terms = guide_terms(g, o.weights);
-            let (_, chosen) =
-                rescore(&free, scene, &terms, request.goals.clone(), sdf_t.as_ref(), &dev);
-            truth.add(self.accs.entry(row_key(g, "trace_filter")).or_default(), &free, &chosen);
-            for (mode, name) in [(GuideMode::Noisy, "trace_noisy"), (GuideMode::Clean, "trace")] {
+            if !o.clean_only {
+                let (_, chosen) =
+                    rescore(&free, scene, &terms, request.goals.clone(), sdf_t.as_ref(), &dev);
+                truth.add(self.accs.entry(row_key(g, "trace_filter")).or_default(), &free, &chosen);
+            }
+            let modes = [(GuideMode::Noisy, "trace_noisy"), (GuideMode::Clean, "trace")];
+            for (mode, name) in
+                modes.into_iter().filter(|m| !o.clean_only || m.0 == GuideMode::Clean)
+            {
                 let so = SampleOpts { guide: terms.clone(), mode, ..base.clone() };
                 let p = sample_scene(model, cfg, &request, &so, self.device);
                 truth.add(self.accs.entry(row_key(g, name)).or_default(), &p, &p.chosen);

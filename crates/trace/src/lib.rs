@@ -10,6 +10,7 @@
 
 pub mod bench;
 pub mod config;
+pub mod distill;
 pub mod dynamics;
 pub mod eval;
 pub mod features;

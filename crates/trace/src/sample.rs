@@ -7,6 +7,7 @@ use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_data::{MapLayer, Scene};
 use motionkit_geometry::P2;
 
+pub use crate::config::Sampler;
 use crate::config::{FeatureConfig, TraceConfig};
 use crate::dynamics::unicycle_states;
 use crate::features::{SampleRef, collate, extract};
@@ -59,12 +60,23 @@ pub struct SampleOpts {
     /// Scale of noisy guidance: mean -= alpha * Sigma_k * grad. The default makes the summed
     /// step sizes over the schedule equal those of clean guidance (alpha = K / sum_k Sigma_k).
     pub noisy_alpha: Option<f64>,
+    /// `None`: the sampler the checkpoint is meant for (`diffusion.sampler`).
+    pub sampler: Option<Sampler>,
     pub seed: u64,
 }
 
 impl SampleOpts {
     pub fn new(samples: usize, steps: usize, guide: Vec<GuideTerm>, seed: u64) -> Self {
-        Self { samples, w: 0.0, steps, guide, mode: GuideMode::Clean, noisy_alpha: None, seed }
+        Self {
+            samples,
+            w: 0.0,
+            steps,
+            guide,
+            mode: GuideMode::Clean,
+            noisy_alpha: None,
+            sampler: None,
+            seed,
+        }
     }
 }
 
@@ -312,6 +324,11 @@ pub fn sample_scene(
             }
         }
     };
+    let sampler = opts.sampler.unwrap_or(cfg.diffusion.sampler);
+    let step = |x0: Tensor<3>, xk: Tensor<3>, is: &[usize]| match sampler {
+        Sampler::Ddpm => sched.posterior_mean(x0, xk, is),
+        Sampler::Ddim => sched.ddim_step(x0, xk, is),
+    };
     for i in (0..keep.len()).rev() {
         let k = keep[i];
         let is = vec![i; b];
@@ -321,10 +338,10 @@ pub fn sample_scene(
             let (_, obj) = objective(x0.clone());
             let g = xin.grad(&obj.backward()).expect("guidance gradient");
             let x0g = x0.detach() - g;
-            sched.posterior_mean(x0g, x.clone().detach(), &is)
+            step(x0g, x.clone().detach(), &is)
         } else {
             let x0 = denoise(x.clone().detach(), k, i).detach();
-            let mean = sched.posterior_mean(x0, x.clone().detach(), &is);
+            let mean = step(x0, x.clone().detach(), &is);
             if guided {
                 let m = mean.clone().require_grad();
                 let (_, obj) = objective(m.clone());
@@ -334,7 +351,7 @@ pub fn sample_scene(
                 mean
             }
         };
-        x = if i > 0 {
+        x = if i > 0 && sampler == Sampler::Ddpm {
             let z = rng.normal_tensor([b, h, 2], &dev);
             mean + z * (0.5 * sched.posterior_log_variance_clipped[i]).exp()
         } else {

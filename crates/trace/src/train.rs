@@ -172,6 +172,46 @@ fn batch_samples(scenes: &[Scene], refs: &[SampleRef], cfg: &FeatureConfig) -> V
     refs.par_iter().map(|r| extract(scenes, *r, cfg)).collect()
 }
 
+/// A training batch of `batch` samples drawn from `refs`, collated with classifier-free
+/// context dropout.
+pub(crate) fn draw_batch(
+    scenes: &[Scene],
+    refs: &[SampleRef],
+    batch: usize,
+    (features, dropout): (&FeatureConfig, &ContextDropout),
+    device: &Device,
+    rng: &mut Rng,
+) -> (Cond, Target) {
+    let picks: Vec<SampleRef> =
+        (0..batch).map(|_| refs[rng.int(0, refs.len() as i64 - 1) as usize]).collect();
+    let samples = batch_samples(scenes, &picks, features);
+    let (cond, target) = collate(&samples, features, device, Some((rng, dropout)));
+    (cond, target.expect("training samples have futures"))
+}
+
+/// The validation batch of a dataset's val split (fixed samples, no dropout); `Err` naming
+/// the data when the split has no sample.
+pub(crate) fn validation_batch(
+    data: &[PathBuf],
+    val: &[Scene],
+    features: &FeatureConfig,
+    device: &Device,
+) -> crate::Result<(Cond, Target)> {
+    let refs: Vec<SampleRef> =
+        training_refs(val, features, 7).into_iter().take(VALIDATION_SAMPLES).collect();
+    if refs.is_empty() {
+        return Err(crate::Error::invalid(
+            format!("{data:?}"),
+            format!(
+                "no validation samples: the val split needs tracks of at least {} frames",
+                features.history + features.horizon
+            ),
+        ));
+    }
+    let (cond, target) = collate(&batch_samples(val, &refs, features), features, device, None);
+    Ok((cond, target.expect("val samples have futures")))
+}
+
 /// Validation samples per run.
 const VALIDATION_SAMPLES: usize = 256;
 /// Samples the normalization is measured on.
@@ -190,14 +230,14 @@ struct SampleTask<'a, M: SampleModel> {
 impl<M: SampleModel> TrainTask for SampleTask<'_, M> {
     type Model = M;
     fn batch_loss(&self, model: &M, step: usize, rng: &mut Rng) -> crate::Result<Tensor<1>> {
-        let features = M::features(self.config);
-        let picks: Vec<SampleRef> = (0..self.batch)
-            .map(|_| self.refs[rng.int(0, self.refs.len() as i64 - 1) as usize])
-            .collect();
-        let samples = batch_samples(self.scenes, &picks, features);
-        let (cond, target) =
-            collate(&samples, features, &self.device, Some((&mut *rng, M::dropout(self.config))));
-        let target = target.expect("training samples have futures");
+        let (cond, target) = draw_batch(
+            self.scenes,
+            &self.refs,
+            self.batch,
+            (M::features(self.config), M::dropout(self.config)),
+            &self.device,
+            rng,
+        );
         Ok(model.batch_loss(&cond, &target, self.config, rng, step))
     }
     fn validate(&self, model: &M, step: usize, rng: &mut Rng) -> crate::Result<Vec<Metric>> {
@@ -250,10 +290,7 @@ pub fn train<M: SampleModel>(
         }
     };
     let features = M::features(&config);
-    let val_refs: Vec<SampleRef> =
-        training_refs(&scenes.val, features, 7).into_iter().take(VALIDATION_SAMPLES).collect();
-    let (val_cond, val_target) =
-        collate(&batch_samples(&scenes.val, &val_refs, features), features, device, None);
+    let validation = validation_batch(data, &scenes.val, features, device)?;
     let autodiff = device.clone().autodiff();
     let task = SampleTask::<M> {
         config: &config,
@@ -261,7 +298,7 @@ pub fn train<M: SampleModel>(
         refs,
         batch: opts.run.batch,
         device: autodiff.clone(),
-        validation: (val_cond, val_target.expect("val samples have futures")),
+        validation,
     };
     let model = with_seed(&autodiff, opts.run.seed, || M::init(&config, &autodiff));
     run.train(&task, &config, model, progress)

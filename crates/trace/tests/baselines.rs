@@ -155,6 +155,7 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
         goal_step: 40,
         guides: GUIDES.iter().map(|g| g.to_string()).collect(),
         examples: 1,
+        clean_only: false,
     };
     let models = Models { trace: &model, trace_config: &cfg, vae: Some((&vae, &vae_cfg)) };
     let (rows, examples) = table51(&models, &scenes, &opts, &cpu(), &mut Silent);
@@ -178,6 +179,17 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
     }
     // examples of the first scene: unguided plus one per guided setting
     assert_eq!(examples.len(), 1 + 4);
+    // TRACE's own rows only (what the few-step comparison reports): ground truth and trace
+    let trace_only = Models { vae: None, ..models };
+    let (clean, _) = table51(
+        &trace_only,
+        &scenes,
+        &EvalOpts { clean_only: true, ..opts.clone() },
+        &cpu(),
+        &mut Silent,
+    );
+    assert_eq!(clean.len(), 1 + GUIDES.len(), "{clean:?}");
+    assert!(clean.iter().skip(1).all(|r| r.method == "trace"), "{clean:?}");
     let out = tmp("t51-out");
     let md =
         motionkit_trace::eval::write_outputs(&out, "# test", &rows, &examples, &scenes).unwrap();

@@ -357,3 +357,77 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
     let (e0, en, ec) = (err(&p1), err(&noisy), err(&clean));
     assert!(en < e0 && ec < e0, "waypoint error unguided {e0:.3}, noisy {en:.3}, clean {ec:.3}");
 }
+
+#[test]
+fn distillation_writes_a_few_step_ddim_student_and_resumes() {
+    use motionkit_trace::distill::{DistillOptions, distill};
+    use motionkit_trace::sample::Sampler;
+    let data = tmp("distill-data"); // its own directory: tests run in parallel
+    generate(&OrcaConfig::maps(), 10, 5, &data, &mut Silent).unwrap();
+    let mut topts = TraceTrainOptions::for_preset(Preset::Tiny);
+    topts.run.batch = 8;
+    topts.run.steps = 4;
+    topts.run.val_every = 4;
+    topts.run.ckpt_every = 4;
+    let dev = cpu();
+    let teacher = tmp("distill-teacher");
+    let data = vec![data];
+    train::<TraceModel>(
+        &data,
+        TraceConfig::tiny(),
+        topts.clone(),
+        &teacher,
+        false,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
+    let options = |steps| DistillOptions {
+        run: motionkit_core::train::runner::RunOptions {
+            steps,
+            ckpt_every: 2,
+            val_every: 2,
+            ..topts.run.clone()
+        },
+        teacher: teacher.clone(),
+        teacher_steps: 5,
+        student_steps: 3,
+        limit_scenes: None,
+    };
+    let (a, b) = (tmp("distill-a"), tmp("distill-b"));
+    let ra = distill(&data, options(4), &a, false, &dev, &mut Silent).unwrap();
+    assert_eq!(ra.state.step, 4);
+    assert!(ra.state.history.iter().all(|h| h.get("val_loss").is_some_and(f64::is_finite)));
+    let (student, cfg) = motionkit_trace::load_model(&a, &dev).unwrap();
+    assert_eq!((cfg.diffusion.sampler, cfg.diffusion.sample_steps), (Sampler::Ddim, Some(3)));
+    assert_eq!(cfg.default_sample_steps(), 3);
+    // 2 steps, then resumed to 4: the same student as 4 straight
+    distill(&data, options(2), &b, false, &dev, &mut Silent).unwrap();
+    let e = distill(&data, options(4), &b, false, &dev, &mut Silent).err().unwrap().to_string();
+    assert!(e.contains("already holds a training checkpoint"), "{e}");
+    distill(&data, options(4), &b, true, &dev, &mut Silent).unwrap();
+    let wa = motionkit_core::checkpoint::read_weights(&a.join("model.safetensors")).unwrap();
+    let wb = motionkit_core::checkpoint::read_weights(&b.join("model.safetensors")).unwrap();
+    for (k, (_, va)) in &wa.tensors {
+        let d = va.iter().zip(&wb.tensors[k].1).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(d < 1e-5, "{k}: resumed distillation differs by {d}");
+    }
+    // the student samples deterministically given the seed (DDIM adds no noise after x_K)
+    let scene = generate_scene(&OrcaConfig::maps(), 9, 0);
+    let agents: Vec<usize> = (0..scene.agents.len().min(2)).collect();
+    let t = cfg.features.history - 1;
+    let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals: None };
+    let mut o = SampleOpts::new(3, cfg.default_sample_steps(), vec![], 5);
+    o.mode = GuideMode::Off;
+    let p1 = sample_scene(&student, &cfg, &request, &o, &dev);
+    assert_eq!(p1.world, sample_scene(&student, &cfg, &request, &o, &dev).world);
+    let ddpm = SampleOpts { sampler: Some(Sampler::Ddpm), ..o.clone() };
+    assert_ne!(p1.world, sample_scene(&student, &cfg, &request, &ddpm, &dev).world);
+    // steps that do not nest are refused with the fix
+    let bad = DistillOptions { teacher_steps: 6, ..options(2) };
+    let e = distill(&data, bad, &tmp("distill-bad"), false, &dev, &mut Silent)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("--teacher-steps 5"), "{e}");
+}
