@@ -80,7 +80,7 @@ impl Grids {
         if student == 1 {
             return Ok(Grids { student: vec![t[teacher - 1]], ratio: teacher, teacher: t });
         }
-        if (teacher - 1) % (student - 1) != 0 {
+        if !(teacher - 1).is_multiple_of(student - 1) {
             return Err(format!(
                 "student steps - 1 ({}) must divide teacher steps - 1 ({}), e.g. --teacher-steps {}",
                 student - 1,
