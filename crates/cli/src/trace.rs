@@ -80,6 +80,10 @@ pub struct EvalArgs {
     /// Only TRACE's own rows (clean guidance), no TRACE-Filter or TRACE-Noisy rows.
     #[arg(long)]
     trace_only: bool,
+    /// Sampler instead of the checkpoint's own (ddim on a DDPM-trained model: the undistilled
+    /// few-step baseline).
+    #[arg(long, value_enum)]
+    sampler: Option<SamplerArg>,
     /// Adam iterations of the VAE latent optimization.
     #[arg(long, default_value_t = 50)]
     vae_iters: usize,
@@ -250,6 +254,22 @@ pub fn parse_guide(
     match file {
         Some(f) => Ok(motionkit_trace::guidance::load_spec_file(f)?),
         None => Ok(motionkit_trace::guidance::parse_spec(spec)?),
+    }
+}
+
+/// A denoising sampler named on the command line.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum SamplerArg {
+    Ddpm,
+    Ddim,
+}
+
+impl SamplerArg {
+    fn sampler(self) -> motionkit_trace::sample::Sampler {
+        match self {
+            SamplerArg::Ddpm => motionkit_trace::sample::Sampler::Ddpm,
+            SamplerArg::Ddim => motionkit_trace::sample::Sampler::Ddim,
+        }
     }
 }
 
@@ -656,6 +676,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         guides: a.guides.clone(),
         examples: 3,
         clean_only: a.trace_only,
+        sampler: a.sampler.map(SamplerArg::sampler),
     };
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))
     {
@@ -669,11 +690,12 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let (rows, examples) = table51(&models, &scenes, &o, &ctx.device, &mut ctx.progress());
     let secs = t0.elapsed().as_secs_f64();
     let header = format!(
-        "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps), {} samples, weights waypoint/obstacle/agent {:?}, {:.0} s",
+        "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps, {:?}), {} samples, weights waypoint/obstacle/agent {:?}, {:.0} s",
         scenes.len().min(a.scenes),
         a.data.display(),
         cfg.preset,
         o.steps,
+        o.sampler.unwrap_or(cfg.diffusion.sampler),
         o.samples,
         o.weights,
         secs

@@ -65,6 +65,8 @@ pub struct EvalOpts {
     pub examples: usize,
     /// Only TRACE's own rows (clean guidance): no TRACE-Filter or TRACE-Noisy rows.
     pub clean_only: bool,
+    /// Override of the checkpoint's sampler (e.g. DDIM on a DDPM-trained model).
+    pub sampler: Option<crate::config::Sampler>,
 }
 
 /// The models a Table 5.1 run compares: TRACE, and the VAE baseline when given.
@@ -245,7 +247,7 @@ impl Table51<'_> {
             guide: vec![],
             mode: GuideMode::Off,
             noisy_alpha: None,
-            sampler: None,
+            sampler: o.sampler,
             seed,
         };
         let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals) };

@@ -156,6 +156,7 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
         guides: GUIDES.iter().map(|g| g.to_string()).collect(),
         examples: 1,
         clean_only: false,
+        sampler: None,
     };
     let models = Models { trace: &model, trace_config: &cfg, vae: Some((&vae, &vae_cfg)) };
     let (rows, examples) = table51(&models, &scenes, &opts, &cpu(), &mut Silent);
