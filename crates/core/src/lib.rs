@@ -5,7 +5,7 @@
 //! motionkit-base's), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map encoder and
 //! bilinear feature queries, GRU cell), distributions ([`dist`], and full-covariance Gaussian
 //! mixtures fitted by EM in [`gmm`]), diffusion schedules ([`diffusion`]), ODE solvers
-//! ([`ode`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
+//! ([`ode`]), signal temporal logic rules with differentiable robustness ([`stl`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
 //! ([`train`]: EMA, global-norm gradient clipping, non-finite batch skipping, Adam re-exports,
 //! and the shared [`train::runner`] every method trains with), model size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
 //! validated TOML config that built them).
@@ -33,6 +33,7 @@ pub mod preset;
 pub mod progress;
 pub mod rng;
 pub mod rotation;
+pub mod stl;
 pub mod train;
 
 pub use backend::{Device, Tensor};

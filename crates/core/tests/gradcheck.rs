@@ -219,3 +219,25 @@ fn im2col_conv_matches_direct_convolution() {
         }
     }
 }
+
+#[test]
+fn stl_robustness_smooth_and_exact() {
+    use motionkit_core::stl::{Semantics, SignalRef, SignalTable, parse, robustness_at_start};
+    let d = dev();
+    let rule = parse("always[0,3](a <= 1.5) and (a >= -1 U[1,4] 2 * b - a >= 0.5)").unwrap();
+    let loss = |semantics: Semantics| {
+        let rule = rule.clone();
+        move |x: Tensor<3>| {
+            let mut t = SignalTable::new();
+            t.insert(SignalRef::new("a"), x.clone().narrow(0, 0, 1).reshape([2, 8]));
+            t.insert(SignalRef::new("b"), x.narrow(0, 1, 1).reshape([2, 8]));
+            weighted_sum(robustness_at_start(&rule, &t, semantics).unwrap(), 71)
+        }
+    };
+    let smooth = Semantics::Smooth { temperature: 0.3 };
+    let e = check_input(&d, randn(2 * 2 * 8, 70), [2, 2, 8], loss(smooth), H, 32);
+    assert!(e < TOL, "smooth STL robustness: input grad rel err {e}");
+    // Exact min/max are piecewise linear: away from ties the gradient is exact too.
+    let e = check_input(&d, randn(2 * 2 * 8, 72), [2, 2, 8], loss(Semantics::Exact), H, 32);
+    assert!(e < TOL, "exact STL robustness: input grad rel err {e}");
+}
