@@ -5,7 +5,8 @@
 //! motionkit-base's), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map encoder and
 //! bilinear feature queries, GRU cell), distributions ([`dist`], and full-covariance Gaussian
 //! mixtures fitted by EM in [`gmm`]), diffusion schedules ([`diffusion`]), ODE solvers
-//! ([`ode`]), signal temporal logic rules with differentiable robustness ([`stl`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
+//! ([`ode`]), signal temporal logic rules with differentiable robustness ([`stl`]), the kinematic bicycle
+//! model of vehicles, on the host and as tensors ([`bicycle`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
 //! ([`train`]: EMA, global-norm gradient clipping, non-finite batch skipping, Adam re-exports,
 //! and the shared [`train::runner`] every method trains with), model size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
 //! validated TOML config that built them).
@@ -19,6 +20,7 @@
 
 pub mod arrays;
 pub mod backend;
+pub mod bicycle;
 pub mod checkpoint;
 pub mod diffusion;
 pub mod dist;

@@ -22,11 +22,11 @@ use crate::attack::planning::{Rollout, collision_of};
 use crate::attack::setup::Setup;
 use crate::attack::{AttackConfig, Job};
 use crate::batch::Batch;
-use crate::bicycle::{BikeTensor, bicycle_states};
 use crate::collision::{env_penalty, env_targets, vehicle_penalty};
 use crate::losses::{softmin_weights, upsample_poses};
 use crate::planner::State;
 use crate::scenario::{Collision, Halted, Scenario, SceneResult, Solution};
+use motionkit_core::bicycle::{BikeTensor, bicycle_states};
 
 /// Weight of the acceleration regularizer (mean squared control).
 pub const W_ACCEL: f64 = 0.1;

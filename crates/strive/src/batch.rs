@@ -13,8 +13,8 @@ use motionkit_geometry::{Se2, wrap_angle};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::rng::Rng;
 
-use crate::bicycle::{BikeState, BikeTensor, K_MAX};
 use crate::config::{FUT_FEAT, PAST_FEAT, StriveConfig};
+use motionkit_core::bicycle::{BikeState, BikeTensor, K_MAX};
 
 /// A batch of scenes on the host.
 #[derive(Clone)]

@@ -2,7 +2,7 @@
 //! scenarios against a black-box planner.
 //!
 //! Owns: the scene-level graph CVAE traffic model decoding through a kinematic bicycle model
-//! ([`model`], [`bicycle`]), its differentiable collision penalties ([`collision`]), training
+//! ([`model`], through `motionkit_core::bicycle`), its differentiable collision penalties ([`collision`]), training
 //! ([`train`]), planners and the external planner protocol ([`planner`]), adversarial and
 //! solution optimization ([`attack`]), the Bicycle baseline ([`baseline`]), collision
 //! clustering ([`cluster`]), metrics, planner tuning ([`tune`]), pictures and the thesis
@@ -14,7 +14,6 @@ pub mod attack;
 pub mod baseline;
 pub mod batch;
 pub mod bench;
-pub mod bicycle;
 pub mod cluster;
 pub mod collision;
 pub mod config;

@@ -9,7 +9,7 @@
 //!   The posterior adds an encoding of the recorded future. One Gaussian latent per vehicle.
 //! * Decoder: autoregressive; at each step an interaction network over the current states,
 //!   the context, `z` and a GRU memory predicts acceleration and steering rate, which pass
-//!   through the kinematic bicycle model ([`crate::bicycle`]). Ablations: `bicycle = false`
+//!   through the kinematic bicycle model ([`motionkit_core::bicycle`]). Ablations: `bicycle = false`
 //!   predicts displacement and heading change directly; `autoregress = false` predicts all
 //!   controls in one shot from the initial graph.
 //!
@@ -24,8 +24,8 @@ use motionkit_core::nn::{
 };
 
 use crate::batch::Inputs;
-use crate::bicycle::BikeTensor;
 use crate::config::{FUT_FEAT, FUTURE_STEPS, PAST_FEAT, REL, StriveConfig};
+use motionkit_core::bicycle::BikeTensor;
 
 impl StriveConfig {
     /// Build the traffic model this config describes.
@@ -221,7 +221,7 @@ impl TrafficModel {
                     [1, 1, 2],
                     &out.device(),
                 );
-                crate::bicycle::bicycle_states(&inp.init, out * scale, &inp.length, dt)
+                motionkit_core::bicycle::bicycle_states(&inp.init, out * scale, &inp.length, dt)
             } else {
                 let mut st = inp.init.clone();
                 let mut v = vec![];
@@ -245,7 +245,7 @@ impl TrafficModel {
             let sh = |t: &Tensor<1>| t.clone().reshape([b, n]);
             let rel = relative(&sh(&st.x), &sh(&st.y), &sh(&st.h), &sh(&st.s), cfg);
             let dyn_feat = Tensor::stack::<2>(
-                vec![st.s.clone() / cfg.speed_scale, st.k.clone() / crate::bicycle::K_MAX],
+                vec![st.s.clone() / cfg.speed_scale, st.k.clone() / motionkit_core::bicycle::K_MAX],
                 1,
             );
             let node = Tensor::cat(
@@ -270,7 +270,7 @@ impl TrafficModel {
                         Tensor::stack::<2>(
                             vec![
                                 st.s.clone() / cfg.speed_scale,
-                                st.k.clone() / crate::bicycle::K_MAX,
+                                st.k.clone() / motionkit_core::bicycle::K_MAX,
                             ],
                             1,
                         ),

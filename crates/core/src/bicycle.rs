@@ -12,7 +12,7 @@
 //! with `L` the vehicle length. A stopped vehicle cannot turn, and speed never goes negative.
 //! The tensor version passes gradients straight through the speed clamp.
 
-use motionkit_core::backend::Tensor;
+use crate::backend::Tensor;
 
 pub const K_MAX: f64 = 2.0 * std::f64::consts::PI;
 pub const S_MAX: f64 = 50.0;
@@ -100,7 +100,7 @@ pub fn bicycle_states(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use motionkit_core::backend::{cpu, tensor, to_vec};
+    use crate::backend::{cpu, tensor, to_vec};
 
     #[test]
     fn straight_turning_and_stopped_vehicles() {
