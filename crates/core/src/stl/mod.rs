@@ -31,6 +31,8 @@ pub use parse::parse;
 
 use std::fmt;
 
+use crate::{Error, Result};
+
 /// Robustness of a window with no steps: `always` over it gives `+EMPTY_WINDOW`, `eventually`
 /// `-EMPTY_WINDOW`.
 pub const EMPTY_WINDOW: f64 = 1e6;
@@ -177,6 +179,45 @@ impl Formula {
     /// `a implies b`, written as `not a or b`.
     pub fn implies(a: Formula, b: Formula) -> Formula {
         Formula::Or(vec![Formula::Not(Box::new(a)), b])
+    }
+
+    /// Checks that every window fits in a signal of `steps` steps, evaluated at step 0:
+    /// nested windows add up (`always[0,5](eventually[0,10](..))` reaches step 15), and a
+    /// window that reaches past the last step is an error naming it. Open-ended windows
+    /// (`always(..)`, `[a,inf]`) run to the end whatever the length and only need `a` inside.
+    pub fn check_horizon(&self, steps: usize) -> Result<()> {
+        self.check_reach(0, steps)
+    }
+
+    fn check_reach(&self, offset: usize, steps: usize) -> Result<()> {
+        let inside = |interval: &Interval| {
+            let reach = offset + interval.end.unwrap_or(interval.start);
+            if reach + 1 > steps {
+                return Err(Error::invalid(
+                    format!("STL interval {interval} in '{self}'"),
+                    format!(
+                        "reaches step {reach}, past the horizon of {steps} steps (0..={})",
+                        steps.saturating_sub(1)
+                    ),
+                ));
+            }
+            Ok(reach)
+        };
+        match self {
+            Formula::Predicate(_) => Ok(()),
+            Formula::Not(body) => body.check_reach(offset, steps),
+            Formula::And(parts) | Formula::Or(parts) => {
+                parts.iter().try_for_each(|p| p.check_reach(offset, steps))
+            }
+            Formula::Always { interval, body } | Formula::Eventually { interval, body } => {
+                body.check_reach(inside(interval)?, steps)
+            }
+            Formula::Until { interval, hold, reach } => {
+                let end = inside(interval)?;
+                hold.check_reach(end, steps)?;
+                reach.check_reach(end, steps)
+            }
+        }
     }
 
     /// Every signal the formula reads, sorted, each once.

@@ -425,6 +425,25 @@ mod tests {
     }
 
     #[test]
+    fn windows_past_the_horizon_are_named() {
+        for ok in
+            ["always[0,19](speed <= 15)", "eventually[0,9](always[0,10](a >= 0))", "G(a >= 0)"]
+        {
+            parse(ok).unwrap().check_horizon(20).unwrap();
+        }
+        let e = parse("eventually[10,20](dist(goal) < 2)").unwrap().check_horizon(20).unwrap_err();
+        assert!(e.to_string().contains("interval [10,20]"), "{e}");
+        assert!(e.to_string().contains("reaches step 20, past the horizon of 20 steps (0..=19)"));
+        let nested = parse("always[0,5](eventually[0,15](a >= 0))").unwrap();
+        assert!(nested.check_horizon(20).unwrap_err().to_string().contains("reaches step 20"));
+        let open = parse("always[25,inf](a >= 0)").unwrap();
+        assert!(open.check_horizon(20).unwrap_err().to_string().contains("reaches step 25"));
+        let until = parse("a >= 0 U[2,8] (b >= 0 U[0,12] a >= 1)").unwrap();
+        assert!(until.check_horizon(20).unwrap_err().to_string().contains("reaches step 20"));
+        until.check_horizon(21).unwrap();
+    }
+
+    #[test]
     fn errors_name_the_column_and_what_was_expected() {
         let cases = [
             ("always[0,20](speed <= 15", "at the end: expected ')'"),
