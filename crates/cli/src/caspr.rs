@@ -155,7 +155,7 @@ pub struct InterpolateArgs {
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// Rendered dataset (from `caspr data render`).
-    #[arg(long, default_value = "data/caspr-chairs")]
+    #[arg(long, default_value = DEFAULT_CHAIRS)]
     data: PathBuf,
     /// Split to evaluate: test or val.
     #[arg(long, default_value = "test")]
@@ -183,8 +183,11 @@ pub struct EvalArgs {
     out: PathBuf,
 }
 
+/// The committed chair dataset.
+const DEFAULT_CHAIRS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/caspr-chairs");
+
 /// The shipped chairs CaSPR model.
-const DEFAULT_CASPR: &str = "models/caspr-chairs";
+const DEFAULT_CASPR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/caspr-chairs");
 
 #[derive(Args, Debug)]
 pub struct CanonicalizeArgs {
@@ -201,7 +204,8 @@ pub struct CanonicalizeArgs {
 }
 
 /// The shipped chairs canonicalizer.
-const DEFAULT_CANONICALIZER: &str = "models/caspr-tpointnet-chairs";
+const DEFAULT_CANONICALIZER: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/caspr-tpointnet-chairs");
 
 /// Which model `caspr train` trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -226,7 +230,7 @@ pub struct TrainArgs {
     #[arg(long, default_value = "tpointnet2")]
     variant: String,
     /// Dataset directory (from `caspr data render`).
-    #[arg(long, default_value = "data/caspr-chairs")]
+    #[arg(long, default_value = DEFAULT_CHAIRS)]
     data: PathBuf,
     /// Output checkpoint directory.
     #[arg(long)]
@@ -793,4 +797,7 @@ pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<DemoNumbers> {
 }
 
 /// The demo's held-out sequence.
-const DEMO_SEQUENCE: &str = "data/caspr-chairs/test/BlendSwap-CC-0-designChair/seq_000.npz";
+const DEMO_SEQUENCE: &str = concat!(
+    env!("CARGO_MANIFEST_DIR"),
+    "/../../data/caspr-chairs/test/BlendSwap-CC-0-designChair/seq_000.npz"
+);

@@ -519,3 +519,34 @@ fn debian_categories_render_from_their_packages() {
         let _ = std::fs::remove_dir_all(&out_dir);
     }
 }
+
+/// The shipped CaSPR models and the committed chair data are found from any working
+/// directory, as the other methods' defaults are.
+#[test]
+fn shipped_defaults_are_found_from_any_directory() {
+    let root = tmp("defaults");
+    let frames = root.join("frames");
+    std::fs::create_dir_all(&frames).unwrap();
+    let mut rng = motionkit_base::rng::Rng::new(5);
+    for f in 0..2 {
+        let text: String = (0..64)
+            .map(|_| {
+                let p: Vec<f64> = (0..3).map(|_| rng.uniform(-0.3, 0.3)).collect();
+                format!("{} {} {}\n", p[0], p[1], p[2])
+            })
+            .collect();
+        std::fs::write(frames.join(format!("f{f}.xyz")), text).unwrap();
+    }
+    std::fs::write(frames.join("timestamps.txt"), "0.0\n1.0\n").unwrap();
+    let out_dir = root.join("canon");
+    let o = Command::new(env!("CARGO_BIN_EXE_motionkit"))
+        .current_dir(&root)
+        .args(["-q", "caspr", "canonicalize", "--input", "frames", "--points", "64", "--out"])
+        .arg(&out_dir)
+        .output()
+        .expect("run motionkit");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(0), "{err}");
+    assert!(out_dir.join("tnocs.npz").is_file());
+    let _ = std::fs::remove_dir_all(&root);
+}
