@@ -31,7 +31,7 @@ use crate::config::{Sampler, TraceConfig};
 use crate::dynamics::unicycle_states;
 use crate::features::{Cond, SampleRef, Target, training_refs};
 use crate::model::{TraceModel, norm_actions, norm_states, unnorm_actions};
-use crate::train::{draw_batch, load_data, validation_batch};
+use crate::train::{draw_batch, load_data, trajectory_loss, validation_batch};
 
 /// What a distillation run does; stored with the run so that `--resume` continues it exactly.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -99,11 +99,29 @@ impl Grids {
     }
 }
 
+/// The noise schedules of a distillation: the trained one and its teacher and student
+/// respacings (built once per run).
+struct Schedules {
+    full: Schedule,
+    teacher: Schedule,
+    student: Schedule,
+}
+
+impl Schedules {
+    fn new(schedule_steps: usize, grids: &Grids) -> Schedules {
+        let full = Schedule::cosine_default(schedule_steps);
+        let teacher = full.respaced(&grids.teacher);
+        let student = full.respaced(&grids.student);
+        Schedules { full, teacher, student }
+    }
+}
+
 /// The distillation training task.
 struct DistillTask<'a> {
     teacher: &'a TraceModel,
     config: &'a TraceConfig,
     grids: Grids,
+    schedules: Schedules,
     scenes: &'a [Scene],
     refs: Vec<SampleRef>,
     batch: usize,
@@ -115,9 +133,7 @@ impl DistillTask<'_> {
     /// The clean trajectory `[B, T, 2]` (normalized actions) the student should predict from
     /// `x` at student level `i`.
     fn target(&self, cond: &Cond, x: Tensor<3>, i: usize) -> Tensor<3> {
-        let full = Schedule::cosine_default(self.config.diffusion.steps);
-        let teacher = full.respaced(&self.grids.teacher);
-        let student = full.respaced(&self.grids.student);
+        let Schedules { teacher, student, .. } = &self.schedules;
         let b = x.dims()[0];
         let ctx = self.teacher.context(cond).detach();
         let top = self.grids.teacher_index(i);
@@ -146,23 +162,18 @@ impl DistillTask<'_> {
         rng: &mut Rng,
     ) -> Tensor<1> {
         let features = &self.config.features;
-        let full = Schedule::cosine_default(self.config.diffusion.steps);
         let b = cond.cur.dims()[0];
         let k = self.grids.student[i];
         let x0_data = norm_actions(target.actions.clone(), features);
         let noise = rng.normal_tensor([b, features.horizon, 2], &cond.cur.device());
-        let x = full.q_sample(x0_data, &vec![k; b], noise);
+        let x = self.schedules.full.q_sample(x0_data, &vec![k; b], noise);
         let wanted = self.target(cond, x.clone(), i);
         let predicted = student.forward(x, &vec![k; b], &student.context(cond), self.config);
-        let roll = |a: Tensor<3>| {
-            norm_states(
-                unicycle_states(cond.cur.clone(), unnorm_actions(a, features), features),
-                features,
-            )
-        };
-        let ds = roll(predicted.clone()) - roll(wanted.clone()).detach();
-        let da = predicted - wanted;
-        (ds.powi_scalar(2).sum() + da.powi_scalar(2).sum()) / (b * features.horizon * 6) as f64
+        let wanted_states = norm_states(
+            unicycle_states(cond.cur.clone(), unnorm_actions(wanted.clone(), features), features),
+            features,
+        );
+        trajectory_loss(predicted, wanted, wanted_states, cond, features)
     }
 }
 
@@ -227,6 +238,7 @@ pub fn distill(
     let task = DistillTask {
         teacher: &teacher,
         config: &config,
+        schedules: Schedules::new(config.diffusion.steps, &grids),
         grids,
         scenes: &scenes.train,
         refs,

@@ -45,10 +45,25 @@ pub fn loss(
     let xk = sched.q_sample(x0.clone(), &ks, noise);
     let ctx = model.context(cond);
     let x0_hat = model.forward(xk, &ks, &ctx, cfg);
+    let wanted_states = norm_states(target.states.clone(), features);
+    trajectory_loss(x0_hat, x0, wanted_states, cond, features)
+}
+
+/// TRACE's loss of predicted normalized actions `[B, T, 2]` against `wanted` ones and their
+/// normalized states `[B, T, 4]`: the mean squared error of the actions and of the states the
+/// prediction rolls out to from `cond.cur` (6 numbers per step).
+pub(crate) fn trajectory_loss(
+    predicted: Tensor<3>,
+    wanted: Tensor<3>,
+    wanted_states: Tensor<3>,
+    cond: &Cond,
+    features: &FeatureConfig,
+) -> Tensor<1> {
+    let b = predicted.dims()[0];
     let states =
-        unicycle_states(cond.cur.clone(), unnorm_actions(x0_hat.clone(), features), features);
-    let ds = norm_states(states, features) - norm_states(target.states.clone(), features);
-    let da = x0_hat - x0;
+        unicycle_states(cond.cur.clone(), unnorm_actions(predicted.clone(), features), features);
+    let ds = norm_states(states, features) - wanted_states;
+    let da = predicted - wanted;
     (ds.powi_scalar(2).sum() + da.powi_scalar(2).sum()) / (b * features.horizon * 6) as f64
 }
 

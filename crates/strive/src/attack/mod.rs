@@ -342,15 +342,11 @@ fn solve_colliding(
     let solved =
         solve(sub, attack_cfg, &subset.gather(z_adv, n, l), &sub_states, &sub_colliding, progress);
     let mut z = z_adv.to_vec();
-    let placed = subset.scatter(&solved.z, b, n, l);
+    subset.write_into(&solved.z, &mut z, n, l);
     let mut states = adv_states.to_vec();
-    for (bi, s) in subset.spread(solved.states, b).into_iter().enumerate() {
-        if let Some(s) = s {
-            let rows = bi * n * l..(bi * n + s.len()) * l;
-            z[rows.clone()].copy_from_slice(&placed[rows]);
-            for (slot, v) in s.into_iter().enumerate() {
-                states[bi][slot] = v;
-            }
+    for (&bi, solved_states) in subset.scenes.iter().zip(solved.states) {
+        for (slot, v) in solved_states.into_iter().enumerate() {
+            states[bi][slot] = v;
         }
     }
     Solved { z, states }

@@ -198,11 +198,16 @@ impl<'s> SceneSubset<'s> {
     /// Active-layout values back in the full layout, zero elsewhere.
     pub fn scatter(&self, v: &[f32], b: usize, n: usize, l: usize) -> Vec<f32> {
         let mut out = vec![0.0; b * n * l];
+        self.write_into(v, &mut out, n, l);
+        out
+    }
+
+    /// Active-layout values over the active scenes' rows of the full-layout `z`.
+    pub fn write_into(&self, v: &[f32], z: &mut [f32], n: usize, l: usize) {
         for (j, &bi) in self.scenes.iter().enumerate() {
-            out[bi * n * l..(bi * n + self.n) * l]
+            z[bi * n * l..(bi * n + self.n) * l]
                 .copy_from_slice(&v[j * self.n * l..(j + 1) * self.n * l]);
         }
-        out
     }
 
     /// Per-scene host states of the active setup, indexed by full-batch scene.
