@@ -69,7 +69,6 @@ pub enum Command {
 }
 
 fn main() -> ExitCode {
-    ui::keep_freed_buffers();
     ui::install_panic_hook();
     ui::end_children_on_signals();
     let cli = Cli::parse();

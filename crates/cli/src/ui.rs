@@ -124,20 +124,3 @@ impl Progress for Bar {
         }
     }
 }
-
-/// Keep freed tensor buffers in the process heap instead of glibc's default of mapping every
-/// buffer over 128 KiB fresh from the kernel and handing it back on free: the CPU backend
-/// allocates a new buffer for every intermediate, and re-mapping and zeroing those pages was a
-/// tenth of a CNF step and more of a TPointNet++ step (bench/RESULTS.md). Buffers up to 32 MiB
-/// (glibc's maximum) come from the heap, and the heap is not trimmed below 1 GiB of free
-/// space. A user's own `GLIBC_TUNABLES` take precedence: then nothing is changed.
-pub fn keep_freed_buffers() {
-    #[cfg(all(target_os = "linux", target_env = "gnu"))]
-    if std::env::var_os("GLIBC_TUNABLES").is_none() {
-        // SAFETY: mallopt only changes allocator parameters; called before any thread starts.
-        unsafe {
-            libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
-            libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
-        }
-    }
-}
