@@ -3,6 +3,7 @@
 
 mod body;
 mod caspr;
+mod ctg;
 mod demo;
 mod doctor;
 mod humor;
@@ -57,6 +58,10 @@ pub enum Command {
     /// CaSPR: canonical spatiotemporal point cloud representations of moving objects (data).
     #[command(subcommand)]
     Caspr(caspr::CasprCmd),
+    /// CTG: controllable traffic generation, diffusion guided by signal temporal logic rules
+    /// (train, sample, eval).
+    #[command(subcommand)]
+    Ctg(ctg::CtgCmd),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
@@ -92,6 +97,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Body(c) => body::run(c, &ctx),
         Command::Humor(c) => humor::run(c, &ctx),
         Command::Caspr(c) => caspr::run(c, &ctx),
+        Command::Ctg(c) => ctg::run(c, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Trace(c) => trace::run(c, &ctx),
         Command::Strive(c) => strive::run(c, &ctx),

@@ -605,7 +605,14 @@ fn show(a: ShowArgs) -> anyhow::Result<()> {
             box_at: None,
         }];
         let view = motionkit_strive::render::view_around(s, 45.0, 512);
-        let c = motionkit_strive::render::scenario(&map.raster, s, &sets, None, &s.id, view);
+        let c = motionkit_strive::render::scenario(
+            &map.raster,
+            s,
+            &sets,
+            motionkit_viz::traffic::Highlight { ego: Some(s.ego), attacker: None },
+            &s.id,
+            view,
+        );
         let p = a.out.join(format!("{}.png", s.id));
         c.save_png(&p)?;
         println!("{}", p.display());

@@ -399,19 +399,7 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
             )?
         }
     };
-    let last = r.state.history.last();
-    println!(
-        "trained to step {} in {:.1} min ({:.0} samples/s this run, {} non-finite batches skipped); last train loss {}, val loss {}; checkpoint in {}",
-        r.state.step,
-        r.state.seconds / 60.0,
-        r.items_per_second,
-        r.state.skipped,
-        last.map(|l| format!("{:.4}", l.train_loss)).unwrap_or_else(|| "-".into()),
-        last.and_then(|l| l.get("val_loss"))
-            .map(|v| format!("{v:.4}"))
-            .unwrap_or_else(|| "-".into()),
-        r.out.display()
-    );
+    crate::ui::print_trained(&r);
     Ok(())
 }
 

@@ -5,6 +5,23 @@ use indicatif::{ProgressBar, ProgressStyle};
 use motionkit_core::backend::{BackendKind, Device};
 use motionkit_core::progress::Progress;
 
+/// The one line a finished (or stopped) training run prints.
+pub fn print_trained<O>(r: &motionkit_core::train::runner::TrainReport<O>) {
+    let last = r.state.history.last();
+    println!(
+        "trained to step {} in {:.1} min ({:.0} samples/s this run, {} non-finite batches skipped); last train loss {}, val loss {}; checkpoint in {}",
+        r.state.step,
+        r.state.seconds / 60.0,
+        r.items_per_second,
+        r.state.skipped,
+        last.map(|l| format!("{:.4}", l.train_loss)).unwrap_or_else(|| "-".into()),
+        last.and_then(|l| l.get("val_loss"))
+            .map(|v| format!("{v:.4}"))
+            .unwrap_or_else(|| "-".into()),
+        r.out.display()
+    );
+}
+
 /// What every command gets.
 pub struct Ctx {
     pub seed: u64,

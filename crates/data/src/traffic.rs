@@ -19,6 +19,8 @@ use std::sync::Arc;
 
 use serde::{Deserialize, Serialize};
 
+use motionkit_geometry::OrientedBox;
+
 use crate::roadnet::{MapRaster, RoadNet};
 use crate::{Result, invalid};
 
@@ -199,6 +201,40 @@ pub fn write_scenes(path: &Path, scenes: &[TrafficScene]) -> Result<()> {
     }
     motionkit_base::fs::write_atomic(path, &buf)?;
     Ok(())
+}
+
+/// IoU above which two boxes collide.
+pub const COLLISION_IOU: f64 = 0.02;
+/// Drivable fraction below which a box is in an environment collision.
+pub const ENV_DRIVABLE: f64 = 0.95;
+
+/// Box of a vehicle state `[x, y, h, _]`.
+pub fn state_box(s: &[f64; 4], length: f64, width: f64) -> OrientedBox {
+    OrientedBox::new([s[0], s[1]], s[2], length, width)
+}
+
+/// First step at which two trajectories' boxes overlap with IoU > 0.02.
+pub fn first_collision(
+    a: &[[f64; 4]],
+    alw: (f64, f64),
+    b: &[[f64; 4]],
+    blw: (f64, f64),
+) -> Option<usize> {
+    a.iter().zip(b).position(|(sa, sb)| {
+        let (pa, pb) = ([sa[0], sa[1]], [sb[0], sb[1]]);
+        // cheap reject: farther apart than both half-diagonals
+        let reach = 0.5 * (alw.0.hypot(alw.1) + blw.0.hypot(blw.1));
+        if (pa[0] - pb[0]).hypot(pa[1] - pb[1]) > reach {
+            return false;
+        }
+        state_box(sa, alw.0, alw.1).iou(&state_box(sb, blw.0, blw.1)) > COLLISION_IOU
+    })
+}
+
+/// Whether a trajectory ever leaves the road (drivable fraction < 0.95 at some step), in world
+/// coordinates.
+pub fn env_collision(traj: &[[f64; 4]], lw: (f64, f64), map: &MapRaster) -> bool {
+    traj.iter().any(|s| map.drivable_fraction(&state_box(s, lw.0, lw.1), 6) < ENV_DRIVABLE)
 }
 
 #[cfg(test)]

@@ -175,16 +175,7 @@ pub struct DiffusionConfig {
     pub sample_steps: Option<usize>,
 }
 
-/// How each denoising step moves from `x_k` to `x_{k-1}` given the (guided) clean prediction.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Sampler {
-    /// Ancestral DDPM: the posterior mean plus fresh noise (the thesis's sampler).
-    #[default]
-    Ddpm,
-    /// Deterministic DDIM (eta = 0): what distilled few-step models are trained for.
-    Ddim,
-}
+pub use motionkit_core::guided::Sampler;
 
 /// Classifier-free training: probabilities of dropping the map and the neighbours of a sample.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -2,31 +2,15 @@
 //! conditioned 1D temporal U-Net predicting clean actions.
 
 use burn::module::Module;
-use burn::nn::{GroupNorm, GroupNormConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::nn::{
-    Activation, Conv1d, Downsample1d, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind,
-    TemporalResBlock, TemporalResBlockConfig, Upsample1d, bilinear_query, mish,
-    sinusoidal_embedding,
+    Activation, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalUnet,
+    TemporalUnetConfig, bilinear_query, sinusoidal_embedding, standardize, unstandardize,
 };
 
 use crate::config::{ContextEncoderConfig, FeatureConfig, TraceConfig};
 use crate::dynamics::unicycle_states;
 use crate::features::Cond;
-
-#[derive(Module, Debug)]
-pub struct DownLevel {
-    pub res1: TemporalResBlock,
-    pub res2: TemporalResBlock,
-    pub down: Option<Downsample1d>,
-}
-
-#[derive(Module, Debug)]
-pub struct UpLevel {
-    pub res1: TemporalResBlock,
-    pub res2: TemporalResBlock,
-    pub up: Option<Upsample1d>,
-}
 
 /// TRACE network. `forward` maps normalized noisy actions to normalized clean actions.
 #[derive(Module, Debug)]
@@ -35,13 +19,7 @@ pub struct TraceModel {
     pub neigh_enc: Mlp,
     pub map_enc: MapEncoder,
     pub time_mlp: Mlp,
-    pub downs: Vec<DownLevel>,
-    pub mid1: TemporalResBlock,
-    pub mid2: TemporalResBlock,
-    pub ups: Vec<UpLevel>,
-    pub final_conv: Conv1d,
-    pub final_norm: GroupNorm,
-    pub out: Conv1d,
+    pub unet: TemporalUnet,
 }
 
 /// Per-batch conditioning computed once and reused at every denoising step.
@@ -72,33 +50,12 @@ impl TraceModel {
     pub fn new(cfg: &TraceConfig, device: &Device) -> Self {
         let net = &cfg.denoiser;
         let enc = &net.context;
-        let cond_dim = net.time_dim + 2 * enc.hist_dim();
-        let rb = |a: usize, b: usize| TemporalResBlockConfig::new(a, b, cond_dim).init(device);
-        let mut dims = vec![cfg.unet_in()];
-        dims.extend_from_slice(&net.unet_widths);
-        let pairs: Vec<(usize, usize)> = dims.windows(2).map(|w| (w[0], w[1])).collect();
-        let n = pairs.len();
-        let downs = pairs
-            .iter()
-            .enumerate()
-            .map(|(i, &(a, b))| DownLevel {
-                res1: rb(a, b),
-                res2: rb(b, b),
-                down: (i + 1 < n).then(|| Downsample1d::new(b, device)),
-            })
-            .collect();
-        let mid = *dims.last().unwrap();
-        let ups = pairs[1..]
-            .iter()
-            .rev()
-            .enumerate()
-            .map(|(i, &(a, b))| UpLevel {
-                res1: rb(2 * b, a),
-                res2: rb(a, a),
-                up: (i + 1 < n).then(|| Upsample1d::new(a, device)),
-            })
-            .collect();
-        let base = dims[1];
+        let unet = TemporalUnetConfig {
+            input: cfg.unet_in(),
+            widths: net.unet_widths.clone(),
+            cond_dim: net.time_dim + 2 * enc.hist_dim(),
+            output: 2,
+        };
         Self {
             ego_enc: hist_mlp(cfg.features.history, enc, device),
             neigh_enc: hist_mlp(cfg.features.history, enc, device),
@@ -106,13 +63,7 @@ impl TraceModel {
             time_mlp: MlpConfig::new(vec![net.time_dim, 4 * net.time_dim, net.time_dim])
                 .with_activation(Activation::Mish)
                 .init(device),
-            downs,
-            mid1: rb(mid, mid),
-            mid2: rb(mid, mid),
-            ups,
-            final_conv: Conv1d::new(base, base, 5, 1, device),
-            final_norm: GroupNormConfig::new(8, base).init(device),
-            out: Conv1d::new(base, 2, 1, 1, device),
+            unet: unet.init(device),
         }
     }
 
@@ -151,36 +102,8 @@ impl TraceModel {
         let steps: Vec<f32> = ks.iter().map(|&k| k as f32).collect();
         let temb = self.time_mlp.forward(sinusoidal_embedding(&steps, cfg.denoiser.time_dim, &dev));
         let cond = Tensor::cat(vec![temb, ctx.feat.clone()], 1);
-        let mut x = inp;
-        let mut skips = Vec::new();
-        for l in &self.downs {
-            x = l.res2.forward(l.res1.forward(x, cond.clone()), cond.clone());
-            skips.push(x.clone());
-            if let Some(d) = &l.down {
-                x = d.forward(x);
-            }
-        }
-        x = self.mid2.forward(self.mid1.forward(x, cond.clone()), cond.clone());
-        for l in &self.ups {
-            let s = skips.pop().expect("skip per level");
-            x = l
-                .res2
-                .forward(l.res1.forward(Tensor::cat(vec![x, s], 1), cond.clone()), cond.clone());
-            if let Some(u) = &l.up {
-                x = u.forward(x);
-            }
-        }
-        let x = mish(self.final_norm.forward(self.final_conv.forward(x)));
-        self.out.forward(x).swap_dims(1, 2)
+        self.unet.forward(inp, cond).swap_dims(1, 2)
     }
-}
-
-fn affine(x: Tensor<3>, mean: &[f64], std: &[f64], inverse: bool) -> Tensor<3> {
-    let dev = x.device();
-    let c = mean.len();
-    let m = tensor(mean.iter().map(|&v| v as f32).collect(), [1, 1, c], &dev);
-    let s = tensor(std.iter().map(|&v| v as f32).collect(), [1, 1, c], &dev);
-    if inverse { x * s + m } else { (x - m) / s }
 }
 
 /// Map encoder: stride-2 CNN over the one-channel occupancy crop.
@@ -196,13 +119,13 @@ pub fn map_encoder(enc: &ContextEncoderConfig, device: &Device) -> MapEncoder {
 
 pub fn norm_states(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
     let n = &cfg.normalization;
-    affine(x, &n.state_mean, &n.state_std, false)
+    standardize(x, &n.state_mean, &n.state_std)
 }
 pub fn norm_actions(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
     let n = &cfg.normalization;
-    affine(x, &n.action_mean, &n.action_std, false)
+    standardize(x, &n.action_mean, &n.action_std)
 }
 pub fn unnorm_actions(x: Tensor<3>, cfg: &FeatureConfig) -> Tensor<3> {
     let n = &cfg.normalization;
-    affine(x, &n.action_mean, &n.action_std, true)
+    unstandardize(x, &n.action_mean, &n.action_std)
 }

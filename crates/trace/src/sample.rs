@@ -2,8 +2,7 @@
 //! guidance (Eq. 5.7), filtering, and closed-loop re-planning.
 
 use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
-use motionkit_core::diffusion::Schedule;
-use motionkit_core::rng::{NormalTensor, Rng};
+use motionkit_core::guided::{Conditioning, GuidedSampling, sample};
 use motionkit_data::{MapLayer, Scene};
 use motionkit_geometry::P2;
 
@@ -35,17 +34,7 @@ pub struct ClosedLoop {
     pub replan: usize,
 }
 
-/// How guidance enters denoising.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum GuideMode {
-    /// Perturb the predicted clean trajectory with the gradient taken through the network (TRACE).
-    Clean,
-    /// Perturb the noisy posterior mean, scaled by the posterior variance (prior work;
-    /// TRACE-Noisy).
-    Noisy,
-    /// No guidance during denoising (filtering only; TRACE-Filter).
-    Off,
-}
+pub use motionkit_core::guided::GuideMode;
 
 #[derive(Clone, Debug)]
 pub struct SampleOpts {
@@ -292,73 +281,34 @@ pub fn sample_scene(
     let ctx_c: Context = model.context(cond).detach();
     let ctx_u = (opts.w != 0.0).then(|| model.context(&cond.unconditional()).detach());
     let terms = &batch.terms;
-    let objective = |x0n: Tensor<3>| -> (Tensor<2>, Tensor<1>) {
+    // the summed guidance loss of clean normalized actions
+    let objective = |x0n: Tensor<3>| -> Tensor<1> {
         let (pos, sp) = batch.world(unicycle_states(
             ctx_c.cur.clone(),
             unnorm_actions(x0n, &cfg.features),
             &cfg.features,
         ));
-        batch.guide.total(terms, &pos, &sp)
+        batch.guide.total(terms, &pos, &sp).1
     };
-    let full = Schedule::cosine_default(cfg.diffusion.steps);
-    let keep = full.even_steps(opts.steps);
-    let sched = full.respaced(&keep);
-    let mut rng = Rng::new(opts.seed);
-    let mut x = rng.normal_tensor([b, h, 2], &dev);
-    let guided = !terms.is_empty() && opts.mode != GuideMode::Off;
-    let alpha_noisy = opts.noisy_alpha.unwrap_or_else(|| {
-        sched.steps() as f64 / sched.posterior_variance.iter().sum::<f64>().max(1e-12)
-    });
-    let denoise = |xk: Tensor<3>, k: usize, i: usize| -> Tensor<3> {
-        let ks = vec![k; b];
-        let x0c = model.forward(xk.clone(), &ks, &ctx_c, cfg);
-        match &ctx_u {
-            None => x0c,
-            Some(cu) => {
-                let x0u = model.forward(xk.clone(), &ks, cu, cfg);
-                let is = vec![i; b];
-                let ec = sched.eps_from_x0(xk.clone(), &is, x0c);
-                let eu = sched.eps_from_x0(xk.clone(), &is, x0u);
-                let e = ec * (1.0 + opts.w) - eu * opts.w;
-                sched.x0_from_eps(xk, &is, e)
-            }
-        }
+    let settings = GuidedSampling {
+        schedule_steps: cfg.diffusion.steps,
+        steps: opts.steps,
+        sampler: opts.sampler.unwrap_or(cfg.diffusion.sampler),
+        cfg_weight: if ctx_u.is_some() { opts.w } else { 0.0 },
+        mode: opts.mode,
+        noisy_alpha: opts.noisy_alpha,
+        seed: opts.seed,
     };
-    let sampler = opts.sampler.unwrap_or(cfg.diffusion.sampler);
-    let step = |x0: Tensor<3>, xk: Tensor<3>, is: &[usize]| match sampler {
-        Sampler::Ddpm => sched.posterior_mean(x0, xk, is),
-        Sampler::Ddim => sched.ddim_step(x0, xk, is),
-    };
-    for i in (0..keep.len()).rev() {
-        let k = keep[i];
-        let is = vec![i; b];
-        let mean = if guided && opts.mode == GuideMode::Clean {
-            let xin = x.clone().detach().require_grad();
-            let x0 = denoise(xin.clone(), k, i);
-            let (_, obj) = objective(x0.clone());
-            let g = xin.grad(&obj.backward()).expect("guidance gradient");
-            let x0g = x0.detach() - g;
-            step(x0g, x.clone().detach(), &is)
-        } else {
-            let x0 = denoise(x.clone().detach(), k, i).detach();
-            let mean = step(x0, x.clone().detach(), &is);
-            if guided {
-                let m = mean.clone().require_grad();
-                let (_, obj) = objective(m.clone());
-                let g = m.grad(&obj.backward()).expect("guidance gradient");
-                mean - g * (alpha_noisy * sched.posterior_variance[i])
-            } else {
-                mean
-            }
+    let predict = |xk: Tensor<3>, ks: &[usize], c: Conditioning| {
+        let ctx = match (c, &ctx_u) {
+            (Conditioning::Dropped, Some(cu)) => cu,
+            _ => &ctx_c,
         };
-        x = if i > 0 && sampler == Sampler::Ddpm {
-            let z = rng.normal_tensor([b, h, 2], &dev);
-            mean + z * (0.5 * sched.posterior_log_variance_clipped[i]).exp()
-        } else {
-            mean
-        }
-        .detach();
-    }
+        model.forward(xk, ks, ctx, cfg)
+    };
+    let objective: Option<&dyn Fn(Tensor<3>) -> Tensor<1>> =
+        (!terms.is_empty()).then_some(&objective);
+    let x = sample(&settings, [b, h, 2], &predict, objective, &dev);
     // final trajectories and per-sample losses (all requested terms, for filtering)
     batch.plans(
         request.frame,

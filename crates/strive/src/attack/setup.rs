@@ -96,6 +96,24 @@ impl<'a> Setup<'a> {
         self.host_states(&self.model.decode(&self.ctx, zt, &self.inp, self.cfg, self.batch.future))
     }
 
+    /// Decoded states `[B, N, T, 4]` `(x, y, h, s)` moved from each scene's frame into its map's
+    /// (world) frame, differentiably.
+    pub fn world_states(&self, d: &Decoded) -> Tensor<4> {
+        let [b, n, t, _] = d.states.dims();
+        let per_scene = |f: &dyn Fn(&motionkit_geometry::Se2) -> f64| {
+            tensor(self.batch.frames.iter().map(|p| f(p) as f32).collect(), [b, 1, 1, 1], &self.dev)
+        };
+        let (px, py, th) = (per_scene(&|p| p.x), per_scene(&|p| p.y), per_scene(&|p| p.theta));
+        let (c, sn) = (th.clone().cos(), th.clone().sin());
+        let x = d.states.clone().narrow(3, 0, 1);
+        let y = d.states.clone().narrow(3, 1, 1);
+        let wx = x.clone() * c.clone() - y.clone() * sn.clone() + px;
+        let wy = x * sn + y * c + py;
+        let h = d.states.clone().narrow(3, 2, 1) + th;
+        let _ = (n, t);
+        Tensor::cat(vec![wx, wy, h, d.states.clone().narrow(3, 3, 1)], 3)
+    }
+
     /// `-log p(z_i)` per vehicle, `[B, N]`.
     pub fn prior_nll(&self, z: &Tensor<2>) -> Tensor<2> {
         let prior = DiagGaussian::new(self.prior_mean.clone(), self.prior_logvar.clone());

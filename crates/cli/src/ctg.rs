@@ -1,0 +1,437 @@
+//! `motionkit ctg`: controllable traffic generation with STL rules (train, sample, eval).
+
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+use motionkit_core::backend::{Device, Tensor};
+use motionkit_core::checkpoint::write_atomic;
+use motionkit_ctg::CtgConfig;
+use motionkit_ctg::config::Preset;
+use motionkit_ctg::eval::{EvalOptions, EvalScene, LatentModel, LatentScene};
+use motionkit_ctg::rules::{Goal, load_rules};
+use motionkit_ctg::sample::{SampleOptions, ScenePlans, sample_scene};
+use motionkit_ctg::train::CtgTrainOptions;
+use motionkit_data::traffic::{TrafficDataset, TrafficScene, read_scenes};
+
+use crate::ui::Ctx;
+
+/// The shipped CTG model (see models/README.md).
+pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ctg-small");
+
+#[derive(Subcommand, Debug)]
+pub enum CtgCmd {
+    /// Train the trajectory diffuser on SUMO traffic datasets (`motionkit strive data sumo`).
+    Train(TrainArgs),
+    /// Sample every vehicle of a scene under STL rules: scene.png, rollout.gif, plans.json and
+    /// the per-rule satisfaction (satisfaction.md/json).
+    Sample(SampleArgs),
+    /// tablectg on a dataset's test scenes: rule violation and robustness, realism, off-road
+    /// and collision rates of unguided, filtering, CTG and CVAE latent optimization, and the
+    /// trade-off over the guidance weight.
+    Eval(EvalArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct GuideArgs {
+    /// Samples per vehicle (filtering keeps the scene sample with the lowest rule loss).
+    #[arg(long, default_value_t = 8)]
+    samples: usize,
+    /// Denoising steps (default: the model's full schedule; fewer = strided DDPM).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Guidance strength: each denoising step may move the clean prediction by at most this
+    /// many posterior standard deviations toward satisfying the rules.
+    #[arg(long, default_value_t = 5.0)]
+    weight: f64,
+    /// Temperature of the smooth robustness used for guidance.
+    #[arg(long, default_value_t = 0.2)]
+    temperature: f64,
+}
+
+impl GuideArgs {
+    fn options(&self, seed: u64) -> anyhow::Result<SampleOptions> {
+        anyhow::ensure!(self.samples >= 1, "--samples: expected at least 1, got {}", self.samples);
+        anyhow::ensure!(
+            self.weight.is_finite() && self.weight >= 0.0,
+            "--weight: expected a non-negative number, got {}",
+            self.weight
+        );
+        anyhow::ensure!(
+            self.temperature.is_finite() && self.temperature > 0.0,
+            "--temperature: expected a positive number, got {}",
+            self.temperature
+        );
+        let mut o = SampleOptions::new(self.samples, seed);
+        o.steps = self.steps;
+        o.weight = self.weight;
+        o.temperature = self.temperature;
+        Ok(o)
+    }
+}
+
+#[derive(Args, Debug)]
+pub struct SampleArgs {
+    /// A traffic scene file: one scene as JSON, or a JSON-lines split (pick with --index / --id);
+    /// its maps are read from maps/ beside it.
+    #[arg(long)]
+    scene: PathBuf,
+    /// Which line of a JSON-lines file.
+    #[arg(long, default_value_t = 0)]
+    index: usize,
+    /// The scene with this id instead of --index.
+    #[arg(long)]
+    id: Option<String>,
+    /// Rule file: TOML `[[rule]]` tables (formula, vehicles, weight, goal) or one STL formula
+    /// per line, e.g. `always(speed <= 8)`.
+    #[arg(long)]
+    rules: PathBuf,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// CTG checkpoint.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// Sample without guidance (filtering only).
+    #[arg(long)]
+    unguided: bool,
+    #[command(flatten)]
+    guide: GuideArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    /// Traffic dataset (its test split is evaluated).
+    #[arg(long, default_value = crate::strive::DEFAULT_DATA)]
+    data: PathBuf,
+    /// CTG checkpoint.
+    #[arg(long, default_value = DEFAULT_CKPT)]
+    ckpt: PathBuf,
+    /// STRIVE traffic model whose latents the CVAE baseline optimizes ("none" to skip it).
+    #[arg(long, default_value = crate::strive::DEFAULT_CKPT)]
+    strive_ckpt: String,
+    /// Test scenes (the first N).
+    #[arg(long, default_value_t = 20)]
+    scenes: usize,
+    #[command(flatten)]
+    guide: GuideArgs,
+    /// Adam steps of the latent baseline.
+    #[arg(long, default_value_t = 50)]
+    latent_steps: usize,
+    /// Guidance weights of the trade-off curve (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "0.3,1,3,10,30")]
+    tradeoff: Vec<f64>,
+    /// Output directory (tablectg.md/json, tradeoff.json/png, examples/).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct TrainArgs {
+    /// Traffic dataset directories (repeat or comma-separate).
+    #[arg(long, value_delimiter = ',', default_value = crate::strive::DEFAULT_DATA)]
+    data: Vec<PathBuf>,
+    /// Model size: small (CPU, under 45 min) or paper (reference sizes); tiny is for tests.
+    #[arg(long, default_value = "small")]
+    config: Preset,
+    /// Checkpoint directory.
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue the checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+    /// Optimizer steps (default: 8000 small, 100000 paper).
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Batch size (default: 64 small, 100 paper).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Stop (with a checkpoint) after this many minutes.
+    #[arg(long)]
+    minutes: Option<f64>,
+}
+
+pub fn run(cmd: CtgCmd, ctx: &Ctx) -> anyhow::Result<()> {
+    match cmd {
+        CtgCmd::Train(a) => train(a, ctx),
+        CtgCmd::Sample(a) => sample(a, ctx),
+        CtgCmd::Eval(a) => eval(a, ctx),
+    }
+}
+
+fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let mut opts = CtgTrainOptions::for_preset(a.config);
+    opts.run.seed = ctx.seed;
+    if let Some(s) = a.steps {
+        opts.run.steps = s;
+    }
+    if let Some(b) = a.batch {
+        opts.run.batch = b;
+    }
+    opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
+    let r = motionkit_ctg::train::train(
+        &a.data,
+        CtgConfig::preset(a.config),
+        opts,
+        &a.out,
+        a.resume,
+        &ctx.device,
+        &mut ctx.progress(),
+    )?;
+    crate::ui::print_trained(&r);
+    Ok(())
+}
+
+/// The scene a user named, and the dataset its maps come from.
+fn pick_scene(a: &SampleArgs) -> anyhow::Result<(TrafficScene, TrafficDataset)> {
+    let scenes = read_scenes(&a.scene)?;
+    let scene = match &a.id {
+        Some(id) => scenes
+            .into_iter()
+            .find(|s| &s.id == id)
+            .ok_or_else(|| anyhow::anyhow!("{}: no scene with id `{id}`", a.scene.display()))?,
+        None => {
+            let n = scenes.len();
+            scenes.into_iter().nth(a.index).ok_or_else(|| {
+                anyhow::anyhow!(
+                    "{}: --index {} but the file holds {n} scenes",
+                    a.scene.display(),
+                    a.index
+                )
+            })?
+        }
+    };
+    let dir = a.scene.parent().map(|p| p.to_path_buf()).unwrap_or_else(|| PathBuf::from("."));
+    Ok((scene, TrafficDataset::open(&dir)?))
+}
+
+fn satisfaction_markdown(plans: &ScenePlans, names: &[String]) -> String {
+    let mut s = format!(
+        "# Rule satisfaction: scene {}, sample {} of {}\n\n| rule | vehicles | satisfied | min robustness |\n|---|---|---|---|\n",
+        plans.scene,
+        plans.chosen,
+        plans.states.len()
+    );
+    for (r, name) in names.iter().enumerate() {
+        let rob: Vec<f64> = (0..plans.vehicles.len())
+            .filter(|&a| plans.applies[r][a])
+            .map(|a| plans.robustness[r][plans.chosen][a])
+            .collect();
+        let ok = rob.iter().filter(|x| **x >= 0.0).count();
+        let min = rob.iter().copied().fold(f64::INFINITY, f64::min);
+        s.push_str(&format!("| {name} | {} | {ok} | {min:.3} |\n", rob.len()));
+    }
+    s
+}
+
+fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let (model, cfg) = motionkit_ctg::load_model(&a.ckpt, &ctx.device)?;
+    let rules = load_rules(&a.rules, cfg.features.future)?;
+    let (scene, ds) = pick_scene(&a)?;
+    scene.validate(&a.scene.display().to_string()).map_err(|m| anyhow::anyhow!(m))?;
+    let map = ds.map(&scene.map)?;
+    let mut opts = a.guide.options(ctx.seed)?;
+    if a.unguided {
+        opts.guided = false;
+    }
+    std::fs::create_dir_all(&a.out)?;
+    let t = std::time::Instant::now();
+    let plans = sample_scene(&model, &cfg, &scene, &map.raster, &rules, &opts, &ctx.device)?;
+    let seconds = t.elapsed().as_secs_f64();
+    let names: Vec<String> = rules
+        .iter()
+        .map(|r| {
+            if r.name == r.text {
+                format!("`{}`", r.text)
+            } else {
+                format!("{} (`{}`)", r.name, r.text)
+            }
+        })
+        .collect();
+    let goals: Vec<[f64; 2]> = rules
+        .iter()
+        .filter_map(|r| match r.goal {
+            Goal::Point(p) if r.formula.signals().iter().any(|s| s.name == "dist") => Some(p),
+            _ => None,
+        })
+        .collect();
+    let title = format!("{} ({})", scene.id, if a.unguided { "unguided" } else { "CTG" });
+    motionkit_ctg::render::scene_picture(&map.raster, &scene, &plans, &goals, &title, 640)
+        .save_png(&a.out.join("scene.png"))?;
+    let frames = motionkit_ctg::render::animation(&map.raster, &scene, &plans, 480);
+    motionkit_viz::save_gif(&a.out.join("rollout.gif"), &frames, 25)?;
+    let json = serde_json::json!({ "rules": names, "seconds": seconds, "plans": plans });
+    write_atomic(&a.out.join("plans.json"), &serde_json::to_vec_pretty(&json)?)?;
+    let md = satisfaction_markdown(&plans, &names);
+    write_atomic(&a.out.join("satisfaction.md"), md.as_bytes())?;
+    print!("{md}");
+    println!(
+        "sampled {} vehicles x {} samples in {seconds:.1} s; wrote {}",
+        plans.vehicles.len(),
+        plans.states.len(),
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// STRIVE's traffic model as the latent baseline of the evaluation (the CLI joins the two
+/// methods; their crates stay independent).
+struct StriveLatent {
+    model: motionkit_strive::model::TrafficModel,
+    cfg: motionkit_strive::StriveConfig,
+    data: TrafficDataset,
+}
+
+struct StriveScene<'a> {
+    setup: motionkit_strive::attack::setup::Setup<'a>,
+    /// Batch slot of each of the scene's vehicles.
+    slot_of: Vec<usize>,
+}
+
+impl LatentModel for StriveLatent {
+    fn name(&self) -> String {
+        "STRIVE CVAE".into()
+    }
+    fn encode<'a>(
+        &'a self,
+        scene: &'a TrafficScene,
+        device: &Device,
+    ) -> motionkit_base::Result<Box<dyn LatentScene + 'a>> {
+        let map = self.data.map(&scene.map)?;
+        let batch = motionkit_strive::batch::Batch::with_maps(&[scene], vec![map], &self.cfg);
+        let slots = &batch.slots[0];
+        let slot_of = (0..scene.vehicles.len())
+            .map(|v| {
+                slots.iter().position(|&s| s == v).ok_or_else(|| {
+                    motionkit_base::Error::invalid(
+                        format!("scene `{}`", scene.id),
+                        format!(
+                            "more vehicles than the STRIVE model's max_agents ({})",
+                            self.cfg.max_agents
+                        ),
+                    )
+                })
+            })
+            .collect::<motionkit_base::Result<_>>()?;
+        let setup =
+            motionkit_strive::attack::setup::Setup::new(&self.model, &self.cfg, batch, device);
+        Ok(Box::new(StriveScene { setup, slot_of }))
+    }
+}
+
+impl LatentScene for StriveScene<'_> {
+    fn prior(&self) -> (Vec<f32>, Vec<f32>) {
+        let l = self.setup.cfg.latent;
+        let pick = |rows: &[f32]| -> Vec<f32> {
+            self.slot_of.iter().flat_map(|&k| rows[k * l..(k + 1) * l].to_vec()).collect()
+        };
+        (pick(&self.setup.prior_mean_host), pick(&self.setup.prior_std_host))
+    }
+    fn decode(&self, z: Tensor<2>) -> Tensor<3> {
+        let s = &self.setup;
+        let n = s.batch.n;
+        // latents into slot order (one scene: every slot holds one of its vehicles)
+        let vehicle_of: Vec<usize> =
+            (0..n).map(|k| self.slot_of.iter().position(|&x| x == k).unwrap_or(0)).collect();
+        let zs = Tensor::cat(vehicle_of.iter().map(|&v| z.clone().narrow(0, v, 1)).collect(), 0);
+        let decoded = s.model.decode(&s.ctx, zs, &s.inp, s.cfg, s.batch.future);
+        let [_, _, t, _] = decoded.states.dims();
+        let world = s.world_states(&decoded).reshape([n, t, 4]);
+        Tensor::cat(self.slot_of.iter().map(|&k| world.clone().narrow(0, k, 1)).collect(), 0)
+    }
+}
+
+fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use burn::module::Module;
+    let (model, cfg) = motionkit_ctg::load_model(&a.ckpt, &ctx.device)?;
+    let ds = TrafficDataset::open(&a.data)?;
+    let test: Vec<TrafficScene> = ds.load_split("test")?.into_iter().take(a.scenes).collect();
+    anyhow::ensure!(!test.is_empty(), "{}: the test split holds no scene", a.data.display());
+    let maps = test.iter().map(|s| ds.map(&s.map)).collect::<motionkit_data::Result<Vec<_>>>()?;
+    let scenes: Vec<EvalScene> =
+        test.iter().zip(&maps).map(|(s, m)| EvalScene { scene: s, map: &m.raster }).collect();
+    let latent = if a.strive_ckpt == "none" {
+        None
+    } else {
+        let dev = ctx.device.clone().autodiff();
+        let (m, c) = motionkit_strive::load_model(std::path::Path::new(&a.strive_ckpt), &dev)?;
+        Some(StriveLatent { model: m.no_grad(), cfg: c, data: TrafficDataset::open(&a.data)? })
+    };
+    let g = a.guide.options(ctx.seed)?;
+    let opts = EvalOptions {
+        samples: g.samples,
+        steps: g.steps,
+        weight: g.weight,
+        temperature: g.temperature,
+        latent_steps: a.latent_steps,
+        latent_lr: 0.05,
+        prior_weight: 0.05,
+        tradeoff_weights: a.tradeoff.clone(),
+        seed: ctx.seed,
+    };
+    let t = std::time::Instant::now();
+    let (rows, tradeoff) = motionkit_ctg::eval::evaluate(
+        &model,
+        &cfg,
+        &scenes,
+        latent.as_ref().map(|l| l as &dyn LatentModel),
+        &opts,
+        &ctx.device,
+        &mut ctx.progress(),
+    )?;
+    std::fs::create_dir_all(&a.out)?;
+    let note = format!(
+        "{} test scenes of `{}` ({} vehicles), model `{}` ({:?} preset, {} denoising steps), {} samples per vehicle, guidance weight {}, smooth-robustness temperature {}; CVAE: {}, {} Adam steps. Seed {}. Command: `motionkit --seed {} ctg eval --data {} --scenes {} --samples {}{} --out {}`.",
+        scenes.len(),
+        a.data.display(),
+        test.iter().map(|s| s.vehicles.len()).sum::<usize>(),
+        a.ckpt.display(),
+        cfg.preset,
+        g.steps.unwrap_or(cfg.diffusion.steps),
+        g.samples,
+        g.weight,
+        g.temperature,
+        if latent.is_some() { a.strive_ckpt.as_str() } else { "skipped" },
+        a.latent_steps,
+        ctx.seed,
+        ctx.seed,
+        a.data.display(),
+        a.scenes,
+        g.samples,
+        g.steps.map(|s| format!(" --steps {s}")).unwrap_or_default(),
+        a.out.display()
+    );
+    let md = motionkit_ctg::eval::table_markdown(&rows, &note);
+    write_atomic(&a.out.join("tablectg.md"), md.as_bytes())?;
+    write_atomic(&a.out.join("tablectg.json"), &serde_json::to_vec_pretty(&rows)?)?;
+    write_atomic(&a.out.join("tradeoff.json"), &serde_json::to_vec_pretty(&tradeoff)?)?;
+    let series =
+        |name: &str, y: &dyn Fn(&motionkit_ctg::eval::Row) -> f64| motionkit_viz::chart::Series {
+            name: name.into(),
+            points: tradeoff
+                .iter()
+                .filter(|r| r.weight.is_some())
+                .map(|r| [r.violation, y(r)])
+                .collect(),
+        };
+    let chart = motionkit_viz::chart::line_chart(
+        &[
+            series("EMD speed", &|r| r.emd_speed),
+            series("EMD lon acc", &|r| r.emd_lon_acc),
+            series("EMD lat acc", &|r| r.emd_lat_acc),
+        ],
+        &motionkit_viz::chart::ChartLabels {
+            title: format!(
+                "CTG trade-off: {}",
+                tradeoff.last().map(|r| r.rule.as_str()).unwrap_or("")
+            ),
+            x: "violation rate (weight grows to the left)".into(),
+            y: "realism EMD".into(),
+        },
+        640,
+        420,
+    );
+    chart.save_png(&a.out.join("tradeoff.png"))?;
+    print!("{md}");
+    println!("evaluated in {:.1} min; wrote {}", t.elapsed().as_secs_f64() / 60.0, a.out.display());
+    Ok(())
+}
