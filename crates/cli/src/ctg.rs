@@ -340,6 +340,9 @@ impl LatentScene for StriveScene<'_> {
     }
 }
 
+/// Scenes pictured by `ctg eval`.
+const EXAMPLES: usize = 3;
+
 fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use burn::module::Module;
     let (model, cfg) = motionkit_ctg::load_model(&a.ckpt, &ctx.device)?;
@@ -431,7 +434,85 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         420,
     );
     chart.save_png(&a.out.join("tradeoff.png"))?;
+    // pictures: unguided | CTG under the last family's rules on the first scenes
+    let family = motionkit_ctg::eval::rule_families(cfg.features.future).pop().expect("families");
+    std::fs::create_dir_all(a.out.join("examples"))?;
+    for s in scenes.iter().take(EXAMPLES) {
+        let off = SampleOptions { guided: false, ..g.clone() };
+        let panels = [(&off, "unguided"), (&g, "CTG")].map(|(o, label)| {
+            sample_scene(&model, &cfg, s.scene, s.map, &family.rules, o, &ctx.device).map(|p| {
+                let title = format!("{label}: {}", family.name);
+                motionkit_ctg::render::scene_picture(s.map, s.scene, &p, &[], &title, 420)
+            })
+        });
+        let [u, c] = panels;
+        motionkit_viz::traffic::hstack(&[u?, c?])
+            .save_png(&a.out.join("examples").join(format!("{}.png", s.scene.id)))?;
+    }
     print!("{md}");
     println!("evaluated in {:.1} min; wrote {}", t.elapsed().as_secs_f64() / 60.0, a.out.display());
     Ok(())
+}
+
+/// The example rule file of the README and the demo.
+pub const EXAMPLE_RULES: &str =
+    concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/rules/city.toml");
+
+/// What the demo reports.
+pub struct Demo {
+    pub scene: String,
+    pub vehicles: usize,
+    /// (rule, vehicle) pairs checked, and how many the chosen samples satisfy.
+    pub checks: usize,
+    pub satisfied_unguided: usize,
+    pub satisfied_guided: usize,
+}
+
+/// `motionkit demo`'s CTG part: a test scene of the sample data under the example rules,
+/// unguided and guided, pictured side by side in `out/scene.png`, the guided rollout in
+/// `out/rollout.gif`.
+pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<Demo> {
+    let (model, cfg) = motionkit_ctg::load_model(std::path::Path::new(DEFAULT_CKPT), &ctx.device)?;
+    let rules = load_rules(std::path::Path::new(EXAMPLE_RULES), cfg.features.future)?;
+    let ds = TrafficDataset::open(std::path::Path::new(crate::strive::DEFAULT_DATA))?;
+    let scene = ds
+        .load_split("test")?
+        .into_iter()
+        .find(|s| s.vehicles.len() >= 5)
+        .ok_or_else(|| anyhow::anyhow!("the sample data has no test scene with 5 vehicles"))?;
+    let map = ds.map(&scene.map)?;
+    let guided = SampleOptions::new(8, ctx.seed);
+    let unguided = SampleOptions { guided: false, ..guided.clone() };
+    let count = |p: &ScenePlans| {
+        (0..p.robustness.len())
+            .flat_map(|r| (0..p.vehicles.len()).map(move |a| (r, a)))
+            .filter(|&(r, a)| p.applies[r][a])
+            .map(|(r, a)| (p.robustness[r][p.chosen][a] >= 0.0) as usize)
+            .collect::<Vec<_>>()
+    };
+    let u = sample_scene(&model, &cfg, &scene, &map.raster, &rules, &unguided, &ctx.device)?;
+    let g = sample_scene(&model, &cfg, &scene, &map.raster, &rules, &guided, &ctx.device)?;
+    std::fs::create_dir_all(out)?;
+    let picture = |p: &ScenePlans, label: &str| {
+        motionkit_ctg::render::scene_picture(
+            &map.raster,
+            &scene,
+            p,
+            &[],
+            &format!("{label}: {}", scene.id),
+            480,
+        )
+    };
+    motionkit_viz::traffic::hstack(&[picture(&u, "unguided"), picture(&g, "CTG")])
+        .save_png(&out.join("scene.png"))?;
+    let frames = motionkit_ctg::render::animation(&map.raster, &scene, &g, 480);
+    motionkit_viz::save_gif(&out.join("rollout.gif"), &frames, 25)?;
+    let (cu, cg) = (count(&u), count(&g));
+    Ok(Demo {
+        scene: scene.id.clone(),
+        vehicles: scene.vehicles.len(),
+        checks: cu.len(),
+        satisfied_unguided: cu.iter().sum(),
+        satisfied_guided: cg.iter().sum(),
+    })
 }

@@ -42,6 +42,9 @@ pub struct DemoArgs {
     /// Skip the CaSPR part.
     #[arg(long)]
     no_caspr: bool,
+    /// Skip the CTG part.
+    #[arg(long)]
+    no_ctg: bool,
 }
 
 pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -78,6 +81,20 @@ pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
             d.chamfer_x1000,
             t.elapsed().as_secs_f64(),
             a.out.join("caspr").display()
+        );
+    }
+    if !a.no_ctg {
+        let t = Instant::now();
+        let d = crate::ctg::demo(&a.out.join("ctg"), ctx)?;
+        println!(
+            "ctg: {} vehicles of the test scene {} under examples/rules/city.toml: {} of {} rule checks satisfied unguided, {} with CTG guidance, in {:.1} s -> {}",
+            d.vehicles,
+            d.scene,
+            d.satisfied_unguided,
+            d.checks,
+            d.satisfied_guided,
+            t.elapsed().as_secs_f64(),
+            a.out.join("ctg/scene.png").display()
         );
     }
     println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());

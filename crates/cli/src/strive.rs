@@ -237,8 +237,8 @@ pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/
 
 #[derive(Subcommand, Debug)]
 pub enum DataCmd {
-    /// Simulate random car and truck trips with SUMO on road networks and cut 8 s scenes at 2 Hz
-    /// (2 s past, 6 s future). Needs SUMO (`apt-get install sumo sumo-tools`).
+    /// Simulate random car and truck trips with SUMO on road networks and cut scenes (default 8 s
+    /// at 2 Hz: 2 s past, 6 s future). Needs SUMO (`apt-get install sumo sumo-tools`).
     Sumo(SumoArgs),
 }
 
@@ -262,9 +262,19 @@ pub struct SumoArgs {
     /// Mean seconds between random trip departures (smaller = denser traffic).
     #[arg(long, default_value_t = 2.0)]
     trip_period: f64,
-    /// Frames between scene window starts (2 Hz frames).
+    /// Frames between scene window starts.
     #[arg(long, default_value_t = 8)]
     stride: usize,
+    /// Seconds per scene frame (the thesis's 0.5; CTG's 10 Hz is 0.1). STRIVE's models expect
+    /// 0.5 s frames with --past 4 --future 12; CTG adapts to the dataset's windows.
+    #[arg(long, default_value_t = 0.5)]
+    dt: f64,
+    /// History frames per scene, the current one included.
+    #[arg(long, default_value_t = 4)]
+    past: usize,
+    /// Future frames per scene.
+    #[arg(long, default_value_t = 12)]
+    future: usize,
 }
 
 pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
@@ -281,11 +291,29 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        a.dt.is_finite() && a.dt > 0.0,
+        "--dt: expected a positive number of seconds, got {}",
+        a.dt
+    );
+    anyhow::ensure!(
+        a.past >= 2 && a.future >= 1,
+        "--past/--future: expected past >= 2 and future >= 1, got {}/{}",
+        a.past,
+        a.future
+    );
+    let base = SumoConfig::default();
+    // the simulator's step must divide the frame time
+    let divides = ((a.dt / base.sim_step) - (a.dt / base.sim_step).round()).abs() < 1e-9;
     let cfg = SumoConfig {
         duration: a.duration,
         trip_period: a.trip_period,
         stride: a.stride,
-        ..Default::default()
+        dt: a.dt,
+        sim_step: if divides { base.sim_step } else { a.dt },
+        past: a.past,
+        future: a.future,
+        ..base
     };
     let t = std::time::Instant::now();
     let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, |m| {

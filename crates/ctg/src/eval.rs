@@ -76,21 +76,27 @@ pub struct RuleFamily {
 }
 
 /// The six families of the table (speed limit, target speed, goal, no collision, on road, and
-/// speed limit + no collision), for a horizon of `future` steps at `dt` seconds.
+/// speed limit + no collision), for a horizon of `future` steps. The speed limit holds from a
+/// third of the horizon on (2 s at 2 Hz): a vehicle cannot shed 8 m/s in its first step; the
+/// target speed and the goal are asked for in the last third.
 pub fn rule_families(future: usize) -> Vec<RuleFamily> {
     let last = future - 1;
     let late = future * 2 / 3;
+    let settle = future / 3;
     let family = |name: &str, text: &str| RuleFamily {
         name: name.to_string(),
         rules: parse_rules(text, name, future).expect("the built-in rules parse"),
     };
     vec![
-        family("speed limit", "always(speed <= 6)"),
+        family("speed limit", &format!("always[{settle},{last}](speed <= 6)")),
         family("target speed", &format!("always[{late},{last}](speed >= 5 and speed <= 8)")),
         family("goal", &format!("eventually[{late},{last}](dist(goal) <= 2)")),
         family("no collision", "always(no_collision >= 0)"),
         family("on road", "always(on_road >= 0)"),
-        family("speed limit + no collision", "always(speed <= 6)\nalways(no_collision >= 0)"),
+        family(
+            "speed limit + no collision",
+            &format!("always[{settle},{last}](speed <= 6)\nalways(no_collision >= 0)"),
+        ),
     ]
 }
 
@@ -286,6 +292,15 @@ pub fn evaluate(
     progress: &mut dyn Progress,
 ) -> crate::Result<(Vec<Row>, Vec<Row>)> {
     let f = &cfg.features;
+    if let Some(s) = scenes.iter().find(|s| s.scene.future < f.future) {
+        return Err(crate::Error::invalid(
+            format!("scene `{}`", s.scene.id),
+            format!(
+                "holds {} future frames; the evaluation compares {} with the model's",
+                s.scene.future, f.future
+            ),
+        ));
+    }
     let families = rule_families(f.future);
     let maps: Vec<&MapRaster> = scenes.iter().map(|s| s.map).collect();
     let logged_outcome = |scene: &TrafficScene, rules: &SceneRules| -> crate::Result<Outcome> {

@@ -8,7 +8,8 @@ use burn::module::Module;
 use motionkit_core::backend::{Device, Tensor};
 use motionkit_core::nn::{
     Activation, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalUnet,
-    TemporalUnetConfig, bilinear_query, sinusoidal_embedding, standardize, unstandardize,
+    TemporalUnetConfig, bilinear_query, masked_max_pool, sinusoidal_embedding, standardize,
+    unstandardize,
 };
 use motionkit_data::roadnet::LAYERS;
 
@@ -81,13 +82,9 @@ impl CtgModel {
     /// Encode the histories and the map once per batch.
     pub fn context(&self, c: &Cond) -> Context {
         let ego = self.ego_enc.forward(c.ego_hist.clone());
-        let [b, n] = c.neigh_mask.dims();
-        let nf = self.neigh_enc.forward(c.neigh_hist.clone());
-        let d = nf.dims()[1];
-        let m = c.neigh_mask.clone().reshape([b, n, 1]);
-        let pooled = (nf.reshape([b, n, d]) * m.clone() + (m.clone() - 1.0) * 1e4).max_dim(1);
-        let any = m.max_dim(1).reshape([b, 1]);
-        let feat = Tensor::cat(vec![ego, pooled.reshape([b, d]) * any], 1);
+        let neighbours =
+            masked_max_pool(self.neigh_enc.forward(c.neigh_hist.clone()), c.neigh_mask.clone());
+        let feat = Tensor::cat(vec![ego, neighbours], 1);
         Context { grid: self.map_enc.forward(c.map.clone()), feat, current: c.current.clone() }
     }
 

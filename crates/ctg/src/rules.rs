@@ -523,3 +523,92 @@ pub fn row_mask(applies: &[bool], samples: usize, device: &Device) -> Tensor<1> 
     let a = applies.len();
     tensor((0..samples * a).map(|r| applies[r % a] as u8 as f32).collect(), [samples * a], device)
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use motionkit_core::backend::{cpu, to_vec};
+
+    /// Two cars on the x axis heading +x: the follower at x = 0, 10 m/s; the leader at x = 20,
+    /// 5 m/s; both 4 m long and 2 m wide; a road 10 m wide along the axis.
+    fn two_cars() -> (SceneContext, Tensor<4>) {
+        let dev = cpu();
+        let mut v = Vec::new();
+        for (x0, speed) in [(0.0f32, 10.0f32), (20.0, 5.0)] {
+            for t in 1..=3 {
+                v.extend([x0 + speed * 0.5 * t as f32, 0.0, 0.0, speed]);
+            }
+        }
+        let grid = Grid::covering([-50.0, -50.0], [100.0, 50.0], 2.0);
+        let (w, h) = (grid.width, grid.height);
+        let data = (0..w * h)
+            .map(|i| {
+                let p = grid.center(i / w, i % w);
+                (p[1].abs() < 5.0) as u8 * motionkit_data::roadnet::DRIVABLE
+            })
+            .collect();
+        let map = MapRaster { grid, data };
+        let context = SceneContext {
+            lw: vec![[4.0, 2.0], [4.0, 2.0]],
+            current: vec![[0.0, 0.0, 0.0, 8.0], [20.0, 0.0, 0.0, 5.0]],
+            road: Some(RoadDistance::new(&map, [-20.0, -20.0], [60.0, 20.0], 0.25)),
+            dt: 0.5,
+        };
+        (context, tensor(v, [1, 2, 3, 4], &dev))
+    }
+
+    fn signal(name: &str, argument: Option<&str>, goals: Option<&[P2]>) -> Vec<f32> {
+        let (ctx, states) = two_cars();
+        let s = TrajectorySignals { states, scene: &ctx, goals };
+        let r = SignalRef { name: name.into(), argument: argument.map(String::from) };
+        to_vec(s.signal(&r).unwrap())
+    }
+
+    #[test]
+    fn signals_match_hand_computed_values() {
+        assert_eq!(signal("speed", None, None), vec![10.0, 10.0, 10.0, 5.0, 5.0, 5.0]);
+        // the follower went from 8 m/s (current) to 10 in its first 0.5 s step
+        assert_eq!(signal("acc", None, None), vec![4.0, 0.0, 0.0, 0.0, 0.0, 0.0]);
+        // the leader is 20 + 2.5 t - 5 t ahead, bumper to bumper minus 4 m; nobody leads it
+        let gap = signal("gap_ahead", None, None);
+        for (t, g) in gap[..3].iter().enumerate() {
+            let want = 20.0 - 2.5 * (t + 1) as f32 - 4.0;
+            assert!((g - want).abs() < 1e-4, "{gap:?}");
+        }
+        assert!(gap[3..].iter().all(|g| *g == FAR as f32), "{gap:?}");
+        // disk covers: centres 1 m from the box ends, radius 1 -> clearance = gap
+        let clearance = signal("no_collision", None, None);
+        for (t, c) in clearance[..3].iter().enumerate() {
+            let want = 20.0 - 2.5 * (t + 1) as f32 - 4.0;
+            assert!((c - want).abs() < 1e-3, "{clearance:?}");
+        }
+        let goal = [[5.0, 0.0], [25.0, 3.0]];
+        let d = signal("dist", Some("goal"), Some(&goal));
+        assert!((d[0] - 0.0).abs() < 1e-2 && (d[4] - 3.0).abs() < 1e-2, "{d:?}");
+        // the road edge is 5 m from the axis, the box side 1 m from it
+        let on = signal("on_road", None, None);
+        assert!(on.iter().all(|v| (v - 4.0).abs() < 0.3), "{on:?}");
+    }
+
+    #[test]
+    fn rules_apply_to_their_vehicles_and_the_loss_counts_violations() {
+        let (ctx, states) = two_cars();
+        let rules = parse_rules(
+            "[[rule]]\nformula = \"always(speed <= 6)\"\nvehicles = [\"b\"]\n[[rule]]\nformula = \"always(speed <= 6)\"\nvehicles = \"ego\"\nweight = 2\n",
+            "r.toml",
+            3,
+        )
+        .unwrap();
+        let scene_rules = SceneRules {
+            applies: vec![vec![false, true], vec![true, false]],
+            goals: vec![None, None],
+            rules,
+            context: ctx,
+        };
+        // vehicle b (5 m/s) satisfies its rule by 1; the ego (10 m/s) violates its by 4
+        let exact = scene_rules.exact(&states).unwrap();
+        assert!((exact[0][1] - 1.0).abs() < 1e-5 && (exact[1][0] + 4.0).abs() < 1e-5);
+        let loss = to_vec(scene_rules.loss(&states, Semantics::Exact, 1.0).unwrap());
+        assert!((loss[0] - 8.0).abs() < 1e-4, "{loss:?}");
+    }
+}

@@ -128,6 +128,12 @@ pub fn sample_scene(
 ) -> crate::Result<ScenePlans> {
     let dev = device.clone().autodiff();
     let f = &cfg.features;
+    if (scene.dt - f.dt).abs() > 1e-9 {
+        return Err(crate::Error::invalid(
+            format!("scene `{}`", scene.id),
+            format!("frames are {} s apart; the model was trained on {} s frames", scene.dt, f.dt),
+        ));
+    }
     let frame = scene.past - 1;
     let (a, s) = (scene.vehicles.len(), opts.samples.max(1));
     let samples: Vec<_> = (0..a)

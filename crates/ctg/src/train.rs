@@ -210,6 +210,16 @@ pub fn train(
                 .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
                 .collect();
             let mut c = preset;
+            // the windows are the data's: its frame time, history and future
+            let first = &train.scenes[0];
+            (c.features.dt, c.features.past, c.features.future) =
+                (first.dt, first.past, first.future);
+            motionkit_core::checkpoint::ModelConfig::validate(&c).map_err(|m| {
+                crate::Error::invalid(
+                    &what,
+                    format!("the data's windows do not suit the model: {m}"),
+                )
+            })?;
             c.features.normalization = compute_normalization(&train.samples(&probe, &c));
             c
         }
