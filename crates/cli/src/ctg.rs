@@ -385,19 +385,23 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let note = format!(
         "{} test scenes of `{}` ({} vehicles), model `{}` ({:?} preset, {} denoising steps), {} samples per vehicle, guidance weight {}, smooth-robustness temperature {}; CVAE: {}, {} Adam steps. Seed {}. Command: `motionkit --seed {} ctg eval --data {} --scenes {} --samples {}{} --out {}`.",
         scenes.len(),
-        a.data.display(),
+        crate::ui::shown(&a.data),
         test.iter().map(|s| s.vehicles.len()).sum::<usize>(),
-        a.ckpt.display(),
+        crate::ui::shown(&a.ckpt),
         cfg.preset,
         g.steps.unwrap_or(cfg.diffusion.steps),
         g.samples,
         g.weight,
         g.temperature,
-        if latent.is_some() { a.strive_ckpt.as_str() } else { "skipped" },
+        if latent.is_some() {
+            crate::ui::shown(std::path::Path::new(&a.strive_ckpt))
+        } else {
+            "skipped".into()
+        },
         a.latent_steps,
         ctx.seed,
         ctx.seed,
-        a.data.display(),
+        crate::ui::shown(&a.data),
         a.scenes,
         g.samples,
         g.steps.map(|s| format!(" --steps {s}")).unwrap_or_default(),
@@ -407,32 +411,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     write_atomic(&a.out.join("tablectg.md"), md.as_bytes())?;
     write_atomic(&a.out.join("tablectg.json"), &serde_json::to_vec_pretty(&rows)?)?;
     write_atomic(&a.out.join("tradeoff.json"), &serde_json::to_vec_pretty(&tradeoff)?)?;
-    let series =
-        |name: &str, y: &dyn Fn(&motionkit_ctg::eval::Row) -> f64| motionkit_viz::chart::Series {
-            name: name.into(),
-            points: tradeoff
-                .iter()
-                .filter(|r| r.weight.is_some())
-                .map(|r| [r.violation, y(r)])
-                .collect(),
-        };
-    let chart = motionkit_viz::chart::line_chart(
-        &[
-            series("EMD speed", &|r| r.emd_speed),
-            series("EMD lon acc", &|r| r.emd_lon_acc),
-            series("EMD lat acc", &|r| r.emd_lat_acc),
-        ],
-        &motionkit_viz::chart::ChartLabels {
-            title: format!(
-                "CTG trade-off: {}",
-                tradeoff.last().map(|r| r.rule.as_str()).unwrap_or("")
-            ),
-            x: "violation rate (weight grows to the left)".into(),
-            y: "realism EMD".into(),
-        },
-        640,
-        420,
-    );
+    let chart = motionkit_ctg::eval::tradeoff_chart(&tradeoff);
     chart.save_png(&a.out.join("tradeoff.png"))?;
     // pictures: unguided | CTG under the last family's rules on the first scenes
     let family = motionkit_ctg::eval::rule_families(cfg.features.future).pop().expect("families");
@@ -440,10 +419,8 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     for s in scenes.iter().take(EXAMPLES) {
         let off = SampleOptions { guided: false, ..g.clone() };
         let panels = [(&off, "unguided"), (&g, "CTG")].map(|(o, label)| {
-            sample_scene(&model, &cfg, s.scene, s.map, &family.rules, o, &ctx.device).map(|p| {
-                let title = format!("{label}: {}", family.name);
-                motionkit_ctg::render::scene_picture(s.map, s.scene, &p, &[], &title, 420)
-            })
+            sample_scene(&model, &cfg, s.scene, s.map, &family.rules, o, &ctx.device)
+                .map(|p| motionkit_ctg::render::scene_picture(s.map, s.scene, &p, &[], label, 420))
         });
         let [u, c] = panels;
         motionkit_viz::traffic::hstack(&[u?, c?])

@@ -22,6 +22,14 @@ pub fn print_trained<O>(r: &motionkit_core::train::runner::TrainReport<O>) {
     );
 }
 
+/// A path as a user would type it from the repository: the shipped defaults are absolute
+/// (`.../crates/cli/../../models/x`), shown as `models/x`.
+pub fn shown(path: &std::path::Path) -> String {
+    let text = path.display().to_string();
+    let repo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../");
+    text.strip_prefix(repo).map(String::from).unwrap_or(text)
+}
+
 /// What every command gets.
 pub struct Ctx {
     pub seed: u64,

@@ -128,7 +128,7 @@ fn bad_rules_and_scenes_are_one_line_errors() {
             assert!(err.contains(e), "{err} should mention {e}");
         }
     };
-    fails("always(speed <=)", &[], &["bad.txt:1", "column"]);
+    fails("always(speed <=)", &[], &[":1: rule", "column 16", "expected a signal"]);
     fails("always(lane_change <= 1)", &[], &["unknown signal `lane_change`"]);
     fails("always[0,30](speed <= 15)", &[], &["past the horizon"]);
     fails("always(speed <= 15)", &["--index", "100000"], &["--index 100000"]);

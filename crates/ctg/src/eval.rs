@@ -400,6 +400,33 @@ fn unguided_tensor(p: &ScenePlans, device: &Device) -> Tensor<4> {
     tensor(v, [s, a, t, 4], device)
 }
 
+/// The trade-off picture: realism EMDs against the violation rate of the CTG rows, one point
+/// per guidance weight (labelled on the speed curve).
+pub fn tradeoff_chart(tradeoff: &[Row]) -> motionkit_viz::Canvas {
+    use motionkit_viz::chart::{ChartLabels, Series, line_chart};
+    let ctg: Vec<&Row> = tradeoff.iter().filter(|r| r.weight.is_some()).collect();
+    let series = |name: &str, y: &dyn Fn(&Row) -> f64, labelled: bool| Series {
+        name: name.into(),
+        points: ctg.iter().map(|r| [r.violation, y(r)]).collect(),
+        labels: if labelled {
+            ctg.iter().filter_map(|r| r.weight).map(|w| format!("w={w}")).collect()
+        } else {
+            Vec::new()
+        },
+    };
+    let labels = ChartLabels {
+        title: format!("CTG trade-off: {}", ctg.last().map(|r| r.rule.as_str()).unwrap_or("")),
+        x: "violation rate (the weight grows to the left)".into(),
+        y: "realism EMD".into(),
+    };
+    let curves = [
+        series("EMD speed", &|r| r.emd_speed, true),
+        series("EMD lon acc", &|r| r.emd_lon_acc, false),
+        series("EMD lat acc", &|r| r.emd_lat_acc, false),
+    ];
+    line_chart(&curves, &labels, 640, 420)
+}
+
 /// `tablectg.md`: the rows, with what they were measured on.
 pub fn table_markdown(rows: &[Row], note: &str) -> String {
     let mut s = String::from("# CTG: rule satisfaction and realism (tablectg)\n\n");

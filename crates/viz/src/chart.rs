@@ -10,6 +10,8 @@ use crate::canvas::{Canvas, Rgb, View, palette};
 pub struct Series {
     pub name: String,
     pub points: Vec<P2>,
+    /// A label beside each point (empty: none).
+    pub labels: Vec<String>,
 }
 
 /// Labels of a chart.
@@ -70,17 +72,22 @@ pub fn line_chart(series: &[Series], labels: &ChartLabels, width: usize, height:
         let col = palette(k);
         let line: Vec<P2> = s.points.iter().map(|&p| map(p)).collect();
         c.polyline(&line, col, 2.0, 1.0);
-        for &p in &line {
+        for (i, &p) in line.iter().enumerate() {
             c.circle(p, 3.5, 3.5, col, 1.0);
+            if let Some(l) = s.labels.get(i) {
+                let at = c.view.px([p[0] + 5.0, p[1] + 4.0]);
+                c.text(at[0] as i64, at[1] as i64, l, col, 1);
+            }
         }
         let at = c.view.px([plot[2] - 150.0, plot[3] - 14.0 * (k as f64 + 1.0)]);
         c.text(at[0] as i64, at[1] as i64, &s.name, col, 1);
     }
-    let t = c.view.px([plot[0], height as f64 - 12.0]);
-    c.text(t[0] as i64, t[1] as i64, &labels.title, Rgb(0, 0, 0), 2);
+    let t = c.view.px([plot[0], height as f64 - 10.0]);
+    let scale = if 16.0 * labels.title.len() as f64 <= width as f64 - plot[0] { 2 } else { 1 };
+    c.text(t[0] as i64, t[1] as i64 - 4 * (scale as i64 - 1), &labels.title, Rgb(0, 0, 0), scale);
     let xl = c.view.px([(plot[0] + plot[2]) / 2.0 - 4.0 * labels.x.len() as f64, 14.0]);
     c.text(xl[0] as i64, xl[1] as i64, &labels.x, axis, 1);
-    let yl = c.view.px([4.0, plot[3] + 14.0]);
+    let yl = c.view.px([4.0, plot[3] + 20.0]);
     c.text(yl[0] as i64, yl[1] as i64, &labels.y, axis, 1);
     c
 }
@@ -102,8 +109,8 @@ mod tests {
     #[test]
     fn series_are_drawn_in_their_colours() {
         let s = vec![
-            Series { name: "a".into(), points: vec![[0.0, 0.0], [1.0, 1.0]] },
-            Series { name: "b".into(), points: vec![[0.0, 1.0], [1.0, 0.0]] },
+            Series { name: "a".into(), points: vec![[0.0, 0.0], [1.0, 1.0]], labels: vec![] },
+            Series { name: "b".into(), points: vec![[0.0, 1.0], [1.0, 0.0]], labels: vec![] },
         ];
         let labels = ChartLabels { title: "t".into(), x: "x".into(), y: "y".into() };
         let c = line_chart(&s, &labels, 320, 240);
