@@ -202,8 +202,7 @@ fn row(
     let (mut offroad, mut collided, mut vehicles) = (0usize, 0usize, 0usize);
     for ((scene, o), map) in outcomes.iter().zip(maps) {
         for (r, rob) in o.robustness.iter().enumerate() {
-            for (a, &x) in rob.iter().enumerate().filter(|(a, _)| o.applies[r][*a]) {
-                let _ = a;
+            for (&x, _) in rob.iter().zip(&o.applies[r]).filter(|(_, applies)| **applies) {
                 constrained += 1;
                 violated += (x < 0.0) as usize;
                 rob_sum += x;

@@ -48,8 +48,8 @@ pub fn scene_picture(
     let mut c =
         scenario(map, scene, &sets, Highlight::default(), title, view_around(scene, HALF_VIEW, px));
     let c0 = scene.past - 1;
-    for (s, sample) in plans.states.iter().enumerate().filter(|(s, _)| *s != plans.chosen) {
-        let _ = s;
+    let others = plans.states.iter().enumerate().filter(|(s, _)| *s != plans.chosen);
+    for (_, sample) in others {
         for (a, traj) in sample.iter().enumerate() {
             let mut pts = vec![[scene.vehicles[a].states[c0][0], scene.vehicles[a].states[c0][1]]];
             pts.extend(traj.iter().map(|x| [x[0], x[1]]));

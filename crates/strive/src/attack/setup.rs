@@ -99,7 +99,7 @@ impl<'a> Setup<'a> {
     /// Decoded states `[B, N, T, 4]` `(x, y, h, s)` moved from each scene's frame into its map's
     /// (world) frame, differentiably.
     pub fn world_states(&self, d: &Decoded) -> Tensor<4> {
-        let [b, n, t, _] = d.states.dims();
+        let b = d.states.dims()[0];
         let per_scene = |f: &dyn Fn(&motionkit_geometry::Se2) -> f64| {
             tensor(self.batch.frames.iter().map(|p| f(p) as f32).collect(), [b, 1, 1, 1], &self.dev)
         };
@@ -110,7 +110,6 @@ impl<'a> Setup<'a> {
         let wx = x.clone() * c.clone() - y.clone() * sn.clone() + px;
         let wy = x * sn + y * c + py;
         let h = d.states.clone().narrow(3, 2, 1) + th;
-        let _ = (n, t);
         Tensor::cat(vec![wx, wy, h, d.states.clone().narrow(3, 3, 1)], 3)
     }
 
