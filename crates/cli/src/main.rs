@@ -88,6 +88,7 @@ fn main() -> ExitCode {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
+    motionkit_core::backend::tune_allocator();
     motionkit_core::backend::set_threads(cli.threads)?;
     let kind: motionkit_core::backend::BackendKind = cli.backend.parse()?;
     let device = motionkit_core::backend::device(kind)?;

@@ -6,8 +6,10 @@
 use std::time::Instant;
 
 use motionkit_core::backend::{Device, Tensor, cpu, scalar};
+use motionkit_core::kernels as unfold;
 use motionkit_core::nn::{
-    Activation, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock, TemporalResBlockConfig,
+    Activation, Conv1d, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock,
+    TemporalResBlockConfig,
 };
 use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::{AdamConfig, GradientsParams, ModuleOptimizer};
@@ -73,6 +75,37 @@ fn temporal_step(dev: &Device) -> impl FnMut() {
     }
 }
 
+/// One k=5 convolution 64 -> 128 over `[64, 64, 50]` (channel-major in, as in the temporal
+/// blocks), forward and backward, with the unfolding as the custom op or as burn ops.
+fn conv_step(dev: &Device, custom: bool) -> impl FnMut() {
+    let conv = Conv1d::new(64, 128, 5, 1, dev);
+    let mut rng = Rng::new(4);
+    let x: Tensor<3> = rng.normal_tensor([64, 64, 50], dev).require_grad();
+    move || {
+        let xt = x.clone().swap_dims(1, 2);
+        let unfolded = if custom {
+            unfold::unfold_time(xt, 5, 1)
+        } else {
+            unfold::unfold_time_composite(xt, 5, 1)
+        };
+        let y = unfolded.matmul(conv.weight.val());
+        let loss = y.powi_scalar(2).mean();
+        let g = loss.backward();
+        let _ = scalar(x.grad(&g).unwrap().slice([0..1, 0..1, 0..1]).reshape([1]));
+    }
+}
+
+/// One plain matrix product `[m, k] x [k, n]` (no autodiff): the GEMM throughput under all rows.
+fn matmul(dev: &Device, m: usize, k: usize, n: usize) -> impl FnMut() {
+    let dev = dev.clone().without_autodiff();
+    let mut rng = Rng::new(5);
+    let a: Tensor<2> = rng.normal_tensor([m, k], &dev);
+    let b: Tensor<2> = rng.normal_tensor([k, n], &dev);
+    move || {
+        let _ = scalar(a.clone().matmul(b.clone()).slice([0..1, 0..1]).reshape([1]));
+    }
+}
+
 fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
     let mlp = MlpConfig::new(vec![387, 1024, 1024, 512, 339])
         .with_norm(NormKind::Group { groups: 16 })
@@ -95,6 +128,10 @@ fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
 }
 
 fn main() {
+    // MOTIONKIT_GLIBC_DEFAULTS=1 measures without the allocator tuning, for comparison.
+    if std::env::var_os("MOTIONKIT_GLIBC_DEFAULTS").is_none() {
+        motionkit_core::backend::tune_allocator();
+    }
     // `cargo bench` passes --bench; ignore flags.
     let dev = cpu().autodiff();
     dev.seed(0);
@@ -104,6 +141,11 @@ fn main() {
     );
     bench("mlp4x512_b256_fwd_bwd_adam", 5, 30, mlp_step(&dev));
     bench("temporal_block_b64_64to128_L50", 3, 20, temporal_step(&dev));
+    bench("conv1d_k5_b64_64to128_L50_unfold_custom", 3, 20, conv_step(&dev, true));
+    bench("conv1d_k5_b64_64to128_L50_unfold_burn_ops", 3, 20, conv_step(&dev, false));
+    for (m, k, n) in [(3200, 640, 128), (3200, 320, 128), (640, 3200, 128), (3200, 128, 640)] {
+        bench(&format!("matmul_{m}x{k}x{n}"), 5, 50, matmul(&dev, m, k, n));
+    }
     bench("rollout90_b1_fwd_bwd", 1, 5, rollout(&dev, 1));
     bench("rollout90_b16_fwd_bwd", 1, 5, rollout(&dev, 16));
 }

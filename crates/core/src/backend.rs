@@ -95,6 +95,32 @@ pub fn set_threads(n: usize) -> Result<()> {
     }
 }
 
+/// Makes the C heap keep freed tensor buffers for reuse (glibc on Linux; a no-op elsewhere).
+///
+/// By default glibc serves every allocation above 128 KiB with a fresh `mmap` and returns it
+/// with `munmap` when freed, so each new buffer of the CPU backend is faulted in page by page
+/// and zeroed by the kernel: a `[3200, 128] x [128, 640]` product spent 19.6 ms this way against
+/// 8.4 ms with the buffers reused (bench/RESULTS.md). This raises the mmap threshold to 32 MiB
+/// (glibc's largest) and the trim threshold to 1 GiB, so the process keeps up to 1 GiB of
+/// freed memory for the next buffers instead of giving it back at once. Call it at start-up,
+/// before tensor work; `motionkit` and the benchmarks do.
+pub fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        const M_TRIM_THRESHOLD: i32 = -1;
+        const M_MMAP_THRESHOLD: i32 = -3;
+        unsafe extern "C" {
+            fn mallopt(param: i32, value: i32) -> i32;
+        }
+        // SAFETY: mallopt only sets glibc's allocator parameters; it is called with valid
+        // parameter numbers and values, and failure (return 0) just keeps the defaults.
+        unsafe {
+            mallopt(M_TRIM_THRESHOLD, 1 << 30);
+            mallopt(M_MMAP_THRESHOLD, 32 << 20);
+        }
+    }
+}
+
 /// Threads the CPU backend runs on.
 pub fn threads() -> usize {
     rayon::current_num_threads()

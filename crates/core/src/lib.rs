@@ -3,7 +3,8 @@
 //! Owns: backend/device selection and thread control ([`backend`]), host<->tensor helpers,
 //! the tensor draw of the seeded host randomness ([`rng`], the generator itself is
 //! motionkit-base's), neural blocks ([`nn`]: MLP, temporal U-Net blocks, map encoder and
-//! bilinear feature queries, GRU cell), distributions ([`dist`], and full-covariance Gaussian
+//! bilinear feature queries, GRU cell), custom CPU operations with their own backward
+//! ([`kernels`]: the 1D unfolding of the convolutions, GroupNorm fused with Mish), distributions ([`dist`], and full-covariance Gaussian
 //! mixtures fitted by EM in [`gmm`]), diffusion schedules ([`diffusion`]), ODE solvers
 //! ([`ode`]), signal temporal logic rules with differentiable robustness ([`stl`]), the kinematic bicycle
 //! model of vehicles, on the host and as tensors ([`bicycle`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
@@ -11,7 +12,8 @@
 //! and the shared [`train::runner`] every method trains with), model size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
 //! validated TOML config that built them).
 //!
-//! May depend on: motionkit-base, burn (pinned), safetensors, serde/toml/serde_json, rayon.
+//! May depend on: motionkit-base, burn (pinned), safetensors, serde/toml/serde_json, rayon,
+//! bytemuck.
 //! Never on another motionkit crate.
 //!
 //! All model code is written against `burn::tensor::Tensor` and a runtime [`Device`], so the
@@ -28,6 +30,7 @@ pub mod dist;
 pub mod gmm;
 pub mod gradcheck;
 pub mod guided;
+pub mod kernels;
 pub mod kmeans;
 pub mod linalg;
 pub mod nn;

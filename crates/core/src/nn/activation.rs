@@ -61,7 +61,7 @@ fn log1p_unit(t: f32) -> f32 {
 
 /// `softplus(x) = log(1 + e^x)` and its derivative `sigmoid(x)`.
 #[inline(always)]
-fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
+pub(crate) fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
     let e = exp_clamped(-x.abs());
     let inv = 1.0 / (1.0 + e);
     let sigmoid = if x >= 0.0 { inv } else { e * inv };
@@ -71,7 +71,7 @@ fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
 /// Mish `x tanh(softplus(x))` as `x n / (n + 2)`, `n = e^x (e^x + 2)`, and its derivative
 /// `w + x (1 - w^2) sigmoid(x)` with `w = tanh(softplus(x))`.
 #[inline(always)]
-fn mish_and_slope(x: f32) -> (f32, f32) {
+pub(crate) fn mish_and_slope(x: f32) -> (f32, f32) {
     let e = exp_clamped(x.min(20.0));
     let n = e * (e + 2.0);
     let w = if x > 20.0 { 1.0 } else { n / (n + 2.0) };
@@ -81,7 +81,7 @@ fn mish_and_slope(x: f32) -> (f32, f32) {
 
 /// `tanh(x)`: Cephes' odd polynomial below 0.625, `(1 - e^-2|x|) / (1 + e^-2|x|)` above.
 #[inline(always)]
-fn tanh_kernel(x: f32) -> f32 {
+pub(crate) fn tanh_kernel(x: f32) -> f32 {
     let z = x * x;
     let mut p = -5.704_988_7e-3_f32;
     p = p * z + 2.063_909e-2;

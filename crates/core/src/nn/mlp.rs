@@ -1,6 +1,7 @@
 //! MLP builder: Linear -> [norm -> activation -> Linear]*, with optional skip input concatenated
 //! into every layer.
 
+use crate::kernels::group_norm_act;
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation;
@@ -156,10 +157,15 @@ impl Mlp {
         let n = self.layers.len();
         let mut h = self.layers[0].forward(x);
         for i in 1..n {
-            if let Some(norm) = self.norms.get(i - 1) {
-                h = norm.forward(h);
-            }
-            h = self.activation.apply(h);
+            h = match self.norms.get(i - 1) {
+                Some(Norm::Group(norm)) => {
+                    let [batch, width] = h.dims();
+                    let h = h.reshape([batch, width, 1]);
+                    group_norm_act(norm, h, Some(self.activation)).reshape([batch, width])
+                }
+                Some(Norm::Layer(norm)) => self.activation.apply(norm.forward(h)),
+                None => self.activation.apply(h),
+            };
             if let Some(s) = &skip {
                 h = Tensor::cat(vec![h, s.clone()], 1);
             }

@@ -8,6 +8,8 @@ use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Tensor, tensor};
+use crate::kernels::group_norm_act;
+use crate::nn::Activation;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TemporalResBlockConfig {
@@ -60,10 +62,10 @@ pub struct TemporalResBlock {
 
 impl TemporalResBlock {
     pub fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
-        let h = mish(self.norm1.forward(self.conv1.forward(x.clone())));
+        let h = group_norm_act(&self.norm1, self.conv1.forward(x.clone()), Some(Activation::Mish));
         let c = self.cond.forward(mish(cond)).unsqueeze_dim::<3>(2);
         let h = h + c;
-        let h = mish(self.norm2.forward(self.conv2.forward(h)));
+        let h = group_norm_act(&self.norm2, self.conv2.forward(h), Some(Activation::Mish));
         let r = match &self.residual {
             Some(conv) => conv.forward(x),
             None => x,
@@ -118,34 +120,15 @@ impl Conv1d {
         }
     }
 
-    /// Time-major core: `[batch, time, channels_in]` -> `[batch, time_out, channels_out]`.
+    /// Time-major core: `[batch, time, channels_in]` -> `[batch, time_out, channels_out]`, the
+    /// unfolded windows ([`crate::kernels::unfold`]) times the weight.
     pub fn forward_tc(&self, xt: Tensor<3>) -> Tensor<3> {
-        let [b, l, c] = xt.dims();
-        let (k, s) = (self.kernel, self.stride);
-        let pad = k / 2;
-        let lout = (l + 2 * pad - k) / s + 1;
-        let right = ((k - 1) + s * lout).saturating_sub(l + pad);
-        let dev = xt.device();
-        let mut parts = Vec::with_capacity(3);
-        if pad > 0 {
-            parts.push(Tensor::zeros([b, pad, c], &dev));
-        }
-        parts.push(xt);
-        if right > 0 {
-            parts.push(Tensor::zeros([b, right, c], &dev));
-        }
-        let xp = if parts.len() == 1 { parts.pop().unwrap() } else { Tensor::cat(parts, 1) };
-        let cols: Vec<Tensor<3>> = (0..k)
-            .map(|j| {
-                let w = xp.clone().narrow(1, j, s * lout);
-                if s == 1 { w } else { w.reshape([b, lout, s * c]).narrow(2, 0, c) }
-            })
-            .collect();
-        let u = if k == 1 { cols.into_iter().next().unwrap() } else { Tensor::cat(cols, 2) };
-        let y = u.reshape([b * lout, k * c]).matmul(self.weight.val())
-            + self.bias.val().unsqueeze_dim::<2>(0);
+        let b = xt.dims()[0];
+        let unfolded = crate::kernels::unfold_time(xt, self.kernel, self.stride);
+        let rows = unfolded.dims()[0];
+        let y = unfolded.matmul(self.weight.val()) + self.bias.val().unsqueeze_dim::<2>(0);
         let co = y.dims()[1];
-        y.reshape([b, lout, co])
+        y.reshape([b, rows / b, co])
     }
 
     /// `[batch, channels_in, time]` -> `[batch, channels_out, time_out]`.

@@ -6,7 +6,7 @@ use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig};
 
 use crate::backend::{Device, Tensor};
-use crate::nn::{Conv1d, Downsample1d, TemporalResBlock, TemporalResBlockConfig, Upsample1d, mish};
+use crate::nn::{Conv1d, Downsample1d, TemporalResBlock, TemporalResBlockConfig, Upsample1d};
 
 /// Shape of a [`TemporalUnet`].
 #[derive(Clone, Debug, PartialEq)]
@@ -109,7 +109,11 @@ impl TemporalUnet {
                 x = u.forward(x);
             }
         }
-        let x = mish(self.final_norm.forward(self.final_conv.forward(x)));
+        let x = crate::kernels::group_norm_act(
+            &self.final_norm,
+            self.final_conv.forward(x),
+            Some(crate::nn::Activation::Mish),
+        );
         self.out.forward(x)
     }
 }

@@ -1,0 +1,437 @@
+//! GroupNorm over `[batch, channels, time]`, optionally followed by an activation (Mish, ReLU,
+//! SiLU, tanh, softplus), as one custom operation.
+//!
+//! burn's GroupNorm is a chain of reshapes, two reductions, a subtraction, a division and the
+//! affine product, each a pass over the tensor with its own buffer, and its backward is the
+//! reverse chain; the activation after it is one more. Here the forward is one pass per group
+//! (statistics, normalization, affine, the activation and its slope) that reads the input through its strides, and the
+//! backward is one pass per group with the classic closed form
+//!
+//! `dx = rstd * (dn - mean(dn) - n * mean(dn * n))`, `dn = dy * gamma`,
+//!
+//! where `n` is the normalized input and the means run over the group, plus the per-channel sums
+//! `dgamma = sum(dy * n)` and `dbeta = sum(dy)`. Statistics are accumulated in f64. The forward
+//! computes the mean, then the variance of the centred values, as burn does (biased variance,
+//! `epsilon` inside the square root).
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
+use burn::nn::GroupNorm;
+use burn::tensor::DType;
+use rayon::prelude::*;
+
+use super::{HostFloat, Strided, dims3, native, new_flex, unsupported, with_strided};
+use crate::backend::Tensor;
+use crate::nn::Activation;
+
+/// Sizes of one normalization.
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct NormShape {
+    batch: usize,
+    channels: usize,
+    length: usize,
+    groups: usize,
+    epsilon: f64,
+    activation: Option<Activation>,
+}
+
+impl NormShape {
+    fn per_group(&self) -> usize {
+        self.channels / self.groups
+    }
+    /// Elements of one (sequence, group) block, contiguous in the output.
+    fn block(&self) -> usize {
+        self.per_group() * self.length
+    }
+}
+
+/// The custom operation: `y = act(gamma * normalize(x) + beta)` over `[batch, channels, time]`
+/// (any strides), with `act` the activation or the identity; `y` is contiguous.
+#[backend_extension(Flex, Autodiff)]
+pub trait GroupNormBackend: Backend {
+    fn group_norm_act(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        groups: usize,
+        epsilon: f64,
+        activation: Option<Activation>,
+    ) -> FloatTensor<Self>;
+}
+
+/// What the backward needs: the normalized input, the activation's slope at the affine output
+/// and the reciprocal standard deviation of each (sequence, group).
+#[derive(Clone, Debug)]
+struct Saved {
+    normalized: FlexTensor,
+    slope: Option<FlexTensor>,
+    rstd: Vec<f64>,
+    gamma: FlexTensor,
+    shape: NormShape,
+}
+
+struct Forward<E> {
+    output: Vec<E>,
+    normalized: Vec<E>,
+    slope: Vec<E>,
+    rstd: Vec<f64>,
+}
+
+/// One (sequence, group) block of the forward. `keep`: also write what the backward needs.
+#[allow(clippy::too_many_arguments)]
+fn forward_block<E: HostFloat>(
+    x: &Strided<E>,
+    gamma: &[E],
+    beta: &[E],
+    s: NormShape,
+    index: usize,
+    output: &mut [E],
+    normalized: Option<&mut [E]>,
+    slope: Option<&mut [E]>,
+) -> f64 {
+    let (b, g) = (index / s.groups, index % s.groups);
+    let (per, l) = (s.per_group(), s.length);
+    let c0 = g * per;
+    for ci in 0..per {
+        for t in 0..l {
+            output[ci * l + t] = x.at(b, c0 + ci, t);
+        }
+    }
+    let count = (per * l) as f64;
+    let mean = output.iter().map(|v| v.to_f64()).sum::<f64>() / count;
+    let var = output.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / count;
+    let rstd = 1.0 / (var + s.epsilon).sqrt();
+    let (mean_e, rstd_e) = (E::from_f64(mean), E::from_f64(rstd));
+    let mut normalized = normalized;
+    let mut slope = slope;
+    for ci in 0..per {
+        let (scale, shift) = (gamma[c0 + ci], beta[c0 + ci]);
+        for t in 0..l {
+            let i = ci * l + t;
+            let n = (output[i] - mean_e) * rstd_e;
+            let y = n * scale + shift;
+            if let Some(normalized) = normalized.as_deref_mut() {
+                normalized[i] = n;
+            }
+            output[i] = if let Some(kind) = s.activation {
+                let (value, derivative) = y.activate(kind);
+                if let Some(slope) = slope.as_deref_mut() {
+                    slope[i] = derivative;
+                }
+                value
+            } else {
+                y
+            };
+        }
+    }
+    rstd
+}
+
+fn forward_host<E: HostFloat>(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    s: NormShape,
+    keep: bool,
+) -> Forward<E> {
+    let (gamma, beta) = (gamma.to_contiguous(), beta.to_contiguous());
+    let (gamma, beta): (&[E], &[E]) = (gamma.as_slice().unwrap(), beta.as_slice().unwrap());
+    let total = s.batch * s.channels * s.length;
+    let mut output = vec![E::default(); total];
+    let mut normalized = vec![E::default(); if keep { total } else { 0 }];
+    let mut slope = vec![E::default(); if keep && s.activation.is_some() { total } else { 0 }];
+    let block = s.block();
+    let rstd = with_strided::<E, _>(x, |view| {
+        let blocks = output.par_chunks_mut(block).enumerate();
+        match (keep, s.activation.is_some()) {
+            (false, _) => blocks
+                .map(|(i, out)| forward_block(view, gamma, beta, s, i, out, None, None))
+                .collect(),
+            (true, false) => blocks
+                .zip(normalized.par_chunks_mut(block))
+                .map(|((i, out), n)| forward_block(view, gamma, beta, s, i, out, Some(n), None))
+                .collect(),
+            (true, true) => blocks
+                .zip(normalized.par_chunks_mut(block))
+                .zip(slope.par_chunks_mut(block))
+                .map(|(((i, out), n), d)| {
+                    forward_block(view, gamma, beta, s, i, out, Some(n), Some(d))
+                })
+                .collect(),
+        }
+    });
+    Forward { output, normalized, slope, rstd }
+}
+
+/// Gradients of the input, gamma and beta from the gradient of the output.
+fn backward_host<E: HostFloat>(
+    grad: &FlexTensor,
+    saved: &Saved,
+) -> (FlexTensor, FlexTensor, FlexTensor) {
+    let s = saved.shape;
+    let (per, l, block) = (s.per_group(), s.length, s.block());
+    let normalized: &[E] = saved.normalized.as_slice().unwrap();
+    let slope: Option<&[E]> = saved.slope.as_ref().map(|t| t.as_slice().unwrap());
+    let gamma = saved.gamma.to_contiguous();
+    let gamma: &[E] = gamma.as_slice().unwrap();
+    let mut dx = vec![E::default(); s.batch * s.channels * l];
+    // per block: (sum dy * n, sum dy) for each of its channels
+    let partials: Vec<(Vec<f64>, Vec<f64>)> = with_strided::<E, _>(grad, |dy_view| {
+        dx.par_chunks_mut(block)
+            .enumerate()
+            .map(|(index, dx)| {
+                let (b, g) = (index / s.groups, index % s.groups);
+                let c0 = g * per;
+                let base = index * block;
+                let mut dgamma = vec![0.0; per];
+                let mut dbeta = vec![0.0; per];
+                let (mut sum_dn, mut sum_dn_n) = (0.0, 0.0);
+                for ci in 0..per {
+                    let scale = gamma[c0 + ci].to_f64();
+                    for t in 0..l {
+                        let i = ci * l + t;
+                        let mut dy = dy_view.at(b, c0 + ci, t);
+                        if let Some(slope) = slope {
+                            dy = dy * slope[base + i];
+                        }
+                        let (dy, n) = (dy.to_f64(), normalized[base + i].to_f64());
+                        dgamma[ci] += dy * n;
+                        dbeta[ci] += dy;
+                        let dn = dy * scale;
+                        sum_dn += dn;
+                        sum_dn_n += dn * n;
+                        dx[i] = E::from_f64(dn);
+                    }
+                }
+                let count = block as f64;
+                let (mean_dn, mean_dn_n) = (sum_dn / count, sum_dn_n / count);
+                let rstd = saved.rstd[index];
+                for (i, v) in dx.iter_mut().enumerate() {
+                    let n = normalized[base + i].to_f64();
+                    *v = E::from_f64(rstd * (v.to_f64() - mean_dn - n * mean_dn_n));
+                }
+                (dgamma, dbeta)
+            })
+            .collect()
+    });
+    let mut dgamma = vec![0.0; s.channels];
+    let mut dbeta = vec![0.0; s.channels];
+    for (index, (dg, db)) in partials.iter().enumerate() {
+        let c0 = (index % s.groups) * per;
+        for ci in 0..per {
+            dgamma[c0 + ci] += dg[ci];
+            dbeta[c0 + ci] += db[ci];
+        }
+    }
+    let host = |v: Vec<f64>| new_flex(v.into_iter().map(E::from_f64).collect(), &[s.channels]);
+    (new_flex(dx, &[s.batch, s.channels, l]), host(dgamma), host(dbeta))
+}
+
+fn norm_shape(
+    x: &FlexTensor,
+    groups: usize,
+    epsilon: f64,
+    activation: Option<Activation>,
+) -> NormShape {
+    let [batch, channels, length] = dims3(x.layout().shape(), "group_norm_act");
+    assert!(
+        groups > 0 && channels % groups == 0,
+        "group_norm_act: {channels} channels do not split into {groups} groups"
+    );
+    NormShape { batch, channels, length, groups, epsilon, activation }
+}
+
+fn run_forward(
+    x: &FlexTensor,
+    gamma: &FlexTensor,
+    beta: &FlexTensor,
+    s: NormShape,
+    keep: bool,
+) -> (FlexTensor, Option<Saved>) {
+    let dims = [s.batch, s.channels, s.length];
+    macro_rules! typed {
+        ($e:ty) => {{
+            let f = forward_host::<$e>(x, gamma, beta, s, keep);
+            let saved = keep.then(|| Saved {
+                normalized: new_flex(f.normalized, &dims),
+                slope: s.activation.map(|_| new_flex(f.slope, &dims)),
+                rstd: f.rstd,
+                gamma: gamma.clone(),
+                shape: s,
+            });
+            (new_flex(f.output, &dims), saved)
+        }};
+    }
+    match x.dtype() {
+        DType::F32 => typed!(f32),
+        DType::F64 => typed!(f64),
+        other => unsupported("group_norm_act", other),
+    }
+}
+
+impl GroupNormBackend for Flex {
+    fn group_norm_act(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        groups: usize,
+        epsilon: f64,
+        activation: Option<Activation>,
+    ) -> FlexTensor {
+        let s = norm_shape(&x, groups, epsilon, activation);
+        run_forward(&x, &gamma, &beta, s, false).0
+    }
+}
+
+#[derive(Debug)]
+struct GroupNormBackward;
+
+impl Backward<Flex, 3> for GroupNormBackward {
+    type State = Saved;
+    fn backward(self, ops: Ops<Saved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = grads.consume::<Flex>(&ops.node);
+        let saved = ops.state;
+        let (dx, dgamma, dbeta) = match grad.dtype() {
+            DType::F32 => backward_host::<f32>(&grad, &saved),
+            DType::F64 => backward_host::<f64>(&grad, &saved),
+            other => unsupported("group_norm_act backward", other),
+        };
+        let [x, gamma, beta] = ops.parents;
+        for (parent, value) in [(x, dx), (gamma, dgamma), (beta, dbeta)] {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, value);
+            }
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
+    fn group_norm_act(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        groups: usize,
+        epsilon: f64,
+        activation: Option<Activation>,
+    ) -> FloatTensor<Self> {
+        let (x, x_node) = x.into_parts();
+        let (gamma, gamma_node) = gamma.into_parts();
+        let (beta, beta_node) = beta.into_parts();
+        let s = norm_shape(&x, groups, epsilon, activation);
+        let prep = GroupNormBackward.prepare::<C>([x_node, gamma_node, beta_node]);
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (output, saved) = run_forward(&x, &gamma, &beta, s, true);
+                prep.finish(saved.expect("kept for the backward"), output)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(run_forward(&x, &gamma, &beta, s, false).0),
+        }
+    }
+}
+
+/// `norm` applied to `x` (`[batch, channels, time]`), then `activation`: the custom operation
+/// on flex for affine norms, burn's GroupNorm and [`Activation::apply`] elsewhere.
+pub fn group_norm_act(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activation>) -> Tensor<3> {
+    let (Some(gamma), Some(beta)) = (&norm.gamma, &norm.beta) else {
+        return composite(norm, x, activation);
+    };
+    if !native(&x) {
+        return composite(norm, x, activation);
+    }
+    Tensor::from_dispatch(<Dispatch as GroupNormBackend>::group_norm_act(
+        x.into_dispatch(),
+        gamma.val().into_dispatch(),
+        beta.val().into_dispatch(),
+        norm.num_groups,
+        norm.epsilon,
+        activation,
+    ))
+}
+
+/// [`group_norm_act`] in burn ops.
+pub fn composite(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activation>) -> Tensor<3> {
+    let y = norm.forward(x);
+    match activation {
+        Some(kind) => kind.apply(y),
+        None => y,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{cpu, tensor, to_vec};
+    use burn::module::Param;
+    use burn::nn::GroupNormConfig;
+
+    fn norm(channels: usize, groups: usize, device: &crate::backend::Device) -> GroupNorm {
+        let mut norm = GroupNormConfig::new(groups, channels).init(device);
+        let gamma: Vec<f32> = (0..channels).map(|c| 0.5 + 0.1 * c as f32).collect();
+        let beta: Vec<f32> = (0..channels).map(|c| 0.2 - 0.05 * c as f32).collect();
+        norm.gamma = Some(Param::from_tensor(tensor(gamma, [channels], device)));
+        norm.beta = Some(Param::from_tensor(tensor(beta, [channels], device)));
+        norm
+    }
+
+    /// Values and the gradients of input, gamma and beta agree with burn's GroupNorm and each
+    /// activation, for a channel-major input and a transposed (time-major) view.
+    #[test]
+    fn fused_op_equals_burns_group_norm_and_mish() {
+        let device = cpu().autodiff();
+        let (batch, channels, length, groups) = (3, 8, 7, 4);
+        let host: Vec<f32> =
+            (0..batch * channels * length).map(|i| ((i * 7919) % 31) as f32 / 5.0 - 3.0).collect();
+        let weight: Vec<f32> =
+            (0..batch * channels * length).map(|i| ((i * 13) % 11) as f32 / 3.0 - 1.5).collect();
+        let kinds = [
+            Some(Activation::Mish),
+            None,
+            Some(Activation::Relu),
+            Some(Activation::Silu),
+            Some(Activation::Tanh),
+            Some(Activation::Softplus),
+        ];
+        for activation in kinds {
+            for transposed in [false, true] {
+                let run = |fused: bool| {
+                    let norm = norm(channels, groups, &device);
+                    let leaf = if transposed {
+                        tensor(host.clone(), [batch, length, channels], &device).require_grad()
+                    } else {
+                        tensor(host.clone(), [batch, channels, length], &device).require_grad()
+                    };
+                    let x = if transposed { leaf.clone().swap_dims(1, 2) } else { leaf.clone() };
+                    let y = if fused {
+                        group_norm_act(&norm, x, activation)
+                    } else {
+                        composite(&norm, x, activation)
+                    };
+                    let loss = (y.clone()
+                        * tensor(weight.clone(), [batch, channels, length], &device))
+                    .sum();
+                    let grads = loss.backward();
+                    let gamma = norm.gamma.as_ref().unwrap().val().grad(&grads).unwrap();
+                    let beta = norm.beta.as_ref().unwrap().val().grad(&grads).unwrap();
+                    [to_vec(y), to_vec(leaf.grad(&grads).unwrap()), to_vec(gamma), to_vec(beta)]
+                };
+                let (fast, slow) = (run(true), run(false));
+                for (k, what) in ["value", "input gradient", "gamma gradient", "beta gradient"]
+                    .iter()
+                    .enumerate()
+                {
+                    for (a, b) in fast[k].iter().zip(&slow[k]) {
+                        assert!(
+                            (a - b).abs() <= 2e-5 * b.abs().max(1.0),
+                            "{what} ({activation:?}, transposed {transposed}): {a} vs {b}"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}

@@ -1,0 +1,174 @@
+//! Custom CPU operations with their own backward pass.
+//!
+//! Each kernel is a burn backend extension (`#[backend_extension(Flex, Autodiff)]`): a host
+//! implementation on the `flex` backend, and an implementation on `Autodiff<Flex>` that registers
+//! the operation in the graph with a hand-written backward. The public functions take and return
+//! ordinary `Tensor`s and fall back to the composite burn ops on every other backend (GPU) and
+//! dtype, so model code calls them unconditionally; tests check that both paths give the same
+//! values and gradients.
+//!
+//! - [`unfold`]: the windows of a 1D convolution (im2col) and their adjoint.
+//! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
+
+pub mod group_norm;
+pub mod unfold;
+
+pub use group_norm::group_norm_act;
+pub use unfold::{unfold_time, unfold_time_composite};
+
+use burn::backend::flex::FlexTensor;
+use burn::tensor::{DType, Shape, TensorData};
+
+use crate::backend::Tensor;
+use crate::nn::Activation;
+
+/// Host element types of the kernels: f32 (models) and f64 (gradient checks).
+pub(crate) trait HostFloat:
+    bytemuck::Pod
+    + Send
+    + Sync
+    + Default
+    + std::ops::AddAssign
+    + std::ops::Add<Output = Self>
+    + std::ops::Sub<Output = Self>
+    + std::ops::Mul<Output = Self>
+    + PartialOrd
+    + burn::tensor::Element
+{
+    fn to_f64(self) -> f64;
+    fn from_f64(v: f64) -> Self;
+    /// The activation `kind` at `self` and its derivative.
+    fn activate(self, kind: Activation) -> (Self, Self);
+}
+
+impl HostFloat for f32 {
+    fn to_f64(self) -> f64 {
+        self as f64
+    }
+    fn from_f64(v: f64) -> Self {
+        v as f32
+    }
+    fn activate(self, kind: Activation) -> (Self, Self) {
+        use crate::nn::activation::{mish_and_slope, softplus_and_sigmoid, tanh_kernel};
+        match kind {
+            Activation::Relu => relu(self),
+            Activation::Mish => mish_and_slope(self),
+            Activation::Silu => {
+                let s = softplus_and_sigmoid(self).1;
+                (self * s, s * (1.0 + self * (1.0 - s)))
+            }
+            Activation::Tanh => {
+                let t = tanh_kernel(self);
+                (t, 1.0 - t * t)
+            }
+            Activation::Softplus => softplus_and_sigmoid(self),
+        }
+    }
+}
+
+impl HostFloat for f64 {
+    fn to_f64(self) -> f64 {
+        self
+    }
+    fn from_f64(v: f64) -> Self {
+        v
+    }
+    fn activate(self, kind: Activation) -> (Self, Self) {
+        let sigmoid = 1.0 / (1.0 + (-self).exp());
+        let softplus = if self > 30.0 { self } else { self.exp().ln_1p() };
+        match kind {
+            Activation::Relu => relu(self),
+            Activation::Mish => {
+                let w = softplus.tanh();
+                (self * w, w + self * (1.0 - w * w) * sigmoid)
+            }
+            Activation::Silu => (self * sigmoid, sigmoid * (1.0 + self * (1.0 - sigmoid))),
+            Activation::Tanh => {
+                let t = self.tanh();
+                (t, 1.0 - t * t)
+            }
+            Activation::Softplus => (softplus, sigmoid),
+        }
+    }
+}
+
+/// ReLU and its derivative (0 at 0, as burn's).
+fn relu<E: HostFloat>(x: E) -> (E, E) {
+    if x > E::default() { (x, E::from_f64(1.0)) } else { (E::default(), E::default()) }
+}
+
+/// A contiguous flex tensor holding `values`.
+pub(crate) fn new_flex<E: HostFloat>(values: Vec<E>, shape: &[usize]) -> FlexTensor {
+    FlexTensor::from_data(TensorData::new(values, Shape::from(shape.to_vec())))
+}
+
+/// Reads a rank-3 flex tensor through its layout: element `[a, b, c]` at
+/// `offset + a*s0 + b*s1 + c*s2`, so transposed views need no copy.
+pub(crate) struct Strided<'a, E> {
+    storage: &'a [E],
+    offset: usize,
+    strides: [usize; 3],
+}
+
+impl<'a, E: HostFloat> Strided<'a, E> {
+    /// `None` for layouts with negative strides (flipped views): make those contiguous first.
+    pub(crate) fn new(x: &'a FlexTensor) -> Option<Self> {
+        let layout = x.layout();
+        let strides = layout.strides();
+        if strides.len() != 3 || strides.iter().any(|&s| s < 0) {
+            return None;
+        }
+        Some(Self {
+            storage: x.storage::<E>(),
+            offset: layout.start_offset(),
+            strides: [strides[0] as usize, strides[1] as usize, strides[2] as usize],
+        })
+    }
+
+    /// Element `[a, b, c]`.
+    #[inline(always)]
+    pub(crate) fn at(&self, a: usize, b: usize, c: usize) -> E {
+        self.storage[self.offset + a * self.strides[0] + b * self.strides[1] + c * self.strides[2]]
+    }
+
+    /// `[a, b, 0..out.len()]` into `out`.
+    #[inline(always)]
+    pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
+        let start = self.offset + a * self.strides[0] + b * self.strides[1];
+        if self.strides[2] == 1 {
+            out.copy_from_slice(&self.storage[start..start + out.len()]);
+        } else {
+            for (c, o) in out.iter_mut().enumerate() {
+                *o = self.storage[start + c * self.strides[2]];
+            }
+        }
+    }
+}
+
+/// Runs `f` on a strided view of `x`, copying it to a contiguous layout first only when its
+/// strides cannot be read directly.
+pub(crate) fn with_strided<E: HostFloat, R>(x: &FlexTensor, f: impl FnOnce(&Strided<E>) -> R) -> R {
+    match Strided::new(x) {
+        Some(view) => f(&view),
+        None => {
+            let owned = x.to_contiguous();
+            f(&Strided::new(&owned).expect("a contiguous tensor has positive strides"))
+        }
+    }
+}
+
+/// The dimensions of a rank-3 shape.
+pub(crate) fn dims3(shape: &Shape, what: &str) -> [usize; 3] {
+    assert_eq!(shape.num_dims(), 3, "{what}: expected a rank-3 tensor, got shape {shape:?}");
+    [shape[0], shape[1], shape[2]]
+}
+
+/// Whether the custom kernels run for `x`: f32 or f64 tensors on the flex backend.
+pub(crate) fn native<const D: usize>(x: &Tensor<D>) -> bool {
+    matches!(x.dtype(), DType::F32 | DType::F64) && crate::nn::activation::is_flex(&x.device())
+}
+
+/// Panic message for tensors of another dtype reaching a host kernel.
+pub(crate) fn unsupported(op: &str, dtype: DType) -> ! {
+    panic!("{op}: float tensors of f32 or f64 expected, got {dtype:?}")
+}
