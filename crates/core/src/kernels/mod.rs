@@ -7,13 +7,16 @@
 //! dtype, so model code calls them unconditionally; tests check that both paths give the same
 //! values and gradients.
 //!
+//! - [`linear`]: the affine map `x W + b` of every linear layer and convolution.
 //! - [`unfold`]: the windows of a 1D convolution (im2col) and their adjoint.
 //! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
 
 pub mod group_norm;
+pub mod linear;
 pub mod unfold;
 
 pub use group_norm::group_norm_act;
+pub use linear::{affine, linear};
 pub use unfold::{unfold_time, unfold_time_composite};
 
 use burn::backend::flex::FlexTensor;

@@ -1,7 +1,7 @@
 //! MLP builder: Linear -> [norm -> activation -> Linear]*, with optional skip input concatenated
 //! into every layer.
 
-use crate::kernels::group_norm_act;
+use crate::kernels::{group_norm_act, linear};
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation;
@@ -155,7 +155,7 @@ impl Mlp {
     /// layer.
     pub fn forward_skip(&self, x: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
         let n = self.layers.len();
-        let mut h = self.layers[0].forward(x);
+        let mut h = linear(&self.layers[0], x);
         for i in 1..n {
             h = match self.norms.get(i - 1) {
                 Some(Norm::Group(norm)) => {
@@ -169,7 +169,7 @@ impl Mlp {
             if let Some(s) = &skip {
                 h = Tensor::cat(vec![h, s.clone()], 1);
             }
-            h = self.layers[i].forward(h);
+            h = linear(&self.layers[i], h);
         }
         h
     }

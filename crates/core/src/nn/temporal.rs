@@ -63,7 +63,7 @@ pub struct TemporalResBlock {
 impl TemporalResBlock {
     pub fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
         let h = group_norm_act(&self.norm1, self.conv1.forward(x.clone()), Some(Activation::Mish));
-        let c = self.cond.forward(mish(cond)).unsqueeze_dim::<3>(2);
+        let c = crate::kernels::linear(&self.cond, mish(cond)).unsqueeze_dim::<3>(2);
         let h = h + c;
         let h = group_norm_act(&self.norm2, self.conv2.forward(h), Some(Activation::Mish));
         let r = match &self.residual {
@@ -126,7 +126,7 @@ impl Conv1d {
         let b = xt.dims()[0];
         let unfolded = crate::kernels::unfold_time(xt, self.kernel, self.stride);
         let rows = unfolded.dims()[0];
-        let y = unfolded.matmul(self.weight.val()) + self.bias.val().unsqueeze_dim::<2>(0);
+        let y = crate::kernels::affine(unfolded, self.weight.val(), self.bias.val());
         let co = y.dims()[1];
         y.reshape([b, rows / b, co])
     }

@@ -1,0 +1,299 @@
+//! The affine map `x W + b` as one custom operation, forward and backward, on the GEMM kernels
+//! that burn's flex backend itself uses (the `gemm` crate).
+//!
+//! Written in burn ops, `x.matmul(w) + b` costs the product plus a broadcast add, and each
+//! product's output buffer is allocated zero-filled and then copied once more to realign it
+//! (bench/RESULTS.md, the upstream note on `FlexTensor::empty`). Here the output starts as the
+//! bias rows and the product accumulates into it; the backward computes `dx = g W^T` and
+//! `dW = x^T g` by reading the transposes through their strides, and `db` as column sums. Every
+//! buffer is written once. Inputs of any 2-D strides are read in place.
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::flex::FlexTensor;
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
+use burn::nn::Linear;
+use burn::tensor::DType;
+
+use super::{HostFloat, native, new_flex, unsupported};
+use crate::backend::Tensor;
+
+/// The custom operation: `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`.
+#[backend_extension(Flex, Autodiff)]
+pub trait LinearBackend: Backend {
+    fn affine(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self>;
+}
+
+/// A 2-D operand: its data pointer at the first element and its (row, column) strides.
+struct Matrix<'a, E> {
+    storage: &'a [E],
+    offset: usize,
+    rows: usize,
+    cols: usize,
+    row_stride: isize,
+    col_stride: isize,
+}
+
+impl<'a, E: HostFloat> Matrix<'a, E> {
+    fn new(t: &'a FlexTensor, what: &str) -> Self {
+        let layout = t.layout();
+        let (shape, strides) = (layout.shape(), layout.strides());
+        assert_eq!(shape.num_dims(), 2, "affine: {what} must be 2-D, got {shape:?}");
+        Self {
+            storage: t.storage::<E>(),
+            offset: layout.start_offset(),
+            rows: shape[0],
+            cols: shape[1],
+            row_stride: strides[0],
+            col_stride: strides[1],
+        }
+    }
+    /// The transpose, as a view.
+    fn t(&self) -> Self {
+        Self {
+            storage: self.storage,
+            offset: self.offset,
+            rows: self.cols,
+            cols: self.rows,
+            row_stride: self.col_stride,
+            col_stride: self.row_stride,
+        }
+    }
+    fn ptr(&self) -> *const E {
+        self.storage[self.offset..].as_ptr()
+    }
+}
+
+/// burn-flex's rule for threading a product: only above about 192^3 multiply-adds.
+fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
+    if m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
+        gemm::Parallelism::Rayon(0)
+    } else {
+        gemm::Parallelism::None
+    }
+}
+
+/// `out [m, n] (row-major) = (accumulate ? out : 0) + a b`.
+fn product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>, accumulate: bool) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    assert_eq!(k, b.rows, "affine: inner dimensions {k} and {} differ", b.rows);
+    assert_eq!(out.len(), m * n);
+    if k == 0 {
+        return;
+    }
+    // SAFETY: `out` holds m*n elements written row-major (row stride n, column stride 1); `a` and
+    // `b` point into live storage that covers every index their shapes and strides reach (the
+    // layouts come from valid flex tensors), and `out` does not alias them.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            out.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            a.ptr(),
+            a.col_stride,
+            a.row_stride,
+            b.ptr(),
+            b.col_stride,
+            b.row_stride,
+            E::from_f64(1.0),
+            E::from_f64(1.0),
+            false,
+            false,
+            false,
+            parallelism(m, n, k),
+        );
+    }
+}
+
+fn contiguous_vec<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
+    let t = t.to_contiguous();
+    t.as_slice::<E>().expect("contiguous").to_vec()
+}
+
+fn forward_host<E: HostFloat>(
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    bias: &FlexTensor,
+) -> FlexTensor {
+    let (x, w) = (Matrix::<E>::new(x, "x"), Matrix::<E>::new(weight, "weight"));
+    let bias = contiguous_vec::<E>(bias);
+    assert_eq!(bias.len(), w.cols, "affine: bias of {} for {} outputs", bias.len(), w.cols);
+    let mut out = Vec::with_capacity(x.rows * w.cols);
+    for _ in 0..x.rows {
+        out.extend_from_slice(&bias);
+    }
+    product(&mut out, &x, &w, true);
+    new_flex(out, &[x.rows, w.cols])
+}
+
+/// `(dx, dW, db)` from the output gradient `g [n, out]`.
+fn backward_host<E: HostFloat>(
+    g: &FlexTensor,
+    x: &FlexTensor,
+    weight: &FlexTensor,
+    need: [bool; 3],
+) -> [Option<FlexTensor>; 3] {
+    let (gm, xm, wm) =
+        (Matrix::<E>::new(g, "gradient"), Matrix::new(x, "x"), Matrix::new(weight, "weight"));
+    let dx = need[0].then(|| {
+        let mut dx = vec![E::default(); xm.rows * xm.cols];
+        product(&mut dx, &gm, &wm.t(), false);
+        new_flex(dx, &[xm.rows, xm.cols])
+    });
+    let dw = need[1].then(|| {
+        let mut dw = vec![E::default(); wm.rows * wm.cols];
+        product(&mut dw, &xm.t(), &gm, false);
+        new_flex(dw, &[wm.rows, wm.cols])
+    });
+    let db = need[2].then(|| {
+        let mut sums = vec![0.0f64; gm.cols];
+        let g = contiguous_vec::<E>(g);
+        for row in g.chunks(gm.cols.max(1)) {
+            for (s, v) in sums.iter_mut().zip(row) {
+                *s += v.to_f64();
+            }
+        }
+        new_flex(sums.into_iter().map(E::from_f64).collect(), &[gm.cols])
+    });
+    [dx, dw, db]
+}
+
+impl LinearBackend for Flex {
+    fn affine(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
+        match x.dtype() {
+            DType::F32 => forward_host::<f32>(&x, &weight, &bias),
+            DType::F64 => forward_host::<f64>(&x, &weight, &bias),
+            other => unsupported("affine", other),
+        }
+    }
+}
+
+/// The operands the backward reads: the input (for `dW`) and the weight (for `dx`).
+#[derive(Clone, Debug)]
+struct Operands {
+    x: FlexTensor,
+    weight: FlexTensor,
+}
+
+#[derive(Debug)]
+struct AffineBackward;
+
+impl Backward<Flex, 3> for AffineBackward {
+    type State = Operands;
+    fn backward(self, ops: Ops<Operands, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let g = grads.consume::<Flex>(&ops.node);
+        let need = [0, 1, 2].map(|i| ops.parents[i].is_some());
+        let (x, weight) = (&ops.state.x, &ops.state.weight);
+        let results = match g.dtype() {
+            DType::F32 => backward_host::<f32>(&g, x, weight, need),
+            DType::F64 => backward_host::<f64>(&g, x, weight, need),
+            other => unsupported("affine backward", other),
+        };
+        for (parent, value) in ops.parents.into_iter().zip(results) {
+            if let (Some(node), Some(value)) = (parent, value) {
+                grads.register::<Flex>(node.id, value);
+            }
+        }
+    }
+}
+
+impl<C: CheckpointStrategy> LinearBackend for Autodiff<Flex, C> {
+    fn affine(
+        x: FloatTensor<Self>,
+        weight: FloatTensor<Self>,
+        bias: FloatTensor<Self>,
+    ) -> FloatTensor<Self> {
+        let (x, x_node) = x.into_parts();
+        let (weight, weight_node) = weight.into_parts();
+        let (bias, bias_node) = bias.into_parts();
+        let output = Flex::affine(x.clone(), weight.clone(), bias);
+        match AffineBackward
+            .prepare::<C>([x_node, weight_node, bias_node])
+            .compute_bound()
+            .stateful()
+        {
+            OpsKind::Tracked(prep) => prep.finish(Operands { x, weight }, output),
+            OpsKind::UnTracked(prep) => prep.finish(output),
+        }
+    }
+}
+
+/// `x [n, in] * weight [in, out] + bias [out]`: the custom operation on flex, burn ops elsewhere.
+pub fn affine(x: Tensor<2>, weight: Tensor<2>, bias: Tensor<1>) -> Tensor<2> {
+    if !native(&x) || x.dtype() != weight.dtype() || x.dtype() != bias.dtype() {
+        return x.matmul(weight) + bias.unsqueeze_dim::<2>(0);
+    }
+    Tensor::from_dispatch(<Dispatch as LinearBackend>::affine(
+        x.into_dispatch(),
+        weight.into_dispatch(),
+        bias.into_dispatch(),
+    ))
+}
+
+/// `layer` applied to `x [n, in]`: [`affine`] when it has a bias, its own forward otherwise.
+pub fn linear(layer: &Linear, x: Tensor<2>) -> Tensor<2> {
+    match &layer.bias {
+        Some(bias) => affine(x, layer.weight.val(), bias.val()),
+        None => layer.forward(x),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{cpu, tensor, to_vec};
+
+    fn values(n: usize, seed: usize) -> Vec<f32> {
+        (0..n).map(|i| ((i * 7919 + seed * 31) % 29) as f32 / 9.0 - 1.5).collect()
+    }
+
+    /// Values and the gradients of input, weight and bias agree with `x.matmul(w) + b` in burn
+    /// ops, for contiguous and transposed (strided) inputs.
+    #[test]
+    fn custom_op_equals_matmul_plus_bias() {
+        let device = cpu().autodiff();
+        let (n, input, output) = (7, 5, 3);
+        for transposed in [false, true] {
+            let run = |custom: bool| {
+                let leaf = if transposed {
+                    tensor(values(n * input, 1), [input, n], &device).require_grad()
+                } else {
+                    tensor(values(n * input, 1), [n, input], &device).require_grad()
+                };
+                let x = if transposed { leaf.clone().transpose() } else { leaf.clone() };
+                let w = tensor(values(input * output, 2), [input, output], &device).require_grad();
+                let b = tensor(values(output, 3), [output], &device).require_grad();
+                let y = if custom {
+                    affine(x, w.clone(), b.clone())
+                } else {
+                    x.matmul(w.clone()) + b.clone().unsqueeze_dim::<2>(0)
+                };
+                let loss = (y.clone() * tensor(values(n * output, 4), [n, output], &device)).sum();
+                let grads = loss.backward();
+                [
+                    to_vec(y),
+                    to_vec(leaf.grad(&grads).unwrap()),
+                    to_vec(w.grad(&grads).unwrap()),
+                    to_vec(b.grad(&grads).unwrap()),
+                ]
+            };
+            let (fast, slow) = (run(true), run(false));
+            for k in 0..4 {
+                for (a, b) in fast[k].iter().zip(&slow[k]) {
+                    assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "part {k}: {a} vs {b}");
+                }
+            }
+        }
+    }
+}
