@@ -13,9 +13,10 @@
 
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
-use burn::tensor::activation::sigmoid;
 use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_core::kernels::linear;
 use motionkit_core::nn::activation as fast;
+use motionkit_core::nn::activation::sigmoid;
 use motionkit_core::ode::{AdaptiveConfig, dopri5, rk4};
 use serde::{Deserialize, Serialize};
 
@@ -156,8 +157,8 @@ impl Field<'_> {
             .map(|l| {
                 let o = l.linear.weight.dims()[1];
                 (
-                    sigmoid(l.gate.forward(ctx.clone())).reshape([f, 1, o]),
-                    l.bias.forward(ctx.clone()).reshape([f, 1, o]),
+                    sigmoid(linear(&l.gate, ctx.clone())).reshape([f, 1, o]),
+                    linear(&l.bias, ctx.clone()).reshape([f, 1, o]),
                 )
             })
             .collect()
@@ -181,7 +182,7 @@ impl Field<'_> {
         let last = self.cnf.layers.len() - 1;
         for (k, (layer, (gate, bias))) in self.cnf.layers.iter().zip(hyper).enumerate() {
             let o = layer.linear.weight.dims()[1];
-            let u = layer.linear.forward(h) * gate.clone() + bias;
+            let u = linear(&layer.linear, h) * gate.clone() + bias;
             // softplus between layers; its slope (the sigmoid) scales the tangents
             let (value, slope) = match (k < last, v.is_some()) {
                 (false, _) => (u, None),

@@ -11,6 +11,7 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, int_tensor, tensor};
 use motionkit_core::checkpoint::ModelConfig;
+use motionkit_core::kernels::linear;
 use motionkit_core::preset::Preset;
 use serde::{Deserialize, Serialize};
 
@@ -161,7 +162,7 @@ fn dynamics_rhs(layers: &[Linear], z: Tensor<2>) -> Tensor<2> {
     let last = layers.len() - 1;
     let mut h = z;
     for (k, l) in layers.iter().enumerate() {
-        h = l.forward(h);
+        h = linear(l, h);
         if k < last {
             h = motionkit_core::nn::activation::tanh(h);
         }

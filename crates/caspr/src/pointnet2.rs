@@ -12,6 +12,7 @@ use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use motionkit_core::backend::{Device, Tensor, int_tensor, tensor};
+use motionkit_core::kernels::linear;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -233,7 +234,7 @@ struct Hierarchy {
 
 fn mlp(layers: &[Linear], mut x: Tensor<3>) -> Tensor<3> {
     for l in layers {
-        x = relu(l.forward(x));
+        x = relu(linear(l, x));
     }
     x
 }
@@ -329,8 +330,8 @@ impl PointNet2 {
                 (picked * weights).reshape([f * n_fine, 3, c]).sum_dim(1).reshape([f, n_fine, c]);
             coarse = mlp(layers, Tensor::cat(vec![fine, interpolated], 2));
         }
-        let x = self.head.forward(coarse);
+        let x = linear(&self.head, coarse);
         let x = relu(self.head_norm.forward(x.swap_dims(1, 2)).swap_dims(1, 2));
-        self.out.forward(x)
+        linear(&self.out, x)
     }
 }

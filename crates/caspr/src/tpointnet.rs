@@ -18,6 +18,7 @@ use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::checkpoint::ModelConfig;
+use motionkit_core::kernels::linear;
 use motionkit_core::preset::Preset;
 use serde::{Deserialize, Serialize};
 
@@ -278,7 +279,7 @@ impl TPointNet {
             let mut first = None;
             let last = self.global.len() - 1;
             for (k, (l, norm)) in self.global.iter().zip(&self.global_norms).enumerate() {
-                h = norm_points(norm, l.forward(h));
+                h = norm_points(norm, linear(l, h));
                 if k < last {
                     h = relu(h);
                 }
@@ -292,9 +293,9 @@ impl TPointNet {
             parts.push(first.expect("global has layers"));
         }
         let x = Tensor::cat(parts, 2);
-        let x = relu(norm_points(&self.norm1, self.head1.forward(x)));
-        let features = norm_points(&self.norm2, self.head2.forward(x));
-        let tnocs = sigmoid(self.tnocs.forward(relu(features.clone())));
+        let x = relu(norm_points(&self.norm1, linear(&self.head1, x)));
+        let features = norm_points(&self.norm2, linear(&self.head2, x));
+        let tnocs = sigmoid(linear(&self.tnocs, relu(features.clone())));
         let z0 = features.max_dim(1).reshape([b, self.config.latent]);
         TPointNetOutput { z0, tnocs }
     }

@@ -19,6 +19,7 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::dist::DiagGaussian;
+use motionkit_core::kernels::linear;
 use motionkit_core::nn::{
     Activation, GruCell, GruCellConfig, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind,
 };
@@ -165,7 +166,7 @@ impl TrafficModel {
         let p = self.past_enc.forward(inp.past_feat.clone().reshape([b * n, PAST_FEAT]));
         let m = self.map_enc.forward(inp.crops.clone());
         let [r, c, hh, ww] = m.dims();
-        let m = self.map_head.forward(m.reshape([r, c * hh * ww]));
+        let m = linear(&self.map_head, m.reshape([r, c * hh * ww]));
         let f = p.dims()[1];
         Tensor::cat(vec![p.reshape([b, n, f]), m.reshape([b, n, f]), inp.class.clone()], 2)
     }
@@ -214,7 +215,7 @@ impl TrafficModel {
             let o =
                 self.dec.forward(node, self.init_rel(inp, cfg), &inp.adj).reshape([r, cfg.hidden]);
             let per = if cfg.bicycle { 2 } else { 3 };
-            let out = self.dec_head.forward(o).reshape([r, FUTURE_STEPS, per]).narrow(1, 0, steps);
+            let out = linear(&self.dec_head, o).reshape([r, FUTURE_STEPS, per]).narrow(1, 0, steps);
             let states = if cfg.bicycle {
                 let scale = tensor(
                     vec![cfg.accel_scale as f32, cfg.steer_scale as f32],
@@ -258,7 +259,7 @@ impl TrafficModel {
                 2,
             );
             let o = self.dec.forward(node, rel, &inp.adj).reshape([r, cfg.hidden]);
-            let c = self.dec_head.forward(o);
+            let c = linear(&self.dec_head, o);
             let gin;
             if cfg.bicycle {
                 let a = c.clone().narrow(1, 0, 1).reshape([r]) * cfg.accel_scale;

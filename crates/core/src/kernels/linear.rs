@@ -241,12 +241,18 @@ pub fn affine(x: Tensor<2>, weight: Tensor<2>, bias: Tensor<1>) -> Tensor<2> {
     ))
 }
 
-/// `layer` applied to `x [n, in]`: [`affine`] when it has a bias, its own forward otherwise.
-pub fn linear(layer: &Linear, x: Tensor<2>) -> Tensor<2> {
-    match &layer.bias {
-        Some(bias) => affine(x, layer.weight.val(), bias.val()),
-        None => layer.forward(x),
-    }
+/// `layer` applied to `x [.., in]` (its last dimension): [`affine`] on the rows when the layer
+/// has a bias, its own forward otherwise.
+pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
+    let Some(bias) = &layer.bias else {
+        return layer.forward(x);
+    };
+    let mut dims = x.dims();
+    let input = dims[D - 1];
+    let rows = dims[..D - 1].iter().product::<usize>();
+    let y = affine(x.reshape([rows, input]), layer.weight.val(), bias.val());
+    dims[D - 1] = y.dims()[1];
+    y.reshape(dims)
 }
 
 #[cfg(test)]

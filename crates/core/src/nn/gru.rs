@@ -40,8 +40,8 @@ impl GruCell {
     /// One step: `x` is `[batch, input]`, `h` is `[batch, hidden]`.
     pub fn forward(&self, x: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
         let n = self.size;
-        let gi = self.input.forward(x);
-        let gh = self.hidden.forward(h.clone());
+        let gi = crate::kernels::linear(&self.input, x);
+        let gh = crate::kernels::linear(&self.hidden, h.clone());
         let r = sigmoid(gi.clone().narrow(1, 0, n) + gh.clone().narrow(1, 0, n));
         let z = sigmoid(gi.clone().narrow(1, n, n) + gh.clone().narrow(1, n, n));
         let c = tanh(gi.narrow(1, 2 * n, n) + r * gh.narrow(1, 2 * n, n));
