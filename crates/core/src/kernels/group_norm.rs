@@ -108,26 +108,19 @@ fn forward_block<E: HostFloat>(
     let rstd = 1.0 / (var + s.epsilon).sqrt();
     let (mean_e, rstd_e) = (E::from_f64(mean), E::from_f64(rstd));
     let mut normalized = normalized;
-    let mut slope = slope;
     for ci in 0..per {
         let (scale, shift) = (gamma[c0 + ci], beta[c0 + ci]);
         for t in 0..l {
             let i = ci * l + t;
             let n = (output[i] - mean_e) * rstd_e;
-            let y = n * scale + shift;
             if let Some(normalized) = normalized.as_deref_mut() {
                 normalized[i] = n;
             }
-            output[i] = if let Some(kind) = s.activation {
-                let (value, derivative) = y.activate(kind);
-                if let Some(slope) = slope.as_deref_mut() {
-                    slope[i] = derivative;
-                }
-                value
-            } else {
-                y
-            };
+            output[i] = n * scale + shift;
         }
+    }
+    if let Some(kind) = s.activation {
+        super::activate_slice(kind, output, slope);
     }
     rstd
 }

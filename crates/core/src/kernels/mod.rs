@@ -51,6 +51,7 @@ impl HostFloat for f32 {
     fn from_f64(v: f64) -> Self {
         v as f32
     }
+    #[inline(always)]
     fn activate(self, kind: Activation) -> (Self, Self) {
         use crate::nn::activation::{mish_and_slope, softplus_and_sigmoid, tanh_kernel};
         match kind {
@@ -76,6 +77,7 @@ impl HostFloat for f64 {
     fn from_f64(v: f64) -> Self {
         v
     }
+    #[inline(always)]
     fn activate(self, kind: Activation) -> (Self, Self) {
         let sigmoid = 1.0 / (1.0 + (-self).exp());
         let softplus = if self > 30.0 { self } else { self.exp().ln_1p() };
@@ -95,7 +97,35 @@ impl HostFloat for f64 {
     }
 }
 
+/// Applies `kind` to `values` in place, writing its derivative to `slope` when given. The match
+/// is outside the loops, so each loop runs one inlined kernel.
+pub(crate) fn activate_slice<E: HostFloat>(
+    kind: Activation,
+    values: &mut [E],
+    slope: Option<&mut [E]>,
+) {
+    #[inline(always)]
+    fn run<E: HostFloat>(values: &mut [E], slope: Option<&mut [E]>, f: impl Fn(E) -> (E, E)) {
+        match slope {
+            Some(slope) => {
+                for (v, d) in values.iter_mut().zip(slope.iter_mut()) {
+                    (*v, *d) = f(*v);
+                }
+            }
+            None => values.iter_mut().for_each(|v| *v = f(*v).0),
+        }
+    }
+    match kind {
+        Activation::Relu => run(values, slope, |v| v.activate(Activation::Relu)),
+        Activation::Mish => run(values, slope, |v| v.activate(Activation::Mish)),
+        Activation::Silu => run(values, slope, |v| v.activate(Activation::Silu)),
+        Activation::Tanh => run(values, slope, |v| v.activate(Activation::Tanh)),
+        Activation::Softplus => run(values, slope, |v| v.activate(Activation::Softplus)),
+    }
+}
+
 /// ReLU and its derivative (0 at 0, as burn's).
+#[inline(always)]
 fn relu<E: HostFloat>(x: E) -> (E, E) {
     if x > E::default() { (x, E::from_f64(1.0)) } else { (E::default(), E::default()) }
 }
