@@ -80,23 +80,49 @@ fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
     }
 }
 
-/// `out [m, n] (row-major) = (accumulate ? out : 0) + a b`.
-fn product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>, accumulate: bool) {
+/// `out [m, n] (row-major) += a b`.
+fn product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>) {
+    assert_eq!(out.len(), a.rows * b.cols);
+    // SAFETY: `out` is a live, initialized buffer of m*n elements.
+    unsafe { gemm_into(out.as_mut_ptr(), a, b, true) }
+}
+
+/// A new row-major `[m, n]` buffer holding `a b`, written once (not zero-filled first).
+fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> {
+    let len = a.rows * b.cols;
+    if a.cols == 0 {
+        return vec![E::default(); len];
+    }
+    let mut out = Vec::with_capacity(len);
+    // SAFETY: with `read_dst = false` gemm writes every one of the m*n destination elements and
+    // reads none of them, so all `len` elements are initialized before `set_len`.
+    unsafe {
+        gemm_into(out.as_mut_ptr(), a, b, false);
+        out.set_len(len);
+    }
+    out
+}
+
+/// `dst [m, n] (row-major) = (accumulate ? dst : 0) + a b`.
+///
+/// # Safety
+/// `dst` must be valid for writes of m*n elements (and reads, when `accumulate`).
+unsafe fn gemm_into<E: HostFloat>(dst: *mut E, a: &Matrix<E>, b: &Matrix<E>, accumulate: bool) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert_eq!(k, b.rows, "affine: inner dimensions {k} and {} differ", b.rows);
-    assert_eq!(out.len(), m * n);
     if k == 0 {
         return;
     }
-    // SAFETY: `out` holds m*n elements written row-major (row stride n, column stride 1); `a` and
-    // `b` point into live storage that covers every index their shapes and strides reach (the
-    // layouts come from valid flex tensors), and `out` does not alias them.
+    // SAFETY: the caller provides `dst` for m*n elements, written row-major (row stride n,
+    // column stride 1); `a` and `b` point into live storage that covers every index their
+    // shapes and strides reach (the layouts come from valid flex tensors), and `dst` does not
+    // alias them.
     unsafe {
         gemm::gemm(
             m,
             n,
             k,
-            out.as_mut_ptr(),
+            dst,
             1,
             n as isize,
             accumulate,
@@ -133,7 +159,7 @@ fn forward_host<E: HostFloat>(
     for _ in 0..x.rows {
         out.extend_from_slice(&bias);
     }
-    product(&mut out, &x, &w, true);
+    product(&mut out, &x, &w);
     new_flex(out, &[x.rows, w.cols])
 }
 
@@ -146,16 +172,8 @@ fn backward_host<E: HostFloat>(
 ) -> [Option<FlexTensor>; 3] {
     let (gm, xm, wm) =
         (Matrix::<E>::new(g, "gradient"), Matrix::new(x, "x"), Matrix::new(weight, "weight"));
-    let dx = need[0].then(|| {
-        let mut dx = vec![E::default(); xm.rows * xm.cols];
-        product(&mut dx, &gm, &wm.t(), false);
-        new_flex(dx, &[xm.rows, xm.cols])
-    });
-    let dw = need[1].then(|| {
-        let mut dw = vec![E::default(); wm.rows * wm.cols];
-        product(&mut dw, &xm.t(), &gm, false);
-        new_flex(dw, &[wm.rows, wm.cols])
-    });
+    let dx = need[0].then(|| new_flex(product_new(&gm, &wm.t()), &[xm.rows, xm.cols]));
+    let dw = need[1].then(|| new_flex(product_new(&xm.t(), &gm), &[wm.rows, wm.cols]));
     let db = need[2].then(|| {
         let mut sums = vec![0.0f64; gm.cols];
         let g = contiguous_vec::<E>(g);
