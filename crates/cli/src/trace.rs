@@ -80,6 +80,10 @@ pub struct EvalArgs {
     /// Only TRACE's own rows (clean guidance), no TRACE-Filter or TRACE-Noisy rows.
     #[arg(long)]
     trace_only: bool,
+    /// How guidance enters the TRACE rows: clean (the thesis's) or adam (on the clean
+    /// prediction, forward passes only).
+    #[arg(long, value_enum, default_value_t = ModeArg::Clean)]
+    mode: ModeArg,
     /// Sampler instead of the checkpoint's own (ddim on a DDPM-trained model: the undistilled
     /// few-step baseline).
     #[arg(long, value_enum)]
@@ -224,7 +228,8 @@ pub struct SampleArgs {
     /// Guidance terms from a TOML file ([[guide]] name = "..." weight = ...), instead of --guide.
     #[arg(long)]
     guide_file: Option<PathBuf>,
-    /// clean (TRACE, Eq. 5.8), noisy (Eq. 5.7) or filter (no guidance while denoising).
+    /// clean (TRACE, Eq. 5.8), noisy (Eq. 5.7), filter (no guidance while denoising) or adam
+    /// (on the clean prediction without a backward pass through the denoiser).
     #[arg(long, value_enum, default_value_t = ModeArg::Clean)]
     mode: ModeArg,
     /// Denoising steps (default: the model's 100; fewer = strided sampling).
@@ -292,6 +297,10 @@ pub enum ModeArg {
     /// No guidance while denoising; only the filtering of samples.
     #[value(alias = "off")]
     Filter,
+    /// On the clean prediction itself, as CTG does: Adam steps on the prediction (each bounded by
+    /// the step's noise scale), with no backward pass through the denoiser, so a step costs one
+    /// forward pass.
+    Adam,
 }
 
 impl ModeArg {
@@ -300,6 +309,7 @@ impl ModeArg {
             ModeArg::Clean => GuideMode::Clean,
             ModeArg::Noisy => GuideMode::Noisy,
             ModeArg::Filter => GuideMode::Off,
+            ModeArg::Adam => motionkit_trace::sample::ADAM_GUIDANCE,
         }
     }
     pub fn name(self) -> &'static str {
@@ -307,6 +317,7 @@ impl ModeArg {
             ModeArg::Clean => "clean",
             ModeArg::Noisy => "noisy",
             ModeArg::Filter => "filter",
+            ModeArg::Adam => "adam",
         }
     }
 }
@@ -464,13 +475,22 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     for dir in &a.distilled {
         let (student, scfg) = motionkit_trace::load_model(dir, &ctx.device)?;
         let steps = scfg.default_sample_steps();
-        let seconds =
-            motionkit_trace::bench::plan_latency(&student, &scfg, steps, a.reps, &ctx.device);
-        let name = format!(
-            "guided plan, 20 x 20 samples, {steps} steps (distilled, {:?})",
-            scfg.diffusion.sampler
-        );
-        println!("{name:<64} {seconds:>10.3} s   {}", dir.display());
+        for mode in [ModeArg::Clean, ModeArg::Adam] {
+            let seconds = motionkit_trace::bench::plan_latency(
+                &student,
+                &scfg,
+                steps,
+                mode.mode(),
+                a.reps,
+                &ctx.device,
+            );
+            let name = format!(
+                "guided plan, 20 x 20 samples, {steps} steps (distilled, {:?}, {} guidance)",
+                scfg.diffusion.sampler,
+                mode.name()
+            );
+            println!("{name:<64} {seconds:>10.3} s   {}", dir.display());
+        }
     }
     Ok(())
 }
@@ -664,6 +684,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         guides: a.guides.clone(),
         examples: 3,
         clean_only: a.trace_only,
+        mode: a.mode.mode(),
         sampler: a.sampler.map(SamplerArg::sampler),
     };
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))

@@ -13,7 +13,7 @@ use crate::config::TraceConfig;
 use crate::features::{collate, extract, training_refs};
 use crate::guidance::parse_spec;
 use crate::model::TraceModel;
-use crate::sample::{PlanRequest, SampleOpts, plannable, sample_scene};
+use crate::sample::{GuideMode, PlanRequest, SampleOpts, plannable, sample_scene};
 use crate::train::loss;
 
 /// One measured quantity.
@@ -39,11 +39,12 @@ fn planning_scene() -> motionkit_data::Scene {
 
 /// Median seconds of one guided plan (waypoint, obstacle and agent guidance; 20 samples for
 /// every pedestrian of the bench scene) at `steps` denoising steps, with the checkpoint's own
-/// sampler.
+/// sampler and guidance entering as `mode`.
 pub fn plan_latency(
     model: &TraceModel,
     cfg: &TraceConfig,
     steps: usize,
+    mode: GuideMode,
     reps: usize,
     device: &Device,
 ) -> f64 {
@@ -54,7 +55,7 @@ pub fn plan_latency(
     let guide = parse_spec("waypoint,obstacle,agent").expect("static spec");
     let times: Vec<f64> = (0..reps.max(1))
         .map(|r| {
-            let o = SampleOpts::new(20, steps, guide.clone(), r as u64);
+            let o = SampleOpts { mode, ..SampleOpts::new(20, steps, guide.clone(), r as u64) };
             let request = PlanRequest {
                 scene: &scene,
                 frame: t,
@@ -93,7 +94,7 @@ pub fn run(
                 "guided plan, {} agents x 20 samples, {steps} steps ({label})",
                 agents.len()
             ),
-            value: plan_latency(model, cfg, steps, reps, device),
+            value: plan_latency(model, cfg, steps, GuideMode::Clean, reps, device),
             unit: "s".into(),
         });
     }

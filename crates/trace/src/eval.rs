@@ -65,6 +65,8 @@ pub struct EvalOpts {
     pub examples: usize,
     /// Only TRACE's own rows (clean guidance): no TRACE-Filter or TRACE-Noisy rows.
     pub clean_only: bool,
+    /// How guidance enters the "trace" rows (the thesis: [`GuideMode::Clean`]).
+    pub mode: GuideMode,
     /// Override of the checkpoint's sampler (e.g. DDIM on a DDPM-trained model).
     pub sampler: Option<crate::config::Sampler>,
 }
@@ -269,10 +271,8 @@ impl Table51<'_> {
                     rescore(&free, scene, &terms, request.goals.clone(), sdf_t.as_ref(), &dev);
                 truth.add(self.accs.entry(row_key(g, "trace_filter")).or_default(), &free, &chosen);
             }
-            let modes = [(GuideMode::Noisy, "trace_noisy"), (GuideMode::Clean, "trace")];
-            for (mode, name) in
-                modes.into_iter().filter(|m| !o.clean_only || m.0 == GuideMode::Clean)
-            {
+            let modes = [(GuideMode::Noisy, "trace_noisy"), (o.mode, "trace")];
+            for (mode, name) in modes.into_iter().filter(|m| !o.clean_only || m.1 == "trace") {
                 let so = SampleOpts { guide: terms.clone(), mode, ..base.clone() };
                 let p = sample_scene(model, cfg, &request, &so, self.device);
                 truth.add(self.accs.entry(row_key(g, name)).or_default(), &p, &p.chosen);

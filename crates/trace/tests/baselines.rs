@@ -11,7 +11,9 @@ use motionkit_trace::config::Preset;
 use motionkit_trace::eval::{EvalOpts, GUIDES, Models, table51};
 use motionkit_trace::guidance::{GuideKind, GuideTerm};
 use motionkit_trace::model::TraceModel;
-use motionkit_trace::sample::{ClosedLoop, PlanRequest, SampleOpts, closed_loop, plannable};
+use motionkit_trace::sample::{
+    ClosedLoop, GuideMode, PlanRequest, SampleOpts, closed_loop, plannable,
+};
 use motionkit_trace::train::{TraceTrainOptions, train};
 use motionkit_trace::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
@@ -156,6 +158,7 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
         guides: GUIDES.iter().map(|g| g.to_string()).collect(),
         examples: 1,
         clean_only: false,
+        mode: GuideMode::Clean,
         sampler: None,
     };
     let models = Models { trace: &model, trace_config: &cfg, vae: Some((&vae, &vae_cfg)) };

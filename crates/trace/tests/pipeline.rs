@@ -14,7 +14,7 @@ use motionkit_trace::features::{SampleRef, extract, training_refs};
 use motionkit_trace::guidance::{GuideKind, GuideTerm, SceneGuide, parse_spec};
 use motionkit_trace::model::TraceModel;
 use motionkit_trace::sample::{
-    GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor,
+    ADAM_GUIDANCE, GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor,
 };
 use motionkit_trace::train::{TraceTrainOptions, train};
 
@@ -351,11 +351,21 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
         &model,
         &cfg,
         &request,
-        &SampleOpts { guide: guided_terms, mode: GuideMode::Clean, ..o.clone() },
+        &SampleOpts { guide: guided_terms.clone(), mode: GuideMode::Clean, ..o.clone() },
         &dev,
     );
-    let (e0, en, ec) = (err(&p1), err(&noisy), err(&clean));
-    assert!(en < e0 && ec < e0, "waypoint error unguided {e0:.3}, noisy {en:.3}, clean {ec:.3}");
+    let adam = sample_scene(
+        &model,
+        &cfg,
+        &request,
+        &SampleOpts { guide: guided_terms, mode: ADAM_GUIDANCE, ..o.clone() },
+        &dev,
+    );
+    let (e0, en, ec, ea) = (err(&p1), err(&noisy), err(&clean), err(&adam));
+    assert!(
+        en < e0 && ec < e0 && ea < e0,
+        "waypoint error unguided {e0:.3}, noisy {en:.3}, clean {ec:.3}, adam {ea:.3}"
+    );
 }
 
 #[test]
