@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# TRACE speed side by side: `motionkit trace bench` and the PyTorch twin of the same denoiser
+# TRACE speed side by side: `motionkit trace bench` (with the plan latency of the shipped
+# distilled students, each with clean and adam guidance) and the PyTorch twin of the same denoiser
 # (bench/pytorch/trace_unet.py), one after the other on this machine, with motionkit/PyTorch ratios.
 #   bash bench/compare_trace.sh            PYTHON=/path/to/python bash bench/compare_trace.sh
 set -euo pipefail
@@ -9,7 +10,8 @@ threads=${MOTIONKIT_THREADS:-$(nproc)}
 export MOTIONKIT_THREADS=$threads
 cargo build -q --release -p motionkit-cli
 out=$(mktemp -d)
-./target/release/motionkit --threads "$threads" -q trace bench | tee "$out/rust.txt"
+./target/release/motionkit --threads "$threads" -q trace bench \
+  --distilled models/trace-distilled-4 --distilled models/trace-distilled-2 | tee "$out/rust.txt"
 if "$PY" -c "import torch" 2>/dev/null; then
   "$PY" bench/pytorch/trace_unet.py 2>/dev/null | tee "$out/torch.txt"
   r1=$(grep 'denoiser forward+backward' "$out/rust.txt" | awk '{print $(NF-1)}')

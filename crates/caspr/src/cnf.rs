@@ -14,7 +14,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
-use motionkit_core::kernels::linear;
+use motionkit_core::kernels::{linear, product};
 use motionkit_core::nn::activation as fast;
 use motionkit_core::nn::activation::sigmoid;
 use motionkit_core::ode::{AdaptiveConfig, dopri5, rk4};
@@ -195,7 +195,7 @@ impl Field<'_> {
             if let Some(t) = v.take() {
                 let i = t.dims()[3];
                 let w = layer.linear.weight.val();
-                let mut dt = t.reshape([f * n * dirs, i]).matmul(w).reshape([f, n, dirs, o])
+                let mut dt = product(t.reshape([f * n * dirs, i]), w).reshape([f, n, dirs, o])
                     * gate.reshape([f, 1, 1, o]);
                 if let Some(slope) = slope {
                     dt = dt * slope.reshape([f, n, 1, o]);

@@ -37,10 +37,10 @@ pub struct ClosedLoop {
 pub use motionkit_core::guided::GuideMode;
 
 /// Guidance on the clean prediction without a backward pass through the denoiser (`--mode
-/// adam`): 5 Adam steps on the prediction itself, as CTG guides, each moving it at most 1 x the
+/// adam`): 5 Adam steps on the prediction itself, as CTG guides, each moving it at most 6 x the
 /// step's posterior standard deviation. A denoising step then costs one forward pass, where
 /// TRACE's clean guidance ([`GuideMode::Clean`]) costs a forward and a backward.
-pub const ADAM_GUIDANCE: GuideMode = GuideMode::CleanAdam { steps: 5, scale: 1.0 };
+pub const ADAM_GUIDANCE: GuideMode = GuideMode::CleanAdam { steps: 5, scale: 6.0 };
 
 #[derive(Clone, Debug)]
 pub struct SampleOpts {

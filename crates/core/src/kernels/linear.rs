@@ -21,7 +21,8 @@ use burn::tensor::DType;
 use super::{HostFloat, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
-/// The custom operation: `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`.
+/// The custom operations: `affine`, `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`,
+/// and `product`, the same without the bias.
 #[backend_extension(Flex, Autodiff)]
 pub trait LinearBackend: Backend {
     fn affine(
@@ -29,6 +30,7 @@ pub trait LinearBackend: Backend {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
     ) -> FloatTensor<Self>;
+    fn product(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self>;
 }
 
 /// A 2-D operand: its data pointer at the first element and its (row, column) strides.
@@ -81,7 +83,7 @@ fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
 }
 
 /// `out [m, n] (row-major) += a b`.
-fn product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>) {
+fn accumulate_product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>) {
     assert_eq!(out.len(), a.rows * b.cols);
     // SAFETY: `out` is a live, initialized buffer of m*n elements.
     unsafe { gemm_into(out.as_mut_ptr(), a, b, true) }
@@ -159,7 +161,7 @@ fn forward_host<E: HostFloat>(
     for _ in 0..x.rows {
         out.extend_from_slice(&bias);
     }
-    product(&mut out, &x, &w);
+    accumulate_product(&mut out, &x, &w);
     new_flex(out, &[x.rows, w.cols])
 }
 
@@ -187,12 +189,25 @@ fn backward_host<E: HostFloat>(
     [dx, dw, db]
 }
 
+fn product_host<E: HostFloat>(x: &FlexTensor, weight: &FlexTensor) -> FlexTensor {
+    let (x, w) = (Matrix::<E>::new(x, "x"), Matrix::<E>::new(weight, "weight"));
+    new_flex(product_new(&x, &w), &[x.rows, w.cols])
+}
+
 impl LinearBackend for Flex {
     fn affine(x: FlexTensor, weight: FlexTensor, bias: FlexTensor) -> FlexTensor {
         match x.dtype() {
             DType::F32 => forward_host::<f32>(&x, &weight, &bias),
             DType::F64 => forward_host::<f64>(&x, &weight, &bias),
             other => unsupported("affine", other),
+        }
+    }
+
+    fn product(x: FlexTensor, weight: FlexTensor) -> FlexTensor {
+        match x.dtype() {
+            DType::F32 => product_host::<f32>(&x, &weight),
+            DType::F64 => product_host::<f64>(&x, &weight),
+            other => unsupported("product", other),
         }
     }
 }
@@ -204,25 +219,40 @@ struct Operands {
     weight: FlexTensor,
 }
 
+/// The gradients of `affine`'s (or, without the last, `product`'s) inputs that have parents.
+fn backward_step<const N: usize>(ops: Ops<Operands, N>, grads: &mut Gradients) {
+    let g = grads.consume::<Flex>(&ops.node);
+    let need = [0, 1, 2].map(|i| ops.parents.get(i).is_some_and(|p| p.is_some()));
+    let (x, weight) = (&ops.state.x, &ops.state.weight);
+    let results = match g.dtype() {
+        DType::F32 => backward_host::<f32>(&g, x, weight, need),
+        DType::F64 => backward_host::<f64>(&g, x, weight, need),
+        other => unsupported("affine backward", other),
+    };
+    for (parent, value) in ops.parents.into_iter().zip(results) {
+        if let (Some(node), Some(value)) = (parent, value) {
+            grads.register::<Flex>(node.id, value);
+        }
+    }
+}
+
 #[derive(Debug)]
 struct AffineBackward;
 
 impl Backward<Flex, 3> for AffineBackward {
     type State = Operands;
     fn backward(self, ops: Ops<Operands, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let g = grads.consume::<Flex>(&ops.node);
-        let need = [0, 1, 2].map(|i| ops.parents[i].is_some());
-        let (x, weight) = (&ops.state.x, &ops.state.weight);
-        let results = match g.dtype() {
-            DType::F32 => backward_host::<f32>(&g, x, weight, need),
-            DType::F64 => backward_host::<f64>(&g, x, weight, need),
-            other => unsupported("affine backward", other),
-        };
-        for (parent, value) in ops.parents.into_iter().zip(results) {
-            if let (Some(node), Some(value)) = (parent, value) {
-                grads.register::<Flex>(node.id, value);
-            }
-        }
+        backward_step(ops, grads);
+    }
+}
+
+#[derive(Debug)]
+struct ProductBackward;
+
+impl Backward<Flex, 2> for ProductBackward {
+    type State = Operands;
+    fn backward(self, ops: Ops<Operands, 2>, grads: &mut Gradients, _: &mut Checkpointer) {
+        backward_step(ops, grads);
     }
 }
 
@@ -245,6 +275,16 @@ impl<C: CheckpointStrategy> LinearBackend for Autodiff<Flex, C> {
             OpsKind::UnTracked(prep) => prep.finish(output),
         }
     }
+
+    fn product(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        let (x, x_node) = x.into_parts();
+        let (weight, weight_node) = weight.into_parts();
+        let output = Flex::product(x.clone(), weight.clone());
+        match ProductBackward.prepare::<C>([x_node, weight_node]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(Operands { x, weight }, output),
+            OpsKind::UnTracked(prep) => prep.finish(output),
+        }
+    }
 }
 
 /// `x [n, in] * weight [in, out] + bias [out]`: the custom operation on flex, burn ops elsewhere.
@@ -256,6 +296,17 @@ pub fn affine(x: Tensor<2>, weight: Tensor<2>, bias: Tensor<1>) -> Tensor<2> {
         x.into_dispatch(),
         weight.into_dispatch(),
         bias.into_dispatch(),
+    ))
+}
+
+/// `x [n, in] * weight [in, out]`: the custom operation on flex, `matmul` elsewhere.
+pub fn product(x: Tensor<2>, weight: Tensor<2>) -> Tensor<2> {
+    if !native(&x) || x.dtype() != weight.dtype() {
+        return x.matmul(weight);
+    }
+    Tensor::from_dispatch(<Dispatch as LinearBackend>::product(
+        x.into_dispatch(),
+        weight.into_dispatch(),
     ))
 }
 
@@ -282,8 +333,8 @@ mod tests {
         (0..n).map(|i| ((i * 7919 + seed * 31) % 29) as f32 / 9.0 - 1.5).collect()
     }
 
-    /// Values and the gradients of input, weight and bias agree with `x.matmul(w) + b` in burn
-    /// ops, for contiguous and transposed (strided) inputs.
+    /// Values and the gradients of input, weight and bias agree with `x.matmul(w) + b` (and
+    /// `product` with `x.matmul(w)`) in burn ops, for contiguous and transposed (strided) inputs.
     #[test]
     fn custom_op_equals_matmul_plus_bias() {
         let device = cpu().autodiff();
@@ -298,10 +349,12 @@ mod tests {
                 let x = if transposed { leaf.clone().transpose() } else { leaf.clone() };
                 let w = tensor(values(input * output, 2), [input, output], &device).require_grad();
                 let b = tensor(values(output, 3), [output], &device).require_grad();
+                // both custom ops on the same operands: the gradients add up from two paths
                 let y = if custom {
-                    affine(x, w.clone(), b.clone())
+                    affine(x.clone(), w.clone(), b.clone()) + product(x, w.clone())
                 } else {
-                    x.matmul(w.clone()) + b.clone().unsqueeze_dim::<2>(0)
+                    let composite = x.clone().matmul(w.clone()) + b.clone().unsqueeze_dim::<2>(0);
+                    composite + x.matmul(w.clone())
                 };
                 let loss = (y.clone() * tensor(values(n * output, 4), [n, output], &device)).sum();
                 let grads = loss.backward();

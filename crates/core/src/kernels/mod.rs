@@ -16,7 +16,7 @@ pub mod linear;
 pub mod unfold;
 
 pub use group_norm::group_norm_act;
-pub use linear::{affine, linear};
+pub use linear::{affine, linear, product};
 pub use unfold::{unfold_time, unfold_time_composite};
 
 use burn::backend::flex::FlexTensor;
