@@ -145,31 +145,39 @@ impl UnfoldBackend for Flex {
     }
 }
 
-/// Backward of [`UnfoldBackend::unfold_time`]: fold the gradient of the windows.
-#[derive(Debug)]
-struct UnfoldBackward;
+/// Which of the two adjoint operations a graph node is; its backward is the other one.
+#[derive(Clone, Copy, Debug)]
+enum Direction {
+    Unfold,
+    Fold,
+}
 
-impl<B: UnfoldBackend> Backward<B, 1> for UnfoldBackward {
-    type State = UnfoldShape;
-    fn backward(self, ops: Ops<UnfoldShape, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let s = ops.state;
-        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
-            B::fold_time(grad, s.batch, s.length, s.channels, s.kernel, s.stride)
+/// Backward of either operation: the gradient goes through its adjoint.
+#[derive(Debug)]
+struct AdjointBackward;
+
+impl<B: UnfoldBackend> Backward<B, 1> for AdjointBackward {
+    type State = (UnfoldShape, Direction);
+    fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let (s, direction) = ops.state;
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| match direction {
+            Direction::Unfold => {
+                B::fold_time(grad, s.batch, s.length, s.channels, s.kernel, s.stride)
+            }
+            Direction::Fold => B::unfold_time(grad, s.kernel, s.stride),
         });
     }
 }
 
-/// Backward of [`UnfoldBackend::fold_time`]: unfold the gradient of the sequence.
-#[derive(Debug)]
-struct FoldBackward;
-
-impl<B: UnfoldBackend> Backward<B, 1> for FoldBackward {
-    type State = UnfoldShape;
-    fn backward(self, ops: Ops<UnfoldShape, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let s = ops.state;
-        unary::<B, _>(ops.parents, ops.node, grads, |grad| {
-            B::unfold_time(grad, s.kernel, s.stride)
-        });
+/// Registers `output`, computed from the tensor of `node`, in the graph.
+fn register<B: UnfoldBackend, C: CheckpointStrategy>(
+    node: burn::backend::autodiff::ops::NodeGuard,
+    state: (UnfoldShape, Direction),
+    output: FloatTensor<B>,
+) -> FloatTensor<Autodiff<B, C>> {
+    match AdjointBackward.prepare::<C>([node]).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => prep.finish(state, output),
+        OpsKind::UnTracked(prep) => prep.finish(output),
     }
 }
 
@@ -179,11 +187,11 @@ impl<B: UnfoldBackend, C: CheckpointStrategy> UnfoldBackend for Autodiff<B, C> {
             dims3(&burn::backend::TensorMetadata::shape(x.primitive()), "unfold_time");
         let shape = UnfoldShape { batch, length, channels, kernel, stride };
         let (primitive, node) = x.into_parts();
-        let output = B::unfold_time(primitive, kernel, stride);
-        match UnfoldBackward.prepare::<C>([node]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(shape, output),
-            OpsKind::UnTracked(prep) => prep.finish(output),
-        }
+        register::<B, C>(
+            node,
+            (shape, Direction::Unfold),
+            B::unfold_time(primitive, kernel, stride),
+        )
     }
 
     fn fold_time(
@@ -197,10 +205,7 @@ impl<B: UnfoldBackend, C: CheckpointStrategy> UnfoldBackend for Autodiff<B, C> {
         let shape = UnfoldShape { batch, length, channels, kernel, stride };
         let (primitive, node) = cols.into_parts();
         let output = B::fold_time(primitive, batch, length, channels, kernel, stride);
-        match FoldBackward.prepare::<C>([node]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(shape, output),
-            OpsKind::UnTracked(prep) => prep.finish(output),
-        }
+        register::<B, C>(node, (shape, Direction::Fold), output)
     }
 }
 
