@@ -123,8 +123,12 @@ pub enum DataCmd {
         /// Input text file.
         file: PathBuf,
         /// Frame numbers per second of the file (ETH/UCY annotations: 25, with a frame step of 10).
-        #[arg(long)]
+        #[arg(long, allow_negative_numbers = true)]
         fps: f64,
+        /// Two rows of one pedestrian at one frame: refuse the file (naming the lines) or
+        /// average them.
+        #[arg(long, value_enum, default_value_t = DedupeArg::Refuse)]
+        dedupe: DedupeArg,
         /// Output directory for the scene JSON.
         #[arg(long)]
         out: PathBuf,
@@ -327,8 +331,13 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
         TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact }) => {
             data_orca(&out, scenes, interact, ctx)
         }
-        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius }) => {
-            data_ethucy(&file, fps, &out, radius)
+        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius, dedupe }) => {
+            let options = motionkit_data::ethucy::ImportOptions {
+                radius,
+                dedupe: dedupe.into(),
+                ..motionkit_data::ethucy::ImportOptions::new(fps)
+            };
+            data_ethucy(&file, &options, &out)
         }
         TraceCmd::Train(a) => train_cmd(a, ctx),
         TraceCmd::Distill(a) => distill_cmd(a, ctx),
@@ -364,15 +373,51 @@ fn data_orca(
 
 fn data_ethucy(
     file: &std::path::Path,
-    fps: f64,
+    options: &motionkit_data::ethucy::ImportOptions,
     out: &std::path::Path,
-    radius: f64,
 ) -> anyhow::Result<()> {
-    let s = motionkit_data::ethucy::read(file, fps, 10.0, radius, 2.0)?;
+    let import = motionkit_data::ethucy::read(file, options)?;
+    for warning in import.warnings(options.fps) {
+        eprintln!("warning: {}: {warning}", file.display());
+    }
     std::fs::create_dir_all(out)?;
+    let s = &import.scene;
     let p = s.save(out)?;
-    println!("wrote {} ({} tracks, {} frames at 10 Hz)", p.display(), s.agents.len(), s.frames);
+    let mut notes = Vec::new();
+    if import.header {
+        notes.push("header line skipped".to_string());
+    }
+    if import.duplicates_averaged > 0 {
+        notes.push(format!(
+            "{} duplicate rows averaged (--dedupe mean)",
+            import.duplicates_averaged
+        ));
+    }
+    notes.push(format!("median speed {:.2} m/s", import.median_speed));
+    println!(
+        "wrote {} ({} tracks, {} frames at 10 Hz; {})",
+        p.display(),
+        s.agents.len(),
+        s.frames,
+        notes.join(", ")
+    );
     Ok(())
+}
+
+/// `--dedupe`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DedupeArg {
+    Refuse,
+    Mean,
+}
+
+impl From<DedupeArg> for motionkit_data::ethucy::Dedupe {
+    fn from(a: DedupeArg) -> Self {
+        match a {
+            DedupeArg::Refuse => Self::Refuse,
+            DedupeArg::Mean => Self::Mean,
+        }
+    }
 }
 
 fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -496,8 +541,20 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if a.samples == 0 {
+        anyhow::bail!("--samples: expected at least 1 sample per pedestrian, found 0");
+    }
+    if a.steps == Some(0) {
+        anyhow::bail!("--steps: expected at least 1 denoising step, found 0");
+    }
     let scene = motionkit_data::Scene::load(&a.scene)?;
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
+    if let Some(steps) = a.steps.filter(|&k| k > cfg.diffusion.steps) {
+        anyhow::bail!(
+            "--steps: {steps} is more than the {} steps the model was trained with",
+            cfg.diffusion.steps
+        );
+    }
     let t = a.t.unwrap_or(cfg.features.history - 1);
     if t >= scene.frames {
         anyhow::bail!(
@@ -516,12 +573,8 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
     let goals = sample_goals(&a, &scene, &agents, t)?;
     check_guides(&a, &scene, &guide, goals.is_some(), t)?;
-    let mut opts = SampleOpts::new(
-        a.samples.max(1),
-        a.steps.unwrap_or(cfg.default_sample_steps()).clamp(1, cfg.diffusion.steps),
-        guide,
-        ctx.seed,
-    );
+    let mut opts =
+        SampleOpts::new(a.samples, a.steps.unwrap_or(cfg.default_sample_steps()), guide, ctx.seed);
     opts.w = a.w;
     opts.mode = a.mode.mode();
     let t0 = std::time::Instant::now();

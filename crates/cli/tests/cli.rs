@@ -223,6 +223,36 @@ fn end_to_end_and_bad_input() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("eth.txt") && err.contains("line 2"), "{err}");
+    // a negative value after a flag and a space reaches the reader as itself
+    let (c, _, err) = run(&[
+        "trace",
+        "data",
+        "ethucy",
+        eth.to_str().unwrap(),
+        "--fps",
+        "-10",
+        "--out",
+        root.join("eth").to_str().unwrap(),
+    ]);
+    assert_eq!(c, 1);
+    assert!(err.contains("--fps") && err.contains("found -10"), "{err}");
+    // zero samples or steps are errors, not clamped
+    for (flag, what) in [("--samples", "sample"), ("--steps", "denoising step")] {
+        let (c, _, err) = run(&[
+            "trace",
+            "sample",
+            "--scene",
+            eth.to_str().unwrap(),
+            "--guide",
+            "obstacle",
+            flag,
+            "0",
+            "--out",
+            root.join("s0").to_str().unwrap(),
+        ]);
+        assert_eq!(c, 1, "{flag} 0");
+        assert!(err.contains(flag) && err.contains(what), "{err}");
+    }
 }
 
 #[test]
