@@ -210,30 +210,25 @@ fn end_to_end_and_bad_input() {
     // ETH/UCY import error names the line
     let eth = root.join("eth.txt");
     std::fs::write(&eth, "0 1 1.0 2.0\n10 1 1.5\n").unwrap();
-    let (c, _, err) = run(&[
-        "trace",
-        "data",
-        "ethucy",
-        eth.to_str().unwrap(),
-        "--fps",
-        "25",
-        "--out",
-        root.join("eth").to_str().unwrap(),
-    ]);
+    let eth_out = root.join("eth");
+    let ethucy = |fps: &str| {
+        run(&[
+            "trace",
+            "data",
+            "ethucy",
+            eth.to_str().unwrap(),
+            "--fps",
+            fps,
+            "--out",
+            eth_out.to_str().unwrap(),
+        ])
+    };
+    let (c, _, err) = ethucy("25");
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("eth.txt") && err.contains("line 2"), "{err}");
     // a negative value after a flag and a space reaches the reader as itself
-    let (c, _, err) = run(&[
-        "trace",
-        "data",
-        "ethucy",
-        eth.to_str().unwrap(),
-        "--fps",
-        "-10",
-        "--out",
-        root.join("eth").to_str().unwrap(),
-    ]);
+    let (c, _, err) = ethucy("-10");
     assert_eq!(c, 1);
     assert!(err.contains("--fps") && err.contains("found -10"), "{err}");
     // zero samples or steps are errors, not clamped
