@@ -68,6 +68,12 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
             col_stride: self.row_stride,
         }
     }
+    /// Element `[row, col]`, read through the strides.
+    fn at(&self, row: usize, col: usize) -> E {
+        let index =
+            self.offset as isize + row as isize * self.row_stride + col as isize * self.col_stride;
+        self.storage[index as usize]
+    }
     fn ptr(&self) -> *const E {
         self.storage[self.offset..].as_ptr()
     }
@@ -144,6 +150,7 @@ unsafe fn gemm_into<E: HostFloat>(dst: *mut E, a: &Matrix<E>, b: &Matrix<E>, acc
     }
 }
 
+/// The values of a small tensor (a bias), in order.
 fn contiguous_vec<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
     let t = t.to_contiguous();
     t.as_slice::<E>().expect("contiguous").to_vec()
@@ -177,11 +184,11 @@ fn backward_host<E: HostFloat>(
     let dx = need[0].then(|| new_flex(product_new(&gm, &wm.t()), &[xm.rows, xm.cols]));
     let dw = need[1].then(|| new_flex(product_new(&xm.t(), &gm), &[wm.rows, wm.cols]));
     let db = need[2].then(|| {
+        // column sums, read in place (no copy of the gradient)
         let mut sums = vec![0.0f64; gm.cols];
-        let g = contiguous_vec::<E>(g);
-        for row in g.chunks(gm.cols.max(1)) {
-            for (s, v) in sums.iter_mut().zip(row) {
-                *s += v.to_f64();
+        for row in 0..gm.rows {
+            for (col, s) in sums.iter_mut().enumerate() {
+                *s += gm.at(row, col).to_f64();
             }
         }
         new_flex(sums.into_iter().map(E::from_f64).collect(), &[gm.cols])
