@@ -136,9 +136,14 @@ pub struct AttackArgs {
     /// Scale every iteration count (1 = the reference's; smaller for quick looks).
     #[arg(long, default_value_t = 1.0)]
     iters: f64,
-    /// Output directory (must not already hold scenarios).
+    /// Output directory (must not already hold scenarios, unless --resume).
     #[arg(long)]
     out: PathBuf,
+    /// Finish the interrupted run in --out: its finished scenes are kept and the rest are
+    /// optimized, giving the files of an uninterrupted run. The other settings must be the
+    /// ones it was started with.
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(Args, Debug)]
@@ -427,6 +432,7 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
         batch: a.batch,
         seed: ctx.seed,
         fail_fast: a.fail_fast,
+        resume: a.resume,
     };
     let s = motionkit_strive::generate::generate(job, &selection, &a.out, &mut ctx.progress())?;
     let count = |st: Status| s.rows.iter().filter(|r| r.status == st).count();
@@ -513,12 +519,18 @@ fn eval_model(a: EvalModelArgs, ctx: &Ctx) -> anyhow::Result<()> {
 fn report(a: ReportArgs) -> anyhow::Result<()> {
     use motionkit_strive::report::*;
     let runs: Vec<Run> = a.run.iter().map(|d| Run::load(d)).collect::<Result<_, _>>()?;
+    // a partial run (interrupted, not yet resumed) is reported on what it has, saying so
+    let notes: String = runs
+        .iter()
+        .filter_map(|r| r.summary.partial_note().map(|n| format!("> {}: {n}\n\n", r.dir.display())))
+        .collect();
     let rows41: Vec<Row41> = runs.iter().filter(|r| !is_bicycle(r)).flat_map(table41).collect();
     std::fs::create_dir_all(&a.out)?;
     let w = |name: &str, bytes: Vec<u8>| write_atomic(&a.out.join(name), &bytes);
     w("table41.json", serde_json::to_vec_pretty(&rows41)?)?;
-    w("table41.md", table41_md(&rows41).into_bytes())?;
-    println!("{}", table41_md(&rows41));
+    let md41 = format!("{notes}{}", table41_md(&rows41));
+    w("table41.md", md41.clone().into_bytes())?;
+    println!("{md41}");
     let bike = runs.iter().find(|r| is_bicycle(r));
     let strive_replay = runs.iter().find(|r| !is_bicycle(r) && r.summary.planner == "replay");
     if let (Some(b), Some(s)) = (bike, strive_replay) {
@@ -530,8 +542,9 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
         let bank = trajectory_bank(&bank_ds, 20000)?;
         let rows42 = table42(b, s, &ds, &bank)?;
         w("table42.json", serde_json::to_vec_pretty(&rows42)?)?;
-        w("table42.md", table42_md(&rows42).into_bytes())?;
-        println!("{}", table42_md(&rows42));
+        let md42 = format!("{notes}{}", table42_md(&rows42));
+        w("table42.md", md42.clone().into_bytes())?;
+        println!("{md42}");
     } else {
         println!(
             "(no Table 4.2: it needs a --method bicycle run and a STRIVE run, both against --planner replay)"

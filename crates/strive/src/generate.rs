@@ -5,9 +5,17 @@
 //! ```text
 //! OUT/scenarios/ID.json   one Scenario (fields documented on crate::scenario::Scenario)
 //! OUT/img/ID.png          initial | adversarial | solution
-//! OUT/summary.json        per scenario: status, attacker, collision time, solution, cluster, label
-//! OUT/index.html          cluster histogram and all pictures
+//! OUT/summary.json        the run's settings, the planned scene ids and, per finished
+//!                         scenario: status, attacker, collision time, solution, cluster, label
+//! OUT/clusters.png        scenarios per collision cluster
+//! OUT/index.html          cluster histogram and every scene's picture
 //! ```
+//!
+//! The summary, the histogram and the page are rewritten (atomically) after every batch, so a
+//! run that is killed part-way leaves a consistent partial run (`complete: false`), which
+//! `strive report` reads and `--resume` finishes. Every per-scene draw comes from the seed and
+//! the scene id, so a resumed run writes the same files as an uninterrupted one (apart from
+//! the seconds it took).
 
 use std::path::Path;
 
@@ -22,6 +30,8 @@ use crate::attack::{Job, attack_batch};
 use crate::cluster::{collision_feature, kmeans, label};
 use crate::scenario::{Scenario, Status, scenario_path};
 
+pub use crate::index_page::{histogram, html};
+
 /// Which scenario generator.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -30,7 +40,7 @@ pub enum Method {
     Bicycle,
 }
 
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SummaryRow {
     pub id: String,
     pub status: Status,
@@ -54,8 +64,24 @@ pub struct Summary {
     pub split: String,
     pub seed: u64,
     pub batch: usize,
+    /// Iterations, learning rates and weights of the optimization (absent in older runs).
+    #[serde(default)]
+    pub attack: Option<crate::attack::AttackConfig>,
+    /// Seconds of optimization, summed over every session of a resumed run.
     pub seconds_total: f64,
+    /// Ids of every scene the run was asked for, in order (empty in runs written before runs
+    /// could be resumed).
+    #[serde(default)]
+    pub planned: Vec<String>,
+    /// Whether every planned scene is finished (older runs were always complete).
+    #[serde(default = "complete_by_default")]
+    pub complete: bool,
+    /// The finished scenes, in the planned order.
     pub rows: Vec<SummaryRow>,
+}
+
+fn complete_by_default() -> bool {
+    true
 }
 
 /// The scenes an attack run uses: a seeded shuffle of the split's scenes with at least two
@@ -81,6 +107,8 @@ impl Summary {
                 "the planner timed out"
             } else if reason.contains("not a valid message") {
                 "the planner answered something that is not a valid message"
+            } else if reason.contains("no vehicle can reach") {
+                "the planner answered an impossible ego state"
             } else if reason.contains("could not be started") {
                 "the planner could not be started"
             } else {
@@ -97,6 +125,22 @@ impl Summary {
     pub fn attempted(&self) -> usize {
         self.rows.iter().filter(|r| r.status != Status::Filtered).count()
     }
+
+    /// Scenes the run was asked for (finished or not).
+    pub fn planned_count(&self) -> usize {
+        self.planned.len().max(self.rows.len())
+    }
+
+    /// `K of N scenes` for a partial run, `None` for a complete one.
+    pub fn partial_note(&self) -> Option<String> {
+        (!self.complete).then(|| {
+            format!(
+                "partial run: {} of {} scenes finished (finish it with `strive attack --resume`)",
+                self.rows.len(),
+                self.planned_count()
+            )
+        })
+    }
 }
 
 /// Which scenes an attack run takes and how it optimizes them.
@@ -112,9 +156,165 @@ pub struct Selection {
     pub seed: u64,
     /// Stop with an error at the first scene whose planner failed.
     pub fail_fast: bool,
+    /// Continue the partial run in the output directory: its finished scenes are kept and
+    /// skipped. The settings must be those it was started with.
+    pub resume: bool,
 }
 
-/// Generate scenarios for the selected scenes into `out` (which must not hold any).
+/// A run's settings and finished scenarios as it goes.
+struct RunRecord {
+    header: Summary,
+    /// Finished scenarios, in the planned order.
+    done: Vec<Scenario>,
+    /// Seconds of earlier sessions (resumed runs).
+    earlier_seconds: f64,
+    /// Position of each planned scene id.
+    rank: std::collections::HashMap<String, usize>,
+}
+
+impl RunRecord {
+    fn new(header: Summary, done: Vec<Scenario>, earlier_seconds: f64) -> RunRecord {
+        let rank = header.planned.iter().enumerate().map(|(i, id)| (id.clone(), i)).collect();
+        RunRecord { header, done, earlier_seconds, rank }
+    }
+
+    /// A fresh run into `out`, which must not hold one.
+    fn fresh(header: Summary, out: &Path) -> Result<RunRecord> {
+        let has_scenarios = std::fs::read_dir(out.join("scenarios"))
+            .map(|mut d| d.next().is_some())
+            .unwrap_or(false);
+        if out.join("summary.json").exists() || has_scenarios {
+            return Err(crate::Error::Invalid(format!(
+                "{}: already holds generated scenarios; choose another --out, or add --resume to \
+                 finish an interrupted run (nothing was overwritten)",
+                out.display()
+            )));
+        }
+        Ok(RunRecord::new(header, vec![], 0.0))
+    }
+
+    /// The partial run in `out`, which must have been started with the settings of `header`.
+    fn resumed(header: Summary, out: &Path) -> Result<RunRecord> {
+        let path = out.join("summary.json");
+        if !path.exists() {
+            return Err(crate::Error::Invalid(format!(
+                "{}: nothing to resume (no summary.json); run without --resume to start",
+                out.display()
+            )));
+        }
+        let old = crate::report::Run::load(out)?;
+        let s = &old.summary;
+        let differs = [
+            ("planner", s.planner != header.planner, &s.planner, &header.planner),
+            (
+                "method",
+                s.method != header.method,
+                &format!("{:?}", s.method),
+                &format!("{:?}", header.method),
+            ),
+            ("data", s.data != header.data, &s.data, &header.data),
+            ("split", s.split != header.split, &s.split, &header.split),
+            ("seed", s.seed != header.seed, &s.seed.to_string(), &header.seed.to_string()),
+            ("batch", s.batch != header.batch, &s.batch.to_string(), &header.batch.to_string()),
+            (
+                "attack",
+                json(&s.attack) != json(&header.attack),
+                &json(&s.attack).to_string(),
+                &json(&header.attack).to_string(),
+            ),
+            (
+                "scenes",
+                s.planned != header.planned,
+                &s.planned_count().to_string(),
+                &header.planned.len().to_string(),
+            ),
+        ];
+        if let Some((field, _, was, now)) = differs.iter().find(|d| d.1) {
+            return Err(crate::Error::Invalid(format!(
+                "{}: field `{field}` is `{was}` but this run asks for `{now}`; --resume \
+                 continues a run with the settings it was started with",
+                path.display()
+            )));
+        }
+        let earlier_seconds = s.seconds_total;
+        Ok(RunRecord::new(header, old.scenarios, earlier_seconds))
+    }
+
+    fn has(&self, id: &str) -> bool {
+        self.done.iter().any(|s| s.id == id)
+    }
+
+    /// Add a finished scenario where the planned order puts it.
+    fn add(&mut self, s: Scenario) {
+        let rank = |id: &str| self.rank.get(id).copied().unwrap_or(usize::MAX);
+        let at = self.done.partition_point(|d| rank(&d.id) < rank(&s.id));
+        self.done.insert(at, s);
+    }
+
+    /// The summary of what is finished, with the collisions clustered, and the cluster centres.
+    fn summarize(&self, session_seconds: f64) -> (Summary, Vec<[f64; 4]>) {
+        let done = &self.done;
+        let coll: Vec<usize> = (0..done.len()).filter(|&i| done[i].attack_t.is_some()).collect();
+        let feats: Vec<[f64; 4]> = coll
+            .iter()
+            .map(|&i| {
+                let s = &done[i];
+                let (a, t) = (s.attack_agt.unwrap(), s.attack_t.unwrap());
+                let adv = s.fut_adv.as_ref().expect("colliding scenarios have adversarial futures");
+                collision_feature(adv[0][t], adv[a][t])
+            })
+            .collect();
+        let (centres, assign) = kmeans(&feats, 10, self.header.seed);
+        let mut rows: Vec<SummaryRow> = done.iter().map(summary_row).collect();
+        for (k, &i) in coll.iter().enumerate() {
+            rows[i].cluster = Some(assign[k]);
+            rows[i].label = Some(label(&centres[assign[k]]).to_string());
+        }
+        let summary = Summary {
+            seconds_total: self.earlier_seconds + session_seconds,
+            complete: rows.len() == self.header.planned.len(),
+            rows,
+            ..self.header.clone()
+        };
+        (summary, centres)
+    }
+
+    /// Write the summary, the histogram and the page of what is finished (atomically).
+    fn write(&self, out: &Path, session_seconds: f64) -> Result<Summary> {
+        let (summary, centres) = self.summarize(session_seconds);
+        std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, "create directory", e))?;
+        histogram(&summary, &centres).save_png(&out.join("clusters.png"))?;
+        write_atomic(out.join("index.html").as_path(), html(&summary, &centres).as_bytes())?;
+        // the summary last: it marks what the directory holds
+        write_atomic(
+            &out.join("summary.json"),
+            &serde_json::to_vec_pretty(&summary).expect("summary serializes"),
+        )?;
+        Ok(summary)
+    }
+}
+
+fn json<T: Serialize>(v: &T) -> serde_json::Value {
+    serde_json::to_value(v).expect("settings serialize")
+}
+
+fn summary_row(s: &Scenario) -> SummaryRow {
+    SummaryRow {
+        id: s.id.clone(),
+        status: s.status,
+        reason: s.reason.clone(),
+        attack_agt: s.attack_agt,
+        attack_t: s.attack_t,
+        solution_found: s.solution_found,
+        cluster: None,
+        label: None,
+        seconds: s.seconds,
+        planner_offroad: s.planner_offroad,
+    }
+}
+
+/// Generate scenarios for the selected scenes into `out`: a new run (the directory must not
+/// hold one) or, with `selection.resume`, the rest of the partial run there.
 pub fn generate(
     job: Job,
     selection: &Selection,
@@ -122,207 +322,60 @@ pub fn generate(
     progress: &mut dyn Progress,
 ) -> Result<Summary> {
     let Job { ds, spec, .. } = job;
-    let Selection { split, method, scenes: n, batch, seed, fail_fast } = selection.clone();
-    let split = split.as_str();
+    let Selection { split, method, scenes: n, batch, seed, fail_fast, resume } = selection.clone();
     spec.check()?;
-    let has_scenarios =
-        std::fs::read_dir(out.join("scenarios")).map(|mut d| d.next().is_some()).unwrap_or(false);
-    if out.join("summary.json").exists() || has_scenarios {
-        return Err(crate::Error::Invalid(format!(
-            "{}: already holds generated scenarios; choose another --out (nothing was overwritten)",
-            out.display()
-        )));
-    }
-    let all = ds.load_split(split)?;
+    let all = ds.load_split(&split)?;
     let scenes = pick_scenes(&all, n, seed);
     if scenes.is_empty() {
         return Err(crate::Error::Invalid(format!(
             "{}: no scene with at least two vehicles",
-            ds.split_path(split).display()
+            ds.split_path(&split).display()
         )));
     }
+    let header = Summary {
+        planner: spec.name(),
+        method,
+        data: ds.dir.display().to_string(),
+        split,
+        seed,
+        batch,
+        attack: Some(job.attack_cfg.clone()),
+        seconds_total: 0.0,
+        planned: scenes.iter().map(|s| s.id.clone()).collect(),
+        complete: false,
+        rows: vec![],
+    };
+    let mut record =
+        if resume { RunRecord::resumed(header, out)? } else { RunRecord::fresh(header, out)? };
     let t0 = std::time::Instant::now();
-    let mut done: Vec<Scenario> = vec![];
+    let mut summary = record.write(out, 0.0)?;
+    let todo: Vec<&TrafficScene> = scenes.into_iter().filter(|s| !record.has(&s.id)).collect();
     // every per-scene draw comes from (seed, scene id), so batching changes no outcome
-    for chunk in scenes.chunks(batch.max(1)) {
+    for chunk in todo.chunks(batch.max(1)) {
         let res = match method {
             Method::Strive => attack_batch(job, chunk, seed, progress)?.scenarios,
             Method::Bicycle => crate::baseline::bicycle_batch(job, chunk, seed, progress)?,
         };
+        let failed = res.iter().find(|s| s.status == Status::Failed).cloned();
         for s in res {
             let bytes = serde_json::to_vec_pretty(&s).expect("scenario serializes");
             write_atomic(&scenario_path(out, &s.id), &bytes)?;
             let map = ds.map(&s.map)?;
             crate::render::scenario_picture(&map.raster, &s)
                 .save_png(&out.join("img").join(format!("{}.png", s.id)))?;
-            done.push(s);
+            record.add(s);
         }
-        if let Some(s) = done.iter().find(|s| fail_fast && s.status == Status::Failed) {
+        summary = record.write(out, t0.elapsed().as_secs_f64())?;
+        if let Some(s) = failed.filter(|_| fail_fast) {
             return Err(crate::Error::External(format!(
                 "--fail-fast: scene {} failed: {} ({} scenarios written to {})",
                 s.id,
                 s.reason.as_deref().unwrap_or("no reason given"),
-                done.len(),
+                record.done.len(),
                 out.display()
             )));
         }
-        progress.message(&format!("{} / {} scenarios", done.len(), scenes.len()));
+        progress.message(&format!("{} / {} scenarios", record.done.len(), summary.planned.len()));
     }
-    // cluster the collisions
-    let coll: Vec<usize> = (0..done.len()).filter(|&i| done[i].attack_t.is_some()).collect();
-    let feats: Vec<[f64; 4]> = coll
-        .iter()
-        .map(|&i| {
-            let s = &done[i];
-            let (a, t) = (s.attack_agt.unwrap(), s.attack_t.unwrap());
-            let adv = s.fut_adv.as_ref().expect("colliding scenarios have adversarial futures");
-            collision_feature(adv[0][t], adv[a][t])
-        })
-        .collect();
-    let (centres, assign) = kmeans(&feats, 10, seed);
-    let mut rows: Vec<SummaryRow> = done
-        .iter()
-        .map(|s| SummaryRow {
-            id: s.id.clone(),
-            status: s.status,
-            reason: s.reason.clone(),
-            attack_agt: s.attack_agt,
-            attack_t: s.attack_t,
-            solution_found: s.solution_found,
-            cluster: None,
-            label: None,
-            seconds: s.seconds,
-            planner_offroad: s.planner_offroad,
-        })
-        .collect();
-    for (k, &i) in coll.iter().enumerate() {
-        rows[i].cluster = Some(assign[k]);
-        rows[i].label = Some(label(&centres[assign[k]]).to_string());
-    }
-    let summary = Summary {
-        planner: spec.name(),
-        method,
-        data: ds.dir.display().to_string(),
-        split: split.into(),
-        seed,
-        batch,
-        seconds_total: t0.elapsed().as_secs_f64(),
-        rows,
-    };
-    write_atomic(
-        &out.join("summary.json"),
-        &serde_json::to_vec_pretty(&summary).expect("summary serializes"),
-    )?;
-    histogram(&summary, &centres).save_png(&out.join("clusters.png"))?;
-    write_atomic(&out.join("index.html"), html(&summary, &centres).as_bytes())?;
     Ok(summary)
-}
-
-/// Bar chart of scenarios per cluster: solvable (green) and unsolvable (red), as Fig. 4.6.
-pub fn histogram(s: &Summary, centres: &[[f64; 4]]) -> motionkit_viz::Canvas {
-    use motionkit_geometry::Polygon;
-    use motionkit_viz::{Canvas, Rgb, View};
-    let (w, h) = (640usize, 300usize);
-    let mut c = Canvas::new(View::new([0.0, 0.0], [w as f64, h as f64], w, h), Rgb(255, 255, 255));
-    let counts: Vec<(usize, usize)> = (0..centres.len())
-        .map(|k| {
-            let m: Vec<&SummaryRow> = s.rows.iter().filter(|r| r.cluster == Some(k)).collect();
-            (m.iter().filter(|r| r.solution_found == Some(true)).count(), m.len())
-        })
-        .collect();
-    let max = counts.iter().map(|c| c.1).max().unwrap_or(1).max(1) as f64;
-    let bw = (w as f64 - 40.0) / centres.len().max(1) as f64;
-    let rect = |x0: f64, y0: f64, x1: f64, y1: f64| {
-        Polygon::new(vec![[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
-    };
-    for (k, (solved, total)) in counts.iter().enumerate() {
-        let x0 = 20.0 + k as f64 * bw + 4.0;
-        let x1 = x0 + bw - 8.0;
-        let base = 70.0;
-        let hs = (h as f64 - 100.0) * *solved as f64 / max;
-        let ht = (h as f64 - 100.0) * *total as f64 / max;
-        c.fill_polygon(&rect(x0, base, x1, base + hs), Rgb(60, 170, 80), 1.0);
-        c.fill_polygon(&rect(x0, base + hs, x1, base + ht), Rgb(210, 60, 60), 1.0);
-        let px = c.view.px([x0, base]);
-        let lab = label(&centres[k]);
-        for (li, part) in lab.split([' ', ',']).filter(|p| !p.is_empty()).enumerate() {
-            c.text(px[0] as i64, px[1] as i64 + 4 + 10 * li as i64, part, Rgb(0, 0, 0), 1);
-        }
-        let top = c.view.px([x0, base + ht]);
-        c.text(top[0] as i64, top[1] as i64 - 10, &format!("{total}"), Rgb(0, 0, 0), 1);
-    }
-    c.text(
-        8,
-        6,
-        &format!("collision clusters vs {} (green: solvable, red: not)", s.planner),
-        Rgb(0, 0, 0),
-        1,
-    );
-    c
-}
-
-fn html(s: &Summary, centres: &[[f64; 4]]) -> String {
-    let mut page = motionkit_viz::html::Page::new(&format!(
-        "STRIVE scenarios against the {} planner",
-        s.planner
-    ));
-    let n = s.rows.len();
-    let coll = s.rows.iter().filter(|r| r.status == Status::Collision).count();
-    let filt = s.rows.iter().filter(|r| r.status == Status::Filtered).count();
-    let failed = s.rows.iter().filter(|r| r.status == Status::Failed).count();
-    let sol = s.rows.iter().filter(|r| r.solution_found == Some(true)).count();
-    page.paragraph(&format!(
-        "{n} scenes ({:?} method, seed {}): {filt} filtered out, {failed} failed, {coll} of {} optimized scenes made the planner collide, {sol} of those with a solution. {:.0} s in all.",
-        s.method,
-        s.seed,
-        n - filt - failed,
-        s.seconds_total
-    ));
-    page.heading(2, "Collision clusters (k-means, k = 10, labelled by geometry)");
-    let mut rows = vec![];
-    for (c, centre) in centres.iter().enumerate() {
-        let members: Vec<&SummaryRow> = s.rows.iter().filter(|r| r.cluster == Some(c)).collect();
-        let solved = members.iter().filter(|r| r.solution_found == Some(true)).count();
-        let bar = "#".repeat(members.len());
-        rows.push(vec![
-            c.to_string(),
-            label(centre).to_string(),
-            members.len().to_string(),
-            solved.to_string(),
-            bar,
-        ]);
-    }
-    page.table(
-        &[
-            "cluster".into(),
-            "label".into(),
-            "scenarios".into(),
-            "solvable".into(),
-            "histogram".into(),
-        ],
-        &rows,
-    );
-    page.image_grid(&[("clusters.png".to_string(), "scenarios per cluster".to_string())], 640);
-    page.heading(2, "Scenarios");
-    let imgs: Vec<(String, String)> = s
-        .rows
-        .iter()
-        .filter(|r| r.status != Status::Filtered)
-        .map(|r| {
-            let cap = match (&r.label, r.solution_found) {
-                (Some(l), Some(f)) => {
-                    format!("{}: {l}, solution {}", r.id, if f { "found" } else { "not found" })
-                }
-                _ => format!(
-                    "{}: {}{}",
-                    r.id,
-                    r.status,
-                    r.reason.as_ref().map(|x| format!(" ({x})")).unwrap_or_default()
-                ),
-            };
-            (format!("img/{}.png", r.id), cap)
-        })
-        .collect();
-    page.image_grid(&imgs, 900);
-    page.render()
 }

@@ -19,6 +19,7 @@ pub mod collision;
 pub mod config;
 pub mod evaluate;
 pub mod generate;
+pub mod index_page;
 pub mod losses;
 pub mod metrics;
 pub mod model;

@@ -157,6 +157,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
             batch: 2,
             seed,
             fail_fast: false,
+            resume: false,
         };
         let s = generate(job(planner), &selection(1), &out, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
@@ -199,13 +200,20 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
             let png = image::open(out.join("img").join(format!("{}.png", r.id))).unwrap();
             assert!(png.width() >= 420);
         }
-        assert!(
-            std::fs::read_to_string(out.join("index.html")).unwrap().contains("Collision clusters")
-        );
+        let page = std::fs::read_to_string(out.join("index.html")).unwrap();
+        assert!(page.contains("Collision clusters"));
+        for r in &s.rows {
+            assert!(
+                page.contains(&format!("img/{}.png", r.id)),
+                "{spec}: {} not on the page",
+                r.id
+            );
+        }
+        assert!(s.complete && s.planned.len() == 2 && s.partial_note().is_none());
         assert!(image::open(out.join("clusters.png")).is_ok());
         // never overwrites a finished run
         let e = generate(job(planner), &selection(1), &out, &mut Silent).err().unwrap().to_string();
-        assert!(e.contains("already holds"), "{e}");
+        assert!(e.contains("already holds") && e.contains("--resume"), "{e}");
     }
     // a crashing external planner fails its scenarios with the reason; the run still finishes
     let out = tmp("att_exec");
@@ -216,6 +224,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         batch: 2,
         seed,
         fail_fast: false,
+        resume: false,
     };
     let s = generate(job(&crashing), &strive_selection(1), &out, &mut Silent).unwrap();
     assert!(s.rows.iter().any(|r| r.status != Status::Filtered));
@@ -296,4 +305,104 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         }
     }
     assert!(compared > 0, "no optimized scene to compare");
+    resume_gives_the_files_of_an_uninterrupted_run(|| job(&replay), strive_selection(1));
+}
+
+/// Stops a run by panicking after `.0` batches have been written (an interruption at a batch
+/// boundary; a kill inside a batch loses only that batch, whose files are rewritten).
+struct StopAfterBatches(usize);
+
+impl motionkit_core::progress::Progress for StopAfterBatches {
+    fn start(&mut self, _: &str, _: u64) {}
+    fn inc(&mut self, _: u64) {}
+    fn message(&mut self, msg: &str) {
+        if msg.ends_with(" scenarios") && msg.contains(" / ") {
+            self.0 -= 1;
+            assert!(self.0 > 0, "interrupted (on purpose, by the test)");
+        }
+    }
+}
+
+/// Every file under `dir` (relative path, contents), JSON with its timings removed.
+fn run_files(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.remove("seconds");
+                m.remove("seconds_total");
+                m.values_mut().for_each(strip);
+            }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
+        }
+    }
+    let mut files = std::collections::BTreeMap::new();
+    for sub in ["", "scenarios", "img"] {
+        for e in std::fs::read_dir(dir.join(sub)).unwrap() {
+            let path = e.unwrap().path();
+            if path.is_dir() {
+                continue;
+            }
+            let mut bytes = std::fs::read(&path).unwrap();
+            if path.extension().is_some_and(|x| x == "json") {
+                let mut v: serde_json::Value = serde_json::from_slice(&bytes).unwrap();
+                strip(&mut v);
+                bytes = serde_json::to_vec(&v).unwrap();
+            }
+            files.insert(path.strip_prefix(dir).unwrap().display().to_string(), bytes);
+        }
+    }
+    files
+}
+
+fn resume_gives_the_files_of_an_uninterrupted_run<'a>(
+    job: impl Fn() -> motionkit_strive::attack::Job<'a>,
+    selection: Selection,
+) {
+    let (whole, parts) = (tmp("resume_whole"), tmp("resume_parts"));
+    let five = Selection { scenes: 5, batch: 2, ..selection };
+    generate(job(), &five, &whole, &mut Silent).unwrap();
+    // interrupted after its first batch of 2
+    let interrupted = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        generate(job(), &five, &parts, &mut StopAfterBatches(1))
+    }));
+    assert!(interrupted.is_err());
+    let partial = motionkit_strive::report::Run::load(&parts).unwrap();
+    assert!(!partial.summary.complete);
+    assert_eq!((partial.summary.rows.len(), partial.scenarios.len()), (2, 2));
+    let note = partial.summary.partial_note().unwrap();
+    assert!(note.contains("2 of 5"), "{note}");
+    let page = std::fs::read_to_string(parts.join("index.html")).unwrap();
+    assert!(page.contains("2 of 5 scenes finished"), "the partial page says so");
+    // report tables work on the partial run
+    assert!(!motionkit_strive::report::table41(&partial).is_empty());
+    // without --resume the directory is refused; --resume with other settings too
+    let e = generate(job(), &five, &parts, &mut Silent).err().unwrap().to_string();
+    assert!(e.contains("already holds") && e.contains("--resume"), "{e}");
+    let other = Selection { seed: 2, resume: true, ..five.clone() };
+    let e = generate(job(), &other, &parts, &mut Silent).err().unwrap().to_string();
+    assert!(e.contains("summary.json") && e.contains("`seed` is `1`"), "{e}");
+    let nothing = tmp("resume_nothing");
+    let e = generate(job(), &Selection { resume: true, ..five.clone() }, &nothing, &mut Silent)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(e.contains("nothing to resume"), "{e}");
+    // a second interruption, after one more batch, then the rest
+    let resumed = Selection { resume: true, ..five };
+    let again = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        generate(job(), &resumed, &parts, &mut StopAfterBatches(1))
+    }));
+    assert!(again.is_err());
+    assert_eq!(motionkit_strive::report::Run::load(&parts).unwrap().summary.rows.len(), 4);
+    let s = generate(job(), &resumed, &parts, &mut Silent).unwrap();
+    assert!(s.complete && s.rows.len() == 5);
+    let (a, b) = (run_files(&whole), run_files(&parts));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    for (name, bytes) in &a {
+        assert!(bytes == &b[name], "{name} differs between the resumed and the uninterrupted run");
+    }
+    // resuming a complete run changes nothing
+    let s2 = generate(job(), &resumed, &parts, &mut Silent).unwrap();
+    assert_eq!(s2.rows, s.rows);
 }

@@ -65,7 +65,7 @@ fn scenario(
 }
 
 fn run_of(planner: &str, method: Method, scenarios: Vec<Scenario>) -> Run {
-    let rows = scenarios
+    let rows: Vec<SummaryRow> = scenarios
         .iter()
         .map(|s| SummaryRow {
             id: s.id.clone(),
@@ -87,7 +87,10 @@ fn run_of(planner: &str, method: Method, scenarios: Vec<Scenario>) -> Run {
         split: "test".into(),
         seed: 0,
         batch: 1,
+        attack: None,
         seconds_total: 0.0,
+        planned: rows.iter().map(|r| r.id.clone()).collect(),
+        complete: true,
         rows,
     };
     Run { dir: PathBuf::new(), summary, scenarios }

@@ -1,0 +1,107 @@
+//! `motionkit strive attack` runs as a user drives them: interrupted, reported while partial,
+//! resumed; and against the example planners of `examples/planners`.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+fn mk() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_motionkit"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("mk-strive-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn summary(out: &Path) -> serde_json::Value {
+    serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap()
+}
+
+fn has_python() -> bool {
+    Command::new("python3").arg("--version").output().is_ok_and(|o| o.status.success())
+}
+
+#[test]
+fn an_interrupted_attack_is_reported_partial_and_resumed() {
+    if !has_python() {
+        eprintln!("python3 not found; skipping (the test drives the Python example planner)");
+        return;
+    }
+    let dir = tmp("resume");
+    let (out, counter) = (dir.join("att"), dir.join("planners_started"));
+    // the Python example planner; the second planner process started (the second optimized
+    // scene) sends SIGTERM to motionkit, its ancestor, as a user's Ctrl-C would
+    let script = dir.join("planner.sh");
+    std::fs::write(
+        &script,
+        format!(
+            "n=$(cat {c} 2>/dev/null || echo 0); n=$((n+1)); echo $n > {c}\n\
+             p=$PPID; while [ $p -gt 1 ] && [ \"$(cat /proc/$p/comm)\" != motionkit ]; do \
+             p=$(cut -d' ' -f4 /proc/$p/stat); done\n\
+             if [ $n = 2 ]; then kill -TERM $p; sleep 30; fi\n\
+             exec python3 {py}\n",
+            c = counter.display(),
+            py = repo().join("examples/planners/cautious.py").display()
+        ),
+    )
+    .unwrap();
+    let planner = format!("exec:sh {}", script.display());
+    let args = |resume: bool| {
+        let mut v: Vec<String> = ["-q", "strive", "attack", "--planner", &planner, "--scenes", "4"]
+            .iter()
+            .map(|s| s.to_string())
+            .collect();
+        v.extend(["--batch", "1", "--iters", "0.02", "--out"].map(String::from));
+        v.push(out.display().to_string());
+        if resume {
+            v.push("--resume".into());
+        }
+        v
+    };
+    let o = mk().args(args(false)).output().unwrap();
+    assert_eq!(o.status.code(), Some(128 + 15), "{}", String::from_utf8_lossy(&o.stderr));
+    let partial = summary(&out);
+    assert_eq!(partial["complete"], false);
+    let finished = partial["rows"].as_array().unwrap().len();
+    assert!((1..4).contains(&finished), "{partial}");
+    // the page and the report work on the partial run and say so
+    let page = std::fs::read_to_string(out.join("index.html")).unwrap();
+    assert!(page.contains(&format!("{finished} of 4 scenes finished")), "{page}");
+    let report = dir.join("report");
+    let o = mk()
+        .args(["-q", "strive", "report", "--run"])
+        .arg(&out)
+        .arg("--out")
+        .arg(&report)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let md = std::fs::read_to_string(report.join("table41.md")).unwrap();
+    assert!(md.contains(&format!("partial run: {finished} of 4 scenes")), "{md}");
+    // running again without --resume is refused, naming the way out
+    let o = mk().args(args(false)).output().unwrap();
+    assert_eq!(o.status.code(), Some(1));
+    assert!(String::from_utf8_lossy(&o.stderr).contains("--resume"));
+    // --resume finishes it
+    let o = mk().args(args(true)).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let done = summary(&out);
+    assert_eq!(done["complete"], true);
+    assert_eq!(done["rows"].as_array().unwrap().len(), 4);
+    // the finished scenes were kept (their clusters may change with the new collisions)
+    for (a, b) in done["rows"].as_array().unwrap().iter().zip(partial["rows"].as_array().unwrap()) {
+        assert_eq!((&a["id"], &a["status"]), (&b["id"], &b["status"]));
+    }
+    for r in done["rows"].as_array().unwrap() {
+        let id = r["id"].as_str().unwrap();
+        assert!(out.join("scenarios").join(format!("{id}.json")).exists());
+        assert!(out.join("img").join(format!("{id}.png")).exists());
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
