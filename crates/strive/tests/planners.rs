@@ -153,6 +153,86 @@ fn external_python_planner_speaks_the_protocol() {
     assert!(fut2.last().unwrap()[0] > 50.0);
 }
 
+#[test]
+fn the_protocol_sends_what_its_docs_say() {
+    let Some(py) = python() else {
+        eprintln!("python3 not found; skipping the protocol recorder");
+        return;
+    };
+    // a planner that records every message and its answer (driving straight at 10 m/s)
+    let dir = std::env::temp_dir().join(format!("mk_protocol_{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let (script, log) = (dir.join("recorder.py"), dir.join("log.jsonl"));
+    let _ = std::fs::remove_file(&log);
+    std::fs::write(
+        &script,
+        r#"import json, math, sys
+log = open(sys.argv[1], "a")
+for line in sys.stdin:
+    m = json.loads(line)
+    if m["type"] == "reset":
+        a = {"type": "ready"}
+        dt = m["dt"]
+    elif m["type"] == "step":
+        x, y, h, v = m["ego"]
+        a = {"state": [x + 10 * dt * math.cos(h), y + 10 * dt * math.sin(h), h, 10.0]}
+    else:
+        a = None
+    log.write(json.dumps({"msg": m, "answer": a}) + "\n")
+    log.flush()
+    if a is not None:
+        print(json.dumps(a), flush=True)
+"#,
+    )
+    .unwrap();
+    let other =
+        VehicleTrack { id: "o".into(), lw: (4.5, 1.8), states: straight(30.0, 1.6, 8.0, 16) };
+    let ep = episode(vec![other], 10.0);
+    let cmd = format!("exec:{py} {} {}", script.display(), log.display());
+    let mut p = PlannerSpec::parse(&cmd).unwrap().build();
+    run(p.as_mut(), &ep).unwrap();
+    // the same process serves the next episode, after an `end`
+    run(p.as_mut(), &ep).unwrap();
+    drop(p);
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&log)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let reset = &lines[0]["msg"];
+    assert_eq!((reset["type"].as_str(), reset["version"].as_u64()), (Some("reset"), Some(1)));
+    assert_eq!((reset["dt"].as_f64(), reset["steps"].as_u64()), (Some(0.2), Some(30)));
+    // the ego's past at the scene rate, the last state now
+    assert_eq!(reset["past_dt"].as_f64(), Some(0.5));
+    let past = reset["ego"]["past"].as_array().unwrap();
+    assert_eq!(past.len(), 4);
+    assert_eq!(past[3][0].as_f64(), Some(ep.start.ego_past[3][0]));
+    assert_eq!(lines[31]["msg"]["type"], "end");
+    assert_eq!(lines[32]["msg"]["type"], "reset");
+    let steps: Vec<&serde_json::Value> =
+        lines[..31].iter().filter(|l| l["msg"]["type"] == "step").collect();
+    assert_eq!(steps.len(), 30);
+    assert_eq!(steps[0]["msg"]["ego"], reset["ego"]["past"][3], "step 0's ego is the past's last");
+    for (k, pair) in steps.windows(2).enumerate() {
+        // the next step's ego is the planner's previous answer
+        assert_eq!(pair[1]["msg"]["ego"], pair[0]["answer"]["state"], "step {}", k + 1);
+    }
+    for (k, st) in steps.iter().enumerate() {
+        let m = &st["msg"];
+        assert_eq!(m["step"].as_u64(), Some(k as u64));
+        assert!((m["time"].as_f64().unwrap() - 0.2 * k as f64).abs() < 1e-9);
+        // history every 0.2 s over the last 2 s, no further back than the 1.5 s past
+        let h = m["agents"][0]["history"].as_array().unwrap();
+        assert_eq!(h.len(), (8 + k).min(11), "step {k}");
+        let now = 30.0 + 8.0 * 0.2 * k as f64;
+        assert!(
+            (h[h.len() - 1][0].as_f64().unwrap() - now).abs() < 1e-6,
+            "step {k}: the last is now"
+        );
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
+
 /// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.
 fn ended(pid: u32) -> bool {
     (0..200).any(|_| {

@@ -291,3 +291,79 @@ fn feasibility_depends_on_the_scene_and_the_seed_not_on_its_batch() {
     assert_eq!(together, alone);
     assert_eq!(together, reversed);
 }
+
+/// A straight two-lane road along y = 0 from x = -100 to 200.
+fn straight_map() -> motionkit_data::roadnet::MapRaster {
+    use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
+    let lane = |i: usize, y: f64| Lane {
+        id: format!("a_{i}"),
+        edge: "a".into(),
+        index: i,
+        internal: false,
+        width: 3.2,
+        speed: 13.9,
+        cars: true,
+        shape: vec![[-100.0, y], [200.0, y]],
+        succ: vec![],
+    };
+    let net = RoadNet {
+        name: "straight".into(),
+        lanes: vec![lane(0, -1.6), lane(1, 1.6)],
+        edges: vec![Edge {
+            id: "a".into(),
+            from: "x".into(),
+            to: "y".into(),
+            internal: false,
+            lanes: vec![0, 1],
+        }],
+        junctions: vec![],
+    };
+    MapRaster::from_net(&net, 4.0, 5.0)
+}
+
+#[test]
+fn scenario_pictures_frame_and_mark_a_collision_far_from_the_ego() {
+    use motionkit_strive::render::{COLLISION, scenario_picture, scenario_view};
+    // the ego drives +x at 10 m/s from x = -5; an oncoming attacker meets it at frame 9,
+    // about 50 m ahead: outside a fixed 40 m view around the ego
+    let ego_fut = straight(-5.0, 0.0, &[10.0; 12]);
+    let attacker_fut: Vec<State> =
+        (0..12).map(|k| [100.0 - 5.0 * (k + 1) as f64, 0.0, std::f64::consts::PI, 10.0]).collect();
+    let mut s = scenario(
+        "far",
+        Status::Collision,
+        vec![ego_fut.clone(), attacker_fut.clone()],
+        Some(vec![ego_fut.clone(), attacker_fut.clone()]),
+    );
+    s.past[1] = (0..4).map(|k| [120.0 - 5.0 * k as f64, 0.0, std::f64::consts::PI, 10.0]).collect();
+    (s.attack_agt, s.attack_t) = (Some(1), Some(9));
+    let hit = [0.5 * (ego_fut[9][0] + attacker_fut[9][0]), 0.0];
+    let view = scenario_view(&s, 420);
+    let inside = |p: [f64; 2]| {
+        let q = view.px(p);
+        (0.0..420.0).contains(&q[0]) && (0.0..420.0).contains(&q[1])
+    };
+    for slot in 0..2 {
+        for st in s.past[slot].iter().chain(&s.fut_init[slot]) {
+            assert!(inside([st[0], st[1]]), "slot {slot} at {st:?} is outside the frame");
+        }
+    }
+    assert!(inside(hit));
+    let pic = scenario_picture(&straight_map(), &s);
+    assert!(pic.width() >= 2 * 420, "initial and adversarial panels");
+    // the ring around the collision point in the adversarial panel (the second), not in the
+    // initial one
+    let ring_near = |panel: usize| {
+        let q = view.px(hit);
+        let x0 = panel * (420 + 3);
+        (-12i64..=12).any(|dy| {
+            (-12i64..=12).any(|dx| {
+                let (x, y) = (x0 as i64 + q[0] as i64 + dx, q[1] as i64 + dy);
+                (0..pic.height() as i64).contains(&y)
+                    && pic.pixel(x as usize, y as usize) == COLLISION
+            })
+        })
+    };
+    assert!(ring_near(1), "no collision marker at the hit");
+    assert!(!ring_near(0), "the initial panel has no collision");
+}

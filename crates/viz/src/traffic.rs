@@ -119,8 +119,11 @@ pub fn scenario(
 
 /// Place canvases side by side (same height).
 pub fn hstack(panels: &[Canvas]) -> Canvas {
+    // a dark gap between panels, so that neighbouring maps do not run into each other
+    const GAP: usize = 3;
     let h = panels.iter().map(|p| p.height()).max().unwrap_or(1);
-    let w: usize = panels.iter().map(|p| p.width()).sum();
+    let w: usize =
+        panels.iter().map(|p| p.width()).sum::<usize>() + GAP * panels.len().saturating_sub(1);
     let mut out = Canvas::new(View::new([0.0, 0.0], [w as f64, h as f64], w, h), Rgb(0, 0, 0));
     let mut x0 = 0;
     for p in panels {
@@ -131,7 +134,7 @@ pub fn hstack(panels: &[Canvas]) -> Canvas {
                 out.rgba[d..d + 4].copy_from_slice(&p.rgba[s..s + 4]);
             }
         }
-        x0 += p.width();
+        x0 += p.width() + GAP;
     }
     out
 }

@@ -1,29 +1,53 @@
 //! External planners: any executable speaking newline-delimited JSON on stdin/stdout.
 //!
 //! # Protocol (version 1)
-//! motionkit starts the command once (`sh -c CMD`) and keeps it for many episodes. Every
-//! message is one JSON object on one line. Coordinates are the map's (m, +y up); a state is
-//! `[x, y, heading, speed]` (box centre, radians counter-clockwise from +x, m/s).
+//! Every message is one JSON object on one line. Coordinates are the map's (m, +y up); a state
+//! is `[x, y, heading, speed]` (box centre, radians counter-clockwise from +x, m/s).
 //!
 //! 1. Episode start, motionkit -> planner:
 //!    `{"type": "reset", "version": 1, "map": "/abs/path/maps/NAME.json", "map_name": "NAME",
-//!      "dt": 0.2, "steps": 30, "ego": {"id": str, "length": m, "width": m,
-//!      "past": [state, ...]}}` (`past` at 2 Hz, oldest first, the last one is now; the map
-//!    file is the road network JSON documented in `motionkit_data::roadnet`).
+//!      "dt": 0.2, "steps": 30, "past_dt": 0.5, "ego": {"id": str, "length": m, "width": m,
+//!      "past": [state, ...]}}`.
+//!    - `dt` is the re-planning step (0.2 s, 5 Hz) and `steps` the number of step messages
+//!      that follow (30: a 6 s episode).
+//!    - `ego.past` is the ego's recorded past at the scene rate, `past_dt` apart (0.5 s: 2 Hz
+//!      for the SUMO scenes, 4 states over 1.5 s), oldest first; the last one is now.
+//!    - The map file is the road network JSON documented in `motionkit_data::roadnet`.
+//!
 //!    Planner -> motionkit: `{"type": "ready"}`.
 //! 2. `steps` times, motionkit -> planner:
 //!    `{"type": "step", "step": k, "time": s, "ego": state, "agents": [{"id": str,
-//!      "length": m, "width": m, "history": [state, ...]}]}` (`history` every `dt` over the
-//!    last 2 s, oldest first, the last one is now; only the past, never the future).
-//!    Planner -> motionkit: `{"state": state}`, the ego's state `dt` later.
+//!      "length": m, "width": m, "history": [state, ...]}]}`.
+//!    - `time` is `k * dt`. `ego` is the planner's own previous answer (at step 0, the last
+//!      state of `ego.past`): motionkit never moves the ego itself.
+//!    - `history` holds each other vehicle's states every `dt` over the last 2 s, oldest first,
+//!      the last one at `time`: only the past, never the future. It reaches back no further
+//!      than the scene's recorded past, so it is shorter at first (8 states at step 0 when the
+//!      past is 1.5 s long, growing by one per step) and 11 states from `time` = 0.6 s on.
+//!
+//!    Planner -> motionkit: `{"state": state}`, the ego's state `dt` later. Write it as one
+//!    line and flush: a planner that buffers its output is timed out.
 //! 3. Episode end, motionkit -> planner: `{"type": "end"}` (no answer).
 //!
+//! # Processes
+//! motionkit starts the command (`sh -c CMD`) once per optimized scene, when that scene's first
+//! episode begins, and keeps it for all the scene's episodes: every iteration of the attack (up
+//! to a few hundred) is one episode. The scenes of a batch (`--batch`, default 8) are optimized
+//! together, so that many planner processes run at the same time, stepped in parallel on
+//! motionkit's threads; the process of a scene ends with the scene. A planner must therefore
+//! keep no state across processes (files it writes, ports it binds) that another instance
+//! would collide with.
+//!
 //! Lines the planner writes to stderr are kept and shown if it fails. A planner that exits,
-//! answers something else, or takes longer than the timeout (default 10 s per message) fails
-//! the episode with [`PlannerError`] (a crash names the exit status); motionkit restarts it for
-//! the next episode. The planner runs in its own process group: whatever it starts is ended with
-//! it, and when motionkit is interrupted (SIGINT, SIGTERM) it ends every planner first. A complete
-//! example in Python is `examples/planners/cautious.py`.
+//! answers something else, answers a state no vehicle can reach in `dt` (the attack config's
+//! `ego_limits`), or takes longer than the timeout (`--planner-timeout`, default 10 s per
+//! message) fails its scene with [`PlannerError`] (a crash names the exit status). The planner
+//! runs in its own process group: whatever it starts is ended with it, and when motionkit is
+//! interrupted (SIGINT, SIGTERM) it ends every planner first.
+//!
+//! Complete examples: `examples/planners/cautious.py` (Python, standard library only) and
+//! `examples/planners/idm` (Rust, the Intelligent Driver Model; `cargo build --release -p
+//! motionkit-example-idm-planner` builds `target/release/idm-planner`). Both are tested.
 
 use std::io::{BufRead, BufReader, Write};
 use std::os::unix::process::CommandExt;
@@ -238,6 +262,7 @@ impl Planner for ExecPlanner {
         let msg = json!({
             "type": "reset", "version": 1, "map": map.display().to_string(), "map_name": start.map_name,
             "dt": super::PLAN_DT, "steps": (start.steps as f64 * start.dt / super::PLAN_DT).round() as usize,
+            "past_dt": start.dt,
             "ego": {"id": start.ego_id, "length": start.ego_lw.0, "width": start.ego_lw.1,
                     "past": start.ego_past.iter().map(state_json).collect::<Vec<_>>()},
         });
