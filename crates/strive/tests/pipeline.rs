@@ -274,38 +274,58 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     }
     // a scene's attack does not depend on its batch: scenes leave the batch as they stop, and
     // the rest go on in a batch built on exactly them
-    let (batched, single) = (tmp("det_batched"), tmp("det_single"));
-    for (o, batch) in [(&batched, 6), (&single, 1)] {
-        let selection = Selection { scenes: 6, batch, ..strive_selection(1) };
+    let (batched, single, subset) = (tmp("det_batched"), tmp("det_single"), tmp("det_subset"));
+    for (o, scenes, batch) in [(&batched, 6, 6), (&single, 6, 1), (&subset, 2, 2)] {
+        let selection = Selection { scenes, batch, ..strive_selection(1) };
         generate(job(&replay), &selection, o, &mut Silent).unwrap();
     }
-    let read = |o: &PathBuf, id: &std::ffi::OsStr| -> serde_json::Value {
-        serde_json::from_slice(&std::fs::read(o.join("scenarios").join(id)).unwrap()).unwrap()
-    };
-    let mut compared = 0;
-    for e in std::fs::read_dir(batched.join("scenarios")).unwrap() {
-        let id = e.unwrap().file_name();
-        let (a, b) = (read(&batched, &id), read(&single, &id));
-        for k in ["attack_agt", "attack_t", "status"] {
-            assert_eq!(a.get(k), b.get(k), "{id:?}: {k} differs between batch 2 and batch 1");
-        }
-        let flat = |v: &serde_json::Value| -> Vec<f64> {
-            serde_json::to_string(v)
-                .unwrap()
-                .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e'))
-                .filter_map(|t| t.parse().ok())
-                .collect()
-        };
-        for key in ["z_adv", "z_sol", "fut_sol"] {
-            let (za, zb) = (flat(&a[key]), flat(&b[key]));
-            assert_eq!(za.len(), zb.len(), "{id:?}: {key}");
-            compared += usize::from(!za.is_empty());
-            let worst = za.iter().zip(&zb).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
-            assert!(worst < 1e-3, "{id:?}: {key} differs by {worst} between batch 6 and batch 1");
+    assert!(same_per_scene(&batched, &single) == 6 && same_per_scene(&batched, &subset) == 2);
+    // with the real feasibility test, which filters scenes: the same scenes are filtered in a
+    // batch of 6, one by one and in a run of 2 (the first 2 of the same shuffle)
+    let filtering = AttackConfig::scaled(0.02);
+    let job_filtering = motionkit_strive::attack::Job { attack_cfg: &filtering, ..job(&replay) };
+    let (batched, single, subset) = (tmp("feas_batched"), tmp("feas_single"), tmp("feas_subset"));
+    for (o, scenes, batch) in [(&batched, 6, 6), (&single, 6, 1), (&subset, 2, 2)] {
+        let selection = Selection { scenes, batch, ..strive_selection(1) };
+        let summary = generate(job_filtering, &selection, o, &mut Silent).unwrap();
+        if batch == 6 {
+            let filtered = summary.rows.iter().filter(|r| r.status == Status::Filtered).count();
+            assert!((1..6).contains(&filtered), "{filtered} of 6 filtered: nothing to compare");
         }
     }
-    assert!(compared > 0, "no optimized scene to compare");
+    assert!(same_per_scene(&batched, &single) == 6 && same_per_scene(&batched, &subset) == 2);
     resume_gives_the_files_of_an_uninterrupted_run(|| job(&replay), strive_selection(1));
+}
+
+/// Check that every scene of run `b` has the result it has in run `a` (statuses and attackers
+/// equal, latents and solutions within float tolerance); returns how many scenes were compared.
+fn same_per_scene(a: &Path, b: &Path) -> usize {
+    let read = |o: &Path, id: &std::ffi::OsStr| -> serde_json::Value {
+        serde_json::from_slice(&std::fs::read(o.join("scenarios").join(id)).unwrap()).unwrap()
+    };
+    let flat = |v: &serde_json::Value| -> Vec<f64> {
+        serde_json::to_string(v)
+            .unwrap()
+            .split(|c: char| !(c.is_ascii_digit() || c == '.' || c == '-' || c == 'e'))
+            .filter_map(|t| t.parse().ok())
+            .collect()
+    };
+    let mut compared = 0;
+    for e in std::fs::read_dir(b.join("scenarios")).unwrap() {
+        let id = e.unwrap().file_name();
+        let (x, y) = (read(a, &id), read(b, &id));
+        for k in ["attack_agt", "attack_t", "status", "reason"] {
+            assert_eq!(x.get(k), y.get(k), "{id:?}: {k} differs between {a:?} and {b:?}");
+        }
+        for key in ["z_adv", "z_sol", "fut_sol"] {
+            let (zx, zy) = (flat(&x[key]), flat(&y[key]));
+            assert_eq!(zx.len(), zy.len(), "{id:?}: {key}");
+            let worst = zx.iter().zip(&zy).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max);
+            assert!(worst < 1e-3, "{id:?}: {key} differs by {worst} between {a:?} and {b:?}");
+        }
+        compared += 1;
+    }
+    compared
 }
 
 /// Stops a run by panicking after `.0` batches have been written (an interruption at a batch
