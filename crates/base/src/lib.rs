@@ -2,10 +2,12 @@
 //! tensors (`data`, `viz`) do not compile the tensor framework.
 //!
 //! Owns: the one error type of motionkit ([`Error`], [`Result`]), seeded host randomness
-//! ([`rng`]), atomic file writes ([`fs`]) and the progress-reporting interface ([`progress`]).
+//! ([`rng`]), atomic file writes ([`fs`]), the progress-reporting interface ([`progress`]) and where
+//! shipped models and data are found ([`assets`]).
 //!
 //! May depend on: rand, thiserror. Never on another motionkit crate.
 
+pub mod assets;
 pub mod fs;
 pub mod progress;
 pub mod rng;

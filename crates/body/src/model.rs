@@ -305,11 +305,11 @@ fn check_meta(m: &BodyMeta, path: &Path) -> Result<()> {
     Ok(())
 }
 
-/// The directory of the committed default model (`models/body` of the workspace), or
-/// `$MOTIONKIT_BODY` when set.
+/// The directory of the shipped default model (the asset `models/body`, found as
+/// `motionkit_base::assets` says), or `$MOTIONKIT_BODY` when set.
 pub fn default_dir() -> PathBuf {
     if let Some(p) = std::env::var_os("MOTIONKIT_BODY") {
         return PathBuf::from(p);
     }
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/body")
+    motionkit_base::assets::resolve(Path::new("models/body"))
 }

@@ -113,7 +113,7 @@ pub fn canonicalization(
         spatial_err: median(spatial),
         time_err: model_config.variant.regresses_time().then(|| median(time)),
         frames: test.frames(),
-        checkpoint: checkpoint.display().to_string(),
+        checkpoint: motionkit_base::assets::shown(checkpoint),
         steps: trained_steps(checkpoint),
     })
 }
@@ -251,7 +251,7 @@ pub fn reconstruction(
         emd_7unobs: median(emd7),
         sequences: test.sequences.len(),
         points: config.points,
-        checkpoint: checkpoint.display().to_string(),
+        checkpoint: motionkit_base::assets::shown(checkpoint),
         steps: trained_steps(checkpoint),
     })
 }
@@ -583,7 +583,7 @@ pub fn deforming(
         dist_t1: median(d1),
         dist_t10: median(d10),
         sequences: test.sequences.len(),
-        checkpoint: checkpoint.display().to_string(),
+        checkpoint: motionkit_base::assets::shown(checkpoint),
         steps: trained_steps(checkpoint),
     })
 }

@@ -137,7 +137,7 @@ pub(crate) fn open_run<C: motionkit_core::checkpoint::ModelConfig>(
     resume: bool,
     device: &Device,
 ) -> Result<(Run<CasprTrainOptions>, C, TaskData)> {
-    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
+    let run = Run::open(out, resume, options, vec![motionkit_base::assets::shown(data)])?;
     let config: C = run.saved_config()?.unwrap_or(config);
     config.validate().map_err(|m| Error::invalid("model config", m))?;
     let opts = run.options().clone();

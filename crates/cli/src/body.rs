@@ -42,13 +42,13 @@ pub struct ExportArgs {
 #[derive(Args, Debug)]
 pub struct InfoArgs {
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     model: PathBuf,
 }
 
 #[derive(Args, Debug)]
 pub struct MeshArgs {
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     model: PathBuf,
     /// Comma-separated betas (missing ones are 0), e.g. "1.5,-0.5".
     #[arg(long, conflicts_with = "phenotype")]

@@ -77,7 +77,7 @@ pub struct BenchArgs {
 #[derive(Args, Debug)]
 pub struct RenderedArgs {
     /// Checkpoint directory (TPointNet++ or full CaSPR).
-    #[arg(long, default_value = DEFAULT_CANONICALIZER)]
+    #[arg(long, default_value = DEFAULT_CANONICALIZER, value_parser = crate::ui::asset_path)]
     model: PathBuf,
     /// A rendered sequence NPZ (from `caspr data render`).
     #[arg(long)]
@@ -106,7 +106,7 @@ pub struct SequenceSource {
 #[derive(Args, Debug)]
 pub struct ReconstructArgs {
     /// Checkpoint directory (from `caspr train --model caspr`).
-    #[arg(long, default_value = DEFAULT_CASPR)]
+    #[arg(long, default_value = DEFAULT_CASPR, value_parser = crate::ui::asset_path)]
     model: PathBuf,
     #[command(flatten)]
     source: SequenceSource,
@@ -132,7 +132,7 @@ pub struct ReconstructArgs {
 #[derive(Args, Debug)]
 pub struct InterpolateArgs {
     /// Checkpoint directory (from `caspr train --model caspr`).
-    #[arg(long, default_value = DEFAULT_CASPR)]
+    #[arg(long, default_value = DEFAULT_CASPR, value_parser = crate::ui::asset_path)]
     model: PathBuf,
     #[command(flatten)]
     source: SequenceSource,
@@ -155,17 +155,17 @@ pub struct InterpolateArgs {
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// Rendered dataset (from `caspr data render`).
-    #[arg(long, default_value = DEFAULT_CHAIRS)]
+    #[arg(long, default_value = DEFAULT_CHAIRS, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Split to evaluate: test or val.
     #[arg(long, default_value = "test")]
     split: String,
     /// Canonicalizers for Table 3.1 (TPointNet++ or ablation checkpoints, repeatable); the
     /// first also gives Tables 3.3 and 3.5.
-    #[arg(long = "canonicalizer", default_value = DEFAULT_CANONICALIZER)]
+    #[arg(long = "canonicalizer", default_value = DEFAULT_CANONICALIZER, value_parser = crate::ui::asset_path)]
     canonicalizers: Vec<PathBuf>,
     /// CaSPR checkpoint for Table 3.2 and the arrow of time ("none" to skip).
-    #[arg(long, default_value = DEFAULT_CASPR)]
+    #[arg(long, default_value = DEFAULT_CASPR, value_parser = crate::ui::asset_path)]
     caspr: PathBuf,
     /// CaSPR-Atlas checkpoint (from `caspr train --model atlas`).
     #[arg(long)]
@@ -184,15 +184,15 @@ pub struct EvalArgs {
 }
 
 /// The committed chair dataset.
-const DEFAULT_CHAIRS: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/caspr-chairs");
+const DEFAULT_CHAIRS: &str = "data/caspr-chairs";
 
 /// The shipped chairs CaSPR model.
-const DEFAULT_CASPR: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/caspr-chairs");
+const DEFAULT_CASPR: &str = "models/caspr-chairs";
 
 #[derive(Args, Debug)]
 pub struct CanonicalizeArgs {
     /// Checkpoint directory (from `caspr train --model tpointnet`).
-    #[arg(long, default_value = DEFAULT_CANONICALIZER)]
+    #[arg(long, default_value = DEFAULT_CANONICALIZER, value_parser = crate::ui::asset_path)]
     model: PathBuf,
     #[command(flatten)]
     source: SequenceSource,
@@ -204,8 +204,7 @@ pub struct CanonicalizeArgs {
 }
 
 /// The shipped chairs canonicalizer.
-const DEFAULT_CANONICALIZER: &str =
-    concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/caspr-tpointnet-chairs");
+const DEFAULT_CANONICALIZER: &str = "models/caspr-tpointnet-chairs";
 
 /// Which model `caspr train` trains.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -230,7 +229,7 @@ pub struct TrainArgs {
     #[arg(long, default_value = "tpointnet2")]
     variant: String,
     /// Dataset directory (from `caspr data render`).
-    #[arg(long, default_value = DEFAULT_CHAIRS)]
+    #[arg(long, default_value = DEFAULT_CHAIRS, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Output checkpoint directory.
     #[arg(long)]
@@ -768,8 +767,8 @@ pub struct DemoNumbers {
 /// TPointNet++ and reconstructed at its 10 frames (scored) and at 30 times in between.
 pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<DemoNumbers> {
     use motionkit_caspr::{canonicalize, reconstruct};
-    let sequence = PathBuf::from(DEMO_SEQUENCE);
-    let (model, _) = reconstruct::load(std::path::Path::new(DEFAULT_CASPR), &ctx.device)?;
+    let sequence = crate::ui::shipped(DEMO_SEQUENCE);
+    let (model, _) = reconstruct::load(&crate::ui::shipped(DEFAULT_CASPR), &ctx.device)?;
     let seq = motionkit_data::objects::ObjectSequence::read(&sequence, 0)?;
     let (c, errors, truth) = canonicalize::canonicalize_rendered(&model.tpointnet, &seq, 1024);
     canonicalize::write_outputs(&out.join("canonicalize"), &c, Some((&errors, &truth)))?;
@@ -797,7 +796,4 @@ pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<DemoNumbers> {
 }
 
 /// The demo's held-out sequence.
-const DEMO_SEQUENCE: &str = concat!(
-    env!("CARGO_MANIFEST_DIR"),
-    "/../../data/caspr-chairs/test/BlendSwap-CC-0-designChair/seq_000.npz"
-);
+const DEMO_SEQUENCE: &str = "data/caspr-chairs/test/BlendSwap-CC-0-designChair/seq_000.npz";

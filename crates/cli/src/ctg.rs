@@ -16,7 +16,7 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene, read_scenes};
 use crate::ui::Ctx;
 
 /// The shipped CTG model (see models/README.md).
-pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/ctg-small");
+pub const DEFAULT_CKPT: &str = "models/ctg-small";
 
 #[derive(Subcommand, Debug)]
 pub enum CtgCmd {
@@ -89,7 +89,7 @@ pub struct SampleArgs {
     #[arg(long)]
     out: PathBuf,
     /// CTG checkpoint.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// Sample without guidance (filtering only).
     #[arg(long)]
@@ -101,14 +101,14 @@ pub struct SampleArgs {
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// Traffic dataset (its test split is evaluated).
-    #[arg(long, default_value = crate::strive::DEFAULT_DATA)]
+    #[arg(long, default_value = crate::strive::DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// CTG checkpoint.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// STRIVE traffic model whose latents the CVAE baseline optimizes ("none" to skip it).
-    #[arg(long, default_value = crate::strive::DEFAULT_CKPT)]
-    strive_ckpt: String,
+    #[arg(long, default_value = crate::strive::DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
+    strive_ckpt: PathBuf,
     /// Test scenes (the first N).
     #[arg(long, default_value_t = 20)]
     scenes: usize,
@@ -128,7 +128,7 @@ pub struct EvalArgs {
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// Traffic dataset directories (repeat or comma-separate).
-    #[arg(long, value_delimiter = ',', default_value = crate::strive::DEFAULT_DATA)]
+    #[arg(long, value_delimiter = ',', default_value = crate::strive::DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: Vec<PathBuf>,
     /// Model size: small (CPU, under 45 min) or paper (reference sizes); tiny is for tests.
     #[arg(long, default_value = "small")]
@@ -352,11 +352,11 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let maps = test.iter().map(|s| ds.map(&s.map)).collect::<motionkit_data::Result<Vec<_>>>()?;
     let scenes: Vec<EvalScene> =
         test.iter().zip(&maps).map(|(s, m)| EvalScene { scene: s, map: &m.raster }).collect();
-    let latent = if a.strive_ckpt == "none" {
+    let latent = if a.strive_ckpt.as_os_str() == "none" {
         None
     } else {
         let dev = ctx.device.clone().autodiff();
-        let (m, c) = motionkit_strive::load_model(std::path::Path::new(&a.strive_ckpt), &dev)?;
+        let (m, c) = motionkit_strive::load_model(&a.strive_ckpt, &dev)?;
         Some(StriveLatent { model: m.no_grad(), cfg: c, data: TrafficDataset::open(&a.data)? })
     };
     let g = a.guide.options(ctx.seed)?;
@@ -393,11 +393,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         g.samples,
         g.weight,
         g.temperature,
-        if latent.is_some() {
-            crate::ui::shown(std::path::Path::new(&a.strive_ckpt))
-        } else {
-            "skipped".into()
-        },
+        if latent.is_some() { crate::ui::shown(&a.strive_ckpt) } else { "skipped".into() },
         a.latent_steps,
         ctx.seed,
         ctx.seed,
@@ -432,8 +428,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 /// The example rule file of the README and the demo.
-pub const EXAMPLE_RULES: &str =
-    concat!(env!("CARGO_MANIFEST_DIR"), "/../../examples/rules/city.toml");
+pub const EXAMPLE_RULES: &str = "examples/rules/city.toml";
 
 /// What the demo reports.
 pub struct Demo {
@@ -449,9 +444,9 @@ pub struct Demo {
 /// unguided and guided, pictured side by side in `out/scene.png`, the guided rollout in
 /// `out/rollout.gif`.
 pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<Demo> {
-    let (model, cfg) = motionkit_ctg::load_model(std::path::Path::new(DEFAULT_CKPT), &ctx.device)?;
-    let rules = load_rules(std::path::Path::new(EXAMPLE_RULES), cfg.features.future)?;
-    let ds = TrafficDataset::open(std::path::Path::new(crate::strive::DEFAULT_DATA))?;
+    let (model, cfg) = motionkit_ctg::load_model(&crate::ui::shipped(DEFAULT_CKPT), &ctx.device)?;
+    let rules = load_rules(&crate::ui::shipped(EXAMPLE_RULES), cfg.features.future)?;
+    let ds = TrafficDataset::open(&crate::ui::shipped(crate::strive::DEFAULT_DATA))?;
     let scene = ds
         .load_split("test")?
         .into_iter()

@@ -22,13 +22,13 @@ pub struct DemoArgs {
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
     /// TRACE checkpoint.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// Denoising steps (strided sampling keeps the demo under a minute on a laptop CPU).
     #[arg(long, default_value_t = 20)]
     steps: usize,
     /// STRIVE traffic model checkpoint (for the attack part of the demo).
-    #[arg(long, default_value = crate::strive::DEFAULT_CKPT)]
+    #[arg(long, default_value = crate::strive::DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     strive_ckpt: PathBuf,
     /// Skip the TRACE part.
     #[arg(long)]
@@ -107,7 +107,7 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let adev = ctx.device.clone().autodiff();
     let (model, cfg) = motionkit_strive::load_model(&a.strive_ckpt, &adev)
         .map_err(|e| anyhow::anyhow!("{e} (the shipped traffic model lives in models/strive-small; pass --strive-ckpt to use another)"))?;
-    let ds = motionkit_data::traffic::TrafficDataset::open(std::path::Path::new(
+    let ds = motionkit_data::traffic::TrafficDataset::open(&crate::ui::shipped(
         crate::strive::DEFAULT_DATA,
     ))?;
     let scenes = ds.load_split("test")?;

@@ -53,7 +53,7 @@ pub enum HumorCmd {
 #[derive(Args, Debug)]
 pub struct SynthArgs {
     /// Dataset directory.
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Clip name (one of the dataset's clips/).
     #[arg(long, default_value = "turn_right1")]
@@ -77,14 +77,14 @@ pub struct SynthArgs {
     #[arg(long)]
     out: PathBuf,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// HuMoR dataset directory (windows and start states).
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Model size.
     #[arg(long, default_value = "small")]
@@ -97,20 +97,20 @@ pub struct BenchArgs {
     #[arg(long)]
     no_fit: bool,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
 #[derive(Args, Debug)]
 pub struct EvalPriorArgs {
     /// HuMoR checkpoint (rows humor and humor_qual).
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// MVAE checkpoint (trained with --mvae); "none" skips the row.
-    #[arg(long, default_value = DEFAULT_MVAE)]
+    #[arg(long, default_value = DEFAULT_MVAE, value_parser = crate::ui::asset_path)]
     mvae: PathBuf,
     /// HuMoR dataset directory (its test clips are used).
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Samples per start state.
     #[arg(long, default_value_t = 50)]
@@ -122,34 +122,33 @@ pub struct EvalPriorArgs {
     #[arg(long)]
     out: PathBuf,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
-pub const DEFAULT_MVAE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/mvae-small");
-pub const DEFAULT_ABLATIONS: &str =
-    concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/humor-ablations");
+pub const DEFAULT_MVAE: &str = "models/mvae-small";
+pub const DEFAULT_ABLATIONS: &str = "models/humor-ablations";
 
 #[derive(Args, Debug)]
 pub struct FitGmmArgs {
     /// HuMoR dataset directory.
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Checkpoint directory to write init_gmm.json into.
     #[arg(long)]
     ckpt: PathBuf,
 }
 
-pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/humor-small");
-pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/humor-deepmimic");
+pub const DEFAULT_CKPT: &str = "models/humor-small";
+pub const DEFAULT_DATA: &str = "data/humor-deepmimic";
 
 #[derive(Args, Debug)]
 pub struct SampleArgs {
     /// HuMoR checkpoint directory.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// HuMoR dataset directory the start state comes from.
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Clip of the start state (a name in the dataset's clips/).
     #[arg(long, default_value = "walk")]
@@ -173,7 +172,7 @@ pub struct SampleArgs {
     #[arg(long)]
     out: PathBuf,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
@@ -225,7 +224,7 @@ pub struct TrainArgs {
     #[arg(long)]
     mvae: bool,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
@@ -249,7 +248,7 @@ pub enum ObsKind {
 #[derive(Args, Debug)]
 pub struct EvalFitArgs {
     /// Dataset directory (its test clips are used).
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Windows to fit at most.
     #[arg(long, default_value_t = 8)]
@@ -261,14 +260,14 @@ pub struct EvalFitArgs {
     #[arg(long, default_value_t = 0.04)]
     noise: f64,
     /// HuMoR checkpoint.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// MVAE checkpoint (with init_gmm and pose_gmm; `humor fit-gmm` adds them).
-    #[arg(long, default_value = DEFAULT_MVAE)]
+    #[arg(long, default_value = DEFAULT_MVAE, value_parser = crate::ui::asset_path)]
     mvae: PathBuf,
     /// Directory of the HuMoR ablation checkpoints of Table 2.3 (no-delta, no-contacts,
     /// no-body-loss, standard-prior; those missing are left out, with a note).
-    #[arg(long, default_value = DEFAULT_ABLATIONS)]
+    #[arg(long, default_value = DEFAULT_ABLATIONS, value_parser = crate::ui::asset_path)]
     ablations: PathBuf,
     /// Which tables: 2.2 (3D inputs), 2.3 and 2.4 (RGB and RGB-D), or all.
     #[arg(long, value_enum, default_value_t = TablesArg::All)]
@@ -289,7 +288,7 @@ pub struct EvalFitArgs {
     #[arg(long)]
     out: PathBuf,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
@@ -335,7 +334,7 @@ pub struct FitArgs {
     #[arg(long)]
     camera: Option<PathBuf>,
     /// Checkpoint of the prior (with init_gmm and pose_gmm).
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// Fit only the first N frames (0 = all).
     #[arg(long, default_value_t = 0)]
@@ -368,7 +367,7 @@ pub struct FitArgs {
     #[arg(long)]
     keep_floor: bool,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
@@ -399,7 +398,7 @@ pub struct ImportArgs {
     #[arg(long)]
     no_mirror: bool,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
 }
 
@@ -488,7 +487,7 @@ pub struct DeepMimicArgs {
     #[arg(long)]
     no_mirror: bool,
     /// Body model directory.
-    #[arg(long, default_value_os_t = model::default_dir())]
+    #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
     /// Start a new dataset in --out, dropping the index already there (without it the clips
     /// are added to an existing dataset).
@@ -1393,7 +1392,7 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let clip = test.iter().find(|c| c.frames() >= 90).ok_or_else(|| {
         anyhow::anyhow!("{}: no test clip has 90 frames to fit", a.data.display())
     })?;
-    let priors = Priors::load(&PathBuf::from(DEFAULT_CKPT), &ctx.device.clone().autodiff())?;
+    let priors = Priors::load(&crate::ui::shipped(DEFAULT_CKPT), &ctx.device.clone().autodiff())?;
     for mode in [MotionPriorMode::Transitions, MotionPriorMode::Rollout] {
         let mut fit = FitConfig::for_layout(PointLayout::Joints22);
         fit.motion_prior = mode;
@@ -1426,10 +1425,10 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
 pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
     use motionkit_humor::fit::eval::{FitEvalConfig, Window, noisy_joints};
     use motionkit_humor::fit::{self, FitConfig, FitSummary, PointLayout, Priors};
-    let data = PathBuf::from(DEFAULT_DATA);
+    let data = crate::ui::shipped(DEFAULT_DATA);
     let clip = data::Clip::read(&data::clip_path(&data, "turn_right1"))?;
     let body = BodyModel::load(&model::default_dir())?;
-    let priors = Priors::load(&PathBuf::from(DEFAULT_CKPT), &ctx.device.clone().autodiff())
+    let priors = Priors::load(&crate::ui::shipped(DEFAULT_CKPT), &ctx.device.clone().autodiff())
         .map_err(|e| anyhow::anyhow!("{e} (the shipped prior lives in models/humor-small)"))?;
     let mut cfg = FitConfig::for_layout(PointLayout::Joints22);
     cfg.iterations = [10, 30, 20];
@@ -1460,8 +1459,8 @@ pub fn demo_fit(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<f64> {
 /// The demo's part: one 3 s sample of the shipped prior from the first frame of a held-out clip.
 pub fn demo(out: &std::path::Path, ctx: &Ctx) -> anyhow::Result<()> {
     let a = SampleArgs {
-        ckpt: PathBuf::from(DEFAULT_CKPT),
-        data: PathBuf::from(DEFAULT_DATA),
+        ckpt: crate::ui::shipped(DEFAULT_CKPT),
+        data: crate::ui::shipped(DEFAULT_DATA),
         clip: "dance_b".to_string(),
         frame: 0,
         seconds: 3.0,

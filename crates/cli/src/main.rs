@@ -7,6 +7,7 @@ mod ctg;
 mod demo;
 mod doctor;
 mod humor;
+mod models;
 mod strive;
 mod trace;
 mod ui;
@@ -64,6 +65,10 @@ pub enum Command {
     Ctg(ctg::CtgCmd),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
+    /// The shipped models, sample data and examples: list them, install them where the binary
+    /// finds them from anywhere (MOTIONKIT_HOME), print where one is.
+    #[command(subcommand)]
+    Models(models::ModelsCmd),
     /// TRACE: guided diffusion of pedestrian trajectories (data, train, sample, eval, bench).
     #[command(subcommand)]
     Trace(trace::TraceCmd),
@@ -81,7 +86,7 @@ fn main() -> ExitCode {
     match run(cli) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("error: {}", ui::one_line(&e));
+            eprintln!("error: {}{}", ui::one_line(&e), ui::missing_asset_hint(&e));
             ExitCode::from(1)
         }
     }
@@ -100,6 +105,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Caspr(c) => caspr::run(c, &ctx),
         Command::Ctg(c) => ctg::run(c, &ctx),
         Command::Doctor => doctor::run(&ctx),
+        Command::Models(c) => models::run(c),
         Command::Trace(c) => trace::run(c, &ctx),
         Command::Strive(c) => strive::run(c, &ctx),
     }

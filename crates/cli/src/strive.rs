@@ -47,7 +47,7 @@ pub enum StriveCmd {
 #[derive(Args, Debug)]
 pub struct ShowArgs {
     /// Traffic dataset directory.
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Split to draw from.
     #[arg(long, default_value = "test")]
@@ -63,7 +63,7 @@ pub struct ShowArgs {
 #[derive(Args, Debug)]
 pub struct TrainArgs {
     /// Traffic dataset directory (train and val splits).
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Model size: small (CPU) or paper (reference sizes); tiny is for tests.
     #[arg(long, default_value = "small")]
@@ -106,10 +106,10 @@ pub struct TrainArgs {
 #[derive(Args, Debug)]
 pub struct AttackArgs {
     /// Traffic model checkpoint directory.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// Traffic dataset directory.
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Split the scenes come from.
     #[arg(long, default_value = "test")]
@@ -151,7 +151,7 @@ pub struct EvalModelArgs {
     /// Checkpoints to evaluate, as NAME=DIR (or DIR, named after it). Repeat for several.
     #[arg(long, required = true)]
     ckpt: Vec<String>,
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     #[arg(long, default_value = "test")]
     split: String,
@@ -185,7 +185,7 @@ pub struct TuneArgs {
     #[arg(long, required = true)]
     run: Vec<PathBuf>,
     /// Dataset of the regular scenes.
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     #[arg(long, default_value = "test")]
     split: String,
@@ -198,9 +198,9 @@ pub struct TuneArgs {
 
 #[derive(Args, Debug)]
 pub struct BenchArgs {
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
-    #[arg(long, default_value = DEFAULT_DATA)]
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
     data: PathBuf,
     /// Scenes per throughput measurement.
     #[arg(long, default_value_t = 8)]
@@ -235,10 +235,10 @@ impl MethodArg {
 }
 
 /// The shipped traffic model (see models/README.md).
-pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/strive-small");
+pub const DEFAULT_CKPT: &str = "models/strive-small";
 
 /// The committed sample dataset (made by `motionkit strive data sumo`, see data/README.md).
-pub const DEFAULT_DATA: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../data/strive-sample");
+pub const DEFAULT_DATA: &str = "data/strive-sample";
 
 #[derive(Subcommand, Debug)]
 pub enum DataCmd {
@@ -534,10 +534,10 @@ fn report(a: ReportArgs) -> anyhow::Result<()> {
     let bike = runs.iter().find(|r| is_bicycle(r));
     let strive_replay = runs.iter().find(|r| !is_bicycle(r) && r.summary.planner == "replay");
     if let (Some(b), Some(s)) = (bike, strive_replay) {
-        let ds = TrafficDataset::open(&PathBuf::from(&s.summary.data))?;
+        let ds = TrafficDataset::open(&crate::ui::shipped(&s.summary.data))?;
         let bank_ds = match &a.bank {
             Some(p) => TrafficDataset::open(p)?,
-            None => TrafficDataset::open(&PathBuf::from(&s.summary.data))?,
+            None => TrafficDataset::open(&crate::ui::shipped(&s.summary.data))?,
         };
         let bank = trajectory_bank(&bank_ds, 20000)?;
         let rows42 = table42(b, s, &ds, &bank)?;
@@ -566,7 +566,7 @@ fn tune(a: TuneArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let mut challenging = vec![];
     for d in &a.run {
         let run = motionkit_strive::report::Run::load(d)?;
-        let rds = TrafficDataset::open(&PathBuf::from(&run.summary.data))?;
+        let rds = TrafficDataset::open(&crate::ui::shipped(&run.summary.data))?;
         for s in &run.scenarios {
             if let Some(c) = TuneCase::from_scenario(s, &rds)? {
                 challenging.push(c);

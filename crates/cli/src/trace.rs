@@ -37,7 +37,7 @@ pub enum TraceCmd {
 #[derive(Args, Debug)]
 pub struct BenchArgs {
     /// TRACE checkpoint.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// Steps of the strided setting.
     #[arg(long, default_value_t = 10)]
@@ -54,10 +54,10 @@ pub struct BenchArgs {
 #[derive(Args, Debug)]
 pub struct EvalArgs {
     /// TRACE checkpoint directory.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// VAE baseline checkpoint directory ("none" to skip the VAE rows).
-    #[arg(long, default_value = DEFAULT_VAE)]
+    #[arg(long, default_value = DEFAULT_VAE, value_parser = crate::ui::asset_path)]
     vae: PathBuf,
     /// ORCA-Maps dataset directory (its test split is used).
     #[arg(long)]
@@ -97,7 +97,7 @@ pub struct EvalArgs {
 }
 
 /// The VAE baseline checkpoint shipped in the repository.
-pub const DEFAULT_VAE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/trace-vae-small");
+pub const DEFAULT_VAE: &str = "models/trace-vae-small";
 
 #[derive(Subcommand, Debug)]
 pub enum DataCmd {
@@ -172,7 +172,7 @@ pub struct TrainArgs {
 #[derive(Args, Debug)]
 pub struct DistillArgs {
     /// The teacher checkpoint (a trained model or an earlier student).
-    #[arg(long = "from", default_value = DEFAULT_CKPT)]
+    #[arg(long = "from", default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     teacher: PathBuf,
     /// Denoising steps of the student.
     #[arg(long)]
@@ -207,7 +207,7 @@ pub struct DistillArgs {
 #[derive(Args, Debug)]
 pub struct SampleArgs {
     /// TRACE checkpoint directory.
-    #[arg(long, default_value = DEFAULT_CKPT)]
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
     ckpt: PathBuf,
     /// Scene JSON file (from `trace data`).
     #[arg(long)]
@@ -254,7 +254,7 @@ pub struct SampleArgs {
 }
 
 /// The TRACE checkpoint shipped in the repository.
-pub const DEFAULT_CKPT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../../models/trace-small");
+pub const DEFAULT_CKPT: &str = "models/trace-small";
 
 pub fn parse_guide(
     spec: &str,

@@ -22,12 +22,47 @@ pub fn print_trained<O>(r: &motionkit_core::train::runner::TrainReport<O>) {
     );
 }
 
-/// A path as a user would type it from the repository: the shipped defaults are absolute
-/// (`.../crates/cli/../../models/x`), shown as `models/x`.
+/// A path as a user would type it: a shipped asset by its name (`models/x`), never with the
+/// build path.
 pub fn shown(path: &std::path::Path) -> String {
-    let text = path.display().to_string();
-    let repo = concat!(env!("CARGO_MANIFEST_DIR"), "/../../");
-    text.strip_prefix(repo).map(String::from).unwrap_or(text)
+    motionkit_base::assets::shown(path)
+}
+
+/// clap's parser of path options whose default is a shipped asset (`models/...`, `data/...`,
+/// `examples/...`): a path that does not exist as given is looked up among the asset roots
+/// (`motionkit_base::assets`), so the defaults work wherever the binary is.
+pub fn asset_path(s: &str) -> Result<std::path::PathBuf, String> {
+    Ok(motionkit_base::assets::resolve(std::path::Path::new(s)))
+}
+
+/// The body model option: its default `models/body` is `$MOTIONKIT_BODY` when set, else the
+/// shipped asset.
+pub fn body_path(s: &str) -> Result<std::path::PathBuf, String> {
+    if s == "models/body" {
+        return Ok(motionkit_body::model::default_dir());
+    }
+    asset_path(s)
+}
+
+/// When an error names a shipped asset that could not be read (`models/...`, `data/...`), how
+/// to get the shipped assets.
+pub fn missing_asset_hint(e: &anyhow::Error) -> &'static str {
+    let text = format!("{e:#}");
+    let names_asset = text.split([' ', '`', '\'', '"', '(']).any(|w| {
+        motionkit_base::assets::is_asset_name(std::path::Path::new(w.trim_end_matches(':')))
+            && !std::path::Path::new(w.trim_end_matches(':')).exists()
+    });
+    let explained = text.contains("models install");
+    if names_asset && !explained && (text.contains("No such file") || text.contains("not found")) {
+        " (the shipped models and data were not found: see `motionkit models list` and `motionkit models install`)"
+    } else {
+        ""
+    }
+}
+
+/// Where the shipped asset `name` is (or `name` itself, for the command to report missing).
+pub fn shipped(name: &str) -> std::path::PathBuf {
+    motionkit_base::assets::resolve(std::path::Path::new(name))
 }
 
 /// What every command gets.
@@ -89,16 +124,23 @@ pub fn end_children_on_signals() {
 /// A panic is a bug in motionkit, not a user error: say so on one line, without a backtrace
 /// unless RUST_BACKTRACE asks for one.
 pub fn install_panic_hook() {
-    if std::env::var_os("RUST_BACKTRACE").is_some() {
-        return;
-    }
-    std::panic::set_hook(Box::new(|info| {
+    let with_backtrace = std::env::var_os("RUST_BACKTRACE").is_some();
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
         let msg = info
             .payload()
             .downcast_ref::<&str>()
             .map(|s| s.to_string())
             .or_else(|| info.payload().downcast_ref::<String>().cloned())
             .unwrap_or_else(|| "unknown panic".into());
+        // output piped into a program that stopped reading (`motionkit ... | head`): end
+        // quietly, as other command-line tools do (128 + SIGPIPE)
+        if msg.contains("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        if with_backtrace {
+            return default_hook(info);
+        }
         let loc =
             info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
         eprintln!(

@@ -188,7 +188,7 @@ pub fn train(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<TrainReport<CtgTrainOptions>> {
-    let names = data.iter().map(|p| p.display().to_string()).collect();
+    let names = data.iter().map(|p| motionkit_base::assets::shown(p)).collect();
     let run = Run::open(out, resume, options, names)?;
     let opts = run.options().clone();
     let saved: Option<CtgConfig> = run.saved_config()?;

@@ -335,7 +335,7 @@ pub fn generate(
     let header = Summary {
         planner: spec.name(),
         method,
-        data: ds.dir.display().to_string(),
+        data: motionkit_base::assets::shown(&ds.dir),
         split,
         seed,
         batch,

@@ -174,7 +174,7 @@ pub fn train(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<TrainReport<RunOptions>> {
-    let run = Run::open(out, resume, options, vec![data.display().to_string()])?;
+    let run = Run::open(out, resume, options, vec![motionkit_base::assets::shown(data)])?;
     let cfg = run.saved_config()?.unwrap_or(cfg);
     let opts = run.options().clone();
     let ds = TrafficDataset::open(data)?;

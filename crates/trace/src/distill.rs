@@ -219,7 +219,7 @@ pub fn distill(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<TrainReport<DistillOptions>> {
-    let names = data.iter().map(|p| p.display().to_string()).collect();
+    let names = data.iter().map(|p| motionkit_base::assets::shown(p)).collect();
     let run = Run::open(out, resume, options, names)?;
     let opts = run.options().clone();
     let (teacher, teacher_config) = crate::load_model(&opts.teacher, device)?;

@@ -275,7 +275,7 @@ pub fn train<M: SampleModel>(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<TrainReport<TraceTrainOptions>> {
-    let names = data.iter().map(|p| p.display().to_string()).collect();
+    let names = data.iter().map(|p| motionkit_base::assets::shown(p)).collect();
     let run = Run::open(out, resume, options, names)?;
     let opts = run.options().clone();
     let scenes = load_data(data, opts.limit_scenes)?;
