@@ -5,14 +5,16 @@
 //! ([`rng`]), atomic file writes ([`fs`]), the progress-reporting interface ([`progress`]) and where
 //! shipped models and data are found ([`assets`]).
 //!
-//! May depend on: rand, thiserror. Never on another motionkit crate.
+//! May depend on: rand, serde, thiserror. Never on another motionkit crate.
 
 pub mod assets;
 pub mod fs;
 pub mod progress;
 pub mod rng;
+pub mod shard;
 
 pub use rng::Rng;
+pub use shard::Shard;
 
 /// The error of every motionkit library crate. Each message is one line that names the file,
 /// field or option involved and what was expected.

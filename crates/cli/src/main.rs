@@ -7,6 +7,7 @@ mod ctg;
 mod demo;
 mod doctor;
 mod humor;
+mod merge;
 mod models;
 mod strive;
 mod trace;
@@ -65,6 +66,9 @@ pub enum Command {
     Ctg(ctg::CtgCmd),
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
+    /// Merge the output directories of the shards of one batch command (`--shard I/N` of
+    /// `trace data orca`, `strive attack`) into what one run writes.
+    Merge(merge::MergeArgs),
     /// The shipped models, sample data and examples: list them, install them where the binary
     /// finds them from anywhere (MOTIONKIT_HOME), print where one is.
     #[command(subcommand)]
@@ -106,6 +110,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Ctg(c) => ctg::run(c, &ctx),
         Command::Doctor => doctor::run(&ctx),
         Command::Models(c) => models::run(c),
+        Command::Merge(a) => merge::run(a),
         Command::Trace(c) => trace::run(c, &ctx),
         Command::Strive(c) => strive::run(c, &ctx),
     }

@@ -144,6 +144,11 @@ pub struct AttackArgs {
     /// ones it was started with.
     #[arg(long)]
     resume: bool,
+    /// Attack only shard I of N (0-based): the batches of --batch selected scenes at positions
+    /// k with k % N == I, each optimized as in the unsharded run. `motionkit merge` puts the N
+    /// output directories together into the files of the one run.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
 }
 
 #[derive(Args, Debug)]
@@ -433,6 +438,7 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
         seed: ctx.seed,
         fail_fast: a.fail_fast,
         resume: a.resume,
+        shard: a.shard,
     };
     let s = motionkit_strive::generate::generate(job, &selection, &a.out, &mut ctx.progress())?;
     let count = |st: Status| s.rows.iter().filter(|r| r.status == st).count();

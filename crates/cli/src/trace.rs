@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand, ValueEnum};
+use motionkit_base::Shard;
 use motionkit_data::orca::{self, OrcaConfig};
 use motionkit_trace::TraceConfig;
 use motionkit_trace::config::Preset;
@@ -117,6 +118,10 @@ pub enum DataCmd {
         /// ORCA-Interact.
         #[arg(long)]
         interact: bool,
+        /// Generate only shard I of N (0-based): the scenes whose index k has k % N == I.
+        /// `motionkit merge` puts the N shard directories together into the one-run dataset.
+        #[arg(long, default_value = "0/1")]
+        shard: Shard,
     },
     /// Convert an ETH/UCY text file (`frame id x y` per line) into a scene JSON.
     Ethucy {
@@ -328,8 +333,8 @@ impl ModeArg {
 
 pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
     match cmd {
-        TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact }) => {
-            data_orca(&out, scenes, interact, ctx)
+        TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact, shard }) => {
+            data_orca(&out, scenes, interact, shard, ctx)
         }
         TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius, dedupe }) => {
             let options = motionkit_data::ethucy::ImportOptions {
@@ -351,6 +356,7 @@ fn data_orca(
     out: &std::path::Path,
     scenes: usize,
     interact: bool,
+    shard: Shard,
     ctx: &Ctx,
 ) -> anyhow::Result<()> {
     if out.join("dataset.toml").exists() {
@@ -361,10 +367,13 @@ fn data_orca(
     }
     let cfg = if interact { OrcaConfig::interact() } else { OrcaConfig::maps() };
     let t = std::time::Instant::now();
-    let [a, b, c] = orca::generate(&cfg, scenes, ctx.seed, out, &mut ctx.progress())?;
+    let [a, b, c] = orca::generate(&cfg, scenes, ctx.seed, shard, out, &mut ctx.progress())?;
     let kind = if interact { "Interact" } else { "Maps" };
+    let of_shard =
+        if shard.is_whole() { String::new() } else { format!(" (shard {shard} of {scenes})") };
     println!(
-        "wrote {scenes} ORCA-{kind} scenes to {} (train {a}, val {b}, test {c}) in {:.1} s",
+        "wrote {} ORCA-{kind} scenes{of_shard} to {} (train {a}, val {b}, test {c}) in {:.1} s",
+        a + b + c,
         out.display(),
         t.elapsed().as_secs_f64()
     );

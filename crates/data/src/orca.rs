@@ -16,8 +16,8 @@ use std::borrow::Cow;
 use std::path::Path;
 
 use dodgy_2d::{Agent, AvoidanceOptions, Obstacle, Vec2};
-use motionkit_base::Rng;
 use motionkit_base::progress::Progress;
+use motionkit_base::{Rng, Shard};
 use motionkit_geometry::{Grid, Polygon, Se2};
 use serde::{Deserialize, Serialize};
 
@@ -261,11 +261,36 @@ pub fn generate_scene(cfg: &OrcaConfig, seed: u64, index: usize) -> Scene {
     }
 }
 
-/// Generate `n` scenes into `out/{train,val,test}` (80/10/10 by `seed`) and `out/dataset.toml`.
+/// What a generated dataset's `dataset.toml` says. A shard's also names its shard; the rest is
+/// the whole run's, so that merged shards write exactly the file of one run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetMeta {
+    pub generator: String,
+    pub seed: u64,
+    /// Scenes of the whole run, and per split.
+    pub scenes: usize,
+    pub train: usize,
+    pub val: usize,
+    pub test: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
+    pub config: OrcaConfig,
+}
+
+impl DatasetMeta {
+    pub fn to_toml(&self) -> String {
+        toml::to_string_pretty(self).expect("meta serializes")
+    }
+}
+
+/// Generate scenes `0..n` of the seeded run into `out/{train,val,test}` (80/10/10 by a seeded
+/// shuffle), or, for a shard, only the scenes it owns; each scene is drawn from `(seed, its
+/// index)`. Returns the scenes written per split.
 pub fn generate(
     cfg: &OrcaConfig,
     n: usize,
     seed: u64,
+    shard: Shard,
     out: &Path,
     progress: &mut dyn Progress,
 ) -> crate::Result<[usize; 3]> {
@@ -281,40 +306,119 @@ pub fn generate(
         std::fs::create_dir_all(out.join(s))
             .map_err(|e| crate::invalid(out.join(s), format!("cannot create directory: {e}")))?;
     }
-    progress.start("generate", n as u64);
-    let chunk = 32;
-    for start in (0..n).step_by(chunk) {
-        let end = (start + chunk).min(n);
-        (start..end).into_par_iter().try_for_each(|i| -> crate::Result<()> {
+    let mine = shard.select(0..n);
+    progress.start("generate", mine.len() as u64);
+    let mut written = [0usize; 3];
+    for chunk in mine.chunks(32) {
+        chunk.par_iter().try_for_each(|&i| -> crate::Result<()> {
             let s = generate_scene(cfg, seed, i);
             s.save(&out.join(Dataset::SPLITS[split_of[i]]))?;
             Ok(())
         })?;
-        progress.inc((end - start) as u64);
+        for &i in chunk {
+            written[split_of[i]] += 1;
+        }
+        progress.inc(chunk.len() as u64);
     }
     progress.finish();
-    #[derive(Serialize)]
-    struct Meta<'a> {
-        generator: &'a str,
-        seed: u64,
-        scenes: usize,
-        train: usize,
-        val: usize,
-        test: usize,
-        config: &'a OrcaConfig,
-    }
-    let meta = Meta {
-        generator: "orca (dodgy_2d 0.5.5)",
+    let meta = DatasetMeta {
+        generator: "orca (dodgy_2d 0.5.5)".into(),
         seed,
         scenes: n,
         train: splits[0].len(),
         val: splits[1].len(),
         test: splits[2].len(),
-        config: cfg,
+        shard: (!shard.is_whole()).then_some(shard),
+        config: cfg.clone(),
     };
-    let text = toml::to_string_pretty(&meta).expect("meta serializes");
-    motionkit_base::fs::write_atomic(&out.join("dataset.toml"), text.as_bytes())?;
-    Ok([splits[0].len(), splits[1].len(), splits[2].len()])
+    motionkit_base::fs::write_atomic(&out.join("dataset.toml"), meta.to_toml().as_bytes())?;
+    Ok(written)
+}
+
+/// Read a generated dataset's `dataset.toml`.
+pub fn read_meta(dir: &Path) -> crate::Result<DatasetMeta> {
+    let path = dir.join("dataset.toml");
+    let text = motionkit_base::fs::read_text(&path)?;
+    toml::from_str(&text).map_err(|e| {
+        crate::invalid(&path, format!("not the dataset.toml of `trace data orca`: {e}"))
+    })
+}
+
+/// Merge the shard directories of one `trace data orca --shard I/N` run into `out`, which then
+/// holds exactly the files of the unsharded run. Refuses shards of different runs, a shard
+/// given twice or missing, and a scene present in two shards or in none.
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> crate::Result<usize> {
+    let metas: Vec<DatasetMeta> =
+        dirs.iter().map(|d| read_meta(d)).collect::<crate::Result<_>>()?;
+    let first = &metas[0];
+    let whole = DatasetMeta { shard: None, ..first.clone() };
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut owner: Vec<Option<&std::path::PathBuf>> = vec![None; count];
+    for (dir, meta) in dirs.iter().zip(&metas) {
+        let shard = meta.shard.unwrap_or(Shard::WHOLE);
+        if (DatasetMeta { shard: None, ..meta.clone() }) != whole || shard.count != count {
+            return Err(crate::invalid(
+                dir.join("dataset.toml"),
+                format!(
+                    "is a shard of another run than {} (seed, scene count, config or shard count differ)",
+                    dirs[0].display()
+                ),
+            ));
+        }
+        if let Some(other) = owner[shard.index] {
+            return Err(crate::invalid(
+                dir,
+                format!("shard {shard} is also given as {}", other.display()),
+            ));
+        }
+        owner[shard.index] = Some(dir);
+    }
+    if let Some(missing) = owner.iter().position(Option::is_none) {
+        return Err(crate::invalid(
+            out,
+            format!("shard {missing}/{count} is missing from the directories given"),
+        ));
+    }
+    if out.join("dataset.toml").exists() {
+        return Err(crate::invalid(
+            out,
+            "already holds a dataset (dataset.toml); choose another --out",
+        ));
+    }
+    let mut copied = 0;
+    for (split, expected) in Dataset::SPLITS.iter().zip([whole.train, whole.val, whole.test]) {
+        let target = out.join(split);
+        std::fs::create_dir_all(&target)
+            .map_err(|e| crate::invalid(&target, format!("cannot create directory: {e}")))?;
+        let mut scenes = 0;
+        for dir in dirs {
+            let from = dir.join(split);
+            let entries = std::fs::read_dir(&from)
+                .map_err(|e| crate::invalid(&from, format!("cannot list: {e}")))?;
+            for e in entries.flatten() {
+                let name = e.file_name();
+                let to = target.join(&name);
+                if to.exists() {
+                    return Err(crate::invalid(
+                        &to,
+                        format!("is in two shards (again in {})", from.display()),
+                    ));
+                }
+                std::fs::copy(e.path(), &to)
+                    .map_err(|err| crate::invalid(e.path(), format!("cannot copy: {err}")))?;
+                scenes += usize::from(name.to_string_lossy().ends_with(".json"));
+            }
+        }
+        if scenes != expected {
+            return Err(crate::invalid(
+                &target,
+                format!("the shards hold {scenes} {split} scenes, the run has {expected}"),
+            ));
+        }
+        copied += scenes;
+    }
+    motionkit_base::fs::write_atomic(&out.join("dataset.toml"), whole.to_toml().as_bytes())?;
+    Ok(copied)
 }
 
 #[cfg(test)]

@@ -19,6 +19,7 @@
 
 use std::path::Path;
 
+use motionkit_base::Shard;
 use motionkit_core::checkpoint::write_atomic;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::Rng;
@@ -73,6 +74,10 @@ pub struct Summary {
     /// could be resumed).
     #[serde(default)]
     pub planned: Vec<String>,
+    /// Which shard of a `--shard I/N` run this is (absent for a whole run); `planned` then
+    /// holds the shard's scenes only.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
     /// Whether every planned scene is finished (older runs were always complete).
     #[serde(default = "complete_by_default")]
     pub complete: bool,
@@ -159,6 +164,9 @@ pub struct Selection {
     /// Continue the partial run in the output directory: its finished scenes are kept and
     /// skipped. The settings must be those it was started with.
     pub resume: bool,
+    /// Only this shard of the selected scenes' batches (`Shard::WHOLE` for all): batch `k`
+    /// (of `batch` scenes, in the seeded order) belongs to shard `k % N`.
+    pub shard: Shard,
 }
 
 /// A run's settings and finished scenarios as it goes.
@@ -216,6 +224,12 @@ impl RunRecord {
             ("split", s.split != header.split, &s.split, &header.split),
             ("seed", s.seed != header.seed, &s.seed.to_string(), &header.seed.to_string()),
             ("batch", s.batch != header.batch, &s.batch.to_string(), &header.batch.to_string()),
+            (
+                "shard",
+                s.shard != header.shard,
+                &s.shard.unwrap_or_default().to_string(),
+                &header.shard.unwrap_or_default().to_string(),
+            ),
             (
                 "attack",
                 json(&s.attack) != json(&header.attack),
@@ -322,11 +336,12 @@ pub fn generate(
     progress: &mut dyn Progress,
 ) -> Result<Summary> {
     let Job { ds, spec, .. } = job;
-    let Selection { split, method, scenes: n, batch, seed, fail_fast, resume } = selection.clone();
+    let Selection { split, method, scenes: n, batch, seed, fail_fast, resume, shard } =
+        selection.clone();
     spec.check()?;
     let all = ds.load_split(&split)?;
-    let scenes = pick_scenes(&all, n, seed);
-    if scenes.is_empty() {
+    let picked = pick_scenes(&all, n, seed);
+    if picked.is_empty() {
         return Err(crate::Error::Invalid(format!(
             "{}: no scene with at least two vehicles",
             ds.split_path(&split).display()
@@ -341,10 +356,16 @@ pub fn generate(
         batch,
         attack: Some(job.attack_cfg.clone()),
         seconds_total: 0.0,
-        planned: scenes.iter().map(|s| s.id.clone()).collect(),
+        planned: vec![],
+        shard: (!shard.is_whole()).then_some(shard),
         complete: false,
         rows: vec![],
     };
+    // a shard owns whole batches, so every scene is optimized in the batch it has in the
+    // unsharded run, and the shards' results are bit-identical to that run's
+    let batches: Vec<Vec<&TrafficScene>> = picked.chunks(batch.max(1)).map(<[_]>::to_vec).collect();
+    let scenes: Vec<&TrafficScene> = shard.select(batches).into_iter().flatten().collect();
+    let header = Summary { planned: scenes.iter().map(|s| s.id.clone()).collect(), ..header };
     let mut record =
         if resume { RunRecord::resumed(header, out)? } else { RunRecord::fresh(header, out)? };
     let t0 = std::time::Instant::now();
@@ -378,4 +399,93 @@ pub fn generate(
         progress.message(&format!("{} / {} scenarios", record.done.len(), summary.planned.len()));
     }
     Ok(summary)
+}
+
+/// Merge the output directories of the N shards of one `strive attack --shard I/N` run into
+/// `out`: the scenarios and pictures of every shard, and the summary, cluster histogram and
+/// page of the whole run, computed as one run computes them, so that `out` holds the files of
+/// the unsharded run (apart from its timings). Refuses partial shards, shards of different
+/// runs, a shard given twice or missing, and a scene in two shards.
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<Summary> {
+    let runs: Vec<crate::report::Run> =
+        dirs.iter().map(|d| crate::report::Run::load(d)).collect::<Result<_>>()?;
+    let same = |s: &Summary| Summary {
+        seconds_total: 0.0,
+        planned: vec![],
+        shard: None,
+        complete: true,
+        rows: vec![],
+        ..s.clone()
+    };
+    let whole = same(&runs[0].summary);
+    let count = runs[0].summary.shard.map_or(1, |s| s.count);
+    let mut by_index: Vec<Option<&crate::report::Run>> = vec![None; count];
+    for run in &runs {
+        let s = &run.summary;
+        let shard = s.shard.unwrap_or_default();
+        let at = run.dir.join("summary.json");
+        if json(&same(s)) != json(&whole) || shard.count != count {
+            return Err(crate::Error::Invalid(format!(
+                "{}: is a shard of another run than {} (planner, method, data, split, seed, batch, attack settings or shard count differ)",
+                at.display(),
+                dirs[0].display()
+            )));
+        }
+        if let Some(note) = s.partial_note() {
+            return Err(crate::Error::Invalid(format!("{}: {note}", at.display())));
+        }
+        if let Some(other) = by_index[shard.index] {
+            return Err(crate::Error::Invalid(format!(
+                "{}: shard {shard} is also given as {}",
+                run.dir.display(),
+                other.dir.display()
+            )));
+        }
+        by_index[shard.index] = Some(run);
+    }
+    let shards: Vec<&crate::report::Run> = by_index
+        .iter()
+        .enumerate()
+        .map(|(i, r)| {
+            r.ok_or_else(|| {
+                crate::Error::Invalid(format!(
+                    "{}: shard {i}/{count} is missing from the directories given",
+                    out.display()
+                ))
+            })
+        })
+        .collect::<Result<_>>()?;
+    // shards own whole batches: put the batches back in order
+    let batch = whole.batch.max(1);
+    let parts: Vec<Vec<Vec<String>>> = shards
+        .iter()
+        .map(|r| r.summary.planned.chunks(batch).map(<[_]>::to_vec).collect())
+        .collect();
+    let planned: Vec<String> = Shard::interleave(parts).into_iter().flatten().collect();
+    let header = Summary { planned, ..whole };
+    let mut record = RunRecord::fresh(header, out)?;
+    record.earlier_seconds = shards.iter().map(|r| r.summary.seconds_total).sum();
+    for run in &shards {
+        for s in &run.scenarios {
+            if record.has(&s.id) {
+                return Err(crate::Error::Invalid(format!(
+                    "{}: scene {} is in two shards",
+                    run.dir.display(),
+                    s.id
+                )));
+            }
+            for (from, to) in [
+                (scenario_path(&run.dir, &s.id), scenario_path(out, &s.id)),
+                (
+                    run.dir.join("img").join(format!("{}.png", s.id)),
+                    out.join("img").join(format!("{}.png", s.id)),
+                ),
+            ] {
+                let bytes = std::fs::read(&from).map_err(|e| crate::Error::io(&from, "read", e))?;
+                write_atomic(&to, &bytes)?;
+            }
+            record.add(s.clone());
+        }
+    }
+    record.write(out, 0.0)
 }

@@ -158,6 +158,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
             seed,
             fail_fast: false,
             resume: false,
+            shard: motionkit_base::Shard::WHOLE,
         };
         let s = generate(job(planner), &selection(1), &out, &mut Silent).unwrap();
         assert_eq!(s.rows.len(), 2);
@@ -225,6 +226,7 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
         seed,
         fail_fast: false,
         resume: false,
+        shard: motionkit_base::Shard::WHOLE,
     };
     let s = generate(job(&crashing), &strive_selection(1), &out, &mut Silent).unwrap();
     assert!(s.rows.iter().any(|r| r.status != Status::Filtered));
@@ -295,6 +297,60 @@ fn tiny_model_trains_resumes_exactly_and_attacks() {
     }
     assert!(same_per_scene(&batched, &single) == 6 && same_per_scene(&batched, &subset) == 2);
     resume_gives_the_files_of_an_uninterrupted_run(|| job(&replay), strive_selection(1));
+    shards_merge_into_the_files_of_one_run(|| job(&replay), strive_selection(1));
+}
+
+fn shards_merge_into_the_files_of_one_run<'a>(
+    job: impl Fn() -> motionkit_strive::attack::Job<'a>,
+    selection: Selection,
+) {
+    use motionkit_base::Shard;
+    use motionkit_strive::generate::merge_shards;
+    let whole = tmp("shard_whole");
+    let five = Selection { scenes: 5, batch: 2, ..selection };
+    generate(job(), &five, &whole, &mut Silent).unwrap();
+    let reference = run_files(&whole);
+    for count in 1..=3 {
+        let dirs: Vec<PathBuf> = (0..count)
+            .map(|index| {
+                let dir = tmp(&format!("shard_{index}_of_{count}"));
+                let shard = Shard { index, count };
+                let s = generate(job(), &Selection { shard, ..five.clone() }, &dir, &mut Silent)
+                    .unwrap();
+                // batches of 2: [0 1] [2 3] [4]
+                let batches: Vec<Vec<usize>> = vec![vec![0, 1], vec![2, 3], vec![4]];
+                assert_eq!(s.rows.len(), shard.select(batches).concat().len());
+                dir
+            })
+            .collect();
+        let merged = tmp(&format!("shard_merged_{count}"));
+        // any order of the shard directories
+        let reversed: Vec<PathBuf> = dirs.iter().rev().cloned().collect();
+        let s = merge_shards(&reversed, &merged).unwrap();
+        assert!(s.complete && s.shard.is_none() && s.rows.len() == 5);
+        let files = run_files(&merged);
+        assert_eq!(files.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+        for (name, bytes) in &reference {
+            assert!(
+                bytes == &files[name],
+                "{name} differs between {count} merged shards and one run"
+            );
+        }
+        if count == 3 {
+            // a missing shard, a shard given twice, a run that is no shard of this one
+            let e = merge_shards(&dirs[..2], &tmp("shard_bad")).unwrap_err().to_string();
+            assert!(e.contains("shard 2/3 is missing"), "{e}");
+            let twice = vec![dirs[0].clone(), dirs[1].clone(), dirs[1].clone()];
+            let e = merge_shards(&twice, &tmp("shard_bad")).unwrap_err().to_string();
+            assert!(e.contains("shard 1/3 is also given"), "{e}");
+            let e = merge_shards(&[dirs[0].clone(), whole.clone()], &tmp("shard_bad"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("another run"), "{e}");
+            let e = merge_shards(&dirs, &merged).unwrap_err().to_string();
+            assert!(e.contains("already holds"), "{e}");
+        }
+    }
 }
 
 /// Check that every scene of run `b` has the result it has in run `a` (statuses and attackers

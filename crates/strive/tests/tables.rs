@@ -90,6 +90,7 @@ fn run_of(planner: &str, method: Method, scenarios: Vec<Scenario>) -> Run {
         attack: None,
         seconds_total: 0.0,
         planned: rows.iter().map(|r| r.id.clone()).collect(),
+        shard: None,
         complete: true,
         rows,
     };

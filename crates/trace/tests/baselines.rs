@@ -33,7 +33,7 @@ fn tiny_trace() -> (TraceModel, TraceConfig) {
 #[test]
 fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
     let data = tmp("vae-data");
-    generate(&OrcaConfig::maps(), 10, 5, &data, &mut Silent).unwrap();
+    generate(&OrcaConfig::maps(), 10, 5, motionkit_base::Shard::WHOLE, &data, &mut Silent).unwrap();
     let mut opts = TraceTrainOptions::for_preset(Preset::Tiny);
     opts.run.steps = 30;
     opts.run.batch = 16;
@@ -145,7 +145,7 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
     let vae_cfg = VaeConfig::from_trace(&cfg);
     let vae = with_seed(&dev, 4, || VaeModel::new(&vae_cfg, &dev));
     let data = tmp("t51-data");
-    generate(&OrcaConfig::maps(), 20, 8, &data, &mut Silent).unwrap();
+    generate(&OrcaConfig::maps(), 20, 8, motionkit_base::Shard::WHOLE, &data, &mut Silent).unwrap();
     let scenes = motionkit_data::Dataset::load_split(&data, "test", Some(2)).unwrap();
     let opts = EvalOpts {
         scenes: 2,

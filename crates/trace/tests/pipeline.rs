@@ -195,7 +195,7 @@ fn spec_parsing_and_filtering() {
 
 fn tiny_data(n: usize) -> PathBuf {
     let d = tmp(&format!("data{n}"));
-    generate(&OrcaConfig::maps(), n, 5, &d, &mut Silent).unwrap();
+    generate(&OrcaConfig::maps(), n, 5, motionkit_base::Shard::WHOLE, &d, &mut Silent).unwrap();
     d
 }
 
@@ -373,7 +373,7 @@ fn distillation_writes_a_few_step_ddim_student_and_resumes() {
     use motionkit_trace::distill::{DistillOptions, distill};
     use motionkit_trace::sample::Sampler;
     let data = tmp("distill-data"); // its own directory: tests run in parallel
-    generate(&OrcaConfig::maps(), 10, 5, &data, &mut Silent).unwrap();
+    generate(&OrcaConfig::maps(), 10, 5, motionkit_base::Shard::WHOLE, &data, &mut Silent).unwrap();
     let mut topts = TraceTrainOptions::for_preset(Preset::Tiny);
     topts.run.batch = 8;
     topts.run.steps = 4;

@@ -130,6 +130,7 @@ fn strive_attacks_the_idm_planner_end_to_end() {
         seed: 1,
         fail_fast: true,
         resume: false,
+        shard: Default::default(),
     };
     let summary = generate(job, &selection, &out, &mut motionkit_core::progress::Silent).unwrap();
     assert!(summary.complete && summary.attempted() > 0, "{:?}", summary.rows);

@@ -1,5 +1,5 @@
-//! `motionkit strive attack` runs as a user drives them: interrupted, reported while partial,
-//! resumed; and against the example planners of `examples/planners`.
+//! Batch commands as a user drives them at scale: a `strive attack` interrupted, reported while
+//! partial and resumed; `trace data orca` in shards merged into the one-run dataset.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -103,5 +103,103 @@ fn an_interrupted_attack_is_reported_partial_and_resumed() {
         assert!(out.join("scenarios").join(format!("{id}.json")).exists());
         assert!(out.join("img").join(format!("{id}.png")).exists());
     }
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+/// Every file under `dir`, by relative path.
+fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                out.insert(
+                    p.strip_prefix(root).unwrap().display().to_string(),
+                    std::fs::read(&p).unwrap(),
+                );
+            }
+        }
+    }
+    let mut out = Default::default();
+    walk(dir, dir, &mut out);
+    out
+}
+
+fn orca(out: &Path, shard: Option<&str>) -> (i32, String, String) {
+    let mut c = mk();
+    c.args(["-q", "--seed", "4", "trace", "data", "orca", "--scenes", "7", "--out"]).arg(out);
+    if let Some(s) = shard {
+        c.args(["--shard", s]);
+    }
+    let o = c.output().unwrap();
+    (
+        o.status.code().unwrap_or(-1),
+        String::from_utf8_lossy(&o.stdout).into(),
+        String::from_utf8_lossy(&o.stderr).into(),
+    )
+}
+
+#[test]
+fn orca_shards_merge_into_the_bytes_of_one_run() {
+    let dir = tmp("orca-shards");
+    let whole = dir.join("whole");
+    assert_eq!(orca(&whole, None).0, 0);
+    let reference = tree(&whole);
+    assert_eq!(reference.keys().filter(|k| k.ends_with(".json")).count(), 7);
+    for count in 1..=3 {
+        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
+        for (i, s) in shards.iter().enumerate() {
+            let (code, out, err) = orca(s, Some(&format!("{i}/{count}")));
+            assert_eq!(code, 0, "{err}");
+            assert!(count == 1 || out.contains(&format!("shard {i}/{count}")), "{out}");
+        }
+        let merged = dir.join(format!("merged{count}"));
+        let o = mk()
+            .args(["-q", "merge", "--out"])
+            .arg(&merged)
+            .arg("--from")
+            .args(shards.iter().rev())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let got = tree(&merged);
+        assert_eq!(
+            got.keys().collect::<Vec<_>>(),
+            reference.keys().collect::<Vec<_>>(),
+            "{count} shards"
+        );
+        for (name, bytes) in &reference {
+            assert!(
+                bytes == &got[name],
+                "{name} differs between {count} merged shards and one run"
+            );
+        }
+        if count == 3 {
+            let bad = |from: &[&PathBuf], out: &str| {
+                let o = mk()
+                    .args(["-q", "merge", "--out"])
+                    .arg(dir.join(out))
+                    .arg("--from")
+                    .args(from)
+                    .output()
+                    .unwrap();
+                assert_eq!(o.status.code(), Some(1));
+                String::from_utf8_lossy(&o.stderr).to_string()
+            };
+            let e = bad(&[&shards[0], &shards[2]], "m1");
+            assert!(e.contains("shard 1/3 is missing"), "{e}");
+            let e = bad(&[&shards[0], &shards[1], &shards[1]], "m2");
+            assert!(e.contains("shard 1/3 is also given"), "{e}");
+            let e = bad(&[&shards[0], &shards[1], &shards[2]], "merged3");
+            assert!(e.contains("already holds"), "{e}");
+            let e = bad(&[&dir], "m3");
+            assert!(e.contains("not the output of a command motionkit can merge"), "{e}");
+        }
+    }
+    // a shard spec that cannot be is a command-line mistake
+    let (code, _, err) = orca(&dir.join("bad"), Some("3/3"));
+    assert_eq!(code, 2, "{err}");
+    assert!(err.contains("0 <= I < N"), "{err}");
     let _ = std::fs::remove_dir_all(dir);
 }

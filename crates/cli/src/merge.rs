@@ -1,0 +1,75 @@
+//! `motionkit merge --from DIR... --out DIR`: the outputs of the N shards of one batch command
+//! (`--shard I/N`) put together into what one unsharded run writes.
+
+use std::path::{Path, PathBuf};
+
+use clap::Args;
+
+#[derive(Args, Debug)]
+pub struct MergeArgs {
+    /// The shard output directories (all N of them, any order).
+    #[arg(long, required = true, num_args = 1..)]
+    from: Vec<PathBuf>,
+    /// Where the merged run goes (must not hold one).
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// What a shard directory holds.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+enum ShardKind {
+    /// `trace data orca`: `dataset.toml` and split folders.
+    OrcaDataset,
+    /// `strive attack`: `summary.json`, `scenarios/`, `img/`.
+    StriveAttack,
+}
+
+impl std::fmt::Display for ShardKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            ShardKind::OrcaDataset => "a `trace data orca` dataset",
+            ShardKind::StriveAttack => "a `strive attack` run",
+        })
+    }
+}
+
+fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
+    if dir.join("summary.json").is_file() && dir.join("scenarios").is_dir() {
+        Ok(ShardKind::StriveAttack)
+    } else if dir.join("dataset.toml").is_file() {
+        Ok(ShardKind::OrcaDataset)
+    } else {
+        anyhow::bail!(
+            "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
+             `trace data orca` or the summary.json of `strive attack`)",
+            dir.display()
+        )
+    }
+}
+
+pub fn run(a: MergeArgs) -> anyhow::Result<()> {
+    let kind = kind_of(&a.from[0])?;
+    for d in &a.from[1..] {
+        let k = kind_of(d)?;
+        if k != kind {
+            anyhow::bail!("{}: holds {k}, but {} holds {kind}", d.display(), a.from[0].display());
+        }
+    }
+    match kind {
+        ShardKind::OrcaDataset => {
+            let n = motionkit_data::orca::merge_shards(&a.from, &a.out)?;
+            println!("merged {} shards: {n} scenes in {}", a.from.len(), a.out.display());
+        }
+        ShardKind::StriveAttack => {
+            let s = motionkit_strive::generate::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: {} scenarios against {} in {}",
+                a.from.len(),
+                s.rows.len(),
+                s.planner,
+                a.out.join("index.html").display()
+            );
+        }
+    }
+    Ok(())
+}
