@@ -34,7 +34,7 @@ impl std::fmt::Display for ShardKind {
 }
 
 fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
-    if dir.join("summary.json").is_file() && dir.join("scenarios").is_dir() {
+    if dir.join("summary.json").is_file() {
         Ok(ShardKind::StriveAttack)
     } else if dir.join("dataset.toml").is_file() {
         Ok(ShardKind::OrcaDataset)

@@ -203,3 +203,118 @@ fn orca_shards_merge_into_the_bytes_of_one_run() {
     assert!(err.contains("0 <= I < N"), "{err}");
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// A merged `strive attack` run of 4 scenes: complete, every scene once.
+fn assert_merged_attack(dir: &Path) {
+    let s = summary(dir);
+    assert_eq!(s["complete"], true, "{s}");
+    assert!(s.get("shard").is_none());
+    let ids: std::collections::BTreeSet<&str> =
+        s["rows"].as_array().unwrap().iter().map(|r| r["id"].as_str().unwrap()).collect();
+    assert_eq!(ids.len(), 4);
+    assert!(dir.join("index.html").exists());
+}
+
+/// Stand-ins for the examples' real settings: 4 scenes, 2% of the iterations, batches of 2.
+const SMALL: &str = "--iters 0.02 --batch 2";
+
+#[test]
+fn the_scale_out_examples_run_locally_and_merge() {
+    let dir = tmp("scale-out");
+    let examples = repo().join("examples/scale-out");
+    let bin_dir = Path::new(env!("CARGO_BIN_EXE_motionkit")).parent().unwrap().to_path_buf();
+    let path = format!("{}:{}", bin_dir.display(), std::env::var("PATH").unwrap_or_default());
+    let merge = |shards: &[PathBuf], out: &Path| {
+        let o = mk()
+            .args(["-q", "merge", "--out"])
+            .arg(out)
+            .arg("--from")
+            .args(shards)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    };
+    // Slurm: each array task by hand
+    let slurm = dir.join("slurm");
+    for i in 0..2 {
+        let o = Command::new("bash")
+            .arg(examples.join("slurm-attack.sbatch"))
+            .env("SLURM_ARRAY_TASK_ID", i.to_string())
+            .env("SLURM_ARRAY_TASK_COUNT", "2")
+            .env("MOTIONKIT", env!("CARGO_BIN_EXE_motionkit"))
+            .env("OUT", &slurm)
+            .env("SCENES", "4")
+            .env("EXTRA", SMALL)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "slurm task {i}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    merge(&[slurm.join("shard-0"), slurm.join("shard-1")], &slurm.join("all"));
+    assert_merged_attack(&slurm.join("all"));
+    // a requeued task resumes its finished shard: nothing to redo, still complete
+    let o = Command::new("bash")
+        .arg(examples.join("slurm-attack.sbatch"))
+        .envs([
+            ("SLURM_ARRAY_TASK_ID", "0"),
+            ("SLURM_ARRAY_TASK_COUNT", "2"),
+            ("SCENES", "4"),
+            ("EXTRA", SMALL),
+        ])
+        .env("MOTIONKIT", env!("CARGO_BIN_EXE_motionkit"))
+        .env("OUT", &slurm)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "requeued: {}", String::from_utf8_lossy(&o.stderr));
+    // Kubernetes: the Indexed Job's container command for each completion index
+    let manifest = std::fs::read_to_string(examples.join("k8s-attack-job.yaml")).unwrap();
+    let completions: usize = manifest
+        .lines()
+        .find_map(|l| l.trim().strip_prefix("completions:"))
+        .unwrap()
+        .trim()
+        .parse()
+        .unwrap();
+    let script: String = manifest
+        .lines()
+        .skip_while(|l| !l.trim_start().starts_with("- >-"))
+        .skip(1)
+        .take_while(|l| l.starts_with("              "))
+        .map(str::trim)
+        .collect::<Vec<_>>()
+        .join(" ");
+    assert!(script.contains(&format!("--shard $JOB_COMPLETION_INDEX/{completions}")), "{script}");
+    let k8s = dir.join("k8s");
+    let local = script
+        .replace("/out/", &format!("{}/", k8s.display()))
+        .replace("--scenes 200", &format!("--scenes 4 {SMALL}"));
+    for i in 0..completions {
+        let o = Command::new("sh")
+            .args(["-c", &local])
+            .env("JOB_COMPLETION_INDEX", i.to_string())
+            .env("PATH", &path)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "pod {i}: {}", String::from_utf8_lossy(&o.stderr));
+    }
+    let pods: Vec<PathBuf> =
+        (0..completions).map(|i| k8s.join(format!("attack/shard-{i}"))).collect();
+    merge(&pods, &k8s.join("attack/all"));
+    assert_merged_attack(&k8s.join("attack/all"));
+    // Ray, with its local process pool
+    if has_python() {
+        let ray = dir.join("ray");
+        let o = Command::new("python3")
+            .arg(examples.join("ray_attack.py"))
+            .args(["--local", "--shards", "3", "--scenes", "4", "--threads", "1", "--out"])
+            .arg(&ray)
+            .arg("--motionkit")
+            .arg(env!("CARGO_BIN_EXE_motionkit"))
+            .arg("--")
+            .args(SMALL.split(' '))
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "ray: {}", String::from_utf8_lossy(&o.stderr));
+        assert_merged_attack(&ray.join("all"));
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
