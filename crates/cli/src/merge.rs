@@ -22,6 +22,8 @@ enum ShardKind {
     OrcaDataset,
     /// `strive attack`: `summary.json`, `scenarios/`, `img/`.
     StriveAttack,
+    /// `strive eval-model`: `tallies45.json`.
+    StriveEvalModel,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -29,6 +31,7 @@ impl std::fmt::Display for ShardKind {
         f.write_str(match self {
             ShardKind::OrcaDataset => "a `trace data orca` dataset",
             ShardKind::StriveAttack => "a `strive attack` run",
+            ShardKind::StriveEvalModel => "a `strive eval-model` evaluation",
         })
     }
 }
@@ -36,12 +39,15 @@ impl std::fmt::Display for ShardKind {
 fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
     if dir.join("summary.json").is_file() {
         Ok(ShardKind::StriveAttack)
+    } else if dir.join("tallies45.json").is_file() {
+        Ok(ShardKind::StriveEvalModel)
     } else if dir.join("dataset.toml").is_file() {
         Ok(ShardKind::OrcaDataset)
     } else {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
-             `trace data orca` or the summary.json of `strive attack`)",
+             `trace data orca`, the summary.json of `strive attack` or the tallies45.json of \
+             `strive eval-model`)",
             dir.display()
         )
     }
@@ -68,6 +74,15 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 s.rows.len(),
                 s.planner,
                 a.out.join("index.html").display()
+            );
+        }
+        ShardKind::StriveEvalModel => {
+            let rows = motionkit_strive::evaluate::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: Table 4.5 of {} models in {}",
+                a.from.len(),
+                rows.len(),
+                a.out.join("table45.md").display()
             );
         }
     }

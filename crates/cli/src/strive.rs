@@ -166,9 +166,14 @@ pub struct EvalModelArgs {
     /// Samples per scene (K of minADE/minFDE).
     #[arg(long, default_value_t = 10)]
     samples: usize,
-    /// Output directory for table45.json and table45.md.
+    /// Output directory for table45.json and table45.md (and tallies45.json, the sums they
+    /// are made of).
     #[arg(long)]
     out: PathBuf,
+    /// Evaluate only shard I of N (0-based): the chunks of 8 selected scenes at positions k
+    /// with k % N == I. `motionkit merge` sums the N shards into Table 4.5.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
 }
 
 #[derive(Args, Debug)]
@@ -472,8 +477,14 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 fn eval_model(a: EvalModelArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_strive::evaluate::{EvalRun, Protocol, tally_model};
     let ds = TrafficDataset::open(&a.data)?;
-    let mut rows = vec![];
+    if a.out.join("tallies45.json").exists() {
+        anyhow::bail!("{}: already holds an evaluation; choose another --out", a.out.display());
+    }
+    let protocol =
+        Protocol { split: a.split.clone(), scenes: a.scenes, samples: a.samples, seed: ctx.seed };
+    let mut models = vec![];
     for spec in &a.ckpt {
         let (name, dir) = match spec.split_once('=') {
             Some((n, d)) => (n.to_string(), PathBuf::from(d)),
@@ -485,40 +496,51 @@ fn eval_model(a: EvalModelArgs, ctx: &Ctx) -> anyhow::Result<()> {
                 PathBuf::from(spec),
             ),
         };
+        let dir = crate::ui::shipped(&dir.to_string_lossy());
         let (model, cfg) = motionkit_strive::load_model(&dir, &ctx.device)?;
-        let protocol = motionkit_strive::evaluate::Protocol {
-            split: a.split.clone(),
-            scenes: a.scenes,
-            samples: a.samples,
-            seed: ctx.seed,
-        };
-        let r = motionkit_strive::evaluate::eval_model(
+        let t = tally_model(
             &model,
             &cfg,
             &name,
             &ds,
             &protocol,
+            a.shard,
             &ctx.device,
             &mut ctx.progress(),
         )?;
-        println!(
-            "{name}: minADE {:.2} m  minFDE {:.2} m  env coll {:.1}%  veh coll {:.1}%  ({} agents, {:.0} s)",
-            r.ade,
-            r.fde,
-            100.0 * r.env_coll,
-            100.0 * r.veh_coll,
-            r.agents,
-            r.seconds
-        );
-        rows.push(r);
+        if a.shard.is_whole() {
+            let r = t.eval()?;
+            println!(
+                "{name}: minADE {:.2} m  minFDE {:.2} m  env coll {:.1}%  veh coll {:.1}%  ({} agents, {:.0} s)",
+                r.ade,
+                r.fde,
+                100.0 * r.env_coll,
+                100.0 * r.veh_coll,
+                r.agents,
+                r.seconds
+            );
+        } else {
+            println!(
+                "{name}: shard {} ({} chunks of {}) in {:.0} s",
+                a.shard,
+                t.chunks.len(),
+                t.chunks_total,
+                t.seconds
+            );
+        }
+        models.push(t);
     }
     std::fs::create_dir_all(&a.out)?;
-    write_atomic(&a.out.join("table45.json"), &serde_json::to_vec_pretty(&rows)?)?;
-    write_atomic(
-        &a.out.join("table45.md"),
-        motionkit_strive::report::table45_md(&rows).as_bytes(),
-    )?;
-    println!("wrote {}", a.out.join("table45.md").display());
+    let run = EvalRun { shard: (!a.shard.is_whole()).then_some(a.shard), models };
+    run.write(&a.out)?;
+    if a.shard.is_whole() {
+        println!("wrote {}", a.out.join("table45.md").display());
+    } else {
+        println!(
+            "wrote {} (merge the shards with `motionkit merge` for Table 4.5)",
+            a.out.join("tallies45.json").display()
+        );
+    }
     Ok(())
 }
 

@@ -318,3 +318,75 @@ fn the_scale_out_examples_run_locally_and_merge() {
     }
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn eval_model_shards_sum_into_the_table_of_one_run() {
+    let dir = tmp("eval-shards");
+    let eval = |out: &Path, shard: &str| {
+        let o = mk()
+            .args([
+                "-q",
+                "--seed",
+                "2",
+                "strive",
+                "eval-model",
+                "--ckpt",
+                "small=models/strive-small",
+            ])
+            .args(["--ckpt", "again=models/strive-small", "--scenes", "20", "--samples", "2"])
+            .args(["--shard", shard, "--out"])
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{shard}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    let strip = |p: PathBuf| -> String {
+        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
+        fn drop_seconds(v: &mut serde_json::Value) {
+            match v {
+                serde_json::Value::Object(m) => {
+                    m.remove("seconds");
+                    m.values_mut().for_each(drop_seconds);
+                }
+                serde_json::Value::Array(a) => a.iter_mut().for_each(drop_seconds),
+                _ => {}
+            }
+        }
+        drop_seconds(&mut v);
+        v.to_string()
+    };
+    let whole = dir.join("whole");
+    eval(&whole, "0/1");
+    for count in 2..=3 {
+        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
+        for (i, s) in shards.iter().enumerate() {
+            eval(s, &format!("{i}/{count}"));
+            assert!(!s.join("table45.md").exists(), "a shard writes no table of its own");
+        }
+        let merged = dir.join(format!("merged{count}"));
+        let o = mk()
+            .args(["-q", "merge", "--out"])
+            .arg(&merged)
+            .arg("--from")
+            .args(&shards)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for f in ["tallies45.json", "table45.json"] {
+            assert_eq!(strip(merged.join(f)), strip(whole.join(f)), "{f} of {count} merged shards");
+        }
+        let md = std::fs::read_to_string(merged.join("table45.md")).unwrap();
+        assert_eq!(md, std::fs::read_to_string(whole.join("table45.md")).unwrap());
+        if count == 3 {
+            let o = mk()
+                .args(["-q", "merge", "--out"])
+                .arg(dir.join("bad"))
+                .arg("--from")
+                .args(&shards[1..])
+                .output()
+                .unwrap();
+            assert!(String::from_utf8_lossy(&o.stderr).contains("shard 0/3 is missing"));
+        }
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}

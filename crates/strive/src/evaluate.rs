@@ -3,10 +3,11 @@
 //! drivable area) and vehicle collision rate (an agent whose box ever overlaps another's with
 //! IoU > 0.02), both over every agent of every scene and all K samples.
 
+use motionkit_base::Shard;
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::Rng;
-use motionkit_data::traffic::TrafficDataset;
+use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 use serde::{Deserialize, Serialize};
 
 use crate::attack::setup::Setup;
@@ -31,7 +32,7 @@ pub struct ModelEval {
 }
 
 /// Which scenes Table 4.5 is measured on and how.
-#[derive(Clone, Debug)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Protocol {
     pub split: String,
     /// Scenes (a seeded shuffle of the split).
@@ -39,6 +40,85 @@ pub struct Protocol {
     /// Prior samples per scene (K of minADE/minFDE).
     pub samples: usize,
     pub seed: u64,
+}
+
+/// Scenes evaluated together (one decoding batch): the unit a shard owns, so that a sharded
+/// evaluation sums exactly what one run sums.
+pub const CHUNK: usize = 8;
+
+/// The sums of one chunk of scenes, from which the table's means are formed.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Tally {
+    /// Sums of the best ADE, best FDE and posterior ADE over valid agents.
+    pub ade: f64,
+    pub fde: f64,
+    pub post_ade: f64,
+    pub agents: usize,
+    /// Sampled trajectories, and those off the road / hitting another vehicle.
+    pub trajs: usize,
+    pub env: usize,
+    pub veh: usize,
+    pub scenes: usize,
+}
+
+impl Tally {
+    fn add(&mut self, o: &Tally) {
+        self.ade += o.ade;
+        self.fde += o.fde;
+        self.post_ade += o.post_ade;
+        self.agents += o.agents;
+        self.trajs += o.trajs;
+        self.env += o.env;
+        self.veh += o.veh;
+        self.scenes += o.scenes;
+    }
+}
+
+/// One model's tallies, chunk by chunk (`index` = the chunk's position in the seeded scene
+/// list): what a (sharded) evaluation writes, and what `motionkit merge` sums.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelTallies {
+    pub model: String,
+    pub protocol: Protocol,
+    /// Chunks of the whole run.
+    pub chunks_total: usize,
+    pub chunks: Vec<(usize, Tally)>,
+    pub seconds: f64,
+}
+
+impl ModelTallies {
+    /// The table row: means over every chunk, summed in chunk order. Errors when chunks are
+    /// missing.
+    pub fn eval(&self) -> crate::Result<ModelEval> {
+        let mut chunks = self.chunks.clone();
+        chunks.sort_by_key(|c| c.0);
+        let have: Vec<usize> = chunks.iter().map(|c| c.0).collect();
+        if have != (0..self.chunks_total).collect::<Vec<_>>() {
+            return Err(crate::Error::Invalid(format!(
+                "model {}: tallies of {} of {} chunks (a shard is missing or repeated)",
+                self.model,
+                have.len(),
+                self.chunks_total
+            )));
+        }
+        let mut t = Tally::default();
+        for (_, c) in &chunks {
+            t.add(c);
+        }
+        let a = t.agents.max(1) as f64;
+        Ok(ModelEval {
+            model: self.model.clone(),
+            ade: t.ade / a,
+            fde: t.fde / a,
+            env_coll: t.env as f64 / t.trajs.max(1) as f64,
+            veh_coll: t.veh as f64 / t.trajs.max(1) as f64,
+            post_ade: t.post_ade / a,
+            scenes: t.scenes,
+            agents: t.agents,
+            samples: self.protocol.samples,
+            seconds: self.seconds,
+        })
+    }
 }
 
 /// Table 4.5 metrics of one traffic model.
@@ -51,94 +131,215 @@ pub fn eval_model(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<ModelEval> {
-    let Protocol { split, scenes: n, samples: k, seed } = protocol.clone();
+    tally_model(model, cfg, name, ds, protocol, Shard::WHOLE, device, progress)?.eval()
+}
+
+/// The tallies of the chunks of the seeded scene list that `shard` owns.
+#[allow(clippy::too_many_arguments)]
+pub fn tally_model(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    name: &str,
+    ds: &TrafficDataset,
+    protocol: &Protocol,
+    shard: Shard,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> crate::Result<ModelTallies> {
     let t0 = std::time::Instant::now();
-    let scenes = ds.load_split(&split)?;
-    let picked = crate::generate::pick_scenes(&scenes, n, seed);
-    let (mut ade, mut fde, mut agents) = (0.0, 0.0, 0usize);
-    let (mut env, mut veh, mut trajs) = (0usize, 0usize, 0usize);
-    let mut post = 0.0;
-    progress.start("eval-model", picked.len() as u64);
-    for chunk in picked.chunks(8) {
-        let batch = Batch::new(chunk, ds, cfg)?;
-        let setup = Setup::new(model, cfg, batch, device);
-        // each scene's samples from its own stream: results do not depend on the chunking
-        let mut streams = setup.scene_streams(Rng::derive(seed, 5150).next_u64());
-        let batch = &setup.batch;
-        let (b, nn) = (batch.b, batch.n);
-        let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
-        let sq = setup.decode_states(setup.post_mean_host.clone());
-        for bi in 0..b {
-            for i in 0..nn {
-                if batch.is_valid(bi, i) {
-                    post += sq[bi][i]
-                        .iter()
-                        .zip(&batch.future_states[bi][i])
-                        .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
-                        .sum::<f64>()
-                        / batch.future as f64;
-                }
-            }
-        }
-        for _ in 0..k {
-            let st = setup.decode_states(setup.sample_prior(&mut streams));
-            for bi in 0..b {
-                for i in 0..nn {
-                    if !batch.is_valid(bi, i) {
-                        continue;
-                    }
-                    let gt = &batch.future_states[bi][i];
-                    let errs: Vec<f64> = st[bi][i]
-                        .iter()
-                        .zip(gt)
-                        .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
-                        .collect();
-                    let a = errs.iter().sum::<f64>() / errs.len() as f64;
-                    let f = *errs.last().unwrap();
-                    let e = &mut best[bi * nn + i];
-                    e.0 = e.0.min(a);
-                    e.1 = e.1.min(f);
-                    trajs += 1;
-                    let lw = (batch.length(bi, i), batch.width(bi, i));
-                    if env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster) {
-                        env += 1;
-                    }
-                    let hit = (0..nn).any(|j| {
-                        j != i
-                            && batch.is_valid(bi, j)
-                            && first_collision(
-                                &st[bi][i],
-                                lw,
-                                &st[bi][j],
-                                (batch.length(bi, j), batch.width(bi, j)),
-                            )
-                            .is_some()
-                    });
-                    veh += hit as usize;
-                }
-            }
-        }
-        for (r, e) in best.iter().enumerate() {
-            if batch.valid[r] > 0.0 {
-                ade += e.0;
-                fde += e.1;
-                agents += 1;
-            }
-        }
+    let scenes = ds.load_split(&protocol.split)?;
+    let picked = crate::generate::pick_scenes(&scenes, protocol.scenes, protocol.seed);
+    let chunks: Vec<(usize, &[&TrafficScene])> = picked.chunks(CHUNK).enumerate().collect();
+    let chunks_total = chunks.len();
+    let mine = shard.select(chunks);
+    progress.start("eval-model", mine.iter().map(|c| c.1.len() as u64).sum());
+    let mut tallies = vec![];
+    for (index, chunk) in mine {
+        tallies.push((index, tally_chunk(model, cfg, ds, chunk, protocol, device)?));
         progress.inc(chunk.len() as u64);
     }
     progress.finish();
-    let a = agents.max(1) as f64;
-    Ok(ModelEval {
+    Ok(ModelTallies {
         model: name.to_string(),
-        ade: ade / a,
-        fde: fde / a,
-        env_coll: env as f64 / trajs.max(1) as f64,
-        veh_coll: veh as f64 / trajs.max(1) as f64,
-        post_ade: post / a,
-        scenes: picked.len(),
-        agents,
-        samples: k,
+        protocol: protocol.clone(),
+        chunks_total,
+        chunks: tallies,
         seconds: t0.elapsed().as_secs_f64(),
     })
+}
+
+/// The sums of one chunk: K prior samples per scene, each scene from its own stream.
+fn tally_chunk(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    ds: &TrafficDataset,
+    chunk: &[&TrafficScene],
+    protocol: &Protocol,
+    device: &Device,
+) -> crate::Result<Tally> {
+    let mut t = Tally { scenes: chunk.len(), ..Tally::default() };
+    let batch = Batch::new(chunk, ds, cfg)?;
+    let setup = Setup::new(model, cfg, batch, device);
+    // each scene's samples from its own stream: results do not depend on the chunking
+    let mut streams = setup.scene_streams(Rng::derive(protocol.seed, 5150).next_u64());
+    let batch = &setup.batch;
+    let (b, nn) = (batch.b, batch.n);
+    let mut best = vec![(f64::INFINITY, f64::INFINITY); b * nn];
+    let sq = setup.decode_states(setup.post_mean_host.clone());
+    for bi in 0..b {
+        for i in (0..nn).filter(|&i| batch.is_valid(bi, i)) {
+            t.post_ade += sq[bi][i]
+                .iter()
+                .zip(&batch.future_states[bi][i])
+                .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
+                .sum::<f64>()
+                / batch.future as f64;
+        }
+    }
+    for _ in 0..protocol.samples {
+        let st = setup.decode_states(setup.sample_prior(&mut streams));
+        for bi in 0..b {
+            for i in (0..nn).filter(|&i| batch.is_valid(bi, i)) {
+                let gt = &batch.future_states[bi][i];
+                let errs: Vec<f64> = st[bi][i]
+                    .iter()
+                    .zip(gt)
+                    .map(|(p, g)| (p[0] - g[0]).hypot(p[1] - g[1]))
+                    .collect();
+                let e = &mut best[bi * nn + i];
+                e.0 = e.0.min(errs.iter().sum::<f64>() / errs.len() as f64);
+                e.1 = e.1.min(*errs.last().unwrap());
+                t.trajs += 1;
+                let lw = (batch.length(bi, i), batch.width(bi, i));
+                t.env += usize::from(env_collision(
+                    &batch.to_world(bi, &st[bi][i]),
+                    lw,
+                    &batch.maps[bi].raster,
+                ));
+                let hit = (0..nn).any(|j| {
+                    j != i
+                        && batch.is_valid(bi, j)
+                        && first_collision(
+                            &st[bi][i],
+                            lw,
+                            &st[bi][j],
+                            (batch.length(bi, j), batch.width(bi, j)),
+                        )
+                        .is_some()
+                });
+                t.veh += usize::from(hit);
+            }
+        }
+    }
+    for (r, e) in best.iter().enumerate() {
+        if batch.valid[r] > 0.0 {
+            t.ade += e.0;
+            t.fde += e.1;
+            t.agents += 1;
+        }
+    }
+    Ok(t)
+}
+
+/// What `strive eval-model` writes to `tallies45.json`: every model's chunk tallies, and which
+/// shard of the run they are.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EvalRun {
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
+    pub models: Vec<ModelTallies>,
+}
+
+impl EvalRun {
+    /// Write `tallies45.json` into `out` and, for a whole run, Table 4.5 (`table45.json`,
+    /// `table45.md`). Returns the table's rows (empty for a shard).
+    pub fn write(&self, out: &std::path::Path) -> crate::Result<Vec<ModelEval>> {
+        use motionkit_base::fs::write_atomic;
+        write_atomic(&out.join("tallies45.json"), &pretty(self))?;
+        if self.shard.is_some() {
+            return Ok(vec![]);
+        }
+        let rows: Vec<ModelEval> =
+            self.models.iter().map(ModelTallies::eval).collect::<crate::Result<_>>()?;
+        write_atomic(&out.join("table45.json"), &pretty(&rows))?;
+        write_atomic(&out.join("table45.md"), crate::report::table45_md(&rows).as_bytes())?;
+        Ok(rows)
+    }
+
+    pub fn load(dir: &std::path::Path) -> crate::Result<EvalRun> {
+        let path = dir.join("tallies45.json");
+        let text = motionkit_base::fs::read_text(&path)?;
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Error::Invalid(format!(
+                "{}: not the tallies of `strive eval-model`: {e}",
+                path.display()
+            ))
+        })
+    }
+}
+
+/// Pretty JSON of evaluation results.
+fn pretty<T: Serialize>(v: &T) -> Vec<u8> {
+    serde_json::to_vec_pretty(v).expect("evaluation results serialize")
+}
+
+/// Merge the output directories of the N shards of one `strive eval-model --shard I/N` run
+/// into `out`: Table 4.5 summed chunk by chunk as one run sums it.
+pub fn merge_shards(
+    dirs: &[std::path::PathBuf],
+    out: &std::path::Path,
+) -> crate::Result<Vec<ModelEval>> {
+    let runs: Vec<EvalRun> = dirs.iter().map(|d| EvalRun::load(d)).collect::<crate::Result<_>>()?;
+    let count = runs[0].shard.map_or(1, |s| s.count);
+    let mut seen: Vec<Option<&std::path::PathBuf>> = vec![None; count];
+    let key = |r: &EvalRun| -> Vec<(String, Protocol, usize)> {
+        r.models.iter().map(|m| (m.model.clone(), m.protocol.clone(), m.chunks_total)).collect()
+    };
+    for (dir, run) in dirs.iter().zip(&runs) {
+        let shard = run.shard.unwrap_or_default();
+        if shard.count != count || key(run) != key(&runs[0]) {
+            return Err(crate::Error::Invalid(format!(
+                "{}: is a shard of another evaluation than {} (models, protocol or shard count differ)",
+                dir.join("tallies45.json").display(),
+                dirs[0].display()
+            )));
+        }
+        if let Some(other) = seen[shard.index] {
+            return Err(crate::Error::Invalid(format!(
+                "{}: shard {shard} is also given as {}",
+                dir.display(),
+                other.display()
+            )));
+        }
+        seen[shard.index] = Some(dir);
+    }
+    if let Some(missing) = seen.iter().position(Option::is_none) {
+        return Err(crate::Error::Invalid(format!(
+            "{}: shard {missing}/{count} is missing from the directories given",
+            out.display()
+        )));
+    }
+    if out.join("tallies45.json").exists() {
+        return Err(crate::Error::Invalid(format!(
+            "{}: already holds an evaluation; choose another --out",
+            out.display()
+        )));
+    }
+    let models = runs[0]
+        .models
+        .iter()
+        .enumerate()
+        .map(|(m, first)| {
+            let mut chunks: Vec<(usize, Tally)> =
+                runs.iter().flat_map(|r| r.models[m].chunks.clone()).collect();
+            chunks.sort_by_key(|c| c.0);
+            ModelTallies {
+                chunks,
+                seconds: runs.iter().map(|r| r.models[m].seconds).sum(),
+                ..first.clone()
+            }
+        })
+        .collect();
+    std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, "create directory", e))?;
+    EvalRun { shard: None, models }.write(out)
 }
