@@ -20,6 +20,8 @@ pub struct MergeArgs {
 enum ShardKind {
     /// `trace data orca`: `dataset.toml` and split folders.
     OrcaDataset,
+    /// `strive data sumo`: `dataset.toml`, `{train,val,test}.jsonl`, `maps/`.
+    SumoDataset,
     /// `strive attack`: `summary.json`, `scenarios/`, `img/`.
     StriveAttack,
     /// `strive eval-model`: `tallies45.json`.
@@ -30,6 +32,7 @@ impl std::fmt::Display for ShardKind {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.write_str(match self {
             ShardKind::OrcaDataset => "a `trace data orca` dataset",
+            ShardKind::SumoDataset => "a `strive data sumo` dataset",
             ShardKind::StriveAttack => "a `strive attack` run",
             ShardKind::StriveEvalModel => "a `strive eval-model` evaluation",
         })
@@ -42,11 +45,16 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
     } else if dir.join("tallies45.json").is_file() {
         Ok(ShardKind::StriveEvalModel)
     } else if dir.join("dataset.toml").is_file() {
-        Ok(ShardKind::OrcaDataset)
+        let text = std::fs::read_to_string(dir.join("dataset.toml")).unwrap_or_default();
+        if text.contains("strive data sumo") {
+            Ok(ShardKind::SumoDataset)
+        } else {
+            Ok(ShardKind::OrcaDataset)
+        }
     } else {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
-             `trace data orca`, the summary.json of `strive attack` or the tallies45.json of \
+             `trace data orca` or `strive data sumo`, the summary.json of `strive attack` or the tallies45.json of \
              `strive eval-model`)",
             dir.display()
         )
@@ -65,6 +73,16 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
         ShardKind::OrcaDataset => {
             let n = motionkit_data::orca::merge_shards(&a.from, &a.out)?;
             println!("merged {} shards: {n} scenes in {}", a.from.len(), a.out.display());
+        }
+        ShardKind::SumoDataset => {
+            let info = motionkit_data::sumo::merge_shards(&a.from, &a.out)?;
+            let total: usize = info.scenes.values().sum();
+            println!(
+                "merged {} shards: {total} scenes of {} networks in {}",
+                a.from.len(),
+                info.nets.len(),
+                a.out.display()
+            );
         }
         ShardKind::StriveAttack => {
             let s = motionkit_strive::generate::merge_shards(&a.from, &a.out)?;

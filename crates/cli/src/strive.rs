@@ -290,6 +290,11 @@ pub struct SumoArgs {
     /// Future frames per scene.
     #[arg(long, default_value_t = 12)]
     future: usize,
+    /// Simulate only shard I of N (0-based): the --net networks at positions k with
+    /// k % N == I. `motionkit merge` puts the N shard directories together into the one-run
+    /// dataset.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
 }
 
 pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
@@ -331,7 +336,7 @@ fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         ..base
     };
     let t = std::time::Instant::now();
-    let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, |m| {
+    let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, a.shard, |m| {
         if !ctx.quiet {
             eprintln!("{m}")
         }

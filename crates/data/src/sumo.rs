@@ -14,11 +14,11 @@
 //! `max_agents - 1` nearest vehicles within `radius` metres. Splits are contiguous blocks of
 //! simulated time (first 70% train, next 15% val, last 15% test) so no scene straddles two.
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use motionkit_base::Rng;
+use motionkit_base::{Rng, Shard};
 use serde::{Deserialize, Serialize};
 
 use crate::roadnet::RoadNet;
@@ -26,7 +26,7 @@ use crate::traffic::{TrafficScene, Vehicle, VehicleClass};
 use crate::{Error, Result, invalid};
 
 /// How to simulate and cut.
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SumoConfig {
     /// Simulated seconds (after warm-up).
     pub duration: f64,
@@ -455,23 +455,48 @@ pub fn cut_scenes(
 }
 
 /// Summary of a generated dataset, written as `dataset.toml`.
-#[derive(Clone, Debug, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SumoDatasetInfo {
     pub generator: String,
     pub seed: u64,
+    /// Every network of the run (a shard simulates those it owns).
     pub nets: Vec<String>,
     pub config: SumoConfig,
-    pub scenes: HashMap<String, usize>,
+    /// Scenes written per split (by this shard, for a shard).
+    pub scenes: BTreeMap<String, usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
 }
 
-/// Make a whole dataset in `out`: for each network, simulate, cut and write. Refuses to
-/// overwrite an existing dataset.
+/// The map name of each network of a run: its file name without `.net.xml`, made unique by
+/// appending `_` in list order.
+pub fn net_names(nets: &[String]) -> Vec<String> {
+    let mut names: Vec<String> = vec![];
+    for spec in nets {
+        let mut name: String = spec
+            .rsplit('/')
+            .next()
+            .unwrap_or(spec)
+            .replace(".net.xml", "")
+            .replace([':', '.'], "_");
+        while names.contains(&name) {
+            name.push('_');
+        }
+        names.push(name);
+    }
+    names
+}
+
+/// Make a whole dataset in `out`: for each network, simulate, cut and write; or, for a shard,
+/// the networks at positions `k` with `k % N == I` (network `k` is simulated with seed
+/// `seed + 1000 k` either way). Refuses to overwrite an existing dataset.
 pub fn generate(
     nets: &[String],
     routes: Option<&Path>,
     out: &Path,
     cfg: &SumoConfig,
     seed: u64,
+    shard: Shard,
     mut log: impl FnMut(&str),
 ) -> Result<SumoDatasetInfo> {
     if out.join("train.jsonl").exists() || out.join("dataset.toml").exists() {
@@ -482,31 +507,23 @@ pub fn generate(
     }
     let work = out.join(".sumo_work");
     let mut by_split: HashMap<&str, Vec<TrafficScene>> = HashMap::new();
-    let mut names = vec![];
-    for (k, spec) in nets.iter().enumerate() {
+    let names = net_names(nets);
+    std::fs::create_dir_all(out.join("maps"))
+        .map_err(|e| invalid(out.join("maps"), format!("cannot create directory: {e}")))?;
+    for (k, (spec, name)) in nets.iter().zip(&names).enumerate().filter(|(k, _)| shard.owns(*k)) {
         let s = seed.wrapping_add(k as u64 * 1000);
         let path = resolve_net(spec, &work, s)?;
         let mut net = RoadNet::from_sumo_net(&path)?;
-        let mut name: String = spec
-            .rsplit('/')
-            .next()
-            .unwrap_or(spec)
-            .replace(".net.xml", "")
-            .replace([':', '.'], "_");
-        while names.contains(&name) {
-            name.push('_');
-        }
         net.name = name.clone();
-        let tracks = simulate(&path, routes, &work.join(&name), cfg, s)?;
-        let scenes = cut_scenes(&tracks, &name, cfg, s);
+        let tracks = simulate(&path, routes, &work.join(name), cfg, s)?;
+        let scenes = cut_scenes(&tracks, name, cfg, s);
         log(&format!("{name}: {} vehicles simulated, {} scenes", tracks.len(), scenes.len()));
         net.save(&out.join("maps").join(format!("{name}.json")))?;
         for (split, sc) in scenes {
             by_split.entry(split).or_default().push(sc);
         }
-        names.push(name);
     }
-    let mut counts = HashMap::new();
+    let mut counts = BTreeMap::new();
     for split in ["train", "val", "test"] {
         let v = by_split.remove(split).unwrap_or_default();
         counts.insert(split.to_string(), v.len());
@@ -518,9 +535,101 @@ pub fn generate(
         nets: nets.to_vec(),
         config: cfg.clone(),
         scenes: counts,
+        shard: (!shard.is_whole()).then_some(shard),
     };
     let toml = toml::to_string(&info).map_err(|e| invalid(out, e.to_string()))?;
     motionkit_base::fs::write_atomic(&out.join("dataset.toml"), toml.as_bytes())?;
     std::fs::remove_dir_all(&work).ok();
+    Ok(info)
+}
+
+/// Merge the shard directories of one `strive data sumo --shard I/N` run into `out`: the
+/// dataset of the unsharded run, byte for byte (every network's scenes in network order).
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatasetInfo> {
+    let read = |d: &std::path::PathBuf| -> Result<SumoDatasetInfo> {
+        let path = d.join("dataset.toml");
+        let text = motionkit_base::fs::read_text(&path)?;
+        toml::from_str(&text)
+            .map_err(|e| invalid(&path, format!("not the dataset.toml of `strive data sumo`: {e}")))
+    };
+    let infos: Vec<SumoDatasetInfo> = dirs.iter().map(read).collect::<Result<_>>()?;
+    let same =
+        |i: &SumoDatasetInfo| SumoDatasetInfo { scenes: BTreeMap::new(), shard: None, ..i.clone() };
+    let count = infos[0].shard.map_or(1, |s| s.count);
+    let mut owner: Vec<Option<usize>> = vec![None; count];
+    for (d, info) in infos.iter().enumerate() {
+        let shard = info.shard.unwrap_or_default();
+        if same(info) != same(&infos[0]) || shard.count != count {
+            return Err(invalid(
+                dirs[d].join("dataset.toml"),
+                format!(
+                    "is a shard of another run than {} (seed, networks, config or shard count differ)",
+                    dirs[0].display()
+                ),
+            ));
+        }
+        if let Some(o) = owner[shard.index] {
+            return Err(invalid(
+                &dirs[d],
+                format!("shard {shard} is also given as {}", dirs[o].display()),
+            ));
+        }
+        owner[shard.index] = Some(d);
+    }
+    if let Some(missing) = owner.iter().position(Option::is_none) {
+        return Err(invalid(
+            out,
+            format!("shard {missing}/{count} is missing from the directories given"),
+        ));
+    }
+    if out.join("dataset.toml").exists() || out.join("train.jsonl").exists() {
+        return Err(invalid(out, "already holds a dataset; choose another --out"));
+    }
+    let names = net_names(&infos[0].nets);
+    let owner_of = |k: usize| owner[k % count].expect("every shard given");
+    let mut counts = BTreeMap::new();
+    for split in ["train", "val", "test"] {
+        let texts: Vec<String> = dirs
+            .iter()
+            .map(|d| motionkit_base::fs::read_text(&d.join(format!("{split}.jsonl"))))
+            .collect::<Result<_>>()?;
+        let mut merged = String::new();
+        let mut n = 0;
+        for (k, name) in names.iter().enumerate() {
+            // network k's scenes, in the order of the shard that owns it
+            let text = &texts[owner_of(k)];
+            for line in text.lines() {
+                let map = serde_json::from_str::<serde_json::Value>(line)
+                    .ok()
+                    .and_then(|v| v.get("map").and_then(|m| m.as_str()).map(String::from));
+                if map.as_deref() == Some(name.as_str()) {
+                    merged.push_str(line);
+                    merged.push('\n');
+                    n += 1;
+                }
+            }
+        }
+        let expected: usize = infos.iter().map(|i| i.scenes.get(split).copied().unwrap_or(0)).sum();
+        if n != expected {
+            return Err(invalid(
+                out,
+                format!(
+                    "the shards list {expected} {split} scenes but hold {n} of the run's networks"
+                ),
+            ));
+        }
+        counts.insert(split.to_string(), n);
+        motionkit_base::fs::write_atomic(&out.join(format!("{split}.jsonl")), merged.as_bytes())?;
+    }
+    for (k, name) in names.iter().enumerate() {
+        let file = format!("{name}.json");
+        let from = dirs[owner_of(k)].join("maps").join(&file);
+        let bytes =
+            std::fs::read(&from).map_err(|e| invalid(&from, format!("cannot read: {e}")))?;
+        motionkit_base::fs::write_atomic(&out.join("maps").join(&file), &bytes)?;
+    }
+    let info = SumoDatasetInfo { scenes: counts, shard: None, ..infos[0].clone() };
+    let toml = toml::to_string(&info).map_err(|e| invalid(out, e.to_string()))?;
+    motionkit_base::fs::write_atomic(&out.join("dataset.toml"), toml.as_bytes())?;
     Ok(info)
 }

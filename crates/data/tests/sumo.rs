@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use motionkit_base::Shard;
 use motionkit_data::roadnet::{MapRaster, RoadNet};
 use motionkit_data::sumo::{SumoConfig, cut_scenes, parse_fcd};
 use motionkit_data::traffic::{TrafficDataset, read_scenes};
@@ -165,8 +166,12 @@ fn sumo_runs_are_deterministic_when_sumo_is_installed() {
     let cfg =
         SumoConfig { duration: 60.0, warmup: 30.0, stride: 4, min_agents: 2, ..Default::default() };
     let nets = vec![fixture("small.net.xml").display().to_string()];
-    let a = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {}).unwrap();
-    let b = motionkit_data::sumo::generate(&nets, None, &base.join("b"), &cfg, 5, |_| {}).unwrap();
+    let a =
+        motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, Shard::WHOLE, |_| {})
+            .unwrap();
+    let b =
+        motionkit_data::sumo::generate(&nets, None, &base.join("b"), &cfg, 5, Shard::WHOLE, |_| {})
+            .unwrap();
     assert!(a.scenes["train"] > 0);
     for f in ["train.jsonl", "val.jsonl", "test.jsonl", "maps/small.json"] {
         assert_eq!(
@@ -177,9 +182,47 @@ fn sumo_runs_are_deterministic_when_sumo_is_installed() {
     }
     assert_eq!(a.scenes, b.scenes);
     // never overwrites
-    let e = motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, |_| {})
-        .unwrap_err()
-        .to_string();
+    let e =
+        motionkit_data::sumo::generate(&nets, None, &base.join("a"), &cfg, 5, Shard::WHOLE, |_| {})
+            .unwrap_err()
+            .to_string();
     assert!(e.contains("already holds a dataset"), "{e}");
+    // two networks in shards of 1, 2 and 3 (the third owns none) merge into the one run's
+    // files, byte for byte
+    let two = vec![nets[0].clone(), nets[0].clone()];
+    let whole = base.join("whole");
+    motionkit_data::sumo::generate(&two, None, &whole, &cfg, 5, Shard::WHOLE, |_| {}).unwrap();
+    let files = [
+        "train.jsonl",
+        "val.jsonl",
+        "test.jsonl",
+        "maps/small.json",
+        "maps/small_.json",
+        "dataset.toml",
+    ];
+    for count in 1..=3 {
+        let dirs: Vec<PathBuf> = (0..count)
+            .map(|index| {
+                let d = base.join(format!("s{index}of{count}"));
+                let shard = Shard { index, count };
+                motionkit_data::sumo::generate(&two, None, &d, &cfg, 5, shard, |_| {}).unwrap();
+                d
+            })
+            .collect();
+        let merged = base.join(format!("merged{count}"));
+        motionkit_data::sumo::merge_shards(&dirs, &merged).unwrap();
+        for f in files {
+            assert!(
+                std::fs::read(whole.join(f)).unwrap() == std::fs::read(merged.join(f)).unwrap(),
+                "{f} of {count} merged shards differs from one run"
+            );
+        }
+        if count == 2 {
+            let e = motionkit_data::sumo::merge_shards(&dirs[..1], &base.join("bad"))
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("shard 1/2 is missing"), "{e}");
+        }
+    }
     std::fs::remove_dir_all(base).ok();
 }
