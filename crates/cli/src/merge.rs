@@ -26,6 +26,8 @@ enum ShardKind {
     StriveAttack,
     /// `strive eval-model`: `tallies45.json`.
     StriveEvalModel,
+    /// `trace eval`: `tallies51.json`, `img/`.
+    TraceEval,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -35,6 +37,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::SumoDataset => "a `strive data sumo` dataset",
             ShardKind::StriveAttack => "a `strive attack` run",
             ShardKind::StriveEvalModel => "a `strive eval-model` evaluation",
+            ShardKind::TraceEval => "a `trace eval` evaluation",
         })
     }
 }
@@ -44,6 +47,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         Ok(ShardKind::StriveAttack)
     } else if dir.join("tallies45.json").is_file() {
         Ok(ShardKind::StriveEvalModel)
+    } else if dir.join("tallies51.json").is_file() {
+        Ok(ShardKind::TraceEval)
     } else if dir.join("dataset.toml").is_file() {
         let text = std::fs::read_to_string(dir.join("dataset.toml")).unwrap_or_default();
         if text.contains("strive data sumo") {
@@ -54,8 +59,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
     } else {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
-             `trace data orca` or `strive data sumo`, the summary.json of `strive attack` or the tallies45.json of \
-             `strive eval-model`)",
+             `trace data orca` or `strive data sumo`, the summary.json of `strive attack`, or the \
+             tallies of `strive eval-model` or `trace eval`)",
             dir.display()
         )
     }
@@ -92,6 +97,14 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 s.rows.len(),
                 s.planner,
                 a.out.join("index.html").display()
+            );
+        }
+        ShardKind::TraceEval => {
+            motionkit_trace::eval::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: Table 5.1 in {}",
+                a.from.len(),
+                a.out.join("table51.md").display()
             );
         }
         ShardKind::StriveEvalModel => {

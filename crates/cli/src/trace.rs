@@ -66,6 +66,10 @@ pub struct EvalArgs {
     /// Number of test scenes.
     #[arg(long, default_value_t = 100)]
     scenes: usize,
+    /// Evaluate only shard I of N (0-based): the test scenes at positions k with k % N == I.
+    /// `motionkit merge` puts the N shards together into the one-run Table 5.1.
+    #[arg(long, default_value = "0/1")]
+    shard: Shard,
     /// Samples per pedestrian.
     #[arg(long, default_value_t = 20)]
     samples: usize,
@@ -715,7 +719,7 @@ pub fn goals_ahead(
 }
 
 fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    use motionkit_trace::eval::{EvalOpts, Models, table51, write_outputs};
+    use motionkit_trace::eval::{EvalOpts, Models, render_examples, tally51, write_tally};
     if a.weights.len() != 3 {
         anyhow::bail!(
             "--weights: expected three numbers waypoint,obstacle,agent, found {}",
@@ -748,6 +752,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         clean_only: a.trace_only,
         mode: a.mode.mode(),
         sampler: a.sampler.map(SamplerArg::sampler),
+        shard: a.shard,
     };
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))
     {
@@ -755,24 +760,38 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
             "--guides: unknown row group '{g}', expected none, obstacle, agent, waypoint or all"
         );
     }
-    let t0 = std::time::Instant::now();
     let models =
         Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
-    let (rows, examples) = table51(&models, &scenes, &o, &ctx.device, &mut ctx.progress());
-    let secs = t0.elapsed().as_secs_f64();
+    // no timing in the header: a merged sharded run writes the same table as one run
     let header = format!(
-        "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps, {:?}), {} samples, weights waypoint/obstacle/agent {:?}, {:.0} s",
+        "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps, {:?}), {} samples, weights waypoint/obstacle/agent {:?}",
         scenes.len().min(a.scenes),
-        a.data.display(),
+        crate::ui::shown(&a.data),
         cfg.preset,
         o.steps,
         o.sampler.unwrap_or(cfg.diffusion.sampler),
         o.samples,
         o.weights,
-        secs
     );
-    let md = write_outputs(&a.out, &header, &rows, &examples, &scenes)?;
-    println!("{md}");
-    println!("wrote {}/table51.md, table51.json and index.html in {secs:.0} s", a.out.display());
+    let (mut tally, examples) =
+        tally51(&models, &scenes, &o, &header, &ctx.device, &mut ctx.progress());
+    tally.examples = render_examples(&a.out, &examples, &scenes)?;
+    let md = write_tally(&a.out, &tally)?;
+    let secs = tally.seconds;
+    if a.shard.is_whole() {
+        println!("{md}");
+        println!(
+            "wrote {}/table51.md, table51.json and index.html in {secs:.0} s",
+            a.out.display()
+        );
+    } else {
+        println!(
+            "shard {}: {} of {} scenes in {secs:.0} s; wrote {} (merge the shards with `motionkit merge` for Table 5.1)",
+            a.shard,
+            tally.scenes.len(),
+            tally.scenes_total,
+            a.out.join("tallies51.json").display()
+        );
+    }
     Ok(())
 }

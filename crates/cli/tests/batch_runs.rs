@@ -390,3 +390,80 @@ fn eval_model_shards_sum_into_the_table_of_one_run() {
     }
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn trace_eval_shards_merge_into_the_table_of_one_run() {
+    let dir = tmp("trace-eval-shards");
+    // 30 scenes: a test split of 3
+    let data = dir.join("data30");
+    let o = mk()
+        .args(["-q", "--seed", "4", "trace", "data", "orca", "--scenes", "30", "--out"])
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(o.status.success());
+    let eval = |out: &Path, shard: &str| {
+        let o = mk()
+            .args([
+                "-q",
+                "trace",
+                "eval",
+                "--vae",
+                "none",
+                "--scenes",
+                "3",
+                "--samples",
+                "2",
+                "--steps",
+                "2",
+            ])
+            .args(["--guides", "none,obstacle,agent", "--shard", shard, "--data"])
+            .arg(&data)
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{shard}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    let whole = dir.join("whole");
+    eval(&whole, "0/1");
+    let reference = tree(&whole);
+    assert!(
+        reference.contains_key("table51.md") && reference.keys().any(|k| k.starts_with("img/"))
+    );
+    for count in 2..=3 {
+        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
+        for (i, s) in shards.iter().enumerate() {
+            eval(s, &format!("{i}/{count}"));
+            assert!(!s.join("table51.md").exists(), "a shard writes no table of its own");
+        }
+        let merged = dir.join(format!("merged{count}"));
+        let o = mk()
+            .args(["-q", "merge", "--out"])
+            .arg(&merged)
+            .arg("--from")
+            .args(shards.iter().rev())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let got = tree(&merged);
+        assert_eq!(got.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+        for (name, bytes) in &reference {
+            if name == "tallies51.json" {
+                // the same tallies; only the seconds differ
+                let strip = |b: &[u8]| {
+                    let mut v: serde_json::Value = serde_json::from_slice(b).unwrap();
+                    v.as_object_mut().unwrap().remove("seconds");
+                    v
+                };
+                assert_eq!(strip(bytes), strip(&got[name]), "{count} shards");
+            } else {
+                assert!(
+                    bytes == &got[name],
+                    "{name} differs between {count} merged shards and one run"
+                );
+            }
+        }
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}

@@ -75,21 +75,26 @@ pub fn kinematics(traj: &[P2], dt: f64, every: usize) -> Kinematics {
 /// Normalized histogram of `v` over `[lo, hi]` in `bins` bins (values outside are clipped into the
 /// end bins).
 pub fn histogram(v: &[f64], lo: f64, hi: f64, bins: usize) -> Vec<f64> {
-    let mut h = vec![0.0; bins];
+    let mut counts = vec![0u64; bins];
     for &x in v {
-        if !x.is_finite() {
-            continue;
-        }
-        let b = (((x - lo) / (hi - lo) * bins as f64).floor().max(0.0) as usize).min(bins - 1);
-        h[b] += 1.0;
-    }
-    let n: f64 = h.iter().sum();
-    if n > 0.0 {
-        for x in &mut h {
-            *x /= n;
+        if let Some(b) = bin_of(x, lo, hi, bins) {
+            counts[b] += 1;
         }
     }
-    h
+    normalized(&counts)
+}
+
+/// The bin of `x` among `bins` equal bins over `[lo, hi]` (values outside go to the end
+/// bins; non-finite values to none).
+pub fn bin_of(x: f64, lo: f64, hi: f64, bins: usize) -> Option<usize> {
+    x.is_finite()
+        .then(|| (((x - lo) / (hi - lo) * bins as f64).floor().max(0.0) as usize).min(bins - 1))
+}
+
+/// Bin counts as a normalized histogram (all zeros when empty).
+pub fn normalized(counts: &[u64]) -> Vec<f64> {
+    let n: u64 = counts.iter().sum();
+    counts.iter().map(|&c| if n > 0 { c as f64 / n as f64 } else { 0.0 }).collect()
 }
 
 /// Earth mover's distance between two normalized 1D histograms on the same bins, as a fraction

@@ -1,15 +1,20 @@
 //! Table 5.1 on held-out ORCA-Maps scenes: guidance error, obstacle and agent collision rates and
 //! realism EMDs, for VAE, TRACE-Filter, TRACE-Noisy and TRACE under each guidance setting.
 
+pub mod tally;
+
 use std::path::Path;
 
+use motionkit_base::Shard;
 use motionkit_base::fs::write_atomic;
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
 use motionkit_data::Scene;
 use motionkit_eval as ev;
 use motionkit_geometry::P2;
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
+
+use self::tally::{Acc, SceneTally, Tally51};
 
 use crate::config::TraceConfig;
 use crate::guidance::{GuideKind, GuideTerm};
@@ -37,7 +42,7 @@ pub fn guide_terms(name: &str, w: [f64; 3]) -> Vec<GuideTerm> {
 }
 
 /// One row of Table 5.1 (`null` where a column does not apply).
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Row {
     pub guide: String,
     pub method: String,
@@ -69,6 +74,8 @@ pub struct EvalOpts {
     pub mode: GuideMode,
     /// Override of the checkpoint's sampler (e.g. DDIM on a DDPM-trained model).
     pub sampler: Option<crate::config::Sampler>,
+    /// Only the scenes of this shard (their position `k` in the list has `k % N == I`).
+    pub shard: Shard,
 }
 
 /// The models a Table 5.1 run compares: TRACE, and the VAE baseline when given.
@@ -76,17 +83,6 @@ pub struct Models<'a> {
     pub trace: &'a TraceModel,
     pub trace_config: &'a TraceConfig,
     pub vae: Option<(&'a VaeModel, &'a VaeConfig)>,
-}
-
-/// Collected chosen futures and collision flags of one method in one guidance setting.
-#[derive(Default)]
-struct Acc {
-    obstacle: Vec<f64>,
-    agent: Vec<f64>,
-    waypoint: Vec<f64>,
-    speed: Vec<f64>,
-    lon: Vec<f64>,
-    lat: Vec<f64>,
 }
 
 const TOL: f64 = 0.1;
@@ -111,35 +107,7 @@ fn accumulate(
         acc.waypoint.push(ev::waypoint_error(tr, goal));
         let mut full = vec![scene.agents[ag].at(plans.t).unwrap_or(tr[0])];
         full.extend_from_slice(tr);
-        let k = ev::kinematics(&full, scene.dt, 5);
-        acc.speed.extend(k.speed);
-        acc.lon.extend(k.lon_acc);
-        acc.lat.extend(k.lat_acc);
-    }
-}
-
-fn mean(v: &[f64]) -> Option<f64> {
-    (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64)
-}
-
-fn row(guide: &str, method: &str, a: &Acc, gt: &Acc) -> Row {
-    let obstacle = mean(&a.obstacle);
-    let agent = mean(&a.agent);
-    let gerr = match guide {
-        "obstacle" => obstacle,
-        "agent" => agent,
-        "waypoint" | "all" => mean(&a.waypoint),
-        _ => None,
-    };
-    Row {
-        guide: guide.into(),
-        method: method.into(),
-        guidance_error: gerr,
-        obstacle_collision: obstacle,
-        agent_collision: agent,
-        emd_vel: Some(ev::realism_emd(&a.speed, &gt.speed, 0.0, 2.0)),
-        emd_lon_acc: Some(ev::realism_emd(&a.lon, &gt.lon, -1.0, 1.0)),
-        emd_lat_acc: Some(ev::realism_emd(&a.lat, &gt.lat, -1.0, 1.0)),
+        acc.kinematics(&ev::kinematics(&full, scene.dt, 5));
     }
 }
 
@@ -155,53 +123,63 @@ pub fn table51(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> (Vec<Row>, Vec<Example>) {
+    let (tally, examples) = tally51(models, scenes, o, "", device, progress);
+    (tally.rows().expect("a whole run tallies every scene"), examples)
+}
+
+/// The methods a run compares, in table order.
+fn methods(models: &Models) -> Vec<String> {
     let mut methods: Vec<&str> = Vec::new();
     if models.vae.is_some() {
         methods.push("vae");
     }
     methods.extend(["trace_filter", "trace_noisy", "trace"]);
+    methods.into_iter().map(String::from).collect()
+}
+
+/// Measure the scenes of `o.shard` (all, for a whole run), scene by scene: the tallies Table 5.1
+/// is made of ([`Tally51::rows`]), and the example plans of the first `o.examples` scenes.
+pub fn tally51(
+    models: &Models,
+    scenes: &[Scene],
+    o: &EvalOpts,
+    header: &str,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> (Tally51, Vec<Example>) {
+    let t0 = std::time::Instant::now();
     let n = o.scenes.min(scenes.len());
-    let mut table = Table51 {
-        models,
-        opts: o,
-        device,
-        accs: Default::default(),
-        gt: Acc::default(),
-        examples: Vec::new(),
-    };
-    progress.start("eval", n as u64);
-    for (si, scene) in scenes[..n].iter().enumerate() {
-        table.scene(si, scene);
+    let mine: Vec<usize> = o.shard.select(0..n);
+    let mut table = Table51 { models, opts: o, device, examples: Vec::new() };
+    progress.start("eval", mine.len() as u64);
+    let mut tallies = vec![];
+    for si in mine {
+        tallies.push(table.scene(si, &scenes[si]));
         progress.inc(1);
     }
     progress.finish();
-    let Table51 { accs, gt, examples, .. } = table;
-    let mut rows = vec![row("none", "ground_truth", &gt, &gt)];
-    for g in GUIDES {
-        for m in &methods {
-            if g == "none" && (*m == "trace_filter" || *m == "trace_noisy") {
-                continue;
-            }
-            if let Some(a) = accs.get(&row_key(g, m)) {
-                rows.push(row(g, m, a, &gt));
-            }
-        }
-    }
-    (rows, examples)
+    let tally = Tally51 {
+        header: header.to_string(),
+        methods: methods(models),
+        guides: o.guides.clone(),
+        scenes_total: n,
+        shard: (!o.shard.is_whole()).then_some(o.shard),
+        scenes: tallies,
+        examples: vec![],
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    (tally, table.examples)
 }
 
 fn row_key(guide: &str, method: &str) -> String {
     format!("{guide}/{method}")
 }
 
-/// Table 5.1 while it is being filled, scene by scene.
+/// Table 5.1 while it is being measured, scene by scene.
 struct Table51<'a> {
     models: &'a Models<'a>,
     opts: &'a EvalOpts,
     device: &'a Device,
-    /// Per `guide/method`.
-    accs: std::collections::BTreeMap<String, Acc>,
-    gt: Acc,
     examples: Vec<Example>,
 }
 
@@ -219,8 +197,9 @@ impl SceneTruth<'_> {
 }
 
 impl Table51<'_> {
-    /// Evaluate every row group on scene `si` (skipped when no agent has a full future).
-    fn scene(&mut self, si: usize, scene: &Scene) {
+    /// Evaluate every row group on scene `si` (nothing when no agent has a full future).
+    fn scene(&mut self, si: usize, scene: &Scene) -> SceneTally {
+        let mut tally = SceneTally { index: si, ..SceneTally::default() };
         let Models { trace: model, trace_config: cfg, vae } = *self.models;
         let o = self.opts;
         let t = cfg.features.history - 1;
@@ -229,7 +208,7 @@ impl Table51<'_> {
             .filter(|&a| scene.agents[a].end_frame() > t + cfg.features.horizon)
             .collect();
         if agents.is_empty() {
-            return;
+            return tally;
         }
         let goals: Vec<P2> =
             agents.iter().map(|&a| scene.agents[a].at(t + o.goal_step).unwrap()).collect();
@@ -240,7 +219,7 @@ impl Table51<'_> {
         };
         // ground truth futures as a reference row and for the realism histograms
         let gt_plans = ground_truth_plans(scene, t, &agents, cfg.features.horizon);
-        truth.add(&mut self.gt, &gt_plans, &gt_plans.chosen);
+        truth.add(&mut tally.truth, &gt_plans, &gt_plans.chosen);
         let seed = o.seed.wrapping_add(si as u64 * 7919);
         let base = SampleOpts {
             samples: o.samples,
@@ -256,7 +235,7 @@ impl Table51<'_> {
         // unguided samples: the None rows, and TRACE-Filter by rescoring them
         let free = sample_scene(model, cfg, &request, &base, self.device);
         let first = vec![0; agents.len()];
-        truth.add(self.accs.entry(row_key("none", "trace")).or_default(), &free, &first);
+        truth.add(tally.rows.entry(row_key("none", "trace")).or_default(), &free, &first);
         let example = si < o.examples;
         if example {
             self.examples.push((si, "none".to_string(), "trace".to_string(), free.clone()));
@@ -269,13 +248,17 @@ impl Table51<'_> {
             if !o.clean_only {
                 let (_, chosen) =
                     rescore(&free, scene, &terms, request.goals.clone(), sdf_t.as_ref(), &dev);
-                truth.add(self.accs.entry(row_key(g, "trace_filter")).or_default(), &free, &chosen);
+                truth.add(
+                    tally.rows.entry(row_key(g, "trace_filter")).or_default(),
+                    &free,
+                    &chosen,
+                );
             }
             let modes = [(GuideMode::Noisy, "trace_noisy"), (o.mode, "trace")];
             for (mode, name) in modes.into_iter().filter(|m| !o.clean_only || m.1 == "trace") {
                 let so = SampleOpts { guide: terms.clone(), mode, ..base.clone() };
                 let p = sample_scene(model, cfg, &request, &so, self.device);
-                truth.add(self.accs.entry(row_key(g, name)).or_default(), &p, &p.chosen);
+                truth.add(tally.rows.entry(row_key(g, name)).or_default(), &p, &p.chosen);
                 if example && name == "trace" {
                     self.examples.push((si, g.to_string(), name.to_string(), p));
                 }
@@ -294,9 +277,10 @@ impl Table51<'_> {
                 };
                 let p = plan_scene(vm, vc, &request, &lo, self.device);
                 let chosen = if *g == "none" { first.clone() } else { p.chosen.clone() };
-                truth.add(self.accs.entry(row_key(g, "vae")).or_default(), &p, &chosen);
+                truth.add(tally.rows.entry(row_key(g, "vae")).or_default(), &p, &chosen);
             }
         }
+        tally
     }
 }
 
@@ -386,6 +370,43 @@ pub fn markdown(rows: &[Row], header: &str) -> String {
     s
 }
 
+/// Draw the example plans into `out/img/` (`img/scene{i}_{guide}_{method}.png`); returns each
+/// picture's (scene index, path, caption) for the page.
+pub fn render_examples(
+    out: &Path,
+    examples: &[Example],
+    scenes: &[Scene],
+) -> crate::Result<Vec<(usize, String, String)>> {
+    let mut imgs = Vec::new();
+    for (si, g, m, p) in examples {
+        let scene = &scenes[*si];
+        let goals: Vec<_> = p
+            .agents
+            .iter()
+            .map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0]))
+            .collect();
+        let name = format!("img/scene{si}_{g}_{m}.png");
+        let title = format!("{} guide={g}", scene.name);
+        crate::render::render_plans(scene, p.t, p, Some(&goals), &title, 360)
+            .save_png(&out.join(&name))?;
+        imgs.push((*si, name, format!("scene {si}, guide {g}")));
+    }
+    Ok(imgs)
+}
+
+/// Write `tallies51.json` and, for a whole run (not a shard), Table 5.1 from it:
+/// `table51.md`, `table51.json` and `index.html` over the example pictures already drawn.
+/// Returns the markdown (empty for a shard).
+pub fn write_tally(out: &Path, tally: &Tally51) -> crate::Result<String> {
+    let bytes = serde_json::to_vec(tally)
+        .map_err(|e| crate::Error::Encode(format!("tallies51.json: {e}")))?;
+    write_atomic(&out.join("tallies51.json"), &bytes)?;
+    if tally.shard.is_some() {
+        return Ok(String::new());
+    }
+    write_table(out, &tally.header, &tally.rows()?, &tally.examples)
+}
+
 /// Write `table51.md`, `table51.json`, `index.html` and the example pictures (`img/`) into
 /// `out`; returns the markdown.
 pub fn write_outputs(
@@ -394,6 +415,16 @@ pub fn write_outputs(
     rows: &[Row],
     examples: &[Example],
     scenes: &[Scene],
+) -> crate::Result<String> {
+    let imgs = render_examples(out, examples, scenes)?;
+    write_table(out, header, rows, &imgs)
+}
+
+fn write_table(
+    out: &Path,
+    header: &str,
+    rows: &[Row],
+    imgs: &[(usize, String, String)],
 ) -> crate::Result<String> {
     let md = markdown(rows, header);
     write_atomic(&out.join("table51.md"), md.as_bytes())?;
@@ -419,22 +450,30 @@ pub fn write_outputs(
         })
         .collect();
     page.table(&head, &body);
-    let mut imgs = Vec::new();
-    for (si, g, m, p) in examples {
-        let scene = &scenes[*si];
-        let goals: Vec<_> = p
-            .agents
-            .iter()
-            .map(|&ag| scene.agents[ag].at(p.t + 40).unwrap_or([0.0, 0.0]))
-            .collect();
-        let name = format!("img/scene{si}_{g}_{m}.png");
-        let title = format!("{} guide={g}", scene.name);
-        crate::render::render_plans(scene, p.t, p, Some(&goals), &title, 360)
-            .save_png(&out.join(&name))?;
-        imgs.push((name, format!("scene {si}, guide {g}")));
-    }
+    let grid: Vec<(String, String)> = imgs.iter().map(|(_, p, c)| (p.clone(), c.clone())).collect();
     page.heading(2, "Example scenes (TRACE, 20 samples faint, chosen bold, goals as crosses)")
-        .image_grid(&imgs, 360);
+        .image_grid(&grid, 360);
     write_atomic(&out.join("index.html"), page.render().as_bytes())?;
     Ok(md)
+}
+
+/// Merge the output directories of the N shards of one `trace eval --shard I/N` run into
+/// `out`: the example pictures of every shard and Table 5.1 of the whole run.
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> crate::Result<String> {
+    if out.join("tallies51.json").exists() {
+        return Err(crate::Error::Invalid(format!(
+            "{}: already holds an evaluation; choose another --out",
+            out.display()
+        )));
+    }
+    let tally = tally::merge(dirs)?;
+    for dir in dirs {
+        let t = Tally51::load(dir)?;
+        for (_, path, _) in &t.examples {
+            let from = dir.join(path);
+            let bytes = std::fs::read(&from).map_err(|e| crate::Error::io(&from, "read", e))?;
+            write_atomic(&out.join(path), &bytes)?;
+        }
+    }
+    write_tally(out, &tally)
 }
