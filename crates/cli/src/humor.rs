@@ -272,6 +272,10 @@ pub struct EvalFitArgs {
     /// Which tables: 2.2 (3D inputs), 2.3 and 2.4 (RGB and RGB-D), or all.
     #[arg(long, value_enum, default_value_t = TablesArg::All)]
     tables: TablesArg,
+    /// Fit only shard I of N (0-based) of Table 2.2's windows: those at positions k with
+    /// k % N == I (with --tables 3d). `motionkit merge` sums the N shards into Table 2.2.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
     /// Windows of Tables 2.3 and 2.4 at most.
     #[arg(long, default_value_t = 4)]
     rgb_clips: usize,
@@ -821,15 +825,19 @@ fn write_openpose(
 }
 
 fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if !a.shard.is_whole() && a.tables != TablesArg::ThreeD {
+        anyhow::bail!(
+            "--shard {}: only Table 2.2 is sharded; add --tables 3d (Tables 2.3 and 2.4 run whole)",
+            a.shard
+        );
+    }
     if a.tables != TablesArg::ThreeD {
         eval_fit_rgb(&a, ctx)?;
     }
     if a.tables == TablesArg::Rgb {
         return Ok(());
     }
-    use motionkit_humor::fit::eval::{
-        FitEvalConfig, FitMethod, evaluate, truth_accel, write_table,
-    };
+    use motionkit_humor::fit::eval::{FitEvalConfig, FitMethod, tally_windows, truth_accel};
     use motionkit_humor::fit::{FitConfig, PointLayout, Priors};
     anyhow::ensure!(a.inner > 0, "--inner: expected at least 1");
     anyhow::ensure!(a.window >= 2, "--window: expected at least 2 frames");
@@ -850,7 +858,8 @@ fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let methods =
         [(FitMethod::VposerT, &humor), (FitMethod::Mvae, &mvae), (FitMethod::Humor, &humor)];
     let mut bar = ctx.progress();
-    let (rows, wins) = evaluate(&clips, &methods, &body, &cfg, &ctx.device, &mut bar)?;
+    let (mut tally, wins) =
+        tally_windows(&clips, &methods, &body, &cfg, a.shard, &ctx.device, &mut bar)?;
     anyhow::ensure!(!wins.is_empty(), "{}: no test clip has {} frames", a.data.display(), a.window);
     let seconds: f64 = index.seconds(Some(Split::Test));
     let notes = format!(
@@ -867,8 +876,21 @@ fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         cfg.fit.iterations,
         cfg.fit.lbfgs.max_iters,
     );
-    write_table(&a.out, &rows, &notes)?;
-    print!("{}", motionkit_humor::fit::eval::markdown(&rows, &notes));
+    tally.notes = notes;
+    std::fs::create_dir_all(&a.out)?;
+    tally.write(&a.out)?;
+    if a.shard.is_whole() {
+        print!("{}", motionkit_humor::fit::eval::markdown(&tally.rows()?, &tally.notes));
+    } else {
+        println!(
+            "shard {}: {} of {} windows in {:.0} s; wrote {} (merge the shards with `motionkit merge` for Table 2.2)",
+            a.shard,
+            tally.windows.len(),
+            tally.windows_total,
+            tally.seconds,
+            a.out.join("tallies22.json").display()
+        );
+    }
     Ok(())
 }
 

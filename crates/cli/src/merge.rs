@@ -28,6 +28,8 @@ enum ShardKind {
     StriveEvalModel,
     /// `trace eval`: `tallies51.json`, `img/`.
     TraceEval,
+    /// `humor eval-fit --tables 3d`: `tallies22.json`.
+    HumorEvalFit,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -38,6 +40,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::StriveAttack => "a `strive attack` run",
             ShardKind::StriveEvalModel => "a `strive eval-model` evaluation",
             ShardKind::TraceEval => "a `trace eval` evaluation",
+            ShardKind::HumorEvalFit => "a `humor eval-fit` evaluation",
         })
     }
 }
@@ -49,6 +52,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         Ok(ShardKind::StriveEvalModel)
     } else if dir.join("tallies51.json").is_file() {
         Ok(ShardKind::TraceEval)
+    } else if dir.join("tallies22.json").is_file() {
+        Ok(ShardKind::HumorEvalFit)
     } else if dir.join("dataset.toml").is_file() {
         let text = std::fs::read_to_string(dir.join("dataset.toml")).unwrap_or_default();
         if text.contains("strive data sumo") {
@@ -60,7 +65,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
              `trace data orca` or `strive data sumo`, the summary.json of `strive attack`, or the \
-             tallies of `strive eval-model` or `trace eval`)",
+             tallies of `strive eval-model`, `trace eval` or `humor eval-fit`)",
             dir.display()
         )
     }
@@ -105,6 +110,14 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 "merged {} shards: Table 5.1 in {}",
                 a.from.len(),
                 a.out.join("table51.md").display()
+            );
+        }
+        ShardKind::HumorEvalFit => {
+            motionkit_humor::fit::eval::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: Table 2.2 in {}",
+                a.from.len(),
+                a.out.join("table22.md").display()
             );
         }
         ShardKind::StriveEvalModel => {

@@ -12,6 +12,7 @@
 
 use std::path::Path;
 
+use motionkit_base::Shard;
 use motionkit_base::progress::Progress;
 use motionkit_body::io::Motion;
 use motionkit_body::{BodyModel, BodyTensors};
@@ -201,9 +202,9 @@ pub fn occluded_markers(markers: &[Vec<V3>], cfg: &FitEvalConfig) -> Observation
     }
 }
 
-/// Accumulated errors of one method.
-#[derive(Clone, Debug, Default)]
-pub(super) struct Sums {
+/// Accumulated errors of one method (sums and counts, so that windows add up in any split).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct Sums {
     pub(super) visible: (f64, f64),
     pub(super) occluded: (f64, f64),
     pub(super) points: (f64, f64),
@@ -217,6 +218,32 @@ pub(super) struct Sums {
 }
 
 impl Sums {
+    /// Add another window's (or shard's) sums.
+    pub fn add(&mut self, o: &Sums) {
+        let pairs = [
+            (&mut self.visible, &o.visible),
+            (&mut self.occluded, &o.occluded),
+            (&mut self.points, &o.points),
+            (&mut self.joints, &o.joints),
+            (&mut self.legs, &o.legs),
+            (&mut self.vertices, &o.vertices),
+            (&mut self.contact, &o.contact),
+            (&mut self.accel, &o.accel),
+            (&mut self.depth, &o.depth),
+        ];
+        for (a, b) in pairs {
+            a.0 += b.0;
+            a.1 += b.1;
+        }
+        if self.below.len() < o.below.len() {
+            self.below.resize(o.below.len(), (0.0, 0.0));
+        }
+        for (a, b) in self.below.iter_mut().zip(&o.below) {
+            a.0 += b.0;
+            a.1 += b.1;
+        }
+    }
+
     /// The frequency of toe heights below `-tau`, averaged over the thresholds.
     pub(super) fn penetration_frequency(&self) -> f64 {
         self.below.iter().map(|b| mean(*b).unwrap_or(0.0)).sum::<f64>()
@@ -324,7 +351,7 @@ pub(super) fn vertices(model: &BodyModel, motion: &Motion, device: &Device) -> R
     Ok(motionkit_body::io::posed_vertices(model, &body, motion, device)?.concat())
 }
 
-/// Fit every window with every method for every input; rows by input, then method.
+/// Table 2.2 over the windows of `clips`: every method fitted to every input of every window.
 pub fn evaluate(
     clips: &[Clip],
     methods: &[(FitMethod, &Priors)],
@@ -333,12 +360,90 @@ pub fn evaluate(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<(Vec<Table22Row>, Vec<Window>)> {
+    let (tally, wins) = tally_windows(clips, methods, model, cfg, Shard::WHOLE, device, progress)?;
+    Ok((tally.rows()?, wins))
+}
+
+/// What Table 2.2 is made of, window by window: each case's (input, method) sums. A sharded
+/// evaluation writes it (`tallies22.json`); the table sums the windows in order, so merged
+/// shards give exactly the table of one run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct FitTally {
+    /// The table's notes (data, windows, methods, iterations).
+    pub notes: String,
+    pub cases: Vec<(FitInput, FitMethod)>,
+    pub windows_total: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
+    /// (window index, per-case sums).
+    pub windows: Vec<(usize, Vec<Sums>)>,
+    pub seconds: f64,
+}
+
+impl FitTally {
+    /// The rows, the windows summed in order; an error when windows are missing.
+    pub fn rows(&self) -> Result<Vec<Table22Row>> {
+        let mut wins: Vec<&(usize, Vec<Sums>)> = self.windows.iter().collect();
+        wins.sort_by_key(|w| w.0);
+        if wins.iter().map(|w| w.0).ne(0..self.windows_total) {
+            return Err(crate::Error::Invalid(format!(
+                "Table 2.2 tallies of {} of {} windows (a shard is missing or repeated)",
+                wins.len(),
+                self.windows_total
+            )));
+        }
+        let mut sums = vec![Sums::default(); self.cases.len()];
+        for (_, w) in wins {
+            for (s, x) in sums.iter_mut().zip(w) {
+                s.add(x);
+            }
+        }
+        Ok(self.cases.iter().zip(&sums).map(|((i, m), s)| row(*m, *i, s)).collect())
+    }
+
+    pub fn load(dir: &Path) -> Result<FitTally> {
+        let path = dir.join("tallies22.json");
+        let text = motionkit_base::fs::read_text(&path)?;
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Error::Invalid(format!(
+                "{}: not the tallies of `humor eval-fit`: {e}",
+                path.display()
+            ))
+        })
+    }
+
+    /// Write `tallies22.json` and, for a whole run, `table22.md` and `table22.json`.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let bytes = serde_json::to_vec(self).expect("tallies serialize");
+        motionkit_base::fs::write_atomic(&dir.join("tallies22.json"), &bytes)?;
+        if self.shard.is_none() {
+            write_table(dir, &self.rows()?, &self.notes)?;
+        }
+        Ok(())
+    }
+}
+
+/// The windows of `shard` (all, for a whole run): every case fitted on each, the per-window
+/// sums returned with the windows of the whole run. The tally's notes are left empty.
+#[allow(clippy::too_many_arguments)]
+pub fn tally_windows(
+    clips: &[Clip],
+    methods: &[(FitMethod, &Priors)],
+    model: &BodyModel,
+    cfg: &FitEvalConfig,
+    shard: Shard,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<(FitTally, Vec<Window>)> {
+    let t0 = std::time::Instant::now();
     let wins = windows(clips, cfg.window, cfg.windows);
     let cases: Vec<(FitInput, FitMethod, &Priors)> =
         cfg.inputs.iter().flat_map(|i| methods.iter().map(move |(m, p)| (*i, *m, *p))).collect();
-    let mut sums = vec![Sums::default(); cases.len()];
-    progress.start("eval-fit", (wins.len() * cases.len()) as u64);
-    for w in &wins {
+    let mine: Vec<(usize, &Window)> = shard.select(wins.iter().enumerate());
+    progress.start("eval-fit", (mine.len() * cases.len()) as u64);
+    let mut tallies = vec![];
+    for (index, w) in mine {
+        let mut sums = vec![Sums::default(); cases.len()];
         let clip = clips.iter().find(|c| c.name == w.clip).expect("window of a clip");
         let truth = &clip.joints[w.start..w.start + cfg.window];
         let truth_motion = super::motion_of_frames(clip, w.start..w.start + cfg.window, model);
@@ -374,10 +479,72 @@ pub fn evaluate(
             }
             progress.inc(1);
         }
+        tallies.push((index, sums));
     }
     progress.finish();
-    let rows = cases.iter().zip(&sums).map(|((i, m, _), s)| row(*m, *i, s)).collect();
-    Ok((rows, wins))
+    let tally = FitTally {
+        notes: String::new(),
+        cases: cases.iter().map(|(i, m, _)| (*i, *m)).collect(),
+        windows_total: wins.len(),
+        shard: (!shard.is_whole()).then_some(shard),
+        windows: tallies,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    Ok((tally, wins))
+}
+
+/// Merge the output directories of the N shards of one `humor eval-fit --shard I/N` run into
+/// `dir`: Table 2.2 of the whole run.
+pub fn merge_shards(dirs: &[std::path::PathBuf], dir: &Path) -> Result<FitTally> {
+    let tallies: Vec<FitTally> = dirs.iter().map(|d| FitTally::load(d)).collect::<Result<_>>()?;
+    let count = tallies[0].shard.map_or(1, |s| s.count);
+    let mut seen: Vec<Option<&std::path::PathBuf>> = vec![None; count];
+    for (d, t) in dirs.iter().zip(&tallies) {
+        let shard = t.shard.unwrap_or_default();
+        let same = t.notes == tallies[0].notes
+            && t.cases == tallies[0].cases
+            && t.windows_total == tallies[0].windows_total
+            && shard.count == count;
+        if !same {
+            return Err(crate::Error::Invalid(format!(
+                "{}: is a shard of another evaluation than {} (notes, cases, window or shard count differ)",
+                d.join("tallies22.json").display(),
+                dirs[0].display()
+            )));
+        }
+        if let Some(other) = seen[shard.index] {
+            return Err(crate::Error::Invalid(format!(
+                "{}: shard {shard} is also given as {}",
+                d.display(),
+                other.display()
+            )));
+        }
+        seen[shard.index] = Some(d);
+    }
+    if let Some(missing) = seen.iter().position(Option::is_none) {
+        return Err(crate::Error::Invalid(format!(
+            "{}: shard {missing}/{count} is missing from the directories given",
+            dir.display()
+        )));
+    }
+    if dir.join("tallies22.json").exists() {
+        return Err(crate::Error::Invalid(format!(
+            "{}: already holds an evaluation; choose another --out",
+            dir.display()
+        )));
+    }
+    let mut windows: Vec<(usize, Vec<Sums>)> =
+        tallies.iter().flat_map(|t| t.windows.clone()).collect();
+    windows.sort_by_key(|w| w.0);
+    let merged = FitTally {
+        shard: None,
+        windows,
+        seconds: tallies.iter().map(|t| t.seconds).sum(),
+        ..tallies[0].clone()
+    };
+    std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, "create", e))?;
+    merged.write(dir)?;
+    Ok(merged)
 }
 
 /// Accel of the ground truth of the windows (the reference value for the Accel column).
