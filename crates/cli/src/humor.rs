@@ -272,8 +272,8 @@ pub struct EvalFitArgs {
     /// Which tables: 2.2 (3D inputs), 2.3 and 2.4 (RGB and RGB-D), or all.
     #[arg(long, value_enum, default_value_t = TablesArg::All)]
     tables: TablesArg,
-    /// Fit only shard I of N (0-based) of Table 2.2's windows: those at positions k with
-    /// k % N == I (with --tables 3d). `motionkit merge` sums the N shards into Table 2.2.
+    /// Fit only shard I of N (0-based) of each table's windows: those at positions k with
+    /// k % N == I. `motionkit merge` sums the N shards into the tables.
     #[arg(long, default_value = "0/1")]
     shard: motionkit_base::Shard,
     /// Windows of Tables 2.3 and 2.4 at most.
@@ -825,12 +825,6 @@ fn write_openpose(
 }
 
 fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    if !a.shard.is_whole() && a.tables != TablesArg::ThreeD {
-        anyhow::bail!(
-            "--shard {}: only Table 2.2 is sharded; add --tables 3d (Tables 2.3 and 2.4 run whole)",
-            a.shard
-        );
-    }
     if a.tables != TablesArg::ThreeD {
         eval_fit_rgb(&a, ctx)?;
     }
@@ -897,7 +891,7 @@ fn eval_fit(a: EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
 /// Tables 2.3 and 2.4.
 fn eval_fit_rgb(a: &EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_humor::fit::eval::FitMethod;
-    use motionkit_humor::fit::eval_rgb::{RgbEvalConfig, evaluate, write_tables};
+    use motionkit_humor::fit::eval_rgb::{RgbEvalConfig, tally_windows};
     use motionkit_humor::fit::{Priors, clouds::DepthSensor, config_2d, config_clouds, synth};
     anyhow::ensure!(a.rgb_window >= 2, "--rgb-window: expected at least 2 frames");
     let index = data::DatasetIndex::read(&a.data)?;
@@ -942,7 +936,8 @@ fn eval_fit_rgb(a: &EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
         rgbd: true,
     };
     let mut bar = ctx.progress();
-    let (t23, t24, wins) = evaluate(&clips, &methods, &body, &cfg, &ctx.device, &mut bar)?;
+    let (mut tally, wins) =
+        tally_windows(&clips, &methods, &body, &cfg, a.shard, &ctx.device, &mut bar)?;
     anyhow::ensure!(
         !wins.is_empty(),
         "{}: no test clip has {} frames",
@@ -987,9 +982,23 @@ fn eval_fit_rgb(a: &EvalFitArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let n24 = format!(
         "{data} RGB-D adds the depth cloud of the skinned mesh rendered from the same camera by a software z-buffer at 320x180 (depth noise 4 mm at 1 m growing with depth squared, capped at 2 cm; 512 points per frame; the occluder hides the same points).\n\n{models} The thesis evaluated PROX's real RGB-D videos (no ground-truth motion; plausibility only); its numbers are beside ours.\n"
     );
-    write_tables(&a.out, &t23, &t24, (&n23, &n24))?;
-    print!("{}", motionkit_humor::fit::eval_rgb::markdown23(&t23, &n23));
-    print!("{}", motionkit_humor::fit::eval_rgb::markdown24(&t24, &n24));
+    tally.notes = (n23, n24);
+    std::fs::create_dir_all(&a.out)?;
+    tally.write(&a.out)?;
+    if a.shard.is_whole() {
+        let (t23, t24) = tally.tables()?;
+        print!("{}", motionkit_humor::fit::eval_rgb::markdown23(&t23, &tally.notes.0));
+        print!("{}", motionkit_humor::fit::eval_rgb::markdown24(&t24, &tally.notes.1));
+    } else {
+        println!(
+            "shard {}: {} of {} RGB windows in {:.0} s; wrote {}",
+            a.shard,
+            tally.windows.len(),
+            tally.windows_total,
+            tally.seconds,
+            a.out.join("tallies23.json").display()
+        );
+    }
     Ok(())
 }
 

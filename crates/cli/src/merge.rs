@@ -28,7 +28,7 @@ enum ShardKind {
     StriveEvalModel,
     /// `trace eval`: `tallies51.json`, `img/`.
     TraceEval,
-    /// `humor eval-fit --tables 3d`: `tallies22.json`.
+    /// `humor eval-fit`: `tallies22.json` (Table 2.2) and/or `tallies23.json` (Tables 2.3, 2.4).
     HumorEvalFit,
 }
 
@@ -52,7 +52,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         Ok(ShardKind::StriveEvalModel)
     } else if dir.join("tallies51.json").is_file() {
         Ok(ShardKind::TraceEval)
-    } else if dir.join("tallies22.json").is_file() {
+    } else if dir.join("tallies22.json").is_file() || dir.join("tallies23.json").is_file() {
         Ok(ShardKind::HumorEvalFit)
     } else if dir.join("dataset.toml").is_file() {
         let text = std::fs::read_to_string(dir.join("dataset.toml")).unwrap_or_default();
@@ -113,11 +113,25 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
             );
         }
         ShardKind::HumorEvalFit => {
-            motionkit_humor::fit::eval::merge_shards(&a.from, &a.out)?;
+            let has = |f: &str| a.from.iter().all(|d| d.join(f).is_file());
+            let mut tables = vec![];
+            if has("tallies22.json") {
+                motionkit_humor::fit::eval::merge_shards(&a.from, &a.out)?;
+                tables.push("table22.md");
+            }
+            if has("tallies23.json") {
+                motionkit_humor::fit::eval_rgb::merge_shards(&a.from, &a.out)?;
+                tables.extend(["table23.md", "table24.md"]);
+            }
+            anyhow::ensure!(
+                !tables.is_empty(),
+                "the shards hold different tables (tallies22.json or tallies23.json in some only)"
+            );
             println!(
-                "merged {} shards: Table 2.2 in {}",
+                "merged {} shards: {} in {}",
                 a.from.len(),
-                a.out.join("table22.md").display()
+                tables.join(", "),
+                a.out.display()
             );
         }
         ShardKind::StriveEvalModel => {

@@ -469,12 +469,13 @@ fn trace_eval_shards_merge_into_the_table_of_one_run() {
 }
 
 #[test]
-fn humor_eval_fit_shards_sum_into_table_22_of_one_run() {
+fn humor_eval_fit_shards_sum_into_the_tables_of_one_run() {
     let dir = tmp("eval-fit-shards");
     let eval = |out: &Path, shard: &str| {
         let o = mk()
-            .args(["-q", "humor", "eval-fit", "--tables", "3d", "--clips", "3", "--window", "10"])
-            .args(["--iterations", "2,2,2", "--inner", "2", "--shard", shard, "--out"])
+            .args(["-q", "humor", "eval-fit", "--clips", "3", "--window", "10", "--rgb-clips", "3"])
+            .args(["--rgb-window", "10", "--iterations", "2,2,2", "--inner", "2", "--shard", shard])
+            .arg("--out")
             .arg(out)
             .output()
             .unwrap();
@@ -482,11 +483,13 @@ fn humor_eval_fit_shards_sum_into_table_22_of_one_run() {
     };
     let whole = dir.join("whole");
     eval(&whole, "0/1");
-    let table = std::fs::read(whole.join("table22.md")).unwrap();
+    let tables =
+        ["table22.md", "table22.json", "table23.md", "table23.json", "table24.md", "table24.json"];
     for count in [2, 3] {
         let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
         for (i, s) in shards.iter().enumerate() {
             eval(s, &format!("{i}/{count}"));
+            assert!(!s.join("table22.md").exists() && !s.join("table23.md").exists());
         }
         let merged = dir.join(format!("merged{count}"));
         let o = mk()
@@ -497,19 +500,12 @@ fn humor_eval_fit_shards_sum_into_table_22_of_one_run() {
             .output()
             .unwrap();
         assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        assert!(std::fs::read(merged.join("table22.md")).unwrap() == table, "{count} shards");
-        assert!(
-            std::fs::read(merged.join("table22.json")).unwrap()
-                == std::fs::read(whole.join("table22.json")).unwrap()
-        );
+        for t in tables {
+            assert!(
+                std::fs::read(merged.join(t)).unwrap() == std::fs::read(whole.join(t)).unwrap(),
+                "{t} of {count} merged shards differs from one run"
+            );
+        }
     }
-    // the RGB tables are not sharded: a clear error
-    let o = mk()
-        .args(["-q", "humor", "eval-fit", "--shard", "0/2", "--out"])
-        .arg(dir.join("rgb"))
-        .output()
-        .unwrap();
-    assert_eq!(o.status.code(), Some(1));
-    assert!(String::from_utf8_lossy(&o.stderr).contains("--tables 3d"));
     let _ = std::fs::remove_dir_all(dir);
 }

@@ -11,6 +11,7 @@
 
 use std::path::Path;
 
+use motionkit_base::Shard;
 use motionkit_base::progress::Progress;
 use motionkit_body::BodyModel;
 use motionkit_core::backend::Device;
@@ -176,13 +177,28 @@ pub struct RgbEvalConfig {
     pub rgbd: bool,
 }
 
-#[derive(Clone, Debug, Default)]
-struct RgbSums {
+/// One case's sums over windows (so that windows add up in any split).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct RgbSums {
     base: Sums,
     global: [(f64, f64); 2],
     aligned: [(f64, f64); 4],
     floor_deg: (f64, f64),
     floor_cm: (f64, f64),
+}
+
+impl RgbSums {
+    fn add_sums(&mut self, o: &RgbSums) {
+        self.base.add(&o.base);
+        let pairs =
+            self.global.iter_mut().zip(&o.global).chain(self.aligned.iter_mut().zip(&o.aligned));
+        for (a, b) in
+            pairs.chain([(&mut self.floor_deg, &o.floor_deg), (&mut self.floor_cm, &o.floor_cm)])
+        {
+            a.0 += b.0;
+            a.1 += b.1;
+        }
+    }
 }
 
 const LEGS: [usize; 6] = [4, 5, 7, 8, 10, 11];
@@ -264,6 +280,136 @@ pub fn evaluate(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> Result<(Vec<RgbRow>, Vec<RgbRow>, Vec<Window>)> {
+    let (tally, wins) = tally_windows(clips, methods, model, cfg, Shard::WHOLE, device, progress)?;
+    let (t23, t24) = tally.tables()?;
+    Ok((t23, t24, wins))
+}
+
+/// What Tables 2.3 and 2.4 are made of, window by window (`tallies23.json`); the tables sum the
+/// windows in order, so merged shards give exactly the tables of one run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RgbTally {
+    /// Notes of Table 2.3 and of Table 2.4.
+    pub notes: (String, String),
+    pub cases: Vec<(FitMethod, RgbInput)>,
+    pub windows_total: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<Shard>,
+    pub windows: Vec<(usize, Vec<RgbSums>)>,
+    pub seconds: f64,
+}
+
+impl RgbTally {
+    /// Tables 2.3 and 2.4, the windows summed in order; an error when windows are missing.
+    pub fn tables(&self) -> Result<(Vec<RgbRow>, Vec<RgbRow>)> {
+        let mut wins: Vec<&(usize, Vec<RgbSums>)> = self.windows.iter().collect();
+        wins.sort_by_key(|w| w.0);
+        if wins.iter().map(|w| w.0).ne(0..self.windows_total) {
+            return Err(crate::Error::Invalid(format!(
+                "Tables 2.3/2.4 tallies of {} of {} windows (a shard is missing or repeated)",
+                wins.len(),
+                self.windows_total
+            )));
+        }
+        let mut sums = vec![RgbSums::default(); self.cases.len()];
+        for (_, w) in wins {
+            for (s, x) in sums.iter_mut().zip(w) {
+                s.add_sums(x);
+            }
+        }
+        let rows: Vec<RgbRow> =
+            self.cases.iter().zip(&sums).map(|((m, i), s)| row(*m, *i, s)).collect();
+        let t23 = rows.iter().filter(|r| r.input == RgbInput::Rgb).cloned().collect();
+        let t24 = rows
+            .iter()
+            .filter(|r| matches!(r.method, FitMethod::VposerT | FitMethod::Humor))
+            .cloned()
+            .collect();
+        Ok((t23, t24))
+    }
+
+    pub fn load(dir: &Path) -> Result<RgbTally> {
+        let path = dir.join("tallies23.json");
+        let text = motionkit_base::fs::read_text(&path)?;
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Error::Invalid(format!(
+                "{}: not the RGB tallies of `humor eval-fit`: {e}",
+                path.display()
+            ))
+        })
+    }
+
+    /// Write `tallies23.json` and, for a whole run, Tables 2.3 and 2.4.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        let bytes = serde_json::to_vec(self).expect("tallies serialize");
+        motionkit_base::fs::write_atomic(&dir.join("tallies23.json"), &bytes)?;
+        if self.shard.is_none() {
+            let (t23, t24) = self.tables()?;
+            write_tables(dir, &t23, &t24, (&self.notes.0, &self.notes.1))?;
+        }
+        Ok(())
+    }
+}
+
+/// Merge the `tallies23.json` of the N shards of one run into `dir`'s Tables 2.3 and 2.4.
+pub fn merge_shards(dirs: &[std::path::PathBuf], dir: &Path) -> Result<RgbTally> {
+    let tallies: Vec<RgbTally> = dirs.iter().map(|d| RgbTally::load(d)).collect::<Result<_>>()?;
+    let first = &tallies[0];
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut seen = vec![false; count];
+    for (d, t) in dirs.iter().zip(&tallies) {
+        let shard = t.shard.unwrap_or_default();
+        if t.notes != first.notes
+            || t.cases != first.cases
+            || t.windows_total != first.windows_total
+            || shard.count != count
+        {
+            return Err(crate::Error::Invalid(format!(
+                "{}: is a shard of another evaluation than {}",
+                d.join("tallies23.json").display(),
+                dirs[0].display()
+            )));
+        }
+        if std::mem::replace(&mut seen[shard.index], true) {
+            return Err(crate::Error::Invalid(format!(
+                "{}: shard {shard} is given twice",
+                d.display()
+            )));
+        }
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        return Err(crate::Error::Invalid(format!(
+            "{}: shard {missing}/{count} is missing from the directories given",
+            dir.display()
+        )));
+    }
+    let mut windows: Vec<(usize, Vec<RgbSums>)> =
+        tallies.iter().flat_map(|t| t.windows.clone()).collect();
+    windows.sort_by_key(|w| w.0);
+    let merged = RgbTally {
+        shard: None,
+        windows,
+        seconds: tallies.iter().map(|t| t.seconds).sum(),
+        ..first.clone()
+    };
+    std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, "create", e))?;
+    merged.write(dir)?;
+    Ok(merged)
+}
+
+/// The windows of `shard` (all, for a whole run): every case fitted on each. The windows of
+/// the whole run come back beside the tally (whose notes are left empty).
+#[allow(clippy::too_many_arguments)]
+pub fn tally_windows(
+    clips: &[Clip],
+    methods: &[(FitMethod, &Priors)],
+    model: &BodyModel,
+    cfg: &RgbEvalConfig,
+    shard: Shard,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> Result<(RgbTally, Vec<Window>)> {
+    let t0 = std::time::Instant::now();
     // the original clips before their mirrored copies: a few windows see different motions
     let (mirrored, originals): (Vec<Clip>, Vec<Clip>) =
         clips.iter().cloned().partition(|c| c.name.ends_with("_mirror"));
@@ -278,9 +424,11 @@ pub fn evaluate(
                 .map(|(m, p)| Case { method: *m, input: RgbInput::Rgbd, priors: p }),
         );
     }
-    let mut sums = vec![RgbSums::default(); cases.len()];
-    progress.start("eval-fit rgb", (wins.len() * cases.len()) as u64);
-    for (k, w) in wins.iter().enumerate() {
+    let mine: Vec<(usize, &Window)> = shard.select(wins.iter().enumerate());
+    progress.start("eval-fit rgb", (mine.len() * cases.len()) as u64);
+    let mut tallies = vec![];
+    for (k, w) in mine {
+        let mut sums = vec![RgbSums::default(); cases.len()];
         let clip = clips.iter().find(|c| c.name == w.clip).expect("window of a clip");
         let range = w.start..w.start + cfg.window;
         let truth = &clip.joints[range.clone()];
@@ -319,17 +467,18 @@ pub fn evaluate(
             add(sum, &r, truth, &synthetic);
             progress.inc(1);
         }
+        tallies.push((k, sums));
     }
     progress.finish();
-    let rows: Vec<RgbRow> =
-        cases.iter().zip(&sums).map(|(c, s)| row(c.method, c.input, s)).collect();
-    let t23 = rows.iter().filter(|r| r.input == RgbInput::Rgb).cloned().collect();
-    let t24 = rows
-        .iter()
-        .filter(|r| matches!(r.method, FitMethod::VposerT | FitMethod::Humor))
-        .cloned()
-        .collect();
-    Ok((t23, t24, wins))
+    let tally = RgbTally {
+        notes: (String::new(), String::new()),
+        cases: cases.iter().map(|c| (c.method, c.input)).collect(),
+        windows_total: wins.len(),
+        shard: (!shard.is_whole()).then_some(shard),
+        windows: tallies,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    Ok((tally, wins))
 }
 
 fn pct(v: Option<f64>) -> String {
