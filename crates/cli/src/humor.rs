@@ -124,6 +124,10 @@ pub struct EvalPriorArgs {
     /// Body model directory.
     #[arg(long, default_value = "models/body", value_parser = crate::ui::body_path)]
     body: PathBuf,
+    /// Evaluate only shard I of N (0-based) of the test clips: those at positions k with
+    /// k % N == I. `motionkit merge` sums the N shards into Table 2.1.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
 }
 
 pub const DEFAULT_MVAE: &str = "models/mvae-small";
@@ -1340,7 +1344,7 @@ fn run_sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 fn eval_prior(a: EvalPriorArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    use motionkit_humor::eval::{EvalConfig, Method, evaluate, markdown, write_table};
+    use motionkit_humor::eval::{EvalConfig, Method, PriorTally, markdown, tally_clip};
     anyhow::ensure!(a.samples >= 2, "--samples: expected at least 2 (APD needs pairs)");
     let index = data::DatasetIndex::read(&a.data)?;
     let clips = index.load(&a.data, Split::Test)?;
@@ -1362,7 +1366,7 @@ fn eval_prior(a: EvalPriorArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let mut bar = ctx.progress();
     use motionkit_core::progress::Progress;
     bar.start("eval", jobs.len() as u64);
-    let mut rows = Vec::new();
+    let mut methods = Vec::new();
     let mut notes = Vec::new();
     for (method, ckpt) in &jobs {
         let (model, cfg_model) = motionkit_humor::train::load_model(ckpt, &ctx.device)?;
@@ -1379,7 +1383,12 @@ fn eval_prior(a: EvalPriorArgs, ctx: &Ctx) -> anyhow::Result<()> {
             cfg_model.latent,
             steps.map_or("?".to_string(), |s| s.to_string())
         ));
-        rows.push(evaluate(&model, *method, &tensors, &clips, &cfg, &ctx.device)?);
+        let mine = a.shard.select(clips.iter().enumerate());
+        let t = mine
+            .into_iter()
+            .map(|(k, c)| (k, tally_clip(&model, *method, &tensors, c, &cfg, &ctx.device)))
+            .collect();
+        methods.push((*method, t));
         bar.inc(1);
     }
     bar.finish();
@@ -1396,8 +1405,24 @@ fn eval_prior(a: EvalPriorArgs, ctx: &Ctx) -> anyhow::Result<()> {
         cfg.seed,
         notes.join("; ")
     );
-    write_table(&a.out, &rows, &note)?;
-    print!("{}", markdown(&rows, &note));
+    let tally = PriorTally {
+        note,
+        clips_total: clips.len(),
+        shard: (!a.shard.is_whole()).then_some(a.shard),
+        methods,
+    };
+    tally.write(&a.out)?;
+    if a.shard.is_whole() {
+        print!("{}", markdown(&tally.rows()?, &tally.note));
+    } else {
+        println!(
+            "shard {}: {} of {} clips; wrote {} (merge the shards with `motionkit merge` for Table 2.1)",
+            a.shard,
+            a.shard.select(0..clips.len()).len(),
+            clips.len(),
+            a.out.join("tallies21.json").display()
+        );
+    }
     Ok(())
 }
 

@@ -30,6 +30,8 @@ enum ShardKind {
     TraceEval,
     /// `humor eval-fit`: `tallies22.json` (Table 2.2) and/or `tallies23.json` (Tables 2.3, 2.4).
     HumorEvalFit,
+    /// `humor eval-prior`: `tallies21.json`.
+    HumorEvalPrior,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -41,6 +43,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::StriveEvalModel => "a `strive eval-model` evaluation",
             ShardKind::TraceEval => "a `trace eval` evaluation",
             ShardKind::HumorEvalFit => "a `humor eval-fit` evaluation",
+            ShardKind::HumorEvalPrior => "a `humor eval-prior` evaluation",
         })
     }
 }
@@ -52,6 +55,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         Ok(ShardKind::StriveEvalModel)
     } else if dir.join("tallies51.json").is_file() {
         Ok(ShardKind::TraceEval)
+    } else if dir.join("tallies21.json").is_file() {
+        Ok(ShardKind::HumorEvalPrior)
     } else if dir.join("tallies22.json").is_file() || dir.join("tallies23.json").is_file() {
         Ok(ShardKind::HumorEvalFit)
     } else if dir.join("dataset.toml").is_file() {
@@ -65,7 +70,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
              `trace data orca` or `strive data sumo`, the summary.json of `strive attack`, or the \
-             tallies of `strive eval-model`, `trace eval` or `humor eval-fit`)",
+             tallies of `strive eval-model`, `trace eval`, `humor eval-prior` or `humor eval-fit`)",
             dir.display()
         )
     }
@@ -110,6 +115,14 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 "merged {} shards: Table 5.1 in {}",
                 a.from.len(),
                 a.out.join("table51.md").display()
+            );
+        }
+        ShardKind::HumorEvalPrior => {
+            motionkit_humor::eval::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: Table 2.1 in {}",
+                a.from.len(),
+                a.out.join("table21.md").display()
             );
         }
         ShardKind::HumorEvalFit => {

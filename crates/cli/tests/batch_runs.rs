@@ -509,3 +509,52 @@ fn humor_eval_fit_shards_sum_into_the_tables_of_one_run() {
     }
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn humor_eval_prior_shards_sum_into_table_21_of_one_run() {
+    let dir = tmp("eval-prior-shards");
+    let eval = |out: &Path, shard: &str| {
+        let o = mk()
+            .args([
+                "-q",
+                "humor",
+                "eval-prior",
+                "--samples",
+                "3",
+                "--stride",
+                "90",
+                "--shard",
+                shard,
+            ])
+            .arg("--out")
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{shard}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    let whole = dir.join("whole");
+    eval(&whole, "0/1");
+    for count in [2, 3] {
+        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
+        for (i, s) in shards.iter().enumerate() {
+            eval(s, &format!("{i}/{count}"));
+            assert!(!s.join("table21.md").exists());
+        }
+        let merged = dir.join(format!("merged{count}"));
+        let o = mk()
+            .args(["-q", "merge", "--out"])
+            .arg(&merged)
+            .arg("--from")
+            .args(&shards)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        for t in ["table21.md", "table21.json", "tallies21.json"] {
+            assert!(
+                std::fs::read(merged.join(t)).unwrap() == std::fs::read(whole.join(t)).unwrap(),
+                "{t} of {count} merged shards differs from one run"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}

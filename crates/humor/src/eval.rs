@@ -97,7 +97,7 @@ fn mean_joint_distance(a: &[f64], b: &[f64]) -> f64 {
         / 22.0
 }
 
-/// Evaluate one method on the test clips.
+/// Table 2.1's row of one method over `clips`.
 pub fn evaluate(
     model: &Humor,
     method: Method,
@@ -106,104 +106,251 @@ pub fn evaluate(
     cfg: &EvalConfig,
     device: &Device,
 ) -> Result<Row> {
+    let tallies: Vec<ClipTally> =
+        clips.iter().map(|c| tally_clip(model, method, body, c, cfg, device)).collect();
+    Ok(row_of(method, &tallies))
+}
+
+/// One clip's sums for one method: prediction errors of its windows, contact agreement and
+/// the average pairwise distance of its samples.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct ClipTally {
+    pub ade_sum: f64,
+    pub fde_sum: f64,
+    pub windows: usize,
+    pub contact_hits: f64,
+    pub contact_total: f64,
+    pub apd: f64,
+}
+
+/// The row from per-clip tallies, summed in clip order (`tallies.len()` clips).
+pub fn row_of(method: Method, tallies: &[ClipTally]) -> Row {
+    let mut t = ClipTally::default();
+    for c in tallies {
+        t.ade_sum += c.ade_sum;
+        t.fde_sum += c.fde_sum;
+        t.windows += c.windows;
+        t.contact_hits += c.contact_hits;
+        t.contact_total += c.contact_total;
+        t.apd += c.apd;
+    }
+    let w = t.windows.max(1) as f64;
+    Row {
+        method,
+        contact: (t.contact_total > 0.0).then(|| t.contact_hits / t.contact_total),
+        ade_cm: 100.0 * t.ade_sum / w,
+        fde_cm: 100.0 * t.fde_sum / w,
+        apd_cm: 100.0 * t.apd / tallies.len().max(1) as f64,
+    }
+}
+
+/// Best-of-N prediction over the clip's windows, and the diversity of its samples; every draw
+/// from the seed and the clip's name.
+pub fn tally_clip(
+    model: &Humor,
+    method: Method,
+    body: &BodyTensors,
+    clip: &Clip,
+    cfg: &EvalConfig,
+    device: &Device,
+) -> ClipTally {
     let feedback =
         if method == Method::HumorQual { Feedback::BodyModel } else { Feedback::Decoded };
     let horizon = (cfg.predict_seconds * FPS).round() as usize;
     let n = cfg.samples;
-    let (mut ade_sum, mut fde_sum, mut windows) = (0.0, 0.0, 0usize);
-    let (mut contact_hits, mut contact_total) = (0.0, 0.0);
-    for clip in clips {
-        let betas = tensor_f64(
-            clip.betas.iter().cycle().take(n * clip.betas.len()).copied().collect(),
-            [n, clip.betas.len()],
-            device,
-        );
-        let mut start = 0;
-        while start + horizon < clip.frames() {
-            let mut rng = Rng::for_item(cfg.seed, &format!("predict:{}:{start}", clip.name));
-            let x0 = clip_states(clip, start, 1, device).repeat_dim(0, n);
-            let r = rollout(model, body, x0, betas.clone(), horizon, feedback, &mut rng);
-            let joints = joints_of(&r.states);
-            let truth: Vec<Vec<f64>> = (1..=horizon)
-                .map(|k| clip.joints[start + k].iter().flatten().copied().collect())
-                .collect();
-            let ade: Vec<f64> = (0..n)
-                .map(|i| {
-                    (0..horizon).map(|t| mean_joint_distance(&joints[t][i], &truth[t])).sum::<f64>()
-                        / horizon as f64
-                })
-                .collect();
-            let best = (0..n).min_by(|&a, &b| ade[a].total_cmp(&ade[b])).expect("samples");
-            ade_sum += ade[best];
-            fde_sum += mean_joint_distance(&joints[horizon - 1][best], &truth[horizon - 1]);
-            if !r.contacts.is_empty() {
-                for (t, c) in r.contacts.iter().enumerate() {
-                    let p = to_vec_f64(c.clone().narrow(0, best, 1));
-                    for k in 0..9 {
-                        let predicted = if p[k] > 0.5 { 1.0 } else { 0.0 };
-                        contact_hits +=
-                            if predicted == clip.contacts[start + t + 1][k] { 1.0 } else { 0.0 };
-                        contact_total += 1.0;
-                    }
-                }
+    let mut t = ClipTally::default();
+    let betas = tensor_f64(
+        clip.betas.iter().cycle().take(n * clip.betas.len()).copied().collect(),
+        [n, clip.betas.len()],
+        device,
+    );
+    let mut start = 0;
+    while start + horizon < clip.frames() {
+        let mut rng = Rng::for_item(cfg.seed, &format!("predict:{}:{start}", clip.name));
+        let x0 = clip_states(clip, start, 1, device).repeat_dim(0, n);
+        let r = rollout(model, body, x0, betas.clone(), horizon, feedback, &mut rng);
+        let joints = joints_of(&r.states);
+        let truth: Vec<Vec<f64>> = (1..=horizon)
+            .map(|k| clip.joints[start + k].iter().flatten().copied().collect())
+            .collect();
+        let ade: Vec<f64> = (0..n)
+            .map(|i| {
+                (0..horizon).map(|t| mean_joint_distance(&joints[t][i], &truth[t])).sum::<f64>()
+                    / horizon as f64
+            })
+            .collect();
+        let best = (0..n).min_by(|&a, &b| ade[a].total_cmp(&ade[b])).expect("samples");
+        t.ade_sum += ade[best];
+        t.fde_sum += mean_joint_distance(&joints[horizon - 1][best], &truth[horizon - 1]);
+        for (f, c) in r.contacts.iter().enumerate() {
+            let p = to_vec_f64(c.clone().narrow(0, best, 1));
+            for k in 0..9 {
+                let predicted = if p[k] > 0.5 { 1.0 } else { 0.0 };
+                t.contact_hits +=
+                    if predicted == clip.contacts[start + f + 1][k] { 1.0 } else { 0.0 };
+                t.contact_total += 1.0;
             }
-            windows += 1;
-            start += cfg.stride;
         }
+        t.windows += 1;
+        start += cfg.stride;
     }
-    let apd = diversity(model, feedback, body, clips, cfg, device);
-    let w = windows.max(1) as f64;
-    Ok(Row {
-        method,
-        contact: (contact_total > 0.0).then(|| contact_hits / contact_total),
-        ade_cm: 100.0 * ade_sum / w,
-        fde_cm: 100.0 * fde_sum / w,
-        apd_cm: 100.0 * apd,
-    })
+    t.apd = diversity(model, feedback, body, clip, cfg, device);
+    t
 }
 
-/// Mean over clips of the average pairwise joint distance of 5 s samples (m).
+/// The average pairwise joint distance of 5 s samples from the clip's first frame (m).
 fn diversity(
     model: &Humor,
     feedback: Feedback,
     body: &BodyTensors,
-    clips: &[Clip],
+    clip: &Clip,
     cfg: &EvalConfig,
     device: &Device,
 ) -> f64 {
     let steps = (cfg.diversity_seconds * FPS).round() as usize;
     let n = cfg.samples;
-    let mut total = 0.0;
-    for clip in clips {
-        let mut rng = Rng::for_item(cfg.seed, &format!("diversity:{}", clip.name));
-        let betas = tensor_f64(
-            clip.betas.iter().cycle().take(n * clip.betas.len()).copied().collect(),
-            [n, clip.betas.len()],
-            device,
-        );
-        let r = rollout(
-            model,
-            body,
-            clip_states(clip, 0, 1, device).repeat_dim(0, n),
-            betas,
-            steps,
-            feedback,
-            &mut rng,
-        );
-        let joints = joints_of(&r.states);
-        let (mut sum, mut pairs) = (0.0, 0usize);
-        for i in 0..n {
-            for j in i + 1..n {
-                sum += (0..steps)
-                    .map(|t| mean_joint_distance(&joints[t][i], &joints[t][j]))
-                    .sum::<f64>()
+    let mut rng = Rng::for_item(cfg.seed, &format!("diversity:{}", clip.name));
+    let betas = tensor_f64(
+        clip.betas.iter().cycle().take(n * clip.betas.len()).copied().collect(),
+        [n, clip.betas.len()],
+        device,
+    );
+    let r = rollout(
+        model,
+        body,
+        clip_states(clip, 0, 1, device).repeat_dim(0, n),
+        betas,
+        steps,
+        feedback,
+        &mut rng,
+    );
+    let joints = joints_of(&r.states);
+    let (mut sum, mut pairs) = (0.0, 0usize);
+    for i in 0..n {
+        for j in i + 1..n {
+            sum +=
+                (0..steps).map(|t| mean_joint_distance(&joints[t][i], &joints[t][j])).sum::<f64>()
                     / steps as f64;
-                pairs += 1;
-            }
+            pairs += 1;
         }
-        total += sum / pairs.max(1) as f64;
     }
-    total / clips.len().max(1) as f64
+    sum / pairs.max(1) as f64
+}
+
+/// What Table 2.1 is made of (`tallies21.json`): per method, per test clip (by its index in
+/// the split) the sums of [`ClipTally`]; a sharded run holds its clips only, and the table sums
+/// the clips in order, so merged shards give the table of one run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PriorTally {
+    pub note: String,
+    pub clips_total: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<motionkit_base::Shard>,
+    /// (method, [(clip index, tally)]).
+    pub methods: Vec<(Method, Vec<(usize, ClipTally)>)>,
+}
+
+impl PriorTally {
+    pub fn rows(&self) -> Result<Vec<Row>> {
+        self.methods
+            .iter()
+            .map(|(m, clips)| {
+                let mut clips: Vec<&(usize, ClipTally)> = clips.iter().collect();
+                clips.sort_by_key(|c| c.0);
+                if clips.iter().map(|c| c.0).ne(0..self.clips_total) {
+                    return Err(crate::Error::Invalid(format!(
+                        "Table 2.1 tallies of {} of {} clips for {} (a shard is missing or repeated)",
+                        clips.len(),
+                        self.clips_total,
+                        m.label()
+                    )));
+                }
+                let t: Vec<ClipTally> = clips.into_iter().map(|c| c.1.clone()).collect();
+                Ok(row_of(*m, &t))
+            })
+            .collect()
+    }
+
+    pub fn load(dir: &Path) -> Result<PriorTally> {
+        let path = dir.join("tallies21.json");
+        let text = motionkit_base::fs::read_text(&path)?;
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Error::Invalid(format!(
+                "{}: not the tallies of `humor eval-prior`: {e}",
+                path.display()
+            ))
+        })
+    }
+
+    /// Write `tallies21.json` and, for a whole run, `table21.md` and `table21.json`.
+    pub fn write(&self, dir: &Path) -> Result<()> {
+        std::fs::create_dir_all(dir).map_err(|e| crate::Error::io(dir, "create", e))?;
+        let bytes = serde_json::to_vec(self).expect("tallies serialize");
+        motionkit_base::fs::write_atomic(&dir.join("tallies21.json"), &bytes)?;
+        if self.shard.is_none() {
+            write_table(dir, &self.rows()?, &self.note)?;
+        }
+        Ok(())
+    }
+}
+
+/// Merge the `tallies21.json` of the N shards of one `humor eval-prior --shard I/N` run.
+pub fn merge_shards(dirs: &[std::path::PathBuf], dir: &Path) -> Result<PriorTally> {
+    let tallies: Vec<PriorTally> =
+        dirs.iter().map(|d| PriorTally::load(d)).collect::<Result<_>>()?;
+    let first = &tallies[0];
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut seen = vec![false; count];
+    let methods = |t: &PriorTally| t.methods.iter().map(|m| m.0).collect::<Vec<_>>();
+    for (d, t) in dirs.iter().zip(&tallies) {
+        let shard = t.shard.unwrap_or_default();
+        if t.note != first.note
+            || t.clips_total != first.clips_total
+            || methods(t) != methods(first)
+            || shard.count != count
+        {
+            return Err(crate::Error::Invalid(format!(
+                "{}: is a shard of another evaluation than {}",
+                d.join("tallies21.json").display(),
+                dirs[0].display()
+            )));
+        }
+        if std::mem::replace(&mut seen[shard.index], true) {
+            return Err(crate::Error::Invalid(format!(
+                "{}: shard {shard} is given twice",
+                d.display()
+            )));
+        }
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        return Err(crate::Error::Invalid(format!(
+            "{}: shard {missing}/{count} is missing from the directories given",
+            dir.display()
+        )));
+    }
+    if dir.join("tallies21.json").exists() {
+        return Err(crate::Error::Invalid(format!(
+            "{}: already holds an evaluation",
+            dir.display()
+        )));
+    }
+    let merged = PriorTally {
+        shard: None,
+        methods: first
+            .methods
+            .iter()
+            .enumerate()
+            .map(|(k, (m, _))| {
+                let mut clips: Vec<(usize, ClipTally)> =
+                    tallies.iter().flat_map(|t| t.methods[k].1.clone()).collect();
+                clips.sort_by_key(|c| c.0);
+                (*m, clips)
+            })
+            .collect(),
+        ..first.clone()
+    };
+    merged.write(dir)?;
+    Ok(merged)
 }
 
 /// `table21.md`: ours beside the thesis, with what the data and models were.
