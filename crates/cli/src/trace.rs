@@ -584,8 +584,15 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         );
     }
     let guide = parse_guide(&a.guide, a.guide_file.as_ref())?;
-    let goals = sample_goals(&a, &scene, &agents, t)?;
-    check_guides(&a, &scene, &guide, goals.is_some(), t)?;
+    let per_agent = sample_goals(&a, &scene, &agents, t)?;
+    let without_goal: Vec<u32> = agents
+        .iter()
+        .zip(&per_agent)
+        .filter(|(_, g)| g.is_none())
+        .map(|(&i, _)| scene.agents[i].id)
+        .collect();
+    let goals: Option<Vec<motionkit_geometry::P2>> = per_agent.into_iter().collect();
+    check_guides(&a, &scene, &guide, &without_goal, t)?;
     let mut opts =
         SampleOpts::new(a.samples, a.steps.unwrap_or(cfg.default_sample_steps()), guide, ctx.seed);
     opts.w = a.w;
@@ -612,13 +619,13 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 /// Waypoint goals of `agents`: `--goal ID=X,Y` where given, else the recorded position 4 s
-/// ahead; `None` if some agent has neither.
+/// ahead; `None` for an agent that has neither.
 fn sample_goals(
     a: &SampleArgs,
     scene: &motionkit_data::Scene,
     agents: &[usize],
     t: usize,
-) -> anyhow::Result<Option<Vec<motionkit_geometry::P2>>> {
+) -> anyhow::Result<Vec<Option<motionkit_geometry::P2>>> {
     let mut given = std::collections::HashMap::new();
     for g in &a.goals {
         let parsed = g.split_once('=').and_then(|(id, xy)| {
@@ -652,13 +659,18 @@ fn check_guides(
     a: &SampleArgs,
     scene: &motionkit_data::Scene,
     guide: &[motionkit_trace::guidance::GuideTerm],
-    have_goals: bool,
+    without_goal: &[u32],
     t: usize,
 ) -> anyhow::Result<()> {
-    if guide.iter().any(|g| g.kind.name() == "waypoint") && !have_goals {
+    if guide.iter().any(|g| g.kind.name() == "waypoint") && !without_goal.is_empty() {
+        let ids: Vec<String> = without_goal.iter().map(u32::to_string).collect();
         anyhow::bail!(
-            "--guide waypoint: some pedestrian of {} has neither a --goal nor a recorded position 4 s after frame {t}",
-            a.scene.display()
+            "--guide waypoint: pedestrian{} {} of {} ha{} neither a --goal nor a recorded position 4 s after frame {t} (give one with --goal {}=X,Y)",
+            if ids.len() == 1 { "" } else { "s" },
+            ids.join(", "),
+            a.scene.display(),
+            if ids.len() == 1 { "s" } else { "ve" },
+            ids[0]
         );
     }
     if guide.iter().any(|g| g.kind.name() == "obstacle") && scene.map.is_none() {

@@ -123,6 +123,43 @@ fn end_to_end_and_bad_input() {
     let plans: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("plans.json")).unwrap()).unwrap();
     assert_eq!(plans["world"][0].as_array().unwrap().len(), 3);
+    // waypoint guidance late in the scene: no pedestrian has a position 4 s ahead, and the
+    // error names them; a --goal serves one, and the error names the others
+    let ids: Vec<u64> =
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(&scene).unwrap())
+            .unwrap()["agents"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .filter(|a| {
+                let (first, len) =
+                    (a["first_frame"].as_u64().unwrap(), a["xy"].as_array().unwrap().len() as u64);
+                first + 30 <= 80 && first + len > 80
+            })
+            .map(|a| a["id"].as_u64().unwrap())
+            .collect();
+    assert!(ids.len() >= 2, "{ids:?}");
+    let late = |goal: Option<String>| {
+        let mut args: Vec<String> = ["trace", "sample", "--ckpt", ck.to_str().unwrap(), "--scene"]
+            .map(String::from)
+            .to_vec();
+        args.extend([scene.display().to_string(), "--t".into(), "80".into(), "--guide".into()]);
+        args.extend(["waypoint".into(), "--out".into(), out.display().to_string()]);
+        args.extend(goal.map(|g| vec!["--goal".to_string(), g]).unwrap_or_default());
+        let refs: Vec<&str> = args.iter().map(String::as_str).collect();
+        run(&refs)
+    };
+    let (c, _, err) = late(None);
+    assert_eq!(c, 1, "{err}");
+    one_line_error(&err);
+    let listed = ids.iter().map(u64::to_string).collect::<Vec<_>>().join(", ");
+    assert!(err.contains(&format!("pedestrians {listed} of")), "{err}");
+    let (c, _, err) = late(Some(format!("{}=1,2", ids[0])));
+    assert_eq!(c, 1, "{err}");
+    assert!(
+        !err.contains(&format!("pedestrians {listed}")) && err.contains(&ids[1].to_string()),
+        "{err}"
+    );
     // unknown guidance name
     let (c, _, err) = run(&[
         "trace",

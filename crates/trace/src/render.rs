@@ -77,13 +77,20 @@ pub fn render_plans(
         let mut chosen = vec![past.last().copied().unwrap_or([0.0, 0.0])];
         chosen.extend_from_slice(&plans.world[i][plans.chosen[i]]);
         c.polyline(&chosen, col, 2.5, 1.0);
+        // the pedestrian's id beside it and beside its goal, so that each goal can be matched
+        // to its pedestrian however many there are
+        let label = tr.id.to_string();
         if let Some(p) = past.last() {
             c.circle(*p, tr.radius, 3.0, col, 0.9);
+            let q = c.view.px(*p);
+            c.text(q[0] as i64 + 5, q[1] as i64 - 11, &label, col, 1);
         }
         if let Some(g) = goals {
             let p = g[i];
             c.polyline(&[[p[0] - 0.5, p[1] - 0.5], [p[0] + 0.5, p[1] + 0.5]], col, 2.0, 1.0);
             c.polyline(&[[p[0] - 0.5, p[1] + 0.5], [p[0] + 0.5, p[1] - 0.5]], col, 2.0, 1.0);
+            let q = c.view.px(p);
+            c.text(q[0] as i64 + 5, q[1] as i64 + 3, &label, col, 1);
         }
     }
     c.text(6, 6, title, Rgb(0, 0, 0), 1);

@@ -9,21 +9,74 @@ use motionkit_geometry::{OrientedBox, P2, Polygon, Raster};
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Rgb(pub u8, pub u8, pub u8);
 
-/// A few distinguishable colours (Tableau 10).
+/// Tableau 10: the first ten colours of [`palette`].
+const TABLEAU: [Rgb; 10] = [
+    Rgb(31, 119, 180),
+    Rgb(255, 127, 14),
+    Rgb(44, 160, 44),
+    Rgb(214, 39, 40),
+    Rgb(148, 103, 189),
+    Rgb(140, 86, 75),
+    Rgb(227, 119, 194),
+    Rgb(127, 127, 127),
+    Rgb(188, 189, 34),
+    Rgb(23, 190, 207),
+];
+
+/// Colours of [`palette`] chosen by farthest-point sampling.
+const CHOSEN: usize = 128;
+
+/// Distinguishable colours for any number of items (a crowd of 50 pedestrians gets 50): Tableau
+/// 10 first, then each next colour the one of a grid of saturated, not too light hues that is
+/// farthest from every colour before it; beyond 128, hues stepped by the golden angle.
 pub fn palette(i: usize) -> Rgb {
-    const P: [Rgb; 10] = [
-        Rgb(31, 119, 180),
-        Rgb(255, 127, 14),
-        Rgb(44, 160, 44),
-        Rgb(214, 39, 40),
-        Rgb(148, 103, 189),
-        Rgb(140, 86, 75),
-        Rgb(227, 119, 194),
-        Rgb(127, 127, 127),
-        Rgb(188, 189, 34),
-        Rgb(23, 190, 207),
-    ];
-    P[i % P.len()]
+    static TABLE: std::sync::OnceLock<Vec<Rgb>> = std::sync::OnceLock::new();
+    let table = TABLE.get_or_init(|| {
+        let mut candidates = vec![];
+        for h in 0..48 {
+            for (sat, val) in [(0.9, 0.85), (0.6, 0.75), (0.9, 0.55), (0.5, 0.5), (0.7, 0.95)] {
+                candidates.push(hsv(h as f64 * 7.5, sat, val));
+            }
+        }
+        let d2 = |a: Rgb, b: Rgb| {
+            let d = |x: u8, y: u8| (x as i32 - y as i32).pow(2);
+            d(a.0, b.0) + d(a.1, b.1) + d(a.2, b.2)
+        };
+        let mut table = TABLEAU.to_vec();
+        let mut nearest: Vec<i32> =
+            candidates.iter().map(|&c| table.iter().map(|&t| d2(c, t)).min().unwrap()).collect();
+        while table.len() < CHOSEN {
+            let (k, _) = nearest.iter().enumerate().max_by_key(|(_, d)| **d).expect("candidates");
+            let next = candidates[k];
+            table.push(next);
+            for (n, &c) in nearest.iter_mut().zip(&candidates) {
+                *n = (*n).min(d2(c, next));
+            }
+        }
+        table
+    });
+    match table.get(i) {
+        Some(&c) => c,
+        None => hsv((i as f64 * 137.507_764) % 360.0, [0.85, 0.55][i % 2], [0.8, 0.6][i / 2 % 2]),
+    }
+}
+
+/// An HSV colour (hue in degrees, saturation and value in 0..1) as sRGB.
+pub fn hsv(hue: f64, sat: f64, val: f64) -> Rgb {
+    let c = val * sat;
+    let h = (hue.rem_euclid(360.0)) / 60.0;
+    let x = c * (1.0 - (h % 2.0 - 1.0).abs());
+    let (r, g, b) = match h as u32 {
+        0 => (c, x, 0.0),
+        1 => (x, c, 0.0),
+        2 => (0.0, c, x),
+        3 => (0.0, x, c),
+        4 => (x, 0.0, c),
+        _ => (c, 0.0, x),
+    };
+    let m = val - c;
+    let byte = |v: f64| ((v + m) * 255.0).round().clamp(0.0, 255.0) as u8;
+    Rgb(byte(r), byte(g), byte(b))
 }
 
 /// Maps the world rectangle `[lo, hi]` onto an image of `width x height` pixels (y up in the

@@ -105,3 +105,27 @@ fn html_page_escapes_and_links() {
         s.contains("Table &lt;5.1&gt;") && s.contains("x&lt;y") && s.contains("src=\"img/s0.png\"")
     );
 }
+
+#[test]
+fn the_palette_never_repeats_and_keeps_colours_apart() {
+    use motionkit_viz::palette;
+    let colours: Vec<_> = (0..60).map(palette).collect();
+    let dist = |a: motionkit_viz::Rgb, b: motionkit_viz::Rgb| {
+        let d = |x: u8, y: u8| (x as f64 - y as f64).powi(2);
+        (d(a.0, b.0) + d(a.1, b.1) + d(a.2, b.2)).sqrt()
+    };
+    for i in 0..colours.len() {
+        for j in i + 1..colours.len() {
+            assert_ne!(colours[i], colours[j], "colours {i} and {j} repeat");
+        }
+    }
+    // a crowd of 30: every pair of colours visibly different
+    let worst = (0..30)
+        .flat_map(|i| (i + 1..30).map(move |j| (i, j)))
+        .map(|(i, j)| dist(colours[i], colours[j]))
+        .fold(f64::MAX, f64::min);
+    assert!(worst > 20.0, "two of the first 30 colours are {worst:.1} apart");
+    // the first ten are Tableau 10, as before
+    assert_eq!(palette(0), motionkit_viz::Rgb(31, 119, 180));
+    assert_eq!(motionkit_viz::canvas::hsv(0.0, 1.0, 1.0), motionkit_viz::Rgb(255, 0, 0));
+}
