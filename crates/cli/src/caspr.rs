@@ -303,6 +303,10 @@ pub struct RenderArgs {
     /// Replace a dataset already in --out.
     #[arg(long)]
     overwrite: bool,
+    /// Render only shard I of N (0-based): the objects at positions k with k % N == I.
+    /// `motionkit merge` puts the N shard directories together into the one-run dataset.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
     /// A deforming set (Table 3.4, in the manner of Warping Cars) instead of depth renders:
     /// full point clouds of each mesh bent over time by a smooth random field, point i of
     /// every frame the same surface point.
@@ -377,10 +381,11 @@ fn run_render(a: RenderArgs, ctx: &Ctx) -> anyhow::Result<()> {
             ..Default::default()
         });
     }
-    let objects = source.list()?.len().min(a.max_objects.unwrap_or(usize::MAX));
+    let objects =
+        source.list()?.len().min(a.max_objects.unwrap_or(usize::MAX)).div_ceil(a.shard.count);
     let bar = Mutex::new(ctx.progress());
     bar.lock().expect("progress").start("render", objects as u64);
-    let index = render_dataset(&source, &a.meshes, &config, &a.out, a.overwrite, &|_| {
+    let index = render_dataset(&source, &a.meshes, &config, a.shard, &a.out, a.overwrite, &|_| {
         bar.lock().expect("progress").inc(1)
     })?;
     bar.lock().expect("progress").finish();

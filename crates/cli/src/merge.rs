@@ -32,6 +32,8 @@ enum ShardKind {
     HumorEvalFit,
     /// `humor eval-prior`: `tallies21.json`.
     HumorEvalPrior,
+    /// `caspr data render`: `dataset.json` (format motionkit-caspr-objects) and split folders.
+    CasprDataset,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -44,6 +46,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::TraceEval => "a `trace eval` evaluation",
             ShardKind::HumorEvalFit => "a `humor eval-fit` evaluation",
             ShardKind::HumorEvalPrior => "a `humor eval-prior` evaluation",
+            ShardKind::CasprDataset => "a `caspr data render` dataset",
         })
     }
 }
@@ -55,6 +58,10 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         Ok(ShardKind::StriveEvalModel)
     } else if dir.join("tallies51.json").is_file() {
         Ok(ShardKind::TraceEval)
+    } else if std::fs::read_to_string(dir.join("dataset.json"))
+        .is_ok_and(|t| t.contains("motionkit-caspr-objects"))
+    {
+        Ok(ShardKind::CasprDataset)
     } else if dir.join("tallies21.json").is_file() {
         Ok(ShardKind::HumorEvalPrior)
     } else if dir.join("tallies22.json").is_file() || dir.join("tallies23.json").is_file() {
@@ -68,8 +75,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         }
     } else {
         anyhow::bail!(
-            "{}: not the output of a command motionkit can merge (expected the dataset.toml of \
-             `trace data orca` or `strive data sumo`, the summary.json of `strive attack`, or the \
+            "{}: not the output of a command motionkit can merge (expected the dataset of \
+             `trace data orca`, `strive data sumo` or `caspr data render`, the summary.json of `strive attack`, or the \
              tallies of `strive eval-model`, `trace eval`, `humor eval-prior` or `humor eval-fit`)",
             dir.display()
         )
@@ -115,6 +122,15 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 "merged {} shards: Table 5.1 in {}",
                 a.from.len(),
                 a.out.join("table51.md").display()
+            );
+        }
+        ShardKind::CasprDataset => {
+            let index = motionkit_data::objects::dataset::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: {} objects in {}",
+                a.from.len(),
+                index.objects.len(),
+                a.out.display()
             );
         }
         ShardKind::HumorEvalPrior => {

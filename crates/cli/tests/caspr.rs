@@ -550,3 +550,75 @@ fn shipped_defaults_are_found_from_any_directory() {
     assert!(out_dir.join("tnocs.npz").is_file());
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// Every file under `dir`, by relative path.
+fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
+    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
+        for e in std::fs::read_dir(dir).unwrap().flatten() {
+            let p = e.path();
+            if p.is_dir() {
+                walk(root, &p, out);
+            } else {
+                let rel = p.strip_prefix(root).unwrap().display().to_string();
+                out.insert(rel, std::fs::read(&p).unwrap());
+            }
+        }
+    }
+    let mut out = Default::default();
+    walk(dir, dir, &mut out);
+    out
+}
+
+#[test]
+fn render_shards_merge_into_the_bytes_of_one_render() {
+    let root = tmp("shards");
+    let meshes = root.join("meshes");
+    write_meshes(&meshes);
+    let render = |out: &Path, shard: &str| {
+        ok(&[
+            "caspr",
+            "data",
+            "render",
+            "--meshes",
+            meshes.to_str().unwrap(),
+            "--sequences",
+            "2",
+            "--frames",
+            "3",
+            "--points",
+            "128",
+            "--shard",
+            shard,
+            "--out",
+            out.to_str().unwrap(),
+        ])
+    };
+    let whole = root.join("whole");
+    render(&whole, "0/1");
+    let reference = tree(&whole);
+    for count in [2, 3] {
+        let shards: Vec<PathBuf> =
+            (0..count).map(|i| root.join(format!("s{i}of{count}"))).collect();
+        for (i, s) in shards.iter().enumerate() {
+            render(s, &format!("{i}/{count}"));
+        }
+        let merged = root.join(format!("merged{count}"));
+        let mut args = vec![
+            "merge".to_string(),
+            "--out".into(),
+            merged.display().to_string(),
+            "--from".into(),
+        ];
+        args.extend(shards.iter().rev().map(|s| s.display().to_string()));
+        ok(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        let got = tree(&merged);
+        assert_eq!(got.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+        for (name, bytes) in &reference {
+            assert!(
+                bytes == &got[name],
+                "{name} differs between {count} merged shards and one render"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(root);
+}

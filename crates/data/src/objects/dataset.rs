@@ -2,7 +2,7 @@
 
 use std::path::Path;
 
-use motionkit_base::{Error, Result, Rng};
+use motionkit_base::{Error, Result, Rng, Shard};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -68,10 +68,12 @@ fn select(splits: &[Split], max_objects: usize) -> Vec<usize> {
 /// `dataset.json`). Each sequence draws from the seed and `<id>/<k>` alone, so a dataset does
 /// not depend on thread count or on which other objects it holds. `out` must not already hold
 /// a dataset unless `overwrite`.
+#[allow(clippy::too_many_arguments)]
 pub fn render_dataset(
     source: &MeshSource,
     source_text: &str,
     config: &DatasetConfig,
+    shard: Shard,
     out: &Path,
     overwrite: bool,
     on_object: &(dyn Fn(&str) + Sync),
@@ -90,6 +92,10 @@ pub fn render_dataset(
     let ids: Vec<String> = all.iter().map(|e| e.id.clone()).collect();
     let all_splits = split_objects(&ids, config.val_fraction, config.test_fraction, config.seed);
     let keep = select(&all_splits, config.max_objects.unwrap_or(usize::MAX));
+    // a shard renders the kept objects at positions k with k % N == I; every sequence is drawn
+    // from the seed and its object's id, so the shards render what one run renders
+    let objects_total = keep.len();
+    let keep = shard.select(keep);
     let entries: Vec<_> = keep.iter().map(|&i| all[i].clone()).collect();
     let splits: Vec<_> = keep.iter().map(|&i| all_splits[i]).collect();
     let axes = source.axes();
@@ -138,9 +144,93 @@ pub fn render_dataset(
         seed: config.seed,
         objects,
         deform: config.deform.clone(),
+        shard: (!shard.is_whole()).then_some(shard),
+        objects_total: (!shard.is_whole()).then_some(objects_total),
     };
     index.write(out)?;
     Ok(index)
+}
+
+/// Merge the shard directories of one `caspr data render --shard I/N` run into `out`: every
+/// object's sequences, and the `dataset.json` of the whole run (objects in the run's order).
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<DatasetIndex> {
+    let indexes: Vec<DatasetIndex> =
+        dirs.iter().map(|d| DatasetIndex::read(d)).collect::<Result<_>>()?;
+    let whole = |i: &DatasetIndex| DatasetIndex {
+        objects: vec![],
+        shard: None,
+        objects_total: None,
+        ..i.clone()
+    };
+    let first = &indexes[0];
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut by_index: Vec<Option<usize>> = vec![None; count];
+    for (d, ix) in indexes.iter().enumerate() {
+        let shard = ix.shard.unwrap_or_default();
+        if whole(ix) != whole(first)
+            || shard.count != count
+            || ix.objects_total != first.objects_total
+        {
+            return Err(Error::invalid(
+                dirs[d].join("dataset.json").display(),
+                format!(
+                    "is a shard of another render than {} (source, settings or shard count differ)",
+                    dirs[0].display()
+                ),
+            ));
+        }
+        if let Some(o) = by_index[shard.index] {
+            return Err(Error::invalid(
+                dirs[d].display(),
+                format!("shard {shard} is also given as {}", dirs[o].display()),
+            ));
+        }
+        by_index[shard.index] = Some(d);
+    }
+    if let Some(missing) = by_index.iter().position(Option::is_none) {
+        return Err(Error::invalid(
+            out.display(),
+            format!("shard {missing}/{count} is missing from the directories given"),
+        ));
+    }
+    if out.join("dataset.json").exists() {
+        return Err(Error::invalid(
+            out.display(),
+            "already holds a dataset (dataset.json); choose another --out",
+        ));
+    }
+    let parts: Vec<Vec<DatasetObject>> =
+        by_index.iter().map(|d| indexes[d.expect("every shard")].objects.clone()).collect();
+    let objects = Shard::interleave(parts);
+    if let Some(total) = first.objects_total.filter(|&t| t != objects.len()) {
+        return Err(Error::invalid(
+            out.display(),
+            format!("the shards hold {} of the run's {total} objects", objects.len()),
+        ));
+    }
+    for (d, ix) in indexes.iter().enumerate() {
+        for o in &ix.objects {
+            let rel = Path::new(o.split.dir()).join(&o.id);
+            copy_dir(&dirs[d].join(&rel), &out.join(&rel))?;
+        }
+    }
+    let index = DatasetIndex { objects, shard: None, objects_total: None, ..first.clone() };
+    index.write(out)?;
+    Ok(index)
+}
+
+/// Copy the files of `from` into `to` (one level: an object's sequence files).
+fn copy_dir(from: &Path, to: &Path) -> Result<()> {
+    std::fs::create_dir_all(to).map_err(|e| Error::io(to, "create", e))?;
+    for e in std::fs::read_dir(from).map_err(|e| Error::io(from, "list", e))? {
+        let e = e.map_err(|e| Error::io(from, "list", e))?;
+        let target = to.join(e.file_name());
+        if target.exists() {
+            return Err(Error::invalid(target.display(), "is in two shards"));
+        }
+        std::fs::copy(e.path(), &target).map_err(|err| Error::io(e.path(), "copy", err))?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]

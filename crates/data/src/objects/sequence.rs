@@ -222,6 +222,12 @@ pub struct DatasetIndex {
     /// Set for deforming sets: full point clouds, corresponding by index, no sensor.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub deform: Option<super::deform::DeformConfig>,
+    /// A shard of a `--shard I/N` render: `objects` holds the shard's objects only, of
+    /// `objects_total` in the whole run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<motionkit_base::Shard>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub objects_total: Option<usize>,
 }
 
 /// The current `dataset.json` format tag.
