@@ -123,6 +123,10 @@ pub struct EvalArgs {
     /// Output directory (tablectg.md/json, tradeoff.json/png, examples/).
     #[arg(long)]
     out: PathBuf,
+    /// Evaluate only shard I of N (0-based) of the test scenes: those at positions k with
+    /// k % N == I. `motionkit merge` sums the N shards into the tables.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
 }
 
 #[derive(Args, Debug)]
@@ -372,10 +376,11 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         seed: ctx.seed,
     };
     let t = std::time::Instant::now();
-    let (rows, tradeoff) = motionkit_ctg::eval::evaluate(
+    let tallies = motionkit_ctg::eval::tally_scenes(
         &model,
         &cfg,
         &scenes,
+        a.shard,
         latent.as_ref().map(|l| l as &dyn LatentModel),
         &opts,
         &ctx.device,
@@ -383,7 +388,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     )?;
     std::fs::create_dir_all(&a.out)?;
     let note = format!(
-        "{} test scenes of `{}` ({} vehicles), model `{}` ({:?} preset, {} denoising steps), {} samples per vehicle, guidance weight {}, smooth-robustness temperature {}; CVAE: {}, {} Adam steps. Seed {}. Command: `motionkit --seed {} ctg eval --data {} --scenes {} --samples {}{} --out {}`.",
+        "{} test scenes of `{}` ({} vehicles), model `{}` ({:?} preset, {} denoising steps), {} samples per vehicle, guidance weight {}, smooth-robustness temperature {}; CVAE: {}, {} Adam steps. Seed {}. Command: `motionkit --seed {} ctg eval --data {} --scenes {} --samples {}{} --out DIR`.",
         scenes.len(),
         crate::ui::shown(&a.data),
         test.iter().map(|s| s.vehicles.len()).sum::<usize>(),
@@ -401,30 +406,104 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         a.scenes,
         g.samples,
         g.steps.map(|s| format!(" --steps {s}")).unwrap_or_default(),
-        a.out.display()
     );
-    let md = motionkit_ctg::eval::table_markdown(&rows, &note);
-    write_atomic(&a.out.join("tablectg.md"), md.as_bytes())?;
-    write_atomic(&a.out.join("tablectg.json"), &serde_json::to_vec_pretty(&rows)?)?;
-    write_atomic(&a.out.join("tradeoff.json"), &serde_json::to_vec_pretty(&tradeoff)?)?;
-    let chart = motionkit_ctg::eval::tradeoff_chart(&tradeoff);
-    chart.save_png(&a.out.join("tradeoff.png"))?;
     // pictures: unguided | CTG under the last family's rules on the first scenes
     let family = motionkit_ctg::eval::rule_families(cfg.features.future).pop().expect("families");
     std::fs::create_dir_all(a.out.join("examples"))?;
-    for s in scenes.iter().take(EXAMPLES) {
+    let mut examples = vec![];
+    for (k, s) in scenes.iter().enumerate().take(EXAMPLES).filter(|(k, _)| a.shard.owns(*k)) {
         let off = SampleOptions { guided: false, ..g.clone() };
         let panels = [(&off, "unguided"), (&g, "CTG")].map(|(o, label)| {
             sample_scene(&model, &cfg, s.scene, s.map, &family.rules, o, &ctx.device)
                 .map(|p| motionkit_ctg::render::scene_picture(s.map, s.scene, &p, &[], label, 420))
         });
         let [u, c] = panels;
-        motionkit_viz::traffic::hstack(&[u?, c?])
-            .save_png(&a.out.join("examples").join(format!("{}.png", s.scene.id)))?;
+        let name = format!("examples/{}.png", s.scene.id);
+        motionkit_viz::traffic::hstack(&[u?, c?]).save_png(&a.out.join(&name))?;
+        examples.push((k, name));
     }
+    let tally = motionkit_ctg::eval::CtgTally {
+        note,
+        scenes_total: scenes.len(),
+        shard: (!a.shard.is_whole()).then_some(a.shard),
+        weight: opts.weight,
+        scenes: tallies,
+        examples,
+    };
+    let md = write_ctg_tally(&a.out, &tally)?;
     print!("{md}");
     println!("evaluated in {:.1} min; wrote {}", t.elapsed().as_secs_f64() / 60.0, a.out.display());
     Ok(())
+}
+
+/// Write `talliesctg.json` and, for a whole run, `tablectg.{md,json}`, `tradeoff.{json,png}`;
+/// returns the markdown (empty for a shard).
+pub fn write_ctg_tally(
+    out: &std::path::Path,
+    tally: &motionkit_ctg::eval::CtgTally,
+) -> anyhow::Result<String> {
+    write_atomic(&out.join("talliesctg.json"), &serde_json::to_vec(tally)?)?;
+    if tally.shard.is_some() {
+        return Ok(String::new());
+    }
+    let (rows, tradeoff) = tally.tables()?;
+    let md = motionkit_ctg::eval::table_markdown(&rows, &tally.note);
+    write_atomic(&out.join("tablectg.md"), md.as_bytes())?;
+    write_atomic(&out.join("tablectg.json"), &serde_json::to_vec_pretty(&rows)?)?;
+    write_atomic(&out.join("tradeoff.json"), &serde_json::to_vec_pretty(&tradeoff)?)?;
+    motionkit_ctg::eval::tradeoff_chart(&tradeoff).save_png(&out.join("tradeoff.png"))?;
+    Ok(md)
+}
+
+/// `motionkit merge` of `ctg eval --shard I/N` directories: the example pictures of every
+/// shard and the tables of the whole run.
+pub fn merge_eval(dirs: &[PathBuf], out: &std::path::Path) -> anyhow::Result<String> {
+    use motionkit_ctg::eval::CtgTally;
+    anyhow::ensure!(
+        !out.join("talliesctg.json").exists(),
+        "{}: already holds an evaluation; choose another --out",
+        out.display()
+    );
+    let tallies: Vec<CtgTally> =
+        dirs.iter().map(|d| CtgTally::load(d)).collect::<Result<_, _>>()?;
+    let first = &tallies[0];
+    let count = first.shard.map_or(1, |s| s.count);
+    let mut seen = vec![false; count];
+    for (d, t) in dirs.iter().zip(&tallies) {
+        let shard = t.shard.unwrap_or_default();
+        anyhow::ensure!(
+            t.note == first.note
+                && t.scenes_total == first.scenes_total
+                && t.weight == first.weight
+                && shard.count == count,
+            "{}: is a shard of another evaluation than {}",
+            d.join("talliesctg.json").display(),
+            dirs[0].display()
+        );
+        anyhow::ensure!(
+            !std::mem::replace(&mut seen[shard.index], true),
+            "{}: shard {shard} is given twice",
+            d.display()
+        );
+    }
+    if let Some(missing) = seen.iter().position(|s| !s) {
+        anyhow::bail!(
+            "{}: shard {missing}/{count} is missing from the directories given",
+            out.display()
+        );
+    }
+    let mut scenes: Vec<_> = tallies.iter().flat_map(|t| t.scenes.clone()).collect();
+    scenes.sort_by_key(|s| s.index);
+    let mut examples: Vec<(usize, String)> = vec![];
+    for (d, t) in dirs.iter().zip(&tallies) {
+        for (k, name) in &t.examples {
+            write_atomic(&out.join(name), &std::fs::read(d.join(name))?)?;
+            examples.push((*k, name.clone()));
+        }
+    }
+    examples.sort_by_key(|e| e.0);
+    let merged = CtgTally { shard: None, scenes, examples, ..first.clone() };
+    write_ctg_tally(out, &merged)
 }
 
 /// The example rule file of the README and the demo.

@@ -34,6 +34,8 @@ enum ShardKind {
     HumorEvalPrior,
     /// `caspr data render`: `dataset.json` (format motionkit-caspr-objects) and split folders.
     CasprDataset,
+    /// `ctg eval`: `talliesctg.json`, `examples/`.
+    CtgEval,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -47,6 +49,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::HumorEvalFit => "a `humor eval-fit` evaluation",
             ShardKind::HumorEvalPrior => "a `humor eval-prior` evaluation",
             ShardKind::CasprDataset => "a `caspr data render` dataset",
+            ShardKind::CtgEval => "a `ctg eval` evaluation",
         })
     }
 }
@@ -62,6 +65,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         .is_ok_and(|t| t.contains("motionkit-caspr-objects"))
     {
         Ok(ShardKind::CasprDataset)
+    } else if dir.join("talliesctg.json").is_file() {
+        Ok(ShardKind::CtgEval)
     } else if dir.join("tallies21.json").is_file() {
         Ok(ShardKind::HumorEvalPrior)
     } else if dir.join("tallies22.json").is_file() || dir.join("tallies23.json").is_file() {
@@ -77,7 +82,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset of \
              `trace data orca`, `strive data sumo` or `caspr data render`, the summary.json of `strive attack`, or the \
-             tallies of `strive eval-model`, `trace eval`, `humor eval-prior` or `humor eval-fit`)",
+             tallies of `strive eval-model`, `trace eval`, `humor eval-prior`, `humor eval-fit` or `ctg eval`)",
             dir.display()
         )
     }
@@ -123,6 +128,10 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 a.from.len(),
                 a.out.join("table51.md").display()
             );
+        }
+        ShardKind::CtgEval => {
+            crate::ctg::merge_eval(&a.from, &a.out)?;
+            println!("merged {} shards: {}", a.from.len(), a.out.join("tablectg.md").display());
         }
         ShardKind::CasprDataset => {
             let index = motionkit_data::objects::dataset::merge_shards(&a.from, &a.out)?;

@@ -558,3 +558,46 @@ fn humor_eval_prior_shards_sum_into_table_21_of_one_run() {
     }
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn ctg_eval_shards_merge_into_the_tables_of_one_run() {
+    let dir = tmp("ctg-eval-shards");
+    let eval = |out: &Path, shard: &str| {
+        let o = mk()
+            .args(["-q", "ctg", "eval", "--scenes", "4", "--samples", "2", "--steps", "2"])
+            .args(["--latent-steps", "2", "--tradeoff", "1,10", "--shard", shard, "--out"])
+            .arg(out)
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{shard}: {}", String::from_utf8_lossy(&o.stderr));
+    };
+    let whole = dir.join("whole");
+    eval(&whole, "0/1");
+    let reference = tree(&whole);
+    assert!(reference.keys().filter(|k| k.starts_with("examples/")).count() == 3);
+    for count in [2, 3] {
+        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
+        for (i, s) in shards.iter().enumerate() {
+            eval(s, &format!("{i}/{count}"));
+            assert!(!s.join("tablectg.md").exists());
+        }
+        let merged = dir.join(format!("merged{count}"));
+        let o = mk()
+            .args(["-q", "merge", "--out"])
+            .arg(&merged)
+            .arg("--from")
+            .args(shards.iter().rev())
+            .output()
+            .unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let got = tree(&merged);
+        assert_eq!(got.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+        for (name, bytes) in &reference {
+            assert!(
+                bytes == &got[name],
+                "{name} differs between {count} merged shards and one run"
+            );
+        }
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}

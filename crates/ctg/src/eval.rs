@@ -11,8 +11,8 @@ use motionkit_core::rng::Rng;
 use motionkit_core::stl::Semantics;
 use motionkit_data::roadnet::MapRaster;
 use motionkit_data::traffic::{TrafficScene, env_collision, first_collision};
-use motionkit_eval::{kinematics, realism_emd};
-use serde::Serialize;
+use motionkit_eval::{bin_of, emd_1d, kinematics, normalized};
+use serde::{Deserialize, Serialize};
 
 use crate::config::CtgConfig;
 use crate::model::CtgModel;
@@ -41,7 +41,7 @@ pub trait LatentScene {
 }
 
 /// The evaluated methods.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum Method {
     /// The logged futures (reference).
@@ -174,64 +174,110 @@ fn logged_states(scene: &TrafficScene, future: usize, device: &Device) -> Tensor
 }
 
 /// Kinematics of the rows' trajectories, each from the vehicle's current position.
-fn realism(outcomes: &[(&TrafficScene, &Outcome)], dt: f64) -> [Vec<f64>; 3] {
-    let mut out = [Vec::new(), Vec::new(), Vec::new()];
-    for (scene, o) in outcomes {
+/// Bins and ranges of the realism histograms (m/s, m/s^2).
+const BINS: usize = 40;
+const RANGES: [(f64, f64); 3] = [(0.0, 30.0), (-6.0, 6.0), (-6.0, 6.0)];
+
+/// One row's measurements over one scene (or summed over scenes): rule violations and
+/// robustness of constrained vehicles, off-road and collision counts, and histogram counts of
+/// speed, longitudinal and lateral acceleration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RowTally {
+    pub violated: usize,
+    pub constrained: usize,
+    pub robustness_sum: f64,
+    pub offroad: usize,
+    pub collided: usize,
+    pub vehicles: usize,
+    pub scenes: usize,
+    /// `[speed, lon, lat]` counts, `BINS` each.
+    pub realism: [Vec<u64>; 3],
+}
+
+impl Default for RowTally {
+    fn default() -> Self {
+        RowTally {
+            violated: 0,
+            constrained: 0,
+            robustness_sum: 0.0,
+            offroad: 0,
+            collided: 0,
+            vehicles: 0,
+            scenes: 0,
+            realism: [vec![0; BINS], vec![0; BINS], vec![0; BINS]],
+        }
+    }
+}
+
+impl RowTally {
+    /// The measurements of one scene's outcome.
+    fn of(scene: &TrafficScene, o: &Outcome, map: &MapRaster, dt: f64) -> RowTally {
+        let mut t = RowTally { scenes: 1, ..RowTally::default() };
+        for (r, rob) in o.robustness.iter().enumerate() {
+            for (&x, _) in rob.iter().zip(&o.applies[r]).filter(|(_, applies)| **applies) {
+                t.constrained += 1;
+                t.violated += (x < 0.0) as usize;
+                t.robustness_sum += x;
+            }
+        }
+        let lw: Vec<(f64, f64)> = scene.vehicles.iter().map(|v| (v.length, v.width)).collect();
+        for i in 0..o.states.len() {
+            t.vehicles += 1;
+            t.offroad += env_collision(&o.states[i], lw[i], map) as usize;
+            t.collided += (0..o.states.len()).any(|j| {
+                j != i && first_collision(&o.states[i], lw[i], &o.states[j], lw[j]).is_some()
+            }) as usize;
+        }
         let c = scene.past - 1;
         for (v, traj) in scene.vehicles.iter().zip(&o.states) {
             let mut pts = vec![[v.states[c][0], v.states[c][1]]];
             pts.extend(traj.iter().map(|s| [s[0], s[1]]));
             let k = kinematics(&pts, dt, 1);
-            out[0].extend(k.speed);
-            out[1].extend(k.lon_acc);
-            out[2].extend(k.lat_acc);
-        }
-    }
-    out
-}
-
-fn row(
-    rule: &str,
-    method: Method,
-    outcomes: &[(&TrafficScene, &Outcome)],
-    maps: &[&MapRaster],
-    reference: &[Vec<f64>; 3],
-    dt: f64,
-) -> Row {
-    let (mut violated, mut constrained, mut rob_sum) = (0usize, 0usize, 0.0);
-    let (mut offroad, mut collided, mut vehicles) = (0usize, 0usize, 0usize);
-    for ((scene, o), map) in outcomes.iter().zip(maps) {
-        for (r, rob) in o.robustness.iter().enumerate() {
-            for (&x, _) in rob.iter().zip(&o.applies[r]).filter(|(_, applies)| **applies) {
-                constrained += 1;
-                violated += (x < 0.0) as usize;
-                rob_sum += x;
+            for (bins, (values, (lo, hi))) in
+                t.realism.iter_mut().zip([&k.speed, &k.lon_acc, &k.lat_acc].into_iter().zip(RANGES))
+            {
+                for &x in values {
+                    if let Some(b) = bin_of(x, lo, hi, BINS) {
+                        bins[b] += 1;
+                    }
+                }
             }
         }
-        let lw: Vec<(f64, f64)> = scene.vehicles.iter().map(|v| (v.length, v.width)).collect();
-        for i in 0..o.states.len() {
-            vehicles += 1;
-            offroad += env_collision(&o.states[i], lw[i], map) as usize;
-            collided += (0..o.states.len()).any(|j| {
-                j != i && first_collision(&o.states[i], lw[i], &o.states[j], lw[j]).is_some()
-            }) as usize;
+        t
+    }
+
+    fn add(&mut self, o: &RowTally) {
+        self.violated += o.violated;
+        self.constrained += o.constrained;
+        self.robustness_sum += o.robustness_sum;
+        self.offroad += o.offroad;
+        self.collided += o.collided;
+        self.vehicles += o.vehicles;
+        self.scenes += o.scenes;
+        for (a, b) in self.realism.iter_mut().zip(&o.realism) {
+            a.iter_mut().zip(b).for_each(|(x, y)| *x += y);
         }
     }
-    let generated = realism(outcomes, dt);
-    let n = constrained.max(1) as f64;
-    Row {
-        rule: rule.to_string(),
-        method,
-        violation: violated as f64 / n,
-        robustness: rob_sum / n,
-        emd_speed: realism_emd(&generated[0], &reference[0], 0.0, 30.0),
-        emd_lon_acc: realism_emd(&generated[1], &reference[1], -6.0, 6.0),
-        emd_lat_acc: realism_emd(&generated[2], &reference[2], -6.0, 6.0),
-        offroad: offroad as f64 / vehicles.max(1) as f64,
-        collision: collided as f64 / vehicles.max(1) as f64,
-        scenes: outcomes.len(),
-        vehicles,
-        weight: None,
+
+    /// The table row, the realism measured against the logged futures' `reference` counts.
+    fn row(&self, rule: &str, method: Method, reference: &RowTally) -> Row {
+        let n = self.constrained.max(1) as f64;
+        let emd =
+            |k: usize| emd_1d(&normalized(&self.realism[k]), &normalized(&reference.realism[k]));
+        Row {
+            rule: rule.to_string(),
+            method,
+            violation: self.violated as f64 / n,
+            robustness: self.robustness_sum / n,
+            emd_speed: emd(0),
+            emd_lon_acc: emd(1),
+            emd_lat_acc: emd(2),
+            offroad: self.offroad as f64 / self.vehicles.max(1) as f64,
+            collision: self.collided as f64 / self.vehicles.max(1) as f64,
+            scenes: self.scenes,
+            vehicles: self.vehicles,
+            weight: None,
+        }
     }
 }
 
@@ -271,12 +317,91 @@ fn latent_outcome(
     Ok(chosen(&p, 0))
 }
 
-/// Each scene with its outcome.
-fn pairs<'a>(
-    scenes: &[EvalScene<'a>],
-    outcomes: &'a [Outcome],
-) -> Vec<(&'a TrafficScene, &'a Outcome)> {
-    scenes.iter().map(|s| s.scene).zip(outcomes).collect()
+/// One scene's measurements: the logged futures without rules (the realism reference), every
+/// (family, method) row, and CTG at each trade-off weight on the last family.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SceneTally {
+    /// The scene's position in the evaluated list.
+    pub index: usize,
+    pub reference: RowTally,
+    pub rows: Vec<(String, Method, RowTally)>,
+    pub tradeoff: Vec<(f64, RowTally)>,
+}
+
+/// What `tablectg` is made of (`talliesctg.json`): every scene's tallies, for the whole run or
+/// one shard of it. The tables sum the scenes in order, so merged shards give the tables of one
+/// run.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct CtgTally {
+    pub note: String,
+    pub scenes_total: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<motionkit_base::Shard>,
+    /// CTG's guidance weight (the table's CTG rows).
+    pub weight: f64,
+    pub scenes: Vec<SceneTally>,
+    /// Example pictures drawn (`examples/ID.png`), by scene index.
+    pub examples: Vec<(usize, String)>,
+}
+
+impl CtgTally {
+    /// `tablectg` rows and the trade-off rows, the scenes summed in order; an error when scenes
+    /// are missing.
+    pub fn tables(&self) -> crate::Result<(Vec<Row>, Vec<Row>)> {
+        let mut scenes: Vec<&SceneTally> = self.scenes.iter().collect();
+        scenes.sort_by_key(|s| s.index);
+        if scenes.iter().map(|s| s.index).ne(0..self.scenes_total) || scenes.is_empty() {
+            return Err(crate::Error::invalid(
+                "tablectg",
+                format!(
+                    "tallies of {} of {} scenes (a shard is missing or repeated)",
+                    scenes.len(),
+                    self.scenes_total
+                ),
+            ));
+        }
+        let mut reference = RowTally::default();
+        let mut rows: Vec<(String, Method, RowTally)> =
+            scenes[0].rows.iter().map(|(r, m, _)| (r.clone(), *m, RowTally::default())).collect();
+        let mut trade: Vec<(f64, RowTally)> =
+            scenes[0].tradeoff.iter().map(|(w, _)| (*w, RowTally::default())).collect();
+        for s in &scenes {
+            reference.add(&s.reference);
+            for ((_, _, acc), (_, _, t)) in rows.iter_mut().zip(&s.rows) {
+                acc.add(t);
+            }
+            for ((_, acc), (_, t)) in trade.iter_mut().zip(&s.tradeoff) {
+                acc.add(t);
+            }
+        }
+        let last = rows.last().map(|r| r.0.clone()).unwrap_or_default();
+        let mut table = Vec::new();
+        let mut tradeoff = Vec::new();
+        for (rule, m, t) in &rows {
+            let mut r = t.row(rule, *m, &reference);
+            if *m == Method::Ctg {
+                r.weight = Some(self.weight);
+            }
+            if *rule == last && matches!(m, Method::Unguided | Method::Filtering) {
+                tradeoff.push(r.clone());
+            }
+            table.push(r);
+        }
+        for (w, t) in &trade {
+            let mut r = t.row(&last, Method::Ctg, &reference);
+            r.weight = Some(*w);
+            tradeoff.push(r);
+        }
+        Ok((table, tradeoff))
+    }
+
+    pub fn load(dir: &std::path::Path) -> crate::Result<CtgTally> {
+        let path = dir.join("talliesctg.json");
+        let text = motionkit_base::fs::read_text(&path)?;
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Error::invalid(path.display(), format!("not the tallies of `ctg eval`: {e}"))
+        })
+    }
 }
 
 /// The whole evaluation: rows of `tablectg` and the trade-off rows (CTG at each weight on the
@@ -290,6 +415,40 @@ pub fn evaluate(
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<(Vec<Row>, Vec<Row>)> {
+    let tallies = tally_scenes(
+        model,
+        cfg,
+        scenes,
+        motionkit_base::Shard::WHOLE,
+        latent,
+        opts,
+        device,
+        progress,
+    )?;
+    let tally = CtgTally {
+        note: String::new(),
+        scenes_total: scenes.len(),
+        shard: None,
+        weight: opts.weight,
+        scenes: tallies,
+        examples: vec![],
+    };
+    tally.tables()
+}
+
+/// Measure the scenes of `shard` (all, for the whole run): every family's methods and the
+/// trade-off weights on each.
+#[allow(clippy::too_many_arguments)]
+pub fn tally_scenes(
+    model: &CtgModel,
+    cfg: &CtgConfig,
+    scenes: &[EvalScene],
+    shard: motionkit_base::Shard,
+    latent: Option<&dyn LatentModel>,
+    opts: &EvalOptions,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> crate::Result<Vec<SceneTally>> {
     let f = &cfg.features;
     if let Some(s) = scenes.iter().find(|s| s.scene.future < f.future) {
         return Err(crate::Error::invalid(
@@ -301,94 +460,58 @@ pub fn evaluate(
         ));
     }
     let families = rule_families(f.future);
-    let maps: Vec<&MapRaster> = scenes.iter().map(|s| s.map).collect();
     let logged_outcome = |scene: &TrafficScene, rules: &SceneRules| -> crate::Result<Outcome> {
         Ok(chosen(&plans_of(scene, rules, logged_states(scene, f.future, device))?, 0))
     };
-    // the unguided samples do not depend on the rules: drawn once per scene
     let mut sample_opts = SampleOptions::new(opts.samples, opts.seed);
     sample_opts.steps = opts.steps;
     sample_opts.temperature = opts.temperature;
     sample_opts.weight = opts.weight;
-    let units = scenes.len() * (1 + families.len() + opts.tradeoff_weights.len());
+    let mine: Vec<(usize, &EvalScene)> = shard.select(scenes.iter().enumerate());
+    let units = mine.len() * (1 + families.len() + opts.tradeoff_weights.len());
     progress.start("ctg eval", units as u64);
-    let mut unguided_plans = Vec::new();
-    for s in scenes {
+    let mut out = Vec::new();
+    for (index, s) in mine {
+        let tally = |o: &Outcome| RowTally::of(s.scene, o, s.map, f.dt);
+        // the unguided samples do not depend on the rules: drawn once per scene
         progress.message("unguided samples");
         progress.inc(1);
         let off = SampleOptions { guided: false, ..sample_opts.clone() };
-        unguided_plans.push(sample_scene(model, cfg, s.scene, s.map, &[], &off, device)?);
-    }
-    let reference_outcomes: Vec<Outcome> = scenes
-        .iter()
-        .map(|s| {
-            logged_outcome(s.scene, &SceneRules::new(s.scene, Some(s.map), &[], s.scene.past - 1)?)
-        })
-        .collect::<crate::Result<_>>()?;
-    let reference = realism(&pairs(scenes, &reference_outcomes), f.dt);
-    let mut rows = Vec::new();
-    let mut tradeoff = Vec::new();
-    for (fi, fam) in families.iter().enumerate() {
-        let mut by_method: Vec<(Method, Vec<Outcome>)> = Vec::new();
-        let mut logged = Vec::new();
-        let (mut unguided, mut filtering, mut ctg, mut cvae) =
-            (Vec::new(), Vec::new(), Vec::new(), Vec::new());
-        for (i, s) in scenes.iter().enumerate() {
+        let unguided_plans = sample_scene(model, cfg, s.scene, s.map, &[], &off, device)?;
+        let no_rules = SceneRules::new(s.scene, Some(s.map), &[], s.scene.past - 1)?;
+        let reference = tally(&logged_outcome(s.scene, &no_rules)?);
+        let mut rows = Vec::new();
+        for fam in &families {
             progress.message(&fam.name);
             progress.inc(1);
             let rules = SceneRules::new(s.scene, Some(s.map), &fam.rules, s.scene.past - 1)?;
-            logged.push(logged_outcome(s.scene, &rules)?);
-            let states = unguided_tensor(&unguided_plans[i], device);
-            let scored = plans_of(s.scene, &rules, states)?;
-            unguided.push(chosen(&scored, 0));
-            filtering.push(chosen(&scored, scored.chosen));
+            let scored = plans_of(s.scene, &rules, unguided_tensor(&unguided_plans, device))?;
             let p = sample_scene(model, cfg, s.scene, s.map, &fam.rules, &sample_opts, device)?;
-            ctg.push(chosen(&p, p.chosen));
+            let mut by_method = vec![
+                (Method::Logged, logged_outcome(s.scene, &rules)?),
+                (Method::Unguided, chosen(&scored, 0)),
+                (Method::Filtering, chosen(&scored, scored.chosen)),
+                (Method::Ctg, chosen(&p, p.chosen)),
+            ];
             if let Some(l) = latent {
-                cvae.push(latent_outcome(l, s.scene, &rules, opts, device)?);
+                by_method
+                    .push((Method::CvaeLatent, latent_outcome(l, s.scene, &rules, opts, device)?));
             }
+            rows.extend(by_method.iter().map(|(m, o)| (fam.name.clone(), *m, tally(o))));
         }
-        by_method.push((Method::Logged, logged));
-        by_method.push((Method::Unguided, unguided));
-        by_method.push((Method::Filtering, filtering));
-        by_method.push((Method::Ctg, ctg));
-        if latent.is_some() {
-            by_method.push((Method::CvaeLatent, cvae));
-        }
-        for (m, o) in &by_method {
-            let mut r = row(&fam.name, *m, &pairs(scenes, o), &maps, &reference, f.dt);
-            if *m == Method::Ctg {
-                r.weight = Some(opts.weight);
-            }
-            if fi + 1 == families.len() && matches!(m, Method::Unguided | Method::Filtering) {
-                tradeoff.push(r.clone());
-            }
-            rows.push(r);
-        }
-    }
-    let fam = families.last().expect("families");
-    for &w in &opts.tradeoff_weights {
-        let mut o = Vec::new();
-        for s in scenes {
+        let fam = families.last().expect("families");
+        let mut tradeoff = Vec::new();
+        for &w in &opts.tradeoff_weights {
             progress.message(&format!("trade-off weight {w}"));
             progress.inc(1);
-            let p = sample_scene(
-                model,
-                cfg,
-                s.scene,
-                s.map,
-                &fam.rules,
-                &SampleOptions { weight: w, ..sample_opts.clone() },
-                device,
-            )?;
-            o.push(chosen(&p, p.chosen));
+            let so = SampleOptions { weight: w, ..sample_opts.clone() };
+            let p = sample_scene(model, cfg, s.scene, s.map, &fam.rules, &so, device)?;
+            tradeoff.push((w, tally(&chosen(&p, p.chosen))));
         }
-        let mut r = row(&fam.name, Method::Ctg, &pairs(scenes, &o), &maps, &reference, f.dt);
-        r.weight = Some(w);
-        tradeoff.push(r);
+        out.push(SceneTally { index, reference, rows, tradeoff });
     }
     progress.finish();
-    Ok((rows, tradeoff))
+    Ok(out)
 }
 
 /// World states `[S, A, T, 4]` of host plans.
