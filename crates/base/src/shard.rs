@@ -72,6 +72,54 @@ impl std::str::FromStr for Shard {
     }
 }
 
+/// Check that the outputs in `dirs` are the N shards of one run and put them in shard order.
+/// `shards[i]` is the shard that `dirs[i]` says it holds (`None` for a whole run) and
+/// `same_run[i]` whether its settings are those of `dirs[0]`; `manifest` names the file both
+/// come from. Refuses a shard of another run, a shard given twice and a missing shard. Returns
+/// the positions in `dirs` of shards `0..N`.
+pub fn in_shard_order(
+    dirs: &[std::path::PathBuf],
+    shards: &[Option<Shard>],
+    same_run: &[bool],
+    manifest: &str,
+) -> crate::Result<Vec<usize>> {
+    let Some(first) = dirs.first() else {
+        return Err(crate::Error::Invalid("merge: no shard directory given".into()));
+    };
+    let count = shards[0].map_or(1, |s| s.count);
+    let mut owner: Vec<Option<usize>> = vec![None; count];
+    for (i, dir) in dirs.iter().enumerate() {
+        let shard = shards[i].unwrap_or_default();
+        if !same_run[i] || shard.count != count {
+            return Err(crate::Error::Invalid(format!(
+                "{}: is a shard of another run than {} (its settings or shard count differ)",
+                dir.join(manifest).display(),
+                first.display()
+            )));
+        }
+        if let Some(other) = owner[shard.index] {
+            return Err(crate::Error::Invalid(format!(
+                "{}: shard {shard} is also given as {}",
+                dir.display(),
+                dirs[other].display()
+            )));
+        }
+        owner[shard.index] = Some(i);
+    }
+    owner
+        .iter()
+        .enumerate()
+        .map(|(k, o)| {
+            o.ok_or_else(|| {
+                crate::Error::Invalid(format!(
+                    "shard {k}/{count} is missing from the directories given ({} given)",
+                    dirs.len()
+                ))
+            })
+        })
+        .collect()
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -87,6 +135,21 @@ mod tests {
             assert_eq!(all, items, "every item in exactly one of {count} shards");
             assert_eq!(Shard::interleave(parts), items);
         }
+    }
+
+    #[test]
+    fn shard_outputs_are_checked_and_ordered() {
+        let dirs: Vec<std::path::PathBuf> = ["a", "b", "c"].iter().map(|d| d.into()).collect();
+        let s = |index| Some(Shard { index, count: 3 });
+        let order = in_shard_order(&dirs, &[s(2), s(0), s(1)], &[true; 3], "m.json").unwrap();
+        assert_eq!(order, vec![1, 2, 0]);
+        let e = in_shard_order(&dirs, &[s(2), s(0), s(0)], &[true; 3], "m.json").unwrap_err();
+        assert!(e.to_string().contains("shard 0/3 is also given as b"), "{e}");
+        let e = in_shard_order(&dirs[..2], &[s(2), s(0)], &[true; 2], "m.json").unwrap_err();
+        assert!(e.to_string().contains("shard 1/3 is missing"), "{e}");
+        let e =
+            in_shard_order(&dirs, &[s(2), s(0), s(1)], &[true, false, true], "m.json").unwrap_err();
+        assert!(e.to_string().contains("b/m.json: is a shard of another run"), "{e}");
     }
 
     #[test]

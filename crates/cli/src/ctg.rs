@@ -467,31 +467,14 @@ pub fn merge_eval(dirs: &[PathBuf], out: &std::path::Path) -> anyhow::Result<Str
     let tallies: Vec<CtgTally> =
         dirs.iter().map(|d| CtgTally::load(d)).collect::<Result<_, _>>()?;
     let first = &tallies[0];
-    let count = first.shard.map_or(1, |s| s.count);
-    let mut seen = vec![false; count];
-    for (d, t) in dirs.iter().zip(&tallies) {
-        let shard = t.shard.unwrap_or_default();
-        anyhow::ensure!(
-            t.note == first.note
-                && t.scenes_total == first.scenes_total
-                && t.weight == first.weight
-                && shard.count == count,
-            "{}: is a shard of another evaluation than {}",
-            d.join("talliesctg.json").display(),
-            dirs[0].display()
-        );
-        anyhow::ensure!(
-            !std::mem::replace(&mut seen[shard.index], true),
-            "{}: shard {shard} is given twice",
-            d.display()
-        );
-    }
-    if let Some(missing) = seen.iter().position(|s| !s) {
-        anyhow::bail!(
-            "{}: shard {missing}/{count} is missing from the directories given",
-            out.display()
-        );
-    }
+    let shards: Vec<_> = tallies.iter().map(|t| t.shard).collect();
+    let same: Vec<bool> = tallies
+        .iter()
+        .map(|t| {
+            t.note == first.note && t.scenes_total == first.scenes_total && t.weight == first.weight
+        })
+        .collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "talliesctg.json")?;
     let mut scenes: Vec<_> = tallies.iter().flat_map(|t| t.scenes.clone()).collect();
     scenes.sort_by_key(|s| s.index);
     let mut examples: Vec<(usize, String)> = vec![];

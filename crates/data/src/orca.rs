@@ -352,33 +352,10 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> crate::Result<us
         dirs.iter().map(|d| read_meta(d)).collect::<crate::Result<_>>()?;
     let first = &metas[0];
     let whole = DatasetMeta { shard: None, ..first.clone() };
-    let count = first.shard.map_or(1, |s| s.count);
-    let mut owner: Vec<Option<&std::path::PathBuf>> = vec![None; count];
-    for (dir, meta) in dirs.iter().zip(&metas) {
-        let shard = meta.shard.unwrap_or(Shard::WHOLE);
-        if (DatasetMeta { shard: None, ..meta.clone() }) != whole || shard.count != count {
-            return Err(crate::invalid(
-                dir.join("dataset.toml"),
-                format!(
-                    "is a shard of another run than {} (seed, scene count, config or shard count differ)",
-                    dirs[0].display()
-                ),
-            ));
-        }
-        if let Some(other) = owner[shard.index] {
-            return Err(crate::invalid(
-                dir,
-                format!("shard {shard} is also given as {}", other.display()),
-            ));
-        }
-        owner[shard.index] = Some(dir);
-    }
-    if let Some(missing) = owner.iter().position(Option::is_none) {
-        return Err(crate::invalid(
-            out,
-            format!("shard {missing}/{count} is missing from the directories given"),
-        ));
-    }
+    let shards: Vec<Option<Shard>> = metas.iter().map(|m| m.shard).collect();
+    let same: Vec<bool> =
+        metas.iter().map(|m| DatasetMeta { shard: None, ..m.clone() } == whole).collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "dataset.toml")?;
     if out.join("dataset.toml").exists() {
         return Err(crate::invalid(
             out,

@@ -555,38 +555,15 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
     let infos: Vec<SumoDatasetInfo> = dirs.iter().map(read).collect::<Result<_>>()?;
     let same =
         |i: &SumoDatasetInfo| SumoDatasetInfo { scenes: BTreeMap::new(), shard: None, ..i.clone() };
-    let count = infos[0].shard.map_or(1, |s| s.count);
-    let mut owner: Vec<Option<usize>> = vec![None; count];
-    for (d, info) in infos.iter().enumerate() {
-        let shard = info.shard.unwrap_or_default();
-        if same(info) != same(&infos[0]) || shard.count != count {
-            return Err(invalid(
-                dirs[d].join("dataset.toml"),
-                format!(
-                    "is a shard of another run than {} (seed, networks, config or shard count differ)",
-                    dirs[0].display()
-                ),
-            ));
-        }
-        if let Some(o) = owner[shard.index] {
-            return Err(invalid(
-                &dirs[d],
-                format!("shard {shard} is also given as {}", dirs[o].display()),
-            ));
-        }
-        owner[shard.index] = Some(d);
-    }
-    if let Some(missing) = owner.iter().position(Option::is_none) {
-        return Err(invalid(
-            out,
-            format!("shard {missing}/{count} is missing from the directories given"),
-        ));
-    }
+    let shards: Vec<Option<Shard>> = infos.iter().map(|i| i.shard).collect();
+    let same_run: Vec<bool> = infos.iter().map(|i| same(i) == same(&infos[0])).collect();
+    let owner = motionkit_base::shard::in_shard_order(dirs, &shards, &same_run, "dataset.toml")?;
+    let count = owner.len();
     if out.join("dataset.toml").exists() || out.join("train.jsonl").exists() {
         return Err(invalid(out, "already holds a dataset; choose another --out"));
     }
     let names = net_names(&infos[0].nets);
-    let owner_of = |k: usize| owner[k % count].expect("every shard given");
+    let owner_of = |k: usize| owner[k % count];
     let mut counts = BTreeMap::new();
     for split in ["train", "val", "test"] {
         let texts: Vec<String> = dirs

@@ -299,35 +299,17 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], dir: &Path) -> Result<PriorTall
     let tallies: Vec<PriorTally> =
         dirs.iter().map(|d| PriorTally::load(d)).collect::<Result<_>>()?;
     let first = &tallies[0];
-    let count = first.shard.map_or(1, |s| s.count);
-    let mut seen = vec![false; count];
     let methods = |t: &PriorTally| t.methods.iter().map(|m| m.0).collect::<Vec<_>>();
-    for (d, t) in dirs.iter().zip(&tallies) {
-        let shard = t.shard.unwrap_or_default();
-        if t.note != first.note
-            || t.clips_total != first.clips_total
-            || methods(t) != methods(first)
-            || shard.count != count
-        {
-            return Err(crate::Error::Invalid(format!(
-                "{}: is a shard of another evaluation than {}",
-                d.join("tallies21.json").display(),
-                dirs[0].display()
-            )));
-        }
-        if std::mem::replace(&mut seen[shard.index], true) {
-            return Err(crate::Error::Invalid(format!(
-                "{}: shard {shard} is given twice",
-                d.display()
-            )));
-        }
-    }
-    if let Some(missing) = seen.iter().position(|s| !s) {
-        return Err(crate::Error::Invalid(format!(
-            "{}: shard {missing}/{count} is missing from the directories given",
-            dir.display()
-        )));
-    }
+    let shards: Vec<Option<motionkit_base::Shard>> = tallies.iter().map(|t| t.shard).collect();
+    let same: Vec<bool> = tallies
+        .iter()
+        .map(|t| {
+            t.note == first.note
+                && t.clips_total == first.clips_total
+                && methods(t) == methods(first)
+        })
+        .collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "tallies21.json")?;
     if dir.join("tallies21.json").exists() {
         return Err(crate::Error::Invalid(format!(
             "{}: already holds an evaluation",

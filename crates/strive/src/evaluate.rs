@@ -290,35 +290,12 @@ pub fn merge_shards(
     out: &std::path::Path,
 ) -> crate::Result<Vec<ModelEval>> {
     let runs: Vec<EvalRun> = dirs.iter().map(|d| EvalRun::load(d)).collect::<crate::Result<_>>()?;
-    let count = runs[0].shard.map_or(1, |s| s.count);
-    let mut seen: Vec<Option<&std::path::PathBuf>> = vec![None; count];
     let key = |r: &EvalRun| -> Vec<(String, Protocol, usize)> {
         r.models.iter().map(|m| (m.model.clone(), m.protocol.clone(), m.chunks_total)).collect()
     };
-    for (dir, run) in dirs.iter().zip(&runs) {
-        let shard = run.shard.unwrap_or_default();
-        if shard.count != count || key(run) != key(&runs[0]) {
-            return Err(crate::Error::Invalid(format!(
-                "{}: is a shard of another evaluation than {} (models, protocol or shard count differ)",
-                dir.join("tallies45.json").display(),
-                dirs[0].display()
-            )));
-        }
-        if let Some(other) = seen[shard.index] {
-            return Err(crate::Error::Invalid(format!(
-                "{}: shard {shard} is also given as {}",
-                dir.display(),
-                other.display()
-            )));
-        }
-        seen[shard.index] = Some(dir);
-    }
-    if let Some(missing) = seen.iter().position(Option::is_none) {
-        return Err(crate::Error::Invalid(format!(
-            "{}: shard {missing}/{count} is missing from the directories given",
-            out.display()
-        )));
-    }
+    let shards: Vec<Option<Shard>> = runs.iter().map(|r| r.shard).collect();
+    let same: Vec<bool> = runs.iter().map(|r| key(r) == key(&runs[0])).collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "tallies45.json")?;
     if out.join("tallies45.json").exists() {
         return Err(crate::Error::Invalid(format!(
             "{}: already holds an evaluation; choose another --out",

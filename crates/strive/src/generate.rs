@@ -418,43 +418,17 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<Summary> 
         ..s.clone()
     };
     let whole = same(&runs[0].summary);
-    let count = runs[0].summary.shard.map_or(1, |s| s.count);
-    let mut by_index: Vec<Option<&crate::report::Run>> = vec![None; count];
     for run in &runs {
-        let s = &run.summary;
-        let shard = s.shard.unwrap_or_default();
-        let at = run.dir.join("summary.json");
-        if json(&same(s)) != json(&whole) || shard.count != count {
-            return Err(crate::Error::Invalid(format!(
-                "{}: is a shard of another run than {} (planner, method, data, split, seed, batch, attack settings or shard count differ)",
-                at.display(),
-                dirs[0].display()
-            )));
-        }
-        if let Some(note) = s.partial_note() {
+        if let Some(note) = run.summary.partial_note() {
+            let at = run.dir.join("summary.json");
             return Err(crate::Error::Invalid(format!("{}: {note}", at.display())));
         }
-        if let Some(other) = by_index[shard.index] {
-            return Err(crate::Error::Invalid(format!(
-                "{}: shard {shard} is also given as {}",
-                run.dir.display(),
-                other.dir.display()
-            )));
-        }
-        by_index[shard.index] = Some(run);
     }
-    let shards: Vec<&crate::report::Run> = by_index
-        .iter()
-        .enumerate()
-        .map(|(i, r)| {
-            r.ok_or_else(|| {
-                crate::Error::Invalid(format!(
-                    "{}: shard {i}/{count} is missing from the directories given",
-                    out.display()
-                ))
-            })
-        })
-        .collect::<Result<_>>()?;
+    let ids: Vec<Option<Shard>> = runs.iter().map(|r| r.summary.shard).collect();
+    let same_run: Vec<bool> =
+        runs.iter().map(|r| json(&same(&r.summary)) == json(&whole)).collect();
+    let order = motionkit_base::shard::in_shard_order(dirs, &ids, &same_run, "summary.json")?;
+    let shards: Vec<&crate::report::Run> = order.iter().map(|&i| &runs[i]).collect();
     // shards own whole batches: put the batches back in order
     let batch = whole.batch.max(1);
     let parts: Vec<Vec<Vec<String>>> = shards

@@ -163,36 +163,12 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<DatasetIn
         ..i.clone()
     };
     let first = &indexes[0];
-    let count = first.shard.map_or(1, |s| s.count);
-    let mut by_index: Vec<Option<usize>> = vec![None; count];
-    for (d, ix) in indexes.iter().enumerate() {
-        let shard = ix.shard.unwrap_or_default();
-        if whole(ix) != whole(first)
-            || shard.count != count
-            || ix.objects_total != first.objects_total
-        {
-            return Err(Error::invalid(
-                dirs[d].join("dataset.json").display(),
-                format!(
-                    "is a shard of another render than {} (source, settings or shard count differ)",
-                    dirs[0].display()
-                ),
-            ));
-        }
-        if let Some(o) = by_index[shard.index] {
-            return Err(Error::invalid(
-                dirs[d].display(),
-                format!("shard {shard} is also given as {}", dirs[o].display()),
-            ));
-        }
-        by_index[shard.index] = Some(d);
-    }
-    if let Some(missing) = by_index.iter().position(Option::is_none) {
-        return Err(Error::invalid(
-            out.display(),
-            format!("shard {missing}/{count} is missing from the directories given"),
-        ));
-    }
+    let shards: Vec<Option<Shard>> = indexes.iter().map(|i| i.shard).collect();
+    let same: Vec<bool> = indexes
+        .iter()
+        .map(|i| whole(i) == whole(first) && i.objects_total == first.objects_total)
+        .collect();
+    let by_index = motionkit_base::shard::in_shard_order(dirs, &shards, &same, "dataset.json")?;
     if out.join("dataset.json").exists() {
         return Err(Error::invalid(
             out.display(),
@@ -200,7 +176,7 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<DatasetIn
         ));
     }
     let parts: Vec<Vec<DatasetObject>> =
-        by_index.iter().map(|d| indexes[d.expect("every shard")].objects.clone()).collect();
+        by_index.iter().map(|&d| indexes[d].objects.clone()).collect();
     let objects = Shard::interleave(parts);
     if let Some(total) = first.objects_total.filter(|&t| t != objects.len()) {
         return Err(Error::invalid(

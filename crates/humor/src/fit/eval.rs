@@ -497,36 +497,16 @@ pub fn tally_windows(
 /// `dir`: Table 2.2 of the whole run.
 pub fn merge_shards(dirs: &[std::path::PathBuf], dir: &Path) -> Result<FitTally> {
     let tallies: Vec<FitTally> = dirs.iter().map(|d| FitTally::load(d)).collect::<Result<_>>()?;
-    let count = tallies[0].shard.map_or(1, |s| s.count);
-    let mut seen: Vec<Option<&std::path::PathBuf>> = vec![None; count];
-    for (d, t) in dirs.iter().zip(&tallies) {
-        let shard = t.shard.unwrap_or_default();
-        let same = t.notes == tallies[0].notes
-            && t.cases == tallies[0].cases
-            && t.windows_total == tallies[0].windows_total
-            && shard.count == count;
-        if !same {
-            return Err(crate::Error::Invalid(format!(
-                "{}: is a shard of another evaluation than {} (notes, cases, window or shard count differ)",
-                d.join("tallies22.json").display(),
-                dirs[0].display()
-            )));
-        }
-        if let Some(other) = seen[shard.index] {
-            return Err(crate::Error::Invalid(format!(
-                "{}: shard {shard} is also given as {}",
-                d.display(),
-                other.display()
-            )));
-        }
-        seen[shard.index] = Some(d);
-    }
-    if let Some(missing) = seen.iter().position(Option::is_none) {
-        return Err(crate::Error::Invalid(format!(
-            "{}: shard {missing}/{count} is missing from the directories given",
-            dir.display()
-        )));
-    }
+    let shards: Vec<Option<Shard>> = tallies.iter().map(|t| t.shard).collect();
+    let same: Vec<bool> = tallies
+        .iter()
+        .map(|t| {
+            t.notes == tallies[0].notes
+                && t.cases == tallies[0].cases
+                && t.windows_total == tallies[0].windows_total
+        })
+        .collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "tallies22.json")?;
     if dir.join("tallies22.json").exists() {
         return Err(crate::Error::Invalid(format!(
             "{}: already holds an evaluation; choose another --out",

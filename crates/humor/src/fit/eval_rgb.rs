@@ -355,34 +355,16 @@ impl RgbTally {
 pub fn merge_shards(dirs: &[std::path::PathBuf], dir: &Path) -> Result<RgbTally> {
     let tallies: Vec<RgbTally> = dirs.iter().map(|d| RgbTally::load(d)).collect::<Result<_>>()?;
     let first = &tallies[0];
-    let count = first.shard.map_or(1, |s| s.count);
-    let mut seen = vec![false; count];
-    for (d, t) in dirs.iter().zip(&tallies) {
-        let shard = t.shard.unwrap_or_default();
-        if t.notes != first.notes
-            || t.cases != first.cases
-            || t.windows_total != first.windows_total
-            || shard.count != count
-        {
-            return Err(crate::Error::Invalid(format!(
-                "{}: is a shard of another evaluation than {}",
-                d.join("tallies23.json").display(),
-                dirs[0].display()
-            )));
-        }
-        if std::mem::replace(&mut seen[shard.index], true) {
-            return Err(crate::Error::Invalid(format!(
-                "{}: shard {shard} is given twice",
-                d.display()
-            )));
-        }
-    }
-    if let Some(missing) = seen.iter().position(|s| !s) {
-        return Err(crate::Error::Invalid(format!(
-            "{}: shard {missing}/{count} is missing from the directories given",
-            dir.display()
-        )));
-    }
+    let shards: Vec<Option<Shard>> = tallies.iter().map(|t| t.shard).collect();
+    let same: Vec<bool> = tallies
+        .iter()
+        .map(|t| {
+            t.notes == first.notes
+                && t.cases == first.cases
+                && t.windows_total == first.windows_total
+        })
+        .collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "tallies23.json")?;
     let mut windows: Vec<(usize, Vec<RgbSums>)> =
         tallies.iter().flat_map(|t| t.windows.clone()).collect();
     windows.sort_by_key(|w| w.0);

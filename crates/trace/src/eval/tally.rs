@@ -206,32 +206,9 @@ impl Tally51 {
 pub fn merge(dirs: &[std::path::PathBuf]) -> crate::Result<Tally51> {
     let tallies: Vec<Tally51> =
         dirs.iter().map(|d| Tally51::load(d)).collect::<crate::Result<_>>()?;
-    let count = tallies[0].shard.map_or(1, |s| s.count);
-    let mut seen: Vec<Option<&std::path::PathBuf>> = vec![None; count];
-    for (dir, t) in dirs.iter().zip(&tallies) {
-        let shard = t.shard.unwrap_or_default();
-        if t.settings() != tallies[0].settings() {
-            return Err(crate::Error::Invalid(format!(
-                "{}: is a shard of another evaluation than {} (header, methods, guides, scene or shard count differ)",
-                dir.join("tallies51.json").display(),
-                dirs[0].display()
-            )));
-        }
-        if let Some(other) = seen[shard.index] {
-            return Err(crate::Error::Invalid(format!(
-                "{}: shard {shard} is also given as {}",
-                dir.display(),
-                other.display()
-            )));
-        }
-        seen[shard.index] = Some(dir);
-    }
-    if let Some(missing) = seen.iter().position(Option::is_none) {
-        return Err(crate::Error::Invalid(format!(
-            "shard {missing}/{count} is missing from the directories given ({} given)",
-            dirs.len()
-        )));
-    }
+    let shards: Vec<Option<Shard>> = tallies.iter().map(|t| t.shard).collect();
+    let same: Vec<bool> = tallies.iter().map(|t| t.settings() == tallies[0].settings()).collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, "tallies51.json")?;
     let mut scenes: Vec<SceneTally> = tallies.iter().flat_map(|t| t.scenes.clone()).collect();
     scenes.sort_by_key(|s| s.index);
     let mut examples: Vec<(usize, String, String)> =
