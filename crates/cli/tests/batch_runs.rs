@@ -1,15 +1,19 @@
 //! Batch commands as a user drives them at scale: a `strive attack` interrupted, reported while
-//! partial and resumed; `trace data orca` in shards merged into the one-run dataset.
+//! partial and resumed; every sharded command's shards merged into the files of one run; the
+//! scale-out examples (Slurm, Kubernetes, Ray) run locally.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
+
+mod common;
+use common::tree;
 
 fn mk() -> Command {
     Command::new(env!("CARGO_BIN_EXE_motionkit"))
 }
 
 fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-strive-{name}-{}", std::process::id()));
+    let d = std::env::temp_dir().join(format!("mk-batch-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
@@ -106,24 +110,52 @@ fn an_interrupted_attack_is_reported_partial_and_resumed() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-/// Every file under `dir`, by relative path.
-fn tree(dir: &Path) -> std::collections::BTreeMap<String, Vec<u8>> {
-    fn walk(root: &Path, dir: &Path, out: &mut std::collections::BTreeMap<String, Vec<u8>>) {
-        for e in std::fs::read_dir(dir).unwrap().flatten() {
-            let p = e.path();
-            if p.is_dir() {
-                walk(root, &p, out);
-            } else {
-                out.insert(
-                    p.strip_prefix(root).unwrap().display().to_string(),
-                    std::fs::read(&p).unwrap(),
-                );
+/// A JSON file with every `seconds` field removed (timings differ between runs).
+fn without_seconds(path: &Path) -> serde_json::Value {
+    fn strip(v: &mut serde_json::Value) {
+        match v {
+            serde_json::Value::Object(m) => {
+                m.remove("seconds");
+                m.values_mut().for_each(strip);
             }
+            serde_json::Value::Array(a) => a.iter_mut().for_each(strip),
+            _ => {}
         }
     }
-    let mut out = Default::default();
-    walk(dir, dir, &mut out);
-    out
+    let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(path).unwrap()).unwrap();
+    strip(&mut v);
+    v
+}
+
+/// `motionkit merge --out OUT --from SHARDS...`, which must succeed.
+fn merge_ok(shards: &[PathBuf], out: &Path) {
+    let o =
+        mk().args(["-q", "merge", "--out"]).arg(out).arg("--from").args(shards).output().unwrap();
+    assert!(o.status.success(), "merge: {}", String::from_utf8_lossy(&o.stderr));
+}
+
+/// Run `one(DIR, "I/N")` for each of `count` shards (into `dir/sIofN`) and merge them, in
+/// reverse order, into `dir/mergedN`; returns the shard directories and the merged one.
+fn shard_and_merge(dir: &Path, count: usize, one: &dyn Fn(&Path, &str)) -> (Vec<PathBuf>, PathBuf) {
+    let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
+    for (i, s) in shards.iter().enumerate() {
+        one(s, &format!("{i}/{count}"));
+    }
+    let merged = dir.join(format!("merged{count}"));
+    let reversed: Vec<PathBuf> = shards.iter().rev().cloned().collect();
+    merge_ok(&reversed, &merged);
+    (shards, merged)
+}
+
+/// `got` holds the same files as `want`, byte for byte (only `names`, when given).
+fn assert_same_files(want: &Path, got: &Path, names: &[&str]) {
+    let (a, b) = (tree(want), tree(got));
+    if names.is_empty() {
+        assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>(), "{got:?}");
+    }
+    for (name, bytes) in a.iter().filter(|(n, _)| names.is_empty() || names.contains(&n.as_str())) {
+        assert!(b.get(name) == Some(bytes), "{name} differs between {got:?} and one run {want:?}");
+    }
 }
 
 fn orca(out: &Path, shard: Option<&str>) -> (i32, String, String) {
@@ -145,36 +177,15 @@ fn orca_shards_merge_into_the_bytes_of_one_run() {
     let dir = tmp("orca-shards");
     let whole = dir.join("whole");
     assert_eq!(orca(&whole, None).0, 0);
-    let reference = tree(&whole);
-    assert_eq!(reference.keys().filter(|k| k.ends_with(".json")).count(), 7);
+    assert_eq!(tree(&whole).keys().filter(|k| k.ends_with(".json")).count(), 7);
     for count in 1..=3 {
-        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
-        for (i, s) in shards.iter().enumerate() {
-            let (code, out, err) = orca(s, Some(&format!("{i}/{count}")));
+        let one = |s: &Path, shard: &str| {
+            let (code, out, err) = orca(s, Some(shard));
             assert_eq!(code, 0, "{err}");
-            assert!(count == 1 || out.contains(&format!("shard {i}/{count}")), "{out}");
-        }
-        let merged = dir.join(format!("merged{count}"));
-        let o = mk()
-            .args(["-q", "merge", "--out"])
-            .arg(&merged)
-            .arg("--from")
-            .args(shards.iter().rev())
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let got = tree(&merged);
-        assert_eq!(
-            got.keys().collect::<Vec<_>>(),
-            reference.keys().collect::<Vec<_>>(),
-            "{count} shards"
-        );
-        for (name, bytes) in &reference {
-            assert!(
-                bytes == &got[name],
-                "{name} differs between {count} merged shards and one run"
-            );
-        }
+            assert!(count == 1 || out.contains(&format!("shard {shard}")), "{out}");
+        };
+        let (shards, merged) = shard_and_merge(&dir, count, &one);
+        assert_same_files(&whole, &merged, &[]);
         if count == 3 {
             let bad = |from: &[&PathBuf], out: &str| {
                 let o = mk()
@@ -340,43 +351,15 @@ fn eval_model_shards_sum_into_the_table_of_one_run() {
             .unwrap();
         assert!(o.status.success(), "{shard}: {}", String::from_utf8_lossy(&o.stderr));
     };
-    let strip = |p: PathBuf| -> String {
-        let mut v: serde_json::Value = serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap();
-        fn drop_seconds(v: &mut serde_json::Value) {
-            match v {
-                serde_json::Value::Object(m) => {
-                    m.remove("seconds");
-                    m.values_mut().for_each(drop_seconds);
-                }
-                serde_json::Value::Array(a) => a.iter_mut().for_each(drop_seconds),
-                _ => {}
-            }
-        }
-        drop_seconds(&mut v);
-        v.to_string()
-    };
     let whole = dir.join("whole");
     eval(&whole, "0/1");
     for count in 2..=3 {
-        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
-        for (i, s) in shards.iter().enumerate() {
-            eval(s, &format!("{i}/{count}"));
-            assert!(!s.join("table45.md").exists(), "a shard writes no table of its own");
-        }
-        let merged = dir.join(format!("merged{count}"));
-        let o = mk()
-            .args(["-q", "merge", "--out"])
-            .arg(&merged)
-            .arg("--from")
-            .args(&shards)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let (shards, merged) = shard_and_merge(&dir, count, &eval);
+        assert!(shards.iter().all(|s| !s.join("table45.md").exists()), "a shard writes no table");
         for f in ["tallies45.json", "table45.json"] {
-            assert_eq!(strip(merged.join(f)), strip(whole.join(f)), "{f} of {count} merged shards");
+            assert_eq!(without_seconds(&merged.join(f)), without_seconds(&whole.join(f)), "{f}");
         }
-        let md = std::fs::read_to_string(merged.join("table45.md")).unwrap();
-        assert_eq!(md, std::fs::read_to_string(whole.join("table45.md")).unwrap());
+        assert_same_files(&whole, &merged, &["table45.md"]);
         if count == 3 {
             let o = mk()
                 .args(["-q", "merge", "--out"])
@@ -431,39 +414,16 @@ fn trace_eval_shards_merge_into_the_table_of_one_run() {
     assert!(
         reference.contains_key("table51.md") && reference.keys().any(|k| k.starts_with("img/"))
     );
+    let untimed: Vec<&str> =
+        reference.keys().map(String::as_str).filter(|k| *k != "tallies51.json").collect();
     for count in 2..=3 {
-        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
-        for (i, s) in shards.iter().enumerate() {
-            eval(s, &format!("{i}/{count}"));
-            assert!(!s.join("table51.md").exists(), "a shard writes no table of its own");
-        }
-        let merged = dir.join(format!("merged{count}"));
-        let o = mk()
-            .args(["-q", "merge", "--out"])
-            .arg(&merged)
-            .arg("--from")
-            .args(shards.iter().rev())
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let got = tree(&merged);
-        assert_eq!(got.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
-        for (name, bytes) in &reference {
-            if name == "tallies51.json" {
-                // the same tallies; only the seconds differ
-                let strip = |b: &[u8]| {
-                    let mut v: serde_json::Value = serde_json::from_slice(b).unwrap();
-                    v.as_object_mut().unwrap().remove("seconds");
-                    v
-                };
-                assert_eq!(strip(bytes), strip(&got[name]), "{count} shards");
-            } else {
-                assert!(
-                    bytes == &got[name],
-                    "{name} differs between {count} merged shards and one run"
-                );
-            }
-        }
+        let (shards, merged) = shard_and_merge(&dir, count, &eval);
+        assert!(shards.iter().all(|s| !s.join("table51.md").exists()), "a shard writes no table");
+        assert_eq!(tree(&merged).keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+        // every file the same; the tallies apart from their seconds
+        assert_same_files(&whole, &merged, &untimed);
+        let t = "tallies51.json";
+        assert_eq!(without_seconds(&merged.join(t)), without_seconds(&whole.join(t)));
     }
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -486,26 +446,11 @@ fn humor_eval_fit_shards_sum_into_the_tables_of_one_run() {
     let tables =
         ["table22.md", "table22.json", "table23.md", "table23.json", "table24.md", "table24.json"];
     for count in [2, 3] {
-        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
-        for (i, s) in shards.iter().enumerate() {
-            eval(s, &format!("{i}/{count}"));
-            assert!(!s.join("table22.md").exists() && !s.join("table23.md").exists());
-        }
-        let merged = dir.join(format!("merged{count}"));
-        let o = mk()
-            .args(["-q", "merge", "--out"])
-            .arg(&merged)
-            .arg("--from")
-            .args(&shards)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        for t in tables {
-            assert!(
-                std::fs::read(merged.join(t)).unwrap() == std::fs::read(whole.join(t)).unwrap(),
-                "{t} of {count} merged shards differs from one run"
-            );
-        }
+        let (shards, merged) = shard_and_merge(&dir, count, &eval);
+        assert!(
+            shards.iter().all(|s| !s.join("table22.md").exists() && !s.join("table23.md").exists())
+        );
+        assert_same_files(&whole, &merged, &tables);
     }
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -535,26 +480,9 @@ fn humor_eval_prior_shards_sum_into_table_21_of_one_run() {
     let whole = dir.join("whole");
     eval(&whole, "0/1");
     for count in [2, 3] {
-        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
-        for (i, s) in shards.iter().enumerate() {
-            eval(s, &format!("{i}/{count}"));
-            assert!(!s.join("table21.md").exists());
-        }
-        let merged = dir.join(format!("merged{count}"));
-        let o = mk()
-            .args(["-q", "merge", "--out"])
-            .arg(&merged)
-            .arg("--from")
-            .args(&shards)
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        for t in ["table21.md", "table21.json", "tallies21.json"] {
-            assert!(
-                std::fs::read(merged.join(t)).unwrap() == std::fs::read(whole.join(t)).unwrap(),
-                "{t} of {count} merged shards differs from one run"
-            );
-        }
+        let (shards, merged) = shard_and_merge(&dir, count, &eval);
+        assert!(shards.iter().all(|s| !s.join("table21.md").exists()));
+        assert_same_files(&whole, &merged, &["table21.md", "table21.json", "tallies21.json"]);
     }
     let _ = std::fs::remove_dir_all(dir);
 }
@@ -573,31 +501,11 @@ fn ctg_eval_shards_merge_into_the_tables_of_one_run() {
     };
     let whole = dir.join("whole");
     eval(&whole, "0/1");
-    let reference = tree(&whole);
-    assert!(reference.keys().filter(|k| k.starts_with("examples/")).count() == 3);
+    assert!(tree(&whole).keys().filter(|k| k.starts_with("examples/")).count() == 3);
     for count in [2, 3] {
-        let shards: Vec<PathBuf> = (0..count).map(|i| dir.join(format!("s{i}of{count}"))).collect();
-        for (i, s) in shards.iter().enumerate() {
-            eval(s, &format!("{i}/{count}"));
-            assert!(!s.join("tablectg.md").exists());
-        }
-        let merged = dir.join(format!("merged{count}"));
-        let o = mk()
-            .args(["-q", "merge", "--out"])
-            .arg(&merged)
-            .arg("--from")
-            .args(shards.iter().rev())
-            .output()
-            .unwrap();
-        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
-        let got = tree(&merged);
-        assert_eq!(got.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
-        for (name, bytes) in &reference {
-            assert!(
-                bytes == &got[name],
-                "{name} differs between {count} merged shards and one run"
-            );
-        }
+        let (shards, merged) = shard_and_merge(&dir, count, &eval);
+        assert!(shards.iter().all(|s| !s.join("tablectg.md").exists()));
+        assert_same_files(&whole, &merged, &[]);
     }
     let _ = std::fs::remove_dir_all(dir);
 }
