@@ -127,10 +127,22 @@ pub enum DataCmd {
         #[arg(long, default_value = "0/1")]
         shard: Shard,
     },
-    /// Convert an ETH/UCY text file (`frame id x y` per line) into a scene JSON.
+    /// Convert a pedestrian annotation file into a scene JSON: ETH/UCY text (`frame id x y`
+    /// per line, the default), BIWI obsmat.txt, trajnet++ ndjson or SDD annotations.txt
+    /// (--format). Also `trace data import`.
+    #[command(visible_alias = "import")]
     Ethucy {
-        /// Input text file.
+        /// Input file.
         file: PathBuf,
+        /// The file's format.
+        #[arg(long, value_enum, default_value_t = FormatArg::Ethucy)]
+        format: FormatArg,
+        /// SDD: metres per pixel of the scene's reference image (SDD publishes one per scene).
+        #[arg(long)]
+        metres_per_pixel: Option<f64>,
+        /// SDD: the agent label to import.
+        #[arg(long, default_value = "Pedestrian")]
+        label: String,
         /// Frame numbers per second of the file (ETH/UCY annotations: 25, with a frame step of 10).
         #[arg(long, allow_negative_numbers = true)]
         fps: f64,
@@ -340,8 +352,32 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
         TraceCmd::Data(DataCmd::Orca { out, scenes, maps: _, interact, shard }) => {
             data_orca(&out, scenes, interact, shard, ctx)
         }
-        TraceCmd::Data(DataCmd::Ethucy { file, fps, out, radius, dedupe }) => {
+        TraceCmd::Data(DataCmd::Ethucy {
+            file,
+            format,
+            metres_per_pixel,
+            label,
+            fps,
+            out,
+            radius,
+            dedupe,
+        }) => {
+            use motionkit_data::ethucy::Format;
+            let format = match format {
+                FormatArg::Ethucy => Format::EthUcy,
+                FormatArg::Obsmat => Format::Obsmat,
+                FormatArg::Trajnet => Format::Trajnet,
+                FormatArg::Sdd => Format::Sdd {
+                    metres_per_pixel: metres_per_pixel.ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "--format sdd needs --metres-per-pixel (the scale SDD gives for the scene's reference image)"
+                        )
+                    })?,
+                    label,
+                },
+            };
             let options = motionkit_data::ethucy::ImportOptions {
+                format,
                 radius,
                 dedupe: dedupe.into(),
                 ..motionkit_data::ethucy::ImportOptions::new(fps)
@@ -415,6 +451,15 @@ fn data_ethucy(
         notes.join(", ")
     );
     Ok(())
+}
+
+/// `trace data import --format`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FormatArg {
+    Ethucy,
+    Obsmat,
+    Trajnet,
+    Sdd,
 }
 
 /// `--dedupe`.

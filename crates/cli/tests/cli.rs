@@ -268,6 +268,29 @@ fn end_to_end_and_bad_input() {
     let (c, _, err) = ethucy("-10");
     assert_eq!(c, 1);
     assert!(err.contains("--fps") && err.contains("found -10"), "{err}");
+    // the other formats, through `trace data import`: trajnet++ imports; SDD needs its scale
+    let tn = root.join("t.ndjson");
+    let rows: String = (0..6)
+        .map(|k| {
+            format!(
+                "{{\"track\": {{\"f\": {}, \"p\": 4, \"x\": {}, \"y\": 0}}}}\n",
+                10 * k,
+                0.5 * k as f64
+            )
+        })
+        .collect();
+    std::fs::write(&tn, rows).unwrap();
+    let import = |file: &Path, format: &str| {
+        let (f, o) = (file.to_str().unwrap(), eth_out.to_str().unwrap());
+        run(&["trace", "data", "import", f, "--format", format, "--fps", "25", "--out", o])
+    };
+    let (c, out, err) = import(&tn, "trajnet");
+    assert_eq!(c, 0, "{err}");
+    assert!(out.contains("1 tracks") && out.contains("median speed 1.25"), "{out}");
+    let (c, _, err) = import(&tn, "sdd");
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("--metres-per-pixel"), "{err}");
     // zero samples or steps are errors, not clamped
     for (flag, what) in [("--samples", "sample"), ("--steps", "denoising step")] {
         let (c, _, err) = run(&[

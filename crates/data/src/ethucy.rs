@@ -1,5 +1,7 @@
-//! Reader for the ETH/UCY pedestrian text format (`frame id x y` per line) into a [`Scene`],
-//! resampled to a target rate.
+//! Readers of the formats pedestrian datasets come in, into a [`Scene`] resampled to a target
+//! rate: the ETH/UCY text format (`frame id x y` per line), the BIWI `obsmat.txt` matrix,
+//! trajnet++ ndjson and the Stanford Drone Dataset's `annotations.txt`. Every format becomes
+//! the same rows (time, pedestrian, position), checked the same way.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -17,9 +19,27 @@ pub enum Dedupe {
     Mean,
 }
 
+/// The file format.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub enum Format {
+    /// `frame id x y` per line (spaces, tabs or commas; extra columns ignored).
+    #[default]
+    EthUcy,
+    /// BIWI `obsmat.txt`: `frame id pos_x pos_z pos_y v_x v_z v_y` per line (metres).
+    Obsmat,
+    /// trajnet++ ndjson: one JSON object per line, `{"track": {"f", "p", "x", "y"}}` rows
+    /// (`{"scene": ...}` lines are skipped).
+    Trajnet,
+    /// Stanford Drone Dataset `annotations.txt`: `track xmin ymin xmax ymax frame lost occluded
+    /// generated "label"` in pixels; the box centre, scaled by `metres_per_pixel` (image y
+    /// down becomes world y up), of rows with `label` that are not lost.
+    Sdd { metres_per_pixel: f64, label: String },
+}
+
 /// How a file is read and resampled.
 #[derive(Clone, Debug)]
 pub struct ImportOptions {
+    pub format: Format,
     /// Frame numbers per second of the file.
     pub fps: f64,
     /// Rate of the resampled tracks.
@@ -33,7 +53,14 @@ pub struct ImportOptions {
 
 impl ImportOptions {
     pub fn new(fps: f64) -> Self {
-        Self { fps, out_hz: 10.0, radius: 0.3, max_gap_s: 2.0, dedupe: Dedupe::Refuse }
+        Self {
+            format: Format::EthUcy,
+            fps,
+            out_hz: 10.0,
+            radius: 0.3,
+            max_gap_s: 2.0,
+            dedupe: Dedupe::Refuse,
+        }
     }
 }
 
@@ -108,40 +135,147 @@ fn parse_row(cols: &[&str], line: usize) -> std::result::Result<[f64; 4], String
     Ok(v)
 }
 
-/// Rows of each pedestrian, in the file's order.
-fn read_rows(path: &Path, fps: f64) -> Result<(BTreeMap<i64, Vec<Row>>, bool)> {
+/// A parsed data line: frame number, pedestrian id, position.
+type Sample = (f64, f64, [f64; 2]);
+
+/// Rows of each pedestrian, in the file's order, and whether a header line was skipped.
+fn read_rows(path: &Path, o: &ImportOptions) -> Result<(BTreeMap<i64, Vec<Row>>, bool)> {
     let text =
         std::fs::read_to_string(path).map_err(|e| invalid(path, format!("cannot read: {e}")))?;
     let mut by_id: BTreeMap<i64, Vec<Row>> = BTreeMap::new();
     let (mut header, mut first) = (false, true);
+    let mut labels = std::collections::BTreeSet::new();
     for (ln, line) in text.lines().enumerate() {
         let line = line.trim();
         if line.is_empty() || line.starts_with('#') {
             continue;
         }
-        let cols: Vec<&str> =
-            line.split(|c: char| c.is_whitespace() || c == ',').filter(|s| !s.is_empty()).collect();
-        if std::mem::take(&mut first) && is_header(&cols) {
-            header = true;
-            continue;
+        let sample = match &o.format {
+            Format::Trajnet => trajnet_row(line, ln + 1),
+            Format::EthUcy | Format::Obsmat | Format::Sdd { .. } => {
+                let cols: Vec<&str> = line
+                    .split(|c: char| c.is_whitespace() || c == ',')
+                    .filter(|s| !s.is_empty())
+                    .collect();
+                if std::mem::take(&mut first) && is_header(&cols) {
+                    header = true;
+                    continue;
+                }
+                match &o.format {
+                    Format::Obsmat => obsmat_row(&cols, ln + 1),
+                    Format::Sdd { metres_per_pixel, label } => {
+                        sdd_row(&cols, ln + 1, *metres_per_pixel, label, &mut labels)
+                    }
+                    _ => parse_row(&cols, ln + 1).map(|v| Some((v[0], v[1], [v[2], v[3]]))),
+                }
+            }
         }
-        let v = parse_row(&cols, ln + 1).map_err(|m| invalid(path, m))?;
-        if v[1].fract() != 0.0 {
+        .map_err(|m| invalid(path, m))?;
+        let Some((frame, id, xy)) = sample else { continue };
+        if id.fract() != 0.0 {
             return Err(invalid(
                 path,
-                format!("line {}, column 2 (id): '{}' is not a whole number", ln + 1, cols[1]),
+                format!("line {}: pedestrian id {id} is not a whole number", ln + 1),
             ));
         }
-        by_id.entry(v[1] as i64).or_default().push(Row {
-            t: v[0] / fps,
-            xy: [v[2], v[3]],
-            line: ln + 1,
-        });
+        by_id.entry(id as i64).or_default().push(Row { t: frame / o.fps, xy, line: ln + 1 });
     }
     if by_id.is_empty() {
-        return Err(invalid(path, "no rows: expected lines of 'frame id x y'"));
+        let what = match &o.format {
+            Format::EthUcy => "lines of 'frame id x y'".to_string(),
+            Format::Obsmat => "lines of 'frame id pos_x pos_z pos_y v_x v_z v_y'".to_string(),
+            Format::Trajnet => "lines of {\"track\": {\"f\", \"p\", \"x\", \"y\"}}".to_string(),
+            Format::Sdd { label, .. } => format!(
+                "rows labelled \"{label}\" that are not lost (labels found: {})",
+                labels.into_iter().collect::<Vec<_>>().join(", ")
+            ),
+        };
+        return Err(invalid(path, format!("no rows: expected {what}")));
     }
     Ok((by_id, header))
+}
+
+/// A finite number from column `k` (1-based in messages) named `name`.
+fn number(cols: &[&str], k: usize, name: &str, line: usize) -> std::result::Result<f64, String> {
+    let v = cols[k].parse::<f64>().map_err(|_| {
+        format!("line {line}, column {} ({name}): '{}' is not a number", k + 1, cols[k])
+    })?;
+    if !v.is_finite() {
+        return Err(format!(
+            "line {line}, column {} ({name}): '{}' is not a finite number",
+            k + 1,
+            cols[k]
+        ));
+    }
+    Ok(v)
+}
+
+fn obsmat_row(cols: &[&str], line: usize) -> std::result::Result<Option<Sample>, String> {
+    const NAMES: [&str; 8] = ["frame", "id", "pos_x", "pos_z", "pos_y", "v_x", "v_z", "v_y"];
+    if cols.len() != 8 {
+        return Err(format!(
+            "line {line}: expected the 8 columns of obsmat.txt ({}), found {}",
+            NAMES.join(" "),
+            cols.len()
+        ));
+    }
+    let v = |k: usize| number(cols, k, NAMES[k], line);
+    Ok(Some((v(0)?, v(1)?, [v(2)?, v(4)?])))
+}
+
+fn sdd_row(
+    cols: &[&str],
+    line: usize,
+    metres_per_pixel: f64,
+    label: &str,
+    labels: &mut std::collections::BTreeSet<String>,
+) -> std::result::Result<Option<Sample>, String> {
+    const NAMES: [&str; 9] =
+        ["track", "xmin", "ymin", "xmax", "ymax", "frame", "lost", "occluded", "generated"];
+    if cols.len() < 10 {
+        return Err(format!(
+            "line {line}: expected the 10 columns of an SDD annotations.txt ({} \"label\"), found {}",
+            NAMES.join(" "),
+            cols.len()
+        ));
+    }
+    let found = cols[9..].join(" ").trim_matches('"').to_string();
+    let v = |k: usize| number(cols, k, NAMES[k], line);
+    let (lost, frame, id) = (v(6)?, v(5)?, v(0)?);
+    if found != label {
+        labels.insert(found);
+        return Ok(None);
+    }
+    if lost != 0.0 {
+        return Ok(None);
+    }
+    let (x, y) = (0.5 * (v(1)? + v(3)?), 0.5 * (v(2)? + v(4)?));
+    Ok(Some((frame, id, [x * metres_per_pixel, -y * metres_per_pixel])))
+}
+
+fn trajnet_row(line_text: &str, line: usize) -> std::result::Result<Option<Sample>, String> {
+    let v: serde_json::Value = serde_json::from_str(line_text)
+        .map_err(|e| format!("line {line}: not a JSON object ({e})"))?;
+    if v.get("scene").is_some() {
+        return Ok(None);
+    }
+    let track = v.get("track").ok_or_else(|| {
+        format!(
+            "line {line}: expected {{\"track\": ...}} or {{\"scene\": ...}}, found {}",
+            line_text.chars().take(80).collect::<String>()
+        )
+    })?;
+    let field = |k: &str| -> std::result::Result<f64, String> {
+        track.get(k).and_then(serde_json::Value::as_f64).filter(|x| x.is_finite()).ok_or_else(
+            || {
+                format!(
+                    "line {line}: track field \"{k}\": expected a finite number, found {}",
+                    track.get(k).map_or("nothing".into(), |x| x.to_string())
+                )
+            },
+        )
+    };
+    Ok(Some((field("f")?, field("p")?, [field("x")?, field("y")?])))
 }
 
 /// Sorts one pedestrian's rows by time and resolves rows at the same frame. Returns the number
@@ -185,7 +319,15 @@ pub fn read(path: &Path, o: &ImportOptions) -> Result<Import> {
     if !(fps.is_finite() && fps > 0.0) {
         return Err(invalid(path, format!("--fps: expected a positive frame rate, found {fps}")));
     }
-    let (mut by_id, header) = read_rows(path, fps)?;
+    if let Format::Sdd { metres_per_pixel, .. } = &o.format
+        && !(metres_per_pixel.is_finite() && *metres_per_pixel > 0.0)
+    {
+        return Err(invalid(
+            path,
+            format!("--metres-per-pixel: expected a positive scale, found {metres_per_pixel}"),
+        ));
+    }
+    let (mut by_id, header) = read_rows(path, o)?;
     let mut averaged = 0;
     for (id, rows) in by_id.iter_mut() {
         averaged += resolve_duplicates(rows, o.dedupe).map_err(|clashes| {
@@ -387,5 +529,98 @@ mod tests {
         let imp = read(&write("fast.txt", &walk(" ", 1.4)), &ImportOptions::new(62.5)).unwrap();
         let w = imp.warnings(62.5);
         assert!(w.len() == 1 && w[0].contains("3.50 m/s"), "{w:?}");
+    }
+
+    /// Two pedestrians walking +x at 1.25 m/s for 2 s, as (frame at 25 fps, id, x, y).
+    fn two_walkers() -> Vec<(u32, u32, f64, f64)> {
+        (0..6)
+            .flat_map(|k| [(10 * k, 1, 0.5 * k as f64, 0.0), (10 * k, 2, 0.5 * k as f64, 3.0)])
+            .collect()
+    }
+
+    fn check_walkers(import: &Import) {
+        let s = &import.scene;
+        assert_eq!(s.agents.iter().map(|a| a.id).collect::<Vec<_>>(), vec![1, 2]);
+        assert!((import.median_speed - 1.25).abs() < 1e-6, "{}", import.median_speed);
+        let last = s.agents[1].xy.last().unwrap();
+        assert!((last[0] - 2.5).abs() < 1e-9 && (last[1] - 3.0).abs() < 1e-9, "{last:?}");
+    }
+
+    fn read_as(format: Format, name: &str, text: &str) -> Result<Import> {
+        read(&write(name, text), &ImportOptions { format, ..ImportOptions::new(25.0) })
+    }
+
+    #[test]
+    fn biwi_obsmat_is_read() {
+        // frame id pos_x pos_z pos_y v_x v_z v_y, in the file's scientific notation
+        let text: String = two_walkers()
+            .iter()
+            .map(|(f, id, x, y)| {
+                format!(
+                    "{:.7e} {:.7e} {:.7e} 0.0000000e+00 {:.7e} 1.25 0 0\n",
+                    *f as f64, *id as f64, x, y
+                )
+            })
+            .collect();
+        check_walkers(&read_as(Format::Obsmat, "obsmat.txt", &text).unwrap());
+        let e = read_as(Format::Obsmat, "bad_obsmat.txt", "780 1 1.5 0.0 2.0\n").unwrap_err();
+        assert!(e.to_string().contains("line 1") && e.to_string().contains("8 columns"), "{e}");
+        let e = read_as(Format::Obsmat, "bad2.txt", "780 1 1.5 0.0 nan 0 0 0\n").unwrap_err();
+        assert!(e.to_string().contains("column 5 (pos_y)"), "{e}");
+    }
+
+    #[test]
+    fn trajnet_ndjson_is_read() {
+        let mut text = String::from(
+            "{\"scene\": {\"id\": 0, \"p\": 1, \"s\": 0, \"e\": 50, \"fps\": 2.5, \"tag\": [1, []]}}\n",
+        );
+        for (f, id, x, y) in two_walkers() {
+            text.push_str(&format!(
+                "{{\"track\": {{\"f\": {f}, \"p\": {id}, \"x\": {x}, \"y\": {y}}}}}\n"
+            ));
+        }
+        check_walkers(&read_as(Format::Trajnet, "t.ndjson", &text).unwrap());
+        let e = read_as(
+            Format::Trajnet,
+            "bad.ndjson",
+            "{\"track\": {\"f\": 0, \"p\": 1, \"x\": 0.5}}\n",
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("line 1") && e.to_string().contains("\"y\""), "{e}");
+        let e = read_as(Format::Trajnet, "bad2.ndjson", "{\"person\": 3}\n").unwrap_err();
+        assert!(e.to_string().contains("expected {\"track\""), "{e}");
+    }
+
+    #[test]
+    fn sdd_annotations_are_read_scaled_and_filtered() {
+        // boxes 20 px wide around the walkers at 0.05 m per pixel; image y down
+        let px = |m: f64| m / 0.05;
+        let mut text = String::new();
+        for (f, id, x, y) in two_walkers() {
+            let (cx, cy) = (px(x), px(-y));
+            text.push_str(&format!(
+                "{id} {} {} {} {} {f} 0 0 0 \"Pedestrian\"\n",
+                cx - 10.0,
+                cy - 10.0,
+                cx + 10.0,
+                cy + 10.0
+            ));
+        }
+        // a lost row far away and a cyclist: both left out
+        text.push_str("1 900 900 910 910 25 1 0 0 \"Pedestrian\"\n");
+        text.push_str("7 0 0 10 10 0 0 0 0 \"Biker\"\n7 50 0 60 10 10 0 0 0 \"Biker\"\n");
+        let sdd = |label: &str| Format::Sdd { metres_per_pixel: 0.05, label: label.into() };
+        check_walkers(&read_as(sdd("Pedestrian"), "annotations.txt", &text).unwrap());
+        let bikes = read_as(sdd("Biker"), "annotations.txt", &text).unwrap();
+        assert_eq!(bikes.scene.agents.iter().map(|a| a.id).collect::<Vec<_>>(), vec![7]);
+        let e = read_as(sdd("Car"), "annotations.txt", &text).unwrap_err().to_string();
+        assert!(e.contains("labels found: Biker, Pedestrian"), "{e}");
+        let e = read_as(
+            Format::Sdd { metres_per_pixel: 0.0, label: "Pedestrian".into() },
+            "annotations.txt",
+            &text,
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("--metres-per-pixel"), "{e}");
     }
 }
