@@ -143,6 +143,12 @@ pub enum DataCmd {
         /// SDD: the agent label to import.
         #[arg(long, default_value = "Pedestrian")]
         label: String,
+        /// Obstacles of the scene (walls, buildings) as polygons and segments, rasterized into
+        /// its map so that obstacle guidance and the map features see them. JSON:
+        /// {"polygons": [[[x, y], ...]], "segments": [[[x0, y0], [x1, y1]]], "segment_width":
+        /// 0.3}; or WKT, one POLYGON ((x y, ...)) or LINESTRING (x y, ...) per line.
+        #[arg(long)]
+        obstacles: Option<PathBuf>,
         /// Frame numbers per second of the file (ETH/UCY annotations: 25, with a frame step of 10).
         #[arg(long, allow_negative_numbers = true)]
         fps: f64,
@@ -233,6 +239,10 @@ pub struct SampleArgs {
     /// Scene JSON file (from `trace data`).
     #[arg(long)]
     scene: PathBuf,
+    /// Obstacles to add to the scene: polygons and wall segments in JSON or WKT (see
+    /// `trace data import --help`), rasterized into its map.
+    #[arg(long)]
+    obstacles: Option<PathBuf>,
     /// Current frame (default: the first with a full 3 s history).
     #[arg(long)]
     t: Option<usize>,
@@ -357,6 +367,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
             format,
             metres_per_pixel,
             label,
+            obstacles,
             fps,
             out,
             radius,
@@ -382,7 +393,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
                 dedupe: dedupe.into(),
                 ..motionkit_data::ethucy::ImportOptions::new(fps)
             };
-            data_ethucy(&file, &options, &out)
+            data_ethucy(&file, &options, obstacles.as_deref(), &out)
         }
         TraceCmd::Train(a) => train_cmd(a, ctx),
         TraceCmd::Distill(a) => distill_cmd(a, ctx),
@@ -423,9 +434,13 @@ fn data_orca(
 fn data_ethucy(
     file: &std::path::Path,
     options: &motionkit_data::ethucy::ImportOptions,
+    obstacles: Option<&std::path::Path>,
     out: &std::path::Path,
 ) -> anyhow::Result<()> {
-    let import = motionkit_data::ethucy::read(file, options)?;
+    let mut import = motionkit_data::ethucy::read(file, options)?;
+    if let Some(o) = obstacles {
+        motionkit_data::obstacles::attach(&mut import.scene, motionkit_data::obstacles::read(o)?);
+    }
     for warning in import.warnings(options.fps) {
         eprintln!("warning: {}: {warning}", file.display());
     }
@@ -443,6 +458,9 @@ fn data_ethucy(
         ));
     }
     notes.push(format!("median speed {:.2} m/s", import.median_speed));
+    if !s.obstacles.is_empty() {
+        notes.push(format!("{} obstacles rasterized into the map", s.obstacles.len()));
+    }
     println!(
         "wrote {} ({} tracks, {} frames at 10 Hz; {})",
         p.display(),
@@ -605,7 +623,10 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
     if a.steps == Some(0) {
         anyhow::bail!("--steps: expected at least 1 denoising step, found 0");
     }
-    let scene = motionkit_data::Scene::load(&a.scene)?;
+    let mut scene = motionkit_data::Scene::load(&a.scene)?;
+    if let Some(file) = &a.obstacles {
+        motionkit_data::obstacles::attach(&mut scene, motionkit_data::obstacles::read(file)?);
+    }
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
     if let Some(steps) = a.steps.filter(|&k| k > cfg.diffusion.steps) {
         anyhow::bail!(

@@ -270,7 +270,7 @@ fn end_to_end_and_bad_input() {
     assert!(err.contains("--fps") && err.contains("found -10"), "{err}");
     // the other formats, through `trace data import`: trajnet++ imports; SDD needs its scale
     let tn = root.join("t.ndjson");
-    let rows: String = (0..6)
+    let rows: String = (0..31)
         .map(|k| {
             format!(
                 "{{\"track\": {{\"f\": {}, \"p\": 4, \"x\": {}, \"y\": 0}}}}\n",
@@ -291,6 +291,50 @@ fn end_to_end_and_bad_input() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("--metres-per-pixel"), "{err}");
+    // obstacles without a raster: a wall given as WKT becomes the imported scene's map, and
+    // obstacle guidance, which needs a map, samples on it
+    let walls = root.join("walls.wkt");
+    std::fs::write(&walls, "LINESTRING (1.2 -2, 1.2 2)\nPOLYGON ((-3 1, -1 1, -1 2, -3 2))\n")
+        .unwrap();
+    let with_map = root.join("eth_map");
+    let (c, out, err) = run(&[
+        "trace",
+        "data",
+        "import",
+        tn.to_str().unwrap(),
+        "--format",
+        "trajnet",
+        "--fps",
+        "25",
+        "--obstacles",
+        walls.to_str().unwrap(),
+        "--out",
+        with_map.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{err}");
+    assert!(out.contains("2 obstacles rasterized"), "{out}");
+    let imported = with_map.join("t.json");
+    let scene = motionkit_data::Scene::load(&imported).unwrap();
+    assert!(scene.map.as_ref().is_some_and(|m| m.blocked([1.2, 0.0]) && !m.blocked([0.0, 0.0])));
+    let (c, _, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        ck.to_str().unwrap(),
+        "--scene",
+        imported.to_str().unwrap(),
+        "--t",
+        "30",
+        "--samples",
+        "2",
+        "--steps",
+        "2",
+        "--guide",
+        "obstacle",
+        "--out",
+        root.join("s_map").to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "obstacle guidance on the imported map: {err}");
     // zero samples or steps are errors, not clamped
     for (flag, what) in [("--samples", "sample"), ("--steps", "denoising step")] {
         let (c, _, err) = run(&[

@@ -17,6 +17,7 @@ pub mod ethucy;
 pub mod mesh;
 pub mod npz;
 pub mod objects;
+pub mod obstacles;
 pub mod orca;
 pub mod roadnet;
 pub mod scene;

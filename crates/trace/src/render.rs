@@ -82,15 +82,16 @@ pub fn render_plans(
         let label = tr.id.to_string();
         if let Some(p) = past.last() {
             c.circle(*p, tr.radius, 3.0, col, 0.9);
-            let q = c.view.px(*p);
-            c.text(q[0] as i64 + 5, q[1] as i64 - 11, &label, col, 1);
+            // beside the disc, however large the zoom draws it
+            let (q, r) = (c.view.px(*p), (tr.radius * c.view.scale()).max(3.0) as i64);
+            c.text(q[0] as i64 + r + 2, q[1] as i64 - r - 8, &label, col, 1);
         }
         if let Some(g) = goals {
             let p = g[i];
             c.polyline(&[[p[0] - 0.5, p[1] - 0.5], [p[0] + 0.5, p[1] + 0.5]], col, 2.0, 1.0);
             c.polyline(&[[p[0] - 0.5, p[1] + 0.5], [p[0] + 0.5, p[1] - 0.5]], col, 2.0, 1.0);
-            let q = c.view.px(p);
-            c.text(q[0] as i64 + 5, q[1] as i64 + 3, &label, col, 1);
+            let (q, half) = (c.view.px(p), (0.5 * c.view.scale()).max(3.0) as i64);
+            c.text(q[0] as i64 + half + 2, q[1] as i64 + half - 4, &label, col, 1);
         }
     }
     c.text(6, 6, title, Rgb(0, 0, 0), 1);
