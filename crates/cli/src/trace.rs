@@ -27,8 +27,9 @@ pub enum TraceCmd {
     /// Sample guided futures for every pedestrian of a scene; writes plans.json and scene.png
     /// (and rollout.gif with --gif).
     Sample(SampleArgs),
-    /// Reproduce Table 5.1 on held-out ORCA-Maps scenes: writes table51.md, table51.json and
-    /// index.html (table plus example scenes per guidance mode) into --out.
+    /// Table 5.1 on held-out scenes (ORCA-Maps for the thesis rows, or any scenes, imported ones
+    /// included; rows that need a map are skipped on scenes without one): writes table51.md,
+    /// table51.json and index.html (table plus example scenes per guidance mode) into --out.
     Eval(EvalArgs),
     /// Measure the latency of a guided plan for a 20-agent scene (100 steps and strided), one
     /// guided denoising step at batch 400, and training throughput.
@@ -60,7 +61,9 @@ pub struct EvalArgs {
     /// VAE baseline checkpoint directory ("none" to skip the VAE rows).
     #[arg(long, default_value = DEFAULT_VAE, value_parser = crate::ui::asset_path)]
     vae: PathBuf,
-    /// ORCA-Maps dataset directory (its test split is used).
+    /// Scenes to evaluate: a dataset (its test split), a directory of scene JSONs (imported
+    /// ones, say) or one scene file. Rows that need a map are skipped, with a note, when a
+    /// scene has none.
     #[arg(long)]
     data: PathBuf,
     /// Number of test scenes.
@@ -810,13 +813,23 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     } else {
         Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?)
     };
-    let scenes = motionkit_data::Dataset::load_split(&a.data, "test", Some(a.scenes))?;
-    if scenes.iter().all(|s| s.map.is_none()) {
-        anyhow::bail!(
-            "{}: the test scenes have no maps; Table 5.1 is evaluated on ORCA-Maps",
-            a.data.display()
-        );
+    let (scenes, source) = motionkit_data::Dataset::load_eval_scenes(&a.data, Some(a.scenes))?;
+    // row groups the data supports: obstacle guidance needs every scene's map
+    let mapless = scenes.iter().filter(|s| s.map.is_none()).count();
+    let mut guides = a.guides.clone();
+    let mut skipped = vec![];
+    if mapless > 0 {
+        skipped = guides.iter().filter(|g| *g == "obstacle" || *g == "all").cloned().collect();
+        guides.retain(|g| g != "obstacle" && g != "all");
+        if !skipped.is_empty() {
+            eprintln!(
+                "note: rows {} skipped: {mapless} of {} scenes have no map (obstacle guidance needs one; `trace data import --obstacles` gives walls to imported scenes)",
+                skipped.join(", "),
+                scenes.len()
+            );
+        }
     }
+    anyhow::ensure!(!guides.is_empty(), "--guides: no row group the scenes support is left");
     let o = EvalOpts {
         scenes: a.scenes,
         samples: a.samples,
@@ -825,7 +838,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         vae_iters: a.vae_iters,
         seed: ctx.seed,
         goal_step: 40,
-        guides: a.guides.clone(),
+        guides,
         examples: 3,
         clean_only: a.trace_only,
         mode: a.mode.mode(),
@@ -842,9 +855,13 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
     // no timing in the header: a merged sharded run writes the same table as one run
     let header = format!(
-        "# Table 5.1 (ORCA-Maps, {} test scenes of {}), TRACE {} model ({} steps, {:?}), {} samples, weights waypoint/obstacle/agent {:?}",
+        "# Table 5.1 ({} scenes: {source}{}), TRACE {} model ({} steps, {:?}), {} samples, weights waypoint/obstacle/agent {:?}",
         scenes.len().min(a.scenes),
-        crate::ui::shown(&a.data),
+        if skipped.is_empty() {
+            String::new()
+        } else {
+            format!("; rows {} skipped: scenes without a map", skipped.join(", "))
+        },
         cfg.preset,
         o.steps,
         o.sampler.unwrap_or(cfg.diffusion.sampler),

@@ -335,6 +335,29 @@ fn end_to_end_and_bad_input() {
         root.join("s_map").to_str().unwrap(),
     ]);
     assert_eq!(c, 0, "obstacle guidance on the imported map: {err}");
+    // trace eval on any directory of scenes: the imported, mapless one has no obstacle rows
+    let eval_out = root.join("eval_any");
+    let (c, _, err) = run(&[
+        "trace",
+        "eval",
+        "--ckpt",
+        ck.to_str().unwrap(),
+        "--vae",
+        "none",
+        "--data",
+        eth_out.to_str().unwrap(),
+        "--samples",
+        "2",
+        "--steps",
+        "2",
+        "--out",
+        eval_out.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{err}");
+    assert!(err.contains("rows obstacle, all skipped") && err.contains("no map"), "{err}");
+    let md = std::fs::read_to_string(eval_out.join("table51.md")).unwrap();
+    assert!(md.contains("| agent | trace |") && md.contains("| waypoint | trace |"), "{md}");
+    assert!(!md.contains("| obstacle |") && md.contains("skipped: scenes without a map"), "{md}");
     // zero samples or steps are errors, not clamped
     for (flag, what) in [("--samples", "sample"), ("--steps", "denoising step")] {
         let (c, _, err) = run(&[

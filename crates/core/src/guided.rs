@@ -113,7 +113,7 @@ pub fn sample<const D: usize>(
             (Some(obj), GuideMode::Clean) => {
                 let xin = x.clone().detach().require_grad();
                 let x0 = denoise(xin.clone(), keep[i], i);
-                let g = xin.grad(&obj(x0.clone()).sum().backward()).expect("guidance gradient");
+                let g = guidance_gradient(&xin, obj(x0.clone()).sum());
                 step(x0.detach() - g, x.clone().detach(), &is)
             }
             (Some(obj), GuideMode::CleanAdam { steps, scale }) => {
@@ -124,7 +124,7 @@ pub fn sample<const D: usize>(
             (Some(obj), _) => {
                 let x0 = denoise(x.clone().detach(), keep[i], i).detach();
                 let m = step(x0, x.clone().detach(), &is).require_grad();
-                let g = m.grad(&obj(m.clone()).sum().backward()).expect("guidance gradient");
+                let g = guidance_gradient(&m, obj(m.clone()).sum());
                 m.detach() - g * (alpha_noisy * sched.posterior_variance[i])
             }
             (None, _) => {
@@ -143,6 +143,14 @@ pub fn sample<const D: usize>(
     x
 }
 
+/// The gradient of `loss` at the tracked leaf `x`: zero where the loss does not depend on it (an
+/// objective with nothing to act on, such as agent avoidance with one agent).
+fn guidance_gradient<const D: usize>(x: &Tensor<D>, loss: Tensor<1>) -> Tensor<D> {
+    // `+ 0 * sum(x)` keeps the loss in the graph of `x` when it does not depend on it
+    let tracked = loss + x.clone().sum() * 0.0;
+    x.grad(&tracked.backward()).unwrap_or_else(|| x.zeros_like().detach())
+}
+
 /// `steps` Adam steps (beta 0.9, 0.999) of learning rate `bound` on `x0` under `objective`,
 /// the perturbation clipped to `[-bound, bound]` per entry.
 fn adam_perturb<const D: usize>(
@@ -157,7 +165,7 @@ fn adam_perturb<const D: usize>(
     let mut v = x0.zeros_like();
     for s in 1..=steps as i32 {
         let xg = x.clone().detach().require_grad();
-        let g = xg.grad(&objective(xg.clone()).sum().backward()).expect("guidance gradient");
+        let g = guidance_gradient(&xg, objective(xg.clone()).sum());
         m = m * b1 + g.clone() * (1.0 - b1);
         v = v * b2 + g.powi_scalar(2) * (1.0 - b2);
         let m_hat = m.clone() / (1.0 - b1.powi(s));
@@ -210,5 +218,16 @@ mod tests {
         let a = to_vec(sample(&s, [4, 3], &predict, None, &dev));
         let b = to_vec(sample(&s, [4, 3], &predict, None, &dev));
         assert_eq!(a, b);
+        // an objective that does not depend on the sample (agent avoidance with one agent)
+        // guides nothing, in every mode, instead of failing
+        s.sampler = Sampler::Ddim;
+        let constant = |x: Tensor<2>| Tensor::<1>::zeros([4], &x.device());
+        for mode in
+            [GuideMode::Clean, GuideMode::Noisy, GuideMode::CleanAdam { steps: 2, scale: 0.1 }]
+        {
+            s.mode = mode;
+            let same = to_vec(sample(&s, [4, 3], &predict, Some(&constant), &dev));
+            assert_eq!(same, plain, "{mode:?}");
+        }
     }
 }

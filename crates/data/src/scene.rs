@@ -313,6 +313,37 @@ impl Dataset {
         Ok(v)
     }
 
+    /// The scenes to evaluate in `path`, and how to name them: the `test` split of a dataset,
+    /// else the scene JSONs of a directory (in name order), else one scene file; at most
+    /// `limit`.
+    pub fn load_eval_scenes(path: &Path, limit: Option<usize>) -> Result<(Vec<Scene>, String)> {
+        if path.is_file() {
+            return Ok((vec![Scene::load(path)?], motionkit_base::assets::shown(path)));
+        }
+        if path.join("test").is_dir() {
+            let scenes = Self::load_split(path, "test", limit)?;
+            return Ok((
+                scenes,
+                format!("the test split of {}", motionkit_base::assets::shown(path)),
+            ));
+        }
+        let rd = std::fs::read_dir(path).map_err(|e| {
+            invalid(path, format!("cannot list: {e} (expected a dataset with a test/ split, a directory of scene JSONs or a scene file)"))
+        })?;
+        let mut files: Vec<PathBuf> = rd
+            .filter_map(|e| e.ok().map(|e| e.path()))
+            .filter(|p| p.extension().is_some_and(|x| x == "json"))
+            .collect();
+        files.sort();
+        if files.is_empty() {
+            return Err(invalid(path, "holds no test/ split and no scene JSON"));
+        }
+        files.truncate(limit.unwrap_or(files.len()));
+        use rayon::prelude::*;
+        let scenes = files.par_iter().map(|p| Scene::load(p)).collect::<Result<Vec<_>>>()?;
+        Ok((scenes, motionkit_base::assets::shown(path)))
+    }
+
     /// Load every scene of a split (at most `limit`).
     pub fn load_split(dir: &Path, split: &str, limit: Option<usize>) -> Result<Vec<Scene>> {
         let files = Self::scene_files(dir, split)?;
