@@ -302,54 +302,37 @@ impl Dataset {
     /// Scene files of a split, sorted by name.
     pub fn scene_files(dir: &Path, split: &str) -> Result<Vec<PathBuf>> {
         let d = dir.join(split);
-        let rd = std::fs::read_dir(&d).map_err(|e| {
+        json_files(&d).map_err(|e| {
             invalid(&d, format!("cannot list split '{split}': {e} (expected a dataset made by `motionkit trace data`)"))
-        })?;
-        let mut v: Vec<PathBuf> = rd
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "json"))
-            .collect();
-        v.sort();
-        Ok(v)
+        })
     }
 
     /// The scenes to evaluate in `path`, and how to name them: the `test` split of a dataset,
     /// else the scene JSONs of a directory (in name order), else one scene file; at most
     /// `limit`.
     pub fn load_eval_scenes(path: &Path, limit: Option<usize>) -> Result<(Vec<Scene>, String)> {
+        let shown = motionkit_base::assets::shown(path);
         if path.is_file() {
-            return Ok((vec![Scene::load(path)?], motionkit_base::assets::shown(path)));
+            return Ok((vec![Scene::load(path)?], shown));
         }
         if path.join("test").is_dir() {
-            let scenes = Self::load_split(path, "test", limit)?;
             return Ok((
-                scenes,
-                format!("the test split of {}", motionkit_base::assets::shown(path)),
+                Self::load_split(path, "test", limit)?,
+                format!("the test split of {shown}"),
             ));
         }
-        let rd = std::fs::read_dir(path).map_err(|e| {
+        let files = json_files(path).map_err(|e| {
             invalid(path, format!("cannot list: {e} (expected a dataset with a test/ split, a directory of scene JSONs or a scene file)"))
         })?;
-        let mut files: Vec<PathBuf> = rd
-            .filter_map(|e| e.ok().map(|e| e.path()))
-            .filter(|p| p.extension().is_some_and(|x| x == "json"))
-            .collect();
-        files.sort();
         if files.is_empty() {
             return Err(invalid(path, "holds no test/ split and no scene JSON"));
         }
-        files.truncate(limit.unwrap_or(files.len()));
-        use rayon::prelude::*;
-        let scenes = files.par_iter().map(|p| Scene::load(p)).collect::<Result<Vec<_>>>()?;
-        Ok((scenes, motionkit_base::assets::shown(path)))
+        Ok((load_all(&files, limit)?, shown))
     }
 
     /// Load every scene of a split (at most `limit`).
     pub fn load_split(dir: &Path, split: &str, limit: Option<usize>) -> Result<Vec<Scene>> {
-        let files = Self::scene_files(dir, split)?;
-        let n = limit.unwrap_or(files.len()).min(files.len());
-        use rayon::prelude::*;
-        files[..n].par_iter().map(|p| Scene::load(p)).collect()
+        load_all(&Self::scene_files(dir, split)?, limit)
     }
 
     /// 80/10/10 split of `n` scene indices, shuffled by `seed`.
@@ -366,6 +349,23 @@ impl Dataset {
         }
         s
     }
+}
+
+/// The `.json` files of a directory, sorted by name.
+fn json_files(dir: &Path) -> std::io::Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)?
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "json"))
+        .collect();
+    v.sort();
+    Ok(v)
+}
+
+/// The scenes of the first `limit` files (all when `None`), loaded in parallel.
+fn load_all(files: &[PathBuf], limit: Option<usize>) -> Result<Vec<Scene>> {
+    use rayon::prelude::*;
+    let n = limit.unwrap_or(files.len()).min(files.len());
+    files[..n].par_iter().map(|p| Scene::load(p)).collect()
 }
 
 #[cfg(test)]
