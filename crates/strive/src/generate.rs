@@ -212,38 +212,24 @@ impl RunRecord {
         }
         let old = crate::report::Run::load(out)?;
         let s = &old.summary;
-        let differs = [
-            ("planner", s.planner != header.planner, &s.planner, &header.planner),
-            (
-                "method",
-                s.method != header.method,
-                &format!("{:?}", s.method),
-                &format!("{:?}", header.method),
-            ),
-            ("data", s.data != header.data, &s.data, &header.data),
-            ("split", s.split != header.split, &s.split, &header.split),
-            ("seed", s.seed != header.seed, &s.seed.to_string(), &header.seed.to_string()),
-            ("batch", s.batch != header.batch, &s.batch.to_string(), &header.batch.to_string()),
-            (
-                "shard",
-                s.shard != header.shard,
-                &s.shard.unwrap_or_default().to_string(),
-                &header.shard.unwrap_or_default().to_string(),
-            ),
-            (
-                "attack",
-                json(&s.attack) != json(&header.attack),
-                &json(&s.attack).to_string(),
-                &json(&header.attack).to_string(),
-            ),
-            (
-                "scenes",
-                s.planned != header.planned,
-                &s.planned_count().to_string(),
-                &header.planned.len().to_string(),
-            ),
+        let method = |m: Method| format!("{m:?}");
+        let shard = |x: Option<Shard>| x.unwrap_or_default().to_string();
+        let fields = [
+            ("planner", s.planner.clone(), header.planner.clone()),
+            ("method", method(s.method), method(header.method)),
+            ("data", s.data.clone(), header.data.clone()),
+            ("split", s.split.clone(), header.split.clone()),
+            ("seed", s.seed.to_string(), header.seed.to_string()),
+            ("batch", s.batch.to_string(), header.batch.to_string()),
+            ("shard", shard(s.shard), shard(header.shard)),
+            ("attack", json(&s.attack).to_string(), json(&header.attack).to_string()),
         ];
-        if let Some((field, _, was, now)) = differs.iter().find(|d| d.1) {
+        let changed = fields.into_iter().find(|(_, was, now)| was != now).or_else(|| {
+            (s.planned != header.planned).then(|| {
+                ("scenes", s.planned_count().to_string(), header.planned.len().to_string())
+            })
+        });
+        if let Some((field, was, now)) = changed {
             return Err(crate::Error::Invalid(format!(
                 "{}: field `{field}` is `{was}` but this run asks for `{now}`; --resume \
                  continues a run with the settings it was started with",
@@ -254,14 +240,19 @@ impl RunRecord {
         Ok(RunRecord::new(header, old.scenarios, earlier_seconds))
     }
 
+    /// Where scene `id` is, or would go, in `done` (kept in the planned order).
+    fn position(&self, id: &str) -> usize {
+        let rank = |id: &str| self.rank.get(id).copied().unwrap_or(usize::MAX);
+        self.done.partition_point(|d| rank(&d.id) < rank(id))
+    }
+
     fn has(&self, id: &str) -> bool {
-        self.done.iter().any(|s| s.id == id)
+        self.done.get(self.position(id)).is_some_and(|d| d.id == id)
     }
 
     /// Add a finished scenario where the planned order puts it.
     fn add(&mut self, s: Scenario) {
-        let rank = |id: &str| self.rank.get(id).copied().unwrap_or(usize::MAX);
-        let at = self.done.partition_point(|d| rank(&d.id) < rank(&s.id));
+        let at = self.position(&s.id);
         self.done.insert(at, s);
     }
 

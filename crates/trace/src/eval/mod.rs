@@ -54,6 +54,20 @@ pub struct Row {
     pub emd_lat_acc: Option<f64>,
 }
 
+impl Row {
+    /// The six measured columns, in table order.
+    pub fn values(&self) -> [Option<f64>; 6] {
+        [
+            self.guidance_error,
+            self.obstacle_collision,
+            self.agent_collision,
+            self.emd_vel,
+            self.emd_lon_acc,
+            self.emd_lat_acc,
+        ]
+    }
+}
+
 #[derive(Clone, Debug)]
 pub struct EvalOpts {
     pub scenes: usize,
@@ -351,15 +365,8 @@ pub fn markdown(rows: &[Row], header: &str) -> String {
     let mut s =
         format!("{header}\n\n| {} |\n|{}\n", COLUMNS.join(" | "), "---|".repeat(COLUMNS.len()));
     for r in rows {
-        let vals = [
-            r.guidance_error,
-            r.obstacle_collision,
-            r.agent_collision,
-            r.emd_vel,
-            r.emd_lon_acc,
-            r.emd_lat_acc,
-        ];
-        let cells: Vec<String> = vals
+        let cells: Vec<String> = r
+            .values()
             .iter()
             .enumerate()
             .map(|(i, v)| format!("{} ({})", f(*v), th(&r.guide, &r.method, i)))
@@ -437,17 +444,7 @@ fn write_table(
     let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
     let body: Vec<Vec<String>> = rows
         .iter()
-        .map(|r| {
-            let values = [
-                r.guidance_error,
-                r.obstacle_collision,
-                r.agent_collision,
-                r.emd_vel,
-                r.emd_lon_acc,
-                r.emd_lat_acc,
-            ];
-            [r.guide.clone(), r.method.clone()].into_iter().chain(values.map(f)).collect()
-        })
+        .map(|r| [r.guide.clone(), r.method.clone()].into_iter().chain(r.values().map(f)).collect())
         .collect();
     page.table(&head, &body);
     let grid: Vec<(String, String)> = imgs.iter().map(|(_, p, c)| (p.clone(), c.clone())).collect();
