@@ -3,13 +3,18 @@
 //! propagation, and the arrow-of-time check. Every number is a median over all test frames
 //! (the thesis's choice: outlier shapes make means less informative). [`crate::report`] writes
 //! the tables.
+//!
+//! Each evaluation is split in two: a per-sequence measurement (`*_frames`: the values of each
+//! frame that a table takes its medians over) and a row built from the measurements of every
+//! sequence. [`crate::tally`] keeps the measurements, so the sequences can be measured in
+//! shards (`caspr eval --shard I/N`) and the tables made from all of them.
 
 use std::path::{Path, PathBuf};
 
 use motionkit_base::{Error, Result};
 use motionkit_core::backend::Device;
 use motionkit_data::objects::{DatasetIndex, ObjectSequence, Split};
-use serde::Serialize;
+use serde::{Deserialize, Deserializer, Serialize};
 
 use crate::baselines::{atlas, pointflow};
 use crate::batch::Sequences;
@@ -80,6 +85,59 @@ impl TestSet {
     }
 }
 
+/// What a table row says of its model: the method label, the checkpoint as shown in written
+/// files, its optimizer steps and (Table 3.1 only) whether it regresses canonical time.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    pub method: String,
+    pub checkpoint: String,
+    pub steps: Option<usize>,
+    #[serde(default)]
+    pub regresses_time: bool,
+}
+
+impl ModelInfo {
+    pub fn of(method: &str, checkpoint: &Path) -> ModelInfo {
+        ModelInfo {
+            method: method.to_string(),
+            checkpoint: motionkit_base::assets::shown(checkpoint),
+            steps: trained_steps(checkpoint),
+            regresses_time: false,
+        }
+    }
+}
+
+/// A JSON `null` (what serde_json writes for NaN) read back as NaN.
+fn nan_from_null<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<f64, D::Error> {
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
+/// [`nan_from_null`] for every value of a list.
+fn nans_from_nulls<'de, D: Deserializer<'de>>(d: D) -> std::result::Result<Vec<f64>, D::Error> {
+    let values = Vec::<Option<f64>>::deserialize(d)?;
+    Ok(values.into_iter().map(|v| v.unwrap_or(f64::NAN)).collect())
+}
+
+/// Every value of one field over the sequences' measurements, in sequence order.
+fn gather<T>(tallies: &[&T], field: impl Fn(&T) -> &Vec<f64>) -> Vec<f64> {
+    tallies.iter().flat_map(|t| field(t).iter().copied()).collect()
+}
+
+/// Table 3.1 on one sequence: each frame's spatial error and, where the variant regresses
+/// it, its time error.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct CanonicalFrames {
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub spatial: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub time: Vec<f64>,
+}
+
+pub fn canonical_frames(model: &TPointNet, seq: &ObjectSequence, points: usize) -> CanonicalFrames {
+    let (_, errors, _) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    CanonicalFrames { spatial: errors.spatial, time: errors.time.into_iter().flatten().collect() }
+}
+
 /// A row of Table 3.1.
 #[derive(Clone, Debug, Serialize)]
 pub struct CanonicalRow {
@@ -93,29 +151,31 @@ pub struct CanonicalRow {
     pub steps: Option<usize>,
 }
 
-/// Table 3.1 for one canonicalizer (a TPointNet++ or ablation checkpoint, or a full model's).
-pub fn canonicalization(
-    checkpoint: &Path,
-    test: &TestSet,
-    config: &EvalConfig,
-    device: &Device,
-) -> Result<CanonicalRow> {
-    let (model, model_config) = crate::canonicalize::load(checkpoint, device)?;
-    let (mut spatial, mut time) = (Vec::new(), Vec::new());
-    for seq in &test.sequences {
-        let (_, errors, _) = crate::canonicalize::canonicalize_rendered(&model, seq, config.points);
-        spatial.extend(errors.spatial);
-        time.extend(errors.time.into_iter().flatten());
+/// Table 3.1 for one canonicalizer from its measurements of every sequence (`frames` frames
+/// in all).
+pub fn canonical_row(
+    model: &ModelInfo,
+    category: &str,
+    frames: usize,
+    tallies: &[&CanonicalFrames],
+) -> CanonicalRow {
+    CanonicalRow {
+        method: model.method.clone(),
+        category: category.to_string(),
+        spatial_err: median(gather(tallies, |t| &t.spatial)),
+        time_err: model.regresses_time.then(|| median(gather(tallies, |t| &t.time))),
+        frames,
+        checkpoint: model.checkpoint.clone(),
+        steps: model.steps,
     }
-    Ok(CanonicalRow {
-        method: model_config.variant.label().to_string(),
-        category: test.category.clone(),
-        spatial_err: median(spatial),
-        time_err: model_config.variant.regresses_time().then(|| median(time)),
-        frames: test.frames(),
-        checkpoint: motionkit_base::assets::shown(checkpoint),
-        steps: trained_steps(checkpoint),
-    })
+}
+
+/// A canonicalizer checkpoint and what its rows say of it.
+pub fn load_canonicalizer(checkpoint: &Path, device: &Device) -> Result<(TPointNet, ModelInfo)> {
+    let (model, config) = crate::canonicalize::load(checkpoint, device)?;
+    let mut info = ModelInfo::of(config.variant.label(), checkpoint);
+    info.regresses_time = config.variant.regresses_time();
+    Ok((model, info))
 }
 
 /// Optimizer steps of a checkpoint: from its training state, else the last row of its
@@ -210,50 +270,82 @@ pub fn sparse_frames(frames: usize) -> Vec<usize> {
     f
 }
 
-/// Table 3.2 for one model: all frames observed and reconstructed; then the sparse frames
-/// observed and every frame reconstructed, scored apart for observed and unobserved frames.
-pub fn reconstruction(
+/// Table 3.2 on one sequence: each frame's Chamfer and EMD (x 1000) with all frames observed;
+/// then with the sparse frames observed, apart for the observed and the unobserved frames.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ReconstructionFrames {
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub cd_10obs: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub emd_10obs: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub cd_3obs: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub emd_3obs: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub cd_7unobs: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub emd_7unobs: Vec<f64>,
+}
+
+/// The true canonical points `[T][points]` of a sequence.
+fn true_frames(seq: &ObjectSequence, points: usize) -> Vec<Vec<[f32; 3]>> {
+    (0..seq.frames).map(|f| (0..points).map(|i| seq.nocs_of(f, i)).collect()).collect()
+}
+
+/// The observed points `[T][points]` of a sequence.
+fn raw_frames(seq: &ObjectSequence, points: usize) -> Vec<Vec<[f32; 3]>> {
+    (0..seq.frames).map(|f| (0..points).map(|i| seq.point(f, i)).collect()).collect()
+}
+
+pub fn reconstruction_frames(
     model: &Reconstructor,
-    checkpoint: &Path,
-    test: &TestSet,
-    config: &EvalConfig,
-) -> Result<ReconstructionRow> {
-    let (mut cd10, mut emd10, mut cd3, mut emd3, mut cd7, mut emd7) =
-        (vec![], vec![], vec![], vec![], vec![], vec![]);
-    for (k, seq) in test.sequences.iter().enumerate() {
-        let seed = config.seed.wrapping_add(k as u64);
-        let truth: Vec<Vec<[f32; 3]>> = (0..seq.frames)
-            .map(|f| (0..config.points).map(|i| seq.nocs_of(f, i)).collect())
-            .collect();
-        let all: Vec<usize> = (0..seq.frames).collect();
-        for e in reconstruct::score(&model.reconstruct(seq, &all, config.points, seed)?, &truth) {
-            cd10.push(e.chamfer_x1000);
-            emd10.push(e.emd_x1000);
-        }
-        let sparse = sparse_frames(seq.frames);
-        let scores =
-            reconstruct::score(&model.reconstruct(seq, &sparse, config.points, seed)?, &truth);
-        for (f, e) in scores.into_iter().enumerate() {
-            let (cd, emd) =
-                if sparse.contains(&f) { (&mut cd3, &mut emd3) } else { (&mut cd7, &mut emd7) };
-            cd.push(e.chamfer_x1000);
-            emd.push(e.emd_x1000);
-        }
+    seq: &ObjectSequence,
+    points: usize,
+    seed: u64,
+) -> Result<ReconstructionFrames> {
+    let mut t = ReconstructionFrames::default();
+    let truth = true_frames(seq, points);
+    let all: Vec<usize> = (0..seq.frames).collect();
+    for e in reconstruct::score(&model.reconstruct(seq, &all, points, seed)?, &truth) {
+        t.cd_10obs.push(e.chamfer_x1000);
+        t.emd_10obs.push(e.emd_x1000);
     }
-    Ok(ReconstructionRow {
-        method: model.label().to_string(),
-        category: test.category.clone(),
-        cd_10obs: median(cd10),
-        emd_10obs: median(emd10),
-        cd_3obs: median(cd3),
-        emd_3obs: median(emd3),
-        cd_7unobs: median(cd7),
-        emd_7unobs: median(emd7),
-        sequences: test.sequences.len(),
-        points: config.points,
-        checkpoint: motionkit_base::assets::shown(checkpoint),
-        steps: trained_steps(checkpoint),
-    })
+    let sparse = sparse_frames(seq.frames);
+    let scores = reconstruct::score(&model.reconstruct(seq, &sparse, points, seed)?, &truth);
+    for (f, e) in scores.into_iter().enumerate() {
+        let (cd, emd) = if sparse.contains(&f) {
+            (&mut t.cd_3obs, &mut t.emd_3obs)
+        } else {
+            (&mut t.cd_7unobs, &mut t.emd_7unobs)
+        };
+        cd.push(e.chamfer_x1000);
+        emd.push(e.emd_x1000);
+    }
+    Ok(t)
+}
+
+/// Table 3.2 for one model from its measurements of every sequence.
+pub fn reconstruction_row(
+    model: &ModelInfo,
+    category: &str,
+    points: usize,
+    tallies: &[&ReconstructionFrames],
+) -> ReconstructionRow {
+    ReconstructionRow {
+        method: model.method.clone(),
+        category: category.to_string(),
+        cd_10obs: median(gather(tallies, |t| &t.cd_10obs)),
+        emd_10obs: median(gather(tallies, |t| &t.emd_10obs)),
+        cd_3obs: median(gather(tallies, |t| &t.cd_3obs)),
+        emd_3obs: median(gather(tallies, |t| &t.emd_3obs)),
+        cd_7unobs: median(gather(tallies, |t| &t.cd_7unobs)),
+        emd_7unobs: median(gather(tallies, |t| &t.emd_7unobs)),
+        sequences: tallies.len(),
+        points,
+        checkpoint: model.checkpoint.clone(),
+        steps: model.steps,
+    }
 }
 
 /// A row of Table 3.3 (medians over test frames).
@@ -269,79 +361,120 @@ pub struct PoseRow {
     pub failed: usize,
 }
 
-fn pose_row(
-    method: &str,
-    test: &TestSet,
-    errors: Vec<crate::pose::PoseErrors>,
-    failed: usize,
-) -> PoseRow {
+/// One method's Table 3.3 errors on one sequence's frames, and its frames without a fit.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct PoseFrames {
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub translation: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub rotation_degrees: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub point: Vec<f64>,
+    pub failed: usize,
+}
+
+impl PoseFrames {
+    fn of((errors, failed): (Vec<crate::pose::PoseErrors>, usize)) -> PoseFrames {
+        PoseFrames {
+            translation: errors.iter().map(|e| e.translation).collect(),
+            rotation_degrees: errors.iter().map(|e| e.rotation_degrees).collect(),
+            point: errors.iter().map(|e| e.point).collect(),
+            failed,
+        }
+    }
+}
+
+/// Table 3.3 on one sequence: RANSAC + Umeyama on predicted T-NOCS (`ours`), and
+/// multi-start ICP on the true canonical points.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct SequencePose {
+    pub ours: PoseFrames,
+    pub icp: PoseFrames,
+}
+
+pub fn pose_frames(
+    model: &TPointNet,
+    seq: &ObjectSequence,
+    points: usize,
+    seed: u64,
+) -> SequencePose {
+    SequencePose {
+        ours: PoseFrames::of(crate::pose::pose_rendered(model, seq, points, seed)),
+        icp: PoseFrames::of(crate::pose::icp_rendered(seq, points)),
+    }
+}
+
+fn pose_row(method: &str, category: &str, tallies: &[&PoseFrames]) -> PoseRow {
+    let translation = gather(tallies, |t| &t.translation);
+    let failed: usize = tallies.iter().map(|t| t.failed).sum();
     PoseRow {
         method: method.to_string(),
-        category: test.category.clone(),
-        trans_err: median(errors.iter().map(|e| e.translation).collect()),
-        rot_err_degrees: median(errors.iter().map(|e| e.rotation_degrees).collect()),
-        point_err: median(errors.iter().map(|e| e.point).collect()),
-        frames: errors.len() + failed,
+        category: category.to_string(),
+        frames: translation.len() + failed,
+        trans_err: median(translation),
+        rot_err_degrees: median(gather(tallies, |t| &t.rotation_degrees)),
+        point_err: median(gather(tallies, |t| &t.point)),
         failed,
     }
 }
 
-/// Table 3.3: RANSAC + Umeyama on predicted T-NOCS, and multi-start ICP on the true canonical
-/// points.
-pub fn pose(model: &TPointNet, test: &TestSet, config: &EvalConfig) -> Vec<PoseRow> {
-    let (mut ours, mut icp) = ((Vec::new(), 0), (Vec::new(), 0));
-    for (k, seq) in test.sequences.iter().enumerate() {
-        let (e, f) = crate::pose::pose_rendered(
-            model,
-            seq,
-            config.points,
-            config.seed.wrapping_add(k as u64),
-        );
-        ours.0.extend(e);
-        ours.1 += f;
-        let (e, f) = crate::pose::icp_rendered(seq, config.points);
-        icp.0.extend(e);
-        icp.1 += f;
-    }
+/// Table 3.3 from the measurements of every sequence.
+pub fn pose_rows(category: &str, tallies: &[&SequencePose]) -> Vec<PoseRow> {
+    let ours: Vec<&PoseFrames> = tallies.iter().map(|t| &t.ours).collect();
+    let icp: Vec<&PoseFrames> = tallies.iter().map(|t| &t.icp).collect();
     vec![
-        pose_row("CaSPR (T-NOCS + RANSAC)", test, ours.0, ours.1),
-        pose_row("ICP on true canonical points", test, icp.0, icp.1),
+        pose_row("CaSPR (T-NOCS + RANSAC)", category, &ours),
+        pose_row("ICP on true canonical points", category, &icp),
     ]
 }
 
 /// A row of Table 3.5.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct PropagationRow {
     pub task: String,
     pub category: String,
     /// Median over frames of the fraction of points labelled correctly.
+    #[serde(deserialize_with = "nan_from_null")]
     pub total_acc: f64,
     /// Median over frames of the fraction of labelled points labelled correctly.
+    #[serde(deserialize_with = "nan_from_null")]
     pub known_acc: f64,
     pub frames: usize,
 }
 
-/// Table 3.5, temporal propagation: the true part labels of each sequence's first frame
+/// Label accuracy of each later frame: of all points and of the points given a label.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct AccuracyFrames {
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub total: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub known: Vec<f64>,
+}
+
+/// The accuracy over the points given a label (NaN where none was).
+fn known_accuracy(a: &crate::propagate::FrameAccuracy) -> f64 {
+    if a.unknown < 1.0 { a.accuracy / (1.0 - a.unknown) } else { f64::NAN }
+}
+
+/// Table 3.5, temporal propagation, on one sequence: the true part labels of its first frame
 /// carried to its later frames.
-pub fn temporal_propagation(
-    model: &TPointNet,
-    test: &TestSet,
-    config: &EvalConfig,
-) -> PropagationRow {
-    let (mut total, mut known) = (Vec::new(), Vec::new());
-    for seq in &test.sequences {
-        let p = crate::propagate::propagate_rendered(model, seq, config.points);
-        for a in &p.accuracy[1..] {
-            total.push(a.accuracy);
-            known.push(if a.unknown < 1.0 { a.accuracy / (1.0 - a.unknown) } else { f64::NAN });
-        }
+pub fn temporal_frames(model: &TPointNet, seq: &ObjectSequence, points: usize) -> AccuracyFrames {
+    let p = crate::propagate::propagate_rendered(model, seq, points);
+    AccuracyFrames {
+        total: p.accuracy[1..].iter().map(|a| a.accuracy).collect(),
+        known: p.accuracy[1..].iter().map(known_accuracy).collect(),
     }
+}
+
+/// A Table 3.5 row from the measurements of every sequence.
+pub fn propagation_row(task: &str, category: &str, tallies: &[&AccuracyFrames]) -> PropagationRow {
+    let total = gather(tallies, |t| &t.total);
     PropagationRow {
-        task: "Temporal propagation".to_string(),
-        category: test.category.clone(),
+        task: task.to_string(),
+        category: category.to_string(),
         frames: total.len(),
         total_acc: median(total),
-        known_acc: median(known),
+        known_acc: median(gather(tallies, |t| &t.known)),
     }
 }
 
@@ -439,7 +572,7 @@ pub fn instance_propagation_of(
             .collect();
         for a in accuracy(&labels, &truth) {
             total.push(a.accuracy);
-            known.push(if a.unknown < 1.0 { a.accuracy / (1.0 - a.unknown) } else { f64::NAN });
+            known.push(known_accuracy(&a));
         }
         example.get_or_insert_with(|| PropagationExample {
             source_object: test.sequences[s].object_id.clone(),
@@ -451,13 +584,8 @@ pub fn instance_propagation_of(
             target_truth: truth,
         });
     }
-    let row = PropagationRow {
-        task: "Instance propagation".to_string(),
-        category: test.category.clone(),
-        frames: total.len(),
-        total_acc: median(total),
-        known_acc: median(known),
-    };
+    let frames = AccuracyFrames { total, known };
+    let row = propagation_row("Instance propagation", &test.category, &[&frames]);
     example.map(|example| InstancePropagation { row, example })
 }
 
@@ -472,44 +600,57 @@ pub struct ArrowOfTime {
     pub sequences: usize,
 }
 
-pub fn arrow_of_time(
+/// The arrow of time on one sequence: each frame's Chamfer and EMD (x 1000), forward and
+/// reversed.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct ArrowFrames {
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub cd_forward: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub emd_forward: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub cd_reversed: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub emd_reversed: Vec<f64>,
+}
+
+pub fn arrow_frames(
     model: &crate::model::Caspr,
-    test: &TestSet,
-    config: &EvalConfig,
-) -> Result<ArrowOfTime> {
-    let (mut cdf, mut emdf, mut cdr, mut emdr) = (vec![], vec![], vec![], vec![]);
-    for (k, seq) in test.sequences.iter().enumerate() {
-        let seed = config.seed.wrapping_add(k as u64);
-        let n = config.points;
-        for reversed in [false, true] {
-            let order: Vec<usize> =
-                if reversed { (0..seq.frames).rev().collect() } else { (0..seq.frames).collect() };
-            let raw: Vec<Vec<[f32; 3]>> =
-                order.iter().map(|&f| (0..n).map(|i| seq.point(f, i)).collect()).collect();
-            let truth: Vec<Vec<[f32; 3]>> =
-                order.iter().map(|&f| (0..n).map(|i| seq.nocs_of(f, i)).collect()).collect();
-            let rec = reconstruct::reconstruct(
-                model,
-                &raw,
-                &seq.world_time,
-                &seq.canonical_time,
-                n,
-                seed,
-            )?;
-            let (cd, emd) = if reversed { (&mut cdr, &mut emdr) } else { (&mut cdf, &mut emdf) };
-            for e in reconstruct::score(&rec, &truth) {
-                cd.push(e.chamfer_x1000);
-                emd.push(e.emd_x1000);
-            }
+    seq: &ObjectSequence,
+    points: usize,
+    seed: u64,
+) -> Result<ArrowFrames> {
+    let mut t = ArrowFrames::default();
+    for reversed in [false, true] {
+        let order: Vec<usize> =
+            if reversed { (0..seq.frames).rev().collect() } else { (0..seq.frames).collect() };
+        let raw: Vec<Vec<[f32; 3]>> =
+            order.iter().map(|&f| (0..points).map(|i| seq.point(f, i)).collect()).collect();
+        let truth: Vec<Vec<[f32; 3]>> =
+            order.iter().map(|&f| (0..points).map(|i| seq.nocs_of(f, i)).collect()).collect();
+        let times = (&seq.world_time, &seq.canonical_time);
+        let rec = reconstruct::reconstruct(model, &raw, times.0, times.1, points, seed)?;
+        let (cd, emd) = if reversed {
+            (&mut t.cd_reversed, &mut t.emd_reversed)
+        } else {
+            (&mut t.cd_forward, &mut t.emd_forward)
+        };
+        for e in reconstruct::score(&rec, &truth) {
+            cd.push(e.chamfer_x1000);
+            emd.push(e.emd_x1000);
         }
     }
-    Ok(ArrowOfTime {
-        cd_forward: median(cdf),
-        emd_forward: median(emdf),
-        cd_reversed: median(cdr),
-        emd_reversed: median(emdr),
-        sequences: test.sequences.len(),
-    })
+    Ok(t)
+}
+
+pub fn arrow_of_time(tallies: &[&ArrowFrames]) -> ArrowOfTime {
+    ArrowOfTime {
+        cd_forward: median(gather(tallies, |t| &t.cd_forward)),
+        emd_forward: median(gather(tallies, |t| &t.emd_forward)),
+        cd_reversed: median(gather(tallies, |t| &t.cd_reversed)),
+        emd_reversed: median(gather(tallies, |t| &t.emd_reversed)),
+        sequences: tallies.len(),
+    }
 }
 
 /// Table 3.4 (deforming sequences): reconstruction of the observed frames and temporal
@@ -529,61 +670,70 @@ pub struct DeformRow {
     pub steps: Option<usize>,
 }
 
-pub fn deforming(
+/// Table 3.4 on one sequence: each frame's Chamfer and EMD (x 1000), and the mean
+/// correspondence distances at the first and the last frame.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct DeformFrames {
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub cd: Vec<f64>,
+    #[serde(deserialize_with = "nans_from_nulls")]
+    pub emd: Vec<f64>,
+    #[serde(deserialize_with = "nan_from_null")]
+    pub dist_t1: f64,
+    #[serde(deserialize_with = "nan_from_null")]
+    pub dist_t10: f64,
+}
+
+pub fn deform_frames(
     model: &crate::model::Caspr,
-    checkpoint: &Path,
-    test: &TestSet,
-    config: &EvalConfig,
-) -> Result<DeformRow> {
+    seq: &ObjectSequence,
+    n: usize,
+    seed: u64,
+) -> Result<DeformFrames> {
     use motionkit_geometry::kdtree::KdTree;
-    let (mut cd, mut emd, mut d1, mut d10) = (vec![], vec![], vec![], vec![]);
-    let n = config.points;
-    for (k, seq) in test.sequences.iter().enumerate() {
-        let seed = config.seed.wrapping_add(k as u64);
-        let truth: Vec<Vec<[f32; 3]>> =
-            (0..seq.frames).map(|f| (0..n).map(|i| seq.nocs_of(f, i)).collect()).collect();
-        let raw: Vec<Vec<[f32; 3]>> =
-            (0..seq.frames).map(|f| (0..n).map(|i| seq.point(f, i)).collect()).collect();
-        let rec =
-            reconstruct::reconstruct(model, &raw, &seq.world_time, &seq.canonical_time, n, seed)?;
-        for e in reconstruct::score(&rec, &truth) {
-            cd.push(e.chamfer_x1000);
-            emd.push(e.emd_x1000);
-        }
-        let last = seq.frames - 1;
-        let ends = [seq.canonical_time[0], seq.canonical_time[last]];
-        let traced = reconstruct::reconstruct_with(
-            model,
-            &raw,
-            &seq.world_time,
-            &ends,
-            n,
-            seed,
-            reconstruct::Base::Shared,
-        )?;
-        let first: Vec<[f64; 3]> = truth[0].iter().map(|p| p.map(f64::from)).collect();
-        let tree = KdTree::new(&first);
-        let dist = |a: [f32; 3], b: [f32; 3]| {
-            ((0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f32>() as f64).sqrt()
-        };
-        let (mut s1, mut s10) = (0.0, 0.0);
-        for (p1, p10) in traced.points[0].iter().zip(&traced.points[1]) {
-            let (j, _) = tree.nearest(p1.map(f64::from)).expect("a non-empty frame");
-            s1 += dist(*p1, truth[0][j]);
-            s10 += dist(*p10, truth[last][j]);
-        }
-        d1.push(s1 / n as f64);
-        d10.push(s10 / n as f64);
+    let truth = true_frames(seq, n);
+    let raw = raw_frames(seq, n);
+    let rec = reconstruct::reconstruct(model, &raw, &seq.world_time, &seq.canonical_time, n, seed)?;
+    let (cd, emd) = reconstruct::score(&rec, &truth)
+        .into_iter()
+        .map(|e| (e.chamfer_x1000, e.emd_x1000))
+        .unzip();
+    let last = seq.frames - 1;
+    let ends = [seq.canonical_time[0], seq.canonical_time[last]];
+    let traced = reconstruct::reconstruct_with(
+        model,
+        &raw,
+        &seq.world_time,
+        &ends,
+        n,
+        seed,
+        reconstruct::Base::Shared,
+    )?;
+    let first: Vec<[f64; 3]> = truth[0].iter().map(|p| p.map(f64::from)).collect();
+    let tree = KdTree::new(&first);
+    let dist = |a: [f32; 3], b: [f32; 3]| {
+        ((0..3).map(|c| (a[c] - b[c]).powi(2)).sum::<f32>() as f64).sqrt()
+    };
+    let (mut s1, mut s10) = (0.0, 0.0);
+    for (p1, p10) in traced.points[0].iter().zip(&traced.points[1]) {
+        let (j, _) = tree.nearest(p1.map(f64::from)).expect("a non-empty frame");
+        s1 += dist(*p1, truth[0][j]);
+        s10 += dist(*p10, truth[last][j]);
     }
-    Ok(DeformRow {
-        method: "CaSPR".to_string(),
-        category: test.category.clone(),
-        cd: median(cd),
-        emd: median(emd),
-        dist_t1: median(d1),
-        dist_t10: median(d10),
-        sequences: test.sequences.len(),
-        checkpoint: motionkit_base::assets::shown(checkpoint),
-        steps: trained_steps(checkpoint),
-    })
+    Ok(DeformFrames { cd, emd, dist_t1: s1 / n as f64, dist_t10: s10 / n as f64 })
+}
+
+/// Table 3.4 for one model from its measurements of every sequence.
+pub fn deform_row(model: &ModelInfo, category: &str, tallies: &[&DeformFrames]) -> DeformRow {
+    DeformRow {
+        method: model.method.clone(),
+        category: category.to_string(),
+        cd: median(gather(tallies, |t| &t.cd)),
+        emd: median(gather(tallies, |t| &t.emd)),
+        dist_t1: median(tallies.iter().map(|t| t.dist_t1).collect()),
+        dist_t10: median(tallies.iter().map(|t| t.dist_t10).collect()),
+        sequences: tallies.len(),
+        checkpoint: model.checkpoint.clone(),
+        steps: model.steps,
+    }
 }

@@ -6,7 +6,8 @@
 //! CNF ([`cnf`]), the full model with its latent ODE ([`model`]), batches of rendered sequences
 //! ([`batch`]), training ([`train`]), canonicalizing, reconstructing, posing and propagating
 //! labels on a sequence ([`canonicalize`], [`reconstruct`], [`pose`], [`propagate`]), Table 3.2's
-//! baselines ([`baselines`]), the thesis evaluations and their tables ([`eval`], [`report`]),
+//! baselines ([`baselines`]), the thesis evaluations, their per-sequence tallies and their tables
+//! ([`eval`], [`tally`], [`report`]),
 //! pictures of point clouds ([`render`]) and the benchmarks ([`bench`]).
 //!
 //! May depend on: motionkit-base, motionkit-core (backend, training runner, checkpoints),
@@ -27,6 +28,7 @@ pub mod propagate;
 pub mod reconstruct;
 pub mod render;
 pub mod report;
+pub mod tally;
 pub mod tpointnet;
 pub mod train;
 

@@ -3,8 +3,11 @@
 
 use std::path::Path;
 
-use motionkit_base::Result;
+use motionkit_base::{Result, Shard};
+use motionkit_data::objects::ObjectSequence;
 use serde::Serialize;
+
+use crate::tally::{EvalTally, Picture, SequenceTally, WholeSet};
 
 use crate::eval::{ArrowOfTime, CanonicalRow, PoseRow, PropagationRow, ReconstructionRow};
 
@@ -223,30 +226,6 @@ pub fn arrow_md(a: &ArrowOfTime, note: &str) -> String {
 }
 
 /// Write `name.md` and `name.json` (the rows) into `out`, each atomically.
-pub fn write_table<T: Serialize + ?Sized>(
-    out: &Path,
-    name: &str,
-    markdown: &str,
-    rows: &T,
-) -> Result<()> {
-    motionkit_base::fs::write_atomic(&out.join(format!("{name}.md")), markdown.as_bytes())?;
-    let json = serde_json::to_string_pretty(rows).expect("rows serialize");
-    motionkit_base::fs::write_atomic(&out.join(format!("{name}.json")), json.as_bytes())
-}
-
-/// Rows of any table, written as JSON beside their markdown.
-mod erased {
-    pub trait Json {
-        fn write(&self, out: &std::path::Path, name: &str, md: &str) -> motionkit_base::Result<()>;
-    }
-
-    impl<T: serde::Serialize + ?Sized> Json for T {
-        fn write(&self, out: &std::path::Path, name: &str, md: &str) -> motionkit_base::Result<()> {
-            super::write_table(out, name, md, self)
-        }
-    }
-}
-
 /// What `caspr eval` evaluates.
 #[derive(Clone, Debug)]
 pub struct ReportPlan {
@@ -260,12 +239,15 @@ pub struct ReportPlan {
     pub reconstructors: Vec<(String, std::path::PathBuf)>,
 }
 
-/// Which tables were written.
+/// Which tables were written (none by a shard) and how much was measured.
 #[derive(Clone, Debug, Serialize)]
 pub struct ReportSummary {
     pub tables: Vec<String>,
+    /// Sequences and frames of the evaluated list.
     pub sequences: usize,
     pub frames: usize,
+    /// Sequences this run measured (all, or its shard's).
+    pub measured: usize,
 }
 
 /// The data note every table carries.
@@ -448,21 +430,50 @@ fn transfer_picture(
 }
 
 /// `index.html`: every table and picture on one page.
-fn write_index(out: &Path, pages: &[String], pictures: &[(String, String)]) -> Result<()> {
+pub(crate) fn write_index(out: &Path, pages: &[String], pictures: &[Picture]) -> Result<()> {
     let mut page = motionkit_viz::html::Page::new("CaSPR evaluation");
     for md in pages {
         page.markdown(md);
     }
     if !pictures.is_empty() {
         page.heading(1, "Pictures");
-        page.image_grid(pictures, 1200);
+        let grid: Vec<(String, String)> =
+            pictures.iter().map(|p| (p.file.clone(), p.caption.clone())).collect();
+        page.image_grid(&grid, 1200);
     }
     motionkit_base::fs::write_atomic(&out.join("index.html"), page.render().as_bytes())
 }
 
-/// Evaluate and write every table the plan has models for; `log` hears progress.
+/// The sequences a run measures, each with its position in the evaluated list.
+struct Measured<'a> {
+    test: &'a crate::eval::TestSet,
+    tallies: Vec<SequenceTally>,
+    seed: u64,
+}
+
+impl Measured<'_> {
+    /// Run `measure` on each measured sequence with its seed (the run's seed plus its
+    /// position) and keep what `keep` makes of the result.
+    fn each<T>(
+        &mut self,
+        mut measure: impl FnMut(&ObjectSequence, u64) -> Result<T>,
+        mut keep: impl FnMut(&mut SequenceTally, T),
+    ) -> Result<()> {
+        for t in &mut self.tallies {
+            let value =
+                measure(&self.test.sequences[t.index], self.seed.wrapping_add(t.index as u64))?;
+            keep(t, value);
+        }
+        Ok(())
+    }
+}
+
+/// Measure the plan's sequences (those of `shard`), do the whole-set parts when the run is
+/// whole or shard 0 (the pictures are written into the plan's `out`), and write the tallies
+/// and, for a whole run, the tables and the page. `log` hears progress.
 pub fn write_report(
     plan: &ReportPlan,
+    shard: Shard,
     device: &motionkit_core::backend::Device,
     log: &mut dyn FnMut(&str),
 ) -> Result<ReportSummary> {
@@ -470,88 +481,162 @@ pub fn write_report(
     std::fs::create_dir_all(&plan.out)
         .map_err(|e| motionkit_base::Error::io(&plan.out, "create", e))?;
     let test = eval::TestSet::load(&plan.config)?;
-    let note = data_note(plan, &test);
-    let mut tables = Vec::new();
-    let mut pages = Vec::new();
-    let mut pictures = Vec::new();
-    let mut table = |name: &str, md: String, json: &dyn erased::Json| -> Result<()> {
-        json.write(&plan.out, name, &md)?;
-        pages.push(md);
-        tables.push(name.to_string());
-        Ok(())
+    if test.sequences.is_empty() {
+        return Err(motionkit_base::Error::invalid(
+            plan.config.data.display(),
+            format!("the {} split holds no sequences", plan.config.split.dir()),
+        ));
+    }
+    let tallies = shard
+        .select(test.sequences.iter().enumerate())
+        .into_iter()
+        .map(|(index, s)| SequenceTally {
+            index,
+            object_id: s.object_id.clone(),
+            sequence: s.sequence,
+            ..SequenceTally::default()
+        })
+        .collect();
+    let mut measured = Measured { test: &test, tallies, seed: plan.config.seed };
+    let mut whole_set = (shard.index == 0).then(WholeSet::default);
+    let mut tally = EvalTally {
+        note: data_note(plan, &test),
+        category: test.category.clone(),
+        deforming: test.deforming,
+        points: plan.config.points,
+        seed: plan.config.seed,
+        sequences_total: test.sequences.len(),
+        frames_total: test.frames(),
+        shard: (!shard.is_whole()).then_some(shard),
+        canonicalizers: Vec::new(),
+        reconstructors: Vec::new(),
+        whole_set: None,
+        sequences: Vec::new(),
     };
     if test.deforming {
         // full clouds without canonical labels: only Table 3.4 applies
-        let mut rows = Vec::new();
         for (kind, dir) in plan.reconstructors.iter().filter(|(k, _)| k == "caspr") {
             log(&format!("table 3.4: deforming sequences with {kind} from {}", dir.display()));
             let (model, _) = crate::reconstruct::load(dir, device)?;
-            rows.push(eval::deforming(&model, dir, &test, &plan.config)?);
+            tally.reconstructors.push(eval::ModelInfo::of("CaSPR", dir));
+            let points = plan.config.points;
+            measured.each(
+                |s, seed| eval::deform_frames(&model, s, points, seed),
+                |t, v| t.deform.push(v),
+            )?;
         }
-        table("table34", table34_md(&rows, &note), &rows)?;
     } else {
-        if let Some(first) = plan.canonicalizers.first() {
-            let mut rows = Vec::new();
-            for dir in &plan.canonicalizers {
-                log(&format!("table 3.1: canonicalizing with {}", dir.display()));
-                rows.push(eval::canonicalization(dir, &test, &plan.config, device)?);
-            }
-            table("table31", table31_md(&rows, &note), &rows)?;
-            let (model, _) = crate::canonicalize::load(first, device)?;
-            log("table 3.3: pose from T-NOCS and ICP");
-            let rows = eval::pose(&model, &test, &plan.config);
-            table("table33", table33_md(&rows, &note), &rows)?;
-            log("table 3.5: label propagation");
-            let mut rows = vec![eval::temporal_propagation(&model, &test, &plan.config)];
-            let instance = eval::instance_propagation(&model, &test, &plan.config);
-            if let Some(i) = &instance {
-                rows.push(i.row.clone());
-                parts_picture(&i.example, &plan.out)?;
-                pictures.push((
-                    "parts.png".to_string(),
-                    format!(
-                        "chair parts carried from {} to {} through T-NOCS (legs red, seat blue, back green, arms orange; unknown grey)",
-                        i.example.source_object, i.example.target_object
-                    ),
-                ));
-            }
-            table("table35", table35_md(&rows, &note), &rows)?;
-            canonical_picture(&model, &test.sequences[0], plan.config.points, &plan.out)?;
-            pictures.push((
-                "canonical.png".to_string(),
-                format!("canonicalization by {}", first.display()),
-            ));
-        }
-        if !plan.reconstructors.is_empty() {
-            let (mut rows, mut models) = (Vec::new(), Vec::new());
-            for (kind, dir) in &plan.reconstructors {
-                log(&format!("table 3.2: reconstructing with {kind} from {}", dir.display()));
-                let model = eval::load_reconstructor(kind, dir, device)?;
-                rows.push(eval::reconstruction(&model, dir, &test, &plan.config)?);
-                if let eval::Reconstructor::Caspr(m) = &model {
-                    log("arrow of time");
-                    let a = eval::arrow_of_time(m, &test, &plan.config)?;
-                    table("arrow_of_time", arrow_md(&a, &note), &a)?;
-                    let (points, seed) = (plan.config.points, plan.config.seed);
-                    if transfer_picture(m, &test, points, seed, &plan.out)? {
-                        pictures.push((
-                            "transfer.png".to_string(),
-                            "shape and motion transfer".to_string(),
-                        ));
-                    }
-                }
-                models.push(model);
-            }
-            table("table32", table32_md(&rows, &note), &rows)?;
-            let seq = &test.sequences[0];
-            reconstruction_picture(&models, seq, plan.config.points, plan.config.seed, &plan.out)?;
-            pictures.push((
-                "reconstruction.png".to_string(),
-                "reconstruction from 3 frames".to_string(),
-            ));
-        }
+        tally.canonicalizers =
+            measure_canonicalizers(plan, &mut measured, &mut whole_set, device, log)?;
+        tally.reconstructors =
+            measure_reconstructors(plan, &mut measured, &mut whole_set, device, log)?;
     }
-    write_index(&plan.out, &pages, &pictures)?;
-    tables.sort();
-    Ok(ReportSummary { tables, sequences: test.sequences.len(), frames: test.frames() })
+    tally.whole_set = whole_set;
+    tally.sequences = measured.tallies;
+    let tables = tally.write(&plan.out)?;
+    Ok(ReportSummary {
+        tables,
+        sequences: test.sequences.len(),
+        frames: test.frames(),
+        measured: tally.sequences.len(),
+    })
+}
+
+/// Tables 3.1, 3.3 and 3.5: each canonicalizer on every measured sequence, the first also
+/// for pose and label propagation; with `whole_set`, instance propagation and the pictures.
+fn measure_canonicalizers(
+    plan: &ReportPlan,
+    measured: &mut Measured,
+    whole_set: &mut Option<WholeSet>,
+    device: &motionkit_core::backend::Device,
+    log: &mut dyn FnMut(&str),
+) -> Result<Vec<crate::eval::ModelInfo>> {
+    use crate::eval;
+    let points = plan.config.points;
+    let mut infos = Vec::new();
+    for (k, dir) in plan.canonicalizers.iter().enumerate() {
+        log(&format!("table 3.1: canonicalizing with {}", dir.display()));
+        let (model, info) = eval::load_canonicalizer(dir, device)?;
+        infos.push(info);
+        let m = &model;
+        measured
+            .each(|s, _| Ok(eval::canonical_frames(m, s, points)), |t, v| t.canonical.push(v))?;
+        if k > 0 {
+            continue;
+        }
+        log("table 3.3: pose from T-NOCS and ICP");
+        measured
+            .each(|s, seed| Ok(eval::pose_frames(m, s, points, seed)), |t, v| t.pose = Some(v))?;
+        log("table 3.5: label propagation");
+        measured
+            .each(|s, _| Ok(eval::temporal_frames(m, s, points)), |t, v| t.temporal = Some(v))?;
+        let Some(whole) = whole_set.as_mut() else { continue };
+        if let Some(i) = eval::instance_propagation(m, measured.test, &plan.config) {
+            parts_picture(&i.example, &plan.out)?;
+            whole.pictures.push(Picture {
+                file: "parts.png".to_string(),
+                caption: format!(
+                    "chair parts carried from {} to {} through T-NOCS (legs red, seat blue, back green, arms orange; unknown grey)",
+                    i.example.source_object, i.example.target_object
+                ),
+            });
+            whole.instance = Some(i.row);
+        }
+        canonical_picture(m, &measured.test.sequences[0], points, &plan.out)?;
+        whole.pictures.push(Picture {
+            file: "canonical.png".to_string(),
+            caption: format!("canonicalization by {}", motionkit_base::assets::shown(dir)),
+        });
+    }
+    Ok(infos)
+}
+
+/// Table 3.2 and the arrow of time: each reconstructor on every measured sequence; with
+/// `whole_set`, the transfer and reconstruction pictures.
+fn measure_reconstructors(
+    plan: &ReportPlan,
+    measured: &mut Measured,
+    whole_set: &mut Option<WholeSet>,
+    device: &motionkit_core::backend::Device,
+    log: &mut dyn FnMut(&str),
+) -> Result<Vec<crate::eval::ModelInfo>> {
+    use crate::eval;
+    let (points, seed) = (plan.config.points, plan.config.seed);
+    let (mut infos, mut models) = (Vec::new(), Vec::new());
+    for (kind, dir) in &plan.reconstructors {
+        log(&format!("table 3.2: reconstructing with {kind} from {}", dir.display()));
+        let model = eval::load_reconstructor(kind, dir, device)?;
+        infos.push(eval::ModelInfo::of(model.label(), dir));
+        let m = &model;
+        measured.each(
+            |s, seed| eval::reconstruction_frames(m, s, points, seed),
+            |t, v| t.reconstruction.push(v),
+        )?;
+        if let eval::Reconstructor::Caspr(caspr) = &model {
+            log("arrow of time");
+            measured.each(
+                |s, seed| eval::arrow_frames(caspr, s, points, seed),
+                |t, v| t.arrow = Some(v),
+            )?;
+            if let Some(whole) = whole_set.as_mut()
+                && transfer_picture(caspr, measured.test, points, seed, &plan.out)?
+            {
+                whole.pictures.push(Picture {
+                    file: "transfer.png".to_string(),
+                    caption: "shape and motion transfer".to_string(),
+                });
+            }
+        }
+        models.push(model);
+    }
+    if let Some(whole) = whole_set.as_mut()
+        && !models.is_empty()
+    {
+        reconstruction_picture(&models, &measured.test.sequences[0], points, seed, &plan.out)?;
+        whole.pictures.push(Picture {
+            file: "reconstruction.png".to_string(),
+            caption: "reconstruction from 3 frames".to_string(),
+        });
+    }
+    Ok(infos)
 }

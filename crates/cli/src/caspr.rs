@@ -179,6 +179,11 @@ pub struct EvalArgs {
     /// At most this many test sequences (evenly spread).
     #[arg(long)]
     sequences: Option<usize>,
+    /// Measure only shard I of N (0-based) of the evaluated sequences: those at positions k
+    /// with k % N == I. Shard 0 also does what needs the whole set (instance propagation,
+    /// the pictures). `motionkit merge` makes the tables of the N shards.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
     #[arg(long)]
     out: PathBuf,
 }
@@ -655,11 +660,21 @@ fn run_eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         reconstructors,
     };
     let quiet = ctx.quiet;
-    let summary = write_report(&plan, &ctx.device, &mut |m| {
+    let summary = write_report(&plan, a.shard, &ctx.device, &mut |m| {
         if !quiet {
             eprintln!("{m}");
         }
     })?;
+    if !a.shard.is_whole() {
+        println!(
+            "shard {}: {} of {} sequences measured; wrote {} (merge the shards with `motionkit merge` for the tables)",
+            a.shard,
+            summary.measured,
+            summary.sequences,
+            a.out.join(motionkit_caspr::tally::TALLY_FILE).display()
+        );
+        return Ok(());
+    }
     println!(
         "{} tables ({}) from {} sequences, {} frames, in {}",
         summary.tables.len(),

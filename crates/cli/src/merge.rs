@@ -36,6 +36,8 @@ enum ShardKind {
     CasprDataset,
     /// `ctg eval`: `talliesctg.json`, `examples/`.
     CtgEval,
+    /// `caspr eval`: `talliescaspr.json` (and shard 0's pictures).
+    CasprEval,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -50,6 +52,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::HumorEvalPrior => "a `humor eval-prior` evaluation",
             ShardKind::CasprDataset => "a `caspr data render` dataset",
             ShardKind::CtgEval => "a `ctg eval` evaluation",
+            ShardKind::CasprEval => "a `caspr eval` evaluation",
         })
     }
 }
@@ -65,6 +68,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         .is_ok_and(|t| t.contains("motionkit-caspr-objects"))
     {
         Ok(ShardKind::CasprDataset)
+    } else if dir.join(motionkit_caspr::tally::TALLY_FILE).is_file() {
+        Ok(ShardKind::CasprEval)
     } else if dir.join("talliesctg.json").is_file() {
         Ok(ShardKind::CtgEval)
     } else if dir.join("tallies21.json").is_file() {
@@ -82,7 +87,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset of \
              `trace data orca`, `strive data sumo` or `caspr data render`, the summary.json of `strive attack`, or the \
-             tallies of `strive eval-model`, `trace eval`, `humor eval-prior`, `humor eval-fit` or `ctg eval`)",
+             tallies of `strive eval-model`, `trace eval`, `humor eval-prior`, `humor eval-fit`, `ctg eval` or `caspr eval`)",
             dir.display()
         )
     }
@@ -132,6 +137,15 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
         ShardKind::CtgEval => {
             crate::ctg::merge_eval(&a.from, &a.out)?;
             println!("merged {} shards: {}", a.from.len(), a.out.join("tablectg.md").display());
+        }
+        ShardKind::CasprEval => {
+            let t = motionkit_caspr::tally::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: CaSPR tables of {} sequences in {}",
+                a.from.len(),
+                t.sequences.len(),
+                a.out.join("index.html").display()
+            );
         }
         ShardKind::CasprDataset => {
             let index = motionkit_data::objects::dataset::merge_shards(&a.from, &a.out)?;

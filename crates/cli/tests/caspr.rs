@@ -320,7 +320,7 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         &["--variant", "only --model tpointnet"],
     );
     let tables = root.join("tables");
-    let out = ok(&[
+    let eval = [
         "caspr",
         "eval",
         "--data",
@@ -337,9 +337,8 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         pointflow.to_str().unwrap(),
         "--points",
         "64",
-        "--out",
-        tables.to_str().unwrap(),
-    ]);
+    ];
+    let out = ok(&[&eval[..], &["--out", tables.to_str().unwrap()]].concat());
     assert!(out.contains("5 tables") && out.contains("from 2 sequences, 8 frames"), "{out}");
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(tables.join("table31.json")).unwrap())
@@ -361,6 +360,8 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
     for f in ["table35.md", "table35.json", "arrow_of_time.md", "arrow_of_time.json"] {
         assert!(tables.join(f).is_file(), "{f}");
     }
+    // shard 2 of 3 holds no sequence of the two
+    eval_shards_merge_into_one_run(&eval, &tables, &[2, 3]);
     fails(
         &["caspr", "eval", "--data", d, "--points", "100000", "--out", tables.to_str().unwrap()],
         &["--points 100000", "points per frame"],
@@ -394,22 +395,13 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
     let config = std::fs::read_to_string(dm.join("config.toml")).unwrap();
     assert!(config.contains("regress_tnocs = false"), "{config}");
     let t34 = root.join("tables34");
-    let out = ok(&[
-        "caspr",
-        "eval",
-        "--data",
-        dd,
-        "--caspr",
-        dm.to_str().unwrap(),
-        "--points",
-        "64",
-        "--out",
-        t34.to_str().unwrap(),
-    ]);
+    let eval34 = ["caspr", "eval", "--data", dd, "--caspr", dm.to_str().unwrap(), "--points", "64"];
+    let out = ok(&[&eval34[..], &["--out", t34.to_str().unwrap()]].concat());
     assert!(out.contains("1 tables (table34)"), "{out}");
     let rows: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(t34.join("table34.json")).unwrap()).unwrap();
     assert!(rows[0]["dist_t10"].as_f64().unwrap() > 0.0 && rows[0]["cd"].as_f64().unwrap() > 0.0);
+    eval_shards_merge_into_one_run(&eval34, &t34, &[2]);
 
     // bad input
     std::fs::write(frames.join("timestamps.txt"), "0.0\n1.0\n1.0\n").unwrap();
@@ -552,6 +544,41 @@ fn shipped_defaults_are_found_from_any_directory() {
     assert_eq!(o.status.code(), Some(0), "{err}");
     assert!(out_dir.join("tnocs.npz").is_file());
     let _ = std::fs::remove_dir_all(&root);
+}
+
+/// `caspr eval` (`args` without `--out`) in `count` shards, merged (given in reverse order),
+/// writes the files of the whole run in `whole`, byte for byte; merging a shard twice or
+/// without shard 0 is refused.
+fn eval_shards_merge_into_one_run(args: &[&str], whole: &Path, counts: &[usize]) {
+    let reference = tree(whole);
+    for &count in counts {
+        let shards: Vec<PathBuf> = (0..count)
+            .map(|i| whole.with_file_name(format!("{}-s{i}of{count}", whole.display())))
+            .collect();
+        for (i, s) in shards.iter().enumerate() {
+            let shard = format!("{i}/{count}");
+            let out = ok(&[args, &["--shard", &shard, "--out", s.to_str().unwrap()]].concat());
+            assert!(out.contains(&format!("shard {shard}:")), "{out}");
+            assert!(!s.join("index.html").exists(), "a shard writes no tables");
+        }
+        let merged = whole.with_file_name(format!("{}-merged{count}", whole.display()));
+        let dirs: Vec<&str> = shards.iter().rev().map(|s| s.to_str().unwrap()).collect();
+        ok(&[&["merge", "--out", merged.to_str().unwrap(), "--from"][..], &dirs].concat());
+        let got = tree(&merged);
+        assert_eq!(got.keys().collect::<Vec<_>>(), reference.keys().collect::<Vec<_>>());
+        for (name, bytes) in &reference {
+            assert!(
+                bytes == &got[name],
+                "{name} differs between {count} merged shards and one run"
+            );
+        }
+        let again = merged.with_file_name(format!("{}-again", merged.display()));
+        fails(
+            &["merge", "--out", again.to_str().unwrap(), "--from", dirs[0], dirs[0]],
+            &["is also given as"],
+        );
+        fails(&["merge", "--out", again.to_str().unwrap(), "--from", dirs[0]], &["missing"]);
+    }
 }
 
 #[test]
