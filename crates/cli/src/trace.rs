@@ -185,7 +185,11 @@ pub struct TrainArgs {
     /// Continue the checkpoint in --out.
     #[arg(long)]
     resume: bool,
-    /// Optimizer steps (default: 20000 small, 100000 paper).
+    /// Fine-tune: start from this trained checkpoint (its config, normalization and weights;
+    /// --config is not used) on --data, by default for 2000 steps at half the learning rate.
+    #[arg(long, conflicts_with = "resume", value_parser = crate::ui::asset_path)]
+    resume_from: Option<PathBuf>,
+    /// Optimizer steps (default: 20000 small, 100000 paper, 2000 fine-tuning).
     #[arg(long)]
     steps: Option<usize>,
     /// Batch size (default: 64 small, 400 paper).
@@ -502,6 +506,14 @@ impl From<DedupeArg> for motionkit_data::ethucy::Dedupe {
 fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let cfg = TraceConfig::preset(a.config);
     let mut opts = TraceTrainOptions::for_preset(a.config);
+    let start = match (&a.resume_from, a.resume) {
+        (Some(from), _) => {
+            opts = opts.fine_tune(from);
+            train::Start::FineTune(from)
+        }
+        (None, true) => train::Start::Resume,
+        (None, false) => train::Start::New,
+    };
     opts.run.seed = ctx.seed;
     if let Some(s) = a.steps {
         opts.run.steps = s;
@@ -517,7 +529,7 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
             cfg,
             opts,
             &a.out,
-            a.resume,
+            start,
             &ctx.device,
             &mut ctx.progress(),
         )?,
@@ -528,7 +540,7 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
                 v,
                 opts,
                 &a.out,
-                a.resume,
+                start,
                 &ctx.device,
                 &mut ctx.progress(),
             )?

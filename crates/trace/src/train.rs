@@ -119,6 +119,10 @@ pub struct TraceTrainOptions {
     pub run: RunOptions,
     /// Scenes per split to load (None = all).
     pub limit_scenes: Option<usize>,
+    /// Fine-tuning: the checkpoint (as shown) whose config, normalization and weights the run
+    /// starts from, instead of a fresh model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_from: Option<String>,
 }
 
 impl runner::TrainOptions for TraceTrainOptions {
@@ -163,7 +167,19 @@ impl TraceTrainOptions {
                 }
             }
         };
-        Self { run, limit_scenes: None }
+        Self { run, limit_scenes: None, init_from: None }
+    }
+
+    /// Fine-tuning a trained checkpoint on new data: 2000 steps at half the learning rate,
+    /// the EMA averaging from the first step (the start is already a good model).
+    pub fn fine_tune(mut self, from: &Path) -> Self {
+        self.run.steps = 2000;
+        self.run.lr *= 0.5;
+        if let Some(ema) = self.run.ema.as_mut() {
+            ema.start = 0;
+        }
+        self.init_from = Some(motionkit_base::assets::shown(from));
+        self
     }
 }
 
@@ -264,19 +280,31 @@ impl<M: SampleModel> TrainTask for SampleTask<'_, M> {
     }
 }
 
-/// Train (or, with `resume`, continue) a model into checkpoint directory `out`. A new run
-/// measures the normalization on the training data and stores it in the config.
+/// How a training run starts.
+#[derive(Clone, Copy, Debug)]
+pub enum Start<'a> {
+    /// A fresh model of the preset, its normalization measured on the training data.
+    New,
+    /// Continue the run in `out`.
+    Resume,
+    /// Fine-tuning: the config, normalization and weights of this checkpoint (the preset is
+    /// not used).
+    FineTune(&'a Path),
+}
+
+/// Train (or continue) a model into checkpoint directory `out`, as `start` says; the config
+/// (with its normalization) is stored beside the weights.
 pub fn train<M: SampleModel>(
     data: &[PathBuf],
     preset: M::Config,
     options: TraceTrainOptions,
     out: &Path,
-    resume: bool,
+    start: Start,
     device: &Device,
     progress: &mut dyn Progress,
 ) -> crate::Result<TrainReport<TraceTrainOptions>> {
     let names = data.iter().map(|p| motionkit_base::assets::shown(p)).collect();
-    let run = Run::open(out, resume, options, names)?;
+    let run = Run::open(out, matches!(start, Start::Resume), options, names)?;
     let opts = run.options().clone();
     let scenes = load_data(data, opts.limit_scenes)?;
     let saved: Option<M::Config> = run.saved_config()?;
@@ -291,9 +319,14 @@ pub fn train<M: SampleModel>(
             ),
         ));
     }
-    let config = match saved {
-        Some(c) => c,
-        None => {
+    let start: Option<(M::Config, &Path)> = match (&saved, start) {
+        (None, Start::FineTune(dir)) => Some((motionkit_core::checkpoint::load_config(dir)?, dir)),
+        _ => None,
+    };
+    let config = match (saved, &start) {
+        (Some(c), _) => c,
+        (None, Some((c, _))) => c.clone(),
+        (None, None) => {
             let mut r = Rng::derive(opts.run.seed, 77);
             let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
                 .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
@@ -315,6 +348,9 @@ pub fn train<M: SampleModel>(
         device: autodiff.clone(),
         validation,
     };
-    let model = with_seed(&autodiff, opts.run.seed, || M::init(&config, &autodiff));
+    let mut model = with_seed(&autodiff, opts.run.seed, || M::init(&config, &autodiff));
+    if let Some((_, dir)) = start {
+        model = motionkit_core::checkpoint::load_weights(dir, model)?;
+    }
     run.train(&task, &config, model, progress)
 }

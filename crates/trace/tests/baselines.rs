@@ -14,7 +14,7 @@ use motionkit_trace::model::TraceModel;
 use motionkit_trace::sample::{
     ClosedLoop, GuideMode, PlanRequest, SampleOpts, closed_loop, plannable,
 };
-use motionkit_trace::train::{TraceTrainOptions, train};
+use motionkit_trace::train::{Start, TraceTrainOptions, train};
 use motionkit_trace::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
 fn tmp(name: &str) -> PathBuf {
@@ -42,7 +42,7 @@ fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
     let out = tmp("vae");
     let dev = cpu();
     let vae_cfg = VaeConfig::from_trace(&TraceConfig::tiny());
-    let report = train::<VaeModel>(&[data], vae_cfg, opts, &out, false, &dev, &mut Silent).unwrap();
+    let report = train::<VaeModel>(&[data], vae_cfg, opts, &out, Start::New, &dev, &mut Silent).unwrap();
     assert_eq!(report.state.step, 30);
     assert!(report.state.history.iter().all(|r| r.get("val_loss").is_some_and(f64::is_finite)));
     let (_, trained) = motionkit_trace::vae::load(&out, &dev).unwrap();

@@ -16,7 +16,7 @@ use motionkit_trace::model::TraceModel;
 use motionkit_trace::sample::{
     ADAM_GUIDANCE, GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor,
 };
-use motionkit_trace::train::{TraceTrainOptions, train};
+use motionkit_trace::train::{Start, TraceTrainOptions, train};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("mk-trace-{name}-{}", std::process::id()));
@@ -217,7 +217,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         TraceConfig::tiny(),
         opts.clone(),
         &a,
-        false,
+        Start::New,
         &dev,
         &mut Silent,
     )
@@ -231,7 +231,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         TraceConfig::tiny(),
         o3,
         &b,
-        false,
+        Start::New,
         &dev,
         &mut Silent,
     )
@@ -241,7 +241,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         TraceConfig::tiny(),
         opts.clone(),
         &b,
-        false,
+        Start::New,
         &dev,
         &mut Silent,
     )
@@ -254,7 +254,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         TraceConfig::tiny(),
         opts.clone(),
         &b,
-        true,
+        Start::Resume,
         &dev,
         &mut Silent,
     )
@@ -276,9 +276,9 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     let e = train::<TraceModel>(
         &[data],
         TraceConfig::tiny(),
-        opts,
+        opts.clone(),
         &tmp("nothing"),
-        true,
+        Start::Resume,
         &dev,
         &mut Silent,
     )
@@ -286,6 +286,43 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     .unwrap()
     .to_string();
     assert!(e.contains("no checkpoint to resume"), "{e}");
+
+    // fine-tuning starts from the checkpoint: its config (normalization included) and, with
+    // a zero learning rate, exactly its weights; a new run from the preset does not
+    let mut ft = TraceTrainOptions::for_preset(Preset::Tiny).fine_tune(&a);
+    assert_eq!((ft.run.steps, ft.run.ema.as_ref().unwrap().start), (2000, 0));
+    ft.run.steps = 2;
+    ft.run.batch = 8;
+    ft.run.lr = 0.0;
+    ft.run.seed = 99;
+    let f = tmp("fine-tuned");
+    let mut preset = TraceConfig::tiny();
+    preset.denoiser.unet_widths = vec![8, 8];
+    let data2 = tiny_data(12);
+    train::<TraceModel>(&[data2.clone()], preset, ft, &f, Start::FineTune(&a), &dev, &mut Silent)
+        .unwrap();
+    let config = |d: &PathBuf| std::fs::read_to_string(d.join("config.toml")).unwrap();
+    assert_eq!(config(&f), config(&a), "the fine-tuned run keeps the checkpoint's config");
+    let state = std::fs::read_to_string(f.join("train").join("state.json")).unwrap();
+    assert!(state.contains("init_from"), "{state}");
+    let wf = motionkit_core::checkpoint::read_weights(&f.join("model.safetensors")).unwrap();
+    let fresh = tmp("fresh");
+    let mut o2 = opts.clone();
+    o2.run.steps = 2;
+    o2.run.seed = 99;
+    train::<TraceModel>(&[data2], TraceConfig::tiny(), o2, &fresh, Start::New, &dev, &mut Silent)
+        .unwrap();
+    let wn = motionkit_core::checkpoint::read_weights(&fresh.join("model.safetensors")).unwrap();
+    let max_diff = |w: &motionkit_core::checkpoint::Weights| {
+        (wa.tensors.iter())
+            .map(|(k, (_, va))| {
+                let v = &w.tensors[k].1;
+                va.iter().zip(v).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max)
+            })
+            .fold(0f32, f32::max)
+    };
+    assert!(max_diff(&wf) < 1e-6, "fine-tuning at lr 0 moved the weights by {}", max_diff(&wf));
+    assert!(max_diff(&wn) > 1e-2, "a fresh model should differ from the trained one");
 }
 
 #[test]
@@ -302,7 +339,7 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
     topts.run.ckpt_every = 150;
     let dev = cpu();
     let ck = tmp("sampling-model");
-    train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, false, &dev, &mut Silent)
+    train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, Start::New, &dev, &mut Silent)
         .unwrap();
     let (model, cfg) = motionkit_trace::load_model(&ck, &dev).unwrap();
     let scene = generate_scene(&OrcaConfig::maps(), 9, 0);
@@ -387,7 +424,7 @@ fn distillation_writes_a_few_step_ddim_student_and_resumes() {
         TraceConfig::tiny(),
         topts.clone(),
         &teacher,
-        false,
+        Start::New,
         &dev,
         &mut Silent,
     )
