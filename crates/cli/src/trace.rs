@@ -31,6 +31,11 @@ pub enum TraceCmd {
     /// included; rows that need a map are skipped on scenes without one): writes table51.md,
     /// table51.json and index.html (table plus example scenes per guidance mode) into --out.
     Eval(EvalArgs),
+    /// The pedestrian-forecasting protocol on any scenes: best-of-N minADE / minFDE, agent
+    /// collisions and realism EMDs of TRACE, further TRACE checkpoints (--compare, a
+    /// fine-tuned one, say), the VAE baseline and constant velocity, under the ETH/UCY 8/12
+    /// windows at 2.5 Hz and the thesis's 10 Hz window; writes table_forecast.md/json.
+    Forecast(ForecastArgs),
     /// Measure the latency of a guided plan for a 20-agent scene (100 steps and strided), one
     /// guided denoising step at batch 400, and training throughput.
     Bench(BenchArgs),
@@ -102,6 +107,59 @@ pub struct EvalArgs {
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
+}
+
+#[derive(Args, Debug)]
+pub struct ForecastArgs {
+    /// Scene sets, each evaluated in its own rows (repeat or comma-separate): a dataset (its
+    /// test split), a directory of scene JSONs (imported ones, say) or one scene file.
+    #[arg(long, required = true, value_delimiter = ',')]
+    data: Vec<PathBuf>,
+    /// TRACE checkpoint (the row `trace`).
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
+    ckpt: PathBuf,
+    /// A further TRACE checkpoint in its own row, as LABEL=DIR (repeatable), e.g.
+    /// fine-tuned=runs/ft.
+    #[arg(long, value_parser = parse_labelled_checkpoint)]
+    compare: Vec<LabelledCheckpoint>,
+    /// VAE baseline checkpoint ("none" to skip its row).
+    #[arg(long, default_value = DEFAULT_VAE, value_parser = crate::ui::asset_path)]
+    vae: PathBuf,
+    /// Window settings: eth-ucy (8 observed / 12 predicted at 2.5 Hz) and thesis (the model's
+    /// 3.0 s / 5.2 s at 10 Hz).
+    #[arg(long, value_delimiter = ',', default_value = "eth-ucy,thesis")]
+    protocol: Vec<motionkit_trace::eval::forecast::Protocol>,
+    /// Samples per pedestrian (best-of-N).
+    #[arg(long, default_value_t = 20, value_parser = clap::value_parser!(u64).range(1..))]
+    samples: u64,
+    /// Denoising steps of TRACE (default: each checkpoint's own).
+    #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
+    steps: Option<u64>,
+    /// Seconds between window starts (default: the protocol's predicted span, so windows share
+    /// no predicted frame; the ETH/UCY benchmark slides by 0.4 s).
+    #[arg(long)]
+    stride: Option<f64>,
+    /// At most this many windows per protocol and scene set (evenly spread).
+    #[arg(long, default_value_t = 100)]
+    windows: usize,
+    /// Output directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+/// `LABEL=DIR` of `--compare`.
+#[derive(Clone, Debug)]
+pub struct LabelledCheckpoint {
+    label: String,
+    dir: PathBuf,
+}
+
+fn parse_labelled_checkpoint(s: &str) -> Result<LabelledCheckpoint, String> {
+    let (label, dir) = s
+        .split_once('=')
+        .filter(|(l, d)| !l.is_empty() && !d.is_empty())
+        .ok_or_else(|| format!("`{s}`: expected LABEL=DIR, e.g. fine-tuned=runs/ft"))?;
+    Ok(LabelledCheckpoint { label: label.to_string(), dir: crate::ui::asset_path(dir)? })
 }
 
 /// The VAE baseline checkpoint shipped in the repository.
@@ -406,6 +464,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
         TraceCmd::Distill(a) => distill_cmd(a, ctx),
         TraceCmd::Sample(a) => sample(a, ctx),
         TraceCmd::Eval(a) => eval(a, ctx),
+        TraceCmd::Forecast(a) => forecast(a, ctx),
         TraceCmd::Bench(a) => bench(a, ctx),
     }
 }
@@ -900,5 +959,82 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
             a.out.join("tallies51.json").display()
         );
     }
+    Ok(())
+}
+
+fn forecast(a: ForecastArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    use motionkit_trace::eval::forecast::{self, Forecaster, Method};
+    if let Some(s) = a.stride.filter(|s| !(s.is_finite() && *s > 0.0)) {
+        anyhow::bail!("--stride: expected a positive number of seconds, found {s}");
+    }
+    let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
+    let mut compared = Vec::new();
+    for c in &a.compare {
+        compared.push((c.label.clone(), motionkit_trace::load_model(&c.dir, &ctx.device)?));
+    }
+    let vae = if a.vae.as_os_str() == "none" {
+        None
+    } else {
+        Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?)
+    };
+    let mut methods = vec![Method {
+        label: "constant_velocity".into(),
+        forecaster: Forecaster::ConstantVelocity,
+    }];
+    if let Some((m, c)) = &vae {
+        methods.push(Method { label: "vae".into(), forecaster: Forecaster::Vae(m, c) });
+    }
+    methods.push(Method { label: "trace".into(), forecaster: Forecaster::Trace(&model, &cfg) });
+    for (label, (m, c)) in &compared {
+        methods
+            .push(Method { label: format!("trace:{label}"), forecaster: Forecaster::Trace(m, c) });
+    }
+    let o = forecast::ForecastOpts {
+        protocols: a.protocol.clone(),
+        samples: a.samples as usize,
+        steps: a.steps.map(|s| s as usize),
+        stride: a.stride.map(|s| ((s / cfg.features.dt).round() as usize).max(1)),
+        max_windows: Some(a.windows),
+        seed: ctx.seed,
+    };
+    let mut rows = Vec::new();
+    let mut sources = Vec::new();
+    for dir in &a.data {
+        let (scenes, source) = motionkit_data::Dataset::load_eval_scenes(dir, None)?;
+        let label = dir.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
+        sources.push(format!("`{label}`: {} scenes ({source})", scenes.len()));
+        rows.extend(forecast::forecast(
+            &label,
+            &scenes,
+            &methods,
+            &o,
+            &ctx.device,
+            &mut ctx.progress(),
+        )?);
+    }
+    let mut models = vec![format!("trace `{}`", motionkit_base::assets::shown(&a.ckpt))];
+    models.extend(
+        a.compare
+            .iter()
+            .map(|c| format!("trace:{} `{}`", c.label, motionkit_base::assets::shown(&c.dir))),
+    );
+    if vae.is_some() {
+        models.push(format!("vae `{}`", motionkit_base::assets::shown(&a.vae)));
+    }
+    let header = format!(
+        "Data: {}. Models: {}. {} samples per pedestrian, {} denoising steps, seed {}, windows every {}, at most {} per protocol and data.",
+        sources.join("; "),
+        models.join(", "),
+        o.samples,
+        o.steps.map_or("each checkpoint's own".to_string(), |s| s.to_string()),
+        ctx.seed,
+        a.stride.map_or("predicted span".to_string(), |s| format!("{s} s")),
+        a.windows,
+    );
+    let md = forecast::write(&a.out, &rows, &header)?;
+    if !ctx.quiet {
+        println!("{md}");
+    }
+    println!("wrote {}", a.out.join("table_forecast.md").display());
     Ok(())
 }

@@ -358,6 +358,48 @@ fn end_to_end_and_bad_input() {
     let md = std::fs::read_to_string(eval_out.join("table51.md")).unwrap();
     assert!(md.contains("| agent | trace |") && md.contains("| waypoint | trace |"), "{md}");
     assert!(!md.contains("| obstacle |") && md.contains("skipped: scenes without a map"), "{md}");
+    // the forecasting protocol on the same imported scenes, the same checkpoint compared beside
+    let forecast_out = root.join("forecast");
+    let compare = format!("again={}", ck.display());
+    let forecast = |compare: &str| {
+        run(&[
+            "-q",
+            "trace",
+            "forecast",
+            "--ckpt",
+            ck.to_str().unwrap(),
+            "--compare",
+            compare,
+            "--vae",
+            "none",
+            "--data",
+            eth_out.to_str().unwrap(),
+            "--samples",
+            "2",
+            "--steps",
+            "2",
+            "--out",
+            forecast_out.to_str().unwrap(),
+        ])
+    };
+    let (c, _, err) = forecast(&compare);
+    assert_eq!(c, 0, "{err}");
+    let rows: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(forecast_out.join("table_forecast.json")).unwrap(),
+    )
+    .unwrap();
+    let methods: Vec<&str> = (0..8).map(|k| rows[k]["method"].as_str().unwrap()).collect();
+    let one = ["recorded", "constant_velocity", "trace", "trace:again"];
+    assert_eq!(methods, [one, one].concat());
+    assert_eq!(rows[0]["protocol"], "8/12 @ 2.5 Hz");
+    assert_eq!(rows[4]["protocol"], "thesis 3.0/5.2 s @ 10 Hz");
+    // the imported pedestrian walks straight at constant speed
+    assert!(rows[1]["min_ade"].as_f64().unwrap() < 1e-6, "{}", rows[1]);
+    assert!(rows[1]["windows"].as_u64().unwrap() >= 1);
+    assert_eq!(rows[2]["min_ade"], rows[3]["min_ade"], "one checkpoint, the same seeded windows");
+    let (c, _, err) = forecast("again");
+    assert_eq!(c, 2);
+    assert!(err.contains("LABEL=DIR"), "{err}");
     // zero samples or steps are errors, not clamped
     for (flag, what) in [("--samples", "sample"), ("--steps", "denoising step")] {
         let (c, _, err) = run(&[

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use motionkit_core::backend::{cpu, with_seed};
 use motionkit_core::progress::Silent;
 use motionkit_data::orca::{OrcaConfig, generate, generate_scene};
+use motionkit_data::{Scene, scene::Track};
 use motionkit_trace::TraceConfig;
 use motionkit_trace::config::Preset;
 use motionkit_trace::eval::{EvalOpts, GUIDES, Models, table51};
@@ -42,7 +43,8 @@ fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
     let out = tmp("vae");
     let dev = cpu();
     let vae_cfg = VaeConfig::from_trace(&TraceConfig::tiny());
-    let report = train::<VaeModel>(&[data], vae_cfg, opts, &out, Start::New, &dev, &mut Silent).unwrap();
+    let report =
+        train::<VaeModel>(&[data], vae_cfg, opts, &out, Start::New, &dev, &mut Silent).unwrap();
     assert_eq!(report.state.step, 30);
     assert!(report.state.history.iter().all(|r| r.get("val_loss").is_some_and(f64::is_finite)));
     let (_, trained) = motionkit_trace::vae::load(&out, &dev).unwrap();
@@ -208,4 +210,99 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
             .contains("img/scene0_none_trace.png")
     );
     assert!(out.join("img").join("scene0_none_trace.png").is_file());
+}
+
+/// A pedestrian walking along +x at `speed` from frame 0, stopping dead at frame `stop`.
+fn stopping_walker(id: u32, y: f64, speed: f64, stop: usize, frames: usize) -> Track {
+    let x = |i: usize| -5.0 + speed * 0.1 * i.min(stop) as f64;
+    Track { id, radius: 0.3, first_frame: 0, xy: (0..frames).map(|i| [x(i), y]).collect() }
+}
+
+fn scene_of(name: &str, agents: Vec<Track>) -> Scene {
+    Scene {
+        name: name.into(),
+        dt: 0.1,
+        frames: agents.iter().map(Track::end_frame).max().unwrap(),
+        agents,
+        obstacles: vec![],
+        map: None,
+    }
+}
+
+#[test]
+fn forecasting_scores_constant_velocity_exactly_and_every_method_on_the_same_windows() {
+    use motionkit_trace::eval::forecast::{
+        ForecastOpts, Forecaster, Method, Protocol, forecast, observed_scene,
+    };
+    let (model, cfg) = tiny_trace();
+    let dev = cpu().autodiff();
+    let vae_cfg = VaeConfig::from_trace(&cfg);
+    let vae = with_seed(&dev, 4, || VaeModel::new(&vae_cfg, &dev));
+    // the 8/12 window is 28 past + 48 future frames: one window at t = 28 in 80 frames;
+    // walker 0 walks on, walker 1 stops at the current frame, walker 2 arrives too late
+    let mut late = stopping_walker(2, 4.0, 1.0, 200, 80);
+    late.first_frame = 10;
+    late.xy.truncate(70);
+    let scene = scene_of(
+        "walkers",
+        vec![stopping_walker(0, 0.0, 1.2, 200, 80), stopping_walker(1, 2.0, 1.0, 28, 80), late],
+    );
+    let methods = [
+        Method { label: "cv".into(), forecaster: Forecaster::ConstantVelocity },
+        Method { label: "vae".into(), forecaster: Forecaster::Vae(&vae, &vae_cfg) },
+        Method { label: "trace".into(), forecaster: Forecaster::Trace(&model, &cfg) },
+    ];
+    let o = ForecastOpts {
+        protocols: vec![Protocol::EthUcy],
+        samples: 3,
+        steps: Some(2),
+        stride: None,
+        max_windows: None,
+        seed: 5,
+    };
+    let rows = forecast("walkers", std::slice::from_ref(&scene), &methods, &o, &cpu(), &mut Silent)
+        .unwrap();
+    let names: Vec<&str> = rows.iter().map(|r| r.method.as_str()).collect();
+    assert_eq!(names, ["recorded", "cv", "vae", "trace"]);
+    for r in &rows {
+        assert_eq!((r.windows, r.agents, r.protocol.as_str()), (1, 2, "8/12 @ 2.5 Hz"), "{r:?}");
+        assert!(r.emd_vel.is_some_and(f64::is_finite), "{r:?}");
+    }
+    assert_eq!((rows[0].min_ade, rows[0].emd_vel), (None, Some(0.0)));
+    // walker 0 is predicted exactly; walker 1 overshoots by 0.4 m per protocol step after
+    // stopping: ADE = 0.4 * (1 + ... + 12) / 12 = 2.6 m, FDE = 4.8 m; averaged over both
+    let cv = &rows[1];
+    assert!((cv.min_ade.unwrap() - 1.3).abs() < 1e-9, "{cv:?}");
+    assert!((cv.min_fde.unwrap() - 2.4).abs() < 1e-9, "{cv:?}");
+    assert_eq!(cv.agent_collision, Some(0.0));
+    // the models forecast something, from the same seeded windows every time
+    assert!(rows[3].min_ade.unwrap() > 0.0);
+    let again =
+        forecast("walkers", std::slice::from_ref(&scene), &methods, &o, &cpu(), &mut Silent)
+            .unwrap();
+    assert_eq!(rows, again);
+
+    // the models see only the observed points, every 4 frames, interpolated between them
+    let mut zigzag = stopping_walker(0, 0.0, 1.0, 200, 80);
+    for (i, p) in zigzag.xy.iter_mut().enumerate() {
+        p[1] = if i % 4 == 0 { 0.0 } else { 1.0 };
+    }
+    let window = Protocol::EthUcy.window(&cfg.features).unwrap();
+    let seen = observed_scene(&scene_of("zigzag", vec![zigzag.clone()]), 40, window);
+    let track = &seen.agents[0];
+    assert_eq!((track.first_frame, track.end_frame(), seen.frames), (12, 41, 41));
+    for f in 12..=40 {
+        let p = track.at(f).unwrap();
+        assert!(p[1].abs() < 1e-12 && (p[0] - zigzag.xy[f][0]).abs() < 1e-12, "frame {f}: {p:?}");
+    }
+    // the thesis window sees every frame of the history, and nothing after the current one
+    let window = Protocol::Thesis.window(&cfg.features).unwrap();
+    let seen = observed_scene(&scene_of("zigzag", vec![zigzag.clone()]), 40, window);
+    assert_eq!((seen.agents[0].first_frame, seen.agents[0].end_frame()), (10, 41));
+    assert_eq!(seen.agents[0].at(39), Some(zigzag.xy[39]));
+
+    // scenes at another rate are refused, naming the scene
+    let slow = Scene { dt: 0.4, ..scene_of("slow", vec![stopping_walker(0, 0.0, 1.0, 99, 80)]) };
+    let e = forecast("x", &[slow], &methods, &o, &cpu(), &mut Silent).unwrap_err().to_string();
+    assert!(e.contains("slow") && e.contains("0.4"), "{e}");
 }

@@ -1,6 +1,7 @@
 //! Table 5.1 on held-out ORCA-Maps scenes: guidance error, obstacle and agent collision rates and
 //! realism EMDs, for VAE, TRACE-Filter, TRACE-Noisy and TRACE under each guidance setting.
 
+pub mod forecast;
 pub mod tally;
 
 use std::path::Path;

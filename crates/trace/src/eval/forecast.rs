@@ -1,0 +1,468 @@
+//! The pedestrian-forecasting protocol that prediction users compare on, on any scenes:
+//! best-of-N minADE / minFDE beside the agent collision rate and the realism EMDs of
+//! Table 5.1, for TRACE checkpoints, the VAE baseline and constant velocity.
+//!
+//! Two window settings ([`Protocol`]):
+//! - [`Protocol::EthUcy`], the ETH/UCY benchmark's: 8 observed and 12 predicted positions at
+//!   2.5 Hz (3.2 s seen, 4.8 s predicted). The models see only the 8 observed positions of
+//!   every pedestrian, linearly interpolated onto their 10 Hz history (earlier frames are
+//!   unavailable), and their 10 Hz futures are scored at the 12 protocol times.
+//! - [`Protocol::Thesis`], the model's own window: the full 10 Hz history (3 s) and horizon
+//!   (5.2 s), every step scored.
+//!
+//! A window starts at every `stride` frames of each scene where the protocol's whole span fits;
+//! the pedestrians scored are those recorded over the whole window (the others stay in the
+//! scene as neighbours, seen only up to the current frame). minADE / minFDE take, per
+//! pedestrian, the best of the samples (each independently). The collision rate (per window,
+//! the fraction of scored pedestrians overlapping another) and the speed / acceleration
+//! histograms use each pedestrian's first sample at 10 Hz, as Table 5.1 does; `recorded` is
+//! the same measured on the recorded futures. Every window draws its samples from the seed and
+//! its own scene name and frame, so results do not depend on which windows run together.
+
+use motionkit_base::Rng;
+use motionkit_core::backend::Device;
+use motionkit_core::progress::Progress;
+use motionkit_data::Scene;
+use motionkit_data::scene::Track;
+use motionkit_eval as ev;
+use motionkit_geometry::P2;
+use serde::{Deserialize, Serialize};
+
+use super::tally::{Acc, Moment};
+use crate::config::TraceConfig;
+use crate::model::TraceModel;
+use crate::sample::{GuideMode, PlanRequest, SampleOpts, sample_scene};
+use crate::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
+
+/// The window setting of a forecasting evaluation.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Protocol {
+    /// 8 observed / 12 predicted positions at 2.5 Hz.
+    EthUcy,
+    /// The model's own 10 Hz history and horizon.
+    Thesis,
+}
+
+/// Positions of a window: `observed` points (the last at the current frame) and `predicted`
+/// points after it, `every` frames apart.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Window {
+    pub observed: usize,
+    pub predicted: usize,
+    pub every: usize,
+}
+
+impl Window {
+    /// Frames from the first observed point to the current frame.
+    pub fn past_frames(&self) -> usize {
+        (self.observed - 1) * self.every
+    }
+    /// Frames from the current frame to the last predicted point.
+    pub fn future_frames(&self) -> usize {
+        self.predicted * self.every
+    }
+}
+
+impl std::str::FromStr for Protocol {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Protocol, String> {
+        match s {
+            "eth-ucy" => Ok(Protocol::EthUcy),
+            "thesis" => Ok(Protocol::Thesis),
+            other => Err(format!("unknown protocol '{other}' (expected eth-ucy or thesis)")),
+        }
+    }
+}
+
+impl Protocol {
+    pub fn label(&self) -> &'static str {
+        match self {
+            Protocol::EthUcy => "8/12 @ 2.5 Hz",
+            Protocol::Thesis => "thesis 3.0/5.2 s @ 10 Hz",
+        }
+    }
+
+    /// The window at a model's features (10 Hz, its history and horizon).
+    pub fn window(&self, features: &crate::config::FeatureConfig) -> crate::Result<Window> {
+        let w = match self {
+            Protocol::EthUcy => {
+                let every = (0.4 / features.dt).round() as usize;
+                if every == 0 || ((every as f64) * features.dt - 0.4).abs() > 1e-6 {
+                    return Err(crate::Error::Invalid(format!(
+                        "the 8/12 protocol needs a model rate that divides 2.5 Hz; the model's step is {} s",
+                        features.dt
+                    )));
+                }
+                Window { observed: 8, predicted: 12, every }
+            }
+            Protocol::Thesis => {
+                Window { observed: features.history, predicted: features.horizon, every: 1 }
+            }
+        };
+        if w.future_frames() > features.horizon || w.past_frames() >= features.history {
+            return Err(crate::Error::Invalid(format!(
+                "the {} protocol spans {} past and {} future frames; the model sees {} and predicts {}",
+                self.label(),
+                w.past_frames(),
+                w.future_frames(),
+                features.history - 1,
+                features.horizon
+            )));
+        }
+        Ok(w)
+    }
+}
+
+/// A forecaster compared in the table.
+#[derive(Clone, Copy)]
+pub enum Forecaster<'a> {
+    ConstantVelocity,
+    Vae(&'a VaeModel, &'a VaeConfig),
+    Trace(&'a TraceModel, &'a TraceConfig),
+}
+
+/// A forecaster and its row label.
+pub struct Method<'a> {
+    pub label: String,
+    pub forecaster: Forecaster<'a>,
+}
+
+#[derive(Clone, Debug)]
+pub struct ForecastOpts {
+    pub protocols: Vec<Protocol>,
+    /// Samples per pedestrian (best-of-N).
+    pub samples: usize,
+    /// Denoising steps of TRACE (`None`: each checkpoint's own).
+    pub steps: Option<usize>,
+    /// Frames between window starts (`None`: the protocol's future span, windows that do not
+    /// share predicted frames).
+    pub stride: Option<usize>,
+    /// At most this many windows per protocol (evenly spread over the list).
+    pub max_windows: Option<usize>,
+    pub seed: u64,
+}
+
+/// One row of `table_forecast` (`null` where a column does not apply).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ForecastRow {
+    pub data: String,
+    pub protocol: String,
+    pub method: String,
+    pub windows: usize,
+    /// Pedestrians scored, summed over windows.
+    pub agents: usize,
+    pub min_ade: Option<f64>,
+    pub min_fde: Option<f64>,
+    pub agent_collision: Option<f64>,
+    pub emd_vel: Option<f64>,
+    pub emd_lon_acc: Option<f64>,
+    pub emd_lat_acc: Option<f64>,
+}
+
+/// One window to forecast: a scene, its current frame, the pedestrians scored.
+struct WindowAt<'a> {
+    scene: &'a Scene,
+    t: usize,
+    agents: Vec<usize>,
+}
+
+/// Every window of `scenes` under `w`, in scene then frame order.
+fn windows<'a>(scenes: &'a [Scene], w: Window, stride: usize) -> Vec<WindowAt<'a>> {
+    let mut out = Vec::new();
+    for scene in scenes {
+        let (past, future) = (w.past_frames(), w.future_frames());
+        let mut t = past;
+        while t + future < scene.frames {
+            let agents: Vec<usize> = (0..scene.agents.len())
+                .filter(|&a| scene.agents[a].covers(t - past, t + future + 1))
+                .collect();
+            if !agents.is_empty() {
+                out.push(WindowAt { scene, t, agents });
+            }
+            t += stride.max(1);
+        }
+    }
+    out
+}
+
+/// What the forecasters may see at frame `t`: every track up to `t`, and under the 8/12
+/// protocol only its observed points (every `w.every` frames back from `t`, at most
+/// `w.observed`), linearly interpolated onto the scene's frames.
+pub fn observed_scene(scene: &Scene, t: usize, w: Window) -> Scene {
+    let agents = scene
+        .agents
+        .iter()
+        .map(|track| {
+            let points: Vec<(usize, P2)> = (0..w.observed)
+                .map_while(|k| {
+                    let f = t.checked_sub(k * w.every)?;
+                    track.at(f).map(|p| (f, p))
+                })
+                .collect();
+            let Some(&(first, _)) = points.last() else {
+                return Track { xy: Vec::new(), first_frame: 0, ..track.clone() };
+            };
+            let xy = (first..=t)
+                .map(|f| {
+                    // the observed points bracketing f (points run backwards from t)
+                    let j = points.iter().position(|&(g, _)| g <= f).expect("first <= f <= t");
+                    let (g1, p1) = points[j];
+                    if g1 == f || j == 0 {
+                        return p1;
+                    }
+                    let (g0, p0) = points[j - 1];
+                    let s = (f - g1) as f64 / (g0 - g1) as f64;
+                    [p1[0] + s * (p0[0] - p1[0]), p1[1] + s * (p0[1] - p1[1])]
+                })
+                .collect();
+            Track { first_frame: first, xy, ..track.clone() }
+        })
+        .collect();
+    Scene { frames: t + 1, agents, ..scene.clone() }
+}
+
+/// Futures `[agent][sample][step]` at the scene's rate, `steps` steps after `t`.
+type Futures = Vec<Vec<Vec<P2>>>;
+
+fn forecast_window(
+    forecaster: Forecaster,
+    seen: &Scene,
+    at: &WindowAt,
+    w: Window,
+    o: &ForecastOpts,
+    seed: u64,
+    device: &Device,
+) -> Futures {
+    let steps = w.future_frames();
+    let request = PlanRequest { scene: seen, frame: at.t, agents: &at.agents, goals: None };
+    let world = match forecaster {
+        Forecaster::ConstantVelocity => {
+            // the displacement per frame between the last two observed points
+            let frames = w.every as f64;
+            return (at.agents.iter())
+                .map(|&a| {
+                    let track = &seen.agents[a];
+                    let (p, q) = (track.at(at.t).unwrap(), track.at(at.t - w.every).unwrap());
+                    let v = [(p[0] - q[0]) / frames, (p[1] - q[1]) / frames];
+                    let future =
+                        (1..=steps).map(|k| [p[0] + v[0] * k as f64, p[1] + v[1] * k as f64]);
+                    vec![future.collect()]
+                })
+                .collect();
+        }
+        Forecaster::Trace(model, cfg) => {
+            let opts = SampleOpts {
+                samples: o.samples,
+                w: 0.0,
+                steps: o.steps.unwrap_or_else(|| cfg.default_sample_steps()),
+                guide: vec![],
+                mode: GuideMode::Off,
+                noisy_alpha: None,
+                sampler: None,
+                seed,
+            };
+            sample_scene(model, cfg, &request, &opts, device).world
+        }
+        Forecaster::Vae(model, cfg) => {
+            let opts = LatentOpts {
+                samples: o.samples,
+                iters: 0,
+                lr: 0.0,
+                prior_weight: 0.0,
+                guide: vec![],
+                seed,
+            };
+            plan_scene(model, cfg, &request, &opts, device).world
+        }
+    };
+    world
+        .into_iter()
+        .map(|agent| agent.into_iter().map(|s| s.into_iter().take(steps).collect()).collect())
+        .collect()
+}
+
+/// One method's sums over windows.
+#[derive(Default)]
+struct MethodAcc {
+    ade: Moment,
+    fde: Moment,
+    realism: Acc,
+    windows: usize,
+    agents: usize,
+}
+
+const TOL: f64 = 0.1;
+
+impl MethodAcc {
+    /// Score `futures` against the recorded `truth` (one sample) at the protocol's points.
+    fn add(&mut self, at: &WindowAt, futures: &Futures, truth: &Futures, w: Window, scored: bool) {
+        self.windows += 1;
+        self.agents += futures.len();
+        let dist = |a: P2, b: P2| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
+        let points: Vec<usize> = (1..=w.predicted).map(|i| i * w.every - 1).collect();
+        for (samples, gt) in futures.iter().zip(truth) {
+            let gt = &gt[0];
+            if scored {
+                let ade = |s: &Vec<P2>| {
+                    points.iter().map(|&k| dist(s[k], gt[k])).sum::<f64>() / points.len() as f64
+                };
+                let last = *points.last().expect("at least one predicted point");
+                let best = |f: &dyn Fn(&Vec<P2>) -> f64| {
+                    samples.iter().map(f).fold(f64::INFINITY, f64::min)
+                };
+                self.ade.push(best(&ade));
+                self.fde.push(best(&|s: &Vec<P2>| dist(s[last], gt[last])));
+            }
+        }
+        let first: Vec<Vec<P2>> = futures.iter().map(|s| s[0].clone()).collect();
+        let radius: Vec<f64> = at.agents.iter().map(|&a| at.scene.agents[a].radius).collect();
+        self.realism.agent.push(ev::rate(&ev::agent_collisions(&first, &radius, TOL)));
+        for (&a, future) in at.agents.iter().zip(&first) {
+            let mut full = vec![at.scene.agents[a].at(at.t).expect("scored agents are present")];
+            full.extend_from_slice(future);
+            self.realism.kinematics(&ev::kinematics(&full, at.scene.dt, 5));
+        }
+    }
+
+    fn row(&self, data: &str, protocol: Protocol, method: &str, truth: &Acc) -> ForecastRow {
+        let emd = |a: &[u64], b: &[u64]| Some(ev::emd_1d(&ev::normalized(a), &ev::normalized(b)));
+        ForecastRow {
+            data: data.to_string(),
+            protocol: protocol.label().to_string(),
+            method: method.to_string(),
+            windows: self.windows,
+            agents: self.agents,
+            min_ade: self.ade.mean(),
+            min_fde: self.fde.mean(),
+            agent_collision: self.realism.agent.mean(),
+            emd_vel: emd(&self.realism.speed, &truth.speed),
+            emd_lon_acc: emd(&self.realism.lon, &truth.lon),
+            emd_lat_acc: emd(&self.realism.lat, &truth.lat),
+        }
+    }
+}
+
+/// The rows of one dataset (`data` names it): per protocol, `recorded` then every method.
+pub fn forecast(
+    data: &str,
+    scenes: &[Scene],
+    methods: &[Method],
+    o: &ForecastOpts,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> crate::Result<Vec<ForecastRow>> {
+    let features = methods
+        .iter()
+        .find_map(|m| match m.forecaster {
+            Forecaster::Trace(_, c) => Some(&c.features),
+            Forecaster::Vae(_, c) => Some(&c.features),
+            Forecaster::ConstantVelocity => None,
+        })
+        .ok_or_else(|| crate::Error::Invalid("forecast: no TRACE or VAE model given".into()))?;
+    if let Some(s) = scenes.iter().find(|s| (s.dt - features.dt).abs() > 1e-6) {
+        return Err(crate::Error::invalid(
+            &s.name,
+            format!(
+                "dt is {} s; the models run at {} s (import with --hz {})",
+                s.dt,
+                features.dt,
+                1.0 / features.dt
+            ),
+        ));
+    }
+    let mut rows = Vec::new();
+    for &protocol in &o.protocols {
+        let w = protocol.window(features)?;
+        let mut list = windows(scenes, w, o.stride.unwrap_or(w.future_frames()));
+        if let Some(m) = o.max_windows.filter(|&m| m < list.len()) {
+            let n = list.len();
+            let keep: std::collections::BTreeSet<usize> = (0..m).map(|i| i * n / m).collect();
+            list = list
+                .into_iter()
+                .enumerate()
+                .filter(|(i, _)| keep.contains(i))
+                .map(|w| w.1)
+                .collect();
+        }
+        if list.is_empty() {
+            return Err(crate::Error::invalid(
+                data,
+                format!(
+                    "no window of the {} protocol: no pedestrian is recorded over {} consecutive frames",
+                    protocol.label(),
+                    w.past_frames() + w.future_frames() + 1
+                ),
+            ));
+        }
+        let mut truth = MethodAcc::default();
+        let mut accs: Vec<MethodAcc> = methods.iter().map(|_| MethodAcc::default()).collect();
+        progress.start(&format!("forecast {}", protocol.label()), list.len() as u64);
+        for at in &list {
+            let seen = observed_scene(at.scene, at.t, w);
+            let steps = w.future_frames();
+            let recorded: Futures = (at.agents.iter())
+                .map(|&a| {
+                    let track = &at.scene.agents[a];
+                    vec![(1..=steps).map(|k| track.at(at.t + k).unwrap()).collect()]
+                })
+                .collect();
+            truth.add(at, &recorded, &recorded, w, false);
+            let key = format!("{}/{}/{:?}", at.scene.name, at.t, protocol);
+            let seed = Rng::for_item(o.seed, &key).next_u64();
+            for (m, acc) in methods.iter().zip(&mut accs) {
+                let futures = forecast_window(m.forecaster, &seen, at, w, o, seed, device);
+                acc.add(at, &futures, &recorded, w, true);
+            }
+            progress.inc(1);
+        }
+        progress.finish();
+        rows.push(truth.row(data, protocol, "recorded", &truth.realism));
+        for (m, acc) in methods.iter().zip(&accs) {
+            rows.push(acc.row(data, protocol, &m.label, &truth.realism));
+        }
+    }
+    Ok(rows)
+}
+
+/// `table_forecast.md`: `header` (what data and models), then the rows.
+pub fn markdown(rows: &[ForecastRow], header: &str) -> String {
+    let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
+    let mut s = format!(
+        "# Forecasting: best-of-N minADE / minFDE, collisions and realism\n\n{header}\n\n\
+         | Data | Protocol | Method | Windows | Pedestrians | minADE (m) | minFDE (m) | Agent coll. | EMD vel | EMD lon acc | EMD lat acc |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|\n"
+    );
+    for r in rows {
+        let values =
+            [r.min_ade, r.min_fde, r.agent_collision, r.emd_vel, r.emd_lon_acc, r.emd_lat_acc];
+        let cells: Vec<String> = values.into_iter().map(f).collect();
+        s.push_str(&format!(
+            "| {} | {} | {} | {} | {} | {} |\n",
+            r.data,
+            r.protocol,
+            r.method,
+            r.windows,
+            r.agents,
+            cells.join(" | ")
+        ));
+    }
+    s.push_str(
+        "\n`recorded` is the recorded futures measured the same way (its collision rate is the \
+         data's own; its EMDs are 0 by definition). minADE / minFDE: per pedestrian the best of \
+         the samples, averaged over pedestrians; constant velocity has one sample. The thesis \
+         reports no forecasting numbers; it evaluates TRACE by guidance (Table 5.1).\n",
+    );
+    s
+}
+
+/// Write `table_forecast.md` and `table_forecast.json` into `out`; returns the markdown.
+pub fn write(out: &std::path::Path, rows: &[ForecastRow], header: &str) -> crate::Result<String> {
+    use motionkit_base::fs::write_atomic;
+    std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, "create", e))?;
+    let md = markdown(rows, header);
+    write_atomic(&out.join("table_forecast.md"), md.as_bytes())?;
+    let json = serde_json::to_string_pretty(rows).expect("rows serialize");
+    write_atomic(&out.join("table_forecast.json"), json.as_bytes())?;
+    Ok(md)
+}
