@@ -299,8 +299,16 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     let mut preset = TraceConfig::tiny();
     preset.denoiser.unet_widths = vec![8, 8];
     let data2 = tiny_data(12);
-    train::<TraceModel>(&[data2.clone()], preset, ft, &f, Start::FineTune(&a), &dev, &mut Silent)
-        .unwrap();
+    train::<TraceModel>(
+        std::slice::from_ref(&data2),
+        preset,
+        ft,
+        &f,
+        Start::FineTune(&a),
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
     let config = |d: &PathBuf| std::fs::read_to_string(d.join("config.toml")).unwrap();
     assert_eq!(config(&f), config(&a), "the fine-tuned run keeps the checkpoint's config");
     let state = std::fs::read_to_string(f.join("train").join("state.json")).unwrap();
