@@ -104,6 +104,10 @@ pub struct EvalArgs {
     /// Adam iterations of the VAE latent optimization.
     #[arg(long, default_value_t = 50)]
     vae_iters: usize,
+    /// How filtering picks the samples under agent guidance: per-agent, or one index for the
+    /// whole scene (the reference's).
+    #[arg(long, value_enum, default_value_t = SelectionArg::PerAgent)]
+    selection: SelectionArg,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -332,6 +336,10 @@ pub struct SampleArgs {
     /// (on the clean prediction without a backward pass through the denoiser).
     #[arg(long, value_enum, default_value_t = ModeArg::Clean)]
     mode: ModeArg,
+    /// How filtering picks the samples under agent or social guidance: per-agent, or one
+    /// index for the whole scene (the reference's).
+    #[arg(long, value_enum, default_value_t = SelectionArg::PerAgent)]
+    selection: SelectionArg,
     /// Denoising steps (default: the model's 100; fewer = strided sampling).
     #[arg(long)]
     steps: Option<usize>,
@@ -401,6 +409,24 @@ pub enum ModeArg {
     /// the step's noise scale), with no backward pass through the denoiser, so a step costs one
     /// forward pass.
     Adam,
+}
+
+/// How filtering picks the samples when agent or social guidance couples agents.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum SelectionArg {
+    /// Each agent its own sample, the coupling terms measured between the chosen samples.
+    PerAgent,
+    /// One sample index for the whole scene (the reference's filtering).
+    Scene,
+}
+
+impl SelectionArg {
+    pub fn selection(self) -> motionkit_trace::sample::Selection {
+        match self {
+            SelectionArg::PerAgent => motionkit_trace::sample::Selection::PerAgent,
+            SelectionArg::Scene => motionkit_trace::sample::Selection::SceneIndex,
+        }
+    }
 }
 
 impl ModeArg {
@@ -737,6 +763,7 @@ fn sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
         SampleOpts::new(a.samples, a.steps.unwrap_or(cfg.default_sample_steps()), guide, ctx.seed);
     opts.w = a.w;
     opts.mode = a.mode.mode();
+    opts.selection = a.selection.selection();
     let t0 = std::time::Instant::now();
     let request = PlanRequest { scene: &scene, frame: t, agents: &agents, goals };
     let plans = sample_scene(&model, &cfg, &request, &opts, &ctx.device);
@@ -915,6 +942,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         mode: a.mode.mode(),
         sampler: a.sampler.map(SamplerArg::sampler),
         shard: a.shard,
+        selection: a.selection.selection(),
     };
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))
     {

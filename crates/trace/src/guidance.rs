@@ -220,6 +220,47 @@ impl SceneGuide {
         }
     }
 
+    /// The coupling terms' loss (agent avoidance, social groups; weighted) on agent `i` taking
+    /// sample `si` from agent `j` taking sample `sj`, on host positions `world[A][S][T]`: the
+    /// penalties of [`Self::term`] between two chosen samples. Summed over `j` with every
+    /// agent at one index `si`, it is those terms' part of `term`'s `[i, si]`.
+    pub fn coupling(
+        &self,
+        terms: &[GuideTerm],
+        world: &[Vec<Vec<P2>>],
+        (i, si): (usize, usize),
+        (j, sj): (usize, usize),
+    ) -> f64 {
+        if i == j {
+            return 0.0;
+        }
+        let (pi, pj) = (&world[i][si], &world[j][sj]);
+        let dist = pi
+            .iter()
+            .zip(pj)
+            .map(|(p, q)| ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2) + 1e-6).sqrt());
+        let mut cost = 0.0;
+        for term in terms {
+            match term.kind {
+                GuideKind::Agent => {
+                    let r = self.radius[i] + self.radius[j] + AGENT_BUFFER + 1e-6;
+                    let pen: f64 = dist.clone().map(|d| (1.0 - d / r).max(0.0)).sum();
+                    cost += term.weight * pen;
+                }
+                GuideKind::Social => {
+                    let partner = self.social.as_ref().and_then(|s| s[i]);
+                    if partner == Some((j, false)) {
+                        let n = pi.len().max(1) as f64;
+                        let pen: f64 = dist.clone().map(|d| (d - SOCIAL_DIST).powi(2)).sum();
+                        cost += term.weight * pen / n;
+                    }
+                }
+                _ => {}
+            }
+        }
+        cost
+    }
+
     /// Weighted sum of terms per (agent, sample) `[A, S]`, and the scalar guidance objective:
     /// its sum over rows, so that the gradient each trajectory receives does not depend on how
     /// many agents and samples share the batch (the reference averages, which does).

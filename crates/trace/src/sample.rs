@@ -57,7 +57,24 @@ pub struct SampleOpts {
     pub noisy_alpha: Option<f64>,
     /// `None`: the sampler the checkpoint is meant for (`diffusion.sampler`).
     pub sampler: Option<Sampler>,
+    /// How filtering picks the samples when a term couples agents.
+    pub selection: Selection,
     pub seed: u64,
+}
+
+/// How filtering picks each agent's sample when a guidance term couples agents (agent
+/// avoidance, social groups); with uncoupled terms each agent takes its lowest-loss sample.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Selection {
+    /// One sample index for the whole scene (the reference's filtering): the index whose
+    /// loss summed over agents is lowest.
+    SceneIndex,
+    /// Each agent its own sample: the summed loss with the coupling terms taken between the
+    /// chosen samples, minimized by local search ([`choose_coupled`]) from the best shared
+    /// index and from every agent's best sample under the uncoupled terms. Never worse than
+    /// [`Selection::SceneIndex`] in that loss.
+    #[default]
+    PerAgent,
 }
 
 impl SampleOpts {
@@ -70,6 +87,7 @@ impl SampleOpts {
             mode: GuideMode::Clean,
             noisy_alpha: None,
             sampler: None,
+            selection: Selection::default(),
             seed,
         }
     }
@@ -192,14 +210,20 @@ impl SceneBatch {
         to_world(states, &self.cos, &self.sin, &self.origin, self.guide.agents, self.guide.samples)
     }
 
-    /// Plans (host arrays, filtered choice) from final local states.
-    pub fn plans(&self, t: usize, agents: &[usize], states: Tensor<3>) -> Plans {
+    /// Plans (host arrays, filtered choice by `selection`) from final local states.
+    pub fn plans(
+        &self,
+        t: usize,
+        agents: &[usize],
+        states: Tensor<3>,
+        selection: Selection,
+    ) -> Plans {
         let (a, s) = (self.guide.agents, self.guide.samples);
         let h = states.dims()[1];
         let (pos, sp) = self.world(states);
         let (per, _) = self.guide.total(&self.terms, &pos, &sp);
-        let (pv, sv, lv) = (to_vec(pos), to_vec(sp), to_vec(per));
-        let world = (0..a)
+        let (pv, sv, lv) = (to_vec(pos.clone()), to_vec(sp.clone()), to_vec(per));
+        let world: Vec<Vec<Vec<P2>>> = (0..a)
             .map(|ai| {
                 (0..s)
                     .map(|si| {
@@ -222,7 +246,7 @@ impl SceneBatch {
             .collect();
         let loss: Vec<Vec<f64>> =
             (0..a).map(|ai| (0..s).map(|si| lv[ai * s + si] as f64).collect()).collect();
-        let chosen = choose(&loss, self.terms.iter().any(|g| g.kind.scene_level()));
+        let chosen = filter(&self.guide, &self.terms, (&pos, &sp), &world, &loss, selection);
         Plans { t, agents: agents.to_vec(), samples: s, horizon: h, world, speed, loss, chosen }
     }
 }
@@ -320,7 +344,94 @@ pub fn sample_scene(
         request.frame,
         request.agents,
         unicycle_states(ctx_c.cur.clone(), unnorm_actions(x, &cfg.features), &cfg.features),
+        opts.selection,
     )
+}
+
+/// The filtered choice of every agent's sample: [`choose`] without coupling terms or with
+/// [`Selection::SceneIndex`], else [`choose_coupled`] on the uncoupled terms' losses and the
+/// coupling terms between samples. `pos` `[A, S, T, 2]` and `speed` `[A, S, T]` are the plans'
+/// tensors, `world` the same positions on the host, `loss` every term's loss per agent and
+/// sample.
+fn filter(
+    guide: &SceneGuide,
+    terms: &[GuideTerm],
+    (pos, speed): (&Tensor<4>, &Tensor<3>),
+    world: &[Vec<Vec<P2>>],
+    loss: &[Vec<f64>],
+    selection: Selection,
+) -> Vec<usize> {
+    let coupled = terms.iter().any(|g| g.kind.scene_level());
+    if !coupled || selection == Selection::SceneIndex {
+        return choose(loss, coupled);
+    }
+    let uncoupled: Vec<GuideTerm> =
+        terms.iter().filter(|g| !g.kind.scene_level()).cloned().collect();
+    let (a, s) = (loss.len(), loss.first().map_or(0, Vec::len));
+    let unary: Vec<Vec<f64>> = if uncoupled.is_empty() {
+        vec![vec![0.0; s]; a]
+    } else {
+        let v = to_vec(guide.total(&uncoupled, pos, speed).0);
+        (0..a).map(|ai| (0..s).map(|si| v[ai * s + si] as f64).collect()).collect()
+    };
+    choose_coupled(&unary, |i, si, j, sj| guide.coupling(terms, world, (i, si), (j, sj)))
+}
+
+/// Per-agent samples `c` minimizing `sum_i unary[i][c_i] + sum_{i != j} pair(i, c_i, j, c_j)`
+/// (`pair(i, si, j, sj)`: the coupling loss on agent `i` taking sample `si` from agent `j`
+/// taking `sj`): local search by single-agent moves (the best move first) from the best shared
+/// index and from each agent's own best unary sample, the lower of the two kept (ties: the
+/// shared start).
+pub fn choose_coupled(
+    unary: &[Vec<f64>],
+    pair: impl Fn(usize, usize, usize, usize) -> f64,
+) -> Vec<usize> {
+    let a = unary.len();
+    let s = unary.first().map_or(0, Vec::len);
+    if a == 0 || s == 0 {
+        return vec![0; a];
+    }
+    let objective = |c: &[usize]| {
+        let mut total: f64 = (0..a).map(|i| unary[i][c[i]]).sum();
+        for i in 0..a {
+            for j in (0..a).filter(|&j| j != i) {
+                total += pair(i, c[i], j, c[j]);
+            }
+        }
+        total
+    };
+    let argmin = |f: &dyn Fn(usize) -> f64| {
+        (0..s).map(|k| (k, f(k))).min_by(|x, y| x.1.total_cmp(&y.1)).map_or(0, |x| x.0)
+    };
+    let shared = argmin(&|k| objective(&vec![k; a]));
+    let own: Vec<usize> = unary.iter().map(|u| argmin(&|k| u[k])).collect();
+    // best improvement: the single agent move that lowers the objective most, until none does
+    let descend = |mut c: Vec<usize>| {
+        for _move in 0..(4 * a * s) {
+            let mut best: Option<(usize, usize, f64)> = None;
+            for i in 0..a {
+                let cost = |k: usize| {
+                    let mut v = unary[i][k];
+                    for j in (0..a).filter(|&j| j != i) {
+                        v += pair(i, k, j, c[j]) + pair(j, c[j], i, k);
+                    }
+                    v
+                };
+                let now = cost(c[i]);
+                let k = argmin(&cost);
+                let gain = now - cost(k);
+                if gain > 1e-12 && best.is_none_or(|b| gain > b.2) {
+                    best = Some((i, k, gain));
+                }
+            }
+            let Some((i, k, _)) = best else { break };
+            c[i] = k;
+        }
+        c
+    };
+    let from_shared = descend(vec![shared; a]);
+    let from_own = descend(own);
+    if objective(&from_own) < objective(&from_shared) { from_own } else { from_shared }
 }
 
 /// Filtering: the lowest-loss sample per agent, or one sample index for the whole scene when
@@ -400,6 +511,7 @@ pub fn rescore(
     terms: &[GuideTerm],
     goals: Option<Vec<P2>>,
     sdf: Option<&Tensor<4>>,
+    selection: Selection,
     device: &Device,
 ) -> (Vec<Vec<f64>>, Vec<usize>) {
     let (a, s, h) = (plans.agents.len(), plans.samples, plans.horizon);
@@ -439,6 +551,6 @@ pub fn rescore(
     let v = to_vec(per);
     let loss: Vec<Vec<f64>> =
         (0..a).map(|ai| (0..s).map(|si| v[ai * s + si] as f64).collect()).collect();
-    let chosen = choose(&loss, terms.iter().any(|g| g.kind.scene_level()));
+    let chosen = filter(&guide, &terms, (&pos, &sp), &plans.world, &loss, selection);
     (loss, chosen)
 }

@@ -209,6 +209,8 @@ pub struct LatentOpts {
     /// Weight of the prior negative log-likelihood of z.
     pub prior_weight: f64,
     pub guide: Vec<GuideTerm>,
+    /// How filtering picks the samples when a term couples agents.
+    pub selection: crate::sample::Selection,
     pub seed: u64,
 }
 
@@ -249,5 +251,5 @@ pub fn plan_scene(
         }
         z = tensor(host, [b, cfg.latent], &dev);
     }
-    batch.plans(request.frame, request.agents, local(z))
+    batch.plans(request.frame, request.agents, local(z), o.selection)
 }

@@ -13,7 +13,7 @@ use motionkit_trace::eval::{EvalOpts, GUIDES, Models, table51};
 use motionkit_trace::guidance::{GuideKind, GuideTerm};
 use motionkit_trace::model::TraceModel;
 use motionkit_trace::sample::{
-    ClosedLoop, GuideMode, PlanRequest, SampleOpts, closed_loop, plannable,
+    ClosedLoop, GuideMode, PlanRequest, SampleOpts, Selection, closed_loop, plannable,
 };
 use motionkit_trace::train::{Start, TraceTrainOptions, train};
 use motionkit_trace::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
@@ -74,6 +74,7 @@ fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
         lr: 0.05,
         prior_weight: 0.01,
         guide: guide.clone(),
+        selection: Selection::PerAgent,
         seed: 2,
     };
     let mean_loss = |p: &motionkit_trace::sample::Plans| {
@@ -163,6 +164,7 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
         mode: GuideMode::Clean,
         sampler: None,
         shard: motionkit_base::Shard::WHOLE,
+        selection: Selection::PerAgent,
     };
     let models = Models { trace: &model, trace_config: &cfg, vae: Some((&vae, &vae_cfg)) };
     let (rows, examples) = table51(&models, &scenes, &opts, &cpu(), &mut Silent);

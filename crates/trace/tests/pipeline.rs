@@ -14,7 +14,8 @@ use motionkit_trace::features::{SampleRef, extract, training_refs};
 use motionkit_trace::guidance::{GuideKind, GuideTerm, SceneGuide, parse_spec};
 use motionkit_trace::model::TraceModel;
 use motionkit_trace::sample::{
-    ADAM_GUIDANCE, GuideMode, PlanRequest, SampleOpts, choose, sample_scene, sdf_tensor,
+    ADAM_GUIDANCE, GuideMode, PlanRequest, SampleOpts, choose, choose_coupled, sample_scene,
+    sdf_tensor,
 };
 use motionkit_trace::train::{Start, TraceTrainOptions, train};
 
@@ -191,6 +192,69 @@ fn spec_parsing_and_filtering() {
     assert_eq!(choose(&loss, false), vec![1, 0]);
     // scene level: sums per sample index [3, 6, 2.5]
     assert_eq!(choose(&loss, true), vec![2, 2]);
+}
+
+#[test]
+fn per_agent_selection_beats_one_shared_index_under_coupling() {
+    // agent 0 is best at sample 0, agent 1 at sample 2, but those two collide (10 each way);
+    // any shared index costs at least 5, the per-agent optimum (0, 1) costs 1
+    let unary = vec![vec![0.0, 5.0, 5.0], vec![6.0, 1.0, 0.0]];
+    let pair = |i: usize, si: usize, _j: usize, sj: usize| {
+        let (a, b) = if i == 0 { (si, sj) } else { (sj, si) };
+        if (a, b) == (0, 2) { 10.0 } else { 0.0 }
+    };
+    assert_eq!(choose_coupled(&unary, pair), vec![0, 1]);
+    // on random problems the local search never ends above the best shared index
+    let mut rng = motionkit_base::Rng::new(11);
+    for _ in 0..40 {
+        let (a, s) = (rng.int(2, 6) as usize, rng.int(2, 8) as usize);
+        let unary: Vec<Vec<f64>> =
+            (0..a).map(|_| (0..s).map(|_| rng.uniform(0.0, 3.0)).collect()).collect();
+        let table: Vec<f64> = (0..a * s * a * s).map(|_| rng.uniform(0.0, 1.0).powi(4)).collect();
+        let pair =
+            |i: usize, si: usize, j: usize, sj: usize| table[((i * s + si) * a + j) * s + sj];
+        let objective = |c: &[usize]| {
+            let u: f64 = (0..a).map(|i| unary[i][c[i]]).sum();
+            let p: f64 = (0..a)
+                .flat_map(|i| (0..a).filter(move |&j| j != i).map(move |j| (i, j)))
+                .map(|(i, j)| pair(i, c[i], j, c[j]))
+                .sum();
+            u + p
+        };
+        let shared = (0..s).map(|k| objective(&vec![k; a])).fold(f64::INFINITY, f64::min);
+        let c = choose_coupled(&unary, pair);
+        assert!(objective(&c) <= shared + 1e-12, "{} > {shared}", objective(&c));
+    }
+    // the host coupling loss is the agent term between the chosen samples: at one shared index
+    // it sums to the tensor term
+    let dev = cpu();
+    let (a, s, t) = (3, 2, 4);
+    let world: Vec<Vec<Vec<[f64; 2]>>> = (0..a)
+        .map(|i| {
+            (0..s)
+                .map(|k| {
+                    (0..t).map(|x| [x as f64 * 0.3, (i as f64) * 0.5 + k as f64 * 0.2]).collect()
+                })
+                .collect()
+        })
+        .collect();
+    let flat: Vec<f32> =
+        world.iter().flatten().flatten().flat_map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let pos = tensor(flat, [a, s, t, 2], &dev);
+    let speed = tensor(vec![1.0; a * s * t], [a, s, t], &dev);
+    let mut g = guide_for(a, s);
+    g.social = Some(vec![None, Some((0, false)), Some((1, true))]);
+    for kind in [GuideKind::Agent, GuideKind::Social] {
+        let terms = [GuideTerm { kind: kind.clone(), weight: 2.0 }];
+        let want = to_vec(g.term(&kind, &pos, &speed));
+        for i in 0..a {
+            for k in 0..s {
+                let got: f64 = (0..a).map(|j| g.coupling(&terms, &world, (i, k), (j, k))).sum();
+                let w = 2.0 * want[i * s + k] as f64;
+                assert!((got - w).abs() < 1e-4 * (1.0 + w.abs()), "{kind:?} {i} {k}: {got} vs {w}");
+            }
+        }
+    }
 }
 
 fn tiny_data(n: usize) -> PathBuf {

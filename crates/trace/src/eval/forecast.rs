@@ -31,7 +31,7 @@ use serde::{Deserialize, Serialize};
 use super::tally::{Acc, Moment};
 use crate::config::TraceConfig;
 use crate::model::TraceModel;
-use crate::sample::{GuideMode, PlanRequest, SampleOpts, sample_scene};
+use crate::sample::{GuideMode, PlanRequest, SampleOpts, Selection, sample_scene};
 use crate::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
 /// The window setting of a forecasting evaluation.
@@ -260,6 +260,7 @@ fn forecast_window(
                 mode: GuideMode::Off,
                 noisy_alpha: None,
                 sampler: None,
+                selection: Selection::default(),
                 seed,
             };
             sample_scene(model, cfg, &request, &opts, device).world
@@ -271,6 +272,7 @@ fn forecast_window(
                 lr: 0.0,
                 prior_weight: 0.0,
                 guide: vec![],
+                selection: Selection::default(),
                 seed,
             };
             plan_scene(model, cfg, &request, &opts, device).world

@@ -21,7 +21,8 @@ use crate::config::TraceConfig;
 use crate::guidance::{GuideKind, GuideTerm};
 use crate::model::TraceModel;
 use crate::sample::{
-    GuideMode, PlanRequest, Plans, SampleOpts, plannable, rescore, sample_scene, sdf_values_tensor,
+    GuideMode, PlanRequest, Plans, SampleOpts, Selection, plannable, rescore, sample_scene,
+    sdf_values_tensor,
 };
 use crate::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
@@ -91,6 +92,8 @@ pub struct EvalOpts {
     pub sampler: Option<crate::config::Sampler>,
     /// Only the scenes of this shard (their position `k` in the list has `k % N == I`).
     pub shard: Shard,
+    /// How filtering picks the samples when a term couples agents.
+    pub selection: Selection,
 }
 
 /// The models a Table 5.1 run compares: TRACE, and the VAE baseline when given.
@@ -244,6 +247,7 @@ impl Table51<'_> {
             mode: GuideMode::Off,
             noisy_alpha: None,
             sampler: o.sampler,
+            selection: o.selection,
             seed,
         };
         let request = PlanRequest { scene, frame: t, agents: &agents, goals: Some(goals) };
@@ -261,8 +265,15 @@ impl Table51<'_> {
         for g in GUIDES[1..].iter().filter(|g| o.guides.iter().any(|x| x == *g)) {
             let terms = guide_terms(g, o.weights);
             if !o.clean_only {
-                let (_, chosen) =
-                    rescore(&free, scene, &terms, request.goals.clone(), sdf_t.as_ref(), &dev);
+                let (_, chosen) = rescore(
+                    &free,
+                    scene,
+                    &terms,
+                    request.goals.clone(),
+                    sdf_t.as_ref(),
+                    o.selection,
+                    &dev,
+                );
                 truth.add(
                     tally.rows.entry(row_key(g, "trace_filter")).or_default(),
                     &free,
@@ -288,6 +299,7 @@ impl Table51<'_> {
                     lr: 0.05,
                     prior_weight: 0.01,
                     guide,
+                    selection: o.selection,
                     seed,
                 };
                 let p = plan_scene(vm, vc, &request, &lo, self.device);
