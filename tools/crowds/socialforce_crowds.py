@@ -5,8 +5,8 @@ frames numbered at 25 fps and annotated every 10th frame, i.e. 2.5 Hz, as ETH's 
 and the scene's walls as WKT. `motionkit trace data import` turns each into a scene.
 
 Each scene is a corridor (4 to 8 m wide, 24 m long, sometimes with a pillar) with 6 to 14
-pedestrians walking in both directions, some in pairs (social groups). Simulated in PySocialForce's 0.4 s
-steps for 24 s; a pedestrian leaves the recording when it reaches its goal past the corridor's end.
+pedestrians walking in both directions, some in pairs (social groups). Simulated in 0.1 s steps for
+24 s; a pedestrian leaves the recording when it reaches its goal past the corridor's end.
 
     pip install pysocialforce==1.1.2
     python3 tools/crowds/socialforce_crowds.py --out DIR --scenes 40 --seed 1
@@ -17,6 +17,7 @@ Every scene draws from the seed and its own index.
 import argparse
 import logging
 import os
+import tempfile
 
 import numpy as np
 import pysocialforce as psf
@@ -26,9 +27,12 @@ logging.getLogger().setLevel(logging.WARNING)
 for name in ("numba", "pysocialforce"):
     logging.getLogger(name).setLevel(logging.WARNING)
 
-# PySocialForce steps 0.4 s (its PedState reads `step_width` from the top level of its config,
-# where the default config has none, so the 0.4 s default holds): every step is annotated
-STEPS = 60  # 24 s
+# PySocialForce's PedState reads `step_width` from the top level of its config (the default
+# config has it only under [scene], so PedState falls back to 0.4 s steps, where the social
+# forces make walkers zigzag). Simulate at 0.1 s and annotate every 4th step (2.5 Hz).
+CONFIG = "step_width = 0.1\n"
+STEPS = 240  # 24 s
+EVERY = 4
 
 
 def corridor(rng):
@@ -67,10 +71,10 @@ def pedestrians(rng, half):
     return np.array(state, dtype=float), groups
 
 
-def simulate(rng):
+def simulate(rng, config):
     half, walls = corridor(rng)
     state, groups = pedestrians(rng, half)
-    sim = psf.Simulator(state, groups=groups, obstacles=walls)
+    sim = psf.Simulator(state, groups=groups, obstacles=walls, config_file=config)
     sim.step(STEPS)
     states, _ = sim.get_states()  # [steps + 1, n, 7]
     return states, walls
@@ -78,8 +82,8 @@ def simulate(rng):
 
 def write_scene(out, name, states, walls):
     lines = []
-    for step in range(states.shape[0]):
-        frame = step * 10
+    for step in range(0, states.shape[0], EVERY):
+        frame = step // EVERY * 10
         for pid in range(states.shape[1]):
             x, y = states[step, pid, 0], states[step, pid, 1]
             if abs(x) > 12.0:  # left the corridor: past the recording's edge
@@ -99,10 +103,16 @@ def main():
     ap.add_argument("--seed", type=int, default=1)
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
-    for i in range(a.scenes):
-        rng = np.random.default_rng([a.seed, i])
-        states, walls = simulate(rng)
-        write_scene(a.out, f"corridor{i:03d}", states, walls)
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write(CONFIG)
+        config = f.name
+    try:
+        for i in range(a.scenes):
+            rng = np.random.default_rng([a.seed, i])
+            states, walls = simulate(rng, config)
+            write_scene(a.out, f"corridor{i:03d}", states, walls)
+    finally:
+        os.unlink(config)
     print(f"wrote {a.scenes} scenes to {a.out}")
 
 

@@ -221,6 +221,10 @@ pub enum DataCmd {
         /// average them.
         #[arg(long, value_enum, default_value_t = DedupeArg::Refuse)]
         dedupe: DedupeArg,
+        /// Resampling onto the 10 Hz grid: cubic (continuous velocity through the samples) or
+        /// linear (velocity jumps at every sample, acceleration spikes between).
+        #[arg(long, value_enum, default_value_t = InterpolateArg::Cubic)]
+        interpolate: InterpolateArg,
         /// Output directory for the scene JSON.
         #[arg(long)]
         out: PathBuf,
@@ -463,6 +467,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
             out,
             radius,
             dedupe,
+            interpolate,
         }) => {
             use motionkit_data::ethucy::Format;
             let format = match format {
@@ -482,6 +487,10 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
                 format,
                 radius,
                 dedupe: dedupe.into(),
+                interpolation: match interpolate {
+                    InterpolateArg::Cubic => motionkit_data::ethucy::Interpolation::Cubic,
+                    InterpolateArg::Linear => motionkit_data::ethucy::Interpolation::Linear,
+                },
                 ..motionkit_data::ethucy::ImportOptions::new(fps)
             };
             data_ethucy(&file, &options, obstacles.as_deref(), &out)
@@ -570,6 +579,13 @@ pub enum FormatArg {
     Obsmat,
     Trajnet,
     Sdd,
+}
+
+/// `--interpolate`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum InterpolateArg {
+    Cubic,
+    Linear,
 }
 
 /// `--dedupe`.

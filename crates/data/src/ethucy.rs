@@ -49,6 +49,20 @@ pub struct ImportOptions {
     /// A gap longer than this (seconds) splits a track in two.
     pub max_gap_s: f64,
     pub dedupe: Dedupe,
+    pub interpolation: Interpolation,
+}
+
+/// How tracks are resampled between the file's samples.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Interpolation {
+    /// Straight segments: velocity jumps at every sample, so a 2.5 Hz file resampled to 10 Hz
+    /// has acceleration spikes every fourth step that no pedestrian makes.
+    Linear,
+    /// Cubic Hermite through the samples, each tangent the central difference of its
+    /// neighbours (one-sided at a track's ends): continuous velocity, and exact on straight
+    /// walks at constant speed.
+    #[default]
+    Cubic,
 }
 
 impl ImportOptions {
@@ -60,6 +74,7 @@ impl ImportOptions {
             radius: 0.3,
             max_gap_s: 2.0,
             dedupe: Dedupe::Refuse,
+            interpolation: Interpolation::default(),
         }
     }
 }
@@ -358,7 +373,7 @@ pub fn read(path: &Path, o: &ImportOptions) -> Result<Import> {
                 continue;
             }
             frames = frames.max(last + 1);
-            let xy = resample(&piece, t0, dt, first, last);
+            let xy = resample(&piece, t0, dt, first..=last, o.interpolation);
             agents.push(Track { id: id as u32, radius: o.radius, first_frame: first, xy });
         }
     }
@@ -395,20 +410,55 @@ fn split_at_gaps(rows: Vec<Row>, max_gap_s: f64) -> Vec<Vec<Row>> {
     pieces
 }
 
-/// Positions of `piece` at grid steps `first..=last` (time `t0 + f dt`), linearly interpolated.
-fn resample(piece: &[Row], t0: f64, dt: f64, first: usize, last: usize) -> Vec<[f64; 2]> {
-    let mut xy = Vec::with_capacity(last - first + 1);
+/// Positions of `piece` at grid steps `frames` (time `t0 + f dt`), interpolated as `how` says.
+fn resample(
+    piece: &[Row],
+    t0: f64,
+    dt: f64,
+    frames: std::ops::RangeInclusive<usize>,
+    how: Interpolation,
+) -> Vec<[f64; 2]> {
+    let samples: Vec<(f64, [f64; 2])> = piece.iter().map(|r| (r.t, r.xy)).collect();
+    interpolate(&samples, frames.map(|f| t0 + f as f64 * dt), how)
+}
+
+/// Positions at `times` of a track known at `samples` (time, position; at least two, times
+/// increasing), interpolated as `how` says; times outside the samples are held at the ends.
+pub fn interpolate(
+    samples: &[(f64, [f64; 2])],
+    times: impl Iterator<Item = f64>,
+    how: Interpolation,
+) -> Vec<[f64; 2]> {
+    let n = samples.len();
+    assert!(n >= 2, "interpolation needs two samples");
+    // tangent (velocity) at sample k: central difference, one-sided at the ends
+    let tangent = |k: usize| {
+        let (a, b) = (samples[k.saturating_sub(1)], samples[(k + 1).min(n - 1)]);
+        [(b.1[0] - a.1[0]) / (b.0 - a.0), (b.1[1] - a.1[1]) / (b.0 - a.0)]
+    };
     let mut k = 0;
-    for f in first..=last {
-        let t = t0 + f as f64 * dt;
-        while k + 2 < piece.len() && piece[k + 1].t < t {
-            k += 1;
-        }
-        let (a, b) = (piece[k], piece[k + 1]);
-        let u = ((t - a.t) / (b.t - a.t)).clamp(0.0, 1.0);
-        xy.push([a.xy[0] + u * (b.xy[0] - a.xy[0]), a.xy[1] + u * (b.xy[1] - a.xy[1])]);
-    }
-    xy
+    times
+        .map(|t| {
+            while k + 2 < n && samples[k + 1].0 < t {
+                k += 1;
+            }
+            let ((ta, pa), (tb, pb)) = (samples[k], samples[k + 1]);
+            let h = tb - ta;
+            let u = ((t - ta) / h).clamp(0.0, 1.0);
+            match how {
+                Interpolation::Linear => std::array::from_fn(|c| pa[c] + u * (pb[c] - pa[c])),
+                Interpolation::Cubic => {
+                    let (ma, mb) = (tangent(k), tangent(k + 1));
+                    let (u2, u3) = (u * u, u * u * u);
+                    let (h00, h10) = (2.0 * u3 - 3.0 * u2 + 1.0, u3 - 2.0 * u2 + u);
+                    let (h01, h11) = (-2.0 * u3 + 3.0 * u2, u3 - u2);
+                    std::array::from_fn(|c| {
+                        h00 * pa[c] + h10 * h * ma[c] + h01 * pb[c] + h11 * h * mb[c]
+                    })
+                }
+            }
+        })
+        .collect()
 }
 
 fn median_speed(agents: &[Track], dt: f64) -> f64 {
@@ -454,6 +504,42 @@ mod tests {
         std::fs::write(&p, "0 1 0.0 0.0\n10 1 NaN 0.0\n").unwrap();
         let e = read(&p, &ImportOptions::new(25.0)).unwrap_err().to_string();
         assert!(e.contains("line 2, column 3 (x): 'NaN' is not a finite number"), "{e}");
+    }
+
+    #[test]
+    fn cubic_resampling_passes_the_samples_without_acceleration_spikes() {
+        // 2.5 Hz samples of a walk around a circle of radius 4 m at 1.2 m/s
+        let rows: String = (0..20)
+            .map(|k| {
+                let a = 1.2 * 0.4 * k as f64 / 4.0;
+                format!("{} 1 {:.6} {:.6}\n", 10 * k, 4.0 * a.cos(), 4.0 * a.sin())
+            })
+            .collect();
+        let p = write("circle.txt", &rows);
+        let track = |how| {
+            let o = ImportOptions { interpolation: how, ..ImportOptions::new(25.0) };
+            read(&p, &o).unwrap().scene.agents.remove(0).xy
+        };
+        let (cubic, linear) = (track(Interpolation::Cubic), track(Interpolation::Linear));
+        for k in 0..20 {
+            let a = 1.2 * 0.4 * k as f64 / 4.0;
+            let want = [4.0 * a.cos(), 4.0 * a.sin()];
+            for xy in [&cubic[4 * k], &linear[4 * k]] {
+                assert!((xy[0] - want[0]).abs() < 1e-5 && (xy[1] - want[1]).abs() < 1e-5);
+            }
+        }
+        // the largest acceleration (second difference at 10 Hz) away from the ends: the walk's
+        // own is v^2 / r = 0.36 m/s^2
+        let peak = |xy: &[[f64; 2]]| {
+            (8..xy.len() - 8)
+                .map(|i| {
+                    let a = [0, 1].map(|c| (xy[i + 1][c] - 2.0 * xy[i][c] + xy[i - 1][c]) / 0.01);
+                    a[0].hypot(a[1])
+                })
+                .fold(0.0, f64::max)
+        };
+        assert!(peak(&cubic) < 0.5, "cubic peak {}", peak(&cubic));
+        assert!(peak(&linear) > 1.0, "linear peak {}", peak(&linear));
     }
 
     fn write(name: &str, text: &str) -> std::path::PathBuf {

@@ -5,8 +5,9 @@
 //! Two window settings ([`Protocol`]):
 //! - [`Protocol::EthUcy`], the ETH/UCY benchmark's: 8 observed and 12 predicted positions at
 //!   2.5 Hz (3.2 s seen, 4.8 s predicted). The models see only the 8 observed positions of
-//!   every pedestrian, linearly interpolated onto their 10 Hz history (earlier frames are
-//!   unavailable), and their 10 Hz futures are scored at the 12 protocol times.
+//!   every pedestrian, interpolated onto their 10 Hz history by cubic Hermite as the importer
+//!   resamples recordings (earlier frames are unavailable), and their 10 Hz futures are scored
+//!   at the 12 protocol times.
 //! - [`Protocol::Thesis`], the model's own window: the full 10 Hz history (3 s) and horizon
 //!   (5.2 s), every step scored.
 //!
@@ -23,6 +24,7 @@ use motionkit_base::Rng;
 use motionkit_core::backend::Device;
 use motionkit_core::progress::Progress;
 use motionkit_data::Scene;
+use motionkit_data::ethucy::Interpolation;
 use motionkit_data::scene::Track;
 use motionkit_eval as ev;
 use motionkit_geometry::P2;
@@ -188,7 +190,8 @@ fn windows<'a>(scenes: &'a [Scene], w: Window, stride: usize) -> Vec<WindowAt<'a
 
 /// What the forecasters may see at frame `t`: every track up to `t`, and under the 8/12
 /// protocol only its observed points (every `w.every` frames back from `t`, at most
-/// `w.observed`), linearly interpolated onto the scene's frames.
+/// `w.observed`), interpolated onto the scene's frames by cubic Hermite as `trace data import`
+/// resamples recordings.
 pub fn observed_scene(scene: &Scene, t: usize, w: Window) -> Scene {
     let agents = scene
         .agents
@@ -203,19 +206,15 @@ pub fn observed_scene(scene: &Scene, t: usize, w: Window) -> Scene {
             let Some(&(first, _)) = points.last() else {
                 return Track { xy: Vec::new(), first_frame: 0, ..track.clone() };
             };
-            let xy = (first..=t)
-                .map(|f| {
-                    // the observed points bracketing f (points run backwards from t)
-                    let j = points.iter().position(|&(g, _)| g <= f).expect("first <= f <= t");
-                    let (g1, p1) = points[j];
-                    if g1 == f || j == 0 {
-                        return p1;
-                    }
-                    let (g0, p0) = points[j - 1];
-                    let s = (f - g1) as f64 / (g0 - g1) as f64;
-                    [p1[0] + s * (p0[0] - p1[0]), p1[1] + s * (p0[1] - p1[1])]
-                })
-                .collect();
+            let xy = if points.len() == 1 {
+                vec![points[0].1]
+            } else {
+                // forward in time, interpolated as the importer resamples recordings
+                let samples: Vec<(f64, P2)> =
+                    points.iter().rev().map(|&(f, p)| (f as f64, p)).collect();
+                let frames = (first..=t).map(|f| f as f64);
+                motionkit_data::ethucy::interpolate(&samples, frames, Interpolation::Cubic)
+            };
             Track { first_frame: first, xy, ..track.clone() }
         })
         .collect();
