@@ -123,6 +123,31 @@ fn end_to_end_and_bad_input() {
     let plans: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("plans.json")).unwrap()).unwrap();
     assert_eq!(plans["world"][0].as_array().unwrap().len(), 3);
+    // under agent guidance `--selection scene` keeps one sample index for the whole scene
+    let shared = root.join("s_shared");
+    let (c, _, err) = run(&[
+        "trace",
+        "sample",
+        "--ckpt",
+        ck.to_str().unwrap(),
+        "--scene",
+        scene.to_str().unwrap(),
+        "--samples",
+        "4",
+        "--steps",
+        "2",
+        "--guide",
+        "waypoint,agent",
+        "--selection",
+        "scene",
+        "--out",
+        shared.to_str().unwrap(),
+    ]);
+    assert_eq!(c, 0, "{err}");
+    let shared: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(shared.join("plans.json")).unwrap()).unwrap();
+    let chosen = shared["chosen"].as_array().unwrap();
+    assert!(chosen.len() >= 2 && chosen.iter().all(|c| c == &chosen[0]), "{chosen:?}");
     // waypoint guidance late in the scene: no pedestrian has a position 4 s ahead, and the
     // error names them; a --goal serves one, and the error names the others
     let ids: Vec<u64> =
