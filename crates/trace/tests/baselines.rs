@@ -277,6 +277,18 @@ fn forecasting_scores_constant_velocity_exactly_and_every_method_on_the_same_win
     assert!((cv.min_ade.unwrap() - 1.3).abs() < 1e-9, "{cv:?}");
     assert!((cv.min_fde.unwrap() - 2.4).abs() < 1e-9, "{cv:?}");
     assert_eq!(cv.agent_collision, Some(0.0));
+    assert_eq!(cv.obstacle_collision, None, "no map, no obstacle column");
+    // a wall across walker 0's path: it and its constant-velocity future hit it
+    let grid = motionkit_geometry::Grid::covering([-10.0, -6.0], [10.0, 6.0], 10.0);
+    let wall =
+        motionkit_geometry::Polygon::new(vec![[2.0, -0.5], [3.0, -0.5], [3.0, 0.5], [2.0, 0.5]]);
+    let map = motionkit_data::MapLayer::from_obstacles(grid, &[wall]);
+    let walled = [Scene { map: Some(map), ..scene.clone() }];
+    let walled_rows = forecast("walled", &walled, &methods[..2], &o, &cpu(), &mut Silent).unwrap();
+    let hits: Vec<Option<f64>> = walled_rows.iter().map(|r| r.obstacle_collision).collect();
+    assert_eq!(hits[..2], [Some(0.5), Some(0.5)], "{walled_rows:?}");
+    let e = forecast("walled", &walled, &methods[..1], &o, &cpu(), &mut Silent).unwrap_err();
+    assert!(e.to_string().contains("no TRACE or VAE model"), "{e}");
     // the models forecast something, from the same seeded windows every time
     assert!(rows[3].min_ade.unwrap() > 0.0);
     let again =

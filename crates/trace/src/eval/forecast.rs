@@ -14,9 +14,10 @@
 //! A window starts at every `stride` frames of each scene where the protocol's whole span fits;
 //! the pedestrians scored are those recorded over the whole window (the others stay in the
 //! scene as neighbours, seen only up to the current frame). minADE / minFDE take, per
-//! pedestrian, the best of the samples (each independently). The collision rate (per window,
-//! the fraction of scored pedestrians overlapping another) and the speed / acceleration
-//! histograms use each pedestrian's first sample at 10 Hz, as Table 5.1 does; `recorded` is
+//! pedestrian, the best of the samples (each independently). The collision rates (per window,
+//! the fraction of scored pedestrians overlapping another, and, where every scene has a map,
+//! an obstacle) and the speed / acceleration histograms use each pedestrian's first sample at
+//! 10 Hz, as Table 5.1 does; `recorded` is
 //! the same measured on the recorded futures. Every window draws its samples from the seed and
 //! its own scene name and frame, so results do not depend on which windows run together.
 
@@ -156,15 +157,18 @@ pub struct ForecastRow {
     pub agents: usize,
     pub min_ade: Option<f64>,
     pub min_fde: Option<f64>,
+    /// Only where every scene has a map (imported walls included).
+    pub obstacle_collision: Option<f64>,
     pub agent_collision: Option<f64>,
     pub emd_vel: Option<f64>,
     pub emd_lon_acc: Option<f64>,
     pub emd_lat_acc: Option<f64>,
 }
 
-/// One window to forecast: a scene, its current frame, the pedestrians scored.
+/// One window to forecast: a scene (and its index), its current frame, the pedestrians scored.
 struct WindowAt<'a> {
     scene: &'a Scene,
+    index: usize,
     t: usize,
     agents: Vec<usize>,
 }
@@ -172,7 +176,7 @@ struct WindowAt<'a> {
 /// Every window of `scenes` under `w`, in scene then frame order.
 fn windows<'a>(scenes: &'a [Scene], w: Window, stride: usize) -> Vec<WindowAt<'a>> {
     let mut out = Vec::new();
-    for scene in scenes {
+    for (index, scene) in scenes.iter().enumerate() {
         let (past, future) = (w.past_frames(), w.future_frames());
         let mut t = past;
         while t + future < scene.frames {
@@ -180,7 +184,7 @@ fn windows<'a>(scenes: &'a [Scene], w: Window, stride: usize) -> Vec<WindowAt<'a
                 .filter(|&a| scene.agents[a].covers(t - past, t + future + 1))
                 .collect();
             if !agents.is_empty() {
-                out.push(WindowAt { scene, t, agents });
+                out.push(WindowAt { scene, index, t, agents });
             }
             t += stride.max(1);
         }
@@ -295,9 +299,20 @@ struct MethodAcc {
 
 const TOL: f64 = 0.1;
 
+/// Signed distances to the obstacles of a scene's map (row-major, metres), for the collision
+/// rate.
+type Sdf = Vec<f64>;
+
 impl MethodAcc {
     /// Score `futures` against the recorded `truth` (one sample) at the protocol's points.
-    fn add(&mut self, at: &WindowAt, futures: &Futures, truth: &Futures, w: Window, scored: bool) {
+    fn add(
+        &mut self,
+        (at, sdf): (&WindowAt, Option<&Sdf>),
+        futures: &Futures,
+        truth: &Futures,
+        w: Window,
+        scored: bool,
+    ) {
         self.windows += 1;
         self.agents += futures.len();
         let dist = |a: P2, b: P2| ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt();
@@ -319,6 +334,13 @@ impl MethodAcc {
         let first: Vec<Vec<P2>> = futures.iter().map(|s| s[0].clone()).collect();
         let radius: Vec<f64> = at.agents.iter().map(|&a| at.scene.agents[a].radius).collect();
         self.realism.agent.push(ev::rate(&ev::agent_collisions(&first, &radius, TOL)));
+        if let (Some(sdf), Some(map)) = (sdf, &at.scene.map) {
+            let g = map.occupancy.grid;
+            let look = |p: P2| g.cell(p).map_or(f64::INFINITY, |(r, c)| sdf[r * g.width + c]);
+            self.realism
+                .obstacle
+                .push(ev::rate(&ev::obstacle_collisions(&first, &radius, TOL, look)));
+        }
         for (&a, future) in at.agents.iter().zip(&first) {
             let mut full = vec![at.scene.agents[a].at(at.t).expect("scored agents are present")];
             full.extend_from_slice(future);
@@ -336,6 +358,7 @@ impl MethodAcc {
             agents: self.agents,
             min_ade: self.ade.mean(),
             min_fde: self.fde.mean(),
+            obstacle_collision: self.realism.obstacle.mean(),
             agent_collision: self.realism.agent.mean(),
             emd_vel: emd(&self.realism.speed, &truth.speed),
             emd_lon_acc: emd(&self.realism.lon, &truth.lon),
@@ -396,6 +419,9 @@ pub fn forecast(
                 ),
             ));
         }
+        // the obstacle column only where every scene has walls to hit
+        let sdfs: Option<Vec<Sdf>> =
+            scenes.iter().map(|s| s.map.as_ref().map(|m| m.occupancy.signed_distance(1))).collect();
         let mut truth = MethodAcc::default();
         let mut accs: Vec<MethodAcc> = methods.iter().map(|_| MethodAcc::default()).collect();
         progress.start(&format!("forecast {}", protocol.label()), list.len() as u64);
@@ -408,12 +434,13 @@ pub fn forecast(
                     vec![(1..=steps).map(|k| track.at(at.t + k).unwrap()).collect()]
                 })
                 .collect();
-            truth.add(at, &recorded, &recorded, w, false);
+            let sdf = sdfs.as_ref().map(|v| &v[at.index]);
+            truth.add((at, sdf), &recorded, &recorded, w, false);
             let key = format!("{}/{}/{:?}", at.scene.name, at.t, protocol);
             let seed = Rng::for_item(o.seed, &key).next_u64();
             for (m, acc) in methods.iter().zip(&mut accs) {
                 let futures = forecast_window(m.forecaster, &seen, at, w, o, seed, device);
-                acc.add(at, &futures, &recorded, w, true);
+                acc.add((at, sdf), &futures, &recorded, w, true);
             }
             progress.inc(1);
         }
@@ -431,8 +458,8 @@ pub fn markdown(rows: &[ForecastRow], header: &str) -> String {
     let f = |v: Option<f64>| v.map(|x| format!("{x:.3}")).unwrap_or_else(|| "-".into());
     let mut s = format!(
         "# Forecasting: best-of-N minADE / minFDE, collisions and realism\n\n{header}\n\n\
-         | Data | Protocol | Method | Windows | Pedestrians | minADE (m) | minFDE (m) | Agent coll. | EMD vel | EMD lon acc | EMD lat acc |\n\
-         |---|---|---|---|---|---|---|---|---|---|---|\n"
+         | Data | Protocol | Method | Windows | Pedestrians | minADE (m) | minFDE (m) | Obstacle coll. | Agent coll. | EMD vel | EMD lon acc | EMD lat acc |\n\
+         |---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for r in rows {
         let values =
@@ -449,8 +476,9 @@ pub fn markdown(rows: &[ForecastRow], header: &str) -> String {
         ));
     }
     s.push_str(
-        "\n`recorded` is the recorded futures measured the same way (its collision rate is the \
-         data's own; its EMDs are 0 by definition). minADE / minFDE: per pedestrian the best of \
+        "\n`recorded` is the recorded futures measured the same way (its collision rates are the \
+         data's own; its EMDs are 0 by definition). Obstacle collisions are measured only where \
+         every scene has a map (`trace data import --obstacles` gives imported scenes one). minADE / minFDE: per pedestrian the best of \
          the samples, averaged over pedestrians; constant velocity has one sample. The thesis \
          reports no forecasting numbers; it evaluates TRACE by guidance (Table 5.1).\n",
     );
