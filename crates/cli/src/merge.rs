@@ -38,6 +38,8 @@ enum ShardKind {
     CtgEval,
     /// `caspr eval`: `talliescaspr.json` (and shard 0's pictures).
     CasprEval,
+    /// `trace forecast`: `talliesforecast.json`.
+    TraceForecast,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -53,6 +55,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::CasprDataset => "a `caspr data render` dataset",
             ShardKind::CtgEval => "a `ctg eval` evaluation",
             ShardKind::CasprEval => "a `caspr eval` evaluation",
+            ShardKind::TraceForecast => "a `trace forecast` evaluation",
         })
     }
 }
@@ -68,6 +71,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         .is_ok_and(|t| t.contains("motionkit-caspr-objects"))
     {
         Ok(ShardKind::CasprDataset)
+    } else if dir.join(motionkit_trace::eval::forecast::TALLY_FILE).is_file() {
+        Ok(ShardKind::TraceForecast)
     } else if dir.join(motionkit_caspr::tally::TALLY_FILE).is_file() {
         Ok(ShardKind::CasprEval)
     } else if dir.join("talliesctg.json").is_file() {
@@ -87,7 +92,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset of \
              `trace data orca`, `strive data sumo` or `caspr data render`, the summary.json of `strive attack`, or the \
-             tallies of `strive eval-model`, `trace eval`, `humor eval-prior`, `humor eval-fit`, `ctg eval` or `caspr eval`)",
+             tallies of `strive eval-model`, `trace eval`, `trace forecast`, `humor eval-prior`, `humor eval-fit`, `ctg eval` or `caspr eval`)",
             dir.display()
         )
     }
@@ -137,6 +142,14 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
         ShardKind::CtgEval => {
             crate::ctg::merge_eval(&a.from, &a.out)?;
             println!("merged {} shards: {}", a.from.len(), a.out.join("tablectg.md").display());
+        }
+        ShardKind::TraceForecast => {
+            motionkit_trace::eval::forecast::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: {}",
+                a.from.len(),
+                a.out.join("table_forecast.md").display()
+            );
         }
         ShardKind::CasprEval => {
             let t = motionkit_caspr::tally::merge_shards(&a.from, &a.out)?;

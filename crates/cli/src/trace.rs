@@ -146,6 +146,10 @@ pub struct ForecastArgs {
     /// At most this many windows per protocol and scene set (evenly spread).
     #[arg(long, default_value_t = 100)]
     windows: usize,
+    /// Forecast only shard I of N (0-based) of each protocol's windows: those at positions k
+    /// with k % N == I. `motionkit merge` sums the N shards into the table.
+    #[arg(long, default_value = "0/1")]
+    shard: Shard,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -1040,14 +1044,15 @@ fn forecast(a: ForecastArgs, ctx: &Ctx) -> anyhow::Result<()> {
         stride: a.stride.map(|s| ((s / cfg.features.dt).round() as usize).max(1)),
         max_windows: Some(a.windows),
         seed: ctx.seed,
+        shard: a.shard,
     };
-    let mut rows = Vec::new();
+    let mut sets = Vec::new();
     let mut sources = Vec::new();
     for dir in &a.data {
         let (scenes, source) = motionkit_data::Dataset::load_eval_scenes(dir, None)?;
         let label = dir.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_default();
         sources.push(format!("`{label}`: {} scenes ({source})", scenes.len()));
-        rows.extend(forecast::forecast(
+        sets.extend(forecast::tally_forecast(
             &label,
             &scenes,
             &methods,
@@ -1075,7 +1080,21 @@ fn forecast(a: ForecastArgs, ctx: &Ctx) -> anyhow::Result<()> {
         a.stride.map_or("predicted span".to_string(), |s| format!("{s} s")),
         a.windows,
     );
-    let md = forecast::write(&a.out, &rows, &header)?;
+    let tally = forecast::ForecastTally {
+        header,
+        methods: methods.iter().map(|m| m.label.clone()).collect(),
+        shard: (!a.shard.is_whole()).then_some(a.shard),
+        sets,
+    };
+    let md = tally.write(&a.out)?;
+    if !a.shard.is_whole() {
+        println!(
+            "shard {}: wrote {} (merge the shards with `motionkit merge` for the table)",
+            a.shard,
+            a.out.join(forecast::TALLY_FILE).display()
+        );
+        return Ok(());
+    }
     if !ctx.quiet {
         println!("{md}");
     }

@@ -425,6 +425,51 @@ fn end_to_end_and_bad_input() {
     let (c, _, err) = forecast("again");
     assert_eq!(c, 2);
     assert!(err.contains("LABEL=DIR"), "{err}");
+    // two and three shards merge into the table of the whole run, byte for byte (with three,
+    // the thesis protocol's one window leaves shards empty)
+    for count in [2, 3] {
+        let dirs: Vec<PathBuf> =
+            (0..count).map(|i| root.join(format!("forecast-{i}of{count}"))).collect();
+        for (i, d) in dirs.iter().enumerate() {
+            let shard = format!("{i}/{count}");
+            let (c, out, err) = run(&[
+                "-q",
+                "trace",
+                "forecast",
+                "--ckpt",
+                ck.to_str().unwrap(),
+                "--compare",
+                &compare,
+                "--vae",
+                "none",
+                "--data",
+                eth_out.to_str().unwrap(),
+                "--samples",
+                "2",
+                "--steps",
+                "2",
+                "--shard",
+                &shard,
+                "--out",
+                d.to_str().unwrap(),
+            ]);
+            assert_eq!(c, 0, "{err}");
+            assert!(out.contains(&format!("shard {shard}:")), "{out}");
+        }
+        let merged = root.join(format!("forecast-merged{count}"));
+        let mut args = vec!["merge".to_string(), "--out".into(), merged.display().to_string()];
+        args.push("--from".into());
+        args.extend(dirs.iter().rev().map(|d| d.display().to_string()));
+        let (c, _, err) = run(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert_eq!(c, 0, "{err}");
+        for f in ["table_forecast.md", "table_forecast.json", "talliesforecast.json"] {
+            let (a, b) = (std::fs::read(forecast_out.join(f)), std::fs::read(merged.join(f)));
+            assert!(
+                a.unwrap() == b.unwrap(),
+                "{f} differs between {count} merged shards and one run"
+            );
+        }
+    }
     // zero samples or steps are errors, not clamped
     for (flag, what) in [("--samples", "sample"), ("--steps", "denoising step")] {
         let (c, _, err) = run(&[

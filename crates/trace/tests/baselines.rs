@@ -261,6 +261,7 @@ fn forecasting_scores_constant_velocity_exactly_and_every_method_on_the_same_win
         stride: None,
         max_windows: None,
         seed: 5,
+        shard: motionkit_base::Shard::WHOLE,
     };
     let rows = forecast("walkers", std::slice::from_ref(&scene), &methods, &o, &cpu(), &mut Silent)
         .unwrap();

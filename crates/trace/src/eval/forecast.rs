@@ -144,6 +144,9 @@ pub struct ForecastOpts {
     /// At most this many windows per protocol (evenly spread over the list).
     pub max_windows: Option<usize>,
     pub seed: u64,
+    /// Only the windows of this shard (their position `k` in a protocol's list has
+    /// `k % N == I`).
+    pub shard: motionkit_base::Shard,
 }
 
 /// One row of `table_forecast` (`null` where a column does not apply).
@@ -287,9 +290,9 @@ fn forecast_window(
         .collect()
 }
 
-/// One method's sums over windows.
-#[derive(Default)]
-struct MethodAcc {
+/// One method's sums over one window, or over windows.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct MethodTally {
     ade: Moment,
     fde: Moment,
     realism: Acc,
@@ -303,7 +306,15 @@ const TOL: f64 = 0.1;
 /// rate.
 type Sdf = Vec<f64>;
 
-impl MethodAcc {
+impl MethodTally {
+    fn merge(&mut self, o: &MethodTally) {
+        self.ade.add(&o.ade);
+        self.fde.add(&o.fde);
+        self.realism.add(&o.realism);
+        self.windows += o.windows;
+        self.agents += o.agents;
+    }
+
     /// Score `futures` against the recorded `truth` (one sample) at the protocol's points.
     fn add(
         &mut self,
@@ -367,15 +378,16 @@ impl MethodAcc {
     }
 }
 
-/// The rows of one dataset (`data` names it): per protocol, `recorded` then every method.
-pub fn forecast(
+/// Measure one scene set (`data` names it) under each protocol: the tallies of the windows of
+/// `o.shard` (all, for a whole run), each with `recorded` first, then every method.
+pub fn tally_forecast(
     data: &str,
     scenes: &[Scene],
     methods: &[Method],
     o: &ForecastOpts,
     device: &Device,
     progress: &mut dyn Progress,
-) -> crate::Result<Vec<ForecastRow>> {
+) -> crate::Result<Vec<SetTally>> {
     let features = methods
         .iter()
         .find_map(|m| match m.forecaster {
@@ -388,14 +400,14 @@ pub fn forecast(
         return Err(crate::Error::invalid(
             &s.name,
             format!(
-                "dt is {} s; the models run at {} s (import with --hz {})",
+                "dt is {} s; the models run at {} s ({} Hz, the rate `trace data import` resamples to)",
                 s.dt,
                 features.dt,
                 1.0 / features.dt
             ),
         ));
     }
-    let mut rows = Vec::new();
+    let mut sets = Vec::new();
     for &protocol in &o.protocols {
         let w = protocol.window(features)?;
         let mut list = windows(scenes, w, o.stride.unwrap_or(w.future_frames()));
@@ -422,10 +434,11 @@ pub fn forecast(
         // the obstacle column only where every scene has walls to hit
         let sdfs: Option<Vec<Sdf>> =
             scenes.iter().map(|s| s.map.as_ref().map(|m| m.occupancy.signed_distance(1))).collect();
-        let mut truth = MethodAcc::default();
-        let mut accs: Vec<MethodAcc> = methods.iter().map(|_| MethodAcc::default()).collect();
-        progress.start(&format!("forecast {}", protocol.label()), list.len() as u64);
-        for at in &list {
+        let windows_total = list.len();
+        let mine = o.shard.select(list.iter().enumerate());
+        progress.start(&format!("forecast {}", protocol.label()), mine.len() as u64);
+        let mut tallies = Vec::new();
+        for (index, at) in mine {
             let seen = observed_scene(at.scene, at.t, w);
             let steps = w.future_frames();
             let recorded: Futures = (at.agents.iter())
@@ -435,20 +448,166 @@ pub fn forecast(
                 })
                 .collect();
             let sdf = sdfs.as_ref().map(|v| &v[at.index]);
+            let mut truth = MethodTally::default();
             truth.add((at, sdf), &recorded, &recorded, w, false);
+            let mut window = WindowTally { index, methods: vec![truth] };
             let key = format!("{}/{}/{:?}", at.scene.name, at.t, protocol);
             let seed = Rng::for_item(o.seed, &key).next_u64();
-            for (m, acc) in methods.iter().zip(&mut accs) {
+            for m in methods {
                 let futures = forecast_window(m.forecaster, &seen, at, w, o, seed, device);
-                acc.add((at, sdf), &futures, &recorded, w, true);
+                let mut t = MethodTally::default();
+                t.add((at, sdf), &futures, &recorded, w, true);
+                window.methods.push(t);
             }
+            tallies.push(window);
             progress.inc(1);
         }
         progress.finish();
-        rows.push(truth.row(data, protocol, "recorded", &truth.realism));
-        for (m, acc) in methods.iter().zip(&accs) {
-            rows.push(acc.row(data, protocol, &m.label, &truth.realism));
+        sets.push(SetTally { data: data.to_string(), protocol, windows_total, windows: tallies });
+    }
+    Ok(sets)
+}
+
+/// One window's tallies: the recorded futures', then each method's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct WindowTally {
+    /// Position in its protocol's window list.
+    pub index: usize,
+    pub methods: Vec<MethodTally>,
+}
+
+/// One scene set under one protocol: its windows' tallies (all, or a shard's).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SetTally {
+    pub data: String,
+    pub protocol: Protocol,
+    pub windows_total: usize,
+    pub windows: Vec<WindowTally>,
+}
+
+impl SetTally {
+    /// The rows, `recorded` first, summing the windows in order; refuses a missing or repeated
+    /// window.
+    pub fn rows(&self, methods: &[String]) -> crate::Result<Vec<ForecastRow>> {
+        let mut windows: Vec<&WindowTally> = self.windows.iter().collect();
+        windows.sort_by_key(|w| w.index);
+        if windows.iter().map(|w| w.index).ne(0..self.windows_total) {
+            return Err(crate::Error::Invalid(format!(
+                "forecast tallies of {} of {} windows of {} under {} (a shard is missing or repeated)",
+                windows.len(),
+                self.windows_total,
+                self.data,
+                self.protocol.label()
+            )));
         }
+        let mut sums = vec![MethodTally::default(); methods.len() + 1];
+        for w in windows {
+            for (sum, t) in sums.iter_mut().zip(&w.methods) {
+                sum.merge(t);
+            }
+        }
+        let truth = sums[0].realism.clone();
+        let labels = std::iter::once("recorded").chain(methods.iter().map(String::as_str));
+        Ok(sums
+            .iter()
+            .zip(labels)
+            .map(|(t, label)| t.row(&self.data, self.protocol, label, &truth))
+            .collect())
+    }
+}
+
+/// Everything `table_forecast` is made of (`talliesforecast.json`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ForecastTally {
+    pub header: String,
+    /// The method labels, in row order after `recorded`.
+    pub methods: Vec<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub shard: Option<motionkit_base::Shard>,
+    pub sets: Vec<SetTally>,
+}
+
+/// The file a (sharded) `trace forecast` keeps its tallies in.
+pub const TALLY_FILE: &str = "talliesforecast.json";
+
+impl ForecastTally {
+    pub fn rows(&self) -> crate::Result<Vec<ForecastRow>> {
+        let mut rows = Vec::new();
+        for set in &self.sets {
+            rows.extend(set.rows(&self.methods)?);
+        }
+        Ok(rows)
+    }
+
+    pub fn load(dir: &std::path::Path) -> crate::Result<ForecastTally> {
+        let path = dir.join(TALLY_FILE);
+        let text = motionkit_base::fs::read_text(&path)?;
+        serde_json::from_str(&text).map_err(|e| {
+            crate::Error::Invalid(format!(
+                "{}: not the tallies of `trace forecast`: {e}",
+                path.display()
+            ))
+        })
+    }
+
+    /// Write `talliesforecast.json` and, for a whole run, the table; returns its markdown
+    /// (empty for a shard).
+    pub fn write(&self, out: &std::path::Path) -> crate::Result<String> {
+        std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, "create", e))?;
+        let bytes = serde_json::to_vec(self).expect("tallies serialize");
+        motionkit_base::fs::write_atomic(&out.join(TALLY_FILE), &bytes)?;
+        if self.shard.is_some() {
+            return Ok(String::new());
+        }
+        write(out, &self.rows()?, &self.header)
+    }
+}
+
+/// Merge the N shards of one `trace forecast --shard I/N` run into `out`.
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &std::path::Path) -> crate::Result<String> {
+    let tallies: Vec<ForecastTally> =
+        dirs.iter().map(|d| ForecastTally::load(d)).collect::<crate::Result<_>>()?;
+    let first = &tallies[0];
+    let shape = |t: &ForecastTally| -> Vec<(String, Protocol, usize)> {
+        t.sets.iter().map(|s| (s.data.clone(), s.protocol, s.windows_total)).collect()
+    };
+    let same: Vec<bool> = tallies
+        .iter()
+        .map(|t| t.header == first.header && t.methods == first.methods && shape(t) == shape(first))
+        .collect();
+    let shards: Vec<_> = tallies.iter().map(|t| t.shard).collect();
+    motionkit_base::shard::in_shard_order(dirs, &shards, &same, TALLY_FILE)?;
+    if out.join(TALLY_FILE).exists() {
+        return Err(crate::Error::Invalid(format!(
+            "{}: already holds a forecast evaluation; choose another --out",
+            out.display()
+        )));
+    }
+    let sets = (0..first.sets.len())
+        .map(|k| {
+            let mut windows: Vec<WindowTally> =
+                tallies.iter().flat_map(|t| t.sets[k].windows.iter().cloned()).collect();
+            windows.sort_by_key(|w| w.index);
+            SetTally { windows, ..first.sets[k].clone() }
+        })
+        .collect();
+    ForecastTally { shard: None, sets, ..first.clone() }.write(out)
+}
+
+/// The rows of one scene set, measured whole (`o.shard` is ignored).
+pub fn forecast(
+    data: &str,
+    scenes: &[Scene],
+    methods: &[Method],
+    o: &ForecastOpts,
+    device: &Device,
+    progress: &mut dyn Progress,
+) -> crate::Result<Vec<ForecastRow>> {
+    let whole = ForecastOpts { shard: motionkit_base::Shard::WHOLE, ..o.clone() };
+    let labels: Vec<String> = methods.iter().map(|m| m.label.clone()).collect();
+    let mut rows = Vec::new();
+    for set in tally_forecast(data, scenes, methods, &whole, device, progress)? {
+        rows.extend(set.rows(&labels)?);
     }
     Ok(rows)
 }
@@ -462,8 +621,15 @@ pub fn markdown(rows: &[ForecastRow], header: &str) -> String {
          |---|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for r in rows {
-        let values =
-            [r.min_ade, r.min_fde, r.agent_collision, r.emd_vel, r.emd_lon_acc, r.emd_lat_acc];
+        let values = [
+            r.min_ade,
+            r.min_fde,
+            r.obstacle_collision,
+            r.agent_collision,
+            r.emd_vel,
+            r.emd_lon_acc,
+            r.emd_lat_acc,
+        ];
         let cells: Vec<String> = values.into_iter().map(f).collect();
         s.push_str(&format!(
             "| {} | {} | {} | {} | {} | {} |\n",

@@ -29,7 +29,7 @@ impl Moment {
         self.n += 1;
     }
 
-    fn add(&mut self, o: &Moment) {
+    pub(crate) fn add(&mut self, o: &Moment) {
         self.sum += o.sum;
         self.n += o.n;
     }
@@ -81,7 +81,7 @@ impl Acc {
         count(&mut self.lat, &k.lat_acc, ACC_RANGE);
     }
 
-    fn add(&mut self, o: &Acc) {
+    pub(crate) fn add(&mut self, o: &Acc) {
         self.obstacle.add(&o.obstacle);
         self.agent.add(&o.agent);
         self.waypoint.add(&o.waypoint);
