@@ -133,9 +133,47 @@ pub struct CanonicalFrames {
     pub time: Vec<f64>,
 }
 
+impl CanonicalFrames {
+    fn of(errors: crate::canonicalize::TruthErrors) -> CanonicalFrames {
+        CanonicalFrames {
+            spatial: errors.spatial,
+            time: errors.time.into_iter().flatten().collect(),
+        }
+    }
+}
+
 pub fn canonical_frames(model: &TPointNet, seq: &ObjectSequence, points: usize) -> CanonicalFrames {
-    let (_, errors, _) = crate::canonicalize::canonicalize_rendered(model, seq, points);
-    CanonicalFrames { spatial: errors.spatial, time: errors.time.into_iter().flatten().collect() }
+    CanonicalFrames::of(crate::canonicalize::canonicalize_rendered(model, seq, points).1)
+}
+
+/// What the first canonicalizer gives on one sequence, from one canonicalization: its Table
+/// 3.1 errors, Table 3.3 (beside the ICP baseline), Table 3.5's temporal row, and the
+/// coordinates instance propagation carries labels through.
+pub struct FirstCanonicalizer {
+    pub canonical: CanonicalFrames,
+    pub pose: SequencePose,
+    pub temporal: AccuracyFrames,
+    pub coordinates: Canonical,
+}
+
+pub fn first_canonicalizer_frames(
+    model: &TPointNet,
+    seq: &ObjectSequence,
+    points: usize,
+    seed: u64,
+) -> FirstCanonicalizer {
+    let (c, errors, truth) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    let pose = SequencePose {
+        ours: PoseFrames::of(crate::pose::pose_canonicalized(&c, &truth, seq, seed)),
+        icp: PoseFrames::of(crate::pose::icp_rendered(seq, points)),
+    };
+    let coordinates = Canonical::of(&c, truth);
+    let p = crate::propagate::propagate_canonicalized(c, seq);
+    let temporal = AccuracyFrames {
+        total: p.accuracy[1..].iter().map(|a| a.accuracy).collect(),
+        known: p.accuracy[1..].iter().map(known_accuracy).collect(),
+    };
+    FirstCanonicalizer { canonical: CanonicalFrames::of(errors), pose, temporal, coordinates }
 }
 
 /// A row of Table 3.1.
@@ -392,18 +430,6 @@ pub struct SequencePose {
     pub icp: PoseFrames,
 }
 
-pub fn pose_frames(
-    model: &TPointNet,
-    seq: &ObjectSequence,
-    points: usize,
-    seed: u64,
-) -> SequencePose {
-    SequencePose {
-        ours: PoseFrames::of(crate::pose::pose_rendered(model, seq, points, seed)),
-        icp: PoseFrames::of(crate::pose::icp_rendered(seq, points)),
-    }
-}
-
 fn pose_row(method: &str, category: &str, tallies: &[&PoseFrames]) -> PoseRow {
     let translation = gather(tallies, |t| &t.translation);
     let failed: usize = tallies.iter().map(|t| t.failed).sum();
@@ -456,16 +482,6 @@ fn known_accuracy(a: &crate::propagate::FrameAccuracy) -> f64 {
     if a.unknown < 1.0 { a.accuracy / (1.0 - a.unknown) } else { f64::NAN }
 }
 
-/// Table 3.5, temporal propagation, on one sequence: the true part labels of its first frame
-/// carried to its later frames.
-pub fn temporal_frames(model: &TPointNet, seq: &ObjectSequence, points: usize) -> AccuracyFrames {
-    let p = crate::propagate::propagate_rendered(model, seq, points);
-    AccuracyFrames {
-        total: p.accuracy[1..].iter().map(|a| a.accuracy).collect(),
-        known: p.accuracy[1..].iter().map(known_accuracy).collect(),
-    }
-}
-
 /// A Table 3.5 row from the measurements of every sequence.
 pub fn propagation_row(task: &str, category: &str, tallies: &[&AccuracyFrames]) -> PropagationRow {
     let total = gather(tallies, |t| &t.total);
@@ -482,23 +498,25 @@ pub fn propagation_row(task: &str, category: &str, tallies: &[&AccuracyFrames]) 
 /// the same across objects): a seeded third of the test sequences are sources, whose first
 /// frame carries its true parts; each other sequence (a target) takes labels from the next
 /// source of a *different* object through predicted T-NOCS. Medians over all target frames.
-/// `None` for other categories or when the split holds fewer than two objects.
+/// `None` for other categories or when the split holds fewer than two objects. `known[k]`
+/// holds the canonicalization of sequence `k` where the caller has made it already; the others
+/// are made here.
 pub fn instance_propagation(
     model: &TPointNet,
     test: &TestSet,
     config: &EvalConfig,
+    known: Vec<Option<Canonical>>,
 ) -> Option<InstancePropagation> {
     if !test.category.eq_ignore_ascii_case("chairs") || test.sequences.len() < 2 {
         return None;
     }
-    let canonical: Vec<Canonical> = test
-        .sequences
-        .iter()
-        .map(|seq| {
-            let (c, _, truth) =
-                crate::canonicalize::canonicalize_rendered(model, seq, config.points);
-            let xyz = c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect());
-            Canonical { predicted: xyz.collect(), truth }
+    let canonical: Vec<Canonical> = (test.sequences.iter().zip(known))
+        .map(|(seq, known)| {
+            known.unwrap_or_else(|| {
+                let (c, _, truth) =
+                    crate::canonicalize::canonicalize_rendered(model, seq, config.points);
+                Canonical::of(&c, truth)
+            })
         })
         .collect();
     instance_propagation_of(test, &canonical, config.seed)
@@ -508,6 +526,14 @@ pub fn instance_propagation(
 pub struct Canonical {
     pub predicted: Vec<Vec<[f32; 3]>>,
     pub truth: Vec<Vec<[f32; 3]>>,
+}
+
+impl Canonical {
+    /// The predicted T-NOCS of `c` (without time) beside the true NOCS of its points.
+    pub fn of(c: &crate::canonicalize::Canonicalized, truth: Vec<Vec<[f32; 3]>>) -> Canonical {
+        let xyz = c.tnocs.iter().map(|f| f.iter().map(|p| [p[0], p[1], p[2]]).collect());
+        Canonical { predicted: xyz.collect(), truth }
+    }
 }
 
 /// Table 3.5's instance row and its first target, for a picture.

@@ -90,9 +90,20 @@ pub fn pose_rendered(
     seed: u64,
 ) -> (Vec<PoseErrors>, usize) {
     let (c, _, truth) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    pose_canonicalized(&c, &truth, seq, seed)
+}
+
+/// [`pose_rendered`] from a canonicalization `c` of `seq` already made, with the true NOCS
+/// `truth[T][N]` of its points.
+pub fn pose_canonicalized(
+    c: &Canonicalized,
+    truth: &[Vec<[f32; 3]>],
+    seq: &motionkit_data::objects::ObjectSequence,
+    seed: u64,
+) -> (Vec<PoseErrors>, usize) {
     let mut errors = Vec::new();
     let mut failed = 0;
-    for (f, e) in estimate_poses(&c, seed).iter().enumerate() {
+    for (f, e) in estimate_poses(c, seed).iter().enumerate() {
         match e {
             Some((s, inliers)) => {
                 errors.push(pose_errors(f, s, *inliers, &seq.nocs_to_points[f], &truth[f]))

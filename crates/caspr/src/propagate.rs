@@ -82,6 +82,14 @@ pub fn propagate_rendered(
     points: usize,
 ) -> Propagated {
     let (c, _, _) = crate::canonicalize::canonicalize_rendered(model, seq, points);
+    propagate_canonicalized(c, seq)
+}
+
+/// [`propagate_rendered`] from a canonicalization `c` of `seq` already made.
+pub fn propagate_canonicalized(
+    c: crate::canonicalize::Canonicalized,
+    seq: &motionkit_data::objects::ObjectSequence,
+) -> Propagated {
     let n = c.points[0].len();
     let per = seq.points_per_frame;
     let truth: Vec<Vec<u8>> =

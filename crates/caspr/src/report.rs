@@ -225,7 +225,6 @@ pub fn arrow_md(a: &ArrowOfTime, note: &str) -> String {
     )
 }
 
-/// Write `name.md` and `name.json` (the rows) into `out`, each atomically.
 /// What `caspr eval` evaluates.
 #[derive(Clone, Debug)]
 pub struct ReportPlan {
@@ -559,19 +558,31 @@ fn measure_canonicalizers(
         let (model, info) = eval::load_canonicalizer(dir, device)?;
         infos.push(info);
         let m = &model;
-        measured
-            .each(|s, _| Ok(eval::canonical_frames(m, s, points)), |t, v| t.canonical.push(v))?;
         if k > 0 {
+            measured.each(
+                |s, _| Ok(eval::canonical_frames(m, s, points)),
+                |t, v| t.canonical.push(v),
+            )?;
             continue;
         }
-        log("table 3.3: pose from T-NOCS and ICP");
-        measured
-            .each(|s, seed| Ok(eval::pose_frames(m, s, points, seed)), |t, v| t.pose = Some(v))?;
-        log("table 3.5: label propagation");
-        measured
-            .each(|s, _| Ok(eval::temporal_frames(m, s, points)), |t, v| t.temporal = Some(v))?;
+        log("tables 3.3 and 3.5: pose from T-NOCS and ICP, label propagation");
+        // the first canonicalizer's coordinates, kept for instance propagation
+        let mut known: Vec<Option<eval::Canonical>> =
+            (0..measured.test.sequences.len()).map(|_| None).collect();
+        let keep_coordinates = whole_set.is_some();
+        measured.each(
+            |s, seed| Ok(eval::first_canonicalizer_frames(m, s, points, seed)),
+            |t, v| {
+                t.canonical.push(v.canonical);
+                t.pose = Some(v.pose);
+                t.temporal = Some(v.temporal);
+                if keep_coordinates {
+                    known[t.index] = Some(v.coordinates);
+                }
+            },
+        )?;
         let Some(whole) = whole_set.as_mut() else { continue };
-        if let Some(i) = eval::instance_propagation(m, measured.test, &plan.config) {
+        if let Some(i) = eval::instance_propagation(m, measured.test, &plan.config, known) {
             parts_picture(&i.example, &plan.out)?;
             whole.pictures.push(Picture {
                 file: "parts.png".to_string(),
