@@ -300,8 +300,6 @@ pub struct MethodTally {
     agents: usize,
 }
 
-const TOL: f64 = 0.1;
-
 /// Signed distances to the obstacles of a scene's map (row-major, metres), for the collision
 /// rate.
 type Sdf = Vec<f64>;
@@ -343,20 +341,7 @@ impl MethodTally {
             }
         }
         let first: Vec<Vec<P2>> = futures.iter().map(|s| s[0].clone()).collect();
-        let radius: Vec<f64> = at.agents.iter().map(|&a| at.scene.agents[a].radius).collect();
-        self.realism.agent.push(ev::rate(&ev::agent_collisions(&first, &radius, TOL)));
-        if let (Some(sdf), Some(map)) = (sdf, &at.scene.map) {
-            let g = map.occupancy.grid;
-            let look = |p: P2| g.cell(p).map_or(f64::INFINITY, |(r, c)| sdf[r * g.width + c]);
-            self.realism
-                .obstacle
-                .push(ev::rate(&ev::obstacle_collisions(&first, &radius, TOL, look)));
-        }
-        for (&a, future) in at.agents.iter().zip(&first) {
-            let mut full = vec![at.scene.agents[a].at(at.t).expect("scored agents are present")];
-            full.extend_from_slice(future);
-            self.realism.kinematics(&ev::kinematics(&full, at.scene.dt, 5));
-        }
+        self.realism.realism(at.scene, (at.t, &at.agents), &first, sdf.map(Vec::as_slice));
     }
 
     fn row(&self, data: &str, protocol: Protocol, method: &str, truth: &Acc) -> ForecastRow {

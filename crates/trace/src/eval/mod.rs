@@ -103,8 +103,6 @@ pub struct Models<'a> {
     pub vae: Option<(&'a VaeModel, &'a VaeConfig)>,
 }
 
-const TOL: f64 = 0.1;
-
 fn accumulate(
     acc: &mut Acc,
     scene: &Scene,
@@ -114,18 +112,9 @@ fn accumulate(
     sdf: Option<&[f64]>,
 ) {
     let trajs: Vec<Vec<P2>> = plans.world.iter().zip(chosen).map(|(s, &c)| s[c].clone()).collect();
-    let radius: Vec<f64> = plans.agents.iter().map(|&a| scene.agents[a].radius).collect();
-    acc.agent.push(ev::rate(&ev::agent_collisions(&trajs, &radius, TOL)));
-    if let (Some(sdf), Some(m)) = (sdf, &scene.map) {
-        let g = m.occupancy.grid;
-        let look = |p: P2| g.cell(p).map(|(r, c)| sdf[r * g.width + c]).unwrap_or(f64::INFINITY);
-        acc.obstacle.push(ev::rate(&ev::obstacle_collisions(&trajs, &radius, TOL, look)));
-    }
-    for (tr, (&ag, &goal)) in trajs.iter().zip(plans.agents.iter().zip(goals)) {
+    acc.realism(scene, (plans.t, &plans.agents), &trajs, sdf);
+    for (tr, &goal) in trajs.iter().zip(goals) {
         acc.waypoint.push(ev::waypoint_error(tr, goal));
-        let mut full = vec![scene.agents[ag].at(plans.t).unwrap_or(tr[0])];
-        full.extend_from_slice(tr);
-        acc.kinematics(&ev::kinematics(&full, scene.dt, 5));
     }
 }
 

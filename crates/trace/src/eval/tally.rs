@@ -74,7 +74,37 @@ fn count(bins: &mut [u64], values: &[f64], (lo, hi): (f64, f64)) {
     }
 }
 
+/// Distance (m) two disks (or a disk and an obstacle) may overlap before it counts as a
+/// collision.
+pub const COLLISION_TOLERANCE: f64 = 0.1;
+
 impl Acc {
+    /// The realism part of a row for one scene: the fraction of `agents` (indices into
+    /// `scene.agents`) whose future `trajs[i]` (after frame `t`) overlaps another's and, with
+    /// the scene map's signed distances `sdf`, an obstacle; and every future's speed and
+    /// accelerations (0.5 s statistics, from the agent's position at `t`).
+    pub fn realism(
+        &mut self,
+        scene: &motionkit_data::Scene,
+        (t, agents): (usize, &[usize]),
+        trajs: &[Vec<motionkit_geometry::P2>],
+        sdf: Option<&[f64]>,
+    ) {
+        let tol = COLLISION_TOLERANCE;
+        let radius: Vec<f64> = agents.iter().map(|&a| scene.agents[a].radius).collect();
+        self.agent.push(ev::rate(&ev::agent_collisions(trajs, &radius, tol)));
+        if let (Some(sdf), Some(m)) = (sdf, &scene.map) {
+            let g = m.occupancy.grid;
+            let look = |p| g.cell(p).map(|(r, c)| sdf[r * g.width + c]).unwrap_or(f64::INFINITY);
+            self.obstacle.push(ev::rate(&ev::obstacle_collisions(trajs, &radius, tol, look)));
+        }
+        for (tr, &a) in trajs.iter().zip(agents) {
+            let mut full = vec![scene.agents[a].at(t).unwrap_or(tr[0])];
+            full.extend_from_slice(tr);
+            self.kinematics(&ev::kinematics(&full, scene.dt, 5));
+        }
+    }
+
     pub fn kinematics(&mut self, k: &ev::Kinematics) {
         count(&mut self.speed, &k.speed, SPEED_RANGE);
         count(&mut self.lon, &k.lon_acc, ACC_RANGE);
