@@ -391,6 +391,18 @@ pub fn choose_coupled(
     if a == 0 || s == 0 {
         return vec![0; a];
     }
+    // every pair cost once (the search below looks each up many times)
+    let mut table = vec![0.0; a * s * a * s];
+    for i in 0..a {
+        for si in 0..s {
+            for j in (0..a).filter(|&j| j != i) {
+                for sj in 0..s {
+                    table[((i * s + si) * a + j) * s + sj] = pair(i, si, j, sj);
+                }
+            }
+        }
+    }
+    let pair = |i: usize, si: usize, j: usize, sj: usize| table[((i * s + si) * a + j) * s + sj];
     let objective = |c: &[usize]| {
         let mut total: f64 = (0..a).map(|i| unary[i][c[i]]).sum();
         for i in 0..a {
