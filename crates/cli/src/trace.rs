@@ -926,11 +926,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         );
     }
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device)?;
-    let vae = if a.vae.as_os_str() == "none" {
-        None
-    } else {
-        Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?)
-    };
+    let vae = load_vae(&a.vae, ctx)?;
     let (scenes, source) = motionkit_data::Dataset::load_eval_scenes(&a.data, Some(a.scenes))?;
     // row groups the data supports: obstacle guidance needs every scene's map
     let mapless = scenes.iter().filter(|s| s.map.is_none()).count();
@@ -1010,6 +1006,17 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The VAE baseline of `--vae`, or none for "none".
+fn load_vae(
+    dir: &std::path::Path,
+    ctx: &Ctx,
+) -> anyhow::Result<Option<(motionkit_trace::vae::VaeModel, motionkit_trace::vae::VaeConfig)>> {
+    if dir.as_os_str() == "none" {
+        return Ok(None);
+    }
+    Ok(Some(motionkit_trace::vae::load(dir, &ctx.device)?))
+}
+
 fn forecast(a: ForecastArgs, ctx: &Ctx) -> anyhow::Result<()> {
     use motionkit_trace::eval::forecast::{self, Forecaster, Method};
     if let Some(s) = a.stride.filter(|s| !(s.is_finite() && *s > 0.0)) {
@@ -1020,11 +1027,7 @@ fn forecast(a: ForecastArgs, ctx: &Ctx) -> anyhow::Result<()> {
     for c in &a.compare {
         compared.push((c.label.clone(), motionkit_trace::load_model(&c.dir, &ctx.device)?));
     }
-    let vae = if a.vae.as_os_str() == "none" {
-        None
-    } else {
-        Some(motionkit_trace::vae::load(&a.vae, &ctx.device)?)
-    };
+    let vae = load_vae(&a.vae, ctx)?;
     let mut methods = vec![Method {
         label: "constant_velocity".into(),
         forecaster: Forecaster::ConstantVelocity,
