@@ -307,8 +307,19 @@ pub fn train<M: SampleModel>(
     let run = Run::open(out, matches!(start, Start::Resume), options, names)?;
     let opts = run.options().clone();
     let scenes = load_data(data, opts.limit_scenes)?;
+    // a run's config: the one it saved, or a fine-tuning checkpoint's (its normalization
+    // included), or the preset's with the normalization measured below
     let saved: Option<M::Config> = run.saved_config()?;
-    let features = M::features(saved.as_ref().unwrap_or(&preset)).clone();
+    let fine_tune = match (&saved, start) {
+        (None, Start::FineTune(dir)) => Some(dir),
+        _ => None,
+    };
+    let trained = match (saved, fine_tune) {
+        (Some(c), _) => Some(c),
+        (None, Some(dir)) => Some(motionkit_core::checkpoint::load_config::<M::Config>(dir)?),
+        (None, None) => None,
+    };
+    let features = M::features(trained.as_ref().unwrap_or(&preset)).clone();
     let refs = training_refs(&scenes.train, &features, 1);
     if refs.is_empty() {
         return Err(crate::Error::invalid(
@@ -319,14 +330,9 @@ pub fn train<M: SampleModel>(
             ),
         ));
     }
-    let start: Option<(M::Config, &Path)> = match (&saved, start) {
-        (None, Start::FineTune(dir)) => Some((motionkit_core::checkpoint::load_config(dir)?, dir)),
-        _ => None,
-    };
-    let config = match (saved, &start) {
-        (Some(c), _) => c,
-        (None, Some((c, _))) => c.clone(),
-        (None, None) => {
+    let config = match trained {
+        Some(c) => c,
+        None => {
             let mut r = Rng::derive(opts.run.seed, 77);
             let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
                 .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
@@ -349,7 +355,7 @@ pub fn train<M: SampleModel>(
         validation,
     };
     let mut model = with_seed(&autodiff, opts.run.seed, || M::init(&config, &autodiff));
-    if let Some((_, dir)) = start {
+    if let Some(dir) = fine_tune {
         model = motionkit_core::checkpoint::load_weights(dir, model)?;
     }
     run.train(&task, &config, model, progress)
