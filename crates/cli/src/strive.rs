@@ -42,6 +42,30 @@ pub enum StriveCmd {
     Bench(BenchArgs),
     /// Draw scenes of a dataset (map layers, past in grey, recorded future) as PNGs.
     Show(ShowArgs),
+    /// Write a split's scenes as the traffic model's input tensors (features, map crops,
+    /// initial states, recorded futures; padded to the config's vehicles) in one NPZ, for
+    /// training a model of another framework on exactly the same inputs (the PyTorch twin in
+    /// bench/pytorch/strive_train_twin.py).
+    Export(ExportArgs),
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// Traffic dataset directory.
+    #[arg(long, default_value = DEFAULT_DATA, value_parser = crate::ui::asset_path)]
+    data: PathBuf,
+    /// Split to export (train, val or test).
+    #[arg(long, default_value = "train")]
+    split: String,
+    /// Export only the first this many scenes of the split (all if not given).
+    #[arg(long)]
+    scenes: Option<usize>,
+    /// Config whose crops, vehicle count and scales the arrays follow.
+    #[arg(long, default_value = "small")]
+    config: Preset,
+    /// The NPZ file to write (refused if it exists).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -101,6 +125,30 @@ pub struct TrainArgs {
     /// KL weight (after annealing); the preset's (the reference's 0.004) if not given.
     #[arg(long)]
     kl_weight: Option<f64>,
+    /// Steps over which the KL weight rises linearly from 0; the preset's (2000) if not given.
+    #[arg(long)]
+    kl_anneal: Option<usize>,
+    /// Weight of the vehicle collision penalty on a prior sample; the preset's (the
+    /// reference's 0.05) if not given.
+    #[arg(long)]
+    vehicle_weight: Option<f64>,
+    /// Weight of the environment collision penalty on a prior sample; the preset's (the
+    /// reference's 0.1) if not given. `--no-env-loss` turns it off.
+    #[arg(long)]
+    env_weight: Option<f64>,
+    /// Step at which the collision penalties start (rising to their weights over the KL's
+    /// annealing steps); the preset's (2000) if not given, 0 for the reference's schedule.
+    #[arg(long)]
+    collision_start: Option<usize>,
+}
+
+/// A loss weight given on the command line: finite and non-negative.
+fn loss_weight(flag: &str, w: Option<f64>, preset: f64) -> anyhow::Result<f64> {
+    match w {
+        None => Ok(preset),
+        Some(w) if w.is_finite() && w >= 0.0 => Ok(w),
+        Some(w) => anyhow::bail!("--{flag}: expected a non-negative number, got {w}"),
+    }
 }
 
 #[derive(Args, Debug)]
@@ -307,6 +355,7 @@ pub fn run(cmd: StriveCmd, ctx: &Ctx) -> anyhow::Result<()> {
         StriveCmd::Tune(a) => tune(a, ctx),
         StriveCmd::Bench(a) => bench(a, ctx),
         StriveCmd::Show(a) => show(a),
+        StriveCmd::Export(a) => export(a, ctx),
     }
 }
 
@@ -355,13 +404,11 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     cfg.bicycle = !a.no_bicycle;
     cfg.autoregress = !a.no_autoregress;
     cfg.env_loss = !a.no_env_loss;
-    if let Some(w) = a.kl_weight {
-        anyhow::ensure!(
-            w.is_finite() && w >= 0.0,
-            "--kl-weight: expected a non-negative number, got {w}"
-        );
-        cfg.kl_weight = w;
-    }
+    cfg.kl_weight = loss_weight("kl-weight", a.kl_weight, cfg.kl_weight)?;
+    cfg.w_vehicle = loss_weight("vehicle-weight", a.vehicle_weight, cfg.w_vehicle)?;
+    cfg.w_env = loss_weight("env-weight", a.env_weight, cfg.w_env)?;
+    cfg.kl_anneal = a.kl_anneal.unwrap_or(cfg.kl_anneal);
+    cfg.collision_start = a.collision_start.unwrap_or(cfg.collision_start);
     let mut opts = motionkit_strive::train::default_options();
     opts.steps = a.steps;
     opts.batch = a.batch;
@@ -478,6 +525,32 @@ fn attack(a: AttackArgs, ctx: &Ctx) -> anyhow::Result<()> {
             grouped.join(", ")
         );
     }
+    Ok(())
+}
+
+fn export(a: ExportArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if a.out.exists() {
+        anyhow::bail!("{}: already exists; choose another --out", a.out.display());
+    }
+    let ds = TrafficDataset::open(&a.data)?;
+    let mut scenes = ds.load_split(&a.split)?;
+    if let Some(k) = a.scenes {
+        scenes.truncate(k);
+    }
+    anyhow::ensure!(
+        !scenes.is_empty(),
+        "{}: no scenes to export",
+        ds.split_path(&a.split).display()
+    );
+    let cfg = motionkit_strive::StriveConfig::preset(a.config);
+    let arrays = motionkit_strive::export::model_inputs(&scenes, &ds, &cfg, &ctx.device)?;
+    motionkit_data::npz::write_npz(&a.out, &arrays)?;
+    eprintln!(
+        "wrote {} ({} scenes, {} vehicles each)",
+        a.out.display(),
+        scenes.len(),
+        cfg.max_agents
+    );
     Ok(())
 }
 

@@ -493,7 +493,8 @@ fn end_to_end_and_bad_input() {
 fn strive_commands_explain_themselves_and_fail_clearly() {
     let (c, out, _) = run(&["strive", "--help"]);
     assert_eq!(c, 0);
-    for w in ["data", "train", "eval-model", "attack", "report", "tune", "bench", "show"] {
+    for w in ["data", "train", "eval-model", "attack", "report", "tune", "bench", "show", "export"]
+    {
         assert!(out.contains(w), "strive --help mentions {w}");
     }
     let (c, out, _) = run(&["strive", "attack", "--help"]);
@@ -553,6 +554,22 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     let (c, _, err) = run(&["strive", "train", "--config", "huge", "--out", &o]);
     assert_eq!(c, 2);
     assert!(err.contains("--config"), "{err}");
+    let (c, _, err) = run(&["strive", "train", "--vehicle-weight=-1", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("--vehicle-weight: expected a non-negative number"), "{err}");
+    // export writes the model's inputs once, and never over a file
+    std::fs::create_dir_all(&out_dir).unwrap();
+    let npz = out_dir.join("val.npz").display().to_string();
+    let export = ["strive", "export", "--split", "val", "--scenes", "2", "--config", "tiny"];
+    let (c, _, err) = run(&[&export[..], &["--out", &npz]].concat());
+    assert_eq!(c, 0, "{err}");
+    let arrays = motionkit_data::npz::read_npz(Path::new(&npz)).unwrap();
+    assert_eq!(arrays["valid"].shape, vec![2, 6]);
+    assert_eq!(arrays["crops"].shape, vec![2, 6, 3, 16, 16]);
+    let (c, _, err) = run(&[&export[..], &["--out", &npz]].concat());
+    assert_eq!(c, 1);
+    assert!(err.contains("already exists"), "{err}");
     // show draws sample scenes
     let (c, out, err) = run(&["strive", "show", "--scenes", "1", "--out", &o]);
     assert_eq!(c, 0, "{err}");

@@ -12,6 +12,38 @@ pub const PAST_FEAT: usize = PAST_STEPS * 5 + 1 + 4;
 pub const FUT_FEAT: usize = FUTURE_STEPS * 5;
 pub const REL: usize = 6;
 
+/// How the reconstruction NLL is reduced over a vehicle's future steps.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReconReduction {
+    /// Mean over future steps, as the reference (`TrafficModelLoss`: the NLL of every valid
+    /// frame, then `mean()`), so that the KL weight 0.004 and the collision weights weigh
+    /// against one frame's error.
+    StepMean,
+    /// Sum over future steps: what motionkit trained with before 2026-12-18, kept so that those
+    /// runs resume unchanged (12x the reference's reconstruction weight at 12 steps). The
+    /// value of a `config.toml` without the field.
+    #[default]
+    StepSum,
+}
+
+/// Where training applies the collision penalties of its prior sample.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainingCollisions {
+    /// As the reference (`TrafficModelLoss`): the vehicle penalty on the decoded future steps
+    /// themselves, the environment penalty on the ego vehicle only (whose recorded track is
+    /// certain to be on the road).
+    Reference,
+    /// Both on the trajectory with its initial state, upsampled 3x (as scenario optimization
+    /// applies them), the environment penalty on every vehicle: about 3x the reference's vehicle
+    /// term and 6x its environment term at 12 vehicles, which pulls the prior away from the
+    /// data. What motionkit trained with before 2026-12-18; the value of a `config.toml`
+    /// without the field.
+    #[default]
+    AllVehiclesUpsampled,
+}
+
 /// Model, data and loss settings (saved as the checkpoint's `config.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StriveConfig {
@@ -41,6 +73,18 @@ pub struct StriveConfig {
     pub w_vehicle: f64,
     pub w_env: f64,
     pub input_noise: f64,
+    /// Reduction of the reconstruction NLL over the future steps.
+    #[serde(default)]
+    pub recon: ReconReduction,
+    /// Where the collision penalties of training apply.
+    #[serde(default)]
+    pub training_collisions: TrainingCollisions,
+    /// The collision penalties weigh nothing before this step and then rise linearly to
+    /// `w_vehicle` and `w_env` over `kl_anneal` steps. From step 0 (the reference, and the value
+    /// of a `config.toml` without the field) they drive the prior, before the KL has pulled
+    /// it onto the posterior, to latents that decode to vehicles that stop where they are.
+    #[serde(default)]
+    pub collision_start: usize,
 }
 
 impl StriveConfig {
@@ -70,6 +114,9 @@ impl StriveConfig {
             w_vehicle: 0.05,
             w_env: 0.1,
             input_noise: 0.01,
+            recon: ReconReduction::StepMean,
+            training_collisions: TrainingCollisions::Reference,
+            collision_start: 2000,
         };
         match preset {
             Preset::Small => small,
@@ -90,6 +137,7 @@ impl StriveConfig {
                 latent: 8,
                 gru: 16,
                 kl_anneal: 10,
+                collision_start: 0,
                 ..small
             },
         }

@@ -25,6 +25,13 @@ pub struct ModelEval {
     pub veh_coll: f64,
     /// ADE of the decoded posterior mean (the decoder's reconstruction, independent of the prior).
     pub post_ade: f64,
+    /// The same collision tests on the recorded futures (one per agent): the floor the data
+    /// itself sets for `env_coll` and `veh_coll` (SUMO's junction polygons leave gaps at curb
+    /// corners that a recorded car can cross).
+    #[serde(default)]
+    pub recorded_env_coll: f64,
+    #[serde(default)]
+    pub recorded_veh_coll: f64,
     pub scenes: usize,
     pub agents: usize,
     pub samples: usize,
@@ -58,6 +65,11 @@ pub struct Tally {
     pub trajs: usize,
     pub env: usize,
     pub veh: usize,
+    /// Recorded futures off the road / hitting another recorded vehicle (one per agent).
+    #[serde(default)]
+    pub recorded_env: usize,
+    #[serde(default)]
+    pub recorded_veh: usize,
     pub scenes: usize,
 }
 
@@ -70,6 +82,8 @@ impl Tally {
         self.trajs += o.trajs;
         self.env += o.env;
         self.veh += o.veh;
+        self.recorded_env += o.recorded_env;
+        self.recorded_veh += o.recorded_veh;
         self.scenes += o.scenes;
     }
 }
@@ -113,6 +127,8 @@ impl ModelTallies {
             env_coll: t.env as f64 / t.trajs.max(1) as f64,
             veh_coll: t.veh as f64 / t.trajs.max(1) as f64,
             post_ade: t.post_ade / a,
+            recorded_env_coll: t.recorded_env as f64 / a,
+            recorded_veh_coll: t.recorded_veh as f64 / a,
             scenes: t.scenes,
             agents: t.agents,
             samples: self.protocol.samples,
@@ -196,6 +212,9 @@ fn tally_chunk(
                 / batch.future as f64;
         }
     }
+    let recorded = collisions(batch, &batch.future_states);
+    t.recorded_env = recorded.iter().filter(|c| c.env).count();
+    t.recorded_veh = recorded.iter().filter(|c| c.vehicle).count();
     for _ in 0..protocol.samples {
         let st = setup.decode_states(setup.sample_prior(&mut streams));
         for bi in 0..b {
@@ -209,27 +228,12 @@ fn tally_chunk(
                 let e = &mut best[bi * nn + i];
                 e.0 = e.0.min(errs.iter().sum::<f64>() / errs.len() as f64);
                 e.1 = e.1.min(*errs.last().unwrap());
-                t.trajs += 1;
-                let lw = (batch.length(bi, i), batch.width(bi, i));
-                t.env += usize::from(env_collision(
-                    &batch.to_world(bi, &st[bi][i]),
-                    lw,
-                    &batch.maps[bi].raster,
-                ));
-                let hit = (0..nn).any(|j| {
-                    j != i
-                        && batch.is_valid(bi, j)
-                        && first_collision(
-                            &st[bi][i],
-                            lw,
-                            &st[bi][j],
-                            (batch.length(bi, j), batch.width(bi, j)),
-                        )
-                        .is_some()
-                });
-                t.veh += usize::from(hit);
             }
         }
+        let sampled = collisions(batch, &st);
+        t.trajs += sampled.len();
+        t.env += sampled.iter().filter(|c| c.env).count();
+        t.veh += sampled.iter().filter(|c| c.vehicle).count();
     }
     for (r, e) in best.iter().enumerate() {
         if batch.valid[r] > 0.0 {
@@ -239,6 +243,39 @@ fn tally_chunk(
         }
     }
     Ok(t)
+}
+
+/// The success tests of one agent's trajectory.
+struct Collisions {
+    /// More than 5% of the box off the drivable area at some step.
+    env: bool,
+    /// Overlapping another agent's box (IoU > 0.02) at some step.
+    vehicle: bool,
+}
+
+/// The collision tests of every valid agent of `batch` on trajectories `[b][slot][t]` (scene
+/// frame), in slot order.
+fn collisions(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>]) -> Vec<Collisions> {
+    let mut out = vec![];
+    for bi in 0..batch.b {
+        let valid: Vec<usize> = (0..batch.n).filter(|&i| batch.is_valid(bi, i)).collect();
+        for &i in &valid {
+            let lw = (batch.length(bi, i), batch.width(bi, i));
+            let env = env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster);
+            let vehicle = valid.iter().any(|&j| {
+                j != i
+                    && first_collision(
+                        &st[bi][i],
+                        lw,
+                        &st[bi][j],
+                        (batch.length(bi, j), batch.width(bi, j)),
+                    )
+                    .is_some()
+            });
+            out.push(Collisions { env, vehicle });
+        }
+    }
+    out
 }
 
 /// What `strive eval-model` writes to `tallies45.json`: every model's chunk tallies, and which

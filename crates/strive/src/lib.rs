@@ -18,6 +18,7 @@ pub mod cluster;
 pub mod collision;
 pub mod config;
 pub mod evaluate;
+pub mod export;
 pub mod generate;
 pub mod index_page;
 pub mod losses;

@@ -40,6 +40,14 @@ pub fn table45_md(rows: &[ModelEval]) -> String {
             r.agents
         ));
     }
+    if let Some(r) = rows.first() {
+        s.push_str(&format!(
+            "| Recorded futures (the data's own rates) | - | - | {:.2} | {:.2} | - | {} |\n",
+            100.0 * r.recorded_env_coll,
+            100.0 * r.recorded_veh_coll,
+            r.agents
+        ));
+    }
     s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
     s
 }

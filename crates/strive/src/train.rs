@@ -1,5 +1,8 @@
 //! Training the traffic model (Eq. 4.3): reconstruction of posterior samples, annealed KL, and
-//! vehicle and environment collision penalties on a prior sample. Resume, validation,
+//! vehicle and environment collision penalties on a prior sample. The reductions and the
+//! scope of the penalties follow the reference's `TrafficModelLoss` (`StriveConfig::recon`,
+//! `StriveConfig::training_collisions`); `bench/pytorch/strive_train_twin.py` trains the same
+//! model in PyTorch on `strive export`'s tensors to check this training. Resume, validation,
 //! `loss.csv` and checkpoints are the shared runner's ([`motionkit_core::train::runner`]).
 //!
 //! `OUT/` holds the model (`model.safetensors` + `config.toml`), `loss.csv` and `train/`
@@ -16,7 +19,7 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 
 use crate::Result;
 use crate::batch::{Batch, Inputs};
-use crate::config::{FUTURE_STEPS, PAST_STEPS, StriveConfig};
+use crate::config::{FUTURE_STEPS, PAST_STEPS, ReconReduction, StriveConfig, TrainingCollisions};
 use crate::losses::{collision_traj, env_loss, masked_mean, vehicle_loss};
 use crate::model::{Decoded, TrafficModel};
 
@@ -44,8 +47,9 @@ pub struct LossParts {
     pub env: f64,
 }
 
-/// Reconstruction: unit-variance Gaussian NLL on (x/15, y/15, cos h, sin h), summed over
-/// time, mean over vehicles.
+/// Reconstruction: unit-variance Gaussian NLL (without its constant) on (x/15, y/15, cos h,
+/// sin h), reduced over time by `cfg.recon` (the reference's mean, or the older sum), mean over
+/// vehicles.
 pub fn recon_loss(dec: &Decoded, inp: &Inputs, cfg: &StriveConfig) -> Tensor<1> {
     let (b, n) = (inp.b, inp.n);
     let pred = dec.xycs();
@@ -58,7 +62,30 @@ pub fn recon_loss(dec: &Decoded, inp: &Inputs, cfg: &StriveConfig) -> Tensor<1> 
     );
     let d = (pred - inp.future.clone().narrow(2, 0, t)) * scale;
     let per = d.powi_scalar(2).sum_dim(3).sum_dim(2).reshape([b, n]) * 0.5;
+    let per = match cfg.recon {
+        ReconReduction::StepMean => per / t as f64,
+        ReconReduction::StepSum => per,
+    };
     masked_mean(per, &inp.valid)
+}
+
+/// A weight that is 0 before `start` and rises linearly to 1 over `steps` steps (1 from
+/// `start` on when `steps` is 0).
+fn ramp(step: usize, start: usize, steps: usize) -> f64 {
+    match step.checked_sub(start) {
+        None => 0.0,
+        Some(_) if steps == 0 => 1.0,
+        Some(k) => (k as f64 / steps as f64).min(1.0),
+    }
+}
+
+/// `[B, N]` 1 on each scene's ego vehicle (slot 0).
+fn ego_mask(inp: &Inputs) -> Tensor<2> {
+    let mut m = vec![0.0; inp.b * inp.n];
+    for row in m.chunks_mut(inp.n) {
+        row[0] = 1.0;
+    }
+    tensor(m, [inp.b, inp.n], &inp.valid.device()) * inp.valid.clone()
 }
 
 /// The full training loss of a batch at `step`.
@@ -81,19 +108,22 @@ pub fn batch_loss(
     let kl = masked_mean(q.kl(&p).reshape([inp.b, inp.n]), &inp.valid);
     let zp = p.rsample(rng.normal_tensor([r, cfg.latent], &dev));
     let dp = model.decode(&ctx, zp, inp, cfg, batch.future);
-    let traj = collision_traj(&dp, inp);
+    let (traj, env_vehicles) = match cfg.training_collisions {
+        TrainingCollisions::Reference => (dp.xycs(), ego_mask(inp)),
+        TrainingCollisions::AllVehiclesUpsampled => (collision_traj(&dp, inp), inp.valid.clone()),
+    };
     let veh = vehicle_loss(&traj, inp, 0.0);
     let env = if cfg.env_loss {
-        masked_mean(env_loss(&traj, inp, batch), &inp.valid)
+        masked_mean(env_loss(&traj, inp, batch), &env_vehicles)
     } else {
         veh.zeros_like()
     };
-    let anneal =
-        if cfg.kl_anneal == 0 { 1.0 } else { (step as f64 / cfg.kl_anneal as f64).min(1.0) };
+    let anneal = ramp(step, 0, cfg.kl_anneal);
+    let collisions = ramp(step, cfg.collision_start, cfg.kl_anneal);
     let total = recon.clone()
         + kl.clone() * (cfg.kl_weight * anneal)
-        + veh.clone() * cfg.w_vehicle
-        + env.clone() * cfg.w_env;
+        + veh.clone() * (cfg.w_vehicle * collisions)
+        + env.clone() * (cfg.w_env * collisions);
     let parts =
         LossParts { recon: scalar(recon), kl: scalar(kl), vehicle: scalar(veh), env: scalar(env) };
     (total, parts)
@@ -203,4 +233,74 @@ pub fn train(
     };
     let model = with_seed(&autodiff, opts.seed, || cfg.init(&autodiff));
     run.train(&task, &cfg, model, progress)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Preset;
+    use motionkit_core::backend::{cpu, to_vec};
+
+    fn val_batch(cfg: &StriveConfig) -> (Batch, Inputs) {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
+        let ds = TrafficDataset::open(&dir).unwrap();
+        let scenes = ds.load_split("val").unwrap();
+        let picks: Vec<&TrafficScene> = scenes.iter().take(3).collect();
+        let batch = Batch::new(&picks, &ds, cfg).unwrap();
+        let inp = Inputs::new(&batch, cfg, &cpu(), None);
+        (batch, inp)
+    }
+
+    #[test]
+    fn the_step_mean_is_the_step_sum_over_the_future_steps() {
+        let mut cfg = StriveConfig::preset(Preset::Tiny);
+        assert_eq!(cfg.recon, ReconReduction::StepMean, "new runs follow the reference");
+        let (batch, inp) = val_batch(&cfg);
+        let model = with_seed(&cpu(), 1, || cfg.init(&cpu()));
+        let ctx = model.context(&inp);
+        let z = Tensor::<2>::zeros([inp.b * inp.n, cfg.latent], &cpu());
+        let dec = model.decode(&ctx, z, &inp, &cfg, batch.future);
+        let mean = scalar(recon_loss(&dec, &inp, &cfg));
+        cfg.recon = ReconReduction::StepSum;
+        let sum = scalar(recon_loss(&dec, &inp, &cfg));
+        assert!(mean > 0.0);
+        assert!((sum - mean * FUTURE_STEPS as f64).abs() < 1e-5 * sum, "{sum} vs {mean}");
+    }
+
+    #[test]
+    fn the_reference_environment_term_is_the_egos_alone() {
+        let cfg = StriveConfig::preset(Preset::Tiny);
+        let (_, inp) = val_batch(&cfg);
+        let m = to_vec(ego_mask(&inp));
+        let valid = to_vec(inp.valid.clone());
+        for b in 0..inp.b {
+            let row = &m[b * inp.n..(b + 1) * inp.n];
+            assert_eq!(row[0], 1.0, "scene {b}: the ego is slot 0");
+            assert!(row[1..].iter().all(|v| *v == 0.0));
+            assert!(valid[b * inp.n + 1] > 0.0, "scene {b} has other vehicles the term leaves out");
+        }
+    }
+
+    #[test]
+    fn collision_penalties_wait_for_their_start_and_then_ramp_up() {
+        assert_eq!(ramp(1999, 2000, 2000), 0.0);
+        assert_eq!(ramp(3000, 2000, 2000), 0.5);
+        assert_eq!(ramp(9000, 2000, 2000), 1.0);
+        assert_eq!(ramp(5, 0, 10), 0.5);
+        assert_eq!(ramp(0, 0, 0), 1.0);
+        assert_eq!(ramp(usize::MAX, 2000, 2000), 1.0, "validation weighs everything fully");
+    }
+
+    #[test]
+    fn a_config_written_before_the_reference_losses_keeps_its_old_meaning() {
+        let mut old = toml::Value::try_from(StriveConfig::preset(Preset::Small)).unwrap();
+        let table = old.as_table_mut().unwrap();
+        table.remove("recon");
+        table.remove("training_collisions");
+        table.remove("collision_start");
+        let cfg: StriveConfig = old.try_into().unwrap();
+        assert_eq!(cfg.collision_start, 0);
+        assert_eq!(cfg.recon, ReconReduction::StepSum);
+        assert_eq!(cfg.training_collisions, TrainingCollisions::AllVehiclesUpsampled);
+    }
 }
