@@ -137,7 +137,7 @@ pub struct TrainArgs {
     #[arg(long)]
     env_weight: Option<f64>,
     /// Step at which the collision penalties start (rising to their weights over the KL's
-    /// annealing steps); the preset's (2000) if not given, 0 for the reference's schedule.
+    /// annealing steps); the preset's (1000) if not given, 0 for the reference's schedule.
     #[arg(long)]
     collision_start: Option<usize>,
 }

@@ -44,6 +44,21 @@ pub enum TrainingCollisions {
     AllVehiclesUpsampled,
 }
 
+/// What the collision penalties of training's prior sample teach.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum CollisionGradient {
+    /// The decoder and the prior (the reference: the sample is reparameterized). On SUMO
+    /// traffic this drives the prior to latents whose vehicles stop where they are, which
+    /// never collide: minADE over prior samples rose from 2.4 m to 6.9 m as the penalties came
+    /// in (reports/strive/fidelity). The value of a `config.toml` without the field.
+    #[default]
+    PriorAndDecoder,
+    /// The decoder (and the context encoders) only: the prior's mean and variance are held
+    /// constant in the penalties, so only the KL moves the prior.
+    DecoderOnly,
+}
+
 /// Model, data and loss settings (saved as the checkpoint's `config.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StriveConfig {
@@ -85,6 +100,9 @@ pub struct StriveConfig {
     /// it onto the posterior, to latents that decode to vehicles that stop where they are.
     #[serde(default)]
     pub collision_start: usize,
+    /// What the collision penalties teach.
+    #[serde(default)]
+    pub collision_gradient: CollisionGradient,
 }
 
 impl StriveConfig {
@@ -116,7 +134,8 @@ impl StriveConfig {
             input_noise: 0.01,
             recon: ReconReduction::StepMean,
             training_collisions: TrainingCollisions::Reference,
-            collision_start: 2000,
+            collision_start: 1000,
+            collision_gradient: CollisionGradient::DecoderOnly,
         };
         match preset {
             Preset::Small => small,

@@ -19,7 +19,9 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 
 use crate::Result;
 use crate::batch::{Batch, Inputs};
-use crate::config::{FUTURE_STEPS, PAST_STEPS, ReconReduction, StriveConfig, TrainingCollisions};
+use crate::config::{
+    CollisionGradient, FUTURE_STEPS, PAST_STEPS, ReconReduction, StriveConfig, TrainingCollisions,
+};
 use crate::losses::{collision_traj, env_loss, masked_mean, vehicle_loss};
 use crate::model::{Decoded, TrafficModel};
 
@@ -106,7 +108,11 @@ pub fn batch_loss(
     let dec = model.decode(&ctx, zq, inp, cfg, batch.future);
     let recon = recon_loss(&dec, inp, cfg);
     let kl = masked_mean(q.kl(&p).reshape([inp.b, inp.n]), &inp.valid);
-    let zp = p.rsample(rng.normal_tensor([r, cfg.latent], &dev));
+    let eps = rng.normal_tensor([r, cfg.latent], &dev);
+    let zp = match cfg.collision_gradient {
+        CollisionGradient::PriorAndDecoder => p.rsample(eps),
+        CollisionGradient::DecoderOnly => p.rsample(eps).detach(),
+    };
     let dp = model.decode(&ctx, zp, inp, cfg, batch.future);
     let (traj, env_vehicles) = match cfg.training_collisions {
         TrainingCollisions::Reference => (dp.xycs(), ego_mask(inp)),
@@ -298,8 +304,10 @@ mod tests {
         table.remove("recon");
         table.remove("training_collisions");
         table.remove("collision_start");
+        table.remove("collision_gradient");
         let cfg: StriveConfig = old.try_into().unwrap();
         assert_eq!(cfg.collision_start, 0);
+        assert_eq!(cfg.collision_gradient, CollisionGradient::PriorAndDecoder);
         assert_eq!(cfg.recon, ReconReduction::StepSum);
         assert_eq!(cfg.training_collisions, TrainingCollisions::AllVehiclesUpsampled);
     }
