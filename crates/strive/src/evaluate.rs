@@ -30,6 +30,10 @@ pub struct ModelEval {
     /// corners that a recorded car can cross).
     #[serde(default)]
     pub recorded_env_coll: f64,
+    /// Environment collision rate of the decoded posterior means: what the decoder's precision
+    /// alone costs, apart from the spread of the prior.
+    #[serde(default)]
+    pub post_env_coll: f64,
     #[serde(default)]
     pub recorded_veh_coll: f64,
     pub scenes: usize,
@@ -70,6 +74,9 @@ pub struct Tally {
     pub recorded_env: usize,
     #[serde(default)]
     pub recorded_veh: usize,
+    /// Decoded posterior means off the road (one per agent).
+    #[serde(default)]
+    pub post_env: usize,
     pub scenes: usize,
 }
 
@@ -84,6 +91,7 @@ impl Tally {
         self.veh += o.veh;
         self.recorded_env += o.recorded_env;
         self.recorded_veh += o.recorded_veh;
+        self.post_env += o.post_env;
         self.scenes += o.scenes;
     }
 }
@@ -129,6 +137,7 @@ impl ModelTallies {
             post_ade: t.post_ade / a,
             recorded_env_coll: t.recorded_env as f64 / a,
             recorded_veh_coll: t.recorded_veh as f64 / a,
+            post_env_coll: t.post_env as f64 / a,
             scenes: t.scenes,
             agents: t.agents,
             samples: self.protocol.samples,
@@ -212,6 +221,7 @@ fn tally_chunk(
                 / batch.future as f64;
         }
     }
+    t.post_env = collisions(batch, &sq).iter().filter(|c| c.env).count();
     let recorded = collisions(batch, &batch.future_states);
     t.recorded_env = recorded.iter().filter(|c| c.env).count();
     t.recorded_veh = recorded.iter().filter(|c| c.vehicle).count();
@@ -356,4 +366,34 @@ pub fn merge_shards(
         .collect();
     std::fs::create_dir_all(out).map_err(|e| crate::Error::io(out, "create directory", e))?;
     EvalRun { shard: None, models }.write(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::Preset;
+
+    #[test]
+    fn collision_tests_flag_a_car_moved_off_the_road_or_onto_another() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
+        let ds = TrafficDataset::open(&dir).unwrap();
+        let scenes = ds.load_split("val").unwrap();
+        let cfg = StriveConfig::preset(Preset::Small);
+        let batch = Batch::new(&[&scenes[0]], &ds, &cfg).unwrap();
+        let recorded = collisions(&batch, &batch.future_states);
+        let valid = (0..batch.n).filter(|&i| batch.is_valid(0, i)).count();
+        assert_eq!(recorded.len(), valid);
+        assert!(recorded.iter().all(|c| !c.vehicle), "recorded traffic does not crash");
+        assert!(valid >= 3);
+        // the ego 200 m to its left: off the road; vehicle 1 on vehicle 2's recorded track
+        let mut moved = batch.future_states.clone();
+        for s in &mut moved[0][0] {
+            s[1] += 200.0;
+        }
+        moved[0][1] = moved[0][2].clone();
+        let c = collisions(&batch, &moved);
+        assert!(c[0].env && !recorded[0].env, "a box 200 m off its lane is off the road");
+        assert!(c[1].vehicle && c[2].vehicle, "two cars on one track collide");
+        assert!(!c[0].vehicle, "the ego, far away, hits nobody");
+    }
 }

@@ -21,7 +21,7 @@ fn thesis_45_for(name: &str) -> Option<(f64, f64, f64, f64)> {
 
 pub fn table45_md(rows: &[ModelEval]) -> String {
     let mut s = String::from(
-        "| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | posterior ADE (m) | agents |\n|---|---|---|---|---|---|---|\n",
+        "| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | posterior ADE (m) | posterior Env Coll (%) | agents |\n|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let t = thesis_45_for(&r.model);
@@ -30,25 +30,26 @@ pub fn table45_md(rows: &[ModelEval]) -> String {
             None => format!("{v:.2}"),
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.2} | {} |\n",
+            "| {} | {} | {} | {} | {} | {:.2} | {:.2} | {} |\n",
             r.model,
             f(r.ade, t.map(|t| t.0)),
             f(r.fde, t.map(|t| t.1)),
             f(100.0 * r.env_coll, t.map(|t| t.2)),
             f(100.0 * r.veh_coll, t.map(|t| t.3)),
             r.post_ade,
+            100.0 * r.post_env_coll,
             r.agents
         ));
     }
     if let Some(r) = rows.first() {
         s.push_str(&format!(
-            "| Recorded futures (the data's own rates) | - | - | {:.2} | {:.2} | - | {} |\n",
+            "| Recorded futures (the data's own rates) | - | - | {:.2} | {:.2} | - | - | {} |\n",
             100.0 * r.recorded_env_coll,
             100.0 * r.recorded_veh_coll,
             r.agents
         ));
     }
-    s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
+    s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior, and so does its environment collision rate.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
     s
 }
 
