@@ -112,6 +112,52 @@ fn learns_and_writes_named_records() {
     config().validate().unwrap();
 }
 
+/// Validation losses in a scripted order (the model is ignored), to see which step is kept.
+struct Scripted {
+    inner: Regression,
+    losses: Vec<f64>,
+    calls: std::cell::Cell<usize>,
+}
+
+impl TrainTask for Scripted {
+    type Model = Mlp;
+    fn batch_loss(&self, model: &Mlp, step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
+        self.inner.batch_loss(model, step, rng)
+    }
+    fn validate(&self, _model: &Mlp, _step: usize, _rng: &mut Rng) -> Result<Vec<Metric>> {
+        let k = self.calls.get();
+        self.calls.set(k + 1);
+        Ok(vec![Metric::new("val_loss", self.losses[k])])
+    }
+}
+
+#[test]
+fn the_best_validation_keeps_its_own_checkpoint() {
+    let out = tmp("best");
+    // validations at steps 4, 8, 12, 16, 20: the best is step 12 (NaN never counts)
+    let task = Scripted {
+        inner: Regression::new(None),
+        losses: vec![3.0, 2.0, 1.0, f64::NAN, 1.0],
+        calls: std::cell::Cell::new(0),
+    };
+    let run = Run::open(&out, false, options(20, false), vec!["synthetic".into()]).unwrap();
+    let model = with_seed(&task.inner.device, 5, || config().init(&task.inner.device));
+    run.train(&task, &config(), model, &mut Silent).unwrap();
+    let best = out.join(motionkit_core::train::runner::BEST_DIR);
+    let record: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(best.join("best.json")).unwrap()).unwrap();
+    assert_eq!(record["step"], 12);
+    let cfg: MlpConfig = motionkit_core::checkpoint::load_config(&best).unwrap();
+    assert_eq!(cfg.widths, config().widths);
+    // the weights of step 12, not the newest: train a run to 12 steps and compare
+    let twelve = tmp("best-12");
+    train(&twelve, options(12, false), false, &Regression::new(None)).unwrap();
+    same_weights(&best, &twelve);
+    let newest = read_weights(&out.join("model.safetensors")).unwrap().tensors;
+    let kept = read_weights(&best.join("model.safetensors")).unwrap().tensors;
+    assert!(newest.iter().any(|(k, (_, v))| &kept[k].1 != v), "best/ is not the newest");
+}
+
 #[test]
 fn resumes_exactly_with_and_without_ema() {
     for ema in [false, true] {

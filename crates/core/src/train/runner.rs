@@ -15,11 +15,15 @@
 //! * non-finite batches are skipped (the model is left unchanged); a run that keeps producing
 //!   them (more than `100 + step / 10`) stops with [`Error::Diverged`];
 //! * the named per-step [`Record`]s, `loss.csv`, checkpoints every `ckpt_every` steps, at the end
-//!   and when the time budget runs out.
+//!   and when the time budget runs out;
+//! * checkpoint selection by validation: whenever the validation loss (the first metric) is the
+//!   lowest so far, the published weights go to `OUT/best/` (a checkpoint directory of its own,
+//!   usable as `--ckpt OUT/best`), with `best.json` naming the step.
 //!
-//! Layout of the output directory `OUT/`: `config.toml` + `model.safetensors` (the weights to use:
-//! the EMA copy when EMA is on), `loss.csv`, and `train/` (`state.json` with step, history and
-//! options; `optim.bin` the Adam state; `model.safetensors` the raw weights when EMA is on).
+//! Layout of the output directory `OUT/`: `config.toml` + `model.safetensors` (the newest weights:
+//! the EMA copy when EMA is on), `loss.csv`, `best/` (`config.toml`, `model.safetensors`,
+//! `best.json`), and `train/` (`state.json` with step, history and options; `optim.bin` the Adam
+//! state; `model.safetensors` the raw weights when EMA is on).
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -264,6 +268,9 @@ impl<O: TrainOptions> Run<O> {
                 let train_loss = loss_sum.0 / loss_sum.1.max(1) as f64;
                 state.history.push(Record { step: done, train_loss, validation });
                 loss_sum = (0.0, 0);
+                if is_best(&state.history) {
+                    trainer.save_best(&out, config, state.history.last().expect("just pushed"))?;
+                }
             }
             if done % opts.ckpt_every.max(1) == 0 || last {
                 state.step = done;
@@ -338,6 +345,16 @@ impl<M: Module> Trainer<M> {
         }
     }
 
+    /// `OUT/best/`: the published weights and config of the best validation so far, with
+    /// `best.json` (its step and metrics).
+    fn save_best<C: Serialize>(&self, out: &Path, config: &C, record: &Record) -> Result<()> {
+        let dir = out.join(BEST_DIR);
+        checkpoint::save(&dir, self.published(), config)?;
+        let json = serde_json::to_string_pretty(record)
+            .map_err(|e| Error::Encode(format!("best validation: {e}")))?;
+        checkpoint::write_atomic(&dir.join("best.json"), json.as_bytes())
+    }
+
     fn save<O: Serialize, C: Serialize>(
         &self,
         out: &Path,
@@ -355,6 +372,18 @@ impl<M: Module> Trainer<M> {
             .map_err(|e| Error::Encode(format!("training state: {e}")))?;
         checkpoint::write_atomic(&state_path(out), json.as_bytes())
     }
+}
+
+/// The subdirectory of a run's output that holds the checkpoint with the lowest validation loss.
+pub const BEST_DIR: &str = "best";
+
+/// Whether the newest record has the lowest finite validation loss (the first metric) of the
+/// history; ties go to the earlier record.
+fn is_best(history: &[Record]) -> bool {
+    let loss = |r: &Record| r.validation.first().map(|m| m.value).filter(|v| v.is_finite());
+    let Some((last, earlier)) = history.split_last() else { return false };
+    let Some(value) = loss(last) else { return false };
+    earlier.iter().filter_map(loss).all(|v| value < v)
 }
 
 /// `loss.csv`: `step,train_loss` and one column per validation metric (named by the first record).
