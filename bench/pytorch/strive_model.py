@@ -90,7 +90,7 @@ class Model(nn.Module):
             s = raw + (raw.clamp(0, 50) - raw).detach()
             x = x + s * h.cos() * 0.5
             y = y + s * h.sin() * 0.5
-            g = self.gru(torch.cat([c.view(B * N, 2), torch.stack([s, k], 2).view(B * N, 2)], 1), g)
+            g = self.gru(torch.cat([c.view(B * N, 2), torch.stack([s / 10, k / (2 * math.pi)], 2).view(B * N, 2)], 1), g)
             out.append(torch.stack([x, y, h.cos(), h.sin()], 2))
         pred = torch.stack(out, 2)
         recon = ((pred - target) ** 2).sum((2, 3)).mean()

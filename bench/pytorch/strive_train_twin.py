@@ -25,44 +25,10 @@ import numpy as np
 import torch
 import torch.nn as nn
 
+from strive_model import Inet, mlp, relative  # the layers the speed twin shares
+
 FEAT, HID, LAT, GRU = 64, 128, 32, 64
 POS, SPEED, ACC, STEER, K_MAX, S_MAX = 15.0, 10.0, 4.0, 2.0, 2 * math.pi, 50.0
-REL = 6
-
-
-def mlp(i, o):
-    return nn.Sequential(nn.Linear(i, HID), nn.LayerNorm(HID), nn.ReLU(),
-                         nn.Linear(HID, HID), nn.LayerNorm(HID), nn.ReLU(),
-                         nn.Linear(HID, o))
-
-
-class Inet(nn.Module):
-    """One round of max-aggregated message passing (model.rs `InteractionNet`)."""
-
-    def __init__(self, node, out):
-        super().__init__()
-        self.edge = mlp(2 * node + REL, HID)
-        self.update = mlp(node + HID, out)
-
-    def forward(self, h, rel, adj):
-        b, n, d = h.shape
-        hi = h.unsqueeze(2).expand(b, n, n, d)
-        hj = h.unsqueeze(1).expand(b, n, n, d)
-        e = self.edge(torch.cat([hi, hj, rel], 3))
-        e = (e + (adj.unsqueeze(3) - 1) * 1e4).amax(2) * adj.sum(2, keepdim=True).clamp(max=1)
-        return self.update(torch.cat([h, e], 2))
-
-
-def relative(x, y, h, s):
-    """`[B, N, N, 6]`: j's position in i's frame / 15, heading difference, both speeds / 10."""
-    dx = x.unsqueeze(1) - x.unsqueeze(2)
-    dy = y.unsqueeze(1) - y.unsqueeze(2)
-    c, sn = h.unsqueeze(2).cos(), h.unsqueeze(2).sin()
-    dh = h.unsqueeze(1) - h.unsqueeze(2)
-    n = x.shape[1]
-    return torch.stack([(c * dx + sn * dy) / POS, (c * dy - sn * dx) / POS, dh.cos(), dh.sin(),
-                        s.unsqueeze(1).expand(-1, n, n) / SPEED,
-                        s.unsqueeze(2).expand(-1, n, n) / SPEED], 3)
 
 
 class Model(nn.Module):
