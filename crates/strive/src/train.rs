@@ -12,6 +12,7 @@ use std::path::Path;
 
 use burn::module::Module;
 use motionkit_core::backend::{Device, Tensor, scalar, tensor, with_seed};
+use motionkit_core::dist::DiagGaussian;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::runner::{Metric, Run, RunOptions, TrainReport, TrainTask};
@@ -90,6 +91,35 @@ fn ego_mask(inp: &Inputs) -> Tensor<2> {
     tensor(m, [inp.b, inp.n], &inp.valid.device()) * inp.valid.clone()
 }
 
+/// Vehicle and environment penalties of one prior sample, decoded.
+fn prior_sample_penalties(
+    model: &TrafficModel,
+    cfg: &StriveConfig,
+    batch: &Batch,
+    inp: &Inputs,
+    ctx: &Tensor<3>,
+    prior: &DiagGaussian,
+    rng: &mut Rng,
+) -> (Tensor<1>, Tensor<1>) {
+    let eps = rng.normal_tensor([inp.b * inp.n, cfg.latent], &inp.valid.device());
+    let zp = match cfg.collision_gradient {
+        CollisionGradient::PriorAndDecoder => prior.rsample(eps),
+        CollisionGradient::DecoderOnly => prior.rsample(eps).detach(),
+    };
+    let dp = model.decode(ctx, zp, inp, cfg, batch.future);
+    let (traj, env_vehicles) = match cfg.training_collisions {
+        TrainingCollisions::Reference => (dp.xycs(), ego_mask(inp)),
+        TrainingCollisions::AllVehiclesUpsampled => (collision_traj(&dp, inp), inp.valid.clone()),
+    };
+    let veh = vehicle_loss(&traj, inp, 0.0);
+    let env = if cfg.env_loss {
+        masked_mean(env_loss(&traj, inp, batch), &env_vehicles)
+    } else {
+        veh.zeros_like()
+    };
+    (veh, env)
+}
+
 /// The full training loss of a batch at `step`.
 pub fn batch_loss(
     model: &TrafficModel,
@@ -108,24 +138,16 @@ pub fn batch_loss(
     let dec = model.decode(&ctx, zq, inp, cfg, batch.future);
     let recon = recon_loss(&dec, inp, cfg);
     let kl = masked_mean(q.kl(&p).reshape([inp.b, inp.n]), &inp.valid);
-    let eps = rng.normal_tensor([r, cfg.latent], &dev);
-    let zp = match cfg.collision_gradient {
-        CollisionGradient::PriorAndDecoder => p.rsample(eps),
-        CollisionGradient::DecoderOnly => p.rsample(eps).detach(),
-    };
-    let dp = model.decode(&ctx, zp, inp, cfg, batch.future);
-    let (traj, env_vehicles) = match cfg.training_collisions {
-        TrainingCollisions::Reference => (dp.xycs(), ego_mask(inp)),
-        TrainingCollisions::AllVehiclesUpsampled => (collision_traj(&dp, inp), inp.valid.clone()),
-    };
-    let veh = vehicle_loss(&traj, inp, 0.0);
-    let env = if cfg.env_loss {
-        masked_mean(env_loss(&traj, inp, batch), &env_vehicles)
+    let collisions = ramp(step, cfg.collision_start, cfg.kl_anneal);
+    let weighed = cfg.w_vehicle > 0.0 || (cfg.env_loss && cfg.w_env > 0.0);
+    // a prior sample costs a second decoding: in training only when its penalties weigh
+    // something; validation always measures them
+    let (veh, env) = if (collisions > 0.0 && weighed) || step == VALIDATION_STEP {
+        prior_sample_penalties(model, cfg, batch, inp, &ctx, &p, rng)
     } else {
-        veh.zeros_like()
+        (recon.zeros_like(), recon.zeros_like())
     };
     let anneal = ramp(step, 0, cfg.kl_anneal);
-    let collisions = ramp(step, cfg.collision_start, cfg.kl_anneal);
     let total = recon.clone()
         + kl.clone() * (cfg.kl_weight * anneal)
         + veh.clone() * (cfg.w_vehicle * collisions)
@@ -134,6 +156,9 @@ pub fn batch_loss(
         LossParts { recon: scalar(recon), kl: scalar(kl), vehicle: scalar(veh), env: scalar(env) };
     (total, parts)
 }
+
+/// The step `batch_loss` is given in validation: every weight at its full value.
+const VALIDATION_STEP: usize = usize::MAX;
 
 /// Validation scenes (the first of the val split).
 const VALIDATION_SCENES: usize = 64;
@@ -168,7 +193,7 @@ impl TrainTask for TrafficTask<'_> {
         let model = model.valid();
         for batch in &self.validation {
             let inp = Inputs::new(batch, cfg, &self.device, None);
-            let (loss, p) = batch_loss(&model, cfg, batch, &inp, rng, usize::MAX);
+            let (loss, p) = batch_loss(&model, cfg, batch, &inp, rng, VALIDATION_STEP);
             total += scalar(loss);
             parts.recon += p.recon;
             parts.kl += p.kl;
@@ -294,7 +319,7 @@ mod tests {
         assert_eq!(ramp(9000, 2000, 2000), 1.0);
         assert_eq!(ramp(5, 0, 10), 0.5);
         assert_eq!(ramp(0, 0, 0), 1.0);
-        assert_eq!(ramp(usize::MAX, 2000, 2000), 1.0, "validation weighs everything fully");
+        assert_eq!(ramp(VALIDATION_STEP, 2000, 2000), 1.0, "validation weighs everything fully");
     }
 
     #[test]
