@@ -36,10 +36,26 @@ pub struct ModelEval {
     pub post_env_coll: f64,
     #[serde(default)]
     pub recorded_veh_coll: f64,
+    /// The recorded futures moved sideways by each of [`SIDEWAYS_SHIFTS`]: how often a
+    /// lateral error of that size alone leaves the road.
+    #[serde(default)]
+    pub recorded_shifted: Vec<ShiftedRecorded>,
     pub scenes: usize,
     pub agents: usize,
     pub samples: usize,
     pub seconds: f64,
+}
+
+/// Sideways offsets (m) of the recorded futures whose environment collision rates Table 4.5
+/// shows: the metric's sensitivity to a decoder's lateral error on these lanes.
+pub const SIDEWAYS_SHIFTS: [f64; 2] = [0.5, 1.0];
+
+/// The environment collision rate of the recorded futures moved sideways by `shift_m`, half of
+/// them to the left and half to the right (each agent once in each direction).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ShiftedRecorded {
+    pub shift_m: f64,
+    pub env_coll: f64,
 }
 
 /// Which scenes Table 4.5 is measured on and how.
@@ -77,6 +93,10 @@ pub struct Tally {
     /// Decoded posterior means off the road (one per agent).
     #[serde(default)]
     pub post_env: usize,
+    /// Recorded futures off the road when moved sideways by each of [`SIDEWAYS_SHIFTS`] (two
+    /// per agent: left and right).
+    #[serde(default)]
+    pub shifted_env: [usize; 2],
     pub scenes: usize,
 }
 
@@ -92,6 +112,9 @@ impl Tally {
         self.recorded_env += o.recorded_env;
         self.recorded_veh += o.recorded_veh;
         self.post_env += o.post_env;
+        for (a, b) in self.shifted_env.iter_mut().zip(o.shifted_env) {
+            *a += b;
+        }
         self.scenes += o.scenes;
     }
 }
@@ -138,6 +161,11 @@ impl ModelTallies {
             recorded_env_coll: t.recorded_env as f64 / a,
             recorded_veh_coll: t.recorded_veh as f64 / a,
             post_env_coll: t.post_env as f64 / a,
+            recorded_shifted: SIDEWAYS_SHIFTS
+                .iter()
+                .zip(t.shifted_env)
+                .map(|(&shift_m, n)| ShiftedRecorded { shift_m, env_coll: n as f64 / (2.0 * a) })
+                .collect(),
             scenes: t.scenes,
             agents: t.agents,
             samples: self.protocol.samples,
@@ -225,6 +253,12 @@ fn tally_chunk(
     let recorded = collisions(batch, &batch.future_states);
     t.recorded_env = recorded.iter().filter(|c| c.env).count();
     t.recorded_veh = recorded.iter().filter(|c| c.vehicle).count();
+    for (k, &shift) in SIDEWAYS_SHIFTS.iter().enumerate() {
+        for side in [-1.0, 1.0] {
+            let moved = shifted_sideways(&batch.future_states, side * shift);
+            t.shifted_env[k] += collisions(batch, &moved).iter().filter(|c| c.env).count();
+        }
+    }
     for _ in 0..protocol.samples {
         let st = setup.decode_states(setup.sample_prior(&mut streams));
         for bi in 0..b {
@@ -253,6 +287,23 @@ fn tally_chunk(
         }
     }
     Ok(t)
+}
+
+/// Trajectories `[b][slot][t]` of states `[x, y, heading, speed]` moved `d` m to the left of
+/// their heading (right for negative `d`).
+fn shifted_sideways(st: &[Vec<Vec<[f64; 4]>>], d: f64) -> Vec<Vec<Vec<[f64; 4]>>> {
+    st.iter()
+        .map(|scene| {
+            scene
+                .iter()
+                .map(|traj| {
+                    traj.iter()
+                        .map(|s| [s[0] - d * s[2].sin(), s[1] + d * s[2].cos(), s[2], s[3]])
+                        .collect()
+                })
+                .collect()
+        })
+        .collect()
 }
 
 /// The success tests of one agent's trajectory.
@@ -395,5 +446,36 @@ mod tests {
         assert!(c[0].env && !recorded[0].env, "a box 200 m off its lane is off the road");
         assert!(c[1].vehicle && c[2].vehicle, "two cars on one track collide");
         assert!(!c[0].vehicle, "the ego, far away, hits nobody");
+    }
+
+    #[test]
+    fn sideways_shifts_move_left_of_the_heading_and_leave_the_road_more_as_they_grow() {
+        let st =
+            vec![vec![vec![[1.0, 2.0, 0.0, 3.0], [1.0, 2.0, std::f64::consts::FRAC_PI_2, 3.0]]]];
+        let m = shifted_sideways(&st, 0.5);
+        let close = |a: [f64; 4], b: [f64; 4]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-12);
+        assert!(close(m[0][0][0], [1.0, 2.5, 0.0, 3.0]), "{:?}", m[0][0][0]);
+        assert!(
+            close(m[0][0][1], [0.5, 2.0, std::f64::consts::FRAC_PI_2, 3.0]),
+            "{:?}",
+            m[0][0][1]
+        );
+        // on real lanes: few recorded cars leave the road unshifted, more at 0.5 m, more still
+        // at 1 m (a car 1.8 m wide in a 3.2 m lane has 0.7 m on each side)
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
+        let ds = TrafficDataset::open(&dir).unwrap();
+        let scenes = ds.load_split("val").unwrap();
+        let refs: Vec<&TrafficScene> = scenes.iter().take(8).collect();
+        let cfg = StriveConfig::preset(Preset::Small);
+        let batch = Batch::new(&refs, &ds, &cfg).unwrap();
+        let off = |d: f64| {
+            collisions(&batch, &shifted_sideways(&batch.future_states, d))
+                .iter()
+                .filter(|c| c.env)
+                .count()
+        };
+        let agents = collisions(&batch, &batch.future_states).len();
+        let (none, half, one) = (2 * off(0.0), off(0.5) + off(-0.5), off(1.0) + off(-1.0));
+        assert!(none <= agents / 5 && none < half && half < one, "{none} < {half} < {one}");
     }
 }

@@ -48,6 +48,14 @@ pub fn table45_md(rows: &[ModelEval]) -> String {
             100.0 * r.recorded_veh_coll,
             r.agents
         ));
+        for sh in &r.recorded_shifted {
+            s.push_str(&format!(
+                "| Recorded futures moved {} m sideways | - | - | {:.2} | - | - | - | {} |\n",
+                sh.shift_m,
+                100.0 * sh.env_coll,
+                r.agents
+            ));
+        }
     }
     s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior, and so does its environment collision rate.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
     s

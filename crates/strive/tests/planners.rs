@@ -107,6 +107,80 @@ fn rule_planner_follows_a_slow_leader() {
     assert!(fut.last().unwrap()[3] > 12.0, "{:?}", fut.last());
 }
 
+/// A road that turns left by 90 degrees at a kink: 100 m east to the origin, then north.
+fn corner() -> (Arc<TrafficMap>, std::path::PathBuf) {
+    let lane = |id: &str, shape: Vec<[f64; 2]>, succ: Vec<usize>| Lane {
+        id: format!("{id}_0"),
+        edge: id.into(),
+        index: 0,
+        internal: false,
+        width: 3.2,
+        speed: 13.9,
+        cars: true,
+        shape,
+        succ,
+    };
+    let edge = |id: &str, lane: usize| Edge {
+        id: id.into(),
+        from: "a".into(),
+        to: "b".into(),
+        internal: false,
+        lanes: vec![lane],
+    };
+    let net = RoadNet {
+        name: "corner".into(),
+        lanes: vec![
+            lane("east", vec![[-100.0, 0.0], [0.0, 0.0]], vec![1]),
+            lane("north", vec![[0.0, 0.0], [0.0, 200.0]], vec![]),
+        ],
+        edges: vec![edge("east", 0), edge("north", 1)],
+        junctions: vec![],
+    };
+    let dir = std::env::temp_dir().join(format!("mk_planner_corner_{}", std::process::id()));
+    let file = dir.join("corner.json");
+    net.save(&file).unwrap();
+    let raster = MapRaster::from_net(&net, 4.0, 5.0);
+    (Arc::new(TrafficMap { net, raster }), file)
+}
+
+#[test]
+fn rule_planner_slows_for_a_kink_in_its_lane_and_turns_smoothly() {
+    let (map, file) = corner();
+    let ego = straight(-25.0, 0.0, 10.0, 16);
+    let ep = Episode {
+        start: EpisodeStart {
+            map,
+            map_file: file,
+            map_name: "corner".into(),
+            ego_id: "ego".into(),
+            ego_lw: (4.5, 1.8),
+            ego_past: ego[..4].to_vec(),
+            dt: 0.5,
+            steps: 12,
+            recorded_future: None,
+            limits: EgoLimits::default(),
+        },
+        past: 4,
+        others: vec![],
+    };
+    let mut p = PlannerSpec::parse("rule").unwrap().build();
+    // without the smoothing and the curvature speed limit this fails: the heading jumps by
+    // pi/2 within one 0.2 s step, which `run` refuses as a state no vehicle can reach
+    let fut = run(p.as_mut(), &ep).unwrap();
+    let last = fut.last().unwrap();
+    assert!(last[1] > 5.0 && last[0].abs() < 0.5, "turned into the north lane: {last:?}");
+    for s in &fut {
+        // close to the centreline of one of the two lanes (the corner cut by the smoothing)
+        let off =
+            if s[0] < 0.0 && s[1] < 0.0 + 1e-9 { s[1].abs() } else { s[0].abs().min(s[1].abs()) };
+        assert!(off < 1.0, "near the lane centreline: {s:?}");
+        let in_curve = s[2] > 0.3 && s[2] < 1.27;
+        assert!(!in_curve || s[3] < 4.5, "slow in the curve (5.5 m/s^2 on a ~2.4 m radius): {s:?}");
+    }
+    let top = fut.iter().map(|s| s[3]).fold(0.0, f64::max);
+    assert!(top > 9.0, "keeps its speed before the curve: {top}");
+}
+
 #[test]
 fn replay_planner_plays_back_the_recording() {
     let ep = episode(vec![], 7.0);

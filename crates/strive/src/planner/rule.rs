@@ -2,7 +2,9 @@
 //!
 //! 1. Splines: the ego's path is fixed at reset from the lane graph (the car lane matching its
 //!    pose within `match_dist` m and `match_angle_deg`, followed along the straightest
-//!    successors), resampled every `spline_step` m. It never changes lanes.
+//!    successors), resampled every `spline_step` m and smoothed by a moving average over
+//!    `path_smoothing` m each side. It never changes lanes. Its curvature limits the speed to
+//!    `sqrt(max_lateral_accel / curvature)`, braked back at `accmax` into an envelope.
 //! 2. Predictions: every other vehicle within `interaction_dist` is matched to lanes the same
 //!    way and predicted along each matched lane's path, its speed moving towards
 //!    `pred_speed_factors` times its current speed at half of `accmax` (constant heading when
@@ -15,6 +17,8 @@
 //!    of radius `w/2` at the centre and four of radius `w/4` towards the corners);
 //!    `p_t = 1 + tanh(-d_t (wmin + t wfac))` (`1` if they overlap) and `p_col = 1 - prod_t (1 -
 //! p_t)`.
+//!    Each candidate is capped by the envelope along the path (never braking harder than
+//!    `accmax` for it).
 //! 5. Among candidates with `p_col < pmax` drive the one covering most distance (the least, if
 //!    the ego is off the lane graph), else the least likely to collide; re-plan every `dt` (5 Hz).
 //!
@@ -62,6 +66,14 @@ pub struct RuleConfig {
     pub match_dist: f64,
     pub match_angle_deg: f64,
     pub spline_step: f64,
+    /// Half-width (m) of the moving average that smooths the ego's path: lane shapes meet at
+    /// junctions with kinks that no vehicle can follow; the average turns them into arcs.
+    pub path_smoothing: f64,
+    /// Largest lateral acceleration (m/s^2) on the ego's path: candidate speeds are capped at
+    /// `sqrt(max_lateral_accel / curvature)`, braked back at `accmax` from every curve ahead.
+    /// The default, 5.5, is SUMO's own limit on turning speeds (netconvert's
+    /// `junctions.limit-turn-speed`), so the ego takes curves as the recorded traffic does.
+    pub max_lateral_accel: f64,
     pub pred_speed_factors: Vec<f64>,
     pub n_speeds: usize,
     /// Lanes per vehicle considered for predictions.
@@ -80,6 +92,8 @@ impl Default for RuleConfig {
             match_dist: 2.0,
             match_angle_deg: 20.0,
             spline_step: 0.4,
+            path_smoothing: 3.0,
+            max_lateral_accel: 5.5,
             pred_speed_factors: vec![0.5, 1.0],
             n_speeds: 5,
             max_pred_lanes: 3,
@@ -123,9 +137,13 @@ impl RuleConfig {
         if self.horizon == 0
             || self.n_speeds < 2
             || self.spline_step <= 0.0
+            || !self.path_smoothing.is_finite()
+            || self.path_smoothing < 0.0
+            || !self.max_lateral_accel.is_finite()
+            || self.max_lateral_accel <= 0.0
             || self.pred_speed_factors.is_empty()
         {
-            return Err("fields `horizon`, `n_speeds` (>= 2), `spline_step` and `pred_speed_factors` must be positive/non-empty".into());
+            return Err("fields `horizon`, `n_speeds` (>= 2), `spline_step` and `pred_speed_factors` must be positive/non-empty, `path_smoothing` >= 0 and `max_lateral_accel` > 0".into());
         }
         Ok(())
     }
@@ -134,16 +152,82 @@ impl RuleConfig {
 struct Path2 {
     pts: Vec<P2>,
     cum: Vec<f64>,
+    /// Largest speed at each vertex (empty: no limit).
+    speed_limits: Vec<f64>,
 }
 
 impl Path2 {
     fn new(pts: Vec<P2>) -> Path2 {
         let cum = arc_lengths(&pts);
-        Path2 { pts, cum }
+        Path2 { pts, cum, speed_limits: vec![] }
+    }
+    /// A path whose speed is limited by its curvature to `max_lateral_accel`.
+    fn with_speed_limits(pts: Vec<P2>, max_lateral_accel: f64) -> Path2 {
+        let speed_limits = curvature_speed_limits(&pts, max_lateral_accel);
+        Path2 { speed_limits, ..Path2::new(pts) }
     }
     fn pose(&self, s: f64) -> (P2, f64) {
         point_at(&self.pts, &self.cum, s)
     }
+    /// The curvature speed limits braked back at `decel`: no vertex's limit is higher than
+    /// what braking at `decel` from it reaches at the next one, so keeping under it never
+    /// takes more braking than `decel`. Empty without limits.
+    fn braking_envelope(&self, decel: f64) -> Vec<f64> {
+        let mut env = self.speed_limits.clone();
+        for i in (0..env.len().saturating_sub(1)).rev() {
+            let ds = self.cum[i + 1] - self.cum[i];
+            env[i] = env[i].min((env[i + 1] * env[i + 1] + 2.0 * decel * ds).sqrt());
+        }
+        env
+    }
+    /// The lowest value of `envelope` at the vertices passed in moving from arc length `a` to
+    /// `b` (those of the segments holding `a` and `b` included).
+    fn lowest_between(&self, envelope: &[f64], a: f64, b: f64) -> f64 {
+        if envelope.is_empty() {
+            return f64::INFINITY;
+        }
+        let n = self.cum.len();
+        let first = self.cum.partition_point(|&c| c < a).saturating_sub(1);
+        let last = self.cum.partition_point(|&c| c <= b).min(n - 1);
+        envelope[first..=last.max(first)].iter().copied().fold(f64::INFINITY, f64::min)
+    }
+}
+
+/// Moving average of a polyline over `half` vertices on each side; the window narrows towards
+/// the ends, which stay where they are.
+fn smooth(pts: &[P2], half: usize) -> Vec<P2> {
+    let n = pts.len();
+    (0..n)
+        .map(|i| {
+            let k = half.min(i).min(n - 1 - i);
+            let window = &pts[i - k..=i + k];
+            let m = window.len() as f64;
+            [
+                window.iter().map(|p| p[0]).sum::<f64>() / m,
+                window.iter().map(|p| p[1]).sum::<f64>() / m,
+            ]
+        })
+        .collect()
+}
+
+/// `sqrt(max_lateral_accel / curvature)` at each vertex, the curvature being the turn between
+/// its two segments over their mean length (unlimited at the ends and on straight parts).
+fn curvature_speed_limits(pts: &[P2], max_lateral_accel: f64) -> Vec<f64> {
+    let n = pts.len();
+    (0..n)
+        .map(|i| {
+            if i == 0 || i + 1 == n {
+                return f64::INFINITY;
+            }
+            let (a, b, c) = (pts[i - 1], pts[i], pts[i + 1]);
+            let h1 = (b[1] - a[1]).atan2(b[0] - a[0]);
+            let h2 = (c[1] - b[1]).atan2(c[0] - b[0]);
+            let length =
+                0.5 * ((b[0] - a[0]).hypot(b[1] - a[1]) + (c[0] - b[0]).hypot(c[1] - b[1]));
+            let curvature = motionkit_geometry::wrap_angle(h2 - h1).abs() / length.max(1e-9);
+            if curvature < 1e-9 { f64::INFINITY } else { (max_lateral_accel / curvature).sqrt() }
+        })
+        .collect()
 }
 
 /// Predicted poses of another vehicle (one per planning step) with its box size.
@@ -327,7 +411,8 @@ impl Planner for RulePlanner {
             // off the lane graph: keep straight along the current heading
             None => vec![[e[0], e[1]], [e[0] + 300.0 * e[2].cos(), e[1] + 300.0 * e[2].sin()]],
         };
-        let p = Path2::new(pts);
+        let half = (self.cfg.path_smoothing / self.cfg.spline_step).round() as usize;
+        let p = Path2::with_speed_limits(smooth(&pts, half), self.cfg.max_lateral_accel);
         self.s = motionkit_data::roadnet::project(&p.pts, [e[0], e[1]]).s;
         self.path = Some(p);
         Ok(())
@@ -362,6 +447,7 @@ impl Planner for RulePlanner {
         let lin = |lo: f64, hi: f64, k: usize| {
             if n == 1 { hi } else { lo + (hi - lo) * k as f64 / (n - 1) as f64 }
         };
+        let envelope = path.braking_envelope(acc);
         let mut cands: Vec<Candidate> = vec![];
         for i in 0..n {
             let s1 = lin(
@@ -378,12 +464,17 @@ impl Planner for RulePlanner {
                     j,
                 );
                 let p2 = speed_profile(mid, s2, acc, n2);
-                let prof: Vec<f64> = p1.iter().chain(&p2[1..]).copied().collect();
+                let mut prof: Vec<f64> = p1.iter().chain(&p2[1..]).copied().collect();
                 let mut dist = 0.0;
                 let mut logsafe = 0.0;
-                for (t, v) in prof.iter().enumerate() {
+                for t in 0..prof.len() {
                     if t > 0 {
-                        dist += v * PLAN_DT;
+                        // never faster than the curves ahead allow
+                        let before = self.s + dist;
+                        let cap =
+                            path.lowest_between(&envelope, before, before + prof[t] * PLAN_DT);
+                        prof[t] = prof[t].min(cap.max(prof[t - 1] - acc * PLAN_DT));
+                        dist += prof[t] * PLAN_DT;
                     }
                     if preds.is_empty() {
                         continue;
