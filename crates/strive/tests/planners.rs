@@ -46,13 +46,22 @@ fn straight(x0: f64, y: f64, v: f64, frames: usize) -> Vec<[f64; 4]> {
 }
 
 fn episode(others: Vec<VehicleTrack>, ego_v: f64) -> Episode {
-    let (map, file) = road();
-    let ego = straight(0.0, -1.6, ego_v, 16);
+    episode_on(road(), "straight", straight(0.0, -1.6, ego_v, 16), others)
+}
+
+/// An episode on `map` whose ego's past is the first 4 of its 16 states (the rest is its
+/// recorded future).
+fn episode_on(
+    (map, file): (Arc<TrafficMap>, std::path::PathBuf),
+    name: &str,
+    ego: Vec<[f64; 4]>,
+    others: Vec<VehicleTrack>,
+) -> Episode {
     Episode {
         start: EpisodeStart {
             map,
             map_file: file,
-            map_name: "straight".into(),
+            map_name: name.into(),
             ego_id: "ego".into(),
             ego_lw: (4.5, 1.8),
             ego_past: ego[..4].to_vec(),
@@ -145,24 +154,7 @@ fn corner() -> (Arc<TrafficMap>, std::path::PathBuf) {
 
 #[test]
 fn rule_planner_slows_for_a_kink_in_its_lane_and_turns_smoothly() {
-    let (map, file) = corner();
-    let ego = straight(-25.0, 0.0, 10.0, 16);
-    let ep = Episode {
-        start: EpisodeStart {
-            map,
-            map_file: file,
-            map_name: "corner".into(),
-            ego_id: "ego".into(),
-            ego_lw: (4.5, 1.8),
-            ego_past: ego[..4].to_vec(),
-            dt: 0.5,
-            steps: 12,
-            recorded_future: None,
-            limits: EgoLimits::default(),
-        },
-        past: 4,
-        others: vec![],
-    };
+    let ep = episode_on(corner(), "corner", straight(-25.0, 0.0, 10.0, 16), vec![]);
     let mut p = PlannerSpec::parse("rule").unwrap().build();
     // without the smoothing and the curvature speed limit this fails: the heading jumps by
     // pi/2 within one 0.2 s step, which `run` refuses as a state no vehicle can reach
