@@ -249,14 +249,14 @@ fn tally_chunk(
                 / batch.future as f64;
         }
     }
-    t.post_env = collisions(batch, &sq).iter().filter(|c| c.env).count();
+    t.post_env = off_road_count(batch, &sq);
     let recorded = collisions(batch, &batch.future_states);
     t.recorded_env = recorded.iter().filter(|c| c.env).count();
     t.recorded_veh = recorded.iter().filter(|c| c.vehicle).count();
     for (k, &shift) in SIDEWAYS_SHIFTS.iter().enumerate() {
         for side in [-1.0, 1.0] {
             let moved = shifted_sideways(&batch.future_states, side * shift);
-            t.shifted_env[k] += collisions(batch, &moved).iter().filter(|c| c.env).count();
+            t.shifted_env[k] += off_road_count(batch, &moved);
         }
     }
     for _ in 0..protocol.samples {
@@ -322,7 +322,6 @@ fn collisions(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>]) -> Vec<Collisions> {
         let valid: Vec<usize> = (0..batch.n).filter(|&i| batch.is_valid(bi, i)).collect();
         for &i in &valid {
             let lw = (batch.length(bi, i), batch.width(bi, i));
-            let env = env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster);
             let vehicle = valid.iter().any(|&j| {
                 j != i
                     && first_collision(
@@ -333,10 +332,25 @@ fn collisions(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>]) -> Vec<Collisions> {
                     )
                     .is_some()
             });
-            out.push(Collisions { env, vehicle });
+            out.push(Collisions { env: off_road(batch, st, bi, i), vehicle });
         }
     }
     out
+}
+
+/// Whether agent `i` of scene `bi` leaves the drivable area on its trajectory in `st`.
+fn off_road(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>], bi: usize, i: usize) -> bool {
+    let lw = (batch.length(bi, i), batch.width(bi, i));
+    env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster)
+}
+
+/// How many valid agents of `batch` leave the drivable area on trajectories `st` (the
+/// environment half of [`collisions`], without the vehicle tests).
+fn off_road_count(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>]) -> usize {
+    (0..batch.b)
+        .flat_map(|bi| (0..batch.n).map(move |i| (bi, i)))
+        .filter(|&(bi, i)| batch.is_valid(bi, i) && off_road(batch, st, bi, i))
+        .count()
 }
 
 /// What `strive eval-model` writes to `tallies45.json`: every model's chunk tallies, and which
@@ -468,12 +482,7 @@ mod tests {
         let refs: Vec<&TrafficScene> = scenes.iter().take(8).collect();
         let cfg = StriveConfig::preset(Preset::Small);
         let batch = Batch::new(&refs, &ds, &cfg).unwrap();
-        let off = |d: f64| {
-            collisions(&batch, &shifted_sideways(&batch.future_states, d))
-                .iter()
-                .filter(|c| c.env)
-                .count()
-        };
+        let off = |d: f64| off_road_count(&batch, &shifted_sideways(&batch.future_states, d));
         let agents = collisions(&batch, &batch.future_states).len();
         let (none, half, one) = (2 * off(0.0), off(0.5) + off(-0.5), off(1.0) + off(-1.0));
         assert!(none <= agents / 5 && none < half && half < one, "{none} < {half} < {one}");
