@@ -36,6 +36,11 @@ pub enum TraceCmd {
     /// fine-tuned one, say), the VAE baseline and constant velocity, under the ETH/UCY 8/12
     /// windows at 2.5 Hz and the thesis's 10 Hz window; writes table_forecast.md/json.
     Forecast(ForecastArgs),
+    /// Write the batches of a fresh training run (the same data, preset, --seed and batch as
+    /// `trace train`): every step's samples after context dropout, diffusion steps and noise,
+    /// the validation batch and the initial weights, for training a twin in another framework
+    /// on exactly what motionkit trains on (bench/pytorch/trace_train_twin.py).
+    Export(ExportArgs),
     /// Measure the latency of a guided plan for a 20-agent scene (100 steps and strided), one
     /// guided denoising step at batch 400, and training throughput.
     Bench(BenchArgs),
@@ -271,6 +276,35 @@ pub struct TrainArgs {
     /// Load at most this many scenes per dataset split.
     #[arg(long)]
     limit_scenes: Option<usize>,
+    /// Validate (a `loss.csv` row) every this many steps (default: 250 small and paper).
+    #[arg(long)]
+    val_every: Option<usize>,
+}
+
+#[derive(Args, Debug)]
+pub struct ExportArgs {
+    /// Dataset directories, as `trace train --data` takes them.
+    #[arg(long, required = true, value_delimiter = ',')]
+    data: Vec<PathBuf>,
+    /// Model size whose features and normalization the arrays follow.
+    #[arg(long, default_value = "small")]
+    config: Preset,
+    /// Training steps to export (rows: steps x batch).
+    #[arg(long)]
+    steps: usize,
+    /// Batch size (default: the preset's).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Load at most this many scenes per dataset split.
+    #[arg(long)]
+    limit_scenes: Option<usize>,
+    /// Validation every this many steps, written to run.json for the twin (default: the
+    /// preset's).
+    #[arg(long)]
+    val_every: Option<usize>,
+    /// The directory to write (refused if it exists).
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Args, Debug)]
@@ -500,6 +534,7 @@ pub fn run(cmd: TraceCmd, ctx: &Ctx) -> anyhow::Result<()> {
             data_ethucy(&file, &options, obstacles.as_deref(), &out)
         }
         TraceCmd::Train(a) => train_cmd(a, ctx),
+        TraceCmd::Export(a) => export_cmd(a, ctx),
         TraceCmd::Distill(a) => distill_cmd(a, ctx),
         TraceCmd::Sample(a) => sample(a, ctx),
         TraceCmd::Eval(a) => eval(a, ctx),
@@ -628,6 +663,9 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
     opts.limit_scenes = a.limit_scenes;
+    if let Some(v) = a.val_every {
+        opts.run.val_every = v.max(1);
+    }
     let r = match a.model {
         ModelKind::Trace => train::train::<motionkit_trace::model::TraceModel>(
             &a.data,
@@ -652,6 +690,37 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         }
     };
     crate::ui::print_trained(&r);
+    Ok(())
+}
+
+fn export_cmd(a: ExportArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if a.out.exists() {
+        anyhow::bail!("{}: already exists; choose another --out", a.out.display());
+    }
+    let mut opts = TraceTrainOptions::for_preset(a.config);
+    opts.run.seed = ctx.seed;
+    opts.run.steps = a.steps;
+    if let Some(b) = a.batch {
+        opts.run.batch = b;
+    }
+    if let Some(v) = a.val_every {
+        opts.run.val_every = v.max(1);
+    }
+    opts.limit_scenes = a.limit_scenes;
+    motionkit_trace::export::export_stream(
+        &a.data,
+        TraceConfig::preset(a.config),
+        &opts,
+        &a.out,
+        &ctx.device,
+        &mut ctx.progress(),
+    )?;
+    eprintln!(
+        "wrote {} ({} steps x {} samples, the validation batch, the initial weights)",
+        a.out.display(),
+        opts.run.steps,
+        opts.run.batch
+    );
     Ok(())
 }
 

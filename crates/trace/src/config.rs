@@ -184,7 +184,20 @@ pub struct ContextDropout {
     pub neighbors: f64,
 }
 
+/// What classifier-free dropout removed from one sample's context.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Dropped {
+    pub map: bool,
+    pub neighbors: bool,
+}
+
 impl ContextDropout {
+    /// Draw one sample's dropout: the map first, then the neighbours.
+    pub fn draw(&self, rng: &mut motionkit_core::rng::Rng) -> Dropped {
+        let map = rng.bernoulli(self.map);
+        Dropped { map, neighbors: rng.bernoulli(self.neighbors) }
+    }
+
     pub(crate) fn validate(&self, section: &str) -> Result<(), String> {
         if !(0.0..=1.0).contains(&self.map) || !(0.0..=1.0).contains(&self.neighbors) {
             return Err(format!(

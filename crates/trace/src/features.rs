@@ -6,7 +6,7 @@ use motionkit_core::rng::Rng;
 use motionkit_data::Scene;
 use motionkit_geometry::{Se2, wrap_angle};
 
-use crate::config::{ContextDropout, FeatureConfig, Normalization};
+use crate::config::{ContextDropout, Dropped, FeatureConfig, Normalization};
 
 /// Where a sample comes from.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -298,9 +298,9 @@ pub fn collate(
     let mut fa = Vec::with_capacity(b * t * 2);
     let mut have_future = true;
     for s in samples {
-        let (drop_map, drop_neigh) = match dropout.as_mut() {
-            Some((rng, p)) => (rng.bernoulli(p.map), rng.bernoulli(p.neighbors)),
-            None => (false, false),
+        let Dropped { map: drop_map, neighbors: drop_neigh } = match dropout.as_mut() {
+            Some((rng, p)) => p.draw(rng),
+            None => Dropped::default(),
         };
         ego.extend_from_slice(&s.ego_hist);
         neigh.extend_from_slice(&s.neigh_hist);

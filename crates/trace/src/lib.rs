@@ -3,8 +3,9 @@
 //! Owns: the TRACE config ([`config`]), agent-centric features ([`features`]), unicycle
 //! dynamics ([`dynamics`]), the denoiser ([`model`]), training ([`train`]), sampling with
 //! classifier-free weighting, clean/noisy guidance and filtering ([`sample`]), guidance losses
-//! ([`guidance`]), the VAE baseline ([`vae`]), Table 5.1 evaluation ([`eval`]) and scene
-//! pictures ([`render`]) and benchmarks ([`bench`]).
+//! ([`guidance`]), the VAE baseline ([`vae`]), Table 5.1 evaluation ([`eval`]), scene
+//! pictures ([`render`]), benchmarks ([`bench`]) and a run's batches as NumPy arrays for a
+//! twin in another framework ([`export`]).
 //!
 //! May depend on: motionkit-core, -geometry, -data, -eval, -viz. Never on another method crate.
 
@@ -13,6 +14,7 @@ pub mod config;
 pub mod distill;
 pub mod dynamics;
 pub mod eval;
+pub mod export;
 pub mod features;
 pub mod guidance;
 pub mod model;

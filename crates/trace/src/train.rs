@@ -39,14 +39,39 @@ pub fn loss(
     let features = &cfg.features;
     let dev = cond.cur.device();
     let b = cond.cur.dims()[0];
-    let ks: Vec<usize> = (0..b).map(|_| rng.int(0, sched.steps() as i64 - 1) as usize).collect();
+    let (ks, noise) = diffusion_draws(rng, b, features.horizon, sched, &dev);
+    loss_at(model, (cond, target), cfg, sched, (&ks, noise))
+}
+
+/// [`loss`] at given diffusion steps `ks` and noise `[B, T, 2]`.
+pub fn loss_at(
+    model: &TraceModel,
+    (cond, target): (&Cond, &Target),
+    cfg: &TraceConfig,
+    sched: &Schedule,
+    (ks, noise): (&[usize], Tensor<3>),
+) -> Tensor<1> {
+    let features = &cfg.features;
     let x0 = norm_actions(target.actions.clone(), features);
-    let noise = rng.normal_tensor([b, features.horizon, 2], &dev);
-    let xk = sched.q_sample(x0.clone(), &ks, noise);
+    let xk = sched.q_sample(x0.clone(), ks, noise);
     let ctx = model.context(cond);
-    let x0_hat = model.forward(xk, &ks, &ctx, cfg);
+    let x0_hat = model.forward(xk, ks, &ctx, cfg);
     let wanted_states = norm_states(target.states.clone(), features);
     trajectory_loss(x0_hat, x0, wanted_states, cond, features)
+}
+
+/// The random part of [`loss`] for a batch of `b`: a diffusion step per sample and the noise
+/// `[b, horizon, 2]`, drawn in this order from `rng` (the training twin's export replays it).
+pub(crate) fn diffusion_draws(
+    rng: &mut Rng,
+    b: usize,
+    horizon: usize,
+    sched: &Schedule,
+    dev: &Device,
+) -> (Vec<usize>, Tensor<3>) {
+    let ks: Vec<usize> = (0..b).map(|_| rng.int(0, sched.steps() as i64 - 1) as usize).collect();
+    let noise = rng.normal_tensor([b, horizon, 2], dev);
+    (ks, noise)
 }
 
 /// TRACE's loss of predicted normalized actions `[B, T, 2]` against `wanted` ones and their
@@ -203,6 +228,11 @@ fn batch_samples(scenes: &[Scene], refs: &[SampleRef], cfg: &FeatureConfig) -> V
     refs.par_iter().map(|r| extract(scenes, *r, cfg)).collect()
 }
 
+/// The samples of a training batch: `batch` uniform draws from `refs`.
+pub(crate) fn draw_picks(refs: &[SampleRef], batch: usize, rng: &mut Rng) -> Vec<SampleRef> {
+    (0..batch).map(|_| refs[rng.int(0, refs.len() as i64 - 1) as usize]).collect()
+}
+
 /// A training batch of `batch` samples drawn from `refs`, collated with classifier-free
 /// context dropout.
 pub(crate) fn draw_batch(
@@ -213,8 +243,7 @@ pub(crate) fn draw_batch(
     device: &Device,
     rng: &mut Rng,
 ) -> (Cond, Target) {
-    let picks: Vec<SampleRef> =
-        (0..batch).map(|_| refs[rng.int(0, refs.len() as i64 - 1) as usize]).collect();
+    let picks = draw_picks(refs, batch, rng);
     let samples = batch_samples(scenes, &picks, features);
     let (cond, target) = collate(&samples, features, device, Some((rng, dropout)));
     (cond, target.expect("training samples have futures"))
@@ -280,6 +309,58 @@ impl<M: SampleModel> TrainTask for SampleTask<'_, M> {
     }
 }
 
+/// What a run trains on: its scenes, their samples, the config (the normalization measured on
+/// the training data) and the validation batch.
+pub(crate) struct Prepared<C> {
+    pub scenes: TrainData,
+    pub refs: Vec<SampleRef>,
+    pub config: C,
+    pub validation: (Cond, Target),
+}
+
+/// Load `data` and settle the config: `trained` (a resumed or fine-tuned run's) as it is, or
+/// `preset` with the normalization measured on a seeded probe of the training samples.
+pub(crate) fn prepare<M: SampleModel>(
+    data: &[PathBuf],
+    preset: M::Config,
+    trained: Option<M::Config>,
+    opts: &TraceTrainOptions,
+    device: &Device,
+) -> crate::Result<Prepared<M::Config>> {
+    let scenes = load_data(data, opts.limit_scenes)?;
+    let features = M::features(trained.as_ref().unwrap_or(&preset)).clone();
+    let refs = training_refs(&scenes.train, &features, 1);
+    if refs.is_empty() {
+        return Err(crate::Error::invalid(
+            format!("{data:?}"),
+            format!(
+                "no training samples: scenes need tracks of at least {} frames",
+                features.history + features.horizon
+            ),
+        ));
+    }
+    let config = match trained {
+        Some(c) => c,
+        None => {
+            let mut r = Rng::derive(opts.run.seed, 77);
+            let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
+                .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
+                .collect();
+            M::with_normalization(
+                preset,
+                compute_normalization(&batch_samples(&scenes.train, &probe, &features)),
+            )
+        }
+    };
+    let validation = validation_batch(data, &scenes.val, M::features(&config), device)?;
+    Ok(Prepared { scenes, refs, config, validation })
+}
+
+/// A fresh run's weights before its first step (on the autodiff `device` it trains on).
+pub(crate) fn initial_model<M: SampleModel>(config: &M::Config, seed: u64, device: &Device) -> M {
+    with_seed(device, seed, || M::init(config, device))
+}
+
 /// How a training run starts.
 #[derive(Clone, Copy, Debug)]
 pub enum Start<'a> {
@@ -306,7 +387,6 @@ pub fn train<M: SampleModel>(
     let names = data.iter().map(|p| motionkit_base::assets::shown(p)).collect();
     let run = Run::open(out, matches!(start, Start::Resume), options, names)?;
     let opts = run.options().clone();
-    let scenes = load_data(data, opts.limit_scenes)?;
     // a run's config: the one it saved, or a fine-tuning checkpoint's (its normalization
     // included), or the preset's with the normalization measured below
     let saved: Option<M::Config> = run.saved_config()?;
@@ -319,32 +399,8 @@ pub fn train<M: SampleModel>(
         (None, Some(dir)) => Some(motionkit_core::checkpoint::load_config::<M::Config>(dir)?),
         (None, None) => None,
     };
-    let features = M::features(trained.as_ref().unwrap_or(&preset)).clone();
-    let refs = training_refs(&scenes.train, &features, 1);
-    if refs.is_empty() {
-        return Err(crate::Error::invalid(
-            format!("{data:?}"),
-            format!(
-                "no training samples: scenes need tracks of at least {} frames",
-                features.history + features.horizon
-            ),
-        ));
-    }
-    let config = match trained {
-        Some(c) => c,
-        None => {
-            let mut r = Rng::derive(opts.run.seed, 77);
-            let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
-                .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
-                .collect();
-            M::with_normalization(
-                preset,
-                compute_normalization(&batch_samples(&scenes.train, &probe, &features)),
-            )
-        }
-    };
-    let features = M::features(&config);
-    let validation = validation_batch(data, &scenes.val, features, device)?;
+    let Prepared { scenes, refs, config, validation } =
+        prepare::<M>(data, preset, trained, &opts, device)?;
     let autodiff = device.clone().autodiff();
     let task = SampleTask::<M> {
         config: &config,
@@ -354,7 +410,7 @@ pub fn train<M: SampleModel>(
         device: autodiff.clone(),
         validation,
     };
-    let mut model = with_seed(&autodiff, opts.run.seed, || M::init(&config, &autodiff));
+    let mut model = initial_model::<M>(&config, opts.run.seed, &autodiff);
     if let Some(dir) = fine_tune {
         model = motionkit_core::checkpoint::load_weights(dir, model)?;
     }
