@@ -279,6 +279,11 @@ pub struct TrainArgs {
     /// Validate (a `loss.csv` row) every this many steps (default: 250 small and paper).
     #[arg(long)]
     val_every: Option<usize>,
+    /// The model from this TOML (the format of a checkpoint's config.toml) instead of the
+    /// --config preset's; its normalization is measured again on --data. --config still sets
+    /// the training options (steps, batch, learning rate, EMA).
+    #[arg(long, conflicts_with_all = ["resume", "resume_from"])]
+    model_config: Option<PathBuf>,
 }
 
 #[derive(Args, Debug)]
@@ -644,7 +649,10 @@ impl From<DedupeArg> for motionkit_data::ethucy::Dedupe {
 }
 
 fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let cfg = TraceConfig::preset(a.config);
+    let cfg = match &a.model_config {
+        Some(file) => motionkit_core::checkpoint::read_config_file::<TraceConfig>(file)?,
+        None => TraceConfig::preset(a.config),
+    };
     let mut opts = TraceTrainOptions::for_preset(a.config);
     let start = match (&a.resume_from, a.resume) {
         (Some(from), _) => {

@@ -118,11 +118,15 @@ pub fn load_config<C: ModelConfig>(dir: &Path) -> Result<C> {
             "checkpoint directory not found (expected a directory with config.toml and model.safetensors)",
         ));
     }
-    let text =
-        std::fs::read_to_string(&path).map_err(|e| io_err(&path, "read checkpoint config", e))?;
+    read_config_file(&path)
+}
+
+/// Read and validate a model config TOML (a checkpoint's `config.toml`, or one a user wrote).
+pub fn read_config_file<C: ModelConfig>(path: &Path) -> Result<C> {
+    let text = std::fs::read_to_string(path).map_err(|e| io_err(path, "read model config", e))?;
     let config: C = toml::from_str(&text)
-        .map_err(|e| ckpt_err(&path, format!("invalid config: {}", e.message())))?;
-    config.validate().map_err(|msg| ckpt_err(&path, msg))?;
+        .map_err(|e| ckpt_err(path, format!("invalid config: {}", e.message())))?;
+    config.validate().map_err(|msg| ckpt_err(path, msg))?;
     Ok(config)
 }
 

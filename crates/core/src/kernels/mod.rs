@@ -10,12 +10,15 @@
 //! - [`linear`]: the affine map `x W + b` of every linear layer and convolution.
 //! - [`unfold`]: the windows of a 1D convolution (im2col) and their adjoint.
 //! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
+//! - [`gru`]: the gate arithmetic of a GRU cell after its two products.
 
 pub mod group_norm;
+pub mod gru;
 pub mod linear;
 pub mod unfold;
 
 pub use group_norm::group_norm_act;
+pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
 pub use unfold::{unfold_time, unfold_time_composite};
 

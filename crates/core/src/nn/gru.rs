@@ -1,6 +1,5 @@
 //! GRU cell (PyTorch gate convention) for recurrent decoders.
 
-use crate::nn::activation::{sigmoid, tanh};
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use serde::{Deserialize, Serialize};
@@ -37,14 +36,11 @@ pub struct GruCell {
 }
 
 impl GruCell {
-    /// One step: `x` is `[batch, input]`, `h` is `[batch, hidden]`.
+    /// One step: `x` is `[batch, input]`, `h` is `[batch, hidden]`. The two products are
+    /// [`crate::kernels::linear`], the gates one [`crate::kernels::gru_gates`].
     pub fn forward(&self, x: Tensor<2>, h: Tensor<2>) -> Tensor<2> {
-        let n = self.size;
         let gi = crate::kernels::linear(&self.input, x);
         let gh = crate::kernels::linear(&self.hidden, h.clone());
-        let r = sigmoid(gi.clone().narrow(1, 0, n) + gh.clone().narrow(1, 0, n));
-        let z = sigmoid(gi.clone().narrow(1, n, n) + gh.clone().narrow(1, n, n));
-        let c = tanh(gi.narrow(1, 2 * n, n) + r * gh.narrow(1, 2 * n, n));
-        (z.clone().neg().add_scalar(1.0)) * c + z * h
+        crate::kernels::gru_gates(gi, gh, h)
     }
 }
