@@ -368,3 +368,34 @@ fn scenario_pictures_frame_and_mark_a_collision_far_from_the_ego() {
     assert!(ring_near(1), "no collision marker at the hit");
     assert!(!ring_near(0), "the initial panel has no collision");
 }
+
+#[test]
+fn the_attack_differentiates_latents_only_with_the_same_latent_gradients() {
+    use motionkit_core::backend::{tensor, to_vec};
+    use motionkit_strive::attack::setup::Setup;
+    use motionkit_strive::batch::Batch;
+    let dev = motionkit_core::backend::cpu().autodiff();
+    let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models/strive-small");
+    let (model, cfg) = motionkit_strive::load_model(&shipped, &dev).unwrap();
+    let ds = TrafficDataset::open(&sample()).unwrap();
+    let scenes = ds.load_split("test").unwrap();
+    let picked: Vec<&TrafficScene> = scenes.iter().take(2).collect();
+    let setup = Setup::new(&model, &cfg, Batch::new(&picked, &ds, &cfg).unwrap(), &dev);
+    let z = setup.prior_mean_host.clone();
+    // the frozen setup's latent gradient
+    let (zt, decoded) = setup.decode(&z);
+    let loss = decoded.states.clone().powi_scalar(2).sum();
+    let grads = loss.backward();
+    let frozen = to_vec(zt.grad(&grads).unwrap());
+    let weight = setup.model.dec_head.weight.val();
+    assert!(weight.grad(&grads).is_none(), "the attack computed a weight gradient");
+    // the same loss through the trainable model: the same latent gradient, and weight gradients
+    let zt = tensor(z, [setup.rows(), cfg.latent], &dev).require_grad();
+    let d = model.decode(&setup.ctx, zt.clone(), &setup.inp, &cfg, setup.batch.future);
+    let grads = d.states.powi_scalar(2).sum().backward();
+    assert!(model.dec_head.weight.val().grad(&grads).is_some());
+    let tracked = to_vec(zt.grad(&grads).unwrap());
+    for (a, b) in frozen.iter().zip(&tracked) {
+        assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{a} vs {b}");
+    }
+}

@@ -5,6 +5,8 @@ use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
 use motionkit_core::dist::DiagGaussian;
 use motionkit_core::rng::Rng;
 
+use burn::module::Module;
+
 use crate::batch::{Batch, Inputs};
 use crate::config::StriveConfig;
 use crate::model::{Decoded, TrafficModel};
@@ -13,7 +15,9 @@ use motionkit_data::traffic::TrafficScene;
 
 /// A batch of scenes with its encodings (map context, prior and posterior), built once.
 pub struct Setup<'a> {
-    pub model: &'a TrafficModel,
+    /// The traffic model with its parameters frozen: the attack differentiates only the
+    /// latents, so no backward computes (or keeps a graph for) weight gradients.
+    pub model: TrafficModel,
     pub cfg: &'a StriveConfig,
     pub batch: Batch,
     pub inp: Inputs,
@@ -29,11 +33,12 @@ pub struct Setup<'a> {
 
 impl<'a> Setup<'a> {
     pub fn new(
-        model: &'a TrafficModel,
+        model: &TrafficModel,
         cfg: &'a StriveConfig,
         batch: Batch,
         dev: &Device,
     ) -> Setup<'a> {
+        let model = model.clone().no_grad();
         let inp = Inputs::new(&batch, cfg, dev, None);
         let ctx = model.context(&inp).detach();
         let prior = model.prior(&ctx, &inp, cfg);
@@ -195,7 +200,7 @@ impl<'s> SceneSubset<'s> {
         let picked: Vec<&TrafficScene> = keep.iter().map(|&bi| scenes[bi]).collect();
         let maps = keep.iter().map(|&bi| full.batch.maps[bi].clone()).collect();
         let batch = Batch::with_maps(&picked, maps, full.cfg);
-        let own = Setup::new(full.model, full.cfg, batch, &full.dev);
+        let own = Setup::new(&full.model, full.cfg, batch, &full.dev);
         SceneSubset { n: own.batch.n, scenes: keep, own: Some(own) }
     }
 
