@@ -4,6 +4,10 @@ one training-style forward and backward pass (context, posterior interaction net
 reconstruction loss) on 8 scenes of 12 vehicles, on the CPU.
 
 Usage: python strive_model.py [filter]   (prints `bench NAME median_ms=...`)
+
+Two rows: `strive_model_b8_fwd_bwd` with the edge MLPs on the concatenated pair features, as
+the reference computes them, and `..._split` with their first layer computed in parts, as
+motionkit computes it (the same function).
 """
 import math
 import torch
@@ -31,11 +35,22 @@ class Inet(nn.Module):
         self.edge = mlp(2 * node + REL, HID)
         self.update = mlp(node + HID, out)
 
+    # True: the first edge layer in parts, h_i W_i + h_j W_j + rel W_rel + b, as motionkit
+    # computes it (crates/strive/src/model.rs); False: on the concatenated pairs, as the
+    # reference does.
+    split = False
+
     def forward(self, h, rel, adj):
         b, n, d = h.shape
-        hi = h.unsqueeze(2).expand(b, n, n, d)
-        hj = h.unsqueeze(1).expand(b, n, n, d)
-        e = self.edge(torch.cat([hi, hj, rel], 3))
+        if Inet.split:
+            first, w = self.edge[0], self.edge[0].weight
+            pre = (rel @ w[:, 2 * d:].T + first.bias + (h @ w[:, :d].T).unsqueeze(2)
+                   + (h @ w[:, d:2 * d].T).unsqueeze(1))
+            e = self.edge[1:](pre)
+        else:
+            hi = h.unsqueeze(2).expand(b, n, n, d)
+            hj = h.unsqueeze(1).expand(b, n, n, d)
+            e = self.edge(torch.cat([hi, hj, rel], 3))
         e = (e + (adj.unsqueeze(3) - 1) * 1e4).amax(2) * adj.sum(2, keepdim=True).clamp(max=1)
         return self.update(torch.cat([h, e], 2))
 
@@ -118,6 +133,8 @@ def main():
         m(past, fut, crops, cls, init, length, adj, target, eps).backward()
 
     bench("strive_model_b8_fwd_bwd", 2, 10, step)
+    Inet.split = True
+    bench("strive_model_b8_fwd_bwd_split", 2, 10, step)
 
 
 if __name__ == "__main__":

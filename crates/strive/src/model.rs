@@ -19,7 +19,7 @@ use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::dist::DiagGaussian;
-use motionkit_core::kernels::linear;
+use motionkit_core::kernels::{affine, linear, product};
 use motionkit_core::nn::{
     Activation, GruCell, GruCellConfig, MapEncoder, MapEncoderConfig, Mlp, MlpConfig, NormKind,
 };
@@ -88,12 +88,29 @@ pub struct InteractionNet {
 impl InteractionNet {
     /// `h` `[B, N, H]`, `rel` `[B, N, N, REL]` (j in i's frame), `adj` `[B, N, N]` (1 where
     /// j sends to i) -> `[B, N, O]`.
+    ///
+    /// The edge MLP sees `[h_i, h_j, rel_ij]` for every pair. Its first layer is computed in
+    /// parts, `h_i W_i + h_j W_j + rel_ij W_rel + b` (`W_i`, `W_j`, `W_rel` the row blocks of its
+    /// weight), so the `[B N N, 2 H + REL]` input is never built: the node products cost
+    /// `B N` rows instead of `B N N`.
     pub fn forward(&self, h: Tensor<3>, rel: Tensor<4>, adj: &Tensor<3>) -> Tensor<3> {
         let [b, n, d] = h.dims();
-        let hi = h.clone().unsqueeze_dim::<4>(2).repeat_dim(2, n);
-        let hj = h.clone().unsqueeze_dim::<4>(1).repeat_dim(1, n);
-        let x = Tensor::cat(vec![hi, hj, rel], 3).reshape([b * n * n, 2 * d + REL]);
-        let e = self.edge.forward(x);
+        let first = &self.edge.layers[0];
+        let w = first.weight.val();
+        let width = w.dims()[1];
+        let nodes = h.clone().reshape([b * n, d]);
+        let wi = w.clone().narrow(0, 0, d);
+        let wj = w.clone().narrow(0, d, d);
+        let wr = w.narrow(0, 2 * d, REL);
+        let pi = product(nodes.clone(), wi).reshape([b, n, 1, width]);
+        let pj = product(nodes, wj).reshape([b, 1, n, width]);
+        let rel = rel.reshape([b * n * n, REL]);
+        let pr = match &first.bias {
+            Some(bias) => affine(rel, wr, bias.val()),
+            None => product(rel, wr),
+        };
+        let pre = (pr.reshape([b, n, n, width]) + pi + pj).reshape([b * n * n, width]);
+        let e = self.edge.forward_after_first(pre, None);
         let eh = e.dims()[1];
         let e = e.reshape([b, n, n, eh]);
         let bias = (adj.clone() - 1.0).unsqueeze_dim::<4>(3) * 1e4;
@@ -310,4 +327,74 @@ fn direct_step(st: &BikeTensor, c: Tensor<2>, cfg: &StriveConfig, dt: f64) -> Bi
     let y = st.y.clone() + si * fwd.clone() + co * lat.clone();
     let s = ((fwd.powi_scalar(2) + lat.powi_scalar(2)) + 1e-6).sqrt() / dt;
     BikeTensor { x, y, h: st.h.clone() + dh.clone(), s, k: dh }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use motionkit_core::backend::to_vec;
+
+    /// The edge MLP on the concatenated pair features `[h_i, h_j, rel_ij]`, as the layer is
+    /// defined.
+    fn concatenated(
+        net: &InteractionNet,
+        h: Tensor<3>,
+        rel: Tensor<4>,
+        adj: &Tensor<3>,
+    ) -> Tensor<3> {
+        let [b, n, d] = h.dims();
+        let hi = h.clone().unsqueeze_dim::<4>(2).repeat_dim(2, n);
+        let hj = h.clone().unsqueeze_dim::<4>(1).repeat_dim(1, n);
+        let x = Tensor::cat(vec![hi, hj, rel], 3).reshape([b * n * n, 2 * d + REL]);
+        let e = net.edge.forward(x);
+        let eh = e.dims()[1];
+        let bias = (adj.clone() - 1.0).unsqueeze_dim::<4>(3) * 1e4;
+        let agg = (e.reshape([b, n, n, eh]) + bias).max_dim(2).reshape([b, n, eh]);
+        let agg = agg * adj.clone().sum_dim(2).clamp_max(1.0);
+        let out = net.update.forward(Tensor::cat(vec![h, agg], 2).reshape([b * n, d + eh]));
+        let o = out.dims()[1];
+        out.reshape([b, n, o])
+    }
+
+    #[test]
+    fn the_split_first_edge_layer_equals_the_concatenated_pairs() {
+        let dev = motionkit_core::backend::cpu().autodiff();
+        let cfg = StriveConfig::preset(crate::config::Preset::Tiny);
+        let model = motionkit_core::backend::with_seed(&dev, 3, || cfg.init(&dev));
+        let net = &model.dec;
+        let (b, n) = (2, 4);
+        let d = (net.edge.layers[0].weight.dims()[0] - REL) / 2;
+        let wave = |len: usize, k: usize| -> Vec<f32> {
+            (0..len).map(|i| ((i * 37 + k) % 23) as f32 / 7.0 - 1.5).collect()
+        };
+        let adj: Vec<f32> = (0..b * n * n).map(|i| if i % 3 == 0 { 0.0 } else { 1.0 }).collect();
+        let adj = tensor(adj, [b, n, n], &dev);
+        let run = |split: bool| {
+            let h = tensor(wave(b * n * d, 1), [b, n, d], &dev).require_grad();
+            let rel = tensor(wave(b * n * n * REL, 2), [b, n, n, REL], &dev).require_grad();
+            let y = if split {
+                net.forward(h.clone(), rel.clone(), &adj)
+            } else {
+                concatenated(net, h.clone(), rel.clone(), &adj)
+            };
+            let o = y.dims()[2];
+            let grads = (y.clone() * tensor(wave(b * n * o, 3), [b, n, o], &dev)).sum().backward();
+            let weight = net.edge.layers[0].weight.val().grad(&grads).unwrap();
+            [
+                to_vec(y),
+                to_vec(h.grad(&grads).unwrap()),
+                to_vec(rel.grad(&grads).unwrap()),
+                to_vec(weight),
+            ]
+        };
+        let (split, whole) = (run(true), run(false));
+        for (k, what) in
+            ["value", "node gradient", "pair gradient", "first weight gradient"].iter().enumerate()
+        {
+            assert_eq!(split[k].len(), whole[k].len());
+            for (a, b) in split[k].iter().zip(&whole[k]) {
+                assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "{what}: {a} vs {b}");
+            }
+        }
+    }
 }

@@ -154,8 +154,14 @@ impl Mlp {
     /// Forward pass with an explicit skip tensor (for example a latent `z`) fed to every later
     /// layer.
     pub fn forward_skip(&self, x: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
+        self.forward_after_first(linear(&self.layers[0], x), skip)
+    }
+
+    /// The layers after the first, from the first layer's output `h` (`[batch, width]`), for
+    /// callers that compute the first product themselves (in parts, say).
+    pub fn forward_after_first(&self, h: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
         let n = self.layers.len();
-        let mut h = linear(&self.layers[0], x);
+        let mut h = h;
         for i in 1..n {
             h = match self.norms.get(i - 1) {
                 Some(Norm::Group(norm)) => {
