@@ -20,9 +20,11 @@ import json, re, sys
 rust = {r["key"]: r for r in json.load(open(sys.argv[1]))}
 for line in open(sys.argv[2]):
     m = re.match(r"bench (\S+)\s+median_ms=\s*([0-9.]+)", line)
-    if m and m.group(1) in rust:
-        r, t = rust[m.group(1)]["median_ms"], float(m.group(2))
-        print(f"{m.group(1):<30} motionkit {r:9.1f} ms  PyTorch {t:9.1f} ms  ratio {r / t:.2f}")
+    # a PyTorch row NAME_packed is another form of the same work as motionkit's NAME
+    key = m and re.sub(r"_packed$", "", m.group(1))
+    if m and key in rust:
+        r, t = rust[key]["median_ms"], float(m.group(2))
+        print(f"{m.group(1):<36} motionkit {r:9.1f} ms  PyTorch {t:9.1f} ms  ratio {r / t:.2f}")
 PY
 else
   echo "PyTorch is not importable with $PY: printed motionkit numbers only."

@@ -5,8 +5,12 @@ point operations (farthest point sampling and ball query, written with torch ops
 PyTorch user without the CUDA extensions runs them).
 
 The exact divergence is computed as motionkit computes it: three tangents pushed through the
-layers alongside the activations (one extra matmul per layer), not three backward passes.
-Same shapes: 5 frames x 1024 points for the log-likelihood, 2048 points for sampling.
+layers alongside the activations, not three backward passes. Two forms: `field` multiplies the
+values and the tangents in two matmuls per layer (the reference form, row
+caspr_cnf_ll_exact_fwd_bwd); `field_packed` stacks them as rows of one [F, N, 4, width] tensor
+and multiplies once, as motionkit does since its fused ConcatSquash gating (row
+caspr_cnf_ll_exact_fwd_bwd_packed). Same shapes: 5 frames x 1024 points for the
+log-likelihood, 2048 points for sampling.
 """
 import math
 import os
@@ -60,12 +64,34 @@ class Cnf(nn.Module):
             tr = torch.diagonal(v, dim1=2, dim2=3).sum(-1, keepdim=True)
         return h, tr
 
-    def log_likelihood(self, x, code):
+    def field_packed(self, s, x, code, trace):
+        f, n, _ = x.shape
+        ctx = torch.cat([s.reshape(1, 1).expand(f, 1), code], 1)
+        p = x.unsqueeze(2)
+        if trace:
+            p = torch.cat([p, torch.eye(3).reshape(1, 1, 3, 3).expand(f, n, 3, 3)], 2)
+        last = len(self.layers) - 1
+        for k, l in enumerate(self.layers):
+            gate = torch.sigmoid(l.gate(ctx)).reshape(f, 1, 1, -1)
+            q = p @ l.linear.weight.t()
+            u = (q[:, :, :1] + l.linear.bias) * gate + l.bias(ctx).reshape(f, 1, 1, -1)
+            value = F.softplus(u) if k < last else u
+            if trace:
+                t = q[:, :, 1:] * gate
+                p = torch.cat([value, t * torch.sigmoid(u) if k < last else t], 2)
+            else:
+                p = value
+        h = p[:, :, 0]
+        tr = torch.diagonal(p[:, :, 1:], dim1=2, dim2=3).sum(-1, keepdim=True) if trace else None
+        return h, tr
+
+    def log_likelihood(self, x, code, packed=False):
+        field = self.field_packed if packed else self.field
         end = self.sqrt_end ** 2
         y = torch.cat([x, torch.zeros_like(x[..., :1])], 2)
 
         def rhs(tau, y):
-            dx, tr = self.field(end * tau, y[..., :3], code, True)
+            dx, tr = field(end * tau, y[..., :3], code, True)
             return torch.cat([dx, tr], 2) * end
 
         y = rk4(rhs, y, 0.0, 1.0)
@@ -129,6 +155,16 @@ def main():
         loss.backward()
 
     bench("caspr_cnf_ll_exact_fwd_bwd", 1, 5, ll_step)
+
+    def ll_step_packed():
+        cnf.zero_grad()
+        loss = -cnf.log_likelihood(x, code, packed=True).mean()
+        loss.backward()
+
+    with torch.no_grad():
+        a, b = cnf.log_likelihood(x, code), cnf.log_likelihood(x, code, packed=True)
+        assert torch.allclose(a, b, rtol=1e-4, atol=1e-4), "the packed field differs"
+    bench("caspr_cnf_ll_exact_fwd_bwd_packed", 1, 5, ll_step_packed)
     z = torch.randn(1, 2048, 3)
 
     def sample():

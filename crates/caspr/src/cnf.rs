@@ -14,8 +14,7 @@
 use burn::module::{Module, Param};
 use burn::nn::{Linear, LinearConfig};
 use motionkit_core::backend::{Device, Tensor, tensor};
-use motionkit_core::kernels::{linear, product};
-use motionkit_core::nn::activation as fast;
+use motionkit_core::kernels::{concat_squash, linear, product};
 use motionkit_core::nn::activation::sigmoid;
 use motionkit_core::ode::{AdaptiveConfig, dopri5, rk4};
 use serde::{Deserialize, Serialize};
@@ -147,74 +146,60 @@ struct Field<'a> {
 }
 
 impl Field<'_> {
-    /// Per layer `(gate [F, 1, o], bias [F, 1, o])` at flow time `s`.
-    fn hyper(&self, s: Tensor<1>) -> Vec<(Tensor<3>, Tensor<3>)> {
+    /// Per layer `(gate, shift)`, each `[F, o]`, at flow time `s`.
+    fn hyper(&self, s: Tensor<1>) -> Vec<(Tensor<2>, Tensor<2>)> {
         let [f, _] = self.code.dims();
         let ctx = Tensor::cat(vec![s.reshape([1, 1]).expand([f, 1]), self.code.clone()], 1);
         self.cnf
             .layers
             .iter()
-            .map(|l| {
-                let o = l.linear.weight.dims()[1];
-                (
-                    sigmoid(linear(&l.gate, ctx.clone())).reshape([f, 1, o]),
-                    linear(&l.bias, ctx.clone()).reshape([f, 1, o]),
-                )
-            })
+            .map(|l| (sigmoid(linear(&l.gate, ctx.clone())), linear(&l.bias, ctx.clone())))
             .collect()
     }
 
     /// `f(s, x)` `[F, N, 3]` and, when asked, `tr(∂f/∂x)` `[F, N, 1]`.
+    ///
+    /// The values and the tangents travel as the rows of one tensor `[F, N, 1 + dirs, width]`:
+    /// each layer multiplies all rows by its weight in one product, and
+    /// [`concat_squash`] gates them (the bias, gate and softplus on row 0; the gate and the
+    /// softplus's slope on the tangent rows).
     fn eval(&self, s: Tensor<1>, x: Tensor<3>, with_trace: bool) -> (Tensor<3>, Option<Tensor<3>>) {
         let [f, n, _] = x.dims();
         let device = x.device();
         let hyper = self.hyper(s);
-        let dirs = if self.noise.is_some() { 1 } else { 3 };
+        let eye =
+            || tensor(vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], [1, 1, 3, 3], &device);
         // tangents [F, N, dirs, 3]
-        let mut v: Option<Tensor<4>> = with_trace.then(|| match &self.noise {
+        let tangents: Option<Tensor<4>> = with_trace.then(|| match &self.noise {
             Some(e) => e.clone(),
-            None => {
-                tensor(vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], [1, 1, 3, 3], &device)
-                    .expand([f, n, 3, 3])
-            }
+            None => eye().expand([f, n, 3, 3]),
         });
-        let mut h = x;
+        let dirs = tangents.as_ref().map_or(0, |t| t.dims()[2]);
+        let rows = 1 + dirs;
+        let mut packed = match tangents {
+            Some(t) => Tensor::cat(vec![x.reshape([f, n, 1, 3]), t], 2),
+            None => x.reshape([f, n, 1, 3]),
+        };
         let last = self.cnf.layers.len() - 1;
-        for (k, (layer, (gate, bias))) in self.cnf.layers.iter().zip(hyper).enumerate() {
-            let o = layer.linear.weight.dims()[1];
-            let u = linear(&layer.linear, h) * gate.clone() + bias;
-            // softplus between layers; its slope (the sigmoid) scales the tangents
-            let (value, slope) = match (k < last, v.is_some()) {
-                (false, _) => (u, None),
-                (true, false) => (fast::softplus(u), None),
-                (true, true) => {
-                    let (value, slope) = fast::softplus_sigmoid(u);
-                    (value, Some(slope))
-                }
+        for (k, (layer, (gate, shift))) in self.cnf.layers.iter().zip(hyper).enumerate() {
+            let [i, o] = layer.linear.weight.dims();
+            let q = product(packed.reshape([f * n * rows, i]), layer.linear.weight.val())
+                .reshape([f, n, rows, o]);
+            let bias = match &layer.linear.bias {
+                Some(b) => b.val(),
+                None => Tensor::zeros([o], &device),
             };
-            if let Some(t) = v.take() {
-                let i = t.dims()[3];
-                let w = layer.linear.weight.val();
-                let mut dt = product(t.reshape([f * n * dirs, i]), w).reshape([f, n, dirs, o])
-                    * gate.reshape([f, 1, 1, o]);
-                if let Some(slope) = slope {
-                    dt = dt * slope.reshape([f, n, 1, o]);
-                }
-                v = Some(dt);
-            }
-            h = value;
+            // softplus between layers; none after the last
+            packed = concat_squash(q, bias, gate, shift, k < last);
         }
-        let trace = v.map(|jv| match &self.noise {
-            // ε^T J ε
-            Some(e) => (jv * e.clone()).sum_dim(3).reshape([f, n, 1]),
-            // Σ_i (J e_i)_i
-            None => {
-                let eye = tensor(
-                    vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-                    [1, 1, 3, 3],
-                    &device,
-                );
-                (jv * eye).sum_dim(3).sum_dim(2).reshape([f, n, 1])
+        let h = packed.clone().narrow(2, 0, 1).reshape([f, n, 3]);
+        let trace = (dirs > 0).then(|| {
+            let jv = packed.narrow(2, 1, dirs);
+            match &self.noise {
+                // ε^T J ε
+                Some(e) => (jv * e.clone()).sum_dim(3).reshape([f, n, 1]),
+                // Σ_i (J e_i)_i
+                None => (jv * eye()).sum_dim(3).sum_dim(2).reshape([f, n, 1]),
             }
         });
         (h, trace)
@@ -297,5 +282,88 @@ impl Cnf {
         let field = Field { cnf: self, code, noise: None };
         let (dx, tr) = field.eval(tensor(vec![s as f32], [1], &device), x, true);
         (dx, tr.expect("trace asked"))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use motionkit_core::backend::{cpu, to_vec, with_seed};
+
+    /// The field in burn ops, layer by layer as the thesis writes it: values and tangents in
+    /// separate products, burn's softplus and sigmoid.
+    fn reference_field(cnf: &Cnf, s: f32, x: Tensor<3>, code: Tensor<2>) -> (Tensor<3>, Tensor<3>) {
+        use burn::tensor::activation;
+        let [f, n, _] = x.dims();
+        let device = x.device();
+        let ctx = Tensor::cat(vec![tensor(vec![s; f], [f, 1], &device), code], 1);
+        let eye = tensor(vec![1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0], [1, 1, 3, 3], &device);
+        let mut v: Tensor<4> = eye.clone().expand([f, n, 3, 3]);
+        let mut h = x;
+        let last = cnf.layers.len() - 1;
+        for (k, layer) in cnf.layers.iter().enumerate() {
+            let o = layer.linear.weight.dims()[1];
+            let gate = activation::sigmoid(layer.gate.forward(ctx.clone())).reshape([f, 1, o]);
+            let u = layer.linear.forward(h) * gate.clone()
+                + layer.bias.forward(ctx.clone()).reshape([f, 1, o]);
+            let i = layer.linear.weight.dims()[0];
+            let dv =
+                v.reshape([f * n * 3, i]).matmul(layer.linear.weight.val()).reshape([f, n, 3, o])
+                    * gate.reshape([f, 1, 1, o]);
+            if k < last {
+                v = dv * activation::sigmoid(u.clone()).reshape([f, n, 1, o]);
+                h = activation::softplus(u, 1.0);
+            } else {
+                v = dv;
+                h = u;
+            }
+        }
+        (h, (v * eye).sum_dim(3).sum_dim(2).reshape([f, n, 1]))
+    }
+
+    /// The packed field (one product per layer, the fused gating) gives the reference's values,
+    /// divergence and gradients of every parameter and of the code.
+    #[test]
+    fn the_packed_field_equals_the_layer_by_layer_reference() {
+        let device = cpu().autodiff();
+        let config = CnfConfig {
+            hidden: vec![7, 6],
+            context: 4,
+            solver: Solver::Rk4 { steps: 1 },
+            trace: Trace::Exact,
+            end_time: 0.5,
+        };
+        let cnf = with_seed(&device, 5, || config.init(&device));
+        let (f, n) = (2, 9);
+        let xs: Vec<f32> = (0..f * n * 3).map(|i| ((i * 37) % 23) as f32 / 11.0 - 1.0).collect();
+        let cs: Vec<f32> = (0..f * 4).map(|i| ((i * 13) % 7) as f32 / 3.0 - 1.0).collect();
+        let run = |packed: bool| {
+            let code = tensor(cs.clone(), [f, 4], &device).require_grad();
+            let x = tensor(xs.clone(), [f, n, 3], &device);
+            let (h, tr) = if packed {
+                let field = Field { cnf: &cnf, code: code.clone(), noise: None };
+                let (h, tr) = field.eval(tensor(vec![0.3], [1], &device), x, true);
+                (h, tr.unwrap())
+            } else {
+                reference_field(&cnf, 0.3, x, code.clone())
+            };
+            let loss = (h.clone() * h.clone()).sum() + (tr.clone() * 0.7).sum();
+            let grads = loss.backward();
+            let mut out = vec![to_vec(h), to_vec(tr), to_vec(code.grad(&grads).unwrap())];
+            for layer in &cnf.layers {
+                out.push(to_vec(layer.linear.weight.val().grad(&grads).unwrap()));
+                out.push(to_vec(layer.linear.bias.as_ref().unwrap().val().grad(&grads).unwrap()));
+                out.push(to_vec(layer.gate.weight.val().grad(&grads).unwrap()));
+                out.push(to_vec(layer.bias.weight.val().grad(&grads).unwrap()));
+            }
+            out
+        };
+        let (fast, slow) = (run(true), run(false));
+        for (k, (a, b)) in fast.iter().zip(&slow).enumerate() {
+            assert_eq!(a.len(), b.len(), "output {k}");
+            for (x, y) in a.iter().zip(b) {
+                assert!((x - y).abs() <= 1e-4 * y.abs().max(1.0), "output {k}: {x} vs {y}");
+            }
+        }
     }
 }

@@ -94,6 +94,24 @@ fn forward_block<E: HostFloat>(
     normalized: Option<&mut [E]>,
     slope: Option<&mut [E]>,
 ) -> f64 {
+    super::wide(
+        #[inline(always)]
+        || forward_block_inline(x, gamma, beta, s, index, output, normalized, slope),
+    )
+}
+
+#[allow(clippy::too_many_arguments)]
+#[inline(always)]
+fn forward_block_inline<E: HostFloat>(
+    x: &Strided<E>,
+    gamma: &[E],
+    beta: &[E],
+    s: NormShape,
+    index: usize,
+    output: &mut [E],
+    normalized: Option<&mut [E]>,
+    slope: Option<&mut [E]>,
+) -> f64 {
     let (b, g) = (index / s.groups, index % s.groups);
     let (per, l) = (s.per_group(), s.length);
     let c0 = g * per;
@@ -178,37 +196,42 @@ fn backward_host<E: HostFloat>(
         dx.par_chunks_mut(block)
             .enumerate()
             .map(|(index, dx)| {
-                let (b, g) = (index / s.groups, index % s.groups);
-                let c0 = g * per;
-                let base = index * block;
-                let mut dgamma = vec![0.0; per];
-                let mut dbeta = vec![0.0; per];
-                let (mut sum_dn, mut sum_dn_n) = (0.0, 0.0);
-                for ci in 0..per {
-                    let scale = gamma[c0 + ci].to_f64();
-                    for t in 0..l {
-                        let i = ci * l + t;
-                        let mut dy = dy_view.at(b, c0 + ci, t);
-                        if let Some(slope) = slope {
-                            dy = dy * slope[base + i];
+                super::wide(
+                    #[inline(always)]
+                    || {
+                        let (b, g) = (index / s.groups, index % s.groups);
+                        let c0 = g * per;
+                        let base = index * block;
+                        let mut dgamma = vec![0.0; per];
+                        let mut dbeta = vec![0.0; per];
+                        let (mut sum_dn, mut sum_dn_n) = (0.0, 0.0);
+                        for ci in 0..per {
+                            let scale = gamma[c0 + ci].to_f64();
+                            for t in 0..l {
+                                let i = ci * l + t;
+                                let mut dy = dy_view.at(b, c0 + ci, t);
+                                if let Some(slope) = slope {
+                                    dy = dy * slope[base + i];
+                                }
+                                let (dy, n) = (dy.to_f64(), normalized[base + i].to_f64());
+                                dgamma[ci] += dy * n;
+                                dbeta[ci] += dy;
+                                let dn = dy * scale;
+                                sum_dn += dn;
+                                sum_dn_n += dn * n;
+                                dx[i] = E::from_f64(dn);
+                            }
                         }
-                        let (dy, n) = (dy.to_f64(), normalized[base + i].to_f64());
-                        dgamma[ci] += dy * n;
-                        dbeta[ci] += dy;
-                        let dn = dy * scale;
-                        sum_dn += dn;
-                        sum_dn_n += dn * n;
-                        dx[i] = E::from_f64(dn);
-                    }
-                }
-                let count = block as f64;
-                let (mean_dn, mean_dn_n) = (sum_dn / count, sum_dn_n / count);
-                let rstd = saved.rstd[index];
-                for (i, v) in dx.iter_mut().enumerate() {
-                    let n = normalized[base + i].to_f64();
-                    *v = E::from_f64(rstd * (v.to_f64() - mean_dn - n * mean_dn_n));
-                }
-                (dgamma, dbeta)
+                        let count = block as f64;
+                        let (mean_dn, mean_dn_n) = (sum_dn / count, sum_dn_n / count);
+                        let rstd = saved.rstd[index];
+                        for (i, v) in dx.iter_mut().enumerate() {
+                            let n = normalized[base + i].to_f64();
+                            *v = E::from_f64(rstd * (v.to_f64() - mean_dn - n * mean_dn_n));
+                        }
+                        (dgamma, dbeta)
+                    },
+                )
             })
             .collect()
     });

@@ -11,12 +11,16 @@
 //! - [`unfold`]: the windows of a 1D convolution (im2col) and their adjoint.
 //! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
 //! - [`gru`]: the gate arithmetic of a GRU cell after its two products.
+//! - [`concat_squash`]: the gating of a CNF ConcatSquash layer after its product, with the
+//!   tangents of the exact divergence.
 
+pub mod concat_squash;
 pub mod group_norm;
 pub mod gru;
 pub mod linear;
 pub mod unfold;
 
+pub use concat_squash::concat_squash;
 pub use group_norm::group_norm_act;
 pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
@@ -100,8 +104,31 @@ impl HostFloat for f64 {
     }
 }
 
-/// Applies `kind` to `values` in place, writing its derivative to `slope` when given. The match
-/// is outside the loops, so each loop runs one inlined kernel.
+/// Runs `body` inside a function compiled for AVX2 when the CPU has it, so that the loops
+/// inlined into it run 8 lanes wide: the crate is compiled for baseline x86-64 (4-wide SSE), and
+/// a binary must run on every x86-64 machine. The results are the same bit for bit either way
+/// (wider vectors of the same operations; no FMA contraction). Call only `#[inline(always)]`
+/// loops inside `body`; a function that is not inlined keeps its own (SSE) code.
+#[inline(always)]
+pub(crate) fn wide<R>(body: impl FnOnce() -> R) -> R {
+    #[cfg(target_arch = "x86_64")]
+    {
+        #[target_feature(enable = "avx2")]
+        fn with_avx2<R>(body: impl FnOnce() -> R) -> R {
+            body()
+        }
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { with_avx2(body) };
+        }
+    }
+    body()
+}
+
+/// Applies `kind` to `values` in place, writing its derivative to `slope` when given. Inlined
+/// into its caller, to run inside [`wide`] code; the match is outside the loops, so each loop
+/// runs one inlined kernel.
+#[inline(always)]
 pub(crate) fn activate_slice<E: HostFloat>(
     kind: Activation,
     values: &mut [E],
