@@ -12,7 +12,8 @@ use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::relu;
 use motionkit_core::backend::{Device, Tensor, int_tensor, tensor};
-use motionkit_core::kernels::linear;
+use motionkit_core::kernels::{group_norm_act, linear};
+use motionkit_core::nn::Activation;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -331,7 +332,8 @@ impl PointNet2 {
             coarse = mlp(layers, Tensor::cat(vec![fine, interpolated], 2));
         }
         let x = linear(&self.head, coarse);
-        let x = relu(self.head_norm.forward(x.swap_dims(1, 2)).swap_dims(1, 2));
+        let x = group_norm_act(&self.head_norm, x.swap_dims(1, 2), Some(Activation::Relu));
+        let x = x.swap_dims(1, 2);
         linear(&self.out, x)
     }
 }

@@ -18,7 +18,8 @@ use burn::nn::{GroupNorm, GroupNormConfig, Linear, LinearConfig};
 use burn::tensor::activation::{relu, sigmoid};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::checkpoint::ModelConfig;
-use motionkit_core::kernels::linear;
+use motionkit_core::kernels::{group_norm_act, linear};
+use motionkit_core::nn::Activation;
 use motionkit_core::preset::Preset;
 use serde::{Deserialize, Serialize};
 
@@ -244,9 +245,10 @@ pub struct TPointNetOutput {
     pub tnocs: Tensor<3>,
 }
 
-/// GroupNorm over `[B, P, C]` with statistics over all P points of each item.
-fn norm_points(norm: &GroupNorm, x: Tensor<3>) -> Tensor<3> {
-    norm.forward(x.swap_dims(1, 2)).swap_dims(1, 2)
+/// GroupNorm over `[B, P, C]` with statistics over all P points of each item, then
+/// `activation` (the fused kernel reads the channel-major view through its strides).
+fn norm_points(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activation>) -> Tensor<3> {
+    group_norm_act(norm, x.swap_dims(1, 2), activation).swap_dims(1, 2)
 }
 
 impl TPointNet {
@@ -279,10 +281,7 @@ impl TPointNet {
             let mut first = None;
             let last = self.global.len() - 1;
             for (k, (l, norm)) in self.global.iter().zip(&self.global_norms).enumerate() {
-                h = norm_points(norm, linear(l, h));
-                if k < last {
-                    h = relu(h);
-                }
+                h = norm_points(norm, linear(l, h), (k < last).then_some(Activation::Relu));
                 if k == 0 {
                     first = Some(h.clone());
                 }
@@ -293,8 +292,8 @@ impl TPointNet {
             parts.push(first.expect("global has layers"));
         }
         let x = Tensor::cat(parts, 2);
-        let x = relu(norm_points(&self.norm1, linear(&self.head1, x)));
-        let features = norm_points(&self.norm2, linear(&self.head2, x));
+        let x = norm_points(&self.norm1, linear(&self.head1, x), Some(Activation::Relu));
+        let features = norm_points(&self.norm2, linear(&self.head2, x), None);
         let tnocs = sigmoid(linear(&self.tnocs, relu(features.clone())));
         let z0 = features.max_dim(1).reshape([b, self.config.latent]);
         TPointNetOutput { z0, tnocs }

@@ -106,8 +106,9 @@ impl HostFloat for f64 {
 
 /// Runs `body` inside a function compiled for AVX2 when the CPU has it, so that the loops
 /// inlined into it run 8 lanes wide: the crate is compiled for baseline x86-64 (4-wide SSE), and
-/// a binary must run on every x86-64 machine. The results are the same bit for bit either way
-/// (wider vectors of the same operations; no FMA contraction). Call only `#[inline(always)]`
+/// a binary must run on every x86-64 machine. Both run the same operations in the same order
+/// (LLVM neither contracts to FMA nor reassociates float sums without fast-math), so the results
+/// do not depend on the CPU. Call only `#[inline(always)]`
 /// loops inside `body`; a function that is not inlined keeps its own (SSE) code.
 #[inline(always)]
 pub(crate) fn wide<R>(body: impl FnOnce() -> R) -> R {

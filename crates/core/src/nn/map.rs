@@ -4,10 +4,11 @@
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
-use burn::tensor::activation::relu;
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Int, Tensor};
+use crate::kernels::group_norm_act;
+use crate::nn::Activation;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct MapEncoderConfig {
@@ -61,7 +62,12 @@ impl MapEncoder {
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
         let mut h = x;
         for (c, n) in self.convs.iter().zip(&self.norms) {
-            h = relu(n.forward(c.forward(h)));
+            let y = c.forward(h);
+            let [batch, channels, rows, cols] = y.dims();
+            // GroupNorm's statistics run over a group's channels and all pixels, so the
+            // fused kernel sees the grid as [batch, channels, pixels]
+            let y = y.reshape([batch, channels, rows * cols]);
+            h = group_norm_act(n, y, Some(Activation::Relu)).reshape([batch, channels, rows, cols]);
         }
         self.head.forward(h)
     }
