@@ -82,6 +82,101 @@ struct Forward<E> {
     rstd: Vec<f64>,
 }
 
+/// Lanes of the partial sums: eight independent accumulators, so the loop vectorizes (an
+/// ordered float sum cannot), added up in f64.
+const LANES: usize = 8;
+
+/// `Σ f(v)` over `values`.
+#[inline(always)]
+fn sum_lanes<E: HostFloat>(values: &[E], f: impl Fn(E) -> E) -> f64 {
+    let mut acc = [E::default(); LANES];
+    let chunks = values.chunks_exact(LANES);
+    let rest = chunks.remainder();
+    for chunk in chunks {
+        for (a, &v) in acc.iter_mut().zip(chunk) {
+            *a += f(v);
+        }
+    }
+    let lanes: f64 = acc.iter().map(|v| v.to_f64()).sum();
+    lanes + rest.iter().map(|&v| f(v).to_f64()).sum::<f64>()
+}
+
+/// `(Σ a, Σ a b)` over two rows of the same length.
+#[inline(always)]
+fn sum_lanes_pair<E: HostFloat>(a: &[E], b: &[E]) -> (f64, f64) {
+    let (mut sa, mut sab) = ([E::default(); LANES], [E::default(); LANES]);
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (x, y) in ca.zip(cb) {
+        for k in 0..LANES {
+            sa[k] += x[k];
+            sab[k] += x[k] * y[k];
+        }
+    }
+    let mut total =
+        (sa.iter().map(|v| v.to_f64()).sum::<f64>(), sab.iter().map(|v| v.to_f64()).sum::<f64>());
+    for (&x, &y) in ra.iter().zip(rb) {
+        total.0 += x.to_f64();
+        total.1 += (x * y).to_f64();
+    }
+    total
+}
+
+/// What one block of the backward reads.
+struct BackwardBlock<'a, E> {
+    dy: &'a Strided<'a, E>,
+    normalized: &'a [E],
+    slope: Option<&'a [E]>,
+    gamma: &'a [E],
+    shape: NormShape,
+}
+
+/// The input gradient of one (sequence, group) block into `dx`; returns the block's
+/// `(Σ dy n, Σ dy)` per channel (the gamma and beta gradients' parts).
+#[inline(always)]
+fn backward_block<E: HostFloat>(
+    view: &BackwardBlock<E>,
+    index: usize,
+    rstd: f64,
+    dx: &mut [E],
+) -> (Vec<f64>, Vec<f64>) {
+    let s = view.shape;
+    let (per, l, block) = (s.per_group(), s.length, s.block());
+    let (b, g) = (index / s.groups, index % s.groups);
+    let (c0, base) = (g * per, index * block);
+    let normalized = &view.normalized[base..base + block];
+    let (mut dgamma, mut dbeta) = (vec![0.0; per], vec![0.0; per]);
+    let (mut sum_dn, mut sum_dn_n) = (0.0, 0.0);
+    // dx holds dy (after the activation's slope) until the last pass
+    for ci in 0..per {
+        let row = ci * l..(ci + 1) * l;
+        let dy = &mut dx[row.clone()];
+        view.dy.row(b, c0 + ci, dy);
+        if let Some(slope) = view.slope {
+            let slope = &slope[base + row.start..base + row.end];
+            dy.iter_mut().zip(slope).for_each(|(d, &k)| *d = *d * k);
+        }
+        let (sum_dy, sum_dy_n) = sum_lanes_pair(dy, &normalized[row]);
+        dgamma[ci] = sum_dy_n;
+        dbeta[ci] = sum_dy;
+        // dn = dy * gamma, gamma constant over the row
+        let scale = view.gamma[c0 + ci].to_f64();
+        sum_dn += scale * sum_dy;
+        sum_dn_n += scale * sum_dy_n;
+    }
+    let count = block as f64;
+    let (mean_dn, mean_dn_n) = (E::from_f64(sum_dn / count), E::from_f64(sum_dn_n / count));
+    let rstd = E::from_f64(rstd);
+    for ci in 0..per {
+        let row = ci * l..(ci + 1) * l;
+        let scale = view.gamma[c0 + ci];
+        for (v, &n) in dx[row.clone()].iter_mut().zip(&normalized[row]) {
+            *v = rstd * (*v * scale - mean_dn - n * mean_dn_n);
+        }
+    }
+    (dgamma, dbeta)
+}
+
 /// One (sequence, group) block of the forward. `keep`: also write what the backward needs.
 #[allow(clippy::too_many_arguments)]
 fn forward_block<E: HostFloat>(
@@ -116,15 +211,15 @@ fn forward_block_inline<E: HostFloat>(
     let (per, l) = (s.per_group(), s.length);
     let c0 = g * per;
     for ci in 0..per {
-        for t in 0..l {
-            output[ci * l + t] = x.at(b, c0 + ci, t);
-        }
+        x.row(b, c0 + ci, &mut output[ci * l..(ci + 1) * l]);
     }
     let count = (per * l) as f64;
-    let mean = output.iter().map(|v| v.to_f64()).sum::<f64>() / count;
-    let var = output.iter().map(|v| (v.to_f64() - mean).powi(2)).sum::<f64>() / count;
+    let mean = sum_lanes(output, |v| v) / count;
+    let mean_e = E::from_f64(mean);
+    // two passes: the variance of the centred values (no cancellation)
+    let var = sum_lanes(output, |v| (v - mean_e) * (v - mean_e)) / count;
     let rstd = 1.0 / (var + s.epsilon).sqrt();
-    let (mean_e, rstd_e) = (E::from_f64(mean), E::from_f64(rstd));
+    let rstd_e = E::from_f64(rstd);
     let mut normalized = normalized;
     for ci in 0..per {
         let (scale, shift) = (gamma[c0 + ci], beta[c0 + ci]);
@@ -196,41 +291,10 @@ fn backward_host<E: HostFloat>(
         dx.par_chunks_mut(block)
             .enumerate()
             .map(|(index, dx)| {
+                let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
                 super::wide(
                     #[inline(always)]
-                    || {
-                        let (b, g) = (index / s.groups, index % s.groups);
-                        let c0 = g * per;
-                        let base = index * block;
-                        let mut dgamma = vec![0.0; per];
-                        let mut dbeta = vec![0.0; per];
-                        let (mut sum_dn, mut sum_dn_n) = (0.0, 0.0);
-                        for ci in 0..per {
-                            let scale = gamma[c0 + ci].to_f64();
-                            for t in 0..l {
-                                let i = ci * l + t;
-                                let mut dy = dy_view.at(b, c0 + ci, t);
-                                if let Some(slope) = slope {
-                                    dy = dy * slope[base + i];
-                                }
-                                let (dy, n) = (dy.to_f64(), normalized[base + i].to_f64());
-                                dgamma[ci] += dy * n;
-                                dbeta[ci] += dy;
-                                let dn = dy * scale;
-                                sum_dn += dn;
-                                sum_dn_n += dn * n;
-                                dx[i] = E::from_f64(dn);
-                            }
-                        }
-                        let count = block as f64;
-                        let (mean_dn, mean_dn_n) = (sum_dn / count, sum_dn_n / count);
-                        let rstd = saved.rstd[index];
-                        for (i, v) in dx.iter_mut().enumerate() {
-                            let n = normalized[base + i].to_f64();
-                            *v = E::from_f64(rstd * (v.to_f64() - mean_dn - n * mean_dn_n));
-                        }
-                        (dgamma, dbeta)
-                    },
+                    || backward_block(&view, index, saved.rstd[index], dx),
                 )
             })
             .collect()
@@ -395,11 +459,18 @@ mod tests {
     }
 
     /// Values and the gradients of input, gamma and beta agree with burn's GroupNorm and each
-    /// activation, for a channel-major input and a transposed (time-major) view.
+    /// activation, for a channel-major input and a transposed (time-major) view, with rows
+    /// shorter than the sums' lanes and rows that fill them with a remainder.
     #[test]
     fn fused_op_equals_burns_group_norm_and_mish() {
+        for length in [7, 19] {
+            fused_op_equals_burns_group_norm(length);
+        }
+    }
+
+    fn fused_op_equals_burns_group_norm(length: usize) {
         let device = cpu().autodiff();
-        let (batch, channels, length, groups) = (3, 8, 7, 4);
+        let (batch, channels, groups) = (3, 8, 4);
         let host: Vec<f32> =
             (0..batch * channels * length).map(|i| ((i * 7919) % 31) as f32 / 5.0 - 3.0).collect();
         let weight: Vec<f32> =
@@ -443,7 +514,8 @@ mod tests {
                     for (a, b) in fast[k].iter().zip(&slow[k]) {
                         assert!(
                             (a - b).abs() <= 2e-5 * b.abs().max(1.0),
-                            "{what} ({activation:?}, transposed {transposed}): {a} vs {b}"
+                            "{what} ({activation:?}, transposed {transposed}, length {length}): \
+                             {a} vs {b}"
                         );
                     }
                 }

@@ -189,12 +189,6 @@ impl<'a, E: HostFloat> Strided<'a, E> {
         })
     }
 
-    /// Element `[a, b, c]`.
-    #[inline(always)]
-    pub(crate) fn at(&self, a: usize, b: usize, c: usize) -> E {
-        self.storage[self.offset + a * self.strides[0] + b * self.strides[1] + c * self.strides[2]]
-    }
-
     /// `[a, b, 0..out.len()]` into `out`.
     #[inline(always)]
     pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
