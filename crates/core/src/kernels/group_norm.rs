@@ -25,7 +25,7 @@ use burn::nn::GroupNorm;
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-use super::{HostFloat, Strided, dims3, native, new_flex, unsupported, with_strided};
+use super::{HostFloat, Strided, dims3, native, new_flex, unsupported, wide, with_strided};
 use crate::backend::Tensor;
 use crate::nn::Activation;
 
@@ -177,36 +177,25 @@ fn backward_block<E: HostFloat>(
     (dgamma, dbeta)
 }
 
-/// One (sequence, group) block of the forward. `keep`: also write what the backward needs.
-#[allow(clippy::too_many_arguments)]
-fn forward_block<E: HostFloat>(
-    x: &Strided<E>,
-    gamma: &[E],
-    beta: &[E],
-    s: NormShape,
-    index: usize,
-    output: &mut [E],
-    normalized: Option<&mut [E]>,
-    slope: Option<&mut [E]>,
-) -> f64 {
-    super::wide(
-        #[inline(always)]
-        || forward_block_inline(x, gamma, beta, s, index, output, normalized, slope),
-    )
+/// What one block of the forward reads.
+struct ForwardBlock<'a, E> {
+    x: &'a Strided<'a, E>,
+    gamma: &'a [E],
+    beta: &'a [E],
+    shape: NormShape,
 }
 
-#[allow(clippy::too_many_arguments)]
+/// One (sequence, group) block of the forward into `output`; with `normalized` and `slope`
+/// also what the backward needs. Returns the block's reciprocal standard deviation.
 #[inline(always)]
-fn forward_block_inline<E: HostFloat>(
-    x: &Strided<E>,
-    gamma: &[E],
-    beta: &[E],
-    s: NormShape,
+fn forward_block<E: HostFloat>(
+    view: &ForwardBlock<E>,
     index: usize,
     output: &mut [E],
     normalized: Option<&mut [E]>,
     slope: Option<&mut [E]>,
 ) -> f64 {
+    let ForwardBlock { x, gamma, beta, shape: s } = *view;
     let (b, g) = (index / s.groups, index % s.groups);
     let (per, l) = (s.per_group(), s.length);
     let c0 = g * per;
@@ -253,20 +242,34 @@ fn forward_host<E: HostFloat>(
     let mut slope = vec![E::default(); if keep && s.activation.is_some() { total } else { 0 }];
     let block = s.block();
     let rstd = with_strided::<E, _>(x, |view| {
+        let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
         let blocks = output.par_chunks_mut(block).enumerate();
         match (keep, s.activation.is_some()) {
             (false, _) => blocks
-                .map(|(i, out)| forward_block(view, gamma, beta, s, i, out, None, None))
+                .map(|(i, out)| {
+                    wide(
+                        #[inline(always)]
+                        || forward_block(&block_view, i, out, None, None),
+                    )
+                })
                 .collect(),
             (true, false) => blocks
                 .zip(normalized.par_chunks_mut(block))
-                .map(|((i, out), n)| forward_block(view, gamma, beta, s, i, out, Some(n), None))
+                .map(|((i, out), n)| {
+                    wide(
+                        #[inline(always)]
+                        || forward_block(&block_view, i, out, Some(n), None),
+                    )
+                })
                 .collect(),
             (true, true) => blocks
                 .zip(normalized.par_chunks_mut(block))
                 .zip(slope.par_chunks_mut(block))
                 .map(|(((i, out), n), d)| {
-                    forward_block(view, gamma, beta, s, i, out, Some(n), Some(d))
+                    wide(
+                        #[inline(always)]
+                        || forward_block(&block_view, i, out, Some(n), Some(d)),
+                    )
                 })
                 .collect(),
         }
@@ -292,7 +295,7 @@ fn backward_host<E: HostFloat>(
             .enumerate()
             .map(|(index, dx)| {
                 let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
-                super::wide(
+                wide(
                     #[inline(always)]
                     || backward_block(&view, index, saved.rstd[index], dx),
                 )
