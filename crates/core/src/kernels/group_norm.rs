@@ -10,9 +10,10 @@
 //! `dx = rstd * (dn - mean(dn) - n * mean(dn * n))`, `dn = dy * gamma`,
 //!
 //! where `n` is the normalized input and the means run over the group, plus the per-channel sums
-//! `dgamma = sum(dy * n)` and `dbeta = sum(dy)`. Statistics are accumulated in f64. The forward
-//! computes the mean, then the variance of the centred values, as burn does (biased variance,
-//! `epsilon` inside the square root).
+//! `dgamma = sum(dy * n)` and `dbeta = sum(dy)`. Sums run in eight lanes of the tensor's type,
+//! added up in f64, so the loops vectorize (in `kernels::wide` code); the elementwise passes run
+//! in the tensor's type. The forward computes the mean, then the variance of the centred values,
+//! as burn does (biased variance, `epsilon` inside the square root).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
