@@ -24,7 +24,18 @@ fn build_tree() -> String {
 }
 
 fn output(mut cmd: Command) -> (i32, String, String) {
-    let o = cmd.output().unwrap();
+    // A freshly copied binary can be briefly "busy": another test thread that forks between our
+    // copy's write and its close holds the write descriptor until its child execs (ETXTBSY).
+    let mut tries = 0;
+    let o = loop {
+        match cmd.output() {
+            Err(e) if e.kind() == std::io::ErrorKind::ExecutableFileBusy && tries < 50 => {
+                tries += 1;
+                std::thread::sleep(std::time::Duration::from_millis(20));
+            }
+            other => break other.unwrap(),
+        }
+    };
     (
         o.status.code().unwrap_or(-1),
         String::from_utf8_lossy(&o.stdout).into(),
