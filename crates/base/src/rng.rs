@@ -39,6 +39,14 @@ impl Rng {
     pub fn int(&mut self, lo: i64, hi: i64) -> i64 {
         self.0.random_range(lo..=hi)
     }
+    /// One element of `items` (not empty), uniformly: one [`Self::int`] draw.
+    pub fn pick<'a, T>(&mut self, items: &'a [T]) -> &'a T {
+        &items[self.int(0, items.len() as i64 - 1) as usize]
+    }
+    /// `count` uniform draws from `items` (not empty), with replacement.
+    pub fn draws<T: Clone>(&mut self, items: &[T], count: usize) -> Vec<T> {
+        (0..count).map(|_| self.pick(items).clone()).collect()
+    }
     /// Bernoulli(p).
     pub fn bernoulli(&mut self, p: f64) -> bool {
         self.0.random::<f64>() < p

@@ -159,9 +159,7 @@ impl TrainTask for CtgTask<'_> {
         _step: usize,
         rng: &mut Rng,
     ) -> crate::Result<Tensor<1>> {
-        let picks: Vec<SampleRef> = (0..self.batch)
-            .map(|_| self.refs[rng.int(0, self.refs.len() as i64 - 1) as usize])
-            .collect();
+        let picks = rng.draws(&self.refs, self.batch);
         let (cond, target) =
             collate(&self.train.samples(&picks, self.config), &self.config.features, &self.device);
         Ok(loss(model, &cond, &target.expect("training scenes hold the future"), self.config, rng))
@@ -206,9 +204,7 @@ pub fn train(
         Some(c) => c,
         None => {
             let mut r = Rng::derive(opts.run.seed, 77);
-            let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
-                .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
-                .collect();
+            let probe = r.draws(&refs, NORMALIZATION_SAMPLES.min(refs.len()));
             let mut c = preset;
             // the windows are the data's: its frame time, history and future
             let first = &train.scenes[0];

@@ -180,9 +180,7 @@ impl TrainTask for TrafficTask<'_> {
     }
     fn batch_loss(&self, model: &TrafficModel, step: usize, rng: &mut Rng) -> Result<Tensor<1>> {
         let cfg = self.config;
-        let picks: Vec<&TrafficScene> = (0..self.batch)
-            .map(|_| &self.scenes[rng.int(0, self.scenes.len() as i64 - 1) as usize])
-            .collect();
+        let picks: Vec<&TrafficScene> = (0..self.batch).map(|_| rng.pick(self.scenes)).collect();
         let batch = Batch::new(&picks, self.dataset, cfg)?;
         let inp = Inputs::new(&batch, cfg, &self.autodiff, Some((&mut *rng, cfg.input_noise)));
         Ok(batch_loss(model, cfg, &batch, &inp, rng, step).0)

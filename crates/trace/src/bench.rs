@@ -142,11 +142,8 @@ pub fn run(
     for k in 0..n + 2 {
         let mut r = Rng::derive(0, k as u64);
         let s0 = Instant::now();
-        let smp: Vec<_> = (0..batch)
-            .map(|_| {
-                extract(&scenes, refs[r.int(0, refs.len() as i64 - 1) as usize], &cfg.features)
-            })
-            .collect();
+        let smp: Vec<_> =
+            (0..batch).map(|_| extract(&scenes, *r.pick(&refs), &cfg.features)).collect();
         let (c, tg) = collate(&smp, &cfg.features, &dev, Some((&mut r, &cfg.dropout)));
         let s1 = Instant::now();
         let l = loss(st.model(), &c, &tg.unwrap(), cfg, &sched, &mut r);

@@ -230,7 +230,7 @@ fn batch_samples(scenes: &[Scene], refs: &[SampleRef], cfg: &FeatureConfig) -> V
 
 /// The samples of a training batch: `batch` uniform draws from `refs`.
 pub(crate) fn draw_picks(refs: &[SampleRef], batch: usize, rng: &mut Rng) -> Vec<SampleRef> {
-    (0..batch).map(|_| refs[rng.int(0, refs.len() as i64 - 1) as usize]).collect()
+    rng.draws(refs, batch)
 }
 
 /// A training batch of `batch` samples drawn from `refs`, collated with classifier-free
@@ -343,9 +343,7 @@ pub(crate) fn prepare<M: SampleModel>(
         Some(c) => c,
         None => {
             let mut r = Rng::derive(opts.run.seed, 77);
-            let probe: Vec<SampleRef> = (0..NORMALIZATION_SAMPLES.min(refs.len()))
-                .map(|_| refs[r.int(0, refs.len() as i64 - 1) as usize])
-                .collect();
+            let probe = r.draws(&refs, NORMALIZATION_SAMPLES.min(refs.len()));
             M::with_normalization(
                 preset,
                 compute_normalization(&batch_samples(&scenes.train, &probe, &features)),

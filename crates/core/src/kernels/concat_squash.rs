@@ -30,7 +30,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-use super::{HostFloat, activate_slice, native, new_flex, unsupported, wide};
+use super::{HostFloat, activate_slice, host_values, native, new_flex, unsupported, wide};
 use crate::backend::Tensor;
 use crate::nn::Activation;
 
@@ -101,10 +101,6 @@ struct Saved {
 /// number of threads).
 const POINTS_PER_BLOCK: usize = 64;
 
-fn contiguous<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
-    t.to_contiguous().as_slice::<E>().expect("contiguous").to_vec()
-}
-
 /// `u = (q_0 + c) g + b` of one point into `u`.
 #[inline(always)]
 fn pre_activation<E: HostFloat>(q0: &[E], c: &[E], g: &[E], b: &[E], u: &mut [E]) {
@@ -134,7 +130,8 @@ fn forward_host<E: HostFloat>(
     let Sizes { frames, points, rows, width } = sizes;
     let q_contiguous = q.to_contiguous();
     let qs = q_contiguous.as_slice::<E>().expect("contiguous");
-    let (c, g, b) = (contiguous::<E>(linear_bias), contiguous::<E>(gate), contiguous::<E>(shift));
+    let (c, g, b) =
+        (host_values::<E>(linear_bias), host_values::<E>(gate), host_values::<E>(shift));
     let block = sizes.block();
     let mut out = vec![E::default(); frames * points * block];
     out.par_chunks_mut(block * POINTS_PER_BLOCK).enumerate().for_each(|(chunk, out)| {
@@ -287,9 +284,9 @@ fn backward_host<E: HostFloat>(
     let (dy, q) = (grad.to_contiguous(), saved.q.to_contiguous());
     let (dy, q) = (dy.as_slice::<E>().expect("contiguous"), q.as_slice::<E>().expect("contiguous"));
     let (c, g, b) = (
-        contiguous::<E>(&saved.linear_bias),
-        contiguous::<E>(&saved.gate),
-        contiguous::<E>(&saved.shift),
+        host_values::<E>(&saved.linear_bias),
+        host_values::<E>(&saved.gate),
+        host_values::<E>(&saved.shift),
     );
     let inputs = Inputs { sizes, softplus: saved.softplus, dy, q, c: &c, g: &g, b: &b };
     let mut dq = vec![E::default(); if want_q { q.len() } else { 0 }];

@@ -24,7 +24,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::tensor::DType;
 
-use super::{HostFloat, native, new_flex, unsupported};
+use super::{HostFloat, host_values, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
 /// The custom operation: `h'` (`[batch, hidden]`) from `gi`, `gh` (`[batch, 3 * hidden]`) and
@@ -65,10 +65,6 @@ fn sizes(gi: &FlexTensor, gh: &FlexTensor, h: &FlexTensor) -> (usize, usize) {
     (batch, hidden)
 }
 
-fn contiguous<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
-    t.to_contiguous().as_slice::<E>().expect("contiguous").to_vec()
-}
-
 #[inline(always)]
 fn sigmoid<E: HostFloat>(x: E) -> E {
     E::from_f64(1.0 / (1.0 + (-x.to_f64()).exp()))
@@ -82,7 +78,11 @@ fn forward_host<E: HostFloat>(
     keep: bool,
 ) -> (FlexTensor, Option<Saved>) {
     let (batch, hidden) = sizes(gi, gh, h);
-    let (gi, gh, h) = (contiguous::<E>(gi), contiguous::<E>(gh), contiguous::<E>(h));
+    // read in place when contiguous; `h` is kept for the backward, so it is copied
+    let (gi, gh) = (gi.to_contiguous(), gh.to_contiguous());
+    let (gi, gh) =
+        (gi.as_slice::<E>().expect("contiguous"), gh.as_slice::<E>().expect("contiguous"));
+    let h = host_values::<E>(h);
     let total = batch * hidden;
     let mut out = vec![E::default(); total];
     let kept = if keep { total } else { 0 };
@@ -126,10 +126,18 @@ fn backward_host<E: HostFloat>(
     saved: &Saved,
 ) -> (FlexTensor, FlexTensor, FlexTensor) {
     let (batch, hidden) = (saved.batch, saved.hidden);
-    let dy = contiguous::<E>(grad);
-    let slice = |t: &FlexTensor| -> Vec<E> { t.as_slice::<E>().expect("saved").to_vec() };
-    let (r, z, n, gh_n, h) =
-        (slice(&saved.r), slice(&saved.z), slice(&saved.n), slice(&saved.gh_n), slice(&saved.h));
+    let dy = grad.to_contiguous();
+    let dy = dy.as_slice::<E>().expect("contiguous");
+    fn slice<E: HostFloat>(t: &FlexTensor) -> &[E] {
+        t.as_slice::<E>().expect("saved tensors are contiguous")
+    }
+    let (r, z, n, gh_n, h) = (
+        slice::<E>(&saved.r),
+        slice::<E>(&saved.z),
+        slice::<E>(&saved.n),
+        slice::<E>(&saved.gh_n),
+        slice::<E>(&saved.h),
+    );
     let mut dgi = vec![E::default(); batch * 3 * hidden];
     let mut dgh = vec![E::default(); batch * 3 * hidden];
     let mut dh = vec![E::default(); batch * hidden];

@@ -18,7 +18,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::nn::Linear;
 use burn::tensor::DType;
 
-use super::{HostFloat, native, new_flex, unsupported};
+use super::{HostFloat, host_values, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
 /// The custom operations: `affine`, `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`,
@@ -150,19 +150,13 @@ unsafe fn gemm_into<E: HostFloat>(dst: *mut E, a: &Matrix<E>, b: &Matrix<E>, acc
     }
 }
 
-/// The values of a small tensor (a bias), in order.
-fn contiguous_vec<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
-    let t = t.to_contiguous();
-    t.as_slice::<E>().expect("contiguous").to_vec()
-}
-
 fn forward_host<E: HostFloat>(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
 ) -> FlexTensor {
     let (x, w) = (Matrix::<E>::new(x, "x"), Matrix::<E>::new(weight, "weight"));
-    let bias = contiguous_vec::<E>(bias);
+    let bias = host_values::<E>(bias);
     assert_eq!(bias.len(), w.cols, "affine: bias of {} for {} outputs", bias.len(), w.cols);
     let mut out = Vec::with_capacity(x.rows * w.cols);
     for _ in 0..x.rows {

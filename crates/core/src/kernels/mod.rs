@@ -161,6 +161,12 @@ fn relu<E: HostFloat>(x: E) -> (E, E) {
     if x > E::default() { (x, E::from_f64(1.0)) } else { (E::default(), E::default()) }
 }
 
+/// The values of `t` in row-major order, copied to the host (a copy even when `t` is
+/// contiguous; for large inputs read `t.to_contiguous().as_slice()` in place instead).
+pub(crate) fn host_values<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
+    t.to_contiguous().as_slice::<E>().expect("contiguous").to_vec()
+}
+
 /// A contiguous flex tensor holding `values`.
 pub(crate) fn new_flex<E: HostFloat>(values: Vec<E>, shape: &[usize]) -> FlexTensor {
     FlexTensor::from_data(TensorData::new(values, Shape::from(shape.to_vec())))
