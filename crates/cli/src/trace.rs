@@ -61,6 +61,10 @@ pub struct BenchArgs {
     /// teacher's, each at its own steps with DDIM (repeatable).
     #[arg(long)]
     distilled: Vec<PathBuf>,
+    /// Skip the plan latencies: time only the denoising and training steps (seconds instead of
+    /// a minute; for profiling).
+    #[arg(long)]
+    no_plans: bool,
 }
 
 #[derive(Args, Debug)]
@@ -781,16 +785,16 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
         ctx.kind.name(),
         motionkit_core::backend::threads()
     );
-    motionkit_trace::bench::run(
-        &model,
-        &cfg,
-        cfg.diffusion.steps,
-        a.few,
-        a.reps,
-        &ctx.device,
-        |m| println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit),
-    );
-    for dir in &a.distilled {
+    let bench = motionkit_trace::bench::BenchConfig {
+        steps_full: cfg.diffusion.steps,
+        steps_few: a.few,
+        reps: a.reps,
+        plans: !a.no_plans,
+    };
+    motionkit_trace::bench::run(&model, &cfg, &bench, &ctx.device, |m| {
+        println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit)
+    });
+    for dir in a.distilled.iter().filter(|_| !a.no_plans) {
         let (student, scfg) = motionkit_trace::load_model(dir, &ctx.device)?;
         let steps = scfg.default_sample_steps();
         for mode in [ModeArg::Clean, ModeArg::Adam] {

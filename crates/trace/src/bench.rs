@@ -70,16 +70,29 @@ pub fn plan_latency(
     median(times)
 }
 
+/// What [`run`] measures.
+#[derive(Clone, Debug)]
+pub struct BenchConfig {
+    /// Denoising steps of the full plan (the model's own).
+    pub steps_full: usize,
+    /// Steps of the strided plan.
+    pub steps_few: usize,
+    /// Repetitions of each measure (median reported).
+    pub reps: usize,
+    /// Whether to time the two plans (most of the bench's minute); the denoising and training
+    /// steps are always timed.
+    pub plans: bool,
+}
+
 /// Run the benchmarks with `model` (a trained one gives realistic guidance work).
 pub fn run(
     model: &TraceModel,
     cfg: &TraceConfig,
-    steps_full: usize,
-    steps_few: usize,
-    reps: usize,
+    bench: &BenchConfig,
     device: &Device,
     mut log: impl FnMut(&Measure),
 ) -> Vec<Measure> {
+    let reps = bench.reps;
     let mut out = Vec::new();
     let mut push = |m: Measure| {
         log(&m);
@@ -88,7 +101,8 @@ pub fn run(
     let scene = planning_scene();
     let t = cfg.features.history - 1;
     let agents = plannable(&scene, t);
-    for (label, steps) in [("full", steps_full), ("strided", steps_few)] {
+    let plans = [("full", bench.steps_full), ("strided", bench.steps_few)];
+    for (label, steps) in plans.into_iter().filter(|_| bench.plans) {
         push(Measure {
             name: format!(
                 "guided plan, {} agents x 20 samples, {steps} steps ({label})",
