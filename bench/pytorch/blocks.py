@@ -94,9 +94,36 @@ def rollout(batch):
     return f
 
 
+def map_encoder_step():
+    # the TRACE small map CNN (core::nn::map::MapEncoder): 3x3 stride-2 convs 1 -> 16 -> 32
+    # with GroupNorm(8) + ReLU, then a 1x1 conv to 32 features, over a batch of 64x64 rasters
+    m = nn.Sequential(nn.Conv2d(1, 16, 3, 2, 1), nn.GroupNorm(8, 16), nn.ReLU(),
+                      nn.Conv2d(16, 32, 3, 2, 1), nn.GroupNorm(8, 32), nn.ReLU(), nn.Conv2d(32, 32, 1))
+    x = torch.randn(64, 1, 64, 64)
+
+    def f():
+        m.zero_grad()
+        (m(x) ** 2).mean().backward()
+    return f
+
+
+def linear_b16_step():
+    # one 1072 -> 1024 layer of the rollout at batch 16, gradients of input and weight
+    layer = nn.Linear(1072, 1024)
+    x = torch.randn(16, 1072, requires_grad=True)
+
+    def f():
+        layer.zero_grad()
+        x.grad = None
+        (layer(x) ** 2).mean().backward()
+    return f
+
+
 if __name__ == "__main__":
     print(f"# PyTorch {torch.__version__} CPU, {torch.get_num_threads()} threads")
     bench("mlp4x512_b256_fwd_bwd_adam", 5, 30, mlp_step())
     bench("temporal_block_b64_64to128_L50", 3, 20, temporal_step())
+    bench("map_encoder_b64_64px_fwd_bwd", 3, 20, map_encoder_step())
+    bench("linear_b16_1072to1024_fwd_bwd", 5, 50, linear_b16_step())
     bench("rollout90_b1_fwd_bwd", 1, 5, rollout(1))
     bench("rollout90_b16_fwd_bwd", 1, 5, rollout(16))

@@ -8,7 +8,7 @@ use std::time::Instant;
 use motionkit_core::backend::{Device, Tensor, cpu, scalar};
 use motionkit_core::kernels as unfold;
 use motionkit_core::nn::{
-    Activation, Conv1d, Downsample1d, Mlp, MlpConfig, NormKind, TemporalResBlock,
+    Activation, Conv1d, Downsample1d, MapEncoderConfig, Mlp, MlpConfig, NormKind, TemporalResBlock,
     TemporalResBlockConfig,
 };
 use motionkit_core::rng::{NormalTensor, Rng};
@@ -106,6 +106,33 @@ fn matmul(dev: &Device, m: usize, k: usize, n: usize) -> impl FnMut() {
     }
 }
 
+/// The TRACE small map CNN on 64 rasters of 64 x 64 (3x3 stride-2 convolutions 1 -> 16 -> 32
+/// with GroupNorm + ReLU, a 1x1 convolution to 32 features), forward and backward.
+fn map_encoder_step(dev: &Device) -> impl FnMut() {
+    let encoder =
+        MapEncoderConfig { in_channels: 1, channels: vec![16, 32], out_channels: 32, groups: 8 }
+            .init(dev);
+    let mut rng = Rng::new(6);
+    let x: Tensor<4> = rng.normal_tensor([64, 1, 64, 64], dev);
+    move || {
+        let g = encoder.forward(x.clone()).powi_scalar(2).mean().backward();
+        let w = encoder.convs[0].weight.val().grad(&g).unwrap();
+        let _ = scalar(w.slice([0..1, 0..1, 0..1, 0..1]).reshape([1]));
+    }
+}
+
+/// One 1072 -> 1024 layer at batch 16 (the rollout's widest), gradients of input and weight.
+fn linear_b16_step(dev: &Device) -> impl FnMut() {
+    let layer = burn::nn::LinearConfig::new(1072, 1024).init(dev);
+    let mut rng = Rng::new(7);
+    let x: Tensor<2> = rng.normal_tensor([16, 1072], dev).require_grad();
+    move || {
+        let y = motionkit_core::kernels::linear(&layer, x.clone());
+        let g = y.powi_scalar(2).mean().backward();
+        let _ = scalar(x.grad(&g).unwrap().slice([0..1, 0..1]).reshape([1]));
+    }
+}
+
 fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
     let mlp = MlpConfig::new(vec![387, 1024, 1024, 512, 339])
         .with_norm(NormKind::Group { groups: 16 })
@@ -146,6 +173,8 @@ fn main() {
     for (m, k, n) in [(3200, 640, 128), (3200, 320, 128), (640, 3200, 128), (3200, 128, 640)] {
         bench(&format!("matmul_{m}x{k}x{n}"), 5, 50, matmul(&dev, m, k, n));
     }
+    bench("map_encoder_b64_64px_fwd_bwd", 3, 20, map_encoder_step(&dev));
+    bench("linear_b16_1072to1024_fwd_bwd", 5, 50, linear_b16_step(&dev));
     bench("rollout90_b1_fwd_bwd", 1, 5, rollout(&dev, 1));
     bench("rollout90_b16_fwd_bwd", 1, 5, rollout(&dev, 16));
 }

@@ -18,7 +18,7 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::nn::Linear;
 use burn::tensor::DType;
 
-use super::{HostFloat, host_values, native, new_flex, unsupported};
+use super::{HostFloat, host_values, narrow, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
 /// The custom operations: `affine`, `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`,
@@ -102,6 +102,11 @@ fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> {
         return vec![E::default(); len];
     }
     let mut out = Vec::with_capacity(len);
+    if let Some(()) = narrow_product(a, b, out.spare_capacity_mut()) {
+        // SAFETY: `narrow_product` wrote all `len` elements.
+        unsafe { out.set_len(len) };
+        return out;
+    }
     // SAFETY: with `read_dst = false` gemm writes every one of the m*n destination elements and
     // reads none of them, so all `len` elements are initialized before `set_len`.
     unsafe {
@@ -109,6 +114,44 @@ fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> {
         out.set_len(len);
     }
     out
+}
+
+/// `out = a b` by [`narrow::product_nt`] when `a` is a few contiguous rows of f32 and `b` the
+/// transpose of a row-major matrix (a linear layer's input gradient at a small batch); `None`,
+/// with nothing written, otherwise.
+fn narrow_product<E: HostFloat>(
+    a: &Matrix<E>,
+    b: &Matrix<E>,
+    out: &mut [std::mem::MaybeUninit<E>],
+) -> Option<()> {
+    if std::any::TypeId::of::<E>() != std::any::TypeId::of::<f32>()
+        || a.col_stride != 1
+        || b.row_stride != 1
+        || a.row_stride < 0
+        || b.col_stride < 0
+    {
+        return None;
+    }
+    let rows_of_a = narrow::Rows {
+        data: bytemuck::cast_slice(a.storage),
+        start: a.offset,
+        rows: a.rows,
+        len: a.cols,
+        stride: a.row_stride as usize,
+    };
+    let rows_of_b_transposed = narrow::Rows {
+        data: bytemuck::cast_slice(b.storage),
+        start: b.offset,
+        rows: b.cols,
+        len: b.rows,
+        stride: b.col_stride as usize,
+    };
+    let out = &mut out[..a.rows * b.cols];
+    // SAFETY: E is f32 (checked above), so the two slice types have the same layout.
+    let out = unsafe {
+        &mut *(out as *mut [std::mem::MaybeUninit<E>] as *mut [std::mem::MaybeUninit<f32>])
+    };
+    narrow::product_nt(rows_of_a, rows_of_b_transposed, out)
 }
 
 /// `dst [m, n] (row-major) = (accumulate ? dst : 0) + a b`.

@@ -8,7 +8,9 @@
 //! values and gradients.
 //!
 //! - [`linear`]: the affine map `x W + b` of every linear layer and convolution.
-//! - [`unfold`]: the windows of a 1D convolution (im2col) and their adjoint.
+//! - `narrow`: the few-row products `a b^T` of a linear layer's input gradient, without gemm's
+//!   packing.
+//! - [`unfold`]: the windows of a 1D or 2D convolution (im2col) and their adjoint.
 //! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
 //! - [`gru`]: the gate arithmetic of a GRU cell after its two products.
 //! - [`concat_squash`]: the gating of a CNF ConcatSquash layer after its product, with the
@@ -18,13 +20,14 @@ pub mod concat_squash;
 pub mod group_norm;
 pub mod gru;
 pub mod linear;
+pub(crate) mod narrow;
 pub mod unfold;
 
 pub use concat_squash::concat_squash;
 pub use group_norm::group_norm_act;
 pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
-pub use unfold::{unfold_time, unfold_time_composite};
+pub use unfold::{Windows2d, unfold_2d, unfold_2d_composite, unfold_time, unfold_time_composite};
 
 use burn::backend::flex::FlexTensor;
 use burn::tensor::{DType, Shape, TensorData};

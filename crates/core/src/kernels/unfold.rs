@@ -1,4 +1,4 @@
-//! Time-major unfolding (im2col) of 1D sequences as a custom backend operation.
+//! Unfolding (im2col) of 1D sequences and 2D images as custom backend operations.
 //!
 //! A 1D convolution over `[batch, time, channels]` is one matrix product of the unfolded windows
 //! `[batch * time_out, kernel * channels]` with the weight. Written in burn ops, the unfolding is
@@ -14,6 +14,15 @@
 //! Window `t` of the output covers input steps `t * stride - kernel / 2 ..` (`kernel` of them),
 //! zero outside the sequence; column `j * channels + c` of a window is channel `c` at its step
 //! `j`.
+//!
+//! The 2D unfolding ([`unfold_2d`], for the map encoders' convolutions) is the same operation
+//! over an image `[batch, channels, height, width]` (burn's layout for `conv2d`, any strides):
+//! window `(y, x)` covers the
+//! `kernel[0] x kernel[1]` pixels from `(y * stride[0] - pad[0], x * stride[1] - pad[1])`, and
+//! column `(i * kernel[1] + j) * channels + c` is channel `c` of its pixel `(i, j)`. Both run on
+//! one host implementation: a sequence is an image of height 1. burn's own `conv2d` on the CPU
+//! is a direct convolution; through the unfolding and one product the map encoder of a TRACE
+//! training step ran in half the time (bench/RESULTS.md).
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -23,9 +32,11 @@ use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::tensor::DType;
+use std::mem::MaybeUninit;
+
 use rayon::prelude::*;
 
-use super::{HostFloat, dims3, native, new_flex, unsupported, with_strided};
+use super::{HostFloat, dims3, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
 /// Sizes of one unfolding: the input `[batch, length, channels]`, the window and its stride.
@@ -51,9 +62,112 @@ impl UnfoldShape {
     pub fn width(&self) -> usize {
         self.kernel * self.channels
     }
-    /// Input step read by window `t` at tap `j`, if inside the sequence.
-    fn source(&self, t: usize, j: usize) -> Option<usize> {
-        (t * self.stride + j).checked_sub(self.pad()).filter(|&i| i < self.length)
+}
+
+impl From<UnfoldShape> for Windows2d {
+    /// A sequence as an image of height 1.
+    fn from(s: UnfoldShape) -> Self {
+        Windows2d {
+            batch: s.batch,
+            height: 1,
+            width: s.length,
+            channels: s.channels,
+            kernel: [1, s.kernel],
+            stride: [1, s.stride],
+            pad_before: [0, s.pad()],
+            pad_after: [0, s.pad()],
+        }
+    }
+}
+
+/// Sizes of one 2D unfolding: the input `[batch, channels, height, width]`, the
+/// window, its stride and the zero padding before and after each axis (rows, columns).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Windows2d {
+    pub batch: usize,
+    pub height: usize,
+    pub width: usize,
+    pub channels: usize,
+    pub kernel: [usize; 2],
+    pub stride: [usize; 2],
+    pub pad_before: [usize; 2],
+    pub pad_after: [usize; 2],
+}
+
+impl Windows2d {
+    /// Windows along each axis: `(size + pads - kernel) / stride + 1`.
+    pub fn size_out(&self) -> [usize; 2] {
+        let axis = |size: usize, a: usize| {
+            (size + self.pad_before[a] + self.pad_after[a] - self.kernel[a]) / self.stride[a] + 1
+        };
+        [axis(self.height, 0), axis(self.width, 1)]
+    }
+    /// Windows per image.
+    pub fn windows(&self) -> usize {
+        let [rows, cols] = self.size_out();
+        rows * cols
+    }
+    /// Columns of the unfolded matrix.
+    pub fn columns(&self) -> usize {
+        self.kernel[0] * self.kernel[1] * self.channels
+    }
+    /// Input row (`axis` 0) or column (1) read by window `o` at tap `j`, if inside the image.
+    fn source(&self, axis: usize, o: usize, j: usize) -> Option<usize> {
+        let size = [self.height, self.width][axis];
+        (o * self.stride[axis] + j).checked_sub(self.pad_before[axis]).filter(|&i| i < size)
+    }
+}
+
+/// Reads an image through its layout: pixel `[b, y, x]` is the channels at
+/// `offset + b*s0 + y*s1 + x*s2 + c*s3` (`strides` in pixel order: batch, row, column, channel),
+/// so permuted views need no copy.
+struct Pixels<'a, E> {
+    storage: &'a [E],
+    offset: usize,
+    strides: [usize; 4],
+}
+
+impl<E: HostFloat> Pixels<'_, E> {
+    /// The channels of pixel `[b, y, x]` into `out`.
+    #[inline(always)]
+    fn read(&self, b: usize, y: usize, x: usize, out: &mut [MaybeUninit<E>]) {
+        let [s0, s1, s2, s3] = self.strides;
+        let start = self.offset + b * s0 + y * s1 + x * s2;
+        if s3 == 1 {
+            out.write_copy_of_slice(&self.storage[start..start + out.len()]);
+        } else {
+            for (c, o) in out.iter_mut().enumerate() {
+                *o = MaybeUninit::new(self.storage[start + c * s3]);
+            }
+        }
+    }
+}
+
+/// Runs `f` on a pixel view of `x`, a sequence `[batch, length, channels]` (height 1) or an image
+/// `[batch, channels, height, width]`, copying it first only when it has negative strides.
+fn with_pixels<E: HostFloat, R>(x: &FlexTensor, f: impl FnOnce(&Pixels<E>) -> R) -> R {
+    let view = |t: &FlexTensor| -> Option<[usize; 4]> {
+        let strides = t.layout().strides();
+        if strides.iter().any(|&s| s < 0) {
+            return None;
+        }
+        let s: Vec<usize> = strides.iter().map(|&s| s as usize).collect();
+        match s.len() {
+            3 => Some([s[0], 0, s[1], s[2]]),
+            4 => Some([s[0], s[2], s[3], s[1]]),
+            n => panic!("unfold: expected a rank-3 or rank-4 tensor, got rank {n}"),
+        }
+    };
+    let run = |t: &FlexTensor, strides| {
+        f(&Pixels { storage: t.storage::<E>(), offset: t.layout().start_offset(), strides })
+    };
+    match view(x) {
+        Some(strides) => run(x, strides),
+        None => {
+            let owned = x.to_contiguous();
+            let strides = view(&owned).expect("a contiguous tensor has positive strides");
+            run(&owned, strides)
+        }
     }
 }
 
@@ -71,26 +185,118 @@ pub trait UnfoldBackend: Backend {
         kernel: usize,
         stride: usize,
     ) -> FloatTensor<Self>;
+    /// `[batch, channels, height, width]` (any strides) -> `[batch * windows, columns]`.
+    fn unfold_2d(x: FloatTensor<Self>, windows: Windows2d) -> FloatTensor<Self>;
+    /// The adjoint of `unfold_2d`: `[batch * windows, columns]` ->
+    /// `[batch, channels, height, width]`.
+    fn fold_2d(cols: FloatTensor<Self>, windows: Windows2d) -> FloatTensor<Self>;
 }
 
-fn unfold_host<E: HostFloat>(x: &FlexTensor, shape: UnfoldShape) -> FlexTensor {
-    let (lout, width, c) = (shape.length_out(), shape.width(), shape.channels);
-    let mut out = vec![E::default(); shape.batch * lout * width];
-    with_strided::<E, _>(x, |view| {
-        out.par_chunks_mut(lout * width).enumerate().for_each(|(b, sequence)| {
-            for (t, window) in sequence.chunks_mut(width).enumerate() {
-                for j in 0..shape.kernel {
-                    if let Some(i) = shape.source(t, j) {
-                        view.row(b, i, &mut window[j * c..(j + 1) * c]);
-                    }
-                }
+/// The unfolded windows `[batch * windows, columns]` (row-major values) of `x`.
+fn unfold_host<E: HostFloat>(x: &FlexTensor, w: Windows2d) -> Vec<E> {
+    let ([rows, cols], width, c) = (w.size_out(), w.columns(), w.channels);
+    let len = w.batch * rows * cols * width;
+    // every element is written below (a tap outside the image as zeros), so the buffer is not
+    // zero-filled first
+    let mut out = Vec::with_capacity(len);
+    with_pixels::<E, _>(x, |view| {
+        let spare = &mut out.spare_capacity_mut()[..len];
+        spare.par_chunks_mut(rows * cols * width).enumerate().for_each(|(b, image)| {
+            if view.strides[3] == 1 || c == 1 && w.kernel[1] == 1 {
+                unfold_pixels(view, w, b, image);
+            } else if c == 1 {
+                unfold_plane(view, w, b, image);
+            } else {
+                // Channel-major: reading a pixel's channels from planes 4 KiB apart (a 32 x 32
+                // grid) maps them all to one L1 set, so the image is transposed to channels
+                // last first (2.6 ms -> 1.0 ms for a TRACE map layer).
+                let channels_last = transpose_image(view, w, b);
+                let strides = [0, w.width * c, c, 1];
+                let view = Pixels { storage: &channels_last, offset: 0, strides };
+                unfold_pixels(&view, w, 0, image);
             }
         })
     });
-    new_flex(out, &[shape.batch * lout, width])
+    // SAFETY: the unfolding wrote all `len` elements (each window's taps cover its columns).
+    unsafe { out.set_len(len) };
+    out
 }
 
-fn fold_host<E: HostFloat>(cols: &FlexTensor, shape: UnfoldShape) -> FlexTensor {
+/// The windows of image `b` whose pixels' channels are contiguous: one copy per tap.
+fn unfold_pixels<E: HostFloat>(
+    view: &Pixels<E>,
+    w: Windows2d,
+    b: usize,
+    image: &mut [MaybeUninit<E>],
+) {
+    let (cols, c) = (w.size_out()[1], w.channels);
+    for (o, window) in image.chunks_mut(w.columns()).enumerate() {
+        let (oy, ox) = (o / cols, o % cols);
+        for i in 0..w.kernel[0] {
+            let y = w.source(0, oy, i);
+            for j in 0..w.kernel[1] {
+                let tap = i * w.kernel[1] + j;
+                let target = &mut window[tap * c..(tap + 1) * c];
+                match (y, w.source(1, ox, j)) {
+                    (Some(y), Some(x)) => view.read(b, y, x, target),
+                    _ => target.fill(MaybeUninit::new(E::default())),
+                }
+            }
+        }
+    }
+}
+
+/// The windows of image `b` with one channel, read element by element.
+fn unfold_plane<E: HostFloat>(
+    view: &Pixels<E>,
+    w: Windows2d,
+    b: usize,
+    image: &mut [MaybeUninit<E>],
+) {
+    let ([rows, cols], width, taps) = (w.size_out(), w.columns(), w.kernel[1]);
+    let [s0, s1, s2, _] = view.strides;
+    // each window column's source offsets within an image row, once
+    let sources: Vec<Option<usize>> = (0..cols)
+        .flat_map(|ox| (0..taps).map(move |j| w.source(1, ox, j).map(|x| x * s2)))
+        .collect();
+    for oy in 0..rows {
+        for i in 0..w.kernel[0] {
+            let line = w.source(0, oy, i).map(|y| view.offset + b * s0 + y * s1);
+            for (ox, column) in sources.chunks(taps).enumerate() {
+                let at = (oy * cols + ox) * width + i * taps;
+                for (target, source) in image[at..at + taps].iter_mut().zip(column) {
+                    let value = match (line, source) {
+                        (Some(line), Some(x)) => view.storage[line + x],
+                        _ => E::default(),
+                    };
+                    *target = MaybeUninit::new(value);
+                }
+            }
+        }
+    }
+}
+
+/// Image `b` of `view` copied to channels-last order `[height, width, channels]`, a row at a
+/// time (each channel's run of the row is read contiguously when the planes are).
+fn transpose_image<E: HostFloat>(view: &Pixels<E>, w: Windows2d, b: usize) -> Vec<E> {
+    let c = w.channels;
+    let [s0, s1, s2, s3] = view.strides;
+    let mut out = vec![E::default(); w.height * w.width * c];
+    for (y, line) in out.chunks_mut(w.width * c).enumerate() {
+        for channel in 0..c {
+            let start = view.offset + b * s0 + channel * s3 + y * s1;
+            for (x, pixel) in line.chunks_mut(c).enumerate() {
+                pixel[channel] = view.storage[start + x * s2];
+            }
+        }
+    }
+    out
+}
+
+/// The adjoint: each window of `cols` added back to its pixels. `channel_major`: the values in
+/// the order `[batch, channels, height, width]` (of the 2D unfolding), else `[batch, height,
+/// width, channels]` (of the time unfolding, `[batch, length, channels]`).
+fn fold_host<E: HostFloat>(cols: &FlexTensor, w: Windows2d, channel_major: bool) -> Vec<E> {
     let contiguous;
     let cols = if cols.is_contiguous() && cols.layout().start_offset() == 0 {
         cols
@@ -99,33 +305,63 @@ fn fold_host<E: HostFloat>(cols: &FlexTensor, shape: UnfoldShape) -> FlexTensor 
         &contiguous
     };
     let values: &[E] = cols.as_slice().expect("contiguous");
-    let (lout, width, c, l) = (shape.length_out(), shape.width(), shape.channels, shape.length);
-    let mut out = vec![E::default(); shape.batch * l * c];
-    out.par_chunks_mut(l * c).enumerate().for_each(|(b, sequence)| {
-        let windows = &values[b * lout * width..(b + 1) * lout * width];
-        for (t, window) in windows.chunks(width).enumerate() {
-            for j in 0..shape.kernel {
-                if let Some(i) = shape.source(t, j) {
-                    let target = &mut sequence[i * c..(i + 1) * c];
-                    for (o, &g) in target.iter_mut().zip(&window[j * c..(j + 1) * c]) {
-                        *o += g;
+    let ([rows, out_cols], width, c) = (w.size_out(), w.columns(), w.channels);
+    let (per_image, pixels) = (rows * out_cols * width, w.height * w.width);
+    let mut out = vec![E::default(); w.batch * pixels * c];
+    out.par_chunks_mut(pixels * c).enumerate().for_each(|(b, image)| {
+        let windows = &values[b * per_image..(b + 1) * per_image];
+        // accumulated channels last (contiguous adds), then transposed when asked
+        let mut scratch = (channel_major && c > 1).then(|| vec![E::default(); pixels * c]);
+        let target = scratch.as_deref_mut().unwrap_or(&mut *image);
+        for (o, window) in windows.chunks(width).enumerate() {
+            let (oy, ox) = (o / out_cols, o % out_cols);
+            for i in 0..w.kernel[0] {
+                let Some(y) = w.source(0, oy, i) else { continue };
+                for j in 0..w.kernel[1] {
+                    if let Some(x) = w.source(1, ox, j) {
+                        let (tap, pixel) = (i * w.kernel[1] + j, y * w.width + x);
+                        let sums = &mut target[pixel * c..(pixel + 1) * c];
+                        for (t, &g) in sums.iter_mut().zip(&window[tap * c..(tap + 1) * c]) {
+                            *t += g;
+                        }
                     }
                 }
             }
         }
+        if let Some(channels_last) = scratch {
+            for (pixel, values) in channels_last.chunks(c).enumerate() {
+                for (channel, &v) in values.iter().enumerate() {
+                    image[channel * pixels + pixel] = v;
+                }
+            }
+        }
     });
-    new_flex(out, &[shape.batch, l, c])
+    out
+}
+
+/// `unfold_host` of `x` as an f32 or f64 flex tensor of shape `[batch * windows, columns]`.
+fn unfold_flex(x: &FlexTensor, w: Windows2d) -> FlexTensor {
+    let shape = [w.batch * w.windows(), w.columns()];
+    match x.dtype() {
+        DType::F32 => new_flex(unfold_host::<f32>(x, w), &shape),
+        DType::F64 => new_flex(unfold_host::<f64>(x, w), &shape),
+        other => unsupported("unfold", other),
+    }
+}
+
+/// `fold_host` of `cols` as a flex tensor of shape `shape`.
+fn fold_flex(cols: &FlexTensor, w: Windows2d, channel_major: bool, shape: &[usize]) -> FlexTensor {
+    match cols.dtype() {
+        DType::F32 => new_flex(fold_host::<f32>(cols, w, channel_major), shape),
+        DType::F64 => new_flex(fold_host::<f64>(cols, w, channel_major), shape),
+        other => unsupported("fold", other),
+    }
 }
 
 impl UnfoldBackend for Flex {
     fn unfold_time(x: FlexTensor, kernel: usize, stride: usize) -> FlexTensor {
         let [batch, length, channels] = dims3(x.layout().shape(), "unfold_time");
-        let shape = UnfoldShape { batch, length, channels, kernel, stride };
-        match x.dtype() {
-            DType::F32 => unfold_host::<f32>(&x, shape),
-            DType::F64 => unfold_host::<f64>(&x, shape),
-            other => unsupported("unfold_time", other),
-        }
+        unfold_flex(&x, UnfoldShape { batch, length, channels, kernel, stride }.into())
     }
 
     fn fold_time(
@@ -137,34 +373,42 @@ impl UnfoldBackend for Flex {
         stride: usize,
     ) -> FlexTensor {
         let shape = UnfoldShape { batch, length, channels, kernel, stride };
-        match cols.dtype() {
-            DType::F32 => fold_host::<f32>(&cols, shape),
-            DType::F64 => fold_host::<f64>(&cols, shape),
-            other => unsupported("fold_time", other),
-        }
+        fold_flex(&cols, shape.into(), false, &[batch, length, channels])
+    }
+
+    fn unfold_2d(x: FlexTensor, windows: Windows2d) -> FlexTensor {
+        unfold_flex(&x, windows)
+    }
+
+    fn fold_2d(cols: FlexTensor, w: Windows2d) -> FlexTensor {
+        fold_flex(&cols, w, true, &[w.batch, w.channels, w.height, w.width])
     }
 }
 
-/// Which of the two adjoint operations a graph node is; its backward is the other one.
+/// Which operation a graph node is, with its sizes; its backward is the adjoint.
 #[derive(Clone, Copy, Debug)]
-enum Direction {
-    Unfold,
-    Fold,
+enum Adjoint {
+    UnfoldTime(UnfoldShape),
+    FoldTime(UnfoldShape),
+    Unfold2d(Windows2d),
+    Fold2d(Windows2d),
 }
 
-/// Backward of either operation: the gradient goes through its adjoint.
+/// Backward of every operation here: the gradient goes through its adjoint.
 #[derive(Debug)]
 struct AdjointBackward;
 
 impl<B: UnfoldBackend> Backward<B, 1> for AdjointBackward {
-    type State = (UnfoldShape, Direction);
+    type State = Adjoint;
     fn backward(self, ops: Ops<Self::State, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let (s, direction) = ops.state;
-        unary::<B, _>(ops.parents, ops.node, grads, |grad| match direction {
-            Direction::Unfold => {
+        let state = ops.state;
+        unary::<B, _>(ops.parents, ops.node, grads, |grad| match state {
+            Adjoint::UnfoldTime(s) => {
                 B::fold_time(grad, s.batch, s.length, s.channels, s.kernel, s.stride)
             }
-            Direction::Fold => B::unfold_time(grad, s.kernel, s.stride),
+            Adjoint::FoldTime(s) => B::unfold_time(grad, s.kernel, s.stride),
+            Adjoint::Unfold2d(w) => B::fold_2d(grad, w),
+            Adjoint::Fold2d(w) => B::unfold_2d(grad, w),
         });
     }
 }
@@ -172,7 +416,7 @@ impl<B: UnfoldBackend> Backward<B, 1> for AdjointBackward {
 /// Registers `output`, computed from the tensor of `node`, in the graph.
 fn register<B: UnfoldBackend, C: CheckpointStrategy>(
     node: burn::backend::autodiff::ops::NodeGuard,
-    state: (UnfoldShape, Direction),
+    state: Adjoint,
     output: FloatTensor<B>,
 ) -> FloatTensor<Autodiff<B, C>> {
     match AdjointBackward.prepare::<C>([node]).compute_bound().stateful() {
@@ -189,7 +433,7 @@ impl<B: UnfoldBackend, C: CheckpointStrategy> UnfoldBackend for Autodiff<B, C> {
         let (primitive, node) = x.into_parts();
         register::<B, C>(
             node,
-            (shape, Direction::Unfold),
+            Adjoint::UnfoldTime(shape),
             B::unfold_time(primitive, kernel, stride),
         )
     }
@@ -205,7 +449,17 @@ impl<B: UnfoldBackend, C: CheckpointStrategy> UnfoldBackend for Autodiff<B, C> {
         let shape = UnfoldShape { batch, length, channels, kernel, stride };
         let (primitive, node) = cols.into_parts();
         let output = B::fold_time(primitive, batch, length, channels, kernel, stride);
-        register::<B, C>(node, (shape, Direction::Fold), output)
+        register::<B, C>(node, Adjoint::FoldTime(shape), output)
+    }
+
+    fn unfold_2d(x: FloatTensor<Self>, windows: Windows2d) -> FloatTensor<Self> {
+        let (primitive, node) = x.into_parts();
+        register::<B, C>(node, Adjoint::Unfold2d(windows), B::unfold_2d(primitive, windows))
+    }
+
+    fn fold_2d(cols: FloatTensor<Self>, windows: Windows2d) -> FloatTensor<Self> {
+        let (primitive, node) = cols.into_parts();
+        register::<B, C>(node, Adjoint::Fold2d(windows), B::fold_2d(primitive, windows))
     }
 }
 
@@ -220,6 +474,63 @@ pub fn unfold_time(x: Tensor<3>, kernel: usize, stride: usize) -> Tensor<2> {
         kernel,
         stride,
     ))
+}
+
+/// `[batch, channels, height, width]` (any strides) -> `[batch * windows, columns]`,
+/// differentiable; the custom operation on flex, [`unfold_2d_composite`] elsewhere.
+pub fn unfold_2d(x: Tensor<4>, windows: Windows2d) -> Tensor<2> {
+    assert_eq!(
+        x.dims(),
+        [windows.batch, windows.channels, windows.height, windows.width],
+        "unfold_2d: input shape"
+    );
+    if !native(&x) {
+        return unfold_2d_composite(x, windows);
+    }
+    Tensor::from_dispatch(<Dispatch as UnfoldBackend>::unfold_2d(x.into_dispatch(), windows))
+}
+
+/// [`unfold_2d`] in burn ops: pad, take each tap's strided slice, concatenate.
+pub fn unfold_2d_composite(x: Tensor<4>, w: Windows2d) -> Tensor<2> {
+    let [rows, cols] = w.size_out();
+    let device = x.device();
+    let mut padded = x.permute([0, 2, 3, 1]);
+    for axis in 0..2 {
+        let (before, after) = (w.pad_before[axis], w.pad_after[axis]);
+        let zeros = |n: usize, t: &Tensor<4>| {
+            let mut dims = t.dims();
+            dims[axis + 1] = n;
+            Tensor::<4>::zeros(dims, &device)
+        };
+        let mut parts = Vec::with_capacity(3);
+        if before > 0 {
+            parts.push(zeros(before, &padded));
+        }
+        let after_part = (after > 0).then(|| zeros(after, &padded));
+        parts.push(padded);
+        parts.extend(after_part);
+        padded = Tensor::cat(parts, axis + 1);
+    }
+    let mut taps = Vec::with_capacity(w.kernel[0] * w.kernel[1]);
+    for i in 0..w.kernel[0] {
+        for j in 0..w.kernel[1] {
+            let ranges = [
+                0..w.batch,
+                i..i + (rows - 1) * w.stride[0] + 1,
+                j..j + (cols - 1) * w.stride[1] + 1,
+                0..w.channels,
+            ];
+            let tap = padded.clone().slice(ranges);
+            let strided = tap.slice([
+                burn::tensor::s![..],
+                burn::tensor::s![..;w.stride[0] as isize],
+                burn::tensor::s![..;w.stride[1] as isize],
+                burn::tensor::s![..],
+            ]);
+            taps.push(strided);
+        }
+    }
+    Tensor::cat(taps, 3).reshape([w.batch * rows * cols, w.columns()])
 }
 
 /// [`unfold_time`] in burn ops: pad, take the `kernel` shifted (strided) slices, concatenate.
@@ -319,6 +630,115 @@ mod tests {
             2,
         ));
         let folded = to_vec::<3>(folded);
+        let lhs: f64 = unfolded.iter().zip(&y).map(|(a, b)| (a * b) as f64).sum();
+        let rhs: f64 = x.iter().zip(&folded).map(|(a, b)| (a * b) as f64).sum();
+        assert!((lhs - rhs).abs() < 1e-4, "{lhs} vs {rhs}");
+    }
+
+    fn image(w: Windows2d) -> Vec<f32> {
+        input(w.batch * w.height, w.width, w.channels)
+    }
+
+    /// The 2D unfolding: the custom op and the composite agree exactly, values and input
+    /// gradients, for channel-major and permuted (channels-last) inputs, odd and even sizes,
+    /// strides 1 and 2, asymmetric padding and 1 x 1 windows.
+    #[test]
+    fn unfold_2d_equals_the_composite_values_and_gradients() {
+        let device = cpu().autodiff();
+        let cases = [
+            ([3, 3], [2, 2], [1, 1], [1, 1], [7, 8]),
+            ([3, 3], [1, 1], [1, 1], [1, 1], [4, 5]),
+            ([3, 2], [2, 1], [1, 0], [0, 1], [6, 5]),
+            ([1, 1], [1, 1], [0, 0], [0, 0], [3, 4]),
+            ([2, 2], [2, 2], [0, 0], [0, 0], [5, 5]),
+        ];
+        for (kernel, stride, pad_before, pad_after, [height, width]) in cases {
+            let w = Windows2d {
+                batch: 2,
+                height,
+                width,
+                channels: 3,
+                kernel,
+                stride,
+                pad_before,
+                pad_after,
+            };
+            let host = image(w);
+            let run = |custom: bool, channel_major: bool| {
+                let (b, h, wd, c) = (w.batch, w.height, w.width, w.channels);
+                let (leaf, x) = if channel_major {
+                    let leaf = tensor(host.clone(), [b, c, h, wd], &device).require_grad();
+                    (leaf.clone(), leaf)
+                } else {
+                    let leaf = tensor(host.clone(), [b, h, wd, c], &device).require_grad();
+                    (leaf.clone(), leaf.permute([0, 3, 1, 2]))
+                };
+                let u = if custom { unfold_2d(x, w) } else { unfold_2d_composite(x, w) };
+                let [rows, cols] = u.dims();
+                let weight: Vec<f32> =
+                    (0..rows * cols).map(|i| ((i * 31) % 13) as f32 - 6.0).collect();
+                let loss = (u.clone() * tensor(weight, [rows, cols], &device)).sum();
+                let grads = loss.backward();
+                (u.dims(), to_vec(u), to_vec(leaf.grad(&grads).unwrap()))
+            };
+            for channel_major in [true, false] {
+                let fast = run(true, channel_major);
+                assert_eq!(fast.0, [w.batch * w.windows(), w.columns()]);
+                assert_eq!(fast, run(false, channel_major), "{w:?}, channel-major {channel_major}");
+            }
+        }
+    }
+
+    /// A hand-checked 2D case: the 3 x 3 windows (padding 1, stride 2) of a 3 x 3 image.
+    #[test]
+    fn windows_2d_are_zero_padded_patches() {
+        let device = cpu();
+        let x = tensor((1..=9).map(|v| v as f32).collect(), [1, 1, 3, 3], &device);
+        let w = Windows2d {
+            batch: 1,
+            height: 3,
+            width: 3,
+            channels: 1,
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad_before: [1, 1],
+            pad_after: [1, 1],
+        };
+        let u = to_vec(unfold_2d(x, w));
+        #[rustfmt::skip]
+        let expected = vec![
+            0.0, 0.0, 0.0, 0.0, 1.0, 2.0, 0.0, 4.0, 5.0, // window (0, 0)
+            0.0, 0.0, 0.0, 2.0, 3.0, 0.0, 5.0, 6.0, 0.0, // (0, 1)
+            0.0, 4.0, 5.0, 0.0, 7.0, 8.0, 0.0, 0.0, 0.0, // (1, 0)
+            5.0, 6.0, 0.0, 8.0, 9.0, 0.0, 0.0, 0.0, 0.0, // (1, 1)
+        ];
+        assert_eq!(u, expected);
+    }
+
+    /// `fold_2d` is the adjoint of `unfold_2d`: <U x, y> = <x, F y>.
+    #[test]
+    fn fold_2d_is_the_adjoint_of_unfold_2d() {
+        let device = cpu();
+        let w = Windows2d {
+            batch: 2,
+            height: 5,
+            width: 6,
+            channels: 2,
+            kernel: [3, 3],
+            stride: [2, 2],
+            pad_before: [1, 1],
+            pad_after: [1, 0],
+        };
+        let x = image(w);
+        let rows = w.batch * w.windows();
+        let y: Vec<f32> = input(rows, w.columns(), 1).iter().map(|v| v * 0.5).collect();
+        let shape = [w.batch, w.channels, w.height, w.width];
+        let unfolded = to_vec(unfold_2d(tensor(x.clone(), shape, &device), w));
+        let folded = Tensor::<4>::from_dispatch(<Dispatch as UnfoldBackend>::fold_2d(
+            tensor(y.clone(), [rows, w.columns()], &device).into_dispatch(),
+            w,
+        ));
+        let folded = to_vec(folded);
         let lhs: f64 = unfolded.iter().zip(&y).map(|(a, b)| (a * b) as f64).sum();
         let rhs: f64 = x.iter().zip(&folded).map(|(a, b)| (a * b) as f64).sum();
         assert!((lhs - rhs).abs() < 1e-4, "{lhs} vs {rhs}");

@@ -7,7 +7,7 @@ use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Int, Tensor};
-use crate::kernels::group_norm_act;
+use crate::kernels::{self, Windows2d, group_norm_act};
 use crate::nn::Activation;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -59,18 +59,73 @@ pub struct MapEncoder {
 }
 
 impl MapEncoder {
+    /// Each convolution is one unfolding and one product ([`conv2d_unfolded`]), whose
+    /// channels-last output GroupNorm reads through its channel-major view.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
+        let mut h = x;
+        for (c, n) in self.convs.iter().zip(&self.norms) {
+            let y = conv2d_unfolded(c, h);
+            let [batch, rows, cols, channels] = y.dims();
+            // GroupNorm's statistics run over a group's channels and all pixels, so the
+            // fused kernel sees the grid as [batch, channels, pixels]
+            let y = y.reshape([batch, rows * cols, channels]).swap_dims(1, 2);
+            h = group_norm_act(n, y, Some(Activation::Relu)).reshape([batch, channels, rows, cols]);
+        }
+        conv2d_unfolded(&self.head, h).permute([0, 3, 1, 2])
+    }
+
+    /// [`MapEncoder::forward`] with burn's `conv2d` (the reference the tests compare with).
+    pub fn forward_composite(&self, x: Tensor<4>) -> Tensor<4> {
         let mut h = x;
         for (c, n) in self.convs.iter().zip(&self.norms) {
             let y = c.forward(h);
             let [batch, channels, rows, cols] = y.dims();
-            // GroupNorm's statistics run over a group's channels and all pixels, so the
-            // fused kernel sees the grid as [batch, channels, pixels]
             let y = y.reshape([batch, channels, rows * cols]);
             h = group_norm_act(n, y, Some(Activation::Relu)).reshape([batch, channels, rows, cols]);
         }
         self.head.forward(h)
     }
+}
+
+/// `conv` over `x [batch, channels, height, width]` (any strides) -> `[batch, height_out,
+/// width_out, out_channels]` (channels last): the unfolded windows times the weight, plus the
+/// bias. Convolutions this does not cover (dilated, grouped, `Same` padding) and other backends
+/// run burn's `conv2d`.
+pub fn conv2d_unfolded(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+    let [batch, channels, height, width] = x.dims();
+    let pads = match conv.padding {
+        PaddingConfig2d::Valid => Some(([0, 0], [0, 0])),
+        PaddingConfig2d::Explicit(top, left, bottom, right) => Some(([top, left], [bottom, right])),
+        PaddingConfig2d::Same => None,
+    };
+    let covered = conv.groups == 1 && conv.dilation == [1, 1] && kernels::native(&x);
+    let (Some((pad_before, pad_after)), true) = (pads, covered) else {
+        return conv.forward(x).permute([0, 2, 3, 1]);
+    };
+    let windows = Windows2d {
+        batch,
+        height,
+        width,
+        channels,
+        kernel: conv.kernel_size,
+        stride: conv.stride,
+        pad_before,
+        pad_after,
+    };
+    let columns = kernels::unfold_2d(x, windows);
+    let [out_channels, _, kernel_rows, kernel_cols] = conv.weight.dims();
+    // rows in the unfolding's column order: (tap row, tap column, input channel)
+    let weight = conv
+        .weight
+        .val()
+        .permute([2, 3, 1, 0])
+        .reshape([kernel_rows * kernel_cols * channels, out_channels]);
+    let y = match &conv.bias {
+        Some(bias) => kernels::affine(columns, weight, bias.val()),
+        None => kernels::product(columns, weight),
+    };
+    let [rows, cols] = windows.size_out();
+    y.reshape([batch, rows, cols, out_channels])
 }
 
 /// Bilinear query of `grid` (`[batch, C, H, W]`) at `pos` (`[batch, N, 2]`, normalized (x, y) in
@@ -112,4 +167,54 @@ pub fn bilinear_query(grid: Tensor<4>, pos: Tensor<3>) -> Tensor<3> {
         + g10 * one_u * fv.clone()
         + g11 * fu * fv;
     out.swap_dims(1, 2)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{cpu, tensor, to_vec};
+
+    /// The channels-last forward (unfolding + product) computes what burn's `conv2d` does:
+    /// values, and the gradients of the raster and of every convolution's weight and bias.
+    #[test]
+    fn unfolded_forward_equals_burn_conv2d() {
+        let device = cpu().autodiff();
+        let cfg =
+            MapEncoderConfig { in_channels: 2, channels: vec![8, 16], out_channels: 6, groups: 4 };
+        let encoder = crate::backend::with_seed(&device, 3, || cfg.init(&device));
+        let (b, h, w) = (2, 9, 8);
+        let raster: Vec<f32> =
+            (0..b * 2 * h * w).map(|i| ((i * 37) % 17) as f32 / 8.0 - 1.0).collect();
+        let run = |unfolded: bool| {
+            let x = tensor(raster.clone(), [b, 2, h, w], &device).require_grad();
+            let y = if unfolded {
+                encoder.forward(x.clone())
+            } else {
+                encoder.forward_composite(x.clone())
+            };
+            let [_, c, rows, cols] = y.dims();
+            let probe: Vec<f32> =
+                (0..b * c * rows * cols).map(|i| ((i * 13) % 7) as f32 - 3.0).collect();
+            let grads = (y.clone() * tensor(probe, y.dims(), &device)).sum().backward();
+            let mut grad_values = vec![to_vec(x.grad(&grads).unwrap())];
+            for conv in encoder.convs.iter().chain([&encoder.head]) {
+                grad_values.push(to_vec(conv.weight.val().grad(&grads).unwrap()));
+                grad_values.push(to_vec(conv.bias.as_ref().unwrap().val().grad(&grads).unwrap()));
+            }
+            (y.dims(), to_vec(y), grad_values)
+        };
+        let (fast, reference) = (run(true), run(false));
+        assert_eq!(fast.0, reference.0);
+        let close = |a: &[f32], b: &[f32], what: &str| {
+            assert_eq!(a.len(), b.len(), "{what}");
+            let scale = b.iter().fold(0f32, |m, v| m.max(v.abs())).max(1.0);
+            for (i, (x, y)) in a.iter().zip(b).enumerate() {
+                assert!((x - y).abs() <= 2e-5 * scale, "{what}[{i}]: {x} vs {y}");
+            }
+        };
+        close(&fast.1, &reference.1, "grid");
+        for (k, (a, b)) in fast.2.iter().zip(&reference.2).enumerate() {
+            close(a, b, &format!("gradient {k}"));
+        }
+    }
 }
