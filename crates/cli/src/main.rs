@@ -102,16 +102,20 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     let kind: motionkit_core::backend::BackendKind = cli.backend.parse()?;
     let device = motionkit_core::backend::device(kind)?;
     let ctx = ui::Ctx { seed: cli.seed, quiet: cli.quiet, kind, device };
-    match cli.command {
-        Command::Demo(a) => demo::run(a, &ctx),
-        Command::Body(c) => body::run(c, &ctx),
-        Command::Humor(c) => humor::run(c, &ctx),
-        Command::Caspr(c) => caspr::run(c, &ctx),
-        Command::Ctg(c) => ctg::run(c, &ctx),
-        Command::Doctor => doctor::run(&ctx),
+    motionkit_core::backend::in_pool(|| dispatch(cli.command, &ctx))
+}
+
+fn dispatch(command: Command, ctx: &ui::Ctx) -> anyhow::Result<()> {
+    match command {
+        Command::Demo(a) => demo::run(a, ctx),
+        Command::Body(c) => body::run(c, ctx),
+        Command::Humor(c) => humor::run(c, ctx),
+        Command::Caspr(c) => caspr::run(c, ctx),
+        Command::Ctg(c) => ctg::run(c, ctx),
+        Command::Doctor => doctor::run(ctx),
         Command::Models(c) => models::run(c),
         Command::Merge(a) => merge::run(a),
-        Command::Trace(c) => trace::run(c, &ctx),
-        Command::Strive(c) => strive::run(c, &ctx),
+        Command::Trace(c) => trace::run(c, ctx),
+        Command::Strive(c) => strive::run(c, ctx),
     }
 }

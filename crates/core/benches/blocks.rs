@@ -155,6 +155,11 @@ fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
 }
 
 fn main() {
+    // the kernels' parallel loops split within the pool (backend::in_pool)
+    motionkit_core::backend::in_pool(run_all)
+}
+
+fn run_all() {
     // MOTIONKIT_GLIBC_DEFAULTS=1 measures without the allocator tuning, for comparison.
     if std::env::var_os("MOTIONKIT_GLIBC_DEFAULTS").is_none() {
         motionkit_core::backend::tune_allocator();

@@ -78,10 +78,14 @@ pub fn cpu() -> Device {
     Device::flex()
 }
 
+/// Stack of each pool thread: the work [`in_pool`] runs there gets more than the main thread's
+/// usual 8 MiB (the memory is reserved, not committed, until used).
+const POOL_STACK_BYTES: usize = 64 << 20;
+
 /// Configure the global rayon pool used by the CPU backend. `0` means one thread per core.
 /// Must be called before any tensor work; a second call with a different count is an error.
 pub fn set_threads(n: usize) -> Result<()> {
-    let mut b = rayon::ThreadPoolBuilder::new();
+    let mut b = rayon::ThreadPoolBuilder::new().stack_size(POOL_STACK_BYTES);
     if n > 0 {
         b = b.num_threads(n);
     }
@@ -102,13 +106,18 @@ pub fn set_threads(n: usize) -> Result<()> {
 /// and zeroed by the kernel: a `[3200, 128] x [128, 640]` product spent 19.6 ms this way against
 /// 8.4 ms with the buffers reused (bench/RESULTS.md). This raises the mmap threshold to 32 MiB
 /// (glibc's largest) and the trim threshold to 1 GiB, so the process keeps up to 1 GiB of
-/// freed memory for the next buffers instead of giving it back at once. Call it at start-up,
-/// before tensor work; `motionkit` and the benchmarks do.
+/// freed memory for the next buffers instead of giving it back at once. It also keeps every
+/// thread on the main heap (one arena): the work runs on pool threads ([`in_pool`]), and
+/// glibc's per-thread arenas grow in heaps of at most 64 MiB that it unmaps when they empty,
+/// which made a batch-400 TRACE denoising step fault its buffers in again (520-530 ms against
+/// 370-380 ms on one arena). Call it at start-up, before tensor work; `motionkit` and the
+/// benchmarks do.
 pub fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         const M_TRIM_THRESHOLD: i32 = -1;
         const M_MMAP_THRESHOLD: i32 = -3;
+        const M_ARENA_MAX: i32 = -8;
         unsafe extern "C" {
             fn mallopt(param: i32, value: i32) -> i32;
         }
@@ -117,8 +126,20 @@ pub fn tune_allocator() {
         unsafe {
             mallopt(M_TRIM_THRESHOLD, 1 << 30);
             mallopt(M_MMAP_THRESHOLD, 32 << 20);
+            mallopt(M_ARENA_MAX, 1);
         }
     }
+}
+
+/// Runs `work` on a thread of the global pool and returns its result (a panic in it resumes
+/// here). The CPU kernels split their loops over the pool; called from a thread outside it, each
+/// parallel loop hands its work to the pool and sleeps until the pool is done, two thread
+/// wake-ups per operation. From inside, a loop splits between the pool's threads directly: a
+/// batch-16 MLP rollout on 2 threads took 411-432 ms against 482-526 ms (bench/RESULTS.md). The
+/// `motionkit` binary and the benchmarks run everything through it, as PyTorch's OpenMP runs
+/// its work with the calling thread as one of its threads.
+pub fn in_pool<R: Send>(work: impl FnOnce() -> R + Send) -> R {
+    rayon::scope(|_| work())
 }
 
 /// Threads the CPU backend runs on.

@@ -228,6 +228,13 @@ fn forward_block<E: HostFloat>(
     rstd
 }
 
+/// The fewest blocks one thread takes: about 32 K elements, so that a small normalization (a
+/// batch-16 MLP layer is 256 blocks of 64) runs on one thread instead of paying a wake-up per
+/// block.
+fn min_blocks(block: usize) -> usize {
+    (1 << 15) / block.max(1)
+}
+
 fn forward_host<E: HostFloat>(
     x: &FlexTensor,
     gamma: &FlexTensor,
@@ -244,7 +251,7 @@ fn forward_host<E: HostFloat>(
     let block = s.block();
     let rstd = with_strided::<E, _>(x, |view| {
         let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
-        let blocks = output.par_chunks_mut(block).enumerate();
+        let blocks = output.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
         match (keep, s.activation.is_some()) {
             (false, _) => blocks
                 .map(|(i, out)| {
@@ -294,6 +301,7 @@ fn backward_host<E: HostFloat>(
     let partials: Vec<(Vec<f64>, Vec<f64>)> = with_strided::<E, _>(grad, |dy_view| {
         dx.par_chunks_mut(block)
             .enumerate()
+            .with_min_len(min_blocks(block))
             .map(|(index, dx)| {
                 let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
                 wide(
