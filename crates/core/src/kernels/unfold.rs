@@ -569,6 +569,16 @@ mod tests {
         (0..batch * length * channels).map(|i| ((i * 7919) % 23) as f32 / 7.0 - 1.5).collect()
     }
 
+    /// The unfolded matrix's shape and values, and the gradient of `leaf` under a fixed
+    /// weighting of its elements.
+    fn probe<const D: usize>(u: Tensor<2>, leaf: &Tensor<D>) -> ([usize; 2], Vec<f32>, Vec<f32>) {
+        let [rows, cols] = u.dims();
+        let weight: Vec<f32> = (0..rows * cols).map(|i| ((i * 31) % 13) as f32 - 6.0).collect();
+        let loss = (u.clone() * tensor(weight, [rows, cols], &u.device())).sum();
+        let grads = loss.backward();
+        (u.dims(), to_vec(u), to_vec(leaf.grad(&grads).unwrap()))
+    }
+
     /// Values and input gradients of the custom op and the composite agree exactly (the same
     /// sums in the same order), for strided (channel-major) and contiguous inputs.
     #[test]
@@ -589,12 +599,7 @@ mod tests {
                 } else {
                     unfold_time_composite(x, kernel, stride)
                 };
-                let [rows, cols] = u.dims();
-                let weight: Vec<f32> =
-                    (0..rows * cols).map(|i| ((i * 31) % 13) as f32 - 6.0).collect();
-                let loss = (u.clone() * tensor(weight, [rows, cols], &device)).sum();
-                let grads = loss.backward();
-                (u.dims(), to_vec(u), to_vec(leaf.grad(&grads).unwrap()))
+                probe(u, &leaf)
             };
             for channel_major in [true, false] {
                 let fast = run(true, channel_major);
@@ -674,12 +679,7 @@ mod tests {
                     (leaf.clone(), leaf.permute([0, 3, 1, 2]))
                 };
                 let u = if custom { unfold_2d(x, w) } else { unfold_2d_composite(x, w) };
-                let [rows, cols] = u.dims();
-                let weight: Vec<f32> =
-                    (0..rows * cols).map(|i| ((i * 31) % 13) as f32 - 6.0).collect();
-                let loss = (u.clone() * tensor(weight, [rows, cols], &device)).sum();
-                let grads = loss.backward();
-                (u.dims(), to_vec(u), to_vec(leaf.grad(&grads).unwrap()))
+                probe(u, &leaf)
             };
             for channel_major in [true, false] {
                 let fast = run(true, channel_major);
