@@ -74,6 +74,13 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
             self.offset as isize + row as isize * self.row_stride + col as isize * self.col_stride;
         self.storage[index as usize]
     }
+    /// Row `row` as a slice, when its elements are contiguous.
+    fn row(&self, row: usize) -> Option<&[E]> {
+        (self.col_stride == 1 && self.row_stride >= 0).then(|| {
+            let start = self.offset + row * self.row_stride as usize;
+            &self.storage[start..start + self.cols]
+        })
+    }
     fn ptr(&self) -> *const E {
         self.storage[self.offset..].as_ptr()
     }
@@ -221,11 +228,20 @@ fn backward_host<E: HostFloat>(
     let dx = need[0].then(|| new_flex(product_new(&gm, &wm.t()), &[xm.rows, xm.cols]));
     let dw = need[1].then(|| new_flex(product_new(&xm.t(), &gm), &[wm.rows, wm.cols]));
     let db = need[2].then(|| {
-        // column sums, read in place (no copy of the gradient)
+        // column sums in f64, rows in order, read in place (no copy of the gradient)
         let mut sums = vec![0.0f64; gm.cols];
         for row in 0..gm.rows {
-            for (col, s) in sums.iter_mut().enumerate() {
-                *s += gm.at(row, col).to_f64();
+            match gm.row(row) {
+                Some(values) => {
+                    for (s, &v) in sums.iter_mut().zip(values) {
+                        *s += v.to_f64();
+                    }
+                }
+                None => {
+                    for (col, s) in sums.iter_mut().enumerate() {
+                        *s += gm.at(row, col).to_f64();
+                    }
+                }
             }
         }
         new_flex(sums.into_iter().map(E::from_f64).collect(), &[gm.cols])
