@@ -63,7 +63,7 @@ pub struct BenchArgs {
     distilled: Vec<PathBuf>,
     /// Skip the plan latencies: time only the denoising and training steps (seconds instead of
     /// a minute; for profiling).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "distilled")]
     no_plans: bool,
 }
 
@@ -794,7 +794,7 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     motionkit_trace::bench::run(&model, &cfg, &bench, &ctx.device, |m| {
         println!("{:<64} {:>10.3} {}", m.name, m.value, m.unit)
     });
-    for dir in a.distilled.iter().filter(|_| !a.no_plans) {
+    for dir in &a.distilled {
         let (student, scfg) = motionkit_trace::load_model(dir, &ctx.device)?;
         let steps = scfg.default_sample_steps();
         for mode in [ModeArg::Clean, ModeArg::Adam] {

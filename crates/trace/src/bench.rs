@@ -101,16 +101,17 @@ pub fn run(
     let scene = planning_scene();
     let t = cfg.features.history - 1;
     let agents = plannable(&scene, t);
-    let plans = [("full", bench.steps_full), ("strided", bench.steps_few)];
-    for (label, steps) in plans.into_iter().filter(|_| bench.plans) {
-        push(Measure {
-            name: format!(
-                "guided plan, {} agents x 20 samples, {steps} steps ({label})",
-                agents.len()
-            ),
-            value: plan_latency(model, cfg, steps, GuideMode::Clean, reps, device),
-            unit: "s".into(),
-        });
+    if bench.plans {
+        for (label, steps) in [("full", bench.steps_full), ("strided", bench.steps_few)] {
+            push(Measure {
+                name: format!(
+                    "guided plan, {} agents x 20 samples, {steps} steps ({label})",
+                    agents.len()
+                ),
+                value: plan_latency(model, cfg, steps, GuideMode::Clean, reps, device),
+                unit: "s".into(),
+            });
+        }
     }
     // one guided denoising step at batch 400 (forward + backward to the input)
     let dev = device.clone().autodiff();

@@ -74,11 +74,26 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
             self.offset as isize + row as isize * self.row_stride + col as isize * self.col_stride;
         self.storage[index as usize]
     }
+    /// Whether each row's elements are contiguous (and rows go forward).
+    fn contiguous_rows(&self) -> bool {
+        self.col_stride == 1 && self.row_stride >= 0
+    }
     /// Row `row` as a slice, when its elements are contiguous.
     fn row(&self, row: usize) -> Option<&[E]> {
-        (self.col_stride == 1 && self.row_stride >= 0).then(|| {
+        self.contiguous_rows().then(|| {
             let start = self.offset + row * self.row_stride as usize;
             &self.storage[start..start + self.cols]
+        })
+    }
+    /// The rows as [`narrow::Rows`], when `E` is f32 and the rows are contiguous.
+    fn f32_rows(&self) -> Option<narrow::Rows<'a>> {
+        let is_f32 = std::any::TypeId::of::<E>() == std::any::TypeId::of::<f32>();
+        (is_f32 && self.contiguous_rows()).then(|| narrow::Rows {
+            data: bytemuck::cast_slice(self.storage),
+            start: self.offset,
+            rows: self.rows,
+            len: self.cols,
+            stride: self.row_stride as usize,
         })
     }
     fn ptr(&self) -> *const E {
@@ -131,30 +146,9 @@ fn narrow_product<E: HostFloat>(
     b: &Matrix<E>,
     out: &mut [std::mem::MaybeUninit<E>],
 ) -> Option<()> {
-    if std::any::TypeId::of::<E>() != std::any::TypeId::of::<f32>()
-        || a.col_stride != 1
-        || b.row_stride != 1
-        || a.row_stride < 0
-        || b.col_stride < 0
-    {
-        return None;
-    }
-    let rows_of_a = narrow::Rows {
-        data: bytemuck::cast_slice(a.storage),
-        start: a.offset,
-        rows: a.rows,
-        len: a.cols,
-        stride: a.row_stride as usize,
-    };
-    let rows_of_b_transposed = narrow::Rows {
-        data: bytemuck::cast_slice(b.storage),
-        start: b.offset,
-        rows: b.cols,
-        len: b.rows,
-        stride: b.col_stride as usize,
-    };
+    let (rows_of_a, rows_of_b_transposed) = (a.f32_rows()?, b.t().f32_rows()?);
     let out = &mut out[..a.rows * b.cols];
-    // SAFETY: E is f32 (checked above), so the two slice types have the same layout.
+    // SAFETY: E is f32 (`f32_rows` checked it), so the two slice types have the same layout.
     let out = unsafe {
         &mut *(out as *mut [std::mem::MaybeUninit<E>] as *mut [std::mem::MaybeUninit<f32>])
     };

@@ -120,7 +120,8 @@ impl Windows2d {
 
 /// Reads an image through its layout: pixel `[b, y, x]` is the channels at
 /// `offset + b*s0 + y*s1 + x*s2 + c*s3` (`strides` in pixel order: batch, row, column, channel),
-/// so permuted views need no copy.
+/// so permuted views need no copy. The rank-4 counterpart of `kernels::Strided`, whose rows are
+/// a rank-3 tensor's last axis; here the channel axis is read wherever it lies.
 struct Pixels<'a, E> {
     storage: &'a [E],
     offset: usize,
@@ -634,9 +635,13 @@ mod tests {
             3,
             2,
         ));
-        let folded = to_vec::<3>(folded);
-        let lhs: f64 = unfolded.iter().zip(&y).map(|(a, b)| (a * b) as f64).sum();
-        let rhs: f64 = x.iter().zip(&folded).map(|(a, b)| (a * b) as f64).sum();
+        assert_adjoint(&x, &unfolded, &y, &to_vec::<3>(folded));
+    }
+
+    /// `<U x, y> = <x, F y>` for `unfolded = U x` and `folded = F y`.
+    fn assert_adjoint(x: &[f32], unfolded: &[f32], y: &[f32], folded: &[f32]) {
+        let lhs: f64 = unfolded.iter().zip(y).map(|(a, b)| (a * b) as f64).sum();
+        let rhs: f64 = x.iter().zip(folded).map(|(a, b)| (a * b) as f64).sum();
         assert!((lhs - rhs).abs() < 1e-4, "{lhs} vs {rhs}");
     }
 
@@ -738,9 +743,6 @@ mod tests {
             tensor(y.clone(), [rows, w.columns()], &device).into_dispatch(),
             w,
         ));
-        let folded = to_vec(folded);
-        let lhs: f64 = unfolded.iter().zip(&y).map(|(a, b)| (a * b) as f64).sum();
-        let rhs: f64 = x.iter().zip(&folded).map(|(a, b)| (a * b) as f64).sum();
-        assert!((lhs - rhs).abs() < 1e-4, "{lhs} vs {rhs}");
+        assert_adjoint(&x, &unfolded, &y, &to_vec(folded));
     }
 }
