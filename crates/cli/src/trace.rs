@@ -117,6 +117,10 @@ pub struct EvalArgs {
     /// whole scene (the reference's).
     #[arg(long, value_enum, default_value_t = SelectionArg::PerAgent)]
     selection: SelectionArg,
+    /// Classifier-free weight of the TRACE rows: eps = (1 + w) eps_cond - w eps_uncond (0: the
+    /// conditional model alone; above 0 leans harder on the map and neighbours).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    w: f64,
     /// Output directory.
     #[arg(long)]
     out: PathBuf,
@@ -288,6 +292,10 @@ pub struct TrainArgs {
     /// the training options (steps, batch, learning rate, EMA).
     #[arg(long, conflicts_with_all = ["resume", "resume_from"])]
     model_config: Option<PathBuf>,
+    /// Weight of TRACE's obstacle term (`loss.obstacle_weight`: the clean prediction's overlap
+    /// with the obstacles of its map crop; not the thesis's loss) for a new or fine-tuning run.
+    #[arg(long, conflicts_with = "resume")]
+    obstacle_weight: Option<f64>,
 }
 
 #[derive(Args, Debug)]
@@ -675,6 +683,7 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     }
     opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
     opts.limit_scenes = a.limit_scenes;
+    opts.obstacle_weight = a.obstacle_weight;
     if let Some(v) = a.val_every {
         opts.run.val_every = v.max(1);
     }
@@ -1040,7 +1049,11 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         sampler: a.sampler.map(SamplerArg::sampler),
         shard: a.shard,
         selection: a.selection.selection(),
+        w: a.w,
     };
+    if !o.w.is_finite() {
+        anyhow::bail!("--w: expected a finite classifier-free weight, found {}", o.w);
+    }
     if let Some(g) = o.guides.iter().find(|g| !motionkit_trace::eval::GUIDES.contains(&g.as_str()))
     {
         anyhow::bail!(
@@ -1063,7 +1076,11 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         o.sampler.unwrap_or(cfg.diffusion.sampler),
         o.samples,
         o.weights,
-    );
+    ) + &if o.w == 0.0 {
+        String::new()
+    } else {
+        format!(", classifier-free w = {}", o.w)
+    };
     let (mut tally, examples) =
         tally51(&models, &scenes, &o, &header, &ctx.device, &mut ctx.progress());
     tally.examples = render_examples(&a.out, &examples, &scenes)?;

@@ -209,6 +209,16 @@ impl ContextDropout {
     }
 }
 
+/// Terms of the training loss beyond the reference's denoising loss.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossConfig {
+    /// Weight of the obstacle term: the clean prediction's overlap (m) with the obstacles of
+    /// its own map crop, a mean over the batch's future steps, on the samples whose map the
+    /// model saw. 0 (the reference's loss) leaves it out. Not part of the thesis's TRACE.
+    #[serde(default)]
+    pub obstacle_weight: f64,
+}
+
 /// Everything that defines a TRACE model. Saved as `config.toml` beside the weights.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct TraceConfig {
@@ -217,6 +227,9 @@ pub struct TraceConfig {
     pub denoiser: DenoiserConfig,
     pub diffusion: DiffusionConfig,
     pub dropout: ContextDropout,
+    /// Checkpoints made before this section existed read as the reference's loss.
+    #[serde(default)]
+    pub loss: LossConfig,
 }
 
 impl TraceConfig {
@@ -256,6 +269,7 @@ impl TraceConfig {
             },
             diffusion: DiffusionConfig { steps: 100, sampler: Sampler::Ddpm, sample_steps: None },
             dropout: ContextDropout { map: 0.1, neighbors: 0.1 },
+            loss: LossConfig::default(),
         }
     }
 
@@ -340,6 +354,10 @@ impl ModelConfig for TraceConfig {
                 self.features.horizon,
                 widths.len()
             ));
+        }
+        let w = self.loss.obstacle_weight;
+        if !(w.is_finite() && w >= 0.0) {
+            return Err(format!("loss.obstacle_weight: expected a number >= 0, found {w}"));
         }
         if self.denoiser.time_dim == 0 || !self.denoiser.time_dim.is_multiple_of(2) {
             return Err(format!(

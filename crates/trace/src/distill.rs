@@ -229,6 +229,8 @@ pub fn distill(
     let mut config = teacher_config.clone();
     config.diffusion.sampler = Sampler::Ddim;
     config.diffusion.sample_steps = Some(opts.student_steps);
+    // the student learns the teacher's predictions; no term of the teacher's own loss
+    config.loss = crate::config::LossConfig::default();
     let scenes = load_data(data, opts.limit_scenes)?;
     let refs = training_refs(&scenes.train, &config.features, 1);
     if refs.is_empty() {

@@ -232,6 +232,8 @@ mod tests {
         let target = Target {
             states: tensor(f32s(npz, "fut_states", lo, hi), [b, t, 4], dev),
             actions: tensor(f32s(npz, "fut_actions", lo, hi), [b, t, 2], dev),
+            map_seen: vec![false; b],
+            radius: vec![0.0; b],
         };
         let ks = f32s(npz, "k", lo, hi).iter().map(|k| *k as usize).collect();
         (cond, target, ks, tensor(f32s(npz, "noise", lo, hi), [b, t, 2], dev))

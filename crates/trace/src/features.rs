@@ -276,6 +276,11 @@ pub struct Target {
     pub states: Tensor<3>,
     /// `[B, T, 2]` `(acc, yaw rate)`.
     pub actions: Tensor<3>,
+    /// Per sample: whether its map crop reached the model (the scene has a map and dropout
+    /// kept it), for the obstacle term of the training loss.
+    pub map_seen: Vec<bool>,
+    /// Per sample: the agent's radius (m).
+    pub radius: Vec<f32>,
 }
 
 /// Stack samples into tensors; with `dropout`, drop map and neighbours per sample with its
@@ -297,6 +302,7 @@ pub fn collate(
     let mut fs = Vec::with_capacity(b * t * 4);
     let mut fa = Vec::with_capacity(b * t * 2);
     let mut have_future = true;
+    let mut map_seen = Vec::with_capacity(b);
     for s in samples {
         let Dropped { map: drop_map, neighbors: drop_neigh } = match dropout.as_mut() {
             Some((rng, p)) => p.draw(rng),
@@ -313,6 +319,7 @@ pub fn collate(
             (Some(m), false) => map.extend_from_slice(m),
             _ => map.extend(std::iter::repeat_n(0.5, p * p)),
         }
+        map_seen.push(s.map.is_some() && !drop_map);
         cur.extend_from_slice(&[0.0, 0.0, s.speed as f32, 0.0]);
         match (&s.fut_states, &s.fut_actions) {
             (Some(a), Some(c)) => {
@@ -332,6 +339,8 @@ pub fn collate(
     let target = have_future.then(|| Target {
         states: tensor(fs, [b, t, 4], device),
         actions: tensor(fa, [b, t, 2], device),
+        map_seen,
+        radius: samples.iter().map(|s| s.radius as f32).collect(),
     });
     (cond, target)
 }

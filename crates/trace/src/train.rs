@@ -7,15 +7,17 @@
 
 use std::path::{Path, PathBuf};
 
-use motionkit_core::backend::{Device, Tensor, scalar, with_seed};
+use motionkit_core::backend::{Device, Tensor, scalar, tensor, to_vec, with_seed};
 use motionkit_core::checkpoint::ModelConfig;
 use motionkit_core::diffusion::Schedule;
+use motionkit_core::nn::map::bilinear_query;
 use motionkit_core::progress::Progress;
 use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::runner::{
     self, EmaOptions, Metric, Run, RunOptions, TrainReport, TrainTask,
 };
 use motionkit_data::{Dataset, Scene};
+use motionkit_geometry::{Grid, Raster};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -46,18 +48,88 @@ pub fn loss(
 /// [`loss`] at given diffusion steps `ks` and noise `[B, T, 2]`.
 pub fn loss_at(
     model: &TraceModel,
+    batch: (&Cond, &Target),
+    cfg: &TraceConfig,
+    sched: &Schedule,
+    draws: (&[usize], Tensor<3>),
+) -> Tensor<1> {
+    loss_parts(model, batch, cfg, sched, draws).total(cfg)
+}
+
+/// The terms of TRACE's training loss on one batch.
+pub struct LossParts {
+    /// The reference's denoising loss ([`trajectory_loss`]).
+    pub denoising: Tensor<1>,
+    /// The unweighted obstacle term ([`obstacle_overlap`]), when the config weighs it.
+    pub obstacle: Option<Tensor<1>>,
+}
+
+impl LossParts {
+    pub fn total(self, cfg: &TraceConfig) -> Tensor<1> {
+        match self.obstacle {
+            Some(o) => self.denoising + o * cfg.loss.obstacle_weight,
+            None => self.denoising,
+        }
+    }
+}
+
+/// The terms of [`loss_at`], apart.
+pub fn loss_parts(
+    model: &TraceModel,
     (cond, target): (&Cond, &Target),
     cfg: &TraceConfig,
     sched: &Schedule,
     (ks, noise): (&[usize], Tensor<3>),
-) -> Tensor<1> {
+) -> LossParts {
     let features = &cfg.features;
     let x0 = norm_actions(target.actions.clone(), features);
     let xk = sched.q_sample(x0.clone(), ks, noise);
     let ctx = model.context(cond);
     let x0_hat = model.forward(xk, ks, &ctx, cfg);
     let wanted_states = norm_states(target.states.clone(), features);
-    trajectory_loss(x0_hat, x0, wanted_states, cond, features)
+    let obstacle = (cfg.loss.obstacle_weight > 0.0)
+        .then(|| obstacle_overlap(x0_hat.clone(), cond, target, features));
+    LossParts { denoising: trajectory_loss(x0_hat, x0, wanted_states, cond, features), obstacle }
+}
+
+/// The obstacle term of [`crate::config::LossConfig`]: how far (m) the agent's disk, along the
+/// states the normalized actions `predicted` `[B, T, 2]` roll out to, overlaps the obstacles of
+/// its own map crop (the crop's signed distances, read bilinearly), summed over the steps of
+/// the samples whose map the model saw and divided by `B * T`.
+pub(crate) fn obstacle_overlap(
+    predicted: Tensor<3>,
+    cond: &Cond,
+    target: &Target,
+    features: &FeatureConfig,
+) -> Tensor<1> {
+    let [b, t, _] = predicted.dims();
+    let dev = predicted.device();
+    let (p, res) = (features.crop_px, features.crop_res);
+    let half = p as f64 * res / 2.0;
+    let crops = to_vec(cond.map.clone());
+    let sdf: Vec<f32> = crops
+        .par_chunks(p * p)
+        .zip(&target.map_seen)
+        .flat_map_iter(|(crop, &seen)| crop_clearance(crop, seen, p, res, half))
+        .collect();
+    let states = unicycle_states(cond.cur.clone(), unnorm_actions(predicted, features), features);
+    // the crop's pixel centres are at x = (col + 0.5 - p/2) res, y = (p/2 - row - 0.5) res
+    let u = states.clone().narrow(2, 0, 1) / half;
+    let v = states.narrow(2, 1, 1).neg() / half;
+    let distance = bilinear_query(tensor(sdf, [b, 1, p, p], &dev), Tensor::cat(vec![u, v], 2));
+    let radius = tensor(target.radius.clone(), [b, 1, 1], &dev);
+    (radius - distance).clamp_min(0.0).sum() / (b * t) as f64
+}
+
+/// Signed distance (m) to the obstacles of one occupancy crop (row-major, `p x p`, 1 where
+/// blocked), capped at `far`; `far` everywhere when the model did not see the crop.
+fn crop_clearance(crop: &[f32], seen: bool, p: usize, res: f64, far: f64) -> Vec<f32> {
+    if !seen {
+        return vec![far as f32; p * p];
+    }
+    let grid = Grid { origin: [0.0, 0.0], res, width: p, height: p };
+    let raster = Raster { grid, data: crop.iter().map(|&v| u8::from(v > 0.75)).collect() };
+    raster.signed_distance(1).into_iter().map(|d| d.min(far) as f32).collect()
 }
 
 /// The random part of [`loss`] for a batch of `b`: a diffusion step per sample and the noise
@@ -100,6 +172,8 @@ pub trait SampleModel: burn::module::Module + Sized {
     /// The config with the normalization measured on the training data.
     fn with_normalization(cfg: Self::Config, normalization: Normalization) -> Self::Config;
     fn init(cfg: &Self::Config, device: &Device) -> Self;
+    /// The config with the obstacle term at `weight`; `Err` where the model has none.
+    fn with_obstacle_weight(cfg: Self::Config, weight: f64) -> crate::Result<Self::Config>;
     /// Training loss of a batch at optimizer step `step`.
     fn batch_loss(
         &self,
@@ -109,6 +183,16 @@ pub trait SampleModel: burn::module::Module + Sized {
         rng: &mut Rng,
         step: usize,
     ) -> Tensor<1>;
+    /// The validation rows of `loss.csv` for a batch: `val_loss`, the loss itself, by default.
+    fn validation_metrics(
+        &self,
+        (cond, target): (&Cond, &Target),
+        cfg: &Self::Config,
+        rng: &mut Rng,
+        step: usize,
+    ) -> Vec<Metric> {
+        vec![Metric::new("val_loss", scalar(self.batch_loss(cond, target, cfg, rng, step)))]
+    }
 }
 
 impl SampleModel for TraceModel {
@@ -126,6 +210,11 @@ impl SampleModel for TraceModel {
     fn init(cfg: &TraceConfig, device: &Device) -> Self {
         TraceModel::new(cfg, device)
     }
+    fn with_obstacle_weight(mut cfg: TraceConfig, weight: f64) -> crate::Result<TraceConfig> {
+        cfg.loss.obstacle_weight = weight;
+        cfg.validate().map_err(|e| crate::Error::invalid("--obstacle-weight", e))?;
+        Ok(cfg)
+    }
     fn batch_loss(
         &self,
         cond: &Cond,
@@ -135,6 +224,30 @@ impl SampleModel for TraceModel {
         _step: usize,
     ) -> Tensor<1> {
         loss(self, cond, target, cfg, &Schedule::cosine_default(cfg.diffusion.steps), rng)
+    }
+    /// `val_loss`, and with an obstacle term also its parts, `val_denoising` (comparable with
+    /// the runs without it) and `val_obstacle` (unweighted), from one draw of steps and noise.
+    fn validation_metrics(
+        &self,
+        batch: (&Cond, &Target),
+        cfg: &TraceConfig,
+        rng: &mut Rng,
+        _step: usize,
+    ) -> Vec<Metric> {
+        let sched = Schedule::cosine_default(cfg.diffusion.steps);
+        let b = batch.0.cur.dims()[0];
+        let (ks, noise) =
+            diffusion_draws(rng, b, cfg.features.horizon, &sched, &batch.0.cur.device());
+        let parts = loss_parts(self, batch, cfg, &sched, (&ks, noise));
+        let Some(obstacle) = parts.obstacle.clone() else {
+            return vec![Metric::new("val_loss", scalar(parts.denoising))];
+        };
+        let denoising = scalar(parts.denoising.clone());
+        vec![
+            Metric::new("val_loss", scalar(parts.total(cfg))),
+            Metric::new("val_denoising", denoising),
+            Metric::new("val_obstacle", scalar(obstacle)),
+        ]
     }
 }
 
@@ -148,6 +261,10 @@ pub struct TraceTrainOptions {
     /// starts from, instead of a fresh model.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_from: Option<String>,
+    /// The weight of the obstacle term for this run, in place of its config's
+    /// (`loss.obstacle_weight`): how a fine-tuning run adds the term to a trained model.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub obstacle_weight: Option<f64>,
 }
 
 impl runner::TrainOptions for TraceTrainOptions {
@@ -192,7 +309,7 @@ impl TraceTrainOptions {
                 }
             }
         };
-        Self { run, limit_scenes: None, init_from: None }
+        Self { run, limit_scenes: None, init_from: None, obstacle_weight: None }
     }
 
     /// Fine-tuning a trained checkpoint on new data: 2000 steps at half the learning rate,
@@ -302,10 +419,7 @@ impl<M: SampleModel> TrainTask for SampleTask<'_, M> {
     }
     fn validate(&self, model: &M, step: usize, rng: &mut Rng) -> crate::Result<Vec<Metric>> {
         let (cond, target) = &self.validation;
-        Ok(vec![Metric::new(
-            "val_loss",
-            scalar(model.batch_loss(cond, target, self.config, rng, step)),
-        )])
+        Ok(model.validation_metrics((cond, target), self.config, rng, step))
     }
 }
 
@@ -392,11 +506,20 @@ pub fn train<M: SampleModel>(
         (None, Start::FineTune(dir)) => Some(dir),
         _ => None,
     };
-    let trained = match (saved, fine_tune) {
+    let resumed = saved.is_some();
+    let mut trained = match (saved, fine_tune) {
         (Some(c), _) => Some(c),
         (None, Some(dir)) => Some(motionkit_core::checkpoint::load_config::<M::Config>(dir)?),
         (None, None) => None,
     };
+    let mut preset = preset;
+    // a resumed run keeps the weight its saved config has
+    if let (Some(w), false) = (opts.obstacle_weight, resumed) {
+        match trained.take() {
+            Some(c) => trained = Some(M::with_obstacle_weight(c, w)?),
+            None => preset = M::with_obstacle_weight(preset, w)?,
+        }
+    }
     let Prepared { scenes, refs, config, validation } =
         prepare::<M>(data, preset, trained, &opts, device)?;
     let autodiff = device.clone().autodiff();
@@ -413,4 +536,60 @@ pub fn train<M: SampleModel>(
         model = motionkit_core::checkpoint::load_weights(dir, model)?;
     }
     run.train(&task, &config, model, progress)
+}
+
+#[cfg(test)]
+mod tests {
+    use motionkit_core::backend::{cpu, tensor};
+
+    use super::*;
+
+    /// Two samples walking along +x at `speed` from the crop centre, a block filling the tiny
+    /// preset's 16 m crop from 3 m ahead (columns 11 on), and the actions that hold their speed.
+    fn walkers_and_wall(speed: f32, seen: [bool; 2], dev: &Device) -> (Tensor<3>, Cond, Target) {
+        let cfg = TraceConfig::tiny();
+        let f = &cfg.features;
+        let (p, t) = (f.crop_px, f.horizon);
+        let crop: Vec<f32> = (0..p * p).map(|i| if i % p >= 11 { 1.0 } else { 0.0 }).collect();
+        let cond = Cond {
+            ego_hist: Tensor::zeros([2, f.history * 8], dev),
+            neigh_hist: Tensor::zeros([2 * f.max_neighbors, f.history * 8], dev),
+            neigh_mask: Tensor::zeros([2, f.max_neighbors], dev),
+            map: tensor([crop.clone(), crop].concat(), [2, 1, p, p], dev),
+            cur: tensor(vec![0.0, 0.0, speed, 0.0, 0.0, 0.0, speed, 0.0], [2, 4], dev),
+        };
+        let target = Target {
+            states: Tensor::zeros([2, t, 4], dev),
+            actions: Tensor::zeros([2, t, 2], dev),
+            map_seen: seen.to_vec(),
+            radius: vec![0.3; 2],
+        };
+        let hold = norm_actions(Tensor::zeros([2, t, 2], dev), f);
+        (hold, cond, target)
+    }
+
+    #[test]
+    fn the_obstacle_term_measures_overlap_with_the_seen_crop_and_slows_the_walker() {
+        let dev = cpu().autodiff();
+        let f = TraceConfig::tiny().features;
+        let overlap = |speed, seen| {
+            let (actions, cond, target) = walkers_and_wall(speed, seen, &dev);
+            scalar(obstacle_overlap(actions, &cond, &target, &f))
+        };
+        // at 1 m/s the 5.2 s path runs into the block, whose face is at x = 3 m: the disk
+        // overlaps it from x = 2.7 m to the end of the path
+        let one = overlap(1.0, [true, false]);
+        let both = overlap(1.0, [true, true]);
+        assert!(one > 0.05, "a path through the wall overlaps it, found {one}");
+        assert!((both - 2.0 * one).abs() < 1e-5, "each seen sample adds its own overlap");
+        assert_eq!(overlap(1.0, [false, false]), 0.0, "an unseen crop costs nothing");
+        assert_eq!(overlap(0.3, [true, true]), 0.0, "1.6 m of path stops short of the block");
+
+        // the gradient asks the walker to brake: d overlap / d acceleration > 0 early on
+        let (actions, cond, target) = walkers_and_wall(1.0, [true, true], &dev);
+        let actions = actions.require_grad();
+        let grads = obstacle_overlap(actions.clone(), &cond, &target, &f).backward();
+        let g = to_vec(actions.grad(&grads).expect("the term depends on the actions"));
+        assert!(g[0] > 0.0, "braking at the first step lowers the overlap, found {}", g[0]);
+    }
 }

@@ -161,6 +161,12 @@ impl SampleModel for VaeModel {
     fn init(cfg: &VaeConfig, device: &Device) -> Self {
         VaeModel::new(cfg, device)
     }
+    fn with_obstacle_weight(_: VaeConfig, _: f64) -> crate::Result<VaeConfig> {
+        Err(crate::Error::invalid(
+            "--obstacle-weight",
+            "the VAE baseline trains without an obstacle term (TRACE only)",
+        ))
+    }
     fn batch_loss(
         &self,
         cond: &Cond,

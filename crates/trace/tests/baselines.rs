@@ -165,6 +165,7 @@ fn table51_has_every_row_and_the_ground_truth_matches_itself() {
         sampler: None,
         shard: motionkit_base::Shard::WHOLE,
         selection: Selection::PerAgent,
+        w: 0.0,
     };
     let models = Models { trace: &model, trace_config: &cfg, vae: Some((&vae, &vae_cfg)) };
     let (rows, examples) = table51(&models, &scenes, &opts, &cpu(), &mut Silent);

@@ -264,6 +264,59 @@ fn tiny_data(n: usize) -> PathBuf {
 }
 
 #[test]
+fn an_obstacle_weight_reaches_the_config_and_the_validation_columns_and_survives_resume() {
+    let data = tiny_data(14);
+    let mut opts = TraceTrainOptions::for_preset(Preset::Tiny);
+    opts.run.batch = 8;
+    (opts.run.ckpt_every, opts.run.val_every, opts.run.steps) = (2, 2, 2);
+    opts.obstacle_weight = Some(3.0);
+    let dev = cpu();
+    let out = tmp("obstacle-run");
+    let run = |opts: &TraceTrainOptions, start| {
+        let cfg = TraceConfig::tiny();
+        train::<TraceModel>(
+            std::slice::from_ref(&data),
+            cfg,
+            opts.clone(),
+            &out,
+            start,
+            &dev,
+            &mut Silent,
+        )
+    };
+    run(&opts, Start::New).unwrap();
+    let config = motionkit_core::checkpoint::load_config::<TraceConfig>(&out).unwrap();
+    assert_eq!(config.loss.obstacle_weight, 3.0);
+    let csv = std::fs::read_to_string(out.join("loss.csv")).unwrap();
+    let header = csv.lines().next().unwrap();
+    assert_eq!(header, "step,train_loss,val_loss,val_denoising,val_obstacle");
+    // the parts add up to the loss with the weight
+    let row: Vec<f64> =
+        csv.lines().nth(1).unwrap().split(',').map(|v| v.parse().unwrap()).collect();
+    assert!((row[2] - (row[3] + 3.0 * row[4])).abs() < 1e-5, "{row:?}");
+    // a resumed run keeps the saved weight
+    opts.run.steps = 4;
+    run(&opts, Start::Resume).unwrap();
+    let config = motionkit_core::checkpoint::load_config::<TraceConfig>(&out).unwrap();
+    assert_eq!(config.loss.obstacle_weight, 3.0);
+    // the VAE baseline has no such term
+    let vae = motionkit_trace::vae::VaeConfig::from_trace(&TraceConfig::tiny());
+    let e = train::<motionkit_trace::vae::VaeModel>(
+        &[data.clone()],
+        vae,
+        opts.clone(),
+        &tmp("obstacle-vae"),
+        Start::New,
+        &dev,
+        &mut Silent,
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(e.contains("--obstacle-weight"), "{e}");
+}
+
+#[test]
 fn training_resumes_exactly_and_refuses_to_overwrite() {
     let data = tiny_data(10);
     let mut opts = TraceTrainOptions::for_preset(Preset::Tiny);

@@ -94,6 +94,9 @@ pub struct EvalOpts {
     pub shard: Shard,
     /// How filtering picks the samples when a term couples agents.
     pub selection: Selection,
+    /// Classifier-free weight of every TRACE row: eps = (1 + w) eps_cond - w eps_uncond (0:
+    /// the conditional model alone, the default).
+    pub w: f64,
 }
 
 /// The models a Table 5.1 run compares: TRACE, and the VAE baseline when given.
@@ -230,7 +233,7 @@ impl Table51<'_> {
         let seed = o.seed.wrapping_add(si as u64 * 7919);
         let base = SampleOpts {
             samples: o.samples,
-            w: 0.0,
+            w: o.w,
             steps: o.steps,
             guide: vec![],
             mode: GuideMode::Off,
