@@ -302,7 +302,7 @@ fn an_obstacle_weight_reaches_the_config_and_the_validation_columns_and_survives
     // the VAE baseline has no such term
     let vae = motionkit_trace::vae::VaeConfig::from_trace(&TraceConfig::tiny());
     let e = train::<motionkit_trace::vae::VaeModel>(
-        &[data.clone()],
+        &[data],
         vae,
         opts.clone(),
         &tmp("obstacle-vae"),
