@@ -1063,7 +1063,7 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let models =
         Models { trace: &model, trace_config: &cfg, vae: vae.as_ref().map(|(m, c)| (m, c)) };
     // no timing in the header: a merged sharded run writes the same table as one run
-    let header = format!(
+    let mut header = format!(
         "# Table 5.1 ({} scenes: {source}{}), TRACE {} model ({} steps, {:?}), {} samples, weights waypoint/obstacle/agent {:?}",
         scenes.len().min(a.scenes),
         if skipped.is_empty() {
@@ -1076,11 +1076,10 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         o.sampler.unwrap_or(cfg.diffusion.sampler),
         o.samples,
         o.weights,
-    ) + &if o.w == 0.0 {
-        String::new()
-    } else {
-        format!(", classifier-free w = {}", o.w)
-    };
+    );
+    if o.w != 0.0 {
+        header += &format!(", classifier-free w = {}", o.w);
+    }
     let (mut tally, examples) =
         tally51(&models, &scenes, &o, &header, &ctx.device, &mut ctx.progress());
     tally.examples = render_examples(&a.out, &examples, &scenes)?;

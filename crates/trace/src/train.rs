@@ -28,8 +28,9 @@ use crate::features::{
 };
 use crate::model::{TraceModel, norm_actions, norm_states, unnorm_actions};
 
-/// Denoising loss: squared error of the dynamics-rolled (normalized) states and of the
-/// normalized actions predicted from `x_k`, against ground truth.
+/// Training loss: squared error of the dynamics-rolled (normalized) states and of the
+/// normalized actions predicted from `x_k`, against ground truth, plus the obstacle term when
+/// the config weighs it; the diffusion steps and noise drawn from `rng`.
 pub fn loss(
     model: &TraceModel,
     cond: &Cond,
@@ -38,11 +39,21 @@ pub fn loss(
     sched: &Schedule,
     rng: &mut Rng,
 ) -> Tensor<1> {
-    let features = &cfg.features;
-    let dev = cond.cur.device();
-    let b = cond.cur.dims()[0];
-    let (ks, noise) = diffusion_draws(rng, b, features.horizon, sched, &dev);
-    loss_at(model, (cond, target), cfg, sched, (&ks, noise))
+    drawn_loss_parts(model, (cond, target), cfg, sched, rng).total(cfg)
+}
+
+/// The terms of [`loss`], apart, at steps and noise drawn from `rng`.
+fn drawn_loss_parts(
+    model: &TraceModel,
+    batch: (&Cond, &Target),
+    cfg: &TraceConfig,
+    sched: &Schedule,
+    rng: &mut Rng,
+) -> LossParts {
+    let cur = &batch.0.cur;
+    let (ks, noise) =
+        diffusion_draws(rng, cur.dims()[0], cfg.features.horizon, sched, &cur.device());
+    loss_parts(model, batch, cfg, sched, (&ks, noise))
 }
 
 /// [`loss`] at given diffusion steps `ks` and noise `[B, T, 2]`.
@@ -235,18 +246,15 @@ impl SampleModel for TraceModel {
         _step: usize,
     ) -> Vec<Metric> {
         let sched = Schedule::cosine_default(cfg.diffusion.steps);
-        let b = batch.0.cur.dims()[0];
-        let (ks, noise) =
-            diffusion_draws(rng, b, cfg.features.horizon, &sched, &batch.0.cur.device());
-        let parts = loss_parts(self, batch, cfg, &sched, (&ks, noise));
-        let Some(obstacle) = parts.obstacle.clone() else {
-            return vec![Metric::new("val_loss", scalar(parts.denoising))];
+        let parts = drawn_loss_parts(self, batch, cfg, &sched, rng);
+        let denoising = scalar(parts.denoising);
+        let Some(obstacle) = parts.obstacle.map(scalar) else {
+            return vec![Metric::new("val_loss", denoising)];
         };
-        let denoising = scalar(parts.denoising.clone());
         vec![
-            Metric::new("val_loss", scalar(parts.total(cfg))),
+            Metric::new("val_loss", denoising + cfg.loss.obstacle_weight * obstacle),
             Metric::new("val_denoising", denoising),
-            Metric::new("val_obstacle", scalar(obstacle)),
+            Metric::new("val_obstacle", obstacle),
         ]
     }
 }
@@ -489,7 +497,7 @@ pub enum Start<'a> {
 /// (with its normalization) is stored beside the weights.
 pub fn train<M: SampleModel>(
     data: &[PathBuf],
-    preset: M::Config,
+    mut preset: M::Config,
     options: TraceTrainOptions,
     out: &Path,
     start: Start,
@@ -512,7 +520,6 @@ pub fn train<M: SampleModel>(
         (None, Some(dir)) => Some(motionkit_core::checkpoint::load_config::<M::Config>(dir)?),
         (None, None) => None,
     };
-    let mut preset = preset;
     // a resumed run keeps the weight its saved config has
     if let (Some(w), false) = (opts.obstacle_weight, resumed) {
         match trained.take() {
