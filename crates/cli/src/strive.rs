@@ -122,6 +122,11 @@ pub struct TrainArgs {
     /// Ablation: no environment collision penalty in training.
     #[arg(long)]
     no_env_loss: bool,
+    /// The decoder does not read the map again at each step around each vehicle's decoded
+    /// pose: it sees only the context's crop at the last past frame (the models before
+    /// 2026-12-21).
+    #[arg(long)]
+    no_step_map: bool,
     /// KL weight (after annealing); the preset's (the reference's 0.004) if not given.
     #[arg(long)]
     kl_weight: Option<f64>,
@@ -404,6 +409,9 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     cfg.bicycle = !a.no_bicycle;
     cfg.autoregress = !a.no_autoregress;
     cfg.env_loss = !a.no_env_loss;
+    if a.no_step_map {
+        cfg.step_map = None;
+    }
     cfg.kl_weight = loss_weight("kl-weight", a.kl_weight, cfg.kl_weight)?;
     cfg.w_vehicle = loss_weight("vehicle-weight", a.vehicle_weight, cfg.w_vehicle)?;
     cfg.w_env = loss_weight("env-weight", a.env_weight, cfg.w_env)?;

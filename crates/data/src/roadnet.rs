@@ -621,6 +621,55 @@ impl MapRaster {
         }
     }
 
+    /// The map layers at a world point, interpolated bilinearly between pixel centres (pixels
+    /// outside the raster are 0): `[drivable, lane divider, road divider]` in `[0, 1]`, which
+    /// change continuously as the point moves, so that a patch of them resolves positions finer
+    /// than its spacing.
+    pub fn bilinear(&self, p: P2) -> [f32; LAYERS.len()] {
+        let [c, r] = self.grid.world_to_pixel(p);
+        let (c, r) = (c - 0.5, r - 0.5);
+        let (c0, r0) = (c.floor(), r.floor());
+        let (fc, fr) = ((c - c0) as f32, (r - r0) as f32);
+        let (w, h) = (self.grid.width as i64, self.grid.height as i64);
+        let mut out = [0.0; LAYERS.len()];
+        for (dr, wr) in [(0, 1.0 - fr), (1, fr)] {
+            for (dc, wc) in [(0, 1.0 - fc), (1, fc)] {
+                let (row, col) = (r0 as i64 + dr, c0 as i64 + dc);
+                if row < 0 || col < 0 || row >= h || col >= w {
+                    continue;
+                }
+                let v = self.data[row as usize * self.grid.width + col as usize];
+                for (k, bit) in LAYERS.iter().enumerate() {
+                    if v & bit != 0 {
+                        out[k] += wr * wc;
+                    }
+                }
+            }
+        }
+        out
+    }
+
+    /// A heading-aligned patch of bilinear reads ([`MapRaster::bilinear`]): `rows x cols`
+    /// points spanning local `x` (forward) in `[x0, x1]` and `y` (left) in `[y0, y1]` around
+    /// `pose`, ends included. Output is channel-major `[LAYERS.len(), rows, cols]`; row 0 is
+    /// the far front (`x1`), column 0 the far left (`y1`), as in [`MapRaster::crop`].
+    pub fn patch(&self, pose: Se2, extent: [f64; 4], rows: usize, cols: usize, out: &mut [f32]) {
+        let [x0, x1, y0, y1] = extent;
+        let step = |lo: f64, hi: f64, k: usize| (hi - lo) / (k.max(2) - 1) as f64;
+        let (dx, dy) = (step(x0, x1, rows), step(y0, y1, cols));
+        let plane = rows * cols;
+        for r in 0..rows {
+            let lx = if rows == 1 { (x0 + x1) / 2.0 } else { x1 - r as f64 * dx };
+            for c in 0..cols {
+                let ly = if cols == 1 { (y0 + y1) / 2.0 } else { y1 - c as f64 * dy };
+                let v = self.bilinear(pose.apply([lx, ly]));
+                for (k, value) in v.into_iter().enumerate() {
+                    out[k * plane + r * cols + c] = value;
+                }
+            }
+        }
+    }
+
     /// Fraction of the oriented box's area on drivable ground, from an `n x n` sample grid.
     pub fn drivable_fraction(&self, b: &motionkit_geometry::OrientedBox, n: usize) -> f64 {
         let pose = b.pose();
@@ -694,6 +743,33 @@ mod tests {
         // road divider at y = 0 (left border of the eastbound edge and of the westbound one)
         assert!(r.at([50.0, 0.0]) & ROAD_DIVIDER != 0);
         assert!(r.at([50.0, -3.2]) & ROAD_DIVIDER == 0);
+    }
+
+    #[test]
+    fn bilinear_reads_move_smoothly_across_the_road_edge_and_patches_are_heading_aligned() {
+        let net = two_way_road();
+        let r = MapRaster::from_net(&net, 4.0, 2.0);
+        // the westbound lane's outer edge is at y = 3.2: inside 1, outside 0, half on the edge
+        assert_eq!(r.bilinear([50.0, 2.0])[0], 1.0);
+        assert_eq!(r.bilinear([50.0, 5.0])[0], 0.0);
+        assert!((r.bilinear([50.0, 3.2])[0] - 0.5).abs() < 1e-6);
+        // between pixel centres the read is linear: a quarter pixel out of the edge, 0.25
+        assert!((r.bilinear([50.0, 3.2 + 0.0625])[0] - 0.25).abs() < 1e-6);
+        // the divider between the eastbound lanes (y = -3.2) is on the lane-divider layer
+        assert_eq!(r.bilinear([50.0, -3.2])[1], 1.0);
+        assert_eq!(r.bilinear([50.0, -1.6])[1], 0.0);
+        // a westbound patch 0.6 m right of its lane's centre: its left is -y (the eastbound
+        // lanes), its right +y; columns every metre from 4 m left (column 0) to 4 m right
+        let (rows, cols) = (3, 9);
+        let mut out = vec![0.0; 3 * rows * cols];
+        let pose = Se2::new(50.0, 1.0, std::f64::consts::PI);
+        r.patch(pose, [0.0, 10.0, -4.0, 4.0], rows, cols, &mut out);
+        let at = |k: usize, row: usize, col: usize| out[k * rows * cols + row * cols + col];
+        assert_eq!(at(0, 0, 0), 1.0, "4 m left is y = -3: road");
+        assert_eq!(at(0, 2, cols - 1), 0.0, "4 m right is y = 5: off the road");
+        assert_eq!(at(2, 1, 3), 1.0, "1 m left is y = 0, the divider of the two directions");
+        assert_eq!(at(2, 1, 4), 0.0, "the vehicle's own position is not on it");
+        assert_eq!(at(1, 1, 4), 0.0, "the westbound road has one lane: no lane divider");
     }
 
     #[test]

@@ -112,6 +112,7 @@ impl TrafficScene {
 }
 
 /// A map loaded from a dataset: the network and its raster.
+#[derive(Clone)]
 pub struct TrafficMap {
     pub net: RoadNet,
     pub raster: MapRaster,

@@ -13,7 +13,7 @@ use motionkit_geometry::{Se2, wrap_angle};
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::rng::Rng;
 
-use crate::config::{FUT_FEAT, PAST_FEAT, StriveConfig};
+use crate::config::{FUT_FEAT, PAST_FEAT, StepMapConfig, StriveConfig};
 use motionkit_core::bicycle::{BikeState, BikeTensor, K_MAX};
 
 /// A batch of scenes on the host.
@@ -193,6 +193,37 @@ impl Batch {
     }
 }
 
+/// Each scene's map and frame on the host, with the batch's padding: what the decoder's
+/// per-step map patch ([`StepMapConfig`]) reads.
+#[derive(Clone)]
+pub struct SceneMaps {
+    pub n: usize,
+    /// Scene frame -> map frame, per scene.
+    pub frames: Vec<Se2>,
+    pub maps: Vec<Arc<TrafficMap>>,
+    /// `[B * N]` 1 for a real vehicle.
+    pub valid: Vec<f32>,
+}
+
+impl SceneMaps {
+    /// The map patches `[B * N, cfg.inputs()]` around scene-frame poses `x`, `y`, `h`
+    /// (`[B * N]` each); padding rows are 0.
+    pub fn patches(&self, x: &[f32], y: &[f32], h: &[f32], cfg: &StepMapConfig) -> Vec<f32> {
+        let per = cfg.inputs();
+        let mut out = vec![0.0; x.len() * per];
+        for (row, patch) in out.chunks_mut(per).enumerate() {
+            if self.valid[row] == 0.0 {
+                continue;
+            }
+            let b = row / self.n;
+            let local = Se2::new(x[row] as f64, y[row] as f64, h[row] as f64);
+            let pose = self.frames[b].compose(&local);
+            self.maps[b].raster.patch(pose, cfg.extent, cfg.rows, cfg.cols, patch);
+        }
+        out
+    }
+}
+
 /// Device tensors of a [`Batch`].
 #[derive(Clone)]
 pub struct Inputs {
@@ -211,6 +242,7 @@ pub struct Inputs {
     /// `[B, N, T, 4]` recorded future `(x, y, cos h, sin h)` in the scene frame (m).
     pub future: Tensor<4>,
     pub dt: f64,
+    pub maps: SceneMaps,
 }
 
 fn local_feats(states: &[[f64; 4]], origin: [f64; 4], cfg: &StriveConfig, out: &mut Vec<f32>) {
@@ -297,6 +329,12 @@ impl Inputs {
             length: t1(length),
             future: tensor(fut, [b, n, batch.future, 4], device),
             dt: batch.dt,
+            maps: SceneMaps {
+                n,
+                frames: batch.frames.clone(),
+                maps: batch.maps.clone(),
+                valid: batch.valid.clone(),
+            },
         }
     }
 }

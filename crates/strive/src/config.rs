@@ -59,6 +59,29 @@ pub enum CollisionGradient {
     DecoderOnly,
 }
 
+/// The map patch the autoregressive decoder reads again at every step around each vehicle's
+/// current decoded pose: bilinear reads of the 4 px/m map raster (`MapRaster::patch`) on a
+/// `rows x cols` grid spanning `extent` `[x0, x1, y0, y1]` (m, vehicle frame, ends included),
+/// encoded by an MLP into a `feat`-wide part of the decoder's node features. The reference
+/// re-crops and re-encodes its 4 px/m map at every decoder step; the context's single crop of
+/// the `small` preset (1.2 m per pixel, at the last past frame) cannot place a vehicle within
+/// its 3.2 m lane (reports/strive/fidelity). The one-shot decoder (`autoregress = false`)
+/// reads it once, at the initial pose. The lookup is not differentiated: no gradient flows
+/// through the patch into the decoded positions.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct StepMapConfig {
+    pub extent: [f64; 4],
+    pub rows: usize,
+    pub cols: usize,
+}
+
+impl StepMapConfig {
+    /// Inputs of the patch encoder: map layers x rows x cols.
+    pub fn inputs(&self) -> usize {
+        motionkit_data::roadnet::LAYERS.len() * self.rows * self.cols
+    }
+}
+
 /// Model, data and loss settings (saved as the checkpoint's `config.toml`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StriveConfig {
@@ -103,6 +126,10 @@ pub struct StriveConfig {
     /// What the collision penalties teach.
     #[serde(default)]
     pub collision_gradient: CollisionGradient,
+    /// The decoder's per-step map patch; none (a `config.toml` without the field, every
+    /// checkpoint before 2026-12-21) decodes from the context's crop alone.
+    #[serde(default)]
+    pub step_map: Option<StepMapConfig>,
 }
 
 impl StriveConfig {
@@ -136,6 +163,9 @@ impl StriveConfig {
             training_collisions: TrainingCollisions::Reference,
             collision_start: 1000,
             collision_gradient: CollisionGradient::DecoderOnly,
+            // 6 rows every 3 m from 2 m behind to 13 m ahead, 33 columns every 0.25 m (the
+            // raster's pixel) across 8 m: the vehicle's own lane and half of each neighbour
+            step_map: Some(StepMapConfig { extent: [-2.0, 13.0, -4.0, 4.0], rows: 6, cols: 33 }),
         };
         match preset {
             Preset::Small => small,
@@ -157,6 +187,7 @@ impl StriveConfig {
                 gru: 16,
                 kl_anneal: 10,
                 collision_start: 0,
+                step_map: Some(StepMapConfig { extent: [-2.0, 13.0, -4.0, 4.0], rows: 3, cols: 5 }),
                 ..small
             },
         }
@@ -217,6 +248,21 @@ impl ModelConfig for StriveConfig {
         if let Some((name, v)) = weights.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
             return Err(format!("{name}: expected a non-negative number, found {v}"));
         }
+        if let Some(m) = &self.step_map {
+            if m.rows == 0 || m.cols == 0 {
+                return Err(format!(
+                    "step_map: expected at least 1 row and 1 column, found {} x {}",
+                    m.rows, m.cols
+                ));
+            }
+            let [x0, x1, y0, y1] = m.extent;
+            if !(x0 <= x1 && y0 <= y1 && m.extent.iter().all(|v| v.is_finite())) {
+                return Err(format!(
+                    "step_map.extent: expected finite [x0, x1, y0, y1] with x0 <= x1 and y0 <= y1, found {:?}",
+                    m.extent
+                ));
+            }
+        }
         Ok(())
     }
 }
@@ -236,5 +282,8 @@ mod tests {
         let mut c = StriveConfig::preset(Preset::Small);
         c.map_channels = vec![8; 7];
         assert!(c.validate().unwrap_err().starts_with("map_channels"));
+        let mut c = StriveConfig::preset(Preset::Small);
+        c.step_map.as_mut().unwrap().cols = 0;
+        assert!(c.validate().unwrap_err().starts_with("step_map:"));
     }
 }

@@ -12,12 +12,15 @@
 //!   through the kinematic bicycle model ([`motionkit_core::bicycle`]). Ablations: `bicycle = false`
 //!   predicts displacement and heading change directly; `autoregress = false` predicts all
 //!   controls in one shot from the initial graph.
+//! * Per-step map patch (`StriveConfig::step_map`, not in the thesis's figure but in its
+//!   reference, which re-crops the map at every decoder step): at each step the decoder's node
+//!   also sees an MLP encoding of the 4 px/m map read around the vehicle's current decoded pose.
 //!
 //! Positions are normalized by 15 m and speeds by 10 m/s inside the network.
 
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
-use motionkit_core::backend::{Device, Tensor, tensor};
+use motionkit_core::backend::{Device, Tensor, tensor, to_vec};
 use motionkit_core::dist::DiagGaussian;
 use motionkit_core::kernels::{affine, linear, product};
 use motionkit_core::nn::{
@@ -46,8 +49,12 @@ impl StriveConfig {
         };
         let ctx = 2 * self.feat + 2;
         let t = FUTURE_STEPS;
-        let dec_node =
-            if self.autoregress { ctx + self.latent + 2 + self.gru } else { ctx + self.latent };
+        let patch = if self.step_map.is_some() { self.feat } else { 0 };
+        let dec_node = if self.autoregress {
+            ctx + self.latent + 2 + self.gru + patch
+        } else {
+            ctx + self.latent + patch
+        };
         let head = match (self.autoregress, self.bicycle) {
             (true, true) => 2,
             (true, false) => 3,
@@ -74,6 +81,7 @@ impl StriveConfig {
                 .with_initializer(burn::nn::Initializer::Zeros)
                 .init(device),
             gru: GruCellConfig::new(4, self.gru).init(device),
+            step_map_enc: self.step_map.as_ref().map(|m| mlp(m.inputs(), self.feat)),
         }
     }
 }
@@ -134,6 +142,8 @@ pub struct TrafficModel {
     pub dec: InteractionNet,
     pub dec_head: Linear,
     pub gru: GruCell,
+    /// Encoder of the per-step map patch `[B * N, layers * rows * cols] -> [B * N, feat]`.
+    pub step_map_enc: Option<Mlp>,
 }
 
 /// Relative features `[B, N, N, REL]`: j's position (scaled), heading (cos, sin) and both
@@ -188,6 +198,22 @@ impl TrafficModel {
         Tensor::cat(vec![p.reshape([b, n, f]), m.reshape([b, n, f]), inp.class.clone()], 2)
     }
 
+    /// Encoded map patches `[B, N, feat]` around the scene-frame poses of `st` (none without
+    /// a step map). The poses are read back to the host: the patch is not differentiated.
+    fn step_map_features(
+        &self,
+        st: &BikeTensor,
+        inp: &Inputs,
+        cfg: &StriveConfig,
+    ) -> Option<Tensor<3>> {
+        let (enc, m) = (self.step_map_enc.as_ref()?, cfg.step_map.as_ref()?);
+        let host = |t: &Tensor<1>| to_vec(t.clone().detach());
+        let patches = inp.maps.patches(&host(&st.x), &host(&st.y), &host(&st.h), m);
+        let rows = inp.b * inp.n;
+        let t = tensor(patches, [rows, m.inputs()], &inp.valid.device());
+        Some(enc.forward(t).reshape([inp.b, inp.n, cfg.feat]))
+    }
+
     fn init_rel(&self, inp: &Inputs, cfg: &StriveConfig) -> Tensor<4> {
         let sh = |t: &Tensor<1>| t.clone().reshape([inp.b, inp.n]);
         relative(&sh(&inp.init.x), &sh(&inp.init.y), &sh(&inp.init.h), &sh(&inp.init.s), cfg)
@@ -228,7 +254,9 @@ impl TrafficModel {
         let z = z.reshape([b, n, cfg.latent]);
         let dt = inp.dt;
         if !cfg.autoregress {
-            let node = Tensor::cat(vec![ctx.clone(), z], 2);
+            let mut parts = vec![ctx.clone(), z];
+            parts.extend(self.step_map_features(&inp.init, inp, cfg));
+            let node = Tensor::cat(parts, 2);
             let o =
                 self.dec.forward(node, self.init_rel(inp, cfg), &inp.adj).reshape([r, cfg.hidden]);
             let per = if cfg.bicycle { 2 } else { 3 };
@@ -266,15 +294,14 @@ impl TrafficModel {
                 vec![st.s.clone() / cfg.speed_scale, st.k.clone() / motionkit_core::bicycle::K_MAX],
                 1,
             );
-            let node = Tensor::cat(
-                vec![
-                    ctx.clone(),
-                    z.clone(),
-                    dyn_feat.reshape([b, n, 2]),
-                    g.clone().reshape([b, n, cfg.gru]),
-                ],
-                2,
-            );
+            let mut parts = vec![
+                ctx.clone(),
+                z.clone(),
+                dyn_feat.reshape([b, n, 2]),
+                g.clone().reshape([b, n, cfg.gru]),
+            ];
+            parts.extend(self.step_map_features(&st, inp, cfg));
+            let node = Tensor::cat(parts, 2);
             let o = self.dec.forward(node, rel, &inp.adj).reshape([r, cfg.hidden]);
             let c = linear(&self.dec_head, o);
             let gin;
@@ -332,7 +359,6 @@ fn direct_step(st: &BikeTensor, c: Tensor<2>, cfg: &StriveConfig, dt: f64) -> Bi
 #[cfg(test)]
 mod tests {
     use super::*;
-    use motionkit_core::backend::to_vec;
 
     /// The edge MLP on the concatenated pair features `[h_i, h_j, rel_ij]`, as the layer is
     /// defined.

@@ -267,6 +267,7 @@ pub fn train(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::batch::SceneMaps;
     use crate::config::Preset;
     use motionkit_core::backend::{cpu, to_vec};
 
@@ -294,6 +295,68 @@ mod tests {
         let sum = scalar(recon_loss(&dec, &inp, &cfg));
         assert!(mean > 0.0);
         assert!((sum - mean * FUTURE_STEPS as f64).abs() < 1e-5 * sum, "{sum} vs {mean}");
+    }
+
+    #[test]
+    fn the_step_map_patch_is_read_at_each_vehicles_pose_and_trains_with_the_decoder() {
+        let cfg = StriveConfig::preset(Preset::Tiny);
+        let m = cfg.step_map.clone().expect("the tiny preset reads a step map");
+        let (batch, inp) = val_batch(&cfg);
+        let host = |t: &Tensor<1>| to_vec(t.clone());
+        let (x, y, h) = (host(&inp.init.x), host(&inp.init.y), host(&inp.init.h));
+        let patches = inp.maps.patches(&x, &y, &h, &m);
+        let per = m.inputs();
+        let mut nonzero = 0;
+        for b in 0..inp.b {
+            for i in 0..inp.n {
+                let row = &patches[(b * inp.n + i) * per..(b * inp.n + i + 1) * per];
+                if !batch.is_valid(b, i) {
+                    assert!(row.iter().all(|v| *v == 0.0), "padding reads nothing");
+                    continue;
+                }
+                // the vehicle's last past state in the map's frame, read directly
+                let last = batch.to_world(b, &[batch.past_states[b][i][batch.past - 1]])[0];
+                let mut direct = vec![0.0; per];
+                let pose = motionkit_geometry::Se2::new(last[0], last[1], last[2]);
+                batch.maps[b].raster.patch(pose, m.extent, m.rows, m.cols, &mut direct);
+                for (a, d) in row.iter().zip(&direct) {
+                    assert!((a - d).abs() < 1e-4, "scene {b} vehicle {i}: {a} vs {d}");
+                }
+                nonzero += row.iter().any(|v| *v > 0.0) as usize;
+            }
+        }
+        assert!(nonzero > 0, "the vehicles stand on the road");
+        // the decoder's loss reaches the patch encoder
+        let dev = cpu().autodiff();
+        let inp = Inputs::new(&batch, &cfg, &dev, None);
+        let mut model = with_seed(&dev, 1, || cfg.init(&dev));
+        // the control head starts at zero, which stops every gradient behind it
+        model.dec_head =
+            with_seed(&dev, 2, || burn::nn::LinearConfig::new(cfg.hidden, 2).init(&dev));
+        let ctx = model.context(&inp);
+        let z = Tensor::<2>::zeros([inp.b * inp.n, cfg.latent], &dev);
+        let loss = recon_loss(&model.decode(&ctx, z, &inp, &cfg, batch.future), &inp, &cfg);
+        let grads = loss.backward();
+        let enc = model.step_map_enc.as_ref().unwrap();
+        let g = enc.layers[0].weight.grad(&grads).expect("a gradient for the patch encoder");
+        assert!(to_vec(g.abs().sum())[0] > 0.0);
+        // and what the patch says changes the decoded future
+        let decode = |maps: SceneMaps| {
+            let inp = Inputs { maps, ..inp.clone() };
+            to_vec(
+                model
+                    .decode(&ctx, Tensor::zeros([inp.b * inp.n, cfg.latent], &dev), &inp, &cfg, 4)
+                    .states,
+            )
+        };
+        let with_map = decode(inp.maps.clone());
+        let mut blank = (*inp.maps.maps[0]).clone();
+        blank.raster.data.iter_mut().for_each(|v| *v = 0);
+        let mut maps = inp.maps.clone();
+        let blank = std::sync::Arc::new(blank);
+        maps.maps = (0..inp.b).map(|_| blank.clone()).collect();
+        let without = decode(maps);
+        assert!(with_map.iter().zip(&without).any(|(a, b)| (a - b).abs() > 1e-6));
     }
 
     #[test]
@@ -328,7 +391,9 @@ mod tests {
         table.remove("training_collisions");
         table.remove("collision_start");
         table.remove("collision_gradient");
+        table.remove("step_map");
         let cfg: StriveConfig = old.try_into().unwrap();
+        assert_eq!(cfg.step_map, None, "the decoder of an older model reads no map patch");
         assert_eq!(cfg.collision_start, 0);
         assert_eq!(cfg.collision_gradient, CollisionGradient::PriorAndDecoder);
         assert_eq!(cfg.recon, ReconReduction::StepSum);
