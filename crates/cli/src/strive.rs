@@ -141,6 +141,11 @@ pub struct TrainArgs {
     /// reference's 0.1) if not given. `--no-env-loss` turns it off.
     #[arg(long)]
     env_weight: Option<f64>,
+    /// Weight of an environment penalty on the posterior sample's decoded future, over every
+    /// vehicle whose recorded future stays on the road (not in the thesis; it teaches the
+    /// decoder only); the preset's (0, off) if not given.
+    #[arg(long)]
+    posterior_env_weight: Option<f64>,
     /// Step at which the collision penalties start (rising to their weights over the KL's
     /// annealing steps); the preset's (1000) if not given, 0 for the reference's schedule.
     #[arg(long)]
@@ -415,6 +420,8 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     cfg.kl_weight = loss_weight("kl-weight", a.kl_weight, cfg.kl_weight)?;
     cfg.w_vehicle = loss_weight("vehicle-weight", a.vehicle_weight, cfg.w_vehicle)?;
     cfg.w_env = loss_weight("env-weight", a.env_weight, cfg.w_env)?;
+    cfg.w_env_posterior =
+        loss_weight("posterior-env-weight", a.posterior_env_weight, cfg.w_env_posterior)?;
     cfg.kl_anneal = a.kl_anneal.unwrap_or(cfg.kl_anneal);
     cfg.collision_start = a.collision_start.unwrap_or(cfg.collision_start);
     let mut opts = motionkit_strive::train::default_options();

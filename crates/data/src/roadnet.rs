@@ -517,6 +517,32 @@ pub struct MapRaster {
     pub data: Vec<u8>,
 }
 
+/// The map layers at a point, read bilinearly ([`MapRaster::bilinear`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct BilinearRead {
+    pub value: [f32; LAYERS.len()],
+    /// `[d/dx, d/dy]` of each layer's value (per metre).
+    pub gradient: [[f32; 2]; LAYERS.len()],
+}
+
+/// The local points of a heading-aligned `rows x cols` patch spanning `x` (forward) in
+/// `[x0, x1]` and `y` (left) in `[y0, y1]`, ends included, row-major; row 0 is the far front
+/// (`x1`), column 0 the far left (`y1`), as in [`MapRaster::crop`]. One row or column sits
+/// at the middle.
+pub fn patch_points(extent: [f64; 4], rows: usize, cols: usize) -> Vec<P2> {
+    let [x0, x1, y0, y1] = extent;
+    let at = |lo: f64, hi: f64, k: usize, i: usize| {
+        if k == 1 { (lo + hi) / 2.0 } else { hi - i as f64 * (hi - lo) / (k - 1) as f64 }
+    };
+    let mut points = Vec::with_capacity(rows * cols);
+    for r in 0..rows {
+        for c in 0..cols {
+            points.push([at(x0, x1, rows, r), at(y0, y1, cols, c)]);
+        }
+    }
+    points
+}
+
 /// Width of a painted divider line (m).
 const DIVIDER_WIDTH: f64 = 0.5;
 
@@ -622,18 +648,19 @@ impl MapRaster {
     }
 
     /// The map layers at a world point, interpolated bilinearly between pixel centres (pixels
-    /// outside the raster are 0): `[drivable, lane divider, road divider]` in `[0, 1]`, which
-    /// change continuously as the point moves, so that a patch of them resolves positions finer
-    /// than its spacing.
-    pub fn bilinear(&self, p: P2) -> [f32; LAYERS.len()] {
+    /// outside the raster are 0), `[drivable, lane divider, road divider]` in `[0, 1]`, with
+    /// their gradients `[d/dx, d/dy]` (per metre, world frame). The reads change continuously
+    /// as the point moves, so a patch of them resolves positions finer than its spacing.
+    pub fn bilinear(&self, p: P2) -> BilinearRead {
         let [c, r] = self.grid.world_to_pixel(p);
         let (c, r) = (c - 0.5, r - 0.5);
         let (c0, r0) = (c.floor(), r.floor());
         let (fc, fr) = ((c - c0) as f32, (r - r0) as f32);
         let (w, h) = (self.grid.width as i64, self.grid.height as i64);
-        let mut out = [0.0; LAYERS.len()];
-        for (dr, wr) in [(0, 1.0 - fr), (1, fr)] {
-            for (dc, wc) in [(0, 1.0 - fc), (1, fc)] {
+        let mut read = BilinearRead::default();
+        let inv = 1.0 / self.grid.res as f32;
+        for (dr, wr, dwr) in [(0, 1.0 - fr, -1.0), (1, fr, 1.0)] {
+            for (dc, wc, dwc) in [(0, 1.0 - fc, -1.0), (1, fc, 1.0)] {
                 let (row, col) = (r0 as i64 + dr, c0 as i64 + dc);
                 if row < 0 || col < 0 || row >= h || col >= w {
                     continue;
@@ -641,30 +668,35 @@ impl MapRaster {
                 let v = self.data[row as usize * self.grid.width + col as usize];
                 for (k, bit) in LAYERS.iter().enumerate() {
                     if v & bit != 0 {
-                        out[k] += wr * wc;
+                        read.value[k] += wr * wc;
+                        // columns grow with x, rows shrink with y (row 0 is the top)
+                        read.gradient[k][0] += wr * dwc * inv;
+                        read.gradient[k][1] -= dwr * wc * inv;
                     }
                 }
             }
         }
-        out
+        read
     }
 
-    /// A heading-aligned patch of bilinear reads ([`MapRaster::bilinear`]): `rows x cols`
-    /// points spanning local `x` (forward) in `[x0, x1]` and `y` (left) in `[y0, y1]` around
-    /// `pose`, ends included. Output is channel-major `[LAYERS.len(), rows, cols]`; row 0 is
-    /// the far front (`x1`), column 0 the far left (`y1`), as in [`MapRaster::crop`].
-    pub fn patch(&self, pose: Se2, extent: [f64; 4], rows: usize, cols: usize, out: &mut [f32]) {
-        let [x0, x1, y0, y1] = extent;
-        let step = |lo: f64, hi: f64, k: usize| (hi - lo) / (k.max(2) - 1) as f64;
-        let (dx, dy) = (step(x0, x1, rows), step(y0, y1, cols));
-        let plane = rows * cols;
-        for r in 0..rows {
-            let lx = if rows == 1 { (x0 + x1) / 2.0 } else { x1 - r as f64 * dx };
-            for c in 0..cols {
-                let ly = if cols == 1 { (y0 + y1) / 2.0 } else { y1 - c as f64 * dy };
-                let v = self.bilinear(pose.apply([lx, ly]));
-                for (k, value) in v.into_iter().enumerate() {
-                    out[k * plane + r * cols + c] = value;
+    /// [`MapRaster::bilinear`] at each of `points` (local to `pose`): values channel-major
+    /// `[LAYERS.len(), points.len()]` into `values` and, when given, the gradients with
+    /// respect to each world point, `[LAYERS.len(), points.len(), 2]`, into `gradients`.
+    pub fn patch(
+        &self,
+        pose: Se2,
+        points: &[P2],
+        values: &mut [f32],
+        gradients: Option<&mut [f32]>,
+    ) {
+        let n = points.len();
+        let mut gradients = gradients;
+        for (i, local) in points.iter().enumerate() {
+            let read = self.bilinear(pose.apply(*local));
+            for k in 0..LAYERS.len() {
+                values[k * n + i] = read.value[k];
+                if let Some(g) = gradients.as_deref_mut() {
+                    g[(k * n + i) * 2..(k * n + i) * 2 + 2].copy_from_slice(&read.gradient[k]);
                 }
             }
         }
@@ -750,20 +782,40 @@ mod tests {
         let net = two_way_road();
         let r = MapRaster::from_net(&net, 4.0, 2.0);
         // the westbound lane's outer edge is at y = 3.2: inside 1, outside 0, half on the edge
-        assert_eq!(r.bilinear([50.0, 2.0])[0], 1.0);
-        assert_eq!(r.bilinear([50.0, 5.0])[0], 0.0);
-        assert!((r.bilinear([50.0, 3.2])[0] - 0.5).abs() < 1e-6);
+        let value = |p: P2, k: usize| r.bilinear(p).value[k];
+        assert_eq!(value([50.0, 2.0], 0), 1.0);
+        assert_eq!(value([50.0, 5.0], 0), 0.0);
+        assert!((value([50.0, 3.2], 0) - 0.5).abs() < 1e-6);
         // between pixel centres the read is linear: a quarter pixel out of the edge, 0.25
-        assert!((r.bilinear([50.0, 3.2 + 0.0625])[0] - 0.25).abs() < 1e-6);
+        assert!((value([50.0, 3.2 + 0.0625], 0) - 0.25).abs() < 1e-6);
+        // its gradient: -1 per pixel (0.25 m) across the edge, none along the road
+        let g = r.bilinear([50.0, 3.2 + 0.0625]).gradient[0];
+        assert!((g[1] + 4.0).abs() < 1e-4 && g[0].abs() < 1e-6, "{g:?}");
+        // and it matches finite differences where the read is not at a pixel centre
+        for p in [[50.3, 3.13], [20.1, -6.31], [77.7, 0.11]] {
+            for k in 0..3 {
+                let read = r.bilinear(p);
+                let h = 1e-3;
+                let dx =
+                    (value([p[0] + h, p[1]], k) - value([p[0] - h, p[1]], k)) / (2.0 * h) as f32;
+                let dy =
+                    (value([p[0], p[1] + h], k) - value([p[0], p[1] - h], k)) / (2.0 * h) as f32;
+                assert!((read.gradient[k][0] - dx).abs() < 1e-2, "{p:?} {k}: {read:?} vs {dx}");
+                assert!((read.gradient[k][1] - dy).abs() < 1e-2, "{p:?} {k}: {read:?} vs {dy}");
+            }
+        }
         // the divider between the eastbound lanes (y = -3.2) is on the lane-divider layer
-        assert_eq!(r.bilinear([50.0, -3.2])[1], 1.0);
-        assert_eq!(r.bilinear([50.0, -1.6])[1], 0.0);
+        assert_eq!(value([50.0, -3.2], 1), 1.0);
+        assert_eq!(value([50.0, -1.6], 1), 0.0);
         // a westbound patch 0.6 m right of its lane's centre: its left is -y (the eastbound
         // lanes), its right +y; columns every metre from 4 m left (column 0) to 4 m right
         let (rows, cols) = (3, 9);
         let mut out = vec![0.0; 3 * rows * cols];
         let pose = Se2::new(50.0, 1.0, std::f64::consts::PI);
-        r.patch(pose, [0.0, 10.0, -4.0, 4.0], rows, cols, &mut out);
+        let points = patch_points([0.0, 10.0, -4.0, 4.0], rows, cols);
+        assert_eq!(points[0], [10.0, 4.0]);
+        assert_eq!(points[rows * cols - 1], [0.0, -4.0]);
+        r.patch(pose, &points, &mut out, None);
         let at = |k: usize, row: usize, col: usize| out[k * rows * cols + row * cols + col];
         assert_eq!(at(0, 0, 0), 1.0, "4 m left is y = -3: road");
         assert_eq!(at(0, 2, cols - 1), 0.0, "4 m right is y = 5: off the road");

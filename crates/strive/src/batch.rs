@@ -7,13 +7,14 @@
 
 use std::sync::Arc;
 
+use motionkit_data::roadnet::LAYERS;
 use motionkit_data::traffic::{TrafficDataset, TrafficMap, TrafficScene};
 use motionkit_geometry::{Se2, wrap_angle};
 
 use motionkit_core::backend::{Device, Tensor, tensor};
 use motionkit_core::rng::Rng;
 
-use crate::config::{FUT_FEAT, PAST_FEAT, StepMapConfig, StriveConfig};
+use crate::config::{FUT_FEAT, PAST_FEAT, StriveConfig};
 use motionkit_core::bicycle::{BikeState, BikeTensor, K_MAX};
 
 /// A batch of scenes on the host.
@@ -194,7 +195,7 @@ impl Batch {
 }
 
 /// Each scene's map and frame on the host, with the batch's padding: what the decoder's
-/// per-step map patch ([`StepMapConfig`]) reads.
+/// per-step map patch ([`crate::config::StepMapConfig`]) reads.
 #[derive(Clone)]
 pub struct SceneMaps {
     pub n: usize,
@@ -205,22 +206,41 @@ pub struct SceneMaps {
     pub valid: Vec<f32>,
 }
 
+/// Map patches of a batch's vehicles ([`SceneMaps::patches`]).
+pub struct Patches {
+    /// `[B * N, layers, points]` bilinear reads.
+    pub values: Vec<f32>,
+    /// `[B * N, layers, points, 2]` their gradients with respect to each point's scene-frame
+    /// position (per metre).
+    pub gradients: Vec<f32>,
+}
+
 impl SceneMaps {
-    /// The map patches `[B * N, cfg.inputs()]` around scene-frame poses `x`, `y`, `h`
-    /// (`[B * N]` each); padding rows are 0.
-    pub fn patches(&self, x: &[f32], y: &[f32], h: &[f32], cfg: &StepMapConfig) -> Vec<f32> {
-        let per = cfg.inputs();
-        let mut out = vec![0.0; x.len() * per];
-        for (row, patch) in out.chunks_mut(per).enumerate() {
+    /// The map read at `points` (local to each vehicle) around scene-frame poses `x`, `y`,
+    /// `h` (`[B * N]` each), with gradients; padding rows are 0.
+    pub fn patches(&self, x: &[f32], y: &[f32], h: &[f32], points: &[[f64; 2]]) -> Patches {
+        let per = LAYERS.len() * points.len();
+        let mut values = vec![0.0; x.len() * per];
+        let mut gradients = vec![0.0; x.len() * per * 2];
+        let rows = values.chunks_mut(per).zip(gradients.chunks_mut(per * 2));
+        for (row, (value, gradient)) in rows.enumerate() {
             if self.valid[row] == 0.0 {
                 continue;
             }
             let b = row / self.n;
             let local = Se2::new(x[row] as f64, y[row] as f64, h[row] as f64);
             let pose = self.frames[b].compose(&local);
-            self.maps[b].raster.patch(pose, cfg.extent, cfg.rows, cfg.cols, patch);
+            self.maps[b].raster.patch(pose, points, value, Some(&mut *gradient));
+            // world gradients into the scene frame: p_world = R p_scene + t
+            let (s, c) = self.frames[b].theta.sin_cos();
+            let (s, c) = (s as f32, c as f32);
+            for g in gradient.chunks_mut(2) {
+                let (gx, gy) = (g[0], g[1]);
+                g[0] = c * gx + s * gy;
+                g[1] = -s * gx + c * gy;
+            }
         }
-        out
+        Patches { values, gradients }
     }
 }
 

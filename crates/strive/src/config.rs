@@ -66,8 +66,9 @@ pub enum CollisionGradient {
 /// re-crops and re-encodes its 4 px/m map at every decoder step; the context's single crop of
 /// the `small` preset (1.2 m per pixel, at the last past frame) cannot place a vehicle within
 /// its 3.2 m lane (reports/strive/fidelity). The one-shot decoder (`autoregress = false`)
-/// reads it once, at the initial pose. The lookup is not differentiated: no gradient flows
-/// through the patch into the decoded positions.
+/// reads it once, at the initial pose. The reads are differentiated to first order in the
+/// decoded pose (the bilinear slopes of the raster), as the reference's `grid_sample` is, so
+/// that training sees how a control changes what the next steps read.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepMapConfig {
     pub extent: [f64; 4],
@@ -79,6 +80,11 @@ impl StepMapConfig {
     /// Inputs of the patch encoder: map layers x rows x cols.
     pub fn inputs(&self) -> usize {
         motionkit_data::roadnet::LAYERS.len() * self.rows * self.cols
+    }
+
+    /// The patch's points in the vehicle's frame, row-major (`roadnet::patch_points`).
+    pub fn points(&self) -> Vec<[f64; 2]> {
+        motionkit_data::roadnet::patch_points(self.extent, self.rows, self.cols)
     }
 }
 
@@ -126,6 +132,14 @@ pub struct StriveConfig {
     /// What the collision penalties teach.
     #[serde(default)]
     pub collision_gradient: CollisionGradient,
+    /// Weight of an environment penalty on the posterior sample's decoded steps, over every
+    /// vehicle whose recorded future stays on the road; it rises with the collision penalties
+    /// (`collision_start`). Not in the thesis or its reference, whose environment penalty is
+    /// on the ego of a prior sample (`w_env`): this one teaches the decoder to keep a
+    /// reconstruction on the road without moving the prior. 0 (a `config.toml` without the
+    /// field) is off.
+    #[serde(default)]
+    pub w_env_posterior: f64,
     /// The decoder's per-step map patch; none (a `config.toml` without the field, every
     /// checkpoint before 2026-12-21) decodes from the context's crop alone.
     #[serde(default)]
@@ -163,6 +177,7 @@ impl StriveConfig {
             training_collisions: TrainingCollisions::Reference,
             collision_start: 1000,
             collision_gradient: CollisionGradient::DecoderOnly,
+            w_env_posterior: 0.0,
             // 6 rows every 3 m from 2 m behind to 13 m ahead, 33 columns every 0.25 m (the
             // raster's pixel) across 8 m: the vehicle's own lane and half of each neighbour
             step_map: Some(StepMapConfig { extent: [-2.0, 13.0, -4.0, 4.0], rows: 6, cols: 33 }),
@@ -244,6 +259,7 @@ impl ModelConfig for StriveConfig {
             ("w_vehicle", self.w_vehicle),
             ("w_env", self.w_env),
             ("input_noise", self.input_noise),
+            ("w_env_posterior", self.w_env_posterior),
         ];
         if let Some((name, v)) = weights.iter().find(|(_, v)| !(v.is_finite() && *v >= 0.0)) {
             return Err(format!("{name}: expected a non-negative number, found {v}"));

@@ -30,6 +30,7 @@ use motionkit_core::nn::{
 use crate::batch::Inputs;
 use crate::config::{FUT_FEAT, FUTURE_STEPS, PAST_FEAT, REL, StriveConfig};
 use motionkit_core::bicycle::BikeTensor;
+use motionkit_data::roadnet::LAYERS;
 
 impl StriveConfig {
     /// Build the traffic model this config describes.
@@ -199,7 +200,9 @@ impl TrafficModel {
     }
 
     /// Encoded map patches `[B, N, feat]` around the scene-frame poses of `st` (none without
-    /// a step map). The poses are read back to the host: the patch is not differentiated.
+    /// a step map). The reads are made on the host at the poses' values and linearized there:
+    /// `read + slope . (point - point.detach())`, which is the read itself forward and its
+    /// first-order change with the pose backward.
     fn step_map_features(
         &self,
         st: &BikeTensor,
@@ -207,11 +210,26 @@ impl TrafficModel {
         cfg: &StriveConfig,
     ) -> Option<Tensor<3>> {
         let (enc, m) = (self.step_map_enc.as_ref()?, cfg.step_map.as_ref()?);
+        let points = m.points();
         let host = |t: &Tensor<1>| to_vec(t.clone().detach());
-        let patches = inp.maps.patches(&host(&st.x), &host(&st.y), &host(&st.h), m);
-        let rows = inp.b * inp.n;
-        let t = tensor(patches, [rows, m.inputs()], &inp.valid.device());
-        Some(enc.forward(t).reshape([inp.b, inp.n, cfg.feat]))
+        let read = inp.maps.patches(&host(&st.x), &host(&st.y), &host(&st.h), &points);
+        let (rows, layers, k) = (inp.b * inp.n, LAYERS.len(), points.len());
+        let dev = inp.valid.device();
+        let local =
+            |axis: usize| tensor(points.iter().map(|p| p[axis] as f32).collect(), [1, k], &dev);
+        let (lx, ly) = (local(0), local(1));
+        let col = |t: &Tensor<1>| t.clone().reshape([rows, 1]);
+        let (c, s) = (col(&st.h).cos(), col(&st.h).sin());
+        let px = col(&st.x) + c.clone() * lx.clone() - s.clone() * ly.clone();
+        let py = col(&st.y) + s * lx + c * ly;
+        let moved = |p: Tensor<2>| (p.clone() - p.detach()).reshape([rows, 1, k]);
+        let slopes = tensor(read.gradients, [rows, layers, k, 2], &dev);
+        let slope = |axis: usize| slopes.clone().narrow(3, axis, 1).reshape([rows, layers, k]);
+        let patch = tensor(read.values, [rows, layers, k], &dev)
+            + slope(0) * moved(px)
+            + slope(1) * moved(py);
+        let features = enc.forward(patch.reshape([rows, layers * k]));
+        Some(features.reshape([inp.b, inp.n, cfg.feat]))
     }
 
     fn init_rel(&self, inp: &Inputs, cfg: &StriveConfig) -> Tensor<4> {

@@ -20,6 +20,7 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 
 use crate::Result;
 use crate::batch::{Batch, Inputs};
+use crate::collision::env_collision;
 use crate::config::{
     CollisionGradient, FUTURE_STEPS, PAST_STEPS, ReconReduction, StriveConfig, TrainingCollisions,
 };
@@ -48,6 +49,8 @@ pub struct LossParts {
     pub kl: f64,
     pub vehicle: f64,
     pub env: f64,
+    /// The environment penalty of the posterior sample (`StriveConfig::w_env_posterior`).
+    pub env_posterior: f64,
 }
 
 /// Reconstruction: unit-variance Gaussian NLL (without its constant) on (x/15, y/15, cos h,
@@ -89,6 +92,20 @@ fn ego_mask(inp: &Inputs) -> Tensor<2> {
         row[0] = 1.0;
     }
     tensor(m, [inp.b, inp.n], &inp.valid.device()) * inp.valid.clone()
+}
+
+/// `[B, N]` 1 on each valid vehicle whose recorded future stays on the road (the exact test of
+/// Table 4.5): the vehicles a reconstruction can be asked to keep on it.
+fn recorded_on_road(batch: &Batch, inp: &Inputs) -> Tensor<2> {
+    let mut m = vec![0.0; batch.b * batch.n];
+    for b in 0..batch.b {
+        for i in (0..batch.n).filter(|&i| batch.is_valid(b, i)) {
+            let future = batch.to_world(b, &batch.future_states[b][i]);
+            let lw = (batch.length(b, i), batch.width(b, i));
+            m[b * batch.n + i] = (!env_collision(&future, lw, &batch.maps[b].raster)) as u8 as f32;
+        }
+    }
+    tensor(m, [batch.b, batch.n], &inp.valid.device())
 }
 
 /// Vehicle and environment penalties of one prior sample, decoded.
@@ -139,6 +156,11 @@ pub fn batch_loss(
     let recon = recon_loss(&dec, inp, cfg);
     let kl = masked_mean(q.kl(&p).reshape([inp.b, inp.n]), &inp.valid);
     let collisions = ramp(step, cfg.collision_start, cfg.kl_anneal);
+    let env_posterior = if cfg.w_env_posterior > 0.0 && collisions > 0.0 {
+        masked_mean(env_loss(&dec.xycs(), inp, batch), &recorded_on_road(batch, inp))
+    } else {
+        recon.zeros_like()
+    };
     let weighed = cfg.w_vehicle > 0.0 || (cfg.env_loss && cfg.w_env > 0.0);
     // a prior sample costs a second decoding: in training only when its penalties weigh
     // something; validation always measures them
@@ -151,9 +173,15 @@ pub fn batch_loss(
     let total = recon.clone()
         + kl.clone() * (cfg.kl_weight * anneal)
         + veh.clone() * (cfg.w_vehicle * collisions)
-        + env.clone() * (cfg.w_env * collisions);
-    let parts =
-        LossParts { recon: scalar(recon), kl: scalar(kl), vehicle: scalar(veh), env: scalar(env) };
+        + env.clone() * (cfg.w_env * collisions)
+        + env_posterior.clone() * (cfg.w_env_posterior * collisions);
+    let parts = LossParts {
+        recon: scalar(recon),
+        kl: scalar(kl),
+        vehicle: scalar(veh),
+        env: scalar(env),
+        env_posterior: scalar(env_posterior),
+    };
     (total, parts)
 }
 
@@ -197,15 +225,22 @@ impl TrainTask for TrafficTask<'_> {
             parts.kl += p.kl;
             parts.vehicle += p.vehicle;
             parts.env += p.env;
+            parts.env_posterior += p.env_posterior;
         }
         let k = self.validation.len().max(1) as f64;
-        Ok(vec![
+        let mut metrics = vec![
             Metric::new("val_loss", total / k),
             Metric::new("val_recon", parts.recon / k),
             Metric::new("val_kl", parts.kl / k),
             Metric::new("val_vehicle", parts.vehicle / k),
             Metric::new("val_env", parts.env / k),
-        ])
+        ];
+        // a run with the term has the column from its first record on; runs without keep
+        // the columns they always had
+        if cfg.w_env_posterior > 0.0 {
+            metrics.push(Metric::new("val_env_posterior", parts.env_posterior / k));
+        }
+        Ok(metrics)
     }
 }
 
@@ -304,7 +339,8 @@ mod tests {
         let (batch, inp) = val_batch(&cfg);
         let host = |t: &Tensor<1>| to_vec(t.clone());
         let (x, y, h) = (host(&inp.init.x), host(&inp.init.y), host(&inp.init.h));
-        let patches = inp.maps.patches(&x, &y, &h, &m);
+        let points = m.points();
+        let patches = inp.maps.patches(&x, &y, &h, &points).values;
         let per = m.inputs();
         let mut nonzero = 0;
         for b in 0..inp.b {
@@ -318,7 +354,7 @@ mod tests {
                 let last = batch.to_world(b, &[batch.past_states[b][i][batch.past - 1]])[0];
                 let mut direct = vec![0.0; per];
                 let pose = motionkit_geometry::Se2::new(last[0], last[1], last[2]);
-                batch.maps[b].raster.patch(pose, m.extent, m.rows, m.cols, &mut direct);
+                batch.maps[b].raster.patch(pose, &points, &mut direct, None);
                 for (a, d) in row.iter().zip(&direct) {
                     assert!((a - d).abs() < 1e-4, "scene {b} vehicle {i}: {a} vs {d}");
                 }
@@ -326,6 +362,27 @@ mod tests {
             }
         }
         assert!(nonzero > 0, "the vehicles stand on the road");
+        // the gradients are the reads' change as the vehicles move in the scene frame, away
+        // from the lattice of pixel centres, where a bilinear read has a kink (SUMO's
+        // positions have two decimals and can sit on it)
+        let off_lattice = |v: &[f32], by: f32| v.iter().map(|a| a + by).collect::<Vec<f32>>();
+        let (x, y) = (off_lattice(&x, 0.037), off_lattice(&y, 0.013));
+        for (axis, shift) in [(0, [0.005f32, 0.0]), (1, [0.0, 0.005])] {
+            let moved = |sign: f32| {
+                let xs = off_lattice(&x, sign * shift[0]);
+                let ys = off_lattice(&y, sign * shift[1]);
+                inp.maps.patches(&xs, &ys, &h, &points).values
+            };
+            let (ahead, behind) = (moved(1.0), moved(-1.0));
+            let read = inp.maps.patches(&x, &y, &h, &points);
+            let change: f32 = ahead.iter().zip(&behind).map(|(a, b)| (a - b) / 2.0).sum();
+            let slope: f32 = read.gradients.chunks(2).map(|g| g[axis] * 0.005).sum();
+            assert!(change.abs() > 0.005, "axis {axis}: some reads are on an edge");
+            assert!(
+                (change - slope).abs() < 0.02 * change.abs(),
+                "axis {axis}: {change} vs {slope}"
+            );
+        }
         // the decoder's loss reaches the patch encoder
         let dev = cpu().autodiff();
         let inp = Inputs::new(&batch, &cfg, &dev, None);
@@ -357,6 +414,36 @@ mod tests {
         maps.maps = (0..inp.b).map(|_| blank.clone()).collect();
         let without = decode(maps);
         assert!(with_map.iter().zip(&without).any(|(a, b)| (a - b).abs() > 1e-6));
+    }
+
+    #[test]
+    fn the_posterior_environment_term_weighs_on_road_vehicles_and_adds_to_the_loss() {
+        let mut cfg = StriveConfig::preset(Preset::Tiny);
+        let (mut batch, inp) = val_batch(&cfg);
+        // vehicle 1 of scene 0 is recorded 40 m off to the side: the term leaves it out
+        for s in batch.future_states[0][1].iter_mut() {
+            s[1] += 40.0;
+        }
+        let mask = to_vec(recorded_on_road(&batch, &inp));
+        assert_eq!(mask[1], 0.0);
+        assert_eq!(mask[0], 1.0, "the ego's recorded future is on the road");
+        let valid = to_vec(inp.valid.clone());
+        assert!(mask.iter().zip(&valid).all(|(m, v)| *m <= *v), "padding is left out");
+        // an untrained decoder drives straight on: some of its futures leave the road
+        let model = with_seed(&cpu(), 1, || cfg.init(&cpu()));
+        let step = 50;
+        let loss = |cfg: &StriveConfig| {
+            let mut rng = Rng::new(7);
+            let (total, parts) = batch_loss(&model, cfg, &batch, &inp, &mut rng, step);
+            (scalar(total), parts)
+        };
+        let (without, parts) = loss(&cfg);
+        assert_eq!(parts.env_posterior, 0.0, "off by default");
+        cfg.w_env_posterior = 2.0;
+        let (with, parts) = loss(&cfg);
+        assert!(parts.env_posterior > 0.0, "no partial off-road step in {} scenes", inp.b);
+        let expected = without + 2.0 * parts.env_posterior;
+        assert!((with - expected).abs() < 1e-5, "{with} vs {expected}");
     }
 
     #[test]
