@@ -40,11 +40,24 @@ pub struct ModelEval {
     /// lateral error of that size alone leaves the road.
     #[serde(default)]
     pub recorded_shifted: Vec<ShiftedRecorded>,
+    /// Share of the agents whose recorded future turns (heading change over the future of
+    /// more than [`TURNING_RAD`]), and the environment collision rates of the prior samples
+    /// of those agents and of the others.
+    #[serde(default)]
+    pub turning_share: f64,
+    #[serde(default)]
+    pub env_coll_turning: f64,
+    #[serde(default)]
+    pub env_coll_straight: f64,
     pub scenes: usize,
     pub agents: usize,
     pub samples: usize,
     pub seconds: f64,
 }
+
+/// A recorded future whose heading changes by more than this (rad, 20 degrees) from the last
+/// past frame to its end is a turn: Table 4.5 splits the environment collisions by it.
+pub const TURNING_RAD: f64 = 0.35;
 
 /// Sideways offsets (m) of the recorded futures whose environment collision rates Table 4.5
 /// shows: the metric's sensitivity to a decoder's lateral error on these lanes.
@@ -97,6 +110,13 @@ pub struct Tally {
     /// per agent: left and right).
     #[serde(default)]
     pub shifted_env: [usize; 2],
+    /// Agents whose recorded future turns, their sampled trajectories and those off the road.
+    #[serde(default)]
+    pub turning_agents: usize,
+    #[serde(default)]
+    pub turning_trajs: usize,
+    #[serde(default)]
+    pub turning_env: usize,
     pub scenes: usize,
 }
 
@@ -115,6 +135,9 @@ impl Tally {
         for (a, b) in self.shifted_env.iter_mut().zip(o.shifted_env) {
             *a += b;
         }
+        self.turning_agents += o.turning_agents;
+        self.turning_trajs += o.turning_trajs;
+        self.turning_env += o.turning_env;
         self.scenes += o.scenes;
     }
 }
@@ -166,6 +189,10 @@ impl ModelTallies {
                 .zip(t.shifted_env)
                 .map(|(&shift_m, n)| ShiftedRecorded { shift_m, env_coll: n as f64 / (2.0 * a) })
                 .collect(),
+            turning_share: t.turning_agents as f64 / a,
+            env_coll_turning: t.turning_env as f64 / t.turning_trajs.max(1) as f64,
+            env_coll_straight: (t.env - t.turning_env) as f64
+                / (t.trajs - t.turning_trajs).max(1) as f64,
             scenes: t.scenes,
             agents: t.agents,
             samples: self.protocol.samples,
@@ -259,6 +286,8 @@ fn tally_chunk(
             t.shifted_env[k] += off_road_count(batch, &moved);
         }
     }
+    let turning = turning_agents(batch);
+    t.turning_agents = turning.iter().filter(|&&turn| turn).count();
     for _ in 0..protocol.samples {
         let st = setup.decode_states(setup.sample_prior(&mut streams));
         for bi in 0..b {
@@ -277,6 +306,8 @@ fn tally_chunk(
         let sampled = collisions(batch, &st);
         t.trajs += sampled.len();
         t.env += sampled.iter().filter(|c| c.env).count();
+        t.turning_trajs += t.turning_agents;
+        t.turning_env += sampled.iter().zip(&turning).filter(|(c, turn)| c.env && **turn).count();
         t.veh += sampled.iter().filter(|c| c.vehicle).count();
     }
     for (r, e) in best.iter().enumerate() {
@@ -287,6 +318,20 @@ fn tally_chunk(
         }
     }
     Ok(t)
+}
+
+/// Whether each valid agent's recorded future turns ([`TURNING_RAD`]), in slot order (as
+/// [`collisions`] lists them).
+fn turning_agents(batch: &Batch) -> Vec<bool> {
+    let mut out = vec![];
+    for bi in 0..batch.b {
+        for i in (0..batch.n).filter(|&i| batch.is_valid(bi, i)) {
+            let last_past = batch.past_states[bi][i][batch.past - 1][2];
+            let end = batch.future_states[bi][i][batch.future - 1][2];
+            out.push(motionkit_geometry::wrap_angle(end - last_past).abs() > TURNING_RAD);
+        }
+    }
+    out
 }
 
 /// Trajectories `[b][slot][t]` of states `[x, y, heading, speed]` moved `d` m to the left of
@@ -460,6 +505,26 @@ mod tests {
         assert!(c[0].env && !recorded[0].env, "a box 200 m off its lane is off the road");
         assert!(c[1].vehicle && c[2].vehicle, "two cars on one track collide");
         assert!(!c[0].vehicle, "the ego, far away, hits nobody");
+    }
+
+    #[test]
+    fn a_turn_is_a_recorded_heading_change_of_more_than_20_degrees() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
+        let ds = TrafficDataset::open(&dir).unwrap();
+        let scenes = ds.load_split("val").unwrap();
+        let cfg = StriveConfig::preset(Preset::Small);
+        let mut batch = Batch::new(&[&scenes[0]], &ds, &cfg).unwrap();
+        let straight = turning_agents(&batch);
+        assert_eq!(straight.len(), collisions(&batch, &batch.future_states).len());
+        // vehicle 1's future turned by 30 degrees at its end, and vehicle 2's by 10
+        let (future, past) = (batch.future - 1, batch.past - 1);
+        for (i, degrees) in [(1, 30.0f64), (2, 10.0)] {
+            batch.future_states[0][i][future][2] =
+                batch.past_states[0][i][past][2] + degrees.to_radians();
+        }
+        let turned = turning_agents(&batch);
+        assert!(turned[1] && !turned[2]);
+        assert_eq!(turned[0], straight[0]);
     }
 
     #[test]

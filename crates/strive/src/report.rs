@@ -21,7 +21,7 @@ fn thesis_45_for(name: &str) -> Option<(f64, f64, f64, f64)> {
 
 pub fn table45_md(rows: &[ModelEval]) -> String {
     let mut s = String::from(
-        "| Model | minADE (m) | minFDE (m) | Env Coll (%) | Veh Coll (%) | posterior ADE (m) | posterior Env Coll (%) | agents |\n|---|---|---|---|---|---|---|---|\n",
+        "| Model | minADE (m) | minFDE (m) | Env Coll (%) | Env Coll turning / straight (%) | Veh Coll (%) | posterior ADE (m) | posterior Env Coll (%) | agents |\n|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         let t = thesis_45_for(&r.model);
@@ -30,11 +30,13 @@ pub fn table45_md(rows: &[ModelEval]) -> String {
             None => format!("{v:.2}"),
         };
         s.push_str(&format!(
-            "| {} | {} | {} | {} | {} | {:.2} | {:.2} | {} |\n",
+            "| {} | {} | {} | {} | {:.1} / {:.1} | {} | {:.2} | {:.2} | {} |\n",
             r.model,
             f(r.ade, t.map(|t| t.0)),
             f(r.fde, t.map(|t| t.1)),
             f(100.0 * r.env_coll, t.map(|t| t.2)),
+            100.0 * r.env_coll_turning,
+            100.0 * r.env_coll_straight,
             f(100.0 * r.veh_coll, t.map(|t| t.3)),
             r.post_ade,
             100.0 * r.post_env_coll,
@@ -43,21 +45,21 @@ pub fn table45_md(rows: &[ModelEval]) -> String {
     }
     if let Some(r) = rows.first() {
         s.push_str(&format!(
-            "| Recorded futures (the data's own rates) | - | - | {:.2} | {:.2} | - | - | {} |\n",
+            "| Recorded futures (the data's own rates) | - | - | {:.2} | - | {:.2} | - | - | {} |\n",
             100.0 * r.recorded_env_coll,
             100.0 * r.recorded_veh_coll,
             r.agents
         ));
         for sh in &r.recorded_shifted {
             s.push_str(&format!(
-                "| Recorded futures moved {} m sideways | - | - | {:.2} | - | - | - | {} |\n",
+                "| Recorded futures moved {} m sideways | - | - | {:.2} | - | - | - | - | {} |\n",
                 sh.shift_m,
                 100.0 * sh.env_coll,
                 r.agents
             ));
         }
     }
-    s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior, and so does its environment collision rate.\n", rows.first().map(|r| r.samples).unwrap_or(10)));
+    s.push_str(&format!("\nOurs first, thesis (nuScenes) in brackets; K = {} prior samples. Turning agents are those whose recorded future turns by more than 20 degrees ({:.1}% of them). The posterior ADE decodes the posterior mean given the recorded future (no thesis counterpart): it measures the decoder apart from the prior, and so does its environment collision rate.\n", rows.first().map(|r| r.samples).unwrap_or(10), 100.0 * rows.first().map(|r| r.turning_share).unwrap_or(0.0)));
     s
 }
 
