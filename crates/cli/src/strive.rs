@@ -122,11 +122,15 @@ pub struct TrainArgs {
     /// Ablation: no environment collision penalty in training.
     #[arg(long)]
     no_env_loss: bool,
-    /// The decoder does not read the map again at each step around each vehicle's decoded
-    /// pose: it sees only the context's crop at the last past frame (the models before
-    /// 2026-12-21).
+    /// The decoder reads the 4 px/m map again at every step around each vehicle's decoded
+    /// pose (a 6 x 33 patch, 15 m by 8 m; not in the thesis's model, as in its reference);
+    /// without it the decoder sees only the context's crop at the last past frame.
     #[arg(long)]
-    no_step_map: bool,
+    step_map: bool,
+    /// With --step-map: differentiate the map reads in the decoded pose (diverged in both
+    /// runs of reports/strive/fidelity).
+    #[arg(long, requires = "step_map")]
+    step_map_pose_gradient: bool,
     /// KL weight (after annealing); the preset's (the reference's 0.004) if not given.
     #[arg(long)]
     kl_weight: Option<f64>,
@@ -414,8 +418,11 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     cfg.bicycle = !a.no_bicycle;
     cfg.autoregress = !a.no_autoregress;
     cfg.env_loss = !a.no_env_loss;
-    if a.no_step_map {
-        cfg.step_map = None;
+    if a.step_map {
+        cfg.step_map = Some(motionkit_strive::config::StepMapConfig {
+            pose_gradient: a.step_map_pose_gradient,
+            ..motionkit_strive::config::StepMapConfig::standard()
+        });
     }
     cfg.kl_weight = loss_weight("kl-weight", a.kl_weight, cfg.kl_weight)?;
     cfg.w_vehicle = loss_weight("vehicle-weight", a.vehicle_weight, cfg.w_vehicle)?;

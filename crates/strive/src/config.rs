@@ -66,17 +66,29 @@ pub enum CollisionGradient {
 /// re-crops and re-encodes its 4 px/m map at every decoder step; the context's single crop of
 /// the `small` preset (1.2 m per pixel, at the last past frame) cannot place a vehicle within
 /// its 3.2 m lane (reports/strive/fidelity). The one-shot decoder (`autoregress = false`)
-/// reads it once, at the initial pose. The reads are differentiated to first order in the
-/// decoded pose (the bilinear slopes of the raster), as the reference's `grid_sample` is, so
-/// that training sees how a control changes what the next steps read.
+/// reads it once, at the initial pose.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct StepMapConfig {
     pub extent: [f64; 4],
     pub rows: usize,
     pub cols: usize,
+    /// Differentiate the reads to first order in the decoded pose (the bilinear slopes of the
+    /// raster), as the reference's `grid_sample` is, so that training sees how a control
+    /// changes what the next steps read. Off (the value of a `config.toml` without the field),
+    /// the reads are constants of the pose: on SUMO's binary rasters the slopes are 4 per metre
+    /// on every edge, and both runs with them diverged by step 2200
+    /// (reports/strive/fidelity).
+    #[serde(default)]
+    pub pose_gradient: bool,
 }
 
 impl StepMapConfig {
+    /// 6 rows every 3 m from 2 m behind to 13 m ahead, 33 columns every 0.25 m (the raster's
+    /// pixel) across 8 m: the vehicle's own lane and half of each neighbour.
+    pub fn standard() -> StepMapConfig {
+        StepMapConfig { extent: [-2.0, 13.0, -4.0, 4.0], rows: 6, cols: 33, pose_gradient: false }
+    }
+
     /// Inputs of the patch encoder: map layers x rows x cols.
     pub fn inputs(&self) -> usize {
         motionkit_data::roadnet::LAYERS.len() * self.rows * self.cols
@@ -140,8 +152,9 @@ pub struct StriveConfig {
     /// field) is off.
     #[serde(default)]
     pub w_env_posterior: f64,
-    /// The decoder's per-step map patch; none (a `config.toml` without the field, every
-    /// checkpoint before 2026-12-21) decodes from the context's crop alone.
+    /// The decoder's per-step map patch; none (the presets, and a `config.toml` without the
+    /// field) decodes from the context's crop alone. `strive train --step-map` sets
+    /// [`StepMapConfig::standard`].
     #[serde(default)]
     pub step_map: Option<StepMapConfig>,
 }
@@ -178,9 +191,7 @@ impl StriveConfig {
             collision_start: 1000,
             collision_gradient: CollisionGradient::DecoderOnly,
             w_env_posterior: 0.0,
-            // 6 rows every 3 m from 2 m behind to 13 m ahead, 33 columns every 0.25 m (the
-            // raster's pixel) across 8 m: the vehicle's own lane and half of each neighbour
-            step_map: Some(StepMapConfig { extent: [-2.0, 13.0, -4.0, 4.0], rows: 6, cols: 33 }),
+            step_map: None,
         };
         match preset {
             Preset::Small => small,
@@ -202,7 +213,6 @@ impl StriveConfig {
                 gru: 16,
                 kl_anneal: 10,
                 collision_start: 0,
-                step_map: Some(StepMapConfig { extent: [-2.0, 13.0, -4.0, 4.0], rows: 3, cols: 5 }),
                 ..small
             },
         }
@@ -299,7 +309,7 @@ mod tests {
         c.map_channels = vec![8; 7];
         assert!(c.validate().unwrap_err().starts_with("map_channels"));
         let mut c = StriveConfig::preset(Preset::Small);
-        c.step_map.as_mut().unwrap().cols = 0;
+        c.step_map = Some(StepMapConfig { cols: 0, ..StepMapConfig::standard() });
         assert!(c.validate().unwrap_err().starts_with("step_map:"));
     }
 }

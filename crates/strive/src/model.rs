@@ -200,9 +200,9 @@ impl TrafficModel {
     }
 
     /// Encoded map patches `[B, N, feat]` around the scene-frame poses of `st` (none without
-    /// a step map). The reads are made on the host at the poses' values and linearized there:
-    /// `read + slope . (point - point.detach())`, which is the read itself forward and its
-    /// first-order change with the pose backward.
+    /// a step map). The reads are made on the host at the poses' values; with
+    /// `pose_gradient` they are linearized there, `read + slope . (point - point.detach())`,
+    /// which is the read itself forward and its first-order change with the pose backward.
     fn step_map_features(
         &self,
         st: &BikeTensor,
@@ -215,6 +215,11 @@ impl TrafficModel {
         let read = inp.maps.patches(&host(&st.x), &host(&st.y), &host(&st.h), &points);
         let (rows, layers, k) = (inp.b * inp.n, LAYERS.len(), points.len());
         let dev = inp.valid.device();
+        let values = tensor(read.values, [rows, layers, k], &dev);
+        if !m.pose_gradient {
+            let features = enc.forward(values.reshape([rows, layers * k]));
+            return Some(features.reshape([inp.b, inp.n, cfg.feat]));
+        }
         let local =
             |axis: usize| tensor(points.iter().map(|p| p[axis] as f32).collect(), [1, k], &dev);
         let (lx, ly) = (local(0), local(1));
@@ -225,9 +230,7 @@ impl TrafficModel {
         let moved = |p: Tensor<2>| (p.clone() - p.detach()).reshape([rows, 1, k]);
         let slopes = tensor(read.gradients, [rows, layers, k, 2], &dev);
         let slope = |axis: usize| slopes.clone().narrow(3, axis, 1).reshape([rows, layers, k]);
-        let patch = tensor(read.values, [rows, layers, k], &dev)
-            + slope(0) * moved(px)
-            + slope(1) * moved(py);
+        let patch = values + slope(0) * moved(px) + slope(1) * moved(py);
         let features = enc.forward(patch.reshape([rows, layers * k]));
         Some(features.reshape([inp.b, inp.n, cfg.feat]))
     }

@@ -303,7 +303,7 @@ pub fn train(
 mod tests {
     use super::*;
     use crate::batch::SceneMaps;
-    use crate::config::Preset;
+    use crate::config::{Preset, StepMapConfig};
     use motionkit_core::backend::{cpu, to_vec};
 
     fn val_batch(cfg: &StriveConfig) -> (Batch, Inputs) {
@@ -334,8 +334,10 @@ mod tests {
 
     #[test]
     fn the_step_map_patch_is_read_at_each_vehicles_pose_and_trains_with_the_decoder() {
-        let cfg = StriveConfig::preset(Preset::Tiny);
-        let m = cfg.step_map.clone().expect("the tiny preset reads a step map");
+        let mut cfg = StriveConfig::preset(Preset::Tiny);
+        assert_eq!(cfg.step_map, None, "the presets read no step map");
+        let m = StepMapConfig { rows: 3, cols: 5, ..StepMapConfig::standard() };
+        cfg.step_map = Some(m.clone());
         let (batch, inp) = val_batch(&cfg);
         let host = |t: &Tensor<1>| to_vec(t.clone());
         let (x, y, h) = (host(&inp.init.x), host(&inp.init.y), host(&inp.init.h));
@@ -414,6 +416,12 @@ mod tests {
         maps.maps = (0..inp.b).map(|_| blank.clone()).collect();
         let without = decode(maps);
         assert!(with_map.iter().zip(&without).any(|(a, b)| (a - b).abs() > 1e-6));
+        // the pose gradient's linearization adds nothing forward
+        let mut linearized = cfg.clone();
+        linearized.step_map.as_mut().unwrap().pose_gradient = true;
+        let z = Tensor::zeros([inp.b * inp.n, cfg.latent], &dev);
+        let states = to_vec(model.decode(&ctx, z, &inp, &linearized, 4).states);
+        assert!(states.iter().zip(&with_map).all(|(a, b)| (a - b).abs() < 1e-5));
     }
 
     #[test]
