@@ -70,7 +70,7 @@ fn picture(
     };
     let left = content(&[rec.to_vec()], "recorded");
     let right = content(&[dec.to_vec()], &format!("posterior, off at step {step}"));
-    Ok(hstack(&[left, right]).save_png(out)?)
+    hstack(&[left, right]).save_png(out)
 }
 
 fn main() -> motionkit_strive::Result<()> {
