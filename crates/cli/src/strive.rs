@@ -123,8 +123,8 @@ pub struct TrainArgs {
     #[arg(long)]
     no_env_loss: bool,
     /// The decoder reads the 4 px/m map again at every step around each vehicle's decoded
-    /// pose (a 6 x 33 patch, 15 m by 8 m; not in the thesis's model, as in its reference);
-    /// without it the decoder sees only the context's crop at the last past frame.
+    /// pose (a 6 x 33 patch, 15 m by 8 m), as the thesis's reference re-crops its map at every
+    /// step; without it the decoder sees only the context's crop at the last past frame.
     #[arg(long)]
     step_map: bool,
     /// With --step-map: differentiate the map reads in the decoded pose (diverged in both

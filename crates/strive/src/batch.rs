@@ -211,25 +211,36 @@ pub struct Patches {
     /// `[B * N, layers, points]` bilinear reads.
     pub values: Vec<f32>,
     /// `[B * N, layers, points, 2]` their gradients with respect to each point's scene-frame
-    /// position (per metre).
-    pub gradients: Vec<f32>,
+    /// position (per metre), when asked for.
+    pub gradients: Option<Vec<f32>>,
 }
 
 impl SceneMaps {
     /// The map read at `points` (local to each vehicle) around scene-frame poses `x`, `y`,
-    /// `h` (`[B * N]` each), with gradients; padding rows are 0.
-    pub fn patches(&self, x: &[f32], y: &[f32], h: &[f32], points: &[[f64; 2]]) -> Patches {
+    /// `h` (`[B * N]` each), with the gradients when `slopes`; padding rows are 0.
+    pub fn patches(
+        &self,
+        x: &[f32],
+        y: &[f32],
+        h: &[f32],
+        points: &[[f64; 2]],
+        slopes: bool,
+    ) -> Patches {
         let per = LAYERS.len() * points.len();
         let mut values = vec![0.0; x.len() * per];
-        let mut gradients = vec![0.0; x.len() * per * 2];
-        let rows = values.chunks_mut(per).zip(gradients.chunks_mut(per * 2));
-        for (row, (value, gradient)) in rows.enumerate() {
+        let mut gradients = slopes.then(|| vec![0.0; x.len() * per * 2]);
+        for (row, value) in values.chunks_mut(per).enumerate() {
             if self.valid[row] == 0.0 {
                 continue;
             }
             let b = row / self.n;
             let local = Se2::new(x[row] as f64, y[row] as f64, h[row] as f64);
             let pose = self.frames[b].compose(&local);
+            let Some(all) = gradients.as_mut() else {
+                self.maps[b].raster.patch(pose, points, value, None);
+                continue;
+            };
+            let gradient = &mut all[row * per * 2..(row + 1) * per * 2];
             self.maps[b].raster.patch(pose, points, value, Some(&mut *gradient));
             // world gradients into the scene frame: p_world = R p_scene + t
             let (s, c) = self.frames[b].theta.sin_cos();

@@ -110,11 +110,9 @@ pub struct Tally {
     /// per agent: left and right).
     #[serde(default)]
     pub shifted_env: [usize; 2],
-    /// Agents whose recorded future turns, their sampled trajectories and those off the road.
+    /// Agents whose recorded future turns, and their sampled trajectories off the road.
     #[serde(default)]
     pub turning_agents: usize,
-    #[serde(default)]
-    pub turning_trajs: usize,
     #[serde(default)]
     pub turning_env: usize,
     pub scenes: usize,
@@ -136,7 +134,6 @@ impl Tally {
             *a += b;
         }
         self.turning_agents += o.turning_agents;
-        self.turning_trajs += o.turning_trajs;
         self.turning_env += o.turning_env;
         self.scenes += o.scenes;
     }
@@ -174,6 +171,7 @@ impl ModelTallies {
             t.add(c);
         }
         let a = t.agents.max(1) as f64;
+        let turning_trajs = t.turning_agents * self.protocol.samples;
         Ok(ModelEval {
             model: self.model.clone(),
             ade: t.ade / a,
@@ -190,9 +188,9 @@ impl ModelTallies {
                 .map(|(&shift_m, n)| ShiftedRecorded { shift_m, env_coll: n as f64 / (2.0 * a) })
                 .collect(),
             turning_share: t.turning_agents as f64 / a,
-            env_coll_turning: t.turning_env as f64 / t.turning_trajs.max(1) as f64,
+            env_coll_turning: t.turning_env as f64 / turning_trajs.max(1) as f64,
             env_coll_straight: (t.env - t.turning_env) as f64
-                / (t.trajs - t.turning_trajs).max(1) as f64,
+                / (t.trajs - turning_trajs).max(1) as f64,
             scenes: t.scenes,
             agents: t.agents,
             samples: self.protocol.samples,
@@ -306,7 +304,6 @@ fn tally_chunk(
         let sampled = collisions(batch, &st);
         t.trajs += sampled.len();
         t.env += sampled.iter().filter(|c| c.env).count();
-        t.turning_trajs += t.turning_agents;
         t.turning_env += sampled.iter().zip(&turning).filter(|(c, turn)| c.env && **turn).count();
         t.veh += sampled.iter().filter(|c| c.vehicle).count();
     }
@@ -384,7 +381,7 @@ fn collisions(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>]) -> Vec<Collisions> {
 }
 
 /// Whether agent `i` of scene `bi` leaves the drivable area on its trajectory in `st`.
-fn off_road(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>], bi: usize, i: usize) -> bool {
+pub(crate) fn off_road(batch: &Batch, st: &[Vec<Vec<[f64; 4]>>], bi: usize, i: usize) -> bool {
     let lw = (batch.length(bi, i), batch.width(bi, i));
     env_collision(&batch.to_world(bi, &st[bi][i]), lw, &batch.maps[bi].raster)
 }
@@ -483,11 +480,17 @@ mod tests {
     use super::*;
     use crate::config::Preset;
 
-    #[test]
-    fn collision_tests_flag_a_car_moved_off_the_road_or_onto_another() {
+    /// The committed sample dataset and its val split.
+    fn sample_val() -> (TrafficDataset, Vec<TrafficScene>) {
         let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
         let ds = TrafficDataset::open(&dir).unwrap();
         let scenes = ds.load_split("val").unwrap();
+        (ds, scenes)
+    }
+
+    #[test]
+    fn collision_tests_flag_a_car_moved_off_the_road_or_onto_another() {
+        let (ds, scenes) = sample_val();
         let cfg = StriveConfig::preset(Preset::Small);
         let batch = Batch::new(&[&scenes[0]], &ds, &cfg).unwrap();
         let recorded = collisions(&batch, &batch.future_states);
@@ -509,9 +512,7 @@ mod tests {
 
     #[test]
     fn a_turn_is_a_recorded_heading_change_of_more_than_20_degrees() {
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
-        let ds = TrafficDataset::open(&dir).unwrap();
-        let scenes = ds.load_split("val").unwrap();
+        let (ds, scenes) = sample_val();
         let cfg = StriveConfig::preset(Preset::Small);
         let mut batch = Batch::new(&[&scenes[0]], &ds, &cfg).unwrap();
         let straight = turning_agents(&batch);
@@ -541,9 +542,7 @@ mod tests {
         );
         // on real lanes: few recorded cars leave the road unshifted, more at 0.5 m, more still
         // at 1 m (a car 1.8 m wide in a 3.2 m lane has 0.7 m on each side)
-        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample");
-        let ds = TrafficDataset::open(&dir).unwrap();
-        let scenes = ds.load_split("val").unwrap();
+        let (ds, scenes) = sample_val();
         let refs: Vec<&TrafficScene> = scenes.iter().take(8).collect();
         let cfg = StriveConfig::preset(Preset::Small);
         let batch = Batch::new(&refs, &ds, &cfg).unwrap();

@@ -199,27 +199,29 @@ impl TrafficModel {
         Tensor::cat(vec![p.reshape([b, n, f]), m.reshape([b, n, f]), inp.class.clone()], 2)
     }
 
-    /// Encoded map patches `[B, N, feat]` around the scene-frame poses of `st` (none without
-    /// a step map). The reads are made on the host at the poses' values; with
-    /// `pose_gradient` they are linearized there, `read + slope . (point - point.detach())`,
-    /// which is the read itself forward and its first-order change with the pose backward.
+    /// Encoded map patches `[B, N, feat]` at `points` (the step map's, computed once per
+    /// decoding) around the scene-frame poses of `st` (none without a step map). The reads are
+    /// made on the host at the poses' values; with `pose_gradient` they are linearized there,
+    /// `read + slope . (point - point.detach())`, which is the read itself forward and its
+    /// first-order change with the pose backward.
     fn step_map_features(
         &self,
         st: &BikeTensor,
         inp: &Inputs,
         cfg: &StriveConfig,
+        points: &[[f64; 2]],
     ) -> Option<Tensor<3>> {
         let (enc, m) = (self.step_map_enc.as_ref()?, cfg.step_map.as_ref()?);
-        let points = m.points();
         let host = |t: &Tensor<1>| to_vec(t.clone().detach());
-        let read = inp.maps.patches(&host(&st.x), &host(&st.y), &host(&st.h), &points);
+        let (x, y, h) = (host(&st.x), host(&st.y), host(&st.h));
+        let read = inp.maps.patches(&x, &y, &h, points, m.pose_gradient);
         let (rows, layers, k) = (inp.b * inp.n, LAYERS.len(), points.len());
         let dev = inp.valid.device();
         let values = tensor(read.values, [rows, layers, k], &dev);
-        if !m.pose_gradient {
+        let Some(gradients) = read.gradients else {
             let features = enc.forward(values.reshape([rows, layers * k]));
             return Some(features.reshape([inp.b, inp.n, cfg.feat]));
-        }
+        };
         let local =
             |axis: usize| tensor(points.iter().map(|p| p[axis] as f32).collect(), [1, k], &dev);
         let (lx, ly) = (local(0), local(1));
@@ -228,7 +230,7 @@ impl TrafficModel {
         let px = col(&st.x) + c.clone() * lx.clone() - s.clone() * ly.clone();
         let py = col(&st.y) + s * lx + c * ly;
         let moved = |p: Tensor<2>| (p.clone() - p.detach()).reshape([rows, 1, k]);
-        let slopes = tensor(read.gradients, [rows, layers, k, 2], &dev);
+        let slopes = tensor(gradients, [rows, layers, k, 2], &dev);
         let slope = |axis: usize| slopes.clone().narrow(3, axis, 1).reshape([rows, layers, k]);
         let patch = values + slope(0) * moved(px) + slope(1) * moved(py);
         let features = enc.forward(patch.reshape([rows, layers * k]));
@@ -274,9 +276,10 @@ impl TrafficModel {
         let r = b * n;
         let z = z.reshape([b, n, cfg.latent]);
         let dt = inp.dt;
+        let points = cfg.step_map.as_ref().map(|m| m.points()).unwrap_or_default();
         if !cfg.autoregress {
             let mut parts = vec![ctx.clone(), z];
-            parts.extend(self.step_map_features(&inp.init, inp, cfg));
+            parts.extend(self.step_map_features(&inp.init, inp, cfg, &points));
             let node = Tensor::cat(parts, 2);
             let o =
                 self.dec.forward(node, self.init_rel(inp, cfg), &inp.adj).reshape([r, cfg.hidden]);
@@ -321,7 +324,7 @@ impl TrafficModel {
                 dyn_feat.reshape([b, n, 2]),
                 g.clone().reshape([b, n, cfg.gru]),
             ];
-            parts.extend(self.step_map_features(&st, inp, cfg));
+            parts.extend(self.step_map_features(&st, inp, cfg, &points));
             let node = Tensor::cat(parts, 2);
             let o = self.dec.forward(node, rel, &inp.adj).reshape([r, cfg.hidden]);
             let c = linear(&self.dec_head, o);

@@ -20,10 +20,10 @@ use motionkit_data::traffic::{TrafficDataset, TrafficScene};
 
 use crate::Result;
 use crate::batch::{Batch, Inputs};
-use crate::collision::env_collision;
 use crate::config::{
     CollisionGradient, FUTURE_STEPS, PAST_STEPS, ReconReduction, StriveConfig, TrainingCollisions,
 };
+use crate::evaluate::off_road;
 use crate::losses::{collision_traj, env_loss, masked_mean, vehicle_loss};
 use crate::model::{Decoded, TrafficModel};
 
@@ -100,9 +100,7 @@ fn recorded_on_road(batch: &Batch, inp: &Inputs) -> Tensor<2> {
     let mut m = vec![0.0; batch.b * batch.n];
     for b in 0..batch.b {
         for i in (0..batch.n).filter(|&i| batch.is_valid(b, i)) {
-            let future = batch.to_world(b, &batch.future_states[b][i]);
-            let lw = (batch.length(b, i), batch.width(b, i));
-            m[b * batch.n + i] = (!env_collision(&future, lw, &batch.maps[b].raster)) as u8 as f32;
+            m[b * batch.n + i] = !off_road(batch, &batch.future_states, b, i) as u8 as f32;
         }
     }
     tensor(m, [batch.b, batch.n], &inp.valid.device())
@@ -342,7 +340,7 @@ mod tests {
         let host = |t: &Tensor<1>| to_vec(t.clone());
         let (x, y, h) = (host(&inp.init.x), host(&inp.init.y), host(&inp.init.h));
         let points = m.points();
-        let patches = inp.maps.patches(&x, &y, &h, &points).values;
+        let patches = inp.maps.patches(&x, &y, &h, &points, false).values;
         let per = m.inputs();
         let mut nonzero = 0;
         for b in 0..inp.b {
@@ -364,6 +362,7 @@ mod tests {
             }
         }
         assert!(nonzero > 0, "the vehicles stand on the road");
+        assert!(inp.maps.patches(&x, &y, &h, &points, false).gradients.is_none());
         // the gradients are the reads' change as the vehicles move in the scene frame, away
         // from the lattice of pixel centres, where a bilinear read has a kink (SUMO's
         // positions have two decimals and can sit on it)
@@ -373,12 +372,13 @@ mod tests {
             let moved = |sign: f32| {
                 let xs = off_lattice(&x, sign * shift[0]);
                 let ys = off_lattice(&y, sign * shift[1]);
-                inp.maps.patches(&xs, &ys, &h, &points).values
+                inp.maps.patches(&xs, &ys, &h, &points, false).values
             };
             let (ahead, behind) = (moved(1.0), moved(-1.0));
-            let read = inp.maps.patches(&x, &y, &h, &points);
+            let read = inp.maps.patches(&x, &y, &h, &points, true);
+            let gradients = read.gradients.expect("asked for");
             let change: f32 = ahead.iter().zip(&behind).map(|(a, b)| (a - b) / 2.0).sum();
-            let slope: f32 = read.gradients.chunks(2).map(|g| g[axis] * 0.005).sum();
+            let slope: f32 = gradients.chunks(2).map(|g| g[axis] * 0.005).sum();
             assert!(change.abs() > 0.005, "axis {axis}: some reads are on an edge");
             assert!(
                 (change - slope).abs() < 0.02 * change.abs(),
