@@ -28,6 +28,7 @@ fn options(steps: usize) -> CasprTrainOptions {
             steps,
             batch: 2,
             lr: 3e-3,
+            lr_schedule: Default::default(),
             clip_norm: Some(10.0),
             seed: 1,
             val_every: steps,

@@ -60,6 +60,7 @@ fn training_the_full_model_lowers_both_losses() {
             steps: 40,
             batch: 2,
             lr: 3e-3,
+            lr_schedule: Default::default(),
             clip_norm: Some(10.0),
             seed: 1,
             val_every: 20,

@@ -255,6 +255,8 @@ pub struct TrainArgs {
     points: usize,
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    #[command(flatten)]
+    lr_schedule: crate::ui::LrScheduleArgs,
     #[arg(long, default_value_t = 100)]
     val_every: usize,
     /// Stop after this many minutes (a checkpoint is written; continue with --resume).
@@ -418,6 +420,7 @@ fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
             steps: a.steps,
             batch: a.batch,
             lr: a.lr,
+            lr_schedule: a.lr_schedule.schedule(a.steps)?,
             clip_norm: Some(10.0),
             seed: ctx.seed,
             val_every: a.val_every,

@@ -149,6 +149,8 @@ pub struct TrainArgs {
     /// Batch size (default: 64 small, 100 paper).
     #[arg(long)]
     batch: Option<usize>,
+    #[command(flatten)]
+    lr_schedule: crate::ui::LrScheduleArgs,
     /// Stop (with a checkpoint) after this many minutes.
     #[arg(long)]
     minutes: Option<f64>,
@@ -172,6 +174,7 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         opts.run.batch = b;
     }
     opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
+    opts.run.lr_schedule = a.lr_schedule.schedule(opts.run.steps)?;
     let r = motionkit_ctg::train::train(
         &a.data,
         CtgConfig::preset(a.config),

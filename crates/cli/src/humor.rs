@@ -206,6 +206,8 @@ pub struct TrainArgs {
     /// Adam learning rate.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    #[command(flatten)]
+    lr_schedule: crate::ui::LrScheduleArgs,
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 250)]
     val_every: usize,
@@ -613,6 +615,7 @@ fn run_train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         steps: a.steps,
         batch: a.batch,
         lr: a.lr,
+        lr_schedule: a.lr_schedule.schedule(a.steps)?,
         clip_norm: Some(5.0),
         seed: ctx.seed,
         val_every: a.val_every,

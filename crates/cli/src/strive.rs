@@ -110,6 +110,8 @@ pub struct TrainArgs {
     /// Adam learning rate.
     #[arg(long, default_value_t = 3e-4)]
     lr: f64,
+    #[command(flatten)]
+    lr_schedule: crate::ui::LrScheduleArgs,
     /// Validate and checkpoint every this many steps.
     #[arg(long, default_value_t = 200)]
     val_every: usize,
@@ -435,6 +437,7 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     opts.steps = a.steps;
     opts.batch = a.batch;
     opts.lr = a.lr;
+    opts.lr_schedule = a.lr_schedule.schedule(a.steps)?;
     opts.seed = ctx.seed;
     opts.val_every = a.val_every;
     opts.ckpt_every = a.val_every;

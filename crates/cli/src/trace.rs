@@ -278,6 +278,8 @@ pub struct TrainArgs {
     /// Batch size (default: 64 small, 400 paper).
     #[arg(long)]
     batch: Option<usize>,
+    #[command(flatten)]
+    lr_schedule: crate::ui::LrScheduleArgs,
     /// Stop (with a checkpoint) after this many minutes.
     #[arg(long)]
     minutes: Option<f64>,
@@ -351,6 +353,8 @@ pub struct DistillArgs {
     batch: usize,
     #[arg(long, default_value_t = 1e-4)]
     lr: f64,
+    #[command(flatten)]
+    lr_schedule: crate::ui::LrScheduleArgs,
     /// Stop (with a checkpoint) after this many minutes.
     #[arg(long)]
     minutes: Option<f64>,
@@ -682,6 +686,7 @@ fn train_cmd(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
         opts.run.batch = b;
     }
     opts.run.max_seconds = a.minutes.map(|m| m * 60.0).unwrap_or(0.0);
+    opts.run.lr_schedule = a.lr_schedule.schedule(opts.run.steps)?;
     opts.limit_scenes = a.limit_scenes;
     opts.obstacle_weight = a.obstacle_weight;
     if let Some(v) = a.val_every {
@@ -752,6 +757,7 @@ fn distill_cmd(a: DistillArgs, ctx: &Ctx) -> anyhow::Result<()> {
             steps: a.train_steps,
             batch: a.batch,
             lr: a.lr,
+            lr_schedule: a.lr_schedule.schedule(a.train_steps)?,
             seed: ctx.seed,
             val_every: 100,
             ckpt_every: 100,

@@ -191,3 +191,63 @@ impl Progress for Bar {
         }
     }
 }
+
+/// Which learning-rate schedule a training command follows.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum ScheduleKind {
+    Constant,
+    Cosine,
+}
+
+/// The learning-rate schedule flags every `train` command shares.
+#[derive(clap::Args, Debug, Clone)]
+pub struct LrScheduleArgs {
+    /// Learning-rate schedule: constant, or cosine (a linear warm-up over --lr-warmup steps,
+    /// then a half cosine down to --lr-floor times the learning rate at --lr-decay-steps).
+    /// With --resume, a cosine other than the run's own starts at the step the run stands at
+    /// (so a run trained at a constant rate can be continued with a decay).
+    #[arg(long, value_enum, default_value = "constant")]
+    lr_schedule: ScheduleKind,
+    /// With --lr-schedule cosine: warm-up steps.
+    #[arg(long, default_value_t = 0)]
+    lr_warmup: usize,
+    /// With --lr-schedule cosine: the step at which the decay reaches the floor (--steps if
+    /// not given); a run resumed past it continues at the floor.
+    #[arg(long)]
+    lr_decay_steps: Option<usize>,
+    /// With --lr-schedule cosine: the final learning rate as a fraction of the first.
+    #[arg(long, default_value_t = 0.05)]
+    lr_floor: f64,
+}
+
+impl LrScheduleArgs {
+    /// The schedule for a run of `steps` optimizer steps (see [`LrSchedule::on_resume`] for
+    /// what a resumed run does with it).
+    ///
+    /// [`LrSchedule::on_resume`]: motionkit_core::train::runner::LrSchedule::on_resume
+    pub fn schedule(
+        &self,
+        steps: usize,
+    ) -> anyhow::Result<motionkit_core::train::runner::LrSchedule> {
+        use motionkit_core::train::runner::LrSchedule;
+        match self.lr_schedule {
+            ScheduleKind::Constant => {
+                anyhow::ensure!(
+                    self.lr_warmup == 0 && self.lr_decay_steps.is_none(),
+                    "--lr-warmup and --lr-decay-steps need --lr-schedule cosine"
+                );
+                Ok(LrSchedule::Constant)
+            }
+            ScheduleKind::Cosine => {
+                let schedule = LrSchedule::Cosine {
+                    start: 0,
+                    warmup: self.lr_warmup,
+                    until: self.lr_decay_steps.unwrap_or(steps),
+                    floor: self.lr_floor,
+                };
+                schedule.check()?;
+                Ok(schedule)
+            }
+        }
+    }
+}

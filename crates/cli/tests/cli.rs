@@ -558,6 +558,18 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("--vehicle-weight: expected a non-negative number"), "{err}");
+    // the learning-rate schedule's flags: refused before any data is read
+    let (c, _, err) = run(&["strive", "train", "--lr-warmup", "100", "--out", &o]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("need --lr-schedule cosine"), "{err}");
+    let cosine = ["strive", "train", "--lr-schedule", "cosine", "--steps", "50"];
+    let (c, _, err) = run(&[&cosine[..], &["--lr-warmup", "50", "--out", &o]].concat());
+    assert_eq!(c, 1);
+    assert!(err.contains("must end after step 50"), "{err}");
+    let (c, _, err) = run(&[&cosine[..], &["--lr-floor", "2", "--out", &o]].concat());
+    assert_eq!(c, 1);
+    assert!(err.contains("[0, 1]"), "{err}");
     // export writes the model's inputs once, and never over a file
     std::fs::create_dir_all(&out_dir).unwrap();
     let npz = out_dir.join("val.npz").display().to_string();

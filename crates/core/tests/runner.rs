@@ -1,6 +1,7 @@
 //! The shared training runner: it learns, resumes exactly (with and without EMA), refuses to
 //! overwrite or resume nothing, skips non-finite batches with a fresh draw, stops a diverging
-//! run, and writes named records to loss.csv.
+//! run, writes named records to loss.csv, and follows its learning-rate schedule (also across a
+//! resume, and from the resume step when a new one is given).
 
 use std::path::{Path, PathBuf};
 
@@ -9,7 +10,7 @@ use motionkit_core::checkpoint::{ModelConfig, read_weights};
 use motionkit_core::nn::{Mlp, MlpConfig};
 use motionkit_core::progress::Silent;
 use motionkit_core::rng::Rng;
-use motionkit_core::train::runner::{EmaOptions, Metric, Run, RunOptions, TrainTask};
+use motionkit_core::train::runner::{EmaOptions, LrSchedule, Metric, Run, RunOptions, TrainTask};
 use motionkit_core::{Device, Error, Result};
 
 fn tmp(name: &str) -> PathBuf {
@@ -64,6 +65,7 @@ fn options(steps: usize, ema: bool) -> RunOptions {
         steps,
         batch: 16,
         lr: 1e-2,
+        lr_schedule: Default::default(),
         clip_norm: Some(10.0),
         seed: 5,
         val_every: 4,
@@ -206,4 +208,93 @@ fn a_run_of_non_finite_batches_is_reported_as_divergence() {
         train(&tmp("diverge"), options(10, false), false, &Regression::new(Some(1))).err().unwrap();
     assert!(matches!(e, Error::Diverged(_)), "{e}");
     assert!(e.to_string().contains("101 batches had non-finite losses"), "{e}");
+}
+
+fn cosine(start: usize, warmup: usize, until: usize, floor: f64) -> LrSchedule {
+    LrSchedule::Cosine { start, warmup, until, floor }
+}
+
+#[test]
+fn the_cosine_schedule_warms_up_decays_and_holds_its_floor() {
+    let s = cosine(0, 4, 14, 0.1);
+    let f: Vec<f64> = (0..16).map(|k| s.factor(k)).collect();
+    for (k, v) in f.iter().take(4).enumerate() {
+        assert!((v - (k + 1) as f64 / 4.0).abs() < 1e-12, "warm-up step {k}: {v}");
+    }
+    assert!((f[4] - 1.0).abs() < 1e-12);
+    // half-way through the decay (step 4 + 5): the mean of 1 and the floor
+    assert!((f[9] - 0.55).abs() < 1e-12, "{}", f[9]);
+    assert!(f[4..14].windows(2).all(|w| w[1] < w[0]), "{f:?}");
+    assert_eq!((f[14], f[15]), (0.1, 0.1));
+    // a schedule started at step 10 leaves the steps before it at the base rate
+    let late = cosine(10, 0, 20, 0.0);
+    assert_eq!((late.factor(3), late.factor(10)), (1.0, 1.0));
+    assert!((late.factor(15) - 0.5).abs() < 1e-12);
+    assert_eq!(LrSchedule::Constant.factor(1_000_000), 1.0);
+}
+
+#[test]
+fn impossible_schedules_are_refused_with_what_was_expected() {
+    let e = cosine(0, 10, 10, 0.1).check().unwrap_err().to_string();
+    assert!(e.contains("must end after step 10"), "{e}");
+    let e = cosine(0, 0, 10, 1.5).check().unwrap_err().to_string();
+    assert!(e.contains("[0, 1]") && e.contains("1.5"), "{e}");
+    let mut opts = options(4, false);
+    opts.lr_schedule = cosine(0, 4, 3, 0.0);
+    let e = train(&tmp("bad-schedule"), opts, false, &Regression::new(None)).err().unwrap();
+    assert!(e.to_string().contains("learning-rate schedule"), "{e}");
+}
+
+#[test]
+fn a_resumed_run_keeps_its_schedule_unless_given_another_cosine() {
+    let stored = cosine(0, 2, 100, 0.05);
+    // the same flags again, or none: the stored schedule
+    assert_eq!(LrSchedule::on_resume(stored, stored, 40).unwrap(), stored);
+    assert_eq!(LrSchedule::on_resume(stored, LrSchedule::Constant, 40).unwrap(), stored);
+    let restarted = cosine(7, 2, 100, 0.05);
+    assert_eq!(LrSchedule::on_resume(restarted, stored, 40).unwrap(), restarted);
+    // a constant run continued with a decay: it starts where the run stands
+    let asked = cosine(0, 0, 200, 0.05);
+    assert_eq!(
+        LrSchedule::on_resume(LrSchedule::Constant, asked, 120).unwrap(),
+        cosine(120, 0, 200, 0.05)
+    );
+    assert!(LrSchedule::on_resume(LrSchedule::Constant, asked, 200).is_err());
+}
+
+#[test]
+fn options_written_before_the_schedule_read_as_constant() {
+    let mut json = serde_json::to_value(options(4, false)).unwrap();
+    json.as_object_mut().unwrap().remove("lr_schedule");
+    let opts: RunOptions = serde_json::from_value(json).unwrap();
+    assert_eq!(opts.lr_schedule, LrSchedule::Constant);
+}
+
+#[test]
+fn the_runner_trains_at_the_scheduled_rate() {
+    // a rate of 0 after the first step: ten steps leave the weights of one
+    let mut opts = options(10, false);
+    opts.lr_schedule = cosine(0, 0, 1, 0.0);
+    let frozen = tmp("frozen");
+    train(&frozen, opts, false, &Regression::new(None)).unwrap();
+    let one = tmp("one-step");
+    train(&one, options(1, false), false, &Regression::new(None)).unwrap();
+    same_weights(&frozen, &one);
+    let constant = tmp("ten-constant");
+    train(&constant, options(10, false), false, &Regression::new(None)).unwrap();
+    let a = read_weights(&constant.join("model.safetensors")).unwrap().tensors;
+    let b = read_weights(&one.join("model.safetensors")).unwrap().tensors;
+    assert!(a.iter().any(|(k, (_, v))| v != &b[k].1), "a constant rate keeps learning");
+
+    // a cosine run resumed inside its decay equals the uninterrupted one
+    let schedule = cosine(0, 3, 12, 0.1);
+    let with = |steps| RunOptions { lr_schedule: schedule, ..options(steps, false) };
+    let straight = tmp("cosine-straight");
+    let full = train(&straight, with(12), false, &Regression::new(None)).unwrap();
+    let resumed = tmp("cosine-resumed");
+    train(&resumed, with(8), false, &Regression::new(None)).unwrap();
+    let rest = train(&resumed, with(12), true, &Regression::new(None)).unwrap();
+    same_weights(&straight, &resumed);
+    assert_eq!(full.state.history, rest.state.history);
+    assert_eq!(rest.state.options.lr_schedule, schedule);
 }

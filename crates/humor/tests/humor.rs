@@ -209,6 +209,7 @@ fn tiny_prior_trains_and_samples_finite_motion() {
         steps: 40,
         batch: 8,
         lr: 3e-3,
+        lr_schedule: Default::default(),
         clip_norm: Some(5.0),
         seed: 3,
         val_every: 20,

@@ -33,6 +33,7 @@ pub fn default_options() -> RunOptions {
         steps: 20_000,
         batch: 8,
         lr: 3e-4,
+        lr_schedule: Default::default(),
         clip_norm: Some(5.0),
         seed: 0,
         val_every: 200,

@@ -7,8 +7,11 @@
 //! * the resume guard: an output directory that already holds a run is refused unless resuming,
 //!   and resuming a directory without one is refused;
 //! * options: a resumed run keeps the options it was started with, except the total number of
-//!   steps (which may grow) and this invocation's time budget;
+//!   steps (which may grow), this invocation's time budget, and a new cosine learning-rate
+//!   schedule, which then starts at the step the run stands at ([`LrSchedule::on_resume`]);
 //! * the optimizer (Adam with global-norm clipping) and its state file, the optional EMA copy;
+//! * the learning-rate schedule ([`LrSchedule`]: constant, or warm-up then cosine decay), a
+//!   function of the optimizer step alone, so a resumed run follows the same curve;
 //! * seeding: attempt `k` (optimizer steps plus skipped batches so far) draws its batch from
 //!   `Rng::derive(seed, BATCH_KEY + k)`, and validation from `Rng::derive(seed, VALIDATION_KEY)`,
 //!   so a resumed run repeats the uninterrupted one exactly;
@@ -62,6 +65,10 @@ pub struct RunOptions {
     /// Items (samples, scenes, windows) per batch.
     pub batch: usize,
     pub lr: f64,
+    /// How the learning rate changes over the run (constant if absent, as in runs started
+    /// before the field existed).
+    #[serde(default)]
+    pub lr_schedule: LrSchedule,
     /// Clip gradients to this global L2 norm.
     pub clip_norm: Option<f64>,
     pub seed: u64,
@@ -73,6 +80,87 @@ pub struct RunOptions {
     /// Stop after this many seconds of this invocation (a checkpoint is written first); 0 = no
     /// limit.
     pub max_seconds: f64,
+}
+
+/// How the learning rate of a run changes with the optimizer step: `lr * factor(step)`.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum LrSchedule {
+    /// `lr` at every step.
+    #[default]
+    Constant,
+    /// `lr` before step `start`; from there a linear warm-up to `lr` over `warmup` steps, then
+    /// a half cosine from `lr` down to `lr * floor` at step `until`, and `lr * floor` after it
+    /// (so a run resumed past `until` continues at the floor). `start` is 0 for a run started
+    /// with the schedule, and the step a run stood at when it was resumed with it.
+    Cosine {
+        #[serde(default)]
+        start: usize,
+        warmup: usize,
+        until: usize,
+        floor: f64,
+    },
+}
+
+impl LrSchedule {
+    /// The factor on the base learning rate at optimizer step `step` (0-based: the step about
+    /// to be taken).
+    pub fn factor(&self, step: usize) -> f64 {
+        match *self {
+            LrSchedule::Constant => 1.0,
+            LrSchedule::Cosine { start, warmup, until, floor } => {
+                if step < start {
+                    return 1.0;
+                }
+                if step - start < warmup {
+                    return (step - start + 1) as f64 / warmup as f64;
+                }
+                if step >= until {
+                    return floor;
+                }
+                let decay_start = start + warmup;
+                let progress = (step - decay_start) as f64 / (until - decay_start) as f64;
+                floor + (1.0 - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
+
+    /// Refuse a schedule that cannot be followed: a decay that ends inside its warm-up, or a
+    /// floor outside [0, 1].
+    pub fn check(&self) -> Result<()> {
+        let LrSchedule::Cosine { start, warmup, until, floor } = *self else { return Ok(()) };
+        if until <= start + warmup {
+            return Err(Error::invalid(
+                "learning-rate schedule",
+                format!(
+                    "the cosine decay must end after step {} (start {start} + warm-up {warmup}), not at step {until}",
+                    start + warmup
+                ),
+            ));
+        }
+        if !(0.0..=1.0).contains(&floor) {
+            return Err(Error::invalid(
+                "learning-rate schedule",
+                format!("the floor is a fraction of the learning rate in [0, 1], not {floor}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// The schedule a run resumed at `step` follows when `asked` is the one its command gives:
+    /// `stored` unless `asked` is a cosine other than the stored one (compared without
+    /// `start`), which then starts at `step`.
+    pub fn on_resume(stored: LrSchedule, asked: LrSchedule, step: usize) -> Result<LrSchedule> {
+        let LrSchedule::Cosine { warmup, until, floor, .. } = asked else { return Ok(stored) };
+        let same = matches!(stored, LrSchedule::Cosine { warmup: w, until: u, floor: f, .. }
+            if (w, u, f) == (warmup, until, floor));
+        if same {
+            return Ok(stored);
+        }
+        let resumed = LrSchedule::Cosine { start: step, warmup, until, floor };
+        resumed.check()?;
+        Ok(resumed)
+    }
 }
 
 /// A method's training options: the runner's plus whatever the method adds (data limits, ...).
@@ -188,6 +276,7 @@ impl<O: TrainOptions> Run<O> {
             ));
         }
         if !resume {
+            options.run().lr_schedule.check()?;
             let state =
                 RunState { step: 0, skipped: 0, seconds: 0.0, history: vec![], options, data };
             return Ok(Run { out: out.to_path_buf(), state, resumed: false });
@@ -200,6 +289,7 @@ impl<O: TrainOptions> Run<O> {
         let run = state.options.run_mut();
         run.steps = asked.steps.max(stored.steps).max(state.step);
         run.max_seconds = asked.max_seconds;
+        run.lr_schedule = LrSchedule::on_resume(stored.lr_schedule, asked.lr_schedule, state.step)?;
         Ok(Run { out: out.to_path_buf(), state, resumed: true })
     }
 
@@ -236,6 +326,7 @@ impl<O: TrainOptions> Run<O> {
             let attempt = step + trainer.stepper.skipped;
             let mut rng = Rng::derive(opts.seed, BATCH_KEY + attempt as u64);
             let loss = task.batch_loss(trainer.stepper.model(), step, &mut rng)?;
+            trainer.stepper.lr = opts.lr * opts.lr_schedule.factor(step);
             match trainer.stepper.step(loss) {
                 StepOutcome::Stepped { loss, .. } => {
                     loss_sum.0 += loss;
@@ -258,7 +349,9 @@ impl<O: TrainOptions> Run<O> {
             if done % 10 == 0 {
                 let rate = (done - start_step) as f64 * opts.batch as f64 / elapsed.max(1e-9);
                 let mean = loss_sum.0 / loss_sum.1.max(1) as f64;
-                progress.message(&format!("loss {mean:.4}  {rate:.1} {}/s", task.unit()));
+                let lr = trainer.stepper.lr;
+                progress
+                    .message(&format!("loss {mean:.4}  lr {lr:.2e}  {rate:.1} {}/s", task.unit()));
             }
             let out_of_time = opts.max_seconds > 0.0 && elapsed > opts.max_seconds;
             let last = done == opts.steps || out_of_time;
