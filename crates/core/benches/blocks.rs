@@ -133,7 +133,9 @@ fn linear_b16_step(dev: &Device) -> impl FnMut() {
     }
 }
 
-fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
+/// The 90-step rollout; `rolled` opens the MLP once per rollout (`Mlp::rolled`: the weight
+/// gradients deferred to one product over all steps).
+fn rollout(dev: &Device, batch: usize, rolled: bool) -> impl FnMut() {
     let mlp = MlpConfig::new(vec![387, 1024, 1024, 512, 339])
         .with_norm(NormKind::Group { groups: 16 })
         .with_skip(48)
@@ -143,9 +145,15 @@ fn rollout(dev: &Device, batch: usize) -> impl FnMut() {
     let zs: Vec<Tensor<2>> = (0..90).map(|_| rng.normal_tensor([batch, 48], dev)).collect();
     move || {
         let mut x = x0.clone();
+        let opened = mlp.rolled();
         for z in &zs {
             let inp = Tensor::cat(vec![x.clone(), z.clone()], 1);
-            x = x + mlp.forward_skip(inp, Some(z.clone())) * 0.01;
+            let step = if rolled {
+                opened.forward_skip(inp, Some(z.clone()))
+            } else {
+                mlp.forward_skip(inp, Some(z.clone()))
+            };
+            x = x + step * 0.01;
         }
         let loss = x.powi_scalar(2).mean();
         let g = loss.backward();
@@ -180,6 +188,8 @@ fn run_all() {
     }
     bench("map_encoder_b64_64px_fwd_bwd", 3, 20, map_encoder_step(&dev));
     bench("linear_b16_1072to1024_fwd_bwd", 5, 50, linear_b16_step(&dev));
-    bench("rollout90_b1_fwd_bwd", 1, 5, rollout(&dev, 1));
-    bench("rollout90_b16_fwd_bwd", 1, 5, rollout(&dev, 16));
+    bench("rollout90_b1_fwd_bwd", 1, 5, rollout(&dev, 1, false));
+    bench("rollout90_b16_fwd_bwd", 1, 5, rollout(&dev, 16, false));
+    bench("rollout90_b1_fwd_bwd_rolled", 1, 5, rollout(&dev, 1, true));
+    bench("rollout90_b16_fwd_bwd_rolled", 1, 5, rollout(&dev, 16, true));
 }

@@ -10,7 +10,7 @@ use burn::module::Module;
 use motionkit_core::backend::{Device, Tensor};
 use motionkit_core::checkpoint::ModelConfig;
 use motionkit_core::dist::DiagGaussian;
-use motionkit_core::nn::mlp::{Mlp, MlpConfig, NormKind};
+use motionkit_core::nn::mlp::{Mlp, MlpConfig, NormKind, RolledMlp};
 pub use motionkit_core::preset::Preset;
 use motionkit_core::rotation::axis_angle_to_matrix;
 use serde::{Deserialize, Serialize};
@@ -212,12 +212,15 @@ impl Humor {
     pub fn prior(&self, x_prev: Tensor<2>) -> DiagGaussian {
         match &self.prior {
             Some(p) => DiagGaussian::from_params(p.forward(x_prev)),
-            None => {
-                let n = x_prev.dims()[0];
-                let zero = Tensor::<2>::zeros([n, self.latent], &x_prev.device());
-                DiagGaussian::new(zero.clone(), zero)
-            }
+            None => self.standard_prior(&x_prev),
         }
+    }
+
+    /// The standard normal prior of the ablation, one row per input.
+    fn standard_prior(&self, x_prev: &Tensor<2>) -> DiagGaussian {
+        let n = x_prev.dims()[0];
+        let zero = Tensor::<2>::zeros([n, self.latent], &x_prev.device());
+        DiagGaussian::new(zero.clone(), zero)
     }
 
     /// `q(z | x_{t-1}, x_t)`.
@@ -229,8 +232,56 @@ impl Humor {
     pub fn decode(&self, x_prev: Tensor<2>, z: Tensor<2>) -> Decoded {
         let out =
             self.decoder.forward_skip(Tensor::cat(vec![x_prev.clone(), z.clone()], 1), Some(z));
+        self.decoded(x_prev, out)
+    }
+
+    /// The decoder's output `[N, 207 (+ 9)]` as the next state and contact logits.
+    fn decoded(&self, x_prev: Tensor<2>, out: Tensor<2>) -> Decoded {
         let contacts = self.contacts.then(|| out.clone().narrow(1, DELTA, CONTACTS));
         Decoded { state: compose(x_prev, out.narrow(1, 0, DELTA), self.no_delta), contacts }
+    }
+
+    /// The model opened for one rollout that applies it at every step (a training window):
+    /// the same three networks, with each layer's weight gradient deferred to one product over
+    /// all steps ([`Mlp::rolled`]). Open it once per rollout.
+    pub fn rolled(&self) -> RolledHumor<'_> {
+        RolledHumor {
+            model: self,
+            prior: self.prior.as_ref().map(Mlp::rolled),
+            posterior: self.posterior.rolled(),
+            decoder: self.decoder.rolled(),
+        }
+    }
+}
+
+/// [`Humor`] opened for one rollout ([`Humor::rolled`]): the same `prior`, `posterior` and
+/// `decode`.
+pub struct RolledHumor<'a> {
+    pub model: &'a Humor,
+    prior: Option<RolledMlp<'a>>,
+    posterior: RolledMlp<'a>,
+    decoder: RolledMlp<'a>,
+}
+
+impl RolledHumor<'_> {
+    /// [`Humor::prior`].
+    pub fn prior(&self, x_prev: Tensor<2>) -> DiagGaussian {
+        match &self.prior {
+            Some(p) => DiagGaussian::from_params(p.forward(x_prev)),
+            None => self.model.standard_prior(&x_prev),
+        }
+    }
+
+    /// [`Humor::posterior`].
+    pub fn posterior(&self, x_prev: Tensor<2>, x_next: Tensor<2>) -> DiagGaussian {
+        DiagGaussian::from_params(self.posterior.forward(Tensor::cat(vec![x_prev, x_next], 1)))
+    }
+
+    /// [`Humor::decode`].
+    pub fn decode(&self, x_prev: Tensor<2>, z: Tensor<2>) -> Decoded {
+        let out =
+            self.decoder.forward_skip(Tensor::cat(vec![x_prev.clone(), z.clone()], 1), Some(z));
+        self.model.decoded(x_prev, out)
     }
 }
 

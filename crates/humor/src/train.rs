@@ -17,7 +17,7 @@ use motionkit_core::train::runner::{Metric, Run, RunOptions, TrainReport, TrainT
 
 use crate::data::clip::CONTACT_JOINTS;
 use crate::data::{Clip, DatasetIndex, Split};
-use crate::model::{Decoded, Humor, HumorConfig};
+use crate::model::{Decoded, Humor, HumorConfig, RolledHumor};
 use crate::state::{
     BODY_ROTATIONS, Frame, JOINT_COUNT, JOINTS, JOINTS_VEL, POSE, ROOT, STATE, TRANS, world_state,
 };
@@ -166,8 +166,13 @@ struct RolloutMode {
 }
 
 /// The loss of one transition (canonical frame of its input).
-fn step_loss(with: Parts, t: Transition, kl_weight: f64) -> (StepLoss, Decoded) {
-    let Parts { model, cfg, body } = with;
+fn step_loss(
+    with: Parts,
+    model: &RolledHumor,
+    t: Transition,
+    kl_weight: f64,
+) -> (StepLoss, Decoded) {
+    let Parts { cfg, body, .. } = with;
     let Transition { x_prev, x_next, contacts, betas, z, q } = t;
     let w = &cfg.losses;
     let p = model.prior(x_prev.clone());
@@ -238,6 +243,7 @@ fn window_loss(
     let mut total: Option<Tensor<1>> = None;
     let mut parts = LossParts::default();
     let steps = batch.states.len() - 1;
+    let model = model.rolled();
     for k in 0..steps {
         let frame = Frame::of(&x_in);
         let prev = frame.to_canonical(x_in.clone());
@@ -256,7 +262,7 @@ fn window_loss(
             z,
             q: &q,
         };
-        let (l, dec) = step_loss(with, transition, kl_weight);
+        let (l, dec) = step_loss(with, &model, transition, kl_weight);
         total = Some(match total {
             None => l.total,
             Some(t) => t + l.total,

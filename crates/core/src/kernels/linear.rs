@@ -34,7 +34,7 @@ pub trait LinearBackend: Backend {
 }
 
 /// A 2-D operand: its data pointer at the first element and its (row, column) strides.
-struct Matrix<'a, E> {
+pub(super) struct Matrix<'a, E> {
     storage: &'a [E],
     offset: usize,
     rows: usize,
@@ -44,7 +44,7 @@ struct Matrix<'a, E> {
 }
 
 impl<'a, E: HostFloat> Matrix<'a, E> {
-    fn new(t: &'a FlexTensor, what: &str) -> Self {
+    pub(super) fn new(t: &'a FlexTensor, what: &str) -> Self {
         let layout = t.layout();
         let (shape, strides) = (layout.shape(), layout.strides());
         assert_eq!(shape.num_dims(), 2, "affine: {what} must be 2-D, got {shape:?}");
@@ -58,7 +58,7 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
         }
     }
     /// The transpose, as a view.
-    fn t(&self) -> Self {
+    pub(super) fn t(&self) -> Self {
         Self {
             storage: self.storage,
             offset: self.offset,
@@ -118,7 +118,7 @@ fn accumulate_product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>)
 }
 
 /// A new row-major `[m, n]` buffer holding `a b`, written once (not zero-filled first).
-fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> {
+pub(super) fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> {
     let len = a.rows * b.cols;
     if a.cols == 0 {
         return vec![E::default(); len];
@@ -194,7 +194,7 @@ unsafe fn gemm_into<E: HostFloat>(dst: *mut E, a: &Matrix<E>, b: &Matrix<E>, acc
     }
 }
 
-fn forward_host<E: HostFloat>(
+pub(super) fn forward_host<E: HostFloat>(
     x: &FlexTensor,
     weight: &FlexTensor,
     bias: &FlexTensor,
@@ -211,7 +211,7 @@ fn forward_host<E: HostFloat>(
 }
 
 /// `(dx, dW, db)` from the output gradient `g [n, out]`.
-fn backward_host<E: HostFloat>(
+pub(super) fn backward_host<E: HostFloat>(
     g: &FlexTensor,
     x: &FlexTensor,
     weight: &FlexTensor,

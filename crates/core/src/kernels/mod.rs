@@ -8,6 +8,8 @@
 //! values and gradients.
 //!
 //! - [`linear`]: the affine map `x W + b` of every linear layer and convolution.
+//! - [`rolled`]: a linear layer applied at every step of a rollout, its weight gradient deferred
+//!   to one product over all steps.
 //! - `narrow`: the few-row products `a b^T` of a linear layer's input gradient, without gemm's
 //!   packing.
 //! - [`unfold`]: the windows of a 1D or 2D convolution (im2col) and their adjoint.
@@ -21,12 +23,14 @@ pub mod group_norm;
 pub mod gru;
 pub mod linear;
 pub(crate) mod narrow;
+pub mod rolled;
 pub mod unfold;
 
 pub use concat_squash::concat_squash;
 pub use group_norm::group_norm_act;
 pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
+pub use rolled::RolledLinear;
 pub use unfold::{Windows2d, unfold_2d, unfold_2d_composite, unfold_time, unfold_time_composite};
 
 use burn::backend::flex::FlexTensor;

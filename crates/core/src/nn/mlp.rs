@@ -1,7 +1,7 @@
 //! MLP builder: Linear -> [norm -> activation -> Linear]*, with optional skip input concatenated
 //! into every layer.
 
-use crate::kernels::{group_norm_act, linear};
+use crate::kernels::{RolledLinear, group_norm_act, linear};
 use burn::module::Module;
 use burn::nn::{GroupNorm, GroupNormConfig, LayerNorm, LayerNormConfig, Linear, LinearConfig};
 use burn::tensor::activation;
@@ -160,6 +160,23 @@ impl Mlp {
     /// The layers after the first, from the first layer's output `h` (`[batch, width]`), for
     /// callers that compute the first product themselves (in parts, say).
     pub fn forward_after_first(&self, h: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
+        self.layers_after_first(h, skip, |i, h| linear(&self.layers[i], h))
+    }
+
+    /// This MLP opened for a rollout that applies it at every step: the same forward pass, with
+    /// each layer's weight gradient deferred to one product over all steps
+    /// ([`crate::kernels::rolled`]). Open it once per forward pass of the rollout.
+    pub fn rolled(&self) -> RolledMlp<'_> {
+        RolledMlp { mlp: self, layers: self.layers.iter().map(RolledLinear::open).collect() }
+    }
+
+    /// The layers after the first, each product by `product(layer index, input)`.
+    fn layers_after_first(
+        &self,
+        h: Tensor<2>,
+        skip: Option<Tensor<2>>,
+        product: impl Fn(usize, Tensor<2>) -> Tensor<2>,
+    ) -> Tensor<2> {
         let n = self.layers.len();
         let mut h = h;
         for i in 1..n {
@@ -175,12 +192,96 @@ impl Mlp {
             if let Some(s) = &skip {
                 h = Tensor::cat(vec![h, s.clone()], 1);
             }
-            h = linear(&self.layers[i], h);
+            h = product(i, h);
         }
         h
     }
 
     pub fn out_dim(&self) -> usize {
         self.layers.last().map(|l| l.weight.dims()[1]).unwrap_or(0)
+    }
+}
+
+/// An [`Mlp`] opened for one rollout ([`Mlp::rolled`]).
+pub struct RolledMlp<'a> {
+    mlp: &'a Mlp,
+    layers: Vec<RolledLinear>,
+}
+
+impl RolledMlp<'_> {
+    /// [`Mlp::forward`].
+    pub fn forward(&self, x: Tensor<2>) -> Tensor<2> {
+        let s = if self.mlp.skip { Some(x.clone()) } else { None };
+        self.forward_skip(x, s)
+    }
+
+    /// [`Mlp::forward_skip`].
+    pub fn forward_skip(&self, x: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
+        self.forward_after_first(self.layers[0].forward(x), skip)
+    }
+
+    /// [`Mlp::forward_after_first`].
+    pub fn forward_after_first(&self, h: Tensor<2>, skip: Option<Tensor<2>>) -> Tensor<2> {
+        self.mlp.layers_after_first(h, skip, |i, h| self.layers[i].forward(h))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::backend::{cpu, to_vec};
+    use crate::rng::{NormalTensor, Rng};
+
+    /// The rollout of the benchmark (GroupNorm, a latent skip into every layer), 6 steps: the
+    /// opened MLP gives the plain one's values and every parameter's gradient; with the
+    /// parameters frozen, the input's gradient is still the same.
+    #[test]
+    fn a_rolled_mlp_equals_the_plain_one() {
+        let device = cpu().autodiff();
+        let mlp = MlpConfig::new(vec![14, 16, 16, 10])
+            .with_norm(NormKind::Group { groups: 4 })
+            .with_skip(4)
+            .init(&device);
+        let mut rng = Rng::new(11);
+        let x0: Tensor<2> = rng.normal_tensor([3, 10], &device);
+        let zs: Vec<Tensor<2>> = (0..6).map(|_| rng.normal_tensor([3, 4], &device)).collect();
+        let run = |model: &Mlp, rolled: bool| {
+            let x0 = x0.clone().require_grad();
+            let opened = model.rolled();
+            let mut x = x0.clone();
+            for z in &zs {
+                let inp = Tensor::cat(vec![x.clone(), z.clone()], 1);
+                let step = if rolled {
+                    opened.forward_skip(inp, Some(z.clone()))
+                } else {
+                    model.forward_skip(inp, Some(z.clone()))
+                };
+                x = x + step * 0.1;
+            }
+            let grads = x.clone().powi_scalar(2).mean().backward();
+            let mut parts = vec![to_vec(x), to_vec(x0.grad(&grads).unwrap())];
+            for layer in &model.layers {
+                if let Some(g) = layer.weight.val().grad(&grads) {
+                    parts.push(to_vec(g));
+                    parts.push(to_vec(layer.bias.as_ref().unwrap().val().grad(&grads).unwrap()));
+                }
+            }
+            parts
+        };
+        let close = |a: &[Vec<f32>], b: &[Vec<f32>]| {
+            assert_eq!(a.len(), b.len());
+            for (k, (pa, pb)) in a.iter().zip(b).enumerate() {
+                for (u, v) in pa.iter().zip(pb) {
+                    assert!((u - v).abs() <= 1e-5 * v.abs().max(1.0), "part {k}: {u} vs {v}");
+                }
+            }
+        };
+        let (fast, slow) = (run(&mlp, true), run(&mlp, false));
+        assert_eq!(fast.len(), 2 + 2 * 3);
+        close(&fast, &slow);
+        let frozen = mlp.clone().no_grad();
+        let (fast, slow) = (run(&frozen, true), run(&frozen, false));
+        assert_eq!(fast.len(), 2);
+        close(&fast, &slow);
     }
 }

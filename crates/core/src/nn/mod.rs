@@ -9,7 +9,7 @@ pub mod unet;
 
 pub use gru::{GruCell, GruCellConfig};
 pub use map::{MapEncoder, MapEncoderConfig, bilinear_query};
-pub use mlp::{Activation, Mlp, MlpConfig, NormKind};
+pub use mlp::{Activation, Mlp, MlpConfig, NormKind, RolledMlp};
 pub use temporal::{
     Conv1d, Downsample1d, TemporalResBlock, TemporalResBlockConfig, Upsample1d, mish,
     sinusoidal_embedding,
