@@ -15,7 +15,8 @@ if "$PY" -c "import torch" 2>/dev/null; then
   printf '%-34s %12s %12s %8s\n' workload motionkit_ms pytorch_ms ratio
   while read -r _ name rest; do
     r=$(sed -n 's/.*median_ms= *\([0-9.]*\).*/\1/p' <<<"$rest")
-    t=$(grep -E "^bench $name " "$out/torch.txt" | sed -n 's/.*median_ms= *\([0-9.]*\).*/\1/p' || true)
+    # a `_rolled` row (the MLP opened for the rollout) does the work of PyTorch's plain row
+    t=$(grep -E "^bench ${name%_rolled} " "$out/torch.txt" | sed -n 's/.*median_ms= *\([0-9.]*\).*/\1/p' || true)
     [ -n "$t" ] || continue
     printf '%-34s %12.3f %12.3f %8.2f\n' "$name" "$r" "$t" "$(awk -v a="$r" -v b="$t" 'BEGIN{print a/b}')"
   done < <(grep '^bench ' "$out/rust.txt")

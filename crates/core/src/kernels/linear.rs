@@ -382,10 +382,7 @@ pub fn linear<const D: usize>(layer: &Linear, x: Tensor<D>) -> Tensor<D> {
 mod tests {
     use super::*;
     use crate::backend::{cpu, tensor, to_vec};
-
-    fn values(n: usize, seed: usize) -> Vec<f32> {
-        (0..n).map(|i| ((i * 7919 + seed * 31) % 29) as f32 / 9.0 - 1.5).collect()
-    }
+    use crate::kernels::{assert_parts_close, test_values as values};
 
     /// Values and the gradients of input, weight and bias agree with `x.matmul(w) + b` (and
     /// `product` with `x.matmul(w)`) in burn ops, for contiguous and transposed (strided) inputs.
@@ -419,12 +416,7 @@ mod tests {
                     to_vec(b.grad(&grads).unwrap()),
                 ]
             };
-            let (fast, slow) = (run(true), run(false));
-            for k in 0..4 {
-                for (a, b) in fast[k].iter().zip(&slow[k]) {
-                    assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "part {k}: {a} vs {b}");
-                }
-            }
+            assert_parts_close(&run(true), &run(false), 1e-5);
         }
     }
 }

@@ -243,3 +243,22 @@ pub(crate) fn native<const D: usize>(x: &Tensor<D>) -> bool {
 pub(crate) fn unsupported(op: &str, dtype: DType) -> ! {
     panic!("{op}: float tensors of f32 or f64 expected, got {dtype:?}")
 }
+
+/// Test inputs: `n` values in [-1.5, 1.6] that vary with `seed`.
+#[cfg(test)]
+pub(crate) fn test_values(n: usize, seed: usize) -> Vec<f32> {
+    (0..n).map(|i| ((i * 7919 + seed * 31) % 29) as f32 / 9.0 - 1.5).collect()
+}
+
+/// Asserts that every part of `fast` equals the same part of `slow` within `tolerance`
+/// (relative, absolute below 1).
+#[cfg(test)]
+pub(crate) fn assert_parts_close(fast: &[Vec<f32>], slow: &[Vec<f32>], tolerance: f32) {
+    assert_eq!(fast.len(), slow.len());
+    for (k, (a, b)) in fast.iter().zip(slow).enumerate() {
+        assert_eq!(a.len(), b.len(), "part {k}");
+        for (u, v) in a.iter().zip(b) {
+            assert!((u - v).abs() <= tolerance * v.abs().max(1.0), "part {k}: {u} vs {v}");
+        }
+    }
+}

@@ -127,21 +127,31 @@ fn bias_gradient<E: HostFloat>(entries: &[TapeEntry]) -> FlexTensor {
     new_flex(sums.into_iter().map(E::from_f64).collect(), &[cols])
 }
 
+/// The deferred gradient of an opened weight or bias from the tape, registered for its parent
+/// (nothing when the parent is untracked or no step recorded anything).
+fn register_deferred(
+    ops: Ops<Tape, 1>,
+    grads: &mut Gradients,
+    gradient: [fn(&[TapeEntry]) -> FlexTensor; 2],
+) {
+    let [Some(parent)] = ops.parents else { return };
+    let entries = ops.state.entries();
+    let Some(first) = entries.first() else { return };
+    let value = match first.g.dtype() {
+        DType::F32 => gradient[0](&entries),
+        DType::F64 => gradient[1](&entries),
+        other => unsupported("rolled layer gradient", other),
+    };
+    grads.register::<Flex>(parent.id, value);
+}
+
 #[derive(Debug)]
 struct OpenWeightBackward;
 
 impl Backward<Flex, 1> for OpenWeightBackward {
     type State = Tape;
     fn backward(self, ops: Ops<Tape, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [Some(parent)] = ops.parents else { return };
-        let entries = ops.state.entries();
-        let Some(first) = entries.first() else { return };
-        let dw = match first.g.dtype() {
-            DType::F32 => weight_gradient::<f32>(&entries),
-            DType::F64 => weight_gradient::<f64>(&entries),
-            other => unsupported("rolled weight gradient", other),
-        };
-        grads.register::<Flex>(parent.id, dw);
+        register_deferred(ops, grads, [weight_gradient::<f32>, weight_gradient::<f64>]);
     }
 }
 
@@ -151,15 +161,7 @@ struct OpenBiasBackward;
 impl Backward<Flex, 1> for OpenBiasBackward {
     type State = Tape;
     fn backward(self, ops: Ops<Tape, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        let [Some(parent)] = ops.parents else { return };
-        let entries = ops.state.entries();
-        let Some(first) = entries.first() else { return };
-        let db = match first.g.dtype() {
-            DType::F32 => bias_gradient::<f32>(&entries),
-            DType::F64 => bias_gradient::<f64>(&entries),
-            other => unsupported("rolled bias gradient", other),
-        };
-        grads.register::<Flex>(parent.id, db);
+        register_deferred(ops, grads, [bias_gradient::<f32>, bias_gradient::<f64>]);
     }
 }
 
@@ -299,10 +301,7 @@ impl RolledLinear {
 mod tests {
     use super::*;
     use crate::backend::{cpu, tensor, to_vec};
-
-    fn values(n: usize, seed: usize) -> Vec<f32> {
-        (0..n).map(|i| ((i * 7919 + seed * 31) % 29) as f32 / 9.0 - 1.5).collect()
-    }
+    use crate::kernels::{assert_parts_close, test_values as values};
 
     /// A 5-step rollout `x <- tanh(x W + b) + x` through the opened layer equals the same
     /// through `kernels::linear`: values, the input's gradient and the deferred weight and bias
@@ -336,11 +335,6 @@ mod tests {
                 to_vec(layer.bias.as_ref().unwrap().val().grad(&grads).unwrap()),
             ]
         };
-        let (fast, slow) = (run(true), run(false));
-        for k in 0..3 {
-            for (a, b) in fast[k].iter().zip(&slow[k]) {
-                assert!((a - b).abs() <= 1e-4 * b.abs().max(1.0), "part {k}: {a} vs {b}");
-            }
-        }
+        assert_parts_close(&run(true), &run(false), 1e-4);
     }
 }

@@ -230,6 +230,7 @@ impl RolledMlp<'_> {
 mod tests {
     use super::*;
     use crate::backend::{cpu, to_vec};
+    use crate::kernels::assert_parts_close;
     use crate::rng::{NormalTensor, Rng};
 
     /// The rollout of the benchmark (GroupNorm, a latent skip into every layer), 6 steps: the
@@ -268,14 +269,7 @@ mod tests {
             }
             parts
         };
-        let close = |a: &[Vec<f32>], b: &[Vec<f32>]| {
-            assert_eq!(a.len(), b.len());
-            for (k, (pa, pb)) in a.iter().zip(b).enumerate() {
-                for (u, v) in pa.iter().zip(pb) {
-                    assert!((u - v).abs() <= 1e-5 * v.abs().max(1.0), "part {k}: {u} vs {v}");
-                }
-            }
-        };
+        let close = |a: &[Vec<f32>], b: &[Vec<f32>]| assert_parts_close(a, b, 1e-5);
         let (fast, slow) = (run(&mlp, true), run(&mlp, false));
         assert_eq!(fast.len(), 2 + 2 * 3);
         close(&fast, &slow);
