@@ -215,9 +215,10 @@ pub struct LrScheduleArgs {
     /// not given); a run resumed past it continues at the floor.
     #[arg(long)]
     lr_decay_steps: Option<usize>,
-    /// With --lr-schedule cosine: the final learning rate as a fraction of the first.
-    #[arg(long, default_value_t = 0.05)]
-    lr_floor: f64,
+    /// With --lr-schedule cosine: the final learning rate as a fraction of the first
+    /// (default 0.05).
+    #[arg(long)]
+    lr_floor: Option<f64>,
 }
 
 impl LrScheduleArgs {
@@ -233,8 +234,8 @@ impl LrScheduleArgs {
         match self.lr_schedule {
             ScheduleKind::Constant => {
                 anyhow::ensure!(
-                    self.lr_warmup == 0 && self.lr_decay_steps.is_none(),
-                    "--lr-warmup and --lr-decay-steps need --lr-schedule cosine"
+                    self.lr_warmup == 0 && self.lr_decay_steps.is_none() && self.lr_floor.is_none(),
+                    "--lr-warmup, --lr-decay-steps and --lr-floor need --lr-schedule cosine"
                 );
                 Ok(LrSchedule::Constant)
             }
@@ -243,7 +244,7 @@ impl LrScheduleArgs {
                     start: 0,
                     warmup: self.lr_warmup,
                     until: self.lr_decay_steps.unwrap_or(steps),
-                    floor: self.lr_floor,
+                    floor: self.lr_floor.unwrap_or(0.05),
                 };
                 schedule.check()?;
                 Ok(schedule)

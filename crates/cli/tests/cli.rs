@@ -563,6 +563,9 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("need --lr-schedule cosine"), "{err}");
+    let (c, _, err) = run(&["strive", "train", "--lr-floor", "0.1", "--out", &o]);
+    assert_eq!(c, 1);
+    assert!(err.contains("need --lr-schedule cosine"), "{err}");
     let cosine = ["strive", "train", "--lr-schedule", "cosine", "--steps", "50"];
     let (c, _, err) = run(&[&cosine[..], &["--lr-warmup", "50", "--out", &o]].concat());
     assert_eq!(c, 1);
