@@ -7,12 +7,13 @@
 //! running gradient of `W`, on one thread: `T` weight-sized writes and `T` weight-sized sums
 //! (bench/RESULTS.md, the batch-16 rollout). Here the layer is *opened* once per rollout:
 //!
-//! - `open_weight(W)` and `open_bias(b)` are identities in the forward pass whose outputs every
-//!   step uses. They sit below every step in the graph, so their backward runs after all steps'.
-//! - each step's `rolled_affine(x_t, W', b')` registers `dx_t = g_t W^T` as usual, and records
-//!   `(x_t, g_t)` on the rollout's [`Tape`] instead of registering anything for `W'` and `b'`.
-//! - the backward of `open_weight` computes `dW = X^T G` over all recorded rows at once, and that
-//!   of `open_bias` the column sums of `G`; each registers its gradient once.
+//! - `open_weight(W)` is an identity in the forward pass whose output every step uses. It sits
+//!   below every step in the graph, so its backward runs after all steps'.
+//! - each step's `rolled_affine(x_t, W', b)` registers `dx_t = g_t W^T` and the bias's column
+//!   sums as usual (a bias-sized sum per step costs little), and records `(x_t, g_t)` on the
+//!   rollout's [`Tape`] instead of registering anything for `W'`.
+//! - the backward of `open_weight` computes `dW = X^T G` over all recorded rows at once and
+//!   registers it once.
 //!
 //! The values and gradients are those of the composite ops (a test checks both, and that a frozen
 //! weight records nothing). Off the flex backend, [`RolledLinear`] is the plain layer.
@@ -30,11 +31,11 @@ use burn::nn::Linear;
 use burn::tensor::DType;
 
 use super::linear::{Matrix, backward_host, forward_host, product_new};
-use super::{HostFloat, host_values, native, new_flex, unsupported};
+use super::{HostFloat, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
 /// The steps' inputs and output gradients of one opened layer, recorded during the backward
-/// pass for the deferred weight and bias gradients.
+/// pass for the deferred weight gradient.
 #[derive(Clone, Debug, Default)]
 pub struct Tape(Arc<Mutex<Vec<TapeEntry>>>);
 
@@ -48,8 +49,9 @@ impl Tape {
     fn push(&self, x: FlexTensor, g: FlexTensor) {
         self.0.lock().expect("rollout tape").push(TapeEntry { x, g });
     }
-    fn entries(&self) -> Vec<TapeEntry> {
-        self.0.lock().expect("rollout tape").clone()
+    /// The recorded entries, leaving the tape empty (its one reader is the opened weight).
+    fn take(&self) -> Vec<TapeEntry> {
+        std::mem::take(&mut *self.0.lock().expect("rollout tape"))
     }
 }
 
@@ -57,8 +59,6 @@ impl Tape {
 pub trait RolledBackend: Backend {
     /// `weight` itself; its gradient is the sum of the tape's `x^T g`.
     fn open_weight(weight: FloatTensor<Self>, tape: Tape) -> FloatTensor<Self>;
-    /// `bias` itself; its gradient is the sum of the tape's column sums of `g`.
-    fn open_bias(bias: FloatTensor<Self>, tape: Tape) -> FloatTensor<Self>;
     /// `x W + b`, recording `(x, g)` on `tape` in the backward pass.
     fn rolled_affine(
         x: FloatTensor<Self>,
@@ -80,9 +80,6 @@ impl RolledBackend for Flex {
     fn open_weight(weight: FlexTensor, _: Tape) -> FlexTensor {
         weight
     }
-    fn open_bias(bias: FlexTensor, _: Tape) -> FlexTensor {
-        bias
-    }
     fn rolled_affine(x: FlexTensor, weight: FlexTensor, bias: FlexTensor, _: Tape) -> FlexTensor {
         affine_host(&x, &weight, &bias)
     }
@@ -90,20 +87,19 @@ impl RolledBackend for Flex {
 
 /// The recorded rows stacked: `X [rows, in]` and `G [rows, out]`, contiguous.
 fn stacked<E: HostFloat>(entries: &[TapeEntry]) -> (FlexTensor, FlexTensor) {
-    let dims = |t: &FlexTensor| {
-        let shape = t.layout().shape();
-        (shape[0], shape[1])
-    };
-    let (mut xs, mut gs, mut rows) = (vec![], vec![], 0);
+    let cols = |t: &FlexTensor| t.layout().shape()[1];
+    let rows: usize = entries.iter().map(|e| e.x.layout().shape()[0]).sum();
+    let (inputs, outputs) = (cols(&entries[0].x), cols(&entries[0].g));
+    let (mut xs, mut gs) = (Vec::with_capacity(rows * inputs), Vec::with_capacity(rows * outputs));
     for entry in entries {
-        xs.extend(host_values::<E>(&entry.x));
-        gs.extend(host_values::<E>(&entry.g));
-        rows += dims(&entry.x).0;
+        let (x, g) = (entry.x.to_contiguous(), entry.g.to_contiguous());
+        xs.extend_from_slice(x.as_slice::<E>().expect("contiguous"));
+        gs.extend_from_slice(g.as_slice::<E>().expect("contiguous"));
     }
-    let (inputs, outputs) = (dims(&entries[0].x).1, dims(&entries[0].g).1);
     (new_flex(xs, &[rows, inputs]), new_flex(gs, &[rows, outputs]))
 }
 
+/// `dW = X^T G` over every recorded step.
 fn weight_gradient<E: HostFloat>(entries: &[TapeEntry]) -> FlexTensor {
     let (x, g) = stacked::<E>(entries);
     let (xm, gm) = (Matrix::<E>::new(&x, "x"), Matrix::<E>::new(&g, "gradient"));
@@ -111,57 +107,23 @@ fn weight_gradient<E: HostFloat>(entries: &[TapeEntry]) -> FlexTensor {
     new_flex(product_new(&xm.t(), &gm), &shape)
 }
 
-fn bias_gradient<E: HostFloat>(entries: &[TapeEntry]) -> FlexTensor {
-    let mut sums: Vec<f64> = vec![];
-    for entry in entries {
-        let values = host_values::<E>(&entry.g);
-        let cols = entry.g.layout().shape()[1];
-        sums.resize(cols, 0.0);
-        for row in values.chunks(cols) {
-            for (s, &v) in sums.iter_mut().zip(row) {
-                *s += v.to_f64();
-            }
-        }
-    }
-    let cols = sums.len();
-    new_flex(sums.into_iter().map(E::from_f64).collect(), &[cols])
-}
-
-/// The deferred gradient of an opened weight or bias from the tape, registered for its parent
-/// (nothing when the parent is untracked or no step recorded anything).
-fn register_deferred(
-    ops: Ops<Tape, 1>,
-    grads: &mut Gradients,
-    gradient: [fn(&[TapeEntry]) -> FlexTensor; 2],
-) {
-    let [Some(parent)] = ops.parents else { return };
-    let entries = ops.state.entries();
-    let Some(first) = entries.first() else { return };
-    let value = match first.g.dtype() {
-        DType::F32 => gradient[0](&entries),
-        DType::F64 => gradient[1](&entries),
-        other => unsupported("rolled layer gradient", other),
-    };
-    grads.register::<Flex>(parent.id, value);
-}
-
 #[derive(Debug)]
 struct OpenWeightBackward;
 
 impl Backward<Flex, 1> for OpenWeightBackward {
     type State = Tape;
+    /// The deferred gradient from the tape, registered for the weight (nothing when the weight
+    /// is untracked or no step recorded anything).
     fn backward(self, ops: Ops<Tape, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        register_deferred(ops, grads, [weight_gradient::<f32>, weight_gradient::<f64>]);
-    }
-}
-
-#[derive(Debug)]
-struct OpenBiasBackward;
-
-impl Backward<Flex, 1> for OpenBiasBackward {
-    type State = Tape;
-    fn backward(self, ops: Ops<Tape, 1>, grads: &mut Gradients, _: &mut Checkpointer) {
-        register_deferred(ops, grads, [bias_gradient::<f32>, bias_gradient::<f64>]);
+        let [Some(parent)] = ops.parents else { return };
+        let entries = ops.state.take();
+        let Some(first) = entries.first() else { return };
+        let dw = match first.g.dtype() {
+            DType::F32 => weight_gradient::<f32>(&entries),
+            DType::F64 => weight_gradient::<f64>(&entries),
+            other => unsupported("rolled weight gradient", other),
+        };
+        grads.register::<Flex>(parent.id, dw);
     }
 }
 
@@ -183,40 +145,30 @@ impl Backward<Flex, 3> for RolledAffineBackward {
         let g = grads.consume::<Flex>(&ops.node);
         let [x_parent, weight_parent, bias_parent] = ops.parents;
         let StepState { x, weight, tape } = ops.state;
-        if let Some(node) = x_parent {
-            let need = [true, false, false];
-            let [dx, _, _] = match g.dtype() {
-                DType::F32 => backward_host::<f32>(&g, &x, &weight, need),
-                DType::F64 => backward_host::<f64>(&g, &x, &weight, need),
-                other => unsupported("rolled affine backward", other),
-            };
-            grads.register::<Flex>(node.id, dx.expect("dx was asked for"));
+        let need = [x_parent.is_some(), false, bias_parent.is_some()];
+        let [dx, _, db] = match g.dtype() {
+            DType::F32 => backward_host::<f32>(&g, &x, &weight, need),
+            DType::F64 => backward_host::<f64>(&g, &x, &weight, need),
+            other => unsupported("rolled affine backward", other),
+        };
+        for (parent, value) in [(x_parent, dx), (bias_parent, db)] {
+            if let (Some(node), Some(value)) = (parent, value) {
+                grads.register::<Flex>(node.id, value);
+            }
         }
-        if weight_parent.is_some() || bias_parent.is_some() {
+        if weight_parent.is_some() {
             tape.push(x, g);
         }
     }
 }
 
-fn open<C: CheckpointStrategy, B: Backward<Flex, 1, State = Tape>>(
-    op: B,
-    t: FloatTensor<Autodiff<Flex, C>>,
-    tape: Tape,
-) -> FloatTensor<Autodiff<Flex, C>> {
-    let (value, node) = t.into_parts();
-    match op.prepare::<C>([node]).compute_bound().stateful() {
-        OpsKind::Tracked(prep) => prep.finish(tape, value),
-        OpsKind::UnTracked(prep) => prep.finish(value),
-    }
-}
-
 impl<C: CheckpointStrategy> RolledBackend for Autodiff<Flex, C> {
     fn open_weight(weight: FloatTensor<Self>, tape: Tape) -> FloatTensor<Self> {
-        open::<C, _>(OpenWeightBackward, weight, tape)
-    }
-
-    fn open_bias(bias: FloatTensor<Self>, tape: Tape) -> FloatTensor<Self> {
-        open::<C, _>(OpenBiasBackward, bias, tape)
+        let (value, node) = weight.into_parts();
+        match OpenWeightBackward.prepare::<C>([node]).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => prep.finish(tape, value),
+            OpsKind::UnTracked(prep) => prep.finish(value),
+        }
     }
 
     fn rolled_affine(
@@ -265,12 +217,6 @@ impl RolledLinear {
             weight.into_dispatch(),
             tape.clone(),
         ));
-        let bias = bias.map(|b| {
-            Tensor::from_dispatch(<Dispatch as RolledBackend>::open_bias(
-                b.into_dispatch(),
-                tape.clone(),
-            ))
-        });
         RolledLinear { weight, bias, tape: Some(tape) }
     }
 
@@ -281,7 +227,10 @@ impl RolledLinear {
         let rows = dims[..D - 1].iter().product::<usize>();
         let x = x.reshape([rows, input]);
         let y = match (&self.tape, &self.bias) {
-            (Some(tape), Some(bias)) if native(&x) && x.dtype() == self.weight.dtype() => {
+            // the opened weight's gradient reaches the layer only through the tape, so every
+            // product with it is a `rolled_affine`
+            (Some(tape), Some(bias)) => {
+                assert_eq!(x.dtype(), self.weight.dtype(), "RolledLinear: input and weight dtypes");
                 Tensor::from_dispatch(<Dispatch as RolledBackend>::rolled_affine(
                     x.into_dispatch(),
                     self.weight.clone().into_dispatch(),
