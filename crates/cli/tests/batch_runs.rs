@@ -56,11 +56,14 @@ fn an_interrupted_attack_is_reported_partial_and_resumed() {
     )
     .unwrap();
     let planner = format!("exec:sh {}", script.display());
+    // seed 2: with the shipped traffic model, the first scene fails the feasibility test and
+    // the next two pass it, so the interruption comes in the third scene, after two finished
     let args = |resume: bool| {
-        let mut v: Vec<String> = ["-q", "strive", "attack", "--planner", &planner, "--scenes", "4"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
+        let mut v: Vec<String> =
+            ["-q", "strive", "attack", "--seed", "2", "--planner", &planner, "--scenes", "4"]
+                .iter()
+                .map(|s| s.to_string())
+                .collect();
         v.extend(["--batch", "1", "--iters", "0.02", "--out"].map(String::from));
         v.push(out.display().to_string());
         if resume {
