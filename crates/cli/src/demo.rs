@@ -113,24 +113,24 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let scenes = ds.load_split("test")?;
     let spec = motionkit_strive::planner::PlannerSpec::parse("rule")?;
     let attack_cfg = motionkit_strive::attack::AttackConfig::default();
-    // the first scenes of the seeded order that pass the feasibility test, one batch
-    let picked = motionkit_strive::generate::pick_scenes(&scenes, 4, ctx.seed);
-    let out = motionkit_strive::attack::attack_batch(
-        motionkit_strive::attack::Job {
-            model: &model,
-            cfg: &cfg,
-            attack_cfg: &attack_cfg,
-            ds: &ds,
-            spec: &spec,
-            device: &ctx.device,
-        },
-        &picked,
-        ctx.seed,
-        &mut ctx.progress(),
-    )?;
+    let job = motionkit_strive::attack::Job {
+        model: &model,
+        cfg: &cfg,
+        attack_cfg: &attack_cfg,
+        ds: &ds,
+        spec: &spec,
+        device: &ctx.device,
+    };
+    let picked = feasible_demo_scenes(&job, &scenes, ctx.seed)?;
+    if picked.is_empty() {
+        println!(
+            "strive: none of the first {DEMO_POOL} scenes passed the feasibility test (try another --seed)"
+        );
+        return Ok(());
+    }
+    let out = motionkit_strive::attack::attack_batch(job, &picked, ctx.seed, &mut ctx.progress())?;
     let dir = a.out.join("strive");
     std::fs::create_dir_all(&dir)?;
-    let mut shown = 0;
     for sc in
         out.scenarios.iter().filter(|s| s.status != motionkit_strive::scenario::Status::Filtered)
     {
@@ -155,13 +155,6 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
             sc.n,
             p.display()
         );
-        shown += 1;
-    }
-    if shown == 0 {
-        println!(
-            "strive: none of the {} demo scenes passed the feasibility test (try another --seed)",
-            picked.len()
-        );
     }
     println!(
         "strive: {} scenes optimized together in {:.1} s",
@@ -169,6 +162,30 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         s.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// Scenes of the seeded order the demo looks at for ones that pass the feasibility test.
+const DEMO_POOL: usize = 24;
+
+/// The first 4 scenes of the seeded order that pass the feasibility test (the attack's own,
+/// with its seed: it depends on the scene and the seed only), so the demo attacks one full
+/// batch; fewer if the pool has fewer.
+fn feasible_demo_scenes<'a>(
+    job: &motionkit_strive::attack::Job,
+    scenes: &'a [motionkit_data::traffic::TrafficScene],
+    seed: u64,
+) -> anyhow::Result<Vec<&'a motionkit_data::traffic::TrafficScene>> {
+    let pool = motionkit_strive::generate::pick_scenes(scenes, DEMO_POOL, seed);
+    let batch = motionkit_strive::batch::Batch::new(&pool, job.ds, job.cfg)?;
+    let dev = job.device.clone().autodiff();
+    let setup = motionkit_strive::attack::setup::Setup::new(job.model, job.cfg, batch, &dev);
+    let pass = motionkit_strive::attack::feasibility::feasible(
+        &setup,
+        seed,
+        job.attack_cfg.feasibility_samples,
+        job.attack_cfg.feasibility_radius,
+    );
+    Ok(pool.into_iter().zip(pass).filter(|(_, ok)| *ok).map(|(s, _)| s).take(4).collect())
 }
 
 fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -232,4 +249,45 @@ fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         p.display()
     );
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use motionkit_strive::attack::{AttackConfig, Job, feasibility::feasible, setup::Setup};
+
+    #[test]
+    fn the_demo_attacks_the_first_feasible_scenes_of_the_seeded_order() {
+        let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../..");
+        let device = motionkit_core::backend::cpu();
+        let adev = device.clone().autodiff();
+        let (model, cfg) =
+            motionkit_strive::load_model(&root.join("models/strive-small"), &adev).unwrap();
+        let ds = motionkit_data::traffic::TrafficDataset::open(&root.join("data/strive-sample"))
+            .unwrap();
+        let scenes = ds.load_split("test").unwrap();
+        let spec = motionkit_strive::planner::PlannerSpec::parse("rule").unwrap();
+        let attack_cfg = AttackConfig::default();
+        let job = Job {
+            model: &model,
+            cfg: &cfg,
+            attack_cfg: &attack_cfg,
+            ds: &ds,
+            spec: &spec,
+            device: &device,
+        };
+        let picked: Vec<&str> =
+            feasible_demo_scenes(&job, &scenes, 0).unwrap().iter().map(|s| s.id.as_str()).collect();
+        // each scene alone, in the seeded order: the first four that pass
+        let alone = |s: &motionkit_data::traffic::TrafficScene| {
+            let batch = motionkit_strive::batch::Batch::new(&[s], &ds, &cfg).unwrap();
+            let setup = Setup::new(&model, &cfg, batch, &adev);
+            feasible(&setup, 0, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius)[0]
+        };
+        let pool = motionkit_strive::generate::pick_scenes(&scenes, DEMO_POOL, 0);
+        let expected: Vec<&str> =
+            pool.into_iter().filter(|s| alone(s)).take(4).map(|s| s.id.as_str()).collect();
+        assert_eq!(picked.len(), 4, "a full batch from the pool: {picked:?}");
+        assert_eq!(picked, expected);
+    }
 }
