@@ -167,25 +167,17 @@ fn strive_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
 /// Scenes of the seeded order the demo looks at for ones that pass the feasibility test.
 const DEMO_POOL: usize = 24;
 
-/// The first 4 scenes of the seeded order that pass the feasibility test (the attack's own,
-/// with its seed: it depends on the scene and the seed only), so the demo attacks one full
-/// batch; fewer if the pool has fewer.
+/// The first 4 scenes of the seeded order that pass the attack's own feasibility test (it
+/// depends on the scene and the seed only), so the demo attacks one full batch; fewer if the
+/// pool has fewer.
 fn feasible_demo_scenes<'a>(
     job: &motionkit_strive::attack::Job,
     scenes: &'a [motionkit_data::traffic::TrafficScene],
     seed: u64,
 ) -> anyhow::Result<Vec<&'a motionkit_data::traffic::TrafficScene>> {
     let pool = motionkit_strive::generate::pick_scenes(scenes, DEMO_POOL, seed);
-    let batch = motionkit_strive::batch::Batch::new(&pool, job.ds, job.cfg)?;
-    let dev = job.device.clone().autodiff();
-    let setup = motionkit_strive::attack::setup::Setup::new(job.model, job.cfg, batch, &dev);
-    let pass = motionkit_strive::attack::feasibility::feasible(
-        &setup,
-        seed,
-        job.attack_cfg.feasibility_samples,
-        job.attack_cfg.feasibility_radius,
-    );
-    Ok(pool.into_iter().zip(pass).filter(|(_, ok)| *ok).map(|(s, _)| s).take(4).collect())
+    let (_, passed) = motionkit_strive::attack::test_feasibility(job, &pool, seed)?;
+    Ok(pool.into_iter().zip(passed).filter(|(_, ok)| *ok).map(|(s, _)| s).take(4).collect())
 }
 
 fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
@@ -254,7 +246,7 @@ fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use motionkit_strive::attack::{AttackConfig, Job, feasibility::feasible, setup::Setup};
+    use motionkit_strive::attack::{AttackConfig, Job};
 
     #[test]
     fn the_demo_attacks_the_first_feasible_scenes_of_the_seeded_order() {
@@ -280,9 +272,7 @@ mod tests {
             feasible_demo_scenes(&job, &scenes, 0).unwrap().iter().map(|s| s.id.as_str()).collect();
         // each scene alone, in the seeded order: the first four that pass
         let alone = |s: &motionkit_data::traffic::TrafficScene| {
-            let batch = motionkit_strive::batch::Batch::new(&[s], &ds, &cfg).unwrap();
-            let setup = Setup::new(&model, &cfg, batch, &adev);
-            feasible(&setup, 0, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius)[0]
+            motionkit_strive::attack::test_feasibility(&job, &[s], 0).unwrap().1[0]
         };
         let pool = motionkit_strive::generate::pick_scenes(&scenes, DEMO_POOL, 0);
         let expected: Vec<&str> =

@@ -165,6 +165,20 @@ pub struct AttackOutcome {
     pub scenarios: Vec<Scenario>,
 }
 
+/// Step 1 on `scenes` as one batch: the frozen setup (map encodings, prior) and whether each
+/// scene passes the feasibility test. A scene's answer depends on the scene and `seed` only.
+pub fn test_feasibility<'a>(
+    job: &Job<'a>,
+    scenes: &[&TrafficScene],
+    seed: u64,
+) -> crate::Result<(Setup<'a>, Vec<bool>)> {
+    let batch = Batch::new(scenes, job.ds, job.cfg)?;
+    let setup = Setup::new(job.model, job.cfg, batch, &job.device.clone().autodiff());
+    let radius = job.attack_cfg.feasibility_radius;
+    let passed = feasible(&setup, seed, job.attack_cfg.feasibility_samples, radius);
+    Ok((setup, passed))
+}
+
 /// Run the whole pipeline on `scenes` (one optimization batch): feasibility on the whole batch,
 /// then steps 2-4 on the scenes that pass, optimized together.
 pub fn attack_batch(
@@ -173,12 +187,9 @@ pub fn attack_batch(
     seed: u64,
     progress: &mut dyn Progress,
 ) -> crate::Result<AttackOutcome> {
-    let Job { model, cfg, attack_cfg, ds, device, .. } = job;
+    let Job { model, cfg, ds, .. } = job;
     let started = Instant::now();
-    let dev = device.clone().autodiff();
-    let setup = Setup::new(model, cfg, Batch::new(scenes, ds, cfg)?, &dev);
-    let feas =
-        feasible(&setup, seed, attack_cfg.feasibility_samples, attack_cfg.feasibility_radius);
+    let (setup, feas) = test_feasibility(&job, scenes, seed)?;
     let kept: Vec<&TrafficScene> =
         scenes.iter().zip(&feas).filter(|(_, f)| **f).map(|(s, _)| *s).collect();
     let feas_secs = started.elapsed().as_secs_f64() / scenes.len() as f64;
@@ -191,7 +202,7 @@ pub fn attack_batch(
         optimize_feasible(
             job,
             &kept,
-            &Setup::new(model, cfg, Batch::new(&kept, ds, cfg)?, &dev),
+            &Setup::new(model, cfg, Batch::new(&kept, ds, cfg)?, &setup.dev),
             progress,
         )?
     }
