@@ -338,9 +338,11 @@ pub struct SumoArgs {
     /// Simulated seconds per network after a 60 s warm-up.
     #[arg(long, default_value_t = 600.0)]
     duration: f64,
-    /// Mean seconds between random trip departures (smaller = denser traffic).
-    #[arg(long, default_value_t = 2.0)]
-    trip_period: f64,
+    /// Mean seconds between random trip departures (smaller = denser traffic). Repeat for
+    /// several densities: each network is simulated once per period, and the scenes of all
+    /// of them make one dataset (ids then carry the period, e.g. `acosta_tp1_...`).
+    #[arg(long, default_values_t = [2.0])]
+    trip_period: Vec<f64>,
     /// Frames between scene window starts.
     #[arg(long, default_value_t = 8)]
     stride: usize,
@@ -354,8 +356,8 @@ pub struct SumoArgs {
     /// Future frames per scene.
     #[arg(long, default_value_t = 12)]
     future: usize,
-    /// Simulate only shard I of N (0-based): the --net networks at positions k with
-    /// k % N == I. `motionkit merge` puts the N shard directories together into the one-run
+    /// Simulate only shard I of N (0-based): the simulations (network k, --trip-period j,
+    /// numbered u = k * periods + j) with u % N == I. `motionkit merge` puts the N shard directories together into the one-run
     /// dataset.
     #[arg(long, default_value = "0/1")]
     shard: motionkit_base::Shard,
@@ -392,7 +394,7 @@ fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let divides = ((a.dt / base.sim_step) - (a.dt / base.sim_step).round()).abs() < 1e-9;
     let cfg = SumoConfig {
         duration: a.duration,
-        trip_period: a.trip_period,
+        trip_periods: a.trip_period,
         stride: a.stride,
         dt: a.dt,
         sim_step: if divides { base.sim_step } else { a.dt },
@@ -400,6 +402,7 @@ fn data_sumo(a: SumoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         future: a.future,
         ..base
     };
+    cfg.check_trip_periods().map_err(|e| anyhow::anyhow!("--trip-period: {e}"))?;
     let t = std::time::Instant::now();
     let info = sumo::generate(&a.net, a.routes.as_deref(), &a.out, &cfg, ctx.seed, a.shard, |m| {
         if !ctx.quiet {

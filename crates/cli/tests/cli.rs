@@ -542,6 +542,23 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("/nonexistent/x.net.xml"), "{err}");
+    // a trip period twice would repeat its scenes: refused before anything is simulated
+    let (c, _, err) = run(&[
+        "strive",
+        "data",
+        "sumo",
+        "--net",
+        "acosta",
+        "--trip-period",
+        "1",
+        "--trip-period",
+        "1",
+        "--out",
+        &o,
+    ]);
+    assert_eq!(c, 1);
+    one_line_error(&err);
+    assert!(err.contains("--trip-period: trip period 1 is listed twice"), "{err}");
     let (c, _, err) = run(&["strive", "attack", "--ckpt", "/nonexistent/ckpt", "--out", &o]);
     assert_eq!(c, 1);
     one_line_error(&err);

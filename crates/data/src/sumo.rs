@@ -13,6 +13,12 @@
 //! the window) at the last past frame; a scene holds the ego and its
 //! `max_agents - 1` nearest vehicles within `radius` metres. Splits are contiguous blocks of
 //! simulated time (first 70% train, next 15% val, last 15% test) so no scene straddles two.
+//!
+//! Traffic densities: a run may list several trip periods (`trip_periods`); each network is
+//! then simulated once per period (network `k`, period `j` with seed `seed + 1000 k + j`) and
+//! the scenes of all of them share the dataset's splits. With one period, scene ids are
+//! `{map}_{start}_{vehicle}`; with several, `{map}_tp{period}_{start}_{vehicle}` (the period's
+//! `.` written `p`, so 1.5 s is `tp1p5`), so no two simulations' ids collide.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -35,8 +41,10 @@ pub struct SumoConfig {
     pub dt: f64,
     /// Simulator step (s); must divide `dt`.
     pub sim_step: f64,
-    /// Mean seconds between trip departures (randomTrips `-p`).
-    pub trip_period: f64,
+    /// Mean seconds between trip departures (randomTrips `-p`; smaller = denser traffic), one
+    /// simulation per value. Older `dataset.toml` files name a single `trip_period`.
+    #[serde(alias = "trip_period", deserialize_with = "one_or_more_periods")]
+    pub trip_periods: Vec<f64>,
     pub truck_share: f64,
     pub past: usize,
     pub future: usize,
@@ -55,7 +63,7 @@ impl Default for SumoConfig {
             warmup: 60.0,
             dt: 0.5,
             sim_step: 0.25,
-            trip_period: 2.0,
+            trip_periods: vec![2.0],
             truck_share: 0.15,
             past: 4,
             future: 12,
@@ -66,6 +74,66 @@ impl Default for SumoConfig {
             ego_spacing: 60.0,
         }
     }
+}
+
+/// Reads `trip_period = 2.0` (datasets made before several densities) and
+/// `trip_periods = [1.0, 2.0]` alike.
+fn one_or_more_periods<'de, D: serde::Deserializer<'de>>(
+    d: D,
+) -> std::result::Result<Vec<f64>, D::Error> {
+    #[derive(Deserialize)]
+    #[serde(untagged)]
+    enum OneOrMore {
+        One(f64),
+        More(Vec<f64>),
+    }
+    Ok(match OneOrMore::deserialize(d)? {
+        OneOrMore::One(p) => vec![p],
+        OneOrMore::More(v) => v,
+    })
+}
+
+impl SumoConfig {
+    /// The checks `generate` makes before simulating: at least one trip period, each a
+    /// positive number of seconds, none twice.
+    pub fn check_trip_periods(&self) -> std::result::Result<(), String> {
+        if self.trip_periods.is_empty() {
+            return Err("expected at least one trip period".into());
+        }
+        for (i, p) in self.trip_periods.iter().enumerate() {
+            if !(p.is_finite() && *p > 0.0) {
+                return Err(format!("expected positive seconds between trips, got {p}"));
+            }
+            if self.trip_periods[..i].contains(p) {
+                return Err(format!("trip period {p} is listed twice (its scenes would repeat)"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The prefix of the scene ids of network `map` simulated at `trip_periods[density]`
+    /// (see the module docs).
+    pub fn scene_id_prefix(&self, map: &str, density: usize) -> String {
+        if self.trip_periods.len() == 1 {
+            map.to_string()
+        } else {
+            format!("{map}_tp{}", self.trip_periods[density].to_string().replace('.', "p"))
+        }
+    }
+}
+
+/// One simulation of a run: a network at one trip period. Units are numbered network-major
+/// (`net * periods + density`); shards own units by that number.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+struct SimulationUnit {
+    net: usize,
+    density: usize,
+}
+
+fn simulation_units(nets: usize, periods: usize) -> Vec<SimulationUnit> {
+    (0..nets)
+        .flat_map(|net| (0..periods).map(move |density| SimulationUnit { net, density }))
+        .collect()
 }
 
 /// Box sizes of the two vehicle types written into the SUMO type file.
@@ -205,13 +273,14 @@ pub struct FcdTrack {
     pub frames: Vec<(usize, [f64; 4])>,
 }
 
-/// Run SUMO on `net` (random trips unless `routes` is given) and return the FCD tracks,
-/// frames counted from the end of warm-up.
+/// Run SUMO on `net` (random trips departing every `trip_period` s on average, unless `routes`
+/// is given) and return the FCD tracks, frames counted from the end of warm-up.
 pub fn simulate(
     net: &Path,
     routes: Option<&Path>,
     work: &Path,
     cfg: &SumoConfig,
+    trip_period: f64,
     seed: u64,
 ) -> Result<HashMap<String, FcdTrack>> {
     check_tool("sumo")?;
@@ -243,7 +312,7 @@ pub fn simulate(
                 "-e",
                 &format!("{end}"),
                 "-p",
-                &format!("{}", cfg.trip_period),
+                &format!("{trip_period}"),
                 "--seed",
                 &seed.to_string(),
             ]);
@@ -350,10 +419,12 @@ fn split_of(start: usize, len: usize, total: usize) -> Option<&'static str> {
     }
 }
 
-/// Cut scenes from FCD tracks of one network. Returns (split, scene) pairs.
+/// Cut scenes from FCD tracks of one network. Returns (split, scene) pairs; scene ids are
+/// `{id_prefix}_{start}_{vehicle}`.
 pub fn cut_scenes(
     tracks: &HashMap<String, FcdTrack>,
     map: &str,
+    id_prefix: &str,
     cfg: &SumoConfig,
     seed: u64,
 ) -> Vec<(&'static str, TrafficScene)> {
@@ -439,7 +510,7 @@ pub fn cut_scenes(
             out.push((
                 split,
                 TrafficScene {
-                    id: format!("{map}_{start:05}_{}", dense[e].0),
+                    id: format!("{id_prefix}_{start:05}_{}", dense[e].0),
                     map: map.to_string(),
                     dt: cfg.dt,
                     past: cfg.past,
@@ -487,9 +558,11 @@ pub fn net_names(nets: &[String]) -> Vec<String> {
     names
 }
 
-/// Make a whole dataset in `out`: for each network, simulate, cut and write; or, for a shard,
-/// the networks at positions `k` with `k % N == I` (network `k` is simulated with seed
-/// `seed + 1000 k` either way). Refuses to overwrite an existing dataset.
+/// Make a whole dataset in `out`: for each network and trip period, simulate, cut and write;
+/// or, for a shard, the simulation units (network `k`, period `j`, numbered
+/// `k * periods + j`) whose number `u` has `u % N == I`. Unit `(k, j)` is simulated with seed
+/// `seed + 1000 k + j` either way. Refuses to overwrite an existing dataset, and a route file
+/// with more than one trip period (the routes fix the traffic).
 pub fn generate(
     nets: &[String],
     routes: Option<&Path>,
@@ -505,19 +578,34 @@ pub fn generate(
             "already holds a dataset; choose another --out or remove it first (nothing was overwritten)",
         ));
     }
+    cfg.check_trip_periods().map_err(|e| invalid(out, format!("trip periods: {e}")))?;
+    if routes.is_some() && cfg.trip_periods.len() > 1 {
+        return Err(invalid(
+            out,
+            "a route file fixes the traffic; give one trip period with --routes, not several",
+        ));
+    }
     let work = out.join(".sumo_work");
     let mut by_split: HashMap<&str, Vec<TrafficScene>> = HashMap::new();
     let names = net_names(nets);
     std::fs::create_dir_all(out.join("maps"))
         .map_err(|e| invalid(out.join("maps"), format!("cannot create directory: {e}")))?;
-    for (k, (spec, name)) in nets.iter().zip(&names).enumerate().filter(|(k, _)| shard.owns(*k)) {
-        let s = seed.wrapping_add(k as u64 * 1000);
-        let path = resolve_net(spec, &work, s)?;
+    let units = simulation_units(nets.len(), cfg.trip_periods.len());
+    for (_, unit) in units.iter().enumerate().filter(|(u, _)| shard.owns(*u)) {
+        let name = &names[unit.net];
+        let s = seed.wrapping_add(unit.net as u64 * 1000 + unit.density as u64);
+        let period = cfg.trip_periods[unit.density];
+        let prefix = cfg.scene_id_prefix(name, unit.density);
+        let path = resolve_net(&nets[unit.net], &work, s)?;
         let mut net = RoadNet::from_sumo_net(&path)?;
         net.name = name.clone();
-        let tracks = simulate(&path, routes, &work.join(name), cfg, s)?;
-        let scenes = cut_scenes(&tracks, name, cfg, s);
-        log(&format!("{name}: {} vehicles simulated, {} scenes", tracks.len(), scenes.len()));
+        let tracks = simulate(&path, routes, &work.join(&prefix), cfg, period, s)?;
+        let scenes = cut_scenes(&tracks, name, &prefix, cfg, s);
+        log(&format!(
+            "{name} (a trip every {period} s): {} vehicles simulated, {} scenes",
+            tracks.len(),
+            scenes.len()
+        ));
         net.save(&out.join("maps").join(format!("{name}.json")))?;
         for (split, sc) in scenes {
             by_split.entry(split).or_default().push(sc);
@@ -544,7 +632,7 @@ pub fn generate(
 }
 
 /// Merge the shard directories of one `strive data sumo --shard I/N` run into `out`: the
-/// dataset of the unsharded run, byte for byte (every network's scenes in network order).
+/// dataset of the unsharded run, byte for byte (every simulation unit's scenes in unit order).
 pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatasetInfo> {
     let read = |d: &std::path::PathBuf| -> Result<SumoDatasetInfo> {
         let path = d.join("dataset.toml");
@@ -563,7 +651,9 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
         return Err(invalid(out, "already holds a dataset; choose another --out"));
     }
     let names = net_names(&infos[0].nets);
-    let owner_of = |k: usize| owner[k % count];
+    let cfg = &infos[0].config;
+    let units = simulation_units(names.len(), cfg.trip_periods.len());
+    let owner_of = |u: usize| owner[u % count];
     let mut counts = BTreeMap::new();
     for split in ["train", "val", "test"] {
         let texts: Vec<String> = dirs
@@ -572,14 +662,17 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
             .collect::<Result<_>>()?;
         let mut merged = String::new();
         let mut n = 0;
-        for (k, name) in names.iter().enumerate() {
-            // network k's scenes, in the order of the shard that owns it
-            let text = &texts[owner_of(k)];
-            for line in text.lines() {
-                let map = serde_json::from_str::<serde_json::Value>(line)
-                    .ok()
-                    .and_then(|v| v.get("map").and_then(|m| m.as_str()).map(String::from));
-                if map.as_deref() == Some(name.as_str()) {
+        for (u, unit) in units.iter().enumerate() {
+            // the unit's scenes, in the order of the shard that owns it
+            let name = &names[unit.net];
+            let prefix = format!("{}_", cfg.scene_id_prefix(name, unit.density));
+            for line in texts[owner_of(u)].lines() {
+                let scene = serde_json::from_str::<serde_json::Value>(line).ok();
+                let field =
+                    |key: &str| scene.as_ref().and_then(|v| v.get(key)?.as_str().map(String::from));
+                let in_unit = field("map").as_deref() == Some(name.as_str())
+                    && field("id").is_some_and(|id| id.starts_with(&prefix));
+                if in_unit {
                     merged.push_str(line);
                     merged.push('\n');
                     n += 1;
@@ -598,9 +691,9 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
         counts.insert(split.to_string(), n);
         motionkit_base::fs::write_atomic(&out.join(format!("{split}.jsonl")), merged.as_bytes())?;
     }
-    for (k, name) in names.iter().enumerate() {
-        let file = format!("{name}.json");
-        let from = dirs[owner_of(k)].join("maps").join(&file);
+    for (u, unit) in units.iter().enumerate().filter(|(_, unit)| unit.density == 0) {
+        let file = format!("{}.json", names[unit.net]);
+        let from = dirs[owner_of(u)].join("maps").join(&file);
         let bytes =
             std::fs::read(&from).map_err(|e| invalid(&from, format!("cannot read: {e}")))?;
         motionkit_base::fs::write_atomic(&out.join("maps").join(&file), &bytes)?;

@@ -48,12 +48,23 @@ fn fcd_becomes_consistent_scenes() {
     let cfg = SumoConfig { warmup: 10.0, ..Default::default() };
     let tracks = parse_fcd(&fixture("small.fcd.xml"), cfg.dt, cfg.warmup).unwrap();
     assert!(tracks.len() > 20);
-    let scenes =
-        cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3);
+    let scenes = cut_scenes(
+        &tracks,
+        "small",
+        "small",
+        &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() },
+        3,
+    );
     assert!(scenes.len() > 5, "{} scenes", scenes.len());
     assert_eq!(
-        cut_scenes(&tracks, "small", &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() }, 3)
-            .len(),
+        cut_scenes(
+            &tracks,
+            "small",
+            "small",
+            &SumoConfig { stride: 4, min_agents: 2, ..cfg.clone() },
+            3
+        )
+        .len(),
         scenes.len()
     );
     let net = RoadNet::from_sumo_net(&fixture("small.net.xml")).unwrap();
@@ -224,5 +235,89 @@ fn sumo_runs_are_deterministic_when_sumo_is_installed() {
             assert!(e.contains("shard 1/2 is missing"), "{e}");
         }
     }
+    several_trip_periods_make_one_dataset_with_distinct_ids(&base, &nets, &cfg);
     std::fs::remove_dir_all(base).ok();
+}
+
+/// Two densities of one network: the first simulation is the one-period run's (same seed),
+/// renamed; the denser one has more vehicles; ids never collide; shards merge byte for byte.
+fn several_trip_periods_make_one_dataset_with_distinct_ids(
+    base: &Path,
+    nets: &[String],
+    cfg: &SumoConfig,
+) {
+    use motionkit_data::sumo::generate;
+    let mixed = SumoConfig { trip_periods: vec![2.0, 0.5], ..cfg.clone() };
+    let dir = base.join("mixed");
+    generate(nets, None, &dir, &mixed, 5, Shard::WHOLE, |_| {}).unwrap();
+    let single = read_scenes(&base.join("a/train.jsonl")).unwrap();
+    let scenes = read_scenes(&dir.join("train.jsonl")).unwrap();
+    let (sparse, dense): (Vec<_>, Vec<_>) =
+        scenes.iter().partition(|s| s.id.starts_with("small_tp2_"));
+    assert!(dense.iter().all(|s| s.id.starts_with("small_tp0p5_")));
+    assert_eq!(sparse.len(), single.len());
+    for (m, s) in sparse.iter().zip(&single) {
+        assert_eq!(m.id, s.id.replacen("small_", "small_tp2_", 1));
+        assert_eq!(m.vehicles, s.vehicles);
+    }
+    let mut ids: Vec<&str> = scenes.iter().map(|s| s.id.as_str()).collect();
+    ids.sort();
+    ids.dedup();
+    assert_eq!(ids.len(), scenes.len(), "scene ids repeat");
+    let mean_vehicles = |v: &[&motionkit_data::traffic::TrafficScene]| -> f64 {
+        v.iter().map(|s| s.vehicles.len()).sum::<usize>() as f64 / v.len().max(1) as f64
+    };
+    assert!(
+        !dense.is_empty() && mean_vehicles(&dense) > mean_vehicles(&sparse),
+        "a trip every 0.5 s: {} scenes of {:.1} vehicles; every 2 s: {:.1}",
+        dense.len(),
+        mean_vehicles(&dense),
+        mean_vehicles(&sparse)
+    );
+    // shards own simulation units, not networks: 2 shards split the two densities
+    let dirs: Vec<PathBuf> = (0..2)
+        .map(|index| {
+            let d = base.join(format!("mixed{index}of2"));
+            generate(nets, None, &d, &mixed, 5, Shard { index, count: 2 }, |_| {}).unwrap();
+            d
+        })
+        .collect();
+    motionkit_data::sumo::merge_shards(&dirs, &base.join("mixed_merged")).unwrap();
+    for f in ["train.jsonl", "val.jsonl", "test.jsonl", "maps/small.json", "dataset.toml"] {
+        assert!(
+            std::fs::read(dir.join(f)).unwrap()
+                == std::fs::read(base.join("mixed_merged").join(f)).unwrap(),
+            "{f} of the merged densities differs from one run"
+        );
+    }
+    // a route file fixes the traffic, so it takes one period; a period twice is refused
+    let routes = base.join("routes.xml");
+    let e = generate(nets, Some(&routes), &base.join("r"), &mixed, 5, Shard::WHOLE, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("one trip period"), "{e}");
+    let twice = SumoConfig { trip_periods: vec![2.0, 2.0], ..cfg.clone() };
+    let e = generate(nets, None, &base.join("t"), &twice, 5, Shard::WHOLE, |_| {})
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("listed twice"), "{e}");
+}
+
+#[test]
+fn dataset_configs_name_one_trip_period_or_several() {
+    let base = toml::to_string(&SumoConfig::default()).unwrap();
+    assert!(base.contains("trip_periods = [2.0]"), "{base}");
+    let old = base.replace("trip_periods = [2.0]", "trip_period = 1.5");
+    let read: SumoConfig = toml::from_str(&old).unwrap();
+    assert_eq!(read.trip_periods, vec![1.5]);
+    let cfg = SumoConfig { trip_periods: vec![1.0, 1.5], ..Default::default() };
+    assert_eq!(toml::from_str::<SumoConfig>(&toml::to_string(&cfg).unwrap()).unwrap(), cfg);
+    assert_eq!(cfg.scene_id_prefix("acosta", 1), "acosta_tp1p5");
+    assert_eq!(SumoConfig::default().scene_id_prefix("acosta", 0), "acosta");
+    for bad in [vec![], vec![0.0], vec![f64::NAN], vec![1.0, 1.0]] {
+        assert!(
+            SumoConfig { trip_periods: bad.clone(), ..cfg.clone() }.check_trip_periods().is_err(),
+            "{bad:?}"
+        );
+    }
 }
