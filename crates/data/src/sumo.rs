@@ -560,8 +560,9 @@ pub fn net_names(nets: &[String]) -> Vec<String> {
 
 /// Make a whole dataset in `out`: for each network and trip period, simulate, cut and write;
 /// or, for a shard, the simulation units (network `k`, period `j`, numbered
-/// `k * periods + j`) whose number `u` has `u % N == I`. Unit `(k, j)` is simulated with seed
-/// `seed + 1000 k + j` either way. Refuses to overwrite an existing dataset, and a route file
+/// `k * periods + j`) whose number `u` has `u % N == I`. Network `k` is made (a generated one)
+/// with seed `seed + 1000 k` and simulated at period `j` with seed `seed + 1000 k + j`, either
+/// way, so every density of a network runs on the same roads. Refuses to overwrite an existing dataset, and a route file
 /// with more than one trip period (the routes fix the traffic).
 pub fn generate(
     nets: &[String],
@@ -588,27 +589,41 @@ pub fn generate(
     let work = out.join(".sumo_work");
     let mut by_split: HashMap<&str, Vec<TrafficScene>> = HashMap::new();
     let names = net_names(nets);
-    std::fs::create_dir_all(out.join("maps"))
-        .map_err(|e| invalid(out.join("maps"), format!("cannot create directory: {e}")))?;
+    for dir in [out.join("maps"), work.clone()] {
+        // `work` too: a generated network is written there before any simulation
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| invalid(&dir, format!("cannot create directory: {e}")))?;
+    }
     let units = simulation_units(nets.len(), cfg.trip_periods.len());
-    for (_, unit) in units.iter().enumerate().filter(|(u, _)| shard.owns(*u)) {
-        let name = &names[unit.net];
-        let s = seed.wrapping_add(unit.net as u64 * 1000 + unit.density as u64);
-        let period = cfg.trip_periods[unit.density];
-        let prefix = cfg.scene_id_prefix(name, unit.density);
-        let path = resolve_net(&nets[unit.net], &work, s)?;
+    let owned: Vec<SimulationUnit> =
+        units.iter().enumerate().filter(|(u, _)| shard.owns(*u)).map(|(_, unit)| *unit).collect();
+    for (k, (spec, name)) in nets.iter().zip(&names).enumerate() {
+        let densities: Vec<usize> =
+            owned.iter().filter(|unit| unit.net == k).map(|unit| unit.density).collect();
+        if densities.is_empty() {
+            continue;
+        }
+        // the network once, with its own seed: every density runs on the same roads (a
+        // generated network differs by seed)
+        let net_seed = seed.wrapping_add(k as u64 * 1000);
+        let path = resolve_net(spec, &work, net_seed)?;
         let mut net = RoadNet::from_sumo_net(&path)?;
         net.name = name.clone();
-        let tracks = simulate(&path, routes, &work.join(&prefix), cfg, period, s)?;
-        let scenes = cut_scenes(&tracks, name, &prefix, cfg, s);
-        log(&format!(
-            "{name} (a trip every {period} s): {} vehicles simulated, {} scenes",
-            tracks.len(),
-            scenes.len()
-        ));
         net.save(&out.join("maps").join(format!("{name}.json")))?;
-        for (split, sc) in scenes {
-            by_split.entry(split).or_default().push(sc);
+        for density in densities {
+            let s = net_seed.wrapping_add(density as u64);
+            let period = cfg.trip_periods[density];
+            let prefix = cfg.scene_id_prefix(name, density);
+            let tracks = simulate(&path, routes, &work.join(&prefix), cfg, period, s)?;
+            let scenes = cut_scenes(&tracks, name, &prefix, cfg, s);
+            log(&format!(
+                "{name} (a trip every {period} s): {} vehicles simulated, {} scenes",
+                tracks.len(),
+                scenes.len()
+            ));
+            for (split, sc) in scenes {
+                by_split.entry(split).or_default().push(sc);
+            }
         }
     }
     let mut counts = BTreeMap::new();

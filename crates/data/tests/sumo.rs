@@ -290,6 +290,25 @@ fn several_trip_periods_make_one_dataset_with_distinct_ids(
             "{f} of the merged densities differs from one run"
         );
     }
+    // a generated network is made once, with the network's seed: both densities' scenes lie
+    // on the one saved map (random networks differ by seed)
+    let rand = base.join("mixed_rand");
+    let spec = vec!["netgenerate:rand".to_string()];
+    generate(&spec, None, &rand, &mixed, 5, Shard::WHOLE, |_| {}).unwrap();
+    let map = motionkit_data::traffic::TrafficDataset::open(&rand).unwrap();
+    let raster = &map.map("netgenerate_rand").unwrap().raster;
+    for tag in ["_tp2_", "_tp0p5_"] {
+        let (mut on, mut all) = (0, 0);
+        for sc in
+            read_scenes(&rand.join("train.jsonl")).unwrap().iter().filter(|s| s.id.contains(tag))
+        {
+            for v in &sc.vehicles {
+                all += 1;
+                on += raster.drivable([v.states[0][0], v.states[0][1]]) as usize;
+            }
+        }
+        assert!(all > 0 && on as f64 / all as f64 > 0.97, "{tag}: {on}/{all} on the saved map");
+    }
     // a route file fixes the traffic, so it takes one period; a period twice is refused
     let routes = base.join("routes.xml");
     let e = generate(nets, Some(&routes), &base.join("r"), &mixed, 5, Shard::WHOLE, |_| {})
