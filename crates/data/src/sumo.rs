@@ -646,6 +646,26 @@ pub fn generate(
     Ok(info)
 }
 
+/// The simulation unit a scene line of a run belongs to: its `map` names the unit's network
+/// and its `id` starts with the unit's id prefix. `None` for a line of no unit.
+fn unit_of_scene_line(
+    line: &str,
+    names: &[String],
+    cfg: &SumoConfig,
+    units: &[SimulationUnit],
+) -> Option<usize> {
+    #[derive(Deserialize)]
+    struct SceneKey {
+        id: String,
+        map: String,
+    }
+    let scene: SceneKey = serde_json::from_str(line).ok()?;
+    units.iter().position(|unit| {
+        names[unit.net] == scene.map
+            && scene.id.starts_with(&format!("{}_", cfg.scene_id_prefix(&scene.map, unit.density)))
+    })
+}
+
 /// Merge the shard directories of one `strive data sumo --shard I/N` run into `out`: the
 /// dataset of the unsharded run, byte for byte (every simulation unit's scenes in unit order).
 pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatasetInfo> {
@@ -675,24 +695,21 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
             .iter()
             .map(|d| motionkit_base::fs::read_text(&d.join(format!("{split}.jsonl"))))
             .collect::<Result<_>>()?;
-        let mut merged = String::new();
-        let mut n = 0;
-        for (u, unit) in units.iter().enumerate() {
-            // the unit's scenes, in the order of the shard that owns it
-            let name = &names[unit.net];
-            let prefix = format!("{}_", cfg.scene_id_prefix(name, unit.density));
-            for line in texts[owner_of(u)].lines() {
-                let scene = serde_json::from_str::<serde_json::Value>(line).ok();
-                let field =
-                    |key: &str| scene.as_ref().and_then(|v| v.get(key)?.as_str().map(String::from));
-                let in_unit = field("map").as_deref() == Some(name.as_str())
-                    && field("id").is_some_and(|id| id.starts_with(&prefix));
-                if in_unit {
-                    merged.push_str(line);
-                    merged.push('\n');
-                    n += 1;
+        // each line is parsed once and filed under its simulation, if its shard owns that one
+        let mut by_unit: Vec<Vec<&str>> = vec![Vec::new(); units.len()];
+        for (shard, text) in texts.iter().enumerate() {
+            for line in text.lines() {
+                let unit = unit_of_scene_line(line, &names, cfg, &units);
+                if let Some(u) = unit.filter(|&u| owner_of(u) == shard) {
+                    by_unit[u].push(line);
                 }
             }
+        }
+        let n: usize = by_unit.iter().map(Vec::len).sum();
+        let mut merged = String::new();
+        for line in by_unit.iter().flatten() {
+            merged.push_str(line);
+            merged.push('\n');
         }
         let expected: usize = infos.iter().map(|i| i.scenes.get(split).copied().unwrap_or(0)).sum();
         if n != expected {
