@@ -646,24 +646,34 @@ pub fn generate(
     Ok(info)
 }
 
-/// The simulation unit a scene line of a run belongs to: its `map` names the unit's network
-/// and its `id` starts with the unit's id prefix. `None` for a line of no unit.
-fn unit_of_scene_line(
-    line: &str,
-    names: &[String],
-    cfg: &SumoConfig,
-    units: &[SimulationUnit],
-) -> Option<usize> {
+/// What names a simulation unit's scenes: the `map` of their network and the start of their
+/// `id`.
+struct UnitKey {
+    map: String,
+    id_prefix: String,
+}
+
+impl UnitKey {
+    fn of_units(units: &[SimulationUnit], names: &[String], cfg: &SumoConfig) -> Vec<UnitKey> {
+        let key = |unit: &SimulationUnit| {
+            let map = names[unit.net].clone();
+            let id_prefix = format!("{}_", cfg.scene_id_prefix(&map, unit.density));
+            UnitKey { map, id_prefix }
+        };
+        units.iter().map(key).collect()
+    }
+}
+
+/// The index of the unit (in `keys`) a scene line of a run belongs to; `None` for a line of
+/// no unit.
+fn unit_of_scene_line(line: &str, keys: &[UnitKey]) -> Option<usize> {
     #[derive(Deserialize)]
     struct SceneKey {
         id: String,
         map: String,
     }
     let scene: SceneKey = serde_json::from_str(line).ok()?;
-    units.iter().position(|unit| {
-        names[unit.net] == scene.map
-            && scene.id.starts_with(&format!("{}_", cfg.scene_id_prefix(&scene.map, unit.density)))
-    })
+    keys.iter().position(|key| key.map == scene.map && scene.id.starts_with(&key.id_prefix))
 }
 
 /// Merge the shard directories of one `strive data sumo --shard I/N` run into `out`: the
@@ -689,6 +699,7 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
     let cfg = &infos[0].config;
     let units = simulation_units(names.len(), cfg.trip_periods.len());
     let owner_of = |u: usize| owner[u % count];
+    let keys = UnitKey::of_units(&units, &names, cfg);
     let mut counts = BTreeMap::new();
     for split in ["train", "val", "test"] {
         let texts: Vec<String> = dirs
@@ -699,7 +710,7 @@ pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<SumoDatas
         let mut by_unit: Vec<Vec<&str>> = vec![Vec::new(); units.len()];
         for (shard, text) in texts.iter().enumerate() {
             for line in text.lines() {
-                let unit = unit_of_scene_line(line, &names, cfg, &units);
+                let unit = unit_of_scene_line(line, &keys);
                 if let Some(u) = unit.filter(|&u| owner_of(u) == shard) {
                     by_unit[u].push(line);
                 }
