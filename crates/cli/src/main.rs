@@ -67,7 +67,8 @@ pub enum Command {
     /// Check the installation: versions, backend, threads, and a tiny training step end to end.
     Doctor,
     /// Merge the output directories of the shards of one batch command (`--shard I/N` of
-    /// `trace data orca`, `strive attack`) into what one run writes.
+    /// `trace data orca`, `strive data sumo`, `strive attack`, the `eval` commands; README lists
+    /// them all) into what one run writes.
     Merge(merge::MergeArgs),
     /// The shipped models, sample data and examples: list them, install them where the binary
     /// finds them from anywhere (MOTIONKIT_HOME), print where one is.
