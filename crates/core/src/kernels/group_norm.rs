@@ -14,6 +14,13 @@
 //! added up in f64, so the loops vectorize (in `kernels::wide` code); the elementwise passes run
 //! in the tensor's type. The forward computes the mean, then the variance of the centred values,
 //! as burn does (biased variance, `epsilon` inside the square root).
+//!
+//! The output (and the input's gradient) can be stored channels last ([`Layout`],
+//! [`group_norm_act_channels_last`]), for maps that stay channels last from one convolution to
+//! the next. That path runs one sequence per task over its `[length, channels]` values: the
+//! statistics are per-channel sums over the pixels (lanes over the channels, flushed to f64),
+//! and the normalization and the backward's closed form run over each pixel's channels, so no
+//! pass transposes the map.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -26,7 +33,7 @@ use burn::nn::GroupNorm;
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-use super::{HostFloat, Strided, dims3, native, new_flex, unsupported, wide, with_strided};
+use super::{HostFloat, Layout, Strided, dims3, native, new_flex, unsupported, wide, with_strided};
 use crate::backend::Tensor;
 use crate::nn::Activation;
 
@@ -39,6 +46,8 @@ struct NormShape {
     groups: usize,
     epsilon: f64,
     activation: Option<Activation>,
+    /// How the output and the input's gradient are stored.
+    layout: Layout,
 }
 
 impl NormShape {
@@ -49,10 +58,26 @@ impl NormShape {
     fn block(&self) -> usize {
         self.per_group() * self.length
     }
+    /// Elements of one sequence (all its groups).
+    fn image(&self) -> usize {
+        self.channels * self.length
+    }
+    /// A contiguous flex tensor of shape `[batch, channels, length]` stored in `self.layout`
+    /// holding `values` (in that layout's order).
+    fn tensor<E: HostFloat>(&self, values: Vec<E>) -> FlexTensor {
+        match self.layout {
+            Layout::ChannelMajor => new_flex(values, &[self.batch, self.channels, self.length]),
+            Layout::ChannelsLast => {
+                new_flex(values, &[self.batch, self.length, self.channels]).transpose(1, 2)
+            }
+        }
+    }
 }
 
 /// The custom operation: `y = act(gamma * normalize(x) + beta)` over `[batch, channels, time]`
-/// (any strides), with `act` the activation or the identity; `y` is contiguous.
+/// (any strides), with `act` the activation or the identity; `y` (and, in the backward, the
+/// input's gradient) is stored in `layout`: contiguous, or a view of contiguous `[batch, time,
+/// channels]` values.
 #[backend_extension(Flex, Autodiff)]
 pub trait GroupNormBackend: Backend {
     fn group_norm_act(
@@ -62,11 +87,13 @@ pub trait GroupNormBackend: Backend {
         groups: usize,
         epsilon: f64,
         activation: Option<Activation>,
+        layout: Layout,
     ) -> FloatTensor<Self>;
 }
 
 /// What the backward needs: the normalized input, the activation's slope at the affine output
-/// and the reciprocal standard deviation of each (sequence, group).
+/// and the reciprocal standard deviation of each (sequence, group). `normalized` and `slope`
+/// hold their values in the order of `shape.layout` (they are read only here, as slices).
 #[derive(Clone, Debug)]
 struct Saved {
     normalized: FlexTensor,
@@ -249,6 +276,13 @@ fn forward_host<E: HostFloat>(
     let mut normalized = vec![E::default(); if keep { total } else { 0 }];
     let mut slope = vec![E::default(); if keep && s.activation.is_some() { total } else { 0 }];
     let block = s.block();
+    if s.layout == Layout::ChannelsLast {
+        let rstd = with_strided::<E, _>(x, |view| {
+            let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
+            forward_channels_last(&block_view, &mut output, &mut normalized, &mut slope)
+        });
+        return Forward { output, normalized, slope, rstd };
+    }
     let rstd = with_strided::<E, _>(x, |view| {
         let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
         let blocks = output.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
@@ -285,6 +319,192 @@ fn forward_host<E: HostFloat>(
     Forward { output, normalized, slope, rstd }
 }
 
+/// `buffer` cut into `count` chunks of `len`, or `count` times `None` when it is empty (not
+/// kept).
+fn chunks_or_none<E>(buffer: &mut [E], len: usize, count: usize) -> Vec<Option<&mut [E]>> {
+    if buffer.is_empty() {
+        (0..count).map(|_| None).collect()
+    } else {
+        buffer.chunks_mut(len).map(Some).collect()
+    }
+}
+
+/// Pixels summed into the lanes of the tensor's type before they are added to the f64 sums.
+const PIXELS_PER_FLUSH: usize = 128;
+
+/// Per-channel sums of `f(pixel)` over a sequence's `[length, channels]` values, in f64: each
+/// channel is a lane of the tensor's type over [`PIXELS_PER_FLUSH`] pixels at a time, so the
+/// loop over a pixel's channels vectorizes.
+#[inline(always)]
+fn channel_sums<E: HostFloat>(
+    image: &[E],
+    channels: usize,
+    mut f: impl FnMut(usize, &[E], &mut [E]),
+) -> Vec<f64> {
+    let (mut sums, mut lanes) = (vec![0.0f64; channels], vec![E::default(); channels]);
+    for (chunk_index, chunk) in image.chunks(channels * PIXELS_PER_FLUSH).enumerate() {
+        for (t, pixel) in chunk.chunks_exact(channels).enumerate() {
+            f(chunk_index * PIXELS_PER_FLUSH + t, pixel, &mut lanes);
+        }
+        for (s, l) in sums.iter_mut().zip(lanes.iter_mut()) {
+            *s += l.to_f64();
+            *l = E::default();
+        }
+    }
+    sums
+}
+
+/// Each group's total of the per-channel `sums`, spread back to its channels.
+fn group_totals(sums: &[f64], s: NormShape) -> Vec<f64> {
+    let per = s.per_group();
+    sums.chunks(per).flat_map(|group| std::iter::repeat_n(group.iter().sum::<f64>(), per)).collect()
+}
+
+/// The forward of sequence `b` with everything stored channels last (`image`, `normalized` and
+/// `slope` are its `[length, channels]` values): the pixels are copied in, then the statistics
+/// are per-channel sums over the pixels (the mean, then the variance of the centred values),
+/// and the normalization runs over each pixel's channels. Returns the groups' reciprocal
+/// standard deviations.
+#[inline(always)]
+fn forward_sequence_channels_last<E: HostFloat>(
+    view: &ForwardBlock<E>,
+    b: usize,
+    image: &mut [E],
+    normalized: Option<&mut [E]>,
+    slope: Option<&mut [E]>,
+) -> Vec<f64> {
+    let ForwardBlock { x, gamma, beta, shape: s } = *view;
+    let (c, count) = (s.channels, s.block() as f64);
+    for (t, pixel) in image.chunks_exact_mut(c).enumerate() {
+        x.column(b, t, pixel);
+    }
+    let sums = channel_sums(image, c, |_, p, lanes| {
+        lanes.iter_mut().zip(p).for_each(|(l, &v)| *l += v);
+    });
+    let mean: Vec<E> = group_totals(&sums, s).iter().map(|&v| E::from_f64(v / count)).collect();
+    let squares = channel_sums(image, c, |_, p, lanes| {
+        for ((l, &v), &m) in lanes.iter_mut().zip(p).zip(&mean) {
+            *l += (v - m) * (v - m);
+        }
+    });
+    let rstd: Vec<f64> =
+        group_totals(&squares, s).iter().map(|&v| 1.0 / (v / count + s.epsilon).sqrt()).collect();
+    let rstd_e: Vec<E> = rstd.iter().map(|&v| E::from_f64(v)).collect();
+    let mut normalized = normalized;
+    for (t, pixel) in image.chunks_exact_mut(c).enumerate() {
+        let kept = normalized.as_deref_mut().map(|n| &mut n[t * c..(t + 1) * c]);
+        let normalize = |k: usize, v: E| (v - mean[k]) * rstd_e[k];
+        match kept {
+            Some(kept) => {
+                for (k, (v, n)) in pixel.iter_mut().zip(kept).enumerate() {
+                    *n = normalize(k, *v);
+                    *v = *n * gamma[k] + beta[k];
+                }
+            }
+            None => {
+                for (k, v) in pixel.iter_mut().enumerate() {
+                    *v = normalize(k, *v) * gamma[k] + beta[k];
+                }
+            }
+        }
+    }
+    if let Some(kind) = s.activation {
+        super::activate_slice(kind, image, slope);
+    }
+    rstd.chunks(s.per_group()).map(|g| g[0]).collect()
+}
+
+/// The forward with everything stored channels last, one sequence per task. Returns the
+/// reciprocal standard deviations in (sequence, group) order.
+fn forward_channels_last<E: HostFloat>(
+    view: &ForwardBlock<E>,
+    output: &mut [E],
+    normalized: &mut [E],
+    slope: &mut [E],
+) -> Vec<f64> {
+    let s = view.shape;
+    let normalized = chunks_or_none(normalized, s.image(), s.batch);
+    let slope = chunks_or_none(slope, s.image(), s.batch);
+    let sequences: Vec<_> =
+        output.chunks_mut(s.image()).zip(normalized).zip(slope).enumerate().collect();
+    let rstd: Vec<Vec<f64>> = sequences
+        .into_par_iter()
+        .with_min_len(min_blocks(s.image()))
+        .map(|(b, ((image, normalized), slope))| {
+            wide(
+                #[inline(always)]
+                || forward_sequence_channels_last(view, b, image, normalized, slope),
+            )
+        })
+        .collect();
+    rstd.concat()
+}
+
+/// The backward of sequence `b` stored channels last (`dx` its `[length, channels]` values):
+/// `dx` holds the output's gradient after the activation's slope, then the closed form runs
+/// over each pixel's channels. Returns `(Σ dy n, Σ dy)` per channel.
+#[inline(always)]
+fn backward_sequence_channels_last<E: HostFloat>(
+    view: &BackwardBlock<E>,
+    b: usize,
+    rstd: &[f64],
+    dx: &mut [E],
+) -> (Vec<f64>, Vec<f64>) {
+    let s = view.shape;
+    let (c, per, image) = (s.channels, s.per_group(), s.image());
+    let normalized = &view.normalized[b * image..(b + 1) * image];
+    let slope = view.slope.map(|d| &d[b * image..(b + 1) * image]);
+    for (t, pixel) in dx.chunks_exact_mut(c).enumerate() {
+        view.dy.column(b, t, pixel);
+        if let Some(slope) = slope {
+            pixel.iter_mut().zip(&slope[t * c..(t + 1) * c]).for_each(|(d, &k)| *d = *d * k);
+        }
+    }
+    let dbeta = channel_sums(dx, c, |_, p, lanes| {
+        lanes.iter_mut().zip(p).for_each(|(l, &v)| *l += v);
+    });
+    let dgamma = channel_sums(dx, c, |t, p, lanes| {
+        let n = &normalized[t * c..(t + 1) * c];
+        lanes.iter_mut().zip(p).zip(n).for_each(|((l, &v), &n)| *l += v * n);
+    });
+    // dn = dy * gamma: the group means of dn and dn * n, per channel
+    let scaled = |sums: &[f64]| -> Vec<f64> {
+        sums.iter().zip(view.gamma).map(|(&v, g)| v * g.to_f64()).collect()
+    };
+    let count = s.block() as f64;
+    let mean_of = |sums: Vec<f64>| -> Vec<E> {
+        group_totals(&sums, s).iter().map(|&v| E::from_f64(v / count)).collect()
+    };
+    let (mean_dn, mean_dn_n) = (mean_of(scaled(&dbeta)), mean_of(scaled(&dgamma)));
+    let rstd: Vec<E> = (0..c).map(|k| E::from_f64(rstd[b * s.groups + k / per])).collect();
+    for (pixel, n) in dx.chunks_exact_mut(c).zip(normalized.chunks_exact(c)) {
+        for k in 0..c {
+            pixel[k] = rstd[k] * (pixel[k] * view.gamma[k] - mean_dn[k] - n[k] * mean_dn_n[k]);
+        }
+    }
+    (dgamma, dbeta)
+}
+
+/// The backward with everything stored channels last, one sequence per task; returns each
+/// sequence's `(Σ dy n, Σ dy)` per channel, in order.
+fn backward_channels_last<E: HostFloat>(
+    view: &BackwardBlock<E>,
+    rstd: &[f64],
+    dx: &mut [E],
+) -> Vec<(Vec<f64>, Vec<f64>)> {
+    let s = view.shape;
+    dx.par_chunks_mut(s.image())
+        .enumerate()
+        .with_min_len(min_blocks(s.image()))
+        .map(|(b, dx)| {
+            wide(
+                #[inline(always)]
+                || backward_sequence_channels_last(view, b, rstd, dx),
+            )
+        })
+        .collect()
+}
+
 /// Gradients of the input, gamma and beta from the gradient of the output.
 fn backward_host<E: HostFloat>(
     grad: &FlexTensor,
@@ -299,6 +519,10 @@ fn backward_host<E: HostFloat>(
     let mut dx = vec![E::default(); s.batch * s.channels * l];
     // per block: (sum dy * n, sum dy) for each of its channels
     let partials: Vec<(Vec<f64>, Vec<f64>)> = with_strided::<E, _>(grad, |dy_view| {
+        if s.layout == Layout::ChannelsLast {
+            let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
+            return backward_channels_last(&view, &saved.rstd, &mut dx);
+        }
         dx.par_chunks_mut(block)
             .enumerate()
             .with_min_len(min_blocks(block))
@@ -314,14 +538,19 @@ fn backward_host<E: HostFloat>(
     let mut dgamma = vec![0.0; s.channels];
     let mut dbeta = vec![0.0; s.channels];
     for (index, (dg, db)) in partials.iter().enumerate() {
-        let c0 = (index % s.groups) * per;
+        // channel-major: one part per (sequence, group); channels last: one per sequence
+        let c0 = match s.layout {
+            Layout::ChannelMajor => (index % s.groups) * per,
+            Layout::ChannelsLast => 0,
+        };
+        let per = dg.len();
         for ci in 0..per {
             dgamma[c0 + ci] += dg[ci];
             dbeta[c0 + ci] += db[ci];
         }
     }
     let host = |v: Vec<f64>| new_flex(v.into_iter().map(E::from_f64).collect(), &[s.channels]);
-    (new_flex(dx, &[s.batch, s.channels, l]), host(dgamma), host(dbeta))
+    (s.tensor(dx), host(dgamma), host(dbeta))
 }
 
 fn norm_shape(
@@ -329,13 +558,14 @@ fn norm_shape(
     groups: usize,
     epsilon: f64,
     activation: Option<Activation>,
+    layout: Layout,
 ) -> NormShape {
     let [batch, channels, length] = dims3(x.layout().shape(), "group_norm_act");
     assert!(
         groups > 0 && channels % groups == 0,
         "group_norm_act: {channels} channels do not split into {groups} groups"
     );
-    NormShape { batch, channels, length, groups, epsilon, activation }
+    NormShape { batch, channels, length, groups, epsilon, activation, layout }
 }
 
 fn run_forward(
@@ -356,7 +586,7 @@ fn run_forward(
                 gamma: gamma.clone(),
                 shape: s,
             });
-            (new_flex(f.output, &dims), saved)
+            (s.tensor(f.output), saved)
         }};
     }
     match x.dtype() {
@@ -374,8 +604,9 @@ impl GroupNormBackend for Flex {
         groups: usize,
         epsilon: f64,
         activation: Option<Activation>,
+        layout: Layout,
     ) -> FlexTensor {
-        let s = norm_shape(&x, groups, epsilon, activation);
+        let s = norm_shape(&x, groups, epsilon, activation, layout);
         run_forward(&x, &gamma, &beta, s, false).0
     }
 }
@@ -410,11 +641,12 @@ impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
         groups: usize,
         epsilon: f64,
         activation: Option<Activation>,
+        layout: Layout,
     ) -> FloatTensor<Self> {
         let (x, x_node) = x.into_parts();
         let (gamma, gamma_node) = gamma.into_parts();
         let (beta, beta_node) = beta.into_parts();
-        let s = norm_shape(&x, groups, epsilon, activation);
+        let s = norm_shape(&x, groups, epsilon, activation, layout);
         let prep = GroupNormBackward.prepare::<C>([x_node, gamma_node, beta_node]);
         match prep.compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
@@ -429,6 +661,26 @@ impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
 /// `norm` applied to `x` (`[batch, channels, time]`), then `activation`: the custom operation
 /// on flex for affine norms, burn's GroupNorm and [`Activation::apply`] elsewhere.
 pub fn group_norm_act(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activation>) -> Tensor<3> {
+    group_norm_act_stored(norm, x, activation, Layout::ChannelMajor)
+}
+
+/// [`group_norm_act`] whose output, and the input's gradient, are stored channels last (on
+/// flex): `[batch, channels, time]` views of `[batch, time, channels]` values, which a
+/// channels-last map reshapes and a convolution's unfolding reads without a transposition.
+pub fn group_norm_act_channels_last(
+    norm: &GroupNorm,
+    x: Tensor<3>,
+    activation: Option<Activation>,
+) -> Tensor<3> {
+    group_norm_act_stored(norm, x, activation, Layout::ChannelsLast)
+}
+
+fn group_norm_act_stored(
+    norm: &GroupNorm,
+    x: Tensor<3>,
+    activation: Option<Activation>,
+    layout: Layout,
+) -> Tensor<3> {
     let (Some(gamma), Some(beta)) = (&norm.gamma, &norm.beta) else {
         return composite(norm, x, activation);
     };
@@ -442,6 +694,7 @@ pub fn group_norm_act(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activat
         norm.num_groups,
         norm.epsilon,
         activation,
+        layout,
     ))
 }
 
@@ -458,6 +711,7 @@ pub fn composite(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activation>)
 mod tests {
     use super::*;
     use crate::backend::{cpu, tensor, to_vec};
+    use crate::kernels::LAYOUTS;
     use burn::module::Param;
     use burn::nn::GroupNormConfig;
 
@@ -471,11 +725,12 @@ mod tests {
     }
 
     /// Values and the gradients of input, gamma and beta agree with burn's GroupNorm and each
-    /// activation, for a channel-major input and a transposed (time-major) view, with rows
-    /// shorter than the sums' lanes and rows that fill them with a remainder.
+    /// activation, for a channel-major input and a transposed (time-major) view, each stored
+    /// in both layouts, with rows shorter than the sums' lanes, rows that fill them with a
+    /// remainder, and (300) more pixels than the channels-last sums take before a flush.
     #[test]
     fn fused_op_equals_burns_group_norm_and_mish() {
-        for length in [7, 19] {
+        for length in [7, 19, 300] {
             fused_op_equals_burns_group_norm(length);
         }
     }
@@ -496,7 +751,9 @@ mod tests {
             Some(Activation::Softplus),
         ];
         for activation in kinds {
-            for transposed in [false, true] {
+            for (transposed, layout) in
+                [false, true].into_iter().flat_map(|t| LAYOUTS.map(|l| (t, l)))
+            {
                 let run = |fused: bool| {
                     let norm = norm(channels, groups, &device);
                     let leaf = if transposed {
@@ -506,7 +763,7 @@ mod tests {
                     };
                     let x = if transposed { leaf.clone().swap_dims(1, 2) } else { leaf.clone() };
                     let y = if fused {
-                        group_norm_act(&norm, x, activation)
+                        group_norm_act_stored(&norm, x, activation, layout)
                     } else {
                         composite(&norm, x, activation)
                     };
@@ -526,8 +783,8 @@ mod tests {
                     for (a, b) in fast[k].iter().zip(&slow[k]) {
                         assert!(
                             (a - b).abs() <= 2e-5 * b.abs().max(1.0),
-                            "{what} ({activation:?}, transposed {transposed}, length {length}): \
-                             {a} vs {b}"
+                            "{what} ({activation:?}, transposed {transposed}, {layout:?}, \
+                             length {length}): {a} vs {b}"
                         );
                     }
                 }

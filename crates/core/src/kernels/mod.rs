@@ -27,7 +27,7 @@ pub mod rolled;
 pub mod unfold;
 
 pub use concat_squash::concat_squash;
-pub use group_norm::group_norm_act;
+pub use group_norm::{group_norm_act, group_norm_act_channels_last};
 pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
 pub use rolled::RolledLinear;
@@ -38,6 +38,17 @@ use burn::tensor::{DType, Shape, TensorData};
 
 use crate::backend::Tensor;
 use crate::nn::Activation;
+
+/// How a feature map `[batch, channels, pixels]` (or `[batch, channels, height, width]`) is
+/// stored: each channel's pixels together (channel-major, contiguous in that shape) or each
+/// pixel's channels together (channels last: the values of `[batch, pixels, channels]`, viewed
+/// with the channel axis second). Kernels read either; where a kernel writes a new map, this
+/// says which it writes.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Layout {
+    ChannelMajor,
+    ChannelsLast,
+}
 
 /// Host element types of the kernels: f32 (models) and f64 (gradient checks).
 pub(crate) trait HostFloat:
@@ -202,6 +213,20 @@ impl<'a, E: HostFloat> Strided<'a, E> {
         })
     }
 
+    /// `[a, 0..out.len(), c]` into `out`: one pixel's channels of a `[batch, channels,
+    /// pixels]` map.
+    #[inline(always)]
+    pub(crate) fn column(&self, a: usize, c: usize, out: &mut [E]) {
+        let start = self.offset + a * self.strides[0] + c * self.strides[2];
+        if self.strides[1] == 1 {
+            out.copy_from_slice(&self.storage[start..start + out.len()]);
+        } else {
+            for (b, o) in out.iter_mut().enumerate() {
+                *o = self.storage[start + b * self.strides[1]];
+            }
+        }
+    }
+
     /// `[a, b, 0..out.len()]` into `out`.
     #[inline(always)]
     pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
@@ -243,6 +268,10 @@ pub(crate) fn native<const D: usize>(x: &Tensor<D>) -> bool {
 pub(crate) fn unsupported(op: &str, dtype: DType) -> ! {
     panic!("{op}: float tensors of f32 or f64 expected, got {dtype:?}")
 }
+
+/// Both layouts, for tests that run each.
+#[cfg(test)]
+pub(crate) const LAYOUTS: [Layout; 2] = [Layout::ChannelMajor, Layout::ChannelsLast];
 
 /// Test inputs: `n` values in [-1.5, 1.6] that vary with `seed`.
 #[cfg(test)]

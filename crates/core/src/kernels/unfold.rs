@@ -22,7 +22,9 @@
 //! column `(i * kernel[1] + j) * channels + c` is channel `c` of its pixel `(i, j)`. Both run on
 //! one host implementation: a sequence is an image of height 1. burn's own `conv2d` on the CPU
 //! is a direct convolution; through the unfolding and one product the map encoder of a TRACE
-//! training step ran in half the time (bench/RESULTS.md).
+//! training step ran in half the time (bench/RESULTS.md). The adjoint writes the layout the
+//! image is stored in (`Windows2d::layout`), so a channels-last map gets its gradient back
+//! channels last, with no transposition.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -36,7 +38,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::{HostFloat, dims3, native, new_flex, unsupported};
+use super::{HostFloat, Layout, dims3, native, new_flex, unsupported};
 use crate::backend::Tensor;
 
 /// Sizes of one unfolding: the input `[batch, length, channels]`, the window and its stride.
@@ -76,6 +78,7 @@ impl From<UnfoldShape> for Windows2d {
             stride: [1, s.stride],
             pad_before: [0, s.pad()],
             pad_after: [0, s.pad()],
+            layout: Layout::ChannelsLast,
         }
     }
 }
@@ -92,6 +95,11 @@ pub struct Windows2d {
     pub stride: [usize; 2],
     pub pad_before: [usize; 2],
     pub pad_after: [usize; 2],
+    /// The memory layout of the image, which the adjoint ([`UnfoldBackend::fold_2d`]) writes
+    /// too. The unfolding reads any layout; this only saves the adjoint's gradient a
+    /// transposition on the way back to a channels-last image (a `[batch, height, width,
+    /// channels]` tensor viewed as `[batch, channels, height, width]`).
+    pub layout: Layout,
 }
 
 impl Windows2d {
@@ -189,7 +197,8 @@ pub trait UnfoldBackend: Backend {
     /// `[batch, channels, height, width]` (any strides) -> `[batch * windows, columns]`.
     fn unfold_2d(x: FloatTensor<Self>, windows: Windows2d) -> FloatTensor<Self>;
     /// The adjoint of `unfold_2d`: `[batch * windows, columns]` ->
-    /// `[batch, channels, height, width]`.
+    /// `[batch, channels, height, width]`, stored in `windows.layout` (channels last: a view of
+    /// `[batch, height, width, channels]` values).
     fn fold_2d(cols: FloatTensor<Self>, windows: Windows2d) -> FloatTensor<Self>;
 }
 
@@ -382,7 +391,15 @@ impl UnfoldBackend for Flex {
     }
 
     fn fold_2d(cols: FlexTensor, w: Windows2d) -> FlexTensor {
-        fold_flex(&cols, w, true, &[w.batch, w.channels, w.height, w.width])
+        match w.layout {
+            Layout::ChannelMajor => {
+                fold_flex(&cols, w, true, &[w.batch, w.channels, w.height, w.width])
+            }
+            Layout::ChannelsLast => {
+                fold_flex(&cols, w, false, &[w.batch, w.height, w.width, w.channels])
+                    .permute(&[0, 3, 1, 2])
+            }
+        }
     }
 }
 
@@ -565,6 +582,7 @@ pub fn unfold_time_composite(x: Tensor<3>, kernel: usize, stride: usize) -> Tens
 mod tests {
     use super::*;
     use crate::backend::{cpu, tensor, to_vec};
+    use crate::kernels::LAYOUTS;
 
     fn input(batch: usize, length: usize, channels: usize) -> Vec<f32> {
         (0..batch * length * channels).map(|i| ((i * 7919) % 23) as f32 / 7.0 - 1.5).collect()
@@ -672,9 +690,10 @@ mod tests {
                 stride,
                 pad_before,
                 pad_after,
+                layout: Layout::ChannelMajor,
             };
             let host = image(w);
-            let run = |custom: bool, channel_major: bool| {
+            let run = |custom: bool, channel_major: bool, w: Windows2d| {
                 let (b, h, wd, c) = (w.batch, w.height, w.width, w.channels);
                 let (leaf, x) = if channel_major {
                     let leaf = tensor(host.clone(), [b, c, h, wd], &device).require_grad();
@@ -686,10 +705,17 @@ mod tests {
                 let u = if custom { unfold_2d(x, w) } else { unfold_2d_composite(x, w) };
                 probe(u, &leaf)
             };
-            for channel_major in [true, false] {
-                let fast = run(true, channel_major);
+            // the layout the adjoint writes, matching the input's or not, changes no number
+            for (channel_major, layout) in [true, false]
+                .into_iter()
+                .zip(LAYOUTS)
+                .chain([(true, Layout::ChannelsLast), (false, Layout::ChannelMajor)])
+            {
+                let w = Windows2d { layout, ..w };
+                let fast = run(true, channel_major, w);
                 assert_eq!(fast.0, [w.batch * w.windows(), w.columns()]);
-                assert_eq!(fast, run(false, channel_major), "{w:?}, channel-major {channel_major}");
+                let slow = run(false, channel_major, w);
+                assert_eq!(fast, slow, "{w:?}, channel-major {channel_major}");
             }
         }
     }
@@ -708,6 +734,7 @@ mod tests {
             stride: [2, 2],
             pad_before: [1, 1],
             pad_after: [1, 1],
+            layout: Layout::ChannelMajor,
         };
         let u = to_vec(unfold_2d(x, w));
         #[rustfmt::skip]
@@ -733,16 +760,19 @@ mod tests {
             stride: [2, 2],
             pad_before: [1, 1],
             pad_after: [1, 0],
+            layout: Layout::ChannelMajor,
         };
         let x = image(w);
         let rows = w.batch * w.windows();
         let y: Vec<f32> = input(rows, w.columns(), 1).iter().map(|v| v * 0.5).collect();
         let shape = [w.batch, w.channels, w.height, w.width];
         let unfolded = to_vec(unfold_2d(tensor(x.clone(), shape, &device), w));
-        let folded = Tensor::<4>::from_dispatch(<Dispatch as UnfoldBackend>::fold_2d(
-            tensor(y.clone(), [rows, w.columns()], &device).into_dispatch(),
-            w,
-        ));
-        assert_adjoint(&x, &unfolded, &y, &to_vec(folded));
+        for layout in LAYOUTS {
+            let folded = Tensor::<4>::from_dispatch(<Dispatch as UnfoldBackend>::fold_2d(
+                tensor(y.clone(), [rows, w.columns()], &device).into_dispatch(),
+                Windows2d { layout, ..w },
+            ));
+            assert_adjoint(&x, &unfolded, &y, &to_vec(folded));
+        }
     }
 }

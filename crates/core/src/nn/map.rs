@@ -7,7 +7,7 @@ use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Int, Tensor};
-use crate::kernels::{self, Windows2d, group_norm_act};
+use crate::kernels::{self, Layout, Windows2d, group_norm_act, group_norm_act_channels_last};
 use crate::nn::Activation;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -59,19 +59,25 @@ pub struct MapEncoder {
 }
 
 impl MapEncoder {
-    /// Each convolution is one unfolding and one product ([`conv2d_unfolded`]), whose
-    /// channels-last output GroupNorm reads through its channel-major view.
+    /// Each convolution is one unfolding and one product ([`conv2d_unfolded`]). The maps stay
+    /// channels last from layer to layer: GroupNorm reads the product's channels-last output
+    /// through a channel-major view and stores its own output (and, backward, the product's
+    /// gradient) channels last too, and the next unfolding reads each pixel's channels
+    /// together and gives its gradient back in the same layout. So no pass of either direction
+    /// transposes a map.
     pub fn forward(&self, x: Tensor<4>) -> Tensor<4> {
-        let mut h = x;
+        let (mut h, mut stored) = (x, Layout::ChannelMajor);
         for (c, n) in self.convs.iter().zip(&self.norms) {
-            let y = conv2d_unfolded(c, h);
+            let y = conv2d_unfolded(c, h, stored);
             let [batch, rows, cols, channels] = y.dims();
             // GroupNorm's statistics run over a group's channels and all pixels, so the
             // fused kernel sees the grid as [batch, channels, pixels]
             let y = y.reshape([batch, rows * cols, channels]).swap_dims(1, 2);
-            h = group_norm_act(n, y, Some(Activation::Relu)).reshape([batch, channels, rows, cols]);
+            let y = group_norm_act_channels_last(n, y, Some(Activation::Relu));
+            h = y.swap_dims(1, 2).reshape([batch, rows, cols, channels]).permute([0, 3, 1, 2]);
+            stored = Layout::ChannelsLast;
         }
-        conv2d_unfolded(&self.head, h).permute([0, 3, 1, 2])
+        conv2d_unfolded(&self.head, h, stored).permute([0, 3, 1, 2])
     }
 
     /// [`MapEncoder::forward`] with burn's `conv2d` (the reference the tests compare with).
@@ -89,9 +95,10 @@ impl MapEncoder {
 
 /// `conv` over `x [batch, channels, height, width]` (any strides) -> `[batch, height_out,
 /// width_out, out_channels]` (channels last): the unfolded windows times the weight, plus the
-/// bias. Convolutions this does not cover (dilated, grouped, `Same` padding) and other backends
-/// run burn's `conv2d`.
-pub fn conv2d_unfolded(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
+/// bias. `stored` says how `x` is stored, so that its gradient is stored alike (any layout gives
+/// the same numbers). Convolutions this does not cover (dilated, grouped, `Same` padding) and
+/// other backends run burn's `conv2d`.
+pub fn conv2d_unfolded(conv: &Conv2d, x: Tensor<4>, stored: Layout) -> Tensor<4> {
     let [batch, channels, height, width] = x.dims();
     let pads = match conv.padding {
         PaddingConfig2d::Valid => Some(([0, 0], [0, 0])),
@@ -111,6 +118,7 @@ pub fn conv2d_unfolded(conv: &Conv2d, x: Tensor<4>) -> Tensor<4> {
         stride: conv.stride,
         pad_before,
         pad_after,
+        layout: stored,
     };
     let columns = kernels::unfold_2d(x, windows);
     let [out_channels, _, kernel_rows, kernel_cols] = conv.weight.dims();
