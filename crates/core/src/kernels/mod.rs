@@ -218,24 +218,24 @@ impl<'a, E: HostFloat> Strided<'a, E> {
     #[inline(always)]
     pub(crate) fn column(&self, a: usize, c: usize, out: &mut [E]) {
         let start = self.offset + a * self.strides[0] + c * self.strides[2];
-        if self.strides[1] == 1 {
-            out.copy_from_slice(&self.storage[start..start + out.len()]);
-        } else {
-            for (b, o) in out.iter_mut().enumerate() {
-                *o = self.storage[start + b * self.strides[1]];
-            }
-        }
+        self.gather(start, self.strides[1], out);
     }
 
     /// `[a, b, 0..out.len()]` into `out`.
     #[inline(always)]
     pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
         let start = self.offset + a * self.strides[0] + b * self.strides[1];
-        if self.strides[2] == 1 {
+        self.gather(start, self.strides[2], out);
+    }
+
+    /// `out.len()` elements from `start`, `stride` apart.
+    #[inline(always)]
+    fn gather(&self, start: usize, stride: usize, out: &mut [E]) {
+        if stride == 1 {
             out.copy_from_slice(&self.storage[start..start + out.len()]);
         } else {
-            for (c, o) in out.iter_mut().enumerate() {
-                *o = self.storage[start + c * self.strides[2]];
+            for (i, o) in out.iter_mut().enumerate() {
+                *o = self.storage[start + i * stride];
             }
         }
     }
