@@ -276,15 +276,11 @@ fn forward_host<E: HostFloat>(
     let mut normalized = vec![E::default(); if keep { total } else { 0 }];
     let mut slope = vec![E::default(); if keep && s.activation.is_some() { total } else { 0 }];
     let block = s.block();
-    if s.layout == Layout::ChannelsLast {
-        let rstd = with_strided::<E, _>(x, |view| {
-            let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
-            forward_channels_last(&block_view, &mut output, &mut normalized, &mut slope)
-        });
-        return Forward { output, normalized, slope, rstd };
-    }
     let rstd = with_strided::<E, _>(x, |view| {
         let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
+        if s.layout == Layout::ChannelsLast {
+            return forward_channels_last(&block_view, &mut output, &mut normalized, &mut slope);
+        }
         let blocks = output.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
         match (keep, s.activation.is_some()) {
             (false, _) => blocks
