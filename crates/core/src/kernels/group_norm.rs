@@ -20,7 +20,12 @@
 //! the next. That path runs one sequence per task over its `[length, channels]` values: the
 //! statistics are per-channel sums over the pixels (lanes over the channels, flushed to f64),
 //! and the normalization and the backward's closed form run over each pixel's channels, so no
-//! pass transposes the map.
+//! pass transposes the map. Its loops are compiled for 8, 16, 32 and 64 channels (other counts
+//! run them with the count read at run time), and what they read per channel or accumulate is
+//! a local row ([`ChannelRow`]): an array the compiler keeps in registers and knows aliases
+//! nothing the loop writes, so the unrolled loops vectorize. Sequences of one step (an MLP's
+//! features `[batch, width, 1]`, whose two layouts are the same values) run that path too,
+//! group by group over contiguous channels.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -61,6 +66,15 @@ impl NormShape {
     /// Elements of one sequence (all its groups).
     fn image(&self) -> usize {
         self.channels * self.length
+    }
+    /// Whether the kernels run the channels-last loops: for that layout, and for sequences of
+    /// one step (an MLP's features), whose two layouts are the same values in the same order.
+    fn runs_channels_last(&self) -> bool {
+        self.layout == Layout::ChannelsLast || self.is_features()
+    }
+    /// Sequences of one step: each group is a contiguous run of its channels.
+    fn is_features(&self) -> bool {
+        self.length == 1
     }
     /// A contiguous flex tensor of shape `[batch, channels, length]` stored in `self.layout`
     /// holding `values` (in that layout's order).
@@ -278,7 +292,7 @@ fn forward_host<E: HostFloat>(
     let block = s.block();
     let rstd = with_strided::<E, _>(x, |view| {
         let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
-        if s.layout == Layout::ChannelsLast {
+        if s.runs_channels_last() {
             return forward_channels_last(&block_view, &mut output, &mut normalized, &mut slope);
         }
         let blocks = output.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
@@ -325,29 +339,44 @@ fn chunks_or_none<E>(buffer: &mut [E], len: usize, count: usize) -> Vec<Option<&
     }
 }
 
-/// Pixels summed into the lanes of the tensor's type before they are added to the f64 sums.
+/// Pixels summed into the lanes of the tensor's type before they are added to the f64 sums;
+/// also the pixels one pass of the forward normalizes before it applies the activation to them
+/// (while they are in the L1 cache).
 const PIXELS_PER_FLUSH: usize = 128;
 
-/// Per-channel sums of `f(pixel)` over a sequence's `[length, channels]` values, in f64: each
-/// channel is a lane of the tensor's type over [`PIXELS_PER_FLUSH`] pixels at a time, so the
-/// loop over a pixel's channels vectorizes.
+/// Adds the lanes to the f64 sums and clears them.
 #[inline(always)]
-fn channel_sums<E: HostFloat>(
-    image: &[E],
-    channels: usize,
-    mut f: impl FnMut(usize, &[E], &mut [E]),
-) -> Vec<f64> {
-    let (mut sums, mut lanes) = (vec![0.0f64; channels], vec![E::default(); channels]);
-    for (chunk_index, chunk) in image.chunks(channels * PIXELS_PER_FLUSH).enumerate() {
-        for (t, pixel) in chunk.chunks_exact(channels).enumerate() {
-            f(chunk_index * PIXELS_PER_FLUSH + t, pixel, &mut lanes);
-        }
-        for (s, l) in sums.iter_mut().zip(lanes.iter_mut()) {
-            *s += l.to_f64();
-            *l = E::default();
-        }
+fn flush<E: HostFloat>(sums: &mut [f64], lanes: &mut [E]) {
+    for (s, l) in sums.iter_mut().zip(lanes.iter_mut()) {
+        *s += l.to_f64();
+        *l = E::default();
     }
-    sums
+}
+
+/// One value per channel, local to a sequence's loops: an array for a compiled channel count
+/// `C` (so that the loops keep it in registers and know it aliases nothing they write), a
+/// vector of the run-time count for `C = 0`.
+struct ChannelRow<E, const C: usize> {
+    fixed: [E; C],
+    any: Vec<E>,
+}
+
+impl<E: HostFloat, const C: usize> ChannelRow<E, C> {
+    #[inline(always)]
+    fn zeros(channels: usize) -> Self {
+        let any = if C == 0 { vec![E::default(); channels] } else { Vec::new() };
+        Self { fixed: [E::default(); C], any }
+    }
+    #[inline(always)]
+    fn from_slice(values: &[E]) -> Self {
+        let mut row = Self::zeros(values.len());
+        row.values().copy_from_slice(values);
+        row
+    }
+    #[inline(always)]
+    fn values(&mut self) -> &mut [E] {
+        if C == 0 { &mut self.any } else { &mut self.fixed }
+    }
 }
 
 /// Each group's total of the per-channel `sums`, spread back to its channels.
@@ -356,13 +385,28 @@ fn group_totals(sums: &[f64], s: NormShape) -> Vec<f64> {
     sums.chunks(per).flat_map(|group| std::iter::repeat_n(group.iter().sum::<f64>(), per)).collect()
 }
 
+/// Channels per pixel that the channels-last loops are compiled for; other counts run the same
+/// loops with the count read at run time (`C = 0`).
+macro_rules! with_fixed_channels {
+    ($channels:expr, $f:ident :: <$e:ty> ($($arg:expr),*)) => {
+        match $channels {
+            8 => $f::<$e, 8>($($arg),*),
+            16 => $f::<$e, 16>($($arg),*),
+            32 => $f::<$e, 32>($($arg),*),
+            64 => $f::<$e, 64>($($arg),*),
+            _ => $f::<$e, 0>($($arg),*),
+        }
+    };
+}
+
 /// The forward of sequence `b` with everything stored channels last (`image`, `normalized` and
-/// `slope` are its `[length, channels]` values): the pixels are copied in, then the statistics
-/// are per-channel sums over the pixels (the mean, then the variance of the centred values),
-/// and the normalization runs over each pixel's channels. Returns the groups' reciprocal
-/// standard deviations.
+/// `slope` are its `[length, channels]` values), for `C` channels (`0`: any). Three passes over
+/// the pixels: copy them in while summing each channel, sum the squares of the centred values,
+/// then normalize each pixel's channels (and apply the activation, a chunk of pixels at a
+/// time). What the loops read per channel and each pixel's values are local rows
+/// ([`ChannelRow`]). Returns the groups' reciprocal standard deviations.
 #[inline(always)]
-fn forward_sequence_channels_last<E: HostFloat>(
+fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
     view: &ForwardBlock<E>,
     b: usize,
     image: &mut [E],
@@ -370,44 +414,127 @@ fn forward_sequence_channels_last<E: HostFloat>(
     slope: Option<&mut [E]>,
 ) -> Vec<f64> {
     let ForwardBlock { x, gamma, beta, shape: s } = *view;
-    let (c, count) = (s.channels, s.block() as f64);
-    for (t, pixel) in image.chunks_exact_mut(c).enumerate() {
-        x.column(b, t, pixel);
-    }
-    let sums = channel_sums(image, c, |_, p, lanes| {
-        lanes.iter_mut().zip(p).for_each(|(l, &v)| *l += v);
-    });
-    let mean: Vec<E> = group_totals(&sums, s).iter().map(|&v| E::from_f64(v / count)).collect();
-    let squares = channel_sums(image, c, |_, p, lanes| {
-        for ((l, &v), &m) in lanes.iter_mut().zip(p).zip(&mean) {
-            *l += (v - m) * (v - m);
+    let c = if C == 0 { s.channels } else { C };
+    let count = s.block() as f64;
+    let chunk = c * PIXELS_PER_FLUSH;
+    let (mut sums, mut lanes) = (vec![0.0f64; c], ChannelRow::<E, C>::zeros(c));
+    let lanes = &mut lanes.values()[..c];
+    for (chunk_index, pixels) in image.chunks_mut(chunk).enumerate() {
+        for (t, pixel) in pixels.chunks_exact_mut(c).enumerate() {
+            x.column(b, chunk_index * PIXELS_PER_FLUSH + t, pixel);
+            lanes.iter_mut().zip(&*pixel).for_each(|(l, &v)| *l += v);
         }
-    });
+        flush(&mut sums, lanes);
+    }
+    let mean: Vec<E> = group_totals(&sums, s).iter().map(|&v| E::from_f64(v / count)).collect();
+    let mut mean = ChannelRow::<E, C>::from_slice(&mean);
+    let mean = &mean.values()[..c];
+    let mut squares = vec![0.0f64; c];
+    for pixels in image.chunks(chunk) {
+        for pixel in pixels.chunks_exact(c) {
+            for ((l, &v), &m) in lanes.iter_mut().zip(pixel).zip(mean) {
+                *l += (v - m) * (v - m);
+            }
+        }
+        flush(&mut squares, lanes);
+    }
     let rstd: Vec<f64> =
         group_totals(&squares, s).iter().map(|&v| 1.0 / (v / count + s.epsilon).sqrt()).collect();
     let rstd_e: Vec<E> = rstd.iter().map(|&v| E::from_f64(v)).collect();
-    let mut normalized = normalized;
-    for (t, pixel) in image.chunks_exact_mut(c).enumerate() {
-        let kept = normalized.as_deref_mut().map(|n| &mut n[t * c..(t + 1) * c]);
-        let normalize = |k: usize, v: E| (v - mean[k]) * rstd_e[k];
-        match kept {
-            Some(kept) => {
-                for (k, (v, n)) in pixel.iter_mut().zip(kept).enumerate() {
-                    *n = normalize(k, *v);
-                    *v = *n * gamma[k] + beta[k];
-                }
+    let (mut rstd_e, mut gamma, mut beta) = (
+        ChannelRow::<E, C>::from_slice(&rstd_e),
+        ChannelRow::<E, C>::from_slice(&gamma[..c]),
+        ChannelRow::<E, C>::from_slice(&beta[..c]),
+    );
+    let (rstd_e, gamma, beta) = (&rstd_e.values()[..c], &gamma.values()[..c], &beta.values()[..c]);
+    let (mut value, mut norm) = (ChannelRow::<E, C>::zeros(c), ChannelRow::<E, C>::zeros(c));
+    let (value, norm) = (&mut value.values()[..c], &mut norm.values()[..c]);
+    let mut normalized = normalized.map(|n| n.chunks_mut(chunk));
+    let mut slope = slope.map(|d| d.chunks_mut(chunk));
+    for pixels in image.chunks_mut(chunk) {
+        let mut kept = normalized
+            .as_mut()
+            .map(|n| n.next().expect("as many chunks as the image").chunks_exact_mut(c));
+        for pixel in pixels.chunks_exact_mut(c) {
+            value.copy_from_slice(pixel);
+            for k in 0..c {
+                norm[k] = (value[k] - mean[k]) * rstd_e[k];
+                value[k] = norm[k] * gamma[k] + beta[k];
             }
-            None => {
-                for (k, v) in pixel.iter_mut().enumerate() {
-                    *v = normalize(k, *v) * gamma[k] + beta[k];
-                }
+            pixel.copy_from_slice(value);
+            if let Some(kept) = kept.as_mut() {
+                kept.next().expect("as many pixels as the image").copy_from_slice(norm);
             }
         }
+        if let Some(kind) = s.activation {
+            let slope = slope.as_mut().map(|d| d.next().expect("as many chunks as the image"));
+            super::activate_slice(kind, pixels, slope);
+        }
     }
+    rstd.chunks(s.per_group()).map(|g| g[0]).collect()
+}
+
+/// The forward of sequence `b` of one step (an MLP's features, `image` its channels): each
+/// group is a contiguous run of channels, normalized with the group's statistics. Returns the
+/// groups' reciprocal standard deviations.
+#[inline(always)]
+fn forward_features<E: HostFloat>(
+    view: &ForwardBlock<E>,
+    b: usize,
+    image: &mut [E],
+    normalized: Option<&mut [E]>,
+    slope: Option<&mut [E]>,
+) -> Vec<f64> {
+    let ForwardBlock { x, gamma, beta, shape: s } = *view;
+    let per = s.per_group();
+    x.column(b, 0, image);
+    let mut normalized = normalized.map(|n| n.chunks_mut(per));
+    let groups = image.chunks_mut(per).zip(gamma.chunks(per)).zip(beta.chunks(per));
+    let rstd = groups
+        .map(|((group, gamma), beta)| {
+            let mean = E::from_f64(sum_lanes(group, |v| v) / per as f64);
+            let var = sum_lanes(group, |v| (v - mean) * (v - mean)) / per as f64;
+            let rstd = 1.0 / (var + s.epsilon).sqrt();
+            let r = E::from_f64(rstd);
+            match normalized.as_mut().map(|n| n.next().expect("as many groups as the image")) {
+                Some(kept) => {
+                    for (((v, n), &g), &b) in group.iter_mut().zip(kept).zip(gamma).zip(beta) {
+                        *n = (*v - mean) * r;
+                        *v = *n * g + b;
+                    }
+                }
+                None => {
+                    for ((v, &g), &b) in group.iter_mut().zip(gamma).zip(beta) {
+                        *v = (*v - mean) * r * g + b;
+                    }
+                }
+            }
+            rstd
+        })
+        .collect();
     if let Some(kind) = s.activation {
         super::activate_slice(kind, image, slope);
     }
-    rstd.chunks(s.per_group()).map(|g| g[0]).collect()
+    rstd
+}
+
+/// [`forward_sequence_channels_last`] compiled for the shape's channel count, or
+/// [`forward_features`].
+#[inline(always)]
+fn forward_sequence_any_channels<E: HostFloat>(
+    view: &ForwardBlock<E>,
+    b: usize,
+    image: &mut [E],
+    normalized: Option<&mut [E]>,
+    slope: Option<&mut [E]>,
+) -> Vec<f64> {
+    if view.shape.is_features() {
+        return forward_features(view, b, image, normalized, slope);
+    }
+    with_fixed_channels!(
+        view.shape.channels,
+        forward_sequence_channels_last::<E>(view, b, image, normalized, slope)
+    )
 }
 
 /// The forward with everything stored channels last, one sequence per task. Returns the
@@ -429,40 +556,55 @@ fn forward_channels_last<E: HostFloat>(
         .map(|(b, ((image, normalized), slope))| {
             wide(
                 #[inline(always)]
-                || forward_sequence_channels_last(view, b, image, normalized, slope),
+                || forward_sequence_any_channels(view, b, image, normalized, slope),
             )
         })
         .collect();
     rstd.concat()
 }
 
-/// The backward of sequence `b` stored channels last (`dx` its `[length, channels]` values):
-/// `dx` holds the output's gradient after the activation's slope, then the closed form runs
-/// over each pixel's channels. Returns `(Σ dy n, Σ dy)` per channel.
+/// The backward of sequence `b` stored channels last (`dx` its `[length, channels]` values),
+/// for `C` channels (`0`: any). Two passes over the pixels: copy the output's gradient in,
+/// times the activation's slope, while summing `dy` and `dy n` per channel; then the closed
+/// form over each pixel's channels. As in the forward, the loops read and accumulate local
+/// rows ([`ChannelRow`]). Returns `(Σ dy n, Σ dy)` per channel.
 #[inline(always)]
-fn backward_sequence_channels_last<E: HostFloat>(
+fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
     view: &BackwardBlock<E>,
     b: usize,
     rstd: &[f64],
     dx: &mut [E],
 ) -> (Vec<f64>, Vec<f64>) {
     let s = view.shape;
-    let (c, per, image) = (s.channels, s.per_group(), s.image());
+    let c = if C == 0 { s.channels } else { C };
+    let (per, image, chunk) = (s.per_group(), s.image(), c * PIXELS_PER_FLUSH);
     let normalized = &view.normalized[b * image..(b + 1) * image];
     let slope = view.slope.map(|d| &d[b * image..(b + 1) * image]);
-    for (t, pixel) in dx.chunks_exact_mut(c).enumerate() {
-        view.dy.column(b, t, pixel);
-        if let Some(slope) = slope {
-            pixel.iter_mut().zip(&slope[t * c..(t + 1) * c]).for_each(|(d, &k)| *d = *d * k);
+    let (mut dbeta, mut dgamma) = (vec![0.0f64; c], vec![0.0f64; c]);
+    let (mut lanes_dy, mut lanes_dy_n) =
+        (ChannelRow::<E, C>::zeros(c), ChannelRow::<E, C>::zeros(c));
+    let (lanes_dy, lanes_dy_n) = (&mut lanes_dy.values()[..c], &mut lanes_dy_n.values()[..c]);
+    let mut value = ChannelRow::<E, C>::zeros(c);
+    let value = &mut value.values()[..c];
+    for (chunk_index, (pixels, n)) in dx.chunks_mut(chunk).zip(normalized.chunks(chunk)).enumerate()
+    {
+        let first = chunk_index * PIXELS_PER_FLUSH;
+        let slope = slope.map(|d| &d[first * c..first * c + pixels.len()]);
+        for (t, (pixel, n)) in pixels.chunks_exact_mut(c).zip(n.chunks_exact(c)).enumerate() {
+            view.dy.column(b, first + t, value);
+            if let Some(slope) = slope {
+                let k = &slope[t * c..(t + 1) * c];
+                value.iter_mut().zip(k).for_each(|(d, &k)| *d = *d * k);
+            }
+            for k in 0..c {
+                lanes_dy[k] += value[k];
+                lanes_dy_n[k] += value[k] * n[k];
+            }
+            pixel.copy_from_slice(value);
         }
+        flush(&mut dbeta, lanes_dy);
+        flush(&mut dgamma, lanes_dy_n);
     }
-    let dbeta = channel_sums(dx, c, |_, p, lanes| {
-        lanes.iter_mut().zip(p).for_each(|(l, &v)| *l += v);
-    });
-    let dgamma = channel_sums(dx, c, |t, p, lanes| {
-        let n = &normalized[t * c..(t + 1) * c];
-        lanes.iter_mut().zip(p).zip(n).for_each(|((l, &v), &n)| *l += v * n);
-    });
     // dn = dy * gamma: the group means of dn and dn * n, per channel
     let scaled = |sums: &[f64]| -> Vec<f64> {
         sums.iter().zip(view.gamma).map(|(&v, g)| v * g.to_f64()).collect()
@@ -473,12 +615,79 @@ fn backward_sequence_channels_last<E: HostFloat>(
     };
     let (mean_dn, mean_dn_n) = (mean_of(scaled(&dbeta)), mean_of(scaled(&dgamma)));
     let rstd: Vec<E> = (0..c).map(|k| E::from_f64(rstd[b * s.groups + k / per])).collect();
+    let (mut mean_dn, mut mean_dn_n, mut rstd, mut gamma) = (
+        ChannelRow::<E, C>::from_slice(&mean_dn),
+        ChannelRow::<E, C>::from_slice(&mean_dn_n),
+        ChannelRow::<E, C>::from_slice(&rstd),
+        ChannelRow::<E, C>::from_slice(&view.gamma[..c]),
+    );
+    let (mean_dn, mean_dn_n, rstd, gamma) = (
+        &mean_dn.values()[..c],
+        &mean_dn_n.values()[..c],
+        &rstd.values()[..c],
+        &gamma.values()[..c],
+    );
     for (pixel, n) in dx.chunks_exact_mut(c).zip(normalized.chunks_exact(c)) {
+        value.copy_from_slice(pixel);
         for k in 0..c {
-            pixel[k] = rstd[k] * (pixel[k] * view.gamma[k] - mean_dn[k] - n[k] * mean_dn_n[k]);
+            value[k] = rstd[k] * (value[k] * gamma[k] - mean_dn[k] - n[k] * mean_dn_n[k]);
+        }
+        pixel.copy_from_slice(value);
+    }
+    (dgamma, dbeta)
+}
+
+/// The backward of sequence `b` of one step (`dx` its channels), group by group. Returns
+/// `(dy n, dy)` per channel.
+#[inline(always)]
+fn backward_features<E: HostFloat>(
+    view: &BackwardBlock<E>,
+    b: usize,
+    rstd: &[f64],
+    dx: &mut [E],
+) -> (Vec<f64>, Vec<f64>) {
+    let s = view.shape;
+    let (c, per) = (s.channels, s.per_group());
+    let normalized = &view.normalized[b * c..(b + 1) * c];
+    view.dy.column(b, 0, dx);
+    if let Some(slope) = view.slope {
+        dx.iter_mut().zip(&slope[b * c..(b + 1) * c]).for_each(|(d, &k)| *d = *d * k);
+    }
+    let dgamma: Vec<f64> = dx.iter().zip(normalized).map(|(&d, &n)| (d * n).to_f64()).collect();
+    let dbeta: Vec<f64> = dx.iter().map(|d| d.to_f64()).collect();
+    let groups = dx.chunks_mut(per).zip(normalized.chunks(per)).zip(view.gamma.chunks(per));
+    for (g, ((dx, n), gamma)) in groups.enumerate() {
+        // dn = dy * gamma: the group's sums of dn and dn * n
+        let channels = g * per..(g + 1) * per;
+        let weighted = |sums: &[f64]| -> f64 {
+            sums.iter().zip(gamma).map(|(&v, g)| v * g.to_f64()).sum::<f64>() / per as f64
+        };
+        let mean_dn = E::from_f64(weighted(&dbeta[channels.clone()]));
+        let mean_dn_n = E::from_f64(weighted(&dgamma[channels]));
+        let r = E::from_f64(rstd[b * s.groups + g]);
+        for ((v, &n), &g) in dx.iter_mut().zip(n).zip(gamma) {
+            *v = r * (*v * g - mean_dn - n * mean_dn_n);
         }
     }
     (dgamma, dbeta)
+}
+
+/// [`backward_sequence_channels_last`] compiled for the shape's channel count, or
+/// [`backward_features`].
+#[inline(always)]
+fn backward_sequence_any_channels<E: HostFloat>(
+    view: &BackwardBlock<E>,
+    b: usize,
+    rstd: &[f64],
+    dx: &mut [E],
+) -> (Vec<f64>, Vec<f64>) {
+    if view.shape.is_features() {
+        return backward_features(view, b, rstd, dx);
+    }
+    with_fixed_channels!(
+        view.shape.channels,
+        backward_sequence_channels_last::<E>(view, b, rstd, dx)
+    )
 }
 
 /// The backward with everything stored channels last, one sequence per task; returns each
@@ -495,7 +704,7 @@ fn backward_channels_last<E: HostFloat>(
         .map(|(b, dx)| {
             wide(
                 #[inline(always)]
-                || backward_sequence_channels_last(view, b, rstd, dx),
+                || backward_sequence_any_channels(view, b, rstd, dx),
             )
         })
         .collect()
@@ -515,7 +724,7 @@ fn backward_host<E: HostFloat>(
     let mut dx = vec![E::default(); s.batch * s.channels * l];
     // per block: (sum dy * n, sum dy) for each of its channels
     let partials: Vec<(Vec<f64>, Vec<f64>)> = with_strided::<E, _>(grad, |dy_view| {
-        if s.layout == Layout::ChannelsLast {
+        if s.runs_channels_last() {
             let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
             return backward_channels_last(&view, &saved.rstd, &mut dx);
         }
@@ -535,10 +744,7 @@ fn backward_host<E: HostFloat>(
     let mut dbeta = vec![0.0; s.channels];
     for (index, (dg, db)) in partials.iter().enumerate() {
         // channel-major: one part per (sequence, group); channels last: one per sequence
-        let c0 = match s.layout {
-            Layout::ChannelMajor => (index % s.groups) * per,
-            Layout::ChannelsLast => 0,
-        };
+        let c0 = if s.runs_channels_last() { 0 } else { (index % s.groups) * per };
         let per = dg.len();
         for ci in 0..per {
             dgamma[c0 + ci] += dg[ci];
@@ -722,18 +928,22 @@ mod tests {
 
     /// Values and the gradients of input, gamma and beta agree with burn's GroupNorm and each
     /// activation, for a channel-major input and a transposed (time-major) view, each stored
-    /// in both layouts, with rows shorter than the sums' lanes, rows that fill them with a
-    /// remainder, and (300) more pixels than the channels-last sums take before a flush.
+    /// in both layouts, with sequences of one step (an MLP's features), rows shorter than the
+    /// sums' lanes, rows that fill them with a remainder, and (300) more pixels than the
+    /// channels-last sums take before a flush; with 8 channels (a count the channels-last loops
+    /// are compiled for) and 12 (read at run time).
     #[test]
     fn fused_op_equals_burns_group_norm_and_mish() {
-        for length in [7, 19, 300] {
-            fused_op_equals_burns_group_norm(length);
+        for (length, channels, groups) in
+            [(1, 8, 4), (1, 12, 4), (7, 8, 4), (19, 8, 4), (300, 8, 4), (19, 12, 4), (300, 12, 4)]
+        {
+            fused_op_equals_burns_group_norm(length, channels, groups);
         }
     }
 
-    fn fused_op_equals_burns_group_norm(length: usize) {
+    fn fused_op_equals_burns_group_norm(length: usize, channels: usize, groups: usize) {
         let device = cpu().autodiff();
-        let (batch, channels, groups) = (3, 8, 4);
+        let batch = 3;
         let host: Vec<f32> =
             (0..batch * channels * length).map(|i| ((i * 7919) % 31) as f32 / 5.0 - 3.0).collect();
         let weight: Vec<f32> =
@@ -780,7 +990,7 @@ mod tests {
                         assert!(
                             (a - b).abs() <= 2e-5 * b.abs().max(1.0),
                             "{what} ({activation:?}, transposed {transposed}, {layout:?}, \
-                             length {length}): {a} vs {b}"
+                             length {length}, {channels} channels): {a} vs {b}"
                         );
                     }
                 }
