@@ -9,7 +9,7 @@ use motionkit_core::rng::{NormalTensor, Rng};
 use motionkit_core::train::{AdamConfig, Stepper};
 use motionkit_data::orca::{OrcaConfig, generate_scene};
 
-use crate::config::TraceConfig;
+use crate::config::{LossConfig, TraceConfig};
 use crate::features::{collate, extract, training_refs};
 use crate::guidance::parse_spec;
 use crate::model::TraceModel;
@@ -145,38 +145,65 @@ pub fn run(
         value: median(times),
         unit: "ms".into(),
     });
-    // training throughput on a few generated scenes
+    // the reference's loss, which the PyTorch twin computes, then the checkpoint's own when it
+    // adds the obstacle term
+    let reference = TraceConfig { loss: LossConfig::default(), ..cfg.clone() };
+    let step = training_step(&reference, reps, &dev);
+    push(Measure {
+        name: "training step fwd+bwd+Adam, batch 64 (model only)".into(),
+        value: step.model_ms,
+        unit: "ms".into(),
+    });
+    push(Measure {
+        name: format!("training throughput incl. features, batch 64 ({} preset)", cfg.preset),
+        value: step.samples_per_second,
+        unit: "samples/s".into(),
+    });
+    if cfg.loss.obstacle_weight > 0.0 {
+        push(Measure {
+            name: format!(
+                "the same step with the obstacle term (loss.obstacle_weight {})",
+                cfg.loss.obstacle_weight
+            ),
+            value: training_step(cfg, reps, &dev).model_ms,
+            unit: "ms".into(),
+        });
+    }
+    out
+}
+
+/// What [`training_step`] measures.
+struct TrainingStep {
+    /// Median ms of the loss, its backward and the Adam step.
+    model_ms: f64,
+    /// Samples per second, including their feature extraction and collation.
+    samples_per_second: f64,
+}
+
+/// Training steps at batch 64 on a few generated scenes, from a fresh model of `cfg`, with
+/// `cfg`'s loss.
+fn training_step(cfg: &TraceConfig, reps: usize, dev: &Device) -> TrainingStep {
     let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
     let refs = training_refs(&scenes, &cfg.features, 1);
     let sched = Schedule::cosine_default(cfg.diffusion.steps);
-    let init = motionkit_core::backend::with_seed(&dev, 0, || TraceModel::new(cfg, &dev));
+    let init = motionkit_core::backend::with_seed(dev, 0, || TraceModel::new(cfg, dev));
     let mut st = Stepper::new(init, AdamConfig::new().init(), 2e-4, Some(10.0));
     let batch = 64;
     let n = (reps * 5).max(5);
-    let (mut tt, mut tm) = (Vec::new(), Vec::new());
+    let (mut total, mut model) = (Vec::new(), Vec::new());
     for k in 0..n + 2 {
         let mut r = Rng::derive(0, k as u64);
         let s0 = Instant::now();
         let smp: Vec<_> =
             (0..batch).map(|_| extract(&scenes, *r.pick(&refs), &cfg.features)).collect();
-        let (c, tg) = collate(&smp, &cfg.features, &dev, Some((&mut r, &cfg.dropout)));
+        let (c, tg) = collate(&smp, &cfg.features, dev, Some((&mut r, &cfg.dropout)));
         let s1 = Instant::now();
-        let l = loss(st.model(), &c, &tg.unwrap(), cfg, &sched, &mut r);
+        let l = loss(st.model(), &c, &tg.expect("training targets"), cfg, &sched, &mut r);
         st.step(l);
         if k >= 2 {
-            tt.push(s0.elapsed().as_secs_f64());
-            tm.push(s1.elapsed().as_secs_f64() * 1e3);
+            total.push(s0.elapsed().as_secs_f64());
+            model.push(s1.elapsed().as_secs_f64() * 1e3);
         }
     }
-    push(Measure {
-        name: format!("training step fwd+bwd+Adam, batch {batch} (model only)"),
-        value: median(tm),
-        unit: "ms".into(),
-    });
-    push(Measure {
-        name: format!("training throughput incl. features, batch {batch} ({} preset)", cfg.preset),
-        value: batch as f64 / median(tt),
-        unit: "samples/s".into(),
-    });
-    out
+    TrainingStep { model_ms: median(model), samples_per_second: batch as f64 / median(total) }
 }
