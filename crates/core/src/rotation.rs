@@ -27,6 +27,15 @@ pub fn cross(a: Tensor<2>, b: Tensor<2>) -> Tensor<2> {
     )
 }
 
+/// The products `a b` of batches of small matrices, `[N, r, k] x [N, k, c] -> [N, r, c]`, as
+/// one broadcast product and a sum over `k`. For 3 x 3 rotations this is far cheaper than
+/// `matmul`, which runs one gemm call per matrix of the batch.
+pub fn small_matmul(a: Tensor<3>, b: Tensor<3>) -> Tensor<3> {
+    let ([n, r, k], [nb, kb, c]) = (a.dims(), b.dims());
+    assert!(nb == n && kb == k, "small_matmul: [{n}, {r}, {k}] times [{nb}, {kb}, {c}]");
+    (a.reshape([n, r, k, 1]) * b.reshape([n, 1, k, c])).sum_dim(2).reshape([n, r, c])
+}
+
 /// Rotation matrices `[N, 3, 3]` of axis-angle vectors `[N, 3]` (Rodrigues).
 pub fn axis_angle_to_matrix(r: Tensor<2>) -> Tensor<3> {
     let [n, _] = r.dims();
@@ -55,7 +64,8 @@ pub fn axis_angle_to_matrix(r: Tensor<2>) -> Tensor<3> {
         1,
     )
     .reshape([n, 3, 3]);
-    let rr = r.clone().reshape([n, 3, 1]).matmul(r.reshape([n, 1, 3]));
+    // the outer products r r^T, elementwise (a batched `matmul` is one gemm call per matrix)
+    let rr = r.clone().reshape([n, 3, 1]) * r.reshape([n, 1, 3]);
     let eye = Tensor::<2>::eye(3, &device).reshape([1, 3, 3]);
     let diag = (b.clone() * t2).neg() + 1.0;
     eye * diag.reshape([n, 1, 1]) + rr * b.reshape([n, 1, 1]) + k * a.reshape([n, 1, 1])
@@ -160,6 +170,38 @@ mod tests {
     use super::*;
     use crate::backend::{tensor_f64, to_vec_f64};
     use motionkit_geometry_free::*;
+
+    /// `small_matmul` gives `matmul`'s values and gradients (to f32 rounding), for square and
+    /// rectangular batches.
+    #[test]
+    fn small_matmul_equals_matmul() {
+        let device = crate::backend::cpu().autodiff();
+        for (n, r, k, c) in [(5, 3, 3, 3), (4, 22, 3, 3), (3, 2, 4, 5)] {
+            let values = |len: usize, seed: usize| -> Vec<f64> {
+                (0..len).map(|i| (((i + seed) * 37) % 19) as f64 / 7.0 - 1.3).collect()
+            };
+            let run = |small: bool| {
+                let a = tensor_f64(values(n * r * k, 1), [n, r, k], &device).require_grad();
+                let b = tensor_f64(values(n * k * c, 5), [n, k, c], &device).require_grad();
+                let y = if small {
+                    small_matmul(a.clone(), b.clone())
+                } else {
+                    a.clone().matmul(b.clone())
+                };
+                let probe = tensor_f64(values(n * r * c, 3), [n, r, c], &device);
+                let grads = (y.clone() * probe).sum().backward();
+                [y, a.grad(&grads).unwrap(), b.grad(&grads).unwrap()].map(to_vec_f64)
+            };
+            for (fast, reference) in run(true).iter().zip(run(false)) {
+                assert_eq!(fast.len(), reference.len());
+                for (x, y) in fast.iter().zip(&reference) {
+                    // f32 sums: gemm's fused multiply-adds round differently
+                    let tolerance = 1e-6 * y.abs().max(1.0);
+                    assert!((x - y).abs() < tolerance, "[{n}, {r}, {k}] x [{c}]: {x} vs {y}");
+                }
+            }
+        }
+    }
 
     /// Host Rodrigues for comparison (kept here: core does not depend on geometry).
     mod motionkit_geometry_free {

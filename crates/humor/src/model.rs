@@ -12,7 +12,7 @@ use motionkit_core::checkpoint::ModelConfig;
 use motionkit_core::dist::DiagGaussian;
 use motionkit_core::nn::mlp::{Mlp, MlpConfig, NormKind, RolledMlp};
 pub use motionkit_core::preset::Preset;
-use motionkit_core::rotation::axis_angle_to_matrix;
+use motionkit_core::rotation::{axis_angle_to_matrix, small_matmul};
 use serde::{Deserialize, Serialize};
 
 use crate::state::{BODY_ROTATIONS, JOINT_COUNT, STATE};
@@ -293,7 +293,7 @@ pub fn compose(x_prev: Tensor<2>, out: Tensor<2>, absolute: bool) -> Tensor<2> {
     let add = |a: Tensor<2>, d: Tensor<2>| if absolute { d } else { a + d };
     let rotate = |aa: Tensor<2>, prev: Tensor<2>, count: usize| {
         let r = axis_angle_to_matrix(aa.reshape([n * count, 3]));
-        let r = if absolute { r } else { r.matmul(prev.reshape([n * count, 3, 3])) };
+        let r = if absolute { r } else { small_matmul(r, prev.reshape([n * count, 3, 3])) };
         r.reshape([n, count * 9])
     };
     Tensor::cat(

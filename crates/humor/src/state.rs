@@ -8,6 +8,7 @@
 //! that the body's heading points along -Y (anny's facing direction).
 
 use motionkit_core::backend::{Device, Tensor, tensor_f64};
+use motionkit_core::rotation::small_matmul;
 use motionkit_geometry::rot3::{self, V3};
 
 use crate::data::Clip;
@@ -109,11 +110,11 @@ impl Frame {
         let n = p.dims()[0];
         let p = p.reshape([n, count, 3]);
         let out = if inverse {
-            let v = p.matmul(self.rotation.clone());
+            let v = small_matmul(p, self.rotation.clone());
             if shift { v + self.origin.clone() } else { v }
         } else {
             let p = if shift { p - self.origin.clone() } else { p };
-            p.matmul(self.rotation.clone().swap_dims(1, 2))
+            small_matmul(p, self.rotation.clone().swap_dims(1, 2))
         };
         out.reshape([n, count * 3])
     }
@@ -127,7 +128,7 @@ impl Frame {
             vec![
                 self.points(part(TRANS, 3), 1, inverse, true),
                 self.points(part(TRANS_VEL, 3), 1, inverse, false),
-                a.matmul(root).reshape([n, 9]),
+                small_matmul(a, root).reshape([n, 9]),
                 self.points(part(ROOT_VEL, 3), 1, inverse, false),
                 part(POSE, BODY_ROTATIONS * 9),
                 self.points(part(JOINTS, 66), JOINT_COUNT, inverse, true),
