@@ -182,6 +182,45 @@ mod tests {
     use super::*;
     use crate::backend::{cpu, tensor, to_vec};
 
+    /// The query reads the grid bilinearly between pixel centres, clamped at the border, as a
+    /// host formula of the same convention computes it, per channel.
+    #[test]
+    fn bilinear_query_matches_the_host_formula() {
+        let device = cpu();
+        let (b, c, h, w, n) = (2, 3, 5, 7, 9);
+        let grid: Vec<f32> =
+            (0..b * c * h * w).map(|i| ((i * 29) % 23) as f32 / 4.0 - 2.0).collect();
+        // inside, on pixel centres, on the border and outside (clamped)
+        let pos: Vec<f32> = (0..b * n * 2).map(|i| ((i * 17) % 25) as f32 / 10.0 - 1.2).collect();
+        let out = to_vec(bilinear_query(
+            tensor(grid.clone(), [b, c, h, w], &device),
+            tensor(pos.clone(), [b, n, 2], &device),
+        ));
+        let coordinate = |p: f32, size: usize| -> (usize, f32) {
+            let x = (((p + 1.0) * size as f32 - 1.0) * 0.5).clamp(0.0, (size - 1) as f32);
+            let x0 = x.floor().min((size.max(2) - 2) as f32);
+            (x0 as usize, x - x0)
+        };
+        for bi in 0..b {
+            for q in 0..n {
+                let (u0, fu) = coordinate(pos[(bi * n + q) * 2], w);
+                let (v0, fv) = coordinate(pos[(bi * n + q) * 2 + 1], h);
+                for ch in 0..c {
+                    let at = |row: usize, col: usize| grid[((bi * c + ch) * h + row) * w + col];
+                    let expected = at(v0, u0) * (1.0 - fu) * (1.0 - fv)
+                        + at(v0, u0 + 1) * fu * (1.0 - fv)
+                        + at(v0 + 1, u0) * (1.0 - fu) * fv
+                        + at(v0 + 1, u0 + 1) * fu * fv;
+                    let got = out[(bi * n + q) * c + ch];
+                    assert!(
+                        (got - expected).abs() < 1e-5,
+                        "[{bi}, {q}, {ch}]: {got} vs {expected}"
+                    );
+                }
+            }
+        }
+    }
+
     /// The channels-last forward (unfolding + product) computes what burn's `conv2d` does:
     /// values, and the gradients of the raster and of every convolution's weight and bias.
     #[test]
