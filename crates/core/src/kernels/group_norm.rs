@@ -656,15 +656,15 @@ fn backward_features<E: HostFloat>(
     let dgamma: Vec<f64> = dx.iter().zip(normalized).map(|(&d, &n)| (d * n).to_f64()).collect();
     let dbeta: Vec<f64> = dx.iter().map(|d| d.to_f64()).collect();
     let groups = dx.chunks_mut(per).zip(normalized.chunks(per)).zip(view.gamma.chunks(per));
-    for (g, ((dx, n), gamma)) in groups.enumerate() {
+    for (group, ((dx, n), gamma)) in groups.enumerate() {
         // dn = dy * gamma: the group's sums of dn and dn * n
-        let channels = g * per..(g + 1) * per;
+        let channels = group * per..(group + 1) * per;
         let weighted = |sums: &[f64]| -> f64 {
             sums.iter().zip(gamma).map(|(&v, g)| v * g.to_f64()).sum::<f64>() / per as f64
         };
         let mean_dn = E::from_f64(weighted(&dbeta[channels.clone()]));
         let mean_dn_n = E::from_f64(weighted(&dgamma[channels]));
-        let r = E::from_f64(rstd[b * s.groups + g]);
+        let r = E::from_f64(rstd[b * s.groups + group]);
         for ((v, &n), &g) in dx.iter_mut().zip(n).zip(gamma) {
             *v = r * (*v * g - mean_dn - n * mean_dn_n);
         }
