@@ -67,14 +67,14 @@ impl NormShape {
     fn image(&self) -> usize {
         self.channels * self.length
     }
-    /// Whether the kernels run the channels-last loops: for that layout, and for sequences of
-    /// one step (an MLP's features), whose two layouts are the same values in the same order.
-    fn runs_channels_last(&self) -> bool {
-        self.layout == Layout::ChannelsLast || self.is_features()
-    }
-    /// Sequences of one step: each group is a contiguous run of its channels.
-    fn is_features(&self) -> bool {
-        self.length == 1
+    /// The loops that run this normalization. Sequences of one step (an MLP's features) run
+    /// the features loops in either layout: both store the same values in the same order.
+    fn loops(&self) -> Loops {
+        match (self.length, self.layout) {
+            (1, _) => Loops::Features,
+            (_, Layout::ChannelsLast) => Loops::Pixels,
+            (_, Layout::ChannelMajor) => Loops::Blocks,
+        }
     }
     /// A contiguous flex tensor of shape `[batch, channels, length]` stored in `self.layout`
     /// holding `values` (in that layout's order).
@@ -86,6 +86,17 @@ impl NormShape {
             }
         }
     }
+}
+
+/// Which loops run a normalization ([`NormShape::loops`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Loops {
+    /// Channel-major: one task per (sequence, group) block, row by row.
+    Blocks,
+    /// Channels last: one task per sequence, over each pixel's channels.
+    Pixels,
+    /// Sequences of one step: one task per sequence, each group a contiguous run of channels.
+    Features,
 }
 
 /// The custom operation: `y = act(gamma * normalize(x) + beta)` over `[batch, channels, time]`
@@ -292,8 +303,8 @@ fn forward_host<E: HostFloat>(
     let block = s.block();
     let rstd = with_strided::<E, _>(x, |view| {
         let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
-        if s.runs_channels_last() {
-            return forward_channels_last(&block_view, &mut output, &mut normalized, &mut slope);
+        if s.loops() != Loops::Blocks {
+            return forward_sequences(&block_view, &mut output, &mut normalized, &mut slope);
         }
         let blocks = output.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
         match (keep, s.activation.is_some()) {
@@ -518,28 +529,10 @@ fn forward_features<E: HostFloat>(
     rstd
 }
 
-/// [`forward_sequence_channels_last`] compiled for the shape's channel count, or
-/// [`forward_features`].
-#[inline(always)]
-fn forward_sequence_any_channels<E: HostFloat>(
-    view: &ForwardBlock<E>,
-    b: usize,
-    image: &mut [E],
-    normalized: Option<&mut [E]>,
-    slope: Option<&mut [E]>,
-) -> Vec<f64> {
-    if view.shape.is_features() {
-        return forward_features(view, b, image, normalized, slope);
-    }
-    with_fixed_channels!(
-        view.shape.channels,
-        forward_sequence_channels_last::<E>(view, b, image, normalized, slope)
-    )
-}
-
-/// The forward with everything stored channels last, one sequence per task. Returns the
-/// reciprocal standard deviations in (sequence, group) order.
-fn forward_channels_last<E: HostFloat>(
+/// The forward of the [`Loops::Pixels`] and [`Loops::Features`] loops, one sequence per task
+/// (the pixel loops compiled for the shape's channel count). Returns the reciprocal standard
+/// deviations in (sequence, group) order.
+fn forward_sequences<E: HostFloat>(
     view: &ForwardBlock<E>,
     output: &mut [E],
     normalized: &mut [E],
@@ -556,7 +549,13 @@ fn forward_channels_last<E: HostFloat>(
         .map(|(b, ((image, normalized), slope))| {
             wide(
                 #[inline(always)]
-                || forward_sequence_any_channels(view, b, image, normalized, slope),
+                || match s.loops() {
+                    Loops::Features => forward_features(view, b, image, normalized, slope),
+                    _ => with_fixed_channels!(
+                        s.channels,
+                        forward_sequence_channels_last::<E>(view, b, image, normalized, slope)
+                    ),
+                },
             )
         })
         .collect();
@@ -672,27 +671,9 @@ fn backward_features<E: HostFloat>(
     (dgamma, dbeta)
 }
 
-/// [`backward_sequence_channels_last`] compiled for the shape's channel count, or
-/// [`backward_features`].
-#[inline(always)]
-fn backward_sequence_any_channels<E: HostFloat>(
-    view: &BackwardBlock<E>,
-    b: usize,
-    rstd: &[f64],
-    dx: &mut [E],
-) -> (Vec<f64>, Vec<f64>) {
-    if view.shape.is_features() {
-        return backward_features(view, b, rstd, dx);
-    }
-    with_fixed_channels!(
-        view.shape.channels,
-        backward_sequence_channels_last::<E>(view, b, rstd, dx)
-    )
-}
-
-/// The backward with everything stored channels last, one sequence per task; returns each
-/// sequence's `(Σ dy n, Σ dy)` per channel, in order.
-fn backward_channels_last<E: HostFloat>(
+/// The backward of the [`Loops::Pixels`] and [`Loops::Features`] loops, one sequence per task;
+/// returns each sequence's `(Σ dy n, Σ dy)` per channel, in order.
+fn backward_sequences<E: HostFloat>(
     view: &BackwardBlock<E>,
     rstd: &[f64],
     dx: &mut [E],
@@ -704,7 +685,13 @@ fn backward_channels_last<E: HostFloat>(
         .map(|(b, dx)| {
             wide(
                 #[inline(always)]
-                || backward_sequence_any_channels(view, b, rstd, dx),
+                || match s.loops() {
+                    Loops::Features => backward_features(view, b, rstd, dx),
+                    _ => with_fixed_channels!(
+                        s.channels,
+                        backward_sequence_channels_last::<E>(view, b, rstd, dx)
+                    ),
+                },
             )
         })
         .collect()
@@ -724,9 +711,9 @@ fn backward_host<E: HostFloat>(
     let mut dx = vec![E::default(); s.batch * s.channels * l];
     // per block: (sum dy * n, sum dy) for each of its channels
     let partials: Vec<(Vec<f64>, Vec<f64>)> = with_strided::<E, _>(grad, |dy_view| {
-        if s.runs_channels_last() {
+        if s.loops() != Loops::Blocks {
             let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
-            return backward_channels_last(&view, &saved.rstd, &mut dx);
+            return backward_sequences(&view, &saved.rstd, &mut dx);
         }
         dx.par_chunks_mut(block)
             .enumerate()
@@ -743,8 +730,8 @@ fn backward_host<E: HostFloat>(
     let mut dgamma = vec![0.0; s.channels];
     let mut dbeta = vec![0.0; s.channels];
     for (index, (dg, db)) in partials.iter().enumerate() {
-        // channel-major: one part per (sequence, group); channels last: one per sequence
-        let c0 = if s.runs_channels_last() { 0 } else { (index % s.groups) * per };
+        // blocks: one part per (sequence, group); the other loops: one per sequence
+        let c0 = if s.loops() == Loops::Blocks { (index % s.groups) * per } else { 0 };
         let per = dg.len();
         for ci in 0..per {
             dgamma[c0 + ci] += dg[ci];
