@@ -147,15 +147,19 @@ pub fn run(
     });
     // the reference's loss, which the PyTorch twin computes, then the checkpoint's own when it
     // adds the obstacle term
+    let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
     let reference = TraceConfig { loss: LossConfig::default(), ..cfg.clone() };
-    let step = training_step(&reference, reps, &dev);
+    let step = training_step(&scenes, &reference, reps, &dev);
     push(Measure {
-        name: "training step fwd+bwd+Adam, batch 64 (model only)".into(),
+        name: format!("training step fwd+bwd+Adam, batch {TRAINING_BATCH} (model only)"),
         value: step.model_ms,
         unit: "ms".into(),
     });
     push(Measure {
-        name: format!("training throughput incl. features, batch 64 ({} preset)", cfg.preset),
+        name: format!(
+            "training throughput incl. features, batch {TRAINING_BATCH} ({} preset)",
+            cfg.preset
+        ),
         value: step.samples_per_second,
         unit: "samples/s".into(),
     });
@@ -165,7 +169,7 @@ pub fn run(
                 "the same step with the obstacle term (loss.obstacle_weight {})",
                 cfg.loss.obstacle_weight
             ),
-            value: training_step(cfg, reps, &dev).model_ms,
+            value: training_step(&scenes, cfg, reps, &dev).model_ms,
             unit: "ms".into(),
         });
     }
@@ -180,22 +184,29 @@ struct TrainingStep {
     samples_per_second: f64,
 }
 
-/// Training steps at batch 64 on a few generated scenes, from a fresh model of `cfg`, with
-/// `cfg`'s loss.
-fn training_step(cfg: &TraceConfig, reps: usize, dev: &Device) -> TrainingStep {
-    let scenes: Vec<_> = (0..24).map(|i| generate_scene(&OrcaConfig::maps(), 3, i)).collect();
-    let refs = training_refs(&scenes, &cfg.features, 1);
+/// Batch of the timed training steps.
+const TRAINING_BATCH: usize = 64;
+
+/// Training steps at [`TRAINING_BATCH`] on `scenes`, from a fresh model of `cfg`, with `cfg`'s
+/// loss.
+fn training_step(
+    scenes: &[motionkit_data::Scene],
+    cfg: &TraceConfig,
+    reps: usize,
+    dev: &Device,
+) -> TrainingStep {
+    let refs = training_refs(scenes, &cfg.features, 1);
     let sched = Schedule::cosine_default(cfg.diffusion.steps);
     let init = motionkit_core::backend::with_seed(dev, 0, || TraceModel::new(cfg, dev));
     let mut st = Stepper::new(init, AdamConfig::new().init(), 2e-4, Some(10.0));
-    let batch = 64;
+    let batch = TRAINING_BATCH;
     let n = (reps * 5).max(5);
     let (mut total, mut model) = (Vec::new(), Vec::new());
     for k in 0..n + 2 {
         let mut r = Rng::derive(0, k as u64);
         let s0 = Instant::now();
         let smp: Vec<_> =
-            (0..batch).map(|_| extract(&scenes, *r.pick(&refs), &cfg.features)).collect();
+            (0..batch).map(|_| extract(scenes, *r.pick(&refs), &cfg.features)).collect();
         let (c, tg) = collate(&smp, &cfg.features, dev, Some((&mut r, &cfg.dropout)));
         let s1 = Instant::now();
         let l = loss(st.model(), &c, &tg.expect("training targets"), cfg, &sched, &mut r);
