@@ -38,7 +38,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::{HostFloat, Layout, dims3, native, new_flex, unsupported};
+use super::{HostFloat, Layout, dims3, native, new_flex, unsupported, wide};
 use crate::backend::Tensor;
 
 /// Sizes of one unfolding: the input `[batch, length, channels]`, the window and its stride.
@@ -130,23 +130,29 @@ impl Windows2d {
 /// `offset + b*s0 + y*s1 + x*s2 + c*s3` (`strides` in pixel order: batch, row, column, channel),
 /// so permuted views need no copy. The rank-4 counterpart of `kernels::Strided`, whose rows are
 /// a rank-3 tensor's last axis; here the channel axis is read wherever it lies.
-struct Pixels<'a, E> {
-    storage: &'a [E],
+pub(super) struct Pixels<'a, E> {
+    pub(super) storage: &'a [E],
     offset: usize,
-    strides: [usize; 4],
+    pub(super) strides: [usize; 4],
 }
 
 impl<E: HostFloat> Pixels<'_, E> {
+    /// Where pixel `[b, y, x]`'s first channel is.
+    #[inline(always)]
+    pub(super) fn at(&self, b: usize, y: usize, x: usize) -> usize {
+        let [s0, s1, s2, _] = self.strides;
+        self.offset + b * s0 + y * s1 + x * s2
+    }
+
     /// The channels of pixel `[b, y, x]` into `out`.
     #[inline(always)]
     fn read(&self, b: usize, y: usize, x: usize, out: &mut [MaybeUninit<E>]) {
-        let [s0, s1, s2, s3] = self.strides;
-        let start = self.offset + b * s0 + y * s1 + x * s2;
-        if s3 == 1 {
+        let start = self.at(b, y, x);
+        if self.strides[3] == 1 {
             out.write_copy_of_slice(&self.storage[start..start + out.len()]);
         } else {
             for (c, o) in out.iter_mut().enumerate() {
-                *o = MaybeUninit::new(self.storage[start + c * s3]);
+                *o = MaybeUninit::new(self.storage[start + c * self.strides[3]]);
             }
         }
     }
@@ -154,7 +160,7 @@ impl<E: HostFloat> Pixels<'_, E> {
 
 /// Runs `f` on a pixel view of `x`, a sequence `[batch, length, channels]` (height 1) or an image
 /// `[batch, channels, height, width]`, copying it first only when it has negative strides.
-fn with_pixels<E: HostFloat, R>(x: &FlexTensor, f: impl FnOnce(&Pixels<E>) -> R) -> R {
+pub(super) fn with_pixels<E: HostFloat, R>(x: &FlexTensor, f: impl FnOnce(&Pixels<E>) -> R) -> R {
     let view = |t: &FlexTensor| -> Option<[usize; 4]> {
         let strides = t.layout().strides();
         if strides.iter().any(|&s| s < 0) {
@@ -232,18 +238,26 @@ fn unfold_host<E: HostFloat>(x: &FlexTensor, w: Windows2d) -> Vec<E> {
     out
 }
 
-/// The windows of image `b` whose pixels' channels are contiguous: one copy per tap.
+/// The windows of image `b` whose pixels' channels are contiguous: one copy per tap, or per
+/// window row where the row's pixels are adjacent in the input and all inside it.
 fn unfold_pixels<E: HostFloat>(
     view: &Pixels<E>,
     w: Windows2d,
     b: usize,
     image: &mut [MaybeUninit<E>],
 ) {
-    let (cols, c) = (w.size_out()[1], w.channels);
+    let (cols, c, taps) = (w.size_out()[1], w.channels, w.kernel[1]);
+    // a window row's taps are one contiguous run of the input where its pixels are adjacent
+    let adjacent = view.strides[3] == 1 && view.strides[2] == c;
     for (o, window) in image.chunks_mut(w.columns()).enumerate() {
         let (oy, ox) = (o / cols, o % cols);
         for i in 0..w.kernel[0] {
             let y = w.source(0, oy, i);
+            let inside = w.source(1, ox, taps - 1).is_some();
+            if let (true, true, Some(y), Some(x)) = (adjacent, inside, y, w.source(1, ox, 0)) {
+                view.read(b, y, x, &mut window[i * taps * c..(i + 1) * taps * c]);
+                continue;
+            }
             for j in 0..w.kernel[1] {
                 let tap = i * w.kernel[1] + j;
                 let target = &mut window[tap * c..(tap + 1) * c];
@@ -323,21 +337,10 @@ fn fold_host<E: HostFloat>(cols: &FlexTensor, w: Windows2d, channel_major: bool)
         // accumulated channels last (contiguous adds), then transposed when asked
         let mut scratch = (channel_major && c > 1).then(|| vec![E::default(); pixels * c]);
         let target = scratch.as_deref_mut().unwrap_or(&mut *image);
-        for (o, window) in windows.chunks(width).enumerate() {
-            let (oy, ox) = (o / out_cols, o % out_cols);
-            for i in 0..w.kernel[0] {
-                let Some(y) = w.source(0, oy, i) else { continue };
-                for j in 0..w.kernel[1] {
-                    if let Some(x) = w.source(1, ox, j) {
-                        let (tap, pixel) = (i * w.kernel[1] + j, y * w.width + x);
-                        let sums = &mut target[pixel * c..(pixel + 1) * c];
-                        for (t, &g) in sums.iter_mut().zip(&window[tap * c..(tap + 1) * c]) {
-                            *t += g;
-                        }
-                    }
-                }
-            }
-        }
+        wide(
+            #[inline(always)]
+            || add_windows(windows, w, target),
+        );
         if let Some(channels_last) = scratch {
             for (pixel, values) in channels_last.chunks(c).enumerate() {
                 for (channel, &v) in values.iter().enumerate() {
@@ -347,6 +350,36 @@ fn fold_host<E: HostFloat>(cols: &FlexTensor, w: Windows2d, channel_major: bool)
         }
     });
     out
+}
+
+/// Adds each window of one image (`windows`, its rows of the unfolded matrix) back to its pixels
+/// in `target`, the image's `[height, width, channels]` values.
+#[inline(always)]
+fn add_windows<E: HostFloat>(windows: &[E], w: Windows2d, target: &mut [E]) {
+    let (out_cols, c, taps) = (w.size_out()[1], w.channels, w.kernel[1]);
+    let add = |sums: &mut [E], values: &[E]| {
+        sums.iter_mut().zip(values).for_each(|(t, &g)| *t += g);
+    };
+    for (o, window) in windows.chunks(w.columns()).enumerate() {
+        let (oy, ox) = (o / out_cols, o % out_cols);
+        let inside = w.source(1, ox, taps - 1).is_some();
+        for i in 0..w.kernel[0] {
+            let Some(y) = w.source(0, oy, i) else { continue };
+            let row = &window[i * taps * c..(i + 1) * taps * c];
+            // a window row inside the image adds to one contiguous run of pixels
+            if let (true, Some(x)) = (inside, w.source(1, ox, 0)) {
+                let pixel = y * w.width + x;
+                add(&mut target[pixel * c..(pixel + taps) * c], row);
+                continue;
+            }
+            for j in 0..taps {
+                if let Some(x) = w.source(1, ox, j) {
+                    let pixel = y * w.width + x;
+                    add(&mut target[pixel * c..(pixel + 1) * c], &row[j * c..(j + 1) * c]);
+                }
+            }
+        }
+    }
 }
 
 /// `unfold_host` of `x` as an f32 or f64 flex tensor of shape `[batch * windows, columns]`.

@@ -6,7 +6,7 @@ use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{GroupNorm, GroupNormConfig, PaddingConfig2d};
 use serde::{Deserialize, Serialize};
 
-use crate::backend::{Device, Int, Tensor};
+use crate::backend::{Device, Tensor};
 use crate::kernels::{self, Layout, Windows2d, group_norm_act, group_norm_act_channels_last};
 use crate::nn::Activation;
 
@@ -142,39 +142,7 @@ pub fn conv2d_unfolded(conv: &Conv2d, x: Tensor<4>, stored: Layout) -> Tensor<4>
 /// C]`.
 /// Differentiable with respect to both the grid values and the positions.
 pub fn bilinear_query(grid: Tensor<4>, pos: Tensor<3>) -> Tensor<3> {
-    let [b, c, h, w] = grid.dims();
-    let n = pos.dims()[1];
-    // continuous pixel coordinates, clamped to the centres of border pixels
-    let u = ((pos.clone().narrow(2, 0, 1) + 1.0) * (w as f64) - 1.0) * 0.5; // [b, n, 1]
-    let v = ((pos.narrow(2, 1, 1) + 1.0) * (h as f64) - 1.0) * 0.5;
-    let u = u.clamp(0.0, (w - 1) as f64);
-    let v = v.clamp(0.0, (h - 1) as f64);
-    let u0 = u.clone().detach().floor().clamp(0.0, (w.max(2) - 2) as f64);
-    let v0 = v.clone().detach().floor().clamp(0.0, (h.max(2) - 2) as f64);
-    let fu = u - u0.clone(); // in [0, 1]
-    let fv = v - v0.clone();
-    let u0i: Tensor<3, Int> = u0.int();
-    let v0i: Tensor<3, Int> = v0.int();
-    let flat = grid.reshape([b, c, h * w]);
-    let (du, dv) = (if w > 1 { 1 } else { 0 }, if h > 1 { w as i64 } else { 0 });
-    let base = v0i * (w as i64) + u0i; // [b, n, 1]
-    let gather = |off: i64| -> Tensor<3> {
-        let idx = (base.clone() + off).reshape([b, 1, n]).expand([b, c, n]);
-        flat.clone().gather(2, idx) // [b, c, n]
-    };
-    let g00 = gather(0);
-    let g01 = gather(du);
-    let g10 = gather(dv);
-    let g11 = gather(dv + du);
-    let fu = fu.reshape([b, 1, n]);
-    let fv = fv.reshape([b, 1, n]);
-    let one_u = fu.clone().neg() + 1.0;
-    let one_v = fv.clone().neg() + 1.0;
-    let out = g00 * one_u.clone() * one_v.clone()
-        + g01 * fu.clone() * one_v
-        + g10 * one_u * fv.clone()
-        + g11 * fu * fv;
-    out.swap_dims(1, 2)
+    kernels::bilinear_query(grid, pos)
 }
 
 #[cfg(test)]
