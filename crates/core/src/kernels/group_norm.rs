@@ -20,12 +20,14 @@
 //! the next. That path runs one sequence per task over its `[length, channels]` values: the
 //! statistics are per-channel sums over the pixels (lanes over the channels, flushed to f64),
 //! and the normalization and the backward's closed form run over each pixel's channels, so no
-//! pass transposes the map. Its loops are compiled for 8, 16, 32 and 64 channels (other counts
+//! pass transposes the map. Its loops are compiled for 8, 16, 32, 64 and 128 channels (other counts
 //! run them with the count read at run time), and what they read per channel or accumulate is
 //! a local row ([`ChannelRow`]): an array the compiler keeps in registers and knows aliases
 //! nothing the loop writes, so the unrolled loops vectorize. Sequences of one step (an MLP's
 //! features `[batch, width, 1]`, whose two layouts are the same values) run that path too,
 //! group by group over contiguous channels.
+
+use std::mem::MaybeUninit;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -38,7 +40,10 @@ use burn::nn::GroupNorm;
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-use super::{HostFloat, Layout, Strided, dims3, native, new_flex, unsupported, wide, with_strided};
+use super::{
+    HostFloat, Layout, Strided, TaskBuffer, dims3, native, new_flex, unsupported, wide,
+    with_strided, zeroed,
+};
 use crate::backend::Tensor;
 use crate::nn::Activation;
 
@@ -53,6 +58,8 @@ struct NormShape {
     activation: Option<Activation>,
     /// How the output and the input's gradient are stored.
     layout: Layout,
+    /// What is added to the activation's output.
+    addend: AddendKind,
 }
 
 impl NormShape {
@@ -88,6 +95,25 @@ impl NormShape {
     }
 }
 
+/// What a normalization adds to its activation's output ([`group_norm_act_add`]).
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum AddendKind {
+    Nothing,
+    /// `[batch, channels]`: one value per sequence and channel, the same at every step.
+    PerChannel,
+    /// `[batch, channels, time]`, any strides: a residual.
+    Full,
+}
+
+/// The addend as the forward loops read it.
+#[derive(Clone, Copy)]
+enum AddendView<'a, E> {
+    Nothing,
+    /// The `[batch, channels]` values, row-major.
+    PerChannel(&'a [E]),
+    Full(&'a Strided<'a, E>),
+}
+
 /// Which loops run a normalization ([`NormShape::loops`]).
 #[derive(Clone, Copy, Debug, PartialEq)]
 enum Loops {
@@ -99,21 +125,35 @@ enum Loops {
     Features,
 }
 
-/// The custom operation: `y = act(gamma * normalize(x) + beta)` over `[batch, channels, time]`
-/// (any strides), with `act` the activation or the identity; `y` (and, in the backward, the
-/// input's gradient) is stored in `layout`: contiguous, or a view of contiguous `[batch, time,
-/// channels]` values.
+/// The custom operation: `y = act(gamma * normalize(x) + beta) + addend` over `[batch,
+/// channels, time]` (any strides), with `act` the activation or the identity and the addend
+/// nothing, `[batch, channels]` (the same at every step) or `[batch, channels, time]` (any
+/// strides); `y` (and, in the backward, the input's gradient) is stored in `settings.layout`:
+/// contiguous, or a view of contiguous `[batch, time, channels]` values.
 #[backend_extension(Flex, Autodiff)]
 pub trait GroupNormBackend: Backend {
     fn group_norm_act(
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
-        groups: usize,
-        epsilon: f64,
-        activation: Option<Activation>,
-        layout: Layout,
+        settings: NormSettings,
     ) -> FloatTensor<Self>;
+    fn group_norm_act_add(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        addend: FloatTensor<Self>,
+        settings: NormSettings,
+    ) -> FloatTensor<Self>;
+}
+
+/// The sizes and choices of one normalization that are not tensors.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct NormSettings {
+    pub groups: usize,
+    pub epsilon: f64,
+    pub activation: Option<Activation>,
+    pub layout: Layout,
 }
 
 /// What the backward needs: the normalized input, the activation's slope at the affine output
@@ -175,6 +215,15 @@ fn sum_lanes_pair<E: HostFloat>(a: &[E], b: &[E]) -> (f64, f64) {
     total
 }
 
+/// One backward task's sums per channel: `Σ dy n` and `Σ dy` of the gradient at the affine
+/// output (gamma's and beta's gradients), and with a per-channel addend `Σ dy` of the output's
+/// gradient (the addend's, per sequence).
+struct Partials {
+    dgamma: Vec<f64>,
+    dbeta: Vec<f64>,
+    dshift: Vec<f64>,
+}
+
 /// What one block of the backward reads.
 struct BackwardBlock<'a, E> {
     dy: &'a Strided<'a, E>,
@@ -184,27 +233,31 @@ struct BackwardBlock<'a, E> {
     shape: NormShape,
 }
 
-/// The input gradient of one (sequence, group) block into `dx`; returns the block's
-/// `(Σ dy n, Σ dy)` per channel (the gamma and beta gradients' parts).
+/// The input gradient of one (sequence, group) block into `dx`; returns the block's sums per
+/// channel.
 #[inline(always)]
 fn backward_block<E: HostFloat>(
     view: &BackwardBlock<E>,
     index: usize,
     rstd: f64,
     dx: &mut [E],
-) -> (Vec<f64>, Vec<f64>) {
+) -> Partials {
     let s = view.shape;
     let (per, l, block) = (s.per_group(), s.length, s.block());
     let (b, g) = (index / s.groups, index % s.groups);
     let (c0, base) = (g * per, index * block);
     let normalized = &view.normalized[base..base + block];
     let (mut dgamma, mut dbeta) = (vec![0.0; per], vec![0.0; per]);
+    let mut dshift = vec![0.0; if s.addend == AddendKind::PerChannel { per } else { 0 }];
     let (mut sum_dn, mut sum_dn_n) = (0.0, 0.0);
     // dx holds dy (after the activation's slope) until the last pass
     for ci in 0..per {
         let row = ci * l..(ci + 1) * l;
         let dy = &mut dx[row.clone()];
         view.dy.row(b, c0 + ci, dy);
+        if let Some(shift) = dshift.get_mut(ci) {
+            *shift = sum_lanes(dy, |v| v);
+        }
         if let Some(slope) = view.slope {
             let slope = &slope[base + row.start..base + row.end];
             dy.iter_mut().zip(slope).for_each(|(d, &k)| *d = *d * k);
@@ -227,7 +280,7 @@ fn backward_block<E: HostFloat>(
             *v = rstd * (*v * scale - mean_dn - n * mean_dn_n);
         }
     }
-    (dgamma, dbeta)
+    Partials { dgamma, dbeta, dshift }
 }
 
 /// What one block of the forward reads.
@@ -235,6 +288,7 @@ struct ForwardBlock<'a, E> {
     x: &'a Strided<'a, E>,
     gamma: &'a [E],
     beta: &'a [E],
+    addend: AddendView<'a, E>,
     shape: NormShape,
 }
 
@@ -248,7 +302,7 @@ fn forward_block<E: HostFloat>(
     normalized: Option<&mut [E]>,
     slope: Option<&mut [E]>,
 ) -> f64 {
-    let ForwardBlock { x, gamma, beta, shape: s } = *view;
+    let ForwardBlock { x, gamma, beta, addend, shape: s } = *view;
     let (b, g) = (index / s.groups, index % s.groups);
     let (per, l) = (s.per_group(), s.length);
     let c0 = g * per;
@@ -277,6 +331,15 @@ fn forward_block<E: HostFloat>(
     if let Some(kind) = s.activation {
         super::activate_slice(kind, output, slope);
     }
+    let rows = output.chunks_exact_mut(l).enumerate();
+    match addend {
+        AddendView::Nothing => {}
+        AddendView::PerChannel(values) => rows.for_each(|(ci, row)| {
+            let v = values[b * s.channels + c0 + ci];
+            row.iter_mut().for_each(|o| *o += v);
+        }),
+        AddendView::Full(residual) => rows.for_each(|(ci, row)| residual.add_row(b, c0 + ci, row)),
+    }
     rstd
 }
 
@@ -287,62 +350,91 @@ fn min_blocks(block: usize) -> usize {
     (1 << 15) / block.max(1)
 }
 
+/// Runs `f` on the forward loops' view of `addend`, the tensor of `s.addend`.
+fn with_addend<E: HostFloat, R>(
+    addend: Option<&FlexTensor>,
+    s: NormShape,
+    f: impl FnOnce(AddendView<E>) -> R,
+) -> R {
+    match (s.addend, addend) {
+        (AddendKind::Nothing, _) => f(AddendView::Nothing),
+        (AddendKind::PerChannel, Some(values)) => {
+            let values = values.to_contiguous();
+            f(AddendView::PerChannel(values.as_slice().expect("contiguous")))
+        }
+        (AddendKind::Full, Some(residual)) => {
+            with_strided::<E, _>(residual, |view| f(AddendView::Full(view)))
+        }
+        (kind, None) => unreachable!("group_norm_act: an addend of kind {kind:?} without values"),
+    }
+}
+
 fn forward_host<E: HostFloat>(
     x: &FlexTensor,
-    gamma: &FlexTensor,
-    beta: &FlexTensor,
+    (gamma, beta): (&FlexTensor, &FlexTensor),
+    addend: Option<&FlexTensor>,
     s: NormShape,
     keep: bool,
 ) -> Forward<E> {
     let (gamma, beta) = (gamma.to_contiguous(), beta.to_contiguous());
     let (gamma, beta): (&[E], &[E]) = (gamma.as_slice().unwrap(), beta.as_slice().unwrap());
     let total = s.batch * s.channels * s.length;
-    let mut output = vec![E::default(); total];
-    let mut normalized = vec![E::default(); if keep { total } else { 0 }];
-    let mut slope = vec![E::default(); if keep && s.activation.is_some() { total } else { 0 }];
+    let mut output = TaskBuffer::new(total);
+    let mut normalized = TaskBuffer::new(if keep { total } else { 0 });
+    let mut slope = TaskBuffer::new(if keep && s.activation.is_some() { total } else { 0 });
     let block = s.block();
+    let (out, kept, slopes) = (output.spare(), normalized.spare(), slope.spare());
     let rstd = with_strided::<E, _>(x, |view| {
-        let block_view = ForwardBlock { x: view, gamma, beta, shape: s };
-        if s.loops() != Loops::Blocks {
-            return forward_sequences(&block_view, &mut output, &mut normalized, &mut slope);
-        }
-        let blocks = output.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
-        match (keep, s.activation.is_some()) {
-            (false, _) => blocks
-                .map(|(i, out)| {
-                    wide(
-                        #[inline(always)]
-                        || forward_block(&block_view, i, out, None, None),
-                    )
-                })
-                .collect(),
-            (true, false) => blocks
-                .zip(normalized.par_chunks_mut(block))
-                .map(|((i, out), n)| {
-                    wide(
-                        #[inline(always)]
-                        || forward_block(&block_view, i, out, Some(n), None),
-                    )
-                })
-                .collect(),
-            (true, true) => blocks
-                .zip(normalized.par_chunks_mut(block))
-                .zip(slope.par_chunks_mut(block))
-                .map(|(((i, out), n), d)| {
-                    wide(
-                        #[inline(always)]
-                        || forward_block(&block_view, i, out, Some(n), Some(d)),
-                    )
-                })
-                .collect(),
-        }
+        with_addend(addend, s, |addend| {
+            let block_view = ForwardBlock { x: view, gamma, beta, addend, shape: s };
+            if s.loops() != Loops::Blocks {
+                return forward_sequences(&block_view, out, kept, slopes);
+            }
+            let blocks = out.par_chunks_mut(block).enumerate().with_min_len(min_blocks(block));
+            match (keep, s.activation.is_some()) {
+                (false, _) => blocks
+                    .map(|(i, out)| {
+                        wide(
+                            #[inline(always)]
+                            || forward_block(&block_view, i, zeroed(out), None, None),
+                        )
+                    })
+                    .collect(),
+                (true, false) => blocks
+                    .zip(kept.par_chunks_mut(block))
+                    .map(|((i, out), n)| {
+                        wide(
+                            #[inline(always)]
+                            || forward_block(&block_view, i, zeroed(out), Some(zeroed(n)), None),
+                        )
+                    })
+                    .collect(),
+                (true, true) => blocks
+                    .zip(kept.par_chunks_mut(block))
+                    .zip(slopes.par_chunks_mut(block))
+                    .map(|(((i, out), n), d)| {
+                        wide(
+                            #[inline(always)]
+                            || {
+                                let (out, n, d) = (zeroed(out), zeroed(n), zeroed(d));
+                                forward_block(&block_view, i, out, Some(n), Some(d))
+                            },
+                        )
+                    })
+                    .collect(),
+            }
+        })
     });
+    // SAFETY: both loops cut each buffer into chunks that cover it and zero every chunk in its
+    // task ([`zeroed`]); a buffer not kept is empty.
+    let (output, normalized, slope) =
+        unsafe { (output.into_vec(), normalized.into_vec(), slope.into_vec()) };
     Forward { output, normalized, slope, rstd }
 }
 
 /// `buffer` cut into `count` chunks of `len`, or `count` times `None` when it is empty (not
 /// kept).
-fn chunks_or_none<E>(buffer: &mut [E], len: usize, count: usize) -> Vec<Option<&mut [E]>> {
+fn chunks_or_none<T>(buffer: &mut [T], len: usize, count: usize) -> Vec<Option<&mut [T]>> {
     if buffer.is_empty() {
         (0..count).map(|_| None).collect()
     } else {
@@ -405,6 +497,7 @@ macro_rules! with_fixed_channels {
             16 => $f::<$e, 16>($($arg),*),
             32 => $f::<$e, 32>($($arg),*),
             64 => $f::<$e, 64>($($arg),*),
+            128 => $f::<$e, 128>($($arg),*),
             _ => $f::<$e, 0>($($arg),*),
         }
     };
@@ -424,7 +517,7 @@ fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
     normalized: Option<&mut [E]>,
     slope: Option<&mut [E]>,
 ) -> Vec<f64> {
-    let ForwardBlock { x, gamma, beta, shape: s } = *view;
+    let ForwardBlock { x, gamma, beta, addend, shape: s } = *view;
     let c = if C == 0 { s.channels } else { C };
     let count = s.block() as f64;
     let chunk = c * PIXELS_PER_FLUSH;
@@ -462,7 +555,12 @@ fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
     let (value, norm) = (&mut value.values()[..c], &mut norm.values()[..c]);
     let mut normalized = normalized.map(|n| n.chunks_mut(chunk));
     let mut slope = slope.map(|d| d.chunks_mut(chunk));
-    for pixels in image.chunks_mut(chunk) {
+    let mut shift = ChannelRow::<E, C>::zeros(c);
+    let shift = &mut shift.values()[..c];
+    if let AddendView::PerChannel(values) = addend {
+        shift.copy_from_slice(&values[b * c..(b + 1) * c]);
+    }
+    for (chunk_index, pixels) in image.chunks_mut(chunk).enumerate() {
         let mut kept = normalized
             .as_mut()
             .map(|n| n.next().expect("as many chunks as the image").chunks_exact_mut(c));
@@ -481,6 +579,16 @@ fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
             let slope = slope.as_mut().map(|d| d.next().expect("as many chunks as the image"));
             super::activate_slice(kind, pixels, slope);
         }
+        let pixels = pixels.chunks_exact_mut(c);
+        match addend {
+            AddendView::Nothing => {}
+            AddendView::PerChannel(_) => pixels.for_each(|pixel| {
+                pixel.iter_mut().zip(&*shift).for_each(|(o, &v)| *o += v);
+            }),
+            AddendView::Full(residual) => pixels.enumerate().for_each(|(t, pixel)| {
+                residual.add_column(b, chunk_index * PIXELS_PER_FLUSH + t, pixel)
+            }),
+        }
     }
     rstd.chunks(s.per_group()).map(|g| g[0]).collect()
 }
@@ -496,7 +604,7 @@ fn forward_features<E: HostFloat>(
     normalized: Option<&mut [E]>,
     slope: Option<&mut [E]>,
 ) -> Vec<f64> {
-    let ForwardBlock { x, gamma, beta, shape: s } = *view;
+    let ForwardBlock { x, gamma, beta, addend, shape: s } = *view;
     let per = s.per_group();
     x.column(b, 0, image);
     let mut normalized = normalized.map(|n| n.chunks_mut(per));
@@ -526,6 +634,14 @@ fn forward_features<E: HostFloat>(
     if let Some(kind) = s.activation {
         super::activate_slice(kind, image, slope);
     }
+    match addend {
+        AddendView::Nothing => {}
+        AddendView::PerChannel(values) => {
+            let c = s.channels;
+            image.iter_mut().zip(&values[b * c..(b + 1) * c]).for_each(|(o, &v)| *o += v);
+        }
+        AddendView::Full(residual) => residual.add_column(b, 0, image),
+    }
     rstd
 }
 
@@ -534,9 +650,9 @@ fn forward_features<E: HostFloat>(
 /// deviations in (sequence, group) order.
 fn forward_sequences<E: HostFloat>(
     view: &ForwardBlock<E>,
-    output: &mut [E],
-    normalized: &mut [E],
-    slope: &mut [E],
+    output: &mut [MaybeUninit<E>],
+    normalized: &mut [MaybeUninit<E>],
+    slope: &mut [MaybeUninit<E>],
 ) -> Vec<f64> {
     let s = view.shape;
     let normalized = chunks_or_none(normalized, s.image(), s.batch);
@@ -547,6 +663,8 @@ fn forward_sequences<E: HostFloat>(
         .into_par_iter()
         .with_min_len(min_blocks(s.image()))
         .map(|(b, ((image, normalized), slope))| {
+            let (image, normalized, slope) =
+                (zeroed(image), normalized.map(zeroed), slope.map(zeroed));
             wide(
                 #[inline(always)]
                 || match s.loops() {
@@ -566,23 +684,29 @@ fn forward_sequences<E: HostFloat>(
 /// for `C` channels (`0`: any). Two passes over the pixels: copy the output's gradient in,
 /// times the activation's slope, while summing `dy` and `dy n` per channel; then the closed
 /// form over each pixel's channels. As in the forward, the loops read and accumulate local
-/// rows ([`ChannelRow`]). Returns `(Σ dy n, Σ dy)` per channel.
+/// rows ([`ChannelRow`]). Returns the sequence's sums per channel.
 #[inline(always)]
 fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
     view: &BackwardBlock<E>,
     b: usize,
     rstd: &[f64],
     dx: &mut [E],
-) -> (Vec<f64>, Vec<f64>) {
+) -> Partials {
     let s = view.shape;
     let c = if C == 0 { s.channels } else { C };
     let (per, image, chunk) = (s.per_group(), s.image(), c * PIXELS_PER_FLUSH);
     let normalized = &view.normalized[b * image..(b + 1) * image];
     let slope = view.slope.map(|d| &d[b * image..(b + 1) * image]);
     let (mut dbeta, mut dgamma) = (vec![0.0f64; c], vec![0.0f64; c]);
-    let (mut lanes_dy, mut lanes_dy_n) =
-        (ChannelRow::<E, C>::zeros(c), ChannelRow::<E, C>::zeros(c));
-    let (lanes_dy, lanes_dy_n) = (&mut lanes_dy.values()[..c], &mut lanes_dy_n.values()[..c]);
+    let per_channel = s.addend == AddendKind::PerChannel;
+    let mut dshift = vec![0.0f64; if per_channel { c } else { 0 }];
+    let (mut lanes_dy, mut lanes_dy_n, mut lanes_shift) =
+        (ChannelRow::<E, C>::zeros(c), ChannelRow::<E, C>::zeros(c), ChannelRow::<E, C>::zeros(c));
+    let (lanes_dy, lanes_dy_n, lanes_shift) = (
+        &mut lanes_dy.values()[..c],
+        &mut lanes_dy_n.values()[..c],
+        &mut lanes_shift.values()[..c],
+    );
     let mut value = ChannelRow::<E, C>::zeros(c);
     let value = &mut value.values()[..c];
     for (chunk_index, (pixels, n)) in dx.chunks_mut(chunk).zip(normalized.chunks(chunk)).enumerate()
@@ -591,6 +715,9 @@ fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
         let slope = slope.map(|d| &d[first * c..first * c + pixels.len()]);
         for (t, (pixel, n)) in pixels.chunks_exact_mut(c).zip(n.chunks_exact(c)).enumerate() {
             view.dy.column(b, first + t, value);
+            if per_channel {
+                lanes_shift.iter_mut().zip(&*value).for_each(|(l, &v)| *l += v);
+            }
             if let Some(slope) = slope {
                 let k = &slope[t * c..(t + 1) * c];
                 value.iter_mut().zip(k).for_each(|(d, &k)| *d = *d * k);
@@ -603,6 +730,9 @@ fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
         }
         flush(&mut dbeta, lanes_dy);
         flush(&mut dgamma, lanes_dy_n);
+        if per_channel {
+            flush(&mut dshift, lanes_shift);
+        }
     }
     // dn = dy * gamma: the group means of dn and dn * n, per channel
     let scaled = |sums: &[f64]| -> Vec<f64> {
@@ -633,22 +763,26 @@ fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
         }
         pixel.copy_from_slice(value);
     }
-    (dgamma, dbeta)
+    Partials { dgamma, dbeta, dshift }
 }
 
-/// The backward of sequence `b` of one step (`dx` its channels), group by group. Returns
-/// `(dy n, dy)` per channel.
+/// The backward of sequence `b` of one step (`dx` its channels), group by group. Returns the
+/// sequence's sums per channel.
 #[inline(always)]
 fn backward_features<E: HostFloat>(
     view: &BackwardBlock<E>,
     b: usize,
     rstd: &[f64],
     dx: &mut [E],
-) -> (Vec<f64>, Vec<f64>) {
+) -> Partials {
     let s = view.shape;
     let (c, per) = (s.channels, s.per_group());
     let normalized = &view.normalized[b * c..(b + 1) * c];
     view.dy.column(b, 0, dx);
+    let dshift = match s.addend {
+        AddendKind::PerChannel => dx.iter().map(|d| d.to_f64()).collect(),
+        _ => Vec::new(),
+    };
     if let Some(slope) = view.slope {
         dx.iter_mut().zip(&slope[b * c..(b + 1) * c]).for_each(|(d, &k)| *d = *d * k);
     }
@@ -668,16 +802,16 @@ fn backward_features<E: HostFloat>(
             *v = r * (*v * g - mean_dn - n * mean_dn_n);
         }
     }
-    (dgamma, dbeta)
+    Partials { dgamma, dbeta, dshift }
 }
 
 /// The backward of the [`Loops::Pixels`] and [`Loops::Features`] loops, one sequence per task;
-/// returns each sequence's `(Σ dy n, Σ dy)` per channel, in order.
+/// returns each sequence's sums per channel, in order.
 fn backward_sequences<E: HostFloat>(
     view: &BackwardBlock<E>,
     rstd: &[f64],
     dx: &mut [E],
-) -> Vec<(Vec<f64>, Vec<f64>)> {
+) -> Vec<Partials> {
     let s = view.shape;
     dx.par_chunks_mut(s.image())
         .enumerate()
@@ -697,11 +831,17 @@ fn backward_sequences<E: HostFloat>(
         .collect()
 }
 
-/// Gradients of the input, gamma and beta from the gradient of the output.
-fn backward_host<E: HostFloat>(
-    grad: &FlexTensor,
-    saved: &Saved,
-) -> (FlexTensor, FlexTensor, FlexTensor) {
+/// The gradients of one normalization's inputs.
+struct InputGradients {
+    x: FlexTensor,
+    gamma: FlexTensor,
+    beta: FlexTensor,
+    /// The addend's, when there is one.
+    addend: Option<FlexTensor>,
+}
+
+/// Gradients of the input, gamma, beta and the addend from the gradient of the output.
+fn backward_host<E: HostFloat>(grad: &FlexTensor, saved: &Saved) -> InputGradients {
     let s = saved.shape;
     let (per, l, block) = (s.per_group(), s.length, s.block());
     let normalized: &[E] = saved.normalized.as_slice().unwrap();
@@ -709,8 +849,8 @@ fn backward_host<E: HostFloat>(
     let gamma = saved.gamma.to_contiguous();
     let gamma: &[E] = gamma.as_slice().unwrap();
     let mut dx = vec![E::default(); s.batch * s.channels * l];
-    // per block: (sum dy * n, sum dy) for each of its channels
-    let partials: Vec<(Vec<f64>, Vec<f64>)> = with_strided::<E, _>(grad, |dy_view| {
+    // per block (or sequence): its sums for each of its channels
+    let partials: Vec<Partials> = with_strided::<E, _>(grad, |dy_view| {
         if s.loops() != Loops::Blocks {
             let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
             return backward_sequences(&view, &saved.rstd, &mut dx);
@@ -729,45 +869,72 @@ fn backward_host<E: HostFloat>(
     });
     let mut dgamma = vec![0.0; s.channels];
     let mut dbeta = vec![0.0; s.channels];
-    for (index, (dg, db)) in partials.iter().enumerate() {
+    let mut dshift =
+        vec![0.0; if s.addend == AddendKind::PerChannel { s.batch * s.channels } else { 0 }];
+    for (index, part) in partials.iter().enumerate() {
         // blocks: one part per (sequence, group); the other loops: one per sequence
-        let c0 = if s.loops() == Loops::Blocks { (index % s.groups) * per } else { 0 };
-        let per = dg.len();
-        for ci in 0..per {
-            dgamma[c0 + ci] += dg[ci];
-            dbeta[c0 + ci] += db[ci];
+        let (b, c0) = match s.loops() {
+            Loops::Blocks => (index / s.groups, (index % s.groups) * per),
+            _ => (index, 0),
+        };
+        for (ci, (dg, db)) in part.dgamma.iter().zip(&part.dbeta).enumerate() {
+            dgamma[c0 + ci] += dg;
+            dbeta[c0 + ci] += db;
+        }
+        for (ci, &v) in part.dshift.iter().enumerate() {
+            dshift[b * s.channels + c0 + ci] = v;
         }
     }
-    let host = |v: Vec<f64>| new_flex(v.into_iter().map(E::from_f64).collect(), &[s.channels]);
-    (s.tensor(dx), host(dgamma), host(dbeta))
+    let host =
+        |v: Vec<f64>, shape: &[usize]| new_flex(v.into_iter().map(E::from_f64).collect(), shape);
+    let addend = match s.addend {
+        AddendKind::Nothing => None,
+        AddendKind::PerChannel => Some(host(dshift, &[s.batch, s.channels])),
+        // added after everything else: its gradient is the output's
+        AddendKind::Full => Some(grad.clone()),
+    };
+    InputGradients {
+        x: s.tensor(dx),
+        gamma: host(dgamma, &[s.channels]),
+        beta: host(dbeta, &[s.channels]),
+        addend,
+    }
 }
 
-fn norm_shape(
-    x: &FlexTensor,
-    groups: usize,
-    epsilon: f64,
-    activation: Option<Activation>,
-    layout: Layout,
-) -> NormShape {
+fn norm_shape(x: &FlexTensor, addend: Option<&FlexTensor>, settings: NormSettings) -> NormShape {
+    let NormSettings { groups, epsilon, activation, layout } = settings;
     let [batch, channels, length] = dims3(x.layout().shape(), "group_norm_act");
     assert!(
         groups > 0 && channels % groups == 0,
         "group_norm_act: {channels} channels do not split into {groups} groups"
     );
-    NormShape { batch, channels, length, groups, epsilon, activation, layout }
+    let addend = match addend.map(|t| t.layout().shape().clone()) {
+        None => AddendKind::Nothing,
+        Some(shape) if shape.as_slice() == [batch, channels] => AddendKind::PerChannel,
+        Some(shape) if shape.as_slice() == [batch, channels, length] => AddendKind::Full,
+        Some(shape) => panic!(
+            "group_norm_act: the addend's shape {shape:?} is neither [{batch}, {channels}] nor \
+             [{batch}, {channels}, {length}]"
+        ),
+    };
+    NormShape { batch, channels, length, groups, epsilon, activation, layout, addend }
 }
 
-fn run_forward(
-    x: &FlexTensor,
-    gamma: &FlexTensor,
-    beta: &FlexTensor,
-    s: NormShape,
-    keep: bool,
-) -> (FlexTensor, Option<Saved>) {
+/// The flex tensors of one normalization: its input, gamma and beta, and what it adds to the
+/// activation's output.
+struct Inputs<'a> {
+    x: &'a FlexTensor,
+    gamma: &'a FlexTensor,
+    beta: &'a FlexTensor,
+    addend: Option<&'a FlexTensor>,
+}
+
+fn run_forward(inputs: Inputs, s: NormShape, keep: bool) -> (FlexTensor, Option<Saved>) {
+    let Inputs { x, gamma, beta, addend } = inputs;
     let dims = [s.batch, s.channels, s.length];
     macro_rules! typed {
         ($e:ty) => {{
-            let f = forward_host::<$e>(x, gamma, beta, s, keep);
+            let f = forward_host::<$e>(x, (gamma, beta), addend, s, keep);
             let saved = keep.then(|| Saved {
                 normalized: new_flex(f.normalized, &dims),
                 slope: s.activation.map(|_| new_flex(f.slope, &dims)),
@@ -790,31 +957,63 @@ impl GroupNormBackend for Flex {
         x: FlexTensor,
         gamma: FlexTensor,
         beta: FlexTensor,
-        groups: usize,
-        epsilon: f64,
-        activation: Option<Activation>,
-        layout: Layout,
+        settings: NormSettings,
     ) -> FlexTensor {
-        let s = norm_shape(&x, groups, epsilon, activation, layout);
-        run_forward(&x, &gamma, &beta, s, false).0
+        let s = norm_shape(&x, None, settings);
+        run_forward(Inputs { x: &x, gamma: &gamma, beta: &beta, addend: None }, s, false).0
+    }
+    fn group_norm_act_add(
+        x: FlexTensor,
+        gamma: FlexTensor,
+        beta: FlexTensor,
+        addend: FlexTensor,
+        settings: NormSettings,
+    ) -> FlexTensor {
+        let s = norm_shape(&x, Some(&addend), settings);
+        let inputs = Inputs { x: &x, gamma: &gamma, beta: &beta, addend: Some(&addend) };
+        run_forward(inputs, s, false).0
     }
 }
 
+/// The gradients of `saved`'s normalization from the output's gradient `grad`.
+fn input_gradients(grad: &FlexTensor, saved: &Saved) -> InputGradients {
+    match grad.dtype() {
+        DType::F32 => backward_host::<f32>(grad, saved),
+        DType::F64 => backward_host::<f64>(grad, saved),
+        other => unsupported("group_norm_act backward", other),
+    }
+}
+
+/// The backward of a normalization without an addend (three parents) ...
 #[derive(Debug)]
 struct GroupNormBackward;
+
+/// ... and with one (four).
+#[derive(Debug)]
+struct GroupNormAddBackward;
 
 impl Backward<Flex, 3> for GroupNormBackward {
     type State = Saved;
     fn backward(self, ops: Ops<Saved, 3>, grads: &mut Gradients, _: &mut Checkpointer) {
         let grad = grads.consume::<Flex>(&ops.node);
-        let saved = ops.state;
-        let (dx, dgamma, dbeta) = match grad.dtype() {
-            DType::F32 => backward_host::<f32>(&grad, &saved),
-            DType::F64 => backward_host::<f64>(&grad, &saved),
-            other => unsupported("group_norm_act backward", other),
-        };
+        let g = input_gradients(&grad, &ops.state);
         let [x, gamma, beta] = ops.parents;
-        for (parent, value) in [(x, dx), (gamma, dgamma), (beta, dbeta)] {
+        for (parent, value) in [(x, g.x), (gamma, g.gamma), (beta, g.beta)] {
+            if let Some(node) = parent {
+                grads.register::<Flex>(node.id, value);
+            }
+        }
+    }
+}
+
+impl Backward<Flex, 4> for GroupNormAddBackward {
+    type State = Saved;
+    fn backward(self, ops: Ops<Saved, 4>, grads: &mut Gradients, _: &mut Checkpointer) {
+        let grad = grads.consume::<Flex>(&ops.node);
+        let g = input_gradients(&grad, &ops.state);
+        let addend = g.addend.expect("a normalization with an addend has its gradient");
+        let [x, gamma, beta, added] = ops.parents;
+        for (parent, value) in [(x, g.x), (gamma, g.gamma), (beta, g.beta), (added, addend)] {
             if let Some(node) = parent {
                 grads.register::<Flex>(node.id, value);
             }
@@ -827,22 +1026,42 @@ impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
         x: FloatTensor<Self>,
         gamma: FloatTensor<Self>,
         beta: FloatTensor<Self>,
-        groups: usize,
-        epsilon: f64,
-        activation: Option<Activation>,
-        layout: Layout,
+        settings: NormSettings,
     ) -> FloatTensor<Self> {
         let (x, x_node) = x.into_parts();
         let (gamma, gamma_node) = gamma.into_parts();
         let (beta, beta_node) = beta.into_parts();
-        let s = norm_shape(&x, groups, epsilon, activation, layout);
+        let s = norm_shape(&x, None, settings);
+        let inputs = || Inputs { x: &x, gamma: &gamma, beta: &beta, addend: None };
         let prep = GroupNormBackward.prepare::<C>([x_node, gamma_node, beta_node]);
         match prep.compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let (output, saved) = run_forward(&x, &gamma, &beta, s, true);
+                let (output, saved) = run_forward(inputs(), s, true);
                 prep.finish(saved.expect("kept for the backward"), output)
             }
-            OpsKind::UnTracked(prep) => prep.finish(run_forward(&x, &gamma, &beta, s, false).0),
+            OpsKind::UnTracked(prep) => prep.finish(run_forward(inputs(), s, false).0),
+        }
+    }
+    fn group_norm_act_add(
+        x: FloatTensor<Self>,
+        gamma: FloatTensor<Self>,
+        beta: FloatTensor<Self>,
+        addend: FloatTensor<Self>,
+        settings: NormSettings,
+    ) -> FloatTensor<Self> {
+        let (x, x_node) = x.into_parts();
+        let (gamma, gamma_node) = gamma.into_parts();
+        let (beta, beta_node) = beta.into_parts();
+        let (addend, addend_node) = addend.into_parts();
+        let s = norm_shape(&x, Some(&addend), settings);
+        let inputs = || Inputs { x: &x, gamma: &gamma, beta: &beta, addend: Some(&addend) };
+        let prep = GroupNormAddBackward.prepare::<C>([x_node, gamma_node, beta_node, addend_node]);
+        match prep.compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let (output, saved) = run_forward(inputs(), s, true);
+                prep.finish(saved.expect("kept for the backward"), output)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(run_forward(inputs(), s, false).0),
         }
     }
 }
@@ -850,7 +1069,7 @@ impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
 /// `norm` applied to `x` (`[batch, channels, time]`), then `activation`: the custom operation
 /// on flex for affine norms, burn's GroupNorm and [`Activation::apply`] elsewhere.
 pub fn group_norm_act(norm: &GroupNorm, x: Tensor<3>, activation: Option<Activation>) -> Tensor<3> {
-    group_norm_act_stored(norm, x, activation, Layout::ChannelMajor)
+    group_norm_act_stored(norm, x, activation, Layout::ChannelMajor, None)
 }
 
 /// [`group_norm_act`] whose output, and the input's gradient, are stored channels last (on
@@ -861,7 +1080,43 @@ pub fn group_norm_act_channels_last(
     x: Tensor<3>,
     activation: Option<Activation>,
 ) -> Tensor<3> {
-    group_norm_act_stored(norm, x, activation, Layout::ChannelsLast)
+    group_norm_act_stored(norm, x, activation, Layout::ChannelsLast, None)
+}
+
+/// What [`group_norm_act_add`] adds to the activation's output.
+pub enum Addend {
+    /// `[batch, channels]`: one value per sequence and channel, the same at every step.
+    PerChannel(Tensor<2>),
+    /// `[batch, channels, time]` (any strides): a residual.
+    Full(Tensor<3>),
+}
+
+impl Addend {
+    /// `y + self`, in burn ops.
+    fn add_to(self, y: Tensor<3>) -> Tensor<3> {
+        match self {
+            Addend::PerChannel(values) => y + values.unsqueeze_dim::<3>(2),
+            Addend::Full(residual) => y + residual,
+        }
+    }
+    /// Whether the custom operation reads it: a flex tensor of `x`'s dtype.
+    fn native_like(&self, x: &Tensor<3>) -> bool {
+        match self {
+            Addend::PerChannel(t) => native(t) && t.dtype() == x.dtype(),
+            Addend::Full(t) => native(t) && t.dtype() == x.dtype(),
+        }
+    }
+}
+
+/// [`group_norm_act_channels_last`] followed by adding `addend`, in one pass each way on flex:
+/// a residual block's conditioning or skip connection, added while the values are in cache.
+pub fn group_norm_act_add(
+    norm: &GroupNorm,
+    x: Tensor<3>,
+    activation: Option<Activation>,
+    addend: Addend,
+) -> Tensor<3> {
+    group_norm_act_stored(norm, x, activation, Layout::ChannelsLast, Some(addend))
 }
 
 fn group_norm_act_stored(
@@ -869,22 +1124,37 @@ fn group_norm_act_stored(
     x: Tensor<3>,
     activation: Option<Activation>,
     layout: Layout,
+    addend: Option<Addend>,
 ) -> Tensor<3> {
-    let (Some(gamma), Some(beta)) = (&norm.gamma, &norm.beta) else {
-        return composite(norm, x, activation);
+    let custom = native(&x) && addend.as_ref().is_none_or(|a| a.native_like(&x));
+    let (Some(gamma), Some(beta), true) = (&norm.gamma, &norm.beta, custom) else {
+        let y = composite(norm, x, activation);
+        return match addend {
+            Some(addend) => addend.add_to(y),
+            None => y,
+        };
     };
-    if !native(&x) {
-        return composite(norm, x, activation);
-    }
-    Tensor::from_dispatch(<Dispatch as GroupNormBackend>::group_norm_act(
-        x.into_dispatch(),
-        gamma.val().into_dispatch(),
-        beta.val().into_dispatch(),
-        norm.num_groups,
-        norm.epsilon,
-        activation,
-        layout,
-    ))
+    let settings =
+        NormSettings { groups: norm.num_groups, epsilon: norm.epsilon, activation, layout };
+    let (x, gamma, beta) =
+        (x.into_dispatch(), gamma.val().into_dispatch(), beta.val().into_dispatch());
+    Tensor::from_dispatch(match addend {
+        None => <Dispatch as GroupNormBackend>::group_norm_act(x, gamma, beta, settings),
+        Some(Addend::PerChannel(t)) => <Dispatch as GroupNormBackend>::group_norm_act_add(
+            x,
+            gamma,
+            beta,
+            t.into_dispatch(),
+            settings,
+        ),
+        Some(Addend::Full(t)) => <Dispatch as GroupNormBackend>::group_norm_act_add(
+            x,
+            gamma,
+            beta,
+            t.into_dispatch(),
+            settings,
+        ),
+    })
 }
 
 /// [`group_norm_act`] in burn ops.
@@ -928,13 +1198,23 @@ mod tests {
         }
     }
 
+    /// What the test adds after the activation: nothing, one value per sequence and channel,
+    /// or a residual, contiguous or read through a transposed view.
+    #[derive(Clone, Copy, Debug, PartialEq)]
+    enum AddendCase {
+        Nothing,
+        PerChannel,
+        Residual,
+        TransposedResidual,
+    }
+
     fn fused_op_equals_burns_group_norm(length: usize, channels: usize, groups: usize) {
         let device = cpu().autodiff();
         let batch = 3;
-        let host: Vec<f32> =
-            (0..batch * channels * length).map(|i| ((i * 7919) % 31) as f32 / 5.0 - 3.0).collect();
-        let weight: Vec<f32> =
-            (0..batch * channels * length).map(|i| ((i * 13) % 11) as f32 / 3.0 - 1.5).collect();
+        let elements = batch * channels * length;
+        let host: Vec<f32> = (0..elements).map(|i| ((i * 7919) % 31) as f32 / 5.0 - 3.0).collect();
+        let weight: Vec<f32> = (0..elements).map(|i| ((i * 13) % 11) as f32 / 3.0 - 1.5).collect();
+        let added: Vec<f32> = (0..elements).map(|i| ((i * 17) % 7) as f32 / 2.0 - 1.0).collect();
         let kinds = [
             Some(Activation::Mish),
             None,
@@ -943,7 +1223,13 @@ mod tests {
             Some(Activation::Tanh),
             Some(Activation::Softplus),
         ];
-        for activation in kinds {
+        let cases = [
+            AddendCase::Nothing,
+            AddendCase::PerChannel,
+            AddendCase::Residual,
+            AddendCase::TransposedResidual,
+        ];
+        for (activation, case) in kinds.into_iter().flat_map(|k| cases.map(|c| (k, c))) {
             for (transposed, layout) in
                 [false, true].into_iter().flat_map(|t| LAYOUTS.map(|l| (t, l)))
             {
@@ -955,10 +1241,36 @@ mod tests {
                         tensor(host.clone(), [batch, channels, length], &device).require_grad()
                     };
                     let x = if transposed { leaf.clone().swap_dims(1, 2) } else { leaf.clone() };
+                    let (addend, addend_leaf) = match case {
+                        AddendCase::Nothing => (None, (None, None)),
+                        AddendCase::PerChannel => {
+                            let t = tensor(
+                                added[..batch * channels].to_vec(),
+                                [batch, channels],
+                                &device,
+                            )
+                            .require_grad();
+                            (Some(Addend::PerChannel(t.clone())), (Some(t), None))
+                        }
+                        AddendCase::Residual => {
+                            let t = tensor(added.clone(), [batch, channels, length], &device)
+                                .require_grad();
+                            (Some(Addend::Full(t.clone())), (None, Some(t)))
+                        }
+                        AddendCase::TransposedResidual => {
+                            let t = tensor(added.clone(), [batch, length, channels], &device)
+                                .require_grad();
+                            (Some(Addend::Full(t.clone().swap_dims(1, 2))), (None, Some(t)))
+                        }
+                    };
                     let y = if fused {
-                        group_norm_act_stored(&norm, x, activation, layout)
+                        group_norm_act_stored(&norm, x, activation, layout, addend)
                     } else {
-                        composite(&norm, x, activation)
+                        let y = composite(&norm, x, activation);
+                        match addend {
+                            Some(addend) => addend.add_to(y),
+                            None => y,
+                        }
                     };
                     let loss = (y.clone()
                         * tensor(weight.clone(), [batch, channels, length], &device))
@@ -966,18 +1278,28 @@ mod tests {
                     let grads = loss.backward();
                     let gamma = norm.gamma.as_ref().unwrap().val().grad(&grads).unwrap();
                     let beta = norm.beta.as_ref().unwrap().val().grad(&grads).unwrap();
-                    [to_vec(y), to_vec(leaf.grad(&grads).unwrap()), to_vec(gamma), to_vec(beta)]
+                    let addend = match addend_leaf {
+                        (Some(t), _) => to_vec(t.grad(&grads).unwrap()),
+                        (_, Some(t)) => to_vec(t.grad(&grads).unwrap()),
+                        _ => Vec::new(),
+                    };
+                    [
+                        to_vec(y),
+                        to_vec(leaf.grad(&grads).unwrap()),
+                        to_vec(gamma),
+                        to_vec(beta),
+                        addend,
+                    ]
                 };
                 let (fast, slow) = (run(true), run(false));
-                for (k, what) in ["value", "input gradient", "gamma gradient", "beta gradient"]
-                    .iter()
-                    .enumerate()
-                {
+                let what = ["value", "input gradient", "gamma gradient", "beta gradient", "addend"];
+                for (k, what) in what.iter().enumerate() {
+                    assert_eq!(fast[k].len(), slow[k].len(), "{what}");
                     for (a, b) in fast[k].iter().zip(&slow[k]) {
                         assert!(
                             (a - b).abs() <= 2e-5 * b.abs().max(1.0),
-                            "{what} ({activation:?}, transposed {transposed}, {layout:?}, \
-                             length {length}, {channels} channels): {a} vs {b}"
+                            "{what} ({activation:?}, {case:?}, transposed {transposed}, \
+                             {layout:?}, length {length}, {channels} channels): {a} vs {b}"
                         );
                     }
                 }

@@ -12,12 +12,14 @@
 //!   to one product over all steps.
 //! - `narrow`: the few-row products `a b^T` of a linear layer's input gradient, without gemm's
 //!   packing.
+//! - [`bilinear`]: the bilinear query of a feature grid at continuous positions.
 //! - [`unfold`]: the windows of a 1D or 2D convolution (im2col) and their adjoint.
 //! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
 //! - [`gru`]: the gate arithmetic of a GRU cell after its two products.
 //! - [`concat_squash`]: the gating of a CNF ConcatSquash layer after its product, with the
 //!   tangents of the exact divergence.
 
+pub mod bilinear;
 pub mod concat_squash;
 pub mod group_norm;
 pub mod gru;
@@ -26,12 +28,15 @@ pub(crate) mod narrow;
 pub mod rolled;
 pub mod unfold;
 
+pub use bilinear::bilinear_query;
 pub use concat_squash::concat_squash;
-pub use group_norm::{group_norm_act, group_norm_act_channels_last};
+pub use group_norm::{Addend, group_norm_act, group_norm_act_add, group_norm_act_channels_last};
 pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
 pub use rolled::RolledLinear;
 pub use unfold::{Windows2d, unfold_2d, unfold_2d_composite, unfold_time, unfold_time_composite};
+
+use std::mem::MaybeUninit;
 
 use burn::backend::flex::FlexTensor;
 use burn::tensor::{DType, Shape, TensorData};
@@ -179,6 +184,44 @@ fn relu<E: HostFloat>(x: E) -> (E, E) {
     if x > E::default() { (x, E::from_f64(1.0)) } else { (E::default(), E::default()) }
 }
 
+/// Output buffers written by parallel tasks, allocated without initialization: each task zeroes
+/// its own chunk ([`zeroed`]) just before writing it, so that the zeroing runs in parallel and
+/// on cache lines the task is about to write, instead of as one serial `memset` of the whole
+/// buffer first. [`TaskBuffer::into_vec`] is sound once every chunk of [`TaskBuffer::spare`]
+/// went through [`zeroed`].
+pub(crate) struct TaskBuffer<E> {
+    values: Vec<E>,
+    len: usize,
+}
+
+impl<E: HostFloat> TaskBuffer<E> {
+    pub(crate) fn new(len: usize) -> Self {
+        Self { values: Vec::with_capacity(len), len }
+    }
+    /// The buffer's `len` elements, not yet initialized.
+    pub(crate) fn spare(&mut self) -> &mut [MaybeUninit<E>] {
+        &mut self.values.spare_capacity_mut()[..self.len]
+    }
+    /// The written buffer.
+    ///
+    /// # Safety
+    /// Every element of [`TaskBuffer::spare`] was initialized (each chunk went through
+    /// [`zeroed`]).
+    pub(crate) unsafe fn into_vec(mut self) -> Vec<E> {
+        // SAFETY: the caller guarantees that all `len` elements are initialized.
+        unsafe { self.values.set_len(self.len) };
+        self.values
+    }
+}
+
+/// `chunk` zeroed, as initialized values.
+#[inline(always)]
+pub(crate) fn zeroed<E: HostFloat>(chunk: &mut [MaybeUninit<E>]) -> &mut [E] {
+    chunk.fill(MaybeUninit::new(E::default()));
+    // SAFETY: every element was just written, and `MaybeUninit<E>` has the layout of `E`.
+    unsafe { &mut *(chunk as *mut [MaybeUninit<E>] as *mut [E]) }
+}
+
 /// The values of `t` in row-major order, copied to the host (a copy even when `t` is
 /// contiguous; for large inputs read `t.to_contiguous().as_slice()` in place instead).
 pub(crate) fn host_values<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
@@ -226,6 +269,33 @@ impl<'a, E: HostFloat> Strided<'a, E> {
     pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
         let start = self.offset + a * self.strides[0] + b * self.strides[1];
         self.gather(start, self.strides[2], out);
+    }
+
+    /// `[a, 0..out.len(), c]` added to `out`.
+    #[inline(always)]
+    pub(crate) fn add_column(&self, a: usize, c: usize, out: &mut [E]) {
+        let start = self.offset + a * self.strides[0] + c * self.strides[2];
+        self.accumulate(start, self.strides[1], out);
+    }
+
+    /// `[a, b, 0..out.len()]` added to `out`.
+    #[inline(always)]
+    pub(crate) fn add_row(&self, a: usize, b: usize, out: &mut [E]) {
+        let start = self.offset + a * self.strides[0] + b * self.strides[1];
+        self.accumulate(start, self.strides[2], out);
+    }
+
+    /// `out.len()` elements from `start`, `stride` apart, added to `out`.
+    #[inline(always)]
+    fn accumulate(&self, start: usize, stride: usize, out: &mut [E]) {
+        if stride == 1 {
+            let values = &self.storage[start..start + out.len()];
+            out.iter_mut().zip(values).for_each(|(o, &v)| *o += v);
+        } else {
+            for (i, o) in out.iter_mut().enumerate() {
+                *o += self.storage[start + i * stride];
+            }
+        }
     }
 
     /// `out.len()` elements from `start`, `stride` apart.

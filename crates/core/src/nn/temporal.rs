@@ -8,7 +8,7 @@ use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::backend::{Device, Tensor, tensor};
-use crate::kernels::group_norm_act;
+use crate::kernels::{Addend, group_norm_act_add};
 use crate::nn::Activation;
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -61,16 +61,27 @@ pub struct TemporalResBlock {
 }
 
 impl TemporalResBlock {
+    /// The conditioning is added after the first normalization's activation and the residual
+    /// after the second's, inside the fused kernel ([`group_norm_act_add`]), whose outputs are
+    /// stored channels last like the convolutions' products.
     pub fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
-        let h = group_norm_act(&self.norm1, self.conv1.forward(x.clone()), Some(Activation::Mish));
-        let c = crate::kernels::linear(&self.cond, mish(cond)).unsqueeze_dim::<3>(2);
-        let h = h + c;
-        let h = group_norm_act(&self.norm2, self.conv2.forward(h), Some(Activation::Mish));
+        let c = crate::kernels::linear(&self.cond, mish(cond));
+        let h = group_norm_act_add(
+            &self.norm1,
+            self.conv1.forward(x.clone()),
+            Some(Activation::Mish),
+            Addend::PerChannel(c),
+        );
         let r = match &self.residual {
             Some(conv) => conv.forward(x),
             None => x,
         };
-        h + r
+        group_norm_act_add(
+            &self.norm2,
+            self.conv2.forward(h),
+            Some(Activation::Mish),
+            Addend::Full(r),
+        )
     }
 }
 

@@ -109,7 +109,7 @@ impl TemporalUnet {
                 x = u.forward(x);
             }
         }
-        let x = crate::kernels::group_norm_act(
+        let x = crate::kernels::group_norm_act_channels_last(
             &self.final_norm,
             self.final_conv.forward(x),
             Some(crate::nn::Activation::Mish),
