@@ -18,7 +18,9 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::nn::Linear;
 use burn::tensor::DType;
 
-use super::{HostFloat, host_values, narrow, native, new_flex, unsupported};
+use rayon::prelude::*;
+
+use super::{HostFloat, host_values, narrow, native, new_flex, unsupported, wide};
 use crate::backend::Tensor;
 
 /// The custom operations: `affine`, `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`,
@@ -221,26 +223,46 @@ pub(super) fn backward_host<E: HostFloat>(
         (Matrix::<E>::new(g, "gradient"), Matrix::new(x, "x"), Matrix::new(weight, "weight"));
     let dx = need[0].then(|| new_flex(product_new(&gm, &wm.t()), &[xm.rows, xm.cols]));
     let dw = need[1].then(|| new_flex(product_new(&xm.t(), &gm), &[wm.rows, wm.cols]));
-    let db = need[2].then(|| {
-        // column sums in f64, rows in order, read in place (no copy of the gradient)
-        let mut sums = vec![0.0f64; gm.cols];
-        for row in 0..gm.rows {
-            match gm.row(row) {
-                Some(values) => {
-                    for (s, &v) in sums.iter_mut().zip(values) {
-                        *s += v.to_f64();
-                    }
-                }
-                None => {
-                    for (col, s) in sums.iter_mut().enumerate() {
-                        *s += gm.at(row, col).to_f64();
-                    }
-                }
-            }
-        }
-        new_flex(sums.into_iter().map(E::from_f64).collect(), &[gm.cols])
-    });
+    let db = need[2].then(|| new_flex(column_sums(&gm), &[gm.cols]));
     [dx, dw, db]
+}
+
+/// Rows summed in the element type before their sums are added to the f64 totals.
+const ROWS_PER_FLUSH: usize = 64;
+
+/// The column sums of `m` (a bias gradient): each run of [`ROWS_PER_FLUSH`] rows summed in
+/// `E`, in parallel (tasks of about 32 K elements), then the runs' sums added in f64 in order,
+/// so the result does not depend on the thread count.
+fn column_sums<E: HostFloat>(m: &Matrix<E>) -> Vec<E> {
+    let runs: Vec<Vec<f64>> = (0..m.rows.div_ceil(ROWS_PER_FLUSH))
+        .into_par_iter()
+        .with_min_len((1 << 15) / (ROWS_PER_FLUSH * m.cols).max(1))
+        .map(|run| {
+            let mut sums = vec![E::default(); m.cols];
+            let rows = run * ROWS_PER_FLUSH..((run + 1) * ROWS_PER_FLUSH).min(m.rows);
+            wide(
+                #[inline(always)]
+                || {
+                    for row in rows {
+                        match m.row(row) {
+                            Some(values) => sums.iter_mut().zip(values).for_each(|(s, &v)| *s += v),
+                            None => {
+                                for (col, s) in sums.iter_mut().enumerate() {
+                                    *s += m.at(row, col);
+                                }
+                            }
+                        }
+                    }
+                },
+            );
+            sums.into_iter().map(|v| v.to_f64()).collect()
+        })
+        .collect();
+    let mut totals = vec![0.0f64; m.cols];
+    for run in &runs {
+        totals.iter_mut().zip(run).for_each(|(t, &v)| *t += v);
+    }
+    totals.into_iter().map(E::from_f64).collect()
 }
 
 fn product_host<E: HostFloat>(x: &FlexTensor, weight: &FlexTensor) -> FlexTensor {

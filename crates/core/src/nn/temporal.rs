@@ -65,7 +65,13 @@ impl TemporalResBlock {
     /// after the second's, inside the fused kernel ([`group_norm_act_add`]), whose outputs are
     /// stored channels last like the convolutions' products.
     pub fn forward(&self, x: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
-        let c = crate::kernels::linear(&self.cond, mish(cond));
+        self.forward_activated(x, mish(cond))
+    }
+
+    /// [`TemporalResBlock::forward`] from the conditioning after its Mish, `mish(cond)`: a
+    /// network whose blocks share one conditioning computes it once.
+    pub fn forward_activated(&self, x: Tensor<3>, activated_cond: Tensor<2>) -> Tensor<3> {
+        let c = crate::kernels::linear(&self.cond, activated_cond);
         let h = group_norm_act_add(
             &self.norm1,
             self.conv1.forward(x.clone()),

@@ -90,21 +90,22 @@ impl TemporalUnetConfig {
 
 impl TemporalUnet {
     pub fn forward(&self, input: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
+        // every block applies Mish to the conditioning first: once here
+        let cond = crate::nn::temporal::mish(cond);
+        let block = |b: &TemporalResBlock, x: Tensor<3>| b.forward_activated(x, cond.clone());
         let mut x = input;
         let mut skips = Vec::new();
         for l in &self.downs {
-            x = l.res2.forward(l.res1.forward(x, cond.clone()), cond.clone());
+            x = block(&l.res2, block(&l.res1, x));
             skips.push(x.clone());
             if let Some(d) = &l.down {
                 x = d.forward(x);
             }
         }
-        x = self.mid2.forward(self.mid1.forward(x, cond.clone()), cond.clone());
+        x = block(&self.mid2, block(&self.mid1, x));
         for l in &self.ups {
             let s = skips.pop().expect("skip per level");
-            x = l
-                .res2
-                .forward(l.res1.forward(Tensor::cat(vec![x, s], 1), cond.clone()), cond.clone());
+            x = block(&l.res2, block(&l.res1, Tensor::cat(vec![x, s], 1)));
             if let Some(u) = &l.up {
                 x = u.forward(x);
             }
