@@ -407,12 +407,16 @@ mod tests {
     use crate::kernels::{assert_parts_close, test_values as values};
 
     /// Values and the gradients of input, weight and bias agree with `x.matmul(w) + b` (and
-    /// `product` with `x.matmul(w)`) in burn ops, for contiguous and transposed (strided) inputs.
+    /// `product` with `x.matmul(w)`) in burn ops, for contiguous and transposed (strided)
+    /// inputs, and for an output's gradient that arrives transposed over more rows than one run
+    /// of the bias gradient's sums.
     #[test]
     fn custom_op_equals_matmul_plus_bias() {
         let device = cpu().autodiff();
-        let (n, input, output) = (7, 5, 3);
-        for transposed in [false, true] {
+        let (input, output) = (5, 3);
+        for (n, transposed, gradient_transposed) in
+            [(7, false, false), (7, true, false), (150, false, true)]
+        {
             let run = |custom: bool| {
                 let leaf = if transposed {
                     tensor(values(n * input, 1), [input, n], &device).require_grad()
@@ -429,7 +433,12 @@ mod tests {
                     let composite = x.clone().matmul(w.clone()) + b.clone().unsqueeze_dim::<2>(0);
                     composite + x.matmul(w.clone())
                 };
-                let loss = (y.clone() * tensor(values(n * output, 4), [n, output], &device)).sum();
+                let loss = if gradient_transposed {
+                    let probe = tensor(values(n * output, 4), [output, n], &device);
+                    (y.clone().transpose() * probe).sum()
+                } else {
+                    (y.clone() * tensor(values(n * output, 4), [n, output], &device)).sum()
+                };
                 let grads = loss.backward();
                 [
                     to_vec(y),
