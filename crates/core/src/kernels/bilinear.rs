@@ -174,35 +174,52 @@ fn forward_point<E: HostFloat>(view: &Pixels<E>, corners: Corners<E>, row: &mut 
     }
 }
 
+/// Which inputs' gradients the backward computes: those the graph tracks. A sampler's frozen
+/// map needs none for the grid, and training's positions (rolled out from the data) none for
+/// the positions.
+#[derive(Clone, Copy, Debug)]
+struct Needed {
+    grid: bool,
+    positions: bool,
+}
+
 /// The gradients of the grid (the values of `[batch, height, width, channels]`: channels last)
-/// and of the positions (`[batch, points, 2]`) from the output's gradient `grad`.
+/// and of the positions (`[batch, points, 2]`) from the output's gradient `grad`; empty where
+/// not `needed`.
 fn backward_host<E: HostFloat>(
     grad: &FlexTensor,
     grid: &FlexTensor,
     pos: &FlexTensor,
+    needed: Needed,
 ) -> (Vec<E>, Vec<E>) {
     let s = query_shape(grid, pos);
     let (pos, grad) = (pos.to_contiguous(), grad.to_contiguous());
     let (pos, dy): (&[E], &[E]) =
         (pos.as_slice().expect("contiguous"), grad.as_slice().expect("contiguous"));
     let (c, pixels) = (s.channels, s.height * s.width);
-    let mut dgrid = vec![E::default(); s.batch * pixels * c];
-    let mut dpos = vec![E::default(); s.batch * s.points * 2];
-    if dgrid.is_empty() || dpos.is_empty() {
+    let length = |needed: bool, len: usize| if needed { len } else { 0 };
+    let mut dgrid = vec![E::default(); length(needed.grid, s.batch * pixels * c)];
+    let mut dpos = vec![E::default(); length(needed.positions, s.batch * s.points * 2)];
+    if s.batch * s.points * c == 0 {
         return (dgrid, dpos);
     }
+    let images = per_image(&mut dgrid, pixels * c, s.batch);
+    let positions = per_image(&mut dpos, s.points * 2, s.batch);
     with_pixels::<E, _>(grid, |view| {
-        let images = dgrid.par_chunks_mut(pixels * c).zip(dpos.par_chunks_mut(s.points * 2));
-        images.enumerate().for_each(|(b, (image, dpos))| {
+        images.into_par_iter().zip(positions).enumerate().for_each(|(b, (mut image, mut dp))| {
             wide(
                 #[inline(always)]
                 || {
                     let pos = &pos[b * s.points * 2..(b + 1) * s.points * 2];
                     let dy = &dy[b * s.points * c..(b + 1) * s.points * c];
-                    let points = pos.chunks_exact(2).zip(dy.chunks_exact(c));
-                    for ((p, dy), dp) in points.zip(dpos.chunks_exact_mut(2)) {
+                    for (q, (p, dy)) in pos.chunks_exact(2).zip(dy.chunks_exact(c)).enumerate() {
                         let corners = Corners::new(view, s, b, p);
-                        backward_point(view, s, corners, dy, image, dp);
+                        if let Some(image) = image.as_deref_mut() {
+                            add_to_corners(corners, dy, image);
+                        }
+                        if let Some(dp) = dp.as_deref_mut() {
+                            position_gradient(view, s, corners, dy, &mut dp[q * 2..q * 2 + 2]);
+                        }
                     }
                 },
             )
@@ -211,24 +228,38 @@ fn backward_host<E: HostFloat>(
     (dgrid, dpos)
 }
 
-/// One position's part of the backward: `dy` (its channels' gradient) added to the corners of
-/// the channels-last `image` gradient, and the position's gradient into `dp`.
+/// `buffer` cut into `count` chunks of `len`, or `count` times `None` when it is empty (not
+/// needed).
+fn per_image<E>(buffer: &mut [E], len: usize, count: usize) -> Vec<Option<&mut [E]>> {
+    if buffer.is_empty() {
+        (0..count).map(|_| None).collect()
+    } else {
+        buffer.chunks_mut(len).map(Some).collect()
+    }
+}
+
+/// One position's channels' gradient `dy`, weighted, added to its corners in the channels-last
+/// gradient `image` of the grid.
 #[inline(always)]
-fn backward_point<E: HostFloat>(
-    view: &Pixels<E>,
-    s: QueryShape,
-    corners: Corners<E>,
-    dy: &[E],
-    image: &mut [E],
-    dp: &mut [E],
-) {
-    let c = s.channels;
+fn add_to_corners<E: HostFloat>(corners: Corners<E>, dy: &[E], image: &mut [E]) {
+    let c = dy.len();
     let w = corners.weights();
     for (&pixel, &weight) in corners.pixel.iter().zip(&w) {
         for (t, &d) in image[pixel * c..(pixel + 1) * c].iter_mut().zip(dy) {
             *t += d * weight;
         }
     }
+}
+
+/// The gradient of one position (`dp`, its two coordinates) from its channels' gradient `dy`.
+#[inline(always)]
+fn position_gradient<E: HostFloat>(
+    view: &Pixels<E>,
+    s: QueryShape,
+    corners: Corners<E>,
+    dy: &[E],
+    dp: &mut [E],
+) {
     let one = E::from_f64(1.0);
     let (fu, fv) = (corners.u.fraction, corners.v.fraction);
     let (mut du, mut dv) = (E::default(), E::default());
@@ -275,13 +306,15 @@ impl Backward<Flex, 2> for BilinearBackward {
         let grad = grads.consume::<Flex>(&ops.node);
         let Saved { grid, pos } = ops.state;
         let s = query_shape(&grid, &pos);
+        let [grid_node, pos_node] = ops.parents;
+        let needed = Needed { grid: grid_node.is_some(), positions: pos_node.is_some() };
         macro_rules! typed {
             ($e:ty) => {{
-                let (dgrid, dpos) = backward_host::<$e>(&grad, &grid, &pos);
+                let (dgrid, dpos) = backward_host::<$e>(&grad, &grid, &pos, needed);
+                let grid_shape = [s.batch, s.height, s.width, s.channels];
                 (
-                    new_flex(dgrid, &[s.batch, s.height, s.width, s.channels])
-                        .permute(&[0, 3, 1, 2]),
-                    new_flex(dpos, &[s.batch, s.points, 2]),
+                    needed.grid.then(|| new_flex(dgrid, &grid_shape).permute(&[0, 3, 1, 2])),
+                    needed.positions.then(|| new_flex(dpos, &[s.batch, s.points, 2])),
                 )
             }};
         }
@@ -290,9 +323,8 @@ impl Backward<Flex, 2> for BilinearBackward {
             DType::F64 => typed!(f64),
             other => unsupported("bilinear_query backward", other),
         };
-        let [grid_node, pos_node] = ops.parents;
         for (parent, value) in [(grid_node, dgrid), (pos_node, dpos)] {
-            if let Some(node) = parent {
+            if let (Some(node), Some(value)) = (parent, value) {
                 grads.register::<Flex>(node.id, value);
             }
         }
@@ -433,6 +465,26 @@ mod tests {
                     }
                 }
             }
+        }
+    }
+
+    /// With constant positions (training's) the grid's gradient alone is computed, and equals
+    /// the composite's.
+    #[test]
+    fn grid_gradient_without_the_positions_gradient() {
+        let device = cpu().autodiff();
+        let (b, c, h, w, n) = SIZES[0];
+        let run = |fused: bool| {
+            let (g, leaf) = grid((b, c, h, w), Layout::ChannelsLast, &device);
+            let pos = tensor(positions(b * n * 2), [b, n, 2], &device);
+            let y = if fused { bilinear_query(g, pos) } else { composite(g, pos) };
+            let probe = tensor(test_values(b * n * c, 5), [b, n, c], &device);
+            to_vec(leaf.grad(&(y * probe).sum().backward()).unwrap())
+        };
+        let (fast, slow) = (run(true), run(false));
+        assert_eq!(fast.len(), slow.len());
+        for (i, (x, y)) in fast.iter().zip(&slow).enumerate() {
+            assert!((x - y).abs() <= 1e-5 * y.abs().max(1.0), "grid gradient[{i}]: {x} vs {y}");
         }
     }
 
