@@ -6,8 +6,8 @@ max-pooled), map CNN 1->16->32 (3x3 stride 2, GroupNorm, ReLU) -> 1x1 to 32 feat
 bilinearly along the rolled-out noisy trajectory, time MLP 32->128->32 (Mish), temporal U-Net
 38 -> 32/64/128 with two residual blocks per level (Conv1d k5 + GroupNorm(8) + Mish, additive
 conditioning), down by Conv1d(k3, s2), up by ConvTranspose1d(k4, s2, p1), unicycle rollout by
-cumulative sums. Measures (1) a guided denoising step: forward + backward to the input at batch
-400; (2) a training step: loss forward + backward + Adam at batch 64.
+cumulative sums. Measures (1) a guided denoising step: forward + backward to the input (no
+weight gradients) at batch 400; (2) a training step: loss forward + backward + Adam at batch 64.
 """
 import os
 import sys
@@ -110,9 +110,11 @@ if __name__ == "__main__":
         feat, grid = m.context(ego, nb, mask, mp)
 
     def guided():
+        # the gradient of the input only, as guidance needs and motionkit computes (its sampler's
+        # model is frozen): autograd.grad skips the weights' gradients
         x = torch.randn(400, T, 2, requires_grad=True)
         y = m(x, torch.full((400,), 50.0), feat, grid, cur)
-        (y ** 2).sum().backward()
+        torch.autograd.grad((y ** 2).sum(), x)
     bench("denoiser fwd+bwd to input, batch 400", 2, 5, guided, width=44)
 
     opt = torch.optim.Adam(m.parameters(), lr=2e-4)
