@@ -27,7 +27,7 @@ use burn::tensor::DType;
 use rayon::prelude::*;
 
 use super::unfold::{Pixels, with_pixels};
-use super::{HostFloat, native, new_flex, unsupported, wide};
+use super::{HostFloat, chunks_or_none, native, new_flex, unsupported, wide};
 use crate::backend::{Int, Tensor};
 
 /// The custom operation: `grid` `[batch, channels, height, width]` (any strides) read at `pos`
@@ -203,8 +203,8 @@ fn backward_host<E: HostFloat>(
     if s.batch * s.points * c == 0 {
         return (dgrid, dpos);
     }
-    let images = per_image(&mut dgrid, pixels * c, s.batch);
-    let positions = per_image(&mut dpos, s.points * 2, s.batch);
+    let images = chunks_or_none(&mut dgrid, pixels * c, s.batch);
+    let positions = chunks_or_none(&mut dpos, s.points * 2, s.batch);
     with_pixels::<E, _>(grid, |view| {
         images.into_par_iter().zip(positions).enumerate().for_each(|(b, (mut image, mut dp))| {
             wide(
@@ -226,16 +226,6 @@ fn backward_host<E: HostFloat>(
         });
     });
     (dgrid, dpos)
-}
-
-/// `buffer` cut into `count` chunks of `len`, or `count` times `None` when it is empty (not
-/// needed).
-fn per_image<E>(buffer: &mut [E], len: usize, count: usize) -> Vec<Option<&mut [E]>> {
-    if buffer.is_empty() {
-        (0..count).map(|_| None).collect()
-    } else {
-        buffer.chunks_mut(len).map(Some).collect()
-    }
 }
 
 /// One position's channels' gradient `dy`, weighted, added to its corners in the channels-last

@@ -32,7 +32,7 @@ use std::mem::MaybeUninit;
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
-use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::autodiff::ops::{Backward, NodeGuard, Ops, OpsKind};
 use burn::backend::flex::FlexTensor;
 use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
@@ -41,8 +41,8 @@ use burn::tensor::DType;
 use rayon::prelude::*;
 
 use super::{
-    HostFloat, Layout, Strided, TaskBuffer, dims3, native, new_flex, unsupported, wide,
-    with_strided, zeroed,
+    HostFloat, Layout, Strided, TaskBuffer, chunks_or_none, dims3, native, new_flex, unsupported,
+    wide, with_strided, zeroed,
 };
 use crate::backend::Tensor;
 use crate::nn::Activation;
@@ -430,16 +430,6 @@ fn forward_host<E: HostFloat>(
     let (output, normalized, slope) =
         unsafe { (output.into_vec(), normalized.into_vec(), slope.into_vec()) };
     Forward { output, normalized, slope, rstd }
-}
-
-/// `buffer` cut into `count` chunks of `len`, or `count` times `None` when it is empty (not
-/// kept).
-fn chunks_or_none<T>(buffer: &mut [T], len: usize, count: usize) -> Vec<Option<&mut [T]>> {
-    if buffer.is_empty() {
-        (0..count).map(|_| None).collect()
-    } else {
-        buffer.chunks_mut(len).map(Some).collect()
-    }
 }
 
 /// Pixels summed into the lanes of the tensor's type before they are added to the f64 sums;
@@ -1032,15 +1022,8 @@ impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
         let (gamma, gamma_node) = gamma.into_parts();
         let (beta, beta_node) = beta.into_parts();
         let s = norm_shape(&x, None, settings);
-        let inputs = || Inputs { x: &x, gamma: &gamma, beta: &beta, addend: None };
-        let prep = GroupNormBackward.prepare::<C>([x_node, gamma_node, beta_node]);
-        match prep.compute_bound().stateful() {
-            OpsKind::Tracked(prep) => {
-                let (output, saved) = run_forward(inputs(), s, true);
-                prep.finish(saved.expect("kept for the backward"), output)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(run_forward(inputs(), s, false).0),
-        }
+        let inputs = Inputs { x: &x, gamma: &gamma, beta: &beta, addend: None };
+        record::<C, 3>(GroupNormBackward, [x_node, gamma_node, beta_node], inputs, s)
     }
     fn group_norm_act_add(
         x: FloatTensor<Self>,
@@ -1054,15 +1037,26 @@ impl<C: CheckpointStrategy> GroupNormBackend for Autodiff<Flex, C> {
         let (beta, beta_node) = beta.into_parts();
         let (addend, addend_node) = addend.into_parts();
         let s = norm_shape(&x, Some(&addend), settings);
-        let inputs = || Inputs { x: &x, gamma: &gamma, beta: &beta, addend: Some(&addend) };
-        let prep = GroupNormAddBackward.prepare::<C>([x_node, gamma_node, beta_node, addend_node]);
-        match prep.compute_bound().stateful() {
-            OpsKind::Tracked(prep) => {
-                let (output, saved) = run_forward(inputs(), s, true);
-                prep.finish(saved.expect("kept for the backward"), output)
-            }
-            OpsKind::UnTracked(prep) => prep.finish(run_forward(inputs(), s, false).0),
+        let inputs = Inputs { x: &x, gamma: &gamma, beta: &beta, addend: Some(&addend) };
+        let nodes = [x_node, gamma_node, beta_node, addend_node];
+        record::<C, 4>(GroupNormAddBackward, nodes, inputs, s)
+    }
+}
+
+/// The forward of `inputs` as a graph node of `backward` over the inputs' `nodes`, keeping what
+/// the backward needs where the graph tracks it.
+fn record<C: CheckpointStrategy, const N: usize>(
+    backward: impl Backward<Flex, N, State = Saved>,
+    nodes: [NodeGuard; N],
+    inputs: Inputs,
+    s: NormShape,
+) -> FloatTensor<Autodiff<Flex, C>> {
+    match backward.prepare::<C>(nodes).compute_bound().stateful() {
+        OpsKind::Tracked(prep) => {
+            let (output, saved) = run_forward(inputs, s, true);
+            prep.finish(saved.expect("kept for the backward"), output)
         }
+        OpsKind::UnTracked(prep) => prep.finish(run_forward(inputs, s, false).0),
     }
 }
 

@@ -222,6 +222,20 @@ pub(crate) fn zeroed<E: HostFloat>(chunk: &mut [MaybeUninit<E>]) -> &mut [E] {
     unsafe { &mut *(chunk as *mut [MaybeUninit<E>] as *mut [E]) }
 }
 
+/// `buffer` cut into `count` chunks of `len`, or `count` times `None` when it is empty (not
+/// kept or not needed).
+pub(crate) fn chunks_or_none<T>(
+    buffer: &mut [T],
+    len: usize,
+    count: usize,
+) -> Vec<Option<&mut [T]>> {
+    if buffer.is_empty() {
+        (0..count).map(|_| None).collect()
+    } else {
+        buffer.chunks_mut(len).map(Some).collect()
+    }
+}
+
 /// The values of `t` in row-major order, copied to the host (a copy even when `t` is
 /// contiguous; for large inputs read `t.to_contiguous().as_slice()` in place instead).
 pub(crate) fn host_values<E: HostFloat>(t: &FlexTensor) -> Vec<E> {
