@@ -15,6 +15,11 @@
 //! in the tensor's type. The forward computes the mean, then the variance of the centred values,
 //! as burn does (biased variance, `epsilon` inside the square root).
 //!
+//! [`group_norm_act_add`] also adds an [`Addend`] after the activation, in the same pass: a
+//! `[batch, channels]` conditioning (its gradient, `sum over time of dy`, is summed in the
+//! backward's first pass) or a `[batch, channels, time]` residual (its gradient is `dy`), as a
+//! residual block adds both.
+//!
 //! The output (and the input's gradient) can be stored channels last ([`Layout`],
 //! [`group_norm_act_channels_last`]), for maps that stay channels last from one convolution to
 //! the next. That path runs one sequence per task over its `[length, channels]` values: the
