@@ -805,13 +805,14 @@ fn backward_features<E: HostFloat>(
 fn backward_sequences<E: HostFloat>(
     view: &BackwardBlock<E>,
     rstd: &[f64],
-    dx: &mut [E],
+    dx: &mut [MaybeUninit<E>],
 ) -> Vec<Partials> {
     let s = view.shape;
     dx.par_chunks_mut(s.image())
         .enumerate()
         .with_min_len(min_blocks(s.image()))
         .map(|(b, dx)| {
+            let dx = zeroed(dx);
             wide(
                 #[inline(always)]
                 || match s.loops() {
@@ -843,18 +844,21 @@ fn backward_host<E: HostFloat>(grad: &FlexTensor, saved: &Saved) -> InputGradien
     let slope: Option<&[E]> = saved.slope.as_ref().map(|t| t.as_slice().unwrap());
     let gamma = saved.gamma.to_contiguous();
     let gamma: &[E] = gamma.as_slice().unwrap();
-    let mut dx = vec![E::default(); s.batch * s.channels * l];
+    let mut dx = TaskBuffer::new(s.batch * s.channels * l);
+    let spare = dx.spare();
     // per block (or sequence): its sums for each of its channels
     let partials: Vec<Partials> = with_strided::<E, _>(grad, |dy_view| {
         if s.loops() != Loops::Blocks {
             let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
-            return backward_sequences(&view, &saved.rstd, &mut dx);
+            return backward_sequences(&view, &saved.rstd, spare);
         }
-        dx.par_chunks_mut(block)
+        spare
+            .par_chunks_mut(block)
             .enumerate()
             .with_min_len(min_blocks(block))
             .map(|(index, dx)| {
                 let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
+                let dx = zeroed(dx);
                 wide(
                     #[inline(always)]
                     || backward_block(&view, index, saved.rstd[index], dx),
@@ -862,6 +866,8 @@ fn backward_host<E: HostFloat>(grad: &FlexTensor, saved: &Saved) -> InputGradien
             })
             .collect()
     });
+    // SAFETY: both loops cut the buffer into chunks that cover it and zero each in its task.
+    let dx = unsafe { dx.into_vec() };
     let mut dgamma = vec![0.0; s.channels];
     let mut dbeta = vec![0.0; s.channels];
     let mut dshift =

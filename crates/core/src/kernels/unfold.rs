@@ -38,7 +38,7 @@ use std::mem::MaybeUninit;
 
 use rayon::prelude::*;
 
-use super::{HostFloat, Layout, dims3, native, new_flex, unsupported, wide};
+use super::{HostFloat, Layout, TaskBuffer, dims3, native, new_flex, unsupported, wide, zeroed};
 use crate::backend::Tensor;
 
 /// Sizes of one unfolding: the input `[batch, length, channels]`, the window and its stride.
@@ -331,8 +331,9 @@ fn fold_host<E: HostFloat>(cols: &FlexTensor, w: Windows2d, channel_major: bool)
     let values: &[E] = cols.as_slice().expect("contiguous");
     let ([rows, out_cols], width, c) = (w.size_out(), w.columns(), w.channels);
     let (per_image, pixels) = (rows * out_cols * width, w.height * w.width);
-    let mut out = vec![E::default(); w.batch * pixels * c];
-    out.par_chunks_mut(pixels * c).enumerate().for_each(|(b, image)| {
+    let mut out = TaskBuffer::new(w.batch * pixels * c);
+    out.spare().par_chunks_mut(pixels * c).enumerate().for_each(|(b, image)| {
+        let image = zeroed(image);
         let windows = &values[b * per_image..(b + 1) * per_image];
         // accumulated channels last (contiguous adds), then transposed when asked
         let mut scratch = (channel_major && c > 1).then(|| vec![E::default(); pixels * c]);
@@ -349,7 +350,8 @@ fn fold_host<E: HostFloat>(cols: &FlexTensor, w: Windows2d, channel_major: bool)
             }
         }
     });
-    out
+    // SAFETY: the loop cut the buffer into images that cover it and zeroed each in its task.
+    unsafe { out.into_vec() }
 }
 
 /// Adds each window of one image (`windows`, its rows of the unfolded matrix) back to its pixels
