@@ -54,6 +54,7 @@ fn query_shape(grid: &FlexTensor, pos: &FlexTensor) -> QueryShape {
         "bilinear_query: expected a grid [batch, channels, height, width] and positions \
          [batch, points, 2], got {g:?} and {p:?}"
     );
+    assert!(g[2] > 0 && g[3] > 0, "bilinear_query: the grid {g:?} has no pixels");
     QueryShape { batch: g[0], channels: g[1], height: g[2], width: g[3], points: p[1] }
 }
 
