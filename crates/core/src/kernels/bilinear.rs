@@ -27,7 +27,7 @@ use burn::tensor::DType;
 use rayon::prelude::*;
 
 use super::unfold::{Pixels, with_pixels};
-use super::{HostFloat, chunks_or_none, native, new_flex, unsupported, wide};
+use super::{HostFloat, TaskBuffer, chunks_or_none, native, new_flex, unsupported, wide, zeroed};
 use crate::backend::{Int, Tensor};
 
 /// The custom operation: `grid` `[batch, channels, height, width]` (any strides) read at `pos`
@@ -137,12 +137,13 @@ fn forward_host<E: HostFloat>(grid: &FlexTensor, pos: &FlexTensor) -> Vec<E> {
     let pos = pos.to_contiguous();
     let pos: &[E] = pos.as_slice().expect("contiguous");
     let c = s.channels;
-    let mut out = vec![E::default(); s.batch * s.points * c];
-    if out.is_empty() {
-        return out;
+    if s.batch * s.points * c == 0 {
+        return Vec::new();
     }
+    let mut out = TaskBuffer::new(s.batch * s.points * c);
     with_pixels::<E, _>(grid, |view| {
-        out.par_chunks_mut(s.points * c).enumerate().for_each(|(b, image)| {
+        out.spare().par_chunks_mut(s.points * c).enumerate().for_each(|(b, image)| {
+            let image = zeroed(image);
             wide(
                 #[inline(always)]
                 || {
@@ -154,7 +155,8 @@ fn forward_host<E: HostFloat>(grid: &FlexTensor, pos: &FlexTensor) -> Vec<E> {
             )
         });
     });
-    out
+    // SAFETY: the loop cut the buffer into images that cover it and zeroed each in its task.
+    unsafe { out.into_vec() }
 }
 
 /// The channels of one position into `row`.
@@ -199,15 +201,19 @@ fn backward_host<E: HostFloat>(
         (pos.as_slice().expect("contiguous"), grad.as_slice().expect("contiguous"));
     let (c, pixels) = (s.channels, s.height * s.width);
     let length = |needed: bool, len: usize| if needed { len } else { 0 };
-    let mut dgrid = vec![E::default(); length(needed.grid, s.batch * pixels * c)];
-    let mut dpos = vec![E::default(); length(needed.positions, s.batch * s.points * 2)];
+    let (grid_len, pos_len) = (
+        length(needed.grid, s.batch * pixels * c),
+        length(needed.positions, s.batch * s.points * 2),
+    );
     if s.batch * s.points * c == 0 {
-        return (dgrid, dpos);
+        return (vec![E::default(); grid_len], vec![E::default(); pos_len]);
     }
-    let images = chunks_or_none(&mut dgrid, pixels * c, s.batch);
-    let positions = chunks_or_none(&mut dpos, s.points * 2, s.batch);
+    let (mut dgrid, mut dpos) = (TaskBuffer::new(grid_len), TaskBuffer::new(pos_len));
+    let images = chunks_or_none(dgrid.spare(), pixels * c, s.batch);
+    let positions = chunks_or_none(dpos.spare(), s.points * 2, s.batch);
     with_pixels::<E, _>(grid, |view| {
-        images.into_par_iter().zip(positions).enumerate().for_each(|(b, (mut image, mut dp))| {
+        images.into_par_iter().zip(positions).enumerate().for_each(|(b, (image, dp))| {
+            let (mut image, mut dp) = (image.map(zeroed), dp.map(zeroed));
             wide(
                 #[inline(always)]
                 || {
@@ -226,7 +232,8 @@ fn backward_host<E: HostFloat>(
             )
         });
     });
-    (dgrid, dpos)
+    // SAFETY: each buffer is empty or cut into one chunk per image, all zeroed in their tasks.
+    unsafe { (dgrid.into_vec(), dpos.into_vec()) }
 }
 
 /// One position's channels' gradient `dy`, weighted, added to its corners in the channels-last
