@@ -39,8 +39,8 @@ pub trait LinearBackend: Backend {
 pub(super) struct Matrix<'a, E> {
     storage: &'a [E],
     offset: usize,
-    rows: usize,
-    cols: usize,
+    pub(super) rows: usize,
+    pub(super) cols: usize,
     row_stride: isize,
     col_stride: isize,
 }
@@ -58,6 +58,21 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
             row_stride: strides[0],
             col_stride: strides[1],
         }
+    }
+    /// `rows x cols` elements of `storage` from `offset`, `row_stride` and `col_stride` apart.
+    /// Rows may overlap (a row stride smaller than the row's span): the windows of a sequence.
+    pub(super) fn over(
+        storage: &'a [E],
+        offset: usize,
+        [rows, cols]: [usize; 2],
+        [row_stride, col_stride]: [usize; 2],
+    ) -> Self {
+        if rows > 0 && cols > 0 {
+            let last = offset + (rows - 1) * row_stride + (cols - 1) * col_stride;
+            assert!(last < storage.len(), "matrix: element {last} past {}", storage.len());
+        }
+        let (row_stride, col_stride) = (row_stride as isize, col_stride as isize);
+        Self { storage, offset, rows, cols, row_stride, col_stride }
     }
     /// The transpose, as a view.
     pub(super) fn t(&self) -> Self {
@@ -103,9 +118,18 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
     }
 }
 
-/// burn-flex's rule for threading a product: only above about 192^3 multiply-adds.
-fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
-    if m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
+/// Whether a product may use the thread pool.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub(super) enum Threads {
+    /// burn-flex's rule: threads only above about 192^3 multiply-adds.
+    Pool,
+    /// One thread: the product is one task of a parallel loop.
+    One,
+}
+
+/// The threading of an `m x k` by `k x n` product.
+fn parallelism(m: usize, n: usize, k: usize, threads: Threads) -> gemm::Parallelism {
+    if threads == Threads::Pool && m.saturating_mul(n).saturating_mul(k) >= 192 * 192 * 192 {
         gemm::Parallelism::Rayon(0)
     } else {
         gemm::Parallelism::None
@@ -116,11 +140,16 @@ fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
 fn accumulate_product<E: HostFloat>(out: &mut [E], a: &Matrix<E>, b: &Matrix<E>) {
     assert_eq!(out.len(), a.rows * b.cols);
     // SAFETY: `out` is a live, initialized buffer of m*n elements.
-    unsafe { gemm_into(out.as_mut_ptr(), a, b, true) }
+    unsafe { gemm_into(out.as_mut_ptr(), a, b, true, Threads::Pool) }
 }
 
 /// A new row-major `[m, n]` buffer holding `a b`, written once (not zero-filled first).
 pub(super) fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> {
+    product_with(a, b, Threads::Pool)
+}
+
+/// [`product_new`] with the given threading.
+pub(super) fn product_with<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>, threads: Threads) -> Vec<E> {
     let len = a.rows * b.cols;
     if a.cols == 0 {
         return vec![E::default(); len];
@@ -134,7 +163,7 @@ pub(super) fn product_new<E: HostFloat>(a: &Matrix<E>, b: &Matrix<E>) -> Vec<E> 
     // SAFETY: with `read_dst = false` gemm writes every one of the m*n destination elements and
     // reads none of them, so all `len` elements are initialized before `set_len`.
     unsafe {
-        gemm_into(out.as_mut_ptr(), a, b, false);
+        gemm_into(out.as_mut_ptr(), a, b, false, threads);
         out.set_len(len);
     }
     out
@@ -161,7 +190,13 @@ fn narrow_product<E: HostFloat>(
 ///
 /// # Safety
 /// `dst` must be valid for writes of m*n elements (and reads, when `accumulate`).
-unsafe fn gemm_into<E: HostFloat>(dst: *mut E, a: &Matrix<E>, b: &Matrix<E>, accumulate: bool) {
+unsafe fn gemm_into<E: HostFloat>(
+    dst: *mut E,
+    a: &Matrix<E>,
+    b: &Matrix<E>,
+    accumulate: bool,
+    threads: Threads,
+) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
     assert_eq!(k, b.rows, "affine: inner dimensions {k} and {} differ", b.rows);
     if k == 0 {
@@ -191,7 +226,7 @@ unsafe fn gemm_into<E: HostFloat>(dst: *mut E, a: &Matrix<E>, b: &Matrix<E>, acc
             false,
             false,
             false,
-            parallelism(m, n, k),
+            parallelism(m, n, k, threads),
         );
     }
 }

@@ -14,6 +14,8 @@
 //!   packing.
 //! - [`bilinear`]: the bilinear query of a feature grid at continuous positions.
 //! - [`unfold`]: the windows of a 1D or 2D convolution (im2col) and their adjoint.
+//! - [`window`]: a stride-1 1D convolution as one product over its overlapping windows, read in
+//!   place, with no unfolding.
 //! - [`group_norm`]: GroupNorm, optionally followed by an activation, in one pass each way.
 //! - [`gru`]: the gate arithmetic of a GRU cell after its two products.
 //! - [`concat_squash`]: the gating of a CNF ConcatSquash layer after its product, with the
@@ -27,6 +29,7 @@ pub mod linear;
 pub(crate) mod narrow;
 pub mod rolled;
 pub mod unfold;
+pub mod window;
 
 pub use bilinear::bilinear_query;
 pub use concat_squash::concat_squash;
@@ -35,6 +38,7 @@ pub use gru::gru_gates;
 pub use linear::{affine, linear, product};
 pub use rolled::RolledLinear;
 pub use unfold::{Windows2d, unfold_2d, unfold_2d_composite, unfold_time, unfold_time_composite};
+pub use window::{conv1d_same, conv1d_same_unfolded};
 
 use std::mem::MaybeUninit;
 

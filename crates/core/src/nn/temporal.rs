@@ -137,9 +137,15 @@ impl Conv1d {
         }
     }
 
-    /// Time-major core: `[batch, time, channels_in]` -> `[batch, time_out, channels_out]`, the
-    /// unfolded windows ([`crate::kernels::unfold`]) times the weight.
+    /// Time-major core: `[batch, time, channels_in]` -> `[batch, time_out, channels_out]`. At
+    /// stride 1 (odd kernels) one product over the windows read in place
+    /// ([`crate::kernels::conv1d_same`]); otherwise the unfolded windows
+    /// ([`crate::kernels::unfold`]) times the weight.
     pub fn forward_tc(&self, xt: Tensor<3>) -> Tensor<3> {
+        if self.stride == 1 && self.kernel % 2 == 1 {
+            let (weight, bias) = (self.weight.val(), self.bias.val());
+            return crate::kernels::conv1d_same(xt, weight, bias, self.kernel);
+        }
         let b = xt.dims()[0];
         let unfolded = crate::kernels::unfold_time(xt, self.kernel, self.stride);
         let rows = unfolded.dims()[0];
