@@ -30,7 +30,9 @@ use burn::backend::{Autodiff, Backend, Dispatch, Flex, backend_extension};
 use burn::tensor::DType;
 use rayon::prelude::*;
 
-use super::{HostFloat, activate_slice, host_values, native, new_flex, unsupported, wide};
+use super::{
+    HostFloat, activate_slice, as_uninit, host_values, native, new_flex, unsupported, wide,
+};
 use crate::backend::Tensor;
 use crate::nn::Activation;
 
@@ -113,7 +115,7 @@ fn pre_activation<E: HostFloat>(q0: &[E], c: &[E], g: &[E], b: &[E], u: &mut [E]
 #[inline(always)]
 fn squash<E: HostFloat>(u: &mut [E], slope: &mut [E], softplus: bool) {
     if softplus {
-        activate_slice(Activation::Softplus, u, Some(slope));
+        activate_slice(Activation::Softplus, u, Some(as_uninit(slope)));
     } else {
         slope.fill(E::from_f64(1.0));
     }

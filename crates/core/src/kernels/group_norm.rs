@@ -46,8 +46,8 @@ use burn::tensor::DType;
 use rayon::prelude::*;
 
 use super::{
-    HostFloat, Layout, Strided, TaskBuffer, chunks_or_none, dims3, native, new_flex, unsupported,
-    wide, with_strided, zeroed,
+    HostFloat, Layout, Strided, TaskBuffer, assume_written, chunks_or_none, dims3, native,
+    new_flex, unsupported, wide, with_strided,
 };
 use crate::backend::Tensor;
 use crate::nn::Activation;
@@ -245,7 +245,7 @@ fn backward_block<E: HostFloat>(
     view: &BackwardBlock<E>,
     index: usize,
     rstd: f64,
-    dx: &mut [E],
+    dx: &mut [MaybeUninit<E>],
 ) -> Partials {
     let s = view.shape;
     let (per, l, block) = (s.per_group(), s.length, s.block());
@@ -258,8 +258,7 @@ fn backward_block<E: HostFloat>(
     // dx holds dy (after the activation's slope) until the last pass
     for ci in 0..per {
         let row = ci * l..(ci + 1) * l;
-        let dy = &mut dx[row.clone()];
-        view.dy.row(b, c0 + ci, dy);
+        let dy = view.dy.row_into(b, c0 + ci, &mut dx[row.clone()]);
         if let Some(shift) = dshift.get_mut(ci) {
             *shift = sum_lanes(dy, |v| v);
         }
@@ -275,6 +274,8 @@ fn backward_block<E: HostFloat>(
         sum_dn += scale * sum_dy;
         sum_dn_n += scale * sum_dy_n;
     }
+    // SAFETY: the loop just wrote each of the block's rows.
+    let dx = unsafe { assume_written(dx) };
     let count = block as f64;
     let (mean_dn, mean_dn_n) = (E::from_f64(sum_dn / count), E::from_f64(sum_dn_n / count));
     let rstd = E::from_f64(rstd);
@@ -303,17 +304,19 @@ struct ForwardBlock<'a, E> {
 fn forward_block<E: HostFloat>(
     view: &ForwardBlock<E>,
     index: usize,
-    output: &mut [E],
-    normalized: Option<&mut [E]>,
-    slope: Option<&mut [E]>,
+    output: &mut [MaybeUninit<E>],
+    normalized: Option<&mut [MaybeUninit<E>]>,
+    slope: Option<&mut [MaybeUninit<E>]>,
 ) -> f64 {
     let ForwardBlock { x, gamma, beta, addend, shape: s } = *view;
     let (b, g) = (index / s.groups, index % s.groups);
     let (per, l) = (s.per_group(), s.length);
     let c0 = g * per;
-    for ci in 0..per {
-        x.row(b, c0 + ci, &mut output[ci * l..(ci + 1) * l]);
+    for (ci, row) in output.chunks_exact_mut(l).enumerate() {
+        x.row_into(b, c0 + ci, row);
     }
+    // SAFETY: the block's `per` rows of `l` were just written.
+    let output = unsafe { assume_written(output) };
     let count = (per * l) as f64;
     let mean = sum_lanes(output, |v| v) / count;
     let mean_e = E::from_f64(mean);
@@ -328,7 +331,7 @@ fn forward_block<E: HostFloat>(
             let i = ci * l + t;
             let n = (output[i] - mean_e) * rstd_e;
             if let Some(normalized) = normalized.as_deref_mut() {
-                normalized[i] = n;
+                normalized[i].write(n);
             }
             output[i] = n * scale + shift;
         }
@@ -401,7 +404,7 @@ fn forward_host<E: HostFloat>(
                     .map(|(i, out)| {
                         wide(
                             #[inline(always)]
-                            || forward_block(&block_view, i, zeroed(out), None, None),
+                            || forward_block(&block_view, i, out, None, None),
                         )
                     })
                     .collect(),
@@ -410,7 +413,7 @@ fn forward_host<E: HostFloat>(
                     .map(|((i, out), n)| {
                         wide(
                             #[inline(always)]
-                            || forward_block(&block_view, i, zeroed(out), Some(zeroed(n)), None),
+                            || forward_block(&block_view, i, out, Some(n), None),
                         )
                     })
                     .collect(),
@@ -420,18 +423,16 @@ fn forward_host<E: HostFloat>(
                     .map(|(((i, out), n), d)| {
                         wide(
                             #[inline(always)]
-                            || {
-                                let (out, n, d) = (zeroed(out), zeroed(n), zeroed(d));
-                                forward_block(&block_view, i, out, Some(n), Some(d))
-                            },
+                            || forward_block(&block_view, i, out, Some(n), Some(d)),
                         )
                     })
                     .collect(),
             }
         })
     });
-    // SAFETY: both loops cut each buffer into chunks that cover it and zero every chunk in its
-    // task ([`zeroed`]); a buffer not kept is empty.
+    // SAFETY: both loops cut each buffer into chunks that cover it, and each task writes every
+    // element of its chunks (the loops' first pass copies the input over the whole output, and
+    // each element of `normalized` and `slope` is written once); a buffer not kept is empty.
     let (output, normalized, slope) =
         unsafe { (output.into_vec(), normalized.into_vec(), slope.into_vec()) };
     Forward { output, normalized, slope, rstd }
@@ -508,9 +509,9 @@ macro_rules! with_fixed_channels {
 fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
     view: &ForwardBlock<E>,
     b: usize,
-    image: &mut [E],
-    normalized: Option<&mut [E]>,
-    slope: Option<&mut [E]>,
+    image: &mut [MaybeUninit<E>],
+    normalized: Option<&mut [MaybeUninit<E>]>,
+    slope: Option<&mut [MaybeUninit<E>]>,
 ) -> Vec<f64> {
     let ForwardBlock { x, gamma, beta, addend, shape: s } = *view;
     let c = if C == 0 { s.channels } else { C };
@@ -520,11 +521,13 @@ fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
     let lanes = &mut lanes.values()[..c];
     for (chunk_index, pixels) in image.chunks_mut(chunk).enumerate() {
         for (t, pixel) in pixels.chunks_exact_mut(c).enumerate() {
-            x.column(b, chunk_index * PIXELS_PER_FLUSH + t, pixel);
+            let pixel = x.column_into(b, chunk_index * PIXELS_PER_FLUSH + t, pixel);
             lanes.iter_mut().zip(&*pixel).for_each(|(l, &v)| *l += v);
         }
         flush(&mut sums, lanes);
     }
+    // SAFETY: the loop just wrote every pixel of the image.
+    let image = unsafe { assume_written(image) };
     let mean: Vec<E> = group_totals(&sums, s).iter().map(|&v| E::from_f64(v / count)).collect();
     let mut mean = ChannelRow::<E, C>::from_slice(&mean);
     let mean = &mean.values()[..c];
@@ -567,7 +570,7 @@ fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
             }
             pixel.copy_from_slice(value);
             if let Some(kept) = kept.as_mut() {
-                kept.next().expect("as many pixels as the image").copy_from_slice(norm);
+                kept.next().expect("as many pixels as the image").write_copy_of_slice(norm);
             }
         }
         if let Some(kind) = s.activation {
@@ -595,13 +598,13 @@ fn forward_sequence_channels_last<E: HostFloat, const C: usize>(
 fn forward_features<E: HostFloat>(
     view: &ForwardBlock<E>,
     b: usize,
-    image: &mut [E],
-    normalized: Option<&mut [E]>,
-    slope: Option<&mut [E]>,
+    image: &mut [MaybeUninit<E>],
+    normalized: Option<&mut [MaybeUninit<E>]>,
+    slope: Option<&mut [MaybeUninit<E>]>,
 ) -> Vec<f64> {
     let ForwardBlock { x, gamma, beta, addend, shape: s } = *view;
     let per = s.per_group();
-    x.column(b, 0, image);
+    let image = x.column_into(b, 0, image);
     let mut normalized = normalized.map(|n| n.chunks_mut(per));
     let groups = image.chunks_mut(per).zip(gamma.chunks(per)).zip(beta.chunks(per));
     let rstd = groups
@@ -613,8 +616,9 @@ fn forward_features<E: HostFloat>(
             match normalized.as_mut().map(|n| n.next().expect("as many groups as the image")) {
                 Some(kept) => {
                     for (((v, n), &g), &b) in group.iter_mut().zip(kept).zip(gamma).zip(beta) {
-                        *n = (*v - mean) * r;
-                        *v = *n * g + b;
+                        let value = (*v - mean) * r;
+                        n.write(value);
+                        *v = value * g + b;
                     }
                 }
                 None => {
@@ -658,8 +662,6 @@ fn forward_sequences<E: HostFloat>(
         .into_par_iter()
         .with_min_len(min_blocks(s.image()))
         .map(|(b, ((image, normalized), slope))| {
-            let (image, normalized, slope) =
-                (zeroed(image), normalized.map(zeroed), slope.map(zeroed));
             wide(
                 #[inline(always)]
                 || match s.loops() {
@@ -685,7 +687,7 @@ fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
     view: &BackwardBlock<E>,
     b: usize,
     rstd: &[f64],
-    dx: &mut [E],
+    dx: &mut [MaybeUninit<E>],
 ) -> Partials {
     let s = view.shape;
     let c = if C == 0 { s.channels } else { C };
@@ -721,7 +723,7 @@ fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
                 lanes_dy[k] += value[k];
                 lanes_dy_n[k] += value[k] * n[k];
             }
-            pixel.copy_from_slice(value);
+            pixel.write_copy_of_slice(value);
         }
         flush(&mut dbeta, lanes_dy);
         flush(&mut dgamma, lanes_dy_n);
@@ -729,6 +731,8 @@ fn backward_sequence_channels_last<E: HostFloat, const C: usize>(
             flush(&mut dshift, lanes_shift);
         }
     }
+    // SAFETY: the first pass just wrote every pixel.
+    let dx = unsafe { assume_written(dx) };
     // dn = dy * gamma: the group means of dn and dn * n, per channel
     let scaled = |sums: &[f64]| -> Vec<f64> {
         sums.iter().zip(view.gamma).map(|(&v, g)| v * g.to_f64()).collect()
@@ -768,12 +772,12 @@ fn backward_features<E: HostFloat>(
     view: &BackwardBlock<E>,
     b: usize,
     rstd: &[f64],
-    dx: &mut [E],
+    dx: &mut [MaybeUninit<E>],
 ) -> Partials {
     let s = view.shape;
     let (c, per) = (s.channels, s.per_group());
     let normalized = &view.normalized[b * c..(b + 1) * c];
-    view.dy.column(b, 0, dx);
+    let dx = view.dy.column_into(b, 0, dx);
     let dshift = match s.addend {
         AddendKind::PerChannel => dx.iter().map(|d| d.to_f64()).collect(),
         _ => Vec::new(),
@@ -812,7 +816,6 @@ fn backward_sequences<E: HostFloat>(
         .enumerate()
         .with_min_len(min_blocks(s.image()))
         .map(|(b, dx)| {
-            let dx = zeroed(dx);
             wide(
                 #[inline(always)]
                 || match s.loops() {
@@ -858,7 +861,6 @@ fn backward_host<E: HostFloat>(grad: &FlexTensor, saved: &Saved) -> InputGradien
             .with_min_len(min_blocks(block))
             .map(|(index, dx)| {
                 let view = BackwardBlock { dy: dy_view, normalized, slope, gamma, shape: s };
-                let dx = zeroed(dx);
                 wide(
                     #[inline(always)]
                     || backward_block(&view, index, saved.rstd[index], dx),
@@ -866,7 +868,8 @@ fn backward_host<E: HostFloat>(grad: &FlexTensor, saved: &Saved) -> InputGradien
             })
             .collect()
     });
-    // SAFETY: both loops cut the buffer into chunks that cover it and zero each in its task.
+    // SAFETY: both loops cut the buffer into chunks that cover it, and each task's first pass
+    // writes every element of its chunk.
     let dx = unsafe { dx.into_vec() };
     let mut dgamma = vec![0.0; s.channels];
     let mut dbeta = vec![0.0; s.channels];

@@ -160,14 +160,20 @@ pub(crate) fn wide<R>(body: impl FnOnce() -> R) -> R {
 pub(crate) fn activate_slice<E: HostFloat>(
     kind: Activation,
     values: &mut [E],
-    slope: Option<&mut [E]>,
+    slope: Option<&mut [MaybeUninit<E>]>,
 ) {
     #[inline(always)]
-    fn run<E: HostFloat>(values: &mut [E], slope: Option<&mut [E]>, f: impl Fn(E) -> (E, E)) {
+    fn run<E: HostFloat>(
+        values: &mut [E],
+        slope: Option<&mut [MaybeUninit<E>]>,
+        f: impl Fn(E) -> (E, E),
+    ) {
         match slope {
             Some(slope) => {
                 for (v, d) in values.iter_mut().zip(slope.iter_mut()) {
-                    (*v, *d) = f(*v);
+                    let (value, derivative) = f(*v);
+                    *v = value;
+                    d.write(derivative);
                 }
             }
             None => values.iter_mut().for_each(|v| *v = f(*v).0),
@@ -188,11 +194,10 @@ fn relu<E: HostFloat>(x: E) -> (E, E) {
     if x > E::default() { (x, E::from_f64(1.0)) } else { (E::default(), E::default()) }
 }
 
-/// Output buffers written by parallel tasks, allocated without initialization: each task zeroes
-/// its own chunk ([`zeroed`]) just before writing it, so that the zeroing runs in parallel and
-/// on cache lines the task is about to write, instead of as one serial `memset` of the whole
-/// buffer first. [`TaskBuffer::into_vec`] is sound once every chunk of [`TaskBuffer::spare`]
-/// went through [`zeroed`].
+/// Output buffers written by parallel tasks, allocated without initialization: each task writes
+/// its own chunk, or zeroes it ([`zeroed`]) just before it adds to it, so that no serial
+/// `memset` of the whole buffer runs first. [`TaskBuffer::into_vec`] is sound once every
+/// element of [`TaskBuffer::spare`] has been written.
 pub(crate) struct TaskBuffer<E> {
     values: Vec<E>,
     len: usize,
@@ -209,8 +214,7 @@ impl<E: HostFloat> TaskBuffer<E> {
     /// The written buffer.
     ///
     /// # Safety
-    /// Every element of [`TaskBuffer::spare`] was initialized (each chunk went through
-    /// [`zeroed`]).
+    /// Every element of [`TaskBuffer::spare`] was initialized.
     pub(crate) unsafe fn into_vec(mut self) -> Vec<E> {
         // SAFETY: the caller guarantees that all `len` elements are initialized.
         unsafe { self.values.set_len(self.len) };
@@ -223,6 +227,26 @@ impl<E: HostFloat> TaskBuffer<E> {
 pub(crate) fn zeroed<E: HostFloat>(chunk: &mut [MaybeUninit<E>]) -> &mut [E] {
     chunk.fill(MaybeUninit::new(E::default()));
     // SAFETY: every element was just written, and `MaybeUninit<E>` has the layout of `E`.
+    unsafe { &mut *(chunk as *mut [MaybeUninit<E>] as *mut [E]) }
+}
+
+/// `values` as a buffer to write: writing initialized values through it keeps them
+/// initialized.
+#[inline(always)]
+pub(crate) fn as_uninit<E>(values: &mut [E]) -> &mut [MaybeUninit<E>] {
+    // SAFETY: `MaybeUninit<E>` has the layout of `E`, and the returned slice can only be
+    // written with values of `E` (safe code cannot write an uninitialized value through it).
+    unsafe { &mut *(values as *mut [E] as *mut [MaybeUninit<E>]) }
+}
+
+/// `chunk`, every element of which has been written, as initialized values.
+///
+/// # Safety
+/// Every element of `chunk` is initialized.
+#[inline(always)]
+pub(crate) unsafe fn assume_written<E>(chunk: &mut [MaybeUninit<E>]) -> &mut [E] {
+    // SAFETY: the caller guarantees that every element is initialized, and `MaybeUninit<E>` has
+    // the layout of `E`.
     unsafe { &mut *(chunk as *mut [MaybeUninit<E>] as *mut [E]) }
 }
 
@@ -279,14 +303,42 @@ impl<'a, E: HostFloat> Strided<'a, E> {
     #[inline(always)]
     pub(crate) fn column(&self, a: usize, c: usize, out: &mut [E]) {
         let start = self.offset + a * self.strides[0] + c * self.strides[2];
-        self.gather(start, self.strides[1], out);
+        self.gather(start, self.strides[1], as_uninit(out));
     }
 
     /// `[a, b, 0..out.len()]` into `out`.
     #[inline(always)]
     pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
         let start = self.offset + a * self.strides[0] + b * self.strides[1];
+        self.gather(start, self.strides[2], as_uninit(out));
+    }
+
+    /// [`Strided::row`] into a buffer not yet written: returns it written.
+    #[inline(always)]
+    pub(crate) fn row_into<'o>(
+        &self,
+        a: usize,
+        b: usize,
+        out: &'o mut [MaybeUninit<E>],
+    ) -> &'o mut [E] {
+        let start = self.offset + a * self.strides[0] + b * self.strides[1];
         self.gather(start, self.strides[2], out);
+        // SAFETY: `gather` wrote every element of `out`.
+        unsafe { assume_written(out) }
+    }
+
+    /// [`Strided::column`] into a buffer not yet written: returns it written.
+    #[inline(always)]
+    pub(crate) fn column_into<'o>(
+        &self,
+        a: usize,
+        c: usize,
+        out: &'o mut [MaybeUninit<E>],
+    ) -> &'o mut [E] {
+        let start = self.offset + a * self.strides[0] + c * self.strides[2];
+        self.gather(start, self.strides[1], out);
+        // SAFETY: `gather` wrote every element of `out`.
+        unsafe { assume_written(out) }
     }
 
     /// `[a, 0..out.len(), c]` added to `out`.
@@ -316,14 +368,14 @@ impl<'a, E: HostFloat> Strided<'a, E> {
         }
     }
 
-    /// `out.len()` elements from `start`, `stride` apart.
+    /// `out.len()` elements from `start`, `stride` apart, written to every element of `out`.
     #[inline(always)]
-    fn gather(&self, start: usize, stride: usize, out: &mut [E]) {
+    fn gather(&self, start: usize, stride: usize, out: &mut [MaybeUninit<E>]) {
         if stride == 1 {
-            out.copy_from_slice(&self.storage[start..start + out.len()]);
+            out.write_copy_of_slice(&self.storage[start..start + out.len()]);
         } else {
             for (i, o) in out.iter_mut().enumerate() {
-                *o = self.storage[start + i * stride];
+                o.write(self.storage[start + i * stride]);
             }
         }
     }
