@@ -71,23 +71,33 @@ impl TemporalResBlock {
     /// [`TemporalResBlock::forward`] from the conditioning after its Mish, `mish(cond)`: a
     /// network whose blocks share one conditioning computes it once.
     pub fn forward_activated(&self, x: Tensor<3>, activated_cond: Tensor<2>) -> Tensor<3> {
+        self.forward_time_major(x.swap_dims(1, 2), activated_cond).swap_dims(1, 2)
+    }
+
+    /// [`TemporalResBlock::forward_activated`] over time-major sequences: `[batch, time,
+    /// channels_in]` -> `[batch, time, channels_out]`, contiguous. The input reaches the first
+    /// convolution and the residual as one tensor, so that the backward adds their two
+    /// gradients as contiguous tensors of one layout (burn-flex adds strided operands on one
+    /// thread).
+    pub fn forward_time_major(&self, x: Tensor<3>, activated_cond: Tensor<2>) -> Tensor<3> {
         let c = crate::kernels::linear(&self.cond, activated_cond);
         let h = group_norm_act_add(
             &self.norm1,
-            self.conv1.forward(x.clone()),
+            self.conv1.forward_tc(x.clone()).swap_dims(1, 2),
             Some(Activation::Mish),
             Addend::PerChannel(c),
         );
         let r = match &self.residual {
-            Some(conv) => conv.forward(x),
+            Some(conv) => conv.forward_tc(x),
             None => x,
         };
         group_norm_act_add(
             &self.norm2,
-            self.conv2.forward(h),
+            self.conv2.forward_tc(h.swap_dims(1, 2)).swap_dims(1, 2),
             Some(Activation::Mish),
-            Addend::Full(r),
+            Addend::Full(r.swap_dims(1, 2)),
         )
+        .swap_dims(1, 2)
     }
 }
 
@@ -173,6 +183,10 @@ impl Downsample1d {
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         self.conv.forward(x)
     }
+    /// [`Downsample1d::forward`] over time-major sequences `[batch, time, channels]`.
+    pub fn forward_time_major(&self, x: Tensor<3>) -> Tensor<3> {
+        self.conv.forward_tc(x)
+    }
 }
 
 /// Doubles the time length. A ConvTranspose1d(k=4, stride 2, padding 1) makes output `2m` from
@@ -189,9 +203,14 @@ impl Upsample1d {
         Self { conv: Conv1d::new(channels, 2 * channels, 3, 1, device) }
     }
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
-        let [b, c, l] = x.dims();
-        let y = self.conv.forward_tc(x.swap_dims(1, 2)); // [b, l, 2c] = phases (even, odd)
-        y.reshape([b, 2 * l, c]).swap_dims(1, 2)
+        self.forward_time_major(x.swap_dims(1, 2)).swap_dims(1, 2)
+    }
+    /// [`Upsample1d::forward`] over time-major sequences: `[batch, time, channels]` ->
+    /// `[batch, 2 * time, channels]`.
+    pub fn forward_time_major(&self, x: Tensor<3>) -> Tensor<3> {
+        let [b, l, c] = x.dims();
+        let y = self.conv.forward_tc(x); // [b, l, 2c] = phases (even, odd)
+        y.reshape([b, 2 * l, c])
     }
 }
 

@@ -89,30 +89,32 @@ impl TemporalUnetConfig {
 }
 
 impl TemporalUnet {
+    /// The blocks run over time-major sequences `[B, T, channels]` ([`TemporalResBlock::forward_time_major`]),
+    /// contiguous from one to the next; the input and the output are transposed once.
     pub fn forward(&self, input: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
         // every block applies Mish to the conditioning first: once here
         let cond = crate::nn::temporal::mish(cond);
-        let block = |b: &TemporalResBlock, x: Tensor<3>| b.forward_activated(x, cond.clone());
-        let mut x = input;
+        let block = |b: &TemporalResBlock, x: Tensor<3>| b.forward_time_major(x, cond.clone());
+        let mut x = input.swap_dims(1, 2);
         let mut skips = Vec::new();
         for l in &self.downs {
             x = block(&l.res2, block(&l.res1, x));
             skips.push(x.clone());
             if let Some(d) = &l.down {
-                x = d.forward(x);
+                x = d.forward_time_major(x);
             }
         }
         x = block(&self.mid2, block(&self.mid1, x));
         for l in &self.ups {
             let s = skips.pop().expect("skip per level");
-            x = block(&l.res2, block(&l.res1, Tensor::cat(vec![x, s], 1)));
+            x = block(&l.res2, block(&l.res1, Tensor::cat(vec![x, s], 2)));
             if let Some(u) = &l.up {
-                x = u.forward(x);
+                x = u.forward_time_major(x);
             }
         }
         let x = crate::kernels::group_norm_act_channels_last(
             &self.final_norm,
-            self.final_conv.forward(x),
+            self.final_conv.forward_tc(x).swap_dims(1, 2),
             Some(crate::nn::Activation::Mish),
         );
         self.out.forward(x)
