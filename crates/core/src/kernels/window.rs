@@ -300,29 +300,37 @@ fn backward_host<E: HostFloat>(
         unsafe { dx.set_len(dx_len) };
         new_flex(dx, &[s.batch, s.length, channels_in])
     });
+    let part =
+        |select: fn(&ChunkSums<E>) -> Option<&[E]>| sums.iter().map(select).collect::<Vec<_>>();
     let dw = need[1].then(|| {
-        let totals = ordered_sum(
-            sums.iter().map(|c| c.weight.as_deref()),
-            kernel * channels_in * channels_out,
-        );
+        let len = kernel * channels_in * channels_out;
+        let totals = ordered_sum(&part(|c| c.weight.as_deref()), len);
         new_flex(totals, &[kernel * channels_in, channels_out])
     });
     let db = need[2].then(|| {
-        new_flex(ordered_sum(sums.iter().map(|c| c.bias.as_deref()), channels_out), &[channels_out])
+        new_flex(ordered_sum(&part(|c| c.bias.as_deref()), channels_out), &[channels_out])
     });
     [dx, dw, db]
 }
 
-/// The sum of the chunks' `parts` (each `len` values), added in f64 in chunk order.
-fn ordered_sum<'a, E: HostFloat>(
-    parts: impl Iterator<Item = Option<&'a [E]>>,
-    len: usize,
-) -> Vec<E> {
-    let mut totals = vec![0.0f64; len];
-    for part in parts.flatten() {
-        totals.iter_mut().zip(part).for_each(|(t, &v)| *t += v.to_f64());
-    }
-    totals.into_iter().map(E::from_f64).collect()
+/// Values of the totals one task of [`ordered_sum`] adds up.
+const SUM_TASK: usize = 4096;
+
+/// The sum of the chunks' `parts` (each `len` values, or `None`), added in f64 in chunk order:
+/// in parallel over runs of the values, so the result does not depend on the thread count.
+fn ordered_sum<E: HostFloat>(parts: &[Option<&[E]>], len: usize) -> Vec<E> {
+    let parts: Vec<&[E]> = parts.iter().flatten().copied().collect();
+    let mut totals = vec![E::default(); len];
+    totals.par_chunks_mut(SUM_TASK).enumerate().for_each(|(task, out)| {
+        let start = task * SUM_TASK;
+        let mut sums = vec![0.0f64; out.len()];
+        for part in &parts {
+            let values = &part[start..start + out.len()];
+            sums.iter_mut().zip(values).for_each(|(t, &v)| *t += v.to_f64());
+        }
+        out.iter_mut().zip(&sums).for_each(|(o, &v)| *o = E::from_f64(v));
+    });
+    totals
 }
 
 impl WindowBackend for Flex {
@@ -492,5 +500,30 @@ mod tests {
                 }
             }
         }
+    }
+
+    /// The values and gradients have the same bits on one thread and on three: the weight's
+    /// gradient over many chunks is summed in chunk order.
+    #[test]
+    fn same_bits_on_one_and_three_threads() {
+        let device = cpu().autodiff();
+        let (batch, length, cin, cout, kernel) = (90, 11, 6, 5, 5);
+        let run = |threads: usize| {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            pool.install(|| {
+                let x = tensor(values(batch * length * cin, 1), [batch, length, cin], &device)
+                    .require_grad();
+                let w = tensor(values(kernel * cin * cout, 2), [kernel * cin, cout], &device)
+                    .require_grad();
+                let b = tensor(values(cout, 3), [cout], &device).require_grad();
+                let y = conv1d_same(x.clone(), w.clone(), b.clone(), kernel);
+                let grads = (y.clone() * y.clone()).sum().backward();
+                let parts =
+                    [to_vec(y), to_vec(x.grad(&grads).unwrap()), to_vec(w.grad(&grads).unwrap())];
+                parts.map(|p| p.iter().map(|v| v.to_bits()).collect::<Vec<u32>>())
+            })
+        };
+        assert!(batch.div_ceil(Sequences { batch, length, kernel }.per_chunk()) > 3);
+        assert_eq!(run(1), run(3));
     }
 }
