@@ -69,14 +69,20 @@ pub(crate) fn softplus_and_sigmoid(x: f32) -> (f32, f32) {
 }
 
 /// Mish `x tanh(softplus(x))` as `x n / (n + 2)`, `n = e^x (e^x + 2)`, and its derivative
-/// `w + x (1 - w^2) sigmoid(x)` with `w = tanh(softplus(x))`.
+/// `w + x (1 - w^2) sigmoid(x)` with `w = tanh(softplus(x))`, from one division: with
+/// `r = 1 / ((n + 2)(1 + e^x))`, `w = n (1 + e^x) r`, and since `1 - w = 2 / (n + 2)` and
+/// `sigmoid(x) = e^x / (1 + e^x)`, `(1 - w^2) sigmoid(x) = 2 e^x (1 + w) r`, with no
+/// cancellation where `w` is near 1.
 #[inline(always)]
 pub(crate) fn mish_and_slope(x: f32) -> (f32, f32) {
     let e = exp_clamped(x.min(20.0));
     let n = e * (e + 2.0);
-    let w = if x > 20.0 { 1.0 } else { n / (n + 2.0) };
-    let sigmoid = e / (1.0 + e);
-    (x * w, w + x * (1.0 - w * w) * sigmoid)
+    let r = 1.0 / ((n + 2.0) * (1.0 + e));
+    let w = n * (1.0 + e) * r;
+    let slope = w + 2.0 * x * e * (1.0 + w) * r;
+    // past 20, w = 1 and the slope 1 in f32 (selects, so that the loops stay vectorized)
+    let (w, slope) = if x > 20.0 { (1.0, 1.0) } else { (w, slope) };
+    (x * w, slope)
 }
 
 /// `tanh(x)`: Cephes' odd polynomial below 0.625, `(1 - e^-2|x|) / (1 + e^-2|x|)` above.
@@ -230,11 +236,17 @@ mod tests {
                 (t - t_ref).abs() <= 4e-7 * t_ref.abs().max(1e-6),
                 "tanh({x}) = {t}, not {t_ref}"
             );
-            let m = mish_and_slope(x).0 as f64;
-            let m_ref = x as f64 * sp_ref.tanh();
+            let (m, slope) = mish_and_slope(x);
+            let w_ref = sp_ref.tanh();
+            let m_ref = x as f64 * w_ref;
             assert!(
-                (m - m_ref).abs() <= 4e-7 * m_ref.abs() + 1e-30,
+                (m as f64 - m_ref).abs() <= 4e-7 * m_ref.abs() + 1e-30,
                 "mish({x}) = {m}, not {m_ref}"
+            );
+            let slope_ref = w_ref + x as f64 * (1.0 - w_ref * w_ref) * s_ref;
+            assert!(
+                (slope as f64 - slope_ref).abs() <= 4e-7 * slope_ref.abs().max(1.0),
+                "mish'({x}) = {slope}, not {slope_ref}"
             );
         }
     }
