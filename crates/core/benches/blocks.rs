@@ -95,6 +95,20 @@ fn conv_step(dev: &Device, custom: bool) -> impl FnMut() {
     }
 }
 
+/// The same convolution as [`conv_step`] through `Conv1d` (one product over the windows read in
+/// place, `kernels::conv1d_same`, with the bias).
+fn conv_window_step(dev: &Device) -> impl FnMut() {
+    let conv = Conv1d::new(64, 128, 5, 1, dev);
+    let mut rng = Rng::new(4);
+    let x: Tensor<3> = rng.normal_tensor([64, 64, 50], dev).require_grad();
+    move || {
+        let y = conv.forward_tc(x.clone().swap_dims(1, 2));
+        let loss = y.powi_scalar(2).mean();
+        let g = loss.backward();
+        let _ = scalar(x.grad(&g).unwrap().slice([0..1, 0..1, 0..1]).reshape([1]));
+    }
+}
+
 /// One plain matrix product `[m, k] x [k, n]` (no autodiff): the GEMM throughput under all rows.
 fn matmul(dev: &Device, m: usize, k: usize, n: usize) -> impl FnMut() {
     let dev = dev.clone().without_autodiff();
@@ -183,6 +197,7 @@ fn run_all() {
     bench("temporal_block_b64_64to128_L50", 3, 20, temporal_step(&dev));
     bench("conv1d_k5_b64_64to128_L50_unfold_custom", 3, 20, conv_step(&dev, true));
     bench("conv1d_k5_b64_64to128_L50_unfold_burn_ops", 3, 20, conv_step(&dev, false));
+    bench("conv1d_k5_b64_64to128_L50_window", 3, 20, conv_window_step(&dev));
     for (m, k, n) in [(3200, 640, 128), (3200, 320, 128), (640, 3200, 128), (3200, 128, 640)] {
         bench(&format!("matmul_{m}x{k}x{n}"), 5, 50, matmul(&dev, m, k, n));
     }

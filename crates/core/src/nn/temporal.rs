@@ -1,7 +1,10 @@
 //! 1D temporal U-Net blocks: residual block (2x Conv1d k5 + GroupNorm(8) + Mish, additive
 //! conditioning, 1x1 residual), down/upsampling by 2, sinusoidal step embedding.
-//! Convolutions are computed as one matrix product over unfolded windows (im2col), which on the
-//! CPU backend is faster than burn's direct convolution, forward and backward.
+//! A stride-1 convolution is one matrix product over its windows, which gemm reads in place
+//! from the padded sequence ([`crate::kernels::conv1d_same`]); the stride-2 downsampling is one
+//! product over unfolded windows (im2col). On the CPU backend both are faster than burn's direct
+//! convolution, forward and backward. Between blocks, sequences are time-major
+//! `[batch, time, channels]` (`*_time_major`).
 
 use burn::module::{Module, Param};
 use burn::nn::{GroupNorm, GroupNormConfig, Initializer, Linear, LinearConfig};
