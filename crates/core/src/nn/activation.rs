@@ -32,7 +32,9 @@ const ROUND: f32 = 12_582_912.0;
 #[inline(always)]
 fn exp_clamped(x: f32) -> f32 {
     let x = x.clamp(-87.0, 88.0);
-    let n = (x * LOG2E + ROUND) - ROUND;
+    // `ROUND + n` exactly, `n` the integer nearest `x log2(e)`
+    let shifted = x * LOG2E + ROUND;
+    let n = shifted - ROUND;
     let r = x - n * LN2_HI - n * LN2_LO;
     let mut p = 1.987_569_1e-4_f32;
     p = p * r + 1.398_199_9e-3;
@@ -41,7 +43,10 @@ fn exp_clamped(x: f32) -> f32 {
     p = p * r + 0.166_666_65;
     p = p * r + 0.5;
     let e = p * r * r + r + 1.0;
-    e * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n: the bits of `shifted` are ROUND's plus `n` (its ulp is 1), and ROUND's low 9 bits are
+    // zero, so `(bits + 127) << 23` is `(n + 127) << 23` (n + 127 in 1..=254), with no
+    // float-to-int conversion (`as i32` saturates, several vector operations per lane)
+    e * f32::from_bits(shifted.to_bits().wrapping_add(127) << 23)
 }
 
 /// `log(1 + t)` for `t` in `[0, 1]`: `2 atanh(t / (2 + t))` by its series (s <= 1/3).
@@ -214,6 +219,18 @@ mod tests {
         let mut v: Vec<f32> = (-2000..=2000).map(|i| i as f32 * 0.01).collect();
         v.extend([-200.0, -88.0, -50.0, -1e-8, 0.0, 1e-8, 50.0, 88.0, 200.0]);
         v
+    }
+
+    /// The exponential over its whole range, where `2^n` comes from the bits of the rounding sum.
+    #[test]
+    fn exp_matches_libm_from_minus_87_to_88() {
+        for i in 0..=17500 {
+            let x = -87.0 + i as f32 * 0.01;
+            let (e, e_ref) = (exp_clamped(x) as f64, (x as f64).exp());
+            assert!((e - e_ref).abs() <= 3e-7 * e_ref, "exp({x}) = {e}, not {e_ref}");
+        }
+        assert_eq!(exp_clamped(200.0), exp_clamped(88.0));
+        assert_eq!(exp_clamped(-200.0), exp_clamped(-87.0));
     }
 
     #[test]
