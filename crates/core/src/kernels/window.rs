@@ -86,7 +86,7 @@ impl Sequences {
     }
     /// Sequences per chunk.
     fn per_chunk(&self) -> usize {
-        (CHUNK_ROWS / self.period()).max(1)
+        (CHUNK_ROWS / self.period().max(1)).max(1)
     }
     /// The chunks' sequences, in order.
     fn chunks(&self) -> impl IndexedParallelIterator<Item = Range<usize>> + '_ {
@@ -112,6 +112,9 @@ fn padded<E: HostFloat>(
 ) -> Vec<E> {
     let (pad, period) = (s.pad(), s.period());
     let mut rows = vec![E::default(); (pad + range.len() * period) * channels];
+    if channels == 0 {
+        return rows;
+    }
     for (i, sequence) in range.enumerate() {
         let start = (pad + i * period) * channels;
         let sequence_rows = &mut rows[start..start + s.length * channels];
@@ -144,6 +147,9 @@ fn write_steps<E: HostFloat>(
     bias: Option<&[E]>,
     out: &mut [MaybeUninit<E>],
 ) {
+    if out.is_empty() {
+        return;
+    }
     for (i, sequence) in out.chunks_exact_mut(s.length * width).enumerate() {
         let source = &rows[i * s.period() * width..][..s.length * width];
         match bias {
@@ -525,5 +531,27 @@ mod tests {
         };
         assert!(batch.div_ceil(Sequences { batch, length, kernel }.per_chunk()) > 3);
         assert_eq!(run(1), run(3));
+    }
+
+    /// Empty batches, empty sequences and inputs without channels give outputs of the right
+    /// shape (the bias, where there is no input channel) and gradients of the inputs' shapes.
+    #[test]
+    fn empty_shapes_give_empty_or_bias_outputs() {
+        let device = cpu().autodiff();
+        for (batch, length, cin, kernel) in [(0, 4, 3, 5), (2, 0, 3, 5), (2, 0, 3, 1), (2, 4, 0, 3)]
+        {
+            let x = Tensor::<3>::zeros([batch, length, cin], &device).require_grad();
+            let w = Tensor::<2>::ones([kernel * cin, 2], &device).require_grad();
+            let b = tensor(vec![0.5, -1.0], [2], &device).require_grad();
+            let y = conv1d_same(x.clone(), w.clone(), b.clone(), kernel);
+            assert_eq!(y.dims(), [batch, length, 2]);
+            let values = to_vec(y.clone());
+            assert!(values.chunks(2).all(|v| v == [0.5, -1.0]), "{values:?}");
+            let grads = y.sum().backward();
+            assert_eq!(x.grad(&grads).map(|g| g.dims()), Some([batch, length, cin]));
+            assert_eq!(w.grad(&grads).unwrap().dims(), [kernel * cin, 2]);
+            let db = to_vec(b.grad(&grads).unwrap());
+            assert_eq!(db, vec![(batch * length) as f32; 2]);
+        }
     }
 }
