@@ -115,7 +115,8 @@ fn pre_activation<E: HostFloat>(q0: &[E], c: &[E], g: &[E], b: &[E], u: &mut [E]
 #[inline(always)]
 fn squash<E: HostFloat>(u: &mut [E], slope: &mut [E], softplus: bool) {
     if softplus {
-        activate_slice(Activation::Softplus, u, Some(as_uninit(slope)));
+        // SAFETY: `activate_slice` writes a derivative to every element of the slope.
+        activate_slice(Activation::Softplus, u, Some(unsafe { as_uninit(slope) }));
     } else {
         slope.fill(E::from_f64(1.0));
     }

@@ -226,16 +226,19 @@ impl<E: HostFloat> TaskBuffer<E> {
 #[inline(always)]
 pub(crate) fn zeroed<E: HostFloat>(chunk: &mut [MaybeUninit<E>]) -> &mut [E] {
     chunk.fill(MaybeUninit::new(E::default()));
-    // SAFETY: every element was just written, and `MaybeUninit<E>` has the layout of `E`.
-    unsafe { &mut *(chunk as *mut [MaybeUninit<E>] as *mut [E]) }
+    // SAFETY: every element was just written.
+    unsafe { assume_written(chunk) }
 }
 
-/// `values` as a buffer to write: writing initialized values through it keeps them
-/// initialized.
+/// `values` as a buffer to write, for the functions that write every element of a
+/// `MaybeUninit` buffer.
+///
+/// # Safety
+/// Only initialized values are written through the returned slice: writing
+/// `MaybeUninit::uninit()` would leave `values` uninitialized.
 #[inline(always)]
-pub(crate) fn as_uninit<E>(values: &mut [E]) -> &mut [MaybeUninit<E>] {
-    // SAFETY: `MaybeUninit<E>` has the layout of `E`, and the returned slice can only be
-    // written with values of `E` (safe code cannot write an uninitialized value through it).
+pub(crate) unsafe fn as_uninit<E>(values: &mut [E]) -> &mut [MaybeUninit<E>] {
+    // SAFETY: `MaybeUninit<E>` has the layout of `E`; the caller writes only initialized values.
     unsafe { &mut *(values as *mut [E] as *mut [MaybeUninit<E>]) }
 }
 
@@ -302,15 +305,15 @@ impl<'a, E: HostFloat> Strided<'a, E> {
     /// pixels]` map.
     #[inline(always)]
     pub(crate) fn column(&self, a: usize, c: usize, out: &mut [E]) {
-        let start = self.offset + a * self.strides[0] + c * self.strides[2];
-        self.gather(start, self.strides[1], as_uninit(out));
+        // SAFETY: `column_into` writes values read from the tensor.
+        self.column_into(a, c, unsafe { as_uninit(out) });
     }
 
     /// `[a, b, 0..out.len()]` into `out`.
     #[inline(always)]
     pub(crate) fn row(&self, a: usize, b: usize, out: &mut [E]) {
-        let start = self.offset + a * self.strides[0] + b * self.strides[1];
-        self.gather(start, self.strides[2], as_uninit(out));
+        // SAFETY: `row_into` writes values read from the tensor.
+        self.row_into(a, b, unsafe { as_uninit(out) });
     }
 
     /// [`Strided::row`] into a buffer not yet written: returns it written.
