@@ -231,6 +231,52 @@ struct ChunkSums<E> {
     bias: Option<Vec<E>>,
 }
 
+/// What every chunk of the backward reads.
+struct BackwardChunks<'a, E> {
+    s: Sequences,
+    gradient: &'a Strided<'a, E>,
+    input: &'a Strided<'a, E>,
+    /// [`flipped_taps`], or empty when the input's gradient is not needed.
+    flipped: &'a [E],
+    channels: [usize; 2],
+    need: [bool; 3],
+}
+
+impl<E: HostFloat> BackwardChunks<'_, E> {
+    /// The backward of the sequences `range`: their rows of the input's gradient into
+    /// `dx_rows` (when needed), and their shares of the weight's and the bias's gradients.
+    fn run(&self, range: Range<usize>, dx_rows: Option<&mut [MaybeUninit<E>]>) -> ChunkSums<E> {
+        let (s, [channels_in, channels_out]) = (self.s, self.channels);
+        let count = range.len();
+        let q = padded(self.gradient, s, range.clone(), channels_out);
+        if let Some(dx_rows) = dx_rows {
+            let shape = [s.kernel * channels_out, channels_in];
+            let taps = Matrix::over(self.flipped, 0, shape, [channels_in, 1]);
+            let d = product_with(&windows(&q, s, count, channels_out), &taps, Threads::One);
+            wide(
+                #[inline(always)]
+                || write_steps(&d, s, channels_in, None, dx_rows),
+            );
+        }
+        let weight = self.need[1].then(|| {
+            // the gradient's rows aligned with the windows: window `r` is centred on padded row
+            // `r + pad`, and the rows between sequences are zero
+            let shape = [s.window_rows(count), channels_out];
+            let aligned = Matrix::over(&q, s.pad() * channels_out, shape, [channels_out, 1]);
+            let p = padded(self.input, s, range, channels_in);
+            product_with(&windows(&p, s, count, channels_in).t(), &aligned, Threads::One)
+        });
+        let bias = self.need[2].then(|| {
+            let mut sums = vec![E::default(); channels_out];
+            for row in q.chunks_exact(channels_out) {
+                sums.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
+            }
+            sums
+        });
+        ChunkSums { weight, bias }
+    }
+}
+
 /// `(dx, dW, db)` from the output's gradient `g [batch, length, channels_out]`, those in `need`.
 fn backward_host<E: HostFloat>(
     g: &FlexTensor,
@@ -245,59 +291,16 @@ fn backward_host<E: HostFloat>(
     let dx_len = if need[0] { s.batch * s.length * channels_in } else { 0 };
     let mut dx = Vec::with_capacity(dx_len);
     let chunk_count = s.batch.div_ceil(s.per_chunk());
-    let pad = s.pad();
     let sums: Vec<ChunkSums<E>> = with_strided::<E, _>(g, |gradient| {
         with_strided::<E, _>(x, |input| {
-            let dx_chunks = chunks_or_none(
-                &mut dx.spare_capacity_mut()[..dx_len],
-                s.per_chunk() * s.length * channels_in,
-                chunk_count,
-            );
-            dx_chunks
+            let channels = [channels_in, channels_out];
+            let chunks = BackwardChunks { s, gradient, input, flipped: &flipped, channels, need };
+            let dx_len_per_chunk = s.per_chunk() * s.length * channels_in;
+            let spare = &mut dx.spare_capacity_mut()[..dx_len];
+            chunks_or_none(spare, dx_len_per_chunk, chunk_count)
                 .into_par_iter()
                 .zip(s.chunks())
-                .map(|(dx_rows, range)| {
-                    let count = range.len();
-                    let q = padded(gradient, s, range.clone(), channels_out);
-                    if let Some(dx_rows) = dx_rows {
-                        let taps = Matrix::over(
-                            &flipped,
-                            0,
-                            [kernel * channels_out, channels_in],
-                            [channels_in, 1],
-                        );
-                        let windows = windows(&q, s, count, channels_out);
-                        let d = product_with(&windows, &taps, Threads::One);
-                        wide(
-                            #[inline(always)]
-                            || write_steps(&d, s, channels_in, None, dx_rows),
-                        );
-                    }
-                    // the gradient's rows aligned with the windows: window `r` is centred on
-                    // padded row `r + pad`, and the rows between sequences are zero
-                    let aligned = Matrix::over(
-                        &q,
-                        pad * channels_out,
-                        [s.window_rows(count), channels_out],
-                        [channels_out, 1],
-                    );
-                    let weight = need[1].then(|| {
-                        let p = padded(input, s, range, channels_in);
-                        product_with(
-                            &windows(&p, s, count, channels_in).t(),
-                            &aligned,
-                            Threads::One,
-                        )
-                    });
-                    let bias = need[2].then(|| {
-                        let mut sums = vec![E::default(); channels_out];
-                        for row in q.chunks_exact(channels_out) {
-                            sums.iter_mut().zip(row).for_each(|(s, &v)| *s += v);
-                        }
-                        sums
-                    });
-                    ChunkSums { weight, bias }
-                })
+                .map(|(dx_rows, range)| chunks.run(range, dx_rows))
                 .collect()
         })
     });
