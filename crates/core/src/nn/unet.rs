@@ -89,8 +89,9 @@ impl TemporalUnetConfig {
 }
 
 impl TemporalUnet {
-    /// The blocks run over time-major sequences `[B, T, channels]` ([`TemporalResBlock::forward_time_major`]),
-    /// contiguous from one to the next; the input and the output are transposed once.
+    /// The blocks run over time-major sequences `[B, T, channels]`
+    /// ([`TemporalResBlock::forward_time_major`]), contiguous from one to the next; the input
+    /// and the output are transposed once.
     pub fn forward(&self, input: Tensor<3>, cond: Tensor<2>) -> Tensor<3> {
         // every block applies Mish to the conditioning first: once here
         let cond = crate::nn::temporal::mish(cond);
