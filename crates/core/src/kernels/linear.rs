@@ -7,6 +7,14 @@
 //! bias rows and the product accumulates into it; the backward computes `dx = g W^T` and
 //! `dW = x^T g` by reading the transposes through their strides, and `db` as column sums. Every
 //! buffer is written once. Inputs of any 2-D strides are read in place.
+//!
+//! A weight applied at many steps (a rollout) gets its gradient summed in place: each step's
+//! `x^T g` is added by the product itself into the sum registered so far, instead of being
+//! written as a new tensor that burn then adds (`backward_step`). And gemm runs matrix-vector
+//! and outer products (batch 1: the forward product and `x^T g`) on one thread whatever its
+//! parallelism; large ones run here as parallel tasks over fixed blocks of the output
+//! (`gemm_in_blocks`). Together they took the batch-1 rollout of `cargo bench -p
+//! motionkit-core --bench blocks rollout90_b1` from 121-138 ms to 49-80 ms on 2 threads.
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -84,6 +92,18 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
             row_stride: self.col_stride,
             col_stride: self.row_stride,
         }
+    }
+    /// Rows `range`, as a view.
+    fn rows_in(&self, range: std::ops::Range<usize>) -> Self {
+        assert!(range.start <= range.end && range.end <= self.rows, "matrix: rows {range:?}");
+        let offset = self.offset as isize + range.start as isize * self.row_stride;
+        Self { offset: offset as usize, rows: range.len(), ..*self }
+    }
+    /// Columns `range`, as a view.
+    fn columns_in(&self, range: std::ops::Range<usize>) -> Self {
+        assert!(range.start <= range.end && range.end <= self.cols, "matrix: columns {range:?}");
+        let offset = self.offset as isize + range.start as isize * self.col_stride;
+        Self { offset: offset as usize, cols: range.len(), ..*self }
     }
     /// Element `[row, col]`, read through the strides.
     fn at(&self, row: usize, col: usize) -> E {
@@ -202,18 +222,110 @@ unsafe fn gemm_into<E: HostFloat>(
     if k == 0 {
         return;
     }
-    // SAFETY: the caller provides `dst` for m*n elements, written row-major (row stride n,
-    // column stride 1); `a` and `b` point into live storage that covers every index their
-    // shapes and strides reach (the layouts come from valid flex tensors), and `dst` does not
-    // alias them.
+    let work = m.saturating_mul(n).saturating_mul(k);
+    if threads == Threads::Pool && one_thread_in_gemm(m, n, k) && work >= 2 * BLOCK_WORK {
+        // SAFETY: the caller's contract, passed on.
+        return unsafe { gemm_in_blocks(dst, a, b, accumulate) };
+    }
+    // SAFETY: the caller's contract, with the row stride of a whole `[m, n]` output.
+    unsafe { gemm_call(dst, n, a, b, accumulate, parallelism(m, n, k, threads)) }
+}
+
+/// Whether gemm runs an `m x k` by `k x n` product on one thread whatever parallelism it is
+/// given: its matrix-vector kernels (`m` or `n` of 1) and outer-product kernel (`k` up to 2).
+/// A linear layer at batch 1 runs on them: the forward product (`m = 1`) and the weight
+/// gradient `x^T g` (`k = 1`).
+fn one_thread_in_gemm(m: usize, n: usize, k: usize) -> bool {
+    m <= 1 || n <= 1 || k <= 2
+}
+
+/// The multiply-adds of one task of [`gemm_in_blocks`].
+const BLOCK_WORK: usize = 1 << 16;
+/// Column blocks are multiples of this width (gemm's vector width in f32 on AVX-512).
+const BLOCK_COLUMNS: usize = 16;
+
+/// [`gemm_into`] as parallel tasks over blocks of the output, each a one-threaded gemm: blocks
+/// of rows when `a` is the larger operand (each task reads its rows of `a` and all of `b`),
+/// else blocks of columns. The blocks follow from the shape alone, so the values do not depend
+/// on the number of threads.
+///
+/// # Safety
+/// As [`gemm_into`].
+unsafe fn gemm_in_blocks<E: HostFloat>(
+    dst: *mut E,
+    a: &Matrix<E>,
+    b: &Matrix<E>,
+    accumulate: bool,
+) {
+    let (m, k, n) = (a.rows, a.cols, b.cols);
+    let dst = OutPtr(dst);
+    if m > n {
+        let rows = BLOCK_WORK.div_ceil(n * k).clamp(1, m);
+        (0..m.div_ceil(rows)).into_par_iter().for_each(|block| {
+            let range = block * rows..((block + 1) * rows).min(m);
+            let start = range.start * n;
+            // SAFETY: the block's rows `range` of the output start at element `start` of
+            // `dst` and are written only by this task.
+            unsafe { gemm_call(dst.at(start), n, &a.rows_in(range), b, accumulate, NONE) }
+        });
+    } else {
+        let columns = BLOCK_WORK.div_ceil(m * k).next_multiple_of(BLOCK_COLUMNS).min(n);
+        (0..n.div_ceil(columns)).into_par_iter().for_each(|block| {
+            let range = block * columns..((block + 1) * columns).min(n);
+            let start = range.start;
+            // SAFETY: the block's columns `range` of every output row, row stride `n`, from
+            // element `start`, are written only by this task.
+            unsafe { gemm_call(dst.at(start), n, a, &b.columns_in(range), accumulate, NONE) }
+        });
+    }
+}
+
+const NONE: gemm::Parallelism = gemm::Parallelism::None;
+
+/// An output pointer shared by tasks that write disjoint elements through it.
+#[derive(Clone, Copy)]
+struct OutPtr<E>(*mut E);
+// SAFETY: the tasks of `gemm_in_blocks` write disjoint elements through it, and the caller's
+// buffer outlives the parallel loop.
+unsafe impl<E> Send for OutPtr<E> {}
+unsafe impl<E> Sync for OutPtr<E> {}
+
+impl<E> OutPtr<E> {
+    /// The pointer `offset` elements on.
+    ///
+    /// # Safety
+    /// `offset` lies inside the buffer (or one past its end).
+    unsafe fn at(self, offset: usize) -> *mut E {
+        // SAFETY: the caller's contract.
+        unsafe { self.0.add(offset) }
+    }
+}
+
+/// `dst [a.rows, b.cols]`, rows `dst_row_stride` apart, `= (accumulate ? dst : 0) + a b`, by
+/// gemm with the given parallelism.
+///
+/// # Safety
+/// `dst` must be valid for writes (and reads, when `accumulate`) of every element it reaches,
+/// and must not alias `a` or `b`.
+unsafe fn gemm_call<E: HostFloat>(
+    dst: *mut E,
+    dst_row_stride: usize,
+    a: &Matrix<E>,
+    b: &Matrix<E>,
+    accumulate: bool,
+    parallelism: gemm::Parallelism,
+) {
+    // SAFETY: the caller provides `dst` for its elements (column stride 1); `a` and `b` point
+    // into live storage that covers every index their shapes and strides reach (the layouts
+    // come from valid flex tensors, or `Matrix::over` checked them).
     unsafe {
         gemm::gemm(
-            m,
-            n,
-            k,
+            a.rows,
+            b.cols,
+            a.cols,
             dst,
             1,
-            n as isize,
+            dst_row_stride as isize,
             accumulate,
             a.ptr(),
             a.col_stride,
@@ -226,7 +338,7 @@ unsafe fn gemm_into<E: HostFloat>(
             false,
             false,
             false,
-            parallelism(m, n, k, threads),
+            parallelism,
         );
     }
 }
@@ -323,28 +435,86 @@ impl LinearBackend for Flex {
     }
 }
 
-/// The operands the backward reads: the input (for `dW`) and the weight (for `dx`).
+/// The operands the backward reads: the input (for `dW`) and the weight (for `dx`), and the
+/// weight's autodiff tensor when it is tracked, to find the gradient it has so far.
 #[derive(Clone, Debug)]
 struct Operands {
     x: FlexTensor,
     weight: FlexTensor,
+    tracked_weight: Option<FloatTensor<Autodiff<Flex>>>,
 }
 
 /// The gradients of `affine`'s (or, without the last, `product`'s) inputs that have parents.
+///
+/// A weight applied at several steps (a rollout) meets its gradient once per step. Registered
+/// as a new tensor, each step's `x^T g` is written and then added to the sum so far, three
+/// weight-sized passes over memory; here it is added into the sum in place by the product
+/// itself when the sum is a plain buffer held by the gradients alone, one read and one write.
 fn backward_step<const N: usize>(ops: Ops<Operands, N>, grads: &mut Gradients) {
     let g = grads.consume::<Flex>(&ops.node);
-    let need = [0, 1, 2].map(|i| ops.parents.get(i).is_some_and(|p| p.is_some()));
-    let (x, weight) = (&ops.state.x, &ops.state.weight);
-    let results = match g.dtype() {
+    let mut need = [0, 1, 2].map(|i| ops.parents.get(i).is_some_and(|p| p.is_some()));
+    let Operands { x, weight, tracked_weight } = &ops.state;
+    let summed = match (need[1], tracked_weight) {
+        (true, Some(tracked)) => accumulate_weight_gradient(grads, tracked, x, &g),
+        _ => None,
+    };
+    need[1] &= summed.is_none();
+    let mut results = match g.dtype() {
         DType::F32 => backward_host::<f32>(&g, x, weight, need),
         DType::F64 => backward_host::<f64>(&g, x, weight, need),
         other => unsupported("affine backward", other),
     };
+    if summed.is_some() {
+        results[1] = summed;
+    }
     for (parent, value) in ops.parents.into_iter().zip(results) {
         if let (Some(node), Some(value)) = (parent, value) {
             grads.register::<Flex>(node.id, value);
         }
     }
+}
+
+/// The weight's gradient so far plus `x^T g`, summed in its own buffer; `None`, with the
+/// gradients as they were, when there is none yet or it is not a contiguous buffer held by
+/// the gradients alone (the caller then registers `x^T g` as a new tensor).
+fn accumulate_weight_gradient(
+    grads: &mut Gradients,
+    tracked: &FloatTensor<Autodiff<Flex>>,
+    x: &FlexTensor,
+    g: &FlexTensor,
+) -> Option<FlexTensor> {
+    let mut sum = tracked.grad_remove(grads)?;
+    let added = match g.dtype() {
+        DType::F32 => add_outer_product::<f32>(&mut sum, x, g),
+        DType::F64 => add_outer_product::<f64>(&mut sum, x, g),
+        _ => false,
+    };
+    if added {
+        return Some(sum);
+    }
+    // Put it back untouched: nothing is registered for the weight now, so this only inserts.
+    grads.register::<Flex>(tracked.id(), sum);
+    None
+}
+
+/// `sum += x^T g` in place, when `sum` is a row-major `[x.cols, g.cols]` buffer of `E`
+/// starting at its first element and owned by nobody else; `false`, with `sum` untouched,
+/// otherwise.
+fn add_outer_product<E: HostFloat>(sum: &mut FlexTensor, x: &FlexTensor, g: &FlexTensor) -> bool {
+    let (xm, gm) = (Matrix::<E>::new(x, "x"), Matrix::<E>::new(g, "gradient"));
+    let (rows, cols) = (xm.cols, gm.cols);
+    let layout = sum.layout();
+    let row_major = layout.shape().num_dims() == 2
+        && layout.shape()[0] == rows
+        && layout.shape()[1] == cols
+        && layout.is_contiguous()
+        && layout.start_offset() == 0;
+    if sum.dtype() != x.dtype() || !row_major {
+        return false;
+    }
+    let Some(values) = sum.try_storage_mut::<E>() else { return false };
+    accumulate_product(&mut values[..rows * cols], &xm.t(), &gm);
+    true
 }
 
 #[derive(Debug)]
@@ -373,6 +543,7 @@ impl<C: CheckpointStrategy> LinearBackend for Autodiff<Flex, C> {
         weight: FloatTensor<Self>,
         bias: FloatTensor<Self>,
     ) -> FloatTensor<Self> {
+        let tracked_weight = weight.is_tracked().then(|| weight.clone());
         let (x, x_node) = x.into_parts();
         let (weight, weight_node) = weight.into_parts();
         let (bias, bias_node) = bias.into_parts();
@@ -382,17 +553,18 @@ impl<C: CheckpointStrategy> LinearBackend for Autodiff<Flex, C> {
             .compute_bound()
             .stateful()
         {
-            OpsKind::Tracked(prep) => prep.finish(Operands { x, weight }, output),
+            OpsKind::Tracked(prep) => prep.finish(Operands { x, weight, tracked_weight }, output),
             OpsKind::UnTracked(prep) => prep.finish(output),
         }
     }
 
     fn product(x: FloatTensor<Self>, weight: FloatTensor<Self>) -> FloatTensor<Self> {
+        let tracked_weight = weight.is_tracked().then(|| weight.clone());
         let (x, x_node) = x.into_parts();
         let (weight, weight_node) = weight.into_parts();
         let output = Flex::product(x.clone(), weight.clone());
         match ProductBackward.prepare::<C>([x_node, weight_node]).compute_bound().stateful() {
-            OpsKind::Tracked(prep) => prep.finish(Operands { x, weight }, output),
+            OpsKind::Tracked(prep) => prep.finish(Operands { x, weight, tracked_weight }, output),
             OpsKind::UnTracked(prep) => prep.finish(output),
         }
     }
@@ -483,6 +655,109 @@ mod tests {
                 ]
             };
             assert_parts_close(&run(true), &run(false), 1e-5);
+        }
+    }
+
+    /// A weight applied at several steps of a chain (a rollout at batch 1 and 2), by `affine`,
+    /// `product` and once by burn's `matmul`: the gradients, summed in place over the steps,
+    /// agree with burn ops. The shapes are large enough that the batch-1 products run in
+    /// blocks ([`gemm_in_blocks`]).
+    #[test]
+    fn weight_applied_at_several_steps_sums_its_gradient() {
+        let device = cpu().autodiff();
+        let width = 400;
+        for batch in [1, 2] {
+            let run = |custom: bool| {
+                let x0 = tensor(values(batch * width, 1), [batch, width], &device).require_grad();
+                let w = tensor(values(width * width, 2), [width, width], &device).require_grad();
+                let b = tensor(values(width, 3), [width], &device).require_grad();
+                let step = |x: Tensor<2>, i: usize| -> Tensor<2> {
+                    let y = match (custom, i) {
+                        (_, 2) => x.matmul(w.clone()),
+                        (true, 1) => product(x, w.clone()),
+                        (true, _) => affine(x, w.clone(), b.clone()),
+                        (false, 1) => x.matmul(w.clone()),
+                        (false, _) => x.matmul(w.clone()) + b.clone().unsqueeze_dim::<2>(0),
+                    };
+                    y.tanh()
+                };
+                let y = (0..5).fold(x0.clone(), step);
+                let grads = (y.clone() * y.clone()).sum().backward();
+                [
+                    to_vec(y),
+                    to_vec(x0.grad(&grads).unwrap()),
+                    to_vec(w.grad(&grads).unwrap()),
+                    to_vec(b.grad(&grads).unwrap()),
+                ]
+            };
+            assert_parts_close(&run(true), &run(false), 1e-4);
+        }
+    }
+
+    /// `add_outer_product` sums into a buffer it owns alone, and leaves a shared one (or one of
+    /// another shape) untouched for the caller's fallback.
+    #[test]
+    fn outer_product_sums_in_place_only_into_an_unshared_buffer() {
+        let (x, g) = (new_flex(values(6, 1), &[2, 3]), new_flex(values(8, 2), &[2, 4]));
+        let expected: Vec<f32> = (0..12)
+            .map(|i| {
+                let (r, c) = (i / 4, i % 4);
+                let start = values(12, 3)[i];
+                start
+                    + (0..2).map(|k| values(6, 1)[k * 3 + r] * values(8, 2)[k * 4 + c]).sum::<f32>()
+            })
+            .collect();
+        let mut sum = new_flex(values(12, 3), &[3, 4]);
+        assert!(add_outer_product::<f32>(&mut sum, &x, &g));
+        let got = sum.as_slice::<f32>().unwrap();
+        got.iter().zip(&expected).for_each(|(a, b)| assert!((a - b).abs() < 1e-5, "{a} vs {b}"));
+
+        let mut shared = new_flex(values(12, 3), &[3, 4]);
+        let other_owner = shared.clone();
+        assert!(!add_outer_product::<f32>(&mut shared, &x, &g));
+        assert_eq!(shared.as_slice::<f32>().unwrap(), &values(12, 3)[..]);
+        drop(other_owner);
+        let mut wrong_shape = new_flex(values(12, 3), &[4, 3]);
+        assert!(!add_outer_product::<f32>(&mut wrong_shape, &x, &g));
+        assert_eq!(wrong_shape.as_slice::<f32>().unwrap(), &values(12, 3)[..]);
+    }
+
+    /// The products gemm runs on one thread (`m = 1`, `k = 1`, `n = 1`), run in blocks: close
+    /// to f64 sums, accumulating into the output when asked, and the same bits on one and
+    /// three threads.
+    #[test]
+    fn blocked_products_match_sums_on_any_thread_count() {
+        for (m, k, n) in [(1, 700, 390), (900, 1, 300), (2, 2, 40_000), (600, 500, 1)] {
+            let (a_values, b_values) = (values(m * k, 4), values(k * n, 5));
+            let start = values(m * n, 6);
+            let run = |threads: usize| {
+                let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+                let (a_flex, b_flex) =
+                    (new_flex(a_values.clone(), &[m, k]), new_flex(b_values.clone(), &[k, n]));
+                let mut out = start.clone();
+                pool.install(|| {
+                    accumulate_product(
+                        &mut out,
+                        &Matrix::new(&a_flex, "a"),
+                        &Matrix::new(&b_flex, "b"),
+                    )
+                });
+                out
+            };
+            let out = run(1);
+            assert_eq!(out, run(3), "({m}, {k}, {n})");
+            assert!(m * n * k >= 2 * BLOCK_WORK && one_thread_in_gemm(m, n, k));
+            for (i, &got) in out.iter().enumerate() {
+                let (r, c) = (i / n, i % n);
+                let exact = start[i] as f64
+                    + (0..k)
+                        .map(|p| a_values[r * k + p] as f64 * b_values[p * n + c] as f64)
+                        .sum::<f64>();
+                assert!(
+                    (got as f64 - exact).abs() <= 1e-4 * (1.0 + exact.abs()),
+                    "({m},{k},{n}) [{i}]: {got} vs {exact}"
+                );
+            }
         }
     }
 }
