@@ -1,7 +1,8 @@
 //! Files written so that a reader never sees half of one and nothing a user wrote is replaced
-//! by a partial file: a temporary file in the same directory, fsync, then rename.
+//! by a partial file: a temporary file in the same directory, fsync, then rename. And scratch
+//! paths that go away with their owner ([`ScratchPath`]).
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use crate::{Error, Result};
 
@@ -24,14 +25,70 @@ pub fn read_text(path: &Path) -> Result<String> {
     std::fs::read_to_string(path).map_err(|e| Error::io(path, "read", e))
 }
 
+/// A scratch path under the system's temporary directory, named by a prefix and the process id
+/// (so two processes never share one), for a directory or a file that goes away with its owner:
+/// whatever was written there is removed when this is dropped. Nothing is created: whoever
+/// writes there does. A leftover of the same name is removed first. When it is dropped while the
+/// thread panics (a failing test), what is there is kept and its path printed, to be looked at.
+#[derive(Debug)]
+pub struct ScratchPath {
+    path: PathBuf,
+}
+
+impl ScratchPath {
+    /// `<temp>/<prefix>-<pid>`, with nothing there.
+    pub fn new(prefix: &str) -> Self {
+        let path = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
+        remove(&path);
+        Self { path }
+    }
+
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl std::ops::Deref for ScratchPath {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for ScratchPath {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl Drop for ScratchPath {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            if self.path.exists() {
+                eprintln!("kept the scratch path {} for inspection", self.path.display());
+            }
+        } else {
+            remove(&self.path);
+        }
+    }
+}
+
+/// Removes the directory (with everything in it) or file at `path`, if there is one.
+fn remove(path: &Path) {
+    let _ = match std::fs::symlink_metadata(path) {
+        Ok(meta) if meta.is_dir() => std::fs::remove_dir_all(path),
+        Ok(_) => std::fs::remove_file(path),
+        Err(_) => Ok(()),
+    };
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     #[test]
     fn atomic_write_replaces_whole_files_and_leaves_no_temporary() {
-        let dir = std::env::temp_dir().join(format!("motionkit-base-fs-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = ScratchPath::new("motionkit-base-fs");
         let path = dir.join("sub").join("a.txt");
         write_atomic(&path, b"first").unwrap();
         write_atomic(&path, b"second").unwrap();
@@ -41,6 +98,42 @@ mod tests {
         assert_eq!(names.len(), 1, "{names:?}");
         let err = read_text(&dir.join("missing.txt")).unwrap_err().to_string();
         assert!(err.contains("missing.txt") && err.contains("cannot read"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// A scratch directory is removed with its files when dropped, and a scratch file too; both
+    /// are kept when dropped during a panic; and two made with one prefix in turn do not see
+    /// each other's files.
+    #[test]
+    fn scratch_paths_go_away_with_their_owner_unless_panicking() {
+        let dir = ScratchPath::new("motionkit-base-scratch");
+        let file = dir.join("a").join("b.txt");
+        write_atomic(&file, b"x").unwrap();
+        let path = dir.path().to_path_buf();
+        drop(dir);
+        assert!(!path.exists(), "{} still exists", path.display());
+        let file = ScratchPath::new("motionkit-base-scratch-file");
+        write_atomic(&file, b"w").unwrap();
+        let path = file.path().to_path_buf();
+        drop(file);
+        assert!(!path.exists(), "{} still exists", path.display());
+
+        let kept = std::panic::catch_unwind(|| {
+            let dir = ScratchPath::new("motionkit-base-scratch-panic");
+            write_atomic(&dir.join("c.txt"), b"y").unwrap();
+            let path = dir.path().to_path_buf();
+            std::panic::panic_any(path);
+        })
+        .unwrap_err()
+        .downcast::<PathBuf>()
+        .unwrap();
+        assert!(kept.join("c.txt").exists());
+        std::fs::remove_dir_all(&*kept).unwrap();
+
+        let first = ScratchPath::new("motionkit-base-scratch-again");
+        write_atomic(&first.join("old.txt"), b"z").unwrap();
+        // never dropped, as if its process had been killed
+        std::mem::forget(first);
+        let second = ScratchPath::new("motionkit-base-scratch-again");
+        assert!(!second.join("old.txt").exists(), "a leftover was not removed");
     }
 }

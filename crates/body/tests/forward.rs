@@ -211,7 +211,7 @@ fn parameter_npz_holds_smpl_style_fields() {
     let m = model();
     let fx = fixtures();
     let motion = motion_of(&fx.cases[1], &m);
-    let dir = std::env::temp_dir().join(format!("motionkit-body-npz-{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("motionkit-body-npz");
     let path = dir.join("params.npz");
     write_params_npz(&path, &m, &motion).unwrap();
     let npz = motionkit_data::npz::read_npz(&path).unwrap();
@@ -240,7 +240,7 @@ fn phenotype_sliders_map_onto_betas_that_change_stature() {
 #[test]
 fn broken_model_directories_name_the_file_and_array() {
     let m = model();
-    let dir = std::env::temp_dir().join(format!("motionkit-body-bad-{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("motionkit-body-bad");
     let mut wrong = m.clone();
     wrong.meta.shape.betas = m.beta_count() - 1;
     wrong.coefficients_to_betas.truncate(0);

@@ -4,6 +4,7 @@
 use std::path::{Path, PathBuf};
 
 use motionkit_base::Rng;
+use motionkit_base::fs::ScratchPath;
 use motionkit_caspr::baselines::atlas::{self, AtlasConfig, atlas_loss, chamfer_loss, train_atlas};
 use motionkit_caspr::baselines::pointflow::{
     self, PointFlowConfig, pointflow_loss, train_pointflow,
@@ -41,10 +42,8 @@ fn options(steps: usize) -> CasprTrainOptions {
     }
 }
 
-fn out_dir(name: &str) -> PathBuf {
-    let out = std::env::temp_dir().join(format!("motionkit-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
-    out
+fn out_dir(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("motionkit-{name}"))
 }
 
 #[test]

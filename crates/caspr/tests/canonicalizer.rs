@@ -4,6 +4,7 @@ use std::path::{Path, PathBuf};
 
 use burn::module::{Module, ModuleVisitor, Param};
 use motionkit_base::Rng;
+use motionkit_base::fs::ScratchPath;
 use motionkit_caspr::batch::{Sampling, Sequences};
 use motionkit_caspr::tpointnet::{TPointNetConfig, Variant};
 use motionkit_caspr::train::{CasprTrainOptions, tnocs_errors, tnocs_loss, train_canonicalizer};
@@ -19,10 +20,8 @@ fn data() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/caspr-chairs")
 }
 
-fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("motionkit-caspr-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn temp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("motionkit-caspr-{name}"))
 }
 
 const SAMPLING: Sampling = Sampling { frames: 3, points: 64 };

@@ -53,8 +53,7 @@ fn codes_move_with_time_and_reconstructions_have_the_asked_shape() {
 fn training_the_full_model_lowers_both_losses() {
     let device = cpu();
     let config = CasprConfig::preset(Preset::Tiny);
-    let out = std::env::temp_dir().join(format!("motionkit-caspr-full-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = motionkit_base::fs::ScratchPath::new("motionkit-caspr-full");
     let options = CasprTrainOptions {
         run: RunOptions {
             steps: 40,

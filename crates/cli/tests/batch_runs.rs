@@ -7,14 +7,14 @@ use std::process::Command;
 
 mod common;
 use common::tree;
+use motionkit_base::fs::ScratchPath;
 
 fn mk() -> Command {
     Command::new(env!("CARGO_BIN_EXE_motionkit"))
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-batch-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn tmp(name: &str) -> ScratchPath {
+    let d = ScratchPath::new(&format!("mk-batch-{name}"));
     std::fs::create_dir_all(&d).unwrap();
     d
 }
@@ -190,7 +190,7 @@ fn orca_shards_merge_into_the_bytes_of_one_run() {
         let (shards, merged) = shard_and_merge(&dir, count, &one);
         assert_same_files(&whole, &merged, &[]);
         if count == 3 {
-            let bad = |from: &[&PathBuf], out: &str| {
+            let bad = |from: &[&Path], out: &str| {
                 let o = mk()
                     .args(["-q", "merge", "--out"])
                     .arg(dir.join(out))

@@ -7,6 +7,7 @@ use std::process::Command;
 
 mod common;
 use common::tree;
+use motionkit_base::fs::ScratchPath;
 
 fn run(args: &[&str]) -> (i32, String, String) {
     let o = Command::new(env!("CARGO_BIN_EXE_motionkit"))
@@ -21,10 +22,8 @@ fn run(args: &[&str]) -> (i32, String, String) {
     )
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-caspr-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk-caspr-{name}"))
 }
 
 fn ok(args: &[&str]) -> String {

@@ -1,6 +1,7 @@
 //! The binary as a user runs it: exit codes, one-line errors naming the file/field/option, and a
 //! tiny end-to-end data -> train -> sample run.
 
+use motionkit_base::fs::ScratchPath;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
@@ -17,10 +18,8 @@ fn run(args: &[&str]) -> (i32, String, String) {
     )
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-cli-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk-cli-{name}"))
 }
 
 fn one_line_error(stderr: &str) {

@@ -2,6 +2,7 @@
 //! data under a rule file (pictures, plans and per-rule satisfaction), evaluate with the STRIVE
 //! latent baseline, and the one-line errors bad rules get.
 
+use motionkit_base::fs::ScratchPath;
 use std::path::PathBuf;
 use std::process::Command;
 
@@ -18,10 +19,8 @@ fn run(args: &[&str]) -> (i32, String, String) {
     )
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-ctg-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk-ctg-{name}"))
 }
 
 fn ok(args: &[&str]) -> String {
@@ -105,7 +104,8 @@ fn train_sample_and_evaluate_with_rules() {
 #[test]
 fn bad_rules_and_scenes_are_one_line_errors() {
     let rules = tmp("bad.txt");
-    let out = tmp("bad-out").display().to_string();
+    let out_dir = tmp("bad-out");
+    let out = out_dir.display().to_string();
     let scene = repo("data/strive-sample/test.jsonl");
     let fails = |text: &str, extra: &[&str], expect: &[&str]| {
         std::fs::write(&rules, text).unwrap();

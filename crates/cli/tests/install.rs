@@ -1,14 +1,14 @@
 //! The binary outside the checkout: shipped models and data found in MOTIONKIT_HOME and beside
 //! the executable, `motionkit models`, and no build path in what it prints or writes.
 
-use std::path::{Path, PathBuf};
+use motionkit_base::fs::ScratchPath;
+use std::path::Path;
 use std::process::Command;
 
 const BIN: &str = env!("CARGO_BIN_EXE_motionkit");
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-install-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn tmp(name: &str) -> ScratchPath {
+    let d = ScratchPath::new(&format!("mk-install-{name}"));
     std::fs::create_dir_all(&d).unwrap();
     d
 }

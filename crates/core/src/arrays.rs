@@ -166,7 +166,7 @@ mod tests {
 
     #[test]
     fn typed_reads_check_dtype_shape_range_and_finiteness() {
-        let dir = std::env::temp_dir().join(format!("motionkit-arrays-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("motionkit-arrays");
         let path = dir.join("a.safetensors");
         let mut w = ArrayWriter::new();
         w.metadata("format", "test")

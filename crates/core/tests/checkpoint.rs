@@ -4,10 +4,8 @@ use motionkit_core::backend::{cpu, tensor, to_vec};
 use motionkit_core::checkpoint::{self, CONFIG_FILE, WEIGHTS_FILE};
 use motionkit_core::nn::{Mlp, MlpConfig, NormKind};
 
-fn tmpdir(name: &str) -> std::path::PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-ckpt-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmpdir(name: &str) -> motionkit_base::fs::ScratchPath {
+    motionkit_base::fs::ScratchPath::new(&format!("mk-ckpt-{name}"))
 }
 
 fn model(widths: Vec<usize>) -> (MlpConfig, Mlp) {

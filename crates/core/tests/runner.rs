@@ -3,8 +3,9 @@
 //! run, writes named records to loss.csv, and follows its learning-rate schedule (also across a
 //! resume, and from the resume step when a new one is given).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_core::backend::{Tensor, cpu, scalar, tensor, with_seed};
 use motionkit_core::checkpoint::{ModelConfig, read_weights};
 use motionkit_core::nn::{Mlp, MlpConfig};
@@ -13,10 +14,8 @@ use motionkit_core::rng::Rng;
 use motionkit_core::train::runner::{EmaOptions, LrSchedule, Metric, Run, RunOptions, TrainTask};
 use motionkit_core::{Device, Error, Result};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-runner-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk-runner-{name}"))
 }
 
 /// Regression of `y = 2 x0 - x1 + 0.5` from batches of 16 points drawn from the batch stream;

@@ -82,7 +82,7 @@ fn optimizer_state_round_trips_for_resume() {
     for _ in 0..5 {
         s.step(loss(s.model(), 1.0));
     }
-    let dir = std::env::temp_dir().join(format!("mk-resume-{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk-resume");
     checkpoint::save(&dir, s.model(), &cfg).unwrap();
     let bytes = s.optim_bytes().unwrap();
     // continue the original run one step

@@ -24,8 +24,7 @@ fn data() -> PathBuf {
 fn model() -> &'static (CtgModel, CtgConfig) {
     static M: OnceLock<(CtgModel, CtgConfig)> = OnceLock::new();
     M.get_or_init(|| {
-        let out = std::env::temp_dir().join(format!("motionkit-ctg-test-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&out);
+        let out = motionkit_base::fs::ScratchPath::new("motionkit-ctg-test");
         let mut opts = CtgTrainOptions::for_preset(Preset::Tiny);
         opts.run.steps = 20;
         let cfg = CtgConfig::tiny();

@@ -476,7 +476,7 @@ mod tests {
 
     #[test]
     fn reads_and_resamples_eth_format() {
-        let dir = std::env::temp_dir().join(format!("mk-eth-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("mk-eth");
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("biwi_eth.txt");
         // 2.5 Hz annotation (frame step 10 at fps 25): ped 1 walks +x at 1 m/s, ped 2 starts later

@@ -290,7 +290,7 @@ mod tests {
 
     #[test]
     fn npz_round_trips_and_reports_corruption() {
-        let dir = std::env::temp_dir().join(format!("motionkit-npz-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("motionkit-npz");
         let path = dir.join("a.npz");
         let mut a = Npz::new();
         a.insert("poses".into(), Npy::f64(vec![2, 3], vec![0.5, -1.0, 2.0, 3.0, 4.0, 1e-300]));

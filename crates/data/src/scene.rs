@@ -392,7 +392,7 @@ mod tests {
 
     #[test]
     fn scene_round_trips_through_disk() {
-        let dir = std::env::temp_dir().join(format!("mk-scene-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("mk-scene");
         let s = scene();
         let p = s.save(&dir).unwrap();
         let back = Scene::load(&p).unwrap();
@@ -403,7 +403,7 @@ mod tests {
 
     #[test]
     fn bad_files_name_file_and_field() {
-        let dir = std::env::temp_dir().join(format!("mk-scene-bad-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("mk-scene-bad");
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("x.json");
         std::fs::write(&p, r#"{"name":"x","dt":0.1,"frames":2,"agents":[{"id":1,"radius":0.4,"first_frame":0,"xy":[[0,0],[1,1],[2,2]]}]}"#).unwrap();

@@ -262,7 +262,7 @@ mod tests {
 
     #[test]
     fn bad_scene_lines_name_line_and_field() {
-        let dir = std::env::temp_dir().join(format!("mk_traffic_{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("mk_traffic");
         std::fs::create_dir_all(&dir).unwrap();
         let p = dir.join("x.jsonl");
         let mut s = scene();

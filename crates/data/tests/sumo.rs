@@ -37,7 +37,7 @@ fn network_parses_into_a_connected_lane_graph_and_rasterizes() {
         assert!(r.drivable(p), "lane {} centre off the drivable area", l.id);
     }
     // JSON round trip
-    let dir = std::env::temp_dir().join(format!("mk_net_{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk_net");
     net.save(&dir.join("n.json")).unwrap();
     assert_eq!(RoadNet::load(&dir.join("n.json")).unwrap(), net);
     std::fs::remove_dir_all(dir).ok();
@@ -102,7 +102,7 @@ fn fcd_becomes_consistent_scenes() {
 
 #[test]
 fn malformed_networks_are_clear_errors() {
-    let dir = std::env::temp_dir().join(format!("mk_badnet_{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk_badnet");
     std::fs::create_dir_all(&dir).unwrap();
     let cases = [
         ("garbage.net.xml", "this is not xml <", "not a valid XML network file"),
@@ -173,7 +173,7 @@ fn sumo_runs_are_deterministic_when_sumo_is_installed() {
         eprintln!("SUMO is not installed; skipping the end-to-end SUMO run");
         return;
     }
-    let base = std::env::temp_dir().join(format!("mk_sumo_{}", std::process::id()));
+    let base = motionkit_base::fs::ScratchPath::new("mk_sumo");
     let cfg =
         SumoConfig { duration: 60.0, warmup: 30.0, stride: 4, min_agents: 2, ..Default::default() };
     let nets = vec![fixture("small.net.xml").display().to_string()];

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_body::{BodyModel, model as body_model};
 use motionkit_core::backend::Device;
 use motionkit_core::rng::Rng;
@@ -10,9 +11,8 @@ use motionkit_geometry::rot3;
 use motionkit_humor::data::{DatasetIndex, Split};
 use motionkit_humor::fit::{self, FitConfig, MotionPriorMode, Observations, PointLayout, Priors};
 
-fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("motionkit-fit-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn temp(name: &str) -> ScratchPath {
+    let d = ScratchPath::new(&format!("motionkit-fit-{name}"));
     std::fs::create_dir_all(&d).unwrap();
     d
 }

@@ -2,6 +2,7 @@
 
 use std::path::{Path, PathBuf};
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_body::io::Motion;
 use motionkit_body::{BodyModel, BodyTensors, model as body_model};
 use motionkit_core::backend::{Device, tensor_f64, to_vec_f64};
@@ -23,9 +24,8 @@ fn dataset() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/humor-deepmimic")
 }
 
-fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("motionkit-humor-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn temp(name: &str) -> ScratchPath {
+    let d = ScratchPath::new(&format!("motionkit-humor-{name}"));
     std::fs::create_dir_all(&d).unwrap();
     d
 }

@@ -4,6 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_body::io::{Motion, to_bvh};
 use motionkit_body::{BodyModel, BodyTensors, model as body_model};
 use motionkit_core::backend::{Device, to_vec_f64};
@@ -22,9 +23,8 @@ fn body() -> BodyModel {
     BodyModel::load(&body_model::default_dir()).unwrap()
 }
 
-fn temp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("motionkit-import-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
+fn temp(name: &str) -> ScratchPath {
+    let d = ScratchPath::new(&format!("motionkit-import-{name}"));
     std::fs::create_dir_all(&d).unwrap();
     d
 }

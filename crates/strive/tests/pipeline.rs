@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_core::backend::{cpu, tensor, to_vec};
 use motionkit_core::progress::Silent;
 use motionkit_data::roadnet::{Edge, Lane, MapRaster, RoadNet};
@@ -21,10 +22,8 @@ fn sample() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../data/strive-sample")
 }
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk_strive_{name}_{}", std::process::id()));
-    std::fs::remove_dir_all(&d).ok();
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk_strive_{name}"))
 }
 
 #[test]
@@ -311,7 +310,7 @@ fn shards_merge_into_the_files_of_one_run<'a>(
     generate(job(), &five, &whole, &mut Silent).unwrap();
     let reference = run_files(&whole);
     for count in 1..=3 {
-        let dirs: Vec<PathBuf> = (0..count)
+        let scratch: Vec<ScratchPath> = (0..count)
             .map(|index| {
                 let dir = tmp(&format!("shard_{index}_of_{count}"));
                 let shard = Shard { index, count };
@@ -323,6 +322,7 @@ fn shards_merge_into_the_files_of_one_run<'a>(
                 dir
             })
             .collect();
+        let dirs: Vec<PathBuf> = scratch.iter().map(|d| d.to_path_buf()).collect();
         let merged = tmp(&format!("shard_merged_{count}"));
         // any order of the shard directories
         let reversed: Vec<PathBuf> = dirs.iter().rev().cloned().collect();
@@ -343,7 +343,7 @@ fn shards_merge_into_the_files_of_one_run<'a>(
             let twice = vec![dirs[0].clone(), dirs[1].clone(), dirs[1].clone()];
             let e = merge_shards(&twice, &tmp("shard_bad")).unwrap_err().to_string();
             assert!(e.contains("shard 1/3 is also given"), "{e}");
-            let e = merge_shards(&[dirs[0].clone(), whole.clone()], &tmp("shard_bad"))
+            let e = merge_shards(&[dirs[0].clone(), whole.to_path_buf()], &tmp("shard_bad"))
                 .unwrap_err()
                 .to_string();
             assert!(e.contains("another run"), "{e}");

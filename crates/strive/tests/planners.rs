@@ -226,7 +226,7 @@ fn the_protocol_sends_what_its_docs_say() {
         return;
     };
     // a planner that records every message and its answer (driving straight at 10 m/s)
-    let dir = std::env::temp_dir().join(format!("mk_protocol_{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk_protocol");
     std::fs::create_dir_all(&dir).unwrap();
     let (script, log) = (dir.join("recorder.py"), dir.join("log.jsonl"));
     let _ = std::fs::remove_file(&log);
@@ -336,6 +336,7 @@ fn failing_external_planners_give_clear_errors() {
     let e = run(spec(&forks, 0.5).build().as_mut(), &ep).unwrap_err();
     assert!(matches!(e, PlannerError::Timeout(..)), "{e}");
     let child: u32 = std::fs::read_to_string(&pid_file).unwrap().trim().parse().unwrap();
+    std::fs::remove_file(&pid_file).unwrap();
     assert!(ended(child), "the planner's own child {child} survived it");
     // garbage
     let e = run(spec("while read l; do echo 'hello there'; done", 5.0).build().as_mut(), &ep)
@@ -383,7 +384,7 @@ fn the_example_rule_config_is_the_default_and_bad_configs_are_named() {
     ));
     let c = motionkit_strive::planner::rule::RuleConfig::load(p).unwrap();
     assert_eq!(c, motionkit_strive::planner::rule::RuleConfig::default());
-    let dir = std::env::temp_dir().join(format!("mk_rulecfg_{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk_rulecfg");
     std::fs::create_dir_all(&dir).unwrap();
     let bad = dir.join("bad.toml");
     std::fs::write(

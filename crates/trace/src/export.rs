@@ -239,15 +239,14 @@ mod tests {
         (cond, target, ks, tensor(f32s(npz, "noise", lo, hi), [b, t, 2], dev))
     }
 
-    fn tmp(name: &str) -> std::path::PathBuf {
-        let d = std::env::temp_dir().join(format!("mk-trace-export-{name}-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        d
+    fn tmp(name: &str) -> motionkit_base::fs::ScratchPath {
+        motionkit_base::fs::ScratchPath::new(&format!("mk-trace-export-{name}"))
     }
 
     #[test]
     fn the_exported_stream_is_the_batches_a_run_trains_on() {
-        let data = vec![tmp("data")];
+        let data_dir = tmp("data");
+        let data = vec![data_dir.to_path_buf()];
         motionkit_data::orca::generate(
             &motionkit_data::orca::OrcaConfig::maps(),
             10,
@@ -294,8 +293,5 @@ mod tests {
         let v = scalar(loss_at(&last, (&cond, &target), &cfg, &sched, (&ks, noise)));
         let want = history[2].validation[0].value;
         assert!((v - want).abs() < 1e-5 * want.abs().max(1.0), "{v} vs {want}");
-        for d in [&data[0], &stream, &run] {
-            let _ = std::fs::remove_dir_all(d);
-        }
     }
 }

@@ -1,8 +1,9 @@
 //! What users rely on beyond sampling: Table 5.1 evaluation, the VAE baseline (training through
 //! the shared runner, loading, latent optimization) and the closed-loop rollout.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_core::backend::{cpu, with_seed};
 use motionkit_core::progress::Silent;
 use motionkit_data::orca::{OrcaConfig, generate, generate_scene};
@@ -18,10 +19,8 @@ use motionkit_trace::sample::{
 use motionkit_trace::train::{Start, TraceTrainOptions, train};
 use motionkit_trace::vae::{LatentOpts, VaeConfig, VaeModel, plan_scene};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-trace-base-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk-trace-base-{name}"))
 }
 
 /// A tiny TRACE model, untrained: the pipelines run the same whatever the weights.
@@ -43,8 +42,16 @@ fn vae_trains_through_the_runner_and_latent_optimization_serves_the_guide() {
     let out = tmp("vae");
     let dev = cpu();
     let vae_cfg = VaeConfig::from_trace(&TraceConfig::tiny());
-    let report =
-        train::<VaeModel>(&[data], vae_cfg, opts, &out, Start::New, &dev, &mut Silent).unwrap();
+    let report = train::<VaeModel>(
+        &[data.to_path_buf()],
+        vae_cfg,
+        opts,
+        &out,
+        Start::New,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
     assert_eq!(report.state.step, 30);
     assert!(report.state.history.iter().all(|r| r.get("val_loss").is_some_and(f64::is_finite)));
     let (_, trained) = motionkit_trace::vae::load(&out, &dev).unwrap();

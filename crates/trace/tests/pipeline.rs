@@ -1,8 +1,9 @@
 //! End-to-end tests of TRACE on a tiny config: features, guidance losses, filtering, sampling
 //! determinism, guidance effect, training resume and error paths.
 
-use std::path::PathBuf;
+use std::path::Path;
 
+use motionkit_base::fs::ScratchPath;
 use motionkit_core::backend::{cpu, tensor, to_vec};
 use motionkit_core::progress::Silent;
 use motionkit_data::orca::{OrcaConfig, generate, generate_scene};
@@ -19,10 +20,8 @@ use motionkit_trace::sample::{
 };
 use motionkit_trace::train::{Start, TraceTrainOptions, train};
 
-fn tmp(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("mk-trace-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    d
+fn tmp(name: &str) -> ScratchPath {
+    ScratchPath::new(&format!("mk-trace-{name}"))
 }
 
 fn walker(id: u32, y: f64, vx: f64, frames: usize) -> Track {
@@ -257,7 +256,7 @@ fn per_agent_selection_beats_one_shared_index_under_coupling() {
     }
 }
 
-fn tiny_data(n: usize) -> PathBuf {
+fn tiny_data(n: usize) -> ScratchPath {
     let d = tmp(&format!("data{n}"));
     generate(&OrcaConfig::maps(), n, 5, motionkit_base::Shard::WHOLE, &d, &mut Silent).unwrap();
     d
@@ -275,7 +274,7 @@ fn an_obstacle_weight_reaches_the_config_and_the_validation_columns_and_survives
     let run = |opts: &TraceTrainOptions, start| {
         let cfg = TraceConfig::tiny();
         train::<TraceModel>(
-            std::slice::from_ref(&data),
+            &[data.to_path_buf()],
             cfg,
             opts.clone(),
             &out,
@@ -302,7 +301,7 @@ fn an_obstacle_weight_reaches_the_config_and_the_validation_columns_and_survives
     // the VAE baseline has no such term
     let vae = motionkit_trace::vae::VaeConfig::from_trace(&TraceConfig::tiny());
     let e = train::<motionkit_trace::vae::VaeModel>(
-        &[data],
+        &[data.to_path_buf()],
         vae,
         opts.clone(),
         &tmp("obstacle-vae"),
@@ -330,7 +329,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     let dev = cpu();
     let a = tmp("run-a");
     let ra = train::<TraceModel>(
-        std::slice::from_ref(&data),
+        &[data.to_path_buf()],
         TraceConfig::tiny(),
         opts.clone(),
         &a,
@@ -344,7 +343,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     let mut o3 = opts.clone();
     o3.run.steps = 3;
     train::<TraceModel>(
-        std::slice::from_ref(&data),
+        &[data.to_path_buf()],
         TraceConfig::tiny(),
         o3,
         &b,
@@ -354,7 +353,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     )
     .unwrap();
     let e = train::<TraceModel>(
-        std::slice::from_ref(&data),
+        &[data.to_path_buf()],
         TraceConfig::tiny(),
         opts.clone(),
         &b,
@@ -367,7 +366,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     .to_string();
     assert!(e.contains("already holds a training checkpoint"), "{e}");
     let rb = train::<TraceModel>(
-        std::slice::from_ref(&data),
+        &[data.to_path_buf()],
         TraceConfig::tiny(),
         opts.clone(),
         &b,
@@ -391,7 +390,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         assert!((x.train_loss - y.train_loss).abs() < 1e-4, "{x:?} vs {y:?}");
     }
     let e = train::<TraceModel>(
-        &[data],
+        &[data.to_path_buf()],
         TraceConfig::tiny(),
         opts.clone(),
         &tmp("nothing"),
@@ -417,7 +416,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     preset.denoiser.unet_widths = vec![8, 8];
     let data2 = tiny_data(12);
     train::<TraceModel>(
-        std::slice::from_ref(&data2),
+        &[data2.to_path_buf()],
         preset,
         ft,
         &f,
@@ -426,7 +425,7 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
         &mut Silent,
     )
     .unwrap();
-    let config = |d: &PathBuf| std::fs::read_to_string(d.join("config.toml")).unwrap();
+    let config = |d: &Path| std::fs::read_to_string(d.join("config.toml")).unwrap();
     assert_eq!(config(&f), config(&a), "the fine-tuned run keeps the checkpoint's config");
     let state = std::fs::read_to_string(f.join("train").join("state.json")).unwrap();
     assert!(state.contains("init_from"), "{state}");
@@ -435,8 +434,16 @@ fn training_resumes_exactly_and_refuses_to_overwrite() {
     let mut o2 = opts.clone();
     o2.run.steps = 2;
     o2.run.seed = 99;
-    train::<TraceModel>(&[data2], TraceConfig::tiny(), o2, &fresh, Start::New, &dev, &mut Silent)
-        .unwrap();
+    train::<TraceModel>(
+        &[data2.to_path_buf()],
+        TraceConfig::tiny(),
+        o2,
+        &fresh,
+        Start::New,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
     let wn = motionkit_core::checkpoint::read_weights(&fresh.join("model.safetensors")).unwrap();
     let max_diff = |w: &motionkit_core::checkpoint::Weights| {
         (wa.tensors.iter())
@@ -464,8 +471,16 @@ fn sampling_is_seeded_and_guidance_reaches_goals() {
     topts.run.ckpt_every = 150;
     let dev = cpu();
     let ck = tmp("sampling-model");
-    train::<TraceModel>(&[data], TraceConfig::tiny(), topts, &ck, Start::New, &dev, &mut Silent)
-        .unwrap();
+    train::<TraceModel>(
+        &[data.to_path_buf()],
+        TraceConfig::tiny(),
+        topts,
+        &ck,
+        Start::New,
+        &dev,
+        &mut Silent,
+    )
+    .unwrap();
     let (model, cfg) = motionkit_trace::load_model(&ck, &dev).unwrap();
     let scene = generate_scene(&OrcaConfig::maps(), 9, 0);
     let agents: Vec<usize> = (0..scene.agents.len().min(3)).collect();
@@ -543,7 +558,7 @@ fn distillation_writes_a_few_step_ddim_student_and_resumes() {
     topts.run.ckpt_every = 4;
     let dev = cpu();
     let teacher = tmp("distill-teacher");
-    let data = vec![data];
+    let data = vec![data.to_path_buf()];
     train::<TraceModel>(
         &data,
         TraceConfig::tiny(),
@@ -561,7 +576,7 @@ fn distillation_writes_a_few_step_ddim_student_and_resumes() {
             val_every: 2,
             ..topts.run.clone()
         },
-        teacher: teacher.clone(),
+        teacher: teacher.to_path_buf(),
         teacher_steps: 5,
         student_steps: 3,
         limit_scenes: None,

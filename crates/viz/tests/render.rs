@@ -33,7 +33,7 @@ fn scene() -> Canvas {
 
 #[test]
 fn png_pixels_land_where_drawn() {
-    let dir = std::env::temp_dir().join(format!("mk-viz-{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk-viz");
     let path = dir.join("scene.png");
     scene().save_png(&path).unwrap();
     let img = image::open(&path).unwrap().to_rgb8();
@@ -62,7 +62,7 @@ fn png_pixels_land_where_drawn() {
 
 #[test]
 fn gif_has_every_frame_at_size() {
-    let dir = std::env::temp_dir().join(format!("mk-viz-gif-{}", std::process::id()));
+    let dir = motionkit_base::fs::ScratchPath::new("mk-viz-gif");
     let path = dir.join("anim.gif");
     let frames: Vec<Canvas> = (0..4)
         .map(|i| {

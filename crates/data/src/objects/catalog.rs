@@ -406,12 +406,12 @@ mod tests {
 
     #[test]
     fn a_directory_without_meshes_and_a_missing_package_are_explained() {
-        let dir = std::env::temp_dir().join(format!("motionkit-objects-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("motionkit-objects");
         std::fs::create_dir_all(&dir).unwrap();
         let axes = AxisRule::SWEET_HOME_3D;
         let err = MeshSource::parse(dir.to_str().unwrap(), axes).unwrap().list().unwrap_err();
         assert!(err.to_string().contains("no mesh files"), "{err}");
-        let source = MeshSource::Debian { category: Category::Cars, root: dir.clone() };
+        let source = MeshSource::Debian { category: Category::Cars, root: dir.to_path_buf() };
         assert!(source.list().unwrap_err().to_string().contains("apt-get install torcs-data"));
         assert!(MeshSource::parse("debian:boats", axes).unwrap_err().to_string().contains("boats"));
         std::fs::remove_dir_all(&dir).unwrap();

@@ -160,8 +160,7 @@ mod tests {
 
     #[test]
     fn frames_read_in_name_order_with_timestamps_and_bad_input_is_named() {
-        let dir = std::env::temp_dir().join(format!("motionkit-frames-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
+        let dir = motionkit_base::fs::ScratchPath::new("motionkit-frames");
         std::fs::create_dir_all(&dir).unwrap();
         std::fs::write(dir.join("b.xyz"), "1 2 3\nnan 0 0\n4,5,6\n").unwrap();
         crate::mesh::write_ply(&dir.join("a.ply"), &[0.0, 0.0, 1.0], None, &[]).unwrap();

@@ -326,7 +326,7 @@ mod tests {
 
     #[test]
     fn sequences_round_trip_and_bad_files_are_named() {
-        let dir = std::env::temp_dir().join(format!("motionkit-seq-{}", std::process::id()));
+        let dir = motionkit_base::fs::ScratchPath::new("motionkit-seq");
         std::fs::create_dir_all(&dir).unwrap();
         let mut s = ObjectSequence::empty("chair", 0, 2, 3);
         s.points[4] = 1.5;
