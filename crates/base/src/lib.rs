@@ -2,8 +2,8 @@
 //! tensors (`data`, `viz`) do not compile the tensor framework.
 //!
 //! Owns: the one error type of motionkit ([`Error`], [`Result`]), seeded host randomness
-//! ([`rng`]), atomic file writes ([`fs`]), the progress-reporting interface ([`progress`]) and where
-//! shipped models and data are found ([`assets`]).
+//! ([`rng`]), atomic file writes and scratch paths ([`fs`]), the progress-reporting interface
+//! ([`progress`]) and where shipped models and data are found ([`assets`]).
 //!
 //! May depend on: rand, serde, thiserror. Never on another motionkit crate.
 
