@@ -32,6 +32,8 @@ pub fn read_text(path: &Path) -> Result<String> {
 /// thread panics (a failing test), what is there is kept and its path printed, to be looked at.
 #[derive(Debug)]
 pub struct ScratchPath {
+    /// What is removed: the path itself, or the directory made for a file ([`Self::file`]).
+    root: PathBuf,
     path: PathBuf,
 }
 
@@ -40,7 +42,17 @@ impl ScratchPath {
     pub fn new(prefix: &str) -> Self {
         let path = std::env::temp_dir().join(format!("{prefix}-{}", std::process::id()));
         remove(&path);
-        Self { path }
+        Self { root: path.clone(), path }
+    }
+
+    /// The file `name` holding `bytes`, alone in a scratch directory of its own
+    /// (`<temp>/<prefix>-<name>-<pid>/<name>`), for readers that go by the file's name. The
+    /// path is the file's; the directory goes with it.
+    pub fn file(prefix: &str, name: &str, bytes: &[u8]) -> Result<Self> {
+        let mut scratch = Self::new(&format!("{prefix}-{name}"));
+        scratch.path = scratch.root.join(name);
+        write_atomic(&scratch.path, bytes)?;
+        Ok(scratch)
     }
 
     pub fn path(&self) -> &Path {
@@ -64,11 +76,11 @@ impl AsRef<Path> for ScratchPath {
 impl Drop for ScratchPath {
     fn drop(&mut self) {
         if std::thread::panicking() {
-            if self.path.exists() {
-                eprintln!("kept the scratch path {} for inspection", self.path.display());
+            if self.root.exists() {
+                eprintln!("kept the scratch path {} for inspection", self.root.display());
             }
         } else {
-            remove(&self.path);
+            remove(&self.root);
         }
     }
 }
@@ -100,8 +112,8 @@ mod tests {
         assert!(err.contains("missing.txt") && err.contains("cannot read"), "{err}");
     }
 
-    /// A scratch directory is removed with its files when dropped, and a scratch file too; both
-    /// are kept when dropped during a panic; and two made with one prefix in turn do not see
+    /// A scratch directory is removed with its files when dropped, and a scratch file (alone or
+    /// in a directory of its own) too; they are kept when dropped during a panic; and two made with one prefix in turn do not see
     /// each other's files.
     #[test]
     fn scratch_paths_go_away_with_their_owner_unless_panicking() {
@@ -116,6 +128,12 @@ mod tests {
         let path = file.path().to_path_buf();
         drop(file);
         assert!(!path.exists(), "{} still exists", path.display());
+        let named = ScratchPath::file("motionkit-base-scratch", "named.txt", b"v").unwrap();
+        assert_eq!(named.file_name().unwrap(), "named.txt");
+        assert_eq!(read_text(&named).unwrap(), "v");
+        let parent = named.parent().unwrap().to_path_buf();
+        drop(named);
+        assert!(!parent.exists(), "{} still exists", parent.display());
 
         let kept = std::panic::catch_unwind(|| {
             let dir = ScratchPath::new("motionkit-base-scratch-panic");

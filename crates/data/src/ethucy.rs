@@ -542,12 +542,8 @@ mod tests {
         assert!(peak(&linear) > 1.0, "linear peak {}", peak(&linear));
     }
 
-    fn write(name: &str, text: &str) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("mk-eth2-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(name);
-        std::fs::write(&p, text).unwrap();
-        p
+    fn write(name: &str, text: &str) -> motionkit_base::fs::ScratchPath {
+        motionkit_base::fs::ScratchPath::file("mk-eth2", name, text.as_bytes()).unwrap()
     }
 
     /// 2.5 Hz rows of one pedestrian walking +x at `speed` m/s, frame step 10 at 25 fps.

@@ -196,12 +196,8 @@ pub fn attach(scene: &mut Scene, obstacles: Vec<Polygon>) {
 mod tests {
     use super::*;
 
-    fn write(name: &str, text: &str) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("mk-obstacles-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(name);
-        std::fs::write(&p, text).unwrap();
-        p
+    fn write(name: &str, text: &str) -> motionkit_base::fs::ScratchPath {
+        motionkit_base::fs::ScratchPath::file("mk-obstacles", name, text.as_bytes()).unwrap()
     }
 
     #[test]

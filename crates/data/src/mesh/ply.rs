@@ -269,12 +269,8 @@ mod tests {
     use super::*;
     use crate::mesh::write_ply;
 
-    fn temp(name: &str, bytes: &[u8]) -> std::path::PathBuf {
-        let dir = std::env::temp_dir().join(format!("motionkit-ply-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let p = dir.join(name);
-        std::fs::write(&p, bytes).unwrap();
-        p
+    fn temp(name: &str, bytes: &[u8]) -> motionkit_base::fs::ScratchPath {
+        motionkit_base::fs::ScratchPath::file("motionkit-ply", name, bytes).unwrap()
     }
 
     #[test]
