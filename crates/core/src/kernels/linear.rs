@@ -141,7 +141,8 @@ impl<'a, E: HostFloat> Matrix<'a, E> {
 /// Whether a product may use the thread pool.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub(super) enum Threads {
-    /// burn-flex's rule: threads only above about 192^3 multiply-adds.
+    /// burn-flex's rule for gemm's threads (only above about 192^3 multiply-adds), and the
+    /// shapes gemm keeps on one thread in parallel blocks ([`gemm_in_blocks`]).
     Pool,
     /// One thread: the product is one task of a parallel loop.
     One,
