@@ -61,6 +61,26 @@ fn mlp_groupnorm_and_layernorm_with_skip() {
     }
 }
 
+/// An MLP applied at three steps of a rollout, at batch 1 and 3: each weight's gradient is
+/// summed over its uses in place (`kernels::linear`), in f64 here.
+#[test]
+fn mlp_rollout_sums_each_weights_gradient_over_its_steps() {
+    let d = dev();
+    let mlp = MlpConfig::new(vec![6, 8, 6])
+        .with_norm(NormKind::Layer)
+        .with_activation(Activation::Tanh)
+        .init(&d);
+    for batch in [1, 3] {
+        let x0 = tensor_f64(randn(batch * 6, 60 + batch as u64), [batch, 6], &d);
+        let rollout = |m: &Mlp| {
+            let x = (0..3).fold(x0.clone(), |x, _| x.clone() + m.forward(x) * 0.5);
+            weighted_sum(x, 61)
+        };
+        let (e, at) = check_params(&mlp, rollout, H, 6);
+        assert!(e < TOL, "batch {batch}: param grad rel err {e} at {at}");
+    }
+}
+
 #[test]
 fn temporal_res_block_and_resampling() {
     let d = dev();
