@@ -12,7 +12,10 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     let dir = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| Error::io(dir, "create directory", e))?;
     let name = path.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
-    let tmp = dir.join(format!(".{name}.{}.tmp", std::process::id()));
+    // unique per call, so that threads writing one file at once do not share a temporary
+    static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let call = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let tmp = dir.join(format!(".{name}.{}.{call}.tmp", std::process::id()));
     let mut file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, "create", e))?;
     file.write_all(bytes).map_err(|e| Error::io(&tmp, "write", e))?;
     file.sync_all().map_err(|e| Error::io(&tmp, "sync", e))?;
@@ -110,6 +113,27 @@ mod tests {
         assert_eq!(names.len(), 1, "{names:?}");
         let err = read_text(&dir.join("missing.txt")).unwrap_err().to_string();
         assert!(err.contains("missing.txt") && err.contains("cannot read"), "{err}");
+    }
+
+    /// Threads writing one file at once each rename a whole file into place: the file ends as
+    /// one of them wrote it, and no temporary is left.
+    #[test]
+    fn concurrent_atomic_writes_of_one_file_leave_one_whole_file() {
+        let dir = ScratchPath::new("motionkit-base-fs-concurrent");
+        let path = dir.join("shared.txt");
+        let texts: Vec<String> = (0..8).map(|t| format!("{t}").repeat(100_000)).collect();
+        std::thread::scope(|scope| {
+            for text in &texts {
+                let path = &path;
+                scope.spawn(move || {
+                    for _ in 0..5 {
+                        write_atomic(path, text.as_bytes()).unwrap();
+                    }
+                });
+            }
+        });
+        assert!(texts.contains(&read_text(&path).unwrap()), "a torn file");
+        assert_eq!(std::fs::read_dir(&*dir).unwrap().count(), 1, "a temporary was left");
     }
 
     /// A scratch directory is removed with its files when dropped, and a scratch file (alone or

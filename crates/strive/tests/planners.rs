@@ -34,7 +34,9 @@ fn road() -> (Arc<TrafficMap>, std::path::PathBuf) {
         }],
         junctions: vec![],
     };
-    let dir = std::env::temp_dir().join(format!("mk_planner_{}", std::process::id()));
+    // one file that every test of this binary shares (same content, written atomically), kept
+    // in the target directory so that runs reuse it
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mk_planner");
     let file = dir.join("straight.json");
     net.save(&file).unwrap();
     let raster = MapRaster::from_net(&net, 4.0, 5.0);
@@ -145,7 +147,7 @@ fn corner() -> (Arc<TrafficMap>, std::path::PathBuf) {
         edges: vec![edge("east", 0), edge("north", 1)],
         junctions: vec![],
     };
-    let dir = std::env::temp_dir().join(format!("mk_planner_corner_{}", std::process::id()));
+    let dir = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("mk_planner_corner");
     let file = dir.join("corner.json");
     net.save(&file).unwrap();
     let raster = MapRaster::from_net(&net, 4.0, 5.0);

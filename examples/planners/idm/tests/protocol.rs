@@ -34,8 +34,9 @@ fn road(name: &str) -> (Arc<TrafficMap>, std::path::PathBuf) {
         }],
         junctions: vec![],
     };
-    let file = std::env::temp_dir()
-        .join(format!("mk_idm_{name}_{}", std::process::id()))
+    // written atomically and read by the planner, in the target directory so that runs reuse it
+    let file = std::path::Path::new(env!("CARGO_TARGET_TMPDIR"))
+        .join(format!("mk_idm_{name}"))
         .join("straight.json");
     net.save(&file).unwrap();
     let raster = MapRaster::from_net(&net, 4.0, 5.0);
