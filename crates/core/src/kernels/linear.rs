@@ -28,7 +28,7 @@ use burn::tensor::DType;
 
 use rayon::prelude::*;
 
-use super::{HostFloat, host_values, narrow, native, new_flex, unsupported, wide};
+use super::{HostFloat, OutPtr, host_values, narrow, native, new_flex, unsupported, wide};
 use crate::backend::Tensor;
 
 /// The custom operations: `affine`, `x [n, in] * weight [in, out] + bias [out]` -> `[n, out]`,
@@ -44,6 +44,7 @@ pub trait LinearBackend: Backend {
 }
 
 /// A 2-D operand: its data pointer at the first element and its (row, column) strides.
+#[derive(Clone, Copy)]
 pub(super) struct Matrix<'a, E> {
     storage: &'a [E],
     offset: usize,
@@ -259,47 +260,23 @@ unsafe fn gemm_in_blocks<E: HostFloat>(
     accumulate: bool,
 ) {
     let (m, k, n) = (a.rows, a.cols, b.cols);
-    let dst = OutPtr(dst);
-    if m > n {
-        let rows = BLOCK_WORK.div_ceil(n * k).clamp(1, m);
-        (0..m.div_ceil(rows)).into_par_iter().for_each(|block| {
-            let range = block * rows..((block + 1) * rows).min(m);
-            let start = range.start * n;
-            // SAFETY: the block's rows `range` of the output start at element `start` of
-            // `dst` and are written only by this task.
-            unsafe { gemm_call(dst.at(start), n, &a.rows_in(range), b, accumulate, NONE) }
-        });
+    let by_rows = m > n;
+    let (len, per_block) = if by_rows {
+        (m, BLOCK_WORK.div_ceil(n * k).clamp(1, m))
     } else {
-        let columns = BLOCK_WORK.div_ceil(m * k).next_multiple_of(BLOCK_COLUMNS).min(n);
-        (0..n.div_ceil(columns)).into_par_iter().for_each(|block| {
-            let range = block * columns..((block + 1) * columns).min(n);
-            let start = range.start;
-            // SAFETY: the block's columns `range` of every output row, row stride `n`, from
-            // element `start`, are written only by this task.
-            unsafe { gemm_call(dst.at(start), n, a, &b.columns_in(range), accumulate, NONE) }
-        });
-    }
-}
-
-const NONE: gemm::Parallelism = gemm::Parallelism::None;
-
-/// An output pointer shared by tasks that write disjoint elements through it.
-#[derive(Clone, Copy)]
-struct OutPtr<E>(*mut E);
-// SAFETY: the tasks of `gemm_in_blocks` write disjoint elements through it, and the caller's
-// buffer outlives the parallel loop.
-unsafe impl<E> Send for OutPtr<E> {}
-unsafe impl<E> Sync for OutPtr<E> {}
-
-impl<E> OutPtr<E> {
-    /// The pointer `offset` elements on.
-    ///
-    /// # Safety
-    /// `offset` lies inside the buffer (or one past its end).
-    unsafe fn at(self, offset: usize) -> *mut E {
-        // SAFETY: the caller's contract.
-        unsafe { self.0.add(offset) }
-    }
+        (n, BLOCK_WORK.div_ceil(m * k).next_multiple_of(BLOCK_COLUMNS).min(n))
+    };
+    let dst = OutPtr(dst);
+    (0..len.div_ceil(per_block)).into_par_iter().for_each(|block| {
+        let range = block * per_block..((block + 1) * per_block).min(len);
+        let (start, a, b) = match by_rows {
+            true => (range.start * n, a.rows_in(range), *b),
+            false => (range.start, *a, b.columns_in(range)),
+        };
+        // SAFETY: the block's rows (or columns) of the output, row stride `n`, from element
+        // `start`, are written only by this task.
+        unsafe { gemm_call(dst.at(start), n, &a, &b, accumulate, gemm::Parallelism::None) }
+    });
 }
 
 /// `dst [a.rows, b.cols]`, rows `dst_row_stride` apart, `= (accumulate ? dst : 0) + a b`, by

@@ -194,6 +194,26 @@ fn relu<E: HostFloat>(x: E) -> (E, E) {
     if x > E::default() { (x, E::from_f64(1.0)) } else { (E::default(), E::default()) }
 }
 
+/// An output pointer shared by parallel tasks that write disjoint elements through it
+/// (`narrow`'s column ranges, `linear`'s blocks of a product).
+#[derive(Clone, Copy)]
+pub(crate) struct OutPtr<E>(pub(crate) *mut E);
+// SAFETY: its users' tasks write disjoint elements through it, and the buffer outlives their
+// parallel loop.
+unsafe impl<E> Send for OutPtr<E> {}
+unsafe impl<E> Sync for OutPtr<E> {}
+
+impl<E> OutPtr<E> {
+    /// The pointer `offset` elements on.
+    ///
+    /// # Safety
+    /// `offset` lies inside the buffer (or one past its end).
+    pub(crate) unsafe fn at(self, offset: usize) -> *mut E {
+        // SAFETY: the caller's contract.
+        unsafe { self.0.add(offset) }
+    }
+}
+
 /// Output buffers written by parallel tasks, allocated without initialization: each task writes
 /// its own chunk, or zeroes it ([`zeroed`]) just before it adds to it, so that no serial
 /// `memset` of the whole buffer runs first. [`TaskBuffer::into_vec`] is sound once every
@@ -325,9 +345,7 @@ impl<'a, E: HostFloat> Strided<'a, E> {
         out: &'o mut [MaybeUninit<E>],
     ) -> &'o mut [E] {
         let start = self.offset + a * self.strides[0] + b * self.strides[1];
-        self.gather(start, self.strides[2], out);
-        // SAFETY: `gather` wrote every element of `out`.
-        unsafe { assume_written(out) }
+        self.gather(start, self.strides[2], out)
     }
 
     /// [`Strided::column`] into a buffer not yet written: returns it written.
@@ -339,9 +357,7 @@ impl<'a, E: HostFloat> Strided<'a, E> {
         out: &'o mut [MaybeUninit<E>],
     ) -> &'o mut [E] {
         let start = self.offset + a * self.strides[0] + c * self.strides[2];
-        self.gather(start, self.strides[1], out);
-        // SAFETY: `gather` wrote every element of `out`.
-        unsafe { assume_written(out) }
+        self.gather(start, self.strides[1], out)
     }
 
     /// `[a, 0..out.len(), c]` added to `out`.
@@ -371,15 +387,22 @@ impl<'a, E: HostFloat> Strided<'a, E> {
         }
     }
 
-    /// `out.len()` elements from `start`, `stride` apart, written to every element of `out`.
+    /// `out.len()` elements from `start`, `stride` apart, into `out`: returns it written.
     #[inline(always)]
-    fn gather(&self, start: usize, stride: usize, out: &mut [MaybeUninit<E>]) {
+    fn gather<'o>(
+        &self,
+        start: usize,
+        stride: usize,
+        out: &'o mut [MaybeUninit<E>],
+    ) -> &'o mut [E] {
         if stride == 1 {
-            out.write_copy_of_slice(&self.storage[start..start + out.len()]);
+            out.write_copy_of_slice(&self.storage[start..start + out.len()])
         } else {
             for (i, o) in out.iter_mut().enumerate() {
                 o.write(self.storage[start + i * stride]);
             }
+            // SAFETY: the loop wrote every element of `out`.
+            unsafe { assume_written(out) }
         }
     }
 }

@@ -18,6 +18,8 @@
 
 use std::mem::MaybeUninit;
 
+use super::OutPtr;
+
 /// The most rows of `a` this kernel takes; above it gemm is faster.
 pub(crate) const MAX_ROWS: usize = 64;
 
@@ -79,14 +81,6 @@ fn run_threaded(a: Rows, b: Rows, out: &mut [MaybeUninit<f32>]) {
         }
     });
 }
-
-/// The output pointer, shared by threads that write disjoint elements.
-#[derive(Clone, Copy)]
-struct OutPtr(*mut f32);
-// SAFETY: the threads of `run_threaded` write disjoint elements through it, and the buffer
-// outlives the scope.
-unsafe impl Send for OutPtr {}
-unsafe impl Sync for OutPtr {}
 
 #[cfg(target_arch = "x86_64")]
 mod avx2 {

@@ -309,8 +309,9 @@ fn backward_host<E: HostFloat>(
         unsafe { dx.set_len(dx_len) };
         new_flex(dx, &[s.batch, s.length, channels_in])
     });
-    let part =
-        |select: fn(&ChunkSums<E>) -> Option<&[E]>| sums.iter().map(select).collect::<Vec<_>>();
+    let part = |select: fn(&ChunkSums<E>) -> Option<&[E]>| {
+        sums.iter().filter_map(select).collect::<Vec<_>>()
+    };
     let dw = need[1].then(|| {
         let len = kernel * channels_in * channels_out;
         let totals = ordered_sum(&part(|c| c.weight.as_deref()), len);
@@ -325,15 +326,14 @@ fn backward_host<E: HostFloat>(
 /// Values of the totals one task of [`ordered_sum`] adds up.
 const SUM_TASK: usize = 4096;
 
-/// The sum of the chunks' `parts` (each `len` values, or `None`), added in f64 in chunk order:
-/// in parallel over runs of the values, so the result does not depend on the thread count.
-fn ordered_sum<E: HostFloat>(parts: &[Option<&[E]>], len: usize) -> Vec<E> {
-    let parts: Vec<&[E]> = parts.iter().flatten().copied().collect();
+/// The sum of the chunks' `parts` (each `len` values), added in f64 in chunk order: in
+/// parallel over runs of the values, so the result does not depend on the thread count.
+fn ordered_sum<E: HostFloat>(parts: &[&[E]], len: usize) -> Vec<E> {
     let mut totals = vec![E::default(); len];
     totals.par_chunks_mut(SUM_TASK).enumerate().for_each(|(task, out)| {
         let start = task * SUM_TASK;
         let mut sums = vec![0.0f64; out.len()];
-        for part in &parts {
+        for part in parts {
             let values = &part[start..start + out.len()];
             sums.iter_mut().zip(values).for_each(|(t, &v)| *t += v.to_f64());
         }
