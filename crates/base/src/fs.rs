@@ -16,11 +16,18 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     static WRITES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
     let call = WRITES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let tmp = dir.join(format!(".{name}.{}.{call}.tmp", std::process::id()));
-    let mut file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, "create", e))?;
-    file.write_all(bytes).map_err(|e| Error::io(&tmp, "write", e))?;
-    file.sync_all().map_err(|e| Error::io(&tmp, "sync", e))?;
-    drop(file);
-    std::fs::rename(&tmp, path).map_err(|e| Error::io(path, "rename into place", e))
+    let written = (|| {
+        let mut file = std::fs::File::create(&tmp).map_err(|e| Error::io(&tmp, "create", e))?;
+        file.write_all(bytes).map_err(|e| Error::io(&tmp, "write", e))?;
+        file.sync_all().map_err(|e| Error::io(&tmp, "sync", e))?;
+        drop(file);
+        std::fs::rename(&tmp, path).map_err(|e| Error::io(path, "rename into place", e))
+    })();
+    if written.is_err() {
+        // a failed write leaves no temporary behind (each call's has its own name)
+        let _ = std::fs::remove_file(&tmp);
+    }
+    written
 }
 
 /// Read a whole file as text, with an error naming it.
@@ -30,8 +37,8 @@ pub fn read_text(path: &Path) -> Result<String> {
 
 /// A scratch path under the system's temporary directory, named by a prefix and the process id
 /// (so two processes never share one), for a directory or a file that goes away with its owner:
-/// whatever was written there is removed when this is dropped. Nothing is created: whoever
-/// writes there does. A leftover of the same name is removed first. When it is dropped while the
+/// whatever was written there is removed when this is dropped. [`ScratchPath::new`] creates
+/// nothing (whoever writes there does) and removes a leftover of the same name first. When it is dropped while the
 /// thread panics (a failing test), what is there is kept and its path printed, to be looked at.
 #[derive(Debug)]
 pub struct ScratchPath {
@@ -111,6 +118,13 @@ mod tests {
         let names: Vec<_> =
             std::fs::read_dir(dir.join("sub")).unwrap().map(|e| e.unwrap().file_name()).collect();
         assert_eq!(names.len(), 1, "{names:?}");
+        // a write that cannot rename into place (a directory is there) leaves no temporary
+        let blocked = dir.join("sub").join("blocked");
+        std::fs::create_dir_all(blocked.join("inside")).unwrap();
+        assert!(write_atomic(&blocked, b"x").is_err());
+        let names: Vec<_> =
+            std::fs::read_dir(dir.join("sub")).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(names.len(), 2, "{names:?}");
         let err = read_text(&dir.join("missing.txt")).unwrap_err().to_string();
         assert!(err.contains("missing.txt") && err.contains("cannot read"), "{err}");
     }
