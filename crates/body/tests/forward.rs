@@ -220,7 +220,6 @@ fn parameter_npz_holds_smpl_style_fields() {
     let root = npz["root_orient"].as_f64().unwrap();
     let want = rot3::matrix_to_axis_angle(&motion.rotations[0][m.meta.smpl22_bones[0]]);
     assert!((0..3).all(|a| (root[a] - want[a]).abs() < 1e-12));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -264,5 +263,4 @@ fn broken_model_directories_name_the_file_and_array() {
     std::fs::write(dir.join(model::META_FILE), "{\"format\": 1}").unwrap();
     let err = BodyModel::load(&dir).unwrap_err().to_string();
     assert!(err.contains("body.json"), "{err}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }

@@ -104,7 +104,6 @@ fn atlas_decodes_round_robin_over_patches_and_training_lowers_chamfer() {
     let again =
         atlas::reconstruct(&trained, &observed, &seq.world_time[..3], &[0.7], 10, 5).unwrap();
     assert_ne!(rec.points[1], again.points[0], "each time index has its own square samples");
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]
@@ -135,7 +134,6 @@ fn pointflow_training_lowers_the_likelihood_loss_and_codes_interpolate() {
     assert_eq!(both.points, alone.points);
     let unsorted = [times[1], times[0]];
     assert!(pointflow::reconstruct(&trained, &canonical, &unsorted, &[0.5], 12, 3).is_err());
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]

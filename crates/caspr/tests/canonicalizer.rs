@@ -131,6 +131,4 @@ fn training_lowers_the_validation_error_and_resumes_exactly() {
     for (k, (_, va)) in &a {
         assert_eq!(va, &b[k].1, "{k} differs after resume");
     }
-    let _ = std::fs::remove_dir_all(&whole);
-    let _ = std::fs::remove_dir_all(&parts);
 }

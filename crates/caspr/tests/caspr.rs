@@ -83,7 +83,6 @@ fn training_the_full_model_lowers_both_losses() {
     let (trained, _) = motionkit_caspr::reconstruct::load(&out, &device).unwrap();
     let after = loss_of(&trained);
     assert!(after.0 < before.0 && after.1 < before.1, "{before:?} -> {after:?}");
-    let _ = std::fs::remove_dir_all(&out);
 }
 
 #[test]

@@ -110,7 +110,6 @@ fn an_interrupted_attack_is_reported_partial_and_resumed() {
         assert!(out.join("scenarios").join(format!("{id}.json")).exists());
         assert!(out.join("img").join(format!("{id}.png")).exists());
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// A JSON file with every `seconds` field removed (timings differ between runs).
@@ -215,7 +214,6 @@ fn orca_shards_merge_into_the_bytes_of_one_run() {
     let (code, _, err) = orca(&dir.join("bad"), Some("3/3"));
     assert_eq!(code, 2, "{err}");
     assert!(err.contains("0 <= I < N"), "{err}");
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// A merged `strive attack` run of 4 scenes: complete, every scene once.
@@ -330,7 +328,6 @@ fn the_scale_out_examples_run_locally_and_merge() {
         assert!(o.status.success(), "ray: {}", String::from_utf8_lossy(&o.stderr));
         assert_merged_attack(&ray.join("all"));
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -374,7 +371,6 @@ fn eval_model_shards_sum_into_the_table_of_one_run() {
             assert!(String::from_utf8_lossy(&o.stderr).contains("shard 0/3 is missing"));
         }
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -428,7 +424,6 @@ fn trace_eval_shards_merge_into_the_table_of_one_run() {
         let t = "tallies51.json";
         assert_eq!(without_seconds(&merged.join(t)), without_seconds(&whole.join(t)));
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -455,7 +450,6 @@ fn humor_eval_fit_shards_sum_into_the_tables_of_one_run() {
         );
         assert_same_files(&whole, &merged, &tables);
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -487,7 +481,6 @@ fn humor_eval_prior_shards_sum_into_table_21_of_one_run() {
         assert!(shards.iter().all(|s| !s.join("table21.md").exists()));
         assert_same_files(&whole, &merged, &["table21.md", "table21.json", "tallies21.json"]);
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -510,5 +503,4 @@ fn ctg_eval_shards_merge_into_the_tables_of_one_run() {
         assert!(shards.iter().all(|s| !s.join("tablectg.md").exists()));
         assert_same_files(&whole, &merged, &[]);
     }
-    let _ = std::fs::remove_dir_all(dir);
 }

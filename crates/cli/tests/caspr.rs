@@ -458,7 +458,6 @@ fn render_train_canonicalize_and_reconstruct_a_users_own_data() {
         ],
         &["boats"],
     );
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 /// The Debian categories end to end (CI installs the packages; a category whose package is
@@ -510,7 +509,6 @@ fn debian_categories_render_from_their_packages() {
             index.contains(source) && index.contains(&format!("\"{category}\"")),
             "{category}: {index}"
         );
-        let _ = std::fs::remove_dir_all(&out_dir);
     }
 }
 
@@ -542,7 +540,6 @@ fn shipped_defaults_are_found_from_any_directory() {
     let err = String::from_utf8_lossy(&o.stderr);
     assert_eq!(o.status.code(), Some(0), "{err}");
     assert!(out_dir.join("tnocs.npz").is_file());
-    let _ = std::fs::remove_dir_all(&root);
 }
 
 /// `caspr eval` (`args` without `--out`) in `count` shards, merged (given in reverse order),
@@ -631,5 +628,4 @@ fn render_shards_merge_into_the_bytes_of_one_render() {
             );
         }
     }
-    let _ = std::fs::remove_dir_all(root);
 }

@@ -606,7 +606,6 @@ fn strive_commands_explain_themselves_and_fail_clearly() {
     assert_eq!(c, 0, "{err}");
     let png = out.lines().next().unwrap().trim().to_string();
     assert!(image::open(&png).unwrap().width() == 512);
-    let _ = std::fs::remove_dir_all(out_dir);
 }
 
 #[test]
@@ -640,7 +639,6 @@ fn humor_importers_fail_clearly_on_bad_files() {
     one_line_error(&err);
     assert!(err.contains("walk.npz"), "{err}");
     assert!(!dir.join("set").join("dataset.json").exists(), "nothing written");
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -706,7 +704,6 @@ fn humor_fit_writes_its_outputs_and_refuses_bad_input() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("/nonexistent/o.npz"), "{err}");
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 #[test]
@@ -803,7 +800,6 @@ fn humor_rgbd_synth_and_fit_run_and_bad_point_clouds_are_refused() {
     assert_eq!(c, 1);
     one_line_error(&err);
     assert!(err.contains("6 frames of keypoints for 3 point clouds"), "{err}");
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.

@@ -164,5 +164,4 @@ fn a_copied_binary_finds_installed_models_anywhere() {
     c.args(["models", "install", "--from"]).arg(&work);
     let (code, _, err) = output(c);
     assert!(code == 1 && err.contains("holds no models/"), "{err}");
-    let _ = std::fs::remove_dir_all(root);
 }

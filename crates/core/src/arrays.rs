@@ -184,6 +184,5 @@ mod tests {
         assert!(msg(f.f32("bad", &[None]).unwrap_err()).contains("non-finite"));
         assert!(msg(f.indices("idx", &[None], 5).unwrap_err()).contains("index 5 out of range"));
         assert_eq!(f.indices("idx", &[None], 6).unwrap().1, vec![0, 2, 5]);
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -309,7 +309,6 @@ mod tests {
         std::fs::write(&path, &bytes).unwrap();
         let err = read_npz(&path).unwrap_err().to_string();
         assert!(err.contains("a.npz"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 
     #[test]

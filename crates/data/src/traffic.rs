@@ -281,6 +281,5 @@ mod tests {
         std::fs::write(&p, "{\"id\": 3}\n").unwrap();
         let e = read_scenes(&p).unwrap_err().to_string();
         assert!(e.contains("x.jsonl:1") && e.contains("not a traffic scene"), "{e}");
-        std::fs::remove_dir_all(&dir).ok();
     }
 }

@@ -40,7 +40,6 @@ fn network_parses_into_a_connected_lane_graph_and_rasterizes() {
     let dir = motionkit_base::fs::ScratchPath::new("mk_net");
     net.save(&dir.join("n.json")).unwrap();
     assert_eq!(RoadNet::load(&dir.join("n.json")).unwrap(), net);
-    std::fs::remove_dir_all(dir).ok();
 }
 
 #[test]
@@ -132,7 +131,6 @@ fn malformed_networks_are_clear_errors() {
     }
     let e = RoadNet::from_sumo_net(&dir.join("missing.net.xml")).unwrap_err().to_string();
     assert!(e.contains("missing.net.xml") && e.contains("cannot read"), "{e}");
-    std::fs::remove_dir_all(dir).ok();
 }
 
 fn sample() -> PathBuf {
@@ -236,7 +234,6 @@ fn sumo_runs_are_deterministic_when_sumo_is_installed() {
         }
     }
     several_trip_periods_make_one_dataset_with_distinct_ids(&base, &nets, &cfg);
-    std::fs::remove_dir_all(base).ok();
 }
 
 /// Two densities of one network: the first simulation is the one-period run's (same seed),

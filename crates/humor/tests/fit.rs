@@ -181,7 +181,6 @@ fn observation_files_parse_and_bad_ones_are_named() {
     write_npz(&dir.join("flat.npz"), &z).unwrap();
     let e = Observations::read(&dir.join("flat.npz")).unwrap_err().to_string();
     assert!(e.contains("'points'") && e.contains("[T, P, 3]"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -380,5 +379,4 @@ fn openpose_directories_and_cameras_parse_and_bad_ones_are_named() {
         let e = Camera::read(&cam).unwrap_err().to_string();
         assert!(e.contains("cam.toml") && e.contains(want), "{e}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }

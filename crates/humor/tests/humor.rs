@@ -94,7 +94,6 @@ fn retargeted_segments_point_where_deepmimic_segments_point() {
             assert!(cos > 1.0 - 1e-9, "frame {t} {ba}: cos {cos}");
         }
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -109,7 +108,6 @@ fn malformed_deepmimic_clips_name_the_field() {
     );
     std::fs::write(&path, "{\"Frames\": 3}").unwrap();
     assert!(DeepMimicClip::read(&path).unwrap_err().to_string().contains("not a DeepMimic clip"));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -135,7 +133,6 @@ fn mirroring_reflects_and_swaps_the_joints() {
             );
         }
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -198,7 +195,6 @@ fn processed_clips_with_nan_or_a_bad_rate_are_refused() {
     motionkit_data::npz::write_npz(&dir.join("y.npz"), &z).unwrap();
     let e = Clip::read(&dir.join("y.npz")).unwrap_err().to_string();
     assert!(e.contains("'mocap_framerate'"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -282,7 +278,6 @@ fn tiny_prior_trains_and_samples_finite_motion() {
     );
     let again = evaluate();
     assert_eq!(row, again);
-    std::fs::remove_dir_all(&out).unwrap();
 }
 
 #[test]
@@ -313,5 +308,4 @@ fn initial_state_gmm_round_trips_through_its_file() {
         a.iter().zip(&b).all(|(p, q)| (p - q).abs() < 1e-2 * p.abs().max(1.0)),
         "{a:?} vs {b:?}"
     );
-    std::fs::remove_dir_all(&dir).unwrap();
 }

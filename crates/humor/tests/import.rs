@@ -123,7 +123,6 @@ fn bvh_of_the_rig_imports_back_to_the_same_joints() {
     let fitted = import_bvh(&[dir.join("mixamo.bvh")], &dir.join("fitted"), &opts).unwrap();
     assert!(fitted.betas.iter().all(|b| b.abs() < 0.05), "{:?}", fitted.betas);
     assert!(max_joint_error(&fitted, &want) < 5e-3, "{}", max_joint_error(&fitted, &want));
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -155,7 +154,6 @@ fn a_t_pose_bvh_raises_the_arms_level() {
         let d = dir_of(a, b);
         assert!((d[0] - x).abs() < 1e-6, "segment {a}->{b} points {d:?}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 #[test]
@@ -202,7 +200,6 @@ fn unknown_bvh_joint_names_are_refused_until_mapped() {
         .collect();
     let e = Bvh::parse(&text, "zero.bvh").unwrap_err().to_string();
     assert!(e.contains("zero.bvh") && e.contains("Frame Time"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 /// An AMASS-style file: SMPL-H layout at 60 fps, the body stood up in AMASS's Z-up world
@@ -298,7 +295,6 @@ fn amass_npz_maps_smpl_rotations_with_the_rest_pose_correction() {
     .unwrap_err()
     .to_string();
     assert!(e.contains("already there"), "{e}");
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 type Edit = Box<dyn Fn(&mut Npz)>;
@@ -348,7 +344,6 @@ fn malformed_amass_files_name_the_field() {
             .to_string();
         assert!(e.contains(&format!("{name}.npz")) && e.contains(want), "{name}: {e}");
     }
-    std::fs::remove_dir_all(&dir).unwrap();
 }
 
 fn val_clip() -> Clip {

@@ -298,7 +298,6 @@ for line in sys.stdin:
             "step {k}: the last is now"
         );
     }
-    let _ = std::fs::remove_dir_all(dir);
 }
 
 /// Whether process `pid` is gone (or a zombie waiting to be reaped), waiting up to 2 s.

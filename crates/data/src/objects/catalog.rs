@@ -414,6 +414,5 @@ mod tests {
         let source = MeshSource::Debian { category: Category::Cars, root: dir.to_path_buf() };
         assert!(source.list().unwrap_err().to_string().contains("apt-get install torcs-data"));
         assert!(MeshSource::parse("debian:boats", axes).unwrap_err().to_string().contains("boats"));
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

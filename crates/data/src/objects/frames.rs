@@ -177,6 +177,5 @@ mod tests {
         std::fs::write(dir.join("c.txt"), "nan nan nan\n").unwrap();
         let err = read_sequence(&dir, None).unwrap_err().to_string();
         assert!(err.contains("c.txt") && err.contains("NaN"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -340,6 +340,5 @@ mod tests {
         s.write(&p).unwrap();
         let err = ObjectSequence::read(&p, 0).unwrap_err().to_string();
         assert!(err.contains("s.npz") && err.contains("not finite"), "{err}");
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
