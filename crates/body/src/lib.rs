@@ -4,13 +4,16 @@
 //! Owns: the compact model files and their checked loading ([`model`]), anny's phenotype
 //! sliders ([`phenotype`]), the export from anny's full data ([`export`]), the batched tensor
 //! forward pass (shape, kinematics, skinning, SMPL-22 joints, 23 keypoints; [`forward`]) and
-//! the motion/mesh writers (BVH, OBJ, PLY, NPZ; [`io`]).
+//! the motion/mesh writers (BVH, OBJ, PLY, NPZ; [`io`]) and processed 30 fps motion clips
+//! with floor and contact labels ([`clip`], shared by HuMoR's prior and PACER's reference
+//! motion).
 //!
 //! May depend on: motionkit-base, -core (tensors, arrays), -geometry (host rotations),
-//! -data (NPZ, BVH). Used by humor (fitting, prior) and later by a physics character.
+//! -data (NPZ, BVH). Used by humor (fitting, prior) and pacer (the simulated humanoid, its reference motion).
 //!
 //! Frame: metres, +Z up, the body faces -Y, its left is +X.
 
+pub mod clip;
 pub mod export;
 pub mod forward;
 pub mod io;

@@ -186,6 +186,22 @@ pub fn euler_zxy(m: &Mat3) -> [f64; 3] {
     }
 }
 
+/// Angles `(x, y, z)` in radians with `m = Rx(x) Ry(y) Rz(z)`: three hinges about x, then the
+/// turned y, then the turned z, as a MuJoCo body with hinges x, y, z composes them. At
+/// `y = ±π/2` (gimbal lock) `z` is set to 0.
+pub fn euler_xyz(m: &Mat3) -> [f64; 3] {
+    // m[0][2] = sin y; m[1][2] = -sin x cos y; m[2][2] = cos x cos y;
+    // m[0][1] = -cos y sin z; m[0][0] = cos y cos z
+    let sy = m[0][2].clamp(-1.0, 1.0);
+    let y = sy.asin();
+    if sy.abs() < 1.0 - 1e-12 {
+        [(-m[1][2]).atan2(m[2][2]), y, (-m[0][1]).atan2(m[0][0])]
+    } else {
+        // cos y = 0: m = Rx(x ± z) Ry(±π/2); take z = 0
+        [m[2][1].atan2(m[1][1]), y, 0.0]
+    }
+}
+
 /// The projection of a 3x3 matrix onto the nearest rotation along the columns (Gram-Schmidt of
 /// the first two columns, third = cross product), as 6D rotation representations do.
 pub fn orthonormalize(m: &Mat3) -> Mat3 {
@@ -241,6 +257,19 @@ mod tests {
         let lock = mul(&rot_z(0.4), &rot_x(std::f64::consts::FRAC_PI_2));
         let [z, x, y] = euler_zxy(&lock);
         assert!(max_abs_diff(&mul(&mul(&rot_z(z), &rot_x(x)), &rot_y(y)), &lock) < 1e-9);
+    }
+
+    #[test]
+    fn xyz_angles_rebuild_the_matrix_including_gimbal_lock() {
+        for r in samples() {
+            let m = axis_angle_to_matrix(r);
+            let [x, y, z] = euler_xyz(&m);
+            let back = mul(&mul(&rot_x(x), &rot_y(y)), &rot_z(z));
+            assert!(max_abs_diff(&back, &m) < 1e-9, "{r:?}");
+        }
+        let lock = mul(&rot_x(-0.7), &rot_y(-std::f64::consts::FRAC_PI_2));
+        let [x, y, z] = euler_xyz(&lock);
+        assert!(max_abs_diff(&mul(&mul(&rot_x(x), &rot_y(y)), &rot_z(z)), &lock) < 1e-9);
     }
 
     #[test]

@@ -13,7 +13,7 @@
 
 pub mod amass;
 pub mod bvh;
-pub mod clip;
+pub use motionkit_body::clip;
 pub mod deepmimic;
 pub mod retarget;
 

@@ -1,17 +1,16 @@
-//! Processed clips of HuMoR's training data: per frame the root translation and orientation,
+//! Processed motion clips (HuMoR's training data, PACER's reference motion): per frame the root translation and orientation,
 //! the 21 body rotations of the SMPL-22 bones, the 22 joint positions from the body model and
 //! the 9 contact labels; at 30 fps with the floor at z = 0. Stored as one NPZ per clip with
 //! AMASS-like field names.
 
 use std::path::Path;
 
-use motionkit_body::io::Motion;
-use motionkit_body::{BodyModel, BodyTensors};
 use motionkit_core::backend::{Device, to_vec_f64};
 use motionkit_data::npz::{Npy, NpyData, Npz, read_npz, write_npz};
 use motionkit_geometry::rot3::{self, Mat3, V3};
 
-use crate::{Error, Result};
+use crate::io::Motion;
+use crate::{BodyModel, BodyTensors, Error, Result};
 
 /// Frame rate of every processed clip.
 pub const FPS: f64 = 30.0;

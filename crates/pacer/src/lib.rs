@@ -1,0 +1,19 @@
+//! motionkit-pacer: PACER (thesis 5.3.2), a physics-simulated humanoid of any body shape that
+//! follows the paths it is given.
+//!
+//! Owns: the simulator behind one module ([`sim`]: MuJoCo's C library loaded at run time, the
+//! few calls and fields used, finding or fetching the pinned library) and the humanoid built
+//! from the body model ([`humanoid`]: 24 bodies, 69 hinges, fitted geoms, masses, mass-scaled
+//! PD gains, MJCF).
+//!
+//! May depend on: motionkit-base, -core, -geometry, -data, -body. Never on another method
+//! crate.
+//!
+//! Frame: the body model's (metres, +Z up, the rest body faces -Y, its left is +X).
+
+pub mod humanoid;
+pub mod motion;
+pub mod sim;
+
+pub use humanoid::Humanoid;
+pub use motionkit_base::{Error, Result};
