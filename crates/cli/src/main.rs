@@ -9,6 +9,7 @@ mod doctor;
 mod humor;
 mod merge;
 mod models;
+mod pacer;
 mod strive;
 mod trace;
 mod ui;
@@ -70,6 +71,10 @@ pub enum Command {
     /// `trace data orca`, `strive data sumo`, `strive attack`, the `eval` commands; README lists
     /// them all) into what one run writes.
     Merge(merge::MergeArgs),
+    /// PACER: a physics-simulated humanoid of any body shape that follows paths (setup,
+    /// humanoid, train, bench).
+    #[command(subcommand)]
+    Pacer(pacer::PacerCmd),
     /// The shipped models, sample data and examples: list them, install them where the binary
     /// finds them from anywhere (MOTIONKIT_HOME), print where one is.
     #[command(subcommand)]
@@ -115,6 +120,7 @@ fn dispatch(command: Command, ctx: &ui::Ctx) -> anyhow::Result<()> {
         Command::Ctg(c) => ctg::run(c, ctx),
         Command::Doctor => doctor::run(ctx),
         Command::Models(c) => models::run(c),
+        Command::Pacer(c) => pacer::run(c, ctx),
         Command::Merge(a) => merge::run(a),
         Command::Trace(c) => trace::run(c, ctx),
         Command::Strive(c) => strive::run(c, ctx),

@@ -9,7 +9,7 @@
 //! ([`ode`]), signal temporal logic rules with differentiable robustness ([`stl`]), the kinematic bicycle
 //! model of vehicles, on the host and as tensors ([`bicycle`]), test-time optimizers of host vectors ([`optim`]: masked Adam, L-BFGS), training
 //! ([`train`]: EMA, global-norm gradient clipping, non-finite batch skipping, Adam re-exports,
-//! and the shared [`train::runner`] every method trains with), model size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
+//! and the shared [`train::runner`] every method trains with), reinforcement learning ([`rl`]: running normalizers, GAE, the PPO surrogate, the bounds loss), model size presets ([`preset`]) and checkpoints ([`checkpoint`]: safetensors weights plus the
 //! validated TOML config that built them).
 //!
 //! May depend on: motionkit-base, burn (pinned), safetensors, serde/toml/serde_json, rayon,
@@ -38,6 +38,7 @@ pub mod ode;
 pub mod optim;
 pub mod preset;
 pub mod progress;
+pub mod rl;
 pub mod rng;
 pub mod rotation;
 pub mod stl;

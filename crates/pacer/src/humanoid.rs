@@ -316,6 +316,33 @@ impl Humanoid {
         })
     }
 
+    /// The bodies, geoms, masses and gains as JSON.
+    pub fn summary_json(&self) -> String {
+        let bodies: Vec<serde_json::Value> = self
+            .bodies
+            .iter()
+            .map(|b| {
+                serde_json::json!({
+                    "name": b.def.name,
+                    "bone": b.def.bone,
+                    "joint": b.joint,
+                    "geom": format!("{:?}", b.geom),
+                    "mass_kg": b.mass,
+                    "kp": b.def.kp * self.gain_scale,
+                    "kd": b.def.kd * self.gain_scale,
+                })
+            })
+            .collect();
+        let v = serde_json::json!({
+            "betas": self.betas,
+            "total_mass_kg": self.total_mass,
+            "gain_scale": self.gain_scale,
+            "pelvis_height_m": self.pelvis_height,
+            "bodies": bodies,
+        });
+        serde_json::to_string_pretty(&v).unwrap_or_default()
+    }
+
     /// MJCF text of the humanoid on a ground plane, stepped at `timestep` seconds.
     pub fn mjcf(&self, timestep: f64) -> String {
         let mut x = String::new();

@@ -1,0 +1,75 @@
+//! `motionkit pacer bench`: physics steps per second of the humanoid alone, policy steps per
+//! second of the environments with the small policy's inference, and the PPO update's time per
+//! 10k samples.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::module::Module;
+use motionkit_core::backend::{Device, tensor, to_vec};
+use serde::Serialize;
+
+use crate::Result;
+use crate::env::VecEnv;
+use crate::humanoid::HINGE_COUNT;
+use crate::policy::PolicyConfig;
+use crate::sim::Data;
+
+/// Measured rates.
+#[derive(Clone, Debug, Serialize)]
+pub struct BenchReport {
+    pub mujoco_version: String,
+    pub threads: usize,
+    pub physics_hz: f64,
+    /// One humanoid stepped bare on one thread (PD targets held at 0).
+    pub physics_steps_per_s: f64,
+    /// All environments, simulation plus observations and the small policy's inference.
+    pub policy_steps_per_s: f64,
+    pub envs: usize,
+}
+
+/// Measure for about `seconds` each.
+pub fn run(
+    env: &mut VecEnv,
+    mj_version: String,
+    device: &Device,
+    seconds: f64,
+) -> Result<BenchReport> {
+    let world = env.world.clone();
+    let mut data = Data::new(&world.model)?;
+    data.qpos_mut().copy_from_slice(&world.clips[0].qpos[0]);
+    let start = Instant::now();
+    let mut steps = 0usize;
+    while start.elapsed().as_secs_f64() < seconds {
+        data.step(100);
+        steps += 100;
+        if data.qpos()[2] < 0.3 {
+            data.reset();
+            data.qpos_mut().copy_from_slice(&world.clips[0].qpos[0]);
+        }
+    }
+    let physics = steps as f64 / start.elapsed().as_secs_f64();
+    let cfg = PolicyConfig::small(world.obs_dim(), world.amp_dim());
+    let net = motionkit_core::backend::with_seed(device, 0, || cfg.init(device)).no_grad();
+    let n = env.envs.len();
+    let start = Instant::now();
+    let mut policy_steps = 0usize;
+    while start.elapsed().as_secs_f64() < seconds {
+        let obs = env.observe();
+        let mean = to_vec(net.act(tensor(obs, [n, world.obs_dim()], device)));
+        let actions: Vec<f32> = mean.iter().map(|m| m.clamp(-1.0, 1.0)).collect();
+        debug_assert_eq!(actions.len(), n * HINGE_COUNT);
+        env.step(&actions);
+        policy_steps += n;
+    }
+    let policy = policy_steps as f64 / start.elapsed().as_secs_f64();
+    let _ = Arc::strong_count(&world);
+    Ok(BenchReport {
+        mujoco_version: mj_version,
+        threads: rayon::current_num_threads(),
+        physics_hz: world.config.physics_hz,
+        physics_steps_per_s: physics,
+        policy_steps_per_s: policy,
+        envs: n,
+    })
+}

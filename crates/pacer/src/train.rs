@@ -1,0 +1,588 @@
+//! Training the controller: PPO with GAE on the vectorized environment, the AMP discriminator
+//! trained in the same joint loss (pacer.md §5, §6), checkpoints and exact resume.
+//!
+//! One iteration: `horizon` steps of every environment with the frozen policy (actions
+//! `mean + sigma * eps`, `eps` from `Rng::for_item(seed, "env{i}/iteration{k}")`), the reward
+//! `0.5 * task + 0.5 * style`, GAE with timeout bootstrapping, then `mini_epochs` passes over
+//! shuffled minibatches of the joint loss `actor + critic_coef * critic + bounds_coef * bounds
+//! + disc_coef * disc`. The discriminator loss is the binary cross-entropy of agent windows
+//! (this iteration's and a replay of earlier ones) against demonstration windows, plus logit
+//! and weight regularization.
+//!
+//! Resume: a checkpoint is written every `checkpoint_every` iterations, and at those iterations
+//! every environment starts a new episode and the replay is emptied, so a resumed run draws
+//! exactly what the uninterrupted one draws (the test runs both).
+
+use std::path::{Path, PathBuf};
+
+use burn::module::Module;
+use burn::tensor::activation::softplus;
+use motionkit_base::Rng;
+use motionkit_base::fs::write_atomic;
+use motionkit_core::backend::{Device, Tensor, tensor, to_vec, with_seed};
+use motionkit_core::checkpoint::{self, ModelConfig};
+use motionkit_core::rl::{self, RunningNorm, StepEnd};
+use motionkit_core::train::{AdamConfig, Stepper};
+use serde::{Deserialize, Serialize};
+
+use crate::env::{Outcome, VecEnv};
+use crate::humanoid::HINGE_COUNT;
+use crate::policy::{PolicyConfig, PolicyNet, style_reward};
+use crate::{Error, Result};
+
+/// PPO and AMP settings (the reference's unless said).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainOptions {
+    pub envs: usize,
+    pub horizon: usize,
+    pub iterations: usize,
+    pub mini_epochs: usize,
+    pub minibatch: usize,
+    pub lr: f64,
+    pub gamma: f32,
+    pub lambda: f32,
+    pub clip: f32,
+    pub critic_coef: f32,
+    pub bounds_coef: f32,
+    pub disc_coef: f32,
+    /// Rows of each of agent, replay and demonstration windows per PPO minibatch.
+    pub amp_minibatch: usize,
+    pub disc_grad_penalty: f32,
+    /// Weight of the symmetry loss (eq. 5.9; the reference scales its mean square by 50).
+    pub sym_coef: f32,
+    pub disc_logit_reg: f32,
+    pub disc_weight_decay: f32,
+    pub disc_reward_scale: f32,
+    pub task_reward_weight: f32,
+    pub style_reward_weight: f32,
+    pub grad_norm: f64,
+    pub replay_size: usize,
+    pub checkpoint_every: usize,
+    pub seed: u64,
+}
+
+impl TrainOptions {
+    pub fn small(envs: usize) -> TrainOptions {
+        TrainOptions {
+            envs,
+            horizon: 32,
+            iterations: 1_000_000,
+            mini_epochs: 4,
+            minibatch: 1024,
+            lr: 2e-4,
+            gamma: 0.99,
+            lambda: 0.95,
+            clip: 0.2,
+            critic_coef: 5.0,
+            bounds_coef: 10.0,
+            disc_coef: 5.0,
+            amp_minibatch: 256,
+            disc_grad_penalty: 5.0,
+            sym_coef: 1.0,
+            disc_logit_reg: 0.01,
+            disc_weight_decay: 1e-4,
+            disc_reward_scale: 2.0,
+            task_reward_weight: 0.5,
+            style_reward_weight: 0.5,
+            grad_norm: 50.0,
+            replay_size: 16_384,
+            checkpoint_every: 25,
+            seed: 0,
+        }
+    }
+
+    pub fn check(&self) -> Result<()> {
+        let bad = |f: &str, m: &str| Err(Error::invalid(format!("--{f}"), m));
+        if self.envs == 0 {
+            return bad("envs", "expected at least one environment");
+        }
+        if self.horizon == 0 || self.mini_epochs == 0 || self.minibatch == 0 {
+            return bad("horizon", "horizon, mini_epochs and minibatch must be positive");
+        }
+        if self.checkpoint_every == 0 {
+            return bad("checkpoint-every", "expected a positive number of iterations");
+        }
+        Ok(())
+    }
+}
+
+/// What the run keeps between iterations besides the weights.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainState {
+    pub options: TrainOptions,
+    pub env: crate::env::EnvConfig,
+    pub iteration: usize,
+    pub samples: u64,
+    pub seconds: f64,
+    pub obs_norm: RunningNorm,
+    pub amp_norm: RunningNorm,
+    pub value_norm: RunningNorm,
+    pub episodes: Vec<u64>,
+}
+
+/// One row of `loss.csv`.
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+pub struct IterationRecord {
+    pub iteration: usize,
+    pub samples: u64,
+    pub mean_task_reward: f64,
+    pub mean_style_reward: f64,
+    pub episode_return: f64,
+    pub episode_length: f64,
+    pub fail_rate: f64,
+    pub following_error_m: f64,
+    pub bad_numbers: u64,
+    pub actor_loss: f64,
+    pub critic_loss: f64,
+    pub disc_loss: f64,
+    pub samples_per_s: f64,
+    pub update_fraction: f64,
+}
+
+const CSV_HEADER: &str = "iteration,samples,mean_task_reward,mean_style_reward,episode_return,episode_length,fail_rate,following_error_m,bad_numbers,actor_loss,critic_loss,disc_loss,samples_per_s,update_fraction";
+
+impl IterationRecord {
+    fn csv(&self) -> String {
+        format!(
+            "{},{},{:.5},{:.5},{:.4},{:.2},{:.4},{:.4},{},{:.5},{:.5},{:.5},{:.1},{:.3}\n",
+            self.iteration,
+            self.samples,
+            self.mean_task_reward,
+            self.mean_style_reward,
+            self.episode_return,
+            self.episode_length,
+            self.fail_rate,
+            self.following_error_m,
+            self.bad_numbers,
+            self.actor_loss,
+            self.critic_loss,
+            self.disc_loss,
+            self.samples_per_s,
+            self.update_fraction
+        )
+    }
+}
+
+/// A training run in a directory: `config.toml` + `model.safetensors` (the latest weights),
+/// `loss.csv`, `train/state.json` and `train/optim.bin`.
+pub struct Trainer {
+    pub out: PathBuf,
+    pub config: PolicyConfig,
+    pub state: TrainState,
+    pub stepper: Stepper<PolicyNet>,
+    pub env: VecEnv,
+    /// Training tensors (autodiff) and inference tensors (the plain backend).
+    device: Device,
+    infer: Device,
+    replay: Vec<f32>,
+    replay_rows: usize,
+    history: Vec<IterationRecord>,
+}
+
+fn state_path(out: &Path) -> PathBuf {
+    out.join("train").join("state.json")
+}
+
+impl Trainer {
+    /// Start a run in `out` (refused if one is there) or, with `resume`, continue it.
+    pub fn open(
+        out: &Path,
+        resume: bool,
+        config: PolicyConfig,
+        options: TrainOptions,
+        mut env: VecEnv,
+        device: &Device,
+    ) -> Result<Trainer> {
+        options.check()?;
+        let infer = device.clone();
+        let device = &device.clone().autodiff();
+        config.validate().map_err(|e| Error::invalid("policy config", e))?;
+        let exists = state_path(out).exists();
+        let adam = AdamConfig::new().with_epsilon(1e-8).init();
+        let (config, state, stepper, history) = if resume && exists {
+            let text = motionkit_base::fs::read_text(&state_path(out))?;
+            let state: TrainState = serde_json::from_str(&text).map_err(|e| {
+                Error::invalid(state_path(out).display(), format!("not a training state: {e}"))
+            })?;
+            let config: PolicyConfig = checkpoint::load_config(out)?;
+            let net = checkpoint::load_weights(out, config.init(device))?;
+            let mut stepper =
+                Stepper::new(net, adam, state.options.lr, Some(state.options.grad_norm));
+            let optim = out.join("train").join("optim.bin");
+            let bytes = std::fs::read(&optim).map_err(|e| Error::io(&optim, "read", e))?;
+            stepper.load_optim_bytes(bytes, &optim.display().to_string())?;
+            let history = read_history(&out.join("loss.csv"), state.iteration);
+            (config, state, stepper, history)
+        } else {
+            if exists {
+                return Err(Error::invalid(
+                    out.display(),
+                    "holds a training run; pass --resume to continue it",
+                ));
+            }
+            let net = with_seed(device, options.seed, || config.init(device));
+            let state = TrainState {
+                obs_norm: RunningNorm::new(config.obs_dim),
+                amp_norm: RunningNorm::new(config.amp_dim),
+                value_norm: RunningNorm::new(1),
+                options: options.clone(),
+                env: env.world.config.clone(),
+                iteration: 0,
+                samples: 0,
+                seconds: 0.0,
+                episodes: vec![0; options.envs],
+            };
+            let stepper = Stepper::new(net, adam, options.lr, Some(options.grad_norm));
+            (config, state, stepper, Vec::new())
+        };
+        if env.world.config != state.env {
+            return Err(Error::invalid(
+                "--config",
+                "the run was trained with other environment settings (train/state.json `env`)",
+            ));
+        }
+        if env.envs.len() != state.options.envs {
+            return Err(Error::invalid(
+                "--envs",
+                format!("the run has {} environments", state.options.envs),
+            ));
+        }
+        env.seed = state.options.seed;
+        for (e, &k) in env.envs.iter_mut().zip(&state.episodes) {
+            e.episodes = k;
+        }
+        env.reset_all();
+        Ok(Trainer {
+            out: out.to_path_buf(),
+            config,
+            state,
+            stepper,
+            env,
+            device: device.clone(),
+            infer,
+            replay: Vec::new(),
+            replay_rows: 0,
+            history,
+        })
+    }
+
+    fn t2(&self, rows: Vec<f32>, dim: usize) -> Tensor<2> {
+        let n = rows.len() / dim;
+        tensor(rows, [n, dim], &self.device)
+    }
+
+    fn t2_infer(&self, rows: Vec<f32>, dim: usize) -> Tensor<2> {
+        let n = rows.len() / dim;
+        tensor(rows, [n, dim], &self.infer)
+    }
+
+    /// One iteration: rollout, update, record.
+    pub fn iterate(&mut self) -> Result<IterationRecord> {
+        let started = std::time::Instant::now();
+        let o = self.state.options.clone();
+        let (n, od, ad) = (o.envs, self.config.obs_dim, self.config.amp_dim);
+        let frozen = self.stepper.model().valid();
+        let sigma = self.config.action_sigma;
+        let mut obs_rows = Vec::with_capacity(o.horizon * n * od);
+        let mut mirror_rows = Vec::with_capacity(o.horizon * n * od);
+        let mut raw_obs = Vec::with_capacity(o.horizon * n * od);
+        let mut actions = Vec::with_capacity(o.horizon * n * HINGE_COUNT);
+        let mut log_probs = Vec::with_capacity(o.horizon * n);
+        let mut values = Vec::with_capacity(o.horizon * n);
+        let mut final_obs = Vec::with_capacity(o.horizon * n * od);
+        let mut amp_rows = Vec::with_capacity(o.horizon * n * ad);
+        let mut task = Vec::with_capacity(o.horizon * n);
+        let mut ends = Vec::with_capacity(o.horizon * n);
+        let mut rngs: Vec<Rng> = (0..n)
+            .map(|i| Rng::for_item(o.seed, &format!("env{i}/iteration{}", self.state.iteration)))
+            .collect();
+        let (mut finished, mut failed, mut bad, mut lengths, mut follow_sum, mut follow_count) =
+            (0u64, 0u64, 0u64, 0.0, 0.0, 0u64);
+        for _ in 0..o.horizon {
+            let raw = self.env.observe();
+            let mut x = raw.clone();
+            self.state.obs_norm.normalize(&mut x);
+            let mut xm = self.env.observe_mirrored();
+            self.state.obs_norm.normalize(&mut xm);
+            mirror_rows.extend_from_slice(&xm);
+            let xt = self.t2_infer(x.clone(), od);
+            let mean = to_vec(frozen.act(xt.clone()));
+            let v = to_vec(frozen.value(xt));
+            let mut a = vec![0.0f32; n * HINGE_COUNT];
+            for i in 0..n {
+                let mut lp = 0.0f32;
+                for k in 0..HINGE_COUNT {
+                    let eps = rngs[i].normal() as f32;
+                    a[i * HINGE_COUNT + k] = mean[i * HINGE_COUNT + k] + sigma * eps;
+                    lp += -0.5 * eps * eps;
+                }
+                log_probs.push(
+                    lp - HINGE_COUNT as f32
+                        * (sigma.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln()),
+                );
+            }
+            let results = self.env.step(&a);
+            for (i, r) in results.into_iter().enumerate() {
+                task.push(r.task_reward);
+                follow_sum += r.following_error;
+                follow_count += 1;
+                let end = match r.outcome {
+                    Outcome::Running => StepEnd::Running,
+                    Outcome::Timeout => StepEnd::Timeout,
+                    _ => StepEnd::Terminated,
+                };
+                if r.outcome != Outcome::Running {
+                    finished += 1;
+                    lengths += self.env.world.config.episode_steps as f64;
+                    if end == StepEnd::Terminated {
+                        failed += 1;
+                    }
+                    if r.outcome == Outcome::BadNumber {
+                        bad += 1;
+                    }
+                }
+                ends.push(end);
+                amp_rows.extend_from_slice(&r.amp);
+                final_obs.extend_from_slice(&r.final_obs);
+                let _ = i;
+            }
+            values.extend(v.into_iter().map(|v| self.state.value_norm.denormalize_scalar(v)));
+            raw_obs.extend_from_slice(&raw);
+            obs_rows.extend_from_slice(&x);
+            actions.extend_from_slice(&a);
+        }
+        let rollout_s = started.elapsed().as_secs_f64();
+        // Style rewards and bootstrap values.
+        let mut amp_norm_rows = amp_rows.clone();
+        self.state.amp_norm.normalize(&mut amp_norm_rows);
+        let logits = to_vec(frozen.logit(self.t2_infer(amp_norm_rows.clone(), ad)));
+        let style: Vec<f32> =
+            logits.iter().map(|&l| style_reward(l, o.disc_reward_scale)).collect();
+        let mut fo = final_obs;
+        self.state.obs_norm.normalize(&mut fo);
+        let next_values: Vec<f32> = to_vec(frozen.value(self.t2_infer(fo, od)))
+            .into_iter()
+            .map(|v| self.state.value_norm.denormalize_scalar(v))
+            .collect();
+        let rewards: Vec<f32> = task
+            .iter()
+            .zip(&style)
+            .map(|(t, s)| o.task_reward_weight * t + o.style_reward_weight * s)
+            .collect();
+        let (mut adv, returns) =
+            rl::gae(&rewards, &values, &next_values, &ends, n, o.gamma, o.lambda);
+        rl::normalize_advantages(&mut adv);
+        self.state.value_norm.update(&returns);
+        let targets: Vec<f32> =
+            returns.iter().map(|&r| self.state.value_norm.normalize_scalar(r)).collect();
+        // Update.
+        let update_started = std::time::Instant::now();
+        let rows = o.horizon * n;
+        let mut order: Vec<usize> = (0..rows).collect();
+        let mut rng = Rng::for_item(o.seed, &format!("update{}", self.state.iteration));
+        let (mut actor_sum, mut critic_sum, mut disc_sum, mut count) = (0.0, 0.0, 0.0, 0usize);
+        let mb = o.minibatch.min(rows);
+        for _ in 0..o.mini_epochs {
+            rng.shuffle(&mut order);
+            for chunk in order.chunks(mb) {
+                let pick = |src: &[f32], d: usize| -> Vec<f32> {
+                    chunk.iter().flat_map(|&i| src[i * d..(i + 1) * d].iter().copied()).collect()
+                };
+                let b = chunk.len();
+                let x = self.t2(pick(&obs_rows, od), od);
+                let act = self.t2(pick(&actions, HINGE_COUNT), HINGE_COUNT);
+                let old = tensor(pick(&log_probs, 1), [b], &self.device);
+                let a_t = tensor(pick(&adv, 1), [b], &self.device);
+                let target = tensor(pick(&targets, 1), [b], &self.device);
+                let xm = self.t2(pick(&mirror_rows, od), od);
+                let amp_rows_n = o.amp_minibatch.min(b);
+                let agent: Vec<f32> = chunk[..amp_rows_n]
+                    .iter()
+                    .flat_map(|&i| amp_norm_rows[i * ad..(i + 1) * ad].iter().copied())
+                    .collect();
+                let demo = self.demo_batch(amp_rows_n, &mut rng);
+                let replay = self.replay_batch(amp_rows_n, &mut rng);
+                let net = self.stepper.model();
+                let mean = net.act(x.clone());
+                let lp = rl::gaussian_log_prob(act, mean.clone(), sigma);
+                let actor = rl::ppo_clip_loss(lp, old, a_t, o.clip);
+                let critic = (net.value(x) - target).powi_scalar(2).mean();
+                let bounds = rl::bounds_loss(mean.clone(), 1.0);
+                let (perm, signs) = action_mirror(&self.device);
+                let mirrored = mean.select(1, perm) * signs;
+                let sym = (mirrored - net.act(xm)).powi_scalar(2).mean() * 50.0;
+                let mut fake = agent.clone();
+                fake.extend_from_slice(&replay);
+                let fake_logit = net.logit(self.t2(fake, ad));
+                let (real_logit, penalty) = net.logit_and_gradient_penalty(self.t2(demo, ad));
+                let disc = (softplus(fake_logit.clone(), 1.0).mean()
+                    + softplus(-real_logit.clone(), 1.0).mean())
+                    * 0.5
+                    + penalty * o.disc_grad_penalty;
+                let last = net.disc.layers.last().expect("layers").weight.val();
+                let logit_reg = last.powi_scalar(2).sum() * o.disc_logit_reg;
+                let decay = net
+                    .disc
+                    .layers
+                    .iter()
+                    .map(|l| l.weight.val().powi_scalar(2).sum())
+                    .reduce(|a, b| a + b)
+                    .expect("layers")
+                    * o.disc_weight_decay;
+                let (av, cv, dv) = (
+                    motionkit_core::backend::scalar(actor.clone()),
+                    motionkit_core::backend::scalar(critic.clone()),
+                    motionkit_core::backend::scalar(disc.clone()),
+                );
+                let loss = actor
+                    + critic * o.critic_coef
+                    + bounds * o.bounds_coef
+                    + (disc + logit_reg + decay) * o.disc_coef
+                    + sym * o.sym_coef;
+                self.stepper.step(loss);
+                actor_sum += av;
+                critic_sum += cv;
+                disc_sum += dv;
+                count += 1;
+            }
+        }
+        self.push_replay(&amp_norm_rows, ad, &mut rng);
+        self.state.obs_norm.update(&raw_obs);
+        self.state.amp_norm.update(&amp_rows);
+        let update_s = update_started.elapsed().as_secs_f64();
+        self.state.iteration += 1;
+        self.state.samples += rows as u64;
+        let total_s = started.elapsed().as_secs_f64();
+        self.state.seconds += total_s;
+        let c = count.max(1) as f64;
+        let record = IterationRecord {
+            iteration: self.state.iteration,
+            samples: self.state.samples,
+            mean_task_reward: task.iter().map(|&x| x as f64).sum::<f64>() / rows as f64,
+            mean_style_reward: style.iter().map(|&x| x as f64).sum::<f64>() / rows as f64,
+            episode_return: rewards.iter().map(|&x| x as f64).sum::<f64>()
+                / (finished.max(1) as f64)
+                    .max(n as f64 * o.horizon as f64 / self.env.world.config.episode_steps as f64),
+            episode_length: if finished > 0 { rows as f64 / finished as f64 } else { f64::NAN },
+            fail_rate: if finished > 0 { failed as f64 / finished as f64 } else { 0.0 },
+            following_error_m: follow_sum / follow_count.max(1) as f64,
+            bad_numbers: bad,
+            actor_loss: actor_sum / c,
+            critic_loss: critic_sum / c,
+            disc_loss: disc_sum / c,
+            samples_per_s: rows as f64 / total_s,
+            update_fraction: update_s / total_s,
+        };
+        let _ = (rollout_s, lengths);
+        self.history.push(record.clone());
+        if self.state.iteration % o.checkpoint_every == 0 {
+            self.save()?;
+            self.env.reset_all();
+            self.replay.clear();
+            self.replay_rows = 0;
+        }
+        Ok(record)
+    }
+
+    fn demo_batch(&self, rows: usize, rng: &mut Rng) -> Vec<f32> {
+        let w = &self.env.world;
+        let mut out = Vec::with_capacity(rows * self.config.amp_dim);
+        for _ in 0..rows {
+            let c = rng.int(0, w.clips.len() as i64 - 1) as usize;
+            let t = rng.int(0, w.clips[c].frames() as i64 - 1) as usize;
+            w.demo_window(c, t, &mut out);
+        }
+        self.state.amp_norm.normalize(&mut out);
+        out
+    }
+
+    fn replay_batch(&self, rows: usize, rng: &mut Rng) -> Vec<f32> {
+        let ad = self.config.amp_dim;
+        if self.replay_rows == 0 {
+            return Vec::new();
+        }
+        (0..rows)
+            .flat_map(|_| {
+                let i = rng.int(0, self.replay_rows as i64 - 1) as usize;
+                self.replay[i * ad..(i + 1) * ad].to_vec()
+            })
+            .collect()
+    }
+
+    fn push_replay(&mut self, rows: &[f32], ad: usize, rng: &mut Rng) {
+        let cap = self.state.options.replay_size;
+        for r in rows.chunks(ad) {
+            if self.replay_rows < cap {
+                self.replay.extend_from_slice(r);
+                self.replay_rows += 1;
+            } else {
+                let i = rng.int(0, cap as i64 - 1) as usize;
+                self.replay[i * ad..(i + 1) * ad].copy_from_slice(r);
+            }
+        }
+    }
+
+    /// Write the checkpoint, the state and `loss.csv`.
+    pub fn save(&mut self) -> Result<()> {
+        self.state.episodes = self.env.envs.iter().map(|e| e.episodes).collect();
+        checkpoint::save(&self.out, self.stepper.model(), &self.config)?;
+        let train = self.out.join("train");
+        std::fs::create_dir_all(&train).map_err(|e| Error::io(&train, "create", e))?;
+        write_atomic(&train.join("optim.bin"), &self.stepper.optim_bytes()?)?;
+        let state =
+            serde_json::to_string_pretty(&self.state).map_err(|e| Error::Encode(e.to_string()))?;
+        write_atomic(&state_path(&self.out), state.as_bytes())?;
+        let mut csv = String::from(CSV_HEADER);
+        csv.push('\n');
+        for r in &self.history {
+            csv.push_str(&r.csv());
+        }
+        write_atomic(&self.out.join("loss.csv"), csv.as_bytes())
+    }
+}
+
+/// The action mirror as a column permutation and signs (`mirrored = a.select(1, perm) * signs`).
+fn action_mirror(
+    device: &Device,
+) -> (motionkit_core::backend::Tensor<1, motionkit_core::backend::Int>, Tensor<2>) {
+    use crate::humanoid::{BODIES, BODY_COUNT};
+    let mut perm = vec![0i64; HINGE_COUNT];
+    let mut signs = vec![0f32; HINGE_COUNT];
+    for b in 1..BODY_COUNT {
+        for a in 0..3 {
+            perm[3 * (b - 1) + a] = (3 * (BODIES[b].mirror - 1) + a) as i64;
+            signs[3 * (b - 1) + a] = if a == 0 { 1.0 } else { -1.0 };
+        }
+    }
+    (
+        motionkit_core::backend::int_tensor(perm, [HINGE_COUNT], device),
+        tensor(signs, [1, HINGE_COUNT], device),
+    )
+}
+
+/// The rows of an earlier `loss.csv` up to `iteration` (kept as text columns).
+fn read_history(path: &Path, iteration: usize) -> Vec<IterationRecord> {
+    let Ok(text) = std::fs::read_to_string(path) else { return Vec::new() };
+    text.lines()
+        .skip(1)
+        .filter_map(|l| {
+            let f: Vec<f64> = l.split(',').filter_map(|x| x.parse().ok()).collect();
+            (f.len() == 14 && (f[0] as usize) <= iteration).then(|| IterationRecord {
+                iteration: f[0] as usize,
+                samples: f[1] as u64,
+                mean_task_reward: f[2],
+                mean_style_reward: f[3],
+                episode_return: f[4],
+                episode_length: f[5],
+                fail_rate: f[6],
+                following_error_m: f[7],
+                bad_numbers: f[8] as u64,
+                actor_loss: f[9],
+                critic_loss: f[10],
+                disc_loss: f[11],
+                samples_per_s: f[12],
+                update_fraction: f[13],
+            })
+        })
+        .collect()
+}
