@@ -6,10 +6,10 @@
 //! forward pass (shape, kinematics, skinning, SMPL-22 joints, 23 keypoints; [`forward`]) and
 //! the motion/mesh writers (BVH, OBJ, PLY, NPZ; [`io`]) and processed 30 fps motion clips
 //! with floor and contact labels ([`clip`], shared by HuMoR's prior and PACER's reference
-//! motion).
+//! motion), and GIFs of the skinned body in motion ([`render`]).
 //!
 //! May depend on: motionkit-base, -core (tensors, arrays), -geometry (host rotations),
-//! -data (NPZ, BVH). Used by humor (fitting, prior) and pacer (the simulated humanoid, its reference motion).
+//! -data (NPZ, BVH), -viz (the pictures of [`render`]). Used by humor (fitting, prior) and pacer (the simulated humanoid, its reference motion).
 //!
 //! Frame: metres, +Z up, the body faces -Y, its left is +X.
 
@@ -19,6 +19,7 @@ pub mod forward;
 pub mod io;
 pub mod model;
 pub mod phenotype;
+pub mod render;
 
 pub use forward::{BodyTensors, Kinematics, Pose, VertexSubset};
 pub use model::BodyModel;

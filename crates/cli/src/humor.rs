@@ -1329,7 +1329,7 @@ fn run_sample(a: SampleArgs, ctx: &Ctx) -> anyhow::Result<()> {
                 &body,
                 &tensors,
                 &motion,
-                motionkit_humor::render::Overlay { contacts: c, points: None },
+                motionkit_humor::render::Overlay { contacts: c, points: None, path: None },
                 &ctx.device,
             )?;
         }

@@ -6,8 +6,8 @@ use std::sync::Arc;
 use clap::{Args, Subcommand};
 use motionkit_pacer::env::{EnvConfig, VecEnv, World, WorldSources};
 use motionkit_pacer::policy::PolicyConfig;
-use motionkit_pacer::sim;
 use motionkit_pacer::train::{TrainOptions, Trainer};
+use motionkit_pacer::{eval, follow, sim};
 
 use crate::ui::{Ctx, asset_path};
 
@@ -21,8 +21,56 @@ pub enum PacerCmd {
     Humanoid(HumanoidArgs),
     /// Train the path-following controller with PPO and AMP (resumable).
     Train(TrainArgs),
+    /// Simulate a trained controller along a path: follow.gif (the skinned body, the path on
+    /// the floor), follow.bvh, follow.npz (per-frame bodies), follow.json (following error,
+    /// falls).
+    Follow(FollowArgs),
+    /// Table 5.3's metrics on procedural paths (fail rate, following error, discriminator
+    /// reward): eval.md and eval.json.
+    Eval(EvalArgs),
     /// Physics and policy steps per second.
     Bench(BenchArgs),
+}
+
+/// The shipped PACER controller (see models/README.md).
+pub const DEFAULT_CKPT: &str = "models/pacer-small";
+
+#[derive(Args, Debug)]
+pub struct FollowArgs {
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = asset_path)]
+    ckpt: PathBuf,
+    /// A path: JSON `{"dt": s, "points": [[x, y], ...]}` or CSV `t,x,y` (evenly spaced).
+    #[arg(long)]
+    path: PathBuf,
+    /// Seconds to simulate (default: the path's duration).
+    #[arg(long)]
+    seconds: Option<f64>,
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    body: BodyArgs,
+    #[command(flatten)]
+    motion: MotionArgs,
+}
+
+#[derive(Args, Debug)]
+pub struct EvalArgs {
+    #[arg(long, default_value = DEFAULT_CKPT, value_parser = asset_path)]
+    ckpt: PathBuf,
+    #[arg(long, default_value_t = 64)]
+    episodes: usize,
+    /// Path speeds, min and max (m/s).
+    #[arg(long, value_delimiter = ',', default_value = "0,2")]
+    speed: Vec<f64>,
+    /// Evaluate only shard I of N (0-based): the episodes k with k % N == I.
+    #[arg(long, default_value = "0/1")]
+    shard: motionkit_base::Shard,
+    #[arg(long)]
+    out: PathBuf,
+    #[command(flatten)]
+    body: BodyArgs,
+    #[command(flatten)]
+    motion: MotionArgs,
 }
 
 #[derive(Args, Debug, Clone)]
@@ -67,6 +115,12 @@ pub struct TrainArgs {
     config: String,
     #[arg(long)]
     resume: bool,
+    /// Weights of the task and style (AMP) rewards (a new run only).
+    #[arg(long, value_delimiter = ',', default_value = "0.5,0.5")]
+    reward_weights: Vec<f32>,
+    /// Learning rate (a new run only).
+    #[arg(long, default_value_t = 2e-4)]
+    lr: f64,
     #[command(flatten)]
     body: BodyArgs,
     #[command(flatten)]
@@ -92,6 +146,8 @@ pub fn run(cmd: PacerCmd, ctx: &Ctx) -> anyhow::Result<()> {
         PacerCmd::Setup => setup(),
         PacerCmd::Humanoid(a) => humanoid(a),
         PacerCmd::Train(a) => train(a, ctx),
+        PacerCmd::Follow(a) => follow(a, ctx),
+        PacerCmd::Eval(a) => eval(a, ctx),
         PacerCmd::Bench(a) => bench(a, ctx),
     }
 }
@@ -147,6 +203,12 @@ fn train(a: TrainArgs, ctx: &Ctx) -> anyhow::Result<()> {
     };
     let mut options = TrainOptions::small(a.envs);
     options.seed = ctx.seed;
+    options.lr = a.lr;
+    if a.reward_weights.len() != 2 {
+        anyhow::bail!("--reward-weights: expected two numbers TASK,STYLE");
+    }
+    (options.task_reward_weight, options.style_reward_weight) =
+        (a.reward_weights[0], a.reward_weights[1]);
     let env = VecEnv::new(world.clone(), a.envs, ctx.seed)?;
     let mut t = Trainer::open(&a.out, a.resume, config, options, env, &ctx.device)?;
     eprintln!(
@@ -194,5 +256,88 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
             r.envs
         );
     }
+    Ok(())
+}
+
+fn follow(a: FollowArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    let path = follow::read_path(&a.path)?;
+    let (_mj, world) = world(&a.body, &a.motion, EnvConfig::small())?;
+    let controller = follow::Controller::load(&a.ckpt, &world, &ctx.device)?;
+    let seconds = a.seconds.unwrap_or(path.duration());
+    if !(seconds > 0.0 && seconds.is_finite()) {
+        anyhow::bail!("--seconds: expected a positive duration, found {seconds}");
+    }
+    let steps = (seconds / world.config.control_dt()).round() as usize;
+    let mut rng = motionkit_base::Rng::for_item(ctx.seed, "follow/start");
+    let start = follow::random_start(&world, &mut rng);
+    let walk = follow::walk(&world, &controller, &path, start, steps, ctx.seed)?;
+    std::fs::create_dir_all(&a.out)?;
+    let model = motionkit_body::BodyModel::load(&a.body.body)?;
+    let motion = follow::to_motion(&model, &world, &walk.states);
+    motionkit_body::io::to_bvh(&model, &motion)?.write(&a.out.join("follow.bvh"))?;
+    follow::write_follow_npz(&a.out.join("follow.npz"), &walk.states, &path)?;
+    let gif = follow::gif_motion(&motion, 2);
+    let body = motionkit_body::BodyTensors::new(&model, &ctx.device);
+    let overlay =
+        motionkit_body::render::Overlay { path: Some(&path.points), ..Default::default() };
+    motionkit_body::render::write_gif(
+        &a.out.join("follow.gif"),
+        &model,
+        &body,
+        &gif,
+        overlay,
+        &ctx.device,
+    )?;
+    let json = serde_json::to_string_pretty(&walk.summary)?;
+    motionkit_base::fs::write_atomic(&a.out.join("follow.json"), json.as_bytes())?;
+    println!(
+        "{:.1} s, {:?}: following error {:.3} m (max {:.3}), discriminator reward {:.3} -> {}",
+        walk.summary.seconds,
+        walk.summary.outcome,
+        walk.summary.following_error_m,
+        walk.summary.max_following_error_m,
+        walk.summary.disc_reward,
+        a.out.display()
+    );
+    Ok(())
+}
+
+fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
+    if a.speed.len() != 2 {
+        anyhow::bail!("--speed: expected two numbers MIN,MAX");
+    }
+    let (_mj, world) = world(&a.body, &a.motion, EnvConfig::small())?;
+    let controller = follow::Controller::load(&a.ckpt, &world, &ctx.device)?;
+    let options = eval::EvalOptions {
+        episodes: a.episodes,
+        speed_min: a.speed[0],
+        speed_max: a.speed[1],
+        seed: ctx.seed,
+    };
+    let tallies = eval::run(&world, &controller, &options, a.shard)?;
+    let shard = (!a.shard.is_whole()).then(|| format!("{}/{}", a.shard.index, a.shard.count));
+    let report = eval::report(&options, shard, tallies);
+    std::fs::create_dir_all(&a.out)?;
+    motionkit_base::fs::write_atomic(
+        &a.out.join("eval.json"),
+        serde_json::to_string_pretty(&report)?.as_bytes(),
+    )?;
+    let what = format!(
+        "Checkpoint `{}`, body betas {:?}.",
+        motionkit_base::assets::shown(&a.ckpt),
+        world.humanoid.betas
+    );
+    motionkit_base::fs::write_atomic(
+        &a.out.join("eval.md"),
+        eval::markdown(&report, &what).as_bytes(),
+    )?;
+    println!(
+        "{} episodes: fail rate {:.3}, following error {:.3} m, discriminator reward {:.3} -> {}",
+        report.episodes,
+        report.fail_rate,
+        report.following_error_m,
+        report.disc_reward,
+        a.out.display()
+    );
     Ok(())
 }

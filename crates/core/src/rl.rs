@@ -163,6 +163,90 @@ pub fn bounds_loss(mean: Tensor<2>, bound: f32) -> Tensor<1> {
     (high + low).sum_dim(1).mean()
 }
 
+/// What a rollout collected, row `t * envs + e` for step `t` of environment `e`.
+#[derive(Clone, Debug, Default)]
+pub struct RolloutBuffer {
+    pub envs: usize,
+    pub obs_dim: usize,
+    pub action_dim: usize,
+    /// Normalized observations the policy acted on.
+    pub obs: Vec<f32>,
+    pub actions: Vec<f32>,
+    pub log_probs: Vec<f32>,
+    /// Values of the states acted in and of the states reached (before any reset).
+    pub values: Vec<f32>,
+    pub next_values: Vec<f32>,
+    pub rewards: Vec<f32>,
+    pub ends: Vec<StepEnd>,
+}
+
+impl RolloutBuffer {
+    pub fn new(envs: usize, obs_dim: usize, action_dim: usize) -> RolloutBuffer {
+        RolloutBuffer { envs, obs_dim, action_dim, ..Default::default() }
+    }
+
+    pub fn rows(&self) -> usize {
+        self.log_probs.len()
+    }
+
+    /// Advantages (normalized) and returns by [`gae`].
+    pub fn advantages(&self, gamma: f32, lambda: f32) -> (Vec<f32>, Vec<f32>) {
+        let (mut adv, ret) = gae(
+            &self.rewards,
+            &self.values,
+            &self.next_values,
+            &self.ends,
+            self.envs,
+            gamma,
+            lambda,
+        );
+        normalize_advantages(&mut adv);
+        (adv, ret)
+    }
+
+    /// Rows `rows` of a per-row array of width `dim`.
+    pub fn gather(values: &[f32], dim: usize, rows: &[usize]) -> Vec<f32> {
+        rows.iter().flat_map(|&i| values[i * dim..(i + 1) * dim].iter().copied()).collect()
+    }
+}
+
+/// The PPO terms of one minibatch.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PpoConfig {
+    pub clip: f32,
+    pub critic_coef: f32,
+    pub bounds_coef: f32,
+    /// Action means beyond `+-bound` are penalized.
+    pub bound: f32,
+    pub sigma: f32,
+}
+
+/// `actor + critic_coef * critic + bounds_coef * bounds` for action means `[B, A]` and values
+/// `[B]` of a minibatch with its stored actions, log-probabilities, advantages and value
+/// targets; returns the total and the actor and critic parts.
+pub fn ppo_loss(
+    config: &PpoConfig,
+    mean: Tensor<2>,
+    value: Tensor<1>,
+    actions: Tensor<2>,
+    old_log_prob: Tensor<1>,
+    advantages: Tensor<1>,
+    targets: Tensor<1>,
+) -> (Tensor<1>, Tensor<1>, Tensor<1>) {
+    let lp = gaussian_log_prob(actions, mean.clone(), config.sigma);
+    let actor = ppo_clip_loss(lp, old_log_prob, advantages, config.clip);
+    let critic = (value - targets).powi_scalar(2).mean();
+    let bounds = bounds_loss(mean, config.bound);
+    let total = actor.clone() + critic.clone() * config.critic_coef + bounds * config.bounds_coef;
+    (total, actor, critic)
+}
+
+/// Log-probability of `action = mean + sigma * eps` under the fixed-sigma Gaussian, from `eps`.
+pub fn log_prob_of_noise(eps: &[f32], sigma: f32) -> f32 {
+    let c = eps.len() as f32 * (sigma.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln());
+    -0.5 * eps.iter().map(|e| e * e).sum::<f32>() - c
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

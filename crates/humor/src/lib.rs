@@ -12,7 +12,7 @@ pub mod eval;
 pub mod fit;
 pub mod init_gmm;
 pub mod model;
-pub mod render;
+pub use motionkit_body::render;
 pub mod sample;
 pub mod state;
 pub mod train;

@@ -27,6 +27,39 @@ fn main() -> motionkit_pacer::Result<()> {
         }
     }
     println!("zero actions: first ends {first_end:?}");
+    // The rest pose (A-pose) standing still with every target at rest: a statue on its feet.
+    {
+        use motionkit_pacer::sim::Data;
+        let mut d = Data::new(&world.model)?;
+        d.kinematics();
+        let low = motionkit_pacer::motion::lowest_point(&world.humanoid, &d);
+        d.qpos_mut()[2] -= low - 0.002;
+        let mut heights = Vec::new();
+        for k in 0..300 {
+            d.step(4);
+            d.kinematics();
+            if k % 30 == 0 {
+                heights.push(format!("{:.3}", d.xpos()[3 + 2]));
+            }
+        }
+        println!("rest pose standing, pelvis height every second: {}", heights.join(" "));
+    }
+    // Exploration noise alone (sigma 0.055 on every action) from the statue: the power it costs.
+    {
+        let mut one = VecEnv::new(world.clone(), 1, 5)?;
+        one.envs[0].reset_to(&world, 0, 0, [0.0, 0.0], None);
+        let mut rng = motionkit_base::Rng::new(1);
+        let mut rewards = Vec::new();
+        for _ in 0..30 {
+            let a: Vec<f32> = (0..69).map(|_| 0.055 * rng.normal() as f32).collect();
+            let r = one.envs[0].step(&world, &a, 5, false);
+            rewards.push(r.task_reward);
+        }
+        println!(
+            "task rewards under exploration noise: {:?}",
+            rewards.iter().map(|r| format!("{r:.2}")).collect::<Vec<_>>()
+        );
+    }
     // One environment in detail: root height, power, contacts.
     let mut one = VecEnv::new(world.clone(), 1, 3)?;
     for step in 0..40 {

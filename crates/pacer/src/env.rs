@@ -17,6 +17,7 @@
 use std::sync::Arc;
 
 use motionkit_base::Rng;
+use motionkit_geometry::rot3;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
@@ -62,12 +63,14 @@ impl EnvConfig {
         EnvConfig::default()
     }
 
-    /// For short budgets: the power penalty at a fifth of the reference's. With the
+    /// For short budgets: the power penalty at a 25th of the reference's. With the
     /// reference's 0.0005, the exploration noise alone (`sigma` 0.055 on targets scaled by pi,
-    /// gains of 300-1000 N m/rad) costs more per step than staying up earns, and a fresh policy
-    /// learns to fall at once.
+    /// gains of 300-1000 N m/rad) costs 1-3 per step from a standing start
+    /// (`examples/hold_pose.rs`), more than staying up earns, and a fresh policy learned to fall
+    /// at once; at a fifth of it (0.0001) runs of 3.7 million samples still did not learn to stay
+    /// up longer than the rest pose does.
     pub fn small() -> EnvConfig {
-        EnvConfig { power_coefficient: 0.0001, ..EnvConfig::default() }
+        EnvConfig { power_coefficient: 0.00002, ..EnvConfig::default() }
     }
 
     pub fn control_dt(&self) -> f64 {
@@ -211,20 +214,44 @@ impl Env {
         Ok(env)
     }
 
-    /// Start the next episode.
+    /// Start the next episode: a random clip frame at the origin and a procedural path.
     pub fn reset(&mut self, world: &World, seed: u64) {
         let mut rng = Rng::for_item(seed, &format!("env{}/episode{}", self.index, self.episodes));
         self.episodes += 1;
         let c = rng.int(0, world.clips.len() as i64 - 1) as usize;
+        let t = rng.int(0, world.clips[c].frames() as i64 - 1) as usize;
+        self.reset_to(world, c, t, [0.0, 0.0], None);
+        self.path = world.config.trajectory.generate([0.0, 0.0], &mut rng);
+    }
+
+    /// Start from frame `t` of clip `c` with the root at `start` (x, y), turned about +Z to
+    /// face `heading` when given; the discriminator history comes from the clip's frames
+    /// before `t` (its features are heading-invariant).
+    pub fn reset_to(
+        &mut self,
+        world: &World,
+        c: usize,
+        t: usize,
+        start: [f64; 2],
+        heading: Option<f64>,
+    ) {
         let clip = &world.clips[c];
-        let t = rng.int(0, clip.frames() as i64 - 1) as usize;
         let mut q = clip.qpos[t];
-        q[0] = 0.0;
-        q[1] = 0.0;
+        let mut v = clip.qvel[t];
+        if let Some(h) = heading {
+            let r = rot3::quaternion_to_matrix([q[3], q[4], q[5], q[6]]);
+            let f = rot3::apply(&r, [0.0, -1.0, 0.0]);
+            let turn = rot3::rot_z(h - f[1].atan2(f[0]));
+            q[3..7].copy_from_slice(&rot3::matrix_to_quaternion(&rot3::mul(&turn, &r)));
+            let lin = rot3::apply(&turn, [v[0], v[1], v[2]]);
+            v[..3].copy_from_slice(&lin);
+        }
+        q[0] = start[0];
+        q[1] = start[1];
         q[2] += 0.02;
         self.data.reset();
         self.data.qpos_mut().copy_from_slice(&q);
-        self.data.qvel_mut().copy_from_slice(&clip.qvel[t]);
+        self.data.qvel_mut().copy_from_slice(&v);
         self.data.kinematics();
         self.last_bad = self.data.bad_acceleration_count();
         self.state = BodyState::from_data(&self.data);
@@ -232,7 +259,7 @@ impl Env {
         for k in 0..world.config.amp_steps {
             self.history.push_back(world.clip_amp[c][t.saturating_sub(k)].clone());
         }
-        self.path = world.config.trajectory.generate([0.0, 0.0], &mut rng);
+        self.path = Path2 { dt: 0.1, points: vec![start] };
         self.step = 0;
     }
 

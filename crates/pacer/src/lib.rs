@@ -16,7 +16,9 @@
 
 pub mod bench;
 pub mod env;
+pub mod eval;
 pub mod features;
+pub mod follow;
 pub mod humanoid;
 pub mod motion;
 pub mod policy;

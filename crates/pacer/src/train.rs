@@ -4,10 +4,11 @@
 //! One iteration: `horizon` steps of every environment with the frozen policy (actions
 //! `mean + sigma * eps`, `eps` from `Rng::for_item(seed, "env{i}/iteration{k}")`), the reward
 //! `0.5 * task + 0.5 * style`, GAE with timeout bootstrapping, then `mini_epochs` passes over
-//! shuffled minibatches of the joint loss `actor + critic_coef * critic + bounds_coef * bounds
-//! + disc_coef * disc`. The discriminator loss is the binary cross-entropy of agent windows
-//! (this iteration's and a replay of earlier ones) against demonstration windows, plus logit
-//! and weight regularization.
+//! shuffled minibatches of the joint loss `actor + critic_coef * critic + bounds_coef * bounds +
+//! disc_coef * disc + sym_coef * sym`. The discriminator loss is the binary cross-entropy of
+//! agent windows (this iteration's and a replay of earlier ones) against demonstration windows,
+//! with the gradient penalty on the demonstrations and logit and weight regularization; `sym` is
+//! eq. 5.9, `50 * mean (mirror(mu(s)) - mu(mirror(s)))^2`.
 //!
 //! Resume: a checkpoint is written every `checkpoint_every` iterations, and at those iterations
 //! every environment starts a new episode and the replay is emptied, so a resumed run draws
@@ -19,9 +20,9 @@ use burn::module::Module;
 use burn::tensor::activation::softplus;
 use motionkit_base::Rng;
 use motionkit_base::fs::write_atomic;
-use motionkit_core::backend::{Device, Tensor, tensor, to_vec, with_seed};
+use motionkit_core::backend::{Device, Tensor, scalar, tensor, to_vec, with_seed};
 use motionkit_core::checkpoint::{self, ModelConfig};
-use motionkit_core::rl::{self, RunningNorm, StepEnd};
+use motionkit_core::rl::{self, RolloutBuffer, RunningNorm, StepEnd};
 use motionkit_core::train::{AdamConfig, Stepper};
 use serde::{Deserialize, Serialize};
 
@@ -279,209 +280,192 @@ impl Trainer {
     /// One iteration: rollout, update, record.
     pub fn iterate(&mut self) -> Result<IterationRecord> {
         let started = std::time::Instant::now();
-        let o = self.state.options.clone();
-        let (n, od, ad) = (o.envs, self.config.obs_dim, self.config.amp_dim);
-        let frozen = self.stepper.model().valid();
-        let sigma = self.config.action_sigma;
-        let mut obs_rows = Vec::with_capacity(o.horizon * n * od);
-        let mut mirror_rows = Vec::with_capacity(o.horizon * n * od);
-        let mut raw_obs = Vec::with_capacity(o.horizon * n * od);
-        let mut actions = Vec::with_capacity(o.horizon * n * HINGE_COUNT);
-        let mut log_probs = Vec::with_capacity(o.horizon * n);
-        let mut values = Vec::with_capacity(o.horizon * n);
-        let mut final_obs = Vec::with_capacity(o.horizon * n * od);
-        let mut amp_rows = Vec::with_capacity(o.horizon * n * ad);
-        let mut task = Vec::with_capacity(o.horizon * n);
-        let mut ends = Vec::with_capacity(o.horizon * n);
-        let mut rngs: Vec<Rng> = (0..n)
-            .map(|i| Rng::for_item(o.seed, &format!("env{i}/iteration{}", self.state.iteration)))
-            .collect();
-        let (mut finished, mut failed, mut bad, mut lengths, mut follow_sum, mut follow_count) =
-            (0u64, 0u64, 0u64, 0.0, 0.0, 0u64);
-        for _ in 0..o.horizon {
-            let raw = self.env.observe();
-            let mut x = raw.clone();
-            self.state.obs_norm.normalize(&mut x);
-            let mut xm = self.env.observe_mirrored();
-            self.state.obs_norm.normalize(&mut xm);
-            mirror_rows.extend_from_slice(&xm);
-            let xt = self.t2_infer(x.clone(), od);
-            let mean = to_vec(frozen.act(xt.clone()));
-            let v = to_vec(frozen.value(xt));
-            let mut a = vec![0.0f32; n * HINGE_COUNT];
-            for i in 0..n {
-                let mut lp = 0.0f32;
-                for k in 0..HINGE_COUNT {
-                    let eps = rngs[i].normal() as f32;
-                    a[i * HINGE_COUNT + k] = mean[i * HINGE_COUNT + k] + sigma * eps;
-                    lp += -0.5 * eps * eps;
-                }
-                log_probs.push(
-                    lp - HINGE_COUNT as f32
-                        * (sigma.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln()),
-                );
-            }
-            let results = self.env.step(&a);
-            for (i, r) in results.into_iter().enumerate() {
-                task.push(r.task_reward);
-                follow_sum += r.following_error;
-                follow_count += 1;
-                let end = match r.outcome {
-                    Outcome::Running => StepEnd::Running,
-                    Outcome::Timeout => StepEnd::Timeout,
-                    _ => StepEnd::Terminated,
-                };
-                if r.outcome != Outcome::Running {
-                    finished += 1;
-                    lengths += self.env.world.config.episode_steps as f64;
-                    if end == StepEnd::Terminated {
-                        failed += 1;
-                    }
-                    if r.outcome == Outcome::BadNumber {
-                        bad += 1;
-                    }
-                }
-                ends.push(end);
-                amp_rows.extend_from_slice(&r.amp);
-                final_obs.extend_from_slice(&r.final_obs);
-                let _ = i;
-            }
-            values.extend(v.into_iter().map(|v| self.state.value_norm.denormalize_scalar(v)));
-            raw_obs.extend_from_slice(&raw);
-            obs_rows.extend_from_slice(&x);
-            actions.extend_from_slice(&a);
-        }
-        let rollout_s = started.elapsed().as_secs_f64();
-        // Style rewards and bootstrap values.
-        let mut amp_norm_rows = amp_rows.clone();
-        self.state.amp_norm.normalize(&mut amp_norm_rows);
-        let logits = to_vec(frozen.logit(self.t2_infer(amp_norm_rows.clone(), ad)));
-        let style: Vec<f32> =
-            logits.iter().map(|&l| style_reward(l, o.disc_reward_scale)).collect();
-        let mut fo = final_obs;
-        self.state.obs_norm.normalize(&mut fo);
-        let next_values: Vec<f32> = to_vec(frozen.value(self.t2_infer(fo, od)))
-            .into_iter()
-            .map(|v| self.state.value_norm.denormalize_scalar(v))
-            .collect();
-        let rewards: Vec<f32> = task
-            .iter()
-            .zip(&style)
-            .map(|(t, s)| o.task_reward_weight * t + o.style_reward_weight * s)
-            .collect();
-        let (mut adv, returns) =
-            rl::gae(&rewards, &values, &next_values, &ends, n, o.gamma, o.lambda);
-        rl::normalize_advantages(&mut adv);
-        self.state.value_norm.update(&returns);
-        let targets: Vec<f32> =
-            returns.iter().map(|&r| self.state.value_norm.normalize_scalar(r)).collect();
-        // Update.
+        let rollout = self.rollout();
         let update_started = std::time::Instant::now();
-        let rows = o.horizon * n;
-        let mut order: Vec<usize> = (0..rows).collect();
-        let mut rng = Rng::for_item(o.seed, &format!("update{}", self.state.iteration));
-        let (mut actor_sum, mut critic_sum, mut disc_sum, mut count) = (0.0, 0.0, 0.0, 0usize);
-        let mb = o.minibatch.min(rows);
-        for _ in 0..o.mini_epochs {
-            rng.shuffle(&mut order);
-            for chunk in order.chunks(mb) {
-                let pick = |src: &[f32], d: usize| -> Vec<f32> {
-                    chunk.iter().flat_map(|&i| src[i * d..(i + 1) * d].iter().copied()).collect()
-                };
-                let b = chunk.len();
-                let x = self.t2(pick(&obs_rows, od), od);
-                let act = self.t2(pick(&actions, HINGE_COUNT), HINGE_COUNT);
-                let old = tensor(pick(&log_probs, 1), [b], &self.device);
-                let a_t = tensor(pick(&adv, 1), [b], &self.device);
-                let target = tensor(pick(&targets, 1), [b], &self.device);
-                let xm = self.t2(pick(&mirror_rows, od), od);
-                let amp_rows_n = o.amp_minibatch.min(b);
-                let agent: Vec<f32> = chunk[..amp_rows_n]
-                    .iter()
-                    .flat_map(|&i| amp_norm_rows[i * ad..(i + 1) * ad].iter().copied())
-                    .collect();
-                let demo = self.demo_batch(amp_rows_n, &mut rng);
-                let replay = self.replay_batch(amp_rows_n, &mut rng);
-                let net = self.stepper.model();
-                let mean = net.act(x.clone());
-                let lp = rl::gaussian_log_prob(act, mean.clone(), sigma);
-                let actor = rl::ppo_clip_loss(lp, old, a_t, o.clip);
-                let critic = (net.value(x) - target).powi_scalar(2).mean();
-                let bounds = rl::bounds_loss(mean.clone(), 1.0);
-                let (perm, signs) = action_mirror(&self.device);
-                let mirrored = mean.select(1, perm) * signs;
-                let sym = (mirrored - net.act(xm)).powi_scalar(2).mean() * 50.0;
-                let mut fake = agent.clone();
-                fake.extend_from_slice(&replay);
-                let fake_logit = net.logit(self.t2(fake, ad));
-                let (real_logit, penalty) = net.logit_and_gradient_penalty(self.t2(demo, ad));
-                let disc = (softplus(fake_logit.clone(), 1.0).mean()
-                    + softplus(-real_logit.clone(), 1.0).mean())
-                    * 0.5
-                    + penalty * o.disc_grad_penalty;
-                let last = net.disc.layers.last().expect("layers").weight.val();
-                let logit_reg = last.powi_scalar(2).sum() * o.disc_logit_reg;
-                let decay = net
-                    .disc
-                    .layers
-                    .iter()
-                    .map(|l| l.weight.val().powi_scalar(2).sum())
-                    .reduce(|a, b| a + b)
-                    .expect("layers")
-                    * o.disc_weight_decay;
-                let (av, cv, dv) = (
-                    motionkit_core::backend::scalar(actor.clone()),
-                    motionkit_core::backend::scalar(critic.clone()),
-                    motionkit_core::backend::scalar(disc.clone()),
-                );
-                let loss = actor
-                    + critic * o.critic_coef
-                    + bounds * o.bounds_coef
-                    + (disc + logit_reg + decay) * o.disc_coef
-                    + sym * o.sym_coef;
-                self.stepper.step(loss);
-                actor_sum += av;
-                critic_sum += cv;
-                disc_sum += dv;
-                count += 1;
-            }
-        }
-        self.push_replay(&amp_norm_rows, ad, &mut rng);
-        self.state.obs_norm.update(&raw_obs);
-        self.state.amp_norm.update(&amp_rows);
+        let losses = self.update(&rollout);
         let update_s = update_started.elapsed().as_secs_f64();
+        let o = &self.state.options;
+        let rows = rollout.buffer.rows();
+        self.state.obs_norm.update(&rollout.raw_obs);
+        self.state.amp_norm.update(&rollout.amp_raw);
         self.state.iteration += 1;
         self.state.samples += rows as u64;
         let total_s = started.elapsed().as_secs_f64();
         self.state.seconds += total_s;
-        let c = count.max(1) as f64;
+        let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
+        let t = &rollout.tally;
         let record = IterationRecord {
             iteration: self.state.iteration,
             samples: self.state.samples,
-            mean_task_reward: task.iter().map(|&x| x as f64).sum::<f64>() / rows as f64,
-            mean_style_reward: style.iter().map(|&x| x as f64).sum::<f64>() / rows as f64,
-            episode_return: rewards.iter().map(|&x| x as f64).sum::<f64>()
-                / (finished.max(1) as f64)
-                    .max(n as f64 * o.horizon as f64 / self.env.world.config.episode_steps as f64),
-            episode_length: if finished > 0 { rows as f64 / finished as f64 } else { f64::NAN },
-            fail_rate: if finished > 0 { failed as f64 / finished as f64 } else { 0.0 },
-            following_error_m: follow_sum / follow_count.max(1) as f64,
-            bad_numbers: bad,
-            actor_loss: actor_sum / c,
-            critic_loss: critic_sum / c,
-            disc_loss: disc_sum / c,
+            mean_task_reward: mean(&rollout.task),
+            mean_style_reward: mean(&rollout.style),
+            episode_return: mean(&rollout.buffer.rewards)
+                * self.env.world.config.episode_steps as f64,
+            episode_length: if t.finished > 0 { rows as f64 / t.finished as f64 } else { f64::NAN },
+            fail_rate: if t.finished > 0 { t.failed as f64 / t.finished as f64 } else { 0.0 },
+            following_error_m: t.following_error / rows.max(1) as f64,
+            bad_numbers: t.bad_numbers,
+            actor_loss: losses[0],
+            critic_loss: losses[1],
+            disc_loss: losses[2],
             samples_per_s: rows as f64 / total_s,
             update_fraction: update_s / total_s,
         };
-        let _ = (rollout_s, lengths);
         self.history.push(record.clone());
-        if self.state.iteration % o.checkpoint_every == 0 {
+        if self.state.iteration.is_multiple_of(o.checkpoint_every) {
             self.save()?;
             self.env.reset_all();
             self.replay.clear();
             self.replay_rows = 0;
         }
         Ok(record)
+    }
+
+    /// `horizon` steps of every environment with the current policy, frozen.
+    fn rollout(&mut self) -> Rollout {
+        let o = self.state.options.clone();
+        let (n, od, ad) = (o.envs, self.config.obs_dim, self.config.amp_dim);
+        let frozen = self.stepper.model().valid();
+        let sigma = self.config.action_sigma;
+        let mut buffer = RolloutBuffer::new(n, od, HINGE_COUNT);
+        let mut r = Rollout { buffer: RolloutBuffer::default(), ..Default::default() };
+        let mut final_obs = Vec::with_capacity(o.horizon * n * od);
+        let mut rngs: Vec<Rng> = (0..n)
+            .map(|i| Rng::for_item(o.seed, &format!("env{i}/iteration{}", self.state.iteration)))
+            .collect();
+        for _ in 0..o.horizon {
+            let raw = self.env.observe();
+            let mut x = raw.clone();
+            self.state.obs_norm.normalize(&mut x);
+            let mut xm = self.env.observe_mirrored();
+            self.state.obs_norm.normalize(&mut xm);
+            let xt = self.t2_infer(x.clone(), od);
+            let mean = to_vec(frozen.act(xt.clone()));
+            let values = to_vec(frozen.value(xt));
+            let mut actions = vec![0.0f32; n * HINGE_COUNT];
+            for (i, rng) in rngs.iter_mut().enumerate() {
+                let eps: Vec<f32> = (0..HINGE_COUNT).map(|_| rng.normal() as f32).collect();
+                for k in 0..HINGE_COUNT {
+                    actions[i * HINGE_COUNT + k] = mean[i * HINGE_COUNT + k] + sigma * eps[k];
+                }
+                buffer.log_probs.push(rl::log_prob_of_noise(&eps, sigma));
+            }
+            for step in self.env.step(&actions) {
+                r.task.push(step.task_reward);
+                r.tally.following_error += step.following_error;
+                let end = match step.outcome {
+                    Outcome::Running => StepEnd::Running,
+                    Outcome::Timeout => StepEnd::Timeout,
+                    _ => StepEnd::Terminated,
+                };
+                if step.outcome != Outcome::Running {
+                    r.tally.finished += 1;
+                    r.tally.failed += (end == StepEnd::Terminated) as u64;
+                    r.tally.bad_numbers += (step.outcome == Outcome::BadNumber) as u64;
+                }
+                buffer.ends.push(end);
+                r.amp_raw.extend_from_slice(&step.amp);
+                final_obs.extend_from_slice(&step.final_obs);
+            }
+            buffer
+                .values
+                .extend(values.into_iter().map(|v| self.state.value_norm.denormalize_scalar(v)));
+            r.raw_obs.extend_from_slice(&raw);
+            buffer.obs.extend_from_slice(&x);
+            r.mirrored_obs.extend_from_slice(&xm);
+            buffer.actions.extend_from_slice(&actions);
+        }
+        // Style rewards of the windows reached, and the values of the states reached.
+        r.amp = r.amp_raw.clone();
+        self.state.amp_norm.normalize(&mut r.amp);
+        let logits = to_vec(frozen.logit(self.t2_infer(r.amp.clone(), ad)));
+        r.style = logits.iter().map(|&l| style_reward(l, o.disc_reward_scale)).collect();
+        self.state.obs_norm.normalize(&mut final_obs);
+        buffer.next_values = to_vec(frozen.value(self.t2_infer(final_obs, od)))
+            .into_iter()
+            .map(|v| self.state.value_norm.denormalize_scalar(v))
+            .collect();
+        buffer.rewards = r
+            .task
+            .iter()
+            .zip(&r.style)
+            .map(|(t, s)| o.task_reward_weight * t + o.style_reward_weight * s)
+            .collect();
+        r.buffer = buffer;
+        r
+    }
+
+    /// `mini_epochs` passes of the joint loss over shuffled minibatches; returns the mean actor,
+    /// critic and discriminator losses.
+    fn update(&mut self, r: &Rollout) -> [f64; 3] {
+        let o = self.state.options.clone();
+        let (od, ad) = (self.config.obs_dim, self.config.amp_dim);
+        let (adv, returns) = r.buffer.advantages(o.gamma, o.lambda);
+        self.state.value_norm.update(&returns);
+        let targets: Vec<f32> =
+            returns.iter().map(|&x| self.state.value_norm.normalize_scalar(x)).collect();
+        let ppo = rl::PpoConfig {
+            clip: o.clip,
+            critic_coef: o.critic_coef,
+            bounds_coef: o.bounds_coef,
+            bound: 1.0,
+            sigma: self.config.action_sigma,
+        };
+        let rows = r.buffer.rows();
+        let mut order: Vec<usize> = (0..rows).collect();
+        let mut rng = Rng::for_item(o.seed, &format!("update{}", self.state.iteration));
+        let mut sums = [0.0f64; 3];
+        let mut count = 0usize;
+        let gather = RolloutBuffer::gather;
+        for _ in 0..o.mini_epochs {
+            rng.shuffle(&mut order);
+            for chunk in order.chunks(o.minibatch.min(rows)) {
+                let b = chunk.len();
+                let x = self.t2(gather(&r.buffer.obs, od, chunk), od);
+                let xm = self.t2(gather(&r.mirrored_obs, od, chunk), od);
+                let actions = self.t2(gather(&r.buffer.actions, HINGE_COUNT, chunk), HINGE_COUNT);
+                let old = tensor(gather(&r.buffer.log_probs, 1, chunk), [b], &self.device);
+                let a_t = tensor(gather(&adv, 1, chunk), [b], &self.device);
+                let target = tensor(gather(&targets, 1, chunk), [b], &self.device);
+                let amp_rows = o.amp_minibatch.min(b);
+                let mut fake = gather(&r.amp, ad, &chunk[..amp_rows]);
+                fake.extend(self.replay_batch(amp_rows, &mut rng));
+                let demo = self.demo_batch(amp_rows, &mut rng);
+                let net = self.stepper.model();
+                let mean = net.act(x.clone());
+                let (ppo_total, actor, critic) =
+                    rl::ppo_loss(&ppo, mean.clone(), net.value(x), actions, old, a_t, target);
+                let (perm, signs) = action_mirror(&self.device);
+                let sym = (mean.select(1, perm) * signs - net.act(xm)).powi_scalar(2).mean() * 50.0;
+                let disc = self.disc_loss(net, self.t2(fake, ad), self.t2(demo, ad));
+                sums[0] += scalar(actor);
+                sums[1] += scalar(critic);
+                sums[2] += scalar(disc.clone());
+                count += 1;
+                self.stepper.step(ppo_total + disc * o.disc_coef + sym * o.sym_coef);
+            }
+        }
+        self.push_replay(&r.amp, ad, &mut rng);
+        sums.map(|s| s / count.max(1) as f64)
+    }
+
+    /// Cross-entropy of agent (and replay) windows against demonstrations, with the gradient
+    /// penalty on the demonstrations and the logit and weight regularizers.
+    fn disc_loss(&self, net: &PolicyNet, fake: Tensor<2>, demo: Tensor<2>) -> Tensor<1> {
+        let o = &self.state.options;
+        let fake_logit = net.logit(fake);
+        let (real_logit, penalty) = net.logit_and_gradient_penalty(demo);
+        let bce = (softplus(fake_logit, 1.0).mean() + softplus(-real_logit, 1.0).mean()) * 0.5;
+        let layers = &net.disc.layers;
+        let logit_reg = layers.last().expect("layers").weight.val().powi_scalar(2).sum();
+        let decay = layers
+            .iter()
+            .map(|l| l.weight.val().powi_scalar(2).sum())
+            .reduce(|a, b| a + b)
+            .expect("layers");
+        bce + penalty * o.disc_grad_penalty
+            + logit_reg * o.disc_logit_reg
+            + decay * o.disc_weight_decay
     }
 
     fn demo_batch(&self, rows: usize, rng: &mut Rng) -> Vec<f32> {
@@ -532,6 +516,13 @@ impl Trainer {
         let state =
             serde_json::to_string_pretty(&self.state).map_err(|e| Error::Encode(e.to_string()))?;
         write_atomic(&state_path(&self.out), state.as_bytes())?;
+        let norms = crate::follow::Normalizers {
+            obs: self.state.obs_norm.clone(),
+            amp: self.state.amp_norm.clone(),
+            disc_reward_scale: self.state.options.disc_reward_scale,
+        };
+        let norms = serde_json::to_string(&norms).map_err(|e| Error::Encode(e.to_string()))?;
+        write_atomic(&self.out.join(crate::follow::NORMALIZERS_FILE), norms.as_bytes())?;
         let mut csv = String::from(CSV_HEADER);
         csv.push('\n');
         for r in &self.history {
@@ -558,6 +549,29 @@ fn action_mirror(
         motionkit_core::backend::int_tensor(perm, [HINGE_COUNT], device),
         tensor(signs, [1, HINGE_COUNT], device),
     )
+}
+
+/// Counts over a rollout's steps.
+#[derive(Clone, Debug, Default)]
+struct Tally {
+    finished: u64,
+    failed: u64,
+    bad_numbers: u64,
+    following_error: f64,
+}
+
+/// One iteration's rollout.
+#[derive(Debug, Default)]
+struct Rollout {
+    buffer: RolloutBuffer,
+    raw_obs: Vec<f32>,
+    mirrored_obs: Vec<f32>,
+    /// Discriminator windows of the states reached, raw and normalized.
+    amp_raw: Vec<f32>,
+    amp: Vec<f32>,
+    task: Vec<f32>,
+    style: Vec<f32>,
+    tally: Tally,
 }
 
 /// The rows of an earlier `loss.csv` up to `iteration` (kept as text columns).

@@ -1532,6 +1532,7 @@ pub fn write_fit(
         let overlay = crate::render::Overlay {
             contacts: (!result.contacts.is_empty()).then_some(result.contacts.as_slice()),
             points: observed.as_deref(),
+            path: None,
         };
         let body = BodyTensors::new(model, device);
         crate::render::write_gif(

@@ -21,22 +21,30 @@ pub const LIBRARY_FILE: &str = "libmujoco.so.4.2.0";
 type Mjm = *mut c_void;
 type Mjd = *mut c_void;
 
+type VersionFn = unsafe extern "C" fn() -> c_int;
+type LoadXmlFn = unsafe extern "C" fn(*const c_char, *const c_void, *mut c_char, c_int) -> Mjm;
+type FreeFn = unsafe extern "C" fn(*mut c_void);
+type MakeDataFn = unsafe extern "C" fn(Mjm) -> Mjd;
+type ModelDataFn = unsafe extern "C" fn(Mjm, Mjd);
+type ObjectVelocityFn = unsafe extern "C" fn(Mjm, Mjd, c_int, c_int, *mut f64, c_int);
+type ContactForceFn = unsafe extern "C" fn(Mjm, Mjd, c_int, *mut f64);
+
 /// The resolved entry points of one loaded library.
 struct Api {
     _handle: *mut c_void,
-    version: unsafe extern "C" fn() -> c_int,
-    load_xml: unsafe extern "C" fn(*const c_char, *const c_void, *mut c_char, c_int) -> Mjm,
-    delete_model: unsafe extern "C" fn(Mjm),
-    make_data: unsafe extern "C" fn(Mjm) -> Mjd,
-    delete_data: unsafe extern "C" fn(Mjd),
-    reset_data: unsafe extern "C" fn(Mjm, Mjd),
-    step: unsafe extern "C" fn(Mjm, Mjd),
-    forward: unsafe extern "C" fn(Mjm, Mjd),
-    kinematics: unsafe extern "C" fn(Mjm, Mjd),
-    com_pos: unsafe extern "C" fn(Mjm, Mjd),
-    com_vel: unsafe extern "C" fn(Mjm, Mjd),
-    object_velocity: unsafe extern "C" fn(Mjm, Mjd, c_int, c_int, *mut f64, c_int),
-    contact_force: unsafe extern "C" fn(Mjm, Mjd, c_int, *mut f64),
+    version: VersionFn,
+    load_xml: LoadXmlFn,
+    delete_model: FreeFn,
+    make_data: MakeDataFn,
+    delete_data: FreeFn,
+    reset_data: ModelDataFn,
+    step: ModelDataFn,
+    forward: ModelDataFn,
+    kinematics: ModelDataFn,
+    com_pos: ModelDataFn,
+    com_vel: ModelDataFn,
+    object_velocity: ObjectVelocityFn,
+    contact_force: ContactForceFn,
 }
 
 // SAFETY: the handle and function pointers are immutable after loading; MuJoCo's functions
@@ -83,7 +91,7 @@ impl MuJoCo {
             )));
         }
         macro_rules! sym {
-            ($name:literal) => {{
+            ($name:literal, $t:ty) => {{
                 let name = CString::new($name).expect("static symbol name");
                 // SAFETY: handle is a live library handle.
                 let p = unsafe { libc::dlsym(handle, name.as_ptr()) };
@@ -96,24 +104,24 @@ impl MuJoCo {
                 }
                 // SAFETY: the symbol is MuJoCo's C function of the signature declared in
                 // `Api` (mujoco.h of the pinned version; the version is checked below).
-                unsafe { std::mem::transmute::<*mut c_void, _>(p) }
+                unsafe { std::mem::transmute::<*mut c_void, $t>(p) }
             }};
         }
         let api = Api {
             _handle: handle,
-            version: sym!("mj_version"),
-            load_xml: sym!("mj_loadXML"),
-            delete_model: sym!("mj_deleteModel"),
-            make_data: sym!("mj_makeData"),
-            delete_data: sym!("mj_deleteData"),
-            reset_data: sym!("mj_resetData"),
-            step: sym!("mj_step"),
-            forward: sym!("mj_forward"),
-            kinematics: sym!("mj_kinematics"),
-            com_pos: sym!("mj_comPos"),
-            com_vel: sym!("mj_comVel"),
-            object_velocity: sym!("mj_objectVelocity"),
-            contact_force: sym!("mj_contactForce"),
+            version: sym!("mj_version", VersionFn),
+            load_xml: sym!("mj_loadXML", LoadXmlFn),
+            delete_model: sym!("mj_deleteModel", FreeFn),
+            make_data: sym!("mj_makeData", MakeDataFn),
+            delete_data: sym!("mj_deleteData", FreeFn),
+            reset_data: sym!("mj_resetData", ModelDataFn),
+            step: sym!("mj_step", ModelDataFn),
+            forward: sym!("mj_forward", ModelDataFn),
+            kinematics: sym!("mj_kinematics", ModelDataFn),
+            com_pos: sym!("mj_comPos", ModelDataFn),
+            com_vel: sym!("mj_comVel", ModelDataFn),
+            object_velocity: sym!("mj_objectVelocity", ObjectVelocityFn),
+            contact_force: sym!("mj_contactForce", ContactForceFn),
         };
         // SAFETY: mj_version takes nothing and returns an int.
         let v = unsafe { (api.version)() };

@@ -1,15 +1,15 @@
-//! Pictures of motion: the skinned body on a checkered floor, contacts in colour.
+//! Pictures of motion: the skinned body on a checkered floor, contacts in colour, observed
+//! points and a path on the floor drawn over it (HuMoR's fits and samples, PACER's simulations).
 
 use std::path::Path;
 
-use motionkit_body::io::{Motion, posed_vertices};
-use motionkit_body::{BodyModel, BodyTensors};
 use motionkit_core::backend::Device;
 use motionkit_geometry::rot3::V3;
 use motionkit_viz::mesh3d::{Camera, Scene3d};
 use motionkit_viz::{Canvas, Rgb, save_gif};
 
-use crate::Result;
+use crate::io::{Motion, posed_vertices};
+use crate::{BodyModel, BodyTensors, Result};
 
 /// Bones whose vertices light up for each of the 9 contacts.
 const CONTACT_BONES: [&[&str]; 9] = [
@@ -34,6 +34,8 @@ pub struct Overlay<'a> {
     pub contacts: Option<&'a [[f64; 9]]>,
     /// Per frame observed points, drawn as dots over the body.
     pub points: Option<&'a [Vec<V3>]>,
+    /// A path on the floor (x, y), drawn as a line of dots under the body.
+    pub path: Option<&'a [[f64; 2]]>,
 }
 
 /// Render every frame of `motion`.
@@ -78,6 +80,11 @@ pub fn render_frames(
             .iter()
             .map(|&b| if contact_of_bone[b].is_some_and(|k| on[k]) { CONTACT } else { SKIN })
             .collect();
+        for p in overlay.path.into_iter().flatten() {
+            if let Some([x, y, _]) = camera.project([p[0], p[1], 0.0]) {
+                dot(&mut scene.canvas, x, y, PATH);
+            }
+        }
         scene.mesh(v, &model.faces, &colors);
         for p in overlay.points.and_then(|p| p.get(t)).into_iter().flatten() {
             if let Some([x, y, _]) = camera.project(*p) {
@@ -91,6 +98,7 @@ pub fn render_frames(
 }
 
 const OBSERVED: Rgb = Rgb(20, 150, 60);
+const PATH: Rgb = Rgb(230, 140, 30);
 
 /// A filled dot of radius 3 px.
 fn dot(canvas: &mut Canvas, x: f64, y: f64, c: Rgb) {
