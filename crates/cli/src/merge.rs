@@ -40,6 +40,8 @@ enum ShardKind {
     CasprEval,
     /// `trace forecast`: `talliesforecast.json`.
     TraceForecast,
+    /// `pacer eval`: `eval.json` with its episode tallies.
+    PacerEval,
 }
 
 impl std::fmt::Display for ShardKind {
@@ -56,6 +58,7 @@ impl std::fmt::Display for ShardKind {
             ShardKind::CtgEval => "a `ctg eval` evaluation",
             ShardKind::CasprEval => "a `caspr eval` evaluation",
             ShardKind::TraceForecast => "a `trace forecast` evaluation",
+            ShardKind::PacerEval => "a `pacer eval` evaluation",
         })
     }
 }
@@ -77,6 +80,8 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         Ok(ShardKind::CasprEval)
     } else if dir.join("talliesctg.json").is_file() {
         Ok(ShardKind::CtgEval)
+    } else if motionkit_pacer::eval::is_eval_dir(dir) {
+        Ok(ShardKind::PacerEval)
     } else if dir.join("tallies21.json").is_file() {
         Ok(ShardKind::HumorEvalPrior)
     } else if dir.join("tallies22.json").is_file() || dir.join("tallies23.json").is_file() {
@@ -92,7 +97,7 @@ fn kind_of(dir: &Path) -> anyhow::Result<ShardKind> {
         anyhow::bail!(
             "{}: not the output of a command motionkit can merge (expected the dataset of \
              `trace data orca`, `strive data sumo` or `caspr data render`, the summary.json of `strive attack`, or the \
-             tallies of `strive eval-model`, `trace eval`, `trace forecast`, `humor eval-prior`, `humor eval-fit`, `ctg eval` or `caspr eval`)",
+             tallies of `strive eval-model`, `trace eval`, `trace forecast`, `humor eval-prior`, `humor eval-fit`, `ctg eval`, `caspr eval` or `pacer eval`)",
             dir.display()
         )
     }
@@ -197,6 +202,16 @@ pub fn run(a: MergeArgs) -> anyhow::Result<()> {
                 a.from.len(),
                 tables.join(", "),
                 a.out.display()
+            );
+        }
+        ShardKind::PacerEval => {
+            let r = motionkit_pacer::eval::merge_shards(&a.from, &a.out)?;
+            println!(
+                "merged {} shards: {} episodes, fail rate {:.3} in {}",
+                a.from.len(),
+                r.episodes,
+                r.fail_rate,
+                a.out.join("eval.md").display()
             );
         }
         ShardKind::StriveEvalModel => {

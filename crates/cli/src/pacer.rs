@@ -316,21 +316,16 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
     };
     let tallies = eval::run(&world, &controller, &options, a.shard)?;
     let shard = (!a.shard.is_whole()).then(|| format!("{}/{}", a.shard.index, a.shard.count));
-    let report = eval::report(&options, shard, tallies);
-    std::fs::create_dir_all(&a.out)?;
-    motionkit_base::fs::write_atomic(
-        &a.out.join("eval.json"),
-        serde_json::to_string_pretty(&report)?.as_bytes(),
-    )?;
     let what = format!(
-        "Checkpoint `{}`, body betas {:?}.",
+        "Checkpoint `{}` ({} actor, {} critic, {} discriminator), body betas {:?}.",
         motionkit_base::assets::shown(&a.ckpt),
+        fmt_widths(&controller.config.actor_hidden),
+        fmt_widths(&controller.config.critic_hidden),
+        fmt_widths(&controller.config.disc_hidden),
         world.humanoid.betas
     );
-    motionkit_base::fs::write_atomic(
-        &a.out.join("eval.md"),
-        eval::markdown(&report, &what).as_bytes(),
-    )?;
+    let report = eval::report(&what, &options, shard, tallies);
+    eval::write(&a.out, &report)?;
     println!(
         "{} episodes: fail rate {:.3}, following error {:.3} m, discriminator reward {:.3} -> {}",
         report.episodes,
@@ -340,4 +335,8 @@ fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+fn fmt_widths(w: &[usize]) -> String {
+    format!("[{}]", w.iter().map(|x| x.to_string()).collect::<Vec<_>>().join(", "))
 }

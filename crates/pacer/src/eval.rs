@@ -38,7 +38,10 @@ pub struct EpisodeTally {
 /// `eval.json`.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct EvalReport {
+    /// What was evaluated (the checkpoint and the body), for the table's caption.
+    pub what: String,
     pub options: EvalOptions,
+    /// `I/N` for a shard, `None` for a whole run.
     pub shard: Option<String>,
     pub episodes: usize,
     pub fail_rate: f64,
@@ -90,6 +93,7 @@ pub fn run(
 
 /// The table of a set of tallies (in episode order).
 pub fn report(
+    what: &str,
     options: &EvalOptions,
     shard: Option<String>,
     mut tallies: Vec<EpisodeTally>,
@@ -98,6 +102,7 @@ pub fn report(
     let steps: usize = tallies.iter().map(|t| t.steps).sum();
     let n = tallies.len().max(1) as f64;
     EvalReport {
+        what: what.to_string(),
         options: options.clone(),
         shard,
         episodes: tallies.len(),
@@ -111,7 +116,8 @@ pub fn report(
 }
 
 /// `eval.md`: the table beside the thesis's Table 5.3 row for flat ground.
-pub fn markdown(r: &EvalReport, what: &str) -> String {
+pub fn markdown(r: &EvalReport) -> String {
+    let what = &r.what;
     format!(
         "# PACER evaluation (Table 5.3 metrics)\n\n{what}\n\n{} episodes of 10 s on procedural paths at {:.1}-{:.1} m/s, flat ground, seed {}.\n\n\
          | | fail rate | following error (m) | discriminator reward |\n|---|---|---|---|\n\
@@ -136,4 +142,49 @@ pub fn read_report(dir: &Path) -> Result<EvalReport> {
     let text = motionkit_base::fs::read_text(&path)?;
     serde_json::from_str(&text)
         .map_err(|e| Error::invalid(path.display(), format!("not a PACER eval.json: {e}")))
+}
+
+/// Write `eval.json` and `eval.md` of a report into `out`.
+pub fn write(out: &Path, r: &EvalReport) -> Result<()> {
+    std::fs::create_dir_all(out).map_err(|e| Error::io(out, "create", e))?;
+    let json = serde_json::to_string_pretty(r).map_err(|e| Error::Encode(e.to_string()))?;
+    motionkit_base::fs::write_atomic(&out.join("eval.json"), json.as_bytes())?;
+    motionkit_base::fs::write_atomic(&out.join("eval.md"), markdown(r).as_bytes())
+}
+
+/// Whether `dir` holds a PACER evaluation.
+pub fn is_eval_dir(dir: &Path) -> bool {
+    std::fs::read_to_string(dir.join("eval.json"))
+        .is_ok_and(|t| t.contains("\"disc_reward\"") && t.contains("\"tallies\""))
+}
+
+/// Merge the shard directories of one evaluation into what the whole run writes.
+pub fn merge_shards(dirs: &[std::path::PathBuf], out: &Path) -> Result<EvalReport> {
+    let reports = dirs.iter().map(|d| read_report(d)).collect::<Result<Vec<_>>>()?;
+    let shards = reports
+        .iter()
+        .zip(dirs)
+        .map(|(r, d)| {
+            r.shard
+                .as_deref()
+                .map(|s| {
+                    s.parse::<Shard>().map_err(|e| {
+                        Error::invalid(d.join("eval.json").display(), format!("shard: {e}"))
+                    })
+                })
+                .transpose()
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let same: Vec<bool> = reports
+        .iter()
+        .map(|r| r.options == reports[0].options && r.what == reports[0].what)
+        .collect();
+    let order = motionkit_base::shard::in_shard_order(dirs, &shards, &same, "eval.json")?;
+    if out.join("eval.json").exists() {
+        return Err(Error::invalid(out.display(), "holds an evaluation already"));
+    }
+    let tallies = order.iter().flat_map(|&i| reports[i].tallies.clone()).collect();
+    let r = report(&reports[0].what, &reports[0].options, None, tallies);
+    write(out, &r)?;
+    Ok(r)
 }

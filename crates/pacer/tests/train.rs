@@ -91,3 +91,68 @@ fn a_resumed_run_repeats_the_uninterrupted_one_exactly() {
     let whole_csv = std::fs::read_to_string(a.path().join("loss.csv")).unwrap();
     assert_eq!(untimed(&csv), untimed(&whole_csv));
 }
+
+#[test]
+fn a_checkpoint_walks_paths_and_its_sharded_evaluation_merges_into_the_whole_one() {
+    use motionkit_pacer::eval::{self, EvalOptions};
+    use motionkit_pacer::follow::{Controller, walk};
+    use motionkit_pacer::trajectory::Path2;
+    let w = world();
+    let ck = ScratchPath::new("pacer-ck");
+    run(&w, ck.path(), false, 2);
+    let device = cpu();
+    let controller = Controller::load(ck.path(), &w, &device).unwrap();
+    // A walk along a straight path ends with its summary's frames and a finite error.
+    let path = Path2 { dt: 0.5, points: (0..8).map(|i| [0.5 * i as f64, 0.0]).collect() };
+    let walked = walk(&w, &controller, &path, (0, 3), 20, 5).unwrap();
+    assert_eq!(walked.states.len(), walked.summary.frames + 1);
+    assert!(walked.summary.following_error_m.is_finite() && walked.summary.disc_reward.is_finite());
+    // The same walk again gives the same bits.
+    let again = walk(&w, &controller, &path, (0, 3), 20, 5).unwrap();
+    assert_eq!(again.states.last().unwrap().qpos, walked.states.last().unwrap().qpos);
+    // Shards merge into the whole run.
+    let options = EvalOptions { episodes: 5, speed_min: 0.0, speed_max: 2.0, seed: 3 };
+    let whole = eval::report(
+        "x",
+        &options,
+        None,
+        eval::run(&w, &controller, &options, "0/1".parse().unwrap()).unwrap(),
+    );
+    let dirs: Vec<ScratchPath> =
+        (0..2).map(|i| ScratchPath::new(&format!("pacer-ev{i}"))).collect();
+    for (i, d) in dirs.iter().enumerate() {
+        let shard = format!("{i}/2");
+        let t = eval::run(&w, &controller, &options, shard.parse().unwrap()).unwrap();
+        eval::write(d.path(), &eval::report("x", &options, Some(shard), t)).unwrap();
+    }
+    let merged_dir = ScratchPath::new("pacer-evm");
+    let paths: Vec<_> = dirs.iter().rev().map(|d| d.path().to_path_buf()).collect();
+    let merged = eval::merge_shards(&paths, merged_dir.path()).unwrap();
+    assert_eq!(merged.tallies, whole.tallies);
+    assert_eq!(
+        (merged.fail_rate, merged.following_error_m, merged.disc_reward),
+        (whole.fail_rate, whole.following_error_m, whole.disc_reward)
+    );
+    assert!(
+        eval::merge_shards(&paths[..1], &merged_dir.path().join("again")).is_err(),
+        "a missing shard is refused"
+    );
+    // A checkpoint of another humanoid's observation size is refused, naming the file.
+    let other = {
+        let mj = sim::locate_or_setup().unwrap();
+        let sources = WorldSources {
+            body: motionkit_body::model::default_dir(),
+            motion: vec![motionkit_base::assets::resolve(Path::new("data/humor-deepmimic"))],
+            clip_filter: vec!["0walk_forward".into()],
+            betas: vec![],
+        };
+        World::build(&mj, &sources, EnvConfig { amp_steps: 2, ..EnvConfig::small() }).unwrap()
+    };
+    let e = Controller::load(ck.path(), &other, &device).err().expect("refused").to_string();
+    assert!(e.contains("config.toml") && e.contains("amp_dim"), "{e}");
+    let e = Controller::load(&ck.path().join("missing"), &w, &device)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("missing"), "{e}");
+}
