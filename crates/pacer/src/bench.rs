@@ -2,7 +2,6 @@
 //! second of the environments with the small policy's inference, and the PPO update's time per
 //! 10k samples.
 
-use std::sync::Arc;
 use std::time::Instant;
 
 use burn::module::Module;
@@ -36,8 +35,9 @@ pub fn run(
     seconds: f64,
 ) -> Result<BenchReport> {
     let world = env.world.clone();
+    // As bench/pacer/mujoco_bare.py steps it: from the default state (standing on the floor),
+    // PD targets held at 0, reset if the pelvis drops below 0.3 m.
     let mut data = Data::new(&world.model)?;
-    data.qpos_mut().copy_from_slice(&world.clips[0].qpos[0]);
     let start = Instant::now();
     let mut steps = 0usize;
     while start.elapsed().as_secs_f64() < seconds {
@@ -45,7 +45,6 @@ pub fn run(
         steps += 100;
         if data.qpos()[2] < 0.3 {
             data.reset();
-            data.qpos_mut().copy_from_slice(&world.clips[0].qpos[0]);
         }
     }
     let physics = steps as f64 / start.elapsed().as_secs_f64();
@@ -63,7 +62,6 @@ pub fn run(
         policy_steps += n;
     }
     let policy = policy_steps as f64 / start.elapsed().as_secs_f64();
-    let _ = Arc::strong_count(&world);
     Ok(BenchReport {
         mujoco_version: mj_version,
         threads: rayon::current_num_threads(),

@@ -383,7 +383,12 @@ impl Humanoid {
         let b = &self.bodies[i];
         let pad = " ".repeat(indent * 2);
         let parent = if b.def.parent == ROOT { [0.0; 3] } else { self.bodies[b.def.parent].joint };
-        let pos = if b.def.parent == ROOT { b.joint } else { rot3::sub(b.joint, parent) };
+        // The root stands on the floor in the model's default state (qpos0).
+        let pos = if b.def.parent == ROOT {
+            [b.joint[0], b.joint[1], self.pelvis_height]
+        } else {
+            rot3::sub(b.joint, parent)
+        };
         x.push_str(&format!("{pad}<body name=\"{}\" pos=\"{}\">\n", b.def.name, v3(pos)));
         if b.def.parent == ROOT {
             x.push_str(&format!("{pad}  <freejoint name=\"root\"/>\n"));

@@ -58,20 +58,26 @@ fn mujoco_compiles_the_humanoid_with_the_body_models_joints_and_masses() {
             h.total_mass,
             water
         );
-        // At rest the bodies sit on the body model's joints.
+        // At rest the bodies sit on the body model's joints, lifted so that the body stands on
+        // the floor.
         let mut d = Data::new(&m).unwrap();
         d.kinematics();
         let heads = model.rest_heads(&h.betas);
+        let lift = h.pelvis_height - heads[0][2];
+        assert!(
+            motionkit_pacer::motion::lowest_point(&h, &d).abs() < 1e-3,
+            "qpos0 stands on the floor"
+        );
         for (i, def) in BODIES.iter().enumerate() {
             let want = heads[model.bone(def.bone).unwrap()];
             let got = &d.xpos()[(i + 1) * 3..(i + 2) * 3];
             for a in 0..3 {
+                let want = want[a] + if a == 2 { lift } else { 0.0 };
                 assert!(
-                    (got[a] - want[a]).abs() < 1e-4,
-                    "{} axis {a}: {} vs {}",
+                    (got[a] - want).abs() < 1e-4,
+                    "{} axis {a}: {} vs {want}",
                     def.name,
-                    got[a],
-                    want[a]
+                    got[a]
                 );
             }
         }
@@ -113,7 +119,12 @@ fn a_retargeted_clip_puts_the_bodies_on_the_clips_joints_and_its_lowest_point_on
                 + (got[1] - want[1]).powi(2)
                 + (got[2] + shift - want[2]).powi(2))
             .sqrt();
-            assert!(err < 2e-3, "frame {t} {}: {got:?} vs {want:?}", BODIES[b].name);
+            assert!(
+                err < 2e-3,
+                "frame {t} {}: {got:?} vs {want:?} (shift {shift}, clip {})",
+                BODIES[b].name,
+                clip.name
+            );
         }
     }
     for q in &r.qpos {

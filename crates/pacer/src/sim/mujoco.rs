@@ -161,9 +161,13 @@ impl MuJoCo {
         Ok(Model { lib: self.clone(), raw: m })
     }
 
-    /// Compile MJCF text (written to a scratch file, which MuJoCo reads).
+    /// Compile MJCF text (written to a scratch file of its own, which MuJoCo reads; calls from
+    /// several threads at once each get theirs).
     pub fn load_xml_text(&self, xml: &str) -> Result<Model> {
-        let scratch = motionkit_base::fs::ScratchPath::file("mjcf", "model.xml", xml.as_bytes())?;
+        static CALLS: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+        let call = CALLS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        let prefix = format!("mjcf{call}");
+        let scratch = motionkit_base::fs::ScratchPath::file(&prefix, "model.xml", xml.as_bytes())?;
         self.load_xml(scratch.path())
     }
 }
