@@ -247,13 +247,18 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&r)?);
     } else {
         println!(
-            "MuJoCo {}, {} threads: physics {:.0} steps/s (one humanoid, one thread, {} Hz); policy {:.0} steps/s ({} envs, simulation + small policy)",
+            "MuJoCo {}, {} threads: physics {:.0} steps/s (one humanoid, one thread, {} Hz); \
+             policy {:.0} steps/s ({} envs, simulation + small policy); PPO + AMP update {:.2} s \
+             per 10k samples; training {:.0} samples/s, the update {:.0}% of it",
             r.mujoco_version,
             r.threads,
             r.physics_steps_per_s,
             r.physics_hz,
             r.policy_steps_per_s,
-            r.envs
+            r.envs,
+            r.ppo_update_s_per_10k,
+            r.train_samples_per_s,
+            100.0 * r.update_fraction
         );
     }
     Ok(())

@@ -25,6 +25,12 @@ pub struct BenchReport {
     /// All environments, simulation plus observations and the small policy's inference.
     pub policy_steps_per_s: f64,
     pub envs: usize,
+    /// One PPO + AMP update of the small preset (its minibatches and epochs), per 10k samples.
+    pub ppo_update_s_per_10k: f64,
+    /// Training throughput of the small preset (rollout and update).
+    pub train_samples_per_s: f64,
+    /// The update's share of a training iteration's wall time.
+    pub update_fraction: f64,
 }
 
 /// Measure for about `seconds` each.
@@ -62,7 +68,19 @@ pub fn run(
         policy_steps += n;
     }
     let policy = policy_steps as f64 / start.elapsed().as_secs_f64();
+    let scratch = motionkit_base::fs::ScratchPath::new("pacer-bench");
+    let options = crate::train::TrainOptions::small(n);
+    let train_env = VecEnv::new(world.clone(), n, 0)?;
+    let mut trainer =
+        crate::train::Trainer::open(scratch.path(), false, cfg, options, train_env, device)?;
+    trainer.iterate()?;
+    let r = trainer.iterate()?;
+    let rows = r.samples as f64 / 2.0;
+    let iteration_s = rows / r.samples_per_s;
     Ok(BenchReport {
+        ppo_update_s_per_10k: r.update_fraction * iteration_s * 10_000.0 / rows,
+        train_samples_per_s: r.samples_per_s,
+        update_fraction: r.update_fraction,
         mujoco_version: mj_version,
         threads: rayon::current_num_threads(),
         physics_hz: world.config.physics_hz,
