@@ -45,12 +45,19 @@ pub struct DemoArgs {
     /// Skip the CTG part.
     #[arg(long)]
     no_ctg: bool,
+    /// Skip the PACER part.
+    #[arg(long)]
+    no_pacer: bool,
+    /// PACER controller checkpoint (for the physics part of the demo).
+    #[arg(long, default_value = crate::pacer::DEFAULT_CKPT, value_parser = crate::ui::asset_path)]
+    pacer_ckpt: PathBuf,
 }
 
 pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let t0 = Instant::now();
+    let mut plan = None;
     if !a.no_trace {
-        trace_demo(&a, ctx)?;
+        plan = Some(trace_demo(&a, ctx)?);
     }
     if !a.no_strive {
         strive_demo(&a, ctx)?;
@@ -95,6 +102,32 @@ pub fn run(a: DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
             d.satisfied_guided,
             t.elapsed().as_secs_f64(),
             a.out.join("ctg/scene.png").display()
+        );
+    }
+    if !a.no_pacer {
+        let t = Instant::now();
+        let (what, path) = match plan {
+            Some(p) => ("the first pedestrian's closed-loop TRACE plan", p),
+            None => (
+                "a gentle curve",
+                (0..31)
+                    .map(|k| {
+                        let s = k as f64 * 0.1;
+                        [1.2 * s, 0.15 * s * s]
+                    })
+                    .collect(),
+            ),
+        };
+        let path = motionkit_pacer::trajectory::Path2 { dt: 0.1, points: path };
+        let summary = crate::pacer::demo(&a.pacer_ckpt, &path, &a.out.join("pacer"), ctx)?;
+        println!(
+            "pacer: the simulated humanoid on {what} ({:.1} m/s): {:?} after {:.1} s, following error {:.2} m, in {:.1} s -> {}",
+            path.mean_speed(),
+            summary.outcome,
+            summary.seconds,
+            summary.following_error_m,
+            t.elapsed().as_secs_f64(),
+            a.out.join("pacer/follow.gif").display()
         );
     }
     println!("demo done in {:.1} s", t0.elapsed().as_secs_f64());
@@ -180,7 +213,9 @@ fn feasible_demo_scenes<'a>(
     Ok(pool.into_iter().zip(passed).filter(|(_, ok)| *ok).map(|(s, _)| s).take(4).collect())
 }
 
-fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
+/// TRACE on a fresh ORCA scene: unguided and guided samples and a closed-loop rollout. Returns
+/// the first pedestrian's first 3 s of the closed loop, from its start (PACER's demo path).
+fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<Vec<[f64; 2]>> {
     let (model, cfg) = motionkit_trace::load_model(&a.ckpt, &ctx.device).map_err(|e| {
         anyhow::anyhow!(
             "{e} (the shipped model lives in models/trace-small; pass --ckpt to use another)"
@@ -240,7 +275,10 @@ fn trace_demo(a: &DemoArgs, ctx: &Ctx) -> anyhow::Result<()> {
         s.elapsed().as_secs_f64(),
         p.display()
     );
-    Ok(())
+    let track = &sc.agents[agents[0]];
+    let points: Vec<[f64; 2]> = (t..=t + 30).filter_map(|f| track.at(f)).collect();
+    let o = points[0];
+    Ok(points.iter().map(|p| [p[0] - o[0], p[1] - o[1]]).collect())
 }
 
 #[cfg(test)]

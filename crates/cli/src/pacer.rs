@@ -264,29 +264,68 @@ fn bench(a: BenchArgs, ctx: &Ctx) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The demo's PACER step: the controller `ckpt` on `path` for its duration, the default body.
+pub fn demo(
+    ckpt: &std::path::Path,
+    path: &motionkit_pacer::trajectory::Path2,
+    out: &std::path::Path,
+    ctx: &Ctx,
+) -> anyhow::Result<follow::FollowSummary> {
+    follow::check_path(path, "the demo's path")?;
+    let body = BodyArgs { betas: vec![], body: motionkit_body::model::default_dir() };
+    let motion = MotionArgs {
+        motion: vec![motionkit_base::assets::resolve(std::path::Path::new("data/humor-deepmimic"))],
+        clips: vec!["walk".into(), "run".into(), "turn".into()],
+    };
+    simulate(ckpt, path, path.duration(), &body, &motion, out, ctx)
+}
+
 fn follow(a: FollowArgs, ctx: &Ctx) -> anyhow::Result<()> {
     let path = follow::read_path(&a.path)?;
-    let (_mj, world) = world(&a.body, &a.motion, EnvConfig::small())?;
-    let controller = follow::Controller::load(&a.ckpt, &world, &ctx.device)?;
     let seconds = a.seconds.unwrap_or(path.duration());
     if !(seconds > 0.0 && seconds.is_finite()) {
         anyhow::bail!("--seconds: expected a positive duration, found {seconds}");
     }
+    let s = simulate(&a.ckpt, &path, seconds, &a.body, &a.motion, &a.out, ctx)?;
+    println!(
+        "{:.1} s, {:?}: following error {:.3} m (max {:.3}), discriminator reward {:.3} -> {}",
+        s.seconds,
+        s.outcome,
+        s.following_error_m,
+        s.max_following_error_m,
+        s.disc_reward,
+        a.out.display()
+    );
+    Ok(())
+}
+
+/// Walk `path` for `seconds` and write follow.{gif,bvh,npz,json} into `out`.
+fn simulate(
+    ckpt: &std::path::Path,
+    path: &motionkit_pacer::trajectory::Path2,
+    seconds: f64,
+    body_args: &BodyArgs,
+    motion: &MotionArgs,
+    out: &std::path::Path,
+    ctx: &Ctx,
+) -> anyhow::Result<follow::FollowSummary> {
+    let (_mj, world) = world(body_args, motion, EnvConfig::small())?;
+    let controller = follow::Controller::load(ckpt, &world, &ctx.device)?;
     let steps = (seconds / world.config.control_dt()).round() as usize;
     let mut rng = motionkit_base::Rng::for_item(ctx.seed, "follow/start");
     let start = follow::random_start(&world, &mut rng);
-    let walk = follow::walk(&world, &controller, &path, start, steps, ctx.seed)?;
-    std::fs::create_dir_all(&a.out)?;
-    let model = motionkit_body::BodyModel::load(&a.body.body)?;
+    let walk = follow::walk(&world, &controller, path, start, steps, ctx.seed)?;
+    std::fs::create_dir_all(&out)?;
+    let model = motionkit_body::BodyModel::load(&body_args.body)?;
     let motion = follow::to_motion(&model, &world, &walk.states);
-    motionkit_body::io::to_bvh(&model, &motion)?.write(&a.out.join("follow.bvh"))?;
-    follow::write_follow_npz(&a.out.join("follow.npz"), &walk.states, &path)?;
+    motionkit_body::io::to_bvh(&model, &motion)?.write(&out.join("follow.bvh"))?;
+    follow::write_follow_npz(&out.join("follow.npz"), &walk.states, path)?;
     let gif = follow::gif_motion(&motion, 2);
     let body = motionkit_body::BodyTensors::new(&model, &ctx.device);
     let overlay =
         motionkit_body::render::Overlay { path: Some(&path.points), ..Default::default() };
     motionkit_body::render::write_gif(
-        &a.out.join("follow.gif"),
+        &out.join("follow.gif"),
         &model,
         &body,
         &gif,
@@ -294,17 +333,8 @@ fn follow(a: FollowArgs, ctx: &Ctx) -> anyhow::Result<()> {
         &ctx.device,
     )?;
     let json = serde_json::to_string_pretty(&walk.summary)?;
-    motionkit_base::fs::write_atomic(&a.out.join("follow.json"), json.as_bytes())?;
-    println!(
-        "{:.1} s, {:?}: following error {:.3} m (max {:.3}), discriminator reward {:.3} -> {}",
-        walk.summary.seconds,
-        walk.summary.outcome,
-        walk.summary.following_error_m,
-        walk.summary.max_following_error_m,
-        walk.summary.disc_reward,
-        a.out.display()
-    );
-    Ok(())
+    motionkit_base::fs::write_atomic(&out.join("follow.json"), json.as_bytes())?;
+    Ok(walk.summary)
 }
 
 fn eval(a: EvalArgs, ctx: &Ctx) -> anyhow::Result<()> {

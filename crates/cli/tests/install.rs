@@ -134,7 +134,7 @@ fn a_copied_binary_finds_installed_models_anywhere() {
     assert_no_build_path("models list", &out);
     // the demo in an empty directory, on the installed models
     let mut c = mk(&home);
-    c.args(["-q", "demo", "--steps", "2", "--no-strive", "--no-ctg"]);
+    c.args(["-q", "demo", "--steps", "2", "--no-strive", "--no-ctg", "--no-pacer"]);
     let (code, out, err) = output(c);
     assert_eq!(code, 0, "{out}{err}");
     assert!(work.join("out/demo/guided.png").exists() && work.join("out/demo/humor").is_dir());
