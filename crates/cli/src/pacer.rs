@@ -315,7 +315,7 @@ fn simulate(
     let mut rng = motionkit_base::Rng::for_item(ctx.seed, "follow/start");
     let start = follow::random_start(&world, &mut rng);
     let walk = follow::walk(&world, &controller, path, start, steps, ctx.seed)?;
-    std::fs::create_dir_all(&out)?;
+    std::fs::create_dir_all(out)?;
     let model = motionkit_body::BodyModel::load(&body_args.body)?;
     let motion = follow::to_motion(&model, &world, &walk.states);
     motionkit_body::io::to_bvh(&model, &motion)?.write(&out.join("follow.bvh"))?;
