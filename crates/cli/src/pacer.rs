@@ -40,8 +40,17 @@ pub struct FollowArgs {
     #[arg(long, default_value = DEFAULT_CKPT, value_parser = asset_path)]
     ckpt: PathBuf,
     /// A path: JSON `{"dt": s, "points": [[x, y], ...]}` or CSV `t,x,y` (evenly spaced).
+    #[arg(long, required_unless_present = "plans", conflicts_with = "plans")]
+    path: Option<PathBuf>,
+    /// Or the plan TRACE chose for one pedestrian in a `plans.json` of `motionkit trace sample`.
     #[arg(long)]
-    path: PathBuf,
+    plans: Option<PathBuf>,
+    /// The pedestrian of `--plans` (its index in the file's `agents`).
+    #[arg(long, default_value_t = 0)]
+    agent: usize,
+    /// Seconds between the plan's steps (the scene's rate).
+    #[arg(long, default_value_t = 0.1)]
+    plan_dt: f64,
     /// Seconds to simulate (default: the path's duration).
     #[arg(long)]
     seconds: Option<f64>,
@@ -281,7 +290,11 @@ pub fn demo(
 }
 
 fn follow(a: FollowArgs, ctx: &Ctx) -> anyhow::Result<()> {
-    let path = follow::read_path(&a.path)?;
+    let path = match (&a.path, &a.plans) {
+        (Some(p), _) => follow::read_path(p)?,
+        (None, Some(p)) => follow::read_trace_plan(p, a.agent, a.plan_dt)?,
+        (None, None) => anyhow::bail!("--path or --plans: give one"),
+    };
     let seconds = a.seconds.unwrap_or(path.duration());
     if !(seconds > 0.0 && seconds.is_finite()) {
         anyhow::bail!("--seconds: expected a positive duration, found {seconds}");

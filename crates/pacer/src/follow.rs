@@ -182,6 +182,42 @@ pub fn read_path(file: &Path) -> Result<Path2> {
     Ok(path)
 }
 
+/// The plan TRACE chose for one pedestrian in a `plans.json` of `motionkit trace sample`
+/// (`world[agent][chosen[agent]]`), its steps `dt` seconds apart (the scene's rate, 0.1 s for
+/// ORCA scenes).
+pub fn read_trace_plan(file: &Path, agent: usize, dt: f64) -> Result<Path2> {
+    #[derive(Deserialize)]
+    struct Plans {
+        world: Vec<Vec<Vec<[f64; 2]>>>,
+        chosen: Vec<usize>,
+    }
+    let text = motionkit_base::fs::read_text(file)?;
+    let at = file.display().to_string();
+    let plans: Plans = serde_json::from_str(&text)
+        .map_err(|e| Error::invalid(&at, format!("not a plans.json of `trace sample`: {e}")))?;
+    let samples = plans.world.get(agent).ok_or_else(|| {
+        Error::invalid(
+            format!("{at}: world"),
+            format!("no agent {agent} (the plans hold {})", plans.world.len()),
+        )
+    })?;
+    let k = *plans.chosen.get(agent).ok_or_else(|| {
+        Error::invalid(format!("{at}: chosen"), format!("no entry for agent {agent}"))
+    })?;
+    let points = samples
+        .get(k)
+        .ok_or_else(|| {
+            Error::invalid(
+                format!("{at}: chosen[{agent}]"),
+                format!("sample {k} of {}", samples.len()),
+            )
+        })?
+        .clone();
+    let path = Path2 { dt, points };
+    check_path(&path, &format!("{at}: world[{agent}][{k}]"))?;
+    Ok(path)
+}
+
 /// What a simulated walk along a path did.
 #[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct FollowSummary {
