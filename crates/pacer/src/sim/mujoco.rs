@@ -133,6 +133,18 @@ impl MuJoCo {
                 version_text(v)
             )));
         }
+        // MuJoCo prints its warnings (a bad number in the accelerations, too many contacts) to
+        // stdout; motionkit reads the counters instead (`Data::bad_acceleration_count`), which
+        // the environments turn into counted episode ends, so the text is dropped.
+        let hook = CString::new("mju_user_warning").expect("static symbol name");
+        // SAFETY: handle is live; the symbol, when present, is MuJoCo's global
+        // `void (*mju_user_warning)(const char*)`, which it calls instead of printing.
+        unsafe {
+            let slot = libc::dlsym(handle, hook.as_ptr()) as *mut Option<WarningFn>;
+            if !slot.is_null() {
+                *slot = Some(quiet_warning);
+            }
+        }
         Ok(MuJoCo { api: Arc::new(api), path: path.to_path_buf() })
     }
 
@@ -171,6 +183,11 @@ impl MuJoCo {
         self.load_xml(scratch.path())
     }
 }
+
+type WarningFn = unsafe extern "C" fn(*const c_char);
+
+/// MuJoCo's warning hook: the text is dropped (the counters carry the information).
+unsafe extern "C" fn quiet_warning(_message: *const c_char) {}
 
 fn version_text(v: i32) -> String {
     format!("{}.{}.{}", v / 1_000_000, (v / 1000) % 1000, v % 1000)
