@@ -80,7 +80,7 @@ fn the_same_seed_gives_the_same_bits_on_one_thread_and_two() {
             let mut rewards = Vec::new();
             for k in 0..40 {
                 let a: Vec<f32> =
-                    (0..4 * HINGE_COUNT).map(|i| (0.05 * ((i + k) as f32).sin())).collect();
+                    (0..4 * HINGE_COUNT).map(|i| 0.05 * ((i + k) as f32).sin()).collect();
                 rewards.extend(v.step(&a).into_iter().map(|r| r.task_reward));
             }
             (rewards, v.observe())
