@@ -178,6 +178,9 @@ pub struct Trainer {
     replay: Vec<f32>,
     replay_rows: usize,
     history: Vec<IterationRecord>,
+    /// Per environment, the return and length of its episode so far (reset with the
+    /// environments at checkpoints).
+    running: Vec<(f64, usize)>,
 }
 
 fn state_path(out: &Path) -> PathBuf {
@@ -253,6 +256,7 @@ impl Trainer {
             e.episodes = k;
         }
         env.reset_all();
+        let n_envs = env.envs.len();
         Ok(Trainer {
             out: out.to_path_buf(),
             config,
@@ -264,6 +268,7 @@ impl Trainer {
             replay: Vec::new(),
             replay_rows: 0,
             history,
+            running: vec![(0.0, 0); n_envs],
         })
     }
 
@@ -284,7 +289,7 @@ impl Trainer {
         let update_started = std::time::Instant::now();
         let losses = self.update(&rollout);
         let update_s = update_started.elapsed().as_secs_f64();
-        let o = &self.state.options;
+        let checkpoint_every = self.state.options.checkpoint_every;
         let rows = rollout.buffer.rows();
         self.state.obs_norm.update(&rollout.raw_obs);
         self.state.amp_norm.update(&rollout.amp_raw);
@@ -293,15 +298,18 @@ impl Trainer {
         let total_s = started.elapsed().as_secs_f64();
         self.state.seconds += total_s;
         let mean = |v: &[f32]| v.iter().map(|&x| x as f64).sum::<f64>() / v.len().max(1) as f64;
+        let (ended_returns, ended_lengths) = self.finish_episodes(&rollout.buffer);
+        let mean64 = |v: &[f64]| {
+            if v.is_empty() { f64::NAN } else { v.iter().sum::<f64>() / v.len() as f64 }
+        };
         let t = &rollout.tally;
         let record = IterationRecord {
             iteration: self.state.iteration,
             samples: self.state.samples,
             mean_task_reward: mean(&rollout.task),
             mean_style_reward: mean(&rollout.style),
-            episode_return: mean(&rollout.buffer.rewards)
-                * self.env.world.config.episode_steps as f64,
-            episode_length: if t.finished > 0 { rows as f64 / t.finished as f64 } else { f64::NAN },
+            episode_return: mean64(&ended_returns),
+            episode_length: mean64(&ended_lengths),
             fail_rate: if t.finished > 0 { t.failed as f64 / t.finished as f64 } else { 0.0 },
             following_error_m: t.following_error / rows.max(1) as f64,
             bad_numbers: t.bad_numbers,
@@ -312,13 +320,32 @@ impl Trainer {
             update_fraction: update_s / total_s,
         };
         self.history.push(record.clone());
-        if self.state.iteration.is_multiple_of(o.checkpoint_every) {
+        if self.state.iteration.is_multiple_of(checkpoint_every) {
             self.save()?;
             self.env.reset_all();
             self.replay.clear();
             self.replay_rows = 0;
+            self.running.iter_mut().for_each(|r| *r = (0.0, 0));
         }
         Ok(record)
+    }
+
+    /// Add a rollout's rewards to each environment's episode so far; the returns and lengths
+    /// of the episodes that ended in it.
+    fn finish_episodes(&mut self, buffer: &RolloutBuffer) -> (Vec<f64>, Vec<f64>) {
+        let n = buffer.envs;
+        let (mut returns, mut lengths) = (Vec::new(), Vec::new());
+        for (i, (&r, &end)) in buffer.rewards.iter().zip(&buffer.ends).enumerate() {
+            let run = &mut self.running[i % n];
+            run.0 += r as f64;
+            run.1 += 1;
+            if end != StepEnd::Running {
+                returns.push(run.0);
+                lengths.push(run.1 as f64);
+                *run = (0.0, 0);
+            }
+        }
+        (returns, lengths)
     }
 
     /// `horizon` steps of every environment with the current policy, frozen.
