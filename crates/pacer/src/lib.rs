@@ -6,8 +6,10 @@
 //! from the body model ([`humanoid`]: 24 bodies, 69 hinges, fitted geoms, masses, mass-scaled
 //! PD gains, MJCF), reference clips retargeted onto it ([`motion`]), the procedural paths
 //! ([`trajectory`]), the observations and their mirrors ([`features`]), the vectorized
-//! path-following environment ([`env`]), the actor, critic and AMP discriminator ([`policy`])
-//! and PPO + AMP training with exact resume ([`train`]).
+//! path-following environment ([`env`]), the actor, critic and AMP discriminator ([`policy`]),
+//! PPO + AMP training with exact resume ([`train`]), a trained controller walking a path and
+//! its outputs ([`follow`]), Table 5.3's metrics from per-episode tallies ([`eval`]) and the
+//! simulator and training benchmark ([`bench`]).
 //!
 //! May depend on: motionkit-base, -core, -geometry, -data, -body. Never on another method
 //! crate.
