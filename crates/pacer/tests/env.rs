@@ -2,23 +2,17 @@
 //! (and the fall ends the episode), a blown-up state is caught as a bad number, straying from
 //! the path ends the episode, and the same seed gives the same bits on any thread count.
 
-use std::path::Path;
+mod common;
+
 use std::sync::Arc;
 
-use motionkit_pacer::env::{Env, EnvConfig, Outcome, VecEnv, World, WorldSources};
+use motionkit_pacer::env::{Env, EnvConfig, Outcome, VecEnv, World};
 use motionkit_pacer::humanoid::HINGE_COUNT;
-use motionkit_pacer::sim::{self, Data};
+use motionkit_pacer::sim::Data;
 use motionkit_pacer::trajectory::Path2;
 
 fn world() -> Arc<World> {
-    let mj = sim::locate_or_setup().expect("MuJoCo library");
-    let sources = WorldSources {
-        body: motionkit_body::model::default_dir(),
-        motion: vec![motionkit_base::assets::resolve(Path::new("data/humor-deepmimic"))],
-        clip_filter: vec!["0walk_forward".into()],
-        betas: vec![],
-    };
-    Arc::new(World::build(&mj, &sources, EnvConfig::small()).unwrap())
+    common::walking_world(&[], EnvConfig::small())
 }
 
 #[test]

@@ -2,25 +2,19 @@
 //! one, the same seed gives the same rollout bits, and a run directory is never overwritten
 //! without --resume.
 
+mod common;
+
 use std::path::Path;
 use std::sync::Arc;
 
 use motionkit_base::fs::ScratchPath;
 use motionkit_core::backend::cpu;
-use motionkit_pacer::env::{EnvConfig, VecEnv, World, WorldSources};
+use motionkit_pacer::env::{EnvConfig, VecEnv, World};
 use motionkit_pacer::policy::PolicyConfig;
-use motionkit_pacer::sim;
 use motionkit_pacer::train::{TrainOptions, Trainer};
 
 fn world() -> Arc<World> {
-    let mj = sim::locate_or_setup().expect("MuJoCo library");
-    let sources = WorldSources {
-        body: motionkit_body::model::default_dir(),
-        motion: vec![motionkit_base::assets::resolve(Path::new("data/humor-deepmimic"))],
-        clip_filter: vec!["0walk_forward".into()],
-        betas: vec![0.5, -0.3],
-    };
-    Arc::new(World::build(&mj, &sources, EnvConfig::small()).unwrap())
+    common::walking_world(&[0.5, -0.3], EnvConfig::small())
 }
 
 fn options() -> TrainOptions {
@@ -138,16 +132,7 @@ fn a_checkpoint_walks_paths_and_its_sharded_evaluation_merges_into_the_whole_one
         "a missing shard is refused"
     );
     // A checkpoint of another humanoid's observation size is refused, naming the file.
-    let other = {
-        let mj = sim::locate_or_setup().unwrap();
-        let sources = WorldSources {
-            body: motionkit_body::model::default_dir(),
-            motion: vec![motionkit_base::assets::resolve(Path::new("data/humor-deepmimic"))],
-            clip_filter: vec!["0walk_forward".into()],
-            betas: vec![],
-        };
-        World::build(&mj, &sources, EnvConfig { amp_steps: 2, ..EnvConfig::small() }).unwrap()
-    };
+    let other = common::walking_world(&[], EnvConfig { amp_steps: 2, ..EnvConfig::small() });
     let e = Controller::load(ck.path(), &other, &device).err().expect("refused").to_string();
     assert!(e.contains("config.toml") && e.contains("amp_dim"), "{e}");
     let e = Controller::load(&ck.path().join("missing"), &w, &device)
