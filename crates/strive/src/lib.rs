@@ -1,12 +1,16 @@
 //! motionkit-strive: STRIVE (thesis chapter 4), adversarial generation of accident-prone traffic
 //! scenarios against a black-box planner.
 //!
-//! Owns: the scene-level graph CVAE traffic model decoding through a kinematic bicycle model
-//! ([`model`], through `motionkit_core::bicycle`), its differentiable collision penalties ([`collision`]), training
-//! ([`train`]), planners and the external planner protocol ([`planner`]), adversarial and
-//! solution optimization ([`attack`]), the Bicycle baseline ([`baseline`]), collision
-//! clustering ([`cluster`]), metrics, planner tuning ([`tune`]), pictures and the thesis
-//! tables ([`report`]).
+//! Owns: the config and presets ([`config`]), scene batches on the device ([`batch`]), the
+//! scene-level graph CVAE traffic model decoding through a kinematic bicycle model ([`model`],
+//! through `motionkit_core::bicycle`), its differentiable collision penalties ([`collision`])
+//! and losses ([`losses`]), training ([`train`]) and the training twin's export ([`export`]),
+//! planners and the external planner protocol ([`planner`]), adversarial and solution
+//! optimization ([`attack`]), the scenario format ([`scenario`]), the Bicycle baseline
+//! ([`baseline`]), collision clustering ([`cluster`]), [`metrics`], Table 4.5 ([`evaluate`]),
+//! planner tuning ([`tune`], Table 4.3), the attack command's outputs and their merge
+//! ([`generate`], [`index_page`]), pictures ([`render`]), Tables 4.1 and 4.2 ([`report`]) and
+//! benchmarks ([`bench`]).
 //!
 //! May depend on: motionkit-core (tensors, blocks, optimizers, checkpoints), -geometry, -data
 //! (traffic scenes, road networks, SUMO), -eval, -viz. Never on another method crate.
