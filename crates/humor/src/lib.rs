@@ -6,7 +6,7 @@
 //! CVAE ([`model`]) and its training ([`train`]), the initial-state GMM ([`init_gmm`]),
 //! sampling from the prior ([`sample`]), Table 2.1 ([`eval`]), test-time fitting to 3D joints,
 //! markers, 2D keypoints and point clouds with Tables 2.2-2.4 ([`fit`]), pictures ([`render`],
-//! re-exported from `motionkit_body::render`) and benchmarks ([`bench`]).
+//! re-exported from `motionkit_body::render`) and benchmarks ([`bench`](mod@bench)).
 //!
 //! May depend on: motionkit-base, -core, -geometry, -data, -body, -viz. Never on another
 //! method.

@@ -10,7 +10,7 @@
 //! ([`baseline`]), collision clustering ([`cluster`]), [`metrics`], Table 4.5 ([`evaluate`]),
 //! planner tuning ([`tune`], Table 4.3), the attack command's outputs and their merge
 //! ([`generate`], [`index_page`]), pictures ([`render`]), Tables 4.1 and 4.2 ([`report`]) and
-//! benchmarks ([`bench`]).
+//! benchmarks ([`bench`](mod@bench)).
 //!
 //! May depend on: motionkit-core (tensors, blocks, optimizers, checkpoints), -geometry, -data
 //! (traffic scenes, road networks, SUMO), -eval, -viz. Never on another method crate.
