@@ -135,7 +135,7 @@ fn run_info(a: InfoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn parse_phenotype(text: &str) -> anyhow::Result<Phenotype> {
+pub(crate) fn parse_phenotype(text: &str) -> anyhow::Result<Phenotype> {
     let mut v = Phenotype::default().values();
     for part in text.split(',').filter(|p| !p.trim().is_empty()) {
         let (k, val) = part

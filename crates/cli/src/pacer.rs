@@ -85,8 +85,12 @@ pub struct EvalArgs {
 #[derive(Args, Debug, Clone)]
 pub struct BodyArgs {
     /// Body shape: betas (comma-separated, missing ones are 0).
-    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true, conflicts_with = "phenotype")]
     betas: Vec<f64>,
+    /// Or anny's phenotype sliders in [0, 1], projected onto the betas:
+    /// gender=1,age=0.5,muscle=0.5,weight=0.5,height=0.8,proportions=0.5 (missing ones 0.5).
+    #[arg(long)]
+    phenotype: Option<String>,
     /// The body model.
     #[arg(long, default_value = "models/body", value_parser = asset_path)]
     body: PathBuf,
@@ -167,12 +171,56 @@ fn setup() -> anyhow::Result<()> {
     Ok(())
 }
 
+impl BodyArgs {
+    /// The betas asked for (from the sliders when given).
+    fn betas(&self, model: &motionkit_body::BodyModel) -> anyhow::Result<Vec<f64>> {
+        Ok(match &self.phenotype {
+            Some(p) => model.betas_of_phenotype(&crate::body::parse_phenotype(p)?),
+            None => self.betas.clone(),
+        })
+    }
+}
+
+/// The skinned rest mesh beside the fitted geoms, standing on the floor.
+fn humanoid_picture(
+    model: &motionkit_body::BodyModel,
+    h: &motionkit_pacer::Humanoid,
+) -> anyhow::Result<motionkit_viz::Canvas> {
+    use motionkit_viz::Rgb;
+    use motionkit_viz::mesh3d::{Camera, Scene3d};
+    let lift = h.pelvis_height - h.bodies[0].joint[2];
+    let rest: Vec<f32> = motionkit_pacer::humanoid::rest_vertices(model, &h.betas)
+        .iter()
+        .flat_map(|p| [p[0] as f32 + 0.6, p[1] as f32, (p[2] + lift) as f32])
+        .collect();
+    let (geoms, faces, owner) = h.geom_mesh();
+    let shifted: Vec<f32> = geoms.chunks(3).flat_map(|p| [p[0] - 0.6, p[1], p[2]]).collect();
+    let palette = [Rgb(205, 120, 90), Rgb(90, 150, 205), Rgb(120, 185, 110), Rgb(210, 180, 80)];
+    let colors: Vec<Rgb> = owner.iter().map(|&b| palette[b % palette.len()]).collect();
+    let skin = vec![Rgb(150, 160, 190); rest.len() / 3];
+    let camera = Camera::orbit([0.0, 0.0, 0.9], 3.9, 0.35, 0.12, 720, 480);
+    let mut scene = Scene3d::new(camera, Rgb(245, 245, 242));
+    scene.floor([-1.5, -1.0], [1.5, 1.0], 0.5);
+    scene.mesh(&rest, &model.faces, &skin);
+    scene.mesh(&shifted, &faces, &colors);
+    let mut canvas = scene.canvas;
+    canvas.text(
+        6,
+        6,
+        &format!("{} bodies, {:.1} kg: skinned mesh | fitted geoms", h.bodies.len(), h.total_mass),
+        Rgb(40, 40, 40),
+        1,
+    );
+    Ok(canvas)
+}
+
 fn humanoid(a: HumanoidArgs) -> anyhow::Result<()> {
     let model = motionkit_body::BodyModel::load(&a.body.body)?;
-    let h = motionkit_pacer::Humanoid::new(&model, &a.body.betas)?;
+    let h = motionkit_pacer::Humanoid::new(&model, &a.body.betas(&model)?)?;
     std::fs::create_dir_all(&a.out)?;
     motionkit_base::fs::write_atomic(&a.out.join("humanoid.xml"), h.mjcf(1.0 / 120.0).as_bytes())?;
     motionkit_base::fs::write_atomic(&a.out.join("humanoid.json"), h.summary_json().as_bytes())?;
+    humanoid_picture(&model, &h)?.save_png(&a.out.join("humanoid.png"))?;
     println!(
         "{} bodies, {:.2} kg, gain scale {:.3} -> {}",
         h.bodies.len(),
@@ -189,11 +237,12 @@ fn world(
     config: EnvConfig,
 ) -> anyhow::Result<(sim::MuJoCo, Arc<World>)> {
     let mj = sim::locate_or_setup()?;
+    let model = motionkit_body::BodyModel::load(&body.body)?;
     let sources = WorldSources {
         body: body.body.clone(),
         motion: motion.motion.clone(),
         clip_filter: motion.clips.clone(),
-        betas: body.betas.clone(),
+        betas: body.betas(&model)?,
     };
     let w = World::build(&mj, &sources, config)?;
     Ok((mj, Arc::new(w)))
@@ -281,7 +330,8 @@ pub fn demo(
     ctx: &Ctx,
 ) -> anyhow::Result<follow::FollowSummary> {
     follow::check_path(path, "the demo's path")?;
-    let body = BodyArgs { betas: vec![], body: motionkit_body::model::default_dir() };
+    let body =
+        BodyArgs { betas: vec![], phenotype: None, body: motionkit_body::model::default_dir() };
     let motion = MotionArgs {
         motion: vec![motionkit_base::assets::resolve(std::path::Path::new("data/humor-deepmimic"))],
         clips: vec!["walk".into(), "run".into(), "turn".into()],

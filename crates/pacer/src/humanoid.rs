@@ -316,6 +316,23 @@ impl Humanoid {
         })
     }
 
+    /// Triangle meshes of the geoms at rest, lifted to stand on the floor (`vertices` `[V, 3]`,
+    /// `faces` `[F, 3]`, and the body of each vertex), for pictures.
+    pub fn geom_mesh(&self) -> (Vec<f32>, Vec<u32>, Vec<usize>) {
+        let lift = self.pelvis_height - self.bodies[0].joint[2];
+        let (mut v, mut f, mut owner) = (Vec::new(), Vec::new(), Vec::new());
+        for (i, b) in self.bodies.iter().enumerate() {
+            let start = (v.len() / 3) as u32;
+            let points = geom_points(&b.geom);
+            for p in &points {
+                v.extend([p[0] as f32, p[1] as f32, (p[2] + lift) as f32]);
+                owner.push(i);
+            }
+            f.extend(hull_faces(&b.geom).into_iter().map(|k| k + start));
+        }
+        (v, f, owner)
+    }
+
     /// The bodies, geoms, masses and gains as JSON.
     pub fn summary_json(&self) -> String {
         let bodies: Vec<serde_json::Value> = self
@@ -429,4 +446,98 @@ impl Humanoid {
 
 fn v3(p: V3) -> String {
     format!("{:.5} {:.5} {:.5}", p[0], p[1], p[2])
+}
+
+/// Rings of a unit sphere: `RINGS` latitudes of `SEGMENTS` points, poles excluded.
+const RINGS: usize = 8;
+const SEGMENTS: usize = 12;
+
+/// Surface points of a geom: spheres and capsules as latitude rings (a capsule's two halves
+/// around its ends, aligned with its axis), boxes as their 8 corners.
+fn geom_points(g: &Geom) -> Vec<V3> {
+    use std::f64::consts::PI;
+    let ring = |centre: V3, axis: Mat3Cols, radius: f64, lat: f64| -> Vec<V3> {
+        (0..SEGMENTS)
+            .map(|k| {
+                let a = 2.0 * PI * k as f64 / SEGMENTS as f64;
+                let (s, c) = (lat.cos() * a.cos(), lat.cos() * a.sin());
+                let dir = rot3::add(
+                    rot3::add(rot3::scale(axis.0, s), rot3::scale(axis.1, c)),
+                    rot3::scale(axis.2, lat.sin()),
+                );
+                rot3::add(centre, rot3::scale(dir, radius))
+            })
+            .collect()
+    };
+    match *g {
+        Geom::Sphere { centre, radius } => {
+            let axes = Mat3Cols([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]);
+            let mut pts = vec![rot3::add(centre, [0.0, 0.0, -radius])];
+            for r in 0..RINGS {
+                let lat = -PI / 2.0 + PI * (r + 1) as f64 / (RINGS + 1) as f64;
+                pts.extend(ring(centre, axes, radius, lat));
+            }
+            pts.push(rot3::add(centre, [0.0, 0.0, radius]));
+            pts
+        }
+        Geom::Capsule { from, to, radius } => {
+            let axis = rot3::sub(to, from);
+            let z = rot3::scale(axis, 1.0 / rot3::norm(axis).max(1e-12));
+            let helper = if z[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+            let x = rot3::cross(z, helper);
+            let x = rot3::scale(x, 1.0 / rot3::norm(x));
+            let y = rot3::cross(z, x);
+            let axes = Mat3Cols(x, y, z);
+            let mut pts = vec![rot3::sub(from, rot3::scale(z, radius))];
+            for r in 0..RINGS {
+                let lat = -PI / 2.0 + PI * (r + 1) as f64 / (RINGS + 1) as f64;
+                let centre = if r < RINGS / 2 { from } else { to };
+                pts.extend(ring(centre, axes, radius, lat));
+            }
+            pts.push(rot3::add(to, rot3::scale(z, radius)));
+            pts
+        }
+        Geom::Box { centre, half } => (0..8)
+            .map(|c| {
+                let s = |k: usize| if c >> k & 1 == 1 { 1.0 } else { -1.0 };
+                [centre[0] + s(0) * half[0], centre[1] + s(1) * half[1], centre[2] + s(2) * half[2]]
+            })
+            .collect(),
+    }
+}
+
+/// Three orthonormal directions (x, y, z) of a ring's frame.
+#[derive(Clone, Copy)]
+struct Mat3Cols(V3, V3, V3);
+
+/// Triangles over [`geom_points`]' layout.
+fn hull_faces(g: &Geom) -> Vec<u32> {
+    let mut f = Vec::new();
+    match g {
+        Geom::Box { .. } => {
+            // corners: bit 0 = +x, bit 1 = +y, bit 2 = +z
+            for quad in
+                [[0, 2, 3, 1], [4, 5, 7, 6], [0, 1, 5, 4], [2, 6, 7, 3], [0, 4, 6, 2], [1, 3, 7, 5]]
+            {
+                f.extend([quad[0], quad[1], quad[2], quad[0], quad[2], quad[3]]);
+            }
+        }
+        _ => {
+            let s = SEGMENTS as u32;
+            let top = 1 + RINGS as u32 * s;
+            for k in 0..s {
+                f.extend([0, 1 + (k + 1) % s, 1 + k]);
+                let last = 1 + (RINGS as u32 - 1) * s;
+                f.extend([top, last + k, last + (k + 1) % s]);
+            }
+            for r in 0..RINGS as u32 - 1 {
+                for k in 0..s {
+                    let (a, b) = (1 + r * s + k, 1 + r * s + (k + 1) % s);
+                    let (c, d) = (a + s, b + s);
+                    f.extend([a, b, d, a, d, c]);
+                }
+            }
+        }
+    }
+    f
 }
