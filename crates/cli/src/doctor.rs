@@ -18,6 +18,11 @@ pub fn run(ctx: &Ctx) -> anyhow::Result<()> {
     println!("backends compiled in: {}", avail.join(", "));
     println!("cpu threads: {}", threads());
     println!("float dtype: {:?}", ctx.device.settings().float_dtype);
+    // PACER's simulator: found, or where it was looked for (no download here).
+    match motionkit_pacer::sim::locate() {
+        Ok(mj) => println!("MuJoCo (pacer): {} at {}", mj.version(), mj.path().display()),
+        Err(e) => println!("MuJoCo (pacer): {e}"),
+    }
 
     let dev = ctx.device.clone().autodiff();
     let mut rng = Rng::new(ctx.seed);
