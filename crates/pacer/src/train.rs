@@ -555,7 +555,10 @@ impl Trainer {
         for r in &self.history {
             csv.push_str(&r.csv());
         }
-        write_atomic(&self.out.join("loss.csv"), csv.as_bytes())
+        write_atomic(&self.out.join("loss.csv"), csv.as_bytes())?;
+        let [length, rates] = learning_curves(&self.history);
+        length.save_png(&self.out.join("curve_length.png"))?;
+        rates.save_png(&self.out.join("curve_rates.png"))
     }
 }
 
@@ -599,6 +602,56 @@ struct Rollout {
     task: Vec<f32>,
     style: Vec<f32>,
     tally: Tally,
+}
+
+/// The learning curves of a run's records, smoothed over windows of 50 iterations: episode
+/// length, and fail rate, following error and the mean task and style rewards per step, against
+/// the samples seen (millions).
+pub fn learning_curves(history: &[IterationRecord]) -> [motionkit_viz::Canvas; 2] {
+    use motionkit_viz::chart::{ChartLabels, Series, line_chart};
+    let window = 50.min(history.len().max(1));
+    let smooth = |f: &dyn Fn(&IterationRecord) -> f64| -> Vec<[f64; 2]> {
+        history
+            .chunks(window)
+            .map(|c| {
+                let vals: Vec<f64> = c.iter().map(f).filter(|v| v.is_finite()).collect();
+                let x = c.last().map_or(0.0, |r| r.samples as f64 / 1e6);
+                [x, vals.iter().sum::<f64>() / vals.len().max(1) as f64]
+            })
+            .collect()
+    };
+    let series = |name: &str, f: &dyn Fn(&IterationRecord) -> f64| Series {
+        name: name.into(),
+        points: smooth(f),
+        labels: Vec::new(),
+    };
+    let x = "samples (millions)".to_string();
+    let length = line_chart(
+        &[series("episode length (s)", &|r| r.episode_length / 30.0)],
+        &ChartLabels {
+            title: "PACER training: episode length".into(),
+            x: x.clone(),
+            y: "s".into(),
+        },
+        640,
+        360,
+    );
+    let rates = line_chart(
+        &[
+            series("fail rate", &|r| r.fail_rate),
+            series("following error (m)", &|r| r.following_error_m),
+            series("task reward per step", &|r| r.mean_task_reward),
+            series("style reward per step", &|r| r.mean_style_reward),
+        ],
+        &ChartLabels {
+            title: "PACER training: failures, following, rewards".into(),
+            x,
+            y: "".into(),
+        },
+        640,
+        360,
+    );
+    [length, rates]
 }
 
 /// The rows of an earlier `loss.csv` up to `iteration` (kept as text columns).
