@@ -112,7 +112,8 @@ pub const BODIES: [BodyDef; BODY_COUNT] = [
 pub const FOOT_BODIES: [usize; 4] = [3, 4, 7, 8];
 
 /// A fitted geom in world coordinates of the rest pose.
-#[derive(Clone, Copy, Debug, PartialEq)]
+#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
+#[serde(tag = "type", rename_all = "lowercase")]
 pub enum Geom {
     Capsule { from: V3, to: V3, radius: f64 },
     Sphere { centre: V3, radius: f64 },
@@ -343,7 +344,8 @@ impl Humanoid {
                     "name": b.def.name,
                     "bone": b.def.bone,
                     "joint": b.joint,
-                    "geom": format!("{:?}", b.geom),
+                    "geom": b.geom,
+                    "density_kg_m3": b.density,
                     "mass_kg": b.mass,
                     "kp": b.def.kp * self.gain_scale,
                     "kd": b.def.kd * self.gain_scale,
@@ -355,6 +357,8 @@ impl Humanoid {
             "total_mass_kg": self.total_mass,
             "gain_scale": self.gain_scale,
             "pelvis_height_m": self.pelvis_height,
+            "frame": "joints and geoms in the body model's rest frame (metres, +Z up, facing -Y, left +X); the MJCF lifts everything by lift_m to stand on the floor",
+            "lift_m": self.pelvis_height - self.bodies[0].joint[2],
             "bodies": bodies,
         });
         serde_json::to_string_pretty(&v).unwrap_or_default()
