@@ -67,9 +67,18 @@ pub fn render_frames(
     let ((x0, x1), (y0, y1)) = (min_max(&xs), min_max(&ys));
     let target = [(x0 + x1) / 2.0, (y0 + y1) / 2.0, 0.8];
     let extent = (x1 - x0).max(y1 - y0);
-    let camera = Camera::orbit(target, 2.8 + 0.9 * extent, 0.6, 0.22, size, size);
+    // Motion that stays within about 3 m is framed whole; a longer walk is followed, the camera
+    // keeping its distance and direction while its target moves with the root.
+    let follows = extent > TRACKING_EXTENT;
+    let fixed = Camera::orbit(target, 2.8 + 0.9 * extent.min(TRACKING_EXTENT), 0.6, 0.22, size, size);
     let mut out = Vec::with_capacity(frames.len());
     for (t, v) in frames.iter().enumerate() {
+        let camera = if follows {
+            let [x, y, _] = motion.translation[t];
+            Camera::orbit([x, y, 0.8], 2.8 + 0.9 * TRACKING_EXTENT, 0.6, 0.22, size, size)
+        } else {
+            fixed.clone()
+        };
         let mut scene = Scene3d::new(camera.clone(), Rgb(245, 245, 242));
         scene.floor([x0 - 1.5, y0 - 1.5], [x1 + 1.5, y1 + 1.5], 0.5);
         let on: [bool; 9] = contacts
@@ -98,6 +107,8 @@ pub fn render_frames(
 }
 
 const OBSERVED: Rgb = Rgb(20, 150, 60);
+/// Motion spanning more than this (m) is rendered with a camera that follows the root.
+const TRACKING_EXTENT: f64 = 3.0;
 const PATH: Rgb = Rgb(230, 140, 30);
 
 /// A filled dot of radius 3 px.
