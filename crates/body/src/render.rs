@@ -70,7 +70,8 @@ pub fn render_frames(
     // Motion that stays within about 3 m is framed whole; a longer walk is followed, the camera
     // keeping its distance and direction while its target moves with the root.
     let follows = extent > TRACKING_EXTENT;
-    let fixed = Camera::orbit(target, 2.8 + 0.9 * extent.min(TRACKING_EXTENT), 0.6, 0.22, size, size);
+    let fixed =
+        Camera::orbit(target, 2.8 + 0.9 * extent.min(TRACKING_EXTENT), 0.6, 0.22, size, size);
     let mut out = Vec::with_capacity(frames.len());
     for (t, v) in frames.iter().enumerate() {
         let camera = if follows {
