@@ -72,8 +72,14 @@ pub fn locate() -> Result<MuJoCo> {
     )))
 }
 
-/// [`locate`], running [`setup`] first when nothing is found.
+/// [`locate`], running [`setup`] first when nothing is found. Threads of one process that
+/// call it at once wait for one download.
 pub fn locate_or_setup() -> Result<MuJoCo> {
+    static SETUP: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    if let Ok(mj) = locate() {
+        return Ok(mj);
+    }
+    let _one = SETUP.lock().unwrap_or_else(|p| p.into_inner());
     locate().or_else(|_| {
         setup(&home_dir())?;
         locate()
