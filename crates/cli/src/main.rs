@@ -72,7 +72,7 @@ pub enum Command {
     /// them all) into what one run writes.
     Merge(merge::MergeArgs),
     /// PACER: a physics-simulated humanoid of any body shape that follows paths (setup,
-    /// humanoid, train, bench).
+    /// humanoid, train, follow, eval, bench).
     #[command(subcommand)]
     Pacer(pacer::PacerCmd),
     /// The shipped models, sample data and examples: list them, install them where the binary

@@ -16,8 +16,8 @@ pub enum PacerCmd {
     /// Fetch the pinned MuJoCo C library (the mujoco-core wheel, with pip) into
     /// MOTIONKIT_HOME/mujoco, unless one is found already; print where it is.
     Setup,
-    /// Build the humanoid of a body shape: humanoid.xml (MJCF) and humanoid.json (bodies,
-    /// geoms, masses, gains).
+    /// Build the humanoid of a body shape: humanoid.xml (MJCF), humanoid.json (bodies, geoms,
+    /// masses, gains) and humanoid.png (the skinned mesh beside the fitted geoms).
     Humanoid(HumanoidArgs),
     /// Train the path-following controller with PPO and AMP (resumable).
     Train(TrainArgs),
@@ -37,6 +37,7 @@ pub const DEFAULT_CKPT: &str = "models/pacer-small";
 
 #[derive(Args, Debug)]
 pub struct FollowArgs {
+    /// The controller checkpoint (`pacer train`).
     #[arg(long, default_value = DEFAULT_CKPT, value_parser = asset_path)]
     ckpt: PathBuf,
     /// A path: JSON `{"dt": s, "points": [[x, y], ...]}` or CSV `t,x,y` (evenly spaced).
@@ -64,6 +65,7 @@ pub struct FollowArgs {
 
 #[derive(Args, Debug)]
 pub struct EvalArgs {
+    /// The controller checkpoint (`pacer train`).
     #[arg(long, default_value = DEFAULT_CKPT, value_parser = asset_path)]
     ckpt: PathBuf,
     #[arg(long, default_value_t = 64)]
