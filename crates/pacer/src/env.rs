@@ -200,6 +200,7 @@ pub fn pd_targets(action: &[f32], ctrl: &mut [f64]) {
 impl Env {
     pub fn new(world: &World, index: usize, seed: u64) -> Result<Env> {
         let data = Data::new(&world.model)?;
+        let state = BodyState::from_data(&data);
         let mut env = Env {
             index,
             data,
@@ -207,7 +208,7 @@ impl Env {
             step: 0,
             episodes: 0,
             history: Default::default(),
-            state: BodyState::from_data(&Data::new(&world.model)?),
+            state,
             last_bad: 0,
         };
         env.reset(world, seed);

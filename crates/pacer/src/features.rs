@@ -173,27 +173,35 @@ pub fn mirror_state(s: &BodyState) -> BodyState {
     out
 }
 
+/// The hinge mirror as a map: mirrored hinge `k` is `sign[k]` times hinge `source[k]` (sides
+/// swapped, the y and z hinges negated). The one definition behind [`mirror_hinges`],
+/// [`mirror_actions`] and the symmetry loss's tensor form.
+pub fn hinge_mirror() -> ([usize; HINGE_COUNT], [f64; HINGE_COUNT]) {
+    let mut source = [0; HINGE_COUNT];
+    let mut sign = [0.0; HINGE_COUNT];
+    for b in 1..BODY_COUNT {
+        for a in 0..3 {
+            source[3 * (b - 1) + a] = 3 * (BODIES[b].mirror - 1) + a;
+            sign[3 * (b - 1) + a] = if a == 0 { 1.0 } else { -1.0 };
+        }
+    }
+    (source, sign)
+}
+
 /// Mirror 69 hinge values (angles, rates or actions): swap sides, negate the y and z hinges.
 pub fn mirror_hinges(src: &[f64], dst: &mut [f64]) {
-    for b in 1..BODY_COUNT {
-        let from = BODIES[b].mirror;
-        for a in 0..3 {
-            let sign = if a == 0 { 1.0 } else { -1.0 };
-            dst[3 * (b - 1) + a] = sign * src[3 * (from - 1) + a];
-        }
+    let (source, sign) = hinge_mirror();
+    for k in 0..HINGE_COUNT {
+        dst[k] = sign[k] * src[source[k]];
     }
 }
 
 /// [`mirror_hinges`] on `f32` action rows.
 pub fn mirror_actions(src: &[f32], dst: &mut [f32]) {
-    let rows = src.len() / HINGE_COUNT;
-    for r in 0..rows {
-        let s: Vec<f64> =
-            src[r * HINGE_COUNT..(r + 1) * HINGE_COUNT].iter().map(|&x| x as f64).collect();
-        let mut d = vec![0.0; HINGE_COUNT];
-        mirror_hinges(&s, &mut d);
-        for (o, v) in dst[r * HINGE_COUNT..(r + 1) * HINGE_COUNT].iter_mut().zip(d) {
-            *o = v as f32;
+    let (source, sign) = hinge_mirror();
+    for (s_row, d_row) in src.chunks(HINGE_COUNT).zip(dst.chunks_mut(HINGE_COUNT)) {
+        for k in 0..HINGE_COUNT {
+            d_row[k] = sign[k] as f32 * s_row[source[k]];
         }
     }
 }

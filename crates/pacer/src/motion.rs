@@ -14,7 +14,7 @@ use std::sync::Arc;
 use motionkit_body::clip::{Clip, FPS};
 use motionkit_geometry::rot3::{self, Mat3, V3};
 
-use crate::humanoid::{BODIES, BODY_COUNT, Geom, HINGE_COUNT, Humanoid};
+use crate::humanoid::{BODY_COUNT, Geom, HINGE_COUNT, Humanoid};
 use crate::sim::{Data, Model};
 use crate::{Error, Result};
 
@@ -211,9 +211,4 @@ pub fn read_clips(dir: &Path, filters: &[String]) -> Result<Vec<Clip>> {
         return Err(Error::invalid(clips.display(), "no clip (clips/*.npz) matches"));
     }
     paths.iter().map(|p| Clip::read(p)).collect()
-}
-
-/// Names of the bodies (for outputs).
-pub fn body_names() -> Vec<&'static str> {
-    BODIES.iter().map(|b| b.name).collect()
 }

@@ -566,18 +566,14 @@ impl Trainer {
 fn action_mirror(
     device: &Device,
 ) -> (motionkit_core::backend::Tensor<1, motionkit_core::backend::Int>, Tensor<2>) {
-    use crate::humanoid::{BODIES, BODY_COUNT};
-    let mut perm = vec![0i64; HINGE_COUNT];
-    let mut signs = vec![0f32; HINGE_COUNT];
-    for b in 1..BODY_COUNT {
-        for a in 0..3 {
-            perm[3 * (b - 1) + a] = (3 * (BODIES[b].mirror - 1) + a) as i64;
-            signs[3 * (b - 1) + a] = if a == 0 { 1.0 } else { -1.0 };
-        }
-    }
+    let (source, sign) = crate::features::hinge_mirror();
     (
-        motionkit_core::backend::int_tensor(perm, [HINGE_COUNT], device),
-        tensor(signs, [1, HINGE_COUNT], device),
+        motionkit_core::backend::int_tensor(
+            source.map(|k| k as i64).to_vec(),
+            [HINGE_COUNT],
+            device,
+        ),
+        tensor(sign.map(|x| x as f32).to_vec(), [1, HINGE_COUNT], device),
     )
 }
 
